@@ -1,0 +1,51 @@
+"""Small element-wise kernels over ndarrays shared by the engine, and array helpers.
+
+Array conventions (every module): point clouds are ``ti.ndarray(real, (N, 3))`` in model units;
+per-point scalars ``(N,)``; indices ``ti.i32``. ``real`` is ``runtime.real()`` (f32, or f64 in
+gradient tests). Kernels take ndarrays without a fixed dtype so they serve both precisions.
+"""
+from __future__ import annotations
+
+import numpy as np
+import taichi as ti
+
+from . import runtime
+
+
+def ndarray(shape, dtype=None):
+    """A zero-filled Taichi ndarray of the runtime's float type (or ``dtype``)."""
+    a = ti.ndarray(dtype or runtime.real(), shape)
+    a.fill(0)
+    return a
+
+
+def from_numpy(x: np.ndarray, dtype=None):
+    """Copy a NumPy array into a new Taichi ndarray (float arrays take the runtime's type)."""
+    x = np.asarray(x)
+    if dtype is None:
+        dtype = runtime.real() if x.dtype.kind == "f" else ti.i32
+        x = x.astype(runtime.np_real() if x.dtype.kind == "f" else np.int32, copy=False)
+    a = ti.ndarray(dtype, x.shape)
+    a.from_numpy(np.ascontiguousarray(x))
+    return a
+
+
+@ti.kernel
+def add_into(dst: ti.types.ndarray(ndim=2), src: ti.types.ndarray(ndim=2)):
+    """dst += src, both (N, 3)."""
+    for i, k in ti.ndrange(dst.shape[0], dst.shape[1]):
+        dst[i, k] += src[i, k]
+
+
+@ti.kernel
+def add_to(out: ti.types.ndarray(ndim=2), a: ti.types.ndarray(ndim=2), b: ti.types.ndarray(ndim=2)):
+    """out = a + b, all (N, 3) (a warped cloud: points + flow)."""
+    for i, k in ti.ndrange(out.shape[0], out.shape[1]):
+        out[i, k] = a[i, k] + b[i, k]
+
+
+@ti.kernel
+def copy_into(dst: ti.types.ndarray(ndim=2), src: ti.types.ndarray(ndim=2)):
+    """dst = src, both (N, 3)."""
+    for i, k in ti.ndrange(dst.shape[0], dst.shape[1]):
+        dst[i, k] = src[i, k]

@@ -1,0 +1,29 @@
+import os
+import sys
+
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SHARED_DATA = os.path.join(ROOT, "..", "shared", "data")
+
+
+@pytest.fixture
+def ti32():
+    """Taichi on the CPU in float32 (re-initialises if another precision was active)."""
+    from taichi_flow import runtime
+    return runtime.init(arch="cpu", fp=32)
+
+
+@pytest.fixture
+def ti64():
+    """Taichi on the CPU in float64, for gradient checks."""
+    from taichi_flow import runtime
+    return runtime.init(arch="cpu", fp=64)
+
+
+def shared_data(*parts):
+    """Path under ../shared/data, or skip the test with a reason when it is absent."""
+    p = os.path.join(SHARED_DATA, *parts)
+    if not os.path.exists(p):
+        pytest.skip(f"shared data not found at {p} (tests on real data need ../shared/data)")
+    return p
