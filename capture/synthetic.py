@@ -1,0 +1,643 @@
+"""Synthetic tabletop RGB-D recordings with exact scene-flow and track ground truth.
+
+A static pinhole depth camera looks down (about 50 degrees) at a table from about 0.85 m. On the
+table: two static objects (a mug, a book) and the selectable movers of ``OBJECTS``:
+
+* ``box``   rigid: slides back and forth and spins        (<= ~1.3 cm/frame at 15 fps)
+* ``ball``  rigid: translates round a circle, fast        (2.5 cm/frame at 15 fps)
+* ``cloth`` deformable grid mesh, lifted at one corner    (<= ~0.7 cm/frame at 15 fps)
+* ``rod``   deformable tube whose centre line bends       (<= ~0.8 cm/frame at 15 fps)
+
+Motions are defined in seconds, so per-frame motion scales with 1/fps. Each frame is rendered
+with Open3D's ``RaycastingScene`` (CPU). The ground truth is exact: every pixel's ray hit is a
+barycentric combination of its triangle's vertices, and the SAME combination of the vertices at
+the next frame is where that surface point goes. Flow is written for every frame, the last
+included (motion is defined one frame past the end).
+
+Written layout (``DESIGN.md``: Open3D layout plus ``gt/``)::
+
+    OUT/color/%06d.png          uint8 RGB (stored BGR by cv2)
+    OUT/depth/%06d.png          uint16 millimetres, 0 = no return
+    OUT/camera_intrinsic.json   Open3D PinholeCameraIntrinsic (intrinsic_matrix column-major)
+    OUT/meta.json               {"fps", "depth_scale": 1000, "synthetic": {options, camera}}
+    OUT/timestamps.txt          one time in seconds per frame
+    OUT/gt/flow_%06d.npy        (H, W, 3) float32 metres, camera frame, NaN where no return
+    OUT/gt/label_%06d.npy       (H, W) int16 object id, -1 no return, 0 table
+    OUT/gt/tracks.npz           points (T, Q, 3) float32 m, visible (T, Q) bool,
+                                label (Q,) int16, query_frame (Q,) int32
+    OUT/gt/objects.json         {"names": {id: name}, "fps", "static": [...], "deformable": [...]}
+
+Camera frame is OpenCV's (x right, y down, z forward); the world frame used for modelling has
+the table top at z = 0, z up.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import tempfile
+
+import numpy as np
+
+OBJECTS = ("box", "ball", "cloth", "rod")
+
+# Object ids are fixed by name so that labels mean the same thing whatever is selected.
+_IDS = {"table": 0, "mug": 1, "book": 2, "box": 3, "ball": 4, "cloth": 5, "rod": 6}
+_STATIC = ("table", "mug", "book")
+_DEFORMABLE = ("cloth", "rod")
+
+# Camera placement (world metres) and field of view (fx = fy = 0.8203 * width, as 525 / 640).
+_CAM_TARGET = np.array([0.0, 0.12, 0.0])
+_CAM_DISTANCE = 0.85
+_CAM_ELEVATION_DEG = 50.0
+_FOCAL_PER_WIDTH = 525.0 / 640.0
+
+# Depth noise sigma(z) = A + B (z - 0.4)^2 metres (Kinect-like), scaled by `noise`.
+_NOISE_A, _NOISE_B = 0.0012, 0.0019
+_EDGE_JUMP_M = 0.015           # a depth jump this large to a 4-neighbour makes an edge pixel
+_EDGE_DROP_P = 0.35            # chance an edge pixel returns nothing (at noise = 1)
+_GRAZING_COS = 0.12            # |cos incidence| below this counts as grazing
+_GRAZING_DROP_P = 0.6
+_COLOR_NOISE = 2.0             # uint8 levels of colour noise (at noise = 1)
+_TRACK_VISIBLE_TOL_M = 0.005   # a track is visible when its ray hits it within this distance
+
+_LIGHT = np.array([0.3, -0.4, 1.0]) / np.linalg.norm([0.3, -0.4, 1.0])
+_AMBIENT = 0.35
+
+
+# ----------------------------------------------------------------------------- meshes
+# Each builder returns (vertices (V, 3) float64 metres, triangles (F, 3) int64). Crease edges
+# get duplicated vertices so that averaged vertex normals stay correct for smooth shading.
+
+def _grid(nu, nv):
+    """Triangles of a (nu+1) x (nv+1) vertex grid, row-major: (2 nu nv, 3) int64."""
+    i, j = np.meshgrid(np.arange(nu), np.arange(nv), indexing="ij")
+    a = (i * (nv + 1) + j).ravel()
+    b, c, d = a + (nv + 1), a + 1, a + nv + 2
+    return np.concatenate([np.stack([a, b, d], 1), np.stack([a, d, c], 1)])
+
+
+def _box_mesh(size, n=2):
+    """Axis-aligned box centred at 0, each face its own n x n grid. size (3,) metres."""
+    half = np.asarray(size, float) / 2
+    verts, tris = [], []
+    s = np.linspace(-1, 1, n + 1)
+    uu, vv = np.meshgrid(s, s, indexing="ij")
+    for axis in range(3):
+        for sign in (-1, 1):
+            p = np.zeros((n + 1, n + 1, 3))
+            a1, a2 = [k for k in range(3) if k != axis]
+            p[..., axis] = sign
+            p[..., a1], p[..., a2] = uu, vv
+            t = _grid(n, n)
+            if sign * (1 if (a2 - a1) % 3 == 1 else -1) < 0:   # outward winding
+                t = t[:, ::-1]
+            tris.append(t + sum(len(v) for v in verts))
+            verts.append(p.reshape(-1, 3) * half)
+    return np.concatenate(verts), np.concatenate(tris)
+
+
+def _sphere_mesh(radius, n_lat=16, n_lon=32):
+    """UV sphere centred at 0 (poles duplicated per longitude; harmless for ray casting)."""
+    th = np.linspace(0, math.pi, n_lat + 1)
+    ph = np.linspace(0, 2 * math.pi, n_lon + 1)
+    t, p = np.meshgrid(th, ph, indexing="ij")
+    v = np.stack([np.sin(t) * np.cos(p), np.sin(t) * np.sin(p), np.cos(t)], -1).reshape(-1, 3)
+    return v * radius, _grid(n_lat, n_lon)
+
+
+def _disc(center, radius, n, up):
+    """Triangle fan disc at `center` (3,) with normal +z (up) or -z."""
+    a = np.linspace(0, 2 * math.pi, n, endpoint=False)
+    ring = np.stack([radius * np.cos(a), radius * np.sin(a), np.zeros(n)], 1) + center
+    v = np.concatenate([np.asarray(center, float)[None], ring])
+    k = np.arange(n)
+    t = np.stack([np.zeros(n, int), 1 + k, 1 + (k + 1) % n], 1)
+    return v, (t if up else t[:, ::-1])
+
+
+def _cylinder_mesh(radius, height, n=32):
+    """Closed cylinder standing on z = 0, axis z."""
+    a = np.linspace(0, 2 * math.pi, n + 1)
+    z = np.array([0.0, height])
+    zz, aa = np.meshgrid(z, a, indexing="ij")
+    side = np.stack([radius * np.cos(aa), radius * np.sin(aa), zz], -1).reshape(-1, 3)
+    ts = _grid(1, n)
+    vt, tt = _disc([0, 0, height], radius, n, up=True)
+    vb, tb = _disc([0, 0, 0], radius, n, up=False)
+    v = np.concatenate([side, vt, vb])
+    t = np.concatenate([ts, tt + len(side), tb + len(side) + len(vt)])
+    return v, t
+
+
+def _tube_topology(n_along, n_around):
+    """Triangles of a tube: rings of n_around (+1 seam) vertices, then two end-cap centres."""
+    side = _grid(n_along - 1, n_around)
+    n_ring = n_around + 1
+    c0 = n_along * n_ring
+    c1 = c0 + 1
+    k = np.arange(n_around)
+    cap0 = np.stack([np.full(n_around, c0), k + 1, k], 1)
+    last = (n_along - 1) * n_ring
+    cap1 = np.stack([np.full(n_around, c1), last + k, last + k + 1], 1)
+    return np.concatenate([side, cap0, cap1])
+
+
+def _vertex_normals(v, t):
+    """Area-weighted unit vertex normals. v (V, 3), t (F, 3) -> (V, 3)."""
+    fn = np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]])
+    n = np.zeros_like(v)
+    for k in range(3):
+        np.add.at(n, t[:, k], fn)
+    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+
+
+def _rot_z(a):
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+# ----------------------------------------------------------------------------- objects
+
+class _Object:
+    """One mesh with fixed topology whose vertices are a function of time.
+
+    rest (V, 3) metres: material coordinates (texture moves with the surface).
+    triangles (F, 3) int64. albedo (3,) in [0, 1]. `at(t)` -> (V, 3) world metres at t seconds.
+    """
+
+    def __init__(self, name, rest, triangles, albedo, motion, texture="checker", check=0.025):
+        self.name, self.id = name, _IDS[name]
+        self.rest = np.asarray(rest, float)
+        self.triangles = np.asarray(triangles, np.int64)
+        self.albedo = np.asarray(albedo, float)
+        self.motion, self.texture, self.check = motion, texture, check
+
+    def at(self, t):
+        return self.motion(self.rest, t)
+
+
+def _rigid(R_of_t, c_of_t):
+    return lambda rest, t: rest @ R_of_t(t).T + c_of_t(t)
+
+
+def _static(center, yaw=0.0):
+    R = _rot_z(yaw)
+    return lambda rest, t: rest @ R.T + center
+
+
+def _make_table():
+    v, t = _box_mesh((1.6, 1.3, 0.04), n=1)
+    return _Object("table", v, t, (0.62, 0.48, 0.34), _static(np.array([0.0, 0.05, -0.02])),
+                   texture="wood")
+
+
+def _make_mug():
+    v, t = _cylinder_mesh(0.04, 0.10)
+    return _Object("mug", v, t, (0.85, 0.85, 0.80), _static(np.array([0.02, 0.55, 0.0])),
+                   check=0.02)
+
+
+def _make_book():
+    v, t = _box_mesh((0.16, 0.22, 0.03))
+    return _Object("book", v, t, (0.20, 0.35, 0.70),
+                   _static(np.array([-0.46, 0.58, 0.015]), yaw=0.35), check=0.04)
+
+
+def _make_box():
+    # Slides along x (amplitude 0.1 m, period 4 s: <= 1.05 cm/frame at 15 fps) and spins about
+    # z at 0.6 rad/s (corners +0.3 cm/frame).
+    v, t = _box_mesh((0.10, 0.07, 0.06))
+    w = 2 * math.pi / 4.0
+    return _Object("box", v, t, (0.85, 0.25, 0.20),
+                   _rigid(lambda s: _rot_z(0.3 + 0.6 * s),
+                          lambda s: np.array([0.2 + 0.1 * math.sin(w * s), 0.0, 0.03])))
+
+
+def _make_ball():
+    # Translates (no spin: a sphere's spin is invisible to depth) round a circle of radius
+    # 0.15 m at 0.375 m/s = 2.5 cm/frame at 15 fps.
+    v, t = _sphere_mesh(0.035)
+    w = 0.375 / 0.15
+    return _Object("ball", v, t, (0.95, 0.80, 0.15),
+                   _rigid(lambda s: np.eye(3),
+                          lambda s: np.array([-0.2 + 0.15 * math.cos(w * s),
+                                              0.25 + 0.15 * math.sin(w * s), 0.035])),
+                   check=0.015)
+
+
+def _make_cloth():
+    # 0.28 m square, 1 cm grid, 4 mm above the table; the (+x, -y) corner rises to 0.12 m and
+    # back with a 4 s period (<= 0.65 cm/frame at 15 fps), pulling a smooth fold after it.
+    n, size, center = 28, 0.28, np.array([0.22, 0.35, 0.004])
+    s = np.linspace(-size / 2, size / 2, n + 1)
+    x, y = np.meshgrid(s, s, indexing="ij")
+    rest = np.stack([x, y, np.zeros_like(x)], -1).reshape(-1, 3)
+    corner = np.array([size / 2, -size / 2, 0.0])
+    d = np.linalg.norm(rest - corner, axis=1)
+    weight = np.clip(1 - d / 0.3, 0, None) ** 2
+    toward = corner - rest
+    toward /= np.maximum(np.linalg.norm(toward, axis=1, keepdims=True), 1e-9)
+    w = 2 * math.pi / 4.0
+
+    def motion(rest_, t):
+        h = 0.12 * (0.5 - 0.5 * math.cos(w * t + math.pi / 3))
+        out = rest_ + center
+        out[:, 2] += h * weight
+        # draw the lifted part in a little toward the corner, as a cloth that does not stretch
+        out[:, :2] += (0.25 * h * weight)[:, None] * toward[:, :2]
+        return out
+
+    return _Object("cloth", rest, _grid(n, n), (0.30, 0.65, 0.35), motion, check=0.03)
+
+
+def _make_rod():
+    # Tube of radius 1.2 cm, length 0.3 m on the table; its centre line is a planar arc with
+    # curvature k(t) = (2 / L) sin(2 pi t / 4 s), midpoint fixed (ends <= ~0.8 cm/frame).
+    n_along, n_around, r, length = 61, 16, 0.012, 0.30
+    center = np.array([-0.2, -0.15, r])
+    s = np.linspace(-length / 2, length / 2, n_along)
+    phi = np.linspace(0, 2 * math.pi, n_around + 1)
+    ss, pp = np.meshgrid(s, phi, indexing="ij")
+    rest_side = np.stack([ss, r * np.cos(pp), r * np.sin(pp)], -1).reshape(-1, 3)
+    rest = np.concatenate([rest_side, [[s[0], 0, 0], [s[-1], 0, 0]]])
+    s_v = rest[:, 0]
+    w = 2 * math.pi / 4.0
+    k_max = 2.0 / length
+
+    def motion(rest_, t):
+        k = k_max * math.sin(w * t)
+        theta = k * s_v
+        if abs(k) < 1e-6:
+            cx, cy = s_v, 0.5 * k * s_v ** 2
+        else:
+            cx, cy = np.sin(theta) / k, (1 - np.cos(theta)) / k
+        # the ring offset (a, b) = (y, z) of the rest pose lies along the normal (-sin, cos, 0)
+        # and up (0, 0, 1) of the bent centre line: no twist.
+        a, b = rest_[:, 1], rest_[:, 2]
+        out = np.stack([cx - a * np.sin(theta), cy + a * np.cos(theta), b], 1)
+        return out + center
+
+    return _Object("rod", rest, _tube_topology(n_along, n_around), (0.55, 0.30, 0.75), motion,
+                   check=0.02)
+
+
+_MAKERS = {"table": _make_table, "mug": _make_mug, "book": _make_book, "box": _make_box,
+           "ball": _make_ball, "cloth": _make_cloth, "rod": _make_rod}
+
+
+def _texture(obj, X):
+    """Per-pixel texture factor in [0.6, 1] from material coordinates X (N, 3) metres."""
+    if obj.texture == "wood":
+        return 0.8 + 0.2 * np.sin(X[:, 0] * 70.0 + 4.0 * np.sin(X[:, 1] * 9.0))
+    c = np.floor(X / obj.check).astype(np.int64).sum(1) & 1
+    return 0.7 + 0.3 * c
+
+
+# ----------------------------------------------------------------------------- camera
+
+def camera(width, height):
+    """The renderer's camera -> (K (3, 3) float64, R_wc (3, 3), C (3,) world metres).
+
+    A world point p has camera coordinates R_wc @ (p - C) (OpenCV axes).
+    """
+    f = _FOCAL_PER_WIDTH * width
+    K = np.array([[f, 0, (width - 1) / 2], [0, f, (height - 1) / 2], [0, 0, 1.0]])
+    el = math.radians(_CAM_ELEVATION_DEG)
+    C = _CAM_TARGET + _CAM_DISTANCE * np.array([0.0, -math.cos(el), math.sin(el)])
+    fwd = (_CAM_TARGET - C) / np.linalg.norm(_CAM_TARGET - C)
+    right = np.cross(fwd, [0.0, 0.0, 1.0])
+    right /= np.linalg.norm(right)
+    down = np.cross(fwd, right)
+    return K, np.stack([right, down, fwd]), C
+
+
+# ----------------------------------------------------------------------------- rendering
+
+class _Scene:
+    """Ray casting of the objects' meshes at one time; maps Open3D geometry ids to objects."""
+
+    def __init__(self, objects, verts):
+        import open3d as o3d
+        self._o3d = o3d
+        self.scene = o3d.t.geometry.RaycastingScene()
+        self.by_gid, self.gid_of = {}, []
+        for obj, v in zip(objects, verts):
+            gid = self.scene.add_triangles(v.astype(np.float32),
+                                           obj.triangles.astype(np.uint32))
+            self.by_gid[gid] = obj
+            self.gid_of.append(gid)
+
+    def cast(self, rays):
+        """rays (N, 6) float32 -> (t_hit (N,), gid (N,) int64 (-1 miss), prim (N,), uv (N, 2))."""
+        r = self.scene.cast_rays(self._o3d.core.Tensor(np.ascontiguousarray(rays, np.float32)))
+        t = r["t_hit"].numpy()
+        gid = r["geometry_ids"].numpy().astype(np.int64)
+        hit = np.isfinite(t)
+        gid[~hit] = -1
+        prim = np.where(hit, r["primitive_ids"].numpy().astype(np.int64), -1)
+        return t, gid, prim, r["primitive_uvs"].numpy().astype(np.float64)
+
+
+def _barycentric_points(tri_verts, prim, uv):
+    """tri vertices of the hits: point = (1-u-v) v0 + u v1 + v v2. -> (N, 3)."""
+    u, v = uv[:, 0:1], uv[:, 1:2]
+    return (1 - u - v) * tri_verts[prim, 0] + u * tri_verts[prim, 1] + v * tri_verts[prim, 2]
+
+
+def _pixel_rays(K, R_wc, C, width, height):
+    """World-space rays through every pixel centre, direction scaled so t_hit is camera z.
+
+    -> (H*W, 6) float32, row-major over (row, col).
+    """
+    rows, cols = np.mgrid[0:height, 0:width]
+    d_cam = np.stack([(cols - K[0, 2]) / K[0, 0], (rows - K[1, 2]) / K[1, 1],
+                      np.ones_like(cols, float)], -1).reshape(-1, 3)
+    d_w = d_cam @ R_wc                      # = (R_wc^T d_cam^T)^T
+    return np.concatenate([np.broadcast_to(C, d_w.shape), d_w], 1).astype(np.float32)
+
+
+def _edge_mask(z):
+    """(H, W) bool: pixels with a 4-neighbour depth jump > _EDGE_JUMP_M (misses count as far)."""
+    zz = np.where(np.isfinite(z), z, 1e3)
+    jump = np.zeros(z.shape, bool)
+    dv = np.abs(np.diff(zz, axis=0)) > _EDGE_JUMP_M
+    dh = np.abs(np.diff(zz, axis=1)) > _EDGE_JUMP_M
+    jump[1:] |= dv
+    jump[:-1] |= dv
+    jump[:, 1:] |= dh
+    jump[:, :-1] |= dh
+    return jump & np.isfinite(z)
+
+
+def _render_frame(objs, verts, verts_next, cam, rays, width, height, noise, rng):
+    """Render one frame -> dict of color (H,W,3) uint8 RGB, depth_mm (H,W) uint16,
+    flow (H,W,3) float32 m, label (H,W) int16."""
+    K, R_wc, C = cam
+    scene = _Scene(objs, verts)
+    t_hit, gid, prim, uv = scene.cast(rays)
+    n_pix = width * height
+    hit = gid >= 0
+    p_cam = np.full((n_pix, 3), np.nan)
+    flow = np.full((n_pix, 3), np.nan)
+    label = np.full(n_pix, -1, np.int16)
+    shade = np.zeros((n_pix, 3))
+    cos_inc = np.ones(n_pix)
+    d_unit = rays[:, 3:].astype(np.float64)
+    d_unit /= np.linalg.norm(d_unit, axis=1, keepdims=True)
+    for k, obj in enumerate(objs):
+        m = gid == scene.gid_of[k]
+        if not m.any():
+            continue
+        v0, v1 = verts[k], verts_next[k]
+        tv0, tv1 = v0[obj.triangles], v1[obj.triangles]
+        pr, w = prim[m], uv[m]
+        p0 = _barycentric_points(tv0, pr, w)
+        p1 = _barycentric_points(tv1, pr, w)
+        p_cam[m] = (p0 - C) @ R_wc.T
+        flow[m] = (p1 - p0) @ R_wc.T
+        label[m] = obj.id
+        # shading: smooth normal facing the camera, lambertian + ambient, material texture
+        vn = _vertex_normals(v0, obj.triangles)[obj.triangles]
+        n = _barycentric_points(vn, pr, w)
+        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+        n[np.sum(n * d_unit[m], 1) > 0] *= -1
+        fn = np.cross(tv0[pr, 1] - tv0[pr, 0], tv0[pr, 2] - tv0[pr, 0])
+        fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-12)
+        cos_inc[m] = np.abs(np.sum(fn * d_unit[m], 1))
+        X = _barycentric_points(obj.rest[obj.triangles], pr, w)
+        lam = _AMBIENT + (1 - _AMBIENT) * np.clip(n @ _LIGHT, 0, None)
+        shade[m] = obj.albedo * (_texture(obj, X) * lam)[:, None]
+
+    z = p_cam[:, 2].reshape(height, width)
+    # Missing returns, as a depth camera has them: some edge pixels and grazing-angle pixels.
+    drop = np.zeros(n_pix, bool)
+    if noise > 0:
+        q = min(noise, 1.0)
+        drop |= _edge_mask(z).ravel() & (rng.random(n_pix) < _EDGE_DROP_P * q)
+        drop |= hit & (cos_inc < _GRAZING_COS) & (rng.random(n_pix) < _GRAZING_DROP_P * q)
+    valid = hit & ~drop
+    zf = z.ravel()
+    sigma = _NOISE_A + _NOISE_B * (zf - 0.4) ** 2
+    zn = zf + noise * sigma * rng.standard_normal(n_pix)
+    depth_mm = np.zeros(n_pix, np.uint16)
+    depth_mm[valid] = np.clip(np.rint(zn[valid] * 1000.0), 1, 65535).astype(np.uint16)
+    flow[~valid] = np.nan
+    label[~valid] = -1
+    color = np.clip(shade * 255.0 + noise * _COLOR_NOISE * rng.standard_normal((n_pix, 3)),
+                    0, 255)
+    color[~hit] = 0
+    return {
+        "color": np.rint(color).astype(np.uint8).reshape(height, width, 3),
+        "depth_mm": depth_mm.reshape(height, width),
+        "flow": flow.astype(np.float32).reshape(height, width, 3),
+        "label": label.reshape(height, width),
+        "hit": (gid, prim, uv, scene.by_gid),
+    }
+
+
+# ----------------------------------------------------------------------------- tracks
+
+def _sample_queries(objs, gid_to_obj, gid, prim, uv, valid, n_queries, rng):
+    """Query points on visible surfaces at frame 0 -> (object index (Q,), prim (Q,), uv (Q,2)).
+
+    Movers and deformables share 80 % of the queries equally; the table 10 %, the other static
+    objects 5 % each; a shortfall (too few visible pixels) goes to the table.
+    """
+    idx_of = {id(o): k for k, o in enumerate(objs)}
+    movers = [o for o in objs if o.name not in _STATIC]
+    quota = {}
+    for o in objs:
+        if o.name == "table":
+            quota[o.name] = 0.10 if movers else 0.80
+        elif o.name in _STATIC:
+            quota[o.name] = 0.05 if movers else 0.10
+        else:
+            quota[o.name] = 0.80 / len(movers)
+    counts = {n: int(round(q * n_queries)) for n, q in quota.items()}
+    counts["table"] += n_queries - sum(counts.values())
+    pix_of = {}
+    for g, o in gid_to_obj.items():
+        pix_of[o.name] = np.flatnonzero((gid == g) & valid)
+    order = [o for o in objs if o.name != "table"] + [o for o in objs if o.name == "table"]
+    picked_obj, picked_pix = [], []
+    spare = 0
+    for o in order:
+        want = counts[o.name] + (spare if o.name == "table" else 0)
+        pool = pix_of.get(o.name, np.zeros(0, np.int64))
+        take = min(want, len(pool))
+        spare += want - take if o.name != "table" else 0
+        sel = rng.choice(pool, size=take, replace=False) if take else pool[:0]
+        picked_pix.append(np.sort(sel))
+        picked_obj.append(np.full(take, idx_of[id(o)]))
+    pix = np.concatenate(picked_pix).astype(np.int64)
+    return np.concatenate(picked_obj).astype(np.int64), prim[pix], uv[pix]
+
+
+def _track_positions(objs, verts, q_obj, q_prim, q_uv):
+    """World positions (Q, 3) of the queries for one frame's vertices."""
+    out = np.zeros((len(q_obj), 3))
+    for k, obj in enumerate(objs):
+        m = q_obj == k
+        if m.any():
+            out[m] = _barycentric_points(verts[k][obj.triangles], q_prim[m], q_uv[m])
+    return out
+
+
+def _track_visible(objs, verts, p_world, q_obj, cam, width, height):
+    """(Q,) bool: inside the image, and the ray through the exact projection hits the same
+    object within _TRACK_VISIBLE_TOL_M of the point."""
+    K, R_wc, C = cam
+    pc = (p_world - C) @ R_wc.T
+    z = pc[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = K[0, 0] * pc[:, 0] / z + K[0, 2]
+        v = K[1, 1] * pc[:, 1] / z + K[1, 2]
+    inside = (z > 1e-6) & (u >= -0.5) & (u < width - 0.5) & (v >= -0.5) & (v < height - 0.5)
+    scene = _Scene(objs, verts)
+    d = p_world - C
+    rays = np.concatenate([np.broadcast_to(C, d.shape), d], 1)
+    t, gid, _, _ = scene.cast(rays.astype(np.float32))
+    ids = np.array([scene.by_gid[g].id if g >= 0 else -1 for g in gid])
+    obj_ids = np.array([objs[k].id for k in q_obj])
+    hit_pt = C + np.where(np.isfinite(t), t, 0.0)[:, None] * d
+    close = np.linalg.norm(hit_pt - p_world, axis=1) < _TRACK_VISIBLE_TOL_M
+    return inside & (ids == obj_ids) & close & np.isfinite(t)
+
+
+# ----------------------------------------------------------------------------- API
+
+def _check_options(frames, fps, width, height, noise, objects, queries):
+    def is_int(x):
+        return isinstance(x, (int, np.integer)) and not isinstance(x, bool)
+
+    if not is_int(frames) or frames < 2:
+        raise ValueError(f"synthetic.render: frames must be an integer >= 2, got {frames!r}")
+    if not isinstance(fps, (int, float, np.number)) or not math.isfinite(fps) or fps <= 0:
+        raise ValueError(f"synthetic.render: fps must be a positive number, got {fps!r}")
+    for name, val in (("width", width), ("height", height)):
+        if not is_int(val) or val < 8:
+            raise ValueError(f"synthetic.render: {name} must be an integer >= 8 pixels, "
+                             f"got {val!r}")
+    if not isinstance(noise, (int, float, np.number)) or not math.isfinite(noise) or noise < 0:
+        raise ValueError(f"synthetic.render: noise must be a finite number >= 0, got {noise!r}")
+    if not is_int(queries) or queries < 1:
+        raise ValueError(f"synthetic.render: queries must be an integer >= 1, got {queries!r}")
+    if isinstance(objects, str):
+        objects = tuple(s.strip() for s in objects.split(",") if s.strip())
+    objects = tuple(objects)
+    for o in objects:
+        if o not in OBJECTS:
+            raise ValueError(f"synthetic.render: unknown object {o!r}; choose from {OBJECTS}")
+    if len(set(objects)) != len(objects):
+        raise ValueError(f"synthetic.render: objects listed twice in {objects}")
+    return objects
+
+
+def _prepare_out(out, overwrite):
+    out = os.path.abspath(os.fspath(out))
+    if os.path.exists(out):
+        non_empty = not os.path.isdir(out) or bool(os.listdir(out))
+        if non_empty and not overwrite:
+            raise FileExistsError(f"synthetic.render: {out} exists and is not empty "
+                                  f"(pass overwrite=True to replace it)")
+    parent = os.path.dirname(out)
+    os.makedirs(parent, exist_ok=True)
+    return out, parent
+
+
+def _write_json(path, obj):
+    with open(path, "w") as f:
+        json.dump(obj, f, indent=2)
+
+
+def render(out, *, frames=30, fps=15.0, width=640, height=480, seed=0, noise=1.0,
+           objects=OBJECTS, overwrite=False, progress=False, queries=256) -> str:
+    """Render a synthetic tabletop RGB-D recording with exact GT into folder `out`.
+
+    frames: number of frames T (>= 2); fps: frames per second (motions are in m/s, so per-frame
+    motion is speed / fps); width, height: image size in pixels; seed: noise, missing pixels and
+    track sampling; noise: scale of depth noise, missing pixels and colour noise (0 = clean);
+    objects: movers from ``OBJECTS`` (the table, mug and book are always there); queries: Q
+    track query points sampled at frame 0. The recording is written to a temporary folder
+    beside `out` and renamed into place; an existing non-empty `out` raises FileExistsError
+    unless overwrite=True. Returns the absolute path of `out`.
+    """
+    objects = _check_options(frames, fps, width, height, noise, objects, queries)
+    out, parent = _prepare_out(out, overwrite)
+    import cv2
+
+    names = list(_STATIC) + [o for o in OBJECTS if o in objects]
+    objs = [_MAKERS[n]() for n in names]
+    cam = camera(width, height)
+    K = cam[0]
+    rays = _pixel_rays(*cam, width, height)
+    rng = np.random.default_rng(seed)
+
+    tmp = tempfile.mkdtemp(prefix="." + os.path.basename(out) + ".tmp-", dir=parent)
+    try:
+        for sub in ("color", "depth", "gt"):
+            os.makedirs(os.path.join(tmp, sub))
+        it = range(frames)
+        if progress:
+            from tqdm import tqdm
+            it = tqdm(it, desc="render", unit="frame")
+        verts_next = [o.at(0.0) for o in objs]
+        track_pts = np.zeros((frames, queries, 3), np.float32)
+        track_vis = np.zeros((frames, queries), bool)
+        q = None
+        for i in it:
+            verts = verts_next
+            verts_next = [o.at((i + 1) / fps) for o in objs]
+            fr = _render_frame(objs, verts, verts_next, cam, rays, width, height, noise, rng)
+            if q is None:
+                gid, prim, uv, gid_to_obj = fr["hit"]
+                q = _sample_queries(objs, gid_to_obj, gid, prim, uv,
+                                    fr["depth_mm"].ravel() > 0, queries, rng)
+                if len(q[0]) < queries:
+                    raise RuntimeError(f"synthetic.render: only {len(q[0])} visible pixels "
+                                       f"for {queries} track queries; use a larger image")
+            pw = _track_positions(objs, verts, *q)
+            track_pts[i] = (pw - cam[2]) @ cam[1].T
+            track_vis[i] = _track_visible(objs, verts, pw, q[0], cam, width, height)
+            stem = f"{i:06d}"
+            cv2.imwrite(os.path.join(tmp, "color", stem + ".png"),
+                        cv2.cvtColor(fr["color"], cv2.COLOR_RGB2BGR))
+            cv2.imwrite(os.path.join(tmp, "depth", stem + ".png"), fr["depth_mm"])
+            np.save(os.path.join(tmp, "gt", f"flow_{stem}.npy"), fr["flow"])
+            np.save(os.path.join(tmp, "gt", f"label_{stem}.npy"), fr["label"])
+
+        q_label = np.array([objs[k].id for k in q[0]], np.int16)
+        np.savez(os.path.join(tmp, "gt", "tracks.npz"), points=track_pts, visible=track_vis,
+                 label=q_label, query_frame=np.zeros(queries, np.int32))
+        _write_json(os.path.join(tmp, "gt", "objects.json"), {
+            "names": {str(o.id): o.name for o in objs},
+            "fps": float(fps),
+            "static": [o.name for o in objs if o.name in _STATIC],
+            "deformable": [o.name for o in objs if o.name in _DEFORMABLE],
+        })
+        _write_json(os.path.join(tmp, "camera_intrinsic.json"), {
+            "width": int(width), "height": int(height),
+            "intrinsic_matrix": [float(x) for x in K.T.ravel()],   # column-major
+        })
+        _write_json(os.path.join(tmp, "meta.json"), {
+            "fps": float(fps), "depth_scale": 1000,
+            "synthetic": {"frames": int(frames), "fps": float(fps), "width": int(width),
+                          "height": int(height), "seed": int(seed), "noise": float(noise),
+                          "objects": list(objects), "queries": int(queries),
+                          "camera_R_wc": cam[1].tolist(), "camera_center_m": cam[2].tolist()},
+        })
+        with open(os.path.join(tmp, "timestamps.txt"), "w") as f:
+            f.writelines(f"{i / fps:.9f}\n" for i in range(frames))
+
+        if os.path.lexists(out):
+            if os.path.isdir(out) and not os.path.islink(out):
+                shutil.rmtree(out)
+            else:
+                os.remove(out)
+        os.rename(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return out

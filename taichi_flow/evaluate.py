@@ -1,0 +1,68 @@
+"""Scoring a run against ground truth: the synthetic recordings' ``gt/`` layout (flow at every
+pixel with ground truth, tracks) and Argoverse 2 labels."""
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+from . import metrics as M
+from .query import flow_image
+from .tracks import track
+
+
+def evaluate_rgbd(run, recording_path: str, *, with_tracks: bool = True, substeps: int = 1) -> dict:
+    """Flow metrics at every pixel with ground truth (the field is queried at full resolution,
+    not only at the fitted points), and track metrics when ``gt/tracks.npz`` exists."""
+    import capture
+    rec = capture.open(recording_path)
+    gt = M.load_gt(recording_path)
+    T = run.num_frames
+    if len(rec) != T + int(run.sequence.meta.get("frame_offset", 0)) and len(rec) < T:
+        raise ValueError(f"{recording_path}: has {len(rec)} frames, the run was fitted on {T}")
+    off = int(run.sequence.meta.get("frame_offset", 0))
+    K = run.sequence.intrinsics if run.sequence.intrinsics is not None else rec.intrinsics.K
+    drange = tuple(run.sequence.meta.get("preprocessing", {}).get("depth_range", (0.0, np.inf)))
+    preds, gts, labels, frame_ids = [], [], [], []
+    for i in range(T - 1):
+        depth = rec[off + i].depth
+        img = flow_image(run.field, run.units, T, i, depth, K, poses=run.poses, depth_range=drange)
+        g = gt.flow[off + i]
+        ok = np.isfinite(img).all(-1) & np.isfinite(g).all(-1)
+        preds.append(img[ok]); gts.append(g[ok]); labels.append(gt.label[off + i][ok])
+        frame_ids.append(np.full(int(ok.sum()), i))
+    out = {"flow": M.score_flow(np.concatenate(preds), np.concatenate(gts), np.concatenate(labels),
+                                fps=gt.fps or rec.fps, frame=np.concatenate(frame_ids), objects=gt.objects)}
+    if with_tracks and gt.tracks is not None:
+        G = gt.tracks
+        gp = G["points"][off:off + T]
+        vis = G["visible"][off:off + T]
+        qf = np.asarray(G["query_frame"]) - off
+        keep = (qf >= 0) & (qf < T)
+        start = gp[qf[keep], np.nonzero(keep)[0]]
+        pred = track(run.field, run.units, T, start, qf[keep], substeps=substeps, poses=run.poses)
+        out["tracks"] = M.score_tracks(pred, gp[:, keep], vis[:, keep], qf[keep])
+        out["tracks"]["substeps"] = substeps
+    return out
+
+
+def evaluate_av2(run, log_dir: str) -> dict:
+    """The official protocol on an Argoverse 2 pair (frame 0 -> 1 of the run)."""
+    from capture.argoverse import load_av2_labels
+    from .av2_metrics import score_av2, ego_flow_to_label_convention
+    labels = load_av2_labels(log_dir)
+    seq = run.sequence
+    keep = seq.point_data["keep_index"][0]
+    raw0 = np.asarray(labels["points0"]) if "points0" in labels else None
+    return score_av2(ego_flow_to_label_convention(run, keep, labels), labels, raw0)
+
+
+def evaluate_run(run, gt_path: str | None = None, **kw) -> dict:
+    path = gt_path or run.recording_path
+    if path is None:
+        raise ValueError("no ground truth: pass --gt RECORDING (the run's source recording is not found)")
+    if os.path.isdir(os.path.join(path, "sensors", "lidar")):
+        return evaluate_av2(run, path)
+    if not os.path.isdir(os.path.join(path, "gt")):
+        raise ValueError(f"{path}: no gt/ folder with ground truth")
+    return evaluate_rgbd(run, path, **kw)

@@ -1,0 +1,406 @@
+"""Hashed sparse grid: exact truncated nearest neighbours and the truncated Chamfer loss.
+
+Why a grid: every pair with squared distance >= tau contributes exactly 0 to the loss (value
+and gradient, EULERFLOW_SPEC §2.2, §9), so the nearest neighbour is only needed within radius
+r = sqrt(tau). With cells of side h >= r, any point within r of a query lies in the query's
+cell or one of its 26 neighbours: a 27-cell search is exact.
+
+Layout (all Taichi ndarrays owned by a ``PointGrid``; no dense bounding-box arrays, so any
+coordinate range works):
+
+- each point's integer cell ``floor(p / h)`` is computed in 64-bit integers and hashed
+  (64-bit multiply-xor, then Fibonacci multiply-shift) into one of ``T`` buckets, ``T`` the
+  power of two >= 2 N (at least 64);
+- a counting sort (atomic counts, a blocked exclusive prefix sum, a scatter) stores the points
+  bucket by bucket: ``start`` (T + 1,) i32 offsets, ``spts`` (N, 3) real sorted coordinates,
+  ``sidx`` (N,) i32 original indices. Build is O(N + T) = O(N), one kernel launch, parallel
+  (atomics) on the CPU and on CUDA.
+
+Hash collisions put points of several cells in one bucket. They cost time only: a query scans
+the 27 buckets of its neighbour cells and takes the nearest of every point it sees, and every
+point within r is among them, so the answer stays exact. Neighbour cells whose box is farther
+than the best distance found so far are skipped (the query's own cell is searched first).
+
+Results of ``nearest``: squared distance and index of the nearest point with d2 < radius2
+(strict); where none exists, ``idx = -1`` and ``d2 = radius2``. Among points at exactly equal
+distance the smallest index wins, so results do not depend on thread order.
+
+Float safety: cells are h = r * (1 + 1e-3) wide and the cell-skip test keeps a margin of
+1e-3 h, which absorbs float32 rounding of coordinates up to about ±5,000 model units (far
+beyond tabletop ±50 or LiDAR ±100 m); in float64 the limit is astronomically large.
+Coordinates must be finite (a NaN point is never anyone's neighbour; a NaN query finds none).
+"""
+import math
+
+import numpy as np
+import taichi as ti
+
+from . import runtime
+
+# 64-bit odd mixing constants (splitmix64 / Fibonacci hashing).
+_K1 = 0x9E3779B97F4A7C15
+_K2 = 0xC2B2AE3D27D4EB4F
+_K3 = 0x165667B19E3779F9
+_GOLD = 0xBF58476D1CE4E5B9
+_CELL_GROW = 1.0 + 1e-3  # cell side = r * this (float rounding margin for the 27-cell search)
+_SKIP_SLACK = 1e-3  # cell-skip margin, in units of the cell side
+_MIN_BUCKETS = 64
+_SCAN_BLOCK = 1024  # buckets per block of the two-level prefix sum
+
+
+def _next_pow2(n: int) -> int:
+    return 1 << max(0, int(n - 1).bit_length())
+
+
+# ---------------------------------------------------------------------------------------------
+# Taichi functions shared by the build, the query and the Chamfer kernels
+# ---------------------------------------------------------------------------------------------
+
+@ti.func
+def _cell(x, inv_h):
+    """Integer cell (i64) of one coordinate."""
+    return ti.cast(ti.floor(x * inv_h), ti.i64)
+
+
+@ti.func
+def _bucket(cx, cy, cz, shift):
+    """Bucket index in [0, 2^(64 - shift)) of the cell (cx, cy, cz), all i64."""
+    u = (ti.cast(cx, ti.u64) * ti.u64(_K1)) ^ (ti.cast(cy, ti.u64) * ti.u64(_K2)) \
+        ^ (ti.cast(cz, ti.u64) * ti.u64(_K3))
+    u ^= u >> ti.u64(31)
+    u *= ti.u64(_GOLD)
+    return ti.cast(u >> ti.cast(shift, ti.u64), ti.i32)
+
+
+@ti.func
+def _search(q0, q1, q2, best0, spts: ti.template(), sidx: ti.template(), start: ti.template(),
+            h, inv_h, shift):
+    """Nearest point to q with d2 < best0 -> (d2, sorted position j, original index).
+
+    (best0, -1, -1) when there is none. spts (N, 3) sorted points, sidx (N,) original
+    indices, start (T + 1,) bucket offsets; h, inv_h the cell side and its inverse.
+    """
+    cx = _cell(q0, inv_h)
+    cy = _cell(q1, inv_h)
+    cz = _cell(q2, inv_h)
+    # Squared distances from q to the low / high faces of its own cell, minus a margin so that
+    # rounding never skips a cell holding a closer point.
+    slack = _SKIP_SLACK * h
+    lo0 = ti.max(q0 - ti.cast(cx, float) * h - slack, 0.0)
+    lo1 = ti.max(q1 - ti.cast(cy, float) * h - slack, 0.0)
+    lo2 = ti.max(q2 - ti.cast(cz, float) * h - slack, 0.0)
+    hi0 = ti.max(ti.cast(cx + 1, float) * h - q0 - slack, 0.0)
+    hi1 = ti.max(ti.cast(cy + 1, float) * h - q1 - slack, 0.0)
+    hi2 = ti.max(ti.cast(cz + 1, float) * h - q2 - slack, 0.0)
+    best = best0
+    bj = -1
+    bi = -1
+    for k0 in range(27):
+        k = (k0 + 13) % 27  # the query's own cell (k = 13) first: it gives the best bound
+        dx = k % 3 - 1
+        dy = (k // 3) % 3 - 1
+        dz = k // 9 - 1
+        gap = 0.0 * best0
+        if dx < 0:
+            gap += lo0 * lo0
+        elif dx > 0:
+            gap += hi0 * hi0
+        if dy < 0:
+            gap += lo1 * lo1
+        elif dy > 0:
+            gap += hi1 * hi1
+        if dz < 0:
+            gap += lo2 * lo2
+        elif dz > 0:
+            gap += hi2 * hi2
+        if gap <= best:
+            b = _bucket(cx + dx, cy + dy, cz + dz, shift)
+            for j in range(start[b], start[b + 1]):
+                e0 = spts[j, 0] - q0
+                e1 = spts[j, 1] - q1
+                e2 = spts[j, 2] - q2
+                d2 = e0 * e0 + e1 * e1 + e2 * e2
+                if d2 <= best:
+                    i = sidx[j]
+                    if d2 < best or (i < bi):
+                        best = d2
+                        bj = j
+                        bi = i
+    return best, bj, bi
+
+
+# ---------------------------------------------------------------------------------------------
+# Kernels
+# ---------------------------------------------------------------------------------------------
+
+@ti.kernel
+def _build(points: ti.types.ndarray(ndim=2),  # (N, 3) real, model units
+           spts: ti.types.ndarray(ndim=2),  # (cap, 3) real: out, points sorted by bucket
+           sidx: ti.types.ndarray(ndim=1),  # (cap,) i32: out, original index of spts rows
+           pbucket: ti.types.ndarray(ndim=1),  # (cap,) i32 scratch: bucket of each point
+           prank: ti.types.ndarray(ndim=1),  # (cap,) i32 scratch: rank inside its bucket
+           start: ti.types.ndarray(ndim=1),  # (Tcap + 1,) i32: out, bucket offsets
+           bsum: ti.types.ndarray(ndim=1),  # (Tcap / block + 1,) i32 scratch: block sums
+           n: ti.i32, nbuckets: ti.i32, shift: ti.i32, block: ti.i32, inv_h: float):
+    """Counting sort of the points into hash buckets (one launch, five parallel passes)."""
+    for b in range(nbuckets + 1):
+        start[b] = 0
+    for i in range(n):
+        b = _bucket(_cell(points[i, 0], inv_h), _cell(points[i, 1], inv_h),
+                    _cell(points[i, 2], inv_h), shift)
+        pbucket[i] = b
+        prank[i] = ti.atomic_add(start[b], 1)
+    nblocks = nbuckets // block
+    for kb in range(nblocks):  # per-block totals, blocks in parallel
+        s = 0
+        for j in range(kb * block, (kb + 1) * block):
+            s += start[j]
+        bsum[kb] = s
+    ti.loop_config(serialize=True)
+    for kb in range(1):  # exclusive scan of the few block totals
+        run = 0
+        for m in range(nblocks):
+            c = bsum[m]
+            bsum[m] = run
+            run += c
+    for kb in range(nblocks):  # exclusive scan inside each block, from its offset
+        run = bsum[kb]
+        for j in range(kb * block, (kb + 1) * block):
+            c = start[j]
+            start[j] = run
+            run += c
+    start[nbuckets] = n
+    for i in range(n):
+        j = start[pbucket[i]] + prank[i]
+        for c in ti.static(range(3)):
+            spts[j, c] = points[i, c]
+        sidx[j] = i
+
+
+@ti.kernel
+def _nearest(queries: ti.types.ndarray(ndim=2),  # (M, 3) real
+             d2_out: ti.types.ndarray(ndim=1),  # (M,) real: out
+             idx_out: ti.types.ndarray(ndim=1),  # (M,) i32: out
+             spts: ti.types.ndarray(ndim=2), sidx: ti.types.ndarray(ndim=1),
+             start: ti.types.ndarray(ndim=1),
+             m: ti.i32, radius2: float, h: float, inv_h: float, shift: ti.i32):
+    for i in range(m):
+        d2, j, k = _search(queries[i, 0], queries[i, 1], queries[i, 2], radius2,
+                           spts, sidx, start, h, inv_h, shift)
+        d2_out[i] = d2
+        idx_out[i] = k
+
+
+@ti.kernel
+def _fill_none(d2_out: ti.types.ndarray(ndim=1), idx_out: ti.types.ndarray(ndim=1),
+               m: ti.i32, radius2: float):
+    for i in range(m):
+        d2_out[i] = radius2
+        idx_out[i] = -1
+
+
+@ti.kernel
+def _chamfer(x: ti.types.ndarray(ndim=2),  # (NX, 3) real: the warped cloud X
+             grad: ti.types.ndarray(ndim=2),  # (NX, 3) real: dL/dX is ADDED here (or dummy)
+             # grid on Y (static target)
+             y_spts: ti.types.ndarray(ndim=2), y_sidx: ti.types.ndarray(ndim=1),
+             y_start: ti.types.ndarray(ndim=1),
+             # grid on X (rebuilt by the caller just before)
+             x_spts: ti.types.ndarray(ndim=2), x_sidx: ti.types.ndarray(ndim=1),
+             x_start: ti.types.ndarray(ndim=1),
+             nx: ti.i32, ny: ti.i32, tau: float,
+             yh: float, yinv_h: float, yshift: ti.i32,
+             xh: float, xinv_h: float, xshift: ti.i32,
+             with_grad: ti.template()) -> ti.f64:
+    """L = D(X->Y) + D(Y->X) (truncated squared distances, means over |X| and |Y|)."""
+    sx = ti.f64(0.0)
+    sy = ti.f64(0.0)
+    wx = 2.0 / nx
+    wy = 2.0 / ny
+    # X -> Y: forward part of the gradient, 2 (x - nn(x)) / |X|, written to each x's own row.
+    for i in range(nx):
+        d2, j, k = _search(x[i, 0], x[i, 1], x[i, 2], tau, y_spts, y_sidx, y_start,
+                           yh, yinv_h, yshift)
+        if j >= 0:
+            sx += ti.cast(d2, ti.f64)
+            if ti.static(with_grad):
+                for c in ti.static(range(3)):
+                    grad[i, c] += wx * (x[i, c] - y_spts[j, c])
+    # Y -> X: scatter-add 2 (w - y) / |Y| into each target point's nearest warped point w.
+    for jy in range(ny):
+        d2, j, k = _search(y_spts[jy, 0], y_spts[jy, 1], y_spts[jy, 2], tau, x_spts, x_sidx,
+                           x_start, xh, xinv_h, xshift)
+        if j >= 0:
+            sy += ti.cast(d2, ti.f64)
+            if ti.static(with_grad):
+                for c in ti.static(range(3)):
+                    ti.atomic_add(grad[k, c], wy * (x_spts[j, c] - y_spts[jy, c]))
+    return sx / nx + sy / ny
+
+
+# ---------------------------------------------------------------------------------------------
+# Python API
+# ---------------------------------------------------------------------------------------------
+
+def _to_ndarray(x: np.ndarray):
+    """(M, 3) NumPy -> a new ndarray of runtime.real()."""
+    a = ti.ndarray(runtime.real(), x.shape)
+    a.from_numpy(np.ascontiguousarray(x, dtype=runtime.np_real()))
+    return a
+
+
+def _num_rows(a) -> int:
+    return 0 if a is None else int(a.shape[0])
+
+
+def _check_cloud(a, what: str, where: str):
+    shape = tuple(a.shape)
+    if len(shape) != 2 or shape[1] != 3:
+        raise ValueError(f"{where}: {what} must have shape (N, 3), got {shape}")
+    if isinstance(a, ti.Ndarray) and a.dtype != runtime.real():
+        raise ValueError(f"{where}: {what} must be an ndarray of {runtime.real()} "
+                         f"(runtime.real()), got {a.dtype}")
+
+
+class PointGrid:
+    """Hashed grid over the occupied cells of one point cloud, for truncated NN queries.
+
+    ``PointGrid(radius2=2.0)``: queries find the nearest point with squared distance
+    < radius2 (model units squared). ``build(points)`` indexes an (M, 3) cloud in O(M);
+    build again whenever the cloud changes (arrays grow when a larger cloud comes, and are
+    reused otherwise). Needs ``runtime.init()`` first.
+    """
+
+    def __init__(self, radius2: float = 2.0):
+        radius2 = float(radius2)
+        if not (radius2 > 0 and math.isfinite(radius2)):
+            raise ValueError(f"PointGrid: radius2 must be a positive finite number, got {radius2}")
+        self.radius2 = radius2
+        self.cell = math.sqrt(radius2) * _CELL_GROW  # model units
+        self.inv_cell = 1.0 / self.cell
+        self.points = None  # the ndarray last built on (a reference, not a copy)
+        self.num_points = 0
+        self._cap = 0
+        self._bcap = 0
+        self._nbuckets = 0
+        self._shift = 0
+        self._block = 0
+
+    # ---- storage ---------------------------------------------------------------------------
+    def _reserve(self, n: int) -> None:
+        if n <= self._cap:
+            return
+        cap = max(_next_pow2(n), 16)
+        bcap = max(_next_pow2(2 * cap), _MIN_BUCKETS)
+        real = runtime.real()
+        self.spts = ti.ndarray(real, (cap, 3))  # (cap, 3) points sorted by bucket
+        self.sidx = ti.ndarray(ti.i32, (cap,))  # (cap,) original index of each sorted row
+        self._pbucket = ti.ndarray(ti.i32, (cap,))
+        self._prank = ti.ndarray(ti.i32, (cap,))
+        self.start = ti.ndarray(ti.i32, (bcap + 1,))  # (T + 1,) bucket offsets into spts
+        self._bsum = ti.ndarray(ti.i32, (bcap // min(bcap, _SCAN_BLOCK) + 1,))
+        self._cap, self._bcap = cap, bcap
+
+    def build(self, points) -> "PointGrid":
+        """Index ``points`` ((M, 3) ndarray of runtime.real(), model units; a NumPy array is
+        copied into one). ``None`` or a NumPy array with 0 rows gives an empty grid."""
+        if points is not None and not isinstance(points, ti.Ndarray):
+            pts = np.asarray(points)
+            _check_cloud(pts, "points", "PointGrid.build")
+            points = _to_ndarray(pts) if len(pts) else None
+        if points is not None:
+            _check_cloud(points, "points", "PointGrid.build")
+        self.points = points
+        n = _num_rows(points)
+        self.num_points = n
+        if n == 0:
+            return self
+        self._reserve(n)
+        nb = max(_next_pow2(2 * n), _MIN_BUCKETS)
+        self._nbuckets = nb
+        self._shift = 64 - (nb.bit_length() - 1)
+        self._block = min(nb, _SCAN_BLOCK)
+        _build(points, self.spts, self.sidx, self._pbucket, self._prank, self.start, self._bsum,
+               n, nb, self._shift, self._block, self.inv_cell)
+        return self
+
+    # ---- queries ---------------------------------------------------------------------------
+    def nearest(self, queries, d2_out, idx_out) -> None:
+        """For each query row: d2_out[i] = squared distance to its nearest point within
+        radius (d2 < radius2) and idx_out[i] its index in the built cloud; where there is none,
+        idx_out[i] = -1 and d2_out[i] = radius2.
+
+        queries (N, 3) real ndarray; d2_out (N,) real ndarray; idx_out (N,) i32 ndarray.
+        """
+        _check_cloud(queries, "queries", "PointGrid.nearest")
+        m = int(queries.shape[0])
+        if tuple(d2_out.shape) != (m,) or tuple(idx_out.shape) != (m,):
+            raise ValueError(f"PointGrid.nearest: d2_out and idx_out must have shape ({m},), "
+                             f"got {tuple(d2_out.shape)} and {tuple(idx_out.shape)}")
+        if idx_out.dtype != ti.i32:
+            raise ValueError(f"PointGrid.nearest: idx_out must be an i32 ndarray, got {idx_out.dtype}")
+        if self.num_points == 0:
+            _fill_none(d2_out, idx_out, m, self.radius2)
+            return
+        _nearest(queries, d2_out, idx_out, self.spts, self.sidx, self.start, m, self.radius2,
+                 self.cell, self.inv_cell, self._shift)
+
+    def stats(self) -> dict:
+        """Sizes, for logging: points, buckets, occupied buckets (one host copy: not for hot loops)."""
+        if self.num_points == 0:
+            return {"points": 0, "buckets": 0, "occupied_buckets": 0, "max_bucket": 0}
+        st = self.start.to_numpy()[: self._nbuckets + 1]
+        cnt = np.diff(st)
+        return {"points": self.num_points, "buckets": self._nbuckets,
+                "occupied_buckets": int((cnt > 0).sum()), "max_bucket": int(cnt.max())}
+
+
+_dummy_grad = {}
+
+
+def _dummy(real):
+    key = (id(ti.lang.impl.get_runtime().prog), real)
+    if key not in _dummy_grad:
+        _dummy_grad.clear()
+        _dummy_grad[key] = ti.ndarray(real, (1, 3))
+    return _dummy_grad[key]
+
+
+def truncated_chamfer(X, Xgrid: PointGrid, Y, Ygrid: PointGrid, grad_X=None,
+                      tau: float = 2.0) -> float:
+    """Two-sided truncated Chamfer distance L = D(X->Y) + D(Y->X) (EULERFLOW_SPEC §2.2).
+
+    D(A->B) = (1/|A|) sum_a d2(a, B) [d2 < tau]: truncated points stay in the denominator.
+    X (NX, 3) the warped cloud, Y (NY, 3) the target, real ndarrays in model units.
+    ``Ygrid`` must already be built on Y (static per sequence); ``Xgrid`` is rebuilt on X here.
+    Both grids need radius2 >= tau. When ``grad_X`` ((NX, 3) ndarray) is given, dL/dX is
+    ADDED into it: 2 (x - nn_Y(x)) / |X| where d2 < tau, plus, for every y whose nearest warped
+    point w has d2 < tau, 2 (w - y) / |Y| added into w's row.
+    Empty X or Y (None, or a grid with no points): returns 0.0 and adds no gradient (each
+    direction is then either a mean over no points, taken as 0, or all truncated).
+    Returns a Python float (one reduction: the only host round trip).
+    """
+    tau = float(tau)
+    if not (tau > 0 and math.isfinite(tau)):
+        raise ValueError(f"truncated_chamfer: tau must be a positive finite number, got {tau}")
+    for g, name in ((Xgrid, "Xgrid"), (Ygrid, "Ygrid")):
+        if tau > g.radius2 * (1 + 1e-12):
+            raise ValueError(f"truncated_chamfer: tau = {tau} exceeds {name}.radius2 = "
+                             f"{g.radius2}: the grid search would not be exact")
+    nx, ny = _num_rows(X), _num_rows(Y)
+    if Ygrid.num_points != ny:
+        raise ValueError(f"truncated_chamfer: Ygrid holds {Ygrid.num_points} points but Y has "
+                         f"{ny}: build Ygrid on Y first")
+    if nx == 0 or ny == 0:
+        return 0.0
+    _check_cloud(X, "X", "truncated_chamfer")
+    if grad_X is not None and tuple(grad_X.shape) != (nx, 3):
+        raise ValueError(f"truncated_chamfer: grad_X must have shape ({nx}, 3), "
+                         f"got {tuple(grad_X.shape)}")
+    Xgrid.build(X)
+    with_grad = grad_X is not None
+    g = grad_X if with_grad else _dummy(runtime.real())
+    return float(_chamfer(X, g, Ygrid.spts, Ygrid.sidx, Ygrid.start,
+                          Xgrid.spts, Xgrid.sidx, Xgrid.start, nx, ny, tau,
+                          Ygrid.cell, Ygrid.inv_cell, Ygrid._shift,
+                          Xgrid.cell, Xgrid.inv_cell, Xgrid._shift, with_grad))

@@ -1,0 +1,450 @@
+"""Scene-flow and point-track metrics, in metres, against the ``gt/`` layout of DESIGN.md.
+
+Flow is a displacement per frame interval (metres per frame). Definitions follow the AV2 2024
+challenge (EULERFLOW_SPEC §6): EPE, AccS/AccR, threeway EPE (Chodosh et al.) and the bucketed
+"dynamic normalised EPE"; plus the PyTorch reference's ``evaluate`` / ``evaluate_tracks`` keys
+(``epe_dynamic``, ``epe_static``, ``rel_dynamic``, ``track_*``) so that figures compare.
+
+Presets: ``tabletop`` (strict/relaxed 5 / 10 mm, dynamic above 0.03 m/s, speed buckets of
+4 mm/frame x 25 plus one open bucket) and ``lidar`` (50 / 100 mm, 0.5 m/s, 0.04 m/frame x 50 plus
+[2.0, inf)). Pure NumPy; no Taichi.
+"""
+from __future__ import annotations
+
+import glob
+import json
+import math
+import os
+import re
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .sequence import atomic_write_text
+
+PRESETS = {
+    # thresholds in metres; dynamic_speed in m/s; bucket_width in m/frame
+    "tabletop": {"strict": 0.005, "relaxed": 0.01, "dynamic_speed": 0.03, "bucket_width": 0.004, "num_buckets": 25},
+    "lidar": {"strict": 0.05, "relaxed": 0.10, "dynamic_speed": 0.5, "bucket_width": 0.04, "num_buckets": 50},
+}
+REFERENCE_DYNAMIC = 0.002  # m/frame: the PyTorch reference's "moving" threshold for epe_dynamic / rel_dynamic
+RELATIVE_STRICT, RELATIVE_RELAXED = 0.05, 0.10  # AccS / AccR relative-error alternatives
+TRACK_DELTAS = (1, 2, 4, 8, 16)  # APD multiples of ``base``
+_EPS = 1e-10  # as av2's relative error: EPE / (|gt| + eps)
+
+
+# ---------------------------------------------------------------------------------------------
+# Ground truth files
+# ---------------------------------------------------------------------------------------------
+@dataclass
+class GroundTruth:
+    """The ``gt/`` folder of a recording.
+
+    flow[i]: (H, W, 3) float32 metres, frame i -> i+1 at each pixel, NaN = no ground truth.
+    label[i]: (H, W) int16 object id, -1 no return, 0 static background.
+    tracks: None or {"points" (T, Q, 3) float32 m, "visible" (T, Q) bool, "label" (Q,), "query_frame" (Q,)}.
+    objects: objects.json as read ({} when absent); fps: from objects.json or None.
+    """
+    path: str
+    flow: list
+    label: list
+    tracks: dict | None = None
+    objects: dict = field(default_factory=dict)
+    fps: float | None = None
+
+    def __len__(self) -> int:
+        return len(self.flow)
+
+    def sample(self, frame: int, pixels: np.ndarray) -> tuple:
+        """GT at (row, col) pixels of one frame -> (flow (N, 3) float32 m, label (N,) int16)."""
+        pixels = np.asarray(pixels)
+        if pixels.ndim != 2 or pixels.shape[1] != 2:
+            raise ValueError(f"{self.path}: pixels must be (N, 2) (row, col), got {pixels.shape}")
+        f, lab = self.flow[frame], self.label[frame]
+        r, c = pixels[:, 0].astype(np.int64), pixels[:, 1].astype(np.int64)
+        H, W = lab.shape
+        if len(r) and (r.min() < 0 or c.min() < 0 or r.max() >= H or c.max() >= W):
+            raise ValueError(f"{self.path}: frame {frame} pixels fall outside the {H}x{W} image")
+        return f[r, c], lab[r, c]
+
+
+def _frame_files(d: str, stem: str) -> dict:
+    out = {}
+    for p in glob.glob(os.path.join(d, f"{stem}_*.npy")):
+        m = re.fullmatch(rf"{stem}_(\d+)\.npy", os.path.basename(p))
+        if m:
+            out[int(m.group(1))] = p
+    return out
+
+
+def _load_npy(path: str) -> np.ndarray:
+    try:
+        return np.load(path, allow_pickle=False)
+    except Exception as e:  # noqa: BLE001 - any unreadable file gets one clear message
+        raise ValueError(f"{path}: not a readable .npy array ({e})") from None
+
+
+def load_gt(recording_dir: str) -> GroundTruth:
+    """Read ``recording_dir/gt`` (or ``recording_dir`` itself if it holds the gt files).
+
+    Raises ValueError naming the file when something is missing or malformed.
+    """
+    d = os.path.join(recording_dir, "gt")
+    if not os.path.isdir(d):
+        if _frame_files(recording_dir, "flow"):
+            d = recording_dir
+        else:
+            raise ValueError(f"{d}: no ground-truth folder (expected gt/flow_%06d.npy, gt/label_%06d.npy)")
+    flows, labels = _frame_files(d, "flow"), _frame_files(d, "label")
+    if not flows:
+        raise ValueError(f"{d}: no flow_%06d.npy files")
+    n = len(flows)
+    if sorted(flows) != list(range(n)):
+        raise ValueError(f"{d}: flow files are not numbered 0..{n - 1} without gaps (found {sorted(flows)[:5]}...)")
+    flow, label = [], []
+    for i in range(n):
+        f = _load_npy(flows[i])
+        if f.ndim != 3 or f.shape[2] != 3 or f.dtype.kind != "f":
+            raise ValueError(f"{flows[i]}: expected (H, W, 3) float flow, got {f.shape} {f.dtype}")
+        if i not in labels:
+            raise ValueError(f"{os.path.join(d, f'label_{i:06d}.npy')}: missing (flow_{i:06d}.npy has no label image)")
+        lab = _load_npy(labels[i])
+        if lab.shape != f.shape[:2] or lab.dtype.kind not in "iu":
+            raise ValueError(f"{labels[i]}: expected ({f.shape[0]}, {f.shape[1]}) integer labels, got {lab.shape} {lab.dtype}")
+        flow.append(f.astype(np.float32, copy=False))
+        label.append(lab.astype(np.int16, copy=False))
+    objects, fps = {}, None
+    op = os.path.join(d, "objects.json")
+    if os.path.exists(op):
+        try:
+            with open(op) as fh:
+                objects = json.load(fh)
+        except Exception as e:  # noqa: BLE001
+            raise ValueError(f"{op}: not valid JSON ({e})") from None
+        if not isinstance(objects, dict):
+            raise ValueError(f"{op}: expected a JSON object with names, fps, static, deformable")
+        if objects.get("fps") is not None:
+            fps = float(objects["fps"])
+            if not (fps > 0 and math.isfinite(fps)):
+                raise ValueError(f"{op}: fps must be a positive number, got {objects['fps']!r}")
+    tracks = None
+    tp = os.path.join(d, "tracks.npz")
+    if os.path.exists(tp):
+        tracks = _load_tracks(tp)
+    return GroundTruth(path=d, flow=flow, label=label, tracks=tracks, objects=objects, fps=fps)
+
+
+def _load_tracks(tp: str) -> dict:
+    try:
+        z = np.load(tp, allow_pickle=False)
+        t = {k: z[k] for k in ("points", "visible", "label", "query_frame") if k in z}
+    except Exception as e:  # noqa: BLE001
+        raise ValueError(f"{tp}: not a readable .npz ({e})") from None
+    for k in ("points", "visible", "query_frame"):
+        if k not in t:
+            raise ValueError(f"{tp}: missing key {k!r} (needs points, visible, label, query_frame)")
+    P, V = t["points"], t["visible"]
+    if P.ndim != 3 or P.shape[2] != 3 or V.shape != P.shape[:2]:
+        raise ValueError(f"{tp}: points must be (T, Q, 3) and visible (T, Q); got {P.shape}, {V.shape}")
+    Q = P.shape[1]
+    if t["query_frame"].shape != (Q,) or ("label" in t and t["label"].shape != (Q,)):
+        raise ValueError(f"{tp}: label and query_frame must be ({Q},)")
+    t["points"] = P.astype(np.float32, copy=False)
+    t["visible"] = V.astype(bool)
+    t["query_frame"] = t["query_frame"].astype(np.int64)
+    t.setdefault("label", np.zeros(Q, np.int64))
+    return t
+
+
+# ---------------------------------------------------------------------------------------------
+# Building blocks (shared with av2_metrics)
+# ---------------------------------------------------------------------------------------------
+def _mean(x) -> float:
+    return float(np.mean(x)) if len(x) else float("nan")
+
+
+def _nanmean(vals) -> float:
+    v = np.asarray([x for x in vals if x is not None and not np.isnan(x)], dtype=np.float64)
+    return float(v.mean()) if len(v) else float("nan")
+
+
+def accuracy(err: np.ndarray, gt_speed: np.ndarray, threshold: float, relative: float) -> float:
+    """Fraction of points with EPE < threshold (m) OR EPE / |gt| < relative (AV2's AccS / AccR)."""
+    if len(err) == 0:
+        return float("nan")
+    rel = err / (gt_speed + _EPS)
+    return float(np.mean((err < threshold) | (rel < relative)))
+
+
+def bucket_edges(width: float, count: int) -> np.ndarray:
+    """Speed-bucket edges (m/frame): 0, w, 2w, ..., count*w, inf -> count + 1 buckets."""
+    if not (width > 0) or count < 1:
+        raise ValueError(f"bucket width must be > 0 and count >= 1, got {width}, {count}")
+    return np.concatenate([np.linspace(0.0, width * count, count + 1), [np.inf]])
+
+
+def threeway_epe(err: np.ndarray, gt_speed: np.ndarray, foreground: np.ndarray, threshold: float) -> dict:
+    """Threeway EPE (Chodosh et al.): BS, FS, FD and their mean (NaN components skipped).
+
+    err, gt_speed (N,) metres per frame; foreground (N,) bool; threshold m/frame (dynamic if
+    speed >= threshold). BS uses background points in the static bucket only.
+    """
+    dyn = gt_speed >= threshold
+    bs = _mean(err[~foreground & ~dyn])
+    fs = _mean(err[foreground & ~dyn])
+    fd = _mean(err[foreground & dyn])
+    return {"BS": bs, "FS": fs, "FD": fd, "threeway": _nanmean([bs, fs, fd]),
+            "counts": {"BS": int(np.sum(~foreground & ~dyn)), "FS": int(np.sum(foreground & ~dyn)),
+                       "FD": int(np.sum(foreground & dyn))}}
+
+
+def bucketed_epe(err: np.ndarray, gt_speed: np.ndarray, classes: np.ndarray, edges: np.ndarray,
+                 class_names: dict | None = None) -> dict:
+    """Bucketed / "dynamic normalised EPE" (EULERFLOW_SPEC §6.2), pooled over all given points.
+
+    err, gt_speed (N,) m/frame; classes (N,) int class id per point (points whose id is not in
+    ``class_names``, when given, are ignored); edges (B+1,) m/frame. Bucket 0 is static (mean
+    EPE, un-normalised); for b >= 1 NEPE = mean EPE / mean |gt|. Dynamic_c = unweighted nanmean
+    over non-empty dynamic buckets; the headline is the nanmean over classes.
+    """
+    b = np.clip(np.searchsorted(edges, gt_speed, side="right") - 1, 0, len(edges) - 2)
+    ids = sorted(class_names) if class_names is not None else sorted(int(c) for c in np.unique(classes))
+    per_class = {}
+    for c in ids:
+        m = classes == c
+        name = class_names[c] if class_names is not None else str(c)
+        rows = []
+        for k in range(len(edges) - 1):
+            mk = m & (b == k)
+            n = int(mk.sum())
+            e = _mean(err[mk])
+            v = _mean(gt_speed[mk])
+            rows.append({"count": n, "epe": e, "speed": v,
+                         "normalized": e if k == 0 else (e / v if n and v > 0 else float("nan"))})
+        dyn = [r["normalized"] for r in rows[1:] if r["count"]]
+        per_class[name] = {"static_epe": rows[0]["epe"], "dynamic_normalized": _nanmean(dyn),
+                           "count": int(m.sum()), "dynamic_count": int(sum(r["count"] for r in rows[1:])),
+                           "buckets": rows}
+    return {"mean_dynamic_normalized": _nanmean([v["dynamic_normalized"] for v in per_class.values()]),
+            "mean_static_epe": _nanmean([v["static_epe"] for v in per_class.values()]),
+            "edges": [float(x) for x in edges], "classes": per_class}
+
+
+# ---------------------------------------------------------------------------------------------
+# Scene flow
+# ---------------------------------------------------------------------------------------------
+def _object_names(objects: dict | None) -> dict:
+    names = (objects or {}).get("names", {})
+    if isinstance(names, list):
+        return {i: str(n) for i, n in enumerate(names)}
+    return {int(k): str(v) for k, v in names.items()}
+
+
+def _stack(x, tail):
+    if isinstance(x, (list, tuple)):
+        parts = [np.asarray(a) for a in x]
+        fr = np.concatenate([np.full(len(a), i, np.int64) for i, a in enumerate(parts)]) if parts else np.zeros(0, np.int64)
+        x = np.concatenate(parts) if parts else np.zeros((0, *tail))
+        return x, fr
+    return np.asarray(x), None
+
+
+def score_flow(pred, gt, label, *, fps: float, frame=None, objects: dict | None = None,
+               dynamic_speed: float | None = None, strict: float | None = None, relaxed: float | None = None,
+               bucket_width: float | None = None, num_buckets: int | None = None,
+               preset: str = "tabletop") -> dict:
+    """Score predicted flow against GT flow, pooled over all points given.
+
+    pred, gt: (N, 3) metres per frame interval (or lists of per-frame arrays, pooled); label (N,)
+    object ids (-1 no return: ignored; 0 background; ids named in objects["static"] count as
+    background too). Points with non-finite GT are ignored; a non-finite prediction is an error.
+    fps converts ``dynamic_speed`` (m/s) to m/frame. frame: optional (N,) frame index per point
+    (or an int) for a per-frame EPE table; lists of arrays get it automatically.
+    Returns a JSON-able dict (NaN where a subset is empty); see ``format_table``.
+    """
+    if preset not in PRESETS:
+        raise ValueError(f"unknown metrics preset {preset!r}; choose one of {sorted(PRESETS)}")
+    cfg = dict(PRESETS[preset])
+    for k, v in (("dynamic_speed", dynamic_speed), ("strict", strict), ("relaxed", relaxed),
+                 ("bucket_width", bucket_width), ("num_buckets", num_buckets)):
+        if v is not None:
+            cfg[k] = v
+    if not (fps and fps > 0):
+        raise ValueError(f"fps must be positive, got {fps!r}")
+    pred, fr_auto = _stack(pred, (3,))
+    gt, _ = _stack(gt, (3,))
+    label, _ = _stack(label, ())
+    if frame is None:
+        frame = fr_auto
+    elif np.isscalar(frame):
+        frame = np.full(len(gt), int(frame), np.int64)
+    else:
+        frame = np.asarray(frame, np.int64)
+    if pred.shape != gt.shape or gt.ndim != 2 or gt.shape[1] != 3:
+        raise ValueError(f"pred and gt must both be (N, 3) metres; got {pred.shape} and {gt.shape}")
+    if label.shape != (len(gt),) or (frame is not None and frame.shape != (len(gt),)):
+        raise ValueError(f"label (and frame) must be ({len(gt)},), got {label.shape}")
+    ok = np.isfinite(gt).all(1) & (label >= 0)
+    if not np.all(np.isfinite(pred[ok])):
+        raise ValueError("pred contains NaN or infinite flow at points that have ground truth")
+    pred, gt, label = pred[ok].astype(np.float64), gt[ok].astype(np.float64), label[ok].astype(np.int64)
+    frame = None if frame is None else frame[ok]
+    err = np.linalg.norm(pred - gt, axis=1)
+    speed = np.linalg.norm(gt, axis=1)
+
+    names = _object_names(objects)
+    static_names = set((objects or {}).get("static", []))
+    static_ids = {0} | {i for i, n in names.items() if n in static_names}
+    foreground = ~np.isin(label, list(static_ids))
+    thr = cfg["dynamic_speed"] / fps  # m/frame
+    moving = speed >= REFERENCE_DYNAMIC
+
+    out = {"preset": preset, "fps": float(fps), "num_points": int(len(err)),
+           "dynamic_threshold_m_per_frame": thr,
+           "epe": _mean(err), "epe_median": float(np.median(err)) if len(err) else float("nan"),
+           "acc_strict": accuracy(err, speed, cfg["strict"], RELATIVE_STRICT),
+           "acc_relaxed": accuracy(err, speed, cfg["relaxed"], RELATIVE_RELAXED),
+           "strict_m": cfg["strict"], "relaxed_m": cfg["relaxed"],
+           # the PyTorch reference's definitions (moving = |gt| >= 2 mm/frame)
+           "epe_dynamic": _mean(err[moving]), "epe_static": _mean(err[~moving]),
+           "rel_dynamic": _mean(err[moving] / speed[moving]), "num_moving": int(moving.sum())}
+    out["threeway"] = threeway_epe(err, speed, foreground, thr)
+    edges = bucket_edges(cfg["bucket_width"], int(cfg["num_buckets"]))
+    ids = sorted(int(i) for i in np.unique(label))
+    cls_names = {i: names.get(i, str(i)) for i in ids}
+    bk = bucketed_epe(err, speed, label, edges, cls_names)
+    out["dynamic_normalized_epe"] = bk["mean_dynamic_normalized"]
+    out["buckets"] = bk
+    per_obj = {}
+    for i in ids:
+        m = label == i
+        md = m & (speed >= thr)
+        c = bk["classes"][cls_names[i]]
+        per_obj[str(i)] = {"name": cls_names[i], "count": int(m.sum()), "epe": _mean(err[m]),
+                           "epe_dynamic": _mean(err[md]), "dynamic_count": int(md.sum()),
+                           "dynamic_normalized": c["dynamic_normalized"], "static_epe": c["static_epe"],
+                           "foreground": bool(i not in static_ids),
+                           # the reference's epe_dyn_obj{g}: moving >= 2 mm/frame, reported when > 20 points
+                           "epe_moving": _mean(err[m & moving]) if np.sum(m & moving) > 20 else float("nan")}
+    out["per_object"] = per_obj
+    if frame is not None and len(np.unique(frame)) > 1:
+        out["per_frame"] = {str(int(f)): _mean(err[frame == f]) for f in np.unique(frame)}
+    return out
+
+
+def score_flow_npz(flow: dict, gt: GroundTruth, **kw) -> dict:
+    """Score a run's ``flow.npz`` (a dict-like of its keys) against ``gt`` at the fitted pixels.
+
+    Uses ``flow_image_%06d`` (full resolution) where present, else ``flow_%06d`` at
+    ``pixels_%06d``. ``fps`` defaults to the GT's objects.json fps. Other keywords: ``score_flow``.
+    """
+    preds, gts, labs = [], [], []
+    for i in range(len(gt)):
+        k = f"{i:06d}"
+        if f"flow_image_{k}" in flow:
+            p = np.asarray(flow[f"flow_image_{k}"]).reshape(-1, 3)
+            g, lab = gt.flow[i].reshape(-1, 3), gt.label[i].reshape(-1)
+            has = np.isfinite(p).all(1)
+            g = np.where(has[:, None], g, np.nan)  # pixels without a prediction are not scored
+            p = np.where(has[:, None], p, 0.0)
+        elif f"flow_{k}" in flow and f"pixels_{k}" in flow:
+            p = np.asarray(flow[f"flow_{k}"])
+            g, lab = gt.sample(i, flow[f"pixels_{k}"])
+        else:
+            continue
+        preds.append(p), gts.append(g), labs.append(lab)
+    if not preds:
+        raise ValueError(f"{gt.path}: the flow has no frame with flow_%06d + pixels_%06d or flow_image_%06d to score")
+    kw.setdefault("fps", gt.fps)
+    kw.setdefault("objects", gt.objects)
+    return score_flow(preds, gts, labs, **kw)
+
+
+# ---------------------------------------------------------------------------------------------
+# Point tracks
+# ---------------------------------------------------------------------------------------------
+def score_tracks(pred: np.ndarray, gt: np.ndarray, visible: np.ndarray, query_frame: np.ndarray, *,
+                 base: float = 0.001) -> dict:
+    """Track metrics over visible GT points, each track's query frame excluded.
+
+    pred, gt (T, Q, 3) metres; visible (T, Q) bool; query_frame (Q,) int. A non-finite predicted
+    position counts as a miss (infinite error). base (m): APD thresholds are {1,2,4,8,16} x base
+    (0.001 = the PyTorch reference's 1-16 mm; use 0.01 for a coarser 1-16 cm scale).
+    Returns track_apd, track_median_error (m), track_within_2cm_last, and counts.
+    """
+    pred, gt = np.asarray(pred, np.float64), np.asarray(gt, np.float64)
+    visible, query_frame = np.asarray(visible, bool), np.asarray(query_frame, np.int64)
+    if pred.shape != gt.shape or gt.ndim != 3 or gt.shape[2] != 3:
+        raise ValueError(f"pred and gt tracks must both be (T, Q, 3); got {pred.shape} and {gt.shape}")
+    T, Q = gt.shape[:2]
+    if visible.shape != (T, Q) or query_frame.shape != (Q,):
+        raise ValueError(f"visible must be ({T}, {Q}) and query_frame ({Q},); got {visible.shape}, {query_frame.shape}")
+    err = np.linalg.norm(pred - gt, axis=-1)
+    err[~np.isfinite(err)] = np.inf
+    mask = visible & (np.arange(T)[:, None] != query_frame[None, :])
+    ev = err[mask]
+    last = err[-1][mask[-1]]
+    apd = [float(np.mean(ev < d * base)) if len(ev) else float("nan") for d in TRACK_DELTAS]
+    return {"track_apd": _nanmean(apd), "track_apd_per_delta": {f"{d * base:g}": a for d, a in zip(TRACK_DELTAS, apd)},
+            "track_median_error": float(np.median(ev)) if len(ev) else float("nan"),
+            "track_within_2cm_last": float(np.mean(last < 0.02)) if len(last) else float("nan"),
+            "track_points_scored": int(len(ev)), "track_count": int(Q), "track_apd_base": float(base)}
+
+
+# ---------------------------------------------------------------------------------------------
+# Output
+# ---------------------------------------------------------------------------------------------
+def _fmt(v) -> str:
+    if isinstance(v, float):
+        return "nan" if math.isnan(v) else f"{v:.5f}"
+    return str(v)
+
+
+def format_table(metrics: dict) -> str:
+    """A readable plain-text table of a ``score_flow`` / ``score_tracks`` / ``score_av2`` dict."""
+    lines = []
+    scalars = [(k, v) for k, v in metrics.items() if isinstance(v, (int, float, str)) and not isinstance(v, bool)]
+    w = max([len(k) for k, _ in scalars] + [10])
+    for k, v in scalars:
+        lines.append(f"{k:<{w}}  {_fmt(v)}")
+    for key in ("threeway", "official"):
+        if isinstance(metrics.get(key), dict):
+            t = metrics[key]
+            lines.append("")
+            lines.append(f"{key}: " + "  ".join(f"{k} {_fmt(v)}" for k, v in t.items() if not isinstance(v, dict)))
+    bk = metrics.get("buckets")
+    if isinstance(bk, dict) and "classes" in bk:
+        lines.append("")
+        lines.append(f"{'class':<20} {'points':>8} {'dynamic':>8} {'static EPE':>11} {'dyn norm EPE':>13}")
+        for name, c in bk["classes"].items():
+            lines.append(f"{name[:20]:<20} {c['count']:>8} {c['dynamic_count']:>8} {_fmt(c['static_epe']):>11} "
+                         f"{_fmt(c['dynamic_normalized']):>13}")
+    po = metrics.get("per_object")
+    if isinstance(po, dict) and po:
+        lines.append("")
+        lines.append(f"{'object':<20} {'points':>8} {'EPE':>9} {'dyn EPE':>9} {'dyn norm':>9}")
+        for i, o in po.items():
+            lines.append(f"{(i + ' ' + o['name'])[:20]:<20} {o['count']:>8} {_fmt(o['epe']):>9} "
+                         f"{_fmt(o['epe_dynamic']):>9} {_fmt(o['dynamic_normalized']):>9}")
+    return "\n".join(lines)
+
+
+def _json_safe(x):
+    if isinstance(x, dict):
+        return {str(k): _json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_json_safe(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _json_safe(x.tolist())
+    if isinstance(x, (np.floating, float)):
+        return None if not math.isfinite(float(x)) else float(x)
+    if isinstance(x, np.integer):
+        return int(x)
+    if isinstance(x, np.bool_):
+        return bool(x)
+    return x
+
+
+def write_metrics(path: str, metrics: dict) -> None:
+    """Write metrics as JSON atomically; NaN / inf become null (strict JSON)."""
+    atomic_write_text(path, json.dumps(_json_safe(metrics), indent=1, allow_nan=False) + "\n")

@@ -1,0 +1,80 @@
+"""Adam over a field's flat parameter vector (PyTorch's defaults and update formula), and
+learning-rate schedules."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import taichi as ti
+
+from . import kernels
+
+
+@ti.kernel
+def _adam_step(p: ti.types.ndarray(ndim=1), g: ti.types.ndarray(ndim=1), m: ti.types.ndarray(ndim=1),
+               v: ti.types.ndarray(ndim=1), lr: float, b1: float, b2: float, eps: float,
+               bc1: float, bc2_sqrt: float, wd: float):
+    # torch.optim.Adam (non-amsgrad): p -= lr/bc1 * m / (sqrt(v)/sqrt(bc2) + eps)
+    for i in range(p.shape[0]):
+        gi = g[i] + wd * p[i]
+        m[i] = b1 * m[i] + (1.0 - b1) * gi
+        v[i] = b2 * v[i] + (1.0 - b2) * gi * gi
+        p[i] -= (lr / bc1) * m[i] / (ti.sqrt(v[i]) / bc2_sqrt + eps)
+
+
+@ti.kernel
+def _finite_sq_norm(g: ti.types.ndarray(ndim=1)) -> float:
+    s = 0.0
+    for i in range(g.shape[0]):
+        s += g[i] * g[i]
+    return s
+
+
+class Adam:
+    def __init__(self, params, grads, lr=8e-5, betas=(0.9, 0.999), eps=1e-8, weight_decay=0.0):
+        self.params, self.grads = params, grads
+        self.lr, self.betas, self.eps, self.weight_decay = lr, betas, eps, weight_decay
+        n = params.shape[0]
+        self.m = kernels.ndarray((n,))
+        self.v = kernels.ndarray((n,))
+        self.t = 0
+
+    def grad_norm(self) -> float:
+        """|g|_2 (NaN/inf when the gradient is not finite)."""
+        s = _finite_sq_norm(self.grads)
+        return math.sqrt(s) if s >= 0 else float("nan")
+
+    def step(self, lr: float | None = None) -> None:
+        self.t += 1
+        b1, b2 = self.betas
+        _adam_step(self.params, self.grads, self.m, self.v, self.lr if lr is None else lr, b1, b2, self.eps,
+                   1.0 - b1 ** self.t, math.sqrt(1.0 - b2 ** self.t), self.weight_decay)
+
+    def state(self) -> dict:
+        return {"adam_m": self.m.to_numpy(), "adam_v": self.v.to_numpy(), "adam_t": np.array(self.t)}
+
+    def load_state(self, st: dict) -> None:
+        self.m.from_numpy(st["adam_m"].astype(self.m.to_numpy().dtype))
+        self.v.from_numpy(st["adam_v"].astype(self.v.to_numpy().dtype))
+        self.t = int(st["adam_t"])
+
+
+SCHEDULES = ("constant", "cosine", "warmup-cosine", "step")
+
+
+def learning_rate(schedule: str, base_lr: float, step: int, total_steps: int | None, *, min_lr: float = 0.0,
+                  warmup: int = 0, decay_every: int = 0, gamma: float = 0.5) -> float:
+    """lr at optimiser step ``step`` (0-based). ``constant`` is the authors' (lr 8e-5)."""
+    if schedule == "constant":
+        return base_lr
+    if schedule == "step":
+        return base_lr * gamma ** (step // decay_every) if decay_every > 0 else base_lr
+    if schedule in ("cosine", "warmup-cosine"):
+        if not total_steps:
+            raise ValueError(f"the {schedule} schedule needs a step budget (--max-steps)")
+        w = warmup if schedule == "warmup-cosine" else 0
+        if step < w:
+            return base_lr * (step + 1) / w
+        frac = min(1.0, (step - w) / max(1, total_steps - w))
+        return min_lr + 0.5 * (base_lr - min_lr) * (1.0 + math.cos(math.pi * frac))
+    raise ValueError(f"unknown learning-rate schedule {schedule!r}; choose from {', '.join(SCHEDULES)}")

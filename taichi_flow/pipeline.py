@@ -1,0 +1,115 @@
+"""The steps a run goes through after the fit, shared by the CLI commands and the demo:
+flow.npz, tracks.npz, metrics.json and recording.rrd in a run folder."""
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+
+from .sequence import atomic_write_text
+
+
+def open_input(path: str, *, preset: str = "tabletop", max_points=None, voxel_size=None, seed=0,
+               depth_range=None, remove_plane=False):
+    """A recording folder/file (any layout capture.open reads) or a Sequence .npz ->
+    (Sequence, Recording or None)."""
+    import capture
+    from .sequence import Sequence
+    if os.path.isfile(path) and path.endswith(".npz"):
+        try:
+            return Sequence.load(path), None
+        except Exception:  # noqa: BLE001 - not a sequence file: let capture try (a point-cloud frame?)
+            pass
+    rec = capture.open(path)
+    kw = {}
+    if getattr(rec, "kind", None) == "av2":
+        if max_points is not None:
+            kw["max_points"] = max_points
+        return rec.to_sequence(**kw), rec
+    if voxel_size is not None:
+        kw["voxel_size"] = voxel_size if voxel_size > 0 else None
+    if depth_range is not None:
+        kw["depth_range"] = depth_range
+    if remove_plane:
+        kw["remove_plane"] = True
+    return rec.to_sequence(seed=seed, **kw), rec
+
+
+def write_flow_file(run, recording=None, full_res: bool = False) -> str:
+    from .query import sequence_flow, flow_image, write_flow
+    flow = sequence_flow(run.field, run.units, run.sequence, poses=run.poses)
+    seq = run.sequence
+    if full_res and recording is not None and getattr(recording, "intrinsics", None) is not None:
+        off = int(seq.meta.get("frame_offset", 0))
+        K = seq.intrinsics if seq.intrinsics is not None else recording.intrinsics.K
+        drange = tuple(seq.meta.get("preprocessing", {}).get("depth_range", (0.0, np.inf)))
+        for i in range(len(seq) - 1):
+            flow[f"flow_image_{i:06d}"] = flow_image(run.field, run.units, run.num_frames, i,
+                                                     recording[off + i].depth, K, poses=run.poses, depth_range=drange)
+    path = run.file("flow.npz")
+    write_flow(path, flow)
+    return path
+
+
+def default_track_queries(run, recording=None, max_tracks: int = 400, seed: int = 0):
+    """Query points for the run's tracks: the ground-truth query points when the recording has
+    gt/tracks.npz (so tracks can be scored), else a seeded sample of frame 0's fitted points."""
+    if recording is not None and getattr(recording, "path", None):
+        gp = os.path.join(recording.path, "gt", "tracks.npz")
+        if os.path.exists(gp):
+            G = np.load(gp)
+            off = int(run.sequence.meta.get("frame_offset", 0))
+            qf = np.asarray(G["query_frame"]) - off
+            keep = np.nonzero((qf >= 0) & (qf < run.num_frames))[0]
+            return G["points"][qf[keep] + off, keep].astype(np.float64), qf[keep], np.asarray(G["label"])[keep]
+    p0 = run.sequence.points[0]
+    rng = np.random.default_rng(seed)
+    sel = np.sort(rng.choice(len(p0), size=min(max_tracks, len(p0)), replace=False))
+    return p0[sel].astype(np.float64), np.zeros(len(sel), np.int64), None
+
+
+def write_tracks_file(run, points, query_frame, *, label=None, recording=None, substeps: int = 1,
+                      out: str | None = None, ply_dir: str | None = None) -> str:
+    from .tracks import track, visibility, save_tracks, write_ply_frames
+    T = run.num_frames
+    pts = track(run.field, run.units, T, points, query_frame, substeps=substeps, poses=run.poses)
+    if recording is not None and getattr(recording, "intrinsics", None) is not None:
+        off = int(run.sequence.meta.get("frame_offset", 0))
+        vis = visibility(pts, lambda i: recording[off + i].depth, recording.intrinsics.K)
+    else:
+        vis = np.ones(pts.shape[:2], bool)
+    path = out or run.file("tracks.npz")
+    save_tracks(path, pts, vis, np.asarray(query_frame), label=label)
+    if ply_dir:
+        write_ply_frames(ply_dir, pts, vis)
+    return path
+
+
+def write_metrics_file(run, gt_path: str) -> dict:
+    from .evaluate import evaluate_run
+    from .metrics import write_metrics
+    m = evaluate_run(run, gt_path)
+    write_metrics(run.file("metrics.json"), m)
+    return m
+
+
+def write_rrd(run, recording=None, path: str | None = None) -> str:
+    from .viz import write_recording
+    flow = dict(np.load(run.file("flow.npz"))) if os.path.exists(run.file("flow.npz")) else None
+    tracks = dict(np.load(run.file("tracks.npz"))) if os.path.exists(run.file("tracks.npz")) else None
+    labels = None
+    if recording is not None and getattr(recording, "path", None) and os.path.isdir(os.path.join(recording.path, "gt")) \
+            and run.sequence.pixels is not None:
+        off = int(run.sequence.meta.get("frame_offset", 0))
+        labels = []
+        for i in range(run.num_frames):
+            lab = np.load(os.path.join(recording.path, "gt", f"label_{off + i:06d}.npy"))
+            px = run.sequence.pixels[i]
+            labels.append(lab[px[:, 0], px[:, 1]].astype(np.int32))
+    return write_recording(path or run.file("recording.rrd"), run.sequence, flow=flow, tracks=tracks,
+                           history=run.history, recording=recording, labels=labels)
+
+
+def save_json(path: str, obj) -> None:
+    atomic_write_text(path, json.dumps(obj, indent=1, default=float))

@@ -1,0 +1,102 @@
+"""The window cost against an independent NumPy statement of EULERFLOW_SPEC §2.4, and its
+hand-written gradient against finite differences (float64)."""
+import numpy as np
+import pytest
+
+from oracle_eulerflow import mlp_layers, window_cost as oracle_cost
+
+
+def _clouds(T, n=60, seed=0):
+    """T small clouds in model units: a static slab and a blob moving ~0.3 units per frame, with
+    pairs both inside and beyond the truncation radius (sqrt 2)."""
+    rng = np.random.default_rng(seed)
+    slab = rng.uniform([-3, -3, 0], [3, 3, 0.2], size=(n // 2, 3))
+    blob0 = rng.normal([0, 0, 1.5], 0.6, size=(n - n // 2, 3))
+    P = []
+    for t in range(T):
+        jitter = rng.normal(0, 0.02, size=(n, 3))
+        P.append(np.concatenate([slab, blob0 + [0.3 * t, 0.1 * t, 0]]) + jitter)
+    return P
+
+
+def _setup(T, depth=3, width=16, seed=1, **objkw):
+    from taichi_flow import kernels
+    from taichi_flow.fields.mlp import MLPField
+    from taichi_flow.objective import Objective, ObjectiveConfig
+    field = MLPField(depth=depth, width=width, seed=seed)
+    # larger weights than xavier so that flows are O(1) and every term is exercised
+    p = field.params.to_numpy()
+    field.load_params(p * 1.5)
+    P = _clouds(T)
+    obj = Objective(field, [kernels.from_numpy(x) for x in P], ObjectiveConfig(**objkw))
+    return field, obj, P
+
+
+@pytest.mark.parametrize("T,a", [(5, 0), (7, 2), (2, 0), (3, 0), (4, 0)])
+def test_window_cost_matches_numpy_statement(ti64, T, a):
+    field, obj, P = _setup(T)
+    layers = mlp_layers(field.params.to_numpy(), 3, 16)
+    field.reset_tape()
+    ours = obj.window_cost(a, backward=False)
+    ref = oracle_cost(layers, P, a)
+    assert ours == pytest.approx(ref, rel=1e-6)
+    assert obj.last_terms["k1"] > 0 and obj.last_terms["cycle"] > 0
+    if T >= 4:
+        assert obj.last_terms["kstep"] > 0
+
+
+@pytest.mark.parametrize("kw", [dict(advance_time=True), dict(cycle_weight=0.01), dict(rollout=2),
+                                dict(speed_threshold=0.2), dict(window=3)])
+def test_window_cost_options_match_numpy(ti64, kw):
+    field, obj, P = _setup(6, **kw)
+    layers = mlp_layers(field.params.to_numpy(), 3, 16)
+    field.reset_tape()
+    ours = obj.window_cost(1 if kw.get("window", 5) <= 5 else 0, backward=False)
+    okw = {"advance_time": kw.get("advance_time", False), "cycle_weight": kw.get("cycle_weight", 1.0),
+           "K": kw.get("rollout", 3), "v": kw.get("speed_threshold", 6.0), "W": kw.get("window", 5)}
+    assert ours == pytest.approx(oracle_cost(layers, P, 1, **okw), rel=1e-6)
+
+
+def _fd_check(field, obj, a, n_coords=24, eps=1e-6, seed=0):
+    field.reset_tape()
+    field.zero_grad()
+    obj.window_cost(a, backward=True)
+    g = field.grads.to_numpy().copy()
+    p0 = field.params.to_numpy().copy()
+    rng = np.random.default_rng(seed)
+    # coordinates with non-trivial gradient plus random ones
+    idx = np.concatenate([np.argsort(-np.abs(g))[: n_coords // 2], rng.choice(len(p0), n_coords // 2, replace=False)])
+    fd = []
+    for i in idx:
+        vals = []
+        for s in (+1, -1):
+            p = p0.copy()
+            p[i] += s * eps
+            field.load_params(p)
+            field.reset_tape()
+            vals.append(obj.window_cost(a, backward=False))
+        fd.append((vals[0] - vals[1]) / (2 * eps))
+    field.load_params(p0)
+    fd = np.array(fd)
+    np.testing.assert_allclose(g[idx], fd, rtol=1e-4, atol=1e-6 * max(1.0, np.abs(fd).max()))
+    # and a random direction over all parameters
+    u = rng.normal(size=len(p0))
+    vals = []
+    for s in (+1, -1):
+        field.load_params(p0 + s * eps * u)
+        field.reset_tape()
+        vals.append(obj.window_cost(a, backward=False))
+    field.load_params(p0)
+    assert float(g @ u) == pytest.approx((vals[0] - vals[1]) / (2 * eps), rel=1e-4)
+
+
+@pytest.mark.parametrize("T", [5, 2, 3])
+def test_window_gradient_matches_finite_differences(ti64, T):
+    field, obj, P = _setup(T)
+    _fd_check(field, obj, 0)
+
+
+def test_gradient_with_speed_regulariser_and_advancing_time(ti64):
+    field, obj, P = _setup(5, speed_threshold=0.2, advance_time=True)
+    _fd_check(field, obj, 0)
+    assert obj.last_terms["speed"] > 0
