@@ -96,9 +96,6 @@ class Intrinsics:
                 f"{width}x{height} (width x height)")
 
 
-TUM_DEFAULT = Intrinsics(np.array([[525.0, 0.0, 319.5], [0.0, 525.0, 239.5], [0.0, 0.0, 1.0]]), 640, 480)
-"""The TUM RGB-D benchmark's default (ROS) intrinsics: fx = fy = 525, cx 319.5, cy 239.5, 640x480."""
-
 
 def _is_pos_int(v) -> bool:
     if isinstance(v, bool):
@@ -165,3 +162,7 @@ def resolve_intrinsics(value, height: int, width: int, what) -> Intrinsics:
     if isinstance(value, (str, os.PathLike)):
         return load_intrinsics(value)
     return Intrinsics(validate_K(value, what), width, height)
+
+
+TUM_DEFAULT = Intrinsics(np.array([[525.0, 0.0, 319.5], [0.0, 525.0, 239.5], [0.0, 0.0, 1.0]]), 640, 480)
+"""The TUM RGB-D benchmark's default (ROS) intrinsics: fx = fy = 525, cx 319.5, cy 239.5, 640x480."""

@@ -235,7 +235,8 @@ def read_tum_groundtruth(path: str, times_abs: np.ndarray, max_gap: float = TUM_
     farther than ``max_gap`` from a sample.
     """
     try:
-        rows = [ln.split() for ln in open(path) if ln.strip() and not ln.lstrip().startswith("#")]
+        with open(path) as f:
+            rows = [ln.split() for ln in f if ln.strip() and not ln.lstrip().startswith("#")]
         g = np.array(rows, dtype=np.float64)
     except (OSError, UnicodeDecodeError, ValueError) as e:
         raise LayoutError(f"{path}: expected lines 'timestamp tx ty tz qx qy qz qw' ({e})") from None
@@ -546,7 +547,7 @@ def detect(path) -> str:
     entries = [e for e in os.listdir(path) if not e.startswith(".")]
     if not entries:
         raise LayoutError(f"{path}: the folder is empty")
-    if glob.glob(os.path.join(path, "sensors", "lidar", "*.feather")):
+    if _is_av2_log(path) or _single_av2_log(path, entries):
         return "av2"
     if os.path.isfile(os.path.join(path, "rgb.txt")) and os.path.isfile(os.path.join(path, "depth.txt")):
         return "tum"
@@ -558,6 +559,17 @@ def detect(path) -> str:
         f"{path}: unknown recording layout; expected depth/ (+ color/) with an intrinsics JSON (Open3D), "
         f"rgb.txt + depth.txt (TUM RGB-D), .ply/.pcd/.npy/.npz frames, or sensors/lidar/*.feather "
         f"(Argoverse 2); found {', '.join(sorted(entries)[:8])}")
+
+
+def _is_av2_log(path) -> bool:
+    return bool(glob.glob(os.path.join(path, "sensors", "lidar", "*.feather")))
+
+
+def _single_av2_log(path, entries) -> str | None:
+    """A folder holding exactly one Argoverse 2 log folder (as the AV2 downloads are laid out)."""
+    if len(entries) == 1 and _is_av2_log(os.path.join(path, entries[0])):
+        return os.path.join(path, entries[0])
+    return None
 
 
 READERS = {"open3d": Open3DRecording, "tum": TUMRecording, "points": PointsRecording,
@@ -577,5 +589,8 @@ def open_recording(path, *, depth_scale=None, intrinsics=None, fps=None) -> Reco
         except ImportError as e:
             raise CaptureError(f"{path}: an Argoverse 2 log needs capture.argoverse, which could not be "
                                f"imported ({e})") from None
+        path = os.fspath(path)
+        if not _is_av2_log(path):
+            path = _single_av2_log(path, [e for e in os.listdir(path) if not e.startswith(".")])
         return AV2Recording(path)
     return READERS[kind](path, depth_scale=depth_scale, intrinsics=intrinsics, fps=fps)

@@ -40,6 +40,8 @@ import tempfile
 
 import numpy as np
 
+__all__ = ["OBJECTS", "render", "camera"]
+
 OBJECTS = ("box", "ball", "cloth", "rod")
 
 # Object ids are fixed by name so that labels mean the same thing whatever is selected.
@@ -153,6 +155,12 @@ def _vertex_normals(v, t):
     return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
 
 
+def _rotate(R, p):
+    """R (3, 3) applied to points p (N, 3) -> (N, 3). einsum, not BLAS: a (N,3)x(3,3) product
+    through a threaded BLAS is slow and erratic on a busy 2-core machine."""
+    return np.einsum("ij,nj->ni", R, p)
+
+
 def _rot_z(a):
     c, s = math.cos(a), math.sin(a)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
@@ -179,12 +187,12 @@ class _Object:
 
 
 def _rigid(R_of_t, c_of_t):
-    return lambda rest, t: rest @ R_of_t(t).T + c_of_t(t)
+    return lambda rest, t: _rotate(R_of_t(t), rest) + c_of_t(t)
 
 
 def _static(center, yaw=0.0):
     R = _rot_z(yaw)
-    return lambda rest, t: rest @ R.T + center
+    return lambda rest, t: _rotate(R, rest) + center
 
 
 def _make_table():
@@ -229,24 +237,24 @@ def _make_ball():
 
 def _make_cloth():
     # 0.28 m square, 1 cm grid, 4 mm above the table; the (+x, -y) corner rises to 0.12 m and
-    # back with a 4 s period (<= 0.65 cm/frame at 15 fps), pulling a smooth fold after it.
+    # back with a 4 s period (<= 0.66 cm/frame at 15 fps), lifting a smooth fold with it.
     n, size, center = 28, 0.28, np.array([0.22, 0.35, 0.004])
     s = np.linspace(-size / 2, size / 2, n + 1)
     x, y = np.meshgrid(s, s, indexing="ij")
     rest = np.stack([x, y, np.zeros_like(x)], -1).reshape(-1, 3)
     corner = np.array([size / 2, -size / 2, 0.0])
     d = np.linalg.norm(rest - corner, axis=1)
-    weight = np.clip(1 - d / 0.3, 0, None) ** 2
-    toward = corner - rest
-    toward /= np.maximum(np.linalg.norm(toward, axis=1, keepdims=True), 1e-9)
+    # raised-cosine falloff over 0.32 m: flat at the corner (a rounded tent, not a spike)
+    weight = 0.5 * (1 + np.cos(math.pi * np.clip(d / 0.32, 0, 1)))
+    inward = -corner[:2] / np.linalg.norm(corner[:2])     # from the corner to the centre
     w = 2 * math.pi / 4.0
 
     def motion(rest_, t):
         h = 0.12 * (0.5 - 0.5 * math.cos(w * t + math.pi / 3))
         out = rest_ + center
         out[:, 2] += h * weight
-        # draw the lifted part in a little toward the corner, as a cloth that does not stretch
-        out[:, :2] += (0.25 * h * weight)[:, None] * toward[:, :2]
+        # the lifted part slides inward, as a cloth that does not stretch much would
+        out[:, :2] += (0.3 * h * weight)[:, None] * inward
         return out
 
     return _Object("cloth", rest, _grid(n, n), (0.30, 0.65, 0.35), motion, check=0.03)
@@ -340,10 +348,11 @@ class _Scene:
         return t, gid, prim, r["primitive_uvs"].numpy().astype(np.float64)
 
 
-def _barycentric_points(tri_verts, prim, uv):
-    """tri vertices of the hits: point = (1-u-v) v0 + u v1 + v v2. -> (N, 3)."""
+def _barycentric_points(verts, triangles, prim, uv):
+    """Hit points: (1-u-v) v0 + u v1 + v v2 of triangles[prim]. verts (V, k) -> (N, k)."""
+    idx = triangles[prim]
     u, v = uv[:, 0:1], uv[:, 1:2]
-    return (1 - u - v) * tri_verts[prim, 0] + u * tri_verts[prim, 1] + v * tri_verts[prim, 2]
+    return (1 - u - v) * verts[idx[:, 0]] + u * verts[idx[:, 1]] + v * verts[idx[:, 2]]
 
 
 def _pixel_rays(K, R_wc, C, width, height):
@@ -354,7 +363,7 @@ def _pixel_rays(K, R_wc, C, width, height):
     rows, cols = np.mgrid[0:height, 0:width]
     d_cam = np.stack([(cols - K[0, 2]) / K[0, 0], (rows - K[1, 2]) / K[1, 1],
                       np.ones_like(cols, float)], -1).reshape(-1, 3)
-    d_w = d_cam @ R_wc                      # = (R_wc^T d_cam^T)^T
+    d_w = _rotate(R_wc.T, d_cam)
     return np.concatenate([np.broadcast_to(C, d_w.shape), d_w], 1).astype(np.float32)
 
 
@@ -371,44 +380,56 @@ def _edge_mask(z):
     return jump & np.isfinite(z)
 
 
-def _render_frame(objs, verts, verts_next, cam, rays, width, height, noise, rng):
+def _render_frame(objs, verts, verts_next, cam, rays, d_unit, width, height, noise, rng):
     """Render one frame -> dict of color (H,W,3) uint8 RGB, depth_mm (H,W) uint16,
-    flow (H,W,3) float32 m, label (H,W) int16."""
+    flow (H,W,3) float32 m, label (H,W) int16, and the raw hits (gid, prim, uv, gid->object).
+
+    rays (H*W, 6) float32 world rays; d_unit (H*W, 3) their unit directions.
+    """
     K, R_wc, C = cam
     scene = _Scene(objs, verts)
-    t_hit, gid, prim, uv = scene.cast(rays)
+    _, gid, prim, uv = scene.cast(rays)
     n_pix = width * height
     hit = gid >= 0
+    # work on the hit pixels only, grouped by object (contiguous slices)
+    hits = np.flatnonzero(hit)
+    hits = hits[np.argsort(gid[hits], kind="stable")]
+    n_hit = len(hits)
+    p_c, f_c = np.empty((n_hit, 3)), np.empty((n_hit, 3))
+    shade_c, cos_c = np.empty((n_hit, 3)), np.empty(n_hit)
+    lab_c = np.empty(n_hit, np.int16)
+    bounds = np.searchsorted(gid[hits], scene.gid_of + [scene.gid_of[-1] + 1])
+    for k, obj in enumerate(objs):
+        sl = slice(bounds[k], bounds[k + 1])
+        if sl.start == sl.stop:
+            continue
+        pix = hits[sl]
+        pr, w, tri = prim[pix], uv[pix], obj.triangles
+        v0 = verts[k]
+        p0 = _barycentric_points(v0, tri, pr, w)
+        p1 = _barycentric_points(verts_next[k], tri, pr, w)
+        p_c[sl] = _rotate(R_wc, p0 - C)
+        f_c[sl] = _rotate(R_wc, p1 - p0)
+        lab_c[sl] = obj.id
+        # shading: smooth normal turned to the camera, lambertian + ambient, material texture
+        d = d_unit[pix]
+        n = _barycentric_points(_vertex_normals(v0, tri), tri, pr, w)
+        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+        n[np.einsum("ij,ij->i", n, d) > 0] *= -1
+        a, b, c = (v0[tri[pr, j]] for j in range(3))
+        fn = np.cross(b - a, c - a)
+        fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-12)
+        cos_c[sl] = np.abs(np.einsum("ij,ij->i", fn, d))
+        X = _barycentric_points(obj.rest, tri, pr, w)
+        lam = _AMBIENT + (1 - _AMBIENT) * np.clip(np.einsum("ij,j->i", n, _LIGHT), 0, None)
+        shade_c[sl] = obj.albedo * (_texture(obj, X) * lam)[:, None]
     p_cam = np.full((n_pix, 3), np.nan)
     flow = np.full((n_pix, 3), np.nan)
     label = np.full(n_pix, -1, np.int16)
     shade = np.zeros((n_pix, 3))
     cos_inc = np.ones(n_pix)
-    d_unit = rays[:, 3:].astype(np.float64)
-    d_unit /= np.linalg.norm(d_unit, axis=1, keepdims=True)
-    for k, obj in enumerate(objs):
-        m = gid == scene.gid_of[k]
-        if not m.any():
-            continue
-        v0, v1 = verts[k], verts_next[k]
-        tv0, tv1 = v0[obj.triangles], v1[obj.triangles]
-        pr, w = prim[m], uv[m]
-        p0 = _barycentric_points(tv0, pr, w)
-        p1 = _barycentric_points(tv1, pr, w)
-        p_cam[m] = (p0 - C) @ R_wc.T
-        flow[m] = (p1 - p0) @ R_wc.T
-        label[m] = obj.id
-        # shading: smooth normal facing the camera, lambertian + ambient, material texture
-        vn = _vertex_normals(v0, obj.triangles)[obj.triangles]
-        n = _barycentric_points(vn, pr, w)
-        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
-        n[np.sum(n * d_unit[m], 1) > 0] *= -1
-        fn = np.cross(tv0[pr, 1] - tv0[pr, 0], tv0[pr, 2] - tv0[pr, 0])
-        fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-12)
-        cos_inc[m] = np.abs(np.sum(fn * d_unit[m], 1))
-        X = _barycentric_points(obj.rest[obj.triangles], pr, w)
-        lam = _AMBIENT + (1 - _AMBIENT) * np.clip(n @ _LIGHT, 0, None)
-        shade[m] = obj.albedo * (_texture(obj, X) * lam)[:, None]
+    p_cam[hits], flow[hits], label[hits], shade[hits], cos_inc[hits] = (
+        p_c, f_c, lab_c, shade_c, cos_c)
 
     z = p_cam[:, 2].reshape(height, width)
     # Missing returns, as a depth camera has them: some edge pixels and grazing-angle pixels.
@@ -481,7 +502,7 @@ def _track_positions(objs, verts, q_obj, q_prim, q_uv):
     for k, obj in enumerate(objs):
         m = q_obj == k
         if m.any():
-            out[m] = _barycentric_points(verts[k][obj.triangles], q_prim[m], q_uv[m])
+            out[m] = _barycentric_points(verts[k], obj.triangles, q_prim[m], q_uv[m])
     return out
 
 
@@ -489,7 +510,7 @@ def _track_visible(objs, verts, p_world, q_obj, cam, width, height):
     """(Q,) bool: inside the image, and the ray through the exact projection hits the same
     object within _TRACK_VISIBLE_TOL_M of the point."""
     K, R_wc, C = cam
-    pc = (p_world - C) @ R_wc.T
+    pc = _rotate(R_wc, p_world - C)
     z = pc[:, 2]
     with np.errstate(divide="ignore", invalid="ignore"):
         u = K[0, 0] * pc[:, 0] / z + K[0, 2]
@@ -547,6 +568,12 @@ def _prepare_out(out, overwrite):
     return out, parent
 
 
+def _imwrite(path, img):
+    import cv2
+    if not cv2.imwrite(path, img):
+        raise OSError(f"synthetic.render: could not write {path}")
+
+
 def _write_json(path, obj):
     with open(path, "w") as f:
         json.dump(obj, f, indent=2)
@@ -573,6 +600,8 @@ def render(out, *, frames=30, fps=15.0, width=640, height=480, seed=0, noise=1.0
     cam = camera(width, height)
     K = cam[0]
     rays = _pixel_rays(*cam, width, height)
+    d_unit = rays[:, 3:].astype(np.float64)
+    d_unit /= np.linalg.norm(d_unit, axis=1, keepdims=True)
     rng = np.random.default_rng(seed)
 
     tmp = tempfile.mkdtemp(prefix="." + os.path.basename(out) + ".tmp-", dir=parent)
@@ -590,21 +619,22 @@ def render(out, *, frames=30, fps=15.0, width=640, height=480, seed=0, noise=1.0
         for i in it:
             verts = verts_next
             verts_next = [o.at((i + 1) / fps) for o in objs]
-            fr = _render_frame(objs, verts, verts_next, cam, rays, width, height, noise, rng)
+            fr = _render_frame(objs, verts, verts_next, cam, rays, d_unit, width, height,
+                               noise, rng)
             if q is None:
                 gid, prim, uv, gid_to_obj = fr["hit"]
                 q = _sample_queries(objs, gid_to_obj, gid, prim, uv,
                                     fr["depth_mm"].ravel() > 0, queries, rng)
                 if len(q[0]) < queries:
-                    raise RuntimeError(f"synthetic.render: only {len(q[0])} visible pixels "
+                    raise ValueError(f"synthetic.render: only {len(q[0])} visible pixels "
                                        f"for {queries} track queries; use a larger image")
             pw = _track_positions(objs, verts, *q)
-            track_pts[i] = (pw - cam[2]) @ cam[1].T
+            track_pts[i] = _rotate(cam[1], pw - cam[2])
             track_vis[i] = _track_visible(objs, verts, pw, q[0], cam, width, height)
             stem = f"{i:06d}"
-            cv2.imwrite(os.path.join(tmp, "color", stem + ".png"),
-                        cv2.cvtColor(fr["color"], cv2.COLOR_RGB2BGR))
-            cv2.imwrite(os.path.join(tmp, "depth", stem + ".png"), fr["depth_mm"])
+            _imwrite(os.path.join(tmp, "color", stem + ".png"),
+                     cv2.cvtColor(fr["color"], cv2.COLOR_RGB2BGR))
+            _imwrite(os.path.join(tmp, "depth", stem + ".png"), fr["depth_mm"])
             np.save(os.path.join(tmp, "gt", f"flow_{stem}.npy"), fr["flow"])
             np.save(os.path.join(tmp, "gt", f"label_{stem}.npy"), fr["label"])
 
@@ -629,7 +659,7 @@ def render(out, *, frames=30, fps=15.0, width=640, height=480, seed=0, noise=1.0
                           "camera_R_wc": cam[1].tolist(), "camera_center_m": cam[2].tolist()},
         })
         with open(os.path.join(tmp, "timestamps.txt"), "w") as f:
-            f.writelines(f"{i / fps:.9f}\n" for i in range(frames))
+            f.writelines(f"{i / fps!r}\n" for i in range(frames))
 
         if os.path.lexists(out):
             if os.path.isdir(out) and not os.path.islink(out):

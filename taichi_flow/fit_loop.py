@@ -209,7 +209,8 @@ def fit(sequence: Sequence, config: FitConfig | None = None, *, out: str | None 
     t_epoch, steps_epoch0 = time.perf_counter(), st["step"]
     t_ckpt = time.perf_counter()
     stop_reason = None
-    last_good = None
+    last_good = kernels.ndarray(field.params.shape)  # the weights of the last step with a good cost
+    kernels.copy1d(last_good, field.params)
 
     def checkpoint():
         if ckpt_path:
@@ -229,12 +230,11 @@ def fit(sequence: Sequence, config: FitConfig | None = None, *, out: str | None 
         field.zero_grad()
         cost = obj.window_cost(a)
         gnorm = opt.grad_norm()
-        if not (math.isfinite(cost) and math.isfinite(gnorm)):
-            stop_reason = "nan"
+        if not (math.isfinite(cost) and math.isfinite(gnorm)) or cost > cfg.divergence_cost:
+            stop_reason = "nan" if not math.isfinite(cost + gnorm) else "diverged"
+            kernels.copy1d(field.params, last_good)
             break
-        if cost > cfg.divergence_cost:
-            stop_reason = "diverged"
-            break
+        kernels.copy1d(last_good, field.params)
         lr = learning_rate(cfg.lr_schedule, cfg.lr, st["step"], total_steps, min_lr=cfg.lr_min, warmup=cfg.lr_warmup)
         opt.step(lr)
         st["step"] += 1

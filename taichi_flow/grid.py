@@ -3,7 +3,8 @@
 Why a grid: every pair with squared distance >= tau contributes exactly 0 to the loss (value
 and gradient, EULERFLOW_SPEC §2.2, §9), so the nearest neighbour is only needed within radius
 r = sqrt(tau). With cells of side h >= r, any point within r of a query lies in the query's
-cell or one of its 26 neighbours: a 27-cell search is exact.
+cell or one of its 26 neighbours: a 27-cell search is exact. (More generally, with side
+h >= r / s, ``cells_per_radius = s``, a search of the (2s + 1)^3 cells around it is exact.)
 
 Layout (all Taichi ndarrays owned by a ``PointGrid``; no dense bounding-box arrays, so any
 coordinate range works):
@@ -17,15 +18,16 @@ coordinate range works):
   (atomics) on the CPU and on CUDA.
 
 Hash collisions put points of several cells in one bucket. They cost time only: a query scans
-the 27 buckets of its neighbour cells and takes the nearest of every point it sees, and every
-point within r is among them, so the answer stays exact. Neighbour cells whose box is farther
-than the best distance found so far are skipped (the query's own cell is searched first).
+the buckets of its neighbour cells and takes the nearest of every point it sees, and every
+point within r is among them, so the answer stays exact. Neighbour cells are visited nearest
+first (its own cell first); a cell whose box is farther than the best distance found so far is
+skipped, and the search stops at the first cell that cannot be nearer.
 
 Results of ``nearest``: squared distance and index of the nearest point with d2 < radius2
 (strict); where none exists, ``idx = -1`` and ``d2 = radius2``. Among points at exactly equal
 distance the smallest index wins, so results do not depend on thread order.
 
-Float safety: cells are h = r * (1 + 1e-3) wide and the cell-skip test keeps a margin of
+Float safety: cells are h = (r / s) * (1 + 1e-3) wide and the cell-skip test keeps a margin of
 1e-3 h, which absorbs float32 rounding of coordinates up to about ±5,000 model units (far
 beyond tabletop ±50 or LiDAR ±100 m); in float64 the limit is astronomically large.
 Coordinates must be finite (a NaN point is never anyone's neighbour; a NaN query finds none).
@@ -45,6 +47,10 @@ _GOLD = 0xBF58476D1CE4E5B9
 _CELL_GROW = 1.0 + 1e-3  # cell side = r * this (float rounding margin for the 27-cell search)
 _SKIP_SLACK = 1e-3  # cell-skip margin, in units of the cell side
 _MIN_BUCKETS = 64
+# Cells per truncation radius: 1 = cells of side r and a 27-cell search (fastest at the
+# tabletop density of ~6,000 points per frame); 2 = side r / 2 and a 125-cell search that
+# stops early (faster for dense clouds, ~50,000 points per frame). See bench_chamfer.py.
+CELLS_PER_RADIUS = 1
 _SCAN_BLOCK = 1024  # buckets per block of the two-level prefix sum
 
 
@@ -74,16 +80,18 @@ def _bucket(cx, cy, cz, shift):
 
 @ti.func
 def _search(q0, q1, q2, best0, spts: ti.template(), sidx: ti.template(), start: ti.template(),
-            h, inv_h, shift):
+            offs: ti.template(), h, inv_h, shift):
     """Nearest point to q with d2 < best0 -> (d2, sorted position j, original index).
 
     (best0, -1, -1) when there is none. spts (N, 3) sorted points, sidx (N,) original
-    indices, start (T + 1,) bucket offsets; h, inv_h the cell side and its inverse.
+    indices, start (T + 1,) bucket offsets, offs (K, 4) i32 neighbour-cell offsets
+    (dx, dy, dz, key) sorted by key = the least possible squared gap in cells; h, inv_h the
+    cell side and its inverse.
     """
     cx = _cell(q0, inv_h)
     cy = _cell(q1, inv_h)
     cz = _cell(q2, inv_h)
-    # Squared distances from q to the low / high faces of its own cell, minus a margin so that
+    # Distances from q to the low / high faces of its own cell, minus a margin so that
     # rounding never skips a cell holding a closer point.
     slack = _SKIP_SLACK * h
     lo0 = ti.max(q0 - ti.cast(cx, float) * h - slack, 0.0)
@@ -92,28 +100,32 @@ def _search(q0, q1, q2, best0, spts: ti.template(), sidx: ti.template(), start: 
     hi0 = ti.max(ti.cast(cx + 1, float) * h - q0 - slack, 0.0)
     hi1 = ti.max(ti.cast(cy + 1, float) * h - q1 - slack, 0.0)
     hi2 = ti.max(ti.cast(cz + 1, float) * h - q2 - slack, 0.0)
+    h2 = (h * (1.0 - _SKIP_SLACK)) ** 2  # the early stop keeps the same rounding margin
     best = best0
     bj = -1
     bi = -1
-    for k0 in range(27):
-        k = (k0 + 13) % 27  # the query's own cell (k = 13) first: it gives the best bound
-        dx = k % 3 - 1
-        dy = (k // 3) % 3 - 1
-        dz = k // 9 - 1
-        gap = 0.0 * best0
+    for k in range(offs.shape[0]):
+        if ti.cast(offs[k, 3], float) * h2 > best:
+            break  # this cell and all later ones lie farther than the best point found
+        dx = offs[k, 0]
+        dy = offs[k, 1]
+        dz = offs[k, 2]
+        g0 = 0.0 * best0
+        g1 = 0.0 * best0
+        g2 = 0.0 * best0
         if dx < 0:
-            gap += lo0 * lo0
+            g0 = lo0 + ti.cast(-dx - 1, float) * h
         elif dx > 0:
-            gap += hi0 * hi0
+            g0 = hi0 + ti.cast(dx - 1, float) * h
         if dy < 0:
-            gap += lo1 * lo1
+            g1 = lo1 + ti.cast(-dy - 1, float) * h
         elif dy > 0:
-            gap += hi1 * hi1
+            g1 = hi1 + ti.cast(dy - 1, float) * h
         if dz < 0:
-            gap += lo2 * lo2
+            g2 = lo2 + ti.cast(-dz - 1, float) * h
         elif dz > 0:
-            gap += hi2 * hi2
-        if gap <= best:
+            g2 = hi2 + ti.cast(dz - 1, float) * h
+        if g0 * g0 + g1 * g1 + g2 * g2 <= best:
             b = _bucket(cx + dx, cy + dy, cz + dz, shift)
             for j in range(start[b], start[b + 1]):
                 e0 = spts[j, 0] - q0
@@ -127,6 +139,17 @@ def _search(q0, q1, q2, best0, spts: ti.template(), sidx: ti.template(), start: 
                         bj = j
                         bi = i
     return best, bj, bi
+
+
+def _offsets(s: int) -> np.ndarray:
+    """(K, 4) int32 neighbour offsets (dx, dy, dz, key) of the cube [-s, s]^3, sorted by key =
+    sum over axes of (|d| - 1)_+^2: the least squared gap, in cells, from any point of the
+    centre cell to that cell (so a search may stop at the first key beyond its best)."""
+    r = np.arange(-s, s + 1)
+    d = np.stack(np.meshgrid(r, r, r, indexing="ij"), -1).reshape(-1, 3)
+    key = (np.maximum(np.abs(d) - 1, 0) ** 2).sum(1)
+    order = np.lexsort((np.abs(d).sum(1), key))
+    return np.c_[d, key][order].astype(np.int32)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -182,11 +205,11 @@ def _nearest(queries: ti.types.ndarray(ndim=2),  # (M, 3) real
              d2_out: ti.types.ndarray(ndim=1),  # (M,) real: out
              idx_out: ti.types.ndarray(ndim=1),  # (M,) i32: out
              spts: ti.types.ndarray(ndim=2), sidx: ti.types.ndarray(ndim=1),
-             start: ti.types.ndarray(ndim=1),
+             start: ti.types.ndarray(ndim=1), offs: ti.types.ndarray(ndim=2),
              m: ti.i32, radius2: float, h: float, inv_h: float, shift: ti.i32):
     for i in range(m):
         d2, j, k = _search(queries[i, 0], queries[i, 1], queries[i, 2], radius2,
-                           spts, sidx, start, h, inv_h, shift)
+                           spts, sidx, start, offs, h, inv_h, shift)
         d2_out[i] = d2
         idx_out[i] = k
 
@@ -204,10 +227,10 @@ def _chamfer(x: ti.types.ndarray(ndim=2),  # (NX, 3) real: the warped cloud X
              grad: ti.types.ndarray(ndim=2),  # (NX, 3) real: dL/dX is ADDED here (or dummy)
              # grid on Y (static target)
              y_spts: ti.types.ndarray(ndim=2), y_sidx: ti.types.ndarray(ndim=1),
-             y_start: ti.types.ndarray(ndim=1),
+             y_start: ti.types.ndarray(ndim=1), y_offs: ti.types.ndarray(ndim=2),
              # grid on X (rebuilt by the caller just before)
              x_spts: ti.types.ndarray(ndim=2), x_sidx: ti.types.ndarray(ndim=1),
-             x_start: ti.types.ndarray(ndim=1),
+             x_start: ti.types.ndarray(ndim=1), x_offs: ti.types.ndarray(ndim=2),
              nx: ti.i32, ny: ti.i32, tau: float,
              yh: float, yinv_h: float, yshift: ti.i32,
              xh: float, xinv_h: float, xshift: ti.i32,
@@ -220,7 +243,7 @@ def _chamfer(x: ti.types.ndarray(ndim=2),  # (NX, 3) real: the warped cloud X
     # X -> Y: forward part of the gradient, 2 (x - nn(x)) / |X|, written to each x's own row.
     for i in range(nx):
         d2, j, k = _search(x[i, 0], x[i, 1], x[i, 2], tau, y_spts, y_sidx, y_start,
-                           yh, yinv_h, yshift)
+                           y_offs, yh, yinv_h, yshift)
         if j >= 0:
             sx += ti.cast(d2, ti.f64)
             if ti.static(with_grad):
@@ -229,7 +252,7 @@ def _chamfer(x: ti.types.ndarray(ndim=2),  # (NX, 3) real: the warped cloud X
     # Y -> X: scatter-add 2 (w - y) / |Y| into each target point's nearest warped point w.
     for jy in range(ny):
         d2, j, k = _search(y_spts[jy, 0], y_spts[jy, 1], y_spts[jy, 2], tau, x_spts, x_sidx,
-                           x_start, xh, xinv_h, xshift)
+                           x_start, x_offs, xh, xinv_h, xshift)
         if j >= 0:
             sy += ti.cast(d2, ti.f64)
             if ti.static(with_grad):
@@ -271,12 +294,21 @@ class PointGrid:
     reused otherwise). Needs ``runtime.init()`` first.
     """
 
-    def __init__(self, radius2: float = 2.0):
+    def __init__(self, radius2: float = 2.0, cells_per_radius: int = CELLS_PER_RADIUS):
+        runtime.real()  # raises a clear error when runtime.init() has not been called
         radius2 = float(radius2)
         if not (radius2 > 0 and math.isfinite(radius2)):
             raise ValueError(f"PointGrid: radius2 must be a positive finite number, got {radius2}")
         self.radius2 = radius2
-        self.cell = math.sqrt(radius2) * _CELL_GROW  # model units
+        s = int(cells_per_radius)
+        if s < 1:
+            raise ValueError(f"PointGrid: cells_per_radius must be >= 1, got {cells_per_radius}")
+        self.cells_per_radius = s
+        self.cell = math.sqrt(radius2) / s * _CELL_GROW  # model units
+        offs = _offsets(s)
+        self._offs = ti.ndarray(ti.i32, offs.shape)  # (K, 4) search order of neighbour cells
+        self._offs.from_numpy(offs)
+        self._dummy_grad = ti.ndarray(runtime.real(), (1, 3))  # stands in for grad_X=None
         self.inv_cell = 1.0 / self.cell
         self.points = None  # the ndarray last built on (a reference, not a copy)
         self.num_points = 0
@@ -337,12 +369,16 @@ class PointGrid:
         if tuple(d2_out.shape) != (m,) or tuple(idx_out.shape) != (m,):
             raise ValueError(f"PointGrid.nearest: d2_out and idx_out must have shape ({m},), "
                              f"got {tuple(d2_out.shape)} and {tuple(idx_out.shape)}")
+        if d2_out.dtype != runtime.real():
+            raise ValueError(f"PointGrid.nearest: d2_out must be a {runtime.real()} ndarray, "
+                             f"got {d2_out.dtype}")
         if idx_out.dtype != ti.i32:
             raise ValueError(f"PointGrid.nearest: idx_out must be an i32 ndarray, got {idx_out.dtype}")
         if self.num_points == 0:
             _fill_none(d2_out, idx_out, m, self.radius2)
             return
-        _nearest(queries, d2_out, idx_out, self.spts, self.sidx, self.start, m, self.radius2,
+        _nearest(queries, d2_out, idx_out, self.spts, self.sidx, self.start, self._offs, m,
+                 self.radius2,
                  self.cell, self.inv_cell, self._shift)
 
     def stats(self) -> dict:
@@ -353,17 +389,6 @@ class PointGrid:
         cnt = np.diff(st)
         return {"points": self.num_points, "buckets": self._nbuckets,
                 "occupied_buckets": int((cnt > 0).sum()), "max_bucket": int(cnt.max())}
-
-
-_dummy_grad = {}
-
-
-def _dummy(real):
-    key = (id(ti.lang.impl.get_runtime().prog), real)
-    if key not in _dummy_grad:
-        _dummy_grad.clear()
-        _dummy_grad[key] = ti.ndarray(real, (1, 3))
-    return _dummy_grad[key]
 
 
 def truncated_chamfer(X, Xgrid: PointGrid, Y, Ygrid: PointGrid, grad_X=None,
@@ -383,6 +408,9 @@ def truncated_chamfer(X, Xgrid: PointGrid, Y, Ygrid: PointGrid, grad_X=None,
     tau = float(tau)
     if not (tau > 0 and math.isfinite(tau)):
         raise ValueError(f"truncated_chamfer: tau must be a positive finite number, got {tau}")
+    if Xgrid is Ygrid:
+        raise ValueError("truncated_chamfer: Xgrid and Ygrid must be two PointGrid objects "
+                         "(Xgrid is rebuilt on X, which would destroy the grid on Y)")
     for g, name in ((Xgrid, "Xgrid"), (Ygrid, "Ygrid")):
         if tau > g.radius2 * (1 + 1e-12):
             raise ValueError(f"truncated_chamfer: tau = {tau} exceeds {name}.radius2 = "
@@ -393,14 +421,16 @@ def truncated_chamfer(X, Xgrid: PointGrid, Y, Ygrid: PointGrid, grad_X=None,
                          f"{ny}: build Ygrid on Y first")
     if nx == 0 or ny == 0:
         return 0.0
+    if not isinstance(X, ti.Ndarray):
+        raise TypeError(f"truncated_chamfer: X must be a Taichi ndarray, got {type(X).__name__}")
     _check_cloud(X, "X", "truncated_chamfer")
     if grad_X is not None and tuple(grad_X.shape) != (nx, 3):
         raise ValueError(f"truncated_chamfer: grad_X must have shape ({nx}, 3), "
                          f"got {tuple(grad_X.shape)}")
     Xgrid.build(X)
     with_grad = grad_X is not None
-    g = grad_X if with_grad else _dummy(runtime.real())
-    return float(_chamfer(X, g, Ygrid.spts, Ygrid.sidx, Ygrid.start,
-                          Xgrid.spts, Xgrid.sidx, Xgrid.start, nx, ny, tau,
+    g = grad_X if with_grad else Xgrid._dummy_grad  # never written: with_grad is compile-time
+    return float(_chamfer(X, g, Ygrid.spts, Ygrid.sidx, Ygrid.start, Ygrid._offs,
+                          Xgrid.spts, Xgrid.sidx, Xgrid.start, Xgrid._offs, nx, ny, tau,
                           Ygrid.cell, Ygrid.inv_cell, Ygrid._shift,
                           Xgrid.cell, Xgrid.inv_cell, Xgrid._shift, with_grad))

@@ -49,3 +49,10 @@ def copy_into(dst: ti.types.ndarray(ndim=2), src: ti.types.ndarray(ndim=2)):
     """dst = src, both (N, 3)."""
     for i, k in ti.ndrange(dst.shape[0], dst.shape[1]):
         dst[i, k] = src[i, k]
+
+
+@ti.kernel
+def copy1d(dst: ti.types.ndarray(ndim=1), src: ti.types.ndarray(ndim=1)):
+    """dst = src, both (P,) (a device-side snapshot of a parameter vector)."""
+    for i in range(dst.shape[0]):
+        dst[i] = src[i]

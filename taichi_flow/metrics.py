@@ -403,6 +403,9 @@ def _fmt(v) -> str:
 def format_table(metrics: dict) -> str:
     """A readable plain-text table of a ``score_flow`` / ``score_tracks`` / ``score_av2`` dict."""
     lines = []
+    sections = {k: v for k, v in metrics.items() if isinstance(v, dict) and ("epe" in v or "track_apd" in v)}
+    for name, sub in sections.items():  # e.g. {"flow": score_flow(...), "tracks": score_tracks(...)}
+        lines += [f"== {name} ==", format_table(sub), ""]
     scalars = [(k, v) for k, v in metrics.items() if isinstance(v, (int, float, str)) and not isinstance(v, bool)]
     w = max([len(k) for k, _ in scalars] + [10])
     for k, v in scalars:

@@ -85,6 +85,12 @@ def sigmoid_cycle(returned: ti.types.ndarray(ndim=2), home: ti.types.ndarray(ndi
     return w * total / ti.max(n, 1)
 
 
+def _sync_clock() -> float:
+    import time
+    ti.sync()
+    return time.perf_counter()
+
+
 class Objective:
     """Window cost and gradient for a field over fixed observed frames.
 
@@ -113,6 +119,7 @@ class Objective:
         self._bytes = 0
         self._budget = buffer_budget_bytes
         self.last_terms: dict = {}
+        self.profile: dict | None = None  # set to {} to accumulate seconds per part (synchronising)
 
     @property
     def num_windows(self) -> int:
@@ -138,7 +145,12 @@ class Objective:
 
     def _pc(self, X, t, grad):
         """L_pc(X, P_t); grad += dL/dX."""
-        return truncated_chamfer(X, self.warped_grid, self.frames[t], self.targets[t], grad_X=grad, tau=self.cfg.tau)
+        if self.profile is None:
+            return truncated_chamfer(X, self.warped_grid, self.frames[t], self.targets[t], grad_X=grad, tau=self.cfg.tau)
+        t0 = _sync_clock()
+        v = truncated_chamfer(X, self.warped_grid, self.frames[t], self.targets[t], grad_X=grad, tau=self.cfg.tau)
+        self.profile["chamfer"] = self.profile.get("chamfer", 0.0) + _sync_clock() - t0
+        return v
 
     def window_cost(self, a: int, backward: bool = True) -> float:
         if not 0 <= a <= self.T - self.W:

@@ -26,7 +26,7 @@ def _pinhole(depth, rows, cols):
 
 @pytest.fixture
 def pts():
-    return np.random.default_rng(0).uniform(-0.3, 0.3, (200, 3)).astype(np.float32) + [0, 0, 1.0]
+    return (np.random.default_rng(0).uniform(-0.3, 0.3, (200, 3)) + [0, 0, 1.0]).astype(np.float32)
 
 
 def test_flow_at_is_one_field_step(ti32, pts):
@@ -163,3 +163,19 @@ def test_bad_inputs_raise_clear_errors(ti32, pts):
         flow_at(f, UNITS, 5, 0.5, pts, poses=np.tile(np.eye(4), (5, 1, 1)))
     with pytest.raises(ValueError, match=r"\(H, W\)"):
         flow_image(f, UNITS, 5, 0, np.ones(5), K)
+
+
+def test_sequence_flow_adds_full_resolution_flow_images(ti32):
+    depth = _depth_with_holes()
+    T = 3
+    rows, cols = np.nonzero(np.isfinite(depth) & (depth > 0))
+    pts = _pinhole(depth, rows, cols).astype(np.float32)
+    seq = Sequence(points=[pts] * T, times=np.arange(T), intrinsics=K, image_size=depth.shape)
+    f = asymmetric()
+    out = sequence_flow(f, UNITS, seq, depths=lambda i: depth)
+    assert sorted(k for k in out if k.startswith("flow_image_")) == ["flow_image_000000", "flow_image_000001"]
+    for i in range(T - 1):
+        img = out[f"flow_image_{i:06d}"]
+        np.testing.assert_allclose(img[rows, cols], out[f"flow_{i:06d}"], rtol=1e-5, atol=1e-7)
+    with pytest.raises(ValueError, match="intrinsics"):
+        sequence_flow(f, UNITS, Sequence(points=[pts] * T, times=np.arange(T)), depths=[depth] * T)

@@ -1,0 +1,38 @@
+"""capture: the RGB-D front end of taichi-flow.
+
+``capture.open(path)`` detects a recording's layout (Open3D folder, TUM RGB-D, RealSense .bag,
+Azure Kinect .mkv, a folder of point-cloud frames, an Argoverse 2 log) and returns a lazy
+``Recording``; ``Recording.to_sequence(**preprocessing)`` makes the ``taichi_flow.Sequence``
+that a field is fitted to. Submodules: ``intrinsics``, ``backproject``, ``preprocess``,
+``layouts``, ``record`` (RealSense capture), ``synthetic`` (a tabletop renderer with exact ground
+truth, imported on first use), ``argoverse``.
+"""
+from __future__ import annotations
+
+import importlib
+
+from .backproject import backproject_depth  # noqa: F401
+from .errors import CaptureError, FrameError, IntrinsicsError, LayoutError, NoDeviceError  # noqa: F401
+from .intrinsics import TUM_DEFAULT, Intrinsics, load_intrinsics  # noqa: F401
+from .recording import Frame, Recording  # noqa: F401
+
+_LAZY = ("synthetic", "argoverse", "record", "layouts", "preprocess")
+
+
+def open(path, *, depth_scale=None, intrinsics=None, fps=None) -> Recording:  # noqa: A001 - the API name
+    """Open a recording lazily; frames are read when accessed.
+
+    path: a folder or a .bag/.mkv file. depth_scale: depth units per metre (default 1000 for the
+    Open3D layout, 5000 for TUM, the bag's own for RealSense). intrinsics: an Intrinsics, an
+    Open3D JSON path, or a (3, 3) K (the image size then comes from the frames). fps: frames per
+    second, overriding what the recording says (times become i / fps).
+    Raises a CaptureError subclass naming the file and the problem.
+    """
+    from .layouts import open_recording
+    return open_recording(path, depth_scale=depth_scale, intrinsics=intrinsics, fps=fps)
+
+
+def __getattr__(name):
+    if name in _LAZY:
+        return importlib.import_module(f".{name}", __name__)
+    raise AttributeError(f"module 'capture' has no attribute {name!r}")

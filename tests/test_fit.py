@@ -1,0 +1,92 @@
+"""A short fit on a small synthetic recording measurably lowers the cost and the dynamic EPE
+against the untrained field; --resume continues a stopped fit with the same result."""
+import json
+import os
+
+import numpy as np
+import pytest
+
+
+@pytest.fixture(scope="module")
+def small_recording(tmp_path_factory):
+    from capture import synthetic
+    path = str(tmp_path_factory.mktemp("rec") / "rec")
+    synthetic.render(path, frames=6, width=160, height=120, fps=15.0, seed=3)
+    return path
+
+
+def _sequence(path, n=400):
+    import capture
+    from taichi_flow.fit_loop import cap_points
+    return cap_points(capture.open(path).to_sequence(), n, 0)
+
+
+def _dynamic_epe(field, units, seq, rec_path):
+    """EPE (m) of one forward step at the fitted points, on points moving >= 2 mm/frame (GT
+    flow read at each point's source pixel: the renderer's exact ground truth)."""
+    errs = []
+    T = len(seq)
+    from taichi_flow.units import time_feature
+    for i in range(T - 1):
+        g = np.load(os.path.join(rec_path, "gt", f"flow_{i:06d}.npy"))[seq.pixels[i][:, 0], seq.pixels[i][:, 1]]
+        pred = field.evaluate(units.to_model(seq.points[i]), time_feature(i, T), +1.0) / units.scale
+        ok = np.isfinite(g).all(1) & (np.linalg.norm(g, axis=1) >= 0.002)
+        errs.append(np.linalg.norm(pred[ok] - g[ok], axis=1))
+    return float(np.concatenate(errs).mean())
+
+
+def test_short_fit_lowers_cost_and_dynamic_epe(ti32, small_recording, tmp_path):
+    from taichi_flow.fields import make_field
+    from taichi_flow.fit_loop import FitConfig, fit
+    from taichi_flow.units import Units
+    seq = _sequence(small_recording)
+    cfg = FitConfig(max_steps=60, progress=False, arch="cpu", depth=4)
+    untrained = make_field(cfg.field_config(), seed=cfg.seed)
+    units = Units(scale=35.0)
+    epe0 = _dynamic_epe(untrained, units, seq, small_recording)
+    res = fit(seq, cfg, out=str(tmp_path / "run"))
+    epe1 = _dynamic_epe(res.field, res.units, res.sequence, small_recording)
+    costs = res.history["epoch_cost"]
+    assert len(costs) >= 10
+    # the epoch cost falls by at least 30% and the dynamic EPE at least halves
+    assert costs[-1] < 0.7 * costs[0], costs
+    assert epe1 < 0.5 * epe0, (epe0, epe1)
+    for name in ("config.json", "field.npz", "history.json", "sequence.npz", "checkpoint.npz"):
+        assert os.path.exists(tmp_path / "run" / name)
+    cfgj = json.load(open(tmp_path / "run" / "config.json"))
+    assert cfgj["arch"] == "cpu" and cfgj["seed"] == 0
+
+
+def test_resume_matches_uninterrupted(ti32, small_recording, tmp_path):
+    from taichi_flow.fit_loop import FitConfig, fit
+    seq = _sequence(small_recording, 200)
+    base = dict(progress=False, arch="cpu", depth=3, width=32, checkpoint_every=1)
+    full = fit(seq, FitConfig(max_steps=14, **base), out=str(tmp_path / "a"))
+    # "killed" after 5 steps (mid-epoch: 2 windows per epoch at 6 frames), then resumed to 14
+    fit(seq, FitConfig(max_steps=5, **base), out=str(tmp_path / "b"))
+    resumed = fit(seq, FitConfig(max_steps=14, **base), out=str(tmp_path / "b"), resume=True)
+    assert resumed.steps == full.steps == 14
+    np.testing.assert_allclose(resumed.history["step_cost"], full.history["step_cost"], rtol=1e-5)
+    np.testing.assert_allclose(resumed.field.params.to_numpy(), full.field.params.to_numpy(), rtol=1e-4, atol=1e-7)
+    assert resumed.best_epoch == full.best_epoch
+
+
+def test_existing_run_is_not_overwritten(ti32, small_recording, tmp_path):
+    from taichi_flow.fit_loop import FitConfig, FitError, fit
+    seq = _sequence(small_recording, 100)
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "keep.txt").write_text("x")
+    with pytest.raises(FitError, match="not empty"):
+        fit(seq, FitConfig(max_steps=1, progress=False, depth=2, width=16), out=str(out))
+    assert os.listdir(out) == ["keep.txt"]
+
+
+def test_nan_stops_with_last_good_weights(ti32, small_recording):
+    from taichi_flow.fit_loop import FitConfig, fit
+    seq = _sequence(small_recording, 100)
+    # a learning rate this large blows the weights up within a few steps
+    res = fit(seq, FitConfig(max_steps=200, lr=1e6, progress=False, depth=2, width=16, divergence_cost=1e4))
+    assert res.stop_reason in ("nan", "diverged")
+    assert np.all(np.isfinite(res.field.params.to_numpy()))
+    assert "error" in res.history

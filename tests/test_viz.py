@@ -1,0 +1,173 @@
+"""The .rrd written by viz opens with Rerun's own reader and holds the expected entities and frames."""
+import argparse
+import os
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from taichi_flow import Sequence
+from taichi_flow.viz import add_rerun_args, open_viewer, write_recording
+
+H, W, T = 12, 16, 4
+K = np.array([[20.0, 0, 7.5], [0, 20.0, 5.5], [0, 0, 1]])
+
+
+def _read(path):
+    """entity -> {component column: {frame: row value}} from Rerun's RrdReader (static under -1)."""
+    from rerun.chunk import RrdReader
+
+    reader = RrdReader(path)
+    out = {}
+    for ch in reader.stream().to_chunks():
+        rb = ch.to_record_batch()
+        frames = rb.column("frame").to_pylist() if "frame" in rb.schema.names else None
+        steps = next((rb.column(t).to_pylist() for t in ("epoch", "step") if t in rb.schema.names), None)
+        idx = frames or steps or [-1] * rb.num_rows
+        ent = out.setdefault(ch.entity_path, {})
+        for name in rb.schema.names:
+            if ":" in name:
+                col = rb.column(name).to_pylist()
+                ent.setdefault(name, {}).update({f: v for f, v in zip(idx, col) if v is not None})
+    return reader, out
+
+
+class _Frames:
+    """In-memory RGB-D frames with the attributes of a capture Recording that viz reads."""
+
+    def __init__(self, frames, K, times):
+        self.frames, self.intrinsics, self.times = frames, SimpleNamespace(K=K), times
+
+    def __len__(self):
+        return len(self.frames)
+
+    def __getitem__(self, i):
+        return self.frames[i]
+
+
+def _scene(poses=True):
+    rng = np.random.default_rng(0)
+    n = [60, 55, 70, 64]
+    pts = [rng.uniform([-0.2, -0.2, 0.8], [0.2, 0.2, 1.2], (k, 3)).astype(np.float32) for k in n]
+    cols = [rng.integers(0, 255, (k, 3)).astype(np.uint8) for k in n]
+    pix = [np.stack([rng.integers(0, H, k), rng.integers(0, W, k)], 1).astype(np.int32) for k in n]
+    P = None
+    if poses:
+        P = np.tile(np.eye(4), (T, 1, 1))
+        P[:, 0, 3] = np.arange(T) * 0.05  # the camera slides along x
+    seq = Sequence(points=pts, times=np.arange(T) / 15.0, colors=cols, pixels=pix, intrinsics=K,
+                   image_size=(H, W), poses=P)
+    flow = {f"points_{i:06d}": pts[i] for i in range(T)}
+    flow.update({f"flow_{i:06d}": rng.normal(0, 0.01, (n[i], 3)).astype(np.float32) for i in range(T - 1)})
+    Q = 9
+    tracks = {"points": rng.normal(0, 0.1, (T, Q, 3)).astype(np.float32) + [0, 0, 1],
+              "visible": rng.random((T, Q)) > 0.3, "query_frame": np.zeros(Q, np.int32)}
+    frames = [SimpleNamespace(index=i, color=rng.integers(0, 255, (H, W, 3)).astype(np.uint8),
+                              depth=rng.uniform(0.5, 1.5, (H, W)).astype(np.float32)) for i in range(T)]
+    recording = _Frames(frames, K, seq.times.copy())
+    labels = [np.where(p[:, 0] > 0, 2, 0).astype(np.int16) for p in pts]
+    history = {"epoch_cost": [3.0, 2.0, 1.5, 1.2, 1.1], "step_cost": list(np.linspace(4, 1, 20)),
+               "stop_reason": "epochs"}
+    return seq, flow, tracks, recording, labels, history, frames
+
+
+def test_recording_holds_entities_and_frames(tmp_path):
+    import rerun as rr
+
+    seq, flow, tracks, recording, labels, history, frames = _scene()
+    path = write_recording(tmp_path / "out" / "recording.rrd", seq, flow=flow, tracks=tracks, history=history,
+                           recording=recording, labels=labels, max_arrows=50, trail=2)
+    assert path.endswith("recording.rrd") and os.listdir(tmp_path / "out") == ["recording.rrd"]
+    assert rr.get_global_data_recording() is None  # nothing global leaked
+    reader, ents = _read(path)
+    assert reader.recordings()[0].application_id == "taichi-flow"
+    assert reader.blueprints(), "a default blueprint is stored"
+    want = {"/world/points", "/world/labels", "/world/flow", "/world/tracks", "/world/camera",
+            "/world/camera/image", "/world/camera/image/rgb", "/world/camera/image/depth", "/plots/cost",
+            "/plots/step_cost", "/world"}
+    assert want <= set(ents)
+    # Points: one row per frame, in the common frame (pose applied), coloured by RGB.
+    pos = ents["/world/points"]["Points3D:positions"]
+    assert sorted(pos) == list(range(T))
+    for i in range(T):
+        np.testing.assert_allclose(np.array(pos[i]), seq.to_common(i), atol=1e-6)
+        np.testing.assert_array_equal(len(ents["/world/points"]["Points3D:colors"][i]), len(seq.points[i]))
+    # Flow: frames 0..T-2 only, sub-sampled to max_arrows.
+    vec = ents["/world/flow"]["Arrows3D:vectors"]
+    assert sorted(vec) == list(range(T - 1))
+    assert all(len(vec[i]) == 50 for i in range(T - 1))
+    # Tracks: one entity, Q strips per frame, each as long as the trail allows.
+    strips = ents["/world/tracks"]["LineStrips3D:strips"]
+    assert sorted(strips) == list(range(T))
+    for i in range(T):
+        assert len(strips[i]) == 9 and all(len(s) == min(i, 2) + 1 for s in strips[i])
+        np.testing.assert_allclose(np.array(strips[i][0][-1]), tracks["points"][i, 0] + seq.poses[i, :3, 3],
+                                   atol=1e-6)
+    # Labels: class ids per point, with an annotation context naming them.
+    ids = ents["/world/labels"]["Points3D:class_ids"]
+    np.testing.assert_array_equal(ids[1], labels[1])
+    assert any("AnnotationContext" in k for k in ents["/world"])
+    # Camera: images at every frame, the depth in metres.
+    assert sorted(ents["/world/camera/image/rgb"]["Image:buffer"]) == list(range(T))
+    assert sorted(ents["/world/camera/image/depth"]["DepthImage:buffer"]) == list(range(T))
+    assert ents["/world/camera/image/depth"]["DepthImage:meter"][0] == [pytest.approx(1.0)]
+    # Cost curves.
+    cost = ents["/plots/cost"]["Scalars:scalars"]
+    assert [cost[e][0] for e in sorted(cost)] == history["epoch_cost"]
+    assert len(ents["/plots/step_cost"]["Scalars:scalars"]) == 20
+
+
+def test_point_cloud_only_recording(tmp_path):
+    # LiDAR-like input: no intrinsics, no colours, no poses: points and flow only.
+    seq, flow, *_ = _scene(poses=False)
+    seq = Sequence(points=seq.points, times=seq.times)
+    path = write_recording(tmp_path / "pc.rrd", seq, flow=flow)
+    _, ents = _read(path)
+    assert "/world/camera" not in ents and "/world/tracks" not in ents
+    assert sorted(ents["/world/points"]["Points3D:positions"]) == list(range(T))
+    assert all(len(v) == len(seq.points[i]) for i, v in ents["/world/flow"]["Arrows3D:vectors"].items())
+
+
+def test_bad_inputs_and_failed_write_leave_nothing(tmp_path):
+    seq, flow, tracks, recording, labels, history, _ = _scene()
+    with pytest.raises(ValueError, match="labels"):
+        write_recording(tmp_path / "a.rrd", seq, labels=labels[:2])
+    with pytest.raises(ValueError, match="tracks"):
+        write_recording(tmp_path / "a.rrd", seq, tracks={"points": tracks["points"][:2]})
+    bad = dict(flow, flow_000001=np.zeros((3, 3)))
+    with pytest.raises(ValueError, match="flow_000001"):
+        write_recording(tmp_path / "a.rrd", seq, flow=bad)
+    assert os.listdir(tmp_path) == []
+
+
+def test_real_rgbd_recording(tmp_path):
+    from conftest import shared_data
+
+    capture = pytest.importorskip("capture")
+    if not hasattr(capture, "open"):
+        pytest.skip("capture.open is not written yet")
+    rec = capture.open(shared_data("open3d_rgbd"))
+    seq = rec.to_sequence(max_points=2000, frames=slice(1, 4))
+    path = write_recording(tmp_path / "r.rrd", seq, recording=rec)
+    _, ents = _read(path)
+    assert sorted(ents["/world/camera/image/depth"]["DepthImage:format"]) == [0, 1, 2]
+    # Sequence frame 0 is recording frame 1: the logged depth is that frame's, in metres.
+    fmt = ents["/world/camera/image/depth"]["DepthImage:format"][0][0]
+    buf = np.frombuffer(bytes(ents["/world/camera/image/depth"]["DepthImage:buffer"][0][0]), np.float32)
+    np.testing.assert_array_equal(buf.reshape(fmt["height"], fmt["width"]), rec[1].depth)
+    # Points are drawn with the recording's poses: in the world frame.
+    np.testing.assert_allclose(np.array(ents["/world/points"]["Points3D:positions"][2]), seq.to_common(2), atol=1e-5)
+
+
+def test_rerun_args_and_viewer_without_display(tmp_path, monkeypatch):
+    p = add_rerun_args(argparse.ArgumentParser())
+    args = p.parse_args(["--headless"])
+    assert args.headless
+    with pytest.raises(FileNotFoundError, match="no such recording"):
+        open_viewer(tmp_path / "missing.rrd")
+    f = tmp_path / "x.rrd"
+    f.write_bytes(b"")
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    with pytest.raises(RuntimeError, match="no display"):
+        open_viewer(f)
