@@ -178,8 +178,9 @@ def fit(sequence: Sequence, config: FitConfig | None = None, *, out: str | None 
         raise FitError("use_poses was asked for but the sequence has no poses")
     rt = _init_runtime(cfg)
     units = make_units(seq, cfg)
-    field = make_field(cfg.field_config(), seed=cfg.seed)
-    frames = [kernels.from_numpy(p) for p in model_frames(seq, units, cfg.use_poses)]
+    frames_np = model_frames(seq, units, cfg.use_poses)
+    field = make_field(cfg.field_config(), seed=cfg.seed, frames=frames_np)
+    frames = [kernels.from_numpy(p) for p in frames_np]
     obj = Objective(field, frames, cfg.objective)
     opt = Adam(field.params, field.grads, lr=cfg.lr)
     nw = obj.num_windows

@@ -4,7 +4,6 @@ Array conventions (every module): point clouds are ``ti.ndarray(real, (N, 3))`` 
 per-point scalars ``(N,)``; indices ``ti.i32``. ``real`` is ``runtime.real()`` (f32, or f64 in
 gradient tests). Kernels take ndarrays without a fixed dtype so they serve both precisions.
 """
-from __future__ import annotations
 
 import numpy as np
 import taichi as ti

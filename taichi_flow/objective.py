@@ -16,7 +16,6 @@ Backward: every term's gradient with respect to its warped cloud is formed durin
 sweep; then the rollouts are run in reverse (adjoint a_{j-1} = dL_{j-1} + a_j + J_x^T a_j) and the
 shared first steps are back-propagated once with the sum of all their adjoints.
 """
-from __future__ import annotations
 
 from dataclasses import dataclass, asdict
 

@@ -1,6 +1,5 @@
 """Adam over a field's flat parameter vector (PyTorch's defaults and update formula), and
 learning-rate schedules."""
-from __future__ import annotations
 
 import math
 

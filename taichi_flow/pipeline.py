@@ -38,7 +38,7 @@ def open_input(path: str, *, preset: str = "tabletop", max_points=None, voxel_si
 
 def write_flow_file(run, recording=None, full_res: bool = False) -> str:
     from .query import sequence_flow, flow_image, write_flow
-    flow = sequence_flow(run.field, run.units, run.sequence, poses=run.poses)
+    flow = sequence_flow(run.field, run.units, run.sequence, poses=run.poses if run.poses is not None else False)
     seq = run.sequence
     if full_res and recording is not None and getattr(recording, "intrinsics", None) is not None:
         off = int(seq.meta.get("frame_offset", 0))

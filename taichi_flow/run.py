@@ -24,7 +24,8 @@ class RunError(ValueError):
 
 def write_field_file(path: str, result) -> None:
     seq = result.sequence
-    arrays = {"params": result.field.params.to_numpy(),
+    arrays = {**{f"state__{k}": v for k, v in result.field.state().items() if k != "params"},
+              "params": result.field.params.to_numpy(),
               "field_config": np.array(json.dumps(result.field.config())),
               "units": np.array(json.dumps(result.units.as_dict())),
               "num_frames": np.array(len(seq)),
@@ -66,13 +67,14 @@ def load_field(path: str):
         cfg = json.loads(str(z["field_config"]))
         units = Units(**json.loads(str(z["units"])))
         params = z["params"]
+        state = {k[len("state__"):]: z[k] for k in z.files if k.startswith("state__")}
         meta = {"num_frames": int(z["num_frames"]), "best_epoch": int(z["best_epoch"]),
                 "poses": z["poses"] if bool(z["use_poses"]) else None}
     except FileNotFoundError:
         raise RunError(f"{path}: no such file (is this a run folder written by `taichi-flow fit`?)") from None
     except Exception as e:  # noqa: BLE001
         raise RunError(f"{path}: not a taichi-flow field file ({e})") from None
-    field = make_field(cfg)
+    field = make_field(cfg, state=state)
     field.load_params(params)
     return field, units, meta
 

@@ -1,0 +1,125 @@
+"""MLP field speed: forward (with tape) and backward (with grad_x), printed as JSON.
+
+    python benchmarks/bench_field.py [--arch cpu|cuda] [--n 6000 30000] [--reps 5] [--sweep]
+
+FLOPs: forward 2 x MACs (5W + (L-1)W^2 + 3W per point), backward twice that. Reference on the
+same run: NumPy's GEMM (N, W) @ (W, W) and NumPy's whole forward pass (matmul chain + ReLU).
+``--sweep`` also times the cpu family's register-block choices (for tuning the constants in
+``taichi_flow/fields/mlp.py``). Times are the minimum over ``--reps`` runs (other processes
+share the machine), each ended with ``ti.sync()``.
+"""
+import argparse
+import itertools
+import json
+import time
+
+import numpy as np
+import taichi as ti
+
+from taichi_flow import kernels, runtime
+from taichi_flow.fields import mlp
+from taichi_flow.fields.mlp import MLPField
+
+
+def best_time(fn, reps):
+    fn()
+    ti.sync()
+    ts = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        fn()
+        ti.sync()
+        ts.append(time.perf_counter() - t0)
+    return min(ts)
+
+
+def numpy_reference(n, depth, width, reps):
+    rng = np.random.default_rng(0)
+    a = rng.standard_normal((n, width)).astype(np.float32)
+    w = rng.standard_normal((width, width)).astype(np.float32)
+    t = best_time(lambda: a @ w.T, reps)
+    layers = [rng.standard_normal((fo, fi)).astype(np.float32) * 0.1 for fi, fo in mlp.layer_sizes(depth, width)]
+    x = rng.standard_normal((n, 5)).astype(np.float32)
+
+    def fwd():
+        h = x
+        for k, m in enumerate(layers):
+            h = h @ m.T
+            if k < len(layers) - 1:
+                np.maximum(h, 0, out=h)
+        return h
+
+    tf = best_time(fwd, reps)
+    macs = n * sum(fi * fo for fi, fo in mlp.layer_sizes(depth, width))
+    return {"numpy_gemm_gflops": 2 * n * width * width / t / 1e9, "numpy_forward_ms": tf * 1e3,
+            "numpy_forward_gflops": 2 * macs / tf / 1e9}
+
+
+def bench_field(field, n, reps):
+    rng = np.random.default_rng(1)
+    x = kernels.from_numpy(rng.uniform(-2, 2, (n, 3)))
+    out = kernels.ndarray((n, 3))
+    go = kernels.from_numpy(rng.normal(size=(n, 3)))
+    gx = kernels.ndarray((n, 3))
+    state = {}
+
+    def fwd():
+        field.reset_tape()
+        state["h"] = field.forward(x, 0.1, 1.0, out, save=True)
+
+    def fwd_nosave():
+        field.forward(x, 0.1, 1.0, out, save=False)
+
+    tf = best_time(fwd, reps)
+    tn = best_time(fwd_nosave, reps)
+    tb = best_time(lambda: field.backward(state["h"], go, gx), reps)
+    macs = n * sum(fi * fo for fi, fo in field.sizes)
+    return {"forward_ms": tf * 1e3, "forward_nosave_ms": tn * 1e3, "backward_ms": tb * 1e3,
+            "forward_gflops": 2 * macs / tf / 1e9, "backward_gflops": 4 * macs / tb / 1e9,
+            "fwd_bwd_gflops": 6 * macs / (tf + tb) / 1e9,
+            "point_evals_per_s": n / (tf + tb), "tape_mib": field.tape_bytes() / 2**20}
+
+
+def sweep(n, depth, width, reps):
+    """Time the cpu family's block choices (forward, backward data, dW) one at a time."""
+    field = MLPField(depth, width, layout="cpu")
+    rows = []
+    saved = (mlp.CPU_FWD_BLOCK, mlp.CPU_BWD_BLOCK, mlp.CPU_DW_BLOCK, mlp.CPU_DW_CHUNK)
+    for fwd_b in [(2, 4), (3, 8), (4, 4), (2, 8), (4, 6), (3, 4)]:
+        mlp.CPU_FWD_BLOCK = fwd_b
+        rows.append({"fwd_block": fwd_b, **bench_field(field, n, reps)})
+    mlp.CPU_FWD_BLOCK = saved[0]
+    for bwd_b, dw_b, ch in itertools.product([(3, 8), (4, 4), (2, 8)], [(4, 4), (3, 8), (2, 8)], [1024, 4096]):
+        mlp.CPU_BWD_BLOCK, mlp.CPU_DW_BLOCK, mlp.CPU_DW_CHUNK = bwd_b, dw_b, ch
+        field._chunk, field._scratch_cap = ch, 0
+        rows.append({"bwd_block": bwd_b, "dw_block": dw_b, "dw_chunk": ch, **bench_field(field, n, reps)})
+    mlp.CPU_FWD_BLOCK, mlp.CPU_BWD_BLOCK, mlp.CPU_DW_BLOCK, mlp.CPU_DW_CHUNK = saved
+    return rows
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--arch", default="cpu", choices=["cpu", "cuda", "auto"])
+    ap.add_argument("--n", type=int, nargs="+", default=[6000, 30000])
+    ap.add_argument("--depth", type=int, default=8)
+    ap.add_argument("--width", type=int, default=128)
+    ap.add_argument("--reps", type=int, default=5)
+    ap.add_argument("--layout", default="auto", choices=["auto", "cpu", "gpu"])
+    ap.add_argument("--sweep", action="store_true")
+    args = ap.parse_args()
+    info = runtime.init(arch=args.arch, fp=32)
+    field = MLPField(args.depth, args.width, layout=args.layout)
+    result = {"runtime": info, "layout": field.layout, "depth": args.depth, "width": args.width,
+              "mflop_per_point_eval_fwd_bwd": 6 * sum(fi * fo for fi, fo in field.sizes) / 1e6, "runs": []}
+    for n in args.n:
+        row = {"n": n, **bench_field(field, n, args.reps), **numpy_reference(n, args.depth, args.width, args.reps)}
+        # one optimiser step = 20 evaluations + backward over 5 frames of n/5 points each
+        row["step_estimate_s_at_n_points"] = 20 * (row["forward_ms"] + row["backward_ms"]) / 1e3
+        result["runs"].append(row)
+    if args.sweep:
+        result["sweep"] = sweep(args.n[-1], args.depth, args.width, args.reps)
+    print(json.dumps(result, indent=1, default=str))
+
+
+if __name__ == "__main__":
+    main()

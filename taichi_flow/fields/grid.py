@@ -1,0 +1,513 @@
+"""A sparse space-time grid flow field (``--field grid``): EulerFlow's "fast mode".
+
+Form (one job: f(x, t, d) from stored vertex displacements)::
+
+    f(x, t, d) = gain * sum_l [ (1 - w) V_l(x; k0, d) + w V_l(x; k0 + 1, d) ]
+
+* levels l = 0..L-1 with cell sizes ``cells`` (model units, coarse to fine, default 2.8, 1.4,
+  0.7, 0.35 = 8, 4, 2, 1 cm at scale 35): the coarse levels carry the smoothness the MLP gave
+  for free, the fine ones the detail (each level is regularised by its own finite-difference
+  gradient, scaled by 1/h^2, so detail costs more at fine levels);
+* per frame k and level l, displacement vectors (3 for d = +1, 3 for d = -1) at the vertices of
+  the voxels occupied by frames k-reach..k+reach (the points the rollouts anchored at frame k
+  can reach), dilated by ``margin`` cells; V_l(x; k, d) is their trilinear interpolation;
+* time: s = (t + 0.5)(T - 1) is the fractional frame index, k0 = floor(s), w = s - k0 (the
+  objective's integer times touch one frame, the tracker's fractional times two).
+
+Outside the stored vertices: a vertex that is not stored is a constant zero, so a corner of a
+query's cell that is missing contributes zero flow and no gradient; a query with no stored
+corner at any level gets zero flow, zero parameter gradient and zero gradient with respect to
+the query point. The flow is continuous everywhere (it decays to zero across the boundary
+cell of the stored region) and exactly zero beyond it.
+
+Vertex lookup: an open-addressing hash (linear probing, load <= 0.5) over ndarrays, keyed by
+(frame * L + level, i, j, k) packed into an int64, built once at construction in NumPy.
+Memory: 6 parameters per stored vertex, proportional to the occupied cells (never to the
+bounding box).
+
+Priors (``regularizer()``, value returned, gradient ADDED into ``grads``), all means over the
+observed points per frame ``n_ref`` so that they weigh like the Chamfer terms (which are means):
+
+* spatial  ``smooth``   * sum_l sum_{edges (a, b) of level l} |u_a - u_b|^2 / h_l^2 / n_ref
+* temporal ``temporal`` * sum_{same vertex in frames k, k+1} |u_k - u_{k+1}|^2 / n_ref
+* size     ``decay``    * sum_l sum_v |u_v|^2 / (h_l / h_0) / n_ref    (finer levels cost more)
+
+with u = gain * params, edges between stored vertices one cell apart along x, y or z, both
+directions d included. Weights are dimensionless multipliers of these model-unit sums.
+
+Parameter layout: params[(v * 2 + dir) * 3 + c], dir 0 for d = +1 and 1 for d = -1.
+"""
+
+import math
+
+import numpy as np
+import taichi as ti
+
+from .. import kernels, runtime
+from .base import Field
+
+_COORD_BITS = 15  # i, j, k in [0, 2^15): 32768 cells per axis per level
+_COORD_MAX = 1 << _COORD_BITS
+_EMPTY = -1
+
+DEFAULTS = {
+    "cells": [2.8, 1.4, 0.7, 0.35],  # model units, coarse to fine
+    "reach": 2,  # frames either side whose points frame k's vertices cover (k-step rollouts: k-1)
+    "margin": 1,  # voxels of dilation around occupied voxels, at every level
+    "smooth": 0.1,
+    "temporal": 0.1,
+    "decay": 0.0,
+    "gain": 1.0,  # flow = gain * params (multiplies Adam's effective step in flow units)
+}
+
+
+# ---- hashing (identical in NumPy and Taichi) ----------------------------------------------
+
+def _hash_np(fl, i, j, k, mask):
+    """uint32 mixing hash of (fl, i, j, k) int arrays -> slots in [0, mask]."""
+    u = np.uint32
+    with np.errstate(over="ignore"):
+        h = (i.astype(u) * u(73856093)) ^ (j.astype(u) * u(19349663)) ^ (k.astype(u) * u(83492791)) \
+            ^ (fl.astype(u) * u(40503))
+        h ^= h >> u(16)
+        h *= u(0x45D9F3B)
+        h ^= h >> u(16)
+    return (h & u(mask)).astype(np.int64)
+
+
+def _pack_np(fl, i, j, k):
+    fl, i, j, k = (np.asarray(a, np.int64) for a in (fl, i, j, k))
+    return ((fl * _COORD_MAX + i) * _COORD_MAX + j) * _COORD_MAX + k
+
+
+@ti.func
+def _lookup(keys: ti.template(), vals: ti.template(), mask, fl, i, j, k):
+    """Vertex index of (fl, i, j, k), or -1 when not stored (or out of the coordinate range)."""
+    res = -1
+    if 0 <= i < _COORD_MAX and 0 <= j < _COORD_MAX and 0 <= k < _COORD_MAX:
+        key = ((ti.cast(fl, ti.i64) * _COORD_MAX + i) * _COORD_MAX + j) * _COORD_MAX + k
+        h = (ti.cast(i, ti.u32) * ti.u32(73856093)) ^ (ti.cast(j, ti.u32) * ti.u32(19349663)) \
+            ^ (ti.cast(k, ti.u32) * ti.u32(83492791)) ^ (ti.cast(fl, ti.u32) * ti.u32(40503))
+        h ^= h >> ti.u32(16)
+        h *= ti.u32(0x45D9F3B)
+        h ^= h >> ti.u32(16)
+        s = ti.cast(h & ti.cast(mask, ti.u32), ti.i32)
+        while True:
+            kk = keys[s]
+            if kk == key:
+                res = vals[s]
+                break
+            if kk == _EMPTY:
+                break
+            s = (s + 1) & mask
+    return res
+
+
+# ---- kernels -------------------------------------------------------------------------------
+
+@ti.kernel
+def _forward(x: ti.types.ndarray(ndim=2),  # (N, 3) real, model units
+             out: ti.types.ndarray(ndim=2),  # (N, 3) real, model units per frame
+             params: ti.types.ndarray(ndim=1),  # (6 V,) real
+             keys: ti.types.ndarray(ndim=1),  # (C,) i64 hash keys, -1 empty
+             vals: ti.types.ndarray(ndim=1),  # (C,) i32 vertex index
+             inv_cells: ti.types.ndarray(ndim=1),  # (L,) real, 1 / cell size
+             o0: float, o1: float, o2: float,  # grid origin, model units
+             mask: ti.i32, L: ti.i32, fl0: ti.i32, w0: float, fl1: ti.i32, w1: float,
+             dofs: ti.i32, gain: float):
+    for n in range(x.shape[0]):
+        acc = ti.Vector([0.0, 0.0, 0.0])
+        for l in range(L):
+            ih = inv_cells[l]
+            q = ti.Vector([(x[n, 0] - o0) * ih, (x[n, 1] - o1) * ih, (x[n, 2] - o2) * ih])
+            b = ti.floor(q)
+            f = q - b
+            bi = ti.cast(b, ti.i32)
+            for s in ti.static(range(2)):
+                ws = w0 if s == 0 else w1
+                fl = (fl0 if s == 0 else fl1) + l
+                if ws != 0.0:
+                    for c in ti.static(range(8)):
+                        a0, a1, a2 = c & 1, (c >> 1) & 1, (c >> 2) & 1
+                        wt = (f[0] if a0 else 1.0 - f[0]) * (f[1] if a1 else 1.0 - f[1]) * \
+                             (f[2] if a2 else 1.0 - f[2])
+                        v = _lookup(keys, vals, mask, fl, bi[0] + a0, bi[1] + a1, bi[2] + a2)
+                        if v >= 0:
+                            p = v * 6 + dofs
+                            acc += ws * wt * ti.Vector([params[p], params[p + 1], params[p + 2]])
+        for k in ti.static(range(3)):
+            out[n, k] = gain * acc[k]
+
+
+@ti.kernel
+def _backward(x: ti.types.ndarray(ndim=2),  # (N, 3) real, the saved query points
+              g_out: ti.types.ndarray(ndim=2),  # (N, 3) real, dC/d out
+              params: ti.types.ndarray(ndim=1), grads: ti.types.ndarray(ndim=1),  # (6 V,)
+              grad_x: ti.types.ndarray(ndim=2),  # (N, 3) real, ADDED into when want_x
+              want_x: ti.i32,
+              keys: ti.types.ndarray(ndim=1), vals: ti.types.ndarray(ndim=1),
+              inv_cells: ti.types.ndarray(ndim=1),
+              o0: float, o1: float, o2: float,
+              mask: ti.i32, L: ti.i32, fl0: ti.i32, w0: float, fl1: ti.i32, w1: float,
+              dofs: ti.i32, gain: float):
+    for n in range(x.shape[0]):
+        go = gain * ti.Vector([g_out[n, 0], g_out[n, 1], g_out[n, 2]])
+        gx = ti.Vector([0.0, 0.0, 0.0])
+        for l in range(L):
+            ih = inv_cells[l]
+            q = ti.Vector([(x[n, 0] - o0) * ih, (x[n, 1] - o1) * ih, (x[n, 2] - o2) * ih])
+            b = ti.floor(q)
+            f = q - b
+            bi = ti.cast(b, ti.i32)
+            for s in ti.static(range(2)):
+                ws = w0 if s == 0 else w1
+                fl = (fl0 if s == 0 else fl1) + l
+                if ws != 0.0:
+                    for c in ti.static(range(8)):
+                        a0, a1, a2 = c & 1, (c >> 1) & 1, (c >> 2) & 1
+                        e0 = f[0] if a0 else 1.0 - f[0]
+                        e1 = f[1] if a1 else 1.0 - f[1]
+                        e2 = f[2] if a2 else 1.0 - f[2]
+                        v = _lookup(keys, vals, mask, fl, bi[0] + a0, bi[1] + a1, bi[2] + a2)
+                        if v >= 0:
+                            p = v * 6 + dofs
+                            wt = ws * e0 * e1 * e2
+                            for k in ti.static(range(3)):
+                                ti.atomic_add(grads[p + k], wt * go[k])
+                            if want_x:
+                                dot = go[0] * params[p] + go[1] * params[p + 1] + go[2] * params[p + 2]
+                                s0 = 1.0 if a0 else -1.0
+                                s1 = 1.0 if a1 else -1.0
+                                s2 = 1.0 if a2 else -1.0
+                                gx += ws * dot * ih * ti.Vector([s0 * e1 * e2, e0 * s1 * e2, e0 * e1 * s2])
+        if want_x:
+            for k in ti.static(range(3)):
+                grad_x[n, k] += gx[k]
+
+
+@ti.kernel
+def _pair_penalty(pairs: ti.types.ndarray(ndim=2),  # (E, 2) i32 vertex pairs
+                  weight: ti.types.ndarray(ndim=1),  # (E,) real, weight per pair
+                  params: ti.types.ndarray(ndim=1), grads: ti.types.ndarray(ndim=1),
+                  gain2: float) -> float:
+    """sum_e w_e |u_a - u_b|^2 over all 6 components, u = gain * params; grads += d/dparams."""
+    total = 0.0
+    for e in range(pairs.shape[0]):
+        a = pairs[e, 0] * 6
+        b = pairs[e, 1] * 6
+        w = weight[e]
+        for c in ti.static(range(6)):
+            dlt = params[a + c] - params[b + c]
+            total += w * gain2 * dlt * dlt
+            g = 2.0 * w * gain2 * dlt
+            ti.atomic_add(grads[a + c], g)
+            ti.atomic_add(grads[b + c], -g)
+    return total
+
+
+@ti.kernel
+def _vertex_penalty(weight: ti.types.ndarray(ndim=1),  # (V,) real, weight per vertex
+                    params: ti.types.ndarray(ndim=1), grads: ti.types.ndarray(ndim=1),
+                    gain2: float) -> float:
+    """sum_v w_v |u_v|^2 over all 6 components; grads += d/dparams."""
+    total = 0.0
+    for v in range(weight.shape[0]):
+        w = weight[v]
+        for c in ti.static(range(6)):
+            p = params[v * 6 + c]
+            total += w * gain2 * p * p
+            grads[v * 6 + c] += 2.0 * w * gain2 * p
+    return total
+
+
+# ---- layout (NumPy, built once) ------------------------------------------------------------
+
+_CORNERS = np.array([[a, b, c] for c in (0, 1) for b in (0, 1) for a in (0, 1)], np.int64)
+
+
+def _dilation(m: int) -> np.ndarray:
+    r = np.arange(-m, m + 1)
+    return np.stack(np.meshgrid(r, r, r, indexing="ij"), -1).reshape(-1, 3)
+
+
+def build_vertices(frames, cells, reach: int, margin: int):
+    """Stored vertices of every (frame, level): voxels occupied by frames k-reach..k+reach,
+    dilated by ``margin`` voxels, and their 8 corners.
+
+    frames: list of T (N_i, 3) float64 model units. Returns (origin (3,) float64, ijk (V, 3)
+    int32, fl (V,) int32 = frame * L + level), sorted by packed key.
+    """
+    T, L = len(frames), len(cells)
+    allp = np.concatenate([np.asarray(p, np.float64).reshape(-1, 3) for p in frames])
+    if len(allp) == 0:
+        raise ValueError("GridField: the frames hold no points")
+    if not np.isfinite(allp).all():
+        raise ValueError("GridField: the frames hold non-finite coordinates")
+    # origin: far enough below every point that dilated coordinates stay >= 0 at every level
+    origin = allp.min(0) - (margin + 2) * max(cells)
+    ext = allp.max(0) - origin
+    for h in cells:
+        if np.ceil(ext.max() / h) + margin + 2 >= _COORD_MAX:
+            raise ValueError(f"GridField: cell size {h} model units gives more than {_COORD_MAX} cells "
+                             f"across the sequence's extent {ext.max():.1f}: use larger cells or a smaller scale")
+    dil = _dilation(margin)
+    ijk_all, fl_all = [], []
+    for l, h in enumerate(cells):
+        occ = [np.unique(np.floor((np.asarray(p, np.float64).reshape(-1, 3) - origin) / h).astype(np.int64), axis=0)
+               for p in frames]
+        for k in range(T):
+            cells_k = np.unique(np.concatenate(occ[max(0, k - reach): k + reach + 1]), axis=0)
+            cells_k = np.unique((cells_k[:, None, :] + dil[None]).reshape(-1, 3), axis=0)
+            verts = np.unique((cells_k[:, None, :] + _CORNERS[None]).reshape(-1, 3), axis=0)
+            ijk_all.append(verts)
+            fl_all.append(np.full(len(verts), k * L + l, np.int64))
+    ijk = np.concatenate(ijk_all)
+    fl = np.concatenate(fl_all)
+    order = np.argsort(_pack_np(fl, ijk[:, 0], ijk[:, 1], ijk[:, 2]), kind="stable")
+    return origin, ijk[order].astype(np.int32), fl[order].astype(np.int32)
+
+
+def build_hash(keys: np.ndarray, fl, ijk):
+    """Open-addressing table for unique int64 ``keys`` (V,) -> (table_keys (C,) int64 with -1
+    empty, table_vals (C,) int32 vertex index); C = power of two >= 2 V; linear probing."""
+    V = len(keys)
+    C = 1 << max(4, int(math.ceil(math.log2(max(2 * V, 2)))))
+    mask = C - 1
+    tk = np.full(C, _EMPTY, np.int64)
+    tv = np.full(C, -1, np.int32)
+    home = _hash_np(fl, ijk[:, 0], ijk[:, 1], ijk[:, 2], mask)
+    pending = np.arange(V)
+    probe = 0
+    while len(pending):
+        slot = (home[pending] + probe) & mask
+        free = tk[slot] == _EMPTY
+        cand, cslot = pending[free], slot[free]
+        # one winner per free slot this round; the rest probe on
+        _, first = np.unique(cslot, return_index=True)
+        win = cand[first]
+        tk[cslot[first]] = keys[win]
+        tv[cslot[first]] = win
+        placed = np.zeros(V, bool)
+        placed[win] = True
+        pending = pending[~placed[pending]]
+        probe += 1
+    return tk, tv, mask
+
+
+def _neighbour_pairs(keys: np.ndarray, fl, ijk):
+    """Spatial edges: (E, 3) int64 rows (a, b, level-free) of stored vertices one cell apart
+    along an axis in the same (frame, level); via searchsorted on the sorted keys."""
+    out = []
+    for ax in range(3):
+        nb = ijk.astype(np.int64).copy()
+        nb[:, ax] += 1
+        kk = _pack_np(fl, nb[:, 0], nb[:, 1], nb[:, 2])
+        pos = np.searchsorted(keys, kk)
+        pos = np.minimum(pos, len(keys) - 1)
+        hit = keys[pos] == kk
+        out.append(np.stack([np.nonzero(hit)[0], pos[hit]], 1))
+    return np.concatenate(out)
+
+
+def _temporal_pairs(keys: np.ndarray, fl, ijk, L: int):
+    """The same vertex (level, i, j, k) stored in frames k and k+1: (Q, 2) int64 rows."""
+    kk = _pack_np(fl.astype(np.int64) + L, ijk[:, 0], ijk[:, 1], ijk[:, 2])
+    pos = np.minimum(np.searchsorted(keys, kk), len(keys) - 1)
+    hit = keys[pos] == kk
+    return np.stack([np.nonzero(hit)[0], pos[hit]], 1)
+
+
+# ---- the field -----------------------------------------------------------------------------
+
+class GridField(Field):
+    """Sparse multi-level space-time grid field (see the module docstring)."""
+
+    kind = "grid"
+
+    def __init__(self, num_frames: int, origin, vertex_ijk, vertex_fl, n_ref: float, **options):
+        unknown = set(options) - set(DEFAULTS)
+        if unknown:
+            raise ValueError(f"GridField: unknown option(s) {sorted(unknown)}; known: {sorted(DEFAULTS)}")
+        opt = {**DEFAULTS, **options}
+        self.cells = [float(h) for h in opt["cells"]]
+        if not self.cells or any(not (h > 0 and math.isfinite(h)) for h in self.cells):
+            raise ValueError(f"GridField: cells must be positive cell sizes in model units, got {opt['cells']}")
+        for name in ("smooth", "temporal", "decay"):
+            if not float(opt[name]) >= 0:
+                raise ValueError(f"GridField: {name} must be >= 0, got {opt[name]}")
+        if not float(opt["gain"]) > 0:
+            raise ValueError(f"GridField: gain must be > 0, got {opt['gain']}")
+        if int(opt["reach"]) < 0 or int(opt["margin"]) < 0:
+            raise ValueError(f"GridField: reach and margin must be >= 0, got {opt['reach']}, {opt['margin']}")
+        self.options = {"cells": self.cells, "reach": int(opt["reach"]), "margin": int(opt["margin"]),
+                        "smooth": float(opt["smooth"]), "temporal": float(opt["temporal"]),
+                        "decay": float(opt["decay"]), "gain": float(opt["gain"])}
+        self.T = int(num_frames)
+        self.L = len(self.cells)
+        self.gain = self.options["gain"]
+        self.origin = np.asarray(origin, np.float64).reshape(3)
+        ijk = np.asarray(vertex_ijk, np.int64).reshape(-1, 3)
+        fl = np.asarray(vertex_fl, np.int64).reshape(-1)
+        if len(ijk) != len(fl) or len(fl) == 0:
+            raise ValueError(f"GridField: vertex arrays disagree or are empty ({len(ijk)} vs {len(fl)})")
+        if fl.min() < 0 or fl.max() >= self.T * self.L:
+            raise ValueError(f"GridField: vertex frame/level ids outside 0..{self.T * self.L - 1}: "
+                             "the state does not match this configuration")
+        self.n_ref = float(n_ref)
+        keys = _pack_np(fl, ijk[:, 0], ijk[:, 1], ijk[:, 2])
+        if np.any(np.diff(keys) <= 0):
+            order = np.argsort(keys)
+            ijk, fl, keys = ijk[order], fl[order], keys[order]
+            if np.any(np.diff(keys) <= 0):
+                raise ValueError("GridField: duplicate vertices in the state")
+        self.vertex_ijk, self.vertex_fl = ijk.astype(np.int32), fl.astype(np.int32)
+        self.num_vertices = V = len(keys)
+        tk, tv, self.mask = build_hash(keys, fl, ijk)
+        self._keys = kernels.from_numpy(tk, dtype=ti.i64)
+        self._vals = kernels.from_numpy(tv, dtype=ti.i32)
+        self._inv_cells = kernels.from_numpy(1.0 / np.asarray(self.cells))
+        self.params = kernels.ndarray((6 * V,))  # zero flow at the start
+        self.grads = kernels.ndarray((6 * V,))
+        level = fl % self.L
+        h = np.asarray(self.cells)
+        n = max(self.n_ref, 1.0)
+        # priors as per-pair / per-vertex weights (so one kernel each serves every level)
+        sp = _neighbour_pairs(keys, fl, ijk)
+        self._space = (kernels.from_numpy(sp.astype(np.int32)),
+                       kernels.from_numpy(self.options["smooth"] / h[level[sp[:, 0]]] ** 2 / n)) if len(sp) else None
+        tp = _temporal_pairs(keys, fl, ijk, self.L)
+        self._time = (kernels.from_numpy(tp.astype(np.int32)),
+                      kernels.from_numpy(np.full(len(tp), self.options["temporal"] / n))) if len(tp) else None
+        self._decay = kernels.from_numpy(self.options["decay"] * h[0] / h[level] / n)
+        self.num_space_pairs, self.num_time_pairs = len(sp), len(tp)
+        self._tape: list = []
+        self._pool: dict = {}
+        self._used: dict = {}
+        self._dummy = kernels.ndarray((1, 3))
+
+    # ---- construction ----------------------------------------------------------------
+    @classmethod
+    def from_config(cls, config: dict, seed: int = 0, frames=None, state=None) -> "GridField":
+        """Build from ``config()`` and either the observed ``frames`` (list of (N_i, 3) model
+        units) or a saved ``state`` (field.npz arrays). ``seed`` is unused: the field starts at
+        zero flow."""
+        runtime.real()  # a clear error when runtime.init() has not been called
+        opts = {k: v for k, v in config.items() if k not in ("kind", "num_frames")}
+        if state is not None and "vertex_ijk" in state:
+            for key in ("vertex_ijk", "vertex_fl", "origin", "n_ref"):
+                if key not in state:
+                    raise ValueError(f"GridField: the saved state lacks {key!r}")
+            T = int(config.get("num_frames", 0))
+            if T < 1:
+                raise ValueError("GridField: the config lacks num_frames")
+            return cls(T, state["origin"], state["vertex_ijk"], state["vertex_fl"], float(state["n_ref"]), **opts)
+        if frames is None:
+            raise ValueError("GridField: needs the observed frames (a fit) or a saved state (field.npz) to build")
+        frames = [np.asarray(p, np.float64).reshape(-1, 3) for p in frames]
+        if "num_frames" in config and int(config["num_frames"]) != len(frames):
+            raise ValueError(f"GridField: config says {config['num_frames']} frames, {len(frames)} were given")
+        o = {**DEFAULTS, **opts}
+        origin, ijk, fl = build_vertices(frames, [float(h) for h in o["cells"]], int(o["reach"]), int(o["margin"]))
+        n_ref = float(np.mean([len(p) for p in frames]))
+        return cls(len(frames), origin, ijk, fl, n_ref, **opts)
+
+    def config(self) -> dict:
+        return {"kind": self.kind, "num_frames": self.T, **self.options}
+
+    def state(self) -> dict:
+        return {"params": self.params.to_numpy(), "vertex_ijk": self.vertex_ijk, "vertex_fl": self.vertex_fl,
+                "origin": self.origin, "n_ref": np.array(self.n_ref)}
+
+    def memory_bytes(self) -> int:
+        """Device bytes held by the field's persistent arrays (params, grads, hash, priors)."""
+        V, C = self.num_vertices, self.mask + 1
+        real = 8 if runtime.info()["fp"] == 64 else 4
+        return 2 * 6 * V * real + C * 12 + self.num_space_pairs * (8 + real) + self.num_time_pairs * (8 + real) + V * real
+
+    # ---- time ------------------------------------------------------------------------
+    def _frames_at(self, t: float):
+        """(fl0, w0, fl1, w1): frame-level ids and weights of the two frames around time t."""
+        if self.T == 1:
+            return 0, 1.0, 0, 0.0
+        s = (float(t) + 0.5) * (self.T - 1)
+        s = min(max(s, 0.0), float(self.T - 1))  # times outside the sequence use its end frames
+        k0 = int(math.floor(s + 1e-9))
+        w = s - k0
+        if w < 1e-9:  # an integer frame time (up to rounding): one frame
+            w = 0.0
+        if k0 >= self.T - 1:
+            k0, w = self.T - 1, 0.0
+        if w == 0.0:
+            return k0 * self.L, 1.0, k0 * self.L, 0.0
+        return k0 * self.L, 1.0 - w, (k0 + 1) * self.L, w
+
+    # ---- the Field contract ----------------------------------------------------------
+    def reset_tape(self) -> None:
+        self._tape = []
+        for shape, used in self._used.items():
+            self._pool.setdefault(shape, []).extend(used)
+        self._used = {}
+
+    def _take(self, shape):
+        free = self._pool.get(shape)
+        b = free.pop() if free else kernels.ndarray(shape)
+        self._used.setdefault(shape, []).append(b)
+        return b
+
+    def _check(self, x, out, where):
+        if len(x.shape) != 2 or x.shape[1] != 3 or tuple(out.shape) != tuple(x.shape):
+            raise ValueError(f"GridField.{where}: needs x and out of the same (N, 3) shape, got {tuple(x.shape)}, "
+                             f"{tuple(out.shape)}")
+
+    def _common(self, t, d):
+        fl0, w0, fl1, w1 = self._frames_at(t)
+        dofs = 0 if d > 0 else 3
+        o = self.origin
+        return (self._keys, self._vals, self._inv_cells, float(o[0]), float(o[1]), float(o[2]),
+                self.mask, self.L, fl0, w0, fl1, w1, dofs, self.gain)
+
+    def forward(self, x, t: float, d: float, out, save: bool = True):
+        self._check(x, out, "forward")
+        c = self._common(t, d)
+        _forward(x, out, self.params, *c)
+        if not save:
+            return None
+        xs = self._take(tuple(x.shape))
+        kernels.copy_into(xs, x)
+        self._tape.append((xs, c))
+        return len(self._tape) - 1
+
+    def backward(self, handle, grad_out, grad_x=None) -> None:
+        if handle is None or not 0 <= handle < len(self._tape):
+            raise ValueError(f"GridField.backward: unknown tape handle {handle} (reset_tape() forgets them)")
+        xs, c = self._tape[handle]
+        if tuple(grad_out.shape) != tuple(xs.shape):
+            raise ValueError(f"GridField.backward: grad_out has shape {tuple(grad_out.shape)}, the saved "
+                             f"evaluation {tuple(xs.shape)}")
+        if grad_x is not None and tuple(grad_x.shape) != tuple(xs.shape):
+            raise ValueError(f"GridField.backward: grad_x has shape {tuple(grad_x.shape)}, expected {tuple(xs.shape)}")
+        _backward(xs, grad_out, self.params, self.grads, grad_x if grad_x is not None else self._dummy,
+                  int(grad_x is not None), *c)
+
+    def regularizer(self) -> float:
+        g2 = self.gain * self.gain
+        total = 0.0
+        if self._space is not None and self.options["smooth"] > 0:
+            total += _pair_penalty(self._space[0], self._space[1], self.params, self.grads, g2)
+        if self._time is not None and self.options["temporal"] > 0:
+            total += _pair_penalty(self._time[0], self._time[1], self.params, self.grads, g2)
+        if self.options["decay"] > 0:
+            total += _vertex_penalty(self._decay, self.params, self.grads, g2)
+        return float(total)
+
+    # ---- for tests and tools -----------------------------------------------------------
+    def regularizer_terms(self) -> dict:
+        """Each prior's value separately (adds their gradients into grads, like regularizer)."""
+        g2 = self.gain * self.gain
+        out = {"smooth": 0.0, "temporal": 0.0, "decay": 0.0}
+        if self._space is not None:
+            out["smooth"] = float(_pair_penalty(self._space[0], self._space[1], self.params, self.grads, g2))
+        if self._time is not None:
+            out["temporal"] = float(_pair_penalty(self._time[0], self._time[1], self.params, self.grads, g2))
+        out["decay"] = float(_vertex_penalty(self._decay, self.params, self.grads, g2))
+        return out
