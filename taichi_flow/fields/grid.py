@@ -82,7 +82,7 @@ def _pack_np(fl, i, j, k):
 
 @ti.func
 def _lookup(keys: ti.template(), vals: ti.template(), mask, fl, i, j, k):
-    """Vertex index of (fl, i, j, k), or -1 when not stored (or out of the coordinate range)."""
+    """Row of cell (fl, i, j, k) in the cell table, or -1 when no corner of it is stored."""
     res = -1
     if 0 <= i < _COORD_MAX and 0 <= j < _COORD_MAX and 0 <= k < _COORD_MAX:
         key = ((ti.cast(fl, ti.i64) * _COORD_MAX + i) * _COORD_MAX + j) * _COORD_MAX + k
@@ -109,8 +109,9 @@ def _lookup(keys: ti.template(), vals: ti.template(), mask, fl, i, j, k):
 def _forward(x: ti.types.ndarray(ndim=2),  # (N, 3) real, model units
              out: ti.types.ndarray(ndim=2),  # (N, 3) real, model units per frame
              params: ti.types.ndarray(ndim=1),  # (6 V,) real
-             keys: ti.types.ndarray(ndim=1),  # (C,) i64 hash keys, -1 empty
-             vals: ti.types.ndarray(ndim=1),  # (C,) i32 vertex index
+             keys: ti.types.ndarray(ndim=1),  # (C,) i64 hash keys of cells, -1 empty
+             vals: ti.types.ndarray(ndim=1),  # (C,) i32 row in cellv
+             cellv: ti.types.ndarray(ndim=2),  # (M, 8) i32 corner vertex ids, -1 not stored
              inv_cells: ti.types.ndarray(ndim=1),  # (L,) real, 1 / cell size
              o0: float, o1: float, o2: float,  # grid origin, model units
              mask: ti.i32, L: ti.i32, fl0: ti.i32, w0: float, fl1: ti.i32, w1: float,
@@ -126,12 +127,15 @@ def _forward(x: ti.types.ndarray(ndim=2),  # (N, 3) real, model units
             for s in ti.static(range(2)):
                 ws = w0 if s == 0 else w1
                 fl = (fl0 if s == 0 else fl1) + l
+                r = -1
                 if ws != 0.0:
+                    r = _lookup(keys, vals, mask, fl, bi[0], bi[1], bi[2])
+                if r >= 0:
                     for c in ti.static(range(8)):
                         a0, a1, a2 = c & 1, (c >> 1) & 1, (c >> 2) & 1
                         wt = (f[0] if a0 else 1.0 - f[0]) * (f[1] if a1 else 1.0 - f[1]) * \
                              (f[2] if a2 else 1.0 - f[2])
-                        v = _lookup(keys, vals, mask, fl, bi[0] + a0, bi[1] + a1, bi[2] + a2)
+                        v = cellv[r, c]
                         if v >= 0:
                             p = v * 6 + dofs
                             acc += ws * wt * ti.Vector([params[p], params[p + 1], params[p + 2]])
@@ -146,6 +150,7 @@ def _backward(x: ti.types.ndarray(ndim=2),  # (N, 3) real, the saved query point
               grad_x: ti.types.ndarray(ndim=2),  # (N, 3) real, ADDED into when want_x
               want_x: ti.i32,
               keys: ti.types.ndarray(ndim=1), vals: ti.types.ndarray(ndim=1),
+              cellv: ti.types.ndarray(ndim=2),
               inv_cells: ti.types.ndarray(ndim=1),
               o0: float, o1: float, o2: float,
               mask: ti.i32, L: ti.i32, fl0: ti.i32, w0: float, fl1: ti.i32, w1: float,
@@ -162,13 +167,16 @@ def _backward(x: ti.types.ndarray(ndim=2),  # (N, 3) real, the saved query point
             for s in ti.static(range(2)):
                 ws = w0 if s == 0 else w1
                 fl = (fl0 if s == 0 else fl1) + l
+                r = -1
                 if ws != 0.0:
+                    r = _lookup(keys, vals, mask, fl, bi[0], bi[1], bi[2])
+                if r >= 0:
                     for c in ti.static(range(8)):
                         a0, a1, a2 = c & 1, (c >> 1) & 1, (c >> 2) & 1
                         e0 = f[0] if a0 else 1.0 - f[0]
                         e1 = f[1] if a1 else 1.0 - f[1]
                         e2 = f[2] if a2 else 1.0 - f[2]
-                        v = _lookup(keys, vals, mask, fl, bi[0] + a0, bi[1] + a1, bi[2] + a2)
+                        v = cellv[r, c]
                         if v >= 0:
                             p = v * 6 + dofs
                             wt = ws * e0 * e1 * e2
@@ -186,37 +194,32 @@ def _backward(x: ti.types.ndarray(ndim=2),  # (N, 3) real, the saved query point
 
 
 @ti.kernel
-def _pair_penalty(pairs: ti.types.ndarray(ndim=2),  # (E, 2) i32 vertex pairs
-                  weight: ti.types.ndarray(ndim=1),  # (E,) real, weight per pair
-                  params: ti.types.ndarray(ndim=1), grads: ti.types.ndarray(ndim=1),
-                  gain2: float) -> float:
-    """sum_e w_e |u_a - u_b|^2 over all 6 components, u = gain * params; grads += d/dparams."""
+def _prior(nbr: ti.types.ndarray(ndim=2),  # (V, 8) i32: -x +x -y +y -z +z neighbours, frame k-1, k+1; -1 none
+           inv_h2: ti.types.ndarray(ndim=1),  # (V,) real: 1 / (h_l^2 n_ref) of the vertex's level
+           dec_w: ti.types.ndarray(ndim=1),  # (V,) real: (h_0 / h_l) / n_ref
+           params: ti.types.ndarray(ndim=1), grads: ti.types.ndarray(ndim=1),  # (6 V,)
+           w_s: float, w_t: float, w_d: float, gain2: float) -> float:
+    """The three priors (module docstring) and grads += their gradient. Gathered per vertex
+    (each edge is seen from both ends: half its value each, the full gradient at each end), so
+    no atomics are needed."""
     total = 0.0
-    for e in range(pairs.shape[0]):
-        a = pairs[e, 0] * 6
-        b = pairs[e, 1] * 6
-        w = weight[e]
+    for v in range(nbr.shape[0]):
+        ws = w_s * inv_h2[v] * gain2
+        wt = w_t * gain2  # w_t arrives divided by n_ref
+        wd = w_d * dec_w[v] * gain2
         for c in ti.static(range(6)):
-            dlt = params[a + c] - params[b + c]
-            total += w * gain2 * dlt * dlt
-            g = 2.0 * w * gain2 * dlt
-            ti.atomic_add(grads[a + c], g)
-            ti.atomic_add(grads[b + c], -g)
-    return total
-
-
-@ti.kernel
-def _vertex_penalty(weight: ti.types.ndarray(ndim=1),  # (V,) real, weight per vertex
-                    params: ti.types.ndarray(ndim=1), grads: ti.types.ndarray(ndim=1),
-                    gain2: float) -> float:
-    """sum_v w_v |u_v|^2 over all 6 components; grads += d/dparams."""
-    total = 0.0
-    for v in range(weight.shape[0]):
-        w = weight[v]
-        for c in ti.static(range(6)):
-            p = params[v * 6 + c]
-            total += w * gain2 * p * p
-            grads[v * 6 + c] += 2.0 * w * gain2 * p
+            pv = params[v * 6 + c]
+            val = wd * pv * pv
+            g = 2.0 * wd * pv
+            for m in ti.static(range(8)):
+                b = nbr[v, m]
+                if b >= 0:
+                    w = ws if m < 6 else wt
+                    dlt = pv - params[b * 6 + c]
+                    val += 0.5 * w * dlt * dlt
+                    g += 2.0 * w * dlt
+            total += val
+            grads[v * 6 + c] += g
     return total
 
 
@@ -294,30 +297,66 @@ def build_hash(keys: np.ndarray, fl, ijk):
     return tk, tv, mask
 
 
-def _neighbour_pairs(keys: np.ndarray, fl, ijk):
-    """Spatial edges: (E, 3) int64 rows (a, b, level-free) of stored vertices one cell apart
-    along an axis in the same (frame, level); via searchsorted on the sorted keys."""
-    out = []
-    for ax in range(3):
-        nb = ijk.astype(np.int64).copy()
-        nb[:, ax] += 1
-        kk = _pack_np(fl, nb[:, 0], nb[:, 1], nb[:, 2])
-        pos = np.searchsorted(keys, kk)
-        pos = np.minimum(pos, len(keys) - 1)
-        hit = keys[pos] == kk
-        out.append(np.stack([np.nonzero(hit)[0], pos[hit]], 1))
-    return np.concatenate(out)
-
-
-def _temporal_pairs(keys: np.ndarray, fl, ijk, L: int):
-    """The same vertex (level, i, j, k) stored in frames k and k+1: (Q, 2) int64 rows."""
-    kk = _pack_np(fl.astype(np.int64) + L, ijk[:, 0], ijk[:, 1], ijk[:, 2])
+def _find(keys: np.ndarray, fl, ijk) -> np.ndarray:
+    """Index of each packed (fl, ijk) in the sorted unique ``keys``, -1 where absent."""
+    kk = _pack_np(fl, ijk[:, 0], ijk[:, 1], ijk[:, 2])
     pos = np.minimum(np.searchsorted(keys, kk), len(keys) - 1)
-    hit = keys[pos] == kk
-    return np.stack([np.nonzero(hit)[0], pos[hit]], 1)
+    return np.where(keys[pos] == kk, pos, -1)
+
+
+def build_cells(keys: np.ndarray, fl, ijk):
+    """Lookup cells: every cell with at least one stored corner (so the zero-outside rule is
+    continuous), as (cell_fl (M,), cell_ijk (M, 3), corner vertex ids (M, 8) int32, -1 where
+    that corner is not stored), corner c = (c & 1, c >> 1 & 1, c >> 2 & 1)."""
+    cand_ijk = (ijk[:, None, :].astype(np.int64) - _CORNERS[None]).reshape(-1, 3)
+    cand_fl = np.repeat(fl.astype(np.int64), 8)
+    ckeys, first = np.unique(_pack_np(cand_fl, cand_ijk[:, 0], cand_ijk[:, 1], cand_ijk[:, 2]), return_index=True)
+    cfl, cijk = cand_fl[first], cand_ijk[first]
+    ok = (cijk >= 0).all(1)
+    cfl, cijk, ckeys = cfl[ok], cijk[ok], ckeys[ok]
+    corners = np.stack([_find(keys, cfl, cijk + _CORNERS[c]) for c in range(8)], 1)
+    return ckeys, cfl, cijk, corners.astype(np.int32)
+
+
+def neighbour_table(keys: np.ndarray, fl, ijk, L: int) -> np.ndarray:
+    """(V, 8) int32 neighbours of each vertex: -x, +x, -y, +y, -z, +z in its (frame, level),
+    then the same vertex in frames k-1 and k+1; -1 where not stored."""
+    cols = []
+    for ax in range(3):
+        for step in (-1, 1):
+            nb = ijk.astype(np.int64).copy()
+            nb[:, ax] += step
+            cols.append(_find(keys, fl, nb))
+    for step in (-L, L):
+        cols.append(_find(keys, fl.astype(np.int64) + step, ijk))
+    return np.stack(cols, 1).astype(np.int32)
 
 
 # ---- the field -----------------------------------------------------------------------------
+
+def _validate(options: dict) -> dict:
+    """The field's options with defaults filled in, checked (a ValueError names the problem)."""
+    unknown = set(options) - set(DEFAULTS)
+    if unknown:
+        raise ValueError(f"GridField: unknown option(s) {sorted(unknown)}; known: {sorted(DEFAULTS)}")
+    opt = {**DEFAULTS, **options}
+    try:
+        cells = [float(h) for h in opt["cells"]]
+    except (TypeError, ValueError):
+        raise ValueError(f"GridField: cells must be a list of cell sizes in model units, got {opt['cells']!r}") from None
+    if not cells or any(not (h > 0 and math.isfinite(h)) for h in cells):
+        raise ValueError(f"GridField: cells must be positive cell sizes in model units, got {opt['cells']}")
+    for name in ("smooth", "temporal", "decay"):
+        if not float(opt[name]) >= 0:
+            raise ValueError(f"GridField: {name} must be >= 0, got {opt[name]}")
+    if not float(opt["gain"]) > 0:
+        raise ValueError(f"GridField: gain must be > 0, got {opt['gain']}")
+    if int(opt["reach"]) < 0 or int(opt["margin"]) < 0:
+        raise ValueError(f"GridField: reach and margin must be >= 0, got {opt['reach']}, {opt['margin']}")
+    return {"cells": cells, "reach": int(opt["reach"]), "margin": int(opt["margin"]),
+            "smooth": float(opt["smooth"]), "temporal": float(opt["temporal"]),
+            "decay": float(opt["decay"]), "gain": float(opt["gain"])}
+
 
 class GridField(Field):
     """Sparse multi-level space-time grid field (see the module docstring)."""
@@ -325,23 +364,8 @@ class GridField(Field):
     kind = "grid"
 
     def __init__(self, num_frames: int, origin, vertex_ijk, vertex_fl, n_ref: float, **options):
-        unknown = set(options) - set(DEFAULTS)
-        if unknown:
-            raise ValueError(f"GridField: unknown option(s) {sorted(unknown)}; known: {sorted(DEFAULTS)}")
-        opt = {**DEFAULTS, **options}
-        self.cells = [float(h) for h in opt["cells"]]
-        if not self.cells or any(not (h > 0 and math.isfinite(h)) for h in self.cells):
-            raise ValueError(f"GridField: cells must be positive cell sizes in model units, got {opt['cells']}")
-        for name in ("smooth", "temporal", "decay"):
-            if not float(opt[name]) >= 0:
-                raise ValueError(f"GridField: {name} must be >= 0, got {opt[name]}")
-        if not float(opt["gain"]) > 0:
-            raise ValueError(f"GridField: gain must be > 0, got {opt['gain']}")
-        if int(opt["reach"]) < 0 or int(opt["margin"]) < 0:
-            raise ValueError(f"GridField: reach and margin must be >= 0, got {opt['reach']}, {opt['margin']}")
-        self.options = {"cells": self.cells, "reach": int(opt["reach"]), "margin": int(opt["margin"]),
-                        "smooth": float(opt["smooth"]), "temporal": float(opt["temporal"]),
-                        "decay": float(opt["decay"]), "gain": float(opt["gain"])}
+        self.options = _validate(options)
+        self.cells = self.options["cells"]
         self.T = int(num_frames)
         self.L = len(self.cells)
         self.gain = self.options["gain"]
@@ -362,24 +386,24 @@ class GridField(Field):
                 raise ValueError("GridField: duplicate vertices in the state")
         self.vertex_ijk, self.vertex_fl = ijk.astype(np.int32), fl.astype(np.int32)
         self.num_vertices = V = len(keys)
-        tk, tv, self.mask = build_hash(keys, fl, ijk)
+        ckeys, cfl, cijk, corners = build_cells(keys, fl, ijk)
+        tk, tv, self.mask = build_hash(ckeys, cfl, cijk)
+        self.num_cells = len(ckeys)
         self._keys = kernels.from_numpy(tk, dtype=ti.i64)
         self._vals = kernels.from_numpy(tv, dtype=ti.i32)
+        self._cellv = kernels.from_numpy(corners, dtype=ti.i32)
         self._inv_cells = kernels.from_numpy(1.0 / np.asarray(self.cells))
         self.params = kernels.ndarray((6 * V,))  # zero flow at the start
         self.grads = kernels.ndarray((6 * V,))
         level = fl % self.L
         h = np.asarray(self.cells)
         n = max(self.n_ref, 1.0)
-        # priors as per-pair / per-vertex weights (so one kernel each serves every level)
-        sp = _neighbour_pairs(keys, fl, ijk)
-        self._space = (kernels.from_numpy(sp.astype(np.int32)),
-                       kernels.from_numpy(self.options["smooth"] / h[level[sp[:, 0]]] ** 2 / n)) if len(sp) else None
-        tp = _temporal_pairs(keys, fl, ijk, self.L)
-        self._time = (kernels.from_numpy(tp.astype(np.int32)),
-                      kernels.from_numpy(np.full(len(tp), self.options["temporal"] / n))) if len(tp) else None
-        self._decay = kernels.from_numpy(self.options["decay"] * h[0] / h[level] / n)
-        self.num_space_pairs, self.num_time_pairs = len(sp), len(tp)
+        nbr = neighbour_table(keys, fl, ijk, self.L)
+        self.num_space_pairs = int((nbr[:, :6] >= 0).sum()) // 2
+        self.num_time_pairs = int((nbr[:, 6:] >= 0).sum()) // 2
+        self._nbr = kernels.from_numpy(nbr, dtype=ti.i32)
+        self._inv_h2 = kernels.from_numpy(1.0 / h[level] ** 2 / n)
+        self._dec_w = kernels.from_numpy(h[0] / h[level] / n)
         self._tape: list = []
         self._pool: dict = {}
         self._used: dict = {}
@@ -406,8 +430,8 @@ class GridField(Field):
         frames = [np.asarray(p, np.float64).reshape(-1, 3) for p in frames]
         if "num_frames" in config and int(config["num_frames"]) != len(frames):
             raise ValueError(f"GridField: config says {config['num_frames']} frames, {len(frames)} were given")
-        o = {**DEFAULTS, **opts}
-        origin, ijk, fl = build_vertices(frames, [float(h) for h in o["cells"]], int(o["reach"]), int(o["margin"]))
+        o = _validate(opts)
+        origin, ijk, fl = build_vertices(frames, o["cells"], o["reach"], o["margin"])
         n_ref = float(np.mean([len(p) for p in frames]))
         return cls(len(frames), origin, ijk, fl, n_ref, **opts)
 
@@ -422,7 +446,7 @@ class GridField(Field):
         """Device bytes held by the field's persistent arrays (params, grads, hash, priors)."""
         V, C = self.num_vertices, self.mask + 1
         real = 8 if runtime.info()["fp"] == 64 else 4
-        return 2 * 6 * V * real + C * 12 + self.num_space_pairs * (8 + real) + self.num_time_pairs * (8 + real) + V * real
+        return 2 * 6 * V * real + C * 12 + self.num_cells * 32 + V * (32 + 2 * real)
 
     # ---- time ------------------------------------------------------------------------
     def _frames_at(self, t: float):
@@ -463,7 +487,7 @@ class GridField(Field):
         fl0, w0, fl1, w1 = self._frames_at(t)
         dofs = 0 if d > 0 else 3
         o = self.origin
-        return (self._keys, self._vals, self._inv_cells, float(o[0]), float(o[1]), float(o[2]),
+        return (self._keys, self._vals, self._cellv, self._inv_cells, float(o[0]), float(o[1]), float(o[2]),
                 self.mask, self.L, fl0, w0, fl1, w1, dofs, self.gain)
 
     def forward(self, x, t: float, d: float, out, save: bool = True):
@@ -489,25 +513,20 @@ class GridField(Field):
         _backward(xs, grad_out, self.params, self.grads, grad_x if grad_x is not None else self._dummy,
                   int(grad_x is not None), *c)
 
+    def _prior(self, w_s, w_t, w_d) -> float:
+        n = max(self.n_ref, 1.0)
+        return float(_prior(self._nbr, self._inv_h2, self._dec_w, self.params, self.grads,
+                            w_s, w_t / n, w_d, self.gain * self.gain))
+
     def regularizer(self) -> float:
-        g2 = self.gain * self.gain
-        total = 0.0
-        if self._space is not None and self.options["smooth"] > 0:
-            total += _pair_penalty(self._space[0], self._space[1], self.params, self.grads, g2)
-        if self._time is not None and self.options["temporal"] > 0:
-            total += _pair_penalty(self._time[0], self._time[1], self.params, self.grads, g2)
-        if self.options["decay"] > 0:
-            total += _vertex_penalty(self._decay, self.params, self.grads, g2)
-        return float(total)
+        o = self.options
+        if o["smooth"] == 0 and o["temporal"] == 0 and o["decay"] == 0:
+            return 0.0
+        return self._prior(o["smooth"], o["temporal"], o["decay"])
 
     # ---- for tests and tools -----------------------------------------------------------
     def regularizer_terms(self) -> dict:
         """Each prior's value separately (adds their gradients into grads, like regularizer)."""
-        g2 = self.gain * self.gain
-        out = {"smooth": 0.0, "temporal": 0.0, "decay": 0.0}
-        if self._space is not None:
-            out["smooth"] = float(_pair_penalty(self._space[0], self._space[1], self.params, self.grads, g2))
-        if self._time is not None:
-            out["temporal"] = float(_pair_penalty(self._time[0], self._time[1], self.params, self.grads, g2))
-        out["decay"] = float(_vertex_penalty(self._decay, self.params, self.grads, g2))
-        return out
+        o = self.options
+        return {"smooth": self._prior(o["smooth"], 0.0, 0.0), "temporal": self._prior(0.0, o["temporal"], 0.0),
+                "decay": self._prior(0.0, 0.0, o["decay"])}

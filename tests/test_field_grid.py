@@ -1,0 +1,280 @@
+"""The sparse-grid flow field: forward against a NumPy interpolation, backward (parameters and
+query points) and each prior's gradient against finite differences in float64, the documented
+zero flow outside the stored cells, save/rebuild from state(), and a short fit on a synthetic
+recording that reaches a stated dynamic EPE."""
+import os
+
+import numpy as np
+import pytest
+
+OPTS = {"cells": [1.0, 0.5], "reach": 1, "margin": 1, "smooth": 0.3, "temporal": 0.2, "decay": 0.05}
+
+
+def _frames(seed=0, T=4, n=60):
+    """T small clouds drifting along x (model units)."""
+    rng = np.random.default_rng(seed)
+    base = rng.uniform(0.0, 2.0, (n, 3))
+    return [base + np.array([0.15 * k, 0.0, 0.0]) + rng.normal(0, 0.02, (n, 3)) for k in range(T)]
+
+
+def _field(frames, seed=1, **over):
+    from taichi_flow.fields.grid import GridField
+    f = GridField.from_config({"kind": "grid", **OPTS, **over}, frames=frames)
+    f.load_params(np.random.default_rng(seed).normal(0, 0.3, f.num_params))
+    return f
+
+
+def _oracle(field, x, t, d):
+    """NumPy statement of the field: trilinear per level, linear in time, missing vertices 0."""
+    table = {(int(fl), *map(int, ijk)): v for v, (fl, ijk) in enumerate(zip(field.vertex_fl, field.vertex_ijk))}
+    p = field.params.to_numpy().reshape(-1, 2, 3) * field.gain
+    T, L = field.T, field.L
+    s = min(max((t + 0.5) * (T - 1), 0.0), T - 1.0)
+    k0 = min(int(np.floor(s + 1e-9)), T - 1)
+    w = s - k0 if k0 < T - 1 else 0.0
+    out = np.zeros((len(x), 3))
+    for k, wk in ((k0, 1.0 - w), (k0 + 1, w)):
+        if wk == 0:
+            continue
+        for l, h in enumerate(field.cells):
+            q = (x - field.origin) / h
+            b = np.floor(q).astype(int)
+            fr = q - b
+            for a in np.ndindex(2, 2, 2):
+                wt = np.prod(np.where(np.array(a) == 1, fr, 1 - fr), axis=1)
+                for n in range(len(x)):
+                    v = table.get((k * L + l, *(b[n] + a)))
+                    if v is not None:
+                        out[n] += wk * wt[n] * p[v, 0 if d > 0 else 1]
+    return out
+
+
+def _np_regularizer(field):
+    """NumPy statement of the three priors from the vertex list (dict of values)."""
+    u = field.params.to_numpy().reshape(-1, 6) * field.gain
+    h = np.asarray(field.cells)
+    L = field.L
+    table = {(int(fl), *map(int, ijk)): v for v, (fl, ijk) in enumerate(zip(field.vertex_fl, field.vertex_ijk))}
+    sm = tm = dc = 0.0
+    for v, (fl, ijk) in enumerate(zip(field.vertex_fl, field.vertex_ijk)):
+        lev = int(fl) % L
+        for ax in range(3):
+            nb = list(map(int, ijk))
+            nb[ax] += 1
+            b = table.get((int(fl), *nb))
+            if b is not None:
+                sm += ((u[v] - u[b]) ** 2).sum() / h[lev] ** 2
+        b = table.get((int(fl) + L, *map(int, ijk)))
+        if b is not None:
+            tm += ((u[v] - u[b]) ** 2).sum()
+        dc += (u[v] ** 2).sum() * h[0] / h[lev]
+    n = field.n_ref
+    return {"smooth": OPTS["smooth"] * sm / n, "temporal": OPTS["temporal"] * tm / n, "decay": OPTS["decay"] * dc / n}
+
+
+def _queries(frames, k, rng, n=25):
+    """Points near frame k's cloud (inside the stored region) in model units."""
+    return frames[k][:n] + rng.normal(0, 0.1, (n, 3))
+
+
+@pytest.mark.parametrize("t_idx,d", [(1, +1.0), (2, -1.0), (1.37, +1.0), (3, +1.0)])
+def test_forward_matches_numpy_interpolation(ti64, t_idx, d):
+    from taichi_flow.units import time_feature
+    frames = _frames()
+    f = _field(frames)
+    x = _queries(frames, int(t_idx), np.random.default_rng(2))
+    t = time_feature(t_idx, len(frames))
+    np.testing.assert_allclose(f.evaluate(x, t, d), _oracle(f, x, t, d), rtol=1e-10, atol=1e-12)
+
+
+def test_fractional_time_is_linear_between_frames(ti64):
+    from taichi_flow.units import time_feature
+    frames = _frames()
+    f = _field(frames)
+    x = _queries(frames, 1, np.random.default_rng(3))
+    a, b = f.evaluate(x, time_feature(1, 4), 1), f.evaluate(x, time_feature(2, 4), 1)
+    np.testing.assert_allclose(f.evaluate(x, time_feature(1.25, 4), 1), 0.75 * a + 0.25 * b, atol=1e-12)
+    assert np.abs(a - b).max() > 1e-3  # the frames differ, so the check can fail
+
+
+def _run_backward(f, x, t, d, g):
+    from taichi_flow import kernels
+    f.reset_tape()
+    f.zero_grad()
+    xs = kernels.from_numpy(x)
+    out = kernels.ndarray(xs.shape)
+    h = f.forward(xs, t, d, out)
+    gx = kernels.from_numpy(np.full_like(x, 0.5))  # backward ADDS into grad_x
+    f.backward(h, kernels.from_numpy(g), gx)
+    return f.grads.to_numpy(), gx.to_numpy() - 0.5
+
+
+@pytest.mark.parametrize("t_idx,d", [(1, +1.0), (1.6, -1.0)])
+def test_backward_matches_finite_differences(ti64, t_idx, d):
+    from taichi_flow.units import time_feature
+    frames = _frames()
+    f = _field(frames)
+    rng = np.random.default_rng(4)
+    x = _queries(frames, 1, rng, 20)
+    t = time_feature(t_idx, len(frames))
+    g = rng.normal(size=x.shape)
+    gp, gx = _run_backward(f, x, t, d, g)
+    C = lambda: float((f.evaluate(x, t, d) * g).sum())
+    p0 = f.params.to_numpy()
+    assert np.count_nonzero(gp) > 20
+    eps = 1e-6
+    # parameters: the 8 largest gradient entries and a random direction
+    for idx in np.argsort(-np.abs(gp))[:8]:
+        p = p0.copy(); p[idx] += eps; f.load_params(p); cp = C()
+        p[idx] -= 2 * eps; f.load_params(p); cm = C()
+        assert abs((cp - cm) / (2 * eps) - gp[idx]) < 1e-7 * max(1, abs(gp[idx]))
+    v = rng.normal(size=p0.shape)
+    f.load_params(p0 + eps * v); cp = C()
+    f.load_params(p0 - eps * v); cm = C()
+    f.load_params(p0)
+    assert abs((cp - cm) / (2 * eps) - gp @ v) < 1e-6 * max(1, abs(gp @ v))
+    # query points: every coordinate (trilinear interpolation is smooth inside a cell)
+    fd = np.zeros_like(x)
+    for n in range(len(x)):
+        for k in range(3):
+            xp = x.copy(); xp[n, k] += eps
+            xm = x.copy(); xm[n, k] -= eps
+            fd[n, k] = ((f.evaluate(xp[n:n + 1], t, d) - f.evaluate(xm[n:n + 1], t, d)) @ g[n]).item() / (2 * eps)
+    np.testing.assert_allclose(gx, fd, rtol=1e-6, atol=1e-7)
+
+
+def test_regularizer_values_and_gradients(ti64):
+    frames = _frames(T=3, n=30)
+    f = _field(frames)
+    assert f.num_space_pairs > 0 and f.num_time_pairs > 0
+    f.zero_grad()
+    terms = f.regularizer_terms()
+    want = _np_regularizer(f)
+    for k in want:
+        assert terms[k] == pytest.approx(want[k], rel=1e-10), k
+    f.zero_grad()
+    assert f.regularizer() == pytest.approx(sum(want.values()), rel=1e-10)
+    # each prior's gradient against finite differences, alone (the others weighted 0)
+    rng = np.random.default_rng(5)
+    for name in ("smooth", "temporal", "decay"):
+        g = _field(frames, **{k: (OPTS[k] if k == name else 0.0) for k in ("smooth", "temporal", "decay")})
+        p0 = g.params.to_numpy()
+        g.zero_grad()
+        r0 = g.regularizer()
+        assert r0 > 0
+        grad = g.grads.to_numpy()
+        v = rng.normal(size=p0.shape)
+        eps = 1e-5
+        vals = []
+        for s in (+1, -1):
+            g.load_params(p0 + s * eps * v)
+            g.zero_grad()
+            vals.append(g.regularizer())
+        assert (vals[0] - vals[1]) / (2 * eps) == pytest.approx(grad @ v, rel=1e-7), name
+        # and one coordinate with a large gradient
+        i = int(np.argmax(np.abs(grad)))
+        e = np.zeros_like(p0); e[i] = eps
+        vals = []
+        for s in (+1, -1):
+            g.load_params(p0 + s * e)
+            g.zero_grad()
+            vals.append(g.regularizer())
+        assert (vals[0] - vals[1]) / (2 * eps) == pytest.approx(grad[i], rel=1e-7), name
+
+
+def test_regularizer_adds_into_grads(ti64):
+    frames = _frames(T=2, n=20)
+    f = _field(frames)
+    f.grads.from_numpy(np.ones(f.num_params))
+    f.regularizer()
+    first = f.grads.to_numpy() - 1.0
+    f.zero_grad()
+    f.regularizer()
+    np.testing.assert_allclose(first, f.grads.to_numpy(), atol=1e-12)
+
+
+def test_outside_stored_cells_zero_flow_and_gradient(ti64):
+    frames = _frames()
+    f = _field(frames)
+    far = np.array([[50.0, 50.0, 50.0], [-30.0, 1.0, 1.0], [1.0, 1.0, 400.0]])
+    np.testing.assert_array_equal(f.evaluate(far, 0.0, 1.0), 0.0)
+    gp, gx = _run_backward(f, far, 0.0, 1.0, np.ones_like(far))
+    np.testing.assert_array_equal(gp, 0.0)
+    np.testing.assert_array_equal(gx, 0.0)
+    # continuity across the boundary: flow decays to 0 along a ray leaving the stored region
+    ray = np.array([1.0, 1.0, 1.0]) + np.linspace(0, 8, 400)[:, None] * np.array([1.0, 0.0, 0.0])
+    fl = f.evaluate(ray, 0.0, 1.0)
+    assert np.abs(np.diff(fl, axis=0)).max() < 0.1 * max(np.abs(fl).max(), 1e-9) + 1e-12
+    assert np.abs(fl[-1]).max() == 0.0 and np.abs(fl[0]).max() > 0.0
+
+
+def test_memory_follows_occupied_cells_not_bounding_box(ti64):
+    from taichi_flow.fields.grid import GridField
+    rng = np.random.default_rng(6)
+    blob = rng.uniform(0, 1, (100, 3))
+    near = GridField.from_config({"kind": "grid", **OPTS}, frames=[blob, np.concatenate([blob, blob + 2.0])])
+    far = GridField.from_config({"kind": "grid", **OPTS}, frames=[blob, np.concatenate([blob, blob + 500.0])])
+    # two blobs 500 units apart (a bounding box 250^3 times larger) cost the same as 2 units apart
+    assert far.num_vertices <= near.num_vertices * 1.05
+
+
+def test_state_rebuilds_the_same_field(ti64):
+    from taichi_flow.fields import make_field
+    frames = _frames()
+    f = _field(frames)
+    st = {k: v for k, v in f.state().items()}
+    g = make_field(f.config(), state={k: v for k, v in st.items() if k != "params"})
+    g.load_params(st["params"])
+    x = _queries(frames, 2, np.random.default_rng(7))
+    np.testing.assert_array_equal(g.evaluate(x, 0.1, -1.0), f.evaluate(x, 0.1, -1.0))
+    assert g.config() == f.config() and g.num_params == f.num_params
+
+
+def test_bad_input_is_rejected(ti64):
+    from taichi_flow.fields.grid import GridField
+    from taichi_flow import kernels
+    with pytest.raises(ValueError, match="frames"):
+        GridField.from_config({"kind": "grid"})
+    with pytest.raises(ValueError, match="unknown option"):
+        GridField.from_config({"kind": "grid", "bogus": 1}, frames=_frames())
+    with pytest.raises(ValueError, match="cells"):
+        GridField.from_config({"kind": "grid", "cells": [0.0]}, frames=_frames())
+    f = _field(_frames())
+    with pytest.raises(ValueError, match="shape"):
+        f.forward(kernels.ndarray((4, 3)), 0.0, 1.0, kernels.ndarray((5, 3)))
+    with pytest.raises(ValueError, match="handle"):
+        f.backward(3, kernels.ndarray((4, 3)))
+
+
+# ---- a fit on a small synthetic recording ------------------------------------------------
+
+@pytest.fixture(scope="module")
+def small_recording(tmp_path_factory):
+    from capture import synthetic
+    path = str(tmp_path_factory.mktemp("rec") / "rec")
+    synthetic.render(path, frames=6, width=160, height=120, fps=15.0, seed=3)
+    return path
+
+
+def _dynamic_epe(field, units, seq, rec_path):
+    """Mean EPE (m) of one forward step on points moving >= 2 mm/frame (renderer's exact GT)."""
+    from taichi_flow.units import time_feature
+    errs = []
+    T = len(seq)
+    for i in range(T - 1):
+        g = np.load(os.path.join(rec_path, "gt", f"flow_{i:06d}.npy"))[seq.pixels[i][:, 0], seq.pixels[i][:, 1]]
+        pred = field.evaluate(units.to_model(seq.points[i]), time_feature(i, T), +1.0) / units.scale
+        ok = np.isfinite(g).all(1) & (np.linalg.norm(g, axis=1) >= 0.002)
+        errs.append(np.linalg.norm(pred[ok] - g[ok], axis=1))
+    return float(np.concatenate(errs).mean())
+
+
+def test_grid_fit_reaches_dynamic_epe(ti32, small_recording, tmp_path):
+    import capture
+    from taichi_flow.fit_loop import FitConfig, cap_points, fit
+    seq = cap_points(capture.open(small_recording).to_sequence(), 1500, 0)
+    cfg = FitConfig(field="grid", max_steps=GRID_FIT_STEPS, lr=GRID_FIT_LR, progress=False, arch="cpu")
+    res = fit(seq, cfg, out=str(tmp_path / "run"))
+    epe = _dynamic_epe(res.field, res.units, res.sequence, small_recording)
+    assert epe < GRID_FIT_EPE, epe
+    assert os.path.exists(tmp_path / "run" / "field.npz")
