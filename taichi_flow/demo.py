@@ -86,5 +86,5 @@ def _headline(m: dict) -> dict:
     f = m["flow"]
     out = {k: float(f[k]) for k in ("epe", "epe_dynamic", "epe_static", "rel_dynamic") if k in f}
     if "tracks" in m:
-        out.update({k: float(v) for k, v in m["tracks"].items() if k.startswith("track_") or k in ("apd", "median_error")})
+        out.update({k: float(v) for k, v in m["tracks"].items() if k.startswith("track_") and isinstance(v, (int, float))})
     return out
