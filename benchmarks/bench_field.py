@@ -9,16 +9,35 @@ same run: NumPy's GEMM (N, W) @ (W, W) and NumPy's whole forward pass (matmul ch
 share the machine), each ended with ``ti.sync()``.
 """
 import argparse
-import itertools
+import contextlib
 import json
+import os
+import sys
 import time
 
 import numpy as np
-import taichi as ti
 
-from taichi_flow import kernels, runtime
-from taichi_flow.fields import mlp
-from taichi_flow.fields.mlp import MLPField
+
+@contextlib.contextmanager
+def stdout_to_stderr():
+    """Taichi prints banners on stdout (from Python and C++): keep stdout for the JSON."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    os.dup2(2, 1)
+    try:
+        yield
+    finally:
+        sys.stdout.flush()
+        os.dup2(saved, 1)
+        os.close(saved)
+
+
+with stdout_to_stderr():
+    import taichi as ti
+
+    from taichi_flow import kernels, runtime
+    from taichi_flow.fields import mlp
+    from taichi_flow.fields.mlp import MLPField
 
 
 def best_time(fn, reps):
@@ -85,13 +104,13 @@ def sweep(n, depth, width, reps):
     field = MLPField(depth, width, layout="cpu")
     rows = []
     saved = (mlp.CPU_FWD_BLOCK, mlp.CPU_BWD_BLOCK, mlp.CPU_DW_BLOCK, mlp.CPU_DW_CHUNK)
-    for fwd_b in [(2, 4), (3, 8), (4, 4), (2, 8), (4, 6), (3, 4)]:
+    for fwd_b in [(2, 8), (4, 4), (3, 8), (8, 2)]:
         mlp.CPU_FWD_BLOCK = fwd_b
         rows.append({"fwd_block": fwd_b, **bench_field(field, n, reps)})
     mlp.CPU_FWD_BLOCK = saved[0]
-    for bwd_b, dw_b, ch in itertools.product([(3, 8), (4, 4), (2, 8)], [(4, 4), (3, 8), (2, 8)], [1024, 4096]):
+    for bwd_b, dw_b, ch in [((2, 8), (4, 4), 2048), ((4, 4), (4, 4), 2048), ((8, 2), (4, 4), 2048), ((2, 8), (2, 8), 2048), ((2, 8), (4, 4), 512), ((2, 8), (4, 4), 8192)]:
         mlp.CPU_BWD_BLOCK, mlp.CPU_DW_BLOCK, mlp.CPU_DW_CHUNK = bwd_b, dw_b, ch
-        field._chunk, field._scratch_cap = ch, 0
+        field._chunk, field._bwd_cap = ch, 0  # partial-sum buffers are sized by the chunk
         rows.append({"bwd_block": bwd_b, "dw_block": dw_b, "dw_chunk": ch, **bench_field(field, n, reps)})
     mlp.CPU_FWD_BLOCK, mlp.CPU_BWD_BLOCK, mlp.CPU_DW_BLOCK, mlp.CPU_DW_CHUNK = saved
     return rows
@@ -107,7 +126,8 @@ def main():
     ap.add_argument("--layout", default="auto", choices=["auto", "cpu", "gpu"])
     ap.add_argument("--sweep", action="store_true")
     args = ap.parse_args()
-    info = runtime.init(arch=args.arch, fp=32)
+    with stdout_to_stderr():
+        info = runtime.init(arch=args.arch, fp=32)
     field = MLPField(args.depth, args.width, layout=args.layout)
     result = {"runtime": info, "layout": field.layout, "depth": args.depth, "width": args.width,
               "mflop_per_point_eval_fwd_bwd": 6 * sum(fi * fo for fi, fo in field.sizes) / 1e6, "runs": []}

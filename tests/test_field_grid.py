@@ -269,12 +269,26 @@ def _dynamic_epe(field, units, seq, rec_path):
     return float(np.concatenate(errs).mean())
 
 
+class _Zero:
+    def evaluate(self, x, t, d):
+        return np.zeros_like(np.asarray(x, np.float64))
+
+
 def test_grid_fit_reaches_dynamic_epe(ti32, small_recording, tmp_path):
+    """Stated target: 150 steps (the loop's default lr, the field's default options) on 1,500
+    points per frame take the dynamic EPE below 0.65x that of zero flow (measured: 4.4 mm against
+    8.6 mm, ratio 0.52), and the saved run rebuilds the same field."""
     import capture
     from taichi_flow.fit_loop import FitConfig, cap_points, fit
+    from taichi_flow.run import load_field
     seq = cap_points(capture.open(small_recording).to_sequence(), 1500, 0)
-    cfg = FitConfig(field="grid", max_steps=GRID_FIT_STEPS, lr=GRID_FIT_LR, progress=False, arch="cpu")
+    cfg = FitConfig(field="grid", max_steps=150, progress=False, arch="cpu")
     res = fit(seq, cfg, out=str(tmp_path / "run"))
+    epe0 = _dynamic_epe(_Zero(), res.units, res.sequence, small_recording)
     epe = _dynamic_epe(res.field, res.units, res.sequence, small_recording)
-    assert epe < GRID_FIT_EPE, epe
-    assert os.path.exists(tmp_path / "run" / "field.npz")
+    print("grid fit dynamic EPE", epe, "zero flow", epe0)
+    assert epe < 0.65 * epe0, (epe, epe0)
+    assert res.history["epoch_cost"][-1] < res.history["epoch_cost"][0]  # priors included: they start at 0
+    field, units, _ = load_field(str(tmp_path / "run" / "field.npz"))
+    x = units.to_model(res.sequence.points[2])
+    np.testing.assert_allclose(field.evaluate(x, 0.0, 1.0), res.field.evaluate(x, 0.0, 1.0), atol=1e-6)

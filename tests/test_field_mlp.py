@@ -83,7 +83,8 @@ def test_config_round_trip(ti32):
 def test_forward_matches_numpy_float32(ti32, layout):
     f = MLPField(depth=8, width=128, seed=1, layout=layout)
     x = points(37, seed=1)  # 37: not a multiple of any register block
-    _, out = run_forward(f, x, 0.25, -1.0, save=False)
+    h, out = run_forward(f, x, 0.25, -1.0, save=False)
+    assert h is None  # no tape slot taken
     ref = np_forward(f.params.to_numpy().astype(np.float64), x.astype(np.float32), 0.25, -1.0, 8, 128)
     np.testing.assert_allclose(out, ref, rtol=1e-5, atol=1e-5 * np.abs(ref).max())
     _, out_saved = run_forward(f, x, 0.25, -1.0, save=True)

@@ -66,7 +66,7 @@ class Field:
         self.params.from_numpy(params.astype(runtime.np_real()))
 
     # ---- conveniences built on the contract ------------------------------------------
-    def evaluate(self, x: np.ndarray, t: float, d: float, chunk: int = 1 << 18) -> np.ndarray:
+    def evaluate(self, x: np.ndarray, t: float, d: float, chunk: int = 1 << 16) -> np.ndarray:
         """f at NumPy points (N, 3) model units -> (N, 3) float64, without a tape."""
         x = np.asarray(x, dtype=np.float64).reshape(-1, 3)
         out = np.empty_like(x)

@@ -5,7 +5,7 @@ Form (one job: f(x, t, d) from stored vertex displacements)::
     f(x, t, d) = gain * sum_l [ (1 - w) V_l(x; k0, d) + w V_l(x; k0 + 1, d) ]
 
 * levels l = 0..L-1 with cell sizes ``cells`` (model units, coarse to fine, default 2.8, 1.4,
-  0.7, 0.35 = 8, 4, 2, 1 cm at scale 35): the coarse levels carry the smoothness the MLP gave
+  0.7 = 8, 4, 2 cm at scale 35): the coarse levels carry the smoothness the MLP gave
   for free, the fine ones the detail (each level is regularised by its own finite-difference
   gradient, scaled by 1/h^2, so detail costs more at fine levels);
 * per frame k and level l, displacement vectors (3 for d = +1, 3 for d = -1) at the vertices of
@@ -20,10 +20,13 @@ corner at any level gets zero flow, zero parameter gradient and zero gradient wi
 the query point. The flow is continuous everywhere (it decays to zero across the boundary
 cell of the stored region) and exactly zero beyond it.
 
-Vertex lookup: an open-addressing hash (linear probing, load <= 0.5) over ndarrays, keyed by
-(frame * L + level, i, j, k) packed into an int64, built once at construction in NumPy.
-Memory: 6 parameters per stored vertex, proportional to the occupied cells (never to the
-bounding box).
+Lookup: an open-addressing hash (linear probing, load <= 0.5) over ndarrays, keyed by the cell
+(frame * L + level, i, j, k) packed into an int64, built once at construction in NumPy; it
+gives a row of a (M, 8) table of the cell's corner vertex ids (-1 where a corner is not stored),
+so a query costs one probe per level and frame instead of eight. Every cell with at least one
+stored corner is in the table, which makes the cell lookup equal to the per-vertex rule above.
+Memory: 6 parameters per stored vertex plus the tables, proportional to the occupied cells
+(never to the bounding box). The parameter gradient is scattered with atomic adds.
 
 Priors (``regularizer()``, value returned, gradient ADDED into ``grads``), all means over the
 observed points per frame ``n_ref`` so that they weigh like the Chamfer terms (which are means):
@@ -51,13 +54,17 @@ _COORD_MAX = 1 << _COORD_BITS
 _EMPTY = -1
 
 DEFAULTS = {
-    "cells": [2.8, 1.4, 0.7, 0.35],  # model units, coarse to fine
+    # measured on the synthetic tabletop (tests/test_field_grid.py, benchmarks/bench_grid_field.py)
+    "cells": [2.8, 1.4, 0.7],  # model units, coarse to fine (8, 4, 2 cm at scale 35)
     "reach": 2,  # frames either side whose points frame k's vertices cover (k-step rollouts: k-1)
     "margin": 1,  # voxels of dilation around occupied voxels, at every level
-    "smooth": 0.1,
-    "temporal": 0.1,
+    "smooth": 10.0,
+    "temporal": 100.0,
     "decay": 0.0,
-    "gain": 1.0,  # flow = gain * params (multiplies Adam's effective step in flow units)
+    # flow = gain * params: Adam moves every parameter by about lr per step, so the step in flow
+    # units is gain * lr; 62.5 makes the loop's default lr (8e-5, tuned for the MLP) a step of
+    # 5e-3 model units, the best measured for the grid
+    "gain": 62.5,
 }
 
 

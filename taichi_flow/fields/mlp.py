@@ -8,15 +8,15 @@ its weight (out, in) row-major, then its bias (out,). ``params_from_torch_state`
 dict (``net.{2k}.weight`` / ``net.{2k}.bias``) onto it. P = 5W + W + (L-1)(W² + W) + 3W + 3
 (116,739 for L = 8, W = 128).
 
-Two kernel families compute the same maths with layouts suited to each processor:
+Two kernel families compute the same maths with layouts suited to each processor; both keep
+activations point-major (N, W), and the tape is the forward's own output buffers (no copies):
 
 * ``cpu`` (register-blocked dot products, which LLVM vectorises along the contiguous reduction
-  axis): activations flow point-major (N, W) through scratch buffers, the tape keeps them
-  FEATURE-major (W, N) so that the weight gradient dW = G^T H is a dot product along points
-  (contiguous in both operands). The backward data pass writes each layer's gradient in both
-  layouts (point-major for the next data pass, feature-major for dW).
-* ``gpu`` (one thread per output element, coalesced over the output index): everything
-  point-major; forward reads the packed transposed weights W^T (in, out).
+  axis; a thread owns a few points x a few outputs). The forward reads W (out, in) rows, the
+  backward data pass reads W^T rows (packed per call), and the weight gradient dW = G^T H is a
+  dot product along points over feature-major copies of G and H (tiled transposes).
+* ``gpu`` (one thread per output element, coalesced over the output index): the forward reads
+  the packed W^T (in, out), the data pass reads W (out, in), dW reads G and H point-major.
 
 Parameter gradients are reductions over points, done WITHOUT atomics: points are cut into
 chunks, one thread owns a block of weights for one chunk and writes a partial sum, and a
@@ -25,8 +25,9 @@ reduce kernel (one thread per weight) adds the partials into ``grads``.
 Tape memory: each saved evaluation keeps the L post-ReLU activations and the 5 input features,
 (L*W + 5) * N reals: 4.1 KiB per point for L = 8, W = 128 in float32 (6,000 points: 25 MiB;
 30,000 points: 123 MiB; 50,000 points: 205 MiB). Slots are reused after ``reset_tape`` and
-grow to the largest N they have seen (rounded up to 1,024 points); a step of 20 evaluations
-over 30,000 points holds 2.5 GiB of tape.
+grow to the largest N they have seen (rounded up to 1,024 points). An optimiser step of 20
+saved evaluations holds 20x that: 0.5 GiB at 6,000 points per frame, 4 GiB at 50,000 (GPU).
+Scratch (per field, not per evaluation): 4 (N, W) buffers, 2 (W, N) on the cpu, partials.
 """
 
 import functools
@@ -44,8 +45,13 @@ NUM_OUT = 3
 
 # Register blocks of the cpu family (points x outputs per thread), measured on a 2-core Xeon
 # (benchmarks/bench_field.py): larger blocks spill, smaller ones reload operands.
-CPU_FWD_BLOCK = (3, 8)
-CPU_BWD_BLOCK = (3, 8)
+# Why dot products and not outer products (broadcast x, vector of outputs): Taichi 1.7 / LLVM
+# 15 vectorises the innermost runtime loop (the reduction loop) and, in the outer-product form,
+# does so with gathers; hiding that loop from the loop vectoriser lets the SLP vectoriser emit
+# 512-bit FMAs, but Taichi's 32-bit index arithmetic makes it gather the operands anyway
+# (measured 2x slower). The dot form gets contiguous 256-bit loads and FMAs.
+CPU_FWD_BLOCK = (2, 8)
+CPU_BWD_BLOCK = (2, 8)
 CPU_DW_BLOCK = (4, 4)  # outputs x inputs per thread in dW
 CPU_DW_CHUNK = 2048  # points per partial sum in dW (keeps the operands in L2)
 GPU_DW_CHUNK = 256
@@ -155,42 +161,60 @@ def _k_reduce(fin: int, fout: int):
 
 
 @functools.lru_cache(maxsize=None)
-def _k_first_layer(width: int, save_h: bool, save_in: bool, feature_major: bool):
+def _k_first_layer(width: int, save_in: bool, per_point: bool):
     @ti.kernel
-    def first(x: nd2, t: float, d: float, params: nd1, n: ti.i32, out: nd2, tape_h: nd2, tape_in: nd2):
-        """out (n, W) = relu(W0 [x, y, z, t, d] + b0); x (n, 3). When saving, the tape keeps h0
-        and the 5 input features, (W, n) / (5, n) feature-major or (n, W) / (n, 5)."""
+    def first(x: nd2, t: float, d: float, wt: nd1, n: ti.i32, out: nd2, tape_in: nd2):
+        """out (n, W) = relu(W0 [x, y, z, t, d] + b0) with x (n, 3); wt holds W0^T (5, W) at
+        offset 0 (contiguous over outputs) and b0 after it. When saving, tape_in (n, 5) keeps
+        the input features. ``per_point``: a thread per point looping over the outputs (the
+        CPU vectorises that loop); else a thread per (point, output) (coalesced on a GPU)."""
         b_off = NUM_IN * width
-        for j, o in ti.ndrange(n, width):
-            w = o * NUM_IN
-            v = (params[b_off + o] + params[w] * x[j, 0] + params[w + 1] * x[j, 1]
-                 + params[w + 2] * x[j, 2] + params[w + 3] * t + params[w + 4] * d)
-            v = ti.max(v, 0.0)
-            out[j, o] = v
-            if ti.static(save_h):
-                if ti.static(feature_major):
-                    tape_h[o, j] = v
-                else:
-                    tape_h[j, o] = v
+        if ti.static(per_point):
+            for j in range(n):
+                f0, f1, f2 = x[j, 0], x[j, 1], x[j, 2]
+                for o in range(width):
+                    v = (wt[b_off + o] + wt[o] * f0 + wt[width + o] * f1 + wt[2 * width + o] * f2
+                         + wt[3 * width + o] * t + wt[4 * width + o] * d)
+                    out[j, o] = ti.max(v, 0.0)
+        else:
+            for j, o in ti.ndrange(n, width):
+                v = (wt[b_off + o] + wt[o] * x[j, 0] + wt[width + o] * x[j, 1]
+                     + wt[2 * width + o] * x[j, 2] + wt[3 * width + o] * t + wt[4 * width + o] * d)
+                out[j, o] = ti.max(v, 0.0)
         if ti.static(save_in):
             for j in range(n):
                 feats = ti.Vector([x[j, 0], x[j, 1], x[j, 2], t, d])
                 for c in ti.static(range(NUM_IN)):
-                    if ti.static(feature_major):
-                        tape_in[c, j] = feats[c]
-                    else:
-                        tape_in[j, c] = feats[c]
+                    tape_in[j, c] = feats[c]
     return first
 
 
 @functools.lru_cache(maxsize=None)
-def _k_transpose3():
+def _k_transpose(cols: int, tn: int, tc: int):
     @ti.kernel
-    def tr(src: nd2, n: ti.i32, dst: nd2):
-        """dst (3, n) = src (n, 3)^T."""
-        for j, c in ti.ndrange(n, NUM_OUT):
-            dst[c, j] = src[j, c]
-    return tr
+    def transpose(src: nd2, n: ti.i32, dst: nd2):
+        """dst (cols, n) = src (n, cols)^T in blocks of tn points x tc columns held in
+        registers, so that reads and writes both come in runs of whole 32-64 byte pieces."""
+        ntile = (n + tn - 1) // tn
+        for tb, cb in ti.ndrange(ntile, cols // tc):
+            n0 = tb * tn
+            c0 = cb * tc
+            m = ti.Matrix.zero(float, tn, tc)
+            for p in ti.static(range(tn)):
+                r = ti.min(n0 + p, n - 1)
+                for q in ti.static(range(tc)):
+                    m[p, q] = src[r, c0 + q]
+            for q in ti.static(range(tc)):
+                for p in ti.static(range(tn)):
+                    if n0 + p < n:
+                        dst[c0 + q, n0 + p] = m[p, q]
+    return transpose
+
+
+def _transpose(src, n: int, cols: int, dst) -> None:
+    """dst (cols, n) = src (n, cols)^T."""
+    tn, tc = (8, 8) if cols % 8 == 0 else (16, 1)  # 8 x 8 measured fastest; 3 / 5 columns: 16 x 1
+    _k_transpose(cols, tn, tc)(src, n, dst)
 
 
 # ------------------------------------------------------------------------------------------
@@ -198,14 +222,13 @@ def _k_transpose3():
 # ------------------------------------------------------------------------------------------
 
 @functools.lru_cache(maxsize=None)
-def _k_cpu_dense(fin: int, fout: int, pb: int, ob: int, relu: bool, save: bool):
+def _k_cpu_dense(fin: int, fout: int, pb: int, ob: int, relu: bool):
     nob = fout // ob
 
     @ti.kernel
-    def dense(X: nd2, params: nd1, w_off: ti.i32, b_off: ti.i32, n: ti.i32, C: nd2, HT: nd2):
-        """C (n, out) = act(X (n, in) W^T + b); when saving also HT (out, n) = C^T.
-        A thread owns pb points x ob outputs; the loop over inputs is contiguous in X's rows
-        and W's rows, which LLVM vectorises."""
+    def dense(X: nd2, params: nd1, w_off: ti.i32, b_off: ti.i32, n: ti.i32, C: nd2):
+        """C (n, out) = act(X (n, in) W^T + b). A thread owns pb points x ob outputs; the loop
+        over inputs is contiguous in X's rows and W's rows, which LLVM vectorises."""
         npb = (n + pb - 1) // pb
         for blk, obi in ti.ndrange(npb, nob):
             n0 = blk * pb
@@ -223,8 +246,6 @@ def _k_cpu_dense(fin: int, fout: int, pb: int, ob: int, relu: bool, save: bool):
                         if ti.static(relu):
                             v = ti.max(v, 0.0)
                         C[n0 + p, o0 + q] = v
-                        if ti.static(save):
-                            HT[o0 + q, n0 + p] = v
     return dense
 
 
@@ -233,9 +254,9 @@ def _k_cpu_back_data(fin: int, fout: int, pb: int, ib: int):
     nib = fin // ib
 
     @ti.kernel
-    def back_data(G: nd2, wt: nd1, w_off: ti.i32, HprevT: nd2, n: ti.i32, Gp: nd2, GpT: nd2):
-        """Gp (n, in) = (G (n, out) W) * [h_prev > 0], also written as GpT (in, n).
-        HprevT (in, n) is the previous layer's saved activation; wt holds W^T (in, out)."""
+    def back_data(G: nd2, wt: nd1, w_off: ti.i32, Hprev: nd2, n: ti.i32, Gp: nd2):
+        """Gp (n, in) = (G (n, out) W) * [h_prev > 0] with Hprev (n, in) the previous layer's
+        saved activation; wt holds W^T (in, out), so the loop over outputs is contiguous."""
         npb = (n + pb - 1) // pb
         for blk, ibi in ti.ndrange(npb, nib):
             n0 = blk * pb
@@ -249,9 +270,7 @@ def _k_cpu_back_data(fin: int, fout: int, pb: int, ib: int):
             for p in ti.static(range(pb)):
                 if n0 + p < n:
                     for r in ti.static(range(ib)):
-                        v = acc[p, r] if HprevT[i0 + r, n0 + p] > 0 else 0.0
-                        Gp[n0 + p, i0 + r] = v
-                        GpT[i0 + r, n0 + p] = v
+                        Gp[n0 + p, i0 + r] = acc[p, r] if Hprev[n0 + p, i0 + r] > 0 else 0.0
     return back_data
 
 
@@ -386,14 +405,13 @@ def _round_cap(n: int) -> int:
 
 
 class _Slot:
-    """One saved evaluation: hidden activations h_0..h_{L-1} and the 5 input features."""
+    """One saved evaluation: hidden activations h_0..h_{L-1} (cap, W) and the 5 input
+    features (cap, 5), point-major."""
 
-    def __init__(self, depth: int, width: int, cap: int, feature_major: bool, real):
+    def __init__(self, depth: int, width: int, cap: int, real):
         self.cap = cap
-        shape_h = (width, cap) if feature_major else (cap, width)
-        shape_in = (NUM_IN, cap) if feature_major else (cap, NUM_IN)
-        self.h = [ti.ndarray(real, shape_h) for _ in range(depth)]
-        self.inp = ti.ndarray(real, shape_in)
+        self.h = [ti.ndarray(real, (cap, width)) for _ in range(depth)]
+        self.inp = ti.ndarray(real, (cap, NUM_IN))
         self.n = 0
 
 
@@ -413,7 +431,6 @@ class MLPField(Field):
         if layout not in ("cpu", "gpu"):
             raise ValueError(f"MLPField: layout must be 'auto', 'cpu' or 'gpu', not {layout!r}")
         self.layout = layout
-        self._fm = layout == "cpu"  # tape feature-major
         self._real = runtime.real()
         self.sizes = layer_sizes(self.depth, self.width)
         self.offsets = layer_offsets(self.depth, self.width)
@@ -425,9 +442,9 @@ class MLPField(Field):
         self._wt = ti.ndarray(self._real, (P,))  # per-layer transposed weights, same offsets
         self._slots: list[_Slot] = []
         self._used = 0
-        self._scratch_cap = 0
+        self._scratch_cap = self._bwd_cap = 0
         self._dummy = ti.ndarray(self._real, (1, 1))
-        self._chunk = CPU_DW_CHUNK if self._fm else GPU_DW_CHUNK
+        self._chunk = CPU_DW_CHUNK if layout == "cpu" else GPU_DW_CHUNK
 
     # ---- configuration -----------------------------------------------------------------
     @classmethod
@@ -445,26 +462,31 @@ class MLPField(Field):
                 "activation": "relu"}
 
     # ---- buffers -------------------------------------------------------------------------
-    def _ensure_scratch(self, n: int) -> None:
-        if n <= self._scratch_cap:
-            return
+    def _ensure_scratch(self, n: int, backward: bool) -> None:
+        """Grow the scratch buffers to n points: the forward's two (n, W) ping-pong buffers,
+        and for the backward two (n, W) gradient buffers, the cpu's two (W, n) feature-major
+        copies and the dW partial sums (n / chunk, W, W)."""
         cap = _round_cap(n)
         W, real = self.width, self._real
-        self._act = [ti.ndarray(real, (cap, W)) for _ in range(2)]  # point-major ping-pong
-        self._g = [ti.ndarray(real, (cap, W)) for _ in range(2)]
-        self._gT = [ti.ndarray(real, (W, cap)) for _ in range(2)] if self._fm else None
-        self._go_T = ti.ndarray(real, (NUM_OUT, cap)) if self._fm else None
-        nch = -(-cap // self._chunk)
-        self._partial = ti.ndarray(real, (nch, W, W))
-        self._pbias = ti.ndarray(real, (nch, W))
-        self._scratch_cap = cap
+        if n > self._scratch_cap:
+            self._act = [ti.ndarray(real, (cap, W)) for _ in range(2)]
+            self._scratch_cap = cap
+        if backward and n > self._bwd_cap:
+            self._g = [ti.ndarray(real, (cap, W)) for _ in range(2)]
+            if self.layout == "cpu":
+                self._gT = ti.ndarray(real, (W, cap))
+                self._aT = ti.ndarray(real, (W, cap))
+            nch = -(-cap // self._chunk)
+            self._partial = ti.ndarray(real, (nch, W, W))
+            self._pbias = ti.ndarray(real, (nch, W))
+            self._bwd_cap = cap
 
     def _slot_for(self, n: int) -> int:
         h = self._used
         if h == len(self._slots):
-            self._slots.append(_Slot(self.depth, self.width, _round_cap(n), self._fm, self._real))
+            self._slots.append(_Slot(self.depth, self.width, _round_cap(n), self._real))
         elif self._slots[h].cap < n:
-            self._slots[h] = _Slot(self.depth, self.width, _round_cap(n), self._fm, self._real)
+            self._slots[h] = _Slot(self.depth, self.width, _round_cap(n), self._real)
         self._used += 1
         return h
 
@@ -488,44 +510,29 @@ class MLPField(Field):
     def forward(self, x, t: float, d: float, out, save: bool = True):
         n = self._check_points("x", x)
         self._check_points("out", out, n)
-        handle = None
-        slot = None
+        handle = slot = None
         if save:
             handle = self._slot_for(n)
             slot = self._slots[handle]
             slot.n = n
         if n == 0:
             return handle
-        self._ensure_scratch(n)
+        if not save:
+            self._ensure_scratch(n, backward=False)
         W, L = self.width, self.depth
-        a = self._act
-        tape_in = slot.inp if save else self._dummy
-        if self._fm:
-            tape_h0 = slot.h[0] if save else self._dummy
-            _k_first_layer(W, bool(save), bool(save), True)(
-                x, float(t), float(d), self.params, n, a[0], tape_h0, tape_in)
-            for k in range(1, L):
-                fin, fout = self.sizes[k]
+        self._pack_wt()  # layer 0 (both families) and the gpu forward read W^T
+        # Each hidden layer writes straight into its tape slot when saving (no copies).
+        h = [slot.h[k] if save else self._act[k % 2] for k in range(L)]
+        _k_first_layer(W, bool(save), self.layout == "cpu")(
+            x, float(t), float(d), self._wt, n, h[0], slot.inp if save else self._dummy)
+        for k in range(1, L + 1):
+            fin, fout = self.sizes[k]
+            dst = h[k] if k < L else out
+            if self.layout == "cpu":
                 pb, ob = CPU_FWD_BLOCK[0], _divisor_block(fout, CPU_FWD_BLOCK[1])
-                ht = slot.h[k] if save else self._dummy
-                _k_cpu_dense(fin, fout, pb, ob, True, bool(save))(
-                    a[(k - 1) % 2], self.params, *self.offsets[k], n, a[k % 2], ht)
-            fin, fout = self.sizes[L]
-            _k_cpu_dense(fin, fout, 4, fout, False, False)(
-                a[(L - 1) % 2], self.params, *self.offsets[L], n, out, self._dummy)
-        else:
-            self._pack_wt()
-            # The gpu tape is point-major, so each layer writes straight into its slot.
-            prev = slot.h[0] if save else a[0]
-            _k_first_layer(W, False, bool(save), False)(
-                x, float(t), float(d), self.params, n, prev, self._dummy, tape_in)
-            for k in range(1, L):
-                fin, fout = self.sizes[k]
-                dst = slot.h[k] if save else a[k % 2]
-                _k_gpu_dense(fin, fout, True)(prev, self._wt, *self.offsets[k], n, dst)
-                prev = dst
-            fin, fout = self.sizes[L]
-            _k_gpu_dense(fin, fout, False)(prev, self._wt, *self.offsets[L], n, out)
+                _k_cpu_dense(fin, fout, pb, ob, k < L)(h[k - 1], self.params, *self.offsets[k], n, dst)
+            else:
+                _k_gpu_dense(fin, fout, k < L)(h[k - 1], self._wt, *self.offsets[k], n, dst)
         return handle
 
     def _pack_wt(self) -> None:
@@ -546,52 +553,35 @@ class MLPField(Field):
             self._check_points("grad_x", grad_x, n)
         if n == 0:
             return
-        self._ensure_scratch(n)
-        if self._fm:
-            self._backward_cpu(slot, n, grad_out, grad_x)
-        else:
-            self._backward_gpu(slot, n, grad_out, grad_x)
-
-    def _reduce_into_grads(self, k: int, n: int) -> None:
-        fin, fout = self.sizes[k]
-        nch = -(-n // self._chunk)
-        _k_reduce(fin, fout)(self._partial, self._pbias, nch, self.grads, *self.offsets[k])
-
-    def _backward_cpu(self, slot: _Slot, n: int, grad_out, grad_x) -> None:
+        self._ensure_scratch(n, backward=True)
+        if self.layout == "cpu":
+            self._pack_wt()  # the cpu data pass reads W^T (contiguous over outputs)
         L, W = self.depth, self.width
-        self._pack_wt()
-        qb, rb = CPU_DW_BLOCK
-        # Output layer: G_L = grad_out (n, 3); its feature-major copy feeds dW_L.
-        _k_transpose3()(grad_out, n, self._go_T)
-        g_pm, g_fm = grad_out, self._go_T
+        g = grad_out  # G_k (n, out_k), point-major; G_L = grad_out
         for k in range(L, -1, -1):
             fin, fout = self.sizes[k]
-            a_fm = slot.h[k - 1] if k > 0 else slot.inp
-            _k_cpu_weight_grad(fin, fout, _divisor_block(fout, qb), _divisor_block(fin, rb), self._chunk)(
-                g_fm, a_fm, n, self._partial, self._pbias)
-            self._reduce_into_grads(k, n)
-            if k == 0:
-                break
-            pb, ib = CPU_BWD_BLOCK[0], _divisor_block(fin, CPU_BWD_BLOCK[1])
-            dst_pm, dst_fm = self._g[k % 2], self._gT[k % 2]
-            _k_cpu_back_data(fin, fout, pb, ib)(g_pm, self._wt, self.offsets[k][0], slot.h[k - 1], n,
-                                                dst_pm, dst_fm)
-            g_pm, g_fm = dst_pm, dst_fm
-        if grad_x is not None:
-            _k_cpu_grad_input(W)(g_pm, self._wt, n, grad_x)
-
-    def _backward_gpu(self, slot: _Slot, n: int, grad_out, grad_x) -> None:
-        L, W = self.depth, self.width
-        g = grad_out
-        for k in range(L, -1, -1):
-            fin, fout = self.sizes[k]
-            a = slot.h[k - 1] if k > 0 else slot.inp
-            _k_gpu_weight_grad(fin, fout, self._chunk)(g, a, n, self._partial, self._pbias)
-            self._reduce_into_grads(k, n)
+            a = slot.h[k - 1] if k > 0 else slot.inp  # this layer's input (n, in)
+            if self.layout == "cpu":
+                # dW = G^T A as dot products along points: feature-major copies first.
+                _transpose(g, n, fout, self._gT)
+                _transpose(a, n, fin, self._aT)
+                qb, rb = _divisor_block(fout, CPU_DW_BLOCK[0]), _divisor_block(fin, CPU_DW_BLOCK[1])
+                _k_cpu_weight_grad(fin, fout, qb, rb, self._chunk)(self._gT, self._aT, n, self._partial, self._pbias)
+            else:
+                _k_gpu_weight_grad(fin, fout, self._chunk)(g, a, n, self._partial, self._pbias)
+            nch = -(-n // self._chunk)
+            _k_reduce(fin, fout)(self._partial, self._pbias, nch, self.grads, *self.offsets[k])
             if k == 0:
                 break
             dst = self._g[k % 2]
-            _k_gpu_back_data(fin, fout)(g, self.params, self.offsets[k][0], slot.h[k - 1], n, dst)
+            if self.layout == "cpu":
+                pb, ib = CPU_BWD_BLOCK[0], _divisor_block(fin, CPU_BWD_BLOCK[1])
+                _k_cpu_back_data(fin, fout, pb, ib)(g, self._wt, self.offsets[k][0], a, n, dst)
+            else:
+                _k_gpu_back_data(fin, fout)(g, self.params, self.offsets[k][0], a, n, dst)
             g = dst
         if grad_x is not None:
-            _k_gpu_grad_input(W)(g, self.params, n, grad_x)
+            if self.layout == "cpu":
+                _k_cpu_grad_input(W)(g, self._wt, n, grad_x)
+            else:
+                _k_gpu_grad_input(W)(g, self.params, n, grad_x)

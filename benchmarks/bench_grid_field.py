@@ -1,0 +1,158 @@
+#!/usr/bin/env python
+"""Grid field vs MLP field, in one run, on the same synthetic recording and the same points:
+
+1. per-step cost (ms) of the same faithful objective (5-frame window, Adam step included);
+2. dynamic EPE (m, points moving >= 2 mm/frame, the renderer's exact GT) against wall-clock
+   seconds of fitting, for both fields; the seconds the grid needs to reach the MLP's best EPE.
+
+Prints one JSON object. Defaults: a 10-frame synthetic recording, 6,000 points per frame.
+
+  python benchmarks/bench_grid_field.py --mlp-steps 300 --grid-steps 600 --eval-every 20
+"""
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, os.path.join(HERE, ".."))
+
+
+def dynamic_epe(field, units, seq, rec_path, gt_cache):
+    """Mean EPE (m) of one forward step on points moving >= 2 mm/frame."""
+    from taichi_flow.units import time_feature
+    T = len(seq)
+    errs = []
+    for i in range(T - 1):
+        g = gt_cache[i]
+        pred = field.evaluate(units.to_model(seq.points[i]), time_feature(i, T), +1.0) / units.scale
+        ok = np.isfinite(g).all(1) & (np.linalg.norm(g, axis=1) >= 0.002)
+        errs.append(np.linalg.norm(pred[ok] - g[ok], axis=1))
+    return float(np.concatenate(errs).mean())
+
+
+def per_step_ms(field_config, frames_np, steps, lr):
+    """ms per optimiser step of the objective with this field (after 2 warm-up steps)."""
+    import taichi as ti
+    from taichi_flow import kernels
+    from taichi_flow.fields import make_field
+    from taichi_flow.objective import Objective
+    from taichi_flow.optim import Adam
+    field = make_field(field_config, seed=0, frames=frames_np)
+    frames = [kernels.from_numpy(p) for p in frames_np]
+    obj = Objective(field, frames)
+    opt = Adam(field.params, field.grads, lr=lr)
+    nw = obj.num_windows
+
+    def step(a):
+        field.reset_tape()
+        field.zero_grad()
+        obj.window_cost(a)
+        opt.grad_norm()  # the fit loop does this every step
+        opt.step()
+
+    for s in range(2):
+        step(s % nw)
+    ti.sync()
+    t0 = time.perf_counter()
+    for s in range(steps):
+        step(s % nw)
+    ti.sync()
+    out = {"ms_per_step": (time.perf_counter() - t0) / steps * 1e3, "params": field.num_params}
+    obj.profile = {}
+    t1 = time.perf_counter()
+    for s in range(3):
+        step(s % nw)
+    ti.sync()
+    out["chamfer_share"] = obj.profile.get("chamfer", 0.0) / (time.perf_counter() - t1)
+    if hasattr(field, "memory_bytes"):
+        out["field_bytes"] = field.memory_bytes()
+        out["vertices"] = field.num_vertices
+    return out
+
+
+def epe_curve(seq, rec, gt_cache, fit_kwargs, steps, eval_every):
+    """[(fit seconds excluding evaluation, step, dynamic EPE)] over a fit of ``steps`` steps."""
+    from taichi_flow.fit_loop import FitConfig, fit
+    from taichi_flow.units import Units
+    curve = []
+    clock = {"t0": time.perf_counter(), "eval": 0.0}
+    units = Units(scale=35.0)
+
+    def cb(step, field, info):
+        if step % eval_every == 0 or step == steps:
+            t = time.perf_counter()
+            fit_seconds = t - clock["t0"] - clock["eval"]  # set-up included, evaluations excluded
+            e = dynamic_epe(field, units, seq, rec, gt_cache)
+            clock["eval"] += time.perf_counter() - t
+            curve.append((fit_seconds, step, e))
+
+    cfg = FitConfig(max_steps=steps, progress=False, arch="cpu", **fit_kwargs)
+    clock["t0"] = time.perf_counter()
+    fit(seq, cfg, callback=cb)
+    return curve
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--recording", default=None, help="a synthetic recording with gt/ (default: render 10 frames)")
+    ap.add_argument("--points", type=int, default=6000)
+    ap.add_argument("--timing-steps", type=int, default=10)
+    ap.add_argument("--mlp-steps", type=int, default=200)
+    ap.add_argument("--grid-steps", type=int, default=400)
+    ap.add_argument("--eval-every", type=int, default=20)
+    ap.add_argument("--depth", type=int, default=8)
+    ap.add_argument("--mlp-lr", type=float, default=8e-5)
+    ap.add_argument("--grid-lr", type=float, default=2e-3)
+    ap.add_argument("--grid-options", default="{}", help="JSON field_options of the grid field")
+    ap.add_argument("--skip-curves", action="store_true")
+    a = ap.parse_args()
+
+    import capture
+    from taichi_flow import runtime
+    from taichi_flow.fit_loop import cap_points, model_frames
+    from taichi_flow.units import Units
+    rec = a.recording
+    if rec is None:
+        from capture import synthetic
+        rec = os.path.join(tempfile.mkdtemp(prefix="bench-grid-"), "rec")
+        synthetic.render(rec, frames=10, seed=0)
+    runtime.init("cpu", 32)
+    seq = cap_points(capture.open(rec).to_sequence(), a.points, 0)
+    frames_np = model_frames(seq, Units(scale=35.0), False)
+    gt_cache = [np.load(os.path.join(rec, "gt", f"flow_{i:06d}.npy"))[seq.pixels[i][:, 0], seq.pixels[i][:, 1]]
+                for i in range(len(seq) - 1)]
+    grid_opts = json.loads(a.grid_options)
+    mlp_cfg = {"kind": "mlp", "depth": a.depth, "width": 128}
+    grid_cfg = {"kind": "grid", **grid_opts}
+    out = {"recording": rec, "frames": len(seq), "points_per_frame": seq.num_points, "grid_options": grid_opts}
+    out["mlp_step"] = per_step_ms(mlp_cfg, frames_np, a.timing_steps, a.mlp_lr)
+    out["grid_step"] = per_step_ms(grid_cfg, frames_np, a.timing_steps, a.grid_lr)
+    out["per_step_speedup"] = out["mlp_step"]["ms_per_step"] / out["grid_step"]["ms_per_step"]
+    if not a.skip_curves:
+        class Zero:
+            def evaluate(self, x, t, d):
+                return np.zeros_like(np.asarray(x, np.float64))
+        out["zero_flow_epe"] = dynamic_epe(Zero(), Units(scale=35.0), seq, rec, gt_cache)
+        mlp = epe_curve(seq, rec, gt_cache, {"field": "mlp", "depth": a.depth, "lr": a.mlp_lr}, a.mlp_steps,
+                        a.eval_every)
+        grid = epe_curve(seq, rec, gt_cache, {"field": "grid", "lr": a.grid_lr, "field_options": grid_opts},
+                         a.grid_steps, a.eval_every)
+        out["mlp_curve"] = mlp
+        out["grid_curve"] = grid
+        best_mlp = min(mlp, key=lambda r: r[2])
+        best_grid = min(grid, key=lambda r: r[2])
+        out["mlp_best"] = {"seconds": best_mlp[0], "step": best_mlp[1], "epe": best_mlp[2]}
+        out["grid_best"] = {"seconds": best_grid[0], "step": best_grid[1], "epe": best_grid[2]}
+        reach = [r for r in grid if r[2] <= best_mlp[2]]
+        out["grid_seconds_to_mlp_best"] = reach[0][0] if reach else None
+        out["time_ratio_to_mlp_best"] = best_mlp[0] / reach[0][0] if reach else None
+    print(json.dumps(out, indent=1))
+
+
+if __name__ == "__main__":
+    main()
