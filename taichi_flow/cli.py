@@ -81,7 +81,7 @@ def cmd_fit(a):
     from taichi_flow import pipeline
     cfg = _fit_config(a)
     seq, rec = pipeline.open_input(a.input, preset=a.preset, voxel_size=a.voxel, seed=a.seed,
-                                   remove_plane=a.remove_plane)
+                                   remove_plane=a.remove_plane, depth_range=a.depth_range)
     from taichi_flow.fit_loop import fit
     res = fit(seq, cfg, out=a.out, resume=a.resume)
     print(f"fit: {res.steps} steps in {res.seconds:.1f} s ({res.history['seconds_per_step']:.3f} s/step) on "
@@ -170,7 +170,7 @@ def cmd_eval(a):
     gt = a.gt or run.recording_path
     if gt is None:
         raise UserError("no ground truth: pass --gt RECORDING (the run's source recording is not found)")
-    m = pipeline.write_metrics_file(run, gt)
+    m = pipeline.write_metrics_file(run, gt, static_scene=a.static_scene)
     print(format_table(m))
     print("wrote " + run.file("metrics.json"))
 
@@ -240,6 +240,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--max-points", type=int, default=None, help="seeded cap on points per frame")
     s.add_argument("--voxel", type=float, default=None, help="voxel size in metres for RGB-D input (0 = off)")
     s.add_argument("--remove-plane", action="store_true", help="remove the table plane (RANSAC)")
+    s.add_argument("--depth-range", type=float, nargs=2, metavar=("MIN", "MAX"), default=None,
+                   help="metres of depth kept for RGB-D input (default 0.1 1.6, for a tabletop camera)")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--lr", type=float, default=8e-5)
     s.add_argument("--lr-schedule", choices=("constant", "cosine", "warmup-cosine", "step"), default="constant")
@@ -286,6 +288,8 @@ def build_parser() -> argparse.ArgumentParser:
                        "or Argoverse 2 labels.")
     s.add_argument("run")
     s.add_argument("--gt", default=None, help="recording with ground truth (default: the run's input)")
+    s.add_argument("--static-scene", action="store_true",
+                   help="the scene is static: score against the camera motion implied by the recording's poses")
     s.set_defaults(func=cmd_eval)
 
     s = sub.add_parser("view", help="open RUN/recording.rrd in the Rerun viewer")

@@ -49,6 +49,9 @@ def evaluate_rgbd(run, recording_path: str, *, with_tracks: bool = True, substep
 def evaluate_av2(run, log_dir: str) -> dict:
     """The official protocol on an Argoverse 2 pair (frame 0 -> 1 of the run)."""
     from capture.argoverse import load_av2_labels
+    if not os.path.isdir(os.path.join(log_dir, "sensors", "lidar")):
+        logs = [d for d in os.listdir(log_dir) if os.path.isdir(os.path.join(log_dir, d, "sensors", "lidar"))]
+        log_dir = os.path.join(log_dir, logs[0])
     from .av2_metrics import score_av2, ego_flow_to_label_convention
     labels = load_av2_labels(log_dir)
     seq = run.sequence
@@ -57,11 +60,21 @@ def evaluate_av2(run, log_dir: str) -> dict:
     return score_av2(ego_flow_to_label_convention(run, keep, labels), labels, raw0)
 
 
-def evaluate_run(run, gt_path: str | None = None, **kw) -> dict:
+def evaluate_run(run, gt_path: str | None = None, *, static_scene: bool = False, **kw) -> dict:
+    """Metrics of a run against ground truth: a recording's gt/ folder, Argoverse 2 labels, or,
+    with ``static_scene``, the camera motion implied by the recording's poses."""
     path = gt_path or run.recording_path
     if path is None:
         raise ValueError("no ground truth: pass --gt RECORDING (the run's source recording is not found)")
-    if os.path.isdir(os.path.join(path, "sensors", "lidar")):
+    if static_scene:
+        import capture
+        from .camera_motion import score_camera_motion
+        rec = capture.open(path)
+        if rec.poses is None:
+            raise ValueError(f"{path}: --static-scene needs camera poses (a trajectory.log), and there are none")
+        return score_camera_motion(run, rec.poses)
+    if os.path.isdir(os.path.join(path, "sensors", "lidar")) or os.path.isdir(path) and any(
+            os.path.isdir(os.path.join(path, d, "sensors", "lidar")) for d in os.listdir(path)):
         return evaluate_av2(run, path)
     if not os.path.isdir(os.path.join(path, "gt")):
         raise ValueError(f"{path}: no gt/ folder with ground truth")

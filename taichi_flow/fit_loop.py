@@ -45,6 +45,7 @@ class FitConfig:
     lr_schedule: str = "constant"
     lr_min: float = 0.0
     lr_warmup: int = 0
+    schedule_steps: int | None = None  # horizon of a decaying schedule (default: the step budget)
     patience: int = 150
     min_delta: float = 0.001
     seed: int = 0
@@ -236,14 +237,15 @@ def fit(sequence: Sequence, config: FitConfig | None = None, *, out: str | None 
             kernels.copy1d(field.params, last_good)
             break
         kernels.copy1d(last_good, field.params)
-        lr = learning_rate(cfg.lr_schedule, cfg.lr, st["step"], total_steps, min_lr=cfg.lr_min, warmup=cfg.lr_warmup)
+        lr = learning_rate(cfg.lr_schedule, cfg.lr, st["step"], cfg.schedule_steps or total_steps, min_lr=cfg.lr_min,
+                           warmup=cfg.lr_warmup)
         opt.step(lr)
         st["step"] += 1
         st["pos"] += 1
         st["epoch_sum"] += cost
         history["step_cost"].append(float(cost))
-        if callback is not None:
-            callback(st["step"], field, {"cost": cost, "epoch": st["epoch"], "window": a})
+        if callback is not None and callback(st["step"], field, {"cost": cost, "epoch": st["epoch"], "window": a}):
+            stop_reason = "callback"
         if st["pos"] == nw:  # end of an epoch
             mean = st["epoch_sum"] / nw
             now = time.perf_counter()

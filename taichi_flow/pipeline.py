@@ -86,10 +86,10 @@ def write_tracks_file(run, points, query_frame, *, label=None, recording=None, s
     return path
 
 
-def write_metrics_file(run, gt_path: str) -> dict:
+def write_metrics_file(run, gt_path: str, static_scene: bool = False) -> dict:
     from .evaluate import evaluate_run
     from .metrics import write_metrics
-    m = evaluate_run(run, gt_path)
+    m = evaluate_run(run, gt_path, static_scene=static_scene)
     write_metrics(run.file("metrics.json"), m)
     return m
 
