@@ -36,7 +36,7 @@ def init(arch: str = "auto", fp: int = 32, *, threads: int | None = None, debug:
         threads = int(os.environ.get("TAICHI_FLOW_THREADS", "0")) or None
     if threads:
         kw["cpu_max_num_threads"] = threads
-    if arch == "cpu":
+    if arch == "cpu" or (arch == "auto" and not _cuda_driver_present()):
         ti.init(arch=ti.cpu, **kw)
     else:
         ti.init(arch=ti.cuda, **kw)  # falls back to the CPU when there is no CUDA device
@@ -47,6 +47,18 @@ def init(arch: str = "auto", fp: int = 32, *, threads: int | None = None, debug:
         log.info("no CUDA device: running on the CPU")
     _state = {"request": want, "arch": used, "fp": fp}
     return info()
+
+
+def _cuda_driver_present() -> bool:
+    """Whether a CUDA driver library can be loaded (so ``auto`` skips Taichi's noisy fallback)."""
+    import ctypes
+    for name in ("libcuda.so.1", "libcuda.so"):
+        try:
+            ctypes.CDLL(name)
+            return True
+        except OSError:
+            continue
+    return False
 
 
 def is_initialized() -> bool:

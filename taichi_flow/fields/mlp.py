@@ -190,6 +190,39 @@ def _k_first_layer(width: int, save_in: bool, per_point: bool):
 
 
 @functools.lru_cache(maxsize=None)
+def _k_cpu_first_layer(width: int, save: bool):
+    qb = _divisor_block(width, 8)
+
+    @ti.kernel
+    def first(x: nd2, t: float, d: float, wt: nd1, n: ti.i32, out: nd2, outT: nd2, tape_inT: nd2):
+        """out (n, W) = relu(W0 [x, y, z, t, d] + b0) with x (n, 3), a thread per point looping
+        over the outputs (vectorised); wt holds W0^T (5, W) at offset 0 and b0 after it. When
+        saving, also the tape's feature-major copies outT (W, n) and tape_inT (5, n)."""
+        b_off = NUM_IN * width
+        for j in range(n):
+            f0, f1, f2 = x[j, 0], x[j, 1], x[j, 2]
+            for o in range(width):
+                v = (wt[b_off + o] + wt[o] * f0 + wt[width + o] * f1 + wt[2 * width + o] * f2
+                     + wt[3 * width + o] * t + wt[4 * width + o] * d)
+                out[j, o] = ti.max(v, 0.0)
+        if ti.static(save):
+            # a separate pass, blocked over points, so the transposed stores come in runs
+            for ob, jb in ti.ndrange(width // qb, (n + 63) // 64):
+                for q in ti.static(range(qb)):
+                    for jj in range(64):
+                        j = jb * 64 + jj
+                        if j < n:
+                            outT[ob * qb + q, j] = out[j, ob * qb + q]
+            for j in range(n):
+                tape_inT[0, j] = x[j, 0]
+                tape_inT[1, j] = x[j, 1]
+                tape_inT[2, j] = x[j, 2]
+                tape_inT[3, j] = t
+                tape_inT[4, j] = d
+    return first
+
+
+@functools.lru_cache(maxsize=None)
 def _k_transpose(cols: int, tn: int, tc: int):
     @ti.kernel
     def transpose(src: nd2, n: ti.i32, dst: nd2):
@@ -222,13 +255,15 @@ def _transpose(src, n: int, cols: int, dst) -> None:
 # ------------------------------------------------------------------------------------------
 
 @functools.lru_cache(maxsize=None)
-def _k_cpu_dense(fin: int, fout: int, pb: int, ob: int, relu: bool):
+def _k_cpu_dense(fin: int, fout: int, pb: int, ob: int, relu: bool, save_t: bool):
     nob = fout // ob
 
     @ti.kernel
-    def dense(X: nd2, params: nd1, w_off: ti.i32, b_off: ti.i32, n: ti.i32, C: nd2):
+    def dense(X: nd2, params: nd1, w_off: ti.i32, b_off: ti.i32, n: ti.i32, C: nd2, CT: nd2):
         """C (n, out) = act(X (n, in) W^T + b). A thread owns pb points x ob outputs; the loop
-        over inputs is contiguous in X's rows and W's rows, which LLVM vectorises."""
+        over inputs is contiguous in X's rows and W's rows, which LLVM vectorises. ``save_t``:
+        also write CT (out, n) = C^T, the tape's feature-major copy that the weight gradient
+        reads (the stores are scalar either way, so this costs little and saves a transpose)."""
         npb = (n + pb - 1) // pb
         for blk, obi in ti.ndrange(npb, nob):
             n0 = blk * pb
@@ -246,6 +281,8 @@ def _k_cpu_dense(fin: int, fout: int, pb: int, ob: int, relu: bool):
                         if ti.static(relu):
                             v = ti.max(v, 0.0)
                         C[n0 + p, o0 + q] = v
+                        if ti.static(save_t):
+                            CT[o0 + q, n0 + p] = v
     return dense
 
 
@@ -254,9 +291,10 @@ def _k_cpu_back_data(fin: int, fout: int, pb: int, ib: int):
     nib = fin // ib
 
     @ti.kernel
-    def back_data(G: nd2, wt: nd1, w_off: ti.i32, Hprev: nd2, n: ti.i32, Gp: nd2):
-        """Gp (n, in) = (G (n, out) W) * [h_prev > 0] with Hprev (n, in) the previous layer's
-        saved activation; wt holds W^T (in, out), so the loop over outputs is contiguous."""
+    def back_data(G: nd2, wt: nd1, w_off: ti.i32, HprevT: nd2, n: ti.i32, Gp: nd2, GpT: nd2):
+        """Gp (n, in) = (G (n, out) W) * [h_prev > 0] with HprevT (in, n) the previous layer's
+        saved activation (feature-major); wt holds W^T (in, out), so the loop over outputs is
+        contiguous. Also writes GpT (in, n) = Gp^T for the next weight gradient."""
         npb = (n + pb - 1) // pb
         for blk, ibi in ti.ndrange(npb, nib):
             n0 = blk * pb
@@ -270,7 +308,9 @@ def _k_cpu_back_data(fin: int, fout: int, pb: int, ib: int):
             for p in ti.static(range(pb)):
                 if n0 + p < n:
                     for r in ti.static(range(ib)):
-                        Gp[n0 + p, i0 + r] = acc[p, r] if Hprev[n0 + p, i0 + r] > 0 else 0.0
+                        v = acc[p, r] if HprevT[i0 + r, n0 + p] > 0 else 0.0
+                        Gp[n0 + p, i0 + r] = v
+                        GpT[i0 + r, n0 + p] = v
     return back_data
 
 
@@ -279,9 +319,9 @@ def _k_cpu_weight_grad(fin: int, fout: int, qb: int, rb: int, chunk: int):
     nqb, nrb = fout // qb, fin // rb
 
     @ti.kernel
-    def weight_grad(GT: nd2, AT: nd2, n: ti.i32, partial: nd3, pbias: nd2):
-        """partial[c] (out, in) = sum over chunk c of G^T A, pbias[c] (out,) = sum of G, with
-        GT (out, n) and AT (in, n) feature-major: dot products along points."""
+    def weight_grad(GT: nd2, AT: nd2, n: ti.i32, partial: nd3):
+        """partial[c] (out, in) = sum over chunk c of G^T A, with GT (out, n) and AT (in, n)
+        feature-major: dot products along points (the bias gradient is summed by the reduce)."""
         nch = (n + chunk - 1) // chunk
         for c, qi, ri in ti.ndrange(nch, nqb, nrb):
             o0 = qi * qb
@@ -297,14 +337,26 @@ def _k_cpu_weight_grad(fin: int, fout: int, qb: int, rb: int, chunk: int):
             for q in ti.static(range(qb)):
                 for r in ti.static(range(rb)):
                     partial[c, o0 + q, i0 + r] = acc[q, r]
-        for c, o in ti.ndrange(nch, fout):
-            lo = c * chunk
-            hi = ti.min(lo + chunk, n)
-            s = 0.0
-            for j in range(lo, hi):
-                s += GT[o, j]
-            pbias[c, o] = s
     return weight_grad
+
+
+@functools.lru_cache(maxsize=None)
+def _k_cpu_reduce(fin: int, fout: int):
+    @ti.kernel
+    def reduce(partial: nd3, nch: ti.i32, GT: nd2, n: ti.i32, grads: nd1, w_off: ti.i32, b_off: ti.i32):
+        """grads[W] += sum_c partial[c] (out, in); grads[b] += sum_j GT[o, j] (a contiguous row).
+        One thread per parameter: no atomics."""
+        for o, i in ti.ndrange(fout, fin + 1):
+            s = 0.0
+            if i < fin:
+                for c in range(nch):
+                    s += partial[c, o, i]
+                grads[w_off + o * fin + i] += s
+            else:
+                for j in range(n):
+                    s += GT[o, j]
+                grads[b_off + o] += s
+    return reduce
 
 
 @functools.lru_cache(maxsize=None)
@@ -405,13 +457,18 @@ def _round_cap(n: int) -> int:
 
 
 class _Slot:
-    """One saved evaluation: hidden activations h_0..h_{L-1} (cap, W) and the 5 input
-    features (cap, 5), point-major."""
+    """One saved evaluation: the hidden activations h_0..h_{L-1} and the 5 input features.
+    ``feature_major`` (the cpu family): hT[k] (W, cap) and inT (5, cap), the layout the weight
+    gradient reads; else h[k] (cap, W) and inp (cap, 5), point-major."""
 
-    def __init__(self, depth: int, width: int, cap: int, real):
+    def __init__(self, depth: int, width: int, cap: int, real, feature_major: bool):
         self.cap = cap
-        self.h = [ti.ndarray(real, (cap, width)) for _ in range(depth)]
-        self.inp = ti.ndarray(real, (cap, NUM_IN))
+        if feature_major:
+            self.hT = [ti.ndarray(real, (width, cap)) for _ in range(depth)]
+            self.inT = ti.ndarray(real, (NUM_IN, cap))
+        else:
+            self.h = [ti.ndarray(real, (cap, width)) for _ in range(depth)]
+            self.inp = ti.ndarray(real, (cap, NUM_IN))
         self.n = 0
 
 
@@ -445,6 +502,7 @@ class MLPField(Field):
         self._scratch_cap = self._bwd_cap = 0
         self._dummy = ti.ndarray(self._real, (1, 1))
         self._chunk = CPU_DW_CHUNK if layout == "cpu" else GPU_DW_CHUNK
+        self._wt_stale = True
 
     # ---- configuration -----------------------------------------------------------------
     @classmethod
@@ -464,8 +522,8 @@ class MLPField(Field):
     # ---- buffers -------------------------------------------------------------------------
     def _ensure_scratch(self, n: int, backward: bool) -> None:
         """Grow the scratch buffers to n points: the forward's two (n, W) ping-pong buffers,
-        and for the backward two (n, W) gradient buffers, the cpu's two (W, n) feature-major
-        copies and the dW partial sums (n / chunk, W, W)."""
+        and for the backward two (n, W) gradient buffers, on the cpu their two (W, n)
+        feature-major copies, and the dW partial sums (n / chunk, W, W)."""
         cap = _round_cap(n)
         W, real = self.width, self._real
         if n > self._scratch_cap:
@@ -474,8 +532,7 @@ class MLPField(Field):
         if backward and n > self._bwd_cap:
             self._g = [ti.ndarray(real, (cap, W)) for _ in range(2)]
             if self.layout == "cpu":
-                self._gT = ti.ndarray(real, (W, cap))
-                self._aT = ti.ndarray(real, (W, cap))
+                self._gT = [ti.ndarray(real, (W, cap)) for _ in range(2)]
             nch = -(-cap // self._chunk)
             self._partial = ti.ndarray(real, (nch, W, W))
             self._pbias = ti.ndarray(real, (nch, W))
@@ -484,9 +541,9 @@ class MLPField(Field):
     def _slot_for(self, n: int) -> int:
         h = self._used
         if h == len(self._slots):
-            self._slots.append(_Slot(self.depth, self.width, _round_cap(n), self._real))
+            self._slots.append(_Slot(self.depth, self.width, _round_cap(n), self._real, self.layout == "cpu"))
         elif self._slots[h].cap < n:
-            self._slots[h] = _Slot(self.depth, self.width, _round_cap(n), self._real)
+            self._slots[h] = _Slot(self.depth, self.width, _round_cap(n), self._real, self.layout == "cpu")
         self._used += 1
         return h
 
@@ -517,29 +574,53 @@ class MLPField(Field):
             slot.n = n
         if n == 0:
             return handle
+        self._pack_wt()  # layer 0 (both families), the gpu forward and the cpu backward read W^T
+        if self.layout == "cpu":
+            self._forward_cpu(x, float(t), float(d), out, slot, n)
+            return handle
+        W, L = self.width, self.depth
         if not save:
             self._ensure_scratch(n, backward=False)
-        W, L = self.width, self.depth
-        self._pack_wt()  # layer 0 (both families) and the gpu forward read W^T
         # Each hidden layer writes straight into its tape slot when saving (no copies).
         h = [slot.h[k] if save else self._act[k % 2] for k in range(L)]
-        _k_first_layer(W, bool(save), self.layout == "cpu")(
+        _k_first_layer(W, bool(save), False)(
             x, float(t), float(d), self._wt, n, h[0], slot.inp if save else self._dummy)
         for k in range(1, L + 1):
             fin, fout = self.sizes[k]
-            dst = h[k] if k < L else out
-            if self.layout == "cpu":
-                pb, ob = CPU_FWD_BLOCK[0], _divisor_block(fout, CPU_FWD_BLOCK[1])
-                _k_cpu_dense(fin, fout, pb, ob, k < L)(h[k - 1], self.params, *self.offsets[k], n, dst)
-            else:
-                _k_gpu_dense(fin, fout, k < L)(h[k - 1], self._wt, *self.offsets[k], n, dst)
+            _k_gpu_dense(fin, fout, k < L)(h[k - 1], self._wt, *self.offsets[k], n, h[k] if k < L else out)
         return handle
 
+    def _forward_cpu(self, x, t: float, d: float, out, slot, n: int) -> None:
+        """Point-major activations ping-pong in scratch (the next layer reads rows); when
+        saving, every layer also writes its feature-major copy into the tape slot."""
+        W, L = self.width, self.depth
+        self._ensure_scratch(n, backward=False)
+        save = slot is not None
+        dummy = self._dummy
+        _k_cpu_first_layer(W, save)(x, t, d, self._wt, n, self._act[0], slot.hT[0] if save else dummy,
+                                    slot.inT if save else dummy)
+        for k in range(1, L + 1):
+            fin, fout = self.sizes[k]
+            hidden = k < L
+            dst = self._act[k % 2] if hidden else out
+            pb, ob = CPU_FWD_BLOCK[0], _divisor_block(fout, CPU_FWD_BLOCK[1])
+            _k_cpu_dense(fin, fout, pb, ob, hidden, save and hidden)(
+                self._act[(k - 1) % 2], self.params, *self.offsets[k], n, dst,
+                slot.hT[k] if save and hidden else dummy)
+
     def _pack_wt(self) -> None:
-        """Copy each weight block transposed into ``_wt`` (biases are copied as they are)."""
+        """Copy each weight block transposed into ``_wt`` (biases are copied as they are).
+        Done by every forward: the backward of a tape then uses the weights of the latest
+        forward (the optimiser changes them only after all backwards of a step);
+        ``load_params`` marks them stale, so a backward after it repacks."""
         self._wt.copy_from(self.params)
         for k, (fin, fout) in enumerate(self.sizes):
             _k_pack_transposed(fin, fout)(self.params, self._wt, self.offsets[k][0])
+        self._wt_stale = False
+
+    def load_params(self, params: np.ndarray) -> None:
+        super().load_params(params)
+        self._wt_stale = True
 
     # ---- backward ------------------------------------------------------------------------
     def backward(self, handle, grad_out, grad_x=None) -> None:
@@ -554,34 +635,46 @@ class MLPField(Field):
         if n == 0:
             return
         self._ensure_scratch(n, backward=True)
+        if self._wt_stale:
+            self._pack_wt()
         if self.layout == "cpu":
-            self._pack_wt()  # the cpu data pass reads W^T (contiguous over outputs)
+            self._backward_cpu(slot, n, grad_out, grad_x)
+            return
         L, W = self.depth, self.width
         g = grad_out  # G_k (n, out_k), point-major; G_L = grad_out
+        nch = -(-n // self._chunk)
         for k in range(L, -1, -1):
             fin, fout = self.sizes[k]
             a = slot.h[k - 1] if k > 0 else slot.inp  # this layer's input (n, in)
-            if self.layout == "cpu":
-                # dW = G^T A as dot products along points: feature-major copies first.
-                _transpose(g, n, fout, self._gT)
-                _transpose(a, n, fin, self._aT)
-                qb, rb = _divisor_block(fout, CPU_DW_BLOCK[0]), _divisor_block(fin, CPU_DW_BLOCK[1])
-                _k_cpu_weight_grad(fin, fout, qb, rb, self._chunk)(self._gT, self._aT, n, self._partial, self._pbias)
-            else:
-                _k_gpu_weight_grad(fin, fout, self._chunk)(g, a, n, self._partial, self._pbias)
-            nch = -(-n // self._chunk)
+            _k_gpu_weight_grad(fin, fout, self._chunk)(g, a, n, self._partial, self._pbias)
             _k_reduce(fin, fout)(self._partial, self._pbias, nch, self.grads, *self.offsets[k])
             if k == 0:
                 break
             dst = self._g[k % 2]
-            if self.layout == "cpu":
-                pb, ib = CPU_BWD_BLOCK[0], _divisor_block(fin, CPU_BWD_BLOCK[1])
-                _k_cpu_back_data(fin, fout, pb, ib)(g, self._wt, self.offsets[k][0], a, n, dst)
-            else:
-                _k_gpu_back_data(fin, fout)(g, self.params, self.offsets[k][0], a, n, dst)
+            _k_gpu_back_data(fin, fout)(g, self.params, self.offsets[k][0], a, n, dst)
             g = dst
         if grad_x is not None:
-            if self.layout == "cpu":
-                _k_cpu_grad_input(W)(g, self._wt, n, grad_x)
-            else:
-                _k_gpu_grad_input(W)(g, self.params, n, grad_x)
+            _k_gpu_grad_input(W)(g, self.params, n, grad_x)
+
+    def _backward_cpu(self, slot, n: int, grad_out, grad_x) -> None:
+        """G_k point-major (the data pass reads rows) and feature-major (dW = G^T A is a dot
+        product along points); the data pass writes both, so only grad_out (3 columns) is
+        transposed here. The tape holds the activations feature-major already."""
+        L, W = self.depth, self.width
+        g, gT = grad_out, self._gT[0]
+        _transpose(grad_out, n, NUM_OUT, gT)
+        nch = -(-n // self._chunk)
+        for k in range(L, -1, -1):
+            fin, fout = self.sizes[k]
+            aT = slot.hT[k - 1] if k > 0 else slot.inT  # this layer's input (in, n)
+            qb, rb = _divisor_block(fout, CPU_DW_BLOCK[0]), _divisor_block(fin, CPU_DW_BLOCK[1])
+            _k_cpu_weight_grad(fin, fout, qb, rb, self._chunk)(gT, aT, n, self._partial)
+            _k_cpu_reduce(fin, fout)(self._partial, nch, gT, n, self.grads, *self.offsets[k])
+            if k == 0:
+                break
+            dst, dstT = self._g[k % 2], self._gT[(L - k + 1) % 2]
+            pb, ib = CPU_BWD_BLOCK[0], _divisor_block(fin, CPU_BWD_BLOCK[1])
+            _k_cpu_back_data(fin, fout, pb, ib)(g, self._wt, self.offsets[k][0], aT, n, dst, dstT)
+            g, gT = dst, dstT
+        if grad_x is not None:
+            _k_cpu_grad_input(W)(g, self._wt, n, grad_x)
