@@ -7,7 +7,8 @@
 
 Prints one JSON object. Defaults: a 10-frame synthetic recording, 6,000 points per frame.
 
-  python benchmarks/bench_grid_field.py --mlp-steps 300 --grid-steps 600 --eval-every 20
+  python benchmarks/bench_grid_field.py --mlp-steps 60 --grid-steps 200 --eval-every 20
+  python benchmarks/bench_grid_field.py --skip-mlp --grid-options '{"margin": 1}'   # option sweeps
 """
 import argparse
 import json
@@ -107,9 +108,11 @@ def main():
     ap.add_argument("--eval-every", type=int, default=20)
     ap.add_argument("--depth", type=int, default=8)
     ap.add_argument("--mlp-lr", type=float, default=8e-5)
-    ap.add_argument("--grid-lr", type=float, default=2e-3)
+    ap.add_argument("--grid-lr", type=float, default=8e-5,
+                    help="the loop's default; the field's gain (62.5) makes it 5e-3 model units per step")
     ap.add_argument("--grid-options", default="{}", help="JSON field_options of the grid field")
     ap.add_argument("--skip-curves", action="store_true")
+    ap.add_argument("--skip-mlp", action="store_true", help="grid field only (for sweeps of its options)")
     a = ap.parse_args()
 
     import capture
@@ -130,27 +133,30 @@ def main():
     mlp_cfg = {"kind": "mlp", "depth": a.depth, "width": 128}
     grid_cfg = {"kind": "grid", **grid_opts}
     out = {"recording": rec, "frames": len(seq), "points_per_frame": seq.num_points, "grid_options": grid_opts}
-    out["mlp_step"] = per_step_ms(mlp_cfg, frames_np, a.timing_steps, a.mlp_lr)
     out["grid_step"] = per_step_ms(grid_cfg, frames_np, a.timing_steps, a.grid_lr)
-    out["per_step_speedup"] = out["mlp_step"]["ms_per_step"] / out["grid_step"]["ms_per_step"]
+    if not a.skip_mlp:
+        out["mlp_step"] = per_step_ms(mlp_cfg, frames_np, a.timing_steps, a.mlp_lr)
+        out["per_step_speedup"] = out["mlp_step"]["ms_per_step"] / out["grid_step"]["ms_per_step"]
     if not a.skip_curves:
         class Zero:
             def evaluate(self, x, t, d):
                 return np.zeros_like(np.asarray(x, np.float64))
         out["zero_flow_epe"] = dynamic_epe(Zero(), Units(scale=35.0), seq, rec, gt_cache)
-        mlp = epe_curve(seq, rec, gt_cache, {"field": "mlp", "depth": a.depth, "lr": a.mlp_lr}, a.mlp_steps,
-                        a.eval_every)
         grid = epe_curve(seq, rec, gt_cache, {"field": "grid", "lr": a.grid_lr, "field_options": grid_opts},
                          a.grid_steps, a.eval_every)
-        out["mlp_curve"] = mlp
         out["grid_curve"] = grid
-        best_mlp = min(mlp, key=lambda r: r[2])
         best_grid = min(grid, key=lambda r: r[2])
-        out["mlp_best"] = {"seconds": best_mlp[0], "step": best_mlp[1], "epe": best_mlp[2]}
         out["grid_best"] = {"seconds": best_grid[0], "step": best_grid[1], "epe": best_grid[2]}
-        reach = [r for r in grid if r[2] <= best_mlp[2]]
-        out["grid_seconds_to_mlp_best"] = reach[0][0] if reach else None
-        out["time_ratio_to_mlp_best"] = best_mlp[0] / reach[0][0] if reach else None
+        if not a.skip_mlp:
+            mlp = epe_curve(seq, rec, gt_cache, {"field": "mlp", "depth": a.depth, "lr": a.mlp_lr}, a.mlp_steps,
+                            a.eval_every)
+            out["mlp_curve"] = mlp
+            best_mlp = min(mlp, key=lambda r: r[2])
+            out["mlp_best"] = {"seconds": best_mlp[0], "step": best_mlp[1], "epe": best_mlp[2]}
+            # the MLP's best of THIS run (a long faithful fit needs --mlp-steps in the thousands)
+            reach = [r for r in grid if r[2] <= best_mlp[2]]
+            out["grid_seconds_to_mlp_best"] = reach[0][0] if reach else None
+            out["time_ratio_to_mlp_best"] = best_mlp[0] / reach[0][0] if reach else None
     print(json.dumps(out, indent=1))
 
 

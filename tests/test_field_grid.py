@@ -276,8 +276,8 @@ class _Zero:
 
 def test_grid_fit_reaches_dynamic_epe(ti32, small_recording, tmp_path):
     """Stated target: 150 steps (the loop's default lr, the field's default options) on 1,500
-    points per frame take the dynamic EPE below 0.65x that of zero flow (measured: 4.4 mm against
-    8.6 mm, ratio 0.52), and the saved run rebuilds the same field."""
+    points per frame take the dynamic EPE below 0.65x that of zero flow (measured: 4.2 mm against
+    8.6 mm, ratio 0.49), and the saved run rebuilds the same field."""
     import capture
     from taichi_flow.fit_loop import FitConfig, cap_points, fit
     from taichi_flow.run import load_field
@@ -286,7 +286,6 @@ def test_grid_fit_reaches_dynamic_epe(ti32, small_recording, tmp_path):
     res = fit(seq, cfg, out=str(tmp_path / "run"))
     epe0 = _dynamic_epe(_Zero(), res.units, res.sequence, small_recording)
     epe = _dynamic_epe(res.field, res.units, res.sequence, small_recording)
-    print("grid fit dynamic EPE", epe, "zero flow", epe0)
     assert epe < 0.65 * epe0, (epe, epe0)
     assert res.history["epoch_cost"][-1] < res.history["epoch_cost"][0]  # priors included: they start at 0
     field, units, _ = load_field(str(tmp_path / "run" / "field.npz"))

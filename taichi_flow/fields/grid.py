@@ -60,7 +60,7 @@ DEFAULTS = {
     # measured on the synthetic tabletop (tests/test_field_grid.py, benchmarks/bench_grid_field.py)
     "cells": [2.8, 1.4, 0.7],  # model units, coarse to fine (8, 4, 2 cm at scale 35)
     "reach": 2,  # frames either side whose points frame k's vertices cover (k-step rollouts: k-1)
-    "margin": 1,  # voxels of dilation around occupied voxels, at every level
+    "margin": 0,  # voxels of dilation around occupied voxels, at every level (1 measured worse, 2x memory)
     "smooth": 10.0,
     "temporal": 100.0,
     "decay": 0.0,
@@ -299,8 +299,9 @@ def build_vertices(frames, cells, reach: int, margin: int):
 
 
 def build_hash(keys: np.ndarray, fl, ijk):
-    """Open-addressing table for unique int64 ``keys`` (V,) -> (table_keys (C,) int64 with -1
-    empty, table_vals (C,) int32 vertex index); C = power of two >= 2 V; linear probing."""
+    """Open-addressing table for unique packed int64 cell ``keys`` (M,) with their (fl, ijk) ->
+    (table_keys (C,) int64, -1 empty; table_vals (C,) int32 row in the cell table; mask = C - 1);
+    C = power of two >= 2 M; linear probing, filled in rounds (one winner per free slot)."""
     V = len(keys)
     C = 1 << max(4, int(math.ceil(math.log2(max(2 * V, 2)))))
     mask = C - 1
@@ -371,7 +372,8 @@ def _validate(options: dict) -> dict:
     try:
         cells = [float(h) for h in opt["cells"]]
     except (TypeError, ValueError):
-        raise ValueError(f"GridField: cells must be a list of cell sizes in model units, got {opt['cells']!r}") from None
+        raise ValueError(f"GridField: cells must be a list of cell sizes in model units, "
+                         f"got {opt['cells']!r}") from None
     if not cells or any(not (h > 0 and math.isfinite(h)) for h in cells):
         raise ValueError(f"GridField: cells must be positive cell sizes in model units, got {opt['cells']}")
     for name in ("smooth", "temporal", "decay"):
