@@ -6,6 +6,7 @@ the problem, with exit code 2, never a traceback.
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import os
 import sys
@@ -52,7 +53,16 @@ def _fit_config(a):
     from taichi_flow.fit_loop import FitConfig
     from taichi_flow.objective import ObjectiveConfig
     obj = ObjectiveConfig(cycle_weight=a.cycle_weight, advance_time=a.advance_time, rollout=a.rollout, window=a.window)
-    return FitConfig(preset=a.preset, scale=a.scale, field=a.field, depth=a.depth, epochs=a.epochs,
+    opts = {}
+    for kv in a.field_option or []:
+        k, sep, v = kv.partition("=")
+        if not sep or not k:
+            raise UserError(f"--field-option expects KEY=VALUE, got {kv!r}")
+        try:
+            opts[k] = json.loads(v)
+        except json.JSONDecodeError:
+            opts[k] = v
+    return FitConfig(preset=a.preset, scale=a.scale, field=a.field, depth=a.depth, epochs=a.epochs, field_options=opts,
                      max_steps=a.max_steps, max_seconds=a.max_seconds, max_points=a.max_points, seed=a.seed,
                      arch=a.arch, lr=a.lr, lr_schedule=a.lr_schedule, objective=obj, use_poses=a.use_poses,
                      progress=not a.quiet)
@@ -234,6 +244,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--arch", choices=("auto", "cpu", "cuda"), default="auto")
     s.add_argument("--field", choices=("mlp", "grid"), default="mlp")
     s.add_argument("--depth", type=int, default=8, help="MLP depth (ReLU layers, default 8)")
+    s.add_argument("--field-option", action="append", metavar="KEY=VALUE",
+                   help="an option of the field kind, e.g. for --field grid: smooth=10, temporal=100, "
+                   "cells=[2.8,1.4,0.7] (model units); repeatable")
     s.add_argument("--epochs", type=int, default=1000)
     s.add_argument("--max-steps", type=int, default=None, help="stop after this many optimiser steps")
     s.add_argument("--max-seconds", type=float, default=None, help="stop after this much wall-clock time")

@@ -290,3 +290,23 @@ def test_save_and_load_params(ti32, tmp_path):
     assert not np.allclose(g.evaluate(x, 0.0, 1.0), f.evaluate(x, 0.0, 1.0))
     g.load_params(np.load(tmp_path / "field.npz")["params"])
     np.testing.assert_array_equal(g.evaluate(x, 0.0, 1.0), f.evaluate(x, 0.0, 1.0))
+
+
+@pytest.mark.parametrize("layout", LAYOUTS)
+def test_backward_odd_width_across_chunks(ti64, layout):
+    """Width 10 (register blocks that are not the preferred ones) and 2,051 points (more than
+    one weight-gradient chunk on either family, a ragged last point block): FD over every
+    parameter, and a second evaluation on the same tape after a forward without one."""
+    depth, width, n = 2, 10, 2051
+    f = MLPField(depth=depth, width=width, seed=6, layout=layout)
+    rng = np.random.default_rng(12)
+    p = f.params.to_numpy() + rng.normal(0, 0.05, f.num_params)
+    f.load_params(p)
+    x, g = points(n, seed=13), rng.normal(size=(n, 3))
+    h, out = run_forward(f, x, 0.4, -1.0)
+    np.testing.assert_allclose(out, np_forward(p, x, 0.4, -1.0, depth, width), rtol=1e-12, atol=1e-12)
+    run_forward(f, points(7, seed=1), 0.0, 1.0, save=False)  # scratch reuse must not touch the tape
+    f.zero_grad()
+    grads, gx = run_backward(f, h, g)
+    np.testing.assert_allclose(grads, fd_param_grad(p, x, 0.4, -1.0, g, depth, width), rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(gx, fd_input_grad(p, x, 0.4, -1.0, g, depth, width), rtol=1e-6, atol=1e-8)

@@ -50,9 +50,10 @@ NUM_OUT = 3
 # does so with gathers; hiding that loop from the loop vectoriser lets the SLP vectoriser emit
 # 512-bit FMAs, but Taichi's 32-bit index arithmetic makes it gather the operands anyway
 # (measured 2x slower). The dot form gets contiguous 256-bit loads and FMAs.
-CPU_FWD_BLOCK = (2, 8)
-CPU_BWD_BLOCK = (2, 8)
+CPU_FWD_BLOCK = (4, 4)
+CPU_BWD_BLOCK = (4, 4)
 CPU_DW_BLOCK = (4, 4)  # outputs x inputs per thread in dW
+CPU_FWD_POINTS = 32  # points a thread takes through all layers in the one-launch forward
 CPU_DW_CHUNK = 2048  # points per partial sum in dW (keeps the operands in L2)
 GPU_DW_CHUNK = 256
 _CAP_ROUND = 1024
@@ -132,12 +133,21 @@ def params_from_torch_state(state: dict) -> np.ndarray:
 # ------------------------------------------------------------------------------------------
 
 @functools.lru_cache(maxsize=None)
-def _k_pack_transposed(fin: int, fout: int):
+def _k_pack_transposed(depth: int, width: int):
+    sizes, offsets = layer_sizes(depth, width), layer_offsets(depth, width)
+
     @ti.kernel
-    def pack(params: nd1, wt: nd1, w_off: ti.i32):
-        """wt[w_off + i*out + o] = W[o, i]: the layer's weight transposed to (in, out)."""
-        for o, i in ti.ndrange(fout, fin):
-            wt[w_off + i * fout + o] = params[w_off + o * fin + i]
+    def pack(params: nd1, wt: nd1):
+        """wt = params with every layer's weight W (out, in) transposed to (in, out), biases
+        as they are: one launch for the whole network."""
+        for k in ti.static(range(depth + 1)):
+            fin, fout = ti.static(sizes[k])
+            w_off, b_off = ti.static(offsets[k])
+            for o, i in ti.ndrange(fout, fin + 1):
+                if i < fin:
+                    wt[w_off + i * fout + o] = params[w_off + o * fin + i]
+                else:
+                    wt[b_off + o] = params[b_off + o]
     return pack
 
 
@@ -190,39 +200,6 @@ def _k_first_layer(width: int, save_in: bool, per_point: bool):
 
 
 @functools.lru_cache(maxsize=None)
-def _k_cpu_first_layer(width: int, save: bool):
-    qb = _divisor_block(width, 8)
-
-    @ti.kernel
-    def first(x: nd2, t: float, d: float, wt: nd1, n: ti.i32, out: nd2, outT: nd2, tape_inT: nd2):
-        """out (n, W) = relu(W0 [x, y, z, t, d] + b0) with x (n, 3), a thread per point looping
-        over the outputs (vectorised); wt holds W0^T (5, W) at offset 0 and b0 after it. When
-        saving, also the tape's feature-major copies outT (W, n) and tape_inT (5, n)."""
-        b_off = NUM_IN * width
-        for j in range(n):
-            f0, f1, f2 = x[j, 0], x[j, 1], x[j, 2]
-            for o in range(width):
-                v = (wt[b_off + o] + wt[o] * f0 + wt[width + o] * f1 + wt[2 * width + o] * f2
-                     + wt[3 * width + o] * t + wt[4 * width + o] * d)
-                out[j, o] = ti.max(v, 0.0)
-        if ti.static(save):
-            # a separate pass, blocked over points, so the transposed stores come in runs
-            for ob, jb in ti.ndrange(width // qb, (n + 63) // 64):
-                for q in ti.static(range(qb)):
-                    for jj in range(64):
-                        j = jb * 64 + jj
-                        if j < n:
-                            outT[ob * qb + q, j] = out[j, ob * qb + q]
-            for j in range(n):
-                tape_inT[0, j] = x[j, 0]
-                tape_inT[1, j] = x[j, 1]
-                tape_inT[2, j] = x[j, 2]
-                tape_inT[3, j] = t
-                tape_inT[4, j] = d
-    return first
-
-
-@functools.lru_cache(maxsize=None)
 def _k_transpose(cols: int, tn: int, tc: int):
     @ti.kernel
     def transpose(src: nd2, n: ti.i32, dst: nd2):
@@ -255,15 +232,13 @@ def _transpose(src, n: int, cols: int, dst) -> None:
 # ------------------------------------------------------------------------------------------
 
 @functools.lru_cache(maxsize=None)
-def _k_cpu_dense(fin: int, fout: int, pb: int, ob: int, relu: bool, save_t: bool):
+def _k_cpu_dense(fin: int, fout: int, pb: int, ob: int, relu: bool):
     nob = fout // ob
 
     @ti.kernel
-    def dense(X: nd2, params: nd1, w_off: ti.i32, b_off: ti.i32, n: ti.i32, C: nd2, CT: nd2):
+    def dense(X: nd2, params: nd1, w_off: ti.i32, b_off: ti.i32, n: ti.i32, C: nd2):
         """C (n, out) = act(X (n, in) W^T + b). A thread owns pb points x ob outputs; the loop
-        over inputs is contiguous in X's rows and W's rows, which LLVM vectorises. ``save_t``:
-        also write CT (out, n) = C^T, the tape's feature-major copy that the weight gradient
-        reads (the stores are scalar either way, so this costs little and saves a transpose)."""
+        over inputs is contiguous in X's rows and W's rows, which LLVM vectorises."""
         npb = (n + pb - 1) // pb
         for blk, obi in ti.ndrange(npb, nob):
             n0 = blk * pb
@@ -281,9 +256,65 @@ def _k_cpu_dense(fin: int, fout: int, pb: int, ob: int, relu: bool, save_t: bool
                         if ti.static(relu):
                             v = ti.max(v, 0.0)
                         C[n0 + p, o0 + q] = v
-                        if ti.static(save_t):
-                            CT[o0 + q, n0 + p] = v
     return dense
+
+
+@functools.lru_cache(maxsize=None)
+def _k_cpu_forward(depth: int, width: int, pb: int, ob: int, bp: int, save: bool):
+    """The whole cpu forward in ONE launch: a thread takes ``bp`` points through every layer,
+    so its activations stay in L1/L2 between layers and the weights stay in L2."""
+    sizes, offsets = layer_sizes(depth, width), layer_offsets(depth, width)
+    blocks = [(pb, _divisor_block(fout, ob)) for _, fout in sizes]
+
+    @ti.kernel
+    def forward(x: nd2, t: float, d: float, wt: nd1, params: nd1, n: ti.i32, H: nd3, tape_in: nd2, out: nd2):
+        """out (n, 3) = f(x (n, 3), t, d). H (depth, cap, W) receives every hidden layer's
+        activations (the tape) when ``save``, else it is a (2, cap, W) ping-pong scratch;
+        tape_in (cap, 5) the input features when saving. wt holds W0^T (5, W) at offset 0
+        and b0 after it; the other layers read W (out, in) rows from params (dot products
+        along inputs, which LLVM vectorises)."""
+        nblk = (n + bp - 1) // bp
+        for blk in range(nblk):
+            j0 = blk * bp
+            b_off0 = NUM_IN * width
+            for jj in range(bp):
+                j = j0 + jj
+                if j < n:
+                    f0, f1, f2 = x[j, 0], x[j, 1], x[j, 2]
+                    for o in range(width):
+                        v = (wt[b_off0 + o] + wt[o] * f0 + wt[width + o] * f1 + wt[2 * width + o] * f2
+                             + wt[3 * width + o] * t + wt[4 * width + o] * d)
+                        H[0, j, o] = ti.max(v, 0.0)
+                    if ti.static(save):
+                        tape_in[j, 0] = f0
+                        tape_in[j, 1] = f1
+                        tape_in[j, 2] = f2
+                        tape_in[j, 3] = t
+                        tape_in[j, 4] = d
+            for k in ti.static(range(1, depth + 1)):
+                fin, fout = ti.static(sizes[k])
+                w_off, b_off = ti.static(offsets[k])
+                kb, qb = ti.static(blocks[k])
+                src = ti.static(k - 1 if save else (k - 1) % 2)
+                dst = ti.static(k if save else k % 2)
+                for pi, oi in ti.ndrange(bp // kb, fout // qb):
+                    n0 = j0 + pi * kb
+                    o0 = oi * qb
+                    acc = ti.Matrix.zero(float, kb, qb)
+                    for i in range(fin):
+                        for p in ti.static(range(kb)):
+                            xv = H[src, ti.min(n0 + p, n - 1), i]
+                            for q in ti.static(range(qb)):
+                                acc[p, q] += xv * params[w_off + (o0 + q) * fin + i]
+                    for p in ti.static(range(kb)):
+                        if n0 + p < n:
+                            for q in ti.static(range(qb)):
+                                v = acc[p, q] + params[b_off + o0 + q]
+                                if ti.static(k < depth):
+                                    H[dst, n0 + p, o0 + q] = ti.max(v, 0.0)
+                                else:
+                                    out[n0 + p, o0 + q] = v
+    return forward
 
 
 @functools.lru_cache(maxsize=None)
@@ -291,10 +322,12 @@ def _k_cpu_back_data(fin: int, fout: int, pb: int, ib: int):
     nib = fin // ib
 
     @ti.kernel
-    def back_data(G: nd2, wt: nd1, w_off: ti.i32, HprevT: nd2, n: ti.i32, Gp: nd2, GpT: nd2):
-        """Gp (n, in) = (G (n, out) W) * [h_prev > 0] with HprevT (in, n) the previous layer's
-        saved activation (feature-major); wt holds W^T (in, out), so the loop over outputs is
-        contiguous. Also writes GpT (in, n) = Gp^T for the next weight gradient."""
+    def back_data(G: nd2, wt: nd1, w_off: ti.i32, H: nd3, lp: ti.i32, n: ti.i32, Gp: nd2, GpT: nd2, HprevT: nd2):
+        """Gp (n, in) = (G (n, out) W) * [h_prev > 0] with h_prev = H[lp] (n, in) the previous
+        layer's saved activation; wt holds W^T (in, out), so the loop over outputs is contiguous.
+        Also writes the feature-major copies the weight gradients read: GpT (in, n) = Gp^T
+        and HprevT (in, n) = Hprev^T (it reads those elements for the mask anyway; this
+        replaces two transposes per layer)."""
         npb = (n + pb - 1) // pb
         for blk, ibi in ti.ndrange(npb, nib):
             n0 = blk * pb
@@ -308,9 +341,11 @@ def _k_cpu_back_data(fin: int, fout: int, pb: int, ib: int):
             for p in ti.static(range(pb)):
                 if n0 + p < n:
                     for r in ti.static(range(ib)):
-                        v = acc[p, r] if HprevT[i0 + r, n0 + p] > 0 else 0.0
+                        hv = H[lp, n0 + p, i0 + r]
+                        v = acc[p, r] if hv > 0 else 0.0
                         Gp[n0 + p, i0 + r] = v
                         GpT[i0 + r, n0 + p] = v
+                        HprevT[i0 + r, n0 + p] = hv
     return back_data
 
 
@@ -457,18 +492,18 @@ def _round_cap(n: int) -> int:
 
 
 class _Slot:
-    """One saved evaluation: the hidden activations h_0..h_{L-1} and the 5 input features.
-    ``feature_major`` (the cpu family): hT[k] (W, cap) and inT (5, cap), the layout the weight
-    gradient reads; else h[k] (cap, W) and inp (cap, 5), point-major."""
+    """One saved evaluation: hidden activations h_0..h_{L-1} and the 5 input features (cap, 5),
+    point-major (the forward's kernels write them contiguously). The cpu family keeps the
+    activations in one (L, cap, W) array ``H`` (its forward is one kernel), the gpu family
+    in L arrays ``h[k]`` (cap, W)."""
 
-    def __init__(self, depth: int, width: int, cap: int, real, feature_major: bool):
+    def __init__(self, depth: int, width: int, cap: int, real, stacked: bool):
         self.cap = cap
-        if feature_major:
-            self.hT = [ti.ndarray(real, (width, cap)) for _ in range(depth)]
-            self.inT = ti.ndarray(real, (NUM_IN, cap))
+        if stacked:
+            self.H = ti.ndarray(real, (depth, cap, width))
         else:
             self.h = [ti.ndarray(real, (cap, width)) for _ in range(depth)]
-            self.inp = ti.ndarray(real, (cap, NUM_IN))
+        self.inp = ti.ndarray(real, (cap, NUM_IN))
         self.n = 0
 
 
@@ -523,16 +558,20 @@ class MLPField(Field):
     def _ensure_scratch(self, n: int, backward: bool) -> None:
         """Grow the scratch buffers to n points: the forward's two (n, W) ping-pong buffers,
         and for the backward two (n, W) gradient buffers, on the cpu their two (W, n)
-        feature-major copies, and the dW partial sums (n / chunk, W, W)."""
+        feature-major copies and one of the layer input, and the dW partial sums."""
         cap = _round_cap(n)
         W, real = self.width, self._real
         if n > self._scratch_cap:
-            self._act = [ti.ndarray(real, (cap, W)) for _ in range(2)]
+            if self.layout == "cpu":
+                self._act3 = ti.ndarray(real, (2, cap, W))
+            else:
+                self._act = [ti.ndarray(real, (cap, W)) for _ in range(2)]
             self._scratch_cap = cap
         if backward and n > self._bwd_cap:
             self._g = [ti.ndarray(real, (cap, W)) for _ in range(2)]
             if self.layout == "cpu":
                 self._gT = [ti.ndarray(real, (W, cap)) for _ in range(2)]
+                self._aT = ti.ndarray(real, (W, cap))
             nch = -(-cap // self._chunk)
             self._partial = ti.ndarray(real, (nch, W, W))
             self._pbias = ti.ndarray(real, (nch, W))
@@ -575,12 +614,14 @@ class MLPField(Field):
         if n == 0:
             return handle
         self._pack_wt()  # layer 0 (both families), the gpu forward and the cpu backward read W^T
-        if self.layout == "cpu":
-            self._forward_cpu(x, float(t), float(d), out, slot, n)
-            return handle
         W, L = self.width, self.depth
         if not save:
             self._ensure_scratch(n, backward=False)
+        if self.layout == "cpu":
+            _k_cpu_forward(L, W, CPU_FWD_BLOCK[0], CPU_FWD_BLOCK[1], CPU_FWD_POINTS, bool(save))(
+                x, float(t), float(d), self._wt, self.params, n, slot.H if save else self._act3,
+                slot.inp if save else self._dummy, out)
+            return handle
         # Each hidden layer writes straight into its tape slot when saving (no copies).
         h = [slot.h[k] if save else self._act[k % 2] for k in range(L)]
         _k_first_layer(W, bool(save), False)(
@@ -590,32 +631,12 @@ class MLPField(Field):
             _k_gpu_dense(fin, fout, k < L)(h[k - 1], self._wt, *self.offsets[k], n, h[k] if k < L else out)
         return handle
 
-    def _forward_cpu(self, x, t: float, d: float, out, slot, n: int) -> None:
-        """Point-major activations ping-pong in scratch (the next layer reads rows); when
-        saving, every layer also writes its feature-major copy into the tape slot."""
-        W, L = self.width, self.depth
-        self._ensure_scratch(n, backward=False)
-        save = slot is not None
-        dummy = self._dummy
-        _k_cpu_first_layer(W, save)(x, t, d, self._wt, n, self._act[0], slot.hT[0] if save else dummy,
-                                    slot.inT if save else dummy)
-        for k in range(1, L + 1):
-            fin, fout = self.sizes[k]
-            hidden = k < L
-            dst = self._act[k % 2] if hidden else out
-            pb, ob = CPU_FWD_BLOCK[0], _divisor_block(fout, CPU_FWD_BLOCK[1])
-            _k_cpu_dense(fin, fout, pb, ob, hidden, save and hidden)(
-                self._act[(k - 1) % 2], self.params, *self.offsets[k], n, dst,
-                slot.hT[k] if save and hidden else dummy)
-
     def _pack_wt(self) -> None:
         """Copy each weight block transposed into ``_wt`` (biases are copied as they are).
         Done by every forward: the backward of a tape then uses the weights of the latest
         forward (the optimiser changes them only after all backwards of a step);
         ``load_params`` marks them stale, so a backward after it repacks."""
-        self._wt.copy_from(self.params)
-        for k, (fin, fout) in enumerate(self.sizes):
-            _k_pack_transposed(fin, fout)(self.params, self._wt, self.offsets[k][0])
+        _k_pack_transposed(self.depth, self.width)(self.params, self._wt)
         self._wt_stale = False
 
     def load_params(self, params: np.ndarray) -> None:
@@ -658,23 +679,26 @@ class MLPField(Field):
 
     def _backward_cpu(self, slot, n: int, grad_out, grad_x) -> None:
         """G_k point-major (the data pass reads rows) and feature-major (dW = G^T A is a dot
-        product along points); the data pass writes both, so only grad_out (3 columns) is
-        transposed here. The tape holds the activations feature-major already."""
+        product along points). The data pass of layer k runs before its dW: it writes G_{k-1}
+        in both layouts and A_k^T = h_{k-1}^T, so only grad_out (3 columns) and the input
+        features (5) are transposed by themselves."""
         L, W = self.depth, self.width
         g, gT = grad_out, self._gT[0]
         _transpose(grad_out, n, NUM_OUT, gT)
         nch = -(-n // self._chunk)
         for k in range(L, -1, -1):
             fin, fout = self.sizes[k]
-            aT = slot.hT[k - 1] if k > 0 else slot.inT  # this layer's input (in, n)
+            if k > 0:
+                dst, dstT = self._g[k % 2], self._gT[(L - k + 1) % 2]
+                pb, ib = CPU_BWD_BLOCK[0], _divisor_block(fin, CPU_BWD_BLOCK[1])
+                _k_cpu_back_data(fin, fout, pb, ib)(g, self._wt, self.offsets[k][0], slot.H, k - 1, n,
+                                                    dst, dstT, self._aT)
+            else:
+                _transpose(slot.inp, n, NUM_IN, self._aT)
             qb, rb = _divisor_block(fout, CPU_DW_BLOCK[0]), _divisor_block(fin, CPU_DW_BLOCK[1])
-            _k_cpu_weight_grad(fin, fout, qb, rb, self._chunk)(gT, aT, n, self._partial)
+            _k_cpu_weight_grad(fin, fout, qb, rb, self._chunk)(gT, self._aT, n, self._partial)
             _k_cpu_reduce(fin, fout)(self._partial, nch, gT, n, self.grads, *self.offsets[k])
-            if k == 0:
-                break
-            dst, dstT = self._g[k % 2], self._gT[(L - k + 1) % 2]
-            pb, ib = CPU_BWD_BLOCK[0], _divisor_block(fin, CPU_BWD_BLOCK[1])
-            _k_cpu_back_data(fin, fout, pb, ib)(g, self._wt, self.offsets[k][0], aT, n, dst, dstT)
-            g, gT = dst, dstT
+            if k > 0:
+                g, gT = dst, dstT
         if grad_x is not None:
             _k_cpu_grad_input(W)(g, self._wt, n, grad_x)
