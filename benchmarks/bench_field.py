@@ -6,7 +6,11 @@ FLOPs: forward 2 x MACs (5W + (L-1)W^2 + 3W per point), backward twice that. Ref
 same run: NumPy's GEMM (N, W) @ (W, W) and NumPy's whole forward pass (matmul chain + ReLU).
 ``--sweep`` also times the cpu family's register-block choices (for tuning the constants in
 ``taichi_flow/fields/mlp.py``). Times are the minimum over ``--reps`` runs (other processes
-share the machine), each ended with ``ti.sync()``.
+share the machine), each ended with ``ti.sync()``; ``*_cpu_ms`` are the process's CPU seconds
+for the same runs (less sensitive to other processes than wall time on a shared machine, as
+long as both cores are ours; NumPy's BLAS threads spin, so its CPU time is not comparable).
+``fwd_bwd_vs_numpy_gemm``: the field's forward+backward GFLOP/s over NumPy's GEMM GFLOP/s
+measured in the same run (the ratio to compare across runs).
 """
 import argparse
 import contextlib
@@ -40,16 +44,18 @@ with stdout_to_stderr():
     from taichi_flow.fields.mlp import MLPField
 
 
-def best_time(fn, reps):
+def best_time(fn, reps, cpu=False):
+    """Minimum wall seconds over reps (and minimum CPU seconds when ``cpu``)."""
     fn()
     ti.sync()
-    ts = []
+    ts, cs = [], []
     for _ in range(reps):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fn()
         ti.sync()
         ts.append(time.perf_counter() - t0)
-    return min(ts)
+        cs.append(time.process_time() - c0)
+    return (min(ts), min(cs)) if cpu else min(ts)
 
 
 def numpy_reference(n, depth, width, reps):
@@ -89,11 +95,14 @@ def bench_field(field, n, reps):
     def fwd_nosave():
         field.forward(x, 0.1, 1.0, out, save=False)
 
-    tf = best_time(fwd, reps)
+    tf, cf = best_time(fwd, reps, cpu=True)
     tn = best_time(fwd_nosave, reps)
-    tb = best_time(lambda: field.backward(state["h"], go, gx), reps)
+    tb, cb = best_time(lambda: field.backward(state["h"], go, gx), reps, cpu=True)
+    tb0 = best_time(lambda: field.backward(state["h"], go, None), reps)
     macs = n * sum(fi * fo for fi, fo in field.sizes)
     return {"forward_ms": tf * 1e3, "forward_nosave_ms": tn * 1e3, "backward_ms": tb * 1e3,
+            "backward_no_grad_x_ms": tb0 * 1e3, "forward_cpu_ms": cf * 1e3, "backward_cpu_ms": cb * 1e3,
+            "fwd_bwd_gflop_per_cpu_s": 6 * macs / (cf + cb) / 1e9,
             "forward_gflops": 2 * macs / tf / 1e9, "backward_gflops": 4 * macs / tb / 1e9,
             "fwd_bwd_gflops": 6 * macs / (tf + tb) / 1e9,
             "point_evals_per_s": n / (tf + tb), "tape_mib": field.tape_bytes() / 2**20}
@@ -104,11 +113,12 @@ def sweep(n, depth, width, reps):
     field = MLPField(depth, width, layout="cpu")
     rows = []
     saved = (mlp.CPU_FWD_BLOCK, mlp.CPU_BWD_BLOCK, mlp.CPU_DW_BLOCK, mlp.CPU_DW_CHUNK)
-    for fwd_b in [(2, 8), (4, 4), (3, 8), (8, 2)]:
-        mlp.CPU_FWD_BLOCK = fwd_b
-        rows.append({"fwd_block": fwd_b, **bench_field(field, n, reps)})
-    mlp.CPU_FWD_BLOCK = saved[0]
-    for bwd_b, dw_b, ch in [((2, 8), (4, 4), 2048), ((4, 4), (4, 4), 2048), ((8, 2), (4, 4), 2048), ((2, 8), (2, 8), 2048), ((2, 8), (4, 4), 512), ((2, 8), (4, 4), 8192)]:
+    saved_pts = mlp.CPU_FWD_POINTS
+    for fwd_b, pts in [((4, 4), 32), ((2, 8), 32), ((6, 4), 24), ((4, 4), 16), ((4, 4), 64)]:
+        mlp.CPU_FWD_BLOCK, mlp.CPU_FWD_POINTS = fwd_b, pts
+        rows.append({"fwd_block": fwd_b, "fwd_points": pts, **bench_field(field, n, reps)})
+    mlp.CPU_FWD_BLOCK, mlp.CPU_FWD_POINTS = saved[0], saved_pts
+    for bwd_b, dw_b, ch in [((4, 4), (4, 4), 2048), ((2, 8), (4, 4), 2048), ((6, 4), (4, 4), 2048), ((4, 4), (8, 4), 2048), ((4, 4), (4, 4), 512), ((4, 4), (4, 4), 8192)]:
         mlp.CPU_BWD_BLOCK, mlp.CPU_DW_BLOCK, mlp.CPU_DW_CHUNK = bwd_b, dw_b, ch
         field._chunk, field._bwd_cap = ch, 0  # partial-sum buffers are sized by the chunk
         rows.append({"bwd_block": bwd_b, "dw_block": dw_b, "dw_chunk": ch, **bench_field(field, n, reps)})
@@ -135,6 +145,7 @@ def main():
         row = {"n": n, **bench_field(field, n, args.reps), **numpy_reference(n, args.depth, args.width, args.reps)}
         # one optimiser step = 20 evaluations + backward over 5 frames of n/5 points each
         row["step_estimate_s_at_n_points"] = 20 * (row["forward_ms"] + row["backward_ms"]) / 1e3
+        row["fwd_bwd_vs_numpy_gemm"] = row["fwd_bwd_gflops"] / row["numpy_gemm_gflops"]
         result["runs"].append(row)
     if args.sweep:
         result["sweep"] = sweep(args.n[-1], args.depth, args.width, args.reps)

@@ -62,7 +62,7 @@ def _fit_config(a):
             opts[k] = json.loads(v)
         except json.JSONDecodeError:
             opts[k] = v
-    return FitConfig(preset=a.preset, scale=a.scale, field=a.field, depth=a.depth, epochs=a.epochs, field_options=opts,
+    return FitConfig(preset=a.preset, scale=a.scale, field=a.field, depth=a.depth, epochs=a.epochs, field_options=opts, patience=a.patience,
                      max_steps=a.max_steps, max_seconds=a.max_seconds, max_points=a.max_points, seed=a.seed,
                      arch=a.arch, lr=a.lr, lr_schedule=a.lr_schedule, objective=obj, use_poses=a.use_poses,
                      progress=not a.quiet)
@@ -248,6 +248,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="an option of the field kind, e.g. for --field grid: smooth=10, temporal=100, "
                    "cells=[2.8,1.4,0.7] (model units); repeatable")
     s.add_argument("--epochs", type=int, default=1000)
+    s.add_argument("--patience", type=int, default=150, help="early stopping: epochs without improvement (default 150)")
     s.add_argument("--max-steps", type=int, default=None, help="stop after this many optimiser steps")
     s.add_argument("--max-seconds", type=float, default=None, help="stop after this much wall-clock time")
     s.add_argument("--max-points", type=int, default=None, help="seeded cap on points per frame")

@@ -9,25 +9,34 @@ dict (``net.{2k}.weight`` / ``net.{2k}.bias``) onto it. P = 5W + W + (L-1)(W² +
 (116,739 for L = 8, W = 128).
 
 Two kernel families compute the same maths with layouts suited to each processor; both keep
-activations point-major (N, W), and the tape is the forward's own output buffers (no copies):
+the tape's activations point-major (N, W), written by the forward's own kernels (no copies):
 
 * ``cpu`` (register-blocked dot products, which LLVM vectorises along the contiguous reduction
-  axis; a thread owns a few points x a few outputs). The forward reads W (out, in) rows, the
-  backward data pass reads W^T rows (packed per call), and the weight gradient dW = G^T H is a
-  dot product along points over feature-major copies of G and H (tiled transposes).
+  axis; a thread owns a few points x a few outputs). The forward is ONE launch: a thread takes
+  a block of points through every layer (activations stay in L1/L2, the tape is the ping-pong).
+  The backward data pass reads W^T rows (packed by the forward, once per evaluation) and writes
+  G_{k-1} point-major plus the feature-major copies G_{k-1}^T and h_{k-1}^T that the weight
+  gradient dW = G^T A (a dot product along points) reads, so no layer needs a transpose.
+  Launches: forward 2 (pack + forward), backward 3 per layer + 3.
 * ``gpu`` (one thread per output element, coalesced over the output index): the forward reads
   the packed W^T (in, out), the data pass reads W (out, in), dW reads G and H point-major.
 
 Parameter gradients are reductions over points, done WITHOUT atomics: points are cut into
 chunks, one thread owns a block of weights for one chunk and writes a partial sum, and a
-reduce kernel (one thread per weight) adds the partials into ``grads``.
+reduce kernel (one thread per weight) adds the partials into ``grads`` (on the cpu it also sums
+the bias gradient along the contiguous rows of G^T).
+
+The backward uses the W^T packed by the latest forward (the optimiser changes the weights only
+after all backwards of a step); ``load_params`` marks it stale, and a backward repacks then.
 
 Tape memory: each saved evaluation keeps the L post-ReLU activations and the 5 input features,
 (L*W + 5) * N reals: 4.1 KiB per point for L = 8, W = 128 in float32 (6,000 points: 25 MiB;
 30,000 points: 123 MiB; 50,000 points: 205 MiB). Slots are reused after ``reset_tape`` and
 grow to the largest N they have seen (rounded up to 1,024 points). An optimiser step of 20
 saved evaluations holds 20x that: 0.5 GiB at 6,000 points per frame, 4 GiB at 50,000 (GPU).
-Scratch (per field, not per evaluation): 4 (N, W) buffers, 2 (W, N) on the cpu, partials.
+Scratch (per field, not per evaluation): on the cpu 2 (N, W) and 3 (W, N) buffers for the
+backward and a (2, N, W) forward ping-pong for untaped evaluations; on the gpu 4 (N, W); and
+the dW partial sums.
 """
 
 import functools
@@ -50,11 +59,18 @@ NUM_OUT = 3
 # does so with gathers; hiding that loop from the loop vectoriser lets the SLP vectoriser emit
 # 512-bit FMAs, but Taichi's 32-bit index arithmetic makes it gather the operands anyway
 # (measured 2x slower). The dot form gets contiguous 256-bit loads and FMAs.
+# Also tried (Taichi 1.7.4, measured in CPU seconds on the shared 2-core Xeon): weights packed
+# as a vector-typed ndarray (in, out/16) of vec16 so that the SLP vectoriser sees one struct per
+# load: the element addresses are still i32 arithmetic, so it emits 16-wide gathers (3x slower
+# than the dot form); TI_REAL_MATRIX_SCALARIZE=0 crashes LLVM's SLP vectoriser; accumulating
+# into the output rows in memory (axpy form) is not vectorised at all (5x slower). The blocks
+# below are the best of a sweep (2x8, 4x4, 3x4, 6x4, 8x4, 4x8; dW 4x4, 8x4, 4x8, 6x4).
 CPU_FWD_BLOCK = (4, 4)
 CPU_BWD_BLOCK = (4, 4)
 CPU_DW_BLOCK = (4, 4)  # outputs x inputs per thread in dW
-CPU_FWD_POINTS = 32  # points a thread takes through all layers in the one-launch forward
+CPU_FWD_POINTS = 16  # points a thread takes through all layers in the one-launch forward
 CPU_DW_CHUNK = 2048  # points per partial sum in dW (keeps the operands in L2)
+_CPU_TASK_ITEMS = 512  # Taichi's smallest CPU task (iterations of a parallel loop)
 GPU_DW_CHUNK = 256
 _CAP_ROUND = 1024
 
@@ -171,26 +187,17 @@ def _k_reduce(fin: int, fout: int):
 
 
 @functools.lru_cache(maxsize=None)
-def _k_first_layer(width: int, save_in: bool, per_point: bool):
+def _k_first_layer(width: int, save_in: bool):
     @ti.kernel
     def first(x: nd2, t: float, d: float, wt: nd1, n: ti.i32, out: nd2, tape_in: nd2):
-        """out (n, W) = relu(W0 [x, y, z, t, d] + b0) with x (n, 3); wt holds W0^T (5, W) at
-        offset 0 (contiguous over outputs) and b0 after it. When saving, tape_in (n, 5) keeps
-        the input features. ``per_point``: a thread per point looping over the outputs (the
-        CPU vectorises that loop); else a thread per (point, output) (coalesced on a GPU)."""
+        """out (n, W) = relu(W0 [x, y, z, t, d] + b0) with x (n, 3), a thread per (point,
+        output) (coalesced on a GPU); wt holds W0^T (5, W) at offset 0 (contiguous over
+        outputs) and b0 after it. When saving, tape_in (n, 5) keeps the input features."""
         b_off = NUM_IN * width
-        if ti.static(per_point):
-            for j in range(n):
-                f0, f1, f2 = x[j, 0], x[j, 1], x[j, 2]
-                for o in range(width):
-                    v = (wt[b_off + o] + wt[o] * f0 + wt[width + o] * f1 + wt[2 * width + o] * f2
-                         + wt[3 * width + o] * t + wt[4 * width + o] * d)
-                    out[j, o] = ti.max(v, 0.0)
-        else:
-            for j, o in ti.ndrange(n, width):
-                v = (wt[b_off + o] + wt[o] * x[j, 0] + wt[width + o] * x[j, 1]
-                     + wt[2 * width + o] * x[j, 2] + wt[3 * width + o] * t + wt[4 * width + o] * d)
-                out[j, o] = ti.max(v, 0.0)
+        for j, o in ti.ndrange(n, width):
+            v = (wt[b_off + o] + wt[o] * x[j, 0] + wt[width + o] * x[j, 1]
+                 + wt[2 * width + o] * x[j, 2] + wt[3 * width + o] * t + wt[4 * width + o] * d)
+            out[j, o] = ti.max(v, 0.0)
         if ti.static(save_in):
             for j in range(n):
                 feats = ti.Vector([x[j, 0], x[j, 1], x[j, 2], t, d])
@@ -232,37 +239,11 @@ def _transpose(src, n: int, cols: int, dst) -> None:
 # ------------------------------------------------------------------------------------------
 
 @functools.lru_cache(maxsize=None)
-def _k_cpu_dense(fin: int, fout: int, pb: int, ob: int, relu: bool):
-    nob = fout // ob
-
-    @ti.kernel
-    def dense(X: nd2, params: nd1, w_off: ti.i32, b_off: ti.i32, n: ti.i32, C: nd2):
-        """C (n, out) = act(X (n, in) W^T + b). A thread owns pb points x ob outputs; the loop
-        over inputs is contiguous in X's rows and W's rows, which LLVM vectorises."""
-        npb = (n + pb - 1) // pb
-        for blk, obi in ti.ndrange(npb, nob):
-            n0 = blk * pb
-            o0 = obi * ob
-            acc = ti.Matrix.zero(float, pb, ob)
-            for i in range(fin):
-                for p in ti.static(range(pb)):
-                    xv = X[ti.min(n0 + p, n - 1), i]
-                    for q in ti.static(range(ob)):
-                        acc[p, q] += xv * params[w_off + (o0 + q) * fin + i]
-            for p in ti.static(range(pb)):
-                if n0 + p < n:
-                    for q in ti.static(range(ob)):
-                        v = acc[p, q] + params[b_off + o0 + q]
-                        if ti.static(relu):
-                            v = ti.max(v, 0.0)
-                        C[n0 + p, o0 + q] = v
-    return dense
-
-
-@functools.lru_cache(maxsize=None)
 def _k_cpu_forward(depth: int, width: int, pb: int, ob: int, bp: int, save: bool):
     """The whole cpu forward in ONE launch: a thread takes ``bp`` points through every layer,
     so its activations stay in L1/L2 between layers and the weights stay in L2."""
+    if bp % pb:
+        raise ValueError(f"mlp: CPU_FWD_POINTS ({bp}) must be a multiple of the forward block's points ({pb})")
     sizes, offsets = layer_sizes(depth, width), layer_offsets(depth, width)
     blocks = [(pb, _divisor_block(fout, ob)) for _, fout in sizes]
 
@@ -274,7 +255,14 @@ def _k_cpu_forward(depth: int, width: int, pb: int, ob: int, bp: int, save: bool
         and b0 after it; the other layers read W (out, in) rows from params (dot products
         along inputs, which LLVM vectorises)."""
         nblk = (n + bp - 1) // bp
-        for blk in range(nblk):
+        # Taichi's CPU backend cuts a parallel loop into tasks of >= 512 iterations (its
+        # adaptive block size; ti.loop_config(block_dim=...) does not lower it): with one
+        # iteration per point block, 6,000 points made ONE task, run on one core. So each
+        # block gets _CPU_TASK_ITEMS iterations of which only the first works: one task per
+        # block, handed out dynamically to the threads.
+        for blk, lane in ti.ndrange(nblk, _CPU_TASK_ITEMS):
+            if lane != 0:
+                continue
             j0 = blk * bp
             b_off0 = NUM_IN * width
             for jj in range(bp):
@@ -574,7 +562,8 @@ class MLPField(Field):
                 self._aT = ti.ndarray(real, (W, cap))
             nch = -(-cap // self._chunk)
             self._partial = ti.ndarray(real, (nch, W, W))
-            self._pbias = ti.ndarray(real, (nch, W))
+            if self.layout == "gpu":
+                self._pbias = ti.ndarray(real, (nch, W))
             self._bwd_cap = cap
 
     def _slot_for(self, n: int) -> int:
@@ -624,7 +613,7 @@ class MLPField(Field):
             return handle
         # Each hidden layer writes straight into its tape slot when saving (no copies).
         h = [slot.h[k] if save else self._act[k % 2] for k in range(L)]
-        _k_first_layer(W, bool(save), False)(
+        _k_first_layer(W, bool(save))(
             x, float(t), float(d), self._wt, n, h[0], slot.inp if save else self._dummy)
         for k in range(1, L + 1):
             fin, fout = self.sizes[k]
