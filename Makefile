@@ -4,7 +4,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup demo test clean
+.PHONY: setup demo test clean bench
 
 $(STAMP): pyproject.toml
 	@if [ "$$(id -u)" = "0" ] && ! ldconfig -p 2>/dev/null | grep -q libusb-1.0; then \
@@ -25,3 +25,15 @@ test: $(STAMP)
 
 clean:
 	rm -rf $(VENV) runs
+
+# The side-by-side benchmarks against the PyTorch reference (BENCHMARKS.md). The reference runs
+# from its own virtual environment: torch is no dependency of taichi-flow.
+REF_VENV ?= .venv-ref
+$(REF_VENV)/.installed:
+	$(PY) -m venv $(REF_VENV)
+	$(REF_VENV)/bin/pip install -q torch scipy numpy opencv-python-headless
+	touch $@
+
+bench: $(STAMP) $(REF_VENV)/.installed
+	$(BIN)/python benchmarks/bench_step.py --points 6000 --steps 10 --arch auto --reference-python $(REF_VENV)/bin/python
+	$(BIN)/python benchmarks/compare_reference.py --reference-python $(REF_VENV)/bin/python --out runs/compare_reference.json

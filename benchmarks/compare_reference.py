@@ -32,6 +32,8 @@ VARIANTS = {
     "faithful": dict(),
     # an improved schedule (an option): a larger learning rate with warm-up and cosine decay
     "fast": dict(lr=1e-3, lr_schedule="warmup-cosine", lr_warmup=50, lr_min=5e-5),
+    # the sparse-grid field (issue 6) with the same objective and loop
+    "grid": dict(field="grid"),
 }
 
 
@@ -83,10 +85,11 @@ def run_ours(P, pixels, F, variant, max_steps, max_seconds, eval_every, depth, a
         return step >= min_steps and time.perf_counter() - start >= (max_seconds or 0)
 
     from taichi_flow.fields import make_field
-    log.append(dict(step=0, seconds=0.0, **evaluate(make_field(cfg.field_config(), seed=seed), units, P, F, N)))
+    init = make_field(cfg.field_config(), seed=seed, frames=[units.to_model(p) for p in P])
+    log.append(dict(step=0, seconds=0.0, **evaluate(init, units, P, F, N)))
     # compile the kernels first (Taichi JIT; cached on disk afterwards): timed separately
     t_c = time.perf_counter()
-    fit(seq, FitConfig(depth=depth, arch=arch, seed=seed, progress=False, max_steps=1))
+    fit(seq, FitConfig(depth=depth, arch=arch, seed=seed, progress=False, max_steps=1, **VARIANTS[variant]))
     log[0]["compile_seconds"] = time.perf_counter() - t_c
     start = time.perf_counter()
     res = fit(seq, cfg, callback=cb)
@@ -129,7 +132,7 @@ def main():
     ap.add_argument("--eval-every", type=int, default=50)
     ap.add_argument("--depth", type=int, default=8)
     ap.add_argument("--arch", default="cpu")
-    ap.add_argument("--variants", default="faithful,fast")
+    ap.add_argument("--variants", default="faithful,fast,grid")
     ap.add_argument("--reference-python", default=None, help="python of a venv with torch (omit: ours only)")
     ap.add_argument("--out", default=None)
     a = ap.parse_args()
