@@ -29,9 +29,11 @@ clean:
 # The side-by-side benchmarks against the PyTorch reference (BENCHMARKS.md). The reference runs
 # from its own virtual environment: torch is no dependency of taichi-flow.
 REF_VENV ?= .venv-ref
+# the CPU build of torch; override on a CUDA machine, e.g. make bench TORCH=torch
+TORCH ?= torch==2.13.0
 $(REF_VENV)/.installed:
 	$(PY) -m venv $(REF_VENV)
-	$(REF_VENV)/bin/pip install -q torch scipy numpy opencv-python-headless
+	$(REF_VENV)/bin/pip install -q "$(TORCH)" scipy numpy opencv-python-headless
 	touch $@
 
 bench: $(STAMP) $(REF_VENV)/.installed

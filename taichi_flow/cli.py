@@ -190,7 +190,28 @@ def cmd_view(a):
     path = a.run if a.run.endswith(".rrd") else os.path.join(a.run, "recording.rrd")
     if not os.path.exists(path):
         raise UserError(f"{path}: no such recording (run `taichi-flow fit` without --no-rrd first)")
-    open_viewer(path)
+    if a.serve or a.connect or a.url or a.save or a.stdout:
+        # Rerun's standard sinks: forward the recording's contents there
+        import rerun as rr
+        rr.script_setup(a, "taichi-flow")
+        rr.log_file_from_path(path)
+        rr.script_teardown(a)
+        if a.serve:
+            print("serving the recording to a web viewer; Ctrl-C stops", file=sys.stderr)
+            try:
+                while True:
+                    time.sleep(1)
+            except KeyboardInterrupt:
+                pass
+        return
+    if a.headless:
+        print(path)
+        return
+    try:
+        open_viewer(path)
+    except RuntimeError as e:
+        raise UserError(str(e)) from None
+    print(f"opened {path} in the Rerun viewer")
 
 
 def cmd_demo(a):
@@ -306,8 +327,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the scene is static: score against the camera motion implied by the recording's poses")
     s.set_defaults(func=cmd_eval)
 
-    s = sub.add_parser("view", help="open RUN/recording.rrd in the Rerun viewer")
+    s = sub.add_parser("view", help="open RUN/recording.rrd in the Rerun viewer",
+                       description="Opens RUN/recording.rrd in the Rerun viewer (spawned), or sends it where "
+                       "Rerun's standard flags say: --serve (a web viewer), --connect/--url (a running viewer), "
+                       "--save FILE.rrd, --stdout.")
     s.add_argument("run", help="run folder or .rrd file")
+    from taichi_flow.viz import add_rerun_args
+    add_rerun_args(s)
     s.set_defaults(func=cmd_view)
     return p
 

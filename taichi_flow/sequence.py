@@ -174,6 +174,13 @@ class Sequence:
                 f"{self.times[-1] - self.times[0]:.3f} s, source={self.source!r})")
 
 
+def default_mode(path: str, directory: bool = False) -> None:
+    """Give a temp file (mkstemp: 0600) the mode a plain open() would have (0666 & ~umask)."""
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(path, (0o777 if directory else 0o666) & ~umask)
+
+
 def atomic_savez(path: str, arrays: dict) -> None:
     """np.savez to a temp file in the same folder, then rename: never a half-written file."""
     path = os.fspath(path)
@@ -183,6 +190,7 @@ def atomic_savez(path: str, arrays: dict) -> None:
     try:
         with os.fdopen(fd, "wb") as f:
             np.savez(f, **arrays)
+        default_mode(tmp)
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
@@ -198,6 +206,7 @@ def atomic_write_text(path: str, text: str) -> None:
     try:
         with os.fdopen(fd, "w") as f:
             f.write(text)
+        default_mode(tmp)
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

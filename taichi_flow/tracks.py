@@ -19,7 +19,7 @@ import tempfile
 import numpy as np
 
 from .query import check_depth_K, check_poses, from_common, to_common, valid_depth_mask
-from .sequence import atomic_savez
+from .sequence import atomic_savez, default_mode
 from .units import Units, time_feature
 
 SUBSTEPS = (1, 2, 4, 8)
@@ -267,6 +267,7 @@ def write_ply_frames(folder, points, visible, *, prefix: str = "tracks_") -> lis
         try:
             if not o3d.io.write_point_cloud(tmp, pc, write_ascii=False):
                 raise OSError(f"{path}: Open3D could not write the point cloud")
+            default_mode(tmp)
             os.replace(tmp, path)
         except BaseException:
             if os.path.exists(tmp):

@@ -31,6 +31,7 @@ import uuid
 
 import numpy as np
 
+from .sequence import default_mode
 from .tracks import track_colors
 
 GREY = np.array([128, 128, 128], np.uint8)
@@ -186,6 +187,7 @@ def write_recording(path_rrd, sequence, *, flow=None, tracks=None, history=None,
             _log_history(rec, history_lists)
         rec.flush()
         rec.disconnect()
+        default_mode(tmp)
         os.replace(tmp, path_rrd)
     except BaseException:
         try:
