@@ -30,6 +30,10 @@ def run_demo(out: str = "runs/demo", seconds: float = 150.0, arch: str = "auto",
     if os.path.exists(out) and os.listdir(out):
         if not overwrite:
             raise FitError(f"{out}: exists and is not empty; pass --overwrite or choose another --out")
+        if not os.path.exists(os.path.join(out, "config.json")):
+            raise FitError(f"{out}: is not a run folder; --overwrite only replaces a previous run")
+        if not quiet:
+            print(f"replacing the previous demo run in {out}")
         shutil.rmtree(out)
     rec_path = os.path.join(os.path.dirname(os.path.abspath(out)), os.path.basename(out) + "-recording")
     if os.path.exists(rec_path):
