@@ -37,6 +37,8 @@ def run_demo(out: str = "runs/demo", seconds: float = 150.0, arch: str = "auto",
         shutil.rmtree(out)
     rec_path = os.path.join(os.path.dirname(os.path.abspath(out)), os.path.basename(out) + "-recording")
     if os.path.exists(rec_path):
+        if not _is_synthetic_recording(rec_path):
+            raise FitError(f"{rec_path}: exists and is not a synthetic recording the demo made; move it away")
         shutil.rmtree(rec_path)
     say = (lambda *a: None) if quiet else print
     say(f"[1/4] rendering a {frames}-frame {DEMO['width']}x{DEMO['height']} synthetic tabletop recording -> {rec_path}")
@@ -69,6 +71,13 @@ def run_demo(out: str = "runs/demo", seconds: float = 150.0, arch: str = "auto",
     return summary
 
 
+def _is_synthetic_recording(path: str) -> bool:
+    try:
+        return "synthetic" in json.load(open(os.path.join(path, "meta.json")))
+    except (OSError, ValueError):
+        return False
+
+
 def pipeline_results(run, rec, pipeline):
     written = [pipeline.write_flow_file(run, rec, full_res=False)]
     pts, qf, lab = pipeline.default_track_queries(run, rec)
@@ -90,5 +99,6 @@ def _headline(m: dict) -> dict:
     f = m["flow"]
     out = {k: float(f[k]) for k in ("epe", "epe_dynamic", "epe_static", "rel_dynamic") if k in f}
     if "tracks" in m:
-        out.update({k: float(v) for k, v in m["tracks"].items() if k.startswith("track_") and isinstance(v, (int, float))})
+        out.update({k: float(m["tracks"][k]) for k in ("track_apd", "track_median_error", "track_within_2cm_last")
+                    if k in m["tracks"]})
     return out
