@@ -81,7 +81,12 @@ class FitConfig:
     def field_config(self) -> dict:
         if self.field == "mlp":
             return {"kind": "mlp", "depth": self.depth, "width": self.width, **self.field_options}
-        return {"kind": self.field, **self.field_options}
+        opts = dict(self.field_options)
+        if self.field == "grid" and self.preset == "lidar" and self.scale is None:
+            # finer than the tabletop default (2.8, 1.4, 0.7 model units): chosen on the shared
+            # Argoverse 2 pair (BENCHMARKS.md), where it lowered dynamic normalised EPE 0.422 -> 0.410
+            opts.setdefault("cells", [2.0, 1.0, 0.5])
+        return {"kind": self.field, **opts}
 
     def as_dict(self) -> dict:
         d = asdict(self)
