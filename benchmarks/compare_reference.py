@@ -63,7 +63,7 @@ def evaluate(field, units, P, F, N, dyn_thresh=0.002):
             "rel_dynamic": float((e[dyn] / s[dyn]).mean())}
 
 
-def run_ours(P, pixels, F, variant, max_steps, max_seconds, eval_every, depth, arch, seed=0, min_steps=0):
+def run_ours(P, pixels, F, variant, max_seconds, eval_every, depth, arch, seed=0, min_steps=0):
     from taichi_flow import runtime
     from taichi_flow.fit_loop import FitConfig, fit
     from taichi_flow.sequence import Sequence
@@ -154,7 +154,7 @@ def main():
             logs["reference"] = run_reference(a.reference_python, rec, a.points, more, a.eval_every, a.depth)
     for v in a.variants.split(","):
         # each of ours runs until the larger of the step count and the budget is covered
-        logs[v] = run_ours(P, pixels, F, v, None, max_seconds, a.eval_every, a.depth, a.arch, min_steps=max_steps)
+        logs[v] = run_ours(P, pixels, F, v, max_seconds, a.eval_every, a.depth, a.arch, min_steps=max_steps)
     table = {"recording": rec, "points_per_frame": a.points, "frames": len(P), "depth": a.depth, "runs": {}}
     target = min(r["epe_dynamic"] for r in logs["reference"]) if "reference" in logs else None
     for name, log in logs.items():

@@ -18,9 +18,9 @@ def evaluate_rgbd(run, recording_path: str, *, with_tracks: bool = True, substep
     rec = capture.open(recording_path)
     gt = M.load_gt(recording_path)
     T = run.num_frames
-    if len(rec) != T + int(run.sequence.meta.get("frame_offset", 0)) and len(rec) < T:
-        raise ValueError(f"{recording_path}: has {len(rec)} frames, the run was fitted on {T}")
     off = int(run.sequence.meta.get("frame_offset", 0))
+    if len(rec) < off + T:
+        raise ValueError(f"{recording_path}: has {len(rec)} frames, the run was fitted on frames {off}..{off + T - 1}")
     K = run.sequence.intrinsics if run.sequence.intrinsics is not None else rec.intrinsics.K
     drange = tuple(run.sequence.meta.get("preprocessing", {}).get("depth_range", (0.0, np.inf)))
     preds, gts, labels, frame_ids = [], [], [], []
