@@ -49,6 +49,15 @@ def cmd_synth(a):
           f"({time.perf_counter() - t0:.1f} s): color/, depth/, camera_intrinsic.json, meta.json, gt/")
 
 
+DEFAULT_MAX_POINTS = {"tabletop": 6000, "lidar": None}  # per frame; what the reference samples
+
+
+def _max_points(a):
+    if a.max_points is None:
+        return DEFAULT_MAX_POINTS[a.preset]
+    return a.max_points or None  # 0 = every point
+
+
 def _fit_config(a):
     from taichi_flow.fit_loop import FitConfig
     from taichi_flow.objective import ObjectiveConfig
@@ -63,7 +72,7 @@ def _fit_config(a):
         except json.JSONDecodeError:
             opts[k] = v
     return FitConfig(preset=a.preset, scale=a.scale, field=a.field, depth=a.depth, epochs=a.epochs, field_options=opts, patience=a.patience,
-                     max_steps=a.max_steps, max_seconds=a.max_seconds, max_points=a.max_points, seed=a.seed,
+                     max_steps=a.max_steps, max_seconds=a.max_seconds, max_points=_max_points(a), seed=a.seed,
                      arch=a.arch, lr=a.lr, lr_schedule=a.lr_schedule, objective=obj, use_poses=a.use_poses,
                      progress=not a.quiet)
 
@@ -272,7 +281,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--patience", type=int, default=150, help="early stopping: epochs without improvement (default 150)")
     s.add_argument("--max-steps", type=int, default=None, help="stop after this many optimiser steps")
     s.add_argument("--max-seconds", type=float, default=None, help="stop after this much wall-clock time")
-    s.add_argument("--max-points", type=int, default=None, help="seeded cap on points per frame")
+    s.add_argument("--max-points", type=int, default=None,
+                   help="seeded cap on points per frame (default: 6000 for tabletop, none for lidar; 0 = no cap)")
     s.add_argument("--voxel", type=float, default=None, help="voxel size in metres for RGB-D input (0 = off)")
     s.add_argument("--remove-plane", action="store_true", help="remove the table plane (RANSAC)")
     s.add_argument("--depth-range", type=float, nargs=2, metavar=("MIN", "MAX"), default=None,
