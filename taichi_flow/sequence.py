@@ -181,34 +181,36 @@ def default_mode(path: str, directory: bool = False) -> None:
     os.chmod(path, (0o777 if directory else 0o666) & ~umask)
 
 
-def atomic_savez(path: str, arrays: dict) -> None:
-    """np.savez to a temp file in the same folder, then rename: never a half-written file."""
+def atomic_write(path: str, write, suffix: str = "") -> None:
+    """Write a file through ``write(tmp_path)`` into a temp file in the same folder, then rename
+    it onto ``path``: readers never see a half-written file, and a failure leaves none behind.
+    ``suffix`` keeps the extension for writers that choose the format by it (Open3D)."""
     path = os.fspath(path)
     d = os.path.dirname(os.path.abspath(path))
     os.makedirs(d, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".npz", dir=d)
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=suffix, dir=d)
+    os.close(fd)
     try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, **arrays)
+        write(tmp)
         default_mode(tmp)
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+def atomic_savez(path: str, arrays: dict) -> None:
+    """np.savez, atomically (``atomic_write``)."""
+    def write(tmp):
+        with open(tmp, "wb") as f:
+            np.savez(f, **arrays)
+    atomic_write(path, write, ".npz")
 
 
 def atomic_write_text(path: str, text: str) -> None:
-    path = os.fspath(path)
-    d = os.path.dirname(os.path.abspath(path))
-    os.makedirs(d, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=d)
-    try:
-        with os.fdopen(fd, "w") as f:
+    """A text file, atomically (``atomic_write``)."""
+    def write(tmp):
+        with open(tmp, "w") as f:
             f.write(text)
-        default_mode(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    atomic_write(path, write)

@@ -14,12 +14,11 @@ into one field evaluation, whatever their query frame.
 from __future__ import annotations
 
 import os
-import tempfile
 
 import numpy as np
 
 from .query import check_depth_K, check_poses, from_common, to_common, valid_depth_mask
-from .sequence import atomic_savez, default_mode
+from .sequence import atomic_savez, atomic_write
 from .units import Units, time_feature
 
 SUBSTEPS = (1, 2, 4, 8)
@@ -262,16 +261,9 @@ def write_ply_frames(folder, points, visible, *, prefix: str = "tracks_") -> lis
         col = np.where(vis[i][:, None], base, 0.5)
         pc.colors = o3d.utility.Vector3dVector(col)
         path = os.path.join(folder, f"{prefix}{i:06d}.ply")
-        fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".ply", dir=folder)  # .ply: Open3D picks the format
-        os.close(fd)
-        try:
+        def write(tmp, pc=pc, path=path):
             if not o3d.io.write_point_cloud(tmp, pc, write_ascii=False):
                 raise OSError(f"{path}: Open3D could not write the point cloud")
-            default_mode(tmp)
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
+        atomic_write(path, write, ".ply")  # .ply: Open3D picks the format by the extension
         paths.append(path)
     return paths
