@@ -27,3 +27,12 @@ def shared_data(*parts):
     if not os.path.exists(p):
         pytest.skip(f"shared data not found at {p} (tests on real data need ../shared/data)")
     return p
+
+
+@pytest.fixture(scope="session")
+def small_recording(tmp_path_factory):
+    """A 6-frame 160x120 synthetic recording with ground truth, rendered once per session."""
+    from capture import synthetic
+    path = str(tmp_path_factory.mktemp("rec") / "rec")
+    synthetic.render(path, frames=6, width=160, height=120, fps=15.0, seed=3)
+    return path

@@ -2,10 +2,11 @@
 query points) and each prior's gradient against finite differences in float64, the documented
 zero flow outside the stored cells, save/rebuild from state(), and a short fit on a synthetic
 recording that reaches a stated dynamic EPE."""
-import os
 
 import numpy as np
 import pytest
+
+from gt_helpers import dynamic_epe
 
 OPTS = {"cells": [1.0, 0.5], "reach": 1, "margin": 1, "smooth": 0.3, "temporal": 0.2, "decay": 0.05}
 
@@ -248,26 +249,6 @@ def test_bad_input_is_rejected(ti64):
 
 # ---- a fit on a small synthetic recording ------------------------------------------------
 
-@pytest.fixture(scope="module")
-def small_recording(tmp_path_factory):
-    from capture import synthetic
-    path = str(tmp_path_factory.mktemp("rec") / "rec")
-    synthetic.render(path, frames=6, width=160, height=120, fps=15.0, seed=3)
-    return path
-
-
-def _dynamic_epe(field, units, seq, rec_path):
-    """Mean EPE (m) of one forward step on points moving >= 2 mm/frame (renderer's exact GT)."""
-    from taichi_flow.units import time_feature
-    errs = []
-    T = len(seq)
-    for i in range(T - 1):
-        g = np.load(os.path.join(rec_path, "gt", f"flow_{i:06d}.npy"))[seq.pixels[i][:, 0], seq.pixels[i][:, 1]]
-        pred = field.evaluate(units.to_model(seq.points[i]), time_feature(i, T), +1.0) / units.scale
-        ok = np.isfinite(g).all(1) & (np.linalg.norm(g, axis=1) >= 0.002)
-        errs.append(np.linalg.norm(pred[ok] - g[ok], axis=1))
-    return float(np.concatenate(errs).mean())
-
 
 class _Zero:
     def evaluate(self, x, t, d):
@@ -284,8 +265,8 @@ def test_grid_fit_reaches_dynamic_epe(ti32, small_recording, tmp_path):
     seq = cap_points(capture.open(small_recording).to_sequence(), 1500, 0)
     cfg = FitConfig(field="grid", max_steps=150, progress=False, arch="cpu")
     res = fit(seq, cfg, out=str(tmp_path / "run"))
-    epe0 = _dynamic_epe(_Zero(), res.units, res.sequence, small_recording)
-    epe = _dynamic_epe(res.field, res.units, res.sequence, small_recording)
+    epe0 = dynamic_epe(_Zero(), res.units, res.sequence, small_recording)
+    epe = dynamic_epe(res.field, res.units, res.sequence, small_recording)
     assert epe < 0.65 * epe0, (epe, epe0)
     assert res.history["epoch_cost"][-1] < res.history["epoch_cost"][0]  # priors included: they start at 0
     field, units, _ = load_field(str(tmp_path / "run" / "field.npz"))

@@ -6,33 +6,13 @@ import os
 import numpy as np
 import pytest
 
-
-@pytest.fixture(scope="module")
-def small_recording(tmp_path_factory):
-    from capture import synthetic
-    path = str(tmp_path_factory.mktemp("rec") / "rec")
-    synthetic.render(path, frames=6, width=160, height=120, fps=15.0, seed=3)
-    return path
+from gt_helpers import dynamic_epe
 
 
 def _sequence(path, n=400):
     import capture
     from taichi_flow.fit_loop import cap_points
     return cap_points(capture.open(path).to_sequence(), n, 0)
-
-
-def _dynamic_epe(field, units, seq, rec_path):
-    """EPE (m) of one forward step at the fitted points, on points moving >= 2 mm/frame (GT
-    flow read at each point's source pixel: the renderer's exact ground truth)."""
-    errs = []
-    T = len(seq)
-    from taichi_flow.units import time_feature
-    for i in range(T - 1):
-        g = np.load(os.path.join(rec_path, "gt", f"flow_{i:06d}.npy"))[seq.pixels[i][:, 0], seq.pixels[i][:, 1]]
-        pred = field.evaluate(units.to_model(seq.points[i]), time_feature(i, T), +1.0) / units.scale
-        ok = np.isfinite(g).all(1) & (np.linalg.norm(g, axis=1) >= 0.002)
-        errs.append(np.linalg.norm(pred[ok] - g[ok], axis=1))
-    return float(np.concatenate(errs).mean())
 
 
 def test_short_fit_lowers_cost_and_dynamic_epe(ti32, small_recording, tmp_path):
@@ -43,9 +23,9 @@ def test_short_fit_lowers_cost_and_dynamic_epe(ti32, small_recording, tmp_path):
     cfg = FitConfig(max_steps=60, progress=False, arch="cpu", depth=4)
     untrained = make_field(cfg.field_config(), seed=cfg.seed)
     units = Units(scale=35.0)
-    epe0 = _dynamic_epe(untrained, units, seq, small_recording)
+    epe0 = dynamic_epe(untrained, units, seq, small_recording)
     res = fit(seq, cfg, out=str(tmp_path / "run"))
-    epe1 = _dynamic_epe(res.field, res.units, res.sequence, small_recording)
+    epe1 = dynamic_epe(res.field, res.units, res.sequence, small_recording)
     costs = res.history["epoch_cost"]
     assert len(costs) >= 10
     # Measured (60 steps, depth 4, 400 points/frame): epoch cost 24.5 -> 23.4 (most of it is the
