@@ -77,24 +77,6 @@ def _fit_config(a):
                      progress=not a.quiet)
 
 
-def _results(run, recording, *, full_res, rrd, gt, quiet):
-    from taichi_flow import pipeline
-    from taichi_flow.metrics import format_table
-    written = [pipeline.write_flow_file(run, recording, full_res=full_res)]
-    pts, qf, lab = pipeline.default_track_queries(run, recording)
-    written.append(pipeline.write_tracks_file(run, pts, qf, label=lab, recording=recording))
-    metrics = None
-    gt_path = gt or (recording.path if recording is not None and getattr(recording, "has_gt", False) else None)
-    if gt_path:
-        metrics = pipeline.write_metrics_file(run, gt_path)
-        written.append(run.file("metrics.json"))
-    if rrd:
-        written.append(pipeline.write_rrd(run, recording))
-    if metrics and not quiet:
-        print(format_table(metrics))
-    return written, metrics
-
-
 def cmd_fit(a):
     import taichi_flow
     from taichi_flow import pipeline
@@ -110,7 +92,11 @@ def cmd_fit(a):
     if a.no_results:
         return
     run = taichi_flow.load_run(a.out)
-    written, _ = _results(run, rec, full_res=a.full_res, rrd=not a.no_rrd, gt=a.gt, quiet=a.quiet)
+    from taichi_flow.metrics import format_table
+    gt_path = a.gt or (rec.path if rec is not None and getattr(rec, "has_gt", False) else None)
+    written, metrics = pipeline.write_results(run, rec, full_res=a.full_res, rrd=not a.no_rrd, gt_path=gt_path)
+    if metrics and not a.quiet:
+        print(format_table(metrics))
     print("wrote " + ", ".join(os.path.relpath(p) for p in [os.path.join(a.out, "field.npz"), *written]))
 
 

@@ -53,7 +53,7 @@ def run_demo(out: str = "runs/demo", seconds: float = 150.0, arch: str = "auto",
     say(f"      {res.steps} steps, {res.history['seconds_per_step']:.3f} s/step, stopped by {res.stop_reason}")
     say("[3/4] flow, tracks, metrics, Rerun recording")
     run = taichi_flow.load_run(out)
-    written, metrics = pipeline_results(run, rec, pipeline)
+    written, metrics = pipeline.write_results(run, rec, gt_path=rec.path)
     untrained_run = _untrained(run, make_field, cfg)
     base = evaluate_run(untrained_run, rec_path, with_tracks=True)
     summary = {"fitted": _headline(metrics), "untrained": _headline(base), "fit_seconds": res.seconds,
@@ -76,16 +76,6 @@ def _is_synthetic_recording(path: str) -> bool:
         return "synthetic" in json.load(open(os.path.join(path, "meta.json")))
     except (OSError, ValueError):
         return False
-
-
-def pipeline_results(run, rec, pipeline):
-    written = [pipeline.write_flow_file(run, rec, full_res=False)]
-    pts, qf, lab = pipeline.default_track_queries(run, rec)
-    written.append(pipeline.write_tracks_file(run, pts, qf, label=lab, recording=rec))
-    metrics = pipeline.write_metrics_file(run, rec.path)
-    written.append(run.file("metrics.json"))
-    written.append(pipeline.write_rrd(run, rec))
-    return written, metrics
 
 
 def _untrained(run, make_field, cfg):

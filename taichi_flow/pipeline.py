@@ -111,5 +111,20 @@ def write_rrd(run, recording=None, path: str | None = None) -> str:
                            history=run.history, recording=recording, labels=labels)
 
 
+def write_results(run, recording=None, *, full_res: bool = False, rrd: bool = True, gt_path: str | None = None):
+    """Everything after the fit: flow.npz, tracks.npz, metrics.json (when ``gt_path`` is given)
+    and recording.rrd. Returns (paths written, metrics or None)."""
+    written = [write_flow_file(run, recording, full_res=full_res)]
+    pts, qf, lab = default_track_queries(run, recording)
+    written.append(write_tracks_file(run, pts, qf, label=lab, recording=recording))
+    metrics = None
+    if gt_path:
+        metrics = write_metrics_file(run, gt_path)
+        written.append(run.file("metrics.json"))
+    if rrd:
+        written.append(write_rrd(run, recording))
+    return written, metrics
+
+
 def save_json(path: str, obj) -> None:
     atomic_write_text(path, json.dumps(obj, indent=1, default=float))
