@@ -11,6 +11,15 @@ dynamic EPE. Seconds include the periodic evaluations on both sides (as the refe
 
   python benchmarks/compare_reference.py --reference-python /tmp/ref/bin/python \\
       --steps 250,1000 --budgets 120,600 --points 6000 --out bench.json
+
+A long reference fit (hours) can be run once, on its own, and reused: ``--reference-log`` reads
+its records instead of running it; with ``--reference-python`` a short timing run restates its
+seconds as step x (seconds per step measured in this invocation), evaluations excluded:
+
+  python ../shared/reference/eulerflow_torch.py REC --points 3000 --steps 5000 --eval-every 100 \\
+      > ref_long.log
+  python benchmarks/compare_reference.py --recording REC --points 3000 --reference-log ref_long.log \\
+      --reference-python /tmp/ref/bin/python --variants grid --steps 250,1000 --budgets 60,300
 """
 import argparse
 import json
@@ -106,6 +115,25 @@ def run_reference(python, rec, points, max_steps, eval_every, depth):
         return json.load(open(out))
 
 
+def load_reference_log(path):
+    """The per-evaluation records of an earlier reference run: its --out file (a JSON list) or
+    its stdout (one JSON object per line; a run stopped early still has its lines)."""
+    try:
+        text = open(path).read()
+    except OSError as e:
+        sys.exit(f"compare_reference: cannot read --reference-log {path}: {e.strerror}")
+    try:
+        log = json.loads(text)
+    except json.JSONDecodeError:
+        try:
+            log = [json.loads(line) for line in text.splitlines() if line.strip().startswith("{")]
+        except json.JSONDecodeError as e:
+            sys.exit(f"compare_reference: {path} is neither a JSON list nor JSON lines: {e}")
+    if not isinstance(log, list) or not log or not all("step" in r and "epe_dynamic" in r for r in log):
+        sys.exit(f"compare_reference: {path} holds no reference records (step, epe_dynamic, ...)")
+    return log
+
+
 def at_step(log, s):
     c = [r for r in log if r["step"] <= s]
     return c[-1] if c and c[-1]["step"] == s else None
@@ -134,6 +162,12 @@ def main():
     ap.add_argument("--arch", default="cpu")
     ap.add_argument("--variants", default="faithful,fast,grid")
     ap.add_argument("--reference-python", default=None, help="python of a venv with torch (omit: ours only)")
+    ap.add_argument("--reference-log", default=None,
+                    help="records of an earlier reference run on the same recording and points (e.g. a long "
+                         "fit, its --out file or stdout), used instead of running it here; with "
+                         "--reference-python, a short timing run here gives its seconds per step and the "
+                         "log's seconds are restated as step x that (the log may come from a loaded machine)")
+    ap.add_argument("--reference-timing-steps", type=int, default=100)
     ap.add_argument("--out", default=None)
     a = ap.parse_args()
     steps = [int(s) for s in a.steps.split(",")]
@@ -146,7 +180,20 @@ def main():
     F, _ = gt_at_points(rec, pixels)
     max_steps, max_seconds = max(steps), max(budgets)
     logs = {}
-    if a.reference_python:
+    ref_note = None
+    if a.reference_log:
+        logs["reference"] = load_reference_log(a.reference_log)
+        if a.reference_python:
+            timing = run_reference(a.reference_python, rec, a.points, a.reference_timing_steps,
+                                   a.reference_timing_steps, a.depth)
+            spt = timing[-1]["seconds"] / timing[-1]["step"]
+            logs["reference"] = [{**r, "logged_seconds": r["seconds"], "seconds": r["step"] * spt}
+                                 for r in logs["reference"]]
+            ref_note = (f"reference records from {a.reference_log}; seconds = step x {spt:.4f} s/step "
+                        f"(a {a.reference_timing_steps}-step timing run in this invocation)")
+        else:
+            ref_note = f"reference records from {a.reference_log}; seconds as logged there"
+    elif a.reference_python:
         logs["reference"] = run_reference(a.reference_python, rec, a.points, max_steps, a.eval_every, a.depth)
         ref_spt = logs["reference"][-1]["seconds"] / logs["reference"][-1]["step"]
         if max_seconds / ref_spt > max_steps:  # the reference must also cover the longest budget
@@ -156,6 +203,8 @@ def main():
         # each of ours runs until the larger of the step count and the budget is covered
         logs[v] = run_ours(P, pixels, F, v, max_seconds, a.eval_every, a.depth, a.arch, min_steps=max_steps)
     table = {"recording": rec, "points_per_frame": a.points, "frames": len(P), "depth": a.depth, "runs": {}}
+    if ref_note:
+        table["reference_note"] = ref_note
     target = min(r["epe_dynamic"] for r in logs["reference"]) if "reference" in logs else None
     for name, log in logs.items():
         last = log[-1]
@@ -167,7 +216,9 @@ def main():
             row[f"at_{int(b)}_s"] = at_time(log, b)
         if target is not None:
             row["seconds_to_reference_best"] = time_to(log, target)
-        row["best_epe_dynamic"] = min(r["epe_dynamic"] for r in log)
+        best = min(log, key=lambda r: r["epe_dynamic"])
+        row["best_epe_dynamic"] = best["epe_dynamic"]
+        row["best_at_step"] = best["step"]
         table["runs"][name] = row
     if target is not None:
         table["reference_best_epe_dynamic"] = target
@@ -196,6 +247,11 @@ def print_table(t, steps, budgets):
         tt = r.get("seconds_to_reference_best")
         print(f"{name:10s} " + " ".join(f"{c:>26s}" for c in cells) + f"  {'-' if tt is None else f'{tt:.0f} s'}")
     print("(EPE in mm; rel = mean EPE/|GT| on dynamic points)")
+    if "reference_best_epe_dynamic" in t:
+        print(f"reference best dynamic EPE {t['reference_best_epe_dynamic'] * 1000:.2f} mm at step "
+              f"{t['runs']['reference']['best_at_step']}")
+    if t.get("reference_note"):
+        print(t["reference_note"])
 
 
 if __name__ == "__main__":

@@ -45,7 +45,8 @@ def init(arch: str = "auto", fp: int = 32, *, threads: int | None = None, debug:
         log.warning("CUDA was asked for but is not available: running on the CPU")
     elif arch == "auto" and used == "cpu":
         log.info("no CUDA device: running on the CPU")
-    _state = {"request": want, "arch": used, "fp": fp}
+    _state = {"request": want, "arch": used, "fp": fp,
+              "cpu_threads": int(ti.lang.impl.current_cfg().cpu_max_num_threads)}
     return info()
 
 
@@ -73,7 +74,8 @@ def ensure(arch: str = "auto", fp: int = 32) -> dict:
 def info() -> dict:
     if _state is None:
         raise RuntimeError("taichi_flow.runtime.init() has not been called")
-    return {"arch": _state["arch"], "fp": _state["fp"], "taichi": ".".join(map(str, ti.__version__))}
+    return {"arch": _state["arch"], "fp": _state["fp"], "cpu_threads": _state["cpu_threads"],
+            "taichi": ".".join(map(str, ti.__version__))}
 
 
 def real():

@@ -165,7 +165,10 @@ def test_regularizer_values_and_gradients(ti64):
         assert r0 > 0
         grad = g.grads.to_numpy()
         v = rng.normal(size=p0.shape)
-        eps = 1e-5
+        # every prior is exactly quadratic in the parameters, so a central difference has no
+        # truncation error at any step: a large step keeps the rounding of the values (which
+        # reach ~1e7 with the gain squared) far below the tolerance
+        eps = 1e-2
         vals = []
         for s in (+1, -1):
             g.load_params(p0 + s * eps * v)

@@ -26,10 +26,14 @@ Lookup: an open-addressing hash (linear probing, load <= 0.5) over ndarrays, key
 gives a row of a (M, 8) table of the cell's corner vertex ids (-1 where a corner is not stored),
 so a query costs one probe per level and frame instead of eight. Every cell with at least one
 stored corner is in the table, which makes the cell lookup equal to the per-vertex rule above.
+A saved evaluation keeps its query points and the cell row it found per level and frame
+(written by the forward in the same launch), so the backward makes no hash probes.
 Memory: 6 parameters per stored vertex plus the tables, proportional to the occupied cells
-(never to the bounding box). The parameter gradient is scattered with atomic adds; on the CPU
-the backward's point loop runs on one thread, where Taichi demotes them to plain adds (measured
-about 2x faster than float CAS atomics on 2 cores); on CUDA it runs in parallel.
+(never to the bounding box). The parameter gradient is a scatter: on CUDA with atomic adds; on
+the CPU (where float atomics are CAS loops, measured about 2x slower than plain adds on 2
+cores) each thread takes a run of the points and adds into a buffer of its own (thread 0 into
+``grads``), and the buffers are folded into ``grads`` over the parameters of the frames the
+evaluation touched: 6 V reals per extra thread.
 
 Priors (``regularizer()``, value returned, gradient ADDED into ``grads``), all means over the
 observed points per frame ``n_ref`` so that they weigh like the Chamfer terms (which are means):
@@ -44,6 +48,7 @@ directions d included. Weights are dimensionless multipliers of these model-unit
 Parameter layout: params[(v * 2 + dir) * 3 + c], dir 0 for d = +1 and 1 for d = -1.
 """
 
+import functools
 import math
 
 import numpy as np
@@ -115,70 +120,39 @@ def _lookup(keys: ti.template(), vals: ti.template(), mask, fl, i, j, k):
 
 # ---- kernels -------------------------------------------------------------------------------
 
-@ti.kernel
-def _forward(x: ti.types.ndarray(ndim=2),  # (N, 3) real, model units
-             out: ti.types.ndarray(ndim=2),  # (N, 3) real, model units per frame
-             params: ti.types.ndarray(ndim=1),  # (6 V,) real
-             keys: ti.types.ndarray(ndim=1),  # (C,) i64 hash keys of cells, -1 empty
-             vals: ti.types.ndarray(ndim=1),  # (C,) i32 row in cellv
-             cellv: ti.types.ndarray(ndim=2),  # (M, 8) i32 corner vertex ids, -1 not stored
-             inv_cells: ti.types.ndarray(ndim=1),  # (L,) real, 1 / cell size
-             o0: float, o1: float, o2: float,  # grid origin, model units
-             mask: ti.i32, L: ti.i32, fl0: ti.i32, w0: float, fl1: ti.i32, w1: float,
-             dofs: ti.i32, gain: float):
-    for n in range(x.shape[0]):
-        acc = ti.Vector([0.0, 0.0, 0.0])
-        for l in range(L):
-            ih = inv_cells[l]
-            q = ti.Vector([(x[n, 0] - o0) * ih, (x[n, 1] - o1) * ih, (x[n, 2] - o2) * ih])
-            b = ti.floor(q)
-            f = q - b
-            bi = ti.cast(b, ti.i32)
-            for s in ti.static(range(2)):
-                ws = w0 if s == 0 else w1
-                fl = (fl0 if s == 0 else fl1) + l
-                r = -1
-                if ws != 0.0:
-                    r = _lookup(keys, vals, mask, fl, bi[0], bi[1], bi[2])
-                if r >= 0:
-                    for c in ti.static(range(8)):
-                        a0, a1, a2 = c & 1, (c >> 1) & 1, (c >> 2) & 1
-                        wt = (f[0] if a0 else 1.0 - f[0]) * (f[1] if a1 else 1.0 - f[1]) * \
-                             (f[2] if a2 else 1.0 - f[2])
-                        v = cellv[r, c]
-                        if v >= 0:
-                            p = v * 6 + dofs
-                            acc += ws * wt * ti.Vector([params[p], params[p + 1], params[p + 2]])
-        for k in ti.static(range(3)):
-            out[n, k] = gain * acc[k]
+@ti.func
+def _cell_of(x: ti.template(), n, o0, o1, o2, ih):
+    """Point n of x in cells of side 1 / ih from the origin: (the cell's low corner, floored,
+    and the fractional position inside it), both vectors in cell units."""
+    q = ti.Vector([(x[n, 0] - o0) * ih, (x[n, 1] - o1) * ih, (x[n, 2] - o2) * ih])
+    b = ti.floor(q)
+    return b, q - b
 
 
-def _make_backward(serial: bool):
-    """The backward kernel; ``serial`` runs its point loop on one thread, where Taichi demotes the
-    scatter's atomic adds to plain ones: on the CPU (CAS-loop float atomics) that measured about 3x
-    faster than the parallel loop on 2 cores; on CUDA the loop stays parallel."""
+@functools.lru_cache(maxsize=None)
+def _make_forward(save: bool, L: int):
+    """The forward kernel; with ``save`` it also writes the tape in the same launch: the query
+    points (N, 3) and, per point, the cell-table row found at every level and frame (N, 2L),
+    -1 where none, so that the backward needs no hash probes."""
 
     @ti.kernel
-    def _backward(x: ti.types.ndarray(ndim=2),  # (N, 3) real, the saved query points
-                  g_out: ti.types.ndarray(ndim=2),  # (N, 3) real, dC/d out
-                  params: ti.types.ndarray(ndim=1), grads: ti.types.ndarray(ndim=1),  # (6 V,)
-                  grad_x: ti.types.ndarray(ndim=2),  # (N, 3) real, ADDED into when want_x
-                  want_x: ti.i32,
-                  keys: ti.types.ndarray(ndim=1), vals: ti.types.ndarray(ndim=1),
-                  cellv: ti.types.ndarray(ndim=2),
-                  inv_cells: ti.types.ndarray(ndim=1),
-                  o0: float, o1: float, o2: float,
-                  mask: ti.i32, L: ti.i32, fl0: ti.i32, w0: float, fl1: ti.i32, w1: float,
-                  dofs: ti.i32, gain: float):
-        ti.loop_config(serialize=serial)
+    def _forward(x: ti.types.ndarray(ndim=2),  # (N, 3) real, model units
+                 out: ti.types.ndarray(ndim=2),  # (N, 3) real, model units per frame
+                 params: ti.types.ndarray(ndim=1),  # (6 V,) real
+                 keys: ti.types.ndarray(ndim=1),  # (C,) i64 hash keys of cells, -1 empty
+                 vals: ti.types.ndarray(ndim=1),  # (C,) i32 row in cellv
+                 cellv: ti.types.ndarray(ndim=2),  # (M, 8) i32 corner vertex ids, -1 not stored
+                 inv_cells: ti.types.ndarray(ndim=1),  # (L,) real, 1 / cell size
+                 xs: ti.types.ndarray(ndim=2),  # (N, 3) real: out, the saved queries (save)
+                 rows: ti.types.ndarray(ndim=2),  # (N, 2L) i32: out, the saved cell rows (save)
+                 o0: float, o1: float, o2: float,  # grid origin, model units
+                 mask: ti.i32, fl0: ti.i32, w0: float, fl1: ti.i32, w1: float,
+                 dofs: ti.i32, gain: float):
         for n in range(x.shape[0]):
-            go = gain * ti.Vector([g_out[n, 0], g_out[n, 1], g_out[n, 2]])
-            gx = ti.Vector([0.0, 0.0, 0.0])
-            for l in range(L):
+            acc = ti.Vector([0.0, 0.0, 0.0])
+            for l in ti.static(range(L)):
                 ih = inv_cells[l]
-                q = ti.Vector([(x[n, 0] - o0) * ih, (x[n, 1] - o1) * ih, (x[n, 2] - o2) * ih])
-                b = ti.floor(q)
-                f = q - b
+                b, f = _cell_of(x, n, o0, o1, o2, ih)
                 bi = ti.cast(b, ti.i32)
                 for s in ti.static(range(2)):
                     ws = w0 if s == 0 else w1
@@ -186,39 +160,117 @@ def _make_backward(serial: bool):
                     r = -1
                     if ws != 0.0:
                         r = _lookup(keys, vals, mask, fl, bi[0], bi[1], bi[2])
+                    if ti.static(save):
+                        rows[n, 2 * l + s] = r
                     if r >= 0:
                         for c in ti.static(range(8)):
                             a0, a1, a2 = c & 1, (c >> 1) & 1, (c >> 2) & 1
-                            e0 = f[0] if a0 else 1.0 - f[0]
-                            e1 = f[1] if a1 else 1.0 - f[1]
-                            e2 = f[2] if a2 else 1.0 - f[2]
+                            wt = (f[0] if a0 else 1.0 - f[0]) * (f[1] if a1 else 1.0 - f[1]) * \
+                                 (f[2] if a2 else 1.0 - f[2])
                             v = cellv[r, c]
                             if v >= 0:
                                 p = v * 6 + dofs
-                                wt = ws * e0 * e1 * e2
-                                for k in ti.static(range(3)):
-                                    ti.atomic_add(grads[p + k], wt * go[k])
-                                if want_x:
-                                    dot = go[0] * params[p] + go[1] * params[p + 1] + go[2] * params[p + 2]
-                                    s0 = 1.0 if a0 else -1.0
-                                    s1 = 1.0 if a1 else -1.0
-                                    s2 = 1.0 if a2 else -1.0
-                                    gx += ws * dot * ih * ti.Vector([s0 * e1 * e2, e0 * s1 * e2, e0 * e1 * s2])
-            if want_x:
-                for k in ti.static(range(3)):
-                    grad_x[n, k] += gx[k]
+                                acc += ws * wt * ti.Vector([params[p], params[p + 1], params[p + 2]])
+            for k in ti.static(range(3)):
+                out[n, k] = gain * acc[k]
+                if ti.static(save):
+                    xs[n, k] = x[n, k]
+
+    return _forward
+
+
+@ti.func
+def _backward_point(n, x: ti.template(), rows: ti.template(), g_out: ti.template(), params: ti.template(),
+                    grads: ti.template(), part: ti.template(), ch, grad_x: ti.template(), want_x,
+                    cellv: ti.template(), inv_cells: ti.template(), o0, o1, o2, w0, w1, dofs, gain,
+                    L: ti.template(), atomic: ti.template()):
+    """The backward of one query point n: the parameter gradient goes into ``grads`` with
+    atomic adds (``atomic``) or, for run ``ch``, with plain adds into ``grads`` (ch = 0) or
+    ``part[ch - 1]``; grad_x[n] += the gradient with respect to the point when want_x."""
+    go = gain * ti.Vector([g_out[n, 0], g_out[n, 1], g_out[n, 2]])
+    gx = ti.Vector([0.0, 0.0, 0.0])
+    for l in ti.static(range(L)):
+        ih = inv_cells[l]
+        b, f = _cell_of(x, n, o0, o1, o2, ih)
+        for s in ti.static(range(2)):
+            ws = w0 if s == 0 else w1
+            r = rows[n, 2 * l + s]
+            if r >= 0:
+                for c in ti.static(range(8)):
+                    a0, a1, a2 = c & 1, (c >> 1) & 1, (c >> 2) & 1
+                    e0 = f[0] if a0 else 1.0 - f[0]
+                    e1 = f[1] if a1 else 1.0 - f[1]
+                    e2 = f[2] if a2 else 1.0 - f[2]
+                    v = cellv[r, c]
+                    if v >= 0:
+                        p = v * 6 + dofs
+                        wt = ws * e0 * e1 * e2
+                        for k in ti.static(range(3)):
+                            val = wt * go[k]
+                            if ti.static(atomic):
+                                ti.atomic_add(grads[p + k], val)
+                            elif ch == 0:
+                                grads[p + k] = grads[p + k] + val
+                            else:
+                                part[ch - 1, p + k] = part[ch - 1, p + k] + val
+                        if want_x:
+                            dot = go[0] * params[p] + go[1] * params[p + 1] + go[2] * params[p + 2]
+                            s0 = 1.0 if a0 else -1.0
+                            s1 = 1.0 if a1 else -1.0
+                            s2 = 1.0 if a2 else -1.0
+                            gx += ws * dot * ih * ti.Vector([s0 * e1 * e2, e0 * s1 * e2, e0 * e1 * s2])
+    if want_x:
+        for k in ti.static(range(3)):
+            grad_x[n, k] += gx[k]
+
+
+_CPU_TASK_ITEMS = 512  # Taichi's smallest CPU task (iterations of a parallel loop), as in mlp.py
+
+
+@functools.lru_cache(maxsize=None)
+def _make_backward(L: int, chunks: int):
+    """The backward kernel, reading the cell rows the forward saved (no hash probes).
+
+    ``chunks == 0`` (CUDA): one thread per point, the parameter gradient scattered with atomic
+    adds. ``chunks >= 1`` (CPU): the points are cut into ``chunks`` runs, one per CPU thread,
+    each run adding with plain loads and stores (float atomics are CAS loops on the CPU) into
+    its own buffer: run 0 straight into ``grads``, run c into ``part[c - 1]``; a second loop
+    then folds ``part`` into ``grads`` over the parameters [p_lo, p_hi) of the frames this
+    evaluation touched (the only ones it can have written) and zeroes it again."""
+
+    @ti.kernel
+    def _backward(x: ti.types.ndarray(ndim=2),  # (N, 3) real, the saved query points
+                  rows: ti.types.ndarray(ndim=2),  # (N, 2L) i32, the saved cell rows
+                  g_out: ti.types.ndarray(ndim=2),  # (N, 3) real, dC/d out
+                  params: ti.types.ndarray(ndim=1), grads: ti.types.ndarray(ndim=1),  # (6 V,)
+                  part: ti.types.ndarray(ndim=2),  # (chunks - 1, 6 V) real, zero between calls (CPU)
+                  grad_x: ti.types.ndarray(ndim=2),  # (N, 3) real, ADDED into when want_x
+                  want_x: ti.i32,
+                  cellv: ti.types.ndarray(ndim=2),
+                  inv_cells: ti.types.ndarray(ndim=1),
+                  o0: float, o1: float, o2: float,
+                  w0: float, w1: float, dofs: ti.i32, gain: float, p_lo: ti.i32, p_hi: ti.i32):
+        npts = x.shape[0]
+        if ti.static(chunks == 0):
+            for n in range(npts):
+                _backward_point(n, x, rows, g_out, params, grads, part, 0, grad_x, want_x, cellv, inv_cells,
+                                o0, o1, o2, w0, w1, dofs, gain, L, True)
+        else:
+            per = (npts + chunks - 1) // chunks
+            for ch, lane in ti.ndrange(chunks, _CPU_TASK_ITEMS):  # one task per run, see mlp.py
+                if lane == 0:
+                    for n in range(ch * per, ti.min(ch * per + per, npts)):
+                        _backward_point(n, x, rows, g_out, params, grads, part, ch, grad_x, want_x, cellv,
+                                        inv_cells, o0, o1, o2, w0, w1, dofs, gain, L, False)
+            if ti.static(chunks > 1):
+                for p in range(p_lo, p_hi):
+                    s = 0.0
+                    for c in ti.static(range(chunks - 1)):
+                        s += part[c, p]
+                        part[c, p] = 0.0
+                    grads[p] += s
 
     return _backward
-
-
-_BACKWARD = {}  # serial? -> kernel, made on first use
-
-
-def _backward_kernel():
-    serial = runtime.info()["arch"] == "cpu"
-    if serial not in _BACKWARD:
-        _BACKWARD[serial] = _make_backward(serial)
-    return _BACKWARD[serial]
 
 
 @ti.kernel
@@ -235,19 +287,19 @@ def _prior(nbr: ti.types.ndarray(ndim=2),  # (V, 8) i32: -x +x -y +y -z +z neigh
         ws = w_s * inv_h2[v] * gain2
         wt = w_t * gain2  # w_t arrives divided by n_ref
         wd = w_d * dec_w[v] * gain2
+        pv = ti.Vector([params[v * 6 + c] for c in ti.static(range(6))])
+        val = wd * pv.dot(pv)
+        g = 2.0 * wd * pv
+        for m in ti.static(range(8)):  # a neighbour's 6 parameters are contiguous: one line
+            b = nbr[v, m]
+            if b >= 0:
+                w = ws if m < 6 else wt
+                dlt = pv - ti.Vector([params[b * 6 + c] for c in ti.static(range(6))])
+                val += 0.5 * w * dlt.dot(dlt)
+                g += 2.0 * w * dlt
+        total += val
         for c in ti.static(range(6)):
-            pv = params[v * 6 + c]
-            val = wd * pv * pv
-            g = 2.0 * wd * pv
-            for m in ti.static(range(8)):
-                b = nbr[v, m]
-                if b >= 0:
-                    w = ws if m < 6 else wt
-                    dlt = pv - params[b * 6 + c]
-                    val += 0.5 * w * dlt * dlt
-                    g += 2.0 * w * dlt
-            total += val
-            grads[v * 6 + c] += g
+            grads[v * 6 + c] += g[c]
     return total
 
 
@@ -438,6 +490,13 @@ class GridField(Field):
         self._pool: dict = {}
         self._used: dict = {}
         self._dummy = kernels.ndarray((1, 3))
+        self._dummy_rows = kernels.ndarray((1, 2 * self.L), dtype=ti.i32)
+        # the backward's per-thread partial gradients (CPU; see _make_backward) and the parameter
+        # range of each frame's vertices (vertices are sorted by frame, then level, then cell)
+        info = runtime.info()
+        self._chunks = 0 if info["arch"] == "cuda" else max(1, int(info["cpu_threads"]))
+        self._part = kernels.ndarray((max(self._chunks - 1, 1), 6 * V if self._chunks > 1 else 1))
+        self._frame_p = 6 * np.searchsorted(self.vertex_fl, np.arange(self.T + 1) * self.L)
 
     # ---- construction ----------------------------------------------------------------
     @classmethod
@@ -476,7 +535,8 @@ class GridField(Field):
         """Device bytes held by the field's persistent arrays (params, grads, hash, priors)."""
         V, C = self.num_vertices, self.mask + 1
         real = 8 if runtime.info()["fp"] == 64 else 4
-        return 2 * 6 * V * real + C * 12 + self.num_cells * 32 + V * (32 + 2 * real)
+        part = 6 * V * real * max(self._chunks - 1, 0)  # the CPU backward's per-thread buffers
+        return 2 * 6 * V * real + C * 12 + self.num_cells * 32 + V * (32 + 2 * real) + part
 
     # ---- time ------------------------------------------------------------------------
     def _frames_at(self, t: float):
@@ -502,10 +562,11 @@ class GridField(Field):
             self._pool.setdefault(shape, []).extend(used)
         self._used = {}
 
-    def _take(self, shape):
-        free = self._pool.get(shape)
-        b = free.pop() if free else kernels.ndarray(shape)
-        self._used.setdefault(shape, []).append(b)
+    def _take(self, shape, dtype=None):
+        key = (shape, dtype)
+        free = self._pool.get(key)
+        b = free.pop() if free else kernels.ndarray(shape, dtype=dtype)
+        self._used.setdefault(key, []).append(b)
         return b
 
     def _check(self, x, out, where):
@@ -513,35 +574,37 @@ class GridField(Field):
             raise ValueError(f"GridField.{where}: needs x and out of the same (N, 3) shape, got {tuple(x.shape)}, "
                              f"{tuple(out.shape)}")
 
-    def _common(self, t, d):
+    def forward(self, x, t: float, d: float, out, save: bool = True):
+        self._check(x, out, "forward")
         fl0, w0, fl1, w1 = self._frames_at(t)
         dofs = 0 if d > 0 else 3
         o = self.origin
-        return (self._keys, self._vals, self._cellv, self._inv_cells, float(o[0]), float(o[1]), float(o[2]),
-                self.mask, self.L, fl0, w0, fl1, w1, dofs, self.gain)
-
-    def forward(self, x, t: float, d: float, out, save: bool = True):
-        self._check(x, out, "forward")
-        c = self._common(t, d)
-        _forward(x, out, self.params, *c)
+        n = int(x.shape[0])
+        xs = self._take((n, 3)) if save else self._dummy
+        rows = self._take((n, 2 * self.L), ti.i32) if save else self._dummy_rows
+        _make_forward(bool(save), self.L)(
+            x, out, self.params, self._keys, self._vals, self._cellv, self._inv_cells, xs, rows,
+            float(o[0]), float(o[1]), float(o[2]), self.mask, fl0, w0, fl1, w1, dofs, self.gain)
         if not save:
             return None
-        xs = self._take(tuple(x.shape))
-        kernels.copy_into(xs, x)
-        self._tape.append((xs, c))
+        k0, k1 = fl0 // self.L, fl1 // self.L
+        p_range = (int(self._frame_p[min(k0, k1)]), int(self._frame_p[max(k0, k1) + 1]))
+        self._tape.append((xs, rows, (float(o[0]), float(o[1]), float(o[2]), w0, w1, dofs, self.gain) + p_range))
         return len(self._tape) - 1
 
     def backward(self, handle, grad_out, grad_x=None) -> None:
         if handle is None or not 0 <= handle < len(self._tape):
             raise ValueError(f"GridField.backward: unknown tape handle {handle} (reset_tape() forgets them)")
-        xs, c = self._tape[handle]
+        xs, rows, c = self._tape[handle]
         if tuple(grad_out.shape) != tuple(xs.shape):
             raise ValueError(f"GridField.backward: grad_out has shape {tuple(grad_out.shape)}, the saved "
                              f"evaluation {tuple(xs.shape)}")
         if grad_x is not None and tuple(grad_x.shape) != tuple(xs.shape):
             raise ValueError(f"GridField.backward: grad_x has shape {tuple(grad_x.shape)}, expected {tuple(xs.shape)}")
-        _backward_kernel()(xs, grad_out, self.params, self.grads, grad_x if grad_x is not None else self._dummy,
-                  int(grad_x is not None), *c)
+        _make_backward(self.L, self._chunks)(
+            xs, rows, grad_out, self.params, self.grads, self._part,
+            grad_x if grad_x is not None else self._dummy, int(grad_x is not None), self._cellv,
+            self._inv_cells, *c)
 
     def _prior(self, w_s, w_t, w_d) -> float:
         n = max(self.n_ref, 1.0)

@@ -65,6 +65,15 @@ NUM_OUT = 3
 # than the dot form); TI_REAL_MATRIX_SCALARIZE=0 crashes LLVM's SLP vectoriser; accumulating
 # into the output rows in memory (axpy form) is not vectorised at all (5x slower). The blocks
 # below are the best of a sweep (2x8, 4x4, 3x4, 6x4, 8x4, 4x8; dW 4x4, 8x4, 4x8, 6x4).
+# The ceiling under all of this (benchmarks/jit_fma_check.py disassembles the JIT's code): Taichi
+# 1.7.4 emits NO fused multiply-adds on the CPU (its IR flags are reassoc/ninf/nsz without
+# contract, and its JIT target keeps LLVM's default FP fusion), and the loop vectoriser works
+# at 256 bits. A separate vmulps + vaddps per multiply-add at 256 bits caps a core at about
+# 24 flop/cycle, against 64 for the 512-bit FMAs NumPy's and PyTorch's BLAS use here. Measured
+# per 128 x 128 layer at 6,000 points on one core: forward ~36 GFLOP/s, the backward data pass
+# ~22 (its feature-major stores are strided; moving them into separate blocked transposes
+# measured no faster in place), dW ~53 (its reduction runs over 2,048 points, not 128 inputs,
+# so the horizontal sums at the end of each block cost little). NumPy's GEMM: ~105.
 CPU_FWD_BLOCK = (4, 4)
 CPU_BWD_BLOCK = (4, 4)
 CPU_DW_BLOCK = (4, 4)  # outputs x inputs per thread in dW
