@@ -156,16 +156,12 @@ def _offsets(s: int) -> np.ndarray:
 # Kernels
 # ---------------------------------------------------------------------------------------------
 
-@ti.kernel
-def _build(points: ti.types.ndarray(ndim=2),  # (N, 3) real, model units
-           spts: ti.types.ndarray(ndim=2),  # (cap, 3) real: out, points sorted by bucket
-           sidx: ti.types.ndarray(ndim=1),  # (cap,) i32: out, original index of spts rows
-           pbucket: ti.types.ndarray(ndim=1),  # (cap,) i32 scratch: bucket of each point
-           prank: ti.types.ndarray(ndim=1),  # (cap,) i32 scratch: rank inside its bucket
-           start: ti.types.ndarray(ndim=1),  # (Tcap + 1,) i32: out, bucket offsets
-           bsum: ti.types.ndarray(ndim=1),  # (Tcap / block + 1,) i32 scratch: block sums
-           n: ti.i32, nbuckets: ti.i32, shift: ti.i32, block: ti.i32, inv_h: float):
-    """Counting sort of the points into hash buckets (one launch, five parallel passes)."""
+@ti.func
+def _build_passes(points: ti.template(), spts: ti.template(), sidx: ti.template(), pbucket: ti.template(),
+                  prank: ti.template(), start: ti.template(), bsum: ti.template(), n, nbuckets, shift, block,
+                  inv_h):
+    """The counting sort of ``_build`` as top-level loops (each a parallel pass), so that the
+    Chamfer kernel can rebuild the warped cloud's grid in its own launch."""
     for b in range(nbuckets + 1):
         start[b] = 0
     for i in range(n):
@@ -201,6 +197,19 @@ def _build(points: ti.types.ndarray(ndim=2),  # (N, 3) real, model units
 
 
 @ti.kernel
+def _build(points: ti.types.ndarray(ndim=2),  # (N, 3) real, model units
+           spts: ti.types.ndarray(ndim=2),  # (cap, 3) real: out, points sorted by bucket
+           sidx: ti.types.ndarray(ndim=1),  # (cap,) i32: out, original index of spts rows
+           pbucket: ti.types.ndarray(ndim=1),  # (cap,) i32 scratch: bucket of each point
+           prank: ti.types.ndarray(ndim=1),  # (cap,) i32 scratch: rank inside its bucket
+           start: ti.types.ndarray(ndim=1),  # (Tcap + 1,) i32: out, bucket offsets
+           bsum: ti.types.ndarray(ndim=1),  # (Tcap / block + 1,) i32 scratch: block sums
+           n: ti.i32, nbuckets: ti.i32, shift: ti.i32, block: ti.i32, inv_h: float):
+    """Counting sort of the points into hash buckets (one launch, five parallel passes)."""
+    _build_passes(points, spts, sidx, pbucket, prank, start, bsum, n, nbuckets, shift, block, inv_h)
+
+
+@ti.kernel
 def _nearest(queries: ti.types.ndarray(ndim=2),  # (M, 3) real
              d2_out: ti.types.ndarray(ndim=1),  # (M,) real: out
              idx_out: ti.types.ndarray(ndim=1),  # (M,) i32: out
@@ -228,14 +237,22 @@ def _chamfer(x: ti.types.ndarray(ndim=2),  # (NX, 3) real: the warped cloud X
              # grid on Y (static target)
              y_spts: ti.types.ndarray(ndim=2), y_sidx: ti.types.ndarray(ndim=1),
              y_start: ti.types.ndarray(ndim=1), y_offs: ti.types.ndarray(ndim=2),
-             # grid on X (rebuilt by the caller just before)
+             # grid on X, rebuilt here first (the arrays of Xgrid; pbucket, prank, bsum scratch)
              x_spts: ti.types.ndarray(ndim=2), x_sidx: ti.types.ndarray(ndim=1),
              x_start: ti.types.ndarray(ndim=1), x_offs: ti.types.ndarray(ndim=2),
+             x_pbucket: ti.types.ndarray(ndim=1), x_prank: ti.types.ndarray(ndim=1),
+             x_bsum: ti.types.ndarray(ndim=1), x_nbuckets: ti.i32, x_block: ti.i32,
              nx: ti.i32, ny: ti.i32, tau: float,
              yh: float, yinv_h: float, yshift: ti.i32,
              xh: float, xinv_h: float, xshift: ti.i32,
-             with_grad: ti.template()) -> ti.f64:
-    """L = D(X->Y) + D(Y->X) (truncated squared distances, means over |X| and |Y|)."""
+             with_grad: ti.template(), zero_grad: ti.template()) -> ti.f64:
+    """L = D(X->Y) + D(Y->X) (truncated squared distances, means over |X| and |Y|), after
+    building the grid on X (one launch for both); ``zero_grad``: grad = dL/dX instead of +=."""
+    _build_passes(x, x_spts, x_sidx, x_pbucket, x_prank, x_start, x_bsum, nx, x_nbuckets, xshift, x_block, xinv_h)
+    if ti.static(with_grad and zero_grad):
+        for i in range(nx):
+            for c in ti.static(range(3)):
+                grad[i, c] = 0.0
     sx = ti.f64(0.0)
     sy = ti.f64(0.0)
     wx = 2.0 / nx
@@ -342,19 +359,25 @@ class PointGrid:
             points = _to_ndarray(pts) if len(pts) else None
         if points is not None:
             _check_cloud(points, "points", "PointGrid.build")
+        if self._prepare(points):
+            _build(points, self.spts, self.sidx, self._pbucket, self._prank, self.start, self._bsum,
+                   self.num_points, self._nbuckets, self._shift, self._block, self.inv_cell)
+        return self
+
+    def _prepare(self, points) -> bool:
+        """Storage and sizes for a build on ``points`` (a checked ndarray or None); False when
+        there is nothing to build. The build itself is ``_build`` or the Chamfer kernel's."""
         self.points = points
         n = _num_rows(points)
         self.num_points = n
         if n == 0:
-            return self
+            return False
         self._reserve(n)
         nb = max(_next_pow2(2 * n), _MIN_BUCKETS)
         self._nbuckets = nb
         self._shift = 64 - (nb.bit_length() - 1)
         self._block = min(nb, _SCAN_BLOCK)
-        _build(points, self.spts, self.sidx, self._pbucket, self._prank, self.start, self._bsum,
-               n, nb, self._shift, self._block, self.inv_cell)
-        return self
+        return True
 
     # ---- queries ---------------------------------------------------------------------------
     def nearest(self, queries, d2_out, idx_out) -> None:
@@ -392,7 +415,7 @@ class PointGrid:
 
 
 def truncated_chamfer(X, Xgrid: PointGrid, Y, Ygrid: PointGrid, grad_X=None,
-                      tau: float = 2.0) -> float:
+                      tau: float = 2.0, accumulate: bool = True) -> float:
     """Two-sided truncated Chamfer distance L = D(X->Y) + D(Y->X) (EULERFLOW_SPEC §2.2).
 
     D(A->B) = (1/|A|) sum_a d2(a, B) [d2 < tau]: truncated points stay in the denominator.
@@ -400,9 +423,11 @@ def truncated_chamfer(X, Xgrid: PointGrid, Y, Ygrid: PointGrid, grad_X=None,
     ``Ygrid`` must already be built on Y (static per sequence); ``Xgrid`` is rebuilt on X here.
     Both grids need radius2 >= tau. When ``grad_X`` ((NX, 3) ndarray) is given, dL/dX is
     ADDED into it: 2 (x - nn_Y(x)) / |X| where d2 < tau, plus, for every y whose nearest warped
-    point w has d2 < tau, 2 (w - y) / |Y| added into w's row.
+    point w has d2 < tau, 2 (w - y) / |Y| added into w's row; with ``accumulate=False`` it is
+    overwritten with dL/dX instead (saves the caller a separate zeroing).
     Empty X or Y (None, or a grid with no points): returns 0.0 and adds no gradient (each
-    direction is then either a mean over no points, taken as 0, or all truncated).
+    direction is then either a mean over no points, taken as 0, or all truncated; with
+    ``accumulate=False`` grad_X is zeroed).
     Returns a Python float (one reduction: the only host round trip).
     """
     tau = float(tau)
@@ -419,18 +444,22 @@ def truncated_chamfer(X, Xgrid: PointGrid, Y, Ygrid: PointGrid, grad_X=None,
     if Ygrid.num_points != ny:
         raise ValueError(f"truncated_chamfer: Ygrid holds {Ygrid.num_points} points but Y has "
                          f"{ny}: build Ygrid on Y first")
+    if grad_X is not None and tuple(grad_X.shape) != (nx, 3):
+        raise ValueError(f"truncated_chamfer: grad_X must have shape ({nx}, 3), "
+                         f"got {tuple(grad_X.shape)}")
     if nx == 0 or ny == 0:
+        if grad_X is not None and not accumulate and nx:
+            grad_X.fill(0)
         return 0.0
     if not isinstance(X, ti.Ndarray):
         raise TypeError(f"truncated_chamfer: X must be a Taichi ndarray, got {type(X).__name__}")
     _check_cloud(X, "X", "truncated_chamfer")
-    if grad_X is not None and tuple(grad_X.shape) != (nx, 3):
-        raise ValueError(f"truncated_chamfer: grad_X must have shape ({nx}, 3), "
-                         f"got {tuple(grad_X.shape)}")
-    Xgrid.build(X)
     with_grad = grad_X is not None
     g = grad_X if with_grad else Xgrid._dummy_grad  # never written: with_grad is compile-time
+    Xgrid._prepare(X)
     return float(_chamfer(X, g, Ygrid.spts, Ygrid.sidx, Ygrid.start, Ygrid._offs,
-                          Xgrid.spts, Xgrid.sidx, Xgrid.start, Xgrid._offs, nx, ny, tau,
+                          Xgrid.spts, Xgrid.sidx, Xgrid.start, Xgrid._offs,
+                          Xgrid._pbucket, Xgrid._prank, Xgrid._bsum, Xgrid._nbuckets, Xgrid._block,
+                          nx, ny, tau,
                           Ygrid.cell, Ygrid.inv_cell, Ygrid._shift,
-                          Xgrid.cell, Xgrid.inv_cell, Xgrid._shift, with_grad))
+                          Xgrid.cell, Xgrid.inv_cell, Xgrid._shift, with_grad, not accumulate))

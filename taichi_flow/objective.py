@@ -142,12 +142,13 @@ class Objective:
     def _tf(self, idx):
         return time_feature(idx, self.T)
 
-    def _pc(self, X, t, grad):
-        """L_pc(X, P_t); grad += dL/dX."""
+    def _pc(self, X, t, grad, accumulate=True):
+        """L_pc(X, P_t); grad += dL/dX (grad = dL/dX when not ``accumulate``)."""
+        args = (X, self.warped_grid, self.frames[t], self.targets[t])
         if self.profile is None:
-            return truncated_chamfer(X, self.warped_grid, self.frames[t], self.targets[t], grad_X=grad, tau=self.cfg.tau)
+            return truncated_chamfer(*args, grad_X=grad, tau=self.cfg.tau, accumulate=accumulate)
         t0 = _sync_clock()
-        v = truncated_chamfer(X, self.warped_grid, self.frames[t], self.targets[t], grad_X=grad, tau=self.cfg.tau)
+        v = truncated_chamfer(*args, grad_X=grad, tau=self.cfg.tau, accumulate=accumulate)
         self.profile["chamfer"] = self.profile.get("chamfer", 0.0) + _sync_clock() - t0
         return v
 
@@ -166,8 +167,8 @@ class Objective:
                 h = f.forward(P[t], self._tf(t), float(d), F, save=backward)
                 X1 = self._buf(("X1", d, t - a), n, zero=False)
                 kernels.add_to(X1, P[t], F)
-                g1 = self._buf(("g1", d, t - a), n)
-                terms["k1"] += self._pc(X1, t + d, g1 if backward else None)
+                g1 = self._buf(("g1", d, t - a), n, zero=False)  # the Chamfer writes it first
+                terms["k1"] += self._pc(X1, t + d, g1 if backward else None, accumulate=False)
                 terms["speed"] += speed_regularizer(F, cfg.speed_threshold, g1)
                 base[(t, d)] = (h, X1, g1)
         # 3, 4: k-step rollouts scoring every sub-step
@@ -186,8 +187,8 @@ class Objective:
                         h = f.forward(Xprev, self._tf(tj), float(d), F, save=backward)
                         Xj = self._buf(("Xk", d, t - a, j), n, zero=False)
                         kernels.add_to(Xj, Xprev, F)
-                        gj = self._buf(("gk", d, t - a, j), n)
-                        terms["kstep"] += self._pc(Xj, t + j * d, gj if backward else None)
+                        gj = self._buf(("gk", d, t - a, j), n, zero=False)  # written first here
+                        terms["kstep"] += self._pc(Xj, t + j * d, gj if backward else None, accumulate=False)
                         steps.append((h, gprev, gj))
                         Xprev, gprev = Xj, gj
                     rollouts.append(steps)

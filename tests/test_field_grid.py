@@ -144,6 +144,32 @@ def test_backward_matches_finite_differences(ti64, t_idx, d):
     np.testing.assert_allclose(gx, fd, rtol=1e-6, atol=1e-7)
 
 
+@pytest.mark.parametrize("t_idx,d", [(1, +1.0), (1.6, -1.0), (2.999, +1.0)])
+def test_backward_runs_agree_with_the_atomic_scatter(ti64, t_idx, d):
+    """The CPU backward's per-run buffers (1, 2, 3 and 7 runs of points) give the gradient of
+    the atomic scatter, and leave no residue behind: two backwards in a row add up exactly,
+    including at fractional times that touch two frames' vertices."""
+    from taichi_flow.units import time_feature
+    frames = _frames(T=4, n=80)
+    f = _field(frames)
+    rng = np.random.default_rng(7)
+    x = np.concatenate(frames)[rng.choice(320, 150, replace=False)] + rng.normal(0, 0.05, (150, 3))
+    t = time_feature(t_idx, len(frames))
+    g = rng.normal(size=x.shape)
+    f.set_backward_runs(0)
+    want_p, want_x = _run_backward(f, x, t, d, g)
+    assert np.count_nonzero(want_p) > 20
+    for runs in (1, 2, 3, 7):
+        f.set_backward_runs(runs)
+        gp, gx = _run_backward(f, x, t, d, g)
+        np.testing.assert_allclose(gp, want_p, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(gx, want_x, rtol=1e-12, atol=1e-12)
+        again, _ = _run_backward(f, x, t, d, g)  # the run buffers were folded and zeroed
+        np.testing.assert_allclose(again, want_p, rtol=1e-12, atol=1e-12)
+    with pytest.raises(ValueError, match="runs must be >= 0"):
+        f.set_backward_runs(-1)
+
+
 def test_regularizer_values_and_gradients(ti64):
     frames = _frames(T=3, n=30)
     f = _field(frames)

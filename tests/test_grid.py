@@ -234,6 +234,24 @@ def test_chamfer_value_and_gradient_match_numpy(ti64):
     np.testing.assert_allclose(G, g_fwd + g_rev, rtol=1e-10, atol=1e-14)
 
 
+def test_chamfer_adds_into_or_overwrites_the_gradient(ti64):
+    """grad_X += dL/dX by default; accumulate=False overwrites whatever the buffer held (the
+    objective's first writer skips a separate zeroing); an empty target zeroes it then."""
+    X, Y = cloud_pair(9)
+    ref, g_fwd, g_rev, _ = np_chamfer(X, Y)
+    junk = np.random.default_rng(1).normal(size=X.shape)
+    Xn, Yn = nd(X), nd(Y)
+    ygrid = PointGrid(2.0).build(Yn)
+    for accumulate, want in ((True, junk + g_fwd + g_rev), (False, g_fwd + g_rev)):
+        G = nd(junk)
+        val = truncated_chamfer(Xn, PointGrid(2.0), Yn, ygrid, G, accumulate=accumulate)
+        np.testing.assert_allclose(val, ref, rtol=1e-12)
+        np.testing.assert_allclose(G.to_numpy(), want, rtol=1e-10, atol=1e-12)
+    G = nd(junk)
+    assert truncated_chamfer(Xn, PointGrid(2.0), None, PointGrid(2.0), G, accumulate=False) == 0.0
+    np.testing.assert_array_equal(G.to_numpy(), 0.0)
+
+
 def test_chamfer_scatter_part_accumulates_many_targets(ti64):
     # A sparse warped cloud against a dense target: each warped point is the nearest of many
     # target points, so the reverse part is a sum of many scatter-adds into one row.

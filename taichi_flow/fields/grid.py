@@ -494,9 +494,18 @@ class GridField(Field):
         # the backward's per-thread partial gradients (CPU; see _make_backward) and the parameter
         # range of each frame's vertices (vertices are sorted by frame, then level, then cell)
         info = runtime.info()
-        self._chunks = 0 if info["arch"] == "cuda" else max(1, int(info["cpu_threads"]))
-        self._part = kernels.ndarray((max(self._chunks - 1, 1), 6 * V if self._chunks > 1 else 1))
+        self.set_backward_runs(0 if info["arch"] == "cuda" else max(1, int(info["cpu_threads"])))
         self._frame_p = 6 * np.searchsorted(self.vertex_fl, np.arange(self.T + 1) * self.L)
+
+    def set_backward_runs(self, runs: int) -> None:
+        """How the backward scatters the parameter gradient: ``runs`` >= 1 runs of points, each
+        adding into a buffer of its own (the CPU default: one per CPU thread), or 0 for atomic
+        adds from every point at once (the CUDA default; correct on the CPU too, slower)."""
+        runs = int(runs)
+        if runs < 0:
+            raise ValueError(f"GridField.set_backward_runs: runs must be >= 0, got {runs}")
+        self._chunks = runs
+        self._part = kernels.ndarray((max(runs - 1, 1), 6 * self.num_vertices if runs > 1 else 1))
 
     # ---- construction ----------------------------------------------------------------
     @classmethod
