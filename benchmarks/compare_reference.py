@@ -115,22 +115,28 @@ def run_reference(python, rec, points, max_steps, eval_every, depth):
         return json.load(open(out))
 
 
+def _bad_input(msg):
+    print(f"compare_reference: {msg}", file=sys.stderr)
+    sys.exit(2)
+
+
 def load_reference_log(path):
     """The per-evaluation records of an earlier reference run: its --out file (a JSON list) or
     its stdout (one JSON object per line; a run stopped early still has its lines)."""
     try:
         text = open(path).read()
     except OSError as e:
-        sys.exit(f"compare_reference: cannot read --reference-log {path}: {e.strerror}")
+        _bad_input(f"cannot read --reference-log {path}: {e.strerror}")
     try:
         log = json.loads(text)
     except json.JSONDecodeError:
         try:
             log = [json.loads(line) for line in text.splitlines() if line.strip().startswith("{")]
         except json.JSONDecodeError as e:
-            sys.exit(f"compare_reference: {path} is neither a JSON list nor JSON lines: {e}")
-    if not isinstance(log, list) or not log or not all("step" in r and "epe_dynamic" in r for r in log):
-        sys.exit(f"compare_reference: {path} holds no reference records (step, epe_dynamic, ...)")
+            _bad_input(f"{path} is neither a JSON list nor JSON lines: {e}")
+    if not isinstance(log, list) or not log or \
+            not all(isinstance(r, dict) and "step" in r and "epe_dynamic" in r for r in log):
+        _bad_input(f"{path} holds no reference records (step, epe_dynamic, ...)")
     return log
 
 
