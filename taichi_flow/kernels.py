@@ -10,6 +10,12 @@ import taichi as ti
 
 from . import runtime
 
+# Taichi's smallest CPU task: its CPU backend cuts a parallel loop into tasks of >= 512
+# iterations (ti.loop_config(block_dim=...) does not lower it), so a loop over a few blocks
+# runs on one core. Kernels that want one task per block give each block this many iterations
+# of which only the first works (fields/mlp.py, fields/grid.py).
+CPU_TASK_ITEMS = 512
+
 
 def ndarray(shape, dtype=None):
     """A zero-filled Taichi ndarray of the runtime's float type (or ``dtype``)."""

@@ -224,9 +224,6 @@ def _backward_point(n, x: ti.template(), rows: ti.template(), g_out: ti.template
             grad_x[n, k] += gx[k]
 
 
-_CPU_TASK_ITEMS = 512  # Taichi's smallest CPU task (iterations of a parallel loop), as in mlp.py
-
-
 @functools.lru_cache(maxsize=None)
 def _make_backward(L: int, chunks: int):
     """The backward kernel, reading the cell rows the forward saved (no hash probes).
@@ -257,7 +254,7 @@ def _make_backward(L: int, chunks: int):
                                 o0, o1, o2, w0, w1, dofs, gain, L, True)
         else:
             per = (npts + chunks - 1) // chunks
-            for ch, lane in ti.ndrange(chunks, _CPU_TASK_ITEMS):  # one task per run, see mlp.py
+            for ch, lane in ti.ndrange(chunks, kernels.CPU_TASK_ITEMS):  # one task per run
                 if lane == 0:
                     for n in range(ch * per, ti.min(ch * per + per, npts)):
                         _backward_point(n, x, rows, g_out, params, grads, part, ch, grad_x, want_x, cellv,

@@ -45,7 +45,7 @@ import math
 import numpy as np
 import taichi as ti
 
-from .. import runtime
+from .. import kernels, runtime
 from .base import Field
 
 INPUTS = ["x", "y", "z", "t", "d"]
@@ -79,7 +79,6 @@ CPU_BWD_BLOCK = (4, 4)
 CPU_DW_BLOCK = (4, 4)  # outputs x inputs per thread in dW
 CPU_FWD_POINTS = 16  # points a thread takes through all layers in the one-launch forward
 CPU_DW_CHUNK = 2048  # points per partial sum in dW (keeps the operands in L2)
-_CPU_TASK_ITEMS = 512  # Taichi's smallest CPU task (iterations of a parallel loop)
 GPU_DW_CHUNK = 256
 _CAP_ROUND = 1024
 
@@ -267,9 +266,9 @@ def _k_cpu_forward(depth: int, width: int, pb: int, ob: int, bp: int, save: bool
         # Taichi's CPU backend cuts a parallel loop into tasks of >= 512 iterations (its
         # adaptive block size; ti.loop_config(block_dim=...) does not lower it): with one
         # iteration per point block, 6,000 points made ONE task, run on one core. So each
-        # block gets _CPU_TASK_ITEMS iterations of which only the first works: one task per
+        # block gets kernels.CPU_TASK_ITEMS iterations of which only the first works: one task per
         # block, handed out dynamically to the threads.
-        for blk, lane in ti.ndrange(nblk, _CPU_TASK_ITEMS):
+        for blk, lane in ti.ndrange(nblk, kernels.CPU_TASK_ITEMS):
             if lane != 0:
                 continue
             j0 = blk * bp
