@@ -54,6 +54,16 @@ CELLS_PER_RADIUS = 1
 _SCAN_BLOCK = 1024  # buckets per block of the two-level prefix sum
 
 
+# Clouds up to this many points are sorted into their grid by one serial pass on the CPU, where
+# a parallel pass costs ~0.1 ms of thread-pool wake-up (benchmarks/bench_chamfer.py); on CUDA
+# and for larger clouds the sort runs as parallel passes.
+SERIAL_BUILD_MAX = 1 << 16
+
+
+def _serial_build(n: int) -> bool:
+    return runtime.info()["arch"] == "cpu" and n <= SERIAL_BUILD_MAX
+
+
 def _next_pow2(n: int) -> int:
     return 1 << max(0, int(n - 1).bit_length())
 
@@ -141,6 +151,66 @@ def _search(q0, q1, q2, best0, spts: ti.template(), sidx: ti.template(), start: 
     return best, bj, bi
 
 
+@ti.func
+def _search27(q0, q1, q2, best0, spts: ti.template(), sidx: ti.template(), start: ti.template(), h, inv_h,
+              shift):
+    """``_search`` for cells of side >= r (cells_per_radius = 1), its 27 neighbour cells unrolled
+    at compile time, own cell first, then faces, edges, corners: the least squared gap to each
+    axis' low / middle / high cell and each axis' part of the bucket hash are formed once, so a
+    cell costs two adds and a compare to skip (the offsets are all key 0: no early stop)."""
+    cx = _cell(q0, inv_h)
+    cy = _cell(q1, inv_h)
+    cz = _cell(q2, inv_h)
+    slack = _SKIP_SLACK * h
+    lo0 = ti.max(q0 - ti.cast(cx, float) * h - slack, 0.0)
+    lo1 = ti.max(q1 - ti.cast(cy, float) * h - slack, 0.0)
+    lo2 = ti.max(q2 - ti.cast(cz, float) * h - slack, 0.0)
+    hi0 = ti.max(ti.cast(cx + 1, float) * h - q0 - slack, 0.0)
+    hi1 = ti.max(ti.cast(cy + 1, float) * h - q1 - slack, 0.0)
+    hi2 = ti.max(ti.cast(cz + 1, float) * h - q2 - slack, 0.0)
+    zero = 0.0 * best0
+    gx = ti.Vector([lo0 * lo0, zero, hi0 * hi0])
+    gy = ti.Vector([lo1 * lo1, zero, hi1 * hi1])
+    gz = ti.Vector([lo2 * lo2, zero, hi2 * hi2])
+    ux = ti.Vector([ti.cast(cx + e, ti.u64) * ti.u64(_K1) for e in ti.static((-1, 0, 1))])
+    uy = ti.Vector([ti.cast(cy + e, ti.u64) * ti.u64(_K2) for e in ti.static((-1, 0, 1))])
+    uz = ti.Vector([ti.cast(cz + e, ti.u64) * ti.u64(_K3) for e in ti.static((-1, 0, 1))])
+    best = best0
+    bj = -1
+    bi = -1
+    for m in ti.static(range(27)):
+        a, b, c = ti.static(_ORDER27[m][0] + 1, _ORDER27[m][1] + 1, _ORDER27[m][2] + 1)
+        if gx[a] + gy[b] + gz[c] <= best:
+            u = ux[a] ^ uy[b] ^ uz[c]
+            u ^= u >> ti.u64(31)
+            u *= ti.u64(_GOLD)
+            bk = ti.cast(u >> ti.cast(shift, ti.u64), ti.i32)
+            for j in range(start[bk], start[bk + 1]):
+                e0 = spts[j, 0] - q0
+                e1 = spts[j, 1] - q1
+                e2 = spts[j, 2] - q2
+                d2 = e0 * e0 + e1 * e1 + e2 * e2
+                if d2 <= best:
+                    i = sidx[j]
+                    if d2 < best or (i < bi):
+                        best = d2
+                        bj = j
+                        bi = i
+    return best, bj, bi
+
+
+@ti.func
+def _find(q0, q1, q2, best0, spts: ti.template(), sidx: ti.template(), start: ti.template(),
+          offs: ti.template(), h, inv_h, shift, s1: ti.template()):
+    """The search for the grid's cells_per_radius: unrolled for 1 (``s1``), else by ``offs``."""
+    r0, r1, r2 = best0, -1, -1
+    if ti.static(s1):
+        r0, r1, r2 = _search27(q0, q1, q2, best0, spts, sidx, start, h, inv_h, shift)
+    else:
+        r0, r1, r2 = _search(q0, q1, q2, best0, spts, sidx, start, offs, h, inv_h, shift)
+    return r0, r1, r2
+
+
 def _offsets(s: int) -> np.ndarray:
     """(K, 4) int32 neighbour offsets (dx, dy, dz, key) of the cube [-s, s]^3, sorted by key =
     sum over axes of (|d| - 1)_+^2: the least squared gap, in cells, from any point of the
@@ -152,28 +222,31 @@ def _offsets(s: int) -> np.ndarray:
     return np.c_[d, key][order].astype(np.int32)
 
 
+_ORDER27 = tuple(tuple(int(v) for v in row[:3]) for row in _offsets(1))  # (dx, dy, dz), own cell first
+
+
 # ---------------------------------------------------------------------------------------------
 # Kernels
 # ---------------------------------------------------------------------------------------------
 
 @ti.func
 def _build_passes(points: ti.template(), spts: ti.template(), sidx: ti.template(), pbucket: ti.template(),
-                  prank: ti.template(), start: ti.template(), bsum: ti.template(), n, nbuckets, shift, block,
-                  inv_h):
+                  prank: ti.template(), count: ti.template(), start: ti.template(), bsum: ti.template(), n,
+                  nbuckets, shift, block, inv_h):
     """The counting sort of ``_build`` as top-level loops (each a parallel pass), so that the
-    Chamfer kernel can rebuild the warped cloud's grid in its own launch."""
-    for b in range(nbuckets + 1):
-        start[b] = 0
+    Chamfer kernel can rebuild the warped cloud's grid in its own launch. ``count`` (>= nbuckets,)
+    must be zero on entry and is left zero (the in-block scan clears what it read): no separate
+    zeroing pass."""
     for i in range(n):
         b = _bucket(_cell(points[i, 0], inv_h), _cell(points[i, 1], inv_h),
                     _cell(points[i, 2], inv_h), shift)
         pbucket[i] = b
-        prank[i] = ti.atomic_add(start[b], 1)
+        prank[i] = ti.atomic_add(count[b], 1)
     nblocks = nbuckets // block
     for kb in range(nblocks):  # per-block totals, blocks in parallel
         s = 0
         for j in range(kb * block, (kb + 1) * block):
-            s += start[j]
+            s += count[j]
         bsum[kb] = s
     ti.loop_config(serialize=True)
     for kb in range(1):  # exclusive scan of the few block totals
@@ -182,12 +255,39 @@ def _build_passes(points: ti.template(), spts: ti.template(), sidx: ti.template(
             c = bsum[m]
             bsum[m] = run
             run += c
+        start[nbuckets] = n
     for kb in range(nblocks):  # exclusive scan inside each block, from its offset
         run = bsum[kb]
         for j in range(kb * block, (kb + 1) * block):
-            c = start[j]
+            c = count[j]
+            count[j] = 0
             start[j] = run
             run += c
+    for i in range(n):
+        j = start[pbucket[i]] + prank[i]
+        for c in ti.static(range(3)):
+            spts[j, c] = points[i, c]
+        sidx[j] = i
+
+
+@ti.func
+def _build_serial(points: ti.template(), spts: ti.template(), sidx: ti.template(), pbucket: ti.template(),
+                  prank: ti.template(), count: ti.template(), start: ti.template(), n, nbuckets, shift, inv_h):
+    """The same counting sort in one serial pass (on the CPU a parallel pass costs about 0.1 ms
+    of thread-pool wake-up, more than the whole sort of a few thousand points). Called inside
+    a serialised loop; ``count`` zero on entry and on exit."""
+    for i in range(n):
+        b = _bucket(_cell(points[i, 0], inv_h), _cell(points[i, 1], inv_h),
+                    _cell(points[i, 2], inv_h), shift)
+        pbucket[i] = b
+        prank[i] = count[b]
+        count[b] += 1
+    run = 0
+    for b in range(nbuckets):
+        c = count[b]
+        count[b] = 0
+        start[b] = run
+        run += c
     start[nbuckets] = n
     for i in range(n):
         j = start[pbucket[i]] + prank[i]
@@ -202,11 +302,18 @@ def _build(points: ti.types.ndarray(ndim=2),  # (N, 3) real, model units
            sidx: ti.types.ndarray(ndim=1),  # (cap,) i32: out, original index of spts rows
            pbucket: ti.types.ndarray(ndim=1),  # (cap,) i32 scratch: bucket of each point
            prank: ti.types.ndarray(ndim=1),  # (cap,) i32 scratch: rank inside its bucket
+           count: ti.types.ndarray(ndim=1),  # (Tcap,) i32 scratch: bucket sizes, zero between builds
            start: ti.types.ndarray(ndim=1),  # (Tcap + 1,) i32: out, bucket offsets
            bsum: ti.types.ndarray(ndim=1),  # (Tcap / block + 1,) i32 scratch: block sums
-           n: ti.i32, nbuckets: ti.i32, shift: ti.i32, block: ti.i32, inv_h: float):
-    """Counting sort of the points into hash buckets (one launch, five parallel passes)."""
-    _build_passes(points, spts, sidx, pbucket, prank, start, bsum, n, nbuckets, shift, block, inv_h)
+           n: ti.i32, nbuckets: ti.i32, shift: ti.i32, block: ti.i32, inv_h: float, serial: ti.template()):
+    """Counting sort of the points into hash buckets (one launch: four parallel passes, or one
+    serial pass when ``serial``)."""
+    if ti.static(serial):
+        ti.loop_config(serialize=True)
+        for _ in range(1):
+            _build_serial(points, spts, sidx, pbucket, prank, count, start, n, nbuckets, shift, inv_h)
+    else:
+        _build_passes(points, spts, sidx, pbucket, prank, count, start, bsum, n, nbuckets, shift, block, inv_h)
 
 
 @ti.kernel
@@ -215,10 +322,10 @@ def _nearest(queries: ti.types.ndarray(ndim=2),  # (M, 3) real
              idx_out: ti.types.ndarray(ndim=1),  # (M,) i32: out
              spts: ti.types.ndarray(ndim=2), sidx: ti.types.ndarray(ndim=1),
              start: ti.types.ndarray(ndim=1), offs: ti.types.ndarray(ndim=2),
-             m: ti.i32, radius2: float, h: float, inv_h: float, shift: ti.i32):
+             m: ti.i32, radius2: float, h: float, inv_h: float, shift: ti.i32, s1: ti.template()):
     for i in range(m):
-        d2, j, k = _search(queries[i, 0], queries[i, 1], queries[i, 2], radius2,
-                           spts, sidx, start, offs, h, inv_h, shift)
+        d2, j, k = _find(queries[i, 0], queries[i, 1], queries[i, 2], radius2,
+                         spts, sidx, start, offs, h, inv_h, shift, s1)
         d2_out[i] = d2
         idx_out[i] = k
 
@@ -233,7 +340,7 @@ def _fill_none(d2_out: ti.types.ndarray(ndim=1), idx_out: ti.types.ndarray(ndim=
 
 @ti.kernel
 def _chamfer(x: ti.types.ndarray(ndim=2),  # (NX, 3) real: the warped cloud X
-             grad: ti.types.ndarray(ndim=2),  # (NX, 3) real: dL/dX is ADDED here (or dummy)
+             grad: ti.types.ndarray(ndim=2),  # (NX, 3) real: weight * dL/dX is ADDED here (or dummy)
              # grid on Y (static target)
              y_spts: ti.types.ndarray(ndim=2), y_sidx: ti.types.ndarray(ndim=1),
              y_start: ti.types.ndarray(ndim=1), y_offs: ti.types.ndarray(ndim=2),
@@ -241,40 +348,58 @@ def _chamfer(x: ti.types.ndarray(ndim=2),  # (NX, 3) real: the warped cloud X
              x_spts: ti.types.ndarray(ndim=2), x_sidx: ti.types.ndarray(ndim=1),
              x_start: ti.types.ndarray(ndim=1), x_offs: ti.types.ndarray(ndim=2),
              x_pbucket: ti.types.ndarray(ndim=1), x_prank: ti.types.ndarray(ndim=1),
-             x_bsum: ti.types.ndarray(ndim=1), x_nbuckets: ti.i32, x_block: ti.i32,
-             nx: ti.i32, ny: ti.i32, tau: float,
+             x_count: ti.types.ndarray(ndim=1), x_bsum: ti.types.ndarray(ndim=1), x_nbuckets: ti.i32,
+             x_block: ti.i32, nx: ti.i32, ny: ti.i32, tau: float, weight: float,
              yh: float, yinv_h: float, yshift: ti.i32,
              xh: float, xinv_h: float, xshift: ti.i32,
-             with_grad: ti.template(), zero_grad: ti.template()) -> ti.f64:
+             with_grad: ti.template(), zero_grad: ti.template(), s1: ti.template(),
+             serial: ti.template()) -> ti.f64:
     """L = D(X->Y) + D(Y->X) (truncated squared distances, means over |X| and |Y|), after
-    building the grid on X (one launch for both); ``zero_grad``: grad = dL/dX instead of +=."""
-    _build_passes(x, x_spts, x_sidx, x_pbucket, x_prank, x_start, x_bsum, nx, x_nbuckets, xshift, x_block, xinv_h)
-    if ti.static(with_grad and zero_grad):
-        for i in range(nx):
-            for c in ti.static(range(3)):
-                grad[i, c] = 0.0
+    building the grid on X (one launch for both); grad += weight * dL/dX, or with ``zero_grad``
+    grad = weight * dL/dX. Both searches run in one parallel loop over |X| + |Y| queries (each
+    parallel loop costs a thread-pool wake-up), so both add their gradient atomically; the
+    build (and the zeroing) is one serial pass when ``serial``, else parallel passes."""
+    if ti.static(serial):
+        ti.loop_config(serialize=True)
+        for _ in range(1):
+            _build_serial(x, x_spts, x_sidx, x_pbucket, x_prank, x_count, x_start, nx, x_nbuckets, xshift,
+                          xinv_h)
+            if ti.static(with_grad and zero_grad):
+                for i in range(nx):
+                    for c in ti.static(range(3)):
+                        grad[i, c] = 0.0
+    else:
+        _build_passes(x, x_spts, x_sidx, x_pbucket, x_prank, x_count, x_start, x_bsum, nx, x_nbuckets, xshift,
+                      x_block, xinv_h)
+        if ti.static(with_grad and zero_grad):
+            for i in range(nx):
+                for c in ti.static(range(3)):
+                    grad[i, c] = 0.0
     sx = ti.f64(0.0)
     sy = ti.f64(0.0)
-    wx = 2.0 / nx
-    wy = 2.0 / ny
-    # X -> Y: forward part of the gradient, 2 (x - nn(x)) / |X|, written to each x's own row.
-    for i in range(nx):
-        d2, j, k = _search(x[i, 0], x[i, 1], x[i, 2], tau, y_spts, y_sidx, y_start,
-                           y_offs, yh, yinv_h, yshift)
-        if j >= 0:
-            sx += ti.cast(d2, ti.f64)
-            if ti.static(with_grad):
-                for c in ti.static(range(3)):
-                    grad[i, c] += wx * (x[i, c] - y_spts[j, c])
-    # Y -> X: scatter-add 2 (w - y) / |Y| into each target point's nearest warped point w.
-    for jy in range(ny):
-        d2, j, k = _search(y_spts[jy, 0], y_spts[jy, 1], y_spts[jy, 2], tau, x_spts, x_sidx,
-                           x_start, x_offs, xh, xinv_h, xshift)
-        if j >= 0:
-            sy += ti.cast(d2, ti.f64)
-            if ti.static(with_grad):
-                for c in ti.static(range(3)):
-                    ti.atomic_add(grad[k, c], wy * (x_spts[j, c] - y_spts[jy, c]))
+    wx = 2.0 * weight / nx
+    wy = 2.0 * weight / ny
+    for q in range(nx + ny):
+        if q < nx:
+            # X -> Y: 2 (x - nn(x)) / |X| into x's own row
+            i = q
+            d2, j, k = _find(x[i, 0], x[i, 1], x[i, 2], tau, y_spts, y_sidx, y_start,
+                             y_offs, yh, yinv_h, yshift, s1)
+            if j >= 0:
+                sx += ti.cast(d2, ti.f64)
+                if ti.static(with_grad):
+                    for c in ti.static(range(3)):
+                        ti.atomic_add(grad[i, c], wx * (x[i, c] - y_spts[j, c]))
+        else:
+            # Y -> X: 2 (w - y) / |Y| into the row of each target point's nearest warped point w
+            jy = q - nx
+            d2, j, k = _find(y_spts[jy, 0], y_spts[jy, 1], y_spts[jy, 2], tau, x_spts, x_sidx,
+                             x_start, x_offs, xh, xinv_h, xshift, s1)
+            if j >= 0:
+                sy += ti.cast(d2, ti.f64)
+                if ti.static(with_grad):
+                    for c in ti.static(range(3)):
+                        ti.atomic_add(grad[k, c], wy * (x_spts[j, c] - y_spts[jy, c]))
     return sx / nx + sy / ny
 
 
@@ -346,6 +471,8 @@ class PointGrid:
         self.sidx = ti.ndarray(ti.i32, (cap,))  # (cap,) original index of each sorted row
         self._pbucket = ti.ndarray(ti.i32, (cap,))
         self._prank = ti.ndarray(ti.i32, (cap,))
+        self._count = ti.ndarray(ti.i32, (bcap,))  # bucket sizes while building; zero between builds
+        self._count.fill(0)
         self.start = ti.ndarray(ti.i32, (bcap + 1,))  # (T + 1,) bucket offsets into spts
         self._bsum = ti.ndarray(ti.i32, (bcap // min(bcap, _SCAN_BLOCK) + 1,))
         self._cap, self._bcap = cap, bcap
@@ -360,8 +487,9 @@ class PointGrid:
         if points is not None:
             _check_cloud(points, "points", "PointGrid.build")
         if self._prepare(points):
-            _build(points, self.spts, self.sidx, self._pbucket, self._prank, self.start, self._bsum,
-                   self.num_points, self._nbuckets, self._shift, self._block, self.inv_cell)
+            _build(points, self.spts, self.sidx, self._pbucket, self._prank, self._count, self.start, self._bsum,
+                   self.num_points, self._nbuckets, self._shift, self._block, self.inv_cell,
+                   _serial_build(self.num_points))
         return self
 
     def _prepare(self, points) -> bool:
@@ -401,8 +529,7 @@ class PointGrid:
             _fill_none(d2_out, idx_out, m, self.radius2)
             return
         _nearest(queries, d2_out, idx_out, self.spts, self.sidx, self.start, self._offs, m,
-                 self.radius2,
-                 self.cell, self.inv_cell, self._shift)
+                 self.radius2, self.cell, self.inv_cell, self._shift, self.cells_per_radius == 1)
 
     def stats(self) -> dict:
         """Sizes, for logging: points, buckets, occupied buckets (one host copy: not for hot loops)."""
@@ -415,7 +542,7 @@ class PointGrid:
 
 
 def truncated_chamfer(X, Xgrid: PointGrid, Y, Ygrid: PointGrid, grad_X=None,
-                      tau: float = 2.0, accumulate: bool = True) -> float:
+                      tau: float = 2.0, accumulate: bool = True, grad_weight: float = 1.0) -> float:
     """Two-sided truncated Chamfer distance L = D(X->Y) + D(Y->X) (EULERFLOW_SPEC §2.2).
 
     D(A->B) = (1/|A|) sum_a d2(a, B) [d2 < tau]: truncated points stay in the denominator.
@@ -424,7 +551,9 @@ def truncated_chamfer(X, Xgrid: PointGrid, Y, Ygrid: PointGrid, grad_X=None,
     Both grids need radius2 >= tau. When ``grad_X`` ((NX, 3) ndarray) is given, dL/dX is
     ADDED into it: 2 (x - nn_Y(x)) / |X| where d2 < tau, plus, for every y whose nearest warped
     point w has d2 < tau, 2 (w - y) / |Y| added into w's row; with ``accumulate=False`` it is
-    overwritten with dL/dX instead (saves the caller a separate zeroing).
+    overwritten with dL/dX instead (saves the caller a separate zeroing). ``grad_weight`` scales
+    the gradient, not the value returned (a term that counts twice: one search, twice the
+    gradient).
     Empty X or Y (None, or a grid with no points): returns 0.0 and adds no gradient (each
     direction is then either a mean over no points, taken as 0, or all truncated; with
     ``accumulate=False`` grad_X is zeroed).
@@ -459,7 +588,9 @@ def truncated_chamfer(X, Xgrid: PointGrid, Y, Ygrid: PointGrid, grad_X=None,
     Xgrid._prepare(X)
     return float(_chamfer(X, g, Ygrid.spts, Ygrid.sidx, Ygrid.start, Ygrid._offs,
                           Xgrid.spts, Xgrid.sidx, Xgrid.start, Xgrid._offs,
-                          Xgrid._pbucket, Xgrid._prank, Xgrid._bsum, Xgrid._nbuckets, Xgrid._block,
-                          nx, ny, tau,
+                          Xgrid._pbucket, Xgrid._prank, Xgrid._count, Xgrid._bsum, Xgrid._nbuckets,
+                          Xgrid._block, nx, ny, tau, float(grad_weight),
                           Ygrid.cell, Ygrid.inv_cell, Ygrid._shift,
-                          Xgrid.cell, Xgrid.inv_cell, Xgrid._shift, with_grad, not accumulate))
+                          Xgrid.cell, Xgrid.inv_cell, Xgrid._shift, with_grad, not accumulate,
+                          Xgrid.cells_per_radius == 1 and Ygrid.cells_per_radius == 1,
+                          _serial_build(nx)))

@@ -9,6 +9,9 @@ W = 5 frames a..a+4 the cost is the plain sum of
   5. cycle           mean sigmoid(|Q + f(Q, t+1, -1) - P_t|), Q = P_t + f(P_t, t, +1), weight 1.0
 The first steps f(P_t, t, ±1) are computed once and shared by terms 1, 3, 5 / 2, 4 (the loss is a
 sum, so sharing changes nothing): 20 field evaluations per window instead of the authors' 28.
+Likewise the first sub-step of a k-step rollout, L_pc(X^1, P_{t+d}), is term 1's (2's) own
+Chamfer: it is searched once, its value counted in both terms and its gradient twice (16
+Chamfers per window instead of 20).
 Time in the k-step rollouts is frozen at the anchor unless ``advance_time`` (textbook Euler).
 Windows shorter than 5 (sequences of 2-4 frames) use the terms that fit.
 
@@ -49,11 +52,15 @@ class ObjectiveConfig:
 
 # ---- point-wise terms: value and gradient, side by side -----------------------------------
 
+# On the CPU the point-wise terms run serially: they cost a few ns a point, less than the
+# ~0.1 ms a parallel loop pays to wake the thread pool (kernels.serial_pointwise).
+
 @ti.kernel
 def speed_regularizer(flow: ti.types.ndarray(ndim=2), v: float, grad: ti.types.ndarray(ndim=2)) -> float:
     """S(F) = mean relu(|F| - v) + 0.5 mean relu(|F| - v)^2 over (N, 3) flow; grad += dS/dF."""
     n = flow.shape[0]
     total = 0.0
+    ti.loop_config(serialize=ti.static(kernels.serial_pointwise()))
     for i in range(n):
         f = ti.Vector([flow[i, 0], flow[i, 1], flow[i, 2]])
         s = f.norm()
@@ -69,18 +76,21 @@ def speed_regularizer(flow: ti.types.ndarray(ndim=2), v: float, grad: ti.types.n
 @ti.kernel
 def sigmoid_cycle(returned: ti.types.ndarray(ndim=2), home: ti.types.ndarray(ndim=2), w: float,
                   grad: ti.types.ndarray(ndim=2)) -> float:
-    """w * mean sigmoid(|R - P|) over (N, 3) round-trip points R and start points P; grad += d/dR."""
+    """w * mean sigmoid(|R - P|) over (N, 3) round-trip points R and start points P; grad = d/dR
+    (written, not added)."""
     n = returned.shape[0]
     total = 0.0
+    ti.loop_config(serialize=ti.static(kernels.serial_pointwise()))
     for i in range(n):
         e = ti.Vector([returned[i, 0] - home[i, 0], returned[i, 1] - home[i, 1], returned[i, 2] - home[i, 2]])
         s = e.norm()
         sig = 1.0 / (1.0 + ti.exp(-s))
         total += sig
+        g = ti.Vector([0.0, 0.0, 0.0])
         if s > 0:
             g = w * sig * (1.0 - sig) / (s * n) * e
-            for k in ti.static(range(3)):
-                grad[i, k] += g[k]
+        for k in ti.static(range(3)):
+            grad[i, k] = g[k]
     return w * total / ti.max(n, 1)
 
 
@@ -142,13 +152,14 @@ class Objective:
     def _tf(self, idx):
         return time_feature(idx, self.T)
 
-    def _pc(self, X, t, grad, accumulate=True):
-        """L_pc(X, P_t); grad += dL/dX (grad = dL/dX when not ``accumulate``)."""
+    def _pc(self, X, t, grad, accumulate=True, times=1):
+        """L_pc(X, P_t); grad += times * dL/dX (grad = times * dL/dX when not ``accumulate``)."""
         args = (X, self.warped_grid, self.frames[t], self.targets[t])
+        kw = dict(grad_X=grad, tau=self.cfg.tau, accumulate=accumulate, grad_weight=float(times))
         if self.profile is None:
-            return truncated_chamfer(*args, grad_X=grad, tau=self.cfg.tau, accumulate=accumulate)
+            return truncated_chamfer(*args, **kw)
         t0 = _sync_clock()
-        v = truncated_chamfer(*args, grad_X=grad, tau=self.cfg.tau, accumulate=accumulate)
+        v = truncated_chamfer(*args, **kw)
         self.profile["chamfer"] = self.profile.get("chamfer", 0.0) + _sync_clock() - t0
         return v
 
@@ -159,39 +170,42 @@ class Objective:
         last = a + self.W - 1
         terms = {"k1": 0.0, "speed": 0.0, "kstep": 0.0, "cycle": 0.0}
         base = {}  # (t, d) -> (handle, X1 = P_t + f, g1 = dC/dF = dC/dX1)
-        # 1, 2: shared first steps, k = 1 terms and the speed regulariser
+        roll_anchors = ([(t, +1) for t in range(a, last - K + 1)]
+                        + [(t, -1) for t in range(a + K, last + 1)]) if K > 1 else []
+        # 1, 2: shared first steps, k = 1 terms (with a rollout's first sub-step, the same
+        # Chamfer: counted twice) and the speed regulariser
         for d, anchors in ((+1, range(a, last)), (-1, range(a + 1, last + 1))):
             for t in anchors:
                 n = P[t].shape[0]
                 F = self._buf(("F1", d, t - a), n, zero=False)
-                h = f.forward(P[t], self._tf(t), float(d), F, save=backward)
                 X1 = self._buf(("X1", d, t - a), n, zero=False)
-                kernels.add_to(X1, P[t], F)
+                h = f.forward(P[t], self._tf(t), float(d), F, save=backward, warped=X1, static=True)
                 g1 = self._buf(("g1", d, t - a), n, zero=False)  # the Chamfer writes it first
-                terms["k1"] += self._pc(X1, t + d, g1 if backward else None, accumulate=False)
+                twice = (t, d) in roll_anchors
+                v = self._pc(X1, t + d, g1 if backward else None, accumulate=False, times=2 if twice else 1)
+                terms["k1"] += v
+                if twice:
+                    terms["kstep"] += v
                 terms["speed"] += speed_regularizer(F, cfg.speed_threshold, g1)
                 base[(t, d)] = (h, X1, g1)
-        # 3, 4: k-step rollouts scoring every sub-step
+        # 3, 4: k-step rollouts scoring every sub-step (the first is scored above)
         rollouts = []
         if K > 1:
-            for d, anchors in ((+1, range(a, last - K + 1)), (-1, range(a + K, last + 1))):
-                for t in anchors:
-                    h1, X1, g1 = base[(t, d)]
-                    n = P[t].shape[0]
-                    terms["kstep"] += self._pc(X1, t + d, g1 if backward else None)
-                    steps = []  # (handle of f(X^{j-1}), X^{j-1}, dC/dX^{j-1} local, X^j, local grad of X^j)
-                    Xprev, gprev = X1, g1
-                    for j in range(2, K + 1):
-                        tj = t + (j - 1) * d if cfg.advance_time else t
-                        F = self._buf(("Fk", d, t - a, j), n, zero=False)
-                        h = f.forward(Xprev, self._tf(tj), float(d), F, save=backward)
-                        Xj = self._buf(("Xk", d, t - a, j), n, zero=False)
-                        kernels.add_to(Xj, Xprev, F)
-                        gj = self._buf(("gk", d, t - a, j), n, zero=False)  # written first here
-                        terms["kstep"] += self._pc(Xj, t + j * d, gj if backward else None, accumulate=False)
-                        steps.append((h, gprev, gj))
-                        Xprev, gprev = Xj, gj
-                    rollouts.append(steps)
+            for t, d in roll_anchors:
+                h1, X1, g1 = base[(t, d)]
+                n = P[t].shape[0]
+                steps = []  # (handle of f(X^{j-1}), X^{j-1}, dC/dX^{j-1} local, X^j, local grad of X^j)
+                Xprev, gprev = X1, g1
+                for j in range(2, K + 1):
+                    tj = t + (j - 1) * d if cfg.advance_time else t
+                    F = self._buf(("Fk", d, t - a, j), n, zero=False)
+                    Xj = self._buf(("Xk", d, t - a, j), n, zero=False)
+                    h = f.forward(Xprev, self._tf(tj), float(d), F, save=backward, warped=Xj)
+                    gj = self._buf(("gk", d, t - a, j), n, zero=False)  # written first here
+                    terms["kstep"] += self._pc(Xj, t + j * d, gj if backward else None, accumulate=False)
+                    steps.append((h, gprev, gj))
+                    Xprev, gprev = Xj, gj
+                rollouts.append(steps)
         # 5: cycle consistency, forward then reverse
         cycles = []
         if cfg.cycle_weight != 0:
@@ -199,10 +213,9 @@ class Objective:
                 h1, X1, g1 = base[(t, +1)]
                 n = P[t].shape[0]
                 F = self._buf(("Fc", t - a), n, zero=False)
-                h = f.forward(X1, self._tf(t + 1), -1.0, F, save=backward)
                 R = self._buf(("R", t - a), n, zero=False)
-                kernels.add_to(R, X1, F)
-                gR = self._buf(("gR", t - a), n)
+                h = f.forward(X1, self._tf(t + 1), -1.0, F, save=backward, warped=R)
+                gR = self._buf(("gR", t - a), n, zero=False)  # sigmoid_cycle writes it
                 terms["cycle"] += sigmoid_cycle(R, P[t], cfg.cycle_weight, gR)
                 cycles.append((h, gR, g1))
         terms["field_prior"] = f.regularizer() if backward else 0.0
@@ -212,14 +225,14 @@ class Objective:
             return total
         # backward: cycles (R = X1 + f(X1)): dX1 += gR + J^T gR
         for h, gR, g1 in cycles:
-            f.backward(h, gR, g1)
-            kernels.add_into(g1, gR)
-        # rollouts in reverse: adjoint of X^j is its buffer once all later steps are folded in
+            f.backward(h, gR, g1, through=True)
+        # rollouts in reverse: adjoint of X^j is its buffer once all later steps are folded in;
+        # params and J^T a_j go into X^{j-1}'s adjoint, plus a_j itself (X^j = X^{j-1} + ...)
         for steps in rollouts:
             for h, gprev, gj in reversed(steps):
-                f.backward(h, gj, gprev)  # params and J^T a_j into X^{j-1}'s adjoint
-                kernels.add_into(gprev, gj)  # identity path X^j = X^{j-1} + ...
+                f.backward(h, gj, gprev, through=True)
         # shared first steps: X1 = P + F with P constant, so dC/dF = dC/dX1
         for (t, d), (h, X1, g1) in base.items():
             f.backward(h, g1, None)
+        f.finish_backward()
         return total

@@ -100,3 +100,51 @@ def test_gradient_with_speed_regulariser_and_advancing_time(ti64):
     field, obj, P = _setup(5, speed_threshold=0.2, advance_time=True)
     _fd_check(field, obj, 0)
     assert obj.last_terms["speed"] > 0
+
+
+def _grid_setup(T, runs):
+    from taichi_flow import kernels
+    from taichi_flow.fields.grid import GridField
+    from taichi_flow.objective import Objective
+    P = _clouds(T)
+    field = GridField.from_config({"kind": "grid", "cells": [1.0, 0.5], "reach": 2, "margin": 1, "gain": 1.0,
+                                   "smooth": 0.0, "temporal": 0.0, "decay": 0.0},  # priors: own test
+                                  frames=P)
+    field.load_params(np.random.default_rng(2).normal(0, 0.05, field.num_params))
+    field.set_backward_runs(runs)
+    return field, Objective(field, [kernels.from_numpy(x) for x in P])
+
+
+@pytest.mark.parametrize("runs", [0, 3])
+def test_window_gradient_with_the_grid_field_matches_finite_differences(ti64, runs):
+    """The objective with the grid field: its fused Euler steps, the backward's identity path and
+    the deferred fold of the CPU run buffers (runs = 3) against central differences (the priors,
+    which window_cost(backward=False) leaves out, are checked in test_field_grid.py)."""
+    field, obj = _grid_setup(5, runs)
+    _fd_check(field, obj, 0)
+    assert obj.last_terms["kstep"] > 0 and obj.last_terms["cycle"] > 0
+
+
+@pytest.mark.parametrize("kind", ["mlp", "grid"])
+def test_fused_euler_step_and_identity_path(ti64, kind):
+    """forward(warped=W) writes W = x + f(x) beside f, and backward(through=True) adds grad_out
+    itself into grad_x on top of J_x^T grad_out, for both fields."""
+    from taichi_flow import kernels
+    if kind == "mlp":
+        field, obj, P = _setup(3)
+    else:
+        field, obj = _grid_setup(3, 2)
+        P = _clouds(3)
+    x = kernels.from_numpy(P[1] + 0.1)
+    out, W = kernels.ndarray(x.shape), kernels.ndarray(x.shape)
+    field.reset_tape()
+    h = field.forward(x, 0.0, 1.0, out, warped=W)
+    np.testing.assert_allclose(W.to_numpy(), x.to_numpy() + out.to_numpy(), rtol=0, atol=1e-12)
+    assert np.abs(out.to_numpy()).max() > 1e-3
+    g = kernels.from_numpy(np.random.default_rng(0).normal(size=x.shape))
+    plain, thru = kernels.ndarray(x.shape), kernels.ndarray(x.shape)
+    field.backward(h, g, plain)
+    field.backward(h, g, thru, through=True)
+    field.finish_backward()
+    np.testing.assert_allclose(thru.to_numpy(), plain.to_numpy() + g.to_numpy(), rtol=0, atol=1e-12)
+    assert np.abs(plain.to_numpy()).max() > 1e-6

@@ -13,6 +13,13 @@ Tape: ``forward(..., save=True)`` keeps what its backward needs and returns a ha
 ``grad_x`` is given, ADDS J_x^T grad_out into ``grad_x`` (accumulate, not overwrite).
 ``reset_tape()`` forgets every saved evaluation (call it at the start of each step); handles
 are valid until then. Every array argument is an ndarray of exactly (N, 3).
+
+The Euler step x + f(x) is part of the contract, so that a field may fuse it into its own
+launches: ``forward(..., warped=W)`` also writes W = x + out, and ``backward(..., grad_x,
+through=True)`` also adds grad_out itself into grad_x (the identity path of x + f(x)).
+A field may defer part of backward's work on ``grads`` (the grid field on the CPU folds its
+per-thread buffers): ``grads`` is complete after ``finish_backward()``, which the objective
+calls once per step, after its last backward.
 """
 from __future__ import annotations
 
@@ -38,13 +45,21 @@ class Field:
     def reset_tape(self) -> None:
         raise NotImplementedError
 
-    def forward(self, x, t: float, d: float, out, save: bool = True):
-        """out (N, 3) = f(x (N, 3), t, d). Returns a tape handle when ``save``, else None."""
+    def forward(self, x, t: float, d: float, out, save: bool = True, warped=None, static: bool = False):
+        """out (N, 3) = f(x (N, 3), t, d), and warped (N, 3) = x + out when given. Returns a
+        tape handle when ``save``, else None. ``static``: x is an observed cloud that never
+        changes while the field lives (the objective's frames), so a field may keep work done
+        on it for the next call (the grid field keeps its cell rows)."""
         raise NotImplementedError
 
-    def backward(self, handle, grad_out, grad_x=None) -> None:
-        """grads += J_theta^T grad_out; grad_x += J_x^T grad_out when grad_x is not None."""
+    def backward(self, handle, grad_out, grad_x=None, through: bool = False) -> None:
+        """grads += J_theta^T grad_out; grad_x += J_x^T grad_out (+ grad_out when ``through``)
+        when grad_x is not None. ``grads`` may be incomplete until ``finish_backward()``."""
         raise NotImplementedError
+
+    def finish_backward(self) -> None:
+        """Complete ``grads`` after a step's backwards (nothing to do unless a field defers)."""
+        return None
 
     def regularizer(self) -> float:
         """Value of the field's own prior (0 for the MLP); its gradient is ADDED into grads.

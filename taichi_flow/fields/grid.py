@@ -130,10 +130,12 @@ def _cell_of(x: ti.template(), n, o0, o1, o2, ih):
 
 
 @functools.lru_cache(maxsize=None)
-def _make_forward(save: bool, L: int):
+def _make_forward(save: bool, L: int, warp: bool, known: bool = False):
     """The forward kernel; with ``save`` it also writes the tape in the same launch: the query
     points (N, 3) and, per point, the cell-table row found at every level and frame (N, 2L),
-    -1 where none, so that the backward needs no hash probes."""
+    -1 where none, so that the backward needs no hash probes; with ``warp`` also x + f.
+    ``known``: the rows are given (found before for this same, unchanging cloud): no probes,
+    nothing saved (the tape refers to the cloud and the rows themselves)."""
 
     @ti.kernel
     def _forward(x: ti.types.ndarray(ndim=2),  # (N, 3) real, model units
@@ -145,6 +147,7 @@ def _make_forward(save: bool, L: int):
                  inv_cells: ti.types.ndarray(ndim=1),  # (L,) real, 1 / cell size
                  xs: ti.types.ndarray(ndim=2),  # (N, 3) real: out, the saved queries (save)
                  rows: ti.types.ndarray(ndim=2),  # (N, 2L) i32: out, the saved cell rows (save)
+                 warped: ti.types.ndarray(ndim=2),  # (N, 3) real: out, x + f (warp)
                  o0: float, o1: float, o2: float,  # grid origin, model units
                  mask: ti.i32, fl0: ti.i32, w0: float, fl1: ti.i32, w1: float,
                  dofs: ti.i32, gain: float):
@@ -158,10 +161,13 @@ def _make_forward(save: bool, L: int):
                     ws = w0 if s == 0 else w1
                     fl = (fl0 if s == 0 else fl1) + l
                     r = -1
-                    if ws != 0.0:
-                        r = _lookup(keys, vals, mask, fl, bi[0], bi[1], bi[2])
-                    if ti.static(save):
-                        rows[n, 2 * l + s] = r
+                    if ti.static(known):
+                        r = rows[n, 2 * l + s]
+                    else:
+                        if ws != 0.0:
+                            r = _lookup(keys, vals, mask, fl, bi[0], bi[1], bi[2])
+                        if ti.static(save):
+                            rows[n, 2 * l + s] = r
                     if r >= 0:
                         for c in ti.static(range(8)):
                             a0, a1, a2 = c & 1, (c >> 1) & 1, (c >> 2) & 1
@@ -172,21 +178,25 @@ def _make_forward(save: bool, L: int):
                                 p = v * 6 + dofs
                                 acc += ws * wt * ti.Vector([params[p], params[p + 1], params[p + 2]])
             for k in ti.static(range(3)):
-                out[n, k] = gain * acc[k]
-                if ti.static(save):
+                fk = gain * acc[k]
+                out[n, k] = fk
+                if ti.static(save and not known):
                     xs[n, k] = x[n, k]
+                if ti.static(warp):
+                    warped[n, k] = x[n, k] + fk
 
     return _forward
 
 
 @ti.func
 def _backward_point(n, x: ti.template(), rows: ti.template(), g_out: ti.template(), params: ti.template(),
-                    grads: ti.template(), part: ti.template(), ch, grad_x: ti.template(), want_x,
+                    grads: ti.template(), part: ti.template(), ch, grad_x: ti.template(), want_x, through,
                     cellv: ti.template(), inv_cells: ti.template(), o0, o1, o2, w0, w1, dofs, gain,
                     L: ti.template(), atomic: ti.template()):
     """The backward of one query point n: the parameter gradient goes into ``grads`` with
     atomic adds (``atomic``) or, for run ``ch``, with plain adds into ``grads`` (ch = 0) or
-    ``part[ch - 1]``; grad_x[n] += the gradient with respect to the point when want_x."""
+    ``part[ch - 1]``; grad_x[n] += the gradient with respect to the point when want_x (plus
+    g_out[n] itself when ``through``: the identity path of x + f(x))."""
     go = gain * ti.Vector([g_out[n, 0], g_out[n, 1], g_out[n, 2]])
     gx = ti.Vector([0.0, 0.0, 0.0])
     for l in ti.static(range(L)):
@@ -220,6 +230,8 @@ def _backward_point(n, x: ti.template(), rows: ti.template(), g_out: ti.template
                             s2 = 1.0 if a2 else -1.0
                             gx += ws * dot * ih * ti.Vector([s0 * e1 * e2, e0 * s1 * e2, e0 * e1 * s2])
     if want_x:
+        if through:
+            gx += ti.Vector([g_out[n, 0], g_out[n, 1], g_out[n, 2]])
         for k in ti.static(range(3)):
             grad_x[n, k] += gx[k]
 
@@ -231,9 +243,9 @@ def _make_backward(L: int, chunks: int):
     ``chunks == 0`` (CUDA): one thread per point, the parameter gradient scattered with atomic
     adds. ``chunks >= 1`` (CPU): the points are cut into ``chunks`` runs, one per CPU thread,
     each run adding with plain loads and stores (float atomics are CAS loops on the CPU) into
-    its own buffer: run 0 straight into ``grads``, run c into ``part[c - 1]``; a second loop
-    then folds ``part`` into ``grads`` over the parameters [p_lo, p_hi) of the frames this
-    evaluation touched (the only ones it can have written) and zeroes it again."""
+    its own buffer: run 0 straight into ``grads``, run c into ``part[c - 1]``; ``_fold`` later
+    adds ``part`` into ``grads`` over the parameters of the frames the step's evaluations
+    touched (the only ones they can have written) and zeroes it again."""
 
     @ti.kernel
     def _backward(x: ti.types.ndarray(ndim=2),  # (N, 3) real, the saved query points
@@ -242,32 +254,41 @@ def _make_backward(L: int, chunks: int):
                   params: ti.types.ndarray(ndim=1), grads: ti.types.ndarray(ndim=1),  # (6 V,)
                   part: ti.types.ndarray(ndim=2),  # (chunks - 1, 6 V) real, zero between calls (CPU)
                   grad_x: ti.types.ndarray(ndim=2),  # (N, 3) real, ADDED into when want_x
-                  want_x: ti.i32,
+                  want_x: ti.i32, through: ti.i32,
                   cellv: ti.types.ndarray(ndim=2),
                   inv_cells: ti.types.ndarray(ndim=1),
                   o0: float, o1: float, o2: float,
-                  w0: float, w1: float, dofs: ti.i32, gain: float, p_lo: ti.i32, p_hi: ti.i32):
+                  w0: float, w1: float, dofs: ti.i32, gain: float):
         npts = x.shape[0]
         if ti.static(chunks == 0):
             for n in range(npts):
-                _backward_point(n, x, rows, g_out, params, grads, part, 0, grad_x, want_x, cellv, inv_cells,
+                _backward_point(n, x, rows, g_out, params, grads, part, 0, grad_x, want_x, through, cellv, inv_cells,
                                 o0, o1, o2, w0, w1, dofs, gain, L, True)
         else:
             per = (npts + chunks - 1) // chunks
             for ch, lane in ti.ndrange(chunks, kernels.CPU_TASK_ITEMS):  # one task per run
                 if lane == 0:
                     for n in range(ch * per, ti.min(ch * per + per, npts)):
-                        _backward_point(n, x, rows, g_out, params, grads, part, ch, grad_x, want_x, cellv,
+                        _backward_point(n, x, rows, g_out, params, grads, part, ch, grad_x, want_x, through, cellv,
                                         inv_cells, o0, o1, o2, w0, w1, dofs, gain, L, False)
-            if ti.static(chunks > 1):
-                for p in range(p_lo, p_hi):
-                    s = 0.0
-                    for c in ti.static(range(chunks - 1)):
-                        s += part[c, p]
-                        part[c, p] = 0.0
-                    grads[p] += s
 
     return _backward
+
+
+@functools.lru_cache(maxsize=None)
+def _make_fold(chunks: int):
+    """grads[p] += sum of the per-run buffers part[:, p] over [p_lo, p_hi), which are zeroed."""
+
+    @ti.kernel
+    def _fold(part: ti.types.ndarray(ndim=2), grads: ti.types.ndarray(ndim=1), p_lo: ti.i32, p_hi: ti.i32):
+        for p in range(p_lo, p_hi):
+            s = 0.0
+            for c in ti.static(range(chunks - 1)):
+                s += part[c, p]
+                part[c, p] = 0.0
+            grads[p] += s
+
+    return _fold
 
 
 @ti.kernel
@@ -488,6 +509,9 @@ class GridField(Field):
         self._used: dict = {}
         self._dummy = kernels.ndarray((1, 3))
         self._dummy_rows = kernels.ndarray((1, 2 * self.L), dtype=ti.i32)
+        # forward(static=True): per (cloud, frames) the cell rows found on the first call
+        self._static_rows: dict = {}
+        self._static_cap = 4 * self.T
         # the backward's per-thread partial gradients (CPU; see _make_backward) and the parameter
         # range of each frame's vertices (vertices are sorted by frame, then level, then cell)
         info = runtime.info()
@@ -501,8 +525,11 @@ class GridField(Field):
         runs = int(runs)
         if runs < 0:
             raise ValueError(f"GridField.set_backward_runs: runs must be >= 0, got {runs}")
+        if getattr(self, "_dirty", (0, 0))[1] > 0:
+            self.finish_backward()  # fold what the old buffers hold before replacing them
         self._chunks = runs
         self._part = kernels.ndarray((max(runs - 1, 1), 6 * self.num_vertices if runs > 1 else 1))
+        self._dirty = (1 << 62, 0)  # parameter range [lo, hi) the buffers hold gradient in
 
     # ---- construction ----------------------------------------------------------------
     @classmethod
@@ -562,6 +589,11 @@ class GridField(Field):
         return k0 * self.L, 1.0 - w, (k0 + 1) * self.L, w
 
     # ---- the Field contract ----------------------------------------------------------
+    def zero_grad(self) -> None:
+        if self._dirty[1] > 0:  # the per-run buffers hold gradient: clear them too
+            self.finish_backward()
+        self.grads.fill(0)
+
     def reset_tape(self) -> None:
         self._tape = []
         for shape, used in self._used.items():
@@ -580,28 +612,42 @@ class GridField(Field):
             raise ValueError(f"GridField.{where}: needs x and out of the same (N, 3) shape, got {tuple(x.shape)}, "
                              f"{tuple(out.shape)}")
 
-    def forward(self, x, t: float, d: float, out, save: bool = True):
+    def forward(self, x, t: float, d: float, out, save: bool = True, warped=None, static: bool = False):
         self._check(x, out, "forward")
+        if warped is not None:
+            self._check(x, warped, "forward")
         fl0, w0, fl1, w1 = self._frames_at(t)
         dofs = 0 if d > 0 else 3
         o = self.origin
         n = int(x.shape[0])
-        xs = self._take((n, 3)) if save else self._dummy
-        rows = self._take((n, 2 * self.L), ti.i32) if save else self._dummy_rows
-        _make_forward(bool(save), self.L)(
+        want_handle, known = bool(save), False
+        key = (id(x), fl0, fl1)
+        hit = self._static_rows.get(key) if static else None
+        if hit is not None and hit[0] is x:  # the cell rows of this cloud at these frames, found before
+            xs, rows, known = x, hit[1], True
+        elif static and len(self._static_rows) < self._static_cap:
+            xs = self._take((n, 3))
+            rows = kernels.ndarray((n, 2 * self.L), dtype=ti.i32)
+            self._static_rows[key] = (x, rows)  # holding x keeps its id unique while cached
+            save = True
+        else:
+            xs = self._take((n, 3)) if save else self._dummy
+            rows = self._take((n, 2 * self.L), ti.i32) if save else self._dummy_rows
+        _make_forward(bool(save), self.L, warped is not None, known)(
             x, out, self.params, self._keys, self._vals, self._cellv, self._inv_cells, xs, rows,
-            float(o[0]), float(o[1]), float(o[2]), self.mask, fl0, w0, fl1, w1, dofs, self.gain)
-        if not save:
+            warped if warped is not None else self._dummy, float(o[0]), float(o[1]), float(o[2]),
+            self.mask, fl0, w0, fl1, w1, dofs, self.gain)
+        if not want_handle:
             return None
         k0, k1 = fl0 // self.L, fl1 // self.L
         p_range = (int(self._frame_p[min(k0, k1)]), int(self._frame_p[max(k0, k1) + 1]))
-        self._tape.append((xs, rows, (float(o[0]), float(o[1]), float(o[2]), w0, w1, dofs, self.gain) + p_range))
+        self._tape.append((xs, rows, (float(o[0]), float(o[1]), float(o[2]), w0, w1, dofs, self.gain), p_range))
         return len(self._tape) - 1
 
-    def backward(self, handle, grad_out, grad_x=None) -> None:
+    def backward(self, handle, grad_out, grad_x=None, through: bool = False) -> None:
         if handle is None or not 0 <= handle < len(self._tape):
             raise ValueError(f"GridField.backward: unknown tape handle {handle} (reset_tape() forgets them)")
-        xs, rows, c = self._tape[handle]
+        xs, rows, c, p_range = self._tape[handle]
         if tuple(grad_out.shape) != tuple(xs.shape):
             raise ValueError(f"GridField.backward: grad_out has shape {tuple(grad_out.shape)}, the saved "
                              f"evaluation {tuple(xs.shape)}")
@@ -609,8 +655,19 @@ class GridField(Field):
             raise ValueError(f"GridField.backward: grad_x has shape {tuple(grad_x.shape)}, expected {tuple(xs.shape)}")
         _make_backward(self.L, self._chunks)(
             xs, rows, grad_out, self.params, self.grads, self._part,
-            grad_x if grad_x is not None else self._dummy, int(grad_x is not None), self._cellv,
-            self._inv_cells, *c)
+            grad_x if grad_x is not None else self._dummy, int(grad_x is not None), int(bool(through)),
+            self._cellv, self._inv_cells, *c)
+        if self._chunks > 1:  # part now holds gradient in this range: fold it in finish_backward
+            lo, hi = self._dirty
+            self._dirty = (min(lo, p_range[0]), max(hi, p_range[1]))
+
+    def finish_backward(self) -> None:
+        """Fold the CPU backward's per-run buffers into ``grads`` (over the parameters of the
+        frames touched since the last fold) and zero them."""
+        lo, hi = self._dirty
+        if hi > lo:
+            _make_fold(self._chunks)(self._part, self.grads, lo, hi)
+        self._dirty = (1 << 62, 0)
 
     def _prior(self, w_s, w_t, w_d) -> float:
         n = max(self.n_ref, 1.0)

@@ -600,7 +600,14 @@ class MLPField(Field):
             raise ValueError(f"MLPField: {name} has shape {shape}, expected {want}")
         return shape[0]
 
-    def forward(self, x, t: float, d: float, out, save: bool = True):
+    def forward(self, x, t: float, d: float, out, save: bool = True, warped=None, static: bool = False):
+        handle = self._forward(x, t, d, out, save)
+        if warped is not None:
+            self._check_points("warped", warped, int(x.shape[0]))
+            kernels.add_to(warped, x, out)
+        return handle
+
+    def _forward(self, x, t: float, d: float, out, save: bool):
         n = self._check_points("x", x)
         self._check_points("out", out, n)
         handle = slot = None
@@ -641,7 +648,12 @@ class MLPField(Field):
         self._wt_stale = True
 
     # ---- backward ------------------------------------------------------------------------
-    def backward(self, handle, grad_out, grad_x=None) -> None:
+    def backward(self, handle, grad_out, grad_x=None, through: bool = False) -> None:
+        self._backward(handle, grad_out, grad_x)
+        if through and grad_x is not None:
+            kernels.add_into(grad_x, grad_out)
+
+    def _backward(self, handle, grad_out, grad_x) -> None:
         if handle is None or not (0 <= int(handle) < self._used):
             raise ValueError(f"MLPField.backward: tape handle {handle!r} is not valid "
                              f"({self._used} evaluations saved since reset_tape)")
