@@ -37,7 +37,8 @@ def dynamic_epe(field, units, seq, rec_path, gt_cache):
 
 
 def per_step_ms(field_config, frames_np, steps, lr):
-    """ms per optimiser step of the objective with this field (after 2 warm-up steps)."""
+    """ms per optimiser step of the objective with this field: mean, median and min over
+    ``steps`` steps, after one warm-up step per window (at least 2)."""
     import taichi as ti
     from taichi_flow import kernels
     from taichi_flow.fields import make_field
@@ -56,14 +57,17 @@ def per_step_ms(field_config, frames_np, steps, lr):
         opt.grad_norm()  # the fit loop does this every step
         opt.step()
 
-    for s in range(2):
+    for s in range(max(2, nw)):  # every window once: compilation, buffers, the cached batch plans
         step(s % nw)
     ti.sync()
-    t0 = time.perf_counter()
+    ts = []
     for s in range(steps):
+        t0 = time.perf_counter()
         step(s % nw)
-    ti.sync()
-    out = {"ms_per_step": (time.perf_counter() - t0) / steps * 1e3, "params": field.num_params}
+        ti.sync()
+        ts.append(time.perf_counter() - t0)
+    out = {"ms_per_step": float(np.mean(ts)) * 1e3, "median_ms_per_step": float(np.median(ts)) * 1e3,
+           "min_ms_per_step": float(np.min(ts)) * 1e3, "params": field.num_params}
     obj.profile = {}
     t1 = time.perf_counter()
     for s in range(3):
@@ -137,6 +141,8 @@ def main():
     if not a.skip_mlp:
         out["mlp_step"] = per_step_ms(mlp_cfg, frames_np, a.timing_steps, a.mlp_lr)
         out["per_step_speedup"] = out["mlp_step"]["ms_per_step"] / out["grid_step"]["ms_per_step"]
+        out["per_step_speedup_median"] = (out["mlp_step"]["median_ms_per_step"]
+                                          / out["grid_step"]["median_ms_per_step"])
     if not a.skip_curves:
         class Zero:
             def evaluate(self, x, t, d):

@@ -90,13 +90,14 @@ def _bucket(cx, cy, cz, shift):
 
 @ti.func
 def _search(q0, q1, q2, best0, spts: ti.template(), sidx: ti.template(), start: ti.template(),
-            offs: ti.template(), h, inv_h, shift):
+            offs: ti.template(), h, inv_h, shift, boff):
     """Nearest point to q with d2 < best0 -> (d2, sorted position j, original index).
 
     (best0, -1, -1) when there is none. spts (N, 3) sorted points, sidx (N,) original
     indices, start (T + 1,) bucket offsets, offs (K, 4) i32 neighbour-cell offsets
     (dx, dy, dz, key) sorted by key = the least possible squared gap in cells; h, inv_h the
-    cell side and its inverse.
+    cell side and its inverse; boff the grid's first entry in ``start`` (0 but in a stack of
+    grids, whose ``start`` values are then rows of the stacked spts).
     """
     cx = _cell(q0, inv_h)
     cy = _cell(q1, inv_h)
@@ -136,7 +137,7 @@ def _search(q0, q1, q2, best0, spts: ti.template(), sidx: ti.template(), start: 
         elif dz > 0:
             g2 = hi2 + ti.cast(dz - 1, float) * h
         if g0 * g0 + g1 * g1 + g2 * g2 <= best:
-            b = _bucket(cx + dx, cy + dy, cz + dz, shift)
+            b = boff + _bucket(cx + dx, cy + dy, cz + dz, shift)
             for j in range(start[b], start[b + 1]):
                 e0 = spts[j, 0] - q0
                 e1 = spts[j, 1] - q1
@@ -153,7 +154,7 @@ def _search(q0, q1, q2, best0, spts: ti.template(), sidx: ti.template(), start: 
 
 @ti.func
 def _search27(q0, q1, q2, best0, spts: ti.template(), sidx: ti.template(), start: ti.template(), h, inv_h,
-              shift):
+              shift, boff):
     """``_search`` for cells of side >= r (cells_per_radius = 1), its 27 neighbour cells unrolled
     at compile time, own cell first, then faces, edges, corners: the least squared gap to each
     axis' low / middle / high cell and each axis' part of the bucket hash are formed once, so a
@@ -184,7 +185,7 @@ def _search27(q0, q1, q2, best0, spts: ti.template(), sidx: ti.template(), start
             u = ux[a] ^ uy[b] ^ uz[c]
             u ^= u >> ti.u64(31)
             u *= ti.u64(_GOLD)
-            bk = ti.cast(u >> ti.cast(shift, ti.u64), ti.i32)
+            bk = boff + ti.cast(u >> ti.cast(shift, ti.u64), ti.i32)
             for j in range(start[bk], start[bk + 1]):
                 e0 = spts[j, 0] - q0
                 e1 = spts[j, 1] - q1
@@ -201,13 +202,13 @@ def _search27(q0, q1, q2, best0, spts: ti.template(), sidx: ti.template(), start
 
 @ti.func
 def _find(q0, q1, q2, best0, spts: ti.template(), sidx: ti.template(), start: ti.template(),
-          offs: ti.template(), h, inv_h, shift, s1: ti.template()):
+          offs: ti.template(), h, inv_h, shift, s1: ti.template(), boff=0):
     """The search for the grid's cells_per_radius: unrolled for 1 (``s1``), else by ``offs``."""
     r0, r1, r2 = best0, -1, -1
     if ti.static(s1):
-        r0, r1, r2 = _search27(q0, q1, q2, best0, spts, sidx, start, h, inv_h, shift)
+        r0, r1, r2 = _search27(q0, q1, q2, best0, spts, sidx, start, h, inv_h, shift, boff)
     else:
-        r0, r1, r2 = _search(q0, q1, q2, best0, spts, sidx, start, offs, h, inv_h, shift)
+        r0, r1, r2 = _search(q0, q1, q2, best0, spts, sidx, start, offs, h, inv_h, shift, boff)
     return r0, r1, r2
 
 
@@ -272,27 +273,30 @@ def _build_passes(points: ti.template(), spts: ti.template(), sidx: ti.template(
 
 @ti.func
 def _build_serial(points: ti.template(), spts: ti.template(), sidx: ti.template(), pbucket: ti.template(),
-                  prank: ti.template(), count: ti.template(), start: ti.template(), n, nbuckets, shift, inv_h):
+                  prank: ti.template(), count: ti.template(), start: ti.template(), n, nbuckets, shift, inv_h,
+                  p_off=0, boff=0):
     """The same counting sort in one serial pass (on the CPU a parallel pass costs about 0.1 ms
     of thread-pool wake-up, more than the whole sort of a few thousand points). Called inside
-    a serialised loop; ``count`` zero on entry and on exit."""
+    a serialised loop; ``count`` zero on entry and on exit. In a stack of grids the cloud is
+    rows [p_off, p_off + n) of ``points``, sorted into the same rows of spts (sidx keeps the
+    index within the cloud), and its buckets are entries [boff, boff + nbuckets] of start."""
     for i in range(n):
-        b = _bucket(_cell(points[i, 0], inv_h), _cell(points[i, 1], inv_h),
-                    _cell(points[i, 2], inv_h), shift)
-        pbucket[i] = b
-        prank[i] = count[b]
+        b = boff + _bucket(_cell(points[p_off + i, 0], inv_h), _cell(points[p_off + i, 1], inv_h),
+                           _cell(points[p_off + i, 2], inv_h), shift)
+        pbucket[p_off + i] = b
+        prank[p_off + i] = count[b]
         count[b] += 1
-    run = 0
-    for b in range(nbuckets):
+    run = p_off
+    for b in range(boff, boff + nbuckets):
         c = count[b]
         count[b] = 0
         start[b] = run
         run += c
-    start[nbuckets] = n
+    start[boff + nbuckets] = p_off + n
     for i in range(n):
-        j = start[pbucket[i]] + prank[i]
+        j = start[pbucket[p_off + i]] + prank[p_off + i]
         for c in ti.static(range(3)):
-            spts[j, c] = points[i, c]
+            spts[j, c] = points[p_off + i, c]
         sidx[j] = i
 
 
@@ -401,6 +405,72 @@ def _chamfer(x: ti.types.ndarray(ndim=2),  # (NX, 3) real: the warped cloud X
                     for c in ti.static(range(3)):
                         ti.atomic_add(grad[k, c], wy * (x_spts[j, c] - y_spts[jy, c]))
     return sx / nx + sy / ny
+
+
+@ti.kernel
+def _chamfer_batch(x: ti.types.ndarray(ndim=2),  # (R, 3) real: rows of the warped clouds X_s
+                   grad: ti.types.ndarray(ndim=2),  # (R, 3) real: sum_s weight_s dL_s/dX_s, same rows
+                   seg: ti.types.ndarray(ndim=2),  # (S, 8) i32 per pair: x_off nx ny y_boff y_shift x_boff x_shift y_poff
+                   segw: ti.types.ndarray(ndim=2),  # (S, 2) real per pair: gradient weight, value tag
+                   qcum: ti.types.ndarray(ndim=2),  # (S + 1, 2) i32: cumulative nx, ny
+                   y_spts: ti.types.ndarray(ndim=2), y_sidx: ti.types.ndarray(ndim=1),
+                   y_start: ti.types.ndarray(ndim=1), offs: ti.types.ndarray(ndim=2),
+                   x_spts: ti.types.ndarray(ndim=2), x_sidx: ti.types.ndarray(ndim=1),
+                   x_start: ti.types.ndarray(ndim=1), x_pbucket: ti.types.ndarray(ndim=1),
+                   x_prank: ti.types.ndarray(ndim=1), x_count: ti.types.ndarray(ndim=1),
+                   S: ti.i32, tau: float, h: float, inv_h: float,
+                   with_grad: ti.template(), zero_grad: ti.template(), s1: ti.template()) -> ti.types.vector(2, ti.f64):
+    """S truncated Chamfers L_s = D(X_s -> Y_s) + D(Y_s -> X_s) in one launch (``_chamfer`` for
+    each pair; the Y_s are clouds of a ``PointStack``): one serial pass builds every X_s's grid
+    (and zeroes grad's rows when ``zero_grad``), one parallel loop runs all the searches.
+    Returns (sum_s L_s, sum_s tag_s L_s)."""
+    ti.loop_config(serialize=True)
+    for _ in range(1):
+        for s in range(S):
+            x_off, nx = seg[s, 0], seg[s, 1]
+            nb = 1 << (64 - seg[s, 6])
+            _build_serial(x, x_spts, x_sidx, x_pbucket, x_prank, x_count, x_start, nx, nb, seg[s, 6], inv_h,
+                          x_off, seg[s, 5])
+            if ti.static(with_grad and zero_grad):
+                for i in range(x_off, x_off + nx):
+                    for c in ti.static(range(3)):
+                        grad[i, c] = 0.0
+    tot = ti.f64(0.0)
+    tagged = ti.f64(0.0)
+    QX = qcum[S, 0]
+    for q in range(QX + qcum[S, 1]):
+        if q < QX:  # X_s -> Y_s: 2 (x - nn(x)) / |X_s| into x's own row
+            s = 0
+            while s + 1 < S and q >= qcum[s + 1, 0]:
+                s += 1
+            i = seg[s, 0] + q - qcum[s, 0]
+            d2, j, k = _find(x[i, 0], x[i, 1], x[i, 2], tau, y_spts, y_sidx, y_start, offs, h, inv_h, seg[s, 4],
+                             s1, seg[s, 3])
+            if j >= 0:
+                v = ti.cast(d2, ti.f64) / seg[s, 1]
+                tot += v
+                tagged += v * ti.cast(segw[s, 1], ti.f64)
+                if ti.static(with_grad):
+                    wx = 2.0 * segw[s, 0] / seg[s, 1]
+                    for c in ti.static(range(3)):
+                        ti.atomic_add(grad[i, c], wx * (x[i, c] - y_spts[j, c]))
+        else:  # Y_s -> X_s: 2 (w - y) / |Y_s| into the row of y's nearest warped point w
+            r = q - QX
+            s = 0
+            while s + 1 < S and r >= qcum[s + 1, 1]:
+                s += 1
+            jy = seg[s, 7] + r - qcum[s, 1]
+            d2, j, k = _find(y_spts[jy, 0], y_spts[jy, 1], y_spts[jy, 2], tau, x_spts, x_sidx, x_start, offs, h,
+                             inv_h, seg[s, 6], s1, seg[s, 5])
+            if j >= 0:
+                v = ti.cast(d2, ti.f64) / seg[s, 2]
+                tot += v
+                tagged += v * ti.cast(segw[s, 1], ti.f64)
+                if ti.static(with_grad):
+                    wy = 2.0 * segw[s, 0] / seg[s, 2]
+                    for c in ti.static(range(3)):
+                        ti.atomic_add(grad[seg[s, 0] + k, c], wy * (x_spts[j, c] - y_spts[jy, c]))
+    return ti.Vector([tot, tagged])
 
 
 # ---------------------------------------------------------------------------------------------
@@ -594,3 +664,127 @@ def truncated_chamfer(X, Xgrid: PointGrid, Y, Ygrid: PointGrid, grad_X=None,
                           Xgrid.cell, Xgrid.inv_cell, Xgrid._shift, with_grad, not accumulate,
                           Xgrid.cells_per_radius == 1 and Ygrid.cells_per_radius == 1,
                           _serial_build(nx)))
+
+
+class PointStack:
+    """Grids on several fixed clouds (a sequence's observed frames) in one set of arrays, the
+    targets of ``ChamferBatch``: cloud c is rows [poff[c], poff[c] + sizes[c]) of ``spts``
+    (sorted by bucket; ``sidx`` the index within the cloud), its buckets entries
+    [boff[c], boff[c] + 2^(64 - shift[c])] of ``start`` (whose values are rows of spts).
+    ``clouds``: (N_c, 3) ndarrays of runtime.real() or NumPy arrays, model units."""
+
+    def __init__(self, clouds, radius2: float = 2.0, cells_per_radius: int = CELLS_PER_RADIUS):
+        self.grid = PointGrid(radius2, cells_per_radius)  # the cell size, search order and checks
+        self.radius2 = self.grid.radius2
+        spts, sidx, start = [], [], []
+        self.sizes, self.poff, self.boff, self.shift = [], [], [], []
+        p = b = 0
+        for c in clouds:
+            g = PointGrid(radius2, cells_per_radius).build(c)
+            n = g.num_points
+            if n:
+                nb, shift = g._nbuckets, g._shift
+                spts.append(g.spts.to_numpy()[:n])
+                sidx.append(g.sidx.to_numpy()[:n])
+                start.append(g.start.to_numpy()[:nb + 1].astype(np.int64) + p)
+            else:
+                nb, shift = _MIN_BUCKETS, 64 - (_MIN_BUCKETS.bit_length() - 1)
+                start.append(np.full(nb + 1, p, np.int64))
+            self.sizes.append(n)
+            self.poff.append(p)
+            self.boff.append(b)
+            self.shift.append(shift)
+            p += n
+            b += nb + 1
+        if p >= 2 ** 31 or b >= 2 ** 31:
+            raise ValueError(f"PointStack: {p} points / {b} buckets exceed 32-bit indices")
+        real = runtime.np_real()
+        self.spts = _to_ndarray(np.concatenate(spts).astype(real) if spts else np.zeros((1, 3), real))
+        self.sidx = ti.ndarray(ti.i32, (max(p, 1),))
+        self.sidx.from_numpy(np.concatenate(sidx).astype(np.int32) if sidx else np.zeros(1, np.int32))
+        self.start = ti.ndarray(ti.i32, (b,))
+        self.start.from_numpy(np.concatenate(start).astype(np.int32))
+
+    def __len__(self) -> int:
+        return len(self.sizes)
+
+
+class ChamferBatch:
+    """Many truncated Chamfers in one launch: L_s = D(X_s -> Y_s) + D(Y_s -> X_s) (exactly
+    ``truncated_chamfer``'s) for pairs s whose warped clouds X_s are row ranges of one (R, 3)
+    ndarray and whose targets Y_s are clouds of a ``PointStack``.
+
+    ``table(pairs)`` with pairs ``[(x_off, nx, cloud, grad_weight, tag), ...]`` makes the (small)
+    description of one batch; ``run(X, table, grad)`` returns (sum_s L_s, sum_s tag_s L_s) and,
+    when ``grad`` (R, 3) is given, writes sum_s grad_weight_s dL_s/dX_s into the pairs' rows (or
+    adds it, with ``accumulate``). The X_s of one batch must not share rows. Scratch for the
+    X grids grows to the largest batch seen.
+    """
+
+    def __init__(self, stack: PointStack):
+        self.stack = stack
+        self.tau = stack.radius2
+        self._rows = 0
+        self._buckets = 0
+        self._dummy_grad = ti.ndarray(runtime.real(), (1, 3))
+
+    def table(self, pairs) -> dict:
+        st = self.stack
+        seg = np.zeros((max(len(pairs), 1), 8), np.int64)
+        segw = np.zeros((max(len(pairs), 1), 2))
+        qcum = np.zeros((max(len(pairs), 1) + 1, 2), np.int64)
+        b = rows = 0
+        for s, (x_off, nx, cloud, w, tag) in enumerate(pairs):
+            if not 0 <= cloud < len(st):
+                raise IndexError(f"ChamferBatch.table: target cloud {cloud} outside 0..{len(st) - 1}")
+            nb = max(_next_pow2(2 * nx), _MIN_BUCKETS)
+            seg[s] = (x_off, nx, st.sizes[cloud], st.boff[cloud], st.shift[cloud], b, 64 - (nb.bit_length() - 1),
+                      st.poff[cloud])
+            segw[s] = (w, tag)
+            qcum[s + 1] = qcum[s] + (nx, st.sizes[cloud])
+            b += nb + 1
+            rows = max(rows, x_off + nx)
+        spans = sorted((int(p[0]), int(p[0]) + int(p[1])) for p in pairs if p[1] > 0)
+        if any(a[1] > b_[0] for a, b_ in zip(spans, spans[1:])):
+            raise ValueError("ChamferBatch.table: the warped clouds of one batch share rows")
+        t = {"S": len(pairs), "rows": rows, "buckets": b,
+             "seg": kernels_from_numpy(seg, ti.i32), "segw": kernels_from_numpy(segw, runtime.real()),
+             "qcum": kernels_from_numpy(qcum, ti.i32)}
+        return t
+
+    def _reserve(self, rows: int, buckets: int) -> None:
+        if rows > self._rows:
+            cap = max(_next_pow2(rows), 16)
+            self.x_spts = ti.ndarray(runtime.real(), (cap, 3))
+            self.x_sidx = ti.ndarray(ti.i32, (cap,))
+            self.x_pbucket = ti.ndarray(ti.i32, (cap,))
+            self.x_prank = ti.ndarray(ti.i32, (cap,))
+            self._rows = cap
+        if buckets > self._buckets:
+            cap = _next_pow2(buckets)
+            self.x_start = ti.ndarray(ti.i32, (cap,))
+            self.x_count = ti.ndarray(ti.i32, (cap,))  # zero between builds
+            self.x_count.fill(0)
+            self._buckets = cap
+
+    def run(self, X, table: dict, grad=None, accumulate: bool = False):
+        if table["S"] == 0:
+            return 0.0, 0.0
+        _check_cloud(X, "X", "ChamferBatch.run")
+        if int(X.shape[0]) < table["rows"]:
+            raise ValueError(f"ChamferBatch.run: X has {X.shape[0]} rows, the batch needs {table['rows']}")
+        if grad is not None and tuple(grad.shape) != tuple(X.shape):
+            raise ValueError(f"ChamferBatch.run: grad must have X's shape {tuple(X.shape)}, got {tuple(grad.shape)}")
+        self._reserve(int(X.shape[0]), table["buckets"])
+        st, g = self.stack, self.stack.grid
+        v = _chamfer_batch(X, grad if grad is not None else self._dummy_grad, table["seg"], table["segw"],
+                           table["qcum"], st.spts, st.sidx, st.start, g._offs, self.x_spts, self.x_sidx,
+                           self.x_start, self.x_pbucket, self.x_prank, self.x_count, table["S"], self.tau,
+                           g.cell, g.inv_cell, grad is not None, not accumulate, g.cells_per_radius == 1)
+        return float(v[0]), float(v[1])
+
+
+def kernels_from_numpy(a: np.ndarray, dtype):
+    out = ti.ndarray(dtype, a.shape)
+    out.from_numpy(np.ascontiguousarray(a.astype(runtime.np_real() if dtype == runtime.real() else np.int32)))
+    return out

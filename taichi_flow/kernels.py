@@ -64,6 +64,24 @@ def copy_into(dst: ti.types.ndarray(ndim=2), src: ti.types.ndarray(ndim=2)):
 
 
 @ti.kernel
+def copy_rows(dst: ti.types.ndarray(ndim=2), d_off: ti.i32, src: ti.types.ndarray(ndim=2), s_off: ti.i32,
+              n: ti.i32):
+    """dst[d_off + i] = src[s_off + i] for i < n, all (., 3)."""
+    for i in range(n):
+        for k in ti.static(range(3)):
+            dst[d_off + i, k] = src[s_off + i, k]
+
+
+@ti.kernel
+def add_rows(dst: ti.types.ndarray(ndim=2), d_off: ti.i32, a: ti.types.ndarray(ndim=2), a_off: ti.i32,
+             b: ti.types.ndarray(ndim=2), b_off: ti.i32, n: ti.i32):
+    """dst[d_off + i] = a[a_off + i] + b[b_off + i] for i < n, all (., 3) (dst may be a)."""
+    for i in range(n):
+        for k in ti.static(range(3)):
+            dst[d_off + i, k] = a[a_off + i, k] + b[b_off + i, k]
+
+
+@ti.kernel
 def copy1d(dst: ti.types.ndarray(ndim=1), src: ti.types.ndarray(ndim=1)):
     """dst = src, both (P,) (a device-side snapshot of a parameter vector)."""
     for i in range(dst.shape[0]):

@@ -12,6 +12,13 @@ sum, so sharing changes nothing): 20 field evaluations per window instead of the
 Likewise the first sub-step of a k-step rollout, L_pc(X^1, P_{t+d}), is term 1's (2's) own
 Chamfer: it is searched once, its value counted in both terms and its gradient twice (16
 Chamfers per window instead of 20).
+
+Batches: the evaluations that do not depend on each other run together, each batch one field
+launch (``Field.forward_segments``) and one Chamfer launch (``ChamferBatch``): the 8 first steps;
+then per rollout sub-step j = 2..k its 4 evaluations; the 4 cycle evaluations. On the CPU every
+parallel loop pays a thread-pool wake-up (~0.1 ms here) that is as large as a small evaluation,
+so a window costs about 10 parallel loops instead of about 60. The clouds of a batch are row
+ranges of one stage buffer; the observed frames are stacked once (``allP``).
 Time in the k-step rollouts is frozen at the anchor unless ``advance_time`` (textbook Euler).
 Windows shorter than 5 (sequences of 2-4 frames) use the terms that fit.
 
@@ -25,7 +32,7 @@ from dataclasses import dataclass, asdict
 import taichi as ti
 
 from . import kernels
-from .grid import PointGrid, truncated_chamfer
+from .grid import ChamferBatch, PointStack
 from .units import time_feature
 
 
@@ -50,48 +57,64 @@ class ObjectiveConfig:
         return asdict(self)
 
 
-# ---- point-wise terms: value and gradient, side by side -----------------------------------
+# ---- point-wise terms over segments: value and gradient, side by side ----------------------
+# On the CPU they run serially: a few ns a point, less than the ~0.1 ms a parallel loop pays to
+# wake the thread pool (kernels.serial_pointwise).
 
-# On the CPU the point-wise terms run serially: they cost a few ns a point, less than the
-# ~0.1 ms a parallel loop pays to wake the thread pool (kernels.serial_pointwise).
+@ti.func
+def _seg_of(q, seg: ti.template(), S, col):
+    s = 0
+    while s + 1 < S and q >= seg[s + 1, col]:
+        s += 1
+    return s, q - seg[s, col]
+
 
 @ti.kernel
-def speed_regularizer(flow: ti.types.ndarray(ndim=2), v: float, grad: ti.types.ndarray(ndim=2)) -> float:
-    """S(F) = mean relu(|F| - v) + 0.5 mean relu(|F| - v)^2 over (N, 3) flow; grad += dS/dF."""
-    n = flow.shape[0]
-    total = 0.0
+def speed_regularizer(flow: ti.types.ndarray(ndim=2), seg: ti.types.ndarray(ndim=2), S: ti.i32, N: ti.i32,
+                      v: float, grad: ti.types.ndarray(ndim=2)) -> ti.f64:
+    """sum over segments s (seg (S, 3) i32: row offset, n, first q) of S(F_s) = mean relu(|F| - v)
+    + 0.5 mean relu(|F| - v)^2 over the segment's (n, 3) flow rows; grad += dS/dF, same rows."""
+    total = ti.f64(0.0)
     ti.loop_config(serialize=ti.static(kernels.serial_pointwise()))
-    for i in range(n):
-        f = ti.Vector([flow[i, 0], flow[i, 1], flow[i, 2]])
-        s = f.norm()
-        r = s - v
+    for q in range(N):
+        s, i = _seg_of(q, seg, S, 2)
+        r_ = seg[s, 0] + i
+        n = seg[s, 1]
+        f = ti.Vector([flow[r_, 0], flow[r_, 1], flow[r_, 2]])
+        sp = f.norm()
+        r = sp - v
         if r > 0:
-            total += r + 0.5 * r * r
-            g = (1.0 + r) / (s * n) * f
+            total += ti.cast(r + 0.5 * r * r, ti.f64) / n
+            g = (1.0 + r) / (sp * n) * f
             for k in ti.static(range(3)):
-                grad[i, k] += g[k]
-    return total / ti.max(n, 1)
+                grad[r_, k] += g[k]
+    return total
 
 
 @ti.kernel
-def sigmoid_cycle(returned: ti.types.ndarray(ndim=2), home: ti.types.ndarray(ndim=2), w: float,
-                  grad: ti.types.ndarray(ndim=2)) -> float:
-    """w * mean sigmoid(|R - P|) over (N, 3) round-trip points R and start points P; grad = d/dR
-    (written, not added)."""
-    n = returned.shape[0]
-    total = 0.0
+def sigmoid_cycle(returned: ti.types.ndarray(ndim=2), home: ti.types.ndarray(ndim=2),
+                  seg: ti.types.ndarray(ndim=2), S: ti.i32, N: ti.i32, w: float,
+                  grad: ti.types.ndarray(ndim=2)) -> ti.f64:
+    """sum over segments s (seg (S, 4) i32: row offset in returned, row offset in home, n, first
+    q) of w * mean sigmoid(|R - P|) over the round-trip points R and start points P; grad =
+    d/dR in R's rows (written, not added)."""
+    total = ti.f64(0.0)
     ti.loop_config(serialize=ti.static(kernels.serial_pointwise()))
-    for i in range(n):
-        e = ti.Vector([returned[i, 0] - home[i, 0], returned[i, 1] - home[i, 1], returned[i, 2] - home[i, 2]])
-        s = e.norm()
-        sig = 1.0 / (1.0 + ti.exp(-s))
-        total += sig
+    for q in range(N):
+        s, i = _seg_of(q, seg, S, 3)
+        a = seg[s, 0] + i
+        b = seg[s, 1] + i
+        n = seg[s, 2]
+        e = ti.Vector([returned[a, 0] - home[b, 0], returned[a, 1] - home[b, 1], returned[a, 2] - home[b, 2]])
+        sn = e.norm()
+        sig = 1.0 / (1.0 + ti.exp(-sn))
+        total += ti.cast(w * sig, ti.f64) / n
         g = ti.Vector([0.0, 0.0, 0.0])
-        if s > 0:
-            g = w * sig * (1.0 - sig) / (s * n) * e
+        if sn > 0:
+            g = w * sig * (1.0 - sig) / (sn * n) * e
         for k in ti.static(range(3)):
-            grad[i, k] = g[k]
-    return w * total / ti.max(n, 1)
+            grad[a, k] = g[k]
+    return total
 
 
 def _sync_clock() -> float:
@@ -100,16 +123,22 @@ def _sync_clock() -> float:
     return time.perf_counter()
 
 
+def _table(rows, cols) -> "ti.Ndarray":
+    import numpy as np
+    return kernels.from_numpy(np.array(rows, np.int64).reshape(-1, cols).astype(np.int32), dtype=ti.i32)
+
+
 class Objective:
     """Window cost and gradient for a field over fixed observed frames.
 
-    frames: list of T ndarrays (N_t, 3) in model units (the observed clouds; target grids are
-    built on them once, here). ``window_cost(a)`` returns the cost of the window starting at
-    frame a and, when ``backward``, adds its gradient into ``field.grads`` (the caller zeroes
-    them and resets the field's tape).
+    frames: list of T ndarrays (N_t, 3) in model units (the observed clouds; they are stacked and
+    their target grids built once, here). ``window_cost(a)`` returns the cost of the window
+    starting at frame a and, when ``backward``, adds its gradient into ``field.grads`` (the
+    caller zeroes them and resets the field's tape).
     """
 
     def __init__(self, field, frames, config: ObjectiveConfig | None = None, buffer_budget_bytes: int = 1 << 30):
+        import numpy as np
         self.field = field
         self.frames = list(frames)
         self.T = len(self.frames)
@@ -118,14 +147,16 @@ class Objective:
         self.cfg = config or ObjectiveConfig()
         self.W = min(self.cfg.window, self.T)
         self.K = self.cfg.rollout
-        self.targets = []
-        for p in self.frames:
-            g = PointGrid(radius2=self.cfg.tau)
-            g.build(p)
-            self.targets.append(g)
-        self.warped_grid = PointGrid(radius2=self.cfg.tau)
+        self.sizes = [int(p.shape[0]) for p in self.frames]
+        self.foff = [0]
+        for n in self.sizes:
+            self.foff.append(self.foff[-1] + n)
+        clouds = [p.to_numpy() if isinstance(p, ti.Ndarray) else np.asarray(p) for p in self.frames]
+        self.allP = kernels.from_numpy(np.concatenate(clouds) if self.foff[-1] else np.zeros((1, 3)))
+        self.stack = PointStack(clouds, radius2=self.cfg.tau)
+        self.chamfer = ChamferBatch(self.stack)
         self._bufs: dict = {}
-        self._bytes = 0
+        self._plans: dict = {}
         self._budget = buffer_budget_bytes
         self.last_terms: dict = {}
         self.profile: dict | None = None  # set to {} to accumulate seconds per part (synchronising)
@@ -134,105 +165,111 @@ class Objective:
     def num_windows(self) -> int:
         return self.T - self.W + 1
 
-    # scratch (N, 3) buffers keyed by role and size, reused across steps within a budget
-    def _buf(self, role, n, zero=True):
-        key = (role, n)
-        b = self._bufs.get(key)
-        if b is None:
-            if self._bytes + n * 3 * 8 > self._budget:
-                self._bufs.clear()
-                self._bytes = 0
-            b = kernels.ndarray((n, 3))
-            self._bufs[key] = b
-            self._bytes += n * 3 * 8
-        elif zero:
-            b.fill(0)
-        return b
-
     def _tf(self, idx):
         return time_feature(idx, self.T)
 
-    def _pc(self, X, t, grad, accumulate=True, times=1):
-        """L_pc(X, P_t); grad += times * dL/dX (grad = times * dL/dX when not ``accumulate``)."""
-        args = (X, self.warped_grid, self.frames[t], self.targets[t])
-        kw = dict(grad_X=grad, tau=self.cfg.tau, accumulate=accumulate, grad_weight=float(times))
+    def _stage(self, name, rows):
+        """(F, X, G) (rows, 3) buffers of one batch: flows, warped points, their gradient."""
+        rows = max(rows, 1)
+        b = self._bufs.get(name)
+        if b is None or b[0].shape[0] < rows:
+            b = self._bufs[name] = tuple(kernels.ndarray((rows, 3)) for _ in range(3))
+        return b
+
+    def _plan(self, a: int) -> dict:
+        """The batches of window a: segments, Chamfer pairs and tables (cached per window)."""
+        plan = self._plans.get(a)
+        if plan is not None:
+            return plan
+        if len(self._plans) >= 512:
+            self._plans.clear()
+        cfg, K, n_, fo = self.cfg, self.K, self.sizes, self.foff
+        last = a + self.W - 1
+        # the first steps by frame, so that both directions at one frame (which read the same
+        # field vertices) run one after the other in the batch
+        base = [(t, d) for t in range(a, last + 1) for d in (+1, -1) if a <= t + d <= last]
+        roll = ([(t, +1) for t in range(a, last - K + 1)] + [(t, -1) for t in range(a + K, last + 1)]) if K > 1 else []
+        oA, o = {}, 0
+        for t, d in base:
+            oA[(t, d)] = o
+            o += n_[t]
+        plan = {"NA": o, "A_seg": [(fo[t], oA[(t, d)], n_[t], self._tf(t), float(d)) for t, d in base],
+                "A_pairs": self.chamfer.table([(oA[(t, d)], n_[t], t + d, 2.0 if (t, d) in roll else 1.0,
+                                                1.0 if (t, d) in roll else 0.0) for t, d in base]),
+                "A_speed": _table([(oA[(t, d)], n_[t], oA[(t, d)]) for t, d in base], 3), "A_S": len(base)}
+        oR, o = {}, 0
+        for t, d in roll:
+            oR[(t, d)] = o
+            o += n_[t]
+        plan["NR"] = o
+        plan["steps"] = []
+        for j in range(2, K + 1):  # sub-step j: X^j = X^{j-1} + f(X^{j-1}, t_j, d), scored against P_{t+jd}
+            segs = [((oA[(t, d)] if j == 2 else oR[(t, d)]), oR[(t, d)], n_[t],
+                     self._tf(t + (j - 1) * d if cfg.advance_time else t), float(d)) for t, d in roll]
+            pairs = self.chamfer.table([(oR[(t, d)], n_[t], t + j * d, 1.0, 0.0) for t, d in roll])
+            plan["steps"].append((segs, pairs))
+        cyc = list(range(a, last)) if cfg.cycle_weight != 0 else []
+        oC, o = {}, 0
+        for t in cyc:
+            oC[t] = o
+            o += n_[t]
+        plan["NC"] = o
+        plan["C_seg"] = [(oA[(t, +1)], oC[t], n_[t], self._tf(t + 1), -1.0) for t in cyc]
+        plan["C_tab"] = _table([(oC[t], fo[t], n_[t], oC[t]) for t in cyc], 4)
+        plan["C_S"] = len(cyc)
+        self._plans[a] = plan
+        return plan
+
+    def _pc(self, X, table, grad):
+        """ChamferBatch.run, timed into ``profile`` when profiling."""
         if self.profile is None:
-            return truncated_chamfer(*args, **kw)
+            return self.chamfer.run(X, table, grad)
         t0 = _sync_clock()
-        v = truncated_chamfer(*args, **kw)
+        v = self.chamfer.run(X, table, grad)
         self.profile["chamfer"] = self.profile.get("chamfer", 0.0) + _sync_clock() - t0
         return v
 
     def window_cost(self, a: int, backward: bool = True) -> float:
         if not 0 <= a <= self.T - self.W:
             raise IndexError(f"window start {a} out of range 0..{self.T - self.W}")
-        f, P, cfg, K = self.field, self.frames, self.cfg, self.K
-        last = a + self.W - 1
+        f, cfg, plan = self.field, self.cfg, self._plan(a)
         terms = {"k1": 0.0, "speed": 0.0, "kstep": 0.0, "cycle": 0.0}
-        base = {}  # (t, d) -> (handle, X1 = P_t + f, g1 = dC/dF = dC/dX1)
-        roll_anchors = ([(t, +1) for t in range(a, last - K + 1)]
-                        + [(t, -1) for t in range(a + K, last + 1)]) if K > 1 else []
-        # 1, 2: shared first steps, k = 1 terms (with a rollout's first sub-step, the same
-        # Chamfer: counted twice) and the speed regulariser
-        for d, anchors in ((+1, range(a, last)), (-1, range(a + 1, last + 1))):
-            for t in anchors:
-                n = P[t].shape[0]
-                F = self._buf(("F1", d, t - a), n, zero=False)
-                X1 = self._buf(("X1", d, t - a), n, zero=False)
-                h = f.forward(P[t], self._tf(t), float(d), F, save=backward, warped=X1, static=True)
-                g1 = self._buf(("g1", d, t - a), n, zero=False)  # the Chamfer writes it first
-                twice = (t, d) in roll_anchors
-                v = self._pc(X1, t + d, g1 if backward else None, accumulate=False, times=2 if twice else 1)
-                terms["k1"] += v
-                if twice:
-                    terms["kstep"] += v
-                terms["speed"] += speed_regularizer(F, cfg.speed_threshold, g1)
-                base[(t, d)] = (h, X1, g1)
-        # 3, 4: k-step rollouts scoring every sub-step (the first is scored above)
-        rollouts = []
-        if K > 1:
-            for t, d in roll_anchors:
-                h1, X1, g1 = base[(t, d)]
-                n = P[t].shape[0]
-                steps = []  # (handle of f(X^{j-1}), X^{j-1}, dC/dX^{j-1} local, X^j, local grad of X^j)
-                Xprev, gprev = X1, g1
-                for j in range(2, K + 1):
-                    tj = t + (j - 1) * d if cfg.advance_time else t
-                    F = self._buf(("Fk", d, t - a, j), n, zero=False)
-                    Xj = self._buf(("Xk", d, t - a, j), n, zero=False)
-                    h = f.forward(Xprev, self._tf(tj), float(d), F, save=backward, warped=Xj)
-                    gj = self._buf(("gk", d, t - a, j), n, zero=False)  # written first here
-                    terms["kstep"] += self._pc(Xj, t + j * d, gj if backward else None, accumulate=False)
-                    steps.append((h, gprev, gj))
-                    Xprev, gprev = Xj, gj
-                rollouts.append(steps)
+        # 1, 2: the shared first steps, k = 1 terms (with each rollout's first sub-step, the same
+        # Chamfer: tagged, counted twice) and the speed regulariser
+        FA, XA, GA = self._stage("A", plan["NA"])
+        hA = f.forward_segments(self.allP, FA, plan["A_seg"], save=backward, warped=XA)
+        tot, tagged = self._pc(XA, plan["A_pairs"], GA if backward else None)
+        terms["k1"] += tot
+        terms["kstep"] += tagged
+        terms["speed"] += float(speed_regularizer(FA, plan["A_speed"], plan["A_S"], plan["NA"],
+                                                  cfg.speed_threshold, GA))
+        # 3, 4: k-step rollouts, sub-steps j = 2..k, each scored
+        hs, prev = [], (XA, GA)
+        for j, (segs, pairs) in enumerate(plan["steps"], start=2):
+            Fj, Xj, Gj = self._stage(("R", j), plan["NR"])
+            hs.append((f.forward_segments(prev[0], Fj, segs, save=backward, warped=Xj), Gj, prev[1]))
+            terms["kstep"] += self._pc(Xj, pairs, Gj if backward else None)[0]
+            prev = (Xj, Gj)
         # 5: cycle consistency, forward then reverse
-        cycles = []
-        if cfg.cycle_weight != 0:
-            for t in range(a, last):
-                h1, X1, g1 = base[(t, +1)]
-                n = P[t].shape[0]
-                F = self._buf(("Fc", t - a), n, zero=False)
-                R = self._buf(("R", t - a), n, zero=False)
-                h = f.forward(X1, self._tf(t + 1), -1.0, F, save=backward, warped=R)
-                gR = self._buf(("gR", t - a), n, zero=False)  # sigmoid_cycle writes it
-                terms["cycle"] += sigmoid_cycle(R, P[t], cfg.cycle_weight, gR)
-                cycles.append((h, gR, g1))
+        hC = None
+        if plan["C_S"]:
+            FC, RC, GC = self._stage("C", plan["NC"])
+            hC = f.forward_segments(XA, FC, plan["C_seg"], save=backward, warped=RC)
+            terms["cycle"] += float(sigmoid_cycle(RC, self.allP, plan["C_tab"], plan["C_S"], plan["NC"],
+                                                  cfg.cycle_weight, GC))
         terms["field_prior"] = f.regularizer() if backward else 0.0
         self.last_terms = terms
         total = sum(terms.values())
         if not backward:
             return total
         # backward: cycles (R = X1 + f(X1)): dX1 += gR + J^T gR
-        for h, gR, g1 in cycles:
-            f.backward(h, gR, g1, through=True)
-        # rollouts in reverse: adjoint of X^j is its buffer once all later steps are folded in;
+        if hC is not None:
+            f.backward_segments(hC, GC, GA, through=True)
+        # rollouts in reverse: the adjoint of X^j is complete once all later steps are folded in;
         # params and J^T a_j go into X^{j-1}'s adjoint, plus a_j itself (X^j = X^{j-1} + ...)
-        for steps in rollouts:
-            for h, gprev, gj in reversed(steps):
-                f.backward(h, gj, gprev, through=True)
+        for h, Gj, Gprev in reversed(hs):
+            f.backward_segments(h, Gj, Gprev, through=True)
         # shared first steps: X1 = P + F with P constant, so dC/dF = dC/dX1
-        for (t, d), (h, X1, g1) in base.items():
-            f.backward(h, g1, None)
+        f.backward_segments(hA, GA, None)
         f.finish_backward()
         return total

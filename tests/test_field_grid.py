@@ -311,37 +311,3 @@ def test_grid_fit_reaches_dynamic_epe(ti32, small_recording, tmp_path):
     field, units, _ = load_field(str(tmp_path / "run" / "field.npz"))
     x = units.to_model(res.sequence.points[2])
     np.testing.assert_allclose(field.evaluate(x, 0.0, 1.0), res.field.evaluate(x, 0.0, 1.0), atol=1e-6)
-
-
-@pytest.mark.parametrize("t_idx", [1, 1.6])
-def test_static_clouds_reuse_their_cell_rows_exactly(ti64, t_idx):
-    """forward(static=True) keeps a cloud's cell rows after its first call; later calls (both
-    directions, with and without a tape) give the flow and the gradients of a plain forward."""
-    from taichi_flow import kernels
-    from taichi_flow.units import time_feature
-    frames = _frames()
-    f = _field(frames)
-    rng = np.random.default_rng(9)
-    x = kernels.from_numpy(_queries(frames, 1, rng, 40))
-    t = time_feature(t_idx, len(frames))
-    g = kernels.from_numpy(rng.normal(size=(40, 3)))
-
-    def run(static, d):
-        f.reset_tape()
-        f.zero_grad()
-        out, gx = kernels.ndarray(x.shape), kernels.ndarray(x.shape)
-        h = f.forward(x, t, d, out, static=static)
-        f.backward(h, g, gx)
-        f.finish_backward()
-        plain = kernels.ndarray(x.shape)
-        assert f.forward(x, t, d, plain, save=False, static=static) is None
-        np.testing.assert_array_equal(plain.to_numpy(), out.to_numpy())
-        return out.to_numpy(), f.grads.to_numpy(), gx.to_numpy()
-
-    for d in (1.0, -1.0):
-        want = run(False, d)
-        assert np.abs(want[0]).max() > 1e-3
-        for _ in range(2):  # the first static call finds the rows, the second reuses them
-            for a, b in zip(run(True, d), want):
-                np.testing.assert_array_equal(a, b)
-    assert len(f._static_rows) == 1  # one cloud at one time: one set of rows for both directions

@@ -323,3 +323,50 @@ def test_chamfer_float32_smoke(ti32):
     ref, g_fwd, g_rev, _ = np_chamfer(X, Y)
     np.testing.assert_allclose(val, ref, rtol=1e-4)
     np.testing.assert_allclose(G, g_fwd + g_rev, rtol=1e-3, atol=1e-6)
+
+
+@pytest.mark.parametrize("cells_per_radius", [1, 2])
+def test_chamfer_batch_matches_each_pair(ti64, cells_per_radius):
+    """ChamferBatch: several pairs (warped clouds as row ranges of one array, targets in a
+    PointStack, an empty target and an empty warped cloud among them) give each pair's
+    truncated_chamfer value and gradient, weighted and tagged per pair."""
+    from taichi_flow import kernels
+    from taichi_flow.grid import ChamferBatch, PointStack
+    rng = np.random.default_rng(11)
+    clouds = [rng.uniform(-3, 3, (n, 3)) for n in (50, 0, 80, 65)]
+    stack = PointStack([c if len(c) else np.zeros((0, 3)) for c in clouds], 2.0, cells_per_radius)
+    xs = [clouds[0][:40] + rng.normal(0, 0.3, (40, 3)), rng.uniform(-3, 3, (30, 3)),
+          clouds[3] + rng.normal(0, 0.2, (65, 3)), np.zeros((0, 3)), rng.uniform(-3, 3, (25, 3))]
+    targets = [0, 2, 3, 0, 1]
+    weights, tags = [1.0, 2.0, 0.5, 1.0, 3.0], [0.0, 1.0, 1.0, 1.0, 0.0]
+    offs = np.cumsum([0] + [len(x) for x in xs]) + 3  # rows 0..2 belong to no pair
+    X = np.zeros((offs[-1] + 2, 3))
+    for o, x in zip(offs, xs):
+        X[o:o + len(x)] = x
+    batch = ChamferBatch(stack)
+    table = batch.table([(int(o), len(x), c, w, tg) for o, x, c, w, tg in zip(offs, xs, targets, weights, tags)])
+    Xn = kernels.from_numpy(X)
+    G = kernels.from_numpy(np.full_like(X, 7.0))
+    tot, tagged = batch.run(Xn, table, G)
+    want_g = np.full_like(X, 7.0)  # rows of no pair are left as they were
+    want_t = want_tag = 0.0
+    for o, x, c, w, tg in zip(offs, xs, targets, weights, tags):
+        if len(x) == 0:
+            continue
+        Y = kernels.from_numpy(clouds[c]) if len(clouds[c]) else None
+        gx = kernels.ndarray((len(x), 3))
+        v = truncated_chamfer(kernels.from_numpy(x), PointGrid(2.0, cells_per_radius), Y,
+                              PointGrid(2.0, cells_per_radius).build(Y), gx)
+        want_g[o:o + len(x)] = w * gx.to_numpy()
+        want_t += v
+        want_tag += tg * v
+    assert tot == pytest.approx(want_t, rel=1e-12) and tagged == pytest.approx(want_tag, rel=1e-12)
+    assert want_tag > 0 and want_t > want_tag
+    np.testing.assert_allclose(G.to_numpy(), want_g, rtol=1e-12, atol=1e-14)
+    # accumulate adds into the rows instead
+    tot2, _ = batch.run(Xn, table, G, accumulate=True)
+    assert tot2 == pytest.approx(tot, rel=1e-14)
+    rows = np.concatenate([np.arange(o, o + len(x)) for o, x in zip(offs, xs)])
+    np.testing.assert_allclose(G.to_numpy()[rows], 2 * want_g[rows], rtol=1e-12, atol=1e-14)
+    with pytest.raises(ValueError, match="share rows"):
+        batch.table([(0, 10, 0, 1.0, 0.0), (5, 10, 0, 1.0, 0.0)])

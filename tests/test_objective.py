@@ -148,3 +148,57 @@ def test_fused_euler_step_and_identity_path(ti64, kind):
     field.finish_backward()
     np.testing.assert_allclose(thru.to_numpy(), plain.to_numpy() + g.to_numpy(), rtol=0, atol=1e-12)
     assert np.abs(plain.to_numpy()).max() > 1e-6
+
+
+@pytest.mark.parametrize("kind", ["mlp", "grid"])
+def test_segments_match_single_evaluations(ti64, kind):
+    """forward_segments / backward_segments (the grid field's one launch, the MLP's per-segment
+    default) give each segment's own forward and backward: flows, warped points, parameter
+    gradient, and gradients added into the segments' x rows (through or not); rows of x and
+    out outside every segment are left alone."""
+    from taichi_flow import kernels
+    from taichi_flow.units import time_feature
+    if kind == "mlp":
+        field, obj, P = _setup(4)
+    else:
+        field, obj = _grid_setup(4, 2)
+        P = _clouds(4)
+    rng = np.random.default_rng(3)
+    X = np.concatenate([P[0], P[2] + 0.05, P[1], np.zeros((5, 3))])
+    n = [len(P[0]), len(P[2]), len(P[1])]
+    segs = [(0, 7, n[0], time_feature(0, 4), 1.0), (n[0], 7 + n[0] + n[1], n[1], time_feature(2, 4), -1.0),
+            (n[0] + n[1], 7 + n[0], 0, 0.0, 1.0), (n[0] + n[1], 7 + n[0], n[2], time_feature(1.5, 4), 1.0)]
+    R = 7 + sum(n) + 3
+    Xn = kernels.from_numpy(X)
+    out, W = kernels.from_numpy(np.full((R, 3), 9.0)), kernels.from_numpy(np.full((R, 3), 9.0))
+    field.reset_tape()
+    field.zero_grad()
+    h = field.forward_segments(Xn, out, segs, warped=W)
+    g = rng.normal(size=(R, 3))
+    gx = kernels.from_numpy(np.full(X.shape, 0.5))
+    field.backward_segments(h, kernels.from_numpy(g), gx, through=True)
+    field.finish_backward()
+    got_p, got_x = field.grads.to_numpy().copy(), gx.to_numpy() - 0.5
+    want_out, want_x, want_p = np.full((R, 3), 9.0), np.zeros_like(X), np.zeros(field.num_params)
+    for x_off, o_off, m, t, d in segs:
+        if m == 0:
+            continue
+        field.reset_tape()
+        field.zero_grad()
+        xs = kernels.from_numpy(X[x_off:x_off + m])
+        o = kernels.ndarray((m, 3))
+        hh = field.forward(xs, t, d, o)
+        want_out[o_off:o_off + m] = o.to_numpy()
+        gxs = kernels.ndarray((m, 3))
+        field.backward(hh, kernels.from_numpy(g[o_off:o_off + m]), gxs)
+        field.finish_backward()
+        want_p += field.grads.to_numpy()
+        want_x[x_off:x_off + m] += gxs.to_numpy() + g[o_off:o_off + m]
+    np.testing.assert_allclose(out.to_numpy(), want_out, rtol=1e-12, atol=1e-12)
+    warped_rows = np.r_[7:7 + sum(n)]
+    np.testing.assert_allclose(W.to_numpy()[warped_rows], want_out[warped_rows] + np.concatenate(
+        [X[0:n[0]], X[n[0] + n[1]:n[0] + n[1] + n[2]], X[n[0]:n[0] + n[1]]]), rtol=1e-12, atol=1e-12)
+    assert (W.to_numpy()[:7] == 9.0).all() and (W.to_numpy()[7 + sum(n):] == 9.0).all()
+    np.testing.assert_allclose(got_p, want_p, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(got_x, want_x, rtol=1e-10, atol=1e-12)
+    assert np.abs(want_p).max() > 1e-6 and np.abs(want_x[:sum(n)]).max() > 1e-6

@@ -45,17 +45,51 @@ class Field:
     def reset_tape(self) -> None:
         raise NotImplementedError
 
-    def forward(self, x, t: float, d: float, out, save: bool = True, warped=None, static: bool = False):
+    def forward(self, x, t: float, d: float, out, save: bool = True, warped=None):
         """out (N, 3) = f(x (N, 3), t, d), and warped (N, 3) = x + out when given. Returns a
-        tape handle when ``save``, else None. ``static``: x is an observed cloud that never
-        changes while the field lives (the objective's frames), so a field may keep work done
-        on it for the next call (the grid field keeps its cell rows)."""
+        tape handle when ``save``, else None."""
         raise NotImplementedError
 
     def backward(self, handle, grad_out, grad_x=None, through: bool = False) -> None:
         """grads += J_theta^T grad_out; grad_x += J_x^T grad_out (+ grad_out when ``through``)
         when grad_x is not None. ``grads`` may be incomplete until ``finish_backward()``."""
         raise NotImplementedError
+
+    # ---- many evaluations at once -------------------------------------------------------
+    def forward_segments(self, x, out, segments, save: bool = True, warped=None):
+        """Several evaluations in one call: segment (x_off, out_off, n, t, d) writes f at rows
+        [x_off, x_off + n) of x (Rx, 3) into rows [out_off, out_off + n) of out (Ro, 3), and of
+        warped (x + f) when given. Returns one tape handle for them all when ``save``. A field
+        may run them in one launch (the grid field does: on the CPU a launch's thread-pool
+        wake-up costs about as much as a small evaluation); this default copies each segment
+        out and calls ``forward``."""
+        recs = []
+        for x_off, out_off, n, t, d in segments:
+            if n == 0:
+                continue
+            xs, o = kernels.ndarray((n, 3)), kernels.ndarray((n, 3))
+            kernels.copy_rows(xs, 0, x, x_off, n)
+            h = self.forward(xs, t, d, o, save=save)
+            kernels.copy_rows(out, out_off, o, 0, n)
+            if warped is not None:
+                kernels.add_rows(warped, out_off, x, x_off, o, 0, n)
+            recs.append((h, x_off, out_off, n))
+        return ("segments", recs) if save else None
+
+    def backward_segments(self, handle, grad_out, grad_x=None, through: bool = False) -> None:
+        """The backward of a ``forward_segments`` handle: grad_out has the forward's out rows,
+        grad_x its x rows (added into; the segments' x rows must not overlap)."""
+        if not (isinstance(handle, tuple) and len(handle) == 2 and handle[0] == "segments"):
+            raise ValueError(f"{type(self).__name__}.backward_segments: not a forward_segments handle: {handle!r}")
+        for h, x_off, out_off, n in handle[1]:
+            go = kernels.ndarray((n, 3))
+            kernels.copy_rows(go, 0, grad_out, out_off, n)
+            gx = kernels.ndarray((n, 3)) if grad_x is not None else None
+            self.backward(h, go, gx)
+            if grad_x is not None:
+                kernels.add_rows(grad_x, x_off, grad_x, x_off, gx, 0, n)
+                if through:
+                    kernels.add_rows(grad_x, x_off, grad_x, x_off, go, 0, n)
 
     def finish_backward(self) -> None:
         """Complete ``grads`` after a step's backwards (nothing to do unless a field defers)."""

@@ -129,17 +129,28 @@ def _cell_of(x: ti.template(), n, o0, o1, o2, ih):
     return b, q - b
 
 
+@ti.func
+def _segment_of(q, seg: ti.template(), S):
+    """The segment of tape row q (seg[:, 2] holds each segment's first tape row, ascending) and
+    q's index inside it."""
+    s = 0
+    while s + 1 < S and q >= seg[s + 1, 2]:
+        s += 1
+    return s, q - seg[s, 2]
+
+
 @functools.lru_cache(maxsize=None)
-def _make_forward(save: bool, L: int, warp: bool, known: bool = False):
-    """The forward kernel; with ``save`` it also writes the tape in the same launch: the query
-    points (N, 3) and, per point, the cell-table row found at every level and frame (N, 2L),
-    -1 where none, so that the backward needs no hash probes; with ``warp`` also x + f.
-    ``known``: the rows are given (found before for this same, unchanging cloud): no probes,
-    nothing saved (the tape refers to the cloud and the rows themselves)."""
+def _make_forward(save: bool, L: int, warp: bool):
+    """The forward kernel over S segments (one launch): segment s evaluates f at rows
+    [x_off, x_off + n) of x into the same number of rows of out from out_off, at its own
+    frames (fl0, w0, fl1, w1) and direction (dofs); with ``warp`` also warped = x + f. With
+    ``save`` it writes the tape in the same launch, compactly (tape row q = the segment's first
+    row + i): the query point (N, 3) and the cell-table row found at every level and frame
+    (N, 2L), -1 where none, so that the backward needs no hash probes."""
 
     @ti.kernel
-    def _forward(x: ti.types.ndarray(ndim=2),  # (N, 3) real, model units
-                 out: ti.types.ndarray(ndim=2),  # (N, 3) real, model units per frame
+    def _forward(x: ti.types.ndarray(ndim=2),  # (Rx, 3) real, model units
+                 out: ti.types.ndarray(ndim=2),  # (Ro, 3) real, model units per frame
                  params: ti.types.ndarray(ndim=1),  # (6 V,) real
                  keys: ti.types.ndarray(ndim=1),  # (C,) i64 hash keys of cells, -1 empty
                  vals: ti.types.ndarray(ndim=1),  # (C,) i32 row in cellv
@@ -147,11 +158,18 @@ def _make_forward(save: bool, L: int, warp: bool, known: bool = False):
                  inv_cells: ti.types.ndarray(ndim=1),  # (L,) real, 1 / cell size
                  xs: ti.types.ndarray(ndim=2),  # (N, 3) real: out, the saved queries (save)
                  rows: ti.types.ndarray(ndim=2),  # (N, 2L) i32: out, the saved cell rows (save)
-                 warped: ti.types.ndarray(ndim=2),  # (N, 3) real: out, x + f (warp)
+                 warped: ti.types.ndarray(ndim=2),  # (Ro, 3) real: out, x + f (warp)
+                 seg: ti.types.ndarray(ndim=2),  # (S, 6) i32: x_off, out_off, first tape row, fl0, fl1, dofs
+                 segw: ti.types.ndarray(ndim=2),  # (S, 2) real: w0, w1
+                 S: ti.i32, N: ti.i32,
                  o0: float, o1: float, o2: float,  # grid origin, model units
-                 mask: ti.i32, fl0: ti.i32, w0: float, fl1: ti.i32, w1: float,
-                 dofs: ti.i32, gain: float):
-        for n in range(x.shape[0]):
+                 mask: ti.i32, gain: float):
+        for q in range(N):
+            sg, i = _segment_of(q, seg, S)
+            n = seg[sg, 0] + i
+            no = seg[sg, 1] + i
+            fl0, fl1, dofs = seg[sg, 3], seg[sg, 4], seg[sg, 5]
+            w0, w1 = segw[sg, 0], segw[sg, 1]
             acc = ti.Vector([0.0, 0.0, 0.0])
             for l in ti.static(range(L)):
                 ih = inv_cells[l]
@@ -161,13 +179,10 @@ def _make_forward(save: bool, L: int, warp: bool, known: bool = False):
                     ws = w0 if s == 0 else w1
                     fl = (fl0 if s == 0 else fl1) + l
                     r = -1
-                    if ti.static(known):
-                        r = rows[n, 2 * l + s]
-                    else:
-                        if ws != 0.0:
-                            r = _lookup(keys, vals, mask, fl, bi[0], bi[1], bi[2])
-                        if ti.static(save):
-                            rows[n, 2 * l + s] = r
+                    if ws != 0.0:
+                        r = _lookup(keys, vals, mask, fl, bi[0], bi[1], bi[2])
+                    if ti.static(save):
+                        rows[q, 2 * l + s] = r
                     if r >= 0:
                         for c in ti.static(range(8)):
                             a0, a1, a2 = c & 1, (c >> 1) & 1, (c >> 2) & 1
@@ -179,32 +194,38 @@ def _make_forward(save: bool, L: int, warp: bool, known: bool = False):
                                 acc += ws * wt * ti.Vector([params[p], params[p + 1], params[p + 2]])
             for k in ti.static(range(3)):
                 fk = gain * acc[k]
-                out[n, k] = fk
-                if ti.static(save and not known):
-                    xs[n, k] = x[n, k]
+                out[no, k] = fk
+                if ti.static(save):
+                    xs[q, k] = x[n, k]
                 if ti.static(warp):
-                    warped[n, k] = x[n, k] + fk
+                    warped[no, k] = x[n, k] + fk
 
     return _forward
 
 
 @ti.func
-def _backward_point(n, x: ti.template(), rows: ti.template(), g_out: ti.template(), params: ti.template(),
+def _backward_point(q, x: ti.template(), rows: ti.template(), g_out: ti.template(), params: ti.template(),
                     grads: ti.template(), part: ti.template(), ch, grad_x: ti.template(), want_x, through,
-                    cellv: ti.template(), inv_cells: ti.template(), o0, o1, o2, w0, w1, dofs, gain,
-                    L: ti.template(), atomic: ti.template()):
-    """The backward of one query point n: the parameter gradient goes into ``grads`` with
-    atomic adds (``atomic``) or, for run ``ch``, with plain adds into ``grads`` (ch = 0) or
-    ``part[ch - 1]``; grad_x[n] += the gradient with respect to the point when want_x (plus
-    g_out[n] itself when ``through``: the identity path of x + f(x))."""
-    go = gain * ti.Vector([g_out[n, 0], g_out[n, 1], g_out[n, 2]])
+                    cellv: ti.template(), inv_cells: ti.template(), seg: ti.template(), segw: ti.template(), S,
+                    o0, o1, o2, gain, L: ti.template(), atomic: ti.template()):
+    """The backward of tape row q (query x[q], cell rows rows[q]; its segment gives the rows of
+    g_out and grad_x): the parameter gradient goes into ``grads`` with atomic adds (``atomic``)
+    or, for run ``ch``, with plain adds into ``grads`` (ch = 0) or ``part[ch - 1]``; grad_x +=
+    the gradient with respect to the point when want_x (plus g_out itself when ``through``: the
+    identity path of x + f(x))."""
+    sg, i = _segment_of(q, seg, S)
+    nx = seg[sg, 0] + i
+    no = seg[sg, 1] + i
+    dofs = seg[sg, 5]
+    w0, w1 = segw[sg, 0], segw[sg, 1]
+    go = gain * ti.Vector([g_out[no, 0], g_out[no, 1], g_out[no, 2]])
     gx = ti.Vector([0.0, 0.0, 0.0])
     for l in ti.static(range(L)):
         ih = inv_cells[l]
-        b, f = _cell_of(x, n, o0, o1, o2, ih)
+        b, f = _cell_of(x, q, o0, o1, o2, ih)
         for s in ti.static(range(2)):
             ws = w0 if s == 0 else w1
-            r = rows[n, 2 * l + s]
+            r = rows[q, 2 * l + s]
             if r >= 0:
                 for c in ti.static(range(8)):
                     a0, a1, a2 = c & 1, (c >> 1) & 1, (c >> 2) & 1
@@ -231,46 +252,47 @@ def _backward_point(n, x: ti.template(), rows: ti.template(), g_out: ti.template
                             gx += ws * dot * ih * ti.Vector([s0 * e1 * e2, e0 * s1 * e2, e0 * e1 * s2])
     if want_x:
         if through:
-            gx += ti.Vector([g_out[n, 0], g_out[n, 1], g_out[n, 2]])
+            gx += ti.Vector([g_out[no, 0], g_out[no, 1], g_out[no, 2]])
         for k in ti.static(range(3)):
-            grad_x[n, k] += gx[k]
+            grad_x[nx, k] += gx[k]
 
 
 @functools.lru_cache(maxsize=None)
 def _make_backward(L: int, chunks: int):
-    """The backward kernel, reading the cell rows the forward saved (no hash probes).
+    """The backward kernel of one saved (segmented) forward, reading the cell rows it saved (no
+    hash probes).
 
     ``chunks == 0`` (CUDA): one thread per point, the parameter gradient scattered with atomic
     adds. ``chunks >= 1`` (CPU): the points are cut into ``chunks`` runs, one per CPU thread,
     each run adding with plain loads and stores (float atomics are CAS loops on the CPU) into
     its own buffer: run 0 straight into ``grads``, run c into ``part[c - 1]``; ``_fold`` later
     adds ``part`` into ``grads`` over the parameters of the frames the step's evaluations
-    touched (the only ones they can have written) and zeroes it again."""
+    touched (the only ones they can have written) and zeroes it again. The segments' grad_x
+    rows must not overlap (each point adds into its own row without atomics)."""
 
     @ti.kernel
     def _backward(x: ti.types.ndarray(ndim=2),  # (N, 3) real, the saved query points
                   rows: ti.types.ndarray(ndim=2),  # (N, 2L) i32, the saved cell rows
-                  g_out: ti.types.ndarray(ndim=2),  # (N, 3) real, dC/d out
+                  g_out: ti.types.ndarray(ndim=2),  # (Ro, 3) real, dC/d out (the forward's out rows)
                   params: ti.types.ndarray(ndim=1), grads: ti.types.ndarray(ndim=1),  # (6 V,)
                   part: ti.types.ndarray(ndim=2),  # (chunks - 1, 6 V) real, zero between calls (CPU)
-                  grad_x: ti.types.ndarray(ndim=2),  # (N, 3) real, ADDED into when want_x
+                  grad_x: ti.types.ndarray(ndim=2),  # (Rx, 3) real, ADDED into when want_x (x's rows)
                   want_x: ti.i32, through: ti.i32,
                   cellv: ti.types.ndarray(ndim=2),
                   inv_cells: ti.types.ndarray(ndim=1),
-                  o0: float, o1: float, o2: float,
-                  w0: float, w1: float, dofs: ti.i32, gain: float):
-        npts = x.shape[0]
+                  seg: ti.types.ndarray(ndim=2), segw: ti.types.ndarray(ndim=2), S: ti.i32, N: ti.i32,
+                  o0: float, o1: float, o2: float, gain: float):
         if ti.static(chunks == 0):
-            for n in range(npts):
-                _backward_point(n, x, rows, g_out, params, grads, part, 0, grad_x, want_x, through, cellv, inv_cells,
-                                o0, o1, o2, w0, w1, dofs, gain, L, True)
+            for q in range(N):
+                _backward_point(q, x, rows, g_out, params, grads, part, 0, grad_x, want_x, through, cellv,
+                                inv_cells, seg, segw, S, o0, o1, o2, gain, L, True)
         else:
-            per = (npts + chunks - 1) // chunks
+            per = (N + chunks - 1) // chunks
             for ch, lane in ti.ndrange(chunks, kernels.CPU_TASK_ITEMS):  # one task per run
                 if lane == 0:
-                    for n in range(ch * per, ti.min(ch * per + per, npts)):
-                        _backward_point(n, x, rows, g_out, params, grads, part, ch, grad_x, want_x, through, cellv,
-                                        inv_cells, o0, o1, o2, w0, w1, dofs, gain, L, False)
+                    for q in range(ch * per, ti.min(ch * per + per, N)):
+                        _backward_point(q, x, rows, g_out, params, grads, part, ch, grad_x, want_x, through, cellv,
+                                        inv_cells, seg, segw, S, o0, o1, o2, gain, L, False)
 
     return _backward
 
@@ -509,9 +531,7 @@ class GridField(Field):
         self._used: dict = {}
         self._dummy = kernels.ndarray((1, 3))
         self._dummy_rows = kernels.ndarray((1, 2 * self.L), dtype=ti.i32)
-        # forward(static=True): per (cloud, frames) the cell rows found on the first call
-        self._static_rows: dict = {}
-        self._static_cap = 4 * self.T
+        self._tables: dict = {}  # segment tables by their contents
         # the backward's per-thread partial gradients (CPU; see _make_backward) and the parameter
         # range of each frame's vertices (vertices are sorted by frame, then level, then cell)
         info = runtime.info()
@@ -612,54 +632,90 @@ class GridField(Field):
             raise ValueError(f"GridField.{where}: needs x and out of the same (N, 3) shape, got {tuple(x.shape)}, "
                              f"{tuple(out.shape)}")
 
-    def forward(self, x, t: float, d: float, out, save: bool = True, warped=None, static: bool = False):
+    def _table(self, segments):
+        """The kernels' segment tables (cached: the objective repeats the same batches)."""
+        rows, first = [], 0
+        for x_off, out_off, n, t, d in segments:
+            fl0, w0, fl1, w1 = self._frames_at(t)
+            rows.append((int(x_off), int(out_off), first, fl0, fl1, 0 if d > 0 else 3, w0, w1))
+            first += int(n)
+        key = (tuple(rows), first)  # the rows hold each segment's start; first is now the total
+        hit = self._tables.get(key)
+        if hit is None:
+            if len(self._tables) >= 1024:
+                self._tables.clear()
+            arr = np.array(rows, np.float64).reshape(-1, 8)
+            frames = [(r[3] // self.L, r[4] // self.L) for r in rows]
+            p_range = (int(self._frame_p[min(min(f) for f in frames)]),
+                       int(self._frame_p[max(max(f) for f in frames) + 1])) if rows else (0, 0)
+            hit = self._tables[key] = (kernels.from_numpy(arr[:, :6].astype(np.int32), dtype=ti.i32),
+                                       kernels.from_numpy(arr[:, 6:]), len(rows), first, p_range)
+        return hit
+
+    def forward_segments(self, x, out, segments, save: bool = True, warped=None):
+        """All segments in one launch (see Field.forward_segments)."""
+        for a, name in ((x, "x"), (out, "out")) + (((warped, "warped"),) if warped is not None else ()):
+            if len(a.shape) != 2 or a.shape[1] != 3:
+                raise ValueError(f"GridField.forward_segments: {name} must be (R, 3), got {tuple(a.shape)}")
+        if warped is not None and tuple(warped.shape) != tuple(out.shape):
+            raise ValueError(f"GridField.forward_segments: warped {tuple(warped.shape)} must match out "
+                             f"{tuple(out.shape)}")
+        for x_off, out_off, n, t, d in segments:
+            if n < 0 or x_off < 0 or out_off < 0 or x_off + n > x.shape[0] or out_off + n > out.shape[0]:
+                raise ValueError(f"GridField.forward_segments: segment ({x_off}, {out_off}, {n}) outside x "
+                                 f"{tuple(x.shape)} or out {tuple(out.shape)}")
+        seg, segw, S, N, p_range = self._table(segments)
+        o = self.origin
+        cap = 1 << max(4, (N - 1).bit_length())  # tape buffers in a few sizes, reused across steps
+        xs = self._take((cap, 3)) if save else self._dummy
+        rows = self._take((cap, 2 * self.L), ti.i32) if save else self._dummy_rows
+        if S:
+            _make_forward(bool(save), self.L, warped is not None)(
+                x, out, self.params, self._keys, self._vals, self._cellv, self._inv_cells, xs, rows,
+                warped if warped is not None else self._dummy, seg, segw, S, N,
+                float(o[0]), float(o[1]), float(o[2]), self.mask, self.gain)
+        if not save:
+            return None
+        self._tape.append((xs, rows, seg, segw, S, N, p_range,
+                           max((a + n for a, _, n, _, _ in segments), default=0),
+                           max((b + n for _, b, n, _, _ in segments), default=0)))
+        return len(self._tape) - 1
+
+    def forward(self, x, t: float, d: float, out, save: bool = True, warped=None):
         self._check(x, out, "forward")
         if warped is not None:
             self._check(x, warped, "forward")
-        fl0, w0, fl1, w1 = self._frames_at(t)
-        dofs = 0 if d > 0 else 3
-        o = self.origin
-        n = int(x.shape[0])
-        want_handle, known = bool(save), False
-        key = (id(x), fl0, fl1)
-        hit = self._static_rows.get(key) if static else None
-        if hit is not None and hit[0] is x:  # the cell rows of this cloud at these frames, found before
-            xs, rows, known = x, hit[1], True
-        elif static and len(self._static_rows) < self._static_cap:
-            xs = self._take((n, 3))
-            rows = kernels.ndarray((n, 2 * self.L), dtype=ti.i32)
-            self._static_rows[key] = (x, rows)  # holding x keeps its id unique while cached
-            save = True
-        else:
-            xs = self._take((n, 3)) if save else self._dummy
-            rows = self._take((n, 2 * self.L), ti.i32) if save else self._dummy_rows
-        _make_forward(bool(save), self.L, warped is not None, known)(
-            x, out, self.params, self._keys, self._vals, self._cellv, self._inv_cells, xs, rows,
-            warped if warped is not None else self._dummy, float(o[0]), float(o[1]), float(o[2]),
-            self.mask, fl0, w0, fl1, w1, dofs, self.gain)
-        if not want_handle:
-            return None
-        k0, k1 = fl0 // self.L, fl1 // self.L
-        p_range = (int(self._frame_p[min(k0, k1)]), int(self._frame_p[max(k0, k1) + 1]))
-        self._tape.append((xs, rows, (float(o[0]), float(o[1]), float(o[2]), w0, w1, dofs, self.gain), p_range))
-        return len(self._tape) - 1
+        return self.forward_segments(x, out, [(0, 0, int(x.shape[0]), t, d)], save, warped)
 
-    def backward(self, handle, grad_out, grad_x=None, through: bool = False) -> None:
+    def backward_segments(self, handle, grad_out, grad_x=None, through: bool = False) -> None:
         if handle is None or not 0 <= handle < len(self._tape):
             raise ValueError(f"GridField.backward: unknown tape handle {handle} (reset_tape() forgets them)")
-        xs, rows, c, p_range = self._tape[handle]
-        if tuple(grad_out.shape) != tuple(xs.shape):
+        xs, rows, seg, segw, S, N, p_range, x_rows, out_rows = self._tape[handle]
+        if len(grad_out.shape) != 2 or grad_out.shape[1] != 3 or grad_out.shape[0] < out_rows:
             raise ValueError(f"GridField.backward: grad_out has shape {tuple(grad_out.shape)}, the saved "
-                             f"evaluation {tuple(xs.shape)}")
-        if grad_x is not None and tuple(grad_x.shape) != tuple(xs.shape):
-            raise ValueError(f"GridField.backward: grad_x has shape {tuple(grad_x.shape)}, expected {tuple(xs.shape)}")
+                             f"evaluation needs ({out_rows}, 3)")
+        if grad_x is not None and (len(grad_x.shape) != 2 or grad_x.shape[1] != 3 or grad_x.shape[0] < x_rows):
+            raise ValueError(f"GridField.backward: grad_x has shape {tuple(grad_x.shape)}, expected ({x_rows}, 3)")
+        if S == 0 or N == 0:
+            return
+        o = self.origin
         _make_backward(self.L, self._chunks)(
             xs, rows, grad_out, self.params, self.grads, self._part,
             grad_x if grad_x is not None else self._dummy, int(grad_x is not None), int(bool(through)),
-            self._cellv, self._inv_cells, *c)
+            self._cellv, self._inv_cells, seg, segw, S, N, float(o[0]), float(o[1]), float(o[2]), self.gain)
         if self._chunks > 1:  # part now holds gradient in this range: fold it in finish_backward
             lo, hi = self._dirty
             self._dirty = (min(lo, p_range[0]), max(hi, p_range[1]))
+
+    def backward(self, handle, grad_out, grad_x=None, through: bool = False) -> None:
+        if handle is not None and 0 <= handle < len(self._tape):
+            n = self._tape[handle][5]
+            if tuple(grad_out.shape) != (n, 3):
+                raise ValueError(f"GridField.backward: grad_out has shape {tuple(grad_out.shape)}, the saved "
+                                 f"evaluation ({n}, 3)")
+            if grad_x is not None and tuple(grad_x.shape) != (n, 3):
+                raise ValueError(f"GridField.backward: grad_x has shape {tuple(grad_x.shape)}, expected ({n}, 3)")
+        self.backward_segments(handle, grad_out, grad_x, through)
 
     def finish_backward(self) -> None:
         """Fold the CPU backward's per-run buffers into ``grads`` (over the parameters of the

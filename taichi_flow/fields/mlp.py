@@ -600,7 +600,7 @@ class MLPField(Field):
             raise ValueError(f"MLPField: {name} has shape {shape}, expected {want}")
         return shape[0]
 
-    def forward(self, x, t: float, d: float, out, save: bool = True, warped=None, static: bool = False):
+    def forward(self, x, t: float, d: float, out, save: bool = True, warped=None):
         handle = self._forward(x, t, d, out, save)
         if warped is not None:
             self._check_points("warped", warped, int(x.shape[0]))
