@@ -4,6 +4,15 @@
 again with the same settings is a no-op; with different settings it resets Taichi (``ti.reset``)
 and every Taichi object made before becomes invalid (tests use this to switch between float32
 and float64). ``ti.gpu`` is never used: it crashes on machines without a GPU.
+
+CPU worker pinning: Taichi's CPU thread pool wakes its workers for every parallel loop. When
+parallel loops follow each other closely (as an optimiser step's do), the second worker is
+often woken onto the core that is already busy and waits there for the scheduler to move it
+(measured on the 2-core VM: a 4 ms two-thread loop took 3.96 ms median back to back, i.e. one
+core, and 2.11 ms with the workers pinned; benchmarks/thread_pinning.py). So on the CPU the
+pool's workers, found by the CPU time they take in a short calibration loop, are pinned one
+per core (``pin_threads``; env TAICHI_FLOW_PIN=0 turns it off). ``info()["pinned"]`` says
+whether it happened.
 """
 from __future__ import annotations
 
@@ -17,14 +26,17 @@ log = logging.getLogger("taichi_flow")
 _state: dict | None = None
 
 
-def init(arch: str = "auto", fp: int = 32, *, threads: int | None = None, debug: bool = False) -> dict:
+def init(arch: str = "auto", fp: int = 32, *, threads: int | None = None, debug: bool = False,
+         pin_threads: bool | None = None) -> dict:
     """Initialise Taichi. Returns ``info()``: ``{"arch": "cpu"|"cuda", "fp": 32|64, ...}``."""
     global _state
     if arch not in ("auto", "cpu", "cuda"):
         raise ValueError(f"arch must be 'auto', 'cpu' or 'cuda', not {arch!r}")
     if fp not in (32, 64):
         raise ValueError(f"fp must be 32 or 64, not {fp!r}")
-    want = (arch, fp, threads, debug)
+    if pin_threads is None:
+        pin_threads = os.environ.get("TAICHI_FLOW_PIN", "1") != "0"
+    want = (arch, fp, threads, debug, bool(pin_threads))
     if _state is not None and _state["request"] == want:
         return info()
     if _state is not None:
@@ -36,6 +48,7 @@ def init(arch: str = "auto", fp: int = 32, *, threads: int | None = None, debug:
         threads = int(os.environ.get("TAICHI_FLOW_THREADS", "0")) or None
     if threads:
         kw["cpu_max_num_threads"] = threads
+    before = _thread_ids()
     if arch == "cpu" or (arch == "auto" and not _cuda_driver_present()):
         ti.init(arch=ti.cpu, **kw)
     else:
@@ -45,9 +58,66 @@ def init(arch: str = "auto", fp: int = 32, *, threads: int | None = None, debug:
         log.warning("CUDA was asked for but is not available: running on the CPU")
     elif arch == "auto" and used == "cpu":
         log.info("no CUDA device: running on the CPU")
-    _state = {"request": want, "arch": used, "fp": fp,
-              "cpu_threads": int(ti.lang.impl.current_cfg().cpu_max_num_threads)}
+    n_workers = int(ti.lang.impl.current_cfg().cpu_max_num_threads)
+    pinned = False
+    if used == "cpu" and pin_threads:
+        pinned = _pin_workers(_thread_ids() - before, n_workers)
+    _state = {"request": want, "arch": used, "fp": fp, "cpu_threads": n_workers, "pinned": pinned}
     return info()
+
+
+def _thread_ids() -> set:
+    try:
+        return {int(t) for t in os.listdir("/proc/self/task")}
+    except OSError:
+        return set()
+
+
+def _cpu_ticks(tids) -> dict:
+    out = {}
+    for t in tids:
+        try:
+            with open(f"/proc/self/task/{t}/stat") as fh:
+                fields = fh.read().rsplit(")", 1)[1].split()
+            out[t] = int(fields[11]) + int(fields[12])  # utime + stime, in clock ticks
+        except (OSError, IndexError, ValueError):
+            pass
+    return out
+
+
+def _pin_workers(new_threads: set, n_workers: int) -> bool:
+    """Pin the thread pool's workers (among the threads ti.init started: the ones that take CPU
+    time in a parallel calibration loop) one per allowed core. False when not possible."""
+    import time
+    from ._calibrate import busy_loop
+    if not hasattr(os, "sched_setaffinity") or not new_threads:
+        return False
+    try:
+        cpus = sorted(os.sched_getaffinity(0))
+    except OSError:
+        return False
+    if len(cpus) < 2 or n_workers < 2:
+        return False
+    a = ti.ndarray(ti.f32, (4096 * n_workers,))
+    t0 = _cpu_ticks(new_threads)
+    start = time.perf_counter()
+    while time.perf_counter() - start < 0.25:  # ~25 clock ticks of work per worker
+        busy_loop(a, 400)
+        ti.sync()
+        time.sleep(0.002)  # a pause, so that every worker wakes up for the next loop
+    t1 = _cpu_ticks(new_threads)
+    busy = sorted((t for t in t1 if t1[t] - t0.get(t, t1[t]) > 0), key=lambda t: -(t1[t] - t0[t]))
+    workers = sorted(busy[:n_workers])
+    if len(workers) < min(n_workers, len(cpus)):
+        log.info("CPU worker pinning skipped: %d of %d workers found", len(workers), n_workers)
+        return False
+    try:
+        for k, t in enumerate(workers):
+            os.sched_setaffinity(t, {cpus[k % len(cpus)]})
+    except OSError as e:
+        log.info("CPU worker pinning skipped: %s", e)
+        return False
+    return True
 
 
 def _cuda_driver_present() -> bool:
@@ -75,7 +145,7 @@ def info() -> dict:
     if _state is None:
         raise RuntimeError("taichi_flow.runtime.init() has not been called")
     return {"arch": _state["arch"], "fp": _state["fp"], "cpu_threads": _state["cpu_threads"],
-            "taichi": ".".join(map(str, ti.__version__))}
+            "pinned": _state["pinned"], "taichi": ".".join(map(str, ti.__version__))}
 
 
 def real():
