@@ -237,7 +237,7 @@ class Objective:
         # 1, 2: the shared first steps, k = 1 terms (with each rollout's first sub-step, the same
         # Chamfer: tagged, counted twice) and the speed regulariser
         FA, XA, GA = self._stage("A", plan["NA"])
-        hA = f.forward_segments(self.allP, FA, plan["A_seg"], save=backward, warped=XA)
+        hA = f.forward_segments(self.allP, FA, plan["A_seg"], save=backward, warped=XA, static=True)
         tot, tagged = self._pc(XA, plan["A_pairs"], GA if backward else None)
         terms["k1"] += tot
         terms["kstep"] += tagged

@@ -202,3 +202,37 @@ def test_segments_match_single_evaluations(ti64, kind):
     np.testing.assert_allclose(got_p, want_p, rtol=1e-10, atol=1e-12)
     np.testing.assert_allclose(got_x, want_x, rtol=1e-10, atol=1e-12)
     assert np.abs(want_p).max() > 1e-6 and np.abs(want_x[:sum(n)]).max() > 1e-6
+
+
+def test_grid_static_segments_reuse_their_cells_exactly(ti64):
+    """forward_segments(static=True) on the grid field: the first call finds and stores each
+    segment's cell rows beside x, later calls reuse them; flows, warped points and gradients
+    equal a plain call's, bit for bit. A range asked for at another time runs as a plain call."""
+    from taichi_flow import kernels
+    from taichi_flow.units import time_feature
+    field, obj = _grid_setup(4, 2)
+    P = _clouds(4)
+    X = kernels.from_numpy(np.concatenate(P[:3]))
+    n = len(P[0])
+    segs = [(0, 0, n, time_feature(0, 4), 1.0), (n, n, n, time_feature(1, 4), 1.0),
+            (n, 2 * n, n, time_feature(1, 4), -1.0), (2 * n, 3 * n, n, time_feature(2, 4), -1.0)]
+    g = kernels.from_numpy(np.random.default_rng(5).normal(size=(4 * n, 3)))
+
+    def run(static, sg=segs):
+        field.reset_tape()
+        field.zero_grad()
+        out, W = kernels.ndarray((4 * n, 3)), kernels.ndarray((4 * n, 3))
+        h = field.forward_segments(X, out, sg, warped=W, static=static)
+        field.backward_segments(h, g, None)
+        field.finish_backward()
+        return out.to_numpy(), W.to_numpy(), field.grads.to_numpy()
+
+    want = run(False)
+    assert np.abs(want[0]).max() > 1e-3 and np.abs(want[2]).max() > 1e-6
+    for _ in range(3):
+        for a, b in zip(run(True), want):
+            np.testing.assert_array_equal(a, b)
+    later = [(n, 0, n, time_feature(2, 4), 1.0)]  # the rows of P[1] at another frame: not stored
+    want2 = run(False, later)
+    for a, b in zip(run(True, later), want2):
+        np.testing.assert_array_equal(a, b)

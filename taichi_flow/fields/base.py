@@ -56,13 +56,16 @@ class Field:
         raise NotImplementedError
 
     # ---- many evaluations at once -------------------------------------------------------
-    def forward_segments(self, x, out, segments, save: bool = True, warped=None):
+    def forward_segments(self, x, out, segments, save: bool = True, warped=None, static: bool = False):
         """Several evaluations in one call: segment (x_off, out_off, n, t, d) writes f at rows
         [x_off, x_off + n) of x (Rx, 3) into rows [out_off, out_off + n) of out (Ro, 3), and of
         warped (x + f) when given. Returns one tape handle for them all when ``save``. A field
         may run them in one launch (the grid field does: on the CPU a launch's thread-pool
         wake-up costs about as much as a small evaluation); this default copies each segment
-        out and calls ``forward``."""
+        out and calls ``forward``. ``static``: x never changes while the field lives (the
+        objective's stacked frames) and each of its row ranges is always evaluated at the same
+        frame, so a field may keep per-point work for the next call (the grid field keeps the
+        cells it found); this default ignores it."""
         recs = []
         for x_off, out_off, n, t, d in segments:
             if n == 0:

@@ -140,13 +140,16 @@ def _segment_of(q, seg: ti.template(), S):
 
 
 @functools.lru_cache(maxsize=None)
-def _make_forward(save: bool, L: int, warp: bool):
+def _make_forward(save: bool, L: int, warp: bool, static: bool = False):
     """The forward kernel over S segments (one launch): segment s evaluates f at rows
     [x_off, x_off + n) of x into the same number of rows of out from out_off, at its own
     frames (fl0, w0, fl1, w1) and direction (dofs); with ``warp`` also warped = x + f. With
     ``save`` it writes the tape in the same launch, compactly (tape row q = the segment's first
     row + i): the query point (N, 3) and the cell-table row found at every level and frame
-    (N, 2L), -1 where none, so that the backward needs no hash probes."""
+    (N, 2L), -1 where none, so that the backward needs no hash probes. ``static``: x is a cloud
+    that never changes; its cell rows live beside it (rows (Rx, 2L), row n for x[n]): a segment
+    marked known reads them instead of probing, the others probe and store them; no copy of x
+    is saved (the tape is x itself)."""
 
     @ti.kernel
     def _forward(x: ti.types.ndarray(ndim=2),  # (Rx, 3) real, model units
@@ -159,7 +162,7 @@ def _make_forward(save: bool, L: int, warp: bool):
                  xs: ti.types.ndarray(ndim=2),  # (N, 3) real: out, the saved queries (save)
                  rows: ti.types.ndarray(ndim=2),  # (N, 2L) i32: out, the saved cell rows (save)
                  warped: ti.types.ndarray(ndim=2),  # (Ro, 3) real: out, x + f (warp)
-                 seg: ti.types.ndarray(ndim=2),  # (S, 6) i32: x_off, out_off, first tape row, fl0, fl1, dofs
+                 seg: ti.types.ndarray(ndim=2),  # (S, 7) i32: x_off, out_off, first tape row, fl0, fl1, dofs, known
                  segw: ti.types.ndarray(ndim=2),  # (S, 2) real: w0, w1
                  S: ti.i32, N: ti.i32,
                  o0: float, o1: float, o2: float,  # grid origin, model units
@@ -179,10 +182,18 @@ def _make_forward(save: bool, L: int, warp: bool):
                     ws = w0 if s == 0 else w1
                     fl = (fl0 if s == 0 else fl1) + l
                     r = -1
-                    if ws != 0.0:
-                        r = _lookup(keys, vals, mask, fl, bi[0], bi[1], bi[2])
-                    if ti.static(save):
-                        rows[q, 2 * l + s] = r
+                    if ti.static(static):
+                        if seg[sg, 6] != 0:
+                            r = rows[n, 2 * l + s]
+                        else:
+                            if ws != 0.0:
+                                r = _lookup(keys, vals, mask, fl, bi[0], bi[1], bi[2])
+                            rows[n, 2 * l + s] = r
+                    else:
+                        if ws != 0.0:
+                            r = _lookup(keys, vals, mask, fl, bi[0], bi[1], bi[2])
+                        if ti.static(save):
+                            rows[q, 2 * l + s] = r
                     if r >= 0:
                         for c in ti.static(range(8)):
                             a0, a1, a2 = c & 1, (c >> 1) & 1, (c >> 2) & 1
@@ -195,7 +206,7 @@ def _make_forward(save: bool, L: int, warp: bool):
             for k in ti.static(range(3)):
                 fk = gain * acc[k]
                 out[no, k] = fk
-                if ti.static(save):
+                if ti.static(save and not static):
                     xs[q, k] = x[n, k]
                 if ti.static(warp):
                     warped[no, k] = x[n, k] + fk
@@ -207,25 +218,26 @@ def _make_forward(save: bool, L: int, warp: bool):
 def _backward_point(q, x: ti.template(), rows: ti.template(), g_out: ti.template(), params: ti.template(),
                     grads: ti.template(), part: ti.template(), ch, grad_x: ti.template(), want_x, through,
                     cellv: ti.template(), inv_cells: ti.template(), seg: ti.template(), segw: ti.template(), S,
-                    o0, o1, o2, gain, L: ti.template(), atomic: ti.template()):
+                    o0, o1, o2, gain, L: ti.template(), atomic: ti.template(), static: ti.template()):
     """The backward of tape row q (query x[q], cell rows rows[q]; its segment gives the rows of
     g_out and grad_x): the parameter gradient goes into ``grads`` with atomic adds (``atomic``)
     or, for run ``ch``, with plain adds into ``grads`` (ch = 0) or ``part[ch - 1]``; grad_x +=
     the gradient with respect to the point when want_x (plus g_out itself when ``through``: the
-    identity path of x + f(x))."""
+    identity path of x + f(x)). ``static``: the tape is the static cloud and its rows, row nx."""
     sg, i = _segment_of(q, seg, S)
     nx = seg[sg, 0] + i
     no = seg[sg, 1] + i
+    tq = nx if ti.static(static) else q
     dofs = seg[sg, 5]
     w0, w1 = segw[sg, 0], segw[sg, 1]
     go = gain * ti.Vector([g_out[no, 0], g_out[no, 1], g_out[no, 2]])
     gx = ti.Vector([0.0, 0.0, 0.0])
     for l in ti.static(range(L)):
         ih = inv_cells[l]
-        b, f = _cell_of(x, q, o0, o1, o2, ih)
+        b, f = _cell_of(x, tq, o0, o1, o2, ih)
         for s in ti.static(range(2)):
             ws = w0 if s == 0 else w1
-            r = rows[q, 2 * l + s]
+            r = rows[tq, 2 * l + s]
             if r >= 0:
                 for c in ti.static(range(8)):
                     a0, a1, a2 = c & 1, (c >> 1) & 1, (c >> 2) & 1
@@ -258,7 +270,7 @@ def _backward_point(q, x: ti.template(), rows: ti.template(), g_out: ti.template
 
 
 @functools.lru_cache(maxsize=None)
-def _make_backward(L: int, chunks: int):
+def _make_backward(L: int, chunks: int, static: bool = False):
     """The backward kernel of one saved (segmented) forward, reading the cell rows it saved (no
     hash probes).
 
@@ -285,14 +297,14 @@ def _make_backward(L: int, chunks: int):
         if ti.static(chunks == 0):
             for q in range(N):
                 _backward_point(q, x, rows, g_out, params, grads, part, 0, grad_x, want_x, through, cellv,
-                                inv_cells, seg, segw, S, o0, o1, o2, gain, L, True)
+                                inv_cells, seg, segw, S, o0, o1, o2, gain, L, True, static)
         else:
             per = (N + chunks - 1) // chunks
             for ch, lane in ti.ndrange(chunks, kernels.CPU_TASK_ITEMS):  # one task per run
                 if lane == 0:
                     for q in range(ch * per, ti.min(ch * per + per, N)):
                         _backward_point(q, x, rows, g_out, params, grads, part, ch, grad_x, want_x, through, cellv,
-                                        inv_cells, seg, segw, S, o0, o1, o2, gain, L, False)
+                                        inv_cells, seg, segw, S, o0, o1, o2, gain, L, False, static)
 
     return _backward
 
@@ -532,6 +544,7 @@ class GridField(Field):
         self._dummy = kernels.ndarray((1, 3))
         self._dummy_rows = kernels.ndarray((1, 2 * self.L), dtype=ti.i32)
         self._tables: dict = {}  # segment tables by their contents
+        self._static: dict = {}  # forward_segments(static=True): id(x) -> (x, rows beside x, stored segments)
         # the backward's per-thread partial gradients (CPU; see _make_backward) and the parameter
         # range of each frame's vertices (vertices are sorted by frame, then level, then cell)
         info = runtime.info()
@@ -632,28 +645,59 @@ class GridField(Field):
             raise ValueError(f"GridField.{where}: needs x and out of the same (N, 3) shape, got {tuple(x.shape)}, "
                              f"{tuple(out.shape)}")
 
-    def _table(self, segments):
-        """The kernels' segment tables (cached: the objective repeats the same batches)."""
+    def _table(self, segments, known=None):
+        """The kernels' segment tables (cached: the objective repeats the same batches); known[s]:
+        segment s of a static cloud has its cell rows stored already."""
         rows, first = [], 0
-        for x_off, out_off, n, t, d in segments:
+        for s_, (x_off, out_off, n, t, d) in enumerate(segments):
             fl0, w0, fl1, w1 = self._frames_at(t)
-            rows.append((int(x_off), int(out_off), first, fl0, fl1, 0 if d > 0 else 3, w0, w1))
+            rows.append((int(x_off), int(out_off), first, fl0, fl1, 0 if d > 0 else 3,
+                         int(bool(known[s_])) if known else 0, w0, w1))
             first += int(n)
         key = (tuple(rows), first)  # the rows hold each segment's start; first is now the total
         hit = self._tables.get(key)
         if hit is None:
             if len(self._tables) >= 1024:
                 self._tables.clear()
-            arr = np.array(rows, np.float64).reshape(-1, 8)
+            arr = np.array(rows, np.float64).reshape(-1, 9)
             frames = [(r[3] // self.L, r[4] // self.L) for r in rows]
             p_range = (int(self._frame_p[min(min(f) for f in frames)]),
                        int(self._frame_p[max(max(f) for f in frames) + 1])) if rows else (0, 0)
-            hit = self._tables[key] = (kernels.from_numpy(arr[:, :6].astype(np.int32), dtype=ti.i32),
-                                       kernels.from_numpy(arr[:, 6:]), len(rows), first, p_range)
+            hit = self._tables[key] = (kernels.from_numpy(arr[:, :7].astype(np.int32), dtype=ti.i32),
+                                       kernels.from_numpy(arr[:, 7:]), len(rows), first, p_range)
         return hit
 
-    def forward_segments(self, x, out, segments, save: bool = True, warped=None):
-        """All segments in one launch (see Field.forward_segments)."""
+    def _static_rows(self, x, segments):
+        """(rows array aligned with x, known flag per segment) for a static cloud, or None when a
+        segment overlaps rows stored for another segment or other frames (then the call is run
+        as for any cloud)."""
+        st = self._static.get(id(x))
+        if st is None or st[0] is not x:
+            if len(self._static) >= 16:
+                self._static.clear()
+            st = self._static[id(x)] = (x, kernels.ndarray((max(int(x.shape[0]), 1), 2 * self.L), dtype=ti.i32), {})
+        _, srows, done = st
+        known, new = [], {}
+        for x_off, _, n, t, _ in segments:
+            fl0, _, fl1, _ = self._frames_at(t)
+            if new.setdefault((x_off, n), (fl0, fl1)) != (fl0, fl1):
+                return None  # one range at two times in one call
+            have = done.get((x_off, n))
+            if have is not None:
+                if have != (fl0, fl1):
+                    return None
+                known.append(True)
+                continue
+            if any(a < x_off + n and x_off < a + m for a, m in done) or any(
+                    (a, m) != (x_off, n) and a < x_off + n and x_off < a + m for a, _, m, _, _ in segments):
+                return None
+            known.append(False)
+        return srows, known, done
+
+    def forward_segments(self, x, out, segments, save: bool = True, warped=None, static: bool = False):
+        """All segments in one launch (see Field.forward_segments). ``static``: the cell rows of
+        each segment are stored beside x on its first evaluation and reused after (no hash
+        probes, no tape copies)."""
         for a, name in ((x, "x"), (out, "out")) + (((warped, "warped"),) if warped is not None else ()):
             if len(a.shape) != 2 or a.shape[1] != 3:
                 raise ValueError(f"GridField.forward_segments: {name} must be (R, 3), got {tuple(a.shape)}")
@@ -664,19 +708,28 @@ class GridField(Field):
             if n < 0 or x_off < 0 or out_off < 0 or x_off + n > x.shape[0] or out_off + n > out.shape[0]:
                 raise ValueError(f"GridField.forward_segments: segment ({x_off}, {out_off}, {n}) outside x "
                                  f"{tuple(x.shape)} or out {tuple(out.shape)}")
-        seg, segw, S, N, p_range = self._table(segments)
+        sr = self._static_rows(x, segments) if static else None
+        seg, segw, S, N, p_range = self._table(segments, sr[1] if sr else None)
         o = self.origin
-        cap = 1 << max(4, (N - 1).bit_length())  # tape buffers in a few sizes, reused across steps
-        xs = self._take((cap, 3)) if save else self._dummy
-        rows = self._take((cap, 2 * self.L), ti.i32) if save else self._dummy_rows
+        if sr is not None:
+            xs, rows = x, sr[0]
+        else:
+            cap = 1 << max(4, (N - 1).bit_length())  # tape buffers in a few sizes, reused across steps
+            xs = self._take((cap, 3)) if save else self._dummy
+            rows = self._take((cap, 2 * self.L), ti.i32) if save else self._dummy_rows
         if S:
-            _make_forward(bool(save), self.L, warped is not None)(
+            _make_forward(bool(save), self.L, warped is not None, sr is not None)(
                 x, out, self.params, self._keys, self._vals, self._cellv, self._inv_cells, xs, rows,
                 warped if warped is not None else self._dummy, seg, segw, S, N,
                 float(o[0]), float(o[1]), float(o[2]), self.mask, self.gain)
+        if sr is not None:
+            for (x_off, _, n, t, _), k in zip(segments, sr[1]):
+                if not k:
+                    fl0, _, fl1, _ = self._frames_at(t)
+                    sr[2][(x_off, n)] = (fl0, fl1)
         if not save:
             return None
-        self._tape.append((xs, rows, seg, segw, S, N, p_range,
+        self._tape.append((xs, rows, seg, segw, S, N, sr is not None, p_range,
                            max((a + n for a, _, n, _, _ in segments), default=0),
                            max((b + n for _, b, n, _, _ in segments), default=0)))
         return len(self._tape) - 1
@@ -690,7 +743,7 @@ class GridField(Field):
     def backward_segments(self, handle, grad_out, grad_x=None, through: bool = False) -> None:
         if handle is None or not 0 <= handle < len(self._tape):
             raise ValueError(f"GridField.backward: unknown tape handle {handle} (reset_tape() forgets them)")
-        xs, rows, seg, segw, S, N, p_range, x_rows, out_rows = self._tape[handle]
+        xs, rows, seg, segw, S, N, static, p_range, x_rows, out_rows = self._tape[handle]
         if len(grad_out.shape) != 2 or grad_out.shape[1] != 3 or grad_out.shape[0] < out_rows:
             raise ValueError(f"GridField.backward: grad_out has shape {tuple(grad_out.shape)}, the saved "
                              f"evaluation needs ({out_rows}, 3)")
@@ -699,7 +752,7 @@ class GridField(Field):
         if S == 0 or N == 0:
             return
         o = self.origin
-        _make_backward(self.L, self._chunks)(
+        _make_backward(self.L, self._chunks, static)(
             xs, rows, grad_out, self.params, self.grads, self._part,
             grad_x if grad_x is not None else self._dummy, int(grad_x is not None), int(bool(through)),
             self._cellv, self._inv_cells, seg, segw, S, N, float(o[0]), float(o[1]), float(o[2]), self.gain)
