@@ -207,7 +207,8 @@ class Objective:
             segs = [((oA[(t, d)] if j == 2 else oR[(t, d)]), oR[(t, d)], n_[t],
                      self._tf(t + (j - 1) * d if cfg.advance_time else t), float(d)) for t, d in roll]
             pairs = self.chamfer.table([(oR[(t, d)], n_[t], t + j * d, 1.0, 0.0) for t, d in roll])
-            plan["steps"].append((segs, pairs))
+            like = (self.allP, [fo[t] for t, d in roll])  # X^{j-1} started from P_t (a hint)
+            plan["steps"].append((segs, pairs, like))
         cyc = list(range(a, last)) if cfg.cycle_weight != 0 else []
         oC, o = {}, 0
         for t in cyc:
@@ -245,9 +246,9 @@ class Objective:
                                                   cfg.speed_threshold, GA))
         # 3, 4: k-step rollouts, sub-steps j = 2..k, each scored
         hs, prev = [], (XA, GA)
-        for j, (segs, pairs) in enumerate(plan["steps"], start=2):
+        for j, (segs, pairs, like) in enumerate(plan["steps"], start=2):
             Fj, Xj, Gj = self._stage(("R", j), plan["NR"])
-            hs.append((f.forward_segments(prev[0], Fj, segs, save=backward, warped=Xj), Gj, prev[1]))
+            hs.append((f.forward_segments(prev[0], Fj, segs, save=backward, warped=Xj, like=like), Gj, prev[1]))
             terms["kstep"] += self._pc(Xj, pairs, Gj if backward else None)[0]
             prev = (Xj, Gj)
         # 5: cycle consistency, forward then reverse

@@ -236,3 +236,41 @@ def test_grid_static_segments_reuse_their_cells_exactly(ti64):
     want2 = run(False, later)
     for a, b in zip(run(True, later), want2):
         np.testing.assert_array_equal(a, b)
+
+
+def test_grid_hinted_segments_equal_plain_ones(ti64):
+    """forward_segments(like=(static cloud, offsets)): displaced copies of a static cloud's rows,
+    some still in their cells and some moved out, at the frames the cloud's rows were stored
+    for (and one segment at other frames, which gets no hint) give a plain call's flows and
+    gradients exactly."""
+    from taichi_flow import kernels
+    from taichi_flow.units import time_feature
+    field, obj = _grid_setup(4, 2)
+    P = _clouds(4)
+    n = len(P[0])
+    S = kernels.from_numpy(np.concatenate(P[:2]))
+    field.forward_segments(S, kernels.ndarray((2 * n, 3)), [(0, 0, n, time_feature(0, 4), 1.0),
+                                                          (n, n, n, time_feature(1, 4), -1.0)], save=False,
+                           static=True)
+    rng = np.random.default_rng(8)
+    shift = rng.normal(0, 0.05, (2 * n, 3))
+    shift[::3] += rng.normal(0, 1.0, (len(shift[::3]), 3))  # a third leave their cells
+    X = kernels.from_numpy(np.concatenate(P[:2]) + shift)
+    segs = [(0, 0, n, time_feature(0, 4), 1.0), (n, n, n, time_feature(1, 4), -1.0),
+            (0, 2 * n, n, time_feature(2, 4), 1.0)]
+    g = kernels.from_numpy(rng.normal(size=(3 * n, 3)))
+
+    def run(like):
+        field.reset_tape()
+        field.zero_grad()
+        out, gx = kernels.ndarray((3 * n, 3)), kernels.ndarray((2 * n, 3))
+        h = field.forward_segments(X, out, segs, like=like)
+        field.backward_segments(h, g, None)
+        field.finish_backward()
+        return out.to_numpy(), field.grads.to_numpy()
+
+    want = run(None)
+    assert np.abs(want[0]).max() > 1e-3
+    assert field._hints((S, [0, n, 0]), segs)[2] == [0, n, -1]  # the third is at other frames
+    for a, b in zip(run((S, [0, n, 0])), want):
+        np.testing.assert_array_equal(a, b)

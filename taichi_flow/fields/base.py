@@ -56,7 +56,8 @@ class Field:
         raise NotImplementedError
 
     # ---- many evaluations at once -------------------------------------------------------
-    def forward_segments(self, x, out, segments, save: bool = True, warped=None, static: bool = False):
+    def forward_segments(self, x, out, segments, save: bool = True, warped=None, static: bool = False,
+                         like=None):
         """Several evaluations in one call: segment (x_off, out_off, n, t, d) writes f at rows
         [x_off, x_off + n) of x (Rx, 3) into rows [out_off, out_off + n) of out (Ro, 3), and of
         warped (x + f) when given. Returns one tape handle for them all when ``save``. A field
@@ -65,7 +66,10 @@ class Field:
         out and calls ``forward``. ``static``: x never changes while the field lives (the
         objective's stacked frames) and each of its row ranges is always evaluated at the same
         frame, so a field may keep per-point work for the next call (the grid field keeps the
-        cells it found); this default ignores it."""
+        cells it found); ``like`` = (cloud, [row offset per segment or None]): each segment's
+        points are displaced copies of those rows of a static cloud evaluated before at the same
+        times (a rollout's points and the frame it started from), a hint a field may use (the
+        grid field starts from the cells found for them). This default ignores both."""
         recs = []
         for x_off, out_off, n, t, d in segments:
             if n == 0:

@@ -140,7 +140,7 @@ def _segment_of(q, seg: ti.template(), S):
 
 
 @functools.lru_cache(maxsize=None)
-def _make_forward(save: bool, L: int, warp: bool, static: bool = False):
+def _make_forward(save: bool, L: int, warp: bool, static: bool = False, hinted: bool = False):
     """The forward kernel over S segments (one launch): segment s evaluates f at rows
     [x_off, x_off + n) of x into the same number of rows of out from out_off, at its own
     frames (fl0, w0, fl1, w1) and direction (dofs); with ``warp`` also warped = x + f. With
@@ -149,7 +149,10 @@ def _make_forward(save: bool, L: int, warp: bool, static: bool = False):
     (N, 2L), -1 where none, so that the backward needs no hash probes. ``static``: x is a cloud
     that never changes; its cell rows live beside it (rows (Rx, 2L), row n for x[n]): a segment
     marked known reads them instead of probing, the others probe and store them; no copy of x
-    is saved (the tape is x itself)."""
+    is saved (the tape is x itself). ``hinted``: a segment with hint row h >= 0 (seg column 7) has
+    points that are displaced copies of the static cloud's hx[h + i], at the frames whose cell
+    rows hrows holds for it: where a point is still in that point's cell, its row is taken
+    from there instead of probing."""
 
     @ti.kernel
     def _forward(x: ti.types.ndarray(ndim=2),  # (Rx, 3) real, model units
@@ -162,7 +165,9 @@ def _make_forward(save: bool, L: int, warp: bool, static: bool = False):
                  xs: ti.types.ndarray(ndim=2),  # (N, 3) real: out, the saved queries (save)
                  rows: ti.types.ndarray(ndim=2),  # (N, 2L) i32: out, the saved cell rows (save)
                  warped: ti.types.ndarray(ndim=2),  # (Ro, 3) real: out, x + f (warp)
-                 seg: ti.types.ndarray(ndim=2),  # (S, 7) i32: x_off, out_off, first tape row, fl0, fl1, dofs, known
+                 seg: ti.types.ndarray(ndim=2),  # (S, 8) i32: x_off, out_off, first tape row, fl0, fl1, dofs, known, hint
+                 hx: ti.types.ndarray(ndim=2),  # (Rh, 3) real: the static cloud of the hints (hinted)
+                 hrows: ti.types.ndarray(ndim=2),  # (Rh, 2L) i32: its stored cell rows (hinted)
                  segw: ti.types.ndarray(ndim=2),  # (S, 2) real: w0, w1
                  S: ti.i32, N: ti.i32,
                  o0: float, o1: float, o2: float,  # grid origin, model units
@@ -173,11 +178,21 @@ def _make_forward(save: bool, L: int, warp: bool, static: bool = False):
             no = seg[sg, 1] + i
             fl0, fl1, dofs = seg[sg, 3], seg[sg, 4], seg[sg, 5]
             w0, w1 = segw[sg, 0], segw[sg, 1]
+            hint = seg[sg, 7] + i if ti.static(hinted) else -1
+            if ti.static(hinted):
+                if seg[sg, 7] < 0:
+                    hint = -1
             acc = ti.Vector([0.0, 0.0, 0.0])
             for l in ti.static(range(L)):
                 ih = inv_cells[l]
                 b, f = _cell_of(x, n, o0, o1, o2, ih)
                 bi = ti.cast(b, ti.i32)
+                same = False
+                if ti.static(hinted):
+                    if hint >= 0:
+                        bh, _ = _cell_of(hx, hint, o0, o1, o2, ih)
+                        same = ti.cast(bh, ti.i32)[0] == bi[0] and ti.cast(bh, ti.i32)[1] == bi[1] and \
+                            ti.cast(bh, ti.i32)[2] == bi[2]
                 for s in ti.static(range(2)):
                     ws = w0 if s == 0 else w1
                     fl = (fl0 if s == 0 else fl1) + l
@@ -190,7 +205,9 @@ def _make_forward(save: bool, L: int, warp: bool, static: bool = False):
                                 r = _lookup(keys, vals, mask, fl, bi[0], bi[1], bi[2])
                             rows[n, 2 * l + s] = r
                     else:
-                        if ws != 0.0:
+                        if same:
+                            r = hrows[hint, 2 * l + s]
+                        elif ws != 0.0:
                             r = _lookup(keys, vals, mask, fl, bi[0], bi[1], bi[2])
                         if ti.static(save):
                             rows[q, 2 * l + s] = r
@@ -645,26 +662,26 @@ class GridField(Field):
             raise ValueError(f"GridField.{where}: needs x and out of the same (N, 3) shape, got {tuple(x.shape)}, "
                              f"{tuple(out.shape)}")
 
-    def _table(self, segments, known=None):
+    def _table(self, segments, known=None, hints=None):
         """The kernels' segment tables (cached: the objective repeats the same batches); known[s]:
         segment s of a static cloud has its cell rows stored already."""
         rows, first = [], 0
         for s_, (x_off, out_off, n, t, d) in enumerate(segments):
             fl0, w0, fl1, w1 = self._frames_at(t)
             rows.append((int(x_off), int(out_off), first, fl0, fl1, 0 if d > 0 else 3,
-                         int(bool(known[s_])) if known else 0, w0, w1))
+                         int(bool(known[s_])) if known else 0, hints[s_] if hints else -1, w0, w1))
             first += int(n)
         key = (tuple(rows), first)  # the rows hold each segment's start; first is now the total
         hit = self._tables.get(key)
         if hit is None:
             if len(self._tables) >= 1024:
                 self._tables.clear()
-            arr = np.array(rows, np.float64).reshape(-1, 9)
+            arr = np.array(rows, np.float64).reshape(-1, 10)
             frames = [(r[3] // self.L, r[4] // self.L) for r in rows]
             p_range = (int(self._frame_p[min(min(f) for f in frames)]),
                        int(self._frame_p[max(max(f) for f in frames) + 1])) if rows else (0, 0)
-            hit = self._tables[key] = (kernels.from_numpy(arr[:, :7].astype(np.int32), dtype=ti.i32),
-                                       kernels.from_numpy(arr[:, 7:]), len(rows), first, p_range)
+            hit = self._tables[key] = (kernels.from_numpy(arr[:, :8].astype(np.int32), dtype=ti.i32),
+                                       kernels.from_numpy(arr[:, 8:]), len(rows), first, p_range)
         return hit
 
     def _static_rows(self, x, segments):
@@ -694,10 +711,25 @@ class GridField(Field):
             known.append(False)
         return srows, known, done
 
-    def forward_segments(self, x, out, segments, save: bool = True, warped=None, static: bool = False):
+    def _hints(self, like, segments):
+        """(hint cloud, its rows, hint row per segment or -1) for ``like``, or None: a segment
+        gets its hint when the static cloud holds rows for that range at the segment's frames."""
+        cloud, offs = like
+        st = self._static.get(id(cloud))
+        if st is None or st[0] is not cloud or len(offs) != len(segments):
+            return None
+        hints = []
+        for (_, _, n, t, _), h in zip(segments, offs):
+            fl0, _, fl1, _ = self._frames_at(t)
+            hints.append(int(h) if h is not None and h >= 0 and st[2].get((int(h), n)) == (fl0, fl1) else -1)
+        return (cloud, st[1], hints) if any(h >= 0 for h in hints) else None
+
+    def forward_segments(self, x, out, segments, save: bool = True, warped=None, static: bool = False,
+                         like=None):
         """All segments in one launch (see Field.forward_segments). ``static``: the cell rows of
         each segment are stored beside x on its first evaluation and reused after (no hash
-        probes, no tape copies)."""
+        probes, no tape copies). ``like``: the hints of Field.forward_segments; a point still
+        in its hint point's cell takes that cell's stored row instead of probing."""
         for a, name in ((x, "x"), (out, "out")) + (((warped, "warped"),) if warped is not None else ()):
             if len(a.shape) != 2 or a.shape[1] != 3:
                 raise ValueError(f"GridField.forward_segments: {name} must be (R, 3), got {tuple(a.shape)}")
@@ -709,7 +741,8 @@ class GridField(Field):
                 raise ValueError(f"GridField.forward_segments: segment ({x_off}, {out_off}, {n}) outside x "
                                  f"{tuple(x.shape)} or out {tuple(out.shape)}")
         sr = self._static_rows(x, segments) if static else None
-        seg, segw, S, N, p_range = self._table(segments, sr[1] if sr else None)
+        hi = self._hints(like, segments) if (like is not None and sr is None) else None
+        seg, segw, S, N, p_range = self._table(segments, sr[1] if sr else None, hi[2] if hi else None)
         o = self.origin
         if sr is not None:
             xs, rows = x, sr[0]
@@ -718,9 +751,10 @@ class GridField(Field):
             xs = self._take((cap, 3)) if save else self._dummy
             rows = self._take((cap, 2 * self.L), ti.i32) if save else self._dummy_rows
         if S:
-            _make_forward(bool(save), self.L, warped is not None, sr is not None)(
+            _make_forward(bool(save), self.L, warped is not None, sr is not None, hi is not None)(
                 x, out, self.params, self._keys, self._vals, self._cellv, self._inv_cells, xs, rows,
-                warped if warped is not None else self._dummy, seg, segw, S, N,
+                warped if warped is not None else self._dummy, seg,
+                hi[0] if hi else self._dummy, hi[1] if hi else self._dummy_rows, segw, S, N,
                 float(o[0]), float(o[1]), float(o[2]), self.mask, self.gain)
         if sr is not None:
             for (x_off, _, n, t, _), k in zip(segments, sr[1]):
