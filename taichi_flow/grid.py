@@ -415,6 +415,7 @@ def _chamfer_batch(x: ti.types.ndarray(ndim=2),  # (R, 3) real: rows of the warp
                    qcum: ti.types.ndarray(ndim=2),  # (S + 1, 2) i32: cumulative nx, ny
                    y_spts: ti.types.ndarray(ndim=2), y_sidx: ti.types.ndarray(ndim=1),
                    y_start: ti.types.ndarray(ndim=1), offs: ti.types.ndarray(ndim=2),
+                   y_pts: ti.types.ndarray(ndim=2),  # (sum N, 3) the stack's clouds in their own order
                    x_spts: ti.types.ndarray(ndim=2), x_sidx: ti.types.ndarray(ndim=1),
                    x_start: ti.types.ndarray(ndim=1), x_pbucket: ti.types.ndarray(ndim=1),
                    x_prank: ti.types.ndarray(ndim=1), x_count: ti.types.ndarray(ndim=1),
@@ -459,8 +460,9 @@ def _chamfer_batch(x: ti.types.ndarray(ndim=2),  # (R, 3) real: rows of the warp
             s = 0
             while s + 1 < S and r >= qcum[s + 1, 1]:
                 s += 1
+            # the targets in their own order (spatially coherent, unlike the bucket order)
             jy = seg[s, 7] + r - qcum[s, 1]
-            d2, j, k = _find(y_spts[jy, 0], y_spts[jy, 1], y_spts[jy, 2], tau, x_spts, x_sidx, x_start, offs, h,
+            d2, j, k = _find(y_pts[jy, 0], y_pts[jy, 1], y_pts[jy, 2], tau, x_spts, x_sidx, x_start, offs, h,
                              inv_h, seg[s, 6], s1, seg[s, 5])
             if j >= 0:
                 v = ti.cast(d2, ti.f64) / seg[s, 2]
@@ -469,7 +471,7 @@ def _chamfer_batch(x: ti.types.ndarray(ndim=2),  # (R, 3) real: rows of the warp
                 if ti.static(with_grad):
                     wy = 2.0 * segw[s, 0] / seg[s, 2]
                     for c in ti.static(range(3)):
-                        ti.atomic_add(grad[seg[s, 0] + k, c], wy * (x_spts[j, c] - y_spts[jy, c]))
+                        ti.atomic_add(grad[seg[s, 0] + k, c], wy * (x_spts[j, c] - y_pts[jy, c]))
     return ti.Vector([tot, tagged])
 
 
@@ -700,6 +702,8 @@ class PointStack:
             raise ValueError(f"PointStack: {p} points / {b} buckets exceed 32-bit indices")
         real = runtime.np_real()
         self.spts = _to_ndarray(np.concatenate(spts).astype(real) if spts else np.zeros((1, 3), real))
+        own = [np.asarray(c.to_numpy() if isinstance(c, ti.Ndarray) else c, real).reshape(-1, 3) for c in clouds]
+        self.points = _to_ndarray(np.concatenate(own) if p else np.zeros((1, 3), real))  # each cloud's own order
         self.sidx = ti.ndarray(ti.i32, (max(p, 1),))
         self.sidx.from_numpy(np.concatenate(sidx).astype(np.int32) if sidx else np.zeros(1, np.int32))
         self.start = ti.ndarray(ti.i32, (b,))
@@ -778,7 +782,7 @@ class ChamferBatch:
         self._reserve(int(X.shape[0]), table["buckets"])
         st, g = self.stack, self.stack.grid
         v = _chamfer_batch(X, grad if grad is not None else self._dummy_grad, table["seg"], table["segw"],
-                           table["qcum"], st.spts, st.sidx, st.start, g._offs, self.x_spts, self.x_sidx,
+                           table["qcum"], st.spts, st.sidx, st.start, g._offs, st.points, self.x_spts, self.x_sidx,
                            self.x_start, self.x_pbucket, self.x_prank, self.x_count, table["S"], self.tau,
                            g.cell, g.inv_cell, grad is not None, not accumulate, g.cells_per_radius == 1)
         return float(v[0]), float(v[1])
