@@ -203,7 +203,7 @@ class Objective:
             o += n_[t]
         plan["NR"] = o
         plan["steps"] = []
-        for j in range(2, K + 1):  # sub-step j: X^j = X^{j-1} + f(X^{j-1}, t_j, d), scored against P_{t+jd}
+        for j in range(2, K + 1 if roll else 2):  # sub-step j: X^j = X^{j-1} + f(X^{j-1}, t_j, d), scored against P_{t+jd}
             segs = [((oA[(t, d)] if j == 2 else oR[(t, d)]), oR[(t, d)], n_[t],
                      self._tf(t + (j - 1) * d if cfg.advance_time else t), float(d)) for t, d in roll]
             pairs = self.chamfer.table([(oR[(t, d)], n_[t], t + j * d, 1.0, 0.0) for t, d in roll])

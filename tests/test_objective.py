@@ -115,14 +115,14 @@ def _grid_setup(T, runs):
     return field, Objective(field, [kernels.from_numpy(x) for x in P])
 
 
-@pytest.mark.parametrize("runs", [0, 3])
-def test_window_gradient_with_the_grid_field_matches_finite_differences(ti64, runs):
+@pytest.mark.parametrize("runs,T", [(0, 5), (3, 5), (2, 2), (2, 3)])
+def test_window_gradient_with_the_grid_field_matches_finite_differences(ti64, runs, T):
     """The objective with the grid field: its fused Euler steps, the backward's identity path and
     the deferred fold of the CPU run buffers (runs = 3) against central differences (the priors,
     which window_cost(backward=False) leaves out, are checked in test_field_grid.py)."""
-    field, obj = _grid_setup(5, runs)
+    field, obj = _grid_setup(T, runs)
     _fd_check(field, obj, 0)
-    assert obj.last_terms["kstep"] > 0 and obj.last_terms["cycle"] > 0
+    assert obj.last_terms["cycle"] > 0 and (obj.last_terms["kstep"] > 0) == (T >= 4)
 
 
 @pytest.mark.parametrize("kind", ["mlp", "grid"])

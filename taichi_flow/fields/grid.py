@@ -676,7 +676,7 @@ class GridField(Field):
         if hit is None:
             if len(self._tables) >= 1024:
                 self._tables.clear()
-            arr = np.array(rows, np.float64).reshape(-1, 10)
+            arr = np.array(rows, np.float64).reshape(-1, 10) if rows else np.zeros((1, 10))  # S = 0: unused
             frames = [(r[3] // self.L, r[4] // self.L) for r in rows]
             p_range = (int(self._frame_p[min(min(f) for f in frames)]),
                        int(self._frame_p[max(max(f) for f in frames) + 1])) if rows else (0, 0)
