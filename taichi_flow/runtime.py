@@ -9,7 +9,7 @@ CPU worker pinning: Taichi's CPU thread pool wakes its workers for every paralle
 parallel loops follow each other closely (as an optimiser step's do), the second worker is
 often woken onto the core that is already busy and waits there for the scheduler to move it
 (measured on the 2-core VM: a 4 ms two-thread loop took 3.96 ms median back to back, i.e. one
-core, and 2.11 ms with the workers pinned; benchmarks/thread_pinning.py). So on the CPU the
+core, and 2.11 ms with the workers pinned; benchmarks/thread_pool.py). So on the CPU the
 pool's workers, found by the CPU time they take in a short calibration loop, are pinned one
 per core (``pin_threads``; env TAICHI_FLOW_PIN=0 turns it off). ``info()["pinned"]`` says
 whether it happened.
