@@ -1,7 +1,8 @@
 #!/usr/bin/env python
 """Grid field vs MLP field, in one run, on the same synthetic recording and the same points:
 
-1. per-step cost (ms) of the same faithful objective (5-frame window, Adam step included);
+1. per-step cost (ms) of the same faithful objective (5-frame window, Adam step included), the
+   two fields taking turns (see per_step_ms) so that both see the same machine state;
 2. dynamic EPE (m, points moving >= 2 mm/frame, the renderer's exact GT) against wall-clock
    seconds of fitting, for both fields; the seconds the grid needs to reach the MLP's best EPE.
 
@@ -36,48 +37,70 @@ def dynamic_epe(field, units, seq, rec_path, gt_cache):
     return float(np.concatenate(errs).mean())
 
 
-def per_step_ms(field_config, frames_np, steps, lr):
-    """ms per optimiser step of the objective with this field: mean, median and min over
-    ``steps`` steps, after one warm-up step per window (at least 2)."""
-    import taichi as ti
-    from taichi_flow import kernels
-    from taichi_flow.fields import make_field
-    from taichi_flow.objective import Objective
-    from taichi_flow.optim import Adam
-    field = make_field(field_config, seed=0, frames=frames_np)
-    frames = [kernels.from_numpy(p) for p in frames_np]
-    obj = Objective(field, frames)
-    opt = Adam(field.params, field.grads, lr=lr)
-    nw = obj.num_windows
+class _Stepper:
+    """One field's objective and optimiser, stepping as the fit loop steps."""
 
-    def step(a):
-        field.reset_tape()
-        field.zero_grad()
-        obj.window_cost(a)
-        opt.grad_norm()  # the fit loop does this every step
-        opt.step()
+    def __init__(self, field_config, frames_np, lr):
+        from taichi_flow import kernels
+        from taichi_flow.fields import make_field
+        from taichi_flow.objective import Objective
+        from taichi_flow.optim import Adam
+        self.field = make_field(field_config, seed=0, frames=frames_np)
+        self.obj = Objective(self.field, [kernels.from_numpy(p) for p in frames_np])
+        self.opt = Adam(self.field.params, self.field.grads, lr=lr)
+        self.nw = self.obj.num_windows
+        self.s = 0
+        self.times = []
 
-    for s in range(max(2, nw)):  # every window once: compilation, buffers, the cached batch plans
-        step(s % nw)
-    ti.sync()
-    ts = []
-    for s in range(steps):
+    def step(self, timed=True):
+        import taichi as ti
         t0 = time.perf_counter()
-        step(s % nw)
+        self.field.reset_tape()
+        self.field.zero_grad()
+        self.obj.window_cost(self.s % self.nw)
+        self.opt.grad_norm()  # the fit loop does this every step
+        self.opt.step()
         ti.sync()
-        ts.append(time.perf_counter() - t0)
-    out = {"ms_per_step": float(np.mean(ts)) * 1e3, "median_ms_per_step": float(np.median(ts)) * 1e3,
-           "min_ms_per_step": float(np.min(ts)) * 1e3, "params": field.num_params}
-    obj.profile = {}
-    t1 = time.perf_counter()
-    for s in range(3):
-        step(s % nw)
-    ti.sync()
-    out["chamfer_share"] = obj.profile.get("chamfer", 0.0) / (time.perf_counter() - t1)
-    if hasattr(field, "memory_bytes"):
-        out["field_bytes"] = field.memory_bytes()
-        out["vertices"] = field.num_vertices
-    return out
+        if timed:
+            self.times.append(time.perf_counter() - t0)
+        self.s += 1
+
+    def summary(self) -> dict:
+        import taichi as ti
+        ts = np.array(self.times)
+        out = {"ms_per_step": float(ts.mean()) * 1e3, "median_ms_per_step": float(np.median(ts)) * 1e3,
+               "min_ms_per_step": float(ts.min()) * 1e3, "steps": len(ts), "params": self.field.num_params}
+        self.obj.profile = {}
+        t1 = time.perf_counter()
+        for _ in range(3):
+            self.step(timed=False)
+        ti.sync()
+        out["chamfer_share"] = self.obj.profile.get("chamfer", 0.0) / (time.perf_counter() - t1)
+        if hasattr(self.field, "memory_bytes"):
+            out["field_bytes"] = self.field.memory_bytes()
+            out["vertices"] = self.field.num_vertices
+        return out
+
+
+def per_step_ms(configs, frames_np, rounds, lrs, runs=(3, 1)):
+    """ms per optimiser step (mean, median, min) of the objective with each field config, in
+    ``rounds`` rounds that take turns (grid, MLP, grid, MLP, ...) so that every field sees the
+    same machine state. In each round a field makes one untimed step (the other field's step
+    has evicted its data from the caches; a fit runs one field only) and then ``runs[i]`` timed
+    steps, except a field with runs 1, timed as it comes (the MLP: compute-bound, and a
+    second step would double the benchmark's time). After one warm-up step per window (at
+    least 2) each."""
+    steppers = [_Stepper(c, frames_np, lr) for c, lr in zip(configs, lrs)]
+    for st in steppers:
+        for _ in range(max(2, st.nw)):  # compilation, buffers, the cached batch plans
+            st.step(timed=False)
+    for _ in range(rounds):
+        for st, k in zip(steppers, runs):
+            if k > 1:
+                st.step(timed=False)
+            for _ in range(k):
+                st.step()
+    return [st.summary() for st in steppers]
 
 
 def epe_curve(seq, rec, gt_cache, fit_kwargs, steps, eval_every):
@@ -137,9 +160,11 @@ def main():
     mlp_cfg = {"kind": "mlp", "depth": a.depth, "width": 128}
     grid_cfg = {"kind": "grid", **grid_opts}
     out = {"recording": rec, "frames": len(seq), "points_per_frame": seq.num_points, "grid_options": grid_opts}
-    out["grid_step"] = per_step_ms(grid_cfg, frames_np, a.timing_steps, a.grid_lr)
-    if not a.skip_mlp:
-        out["mlp_step"] = per_step_ms(mlp_cfg, frames_np, a.timing_steps, a.mlp_lr)
+    if a.skip_mlp:
+        out["grid_step"], = per_step_ms([grid_cfg], frames_np, a.timing_steps, [a.grid_lr])
+    else:
+        out["grid_step"], out["mlp_step"] = per_step_ms([grid_cfg, mlp_cfg], frames_np, a.timing_steps,
+                                                        [a.grid_lr, a.mlp_lr])
         out["per_step_speedup"] = out["mlp_step"]["ms_per_step"] / out["grid_step"]["ms_per_step"]
         out["per_step_speedup_median"] = (out["mlp_step"]["median_ms_per_step"]
                                           / out["grid_step"]["median_ms_per_step"])
