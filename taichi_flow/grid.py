@@ -55,7 +55,7 @@ _SCAN_BLOCK = 1024  # buckets per block of the two-level prefix sum
 
 
 # Clouds up to this many points are sorted into their grid by one serial pass on the CPU, where
-# a parallel pass costs ~0.1 ms of thread-pool wake-up (benchmarks/bench_chamfer.py); on CUDA
+# a parallel pass costs 30-100 µs of thread-pool wake-up (benchmarks/thread_pool.py); on CUDA
 # and for larger clouds the sort runs as parallel passes.
 SERIAL_BUILD_MAX = 1 << 16
 
@@ -275,7 +275,7 @@ def _build_passes(points: ti.template(), spts: ti.template(), sidx: ti.template(
 def _build_serial(points: ti.template(), spts: ti.template(), sidx: ti.template(), pbucket: ti.template(),
                   prank: ti.template(), count: ti.template(), start: ti.template(), n, nbuckets, shift, inv_h,
                   p_off=0, boff=0):
-    """The same counting sort in one serial pass (on the CPU a parallel pass costs about 0.1 ms
+    """The same counting sort in one serial pass (on the CPU a parallel pass costs 30-100 µs
     of thread-pool wake-up, more than the whole sort of a few thousand points). Called inside
     a serialised loop; ``count`` zero on entry and on exit. In a stack of grids the cloud is
     rows [p_off, p_off + n) of ``points``, sorted into the same rows of spts (sidx keeps the

@@ -19,7 +19,7 @@ CPU_TASK_ITEMS = 512
 
 def serial_pointwise() -> bool:
     """Whether cheap point-wise loops run serially (the CPU: a parallel loop there costs about
-    0.1 ms of thread-pool wake-up, benchmarks/thread_pool.py; CUDA: never). Read when a
+    30-100 µs of thread-pool wake-up, benchmarks/thread_pool.py; CUDA: never). Read when a
     kernel is compiled, as ``ti.loop_config(serialize=ti.static(serial_pointwise()))``."""
     return runtime.info()["arch"] == "cpu"
 

@@ -16,9 +16,10 @@ Chamfers per window instead of 20).
 Batches: the evaluations that do not depend on each other run together, each batch one field
 launch (``Field.forward_segments``) and one Chamfer launch (``ChamferBatch``): the 8 first steps;
 then per rollout sub-step j = 2..k its 4 evaluations; the 4 cycle evaluations. On the CPU every
-parallel loop pays a thread-pool wake-up (~0.1 ms here) that is as large as a small evaluation,
-so a window costs about 10 parallel loops instead of about 60. The clouds of a batch are row
-ranges of one stage buffer; the observed frames are stacked once (``allP``).
+parallel loop pays a thread-pool wake-up (30-100 µs here, benchmarks/thread_pool.py) that is
+as large as a small evaluation, so a window costs about 10 parallel loops instead of about 60.
+The clouds of a batch are row ranges of one stage buffer; the observed frames are stacked once
+(``allP``).
 Time in the k-step rollouts is frozen at the anchor unless ``advance_time`` (textbook Euler).
 Windows shorter than 5 (sequences of 2-4 frames) use the terms that fit.
 
@@ -58,7 +59,7 @@ class ObjectiveConfig:
 
 
 # ---- point-wise terms over segments: value and gradient, side by side ----------------------
-# On the CPU they run serially: a few ns a point, less than the ~0.1 ms a parallel loop pays to
+# On the CPU they run serially: a few ns a point, less than the 30-100 µs a parallel loop pays to
 # wake the thread pool (kernels.serial_pointwise).
 
 @ti.func
@@ -137,7 +138,7 @@ class Objective:
     caller zeroes them and resets the field's tape).
     """
 
-    def __init__(self, field, frames, config: ObjectiveConfig | None = None, buffer_budget_bytes: int = 1 << 30):
+    def __init__(self, field, frames, config: ObjectiveConfig | None = None):
         import numpy as np
         self.field = field
         self.frames = list(frames)
@@ -157,7 +158,6 @@ class Objective:
         self.chamfer = ChamferBatch(self.stack)
         self._bufs: dict = {}
         self._plans: dict = {}
-        self._budget = buffer_budget_bytes
         self.last_terms: dict = {}
         self.profile: dict | None = None  # set to {} to accumulate seconds per part (synchronising)
 
@@ -169,7 +169,8 @@ class Objective:
         return time_feature(idx, self.T)
 
     def _stage(self, name, rows):
-        """(F, X, G) (rows, 3) buffers of one batch: flows, warped points, their gradient."""
+        """(F, X, G) (rows, 3) buffers of one batch: flows, warped points, their gradient (one
+        set per batch kind, sized to its largest window: at most 8 frames' points each)."""
         rows = max(rows, 1)
         b = self._bufs.get(name)
         if b is None or b[0].shape[0] < rows:

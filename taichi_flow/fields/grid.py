@@ -28,12 +28,18 @@ so a query costs one probe per level and frame instead of eight. Every cell with
 stored corner is in the table, which makes the cell lookup equal to the per-vertex rule above.
 A saved evaluation keeps its query points and the cell row it found per level and frame
 (written by the forward in the same launch), so the backward makes no hash probes.
+Batches: ``forward_segments`` evaluates many segments (row ranges of one array, each at its
+own time and direction) in one launch, and its backward is one launch too. Two ways to skip
+probes: a ``static`` cloud (the objective's stacked frames) keeps the rows found on its first
+evaluation beside it, and ``like`` hints say that a segment's points are displaced copies of
+a static cloud's rows at the same frames (a rollout's points), so a point still in its
+starting point's cell takes that row.
 Memory: 6 parameters per stored vertex plus the tables, proportional to the occupied cells
 (never to the bounding box). The parameter gradient is a scatter: on CUDA with atomic adds; on
 the CPU (where float atomics are CAS loops, measured about 2x slower than plain adds on 2
 cores) each thread takes a run of the points and adds into a buffer of its own (thread 0 into
-``grads``), and the buffers are folded into ``grads`` over the parameters of the frames the
-evaluation touched: 6 V reals per extra thread.
+``grads``), and ``finish_backward`` folds the buffers into ``grads`` once per step, over the
+parameters of the frames the step's evaluations touched: 6 V reals per extra thread.
 
 Priors (``regularizer()``, value returned, gradient ADDED into ``grads``), all means over the
 observed points per frame ``n_ref`` so that they weigh like the Chamfer terms (which are means):
