@@ -74,7 +74,7 @@ class Field:
         for x_off, out_off, n, t, d in segments:
             if n == 0:
                 continue
-            xs, o = kernels.ndarray((n, 3)), kernels.ndarray((n, 3))
+            xs, o = self._segment_scratch("x", n), self._segment_scratch("out", n)
             kernels.copy_rows(xs, 0, x, x_off, n)
             h = self.forward(xs, t, d, o, save=save)
             kernels.copy_rows(out, out_off, o, 0, n)
@@ -89,14 +89,28 @@ class Field:
         if not (isinstance(handle, tuple) and len(handle) == 2 and handle[0] == "segments"):
             raise ValueError(f"{type(self).__name__}.backward_segments: not a forward_segments handle: {handle!r}")
         for h, x_off, out_off, n in handle[1]:
-            go = kernels.ndarray((n, 3))
+            go = self._segment_scratch("grad_out", n)
             kernels.copy_rows(go, 0, grad_out, out_off, n)
-            gx = kernels.ndarray((n, 3)) if grad_x is not None else None
+            gx = None
+            if grad_x is not None:
+                gx = self._segment_scratch("grad_x", n)
+                gx.fill(0)  # backward adds into it
             self.backward(h, go, gx)
             if grad_x is not None:
                 kernels.add_rows(grad_x, x_off, grad_x, x_off, gx, 0, n)
                 if through:
                     kernels.add_rows(grad_x, x_off, grad_x, x_off, go, 0, n)
+
+    def _segment_scratch(self, role: str, n: int):
+        """An (n, 3) scratch array of the default segment path, one per role and size (a field's
+        own forward and backward keep what they need of their arguments, so it is reused)."""
+        pool = self.__dict__.setdefault("_seg_scratch", {})
+        a = pool.get((role, n))
+        if a is None:
+            if len(pool) >= 64:
+                pool.clear()
+            a = pool[(role, n)] = kernels.ndarray((n, 3))
+        return a
 
     def finish_backward(self) -> None:
         """Complete ``grads`` after a step's backwards (nothing to do unless a field defers)."""
