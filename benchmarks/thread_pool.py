@@ -26,6 +26,7 @@ def child() -> dict:
     import numpy as np
     import taichi as ti
     from taichi_flow import runtime
+    from taichi_flow._calibrate import busy_loop as comp  # the pinning's own compute loop
     info = runtime.init("cpu", 32)
 
     @ti.kernel
@@ -42,14 +43,6 @@ def child() -> dict:
         ti.loop_config(serialize=True)
         for i in range(a.shape[0]):
             a[i] += 1.0
-
-    @ti.kernel
-    def comp(a: ti.types.ndarray(ndim=1), reps: ti.i32):
-        for i in range(a.shape[0]):
-            x = ti.cast(i, ti.f32) * 1e-4
-            for _ in range(reps):
-                x = ti.sin(x) * 0.99 + 0.01
-            a[i] = x
 
     def per_call(fn, reps):
         for _ in range(10):

@@ -81,11 +81,50 @@ def _cell(x, inv_h):
 @ti.func
 def _bucket(cx, cy, cz, shift):
     """Bucket index in [0, 2^(64 - shift)) of the cell (cx, cy, cz), all i64."""
-    u = (ti.cast(cx, ti.u64) * ti.u64(_K1)) ^ (ti.cast(cy, ti.u64) * ti.u64(_K2)) \
-        ^ (ti.cast(cz, ti.u64) * ti.u64(_K3))
+    return _mix((ti.cast(cx, ti.u64) * ti.u64(_K1)) ^ (ti.cast(cy, ti.u64) * ti.u64(_K2))
+                ^ (ti.cast(cz, ti.u64) * ti.u64(_K3)), shift)
+
+
+@ti.func
+def _mix(u, shift):
+    """The bucket of a cell from the xor of its coordinates' products with _K1, _K2, _K3 (u64)."""
     u ^= u >> ti.u64(31)
     u *= ti.u64(_GOLD)
     return ti.cast(u >> ti.cast(shift, ti.u64), ti.i32)
+
+
+@ti.func
+def _cell_gaps(q0, q1, q2, h, inv_h):
+    """q's cell (i64) and the distances from q to its cell's low and high faces per axis, minus a
+    margin so that rounding never skips a cell holding a closer point."""
+    cx = _cell(q0, inv_h)
+    cy = _cell(q1, inv_h)
+    cz = _cell(q2, inv_h)
+    slack = _SKIP_SLACK * h
+    lo = ti.Vector([ti.max(q0 - ti.cast(cx, float) * h - slack, 0.0), ti.max(q1 - ti.cast(cy, float) * h - slack, 0.0),
+                    ti.max(q2 - ti.cast(cz, float) * h - slack, 0.0)])
+    hi = ti.Vector([ti.max(ti.cast(cx + 1, float) * h - q0 - slack, 0.0),
+                    ti.max(ti.cast(cy + 1, float) * h - q1 - slack, 0.0),
+                    ti.max(ti.cast(cz + 1, float) * h - q2 - slack, 0.0)])
+    return cx, cy, cz, lo, hi
+
+
+@ti.func
+def _scan(j0, j1, q0, q1, q2, best, bj, bi, spts: ti.template(), sidx: ti.template()):
+    """The nearest of (best, bj, bi) and the points in rows [j0, j1) of spts (d2 <= best; among
+    equal distances the smallest original index wins)."""
+    for j in range(j0, j1):
+        e0 = spts[j, 0] - q0
+        e1 = spts[j, 1] - q1
+        e2 = spts[j, 2] - q2
+        d2 = e0 * e0 + e1 * e1 + e2 * e2
+        if d2 <= best:
+            i = sidx[j]
+            if d2 < best or (i < bi):
+                best = d2
+                bj = j
+                bi = i
+    return best, bj, bi
 
 
 @ti.func
@@ -99,18 +138,9 @@ def _search(q0, q1, q2, best0, spts: ti.template(), sidx: ti.template(), start: 
     cell side and its inverse; boff the grid's first entry in ``start`` (0 but in a stack of
     grids, whose ``start`` values are then rows of the stacked spts).
     """
-    cx = _cell(q0, inv_h)
-    cy = _cell(q1, inv_h)
-    cz = _cell(q2, inv_h)
-    # Distances from q to the low / high faces of its own cell, minus a margin so that
-    # rounding never skips a cell holding a closer point.
-    slack = _SKIP_SLACK * h
-    lo0 = ti.max(q0 - ti.cast(cx, float) * h - slack, 0.0)
-    lo1 = ti.max(q1 - ti.cast(cy, float) * h - slack, 0.0)
-    lo2 = ti.max(q2 - ti.cast(cz, float) * h - slack, 0.0)
-    hi0 = ti.max(ti.cast(cx + 1, float) * h - q0 - slack, 0.0)
-    hi1 = ti.max(ti.cast(cy + 1, float) * h - q1 - slack, 0.0)
-    hi2 = ti.max(ti.cast(cz + 1, float) * h - q2 - slack, 0.0)
+    cx, cy, cz, lo, hi = _cell_gaps(q0, q1, q2, h, inv_h)
+    lo0, lo1, lo2 = lo[0], lo[1], lo[2]
+    hi0, hi1, hi2 = hi[0], hi[1], hi[2]
     h2 = (h * (1.0 - _SKIP_SLACK)) ** 2  # the early stop keeps the same rounding margin
     best = best0
     bj = -1
@@ -138,17 +168,7 @@ def _search(q0, q1, q2, best0, spts: ti.template(), sidx: ti.template(), start: 
             g2 = hi2 + ti.cast(dz - 1, float) * h
         if g0 * g0 + g1 * g1 + g2 * g2 <= best:
             b = boff + _bucket(cx + dx, cy + dy, cz + dz, shift)
-            for j in range(start[b], start[b + 1]):
-                e0 = spts[j, 0] - q0
-                e1 = spts[j, 1] - q1
-                e2 = spts[j, 2] - q2
-                d2 = e0 * e0 + e1 * e1 + e2 * e2
-                if d2 <= best:
-                    i = sidx[j]
-                    if d2 < best or (i < bi):
-                        best = d2
-                        bj = j
-                        bi = i
+            best, bj, bi = _scan(start[b], start[b + 1], q0, q1, q2, best, bj, bi, spts, sidx)
     return best, bj, bi
 
 
@@ -159,20 +179,11 @@ def _search27(q0, q1, q2, best0, spts: ti.template(), sidx: ti.template(), start
     at compile time, own cell first, then faces, edges, corners: the least squared gap to each
     axis' low / middle / high cell and each axis' part of the bucket hash are formed once, so a
     cell costs two adds and a compare to skip (the offsets are all key 0: no early stop)."""
-    cx = _cell(q0, inv_h)
-    cy = _cell(q1, inv_h)
-    cz = _cell(q2, inv_h)
-    slack = _SKIP_SLACK * h
-    lo0 = ti.max(q0 - ti.cast(cx, float) * h - slack, 0.0)
-    lo1 = ti.max(q1 - ti.cast(cy, float) * h - slack, 0.0)
-    lo2 = ti.max(q2 - ti.cast(cz, float) * h - slack, 0.0)
-    hi0 = ti.max(ti.cast(cx + 1, float) * h - q0 - slack, 0.0)
-    hi1 = ti.max(ti.cast(cy + 1, float) * h - q1 - slack, 0.0)
-    hi2 = ti.max(ti.cast(cz + 1, float) * h - q2 - slack, 0.0)
+    cx, cy, cz, lo, hi = _cell_gaps(q0, q1, q2, h, inv_h)
     zero = 0.0 * best0
-    gx = ti.Vector([lo0 * lo0, zero, hi0 * hi0])
-    gy = ti.Vector([lo1 * lo1, zero, hi1 * hi1])
-    gz = ti.Vector([lo2 * lo2, zero, hi2 * hi2])
+    gx = ti.Vector([lo[0] * lo[0], zero, hi[0] * hi[0]])
+    gy = ti.Vector([lo[1] * lo[1], zero, hi[1] * hi[1]])
+    gz = ti.Vector([lo[2] * lo[2], zero, hi[2] * hi[2]])
     ux = ti.Vector([ti.cast(cx + e, ti.u64) * ti.u64(_K1) for e in ti.static((-1, 0, 1))])
     uy = ti.Vector([ti.cast(cy + e, ti.u64) * ti.u64(_K2) for e in ti.static((-1, 0, 1))])
     uz = ti.Vector([ti.cast(cz + e, ti.u64) * ti.u64(_K3) for e in ti.static((-1, 0, 1))])
@@ -182,21 +193,8 @@ def _search27(q0, q1, q2, best0, spts: ti.template(), sidx: ti.template(), start
     for m in ti.static(range(27)):
         a, b, c = ti.static(_ORDER27[m][0] + 1, _ORDER27[m][1] + 1, _ORDER27[m][2] + 1)
         if gx[a] + gy[b] + gz[c] <= best:
-            u = ux[a] ^ uy[b] ^ uz[c]
-            u ^= u >> ti.u64(31)
-            u *= ti.u64(_GOLD)
-            bk = boff + ti.cast(u >> ti.cast(shift, ti.u64), ti.i32)
-            for j in range(start[bk], start[bk + 1]):
-                e0 = spts[j, 0] - q0
-                e1 = spts[j, 1] - q1
-                e2 = spts[j, 2] - q2
-                d2 = e0 * e0 + e1 * e1 + e2 * e2
-                if d2 <= best:
-                    i = sidx[j]
-                    if d2 < best or (i < bi):
-                        best = d2
-                        bj = j
-                        bi = i
+            bk = boff + _mix(ux[a] ^ uy[b] ^ uz[c], shift)
+            best, bj, bi = _scan(start[bk], start[bk + 1], q0, q1, q2, best, bj, bi, spts, sidx)
     return best, bj, bi
 
 
