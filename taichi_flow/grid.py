@@ -417,23 +417,77 @@ def _chamfer_batch(x: ti.types.ndarray(ndim=2),  # (R, 3) real: rows of the warp
                    x_spts: ti.types.ndarray(ndim=2), x_sidx: ti.types.ndarray(ndim=1),
                    x_start: ti.types.ndarray(ndim=1), x_pbucket: ti.types.ndarray(ndim=1),
                    x_prank: ti.types.ndarray(ndim=1), x_count: ti.types.ndarray(ndim=1),
+                   x_bsum: ti.types.ndarray(ndim=1),  # (blocks,) i32 scratch of the parallel build
+                   bcum: ti.types.ndarray(ndim=1),  # (S + 1,) i32: cumulative 64-bucket blocks per pair
                    S: ti.i32, tau: float, h: float, inv_h: float,
-                   with_grad: ti.template(), zero_grad: ti.template(), s1: ti.template()) -> ti.types.vector(2, ti.f64):
+                   with_grad: ti.template(), zero_grad: ti.template(), s1: ti.template(),
+                   serial: ti.template()) -> ti.types.vector(2, ti.f64):
     """S truncated Chamfers L_s = D(X_s -> Y_s) + D(Y_s -> X_s) in one launch (``_chamfer`` for
-    each pair; the Y_s are clouds of a ``PointStack``): one serial pass builds every X_s's grid
-    (and zeroes grad's rows when ``zero_grad``), one parallel loop runs all the searches.
-    Returns (sum_s L_s, sum_s tag_s L_s)."""
-    ti.loop_config(serialize=True)
-    for _ in range(1):
-        for s in range(S):
-            x_off, nx = seg[s, 0], seg[s, 1]
-            nb = 1 << (64 - seg[s, 6])
-            _build_serial(x, x_spts, x_sidx, x_pbucket, x_prank, x_count, x_start, nx, nb, seg[s, 6], inv_h,
-                          x_off, seg[s, 5])
+    each pair; the Y_s are clouds of a ``PointStack``): every X_s's grid is built first (one
+    serial pass when ``serial``, the CPU's choice for small batches; else a segmented parallel
+    counting sort, for CUDA), grad's rows zeroed when ``zero_grad``, then one parallel loop runs
+    all the searches. Returns (sum_s L_s, sum_s tag_s L_s)."""
+    if ti.static(serial):
+        ti.loop_config(serialize=True)
+        for _ in range(1):
+            for s in range(S):
+                x_off, nx = seg[s, 0], seg[s, 1]
+                nb = 1 << (64 - seg[s, 6])
+                _build_serial(x, x_spts, x_sidx, x_pbucket, x_prank, x_count, x_start, nx, nb, seg[s, 6], inv_h,
+                              x_off, seg[s, 5])
+                if ti.static(with_grad and zero_grad):
+                    for i in range(x_off, x_off + nx):
+                        for c in ti.static(range(3)):
+                            grad[i, c] = 0.0
+    else:
+        for q in range(qcum[S, 0]):  # bucket and rank of every warped point, in its pair's buckets
+            s = 0
+            while s + 1 < S and q >= qcum[s + 1, 0]:
+                s += 1
+            i = seg[s, 0] + q - qcum[s, 0]
+            b = seg[s, 5] + _bucket(_cell(x[i, 0], inv_h), _cell(x[i, 1], inv_h), _cell(x[i, 2], inv_h), seg[s, 6])
+            x_pbucket[i] = b
+            x_prank[i] = ti.atomic_add(x_count[b], 1)
             if ti.static(with_grad and zero_grad):
-                for i in range(x_off, x_off + nx):
-                    for c in ti.static(range(3)):
-                        grad[i, c] = 0.0
+                for c in ti.static(range(3)):
+                    grad[i, c] = 0.0
+        for g in range(bcum[S]):  # totals of 64-bucket blocks
+            s = 0
+            while s + 1 < S and g >= bcum[s + 1]:
+                s += 1
+            b0 = seg[s, 5] + 64 * (g - bcum[s])
+            t = 0
+            for b in range(b0, b0 + 64):
+                t += x_count[b]
+            x_bsum[g] = t
+        for s in range(S):  # each pair's blocks scanned from its first row; its end sentinel
+            run = seg[s, 0]
+            for g in range(bcum[s], bcum[s + 1]):
+                c = x_bsum[g]
+                x_bsum[g] = run
+                run += c
+            x_start[seg[s, 5] + (1 << (64 - seg[s, 6]))] = seg[s, 0] + seg[s, 1]
+        for g in range(bcum[S]):  # scans inside the blocks (clearing the counts)
+            s = 0
+            while s + 1 < S and g >= bcum[s + 1]:
+                s += 1
+            b0 = seg[s, 5] + 64 * (g - bcum[s])
+            run = x_bsum[g]
+            for b in range(b0, b0 + 64):
+                c = x_count[b]
+                x_count[b] = 0
+                x_start[b] = run
+                run += c
+        for q in range(qcum[S, 0]):  # scatter into sorted order
+            s = 0
+            while s + 1 < S and q >= qcum[s + 1, 0]:
+                s += 1
+            li = q - qcum[s, 0]
+            i = seg[s, 0] + li
+            j = x_start[x_pbucket[i]] + x_prank[i]
+            for c in ti.static(range(3)):
+                x_spts[j, c] = x[i, c]
+            x_sidx[j] = li
     tot = ti.f64(0.0)
     tagged = ti.f64(0.0)
     QX = qcum[S, 0]
@@ -749,12 +803,17 @@ class ChamferBatch:
         spans = sorted((int(p[0]), int(p[0]) + int(p[1])) for p in pairs if p[1] > 0)
         if any(a[1] > b_[0] for a, b_ in zip(spans, spans[1:])):
             raise ValueError("ChamferBatch.table: the warped clouds of one batch share rows")
-        t = {"S": len(pairs), "rows": rows, "buckets": b,
+        nbs = [1 << (64 - int(seg[s_, 6])) for s_ in range(len(pairs))]
+        bcum = np.concatenate([[0], np.cumsum([nb // 64 for nb in nbs])]).astype(np.int64)
+        t = {"S": len(pairs), "rows": rows, "buckets": b, "blocks": int(bcum[-1]), "points": int(qcum[-1, 0]),
              "seg": kernels_from_numpy(seg, ti.i32), "segw": kernels_from_numpy(segw, runtime.real()),
-             "qcum": kernels_from_numpy(qcum, ti.i32)}
+             "qcum": kernels_from_numpy(qcum, ti.i32), "bcum": kernels_from_numpy(bcum, ti.i32)}
         return t
 
-    def _reserve(self, rows: int, buckets: int) -> None:
+    def _reserve(self, rows: int, buckets: int, blocks: int = 1) -> None:
+        if blocks > getattr(self, "_blocks", 0):
+            self.x_bsum = ti.ndarray(ti.i32, (_next_pow2(max(blocks, 1)),))
+            self._blocks = int(self.x_bsum.shape[0])
         if rows > self._rows:
             cap = max(_next_pow2(rows), 16)
             self.x_spts = ti.ndarray(runtime.real(), (cap, 3))
@@ -777,12 +836,13 @@ class ChamferBatch:
             raise ValueError(f"ChamferBatch.run: X has {X.shape[0]} rows, the batch needs {table['rows']}")
         if grad is not None and tuple(grad.shape) != tuple(X.shape):
             raise ValueError(f"ChamferBatch.run: grad must have X's shape {tuple(X.shape)}, got {tuple(grad.shape)}")
-        self._reserve(int(X.shape[0]), table["buckets"])
+        self._reserve(int(X.shape[0]), table["buckets"], table["blocks"])
         st, g = self.stack, self.stack.grid
         v = _chamfer_batch(X, grad if grad is not None else self._dummy_grad, table["seg"], table["segw"],
                            table["qcum"], st.spts, st.sidx, st.start, g._offs, st.points, self.x_spts, self.x_sidx,
-                           self.x_start, self.x_pbucket, self.x_prank, self.x_count, table["S"], self.tau,
-                           g.cell, g.inv_cell, grad is not None, not accumulate, g.cells_per_radius == 1)
+                           self.x_start, self.x_pbucket, self.x_prank, self.x_count, self.x_bsum, table["bcum"],
+                           table["S"], self.tau, g.cell, g.inv_cell, grad is not None, not accumulate,
+                           g.cells_per_radius == 1, _serial_build(table["points"]))
         return float(v[0]), float(v[1])
 
 

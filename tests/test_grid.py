@@ -325,13 +325,16 @@ def test_chamfer_float32_smoke(ti32):
     np.testing.assert_allclose(G, g_fwd + g_rev, rtol=1e-3, atol=1e-6)
 
 
-@pytest.mark.parametrize("cells_per_radius", [1, 2])
-def test_chamfer_batch_matches_each_pair(ti64, cells_per_radius):
+@pytest.mark.parametrize("cells_per_radius,serial", [(1, True), (2, True), (1, False)])
+def test_chamfer_batch_matches_each_pair(ti64, cells_per_radius, serial, monkeypatch):
     """ChamferBatch: several pairs (warped clouds as row ranges of one array, targets in a
     PointStack, an empty target and an empty warped cloud among them) give each pair's
-    truncated_chamfer value and gradient, weighted and tagged per pair."""
-    from taichi_flow import kernels
+    truncated_chamfer value and gradient, weighted and tagged per pair; with the serial build
+    of the warped grids (the CPU's) and with the segmented parallel one (CUDA's)."""
+    from taichi_flow import grid as grid_mod, kernels
     from taichi_flow.grid import ChamferBatch, PointStack
+    if not serial:
+        monkeypatch.setattr(grid_mod, "SERIAL_BUILD_MAX", -1)
     rng = np.random.default_rng(11)
     clouds = [rng.uniform(-3, 3, (n, 3)) for n in (50, 0, 80, 65)]
     stack = PointStack([c if len(c) else np.zeros((0, 3)) for c in clouds], 2.0, cells_per_radius)
