@@ -30,6 +30,7 @@ shared first steps are back-propagated once with the sum of all their adjoints.
 
 from dataclasses import dataclass, asdict
 
+import numpy as np
 import taichi as ti
 
 from . import kernels
@@ -125,8 +126,9 @@ def _sync_clock() -> float:
 
 
 def _table(rows, cols) -> "ti.Ndarray":
-    import numpy as np
-    return kernels.from_numpy(np.array(rows, np.int64).reshape(-1, cols).astype(np.int32), dtype=ti.i32)
+    """(len(rows), cols) i32 ndarray of a kernel's segment table (one unused row when empty)."""
+    a = np.array(rows, np.int64).reshape(-1, cols) if rows else np.zeros((1, cols), np.int64)
+    return kernels.from_numpy(a.astype(np.int32), dtype=ti.i32)
 
 
 class Objective:
@@ -139,7 +141,6 @@ class Objective:
     """
 
     def __init__(self, field, frames, config: ObjectiveConfig | None = None):
-        import numpy as np
         self.field = field
         self.frames = list(frames)
         self.T = len(self.frames)

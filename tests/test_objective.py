@@ -45,7 +45,8 @@ def test_window_cost_matches_numpy_statement(ti64, T, a):
         assert obj.last_terms["kstep"] > 0
 
 
-@pytest.mark.parametrize("kw", [dict(advance_time=True), dict(cycle_weight=0.01), dict(rollout=2),
+@pytest.mark.parametrize("kw", [dict(advance_time=True), dict(cycle_weight=0.01), dict(cycle_weight=0.0),
+                                dict(rollout=2),
                                 dict(speed_threshold=0.2), dict(window=3)])
 def test_window_cost_options_match_numpy(ti64, kw):
     field, obj, P = _setup(6, **kw)
