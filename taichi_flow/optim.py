@@ -6,7 +6,7 @@ import math
 import numpy as np
 import taichi as ti
 
-from . import kernels
+from . import kernels, runtime
 
 
 @ti.kernel
@@ -29,6 +29,26 @@ def _finite_sq_norm(g: ti.types.ndarray(ndim=1)) -> float:
     return s
 
 
+@ti.kernel
+def _sq_norm_runs(g: ti.types.ndarray(ndim=1), part: ti.types.ndarray(ndim=1), runs: ti.i32) -> float:
+    """|g|^2 on the CPU: one run of g per thread, each a plain loop that LLVM vectorises (the
+    parallel loop's reduction above does not vectorise: 0.48 → 0.19 ms for 663k values here),
+    then the few run totals summed serially."""
+    n = g.shape[0]
+    per = (n + runs - 1) // runs
+    for ch, lane in ti.ndrange(runs, kernels.CPU_TASK_ITEMS):  # one task per run
+        if lane == 0:
+            s = 0.0
+            for i in range(ch * per, ti.min(ch * per + per, n)):
+                s += g[i] * g[i]
+            part[ch] = s
+    tot = 0.0
+    ti.loop_config(serialize=True)
+    for ch in range(runs):
+        tot += part[ch]
+    return tot
+
+
 class Adam:
     def __init__(self, params, grads, lr=8e-5, betas=(0.9, 0.999), eps=1e-8, weight_decay=0.0):
         self.params, self.grads = params, grads
@@ -37,10 +57,13 @@ class Adam:
         self.m = kernels.ndarray((n,))
         self.v = kernels.ndarray((n,))
         self.t = 0
+        info = runtime.info()
+        self._runs = max(1, int(info["cpu_threads"])) if info["arch"] == "cpu" else 0
+        self._part = kernels.ndarray((max(self._runs, 1),))
 
     def grad_norm(self) -> float:
         """|g|_2 (NaN/inf when the gradient is not finite)."""
-        s = _finite_sq_norm(self.grads)
+        s = _sq_norm_runs(self.grads, self._part, self._runs) if self._runs else _finite_sq_norm(self.grads)
         return math.sqrt(s) if s >= 0 else float("nan")
 
     def step(self, lr: float | None = None) -> None:
