@@ -37,7 +37,7 @@ import math
 import numpy as np
 import taichi as ti
 
-from . import runtime
+from . import kernels, runtime
 
 # 64-bit odd mixing constants (splitmix64 / Fibonacci hashing).
 _K1 = 0x9E3779B97F4A7C15
@@ -418,7 +418,7 @@ def _chamfer_batch(x: ti.types.ndarray(ndim=2),  # (R, 3) real: rows of the warp
                    x_start: ti.types.ndarray(ndim=1), x_pbucket: ti.types.ndarray(ndim=1),
                    x_prank: ti.types.ndarray(ndim=1), x_count: ti.types.ndarray(ndim=1),
                    x_bsum: ti.types.ndarray(ndim=1),  # (blocks,) i32 scratch of the parallel build
-                   bcum: ti.types.ndarray(ndim=1),  # (S + 1,) i32: cumulative 64-bucket blocks per pair
+                   bcum: ti.types.ndarray(ndim=2),  # (S + 1, 1) i32: cumulative 64-bucket blocks per pair
                    S: ti.i32, tau: float, h: float, inv_h: float,
                    with_grad: ti.template(), zero_grad: ti.template(), s1: ti.template(),
                    serial: ti.template()) -> ti.types.vector(2, ti.f64):
@@ -441,37 +441,31 @@ def _chamfer_batch(x: ti.types.ndarray(ndim=2),  # (R, 3) real: rows of the warp
                             grad[i, c] = 0.0
     else:
         for q in range(qcum[S, 0]):  # bucket and rank of every warped point, in its pair's buckets
-            s = 0
-            while s + 1 < S and q >= qcum[s + 1, 0]:
-                s += 1
-            i = seg[s, 0] + q - qcum[s, 0]
+            s, li = kernels.segment_of(q, qcum, S, 0)
+            i = seg[s, 0] + li
             b = seg[s, 5] + _bucket(_cell(x[i, 0], inv_h), _cell(x[i, 1], inv_h), _cell(x[i, 2], inv_h), seg[s, 6])
             x_pbucket[i] = b
             x_prank[i] = ti.atomic_add(x_count[b], 1)
             if ti.static(with_grad and zero_grad):
                 for c in ti.static(range(3)):
                     grad[i, c] = 0.0
-        for g in range(bcum[S]):  # totals of 64-bucket blocks
-            s = 0
-            while s + 1 < S and g >= bcum[s + 1]:
-                s += 1
-            b0 = seg[s, 5] + 64 * (g - bcum[s])
+        for g in range(bcum[S, 0]):  # totals of 64-bucket blocks
+            s, k = kernels.segment_of(g, bcum, S, 0)
+            b0 = seg[s, 5] + 64 * k
             t = 0
             for b in range(b0, b0 + 64):
                 t += x_count[b]
             x_bsum[g] = t
         for s in range(S):  # each pair's blocks scanned from its first row; its end sentinel
             run = seg[s, 0]
-            for g in range(bcum[s], bcum[s + 1]):
+            for g in range(bcum[s, 0], bcum[s + 1, 0]):
                 c = x_bsum[g]
                 x_bsum[g] = run
                 run += c
             x_start[seg[s, 5] + (1 << (64 - seg[s, 6]))] = seg[s, 0] + seg[s, 1]
-        for g in range(bcum[S]):  # scans inside the blocks (clearing the counts)
-            s = 0
-            while s + 1 < S and g >= bcum[s + 1]:
-                s += 1
-            b0 = seg[s, 5] + 64 * (g - bcum[s])
+        for g in range(bcum[S, 0]):  # scans inside the blocks (clearing the counts)
+            s, k = kernels.segment_of(g, bcum, S, 0)
+            b0 = seg[s, 5] + 64 * k
             run = x_bsum[g]
             for b in range(b0, b0 + 64):
                 c = x_count[b]
@@ -479,10 +473,7 @@ def _chamfer_batch(x: ti.types.ndarray(ndim=2),  # (R, 3) real: rows of the warp
                 x_start[b] = run
                 run += c
         for q in range(qcum[S, 0]):  # scatter into sorted order
-            s = 0
-            while s + 1 < S and q >= qcum[s + 1, 0]:
-                s += 1
-            li = q - qcum[s, 0]
+            s, li = kernels.segment_of(q, qcum, S, 0)
             i = seg[s, 0] + li
             j = x_start[x_pbucket[i]] + x_prank[i]
             for c in ti.static(range(3)):
@@ -493,10 +484,8 @@ def _chamfer_batch(x: ti.types.ndarray(ndim=2),  # (R, 3) real: rows of the warp
     QX = qcum[S, 0]
     for q in range(QX + qcum[S, 1]):
         if q < QX:  # X_s -> Y_s: 2 (x - nn(x)) / |X_s| into x's own row
-            s = 0
-            while s + 1 < S and q >= qcum[s + 1, 0]:
-                s += 1
-            i = seg[s, 0] + q - qcum[s, 0]
+            s, li = kernels.segment_of(q, qcum, S, 0)
+            i = seg[s, 0] + li
             d2, j, k = _find(x[i, 0], x[i, 1], x[i, 2], tau, y_spts, y_sidx, y_start, offs, h, inv_h, seg[s, 4],
                              s1, seg[s, 3])
             if j >= 0:
@@ -508,12 +497,9 @@ def _chamfer_batch(x: ti.types.ndarray(ndim=2),  # (R, 3) real: rows of the warp
                     for c in ti.static(range(3)):
                         ti.atomic_add(grad[i, c], wx * (x[i, c] - y_spts[j, c]))
         else:  # Y_s -> X_s: 2 (w - y) / |Y_s| into the row of y's nearest warped point w
-            r = q - QX
-            s = 0
-            while s + 1 < S and r >= qcum[s + 1, 1]:
-                s += 1
+            s, r = kernels.segment_of(q - QX, qcum, S, 1)
             # the targets in their own order (spatially coherent, unlike the bucket order)
-            jy = seg[s, 7] + r - qcum[s, 1]
+            jy = seg[s, 7] + r
             d2, j, k = _find(y_pts[jy, 0], y_pts[jy, 1], y_pts[jy, 2], tau, x_spts, x_sidx, x_start, offs, h,
                              inv_h, seg[s, 6], s1, seg[s, 5])
             if j >= 0:
@@ -804,10 +790,11 @@ class ChamferBatch:
         if any(a[1] > b_[0] for a, b_ in zip(spans, spans[1:])):
             raise ValueError("ChamferBatch.table: the warped clouds of one batch share rows")
         nbs = [1 << (64 - int(seg[s_, 6])) for s_ in range(len(pairs))]
-        bcum = np.concatenate([[0], np.cumsum([nb // 64 for nb in nbs])]).astype(np.int64)
-        t = {"S": len(pairs), "rows": rows, "buckets": b, "blocks": int(bcum[-1]), "points": int(qcum[-1, 0]),
-             "seg": kernels_from_numpy(seg, ti.i32), "segw": kernels_from_numpy(segw, runtime.real()),
-             "qcum": kernels_from_numpy(qcum, ti.i32), "bcum": kernels_from_numpy(bcum, ti.i32)}
+        bcum = np.concatenate([[0], np.cumsum([nb // 64 for nb in nbs])]).astype(np.int64)[:, None]
+        t = {"S": len(pairs), "rows": rows, "buckets": b, "blocks": int(bcum[-1, 0]), "points": int(qcum[-1, 0]),
+             "seg": kernels.from_numpy(seg.astype(np.int32), ti.i32), "segw": kernels.from_numpy(segw),
+             "qcum": kernels.from_numpy(qcum.astype(np.int32), ti.i32),
+             "bcum": kernels.from_numpy(bcum.astype(np.int32), ti.i32)}
         return t
 
     def _reserve(self, rows: int, buckets: int, blocks: int = 1) -> None:
@@ -844,9 +831,3 @@ class ChamferBatch:
                            table["S"], self.tau, g.cell, g.inv_cell, grad is not None, not accumulate,
                            g.cells_per_radius == 1, _serial_build(table["points"]))
         return float(v[0]), float(v[1])
-
-
-def kernels_from_numpy(a: np.ndarray, dtype):
-    out = ti.ndarray(dtype, a.shape)
-    out.from_numpy(np.ascontiguousarray(a.astype(runtime.np_real() if dtype == runtime.real() else np.int32)))
-    return out

@@ -42,6 +42,16 @@ def from_numpy(x: np.ndarray, dtype=None):
     return a
 
 
+@ti.func
+def segment_of(q, table: ti.template(), S, col):
+    """The segment of item q in a batch of S segments whose first items are table[:, col]
+    (ascending; S is small), and q's index inside it: (s, q - table[s, col])."""
+    s = 0
+    while s + 1 < S and q >= table[s + 1, col]:
+        s += 1
+    return s, q - table[s, col]
+
+
 @ti.kernel
 def add_into(dst: ti.types.ndarray(ndim=2), src: ti.types.ndarray(ndim=2)):
     """dst += src, both (N, 3)."""

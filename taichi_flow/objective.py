@@ -63,14 +63,6 @@ class ObjectiveConfig:
 # On the CPU they run serially: a few ns a point, less than the 30-100 µs a parallel loop pays to
 # wake the thread pool (kernels.serial_pointwise).
 
-@ti.func
-def _seg_of(q, seg: ti.template(), S, col):
-    s = 0
-    while s + 1 < S and q >= seg[s + 1, col]:
-        s += 1
-    return s, q - seg[s, col]
-
-
 @ti.kernel
 def speed_regularizer(flow: ti.types.ndarray(ndim=2), seg: ti.types.ndarray(ndim=2), S: ti.i32, N: ti.i32,
                       v: float, grad: ti.types.ndarray(ndim=2)) -> ti.f64:
@@ -79,7 +71,7 @@ def speed_regularizer(flow: ti.types.ndarray(ndim=2), seg: ti.types.ndarray(ndim
     total = ti.f64(0.0)
     ti.loop_config(serialize=ti.static(kernels.serial_pointwise()))
     for q in range(N):
-        s, i = _seg_of(q, seg, S, 2)
+        s, i = kernels.segment_of(q, seg, S, 2)
         r_ = seg[s, 0] + i
         n = seg[s, 1]
         f = ti.Vector([flow[r_, 0], flow[r_, 1], flow[r_, 2]])
@@ -103,7 +95,7 @@ def sigmoid_cycle(returned: ti.types.ndarray(ndim=2), home: ti.types.ndarray(ndi
     total = ti.f64(0.0)
     ti.loop_config(serialize=ti.static(kernels.serial_pointwise()))
     for q in range(N):
-        s, i = _seg_of(q, seg, S, 3)
+        s, i = kernels.segment_of(q, seg, S, 3)
         a = seg[s, 0] + i
         b = seg[s, 1] + i
         n = seg[s, 2]

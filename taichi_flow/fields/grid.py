@@ -135,16 +135,6 @@ def _cell_of(x: ti.template(), n, o0, o1, o2, ih):
     return b, q - b
 
 
-@ti.func
-def _segment_of(q, seg: ti.template(), S):
-    """The segment of tape row q (seg[:, 2] holds each segment's first tape row, ascending) and
-    q's index inside it."""
-    s = 0
-    while s + 1 < S and q >= seg[s + 1, 2]:
-        s += 1
-    return s, q - seg[s, 2]
-
-
 @functools.lru_cache(maxsize=None)
 def _make_forward(save: bool, L: int, warp: bool, static: bool = False, hinted: bool = False):
     """The forward kernel over S segments (one launch): segment s evaluates f at rows
@@ -179,7 +169,7 @@ def _make_forward(save: bool, L: int, warp: bool, static: bool = False, hinted: 
                  o0: float, o1: float, o2: float,  # grid origin, model units
                  mask: ti.i32, gain: float):
         for q in range(N):
-            sg, i = _segment_of(q, seg, S)
+            sg, i = kernels.segment_of(q, seg, S, 2)
             n = seg[sg, 0] + i
             no = seg[sg, 1] + i
             fl0, fl1, dofs = seg[sg, 3], seg[sg, 4], seg[sg, 5]
@@ -247,7 +237,7 @@ def _backward_point(q, x: ti.template(), rows: ti.template(), g_out: ti.template
     or, for run ``ch``, with plain adds into ``grads`` (ch = 0) or ``part[ch - 1]``; grad_x +=
     the gradient with respect to the point when want_x (plus g_out itself when ``through``: the
     identity path of x + f(x)). ``static``: the tape is the static cloud and its rows, row nx."""
-    sg, i = _segment_of(q, seg, S)
+    sg, i = kernels.segment_of(q, seg, S, 2)
     nx = seg[sg, 0] + i
     no = seg[sg, 1] + i
     tq = nx if ti.static(static) else q
