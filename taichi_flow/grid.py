@@ -483,33 +483,37 @@ def _chamfer_batch(x: ti.types.ndarray(ndim=2),  # (R, 3) real: rows of the warp
     tagged = ti.f64(0.0)
     QX = qcum[S, 0]
     for q in range(QX + qcum[S, 1]):
-        if q < QX:  # X_s -> Y_s: 2 (x - nn(x)) / |X_s| into x's own row
+        # one term, either direction: a pair's warped point w and target point y at squared
+        # distance d2 < tau add d2 / n to L_s and 2 weight (w - y) / n to w's row of grad
+        s, d2, found, n, row = 0, 0.0 * tau, False, 1, 0
+        w = ti.Vector([0.0, 0.0, 0.0])
+        y = ti.Vector([0.0, 0.0, 0.0])
+        if q < QX:  # X_s -> Y_s: the warped point is the query, n = |X_s|
             s, li = kernels.segment_of(q, qcum, S, 0)
             i = seg[s, 0] + li
-            d2, j, k = _find(x[i, 0], x[i, 1], x[i, 2], tau, y_spts, y_sidx, y_start, offs, h, inv_h, seg[s, 4],
-                             s1, seg[s, 3])
+            d2_, j, k = _find(x[i, 0], x[i, 1], x[i, 2], tau, y_spts, y_sidx, y_start, offs, h, inv_h, seg[s, 4],
+                              s1, seg[s, 3])
             if j >= 0:
-                v = ti.cast(d2, ti.f64) / seg[s, 1]
-                tot += v
-                tagged += v * ti.cast(segw[s, 1], ti.f64)
-                if ti.static(with_grad):
-                    wx = 2.0 * segw[s, 0] / seg[s, 1]
-                    for c in ti.static(range(3)):
-                        ti.atomic_add(grad[i, c], wx * (x[i, c] - y_spts[j, c]))
-        else:  # Y_s -> X_s: 2 (w - y) / |Y_s| into the row of y's nearest warped point w
+                d2, found, n, row = d2_, True, seg[s, 1], i
+                w = ti.Vector([x[i, 0], x[i, 1], x[i, 2]])
+                y = ti.Vector([y_spts[j, 0], y_spts[j, 1], y_spts[j, 2]])
+        else:  # Y_s -> X_s: the target is the query (in its cloud's own, spatially coherent order)
             s, r = kernels.segment_of(q - QX, qcum, S, 1)
-            # the targets in their own order (spatially coherent, unlike the bucket order)
             jy = seg[s, 7] + r
-            d2, j, k = _find(y_pts[jy, 0], y_pts[jy, 1], y_pts[jy, 2], tau, x_spts, x_sidx, x_start, offs, h,
-                             inv_h, seg[s, 6], s1, seg[s, 5])
+            d2_, j, k = _find(y_pts[jy, 0], y_pts[jy, 1], y_pts[jy, 2], tau, x_spts, x_sidx, x_start, offs, h,
+                              inv_h, seg[s, 6], s1, seg[s, 5])
             if j >= 0:
-                v = ti.cast(d2, ti.f64) / seg[s, 2]
-                tot += v
-                tagged += v * ti.cast(segw[s, 1], ti.f64)
-                if ti.static(with_grad):
-                    wy = 2.0 * segw[s, 0] / seg[s, 2]
-                    for c in ti.static(range(3)):
-                        ti.atomic_add(grad[seg[s, 0] + k, c], wy * (x_spts[j, c] - y_pts[jy, c]))
+                d2, found, n, row = d2_, True, seg[s, 2], seg[s, 0] + k
+                w = ti.Vector([x_spts[j, 0], x_spts[j, 1], x_spts[j, 2]])
+                y = ti.Vector([y_pts[jy, 0], y_pts[jy, 1], y_pts[jy, 2]])
+        if found:
+            v = ti.cast(d2, ti.f64) / n
+            tot += v
+            tagged += v * ti.cast(segw[s, 1], ti.f64)
+            if ti.static(with_grad):
+                g = 2.0 * segw[s, 0] / n * (w - y)
+                for c in ti.static(range(3)):
+                    ti.atomic_add(grad[row, c], g[c])
     return ti.Vector([tot, tagged])
 
 

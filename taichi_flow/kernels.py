@@ -67,13 +67,6 @@ def add_to(out: ti.types.ndarray(ndim=2), a: ti.types.ndarray(ndim=2), b: ti.typ
 
 
 @ti.kernel
-def copy_into(dst: ti.types.ndarray(ndim=2), src: ti.types.ndarray(ndim=2)):
-    """dst = src, both (N, 3)."""
-    for i, k in ti.ndrange(dst.shape[0], dst.shape[1]):
-        dst[i, k] = src[i, k]
-
-
-@ti.kernel
 def copy_rows(dst: ti.types.ndarray(ndim=2), d_off: ti.i32, src: ti.types.ndarray(ndim=2), s_off: ti.i32,
               n: ti.i32):
     """dst[d_off + i] = src[s_off + i] for i < n, all (., 3)."""
