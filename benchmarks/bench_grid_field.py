@@ -48,6 +48,7 @@ class _Stepper:
         self.field = make_field(field_config, seed=0, frames=frames_np)
         self.obj = Objective(self.field, [kernels.from_numpy(p) for p in frames_np])
         self.opt = Adam(self.field.params, self.field.grads, lr=lr)
+        self.keep = kernels.ndarray(self.field.params.shape)  # the fit loop's last good weights
         self.nw = self.obj.num_windows
         self.s = 0
         self.times = []
@@ -56,10 +57,11 @@ class _Stepper:
         import taichi as ti
         t0 = time.perf_counter()
         self.field.reset_tape()
-        self.field.zero_grad()
+        if self.s == 0:
+            self.field.zero_grad()  # later, Adam's update zeroes the gradient, as in the fit loop
         self.obj.window_cost(self.s % self.nw)
         self.opt.grad_norm()  # the fit loop does this every step
-        self.opt.step()
+        self.opt.step(keep=self.keep, zero_grad=True)
         ti.sync()
         if timed:
             self.times.append(time.perf_counter() - t0)

@@ -60,13 +60,16 @@ def bench_taichi(P, arch, steps, depth, warmup=2, threads=None):
     frames = [kernels.from_numpy(p.astype(np.float64) * 35.0) for p in P]
     obj = Objective(field, frames)
     opt = Adam(field.params, field.grads)
+    keep = kernels.ndarray(field.params.shape)  # the fit loop's last good weights
+    field.zero_grad()
     W = min(5, len(P))
     nw = len(P) - W + 1
 
-    def step(a):
-        field.reset_tape(); field.zero_grad()
+    def step(a):  # as the fit loop steps (Adam's update zeroes the gradient)
+        field.reset_tape()
         c = obj.window_cost(a)
-        opt.step()
+        opt.grad_norm()
+        opt.step(keep=keep, zero_grad=True)
         return c
 
     for s in range(warmup):

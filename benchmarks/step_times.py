@@ -9,6 +9,7 @@ machine. The last line printed is JSON (Taichi prints its banner first).
   done; done
 """
 import argparse
+import inspect
 import json
 import os
 import sys
@@ -42,13 +43,21 @@ def main():
     field = make_field(cfg, seed=0, frames=frames)
     obj = Objective(field, [kernels.from_numpy(p) for p in frames])
     opt = Adam(field.params, field.grads, lr=8e-5)
+    keep = kernels.ndarray(field.params.shape)  # the fit loop's last good weights
+    field.zero_grad()
+    fused = "keep" in inspect.signature(opt.step).parameters  # trees before the fused update
 
-    def step(w):
+    def step(w):  # as the fit loop of the tree steps
         field.reset_tape()
-        field.zero_grad()
+        if not fused:
+            field.zero_grad()
         obj.window_cost(w)
-        opt.grad_norm()  # as the fit loop does every step
-        opt.step()
+        opt.grad_norm()
+        if fused:  # Adam's update keeps the last good weights and zeroes the gradient
+            opt.step(keep=keep, zero_grad=True)
+        else:
+            kernels.copy1d(keep, field.params)
+            opt.step()
 
     for s in range(3):  # compilation and first-touch of the buffers
         step(s % obj.num_windows)

@@ -225,6 +225,7 @@ def fit(sequence: Sequence, config: FitConfig | None = None, *, out: str | None 
             _save_checkpoint(ckpt_path, cfg, field, opt, st, history, best_params)
 
     order = np.random.default_rng(st["epoch"]).permutation(nw)
+    grads_zero = False  # Adam zeroes the gradient after each update
     while stop_reason is None:
         if st["step"] >= max_steps:
             stop_reason = "max_steps"
@@ -234,17 +235,18 @@ def fit(sequence: Sequence, config: FitConfig | None = None, *, out: str | None 
             break
         a = int(order[st["pos"]])
         field.reset_tape()
-        field.zero_grad()
+        if not grads_zero:
+            field.zero_grad()
         cost = obj.window_cost(a)
         gnorm = opt.grad_norm()
         if not (math.isfinite(cost) and math.isfinite(gnorm)) or cost > cfg.divergence_cost:
             stop_reason = "nan" if not math.isfinite(cost + gnorm) else "diverged"
             kernels.copy1d(field.params, last_good)
             break
-        kernels.copy1d(last_good, field.params)
         lr = learning_rate(cfg.lr_schedule, cfg.lr, st["step"], cfg.schedule_steps or total_steps, min_lr=cfg.lr_min,
                            warmup=cfg.lr_warmup)
-        opt.step(lr)
+        opt.step(lr, keep=last_good, zero_grad=True)  # last_good = the weights that gave this cost
+        grads_zero = True
         st["step"] += 1
         st["pos"] += 1
         st["epoch_sum"] += cost

@@ -252,11 +252,10 @@ class Objective:
             hC = f.forward_segments(XA, FC, plan["C_seg"], save=backward, warped=RC)
             terms["cycle"] += float(sigmoid_cycle(RC, self.allP, plan["C_tab"], plan["C_S"], plan["NC"],
                                                   cfg.cycle_weight, GC))
-        terms["field_prior"] = f.regularizer() if backward else 0.0
+        terms["field_prior"] = 0.0  # the field's prior comes with the backward's last pass
         self.last_terms = terms
-        total = sum(terms.values())
         if not backward:
-            return total
+            return sum(terms.values())
         # backward: cycles (R = X1 + f(X1)): dX1 += gR + J^T gR
         if hC is not None:
             f.backward_segments(hC, GC, GA, through=True)
@@ -266,5 +265,5 @@ class Objective:
             f.backward_segments(h, Gj, Gprev, through=True)
         # shared first steps: X1 = P + F with P constant, so dC/dF = dC/dX1
         f.backward_segments(hA, GA, None)
-        f.finish_backward()
-        return total
+        terms["field_prior"] = f.finish_backward(with_prior=True)
+        return sum(terms.values())

@@ -9,16 +9,57 @@ import taichi as ti
 from . import kernels, runtime
 
 
+_LANES = 8  # parameters per iteration of the Adam kernel
+
+
+@ti.func
+def _adam_lane(pi, gi, mi, vi, lr, b1, b2, eps, bc1, bc2_sqrt, wd):
+    # torch.optim.Adam (non-amsgrad): p -= lr/bc1 * m / (sqrt(v)/sqrt(bc2) + eps)
+    gi += wd * pi
+    mi = b1 * mi + (1.0 - b1) * gi
+    vi = b2 * vi + (1.0 - b2) * gi * gi
+    return pi - (lr / bc1) * mi / (ti.sqrt(vi) / bc2_sqrt + eps), mi, vi
+
+
 @ti.kernel
 def _adam_step(p: ti.types.ndarray(ndim=1), g: ti.types.ndarray(ndim=1), m: ti.types.ndarray(ndim=1),
-               v: ti.types.ndarray(ndim=1), lr: float, b1: float, b2: float, eps: float,
-               bc1: float, bc2_sqrt: float, wd: float):
-    # torch.optim.Adam (non-amsgrad): p -= lr/bc1 * m / (sqrt(v)/sqrt(bc2) + eps)
-    for i in range(p.shape[0]):
-        gi = g[i] + wd * p[i]
-        m[i] = b1 * m[i] + (1.0 - b1) * gi
-        v[i] = b2 * v[i] + (1.0 - b2) * gi * gi
-        p[i] -= (lr / bc1) * m[i] / (ti.sqrt(v[i]) / bc2_sqrt + eps)
+               v: ti.types.ndarray(ndim=1), keep: ti.types.ndarray(ndim=1), lr: float, b1: float, b2: float,
+               eps: float, bc1: float, bc2_sqrt: float, wd: float, with_keep: ti.template(), zero: ti.template()):
+    """One Adam update; with ``with_keep`` keep = p before it, with ``zero`` g = 0 after it.
+    _LANES parameters per iteration, every load before every store (interleaved stores and
+    loads are slow in a parallel CPU loop). With the keep and zero writes it takes 1.1 ms for
+    663k parameters on 2 cores, against 1.9 ms for the plain update plus a copy and a zeroing
+    pass (benchmarks/store_order.py)."""
+    nb = p.shape[0] // _LANES
+    for b in range(nb):
+        o = b * _LANES
+        P = ti.Vector([p[o + c] for c in ti.static(range(_LANES))])
+        G = ti.Vector([g[o + c] for c in ti.static(range(_LANES))])
+        M = ti.Vector([m[o + c] for c in ti.static(range(_LANES))])
+        V = ti.Vector([v[o + c] for c in ti.static(range(_LANES))])
+        Pn, Mn, Vn = _adam_lane(P, G, M, V, lr, b1, b2, eps, bc1, bc2_sqrt, wd)
+        for c in ti.static(range(_LANES)):
+            m[o + c] = Mn[c]
+        for c in ti.static(range(_LANES)):
+            v[o + c] = Vn[c]
+        if ti.static(with_keep):
+            for c in ti.static(range(_LANES)):
+                keep[o + c] = P[c]
+        if ti.static(zero):
+            for c in ti.static(range(_LANES)):
+                g[o + c] = 0.0
+        for c in ti.static(range(_LANES)):
+            p[o + c] = Pn[c]
+    for i in range(nb * _LANES, p.shape[0]):  # the last few
+        pi = p[i]
+        pn, mn, vn = _adam_lane(pi, g[i], m[i], v[i], lr, b1, b2, eps, bc1, bc2_sqrt, wd)
+        m[i] = mn
+        v[i] = vn
+        if ti.static(with_keep):
+            keep[i] = pi
+        if ti.static(zero):
+            g[i] = 0.0
+        p[i] = pn
 
 
 @ti.kernel
@@ -66,11 +107,17 @@ class Adam:
         s = _sq_norm_runs(self.grads, self._part, self._runs) if self._runs else _finite_sq_norm(self.grads)
         return math.sqrt(s) if s >= 0 else float("nan")
 
-    def step(self, lr: float | None = None) -> None:
+    def step(self, lr: float | None = None, keep=None, zero_grad: bool = False) -> None:
+        """One update at ``lr`` (default the constructor's). ``keep``: an ndarray of the params'
+        shape that receives the params from before the update (a fit loop's last good weights);
+        ``zero_grad``: zero the gradient after using it. Both are fused into the update's pass."""
+        if keep is not None and tuple(keep.shape) != tuple(self.params.shape):
+            raise ValueError(f"Adam.step: keep has shape {tuple(keep.shape)}, the params {tuple(self.params.shape)}")
         self.t += 1
         b1, b2 = self.betas
-        _adam_step(self.params, self.grads, self.m, self.v, self.lr if lr is None else lr, b1, b2, self.eps,
-                   1.0 - b1 ** self.t, math.sqrt(1.0 - b2 ** self.t), self.weight_decay)
+        _adam_step(self.params, self.grads, self.m, self.v, self.params if keep is None else keep,
+                   self.lr if lr is None else lr, b1, b2, self.eps, 1.0 - b1 ** self.t, math.sqrt(1.0 - b2 ** self.t),
+                   self.weight_decay, keep is not None, bool(zero_grad))
 
     def state(self) -> dict:
         return {"adam_m": self.m.to_numpy(), "adam_v": self.v.to_numpy(), "adam_t": np.array(self.t)}

@@ -180,6 +180,42 @@ def test_backward_runs_agree_with_the_atomic_scatter(ti64, t_idx, d):
         f.set_backward_runs(-1)
 
 
+@pytest.mark.parametrize("runs", [0, 1, 2, 3])
+def test_finish_backward_with_prior_is_the_fold_then_the_prior(ti64, runs):
+    """The fused pass (fold the per-run buffers, add the priors' gradient, return their value)
+    equals finish_backward() then regularizer(), and leaves the run buffers zeroed."""
+    from taichi_flow import kernels
+    from taichi_flow.units import time_feature
+    frames = _frames(T=4, n=80)
+    f = _field(frames)
+    f.set_backward_runs(runs)
+    rng = np.random.default_rng(11)
+    x = np.concatenate(frames)[rng.choice(320, 150, replace=False)]
+    g = kernels.from_numpy(rng.normal(size=x.shape))
+    xs = kernels.from_numpy(x)
+
+    def backward():
+        f.reset_tape()
+        f.zero_grad()
+        f.backward(f.forward(xs, time_feature(1.4, 4), 1.0, kernels.ndarray(xs.shape)), g, None)
+
+    backward()
+    f.finish_backward()
+    want_value = f.regularizer()
+    want = f.grads.to_numpy()
+    assert want_value == pytest.approx(sum(_np_regularizer(f).values()), rel=1e-10)
+    for _ in range(2):  # the second time finds the buffers zeroed by the first
+        backward()
+        assert f.finish_backward(with_prior=True) == pytest.approx(want_value, rel=1e-12)
+        np.testing.assert_allclose(f.grads.to_numpy(), want, rtol=1e-12, atol=1e-12)
+    f.zero_grad()
+    assert f.finish_backward(with_prior=True) == pytest.approx(want_value, rel=1e-12)  # nothing to fold
+    g0 = _field(frames, smooth=0.0, temporal=0.0, decay=0.0)  # no prior: a plain fold, value 0
+    g0.set_backward_runs(runs)
+    g0.zero_grad()
+    assert g0.finish_backward(with_prior=True) == 0.0
+
+
 def test_regularizer_values_and_gradients(ti64):
     frames = _frames(T=3, n=30)
     f = _field(frames)

@@ -103,14 +103,14 @@ def test_gradient_with_speed_regulariser_and_advancing_time(ti64):
     assert obj.last_terms["speed"] > 0
 
 
-def _grid_setup(T, runs):
+def _grid_setup(T, runs, **priors):
     from taichi_flow import kernels
     from taichi_flow.fields.grid import GridField
     from taichi_flow.objective import Objective
     P = _clouds(T)
     field = GridField.from_config({"kind": "grid", "cells": [1.0, 0.5], "reach": 2, "margin": 1, "gain": 1.0,
-                                   "smooth": 0.0, "temporal": 0.0, "decay": 0.0},  # priors: own test
-                                  frames=P)
+                                   "smooth": 0.0, "temporal": 0.0, "decay": 0.0,  # priors: own test
+                                   **priors}, frames=P)
     field.load_params(np.random.default_rng(2).normal(0, 0.05, field.num_params))
     field.set_backward_runs(runs)
     return field, Objective(field, [kernels.from_numpy(x) for x in P])
@@ -124,6 +124,31 @@ def test_window_gradient_with_the_grid_field_matches_finite_differences(ti64, ru
     field, obj = _grid_setup(T, runs)
     _fd_check(field, obj, 0)
     assert obj.last_terms["cycle"] > 0 and (obj.last_terms["kstep"] > 0) == (T >= 4)
+
+
+@pytest.mark.parametrize("runs", [0, 2])
+def test_grid_window_cost_adds_the_field_prior_with_its_gradient(ti64, runs):
+    """window_cost(backward=True) = the data terms + the grid field's prior (added by the
+    backward's last pass), and its gradient = the data terms' + the prior's."""
+    field, obj = _grid_setup(6, runs, smooth=0.3, temporal=0.2, decay=0.05)
+    field.reset_tape()
+    data = obj.window_cost(1, backward=False)
+    assert obj.last_terms["field_prior"] == 0.0
+    field.reset_tape()
+    field.zero_grad()
+    total = obj.window_cost(1)
+    g_total = field.grads.to_numpy()
+    prior = obj.last_terms["field_prior"]
+    field.zero_grad()
+    assert prior == pytest.approx(field.regularizer(), rel=1e-12) and prior > 0
+    g_prior = field.grads.to_numpy()
+    assert total == pytest.approx(data + prior, rel=1e-12)
+    bare, obj0 = _grid_setup(6, runs)  # the same field without priors: the data terms' gradient
+    bare.load_params(field.params.to_numpy())
+    bare.reset_tape()
+    bare.zero_grad()
+    assert obj0.window_cost(1) == pytest.approx(data, rel=1e-12)
+    np.testing.assert_allclose(g_total, bare.grads.to_numpy() + g_prior, rtol=1e-10, atol=1e-12)
 
 
 @pytest.mark.parametrize("kind", ["mlp", "grid"])
@@ -207,8 +232,10 @@ def test_segments_match_single_evaluations(ti64, kind):
 
 def test_grid_static_segments_reuse_their_cells_exactly(ti64):
     """forward_segments(static=True) on the grid field: the first call finds and stores each
-    segment's cell rows beside x, later calls reuse them; flows, warped points and gradients
-    equal a plain call's, bit for bit. A range asked for at another time runs as a plain call."""
+    segment's cell rows beside x, later calls reuse them; flows and warped points equal a plain
+    call's bit for bit, gradients to rounding (a range asked for in both directions at once is
+    one pass over its points, which sums the gradient in another order). A range asked for at
+    another time runs as a plain call."""
     from taichi_flow import kernels
     from taichi_flow.units import time_feature
     field, obj = _grid_setup(4, 2)
@@ -228,15 +255,33 @@ def test_grid_static_segments_reuse_their_cells_exactly(ti64):
         field.finish_backward()
         return out.to_numpy(), W.to_numpy(), field.grads.to_numpy()
 
+    def same(got, want):
+        np.testing.assert_array_equal(got[0], want[0])
+        np.testing.assert_array_equal(got[1], want[1])
+        np.testing.assert_allclose(got[2], want[2], rtol=1e-13, atol=1e-15 * np.abs(want[2]).max())
+
     want = run(False)
     assert np.abs(want[0]).max() > 1e-3 and np.abs(want[2]).max() > 1e-6
     for _ in range(3):
-        for a, b in zip(run(True), want):
-            np.testing.assert_array_equal(a, b)
+        same(run(True), want)
     later = [(n, 0, n, time_feature(2, 4), 1.0)]  # the rows of P[1] at another frame: not stored
-    want2 = run(False, later)
-    for a, b in zip(run(True, later), want2):
-        np.testing.assert_array_equal(a, b)
+    same(run(True, later), run(False, later))
+    # one direction per range (no pair) and the pair's order reversed, with a gradient into x
+    # (the plain reference runs one segment per call: a call's segments may not share x rows)
+    for sg in ([segs[0], segs[3]], [segs[2], segs[1]]):
+        got, want = [], []
+        for static, res in ((True, got), (False, want)):
+            field.reset_tape()
+            field.zero_grad()
+            out, W, gx = kernels.ndarray((4 * n, 3)), kernels.ndarray((4 * n, 3)), kernels.ndarray((3 * n, 3))
+            for part in ([sg] if static else [[one] for one in sg]):
+                h = field.forward_segments(X, out, part, warped=W, static=static)
+                field.backward_segments(h, g, gx, through=True)
+            field.finish_backward()
+            res.extend([out.to_numpy(), W.to_numpy(), field.grads.to_numpy(), gx.to_numpy()])
+        same(got[:3], want[:3])
+        np.testing.assert_allclose(got[3], want[3], rtol=1e-13, atol=1e-15 * np.abs(want[3]).max())
+        assert np.abs(want[3]).max() > 1e-3
 
 
 def test_grid_hinted_segments_equal_plain_ones(ti64):

@@ -19,17 +19,18 @@ def test_grad_norm_matches_numpy_and_flags_non_finite(ti64, n):
         assert not math.isfinite(opt.grad_norm())
 
 
-def test_adam_steps_match_torch_formula(ti64):
+@pytest.mark.parametrize("n", [3, 50, 1003])  # fewer than, and not a multiple of, the kernel's 8 lanes
+def test_adam_steps_match_torch_formula(ti64, n):
     from taichi_flow import kernels
     from taichi_flow.optim import Adam
     rng = np.random.default_rng(0)
-    p0 = rng.normal(size=50)
+    p0 = rng.normal(size=n)
     p = kernels.from_numpy(p0)
-    g = kernels.ndarray((50,))
+    g = kernels.ndarray((n,))
     opt = Adam(p, g, lr=1e-2, weight_decay=0.1)
-    want, m, v = p0.copy(), np.zeros(50), np.zeros(50)
+    want, m, v = p0.copy(), np.zeros(n), np.zeros(n)
     for t in range(1, 6):
-        gt = rng.normal(size=50)
+        gt = rng.normal(size=n)
         g.from_numpy(gt)
         opt.step()
         gi = gt + 0.1 * want
@@ -37,3 +38,29 @@ def test_adam_steps_match_torch_formula(ti64):
         v = 0.999 * v + 0.001 * gi * gi
         want = want - 1e-2 / (1 - 0.9 ** t) * m / (np.sqrt(v) / math.sqrt(1 - 0.999 ** t) + 1e-8)
     np.testing.assert_allclose(p.to_numpy(), want, rtol=1e-12, atol=1e-14)
+
+
+@pytest.mark.parametrize("n", [5, 1003])
+def test_adam_keep_and_zero_grad_change_nothing_else(ti64, n):
+    """step(keep=K, zero_grad=True) makes the same update as step(), puts the weights from
+    before it in K and leaves the gradient zero (the fit loop's last good weights)."""
+    from taichi_flow import kernels
+    from taichi_flow.optim import Adam
+    rng = np.random.default_rng(1)
+    p0 = rng.normal(size=n)
+    plain = Adam(kernels.from_numpy(p0), kernels.ndarray((n,)), lr=1e-2)
+    fused = Adam(kernels.from_numpy(p0), kernels.ndarray((n,)), lr=1e-2)
+    keep = kernels.ndarray((n,))
+    for _ in range(3):
+        gt = rng.normal(size=n)
+        plain.grads.from_numpy(gt)
+        fused.grads.from_numpy(gt)
+        before = fused.params.to_numpy()
+        plain.step()
+        fused.step(keep=keep, zero_grad=True)
+        np.testing.assert_array_equal(keep.to_numpy(), before)
+        assert not fused.grads.to_numpy().any()
+        np.testing.assert_allclose(fused.params.to_numpy(), plain.params.to_numpy(), rtol=1e-15, atol=0)
+        np.testing.assert_array_equal(plain.grads.to_numpy(), gt)  # the plain step leaves it
+    with pytest.raises(ValueError, match="keep has shape"):
+        fused.step(keep=kernels.ndarray((n + 1,)))

@@ -19,7 +19,8 @@ launches: ``forward(..., warped=W)`` also writes W = x + out, and ``backward(...
 through=True)`` also adds grad_out itself into grad_x (the identity path of x + f(x)).
 A field may defer part of backward's work on ``grads`` (the grid field on the CPU folds its
 per-thread buffers): ``grads`` is complete after ``finish_backward()``, which the objective
-calls once per step, after its last backward.
+calls once per step, after its last backward, with ``with_prior=True`` (the field's own prior
+is added there).
 """
 from __future__ import annotations
 
@@ -112,13 +113,15 @@ class Field:
             a = pool[(role, n)] = kernels.ndarray((n, 3))
         return a
 
-    def finish_backward(self) -> None:
-        """Complete ``grads`` after a step's backwards (nothing to do unless a field defers)."""
-        return None
+    def finish_backward(self, with_prior: bool = False) -> float:
+        """Complete ``grads`` after a step's backwards (nothing to do unless a field defers).
+        ``with_prior``: also add the gradient of the field's own prior and return its value
+        (the objective's call, once per step after its last backward; a field may fuse both
+        into one pass); else 0."""
+        return self.regularizer() if with_prior else 0.0
 
     def regularizer(self) -> float:
-        """Value of the field's own prior (0 for the MLP); its gradient is ADDED into grads.
-        Called once per optimiser step by the objective."""
+        """Value of the field's own prior (0 for the MLP); its gradient is ADDED into grads."""
         return 0.0
 
     def config(self) -> dict:

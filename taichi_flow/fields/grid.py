@@ -31,7 +31,8 @@ A saved evaluation keeps its query points and the cell row it found per level an
 Batches: ``forward_segments`` evaluates many segments (row ranges of one array, each at its
 own time and direction) in one launch, and its backward is one launch too. Two ways to skip
 probes: a ``static`` cloud (the objective's stacked frames) keeps the rows found on its first
-evaluation beside it, and ``like`` hints say that a segment's points are displaced copies of
+evaluation beside it (and a range of it asked for in both directions at one time is evaluated
+in one pass: a vertex's 6 parameters are adjacent), and ``like`` hints say that a segment's points are displaced copies of
 a static cloud's rows at the same frames (a rollout's points), so a point still in its
 starting point's cell takes that row.
 Memory: 6 parameters per stored vertex plus the tables, proportional to the occupied cells
@@ -135,17 +136,23 @@ def _cell_of(x: ti.template(), n, o0, o1, o2, ih):
     return b, q - b
 
 
+@ti.func
+def _cell_of_v(xn, o0, o1, o2, ih):
+    """_cell_of for a point held in a vector."""
+    q = ti.Vector([(xn[0] - o0) * ih, (xn[1] - o1) * ih, (xn[2] - o2) * ih])
+    b = ti.floor(q)
+    return b, q - b
+
+
 @functools.lru_cache(maxsize=None)
-def _make_forward(save: bool, L: int, warp: bool, static: bool = False, hinted: bool = False):
+def _make_forward(save: bool, L: int, warp: bool, hinted: bool = False):
     """The forward kernel over S segments (one launch): segment s evaluates f at rows
     [x_off, x_off + n) of x into the same number of rows of out from out_off, at its own
     frames (fl0, w0, fl1, w1) and direction (dofs); with ``warp`` also warped = x + f. With
     ``save`` it writes the tape in the same launch, compactly (tape row q = the segment's first
     row + i): the query point (N, 3) and the cell-table row found at every level and frame
-    (N, 2L), -1 where none, so that the backward needs no hash probes. ``static``: x is a cloud
-    that never changes; its cell rows live beside it (rows (Rx, 2L), row n for x[n]): a segment
-    marked known reads them instead of probing, the others probe and store them; no copy of x
-    is saved (the tape is x itself). ``hinted``: a segment with hint row h >= 0 (seg column 7) has
+    (N, 2L), -1 where none, so that the backward needs no hash probes (a static cloud has its
+    own kernel, _make_forward_static). ``hinted``: a segment with hint row h >= 0 (seg column 7) has
     points that are displaced copies of the static cloud's hx[h + i], at the frames whose cell
     rows hrows holds for it: where a point is still in that point's cell, its row is taken
     from there instead of probing."""
@@ -161,7 +168,7 @@ def _make_forward(save: bool, L: int, warp: bool, static: bool = False, hinted: 
                  xs: ti.types.ndarray(ndim=2),  # (N, 3) real: out, the saved queries (save)
                  rows: ti.types.ndarray(ndim=2),  # (N, 2L) i32: out, the saved cell rows (save)
                  warped: ti.types.ndarray(ndim=2),  # (Ro, 3) real: out, x + f (warp)
-                 seg: ti.types.ndarray(ndim=2),  # (S, 8) i32: x_off, out_off, first tape row, fl0, fl1, dofs, known, hint
+                 seg: ti.types.ndarray(ndim=2),  # (S, 8) i32: x_off, out_off, first tape row, fl0, fl1, dofs, 0, hint
                  hx: ti.types.ndarray(ndim=2),  # (Rh, 3) real: the static cloud of the hints (hinted)
                  hrows: ti.types.ndarray(ndim=2),  # (Rh, 2L) i32: its stored cell rows (hinted)
                  segw: ti.types.ndarray(ndim=2),  # (S, 2) real: w0, w1
@@ -178,10 +185,14 @@ def _make_forward(save: bool, L: int, warp: bool, static: bool = False, hinted: 
             if ti.static(hinted):
                 if seg[sg, 7] < 0:
                     hint = -1
+            # every load first, every store at the end (interleaving stores with later loads slows
+            # a parallel CPU loop here: benchmarks/store_order.py)
+            xn = ti.Vector([x[n, 0], x[n, 1], x[n, 2]])
+            found = ti.Vector([-1] * (2 * L), ti.i32)
             acc = ti.Vector([0.0, 0.0, 0.0])
             for l in ti.static(range(L)):
                 ih = inv_cells[l]
-                b, f = _cell_of(x, n, o0, o1, o2, ih)
+                b, f = _cell_of_v(xn, o0, o1, o2, ih)
                 bi = ti.cast(b, ti.i32)
                 same = False
                 if ti.static(hinted):
@@ -193,20 +204,11 @@ def _make_forward(save: bool, L: int, warp: bool, static: bool = False, hinted: 
                     ws = w0 if s == 0 else w1
                     fl = (fl0 if s == 0 else fl1) + l
                     r = -1
-                    if ti.static(static):
-                        if seg[sg, 6] != 0:
-                            r = rows[n, 2 * l + s]
-                        else:
-                            if ws != 0.0:
-                                r = _lookup(keys, vals, mask, fl, bi[0], bi[1], bi[2])
-                            rows[n, 2 * l + s] = r
-                    else:
-                        if same:
-                            r = hrows[hint, 2 * l + s]
-                        elif ws != 0.0:
-                            r = _lookup(keys, vals, mask, fl, bi[0], bi[1], bi[2])
-                        if ti.static(save):
-                            rows[q, 2 * l + s] = r
+                    if same:
+                        r = hrows[hint, 2 * l + s]
+                    elif ws != 0.0:
+                        r = _lookup(keys, vals, mask, fl, bi[0], bi[1], bi[2])
+                    found[2 * l + s] = r
                     if r >= 0:
                         for c in ti.static(range(8)):
                             a0, a1, a2 = c & 1, (c >> 1) & 1, (c >> 2) & 1
@@ -216,15 +218,84 @@ def _make_forward(save: bool, L: int, warp: bool, static: bool = False, hinted: 
                             if v >= 0:
                                 p = v * 6 + dofs
                                 acc += ws * wt * ti.Vector([params[p], params[p + 1], params[p + 2]])
+            if ti.static(save):
+                for m in ti.static(range(2 * L)):
+                    rows[q, m] = found[m]
             for k in ti.static(range(3)):
                 fk = gain * acc[k]
                 out[no, k] = fk
-                if ti.static(save and not static):
-                    xs[q, k] = x[n, k]
+                if ti.static(save):
+                    xs[q, k] = xn[k]
                 if ti.static(warp):
-                    warped[no, k] = x[n, k] + fk
+                    warped[no, k] = xn[k] + fk
 
     return _forward
+
+
+@functools.lru_cache(maxsize=None)
+def _make_forward_static(L: int, warp: bool):
+    """The forward over a static cloud (one launch): entry s of the table evaluates rows
+    [x_off, x_off + n) of x at its frames (fl0, w0, fl1, w1) in up to two directions, into the
+    out rows from out_p (d = +1) and out_m (d = -1), -1 for a direction not asked for: the cell
+    rows and weights are found once for both, and a vertex's 6 parameters (both directions)
+    are adjacent. A known entry reads its cell rows from ``rows`` (beside x: row n for x[n]),
+    the others probe and store them. No copy of x is saved: the tape is x itself."""
+
+    @ti.kernel
+    def _forward_static(x: ti.types.ndarray(ndim=2),  # (Rx, 3) real, model units
+                        out: ti.types.ndarray(ndim=2),  # (Ro, 3) real, model units per frame
+                        params: ti.types.ndarray(ndim=1), keys: ti.types.ndarray(ndim=1),
+                        vals: ti.types.ndarray(ndim=1), cellv: ti.types.ndarray(ndim=2),
+                        inv_cells: ti.types.ndarray(ndim=1),
+                        rows: ti.types.ndarray(ndim=2),  # (Rx, 2L) i32: the cell rows beside x
+                        warped: ti.types.ndarray(ndim=2),  # (Ro, 3) real: out, x + f (warp)
+                        seg: ti.types.ndarray(ndim=2),  # (S, 8) i32: x_off, out_p, out_m, first row, fl0, fl1, known, 0
+                        segw: ti.types.ndarray(ndim=2),  # (S, 2) real: w0, w1
+                        S: ti.i32, N: ti.i32, o0: float, o1: float, o2: float, mask: ti.i32, gain: float):
+        for q in range(N):
+            sg, i = kernels.segment_of(q, seg, S, 3)
+            n = seg[sg, 0] + i
+            fl0, fl1, known = seg[sg, 4], seg[sg, 5], seg[sg, 6]
+            w0, w1 = segw[sg, 0], segw[sg, 1]
+            xn = ti.Vector([x[n, 0], x[n, 1], x[n, 2]])
+            found = ti.Vector([-1] * (2 * L), ti.i32)
+            acc_p = ti.Vector([0.0, 0.0, 0.0])
+            acc_m = ti.Vector([0.0, 0.0, 0.0])
+            for l in ti.static(range(L)):
+                ih = inv_cells[l]
+                b, f = _cell_of_v(xn, o0, o1, o2, ih)
+                bi = ti.cast(b, ti.i32)
+                for s in ti.static(range(2)):
+                    ws = w0 if s == 0 else w1
+                    r = -1
+                    if known != 0:
+                        r = rows[n, 2 * l + s]
+                    elif ws != 0.0:
+                        r = _lookup(keys, vals, mask, (fl0 if s == 0 else fl1) + l, bi[0], bi[1], bi[2])
+                    found[2 * l + s] = r
+                    if r >= 0:
+                        for c in ti.static(range(8)):
+                            a0, a1, a2 = c & 1, (c >> 1) & 1, (c >> 2) & 1
+                            wt = (f[0] if a0 else 1.0 - f[0]) * (f[1] if a1 else 1.0 - f[1]) * \
+                                 (f[2] if a2 else 1.0 - f[2])
+                            v = cellv[r, c]
+                            if v >= 0:
+                                p = v * 6
+                                acc_p += ws * wt * ti.Vector([params[p], params[p + 1], params[p + 2]])
+                                acc_m += ws * wt * ti.Vector([params[p + 3], params[p + 4], params[p + 5]])
+            if known == 0:  # every load above, every store below (benchmarks/store_order.py)
+                for m in ti.static(range(2 * L)):
+                    rows[n, m] = found[m]
+            for h in ti.static(range(2)):
+                ro = seg[sg, 1 + h]
+                if ro >= 0:
+                    for k in ti.static(range(3)):
+                        fk = gain * (acc_p[k] if h == 0 else acc_m[k])
+                        out[ro + i, k] = fk
+                        if ti.static(warp):
+                            warped[ro + i, k] = xn[k] + fk
+
+    return _forward_static
 
 
 @ti.func
@@ -236,14 +307,28 @@ def _backward_point(q, x: ti.template(), rows: ti.template(), g_out: ti.template
     g_out and grad_x): the parameter gradient goes into ``grads`` with atomic adds (``atomic``)
     or, for run ``ch``, with plain adds into ``grads`` (ch = 0) or ``part[ch - 1]``; grad_x +=
     the gradient with respect to the point when want_x (plus g_out itself when ``through``: the
-    identity path of x + f(x)). ``static``: the tape is the static cloud and its rows, row nx."""
-    sg, i = kernels.segment_of(q, seg, S, 2)
+    identity path of x + f(x)). ``static``: a static cloud's evaluation (_make_forward_static's
+    table: the tape is the cloud and its rows, row nx, and a point has up to two out rows, d = +1
+    and d = -1, whose 6 parameters per vertex are adjacent: both directions in one pass)."""
+    K = ti.static(6 if static else 3)  # parameters per vertex this point's outputs touch
+    col = ti.static(3 if static else 2)
+    sg, i = kernels.segment_of(q, seg, S, col)
     nx = seg[sg, 0] + i
-    no = seg[sg, 1] + i
     tq = nx if ti.static(static) else q
-    dofs = seg[sg, 5]
     w0, w1 = segw[sg, 0], segw[sg, 1]
-    go = gain * ti.Vector([g_out[no, 0], g_out[no, 1], g_out[no, 2]])
+    g_own = ti.Vector([0.0] * K)  # dC/d out, per out row
+    dofs = 0
+    if ti.static(static):
+        for h in ti.static(range(2)):
+            ro = seg[sg, 1 + h]
+            if ro >= 0:
+                for k in ti.static(range(3)):
+                    g_own[3 * h + k] = g_out[ro + i, k]
+    else:
+        dofs = seg[sg, 5]
+        for k in ti.static(range(3)):
+            g_own[k] = g_out[seg[sg, 1] + i, k]
+    go = gain * g_own
     gx = ti.Vector([0.0, 0.0, 0.0])
     for l in ti.static(range(L)):
         ih = inv_cells[l]
@@ -261,23 +346,28 @@ def _backward_point(q, x: ti.template(), rows: ti.template(), g_out: ti.template
                     if v >= 0:
                         p = v * 6 + dofs
                         wt = ws * e0 * e1 * e2
-                        for k in ti.static(range(3)):
-                            val = wt * go[k]
-                            if ti.static(atomic):
-                                ti.atomic_add(grads[p + k], val)
-                            elif ch == 0:
-                                grads[p + k] = grads[p + k] + val
-                            else:
-                                part[ch - 1, p + k] = part[ch - 1, p + k] + val
+                        add = wt * go
+                        if ti.static(atomic):
+                            for k in ti.static(range(K)):
+                                ti.atomic_add(grads[p + k], add[k])
+                        elif ch == 0:
+                            add += ti.Vector([grads[p + k] for k in ti.static(range(K))])
+                            for k in ti.static(range(K)):
+                                grads[p + k] = add[k]
+                        else:
+                            add += ti.Vector([part[ch - 1, p + k] for k in ti.static(range(K))])
+                            for k in ti.static(range(K)):
+                                part[ch - 1, p + k] = add[k]
                         if want_x:
-                            dot = go[0] * params[p] + go[1] * params[p + 1] + go[2] * params[p + 2]
+                            dot = go.dot(ti.Vector([params[p + k] for k in ti.static(range(K))]))
                             s0 = 1.0 if a0 else -1.0
                             s1 = 1.0 if a1 else -1.0
                             s2 = 1.0 if a2 else -1.0
                             gx += ws * dot * ih * ti.Vector([s0 * e1 * e2, e0 * s1 * e2, e0 * e1 * s2])
     if want_x:
         if through:
-            gx += ti.Vector([g_out[no, 0], g_out[no, 1], g_out[no, 2]])
+            for h in ti.static(range(K // 3)):
+                gx += ti.Vector([g_own[3 * h + k] for k in ti.static(range(3))])
         for k in ti.static(range(3)):
             grad_x[nx, k] += gx[k]
 
@@ -293,7 +383,8 @@ def _make_backward(L: int, chunks: int, static: bool = False):
     its own buffer: run 0 straight into ``grads``, run c into ``part[c - 1]``; ``_fold`` later
     adds ``part`` into ``grads`` over the parameters of the frames the step's evaluations
     touched (the only ones they can have written) and zeroes it again. The segments' grad_x
-    rows must not overlap (each point adds into its own row without atomics)."""
+    rows must not overlap (each point adds into its own row without atomics), except for the
+    two directions of a static range, which one point's pass handles together."""
 
     @ti.kernel
     def _backward(x: ti.types.ndarray(ndim=2),  # (N, 3) real, the saved query points
@@ -329,43 +420,61 @@ def _make_fold(chunks: int):
     @ti.kernel
     def _fold(part: ti.types.ndarray(ndim=2), grads: ti.types.ndarray(ndim=1), p_lo: ti.i32, p_hi: ti.i32):
         for p in range(p_lo, p_hi):
-            s = 0.0
+            s = grads[p]
             for c in ti.static(range(chunks - 1)):
                 s += part[c, p]
+            for c in ti.static(range(chunks - 1)):
                 part[c, p] = 0.0
-            grads[p] += s
+            grads[p] = s
 
     return _fold
 
 
-@ti.kernel
-def _prior(nbr: ti.types.ndarray(ndim=2),  # (V, 8) i32: -x +x -y +y -z +z neighbours, frame k-1, k+1; -1 none
-           inv_h2: ti.types.ndarray(ndim=1),  # (V,) real: 1 / (h_l^2 n_ref) of the vertex's level
-           dec_w: ti.types.ndarray(ndim=1),  # (V,) real: (h_0 / h_l) / n_ref
-           params: ti.types.ndarray(ndim=1), grads: ti.types.ndarray(ndim=1),  # (6 V,)
-           w_s: float, w_t: float, w_d: float, gain2: float) -> float:
-    """The three priors (module docstring) and grads += their gradient. Gathered per vertex
-    (each edge is seen from both ends: half its value each, the full gradient at each end), so
-    no atomics are needed."""
-    total = 0.0
-    for v in range(nbr.shape[0]):
-        ws = w_s * inv_h2[v] * gain2
-        wt = w_t * gain2  # w_t arrives divided by n_ref
-        wd = w_d * dec_w[v] * gain2
-        pv = ti.Vector([params[v * 6 + c] for c in ti.static(range(6))])
-        val = wd * pv.dot(pv)
-        g = 2.0 * wd * pv
-        for m in ti.static(range(8)):  # a neighbour's 6 parameters are contiguous: one line
-            b = nbr[v, m]
-            if b >= 0:
-                w = ws if m < 6 else wt
-                dlt = pv - ti.Vector([params[b * 6 + c] for c in ti.static(range(6))])
-                val += 0.5 * w * dlt.dot(dlt)
-                g += 2.0 * w * dlt
-        total += val
-        for c in ti.static(range(6)):
-            grads[v * 6 + c] += g[c]
-    return total
+@functools.lru_cache(maxsize=None)
+def _make_prior(bufs: int):
+    """The kernel of the three priors (module docstring): returns their value and adds their
+    gradient into grads; with ``bufs`` > 0 it also folds the CPU backward's per-run buffers
+    part[:bufs] into grads and zeroes them (``finish_backward(with_prior=True)``: one pass over
+    the vertices instead of two)."""
+
+    @ti.kernel
+    def _prior(nbr: ti.types.ndarray(ndim=2),  # (V, 8) i32: -x +x -y +y -z +z neighbours, frame k-1, k+1; -1 none
+               inv_h2: ti.types.ndarray(ndim=1),  # (V,) real: 1 / (h_l^2 n_ref) of the vertex's level
+               dec_w: ti.types.ndarray(ndim=1),  # (V,) real: (h_0 / h_l) / n_ref
+               params: ti.types.ndarray(ndim=1), grads: ti.types.ndarray(ndim=1),  # (6 V,)
+               part: ti.types.ndarray(ndim=2),  # (>= bufs, 6 V) real: the per-run buffers (bufs > 0)
+               w_s: float, w_t: float, w_d: float, gain2: float) -> float:
+        """Gathered per vertex (each edge is seen from both ends: half its value each, the full
+        gradient at each end), so no atomics are needed. Every load comes before the stores
+        (interleaving each += with the next load made this pass 2.8 ms instead of 2.0 at 110k
+        vertices: benchmarks/store_order.py shows the pattern)."""
+        total = 0.0
+        for v in range(nbr.shape[0]):
+            ws = w_s * inv_h2[v] * gain2
+            wt = w_t * gain2  # w_t arrives divided by n_ref
+            wd = w_d * dec_w[v] * gain2
+            pv = ti.Vector([params[v * 6 + c] for c in ti.static(range(6))])
+            val = wd * pv.dot(pv)
+            g = 2.0 * wd * pv
+            for m in ti.static(range(8)):  # a neighbour's 6 parameters are contiguous: one line
+                b = nbr[v, m]
+                if b >= 0:
+                    w = ws if m < 6 else wt
+                    dlt = pv - ti.Vector([params[b * 6 + c] for c in ti.static(range(6))])
+                    val += 0.5 * w * dlt.dot(dlt)
+                    g += 2.0 * w * dlt
+            total += val
+            g += ti.Vector([grads[v * 6 + c] for c in ti.static(range(6))])
+            for r in ti.static(range(bufs)):
+                g += ti.Vector([part[r, v * 6 + c] for c in ti.static(range(6))])
+            for r in ti.static(range(bufs)):
+                for c in ti.static(range(6)):
+                    part[r, v * 6 + c] = 0.0
+            for c in ti.static(range(6)):
+                grads[v * 6 + c] = g[c]
+        return total
+
+    return _prior
 
 
 # ---- layout (NumPy, built once) ------------------------------------------------------------
@@ -658,14 +767,13 @@ class GridField(Field):
             raise ValueError(f"GridField.{where}: needs x and out of the same (N, 3) shape, got {tuple(x.shape)}, "
                              f"{tuple(out.shape)}")
 
-    def _table(self, segments, known=None, hints=None):
-        """The kernels' segment tables (cached: the objective repeats the same batches); known[s]:
-        segment s of a static cloud has its cell rows stored already."""
+    def _table(self, segments, hints=None):
+        """_make_forward's segment table (cached: the objective repeats the same batches)."""
         rows, first = [], 0
         for s_, (x_off, out_off, n, t, d) in enumerate(segments):
             fl0, w0, fl1, w1 = self._frames_at(t)
-            rows.append((int(x_off), int(out_off), first, fl0, fl1, 0 if d > 0 else 3,
-                         int(bool(known[s_])) if known else 0, hints[s_] if hints else -1, w0, w1))
+            rows.append((int(x_off), int(out_off), first, fl0, fl1, 0 if d > 0 else 3, 0,
+                         hints[s_] if hints else -1, w0, w1))
             first += int(n)
         key = (tuple(rows), first)  # the rows hold each segment's start; first is now the total
         hit = self._tables.get(key)
@@ -678,6 +786,35 @@ class GridField(Field):
                        int(self._frame_p[max(max(f) for f in frames) + 1])) if rows else (0, 0)
             hit = self._tables[key] = (kernels.from_numpy(arr[:, :8].astype(np.int32), dtype=ti.i32),
                                        kernels.from_numpy(arr[:, 8:]), len(rows), first, p_range)
+        return hit
+
+    def _static_table(self, segments, known):
+        """_make_forward_static's table (cached like _table): the segments grouped by x range and
+        time, each group with its d = +1 and d = -1 out rows (a second segment of the same
+        direction starts a new group)."""
+        groups, index = [], {}
+        for (x_off, out_off, n, t, d), k in zip(segments, known):
+            h = 0 if d > 0 else 1
+            g = index.get((int(x_off), int(n), float(t)))
+            if g is None or groups[g][1 + h] >= 0:
+                fl0, w0, fl1, w1 = self._frames_at(t)
+                index[(int(x_off), int(n), float(t))] = g = len(groups)
+                groups.append([int(x_off), -1, -1, int(n), fl0, fl1, int(bool(k)), 0, w0, w1])
+            groups[g][1 + h] = int(out_off)
+        first = 0
+        for row in groups:  # column 3: the group's first point in the launch
+            row[3], first = first, first + row[3]
+        key = ("static", tuple(tuple(r) for r in groups), first)
+        hit = self._tables.get(key)
+        if hit is None:
+            if len(self._tables) >= 1024:
+                self._tables.clear()
+            arr = np.array(groups, np.float64).reshape(-1, 10) if groups else np.zeros((1, 10))
+            frames = [(r[4] // self.L, r[5] // self.L) for r in groups]
+            p_range = (int(self._frame_p[min(min(f) for f in frames)]),
+                       int(self._frame_p[max(max(f) for f in frames) + 1])) if groups else (0, 0)
+            hit = self._tables[key] = (kernels.from_numpy(arr[:, :8].astype(np.int32), dtype=ti.i32),
+                                       kernels.from_numpy(arr[:, 8:]), len(groups), first, p_range)
         return hit
 
     def _static_rows(self, x, segments):
@@ -738,20 +875,26 @@ class GridField(Field):
                                  f"{tuple(x.shape)} or out {tuple(out.shape)}")
         sr = self._static_rows(x, segments) if static else None
         hi = self._hints(like, segments) if (like is not None and sr is None) else None
-        seg, segw, S, N, p_range = self._table(segments, sr[1] if sr else None, hi[2] if hi else None)
         o = self.origin
-        if sr is not None:
+        if sr is not None:  # both directions of one range in one pass, rows beside x
+            seg, segw, S, N, p_range = self._static_table(segments, sr[1])
             xs, rows = x, sr[0]
+            if S:
+                _make_forward_static(self.L, warped is not None)(
+                    x, out, self.params, self._keys, self._vals, self._cellv, self._inv_cells, rows,
+                    warped if warped is not None else self._dummy, seg, segw, S, N,
+                    float(o[0]), float(o[1]), float(o[2]), self.mask, self.gain)
         else:
+            seg, segw, S, N, p_range = self._table(segments, hi[2] if hi else None)
             cap = 1 << max(4, (N - 1).bit_length())  # tape buffers in a few sizes, reused across steps
             xs = self._take((cap, 3)) if save else self._dummy
             rows = self._take((cap, 2 * self.L), ti.i32) if save else self._dummy_rows
-        if S:
-            _make_forward(bool(save), self.L, warped is not None, sr is not None, hi is not None)(
-                x, out, self.params, self._keys, self._vals, self._cellv, self._inv_cells, xs, rows,
-                warped if warped is not None else self._dummy, seg,
-                hi[0] if hi else self._dummy, hi[1] if hi else self._dummy_rows, segw, S, N,
-                float(o[0]), float(o[1]), float(o[2]), self.mask, self.gain)
+            if S:
+                _make_forward(bool(save), self.L, warped is not None, hi is not None)(
+                    x, out, self.params, self._keys, self._vals, self._cellv, self._inv_cells, xs, rows,
+                    warped if warped is not None else self._dummy, seg,
+                    hi[0] if hi else self._dummy, hi[1] if hi else self._dummy_rows, segw, S, N,
+                    float(o[0]), float(o[1]), float(o[2]), self.mask, self.gain)
         if sr is not None:
             for (x_off, _, n, t, _), k in zip(segments, sr[1]):
                 if not k:
@@ -800,18 +943,27 @@ class GridField(Field):
                 raise ValueError(f"GridField.backward: grad_x has shape {tuple(grad_x.shape)}, expected ({n}, 3)")
         self.backward_segments(handle, grad_out, grad_x, through)
 
-    def finish_backward(self) -> None:
+    def finish_backward(self, with_prior: bool = False) -> float:
         """Fold the CPU backward's per-run buffers into ``grads`` (over the parameters of the
-        frames touched since the last fold) and zero them."""
+        frames touched since the last fold) and zero them. ``with_prior``: also add the priors'
+        gradient and return their value (one pass over the vertices for both)."""
+        o = self.options
+        if with_prior and (o["smooth"] != 0 or o["temporal"] != 0 or o["decay"] != 0):
+            lo, hi = self._dirty
+            value = self._prior(o["smooth"], o["temporal"], o["decay"], fold=hi > lo)
+            self._dirty = (1 << 62, 0)
+            return value
         lo, hi = self._dirty
         if hi > lo:
             _make_fold(self._chunks)(self._part, self.grads, lo, hi)
         self._dirty = (1 << 62, 0)
+        return 0.0
 
-    def _prior(self, w_s, w_t, w_d) -> float:
+    def _prior(self, w_s, w_t, w_d, fold: bool = False) -> float:
         n = max(self.n_ref, 1.0)
-        return float(_prior(self._nbr, self._inv_h2, self._dec_w, self.params, self.grads,
-                            w_s, w_t / n, w_d, self.gain * self.gain))
+        bufs = self._chunks - 1 if fold and self._chunks > 1 else 0
+        return float(_make_prior(bufs)(self._nbr, self._inv_h2, self._dec_w, self.params, self.grads, self._part,
+                                       w_s, w_t / n, w_d, self.gain * self.gain))
 
     def regularizer(self) -> float:
         o = self.options
