@@ -419,9 +419,10 @@ def _chamfer_batch(x: ti.types.ndarray(ndim=2),  # (R, 3) real: rows of the warp
                    x_prank: ti.types.ndarray(ndim=1), x_count: ti.types.ndarray(ndim=1),
                    x_bsum: ti.types.ndarray(ndim=1),  # (blocks,) i32 scratch of the parallel build
                    bcum: ti.types.ndarray(ndim=2),  # (S + 1, 1) i32: cumulative 64-bucket blocks per pair
+                   nearest: ti.types.ndarray(ndim=1),  # (R,) i32: out (with_nn), see ChamferBatch.run
                    S: ti.i32, tau: float, h: float, inv_h: float,
                    with_grad: ti.template(), zero_grad: ti.template(), s1: ti.template(),
-                   serial: ti.template()) -> ti.types.vector(2, ti.f64):
+                   serial: ti.template(), with_nn: ti.template()) -> ti.types.vector(2, ti.f64):
     """S truncated Chamfers L_s = D(X_s -> Y_s) + D(Y_s -> X_s) in one launch (``_chamfer`` for
     each pair; the Y_s are clouds of a ``PointStack``): every X_s's grid is built first (one
     serial pass when ``serial``, the CPU's choice for small batches; else a segmented parallel
@@ -497,6 +498,8 @@ def _chamfer_batch(x: ti.types.ndarray(ndim=2),  # (R, 3) real: rows of the warp
                 d2, found, n, row = d2_, True, seg[s, 1], i
                 w = ti.Vector([x[i, 0], x[i, 1], x[i, 2]])
                 y = ti.Vector([y_spts[j, 0], y_spts[j, 1], y_spts[j, 2]])
+            if ti.static(with_nn):
+                nearest[i] = k if j >= 0 else -1
         else:  # Y_s -> X_s: the target is the query (in its cloud's own, spatially coherent order)
             s, r = kernels.segment_of(q - QX, qcum, S, 1)
             jy = seg[s, 7] + r
@@ -773,6 +776,7 @@ class ChamferBatch:
         self._rows = 0
         self._buckets = 0
         self._dummy_grad = ti.ndarray(runtime.real(), (1, 3))
+        self._dummy_nn = ti.ndarray(ti.i32, (1,))
 
     def table(self, pairs) -> dict:
         st = self.stack
@@ -819,7 +823,10 @@ class ChamferBatch:
             self.x_count.fill(0)
             self._buckets = cap
 
-    def run(self, X, table: dict, grad=None, accumulate: bool = False):
+    def run(self, X, table: dict, grad=None, accumulate: bool = False, nearest=None):
+        """The batch's Chamfers (see the class). ``nearest``: an (R,) i32 ndarray that receives,
+        for each row of every X_s, the index in Y_s of its nearest point within the truncation
+        radius, or -1 (the X_s -> Y_s search's result; other rows are left as they are)."""
         if table["S"] == 0:
             return 0.0, 0.0
         _check_cloud(X, "X", "ChamferBatch.run")
@@ -827,11 +834,16 @@ class ChamferBatch:
             raise ValueError(f"ChamferBatch.run: X has {X.shape[0]} rows, the batch needs {table['rows']}")
         if grad is not None and tuple(grad.shape) != tuple(X.shape):
             raise ValueError(f"ChamferBatch.run: grad must have X's shape {tuple(X.shape)}, got {tuple(grad.shape)}")
+        if nearest is not None and (len(nearest.shape) != 1 or nearest.shape[0] < table["rows"]
+                                    or nearest.dtype != ti.i32):
+            raise ValueError(f"ChamferBatch.run: nearest must be an i32 ndarray of at least {table['rows']} rows, "
+                             f"got {tuple(nearest.shape)} {nearest.dtype}")
         self._reserve(int(X.shape[0]), table["buckets"], table["blocks"])
         st, g = self.stack, self.stack.grid
         v = _chamfer_batch(X, grad if grad is not None else self._dummy_grad, table["seg"], table["segw"],
                            table["qcum"], st.spts, st.sidx, st.start, g._offs, st.points, self.x_spts, self.x_sidx,
                            self.x_start, self.x_pbucket, self.x_prank, self.x_count, self.x_bsum, table["bcum"],
+                           nearest if nearest is not None else self._dummy_nn,
                            table["S"], self.tau, g.cell, g.inv_cell, grad is not None, not accumulate,
-                           g.cells_per_radius == 1, _serial_build(table["points"]))
+                           g.cells_per_radius == 1, _serial_build(table["points"]), nearest is not None)
         return float(v[0]), float(v[1])

@@ -210,17 +210,26 @@ class Objective:
             o += n_[t]
         plan["NC"] = o
         plan["C_seg"] = [(oA[(t, +1)], oC[t], n_[t], self._tf(t + 1), -1.0) for t in cyc]
+        # hints: X1 = P_t + f lies near its nearest point of P_{t+1} (the k = 1 Chamfer's search)
+        plan["C_like"] = [(fo[t + 1], n_[t + 1]) for t in cyc]
         plan["C_tab"] = _table([(oC[t], fo[t], n_[t], oC[t]) for t in cyc], 4)
         plan["C_S"] = len(cyc)
         self._plans[a] = plan
         return plan
 
-    def _pc(self, X, table, grad):
+    def _nearest(self, rows):
+        """(rows,) i32 buffer of the first steps' nearest target points (ChamferBatch.run)."""
+        b = self._bufs.get("nearest")
+        if b is None or b.shape[0] < max(rows, 1):
+            b = self._bufs["nearest"] = kernels.ndarray((max(rows, 1),), dtype=ti.i32)
+        return b
+
+    def _pc(self, X, table, grad, nearest=None):
         """ChamferBatch.run, timed into ``profile`` when profiling."""
         if self.profile is None:
-            return self.chamfer.run(X, table, grad)
+            return self.chamfer.run(X, table, grad, nearest=nearest)
         t0 = _sync_clock()
-        v = self.chamfer.run(X, table, grad)
+        v = self.chamfer.run(X, table, grad, nearest=nearest)
         self.profile["chamfer"] = self.profile.get("chamfer", 0.0) + _sync_clock() - t0
         return v
 
@@ -233,7 +242,8 @@ class Objective:
         # Chamfer: tagged, counted twice) and the speed regulariser
         FA, XA, GA = self._stage("A", plan["NA"])
         hA = f.forward_segments(self.allP, FA, plan["A_seg"], save=backward, warped=XA, static=True)
-        tot, tagged = self._pc(XA, plan["A_pairs"], GA if backward else None)
+        nearest = self._nearest(plan["NA"]) if plan["C_S"] else None
+        tot, tagged = self._pc(XA, plan["A_pairs"], GA if backward else None, nearest)
         terms["k1"] += tot
         terms["kstep"] += tagged
         terms["speed"] += float(speed_regularizer(FA, plan["A_speed"], plan["A_S"], plan["NA"],
@@ -249,7 +259,8 @@ class Objective:
         hC = None
         if plan["C_S"]:
             FC, RC, GC = self._stage("C", plan["NC"])
-            hC = f.forward_segments(XA, FC, plan["C_seg"], save=backward, warped=RC)
+            hC = f.forward_segments(XA, FC, plan["C_seg"], save=backward, warped=RC,
+                                    like=(self.allP, plan["C_like"], nearest))
             terms["cycle"] += float(sigmoid_cycle(RC, self.allP, plan["C_tab"], plan["C_S"], plan["NC"],
                                                   cfg.cycle_weight, GC))
         terms["field_prior"] = 0.0  # the field's prior comes with the backward's last pass

@@ -371,5 +371,18 @@ def test_chamfer_batch_matches_each_pair(ti64, cells_per_radius, serial, monkeyp
     assert tot2 == pytest.approx(tot, rel=1e-14)
     rows = np.concatenate([np.arange(o, o + len(x)) for o, x in zip(offs, xs)])
     np.testing.assert_allclose(G.to_numpy()[rows], 2 * want_g[rows], rtol=1e-12, atol=1e-14)
+    # nearest: each warped row's nearest target point within the truncation (NumPy brute force)
+    nn = kernels.from_numpy(np.full(len(X), -7, np.int32), dtype=ti.i32)
+    tot3, _ = batch.run(Xn, table, None, nearest=nn)
+    assert tot3 == pytest.approx(tot, rel=1e-14)
+    want_nn = np.full(len(X), -7)
+    for o, x, c in zip(offs, xs, targets):
+        for i, q in enumerate(x):
+            d2 = ((clouds[c] - q) ** 2).sum(1) if len(clouds[c]) else np.zeros(0)
+            want_nn[o + i] = int(np.argmin(d2)) if len(d2) and d2.min() < 2.0 else -1
+    np.testing.assert_array_equal(nn.to_numpy(), want_nn)
+    assert (want_nn[rows] >= 0).sum() > 50 and (want_nn[rows] == -1).sum() > 5
+    with pytest.raises(ValueError, match="nearest must be"):
+        batch.run(Xn, table, None, nearest=kernels.ndarray((len(X),)))
     with pytest.raises(ValueError, match="share rows"):
         batch.table([(0, 10, 0, 1.0, 0.0), (5, 10, 0, 1.0, 0.0)])

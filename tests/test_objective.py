@@ -2,6 +2,7 @@
 hand-written gradient against finite differences (float64)."""
 import numpy as np
 import pytest
+import taichi as ti
 
 from oracle_eulerflow import mlp_layers, window_cost as oracle_cost
 
@@ -320,3 +321,13 @@ def test_grid_hinted_segments_equal_plain_ones(ti64):
     assert field._hints((S, [0, n, 0]), segs)[2] == [0, n, -1]  # the third is at other frames
     for a, b in zip(run((S, [0, n, 0])), want):
         np.testing.assert_array_equal(a, b)
+    # indexed hints (a point near a given point of the cloud): right, wrong and missing indices
+    idx = np.where(rng.uniform(size=2 * n) < 0.2, -1, np.arange(2 * n) % n).astype(np.int32)
+    idx[::7] = rng.integers(0, n, len(idx[::7]))  # some point at a far point of the range
+    index = kernels.from_numpy(idx, dtype=ti.i32)
+    like = (S, [(0, n), (n, n), (0, n)], index)
+    assert field._hints(like, segs)[2] == [0, n, -1]
+    for a, b in zip(run(like), want):
+        np.testing.assert_array_equal(a, b)
+    with pytest.raises(ValueError, match="index must be"):
+        run((S, [(0, n), (n, n), (0, n)], kernels.from_numpy(idx[:n], dtype=ti.i32)))

@@ -70,7 +70,10 @@ class Field:
         cells it found); ``like`` = (cloud, [row offset per segment or None]): each segment's
         points are displaced copies of those rows of a static cloud evaluated before at the same
         times (a rollout's points and the frame it started from), a hint a field may use (the
-        grid field starts from the cells found for them). This default ignores both."""
+        grid field starts from the cells found for them); or ``like`` = (cloud, [(first row,
+        size) per segment or None], index): point i of a segment, x row n, lies near row
+        first + index[n] of that range (index an (Rx,) i32 ndarray, < 0 for no hint; e.g. its
+        nearest target point). This default ignores both."""
         recs = []
         for x_off, out_off, n, t, d in segments:
             if n == 0:

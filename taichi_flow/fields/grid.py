@@ -32,9 +32,10 @@ Batches: ``forward_segments`` evaluates many segments (row ranges of one array, 
 own time and direction) in one launch, and its backward is one launch too. Two ways to skip
 probes: a ``static`` cloud (the objective's stacked frames) keeps the rows found on its first
 evaluation beside it (and a range of it asked for in both directions at one time is evaluated
-in one pass: a vertex's 6 parameters are adjacent), and ``like`` hints say that a segment's points are displaced copies of
-a static cloud's rows at the same frames (a rollout's points), so a point still in its
-starting point's cell takes that row.
+in one pass: a vertex's 6 parameters are adjacent), and ``like`` hints say that a segment's
+points are displaced copies of a static cloud's rows at the same frames (a rollout's points),
+or lie near given points of it (the cycle's points, near their nearest target point), so a
+point still in its hint point's cell takes that row.
 Memory: 6 parameters per stored vertex plus the tables, proportional to the occupied cells
 (never to the bounding box). The parameter gradient is a scatter: on CUDA with atomic adds; on
 the CPU (where float atomics are CAS loops, measured about 2x slower than plain adds on 2
@@ -145,7 +146,7 @@ def _cell_of_v(xn, o0, o1, o2, ih):
 
 
 @functools.lru_cache(maxsize=None)
-def _make_forward(save: bool, L: int, warp: bool, hinted: bool = False):
+def _make_forward(save: bool, L: int, warp: bool, hinted: bool = False, indexed: bool = False):
     """The forward kernel over S segments (one launch): segment s evaluates f at rows
     [x_off, x_off + n) of x into the same number of rows of out from out_off, at its own
     frames (fl0, w0, fl1, w1) and direction (dofs); with ``warp`` also warped = x + f. With
@@ -155,7 +156,8 @@ def _make_forward(save: bool, L: int, warp: bool, hinted: bool = False):
     own kernel, _make_forward_static). ``hinted``: a segment with hint row h >= 0 (seg column 7) has
     points that are displaced copies of the static cloud's hx[h + i], at the frames whose cell
     rows hrows holds for it: where a point is still in that point's cell, its row is taken
-    from there instead of probing."""
+    from there instead of probing. ``indexed``: the hint point of x row n is hx[h + hidx[n]]
+    instead (none where hidx[n] < 0): a point near, not displaced from, a static cloud's."""
 
     @ti.kernel
     def _forward(x: ti.types.ndarray(ndim=2),  # (Rx, 3) real, model units
@@ -171,6 +173,7 @@ def _make_forward(save: bool, L: int, warp: bool, hinted: bool = False):
                  seg: ti.types.ndarray(ndim=2),  # (S, 8) i32: x_off, out_off, first tape row, fl0, fl1, dofs, 0, hint
                  hx: ti.types.ndarray(ndim=2),  # (Rh, 3) real: the static cloud of the hints (hinted)
                  hrows: ti.types.ndarray(ndim=2),  # (Rh, 2L) i32: its stored cell rows (hinted)
+                 hidx: ti.types.ndarray(ndim=1),  # (Rx,) i32: hint point per x row (indexed)
                  segw: ti.types.ndarray(ndim=2),  # (S, 2) real: w0, w1
                  S: ti.i32, N: ti.i32,
                  o0: float, o1: float, o2: float,  # grid origin, model units
@@ -181,10 +184,15 @@ def _make_forward(save: bool, L: int, warp: bool, hinted: bool = False):
             no = seg[sg, 1] + i
             fl0, fl1, dofs = seg[sg, 3], seg[sg, 4], seg[sg, 5]
             w0, w1 = segw[sg, 0], segw[sg, 1]
-            hint = seg[sg, 7] + i if ti.static(hinted) else -1
+            hint = -1
             if ti.static(hinted):
-                if seg[sg, 7] < 0:
-                    hint = -1
+                if seg[sg, 7] >= 0:
+                    if ti.static(indexed):
+                        j = hidx[n]
+                        if j >= 0:
+                            hint = seg[sg, 7] + j
+                    else:
+                        hint = seg[sg, 7] + i
             # every load first, every store at the end (interleaving stores with later loads slows
             # a parallel CPU loop here: benchmarks/store_order.py)
             xn = ti.Vector([x[n, 0], x[n, 1], x[n, 2]])
@@ -665,6 +673,7 @@ class GridField(Field):
         self._used: dict = {}
         self._dummy = kernels.ndarray((1, 3))
         self._dummy_rows = kernels.ndarray((1, 2 * self.L), dtype=ti.i32)
+        self._dummy_idx = kernels.ndarray((1,), dtype=ti.i32)
         self._tables: dict = {}  # segment tables by their contents
         self._static: dict = {}  # forward_segments(static=True): id(x) -> (x, rows beside x, stored segments)
         # the backward's per-thread partial gradients (CPU; see _make_backward) and the parameter
@@ -845,17 +854,25 @@ class GridField(Field):
         return srows, known, done
 
     def _hints(self, like, segments):
-        """(hint cloud, its rows, hint row per segment or -1) for ``like``, or None: a segment
-        gets its hint when the static cloud holds rows for that range at the segment's frames."""
-        cloud, offs = like
+        """(hint cloud, its rows, hint row per segment or -1, per-point index or None) for
+        ``like`` (see Field.forward_segments), or None: a segment gets its hint when the static
+        cloud holds rows for that range at the segment's frames."""
+        cloud, offs = like[0], like[1]
+        index = like[2] if len(like) > 2 else None
+        if index is not None and (len(index.shape) != 1 or index.dtype != ti.i32 or index.shape[0] < max(
+                (a + n for a, _, n, _, _ in segments), default=0)):
+            raise ValueError(f"GridField.forward_segments: like's index must be an i32 ndarray with a row per "
+                             f"x row, got {tuple(index.shape)} {index.dtype}")
         st = self._static.get(id(cloud))
         if st is None or st[0] is not cloud or len(offs) != len(segments):
             return None
         hints = []
         for (_, _, n, t, _), h in zip(segments, offs):
             fl0, _, fl1, _ = self._frames_at(t)
+            if index is not None:  # h = (first row, size) of the range the indices point into
+                h, n = (None, n) if h is None else (int(h[0]), int(h[1]))
             hints.append(int(h) if h is not None and h >= 0 and st[2].get((int(h), n)) == (fl0, fl1) else -1)
-        return (cloud, st[1], hints) if any(h >= 0 for h in hints) else None
+        return (cloud, st[1], hints, index) if any(h >= 0 for h in hints) else None
 
     def forward_segments(self, x, out, segments, save: bool = True, warped=None, static: bool = False,
                          like=None):
@@ -890,10 +907,12 @@ class GridField(Field):
             xs = self._take((cap, 3)) if save else self._dummy
             rows = self._take((cap, 2 * self.L), ti.i32) if save else self._dummy_rows
             if S:
-                _make_forward(bool(save), self.L, warped is not None, hi is not None)(
+                indexed = hi is not None and hi[3] is not None
+                _make_forward(bool(save), self.L, warped is not None, hi is not None, indexed)(
                     x, out, self.params, self._keys, self._vals, self._cellv, self._inv_cells, xs, rows,
                     warped if warped is not None else self._dummy, seg,
-                    hi[0] if hi else self._dummy, hi[1] if hi else self._dummy_rows, segw, S, N,
+                    hi[0] if hi else self._dummy, hi[1] if hi else self._dummy_rows,
+                    hi[3] if indexed else self._dummy_idx, segw, S, N,
                     float(o[0]), float(o[1]), float(o[2]), self.mask, self.gain)
         if sr is not None:
             for (x_off, _, n, t, _), k in zip(segments, sr[1]):
