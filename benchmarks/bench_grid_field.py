@@ -60,8 +60,9 @@ class _Stepper:
         if self.s == 0:
             self.field.zero_grad()  # later, Adam's update zeroes the gradient, as in the fit loop
         self.obj.window_cost(self.s % self.nw)
-        self.opt.grad_norm()  # the fit loop does this every step
-        self.opt.step(keep=self.keep, zero_grad=True)
+        rows = self.field.touched_params()
+        self.opt.grad_norm(rows)  # the fit loop does this every step
+        self.opt.step(keep=self.keep, zero_grad=True, rows=rows)
         ti.sync()
         if timed:
             self.times.append(time.perf_counter() - t0)

@@ -68,8 +68,9 @@ def bench_taichi(P, arch, steps, depth, warmup=2, threads=None):
     def step(a):  # as the fit loop steps (Adam's update zeroes the gradient)
         field.reset_tape()
         c = obj.window_cost(a)
-        opt.grad_norm()
-        opt.step(keep=keep, zero_grad=True)
+        rows = field.touched_params()
+        opt.grad_norm(rows)
+        opt.step(keep=keep, zero_grad=True, rows=rows)
         return c
 
     for s in range(warmup):

@@ -45,17 +45,23 @@ def main():
     opt = Adam(field.params, field.grads, lr=8e-5)
     keep = kernels.ndarray(field.params.shape)  # the fit loop's last good weights
     field.zero_grad()
-    fused = "keep" in inspect.signature(opt.step).parameters  # trees before the fused update
+    api = inspect.signature(opt.step).parameters  # trees before the fused, windowed update
+    fused, windowed = "keep" in api, "rows" in api
 
     def step(w):  # as the fit loop of the tree steps
         field.reset_tape()
         if not fused:
             field.zero_grad()
         obj.window_cost(w)
-        opt.grad_norm()
-        if fused:  # Adam's update keeps the last good weights and zeroes the gradient
+        if windowed:  # the update (and the gradient norm) over the rows the step touched
+            rows = field.touched_params()
+            opt.grad_norm(rows)
+            opt.step(keep=keep, zero_grad=True, rows=rows)
+        elif fused:  # Adam's update keeps the last good weights and zeroes the gradient
+            opt.grad_norm()
             opt.step(keep=keep, zero_grad=True)
         else:
+            opt.grad_norm()
             kernels.copy1d(keep, field.params)
             opt.step()
 

@@ -83,7 +83,7 @@ def main() -> None:
         "interleaved_serial": lambda: interleaved_serial(p, g),
         "loads_first": lambda: loads_first(p, g),
         "adam_interleaved_plus_copy_and_zero": lambda: (adam_interleaved(p, g, m, v, *hp), copy_and_zero(p, keep, g)),
-        "adam_lanes_keep_zero": lambda: _adam_step(p, g, m, v, keep, *hp, 0.0, True, True),
+        "adam_lanes_keep_zero": lambda: _adam_step(p, g, m, v, keep, *hp, 0.0, 0, n, True, True),
     }
     out = {"values": n}
     for name, fn in variants.items():

@@ -226,6 +226,7 @@ def fit(sequence: Sequence, config: FitConfig | None = None, *, out: str | None 
 
     order = np.random.default_rng(st["epoch"]).permutation(nw)
     grads_zero = False  # Adam zeroes the gradient after each update
+    last_rows = (0, int(field.params.shape[0]))  # the rows the last update changed
     while stop_reason is None:
         if st["step"] >= max_steps:
             stop_reason = "max_steps"
@@ -238,15 +239,17 @@ def fit(sequence: Sequence, config: FitConfig | None = None, *, out: str | None 
         if not grads_zero:
             field.zero_grad()
         cost = obj.window_cost(a)
-        gnorm = opt.grad_norm()
+        rows = field.touched_params()  # the gradient is zero outside (the grid: other frames)
+        gnorm = opt.grad_norm(rows)
         if not (math.isfinite(cost) and math.isfinite(gnorm)) or cost > cfg.divergence_cost:
             stop_reason = "nan" if not math.isfinite(cost + gnorm) else "diverged"
-            kernels.copy1d(field.params, last_good)
+            # the last update changed only its rows, and last_good holds them from before it
+            kernels.copy_range(field.params, last_good, *last_rows)
             break
         lr = learning_rate(cfg.lr_schedule, cfg.lr, st["step"], cfg.schedule_steps or total_steps, min_lr=cfg.lr_min,
                            warmup=cfg.lr_warmup)
-        opt.step(lr, keep=last_good, zero_grad=True)  # last_good = the weights that gave this cost
-        grads_zero = True
+        opt.step(lr, keep=last_good, zero_grad=True, rows=rows)  # last_good[rows] = the weights that gave this cost
+        grads_zero, last_rows = True, rows
         st["step"] += 1
         st["pos"] += 1
         st["epoch_sum"] += cost

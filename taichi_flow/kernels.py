@@ -89,3 +89,10 @@ def copy1d(dst: ti.types.ndarray(ndim=1), src: ti.types.ndarray(ndim=1)):
     """dst = src, both (P,) (a device-side snapshot of a parameter vector)."""
     for i in range(dst.shape[0]):
         dst[i] = src[i]
+
+
+@ti.kernel
+def copy_range(dst: ti.types.ndarray(ndim=1), src: ti.types.ndarray(ndim=1), lo: ti.i32, hi: ti.i32):
+    """dst[lo:hi] = src[lo:hi], both (P,)."""
+    for i in range(lo, hi):
+        dst[i] = src[i]

@@ -24,15 +24,16 @@ def _adam_lane(pi, gi, mi, vi, lr, b1, b2, eps, bc1, bc2_sqrt, wd):
 @ti.kernel
 def _adam_step(p: ti.types.ndarray(ndim=1), g: ti.types.ndarray(ndim=1), m: ti.types.ndarray(ndim=1),
                v: ti.types.ndarray(ndim=1), keep: ti.types.ndarray(ndim=1), lr: float, b1: float, b2: float,
-               eps: float, bc1: float, bc2_sqrt: float, wd: float, with_keep: ti.template(), zero: ti.template()):
-    """One Adam update; with ``with_keep`` keep = p before it, with ``zero`` g = 0 after it.
+               eps: float, bc1: float, bc2_sqrt: float, wd: float, lo: ti.i32, hi: ti.i32, with_keep: ti.template(),
+               zero: ti.template()):
+    """One Adam update of p[lo:hi]; with ``with_keep`` keep = p before it, with ``zero`` g = 0 after it.
     _LANES parameters per iteration, every load before every store (interleaved stores and
     loads are slow in a parallel CPU loop). With the keep and zero writes it takes 1.1 ms for
     663k parameters on 2 cores, against 1.9 ms for the plain update plus a copy and a zeroing
     pass (benchmarks/store_order.py)."""
-    nb = p.shape[0] // _LANES
+    nb = (hi - lo) // _LANES
     for b in range(nb):
-        o = b * _LANES
+        o = lo + b * _LANES
         P = ti.Vector([p[o + c] for c in ti.static(range(_LANES))])
         G = ti.Vector([g[o + c] for c in ti.static(range(_LANES))])
         M = ti.Vector([m[o + c] for c in ti.static(range(_LANES))])
@@ -50,7 +51,7 @@ def _adam_step(p: ti.types.ndarray(ndim=1), g: ti.types.ndarray(ndim=1), m: ti.t
                 g[o + c] = 0.0
         for c in ti.static(range(_LANES)):
             p[o + c] = Pn[c]
-    for i in range(nb * _LANES, p.shape[0]):  # the last few
+    for i in range(lo + nb * _LANES, hi):  # the last few
         pi = p[i]
         pn, mn, vn = _adam_lane(pi, g[i], m[i], v[i], lr, b1, b2, eps, bc1, bc2_sqrt, wd)
         m[i] = mn
@@ -63,24 +64,24 @@ def _adam_step(p: ti.types.ndarray(ndim=1), g: ti.types.ndarray(ndim=1), m: ti.t
 
 
 @ti.kernel
-def _finite_sq_norm(g: ti.types.ndarray(ndim=1)) -> float:
+def _finite_sq_norm(g: ti.types.ndarray(ndim=1), lo: ti.i32, hi: ti.i32) -> float:
     s = 0.0
-    for i in range(g.shape[0]):
+    for i in range(lo, hi):
         s += g[i] * g[i]
     return s
 
 
 @ti.kernel
-def _sq_norm_runs(g: ti.types.ndarray(ndim=1), part: ti.types.ndarray(ndim=1), runs: ti.i32) -> float:
+def _sq_norm_runs(g: ti.types.ndarray(ndim=1), part: ti.types.ndarray(ndim=1), runs: ti.i32, lo: ti.i32,
+                  hi: ti.i32) -> float:
     """|g|^2 on the CPU: one run of g per thread, each a plain loop that LLVM vectorises (the
     parallel loop's reduction above does not vectorise: 0.48 → 0.19 ms for 663k values here),
     then the few run totals summed serially."""
-    n = g.shape[0]
-    per = (n + runs - 1) // runs
+    per = (hi - lo + runs - 1) // runs
     for ch, lane in ti.ndrange(runs, kernels.CPU_TASK_ITEMS):  # one task per run
         if lane == 0:
             s = 0.0
-            for i in range(ch * per, ti.min(ch * per + per, n)):
+            for i in range(lo + ch * per, ti.min(lo + ch * per + per, hi)):
                 s += g[i] * g[i]
             part[ch] = s
     tot = 0.0
@@ -102,22 +103,37 @@ class Adam:
         self._runs = max(1, int(info["cpu_threads"])) if info["arch"] == "cpu" else 0
         self._part = kernels.ndarray((max(self._runs, 1),))
 
-    def grad_norm(self) -> float:
-        """|g|_2 (NaN/inf when the gradient is not finite)."""
-        s = _sq_norm_runs(self.grads, self._part, self._runs) if self._runs else _finite_sq_norm(self.grads)
+    def _range(self, rows):
+        n = int(self.params.shape[0])
+        lo, hi = (0, n) if rows is None else (int(rows[0]), int(rows[1]))
+        if not 0 <= lo <= hi <= n:
+            raise ValueError(f"Adam: parameter range {rows} outside 0..{n}")
+        return lo, hi
+
+    def grad_norm(self, rows=None) -> float:
+        """|g|_2 (NaN/inf when the gradient is not finite), over ``rows`` = [lo, hi) only when
+        given (the gradient is zero outside: Field.touched_params)."""
+        lo, hi = self._range(rows)
+        s = _sq_norm_runs(self.grads, self._part, self._runs, lo, hi) if self._runs else \
+            _finite_sq_norm(self.grads, lo, hi)
         return math.sqrt(s) if s >= 0 else float("nan")
 
-    def step(self, lr: float | None = None, keep=None, zero_grad: bool = False) -> None:
+    def step(self, lr: float | None = None, keep=None, zero_grad: bool = False, rows=None) -> None:
         """One update at ``lr`` (default the constructor's). ``keep``: an ndarray of the params'
         shape that receives the params from before the update (a fit loop's last good weights);
-        ``zero_grad``: zero the gradient after using it. Both are fused into the update's pass."""
+        ``zero_grad``: zero the gradient after using it. Both are fused into the update's pass.
+        ``rows`` = [lo, hi): update only those parameters, whose gradient is the step's only
+        nonzero one (Field.touched_params; the grid field's other frames). The others keep
+        their weights and moments, as in the lazy Adam of sparse embeddings and hash grids
+        (Instant-NGP skips the entries whose gradient is zero); the step count is global."""
         if keep is not None and tuple(keep.shape) != tuple(self.params.shape):
             raise ValueError(f"Adam.step: keep has shape {tuple(keep.shape)}, the params {tuple(self.params.shape)}")
+        lo, hi = self._range(rows)
         self.t += 1
         b1, b2 = self.betas
         _adam_step(self.params, self.grads, self.m, self.v, self.params if keep is None else keep,
                    self.lr if lr is None else lr, b1, b2, self.eps, 1.0 - b1 ** self.t, math.sqrt(1.0 - b2 ** self.t),
-                   self.weight_decay, keep is not None, bool(zero_grad))
+                   self.weight_decay, lo, hi, keep is not None, bool(zero_grad))
 
     def state(self) -> dict:
         return {"adam_m": self.m.to_numpy(), "adam_v": self.v.to_numpy(), "adam_t": np.array(self.t)}

@@ -50,14 +50,19 @@ def _oracle(field, x, t, d):
     return out
 
 
-def _np_regularizer(field):
-    """NumPy statement of the three priors from the vertex list (dict of values)."""
-    u = field.params.to_numpy().reshape(-1, 6) * field.gain
+def _np_regularizer(field, frames=None, params=None):
+    """NumPy statement of the three priors from the vertex list (dict of values); with
+    ``frames``, of those frames only (vertices, and temporal edges between two of them)."""
+    u = (field.params.to_numpy() if params is None else params).reshape(-1, 6) * field.gain
     h = np.asarray(field.cells)
     L = field.L
-    table = {(int(fl), *map(int, ijk)): v for v, (fl, ijk) in enumerate(zip(field.vertex_fl, field.vertex_ijk))}
+    keep = set(range(field.T)) if frames is None else set(frames)
+    table = {(int(fl), *map(int, ijk)): v for v, (fl, ijk) in enumerate(zip(field.vertex_fl, field.vertex_ijk))
+             if int(fl) // L in keep}
     sm = tm = dc = 0.0
     for v, (fl, ijk) in enumerate(zip(field.vertex_fl, field.vertex_ijk)):
+        if int(fl) // L not in keep:
+            continue
         lev = int(fl) % L
         for ax in range(3):
             nb = list(map(int, ijk))
@@ -70,7 +75,8 @@ def _np_regularizer(field):
             tm += ((u[v] - u[b]) ** 2).sum()
         dc += (u[v] ** 2).sum() * h[0] / h[lev]
     n = field.n_ref
-    return {"smooth": OPTS["smooth"] * sm / n, "temporal": OPTS["temporal"] * tm / n, "decay": OPTS["decay"] * dc / n}
+    o = field.options
+    return {"smooth": o["smooth"] * sm / n, "temporal": o["temporal"] * tm / n, "decay": o["decay"] * dc / n}
 
 
 def _queries(frames, k, rng, n=25):
@@ -182,8 +188,8 @@ def test_backward_runs_agree_with_the_atomic_scatter(ti64, t_idx, d):
 
 @pytest.mark.parametrize("runs", [0, 1, 2, 3])
 def test_finish_backward_with_prior_is_the_fold_then_the_prior(ti64, runs):
-    """The fused pass (fold the per-run buffers, add the priors' gradient, return their value)
-    equals finish_backward() then regularizer(), and leaves the run buffers zeroed."""
+    """The fused pass (fold the per-run buffers, add the touched frames' priors' gradient,
+    return their value) equals the fold then those priors, and leaves the run buffers zeroed."""
     from taichi_flow import kernels
     from taichi_flow.units import time_feature
     frames = _frames(T=4, n=80)
@@ -201,9 +207,10 @@ def test_finish_backward_with_prior_is_the_fold_then_the_prior(ti64, runs):
 
     backward()
     f.finish_backward()
-    want_value = f.regularizer()
+    o = f.options
+    want_value = f._prior(o["smooth"], o["temporal"], o["decay"], p_range=f.touched_params())
     want = f.grads.to_numpy()
-    assert want_value == pytest.approx(sum(_np_regularizer(f).values()), rel=1e-10)
+    assert want_value == pytest.approx(sum(_np_regularizer(f, [1, 2]).values()), rel=1e-10)  # t = 1.4: frames 1, 2
     for _ in range(2):  # the second time finds the buffers zeroed by the first
         backward()
         assert f.finish_backward(with_prior=True) == pytest.approx(want_value, rel=1e-12)
@@ -214,6 +221,45 @@ def test_finish_backward_with_prior_is_the_fold_then_the_prior(ti64, runs):
     g0.set_backward_runs(runs)
     g0.zero_grad()
     assert g0.finish_backward(with_prior=True) == 0.0
+
+
+@pytest.mark.parametrize("t_idx", [1, 1.5, 3])
+def test_step_prior_covers_the_touched_frames(ti64, t_idx):
+    """finish_backward(with_prior=True) after evaluations at frame k (k and k + 1 at a
+    fractional time) is the priors of those frames (NumPy statement), its gradient matches
+    central differences of that statement in every parameter, and touched_params is their
+    parameter range (the gradient is zero outside)."""
+    from taichi_flow import kernels
+    from taichi_flow.units import time_feature
+    frames = _frames(T=4, n=60)
+    f = _field(frames)
+    f.set_backward_runs(2)
+    x = kernels.from_numpy(np.concatenate(frames)[:50])
+    f.reset_tape()
+    assert f.touched_params() == (0, 0)
+    f.zero_grad()
+    h = f.forward(x, time_feature(t_idx, 4), -1.0, kernels.ndarray(x.shape))
+    f.backward(h, kernels.ndarray(x.shape), None)  # zero data gradient: the prior's alone
+    value = f.finish_backward(with_prior=True)
+    k0 = int(np.floor(t_idx))
+    touched = [k0] if t_idx == k0 else [k0, k0 + 1]
+    want = _np_regularizer(f, touched)
+    assert value == pytest.approx(sum(want.values()), rel=1e-10)
+    assert 0 < value < f.regularizer()  # the other frames' priors are left out
+    lo, hi = f.touched_params()
+    assert (lo, hi) == (f._frame_p[touched[0]], f._frame_p[touched[-1] + 1])
+    f.zero_grad()
+    f.reset_tape()
+    f.backward(f.forward(x, time_feature(t_idx, 4), -1.0, kernels.ndarray(x.shape)), kernels.ndarray(x.shape), None)
+    f.finish_backward(with_prior=True)
+    grad = f.grads.to_numpy()
+    assert not grad[:lo].any() and not grad[hi:].any() and np.abs(grad[lo:hi]).max() > 0
+    p0 = f.params.to_numpy()
+    rng = np.random.default_rng(2)
+    for _ in range(2):  # exact quadratics: a large step has no truncation error
+        v = rng.normal(size=p0.shape)
+        vals = [sum(_np_regularizer(f, touched, p0 + sgn * 1e-2 * v).values()) for sgn in (+1, -1)]
+        assert (vals[0] - vals[1]) / 2e-2 == pytest.approx(grad @ v, rel=1e-8)
 
 
 def test_regularizer_values_and_gradients(ti64):

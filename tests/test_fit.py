@@ -63,6 +63,20 @@ def test_existing_run_is_not_overwritten(ti32, small_recording, tmp_path):
     assert os.listdir(out) == ["keep.txt"]
 
 
+def test_grid_divergence_restores_the_last_good_weights(ti32, small_recording):
+    """The grid field's updates touch only their window's frames; a fit that diverges at its
+    second step (before any epoch ends) ends on the weights that gave the first step's good
+    cost: the initial zero flow."""
+    from taichi_flow.fit_loop import FitConfig, fit
+    seq = _sequence(small_recording, 100)
+    seen = []
+    res = fit(seq, FitConfig(max_steps=50, lr=1e3, progress=False, field="grid", divergence_cost=1e4),
+              callback=lambda step, field, info: seen.append(field.params.to_numpy()) and False)
+    assert res.stop_reason == "diverged" and res.steps == 1 and res.best_epoch < 0
+    assert np.abs(seen[0]).max() > 100  # the update that made the next cost diverge
+    assert not res.field.params.to_numpy().any()
+
+
 def test_nan_stops_with_last_good_weights(ti32, small_recording):
     from taichi_flow.fit_loop import FitConfig, fit
     seq = _sequence(small_recording, 100)

@@ -129,8 +129,9 @@ def test_window_gradient_with_the_grid_field_matches_finite_differences(ti64, ru
 
 @pytest.mark.parametrize("runs", [0, 2])
 def test_grid_window_cost_adds_the_field_prior_with_its_gradient(ti64, runs):
-    """window_cost(backward=True) = the data terms + the grid field's prior (added by the
-    backward's last pass), and its gradient = the data terms' + the prior's."""
+    """window_cost(backward=True) = the data terms + the priors of the window's frames (added by
+    the backward's last pass; NumPy statement), and its gradient = the data terms' + theirs."""
+    from test_field_grid import _np_regularizer
     field, obj = _grid_setup(6, runs, smooth=0.3, temporal=0.2, decay=0.05)
     field.reset_tape()
     data = obj.window_cost(1, backward=False)
@@ -140,8 +141,11 @@ def test_grid_window_cost_adds_the_field_prior_with_its_gradient(ti64, runs):
     total = obj.window_cost(1)
     g_total = field.grads.to_numpy()
     prior = obj.last_terms["field_prior"]
+    want = _np_regularizer(field, range(1, 6))
+    assert prior == pytest.approx(sum(want.values()), rel=1e-10)
+    assert prior > 0 and field.touched_params() == (field._frame_p[1], field._frame_p[6])
     field.zero_grad()
-    assert prior == pytest.approx(field.regularizer(), rel=1e-12) and prior > 0
+    field._prior(0.3, 0.2, 0.05, p_range=field.touched_params())
     g_prior = field.grads.to_numpy()
     assert total == pytest.approx(data + prior, rel=1e-12)
     bare, obj0 = _grid_setup(6, runs)  # the same field without priors: the data terms' gradient

@@ -64,3 +64,37 @@ def test_adam_keep_and_zero_grad_change_nothing_else(ti64, n):
         np.testing.assert_array_equal(plain.grads.to_numpy(), gt)  # the plain step leaves it
     with pytest.raises(ValueError, match="keep has shape"):
         fused.step(keep=kernels.ndarray((n + 1,)))
+
+
+def test_adam_rows_update_only_those(ti64):
+    """step(rows=(lo, hi)) is the plain update of that slice (moments included); the others
+    keep weights, moments and gradient; grad_norm(rows) is the slice's norm."""
+    from taichi_flow import kernels
+    from taichi_flow.optim import Adam
+    rng = np.random.default_rng(4)
+    n, lo, hi = 1000, 126, 717
+    p0 = rng.normal(size=n)
+    full = Adam(kernels.from_numpy(p0), kernels.ndarray((n,)), lr=1e-2)
+    part = Adam(kernels.from_numpy(p0[lo:hi].copy()), kernels.ndarray((hi - lo,)), lr=1e-2)
+    keep = kernels.from_numpy(np.full(n, 5.0))
+    for _ in range(3):
+        gt = rng.normal(size=n)
+        full.grads.from_numpy(gt)
+        part.grads.from_numpy(gt[lo:hi].copy())
+        assert full.grad_norm((lo, hi)) == pytest.approx(np.linalg.norm(gt[lo:hi]), rel=1e-12)
+        before = full.params.to_numpy()
+        full.step(keep=keep, zero_grad=True, rows=(lo, hi))
+        part.step()
+        after = full.params.to_numpy()
+        np.testing.assert_allclose(after[lo:hi], part.params.to_numpy(), rtol=1e-15, atol=0)
+        np.testing.assert_array_equal(after[:lo], p0[:lo])
+        np.testing.assert_array_equal(after[hi:], p0[hi:])
+        np.testing.assert_array_equal(keep.to_numpy()[lo:hi], before[lo:hi])
+        assert (keep.to_numpy()[:lo] == 5.0).all() and (keep.to_numpy()[hi:] == 5.0).all()
+        g_after = full.grads.to_numpy()
+        assert not g_after[lo:hi].any()
+        np.testing.assert_array_equal(g_after[:lo], gt[:lo])
+    assert not full.m.to_numpy()[:lo].any() and not full.v.to_numpy()[hi:].any()
+    for bad in ((5, 2), (-1, 3), (0, n + 1)):
+        with pytest.raises(ValueError, match="outside"):
+            full.step(rows=bad)

@@ -127,6 +127,11 @@ class Field:
         """Value of the field's own prior (0 for the MLP); its gradient is ADDED into grads."""
         return 0.0
 
+    def touched_params(self) -> tuple:
+        """[lo, hi): the parameters a step's gradient can be nonzero in (after its backwards and
+        ``finish_backward``); outside, it is zero, so an optimiser may skip them. Default: all."""
+        return (0, int(self.num_params))
+
     def config(self) -> dict:
         """JSON-able description of the architecture (``kind`` included): enough to rebuild it."""
         raise NotImplementedError

@@ -43,8 +43,12 @@ cores) each thread takes a run of the points and adds into a buffer of its own (
 ``grads``), and ``finish_backward`` folds the buffers into ``grads`` once per step, over the
 parameters of the frames the step's evaluations touched: 6 V reals per extra thread.
 
-Priors (``regularizer()``, value returned, gradient ADDED into ``grads``), all means over the
-observed points per frame ``n_ref`` so that they weigh like the Chamfer terms (which are means):
+Priors (``regularizer()`` over every frame; the objective's step, through
+``finish_backward(with_prior=True)``, over the frames its window evaluates, the only ones
+its data terms give gradient: so a step's cost follows its window, not the sequence's length,
+and the optimiser skips the other frames' parameters, see ``touched_params``). Value
+returned, gradient ADDED into ``grads``, all means over the observed points per frame
+``n_ref`` so that they weigh like the Chamfer terms (which are means):
 
 * spatial  ``smooth``   * sum_l sum_{edges (a, b) of level l} |u_a - u_b|^2 / h_l^2 / n_ref
 * temporal ``temporal`` * sum_{same vertex in frames k, k+1} |u_k - u_{k+1}|^2 / n_ref
@@ -451,13 +455,15 @@ def _make_prior(bufs: int):
                dec_w: ti.types.ndarray(ndim=1),  # (V,) real: (h_0 / h_l) / n_ref
                params: ti.types.ndarray(ndim=1), grads: ti.types.ndarray(ndim=1),  # (6 V,)
                part: ti.types.ndarray(ndim=2),  # (>= bufs, 6 V) real: the per-run buffers (bufs > 0)
+               v_lo: ti.i32, v_hi: ti.i32,  # the vertices of whole frames: the priors of those frames
                w_s: float, w_t: float, w_d: float, gain2: float) -> float:
         """Gathered per vertex (each edge is seen from both ends: half its value each, the full
-        gradient at each end), so no atomics are needed. Every load comes before the stores
+        gradient at each end), so no atomics are needed. Over the vertices [v_lo, v_hi) of whole
+        frames: a temporal edge to a frame outside is left out (spatial edges stay in a frame). Every load comes before the stores
         (interleaving each += with the next load made this pass 2.8 ms instead of 2.0 at 110k
         vertices: benchmarks/store_order.py shows the pattern)."""
         total = 0.0
-        for v in range(nbr.shape[0]):
+        for v in range(v_lo, v_hi):
             ws = w_s * inv_h2[v] * gain2
             wt = w_t * gain2  # w_t arrives divided by n_ref
             wd = w_d * dec_w[v] * gain2
@@ -466,7 +472,7 @@ def _make_prior(bufs: int):
             g = 2.0 * wd * pv
             for m in ti.static(range(8)):  # a neighbour's 6 parameters are contiguous: one line
                 b = nbr[v, m]
-                if b >= 0:
+                if v_lo <= b < v_hi:
                     w = ws if m < 6 else wt
                     dlt = pv - ti.Vector([params[b * 6 + c] for c in ti.static(range(6))])
                     val += 0.5 * w * dlt.dot(dlt)
@@ -669,6 +675,7 @@ class GridField(Field):
         self._inv_h2 = kernels.from_numpy(1.0 / h[level] ** 2 / n)
         self._dec_w = kernels.from_numpy(h[0] / h[level] / n)
         self._tape: list = []
+        self._touched = (1 << 62, 0)
         self._pool: dict = {}
         self._used: dict = {}
         self._dummy = kernels.ndarray((1, 3))
@@ -760,6 +767,7 @@ class GridField(Field):
 
     def reset_tape(self) -> None:
         self._tape = []
+        self._touched = (1 << 62, 0)  # parameter range [lo, hi) the backwards since gave gradient
         for shape, used in self._used.items():
             self._pool.setdefault(shape, []).extend(used)
         self._used = {}
@@ -948,6 +956,8 @@ class GridField(Field):
             xs, rows, grad_out, self.params, self.grads, self._part,
             grad_x if grad_x is not None else self._dummy, int(grad_x is not None), int(bool(through)),
             self._cellv, self._inv_cells, seg, segw, S, N, float(o[0]), float(o[1]), float(o[2]), self.gain)
+        lo, hi = self._touched
+        self._touched = (min(lo, p_range[0]), max(hi, p_range[1]))
         if self._chunks > 1:  # part now holds gradient in this range: fold it in finish_backward
             lo, hi = self._dirty
             self._dirty = (min(lo, p_range[0]), max(hi, p_range[1]))
@@ -964,27 +974,39 @@ class GridField(Field):
 
     def finish_backward(self, with_prior: bool = False) -> float:
         """Fold the CPU backward's per-run buffers into ``grads`` (over the parameters of the
-        frames touched since the last fold) and zero them. ``with_prior``: also add the priors'
-        gradient and return their value (one pass over the vertices for both)."""
+        frames touched since the last fold) and zero them. ``with_prior``: also add the gradient
+        of the priors of the frames the evaluations since ``reset_tape`` touched (the objective's
+        window: ``touched_params``) and return their value (one pass over their vertices for
+        both). The other frames' parameters get no gradient, so a step costs work over its
+        window's vertices, not over the sequence's."""
         o = self.options
-        if with_prior and (o["smooth"] != 0 or o["temporal"] != 0 or o["decay"] != 0):
-            lo, hi = self._dirty
-            value = self._prior(o["smooth"], o["temporal"], o["decay"], fold=hi > lo)
+        lo, hi = self._dirty
+        t_lo, t_hi = self._touched
+        if with_prior and t_hi > t_lo and (o["smooth"] != 0 or o["temporal"] != 0 or o["decay"] != 0):
+            # the folded range lies inside the touched one: both come from the same evaluations
+            value = self._prior(o["smooth"], o["temporal"], o["decay"], fold=hi > lo, p_range=(t_lo, t_hi))
             self._dirty = (1 << 62, 0)
             return value
-        lo, hi = self._dirty
         if hi > lo:
             _make_fold(self._chunks)(self._part, self.grads, lo, hi)
         self._dirty = (1 << 62, 0)
         return 0.0
 
-    def _prior(self, w_s, w_t, w_d, fold: bool = False) -> float:
+    def touched_params(self) -> tuple:
+        """[lo, hi): the parameters (whole frames) the evaluations since ``reset_tape`` touched,
+        the only ones a step's backward and priors give gradient (empty: (0, 0))."""
+        lo, hi = self._touched
+        return (int(lo), int(hi)) if hi > lo else (0, 0)
+
+    def _prior(self, w_s, w_t, w_d, fold: bool = False, p_range=None) -> float:
         n = max(self.n_ref, 1.0)
         bufs = self._chunks - 1 if fold and self._chunks > 1 else 0
+        lo, hi = p_range if p_range is not None else (0, 6 * self.num_vertices)
         return float(_make_prior(bufs)(self._nbr, self._inv_h2, self._dec_w, self.params, self.grads, self._part,
-                                       w_s, w_t / n, w_d, self.gain * self.gain))
+                                       lo // 6, hi // 6, w_s, w_t / n, w_d, self.gain * self.gain))
 
     def regularizer(self) -> float:
+        """The priors of every frame (value; gradient added into grads)."""
         o = self.options
         if o["smooth"] == 0 and o["temporal"] == 0 and o["decay"] == 0:
             return 0.0
