@@ -149,6 +149,21 @@ def _cell_of_v(xn, o0, o1, o2, ih):
     return b, q - b
 
 
+@ti.func
+def _cell_sum(r, f, ws, cellv: ti.template(), params: ti.template(), dofs, K: ti.template()):
+    """ws * the trilinear interpolation at f (in cell units) of parameters [dofs, dofs + K) of
+    the corners of cell row r (a corner not stored adds nothing): one level and frame of f."""
+    acc = ti.Vector([0.0] * K)
+    for c in ti.static(range(8)):
+        a0, a1, a2 = c & 1, (c >> 1) & 1, (c >> 2) & 1
+        wt = (f[0] if a0 else 1.0 - f[0]) * (f[1] if a1 else 1.0 - f[1]) * (f[2] if a2 else 1.0 - f[2])
+        v = cellv[r, c]
+        if v >= 0:
+            p = v * 6 + dofs
+            acc += wt * ti.Vector([params[p + k] for k in ti.static(range(K))])
+    return ws * acc
+
+
 @functools.lru_cache(maxsize=None)
 def _make_forward(save: bool, L: int, warp: bool, hinted: bool = False, indexed: bool = False):
     """The forward kernel over S segments (one launch): segment s evaluates f at rows
@@ -222,14 +237,7 @@ def _make_forward(save: bool, L: int, warp: bool, hinted: bool = False, indexed:
                         r = _lookup(keys, vals, mask, fl, bi[0], bi[1], bi[2])
                     found[2 * l + s] = r
                     if r >= 0:
-                        for c in ti.static(range(8)):
-                            a0, a1, a2 = c & 1, (c >> 1) & 1, (c >> 2) & 1
-                            wt = (f[0] if a0 else 1.0 - f[0]) * (f[1] if a1 else 1.0 - f[1]) * \
-                                 (f[2] if a2 else 1.0 - f[2])
-                            v = cellv[r, c]
-                            if v >= 0:
-                                p = v * 6 + dofs
-                                acc += ws * wt * ti.Vector([params[p], params[p + 1], params[p + 2]])
+                        acc += _cell_sum(r, f, ws, cellv, params, dofs, 3)
             if ti.static(save):
                 for m in ti.static(range(2 * L)):
                     rows[q, m] = found[m]
@@ -285,16 +293,10 @@ def _make_forward_static(L: int, warp: bool):
                     elif ws != 0.0:
                         r = _lookup(keys, vals, mask, (fl0 if s == 0 else fl1) + l, bi[0], bi[1], bi[2])
                     found[2 * l + s] = r
-                    if r >= 0:
-                        for c in ti.static(range(8)):
-                            a0, a1, a2 = c & 1, (c >> 1) & 1, (c >> 2) & 1
-                            wt = (f[0] if a0 else 1.0 - f[0]) * (f[1] if a1 else 1.0 - f[1]) * \
-                                 (f[2] if a2 else 1.0 - f[2])
-                            v = cellv[r, c]
-                            if v >= 0:
-                                p = v * 6
-                                acc_p += ws * wt * ti.Vector([params[p], params[p + 1], params[p + 2]])
-                                acc_m += ws * wt * ti.Vector([params[p + 3], params[p + 4], params[p + 5]])
+                    if r >= 0:  # both directions' parameters: one cache line per corner
+                        u = _cell_sum(r, f, ws, cellv, params, 0, 6)
+                        acc_p += ti.Vector([u[0], u[1], u[2]])
+                        acc_m += ti.Vector([u[3], u[4], u[5]])
             if known == 0:  # every load above, every store below (benchmarks/store_order.py)
                 for m in ti.static(range(2 * L)):
                     rows[n, m] = found[m]
