@@ -133,20 +133,18 @@ def _lookup(keys: ti.template(), vals: ti.template(), mask, fl, i, j, k):
 # ---- kernels -------------------------------------------------------------------------------
 
 @ti.func
-def _cell_of(x: ti.template(), n, o0, o1, o2, ih):
-    """Point n of x in cells of side 1 / ih from the origin: (the cell's low corner, floored,
-    and the fractional position inside it), both vectors in cell units."""
-    q = ti.Vector([(x[n, 0] - o0) * ih, (x[n, 1] - o1) * ih, (x[n, 2] - o2) * ih])
+def _cell_of_v(xn, o0, o1, o2, ih):
+    """A point (3-vector, model units) in cells of side 1 / ih from the origin: (the cell's low
+    corner, floored, and the fractional position inside it), both vectors in cell units."""
+    q = ti.Vector([(xn[0] - o0) * ih, (xn[1] - o1) * ih, (xn[2] - o2) * ih])
     b = ti.floor(q)
     return b, q - b
 
 
 @ti.func
-def _cell_of_v(xn, o0, o1, o2, ih):
-    """_cell_of for a point held in a vector."""
-    q = ti.Vector([(xn[0] - o0) * ih, (xn[1] - o1) * ih, (xn[2] - o2) * ih])
-    b = ti.floor(q)
-    return b, q - b
+def _cell_of(x: ti.template(), n, o0, o1, o2, ih):
+    """_cell_of_v for point n of x."""
+    return _cell_of_v(ti.Vector([x[n, 0], x[n, 1], x[n, 2]]), o0, o1, o2, ih)
 
 
 @ti.func
@@ -461,9 +459,10 @@ def _make_prior(bufs: int):
                w_s: float, w_t: float, w_d: float, gain2: float) -> float:
         """Gathered per vertex (each edge is seen from both ends: half its value each, the full
         gradient at each end), so no atomics are needed. Over the vertices [v_lo, v_hi) of whole
-        frames: a temporal edge to a frame outside is left out (spatial edges stay in a frame). Every load comes before the stores
-        (interleaving each += with the next load made this pass 2.8 ms instead of 2.0 at 110k
-        vertices: benchmarks/store_order.py shows the pattern)."""
+        frames: a temporal edge to a frame outside is left out (spatial edges stay in a frame).
+        Every load comes before the stores (interleaving each += with the next load made this
+        pass 2.8 ms instead of 2.0 at 110k vertices: benchmarks/store_order.py shows the
+        pattern)."""
         total = 0.0
         for v in range(v_lo, v_hi):
             ws = w_s * inv_h2[v] * gain2
@@ -794,13 +793,19 @@ class GridField(Field):
             rows.append((int(x_off), int(out_off), first, fl0, fl1, 0 if d > 0 else 3, 0,
                          hints[s_] if hints else -1, w0, w1))
             first += int(n)
-        key = (tuple(rows), first)  # the rows hold each segment's start; first is now the total
+        # the rows hold each segment's start; first is now the total
+        return self._cached_table((tuple(rows), first), rows, first, 3)
+
+    def _cached_table(self, key, rows, first, fl_col):
+        """(seg (S, 8) i32, segw (S, 2) real, S, points, parameter range of the rows' frames) for
+        table rows of 10 values (8 ints, then w0, w1; fl0 and fl1 in columns fl_col, fl_col + 1),
+        cached under ``key``."""
         hit = self._tables.get(key)
         if hit is None:
             if len(self._tables) >= 1024:
                 self._tables.clear()
             arr = np.array(rows, np.float64).reshape(-1, 10) if rows else np.zeros((1, 10))  # S = 0: unused
-            frames = [(r[3] // self.L, r[4] // self.L) for r in rows]
+            frames = [(r[fl_col] // self.L, r[fl_col + 1] // self.L) for r in rows]
             p_range = (int(self._frame_p[min(min(f) for f in frames)]),
                        int(self._frame_p[max(max(f) for f in frames) + 1])) if rows else (0, 0)
             hit = self._tables[key] = (kernels.from_numpy(arr[:, :8].astype(np.int32), dtype=ti.i32),
@@ -823,18 +828,7 @@ class GridField(Field):
         first = 0
         for row in groups:  # column 3: the group's first point in the launch
             row[3], first = first, first + row[3]
-        key = ("static", tuple(tuple(r) for r in groups), first)
-        hit = self._tables.get(key)
-        if hit is None:
-            if len(self._tables) >= 1024:
-                self._tables.clear()
-            arr = np.array(groups, np.float64).reshape(-1, 10) if groups else np.zeros((1, 10))
-            frames = [(r[4] // self.L, r[5] // self.L) for r in groups]
-            p_range = (int(self._frame_p[min(min(f) for f in frames)]),
-                       int(self._frame_p[max(max(f) for f in frames) + 1])) if groups else (0, 0)
-            hit = self._tables[key] = (kernels.from_numpy(arr[:, :8].astype(np.int32), dtype=ti.i32),
-                                       kernels.from_numpy(arr[:, 8:]), len(groups), first, p_range)
-        return hit
+        return self._cached_table(("static", tuple(tuple(r) for r in groups), first), groups, first, 4)
 
     def _static_rows(self, x, segments):
         """(rows array aligned with x, known flag per segment) for a static cloud, or None when a
