@@ -37,7 +37,7 @@ import math
 import numpy as np
 import taichi as ti
 
-from . import kernels, runtime
+from . import kernels, launch, runtime
 
 # 64-bit odd mixing constants (splitmix64 / Fibonacci hashing).
 _K1 = 0x9E3779B97F4A7C15
@@ -298,6 +298,7 @@ def _build_serial(points: ti.template(), spts: ti.template(), sidx: ti.template(
         sidx[j] = i
 
 
+@launch.fast
 @ti.kernel
 def _build(points: ti.types.ndarray(ndim=2),  # (N, 3) real, model units
            spts: ti.types.ndarray(ndim=2),  # (cap, 3) real: out, points sorted by bucket
@@ -318,6 +319,7 @@ def _build(points: ti.types.ndarray(ndim=2),  # (N, 3) real, model units
         _build_passes(points, spts, sidx, pbucket, prank, count, start, bsum, n, nbuckets, shift, block, inv_h)
 
 
+@launch.fast
 @ti.kernel
 def _nearest(queries: ti.types.ndarray(ndim=2),  # (M, 3) real
              d2_out: ti.types.ndarray(ndim=1),  # (M,) real: out
@@ -332,6 +334,7 @@ def _nearest(queries: ti.types.ndarray(ndim=2),  # (M, 3) real
         idx_out[i] = k
 
 
+@launch.fast
 @ti.kernel
 def _fill_none(d2_out: ti.types.ndarray(ndim=1), idx_out: ti.types.ndarray(ndim=1),
                m: ti.i32, radius2: float):
@@ -340,6 +343,7 @@ def _fill_none(d2_out: ti.types.ndarray(ndim=1), idx_out: ti.types.ndarray(ndim=
         idx_out[i] = -1
 
 
+@launch.fast
 @ti.kernel
 def _chamfer(x: ti.types.ndarray(ndim=2),  # (NX, 3) real: the warped cloud X
              grad: ti.types.ndarray(ndim=2),  # (NX, 3) real: weight * dL/dX is ADDED here (or dummy)
@@ -405,6 +409,7 @@ def _chamfer(x: ti.types.ndarray(ndim=2),  # (NX, 3) real: the warped cloud X
     return sx / nx + sy / ny
 
 
+@launch.fast
 @ti.kernel
 def _chamfer_batch(x: ti.types.ndarray(ndim=2),  # (R, 3) real: rows of the warped clouds X_s
                    grad: ti.types.ndarray(ndim=2),  # (R, 3) real: sum_s weight_s dL_s/dX_s, same rows

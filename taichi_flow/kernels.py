@@ -8,7 +8,7 @@ gradient tests). Kernels take ndarrays without a fixed dtype so they serve both 
 import numpy as np
 import taichi as ti
 
-from . import runtime
+from . import launch, runtime
 
 # Taichi's smallest CPU task: its CPU backend cuts a parallel loop into tasks of >= 512
 # iterations (ti.loop_config(block_dim=...) does not lower it), so a loop over a few blocks
@@ -52,6 +52,7 @@ def segment_of(q, table: ti.template(), S, col):
     return s, q - table[s, col]
 
 
+@launch.fast
 @ti.kernel
 def add_into(dst: ti.types.ndarray(ndim=2), src: ti.types.ndarray(ndim=2)):
     """dst += src, both (N, 3)."""
@@ -59,6 +60,7 @@ def add_into(dst: ti.types.ndarray(ndim=2), src: ti.types.ndarray(ndim=2)):
         dst[i, k] += src[i, k]
 
 
+@launch.fast
 @ti.kernel
 def add_to(out: ti.types.ndarray(ndim=2), a: ti.types.ndarray(ndim=2), b: ti.types.ndarray(ndim=2)):
     """out = a + b, all (N, 3) (a warped cloud: points + flow)."""
@@ -66,6 +68,7 @@ def add_to(out: ti.types.ndarray(ndim=2), a: ti.types.ndarray(ndim=2), b: ti.typ
         out[i, k] = a[i, k] + b[i, k]
 
 
+@launch.fast
 @ti.kernel
 def copy_rows(dst: ti.types.ndarray(ndim=2), d_off: ti.i32, src: ti.types.ndarray(ndim=2), s_off: ti.i32,
               n: ti.i32):
@@ -75,6 +78,7 @@ def copy_rows(dst: ti.types.ndarray(ndim=2), d_off: ti.i32, src: ti.types.ndarra
             dst[d_off + i, k] = src[s_off + i, k]
 
 
+@launch.fast
 @ti.kernel
 def add_rows(dst: ti.types.ndarray(ndim=2), d_off: ti.i32, a: ti.types.ndarray(ndim=2), a_off: ti.i32,
              b: ti.types.ndarray(ndim=2), b_off: ti.i32, n: ti.i32):
@@ -84,6 +88,7 @@ def add_rows(dst: ti.types.ndarray(ndim=2), d_off: ti.i32, a: ti.types.ndarray(n
             dst[d_off + i, k] = a[a_off + i, k] + b[b_off + i, k]
 
 
+@launch.fast
 @ti.kernel
 def copy1d(dst: ti.types.ndarray(ndim=1), src: ti.types.ndarray(ndim=1)):
     """dst = src, both (P,) (a device-side snapshot of a parameter vector)."""
@@ -91,6 +96,7 @@ def copy1d(dst: ti.types.ndarray(ndim=1), src: ti.types.ndarray(ndim=1)):
         dst[i] = src[i]
 
 
+@launch.fast
 @ti.kernel
 def copy_range(dst: ti.types.ndarray(ndim=1), src: ti.types.ndarray(ndim=1), lo: ti.i32, hi: ti.i32):
     """dst[lo:hi] = src[lo:hi], both (P,)."""

@@ -33,7 +33,7 @@ from dataclasses import dataclass, asdict
 import numpy as np
 import taichi as ti
 
-from . import kernels
+from . import kernels, launch
 from .grid import ChamferBatch, PointStack
 from .units import time_feature
 
@@ -63,6 +63,7 @@ class ObjectiveConfig:
 # On the CPU they run serially: a few ns a point, less than the 30-100 µs a parallel loop pays to
 # wake the thread pool (kernels.serial_pointwise).
 
+@launch.fast
 @ti.kernel
 def speed_regularizer(flow: ti.types.ndarray(ndim=2), seg: ti.types.ndarray(ndim=2), S: ti.i32, N: ti.i32,
                       v: float, grad: ti.types.ndarray(ndim=2)) -> ti.f64:
@@ -85,6 +86,7 @@ def speed_regularizer(flow: ti.types.ndarray(ndim=2), seg: ti.types.ndarray(ndim
     return total
 
 
+@launch.fast
 @ti.kernel
 def sigmoid_cycle(returned: ti.types.ndarray(ndim=2), home: ti.types.ndarray(ndim=2),
                   seg: ti.types.ndarray(ndim=2), S: ti.i32, N: ti.i32, w: float,

@@ -6,7 +6,7 @@ import math
 import numpy as np
 import taichi as ti
 
-from . import kernels, runtime
+from . import kernels, launch, runtime
 
 
 _LANES = 8  # parameters per iteration of the Adam kernel
@@ -21,6 +21,7 @@ def _adam_lane(pi, gi, mi, vi, lr, b1, b2, eps, bc1, bc2_sqrt, wd):
     return pi - (lr / bc1) * mi / (ti.sqrt(vi) / bc2_sqrt + eps), mi, vi
 
 
+@launch.fast
 @ti.kernel
 def _adam_step(p: ti.types.ndarray(ndim=1), g: ti.types.ndarray(ndim=1), m: ti.types.ndarray(ndim=1),
                v: ti.types.ndarray(ndim=1), keep: ti.types.ndarray(ndim=1), lr: float, b1: float, b2: float,
@@ -63,6 +64,7 @@ def _adam_step(p: ti.types.ndarray(ndim=1), g: ti.types.ndarray(ndim=1), m: ti.t
         p[i] = pn
 
 
+@launch.fast
 @ti.kernel
 def _finite_sq_norm(g: ti.types.ndarray(ndim=1), lo: ti.i32, hi: ti.i32) -> float:
     s = 0.0
@@ -71,6 +73,7 @@ def _finite_sq_norm(g: ti.types.ndarray(ndim=1), lo: ti.i32, hi: ti.i32) -> floa
     return s
 
 
+@launch.fast
 @ti.kernel
 def _sq_norm_runs(g: ti.types.ndarray(ndim=1), part: ti.types.ndarray(ndim=1), runs: ti.i32, lo: ti.i32,
                   hi: ti.i32) -> float:

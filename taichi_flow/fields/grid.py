@@ -66,7 +66,7 @@ import math
 import numpy as np
 import taichi as ti
 
-from .. import kernels, runtime
+from .. import kernels, launch, runtime
 from .base import Field
 
 _COORD_BITS = 15  # i, j, k in [0, 2^15): 32768 cells per axis per level
@@ -176,6 +176,7 @@ def _make_forward(save: bool, L: int, warp: bool, hinted: bool = False, indexed:
     from there instead of probing. ``indexed``: the hint point of x row n is hx[h + hidx[n]]
     instead (none where hidx[n] < 0): a point near, not displaced from, a static cloud's."""
 
+    @launch.fast
     @ti.kernel
     def _forward(x: ti.types.ndarray(ndim=2),  # (Rx, 3) real, model units
                  out: ti.types.ndarray(ndim=2),  # (Ro, 3) real, model units per frame
@@ -259,6 +260,7 @@ def _make_forward_static(L: int, warp: bool):
     are adjacent. A known entry reads its cell rows from ``rows`` (beside x: row n for x[n]),
     the others probe and store them. No copy of x is saved: the tape is x itself."""
 
+    @launch.fast
     @ti.kernel
     def _forward_static(x: ti.types.ndarray(ndim=2),  # (Rx, 3) real, model units
                         out: ti.types.ndarray(ndim=2),  # (Ro, 3) real, model units per frame
@@ -398,6 +400,7 @@ def _make_backward(L: int, chunks: int, static: bool = False):
     rows must not overlap (each point adds into its own row without atomics), except for the
     two directions of a static range, which one point's pass handles together."""
 
+    @launch.fast
     @ti.kernel
     def _backward(x: ti.types.ndarray(ndim=2),  # (N, 3) real, the saved query points
                   rows: ti.types.ndarray(ndim=2),  # (N, 2L) i32, the saved cell rows
@@ -429,6 +432,7 @@ def _make_backward(L: int, chunks: int, static: bool = False):
 def _make_fold(chunks: int):
     """grads[p] += sum of the per-run buffers part[:, p] over [p_lo, p_hi), which are zeroed."""
 
+    @launch.fast
     @ti.kernel
     def _fold(part: ti.types.ndarray(ndim=2), grads: ti.types.ndarray(ndim=1), p_lo: ti.i32, p_hi: ti.i32):
         for p in range(p_lo, p_hi):
@@ -449,6 +453,7 @@ def _make_prior(bufs: int):
     part[:bufs] into grads and zeroes them (``finish_backward(with_prior=True)``: one pass over
     the vertices instead of two)."""
 
+    @launch.fast
     @ti.kernel
     def _prior(nbr: ti.types.ndarray(ndim=2),  # (V, 8) i32: -x +x -y +y -z +z neighbours, frame k-1, k+1; -1 none
                inv_h2: ti.types.ndarray(ndim=1),  # (V,) real: 1 / (h_l^2 n_ref) of the vertex's level

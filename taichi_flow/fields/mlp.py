@@ -45,7 +45,7 @@ import math
 import numpy as np
 import taichi as ti
 
-from .. import kernels, runtime
+from .. import kernels, launch, runtime
 from .base import Field
 
 INPUTS = ["x", "y", "z", "t", "d"]
@@ -160,6 +160,7 @@ def params_from_torch_state(state: dict) -> np.ndarray:
 def _k_pack_transposed(depth: int, width: int):
     sizes, offsets = layer_sizes(depth, width), layer_offsets(depth, width)
 
+    @launch.fast
     @ti.kernel
     def pack(params: nd1, wt: nd1):
         """wt = params with every layer's weight W (out, in) transposed to (in, out), biases
@@ -177,6 +178,7 @@ def _k_pack_transposed(depth: int, width: int):
 
 @functools.lru_cache(maxsize=None)
 def _k_reduce(fin: int, fout: int):
+    @launch.fast
     @ti.kernel
     def reduce(partial: nd3, pbias: nd2, nch: ti.i32, grads: nd1, w_off: ti.i32, b_off: ti.i32):
         """grads[W] += sum_c partial[c] (out, in); grads[b] += sum_c pbias[c] (out,).
@@ -196,6 +198,7 @@ def _k_reduce(fin: int, fout: int):
 
 @functools.lru_cache(maxsize=None)
 def _k_first_layer(width: int, save_in: bool):
+    @launch.fast
     @ti.kernel
     def first(x: nd2, t: float, d: float, wt: nd1, n: ti.i32, out: nd2, tape_in: nd2):
         """out (n, W) = relu(W0 [x, y, z, t, d] + b0) with x (n, 3), a thread per (point,
@@ -216,6 +219,7 @@ def _k_first_layer(width: int, save_in: bool):
 
 @functools.lru_cache(maxsize=None)
 def _k_transpose(cols: int, tn: int, tc: int):
+    @launch.fast
     @ti.kernel
     def transpose(src: nd2, n: ti.i32, dst: nd2):
         """dst (cols, n) = src (n, cols)^T in blocks of tn points x tc columns held in
@@ -255,6 +259,7 @@ def _k_cpu_forward(depth: int, width: int, pb: int, ob: int, bp: int, save: bool
     sizes, offsets = layer_sizes(depth, width), layer_offsets(depth, width)
     blocks = [(pb, _divisor_block(fout, ob)) for _, fout in sizes]
 
+    @launch.fast
     @ti.kernel
     def forward(x: nd2, t: float, d: float, wt: nd1, params: nd1, n: ti.i32, H: nd3, tape_in: nd2, out: nd2):
         """out (n, 3) = f(x (n, 3), t, d). H (depth, cap, W) receives every hidden layer's
@@ -317,6 +322,7 @@ def _k_cpu_forward(depth: int, width: int, pb: int, ob: int, bp: int, save: bool
 def _k_cpu_back_data(fin: int, fout: int, pb: int, ib: int):
     nib = fin // ib
 
+    @launch.fast
     @ti.kernel
     def back_data(G: nd2, wt: nd1, w_off: ti.i32, H: nd3, lp: ti.i32, n: ti.i32, Gp: nd2, GpT: nd2, HprevT: nd2):
         """Gp (n, in) = (G (n, out) W) * [h_prev > 0] with h_prev = H[lp] (n, in) the previous
@@ -349,6 +355,7 @@ def _k_cpu_back_data(fin: int, fout: int, pb: int, ib: int):
 def _k_cpu_weight_grad(fin: int, fout: int, qb: int, rb: int, chunk: int):
     nqb, nrb = fout // qb, fin // rb
 
+    @launch.fast
     @ti.kernel
     def weight_grad(GT: nd2, AT: nd2, n: ti.i32, partial: nd3):
         """partial[c] (out, in) = sum over chunk c of G^T A, with GT (out, n) and AT (in, n)
@@ -373,6 +380,7 @@ def _k_cpu_weight_grad(fin: int, fout: int, qb: int, rb: int, chunk: int):
 
 @functools.lru_cache(maxsize=None)
 def _k_cpu_reduce(fin: int, fout: int):
+    @launch.fast
     @ti.kernel
     def reduce(partial: nd3, nch: ti.i32, GT: nd2, n: ti.i32, grads: nd1, w_off: ti.i32, b_off: ti.i32):
         """grads[W] += sum_c partial[c] (out, in); grads[b] += sum_j GT[o, j] (a contiguous row).
@@ -392,6 +400,7 @@ def _k_cpu_reduce(fin: int, fout: int):
 
 @functools.lru_cache(maxsize=None)
 def _k_cpu_grad_input(width: int):
+    @launch.fast
     @ti.kernel
     def grad_input(G0: nd2, wt: nd1, n: ti.i32, grad_x: nd2):
         """grad_x (n, 3) += G0 (n, W) W0[:, :3]; wt holds W0^T (5, W) at offset 0."""
@@ -416,6 +425,7 @@ def _k_cpu_grad_input(width: int):
 
 @functools.lru_cache(maxsize=None)
 def _k_gpu_dense(fin: int, fout: int, relu: bool):
+    @launch.fast
     @ti.kernel
     def dense(X: nd2, wt: nd1, w_off: ti.i32, b_off: ti.i32, n: ti.i32, C: nd2):
         """C (n, out) = act(X (n, in) W^T + b); wt holds W^T (in, out) (biases at their usual
@@ -432,6 +442,7 @@ def _k_gpu_dense(fin: int, fout: int, relu: bool):
 
 @functools.lru_cache(maxsize=None)
 def _k_gpu_back_data(fin: int, fout: int):
+    @launch.fast
     @ti.kernel
     def back_data(G: nd2, params: nd1, w_off: ti.i32, Hprev: nd2, n: ti.i32, Gp: nd2):
         """Gp (n, in) = (G (n, out) W) * [h_prev > 0]; W (out, in) read coalesced along in."""
@@ -446,6 +457,7 @@ def _k_gpu_back_data(fin: int, fout: int):
 
 @functools.lru_cache(maxsize=None)
 def _k_gpu_weight_grad(fin: int, fout: int, chunk: int):
+    @launch.fast
     @ti.kernel
     def weight_grad(G: nd2, A: nd2, n: ti.i32, partial: nd3, pbias: nd2):
         """partial[c, o, i] = sum over chunk c of G[j, o] A[j, i], one thread per (c, o, i):
@@ -468,6 +480,7 @@ def _k_gpu_weight_grad(fin: int, fout: int, chunk: int):
 
 @functools.lru_cache(maxsize=None)
 def _k_gpu_grad_input(width: int):
+    @launch.fast
     @ti.kernel
     def grad_input(G0: nd2, params: nd1, n: ti.i32, grad_x: nd2):
         """grad_x (n, 3) += G0 (n, W) W0[:, :3]; W0 (W, 5) at offset 0."""
