@@ -237,10 +237,11 @@ def test_segments_match_single_evaluations(ti64, kind):
 
 def test_grid_static_segments_reuse_their_cells_exactly(ti64):
     """forward_segments(static=True) on the grid field: the first call finds and stores each
-    segment's cell rows beside x, later calls reuse them; flows and warped points equal a plain
-    call's bit for bit, gradients to rounding (a range asked for in both directions at once is
-    one pass over its points, which sums the gradient in another order). A range asked for at
-    another time runs as a plain call."""
+    segment's cell rows beside x, later calls reuse them; flows, warped points and gradients
+    equal a plain call's to rounding (a range asked for in both directions at once is one pass
+    over its points with 6 parameters per corner, which the compiler may sum in another order
+    than the 3-parameter pass: Taichi allows reassociation). A range asked for at another time
+    runs as a plain call."""
     from taichi_flow import kernels
     from taichi_flow.units import time_feature
     field, obj = _grid_setup(4, 2)
@@ -260,10 +261,9 @@ def test_grid_static_segments_reuse_their_cells_exactly(ti64):
         field.finish_backward()
         return out.to_numpy(), W.to_numpy(), field.grads.to_numpy()
 
-    def same(got, want):
-        np.testing.assert_array_equal(got[0], want[0])
-        np.testing.assert_array_equal(got[1], want[1])
-        np.testing.assert_allclose(got[2], want[2], rtol=1e-13, atol=1e-15 * np.abs(want[2]).max())
+    def same(got, want):  # float64: to ~10 ulp
+        for a, b in zip(got, want):
+            np.testing.assert_allclose(a, b, rtol=1e-14, atol=1e-15 * np.abs(b).max())
 
     want = run(False)
     assert np.abs(want[0]).max() > 1e-3 and np.abs(want[2]).max() > 1e-6

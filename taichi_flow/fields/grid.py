@@ -156,9 +156,16 @@ def _cell_sum(r, f, ws, cellv: ti.template(), params: ti.template(), dofs, K: ti
         a0, a1, a2 = c & 1, (c >> 1) & 1, (c >> 2) & 1
         wt = (f[0] if a0 else 1.0 - f[0]) * (f[1] if a1 else 1.0 - f[1]) * (f[2] if a2 else 1.0 - f[2])
         v = cellv[r, c]
-        if v >= 0:
-            p = v * 6 + dofs
-            acc += wt * ti.Vector([params[p + k] for k in ti.static(range(K))])
+        if ti.static(K == 3):
+            # branch-free: a missing corner reads vertex 0 with weight 0. The branch, unpredictable
+            # where cells lose corners, made the rollouts' and the cycle's forward 15-30 % slower;
+            # the static pass (K = 6) measured faster with it (BENCHMARKS.md, fifth session)
+            p = ti.max(v, 0) * 6 + dofs
+            acc += (wt * ti.cast(v >= 0, float)) * ti.Vector([params[p + k] for k in ti.static(range(K))])
+        else:
+            if v >= 0:
+                p = v * 6 + dofs
+                acc += wt * ti.Vector([params[p + k] for k in ti.static(range(K))])
     return ws * acc
 
 
