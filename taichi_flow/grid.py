@@ -434,9 +434,10 @@ def _chamfer_batch(x: ti.types.ndarray(ndim=2),  # (R, 3) real: rows of the warp
     counting sort, for CUDA), grad's rows zeroed when ``zero_grad``, then one parallel loop runs
     all the searches. Returns (sum_s L_s, sum_s tag_s L_s)."""
     if ti.static(serial):
-        ti.loop_config(serialize=True)
-        for _ in range(1):
-            for s in range(S):
+        # each pair's grid (its own rows and buckets) in one serial pass, the pairs spread over
+        # the CPU threads (one task per pair: kernels.CPU_TASK_ITEMS)
+        for s, lane in ti.ndrange(S, kernels.CPU_TASK_ITEMS):
+            if lane == 0:
                 x_off, nx = seg[s, 0], seg[s, 1]
                 nb = 1 << (64 - seg[s, 6])
                 _build_serial(x, x_spts, x_sidx, x_pbucket, x_prank, x_count, x_start, nx, nb, seg[s, 6], inv_h,
