@@ -1,6 +1,7 @@
 """Taichi's per-launch cost on the Python side: an empty CPU kernel with one ndarray argument,
 with 16 ndarrays and 8 scalars, and with template arguments (a finding of the fourth session:
-~20 µs a launch plus ~4.5 µs per ndarray argument here, ~1 ms of a grid step's 16 launches).
+~20 µs a launch plus ~4.5 µs per ndarray argument here, ~1 ms of a grid step's 16 launches),
+and the same kernels launched through ``taichi_flow.launch.fast`` (the fifth session's).
 
   python benchmarks/launch_overhead.py [--launches N]
 
@@ -22,7 +23,7 @@ def main() -> None:
 
     import taichi as ti
 
-    from taichi_flow import kernels, runtime
+    from taichi_flow import kernels, launch, runtime
     runtime.init("cpu", 32)
     arrs = [kernels.ndarray((10, 3)) for _ in range(16)]
     nd = ti.types.ndarray(ndim=2)
@@ -41,9 +42,14 @@ def main() -> None:
     def templated(a0: nd, t: ti.template(), u: ti.template()):
         a0[0, 0] = 1.0
 
+    fone, fsixteen, ftemplated = launch.fast(one), launch.fast(sixteen), launch.fast(templated)
     variants = {"1_ndarray": lambda: one(arrs[0]),
                 "16_ndarrays_8_scalars": lambda: sixteen(*arrs, 1, 2, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0),
-                "1_ndarray_2_templates": lambda: templated(arrs[0], True, False)}
+                "1_ndarray_2_templates": lambda: templated(arrs[0], True, False),
+                # the same kernels through taichi_flow.launch.fast (what taichi_flow's kernels use)
+                "fast_1_ndarray": lambda: fone(arrs[0]),
+                "fast_16_ndarrays_8_scalars": lambda: fsixteen(*arrs, 1, 2, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0),
+                "fast_1_ndarray_2_templates": lambda: ftemplated(arrs[0], True, False)}
     out = {}
     for name, fn in variants.items():
         fn()
