@@ -429,13 +429,13 @@ def _chamfer_batch(x: ti.types.ndarray(ndim=2),  # (R, 3) real: rows of the warp
                    with_grad: ti.template(), zero_grad: ti.template(), s1: ti.template(),
                    serial: ti.template(), with_nn: ti.template()) -> ti.types.vector(2, ti.f64):
     """S truncated Chamfers L_s = D(X_s -> Y_s) + D(Y_s -> X_s) in one launch (``_chamfer`` for
-    each pair; the Y_s are clouds of a ``PointStack``): every X_s's grid is built first (one
-    serial pass when ``serial``, the CPU's choice for small batches; else a segmented parallel
-    counting sort, for CUDA), grad's rows zeroed when ``zero_grad``, then one parallel loop runs
-    all the searches. Returns (sum_s L_s, sum_s tag_s L_s)."""
+    each pair; the Y_s are clouds of a ``PointStack``): every X_s's grid is built first (with
+    ``serial``, the CPU's choice for small batches, one serial pass per pair, the pairs spread
+    over the threads; else a segmented parallel counting sort, for CUDA), grad's rows zeroed
+    when ``zero_grad``, then one parallel loop runs all the searches. Returns (sum_s L_s,
+    sum_s tag_s L_s)."""
     if ti.static(serial):
-        # each pair's grid (its own rows and buckets) in one serial pass, the pairs spread over
-        # the CPU threads (one task per pair: kernels.CPU_TASK_ITEMS)
+        # one task per pair (kernels.CPU_TASK_ITEMS): its own rows and buckets
         for s, lane in ti.ndrange(S, kernels.CPU_TASK_ITEMS):
             if lane == 0:
                 x_off, nx = seg[s, 0], seg[s, 1]

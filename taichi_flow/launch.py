@@ -82,7 +82,7 @@ class FastKernel:
             if k == _T:
                 key.append(a)
             elif k == _N:
-                if type(a) is not _Ndarray and not isinstance(a, _Ndarray) or a.grad is not None:
+                if not isinstance(a, _Ndarray) or a.grad is not None:
                     return None
                 key.append((a.dtype, len(a.shape)))
             elif k == _I:
@@ -116,8 +116,7 @@ class FastKernel:
                 self._compiled = compiled
             ret = self.kernel(*args)  # Taichi's path: compiles and checks every argument
             key = self._prim.ensure_compiled(*args)
-            self._compiled = self._prim.compiled_kernels
-            self._cache[sig] = (key, self._compiled[key])
+            self._cache[sig] = (key, compiled[key])
             return ret
         ctx = entry[1].make_launch_context()
         slot = 0
