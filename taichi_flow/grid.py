@@ -781,6 +781,7 @@ class ChamferBatch:
         self.tau = stack.radius2
         self._rows = 0
         self._buckets = 0
+        self._blocks = 0
         self._dummy_grad = ti.ndarray(runtime.real(), (1, 3))
         self._dummy_nn = ti.ndarray(ti.i32, (1,))
 
@@ -790,6 +791,7 @@ class ChamferBatch:
         segw = np.zeros((max(len(pairs), 1), 2))
         qcum = np.zeros((max(len(pairs), 1) + 1, 2), np.int64)
         b = rows = 0
+        blocks = [0]  # cumulative 64-bucket blocks of the pairs' warped grids
         for s, (x_off, nx, cloud, w, tag) in enumerate(pairs):
             if not 0 <= cloud < len(st):
                 raise IndexError(f"ChamferBatch.table: target cloud {cloud} outside 0..{len(st) - 1}")
@@ -799,12 +801,12 @@ class ChamferBatch:
             segw[s] = (w, tag)
             qcum[s + 1] = qcum[s] + (nx, st.sizes[cloud])
             b += nb + 1
+            blocks.append(blocks[-1] + nb // 64)
             rows = max(rows, x_off + nx)
         spans = sorted((int(p[0]), int(p[0]) + int(p[1])) for p in pairs if p[1] > 0)
         if any(a[1] > b_[0] for a, b_ in zip(spans, spans[1:])):
             raise ValueError("ChamferBatch.table: the warped clouds of one batch share rows")
-        nbs = [1 << (64 - int(seg[s_, 6])) for s_ in range(len(pairs))]
-        bcum = np.concatenate([[0], np.cumsum([nb // 64 for nb in nbs])]).astype(np.int64)[:, None]
+        bcum = np.array(blocks, np.int64)[:, None]
         t = {"S": len(pairs), "rows": rows, "buckets": b, "blocks": int(bcum[-1, 0]), "points": int(qcum[-1, 0]),
              "seg": kernels.from_numpy(seg.astype(np.int32), ti.i32), "segw": kernels.from_numpy(segw),
              "qcum": kernels.from_numpy(qcum.astype(np.int32), ti.i32),
@@ -812,7 +814,7 @@ class ChamferBatch:
         return t
 
     def _reserve(self, rows: int, buckets: int, blocks: int = 1) -> None:
-        if blocks > getattr(self, "_blocks", 0):
+        if blocks > self._blocks:
             self.x_bsum = ti.ndarray(ti.i32, (_next_pow2(max(blocks, 1)),))
             self._blocks = int(self.x_bsum.shape[0])
         if rows > self._rows:

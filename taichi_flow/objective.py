@@ -148,8 +148,8 @@ class Objective:
         for n in self.sizes:
             self.foff.append(self.foff[-1] + n)
         clouds = [p.to_numpy() if isinstance(p, ti.Ndarray) else np.asarray(p) for p in self.frames]
-        self.allP = kernels.from_numpy(np.concatenate(clouds) if self.foff[-1] else np.zeros((1, 3)))
         self.stack = PointStack(clouds, radius2=self.cfg.tau)
+        self.allP = self.stack.points  # the frames stacked in their own order
         self.chamfer = ChamferBatch(self.stack)
         self._bufs: dict = {}
         self._plans: dict = {}
