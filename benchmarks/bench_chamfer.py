@@ -83,9 +83,9 @@ def main(argv=None) -> dict:
         import taichi as ti
         from scipy.spatial import cKDTree
 
-        from taichi_flow import runtime
-        from taichi_flow import grid as grid_mod
-        from taichi_flow.grid import PointGrid, truncated_chamfer
+        from taichi_flow.engine import runtime
+        from taichi_flow.engine import chamfer as grid_mod
+        from taichi_flow.engine.chamfer import PointGrid, truncated_chamfer
 
         info = runtime.init(arch=args.arch, fp=args.fp)
     finally:

@@ -39,9 +39,9 @@ def stdout_to_stderr():
 with stdout_to_stderr():
     import taichi as ti
 
-    from taichi_flow import kernels, runtime
-    from taichi_flow.fields import mlp
-    from taichi_flow.fields.mlp import MLPField
+    from taichi_flow.engine import kernels, runtime
+    from taichi_flow.engine.fields import mlp
+    from taichi_flow.engine.fields.mlp import MLPField
 
 
 def best_time(fn, reps, cpu=False):

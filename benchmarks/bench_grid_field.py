@@ -41,10 +41,10 @@ class _Stepper:
     """One field's objective and optimiser, stepping as the fit loop steps."""
 
     def __init__(self, field_config, frames_np, lr):
-        from taichi_flow import kernels
-        from taichi_flow.fields import make_field
-        from taichi_flow.objective import Objective
-        from taichi_flow.optim import Adam
+        from taichi_flow.engine import kernels
+        from taichi_flow.engine.fields import make_field
+        from taichi_flow.engine.objective import Objective
+        from taichi_flow.engine.optim import Adam
         self.field = make_field(field_config, seed=0, frames=frames_np)
         self.obj = Objective(self.field, [kernels.from_numpy(p) for p in frames_np])
         self.opt = Adam(self.field.params, self.field.grads, lr=lr)
@@ -108,7 +108,7 @@ def per_step_ms(configs, frames_np, rounds, lrs, runs=(3, 1)):
 
 def epe_curve(seq, rec, gt_cache, fit_kwargs, steps, eval_every):
     """[(fit seconds excluding evaluation, step, dynamic EPE)] over a fit of ``steps`` steps."""
-    from taichi_flow.fit_loop import FitConfig, fit
+    from taichi_flow.engine.fit_loop import FitConfig, fit
     from taichi_flow.units import Units
     curve = []
     clock = {"t0": time.perf_counter(), "eval": 0.0}
@@ -146,8 +146,8 @@ def main():
     a = ap.parse_args()
 
     import capture
-    from taichi_flow import runtime
-    from taichi_flow.fit_loop import cap_points, model_frames
+    from taichi_flow.engine import runtime
+    from taichi_flow.engine.fit_loop import cap_points, model_frames
     from taichi_flow.units import Units
     rec = a.recording
     if rec is None:

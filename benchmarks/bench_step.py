@@ -51,10 +51,10 @@ def mlp_flops_per_point(depth=8, width=128):
 
 
 def bench_taichi(P, arch, steps, depth, warmup=2, threads=None):
-    from taichi_flow import kernels, runtime
-    from taichi_flow.fields import make_field
-    from taichi_flow.objective import Objective
-    from taichi_flow.optim import Adam
+    from taichi_flow.engine import kernels, runtime
+    from taichi_flow.engine.fields import make_field
+    from taichi_flow.engine.objective import Objective
+    from taichi_flow.engine.optim import Adam
     rt = runtime.init(arch, 32, threads=threads)
     field = make_field({"kind": "mlp", "depth": depth, "width": 128}, seed=0)
     frames = [kernels.from_numpy(p.astype(np.float64) * 35.0) for p in P]

@@ -73,9 +73,9 @@ def evaluate(field, units, P, F, N, dyn_thresh=0.002):
 
 
 def run_ours(P, pixels, F, variant, max_seconds, eval_every, depth, arch, seed=0, min_steps=0):
-    from taichi_flow import runtime
-    from taichi_flow.fit_loop import FitConfig, fit
-    from taichi_flow.sequence import Sequence
+    from taichi_flow.engine import runtime
+    from taichi_flow.engine.fit_loop import FitConfig, fit
+    from capture.sequence import Sequence
     from taichi_flow.units import Units
     runtime.init(arch, 32)
     N = len(P)
@@ -93,7 +93,7 @@ def run_ours(P, pixels, F, variant, max_seconds, eval_every, depth, arch, seed=0
             print(json.dumps({"ours": variant, **log[-1]}), flush=True)
         return step >= min_steps and time.perf_counter() - start >= (max_seconds or 0)
 
-    from taichi_flow.fields import make_field
+    from taichi_flow.engine.fields import make_field
     init = make_field(cfg.field_config(), seed=seed, frames=[units.to_model(p) for p in P])
     log.append(dict(step=0, seconds=0.0, **evaluate(init, units, P, F, N)))
     # compile the kernels first (Taichi JIT; cached on disk afterwards): timed separately

@@ -51,12 +51,12 @@ def main():
     if not sys.platform.startswith("linux") or shutil.which("objdump") is None:
         sys.exit("jit_fma_check: needs Linux (/proc/self/maps) and objdump (binutils)")
     import taichi as ti
-    from taichi_flow import runtime
+    from taichi_flow.engine import runtime
     with stdout_to_stderr():
         runtime.init("cpu", 32)
-    from taichi_flow.fields import mlp  # the kernels it compiles are the MLP's own
+    from taichi_flow.engine.fields import mlp  # the kernels it compiles are the MLP's own
     field = mlp.MLPField(depth=3, width=128, seed=0, layout="cpu")
-    from taichi_flow import kernels
+    from taichi_flow.engine import kernels
     x = kernels.from_numpy(np.random.default_rng(0).normal(size=(4096, 3)).astype(np.float32))
     out = kernels.ndarray((4096, 3))
     h = field.forward(x, 0.0, 1.0, out)

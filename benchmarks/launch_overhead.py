@@ -23,7 +23,7 @@ def main() -> None:
 
     import taichi as ti
 
-    from taichi_flow import kernels, launch, runtime
+    from taichi_flow.engine import kernels, launch, runtime
     runtime.init("cpu", 32)
     arrs = [kernels.ndarray((10, 3)) for _ in range(16)]
     nd = ti.types.ndarray(ndim=2)

@@ -30,11 +30,11 @@ def main():
     import numpy as np
     import taichi as ti
     import capture
-    from taichi_flow import kernels, runtime
-    from taichi_flow.fields import make_field
-    from taichi_flow.fit_loop import cap_points, model_frames
-    from taichi_flow.objective import Objective
-    from taichi_flow.optim import Adam
+    from taichi_flow.engine import kernels, runtime
+    from taichi_flow.engine.fields import make_field
+    from taichi_flow.engine.fit_loop import cap_points, model_frames
+    from taichi_flow.engine.objective import Objective
+    from taichi_flow.engine.optim import Adam
     from taichi_flow.units import Units
     runtime.init("cpu", 32)
     seq = cap_points(capture.open(a.recording).to_sequence(), a.points, 0)

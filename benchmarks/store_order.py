@@ -32,8 +32,8 @@ def main() -> None:
 
     import taichi as ti
 
-    from taichi_flow import kernels, runtime
-    from taichi_flow.optim import _adam_step
+    from taichi_flow.engine import kernels, runtime
+    from taichi_flow.engine.optim import _adam_step
     runtime.init("cpu", 32)
     n = a.values - a.values % 6
     rng = np.random.default_rng(0)

@@ -25,8 +25,8 @@ def child() -> dict:
     sys.path.insert(0, os.path.join(HERE, ".."))
     import numpy as np
     import taichi as ti
-    from taichi_flow import runtime
-    from taichi_flow._calibrate import busy_loop as comp  # the pinning's own compute loop
+    from taichi_flow.engine import runtime
+    from taichi_flow.engine._calibrate import busy_loop as comp  # the pinning's own compute loop
     info = runtime.init("cpu", 32)
 
     @ti.kernel

@@ -3,7 +3,7 @@
 ``capture.open(path)`` detects a recording's layout (Open3D folder, TUM RGB-D, RealSense .bag,
 Azure Kinect .mkv, a folder of point-cloud frames, an Argoverse 2 log) and returns a lazy
 ``Recording``; ``Recording.to_sequence(**preprocessing)`` makes the ``taichi_flow.Sequence``
-that a field is fitted to. Submodules: ``intrinsics``, ``backproject``, ``preprocess``,
+that a field is fitted to. Submodules: ``intrinsics``, ``geometry``, ``preprocess``,
 ``layouts``, ``record`` (RealSense capture), ``synthetic`` (a tabletop renderer with exact ground
 truth, imported on first use), ``argoverse``.
 """
@@ -11,7 +11,8 @@ from __future__ import annotations
 
 import importlib
 
-from .backproject import backproject_depth  # noqa: F401
+from .geometry import backproject_depth  # noqa: F401
+from .sequence import Sequence, SequenceError  # noqa: F401
 from .errors import CaptureError, FrameError, IntrinsicsError, LayoutError, NoDeviceError  # noqa: F401
 from .intrinsics import TUM_DEFAULT, Intrinsics, load_intrinsics  # noqa: F401
 from .recording import Frame, Recording  # noqa: F401

@@ -24,6 +24,7 @@ import re
 import numpy as np
 
 from .errors import CaptureError, LayoutError
+from .geometry import rigid_transform
 from .recording import Frame, Recording
 
 AV2_FPS = 10.0
@@ -55,11 +56,6 @@ def quat_to_matrix(qw, qx, qy, qz) -> np.ndarray:
         np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
         np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
         np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1)], -2)
-
-
-def transform(T: np.ndarray, p: np.ndarray) -> np.ndarray:
-    """Apply a (4, 4) rigid transform to (N, 3) points -> (N, 3) float64."""
-    return np.asarray(p, np.float64) @ T[:3, :3].T + T[:3, 3]
 
 
 def reference_frame(num_frames: int) -> int:
@@ -228,7 +224,7 @@ class AV2Recording(Recording):
         p = self[i].points if points is None else points
         keep = np.ones(len(p), bool) if range_crop is None else in_range(p, range_crop)
         if remove_ground:
-            keep &= ~self.ground.is_ground(transform(self.poses[i], p), ground_threshold)
+            keep &= ~self.ground.is_ground(rigid_transform(self.poses[i], p), ground_threshold)
         return keep
 
     def to_sequence(self, *, remove_ground=True, ground_threshold=GROUND_THRESHOLD, range_crop=RANGE_CROP,
@@ -243,7 +239,7 @@ class AV2Recording(Recording):
         ``point_data["keep_index"]``: int64 indices of the kept points into the raw sweep.
         max_points: an optional seeded random cap per frame (the authors do not subsample AV2).
         """
-        from taichi_flow.sequence import Sequence
+        from .sequence import Sequence
         T = len(self)
         r = reference_frame(T)
         to_common = np.linalg.inv(self.poses[r]) @ self.poses  # (T, 4, 4) ego_i -> ego_r
@@ -257,7 +253,7 @@ class AV2Recording(Recording):
             if len(k) == 0:
                 raise CaptureError(f"{self._files[i]}: no point left after ground removal and range crop")
             q = p[k]
-            points.append(transform(to_common[i], q).astype(np.float32) if common_frame else q)
+            points.append(rigid_transform(to_common[i], q).astype(np.float32) if common_frame else q)
             keep_idx.append(k.astype(np.int64))
         meta = {"fps": AV2_FPS, "kind": "av2", "reference_frame": int(r), "preset": "lidar", "log_id": self.log_id,
                 "common_frame": bool(common_frame), "timestamps_ns": [int(t) for t in self.timestamps_ns],

@@ -76,7 +76,7 @@ class Intrinsics:
 
     def save(self, path) -> None:
         """Write the Open3D JSON atomically."""
-        from taichi_flow.sequence import atomic_write_text
+        from .files import atomic_write_text
         atomic_write_text(os.fspath(path), self.to_json() + "\n")
 
     def to_open3d(self):

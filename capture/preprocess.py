@@ -20,7 +20,7 @@ import warnings
 
 import numpy as np
 
-from .backproject import backproject_depth
+from .geometry import backproject_depth
 from .errors import CaptureError, IntrinsicsError
 
 _AUTO = object()  # depth_range default: (0.1, 1.6) m for RGB-D, off for point clouds
@@ -193,7 +193,7 @@ def build_sequence(rec, **options):
     Options are those of ``Preprocessing``. Sequence.meta gets {"fps", "depth_scale", "kind",
     "preprocessing", "frame_indices" (the recording frames kept), "start_time"}.
     """
-    from taichi_flow.sequence import Sequence
+    from .sequence import Sequence
 
     try:
         pre = Preprocessing(rec.path, rec.is_rgbd, **options)

@@ -666,7 +666,7 @@ def render(out, *, frames=30, fps=15.0, width=640, height=480, seed=0, noise=1.0
                 shutil.rmtree(out)
             else:
                 os.remove(out)
-        from taichi_flow.sequence import default_mode
+        from .files import default_mode
         default_mode(tmp, directory=True)
         os.rename(tmp, out)
     except BaseException:

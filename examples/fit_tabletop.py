@@ -11,7 +11,7 @@ import argparse
 import capture
 import taichi_flow
 from taichi_flow import pipeline
-from taichi_flow.fit_loop import FitConfig, fit
+from taichi_flow.engine.fit_loop import FitConfig, fit
 
 ap = argparse.ArgumentParser()
 ap.add_argument("recording")

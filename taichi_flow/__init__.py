@@ -1,15 +1,15 @@
 """taichi-flow: EulerFlow scene flow and long-horizon point tracks, fitted in Taichi.
 
-Nothing here calls ``ti.init``: call ``taichi_flow.runtime.init()`` (or let ``fit`` do it).
+Nothing here calls ``ti.init``: call ``taichi_flow.engine.runtime.init()`` (or let ``fit`` do it).
 """
-from .sequence import Sequence, SequenceError  # noqa: F401
+from capture.sequence import Sequence, SequenceError  # noqa: F401
 
 __version__ = "0.1.0"
 
 
 def fit(sequence, config=None):
-    """Fit an EulerFlow field to a Sequence -> FitResult. See ``taichi_flow.fit_loop``."""
-    from .fit_loop import fit as _fit
+    """Fit an EulerFlow field to a Sequence -> FitResult. See ``taichi_flow.engine.fit_loop``."""
+    from .engine.fit_loop import fit as _fit
     return _fit(sequence, config)
 
 
@@ -21,6 +21,6 @@ def load_run(path):
 
 def __getattr__(name):
     if name in ("FitConfig", "FitResult"):
-        from . import fit_loop
+        from .engine import fit_loop
         return getattr(fit_loop, name)
     raise AttributeError(name)

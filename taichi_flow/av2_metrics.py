@@ -17,6 +17,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from capture.geometry import rigid_transform
+
 from .metrics import (RELATIVE_RELAXED, RELATIVE_STRICT, _mean, accuracy, bucket_edges, bucketed_epe,
                       threeway_epe)
 
@@ -58,10 +60,6 @@ def metaclass_ids(classes: np.ndarray) -> np.ndarray:
         for n in members:
             lut[CLASS_INDEX[n]] = META_ID[meta]
     return lut[np.asarray(classes, np.int64)]
-
-
-def _apply(T: np.ndarray, p: np.ndarray) -> np.ndarray:
-    return np.asarray(p, np.float64) @ T[:3, :3].T + T[:3, 3]
 
 
 def _in_box(p: np.ndarray, box) -> np.ndarray:
@@ -107,7 +105,7 @@ def score_av2(pred_flow: np.ndarray, labels: dict, points0: np.ndarray | None = 
 
     # ---- challenge metrics (ego-motion compensated, region in ego1) ----
     E = np.asarray(labels["ego_motion"], np.float64).reshape(4, 4)  # ego1_SE3_ego0
-    p1 = _apply(E, p0)
+    p1 = rigid_transform(E, p0)
     ego = p1 - p0  # (N, 3) the flow a static point has in the label convention
     mc = base & _in_box(p1, GLOBAL_CROP) & (np.max(np.abs(p1[:, :2]), axis=1) < challenge_range)
     e_c = np.linalg.norm((pred[mc] - ego[mc]) - (gt[mc] - ego[mc]), axis=1)
@@ -154,7 +152,7 @@ def ego_flow_to_label_convention(flow, points0, ego_to_common=None, *, axes: str
     if E.ndim != 3 or E.shape[0] < 2 or E.shape[1:] != (4, 4):
         raise ValueError(f"ego_to_common must be (T >= 2, 4, 4), got {E.shape}")
     f_c = f if axes == "common" else f @ E[0, :3, :3].T
-    return (_apply(np.linalg.inv(E[1]), _apply(E[0], p0) + f_c) - p0).astype(np.float32)
+    return (rigid_transform(np.linalg.inv(E[1]), rigid_transform(E[0], p0) + f_c) - p0).astype(np.float32)
 
 
 def run_flow_to_label_convention(run, labels: dict, *, keep_index=None, crop=GLOBAL_CROP) -> np.ndarray:
@@ -167,7 +165,7 @@ def run_flow_to_label_convention(run, labels: dict, *, keep_index=None, crop=GLO
     ``meta["ego_to_common"]`` when its points are in the common frame, else raw ego frames.
     keep_index: the Sequence's ``point_data["keep_index"][0]``, checked against the labels.
     """
-    from capture.argoverse import in_range, transform
+    from capture.argoverse import in_range
     from .query import flow_at
     seq = run.sequence
     if int(seq.meta.get("frame_offset", 0)) != 0:
@@ -182,7 +180,7 @@ def run_flow_to_label_convention(run, labels: dict, *, keep_index=None, crop=GLO
                              f"labelled sweep of {N} points; was the run fitted on this log?")
     q = in_range(p0, crop) if crop is not None else np.ones(N, bool)
     E_lab = np.asarray(labels["ego_motion"], np.float64).reshape(4, 4)
-    out = (transform(E_lab, p0) - p0).astype(np.float32)  # static flow everywhere first
+    out = (rigid_transform(E_lab, p0) - p0).astype(np.float32)  # static flow everywhere first
     T = run.num_frames
     if run.poses is not None:
         E = np.asarray(run.poses, np.float64)
@@ -190,7 +188,7 @@ def run_flow_to_label_convention(run, labels: dict, *, keep_index=None, crop=GLO
         out[q] = ego_flow_to_label_convention(f, p0[q], E, axes="ego")
     elif seq.meta.get("common_frame") and "ego_to_common" in seq.meta:
         E = np.asarray(seq.meta["ego_to_common"], np.float64)
-        f = flow_at(run.field, run.units, T, 0, transform(E[0], p0[q]))  # common axes
+        f = flow_at(run.field, run.units, T, 0, rigid_transform(E[0], p0[q]))  # common axes
         out[q] = ego_flow_to_label_convention(f, p0[q], E, axes="common")
     else:
         out[q] = flow_at(run.field, run.units, T, 0, p0[q])

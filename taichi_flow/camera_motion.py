@@ -7,6 +7,8 @@ poses given to the fit) should therefore report flow_i(x) = T_{i+1}^-1 T_i x - x
 """
 import numpy as np
 
+from capture.geometry import rigid_transform
+
 from .query import flow_at
 
 
@@ -20,7 +22,7 @@ def camera_motion_flow(poses: np.ndarray, i: int, points_m: np.ndarray, j: int |
     j = i + 1 if j is None else j
     T = relative_pose(np.asarray(poses, np.float64), i, j)
     p = np.asarray(points_m, np.float64)
-    return p @ T[:3, :3].T + T[:3, 3] - p
+    return rigid_transform(T, p) - p
 
 
 def score_camera_motion(run, poses: np.ndarray) -> dict:

@@ -25,8 +25,8 @@ class UserError(Exception):
 
 def _user_errors():
     """Exception types that mean bad input rather than a bug."""
-    from taichi_flow.sequence import SequenceError
-    from taichi_flow.fit_loop import FitError
+    from capture.sequence import SequenceError
+    from taichi_flow.engine.fit_loop import FitError
     from taichi_flow.run import RunError
     types = [SequenceError, FitError, RunError, UserError, FileNotFoundError, FileExistsError]
     try:
@@ -59,8 +59,8 @@ def _max_points(a):
 
 
 def _fit_config(a):
-    from taichi_flow.fit_loop import FitConfig
-    from taichi_flow.objective import ObjectiveConfig
+    from taichi_flow.engine.fit_loop import FitConfig
+    from taichi_flow.engine.objective import ObjectiveConfig
     obj = ObjectiveConfig(cycle_weight=a.cycle_weight, advance_time=a.advance_time, rollout=a.rollout, window=a.window)
     opts = {}
     for kv in a.field_option or []:
@@ -78,12 +78,12 @@ def _fit_config(a):
 
 
 def cmd_fit(a):
-    import taichi_flow
+    from taichi_flow.run import load_run
     from taichi_flow import pipeline
     cfg = _fit_config(a)
     seq, rec = pipeline.open_input(a.input, preset=a.preset, voxel_size=a.voxel, seed=a.seed,
                                    remove_plane=a.remove_plane, depth_range=a.depth_range)
-    from taichi_flow.fit_loop import fit
+    from taichi_flow.engine.fit_loop import fit
     res = fit(seq, cfg, out=a.out, resume=a.resume)
     print(f"fit: {res.steps} steps in {res.seconds:.1f} s ({res.history['seconds_per_step']:.3f} s/step) on "
           f"{res.arch}; stopped by {res.stop_reason}; best epoch {res.best_epoch} (cost {res.best_cost:.5f})")
@@ -91,7 +91,7 @@ def cmd_fit(a):
         print(f"taichi-flow: warning: {res.history.get('error')}", file=sys.stderr)
     if a.no_results:
         return
-    run = taichi_flow.load_run(a.out)
+    run = load_run(a.out)
     from taichi_flow.metrics import format_table
     gt_path = a.gt or (rec.path if rec is not None and getattr(rec, "has_gt", False) else None)
     written, metrics = pipeline.write_results(run, rec, full_res=a.full_res, rrd=not a.no_rrd, gt_path=gt_path)
@@ -101,9 +101,9 @@ def cmd_fit(a):
 
 
 def _open_run_and_recording(path):
-    import taichi_flow
+    from taichi_flow.run import load_run
     import capture
-    run = taichi_flow.load_run(path)
+    run = load_run(path)
     rec = None
     if run.recording_path:
         try:

@@ -19,11 +19,12 @@ def run_demo(out: str = "runs/demo", seconds: float = 150.0, arch: str = "auto",
              quiet: bool = False, overwrite: bool = False) -> dict:
     import capture
     from capture import synthetic
-    import taichi_flow
-    from taichi_flow import pipeline, runtime
+    from taichi_flow.run import load_run
+    from taichi_flow import pipeline
+    from taichi_flow.engine import runtime
     from taichi_flow.evaluate import evaluate_run
-    from taichi_flow.fields import make_field
-    from taichi_flow.fit_loop import FitConfig, FitError, fit
+    from taichi_flow.engine.fields import make_field
+    from taichi_flow.engine.fit_loop import FitConfig, FitError, fit
     from taichi_flow.metrics import format_table
 
     t0 = time.perf_counter()
@@ -52,7 +53,7 @@ def run_demo(out: str = "runs/demo", seconds: float = 150.0, arch: str = "auto",
     res = fit(seq, cfg, out=out)
     say(f"      {res.steps} steps, {res.history['seconds_per_step']:.3f} s/step, stopped by {res.stop_reason}")
     say("[3/4] flow, tracks, metrics, Rerun recording")
-    run = taichi_flow.load_run(out)
+    run = load_run(out)
     written, metrics = pipeline.write_results(run, rec, gt_path=rec.path)
     untrained_run = _untrained(run, make_field, cfg)
     base = evaluate_run(untrained_run, rec_path, with_tracks=True)

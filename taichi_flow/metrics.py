@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .sequence import atomic_write_text
+from capture.files import atomic_write_text
 
 PRESETS = {
     # thresholds in metres; dynamic_speed in m/s; bucket_width in m/frame

@@ -7,7 +7,7 @@ import os
 
 import numpy as np
 
-from .sequence import atomic_write_text
+from capture.files import atomic_write_text
 
 
 def open_input(path: str, *, preset: str = "tabletop", max_points=None, voxel_size=None, seed=0,
@@ -15,7 +15,7 @@ def open_input(path: str, *, preset: str = "tabletop", max_points=None, voxel_si
     """A recording folder/file (any layout capture.open reads) or a Sequence .npz ->
     (Sequence, Recording or None)."""
     import capture
-    from .sequence import Sequence
+    from capture.sequence import Sequence
     if os.path.isfile(path) and path.endswith(".npz"):
         try:
             return Sequence.load(path), None

@@ -17,7 +17,8 @@ import numbers
 
 import numpy as np
 
-from .sequence import atomic_savez
+from capture.files import atomic_savez
+from capture.geometry import backproject_depth, check_depth_K, inverse_rotate, rigid_transform, valid_depth_mask
 from .units import Units, time_feature
 
 
@@ -63,26 +64,6 @@ def _check_direction(direction) -> float:
     return float(direction)
 
 
-# ---- frames ----------------------------------------------------------------------------
-def to_common(points_m: np.ndarray, pose) -> np.ndarray:
-    """(N, 3) frame coordinates -> common frame: R p + t (identity when pose is None)."""
-    if pose is None:
-        return points_m
-    return points_m @ pose[:3, :3].T + pose[:3, 3]
-
-
-def from_common(points_c: np.ndarray, pose) -> np.ndarray:
-    """(N, 3) common frame -> frame coordinates: R^T (c - t)."""
-    if pose is None:
-        return points_c
-    return (points_c - pose[:3, 3]) @ pose[:3, :3]
-
-
-def vector_from_common(v_c: np.ndarray, pose) -> np.ndarray:
-    """(N, 3) common-frame displacement -> frame axes: R^T v."""
-    return v_c if pose is None else v_c @ pose[:3, :3]
-
-
 # ---- flow at points ----------------------------------------------------------------------
 def flow_at(field, units: Units, num_frames: int, frame, points_m, *, direction=+1, poses=None) -> np.ndarray:
     """Flow of frame ``frame``'s points over one frame interval.
@@ -99,10 +80,10 @@ def flow_at(field, units: Units, num_frames: int, frame, points_m, *, direction=
     pose = None if P is None else P[int(f)]
     if len(p) == 0:
         return np.zeros((0, 3), np.float32)
-    x = units.to_model(to_common(p, pose))  # (N, 3) model units, common frame
+    x = units.to_model(rigid_transform(pose, p))  # (N, 3) model units, common frame
     f_model = field.evaluate(x, time_feature(f, num_frames), d)
     f_c = units.flow_to_metres(f_model)  # (N, 3) metres, common frame axes
-    return vector_from_common(f_c, pose).astype(np.float32)
+    return inverse_rotate(pose, f_c).astype(np.float32)
 
 
 def _sequence_poses(sequence, poses):
@@ -146,36 +127,6 @@ def sequence_flow(field, units: Units, sequence, *, poses=None, depths=None, dep
 
 
 # ---- flow images -------------------------------------------------------------------------
-def backproject(depth_m, K, mask=None):
-    """Valid pixels of a depth image -> (points (N, 3) float32 m, pixels (N, 2) int32 (row, col)).
-
-    The front end's definition of a pixel's 3-D point (``capture.backproject``), imported here
-    lazily because ``capture`` itself imports ``taichi_flow``.
-    """
-    from capture.backproject import backproject_depth
-    return backproject_depth(depth_m, K, mask=mask)
-
-
-def check_depth_K(depth_m, K):
-    depth = np.asarray(depth_m)
-    if depth.ndim != 2:
-        raise ValueError(f"depth must be an (H, W) image in metres, got shape {depth.shape}")
-    Km = np.asarray(K, np.float64)
-    if Km.shape != (3, 3) or not np.all(np.isfinite(Km)) or Km[0, 0] <= 0 or Km[1, 1] <= 0:
-        raise ValueError(f"K must be a finite (3, 3) pinhole matrix with positive focal lengths, got {Km.shape}")
-    return depth.astype(np.float32, copy=False), Km
-
-
-def valid_depth_mask(depth: np.ndarray, depth_range=None) -> np.ndarray:
-    """(H, W) bool: depth finite and > 0, and inside [near, far] when depth_range is given."""
-    with np.errstate(invalid="ignore"):
-        ok = np.isfinite(depth) & (depth > 0)
-        if depth_range is not None:
-            near, far = depth_range
-            ok &= (depth >= near) & (depth <= far)
-    return ok
-
-
 def flow_image(field, units: Units, num_frames: int, frame: int, depth_m, K, *, poses=None,
                depth_range=None) -> np.ndarray:
     """Forward flow at EVERY valid pixel of a depth image: (H, W, 3) float32 metres, NaN elsewhere.
@@ -189,7 +140,7 @@ def flow_image(field, units: Units, num_frames: int, frame: int, depth_m, K, *, 
     img = np.full(depth.shape + (3,), np.nan, np.float32)
     if not ok.any():
         return img
-    pts, pix = backproject(depth, Km, mask=ok)
+    pts, pix = backproject_depth(depth, Km, mask=ok)
     img[pix[:, 0], pix[:, 1]] = flow_at(field, units, num_frames, frame, pts, direction=+1, poses=poses)
     return img
 

@@ -13,8 +13,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import runtime
-from .sequence import Sequence, atomic_savez
+from capture.files import atomic_savez
+from capture.sequence import Sequence
+
+from .engine import runtime
 from .units import Units
 
 
@@ -61,7 +63,7 @@ class Run:
 
 
 def load_field(path: str):
-    from .fields import make_field
+    from .engine.fields import make_field
     try:
         z = np.load(path, allow_pickle=False)
         cfg = json.loads(str(z["field_config"]))

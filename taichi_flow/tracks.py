@@ -17,8 +17,10 @@ import os
 
 import numpy as np
 
-from .query import check_depth_K, check_poses, from_common, to_common, valid_depth_mask
-from .sequence import atomic_savez, atomic_write
+from capture.files import atomic_savez, atomic_write
+from capture.geometry import check_depth_K, inverse_transform, rigid_transform, valid_depth_mask
+
+from .query import check_poses
 from .units import Units, time_feature
 
 SUBSTEPS = (1, 2, 4, 8)
@@ -72,7 +74,7 @@ def track(field, units: Units, num_frames: int, points_m, from_frame, *, substep
     x0 = np.empty((Q, 3))  # (Q, 3) model units, common frame, at each point's query frame
     for f in np.unique(q):
         sel = q == f
-        x0[sel] = units.to_model(to_common(p[sel], None if P is None else P[f]))
+        x0[sel] = units.to_model(rigid_transform(None if P is None else P[f], p[sel]))
     out = np.full((T, Q, 3), np.nan)  # model units, common frame
     out[q, np.arange(Q)] = x0
     n = substeps
@@ -94,7 +96,7 @@ def track(field, units: Units, num_frames: int, points_m, from_frame, *, substep
     res = units.to_metres(out.reshape(-1, 3)).reshape(T, Q, 3)
     if coords == "frame" and P is not None:
         for i in range(T):
-            res[i] = from_common(res[i], P[i])
+            res[i] = inverse_transform(P[i], res[i])
     res = res.astype(np.float32)
     if coords == "frame" or P is None:
         res[q, np.arange(Q)] = p  # exactly the input, not a round trip through model units
@@ -103,7 +105,7 @@ def track(field, units: Units, num_frames: int, points_m, from_frame, *, substep
 
 # ---- query builders -------------------------------------------------------------------------
 def _pixels_to_points(rows, cols, z, K):
-    from capture.backproject import pixels_to_points  # lazy: capture imports taichi_flow
+    from capture.geometry import pixels_to_points
     return pixels_to_points(rows, cols, z, K)
 
 
@@ -180,7 +182,7 @@ def visibility(tracks, depths, K, *, tol: float = 0.02, poses=None) -> np.ndarra
     ``poses`` (T, 4, 4) camera -> common are given. depths: T x (H, W) metres or a callable
     i -> (H, W). K: (3, 3).
     """
-    from capture.backproject import project_points  # lazy: capture imports taichi_flow
+    from capture.geometry import project_points
     tr = np.asarray(tracks, np.float64)
     if tr.ndim != 3 or tr.shape[2] != 3:
         raise ValueError(f"tracks must be (T, Q, 3) metres, got shape {tr.shape}")
@@ -191,7 +193,7 @@ def visibility(tracks, depths, K, *, tol: float = 0.02, poses=None) -> np.ndarra
     vis = np.zeros((T, Q), bool)
     for i in range(T):
         depth, Km = check_depth_K(depths(i) if callable(depths) else depths[i], K)
-        cam = from_common(tr[i], None if P is None else P[i])
+        cam = inverse_transform(None if P is None else P[i], tr[i])
         H, W = depth.shape
         with np.errstate(invalid="ignore"):
             rc = np.floor(project_points(cam, Km) + 0.5)  # nearest pixel centre; NaN behind camera

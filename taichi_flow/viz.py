@@ -31,7 +31,7 @@ import uuid
 
 import numpy as np
 
-from .sequence import default_mode
+from capture.files import default_mode
 from .tracks import track_colors
 
 GREY = np.array([128, 128, 128], np.uint8)

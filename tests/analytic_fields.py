@@ -14,8 +14,8 @@ the negated forward one. ``forward`` runs a small Taichi kernel over the (N, 3) 
 import numpy as np
 import taichi as ti
 
-from taichi_flow import kernels
-from taichi_flow.fields.base import Field
+from taichi_flow.engine import kernels
+from taichi_flow.engine.fields.base import Field
 
 _BLOCK = 15  # 9 (A, row-major) + 3 (b) + 3 (c) numbers per direction
 

@@ -10,14 +10,14 @@ SHARED_DATA = os.path.join(ROOT, "..", "shared", "data")
 @pytest.fixture
 def ti32():
     """Taichi on the CPU in float32 (re-initialises if another precision was active)."""
-    from taichi_flow import runtime
+    from taichi_flow.engine import runtime
     return runtime.init(arch="cpu", fp=32)
 
 
 @pytest.fixture
 def ti64():
     """Taichi on the CPU in float64, for gradient checks."""
-    from taichi_flow import runtime
+    from taichi_flow.engine import runtime
     return runtime.init(arch="cpu", fp=64)
 
 

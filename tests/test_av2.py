@@ -11,8 +11,9 @@ pa = pytest.importorskip("pyarrow")
 import pyarrow.feather as pf  # noqa: E402
 
 from capture.argoverse import (AV2Recording, GroundRaster, in_range, load_av2_labels, quat_to_matrix,  # noqa: E402
-                               reference_frame, transform)
+                               reference_frame)
 from capture.errors import CaptureError, LayoutError  # noqa: E402
+from capture.geometry import rigid_transform  # noqa: E402
 from taichi_flow.av2_metrics import (CLASS_NAMES, ego_flow_to_label_convention, metaclass_ids,  # noqa: E402
                                      score_av2)
 
@@ -133,10 +134,10 @@ def test_real_pair_reader(pair):
     raw = [rec[i].points for i in range(2)]
     assert [len(p) for p in raw] == [99229, 99466] and raw[0].dtype == np.float32
     assert rec.has_gt and rec.times[1] == pytest.approx(0.1002, abs=1e-4)
-    ground0 = rec.ground.is_ground(transform(rec.poses[0], raw[0]))
+    ground0 = rec.ground.is_ground(rigid_transform(rec.poses[0], raw[0]))
     assert 0.10 < ground0.mean() < 0.30  # 18.8 % at 0.4 m
     # av2's label generator marks ground with the same raster at 0.3 m: our lookup reproduces it
-    assert np.mean(rec.ground.is_ground(transform(rec.poses[0], raw[0]), 0.3) == labels["is_ground"]) > 0.9999
+    assert np.mean(rec.ground.is_ground(rigid_transform(rec.poses[0], raw[0]), 0.3) == labels["is_ground"]) > 0.9999
     k0 = seq.point_data["keep_index"][0]
     assert seq.meta["reference_frame"] == 1 and len(seq) == 2
     assert 40_000 < len(k0) < 70_000 and not ground0[k0].any() and in_range(raw[0][k0]).all()
@@ -173,7 +174,7 @@ def test_labels_static_flow_is_ego_motion(pair):
     assert labels["flow"].shape == (99229, 3) and labels["classes"].dtype == np.uint8
     assert labels["dynamic"].sum() == 2037 and labels["ego_motion_source"] == "ego_motion.npz"
     bg = (labels["classes"] == 0) & ~labels["dynamic"]
-    e = np.linalg.norm(labels["flow"][bg] - (transform(labels["ego_motion"], p0[bg]) - p0[bg]), axis=1)
+    e = np.linalg.norm(labels["flow"][bg] - (rigid_transform(labels["ego_motion"], p0[bg]) - p0[bg]), axis=1)
     assert np.quantile(e, 0.9999) < 2e-5 and e.max() < 2.5e-5  # measured max 2.08e-5 (float32 labels)
 
 
@@ -185,7 +186,7 @@ def test_score_av2_identities(pair):
     assert perfect["dynamic_normalized_epe"] == 0
     o = perfect["official"]
     assert o["num_dynamic"] == 1819 and 70_000 < o["num_points"] < 90_000  # of 2037 dynamic, 1819 in the region
-    ego = transform(labels["ego_motion"], p0) - p0
+    ego = rigid_transform(labels["ego_motion"], p0) - p0
     static = score_av2(ego, labels)  # zero compensated flow
     assert static["dynamic_normalized_epe"] == pytest.approx(1.0, abs=1e-9)
     assert static["buckets"]["classes"]["CAR"]["dynamic_count"] > 1000
@@ -225,7 +226,7 @@ def test_run_flow_to_label_convention(pair):
     own = rec.to_sequence(common_frame=False)
     p0 = labels["points0"].astype(np.float64)
     E = np.asarray(seq.meta["ego_to_common"])
-    want = transform(E[0], p0) + v - p0  # common frame = ego1: E1 = I
+    want = rigid_transform(E[0], p0) + v - p0  # common frame = ego1: E1 = I
     for s, poses in ((seq, None), (own, own.poses)):
         run = Run(path=str(d), config={}, field=_ConstantVelocity(v), units=Units(scale=1.0), sequence=s,
                   num_frames=2, poses=poses, history=None, best_epoch=0)
@@ -233,4 +234,4 @@ def test_run_flow_to_label_convention(pair):
         q = in_range(p0)
         np.testing.assert_allclose(out[q], want[q], atol=1e-4)
         # outside the crop: the static flow of the labels' ego motion
-        np.testing.assert_allclose(out[~q], (transform(labels["ego_motion"], p0) - p0)[~q], atol=1e-6)
+        np.testing.assert_allclose(out[~q], (rigid_transform(labels["ego_motion"], p0) - p0)[~q], atol=1e-6)

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import capture
-from capture.backproject import backproject_depth, project_points
+from capture.geometry import backproject_depth, project_points
 from capture.intrinsics import TUM_DEFAULT, Intrinsics, load_intrinsics
 from capture.layouts import associate
 from capture.preprocess import cap_indices, voxel_downsample_indices

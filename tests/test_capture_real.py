@@ -8,7 +8,7 @@ import pytest
 from scipy.spatial import cKDTree
 
 import capture
-from capture.backproject import backproject_depth
+from capture.geometry import backproject_depth
 from capture.intrinsics import TUM_DEFAULT
 from capture.layouts import read_depth_png
 from conftest import shared_data

@@ -19,7 +19,7 @@ def _frames(seed=0, T=4, n=60):
 
 
 def _field(frames, seed=1, **over):
-    from taichi_flow.fields.grid import GridField
+    from taichi_flow.engine.fields.grid import GridField
     f = GridField.from_config({"kind": "grid", **OPTS, **over}, frames=frames)
     f.load_params(np.random.default_rng(seed).normal(0, 0.3, f.num_params))
     return f
@@ -105,7 +105,7 @@ def test_fractional_time_is_linear_between_frames(ti64):
 
 
 def _run_backward(f, x, t, d, g):
-    from taichi_flow import kernels
+    from taichi_flow.engine import kernels
     f.reset_tape()
     f.zero_grad()
     xs = kernels.from_numpy(x)
@@ -156,7 +156,7 @@ def test_backward_runs_agree_with_the_atomic_scatter(ti64, t_idx, d):
     """The CPU backward's per-run buffers (1, 2, 3 and 7 runs of points) give the gradient of
     the atomic scatter, and leave no residue behind: two backwards in a row add up exactly,
     including at fractional times that touch two frames' vertices."""
-    from taichi_flow import kernels
+    from taichi_flow.engine import kernels
     from taichi_flow.units import time_feature
     frames = _frames(T=4, n=80)
     f = _field(frames)
@@ -190,7 +190,7 @@ def test_backward_runs_agree_with_the_atomic_scatter(ti64, t_idx, d):
 def test_finish_backward_with_prior_is_the_fold_then_the_prior(ti64, runs):
     """The fused pass (fold the per-run buffers, add the touched frames' priors' gradient,
     return their value) equals the fold then those priors, and leaves the run buffers zeroed."""
-    from taichi_flow import kernels
+    from taichi_flow.engine import kernels
     from taichi_flow.units import time_feature
     frames = _frames(T=4, n=80)
     f = _field(frames)
@@ -229,7 +229,7 @@ def test_step_prior_covers_the_touched_frames(ti64, t_idx):
     fractional time) is the priors of those frames (NumPy statement), its gradient matches
     central differences of that statement in every parameter, and touched_params is their
     parameter range (the gradient is zero outside)."""
-    from taichi_flow import kernels
+    from taichi_flow.engine import kernels
     from taichi_flow.units import time_feature
     frames = _frames(T=4, n=60)
     f = _field(frames)
@@ -331,7 +331,7 @@ def test_outside_stored_cells_zero_flow_and_gradient(ti64):
 
 
 def test_memory_follows_occupied_cells_not_bounding_box(ti64):
-    from taichi_flow.fields.grid import GridField
+    from taichi_flow.engine.fields.grid import GridField
     rng = np.random.default_rng(6)
     blob = rng.uniform(0, 1, (100, 3))
     near = GridField.from_config({"kind": "grid", **OPTS}, frames=[blob, np.concatenate([blob, blob + 2.0])])
@@ -341,7 +341,7 @@ def test_memory_follows_occupied_cells_not_bounding_box(ti64):
 
 
 def test_state_rebuilds_the_same_field(ti64):
-    from taichi_flow.fields import make_field
+    from taichi_flow.engine.fields import make_field
     frames = _frames()
     f = _field(frames)
     st = {k: v for k, v in f.state().items()}
@@ -353,8 +353,8 @@ def test_state_rebuilds_the_same_field(ti64):
 
 
 def test_bad_input_is_rejected(ti64):
-    from taichi_flow.fields.grid import GridField
-    from taichi_flow import kernels
+    from taichi_flow.engine.fields.grid import GridField
+    from taichi_flow.engine import kernels
     with pytest.raises(ValueError, match="frames"):
         GridField.from_config({"kind": "grid"})
     with pytest.raises(ValueError, match="unknown option"):
@@ -381,7 +381,7 @@ def test_grid_fit_reaches_dynamic_epe(ti32, small_recording, tmp_path):
     points per frame take the dynamic EPE below 0.65x that of zero flow (measured: 4.2 mm against
     8.6 mm, ratio 0.49), and the saved run rebuilds the same field."""
     import capture
-    from taichi_flow.fit_loop import FitConfig, cap_points, fit
+    from taichi_flow.engine.fit_loop import FitConfig, cap_points, fit
     from taichi_flow.run import load_field
     seq = cap_points(capture.open(small_recording).to_sequence(), 1500, 0)
     cfg = FitConfig(field="grid", max_steps=150, progress=False, arch="cpu")

@@ -2,9 +2,9 @@
 import numpy as np
 import pytest
 
-from taichi_flow import kernels
-from taichi_flow.fields import make_field
-from taichi_flow.fields.mlp import (MLPField, init_params, layer_offsets, layer_sizes, num_params,
+from taichi_flow.engine import kernels
+from taichi_flow.engine.fields import make_field
+from taichi_flow.engine.fields.mlp import (MLPField, init_params, layer_offsets, layer_sizes, num_params,
                                     params_from_torch_state)
 
 LAYOUTS = ["cpu", "gpu"]

@@ -5,8 +5,8 @@ import pytest
 import taichi as ti
 from scipy.spatial import cKDTree
 
-from taichi_flow import runtime
-from taichi_flow.grid import PointGrid, truncated_chamfer
+from taichi_flow.engine import runtime
+from taichi_flow.engine.chamfer import PointGrid, truncated_chamfer
 
 
 def nd(x, dtype=None):
@@ -331,8 +331,8 @@ def test_chamfer_batch_matches_each_pair(ti64, cells_per_radius, serial, monkeyp
     PointStack, an empty target and an empty warped cloud among them) give each pair's
     truncated_chamfer value and gradient, weighted and tagged per pair; with the serial build
     of the warped grids (the CPU's) and with the segmented parallel one (CUDA's)."""
-    from taichi_flow import grid as grid_mod, kernels
-    from taichi_flow.grid import ChamferBatch, PointStack
+    from taichi_flow.engine import chamfer as grid_mod, kernels
+    from taichi_flow.engine.chamfer import ChamferBatch, PointStack
     if not serial:
         monkeypatch.setattr(grid_mod, "SERIAL_BUILD_MAX", -1)
     rng = np.random.default_rng(11)

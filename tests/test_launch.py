@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import taichi as ti
 
-from taichi_flow import kernels, launch
+from taichi_flow.engine import kernels, launch
 
 
 @launch.fast
@@ -99,7 +99,7 @@ def test_other_calls_take_taichi_path(ti64):
 
 def test_recompiles_after_reinit():
     """A new Taichi program (another precision) compiles the kernel again, not a stale one."""
-    from taichi_flow import runtime
+    from taichi_flow.engine import runtime
     for fp in (32, 64, 32):
         runtime.init(arch="cpu", fp=fp)
         xs = kernels.from_numpy(np.arange(4.0))

@@ -21,9 +21,9 @@ def _clouds(T, n=60, seed=0):
 
 
 def _setup(T, depth=3, width=16, seed=1, **objkw):
-    from taichi_flow import kernels
-    from taichi_flow.fields.mlp import MLPField
-    from taichi_flow.objective import Objective, ObjectiveConfig
+    from taichi_flow.engine import kernels
+    from taichi_flow.engine.fields.mlp import MLPField
+    from taichi_flow.engine.objective import Objective, ObjectiveConfig
     field = MLPField(depth=depth, width=width, seed=seed)
     # larger weights than xavier so that flows are O(1) and every term is exercised
     p = field.params.to_numpy()
@@ -105,9 +105,9 @@ def test_gradient_with_speed_regulariser_and_advancing_time(ti64):
 
 
 def _grid_setup(T, runs, **priors):
-    from taichi_flow import kernels
-    from taichi_flow.fields.grid import GridField
-    from taichi_flow.objective import Objective
+    from taichi_flow.engine import kernels
+    from taichi_flow.engine.fields.grid import GridField
+    from taichi_flow.engine.objective import Objective
     P = _clouds(T)
     field = GridField.from_config({"kind": "grid", "cells": [1.0, 0.5], "reach": 2, "margin": 1, "gain": 1.0,
                                    "smooth": 0.0, "temporal": 0.0, "decay": 0.0,  # priors: own test
@@ -160,7 +160,7 @@ def test_grid_window_cost_adds_the_field_prior_with_its_gradient(ti64, runs):
 def test_fused_euler_step_and_identity_path(ti64, kind):
     """forward(warped=W) writes W = x + f(x) beside f, and backward(through=True) adds grad_out
     itself into grad_x on top of J_x^T grad_out, for both fields."""
-    from taichi_flow import kernels
+    from taichi_flow.engine import kernels
     if kind == "mlp":
         field, obj, P = _setup(3)
     else:
@@ -187,7 +187,7 @@ def test_segments_match_single_evaluations(ti64, kind):
     default) give each segment's own forward and backward: flows, warped points, parameter
     gradient, and gradients added into the segments' x rows (through or not); rows of x and
     out outside every segment are left alone."""
-    from taichi_flow import kernels
+    from taichi_flow.engine import kernels
     from taichi_flow.units import time_feature
     if kind == "mlp":
         field, obj, P = _setup(4)
@@ -242,7 +242,7 @@ def test_grid_static_segments_reuse_their_cells_exactly(ti64):
     over its points with 6 parameters per corner, which the compiler may sum in another order
     than the 3-parameter pass: Taichi allows reassociation). A range asked for at another time
     runs as a plain call."""
-    from taichi_flow import kernels
+    from taichi_flow.engine import kernels
     from taichi_flow.units import time_feature
     field, obj = _grid_setup(4, 2)
     P = _clouds(4)
@@ -294,7 +294,7 @@ def test_grid_hinted_segments_equal_plain_ones(ti64):
     some still in their cells and some moved out, at the frames the cloud's rows were stored
     for (and one segment at other frames, which gets no hint) give a plain call's flows and
     gradients exactly."""
-    from taichi_flow import kernels
+    from taichi_flow.engine import kernels
     from taichi_flow.units import time_feature
     field, obj = _grid_setup(4, 2)
     P = _clouds(4)

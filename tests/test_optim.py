@@ -7,8 +7,8 @@ import pytest
 
 @pytest.mark.parametrize("n", [1, 7, 1000, 100_003])
 def test_grad_norm_matches_numpy_and_flags_non_finite(ti64, n):
-    from taichi_flow import kernels
-    from taichi_flow.optim import Adam
+    from taichi_flow.engine import kernels
+    from taichi_flow.engine.optim import Adam
     g = np.random.default_rng(n).normal(size=n)
     opt = Adam(kernels.ndarray((n,)), kernels.from_numpy(g))
     assert opt.grad_norm() == pytest.approx(np.linalg.norm(g), rel=1e-12)
@@ -21,8 +21,8 @@ def test_grad_norm_matches_numpy_and_flags_non_finite(ti64, n):
 
 @pytest.mark.parametrize("n", [3, 50, 1003])  # fewer than, and not a multiple of, the kernel's 8 lanes
 def test_adam_steps_match_torch_formula(ti64, n):
-    from taichi_flow import kernels
-    from taichi_flow.optim import Adam
+    from taichi_flow.engine import kernels
+    from taichi_flow.engine.optim import Adam
     rng = np.random.default_rng(0)
     p0 = rng.normal(size=n)
     p = kernels.from_numpy(p0)
@@ -44,8 +44,8 @@ def test_adam_steps_match_torch_formula(ti64, n):
 def test_adam_keep_and_zero_grad_change_nothing_else(ti64, n):
     """step(keep=K, zero_grad=True) makes the same update as step(), puts the weights from
     before it in K and leaves the gradient zero (the fit loop's last good weights)."""
-    from taichi_flow import kernels
-    from taichi_flow.optim import Adam
+    from taichi_flow.engine import kernels
+    from taichi_flow.engine.optim import Adam
     rng = np.random.default_rng(1)
     p0 = rng.normal(size=n)
     plain = Adam(kernels.from_numpy(p0), kernels.ndarray((n,)), lr=1e-2)
@@ -69,8 +69,8 @@ def test_adam_keep_and_zero_grad_change_nothing_else(ti64, n):
 def test_adam_rows_update_only_those(ti64):
     """step(rows=(lo, hi)) is the plain update of that slice (moments included); the others
     keep weights, moments and gradient; grad_norm(rows) is the slice's norm."""
-    from taichi_flow import kernels
-    from taichi_flow.optim import Adam
+    from taichi_flow.engine import kernels
+    from taichi_flow.engine.optim import Adam
     rng = np.random.default_rng(4)
     n, lo, hi = 1000, 126, 717
     p0 = rng.normal(size=n)

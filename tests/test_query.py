@@ -127,7 +127,7 @@ def test_flow_image_matches_flow_at_and_is_nan_elsewhere(ti32):
 
 
 def test_flow_image_uses_capture_backprojection(ti32):
-    bp = pytest.importorskip("capture.backproject")
+    bp = pytest.importorskip("capture.geometry")
     f = asymmetric()
     depth = _depth_with_holes()
     img = flow_image(f, UNITS, 6, 1, depth, K)

@@ -22,7 +22,7 @@ def _single_core_threads():
 @pytest.mark.skipif(not hasattr(os, "sched_setaffinity") or len(os.sched_getaffinity(0)) < 2,
                     reason="needs Linux and at least 2 allowed CPUs")
 def test_cpu_workers_are_pinned_one_per_core():
-    from taichi_flow import runtime
+    from taichi_flow.engine import runtime
     info = runtime.init(arch="cpu", fp=32, threads=2, pin_threads=True)
     assert info["pinned"] is True and info["cpu_threads"] == 2
     pinned = _single_core_threads()

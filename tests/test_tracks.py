@@ -99,7 +99,7 @@ def test_tracks_with_poses(ti32, pts):
 
 
 def test_mlp_track_composes_per_frame_flow(ti32):
-    mlp = pytest.importorskip("taichi_flow.fields.mlp")
+    mlp = pytest.importorskip("taichi_flow.engine.fields.mlp")
     field = mlp.MLPField(depth=2, width=16, seed=3)
     units = Units(scale=35.0)
     p = np.random.default_rng(1).uniform(-0.1, 0.1, (10, 3)).astype(np.float32)

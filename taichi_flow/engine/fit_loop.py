@@ -21,8 +21,9 @@ import numpy as np
 from . import kernels, runtime
 from .objective import Objective, ObjectiveConfig
 from .optim import Adam, learning_rate
-from .sequence import Sequence, atomic_savez, atomic_write_text
-from .units import PRESET_SCALE, Units
+from capture.files import atomic_savez, atomic_write_text
+from capture.sequence import Sequence
+from ..units import PRESET_SCALE, Units
 
 
 class FitError(RuntimeError):
@@ -172,7 +173,7 @@ def fit(sequence: Sequence, config: FitConfig | None = None, *, out: str | None 
     (config.json, field.npz, sequence.npz, history.json, checkpoint.npz). ``callback(step,
     field, info)`` is called after every optimiser step (for evaluation curves)."""
     from .fields import make_field
-    from .run import write_field_file
+    from ..run import write_field_file
 
     cfg = config or FitConfig()
     if len(sequence) < 2:

@@ -1,4 +1,4 @@
-"""Back-projection of depth images to 3-D points that remember their source pixel.
+"""Camera geometry, written once: back-projection, projection, depth masks, rigid transforms.
 
 Camera frame: OpenCV axes (x right, y down, z forward), metres. Pixel (row v, col u) has its
 centre at integer coordinates (the convention of OpenCV and Open3D), so a pixel's ray is
@@ -11,12 +11,59 @@ import numpy as np
 from .errors import CaptureError
 
 
-def valid_depth_mask(depth_m: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
-    """(H, W) bool: depth > 0 and finite (0 means no return), and ``mask`` where given."""
-    valid = np.isfinite(depth_m) & (depth_m > 0)
+def valid_depth_mask(depth_m: np.ndarray, mask: np.ndarray | None = None, depth_range=None) -> np.ndarray:
+    """(H, W) bool: depth finite and > 0 (0 means no return), inside [near, far] metres when
+    ``depth_range`` is given, and ``mask`` where given."""
+    depth_m = np.asarray(depth_m)
+    with np.errstate(invalid="ignore"):
+        valid = np.isfinite(depth_m) & (depth_m > 0)
+        if depth_range is not None:
+            near, far = depth_range
+            valid &= (depth_m >= near) & (depth_m <= far)
     if mask is not None:
         valid &= mask
     return valid
+
+
+# ---- rigid transforms ----------------------------------------------------------------------
+# T is a (4, 4) rigid transform (e.g. camera-to-world); None means the identity and returns the
+# input unchanged. Points and vectors are (N, 3); results are float64.
+
+def rigid_transform(T, p) -> np.ndarray:
+    """Points through T: R p + t."""
+    if T is None:
+        return p
+    T = np.asarray(T, np.float64)
+    return np.asarray(p, np.float64) @ T[:3, :3].T + T[:3, 3]
+
+
+def rotate(T, v) -> np.ndarray:
+    """Vectors (displacements) through T's rotation: R v."""
+    return v if T is None else np.asarray(v, np.float64) @ np.asarray(T, np.float64)[:3, :3].T
+
+
+def inverse_transform(T, p) -> np.ndarray:
+    """Points through T's inverse: R^T (p - t)."""
+    if T is None:
+        return p
+    T = np.asarray(T, np.float64)
+    return (np.asarray(p, np.float64) - T[:3, 3]) @ T[:3, :3]
+
+
+def inverse_rotate(T, v) -> np.ndarray:
+    """Vectors through the inverse rotation: R^T v."""
+    return v if T is None else np.asarray(v, np.float64) @ np.asarray(T, np.float64)[:3, :3]
+
+
+def check_depth_K(depth_m, K):
+    """Validate an (H, W) depth image in metres and a pinhole K -> (depth float32, K float64)."""
+    depth = np.asarray(depth_m)
+    if depth.ndim != 2:
+        raise CaptureError(f"depth must be an (H, W) image in metres, got shape {depth.shape}")
+    Km = np.asarray(K, np.float64)
+    if Km.shape != (3, 3) or not np.all(np.isfinite(Km)) or Km[0, 0] <= 0 or Km[1, 1] <= 0:
+        raise CaptureError(f"K must be a finite (3, 3) pinhole matrix with positive focal lengths, got {Km.shape}")
+    return depth.astype(np.float32, copy=False), Km
 
 
 def backproject_depth(depth_m, K, mask=None):

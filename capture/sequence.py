@@ -8,12 +8,13 @@ camera-to-world); the fit works in that common frame and reports flow back in ea
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+
+from .files import atomic_savez
+from .geometry import rigid_transform
 
 
 class SequenceError(ValueError):
@@ -122,10 +123,7 @@ class Sequence:
     def to_common(self, i: int) -> np.ndarray:
         """Frame i's points in the common frame, float64 metres (N_i, 3)."""
         p = self.points[i].astype(np.float64)
-        if self.poses is None:
-            return p
-        T = self.poses[i]
-        return p @ T[:3, :3].T + T[:3, 3]
+        return p if self.poses is None else rigid_transform(self.poses[i], p)
 
     # ---- files -----------------------------------------------------------------------
     def save(self, path: str) -> None:
@@ -172,45 +170,3 @@ class Sequence:
         n = self.num_points
         return (f"Sequence({len(self)} frames, {min(n)}-{max(n)} points/frame, "
                 f"{self.times[-1] - self.times[0]:.3f} s, source={self.source!r})")
-
-
-def default_mode(path: str, directory: bool = False) -> None:
-    """Give a temp file (mkstemp: 0600) the mode a plain open() would have (0666 & ~umask)."""
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(path, (0o777 if directory else 0o666) & ~umask)
-
-
-def atomic_write(path: str, write, suffix: str = "") -> None:
-    """Write a file through ``write(tmp_path)`` into a temp file in the same folder, then rename
-    it onto ``path``: readers never see a half-written file, and a failure leaves none behind.
-    ``suffix`` keeps the extension for writers that choose the format by it (Open3D)."""
-    path = os.fspath(path)
-    d = os.path.dirname(os.path.abspath(path))
-    os.makedirs(d, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=suffix, dir=d)
-    os.close(fd)
-    try:
-        write(tmp)
-        default_mode(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def atomic_savez(path: str, arrays: dict) -> None:
-    """np.savez, atomically (``atomic_write``)."""
-    def write(tmp):
-        with open(tmp, "wb") as f:
-            np.savez(f, **arrays)
-    atomic_write(path, write, ".npz")
-
-
-def atomic_write_text(path: str, text: str) -> None:
-    """A text file, atomically (``atomic_write``)."""
-    def write(tmp):
-        with open(tmp, "w") as f:
-            f.write(text)
-    atomic_write(path, write)

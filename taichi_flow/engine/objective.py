@@ -34,8 +34,8 @@ import numpy as np
 import taichi as ti
 
 from . import kernels, launch
-from .grid import ChamferBatch, PointStack
-from .units import time_feature
+from .chamfer import ChamferBatch, PointStack
+from ..units import time_feature
 
 
 @dataclass
