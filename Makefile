@@ -10,6 +10,9 @@ $(STAMP): pyproject.toml
 	@if [ "$$(id -u)" = "0" ] && ! ldconfig -p 2>/dev/null | grep -q libusb-1.0; then \
 	  (apt-get update -qq && apt-get install -y -qq libusb-1.0-0 libgomp1) >/dev/null || \
 	  echo "warning: could not install libusb-1.0-0 (Open3D needs it)"; fi
+	@if [ "$$(id -u)" = "0" ] && ! ls /usr/share/vulkan/icd.d/lvp_icd*.json >/dev/null 2>&1; then \
+	  (apt-get update -qq && apt-get install -y -qq mesa-vulkan-drivers) >/dev/null || \
+	  echo "warning: could not install mesa-vulkan-drivers (the headless Rerun viewer test needs a Vulkan driver)"; fi
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 	$(BIN)/pip install -q -e '.[test,av2]'

@@ -43,26 +43,18 @@ class _Stepper:
     def __init__(self, field_config, frames_np, lr):
         from taichi_flow.engine import kernels
         from taichi_flow.engine.fields import make_field
-        from taichi_flow.engine.objective import Objective
-        from taichi_flow.engine.optim import Adam
+        from taichi_flow.engine.fitter import Fitter
         self.field = make_field(field_config, seed=0, frames=frames_np)
-        self.obj = Objective(self.field, [kernels.from_numpy(p) for p in frames_np])
-        self.opt = Adam(self.field.params, self.field.grads, lr=lr)
-        self.keep = kernels.ndarray(self.field.params.shape)  # the fit loop's last good weights
-        self.nw = self.obj.num_windows
+        self.fitter = Fitter(self.field, [kernels.from_numpy(p) for p in frames_np], lr=lr)
+        self.obj = self.fitter.objective
+        self.nw = self.fitter.num_windows
         self.s = 0
         self.times = []
 
     def step(self, timed=True):
         import taichi as ti
         t0 = time.perf_counter()
-        self.field.reset_tape()
-        if self.s == 0:
-            self.field.zero_grad()  # later, Adam's update zeroes the gradient, as in the fit loop
-        self.obj.window_cost(self.s % self.nw)
-        rows = self.field.touched_params()
-        self.opt.grad_norm(rows)  # the fit loop does this every step
-        self.opt.step(keep=self.keep, zero_grad=True, rows=rows)
+        self.fitter.step(self.s % self.nw)
         ti.sync()
         if timed:
             self.times.append(time.perf_counter() - t0)

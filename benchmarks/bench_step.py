@@ -53,25 +53,16 @@ def mlp_flops_per_point(depth=8, width=128):
 def bench_taichi(P, arch, steps, depth, warmup=2, threads=None):
     from taichi_flow.engine import kernels, runtime
     from taichi_flow.engine.fields import make_field
-    from taichi_flow.engine.objective import Objective
-    from taichi_flow.engine.optim import Adam
+    from taichi_flow.engine.fitter import Fitter
     rt = runtime.init(arch, 32, threads=threads)
     field = make_field({"kind": "mlp", "depth": depth, "width": 128}, seed=0)
-    frames = [kernels.from_numpy(p.astype(np.float64) * 35.0) for p in P]
-    obj = Objective(field, frames)
-    opt = Adam(field.params, field.grads)
-    keep = kernels.ndarray(field.params.shape)  # the fit loop's last good weights
-    field.zero_grad()
+    fitter = Fitter(field, [kernels.from_numpy(p.astype(np.float64) * 35.0) for p in P])
+    obj = fitter.objective
     W = min(5, len(P))
     nw = len(P) - W + 1
 
-    def step(a):  # as the fit loop steps (Adam's update zeroes the gradient)
-        field.reset_tape()
-        c = obj.window_cost(a)
-        rows = field.touched_params()
-        opt.grad_norm(rows)
-        opt.step(keep=keep, zero_grad=True, rows=rows)
-        return c
+    def step(a):  # the fit loop's step
+        return fitter.step(a).cost
 
     for s in range(warmup):
         step(s % nw)

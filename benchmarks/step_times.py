@@ -1,7 +1,8 @@
 #!/usr/bin/env python
 """Min / median / mean ms per optimiser step of the faithful objective, for one field, with the
-taichi_flow of any checkout (--tree), so that two versions can be timed alternately on a noisy
-machine. The last line printed is JSON (Taichi prints its banner first).
+taichi_flow of any checkout (--tree) that has ``taichi_flow.engine.fitter`` (the one step the fit
+loop takes), so that two versions can be timed alternately on a noisy machine. The last line
+printed is JSON (Taichi prints its banner first).
 
   git worktree add /tmp/before <commit>
   for i in 1 2 3; do for t in /tmp/before .; do
@@ -9,7 +10,6 @@ machine. The last line printed is JSON (Taichi prints its banner first).
   done; done
 """
 import argparse
-import inspect
 import json
 import os
 import sys
@@ -33,37 +33,18 @@ def main():
     from taichi_flow.engine import kernels, runtime
     from taichi_flow.engine.fields import make_field
     from taichi_flow.engine.fit_loop import cap_points, model_frames
-    from taichi_flow.engine.objective import Objective
-    from taichi_flow.engine.optim import Adam
+    from taichi_flow.engine.fitter import Fitter
     from taichi_flow.units import Units
     runtime.init("cpu", 32)
     seq = cap_points(capture.open(a.recording).to_sequence(), a.points, 0)
     frames = model_frames(seq, Units(scale=35.0), False)
     cfg = {"kind": "grid"} if a.field == "grid" else {"kind": "mlp", "depth": 8, "width": 128}
     field = make_field(cfg, seed=0, frames=frames)
-    obj = Objective(field, [kernels.from_numpy(p) for p in frames])
-    opt = Adam(field.params, field.grads, lr=8e-5)
-    keep = kernels.ndarray(field.params.shape)  # the fit loop's last good weights
-    field.zero_grad()
-    api = inspect.signature(opt.step).parameters  # trees before the fused, windowed update
-    fused, windowed = "keep" in api, "rows" in api
+    fitter = Fitter(field, [kernels.from_numpy(p) for p in frames], lr=8e-5)
+    obj = fitter.objective
 
-    def step(w):  # as the fit loop of the tree steps
-        field.reset_tape()
-        if not fused:
-            field.zero_grad()
-        obj.window_cost(w)
-        if windowed:  # the update (and the gradient norm) over the rows the step touched
-            rows = field.touched_params()
-            opt.grad_norm(rows)
-            opt.step(keep=keep, zero_grad=True, rows=rows)
-        elif fused:  # Adam's update keeps the last good weights and zeroes the gradient
-            opt.grad_norm()
-            opt.step(keep=keep, zero_grad=True)
-        else:
-            opt.grad_norm()
-            kernels.copy1d(keep, field.params)
-            opt.step()
+    def step(w):  # the fit loop's step
+        fitter.step(w)
 
     for s in range(3):  # compilation and first-touch of the buffers
         step(s % obj.num_windows)

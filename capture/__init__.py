@@ -17,20 +17,22 @@ from .errors import CaptureError, FrameError, IntrinsicsError, LayoutError, NoDe
 from .intrinsics import TUM_DEFAULT, Intrinsics, load_intrinsics  # noqa: F401
 from .recording import Frame, Recording  # noqa: F401
 
-_LAZY = ("synthetic", "argoverse", "record", "layouts", "preprocess")
+_LAZY = ("synthetic", "argoverse", "record", "layouts", "preprocess", "rosbag")
 
 
-def open(path, *, depth_scale=None, intrinsics=None, fps=None) -> Recording:  # noqa: A001 - the API name
+def open(path, *, depth_scale=None, intrinsics=None, fps=None, **options) -> Recording:  # noqa: A001 - the API name
     """Open a recording lazily; frames are read when accessed.
 
-    path: a folder or a .bag/.mkv file. depth_scale: depth units per metre (default 1000 for the
+    path: a folder, a .bag/.mcap/.db3/.mkv file, or a ROS 2 bag folder. depth_scale: depth units per metre (default 1000 for the
     Open3D layout, 5000 for TUM, the bag's own for RealSense). intrinsics: an Intrinsics, an
     Open3D JSON path, or a (3, 3) K (the image size then comes from the frames). fps: frames per
-    second, overriding what the recording says (times become i / fps).
+    second, overriding what the recording says (times become i / fps). options (ROS bags and
+    MCAP only, see ``capture.rosbag``): depth_topic, color_topic, info_topic (topic names), start,
+    end (seconds from the first depth frame's header stamp), every (keep every N-th frame).
     Raises a CaptureError subclass naming the file and the problem.
     """
     from .layouts import open_recording
-    return open_recording(path, depth_scale=depth_scale, intrinsics=intrinsics, fps=fps)
+    return open_recording(path, depth_scale=depth_scale, intrinsics=intrinsics, fps=fps, **options)
 
 
 def __getattr__(name):

@@ -6,7 +6,7 @@ frame: x forward, y left, z up), ``city_SE3_egovehicle.feather`` (one pose per t
 ``*img_Sim2_city.json``. Optional labels (av2 scene-flow format): ``flow_labels.feather`` (one
 row per point of the first sweep) and ``ego_motion.npz``.
 
-Preprocessing is the authors' (EULERFLOW_SPEC §3.3, BSFE ``argoverse_raw_data.py``): a point is
+Preprocessing is the authors' (docs/objective.md §3.3, BSFE ``argoverse_raw_data.py``): a point is
 ground when |z - h| <= 0.4 m or z < h for the map height h at its city xy (points off the raster,
 NaN height, are kept); the range crop (-48, -48, -2.5, 48, 48, 2.5) is strict and applied in each
 frame's own ego frame. All frames are put into one common frame: the ego frame of the reference

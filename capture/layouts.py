@@ -7,6 +7,8 @@
 - ``PointsRecording``: a folder of ``.ply``/``.pcd``/``.npy``/``.npz`` point-cloud frames.
 - ``RealSenseRecording``: a ``.bag`` via ``open3d.t.io.RSBagReader``.
 - ``KinectRecording``: an Azure Kinect ``.mkv`` via ``open3d.io.AzureKinectMKVReader``.
+- ROS 1 ``.bag``, ROS 2 bag folders (``metadata.yaml``), ``.mcap`` and ``.db3`` files are read by
+  ``capture.rosbag`` (the RealSense SDK's own ``.bag`` layout stays with Open3D's reader).
 - Argoverse 2 logs (``sensors/lidar/*.feather``) are read by ``capture.argoverse``.
 
 Opening validates cheaply (file counts, the first frame's type and size); each frame is
@@ -529,7 +531,7 @@ class KinectRecording(_VideoRecording):
 # ---- detection ---------------------------------------------------------------------------------
 
 def detect(path) -> str:
-    """The layout of ``path``: "open3d", "tum", "realsense", "kinect", "points" or "av2".
+    """The layout of ``path``: "open3d", "tum", "realsense", "rosbag", "kinect", "points" or "av2".
 
     Raises LayoutError for a missing path, an empty folder, or an unknown layout.
     """
@@ -539,14 +541,20 @@ def detect(path) -> str:
     if os.path.isfile(path):
         ext = os.path.splitext(path)[1].lower()
         if ext == ".bag":
-            return "realsense"
+            from .rosbag import is_realsense_sdk_bag, is_ros1_bag
+            # A ROS 1 bag goes through rosbags, unless it is the RealSense SDK's own layout.
+            return "rosbag" if is_ros1_bag(path) and not is_realsense_sdk_bag(path) else "realsense"
+        if ext in (".mcap", ".db3"):
+            return "rosbag"
         if ext == ".mkv":
             return "kinect"
         raise LayoutError(f"{path}: unknown recording file type {ext or '(none)'!r}; expected a folder, a "
-                          f"RealSense .bag or an Azure Kinect .mkv")
+                          f"ROS or RealSense .bag, an .mcap or .db3 file, or an Azure Kinect .mkv")
     entries = [e for e in os.listdir(path) if not e.startswith(".")]
     if not entries:
         raise LayoutError(f"{path}: the folder is empty")
+    if os.path.isfile(os.path.join(path, "metadata.yaml")):
+        return "rosbag"  # a ROS 2 bag folder
     if _is_av2_log(path) or _single_av2_log(path, entries):
         return "av2"
     if os.path.isfile(os.path.join(path, "rgb.txt")) and os.path.isfile(os.path.join(path, "depth.txt")):
@@ -576,9 +584,20 @@ READERS = {"open3d": Open3DRecording, "tum": TUMRecording, "points": PointsRecor
            "realsense": RealSenseRecording, "kinect": KinectRecording}
 
 
-def open_recording(path, *, depth_scale=None, intrinsics=None, fps=None) -> Recording:
-    """Detect the layout of ``path`` and open it lazily (see ``capture.open``)."""
+def open_recording(path, *, depth_scale=None, intrinsics=None, fps=None, **options) -> Recording:
+    """Detect the layout of ``path`` and open it lazily (see ``capture.open``).
+
+    options: those of ROS bags and MCAP files only (``capture.rosbag.OPTION_NAMES``: depth_topic,
+    color_topic, info_topic, start, end, every); None values are ignored.
+    """
     kind = detect(path)
+    options = {k: v for k, v in options.items() if v is not None}
+    if kind == "rosbag":
+        from .rosbag import RosbagRecording
+        return RosbagRecording(path, depth_scale=depth_scale, intrinsics=intrinsics, fps=fps, **options)
+    if options:
+        raise CaptureError(f"{path}: the option(s) {', '.join(sorted(options))} apply to ROS bags and MCAP "
+                           f"files only, not to a {kind} recording")
     if kind == "av2":
         try:
             import pyarrow  # noqa: F401

@@ -14,7 +14,7 @@ barycentric combination of its triangle's vertices, and the SAME combination of 
 the next frame is where that surface point goes. Flow is written for every frame, the last
 included (motion is defined one frame past the end).
 
-Written layout (``DESIGN.md``: Open3D layout plus ``gt/``)::
+Written layout (docs/formats.md: Open3D layout plus ``gt/``)::
 
     OUT/color/%06d.png          uint8 RGB (stored BGR by cv2)
     OUT/depth/%06d.png          uint16 millimetres, 0 = no return

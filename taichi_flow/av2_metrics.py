@@ -7,7 +7,7 @@ Conventions (av2 scene-flow labels): flow of a first-sweep point p (ego0 frame, 
   ground, valid; EPE; AccS = EPE < 0.05 m or relative < 5 %; AccR = EPE < 0.10 m or relative
   < 10 % (relative = EPE / |gt|, on the label flow); EPE split by foreground / background and the
   labels' ``dynamic`` flag.
-- Challenge metrics (EULERFLOW_SPEC §6, BSFE): on EGO-MOTION-COMPENSATED flow (ego1_SE3_ego0·p - p
+- Challenge metrics (docs/objective.md §6, BSFE): on EGO-MOTION-COMPENSATED flow (ego1_SE3_ego0·p - p
   subtracted from prediction and GT), over points not ground, valid, inside the GLOBAL crop
   (±48 m, ±2.5 m in ego1) and L∞ xy < 35 m in ego1: threeway EPE (0.05 m/frame) over
   BACKGROUND / FOREGROUND meta-classes and the dynamic normalised EPE over the five bucketed

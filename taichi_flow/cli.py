@@ -28,7 +28,8 @@ def _user_errors():
     from capture.sequence import SequenceError
     from taichi_flow.engine.fit_loop import FitError
     from taichi_flow.run import RunError
-    types = [SequenceError, FitError, RunError, UserError, FileNotFoundError, FileExistsError]
+    from taichi_flow.run_folder import RunFolderError
+    types = [SequenceError, FitError, RunError, RunFolderError, UserError, FileNotFoundError, FileExistsError]
     try:
         from capture.errors import CaptureError
         types.append(CaptureError)
@@ -49,15 +50,6 @@ def cmd_synth(a):
           f"({time.perf_counter() - t0:.1f} s): color/, depth/, camera_intrinsic.json, meta.json, gt/")
 
 
-DEFAULT_MAX_POINTS = {"tabletop": 6000, "lidar": None}  # per frame; what the reference samples
-
-
-def _max_points(a):
-    if a.max_points is None:
-        return DEFAULT_MAX_POINTS[a.preset]
-    return a.max_points or None  # 0 = every point
-
-
 def _fit_config(a):
     from taichi_flow.engine.fit_loop import FitConfig
     from taichi_flow.engine.objective import ObjectiveConfig
@@ -72,25 +64,31 @@ def _fit_config(a):
         except json.JSONDecodeError:
             opts[k] = v
     return FitConfig(preset=a.preset, scale=a.scale, field=a.field, depth=a.depth, epochs=a.epochs, field_options=opts, patience=a.patience,
-                     max_steps=a.max_steps, max_seconds=a.max_seconds, max_points=_max_points(a), seed=a.seed,
+                     max_steps=a.max_steps, max_seconds=a.max_seconds, max_points=a.max_points, seed=a.seed,
                      arch=a.arch, lr=a.lr, lr_schedule=a.lr_schedule, objective=obj, use_poses=a.use_poses,
                      progress=not a.quiet)
 
 
-def cmd_fit(a):
+def cmd_fit(a, callback=None):
+    """Returns the FitResult (``batch`` workers read steps and stop reason from it); ``callback``
+    is the fit loop's per-step callback."""
     from taichi_flow.run import load_run
     from taichi_flow import pipeline
     cfg = _fit_config(a)
     seq, rec = pipeline.open_input(a.input, preset=a.preset, voxel_size=a.voxel, seed=a.seed,
-                                   remove_plane=a.remove_plane, depth_range=a.depth_range)
+                                   remove_plane=a.remove_plane, depth_range=a.depth_range,
+                                   workspace=_workspace(a), remove_outliers=a.remove_outliers,
+                                   open_options=_bag_options(a))
+    for note in getattr(rec, "notes", []):
+        print(f"taichi-flow: note: {rec.path}: {note}", file=sys.stderr)
     from taichi_flow.engine.fit_loop import fit
-    res = fit(seq, cfg, out=a.out, resume=a.resume)
+    res = fit(seq, cfg, out=a.out, resume=a.resume, callback=callback)
     print(f"fit: {res.steps} steps in {res.seconds:.1f} s ({res.history['seconds_per_step']:.3f} s/step) on "
           f"{res.arch}; stopped by {res.stop_reason}; best epoch {res.best_epoch} (cost {res.best_cost:.5f})")
     if res.stop_reason in ("nan", "diverged"):
         print(f"taichi-flow: warning: {res.history.get('error')}", file=sys.stderr)
     if a.no_results:
-        return
+        return res
     run = load_run(a.out)
     from taichi_flow.metrics import format_table
     gt_path = a.gt or (rec.path if rec is not None and getattr(rec, "has_gt", False) else None)
@@ -98,6 +96,7 @@ def cmd_fit(a):
     if metrics and not a.quiet:
         print(format_table(metrics))
     print("wrote " + ", ".join(os.path.relpath(p) for p in [os.path.join(a.out, "field.npz"), *written]))
+    return res
 
 
 def _open_run_and_recording(path):
@@ -107,7 +106,7 @@ def _open_run_and_recording(path):
     rec = None
     if run.recording_path:
         try:
-            rec = capture.open(run.recording_path)
+            rec = capture.open(run.recording_path, **(run.sequence.meta.get("open_options") or {}))
         except Exception:  # noqa: BLE001 - the source may have moved; results without images still work
             rec = None
     return run, rec
@@ -181,23 +180,49 @@ def cmd_eval(a):
 
 
 def cmd_view(a):
-    from taichi_flow.viz import open_viewer
+    from taichi_flow.viz import open_viewer, viewer_command
     path = a.run if a.run.endswith(".rrd") else os.path.join(a.run, "recording.rrd")
+    if a.dense or a.lossless:
+        if a.run.endswith(".rrd"):
+            raise UserError(f"{a.run}: --dense and --lossless rewrite a run folder's recording.rrd; pass the run folder")
+        from taichi_flow import pipeline
+        run, rec = _open_run_and_recording(a.run)
+        print("wrote " + pipeline.write_rrd(run, rec, dense=a.dense, lossless=a.lossless))
     if not os.path.exists(path):
         raise UserError(f"{path}: no such recording (run `taichi-flow fit` without --no-rrd first)")
-    if a.serve or a.connect or a.url or a.save or a.stdout:
+    if a.screenshot:
+        from taichi_flow.viewer import ViewerUnavailable, save_screenshot
+        try:
+            info = save_screenshot(path, a.screenshot, frame=a.frame, size=a.window_size)
+        except ViewerUnavailable as e:
+            raise UserError(f"{path}: cannot take a screenshot: {e} (without a GPU, install Mesa's software "
+                            "Vulkan driver: apt-get install mesa-vulkan-drivers)") from None
+        for name, reports in info["views"]:
+            for r in reports:
+                print(f"taichi-flow: warning: view {name!r} reports: {r}", file=sys.stderr)
+        print(f"wrote {a.screenshot} (frame {info['frame']})")
+        return
+    if a.serve:
+        cmd = viewer_command()
+        if cmd is None:
+            raise UserError("the Rerun viewer is not installed: `pip install rerun-sdk`")
+        print(f"serving {path} to a web viewer on http://{a.bind}:{a.web_port} (gRPC on port {a.grpc_port}); "
+              "Ctrl-C stops", file=sys.stderr)
+        import subprocess
+        proc = subprocess.Popen([*cmd, "--serve-web", "--bind", a.bind, "--port", str(a.grpc_port),
+                                 "--web-viewer-port", str(a.web_port), path], stdin=subprocess.DEVNULL)
+        try:
+            proc.wait()
+        except KeyboardInterrupt:
+            proc.terminate()
+            proc.wait()
+        return
+    if a.connect or a.url or a.save or a.stdout:
         # Rerun's standard sinks: forward the recording's contents there
         import rerun as rr
         rr.script_setup(a, "taichi-flow")
         rr.log_file_from_path(path)
         rr.script_teardown(a)
-        if a.serve:
-            print("serving the recording to a web viewer; Ctrl-C stops", file=sys.stderr)
-            try:
-                while True:
-                    time.sleep(1)
-            except KeyboardInterrupt:
-                pass
         return
     if a.headless:
         print(path)
@@ -214,7 +239,189 @@ def cmd_demo(a):
     run_demo(out=a.out, seconds=a.seconds, arch=a.arch, frames=a.frames, quiet=a.quiet, overwrite=a.overwrite)
 
 
+def cmd_info(a):
+    """Describe a recording: for a ROS bag / MCAP its topics and what would be read from it."""
+    import capture
+    from capture import layouts
+    opts = _bag_options(a)
+    if layouts.detect(a.input) == "rosbag":
+        from capture.rosbag import describe
+        print(describe(a.input, **opts))
+        return
+    with capture.open(a.input, **opts) as rec:
+        dur = float(rec.times[-1]) if len(rec) else 0.0
+        print(f"{rec.path}: {rec.kind} recording, {len(rec)} frames, {dur:.3f} s, {rec.fps:g} fps")
+        if rec.is_rgbd:
+            print(f"  camera {rec.intrinsics!r}, depth scale {rec.depth_scale:g} per metre")
+        print(f"  poses: {'yes' if rec.poses is not None else 'no'}; ground truth: "
+              f"{'yes' if getattr(rec, 'has_gt', False) else 'no'}")
+
+
+def cmd_record(a):
+    from capture.record import record
+    path = record(a.out, a.seconds, width=a.width, height=a.height, fps=a.fps, serial=a.serial,
+                  overwrite=a.overwrite)
+    print(f"wrote {path} ({a.seconds:g} s of {a.width}x{a.height} colour + depth at {a.fps} fps); "
+          f"fit it with: taichi-flow fit {path} --out RUN")
+
+
+def _bag_options(a) -> dict:
+    """The capture.open options of ROS bags / MCAP given on the command line (None = not given)."""
+    return {k: getattr(a, k, None) for k in ("depth_topic", "color_topic", "info_topic", "start", "end", "every")}
+
+
+def _workspace(a):
+    w = getattr(a, "workspace", None)
+    return None if w is None else (tuple(w[:3]), tuple(w[3:]))
+
+
+def _add_bag_options(s):
+    g = s.add_argument_group("ROS bags and MCAP (see `taichi-flow info BAG` for the topics)")
+    g.add_argument("--depth-topic", default=None, metavar="TOPIC",
+                   help="depth topic (default: a 16UC1/mono16/32FC1 or compressedDepth topic named *depth*, "
+                   "aligned_depth_to_color / depth_registered first)")
+    g.add_argument("--color-topic", default=None, metavar="TOPIC",
+                   help="colour topic (default: one registered to the depth; none = grey points)")
+    g.add_argument("--info-topic", default=None, metavar="TOPIC",
+                   help="sensor_msgs/CameraInfo topic (default: the depth's, by namespace and image size)")
+    g.add_argument("--start", type=float, default=None, metavar="S",
+                   help="first second kept, from the first depth frame's header stamp")
+    g.add_argument("--end", type=float, default=None, metavar="S",
+                   help="last second kept, from the first depth frame's header stamp")
+    g.add_argument("--every", type=int, default=None, metavar="N", help="keep every N-th frame")
+
+
+def _add_fit_input_options(s):
+    s.add_argument("--workspace", type=float, nargs=6, default=None,
+                   metavar=("XMIN", "YMIN", "ZMIN", "XMAX", "YMAX", "ZMAX"),
+                   help="keep only points inside this box, camera coordinates in metres (x right, y down, "
+                   "z forward)")
+    s.add_argument("--remove-outliers", action="store_true",
+                   help="statistical outlier removal per frame (Open3D, 20 neighbours, 2 standard deviations)")
+    _add_bag_options(s)
+
+
+def _add_info_and_record(sub):
+    s = sub.add_parser("info", help="describe a recording (for a ROS bag / MCAP: topics, counts, rates, choice)",
+                       description="Prints what capture.open reads from INPUT. For a ROS 1 .bag, a ROS 2 bag "
+                       "folder, an .mcap or .db3: every topic with its type, message count, rate and image "
+                       "encoding, and the depth, colour and CameraInfo topics that would be read (with the "
+                       "options given). Writes nothing.")
+    s.add_argument("input", help="a recording (folder, .bag, .mcap, .db3, .mkv)")
+    _add_bag_options(s)
+    s.set_defaults(func=cmd_info)
+
+    s = sub.add_parser("record", help="record a connected RealSense camera to a .bag",
+                       description="Records colour and depth (aligned to colour) from a connected RealSense "
+                       "camera into OUT (a .bag, written under a temporary name and renamed at the end). "
+                       "Needs a RealSense camera on USB 3; exits with code 2 when none is connected.")
+    s.add_argument("out", help="the .bag file to write (must not exist unless --overwrite)")
+    s.add_argument("--seconds", type=float, default=10.0, help="how long to record (default 10)")
+    s.add_argument("--width", type=int, default=640, help="image width in pixels (default 640)")
+    s.add_argument("--height", type=int, default=480, help="image height in pixels (default 480)")
+    s.add_argument("--fps", type=int, default=30, help="frames per second (default 30)")
+    s.add_argument("--serial", default=None, help="the camera's serial number when several are connected")
+    s.add_argument("--overwrite", action="store_true", help="replace an existing OUT")
+    s.set_defaults(func=cmd_record)
+
+
+def _add_quiet_after(sub):
+    """-q also after the subcommand (SUPPRESS: an absent -q leaves the top-level value alone)."""
+    for sp in sub.choices.values():
+        try:
+            sp.add_argument("-q", "--quiet", action="store_true", default=argparse.SUPPRESS,
+                            help="no progress bars")
+        except argparse.ArgumentError:  # the subcommand has its own -q
+            pass
+
+
+def _fit_option_names():
+    """The namespace keys of the options `fit` and `batch` share."""
+    p = argparse.ArgumentParser(add_help=False)
+    _add_fit_options(p)
+    return [x.dest for x in p._actions]
+
+
+def cmd_batch(a):
+    """Fit many recordings (taichi_flow.batch); returns 1 when some failed, listing them."""
+    from taichi_flow import batch as B
+    _fit_config(a)  # bad fit options are refused here, before any worker starts
+    opts = {k: getattr(a, k) for k in _fit_option_names()}
+    if a.workers < 1:
+        raise UserError(f"--workers must be >= 1, got {a.workers}")
+    m = B.run_batch(a.inputs, a.out, opts, engine=a.engine, workers=a.workers, threads=a.threads,
+                    retry_failed=a.retry_failed, ray_address=a.ray_address, num_cpus=a.num_cpus,
+                    ray_max_retries=a.ray_max_retries, progress=not a.quiet)
+    c = m.counts()
+    print(f"batch: {len(m.entries)} recordings in {m.path}: {c['done']} done, {c['failed']} failed"
+          + (f", {c['pending'] + c['running']} not run" if c['pending'] + c['running'] else ""))
+    failed = [e for e in m.entries if e["state"] == "failed"]
+    for e in failed:
+        print(f"failed: {e['name']} ({e['input']}): {e['error']} [log: {os.path.join(m.dir, 'logs', e['name'] + '.log')}]")
+    return 1 if failed or c["pending"] + c["running"] else 0
+
+
+def cmd_export(a):
+    """Write runs' flow (and tracks) in a layout for training or other tools (taichi_flow.export)."""
+    from taichi_flow import export as X
+    for src, out in X.export_runs(a.runs, a.out, fmt=a.format, tracks=not a.no_tracks):
+        print(f"exported {src} -> {out}")
+
+
+VIEW_HELP = """Shows RUN/recording.rrd (the default layout: the fitted points, flow and tracks in 3-D,
+the colour and depth images, per-frame plots, the training cost and a description).
+
+  on this machine:   taichi-flow view RUN                 (spawns the native Rerun viewer)
+  elsewhere:         copy RUN/recording.rrd and run `rerun recording.rrd` (pip install rerun-sdk)
+  in a browser:      taichi-flow view RUN --serve         (http://127.0.0.1:9090; from another machine
+                     forward the ports, `ssh -L 9090:localhost:9090 -L 9876:localhost:9876 HOST`,
+                     or listen on every interface with --bind 0.0.0.0)
+  a screenshot:      taichi-flow view RUN --screenshot OUT.png [--frame N]   (headless; without a
+                     GPU it needs Mesa's software Vulkan: apt-get install mesa-vulkan-drivers)
+
+Rerun's own flags also work: --connect/--url (a running viewer), --save FILE.rrd, --stdout."""
+
+
 # ---- parser --------------------------------------------------------------------------------
+
+def _add_fit_options(s):
+    """The options of `fit` that `batch` shares (everything but INPUT, --out, --resume, --gt)."""
+    s.add_argument("--preset", choices=("tabletop", "lidar"), default="tabletop",
+                   help="defaults for a depth camera on a tabletop (scale 35) or a LiDAR (scale 1)")
+    s.add_argument("--scale", type=float, default=None, help=SCALE_HELP)
+    s.add_argument("--arch", choices=("auto", "cpu", "cuda"), default="auto",
+                   help="Taichi backend (default auto: CUDA when available, else the CPU)")
+    s.add_argument("--field", choices=("mlp", "grid"), default="mlp",
+                   help="mlp: the authors' ReLU MLP (default); grid: the sparse space-time grid, far faster")
+    s.add_argument("--depth", type=int, default=8, help="MLP depth (ReLU layers, default 8)")
+    s.add_argument("--field-option", action="append", metavar="KEY=VALUE",
+                   help="an option of the field kind, e.g. for --field grid: smooth=10, temporal=100, "
+                   "cells=[2.8,1.4,0.7] (model units); repeatable")
+    s.add_argument("--epochs", type=int, default=1000, help="passes over all windows (default 1000)")
+    s.add_argument("--patience", type=int, default=150, help="early stopping: epochs without improvement (default 150)")
+    s.add_argument("--max-steps", type=int, default=None, help="stop after this many optimiser steps")
+    s.add_argument("--max-seconds", type=float, default=None, help="stop after this much wall-clock time")
+    s.add_argument("--max-points", type=int, default=None,
+                   help="seeded cap on points per frame (default: 6000 for tabletop, none for lidar; 0 = no cap)")
+    s.add_argument("--voxel", type=float, default=None, help="voxel size in metres for RGB-D input (0 = off)")
+    s.add_argument("--remove-plane", action="store_true", help="remove the table plane (RANSAC)")
+    s.add_argument("--depth-range", type=float, nargs=2, metavar=("MIN", "MAX"), default=None,
+                   help="metres of depth kept for RGB-D input (default 0.1 1.6, for a tabletop camera)")
+    s.add_argument("--seed", type=int, default=0, help="seed of the initialisation, window order and point sampling")
+    s.add_argument("--lr", type=float, default=8e-5, help="Adam learning rate (default 8e-5)")
+    s.add_argument("--lr-schedule", choices=("constant", "cosine", "warmup-cosine", "step"), default="constant",
+                   help="learning-rate schedule over the steps (default constant)")
+    s.add_argument("--cycle-weight", type=float, default=1.0,
+                   help="weight of the forward-backward cycle-consistency term (default 1.0)")
+    s.add_argument("--advance-time", action="store_true", help="textbook Euler in the k-step rollouts")
+    s.add_argument("--rollout", type=int, default=3, help="length k of the long rollouts (default 3)")
+    s.add_argument("--window", type=int, default=5, help="frames per optimiser step (default 5)")
+    s.add_argument("--use-poses", action="store_true", help="fit in the common frame given by camera poses")
+    s.add_argument("--full-res", action="store_true", help="also write flow images at every valid pixel")
+    s.add_argument("--no-rrd", action="store_true", help="do not write recording.rrd")
+    s.add_argument("--no-results", action="store_true", help="only fit (no flow/tracks/metrics/rrd)")
+    _add_fit_input_options(s)
+
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="taichi-flow", description=(
@@ -229,7 +436,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", default="runs/demo", help="run folder (default runs/demo)")
     s.add_argument("--seconds", type=float, default=150.0, help="fit budget in seconds (default 150)")
     s.add_argument("--frames", type=int, default=10, help="frames to render (default 10)")
-    s.add_argument("--arch", choices=("auto", "cpu", "cuda"), default="auto")
+    s.add_argument("--arch", choices=("auto", "cpu", "cuda"), default="auto",
+                   help="Taichi backend (default auto: CUDA when available, else the CPU)")
     s.add_argument("--overwrite", action="store_true", help="replace an existing demo run folder")
     s.set_defaults(func=cmd_demo)
 
@@ -237,56 +445,63 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Writes OUT/color/*.png, OUT/depth/*.png (uint16 mm), camera_intrinsic.json, "
                        "meta.json, timestamps.txt and gt/ (flow, labels, tracks, objects.json).")
     s.add_argument("out", help="output folder (must not exist or be empty)")
-    s.add_argument("--frames", type=int, default=30)
-    s.add_argument("--fps", type=float, default=15.0)
-    s.add_argument("--width", type=int, default=640)
-    s.add_argument("--height", type=int, default=480)
-    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--frames", type=int, default=30, help="frames to render (default 30)")
+    s.add_argument("--fps", type=float, default=15.0, help="frames per second; motions are in m/s (default 15)")
+    s.add_argument("--width", type=int, default=640, help="image width in pixels (default 640)")
+    s.add_argument("--height", type=int, default=480, help="image height in pixels (default 480)")
+    s.add_argument("--seed", type=int, default=0, help="seed of the depth noise, missing pixels and track queries")
     s.add_argument("--noise", type=float, default=1.0, help="depth-noise scale (0 = noiseless)")
     s.add_argument("--objects", default=None, help="comma-separated movers (default: box,ball,cloth,rod)")
-    s.add_argument("--overwrite", action="store_true")
+    s.add_argument("--overwrite", action="store_true", help="replace an existing non-empty OUT")
     s.set_defaults(func=cmd_synth)
 
     s = sub.add_parser("fit", help="fit the EulerFlow field to a recording",
-                       description="Reads INPUT (an Open3D or TUM RGB-D folder, a RealSense .bag, an Azure Kinect "
+                       description="Reads INPUT (an Open3D or TUM RGB-D folder, a ROS 1 .bag, a ROS 2 bag folder, "
+                       "an .mcap or .db3 file, a RealSense .bag, an Azure Kinect "
                        ".mkv, a folder of .ply/.pcd/.npy/.npz point-cloud frames, an Argoverse 2 log, or a "
                        "sequence .npz) and writes the run folder RUN: config.json, field.npz, sequence.npz, "
                        "history.json, checkpoint.npz, flow.npz, tracks.npz, metrics.json (when the input has "
                        "ground truth) and recording.rrd.")
-    s.add_argument("input")
+    s.add_argument("input", help="the recording (any layout capture.open reads) or a sequence .npz")
     s.add_argument("--out", required=True, help="run folder to write (must not exist unless --resume)")
-    s.add_argument("--preset", choices=("tabletop", "lidar"), default="tabletop")
-    s.add_argument("--scale", type=float, default=None, help=SCALE_HELP)
-    s.add_argument("--arch", choices=("auto", "cpu", "cuda"), default="auto")
-    s.add_argument("--field", choices=("mlp", "grid"), default="mlp")
-    s.add_argument("--depth", type=int, default=8, help="MLP depth (ReLU layers, default 8)")
-    s.add_argument("--field-option", action="append", metavar="KEY=VALUE",
-                   help="an option of the field kind, e.g. for --field grid: smooth=10, temporal=100, "
-                   "cells=[2.8,1.4,0.7] (model units); repeatable")
-    s.add_argument("--epochs", type=int, default=1000)
-    s.add_argument("--patience", type=int, default=150, help="early stopping: epochs without improvement (default 150)")
-    s.add_argument("--max-steps", type=int, default=None, help="stop after this many optimiser steps")
-    s.add_argument("--max-seconds", type=float, default=None, help="stop after this much wall-clock time")
-    s.add_argument("--max-points", type=int, default=None,
-                   help="seeded cap on points per frame (default: 6000 for tabletop, none for lidar; 0 = no cap)")
-    s.add_argument("--voxel", type=float, default=None, help="voxel size in metres for RGB-D input (0 = off)")
-    s.add_argument("--remove-plane", action="store_true", help="remove the table plane (RANSAC)")
-    s.add_argument("--depth-range", type=float, nargs=2, metavar=("MIN", "MAX"), default=None,
-                   help="metres of depth kept for RGB-D input (default 0.1 1.6, for a tabletop camera)")
-    s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--lr", type=float, default=8e-5)
-    s.add_argument("--lr-schedule", choices=("constant", "cosine", "warmup-cosine", "step"), default="constant")
-    s.add_argument("--cycle-weight", type=float, default=1.0)
-    s.add_argument("--advance-time", action="store_true", help="textbook Euler in the k-step rollouts")
-    s.add_argument("--rollout", type=int, default=3, help="length k of the long rollouts (default 3)")
-    s.add_argument("--window", type=int, default=5, help="frames per optimiser step (default 5)")
-    s.add_argument("--use-poses", action="store_true", help="fit in the common frame given by camera poses")
+    _add_fit_options(s)
     s.add_argument("--resume", action="store_true", help="continue a killed fit from RUN/checkpoint.npz")
-    s.add_argument("--full-res", action="store_true", help="also write flow images at every valid pixel")
     s.add_argument("--gt", default=None, help="recording with ground truth to score against (default: the input)")
-    s.add_argument("--no-rrd", action="store_true", help="do not write recording.rrd")
-    s.add_argument("--no-results", action="store_true", help="only fit (no flow/tracks/metrics/rrd)")
     s.set_defaults(func=cmd_fit)
+
+    s = sub.add_parser("batch", help="fit many recordings, on this machine or a Ray cluster",
+                       description="Fits every INPUT (recording paths, glob patterns, or .txt/.list files of paths) "
+                       "as `taichi-flow fit` would, one run folder per recording under OUT (named after the "
+                       "recording), and keeps OUT/batch.json (per recording: state pending/running/done/failed, "
+                       "error, seconds, metrics). Rerunning skips done recordings and resumes killed ones from "
+                       "their checkpoints. Exit code 0: all done; 1: some failed (listed); 2: bad arguments.")
+    s.add_argument("inputs", nargs="+", metavar="INPUT", help="recordings, glob patterns or lists of paths")
+    s.add_argument("--out", required=True, help="batch folder: OUT/batch.json, OUT/NAME/ run folders, OUT/logs/")
+    s.add_argument("--engine", choices=("local", "ray"), default="local",
+                   help="local: worker processes on this machine (default); ray: one Ray task per recording")
+    s.add_argument("--workers", type=int, default=1, help="local engine: fits at a time (default 1)")
+    s.add_argument("--threads", type=int, default=None,
+                   help="Taichi CPU threads per worker (local: also the cores each worker is pinned to; default: "
+                   "cores / workers, or --num-cpus with Ray). Taichi compiles its kernels once per thread count")
+    s.add_argument("--retry-failed", action="store_true", help="also rerun (and resume) recordings that failed")
+    s.add_argument("--ray-address", default="auto",
+                   help="ray engine: auto (the running cluster), local (start one here), HOST:PORT or ray://HOST:PORT")
+    s.add_argument("--num-cpus", type=float, default=1, help="ray engine: CPUs per task (default 1)")
+    s.add_argument("--ray-max-retries", type=int, default=2,
+                   help="ray engine: reruns of a task whose worker died; each resumes from its checkpoint (default 2)")
+    _add_fit_options(s)
+    s.set_defaults(func=cmd_batch)
+
+    s = sub.add_parser("export", help="write runs' flow and tracks for training or other tools",
+                       description="Reads run folders (RUN/flow.npz, sequence.npz, tracks.npz) and writes OUT/NAME/ "
+                       "per run: per-frame points, flow (metres), validity, and classes and dynamic flags where "
+                       "ground truth exists, as .npz, .feather (Argoverse 2 flow_labels column names), .ply "
+                       "(points with flow and speed; track frames) or .csv; docs/export-format.md has the layout.")
+    s.add_argument("runs", nargs="+", metavar="RUN", help="run folders written by `taichi-flow fit` or `batch`")
+    s.add_argument("--format", choices=("npz", "feather", "ply", "csv"), default="npz")
+    s.add_argument("--out", required=True, help="folder for OUT/NAME/ (one per run)")
+    s.add_argument("--no-tracks", action="store_true", help="do not export RUN/tracks.npz")
+    s.set_defaults(func=cmd_export)
 
     s = sub.add_parser("flow", help="write RUN/flow.npz (forward and backward flow per frame)",
                        description="Reads a run folder; writes RUN/flow.npz with points_i, pixels_i, flow_i, "
@@ -323,14 +538,26 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the scene is static: score against the camera motion implied by the recording's poses")
     s.set_defaults(func=cmd_eval)
 
-    s = sub.add_parser("view", help="open RUN/recording.rrd in the Rerun viewer",
-                       description="Opens RUN/recording.rrd in the Rerun viewer (spawned), or sends it where "
-                       "Rerun's standard flags say: --serve (a web viewer), --connect/--url (a running viewer), "
-                       "--save FILE.rrd, --stdout.")
+    s = sub.add_parser("view", help="open RUN/recording.rrd in the Rerun viewer, serve it, or screenshot it",
+                       formatter_class=argparse.RawDescriptionHelpFormatter, description=VIEW_HELP)
     s.add_argument("run", help="run folder or .rrd file")
     from taichi_flow.viz import add_rerun_args
     add_rerun_args(s)
+    s.add_argument("--bind", default="127.0.0.1",
+                   help="address --serve listens on (default 127.0.0.1: this machine only; 0.0.0.0 = every interface)")
+    s.add_argument("--web-port", type=int, default=9090, help="--serve: the web viewer's HTTP port (default 9090)")
+    s.add_argument("--grpc-port", type=int, default=9876, help="--serve: the recording's gRPC port (default 9876)")
+    s.add_argument("--screenshot", metavar="OUT.png", default=None,
+                   help="open the recording in a headless viewer and save the default view as a PNG")
+    s.add_argument("--frame", type=int, default=None, help="--screenshot: the frame shown (default the first)")
+    s.add_argument("--window-size", default="1280x720", help="--screenshot: the window, WxH (default 1280x720)")
+    s.add_argument("--dense", type=int, default=0, metavar="K",
+                   help="first rewrite RUN/recording.rrd with a display cloud of every K-th depth pixel")
+    s.add_argument("--lossless", action="store_true",
+                   help="first rewrite RUN/recording.rrd with raw colour and float32 depth (default: JPEG, uint16 mm)")
     s.set_defaults(func=cmd_view)
+    _add_info_and_record(sub)
+    _add_quiet_after(sub)
     return p
 
 
@@ -339,7 +566,7 @@ def main(argv=None) -> int:
     parser = build_parser()
     a = parser.parse_args(argv)
     try:
-        a.func(a)
+        rc = a.func(a)
     except _user_errors() as e:
         print(f"taichi-flow: error: {e}", file=sys.stderr)
         return 2
@@ -349,7 +576,7 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print("taichi-flow: interrupted", file=sys.stderr)
         return 130
-    return 0
+    return rc if isinstance(rc, int) and not isinstance(rc, bool) else 0  # batch: 1 when some failed
 
 
 if __name__ == "__main__":

@@ -15,8 +15,9 @@ def evaluate_rgbd(run, recording_path: str, *, with_tracks: bool = True, substep
     """Flow metrics at every pixel with ground truth (the field is queried at full resolution,
     not only at the fitted points), and track metrics when ``gt/tracks.npz`` exists."""
     import capture
+    from capture.groundtruth import load_gt
     rec = capture.open(recording_path)
-    gt = M.load_gt(recording_path)
+    gt = load_gt(recording_path)
     T = run.num_frames
     off = int(run.sequence.meta.get("frame_offset", 0))
     if len(rec) < off + T:
@@ -27,9 +28,9 @@ def evaluate_rgbd(run, recording_path: str, *, with_tracks: bool = True, substep
     for i in range(T - 1):
         depth = rec[off + i].depth
         img = flow_image(run.field, run.units, T, i, depth, K, poses=run.poses, depth_range=drange)
-        g = gt.flow[off + i]
+        g = gt.flow(off + i)
         ok = np.isfinite(img).all(-1) & np.isfinite(g).all(-1)
-        preds.append(img[ok]); gts.append(g[ok]); labels.append(gt.label[off + i][ok])
+        preds.append(img[ok]); gts.append(g[ok]); labels.append(gt.label(off + i)[ok])
         frame_ids.append(np.full(int(ok.sum()), i))
     out = {"flow": M.score_flow(np.concatenate(preds), np.concatenate(gts), np.concatenate(labels),
                                 fps=gt.fps or rec.fps, frame=np.concatenate(frame_ids), objects=gt.objects)}

@@ -1,159 +1,29 @@
-"""Scene-flow and point-track metrics, in metres, against the ``gt/`` layout of DESIGN.md.
+"""Scene-flow and point-track metrics, in metres, against ground truth (``capture.groundtruth``).
 
 Flow is a displacement per frame interval (metres per frame). Definitions follow the AV2 2024
-challenge (EULERFLOW_SPEC §6): EPE, AccS/AccR, threeway EPE (Chodosh et al.) and the bucketed
+challenge (docs/objective.md §6): EPE, AccS/AccR, threeway EPE (Chodosh et al.) and the bucketed
 "dynamic normalised EPE"; plus the PyTorch reference's ``evaluate`` / ``evaluate_tracks`` keys
 (``epe_dynamic``, ``epe_static``, ``rel_dynamic``, ``track_*``) so that figures compare.
 
-Presets: ``tabletop`` (strict/relaxed 5 / 10 mm, dynamic above 0.03 m/s, speed buckets of
-4 mm/frame x 25 plus one open bucket) and ``lidar`` (50 / 100 mm, 0.5 m/s, 0.04 m/frame x 50 plus
-[2.0, inf)). Pure NumPy; no Taichi.
+Thresholds per preset (``presets.py``): ``tabletop`` (strict/relaxed 5 / 10 mm, dynamic above
+0.03 m/s, speed buckets of 4 mm/frame x 25 plus one open bucket) and ``lidar`` (50 / 100 mm,
+0.5 m/s, 0.04 m/frame x 50 plus [2.0, inf)). Pure NumPy; no Taichi.
 """
 from __future__ import annotations
 
-import glob
 import json
 import math
-import os
-import re
-from dataclasses import dataclass, field
 
 import numpy as np
 
 from capture.files import atomic_write_text
 
-PRESETS = {
-    # thresholds in metres; dynamic_speed in m/s; bucket_width in m/frame
-    "tabletop": {"strict": 0.005, "relaxed": 0.01, "dynamic_speed": 0.03, "bucket_width": 0.004, "num_buckets": 25},
-    "lidar": {"strict": 0.05, "relaxed": 0.10, "dynamic_speed": 0.5, "bucket_width": 0.04, "num_buckets": 50},
-}
+from . import presets
+
 REFERENCE_DYNAMIC = 0.002  # m/frame: the PyTorch reference's "moving" threshold for epe_dynamic / rel_dynamic
 RELATIVE_STRICT, RELATIVE_RELAXED = 0.05, 0.10  # AccS / AccR relative-error alternatives
 TRACK_DELTAS = (1, 2, 4, 8, 16)  # APD multiples of ``base``
 _EPS = 1e-10  # as av2's relative error: EPE / (|gt| + eps)
-
-
-# ---------------------------------------------------------------------------------------------
-# Ground truth files
-# ---------------------------------------------------------------------------------------------
-@dataclass
-class GroundTruth:
-    """The ``gt/`` folder of a recording.
-
-    flow[i]: (H, W, 3) float32 metres, frame i -> i+1 at each pixel, NaN = no ground truth.
-    label[i]: (H, W) int16 object id, -1 no return, 0 static background.
-    tracks: None or {"points" (T, Q, 3) float32 m, "visible" (T, Q) bool, "label" (Q,), "query_frame" (Q,)}.
-    objects: objects.json as read ({} when absent); fps: from objects.json or None.
-    """
-    path: str
-    flow: list
-    label: list
-    tracks: dict | None = None
-    objects: dict = field(default_factory=dict)
-    fps: float | None = None
-
-    def __len__(self) -> int:
-        return len(self.flow)
-
-    def sample(self, frame: int, pixels: np.ndarray) -> tuple:
-        """GT at (row, col) pixels of one frame -> (flow (N, 3) float32 m, label (N,) int16)."""
-        pixels = np.asarray(pixels)
-        if pixels.ndim != 2 or pixels.shape[1] != 2:
-            raise ValueError(f"{self.path}: pixels must be (N, 2) (row, col), got {pixels.shape}")
-        f, lab = self.flow[frame], self.label[frame]
-        r, c = pixels[:, 0].astype(np.int64), pixels[:, 1].astype(np.int64)
-        H, W = lab.shape
-        if len(r) and (r.min() < 0 or c.min() < 0 or r.max() >= H or c.max() >= W):
-            raise ValueError(f"{self.path}: frame {frame} pixels fall outside the {H}x{W} image")
-        return f[r, c], lab[r, c]
-
-
-def _frame_files(d: str, stem: str) -> dict:
-    out = {}
-    for p in glob.glob(os.path.join(d, f"{stem}_*.npy")):
-        m = re.fullmatch(rf"{stem}_(\d+)\.npy", os.path.basename(p))
-        if m:
-            out[int(m.group(1))] = p
-    return out
-
-
-def _load_npy(path: str) -> np.ndarray:
-    try:
-        return np.load(path, allow_pickle=False)
-    except Exception as e:  # noqa: BLE001 - any unreadable file gets one clear message
-        raise ValueError(f"{path}: not a readable .npy array ({e})") from None
-
-
-def load_gt(recording_dir: str) -> GroundTruth:
-    """Read ``recording_dir/gt`` (or ``recording_dir`` itself if it holds the gt files).
-
-    Raises ValueError naming the file when something is missing or malformed.
-    """
-    d = os.path.join(recording_dir, "gt")
-    if not os.path.isdir(d):
-        if _frame_files(recording_dir, "flow"):
-            d = recording_dir
-        else:
-            raise ValueError(f"{d}: no ground-truth folder (expected gt/flow_%06d.npy, gt/label_%06d.npy)")
-    flows, labels = _frame_files(d, "flow"), _frame_files(d, "label")
-    if not flows:
-        raise ValueError(f"{d}: no flow_%06d.npy files")
-    n = len(flows)
-    if sorted(flows) != list(range(n)):
-        raise ValueError(f"{d}: flow files are not numbered 0..{n - 1} without gaps (found {sorted(flows)[:5]}...)")
-    flow, label = [], []
-    for i in range(n):
-        f = _load_npy(flows[i])
-        if f.ndim != 3 or f.shape[2] != 3 or f.dtype.kind != "f":
-            raise ValueError(f"{flows[i]}: expected (H, W, 3) float flow, got {f.shape} {f.dtype}")
-        if i not in labels:
-            raise ValueError(f"{os.path.join(d, f'label_{i:06d}.npy')}: missing (flow_{i:06d}.npy has no label image)")
-        lab = _load_npy(labels[i])
-        if lab.shape != f.shape[:2] or lab.dtype.kind not in "iu":
-            raise ValueError(f"{labels[i]}: expected ({f.shape[0]}, {f.shape[1]}) integer labels, got {lab.shape} {lab.dtype}")
-        flow.append(f.astype(np.float32, copy=False))
-        label.append(lab.astype(np.int16, copy=False))
-    objects, fps = {}, None
-    op = os.path.join(d, "objects.json")
-    if os.path.exists(op):
-        try:
-            with open(op) as fh:
-                objects = json.load(fh)
-        except Exception as e:  # noqa: BLE001
-            raise ValueError(f"{op}: not valid JSON ({e})") from None
-        if not isinstance(objects, dict):
-            raise ValueError(f"{op}: expected a JSON object with names, fps, static, deformable")
-        if objects.get("fps") is not None:
-            fps = float(objects["fps"])
-            if not (fps > 0 and math.isfinite(fps)):
-                raise ValueError(f"{op}: fps must be a positive number, got {objects['fps']!r}")
-    tracks = None
-    tp = os.path.join(d, "tracks.npz")
-    if os.path.exists(tp):
-        tracks = _load_tracks(tp)
-    return GroundTruth(path=d, flow=flow, label=label, tracks=tracks, objects=objects, fps=fps)
-
-
-def _load_tracks(tp: str) -> dict:
-    try:
-        z = np.load(tp, allow_pickle=False)
-        t = {k: z[k] for k in ("points", "visible", "label", "query_frame") if k in z}
-    except Exception as e:  # noqa: BLE001
-        raise ValueError(f"{tp}: not a readable .npz ({e})") from None
-    for k in ("points", "visible", "query_frame"):
-        if k not in t:
-            raise ValueError(f"{tp}: missing key {k!r} (needs points, visible, label, query_frame)")
-    P, V = t["points"], t["visible"]
-    if P.ndim != 3 or P.shape[2] != 3 or V.shape != P.shape[:2]:
-        raise ValueError(f"{tp}: points must be (T, Q, 3) and visible (T, Q); got {P.shape}, {V.shape}")
-    Q = P.shape[1]
-    if t["query_frame"].shape != (Q,) or ("label" in t and t["label"].shape != (Q,)):
-        raise ValueError(f"{tp}: label and query_frame must be ({Q},)")
-    t["points"] = P.astype(np.float32, copy=False)
-    t["visible"] = V.astype(bool)
-    t["query_frame"] = t["query_frame"].astype(np.int64)
-    t.setdefault("label", np.zeros(Q, np.int64))
-    return t
 
 
 # ---------------------------------------------------------------------------------------------
@@ -200,7 +70,7 @@ def threeway_epe(err: np.ndarray, gt_speed: np.ndarray, foreground: np.ndarray, 
 
 def bucketed_epe(err: np.ndarray, gt_speed: np.ndarray, classes: np.ndarray, edges: np.ndarray,
                  class_names: dict | None = None) -> dict:
-    """Bucketed / "dynamic normalised EPE" (EULERFLOW_SPEC §6.2), pooled over all given points.
+    """Bucketed / "dynamic normalised EPE" (docs/objective.md §6.2), pooled over all given points.
 
     err, gt_speed (N,) m/frame; classes (N,) int class id per point (points whose id is not in
     ``class_names``, when given, are ignored); edges (B+1,) m/frame. Bucket 0 is static (mean
@@ -262,9 +132,7 @@ def score_flow(pred, gt, label, *, fps: float, frame=None, objects: dict | None 
     (or an int) for a per-frame EPE table; lists of arrays get it automatically.
     Returns a JSON-able dict (NaN where a subset is empty); see ``format_table``.
     """
-    if preset not in PRESETS:
-        raise ValueError(f"unknown metrics preset {preset!r}; choose one of {sorted(PRESETS)}")
-    cfg = dict(PRESETS[preset])
+    cfg = dict(presets.get(preset).metrics)
     for k, v in (("dynamic_speed", dynamic_speed), ("strict", strict), ("relaxed", relaxed),
                  ("bucket_width", bucket_width), ("num_buckets", num_buckets)):
         if v is not None:
@@ -332,8 +200,9 @@ def score_flow(pred, gt, label, *, fps: float, frame=None, objects: dict | None 
     return out
 
 
-def score_flow_npz(flow: dict, gt: GroundTruth, **kw) -> dict:
-    """Score a run's ``flow.npz`` (a dict-like of its keys) against ``gt`` at the fitted pixels.
+def score_flow_npz(flow: dict, gt, **kw) -> dict:
+    """Score a run's ``flow.npz`` (a dict-like of its keys) against ``gt`` (a
+    ``capture.groundtruth.GroundTruth``) at the fitted pixels.
 
     Uses ``flow_image_%06d`` (full resolution) where present, else ``flow_%06d`` at
     ``pixels_%06d``. ``fps`` defaults to the GT's objects.json fps. Other keywords: ``score_flow``.
@@ -343,7 +212,7 @@ def score_flow_npz(flow: dict, gt: GroundTruth, **kw) -> dict:
         k = f"{i:06d}"
         if f"flow_image_{k}" in flow:
             p = np.asarray(flow[f"flow_image_{k}"]).reshape(-1, 3)
-            g, lab = gt.flow[i].reshape(-1, 3), gt.label[i].reshape(-1)
+            g, lab = gt.flow(i).reshape(-1, 3), gt.label(i).reshape(-1)
             has = np.isfinite(p).all(1)
             g = np.where(has[:, None], g, np.nan)  # pixels without a prediction are not scored
             p = np.where(has[:, None], p, 0.0)

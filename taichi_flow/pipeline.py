@@ -11,17 +11,27 @@ from capture.files import atomic_write_text
 
 
 def open_input(path: str, *, preset: str = "tabletop", max_points=None, voxel_size=None, seed=0,
-               depth_range=None, remove_plane=False):
+               depth_range=None, remove_plane=False, workspace=None, remove_outliers=False, open_options=None):
     """A recording folder/file (any layout capture.open reads) or a Sequence .npz ->
-    (Sequence, Recording or None)."""
+    (Sequence, Recording or None).
+
+    workspace: ((xmin, ymin, zmin), (xmax, ymax, zmax)) camera metres or None; open_options: the
+    ``capture.open`` options of ROS bags (depth_topic, ..., start, end, every), kept in the
+    Sequence's meta["open_options"] so that later commands reopen the same frames.
+    """
     import capture
     from capture.sequence import Sequence
+    open_options = {k: v for k, v in (open_options or {}).items() if v is not None}
     if os.path.isfile(path) and path.endswith(".npz"):
         try:
-            return Sequence.load(path), None
+            seq = Sequence.load(path)
         except Exception:  # noqa: BLE001 - not a sequence file: let capture try (a point-cloud frame?)
-            pass
-    rec = capture.open(path)
+            seq = None
+        if seq is not None:
+            if open_options:
+                raise ValueError(f"{path}: {', '.join(sorted(open_options))} apply to ROS bags, not to a sequence .npz")
+            return seq, None
+    rec = capture.open(path, **open_options)
     kw = {}
     if getattr(rec, "kind", None) == "av2":
         if max_points is not None:
@@ -33,7 +43,14 @@ def open_input(path: str, *, preset: str = "tabletop", max_points=None, voxel_si
         kw["depth_range"] = depth_range
     if remove_plane:
         kw["remove_plane"] = True
-    return rec.to_sequence(seed=seed, **kw), rec
+    if workspace is not None:
+        kw["workspace"] = workspace
+    if remove_outliers:
+        kw["remove_outliers"] = True
+    seq = rec.to_sequence(seed=seed, **kw)
+    if getattr(rec, "open_options", None):
+        seq.meta["open_options"] = dict(rec.open_options)
+    return seq, rec
 
 
 def write_flow_file(run, recording=None, full_res: bool = False) -> str:
@@ -52,17 +69,23 @@ def write_flow_file(run, recording=None, full_res: bool = False) -> str:
     return path
 
 
+def _recording_gt(recording):
+    """The recording's GroundTruth when it has a gt/ folder, else None."""
+    from capture.groundtruth import has_gt, load_gt
+    path = getattr(recording, "path", None) if recording is not None else None
+    return load_gt(path) if path and os.path.isdir(path) and has_gt(path) else None
+
+
 def default_track_queries(run, recording=None, max_tracks: int = 400, seed: int = 0):
     """Query points for the run's tracks: the ground-truth query points when the recording has
     gt/tracks.npz (so tracks can be scored), else a seeded sample of frame 0's fitted points."""
-    if recording is not None and getattr(recording, "path", None):
-        gp = os.path.join(recording.path, "gt", "tracks.npz")
-        if os.path.exists(gp):
-            G = np.load(gp)
-            off = int(run.sequence.meta.get("frame_offset", 0))
-            qf = np.asarray(G["query_frame"]) - off
-            keep = np.nonzero((qf >= 0) & (qf < run.num_frames))[0]
-            return G["points"][qf[keep] + off, keep].astype(np.float64), qf[keep], np.asarray(G["label"])[keep]
+    gt = _recording_gt(recording)
+    if gt is not None and gt.tracks is not None:
+        G = gt.tracks
+        off = int(run.sequence.meta.get("frame_offset", 0))
+        qf = G["query_frame"] - off
+        keep = np.nonzero((qf >= 0) & (qf < run.num_frames))[0]
+        return G["points"][qf[keep] + off, keep].astype(np.float64), qf[keep], G["label"][keep]
     p0 = run.sequence.points[0]
     rng = np.random.default_rng(seed)
     sel = np.sort(rng.choice(len(p0), size=min(max_tracks, len(p0)), replace=False))
@@ -94,26 +117,33 @@ def write_metrics_file(run, gt_path: str, static_scene: bool = False) -> dict:
     return m
 
 
-def write_rrd(run, recording=None, path: str | None = None) -> str:
+def write_rrd(run, recording=None, path: str | None = None, metrics: dict | None = None, **options) -> str:
+    """RUN/recording.rrd (``viz.write_recording``; ``options``: its dense, lossless, min_speed, ...),
+    with the object names of gt/objects.json and the scores of ``metrics`` (default: RUN/metrics.json)."""
     from .viz import write_recording
+    if metrics is None and os.path.exists(run.file("metrics.json")):
+        with open(run.file("metrics.json")) as f:
+            metrics = json.load(f)
     flow = dict(np.load(run.file("flow.npz"))) if os.path.exists(run.file("flow.npz")) else None
     tracks = dict(np.load(run.file("tracks.npz"))) if os.path.exists(run.file("tracks.npz")) else None
     labels = None
-    if recording is not None and getattr(recording, "path", None) and os.path.isdir(os.path.join(recording.path, "gt")) \
-            and run.sequence.pixels is not None:
+    gt = _recording_gt(recording)
+    if gt is not None and run.sequence.pixels is not None:
         off = int(run.sequence.meta.get("frame_offset", 0))
-        labels = []
-        for i in range(run.num_frames):
-            lab = np.load(os.path.join(recording.path, "gt", f"label_{off + i:06d}.npy"))
-            px = run.sequence.pixels[i]
-            labels.append(lab[px[:, 0], px[:, 1]].astype(np.int32))
+        labels = [gt.sample(off + i, run.sequence.pixels[i])[1].astype(np.int32) for i in range(run.num_frames)
+                  if off + i < len(gt)]
+        if len(labels) != run.num_frames:
+            labels = None
     return write_recording(path or run.file("recording.rrd"), run.sequence, flow=flow, tracks=tracks,
-                           history=run.history, recording=recording, labels=labels)
+                           history=run.history, recording=recording, labels=labels, metrics=metrics,
+                           class_names=gt.object_names() if gt is not None else None, **options)
 
 
-def write_results(run, recording=None, *, full_res: bool = False, rrd: bool = True, gt_path: str | None = None):
-    """Everything after the fit: flow.npz, tracks.npz, metrics.json (when ``gt_path`` is given)
-    and recording.rrd. Returns (paths written, metrics or None)."""
+def write_results(run, recording=None, *, full_res: bool = False, rrd: bool = True, gt_path: str | None = None,
+                  say=print):
+    """Everything after the fit: flow.npz, tracks.npz, metrics.json (when ``gt_path`` is given),
+    cost.png and recording.rrd; ``say`` gets the run's summary (``summary.format_summary``).
+    Returns (paths written, metrics or None)."""
     written = [write_flow_file(run, recording, full_res=full_res)]
     pts, qf, lab = default_track_queries(run, recording)
     written.append(write_tracks_file(run, pts, qf, label=lab, recording=recording))
@@ -121,8 +151,16 @@ def write_results(run, recording=None, *, full_res: bool = False, rrd: bool = Tr
     if gt_path:
         metrics = write_metrics_file(run, gt_path)
         written.append(run.file("metrics.json"))
+    from . import summary
+    cost = summary.write_cost_png(run.file("cost.png"), run.history)
+    if cost:
+        written.append(cost)
+    if say is not None:
+        flow, tracks = (dict(np.load(p)) for p in (written[0], written[1]))
+        say(summary.format_summary(summary.run_summary(run.history, flow, tracks, num_frames=run.num_frames,
+                                                       fps=run.sequence.fps, metrics=metrics)))
     if rrd:
-        written.append(write_rrd(run, recording))
+        written.append(write_rrd(run, recording, metrics=metrics))
     return written, metrics
 
 

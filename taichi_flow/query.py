@@ -3,11 +3,11 @@
 A fitted field lives in model units (``units.to_model``) and in the common frame the Sequence
 was fitted in. ``poses`` (T, 4, 4), when given, map frame i's coordinates to that common frame:
 a frame-i point p goes to c = R_i p + t_i, the field gives the common-frame flow f_c there, and
-the flow reported in frame i's own axes is R_i^T f_c (EULERFLOW_SPEC §4: ego(p + f) - ego(p)).
+the flow reported in frame i's own axes is R_i^T f_c (docs/objective.md §4: ego(p + f) - ego(p)).
 With a static common frame this is camera-motion-compensated flow. ``poses=None`` means the
 frames already share one frame. Every output is float32 metres per frame interval.
 
-Per-frame flow is ONE field evaluation (no sub-steps, EULERFLOW_SPEC §4): the forward flow of
+Per-frame flow is ONE field evaluation (no sub-steps, docs/objective.md §4): the forward flow of
 frame i is f(P_i, t_i, +1) and the backward flow is f(P_i, t_i, -1), the field's own backward
 output (it is not the negated forward one).
 """
@@ -96,7 +96,7 @@ def _sequence_poses(sequence, poses):
 
 
 def sequence_flow(field, units: Units, sequence, *, poses=None, depths=None, depth_range=None) -> dict:
-    """flow.npz arrays (DESIGN.md) for every frame of ``sequence``.
+    """flow.npz arrays (docs/formats.md) for every frame of ``sequence``.
 
     Keys for frame i: ``points_%06d`` (N_i, 3) float32 m, ``pixels_%06d`` (N_i, 2) int32
     (row, col) when the Sequence has pixels, ``flow_%06d`` forward i -> i+1 (not for the last
@@ -136,7 +136,7 @@ def flow_image(field, units: Units, num_frames: int, frame: int, depth_m, K, *, 
     frame ``frame``'s camera (OpenCV axes); the flow is reported in the same axes.
     """
     depth, Km = check_depth_K(depth_m, K)
-    ok = valid_depth_mask(depth, depth_range)
+    ok = valid_depth_mask(depth, depth_range=depth_range)
     img = np.full(depth.shape + (3,), np.nan, np.float32)
     if not ok.any():
         return img

@@ -2,7 +2,7 @@
 
 A track starts at its query frame q and is integrated forward to frame T-1 with the d = +1 field
 and backward to frame 0 with the d = -1 field (the field's own backward output, not the negated
-forward one). With n sub-steps per frame (EULERFLOW_SPEC §4, ``render_trajectory_midpoint``):
+forward one). With n sub-steps per frame (docs/objective.md §4, ``render_trajectory_midpoint``):
 
     forward:  p <- p + f(p, s, +1) / n,   s = q, q + 1/n, ..., T-1 - 1/n   (fractional time)
     backward: p <- p + f(p, s, -1) / n,   s = q, q - 1/n, ..., 1/n

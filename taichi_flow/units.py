@@ -2,17 +2,14 @@
 
 The field works in model units = (metres - offset) * scale. The authors scaled tabletop data x35
 so that their LiDAR constants carry over (truncation 2.0 on squared distance = 4 cm at scale 35,
-speed cap 6.0 per frame). Presets: ``tabletop`` (scale 35) and ``lidar`` (scale 1).
-Time feature (EULERFLOW_SPEC §1): t = idx / (N - 1) - 0.5 over the whole sequence, 0 for N = 1.
+speed cap 6.0 per frame). Each preset's scale is in ``presets.py``.
+Time feature (docs/objective.md §1): t = idx / (N - 1) - 0.5 over the whole sequence, 0 for N = 1.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 
 import numpy as np
-
-PRESET_SCALE = {"tabletop": 35.0, "lidar": 1.0}
-
 
 @dataclass
 class Units:

@@ -1,19 +1,34 @@
-"""Rerun logging: a recording (.rrd) that shows points, flow, tracks, images and the cost curve.
+"""Rerun logging: a recording (.rrd) that shows a run's points, flow, tracks, images and scores.
 
-Layout of the recording (timeline ``frame`` = the Sequence's frame index, plus ``time`` in
-seconds; the cost curves use the timelines ``epoch`` and ``step``):
+Layout (timeline ``frame`` = the Sequence's frame index, plus ``time`` in seconds; the training
+costs alone use the timelines ``epoch`` and ``step``):
 
 - ``world``: view coordinates (OpenCV RDF for camera data, right-handed Z-up otherwise) and, when
-  labels are given, the ``AnnotationContext`` that names and colours the class ids.
-- ``world/points``: frame i's points coloured by their RGB (else by depth), in the common frame.
-- ``world/labels``: the same points with ``class_ids`` (colours from the annotation context).
-- ``world/flow``: forward flow arrows, at most ``max_arrows`` per frame, coloured by speed on one
-  scale for the whole recording.
-- ``world/tracks``: every track as one line strip of its last ``trail`` frames (one entity);
-  a track's colour is fixed, grey while it is not visible.
-- ``world/camera`` (transform = pose), ``world/camera/image`` (``Pinhole``), ``.../rgb``
-  (colour image) and ``.../depth`` (``DepthImage``, meter = 1).
-- ``plots/cost`` (epoch cost), ``plots/step_cost``: ``rr.Scalars``.
+  labels are given, the ``AnnotationContext`` that names and colours the class ids (static).
+- ``world/points``: frame i's fitted points in their RGB colours (else by depth, viridis), in
+  the common frame. ``world/dense`` (option ``dense=k``): every k-th valid depth pixel in its
+  colour, so that objects look like surfaces.
+- ``world/flow``: forward flow arrows (metres per frame) of the points that move at least
+  ``min_speed`` m/frame, at most ``max_arrows`` per frame, on a single-hue cyan ramp by speed
+  (dim = ``min_speed``, white = the recording's 99th percentile).
+- ``world/tracks``: every track as one line strip of its last ``trail`` frames; coloured by
+  its object when the tracks have labels, else by a muted palette; grey while not visible.
+- ``world/labels``: the points with ``class_ids`` (hover shows the object's name).
+- ``world/camera`` (transform = pose; static when the camera does not move),
+  ``world/camera/image`` (static ``Pinhole``), ``.../rgb`` (JPEG-compressed colour, or raw with
+  ``lossless``) and ``.../depth`` (``DepthImage``, uint16 millimetres, meter = 1000; float32
+  metres with ``lossless``).
+- ``plots/frame/*``: per-frame scalars on ``frame``: EPE (mm, with ground truth), moving points
+  (%), mean speed of the moving points (mm/frame), visible tracks (%).
+- ``training/cost`` (static image of the cost curve), ``training/epoch_cost`` and
+  ``training/step_cost`` (``rr.Scalars`` on ``epoch`` / ``step``).
+- ``about``: a static Markdown description of all this and the run's summary.
+
+The default blueprint: a 3-D view of points, flow, tracks and the camera with its image (the
+depth back-projection and the labels hidden, one click on their eye icon in the blueprint panel
+brings them back), a 3-D "objects" tab with the labels and tracks, the colour and depth images
+as two tabs, the per-frame plot and the cost curve, the description, and the time panel on
+``frame`` at the recording's fps.
 
 Positions in flow.npz and tracks.npz are in each frame's own coordinates; with
 ``sequence.poses`` (frame -> common) they are drawn in the common frame, so a static scene stays
@@ -32,9 +47,18 @@ import uuid
 import numpy as np
 
 from capture.files import default_mode
-from .tracks import track_colors
 
-GREY = np.array([128, 128, 128], np.uint8)
+from .summary import MIN_SPEED, cost_image, format_summary, run_summary
+
+GREY = np.array([90, 90, 90], np.uint8)
+FLOW_SLOW = np.array([0, 105, 125], np.float64)  # RGB at min_speed
+FLOW_FAST = np.array([210, 255, 255], np.float64)  # RGB at the top speed
+# Object colours (Okabe-Ito without its blues, which the flow ramp uses), id 1, 2, ...
+OBJECT_PALETTE = np.array([[230, 159, 0], [213, 94, 0], [204, 121, 167], [240, 228, 66], [0, 158, 115],
+                           [170, 120, 230], [255, 120, 120], [160, 200, 60]], np.uint8)
+SERIES = {"epe_mm": ("EPE (mm)", (255, 80, 80)), "moving_pct": ("moving points (%)", (80, 220, 255)),
+          "mean_speed_mm": ("mean speed of moving points (mm/frame)", (255, 200, 40)),
+          "visible_tracks_pct": ("visible tracks (%)", (170, 230, 120))}
 
 
 # ---- colours --------------------------------------------------------------------------------
@@ -48,6 +72,32 @@ def colormap(values, vmin: float, vmax: float, name: str = "turbo") -> np.ndarra
     idx = np.nan_to_num(idx, nan=0).astype(np.uint8).reshape(-1, 1)
     cm = cv2.COLORMAP_TURBO if name == "turbo" else cv2.COLORMAP_VIRIDIS
     return cv2.applyColorMap(idx, cm).reshape(-1, 3)[:, ::-1].copy()  # BGR -> RGB
+
+
+def speed_colors(speed, lo: float, hi: float) -> np.ndarray:
+    """(N,) speeds -> (N, 3) uint8 RGB on one hue (cyan): dim teal at ``lo``, near-white at ``hi``."""
+    t = np.clip((np.asarray(speed, np.float64) - lo) / max(hi - lo, 1e-12), 0, 1)[:, None]
+    return np.rint((1 - t) * FLOW_SLOW + t * FLOW_FAST).astype(np.uint8)
+
+
+def muted_colors(Q: int) -> np.ndarray:
+    """(Q, 3) uint8: a fixed, desaturated colour per track with hues away from the flow's cyan
+    (golden-ratio hues over red..green and violet..pink, saturation 0.45, value 0.85)."""
+    u = (np.arange(Q) * 0.61803398875) % 1.0
+    hue = np.where(u < 0.6, u * (150 / 0.6), 250 + (u - 0.6) * (110 / 0.4)) / 360.0  # skip 150-250 deg
+    h6 = hue * 6
+    k = np.stack([(5 + h6) % 6, (3 + h6) % 6, (1 + h6) % 6], 1)
+    rgb = 0.85 * (1 - 0.45 * np.clip(np.minimum(k, 4 - k), 0, 1))
+    return (rgb * 255).astype(np.uint8)
+
+
+def object_color(c: int) -> tuple:
+    """RGB of class id c: -1 (no return) dark, 0 (background) grey, objects from OBJECT_PALETTE."""
+    if c < 0:
+        return (40, 40, 40)
+    if c == 0:
+        return (150, 150, 150)
+    return tuple(int(v) for v in OBJECT_PALETTE[(c - 1) % len(OBJECT_PALETTE)])
 
 
 def _pose(poses, i):
@@ -80,6 +130,8 @@ def _check_inputs(sequence, flow, tracks, labels):
             raise ValueError(f"tracks['points'] has shape {pts.shape}, expected ({T}, Q, 3)")
         if "visible" in tracks and np.shape(tracks["visible"]) != pts.shape[:2]:
             raise ValueError(f"tracks['visible'] has shape {np.shape(tracks['visible'])}, expected {pts.shape[:2]}")
+        if "label" in tracks and np.shape(tracks["label"]) != pts.shape[1:2]:
+            raise ValueError(f"tracks['label'] has shape {np.shape(tracks['label'])}, expected {pts.shape[1:2]}")
     if labels is not None:
         if len(labels) != T:
             raise ValueError(f"labels has {len(labels)} frames, the sequence {T}")
@@ -105,36 +157,68 @@ def _recording_index(recording, sequence):
     return [min(i + off, len(recording) - 1) for i in range(T)]
 
 
-# ---- the recording --------------------------------------------------------------------------
-def blueprint(has_image: bool, has_plot: bool):
-    """Opens on the 3-D view, with the camera image and the cost plot beside it when present."""
+# ---- the blueprint --------------------------------------------------------------------------
+def blueprint(*, has_image: bool, has_depth: bool, has_labels: bool, has_cost: bool, fps: float):
+    """The default layout (see the module docstring). Depth back-projection and labels are in
+    the 3-D view's contents but hidden (``EntityBehavior(visible=False)``): one click brings
+    them back."""
     import rerun.blueprint as rrb
 
+    hidden = {}
+    if has_depth:
+        hidden["world/camera/image/depth"] = rrb.EntityBehavior(visible=False)
+    if has_labels:
+        hidden["world/labels"] = rrb.EntityBehavior(visible=False)
+    scene = rrb.Spatial3DView(origin="world", name="scene", contents=["+ /world/**"], overrides=hidden)
+    main = scene
+    if has_labels:
+        objects = rrb.Spatial3DView(origin="world", name="objects", overrides={
+            "world/points": rrb.EntityBehavior(visible=False), "world/dense": rrb.EntityBehavior(visible=False),
+            "world/flow": rrb.EntityBehavior(visible=False),
+            **({"world/camera/image/depth": rrb.EntityBehavior(visible=False)} if has_depth else {})})
+        main = rrb.Tabs(scene, objects, active_tab=0)
     side = []
+    images = []
     if has_image:
-        side.append(rrb.Spatial2DView(origin="world/camera/image", name="image"))
-    if has_plot:
-        side.append(rrb.TimeSeriesView(origin="plots", name="cost"))
-    main = rrb.Spatial3DView(origin="world", name="3-D")
-    layout = rrb.Horizontal(main, rrb.Vertical(*side), column_shares=[2, 1]) if side else main
-    return rrb.Blueprint(layout, collapse_panels=True)
+        images.append(rrb.Spatial2DView(origin="world/camera/image", contents=["+ $origin/rgb"], name="colour"))
+    if has_depth:
+        images.append(rrb.Spatial2DView(origin="world/camera/image", contents=["+ $origin/depth"], name="depth"))
+    if images:
+        side.append(rrb.Tabs(*images, active_tab=0))
+    plots = [rrb.TimeSeriesView(origin="plots/frame", name="per frame", plot_legend=rrb.Corner2D.LeftTop)]
+    if has_cost:
+        plots.append(rrb.Spatial2DView(origin="training", contents=["+ $origin/cost"], name="training cost"))
+    side.append(rrb.Tabs(*plots, active_tab=0))
+    side.append(rrb.TextDocumentView(origin="about", name="about"))
+    layout = rrb.Horizontal(main, rrb.Vertical(*side, row_shares=[3, 2, 2][-len(side):]), column_shares=[3, 2])
+    return rrb.Blueprint(layout, rrb.TimePanel(timeline="frame", fps=float(fps), state="collapsed",
+                                               play_state="paused"),
+                         rrb.BlueprintPanel(state="collapsed"), rrb.SelectionPanel(state="collapsed"))
 
 
+# ---- the recording --------------------------------------------------------------------------
 def write_recording(path_rrd, sequence, *, flow=None, tracks=None, history=None, recording=None,
-                    labels=None, class_names=None, max_arrows: int = 2000, trail: int = 10,
-                    app_id: str = "taichi-flow") -> str:
+                    labels=None, class_names=None, metrics=None, max_arrows: int = 2000, trail: int = 10,
+                    min_speed: float = MIN_SPEED, dense: int = 0, lossless: bool = False,
+                    jpeg_quality: int = 85, app_id: str = "taichi-flow") -> str:
     """Write a Rerun recording of a Sequence and what was computed on it; returns the path.
 
-    flow: a flow.npz dict (``points_%06d``, ``flow_%06d``); tracks: a tracks.npz dict
-    (``points`` (T, Q, 3), ``visible`` (T, Q)); history: the fit's history.json dict
-    (``epoch_cost`` list, ``step_cost`` list); recording: a capture Recording whose frames have
-    ``.color`` (H, W, 3) uint8 / ``.depth`` (H, W) metres and ``.intrinsics.K``; labels:
-    T x (N_i,) integer class ids of the points; class_names: optional {id: name}.
+    flow: a flow.npz dict (``points_%06d``, ``flow_%06d`` m/frame); tracks: a tracks.npz dict
+    (``points`` (T, Q, 3) m, ``visible`` (T, Q), optional ``label`` (Q,)); history: the fit's
+    history.json dict; recording: a capture Recording whose frames have ``.color`` (H, W, 3)
+    uint8 / ``.depth`` (H, W) metres and ``.intrinsics.K``; labels: T x (N_i,) integer class ids
+    of the points; class_names: optional {id: name} (gt/objects.json's ``names``); metrics:
+    metrics.json's dict (per-frame EPE and the scores in the description). min_speed: m/frame
+    below which a point gets no arrow. dense: log every ``dense``-th depth pixel (in rows and
+    columns) as ``world/dense`` (0 = off). lossless: raw RGB8 and float32 depth instead of
+    JPEG (quality ``jpeg_quality``) and uint16 millimetres.
     """
     import rerun as rr
 
     T = len(sequence)
     _check_inputs(sequence, flow, tracks, labels)
+    if dense < 0:
+        raise ValueError(f"dense must be >= 0 (a pixel stride), got {dense}")
     path_rrd = os.fspath(path_rrd)
     folder = os.path.dirname(os.path.abspath(path_rrd))
     os.makedirs(folder, exist_ok=True)
@@ -147,24 +231,40 @@ def write_recording(path_rrd, sequence, *, flow=None, tracks=None, history=None,
     camera_data = K is not None
     history_lists = {k: v for k, v in (history or {}).items()
                      if isinstance(v, (list, tuple)) and len(v) and all(isinstance(x, (int, float)) for x in v)}
-    has_plot = "epoch_cost" in history_lists or "step_cost" in history_lists
+    cost_img = cost_image(history_lists) if history_lists else None
+    fps = float(sequence.fps)
+    rec_idx = _recording_index(recording, sequence) if recording is not None else None
+    first = recording[rec_idx[0]] if rec_idx else None
+    has_image = getattr(first, "color", None) is not None
+    has_depth = getattr(first, "depth", None) is not None
+    summary = run_summary(history, flow, tracks, num_frames=T, fps=fps, min_speed=min_speed, metrics=metrics)
+    names = {int(k): str(v) for k, v in (class_names or {}).items()}
 
     fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".rrd", dir=folder)
     os.close(fd)
     rec = rr.RecordingStream(app_id, recording_id=uuid.uuid4())
     try:
-        rec.save(tmp, default_blueprint=blueprint(recording is not None, has_plot))
+        rec.save(tmp, default_blueprint=blueprint(has_image=has_image, has_depth=has_depth,
+                                                  has_labels=labels is not None, has_cost=cost_img is not None,
+                                                  fps=fps))
         rec.log("world", rr.ViewCoordinates.RDF if camera_data else rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         if labels is not None:
-            rec.log("world", _annotation_context(labels, class_names), static=True)
-        speed_max = _speed_scale(flow, T)
-        rec_idx = _recording_index(recording, sequence) if recording is not None else None
+            rec.log("world", _annotation_context(labels, tracks, names), static=True)
+        speed_max = _speed_scale(flow, T, min_speed)
         track_pts = track_vis = None
         if tracks is not None:
             track_pts = np.stack([_to_world(tracks["points"][i], _pose(poses, i)) for i in range(T)])
             track_vis = np.asarray(tracks.get("visible", np.ones(track_pts.shape[:2], bool)), bool)
-            track_rgb = track_colors(track_pts.shape[1])
+            if "label" in tracks:
+                track_rgb = np.array([object_color(int(c)) for c in np.asarray(tracks["label"])], np.uint8).reshape(-1, 3)
+            else:
+                track_rgb = muted_colors(track_pts.shape[1])
         all_z = np.concatenate([p[:, 2] for p in sequence.points]) if sequence.colors is None else None
+        _log_series_styles(rec, bool(_per_frame_epe(metrics)), tracks is not None)
+        if camera_data:
+            _log_camera_static(rec, K, poses, sequence, first)
+        drange = tuple(sequence.meta.get("preprocessing", {}).get("depth_range", (0.0, np.inf)))
+        per_frame_epe = _per_frame_epe(metrics)
         for i in range(T):
             rec.set_time("frame", sequence=i)
             rec.set_time("time", duration=float(sequence.times[i] - sequence.times[0]))
@@ -174,17 +274,33 @@ def write_recording(path_rrd, sequence, *, flow=None, tracks=None, history=None,
                 col = sequence.colors[i]
             else:
                 col = colormap(sequence.points[i][:, 2], *np.percentile(all_z, [1, 99]), name="viridis")
-            rec.log("world/points", rr.Points3D(pts_w, colors=col, radii=-1.5))
+            rec.log("world/points", rr.Points3D(pts_w, colors=col, radii=-2.0))
             if labels is not None:
-                rec.log("world/labels", rr.Points3D(pts_w, class_ids=np.asarray(labels[i], np.int32), radii=-1.5))
+                rec.log("world/labels", rr.Points3D(pts_w, class_ids=np.asarray(labels[i], np.int32), radii=-2.5))
             if flow is not None and f"flow_{i:06d}" in flow:
-                _log_flow(rec, flow, sequence, i, pose, speed_max, max_arrows)
+                _log_flow(rec, flow, sequence, i, pose, min_speed, speed_max, max_arrows)
             if track_pts is not None:
                 _log_tracks(rec, track_pts, track_vis, track_rgb, i, trail)
-            if camera_data:
-                _log_camera(rec, K, pose, sequence, recording, None if rec_idx is None else rec_idx[i])
-        if has_plot:
-            _log_history(rec, history_lists)
+                rec.log("plots/frame/visible_tracks_pct", rr.Scalars(100.0 * track_vis[i].mean()))
+            if str(i) in per_frame_epe:
+                rec.log("plots/frame/epe_mm", rr.Scalars(1000.0 * per_frame_epe[str(i)]))
+            frame = recording[rec_idx[i]] if rec_idx is not None else None
+            if camera_data and poses is not None and not _static_poses(poses):
+                rec.log("world/camera", _transform(pose))
+            if frame is not None:
+                _log_images(rec, frame, lossless, jpeg_quality)
+                if dense and getattr(frame, "depth", None) is not None and camera_data:
+                    _log_dense(rec, frame, K, pose, dense, drange)
+        if flow is not None:
+            _log_flow_series(rec, flow, T, min_speed)
+        if cost_img is not None:
+            rec.log("training/cost", rr.Image(cost_img), static=True)
+        _log_history(rec, history_lists)
+        rec.log("about", rr.TextDocument(describe(summary, sequence=sequence, labels=labels is not None,
+                                                  names=names, tracks=tracks, flow=flow is not None,
+                                                  speed_max=speed_max, camera=camera_data, dense=dense,
+                                                  lossless=lossless, trail=trail, max_arrows=max_arrows),
+                                         media_type=rr.MediaType.MARKDOWN), static=True)
         rec.flush()
         rec.disconnect()
         default_mode(tmp)
@@ -199,45 +315,87 @@ def write_recording(path_rrd, sequence, *, flow=None, tracks=None, history=None,
     return path_rrd
 
 
-def _annotation_context(labels, class_names):
+def _per_frame_epe(metrics) -> dict:
+    """metrics.json -> {"i": EPE in metres of the flow frame i -> i+1} (empty without)."""
+    pf = ((metrics or {}).get("flow") or {}).get("per_frame") or {}
+    return {str(k): float(v) for k, v in pf.items() if isinstance(v, (int, float)) and np.isfinite(v)}
+
+
+def _static_poses(poses) -> bool:
+    return poses is None or bool(np.allclose(poses, poses[0], atol=1e-9))
+
+
+def _transform(pose):
     import rerun as rr
 
-    ids = np.unique(np.concatenate([np.asarray(lab, np.int64).ravel() for lab in labels]))
-    names = {int(k): str(v) for k, v in (class_names or {}).items()}
-    palette = track_colors(max(int(ids.max()) + 1, 1) if len(ids) else 1, seed=3)
+    R = np.eye(3) if pose is None else pose[:3, :3]
+    t = np.zeros(3) if pose is None else pose[:3, 3]
+    return rr.Transform3D(translation=t, mat3x3=R)
+
+
+def _annotation_context(labels, tracks, names):
+    import rerun as rr
+
+    ids = [np.asarray(lab, np.int64).ravel() for lab in labels]
+    if tracks is not None and "label" in tracks:
+        ids.append(np.asarray(tracks["label"], np.int64).ravel())
+    ids = np.unique(np.concatenate(ids + [np.array(sorted(names), np.int64)]))
     descr = []
     for c in ids.tolist():
-        if c < 0:
-            descr.append(rr.AnnotationInfo(id=c, label=names.get(c, "no return"), color=(40, 40, 40)))
-        elif c == 0:
-            descr.append(rr.AnnotationInfo(id=c, label=names.get(c, "background"), color=(150, 150, 150)))
-        else:
-            descr.append(rr.AnnotationInfo(id=c, label=names.get(c, f"object {c}"), color=tuple(int(v) for v in palette[c])))
+        default = "no return" if c < 0 else "background" if c == 0 else f"object {c}"
+        descr.append(rr.AnnotationInfo(id=c, label=names.get(c, default), color=object_color(c)))
     return rr.AnnotationContext(descr)
 
 
-def _speed_scale(flow, T) -> float:
-    """One speed (metres per frame) that maps to the top colour: the 99th percentile of all."""
+def _speed_scale(flow, T, min_speed) -> float:
+    """The speed (m/frame) drawn in the top colour: the 99th percentile of the moving points'."""
     if flow is None:
         return 1.0
-    s = [np.linalg.norm(np.asarray(flow[k], np.float64), axis=1) for i in range(T - 1)
-         if (k := f"flow_{i:06d}") in flow and len(flow[k])]
-    if not s:
-        return 1.0
-    return float(max(np.percentile(np.concatenate(s), 99), 1e-9))
+    from .summary import flow_speeds
+
+    s = [v[v >= min_speed] for v in flow_speeds(flow, T)]
+    s = np.concatenate(s) if s else np.zeros(0)
+    if not len(s):
+        return 2.0 * min_speed
+    return float(max(np.percentile(s, 99), 1.5 * min_speed))
 
 
-def _log_flow(rec, flow, sequence, i, pose, speed_max, max_arrows):
+def _log_flow(rec, flow, sequence, i, pose, min_speed, speed_max, max_arrows):
     import rerun as rr
 
     f = np.asarray(flow[f"flow_{i:06d}"], np.float64)
     p = np.asarray(flow.get(f"points_{i:06d}", sequence.points[i]), np.float64)
+    moving = np.linalg.norm(f, axis=1) >= min_speed
+    f, p = f[moving], p[moving]
     if len(f) > max_arrows:  # the same arrows every time this frame is drawn
         keep = np.sort(np.random.default_rng(i).choice(len(f), max_arrows, replace=False))
         f, p = f[keep], p[keep]
     speed = np.linalg.norm(f, axis=1)
     rec.log("world/flow", rr.Arrows3D(origins=_to_world(p, pose), vectors=_vec_to_world(f, pose),
-                                      colors=colormap(speed, 0.0, speed_max), radii=-1.0))
+                                      colors=speed_colors(speed, min_speed, speed_max), radii=-2.0))
+
+
+def _log_flow_series(rec, flow, T, min_speed):
+    import rerun as rr
+
+    for i in range(T - 1):
+        k = f"flow_{i:06d}"
+        if k not in flow or not len(flow[k]):
+            continue
+        s = np.linalg.norm(np.asarray(flow[k], np.float64), axis=1)
+        m = s >= min_speed
+        rec.set_time("frame", sequence=i)
+        rec.log("plots/frame/moving_pct", rr.Scalars(100.0 * m.mean()))
+        rec.log("plots/frame/mean_speed_mm", rr.Scalars(1000.0 * s[m].mean() if m.any() else 0.0))
+
+
+def _log_series_styles(rec, has_epe, has_tracks):
+    import rerun as rr
+
+    for key, (name, color) in SERIES.items():
+        if (key == "epe_mm" and not has_epe) or (key == "visible_tracks_pct" and not has_tracks):
+            continue
+        rec.log(f"plots/frame/{key}", rr.SeriesLines(colors=[color], names=[name], widths=[2.0]), static=True)
 
 
 def _log_tracks(rec, pts, vis, rgb, i, trail):
@@ -248,30 +406,57 @@ def _log_tracks(rec, pts, vis, rgb, i, trail):
     ok = np.all(np.isfinite(seg), axis=(0, 2))
     strips = [seg[:, j] for j in np.nonzero(ok)[0]]
     cols = np.where(vis[i][ok][:, None], rgb[ok], GREY)
-    rec.log("world/tracks", rr.LineStrips3D(strips, colors=cols, radii=-1.0))
+    rec.log("world/tracks", rr.LineStrips3D(strips, colors=cols, radii=-1.5))
 
 
-def _log_camera(rec, K, pose, sequence, recording, j):
+def _image_size(K, sequence, frame):
+    if frame is not None and getattr(frame, "depth", None) is not None:
+        return np.shape(frame.depth)
+    if frame is not None and getattr(frame, "color", None) is not None:
+        return np.shape(frame.color)[:2]
+    if sequence.image_size is not None:
+        return sequence.image_size
+    return int(round(2 * K[1, 2] + 1)), int(round(2 * K[0, 2] + 1))
+
+
+def _log_camera_static(rec, K, poses, sequence, first):
     import rerun as rr
 
-    R = np.eye(3) if pose is None else pose[:3, :3]
-    t = np.zeros(3) if pose is None else pose[:3, 3]
-    rec.log("world/camera", rr.Transform3D(translation=t, mat3x3=R))
-    frame = recording[j] if recording is not None and j is not None else None
-    if frame is not None and getattr(frame, "depth", None) is not None:
-        H, W = np.shape(frame.depth)
-    elif sequence.image_size is not None:
-        H, W = sequence.image_size
-    else:
-        H, W = int(round(2 * K[1, 2] + 1)), int(round(2 * K[0, 2] + 1))
+    H, W = _image_size(K, sequence, first)
     rec.log("world/camera/image", rr.Pinhole(image_from_camera=K, resolution=[W, H],
-                                             camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=0.1))
-    if frame is None:
-        return
+                                             camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=0.1),
+            static=True)
+    if _static_poses(poses):
+        rec.log("world/camera", _transform(None if poses is None else poses[0]), static=True)
+
+
+def _log_images(rec, frame, lossless, jpeg_quality):
+    import rerun as rr
+
     if getattr(frame, "color", None) is not None:
-        rec.log("world/camera/image/rgb", rr.Image(np.asarray(frame.color)))
+        img = rr.Image(np.ascontiguousarray(frame.color, np.uint8))
+        rec.log("world/camera/image/rgb", img if lossless else img.compress(jpeg_quality=jpeg_quality))
     if getattr(frame, "depth", None) is not None:
-        rec.log("world/camera/image/depth", rr.DepthImage(np.asarray(frame.depth, np.float32), meter=1.0))
+        d = np.asarray(frame.depth, np.float32)
+        if lossless:
+            rec.log("world/camera/image/depth", rr.DepthImage(d, meter=1.0))
+        else:
+            with np.errstate(invalid="ignore"):
+                mm = np.where(np.isfinite(d) & (d > 0) & (d < 65.535), np.rint(d * 1000.0), 0)
+            rec.log("world/camera/image/depth", rr.DepthImage(mm.astype(np.uint16), meter=1000.0))
+
+
+def _log_dense(rec, frame, K, pose, stride, drange):
+    import rerun as rr
+    from capture.geometry import backproject_depth, valid_depth_mask
+
+    depth = np.asarray(frame.depth, np.float32)
+    mask = np.zeros(depth.shape, bool)
+    mask[::stride, ::stride] = True
+    mask &= valid_depth_mask(depth, depth_range=drange)
+    pts, px = backproject_depth(depth, K, mask)
+    col = np.asarray(frame.color)[px[:, 0], px[:, 1]] if getattr(frame, "color", None) is not None else None
+    rec.log("world/dense", rr.Points3D(_to_world(pts, pose), colors=col, radii=-1.5))
 
 
 def _log_history(rec, lists):
@@ -279,12 +464,53 @@ def _log_history(rec, lists):
 
     if "epoch_cost" in lists:
         v = np.asarray(lists["epoch_cost"], np.float64)
-        rec.send_columns("plots/cost", indexes=[rr.TimeColumn("epoch", sequence=np.arange(len(v)))],
+        rec.send_columns("training/epoch_cost", indexes=[rr.TimeColumn("epoch", sequence=np.arange(len(v)))],
                          columns=rr.Scalars.columns(scalars=v))
     if "step_cost" in lists:
         v = np.asarray(lists["step_cost"], np.float64)
-        rec.send_columns("plots/step_cost", indexes=[rr.TimeColumn("step", sequence=np.arange(len(v)))],
+        rec.send_columns("training/step_cost", indexes=[rr.TimeColumn("step", sequence=np.arange(len(v)))],
                          columns=rr.Scalars.columns(scalars=v))
+
+
+def _hex(rgb) -> str:
+    return "#" + "".join(f"{int(v):02x}" for v in rgb)
+
+
+def describe(summary: dict, *, sequence, labels: bool, names: dict, tracks, flow: bool, speed_max: float,
+             camera: bool, dense: int, lossless: bool, trail: int, max_arrows: int) -> str:
+    """The Markdown of the ``about`` panel: what is on screen, the colour keys, the run's summary."""
+    fps = float(sequence.fps)
+    ms = summary["min_speed_m_per_frame"]
+    title = os.path.basename(os.path.normpath(sequence.source)) if sequence.source else "taichi-flow run"
+    out = [f"**{title}**: {len(sequence)} frames at {fps:g} fps (time panel on `frame`).", "", "#### Run"]
+    text = format_summary(summary)
+    out += [f"- {line}" for line in text.splitlines()] if text else ["- (no fit history)"]
+    out += ["", "#### On screen", "- **world/points**: the fitted points in their colours"
+            + ("" if sequence.colors is not None else " (no colours: viridis by depth)") + "."]
+    if dense:
+        out.append(f"- **world/dense**: every {dense}th depth pixel in its colour (display only).")
+    if flow:
+        out.append(f"- **world/flow**: arrows to where each point is one frame later, for points moving at least "
+                   f"{ms * 1000:g} mm/frame ({ms * fps:.3f} m/s), at most {max_arrows} a frame. Colour = speed: "
+                   f"{_hex(FLOW_SLOW)} (dim teal) {ms * 1000:g} mm/frame → {_hex(FLOW_FAST)} (white) "
+                   f"{speed_max * 1000:.1f} mm/frame and more.")
+    if tracks is not None:
+        how = "its object's colour (see the labels)" if "label" in tracks else "a muted colour per track"
+        out.append(f"- **world/tracks**: each track's last {trail} frames, in {how}; grey while hidden.")
+    if labels:
+        out.append("- **world/labels** (hidden in *scene*; shown in the *objects* tab): the points by object: "
+                   + ", ".join(f"{names.get(c, c)} {_hex(object_color(c))}" for c in sorted(names) if c >= 0) + ".")
+    if camera:
+        out.append("- **world/camera**: the camera and its colour image; **.../depth** (hidden in 3-D: its "
+                   "back-projection would cover the points) is the *depth* tab; "
+                   + ("raw colour, float32 metres." if lossless else "colour JPEG-compressed, depth in millimetres."))
+        out.append("- To show the back-projected depth (or the labels) in 3-D: open the blueprint panel "
+                   "(top right) and click the eye icon next to the entity.")
+    out += ["- **per frame**: " + ", ".join(name for k, (name, _) in SERIES.items()
+                                            if k not in ("epe_mm",) or summary.get("epe") is not None) + ".",
+            "- **training cost**: the cost per optimiser step and per epoch (also `training/*` on the "
+            "`step` and `epoch` timelines)."]
+    return "\n".join(out) + "\n"
 
 
 # ---- command line and viewer ----------------------------------------------------------------

@@ -6,6 +6,25 @@ import pytest
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SHARED_DATA = os.path.join(ROOT, "..", "shared", "data")
 
+# The CPU worker pinning's 0.25 s calibration runs at every Taichi (re-)initialisation; the tests
+# re-initialise often (float32 <-> float64) and time nothing, so they run unpinned (subprocesses
+# inherit this). tests/test_runtime.py turns pinning on explicitly to test it.
+os.environ.setdefault("TAICHI_FLOW_PIN", "0")
+
+
+def _precision(item) -> int:
+    names = getattr(item, "fixturenames", ())
+    return 2 if "ti64" in names else 1 if "ti32" in names else 0
+
+
+def pytest_collection_modifyitems(session, config, items):
+    """Within each test file, the float32 tests first and the float64 tests after (stable order
+    otherwise), so that a file re-initialises Taichi at most once instead of back and forth."""
+    order = {}
+    for it in items:
+        order.setdefault(it.module.__name__ if it.module else "", len(order))
+    items.sort(key=lambda it: (order[it.module.__name__ if it.module else ""], _precision(it)))
+
 
 @pytest.fixture
 def ti32():

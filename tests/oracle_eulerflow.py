@@ -1,4 +1,4 @@
-"""An independent NumPy statement of the EulerFlow window cost (EULERFLOW_SPEC §2.4), for tests.
+"""An independent NumPy statement of the EulerFlow window cost (docs/objective.md §2.4), for tests.
 
 Written from the spec, not from taichi_flow's code: an MLP over a flat PyTorch-ordered parameter
 vector (per Linear layer: weight (out, in) row-major, then bias), brute-force nearest neighbours,

@@ -383,6 +383,7 @@ def test_grid_fit_reaches_dynamic_epe(ti32, small_recording, tmp_path):
     import capture
     from taichi_flow.engine.fit_loop import FitConfig, cap_points, fit
     from taichi_flow.run import load_field
+    from taichi_flow.run_folder import RunFolder
     seq = cap_points(capture.open(small_recording).to_sequence(), 1500, 0)
     cfg = FitConfig(field="grid", max_steps=150, progress=False, arch="cpu")
     res = fit(seq, cfg, out=str(tmp_path / "run"))
@@ -390,6 +391,6 @@ def test_grid_fit_reaches_dynamic_epe(ti32, small_recording, tmp_path):
     epe = dynamic_epe(res.field, res.units, res.sequence, small_recording)
     assert epe < 0.65 * epe0, (epe, epe0)
     assert res.history["epoch_cost"][-1] < res.history["epoch_cost"][0]  # priors included: they start at 0
-    field, units, _ = load_field(str(tmp_path / "run" / "field.npz"))
+    field, units, _ = load_field(RunFolder(str(tmp_path / "run")))
     x = units.to_model(res.sequence.points[2])
     np.testing.assert_allclose(field.evaluate(x, 0.0, 1.0), res.field.evaluate(x, 0.0, 1.0), atol=1e-6)

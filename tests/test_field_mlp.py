@@ -52,7 +52,7 @@ def points(n, seed=0, scale=2.0):
 # ---- construction ------------------------------------------------------------------------
 
 def test_parameter_count_layout_and_init(ti32):
-    assert num_params(8, 128) == 116_739  # EULERFLOW_SPEC §1
+    assert num_params(8, 128) == 116_739  # docs/objective.md §1
     assert num_params(18, 128) == 281_859
     f = MLPField()
     assert f.num_params == 116_739 and f.kind == "mlp"
@@ -88,7 +88,8 @@ def test_forward_matches_numpy_float32(ti32, layout):
     ref = np_forward(f.params.to_numpy().astype(np.float64), x.astype(np.float32), 0.25, -1.0, 8, 128)
     np.testing.assert_allclose(out, ref, rtol=1e-5, atol=1e-5 * np.abs(ref).max())
     _, out_saved = run_forward(f, x, 0.25, -1.0, save=True)
-    np.testing.assert_array_equal(out_saved, out)
+    # the saving forward is another compiled kernel: equal to float32 rounding, not bit for bit
+    np.testing.assert_allclose(out_saved, out, rtol=1e-6, atol=1e-6 * np.abs(out).max())
 
 
 @pytest.mark.parametrize("layout", LAYOUTS)

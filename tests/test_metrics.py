@@ -5,6 +5,7 @@ import math
 import numpy as np
 import pytest
 
+from capture.groundtruth import load_gt
 from taichi_flow import metrics as M
 
 
@@ -179,46 +180,46 @@ def _write_gt(root, n=2, H=4, W=5, tracks=True):
 
 def test_load_gt_reads_layout(tmp_path):
     g = _write_gt(tmp_path)
-    gt = M.load_gt(str(tmp_path))
+    gt = load_gt(str(tmp_path))
     assert len(gt) == 2 and gt.fps == 15.0 and gt.objects["deformable"] == ["cloth"]
-    assert gt.flow[0].shape == (4, 5, 3) and gt.flow[0].dtype == np.float32 and np.isnan(gt.flow[0][0, 0]).all()
-    assert gt.label[1].dtype == np.int16
-    np.testing.assert_array_equal(gt.label[1], np.load(g / "label_000001.npy"))
+    assert gt.flow(0).shape == (4, 5, 3) and gt.flow(0).dtype == np.float32 and np.isnan(gt.flow(0)[0, 0]).all()
+    assert gt.label(1).dtype == np.int16
+    np.testing.assert_array_equal(gt.label(1), np.load(g / "label_000001.npy"))
     assert gt.tracks["points"].shape == (3, 7, 3) and gt.tracks["visible"].all()
     f, lab = gt.sample(1, np.array([[1, 2], [3, 4]]))
-    np.testing.assert_array_equal(f, gt.flow[1][[1, 3], [2, 4]])
+    np.testing.assert_array_equal(f, gt.flow(1)[[1, 3], [2, 4]])
     # scoring a run's flow.npz at its pixels: perfect prediction -> 0
     pix = np.array([[r, c] for r in range(4) for c in range(5)], np.int32)
-    flow = {f"flow_{i:06d}": np.nan_to_num(gt.flow[i].reshape(-1, 3)) for i in range(2)}
+    flow = {f"flow_{i:06d}": np.nan_to_num(gt.flow(i).reshape(-1, 3)) for i in range(2)}
     flow.update({f"pixels_{i:06d}": pix for i in range(2)})
     m = M.score_flow_npz(flow, gt)
     assert m["epe"] == 0 and m["fps"] == 15.0
-    assert M.load_gt(str(g)).fps == 15.0  # the gt folder itself works too
+    assert load_gt(str(g)).fps == 15.0  # the gt folder itself works too
 
 
 def test_load_gt_errors_name_the_file(tmp_path):
     with pytest.raises(ValueError, match="ground-truth folder"):
-        M.load_gt(str(tmp_path))
+        load_gt(str(tmp_path))
     g = _write_gt(tmp_path / "a")
     (g / "label_000001.npy").unlink()
     with pytest.raises(ValueError, match="label_000001.npy"):
-        M.load_gt(str(tmp_path / "a"))
+        load_gt(str(tmp_path / "a"))
     g = _write_gt(tmp_path / "b")
     np.save(g / "flow_000001.npy", np.zeros((4, 5), np.float32))
     with pytest.raises(ValueError, match="flow_000001.npy"):
-        M.load_gt(str(tmp_path / "b"))
+        load_gt(str(tmp_path / "b"))
     g = _write_gt(tmp_path / "c")
     (g / "objects.json").write_text("{not json")
     with pytest.raises(ValueError, match="objects.json"):
-        M.load_gt(str(tmp_path / "c"))
+        load_gt(str(tmp_path / "c"))
     g = _write_gt(tmp_path / "d", tracks=False)
     np.savez(g / "tracks.npz", points=np.zeros((3, 7, 3)))
     with pytest.raises(ValueError, match="tracks.npz.*visible"):
-        M.load_gt(str(tmp_path / "d"))
+        load_gt(str(tmp_path / "d"))
     g = _write_gt(tmp_path / "e")
     (g / "flow_000000.npy").write_bytes(b"garbage")
     with pytest.raises(ValueError, match="flow_000000.npy"):
-        M.load_gt(str(tmp_path / "e"))
+        load_gt(str(tmp_path / "e"))
 
 
 def test_write_metrics_strict_json(tmp_path):

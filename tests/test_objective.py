@@ -1,4 +1,4 @@
-"""The window cost against an independent NumPy statement of EULERFLOW_SPEC §2.4, and its
+"""The window cost against an independent NumPy statement of docs/objective.md §2.4, and its
 hand-written gradient against finite differences (float64)."""
 import numpy as np
 import pytest
@@ -323,8 +323,11 @@ def test_grid_hinted_segments_equal_plain_ones(ti64):
     want = run(None)
     assert np.abs(want[0]).max() > 1e-3
     assert field._hints((S, [0, n, 0]), segs)[2] == [0, n, -1]  # the third is at other frames
+    # The hinted and the plain forward are different compiled kernels: the same sums in the same
+    # order here, but a CPU with other vector units (AVX2 vs AVX-512) may reassociate them, so
+    # they agree to rounding (1e-12 relative in float64, ~1e4 ulp), not bit for bit.
     for a, b in zip(run((S, [0, n, 0])), want):
-        np.testing.assert_array_equal(a, b)
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-15)
     # indexed hints (a point near a given point of the cloud): right, wrong and missing indices
     idx = np.where(rng.uniform(size=2 * n) < 0.2, -1, np.arange(2 * n) % n).astype(np.int32)
     idx[::7] = rng.integers(0, n, len(idx[::7]))  # some point at a far point of the range
@@ -332,6 +335,6 @@ def test_grid_hinted_segments_equal_plain_ones(ti64):
     like = (S, [(0, n), (n, n), (0, n)], index)
     assert field._hints(like, segs)[2] == [0, n, -1]
     for a, b in zip(run(like), want):
-        np.testing.assert_array_equal(a, b)
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-15)  # to rounding, as above
     with pytest.raises(ValueError, match="index must be"):
         run((S, [(0, n), (n, n), (0, n)], kernels.from_numpy(idx[:n], dtype=ti.i32)))

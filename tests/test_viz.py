@@ -72,30 +72,46 @@ def _scene(poses=True):
 
 
 def test_recording_holds_entities_and_frames(tmp_path):
+    import cv2
     import rerun as rr
 
     seq, flow, tracks, recording, labels, history, frames = _scene()
+    metrics = {"flow": {"epe": 0.004, "per_frame": {"0": 0.003, "1": 0.005, "2": 0.004}}}
     path = write_recording(tmp_path / "out" / "recording.rrd", seq, flow=flow, tracks=tracks, history=history,
-                           recording=recording, labels=labels, max_arrows=50, trail=2)
+                           recording=recording, labels=labels, class_names={0: "table", 2: "box"},
+                           metrics=metrics, max_arrows=10, trail=2, min_speed=0.01)
     assert path.endswith("recording.rrd") and os.listdir(tmp_path / "out") == ["recording.rrd"]
     assert rr.get_global_data_recording() is None  # nothing global leaked
     reader, ents = _read(path)
     assert reader.recordings()[0].application_id == "taichi-flow"
     assert reader.blueprints(), "a default blueprint is stored"
     want = {"/world/points", "/world/labels", "/world/flow", "/world/tracks", "/world/camera",
-            "/world/camera/image", "/world/camera/image/rgb", "/world/camera/image/depth", "/plots/cost",
-            "/plots/step_cost", "/world"}
+            "/world/camera/image", "/world/camera/image/rgb", "/world/camera/image/depth", "/training/epoch_cost",
+            "/training/step_cost", "/training/cost", "/world", "/about", "/plots/frame/epe_mm",
+            "/plots/frame/moving_pct", "/plots/frame/mean_speed_mm", "/plots/frame/visible_tracks_pct"}
     assert want <= set(ents)
     # Points: one row per frame, in the common frame (pose applied), coloured by RGB.
     pos = ents["/world/points"]["Points3D:positions"]
     assert sorted(pos) == list(range(T))
     for i in range(T):
         np.testing.assert_allclose(np.array(pos[i]), seq.to_common(i), atol=1e-6)
-        np.testing.assert_array_equal(len(ents["/world/points"]["Points3D:colors"][i]), len(seq.points[i]))
-    # Flow: frames 0..T-2 only, sub-sampled to max_arrows.
+        assert len(ents["/world/points"]["Points3D:colors"][i]) == len(seq.points[i])
+    # Flow: frames 0..T-2 only, the moving points only (>= 1 cm/frame), sub-sampled to max_arrows.
     vec = ents["/world/flow"]["Arrows3D:vectors"]
     assert sorted(vec) == list(range(T - 1))
-    assert all(len(vec[i]) == 50 for i in range(T - 1))
+    for i in range(T - 1):
+        speed = np.linalg.norm(flow[f"flow_{i:06d}"], axis=1)
+        assert len(vec[i]) == min(10, int((speed >= 0.01).sum()))
+        assert np.linalg.norm(np.array(vec[i]), axis=1).min() >= 0.01 - 1e-7
+    # Per-frame plots on the frame timeline: EPE in mm, % moving (NumPy's count), visible tracks.
+    epe = ents["/plots/frame/epe_mm"]["Scalars:scalars"]
+    assert {f: v[0] for f, v in epe.items()} == pytest.approx({0: 3.0, 1: 5.0, 2: 4.0})
+    mov = ents["/plots/frame/moving_pct"]["Scalars:scalars"]
+    for i in range(T - 1):
+        speed = np.linalg.norm(flow[f"flow_{i:06d}"], axis=1)
+        assert mov[i][0] == pytest.approx(100 * np.mean(speed >= 0.01))
+    vis = ents["/plots/frame/visible_tracks_pct"]["Scalars:scalars"]
+    assert [vis[i][0] for i in range(T)] == pytest.approx(list(100 * tracks["visible"].mean(1)))
     # Tracks: one entity, Q strips per frame, each as long as the trail allows.
     strips = ents["/world/tracks"]["LineStrips3D:strips"]
     assert sorted(strips) == list(range(T))
@@ -106,22 +122,58 @@ def test_recording_holds_entities_and_frames(tmp_path):
     # Labels: class ids per point, with an annotation context naming them.
     ids = ents["/world/labels"]["Points3D:class_ids"]
     np.testing.assert_array_equal(ids[1], labels[1])
-    assert any("AnnotationContext" in k for k in ents["/world"])
-    # Camera: images at every frame, the depth in metres.
-    assert sorted(ents["/world/camera/image/rgb"]["Image:buffer"]) == list(range(T))
-    assert sorted(ents["/world/camera/image/depth"]["DepthImage:buffer"]) == list(range(T))
-    assert ents["/world/camera/image/depth"]["DepthImage:meter"][0] == [pytest.approx(1.0)]
-    # Cost curves.
-    cost = ents["/plots/cost"]["Scalars:scalars"]
+    ctx = ents["/world"]["AnnotationContext:context"][-1][0]
+    assert {c["class_id"]: c["class_description"]["info"]["label"] for c in ctx} == {0: "table", 2: "box"}
+    # Camera: a static pinhole; the pose per frame (the camera moves); JPEG colour, uint16 mm depth.
+    assert list(ents["/world/camera/image"]["Pinhole:image_from_camera"]) == [-1]
+    assert sorted(ents["/world/camera"]["Transform3D:translation"]) == list(range(T))
+    blobs = ents["/world/camera/image/rgb"]["EncodedImage:blob"]
+    assert sorted(blobs) == list(range(T))
+    dec = cv2.imdecode(np.frombuffer(bytes(blobs[1][0]), np.uint8), cv2.IMREAD_COLOR)[..., ::-1]
+    assert dec.shape == frames[1].color.shape  # a JPEG of the colour image (random noise: lossy)
+    assert np.abs(dec.astype(int) - frames[1].color).mean() < 60
+    dep = ents["/world/camera/image/depth"]
+    assert sorted(dep["DepthImage:buffer"]) == list(range(T))
+    assert dep["DepthImage:meter"][0] == [pytest.approx(1000.0)]
+    buf = np.frombuffer(bytes(dep["DepthImage:buffer"][2][0]), np.uint16).reshape(H, W)
+    np.testing.assert_array_equal(buf, np.rint(frames[2].depth * 1000).astype(np.uint16))
+    # Training costs: scalars on their own timelines and a static image of the curve.
+    cost = ents["/training/epoch_cost"]["Scalars:scalars"]
     assert [cost[e][0] for e in sorted(cost)] == history["epoch_cost"]
-    assert len(ents["/plots/step_cost"]["Scalars:scalars"]) == 20
+    assert len(ents["/training/step_cost"]["Scalars:scalars"]) == 20
+    assert list(ents["/training/cost"]["Image:buffer"]) == [-1]
+    # The description names the threshold and the objects.
+    text = ents["/about"]["TextDocument:text"][-1][0]
+    assert "10 mm/frame" in text and "box" in text and "stopped by epochs" in text
+
+
+def test_lossless_and_dense(tmp_path):
+    from capture.geometry import backproject_depth
+
+    seq, flow, tracks, recording, labels, history, frames = _scene()
+    path = write_recording(tmp_path / "l.rrd", seq, recording=recording, lossless=True, dense=2)
+    _, ents = _read(path)
+    rgb = ents["/world/camera/image/rgb"]["Image:buffer"]
+    np.testing.assert_array_equal(np.frombuffer(bytes(rgb[3][0]), np.uint8).reshape(H, W, 3), frames[3].color)
+    d = np.frombuffer(bytes(ents["/world/camera/image/depth"]["DepthImage:buffer"][3][0]), np.float32)
+    np.testing.assert_array_equal(d.reshape(H, W), frames[3].depth)
+    # The display cloud: every 2nd pixel in rows and columns, back-projected, in the common frame.
+    mask = np.zeros((H, W), bool)
+    mask[::2, ::2] = True
+    pts, px = backproject_depth(frames[1].depth, K, mask)
+    np.testing.assert_allclose(np.array(ents["/world/dense"]["Points3D:positions"][1]),
+                               pts + seq.poses[1, :3, 3], atol=1e-5)
+    np.testing.assert_array_equal(np.array(ents["/world/dense"]["Points3D:colors"][1]) >> 8 & 0xFF,
+                                  frames[1].color[px[:, 0], px[:, 1], 2])
+    with pytest.raises(ValueError, match="dense"):
+        write_recording(tmp_path / "x.rrd", seq, dense=-1)
 
 
 def test_point_cloud_only_recording(tmp_path):
     # LiDAR-like input: no intrinsics, no colours, no poses: points and flow only.
     seq, flow, *_ = _scene(poses=False)
     seq = Sequence(points=seq.points, times=seq.times)
-    path = write_recording(tmp_path / "pc.rrd", seq, flow=flow)
+    path = write_recording(tmp_path / "pc.rrd", seq, flow=flow, min_speed=0.0)
     _, ents = _read(path)
     assert "/world/camera" not in ents and "/world/tracks" not in ents
     assert sorted(ents["/world/points"]["Points3D:positions"]) == list(range(T))
@@ -151,10 +203,10 @@ def test_real_rgbd_recording(tmp_path):
     path = write_recording(tmp_path / "r.rrd", seq, recording=rec)
     _, ents = _read(path)
     assert sorted(ents["/world/camera/image/depth"]["DepthImage:format"]) == [0, 1, 2]
-    # Sequence frame 0 is recording frame 1: the logged depth is that frame's, in metres.
+    # Sequence frame 0 is recording frame 1: the logged depth is that frame's, in millimetres.
     fmt = ents["/world/camera/image/depth"]["DepthImage:format"][0][0]
-    buf = np.frombuffer(bytes(ents["/world/camera/image/depth"]["DepthImage:buffer"][0][0]), np.float32)
-    np.testing.assert_array_equal(buf.reshape(fmt["height"], fmt["width"]), rec[1].depth)
+    buf = np.frombuffer(bytes(ents["/world/camera/image/depth"]["DepthImage:buffer"][0][0]), np.uint16)
+    np.testing.assert_allclose(buf.reshape(fmt["height"], fmt["width"]) / 1000.0, rec[1].depth, atol=0.0005)
     # Points are drawn with the recording's poses: in the world frame.
     np.testing.assert_allclose(np.array(ents["/world/points"]["Points3D:positions"][2]), seq.to_common(2), atol=1e-5)
 

@@ -1,4 +1,4 @@
-"""Fitting a field to a Sequence: the optimiser loop of EULERFLOW_SPEC §3.1.
+"""Fitting a field to a Sequence: the optimiser loop of docs/objective.md §3.1.
 
 Adam (PyTorch's defaults), lr 8e-5 constant by default; one epoch is one pass over all windows
 in a fresh permutation seeded by the epoch index (``np.random.default_rng(epoch)``, as the
@@ -10,20 +10,21 @@ message and keeps the last good weights.
 """
 from __future__ import annotations
 
-import json
 import math
-import os
 import time
 from dataclasses import asdict, dataclass, field as dc_field
 
 import numpy as np
 
-from . import kernels, runtime
-from .objective import Objective, ObjectiveConfig
-from .optim import Adam, learning_rate
-from capture.files import atomic_savez, atomic_write_text
 from capture.sequence import Sequence
-from ..units import PRESET_SCALE, Units
+
+from .. import presets
+from ..run_folder import RunFolder, RunFolderError
+from ..units import Units
+from . import kernels, runtime
+from .fitter import Fitter
+from .objective import ObjectiveConfig
+from .optim import learning_rate
 
 
 class FitError(RuntimeError):
@@ -52,7 +53,7 @@ class FitConfig:
     seed: int = 0
     arch: str = "auto"
     fp: int = 32
-    max_points: int | None = None  # seeded cap on points per frame
+    max_points: int | None = None  # seeded cap on points per frame; None = the preset's, 0 = every point
     use_poses: bool = False  # fit in the common frame given by sequence.poses
     checkpoint_every: int = 30  # epochs (the authors save every 30)
     checkpoint_seconds: float = 120.0  # and at least this often in wall-clock time
@@ -63,30 +64,35 @@ class FitConfig:
     def __post_init__(self):
         if isinstance(self.objective, dict):
             self.objective = ObjectiveConfig(**self.objective)
-        if self.preset not in PRESET_SCALE:
-            raise ValueError(f"unknown preset {self.preset!r}; choose from {', '.join(PRESET_SCALE)}")
+        presets.get(self.preset)  # a ValueError naming the presets
         for name in ("epochs", "depth", "width", "patience", "checkpoint_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.max_steps is not None and self.max_steps < 0:
             raise ValueError(f"max_steps must be >= 0, got {self.max_steps}")
-        if self.max_points is not None and self.max_points < 1:
-            raise ValueError(f"max_points must be >= 1, got {self.max_points}")
+        if self.max_points is not None and self.max_points < 0:
+            raise ValueError(f"max_points must be >= 0 (0 = every point), got {self.max_points}")
         if not self.lr > 0:
             raise ValueError(f"lr must be positive, got {self.lr}")
 
     @property
     def model_scale(self) -> float:
-        return float(self.scale) if self.scale is not None else PRESET_SCALE[self.preset]
+        return float(self.scale) if self.scale is not None else presets.get(self.preset).scale
+
+    @property
+    def points_cap(self) -> int | None:
+        """The cap on fitted points per frame that applies: None = every point."""
+        if self.max_points is None:
+            return presets.get(self.preset).max_points
+        return self.max_points or None
 
     def field_config(self) -> dict:
         if self.field == "mlp":
             return {"kind": "mlp", "depth": self.depth, "width": self.width, **self.field_options}
         opts = dict(self.field_options)
-        if self.field == "grid" and self.preset == "lidar" and self.scale is None:
-            # finer than the tabletop default (2.8, 1.4, 0.7 model units): chosen on the shared
-            # Argoverse 2 pair (BENCHMARKS.md), where it lowered dynamic normalised EPE 0.422 -> 0.410
-            opts.setdefault("cells", [2.0, 1.0, 0.5])
+        cells = presets.get(self.preset).grid_cells
+        if self.field == "grid" and cells is not None and self.scale is None:
+            opts.setdefault("cells", list(cells))
         return {"kind": self.field, **opts}
 
     def as_dict(self) -> dict:
@@ -167,47 +173,48 @@ class _Progress:
             self.bar.close()
 
 
-def fit(sequence: Sequence, config: FitConfig | None = None, *, out: str | None = None,
-        resume: bool = False, callback=None) -> FitResult:
-    """Fit a field to ``sequence``. With ``out``, write the run folder of DESIGN.md there
-    (config.json, field.npz, sequence.npz, history.json, checkpoint.npz). ``callback(step,
-    field, info)`` is called after every optimiser step (for evaluation curves)."""
+def fit(sequence: Sequence, config: FitConfig | None = None, *, out=None, resume: bool = False,
+        callback=None) -> FitResult:
+    """Fit a field to ``sequence``. With ``out`` (a path or a ``RunFolder``), write the run
+    folder there (config.json, sequence.npz, field.npz, history.json, checkpoint.npz).
+    ``callback(step, field, info)`` is called after every optimiser step (for evaluation curves);
+    a true return value stops the fit."""
     from .fields import make_field
-    from ..run import write_field_file
 
     cfg = config or FitConfig()
     if len(sequence) < 2:
         raise FitError(f"a fit needs at least 2 frames, the sequence has {len(sequence)}")
-    seq = cap_points(sequence, cfg.max_points, cfg.seed)
+    seq = cap_points(sequence, cfg.points_cap, cfg.seed)
     if min(seq.num_points) == 0:
         raise FitError(f"frame {int(np.argmin(seq.num_points))} has no points")
     if cfg.use_poses and seq.poses is None:
         raise FitError("use_poses was asked for but the sequence has no poses")
+    folder = None if out is None else (out if isinstance(out, RunFolder) else RunFolder(out))
     rt = _init_runtime(cfg)
     units = make_units(seq, cfg)
     frames_np = model_frames(seq, units, cfg.use_poses)
     field = make_field(cfg.field_config(), seed=cfg.seed, frames=frames_np)
-    frames = [kernels.from_numpy(p) for p in frames_np]
-    obj = Objective(field, frames, cfg.objective)
-    opt = Adam(field.params, field.grads, lr=cfg.lr)
-    nw = obj.num_windows
+    fitter = Fitter(field, [kernels.from_numpy(p) for p in frames_np], cfg.objective, lr=cfg.lr)
+    nw = fitter.num_windows
 
     st = dict(epoch=0, pos=0, step=0, epoch_sum=0.0, best_cost=math.inf, best_epoch=-1, es_best=math.inf,
               es_bad=0, elapsed=0.0)
     history = {"epoch_cost": [], "epoch_seconds": [], "epoch_steps": [], "step_cost": [], "lr": [],
                "seconds_per_step": None, "windows_per_epoch": nw}
     best_params = field.params.to_numpy()
-    ckpt_path = os.path.join(out, "checkpoint.npz") if out else None
-    if out:
-        _prepare_out(out, resume)
+    if folder is not None:
+        try:
+            folder.prepare(resume)
+        except RunFolderError as e:
+            raise FitError(str(e)) from None
     if resume:
-        if not ckpt_path or not os.path.exists(ckpt_path):
-            raise FitError(f"--resume: no checkpoint at {ckpt_path}")
-        best_params = _load_checkpoint(ckpt_path, cfg, field, opt, st, history)
-    if out:
-        _write_config(out, cfg, rt, seq, units, field)
-        if not os.path.exists(os.path.join(out, "sequence.npz")):
-            seq.save(os.path.join(out, "sequence.npz"))
+        if folder is None or not folder.exists("checkpoint.npz"):
+            raise FitError(f"--resume: no checkpoint at {folder.file('checkpoint.npz') if folder else None}")
+        best_params = _load_checkpoint(folder, cfg, fitter, st, history)
+    if folder is not None:
+        folder.write_config(_config_doc(cfg, rt, seq, units, field))
+        if not folder.exists("sequence.npz"):
+            folder.write_sequence(seq)
 
     max_steps = cfg.max_steps if cfg.max_steps is not None else cfg.epochs * nw
     total_steps = min(max_steps, cfg.epochs * nw)
@@ -217,17 +224,13 @@ def fit(sequence: Sequence, config: FitConfig | None = None, *, out: str | None 
     t_epoch, steps_epoch0 = time.perf_counter(), st["step"]
     t_ckpt = time.perf_counter()
     stop_reason = None
-    last_good = kernels.ndarray(field.params.shape)  # the weights of the last step with a good cost
-    kernels.copy1d(last_good, field.params)
 
     def checkpoint():
-        if ckpt_path:
+        if folder is not None:
             st["elapsed"] = time.perf_counter() - t_start
-            _save_checkpoint(ckpt_path, cfg, field, opt, st, history, best_params)
+            _save_checkpoint(folder, cfg, fitter, st, history, best_params)
 
     order = np.random.default_rng(st["epoch"]).permutation(nw)
-    grads_zero = False  # Adam zeroes the gradient after each update
-    last_rows = (0, int(field.params.shape[0]))  # the rows the last update changed
     while stop_reason is None:
         if st["step"] >= max_steps:
             stop_reason = "max_steps"
@@ -236,21 +239,13 @@ def fit(sequence: Sequence, config: FitConfig | None = None, *, out: str | None 
             stop_reason = "max_seconds"
             break
         a = int(order[st["pos"]])
-        field.reset_tape()
-        if not grads_zero:
-            field.zero_grad()
-        cost = obj.window_cost(a)
-        rows = field.touched_params()  # the gradient is zero outside (the grid: other frames)
-        gnorm = opt.grad_norm(rows)
-        if not (math.isfinite(cost) and math.isfinite(gnorm)) or cost > cfg.divergence_cost:
-            stop_reason = "nan" if not math.isfinite(cost + gnorm) else "diverged"
-            # the last update changed only its rows, and last_good holds them from before it
-            kernels.copy_range(field.params, last_good, *last_rows)
-            break
         lr = learning_rate(cfg.lr_schedule, cfg.lr, st["step"], cfg.schedule_steps or total_steps, min_lr=cfg.lr_min,
                            warmup=cfg.lr_warmup)
-        opt.step(lr, keep=last_good, zero_grad=True, rows=rows)  # last_good[rows] = the weights that gave this cost
-        grads_zero, last_rows = True, rows
+        res = fitter.step(a, lr, divergence_cost=cfg.divergence_cost)
+        if not res.ok:
+            stop_reason = res.status
+            break
+        cost = res.cost
         st["step"] += 1
         st["pos"] += 1
         st["epoch_sum"] += cost
@@ -302,47 +297,40 @@ def fit(sequence: Sequence, config: FitConfig | None = None, *, out: str | None 
     # else: no full epoch yet; the current (last good) weights are the result
     result = FitResult(field=field, units=units, sequence=seq, config=cfg, history=history,
                        best_epoch=st["best_epoch"], best_cost=st["best_cost"], steps=st["step"],
-                       seconds=seconds, stop_reason=stop_reason, arch=rt["arch"], out=out)
-    if out:
-        write_field_file(os.path.join(out, "field.npz"), result)
-        atomic_write_text(os.path.join(out, "history.json"), json.dumps(history, indent=1))
+                       seconds=seconds, stop_reason=stop_reason, arch=rt["arch"], out=None if folder is None else folder.path)
+    if folder is not None:
+        folder.write_field(params=field.params.to_numpy(), state=field.state(), field_config=field.config(),
+                           units=units.as_dict(), num_frames=len(seq), best_epoch=result.best_epoch,
+                           best_cost=result.best_cost, steps=result.steps,
+                           poses=seq.poses if cfg.use_poses else None)
+        folder.write_history(history)
     return result
 
 
-# ---- run-folder plumbing --------------------------------------------------------------
+# ---- the run folder's contents ----------------------------------------------------------
 
-def _prepare_out(out: str, resume: bool) -> None:
-    if os.path.exists(out) and not os.path.isdir(out):
-        raise FitError(f"{out}: exists and is not a folder")
-    if os.path.isdir(out) and os.listdir(out) and not resume:
-        raise FitError(f"{out}: the run folder exists and is not empty; choose another --out or pass --resume")
-    os.makedirs(out, exist_ok=True)
-
-
-def _write_config(out, cfg, rt, seq, units, field):
+def _config_doc(cfg, rt, seq, units, field) -> dict:
     import taichi as ti
     versions = {"taichi": ".".join(map(str, ti.__version__)), "numpy": np.__version__}
-    doc = {"fit": cfg.as_dict(), "arch": rt["arch"], "fp": rt["fp"], "seed": cfg.seed,
-           "field": field.config(), "units": units.as_dict(), "num_frames": len(seq),
-           "num_points": seq.num_points, "source": seq.source, "versions": versions,
-           "time_feature": "idx / (num_frames - 1) - 0.5"}
-    atomic_write_text(os.path.join(out, "config.json"), json.dumps(doc, indent=1))
+    return {"fit": cfg.as_dict(), "arch": rt["arch"], "fp": rt["fp"], "seed": cfg.seed,
+            "field": field.config(), "units": units.as_dict(), "num_frames": len(seq),
+            "num_points": seq.num_points, "source": seq.source, "versions": versions}
 
 
-def _save_checkpoint(path, cfg, field, opt, st, history, best_params):
-    arrays = {"params": field.params.to_numpy(), "best_params": best_params, **opt.state(),
-              "state": np.array(json.dumps(st)), "history": np.array(json.dumps(history)),
-              "fit_config": np.array(json.dumps(cfg.as_dict())), "field_config": np.array(json.dumps(field.config()))}
-    atomic_savez(path, arrays)
+def _save_checkpoint(folder, cfg, fitter, st, history, best_params):
+    folder.write_checkpoint({"params": fitter.field.params.to_numpy(), "best_params": best_params,
+                             **fitter.optimizer.state()},
+                            state=st, history=history, fit_config=cfg.as_dict(), field_config=fitter.field.config())
 
 
-def _load_checkpoint(path, cfg, field, opt, st, history):
+def _load_checkpoint(folder, cfg, fitter, st, history):
+    path = folder.file("checkpoint.npz")
     try:
-        z = np.load(path, allow_pickle=False)
-        saved_field = json.loads(str(z["field_config"]))
-        saved_cfg = json.loads(str(z["fit_config"]))
-    except Exception as e:  # noqa: BLE001
-        raise FitError(f"{path}: not a readable checkpoint ({e})") from None
+        z = folder.read_checkpoint()
+    except RunFolderError as e:
+        raise FitError(str(e)) from None
+    field = fitter.field
+    saved_field, saved_cfg = z["field_config"], z["fit_config"]
     if saved_field != field.config():
         raise FitError(f"{path}: the checkpoint holds a {saved_field} field, this fit builds {field.config()}")
     for k in ("seed", "preset", "scale", "max_points", "lr", "lr_schedule", "use_poses", "center"):
@@ -351,7 +339,8 @@ def _load_checkpoint(path, cfg, field, opt, st, history):
     if saved_cfg.get("objective") != cfg.objective.as_dict():
         raise FitError(f"{path}: the checkpoint was made with another objective configuration")
     field.load_params(z["params"])
-    opt.load_state({k: z[k] for k in ("adam_m", "adam_v", "adam_t")})
-    st.update(json.loads(str(z["state"])))
-    history.update(json.loads(str(z["history"])))
+    fitter.optimizer.load_state({k: z[k] for k in ("adam_m", "adam_v", "adam_t")})
+    kernels.copy1d(fitter.last_good, field.params)
+    st.update(z["state"])
+    history.update(z["history"])
     return z["best_params"]

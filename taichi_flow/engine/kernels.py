@@ -88,7 +88,6 @@ def add_rows(dst: ti.types.ndarray(ndim=2), d_off: ti.i32, a: ti.types.ndarray(n
             dst[d_off + i, k] = a[a_off + i, k] + b[b_off + i, k]
 
 
-@launch.fast
 @ti.kernel
 def copy1d(dst: ti.types.ndarray(ndim=1), src: ti.types.ndarray(ndim=1)):
     """dst = src, both (P,) (a device-side snapshot of a parameter vector)."""
@@ -96,7 +95,6 @@ def copy1d(dst: ti.types.ndarray(ndim=1), src: ti.types.ndarray(ndim=1)):
         dst[i] = src[i]
 
 
-@launch.fast
 @ti.kernel
 def copy_range(dst: ti.types.ndarray(ndim=1), src: ti.types.ndarray(ndim=1), lo: ti.i32, hi: ti.i32):
     """dst[lo:hi] = src[lo:hi], both (P,)."""

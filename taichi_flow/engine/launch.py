@@ -4,6 +4,10 @@ Taichi 1.7's ``Kernel.__call__`` derives the kernel's template instance from eve
 again on every call (a type inspection per argument), then sets each argument through a chain
 of ``isinstance`` tests: about 20 µs plus 4.5-5.5 µs per ndarray argument here
 (benchmarks/launch_overhead.py), ~3 ms of the grid field's ~24 ms CPU step at 3,000 points.
+So ``fast`` wraps the kernels an optimiser step launches (the fields' forward and backward,
+the grid's fold and priors, the objective's terms, Adam and its norm, the Chamfer batch);
+kernels launched once per fit or on a rare path (grid builds, snapshots, the divergence
+restore) go through Taichi's own launch.
 
 ``fast(kernel)`` wraps a ``@ti.kernel`` whose arguments are ndarrays, Python ints and floats
 for ``ti.i32``-like and real scalars, and hashable ``ti.template()`` values. Its first call with

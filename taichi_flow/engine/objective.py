@@ -1,6 +1,6 @@
 """The EulerFlow objective for one window of frames, with its backward pass written by hand.
 
-Exactly EULERFLOW_SPEC §2.4 by default (the authors' code, quirks included, §8): for a window of
+Exactly docs/objective.md §2.4 by default (the authors' code, quirks included, §8): for a window of
 W = 5 frames a..a+4 the cost is the plain sum of
   1. k = 1 forward   L_pc(P_t + f(P_t, t, +1), P_{t+1}) + S(f(P_t, t, +1)),  t = a..a+3
   2. k = 1 reverse   L_pc(P_t + f(P_t, t, -1), P_{t-1}) + S(f(P_t, t, -1)),  t = a+1..a+4

@@ -37,8 +37,8 @@ def init(arch: str = "auto", fp: int = 32, *, threads: int | None = None, debug:
     if pin_threads is None:
         pin_threads = os.environ.get("TAICHI_FLOW_PIN", "1") != "0"
     want = (arch, fp, threads, debug, bool(pin_threads))
-    if _state is not None and _state["request"] == want:
-        return info()
+    if _state is not None and _state["request"][1:] == want[1:] and arch in ("auto", _state["arch"]):
+        return info()  # the same settings on the same arch ("auto" takes whatever runs)
     if _state is not None:
         ti.reset()
     default_fp = ti.f32 if fp == 32 else ti.f64

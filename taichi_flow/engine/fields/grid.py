@@ -60,18 +60,17 @@ directions d included. Weights are dimensionless multipliers of these model-unit
 Parameter layout: params[(v * 2 + dir) * 3 + c], dir 0 for d = +1 and 1 for d = -1.
 """
 
-import functools
 import math
 
 import numpy as np
 import taichi as ti
 
-from .. import kernels, launch, runtime
+from .. import kernels, runtime
 from .base import Field
-
-_COORD_BITS = 15  # i, j, k in [0, 2^15): 32768 cells per axis per level
-_COORD_MAX = 1 << _COORD_BITS
-_EMPTY = -1
+from .grid_kernels import (SEG_COLUMNS, SEG_DOFS, SEG_FIRST, SEG_FL0, SEG_FL1, SEG_HINT, SEG_OUT, SEG_X, STATIC_FIRST,
+                           STATIC_FL0, STATIC_FL1, STATIC_KNOWN, STATIC_OUT_M, STATIC_OUT_P, STATIC_X, make_backward,
+                           make_fold, make_forward, make_forward_static, make_prior)
+from .grid_layout import build_cells, build_hash, build_vertices, neighbour_table, pack
 
 DEFAULTS = {
     # measured on the synthetic tabletop (tests/test_field_grid.py, benchmarks/bench_grid_field.py)
@@ -86,532 +85,6 @@ DEFAULTS = {
     # 5e-3 model units, the best measured for the grid
     "gain": 62.5,
 }
-
-
-# ---- hashing (identical in NumPy and Taichi) ----------------------------------------------
-
-def _hash_np(fl, i, j, k, mask):
-    """uint32 mixing hash of (fl, i, j, k) int arrays -> slots in [0, mask]."""
-    u = np.uint32
-    with np.errstate(over="ignore"):
-        h = (i.astype(u) * u(73856093)) ^ (j.astype(u) * u(19349663)) ^ (k.astype(u) * u(83492791)) \
-            ^ (fl.astype(u) * u(40503))
-        h ^= h >> u(16)
-        h *= u(0x45D9F3B)
-        h ^= h >> u(16)
-    return (h & u(mask)).astype(np.int64)
-
-
-def _pack_np(fl, i, j, k):
-    fl, i, j, k = (np.asarray(a, np.int64) for a in (fl, i, j, k))
-    return ((fl * _COORD_MAX + i) * _COORD_MAX + j) * _COORD_MAX + k
-
-
-@ti.func
-def _lookup(keys: ti.template(), vals: ti.template(), mask, fl, i, j, k):
-    """Row of cell (fl, i, j, k) in the cell table, or -1 when no corner of it is stored."""
-    res = -1
-    if 0 <= i < _COORD_MAX and 0 <= j < _COORD_MAX and 0 <= k < _COORD_MAX:
-        key = ((ti.cast(fl, ti.i64) * _COORD_MAX + i) * _COORD_MAX + j) * _COORD_MAX + k
-        h = (ti.cast(i, ti.u32) * ti.u32(73856093)) ^ (ti.cast(j, ti.u32) * ti.u32(19349663)) \
-            ^ (ti.cast(k, ti.u32) * ti.u32(83492791)) ^ (ti.cast(fl, ti.u32) * ti.u32(40503))
-        h ^= h >> ti.u32(16)
-        h *= ti.u32(0x45D9F3B)
-        h ^= h >> ti.u32(16)
-        s = ti.cast(h & ti.cast(mask, ti.u32), ti.i32)
-        while True:
-            kk = keys[s]
-            if kk == key:
-                res = vals[s]
-                break
-            if kk == _EMPTY:
-                break
-            s = (s + 1) & mask
-    return res
-
-
-# ---- kernels -------------------------------------------------------------------------------
-
-@ti.func
-def _cell_of_v(xn, o0, o1, o2, ih):
-    """A point (3-vector, model units) in cells of side 1 / ih from the origin: (the cell's low
-    corner, floored, and the fractional position inside it), both vectors in cell units."""
-    q = ti.Vector([(xn[0] - o0) * ih, (xn[1] - o1) * ih, (xn[2] - o2) * ih])
-    b = ti.floor(q)
-    return b, q - b
-
-
-@ti.func
-def _cell_of(x: ti.template(), n, o0, o1, o2, ih):
-    """_cell_of_v for point n of x."""
-    return _cell_of_v(ti.Vector([x[n, 0], x[n, 1], x[n, 2]]), o0, o1, o2, ih)
-
-
-@ti.func
-def _cell_sum(r, f, ws, cellv: ti.template(), params: ti.template(), dofs, K: ti.template()):
-    """ws * the trilinear interpolation at f (in cell units) of parameters [dofs, dofs + K) of
-    the corners of cell row r (a corner not stored adds nothing): one level and frame of f."""
-    acc = ti.Vector([0.0] * K)
-    for c in ti.static(range(8)):
-        a0, a1, a2 = c & 1, (c >> 1) & 1, (c >> 2) & 1
-        wt = (f[0] if a0 else 1.0 - f[0]) * (f[1] if a1 else 1.0 - f[1]) * (f[2] if a2 else 1.0 - f[2])
-        v = cellv[r, c]
-        if ti.static(K == 3):
-            # branch-free: a missing corner reads vertex 0 with weight 0. The branch, unpredictable
-            # where cells lose corners, made the rollouts' and the cycle's forward 15-30 % slower;
-            # the static pass (K = 6) measured faster with it (BENCHMARKS.md, fifth session)
-            p = ti.max(v, 0) * 6 + dofs
-            acc += (wt * ti.cast(v >= 0, float)) * ti.Vector([params[p + k] for k in ti.static(range(K))])
-        else:
-            if v >= 0:
-                p = v * 6 + dofs
-                acc += wt * ti.Vector([params[p + k] for k in ti.static(range(K))])
-    return ws * acc
-
-
-@functools.lru_cache(maxsize=None)
-def _make_forward(save: bool, L: int, warp: bool, hinted: bool = False, indexed: bool = False):
-    """The forward kernel over S segments (one launch): segment s evaluates f at rows
-    [x_off, x_off + n) of x into the same number of rows of out from out_off, at its own
-    frames (fl0, w0, fl1, w1) and direction (dofs); with ``warp`` also warped = x + f. With
-    ``save`` it writes the tape in the same launch, compactly (tape row q = the segment's first
-    row + i): the query point (N, 3) and the cell-table row found at every level and frame
-    (N, 2L), -1 where none, so that the backward needs no hash probes (a static cloud has its
-    own kernel, _make_forward_static). ``hinted``: a segment with hint row h >= 0 (seg column 7) has
-    points that are displaced copies of the static cloud's hx[h + i], at the frames whose cell
-    rows hrows holds for it: where a point is still in that point's cell, its row is taken
-    from there instead of probing. ``indexed``: the hint point of x row n is hx[h + hidx[n]]
-    instead (none where hidx[n] < 0): a point near, not displaced from, a static cloud's."""
-
-    @launch.fast
-    @ti.kernel
-    def _forward(x: ti.types.ndarray(ndim=2),  # (Rx, 3) real, model units
-                 out: ti.types.ndarray(ndim=2),  # (Ro, 3) real, model units per frame
-                 params: ti.types.ndarray(ndim=1),  # (6 V,) real
-                 keys: ti.types.ndarray(ndim=1),  # (C,) i64 hash keys of cells, -1 empty
-                 vals: ti.types.ndarray(ndim=1),  # (C,) i32 row in cellv
-                 cellv: ti.types.ndarray(ndim=2),  # (M, 8) i32 corner vertex ids, -1 not stored
-                 inv_cells: ti.types.ndarray(ndim=1),  # (L,) real, 1 / cell size
-                 xs: ti.types.ndarray(ndim=2),  # (N, 3) real: out, the saved queries (save)
-                 rows: ti.types.ndarray(ndim=2),  # (N, 2L) i32: out, the saved cell rows (save)
-                 warped: ti.types.ndarray(ndim=2),  # (Ro, 3) real: out, x + f (warp)
-                 seg: ti.types.ndarray(ndim=2),  # (S, 8) i32: x_off, out_off, first tape row, fl0, fl1, dofs, 0, hint
-                 hx: ti.types.ndarray(ndim=2),  # (Rh, 3) real: the static cloud of the hints (hinted)
-                 hrows: ti.types.ndarray(ndim=2),  # (Rh, 2L) i32: its stored cell rows (hinted)
-                 hidx: ti.types.ndarray(ndim=1),  # (Rx,) i32: hint point per x row (indexed)
-                 segw: ti.types.ndarray(ndim=2),  # (S, 2) real: w0, w1
-                 S: ti.i32, N: ti.i32,
-                 o0: float, o1: float, o2: float,  # grid origin, model units
-                 mask: ti.i32, gain: float):
-        for q in range(N):
-            sg, i = kernels.segment_of(q, seg, S, 2)
-            n = seg[sg, 0] + i
-            no = seg[sg, 1] + i
-            fl0, fl1, dofs = seg[sg, 3], seg[sg, 4], seg[sg, 5]
-            w0, w1 = segw[sg, 0], segw[sg, 1]
-            hint = -1
-            if ti.static(hinted):
-                if seg[sg, 7] >= 0:
-                    if ti.static(indexed):
-                        j = hidx[n]
-                        if j >= 0:
-                            hint = seg[sg, 7] + j
-                    else:
-                        hint = seg[sg, 7] + i
-            # every load first, every store at the end (interleaving stores with later loads slows
-            # a parallel CPU loop here: benchmarks/store_order.py)
-            xn = ti.Vector([x[n, 0], x[n, 1], x[n, 2]])
-            found = ti.Vector([-1] * (2 * L), ti.i32)
-            acc = ti.Vector([0.0, 0.0, 0.0])
-            for l in ti.static(range(L)):
-                ih = inv_cells[l]
-                b, f = _cell_of_v(xn, o0, o1, o2, ih)
-                bi = ti.cast(b, ti.i32)
-                same = False
-                if ti.static(hinted):
-                    if hint >= 0:
-                        bh, _ = _cell_of(hx, hint, o0, o1, o2, ih)
-                        same = ti.cast(bh, ti.i32)[0] == bi[0] and ti.cast(bh, ti.i32)[1] == bi[1] and \
-                            ti.cast(bh, ti.i32)[2] == bi[2]
-                for s in ti.static(range(2)):
-                    ws = w0 if s == 0 else w1
-                    fl = (fl0 if s == 0 else fl1) + l
-                    r = -1
-                    if same:
-                        r = hrows[hint, 2 * l + s]
-                    elif ws != 0.0:
-                        r = _lookup(keys, vals, mask, fl, bi[0], bi[1], bi[2])
-                    found[2 * l + s] = r
-                    if r >= 0:
-                        acc += _cell_sum(r, f, ws, cellv, params, dofs, 3)
-            if ti.static(save):
-                for m in ti.static(range(2 * L)):
-                    rows[q, m] = found[m]
-            for k in ti.static(range(3)):
-                fk = gain * acc[k]
-                out[no, k] = fk
-                if ti.static(save):
-                    xs[q, k] = xn[k]
-                if ti.static(warp):
-                    warped[no, k] = xn[k] + fk
-
-    return _forward
-
-
-@functools.lru_cache(maxsize=None)
-def _make_forward_static(L: int, warp: bool):
-    """The forward over a static cloud (one launch): entry s of the table evaluates rows
-    [x_off, x_off + n) of x at its frames (fl0, w0, fl1, w1) in up to two directions, into the
-    out rows from out_p (d = +1) and out_m (d = -1), -1 for a direction not asked for: the cell
-    rows and weights are found once for both, and a vertex's 6 parameters (both directions)
-    are adjacent. A known entry reads its cell rows from ``rows`` (beside x: row n for x[n]),
-    the others probe and store them. No copy of x is saved: the tape is x itself."""
-
-    @launch.fast
-    @ti.kernel
-    def _forward_static(x: ti.types.ndarray(ndim=2),  # (Rx, 3) real, model units
-                        out: ti.types.ndarray(ndim=2),  # (Ro, 3) real, model units per frame
-                        params: ti.types.ndarray(ndim=1), keys: ti.types.ndarray(ndim=1),
-                        vals: ti.types.ndarray(ndim=1), cellv: ti.types.ndarray(ndim=2),
-                        inv_cells: ti.types.ndarray(ndim=1),
-                        rows: ti.types.ndarray(ndim=2),  # (Rx, 2L) i32: the cell rows beside x
-                        warped: ti.types.ndarray(ndim=2),  # (Ro, 3) real: out, x + f (warp)
-                        seg: ti.types.ndarray(ndim=2),  # (S, 8) i32: x_off, out_p, out_m, first row, fl0, fl1, known, 0
-                        segw: ti.types.ndarray(ndim=2),  # (S, 2) real: w0, w1
-                        S: ti.i32, N: ti.i32, o0: float, o1: float, o2: float, mask: ti.i32, gain: float):
-        for q in range(N):
-            sg, i = kernels.segment_of(q, seg, S, 3)
-            n = seg[sg, 0] + i
-            fl0, fl1, known = seg[sg, 4], seg[sg, 5], seg[sg, 6]
-            w0, w1 = segw[sg, 0], segw[sg, 1]
-            xn = ti.Vector([x[n, 0], x[n, 1], x[n, 2]])
-            found = ti.Vector([-1] * (2 * L), ti.i32)
-            acc_p = ti.Vector([0.0, 0.0, 0.0])
-            acc_m = ti.Vector([0.0, 0.0, 0.0])
-            for l in ti.static(range(L)):
-                ih = inv_cells[l]
-                b, f = _cell_of_v(xn, o0, o1, o2, ih)
-                bi = ti.cast(b, ti.i32)
-                for s in ti.static(range(2)):
-                    ws = w0 if s == 0 else w1
-                    r = -1
-                    if known != 0:
-                        r = rows[n, 2 * l + s]
-                    elif ws != 0.0:
-                        r = _lookup(keys, vals, mask, (fl0 if s == 0 else fl1) + l, bi[0], bi[1], bi[2])
-                    found[2 * l + s] = r
-                    if r >= 0:  # both directions' parameters: one cache line per corner
-                        u = _cell_sum(r, f, ws, cellv, params, 0, 6)
-                        acc_p += ti.Vector([u[0], u[1], u[2]])
-                        acc_m += ti.Vector([u[3], u[4], u[5]])
-            if known == 0:  # every load above, every store below (benchmarks/store_order.py)
-                for m in ti.static(range(2 * L)):
-                    rows[n, m] = found[m]
-            for h in ti.static(range(2)):
-                ro = seg[sg, 1 + h]
-                if ro >= 0:
-                    for k in ti.static(range(3)):
-                        fk = gain * (acc_p[k] if h == 0 else acc_m[k])
-                        out[ro + i, k] = fk
-                        if ti.static(warp):
-                            warped[ro + i, k] = xn[k] + fk
-
-    return _forward_static
-
-
-@ti.func
-def _backward_point(q, x: ti.template(), rows: ti.template(), g_out: ti.template(), params: ti.template(),
-                    grads: ti.template(), part: ti.template(), ch, grad_x: ti.template(), want_x, through,
-                    cellv: ti.template(), inv_cells: ti.template(), seg: ti.template(), segw: ti.template(), S,
-                    o0, o1, o2, gain, L: ti.template(), atomic: ti.template(), static: ti.template()):
-    """The backward of tape row q (query x[q], cell rows rows[q]; its segment gives the rows of
-    g_out and grad_x): the parameter gradient goes into ``grads`` with atomic adds (``atomic``)
-    or, for run ``ch``, with plain adds into ``grads`` (ch = 0) or ``part[ch - 1]``; grad_x +=
-    the gradient with respect to the point when want_x (plus g_out itself when ``through``: the
-    identity path of x + f(x)). ``static``: a static cloud's evaluation (_make_forward_static's
-    table: the tape is the cloud and its rows, row nx, and a point has up to two out rows, d = +1
-    and d = -1, whose 6 parameters per vertex are adjacent: both directions in one pass)."""
-    K = ti.static(6 if static else 3)  # parameters per vertex this point's outputs touch
-    col = ti.static(3 if static else 2)
-    sg, i = kernels.segment_of(q, seg, S, col)
-    nx = seg[sg, 0] + i
-    tq = nx if ti.static(static) else q
-    w0, w1 = segw[sg, 0], segw[sg, 1]
-    g_own = ti.Vector([0.0] * K)  # dC/d out, per out row
-    dofs = 0
-    if ti.static(static):
-        for h in ti.static(range(2)):
-            ro = seg[sg, 1 + h]
-            if ro >= 0:
-                for k in ti.static(range(3)):
-                    g_own[3 * h + k] = g_out[ro + i, k]
-    else:
-        dofs = seg[sg, 5]
-        for k in ti.static(range(3)):
-            g_own[k] = g_out[seg[sg, 1] + i, k]
-    go = gain * g_own
-    gx = ti.Vector([0.0, 0.0, 0.0])
-    for l in ti.static(range(L)):
-        ih = inv_cells[l]
-        b, f = _cell_of(x, tq, o0, o1, o2, ih)
-        for s in ti.static(range(2)):
-            ws = w0 if s == 0 else w1
-            r = rows[tq, 2 * l + s]
-            if r >= 0:
-                for c in ti.static(range(8)):
-                    a0, a1, a2 = c & 1, (c >> 1) & 1, (c >> 2) & 1
-                    e0 = f[0] if a0 else 1.0 - f[0]
-                    e1 = f[1] if a1 else 1.0 - f[1]
-                    e2 = f[2] if a2 else 1.0 - f[2]
-                    v = cellv[r, c]
-                    if v >= 0:
-                        p = v * 6 + dofs
-                        wt = ws * e0 * e1 * e2
-                        add = wt * go
-                        if ti.static(atomic):
-                            for k in ti.static(range(K)):
-                                ti.atomic_add(grads[p + k], add[k])
-                        elif ch == 0:
-                            add += ti.Vector([grads[p + k] for k in ti.static(range(K))])
-                            for k in ti.static(range(K)):
-                                grads[p + k] = add[k]
-                        else:
-                            add += ti.Vector([part[ch - 1, p + k] for k in ti.static(range(K))])
-                            for k in ti.static(range(K)):
-                                part[ch - 1, p + k] = add[k]
-                        if want_x:
-                            dot = go.dot(ti.Vector([params[p + k] for k in ti.static(range(K))]))
-                            s0 = 1.0 if a0 else -1.0
-                            s1 = 1.0 if a1 else -1.0
-                            s2 = 1.0 if a2 else -1.0
-                            gx += ws * dot * ih * ti.Vector([s0 * e1 * e2, e0 * s1 * e2, e0 * e1 * s2])
-    if want_x:
-        if through:
-            for h in ti.static(range(K // 3)):
-                gx += ti.Vector([g_own[3 * h + k] for k in ti.static(range(3))])
-        for k in ti.static(range(3)):
-            grad_x[nx, k] += gx[k]
-
-
-@functools.lru_cache(maxsize=None)
-def _make_backward(L: int, chunks: int, static: bool = False):
-    """The backward kernel of one saved (segmented) forward, reading the cell rows it saved (no
-    hash probes).
-
-    ``chunks == 0`` (CUDA): one thread per point, the parameter gradient scattered with atomic
-    adds. ``chunks >= 1`` (CPU): the points are cut into ``chunks`` runs, one per CPU thread,
-    each run adding with plain loads and stores (float atomics are CAS loops on the CPU) into
-    its own buffer: run 0 straight into ``grads``, run c into ``part[c - 1]``; ``_fold`` later
-    adds ``part`` into ``grads`` over the parameters of the frames the step's evaluations
-    touched (the only ones they can have written) and zeroes it again. The segments' grad_x
-    rows must not overlap (each point adds into its own row without atomics), except for the
-    two directions of a static range, which one point's pass handles together."""
-
-    @launch.fast
-    @ti.kernel
-    def _backward(x: ti.types.ndarray(ndim=2),  # (N, 3) real, the saved query points
-                  rows: ti.types.ndarray(ndim=2),  # (N, 2L) i32, the saved cell rows
-                  g_out: ti.types.ndarray(ndim=2),  # (Ro, 3) real, dC/d out (the forward's out rows)
-                  params: ti.types.ndarray(ndim=1), grads: ti.types.ndarray(ndim=1),  # (6 V,)
-                  part: ti.types.ndarray(ndim=2),  # (chunks - 1, 6 V) real, zero between calls (CPU)
-                  grad_x: ti.types.ndarray(ndim=2),  # (Rx, 3) real, ADDED into when want_x (x's rows)
-                  want_x: ti.i32, through: ti.i32,
-                  cellv: ti.types.ndarray(ndim=2),
-                  inv_cells: ti.types.ndarray(ndim=1),
-                  seg: ti.types.ndarray(ndim=2), segw: ti.types.ndarray(ndim=2), S: ti.i32, N: ti.i32,
-                  o0: float, o1: float, o2: float, gain: float):
-        if ti.static(chunks == 0):
-            for q in range(N):
-                _backward_point(q, x, rows, g_out, params, grads, part, 0, grad_x, want_x, through, cellv,
-                                inv_cells, seg, segw, S, o0, o1, o2, gain, L, True, static)
-        else:
-            per = (N + chunks - 1) // chunks
-            for ch, lane in ti.ndrange(chunks, kernels.CPU_TASK_ITEMS):  # one task per run
-                if lane == 0:
-                    for q in range(ch * per, ti.min(ch * per + per, N)):
-                        _backward_point(q, x, rows, g_out, params, grads, part, ch, grad_x, want_x, through, cellv,
-                                        inv_cells, seg, segw, S, o0, o1, o2, gain, L, False, static)
-
-    return _backward
-
-
-@functools.lru_cache(maxsize=None)
-def _make_fold(chunks: int):
-    """grads[p] += sum of the per-run buffers part[:, p] over [p_lo, p_hi), which are zeroed."""
-
-    @launch.fast
-    @ti.kernel
-    def _fold(part: ti.types.ndarray(ndim=2), grads: ti.types.ndarray(ndim=1), p_lo: ti.i32, p_hi: ti.i32):
-        for p in range(p_lo, p_hi):
-            s = grads[p]
-            for c in ti.static(range(chunks - 1)):
-                s += part[c, p]
-            for c in ti.static(range(chunks - 1)):
-                part[c, p] = 0.0
-            grads[p] = s
-
-    return _fold
-
-
-@functools.lru_cache(maxsize=None)
-def _make_prior(bufs: int):
-    """The kernel of the three priors (module docstring): returns their value and adds their
-    gradient into grads; with ``bufs`` > 0 it also folds the CPU backward's per-run buffers
-    part[:bufs] into grads and zeroes them (``finish_backward(with_prior=True)``: one pass over
-    the vertices instead of two)."""
-
-    @launch.fast
-    @ti.kernel
-    def _prior(nbr: ti.types.ndarray(ndim=2),  # (V, 8) i32: -x +x -y +y -z +z neighbours, frame k-1, k+1; -1 none
-               inv_h2: ti.types.ndarray(ndim=1),  # (V,) real: 1 / (h_l^2 n_ref) of the vertex's level
-               dec_w: ti.types.ndarray(ndim=1),  # (V,) real: (h_0 / h_l) / n_ref
-               params: ti.types.ndarray(ndim=1), grads: ti.types.ndarray(ndim=1),  # (6 V,)
-               part: ti.types.ndarray(ndim=2),  # (>= bufs, 6 V) real: the per-run buffers (bufs > 0)
-               v_lo: ti.i32, v_hi: ti.i32,  # the vertices of whole frames: the priors of those frames
-               w_s: float, w_t: float, w_d: float, gain2: float) -> float:
-        """Gathered per vertex (each edge is seen from both ends: half its value each, the full
-        gradient at each end), so no atomics are needed. Over the vertices [v_lo, v_hi) of whole
-        frames: a temporal edge to a frame outside is left out (spatial edges stay in a frame).
-        Every load comes before the stores (interleaving each += with the next load made this
-        pass 2.8 ms instead of 2.0 at 110k vertices: benchmarks/store_order.py shows the
-        pattern)."""
-        total = 0.0
-        for v in range(v_lo, v_hi):
-            ws = w_s * inv_h2[v] * gain2
-            wt = w_t * gain2  # w_t arrives divided by n_ref
-            wd = w_d * dec_w[v] * gain2
-            pv = ti.Vector([params[v * 6 + c] for c in ti.static(range(6))])
-            val = wd * pv.dot(pv)
-            g = 2.0 * wd * pv
-            for m in ti.static(range(8)):  # a neighbour's 6 parameters are contiguous: one line
-                b = nbr[v, m]
-                if v_lo <= b < v_hi:
-                    w = ws if m < 6 else wt
-                    dlt = pv - ti.Vector([params[b * 6 + c] for c in ti.static(range(6))])
-                    val += 0.5 * w * dlt.dot(dlt)
-                    g += 2.0 * w * dlt
-            total += val
-            g += ti.Vector([grads[v * 6 + c] for c in ti.static(range(6))])
-            for r in ti.static(range(bufs)):
-                g += ti.Vector([part[r, v * 6 + c] for c in ti.static(range(6))])
-            for r in ti.static(range(bufs)):
-                for c in ti.static(range(6)):
-                    part[r, v * 6 + c] = 0.0
-            for c in ti.static(range(6)):
-                grads[v * 6 + c] = g[c]
-        return total
-
-    return _prior
-
-
-# ---- layout (NumPy, built once) ------------------------------------------------------------
-
-_CORNERS = np.array([[a, b, c] for c in (0, 1) for b in (0, 1) for a in (0, 1)], np.int64)
-
-
-def _dilation(m: int) -> np.ndarray:
-    r = np.arange(-m, m + 1)
-    return np.stack(np.meshgrid(r, r, r, indexing="ij"), -1).reshape(-1, 3)
-
-
-def build_vertices(frames, cells, reach: int, margin: int):
-    """Stored vertices of every (frame, level): voxels occupied by frames k-reach..k+reach,
-    dilated by ``margin`` voxels, and their 8 corners.
-
-    frames: list of T (N_i, 3) float64 model units. Returns (origin (3,) float64, ijk (V, 3)
-    int32, fl (V,) int32 = frame * L + level), sorted by packed key.
-    """
-    T, L = len(frames), len(cells)
-    allp = np.concatenate([np.asarray(p, np.float64).reshape(-1, 3) for p in frames])
-    if len(allp) == 0:
-        raise ValueError("GridField: the frames hold no points")
-    if not np.isfinite(allp).all():
-        raise ValueError("GridField: the frames hold non-finite coordinates")
-    # origin: far enough below every point that dilated coordinates stay >= 0 at every level
-    origin = allp.min(0) - (margin + 2) * max(cells)
-    ext = allp.max(0) - origin
-    for h in cells:
-        if np.ceil(ext.max() / h) + margin + 2 >= _COORD_MAX:
-            raise ValueError(f"GridField: cell size {h} model units gives more than {_COORD_MAX} cells "
-                             f"across the sequence's extent {ext.max():.1f}: use larger cells or a smaller scale")
-    dil = _dilation(margin)
-    ijk_all, fl_all = [], []
-    for l, h in enumerate(cells):
-        occ = [np.unique(np.floor((np.asarray(p, np.float64).reshape(-1, 3) - origin) / h).astype(np.int64), axis=0)
-               for p in frames]
-        for k in range(T):
-            cells_k = np.unique(np.concatenate(occ[max(0, k - reach): k + reach + 1]), axis=0)
-            cells_k = np.unique((cells_k[:, None, :] + dil[None]).reshape(-1, 3), axis=0)
-            verts = np.unique((cells_k[:, None, :] + _CORNERS[None]).reshape(-1, 3), axis=0)
-            ijk_all.append(verts)
-            fl_all.append(np.full(len(verts), k * L + l, np.int64))
-    ijk = np.concatenate(ijk_all)
-    fl = np.concatenate(fl_all)
-    order = np.argsort(_pack_np(fl, ijk[:, 0], ijk[:, 1], ijk[:, 2]), kind="stable")
-    return origin, ijk[order].astype(np.int32), fl[order].astype(np.int32)
-
-
-def build_hash(keys: np.ndarray, fl, ijk):
-    """Open-addressing table for unique packed int64 cell ``keys`` (M,) with their (fl, ijk) ->
-    (table_keys (C,) int64, -1 empty; table_vals (C,) int32 row in the cell table; mask = C - 1);
-    C = power of two >= 2 M; linear probing, filled in rounds (one winner per free slot)."""
-    V = len(keys)
-    C = 1 << max(4, int(math.ceil(math.log2(max(2 * V, 2)))))
-    mask = C - 1
-    tk = np.full(C, _EMPTY, np.int64)
-    tv = np.full(C, -1, np.int32)
-    home = _hash_np(fl, ijk[:, 0], ijk[:, 1], ijk[:, 2], mask)
-    pending = np.arange(V)
-    probe = 0
-    while len(pending):
-        slot = (home[pending] + probe) & mask
-        free = tk[slot] == _EMPTY
-        cand, cslot = pending[free], slot[free]
-        # one winner per free slot this round; the rest probe on
-        _, first = np.unique(cslot, return_index=True)
-        win = cand[first]
-        tk[cslot[first]] = keys[win]
-        tv[cslot[first]] = win
-        placed = np.zeros(V, bool)
-        placed[win] = True
-        pending = pending[~placed[pending]]
-        probe += 1
-    return tk, tv, mask
-
-
-def _find(keys: np.ndarray, fl, ijk) -> np.ndarray:
-    """Index of each packed (fl, ijk) in the sorted unique ``keys``, -1 where absent."""
-    kk = _pack_np(fl, ijk[:, 0], ijk[:, 1], ijk[:, 2])
-    pos = np.minimum(np.searchsorted(keys, kk), len(keys) - 1)
-    return np.where(keys[pos] == kk, pos, -1)
-
-
-def build_cells(keys: np.ndarray, fl, ijk):
-    """Lookup cells: every cell with at least one stored corner (so the zero-outside rule is
-    continuous), as (cell_fl (M,), cell_ijk (M, 3), corner vertex ids (M, 8) int32, -1 where
-    that corner is not stored), corner c = (c & 1, c >> 1 & 1, c >> 2 & 1)."""
-    cand_ijk = (ijk[:, None, :].astype(np.int64) - _CORNERS[None]).reshape(-1, 3)
-    cand_fl = np.repeat(fl.astype(np.int64), 8)
-    ckeys, first = np.unique(_pack_np(cand_fl, cand_ijk[:, 0], cand_ijk[:, 1], cand_ijk[:, 2]), return_index=True)
-    cfl, cijk = cand_fl[first], cand_ijk[first]
-    ok = (cijk >= 0).all(1)
-    cfl, cijk, ckeys = cfl[ok], cijk[ok], ckeys[ok]
-    corners = np.stack([_find(keys, cfl, cijk + _CORNERS[c]) for c in range(8)], 1)
-    return ckeys, cfl, cijk, corners.astype(np.int32)
-
-
-def neighbour_table(keys: np.ndarray, fl, ijk, L: int) -> np.ndarray:
-    """(V, 8) int32 neighbours of each vertex: -x, +x, -y, +y, -z, +z in its (frame, level),
-    then the same vertex in frames k-1 and k+1; -1 where not stored."""
-    cols = []
-    for ax in range(3):
-        for step in (-1, 1):
-            nb = ijk.astype(np.int64).copy()
-            nb[:, ax] += step
-            cols.append(_find(keys, fl, nb))
-    for step in (-L, L):
-        cols.append(_find(keys, fl.astype(np.int64) + step, ijk))
-    return np.stack(cols, 1).astype(np.int32)
 
 
 # ---- the field -----------------------------------------------------------------------------
@@ -661,7 +134,7 @@ class GridField(Field):
             raise ValueError(f"GridField: vertex frame/level ids outside 0..{self.T * self.L - 1}: "
                              "the state does not match this configuration")
         self.n_ref = float(n_ref)
-        keys = _pack_np(fl, ijk[:, 0], ijk[:, 1], ijk[:, 2])
+        keys = pack(fl, ijk[:, 0], ijk[:, 1], ijk[:, 2])
         if np.any(np.diff(keys) <= 0):
             order = np.argsort(keys)
             ijk, fl, keys = ijk[order], fl[order], keys[order]
@@ -696,7 +169,7 @@ class GridField(Field):
         self._dummy_idx = kernels.ndarray((1,), dtype=ti.i32)
         self._tables: dict = {}  # segment tables by their contents
         self._static: dict = {}  # forward_segments(static=True): id(x) -> (x, rows beside x, stored segments)
-        # the backward's per-thread partial gradients (CPU; see _make_backward) and the parameter
+        # the backward's per-thread partial gradients (CPU; see make_backward) and the parameter
         # range of each frame's vertices (vertices are sorted by frame, then level, then cell)
         info = runtime.info()
         self.set_backward_runs(0 if info["arch"] == "cuda" else max(1, int(info["cpu_threads"])))
@@ -798,49 +271,60 @@ class GridField(Field):
                              f"{tuple(out.shape)}")
 
     def _table(self, segments, hints=None):
-        """_make_forward's segment table (cached: the objective repeats the same batches)."""
-        rows, first = [], 0
+        """make_forward's segment table (cached: the objective repeats the same batches)."""
+        rows, weights, first = [], [], 0
         for s_, (x_off, out_off, n, t, d) in enumerate(segments):
             fl0, w0, fl1, w1 = self._frames_at(t)
-            rows.append((int(x_off), int(out_off), first, fl0, fl1, 0 if d > 0 else 3, 0,
-                         hints[s_] if hints else -1, w0, w1))
+            row = [0] * SEG_COLUMNS
+            row[SEG_X], row[SEG_OUT], row[SEG_FIRST] = int(x_off), int(out_off), first
+            row[SEG_FL0], row[SEG_FL1], row[SEG_DOFS] = fl0, fl1, 0 if d > 0 else 3
+            row[SEG_HINT] = hints[s_] if hints else -1
+            rows.append(row)
+            weights.append((w0, w1))
             first += int(n)
-        # the rows hold each segment's start; first is now the total
-        return self._cached_table((tuple(rows), first), rows, first, 3)
+        return self._cached_table(("general", tuple(map(tuple, rows)), tuple(weights), first), rows, weights, first,
+                                  SEG_FL0, SEG_FL1)
 
-    def _cached_table(self, key, rows, first, fl_col):
-        """(seg (S, 8) i32, segw (S, 2) real, S, points, parameter range of the rows' frames) for
-        table rows of 10 values (8 ints, then w0, w1; fl0 and fl1 in columns fl_col, fl_col + 1),
+    def _cached_table(self, key, rows, weights, first, c_fl0, c_fl1):
+        """(seg (S, SEG_COLUMNS) i32, segw (S, 2) real (w0, w1), S, points, parameter range of the
+        rows' frames) for a segment table whose frame-level ids are in columns c_fl0, c_fl1,
         cached under ``key``."""
         hit = self._tables.get(key)
         if hit is None:
             if len(self._tables) >= 1024:
                 self._tables.clear()
-            arr = np.array(rows, np.float64).reshape(-1, 10) if rows else np.zeros((1, 10))  # S = 0: unused
-            frames = [(r[fl_col] // self.L, r[fl_col + 1] // self.L) for r in rows]
+            seg = np.array(rows, np.int32).reshape(-1, SEG_COLUMNS) if rows else np.zeros((1, SEG_COLUMNS), np.int32)
+            segw = np.array(weights, np.float64).reshape(-1, 2) if rows else np.zeros((1, 2))  # S = 0: unused
+            frames = [(r[c_fl0] // self.L, r[c_fl1] // self.L) for r in rows]
             p_range = (int(self._frame_p[min(min(f) for f in frames)]),
                        int(self._frame_p[max(max(f) for f in frames) + 1])) if rows else (0, 0)
-            hit = self._tables[key] = (kernels.from_numpy(arr[:, :8].astype(np.int32), dtype=ti.i32),
-                                       kernels.from_numpy(arr[:, 8:]), len(rows), first, p_range)
+            hit = self._tables[key] = (kernels.from_numpy(seg, dtype=ti.i32), kernels.from_numpy(segw),
+                                       len(rows), first, p_range)
         return hit
 
     def _static_table(self, segments, known):
-        """_make_forward_static's table (cached like _table): the segments grouped by x range and
+        """make_forward_static's table (cached like _table): the segments grouped by x range and
         time, each group with its d = +1 and d = -1 out rows (a second segment of the same
         direction starts a new group)."""
-        groups, index = [], {}
+        groups, weights, sizes, index = [], [], [], {}
         for (x_off, out_off, n, t, d), k in zip(segments, known):
-            h = 0 if d > 0 else 1
+            out_col = STATIC_OUT_P if d > 0 else STATIC_OUT_M
             g = index.get((int(x_off), int(n), float(t)))
-            if g is None or groups[g][1 + h] >= 0:
+            if g is None or groups[g][out_col] >= 0:
                 fl0, w0, fl1, w1 = self._frames_at(t)
                 index[(int(x_off), int(n), float(t))] = g = len(groups)
-                groups.append([int(x_off), -1, -1, int(n), fl0, fl1, int(bool(k)), 0, w0, w1])
-            groups[g][1 + h] = int(out_off)
+                row = [0] * SEG_COLUMNS
+                row[STATIC_X], row[STATIC_OUT_P], row[STATIC_OUT_M] = int(x_off), -1, -1
+                row[STATIC_FL0], row[STATIC_FL1], row[STATIC_KNOWN] = fl0, fl1, int(bool(k))
+                groups.append(row)
+                weights.append((w0, w1))
+                sizes.append(int(n))
+            groups[g][out_col] = int(out_off)
         first = 0
-        for row in groups:  # column 3: the group's first point in the launch
-            row[3], first = first, first + row[3]
-        return self._cached_table(("static", tuple(tuple(r) for r in groups), first), groups, first, 4)
+        for row, n in zip(groups, sizes):  # the group's first point in the launch
+            row[STATIC_FIRST], first = first, first + n
+        return self._cached_table(("static", tuple(map(tuple, groups)), tuple(weights), first), groups, weights, first,
+                                  STATIC_FL0, STATIC_FL1)
 
     def _static_rows(self, x, segments):
         """(rows array aligned with x, known flag per segment) for a static cloud, or None when a
@@ -913,7 +397,7 @@ class GridField(Field):
             seg, segw, S, N, p_range = self._static_table(segments, sr[1])
             xs, rows = x, sr[0]
             if S:
-                _make_forward_static(self.L, warped is not None)(
+                make_forward_static(self.L, warped is not None)(
                     x, out, self.params, self._keys, self._vals, self._cellv, self._inv_cells, rows,
                     warped if warped is not None else self._dummy, seg, segw, S, N,
                     float(o[0]), float(o[1]), float(o[2]), self.mask, self.gain)
@@ -924,7 +408,7 @@ class GridField(Field):
             rows = self._take((cap, 2 * self.L), ti.i32) if save else self._dummy_rows
             if S:
                 indexed = hi is not None and hi[3] is not None
-                _make_forward(bool(save), self.L, warped is not None, hi is not None, indexed)(
+                make_forward(bool(save), self.L, warped is not None, hi is not None, indexed)(
                     x, out, self.params, self._keys, self._vals, self._cellv, self._inv_cells, xs, rows,
                     warped if warped is not None else self._dummy, seg,
                     hi[0] if hi else self._dummy, hi[1] if hi else self._dummy_rows,
@@ -960,7 +444,7 @@ class GridField(Field):
         if S == 0 or N == 0:
             return
         o = self.origin
-        _make_backward(self.L, self._chunks, static)(
+        make_backward(self.L, self._chunks, static)(
             xs, rows, grad_out, self.params, self.grads, self._part,
             grad_x if grad_x is not None else self._dummy, int(grad_x is not None), int(bool(through)),
             self._cellv, self._inv_cells, seg, segw, S, N, float(o[0]), float(o[1]), float(o[2]), self.gain)
@@ -996,7 +480,7 @@ class GridField(Field):
             self._dirty = (1 << 62, 0)
             return value
         if hi > lo:
-            _make_fold(self._chunks)(self._part, self.grads, lo, hi)
+            make_fold(self._chunks)(self._part, self.grads, lo, hi)
         self._dirty = (1 << 62, 0)
         return 0.0
 
@@ -1010,7 +494,7 @@ class GridField(Field):
         n = max(self.n_ref, 1.0)
         bufs = self._chunks - 1 if fold and self._chunks > 1 else 0
         lo, hi = p_range if p_range is not None else (0, 6 * self.num_vertices)
-        return float(_make_prior(bufs)(self._nbr, self._inv_h2, self._dec_w, self.params, self.grads, self._part,
+        return float(make_prior(bufs)(self._nbr, self._inv_h2, self._dec_w, self.params, self.grads, self._part,
                                        lo // 6, hi // 6, w_s, w_t / n, w_d, self.gain * self.gain))
 
     def regularizer(self) -> float:

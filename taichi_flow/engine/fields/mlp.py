@@ -1,7 +1,7 @@
 """The EulerFlow MLP field in Taichi, with a hand-written backward pass.
 
 f(x, t, d): input [x, y, z, t, d] (5 features), L ReLU layers of width W, a linear output of 3
-(EULERFLOW_SPEC §1): Linear(5, W), ReLU, (L-1) x [Linear(W, W), ReLU], Linear(W, 3).
+(docs/objective.md §1): Linear(5, W), ReLU, (L-1) x [Linear(W, W), ReLU], Linear(W, 3).
 
 Parameters: ONE flat vector (P,) in PyTorch ``nn.Sequential`` order: for every Linear layer k,
 its weight (out, in) row-major, then its bias (out,). ``params_from_torch_state`` maps a state

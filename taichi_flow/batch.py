@@ -1,0 +1,616 @@
+"""Fitting many recordings: the batch manifest ``DIR/batch.json`` and the engines that run the fits.
+
+A batch fits every recording as ``taichi-flow fit`` would, one run folder per recording under
+``DIR`` (``DIR/NAME``, named after the recording; collisions get ``-2``, ``-3``...), each in a
+worker process of its own (its own Taichi runtime). The driver process alone writes the
+manifest, atomically, after every change of state, so a killed batch leaves a manifest that
+says what was done.
+
+Manifest (``DIR/batch.json``, JSON):
+    ``version`` 1, ``fit_options`` {option: value} (the ``fit`` options every recording gets;
+    a rerun with other options is refused), ``updated`` (Unix seconds), ``recordings``: a list
+    of entries, in input order, each ``{"name", "input" (absolute path), "run" (absolute run
+    folder), "state": "pending"|"running"|"done"|"failed", "error" (one line or null),
+    "seconds" (the last attempt's wall-clock seconds in the worker, or null), "attempts",
+    "steps", "stop_reason", "resumed_from_step" (the checkpoint step the last attempt resumed
+    from, or null), "metrics" (flattened scalar metrics when the recording has ground truth,
+    else null), "host", "worker_pid"}``.
+
+Rerunning a batch: ``done`` entries are skipped; ``running`` (the batch was killed) and
+``pending`` ones are fitted, resuming from ``RUN/checkpoint.npz`` when it exists (a run folder
+without a checkpoint holds no progress and is started afresh); ``failed`` ones are rerun (and
+resumed) only with ``retry_failed``. Inputs not yet in the manifest are appended.
+
+Engines: ``local`` (worker processes started with the spawn method, each given its own CPU
+cores and Taichi thread count through ``TAICHI_FLOW_THREADS``) and ``ray`` (one Ray Core task
+per recording; ``DIR`` and the inputs must be at the same path on every node). Taichi's offline
+cache keys its compiled kernels by the CPU thread count, so a worker thread count that differs
+from the machine's default compiles every kernel once (minutes on a small CPU), then reuses it.
+"""
+from __future__ import annotations
+
+import glob
+import json
+import os
+import shutil
+import socket
+import sys
+import time
+import traceback
+
+import numpy as np
+
+from capture.files import atomic_write_text
+
+MANIFEST = "batch.json"
+STATES = ("pending", "running", "done", "failed")
+VERSION = 1
+
+
+class BatchError(ValueError):
+    """Bad batch arguments or an unusable manifest (the CLI exits with code 2)."""
+
+
+# ---- inputs and names ----------------------------------------------------------------------
+
+_GLOB_CHARS = set("*?[")
+_LIST_SUFFIXES = (".txt", ".list", ".lst")
+
+
+def expand_inputs(inputs) -> list:
+    """Recording paths from paths, glob patterns and text files of paths (``.txt``/``.list``/
+    ``.lst``: one path per line, ``#`` comments, relative paths resolved against the list's
+    folder). Returns absolute paths, in the order given, without duplicates. Raises BatchError
+    naming the first input that is missing or matches nothing."""
+    out, seen = [], set()
+
+    def add(p, origin):
+        if not os.path.exists(p):
+            raise BatchError(f"{p}: no such recording" + (f" (listed in {origin})" if origin else ""))
+        a = os.path.abspath(p)
+        key = os.path.realpath(a)
+        if key not in seen:
+            seen.add(key)
+            out.append(a)
+
+    for item in inputs:
+        item = os.fspath(item)
+        if _GLOB_CHARS & set(item) and not os.path.exists(item):
+            matches = sorted(glob.glob(item))
+            if not matches:
+                raise BatchError(f"{item}: the pattern matches no file or folder")
+            for m in matches:
+                add(m, None)
+        elif os.path.isfile(item) and item.endswith(_LIST_SUFFIXES):
+            base = os.path.dirname(os.path.abspath(item))
+            try:
+                lines = open(item, encoding="utf-8").read().splitlines()
+            except (OSError, UnicodeDecodeError) as e:
+                raise BatchError(f"{item}: not a readable list of paths ({e})") from None
+            paths = [ln.split("#", 1)[0].strip() for ln in lines]
+            paths = [p for p in paths if p]
+            if not paths:
+                raise BatchError(f"{item}: the list of recordings is empty")
+            for p in paths:
+                add(p if os.path.isabs(p) else os.path.join(base, p), item)
+        else:
+            add(item, None)
+    if not out:
+        raise BatchError("no recordings given")
+    return out
+
+
+def recording_name(path: str) -> str:
+    """A run-folder name for a recording: its base name without a file extension."""
+    base = os.path.basename(os.path.normpath(path))
+    stem, ext = os.path.splitext(base)
+    name = stem if ext and os.path.isfile(path) else base
+    name = "".join(c if c.isalnum() or c in "-_." else "_" for c in name).strip(".") or "recording"
+    return name
+
+
+def unique_name(name: str, taken) -> str:
+    """``name``, or ``name-2``, ``name-3``... the first not in ``taken``."""
+    if name not in taken:
+        return name
+    k = 2
+    while f"{name}-{k}" in taken:
+        k += 1
+    return f"{name}-{k}"
+
+
+# ---- the manifest -------------------------------------------------------------------------
+
+def new_entry(name: str, input_path: str, run_dir: str) -> dict:
+    return {"name": name, "input": input_path, "run": run_dir, "state": "pending", "error": None,
+            "seconds": None, "attempts": 0, "steps": None, "stop_reason": None, "resumed_from_step": None,
+            "metrics": None, "host": None, "worker_pid": None}
+
+
+class Manifest:
+    """``DIR/batch.json`` in memory; ``save()`` writes it atomically (tmp file + rename)."""
+
+    def __init__(self, out_dir: str, doc: dict):
+        self.dir = os.path.abspath(out_dir)
+        self.path = os.path.join(self.dir, MANIFEST)
+        self.doc = doc
+
+    @property
+    def entries(self) -> list:
+        return self.doc["recordings"]
+
+    def entry(self, name: str) -> dict:
+        for e in self.entries:
+            if e["name"] == name:
+                return e
+        raise KeyError(name)
+
+    def counts(self) -> dict:
+        c = {s: 0 for s in STATES}
+        for e in self.entries:
+            c[e["state"]] += 1
+        return c
+
+    def save(self) -> None:
+        self.doc["updated"] = time.time()
+        atomic_write_text(self.path, json.dumps(self.doc, indent=1, default=_json_default))
+
+    @classmethod
+    def open(cls, out_dir: str, inputs: list, fit_options: dict) -> "Manifest":
+        """Load ``DIR/batch.json`` (checking its fit options) or start one; add new inputs."""
+        out_dir = os.path.abspath(out_dir)
+        if os.path.exists(out_dir) and not os.path.isdir(out_dir):
+            raise BatchError(f"{out_dir}: exists and is not a folder")
+        path = os.path.join(out_dir, MANIFEST)
+        opts = json.loads(json.dumps(fit_options, default=_json_default))
+        if os.path.exists(path):
+            try:
+                doc = json.load(open(path))
+                ok = isinstance(doc, dict) and doc.get("version") == VERSION and isinstance(doc.get("recordings"), list) \
+                    and all(isinstance(e, dict) and e.get("state") in STATES for e in doc["recordings"])
+            except (OSError, ValueError) as e:
+                raise BatchError(f"{path}: not a readable batch manifest ({e})") from None
+            if not ok:
+                raise BatchError(f"{path}: not a taichi-flow batch manifest (version {VERSION})")
+            old = doc.get("fit_options", {})
+            diff = sorted(k for k in set(old) | set(opts) if old.get(k) != opts.get(k))
+            if diff:
+                k = diff[0]
+                raise BatchError(f"{path}: the batch was started with {k}={old.get(k)!r}, this command has "
+                                 f"{opts.get(k)!r}; use the same fit options or another --out")
+        else:
+            if os.path.isdir(out_dir) and os.listdir(out_dir):
+                raise BatchError(f"{out_dir}: the folder exists, is not empty and has no {MANIFEST}; "
+                                 "choose another --out")
+            doc = {"version": VERSION, "fit_options": opts, "created": time.time(), "recordings": []}
+        m = cls(out_dir, doc)
+        known = {os.path.realpath(e["input"]) for e in m.entries}
+        taken = {e["name"] for e in m.entries} | (set(os.listdir(out_dir)) if os.path.isdir(out_dir) else set())
+        taken |= {MANIFEST, "logs"}
+        for p in inputs:
+            if os.path.realpath(p) in known:
+                continue
+            name = unique_name(recording_name(p), taken)
+            taken.add(name)
+            m.entries.append(new_entry(name, p, os.path.join(out_dir, name)))
+        return m
+
+    def plan(self, inputs: list, retry_failed: bool = False) -> list:
+        """The entries (of these inputs) that this run fits, in input order."""
+        want = {os.path.realpath(p) for p in inputs}
+        todo = []
+        for e in self.entries:
+            if os.path.realpath(e["input"]) not in want:
+                continue
+            if e["state"] == "done" or (e["state"] == "failed" and not retry_failed):
+                continue
+            todo.append(e)
+        return todo
+
+
+def _json_default(x):
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    raise TypeError(f"not JSON serialisable: {type(x).__name__}")
+
+
+def flatten_metrics(m, prefix: str = "", depth: int = 2) -> dict:
+    """The scalar numbers of a metrics.json dict, keys joined by '.', down to ``depth`` levels
+    (the per-object and per-bucket tables stay in RUN/metrics.json)."""
+    out = {}
+    if not isinstance(m, dict):
+        return out
+    for k, v in m.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, bool):
+            continue
+        if isinstance(v, (int, float)):
+            out[key] = float(v) if isinstance(v, float) else int(v)
+        elif isinstance(v, dict) and depth > 1:
+            out.update(flatten_metrics(v, key + ".", depth - 1))
+    return out
+
+
+# ---- one recording, in a worker ------------------------------------------------------------
+
+def checkpoint_step(run_dir: str):
+    """The optimiser step stored in RUN/checkpoint.npz, or None when there is none."""
+    p = os.path.join(run_dir, "checkpoint.npz")
+    if not os.path.exists(p):
+        return None
+    try:
+        with np.load(p, allow_pickle=False) as z:
+            return int(json.loads(str(z["state"]))["step"])
+    except Exception:  # noqa: BLE001 - an unreadable checkpoint: the fit reports it
+        return None
+
+
+def fit_options_namespace(fit_options: dict, input_path: str, run_dir: str, resume: bool, quiet: bool):
+    """The argparse namespace ``taichi-flow fit INPUT --out RUN [--resume]`` would get."""
+    import argparse
+    return argparse.Namespace(**fit_options, input=input_path, out=run_dir, resume=resume, gt=None, quiet=quiet)
+
+
+def fit_one(task: dict, progress=None) -> dict:
+    """Fit one recording (in a worker process): ``taichi-flow fit`` on ``task["input"]`` into
+    ``task["run"]`` with ``task["fit_options"]``, resuming from its checkpoint when there is one.
+
+    task: name, input, run, fit_options, threads (Taichi CPU threads, or None), pin (bool),
+    log (a file that takes this process's stdout/stderr during the fit, or None), worker_file
+    (a JSON file to write {pid, host} to when the fit starts, or None), quiet.
+    progress: optional callable(step) called after optimiser steps.
+    Returns {"state": "done"|"failed", "error", "seconds", "steps", "stop_reason",
+    "resumed_from_step", "metrics", "host", "worker_pid"}; never raises for a bad recording.
+    """
+    if task.get("threads"):
+        os.environ["TAICHI_FLOW_THREADS"] = str(int(task["threads"]))
+    if not task.get("pin", True):
+        os.environ["TAICHI_FLOW_PIN"] = "0"
+    t0 = time.perf_counter()
+    res = {"state": "failed", "error": None, "seconds": None, "steps": None, "stop_reason": None,
+           "resumed_from_step": None, "metrics": None, "host": socket.gethostname(), "worker_pid": os.getpid()}
+    if task.get("worker_file"):
+        atomic_write_text(task["worker_file"], json.dumps({"pid": os.getpid(), "host": res["host"]}))
+    saved = _redirect_output(task.get("log"))
+    try:
+        run_dir = task["run"]
+        step = checkpoint_step(run_dir)
+        if step is None and os.path.isdir(run_dir) and os.listdir(run_dir):
+            shutil.rmtree(run_dir)  # a run folder without a checkpoint holds no progress
+        res["resumed_from_step"] = step
+        from . import cli
+        a = fit_options_namespace(task["fit_options"], task["input"], run_dir, step is not None, task.get("quiet", True))
+        cb = None
+        if progress is not None:
+            def cb(s, field, info):
+                progress(s)
+                return False
+        try:
+            fr = cli.cmd_fit(a, callback=cb)
+        except cli._user_errors() + (ValueError,) as e:
+            res["error"] = _one_line(e)
+            print(f"taichi-flow: error: {res['error']}", file=sys.stderr)
+        except Exception as e:  # noqa: BLE001 - a bug in one recording must not stop the batch
+            res["error"] = f"{type(e).__name__}: {_one_line(e)} (traceback in the log)"
+            traceback.print_exc()
+        else:
+            res.update(state="done", steps=int(fr.steps), stop_reason=fr.stop_reason)
+            mp = os.path.join(run_dir, "metrics.json")
+            if os.path.exists(mp):
+                try:
+                    res["metrics"] = flatten_metrics(json.load(open(mp)))
+                except (OSError, ValueError):
+                    pass
+    finally:
+        res["seconds"] = time.perf_counter() - t0
+        _restore_output(saved)
+    return res
+
+
+def _one_line(e) -> str:
+    s = str(e).strip().splitlines()
+    return s[0] if s else type(e).__name__
+
+
+def _redirect_output(log_path):
+    if not log_path:
+        return None
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os.makedirs(os.path.dirname(log_path), exist_ok=True)
+    fd = os.open(log_path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+    saved = (os.dup(1), os.dup(2))
+    os.dup2(fd, 1)
+    os.dup2(fd, 2)
+    os.close(fd)
+    return saved
+
+
+def _restore_output(saved):
+    if saved is None:
+        return
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os.dup2(saved[0], 1)
+    os.dup2(saved[1], 2)
+    os.close(saved[0])
+    os.close(saved[1])
+
+
+def make_task(m: Manifest, e: dict, *, threads=None, pin=True) -> dict:
+    logs = os.path.join(m.dir, "logs")
+    return {"name": e["name"], "input": e["input"], "run": e["run"], "fit_options": m.doc["fit_options"],
+            "threads": threads, "pin": pin, "quiet": True, "log": os.path.join(logs, e["name"] + ".log"),
+            "worker_file": os.path.join(logs, e["name"] + ".worker.json")}
+
+
+def _start(m: Manifest, e: dict, pid=None, host=None):
+    e.update(state="running", error=None, attempts=int(e.get("attempts", 0)) + 1, worker_pid=pid,
+             host=host or socket.gethostname())
+    m.save()
+
+
+def _finish(m: Manifest, e: dict, res: dict):
+    e.update({k: res.get(k) for k in ("state", "error", "seconds", "steps", "stop_reason", "resumed_from_step",
+                                      "metrics", "host", "worker_pid")})
+    m.save()
+
+
+# ---- the local engine ----------------------------------------------------------------------
+
+def _local_child(task, cpus, queue):
+    """Entry point of a local worker process (spawned): pin to its cores, fit, write the result."""
+    if cpus and hasattr(os, "sched_setaffinity"):
+        try:
+            os.sched_setaffinity(0, cpus)
+        except OSError:
+            pass
+    last = [0.0]
+
+    def progress(step):
+        now = time.monotonic()
+        if now - last[0] > 0.25:
+            last[0] = now
+            try:
+                queue.put_nowait((task["name"], step))
+            except Exception:  # noqa: BLE001 - progress is best effort
+                pass
+    res = fit_one(task, progress=progress)
+    atomic_write_text(task["result_file"], json.dumps(res, default=_json_default))
+
+
+def _signal_name(code: int) -> str:
+    import signal
+    try:
+        return signal.Signals(code).name
+    except ValueError:
+        return f"signal {code}"
+
+
+def run_local(m: Manifest, todo: list, *, workers: int = 1, threads: int | None = None, bars=None) -> None:
+    """Fit ``todo`` entries in ``workers`` spawned processes; each gets a disjoint set of this
+    process's CPU cores (``threads`` of them, default cores // workers) and as many Taichi
+    threads. Entries are updated in ``m`` (and saved) as workers start and end."""
+    import multiprocessing as mp
+    import queue as _queue
+    if workers < 1:
+        raise BatchError(f"--workers must be >= 1, got {workers}")
+    try:
+        cpus = sorted(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        cpus = list(range(os.cpu_count() or 1))
+    per = threads or max(1, len(cpus) // workers)
+    ctx = mp.get_context("spawn")
+    q = ctx.Queue()
+    pending = list(todo)
+    running = {}  # slot -> (process, entry, task)
+    os.makedirs(os.path.join(m.dir, "logs"), exist_ok=True)
+    try:
+        while pending or running:
+            for slot in range(workers):
+                if slot in running or not pending:
+                    continue
+                e = pending.pop(0)
+                task = make_task(m, e, threads=per)
+                task["result_file"] = os.path.join(m.dir, "logs", e["name"] + ".result.json")
+                if os.path.exists(task["result_file"]):
+                    os.unlink(task["result_file"])
+                mine = set(cpus[(slot * per) % len(cpus):][:per]) if len(cpus) >= workers * per else None
+                p = ctx.Process(target=_local_child, args=(task, mine, q), name=f"taichi-flow-{e['name']}", daemon=False)
+                p.start()
+                _start(m, e, pid=p.pid)
+                if bars:
+                    bars.start(e["name"], m.doc["fit_options"].get("max_steps"))
+                running[slot] = (p, e, task)
+            try:
+                name, step = q.get(timeout=0.2)
+                if bars:
+                    bars.step(name, step)
+            except _queue.Empty:
+                pass
+            for slot, (p, e, task) in list(running.items()):
+                if p.is_alive():
+                    continue
+                p.join()
+                res = None
+                if os.path.exists(task["result_file"]):
+                    try:
+                        res = json.load(open(task["result_file"]))
+                    except (OSError, ValueError):
+                        res = None
+                if res is None:
+                    code = p.exitcode
+                    why = f"killed by {_signal_name(-code)}" if code is not None and code < 0 else f"exited with code {code}"
+                    res = {"state": "failed", "error": f"the worker process {p.pid} {why}; --retry-failed resumes "
+                           "it from its checkpoint", "seconds": None, "steps": None, "stop_reason": None,
+                           "resumed_from_step": e.get("resumed_from_step"), "metrics": None, "host": e.get("host"),
+                           "worker_pid": p.pid}
+                _finish(m, e, res)
+                if bars:
+                    bars.done(e["name"], res["state"])
+                del running[slot]
+    except BaseException:
+        # interrupted: stop the workers; their entries stay "running" and resume next time
+        for p, e, _ in running.values():
+            if p.is_alive():
+                p.terminate()
+        for p, e, _ in running.values():
+            p.join(5)
+        m.save()
+        raise
+
+
+# ---- the Ray engine ------------------------------------------------------------------------
+
+RAY_INSTALL = "pip install 'taichi-flow[ray]'"
+
+
+def import_ray():
+    try:
+        import ray
+    except ImportError:
+        raise BatchError(f"--engine ray needs Ray, which is not installed: {RAY_INSTALL}") from None
+    return ray
+
+
+def _ray_fit(task):
+    return fit_one(task)
+
+
+def run_ray(m: Manifest, todo: list, *, address: str = "auto", num_cpus: float = 1, arch: str = "auto",
+            max_retries: int = 2, threads: int | None = None, bars=None) -> None:
+    """One Ray Core task per entry (``num_cpus`` each, ``num_gpus=1`` when ``arch`` is cuda).
+    A task whose worker dies is retried up to ``max_retries`` times and resumes from the run's
+    checkpoint. ``address``: "auto" (a running cluster), "local" (start one on this machine),
+    HOST:PORT or ray://HOST:PORT; ignored when Ray is already initialised in this process.
+    ``running`` means submitted to the cluster (Ray decides when a task starts)."""
+    ray = import_ray()
+    if not num_cpus > 0:
+        raise BatchError(f"--num-cpus must be positive, got {num_cpus}")
+    if not ray.is_initialized():
+        try:
+            ray.init(address=None if address == "local" else address, log_to_driver=False)
+        except ConnectionError as e:
+            raise BatchError(f"--ray-address {address}: no Ray cluster there ({_one_line(e)})") from None
+    num_gpus = 1 if arch == "cuda" else 0
+    remote = ray.remote(num_cpus=num_cpus, num_gpus=num_gpus, max_retries=max_retries, retry_exceptions=False)(_ray_fit)
+    threads = threads or max(1, int(num_cpus))
+    refs = {}
+    os.makedirs(os.path.join(m.dir, "logs"), exist_ok=True)
+    for e in todo:
+        task = make_task(m, e, threads=threads, pin=False)
+        refs[remote.remote(task)] = e
+        _start(m, e)
+        if bars:
+            bars.start(e["name"], None)
+    try:
+        while refs:
+            ready, _ = ray.wait(list(refs), num_returns=1, timeout=1.0)
+            for r in ready:
+                e = refs.pop(r)
+                try:
+                    res = ray.get(r)
+                except Exception as ex:  # noqa: BLE001 - a crashed worker after its retries, a lost node
+                    res = {"state": "failed", "error": f"Ray task failed: {type(ex).__name__}: {_one_line(ex)}",
+                           "seconds": None, "steps": None, "stop_reason": None,
+                           "resumed_from_step": checkpoint_step(e["run"]), "metrics": None, "host": None,
+                           "worker_pid": None}
+                _finish(m, e, res)
+                if bars:
+                    bars.done(e["name"], res["state"])
+    except BaseException:
+        for r in refs:
+            ray.cancel(r, force=True)
+        m.save()
+        raise
+
+
+# ---- progress ------------------------------------------------------------------------------
+
+class Bars:
+    """One tqdm bar over recordings plus one per running fit (steps)."""
+
+    def __init__(self, total: int, enabled: bool = True):
+        self.enabled = enabled
+        self.fits = {}
+        self.main = None
+        if enabled:
+            from tqdm import tqdm
+            self._tqdm = tqdm
+            self.main = tqdm(total=total, unit="rec", desc="batch", dynamic_ncols=True, position=0)
+        self.failed = 0
+
+    def start(self, name, total):
+        if self.enabled:
+            self.fits[name] = self._tqdm(total=total, unit="step", desc=name, dynamic_ncols=True, leave=False,
+                                         position=len(self.fits) + 1)
+
+    def step(self, name, step):
+        b = self.fits.get(name)
+        if b is not None:
+            b.update(step - b.n)
+
+    def done(self, name, state):
+        self.failed += state == "failed"
+        b = self.fits.pop(name, None)
+        if b is not None:
+            b.close()
+        if self.main is not None:
+            self.main.update(1)
+            self.main.set_postfix(failed=self.failed, refresh=True)
+
+    def close(self):
+        for b in self.fits.values():
+            b.close()
+        if self.main is not None:
+            self.main.close()
+
+
+# ---- the whole batch -----------------------------------------------------------------------
+
+def run_batch(inputs, out: str, fit_options: dict, *, engine: str = "local", workers: int = 1,
+              threads: int | None = None, retry_failed: bool = False, ray_address: str = "auto",
+              num_cpus: float = 1, ray_max_retries: int = 2, progress: bool = False) -> Manifest:
+    """Fit every recording of ``inputs`` into ``out`` (see the module docstring). Returns the
+    manifest; entries in state "failed" are the recordings that failed."""
+    if engine not in ("local", "ray"):
+        raise BatchError(f"unknown engine {engine!r}; choose local or ray")
+    paths = expand_inputs(inputs)
+    if engine == "ray":
+        import_ray()  # before anything is written
+    m = Manifest.open(out, paths, fit_options)
+    os.makedirs(m.dir, exist_ok=True)
+    todo = m.plan(paths, retry_failed=retry_failed)
+    for e in todo:
+        if e["state"] == "failed":
+            e["state"] = "pending"
+    m.save()
+    bars = Bars(len(todo), enabled=progress)
+    old_term = _sigterm_as_interrupt()
+    try:
+        if engine == "local":
+            run_local(m, todo, workers=workers, threads=threads, bars=bars)
+        else:
+            run_ray(m, todo, address=ray_address, num_cpus=num_cpus, arch=fit_options.get("arch", "auto"),
+                    max_retries=ray_max_retries, threads=threads, bars=bars)
+    finally:
+        bars.close()
+        if old_term is not None:
+            import signal
+            signal.signal(signal.SIGTERM, old_term)
+    return m
+
+
+def _sigterm_as_interrupt():
+    """In the main thread, make SIGTERM raise KeyboardInterrupt so the driver stops its workers
+    and saves the manifest (their entries stay "running" and resume on the next run)."""
+    import signal
+    import threading
+    if threading.current_thread() is not threading.main_thread():
+        return None
+
+    def handler(signum, frame):
+        raise KeyboardInterrupt
+    return signal.signal(signal.SIGTERM, handler)

@@ -1,0 +1,165 @@
+"""A fitted run's recording.rrd, opened in the real Rerun viewer (``rerun --headless`` on
+127.0.0.1, software Vulkan on a machine without a GPU), looks right at the first and last frame:
+no view reports a problem, the 3-D view is the RGB point cloud (its hues are the colour images',
+not a depth colormap's), the colour view shows the colour image, the per-frame plot has curves.
+
+The viewer needs a Vulkan driver; ``make test`` installs Mesa's (Debian ``mesa-vulkan-drivers``).
+The test is skipped only when no Vulkan driver is installed at all (a set-up without root); with
+one, a viewer that does not start fails the test.
+"""
+import os
+
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.slow
+
+
+def vulkan_drivers():
+    """The Vulkan ICD files installed (Mesa's lavapipe among them once mesa-vulkan-drivers is)."""
+    import glob
+
+    return [p for d in ("/usr/share/vulkan/icd.d", "/etc/vulkan/icd.d") for p in glob.glob(os.path.join(d, "*.json"))]
+
+
+def hue_hist(rgb, bins=18):
+    """Normalised histogram of the hues of the clearly coloured pixels (saturation and value >=
+    0.25) of an (N, 3) or (H, W, 3) uint8 RGB array; also returns how many pixels counted."""
+    import cv2
+
+    px = np.asarray(rgb, np.uint8).reshape(-1, 1, 3)
+    hsv = cv2.cvtColor(px, cv2.COLOR_RGB2HSV_FULL).reshape(-1, 3).astype(np.float64)
+    keep = (hsv[:, 1] >= 64) & (hsv[:, 2] >= 64)
+    h, _ = np.histogram(hsv[keep, 0], bins=bins, range=(0, 256))
+    return h / max(h.sum(), 1), int(keep.sum())
+
+
+def image_region(shot, background_tol=12):
+    """Bounding box (r0, r1, c0, c1) of the pixels of a 2-D view screenshot that differ from its
+    background (the colour of the corner pixel)."""
+    bg = shot[0, 0].astype(int)
+    diff = np.abs(shot.astype(int) - bg).max(-1) > background_tol
+    rows, cols = np.nonzero(diff.any(1))[0], np.nonzero(diff.any(0))[0]
+    return rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
+
+
+@pytest.fixture(scope="module")
+def truth_run(small_recording, tmp_path_factory):
+    """recording.rrd of the 6-frame synthetic recording, written by ``viz.write_recording`` from
+    its exact ground truth: the flow is the true flow at the fitted points plus seeded 1 mm noise
+    (scored against the truth for the per-frame EPE), the tracks are gt/tracks.npz. NumPy only:
+    no fit, so the test looks at the viewer, not at the optimiser."""
+    import capture
+    from capture.groundtruth import load_gt
+    from taichi_flow import metrics as M
+    from taichi_flow.viz import write_recording
+
+    rec = capture.open(small_recording)
+    seq = rec.to_sequence(seed=0)
+    gt = load_gt(small_recording)
+    rng = np.random.default_rng(5)
+    T = len(seq)
+    flow, labels, pred, true, lab = {}, [], [], [], []
+    for i in range(T):
+        f, l = gt.sample(i, seq.pixels[i])
+        labels.append(l.astype(np.int32))
+        if i < T - 1:
+            ok = np.isfinite(f).all(1)
+            noisy = np.where(ok[:, None], f, 0) + rng.normal(0, 0.001, f.shape)
+            flow[f"points_{i:06d}"], flow[f"flow_{i:06d}"] = seq.points[i], noisy.astype(np.float32)
+            pred.append(noisy[ok]); true.append(f[ok]); lab.append(l[ok])
+    metrics = {"flow": M.score_flow(pred, true, lab, fps=seq.fps, objects=gt.objects)}
+    tracks = {k: gt.tracks[k] for k in ("points", "visible", "label")}
+    history = {"step_cost": list(np.linspace(5, 2, 40)), "epoch_cost": list(np.linspace(4.8, 2.1, 20)),
+               "epoch_steps": [2] * 20, "stop_reason": "max_steps"}
+    path = write_recording(tmp_path_factory.mktemp("viewer") / "recording.rrd", seq, flow=flow, tracks=tracks,
+                           history=history, recording=rec, labels=labels, class_names=gt.object_names(),
+                           metrics=metrics)
+    return path, rec
+
+
+@pytest.fixture(scope="module")
+def fitted_run(small_recording, tmp_path_factory):
+    """A 30-step grid fit of the 6-frame synthetic recording with its results (flow, tracks,
+    metrics, cost.png, recording.rrd) as `taichi-flow fit` writes them."""
+    import taichi_flow
+    from taichi_flow import pipeline
+    from taichi_flow.engine.fit_loop import FitConfig, fit
+
+    out = str(tmp_path_factory.mktemp("fit") / "run")
+    seq, rec = pipeline.open_input(small_recording)
+    fit(seq, FitConfig(field="grid", max_steps=30, max_points=2000, progress=False, arch="cpu"), out=out)
+    run = taichi_flow.load_run(out)
+    said = []
+    pipeline.write_results(run, rec, gt_path=small_recording, say=said.append)
+    return out, said
+
+
+def test_fit_writes_summary_and_cost_curve(fitted_run):
+    import cv2
+
+    out, said = fitted_run
+    text = said[0]
+    assert "stopped by max_steps, 30 steps" in text and "of points move" in text and "visible in the last frame" in text
+    assert "EPE" in text  # the input has ground truth
+    img = cv2.imread(os.path.join(out, "cost.png"))
+    assert img is not None and img.shape == (360, 640, 3)
+    orange = np.abs(img[..., ::-1].astype(int) - [255, 170, 40]).max(-1) < 40  # the per-epoch curve
+    assert orange.sum() > 300
+    assert os.path.exists(os.path.join(out, "recording.rrd"))
+
+
+def test_recording_in_the_real_viewer(truth_run):
+    from taichi_flow.viewer import HeadlessViewer, ViewerUnavailable, recording_frames
+    from taichi_flow.viz import SERIES
+
+    path, rec = truth_run
+    try:
+        viewer = HeadlessViewer(size="1280x720")
+    except ViewerUnavailable as e:
+        if vulkan_drivers():  # a driver is there: the viewer must start, or something is wrong
+            raise
+        pytest.skip(f"no Vulkan driver here (the set-up of `make test` installs mesa-vulkan-drivers as root): {e}")
+    with viewer:
+        st = viewer.open(path)
+        first, last = recording_frames(st)
+        assert (first, last) == (0, len(rec) - 1)
+        for frame in (first, last):
+            viewer.seek(frame)
+            viewer.screenshot()  # the software renderer's first frame after a seek may lag
+            st = viewer.state()
+            assert st.recordings[0].current_timeline == "frame" and st.recordings[0].current_time == frame
+            views = {v.name: v for v in st.views if v.visible}
+            assert {"scene", "colour", "per frame", "about"} <= set(views)
+            for v in views.values():
+                assert not v.reports, f"frame {frame}: view {v.name!r} reports {[r.summary for r in v.reports]}"
+            color = np.asarray(rec[frame].color)
+
+            # 3-D: the hues of the RGB points, not those of a depth colormap (the back-projected
+            # depth is hidden by default).
+            shot = viewer.screenshot(views["scene"].view_id)
+            h3, n3 = hue_hist(shot)
+            hc, _ = hue_hist(color)
+            import cv2
+            d = np.asarray(rec[frame].depth, np.float64)
+            turbo = cv2.applyColorMap(np.clip((d - d[d > 0].min()) / np.ptp(d[d > 0]) * 255, 0, 255).astype(np.uint8),
+                                      cv2.COLORMAP_TURBO)[..., ::-1]
+            ht, _ = hue_hist(turbo)
+            dist_color, dist_turbo = np.abs(h3 - hc).sum(), np.abs(h3 - ht).sum()
+            assert n3 > 5000, f"frame {frame}: the 3-D view has only {n3} coloured pixels"
+            assert dist_color < 0.6 and dist_color < dist_turbo - 0.3, (frame, dist_color, dist_turbo)
+
+            # Colour view: the colour image, scaled to fit.
+            shot = viewer.screenshot(views["colour"].view_id)
+            r0, r1, c0, c1 = image_region(shot)
+            crop = cv2.resize(shot[r0:r1, c0:c1], (color.shape[1], color.shape[0]), interpolation=cv2.INTER_AREA)
+            err = np.abs(crop.astype(int) - color.astype(int)).mean()
+            corr = np.corrcoef(crop.mean(-1).ravel(), color.mean(-1).ravel())[0, 1]
+            assert abs((c1 - c0) / (r1 - r0) - color.shape[1] / color.shape[0]) < 0.05
+            assert err < 20 and corr > 0.9, (frame, err, corr)
+
+            # Per-frame plot: each series' colour draws a curve (more than its legend's dot).
+            shot = viewer.screenshot(views["per frame"].view_id)
+            for key in ("epe_mm", "moving_pct", "visible_tracks_pct"):
+                n = int((np.abs(shot.astype(int) - SERIES[key][1]).max(-1) < 40).sum())
+                assert n > 150, f"frame {frame}: the per-frame plot's {key} curve has {n} pixels"
