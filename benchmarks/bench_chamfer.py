@@ -1,10 +1,11 @@
-"""Benchmark the hashed-grid truncated NN and Chamfer (taichi_flow.grid) against scipy's cKDTree.
+"""Benchmark the hashed-grid truncated NN and Chamfer (taichi_flow.engine.chamfer) against scipy's cKDTree.
 
 Prints one JSON object: per cloud size, median milliseconds of
 (and the minimum, *_min_ms: robust on a busy machine) of
   build        PointGrid.build on the target cloud
   nearest      PointGrid.nearest of the warped cloud against the target grid
-  chamfer      truncated_chamfer without gradient (includes the rebuild of the warped grid)
+  chamfer      truncated_chamfer without gradient (a ChamferBatch of one pair: includes its
+               table and the rebuild of the warped grid)
   chamfer_grad truncated_chamfer with gradient (idem)
   scipy_*      cKDTree build on the target, one query, and the NN work of one two-sided
                Chamfer (build on both clouds + both queries with distance_upper_bound)

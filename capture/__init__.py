@@ -2,7 +2,7 @@
 
 ``capture.open(path)`` detects a recording's layout (Open3D folder, TUM RGB-D, RealSense .bag,
 Azure Kinect .mkv, a folder of point-cloud frames, an Argoverse 2 log) and returns a lazy
-``Recording``; ``Recording.to_sequence(**preprocessing)`` makes the ``taichi_flow.Sequence``
+``Recording``; ``Recording.to_sequence(**preprocessing)`` makes the ``capture.Sequence``
 that a field is fitted to. Submodules: ``intrinsics``, ``geometry``, ``preprocess``,
 ``layouts``, ``record`` (RealSense capture), ``synthetic`` (a tabletop renderer with exact ground
 truth, imported on first use), ``argoverse``.

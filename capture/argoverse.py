@@ -229,7 +229,7 @@ class AV2Recording(Recording):
 
     def to_sequence(self, *, remove_ground=True, ground_threshold=GROUND_THRESHOLD, range_crop=RANGE_CROP,
                     max_points=None, seed=0, common_frame=True):
-        """The preprocessed sweeps as a ``taichi_flow.Sequence``.
+        """The preprocessed sweeps as a ``capture.Sequence``.
 
         common_frame=True (default): every frame's points are in ONE frame, the ego frame of the
         reference frame r = (L-1)//2 + 1, so a fit needs no poses; ``poses`` is then None and

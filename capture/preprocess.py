@@ -1,4 +1,4 @@
-"""Preprocessing of a Recording into a ``taichi_flow.Sequence`` (``Recording.to_sequence``).
+"""Preprocessing of a Recording into a ``capture.Sequence`` (``Recording.to_sequence``).
 
 Per frame, in this order (each step is optional except the first two for RGB-D):
 1. depth range: keep pixels with ``lo <= depth <= hi`` metres (RGB-D; for point clouds the
@@ -188,7 +188,7 @@ class Preprocessing:
 
 
 def build_sequence(rec, **options):
-    """``Recording`` -> ``taichi_flow.Sequence`` with points, colours, pixels, times, intrinsics, poses.
+    """``Recording`` -> ``capture.Sequence`` with points, colours, pixels, times, intrinsics, poses.
 
     Options are those of ``Preprocessing``. Sequence.meta gets {"fps", "depth_scale", "kind",
     "preprocessing", "frame_indices" (the recording frames kept), "start_time"}.

@@ -108,7 +108,7 @@ class Recording:
         return None if self.intrinsics is None else self.intrinsics.image_size
 
     def to_sequence(self, **preprocessing):
-        """Preprocess every frame into a ``taichi_flow.Sequence``; see ``capture.preprocess``."""
+        """Preprocess every frame into a ``capture.Sequence``; see ``capture.preprocess``."""
         from .preprocess import build_sequence
         return build_sequence(self, **preprocessing)
 

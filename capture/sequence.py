@@ -120,6 +120,32 @@ class Sequence:
                         point_data={k: pick(v) for k, v in self.point_data.items()},
                         meta={**self.meta, "frame_offset": int(self.meta.get("frame_offset", 0)) + idx[0]})
 
+    @property
+    def recording_frames(self) -> list:
+        """Sequence frame i -> the index of the recording frame it came from (T ints, increasing).
+
+        The one mapping every consumer of a recording's images or ground truth uses: the front end
+        skips empty frames and keeps the indices of the others in ``meta["frame_indices"]``, and
+        slicing adds ``meta["frame_offset"]`` (an offset into those indices). Without
+        ``frame_indices`` (a Sequence not made from a recording) frame i is recording frame
+        ``frame_offset + i``."""
+        T = len(self)
+        off = int(self.meta.get("frame_offset", 0))
+        if off < 0:
+            raise SequenceError(f"meta frame_offset is {off}, it must be >= 0")
+        fi = self.meta.get("frame_indices")
+        if fi is None:
+            return list(range(off, off + T))
+        fi = [int(v) for v in fi]
+        if len(fi) >= off + T:
+            out = fi[off:off + T]
+        else:
+            raise SequenceError(f"meta frame_indices has {len(fi)} entries, the {T} frames at offset {off} need "
+                                f"{off + T}")
+        if min(out) < 0 or any(b <= a for a, b in zip(out, out[1:])):
+            raise SequenceError(f"meta frame_indices {out} are not increasing recording frame indices")
+        return out
+
     def to_common(self, i: int) -> np.ndarray:
         """Frame i's points in the common frame, float64 metres (N_i, 3)."""
         p = self.points[i].astype(np.float64)
@@ -149,22 +175,35 @@ class Sequence:
 
     @classmethod
     def load(cls, path: str) -> "Sequence":
+        """Read a ``save``d .npz. Every member is read and checked here, so that a corrupt or
+        foreign file (a CRC error, a missing member, a bad header) is one SequenceError naming it."""
         try:
-            z = np.load(path, allow_pickle=False)
-            header = json.loads(str(z["header"]))
+            with np.load(path, allow_pickle=False) as z:
+                header = json.loads(str(z["header"]))
+                T = header["num_frames"]
+                if isinstance(T, bool) or not isinstance(T, int) or T < 1:
+                    raise ValueError(f"header num_frames is {T!r}")
+                get = lambda pre: [z[f"{pre}_{i:06d}"] for i in range(T)]
+                meta = header["meta"]
+                if not isinstance(meta, dict):
+                    raise ValueError("header meta is not a dict")
+                seq = cls(points=get("points"), times=z["times"],
+                          colors=get("colors") if header["has_colors"] else None,
+                          pixels=get("pixels") if header["has_pixels"] else None,
+                          intrinsics=z["intrinsics"] if "intrinsics" in z.files else None,
+                          image_size=header["image_size"], poses=z["poses"] if "poses" in z.files else None,
+                          source=header["source"], meta=meta,
+                          point_data={k: [z[f"pd__{k}__{i:06d}"] for i in range(T)] for k in header["point_data"]})
+            seq.recording_frames  # meta frame_offset / frame_indices consistent with the frames
         except FileNotFoundError:
             raise SequenceError(f"{path}: no such file") from None
+        except KeyError as e:
+            raise SequenceError(f"{path}: not a complete taichi-flow sequence file (no member {e})") from None
+        except SequenceError as e:
+            raise SequenceError(f"{path}: {e}") from None
         except Exception as e:  # noqa: BLE001 - any unreadable file gets one clear message
             raise SequenceError(f"{path}: not a taichi-flow sequence file ({e})") from None
-        T = header["num_frames"]
-        get = lambda pre: [z[f"{pre}_{i:06d}"] for i in range(T)]
-        return cls(points=get("points"), times=z["times"],
-                   colors=get("colors") if header["has_colors"] else None,
-                   pixels=get("pixels") if header["has_pixels"] else None,
-                   intrinsics=z["intrinsics"] if "intrinsics" in z else None,
-                   image_size=header["image_size"], poses=z["poses"] if "poses" in z else None,
-                   source=header["source"], meta=header["meta"],
-                   point_data={k: [z[f"pd__{k}__{i:06d}"] for i in range(T)] for k in header["point_data"]})
+        return seq
 
     def __repr__(self) -> str:
         n = self.num_points

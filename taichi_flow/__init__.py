@@ -7,10 +7,11 @@ from capture.sequence import Sequence, SequenceError  # noqa: F401
 __version__ = "0.1.0"
 
 
-def fit(sequence, config=None):
-    """Fit an EulerFlow field to a Sequence -> FitResult. See ``taichi_flow.engine.fit_loop``."""
+def fit(sequence, config=None, *, out=None, resume=False, callback=None):
+    """Fit an EulerFlow field to a Sequence -> FitResult; with ``out``, write the run folder there.
+    See ``taichi_flow.engine.fit_loop.fit``."""
     from .engine.fit_loop import fit as _fit
-    return _fit(sequence, config)
+    return _fit(sequence, config, out=out, resume=resume, callback=callback)
 
 
 def load_run(path):

@@ -282,11 +282,10 @@ def fit_one(task: dict, progress=None) -> dict:
         res["resumed_from_step"] = step
         from . import cli
         a = fit_options_namespace(task["fit_options"], task["input"], run_dir, step is not None, task.get("quiet", True))
-        cb = None
-        if progress is not None:
-            def cb(s, field, info):
-                progress(s)
-                return False
+        def report(s, field, info):  # the fit loop's callback: progress only, never stops the fit
+            progress(s)
+            return False
+        cb = report if progress is not None else None
         try:
             fr = cli.cmd_fit(a, callback=cb)
         except cli._user_errors() + (ValueError,) as e:

@@ -53,7 +53,11 @@ def cmd_synth(a):
 def _fit_config(a):
     from taichi_flow.engine.fit_loop import FitConfig
     from taichi_flow.engine.objective import ObjectiveConfig
-    obj = ObjectiveConfig(cycle_weight=a.cycle_weight, advance_time=a.advance_time, rollout=a.rollout, window=a.window)
+    try:
+        obj = ObjectiveConfig(cycle_weight=a.cycle_weight, advance_time=a.advance_time, rollout=a.rollout,
+                              window=a.window)
+    except ValueError as e:  # its messages start with the option's name: window, rollout
+        raise UserError(f"--{e}") from None
     opts = {}
     for kv in a.field_option or []:
         k, sep, v = kv.partition("=")
@@ -66,7 +70,7 @@ def _fit_config(a):
     return FitConfig(preset=a.preset, scale=a.scale, field=a.field, depth=a.depth, epochs=a.epochs, field_options=opts, patience=a.patience,
                      max_steps=a.max_steps, max_seconds=a.max_seconds, max_points=a.max_points, seed=a.seed,
                      arch=a.arch, lr=a.lr, lr_schedule=a.lr_schedule, objective=obj, use_poses=a.use_poses,
-                     progress=not a.quiet)
+                     progress=not a.quiet, checkpoint_every=getattr(a, "checkpoint_every", 30))
 
 
 def cmd_fit(a, callback=None):
@@ -75,18 +79,27 @@ def cmd_fit(a, callback=None):
     from taichi_flow.run import load_run
     from taichi_flow import pipeline
     cfg = _fit_config(a)
+    _check_fit_inputs(a)
     seq, rec = pipeline.open_input(a.input, preset=a.preset, voxel_size=a.voxel, seed=a.seed,
                                    remove_plane=a.remove_plane, depth_range=a.depth_range,
                                    workspace=_workspace(a), remove_outliers=a.remove_outliers,
                                    open_options=_bag_options(a))
     for note in getattr(rec, "notes", []):
         print(f"taichi-flow: note: {rec.path}: {note}", file=sys.stderr)
+    fr = seq.recording_frames
+    gaps = [j for a_, b_ in zip(fr, fr[1:]) for j in range(a_ + 1, b_)]
+    if rec is not None and gaps:
+        print(f"taichi-flow: note: {rec.path}: recording frame(s) {gaps} are not fitted (empty or not selected); "
+              "the field steps over each gap as one frame, and pairs across a gap are not scored", file=sys.stderr)
     from taichi_flow.engine.fit_loop import fit
     res = fit(seq, cfg, out=a.out, resume=a.resume, callback=callback)
     print(f"fit: {res.steps} steps in {res.seconds:.1f} s ({res.history['seconds_per_step']:.3f} s/step) on "
           f"{res.arch}; stopped by {res.stop_reason}; best epoch {res.best_epoch} (cost {res.best_cost:.5f})")
     if res.stop_reason in ("nan", "diverged"):
-        print(f"taichi-flow: warning: {res.history.get('error')}", file=sys.stderr)
+        print(f"taichi-flow: error: {res.history.get('error')}; no flow, tracks or metrics written "
+              f"(lower --lr or check the options; {a.out}/field.npz holds the last good weights)", file=sys.stderr)
+        res.exit_code = 1
+        return res
     if a.no_results:
         return res
     run = load_run(a.out)
@@ -97,6 +110,42 @@ def cmd_fit(a, callback=None):
         print(format_table(metrics))
     print("wrote " + ", ".join(os.path.relpath(p) for p in [os.path.join(a.out, "field.npz"), *written]))
     return res
+
+
+def _check_fit_inputs(a):
+    """The fit's input options that FitConfig does not hold, and the paths it will write and
+    read, checked before any work (a bad one would otherwise be found after the whole fit)."""
+    import math
+    if a.voxel is not None and not (math.isfinite(a.voxel) and a.voxel >= 0):
+        raise UserError(f"--voxel must be a finite size in metres >= 0 (0 = off), got {a.voxel}")
+    if a.depth_range is not None:
+        lo, hi = a.depth_range
+        if not (math.isfinite(lo) and math.isfinite(hi) and 0 <= lo < hi):
+            raise UserError(f"--depth-range must be finite metres with 0 <= MIN < MAX, got {lo} {hi}")
+    w = getattr(a, "workspace", None)
+    if w is not None and not (all(math.isfinite(v) for v in w) and all(w[i] < w[i + 3] for i in range(3))):
+        raise UserError(f"--workspace must be finite metres with each MIN < MAX, got {' '.join(map(str, w))}")
+    if a.gt is not None and not os.path.exists(a.gt):
+        raise UserError(f"--gt {a.gt}: no such file or folder")
+    _check_writable(a.out, "--out")
+
+
+def _check_writable(path: str, what: str = "") -> None:
+    """Before any work: ``path`` (a folder, made if missing) can be written into. Tries a real
+    temp file (permission bits say nothing for root or for a read-only mount)."""
+    import tempfile
+    d = os.path.abspath(path)
+    while not os.path.exists(d):
+        d = os.path.dirname(d)
+    label = f"{what} {path}" if what else path
+    if not os.path.isdir(d):
+        raise UserError(f"{label}: cannot be made, {d} is not a folder")
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=d)
+        os.close(fd)
+        os.unlink(tmp)
+    except OSError as e:
+        raise UserError(f"{label}: not writable ({e.strerror or e})") from None
 
 
 def _open_run_and_recording(path):
@@ -114,6 +163,8 @@ def _open_run_and_recording(path):
 
 def cmd_flow(a):
     from taichi_flow import pipeline
+    if os.path.isdir(a.run):  # (a missing run folder is load_run's error)
+        _check_writable(a.run)
     run, rec = _open_run_and_recording(a.run)
     print("wrote " + pipeline.write_flow_file(run, rec, full_res=a.full_res))
 
@@ -121,6 +172,14 @@ def cmd_flow(a):
 def cmd_track(a):
     from taichi_flow import pipeline
     from taichi_flow import tracks as TR
+    if a.out is not None and os.path.isdir(a.out):
+        raise UserError(f"--out {a.out}: is a folder; give the tracks .npz file to write")
+    if a.grid is not None and a.grid < 1:
+        raise UserError(f"--grid must be a pixel step >= 1, got {a.grid}")
+    if a.out or os.path.isdir(a.run):
+        _check_writable((os.path.dirname(a.out) or ".") if a.out else a.run, "--out" if a.out else "")
+    if a.ply:
+        _check_writable(a.ply, "--ply")
     run, rec = _open_run_and_recording(a.run)
     F = a.from_frame
     if not 0 <= F < run.num_frames:
@@ -129,12 +188,12 @@ def cmd_track(a):
     needs_depth = a.pixels or a.mask or a.grid
     if needs_depth and (rec is None or rec.intrinsics is None):
         raise UserError("--pixels/--mask/--grid need the run's RGB-D recording (not found); give --points")
-    off = int(run.sequence.meta.get("frame_offset", 0))
+    fr = run.sequence.recording_frames  # sequence frame -> recording frame
     if a.points:
         pts = _load_array(a.points, (None, 3))
     elif a.pixels:
         px = _load_array(a.pixels, (None, 2)).astype(np.int64)
-        pts, _ = TR.points_from_pixels(rec[off + F].depth, rec.intrinsics.K, px)
+        pts, _ = TR.points_from_pixels(rec[fr[F]].depth, rec.intrinsics.K, px)
     elif a.mask:
         import cv2
         m = cv2.imread(a.mask, cv2.IMREAD_UNCHANGED)
@@ -142,9 +201,9 @@ def cmd_track(a):
             raise UserError(f"{a.mask}: not a readable image")
         if m.ndim == 3:
             m = m[..., 0]
-        pts, _ = TR.points_from_mask(rec[off + F].depth, rec.intrinsics.K, m > 0, max_points=a.max_tracks, seed=a.seed)
+        pts, _ = TR.points_from_mask(rec[fr[F]].depth, rec.intrinsics.K, m > 0, max_points=a.max_tracks, seed=a.seed)
     elif a.grid:
-        pts, _ = TR.grid_points(rec[off + F].depth, rec.intrinsics.K, step=a.grid)
+        pts, _ = TR.grid_points(rec[fr[F]].depth, rec.intrinsics.K, step=a.grid)
     else:
         pts, qf, label = pipeline.default_track_queries(run, rec, max_tracks=a.max_tracks, seed=a.seed)
         F = None
@@ -170,6 +229,8 @@ def _load_array(path, shape):
 def cmd_eval(a):
     from taichi_flow import pipeline
     from taichi_flow.metrics import format_table
+    if os.path.isdir(a.run):  # (a missing run folder is load_run's error)
+        _check_writable(a.run)
     run, rec = _open_run_and_recording(a.run)
     gt = a.gt or run.recording_path
     if gt is None:
@@ -465,7 +526,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("input", help="the recording (any layout capture.open reads) or a sequence .npz")
     s.add_argument("--out", required=True, help="run folder to write (must not exist unless --resume)")
     _add_fit_options(s)
-    s.add_argument("--resume", action="store_true", help="continue a killed fit from RUN/checkpoint.npz")
+    s.add_argument("--resume", action="store_true",
+                   help="continue a killed fit from RUN/checkpoint.npz (without one: the same fit again from step 0)")
+    s.add_argument("--checkpoint-every", type=int, default=30, metavar="EPOCHS",
+                   help="write RUN/checkpoint.npz every this many epochs (and at least every 120 s; default 30)")
     s.add_argument("--gt", default=None, help="recording with ground truth to score against (default: the input)")
     s.set_defaults(func=cmd_fit)
 
@@ -561,12 +625,22 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _os_error_path(e: OSError) -> str:
+    """The path an OSError is about: the target of a rename, the folder of an atomic write's temp."""
+    p = e.filename2 or e.filename
+    if p is None:
+        return "file system"
+    p = os.fsdecode(p) if isinstance(p, bytes) else str(p)
+    return os.path.dirname(p) if os.path.basename(p).startswith(".tmp-") else p
+
+
 def main(argv=None) -> int:
     logging.basicConfig(level=logging.INFO, format="taichi-flow: %(message)s")
     parser = build_parser()
     a = parser.parse_args(argv)
     try:
         rc = a.func(a)
+        rc = getattr(rc, "exit_code", rc)  # fit: a FitResult, 1 when the fit stopped on NaN/divergence
     except _user_errors() as e:
         print(f"taichi-flow: error: {e}", file=sys.stderr)
         return 2
@@ -576,6 +650,9 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print("taichi-flow: interrupted", file=sys.stderr)
         return 130
+    except OSError as e:  # the file system refused (read-only, disk full, a folder in the way)
+        print(f"taichi-flow: error: {_os_error_path(e)}: {e.strerror or e}", file=sys.stderr)
+        return 2
     return rc if isinstance(rc, int) and not isinstance(rc, bool) else 0  # batch: 1 when some failed
 
 

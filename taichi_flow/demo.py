@@ -11,6 +11,8 @@ import os
 import shutil
 import time
 
+from .run_folder import FILES
+
 DEMO = dict(width=320, height=240, fps=15.0, seed=0)
 DEMO_POINTS = 2000  # points per frame for the CPU budget
 
@@ -28,22 +30,25 @@ def run_demo(out: str = "runs/demo", seconds: float = 150.0, arch: str = "auto",
     from taichi_flow.metrics import format_table
 
     t0 = time.perf_counter()
-    if os.path.exists(out) and os.listdir(out):
-        if not overwrite:
-            raise FitError(f"{out}: exists and is not empty; pass --overwrite or choose another --out")
-        if not os.path.exists(os.path.join(out, "config.json")):
-            raise FitError(f"{out}: is not a run folder; --overwrite only replaces a previous run")
-        if not quiet:
-            print(f"replacing the previous demo run in {out}")
-        shutil.rmtree(out)
     rec_path = os.path.join(os.path.dirname(os.path.abspath(out)), os.path.basename(out) + "-recording")
-    if os.path.exists(rec_path):
-        if not _is_synthetic_recording(rec_path):
-            raise FitError(f"{rec_path}: exists and is not a synthetic recording the demo made; move it away")
-        shutil.rmtree(rec_path)
+    # nothing is deleted unless --overwrite was given and the folder is provably the demo's own
+    # (its marker or config.json names this demo's recording, and it holds only the demo's files)
+    replace = [p for p in (out, rec_path) if os.path.lexists(p) and (not os.path.isdir(p) or os.listdir(p))]
+    for p in replace:
+        if not overwrite:
+            raise FitError(f"{p}: exists and is not empty; pass --overwrite to replace a previous demo, "
+                           "or choose another --out")
+        why = _not_ours(p, rec_path, is_recording=p == rec_path)
+        if why:
+            raise FitError(f"{p}: not replaced, {why}; move it away or choose another --out")
+    for p in replace:
+        if not quiet:
+            print(f"replacing the previous demo's {p}")
+        shutil.rmtree(p)
     say = (lambda *a: None) if quiet else print
     say(f"[1/4] rendering a {frames}-frame {DEMO['width']}x{DEMO['height']} synthetic tabletop recording -> {rec_path}")
     synthetic.render(rec_path, frames=frames, **DEMO)
+    _mark(rec_path, rec_path)
     rec = capture.open(rec_path)
     seq = rec.to_sequence()
     say(f"      {seq}")
@@ -51,6 +56,7 @@ def run_demo(out: str = "runs/demo", seconds: float = 150.0, arch: str = "auto",
     cfg = FitConfig(preset="tabletop", max_seconds=seconds, max_points=DEMO_POINTS, arch=arch, progress=not quiet)
     say(f"[2/4] fitting on {rt['arch']} for at most {seconds:.0f} s ({DEMO_POINTS} points per frame)")
     res = fit(seq, cfg, out=out)
+    _mark(out, rec_path)
     say(f"      {res.steps} steps, {res.history['seconds_per_step']:.3f} s/step, stopped by {res.stop_reason}")
     say("[3/4] flow, tracks, metrics, Rerun recording")
     run = load_run(out)
@@ -72,11 +78,43 @@ def run_demo(out: str = "runs/demo", seconds: float = 150.0, arch: str = "auto",
     return summary
 
 
-def _is_synthetic_recording(path: str) -> bool:
+MARKER = ".taichi-flow-demo"  # {"made_by": "taichi-flow demo", "recording": absolute path}
+RUN_FILES = set(FILES) | {"demo_summary.json", MARKER}
+RECORDING_FILES = {"color", "depth", "gt", "camera_intrinsic.json", "meta.json", "timestamps.txt", MARKER}
+
+
+def _mark(folder: str, rec_path: str) -> None:
+    """Leave the marker that proves a later ``demo --overwrite`` that ``folder`` is the demo's."""
+    from capture.files import atomic_write_text
+    atomic_write_text(os.path.join(folder, MARKER),
+                      json.dumps({"made_by": "taichi-flow demo", "recording": os.path.abspath(rec_path)}))
+
+
+def _not_ours(path: str, rec_path: str, *, is_recording: bool) -> str | None:
+    """None when ``path`` is provably a folder this demo made for ``rec_path`` (and may be
+    replaced), else why not. Proof: the demo's marker naming ``rec_path`` (a run folder killed
+    before its marker: config.json's source is ``rec_path``), and nothing in it but the files the
+    demo writes."""
+    if os.path.islink(path) or not os.path.isdir(path):
+        return "it is not a folder"
+    owner = None
     try:
-        return "synthetic" in json.load(open(os.path.join(path, "meta.json")))
-    except (OSError, ValueError):
-        return False
+        with open(os.path.join(path, MARKER)) as f:
+            owner = json.load(f).get("recording")
+    except (OSError, ValueError, AttributeError):
+        if not is_recording:
+            try:
+                with open(os.path.join(path, "config.json")) as f:
+                    owner = json.load(f).get("source")
+            except (OSError, ValueError, AttributeError):
+                owner = None
+    if owner is None or os.path.abspath(str(owner)) != os.path.abspath(rec_path):
+        return "it was not made by this demo (no demo marker naming " + rec_path + ")"
+    known = RECORDING_FILES if is_recording else RUN_FILES
+    extra = sorted(n for n in os.listdir(path) if n not in known and not n.startswith(".tmp-"))  # a killed write's temp
+    if extra:
+        return f"it holds files the demo did not write ({', '.join(extra[:3])})"
+    return None
 
 
 def _untrained(run, make_field, cfg):

@@ -13,33 +13,52 @@ from .tracks import track
 
 def evaluate_rgbd(run, recording_path: str, *, with_tracks: bool = True, substeps: int = 1) -> dict:
     """Flow metrics at every pixel with ground truth (the field is queried at full resolution,
-    not only at the fitted points), and track metrics when ``gt/tracks.npz`` exists."""
+    not only at the fitted points), and track metrics when ``gt/tracks.npz`` exists.
+
+    Sequence frames are paired with recording frames by ``Sequence.recording_frames``; per-frame
+    scores are keyed by the recording frame j of the pair j -> j+1. A fitted pair whose recording
+    frames are not consecutive (an empty frame between was skipped) is not scored and is listed
+    in ``flow["unscored_frames"]``."""
     import capture
     from capture.groundtruth import load_gt
     rec = capture.open(recording_path)
     gt = load_gt(recording_path)
     T = run.num_frames
-    off = int(run.sequence.meta.get("frame_offset", 0))
-    if len(rec) < off + T:
-        raise ValueError(f"{recording_path}: has {len(rec)} frames, the run was fitted on frames {off}..{off + T - 1}")
+    fr = run.sequence.recording_frames  # sequence frame i -> recording frame fr[i]
+    if len(rec) <= fr[-1]:
+        raise ValueError(f"{recording_path}: has {len(rec)} frames, the run was fitted on recording frames "
+                         f"{fr[0]}..{fr[-1]}")
     K = run.sequence.intrinsics if run.sequence.intrinsics is not None else rec.intrinsics.K
     drange = tuple(run.sequence.meta.get("preprocessing", {}).get("depth_range", (0.0, np.inf)))
-    preds, gts, labels, frame_ids = [], [], [], []
+    preds, gts, labels, frame_ids, gaps = [], [], [], [], []
     for i in range(T - 1):
-        depth = rec[off + i].depth
+        j = fr[i]
+        if fr[i + 1] != j + 1:
+            # the fitted pair i -> i+1 spans recording frames j -> fr[i+1] (frames between were
+            # skipped as empty); gt/ holds one-step flow j -> j+1, which this pair does not predict
+            gaps.append(j)
+            continue
+        depth = rec[j].depth
         img = flow_image(run.field, run.units, T, i, depth, K, poses=run.poses, depth_range=drange)
-        g = gt.flow(off + i)
+        g = gt.flow(j)
         ok = np.isfinite(img).all(-1) & np.isfinite(g).all(-1)
-        preds.append(img[ok]); gts.append(g[ok]); labels.append(gt.label(off + i)[ok])
-        frame_ids.append(np.full(int(ok.sum()), i))
+        preds.append(img[ok]); gts.append(g[ok]); labels.append(gt.label(j)[ok])
+        frame_ids.append(np.full(int(ok.sum()), j))
+    if not preds:
+        raise ValueError(f"{recording_path}: no pair of consecutive recording frames was fitted (the run's "
+                         f"frames are {fr}); nothing to score")
     out = {"flow": M.score_flow(np.concatenate(preds), np.concatenate(gts), np.concatenate(labels),
                                 fps=gt.fps or rec.fps, frame=np.concatenate(frame_ids), objects=gt.objects)}
+    out["flow"]["recording_frames"] = fr
+    if gaps:
+        out["flow"]["unscored_frames"] = gaps
     if with_tracks and gt.tracks is not None:
         G = gt.tracks
-        gp = G["points"][off:off + T]
-        vis = G["visible"][off:off + T]
-        qf = np.asarray(G["query_frame"]) - off
-        keep = (qf >= 0) & (qf < T)
+        gp = G["points"][fr]
+        vis = G["visible"][fr]
+        seq_of = {j: i for i, j in enumerate(fr)}
+        qf = np.array([seq_of.get(int(q), -1) for q in np.asarray(G["query_frame"])], np.int64)
+        keep = qf >= 0
         start = gp[qf[keep], np.nonzero(keep)[0]]
         pred = track(run.field, run.units, T, start, qf[keep], substeps=substeps, poses=run.poses)
         out["tracks"] = M.score_tracks(pred, gp[:, keep], vis[:, keep], qf[keep])

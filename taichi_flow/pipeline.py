@@ -9,6 +9,8 @@ import numpy as np
 
 from capture.files import atomic_write_text
 
+from .run_folder import naming
+
 
 def open_input(path: str, *, preset: str = "tabletop", max_points=None, voxel_size=None, seed=0,
                depth_range=None, remove_plane=False, workspace=None, remove_outliers=False, open_options=None):
@@ -58,14 +60,15 @@ def write_flow_file(run, recording=None, full_res: bool = False) -> str:
     flow = sequence_flow(run.field, run.units, run.sequence, poses=run.poses if run.poses is not None else False)
     seq = run.sequence
     if full_res and recording is not None and getattr(recording, "intrinsics", None) is not None:
-        off = int(seq.meta.get("frame_offset", 0))
+        fr = seq.recording_frames
         K = seq.intrinsics if seq.intrinsics is not None else recording.intrinsics.K
         drange = tuple(seq.meta.get("preprocessing", {}).get("depth_range", (0.0, np.inf)))
         for i in range(len(seq) - 1):
             flow[f"flow_image_{i:06d}"] = flow_image(run.field, run.units, run.num_frames, i,
-                                                     recording[off + i].depth, K, poses=run.poses, depth_range=drange)
+                                                     recording[fr[i]].depth, K, poses=run.poses, depth_range=drange)
     path = run.file("flow.npz")
-    write_flow(path, flow)
+    with naming(path):
+        write_flow(path, flow)
     return path
 
 
@@ -82,10 +85,11 @@ def default_track_queries(run, recording=None, max_tracks: int = 400, seed: int 
     gt = _recording_gt(recording)
     if gt is not None and gt.tracks is not None:
         G = gt.tracks
-        off = int(run.sequence.meta.get("frame_offset", 0))
-        qf = G["query_frame"] - off
-        keep = np.nonzero((qf >= 0) & (qf < run.num_frames))[0]
-        return G["points"][qf[keep] + off, keep].astype(np.float64), qf[keep], G["label"][keep]
+        fr = run.sequence.recording_frames
+        seq_of = {j: i for i, j in enumerate(fr)}
+        qf = np.array([seq_of.get(int(q), -1) for q in np.asarray(G["query_frame"])], np.int64)
+        keep = np.nonzero(qf >= 0)[0]
+        return G["points"][np.asarray(fr)[qf[keep]], keep].astype(np.float64), qf[keep], G["label"][keep]
     p0 = run.sequence.points[0]
     rng = np.random.default_rng(seed)
     sel = np.sort(rng.choice(len(p0), size=min(max_tracks, len(p0)), replace=False))
@@ -98,14 +102,16 @@ def write_tracks_file(run, points, query_frame, *, label=None, recording=None, s
     T = run.num_frames
     pts = track(run.field, run.units, T, points, query_frame, substeps=substeps, poses=run.poses)
     if recording is not None and getattr(recording, "intrinsics", None) is not None:
-        off = int(run.sequence.meta.get("frame_offset", 0))
-        vis = visibility(pts, lambda i: recording[off + i].depth, recording.intrinsics.K)
+        fr = run.sequence.recording_frames
+        vis = visibility(pts, lambda i: recording[fr[i]].depth, recording.intrinsics.K)
     else:
         vis = np.ones(pts.shape[:2], bool)
     path = out or run.file("tracks.npz")
-    save_tracks(path, pts, vis, np.asarray(query_frame), label=label)
+    with naming(path):
+        save_tracks(path, pts, vis, np.asarray(query_frame), label=label)
     if ply_dir:
-        write_ply_frames(ply_dir, pts, vis)
+        with naming(ply_dir):
+            write_ply_frames(ply_dir, pts, vis)
     return path
 
 
@@ -113,7 +119,8 @@ def write_metrics_file(run, gt_path: str, static_scene: bool = False) -> dict:
     from .evaluate import evaluate_run
     from .metrics import write_metrics
     m = evaluate_run(run, gt_path, static_scene=static_scene)
-    write_metrics(run.file("metrics.json"), m)
+    with naming(run.file("metrics.json")):
+        write_metrics(run.file("metrics.json"), m)
     return m
 
 
@@ -129,14 +136,16 @@ def write_rrd(run, recording=None, path: str | None = None, metrics: dict | None
     labels = None
     gt = _recording_gt(recording)
     if gt is not None and run.sequence.pixels is not None:
-        off = int(run.sequence.meta.get("frame_offset", 0))
-        labels = [gt.sample(off + i, run.sequence.pixels[i])[1].astype(np.int32) for i in range(run.num_frames)
-                  if off + i < len(gt)]
+        fr = run.sequence.recording_frames
+        labels = [gt.sample(fr[i], run.sequence.pixels[i])[1].astype(np.int32) for i in range(run.num_frames)
+                  if fr[i] < len(gt)]
         if len(labels) != run.num_frames:
             labels = None
-    return write_recording(path or run.file("recording.rrd"), run.sequence, flow=flow, tracks=tracks,
-                           history=run.history, recording=recording, labels=labels, metrics=metrics,
-                           class_names=gt.object_names() if gt is not None else None, **options)
+    path = path or run.file("recording.rrd")
+    with naming(path):
+        return write_recording(path, run.sequence, flow=flow, tracks=tracks,
+                               history=run.history, recording=recording, labels=labels, metrics=metrics,
+                               class_names=gt.object_names() if gt is not None else None, **options)
 
 
 def write_results(run, recording=None, *, full_res: bool = False, rrd: bool = True, gt_path: str | None = None,
@@ -152,7 +161,8 @@ def write_results(run, recording=None, *, full_res: bool = False, rrd: bool = Tr
         metrics = write_metrics_file(run, gt_path)
         written.append(run.file("metrics.json"))
     from . import summary
-    cost = summary.write_cost_png(run.file("cost.png"), run.history)
+    with naming(run.file("cost.png")):
+        cost = summary.write_cost_png(run.file("cost.png"), run.history)
     if cost:
         written.append(cost)
     if say is not None:
@@ -165,4 +175,5 @@ def write_results(run, recording=None, *, full_res: bool = False, rrd: bool = Tr
 
 
 def save_json(path: str, obj) -> None:
-    atomic_write_text(path, json.dumps(obj, indent=1, default=float))
+    with naming(path):
+        atomic_write_text(path, json.dumps(obj, indent=1, default=float))

@@ -68,5 +68,8 @@ def load_run(path: str, arch: str = "auto") -> Run:
     runtime.ensure(arch, int(config.get("fp", 32)))
     field, units, meta = load_field(folder)
     seq = Sequence.load(folder.file("sequence.npz"))
+    if len(seq) != meta["num_frames"]:
+        raise RunError(f"{folder.file('sequence.npz')}: holds {len(seq)} frames, field.npz was fitted on "
+                       f"{meta['num_frames']}")
     return Run(path=path, config=config, field=field, units=units, sequence=seq, num_frames=meta["num_frames"],
                poses=meta["poses"], history=folder.read_history(), best_epoch=meta["best_epoch"])

@@ -2,10 +2,12 @@
 
 A run folder (docs/formats.md) holds::
 
-    config.json      the resolved configuration, versions, arch, seed
+    config.json      the resolved configuration, versions, arch, seed, sequence_digest
     sequence.npz     the fitted points (capture.Sequence.save)
     field.npz        the fitted field: params, field_config, units, num_frames, best epoch, poses
-    checkpoint.npz   the fit's state for --resume (weights, Adam moments, loop state, history)
+    checkpoint.npz   the fit's state for --resume (weights, Adam moments, loop state, history,
+                     sequence_digest: SHA-256 of the fitted points and times, so that a resume on
+                     other points is refused)
     history.json     per-step and per-epoch costs, seconds per step, stop reason
     flow.npz         flow per frame (taichi-flow flow)
     tracks.npz       point tracks (taichi-flow track)
@@ -19,6 +21,7 @@ from __future__ import annotations
 
 import json
 import os
+from contextlib import contextmanager
 
 import numpy as np
 
@@ -26,7 +29,21 @@ from capture.files import atomic_savez, atomic_write_text
 
 FILES = ("config.json", "sequence.npz", "field.npz", "checkpoint.npz", "history.json", "flow.npz",
          "tracks.npz", "metrics.json", "recording.rrd", "cost.png")
+CHECKPOINT_MEMBERS = ("params", "best_params", "adam_m", "adam_v", "adam_t", "state", "history", "fit_config",
+                      "field_config")
 TIME_FEATURE = "idx / (num_frames - 1) - 0.5"
+
+
+@contextmanager
+def naming(path: str):
+    """Re-raise an OSError that names no file (a failed write: ENOSPC, EFBIG, EIO) as one naming
+    ``path``, so that the command's one-line error says which file could not be written."""
+    try:
+        yield
+    except OSError as e:
+        if e.filename is None and e.filename2 is None:
+            raise OSError(e.errno, e.strerror or str(e), os.fspath(path)) from None
+        raise
 
 
 class RunFolderError(ValueError):
@@ -60,10 +77,12 @@ class RunFolder:
         os.makedirs(p, exist_ok=True)
 
     def write_config(self, doc: dict) -> None:
-        atomic_write_text(self.file("config.json"), json.dumps({**doc, "time_feature": TIME_FEATURE}, indent=1))
+        with naming(self.file("config.json")):
+            atomic_write_text(self.file("config.json"), json.dumps({**doc, "time_feature": TIME_FEATURE}, indent=1))
 
     def write_sequence(self, sequence) -> None:
-        sequence.save(self.file("sequence.npz"))
+        with naming(self.file("sequence.npz")):
+            sequence.save(self.file("sequence.npz"))
 
     def write_field(self, *, params: np.ndarray, state: dict, field_config: dict, units: dict, num_frames: int,
                     best_epoch: int, best_cost: float, steps: int, poses: np.ndarray | None) -> None:
@@ -81,16 +100,19 @@ class RunFolder:
                   "use_poses": np.array(poses is not None)}
         if poses is not None:
             arrays["poses"] = np.asarray(poses, np.float64)
-        atomic_savez(self.file("field.npz"), arrays)
+        with naming(self.file("field.npz")):
+            atomic_savez(self.file("field.npz"), arrays)
 
     def write_history(self, history: dict) -> None:
-        atomic_write_text(self.file("history.json"), json.dumps(history, indent=1))
+        with naming(self.file("history.json")):
+            atomic_write_text(self.file("history.json"), json.dumps(history, indent=1))
 
     def write_checkpoint(self, arrays: dict, *, state: dict, history: dict, fit_config: dict, field_config: dict) -> None:
         """checkpoint.npz: the weights and optimiser arrays plus JSON members for the loop state."""
-        atomic_savez(self.file("checkpoint.npz"), {
-            **arrays, "state": np.array(json.dumps(state)), "history": np.array(json.dumps(history)),
-            "fit_config": np.array(json.dumps(fit_config)), "field_config": np.array(json.dumps(field_config))})
+        with naming(self.file("checkpoint.npz")):
+            atomic_savez(self.file("checkpoint.npz"), {
+                **arrays, "state": np.array(json.dumps(state)), "history": np.array(json.dumps(history)),
+                "fit_config": np.array(json.dumps(fit_config)), "field_config": np.array(json.dumps(field_config))})
 
     # ---- reading ---------------------------------------------------------------------------
     def read_checkpoint(self) -> dict:
@@ -99,8 +121,17 @@ class RunFolder:
         try:
             with np.load(path, allow_pickle=False) as z:
                 out = {k: z[k] for k in z.files}
+            missing = [k for k in CHECKPOINT_MEMBERS if k not in out]
+            if missing:
+                raise ValueError(f"no member {', '.join(missing)}")
             for k in ("state", "history", "fit_config", "field_config"):
                 out[k] = json.loads(str(out[k]))
+                if not isinstance(out[k], dict):
+                    raise ValueError(f"member {k} is not a JSON object")
+            for k in ("step", "epoch", "pos"):
+                v = out["state"].get(k)
+                if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+                    raise ValueError(f"state {k} is {v!r}")
         except FileNotFoundError:
             raise RunFolderError(f"{path}: no checkpoint") from None
         except Exception as e:  # noqa: BLE001 - a corrupt or foreign file gets one clear message
@@ -152,3 +183,4 @@ class RunFolder:
                 return {k: z[k] for k in z.files}
         except Exception as e:  # noqa: BLE001
             raise RunFolderError(f"{path}: not a readable .npz ({e})") from None
+

@@ -13,12 +13,13 @@ from taichi_flow.cli import main
 
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory):
-    """A tiny synthetic recording fitted in-process (grid field, 10 steps)."""
+    """A tiny synthetic recording fitted in-process (grid field, 10 steps), with flow.npz and tracks.npz."""
     from capture import synthetic
     root = tmp_path_factory.mktemp("export")
     rec = synthetic.render(str(root / "rec"), frames=4, width=120, height=90, seed=1)
     out = str(root / "run")
-    assert main(["-q", "fit", rec, "--out", out, "--field", "grid", "--max-steps", "10", "--no-rrd"]) == 0
+    assert main(["-q", "fit", rec, "--out", out, "--field", "grid", "--max-steps", "10", "--no-results"]) == 0
+    assert main(["flow", out]) == 0 and main(["track", out]) == 0  # flow.npz; tracks.npz of gt's queries
     return out, rec
 
 

@@ -1,5 +1,12 @@
-"""PointGrid (hashed-grid truncated NN) and truncated_chamfer against independent oracles:
-scipy's cKDTree (distance_upper_bound), a NumPy statement of the loss, finite differences."""
+"""PointGrid (hashed-grid truncated NN), truncated_chamfer and ChamferBatch against independent
+oracles: scipy's cKDTree (distance_upper_bound), a NumPy statement of the loss, finite differences.
+
+Float tolerances: the kernels' float64 sums (the loss's reduction over threads, the gradient's
+atomic scatter-adds) run in an order that depends on the thread schedule and on the compiled
+code (AVX2 and AVX-512 builds vectorise differently), so results are compared with an oracle,
+or with another kernel variant, to rounding (rtol 1e-12 for a loss summed over ~1e3 terms,
+1e-10 for gradient rows summed from many scatter-adds), never bit for bit; exact comparisons
+are kept for indices and for values the kernels copy rather than compute (radius2, zeros)."""
 import numpy as np
 import pytest
 import taichi as ti
@@ -196,7 +203,7 @@ def test_bad_input_raises(ti64):
 # ---------------------------------------------------------------------------------------------
 
 def np_chamfer(X, Y, tau=2.0):
-    """NumPy/cKDTree statement of EULERFLOW_SPEC §2.2 and its gradient w.r.t. X."""
+    """NumPy/cKDTree statement of docs/objective.md §2.2 and its gradient w.r.t. X."""
     dxy, ixy = cKDTree(Y).query(X)
     dyx, iyx = cKDTree(X).query(Y)
     mx, my = dxy ** 2 < tau, dyx ** 2 < tau
@@ -232,6 +239,23 @@ def test_chamfer_value_and_gradient_match_numpy(ti64):
     assert isinstance(val, float)
     np.testing.assert_allclose(val, ref, rtol=1e-12)
     np.testing.assert_allclose(G, g_fwd + g_rev, rtol=1e-10, atol=1e-14)
+
+
+def test_chamfer_leaves_xgrid_built_on_x(ti64):
+    """Xgrid is rebuilt on X by the Chamfer kernel: afterwards it answers queries on X."""
+    X, Y = cloud_pair(15)
+    Xn, Yn = nd(X), nd(Y)
+    xgrid = PointGrid(2.0).build(nd(Y[:7]))  # built on something else first
+    truncated_chamfer(Xn, xgrid, Yn, PointGrid(2.0).build(Yn))
+    assert xgrid.num_points == len(X) and xgrid.points is Xn
+    d2, idx = grid_nearest(xgrid, Y)
+    dd, ii = cKDTree(X).query(Y)
+    found = dd ** 2 < 2.0
+    np.testing.assert_array_equal(idx >= 0, found)
+    np.testing.assert_array_equal(idx[found], ii[found])
+    np.testing.assert_allclose(d2[found], dd[found] ** 2, rtol=1e-12)
+    with pytest.raises(ValueError, match="same cells"):  # one cell size serves both searches
+        truncated_chamfer(Xn, PointGrid(2.0, 2), Yn, PointGrid(2.0).build(Yn))
 
 
 def test_chamfer_adds_into_or_overwrites_the_gradient(ti64):
@@ -329,7 +353,7 @@ def test_chamfer_float32_smoke(ti32):
 def test_chamfer_batch_matches_each_pair(ti64, cells_per_radius, serial, monkeypatch):
     """ChamferBatch: several pairs (warped clouds as row ranges of one array, targets in a
     PointStack, an empty target and an empty warped cloud among them) give each pair's
-    truncated_chamfer value and gradient, weighted and tagged per pair; with the serial build
+    Chamfer value and gradient (NumPy's), weighted and tagged per pair; with the serial build
     of the warped grids (the CPU's) and with the segmented parallel one (CUDA's)."""
     from taichi_flow.engine import chamfer as grid_mod, kernels
     from taichi_flow.engine.chamfer import ChamferBatch, PointStack
@@ -356,25 +380,26 @@ def test_chamfer_batch_matches_each_pair(ti64, cells_per_radius, serial, monkeyp
     for o, x, c, w, tg in zip(offs, xs, targets, weights, tags):
         if len(x) == 0:
             continue
-        Y = kernels.from_numpy(clouds[c]) if len(clouds[c]) else None
-        gx = kernels.ndarray((len(x), 3))
-        v = truncated_chamfer(kernels.from_numpy(x), PointGrid(2.0, cells_per_radius), Y,
-                              PointGrid(2.0, cells_per_radius).build(Y), gx)
-        want_g[o:o + len(x)] = w * gx.to_numpy()
+        if len(clouds[c]) == 0:  # an empty target: both directions contribute 0
+            want_g[o:o + len(x)] = 0.0
+            continue
+        v, g_fwd, g_rev, _ = np_chamfer(x, clouds[c])
+        want_g[o:o + len(x)] = w * (g_fwd + g_rev)
         want_t += v
         want_tag += tg * v
     assert tot == pytest.approx(want_t, rel=1e-12) and tagged == pytest.approx(want_tag, rel=1e-12)
     assert want_tag > 0 and want_t > want_tag
-    np.testing.assert_allclose(G.to_numpy(), want_g, rtol=1e-12, atol=1e-14)
-    # accumulate adds into the rows instead
+    np.testing.assert_allclose(G.to_numpy(), want_g, rtol=1e-10, atol=1e-14)
+    # accumulate adds into the rows instead (another kernel variant: its sums may run in another
+    # order, so the value agrees to rounding, not bit for bit)
     tot2, _ = batch.run(Xn, table, G, accumulate=True)
-    assert tot2 == pytest.approx(tot, rel=1e-14)
+    assert tot2 == pytest.approx(tot, rel=1e-12)
     rows = np.concatenate([np.arange(o, o + len(x)) for o, x in zip(offs, xs)])
-    np.testing.assert_allclose(G.to_numpy()[rows], 2 * want_g[rows], rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(G.to_numpy()[rows], 2 * want_g[rows], rtol=1e-10, atol=1e-14)
     # nearest: each warped row's nearest target point within the truncation (NumPy brute force)
     nn = kernels.from_numpy(np.full(len(X), -7, np.int32), dtype=ti.i32)
     tot3, _ = batch.run(Xn, table, None, nearest=nn)
-    assert tot3 == pytest.approx(tot, rel=1e-14)
+    assert tot3 == pytest.approx(tot, rel=1e-12)  # another variant, as above
     want_nn = np.full(len(X), -7)
     for o, x, c in zip(offs, xs, targets):
         for i, q in enumerate(x):

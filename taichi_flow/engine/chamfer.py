@@ -1,7 +1,7 @@
 """Hashed sparse grid: exact truncated nearest neighbours and the truncated Chamfer loss.
 
 Why a grid: every pair with squared distance >= tau contributes exactly 0 to the loss (value
-and gradient, EULERFLOW_SPEC §2.2, §9), so the nearest neighbour is only needed within radius
+and gradient, docs/objective.md §2.2, §9), so the nearest neighbour is only needed within radius
 r = sqrt(tau). With cells of side h >= r, any point within r of a query lies in the query's
 cell or one of its 26 neighbours: a 27-cell search is exact. (More generally, with side
 h >= r / s, ``cells_per_radius = s``, a search of the (2s + 1)^3 cells around it is exact.)
@@ -12,10 +12,15 @@ coordinate range works):
 - each point's integer cell ``floor(p / h)`` is computed in 64-bit integers and hashed
   (64-bit multiply-xor, then Fibonacci multiply-shift) into one of ``T`` buckets, ``T`` the
   power of two >= 2 N (at least 64);
-- a counting sort (atomic counts, a blocked exclusive prefix sum, a scatter) stores the points
-  bucket by bucket: ``start`` (T + 1,) i32 offsets, ``spts`` (N, 3) real sorted coordinates,
-  ``sidx`` (N,) i32 original indices. Build is O(N + T) = O(N), one kernel launch, parallel
-  (atomics) on the CPU and on CUDA.
+- a counting sort (each point's bucket and rank in it, an exclusive prefix sum over the
+  buckets, a scatter) stores the points bucket by bucket: ``start`` (T + 1,) i32 offsets,
+  ``spts`` (N, 3) real sorted coordinates, ``sidx`` (N,) i32 original indices. Build is
+  O(N + T) = O(N). One sort (``_sort``) builds every grid: a ``PointGrid``'s (one cloud) and
+  the warped clouds' inside the ``ChamferBatch`` kernel (several clouds, each in its own rows
+  and buckets); it runs as one serial pass per cloud on the CPU for small clouds (a parallel
+  pass costs a thread-pool wake-up, more than such a sort), else as parallel passes.
+
+``truncated_chamfer`` is a ``ChamferBatch`` of one pair: one Chamfer kernel serves both.
 
 Hash collisions put points of several cells in one bucket. They cost time only: a query scans
 the buckets of its neighbour cells and takes the nearest of every point it sees, and every
@@ -51,12 +56,12 @@ _MIN_BUCKETS = 64
 # tabletop density of ~6,000 points per frame); 2 = side r / 2 and a 125-cell search that
 # stops early (faster for dense clouds, ~50,000 points per frame). See bench_chamfer.py.
 CELLS_PER_RADIUS = 1
-_SCAN_BLOCK = 1024  # buckets per block of the two-level prefix sum
+_SCAN_BLOCK = _MIN_BUCKETS  # buckets per block of the parallel prefix sum (divides every T)
 
 
-# Clouds up to this many points are sorted into their grid by one serial pass on the CPU, where
-# a parallel pass costs 30-100 µs of thread-pool wake-up (benchmarks/thread_pool.py); on CUDA
-# and for larger clouds the sort runs as parallel passes.
+# Clouds up to this many points (a batch's: all its warped clouds together) are sorted by serial
+# passes on the CPU, where a parallel pass costs a thread-pool wake-up (benchmarks/thread_pool.py);
+# on CUDA and for larger clouds the sort runs as parallel passes.
 SERIAL_BUILD_MAX = 1 << 16
 
 
@@ -225,80 +230,104 @@ _ORDER27 = tuple(tuple(int(v) for v in row[:3]) for row in _offsets(1))  # (dx, 
 
 
 # ---------------------------------------------------------------------------------------------
-# Kernels
+# The counting sort: the three steps, and ``_sort``, which runs them serially or in passes
 # ---------------------------------------------------------------------------------------------
 
 @ti.func
-def _build_passes(points: ti.template(), spts: ti.template(), sidx: ti.template(), pbucket: ti.template(),
-                  prank: ti.template(), count: ti.template(), start: ti.template(), bsum: ti.template(), n,
-                  nbuckets, shift, block, inv_h):
-    """The counting sort of ``_build`` as top-level loops (each a parallel pass), so that the
-    Chamfer kernel can rebuild the warped cloud's grid in its own launch. ``count`` (>= nbuckets,)
-    must be zero on entry and is left zero (the in-block scan clears what it read): no separate
-    zeroing pass."""
-    for i in range(n):
-        b = _bucket(_cell(points[i, 0], inv_h), _cell(points[i, 1], inv_h),
-                    _cell(points[i, 2], inv_h), shift)
-        pbucket[i] = b
-        prank[i] = ti.atomic_add(count[b], 1)
-    nblocks = nbuckets // block
-    for kb in range(nblocks):  # per-block totals, blocks in parallel
-        s = 0
-        for j in range(kb * block, (kb + 1) * block):
-            s += count[j]
-        bsum[kb] = s
-    ti.loop_config(serialize=True)
-    for kb in range(1):  # exclusive scan of the few block totals
-        run = 0
-        for m in range(nblocks):
-            c = bsum[m]
-            bsum[m] = run
-            run += c
-        start[nbuckets] = n
-    for kb in range(nblocks):  # exclusive scan inside each block, from its offset
-        run = bsum[kb]
-        for j in range(kb * block, (kb + 1) * block):
-            c = count[j]
-            count[j] = 0
-            start[j] = run
-            run += c
-    for i in range(n):
-        j = start[pbucket[i]] + prank[i]
-        for c in ti.static(range(3)):
-            spts[j, c] = points[i, c]
-        sidx[j] = i
+def _bin(i, boff, shift, inv_h, x: ti.template(), pbucket: ti.template(), prank: ti.template(),
+         count: ti.template()):
+    """Step 1 for row i of x: its bucket (among the cloud's, which start at ``boff``) and its rank
+    among the bucket's points so far (count[b] += 1)."""
+    b = boff + _bucket(_cell(x[i, 0], inv_h), _cell(x[i, 1], inv_h), _cell(x[i, 2], inv_h), shift)
+    pbucket[i] = b
+    prank[i] = ti.atomic_add(count[b], 1)
 
 
 @ti.func
-def _build_serial(points: ti.template(), spts: ti.template(), sidx: ti.template(), pbucket: ti.template(),
-                  prank: ti.template(), count: ti.template(), start: ti.template(), n, nbuckets, shift, inv_h,
-                  p_off=0, boff=0):
-    """The same counting sort in one serial pass (on the CPU a parallel pass costs 30-100 µs
-    of thread-pool wake-up, more than the whole sort of a few thousand points). Called inside
-    a serialised loop; ``count`` zero on entry and on exit. In a stack of grids the cloud is
-    rows [p_off, p_off + n) of ``points``, sorted into the same rows of spts (sidx keeps the
-    index within the cloud), and its buckets are entries [boff, boff + nbuckets] of start."""
-    for i in range(n):
-        b = boff + _bucket(_cell(points[p_off + i, 0], inv_h), _cell(points[p_off + i, 1], inv_h),
-                           _cell(points[p_off + i, 2], inv_h), shift)
-        pbucket[p_off + i] = b
-        prank[p_off + i] = count[b]
-        count[b] += 1
-    run = p_off
-    for b in range(boff, boff + nbuckets):
+def _prefix(b0, b1, run, count: ti.template(), start: ti.template()):
+    """Step 2 over buckets [b0, b1): start[b] = run + the counts of the buckets before b, which
+    are cleared (count is zero between builds: no separate zeroing pass)."""
+    for b in range(b0, b1):
         c = count[b]
         count[b] = 0
         start[b] = run
         run += c
-    start[boff + nbuckets] = p_off + n
-    for i in range(n):
-        j = start[pbucket[p_off + i]] + prank[p_off + i]
-        for c in ti.static(range(3)):
-            spts[j, c] = points[p_off + i, c]
-        sidx[j] = i
 
 
-@launch.fast
+@ti.func
+def _place(i, x_off, x: ti.template(), spts: ti.template(), sidx: ti.template(), pbucket: ti.template(),
+           prank: ti.template(), start: ti.template()):
+    """Step 3 for row i of x (a cloud starting at row x_off): its row in bucket order."""
+    j = start[pbucket[i]] + prank[i]
+    for c in ti.static(range(3)):
+        spts[j, c] = x[i, c]
+    sidx[j] = i - x_off
+
+
+@ti.func
+def _sort(x: ti.template(), spts: ti.template(), sidx: ti.template(), pbucket: ti.template(),
+          prank: ti.template(), count: ti.template(), start: ti.template(), bsum: ti.template(),
+          seg: ti.template(), qcum: ti.template(), bcum: ti.template(), S, inv_h, grad: ti.template(),
+          zero_grad: ti.template(), serial: ti.template()):
+    """Counting sort of S clouds into their grids (a ``_table``'s seg, qcum, bcum describe them).
+
+    Cloud s is rows [x_off, x_off + n) of x (seg[s, 0], seg[s, 1]), sorted into the same rows of
+    spts (sidx: the index within the cloud); its T_s = 2^(64 - seg[s, 6]) buckets are entries
+    [boff, boff + T_s) of start (boff = seg[s, 5]), whose values are rows of spts, and
+    start[boff + T_s] = x_off + n. ``count`` zero on entry and on exit; pbucket, prank (rows of
+    x) and bsum (blocks) scratch. ``serial``: each cloud sorted by one serial pass, the clouds
+    spread over the CPU threads (one task each); else parallel passes over all points and all
+    _SCAN_BLOCK-bucket blocks. ``zero_grad``: grad's rows of the clouds are zeroed on the way
+    (the Chamfer kernel's, without a pass of its own)."""
+    if ti.static(serial):
+        for s, lane in ti.ndrange(S, kernels.CPU_TASK_ITEMS):  # one task per cloud (CPU_TASK_ITEMS)
+            if lane == 0:
+                x_off, n, boff, shift = seg[s, 0], seg[s, 1], seg[s, 5], seg[s, 6]
+                for i in range(x_off, x_off + n):
+                    _bin(i, boff, shift, inv_h, x, pbucket, prank, count)
+                    if ti.static(zero_grad):
+                        for c in ti.static(range(3)):
+                            grad[i, c] = 0.0
+                nb = 1 << (64 - shift)
+                _prefix(boff, boff + nb, x_off, count, start)
+                start[boff + nb] = x_off + n
+                for i in range(x_off, x_off + n):
+                    _place(i, x_off, x, spts, sidx, pbucket, prank, start)
+    else:
+        for q in range(qcum[S, 0]):
+            s, li = kernels.segment_of(q, qcum, S, 0)
+            i = seg[s, 0] + li
+            _bin(i, seg[s, 5], seg[s, 6], inv_h, x, pbucket, prank, count)
+            if ti.static(zero_grad):
+                for c in ti.static(range(3)):
+                    grad[i, c] = 0.0
+        for g in range(bcum[S, 0]):  # block totals
+            s, k = kernels.segment_of(g, bcum, S, 0)
+            b0 = seg[s, 5] + _SCAN_BLOCK * k
+            t = 0
+            for b in range(b0, b0 + _SCAN_BLOCK):
+                t += count[b]
+            bsum[g] = t
+        for s in range(S):  # each cloud's block offsets, from its first row; its end sentinel
+            run = seg[s, 0]
+            for g in range(bcum[s, 0], bcum[s + 1, 0]):
+                c = bsum[g]
+                bsum[g] = run
+                run += c
+            start[seg[s, 5] + (1 << (64 - seg[s, 6]))] = seg[s, 0] + seg[s, 1]
+        for g in range(bcum[S, 0]):  # the prefix sum inside each block, from its offset
+            s, k = kernels.segment_of(g, bcum, S, 0)
+            b0 = seg[s, 5] + _SCAN_BLOCK * k
+            _prefix(b0, b0 + _SCAN_BLOCK, bsum[g], count, start)
+        for q in range(qcum[S, 0]):
+            s, li = kernels.segment_of(q, qcum, S, 0)
+            _place(seg[s, 0] + li, seg[s, 0], x, spts, sidx, pbucket, prank, start)
+
+
+# ---------------------------------------------------------------------------------------------
+# Kernels
+# ---------------------------------------------------------------------------------------------
+
 @ti.kernel
 def _build(points: ti.types.ndarray(ndim=2),  # (N, 3) real, model units
            spts: ti.types.ndarray(ndim=2),  # (cap, 3) real: out, points sorted by bucket
@@ -306,20 +335,15 @@ def _build(points: ti.types.ndarray(ndim=2),  # (N, 3) real, model units
            pbucket: ti.types.ndarray(ndim=1),  # (cap,) i32 scratch: bucket of each point
            prank: ti.types.ndarray(ndim=1),  # (cap,) i32 scratch: rank inside its bucket
            count: ti.types.ndarray(ndim=1),  # (Tcap,) i32 scratch: bucket sizes, zero between builds
-           start: ti.types.ndarray(ndim=1),  # (Tcap + 1,) i32: out, bucket offsets
-           bsum: ti.types.ndarray(ndim=1),  # (Tcap / block + 1,) i32 scratch: block sums
-           n: ti.i32, nbuckets: ti.i32, shift: ti.i32, block: ti.i32, inv_h: float, serial: ti.template()):
-    """Counting sort of the points into hash buckets (one launch: four parallel passes, or one
-    serial pass when ``serial``)."""
-    if ti.static(serial):
-        ti.loop_config(serialize=True)
-        for _ in range(1):
-            _build_serial(points, spts, sidx, pbucket, prank, count, start, n, nbuckets, shift, inv_h)
-    else:
-        _build_passes(points, spts, sidx, pbucket, prank, count, start, bsum, n, nbuckets, shift, block, inv_h)
+           start: ti.types.ndarray(ndim=1),  # (Tcap,) i32: out, bucket offsets (T + 1 used)
+           bsum: ti.types.ndarray(ndim=1),  # (blocks,) i32 scratch of the parallel passes
+           seg: ti.types.ndarray(ndim=2), qcum: ti.types.ndarray(ndim=2), bcum: ti.types.ndarray(ndim=2),
+           inv_h: float, serial: ti.template()):
+    """PointGrid.build: the counting sort of one cloud (``_table([(0, N)])``)."""
+    _sort(points, spts, sidx, pbucket, prank, count, start, bsum, seg, qcum, bcum, 1, inv_h, points, False,
+          serial)
 
 
-@launch.fast
 @ti.kernel
 def _nearest(queries: ti.types.ndarray(ndim=2),  # (M, 3) real
              d2_out: ti.types.ndarray(ndim=1),  # (M,) real: out
@@ -334,7 +358,6 @@ def _nearest(queries: ti.types.ndarray(ndim=2),  # (M, 3) real
         idx_out[i] = k
 
 
-@launch.fast
 @ti.kernel
 def _fill_none(d2_out: ti.types.ndarray(ndim=1), idx_out: ti.types.ndarray(ndim=1),
                m: ti.i32, radius2: float):
@@ -343,73 +366,7 @@ def _fill_none(d2_out: ti.types.ndarray(ndim=1), idx_out: ti.types.ndarray(ndim=
         idx_out[i] = -1
 
 
-@launch.fast
-@ti.kernel
-def _chamfer(x: ti.types.ndarray(ndim=2),  # (NX, 3) real: the warped cloud X
-             grad: ti.types.ndarray(ndim=2),  # (NX, 3) real: weight * dL/dX is ADDED here (or dummy)
-             # grid on Y (static target)
-             y_spts: ti.types.ndarray(ndim=2), y_sidx: ti.types.ndarray(ndim=1),
-             y_start: ti.types.ndarray(ndim=1), y_offs: ti.types.ndarray(ndim=2),
-             # grid on X, rebuilt here first (the arrays of Xgrid; pbucket, prank, bsum scratch)
-             x_spts: ti.types.ndarray(ndim=2), x_sidx: ti.types.ndarray(ndim=1),
-             x_start: ti.types.ndarray(ndim=1), x_offs: ti.types.ndarray(ndim=2),
-             x_pbucket: ti.types.ndarray(ndim=1), x_prank: ti.types.ndarray(ndim=1),
-             x_count: ti.types.ndarray(ndim=1), x_bsum: ti.types.ndarray(ndim=1), x_nbuckets: ti.i32,
-             x_block: ti.i32, nx: ti.i32, ny: ti.i32, tau: float, weight: float,
-             yh: float, yinv_h: float, yshift: ti.i32,
-             xh: float, xinv_h: float, xshift: ti.i32,
-             with_grad: ti.template(), zero_grad: ti.template(), s1: ti.template(),
-             serial: ti.template()) -> ti.f64:
-    """L = D(X->Y) + D(Y->X) (truncated squared distances, means over |X| and |Y|), after
-    building the grid on X (one launch for both); grad += weight * dL/dX, or with ``zero_grad``
-    grad = weight * dL/dX. Both searches run in one parallel loop over |X| + |Y| queries (each
-    parallel loop costs a thread-pool wake-up), so both add their gradient atomically; the
-    build (and the zeroing) is one serial pass when ``serial``, else parallel passes."""
-    if ti.static(serial):
-        ti.loop_config(serialize=True)
-        for _ in range(1):
-            _build_serial(x, x_spts, x_sidx, x_pbucket, x_prank, x_count, x_start, nx, x_nbuckets, xshift,
-                          xinv_h)
-            if ti.static(with_grad and zero_grad):
-                for i in range(nx):
-                    for c in ti.static(range(3)):
-                        grad[i, c] = 0.0
-    else:
-        _build_passes(x, x_spts, x_sidx, x_pbucket, x_prank, x_count, x_start, x_bsum, nx, x_nbuckets, xshift,
-                      x_block, xinv_h)
-        if ti.static(with_grad and zero_grad):
-            for i in range(nx):
-                for c in ti.static(range(3)):
-                    grad[i, c] = 0.0
-    sx = ti.f64(0.0)
-    sy = ti.f64(0.0)
-    wx = 2.0 * weight / nx
-    wy = 2.0 * weight / ny
-    for q in range(nx + ny):
-        if q < nx:
-            # X -> Y: 2 (x - nn(x)) / |X| into x's own row
-            i = q
-            d2, j, k = _find(x[i, 0], x[i, 1], x[i, 2], tau, y_spts, y_sidx, y_start,
-                             y_offs, yh, yinv_h, yshift, s1)
-            if j >= 0:
-                sx += ti.cast(d2, ti.f64)
-                if ti.static(with_grad):
-                    for c in ti.static(range(3)):
-                        ti.atomic_add(grad[i, c], wx * (x[i, c] - y_spts[j, c]))
-        else:
-            # Y -> X: 2 (w - y) / |Y| into the row of each target point's nearest warped point w
-            jy = q - nx
-            d2, j, k = _find(y_spts[jy, 0], y_spts[jy, 1], y_spts[jy, 2], tau, x_spts, x_sidx,
-                             x_start, x_offs, xh, xinv_h, xshift, s1)
-            if j >= 0:
-                sy += ti.cast(d2, ti.f64)
-                if ti.static(with_grad):
-                    for c in ti.static(range(3)):
-                        ti.atomic_add(grad[k, c], wy * (x_spts[j, c] - y_spts[jy, c]))
-    return sx / nx + sy / ny
-
-
-@launch.fast
+@launch.fast  # called every optimiser step
 @ti.kernel
 def _chamfer_batch(x: ti.types.ndarray(ndim=2),  # (R, 3) real: rows of the warped clouds X_s
                    grad: ti.types.ndarray(ndim=2),  # (R, 3) real: sum_s weight_s dL_s/dX_s, same rows
@@ -418,74 +375,23 @@ def _chamfer_batch(x: ti.types.ndarray(ndim=2),  # (R, 3) real: rows of the warp
                    qcum: ti.types.ndarray(ndim=2),  # (S + 1, 2) i32: cumulative nx, ny
                    y_spts: ti.types.ndarray(ndim=2), y_sidx: ti.types.ndarray(ndim=1),
                    y_start: ti.types.ndarray(ndim=1), offs: ti.types.ndarray(ndim=2),
-                   y_pts: ti.types.ndarray(ndim=2),  # (sum N, 3) the stack's clouds in their own order
+                   y_pts: ti.types.ndarray(ndim=2),  # (sum N, 3) the stack's clouds (any order within each)
                    x_spts: ti.types.ndarray(ndim=2), x_sidx: ti.types.ndarray(ndim=1),
                    x_start: ti.types.ndarray(ndim=1), x_pbucket: ti.types.ndarray(ndim=1),
                    x_prank: ti.types.ndarray(ndim=1), x_count: ti.types.ndarray(ndim=1),
-                   x_bsum: ti.types.ndarray(ndim=1),  # (blocks,) i32 scratch of the parallel build
-                   bcum: ti.types.ndarray(ndim=2),  # (S + 1, 1) i32: cumulative 64-bucket blocks per pair
+                   x_bsum: ti.types.ndarray(ndim=1),  # (blocks,) i32 scratch of the parallel sort
+                   bcum: ti.types.ndarray(ndim=2),  # (S + 1, 1) i32: cumulative bucket blocks per pair
                    nearest: ti.types.ndarray(ndim=1),  # (R,) i32: out (with_nn), see ChamferBatch.run
                    S: ti.i32, tau: float, h: float, inv_h: float,
                    with_grad: ti.template(), zero_grad: ti.template(), s1: ti.template(),
                    serial: ti.template(), with_nn: ti.template()) -> ti.types.vector(2, ti.f64):
-    """S truncated Chamfers L_s = D(X_s -> Y_s) + D(Y_s -> X_s) in one launch (``_chamfer`` for
-    each pair; the Y_s are clouds of a ``PointStack``): every X_s's grid is built first (with
-    ``serial``, the CPU's choice for small batches, one serial pass per pair, the pairs spread
-    over the threads; else a segmented parallel counting sort, for CUDA), grad's rows zeroed
-    when ``zero_grad``, then one parallel loop runs all the searches. Returns (sum_s L_s,
-    sum_s tag_s L_s)."""
-    if ti.static(serial):
-        # one task per pair (kernels.CPU_TASK_ITEMS): its own rows and buckets
-        for s, lane in ti.ndrange(S, kernels.CPU_TASK_ITEMS):
-            if lane == 0:
-                x_off, nx = seg[s, 0], seg[s, 1]
-                nb = 1 << (64 - seg[s, 6])
-                _build_serial(x, x_spts, x_sidx, x_pbucket, x_prank, x_count, x_start, nx, nb, seg[s, 6], inv_h,
-                              x_off, seg[s, 5])
-                if ti.static(with_grad and zero_grad):
-                    for i in range(x_off, x_off + nx):
-                        for c in ti.static(range(3)):
-                            grad[i, c] = 0.0
-    else:
-        for q in range(qcum[S, 0]):  # bucket and rank of every warped point, in its pair's buckets
-            s, li = kernels.segment_of(q, qcum, S, 0)
-            i = seg[s, 0] + li
-            b = seg[s, 5] + _bucket(_cell(x[i, 0], inv_h), _cell(x[i, 1], inv_h), _cell(x[i, 2], inv_h), seg[s, 6])
-            x_pbucket[i] = b
-            x_prank[i] = ti.atomic_add(x_count[b], 1)
-            if ti.static(with_grad and zero_grad):
-                for c in ti.static(range(3)):
-                    grad[i, c] = 0.0
-        for g in range(bcum[S, 0]):  # totals of 64-bucket blocks
-            s, k = kernels.segment_of(g, bcum, S, 0)
-            b0 = seg[s, 5] + 64 * k
-            t = 0
-            for b in range(b0, b0 + 64):
-                t += x_count[b]
-            x_bsum[g] = t
-        for s in range(S):  # each pair's blocks scanned from its first row; its end sentinel
-            run = seg[s, 0]
-            for g in range(bcum[s, 0], bcum[s + 1, 0]):
-                c = x_bsum[g]
-                x_bsum[g] = run
-                run += c
-            x_start[seg[s, 5] + (1 << (64 - seg[s, 6]))] = seg[s, 0] + seg[s, 1]
-        for g in range(bcum[S, 0]):  # scans inside the blocks (clearing the counts)
-            s, k = kernels.segment_of(g, bcum, S, 0)
-            b0 = seg[s, 5] + 64 * k
-            run = x_bsum[g]
-            for b in range(b0, b0 + 64):
-                c = x_count[b]
-                x_count[b] = 0
-                x_start[b] = run
-                run += c
-        for q in range(qcum[S, 0]):  # scatter into sorted order
-            s, li = kernels.segment_of(q, qcum, S, 0)
-            i = seg[s, 0] + li
-            j = x_start[x_pbucket[i]] + x_prank[i]
-            for c in ti.static(range(3)):
-                x_spts[j, c] = x[i, c]
-            x_sidx[j] = li
+    """S truncated Chamfers L_s = D(X_s -> Y_s) + D(Y_s -> X_s) in one launch (the Y_s clouds of
+    a ``PointStack``): every X_s's grid is built first (``_sort``; grad's rows zeroed on the way
+    when ``zero_grad``), then one parallel loop runs all the searches of both directions (each
+    parallel loop costs a thread-pool wake-up), adding their gradients atomically. Returns
+    (sum_s L_s, sum_s tag_s L_s)."""
+    _sort(x, x_spts, x_sidx, x_pbucket, x_prank, x_count, x_start, x_bsum, seg, qcum, bcum, S, inv_h, grad,
+          ti.static(with_grad and zero_grad), serial)
     tot = ti.f64(0.0)
     tagged = ti.f64(0.0)
     QX = qcum[S, 0]
@@ -541,6 +447,52 @@ def _num_rows(a) -> int:
     return 0 if a is None else int(a.shape[0])
 
 
+def _buckets(n: int) -> int:
+    """T, the number of buckets of a grid on n points: the power of two >= 2 n, at least 64."""
+    return max(_next_pow2(2 * n), _MIN_BUCKETS)
+
+
+def _hash_shift(nbuckets: int) -> int:
+    """The hash's shift for a power-of-two bucket count: 64 - log2 T."""
+    return 64 - (nbuckets.bit_length() - 1)
+
+
+def _table(spans, targets=None) -> dict:
+    """The description of S clouds for ``_sort`` (and of S Chamfer pairs for ``_chamfer_batch``).
+
+    spans [(x_off, n), ...]: the clouds' row ranges of one (R, 3) array; their buckets follow each
+    other in ``start`` (T_s entries and a sentinel each). targets (ChamferBatch), per cloud
+    (ny, y_boff, y_shift, y_poff, grad_weight, tag): its pair's target in a PointStack.
+    Returns ndarrays seg (S, 8) i32 (x_off nx ny y_boff y_shift x_boff x_shift y_poff),
+    qcum (S + 1, 2) i32 (cumulative nx, ny), bcum (S + 1, 1) i32 (cumulative bucket blocks),
+    segw (S, 2) real (grad_weight, tag) with targets; and the sizes S, rows (the rows needed),
+    buckets, blocks, points (sum of n).
+    """
+    S = len(spans)
+    seg = np.zeros((max(S, 1), 8), np.int64)
+    qcum = np.zeros((max(S, 1) + 1, 2), np.int64)
+    bcum = np.zeros((max(S, 1) + 1, 1), np.int64)
+    b = rows = 0
+    for s, (x_off, n) in enumerate(spans):
+        nb = _buckets(n)
+        seg[s, [0, 1, 5, 6]] = x_off, n, b, _hash_shift(nb)
+        qcum[s + 1, 0] = qcum[s, 0] + n
+        bcum[s + 1, 0] = bcum[s, 0] + nb // _SCAN_BLOCK
+        b += nb + 1
+        rows = max(rows, x_off + n)
+    t = {"S": S, "rows": rows, "buckets": b, "blocks": int(bcum[S, 0]), "points": int(qcum[S, 0])}
+    if targets is not None:
+        segw = np.zeros((max(S, 1), 2))
+        for s, (ny, y_boff, y_shift, y_poff, w, tag) in enumerate(targets):
+            seg[s, [2, 3, 4, 7]] = ny, y_boff, y_shift, y_poff
+            segw[s] = w, tag
+            qcum[s + 1, 1] = qcum[s, 1] + ny
+        t["segw"] = kernels.from_numpy(segw)
+    for k, a in (("seg", seg), ("qcum", qcum), ("bcum", bcum)):
+        t[k] = kernels.from_numpy(a.astype(np.int32), ti.i32)
+    return t
+
+
 def _check_cloud(a, what: str, where: str):
     shape = tuple(a.shape)
     if len(shape) != 2 or shape[1] != 3:
@@ -573,32 +525,34 @@ class PointGrid:
         offs = _offsets(s)
         self._offs = ti.ndarray(ti.i32, offs.shape)  # (K, 4) search order of neighbour cells
         self._offs.from_numpy(offs)
-        self._dummy_grad = ti.ndarray(runtime.real(), (1, 3))  # stands in for grad_X=None
         self.inv_cell = 1.0 / self.cell
         self.points = None  # the ndarray last built on (a reference, not a copy)
         self.num_points = 0
-        self._cap = 0
-        self._bcap = 0
+        self._cap = self._bcap = self._blkcap = 0
         self._nbuckets = 0
         self._shift = 0
-        self._block = 0
 
     # ---- storage ---------------------------------------------------------------------------
-    def _reserve(self, n: int) -> None:
-        if n <= self._cap:
-            return
-        cap = max(_next_pow2(n), 16)
-        bcap = max(_next_pow2(2 * cap), _MIN_BUCKETS)
-        real = runtime.real()
-        self.spts = ti.ndarray(real, (cap, 3))  # (cap, 3) points sorted by bucket
-        self.sidx = ti.ndarray(ti.i32, (cap,))  # (cap,) original index of each sorted row
-        self._pbucket = ti.ndarray(ti.i32, (cap,))
-        self._prank = ti.ndarray(ti.i32, (cap,))
-        self._count = ti.ndarray(ti.i32, (bcap,))  # bucket sizes while building; zero between builds
-        self._count.fill(0)
-        self.start = ti.ndarray(ti.i32, (bcap + 1,))  # (T + 1,) bucket offsets into spts
-        self._bsum = ti.ndarray(ti.i32, (bcap // min(bcap, _SCAN_BLOCK) + 1,))
-        self._cap, self._bcap = cap, bcap
+    def _reserve(self, rows: int, buckets: int, blocks: int) -> None:
+        """Arrays for grids on ``rows`` points with ``buckets`` entries of start (buckets and
+        sentinels) and ``blocks`` bucket blocks (``_table``'s sizes); they grow, to powers of
+        two, and are reused otherwise. A ChamferBatch sorts its warped clouds into them too."""
+        if rows > self._cap:
+            cap = max(_next_pow2(rows), 16)
+            self.spts = ti.ndarray(runtime.real(), (cap, 3))  # (cap, 3) points sorted by bucket
+            self.sidx = ti.ndarray(ti.i32, (cap,))  # (cap,) original index of each sorted row
+            self._pbucket = ti.ndarray(ti.i32, (cap,))
+            self._prank = ti.ndarray(ti.i32, (cap,))
+            self._cap = cap
+        if buckets > self._bcap:
+            cap = _next_pow2(buckets)
+            self.start = ti.ndarray(ti.i32, (cap,))  # (T + 1 used) bucket offsets into spts
+            self._count = ti.ndarray(ti.i32, (cap,))  # bucket sizes while building; zero between builds
+            self._count.fill(0)
+            self._bcap = cap
+        if blocks > self._blkcap:
+            self._bsum = ti.ndarray(ti.i32, (_next_pow2(max(blocks, 1)),))
+            self._blkcap = int(self._bsum.shape[0])
 
     def build(self, points) -> "PointGrid":
         """Index ``points`` ((M, 3) ndarray of runtime.real(), model units; a NumPy array is
@@ -610,24 +564,23 @@ class PointGrid:
         if points is not None:
             _check_cloud(points, "points", "PointGrid.build")
         if self._prepare(points):
+            t = _table([(0, self.num_points)])
             _build(points, self.spts, self.sidx, self._pbucket, self._prank, self._count, self.start, self._bsum,
-                   self.num_points, self._nbuckets, self._shift, self._block, self.inv_cell,
-                   _serial_build(self.num_points))
+                   t["seg"], t["qcum"], t["bcum"], self.inv_cell, _serial_build(self.num_points))
         return self
 
     def _prepare(self, points) -> bool:
-        """Storage and sizes for a build on ``points`` (a checked ndarray or None); False when
-        there is nothing to build. The build itself is ``_build`` or the Chamfer kernel's."""
+        """Storage and sizes for a grid on ``points`` (a checked ndarray or None); False when
+        there is nothing to build. The sort itself is ``_build``'s, or in ``truncated_chamfer``
+        the Chamfer kernel's (its one pair's layout is this grid's)."""
         self.points = points
         n = _num_rows(points)
         self.num_points = n
         if n == 0:
             return False
-        self._reserve(n)
-        nb = max(_next_pow2(2 * n), _MIN_BUCKETS)
-        self._nbuckets = nb
-        self._shift = 64 - (nb.bit_length() - 1)
-        self._block = min(nb, _SCAN_BLOCK)
+        nb = _buckets(n)
+        self._reserve(n, nb + 1, nb // _SCAN_BLOCK)
+        self._nbuckets, self._shift = nb, _hash_shift(nb)
         return True
 
     # ---- queries ---------------------------------------------------------------------------
@@ -666,12 +619,13 @@ class PointGrid:
 
 def truncated_chamfer(X, Xgrid: PointGrid, Y, Ygrid: PointGrid, grad_X=None,
                       tau: float = 2.0, accumulate: bool = True, grad_weight: float = 1.0) -> float:
-    """Two-sided truncated Chamfer distance L = D(X->Y) + D(Y->X) (EULERFLOW_SPEC §2.2).
+    """Two-sided truncated Chamfer distance L = D(X->Y) + D(Y->X) (docs/objective.md §2.2).
 
     D(A->B) = (1/|A|) sum_a d2(a, B) [d2 < tau]: truncated points stay in the denominator.
     X (NX, 3) the warped cloud, Y (NY, 3) the target, real ndarrays in model units.
     ``Ygrid`` must already be built on Y (static per sequence); ``Xgrid`` is rebuilt on X here.
-    Both grids need radius2 >= tau. When ``grad_X`` ((NX, 3) ndarray) is given, dL/dX is
+    Both grids need radius2 >= tau, and the same radius2 and cells_per_radius (one cell size
+    serves both searches). When ``grad_X`` ((NX, 3) ndarray) is given, dL/dX is
     ADDED into it: 2 (x - nn_Y(x)) / |X| where d2 < tau, plus, for every y whose nearest warped
     point w has d2 < tau, 2 (w - y) / |Y| added into w's row; with ``accumulate=False`` it is
     overwritten with dL/dX instead (saves the caller a separate zeroing). ``grad_weight`` scales
@@ -680,7 +634,8 @@ def truncated_chamfer(X, Xgrid: PointGrid, Y, Ygrid: PointGrid, grad_X=None,
     Empty X or Y (None, or a grid with no points): returns 0.0 and adds no gradient (each
     direction is then either a mean over no points, taken as 0, or all truncated; with
     ``accumulate=False`` grad_X is zeroed).
-    Returns a Python float (one reduction: the only host round trip).
+    Returns a Python float (one reduction: the only host round trip). It is the ``ChamferBatch``
+    of the one pair (X, Y), Xgrid's arrays holding the grid on X.
     """
     tau = float(tau)
     if not (tau > 0 and math.isfinite(tau)):
@@ -692,6 +647,10 @@ def truncated_chamfer(X, Xgrid: PointGrid, Y, Ygrid: PointGrid, grad_X=None,
         if tau > g.radius2 * (1 + 1e-12):
             raise ValueError(f"truncated_chamfer: tau = {tau} exceeds {name}.radius2 = "
                              f"{g.radius2}: the grid search would not be exact")
+    if (Xgrid.radius2, Xgrid.cells_per_radius) != (Ygrid.radius2, Ygrid.cells_per_radius):
+        raise ValueError(f"truncated_chamfer: Xgrid (radius2 {Xgrid.radius2}, cells_per_radius "
+                         f"{Xgrid.cells_per_radius}) and Ygrid (radius2 {Ygrid.radius2}, cells_per_radius "
+                         f"{Ygrid.cells_per_radius}) must have the same cells")
     nx, ny = _num_rows(X), _num_rows(Y)
     if Ygrid.num_points != ny:
         raise ValueError(f"truncated_chamfer: Ygrid holds {Ygrid.num_points} points but Y has "
@@ -706,34 +665,28 @@ def truncated_chamfer(X, Xgrid: PointGrid, Y, Ygrid: PointGrid, grad_X=None,
     if not isinstance(X, ti.Ndarray):
         raise TypeError(f"truncated_chamfer: X must be a Taichi ndarray, got {type(X).__name__}")
     _check_cloud(X, "X", "truncated_chamfer")
-    with_grad = grad_X is not None
-    g = grad_X if with_grad else Xgrid._dummy_grad  # never written: with_grad is compile-time
-    Xgrid._prepare(X)
-    return float(_chamfer(X, g, Ygrid.spts, Ygrid.sidx, Ygrid.start, Ygrid._offs,
-                          Xgrid.spts, Xgrid.sidx, Xgrid.start, Xgrid._offs,
-                          Xgrid._pbucket, Xgrid._prank, Xgrid._count, Xgrid._bsum, Xgrid._nbuckets,
-                          Xgrid._block, nx, ny, tau, float(grad_weight),
-                          Ygrid.cell, Ygrid.inv_cell, Ygrid._shift,
-                          Xgrid.cell, Xgrid.inv_cell, Xgrid._shift, with_grad, not accumulate,
-                          Xgrid.cells_per_radius == 1 and Ygrid.cells_per_radius == 1,
-                          _serial_build(nx)))
+    Xgrid._prepare(X)  # the one pair's X grid, sorted by the Chamfer kernel, is a grid on X
+    batch = ChamferBatch(PointStack.of_grid(Ygrid), tau, xgrid=Xgrid)
+    table = batch.table([(0, nx, 0, float(grad_weight), 0.0)])
+    return batch.run(X, table, grad_X, accumulate=accumulate)[0]
 
 
 class PointStack:
     """Grids on several fixed clouds (a sequence's observed frames) in one set of arrays, the
     targets of ``ChamferBatch``: cloud c is rows [poff[c], poff[c] + sizes[c]) of ``spts``
     (sorted by bucket; ``sidx`` the index within the cloud), its buckets entries
-    [boff[c], boff[c] + 2^(64 - shift[c])] of ``start`` (whose values are rows of spts).
+    [boff[c], boff[c] + 2^(64 - shift[c])] of ``start`` (whose values are rows of spts);
+    ``points`` the same rows in each cloud's own order (the Y -> X queries'; spatially coherent).
     ``clouds``: (N_c, 3) ndarrays of runtime.real() or NumPy arrays, model units."""
 
     def __init__(self, clouds, radius2: float = 2.0, cells_per_radius: int = CELLS_PER_RADIUS):
-        self.grid = PointGrid(radius2, cells_per_radius)  # the cell size, search order and checks
-        self.radius2 = self.grid.radius2
+        self.grid = g = PointGrid(radius2, cells_per_radius)  # the cell size, search order; builds each cloud
+        self.radius2 = g.radius2
         spts, sidx, start = [], [], []
         self.sizes, self.poff, self.boff, self.shift = [], [], [], []
         p = b = 0
         for c in clouds:
-            g = PointGrid(radius2, cells_per_radius).build(c)
+            g.build(c)
             n = g.num_points
             if n:
                 nb, shift = g._nbuckets, g._shift
@@ -741,7 +694,7 @@ class PointStack:
                 sidx.append(g.sidx.to_numpy()[:n])
                 start.append(g.start.to_numpy()[:nb + 1].astype(np.int64) + p)
             else:
-                nb, shift = _MIN_BUCKETS, 64 - (_MIN_BUCKETS.bit_length() - 1)
+                nb, shift = _MIN_BUCKETS, _hash_shift(_MIN_BUCKETS)
                 start.append(np.full(nb + 1, p, np.int64))
             self.sizes.append(n)
             self.poff.append(p)
@@ -760,6 +713,16 @@ class PointStack:
         self.start = ti.ndarray(ti.i32, (b,))
         self.start.from_numpy(np.concatenate(start).astype(np.int32))
 
+    @classmethod
+    def of_grid(cls, grid: PointGrid) -> "PointStack":
+        """The stack of the one cloud a built, non-empty ``grid`` holds, on the grid's own arrays
+        (no copy; its sorted points stand in for the cloud's order)."""
+        st = cls.__new__(cls)
+        st.grid, st.radius2 = grid, grid.radius2
+        st.spts, st.sidx, st.start, st.points = grid.spts, grid.sidx, grid.start, grid.spts
+        st.sizes, st.poff, st.boff, st.shift = [grid.num_points], [0], [0], [grid._shift]
+        return st
+
     def __len__(self) -> int:
         return len(self.sizes)
 
@@ -772,64 +735,31 @@ class ChamferBatch:
     ``table(pairs)`` with pairs ``[(x_off, nx, cloud, grad_weight, tag), ...]`` makes the (small)
     description of one batch; ``run(X, table, grad)`` returns (sum_s L_s, sum_s tag_s L_s) and,
     when ``grad`` (R, 3) is given, writes sum_s grad_weight_s dL_s/dX_s into the pairs' rows (or
-    adds it, with ``accumulate``). The X_s of one batch must not share rows. Scratch for the
-    X grids grows to the largest batch seen.
+    adds it, with ``accumulate``). The X_s of one batch must not share rows. ``tau``: the
+    truncation (default and at most: the stack's radius2). The X grids are sorted into the
+    arrays of ``xgrid`` (default: a PointGrid of the stack's cells), which grow to the largest
+    batch seen.
     """
 
-    def __init__(self, stack: PointStack):
+    def __init__(self, stack: PointStack, tau: float | None = None, xgrid: PointGrid | None = None):
         self.stack = stack
-        self.tau = stack.radius2
-        self._rows = 0
-        self._buckets = 0
-        self._blocks = 0
+        self.tau = stack.radius2 if tau is None else float(tau)
+        if not 0 < self.tau <= stack.radius2 * (1 + 1e-12):
+            raise ValueError(f"ChamferBatch: tau = {tau} must be in (0, radius2 = {stack.radius2}]")
+        self.xgrid = xgrid if xgrid is not None else PointGrid(stack.grid.radius2, stack.grid.cells_per_radius)
         self._dummy_grad = ti.ndarray(runtime.real(), (1, 3))
         self._dummy_nn = ti.ndarray(ti.i32, (1,))
 
     def table(self, pairs) -> dict:
         st = self.stack
-        seg = np.zeros((max(len(pairs), 1), 8), np.int64)
-        segw = np.zeros((max(len(pairs), 1), 2))
-        qcum = np.zeros((max(len(pairs), 1) + 1, 2), np.int64)
-        b = rows = 0
-        blocks = [0]  # cumulative 64-bucket blocks of the pairs' warped grids
-        for s, (x_off, nx, cloud, w, tag) in enumerate(pairs):
+        for x_off, nx, cloud, w, tag in pairs:
             if not 0 <= cloud < len(st):
                 raise IndexError(f"ChamferBatch.table: target cloud {cloud} outside 0..{len(st) - 1}")
-            nb = max(_next_pow2(2 * nx), _MIN_BUCKETS)
-            seg[s] = (x_off, nx, st.sizes[cloud], st.boff[cloud], st.shift[cloud], b, 64 - (nb.bit_length() - 1),
-                      st.poff[cloud])
-            segw[s] = (w, tag)
-            qcum[s + 1] = qcum[s] + (nx, st.sizes[cloud])
-            b += nb + 1
-            blocks.append(blocks[-1] + nb // 64)
-            rows = max(rows, x_off + nx)
         spans = sorted((int(p[0]), int(p[0]) + int(p[1])) for p in pairs if p[1] > 0)
         if any(a[1] > b_[0] for a, b_ in zip(spans, spans[1:])):
             raise ValueError("ChamferBatch.table: the warped clouds of one batch share rows")
-        bcum = np.array(blocks, np.int64)[:, None]
-        t = {"S": len(pairs), "rows": rows, "buckets": b, "blocks": int(bcum[-1, 0]), "points": int(qcum[-1, 0]),
-             "seg": kernels.from_numpy(seg.astype(np.int32), ti.i32), "segw": kernels.from_numpy(segw),
-             "qcum": kernels.from_numpy(qcum.astype(np.int32), ti.i32),
-             "bcum": kernels.from_numpy(bcum.astype(np.int32), ti.i32)}
-        return t
-
-    def _reserve(self, rows: int, buckets: int, blocks: int = 1) -> None:
-        if blocks > self._blocks:
-            self.x_bsum = ti.ndarray(ti.i32, (_next_pow2(max(blocks, 1)),))
-            self._blocks = int(self.x_bsum.shape[0])
-        if rows > self._rows:
-            cap = max(_next_pow2(rows), 16)
-            self.x_spts = ti.ndarray(runtime.real(), (cap, 3))
-            self.x_sidx = ti.ndarray(ti.i32, (cap,))
-            self.x_pbucket = ti.ndarray(ti.i32, (cap,))
-            self.x_prank = ti.ndarray(ti.i32, (cap,))
-            self._rows = cap
-        if buckets > self._buckets:
-            cap = _next_pow2(buckets)
-            self.x_start = ti.ndarray(ti.i32, (cap,))
-            self.x_count = ti.ndarray(ti.i32, (cap,))  # zero between builds
-            self.x_count.fill(0)
-            self._buckets = cap
+        return _table([(x_off, nx) for x_off, nx, *_ in pairs],
+                      [(st.sizes[c], st.boff[c], st.shift[c], st.poff[c], w, tag) for _, _, c, w, tag in pairs])
 
     def run(self, X, table: dict, grad=None, accumulate: bool = False, nearest=None):
         """The batch's Chamfers (see the class). ``nearest``: an (R,) i32 ndarray that receives,
@@ -846,12 +776,13 @@ class ChamferBatch:
                                     or nearest.dtype != ti.i32):
             raise ValueError(f"ChamferBatch.run: nearest must be an i32 ndarray of at least {table['rows']} rows, "
                              f"got {tuple(nearest.shape)} {nearest.dtype}")
-        self._reserve(int(X.shape[0]), table["buckets"], table["blocks"])
-        st, g = self.stack, self.stack.grid
-        v = _chamfer_batch(X, grad if grad is not None else self._dummy_grad, table["seg"], table["segw"],
-                           table["qcum"], st.spts, st.sidx, st.start, g._offs, st.points, self.x_spts, self.x_sidx,
-                           self.x_start, self.x_pbucket, self.x_prank, self.x_count, self.x_bsum, table["bcum"],
+        st, g, xg = self.stack, self.stack.grid, self.xgrid
+        xg._reserve(int(X.shape[0]), table["buckets"], table["blocks"])
+        with_grad = grad is not None
+        v = _chamfer_batch(X, grad if with_grad else self._dummy_grad, table["seg"], table["segw"],
+                           table["qcum"], st.spts, st.sidx, st.start, g._offs, st.points, xg.spts, xg.sidx,
+                           xg.start, xg._pbucket, xg._prank, xg._count, xg._bsum, table["bcum"],
                            nearest if nearest is not None else self._dummy_nn,
-                           table["S"], self.tau, g.cell, g.inv_cell, grad is not None, not accumulate,
+                           table["S"], self.tau, g.cell, g.inv_cell, with_grad, with_grad and not accumulate,
                            g.cells_per_radius == 1, _serial_build(table["points"]), nearest is not None)
         return float(v[0]), float(v[1])

@@ -11,6 +11,7 @@ message and keeps the last good weights.
 from __future__ import annotations
 
 import math
+import os
 import time
 from dataclasses import asdict, dataclass, field as dc_field
 
@@ -66,14 +67,39 @@ class FitConfig:
             self.objective = ObjectiveConfig(**self.objective)
         presets.get(self.preset)  # a ValueError naming the presets
         for name in ("epochs", "depth", "width", "patience", "checkpoint_every"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.max_steps is not None and self.max_steps < 0:
-            raise ValueError(f"max_steps must be >= 0, got {self.max_steps}")
-        if self.max_points is not None and self.max_points < 0:
-            raise ValueError(f"max_points must be >= 0 (0 = every point), got {self.max_points}")
-        if not self.lr > 0:
-            raise ValueError(f"lr must be positive, got {self.lr}")
+            _int(name, getattr(self, name), 1)
+        _int("seed", self.seed, 0)
+        _int("lr_warmup", self.lr_warmup, 0)
+        if self.max_steps is not None:
+            _int("max_steps", self.max_steps, 0)
+        if self.schedule_steps is not None:
+            _int("schedule_steps", self.schedule_steps, 1)
+        if self.max_points is not None:
+            _int("max_points", self.max_points, 0, "(0 = every point)")
+        _number("lr", self.lr, positive=True)
+        _number("lr_min", self.lr_min)
+        _number("min_delta", self.min_delta)
+        _number("checkpoint_seconds", self.checkpoint_seconds, positive=True)
+        if self.scale is not None:
+            _number("scale", self.scale, positive=True)
+        if self.max_seconds is not None:
+            _number("max_seconds", self.max_seconds, positive=True)
+        if not (isinstance(self.divergence_cost, (int, float)) and self.divergence_cost > 0):
+            raise ValueError(f"divergence_cost must be a number > 0, got {self.divergence_cost!r}")
+        if self.fp not in (32, 64):
+            raise ValueError(f"fp must be 32 or 64, got {self.fp!r}")
+        if self.field not in ("mlp", "grid"):
+            raise ValueError(f"field (--field) must be 'mlp' or 'grid', got {self.field!r}")
+        from .optim import SCHEDULES
+        if self.lr_schedule not in SCHEDULES:
+            raise ValueError(f"lr_schedule (--lr-schedule) must be one of {', '.join(SCHEDULES)}, got {self.lr_schedule!r}")
+        o = self.objective
+        _int("window", o.window, 2)
+        _int("rollout", o.rollout, 1)
+        _number("cycle_weight", o.cycle_weight)
+        _number("tau", o.tau, positive=True)
+        _number("speed_threshold", o.speed_threshold, positive=True)
+        _check_field_options(self.field, self.field_options)
 
     @property
     def model_scale(self) -> float:
@@ -104,6 +130,56 @@ class FitConfig:
     def from_dict(cls, d: dict) -> "FitConfig":
         known = {k: v for k, v in d.items() if k in cls.__dataclass_fields__}
         return cls(**known)
+
+
+def _flag(name: str) -> str:
+    return f"{name} (--{name.replace('_', '-')})"
+
+
+def _int(name, v, lo, note=""):
+    """An integer option >= lo (bools and floats are not integers here)."""
+    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
+        raise ValueError(f"{_flag(name)} must be an integer >= {lo}{' ' + note if note else ''}, got {v!r}")
+
+
+def _number(name, v, positive=False, label=None):
+    """A finite real option, >= 0 (or > 0 with ``positive``)."""
+    label = label or _flag(name)
+    ok = isinstance(v, (int, float, np.floating, np.integer)) and not isinstance(v, bool) and math.isfinite(v)
+    if not ok or (v <= 0 if positive else v < 0):
+        raise ValueError(f"{label} must be a finite number {'> 0' if positive else '>= 0'}, got {v!r}")
+
+
+MLP_OPTIONS = {"depth", "width", "inputs", "activation"}  # MLPField.from_config's options
+
+
+def _check_field_options(kind: str, opts: dict) -> None:
+    """Every ``--field-option`` known to the field kind and of the right type and range, before
+    any Taichi work (the field's own checks would come after the fit has started)."""
+    label = lambda k: f"field option {k} (--field-option {k}=...)"
+    if kind == "mlp":
+        unknown = sorted(set(opts) - MLP_OPTIONS)
+        if unknown:
+            raise ValueError(f"{label(unknown[0])}: unknown for --field mlp; known: {', '.join(sorted(MLP_OPTIONS))}")
+        for k in ("depth", "width"):
+            if k in opts and (isinstance(opts[k], bool) or not isinstance(opts[k], int) or opts[k] < 1):
+                raise ValueError(f"{label(k)} must be an integer >= 1, got {opts[k]!r}")
+        return
+    from .fields.grid import DEFAULTS
+    unknown = sorted(set(opts) - set(DEFAULTS))
+    if unknown:
+        raise ValueError(f"{label(unknown[0])}: unknown for --field grid; known: {', '.join(sorted(DEFAULTS))}")
+    for k, v in opts.items():
+        if k == "cells":
+            if not isinstance(v, (list, tuple)) or not v:
+                raise ValueError(f"{label(k)} must be a list of cell sizes in model units, e.g. [2.8,1.4], got {v!r}")
+            for h in v:
+                _number(k, h, positive=True, label=label(k) + " entries")
+        elif k in ("reach", "margin"):
+            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+                raise ValueError(f"{label(k)} must be an integer >= 0, got {v!r}")
+        else:
+            _number(k, v, positive=k == "gain", label=label(k))
 
 
 @dataclass
@@ -193,7 +269,18 @@ def fit(sequence: Sequence, config: FitConfig | None = None, *, out=None, resume
     rt = _init_runtime(cfg)
     units = make_units(seq, cfg)
     frames_np = model_frames(seq, units, cfg.use_poses)
-    field = make_field(cfg.field_config(), seed=cfg.seed, frames=frames_np)
+    src = seq.source or "the sequence"
+    lo = np.min([p.min(0) for p in seq.points], 0).astype(np.float64)
+    hi = np.max([p.max(0) for p in seq.points], 0).astype(np.float64)
+    span = float((hi - lo).max())
+    if max(np.abs(lo).max(), np.abs(hi).max()) > 1e6:
+        raise FitError(f"{src}: points reach {max(np.abs(lo).max(), np.abs(hi).max()):.3g} m from the origin; "
+                       "check the recording's depth scale (metres expected) and intrinsics")
+    try:
+        field = make_field(cfg.field_config(), seed=cfg.seed, frames=frames_np)
+    except ValueError as e:  # a layout the data cannot fill: name the data, not only the field
+        raise FitError(f"{src}: {e} (the points span {span:.3g} m; check the recording's depth scale and "
+                       "intrinsics, or --scale)") from None
     fitter = Fitter(field, [kernels.from_numpy(p) for p in frames_np], cfg.objective, lr=cfg.lr)
     nw = fitter.num_windows
 
@@ -207,12 +294,16 @@ def fit(sequence: Sequence, config: FitConfig | None = None, *, out=None, resume
             folder.prepare(resume)
         except RunFolderError as e:
             raise FitError(str(e)) from None
+    digest = sequence_digest(seq)
     if resume:
-        if folder is None or not folder.exists("checkpoint.npz"):
-            raise FitError(f"--resume: no checkpoint at {folder.file('checkpoint.npz') if folder else None}")
-        best_params = _load_checkpoint(folder, cfg, fitter, st, history)
+        if folder is None:
+            raise FitError("resume needs a run folder (out=)")
+        if folder.exists("checkpoint.npz"):
+            best_params = _load_checkpoint(folder, cfg, fitter, st, history, digest)
+        else:  # killed before its first checkpoint: the same fit again from step 0
+            _check_restart(folder, cfg, field, digest)
     if folder is not None:
-        folder.write_config(_config_doc(cfg, rt, seq, units, field))
+        folder.write_config({**_config_doc(cfg, rt, seq, units, field), "sequence_digest": digest})
         if not folder.exists("sequence.npz"):
             folder.write_sequence(seq)
 
@@ -228,7 +319,7 @@ def fit(sequence: Sequence, config: FitConfig | None = None, *, out=None, resume
     def checkpoint():
         if folder is not None:
             st["elapsed"] = time.perf_counter() - t_start
-            _save_checkpoint(folder, cfg, fitter, st, history, best_params)
+            _save_checkpoint(folder, cfg, fitter, st, history, best_params, digest)
 
     order = np.random.default_rng(st["epoch"]).permutation(nw)
     while stop_reason is None:
@@ -317,27 +408,77 @@ def _config_doc(cfg, rt, seq, units, field) -> dict:
             "num_points": seq.num_points, "source": seq.source, "versions": versions}
 
 
-def _save_checkpoint(folder, cfg, fitter, st, history, best_params):
+def sequence_digest(seq: Sequence) -> str:
+    """SHA-256 (hex) of the fitted points and times: what a checkpoint was fitted to."""
+    import hashlib
+    h = hashlib.sha256(np.ascontiguousarray(seq.times, np.float64).tobytes())
+    for p in seq.points:
+        h.update(np.asarray(p.shape, np.int64).tobytes())
+        h.update(np.ascontiguousarray(p, np.float32).tobytes())
+    return h.hexdigest()
+
+
+_RESUME_KEYS = ("seed", "preset", "scale", "max_points", "lr", "lr_schedule", "use_poses", "center")
+
+
+def _check_restart(folder, cfg, field, digest):
+    """--resume without a checkpoint: allowed when the folder's config.json describes this same
+    fit (its configuration and sequence), or when the folder holds no fit yet."""
+    cpath = folder.file("config.json")
+    if not os.path.exists(cpath):
+        left = [n for n in os.listdir(folder.path) if not n.startswith(".tmp-")]
+        if left:
+            raise FitError(f"{folder.path}: --resume: no checkpoint.npz and no config.json; not a run folder")
+        return
+    try:
+        doc = folder.read_config()
+        saved, saved_field = doc["fit"], doc["field"]
+    except (RunFolderError, KeyError, TypeError) as e:
+        raise FitError(f"{cpath}: --resume: not a readable run configuration ({e})") from None
+    if doc.get("sequence_digest") not in (None, digest):
+        raise FitError(f"{cpath}: --resume: the run was fitted to other points than this input gives "
+                       f"(source {doc.get('source')!r}); resume with the same input and options")
+    if saved_field != field.config():
+        raise FitError(f"{cpath}: --resume: the run builds a {saved_field} field, this fit {field.config()}")
+    for k in _RESUME_KEYS:
+        if saved.get(k) != getattr(cfg, k):
+            raise FitError(f"{cpath}: --resume: the run was started with {k}={saved.get(k)!r}, this fit has "
+                           f"{getattr(cfg, k)!r}")
+    if saved.get("objective") != cfg.objective.as_dict():
+        raise FitError(f"{cpath}: --resume: the run was started with another objective configuration")
+    import logging
+    logging.getLogger("taichi_flow").info(f"{folder.path}: no checkpoint yet; the same fit again from step 0")
+
+
+def _save_checkpoint(folder, cfg, fitter, st, history, best_params, digest):
     folder.write_checkpoint({"params": fitter.field.params.to_numpy(), "best_params": best_params,
-                             **fitter.optimizer.state()},
+                             "sequence_digest": np.array(digest), **fitter.optimizer.state()},
                             state=st, history=history, fit_config=cfg.as_dict(), field_config=fitter.field.config())
 
 
-def _load_checkpoint(folder, cfg, fitter, st, history):
+def _load_checkpoint(folder, cfg, fitter, st, history, digest):
     path = folder.file("checkpoint.npz")
     try:
         z = folder.read_checkpoint()
     except RunFolderError as e:
         raise FitError(str(e)) from None
+    if "sequence_digest" in z and str(z["sequence_digest"]) != digest:
+        raise FitError(f"{path}: the checkpoint was fitted to other points than this input gives "
+                       f"(digest {str(z['sequence_digest'])[:12]} vs {digest[:12]}); resume with the same "
+                       "input and options")
     field = fitter.field
     saved_field, saved_cfg = z["field_config"], z["fit_config"]
     if saved_field != field.config():
         raise FitError(f"{path}: the checkpoint holds a {saved_field} field, this fit builds {field.config()}")
-    for k in ("seed", "preset", "scale", "max_points", "lr", "lr_schedule", "use_poses", "center"):
+    for k in _RESUME_KEYS:
         if saved_cfg.get(k) != getattr(cfg, k):
             raise FitError(f"{path}: the checkpoint was made with {k}={saved_cfg.get(k)!r}, this fit has {getattr(cfg, k)!r}")
     if saved_cfg.get("objective") != cfg.objective.as_dict():
         raise FitError(f"{path}: the checkpoint was made with another objective configuration")
+    P = field.params.shape
+    for k in ("params", "best_params", "adam_m", "adam_v"):
+        if z[k].shape != P:
+            raise FitError(f"{path}: member {k} has shape {z[k].shape}, this fit's field has {P} parameters")
     field.load_params(z["params"])
     fitter.optimizer.load_state({k: z[k] for k in ("adam_m", "adam_v", "adam_t")})
     kernels.copy1d(fitter.last_good, field.params)

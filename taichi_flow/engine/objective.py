@@ -60,6 +60,11 @@ class ObjectiveConfig:
 
 
 # ---- point-wise terms over segments: value and gradient, side by side ----------------------
+# Their segment tables: the speed term's (S, 3) i32 rows are SPEED_* (row offset of the segment's
+# flow rows, its point count n, its first item in the launch); the cycle term's (S, 4) rows are
+# CYCLE_* (row offset in the round-trip points, row offset in the start points, n, first item).
+SPEED_ROW, SPEED_N, SPEED_FIRST = 0, 1, 2
+CYCLE_RETURNED, CYCLE_HOME, CYCLE_N, CYCLE_FIRST = 0, 1, 2, 3
 # On the CPU they run serially: a few ns a point, less than the 30-100 µs a parallel loop pays to
 # wake the thread pool (kernels.serial_pointwise).
 
@@ -67,14 +72,14 @@ class ObjectiveConfig:
 @ti.kernel
 def speed_regularizer(flow: ti.types.ndarray(ndim=2), seg: ti.types.ndarray(ndim=2), S: ti.i32, N: ti.i32,
                       v: float, grad: ti.types.ndarray(ndim=2)) -> ti.f64:
-    """sum over segments s (seg (S, 3) i32: row offset, n, first q) of S(F_s) = mean relu(|F| - v)
+    """sum over segments s (seg (S, 3) i32: SPEED_* columns) of S(F_s) = mean relu(|F| - v)
     + 0.5 mean relu(|F| - v)^2 over the segment's (n, 3) flow rows; grad += dS/dF, same rows."""
     total = ti.f64(0.0)
     ti.loop_config(serialize=ti.static(kernels.serial_pointwise()))
     for q in range(N):
-        s, i = kernels.segment_of(q, seg, S, 2)
-        r_ = seg[s, 0] + i
-        n = seg[s, 1]
+        s, i = kernels.segment_of(q, seg, S, SPEED_FIRST)
+        r_ = seg[s, SPEED_ROW] + i
+        n = seg[s, SPEED_N]
         f = ti.Vector([flow[r_, 0], flow[r_, 1], flow[r_, 2]])
         sp = f.norm()
         r = sp - v
@@ -91,16 +96,15 @@ def speed_regularizer(flow: ti.types.ndarray(ndim=2), seg: ti.types.ndarray(ndim
 def sigmoid_cycle(returned: ti.types.ndarray(ndim=2), home: ti.types.ndarray(ndim=2),
                   seg: ti.types.ndarray(ndim=2), S: ti.i32, N: ti.i32, w: float,
                   grad: ti.types.ndarray(ndim=2)) -> ti.f64:
-    """sum over segments s (seg (S, 4) i32: row offset in returned, row offset in home, n, first
-    q) of w * mean sigmoid(|R - P|) over the round-trip points R and start points P; grad =
+    """sum over segments s (seg (S, 4) i32: CYCLE_* columns) of w * mean sigmoid(|R - P|) over the round-trip points R and start points P; grad =
     d/dR in R's rows (written, not added)."""
     total = ti.f64(0.0)
     ti.loop_config(serialize=ti.static(kernels.serial_pointwise()))
     for q in range(N):
-        s, i = kernels.segment_of(q, seg, S, 3)
-        a = seg[s, 0] + i
-        b = seg[s, 1] + i
-        n = seg[s, 2]
+        s, i = kernels.segment_of(q, seg, S, CYCLE_FIRST)
+        a = seg[s, CYCLE_RETURNED] + i
+        b = seg[s, CYCLE_HOME] + i
+        n = seg[s, CYCLE_N]
         e = ti.Vector([returned[a, 0] - home[b, 0], returned[a, 1] - home[b, 1], returned[a, 2] - home[b, 2]])
         sn = e.norm()
         sig = 1.0 / (1.0 + ti.exp(-sn))
@@ -119,9 +123,13 @@ def _sync_clock() -> float:
     return time.perf_counter()
 
 
-def _table(rows, cols) -> "ti.Ndarray":
-    """(len(rows), cols) i32 ndarray of a kernel's segment table (one unused row when empty)."""
-    a = np.array(rows, np.int64).reshape(-1, cols) if rows else np.zeros((1, cols), np.int64)
+def _table(rows, columns) -> "ti.Ndarray":
+    """A kernel's segment table from rows of {column index: value} -> (len(rows), len(columns))
+    i32 ndarray (one unused row when empty); ``columns`` names the table's columns in order."""
+    a = np.zeros((max(len(rows), 1), len(columns)), np.int64)
+    for r, row in enumerate(rows):
+        for c, v in row.items():
+            a[r, c] = v
     return kernels.from_numpy(a.astype(np.int32), dtype=ti.i32)
 
 
@@ -192,7 +200,8 @@ class Objective:
         plan = {"NA": o, "A_seg": [(fo[t], oA[(t, d)], n_[t], self._tf(t), float(d)) for t, d in base],
                 "A_pairs": self.chamfer.table([(oA[(t, d)], n_[t], t + d, 2.0 if (t, d) in roll else 1.0,
                                                 1.0 if (t, d) in roll else 0.0) for t, d in base]),
-                "A_speed": _table([(oA[(t, d)], n_[t], oA[(t, d)]) for t, d in base], 3), "A_S": len(base)}
+                "A_speed": _table([{SPEED_ROW: oA[(t, d)], SPEED_N: n_[t], SPEED_FIRST: oA[(t, d)]}
+                                   for t, d in base], (SPEED_ROW, SPEED_N, SPEED_FIRST)), "A_S": len(base)}
         oR, o = {}, 0
         for t, d in roll:
             oR[(t, d)] = o
@@ -214,7 +223,8 @@ class Objective:
         plan["C_seg"] = [(oA[(t, +1)], oC[t], n_[t], self._tf(t + 1), -1.0) for t in cyc]
         # hints: X1 = P_t + f lies near its nearest point of P_{t+1} (the k = 1 Chamfer's search)
         plan["C_like"] = [(fo[t + 1], n_[t + 1]) for t in cyc]
-        plan["C_tab"] = _table([(oC[t], fo[t], n_[t], oC[t]) for t in cyc], 4)
+        plan["C_tab"] = _table([{CYCLE_RETURNED: oC[t], CYCLE_HOME: fo[t], CYCLE_N: n_[t], CYCLE_FIRST: oC[t]}
+                                for t in cyc], (CYCLE_RETURNED, CYCLE_HOME, CYCLE_N, CYCLE_FIRST))
         plan["C_S"] = len(cyc)
         self._plans[a] = plan
         return plan

@@ -13,6 +13,12 @@ core, and 2.11 ms with the workers pinned; benchmarks/thread_pool.py). So on the
 pool's workers, found by the CPU time they take in a short calibration loop, are pinned one
 per core (``pin_threads``; env TAICHI_FLOW_PIN=0 turns it off). ``info()["pinned"]`` says
 whether it happened.
+
+Compilation: on the CPU, Taichi's advanced IR optimisation passes are off by default
+(``optimize``; env TAICHI_FLOW_OPTIMIZE=1 turns them on). With them, a first grid step on an
+empty offline cache compiled for 197 s and a first MLP step for 60 s; without, 28 s and 19 s,
+and the steps that follow ran at the same speed within the machine's noise (BENCHMARKS.md,
+"Test suite and first-run cost"). On CUDA, where this was not measured, Taichi's default stays.
 """
 from __future__ import annotations
 
@@ -21,14 +27,18 @@ import os
 
 import taichi as ti
 
+from . import frontend
+
 log = logging.getLogger("taichi_flow")
 
 _state: dict | None = None
 
 
 def init(arch: str = "auto", fp: int = 32, *, threads: int | None = None, debug: bool = False,
-         pin_threads: bool | None = None) -> dict:
-    """Initialise Taichi. Returns ``info()``: ``{"arch": "cpu"|"cuda", "fp": 32|64, ...}``."""
+         pin_threads: bool | None = None, optimize: bool | None = None) -> dict:
+    """Initialise Taichi. Returns ``info()``: ``{"arch": "cpu"|"cuda", "fp": 32|64, ...}``.
+    ``optimize``: Taichi's advanced IR optimisation (default: env TAICHI_FLOW_OPTIMIZE, else off
+    on the CPU and on on CUDA; see the module docstring)."""
     global _state
     if arch not in ("auto", "cpu", "cuda"):
         raise ValueError(f"arch must be 'auto', 'cpu' or 'cuda', not {arch!r}")
@@ -36,7 +46,9 @@ def init(arch: str = "auto", fp: int = 32, *, threads: int | None = None, debug:
         raise ValueError(f"fp must be 32 or 64, not {fp!r}")
     if pin_threads is None:
         pin_threads = os.environ.get("TAICHI_FLOW_PIN", "1") != "0"
-    want = (arch, fp, threads, debug, bool(pin_threads))
+    if optimize is None and os.environ.get("TAICHI_FLOW_OPTIMIZE", "") in ("0", "1"):
+        optimize = os.environ["TAICHI_FLOW_OPTIMIZE"] == "1"
+    want = (arch, fp, threads, debug, bool(pin_threads), optimize)
     if _state is not None and _state["request"][1:] == want[1:] and arch in ("auto", _state["arch"]):
         return info()  # the same settings on the same arch ("auto" takes whatever runs)
     if _state is not None:
@@ -48,11 +60,12 @@ def init(arch: str = "auto", fp: int = 32, *, threads: int | None = None, debug:
         threads = int(os.environ.get("TAICHI_FLOW_THREADS", "0")) or None
     if threads:
         kw["cpu_max_num_threads"] = threads
+    frontend.install()  # source-position messages formatted once (frontend.py)
     before = _thread_ids()
     if arch == "cpu" or (arch == "auto" and not _cuda_driver_present()):
-        ti.init(arch=ti.cpu, **kw)
-    else:
-        ti.init(arch=ti.cuda, **kw)  # falls back to the CPU when there is no CUDA device
+        ti.init(arch=ti.cpu, advanced_optimization=bool(optimize), **kw)
+    else:  # falls back to the CPU when there is no CUDA device
+        ti.init(arch=ti.cuda, advanced_optimization=True if optimize is None else bool(optimize), **kw)
     used = "cuda" if ti.lang.impl.current_cfg().arch == ti.cuda else "cpu"
     if arch == "cuda" and used != "cuda":
         log.warning("CUDA was asked for but is not available: running on the CPU")
@@ -62,7 +75,8 @@ def init(arch: str = "auto", fp: int = 32, *, threads: int | None = None, debug:
     pinned = False
     if used == "cpu" and pin_threads:
         pinned = _pin_workers(_thread_ids() - before, n_workers)
-    _state = {"request": want, "arch": used, "fp": fp, "cpu_threads": n_workers, "pinned": pinned}
+    _state = {"request": want, "arch": used, "fp": fp, "cpu_threads": n_workers, "pinned": pinned,
+              "optimized": bool(ti.lang.impl.current_cfg().advanced_optimization)}
     return info()
 
 
@@ -145,7 +159,7 @@ def info() -> dict:
     if _state is None:
         raise RuntimeError("taichi_flow.runtime.init() has not been called")
     return {"arch": _state["arch"], "fp": _state["fp"], "cpu_threads": _state["cpu_threads"],
-            "pinned": _state["pinned"], "taichi": ".".join(map(str, ti.__version__))}
+            "pinned": _state["pinned"], "optimized": _state["optimized"], "taichi": ".".join(map(str, ti.__version__))}
 
 
 def real():
