@@ -24,7 +24,7 @@ demo: $(STAMP)
 	$(BIN)/taichi-flow demo --out runs/demo --overwrite
 
 test: $(STAMP)
-	$(BIN)/python -m pytest -q tests
+	$(BIN)/python -m pytest -q -n 2 --dist loadgroup --durations=15 tests
 
 clean:
 	rm -rf $(VENV) runs

@@ -297,7 +297,8 @@ def cmd_view(a):
 
 def cmd_demo(a):
     from taichi_flow.demo import run_demo
-    run_demo(out=a.out, seconds=a.seconds, arch=a.arch, frames=a.frames, quiet=a.quiet, overwrite=a.overwrite)
+    run_demo(out=a.out, seconds=a.seconds, arch=a.arch, frames=a.frames, quiet=a.quiet, overwrite=a.overwrite,
+             max_steps=a.max_steps)
 
 
 def cmd_info(a):
@@ -497,6 +498,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", default="runs/demo", help="run folder (default runs/demo)")
     s.add_argument("--seconds", type=float, default=150.0, help="fit budget in seconds (default 150)")
     s.add_argument("--frames", type=int, default=10, help="frames to render (default 10)")
+    s.add_argument("--max-steps", type=int, default=None, help="also stop the fit after this many steps")
     s.add_argument("--arch", choices=("auto", "cpu", "cuda"), default="auto",
                    help="Taichi backend (default auto: CUDA when available, else the CPU)")
     s.add_argument("--overwrite", action="store_true", help="replace an existing demo run folder")

@@ -18,7 +18,7 @@ DEMO_POINTS = 2000  # points per frame for the CPU budget
 
 
 def run_demo(out: str = "runs/demo", seconds: float = 150.0, arch: str = "auto", frames: int = 10,
-             quiet: bool = False, overwrite: bool = False) -> dict:
+             quiet: bool = False, overwrite: bool = False, max_steps: int | None = None) -> dict:
     import capture
     from capture import synthetic
     from taichi_flow.run import load_run
@@ -53,7 +53,8 @@ def run_demo(out: str = "runs/demo", seconds: float = 150.0, arch: str = "auto",
     seq = rec.to_sequence()
     say(f"      {seq}")
     rt = runtime.init(arch)
-    cfg = FitConfig(preset="tabletop", max_seconds=seconds, max_points=DEMO_POINTS, arch=arch, progress=not quiet)
+    cfg = FitConfig(preset="tabletop", max_seconds=seconds, max_steps=max_steps, max_points=DEMO_POINTS, arch=arch,
+                    progress=not quiet)
     say(f"[2/4] fitting on {rt['arch']} for at most {seconds:.0f} s ({DEMO_POINTS} points per frame)")
     res = fit(seq, cfg, out=out)
     _mark(out, rec_path)

@@ -17,13 +17,18 @@ def _precision(item) -> int:
     return 2 if "ti64" in names else 1 if "ti32" in names else 0
 
 
+@pytest.hookimpl(tryfirst=True)
 def pytest_collection_modifyitems(session, config, items):
-    """Within each test file, the float32 tests first and the float64 tests after (stable order
-    otherwise), so that a file re-initialises Taichi at most once instead of back and forth."""
-    order = {}
-    for it in items:
-        order.setdefault(it.module.__name__ if it.module else "", len(order))
-    items.sort(key=lambda it: (order[it.module.__name__ if it.module else ""], _precision(it)))
+    """Taichi recompiles every kernel after a re-initialisation (float32 <-> float64), so the
+    float64 tests (the gradient checks) run after all the others, in one block: one switch for
+    the whole session. Under pytest-xdist (``make test`` runs ``-n 2 --dist loadgroup``) the
+    float64 tests are one group on one worker and each other file a group of its own, so that a
+    worker keeps one precision and a file's module fixtures are built once."""
+    items.sort(key=lambda it: _precision(it) == 2)
+    if config.pluginmanager.hasplugin("xdist"):
+        for it in items:
+            group = "float64" if _precision(it) == 2 else it.nodeid.split("::")[0]
+            it.add_marker(pytest.mark.xdist_group(group))
 
 
 @pytest.fixture

@@ -165,12 +165,13 @@ def _entry(out, name):
 
 @pytest.mark.slow
 def test_local_batch_killed_worker_resumes(recordings, tmp_path):
-    """Kill a real worker process mid-fit: the batch records it and goes on; a rerun with
-    --retry-failed resumes it from its checkpoint and does not redo the finished run."""
+    """Kill a real worker process mid-fit: the batch records it; a rerun with --retry-failed
+    resumes it from its checkpoint (that a rerun leaves finished runs alone is checked in
+    test_local_batch_two_workers_one_broken; one recording here keeps the processes few)."""
     paths, _ = recordings
     out = str(tmp_path / "batch")
     fit = ["--field", "grid", "--max-steps", "100", "--no-rrd", "--no-results"]
-    argv = ["-q", "batch", paths[1], paths[2], "--out", out, "--workers", "1", *THREADS, *fit]
+    argv = ["-q", "batch", paths[2], "--out", out, "--workers", "1", *THREADS, *fit]
     rc = []
     t = threading.Thread(target=lambda: rc.append(main(argv)))
     t.start()
@@ -185,16 +186,11 @@ def test_local_batch_killed_worker_resumes(recordings, tmp_path):
     assert e["state"] == "failed" and "killed by SIGKILL" in e["error"]
     step = B.checkpoint_step(os.path.join(out, "rec2"))
     assert 0 < step < 100
-    done = _entry(out, "rec1")
-    assert done["state"] == "done" and done["steps"] == 100
-    mtime = os.path.getmtime(os.path.join(out, "rec1", "field.npz"))
     assert main(argv[:-len(fit)] + ["--retry-failed", *fit]) == 0
     e = _entry(out, "rec2")
     assert e["state"] == "done" and e["resumed_from_step"] == step and e["steps"] == 100 and e["attempts"] == 2
     hist = json.load(open(os.path.join(out, "rec2", "history.json")))
     assert len(hist["step_cost"]) == 100  # the steps before the kill are kept, not redone
-    assert _entry(out, "rec1")["attempts"] == 1
-    assert os.path.getmtime(os.path.join(out, "rec1", "field.npz")) == mtime
 
 
 # ---- slow: a real local Ray cluster ----------------------------------------------------------

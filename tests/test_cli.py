@@ -93,8 +93,8 @@ def test_track_from_frame_out_of_range(fitted):
 
 
 def test_demo_end_to_end(tmp_path):
-    """The README's main command, with a small budget: its run folder and printed metrics."""
-    r = cli("demo", "--out", tmp_path / "demo", "--seconds", 40, "--frames", 6, cwd=tmp_path, timeout=900)
+    """The README's main command, with a small step budget: its run folder and printed metrics."""
+    r = cli("demo", "--out", tmp_path / "demo", "--max-steps", 20, "--frames", 6, cwd=tmp_path, timeout=900)
     assert r.returncode == 0, r.stderr[-3000:]
     out = tmp_path / "demo"
     for name in ("flow.npz", "tracks.npz", "metrics.json", "recording.rrd", "field.npz", "demo_summary.json"):
