@@ -150,8 +150,14 @@ def test_recording_in_the_real_viewer(truth_run):
             assert dist_color < 0.6 and dist_color < dist_turbo - 0.3, (frame, dist_color, dist_turbo)
 
             # Colour view: the colour image, scaled to fit.
-            shot = viewer.screenshot(views["colour"].view_id)
-            r0, r1, c0, c1 = image_region(shot)
+            # The software renderer may hand back a frame taken mid-layout (seen once on a fresh
+            # clone: a region 411 x 246 for a 4:3 image): up to 5 screenshots, until the image's
+            # region has the image's aspect; the assertions below are unchanged.
+            for _attempt in range(5):
+                shot = viewer.screenshot(views["colour"].view_id)
+                r0, r1, c0, c1 = image_region(shot)
+                if abs((c1 - c0) / (r1 - r0) - color.shape[1] / color.shape[0]) < 0.05:
+                    break
             crop = cv2.resize(shot[r0:r1, c0:c1], (color.shape[1], color.shape[0]), interpolation=cv2.INTER_AREA)
             err = np.abs(crop.astype(int) - color.astype(int)).mean()
             corr = np.corrcoef(crop.mean(-1).ravel(), color.mean(-1).ravel())[0, 1]
