@@ -52,3 +52,16 @@ def atomic_write_text(path: str, text: str) -> None:
         with open(tmp, "w") as f:
             f.write(text)
     atomic_write(path, write)
+
+
+def atomic_write_png(path: str, rgb: np.ndarray) -> None:
+    """An (H, W, 3) uint8 RGB image as a PNG, atomically (``atomic_write``)."""
+    import cv2
+    ok, buf = cv2.imencode(".png", cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2BGR))
+    if not ok:
+        raise ValueError(f"{path}: could not encode the image as PNG")
+
+    def write(tmp):
+        with open(tmp, "wb") as f:
+            f.write(buf.tobytes())
+    atomic_write(path, write, suffix=".png")

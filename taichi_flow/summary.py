@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from capture.files import atomic_write
+from capture.files import atomic_write_png
 
 MIN_SPEED = 0.005  # m/frame: "moving" (the viewer draws arrows for these points only)
 
@@ -168,16 +168,8 @@ def cost_image(history, width: int = 640, height: int = 360) -> np.ndarray | Non
 def write_cost_png(path: str, history) -> str | None:
     """Write ``cost_image(history)`` to ``path`` (PNG, atomically); returns the path, or None when
     the history holds no costs."""
-    import cv2
-
     img = cost_image(history)
     if img is None:
         return None
-    ok, buf = cv2.imencode(".png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
-    if not ok:
-        raise ValueError(f"{path}: could not encode the cost curve as PNG")
-    def write(tmp):
-        with open(tmp, "wb") as f:
-            f.write(buf.tobytes())
-    atomic_write(path, write, suffix=".png")
+    atomic_write_png(path, img)
     return path

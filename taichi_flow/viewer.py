@@ -158,9 +158,7 @@ def save_screenshot(path_rrd, out_png, *, frame: int | None = None, size: str = 
     the whole window to ``out_png`` (atomically). ``settle`` extra screenshots are taken first
     so that the software renderer has drawn everything. Returns {"frame", "views": [(name,
     [report summaries])]}."""
-    import cv2
-
-    from capture.files import atomic_write
+    from capture.files import atomic_write_png
 
     out_png = os.fspath(out_png)
     with HeadlessViewer(size=size) as v:
@@ -174,12 +172,5 @@ def save_screenshot(path_rrd, out_png, *, frame: int | None = None, size: str = 
             v.screenshot()
         img = v.screenshot()
         st = v.state()
-    ok, buf = cv2.imencode(".png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
-    if not ok:
-        raise RuntimeError(f"{out_png}: could not encode the screenshot")
-
-    def write(tmp):
-        with open(tmp, "wb") as fh:
-            fh.write(buf.tobytes())
-    atomic_write(out_png, write, suffix=".png")
+    atomic_write_png(out_png, img)
     return {"frame": f, "views": [(x.name, [r.summary for r in x.reports]) for x in st.views if x.visible]}
