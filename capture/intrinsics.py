@@ -24,11 +24,11 @@ class Intrinsics:
     height: int  # image height H, pixels (rows)
 
     def __post_init__(self):
-        K = validate_K(self.K, "intrinsics")
-        object.__setattr__(self, "K", K)
         w, h = self.width, self.height
         if not _is_pos_int(w) or not _is_pos_int(h):
             raise IntrinsicsError(f"intrinsics: width and height must be positive integers, got {w!r} x {h!r}")
+        K = validate_K(self.K, "intrinsics", (w, h))
+        object.__setattr__(self, "K", K)
         object.__setattr__(self, "width", int(w))
         object.__setattr__(self, "height", int(h))
 
@@ -107,8 +107,18 @@ def _is_pos_int(v) -> bool:
     return False
 
 
-def validate_K(K, what) -> np.ndarray:
-    """K as a (3, 3) float64 array; IntrinsicsError naming ``what`` when it is not a pinhole K."""
+# Plausible cameras: a field of view between 0.5 and 179 degrees across the image (fx between
+# 0.0044 W and 115 W) and the principal point within one image size of the image.
+_MIN_FOCAL, _MAX_FOCAL = 1.0 / (2.0 * np.tan(np.radians(179.0) / 2)), 1.0 / (2.0 * np.tan(np.radians(0.5) / 2))
+
+
+def validate_K(K, what, size=None) -> np.ndarray:
+    """K as a (3, 3) float64 array; IntrinsicsError naming ``what`` when it is not a pinhole K.
+
+    size: (width, height) in pixels, when known: then the focal lengths must give a field of view
+    between 0.5 and 179 degrees and the principal point must lie within one image size of the
+    image (a K in other units, or a typo such as fx = 1e300, is named here rather than found later
+    as points at absurd distances)."""
     try:
         K = np.array(K, dtype=np.float64)
     except (TypeError, ValueError):
@@ -123,6 +133,15 @@ def validate_K(K, what) -> np.ndarray:
         raise IntrinsicsError(
             f"{what}: not a pinhole matrix (expected a last row 0 0 1 and K[1,0] = 0); "
             f"if it came from a JSON, note that Open3D's intrinsic_matrix is column-major: {K.tolist()}")
+    if size is not None:
+        w, h = float(size[0]), float(size[1])
+        fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+        if not (_MIN_FOCAL * w <= fx <= _MAX_FOCAL * w and _MIN_FOCAL * h <= fy <= _MAX_FOCAL * h):
+            raise IntrinsicsError(f"{what}: focal lengths fx={fx:g}, fy={fy:g} pixels are implausible for a "
+                                  f"{w:g}x{h:g} image (field of view outside 0.5-179 degrees); are they in pixels?")
+        if not (-w <= cx <= 2 * w and -h <= cy <= 2 * h):
+            raise IntrinsicsError(f"{what}: principal point cx={cx:g}, cy={cy:g} lies far outside the "
+                                  f"{w:g}x{h:g} image")
     K.setflags(write=False)
     return K
 
@@ -152,7 +171,7 @@ def load_intrinsics(path) -> Intrinsics:
                               f"{d['width']!r} x {d['height']!r}")
     # Column-major: the nine numbers are K's columns one after another.
     K = np.array(m, dtype=np.float64).reshape(3, 3).T
-    return Intrinsics(validate_K(K, path), int(d["width"]), int(d["height"]))
+    return Intrinsics(validate_K(K, path, (d["width"], d["height"])), int(d["width"]), int(d["height"]))
 
 
 def resolve_intrinsics(value, height: int, width: int, what) -> Intrinsics:
@@ -161,7 +180,7 @@ def resolve_intrinsics(value, height: int, width: int, what) -> Intrinsics:
         return value
     if isinstance(value, (str, os.PathLike)):
         return load_intrinsics(value)
-    return Intrinsics(validate_K(value, what), width, height)
+    return Intrinsics(validate_K(value, what, (width, height)), width, height)
 
 
 TUM_DEFAULT = Intrinsics(np.array([[525.0, 0.0, 319.5], [0.0, 525.0, 239.5], [0.0, 0.0, 1.0]]), 640, 480)

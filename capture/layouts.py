@@ -31,6 +31,7 @@ from .recording import (DEFAULT_POINTS_FPS, DEFAULT_RGBD_FPS, Frame, Recording, 
 
 COLOR_EXT = (".png", ".jpg", ".jpeg")
 POINT_EXT = (".ply", ".pcd", ".npy", ".npz")
+MAX_COORDINATE_M = 1e5  # 100 km: beyond, float32 keeps less than a centimetre (other units, or a bad file)
 TUM_MAX_DT = 0.02  # seconds: TUM's associate.py default for pairing colour with depth
 
 
@@ -300,6 +301,12 @@ class TUMRecording(Recording):
         self.depth_files = [d_files[i] for i in pairs[:, 0]]
         self.color_files = [c_files[j] for j in pairs[:, 1]]
         self.depth_times_abs = t_d[pairs[:, 0]]
+        tie = np.nonzero(np.diff(self.depth_times_abs) <= 0)[0]
+        if len(tie):
+            k = int(tie[0])
+            raise LayoutError(f"{os.path.join(path, 'depth.txt')}: {os.path.basename(self.depth_files[k])} and "
+                              f"{os.path.basename(self.depth_files[k + 1])} share the timestamp "
+                              f"{self.depth_times_abs[k]:.6f}; every depth frame needs its own time")
         self.color_times_abs = t_c[pairs[:, 1]]
         n = len(pairs)
         scale = _depth_scale(depth_scale, 5000.0, path)
@@ -367,9 +374,16 @@ def read_point_file(path: str):
     pts = np.asarray(pts)
     if pts.ndim != 2 or pts.shape[1] != 3 or not np.issubdtype(pts.dtype, np.number):
         raise FrameError(f"{path}: points must be a numeric (N, 3) array, got {pts.dtype} {pts.shape}")
+    if not np.issubdtype(pts.dtype, np.floating):
+        raise FrameError(f"{path}: points are {pts.dtype} integers; point-cloud frames are float metres "
+                         f"(integer millimetres? divide by 1000 and save as float32)")
     if not np.all(np.isfinite(pts)):
         bad = int(np.sum(~np.all(np.isfinite(pts), axis=1)))
         raise FrameError(f"{path}: {bad} point(s) have NaN or infinite coordinates")
+    far = float(np.abs(pts).max()) if len(pts) else 0.0
+    if far > MAX_COORDINATE_M:
+        raise FrameError(f"{path}: coordinates reach {far:.3g} m (more than {MAX_COORDINATE_M:g} m); point-cloud "
+                         f"frames are metres (millimetres? divide by 1000)")
     if colors is not None:
         colors = np.asarray(colors)
         if colors.shape != pts.shape:
@@ -557,8 +571,13 @@ def detect(path) -> str:
         return "rosbag"  # a ROS 2 bag folder
     if _is_av2_log(path) or _single_av2_log(path, entries):
         return "av2"
-    if os.path.isfile(os.path.join(path, "rgb.txt")) and os.path.isfile(os.path.join(path, "depth.txt")):
+    tum = [n for n in ("rgb.txt", "depth.txt") if os.path.isfile(os.path.join(path, n))]
+    if len(tum) == 2:
         return "tum"
+    if tum:
+        missing = "depth.txt" if tum == ["rgb.txt"] else "rgb.txt"
+        raise LayoutError(f"{os.path.join(path, missing)}: missing; a TUM RGB-D folder needs both rgb.txt and "
+                          f"depth.txt (found only {tum[0]})")
     if os.path.isdir(os.path.join(path, "depth")):
         return "open3d"
     if list_files(path, POINT_EXT):

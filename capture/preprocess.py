@@ -7,7 +7,7 @@ Per frame, in this order (each step is optional except the first two for RGB-D):
 3. ``workspace``: keep points inside a (min xyz, max xyz) box, camera metres;
 4. ``voxel_size``: one REAL point per voxel, the one nearest the voxel's centroid, so that it
    keeps its true colour and a source pixel whose depth back-projects to it exactly;
-5. ``remove_plane``: drop the inliers of the dominant plane (Open3D RANSAC, seeded);
+5. ``remove_plane``: drop the inliers of the dominant plane (seeded NumPy RANSAC, deterministic);
 6. ``remove_outliers``: Open3D statistical outlier removal;
 7. ``max_points``: a seeded random subset (deterministic for a seed and frame).
 Voxel down-sampling comes before the plane and outlier steps because those scale with the point
@@ -68,25 +68,45 @@ def cap_indices(n: int, max_points: int | None, seed: int, frame_index: int) -> 
 
 
 PLANE_SAMPLE = 20000  # RANSAC runs on at most this many points: the plane is found as well, 10x faster
+PLANE_SCORE = 4000  # and scores its candidate planes on at most this many of them
 
 
 def plane_inlier_mask(points: np.ndarray, distance: float, seed: int, iterations: int = 1000) -> np.ndarray:
     """(N,) bool: points within ``distance`` metres of the dominant plane.
 
-    The plane comes from Open3D's RANSAC (``segment_plane``, seeded) on a seeded random subset of
-    at most PLANE_SAMPLE points; inliers are then every point within ``distance`` of that plane.
+    RANSAC in NumPy, seeded: ``iterations`` planes through 3 random points of a seeded subset of at
+    most PLANE_SAMPLE points, each scored by its inlier count on at most PLANE_SCORE of them (the
+    first best wins ties), then refined by least squares on its inliers in the subset; inliers are
+    every point within ``distance`` of the refined plane. The same points and seed always give the
+    same mask: Open3D's ``segment_plane`` runs its iterations on parallel threads and, seeded or
+    not, returned a different plane from run to run, which changed the fitted points and so made
+    ``--resume`` refuse a killed fit (the input's digest differed).
     """
-    import open3d as o3d
     n = len(points)
     if n < 3:
         return np.zeros(n, dtype=bool)
     p = points.astype(np.float64)
-    sub = p if n <= PLANE_SAMPLE else p[np.sort(np.random.default_rng(int(seed)).choice(n, PLANE_SAMPLE, replace=False))]
-    o3d.utility.random.seed(int(seed))
-    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(sub))
-    (a, b, c, d), _ = pc.segment_plane(distance_threshold=float(distance), ransac_n=3,
-                                       num_iterations=int(iterations))
-    return np.abs(p @ np.array([a, b, c]) + d) <= distance * np.sqrt(a * a + b * b + c * c)
+    rng = np.random.default_rng(int(seed))
+    sub = p if n <= PLANE_SAMPLE else p[np.sort(rng.choice(n, PLANE_SAMPLE, replace=False))]
+    score = sub if len(sub) <= PLANE_SCORE else sub[np.sort(rng.choice(len(sub), PLANE_SCORE, replace=False))]
+    tri = sub[rng.integers(0, len(sub), size=(int(iterations), 3))]  # (I, 3 points, 3)
+    nrm = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    length = np.linalg.norm(nrm, axis=1)
+    ok = length > 1e-12
+    if not ok.any():
+        return np.zeros(n, dtype=bool)
+    nrm, base = nrm[ok] / length[ok, None], tri[ok, 0]
+    off = -np.einsum("ij,ij->i", nrm, base)
+    counts = np.concatenate([(np.abs(score @ nrm[k:k + 128].T + off[k:k + 128]) <= distance).sum(0)
+                             for k in range(0, len(nrm), 128)])
+    best = int(np.argmax(counts))
+    normal, d = nrm[best], off[best]
+    inl = sub[np.abs(sub @ normal + d) <= distance]
+    if len(inl) >= 3:  # least squares: the normal is the inliers' direction of least spread
+        c = inl.mean(0)
+        normal = np.linalg.svd(inl - c, full_matrices=False)[2][-1]
+        d = -float(normal @ c)
+    return np.abs(p @ normal + d) <= distance
 
 
 def outlier_keep_mask(points: np.ndarray, neighbors: int, std_ratio: float) -> np.ndarray:

@@ -341,9 +341,9 @@ def camera_info(msg, where):
     d = getattr(msg, "d", None)
     if d is None:
         d = getattr(msg, "D", [])
-    K = validate_K(np.asarray(k, dtype=np.float64).reshape(3, 3), where)
     if int(msg.width) <= 0 or int(msg.height) <= 0:
         raise IntrinsicsError(f"{where}: CameraInfo has image size {msg.width}x{msg.height}")
+    K = validate_K(np.asarray(k, dtype=np.float64).reshape(3, 3), where, (int(msg.width), int(msg.height)))
     return (Intrinsics(K, int(msg.width), int(msg.height)),
             {"model": str(msg.distortion_model), "coefficients": [float(v) for v in np.asarray(d).ravel()]})
 

@@ -43,11 +43,13 @@ import numpy as np
 __all__ = ["OBJECTS", "render", "camera"]
 
 OBJECTS = ("box", "ball", "cloth", "rod")
+# Stress movers, never in the default selection (benchmarks/quality_suite.py renders them):
+STRESS_OBJECTS = ("pebble", "sheet")
 
 # Object ids are fixed by name so that labels mean the same thing whatever is selected.
-_IDS = {"table": 0, "mug": 1, "book": 2, "box": 3, "ball": 4, "cloth": 5, "rod": 6}
+_IDS = {"table": 0, "mug": 1, "book": 2, "box": 3, "ball": 4, "cloth": 5, "rod": 6, "pebble": 7, "sheet": 8}
 _STATIC = ("table", "mug", "book")
-_DEFORMABLE = ("cloth", "rod")
+_DEFORMABLE = ("cloth", "rod", "sheet")
 
 # Camera placement (world metres) and field of view (fx = fy = 0.8203 * width, as 525 / 640).
 _CAM_TARGET = np.array([0.0, 0.12, 0.0])
@@ -291,8 +293,42 @@ def _make_rod():
                    check=0.02)
 
 
+def _make_pebble():
+    # A small fast object: a 2 cm sphere (radius 1 cm) translating round a circle of radius
+    # 0.12 m at 0.5 m/s = 3.3 cm/frame at 15 fps (more than the 4 cm / 2 truncation margin).
+    v, t = _sphere_mesh(0.010, n_lat=10, n_lon=20)
+    w = 0.5 / 0.12
+    return _Object("pebble", v, t, (0.90, 0.15, 0.60),
+                   _rigid(lambda s: np.eye(3),
+                          lambda s: np.array([0.05 + 0.12 * math.cos(w * s),
+                                              -0.05 + 0.12 * math.sin(w * s), 0.010])),
+                   check=0.008)
+
+
+def _make_sheet():
+    # A garment-like sheet (0.30 m square, 1.5 cm grid) flung up by one edge: the (+x) edge rises
+    # to 0.30 m and back with a 0.6 s period while folding over (peak >= 10 cm/frame at 15 fps).
+    n, size, center = 20, 0.30, np.array([-0.05, 0.05, 0.006])
+    s = np.linspace(-size / 2, size / 2, n + 1)
+    x, y = np.meshgrid(s, s, indexing="ij")
+    rest = np.stack([x, y, np.zeros_like(x)], -1).reshape(-1, 3)
+    u = (rest[:, 0] + size / 2) / size  # 0 at the fixed edge, 1 at the lifted one
+    weight = u ** 2
+    w = 2 * math.pi / 0.6
+
+    def motion(rest_, t):
+        h = 0.30 * (0.5 - 0.5 * math.cos(w * t))
+        out = rest_ + center
+        out[:, 2] += h * weight
+        out[:, 0] -= 0.5 * h * weight  # folds back over itself rather than stretching
+        return out
+
+    return _Object("sheet", rest, _grid(n, n), (0.25, 0.45, 0.80), motion, check=0.04)
+
+
 _MAKERS = {"table": _make_table, "mug": _make_mug, "book": _make_book, "box": _make_box,
-           "ball": _make_ball, "cloth": _make_cloth, "rod": _make_rod}
+           "ball": _make_ball, "cloth": _make_cloth, "rod": _make_rod, "pebble": _make_pebble,
+           "sheet": _make_sheet}
 
 
 def _texture(obj, X):
@@ -549,8 +585,8 @@ def _check_options(frames, fps, width, height, noise, objects, queries):
         objects = tuple(s.strip() for s in objects.split(",") if s.strip())
     objects = tuple(objects)
     for o in objects:
-        if o not in OBJECTS:
-            raise ValueError(f"synthetic.render: unknown object {o!r}; choose from {OBJECTS}")
+        if o not in OBJECTS + STRESS_OBJECTS:
+            raise ValueError(f"synthetic.render: unknown object {o!r}; choose from {OBJECTS + STRESS_OBJECTS}")
     if len(set(objects)) != len(objects):
         raise ValueError(f"synthetic.render: objects listed twice in {objects}")
     return objects
@@ -579,23 +615,46 @@ def _write_json(path, obj):
         json.dump(obj, f, indent=2)
 
 
+def _hole_mask(height, width, fraction, rng):
+    """(H, W) bool: random discs (radius 2-8 % of the width) covering about ``fraction`` of the
+    image, as a depth camera loses whole patches (dark or shiny surfaces, IR interference)."""
+    mask = np.zeros((height, width), bool)
+    rr, cc = np.mgrid[0:height, 0:width]
+    for _ in range(1000):
+        if mask.mean() >= fraction:
+            break
+        r = rng.uniform(0.02, 0.08) * width
+        y, x = rng.uniform(0, height), rng.uniform(0, width)
+        mask |= (rr - y) ** 2 + (cc - x) ** 2 <= r * r
+    return mask
+
+
 def render(out, *, frames=30, fps=15.0, width=640, height=480, seed=0, noise=1.0,
-           objects=OBJECTS, overwrite=False, progress=False, queries=256) -> str:
+           objects=OBJECTS, overwrite=False, progress=False, queries=256, holes=0.0,
+           pan=0.0) -> str:
     """Render a synthetic tabletop RGB-D recording with exact GT into folder `out`.
 
     frames: number of frames T (>= 2); fps: frames per second (motions are in m/s, so per-frame
     motion is speed / fps); width, height: image size in pixels; seed: noise, missing pixels and
     track sampling; noise: scale of depth noise, missing pixels and colour noise (0 = clean);
-    objects: movers from ``OBJECTS`` (the table, mug and book are always there); queries: Q
+    objects: movers from ``OBJECTS`` or ``STRESS_OBJECTS`` (the table, mug and book are always
+    there); holes: fraction of each frame's pixels lost in random discs (0 = none); pan: the
+    camera's speed in m/s along the world -x axis (the whole scene moves +x in its view, and
+    the ground truth flow is in the camera frame, so "static" objects then move); queries: Q
     track query points sampled at frame 0. The recording is written to a temporary folder
     beside `out` and renamed into place; an existing non-empty `out` raises FileExistsError
     unless overwrite=True. Returns the absolute path of `out`.
     """
     objects = _check_options(frames, fps, width, height, noise, objects, queries)
+    for name, val in (("holes", holes), ("pan", pan)):
+        if not isinstance(val, (int, float, np.number)) or not math.isfinite(val):
+            raise ValueError(f"synthetic.render: {name} must be a finite number, got {val!r}")
+    if not 0 <= holes < 1:
+        raise ValueError(f"synthetic.render: holes must be a fraction in [0, 1), got {holes!r}")
     out, parent = _prepare_out(out, overwrite)
     import cv2
 
-    names = list(_STATIC) + [o for o in OBJECTS if o in objects]
+    names = list(_STATIC) + [o for o in OBJECTS + STRESS_OBJECTS if o in objects]
     objs = [_MAKERS[n]() for n in names]
     cam = camera(width, height)
     K = cam[0]
@@ -612,15 +671,21 @@ def render(out, *, frames=30, fps=15.0, width=640, height=480, seed=0, noise=1.0
         if progress:
             from tqdm import tqdm
             it = tqdm(it, desc="render", unit="frame")
+        shift = lambda t: np.array([pan * t, 0.0, 0.0])  # the camera pan, seen as the scene moving
         verts_next = [o.at(0.0) for o in objs]
         track_pts = np.zeros((frames, queries, 3), np.float32)
         track_vis = np.zeros((frames, queries), bool)
         q = None
         for i in it:
             verts = verts_next
-            verts_next = [o.at((i + 1) / fps) for o in objs]
+            verts_next = [o.at((i + 1) / fps) + shift((i + 1) / fps) for o in objs]
             fr = _render_frame(objs, verts, verts_next, cam, rays, d_unit, width, height,
                                noise, rng)
+            if holes > 0:
+                lost = _hole_mask(height, width, holes, rng)
+                fr["depth_mm"][lost] = 0
+                fr["flow"][lost] = np.nan
+                fr["label"][lost] = -1
             if q is None:
                 gid, prim, uv, gid_to_obj = fr["hit"]
                 q = _sample_queries(objs, gid_to_obj, gid, prim, uv,
@@ -656,6 +721,7 @@ def render(out, *, frames=30, fps=15.0, width=640, height=480, seed=0, noise=1.0
             "synthetic": {"frames": int(frames), "fps": float(fps), "width": int(width),
                           "height": int(height), "seed": int(seed), "noise": float(noise),
                           "objects": list(objects), "queries": int(queries),
+                          "holes": float(holes), "pan_m_per_s": float(pan),
                           "camera_R_wc": cam[1].tolist(), "camera_center_m": cam[2].tolist()},
         })
         with open(os.path.join(tmp, "timestamps.txt"), "w") as f:

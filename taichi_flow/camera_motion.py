@@ -27,18 +27,26 @@ def camera_motion_flow(poses: np.ndarray, i: int, points_m: np.ndarray, j: int |
 
 def score_camera_motion(run, poses: np.ndarray) -> dict:
     """EPE (m) of a run's forward flow at its fitted points against the camera motion the poses
-    imply, per frame and over all; plus the zero-flow baseline."""
+    imply, per frame and over all; plus the zero-flow baseline.
+
+    Sequence frame i is recording frame ``seq.recording_frames[i]`` (empty frames may have been
+    skipped): the pair i -> i+1 is scored against the camera motion between those recording
+    frames, whatever their distance. ``per_frame`` entries name both."""
     seq = run.sequence
-    off = int(seq.meta.get("frame_offset", 0))
+    fr = seq.recording_frames
+    poses = np.asarray(poses, np.float64)
+    if poses.ndim != 3 or poses.shape[1:] != (4, 4) or len(poses) <= fr[-1]:
+        raise ValueError(f"poses must be (N, 4, 4) with N > {fr[-1]} (the run's last recording frame), "
+                         f"got {poses.shape}")
     errs, zero, per_frame = [], [], []
     for i in range(len(seq) - 1):
         p = seq.points[i].astype(np.float64)
-        gt = camera_motion_flow(poses, off + i, p)
+        gt = camera_motion_flow(poses, fr[i], p, fr[i + 1])
         pred = flow_at(run.field, run.units, run.num_frames, i, p, poses=run.poses)
         e = np.linalg.norm(pred - gt, axis=1)
         errs.append(e)
         zero.append(np.linalg.norm(gt, axis=1))
-        per_frame.append({"frame": i, "epe": float(e.mean()), "camera_motion": float(zero[-1].mean())})
+        per_frame.append({"frame": i, "recording_frames": [fr[i], fr[i + 1]], "epe": float(e.mean()), "camera_motion": float(zero[-1].mean())})
     e, z = np.concatenate(errs), np.concatenate(zero)
     return {"camera_motion": {"epe": float(e.mean()), "epe_median": float(np.median(e)),
                               "zero_flow_epe": float(z.mean()), "relative_epe": float(e.mean() / z.mean()),

@@ -26,10 +26,11 @@ class UserError(Exception):
 def _user_errors():
     """Exception types that mean bad input rather than a bug."""
     from capture.sequence import SequenceError
-    from taichi_flow.engine.fit_loop import FitError
-    from taichi_flow.run import RunError
-    from taichi_flow.run_folder import RunFolderError
-    types = [SequenceError, FitError, RunError, RunFolderError, UserError, FileNotFoundError, FileExistsError]
+    from taichi_flow.run_folder import RunFolderError  # run.RunError is one
+    types = [SequenceError, RunFolderError, UserError, FileNotFoundError, FileExistsError]
+    fit_loop = sys.modules.get("taichi_flow.engine.fit_loop")
+    if fit_loop is not None:  # only a command that fitted can raise FitError; others need not import Taichi
+        types.append(fit_loop.FitError)
     try:
         from capture.errors import CaptureError
         types.append(CaptureError)
@@ -51,13 +52,17 @@ def cmd_synth(a):
 
 
 def _fit_config(a):
+    from taichi_flow.engine import device
+    device.require(a.arch)  # --arch cuda without a GPU: one line and exit 2, before any work
     from taichi_flow.engine.fit_loop import FitConfig
     from taichi_flow.engine.objective import ObjectiveConfig
     try:
         obj = ObjectiveConfig(cycle_weight=a.cycle_weight, advance_time=a.advance_time, rollout=a.rollout,
-                              window=a.window)
-    except ValueError as e:  # its messages start with the option's name: window, rollout
-        raise UserError(f"--{e}") from None
+                              window=a.window, cluster_weight=getattr(a, "cluster_weight", 0.0),
+                              rigidity_weight=getattr(a, "rigidity_weight", 0.0))
+    except ValueError as e:  # its messages start with the option's name: window, rollout, cluster_weight
+        name, _, rest = str(e).partition(" ")
+        raise UserError(f"--{name.replace('_', '-')} {rest}") from None
     opts = {}
     for kv in a.field_option or []:
         k, sep, v = kv.partition("=")
@@ -68,9 +73,10 @@ def _fit_config(a):
         except json.JSONDecodeError:
             opts[k] = v
     return FitConfig(preset=a.preset, scale=a.scale, field=a.field, depth=a.depth, epochs=a.epochs, field_options=opts, patience=a.patience,
-                     max_steps=a.max_steps, max_seconds=a.max_seconds, max_points=a.max_points, seed=a.seed,
+                     stop=getattr(a, "stop", "plateau"), max_steps=a.max_steps, max_seconds=a.max_seconds, max_points=a.max_points, seed=a.seed,
                      arch=a.arch, lr=a.lr, lr_schedule=a.lr_schedule, objective=obj, use_poses=a.use_poses,
-                     progress=not a.quiet, checkpoint_every=getattr(a, "checkpoint_every", 30))
+                     progress=not a.quiet, checkpoint_every=getattr(a, "checkpoint_every", 30),
+                     cap_sampling=getattr(a, "cap_sampling", "random"))
 
 
 def cmd_fit(a, callback=None):
@@ -80,10 +86,18 @@ def cmd_fit(a, callback=None):
     from taichi_flow import pipeline
     cfg = _fit_config(a)
     _check_fit_inputs(a)
+    remove_plane, plane_distance = a.remove_plane, None
+    if a.preset == "auto" and not remove_plane and not (os.path.isfile(a.input) and a.input.endswith(".npz")):
+        import capture
+        from taichi_flow import presets
+        is_rgbd = getattr(capture.open(a.input, **{k: v for k, v in _bag_options(a).items() if v is not None}),
+                          "is_rgbd", False)
+        auto_pre = presets.auto_preprocess(is_rgbd)
+        remove_plane, plane_distance = auto_pre.get("remove_plane", False), auto_pre.get("plane_distance")
     seq, rec = pipeline.open_input(a.input, preset=a.preset, voxel_size=a.voxel, seed=a.seed,
-                                   remove_plane=a.remove_plane, depth_range=a.depth_range,
+                                   remove_plane=remove_plane, plane_distance=plane_distance, depth_range=a.depth_range,
                                    workspace=_workspace(a), remove_outliers=a.remove_outliers,
-                                   open_options=_bag_options(a))
+                                   open_options=_bag_options(a), fit_cap=_early_cap(cfg))
     for note in getattr(rec, "notes", []):
         print(f"taichi-flow: note: {rec.path}: {note}", file=sys.stderr)
     fr = seq.recording_frames
@@ -91,10 +105,23 @@ def cmd_fit(a, callback=None):
     if rec is not None and gaps:
         print(f"taichi-flow: note: {rec.path}: recording frame(s) {gaps} are not fitted (empty or not selected); "
               "the field steps over each gap as one frame, and pairs across a gap are not scored", file=sys.stderr)
-    from taichi_flow.engine.fit_loop import fit
-    res = fit(seq, cfg, out=a.out, resume=a.resume, callback=callback)
+    from taichi_flow.engine.fit_loop import describe, fit, resolve
+    if not cfg.resolved:  # --preset/--field auto: measured on the whole input, printed, kept in config.json
+        try:
+            cfg = resolve(cfg, seq)
+        except ValueError as e:
+            raise UserError(f"{a.input}: {e}") from None
+        print(f"taichi-flow: {describe(cfg)}", file=sys.stderr)
+    if getattr(a, "chunk", None) is not None and len(seq) > a.chunk:
+        from taichi_flow import chunked
+        res = chunked.fit_chunked(seq, cfg, chunk=a.chunk, overlap=a.overlap, out=a.out, callback=callback)
+        print(f"fit: {len(res.plan)} chunks of {a.chunk} frames (overlap {a.overlap}) over {len(seq)} frames")
+    else:  # a recording no longer than one chunk is one ordinary fit
+        res = fit(seq, cfg, out=a.out, resume=a.resume, callback=callback)
     print(f"fit: {res.steps} steps in {res.seconds:.1f} s ({res.history['seconds_per_step']:.3f} s/step) on "
-          f"{res.arch}; stopped by {res.stop_reason}; best epoch {res.best_epoch} (cost {res.best_cost:.5f})")
+          f"{res.arch}; stopped by {res.stop_reason}; "
+          + (f"kept the last weights (epoch {res.best_epoch}, cost {res.best_cost:.5f})" if cfg.stop == "plateau"
+             else f"best epoch {res.best_epoch} (cost {res.best_cost:.5f})"))
     if res.stop_reason in ("nan", "diverged"):
         print(f"taichi-flow: error: {res.history.get('error')}; no flow, tracks or metrics written "
               f"(lower --lr or check the options; {a.out}/field.npz holds the last good weights)", file=sys.stderr)
@@ -108,8 +135,20 @@ def cmd_fit(a, callback=None):
     written, metrics = pipeline.write_results(run, rec, full_res=a.full_res, rrd=not a.no_rrd, gt_path=gt_path)
     if metrics and not a.quiet:
         print(format_table(metrics))
-    print("wrote " + ", ".join(os.path.relpath(p) for p in [os.path.join(a.out, "field.npz"), *written]))
+    fields = ("chunks.json",) if os.path.exists(os.path.join(a.out, "chunks.json")) else ("field.npz",)
+    print("wrote " + ", ".join(os.path.relpath(p) for p in [os.path.join(a.out, f) for f in fields] + written))
     return res
+
+
+def _early_cap(cfg):
+    """The fit's point cap when it is known before the fit (not with --preset auto, whose motion
+    estimate reads the uncapped points): applied while reading, it gives the fit's own subset."""
+    if cfg.preset == "auto":
+        return None
+    try:
+        return cfg.points_cap
+    except ValueError:
+        return None
 
 
 def _check_fit_inputs(a):
@@ -127,6 +166,17 @@ def _check_fit_inputs(a):
         raise UserError(f"--workspace must be finite metres with each MIN < MAX, got {' '.join(map(str, w))}")
     if a.gt is not None and not os.path.exists(a.gt):
         raise UserError(f"--gt {a.gt}: no such file or folder")
+    if getattr(a, "chunk", None) is not None or getattr(a, "overlap", None) is not None:
+        from taichi_flow.chunked import check_chunking
+        if a.chunk is None:
+            raise UserError("--overlap needs --chunk")
+        a.overlap = 4 if a.overlap is None else a.overlap
+        try:
+            check_chunking(a.chunk, a.overlap)
+        except ValueError as e:
+            raise UserError(str(e)) from None
+        if getattr(a, "resume", False):
+            raise UserError("--resume is not supported with --chunk (rerun the chunked fit into a new --out)")
     _check_writable(a.out, "--out")
 
 
@@ -251,6 +301,11 @@ def cmd_view(a):
         print("wrote " + pipeline.write_rrd(run, rec, dense=a.dense, lossless=a.lossless))
     if not os.path.exists(path):
         raise UserError(f"{path}: no such recording (run `taichi-flow fit` without --no-rrd first)")
+    from taichi_flow.viewer import RecordingUnreadable, verify_rrd
+    try:
+        verify_rrd(path)  # a truncated or foreign file: one line and exit 2, never a silent empty output
+    except RecordingUnreadable as e:
+        raise UserError(str(e)) from None
     if a.screenshot:
         from taichi_flow.viewer import ViewerUnavailable, save_screenshot
         try:
@@ -296,6 +351,8 @@ def cmd_view(a):
 
 
 def cmd_demo(a):
+    from taichi_flow.engine import device
+    device.require(a.arch)  # --arch cuda without a GPU: one line and exit 2, before any work
     from taichi_flow.demo import run_demo
     run_demo(out=a.out, seconds=a.seconds, arch=a.arch, frames=a.frames, quiet=a.quiet, overwrite=a.overwrite,
              max_steps=a.max_steps)
@@ -448,23 +505,34 @@ Rerun's own flags also work: --connect/--url (a running viewer), --save FILE.rrd
 
 def _add_fit_options(s):
     """The options of `fit` that `batch` shares (everything but INPUT, --out, --resume, --gt)."""
-    s.add_argument("--preset", choices=("tabletop", "lidar"), default="tabletop",
-                   help="defaults for a depth camera on a tabletop (scale 35) or a LiDAR (scale 1)")
+    s.add_argument("--preset", choices=("auto", "tabletop", "lidar"), default="auto",
+                   help="auto (default): the sensor kind from the input (RGB-D: tabletop, point clouds: lidar) and "
+                   "coarse-to-fine truncation radii from the recording's measured motion; tabletop: a depth camera "
+                   "on a tabletop (scale 35); lidar: a LiDAR (scale 1); the chosen values are printed and written "
+                   "to config.json")
     s.add_argument("--scale", type=float, default=None, help=SCALE_HELP)
     s.add_argument("--arch", choices=("auto", "cpu", "cuda"), default="auto",
                    help="Taichi backend (default auto: CUDA when available, else the CPU)")
-    s.add_argument("--field", choices=("mlp", "grid"), default="mlp",
-                   help="mlp: the authors' ReLU MLP (default); grid: the sparse space-time grid, far faster")
+    s.add_argument("--field", choices=("auto", "mlp", "grid"), default="auto",
+                   help="auto (default): the preset's (grid for both; see README); grid: the sparse space-time "
+                   "grid, minutes on a CPU; mlp: the authors' ReLU MLP (their method, hours on a CPU)")
     s.add_argument("--depth", type=int, default=8, help="MLP depth (ReLU layers, default 8)")
     s.add_argument("--field-option", action="append", metavar="KEY=VALUE",
                    help="an option of the field kind, e.g. for --field grid: smooth=10, temporal=100, "
                    "cells=[2.8,1.4,0.7] (model units); repeatable")
-    s.add_argument("--epochs", type=int, default=1000, help="passes over all windows (default 1000)")
-    s.add_argument("--patience", type=int, default=150, help="early stopping: epochs without improvement (default 150)")
+    s.add_argument("--epochs", type=int, default=1000, help="at most this many passes over all windows (default 1000)")
+    s.add_argument("--stop", choices=("plateau", "epochs"), default="plateau",
+                   help="plateau (default): stop when the mean cost over the last 100 steps (400 for the MLP) "
+                   "improves by under 0.2%% on the 100 before; epochs: the authors' early stopping (--patience)")
+    s.add_argument("--patience", type=int, default=150,
+                   help="with --stop epochs: epochs without improvement before stopping (default 150)")
     s.add_argument("--max-steps", type=int, default=None, help="stop after this many optimiser steps")
     s.add_argument("--max-seconds", type=float, default=None, help="stop after this much wall-clock time")
     s.add_argument("--max-points", type=int, default=None,
                    help="seeded cap on points per frame (default: 6000 for tabletop, none for lidar; 0 = no cap)")
+    s.add_argument("--cap-sampling", choices=("random", "lattice"), default="random",
+                   help="how --max-points samples each frame: a random subset per frame (default) or one voxel "
+                   "lattice for all frames (static surfaces keep their samples: lower static EPE)")
     s.add_argument("--voxel", type=float, default=None, help="voxel size in metres for RGB-D input (0 = off)")
     s.add_argument("--remove-plane", action="store_true", help="remove the table plane (RANSAC)")
     s.add_argument("--depth-range", type=float, nargs=2, metavar=("MIN", "MAX"), default=None,
@@ -475,6 +543,10 @@ def _add_fit_options(s):
                    help="learning-rate schedule over the steps (default constant)")
     s.add_argument("--cycle-weight", type=float, default=1.0,
                    help="weight of the forward-backward cycle-consistency term (default 1.0)")
+    s.add_argument("--cluster-weight", type=float, default=0.0,
+                   help="weight of the cluster-consistency prior for rigid movers (DBSCAN clusters; default 0 = off)")
+    s.add_argument("--rigidity-weight", type=float, default=0.0,
+                   help="weight of the local-rigidity (as-rigid-as-possible) prior for deformables (default 0 = off)")
     s.add_argument("--advance-time", action="store_true", help="textbook Euler in the k-step rollouts")
     s.add_argument("--rollout", type=int, default=3, help="length k of the long rollouts (default 3)")
     s.add_argument("--window", type=int, default=5, help="frames per optimiser step (default 5)")
@@ -482,6 +554,11 @@ def _add_fit_options(s):
     s.add_argument("--full-res", action="store_true", help="also write flow images at every valid pixel")
     s.add_argument("--no-rrd", action="store_true", help="do not write recording.rrd")
     s.add_argument("--no-results", action="store_true", help="only fit (no flow/tracks/metrics/rrd)")
+    s.add_argument("--chunk", type=int, default=None, metavar="N",
+                   help="long recordings: fit in overlapping chunks of N frames (>= 3), each warm-started from "
+                        "the last; memory follows N, not the recording's length")
+    s.add_argument("--overlap", type=int, default=None, metavar="K",
+                   help="frames shared by consecutive chunks (2 <= K < N, default 4); each chunk owns half")
     _add_fit_input_options(s)
 
 

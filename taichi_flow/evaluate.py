@@ -30,7 +30,9 @@ def evaluate_rgbd(run, recording_path: str, *, with_tracks: bool = True, substep
                          f"{fr[0]}..{fr[-1]}")
     K = run.sequence.intrinsics if run.sequence.intrinsics is not None else rec.intrinsics.K
     drange = tuple(run.sequence.meta.get("preprocessing", {}).get("depth_range", (0.0, np.inf)))
-    preds, gts, labels, frame_ids, gaps = [], [], [], [], []
+    # one frame's images at a time, reduced into the scorer: memory does not grow with the frames
+    scorer = M.FlowScorer(fps=gt.fps or rec.fps, objects=gt.objects)
+    gaps, scored = [], 0
     for i in range(T - 1):
         j = fr[i]
         if fr[i + 1] != j + 1:
@@ -42,13 +44,13 @@ def evaluate_rgbd(run, recording_path: str, *, with_tracks: bool = True, substep
         img = flow_image(run.field, run.units, T, i, depth, K, poses=run.poses, depth_range=drange)
         g = gt.flow(j)
         ok = np.isfinite(img).all(-1) & np.isfinite(g).all(-1)
-        preds.append(img[ok]); gts.append(g[ok]); labels.append(gt.label(j)[ok])
-        frame_ids.append(np.full(int(ok.sum()), j))
-    if not preds:
+        scorer.add(img[ok], g[ok], gt.label(j)[ok], j)
+        scored += 1
+        del img, g, ok, depth
+    if not scored:
         raise ValueError(f"{recording_path}: no pair of consecutive recording frames was fitted (the run's "
                          f"frames are {fr}); nothing to score")
-    out = {"flow": M.score_flow(np.concatenate(preds), np.concatenate(gts), np.concatenate(labels),
-                                fps=gt.fps or rec.fps, frame=np.concatenate(frame_ids), objects=gt.objects)}
+    out = {"flow": scorer.result()}
     out["flow"]["recording_frames"] = fr
     if gaps:
         out["flow"]["unscored_frames"] = gaps

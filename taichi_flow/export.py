@@ -79,42 +79,43 @@ def _lidar_poses(run):
 
 
 def _rgbd_gt(run, rec_path, T):
-    """Per-frame (classes, is_dynamic) at the run's pixels from RECORDING/gt, or None."""
+    """Per-frame (classes, is_dynamic) at the run's pixels from RECORDING/gt, or None.
+
+    Sequence frame i is recording frame ``seq.recording_frames[i]`` (empty frames may have been
+    skipped), so its labels and ground-truth speed are read from that recording frame's images
+    (``capture.groundtruth``, one frame at a time)."""
+    from capture.groundtruth import GroundTruthError, has_gt, load_gt
     seq = run.sequence
-    gt = os.path.join(rec_path, "gt") if rec_path else None
-    if gt is None or seq.pixels is None or not os.path.isdir(gt):
+    if not rec_path or seq.pixels is None or not has_gt(rec_path):
         return None, {}
-    off = int(seq.meta.get("frame_offset", 0))
-    objects = {}
-    op = os.path.join(gt, "objects.json")
-    if os.path.exists(op):
-        try:
-            objects = json.load(open(op))
-        except (OSError, ValueError) as e:
-            raise ExportError(f"{op}: not valid JSON ({e})") from None
+    try:
+        gt = load_gt(rec_path)
+    except GroundTruthError as e:
+        raise ExportError(str(e)) from None
+    fr = seq.recording_frames
+    if fr[-1] >= len(gt.label_files):
+        return None, {}
     from .presets import PRESETS
     preset = run.config.get("fit", {}).get("preset", "tabletop")
-    fps = float(objects.get("fps") or seq.fps)
+    fps = float(gt.fps or seq.fps)
     thr = PRESETS.get(preset, PRESETS["tabletop"]).metrics["dynamic_speed"] / fps  # m/frame
     classes, dynamic = [], []
     for i in range(T):
-        lp, fp = os.path.join(gt, f"label_{off + i:06d}.npy"), os.path.join(gt, f"flow_{off + i:06d}.npy")
-        if not os.path.exists(lp):
-            return None, {}
-        px = seq.pixels[i]
+        j = fr[i]
         try:
-            lab = np.load(lp)
-            classes.append(lab[px[:, 0], px[:, 1]].astype(np.int32))
-            if os.path.exists(fp):
-                g = np.load(fp)[px[:, 0], px[:, 1]]
+            if j < len(gt):
+                g, lab = gt.sample(j, seq.pixels[i])
                 with np.errstate(invalid="ignore"):
-                    dynamic.append(np.linalg.norm(g, axis=1) >= thr)
-            else:
-                dynamic.append(np.zeros(len(px), bool))
-        except (OSError, ValueError, IndexError) as e:
-            raise ExportError(f"{lp}: unreadable ground truth for the run's pixels ({e})") from None
-    names = {int(k): v for k, v in (objects.get("names") or {}).items()}
-    return (classes, dynamic), names
+                    dyn = np.linalg.norm(g, axis=1) >= thr
+            else:  # the last frame may have labels but no flow
+                px = np.asarray(seq.pixels[i])
+                lab = gt.label(j)[px[:, 0], px[:, 1]]
+                dyn = np.zeros(len(px), bool)
+        except (GroundTruthError, IndexError) as e:
+            raise ExportError(f"{gt.path}: unreadable ground truth for the run's pixels of recording frame {j} ({e})") from None
+        classes.append(lab.astype(np.int32))
+        dynamic.append(dyn)
+    return (classes, dynamic), gt.object_names()
 
 
 def frame_tables(run, flow: dict) -> tuple:

@@ -119,11 +119,153 @@ def _stack(x, tail):
     return np.asarray(x), None
 
 
+_SUMS = ("count", "err", "speed", "rel", "acc_strict", "acc_relaxed")  # per-group sums, in this order
+
+
+class FlowScorer:
+    """Scene-flow metrics accumulated frame by frame in bounded memory (``score_flow``'s results).
+
+    ``add(pred, gt, label, frame)`` reduces one batch of points to sums per group of (object id,
+    speed bucket, dynamic at the preset's threshold, moving at the reference's 2 mm/frame) and a
+    histogram of the errors; ``result()`` forms the means. Memory does not grow with the number of
+    points except for the errors kept for the median (float32, 4 bytes a point: 1.2 MB per
+    640x480 frame, against ~50 MB when every array was pooled), so a long recording is scored one
+    frame at a time. Every mean equals the pooled one up to float64 summation order; the median is
+    that of the float32-rounded errors (within 6e-8 relative).
+    Arguments as ``score_flow``.
+    """
+
+    def __init__(self, *, fps: float, objects: dict | None = None, dynamic_speed: float | None = None,
+                 strict: float | None = None, relaxed: float | None = None, bucket_width: float | None = None,
+                 num_buckets: int | None = None, preset: str = "tabletop"):
+        cfg = dict(presets.get(preset).metrics)
+        for k, v in (("dynamic_speed", dynamic_speed), ("strict", strict), ("relaxed", relaxed),
+                     ("bucket_width", bucket_width), ("num_buckets", num_buckets)):
+            if v is not None:
+                cfg[k] = v
+        if not (fps and fps > 0):
+            raise ValueError(f"fps must be positive, got {fps!r}")
+        self.cfg, self.preset, self.fps, self.objects = cfg, preset, float(fps), objects
+        self.names = _object_names(objects)
+        static_names = set((objects or {}).get("static", []))
+        self.static_ids = {0} | {i for i, n in self.names.items() if n in static_names}
+        self.thr = cfg["dynamic_speed"] / self.fps  # m/frame
+        self.edges = bucket_edges(cfg["bucket_width"], int(cfg["num_buckets"]))
+        self.groups = {}  # (label, bucket, dynamic, moving) -> (6,) float64 sums of _SUMS
+        self.frames = {}  # frame -> [count, sum err]
+        self.errors = []  # float32 errors per add, for the median
+
+    def add(self, pred, gt, label, frame=None) -> None:
+        """pred, gt (N, 3) metres per frame interval; label (N,) object ids; frame None, an int or (N,)."""
+        pred, gt, label = np.asarray(pred), np.asarray(gt), np.asarray(label)
+        if pred.shape != gt.shape or gt.ndim != 2 or gt.shape[1] != 3:
+            raise ValueError(f"pred and gt must both be (N, 3) metres; got {pred.shape} and {gt.shape}")
+        if frame is not None and np.isscalar(frame):
+            frame = np.full(len(gt), int(frame), np.int64)
+        elif frame is not None:
+            frame = np.asarray(frame, np.int64)
+        if label.shape != (len(gt),) or (frame is not None and frame.shape != (len(gt),)):
+            raise ValueError(f"label (and frame) must be ({len(gt)},), got {label.shape}")
+        ok = np.isfinite(gt).all(1) & (label >= 0)
+        if not np.all(np.isfinite(pred[ok])):
+            raise ValueError("pred contains NaN or infinite flow at points that have ground truth")
+        pred, gt, label = pred[ok].astype(np.float64), gt[ok].astype(np.float64), label[ok].astype(np.int64)
+        if not len(gt):
+            return
+        err = np.linalg.norm(pred - gt, axis=1)
+        speed = np.linalg.norm(gt, axis=1)
+        rel = err / (speed + _EPS)
+        b = np.clip(np.searchsorted(self.edges, speed, side="right") - 1, 0, len(self.edges) - 2)
+        dyn, moving = speed >= self.thr, speed >= REFERENCE_DYNAMIC
+        vals = np.stack([np.ones_like(err), err, speed, np.where(moving, err / np.where(moving, speed, 1.0), 0.0),
+                         ((err < self.cfg["strict"]) | (rel < RELATIVE_STRICT)).astype(np.float64),
+                         ((err < self.cfg["relaxed"]) | (rel < RELATIVE_RELAXED)).astype(np.float64)], 1)
+        nb = len(self.edges) - 1
+        code = ((label * nb + b) * 2 + dyn) * 2 + moving  # one int64 per (label, bucket, dynamic, moving)
+        uk, inv = np.unique(code, return_inverse=True)
+        sums = np.stack([np.bincount(inv, weights=vals[:, c], minlength=len(uk)) for c in range(len(_SUMS))], 1)
+        for c, v in zip(uk.tolist(), sums):
+            k = (c // (4 * nb), (c // 4) % nb, (c // 2) % 2, c % 2)
+            self.groups[k] = self.groups.get(k, 0.0) + v
+        if frame is not None:
+            frame = frame[ok]
+            uf, finv = np.unique(frame, return_inverse=True)
+            fsum = np.stack([np.bincount(finv, minlength=len(uf)), np.bincount(finv, weights=err, minlength=len(uf))], 1)
+            for f, v in zip(uf.tolist(), fsum):
+                self.frames[f] = self.frames.get(f, 0.0) + v
+        self.errors.append(err.astype(np.float32))
+
+    @staticmethod
+    def _m(s, i=1) -> float:
+        return float(s[i] / s[0]) if s[0] else float("nan")
+
+    def median(self) -> float:
+        if not self.errors:
+            return float("nan")
+        self.errors = [np.concatenate(self.errors)]
+        return float(np.median(self.errors[0].astype(np.float64)))
+
+    def result(self) -> dict:
+        """The metrics of every point added (``score_flow``'s dict; NaN where a subset is empty)."""
+        cfg, thr = self.cfg, self.thr
+        K = np.array(list(self.groups), np.int64).reshape(-1, 4)  # label, bucket, dynamic, moving
+        V = np.array(list(self.groups.values()), np.float64).reshape(-1, len(_SUMS))
+        lab, bkt, dyn, mov = K[:, 0], K[:, 1], K[:, 2].astype(bool), K[:, 3].astype(bool)
+        total = lambda mask: V[mask].sum(0)
+        allp, moving, still = V.sum(0), total(mov), total(~mov)
+        out = {"preset": self.preset, "fps": self.fps, "num_points": int(allp[0]),
+               "dynamic_threshold_m_per_frame": thr,
+               "epe": self._m(allp), "epe_median": self.median(),
+               "acc_strict": self._m(allp, 4), "acc_relaxed": self._m(allp, 5),
+               "strict_m": cfg["strict"], "relaxed_m": cfg["relaxed"],
+               "epe_dynamic": self._m(moving), "epe_static": self._m(still),
+               "rel_dynamic": self._m(moving, 3), "num_moving": int(moving[0])}
+        fg = ~np.isin(lab, list(self.static_ids))
+        parts = {"BS": total(~fg & ~dyn), "FS": total(fg & ~dyn), "FD": total(fg & dyn)}
+        tw = {k: self._m(v) for k, v in parts.items()}
+        out["threeway"] = {**tw, "threeway": _nanmean(list(tw.values())),
+                           "counts": {k: int(v[0]) for k, v in parts.items()}}
+        ids = sorted(set(lab.tolist()))
+        cls_names = {i: self.names.get(i, str(i)) for i in ids}
+        per_class = {}
+        for c in ids:
+            rows = []
+            for k in range(len(self.edges) - 1):
+                s = total((lab == c) & (bkt == k))
+                e, v = self._m(s), self._m(s, 2)
+                rows.append({"count": int(s[0]), "epe": e, "speed": v,
+                             "normalized": e if k == 0 else (e / v if s[0] and v > 0 else float("nan"))})
+            dynr = [r["normalized"] for r in rows[1:] if r["count"]]
+            per_class[cls_names[c]] = {"static_epe": rows[0]["epe"], "dynamic_normalized": _nanmean(dynr),
+                                       "count": int(sum(r["count"] for r in rows)),
+                                       "dynamic_count": int(sum(r["count"] for r in rows[1:])), "buckets": rows}
+        bk = {"mean_dynamic_normalized": _nanmean([v["dynamic_normalized"] for v in per_class.values()]),
+              "mean_static_epe": _nanmean([v["static_epe"] for v in per_class.values()]),
+              "edges": [float(x) for x in self.edges], "classes": per_class}
+        out["dynamic_normalized_epe"] = bk["mean_dynamic_normalized"]
+        out["buckets"] = bk
+        per_obj = {}
+        for i in ids:
+            m, md, mm = total(lab == i), total((lab == i) & dyn), total((lab == i) & mov)
+            c = per_class[cls_names[i]]
+            per_obj[str(i)] = {"name": cls_names[i], "count": int(m[0]), "epe": self._m(m),
+                               "epe_dynamic": self._m(md), "dynamic_count": int(md[0]),
+                               "dynamic_normalized": c["dynamic_normalized"], "static_epe": c["static_epe"],
+                               "foreground": bool(i not in self.static_ids),
+                               # the reference's epe_dyn_obj{g}: moving >= 2 mm/frame, reported when > 20 points
+                               "epe_moving": self._m(mm) if mm[0] > 20 else float("nan")}
+        out["per_object"] = per_obj
+        if len(self.frames) > 1:
+            out["per_frame"] = {str(int(f)): float(v[1] / v[0]) for f, v in sorted(self.frames.items())}
+        return out
+
+
 def score_flow(pred, gt, label, *, fps: float, frame=None, objects: dict | None = None,
                dynamic_speed: float | None = None, strict: float | None = None, relaxed: float | None = None,
                bucket_width: float | None = None, num_buckets: int | None = None,
                preset: str = "tabletop") -> dict:
-    """Score predicted flow against GT flow, pooled over all points given.
+    """Score predicted flow against GT flow, pooled over all points given (a ``FlowScorer`` fed once,
+    or once per frame when lists are given).
 
     pred, gt: (N, 3) metres per frame interval (or lists of per-frame arrays, pooled); label (N,)
     object ids (-1 no return: ignored; 0 background; ids named in objects["static"] count as
@@ -132,72 +274,16 @@ def score_flow(pred, gt, label, *, fps: float, frame=None, objects: dict | None 
     (or an int) for a per-frame EPE table; lists of arrays get it automatically.
     Returns a JSON-able dict (NaN where a subset is empty); see ``format_table``.
     """
-    cfg = dict(presets.get(preset).metrics)
-    for k, v in (("dynamic_speed", dynamic_speed), ("strict", strict), ("relaxed", relaxed),
-                 ("bucket_width", bucket_width), ("num_buckets", num_buckets)):
-        if v is not None:
-            cfg[k] = v
-    if not (fps and fps > 0):
-        raise ValueError(f"fps must be positive, got {fps!r}")
-    pred, fr_auto = _stack(pred, (3,))
-    gt, _ = _stack(gt, (3,))
-    label, _ = _stack(label, ())
-    if frame is None:
-        frame = fr_auto
-    elif np.isscalar(frame):
-        frame = np.full(len(gt), int(frame), np.int64)
+    sc = FlowScorer(fps=fps, objects=objects, dynamic_speed=dynamic_speed, strict=strict, relaxed=relaxed,
+                    bucket_width=bucket_width, num_buckets=num_buckets, preset=preset)
+    if isinstance(pred, (list, tuple)):
+        if not (isinstance(gt, (list, tuple)) and isinstance(label, (list, tuple)) and len(pred) == len(gt) == len(label)):
+            raise ValueError("pred, gt and label must be lists of the same length (one array per frame)")
+        for i, (p, g, lab) in enumerate(zip(pred, gt, label)):
+            sc.add(p, g, lab, i if frame is None else frame[i])
     else:
-        frame = np.asarray(frame, np.int64)
-    if pred.shape != gt.shape or gt.ndim != 2 or gt.shape[1] != 3:
-        raise ValueError(f"pred and gt must both be (N, 3) metres; got {pred.shape} and {gt.shape}")
-    if label.shape != (len(gt),) or (frame is not None and frame.shape != (len(gt),)):
-        raise ValueError(f"label (and frame) must be ({len(gt)},), got {label.shape}")
-    ok = np.isfinite(gt).all(1) & (label >= 0)
-    if not np.all(np.isfinite(pred[ok])):
-        raise ValueError("pred contains NaN or infinite flow at points that have ground truth")
-    pred, gt, label = pred[ok].astype(np.float64), gt[ok].astype(np.float64), label[ok].astype(np.int64)
-    frame = None if frame is None else frame[ok]
-    err = np.linalg.norm(pred - gt, axis=1)
-    speed = np.linalg.norm(gt, axis=1)
-
-    names = _object_names(objects)
-    static_names = set((objects or {}).get("static", []))
-    static_ids = {0} | {i for i, n in names.items() if n in static_names}
-    foreground = ~np.isin(label, list(static_ids))
-    thr = cfg["dynamic_speed"] / fps  # m/frame
-    moving = speed >= REFERENCE_DYNAMIC
-
-    out = {"preset": preset, "fps": float(fps), "num_points": int(len(err)),
-           "dynamic_threshold_m_per_frame": thr,
-           "epe": _mean(err), "epe_median": float(np.median(err)) if len(err) else float("nan"),
-           "acc_strict": accuracy(err, speed, cfg["strict"], RELATIVE_STRICT),
-           "acc_relaxed": accuracy(err, speed, cfg["relaxed"], RELATIVE_RELAXED),
-           "strict_m": cfg["strict"], "relaxed_m": cfg["relaxed"],
-           # the PyTorch reference's definitions (moving = |gt| >= 2 mm/frame)
-           "epe_dynamic": _mean(err[moving]), "epe_static": _mean(err[~moving]),
-           "rel_dynamic": _mean(err[moving] / speed[moving]), "num_moving": int(moving.sum())}
-    out["threeway"] = threeway_epe(err, speed, foreground, thr)
-    edges = bucket_edges(cfg["bucket_width"], int(cfg["num_buckets"]))
-    ids = sorted(int(i) for i in np.unique(label))
-    cls_names = {i: names.get(i, str(i)) for i in ids}
-    bk = bucketed_epe(err, speed, label, edges, cls_names)
-    out["dynamic_normalized_epe"] = bk["mean_dynamic_normalized"]
-    out["buckets"] = bk
-    per_obj = {}
-    for i in ids:
-        m = label == i
-        md = m & (speed >= thr)
-        c = bk["classes"][cls_names[i]]
-        per_obj[str(i)] = {"name": cls_names[i], "count": int(m.sum()), "epe": _mean(err[m]),
-                           "epe_dynamic": _mean(err[md]), "dynamic_count": int(md.sum()),
-                           "dynamic_normalized": c["dynamic_normalized"], "static_epe": c["static_epe"],
-                           "foreground": bool(i not in static_ids),
-                           # the reference's epe_dyn_obj{g}: moving >= 2 mm/frame, reported when > 20 points
-                           "epe_moving": _mean(err[m & moving]) if np.sum(m & moving) > 20 else float("nan")}
-    out["per_object"] = per_obj
-    if frame is not None and len(np.unique(frame)) > 1:
-        out["per_frame"] = {str(int(f)): _mean(err[frame == f]) for f in np.unique(frame)}
-    return out
+        sc.add(pred, gt, label, frame)
+    return sc.result()
 
 
 def score_flow_npz(flow: dict, gt, **kw) -> dict:
@@ -207,8 +293,11 @@ def score_flow_npz(flow: dict, gt, **kw) -> dict:
     Uses ``flow_image_%06d`` (full resolution) where present, else ``flow_%06d`` at
     ``pixels_%06d``. ``fps`` defaults to the GT's objects.json fps. Other keywords: ``score_flow``.
     """
-    preds, gts, labs = [], [], []
-    for i in range(len(gt)):
+    kw.setdefault("fps", gt.fps)
+    kw.setdefault("objects", gt.objects)
+    sc = FlowScorer(**kw)
+    scored = 0
+    for i in range(len(gt)):  # one frame of ground truth at a time
         k = f"{i:06d}"
         if f"flow_image_{k}" in flow:
             p = np.asarray(flow[f"flow_image_{k}"]).reshape(-1, 3)
@@ -221,12 +310,11 @@ def score_flow_npz(flow: dict, gt, **kw) -> dict:
             g, lab = gt.sample(i, flow[f"pixels_{k}"])
         else:
             continue
-        preds.append(p), gts.append(g), labs.append(lab)
-    if not preds:
+        sc.add(p, g, lab, i)
+        scored += 1
+    if not scored:
         raise ValueError(f"{gt.path}: the flow has no frame with flow_%06d + pixels_%06d or flow_image_%06d to score")
-    kw.setdefault("fps", gt.fps)
-    kw.setdefault("objects", gt.objects)
-    return score_flow(preds, gts, labs, **kw)
+    return sc.result()
 
 
 # ---------------------------------------------------------------------------------------------

@@ -13,9 +13,15 @@ from .run_folder import naming
 
 
 def open_input(path: str, *, preset: str = "tabletop", max_points=None, voxel_size=None, seed=0,
-               depth_range=None, remove_plane=False, workspace=None, remove_outliers=False, open_options=None):
+               depth_range=None, remove_plane=False, workspace=None, remove_outliers=False, open_options=None,
+               fit_cap=None, plane_distance=None):
     """A recording folder/file (any layout capture.open reads) or a Sequence .npz ->
     (Sequence, Recording or None).
+
+    fit_cap: the fit's cap on points per frame (``FitConfig.points_cap``), applied while the
+    frames are read: the same seeded subset the fit takes (``capture.preprocess.cap_indices``,
+    keyed by seed and frame), so a long recording's Sequence never holds the uncapped points
+    (300 frames at 640x480: 20 M points, 0.5 GB, of which the fit keeps 1.8 M).
 
     workspace: ((xmin, ymin, zmin), (xmax, ymax, zmax)) camera metres or None; open_options: the
     ``capture.open`` options of ROS bags (depth_topic, ..., start, end, every), kept in the
@@ -45,10 +51,14 @@ def open_input(path: str, *, preset: str = "tabletop", max_points=None, voxel_si
         kw["depth_range"] = depth_range
     if remove_plane:
         kw["remove_plane"] = True
+        if plane_distance is not None:  # metres (--preset auto: presets.auto_preprocess)
+            kw["plane_distance"] = plane_distance
     if workspace is not None:
         kw["workspace"] = workspace
     if remove_outliers:
         kw["remove_outliers"] = True
+    if fit_cap is not None:
+        kw["max_points"] = int(fit_cap)
     seq = rec.to_sequence(seed=seed, **kw)
     if getattr(rec, "open_options", None):
         seq.meta["open_options"] = dict(rec.open_options)
@@ -56,19 +66,28 @@ def open_input(path: str, *, preset: str = "tabletop", max_points=None, voxel_si
 
 
 def write_flow_file(run, recording=None, full_res: bool = False) -> str:
-    from .query import sequence_flow, flow_image, write_flow
-    flow = sequence_flow(run.field, run.units, run.sequence, poses=run.poses if run.poses is not None else False)
+    """RUN/flow.npz, computed and written frame by frame (``query.write_flow_stream``): memory
+    holds one frame's flow (and, with ``full_res``, one (H, W, 3) flow image), whatever the length."""
+    from .query import flow_image, iter_sequence_flow, write_flow_stream
     seq = run.sequence
+    items = iter_sequence_flow(run.field, run.units, seq, poses=run.poses if run.poses is not None else False)
     if full_res and recording is not None and getattr(recording, "intrinsics", None) is not None:
         fr = seq.recording_frames
         K = seq.intrinsics if seq.intrinsics is not None else recording.intrinsics.K
         drange = tuple(seq.meta.get("preprocessing", {}).get("depth_range", (0.0, np.inf)))
-        for i in range(len(seq) - 1):
-            flow[f"flow_image_{i:06d}"] = flow_image(run.field, run.units, run.num_frames, i,
-                                                     recording[fr[i]].depth, K, poses=run.poses, depth_range=drange)
+
+        def with_images(it):
+            for k, v in it:
+                yield k, v
+                if k.startswith("flow_") and not k.startswith("flow_back_"):  # frame i's forward flow
+                    i = int(k[len("flow_"):])
+                    yield f"flow_image_{i:06d}", flow_image(run.field, run.units, run.num_frames, i,
+                                                            recording[fr[i]].depth, K, poses=run.poses,
+                                                            depth_range=drange)
+        items = with_images(items)
     path = run.file("flow.npz")
     with naming(path):
-        write_flow(path, flow)
+        write_flow_stream(path, items)
     return path
 
 
@@ -131,7 +150,10 @@ def write_rrd(run, recording=None, path: str | None = None, metrics: dict | None
     if metrics is None and os.path.exists(run.file("metrics.json")):
         with open(run.file("metrics.json")) as f:
             metrics = json.load(f)
-    flow = dict(np.load(run.file("flow.npz"))) if os.path.exists(run.file("flow.npz")) else None
+    flow = None
+    if os.path.exists(run.file("flow.npz")):
+        with np.load(run.file("flow.npz")) as z:  # the recording shows points and their flow, not flow images
+            flow = {k: z[k] for k in z.files if not k.startswith("flow_image_")}
     tracks = dict(np.load(run.file("tracks.npz"))) if os.path.exists(run.file("tracks.npz")) else None
     labels = None
     gt = _recording_gt(recording)
@@ -166,9 +188,9 @@ def write_results(run, recording=None, *, full_res: bool = False, rrd: bool = Tr
     if cost:
         written.append(cost)
     if say is not None:
-        flow, tracks = (dict(np.load(p)) for p in (written[0], written[1]))
-        say(summary.format_summary(summary.run_summary(run.history, flow, tracks, num_frames=run.num_frames,
-                                                       fps=run.sequence.fps, metrics=metrics)))
+        with np.load(written[0]) as flow, np.load(written[1]) as tracks:  # lazy: a member is read when used
+            say(summary.format_summary(summary.run_summary(run.history, flow, tracks, num_frames=run.num_frames,
+                                                           fps=run.sequence.fps, metrics=metrics)))
     if rrd:
         written.append(write_rrd(run, recording, metrics=metrics))
     return written, metrics

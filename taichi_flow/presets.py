@@ -9,6 +9,15 @@ same way. Lengths are metres unless they say model units (metres x scale).
   frame (a seeded sample, as the PyTorch reference samples).
 - ``lidar``: Argoverse-2-like sweeps. Scale 1 (truncation 1.41 m), every point, the grid
   field's cells 2, 1, 0.5 m (chosen on the shared Argoverse 2 pair; see BENCHMARKS.md).
+- ``auto`` (the CLI's default): not a row of the table but a rule (``resolve``): the sensor kind
+  from the input (point clouds without pixels, or an Argoverse 2 log: ``lidar``; RGB-D:
+  ``tabletop``), then that row, with the motion estimate of ``taichi_flow.motion`` setting the
+  coarse-to-fine truncation radii (``motion``: the factor over the estimate, the widest radius
+  allowed, the least first-stage width as a multiple of the preset's radius) and ``preprocess``
+  the RGB-D preprocessing (the table plane removed).
+
+``fit_field`` is the field a plain fit uses (the quality suite's winner for the preset,
+benchmarks/quality_suite.py); ``objective`` holds ObjectiveConfig overrides the preset applies.
 """
 from __future__ import annotations
 
@@ -22,19 +31,45 @@ class Preset:
     max_points: int | None  # default cap on fitted points per frame; None = every point
     grid_cells: tuple | None  # grid field cell sizes (model units) at the preset's scale; None = the field's own
     metrics: dict = field(default_factory=dict)  # thresholds (see metrics.score_flow)
+    fit_field: str = "grid"  # the default field of a plain fit (--field auto)
+    motion: dict = field(default_factory=dict)  # coarse-to-fine rule (taichi_flow.motion.choose)
+    objective: dict = field(default_factory=dict)  # ObjectiveConfig overrides
+    preprocess: dict = field(default_factory=dict)  # RGB-D preprocessing under --preset auto
 
 
 PRESETS = {
     "tabletop": Preset("tabletop", scale=35.0, max_points=6000, grid_cells=None, metrics={
         # thresholds in metres; dynamic_speed in m/s; bucket_width in m/frame
-        "strict": 0.005, "relaxed": 0.01, "dynamic_speed": 0.03, "bucket_width": 0.004, "num_buckets": 25}),
+        "strict": 0.005, "relaxed": 0.01, "dynamic_speed": 0.03, "bucket_width": 0.004, "num_buckets": 25},
+        fit_field="grid", motion={"factor": 2.0, "max_radius": 0.15, "min_wide": 1.0, "coarse_cell": False},
+        # the table plane traps small movers: their nearest next-frame neighbours are table points
+        # (quality suite, fast-small-s1: pebble EPE 36 -> 16 mm, static 1.8 -> 1.2 mm with it removed);
+        # RANSAC inliers within 1 cm (4 mm, which keeps a cloth lying flat on the table, left
+        # table speckle that raised the static EPE to 5 mm)
+        preprocess={"remove_plane": True, "plane_distance": 0.01}),
     "lidar": Preset("lidar", scale=1.0, max_points=None, grid_cells=(2.0, 1.0, 0.5), metrics={
-        "strict": 0.05, "relaxed": 0.10, "dynamic_speed": 0.5, "bucket_width": 0.04, "num_buckets": 50}),
+        "strict": 0.05, "relaxed": 0.10, "dynamic_speed": 0.5, "bucket_width": 0.04, "num_buckets": 50},
+        fit_field="grid", motion={"factor": 2.0, "max_radius": 4.0, "min_wide": 1.0, "coarse_cell": False}),
 }
+CHOICES = (*PRESETS, "auto")
+
+
+def auto_preprocess(is_rgbd: bool) -> dict:
+    """The preprocessing options ``--preset auto`` applies to a recording (RGB-D: the tabletop
+    row's ``preprocess``; point clouds: none)."""
+    return dict(PRESETS["tabletop"].preprocess) if is_rgbd else dict(PRESETS["lidar"].preprocess)
+
+
+def sensor_kind(seq) -> str:
+    """``lidar`` for point clouds (an Argoverse 2 log, or frames without source pixels and
+    intrinsics), ``tabletop`` for RGB-D (points back-projected from depth images)."""
+    if seq.meta.get("kind") == "av2" or seq.meta.get("preset") == "lidar":
+        return "lidar"
+    return "tabletop" if seq.pixels is not None or seq.intrinsics is not None else "lidar"
 
 
 def get(name: str) -> Preset:
     """The preset called ``name``; a ValueError naming the choices otherwise."""
     if name not in PRESETS:
-        raise ValueError(f"unknown preset {name!r}; choose from {', '.join(PRESETS)}")
+        raise ValueError(f"unknown preset {name!r}; choose from {', '.join(CHOICES)}")
     return PRESETS[name]

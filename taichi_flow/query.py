@@ -19,7 +19,7 @@ import numpy as np
 
 from capture.files import atomic_savez
 from capture.geometry import backproject_depth, check_depth_K, inverse_rotate, rigid_transform, valid_depth_mask
-from .units import Units, time_feature
+from .units import Units
 
 
 # ---- checks ----------------------------------------------------------------------------
@@ -69,7 +69,7 @@ def flow_at(field, units: Units, num_frames: int, frame, points_m, *, direction=
     """Flow of frame ``frame``'s points over one frame interval.
 
     points_m: (N, 3) metres in frame ``frame``'s coordinates. frame: index 0..T-1 (fractional
-    allowed without poses: the time feature is ``time_feature(frame, num_frames)``).
+    allowed without poses: the time feature is ``units.time(frame, num_frames)``).
     direction: +1 (frame -> frame+1) or -1 (frame -> frame-1, the field's backward output).
     Returns (N, 3) float32 metres per frame interval, in frame ``frame``'s axes.
     """
@@ -81,7 +81,7 @@ def flow_at(field, units: Units, num_frames: int, frame, points_m, *, direction=
     if len(p) == 0:
         return np.zeros((0, 3), np.float32)
     x = units.to_model(rigid_transform(pose, p))  # (N, 3) model units, common frame
-    f_model = field.evaluate(x, time_feature(f, num_frames), d)
+    f_model = field.evaluate(x, units.time(f, num_frames), d)
     f_c = units.flow_to_metres(f_model)  # (N, 3) metres, common frame axes
     return inverse_rotate(pose, f_c).astype(np.float32)
 
@@ -105,25 +105,30 @@ def sequence_flow(field, units: Units, sequence, *, poses=None, depths=None, dep
     array. depths: optional T x (H, W) metres (a list or a callable i -> depth) to add
     ``flow_image_%06d`` (H, W, 3) full-resolution forward flow (needs ``sequence.intrinsics``).
     """
+    return dict(iter_sequence_flow(field, units, sequence, poses=poses, depths=depths, depth_range=depth_range))
+
+
+def iter_sequence_flow(field, units: Units, sequence, *, poses=None, depths=None, depth_range=None):
+    """``sequence_flow``'s (key, array) pairs, one frame at a time (frame i's arrays, then frame
+    i + 1's): with ``write_flow_stream`` a long recording's flow.npz, flow images included, is
+    written without holding more than one frame's arrays."""
     T = len(sequence)
     P = _sequence_poses(sequence, poses)
     if depths is not None and sequence.intrinsics is None:
         raise ValueError("sequence_flow: flow images need the Sequence's intrinsics, and it has none")
-    out: dict = {}
     for i in range(T):
         pts = sequence.points[i]
-        out[f"points_{i:06d}"] = np.asarray(pts, np.float32)
+        yield f"points_{i:06d}", np.asarray(pts, np.float32)
         if sequence.pixels is not None:
-            out[f"pixels_{i:06d}"] = np.asarray(sequence.pixels[i], np.int32)
+            yield f"pixels_{i:06d}", np.asarray(sequence.pixels[i], np.int32)
         if i < T - 1:
-            out[f"flow_{i:06d}"] = flow_at(field, units, T, i, pts, direction=+1, poses=P)
+            yield f"flow_{i:06d}", flow_at(field, units, T, i, pts, direction=+1, poses=P)
             if depths is not None:
                 depth = depths(i) if callable(depths) else depths[i]
-                out[f"flow_image_{i:06d}"] = flow_image(field, units, T, i, depth, sequence.intrinsics,
+                yield f"flow_image_{i:06d}", flow_image(field, units, T, i, depth, sequence.intrinsics,
                                                         poses=P, depth_range=depth_range)
         if i > 0:
-            out[f"flow_back_{i:06d}"] = flow_at(field, units, T, i, pts, direction=-1, poses=P)
-    return out
+            yield f"flow_back_{i:06d}", flow_at(field, units, T, i, pts, direction=-1, poses=P)
 
 
 # ---- flow images -------------------------------------------------------------------------
@@ -149,16 +154,37 @@ def flow_image(field, units: Units, num_frames: int, frame: int, depth_m, K, *, 
 _FLOAT_KEYS = ("points_", "flow_", "flow_back_", "flow_image_")
 
 
+def _flow_dtype(k: str, v) -> np.ndarray:
+    v = np.asarray(v)
+    if k.startswith("pixels_"):
+        return v.astype(np.int32, copy=False)
+    if k.startswith(_FLOAT_KEYS):
+        return v.astype(np.float32, copy=False)
+    return v
+
+
 def write_flow(path, flow_dict: dict) -> None:
     """Write flow.npz atomically (temp file + rename); points/flows as float32, pixels as int32."""
     if not flow_dict:
         raise ValueError(f"{path}: refusing to write an empty flow dict")
-    arrays = {}
-    for k, v in flow_dict.items():
-        v = np.asarray(v)
-        if k.startswith("pixels_"):
-            v = v.astype(np.int32, copy=False)
-        elif k.startswith(_FLOAT_KEYS):
-            v = v.astype(np.float32, copy=False)
-        arrays[k] = v
-    atomic_savez(path, arrays)
+    atomic_savez(path, {k: _flow_dtype(k, v) for k, v in flow_dict.items()})
+
+
+def write_flow_stream(path, items) -> int:
+    """Write flow.npz atomically from an iterable of (key, array) (``iter_sequence_flow``),
+    member by member: the file is np.savez's (an uncompressed zip of .npy members) and reads back
+    with np.load, but only the member being written is in memory. Returns the members written."""
+    import zipfile
+    from capture.files import atomic_write
+    count = [0]
+
+    def write(tmp):
+        with zipfile.ZipFile(tmp, "w", zipfile.ZIP_STORED, allowZip64=True) as zf:
+            for k, v in items:
+                with zf.open(k + ".npy", "w", force_zip64=True) as f:
+                    np.lib.format.write_array(f, np.ascontiguousarray(_flow_dtype(k, v)), allow_pickle=False)
+                count[0] += 1
+            if not count[0]:
+                raise ValueError(f"{path}: refusing to write an empty flow file")
+    atomic_write(path, write, ".npz")
+    return count[0]

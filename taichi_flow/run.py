@@ -60,6 +60,9 @@ def load_run(path: str, arch: str = "auto") -> Run:
     """Open a run folder; initialises the Taichi runtime if nobody has."""
     if not os.path.isdir(path):
         raise RunError(f"{path}: no such run folder")
+    from .chunked import is_chunked, load_chunked_run
+    if is_chunked(path):  # fit --chunk: one field over the chunks' fields
+        return load_chunked_run(path, arch)
     folder = RunFolder(path)
     for name in ("config.json", "field.npz", "sequence.npz"):
         if not folder.exists(name):

@@ -7,7 +7,10 @@ A run folder (docs/formats.md) holds::
     field.npz        the fitted field: params, field_config, units, num_frames, best epoch, poses
     checkpoint.npz   the fit's state for --resume (weights, Adam moments, loop state, history,
                      sequence_digest: SHA-256 of the fitted points and times, so that a resume on
-                     other points is refused)
+                     other points is refused); kept while a fit can be resumed (a step or time
+                     budget's end, a kill), removed when the fit ends complete (``COMPLETE``)
+    chunks.json      a chunked fit (``taichi_flow.chunked``): the chunks, their frames and owners;
+                     the chunks' own run folders are chunk_000/, chunk_001/, ...
     history.json     per-step and per-epoch costs, seconds per step, stop reason
     flow.npz         flow per frame (taichi-flow flow)
     tracks.npz       point tracks (taichi-flow track)
@@ -28,10 +31,11 @@ import numpy as np
 from capture.files import atomic_savez, atomic_write_text
 
 FILES = ("config.json", "sequence.npz", "field.npz", "checkpoint.npz", "history.json", "flow.npz",
-         "tracks.npz", "metrics.json", "recording.rrd", "cost.png")
+         "tracks.npz", "metrics.json", "recording.rrd", "cost.png", "chunks.json")
+COMPLETE = ("early_stopping", "epochs", "converged")  # stop reasons of a fit that is done: no checkpoint kept
 CHECKPOINT_MEMBERS = ("params", "best_params", "adam_m", "adam_v", "adam_t", "state", "history", "fit_config",
                       "field_config")
-TIME_FEATURE = "idx / (num_frames - 1) - 0.5"
+TIME_FEATURE = "idx / (num_frames - 1) - 0.5"  # with units.frame_positions: p(idx) / p[-1] - 0.5 (units.py)
 
 
 @contextmanager
@@ -113,6 +117,13 @@ class RunFolder:
             atomic_savez(self.file("checkpoint.npz"), {
                 **arrays, "state": np.array(json.dumps(state)), "history": np.array(json.dumps(history)),
                 "fit_config": np.array(json.dumps(fit_config)), "field_config": np.array(json.dumps(field_config))})
+
+    def remove_checkpoint(self) -> None:
+        """Delete checkpoint.npz (after a complete fit: it is 4x the field's size and resumes nothing)."""
+        try:
+            os.remove(self.file("checkpoint.npz"))
+        except FileNotFoundError:
+            pass
 
     # ---- reading ---------------------------------------------------------------------------
     def read_checkpoint(self) -> dict:

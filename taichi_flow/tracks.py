@@ -21,7 +21,7 @@ from capture.files import atomic_savez, atomic_write
 from capture.geometry import check_depth_K, inverse_transform, rigid_transform, valid_depth_mask
 
 from .query import check_poses
-from .units import Units, time_feature
+from .units import Units
 
 SUBSTEPS = (1, 2, 4, 8)
 
@@ -83,14 +83,14 @@ def track(field, units: Units, num_frames: int, points_m, from_frame, *, substep
     for s in range(int(q.min()) if Q else T, T - 1):
         act = q <= s
         for k in range(n):
-            x[act] += field.evaluate(x[act], time_feature(s + k / n, T), +1.0) / n
+            x[act] += field.evaluate(x[act], units.time(s + k / n, T), +1.0) / n
         out[s + 1, act] = x[act]
     # Backward: at frame s every track whose query frame is >= s is being integrated.
     x = x0.copy()
     for s in range(int(q.max()) if Q else 0, 0, -1):
         act = q >= s
         for k in range(n):
-            x[act] += field.evaluate(x[act], time_feature(s - k / n, T), -1.0) / n
+            x[act] += field.evaluate(x[act], units.time(s - k / n, T), -1.0) / n
         out[s - 1, act] = x[act]
 
     res = units.to_metres(out.reshape(-1, 3)).reshape(T, Q, 3)

@@ -21,6 +21,37 @@ class ViewerUnavailable(RuntimeError):
     """The Rerun viewer binary is missing or could not start (e.g. no Vulkan adapter)."""
 
 
+class RecordingUnreadable(ValueError):
+    """A .rrd file is truncated, corrupt or not a Rerun recording (the message names it)."""
+
+
+def verify_rrd(path_rrd, timeout: float = 300.0) -> bool:
+    """Check that ``path_rrd`` is a complete Rerun recording with Rerun's own ``rerun rrd verify``.
+
+    Returns True when verified, False when no Rerun binary is installed to ask (nothing checked);
+    raises RecordingUnreadable with the verifier's first error (a file cut short has no footer, a
+    foreign file no RRD header) otherwise. Every .rrd this package writes ends with a footer."""
+    import re
+
+    from .viz import viewer_command
+    cmd = viewer_command()
+    if cmd is None:
+        return False
+    try:
+        p = subprocess.run([*cmd, "rrd", "verify", os.fspath(path_rrd)], capture_output=True, text=True,
+                           timeout=timeout, stdin=subprocess.DEVNULL)
+    except (OSError, subprocess.TimeoutExpired) as e:
+        raise ViewerUnavailable(f"`rerun rrd verify` could not check {path_rrd} ({e})") from None
+    if p.returncode == 0:
+        return True
+    text = re.sub(r"\x1b\[[0-9;]*m", "", p.stderr + p.stdout)
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
+    why = next((ln for ln in lines if os.fspath(path_rrd) in ln and "Error: Verification" not in ln), None) or \
+        next((ln for ln in lines if "error" in ln.lower()), "not a readable Rerun recording")
+    why = why.replace(f'"{os.fspath(path_rrd)}": ', "").replace(f'"{os.fspath(path_rrd)}"', "the file")
+    raise RecordingUnreadable(f"{path_rrd}: not a complete Rerun recording ({why[:200]})")
+
+
 def _free_port(host: str) -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind((host, 0))

@@ -12,6 +12,25 @@ SHARED_DATA = os.path.join(ROOT, "..", "shared", "data")
 os.environ.setdefault("TAICHI_FLOW_PIN", "0")
 
 
+def pytest_addoption(parser):
+    parser.addoption("--arch", choices=("cpu", "cuda"), default=os.environ.get("TAICHI_FLOW_TEST_ARCH") or "cpu",
+                     help="Taichi arch of the ti32/ti64 fixtures (default: env TAICHI_FLOW_TEST_ARCH, else cpu); "
+                          "tests marked cpu_only skip under cuda")
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "cpu_only(reason): runs only with --arch cpu (says why it skips otherwise)")
+
+
+_ARCH = ["cpu"]  # set from --arch when the session collects
+
+
+@pytest.fixture(scope="session")
+def arch_under_test():
+    """The arch the tests run Taichi on (``--arch``: "cpu" or "cuda")."""
+    return _ARCH[0]
+
+
 def _precision(item) -> int:
     names = getattr(item, "fixturenames", ())
     return 2 if "ti64" in names else 1 if "ti32" in names else 0
@@ -24,6 +43,13 @@ def pytest_collection_modifyitems(session, config, items):
     the whole session. Under pytest-xdist (``make test`` runs ``-n 2 --dist loadgroup``) the
     float64 tests are one group on one worker and each other file a group of its own, so that a
     worker keeps one precision and a file's module fixtures are built once."""
+    _ARCH[0] = config.getoption("--arch")
+    if _ARCH[0] != "cpu":
+        for it in items:
+            m = it.get_closest_marker("cpu_only")
+            if m is not None:
+                why = m.args[0] if m.args else m.kwargs.get("reason", "a CPU-only test")
+                it.add_marker(pytest.mark.skip(reason=f"CPU only ({why}); tests run with --arch {_ARCH[0]}"))
     items.sort(key=lambda it: _precision(it) == 2)
     if config.pluginmanager.hasplugin("xdist"):
         for it in items:
@@ -33,16 +59,17 @@ def pytest_collection_modifyitems(session, config, items):
 
 @pytest.fixture
 def ti32():
-    """Taichi on the CPU in float32 (re-initialises if another precision was active)."""
+    """Taichi on the test arch (--arch, default the CPU) in float32 (re-initialises if another
+    precision was active)."""
     from taichi_flow.engine import runtime
-    return runtime.init(arch="cpu", fp=32)
+    return runtime.init(arch=_ARCH[0], fp=32)
 
 
 @pytest.fixture
 def ti64():
-    """Taichi on the CPU in float64, for gradient checks."""
+    """Taichi on the test arch (--arch, default the CPU) in float64, for gradient checks."""
     from taichi_flow.engine import runtime
-    return runtime.init(arch="cpu", fp=64)
+    return runtime.init(arch=_ARCH[0], fp=64)
 
 
 def shared_data(*parts):
@@ -56,6 +83,7 @@ def shared_data(*parts):
 @pytest.fixture(scope="session")
 def small_recording(tmp_path_factory):
     """A 6-frame 160x120 synthetic recording with ground truth, rendered once per session."""
+    pytest.importorskip("open3d", reason="the synthetic renderer needs Open3D (not on the GPU device image)")
     from capture import synthetic
     path = str(tmp_path_factory.mktemp("rec") / "rec")
     synthetic.render(path, frames=6, width=160, height=120, fps=15.0, seed=3)

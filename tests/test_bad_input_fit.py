@@ -50,8 +50,9 @@ def test_bad_fit_option_is_named_and_nothing_is_written(small_recording, tmp_pat
 
 
 def test_points_far_from_the_origin_name_the_recording(small_recording, tmp_path, capsys):
-    """§11: intrinsics with cx = -1e9 back-project points millions of metres away; the error names
-    the recording (not the grid field's cell-size message), before any kernel is compiled."""
+    """§11: intrinsics with cx = -1e9 would back-project points millions of metres away; the error
+    names the recording's intrinsics file and the principal point (not the grid field's cell-size
+    message), when the recording is opened, before any kernel is compiled."""
     import json
     import shutil
     rec = str(tmp_path / "rec")
@@ -63,7 +64,8 @@ def test_points_far_from_the_origin_name_the_recording(small_recording, tmp_path
     out = tmp_path / "run"
     assert main(["fit", rec, "--out", str(out), "--field", "grid", "--max-steps", "2", "--quiet"]) == 2
     err = capsys.readouterr().err
-    assert rec in err and "depth scale" in err and "Traceback" not in err
+    assert p in err and "principal point cx=-1e+09" in err and "Traceback" not in err
+    assert len(err.strip().splitlines()) == 1
     assert not out.exists()
 
 

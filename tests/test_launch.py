@@ -42,6 +42,13 @@ def _count_up(c: ti.types.ndarray(ndim=1)):
         c[i] += i
 
 
+def _fast_on() -> bool:
+    """Whether the fast path runs on the current arch (on CUDA only with
+    TAICHI_FLOW_FAST_LAUNCH_CUDA=1: engine/launch.py); else every call is Taichi's."""
+    from taichi.lang import impl
+    return launch.enabled_on(impl.current_cfg().arch)
+
+
 def _fresh(x, y):
     return kernels.from_numpy(x), kernels.from_numpy(y)
 
@@ -62,7 +69,7 @@ def test_fast_path_matches_taichi_path_and_numpy(ti64, monkeypatch):
                 got = _axpy_sum(xs, ys, a, n, twice)
                 assert got == want
                 np.testing.assert_array_equal(ys.to_numpy(), want_y)
-            assert _axpy_sum.fast_calls == before + 1
+            assert _axpy_sum.fast_calls == before + (1 if _fast_on() else 0)
             ref = (a * x[:n] + y[:n]) * (2.0 if twice else 1.0)
             np.testing.assert_allclose(want_y[:n], ref, rtol=1e-14)
             np.testing.assert_array_equal(want_y[n:], y[n:])
@@ -80,7 +87,7 @@ def test_vector_return_and_no_return(ti64):
     for rep in range(3):
         assert _count_up(c) is None
     np.testing.assert_array_equal(c.to_numpy(), 3 * np.arange(6))
-    assert _count_up.fast_calls >= 2
+    assert _count_up.fast_calls >= (2 if _fast_on() else 0)
 
 
 def test_other_calls_take_taichi_path(ti64):

@@ -65,8 +65,32 @@ _SCAN_BLOCK = _MIN_BUCKETS  # buckets per block of the parallel prefix sum (divi
 SERIAL_BUILD_MAX = 1 << 16
 
 
-def _serial_build(n: int) -> bool:
-    return runtime.info()["arch"] == "cpu" and n <= SERIAL_BUILD_MAX
+def _serial_build(n: int, build: str = "auto") -> bool:
+    """Whether a sort of n points runs as serial passes: ``build`` "serial" / "parallel", or
+    "auto": serial on the CPU paths for n <= SERIAL_BUILD_MAX (``runtime.gpu_paths()``: the
+    parallel passes are the GPU's, and run on the CPU too when those paths are asked for)."""
+    if build not in BUILDS:
+        raise ValueError(f"build must be one of {', '.join(BUILDS)}, not {build!r}")
+    if build != "auto":
+        return build == "serial"
+    return not runtime.gpu_paths() and n <= SERIAL_BUILD_MAX
+
+
+BUILDS = ("auto", "serial", "parallel")
+# How the Y -> X direction's gradient reaches its rows (several targets may share a nearest
+# warped point): "atomic" adds from every query at once (the GPU's; the order of the adds, and
+# so the float rounding, changes from run to run), "fold": each query writes its term to a
+# buffer of its own and one pass per pair adds them in query order (the CPU's default: the
+# result is the same bit for bit on every run and every thread count).
+SCATTERS = ("auto", "atomic", "fold")
+
+
+def _scatter(scatter: str) -> str:
+    if scatter not in SCATTERS:
+        raise ValueError(f"scatter must be one of {', '.join(SCATTERS)}, not {scatter!r}")
+    if scatter != "auto":
+        return scatter
+    return "atomic" if runtime.gpu_paths() else "fold"
 
 
 def _next_pow2(n: int) -> int:
@@ -382,13 +406,23 @@ def _chamfer_batch(x: ti.types.ndarray(ndim=2),  # (R, 3) real: rows of the warp
                    x_bsum: ti.types.ndarray(ndim=1),  # (blocks,) i32 scratch of the parallel sort
                    bcum: ti.types.ndarray(ndim=2),  # (S + 1, 1) i32: cumulative bucket blocks per pair
                    nearest: ti.types.ndarray(ndim=1),  # (R,) i32: out (with_nn), see ChamferBatch.run
+                   qval: ti.types.ndarray(ndim=1),  # (QX + QY,) f64 scratch (fold): each query's term
+                   yrow: ti.types.ndarray(ndim=1),  # (QY,) i32 scratch (fold): a Y query's grad row, or -1
+                   ygrad: ti.types.ndarray(ndim=2),  # (QY, 3) real scratch (fold): its gradient
+                   ptot: ti.types.ndarray(ndim=1),  # (S,) f64 scratch (fold): each pair's L_s
                    S: ti.i32, tau: float, h: float, inv_h: float,
                    with_grad: ti.template(), zero_grad: ti.template(), s1: ti.template(),
-                   serial: ti.template(), with_nn: ti.template()) -> ti.types.vector(2, ti.f64):
+                   serial: ti.template(), with_nn: ti.template(), fold: ti.template()) -> ti.types.vector(2, ti.f64):
     """S truncated Chamfers L_s = D(X_s -> Y_s) + D(Y_s -> X_s) in one launch (the Y_s clouds of
     a ``PointStack``): every X_s's grid is built first (``_sort``; grad's rows zeroed on the way
     when ``zero_grad``), then one parallel loop runs all the searches of both directions (each
-    parallel loop costs a thread-pool wake-up), adding their gradients atomically. Returns
+    parallel loop costs a thread-pool wake-up). Without ``fold`` (the GPU's scatter) the
+    gradients are added atomically and the values summed by the loop's reduction, both in an
+    order that changes from run to run. With ``fold`` an X -> Y query adds into its own row
+    only (no other query of that loop does), a Y -> X query writes its term and gradient to
+    its own scratch rows, and then one task per pair adds its Y -> X gradients in query order
+    and sums its terms in query order, and the pairs' sums are added in pair order: the same
+    bits on every run and thread count (the pairs' X rows are disjoint: ``table``). Returns
     (sum_s L_s, sum_s tag_s L_s)."""
     _sort(x, x_spts, x_sidx, x_pbucket, x_prank, x_count, x_start, x_bsum, seg, qcum, bcum, S, inv_h, grad,
           ti.static(with_grad and zero_grad), serial)
@@ -421,7 +455,20 @@ def _chamfer_batch(x: ti.types.ndarray(ndim=2),  # (R, 3) real: rows of the warp
                 d2, found, n, row = d2_, True, seg[s, 2], seg[s, 0] + k
                 w = ti.Vector([x_spts[j, 0], x_spts[j, 1], x_spts[j, 2]])
                 y = ti.Vector([y_pts[jy, 0], y_pts[jy, 1], y_pts[jy, 2]])
-        if found:
+        if ti.static(fold):
+            g = 2.0 * segw[s, 0] / n * (w - y)
+            qval[q] = ti.cast(d2, ti.f64) / n if found else ti.f64(0.0)
+            if q < QX:
+                if ti.static(with_grad):
+                    if found:
+                        for c in ti.static(range(3)):
+                            grad[row, c] += g[c]
+            else:
+                yrow[q - QX] = row if found else -1
+                if ti.static(with_grad):
+                    for c in ti.static(range(3)):
+                        ygrad[q - QX, c] = g[c]
+        elif found:
             v = ti.cast(d2, ti.f64) / n
             tot += v
             tagged += v * ti.cast(segw[s, 1], ti.f64)
@@ -429,6 +476,24 @@ def _chamfer_batch(x: ti.types.ndarray(ndim=2),  # (R, 3) real: rows of the warp
                 g = 2.0 * segw[s, 0] / n * (w - y)
                 for c in ti.static(range(3)):
                     ti.atomic_add(grad[row, c], g[c])
+    if ti.static(fold):
+        for s, lane in ti.ndrange(S, kernels.CPU_TASK_ITEMS):  # one task per pair (CPU_TASK_ITEMS)
+            if lane == 0:
+                t = ti.f64(0.0)
+                for q in range(qcum[s, 0], qcum[s + 1, 0]):
+                    t += qval[q]
+                for r in range(qcum[s, 1], qcum[s + 1, 1]):
+                    t += qval[QX + r]
+                    if ti.static(with_grad):
+                        row = yrow[r]
+                        if row >= 0:
+                            for c in ti.static(range(3)):
+                                grad[row, c] += ygrad[r, c]
+                ptot[s] = t
+        ti.loop_config(serialize=True)
+        for s in range(S):
+            tot += ptot[s]
+            tagged += ptot[s] * ti.cast(segw[s, 1], ti.f64)
     return ti.Vector([tot, tagged])
 
 
@@ -488,6 +553,7 @@ def _table(spans, targets=None) -> dict:
             segw[s] = w, tag
             qcum[s + 1, 1] = qcum[s, 1] + ny
         t["segw"] = kernels.from_numpy(segw)
+        t["ypoints"] = int(qcum[S, 1])
     for k, a in (("seg", seg), ("qcum", qcum), ("bcum", bcum)):
         t[k] = kernels.from_numpy(a.astype(np.int32), ti.i32)
     return t
@@ -511,8 +577,10 @@ class PointGrid:
     reused otherwise). Needs ``runtime.init()`` first.
     """
 
-    def __init__(self, radius2: float = 2.0, cells_per_radius: int = CELLS_PER_RADIUS):
+    def __init__(self, radius2: float = 2.0, cells_per_radius: int = CELLS_PER_RADIUS, build: str = "auto"):
         runtime.real()  # raises a clear error when runtime.init() has not been called
+        _serial_build(0, build)  # checks the name
+        self.build_mode = build  # BUILDS: the sort's serial or parallel passes ("auto": by size and arch)
         radius2 = float(radius2)
         if not (radius2 > 0 and math.isfinite(radius2)):
             raise ValueError(f"PointGrid: radius2 must be a positive finite number, got {radius2}")
@@ -566,7 +634,7 @@ class PointGrid:
         if self._prepare(points):
             t = _table([(0, self.num_points)])
             _build(points, self.spts, self.sidx, self._pbucket, self._prank, self._count, self.start, self._bsum,
-                   t["seg"], t["qcum"], t["bcum"], self.inv_cell, _serial_build(self.num_points))
+                   t["seg"], t["qcum"], t["bcum"], self.inv_cell, _serial_build(self.num_points, self.build_mode))
         return self
 
     def _prepare(self, points) -> bool:
@@ -738,10 +806,18 @@ class ChamferBatch:
     adds it, with ``accumulate``). The X_s of one batch must not share rows. ``tau``: the
     truncation (default and at most: the stack's radius2). The X grids are sorted into the
     arrays of ``xgrid`` (default: a PointGrid of the stack's cells), which grow to the largest
-    batch seen.
+    batch seen. ``scatter`` (``SCATTERS``: "atomic" the GPU's, "fold" the CPU's reproducible one,
+    "auto" by ``runtime.gpu_paths()``) and ``build`` (``BUILDS``: the X grids' sort, serial or
+    parallel passes) pick the kernel's strategies; every choice runs on every arch.
     """
 
-    def __init__(self, stack: PointStack, tau: float | None = None, xgrid: PointGrid | None = None):
+    def __init__(self, stack: PointStack, tau: float | None = None, xgrid: PointGrid | None = None,
+                 scatter: str = "auto", build: str = "auto"):
+        self.fold = _scatter(scatter) == "fold"
+        _serial_build(0, build)  # checks the name
+        self.build_mode = build
+        self._scratch_q = self._scratch_s = 0
+        self._qval = self._yrow = self._ygrad = self._ptot = None
         self.stack = stack
         self.tau = stack.radius2 if tau is None else float(tau)
         if not 0 < self.tau <= stack.radius2 * (1 + 1e-12):
@@ -779,10 +855,26 @@ class ChamferBatch:
         st, g, xg = self.stack, self.stack.grid, self.xgrid
         xg._reserve(int(X.shape[0]), table["buckets"], table["blocks"])
         with_grad = grad is not None
+        self._reserve_fold(table["points"] + table["ypoints"], table["S"])
         v = _chamfer_batch(X, grad if with_grad else self._dummy_grad, table["seg"], table["segw"],
                            table["qcum"], st.spts, st.sidx, st.start, g._offs, st.points, xg.spts, xg.sidx,
                            xg.start, xg._pbucket, xg._prank, xg._count, xg._bsum, table["bcum"],
                            nearest if nearest is not None else self._dummy_nn,
+                           self._qval, self._yrow, self._ygrad, self._ptot,
                            table["S"], self.tau, g.cell, g.inv_cell, with_grad, with_grad and not accumulate,
-                           g.cells_per_radius == 1, _serial_build(table["points"]), nearest is not None)
+                           g.cells_per_radius == 1, _serial_build(table["points"], self.build_mode), nearest is not None,
+                           self.fold)
         return float(v[0]), float(v[1])
+
+    def _reserve_fold(self, queries: int, pairs: int) -> None:
+        """The fold's scratch for ``queries`` searches (both directions) and ``pairs`` pairs
+        (grown to powers of two; one element each without the fold)."""
+        q, s = (queries, pairs) if self.fold else (1, 1)
+        if q > self._scratch_q:
+            self._scratch_q = cap = _next_pow2(max(q, 16))
+            self._qval = ti.ndarray(ti.f64, (cap,))
+            self._yrow = ti.ndarray(ti.i32, (cap,))
+            self._ygrad = ti.ndarray(runtime.real(), (cap, 3))
+        if s > self._scratch_s:
+            self._scratch_s = cap = _next_pow2(max(s, 16))
+            self._ptot = ti.ndarray(ti.f64, (cap,))

@@ -2,8 +2,22 @@
 
 Adam (PyTorch's defaults), lr 8e-5 constant by default; one epoch is one pass over all windows
 in a fresh permutation seeded by the epoch index (``np.random.default_rng(epoch)``, as the
-authors); early stopping on the epoch-mean cost (patience 150 epochs, min_delta 0.001); the
-weights of the best epoch (lowest epoch cost) are kept and used. Checkpoints let ``resume``
+authors). Two stopping rules (``stop``):
+
+- ``plateau`` (default): every P steps (P = ``plateau_steps``, by default 100 for the grid field
+  and 400 for the MLP, rounded up to whole epochs) the mean step cost of the last P steps is
+  compared with that of the P before; a relative improvement under ``plateau_tol`` ends the
+  stage. Counted in steps, not epochs, so a two-frame fit (one window) and a 30-frame one (26)
+  get the same number of steps to show progress. The last weights are the result (the lowest
+  cost is not the lowest error: issue 14).
+- ``epochs`` (the authors'): early stopping on the epoch-mean cost (``patience`` epochs,
+  ``min_delta``); the weights of the best epoch (lowest epoch cost) are kept and used.
+
+Coarse-to-fine (``radii``, metres, widest first; set by ``--preset auto`` from the motion
+estimate, taichi_flow/motion.py): the fit starts with the objective's truncation radius at the
+first entry and moves to the next each time the plateau test fires (with either rule; for a
+coarse stage with a tolerance COARSE_TOL x looser, and after COARSE_STEPS x P steps at most), the
+last stage running the objective's own ``tau``; the stages are in ``history["stages"]``. Checkpoints let ``resume``
 continue a killed fit exactly where its last checkpoint was taken; a step or time budget ends a
 fit early (and leaves a checkpoint to resume from). NaN or divergence stops with a clear
 message and keeps the last good weights.
@@ -13,18 +27,18 @@ from __future__ import annotations
 import math
 import os
 import time
-from dataclasses import asdict, dataclass, field as dc_field
+from dataclasses import asdict, dataclass, field as dc_field, replace
 
 import numpy as np
 
 from capture.sequence import Sequence
 
 from .. import presets
-from ..run_folder import RunFolder, RunFolderError
-from ..units import Units
+from ..run_folder import COMPLETE, RunFolder, RunFolderError
+from ..units import Units, positions_of
 from . import kernels, runtime
 from .fitter import Fitter
-from .objective import ObjectiveConfig
+from .objective import Objective, ObjectiveConfig
 from .optim import learning_rate
 
 
@@ -55,17 +69,35 @@ class FitConfig:
     arch: str = "auto"
     fp: int = 32
     max_points: int | None = None  # seeded cap on points per frame; None = the preset's, 0 = every point
+    cap_sampling: str = "random"  # how the cap samples: random per frame, or lattice (one voxel lattice: issue 14)
     use_poses: bool = False  # fit in the common frame given by sequence.poses
     checkpoint_every: int = 30  # epochs (the authors save every 30)
     checkpoint_seconds: float = 120.0  # and at least this often in wall-clock time
     divergence_cost: float = 1e6  # a window cost above this stops the fit
     objective: ObjectiveConfig = dc_field(default_factory=ObjectiveConfig)
     progress: bool = True
+    stop: str = "plateau"  # plateau (the cost's relative improvement) or epochs (patience)
+    plateau_steps: int | None = None  # steps per plateau test; None = PLATEAU_STEPS[field]
+    plateau_tol: float = 0.002  # relative improvement of the mean cost per plateau_steps
+    radii: list | None = None  # coarse-to-fine truncation radii in metres (last = objective.tau's)
+    auto: dict | None = None  # what --preset auto / --field auto measured and chose (resolve)
 
     def __post_init__(self):
         if isinstance(self.objective, dict):
             self.objective = ObjectiveConfig(**self.objective)
-        presets.get(self.preset)  # a ValueError naming the presets
+        if self.preset != "auto":
+            presets.get(self.preset)  # a ValueError naming the presets
+        if self.stop not in ("plateau", "epochs"):
+            raise ValueError(f"stop (--stop) must be 'plateau' or 'epochs', got {self.stop!r}")
+        if self.plateau_steps is not None:
+            _int("plateau_steps", self.plateau_steps, 1)
+        _number("plateau_tol", self.plateau_tol)
+        if self.radii is not None:
+            if not isinstance(self.radii, (list, tuple)) or not self.radii:
+                raise ValueError(f"radii must be a list of truncation radii in metres, got {self.radii!r}")
+            for r in self.radii:
+                _number("radii", r, positive=True, label="radii entries")
+            self.radii = [float(r) for r in self.radii]
         for name in ("epochs", "depth", "width", "patience", "checkpoint_every"):
             _int(name, getattr(self, name), 1)
         _int("seed", self.seed, 0)
@@ -86,10 +118,12 @@ class FitConfig:
             _number("max_seconds", self.max_seconds, positive=True)
         if not (isinstance(self.divergence_cost, (int, float)) and self.divergence_cost > 0):
             raise ValueError(f"divergence_cost must be a number > 0, got {self.divergence_cost!r}")
+        if self.cap_sampling not in ("random", "lattice"):
+            raise ValueError(f"cap_sampling (--cap-sampling) must be 'random' or 'lattice', got {self.cap_sampling!r}")
         if self.fp not in (32, 64):
             raise ValueError(f"fp must be 32 or 64, got {self.fp!r}")
-        if self.field not in ("mlp", "grid"):
-            raise ValueError(f"field (--field) must be 'mlp' or 'grid', got {self.field!r}")
+        if self.field not in ("mlp", "grid", "auto"):
+            raise ValueError(f"field (--field) must be 'mlp', 'grid' or 'auto', got {self.field!r}")
         from .optim import SCHEDULES
         if self.lr_schedule not in SCHEDULES:
             raise ValueError(f"lr_schedule (--lr-schedule) must be one of {', '.join(SCHEDULES)}, got {self.lr_schedule!r}")
@@ -99,7 +133,12 @@ class FitConfig:
         _number("cycle_weight", o.cycle_weight)
         _number("tau", o.tau, positive=True)
         _number("speed_threshold", o.speed_threshold, positive=True)
-        _check_field_options(self.field, self.field_options)
+        if self.field != "auto":
+            _check_field_options(self.field, self.field_options)
+
+    @property
+    def resolved(self) -> bool:
+        return self.preset != "auto" and self.field != "auto"
 
     @property
     def model_scale(self) -> float:
@@ -113,6 +152,8 @@ class FitConfig:
         return self.max_points or None
 
     def field_config(self) -> dict:
+        if not self.resolved:
+            raise ValueError("preset/field 'auto' must be resolved against the data first (fit_loop.resolve)")
         if self.field == "mlp":
             return {"kind": "mlp", "depth": self.depth, "width": self.width, **self.field_options}
         opts = dict(self.field_options)
@@ -130,6 +171,76 @@ class FitConfig:
     def from_dict(cls, d: dict) -> "FitConfig":
         known = {k: v for k, v in d.items() if k in cls.__dataclass_fields__}
         return cls(**known)
+
+
+PLATEAU_STEPS = {"grid": 100, "mlp": 400}  # steps per plateau test, by field (the MLP moves slower)
+# A coarse (wide-radius) stage only has to bring fast movers within the next radius: it ends on a
+# plateau COARSE_TOL x looser, or after COARSE_STEPS plateau windows (quality suite, garment-s2: the
+# 15 cm stage's cost still fell 1-3 % per 100 steps at step 900 while the EPE was lowest at ~300)
+COARSE_TOL, COARSE_STEPS = 5.0, 3
+
+
+def resolve(cfg: FitConfig, seq: Sequence) -> FitConfig:
+    """``cfg`` with ``preset='auto'`` and ``field='auto'`` made concrete for ``seq``: the sensor
+    kind from the input (presets.sensor_kind), the preset's field, its objective overrides, and
+    (preset auto only) the coarse-to-fine radii and grid cells from the motion estimate
+    (taichi_flow.motion). What was measured and chosen is kept in ``cfg.auto`` (config.json).
+    A config with nothing on auto comes back unchanged."""
+    if cfg.resolved:
+        return cfg
+    from dataclasses import replace
+    from .. import motion
+    auto = {}
+    kind = cfg.preset
+    if kind == "auto":
+        kind = presets.sensor_kind(seq)
+        auto["preset"] = kind
+    p = presets.get(kind)
+    fld = cfg.field
+    if fld == "auto":
+        fld = auto["field"] = p.fit_field
+    changes = dict(preset=kind, field=fld)
+    if cfg.preset == "auto":
+        if p.objective:
+            changes["objective"] = replace(cfg.objective, **p.objective)
+            auto["objective"] = dict(p.objective)
+        scale = cfg.scale if cfg.scale is not None else p.scale
+        pts = [seq.to_common(i) if cfg.use_poses else seq.points[i] for i in range(len(seq))]
+        est = motion.estimate(pts, seed=cfg.seed)
+        tau = changes.get("objective", cfg.objective).tau
+        base = cfg.field_options.get("cells")
+        if base is None and fld == "grid":
+            from .fields.grid import DEFAULTS
+            base = p.grid_cells if (p.grid_cells is not None and cfg.scale is None) else DEFAULTS["cells"]
+        m = p.motion
+        ch = motion.choose(est, scale=scale, tau=tau, factor=m.get("factor", 2.0),
+                           max_radius=m.get("max_radius", math.inf), min_wide=m.get("min_wide", 1.0),
+                           base_cells=base if fld == "grid" else None, coarse_cell=m.get("coarse_cell", False))
+        auto["motion_m_per_frame"] = est.as_dict()
+        auto["plane_removed"] = bool((seq.meta.get("preprocessing") or {}).get("remove_plane", False))
+        auto["radii_m"] = list(ch.radii)
+        if cfg.radii is None:
+            changes["radii"] = list(ch.radii)
+        if fld == "grid" and ch.cells is not None and "cells" not in cfg.field_options:
+            changes["field_options"] = {**cfg.field_options, "cells": list(ch.cells)}
+            auto["cells"] = list(ch.cells)
+    return replace(cfg, auto=auto, **changes)
+
+
+def describe(cfg: FitConfig) -> str:
+    """One line of what a fit will use: preset, field, scale, truncation radii, cells, stopping."""
+    r = cfg.radii or [math.sqrt(cfg.objective.tau) / cfg.model_scale]
+    parts = [f"preset {cfg.preset}", f"field {cfg.field}", f"scale {cfg.model_scale:g}",
+             "truncation " + " -> ".join(f"{x * 100:.1f} cm" if x < 1 else f"{x:.2f} m" for x in r)]
+    if cfg.field == "grid":
+        parts.append(f"cells {cfg.field_config().get('cells', 'default')}")
+    if cfg.auto and "motion_m_per_frame" in cfg.auto:
+        b = cfg.auto["motion_m_per_frame"]["bound"]
+        parts.insert(0, f"motion estimate {b * 100:.1f} cm/frame" if b < 1 else f"motion estimate {b:.2f} m/frame")
+    if cfg.auto and cfg.auto.get("plane_removed"):
+        parts.append("table plane removed")
+    parts.append(f"stop {cfg.stop}")
+    return ", ".join(parts)
 
 
 def _flag(name: str) -> str:
@@ -198,19 +309,26 @@ class FitResult:
     out: str | None = None
 
 
-def cap_points(seq: Sequence, max_points: int | None, seed: int) -> Sequence:
-    """A seeded random cap on points per frame (deterministic for a seed)."""
+def cap_points(seq: Sequence, max_points: int | None, seed: int, lattice: bool = False) -> Sequence:
+    """A seeded random cap on points per frame (deterministic for a seed); with ``lattice``, a
+    voxel down-sampling on one lattice for all frames (in the poses' common frame when the
+    sequence has poses), so static surfaces keep the same samples (``taichi_flow.sampling``)."""
     if max_points is None or all(n <= max_points for n in seq.num_points):
         return seq
     picks = []
-    for i, n in enumerate(seq.num_points):
+    if lattice:
+        from ..sampling import lattice_cap_indices
+        pts = [seq.to_common(i) if seq.poses is not None else seq.points[i] for i in range(len(seq))]
+        picks = lattice_cap_indices(pts, max_points, seed)[0]
+    for i, n in enumerate(seq.num_points if not lattice else ()):
         rng = np.random.default_rng([seed, i])
         picks.append(np.sort(rng.choice(n, size=max_points, replace=False)) if n > max_points else np.arange(n))
     sel = lambda lst: None if lst is None else [a[k] for a, k in zip(lst, picks)]
     return Sequence(points=sel(seq.points), times=seq.times, colors=sel(seq.colors), pixels=sel(seq.pixels),
                     intrinsics=seq.intrinsics, image_size=seq.image_size, poses=seq.poses, source=seq.source,
                     point_data={k: sel(v) for k, v in seq.point_data.items()},
-                    meta={**seq.meta, "max_points": max_points, "cap_seed": seed})
+                    meta={**seq.meta, "max_points": max_points, "cap_seed": seed,
+                          **({"cap_sampling": "lattice"} if lattice else {})})
 
 
 def model_frames(seq: Sequence, units: Units, use_poses: bool) -> list:
@@ -223,7 +341,8 @@ def make_units(seq: Sequence, cfg: FitConfig) -> Units:
     if cfg.center:
         allp = np.concatenate([seq.to_common(i) if cfg.use_poses else seq.points[i] for i in range(len(seq))])
         offset = allp.mean(0)
-    return Units(scale=cfg.model_scale, offset=offset)
+    # frames skipped as empty are a real time gap for the field (units.py, docs/objective.md §1)
+    return Units(scale=cfg.model_scale, offset=offset, frame_positions=positions_of(seq.recording_frames))
 
 
 def _init_runtime(cfg: FitConfig) -> dict:
@@ -250,17 +369,25 @@ class _Progress:
 
 
 def fit(sequence: Sequence, config: FitConfig | None = None, *, out=None, resume: bool = False,
-        callback=None) -> FitResult:
+        callback=None, init_params=None) -> FitResult:
     """Fit a field to ``sequence``. With ``out`` (a path or a ``RunFolder``), write the run
-    folder there (config.json, sequence.npz, field.npz, history.json, checkpoint.npz).
+    folder there (config.json, sequence.npz, field.npz, history.json, checkpoint.npz; the
+    checkpoint is removed when the fit ends complete, by early stopping or its epochs).
     ``callback(step, field, info)`` is called after every optimiser step (for evaluation curves);
-    a true return value stops the fit."""
+    a true return value stops the fit. ``init_params(field) -> (P,) array or None``: a warm
+    start, called once on the new field before the first step (``taichi_flow.chunked``)."""
     from .fields import make_field
 
     cfg = config or FitConfig()
     if len(sequence) < 2:
         raise FitError(f"a fit needs at least 2 frames, the sequence has {len(sequence)}")
-    seq = cap_points(sequence, cfg.points_cap, cfg.seed)
+    if cfg.use_poses and sequence.poses is None:
+        raise FitError("use_poses was asked for but the sequence has no poses")
+    try:
+        cfg = resolve(cfg, sequence)
+    except ValueError as e:
+        raise FitError(f"{sequence.source or 'the sequence'}: {e}") from None
+    seq = cap_points(sequence, cfg.points_cap, cfg.seed, lattice=cfg.cap_sampling == "lattice")
     if min(seq.num_points) == 0:
         raise FitError(f"frame {int(np.argmin(seq.num_points))} has no points")
     if cfg.use_poses and seq.poses is None:
@@ -277,17 +404,29 @@ def fit(sequence: Sequence, config: FitConfig | None = None, *, out=None, resume
         raise FitError(f"{src}: points reach {max(np.abs(lo).max(), np.abs(hi).max()):.3g} m from the origin; "
                        "check the recording's depth scale (metres expected) and intrinsics")
     try:
-        field = make_field(cfg.field_config(), seed=cfg.seed, frames=frames_np)
+        fc = cfg.field_config()
+        if fc["kind"] == "grid" and units.frame_positions is not None:
+            fc["frame_positions"] = list(units.frame_positions)  # its frame slots invert the time axis
+        field = make_field(fc, seed=cfg.seed, frames=frames_np)
     except ValueError as e:  # a layout the data cannot fill: name the data, not only the field
         raise FitError(f"{src}: {e} (the points span {span:.3g} m; check the recording's depth scale and "
                        "intrinsics, or --scale)") from None
-    fitter = Fitter(field, [kernels.from_numpy(p) for p in frames_np], cfg.objective, lr=cfg.lr)
+    if init_params is not None and (warm := init_params(field)) is not None:
+        field.load_params(np.asarray(warm))  # a warm start (chunked fits), before Fitter copies it
+    frames_ti = [kernels.from_numpy(p) for p in frames_np]
+    radii = cfg.radii or [math.sqrt(cfg.objective.tau) / units.scale]
+    stage_cfg = lambda k: (cfg.objective if k == len(radii) - 1 else
+                           replace(cfg.objective, tau=float((radii[k] * units.scale) ** 2)))
+    fitter = Fitter(field, frames_ti, stage_cfg(0), lr=cfg.lr, frame_positions=units.frame_positions)
     nw = fitter.num_windows
+    P = cfg.plateau_steps or PLATEAU_STEPS[cfg.field]
+    P = -(-P // nw) * nw  # whole epochs: every window counted equally in each mean
 
     st = dict(epoch=0, pos=0, step=0, epoch_sum=0.0, best_cost=math.inf, best_epoch=-1, es_best=math.inf,
-              es_bad=0, elapsed=0.0)
+              es_bad=0, elapsed=0.0, stage=0, stage_start=0)
     history = {"epoch_cost": [], "epoch_seconds": [], "epoch_steps": [], "step_cost": [], "lr": [],
-               "seconds_per_step": None, "windows_per_epoch": nw}
+               "seconds_per_step": None, "windows_per_epoch": nw, "plateau_steps": P,
+               "stages": [{"step": 0, "radius_m": radii[0]}]}
     best_params = field.params.to_numpy()
     if folder is not None:
         try:
@@ -302,6 +441,8 @@ def fit(sequence: Sequence, config: FitConfig | None = None, *, out=None, resume
             best_params = _load_checkpoint(folder, cfg, fitter, st, history, digest)
         else:  # killed before its first checkpoint: the same fit again from step 0
             _check_restart(folder, cfg, field, digest)
+        if st.get("stage", 0) > 0:
+            fitter.objective = Objective(field, frames_ti, stage_cfg(st["stage"]), frame_positions=units.frame_positions)
     if folder is not None:
         folder.write_config({**_config_doc(cfg, rt, seq, units, field), "sequence_digest": digest})
         if not folder.exists("sequence.npz"):
@@ -341,8 +482,22 @@ def fit(sequence: Sequence, config: FitConfig | None = None, *, out=None, resume
         st["pos"] += 1
         st["epoch_sum"] += cost
         history["step_cost"].append(float(cost))
-        if callback is not None and callback(st["step"], field, {"cost": cost, "epoch": st["epoch"], "window": a}):
+        if callback is not None and callback(st["step"], field, {"cost": cost, "epoch": st["epoch"], "window": a,
+                                                                  "stage": st["stage"]}):
             stop_reason = "callback"
+        n_stage = st["step"] - st["stage_start"]
+        coarse = st["stage"] < len(radii) - 1
+        if n_stage >= 2 * P and n_stage % P == 0 and (
+                plateau(history["step_cost"], P, cfg.plateau_tol * (COARSE_TOL if coarse else 1.0))
+                or (coarse and n_stage >= COARSE_STEPS * P)):
+            if coarse:  # the next, narrower truncation radius
+                st["stage"] += 1
+                st["stage_start"] = st["step"]
+                fitter.objective = Objective(field, frames_ti, stage_cfg(st["stage"]), frame_positions=units.frame_positions)
+                history["stages"].append({"step": st["step"], "radius_m": radii[st["stage"]]})
+                st["es_best"], st["es_bad"], st["best_cost"] = math.inf, 0, math.inf  # costs of another radius
+            elif cfg.stop == "plateau" and stop_reason is None:
+                stop_reason = "converged"
         if st["pos"] == nw:  # end of an epoch
             mean = st["epoch_sum"] / nw
             now = time.perf_counter()
@@ -351,7 +506,9 @@ def fit(sequence: Sequence, config: FitConfig | None = None, *, out=None, resume
             history["epoch_steps"].append(st["step"] - steps_epoch0)
             history["lr"].append(lr)
             t_epoch, steps_epoch0 = now, st["step"]
-            if mean < st["best_cost"]:
+            if cfg.stop == "plateau":  # the kept weights are the last: record the last epoch
+                st["best_cost"], st["best_epoch"] = mean, st["epoch"]
+            elif mean < st["best_cost"]:
                 st["best_cost"], st["best_epoch"] = mean, st["epoch"]
                 best_params = field.params.to_numpy()
             if mean < st["es_best"] - cfg.min_delta:
@@ -362,9 +519,9 @@ def fit(sequence: Sequence, config: FitConfig | None = None, *, out=None, resume
             st["pos"] = 0
             st["epoch_sum"] = 0.0
             order = np.random.default_rng(st["epoch"]).permutation(nw)
-            if st["es_bad"] >= cfg.patience:
+            if st["es_bad"] >= cfg.patience and cfg.stop == "epochs":
                 stop_reason = "early_stopping"
-            elif st["epoch"] >= cfg.epochs:
+            elif st["epoch"] >= cfg.epochs and stop_reason is None:
                 stop_reason = "epochs"
             if st["epoch"] % cfg.checkpoint_every == 0 or now - t_ckpt > cfg.checkpoint_seconds:
                 checkpoint()
@@ -383,7 +540,7 @@ def fit(sequence: Sequence, config: FitConfig | None = None, *, out=None, resume
         logging.getLogger("taichi_flow").error(msg)
     if stop_reason not in ("nan", "diverged"):
         checkpoint()  # a budget stop leaves a checkpoint that --resume continues from
-    if st["best_epoch"] >= 0:
+    if st["best_epoch"] >= 0 and cfg.stop == "epochs":
         field.load_params(best_params)  # the best epoch's weights are the result (§8.8)
     # else: no full epoch yet; the current (last good) weights are the result
     result = FitResult(field=field, units=units, sequence=seq, config=cfg, history=history,
@@ -395,7 +552,19 @@ def fit(sequence: Sequence, config: FitConfig | None = None, *, out=None, resume
                            best_cost=result.best_cost, steps=result.steps,
                            poses=seq.poses if cfg.use_poses else None)
         folder.write_history(history)
+        if stop_reason in COMPLETE:
+            folder.remove_checkpoint()  # a complete fit: nothing left to resume
     return result
+
+
+def plateau(costs, P: int, tol: float) -> bool:
+    """True when the mean of the last P step costs improves on the mean of the P before by less
+    than ``tol`` relative to it (a rise counts as no improvement); False with under 2P costs."""
+    if len(costs) < 2 * P:
+        return False
+    prev = float(np.mean(costs[-2 * P:-P]))
+    cur = float(np.mean(costs[-P:]))
+    return (prev - cur) < tol * abs(prev)
 
 
 # ---- the run folder's contents ----------------------------------------------------------
@@ -435,17 +604,17 @@ def _check_restart(folder, cfg, field, digest):
         saved, saved_field = doc["fit"], doc["field"]
     except (RunFolderError, KeyError, TypeError) as e:
         raise FitError(f"{cpath}: --resume: not a readable run configuration ({e})") from None
-    if doc.get("sequence_digest") not in (None, digest):
-        raise FitError(f"{cpath}: --resume: the run was fitted to other points than this input gives "
-                       f"(source {doc.get('source')!r}); resume with the same input and options")
-    if saved_field != field.config():
-        raise FitError(f"{cpath}: --resume: the run builds a {saved_field} field, this fit {field.config()}")
-    for k in _RESUME_KEYS:
+    for k in _RESUME_KEYS:  # options first, as _load_checkpoint
         if saved.get(k) != getattr(cfg, k):
             raise FitError(f"{cpath}: --resume: the run was started with {k}={saved.get(k)!r}, this fit has "
                            f"{getattr(cfg, k)!r}")
     if saved.get("objective") != cfg.objective.as_dict():
         raise FitError(f"{cpath}: --resume: the run was started with another objective configuration")
+    if doc.get("sequence_digest") not in (None, digest):
+        raise FitError(f"{cpath}: --resume: the run was fitted to other points than this input gives "
+                       f"(source {doc.get('source')!r}); resume with the same input and options")
+    if saved_field != field.config():
+        raise FitError(f"{cpath}: --resume: the run builds a {saved_field} field, this fit {field.config()}")
     import logging
     logging.getLogger("taichi_flow").info(f"{folder.path}: no checkpoint yet; the same fit again from step 0")
 
@@ -462,19 +631,20 @@ def _load_checkpoint(folder, cfg, fitter, st, history, digest):
         z = folder.read_checkpoint()
     except RunFolderError as e:
         raise FitError(str(e)) from None
-    if "sequence_digest" in z and str(z["sequence_digest"]) != digest:
-        raise FitError(f"{path}: the checkpoint was fitted to other points than this input gives "
-                       f"(digest {str(z['sequence_digest'])[:12]} vs {digest[:12]}); resume with the same "
-                       "input and options")
+    # options first (another seed also samples other points: name the option, not only the points)
     field = fitter.field
     saved_field, saved_cfg = z["field_config"], z["fit_config"]
-    if saved_field != field.config():
-        raise FitError(f"{path}: the checkpoint holds a {saved_field} field, this fit builds {field.config()}")
     for k in _RESUME_KEYS:
         if saved_cfg.get(k) != getattr(cfg, k):
             raise FitError(f"{path}: the checkpoint was made with {k}={saved_cfg.get(k)!r}, this fit has {getattr(cfg, k)!r}")
     if saved_cfg.get("objective") != cfg.objective.as_dict():
         raise FitError(f"{path}: the checkpoint was made with another objective configuration")
+    if "sequence_digest" in z and str(z["sequence_digest"]) != digest:
+        raise FitError(f"{path}: the checkpoint was fitted to other points than this input gives "
+                       f"(digest {str(z['sequence_digest'])[:12]} vs {digest[:12]}); resume with the same "
+                       "input and options")
+    if saved_field != field.config():
+        raise FitError(f"{path}: the checkpoint holds a {saved_field} field, this fit builds {field.config()}")
     P = field.params.shape
     for k in ("params", "best_params", "adam_m", "adam_v"):
         if z[k].shape != P:

@@ -34,12 +34,14 @@ class Fitter:
     """A field, its objective over the sequence's frames and its Adam optimiser.
 
     field: a ``Field``; frames: T ndarrays (N_i, 3) of model-unit points (``kernels.from_numpy``);
-    objective: an ``ObjectiveConfig``; lr: Adam's learning rate (``step`` may override it).
+    objective: an ``ObjectiveConfig``; lr: Adam's learning rate (``step`` may override it);
+    frame_positions: ``Units.frame_positions`` (None = evenly spaced frames).
     """
 
-    def __init__(self, field, frames, objective: ObjectiveConfig | None = None, lr: float = 8e-5):
+    def __init__(self, field, frames, objective: ObjectiveConfig | None = None, lr: float = 8e-5,
+                 frame_positions=None):
         self.field = field
-        self.objective = Objective(field, frames, objective or ObjectiveConfig())
+        self.objective = Objective(field, frames, objective or ObjectiveConfig(), frame_positions=frame_positions)
         self.optimizer = Adam(field.params, field.grads, lr=lr)
         self.last_good = kernels.ndarray(field.params.shape)  # the weights of the last good cost
         kernels.copy1d(self.last_good, field.params)

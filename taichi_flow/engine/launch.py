@@ -19,6 +19,14 @@ argument kinds, without the per-argument dispatch. Anything else (keyword argume
 argument kind, an ndarray with a gradient, a Taichi autodiff tape or forward-mode scope) takes
 Taichi's path, and so does the first call after a Taichi reset (which recompiles). ``TAICHI_FLOW_FAST_LAUNCH=0`` turns it off.
 
+On CUDA the fast path steps aside (every call through Taichi) unless env
+TAICHI_FLOW_FAST_LAUNCH_CUDA=1. What it sets is what Taichi's ``launch_kernel`` sets for these
+kinds on any arch (an ndarray's device allocation, a float, a signed int; Taichi's CUDA launch
+then resolves the allocation to a device pointer in C++, and copies only external NumPy/torch
+arrays between host and device, which the fast path never takes): tests/test_launch.py and
+tests/test_gpu_paths.py check the calls against Taichi's own path on the CPU, but a CUDA run
+has not shown it yet, so ``benchmarks/device_check.py`` runs the GPU tests both ways first.
+
 It uses internals of Taichi 1.7 (``Kernel.ensure_compiled``, ``compiled_kernels``,
 ``make_launch_context``, ``Program.compile_kernel`` / ``launch_kernel``) and switches itself off
 (every call through Taichi) under any other Taichi version, or when a part is missing.
@@ -43,7 +51,31 @@ def enabled() -> bool:
     return _OK and os.environ.get("TAICHI_FLOW_FAST_LAUNCH", "1") != "0"
 
 
+def enabled_on(arch) -> bool:
+    """Whether the fast path runs on Taichi ``arch`` (a ``ti.cpu``-like value): off on CUDA
+    unless TAICHI_FLOW_FAST_LAUNCH_CUDA=1 (module docstring)."""
+    if not enabled():
+        return False
+    return arch != ti.cuda or os.environ.get("TAICHI_FLOW_FAST_LAUNCH_CUDA", "0") == "1"
+
+
 _T, _N, _F, _I = 0, 1, 2, 3  # argument kinds: template, ndarray, real scalar, signed integer scalar
+
+
+def set_args(ctx, kinds, args) -> None:
+    """Set ``args`` (of ``kinds``) into the launch context ``ctx`` as Taichi 1.7's
+    ``Kernel.launch_kernel`` does for them: templates take no slot; slots count from 0."""
+    slot = 0
+    for k, a in zip(kinds, args):
+        if k == _N:
+            ctx.set_arg_ndarray((slot,), a.arr)
+        elif k == _F:
+            ctx.set_arg_float((slot,), float(a))
+        elif k == _I:
+            ctx.set_arg_int((slot,), a)
+        else:
+            continue
+        slot += 1
 
 
 def _kinds(prim):
@@ -75,6 +107,7 @@ class FastKernel:
         self._kinds = _kinds(self._prim) if self._prim is not None and _OK else None
         self._cache: dict = {}  # signature -> (Taichi's key of the compiled instance, the compiled kernel)
         self._compiled = None  # the kernel's dict of compiled instances the cache belongs to
+        self._aside = True  # Taichi's path for every call (the arch of the cache's runtime: enabled_on)
         self.fast_calls = 0  # launches that took the fast path (tests read it)
 
     def __getattr__(self, name):  # the kernel's own attributes (grad, _primal, ...)
@@ -115,25 +148,18 @@ class FastKernel:
         # a Taichi reset (ti.reset / another ti.init) gives the kernel a new, empty dict of compiled
         # instances, and clearing the compiled functions empties it: the entry is stale then
         if entry is None or entry[0] not in compiled or self._compiled is not compiled:
-            if self._compiled is not compiled:
+            if self._compiled is not compiled:  # a new runtime (first call, or after a reset)
                 self._cache.clear()
                 self._compiled = compiled
+                self._aside = not enabled_on(_impl.current_cfg().arch)
             ret = self.kernel(*args)  # Taichi's path: compiles and checks every argument
             key = self._prim.ensure_compiled(*args)
             self._cache[sig] = (key, compiled[key])
             return ret
+        if self._aside:
+            return self.kernel(*args)
         ctx = entry[1].make_launch_context()
-        slot = 0
-        for k, a in zip(kinds, args):
-            if k == _N:
-                ctx.set_arg_ndarray((slot,), a.arr)
-            elif k == _F:
-                ctx.set_arg_float((slot,), float(a))
-            elif k == _I:
-                ctx.set_arg_int((slot,), a)
-            else:
-                continue
-            slot += 1
+        set_args(ctx, kinds, args)
         prog = rt.prog
         prog.launch_kernel(prog.compile_kernel(prog.config(), prog.get_device_caps(), entry[1]), ctx)
         self.fast_calls += 1

@@ -22,12 +22,15 @@ The clouds of a batch are row ranges of one stage buffer; the observed frames ar
 (``allP``).
 Time in the k-step rollouts is frozen at the anchor unless ``advance_time`` (textbook Euler).
 Windows shorter than 5 (sequences of 2-4 frames) use the terms that fit.
+Optional rigidity priors (docs/objective.md §11, ``priors.py``; weights 0 = off, the default) act
+on the first steps' flows: their gradient joins the first steps' before the field's backward.
 
 Backward: every term's gradient with respect to its warped cloud is formed during the forward
 sweep; then the rollouts are run in reverse (adjoint a_{j-1} = dL_{j-1} + a_j + J_x^T a_j) and the
 shared first steps are back-propagated once with the sum of all their adjoints.
 """
 
+import math
 from dataclasses import dataclass, asdict
 
 import numpy as np
@@ -35,6 +38,7 @@ import taichi as ti
 
 from . import kernels, launch
 from .chamfer import ChamferBatch, PointStack
+from .priors import PriorData
 from ..units import time_feature
 
 
@@ -46,6 +50,13 @@ class ObjectiveConfig:
     speed_threshold: float = 6.0  # model units per frame (60 m/s at 10 Hz)
     cycle_weight: float = 1.0  # the weight the authors' code applies (it writes 0.01: §8.1)
     advance_time: bool = False  # textbook Euler in the k-step rollouts (authors: frozen, §8.2)
+    # rigidity priors on the first-step flows (§11; not the authors'): weight 0 = off
+    cluster_weight: float = 0.0  # cluster consistency (Floxels): w * mean |F_i - mean_cluster F|^2
+    cluster_eps: float = 0.5  # DBSCAN radius, model units (1.4 cm at scale 35, 0.5 m at scale 1)
+    cluster_min_points: int = 5  # DBSCAN core-point neighbourhood size
+    rigidity_weight: float = 0.0  # local rigidity (ARAP): w * mean over kNN edges of (|dX| - |dx|)^2
+    rigidity_k: int = 8  # neighbours per point of the edge graph
+    rigidity_radius: float = 1.0  # edges at least this long (model units) are left out
 
     def __post_init__(self):
         if self.window < 2:
@@ -54,6 +65,18 @@ class ObjectiveConfig:
             raise ValueError(f"rollout must be >= 1, got {self.rollout}")
         if not self.tau > 0:
             raise ValueError(f"tau must be positive, got {self.tau}")
+        for name in ("cluster_weight", "rigidity_weight"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+                raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
+        for name in ("cluster_eps", "rigidity_radius"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not v > 0:
+                raise ValueError(f"{name} must be a finite number > 0 (model units), got {v!r}")
+        for name in ("cluster_min_points", "rigidity_k"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -142,10 +165,15 @@ class Objective:
     caller zeroes them and resets the field's tape).
     """
 
-    def __init__(self, field, frames, config: ObjectiveConfig | None = None):
+    def __init__(self, field, frames, config: ObjectiveConfig | None = None, frame_positions=None):
         self.field = field
         self.frames = list(frames)
         self.T = len(self.frames)
+        # the frames' places on the recording's frame axis (``Units.frame_positions``; None = evenly
+        # spaced): a frame skipped as empty is a real time gap in the field's time input
+        self.frame_positions = frame_positions
+        if frame_positions is not None and len(frame_positions) != self.T:
+            raise ValueError(f"frame_positions has {len(frame_positions)} entries for {self.T} frames")
         if self.T < 2:
             raise ValueError(f"the objective needs at least 2 frames, got {self.T}")
         self.cfg = config or ObjectiveConfig()
@@ -159,6 +187,7 @@ class Objective:
         self.stack = PointStack(clouds, radius2=self.cfg.tau)
         self.allP = self.stack.points  # the frames stacked in their own order
         self.chamfer = ChamferBatch(self.stack)
+        self.priors = PriorData(clouds, self.cfg) if self.cfg.cluster_weight > 0 or self.cfg.rigidity_weight > 0 else None
         self._bufs: dict = {}
         self._plans: dict = {}
         self.last_terms: dict = {}
@@ -169,7 +198,7 @@ class Objective:
         return self.T - self.W + 1
 
     def _tf(self, idx):
-        return time_feature(idx, self.T)
+        return time_feature(idx, self.T, self.frame_positions)
 
     def _stage(self, name, rows):
         """(F, X, G) (rows, 3) buffers of one batch: flows, warped points, their gradient (one
@@ -202,6 +231,8 @@ class Objective:
                                                 1.0 if (t, d) in roll else 0.0) for t, d in base]),
                 "A_speed": _table([{SPEED_ROW: oA[(t, d)], SPEED_N: n_[t], SPEED_FIRST: oA[(t, d)]}
                                    for t, d in base], (SPEED_ROW, SPEED_N, SPEED_FIRST)), "A_S": len(base)}
+        if self.priors is not None:
+            plan["A_priors"] = self.priors.plan([(oA[(t, d)], t) for t, d in base])
         oR, o = {}, 0
         for t, d in roll:
             oR[(t, d)] = o
@@ -260,6 +291,9 @@ class Objective:
         terms["kstep"] += tagged
         terms["speed"] += float(speed_regularizer(FA, plan["A_speed"], plan["A_S"], plan["NA"],
                                                   cfg.speed_threshold, GA))
+        if self.priors is not None:  # rigidity priors (§11) on the first steps' flows
+            for k, v in self.priors.run(plan["A_priors"], FA, XA, GA if backward else None).items():
+                terms[k] = v
         # 3, 4: k-step rollouts, sub-steps j = 2..k, each scored
         hs, prev = [], (XA, GA)
         for j, (segs, pairs, like) in enumerate(plan["steps"], start=2):

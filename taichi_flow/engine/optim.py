@@ -95,7 +95,13 @@ def _sq_norm_runs(g: ti.types.ndarray(ndim=1), part: ti.types.ndarray(ndim=1), r
 
 
 class Adam:
-    def __init__(self, params, grads, lr=8e-5, betas=(0.9, 0.999), eps=1e-8, weight_decay=0.0):
+    """Adam over the flat ``params`` (P,) with gradient ``grads`` (P,), both ndarrays.
+    ``norm_runs``: how ``grad_norm`` sums |g|^2: 0 = one parallel reduction (the GPU's), n >= 1
+    = n serial runs and their totals (the CPU's, one run per thread); default by
+    ``runtime.gpu_paths()``."""
+
+    def __init__(self, params, grads, lr=8e-5, betas=(0.9, 0.999), eps=1e-8, weight_decay=0.0,
+                 norm_runs: int | None = None):
         self.params, self.grads = params, grads
         self.lr, self.betas, self.eps, self.weight_decay = lr, betas, eps, weight_decay
         n = params.shape[0]
@@ -103,7 +109,11 @@ class Adam:
         self.v = kernels.ndarray((n,))
         self.t = 0
         info = runtime.info()
-        self._runs = max(1, int(info["cpu_threads"])) if info["arch"] == "cpu" else 0
+        if norm_runs is None:
+            norm_runs = 0 if runtime.gpu_paths() else max(1, int(info["cpu_threads"]))
+        if int(norm_runs) < 0:
+            raise ValueError(f"Adam: norm_runs must be >= 0, got {norm_runs}")
+        self._runs = int(norm_runs)
         self._part = kernels.ndarray((max(self._runs, 1),))
 
     def _range(self, rows):

@@ -19,6 +19,17 @@ Compilation: on the CPU, Taichi's advanced IR optimisation passes are off by def
 empty offline cache compiled for 197 s and a first MLP step for 60 s; without, 28 s and 19 s,
 and the steps that follow ran at the same speed within the machine's noise (BENCHMARKS.md,
 "Test suite and first-run cost"). On CUDA, where this was not measured, Taichi's default stays.
+
+Arch: ``cuda`` needs a usable GPU: without one ``init`` raises ``DeviceUnavailable`` (a
+ValueError: the CLI's one-line error and exit 2) instead of Taichi's silent fallback to the
+CPU; ``auto`` falls back to the CPU and logs one line saying so.
+
+Kernel paths: some kernels have a GPU strategy and a CPU one (the grid field's atomic
+scatter or per-thread buffers, the Chamfer's atomic or folded gradient and its parallel or
+serial grid build, the MLP's kernel layout, Adam's norm, serial point-wise loops).
+``paths="gpu"`` (env TAICHI_FLOW_PATHS=gpu) makes every "auto" choice take the GPU's on the
+CPU too, so the kernels CUDA runs are compiled and tested by the CPU backend;
+``gpu_paths()`` is what they read. Default ``auto``: the GPU's on CUDA, the CPU's on the CPU.
 """
 from __future__ import annotations
 
@@ -28,27 +39,39 @@ import os
 import taichi as ti
 
 from . import frontend
+from .device import DeviceUnavailable, cuda_problem  # noqa: F401 - DeviceUnavailable is part of this API
 
 log = logging.getLogger("taichi_flow")
 
 _state: dict | None = None
 
+PATHS = ("auto", "cpu", "gpu")
+
 
 def init(arch: str = "auto", fp: int = 32, *, threads: int | None = None, debug: bool = False,
-         pin_threads: bool | None = None, optimize: bool | None = None) -> dict:
+         pin_threads: bool | None = None, optimize: bool | None = None, paths: str | None = None) -> dict:
     """Initialise Taichi. Returns ``info()``: ``{"arch": "cpu"|"cuda", "fp": 32|64, ...}``.
     ``optimize``: Taichi's advanced IR optimisation (default: env TAICHI_FLOW_OPTIMIZE, else off
-    on the CPU and on on CUDA; see the module docstring)."""
+    on the CPU and on on CUDA; see the module docstring). ``paths``: "auto", "cpu" or "gpu",
+    the kernels' strategies (module docstring; default env TAICHI_FLOW_PATHS, else "auto").
+    Raises ``DeviceUnavailable`` for ``arch="cuda"`` without a usable GPU."""
     global _state
     if arch not in ("auto", "cpu", "cuda"):
         raise ValueError(f"arch must be 'auto', 'cpu' or 'cuda', not {arch!r}")
     if fp not in (32, 64):
         raise ValueError(f"fp must be 32 or 64, not {fp!r}")
+    if paths is None:
+        paths = os.environ.get("TAICHI_FLOW_PATHS", "") or "auto"
+    if paths not in PATHS:
+        raise ValueError(f"paths (TAICHI_FLOW_PATHS) must be 'auto', 'cpu' or 'gpu', not {paths!r}")
+    gpu_problem = None if arch == "cpu" else cuda_problem()
+    if arch == "cuda" and gpu_problem:
+        raise DeviceUnavailable(f"--arch cuda: no usable CUDA GPU ({gpu_problem}); use --arch cpu or --arch auto")
     if pin_threads is None:
         pin_threads = os.environ.get("TAICHI_FLOW_PIN", "1") != "0"
     if optimize is None and os.environ.get("TAICHI_FLOW_OPTIMIZE", "") in ("0", "1"):
         optimize = os.environ["TAICHI_FLOW_OPTIMIZE"] == "1"
-    want = (arch, fp, threads, debug, bool(pin_threads), optimize)
+    want = (arch, fp, threads, debug, bool(pin_threads), optimize, paths)
     if _state is not None and _state["request"][1:] == want[1:] and arch in ("auto", _state["arch"]):
         return info()  # the same settings on the same arch ("auto" takes whatever runs)
     if _state is not None:
@@ -62,22 +85,33 @@ def init(arch: str = "auto", fp: int = 32, *, threads: int | None = None, debug:
         kw["cpu_max_num_threads"] = threads
     frontend.install()  # source-position messages formatted once (frontend.py)
     before = _thread_ids()
-    if arch == "cpu" or (arch == "auto" and not _cuda_driver_present()):
+    if arch == "cpu" or gpu_problem:
         ti.init(arch=ti.cpu, advanced_optimization=bool(optimize), **kw)
-    else:  # falls back to the CPU when there is no CUDA device
+    else:  # Taichi itself falls back to the CPU when it cannot use the device
         ti.init(arch=ti.cuda, advanced_optimization=True if optimize is None else bool(optimize), **kw)
     used = "cuda" if ti.lang.impl.current_cfg().arch == ti.cuda else "cpu"
     if arch == "cuda" and used != "cuda":
-        log.warning("CUDA was asked for but is not available: running on the CPU")
-    elif arch == "auto" and used == "cpu":
-        log.info("no CUDA device: running on the CPU")
+        ti.reset()
+        _state = None
+        raise DeviceUnavailable("--arch cuda: Taichi could not start on the CUDA GPU; use --arch cpu or --arch auto")
+    if arch == "auto" and used == "cpu":
+        log.info("--arch auto: no usable CUDA GPU (%s): running on the CPU",
+                 gpu_problem or "Taichi could not start on it")
     n_workers = int(ti.lang.impl.current_cfg().cpu_max_num_threads)
     pinned = False
     if used == "cpu" and pin_threads:
         pinned = _pin_workers(_thread_ids() - before, n_workers)
     _state = {"request": want, "arch": used, "fp": fp, "cpu_threads": n_workers, "pinned": pinned,
-              "optimized": bool(ti.lang.impl.current_cfg().advanced_optimization)}
+              "optimized": bool(ti.lang.impl.current_cfg().advanced_optimization),
+              "paths": "gpu" if paths == "gpu" or (paths == "auto" and used == "cuda") else "cpu"}
     return info()
+
+
+def gpu_paths() -> bool:
+    """Whether the kernels' "auto" strategies take the GPU's (module docstring, ``paths``)."""
+    if _state is None:
+        raise RuntimeError("taichi_flow.runtime.init() has not been called")
+    return _state["paths"] == "gpu"
 
 
 def _thread_ids() -> set:
@@ -134,18 +168,6 @@ def _pin_workers(new_threads: set, n_workers: int) -> bool:
     return True
 
 
-def _cuda_driver_present() -> bool:
-    """Whether a CUDA driver library can be loaded (so ``auto`` skips Taichi's noisy fallback)."""
-    import ctypes
-    for name in ("libcuda.so.1", "libcuda.so"):
-        try:
-            ctypes.CDLL(name)
-            return True
-        except OSError:
-            continue
-    return False
-
-
 def is_initialized() -> bool:
     return _state is not None
 
@@ -159,7 +181,8 @@ def info() -> dict:
     if _state is None:
         raise RuntimeError("taichi_flow.runtime.init() has not been called")
     return {"arch": _state["arch"], "fp": _state["fp"], "cpu_threads": _state["cpu_threads"],
-            "pinned": _state["pinned"], "optimized": _state["optimized"], "taichi": ".".join(map(str, ti.__version__))}
+            "pinned": _state["pinned"], "optimized": _state["optimized"], "paths": _state["paths"],
+            "taichi": ".".join(map(str, ti.__version__))}
 
 
 def real():

@@ -13,7 +13,8 @@ Form (one job: f(x, t, d) from stored vertex displacements)::
   can reach), dilated by ``margin`` cells; V_l(x; k, d) is their trilinear interpolation;
 * time: s = (t + 0.5)(T - 1) is the fractional frame index, k0 = floor(s), w = s - k0 (the
   objective's integer times touch one frame, the tracker's fractional times two; times outside
-  the sequence use its end frames).
+  the sequence use its end frames). With ``frame_positions`` (frames skipped by the front end:
+  ``units.time_feature``), s is ``units.frame_of_time``, the same map's inverse.
 
 Outside the stored vertices: a vertex that is not stored is a constant zero, so a corner of a
 query's cell that is missing contributes zero flow and no gradient; a query with no stored
@@ -37,11 +38,13 @@ points are displaced copies of a static cloud's rows at the same frames (a rollo
 or lie near given points of it (the cycle's points, near their nearest target point), so a
 point still in its hint point's cell takes that row.
 Memory: 6 parameters per stored vertex plus the tables, proportional to the occupied cells
-(never to the bounding box). The parameter gradient is a scatter: on CUDA with atomic adds; on
-the CPU (where float atomics are CAS loops, measured about 2x slower than plain adds on 2
-cores) each thread takes a run of the points and adds into a buffer of its own (thread 0 into
-``grads``), and ``finish_backward`` folds the buffers into ``grads`` once per step, over the
-parameters of the frames the step's evaluations touched: 6 V reals per extra thread.
+(never to the bounding box). The parameter gradient is a scatter: on CUDA (and with
+``runtime.init(paths="gpu")`` on the CPU) with atomic adds; on the CPU (where float atomics are
+CAS loops, measured about 2x slower than plain adds on 2 cores) each thread takes a run of the
+points and adds into a buffer of its own (thread 0 into ``grads``), and ``finish_backward``
+folds the buffers into ``grads`` once per step, in buffer order, over the parameters of the
+frames the step's evaluations touched: 6 V reals per extra thread. The CPU's sums are the same
+bits on every run of one thread count (tests/test_reproducible.py); the atomic adds' are not.
 
 Priors (``regularizer()`` over every frame; the objective's step, through
 ``finish_backward(with_prior=True)``, over the frames its window evaluates, the only ones
@@ -65,6 +68,7 @@ import math
 import numpy as np
 import taichi as ti
 
+from ...units import check_positions, frame_of_time
 from .. import kernels, runtime
 from .base import Field
 from .grid_kernels import (SEG_COLUMNS, SEG_DOFS, SEG_FIRST, SEG_FL0, SEG_FL1, SEG_HINT, SEG_OUT, SEG_X, STATIC_FIRST,
@@ -119,10 +123,14 @@ class GridField(Field):
 
     kind = "grid"
 
-    def __init__(self, num_frames: int, origin, vertex_ijk, vertex_fl, n_ref: float, **options):
+    def __init__(self, num_frames: int, origin, vertex_ijk, vertex_fl, n_ref: float, frame_positions=None,
+                 **options):
         self.options = _validate(options)
         self.cells = self.options["cells"]
         self.T = int(num_frames)
+        self.frame_positions = check_positions(frame_positions)  # None: evenly spaced frames
+        if self.frame_positions is not None and len(self.frame_positions) != self.T:
+            raise ValueError(f"GridField: frame_positions has {len(self.frame_positions)} entries for {self.T} frames")
         self.L = len(self.cells)
         self.gain = self.options["gain"]
         self.origin = np.asarray(origin, np.float64).reshape(3)
@@ -172,13 +180,16 @@ class GridField(Field):
         # the backward's per-thread partial gradients (CPU; see make_backward) and the parameter
         # range of each frame's vertices (vertices are sorted by frame, then level, then cell)
         info = runtime.info()
-        self.set_backward_runs(0 if info["arch"] == "cuda" else max(1, int(info["cpu_threads"])))
+        self.set_backward_runs(0 if runtime.gpu_paths() else max(1, int(info["cpu_threads"])))
         self._frame_p = 6 * np.searchsorted(self.vertex_fl, np.arange(self.T + 1) * self.L)
 
     def set_backward_runs(self, runs: int) -> None:
         """How the backward scatters the parameter gradient: ``runs`` >= 1 runs of points, each
         adding into a buffer of its own (the CPU default: one per CPU thread), or 0 for atomic
-        adds from every point at once (the CUDA default; correct on the CPU too, slower)."""
+        adds from every point at once (the default on CUDA and with ``runtime.gpu_paths()``;
+        correct on the CPU too, slower, and its float rounding changes from run to run). The
+        buffers are folded in a fixed order (grads, then part[0], part[1], ...), so ``runs``
+        >= 1 gives the same bits on every run; a different ``runs`` rounds differently."""
         runs = int(runs)
         if runs < 0:
             raise ValueError(f"GridField.set_backward_runs: runs must be >= 0, got {runs}")
@@ -195,7 +206,7 @@ class GridField(Field):
         units) or a saved ``state`` (field.npz arrays). ``seed`` is unused: the field starts at
         zero flow."""
         runtime.real()  # a clear error when runtime.init() has not been called
-        opts = {k: v for k, v in config.items() if k not in ("kind", "num_frames")}
+        opts = {k: v for k, v in config.items() if k not in ("kind", "num_frames")}  # frame_positions passes on
         if state is not None and "vertex_ijk" in state:
             for key in ("vertex_ijk", "vertex_fl", "origin", "n_ref"):
                 if key not in state:
@@ -209,13 +220,16 @@ class GridField(Field):
         frames = [np.asarray(p, np.float64).reshape(-1, 3) for p in frames]
         if "num_frames" in config and int(config["num_frames"]) != len(frames):
             raise ValueError(f"GridField: config says {config['num_frames']} frames, {len(frames)} were given")
-        o = _validate(opts)
+        o = _validate({k: v for k, v in opts.items() if k != "frame_positions"})
         origin, ijk, fl = build_vertices(frames, o["cells"], o["reach"], o["margin"])
         n_ref = float(np.mean([len(p) for p in frames]))
         return cls(len(frames), origin, ijk, fl, n_ref, **opts)
 
     def config(self) -> dict:
-        return {"kind": self.kind, "num_frames": self.T, **self.options}
+        c = {"kind": self.kind, "num_frames": self.T, **self.options}
+        if self.frame_positions is not None:
+            c["frame_positions"] = list(self.frame_positions)
+        return c
 
     def state(self) -> dict:
         return {"params": self.params.to_numpy(), "vertex_ijk": self.vertex_ijk, "vertex_fl": self.vertex_fl,
@@ -233,8 +247,7 @@ class GridField(Field):
         """(fl0, w0, fl1, w1): frame-level ids and weights of the two frames around time t."""
         if self.T == 1:
             return 0, 1.0, 0, 0.0
-        s = (float(t) + 0.5) * (self.T - 1)
-        s = min(max(s, 0.0), float(self.T - 1))  # times outside the sequence use its end frames
+        s = frame_of_time(t, self.T, self.frame_positions)  # clamped: times outside use the end frames
         k0 = int(math.floor(s + 1e-9))
         w = s - k0
         if w < 1e-9:  # an integer frame time (up to rounding): one frame

@@ -517,8 +517,9 @@ class _Slot:
 
 
 class MLPField(Field):
-    """The EulerFlow MLP. ``layout`` "auto" picks the kernel family by the runtime's arch
-    ("cpu" on the CPU, "gpu" on CUDA); either family runs on either arch (tests use both)."""
+    """The EulerFlow MLP. ``layout`` "auto" picks the kernel family by ``runtime.gpu_paths()``
+    ("gpu" on CUDA or with ``paths="gpu"``, else "cpu"); either family runs on either arch
+    (tests use both)."""
 
     kind = "mlp"
 
@@ -528,7 +529,7 @@ class MLPField(Field):
         self.depth, self.width, self.seed = int(depth), int(width), int(seed)
         info = runtime.info()
         if layout == "auto":
-            layout = "gpu" if info["arch"] == "cuda" else "cpu"
+            layout = "gpu" if runtime.gpu_paths() else "cpu"
         if layout not in ("cpu", "gpu"):
             raise ValueError(f"MLPField: layout must be 'auto', 'cpu' or 'gpu', not {layout!r}")
         self.layout = layout

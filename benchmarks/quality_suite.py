@@ -1,0 +1,253 @@
+"""The quality suite (issue 14): one configuration per preset, no per-recording tuning, on every
+recording with ground truth at hand; one table and a JSON file.
+
+Recordings (``SCENES``), each in the ``tune`` split (the defaults may be chosen on them) or the
+``report`` split (never looked at while choosing):
+
+- synthetic tabletop scenes of capture/synthetic.py at several seeds, and its stress scenes: a
+  small object at 3.3 cm/frame (``pebble``), a garment-like sheet deforming up to 11 cm/frame
+  (``sheet``), heavy depth noise with holes, a slow camera pan (5 mm/frame);
+  scored at every pixel with ground truth (taichi_flow.evaluate.evaluate_rgbd: EPE static /
+  dynamic, relative, AccS / AccR, per object, tracks);
+- the shared Argoverse 2 pair (../shared/data/av2_pair; the official protocol, av2_metrics);
+- the shared static RGB-D sequence with camera poses (../shared/data/open3d_rgbd; camera-motion
+  EPE, taichi_flow/camera_motion.py).
+
+Each fit runs the configuration under test until its own stopping rule ends it (or
+``--max-seconds``); on the synthetic tune scenes the dynamic EPE at the fitted points is logged
+every ``--curve-every`` steps, and the table's ``stop/best`` column is the stopped fit's EPE
+over the best EPE on its curve (issue 14: within 5 %).
+
+    TAICHI_FLOW_THREADS=1 .venv/bin/python benchmarks/quality_suite.py --split all \\
+        --json benchmarks/results/quality_suite.json
+
+Options: --field auto|grid|mlp, --preset auto|fixed (fixed: the sensor's preset without the
+motion estimate), --scenes NAME,... , --objective KEY=VALUE (ObjectiveConfig overrides, e.g. the
+priors' weights). Figures, never assertions.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+SHARED = os.environ.get("TAICHI_FLOW_SHARED", os.path.join(os.path.dirname(ROOT), "shared"))
+
+FRAMES, W, H = 8, 320, 240
+DEFAULT_OBJECTS = ("box", "ball", "cloth", "rod")
+
+# name -> (split, renderer options); "real" scenes are read from ../shared/data
+SCENES = {
+    "tabletop-s0": ("tune", dict(seed=0)),
+    "fast-small-s1": ("tune", dict(seed=1, objects=("box", "pebble"))),
+    "garment-s2": ("tune", dict(seed=2, objects=("sheet",))),
+    "tabletop-s5": ("report", dict(seed=5)),
+    "fast-small-s6": ("report", dict(seed=6, objects=DEFAULT_OBJECTS + ("pebble",))),
+    "garment-s7": ("report", dict(seed=7, objects=("sheet", "box"))),
+    "noisy-holes-s8": ("report", dict(seed=8, noise=3.0, holes=0.15)),
+    "pan-s9": ("report", dict(seed=9, pan=0.075)),
+    "av2-pair": ("report", "av2_pair"),
+    "open3d-rgbd": ("report", "open3d_rgbd"),
+}
+
+
+def render_scene(name, cache):
+    from capture import synthetic
+    split, opts = SCENES[name]
+    path = os.path.join(cache, name)
+    if not os.path.isdir(path):
+        synthetic.render(path, frames=FRAMES, width=W, height=H, **opts)
+    return path
+
+
+def _gt_at_points(rec_path, seq):
+    """Per fitted frame: GT flow (N, 3) m at each fitted point's pixel, from gt/ (exact)."""
+    out = []
+    for i in range(len(seq) - 1):
+        g = np.load(os.path.join(rec_path, "gt", f"flow_{i:06d}.npy"))
+        out.append(g[seq.pixels[i][:, 0], seq.pixels[i][:, 1]])
+    return out
+
+
+def make_curve(rec_path, every):
+    """A fit callback logging the dynamic EPE (>= 2 mm/frame, at the fitted points) every
+    ``every`` steps; the list of (step, epe_m) is filled in place."""
+    from taichi_flow.units import Units, time_feature
+    curve, cache = [], {}
+
+    def cb(step, field, info, force=False):
+        if step % every and not force:
+            return False
+        seq, units = cache["seq"], cache["units"]
+        if "gt" not in cache:
+            cache["gt"] = _gt_at_points(rec_path, seq)
+        T, errs = len(seq), []
+        for i, g in enumerate(cache["gt"]):
+            pred = field.evaluate(units.to_model(seq.points[i]), time_feature(i, T), +1.0) / units.scale
+            ok = np.isfinite(g).all(1) & (np.linalg.norm(g, axis=1) >= 0.002)
+            errs.append(np.linalg.norm(pred[ok] - g[ok], axis=1))
+        curve.append((step, float(np.concatenate(errs).mean())))
+        return False
+    return curve, cache, cb
+
+
+def fit_config(args, sensor):
+    from taichi_flow.engine.fit_loop import FitConfig
+    from taichi_flow.engine.objective import ObjectiveConfig
+    preset = "auto" if args.preset == "auto" else sensor
+    obj = ObjectiveConfig(**args.objective_overrides)
+    return FitConfig(preset=preset, field=args.field, progress=False, max_seconds=args.max_seconds,
+                     objective=obj, seed=0, stop=args.stop)
+
+
+def run_scene(name, args, cache):
+    from taichi_flow import pipeline
+    from taichi_flow.engine.fit_loop import fit, resolve
+    from taichi_flow.evaluate import evaluate_av2, evaluate_rgbd
+    from taichi_flow.run import load_run
+    split, opts = SCENES[name]
+    real = isinstance(opts, str)
+    if real:
+        path = os.path.join(SHARED, "data", opts)
+        if not os.path.isdir(path):
+            return {"scene": name, "split": split, "skipped": f"{path} not found"}
+        seq, rec = pipeline.open_input(path, **_preprocess(args, opts == "open3d_rgbd"))
+    else:
+        path = render_scene(name, cache)
+        seq, rec = pipeline.open_input(path, **_preprocess(args, True))
+    sensor = "lidar" if opts == "av2_pair" else "tabletop"
+    cfg = resolve(fit_config(args, sensor), seq)
+    curve, cc, cb = ([], {}, None)
+    if not real and split == "tune" and args.curve_every:
+        curve, cc, cb = make_curve(path, args.curve_every)
+    out = tempfile.mkdtemp(prefix=f"qs-{name}-", dir=cache)
+    run_dir = os.path.join(out, "run")
+
+    def callback(step, field, info):
+        if cb is None:
+            return False
+        if "seq" not in cc:
+            cc["seq"], cc["units"] = _fitted(run_dir, seq, cfg)
+        return cb(step, field, info)
+
+    t0 = time.perf_counter()
+    res = fit(seq, cfg, out=run_dir, callback=callback if cb else None)
+    seconds = time.perf_counter() - t0
+    run = load_run(run_dir)
+    row = {"scene": name, "split": split, "preset": res.config.preset, "field": res.config.field,
+           "steps": res.steps, "seconds": seconds, "stop": res.stop_reason, "auto": res.config.auto,
+           "radii_m": res.config.radii, "stages": res.history.get("stages"),
+           "points": int(np.mean(res.sequence.num_points)), "frames": len(res.sequence)}
+    if cb is not None:
+        if not curve or curve[-1][0] != res.steps:  # the stopped fit's own EPE
+            cb(res.steps, res.field, {}, force=True)
+        row["curve"] = curve
+        best = min(e for _, e in curve)
+        row["stop_over_best"] = curve[-1][1] / best
+    if opts == "av2_pair":
+        m = evaluate_av2(run, path)
+        row.update(epe_dynamic=m["official"]["epe_dynamic"], epe_static=m["official"]["epe_static"],
+                   dyn_norm=m["dynamic_normalized_epe"], threeway=m["threeway_epe"],
+                   acc_s=m["acc_strict"], acc_r=m["acc_relaxed"], unit="m")
+    elif opts == "open3d_rgbd":
+        from taichi_flow.camera_motion import score_camera_motion
+        m = score_camera_motion(run, rec.poses)["camera_motion"]
+        row.update(camera_epe=m["epe"], zero_flow=m["zero_flow_epe"], rel=m["relative_epe"], unit="m")
+    else:
+        m = evaluate_rgbd(run, path)
+        f = m["flow"]
+        row.update(epe_dynamic=f["epe_dynamic"], epe_static=f["epe_static"], rel=f["rel_dynamic"],
+                   acc_s=f["acc_strict"], acc_r=f["acc_relaxed"], unit="m")
+        po = f.get("per_object") or {}
+        row["per_object"] = {v["name"]: v.get("epe_moving", v.get("epe")) for v in po.values()
+                             if v.get("foreground")}
+        if "tracks" in m:
+            row["track_median"] = m["tracks"]["track_median_error"]
+    return row
+
+
+def _preprocess(args, is_rgbd):
+    """The preprocessing a plain CLI fit applies (--preset auto: presets.auto_preprocess)."""
+    from taichi_flow import presets
+    kw = presets.auto_preprocess(is_rgbd) if args.preset == "auto" else {}
+    if args.remove_plane and is_rgbd:
+        kw["remove_plane"] = True
+    return kw
+
+
+def _fitted(run_dir, seq, cfg):
+    """The fitted points (after the point cap) and units, as the fit makes them."""
+    from taichi_flow.engine.fit_loop import cap_points, make_units
+    s = cap_points(seq, cfg.points_cap, cfg.seed)
+    return s, make_units(s, cfg)
+
+
+def _mm(v):
+    return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v * 1000:.1f}"
+
+
+def format_table(rows) -> str:
+    head = (f"{'scene':16} {'split':6} {'preset/field':16} {'EPE dyn':>8} {'EPE st':>7} {'rel':>5} {'AccS':>5} "
+            f"{'AccR':>5} {'track':>6} {'steps':>5} {'s':>5} {'stop':>9} {'stop/best':>9}  per object (mm)")
+    lines = [head, "-" * len(head)]
+    for r in rows:
+        if "skipped" in r:
+            lines.append(f"{r['scene']:16} {r['split']:6} skipped: {r['skipped']}")
+            continue
+        pf = f"{r['preset']}/{r['field']}"
+        if "camera_epe" in r:
+            vals = f"{'cam ' + _mm(r['camera_epe']):>8} {'-':>7} {r['rel']:5.2f} {'-':>5} {'-':>5} {'-':>6}"
+        elif r.get("unit") == "m" and "dyn_norm" in r:
+            vals = (f"{r['epe_dynamic']:7.3f}m {r['epe_static']:6.3f}m {r['dyn_norm']:5.2f} {r['acc_s']:5.2f} "
+                    f"{r['acc_r']:5.2f} {'-':>6}")
+        else:
+            vals = (f"{_mm(r['epe_dynamic']):>8} {_mm(r['epe_static']):>7} {r['rel']:5.2f} {r['acc_s']:5.2f} "
+                    f"{r['acc_r']:5.2f} {_mm(r.get('track_median')):>6}")
+        sb = f"{r['stop_over_best']:.3f}" if "stop_over_best" in r else "-"
+        po = ", ".join(f"{k} {_mm(v)}" for k, v in (r.get("per_object") or {}).items())
+        lines.append(f"{r['scene']:16} {r['split']:6} {pf:16} {vals} {r['steps']:5d} {r['seconds']:5.0f} "
+                     f"{r['stop']:>9} {sb:>9}  {po}")
+    return "\n".join(lines)
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--split", choices=("tune", "report", "all"), default="tune")
+    p.add_argument("--scenes", default=None, help="comma-separated scene names (default: the split's)")
+    p.add_argument("--field", default="auto", choices=("auto", "grid", "mlp"))
+    p.add_argument("--preset", default="auto", choices=("auto", "fixed"))
+    p.add_argument("--stop", default="plateau", choices=("plateau", "epochs"))
+    p.add_argument("--remove-plane", action="store_true", help="RGB-D scenes: remove the table plane")
+    p.add_argument("--objective", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--max-seconds", type=float, default=240.0, help="per fit (default 240)")
+    p.add_argument("--curve-every", type=int, default=25, help="EPE curve interval in steps (tune scenes)")
+    p.add_argument("--cache", default=os.path.join(tempfile.gettempdir(), "taichi-flow-quality"))
+    p.add_argument("--json", default=None, help="write the rows here")
+    args = p.parse_args(argv)
+    args.objective_overrides = {k: json.loads(v) for k, _, v in (kv.partition("=") for kv in args.objective)}
+    names = args.scenes.split(",") if args.scenes else [n for n, (s, _) in SCENES.items()
+                                                         if args.split == "all" or s == args.split]
+    os.makedirs(args.cache, exist_ok=True)
+    rows = []
+    for n in names:
+        rows.append(run_scene(n, args, args.cache))
+        print(format_table(rows[-1:]).splitlines()[-1], flush=True)
+    print()
+    print(format_table(rows))
+    if args.json:
+        from capture.files import atomic_write_text
+        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
+        atomic_write_text(args.json, json.dumps({"args": {k: v for k, v in vars(args).items()}, "rows": rows},
+                                                indent=1, default=float))
+
+
+if __name__ == "__main__":
+    main()

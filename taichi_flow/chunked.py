@@ -1,0 +1,324 @@
+"""Chunked fits of long recordings (``fit --chunk N --overlap K``): overlapping chunks of frames,
+each fitted as its own field, warm-started from the previous chunk, and read back as ONE field.
+
+Chunks. With T frames, chunk c holds frames [s_c, e_c) with s_c = c (N - K), e_c = min(s_c + N,
+T); the last chunk is the first that reaches frame T - 1 (it has at least K + 1 frames). The K
+frames shared by chunks c and c + 1 are split at their middle: chunk c OWNS the frames up to
+b_c = s_{c+1} + K // 2 (exclusive), chunk c + 1 the rest. K >= 2 makes every owned frame's two
+neighbours lie in its owner (frame b_c - 1's forward pair and frame b_c's backward pair both
+inside their owners), so every per-frame flow comes from one field that saw both of its frames.
+
+Time. Each chunk's field is an ordinary field of an n_c-frame Sequence: it sees its own frames'
+times through the usual time feature ``(k - s_c) / (n_c - 1) - 0.5`` (units.py), k the global
+frame. ``ChunkedField`` takes the GLOBAL time feature (t = k / (T - 1) - 0.5, what every query
+and the tracker pass), maps it to the global fractional frame s, picks the owner (forward,
+d = +1: the owner of floor(s); backward, d = -1: the owner of ceil(s), so an Euler step from an
+owned frame never leaves its owner) and evaluates that chunk at its local time. A track is one
+state integrated through every frame, so where ownership changes its position continues from
+where the previous chunk's rollout left it: no jump by construction.
+
+Warm start. The grid field stores displacements per frame, so a warm start is exact in time:
+each of the new chunk's vertices (global frame k, level l, position x) takes the previous chunk's
+level-l displacements trilinearly interpolated at x at frame k, or at the previous chunk's last
+frame for frames past it (the temporal prior's constant continuation); the two chunks' grid
+origins differ, hence the interpolation. The MLP's weights are copied as they are: the same
+function of (x, local time), an initialisation only (its time axis is the previous chunk's).
+
+Memory: the fit holds one chunk's field at a time; ``ChunkedField`` loads a chunk's field.npz
+when a query first needs it and keeps the ``keep`` most recently used (queries go frame by frame).
+"""
+from __future__ import annotations
+
+import gc
+import json
+import math
+import os
+from collections import OrderedDict
+from dataclasses import dataclass
+
+import numpy as np
+
+from capture.files import atomic_write_text
+
+from .run_folder import RunFolder, naming
+from .units import check_positions, frame_of_time, time_feature
+
+CHUNKS_FILE = "chunks.json"
+CHUNK_DIR = "chunk_{:03d}"
+
+
+# ---- the plan ------------------------------------------------------------------------------
+def check_chunking(chunk, overlap) -> None:
+    """ValueError naming --chunk / --overlap unless 3 <= chunk and 2 <= overlap < chunk (integers)."""
+    for name, v, lo in (("chunk", chunk, 3), ("overlap", overlap, 2)):
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
+            raise ValueError(f"--{name} must be an integer >= {lo}, got {v!r}")
+    if overlap >= chunk:
+        raise ValueError(f"--overlap ({overlap}) must be smaller than --chunk ({chunk}): each chunk needs new frames")
+
+
+def plan_chunks(num_frames: int, chunk: int, overlap: int) -> list:
+    """[(start, stop)] frame ranges (stop exclusive) of the chunks of a ``num_frames`` Sequence."""
+    check_chunking(chunk, overlap)
+    T = int(num_frames)
+    out, s = [], 0
+    while True:
+        e = min(s + chunk, T)
+        out.append((s, e))
+        if e >= T:
+            return out
+        s += chunk - overlap
+
+
+def owned_ranges(plan: list, overlap: int) -> list:
+    """[(a, b)]: the frames each chunk owns (b exclusive); they tile 0..T-1 (module docstring)."""
+    bounds = [0] + [plan[c + 1][0] + overlap // 2 for c in range(len(plan) - 1)] + [plan[-1][1]]
+    return [(bounds[c], bounds[c + 1]) for c in range(len(plan))]
+
+
+def frame_owners(plan: list, overlap: int) -> np.ndarray:
+    """(T,) int: the chunk that owns each frame (its flow and its tracks' steps come from it)."""
+    own = owned_ranges(plan, overlap)
+    out = np.empty(plan[-1][1], np.int64)
+    for c, (a, b) in enumerate(own):
+        out[a:b] = c
+    return out
+
+
+# ---- warm starts ---------------------------------------------------------------------------
+def grid_warm_params(prev: dict, prev_start: int, new_field, new_start: int) -> np.ndarray:
+    """(6 V,) parameters for ``new_field`` (a GridField of the chunk starting at global frame
+    ``new_start``) from ``prev`` (the previous chunk's field.npz: params, state, field_config)
+    starting at ``prev_start``: see the module docstring. Vertices the previous chunk did not
+    cover get zero. Pure NumPy on the fields' layout arrays (grid.py: params[(v * 2 + dir) * 3 + c])."""
+    from .engine.fields.grid_layout import COORD_MAX, pack
+    cells = np.asarray(new_field.cells, np.float64)
+    L = len(cells)
+    st = prev["state"]
+    p_ijk = np.asarray(st["vertex_ijk"], np.int64)
+    p_fl = np.asarray(st["vertex_fl"], np.int64)
+    p_org = np.asarray(st["origin"], np.float64)
+    p_T = int(prev["field_config"]["num_frames"])
+    p_par = np.asarray(prev["params"], np.float64).reshape(-1, 6)
+    keys = pack(p_fl, p_ijk[:, 0], p_ijk[:, 1], p_ijk[:, 2])
+    order = np.argsort(keys)
+    keys, p_par = keys[order], p_par[order]
+    n_ijk = np.asarray(new_field.vertex_ijk, np.int64)
+    n_fl = np.asarray(new_field.vertex_fl, np.int64)
+    level = n_fl % L
+    g = n_fl // L + new_start  # global frame of each new vertex
+    k_prev = np.clip(g - prev_start, 0, p_T - 1)  # frames past the previous chunk: its last frame
+    h = cells[level][:, None]
+    u = (np.asarray(new_field.origin) + n_ijk * h - p_org) / h  # fractional cell coords in prev's grid
+    i0 = np.floor(u + 1e-9).astype(np.int64)
+    w = np.clip(u - i0, 0.0, 1.0)
+    out = np.zeros((len(n_fl), 6))
+    fl = k_prev * L + level
+    for corner in range(8):
+        off = np.array([(corner >> b) & 1 for b in range(3)])
+        c = i0 + off
+        wc = np.prod(np.where(off == 1, w, 1.0 - w), axis=1)
+        ok = np.all((c >= 0) & (c < COORD_MAX), axis=1) & (wc > 0)
+        q = pack(fl[ok], c[ok, 0], c[ok, 1], c[ok, 2])
+        pos = np.minimum(np.searchsorted(keys, q), len(keys) - 1)
+        hit = keys[pos] == q
+        rows = np.nonzero(ok)[0][hit]
+        out[rows] += wc[ok][hit][:, None] * p_par[pos[hit]]
+    return out.reshape(-1)
+
+
+def _warm_start(prev_dir: str, prev_start: int, new_start: int, kind: str):
+    """The fit loop's ``init_params`` hook for the chunk after the one in ``prev_dir``."""
+    prev = RunFolder(prev_dir).read_field()
+
+    def init(field):
+        if kind == "grid":
+            return grid_warm_params(prev, prev_start, field, new_start)
+        p = np.asarray(prev["params"])
+        return p if p.shape == tuple(field.params.shape) else None
+    return init
+
+
+# ---- fitting -------------------------------------------------------------------------------
+@dataclass
+class ChunkedResult:
+    """What ``fit_chunked`` returns: the FitResult fields the CLI prints, over all chunks."""
+    plan: list
+    owners: list  # owned (a, b) per chunk
+    results: list  # per chunk: {"steps", "seconds", "stop_reason", "best_epoch", "best_cost", "seconds_per_step"}
+    steps: int
+    seconds: float
+    seconds_per_step: float
+    stop_reason: str
+    best_epoch: int
+    best_cost: float
+    arch: str
+    history: dict
+    out: str
+    exit_code: int = 0
+
+
+def fit_chunked(sequence, config, *, chunk: int, overlap: int, out: str, callback=None) -> ChunkedResult:
+    """Fit ``sequence`` in overlapping chunks into the run folder ``out`` (module docstring).
+
+    Every chunk is an ordinary fit with ``config`` (its budgets, --max-steps and --max-seconds,
+    apply per chunk) into ``out/chunk_%03d/``; ``out`` gets config.json, sequence.npz (the whole
+    Sequence, capped as the fit caps it), chunks.json and history.json (the chunks' histories
+    end to end). ``taichi_flow.run.load_run(out)`` opens the result as one field."""
+    from .engine.fit_loop import FitError, cap_points, fit, resolve
+    from .run_folder import RunFolderError
+    check_chunking(chunk, overlap)
+    try:  # --preset/--field auto chosen once for the whole recording: every chunk the same units and cells
+        config = resolve(config, sequence)
+    except ValueError as e:
+        raise FitError(f"{sequence.source or 'the sequence'}: {e}") from None
+    if config.center:
+        raise FitError("center=True is not supported by chunked fits (each chunk would get its own offset)")
+    folder = RunFolder(out)
+    try:
+        folder.prepare(False)
+    except RunFolderError as e:
+        raise FitError(str(e)) from None
+    seq = cap_points(sequence, config.points_cap, config.seed)
+    T = len(seq)
+    plan = plan_chunks(T, chunk, overlap)
+    owners = owned_ranges(plan, overlap)
+    doc = {"chunk": chunk, "overlap": overlap, "num_frames": T,
+           "chunks": [{"dir": CHUNK_DIR.format(c), "start": s, "stop": e, "owned": list(owners[c])}
+                      for c, (s, e) in enumerate(plan)],
+           "time_feature": "per chunk: (k - start) / (stop - start - 1) - 0.5; ChunkedField maps the global one"}
+    folder.write_sequence(seq)
+    results, hist, total_s = [], {"step_cost": [], "epoch_cost": [], "epoch_seconds": [], "epoch_steps": [],
+                                  "lr": [], "windows_per_epoch": 0}, 0.0
+    arch = "?"
+    for c, (s, e) in enumerate(plan):
+        sub = seq[s:e]
+        init = None if c == 0 else _warm_start(os.path.join(out, CHUNK_DIR.format(c - 1)), plan[c - 1][0], s,
+                                                config.field)
+        r = fit(sub, config, out=os.path.join(out, CHUNK_DIR.format(c)), callback=callback, init_params=init)
+        RunFolder(os.path.join(out, CHUNK_DIR.format(c))).remove_checkpoint()  # a chunk is never resumed
+        arch = r.arch
+        results.append({"start": s, "stop": e, "steps": r.steps, "seconds": r.seconds, "stop_reason": r.stop_reason,
+                        "best_epoch": r.best_epoch, "best_cost": r.best_cost,
+                        "seconds_per_step": r.history["seconds_per_step"]})
+        for k in ("step_cost", "epoch_cost", "epoch_seconds", "epoch_steps", "lr"):
+            hist[k].extend(r.history.get(k) or [])
+        hist["windows_per_epoch"] += int(r.history.get("windows_per_epoch") or 0)
+        total_s += r.seconds
+        del r, sub, init
+        gc.collect()  # the chunk's field and objective (Taichi ndarrays) go before the next is built
+        if results[-1]["stop_reason"] in ("nan", "diverged"):
+            break
+    steps = sum(r["steps"] for r in results)
+    reasons = [r["stop_reason"] for r in results]
+    bad = next((x for x in reasons if x in ("nan", "diverged")), None)
+    hist.update(seconds_per_step=total_s / max(steps, 1), stop_reason=bad or reasons[-1], chunks=results)
+    if bad:
+        hist["error"] = f"chunk {len(results) - 1} (frames {plan[len(results) - 1]}) stopped: {bad}"
+    doc["results"] = results
+    with naming(folder.file(CHUNKS_FILE)):
+        atomic_write_text(folder.file(CHUNKS_FILE), json.dumps(doc, indent=1))
+    first = RunFolder(os.path.join(out, CHUNK_DIR.format(0))).read_config()
+    folder.write_config({**first, "num_frames": T, "num_points": seq.num_points, "chunked": {
+        "chunk": chunk, "overlap": overlap, "chunks": len(plan)}})
+    folder.write_history(hist)
+    costs = [r["best_cost"] for r in results]
+    return ChunkedResult(plan=plan, owners=owners, results=results, steps=steps, seconds=total_s,
+                         seconds_per_step=hist["seconds_per_step"], stop_reason=hist["stop_reason"],
+                         best_epoch=min(r["best_epoch"] for r in results),
+                         best_cost=float(np.mean(costs)) if costs else math.inf, arch=arch, history=hist, out=out,
+                         exit_code=1 if bad else 0)
+
+
+# ---- reading back: one field ---------------------------------------------------------------
+class ChunkedField:
+    """The chunks' fields as one field of the whole Sequence: ``evaluate(x, t, d)`` with the
+    global time feature (module docstring). Loads chunk fields on demand, keeps ``keep``."""
+
+    kind = "chunked"
+
+    def __init__(self, path: str, doc: dict, keep: int = 2, frame_positions=None):
+        self.path, self.doc, self.keep = path, doc, max(1, int(keep))
+        self.T = int(doc["num_frames"])
+        # the whole sequence's places on the recording's frame axis (units.py; None = evenly spaced)
+        self.frame_positions = check_positions(frame_positions)
+        self.plan = [(int(c["start"]), int(c["stop"])) for c in doc["chunks"]]
+        self.owners = frame_owners(self.plan, int(doc["overlap"]))
+        self._cache: OrderedDict = OrderedDict()
+        self.loads = 0  # chunk fields loaded so far (a measure of the cache's work)
+
+    def config(self) -> dict:
+        return {"kind": self.kind, "num_frames": self.T, "chunk": self.doc["chunk"], "overlap": self.doc["overlap"]}
+
+    def chunk_field(self, c: int):
+        f = self._cache.get(c)
+        if f is None:
+            from .run import load_field
+            f, _, _ = load_field(RunFolder(os.path.join(self.path, self.doc["chunks"][c]["dir"])))
+            self.loads += 1
+            self._cache[c] = f
+            while len(self._cache) > self.keep:
+                self._cache.popitem(last=False)
+        self._cache.move_to_end(c)
+        return f
+
+    def locate(self, t: float, d: float):
+        """(chunk, local time feature) of global time feature ``t`` in direction ``d``."""
+        s = frame_of_time(t, self.T, self.frame_positions)
+        r = round(s)
+        if abs(s - r) < 1e-6:
+            s = float(r)
+        k = int(math.floor(s)) if d > 0 else int(math.ceil(s))
+        c = int(self.owners[min(max(k, 0), self.T - 1)])
+        a, b = self.plan[c]
+        P = self.frame_positions
+        local = None if P is None else check_positions([p - P[a] for p in P[a:b]])  # the chunk's own (make_units)
+        return c, time_feature(s - a, b - a, local)
+
+    def evaluate(self, x, t: float, d: float) -> np.ndarray:
+        c, tl = self.locate(t, d)
+        return self.chunk_field(c).evaluate(x, tl, d)
+
+
+def is_chunked(path: str) -> bool:
+    return os.path.isfile(os.path.join(path, CHUNKS_FILE))
+
+
+def read_chunks(path: str) -> dict:
+    p = os.path.join(path, CHUNKS_FILE)
+    try:
+        with open(p) as f:
+            doc = json.load(f)
+        T = int(doc["num_frames"])
+        plan = plan_chunks(T, int(doc["chunk"]), int(doc["overlap"]))
+        if [(c["start"], c["stop"]) for c in doc["chunks"]] != [tuple(x) for x in plan]:
+            raise ValueError("its chunks are not those of its chunk and overlap")
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        from .run_folder import RunFolderError
+        raise RunFolderError(f"{p}: not a readable chunk plan ({e})") from None
+    return doc
+
+
+def load_chunked_run(path: str, arch: str = "auto"):
+    """``load_run`` of a chunked run folder: a ``Run`` whose field is a ``ChunkedField``."""
+    from capture.sequence import Sequence
+    from .engine import runtime
+    from .run import Run, RunError
+    from .units import Units, positions_of
+    folder = RunFolder(path)
+    doc = read_chunks(path)
+    config = folder.read_config()
+    runtime.ensure(arch, int(config.get("fp", 32)))
+    seq = Sequence.load(folder.file("sequence.npz"))
+    if len(seq) != doc["num_frames"]:
+        raise RunError(f"{folder.file('sequence.npz')}: holds {len(seq)} frames, {CHUNKS_FILE} says {doc['num_frames']}")
+    positions = positions_of(seq.recording_frames)
+    field = ChunkedField(path, doc, frame_positions=positions)
+    z = RunFolder(os.path.join(path, doc["chunks"][0]["dir"])).read_field()  # every chunk has the same scale
+    try:
+        units = Units(**{**z["units"], "frame_positions": positions})  # the whole sequence's time axis
+    except (TypeError, ValueError) as e:
+        raise RunError(f"{path}: chunk 0's field.npz has bad units ({e})") from None
+    poses = seq.poses if z["poses"] is not None else None
+    return Run(path=path, config=config, field=field, units=units, sequence=seq, num_frames=len(seq), poses=poses,
+               history=folder.read_history(), best_epoch=int(z["best_epoch"]))

@@ -1,0 +1,172 @@
+"""Rigidity priors on the first-step flows of a window, value and hand-written gradient
+(docs/objective.md §11). Both act on the flows F = f(P_t, t, ±1) of the window's first steps and
+add dC/dF into the first steps' gradient buffer (which is dC/dX for X = P + F), so the field's
+backward carries them into its parameters like the Chamfer term's gradient.
+
+* cluster consistency (Floxels): per frame, DBSCAN clusters c (``taichi_flow.clusters``);
+      C(F) = w / N_v * sum_c sum_{i in c} |F_i - m_c|^2,  m_c = mean_{i in c} F_i,
+  N_v the frame's clustered (non-noise) points; dC/dF_i = 2 w (F_i - m_c) / N_v (the mean's own
+  dependence cancels: sum_i (F_i - m_c) = 0).
+* local rigidity (as-rigid-as-possible): per frame, kNN edges (i, j) of rest length
+  l0 = |x_i - x_j|; with X = x + F and l = |X_i - X_j|,
+      A(F) = w / E * sum_edges (l - l0)^2,  dA/dF_i = 2 w / E * sum_{j ~ i} (l - l0) (X_i - X_j) / l.
+
+Layout: the tables come from ``clusters.cluster_table`` / ``edge_table`` (packed once per
+sequence, ``PriorData``); each launch covers several segments (one per first step), rows of a
+(S, 5) i32 table. Each item writes only its own rows' gradient, so the result does not depend
+on thread order; on the CPU the loops run serially (cheap per point, ``kernels.serial_pointwise``).
+"""
+
+import numpy as np
+import taichi as ti
+
+from . import kernels, launch
+
+# cluster segment table columns: flow row offset, first cluster, clusters, N_v, first item
+CL_ROW, CL_C0, CL_NC, CL_NV, CL_FIRST = 0, 1, 2, 3, 4
+# edge segment table columns: warped row offset, stacked point offset, points, E, first item
+AR_ROW, AR_G0, AR_N, AR_E, AR_FIRST = 0, 1, 2, 3, 4
+
+
+@launch.fast
+@ti.kernel
+def cluster_consistency(flow: ti.types.ndarray(ndim=2), members: ti.types.ndarray(ndim=1),
+                        cptr: ti.types.ndarray(ndim=1), seg: ti.types.ndarray(ndim=2), S: ti.i32, N: ti.i32,
+                        w: float, grad: ti.types.ndarray(ndim=2)) -> ti.f64:
+    """sum over segments s (seg (S, 5) i32: CL_* columns; N = total clusters, the items) of
+    w / N_v sum_c sum_{i in c} |F_i - m_c|^2 over flow (R, 3) rows row + members[...];
+    grad (R, 3) += its gradient in the same rows."""
+    total = ti.f64(0.0)
+    ti.loop_config(serialize=ti.static(kernels.serial_pointwise()))
+    for q in range(N):
+        s, i = kernels.segment_of(q, seg, S, CL_FIRST)
+        c = seg[s, CL_C0] + i
+        row = seg[s, CL_ROW]
+        nv = seg[s, CL_NV]
+        lo, hi = cptr[c], cptr[c + 1]
+        m = ti.Vector([0.0, 0.0, 0.0])
+        for u in range(lo, hi):
+            r = row + members[u]
+            m += ti.Vector([flow[r, 0], flow[r, 1], flow[r, 2]])
+        m /= hi - lo
+        part = ti.f64(0.0)
+        for u in range(lo, hi):
+            r = row + members[u]
+            e = ti.Vector([flow[r, 0], flow[r, 1], flow[r, 2]]) - m
+            part += ti.cast(e.dot(e), ti.f64)
+            g = 2.0 * w / nv * e
+            for k in ti.static(range(3)):
+                grad[r, k] += g[k]
+        total += part * w / nv
+    return total
+
+
+@launch.fast
+@ti.kernel
+def local_rigidity(warped: ti.types.ndarray(ndim=2), nbr: ti.types.ndarray(ndim=1),
+                   rest: ti.types.ndarray(ndim=1), aptr: ti.types.ndarray(ndim=1),
+                   seg: ti.types.ndarray(ndim=2), S: ti.i32, N: ti.i32, w: float,
+                   grad: ti.types.ndarray(ndim=2)) -> ti.f64:
+    """sum over segments s (seg (S, 5) i32: AR_* columns; N = total points, the items) of
+    w / E sum_edges (|X_i - X_j| - l0)^2 over warped (R, 3) rows row + i; each edge is stored
+    at both ends (half its value at each); grad (R, 3) += d/dX in the same rows."""
+    total = ti.f64(0.0)
+    ti.loop_config(serialize=ti.static(kernels.serial_pointwise()))
+    for q in range(N):
+        s, i = kernels.segment_of(q, seg, S, AR_FIRST)
+        row = seg[s, AR_ROW]
+        g0 = seg[s, AR_G0] + i
+        ne = seg[s, AR_E]
+        a = row + i
+        xa = ti.Vector([warped[a, 0], warped[a, 1], warped[a, 2]])
+        g = ti.Vector([0.0, 0.0, 0.0])
+        part = ti.f64(0.0)
+        for u in range(aptr[g0], aptr[g0 + 1]):
+            b = row + nbr[u]
+            e = xa - ti.Vector([warped[b, 0], warped[b, 1], warped[b, 2]])
+            ln = e.norm()
+            r = ln - rest[u]
+            part += ti.cast(r * r, ti.f64)
+            if ln > 0:
+                g += (2.0 * w / ne * r / ln) * e
+        for k in ti.static(range(3)):
+            grad[a, k] += g[k]
+        total += 0.5 * part * w / ne
+    return total
+
+
+class PriorData:
+    """The priors' per-sequence tables (built once) and per-window segment tables.
+
+    frames: T arrays (N_t, 3), model units; cfg: an ``ObjectiveConfig`` (its cluster_* and
+    rigidity_* fields). A prior with weight 0 builds nothing."""
+
+    def __init__(self, frames, cfg):
+        from .. import clusters
+
+        self.cfg = cfg
+        self.sizes = [len(p) for p in frames]
+        self.goff = np.concatenate([[0], np.cumsum(self.sizes)]).astype(int)
+        self.clusters = self.edges = None
+        if cfg.cluster_weight > 0:
+            t = clusters.cluster_table(frames, cfg.cluster_eps, cfg.cluster_min_points)
+            self.clusters = t
+            self._members = kernels.from_numpy(np.concatenate([t["members"], [0]]).astype(np.int32), dtype=ti.i32)
+            self._cptr = kernels.from_numpy(t["cptr"].astype(np.int32), dtype=ti.i32)
+        if cfg.rigidity_weight > 0:
+            t = clusters.edge_table(frames, cfg.rigidity_k, cfg.rigidity_radius)
+            self.edges = t
+            self._nbr = kernels.from_numpy(np.concatenate([t["nbr"], [0]]).astype(np.int32), dtype=ti.i32)
+            self._rest = kernels.from_numpy(np.concatenate([t["rest"], [0.0]]))
+            self._aptr = kernels.from_numpy(t["aptr"].astype(np.int32), dtype=ti.i32)
+
+    def plan(self, segments) -> dict:
+        """Tables of one batch of first steps: segments = [(row offset, frame t)]."""
+        out = {}
+        if self.clusters is not None:
+            cf, nv = self.clusters["cfirst"], self.clusters["nvalid"]
+            rows, first = [], 0
+            for row, t in segments:
+                nc = int(cf[t + 1] - cf[t])
+                if nc and nv[t]:
+                    rows.append([row, int(cf[t]), nc, int(nv[t]), first])
+                    first += nc
+            out["cluster"] = (_i32(rows), len(rows), first)
+        if self.edges is not None:
+            ne = self.edges["nedges"]
+            rows, first = [], 0
+            for row, t in segments:
+                if ne[t]:
+                    rows.append([row, int(self.goff[t]), self.sizes[t], int(ne[t]), first])
+                    first += self.sizes[t]
+            out["rigidity"] = (_i32(rows), len(rows), first)
+        return out
+
+    def run(self, plan, F, X, grad) -> dict:
+        """The priors' values {"cluster": .., "rigidity": ..} over one batch (``plan``) of first
+        steps: flows F and warped points X = P + F (R, 3); grad (R, 3) += their gradient (or
+        None: value only, into a scratch)."""
+        vals = {}
+        g = grad if grad is not None else self._scratch(F)
+        if "cluster" in plan and plan["cluster"][1]:
+            tab, S, N = plan["cluster"]
+            vals["cluster"] = float(cluster_consistency(F, self._members, self._cptr, tab, S, N,
+                                                        self.cfg.cluster_weight, g))
+        if "rigidity" in plan and plan["rigidity"][1]:
+            tab, S, N = plan["rigidity"]
+            vals["rigidity"] = float(local_rigidity(X, self._nbr, self._rest, self._aptr, tab, S, N,
+                                                    self.cfg.rigidity_weight, g))
+        return vals
+
+    def _scratch(self, F):
+        s = getattr(self, "_g", None)
+        if s is None or s.shape[0] < F.shape[0]:
+            s = self._g = kernels.ndarray(tuple(F.shape))
+        return s
+
+
+def _i32(rows):
+    a = np.zeros((max(len(rows), 1), 5), np.int32)
+    if rows:
+        a[:len(rows)] = np.asarray(rows, np.int32)
+    return kernels.from_numpy(a, dtype=ti.i32)
