@@ -104,7 +104,7 @@ def cmd_fit(a, callback=None):
     gaps = [j for a_, b_ in zip(fr, fr[1:]) for j in range(a_ + 1, b_)]
     if rec is not None and gaps:
         print(f"taichi-flow: note: {rec.path}: recording frame(s) {gaps} are not fitted (empty or not selected); "
-              "the field steps over each gap as one frame, and pairs across a gap are not scored", file=sys.stderr)
+              "the field's time input spans each gap (docs/objective.md §1), and pairs across a gap are not scored", file=sys.stderr)
     from taichi_flow.engine.fit_loop import describe, fit, resolve
     if not cfg.resolved:  # --preset/--field auto: measured on the whole input, printed, kept in config.json
         try:

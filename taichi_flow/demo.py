@@ -1,8 +1,10 @@
 """``taichi-flow demo``: the README's main command, end to end on an embedded default.
 
-Renders a synthetic tabletop recording (with exact ground truth) into RUN/recording, fits the
-EulerFlow field on the best available arch within a time budget, writes flow.npz, tracks.npz,
-metrics.json and recording.rrd into RUN, and prints the metrics beside the untrained field's.
+Renders a synthetic tabletop recording (with exact ground truth) into RUN-recording, fits it with
+the plain ``taichi-flow fit``'s defaults (``--preset auto --field auto``: the grid field, stopped
+when it converges, within a time budget) on the best available arch, writes flow.npz,
+tracks.npz, metrics.json and recording.rrd into RUN, and prints the metrics beside the untrained
+field's.
 """
 from __future__ import annotations
 
@@ -26,7 +28,8 @@ def run_demo(out: str = "runs/demo", seconds: float = 150.0, arch: str = "auto",
     from taichi_flow.engine import runtime
     from taichi_flow.evaluate import evaluate_run
     from taichi_flow.engine.fields import make_field
-    from taichi_flow.engine.fit_loop import FitConfig, FitError, fit
+    from taichi_flow import presets
+    from taichi_flow.engine.fit_loop import FitConfig, FitError, describe, fit, resolve
     from taichi_flow.metrics import format_table
 
     t0 = time.perf_counter()
@@ -50,12 +53,16 @@ def run_demo(out: str = "runs/demo", seconds: float = 150.0, arch: str = "auto",
     synthetic.render(rec_path, frames=frames, **DEMO)
     _mark(rec_path, rec_path)
     rec = capture.open(rec_path)
-    seq = rec.to_sequence()
+    # the plain `taichi-flow fit`'s defaults: --preset auto --field auto (an RGB-D recording: the
+    # table plane removed, the motion estimated, the suite's winning field; docs in presets.py)
+    pre = presets.auto_preprocess(True)
+    seq = rec.to_sequence(remove_plane=pre.get("remove_plane", False), plane_distance=pre.get("plane_distance"))
     say(f"      {seq}")
     rt = runtime.init(arch)
-    cfg = FitConfig(preset="tabletop", max_seconds=seconds, max_steps=max_steps, max_points=DEMO_POINTS, arch=arch,
-                    progress=not quiet)
-    say(f"[2/4] fitting on {rt['arch']} for at most {seconds:.0f} s ({DEMO_POINTS} points per frame)")
+    cfg = resolve(FitConfig(preset="auto", field="auto", max_seconds=seconds, max_steps=max_steps,
+                            max_points=DEMO_POINTS, arch=arch, progress=not quiet), seq)
+    say(f"      {describe(cfg)}")
+    say(f"[2/4] fitting on {rt['arch']} until it converges, at most {seconds:.0f} s ({DEMO_POINTS} points per frame)")
     res = fit(seq, cfg, out=out)
     _mark(out, rec_path)
     say(f"      {res.steps} steps, {res.history['seconds_per_step']:.3f} s/step, stopped by {res.stop_reason}")
@@ -119,9 +126,16 @@ def _not_ours(path: str, rec_path: str, *, is_recording: bool) -> str | None:
 
 
 def _untrained(run, make_field, cfg):
+    """The run with its field as the fit started it: the MLP's seeded initialisation, or the grid
+    field's zero flow (the same layout, every displacement zero)."""
     import copy
+    import numpy as np
     r = copy.copy(run)
-    r.field = make_field(cfg.field_config(), seed=cfg.seed)
+    if run.field.kind == "grid":
+        r.field = make_field(run.field.config(), seed=cfg.seed, state=run.field.state())
+        r.field.load_params(np.zeros_like(run.field.state()["params"]))
+    else:
+        r.field = make_field(cfg.field_config(), seed=cfg.seed)
     return r
 
 
