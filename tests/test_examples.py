@@ -22,7 +22,7 @@ def example_run(tmp_path_factory):
     from capture import synthetic
     d = tmp_path_factory.mktemp("ex")
     rec = synthetic.render(str(d / "rec"), frames=6, width=160, height=120, seed=1)
-    out = run_example("fit_tabletop.py", rec, d / "run", "--seconds", 15, "--points", 300, "--depth", 3)
+    out = run_example("fit_tabletop.py", rec, d / "run", "--max-steps", 20, "--points", 300)  # bounded by steps
     assert "steps" in out
     return rec, d / "run"
 
