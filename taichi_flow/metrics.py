@@ -110,15 +110,6 @@ def _object_names(objects: dict | None) -> dict:
     return {int(k): str(v) for k, v in names.items()}
 
 
-def _stack(x, tail):
-    if isinstance(x, (list, tuple)):
-        parts = [np.asarray(a) for a in x]
-        fr = np.concatenate([np.full(len(a), i, np.int64) for i, a in enumerate(parts)]) if parts else np.zeros(0, np.int64)
-        x = np.concatenate(parts) if parts else np.zeros((0, *tail))
-        return x, fr
-    return np.asarray(x), None
-
-
 _SUMS = ("count", "err", "speed", "rel", "acc_strict", "acc_relaxed")  # per-group sums, in this order
 
 
@@ -126,8 +117,8 @@ class FlowScorer:
     """Scene-flow metrics accumulated frame by frame in bounded memory (``score_flow``'s results).
 
     ``add(pred, gt, label, frame)`` reduces one batch of points to sums per group of (object id,
-    speed bucket, dynamic at the preset's threshold, moving at the reference's 2 mm/frame) and a
-    histogram of the errors; ``result()`` forms the means. Memory does not grow with the number of
+    speed bucket, dynamic at the preset's threshold, moving at the reference's 2 mm/frame) and
+    keeps its errors for the median; ``result()`` forms the means. Memory does not grow with the number of
     points except for the errors kept for the median (float32, 4 bytes a point: 1.2 MB per
     640x480 frame, against ~50 MB when every array was pooled), so a long recording is scored one
     frame at a time. Every mean equals the pooled one up to float64 summation order; the median is

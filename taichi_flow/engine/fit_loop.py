@@ -188,7 +188,6 @@ def resolve(cfg: FitConfig, seq: Sequence) -> FitConfig:
     A config with nothing on auto comes back unchanged."""
     if cfg.resolved:
         return cfg
-    from dataclasses import replace
     from .. import motion
     auto = {}
     kind = cfg.preset
@@ -315,14 +314,13 @@ def cap_points(seq: Sequence, max_points: int | None, seed: int, lattice: bool =
     sequence has poses), so static surfaces keep the same samples (``taichi_flow.sampling``)."""
     if max_points is None or all(n <= max_points for n in seq.num_points):
         return seq
-    picks = []
     if lattice:
         from ..sampling import lattice_cap_indices
         pts = [seq.to_common(i) if seq.poses is not None else seq.points[i] for i in range(len(seq))]
         picks = lattice_cap_indices(pts, max_points, seed)[0]
-    for i, n in enumerate(seq.num_points if not lattice else ()):
-        rng = np.random.default_rng([seed, i])
-        picks.append(np.sort(rng.choice(n, size=max_points, replace=False)) if n > max_points else np.arange(n))
+    else:  # the front end's own seeded subset, keyed by (seed, sequence frame)
+        from capture.preprocess import cap_indices
+        picks = [cap_indices(n, max_points, seed, i) for i, n in enumerate(seq.num_points)]
     sel = lambda lst: None if lst is None else [a[k] for a, k in zip(lst, picks)]
     return Sequence(points=sel(seq.points), times=seq.times, colors=sel(seq.colors), pixels=sel(seq.pixels),
                     intrinsics=seq.intrinsics, image_size=seq.image_size, poses=seq.poses, source=seq.source,
@@ -390,8 +388,6 @@ def fit(sequence: Sequence, config: FitConfig | None = None, *, out=None, resume
     seq = cap_points(sequence, cfg.points_cap, cfg.seed, lattice=cfg.cap_sampling == "lattice")
     if min(seq.num_points) == 0:
         raise FitError(f"frame {int(np.argmin(seq.num_points))} has no points")
-    if cfg.use_poses and seq.poses is None:
-        raise FitError("use_poses was asked for but the sequence has no poses")
     folder = None if out is None else (out if isinstance(out, RunFolder) else RunFolder(out))
     rt = _init_runtime(cfg)
     units = make_units(seq, cfg)
@@ -418,6 +414,7 @@ def fit(sequence: Sequence, config: FitConfig | None = None, *, out=None, resume
     stage_cfg = lambda k: (cfg.objective if k == len(radii) - 1 else
                            replace(cfg.objective, tau=float((radii[k] * units.scale) ** 2)))
     fitter = Fitter(field, frames_ti, stage_cfg(0), lr=cfg.lr, frame_positions=units.frame_positions)
+    stage_objective = lambda k: Objective(field, frames_ti, stage_cfg(k), frame_positions=units.frame_positions)
     nw = fitter.num_windows
     P = cfg.plateau_steps or PLATEAU_STEPS[cfg.field]
     P = -(-P // nw) * nw  # whole epochs: every window counted equally in each mean
@@ -442,7 +439,7 @@ def fit(sequence: Sequence, config: FitConfig | None = None, *, out=None, resume
         else:  # killed before its first checkpoint: the same fit again from step 0
             _check_restart(folder, cfg, field, digest)
         if st.get("stage", 0) > 0:
-            fitter.objective = Objective(field, frames_ti, stage_cfg(st["stage"]), frame_positions=units.frame_positions)
+            fitter.objective = stage_objective(st["stage"])
     if folder is not None:
         folder.write_config({**_config_doc(cfg, rt, seq, units, field), "sequence_digest": digest})
         if not folder.exists("sequence.npz"):
@@ -493,7 +490,7 @@ def fit(sequence: Sequence, config: FitConfig | None = None, *, out=None, resume
             if coarse:  # the next, narrower truncation radius
                 st["stage"] += 1
                 st["stage_start"] = st["step"]
-                fitter.objective = Objective(field, frames_ti, stage_cfg(st["stage"]), frame_positions=units.frame_positions)
+                fitter.objective = stage_objective(st["stage"])
                 history["stages"].append({"step": st["step"], "radius_m": radii[st["stage"]]})
                 st["es_best"], st["es_bad"], st["best_cost"] = math.inf, 0, math.inf  # costs of another radius
             elif cfg.stop == "plateau" and stop_reason is None:
