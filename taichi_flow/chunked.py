@@ -179,14 +179,15 @@ def fit_chunked(sequence, config, *, chunk: int, overlap: int, out: str, callbac
         folder.prepare(False)
     except RunFolderError as e:
         raise FitError(str(e)) from None
-    seq = cap_points(sequence, config.points_cap, config.seed)
+    seq = cap_points(sequence, config.points_cap, config.seed, lattice=config.cap_sampling == "lattice")
     T = len(seq)
     plan = plan_chunks(T, chunk, overlap)
     owners = owned_ranges(plan, overlap)
     doc = {"chunk": chunk, "overlap": overlap, "num_frames": T,
            "chunks": [{"dir": CHUNK_DIR.format(c), "start": s, "stop": e, "owned": list(owners[c])}
                       for c, (s, e) in enumerate(plan)],
-           "time_feature": "per chunk: (k - start) / (stop - start - 1) - 0.5; ChunkedField maps the global one"}
+           "time_feature": "per chunk: units.time_feature over the chunk's own frames ((k - start) / (stop - start - 1) "
+                           "- 0.5 without skipped frames); ChunkedField maps the global one"}
     folder.write_sequence(seq)
     results, hist, total_s = [], {"step_cost": [], "epoch_cost": [], "epoch_seconds": [], "epoch_steps": [],
                                   "lr": [], "windows_per_epoch": 0}, 0.0
