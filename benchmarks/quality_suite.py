@@ -54,6 +54,8 @@ SCENES = {
     "garment-s7": ("report", dict(seed=7, objects=("sheet", "box"))),
     "noisy-holes-s8": ("report", dict(seed=8, noise=3.0, holes=0.15)),
     "pan-s9": ("report", dict(seed=9, pan=0.075)),
+    # like the real garment: two frames, the sheet already lifted, ~25 cm of motion
+    "garment-2f-s12": ("report", dict(seed=12, objects=("sheet",), frames=2, fps=5.0, start=0.1)),
     "av2-pair": ("report", "av2_pair"),
     "open3d-rgbd": ("report", "open3d_rgbd"),
 }
@@ -64,7 +66,7 @@ def render_scene(name, cache):
     split, opts = SCENES[name]
     path = os.path.join(cache, name)
     if not os.path.isdir(path):
-        synthetic.render(path, frames=FRAMES, width=W, height=H, **opts)
+        synthetic.render(path, **{"frames": FRAMES, "width": W, "height": H, **opts})
     return path
 
 
@@ -104,8 +106,10 @@ def fit_config(args, sensor):
     from taichi_flow.engine.objective import ObjectiveConfig
     preset = "auto" if args.preset == "auto" else sensor
     obj = ObjectiveConfig(**args.objective_overrides)
+    extra = {k: v for k, v in (("guide_weight", args.guide_weight), ("guide_final_weight", args.guide_final))
+             if v is not None}
     return FitConfig(preset=preset, field=args.field, progress=False, max_seconds=args.max_seconds,
-                     objective=obj, seed=0, stop=args.stop)
+                     objective=obj, seed=0, stop=args.stop, guide=args.guide, **extra)
 
 
 def run_scene(name, args, cache):
@@ -156,7 +160,9 @@ def run_scene(name, args, cache):
         m = evaluate_av2(run, path)
         row.update(epe_dynamic=m["official"]["epe_dynamic"], epe_static=m["official"]["epe_static"],
                    dyn_norm=m["dynamic_normalized_epe"], threeway=m["threeway_epe"],
-                   acc_s=m["acc_strict"], acc_r=m["acc_relaxed"], unit="m")
+                   acc_s=m["acc_strict"], acc_r=m["acc_relaxed"], unit="m",
+                   acc_r_dynamic=m["official"]["acc_relaxed_dynamic"],
+                   acc_s_dynamic=m["official"]["acc_strict_dynamic"])
     elif opts == "open3d_rgbd":
         from taichi_flow.camera_motion import score_camera_motion
         m = score_camera_motion(run, rec.poses)["camera_motion"]
@@ -213,6 +219,9 @@ def format_table(rows) -> str:
                     f"{r['acc_r']:5.2f} {_mm(r.get('track_median')):>6}")
         sb = f"{r['stop_over_best']:.3f}" if "stop_over_best" in r else "-"
         po = ", ".join(f"{k} {_mm(v)}" for k, v in (r.get("per_object") or {}).items())
+        if "threeway" in r:
+            po = (f"threeway {r['threeway']:.3f} m, dynamic AccS/AccR {r.get('acc_s_dynamic', float('nan')):.2f}"
+                  f"/{r.get('acc_r_dynamic', float('nan')):.2f}")
         lines.append(f"{r['scene']:16} {r['split']:6} {pf:16} {vals} {r['steps']:5d} {r['seconds']:5.0f} "
                      f"{r['stop']:>9} {sb:>9}  {po}")
     return "\n".join(lines)
@@ -225,6 +234,9 @@ def main(argv=None):
     p.add_argument("--field", default="auto", choices=("auto", "grid", "mlp"))
     p.add_argument("--preset", default="auto", choices=("auto", "fixed"))
     p.add_argument("--stop", default="plateau", choices=("plateau", "epochs"))
+    p.add_argument("--guide", default="auto", choices=("auto", "rigid", "off"))
+    p.add_argument("--guide-weight", type=float, default=None, help="FitConfig.guide_weight (default: its own)")
+    p.add_argument("--guide-final", type=float, default=None, help="FitConfig.guide_final_weight")
     p.add_argument("--remove-plane", action="store_true", help="RGB-D scenes: remove the table plane")
     p.add_argument("--objective", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--max-seconds", type=float, default=240.0, help="per fit (default 240)")

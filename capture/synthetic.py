@@ -631,7 +631,7 @@ def _hole_mask(height, width, fraction, rng):
 
 def render(out, *, frames=30, fps=15.0, width=640, height=480, seed=0, noise=1.0,
            objects=OBJECTS, overwrite=False, progress=False, queries=256, holes=0.0,
-           pan=0.0) -> str:
+           pan=0.0, start=0.0) -> str:
     """Render a synthetic tabletop RGB-D recording with exact GT into folder `out`.
 
     frames: number of frames T (>= 2); fps: frames per second (motions are in m/s, so per-frame
@@ -640,13 +640,15 @@ def render(out, *, frames=30, fps=15.0, width=640, height=480, seed=0, noise=1.0
     objects: movers from ``OBJECTS`` or ``STRESS_OBJECTS`` (the table, mug and book are always
     there); holes: fraction of each frame's pixels lost in random discs (0 = none); pan: the
     camera's speed in m/s along the world -x axis (the whole scene moves +x in its view, and
-    the ground truth flow is in the camera frame, so "static" objects then move); queries: Q
+    the ground truth flow is in the camera frame, so "static" objects then move); start: the
+    scene time of frame 0 in seconds (the motions are functions of time: a later start shows a
+    mover mid-motion, e.g. the sheet already lifted off the table); queries: Q
     track query points sampled at frame 0. The recording is written to a temporary folder
     beside `out` and renamed into place; an existing non-empty `out` raises FileExistsError
     unless overwrite=True. Returns the absolute path of `out`.
     """
     objects = _check_options(frames, fps, width, height, noise, objects, queries)
-    for name, val in (("holes", holes), ("pan", pan)):
+    for name, val in (("holes", holes), ("pan", pan), ("start", start)):
         if not isinstance(val, (int, float, np.number)) or not math.isfinite(val):
             raise ValueError(f"synthetic.render: {name} must be a finite number, got {val!r}")
     if not 0 <= holes < 1:
@@ -672,13 +674,13 @@ def render(out, *, frames=30, fps=15.0, width=640, height=480, seed=0, noise=1.0
             from tqdm import tqdm
             it = tqdm(it, desc="render", unit="frame")
         shift = lambda t: np.array([pan * t, 0.0, 0.0])  # the camera pan, seen as the scene moving
-        verts_next = [o.at(0.0) for o in objs]
+        verts_next = [o.at(start) for o in objs]
         track_pts = np.zeros((frames, queries, 3), np.float32)
         track_vis = np.zeros((frames, queries), bool)
         q = None
         for i in it:
             verts = verts_next
-            verts_next = [o.at((i + 1) / fps) + shift((i + 1) / fps) for o in objs]
+            verts_next = [o.at(start + (i + 1) / fps) + shift((i + 1) / fps) for o in objs]
             fr = _render_frame(objs, verts, verts_next, cam, rays, d_unit, width, height,
                                noise, rng)
             if holes > 0:
@@ -721,7 +723,7 @@ def render(out, *, frames=30, fps=15.0, width=640, height=480, seed=0, noise=1.0
             "synthetic": {"frames": int(frames), "fps": float(fps), "width": int(width),
                           "height": int(height), "seed": int(seed), "noise": float(noise),
                           "objects": list(objects), "queries": int(queries),
-                          "holes": float(holes), "pan_m_per_s": float(pan),
+                          "holes": float(holes), "pan_m_per_s": float(pan), "start_s": float(start),
                           "camera_R_wc": cam[1].tolist(), "camera_center_m": cam[2].tolist()},
         })
         with open(os.path.join(tmp, "timestamps.txt"), "w") as f:

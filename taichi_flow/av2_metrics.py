@@ -101,6 +101,8 @@ def score_av2(pred_flow: np.ndarray, labels: dict, points0: np.ndarray | None = 
                 "epe_background_static": _mean(err[~fg & ~dyn]), "epe_background_dynamic": _mean(err[~fg & dyn]),
                 "epe_foreground_static": _mean(err[fg & ~dyn]), "epe_foreground_dynamic": _mean(err[fg & dyn]),
                 "epe_dynamic": _mean(err[dyn]), "epe_static": _mean(err[~dyn]),
+                "acc_strict_dynamic": accuracy(err[dyn], spd[dyn], STRICT, RELATIVE_STRICT),
+                "acc_relaxed_dynamic": accuracy(err[dyn], spd[dyn], RELAXED, RELATIVE_RELAXED),
                 "mean_gt_speed_dynamic": _mean(spd[dyn])}
 
     # ---- challenge metrics (ego-motion compensated, region in ego1) ----

@@ -76,7 +76,7 @@ def _fit_config(a):
                      stop=getattr(a, "stop", "plateau"), max_steps=a.max_steps, max_seconds=a.max_seconds, max_points=a.max_points, seed=a.seed,
                      arch=a.arch, lr=a.lr, lr_schedule=a.lr_schedule, objective=obj, use_poses=a.use_poses,
                      progress=not a.quiet, checkpoint_every=getattr(a, "checkpoint_every", 30),
-                     cap_sampling=getattr(a, "cap_sampling", "random"))
+                     cap_sampling=getattr(a, "cap_sampling", "random"), guide=getattr(a, "guide", "auto"))
 
 
 def cmd_fit(a, callback=None):
@@ -533,6 +533,10 @@ def _add_fit_options(s):
     s.add_argument("--cap-sampling", choices=("random", "lattice"), default="random",
                    help="how --max-points samples each frame: a random subset per frame (default) or one voxel "
                    "lattice for all frames (static surfaces keep their samples: lower static EPE)")
+    s.add_argument("--guide", choices=("auto", "rigid", "off"), default="auto",
+                   help="rigid: before fitting, register each DBSCAN cluster between frames by ICP and pull the "
+                   "early stages towards it (movers faster than the truncation radius); auto (default): on "
+                   "under --preset auto, off under a named preset")
     s.add_argument("--voxel", type=float, default=None, help="voxel size in metres for RGB-D input (0 = off)")
     s.add_argument("--remove-plane", action="store_true", help="remove the table plane (RANSAC)")
     s.add_argument("--depth-range", type=float, nargs=2, metavar=("MIN", "MAX"), default=None,

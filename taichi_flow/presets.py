@@ -35,6 +35,7 @@ class Preset:
     motion: dict = field(default_factory=dict)  # coarse-to-fine rule (taichi_flow.motion.choose)
     objective: dict = field(default_factory=dict)  # ObjectiveConfig overrides
     preprocess: dict = field(default_factory=dict)  # RGB-D preprocessing under --preset auto
+    guide: str = "rigid"  # the rigid guide under --preset auto (FitConfig.guide)
 
 
 PRESETS = {

@@ -80,7 +80,7 @@ def test_prior_kernels_match_numpy_value_and_gradient(ti64):
     n0, n1 = len(P[0]), len(P[1])
     Fall = np.concatenate([F[1], F[0]])
     Xall = np.concatenate([P[1], P[0]]) + Fall
-    plan = pd.plan([(0, 1), (n1, 0)])
+    plan = pd.plan([(0, 1, 1), (n1, 0, 1)])
     G = kernels.ndarray((n0 + n1, 3))
     vals = pd.run(plan, kernels.from_numpy(Fall), kernels.from_numpy(Xall), G)
     want_c = sum(_np_cluster(F[t], labels[t], 0.7) for t in (0, 1))
@@ -101,6 +101,60 @@ def test_prior_kernels_match_numpy_value_and_gradient(ti64):
             assert g[r, k] == pytest.approx((total(Fp) - total(Fm)) / (2 * h), rel=1e-5, abs=1e-9)
     # the noise points get no cluster gradient; the far point has no edges: no gradient at all
     assert np.all(g[n1 - 1] == 0) and np.all(g[-1] == 0)
+
+
+def _guide_of(P, seed=3):
+    """A Guide of frames P with random guesses and a random 0/1 mask per point and direction."""
+    from taichi_flow.rigid_guide import Guide
+    rng = np.random.default_rng(seed)
+    g = lambda: [rng.normal(0, 0.4, size=p.shape) for p in P]
+    m = lambda: [(rng.random(len(p)) < 0.7).astype(np.float32) for p in P]
+    return Guide(forward=g(), backward=g(), wf=m(), wb=m(), clusters=[])
+
+
+def _np_guide(F, G, m, w):
+    return w * float((m * ((F - G) ** 2).sum(1)).sum()) / len(F)
+
+
+def test_guide_pull_matches_numpy_value_and_gradient(ti64):
+    """The guide's pull on a batch of first steps in both directions (frame 1 forward, frame 0
+    forward, frame 1 reverse): value against the NumPy statement, gradient against central
+    differences; masked points get no gradient."""
+    from taichi_flow.engine import kernels
+    from taichi_flow.engine.priors import PriorData
+    P = _frames(2)
+    guide = _guide_of(P)
+    pd = PriorData(P, _cfg(guide_weight=0.9), guide)
+    rng = np.random.default_rng(2)
+    n0, n1 = len(P[0]), len(P[1])
+    segs = [(0, 1, 1), (n1, 0, 1), (n1 + n0, 1, -1)]
+    F = [rng.normal(0, 0.3, size=(n1, 3)), rng.normal(0, 0.3, size=(n0, 3)), rng.normal(0, 0.3, size=(n1, 3))]
+    want = [(guide.forward[1], guide.wf[1]), (guide.forward[0], guide.wf[0]), (guide.backward[1], guide.wb[1])]
+    Fall = np.concatenate(F)
+    G = kernels.ndarray(Fall.shape)
+    vals = pd.run(pd.plan(segs), kernels.from_numpy(Fall), kernels.from_numpy(Fall), G)
+    total = lambda Fa: sum(_np_guide(Fa[o:o + len(f)], gs, m, 0.9)
+                           for (o, _, _), f, (gs, m) in zip(segs, F, want))
+    assert vals["guide"] == pytest.approx(total(Fall), rel=1e-10)
+    g = G.to_numpy()
+    h = 1e-6
+    for r in rng.choice(len(Fall), 25, replace=False):
+        for k in range(3):
+            Fp, Fm = Fall.copy(), Fall.copy()
+            Fp[r, k] += h
+            Fm[r, k] -= h
+            assert g[r, k] == pytest.approx((total(Fp) - total(Fm)) / (2 * h), rel=1e-5, abs=1e-9)
+    mask = np.concatenate([m for _, m in want])
+    assert np.all(g[mask == 0] == 0) and np.any(g[mask > 0] != 0)
+
+
+def test_guide_needs_matching_frames():
+    from taichi_flow.engine.priors import PriorData
+    P = _frames(2)
+    with pytest.raises(ValueError, match="needs a guide"):
+        PriorData(P, _cfg(guide_weight=1.0))
+    with pytest.raises(ValueError, match="points per frame"):
+        PriorData(P, _cfg(guide_weight=1.0), _guide_of(_frames(2)[::-1] + [P[0][:5]]))
 
 
 def _mlp(P, cfg):
@@ -191,7 +245,7 @@ def test_rigid_motion_costs_nothing(ti64):
     th = 0.4
     R = np.array([[np.cos(th), -np.sin(th), 0], [np.sin(th), np.cos(th), 0], [0, 0, 1]])
     Frot = P[0] @ R.T + [1.0, -2.0, 0.5] - P[0]
-    plan = pd.plan([(0, 0)])
+    plan = pd.plan([(0, 0, 1)])
     G = kernels.ndarray(P[0].shape)
     v = pd.run(plan, kernels.from_numpy(F), kernels.from_numpy(P[0] + F), G)
     assert v["cluster"] == pytest.approx(0.0, abs=1e-20)

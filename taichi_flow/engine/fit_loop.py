@@ -80,6 +80,12 @@ class FitConfig:
     plateau_steps: int | None = None  # steps per plateau test; None = PLATEAU_STEPS[field]
     plateau_tol: float = 0.002  # relative improvement of the mean cost per plateau_steps
     radii: list | None = None  # coarse-to-fine truncation radii in metres (last = objective.tau's)
+    # the rigid guide (taichi_flow/rigid_guide.py): "rigid" pulls the flows towards rigid cluster
+    # registrations in the stages before the last; "auto": on under preset auto (the preset's
+    # choice), off under a named preset; "off"
+    guide: str = "auto"
+    guide_weight: float = 1.0  # its weight (ObjectiveConfig.guide_weight) in the stages before the last
+    guide_final_weight: float = 1.0  # and in the last stage (quality suite, garment-s2: 0 lets the error rise 12 -> 20 mm)
     auto: dict | None = None  # what --preset auto / --field auto measured and chose (resolve)
 
     def __post_init__(self):
@@ -118,6 +124,10 @@ class FitConfig:
             _number("max_seconds", self.max_seconds, positive=True)
         if not (isinstance(self.divergence_cost, (int, float)) and self.divergence_cost > 0):
             raise ValueError(f"divergence_cost must be a number > 0, got {self.divergence_cost!r}")
+        if self.guide not in ("auto", "rigid", "off"):
+            raise ValueError(f"guide (--guide) must be 'auto', 'rigid' or 'off', got {self.guide!r}")
+        _number("guide_weight", self.guide_weight)
+        _number("guide_final_weight", self.guide_final_weight)
         if self.cap_sampling not in ("random", "lattice"):
             raise ValueError(f"cap_sampling (--cap-sampling) must be 'random' or 'lattice', got {self.cap_sampling!r}")
         if self.fp not in (32, 64):
@@ -138,7 +148,7 @@ class FitConfig:
 
     @property
     def resolved(self) -> bool:
-        return self.preset != "auto" and self.field != "auto"
+        return self.preset != "auto" and self.field != "auto" and self.guide != "auto"
 
     @property
     def model_scale(self) -> float:
@@ -152,7 +162,7 @@ class FitConfig:
         return self.max_points or None
 
     def field_config(self) -> dict:
-        if not self.resolved:
+        if self.preset == "auto" or self.field == "auto":
             raise ValueError("preset/field 'auto' must be resolved against the data first (fit_loop.resolve)")
         if self.field == "mlp":
             return {"kind": "mlp", "depth": self.depth, "width": self.width, **self.field_options}
@@ -199,6 +209,10 @@ def resolve(cfg: FitConfig, seq: Sequence) -> FitConfig:
     if fld == "auto":
         fld = auto["field"] = p.fit_field
     changes = dict(preset=kind, field=fld)
+    if cfg.guide == "auto":
+        changes["guide"] = p.guide if cfg.preset == "auto" else "off"
+        if cfg.preset == "auto":
+            auto["guide"] = p.guide
     if cfg.preset == "auto":
         if p.objective:
             changes["objective"] = replace(cfg.objective, **p.objective)
@@ -223,7 +237,7 @@ def resolve(cfg: FitConfig, seq: Sequence) -> FitConfig:
         if fld == "grid" and ch.cells is not None and "cells" not in cfg.field_options:
             changes["field_options"] = {**cfg.field_options, "cells": list(ch.cells)}
             auto["cells"] = list(ch.cells)
-    return replace(cfg, auto=auto, **changes)
+    return replace(cfg, auto=auto or cfg.auto, **changes)
 
 
 def describe(cfg: FitConfig) -> str:
@@ -238,6 +252,8 @@ def describe(cfg: FitConfig) -> str:
         parts.insert(0, f"motion estimate {b * 100:.1f} cm/frame" if b < 1 else f"motion estimate {b:.2f} m/frame")
     if cfg.auto and cfg.auto.get("plane_removed"):
         parts.append("table plane removed")
+    if cfg.guide == "rigid":
+        parts.append("rigid guide")
     parts.append(f"stop {cfg.stop}")
     return ", ".join(parts)
 
@@ -407,14 +423,33 @@ def fit(sequence: Sequence, config: FitConfig | None = None, *, out=None, resume
     except ValueError as e:  # a layout the data cannot fill: name the data, not only the field
         raise FitError(f"{src}: {e} (the points span {span:.3g} m; check the recording's depth scale and "
                        "intrinsics, or --scale)") from None
-    if init_params is not None and (warm := init_params(field)) is not None:
+    warm = init_params(field) if init_params is not None else None
+    if warm is not None:
         field.load_params(np.asarray(warm))  # a warm start (chunked fits), before Fitter copies it
     frames_ti = [kernels.from_numpy(p) for p in frames_np]
     radii = cfg.radii or [math.sqrt(cfg.objective.tau) / units.scale]
-    stage_cfg = lambda k: (cfg.objective if k == len(radii) - 1 else
-                           replace(cfg.objective, tau=float((radii[k] * units.scale) ** 2)))
-    fitter = Fitter(field, frames_ti, stage_cfg(0), lr=cfg.lr, frame_positions=units.frame_positions)
-    stage_objective = lambda k: Objective(field, frames_ti, stage_cfg(k), frame_positions=units.frame_positions)
+    guide, guide_info = None, None
+    if cfg.guide == "rigid":
+        guide, guide_info = make_guide(frames_np, cfg.preset, units.scale)
+        if len(radii) == 1:  # a guided stage at the final radius first
+            radii = radii * 2
+        resuming = resume and folder is not None and folder.exists("checkpoint.npz")
+        if warm is None and not resuming:  # the field regressed onto the guesses first
+            from .warm_start import regress_on_guide
+            t0 = time.perf_counter()
+            guide_info["warm_start"] = regress_on_guide(field, frames_np, guide, lr=cfg.lr,
+                                                        frame_positions=units.frame_positions)
+            guide_info["warm_start"]["seconds"] = time.perf_counter() - t0
+    last = len(radii) - 1
+
+    def stage_cfg(k):
+        o = cfg.objective if k == last else replace(cfg.objective, tau=float((radii[k] * units.scale) ** 2))
+        if guide is not None:
+            o = replace(o, guide_weight=float(cfg.guide_weight if k < last else cfg.guide_final_weight))
+        return o
+    fitter = Fitter(field, frames_ti, stage_cfg(0), lr=cfg.lr, frame_positions=units.frame_positions, guide=guide)
+    stage_objective = lambda k: Objective(field, frames_ti, stage_cfg(k), frame_positions=units.frame_positions,
+                                          guide=guide)
     nw = fitter.num_windows
     P = cfg.plateau_steps or PLATEAU_STEPS[cfg.field]
     P = -(-P // nw) * nw  # whole epochs: every window counted equally in each mean
@@ -424,6 +459,8 @@ def fit(sequence: Sequence, config: FitConfig | None = None, *, out=None, resume
     history = {"epoch_cost": [], "epoch_seconds": [], "epoch_steps": [], "step_cost": [], "lr": [],
                "seconds_per_step": None, "windows_per_epoch": nw, "plateau_steps": P,
                "stages": [{"step": 0, "radius_m": radii[0]}]}
+    if guide_info is not None:
+        history["guide"] = guide_info
     best_params = field.params.to_numpy()
     if folder is not None:
         try:
@@ -552,6 +589,15 @@ def fit(sequence: Sequence, config: FitConfig | None = None, *, out=None, resume
         if stop_reason in COMPLETE:
             folder.remove_checkpoint()  # a complete fit: nothing left to resume
     return result
+
+
+def make_guide(frames, preset: str, scale: float):
+    """The rigid guide of the fitted frames (model units) and what it found, for history.json."""
+    from .. import rigid_guide
+    t0 = time.perf_counter()
+    g = rigid_guide.rigid_guide(frames, rigid_guide.options_for(frames, preset, scale))
+    return g, {"seconds": time.perf_counter() - t0, "coverage": g.coverage(), "moving": g.moving_fraction(),
+               "clusters": len(g.clusters)}
 
 
 def plateau(costs, P: int, tol: float) -> bool:

@@ -35,13 +35,15 @@ class Fitter:
 
     field: a ``Field``; frames: T ndarrays (N_i, 3) of model-unit points (``kernels.from_numpy``);
     objective: an ``ObjectiveConfig``; lr: Adam's learning rate (``step`` may override it);
-    frame_positions: ``Units.frame_positions`` (None = evenly spaced frames).
+    frame_positions: ``Units.frame_positions`` (None = evenly spaced frames); guide: a
+    ``rigid_guide.Guide`` of the frames (used when the objective's guide_weight > 0).
     """
 
     def __init__(self, field, frames, objective: ObjectiveConfig | None = None, lr: float = 8e-5,
-                 frame_positions=None):
+                 frame_positions=None, guide=None):
         self.field = field
-        self.objective = Objective(field, frames, objective or ObjectiveConfig(), frame_positions=frame_positions)
+        self.objective = Objective(field, frames, objective or ObjectiveConfig(), frame_positions=frame_positions,
+                                   guide=guide)
         self.optimizer = Adam(field.params, field.grads, lr=lr)
         self.last_good = kernels.ndarray(field.params.shape)  # the weights of the last good cost
         kernels.copy1d(self.last_good, field.params)

@@ -22,8 +22,8 @@ The clouds of a batch are row ranges of one stage buffer; the observed frames ar
 (``allP``).
 Time in the k-step rollouts is frozen at the anchor unless ``advance_time`` (textbook Euler).
 Windows shorter than 5 (sequences of 2-4 frames) use the terms that fit.
-Optional rigidity priors (docs/objective.md §11, ``priors.py``; weights 0 = off, the default) act
-on the first steps' flows: their gradient joins the first steps' before the field's backward.
+Optional rigidity priors and the rigid guide's pull (docs/objective.md §11, ``priors.py``; weights
+0 = off, the default) act on the first steps' flows: their gradient joins the first steps' before the field's backward.
 
 Backward: every term's gradient with respect to its warped cloud is formed during the forward
 sweep; then the rollouts are run in reverse (adjoint a_{j-1} = dL_{j-1} + a_j + J_x^T a_j) and the
@@ -57,6 +57,8 @@ class ObjectiveConfig:
     rigidity_weight: float = 0.0  # local rigidity (ARAP): w * mean over kNN edges of (|dX| - |dx|)^2
     rigidity_k: int = 8  # neighbours per point of the edge graph
     rigidity_radius: float = 1.0  # edges at least this long (model units) are left out
+    # the rigid guide's pull (taichi_flow/rigid_guide.py; not the authors'): w * mean m |F - G|^2
+    guide_weight: float = 0.0
 
     def __post_init__(self):
         if self.window < 2:
@@ -65,7 +67,7 @@ class ObjectiveConfig:
             raise ValueError(f"rollout must be >= 1, got {self.rollout}")
         if not self.tau > 0:
             raise ValueError(f"tau must be positive, got {self.tau}")
-        for name in ("cluster_weight", "rigidity_weight"):
+        for name in ("cluster_weight", "rigidity_weight", "guide_weight"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
                 raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
@@ -165,7 +167,7 @@ class Objective:
     caller zeroes them and resets the field's tape).
     """
 
-    def __init__(self, field, frames, config: ObjectiveConfig | None = None, frame_positions=None):
+    def __init__(self, field, frames, config: ObjectiveConfig | None = None, frame_positions=None, guide=None):
         self.field = field
         self.frames = list(frames)
         self.T = len(self.frames)
@@ -187,7 +189,8 @@ class Objective:
         self.stack = PointStack(clouds, radius2=self.cfg.tau)
         self.allP = self.stack.points  # the frames stacked in their own order
         self.chamfer = ChamferBatch(self.stack)
-        self.priors = PriorData(clouds, self.cfg) if self.cfg.cluster_weight > 0 or self.cfg.rigidity_weight > 0 else None
+        self.priors = (PriorData(clouds, self.cfg, guide) if self.cfg.cluster_weight > 0 or self.cfg.rigidity_weight > 0
+                       or self.cfg.guide_weight > 0 else None)
         self._bufs: dict = {}
         self._plans: dict = {}
         self.last_terms: dict = {}
@@ -232,7 +235,7 @@ class Objective:
                 "A_speed": _table([{SPEED_ROW: oA[(t, d)], SPEED_N: n_[t], SPEED_FIRST: oA[(t, d)]}
                                    for t, d in base], (SPEED_ROW, SPEED_N, SPEED_FIRST)), "A_S": len(base)}
         if self.priors is not None:
-            plan["A_priors"] = self.priors.plan([(oA[(t, d)], t) for t, d in base])
+            plan["A_priors"] = self.priors.plan([(oA[(t, d)], t, d) for t, d in base])
         oR, o = {}, 0
         for t, d in roll:
             oR[(t, d)] = o

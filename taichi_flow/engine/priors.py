@@ -10,6 +10,9 @@ backward carries them into its parameters like the Chamfer term's gradient.
 * local rigidity (as-rigid-as-possible): per frame, kNN edges (i, j) of rest length
   l0 = |x_i - x_j|; with X = x + F and l = |X_i - X_j|,
       A(F) = w / E * sum_edges (l - l0)^2,  dA/dF_i = 2 w / E * sum_{j ~ i} (l - l0) (X_i - X_j) / l.
+* guide (``taichi_flow.rigid_guide``: rigid clusters registered by ICP): per first step (t, d),
+  guessed flows G_i with 0/1 weights m_i,
+      D(F) = w / N_t * sum_i m_i |F_i - G_i|^2,  dD/dF_i = 2 w m_i (F_i - G_i) / N_t.
 
 Layout: the tables come from ``clusters.cluster_table`` / ``edge_table`` (packed once per
 sequence, ``PriorData``); each launch covers several segments (one per first step), rows of a
@@ -26,6 +29,8 @@ from . import kernels, launch
 CL_ROW, CL_C0, CL_NC, CL_NV, CL_FIRST = 0, 1, 2, 3, 4
 # edge segment table columns: warped row offset, stacked point offset, points, E, first item
 AR_ROW, AR_G0, AR_N, AR_E, AR_FIRST = 0, 1, 2, 3, 4
+# guide segment table columns: flow row offset, guess row offset, points, first item (= points so far)
+GD_ROW, GD_G0, GD_N, GD_FIRST = 0, 1, 2, 3
 
 
 @launch.fast
@@ -95,19 +100,55 @@ def local_rigidity(warped: ti.types.ndarray(ndim=2), nbr: ti.types.ndarray(ndim=
     return total
 
 
+@launch.fast
+@ti.kernel
+def guide_pull(flow: ti.types.ndarray(ndim=2), guess: ti.types.ndarray(ndim=2), mask: ti.types.ndarray(ndim=1),
+               seg: ti.types.ndarray(ndim=2), S: ti.i32, N: ti.i32, w: float,
+               grad: ti.types.ndarray(ndim=2)) -> ti.f64:
+    """sum over segments s (seg (S, 4) i32: GD_* columns; N = total points, the items) of
+    w / n sum_i m_i |F_i - G_i|^2 over flow (R, 3) rows row + i and guess (M, 3) / mask (M,) rows
+    g0 + i; grad (R, 3) += its gradient in the flow's rows."""
+    total = ti.f64(0.0)
+    ti.loop_config(serialize=ti.static(kernels.serial_pointwise()))
+    for q in range(N):
+        s, i = kernels.segment_of(q, seg, S, GD_FIRST)
+        r = seg[s, GD_ROW] + i
+        j = seg[s, GD_G0] + i
+        n = seg[s, GD_N]
+        m = mask[j]
+        if m > 0:
+            e = ti.Vector([flow[r, 0] - guess[j, 0], flow[r, 1] - guess[j, 1], flow[r, 2] - guess[j, 2]])
+            total += ti.cast(m * e.dot(e), ti.f64) * w / n
+            g = (2.0 * w * m / n) * e
+            for k in ti.static(range(3)):
+                grad[r, k] += g[k]
+    return total
+
+
 class PriorData:
     """The priors' per-sequence tables (built once) and per-window segment tables.
 
-    frames: T arrays (N_t, 3), model units; cfg: an ``ObjectiveConfig`` (its cluster_* and
-    rigidity_* fields). A prior with weight 0 builds nothing."""
+    frames: T arrays (N_t, 3), model units; cfg: an ``ObjectiveConfig`` (its cluster_*,
+    rigidity_* and guide_weight fields); guide: a ``rigid_guide.Guide`` of the same frames (model
+    units), used when guide_weight > 0. A prior with weight 0 builds nothing."""
 
-    def __init__(self, frames, cfg):
+    def __init__(self, frames, cfg, guide=None):
         from .. import clusters
 
         self.cfg = cfg
         self.sizes = [len(p) for p in frames]
         self.goff = np.concatenate([[0], np.cumsum(self.sizes)]).astype(int)
-        self.clusters = self.edges = None
+        self.clusters = self.edges = self.guide = None
+        if cfg.guide_weight > 0:
+            if guide is None:
+                raise ValueError("guide_weight > 0 needs a guide (taichi_flow.rigid_guide) of the frames")
+            if [len(f) for f in guide.forward] != self.sizes:
+                raise ValueError(f"the guide has {[len(f) for f in guide.forward]} points per frame, "
+                                 f"the frames {self.sizes}")
+            # rows: forward guesses of frame t at goff[t], reverse ones at goff[T] + goff[t]
+            self.guide = guide
+            self._guess = kernels.from_numpy(np.concatenate(guide.forward + guide.backward))
+            self._gmask = kernels.from_numpy(np.concatenate(guide.wf + guide.wb).astype(np.float64))
         if cfg.cluster_weight > 0:
             t = clusters.cluster_table(frames, cfg.cluster_eps, cfg.cluster_min_points)
             self.clusters = t
@@ -121,12 +162,12 @@ class PriorData:
             self._aptr = kernels.from_numpy(t["aptr"].astype(np.int32), dtype=ti.i32)
 
     def plan(self, segments) -> dict:
-        """Tables of one batch of first steps: segments = [(row offset, frame t)]."""
+        """Tables of one batch of first steps: segments = [(row offset, frame t, direction d)]."""
         out = {}
         if self.clusters is not None:
             cf, nv = self.clusters["cfirst"], self.clusters["nvalid"]
             rows, first = [], 0
-            for row, t in segments:
+            for row, t, _ in segments:
                 nc = int(cf[t + 1] - cf[t])
                 if nc and nv[t]:
                     rows.append([row, int(cf[t]), nc, int(nv[t]), first])
@@ -135,15 +176,22 @@ class PriorData:
         if self.edges is not None:
             ne = self.edges["nedges"]
             rows, first = [], 0
-            for row, t in segments:
+            for row, t, _ in segments:
                 if ne[t]:
                     rows.append([row, int(self.goff[t]), self.sizes[t], int(ne[t]), first])
                     first += self.sizes[t]
             out["rigidity"] = (_i32(rows), len(rows), first)
+        if self.guide is not None:
+            rows, first = [], 0
+            for row, t, d in segments:
+                g0 = int(self.goff[t]) + (0 if d > 0 else int(self.goff[-1]))
+                rows.append([row, g0, self.sizes[t], first])
+                first += self.sizes[t]
+            out["guide"] = (_i32(rows, 4), len(rows), first)
         return out
 
     def run(self, plan, F, X, grad) -> dict:
-        """The priors' values {"cluster": .., "rigidity": ..} over one batch (``plan``) of first
+        """The priors' values {"cluster": .., "rigidity": .., "guide": ..} over one batch (``plan``) of first
         steps: flows F and warped points X = P + F (R, 3); grad (R, 3) += their gradient (or
         None: value only, into a scratch)."""
         vals = {}
@@ -156,6 +204,9 @@ class PriorData:
             tab, S, N = plan["rigidity"]
             vals["rigidity"] = float(local_rigidity(X, self._nbr, self._rest, self._aptr, tab, S, N,
                                                     self.cfg.rigidity_weight, g))
+        if "guide" in plan and plan["guide"][1]:
+            tab, S, N = plan["guide"]
+            vals["guide"] = float(guide_pull(F, self._guess, self._gmask, tab, S, N, self.cfg.guide_weight, g))
         return vals
 
     def _scratch(self, F):
@@ -165,8 +216,8 @@ class PriorData:
         return s
 
 
-def _i32(rows):
-    a = np.zeros((max(len(rows), 1), 5), np.int32)
+def _i32(rows, cols=5):
+    a = np.zeros((max(len(rows), 1), cols), np.int32)
     if rows:
         a[:len(rows)] = np.asarray(rows, np.int32)
     return kernels.from_numpy(a, dtype=ti.i32)

@@ -1,0 +1,186 @@
+"""The rigid guide (taichi_flow/rigid_guide.py) on NumPy-made point sets with known motion:
+separated rigid clusters (a translation farther than the DBSCAN radius, a rotation plus
+translation), a static cluster and one that vanishes; the displacement histogram's mode; the
+k-distance DBSCAN radius; options_for's validation."""
+import numpy as np
+import pytest
+
+from taichi_flow import rigid_guide as rg
+
+
+def _box_surface(n, dims, rng):
+    """n points on the surface of an axis-aligned box of edge lengths dims, centred at 0."""
+    dims = np.asarray(dims, float)
+    areas = np.array([dims[1] * dims[2], dims[0] * dims[2], dims[0] * dims[1]]).repeat(2)
+    face = rng.choice(6, n, p=areas / areas.sum())
+    p = (rng.random((n, 3)) - 0.5) * dims
+    ax = face // 2
+    p[np.arange(n), ax] = np.where(face % 2, 0.5, -0.5) * dims[ax]
+    return p
+
+
+def _rot_z(deg):
+    a = np.radians(deg)
+    return np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+
+
+# the clusters of frame 0 (centre, box dims) and their motion to frame 1
+STATIC_C, MOVE_C, ROT_C, GONE_C = (np.array(c, float) for c in ([0, 0, 0], [2, 0, 0], [0, 2, 0], [6, 6, 0]))
+T_MOVE = np.array([0.6, 0.0, 0.05])  # farther than the DBSCAN radius: a separate cluster in frame 1
+R_ROT, T_ROT = _rot_z(12.0), np.array([0.25, 0.15, 0.0])
+TOL = 0.01  # metres-like units; the sampling spacing is about 0.03
+
+
+@pytest.fixture(scope="module")
+def scene():
+    rng = np.random.default_rng(0)
+    a = _box_surface(400, (0.5, 0.3, 0.2), rng) + STATIC_C
+    b = _box_surface(400, (0.4, 0.25, 0.15), rng) + MOVE_C
+    c = _box_surface(400, (0.6, 0.2, 0.3), rng) + ROT_C
+    d = _box_surface(300, (0.3, 0.3, 0.3), rng) + GONE_C
+    f0 = np.concatenate([a, b, c, d])
+    f1 = np.concatenate([a, b + T_MOVE, (c - ROT_C) @ R_ROT.T + ROT_C + T_ROT])
+    ids = np.repeat([0, 1, 2, 3], [len(a), len(b), len(c), len(d)])
+    gt = np.zeros_like(f0)
+    gt[ids == 1] = T_MOVE
+    gt[ids == 2] = (c - ROT_C) @ R_ROT.T + ROT_C + T_ROT - c
+    return f0, f1, ids, gt
+
+
+def _options(**kw):
+    o = dict(eps=0.12, min_points=5, max_motion=1.0, corr=0.06, snap=0.01)
+    o.update(kw)
+    return rg.GuideOptions(**o)
+
+
+@pytest.mark.parametrize("kw", [{}, {"max_starts": 0}, {"joint": True}], ids=["default", "histogram-only", "joint"])
+def test_guide_recovers_known_rigid_motion(scene, kw):
+    """Forward: the moved and the rotated cluster's guesses match the known motion within TOL
+    at every point (with the centroid starts off, the histogram's mode alone finds the
+    translation); the static cluster is exactly zero with weight 1; the vanished cluster has
+    weight 0. Backward: the inverse motions."""
+    f0, f1, ids, gt = scene
+    g = rg.rigid_guide([f0, f1], _options(**kw))
+    F, w = g.forward[0], g.wf[0]
+    for k in (0, 1, 2):
+        assert np.all(w[ids == k] == 1)
+        assert np.abs(F[ids == k] - gt[ids == k]).max() < TOL, k
+    assert np.all(F[ids == 0] == 0.0)  # snapped exactly
+    assert np.all(w[ids == 3] == 0) and np.all(F[ids == 3] == 0)
+    # the last frame has no forward guess, the first no backward one
+    assert np.all(g.wf[1] == 0) and np.all(g.wb[0] == 0)
+    B, wb = g.backward[1], g.wb[1]
+    n = np.bincount(ids[ids < 3])  # frame 1 holds clusters 0..2 in order
+    ids1 = np.repeat([0, 1, 2], n)
+    assert np.all(wb == 1)
+    assert np.all(B[ids1 == 0] == 0.0)
+    assert np.abs(B[ids1 == 1] + T_MOVE).max() < TOL
+    assert np.abs(B[ids1 == 2] + gt[ids == 2]).max() < TOL
+    assert 0 < g.moving_fraction() < 1 and 0 < g.coverage() < 1
+
+
+def test_histogram_mode_is_the_translation():
+    """The displacement histogram's strongest mode is the translation carrying P onto its copy
+    among clutter (within a bin), and the votes respect max_motion."""
+    rng = np.random.default_rng(1)
+    P = _box_surface(200, (0.4, 0.3, 0.2), rng)
+    t = np.array([0.55, -0.3, 0.1])
+    clutter = rng.uniform(-1.0, 1.0, (300, 3))
+    Q = np.concatenate([P + t, clutter])
+    o = _options(hist_points=200, hist_targets=1000, hist_peaks=3)
+    starts = rg.histogram_starts(P, Q, o, np.random.default_rng(0))
+    assert 1 <= len(starts) <= 3
+    assert np.linalg.norm(starts[0] - t) < o.corr
+    assert all(np.linalg.norm(s) <= o.max_motion + 1e-9 for s in starts)
+    near = rg.histogram_starts(P, Q, _options(max_motion=0.3), np.random.default_rng(0))
+    assert all(np.linalg.norm(s) <= 0.3 + 1e-9 for s in near)  # the true 0.64 is out of reach
+    assert rg.histogram_starts(P, Q, _options(hist_peaks=0), np.random.default_rng(0)) == []
+
+
+def test_dbscan_radius_is_the_k_distance_quantile():
+    """On a regular 3D grid of spacing h every interior point has 6 neighbours at h: the
+    distance to the 4th nearest other point (min_points 5, itself counted) is h; the spacing
+    (median nearest-neighbour distance) is h too."""
+    h = 0.07
+    g = np.stack(np.meshgrid(*[np.arange(12) * h] * 3, indexing="ij"), -1).reshape(-1, 3)
+    assert rg.dbscan_radius([g], 5) == pytest.approx(h, rel=1e-9)
+    assert rg.spacing([g]) == pytest.approx(h, rel=1e-9)
+
+
+def test_options_for_lengths_and_validation(scene):
+    f0, f1, _, _ = scene
+    o = rg.options_for([f0, f1], "tabletop", 35.0)
+    assert o.max_motion == pytest.approx(rg.MAX_MOTION_M["tabletop"] * 35.0)
+    assert o.eps == pytest.approx(rg.EPS_SPACING * rg.spacing([f0, f1]))
+    lidar = rg.options_for([f0, f1], "lidar", 1.0)
+    assert lidar.eps == pytest.approx(rg.dbscan_radius([f0, f1], 5))
+    assert lidar.min_cluster == rg.MIN_CLUSTER["lidar"]
+    # overrides are metres, scaled into model units; others as they are
+    o = rg.options_for([f0, f1], "tabletop", 35.0, eps=0.01, corr=0.002, max_starts=2)
+    assert o.eps == pytest.approx(0.35) and o.corr == pytest.approx(0.07) and o.max_starts == 2
+    for bad in ({"corr": -0.1}, {"eps": 0.0}, {"snap": float("nan")}, {"min_points": 2}, {"margin": 1.5},
+                {"hist_bin": -1.0}, {"hist_peaks": -1}, {"max_iteration": 0}):
+        with pytest.raises(ValueError):
+            rg.options_for([f0, f1], "tabletop", 35.0, **bad)
+    with pytest.raises(ValueError):
+        rg.options_for([np.zeros((3, 3))], "lidar", 1.0)  # too few points for the k-distance
+    with pytest.raises(ValueError):
+        rg.rigid_guide([f0], _options())
+
+
+def _sphere(n, r, rng):
+    v = rng.normal(size=(n, 3))
+    return r * v / np.linalg.norm(v, axis=1, keepdims=True)
+
+
+def test_rotation_information_of_sphere_cylinder_box():
+    """A sphere fixes no rotation, a cylinder none about its axis (z), a box every one (exact
+    normals; the relative eigenvalues of the rotation's information)."""
+    rng = np.random.default_rng(2)
+    s = _sphere(500, 0.3, rng)
+    lam, _ = rg.rotation_information(s, s / 0.3)
+    assert lam.max() < 1e-9
+    a = rng.uniform(0, 2 * np.pi, 500)
+    cyl = np.stack([0.1 * np.cos(a), 0.1 * np.sin(a), rng.uniform(-0.5, 0.5, 500)], 1)
+    n = np.stack([np.cos(a), np.sin(a), np.zeros(500)], 1)
+    lam, V = rg.rotation_information(cyl, n)
+    assert lam[0] < 1e-9 and lam[1] > 0.05 and abs(V[2, 0]) > 0.999
+    dims = np.array([0.5, 0.3, 0.2])
+    box = _box_surface(600, dims, rng)
+    nb = np.where(np.abs(np.abs(box) - dims / 2) < 1e-12, np.sign(box), 0.0)
+    lam, _ = rg.rotation_information(box, nb)
+    assert lam.min() > 0.1
+
+
+def test_resampled_ball_moves_by_translation():
+    """A ball sampled afresh in each frame (no point repeats, spacing about 0.036) and translated:
+    its guess is the translation within 0.005 at every point. ICP alone rotates a sphere as the
+    sampling makes it (0.016 here with ``degenerate=0``); the guide drops a rotation the shape
+    cannot fix."""
+    rng = np.random.default_rng(3)
+    t = np.array([0.4, -0.2, 0.1])
+    f0 = _sphere(600, 0.25, rng)
+    f1 = _sphere(600, 0.25, rng) + t
+    g = rg.rigid_guide([f0, f1], _options(corr=0.08, eps=0.15))
+    assert np.all(g.wf[0] == 1)
+    assert np.abs(g.forward[0] - t).max() < 0.005
+    assert all(r["start"].endswith("+degenerate") for r in g.clusters)
+
+
+def test_inconsistent_guess_is_found():
+    """Forward-backward consistency: a cluster guessed onto a static object (whose backward guess
+    is zero) is inconsistent; one whose destination's backward guess undoes it is not."""
+    rng = np.random.default_rng(4)
+    src = _box_surface(300, (0.3, 0.3, 0.3), rng)
+    t = np.array([0.5, 0.0, 0.0])
+    dst = src + t
+    o = _options()
+    F = np.tile(t, (len(src), 1))
+    grp = np.zeros(len(src), np.int64)
+    from scipy.spatial import cKDTree
+    tree = cKDTree(dst)
+    ones = np.ones(len(dst), np.float32)
+    assert len(rg._inconsistent(src, F, grp, dst, -F, ones, tree, o)) == 0
+    assert list(rg._inconsistent(src, F, grp, dst, np.zeros_like(dst), ones, tree, o)) == [0]
+    # no guess where it lands: nothing to check, not dropped
+    assert len(rg._inconsistent(src, F, grp, dst, np.zeros_like(dst), 0 * ones, tree, o)) == 0
