@@ -106,8 +106,8 @@ def fit_config(args, sensor):
     from taichi_flow.engine.objective import ObjectiveConfig
     preset = "auto" if args.preset == "auto" else sensor
     obj = ObjectiveConfig(**args.objective_overrides)
-    extra = {k: v for k, v in (("guide_weight", args.guide_weight), ("guide_final_weight", args.guide_final))
-             if v is not None}
+    extra = {k: v for k, v in (("guide_weight", args.guide_weight), ("guide_final_weight", args.guide_final),
+                               ("radii", args.radii)) if v is not None}
     return FitConfig(preset=preset, field=args.field, progress=False, max_seconds=args.max_seconds,
                      objective=obj, seed=0, stop=args.stop, guide=args.guide, **extra)
 
@@ -235,6 +235,8 @@ def main(argv=None):
     p.add_argument("--preset", default="auto", choices=("auto", "fixed"))
     p.add_argument("--stop", default="plateau", choices=("plateau", "epochs"))
     p.add_argument("--guide", default="auto", choices=("auto", "rigid", "off"))
+    p.add_argument("--radii", type=float, nargs="+", default=None,
+                   help="FitConfig.radii (metres, widest first) instead of the motion rule's")
     p.add_argument("--guide-weight", type=float, default=None, help="FitConfig.guide_weight (default: its own)")
     p.add_argument("--guide-final", type=float, default=None, help="FitConfig.guide_final_weight")
     p.add_argument("--remove-plane", action="store_true", help="RGB-D scenes: remove the table plane")

@@ -84,8 +84,12 @@ class FitConfig:
     # registrations in the stages before the last; "auto": on under preset auto (the preset's
     # choice), off under a named preset; "off"
     guide: str = "auto"
-    guide_weight: float = 1.0  # its weight (ObjectiveConfig.guide_weight) in the stages before the last
-    guide_final_weight: float = 1.0  # and in the last stage (quality suite, garment-s2: 0 lets the error rise 12 -> 20 mm)
+    # its weight (ObjectiveConfig.guide_weight) in the stages before the last, and in the last one
+    # (BENCHMARKS §14: 0 in the last stage let garment-s2's error rise 12 -> 20 mm; 1 / 3 / 10 in
+    # every stage: garment-s2 15.0 / 13.9 / 13.0 mm, tabletop-s0 0.9 / 1.0 / 1.2 mm, the AV2 pair's
+    # normalised EPE 0.37 / 0.31 / 0.39)
+    guide_weight: float = 3.0
+    guide_final_weight: float = 3.0
     auto: dict | None = None  # what --preset auto / --field auto measured and chose (resolve)
 
     def __post_init__(self):
