@@ -6,6 +6,9 @@ the preset's cap). Figures only.
 
     python benchmarks/guide_check.py --scenes fast-small-s1,garment-s2,av2-pair [--opt KEY=VALUE]
 
+Ablations: ``--opt relay=false`` (no second pass with priors), ``--opt cycle=false``,
+``--opt split=false``, ``--opt plane=true`` (point-to-plane refinement).
+
 Each line names the scene's split in quality_suite.SCENES ([tune] / [report]). The guide's
 options were chosen on fast-small-s1, garment-s2, tabletop-s0 and av2-pair (the only LiDAR pair
 with labels); tabletop-s5, garment-s7, fast-small-s6, noisy-holes-s8 and pan-s9 are held out.

@@ -33,8 +33,25 @@ guess (after ICP-Flow, Lin & Caesar, CVPR 2024):
    leaves the view, a deformation rigid ICP cannot follow). Points DBSCAN calls noise get no
    guess. With ``split``, the points a cluster's motion leaves without a partner are clustered
    and registered again (an object touching another: the pebble next to the box); such a part's
-   guess is taken only when it scores 1 - margin;
-5. with ``cycle``, a cluster's guess that the other direction's guesses do not carry back
+   guess is taken only when it scores 1 - margin. With ``plane`` (off), the chosen motion of a
+   shape that fixes its rotation is refined by point-to-plane ICP and kept when it scores within
+   ``margin``: on the AV2 pair the dynamic EPE goes 0.311 -> 0.280 m and boxes improve, but
+   deforming cloth and garments get much worse (garment-s2 9.8 -> 22.8 mm), so it is not on;
+5. with ``relay``, every pair is registered again, last pair first, with the other
+   registrations' guesses as priors (``_register_pair``'s ``priors``): the backward registration
+   t+1 -> t with the forward guesses of t+1 (towards t+2) reversed (constant velocity) and the
+   forward guesses of t carried back (``_carried``: inverted at the points they land on); then the
+   forward one t -> t+1 with the new backward guesses carried back and the backward guesses of t
+   reversed. A prior's translation over a cluster is one more ICP start; a split part takes a run
+   that agrees with a prior over the least-moving one (of those within ``margin`` of the best
+   score), and is accepted from ``min_fitness`` when its motion agrees with a prior and explains
+   its points by ``margin`` better than its parent's motion. So a motion found where an object
+   stands apart (the pebble clear of the box, its own DBSCAN cluster) is relayed to the frames
+   where it is merged, and a split part whose other direction first went wrong (the clear
+   pebble's backward registration into the frame where it touches the box) is confirmed instead
+   of dropped by the next step. A cluster registered again keeps its first histogram starts
+   (``hist_cache``): it differs from its first registration only by its priors;
+6. with ``cycle``, a cluster's guess that the other direction's guesses do not carry back
    (``_inconsistent``, forward-backward consistency) is dropped (weight 0): a cluster mostly lost
    to holes, laid by ICP onto another object.
 
@@ -76,6 +93,8 @@ class GuideOptions:
     degenerate: float = 0.05  # rotation information (relative) under which, about every axis, a shape only translates
     cycle: bool = True  # drop a cluster's guess that the other direction's guesses do not undo
     split: bool = True  # register again the points a cluster's motion leaves unmatched, when they cluster
+    relay: bool = True  # register every pair again with the other registrations' guesses as priors
+    plane: bool = False  # refine the chosen motion by point-to-plane ICP (off: an ablation, see below)
     seed: int = 0
 
     def __post_init__(self):
@@ -262,8 +281,34 @@ def histogram_starts(P, Q, o: GuideOptions, rng) -> list:
     return out
 
 
-def _register_pair(src, dst, lab_s, lab_d, tree_d, o: GuideOptions, frame: int, direction: int, rng):
-    """Flow guesses (N_s, 3) and weights (N_s,) of src's clusters registered into dst."""
+def _prior_translation(idx, priors):
+    """The priors' translations for the points idx: per prior (flow (N_s, 3), weight (N_s,)), the
+    median of its flows over the points that have one, when at least half of them do."""
+    out = []
+    for F, W in priors:
+        m = W[idx] > 0
+        if m.sum() >= 0.5 * len(idx):
+            out.append(np.median(F[idx][m], axis=0))
+    return out
+
+
+def _register_pair(src, dst, lab_s, lab_d, tree_d, o: GuideOptions, frame: int, direction: int, rng, priors=(),
+                   hist_cache=None):
+    """Flow guesses (N_s, 3) and weights (N_s,) of src's clusters registered into dst.
+
+    ``hist_cache``: a dict of each cluster's histogram starts by (frame, direction, label),
+    filled when a cluster is first registered and read when it is registered again (the relay):
+    a cluster registered twice gets the same starts (the histogram's seeded subsample is not
+    drawn again), and differs only by its priors.
+
+    ``priors``: (flow (N_s, 3), weight (N_s,)) guesses of src's points from other registrations
+    (the other direction's carried back, the neighbouring pair's reversed; see ``rigid_guide``).
+    A prior's translation over a cluster or split part (``_prior_translation``) is one more start.
+    For a split part, a run that agrees with a prior (``_agrees``) wins over the least-moving one
+    among those within ``margin`` of the best score, and the part is taken from ``min_fitness``
+    (not 1 - margin) when its motion agrees with a prior and explains its points by ``margin``
+    better than its parent's motion does: another registration found the same motion, and the
+    part's points are better off with it."""
     import open3d as o3d
     from scipy.spatial import cKDTree
     from .clusters import dbscan_labels
@@ -286,11 +331,13 @@ def _register_pair(src, dst, lab_s, lab_d, tree_d, o: GuideOptions, frame: int, 
     order = np.argsort(lab_s, kind="stable")
     bounds = np.searchsorted(lab_s[order], np.arange(-1, Cs + 1))
     least = max(o.min_points, o.min_cluster)
-    queue = [(order[bounds[c + 1]:bounds[c + 2]], c, 0) for c in range(Cs)]
+    # (points, label, depth: 0 a cluster, 1 a split part, the parent's guess at a part's points)
+    queue = [(order[bounds[c + 1]:bounds[c + 2]], c, 0, None) for c in range(Cs)]
     while queue:
-        idx, c, depth = queue.pop(0)
+        idx, c, depth, pdisp = queue.pop(0)
         if len(idx) < least:
             continue
+        pri = _prior_translation(idx, priors)
         P = src[idx].astype(np.float64)
         cen = P.mean(0)
         pmin, pmax = P.min(0), P.max(0)
@@ -322,7 +369,14 @@ def _register_pair(src, dst, lab_s, lab_d, tree_d, o: GuideOptions, frame: int, 
         # match clearly more of the cluster than a near one): when the identity's run already
         # matches 1 - margin of the cluster, no other start can win
         if not cands or cands[0][0] < 1.0 - o.margin:
-            starts = [("histogram", t) for t in histogram_starts(P, Qn, o, rng)]
+            key = (frame, direction, c)
+            if hist_cache is not None and key in hist_cache:
+                hist = hist_cache[key]
+            else:
+                hist = histogram_starts(P, Qn, o, rng)
+                if hist_cache is not None:
+                    hist_cache[key] = hist
+            starts = [("prior", t) for t in pri] + [("histogram", t) for t in hist]
             if tree_cd is not None and o.max_starts > 0:
                 dd, kk = tree_cd.query(cen, k=min(len(live), o.max_starts * 2))
                 n_c = 0
@@ -348,7 +402,9 @@ def _register_pair(src, dst, lab_s, lab_d, tree_d, o: GuideOptions, frame: int, 
             report.append(rep)
             continue
         top = max(c_[0] for c_ in cands)
-        best = min((c_ for c_ in cands if c_[0] >= top - o.margin), key=lambda c_: c_[1])
+        within = [c_ for c_ in cands if c_[0] >= top - o.margin]
+        agree = [c_ for c_ in within if _agrees((c_[2] - P).mean(0), pri, o)] if depth > 0 else []
+        best = max(agree, key=lambda c_: c_[0]) if agree else min(within, key=lambda c_: c_[1])
         if o.degenerate > 0 and best[1] >= o.snap:
             moved_d = _drop_degenerate_rotation(P, best[2], tree_d, dst, o)
             if moved_d is not None:
@@ -357,6 +413,22 @@ def _register_pair(src, dst, lab_s, lab_d, tree_d, o: GuideOptions, frame: int, 
                 sd = _score(tree_d, moved_d, Qn, o)
                 if sd >= best[0] - o.margin:
                     best = (sd, best[1], moved_d, best[3] + "+degenerate")
+        if o.plane and best[1] >= o.snap and len(P) >= 3 * o.min_points and not best[3].endswith("+degenerate"):
+            # point-to-plane ICP from the chosen motion (Chen & Medioni): partial views of one
+            # surface slide less along it than under point-to-point (ablation, off by default)
+            R_, t_ = _kabsch(P, best[2])
+            T0 = np.eye(4)
+            T0[:3, :3], T0[:3, 3] = R_, t_
+            lo_, hi_ = best[2].min(0) - band, best[2].max(0) + band
+            tgt = _pcd(Qn[np.all((Qn >= lo_) & (Qn <= hi_), axis=1)])
+            if len(tgt.points) >= 3:
+                tgt.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(12))
+                r = reg.registration_icp(source, tgt, o.corr, T0, reg.TransformationEstimationPointToPlane(), crit)
+                T = np.asarray(r.transformation)
+                mp = P @ T[:3, :3].T + T[:3, 3]
+                sp = _score(tree_d, mp, Qn, o)
+                if sp >= best[0] - o.margin:
+                    best = (sp, best[1], mp, best[3] + "+plane")
         fit_, _, moved, name = best
         disp = moved - P
         mx = float(np.linalg.norm(disp, axis=1).max())
@@ -365,8 +437,13 @@ def _register_pair(src, dst, lab_s, lab_d, tree_d, o: GuideOptions, frame: int, 
             mx = 0.0
         rep.update(fitness=fit_, moved=mx, start=name)
         report.append(rep)
-        # a split-off part is taken only when its own motion explains it cleanly
-        if fit_ >= (o.min_fitness if depth == 0 else 1.0 - o.margin):
+        # a split-off part is taken only when its own motion explains it cleanly, or when another
+        # registration (a prior) found the same motion and it explains the part clearly better
+        # than the parent's motion does
+        confirmed = (depth > 0 and _agrees(disp.mean(0), pri, o)
+                     and fit_ >= _score(tree_d, P + pdisp, Qn, o) + o.margin)
+        rep["confirmed"] = bool(confirmed)
+        if fit_ >= (o.min_fitness if depth == 0 or confirmed else 1.0 - o.margin):
             flow[idx] = disp
             w[idx] = 1.0
             group[idx] = len(report) - 1
@@ -378,8 +455,30 @@ def _register_pair(src, dst, lab_s, lab_d, tree_d, o: GuideOptions, frame: int, 
                 if len(lost) >= least:
                     sub = dbscan_labels(src[lost], o.eps, o.min_points)
                     for k in range(int(sub.max()) + 1):
-                        queue.append((lost[sub == k], f"{c}.{k}", 1))
+                        part = lost[sub == k]
+                        queue.append((part, f"{c}.{k}", 1, flow[part].copy()))
     return flow, w, group, report
+
+
+def _agrees(t, pri, o: GuideOptions) -> bool:
+    """Whether translation t is within ``corr`` of a non-zero prior translation."""
+    return any(np.linalg.norm(p) >= o.snap and np.linalg.norm(t - p) <= o.corr for p in pri)
+
+
+def _carried(src, dst, B, wB, o: GuideOptions):
+    """The other direction's guesses carried to src: dst's guesses B (towards src) inverted at
+    the src points they land on (within ``corr`` of q + B(q)): flow (N_s, 3), weight (N_s,)."""
+    from scipy.spatial import cKDTree
+    F = np.zeros_like(src)
+    W = np.zeros(len(src), np.float32)
+    m = np.flatnonzero(wB > 0)
+    if len(m) == 0:
+        return F, W
+    d, j = cKDTree(dst[m] + B[m]).query(src, distance_upper_bound=o.corr)
+    ok = np.isfinite(d)
+    F[ok] = -B[m[j[ok]]]
+    W[ok] = 1.0
+    return F, W
 
 
 def _inconsistent(src, F, grp, dst, B, wB, tree_d, o: GuideOptions) -> np.ndarray:
@@ -417,32 +516,68 @@ def rigid_guide(frames, options: GuideOptions) -> Guide:
         raise ValueError(f"a rigid guide needs at least 2 frames, got {T}")
     o = options
     rng = np.random.default_rng(o.seed)
+    cache = {}
     labels = None if o.joint else [dbscan_labels(p, o.eps, o.min_points) for p in frames]
     trees = [cKDTree(p) for p in frames]
     fw = [np.zeros_like(p) for p in frames]
     bw = [np.zeros_like(p) for p in frames]
     wf = [np.zeros(len(p), np.float32) for p in frames]
     wb = [np.zeros(len(p), np.float32) for p in frames]
-    report = []
+    labs = []
     for t in range(T - 1):
         if o.joint:
             lab = dbscan_labels(np.concatenate([frames[t], frames[t + 1]]), o.eps, o.min_points)
-            la, lb = lab[:len(frames[t])], lab[len(frames[t]):]
+            labs.append((lab[:len(frames[t])], lab[len(frames[t]):]))
         else:
-            la, lb = labels[t], labels[t + 1]
-        fw[t], wf[t], g1, r1 = _register_pair(frames[t], frames[t + 1], la, lb, trees[t + 1], o, t, +1, rng)
+            labs.append((labels[t], labels[t + 1]))
+    groups, reports = [None] * (T - 1), [None] * (T - 1)
+
+    def check(t):
+        """Forward-backward consistency of pair t: the groups either direction's guesses do not
+        carry back are dropped."""
+        g1, g2 = groups[t]
+        r1, r2 = reports[t]
+        bad1 = _inconsistent(frames[t], fw[t], g1, frames[t + 1], bw[t + 1], wb[t + 1], trees[t + 1], o)
+        bad2 = _inconsistent(frames[t + 1], bw[t + 1], g2, frames[t], fw[t], wf[t], trees[t], o)
+        for F, W, g, r, bad in ((fw[t], wf[t], g1, r1, bad1), (bw[t + 1], wb[t + 1], g2, r2, bad2)):
+            m = np.isin(g, bad)
+            F[m] = 0.0
+            W[m] = 0.0
+            for b in bad:
+                r[b]["inconsistent"] = True
+
+    for t in range(T - 1):
+        la, lb = labs[t]
+        fw[t], wf[t], g1, r1 = _register_pair(frames[t], frames[t + 1], la, lb, trees[t + 1], o, t, +1, rng,
+                                              hist_cache=cache)
         bw[t + 1], wb[t + 1], g2, r2 = _register_pair(frames[t + 1], frames[t], lb, la, trees[t], o, t + 1, -1,
-                                                      rng)
+                                                      rng, hist_cache=cache)
+        groups[t], reports[t] = (g1, g2), (r1, r2)
+    if o.relay:
+        # again, last pair first, each registration with the guesses of the others as priors: the
+        # backward one (t+1 -> t) with the forward guess of t+1 just made (constant velocity: the
+        # guess towards t+2, reversed) and the forward one carried back; the forward one (t -> t+1)
+        # with the backward guess of t+1 just made, carried back, and the backward guess of t
+        # (towards t-1), reversed. A motion found where an object stands apart (the pebble clear of
+        # the box) is so relayed along the sequence to the frames where DBSCAN merges it
+        for t in range(T - 2, -1, -1):
+            la, lb = labs[t]
+            pb = [_carried(frames[t + 1], frames[t], fw[t], wf[t], o)]
+            if t + 1 < T - 1:
+                pb.append((-fw[t + 1], wf[t + 1].copy()))
+            bw[t + 1], wb[t + 1], g2, r2 = _register_pair(frames[t + 1], frames[t], lb, la, trees[t], o, t + 1, -1,
+                                                          rng, pb, cache)
+            pf = [_carried(frames[t], frames[t + 1], bw[t + 1], wb[t + 1], o)]
+            if t > 0:
+                pf.append((-bw[t], wb[t].copy()))
+            fw[t], wf[t], g1, r1 = _register_pair(frames[t], frames[t + 1], la, lb, trees[t + 1], o, t, +1, rng, pf,
+                                                  cache)
+            groups[t], reports[t] = (g1, g2), (r1, r2)
+    report = []
+    for t in range(T - 1):
         if o.cycle:
-            bad1 = _inconsistent(frames[t], fw[t], g1, frames[t + 1], bw[t + 1], wb[t + 1], trees[t + 1], o)
-            bad2 = _inconsistent(frames[t + 1], bw[t + 1], g2, frames[t], fw[t], wf[t], trees[t], o)
-            for F, W, g, r, bad in ((fw[t], wf[t], g1, r1, bad1), (bw[t + 1], wb[t + 1], g2, r2, bad2)):
-                m = np.isin(g, bad)
-                F[m] = 0.0
-                W[m] = 0.0
-                for b in bad:
-                    r[b]["inconsistent"] = True
-        report += r1 + r2
+            check(t)
+        report += reports[t][0] + reports[t][1]
     return Guide(forward=fw, backward=bw, wf=wf, wb=wb, clusters=report)
 
 

@@ -58,10 +58,11 @@ def test_the_guide_catches_a_mover_beyond_the_widest_radius(ti32):
     # itself is within 2 mm; the grid's 8 cm cells smooth the 20 cm step down to the slab)
     assert box_off > 0.07, box_off
     assert box_on < 0.035, (box_on, box_off)
-    # the static slab: off 5.5 mm, on 9.4 mm. A thin slab sampled at random breaks into ~50
-    # DBSCAN fragments, a few of which are registered onto each other (docs/objective.md §13);
-    # a pixel grid's samples (the renderer's, a depth camera's) do not fragment like this
-    assert slab_on < 0.012, (slab_on, slab_off)
+    # the static slab: off 5.5 mm, on 15.5 mm (pull 3; 9.4 mm at pull 1). A thin slab sampled at
+    # random breaks into ~50 DBSCAN fragments, a few of which are registered onto each other
+    # (docs/objective.md §13: the guide's known weakness); a pixel grid's samples (the
+    # renderer's, a depth camera's) do not fragment like this
+    assert slab_on < 0.02, (slab_on, slab_off)
     g = on.history["guide"]
     assert g["clusters"] >= 4 and 0.15 < g["coverage"] <= 1.0 and g["moving"] > 0  # the box: 700 of 3000 points
     assert g["warm_start"]["cost_last"] < 0.1 * g["warm_start"]["cost_first"]

@@ -53,7 +53,8 @@ def _options(**kw):
     return rg.GuideOptions(**o)
 
 
-@pytest.mark.parametrize("kw", [{}, {"max_starts": 0}, {"joint": True}], ids=["default", "histogram-only", "joint"])
+@pytest.mark.parametrize("kw", [{}, {"max_starts": 0}, {"joint": True}, {"relay": False}, {"plane": True}],
+                         ids=["default", "histogram-only", "joint", "no-relay", "point-to-plane"])
 def test_guide_recovers_known_rigid_motion(scene, kw):
     """Forward: the moved and the rotated cluster's guesses match the known motion within TOL
     at every point (with the centroid starts off, the histogram's mode alone finds the
@@ -184,3 +185,84 @@ def test_inconsistent_guess_is_found():
     assert list(rg._inconsistent(src, F, grp, dst, np.zeros_like(dst), ones, tree, o)) == [0]
     # no guess where it lands: nothing to check, not dropped
     assert len(rg._inconsistent(src, F, grp, dst, np.zeros_like(dst), 0 * ones, tree, o)) == 0
+
+
+def _pebble_scene(seed=5):
+    """A small ball touching a box in frame 0 (one DBSCAN cluster) and thrown clear of it by
+    frame 1 (its own cluster); the box moves a little. Returns frames, ids (0 box, 1 ball) per
+    frame and the two motions."""
+    rng = np.random.default_rng(seed)
+    box = _box_surface(500, (0.5, 0.3, 0.2), rng)
+    ball0 = _sphere(80, 0.08, rng) + np.array([0.25 + 0.08 + 0.07, 0.0, 0.0])  # 0.07 off the +x face (< eps)
+    t_box, t_ball = np.array([0.02, 0.0, 0.0]), np.array([0.2, 0.25, 0.1])
+    f0 = np.concatenate([box, ball0])
+    f1 = np.concatenate([box + t_box, _sphere(80, 0.08, rng) + ball0.mean(0) + t_ball])
+    ids = np.repeat([0, 1], [len(box), len(ball0)])
+    return [f0, f1], ids, t_box, t_ball
+
+
+def test_ball_merged_with_box_gets_its_own_motion():
+    """DBSCAN merges the ball with the box in frame 0. The box's motion leaves the ball's points
+    unmatched: split off and registered again, they get the ball's motion (forward), and the
+    ball, its own cluster in frame 1, gets the inverse (backward); both survive the
+    forward-backward check, with and without the relay. Without the split the ball has the
+    box's motion forward and no backward guess (the check drops it)."""
+    from taichi_flow.clusters import dbscan_labels
+    (f0, f1), ids, t_box, t_ball = _pebble_scene()
+    o = _options(max_motion=0.6)
+    lab0 = dbscan_labels(f0, o.eps, o.min_points)
+    assert len(np.unique(lab0[ids == 1])) == 1 and lab0[ids == 1][0] == np.bincount(lab0[lab0 >= 0]).argmax()
+    g = rg.rigid_guide([f0, f1], o)
+    F, w = g.forward[0], g.wf[0]
+    assert np.all(w == 1)
+    assert np.abs(F[ids == 0] - t_box).max() < TOL
+    assert np.abs(F[ids == 1] - t_ball).max() < 2 * TOL
+    B, wb = g.backward[1], g.wb[1]
+    assert np.all(wb == 1)
+    assert np.abs(B[ids == 0] + t_box).max() < TOL
+    assert np.abs(B[ids == 1] + t_ball).max() < 2 * TOL
+    assert not any(r.get("inconsistent") for r in g.clusters)
+    g = rg.rigid_guide([f0, f1], _options(max_motion=0.6, relay=False))
+    assert np.abs(g.forward[0][ids == 1] - t_ball).max() < 2 * TOL
+    assert np.abs(g.backward[1][ids == 1] + t_ball).max() < 2 * TOL
+    g = rg.rigid_guide([f0, f1], _options(max_motion=0.6, split=False))
+    assert np.abs(g.forward[0][ids == 1] - t_box).max() < TOL and np.all(g.wb[1][ids == 1] == 0)
+
+
+def test_prior_translation_is_a_start():
+    """A cluster moved 0.5 (over 8 corr: ICP from no motion cannot reach it) with the histogram
+    and centroid starts off gets no guess; with another registration's guess of its points as a
+    prior (0.03 off the truth), ICP from the prior's translation finds the motion."""
+    from scipy.spatial import cKDTree
+    rng = np.random.default_rng(7)
+    src = _box_surface(400, (0.4, 0.3, 0.2), rng)
+    t = np.array([0.5, 0.0, 0.0])
+    dst = src + t
+    lab = np.zeros(len(src), np.int64)
+    o = _options(hist_peaks=0, max_starts=0, cycle=False)
+    F, w, _, _ = rg._register_pair(src, dst, lab, lab, cKDTree(dst), o, 0, +1, np.random.default_rng(0))
+    assert np.all(w == 0)
+    prior = (np.tile(t + np.array([0.02, -0.02, 0.01]), (len(src), 1)), np.ones(len(src), np.float32))
+    F, w, _, rep = rg._register_pair(src, dst, lab, lab, cKDTree(dst), o, 0, +1, np.random.default_rng(0), [prior])
+    assert np.all(w == 1) and np.abs(F - t).max() < TOL and rep[0]["start"].startswith("prior")
+    # a prior held by under half of the points is not used
+    half = (prior[0], (np.arange(len(src)) < len(src) // 3).astype(np.float32))
+    F, w, _, _ = rg._register_pair(src, dst, lab, lab, cKDTree(dst), o, 0, +1, np.random.default_rng(0), [half])
+    assert np.all(w == 0)
+
+
+def test_carried_inverts_the_other_direction():
+    """_carried: the other frame's guesses B (towards src) inverted at the src points they land
+    on; src points nothing lands on get no weight."""
+    rng = np.random.default_rng(6)
+    src = _box_surface(300, (0.3, 0.3, 0.3), rng)
+    t = np.array([0.4, 0.1, 0.0])
+    dst = np.concatenate([src + t, _box_surface(100, (0.2, 0.2, 0.2), rng) + 5.0])
+    B = np.zeros_like(dst)
+    B[:300] = -t
+    wB = np.zeros(len(dst), np.float32)
+    wB[:300] = 1
+    far = np.concatenate([src, np.full((5, 3), -9.0)])
+    F, W = rg._carried(far, dst, B, wB, _options())
+    assert np.all(W[:300] == 1) and np.abs(F[:300] - t).max() < 1e-12
+    assert np.all(W[300:] == 0) and np.all(F[300:] == 0)
