@@ -534,9 +534,9 @@ def _add_fit_options(s):
                    help="how --max-points samples each frame: a random subset per frame (default) or one voxel "
                    "lattice for all frames (static surfaces keep their samples: lower static EPE)")
     s.add_argument("--guide", choices=("auto", "rigid", "off"), default="auto",
-                   help="rigid: before fitting, register each DBSCAN cluster between frames by ICP and pull the "
-                   "early stages towards it (movers faster than the truncation radius); auto (default): on "
-                   "under --preset auto, off under a named preset")
+                   help="rigid: before fitting, register each DBSCAN cluster between frames by ICP, start the field "
+                   "from those guesses and keep a pull towards them (movers faster than the truncation radius); "
+                   "auto (default): on under --preset auto, off under a named preset")
     s.add_argument("--voxel", type=float, default=None, help="voxel size in metres for RGB-D input (0 = off)")
     s.add_argument("--remove-plane", action="store_true", help="remove the table plane (RANSAC)")
     s.add_argument("--depth-range", type=float, nargs=2, metavar=("MIN", "MAX"), default=None,

@@ -80,9 +80,9 @@ class FitConfig:
     plateau_steps: int | None = None  # steps per plateau test; None = PLATEAU_STEPS[field]
     plateau_tol: float = 0.002  # relative improvement of the mean cost per plateau_steps
     radii: list | None = None  # coarse-to-fine truncation radii in metres (last = objective.tau's)
-    # the rigid guide (taichi_flow/rigid_guide.py): "rigid" pulls the flows towards rigid cluster
-    # registrations in the stages before the last; "auto": on under preset auto (the preset's
-    # choice), off under a named preset; "off"
+    # the rigid guide (taichi_flow/rigid_guide.py): "rigid" regresses the field onto rigid cluster
+    # registrations before the first step (engine/warm_start.py) and pulls the flows towards them
+    # in every stage; "auto": on under preset auto (the preset's choice), off under a named preset
     guide: str = "auto"
     # its weight (ObjectiveConfig.guide_weight) in the stages before the last, and in the last one
     # (BENCHMARKS §14: 0 in the last stage let garment-s2's error rise 12 -> 20 mm; 1 / 3 / 10 in

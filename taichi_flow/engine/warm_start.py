@@ -17,7 +17,6 @@ own Adam starts afresh afterwards.
 from __future__ import annotations
 
 import math
-from dataclasses import replace
 
 import numpy as np
 
@@ -36,10 +35,9 @@ MAX_TOTAL, MIN_POINTS = 60000, 1000
 
 def _subsample(frames, guide, max_points, seed=0):
     """frames and guide restricted to a seeded subsample of at most max_points points per frame."""
+    from capture.preprocess import cap_indices
     from ..rigid_guide import Guide
-    idx = [np.arange(len(p)) if len(p) <= max_points else
-           np.sort(np.random.default_rng([seed, t]).choice(len(p), max_points, replace=False))
-           for t, p in enumerate(frames)]
+    idx = [cap_indices(len(p), max_points, seed, t) for t, p in enumerate(frames)]
     pick = lambda lst: [np.asarray(a)[i] for a, i in zip(lst, idx)]
     return pick(frames), Guide(forward=pick(guide.forward), backward=pick(guide.backward), wf=pick(guide.wf),
                                wb=pick(guide.wb), clusters=guide.clusters)
@@ -51,12 +49,11 @@ def regress_on_guide(field, frames, guide, *, lr: float, steps: int = STEPS, lr_
     model units) in place, on at most max(MIN_POINTS, max_total / T) points per frame; returns
     {"steps", "cost_first", "cost_last"} (the regression's cost), and "failed" when its cost
     stopped being finite (the field is then left as it was)."""
-    frames, guide = _subsample([np.asarray(p) for p in frames], guide, max(MIN_POINTS, max_total // len(frames)))
-    clouds = frames
+    clouds, guide = _subsample([np.asarray(p) for p in frames], guide, max(MIN_POINTS, max_total // len(frames)))
     T = len(clouds)
     sizes = [len(p) for p in clouds]
     off = np.concatenate([[0], np.cumsum(sizes)]).astype(int)
-    pd = PriorData(clouds, replace(ObjectiveConfig(), guide_weight=1.0), guide)
+    pd = PriorData(clouds, ObjectiveConfig(guide_weight=1.0), guide)
     segs, rows, o = [], [], 0
     for t in range(T):
         for d in (+1, -1):
