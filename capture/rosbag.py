@@ -18,7 +18,10 @@ Messages understood:
 Frames are paired by ``header.stamp`` (not the time the recorder received them): each depth
 frame takes the nearest colour frame within ``PAIR_MAX_DT`` (closest pairs first, each used
 once, as TUM's associate.py); depth frames with no colour partner are dropped when a colour
-topic is used. ``times`` are header stamps in seconds from the first kept frame.
+topic is used. ``times`` are header stamps in seconds from the first kept frame. One frame per
+stamp: a message repeating an earlier message's stamp on its topic is dropped, and so is one
+stamped 0 among stamped ones; each drop is a note (``notes``: the topic, the counts, the stamps),
+and a drop that leaves fewer than 2 frames (all stamps 0, say) is a one-line ``LayoutError``.
 
 Opening scans the chosen depth and colour topics once for an index of (receive time, connection,
 header stamp) per message; a frame's images are read and decoded when it is asked for.
@@ -160,6 +163,28 @@ class _Bag:
         else:
             sec, nsec = struct.unpack("<II", bytes(raw[4:12]))
         return sec * 1_000_000_000 + nsec
+
+
+def _stamp_report(st: np.ndarray, keep: np.ndarray) -> dict:
+    """What deduplicating header stamps ``st`` (sorted, ns) with mask ``keep`` dropped: counts, and
+    the repeated stamps with how often each occurs (the most frequent first)."""
+    vals, counts = np.unique(st, return_counts=True)
+    rep = sorted(((int(c), int(v)) for v, c in zip(vals, counts) if c > 1), key=lambda x: (-x[0], x[1]))
+    return {"total": int(len(st)), "dropped": int(len(st) - keep.sum()), "zero": int((st == 0).sum()),
+            "all_zero": bool(len(st) and not st.any()), "repeated": [(v, c) for c, v in rep]}
+
+
+def _describe_stamps(r: dict) -> str:
+    parts = []
+    if r["all_zero"]:
+        parts.append("every header.stamp is 0 (unstamped messages)")
+    elif r["zero"]:
+        parts.append(f"{r['zero']} with header.stamp 0 (unstamped)")
+    rep = [(v, c) for v, c in r["repeated"] if v != 0]
+    if rep:
+        shown = ", ".join(f"{v / 1e9:.6f} s x{c}" for v, c in rep[:3]) + (f", ... ({len(rep)} stamps)" if len(rep) > 3 else "")
+        parts.append(f"{sum(c - 1 for _, c in rep)} repeating an earlier frame's header.stamp ({shown})")
+    return "; ".join(parts)
 
 
 def _why(e) -> str:
@@ -577,7 +602,11 @@ class RosbagRecording(Recording):
         r0, s0 = first[0], bag.stamp(first[1])
         lo = None if start is None else int(r0 + (start - SCAN_MARGIN) * 1e9)
         hi = None if end is None else int(r0 + (end + SCAN_MARGIN) * 1e9)
+        self._stamp_reports = {}
         d = self._index(ch.depth, lo, hi)
+        self._check_stamps(ch.depth, "depth")
+        if s0 == 0 and len(d[2]):  # an unstamped first message: times count from the first stamped one
+            s0 = int(d[2][0])
         keep = np.ones(len(d[0]), bool)
         t_rel = (d[2] - s0) / 1e9
         if start is not None:
@@ -592,6 +621,8 @@ class RosbagRecording(Recording):
             from .layouts import associate
             c = self._index(ch.color, lo, hi)
             pairs = associate(d[2] / 1e9, c[2] / 1e9, PAIR_MAX_DT)
+            if len(d[0]) >= 2:
+                self._check_stamps(ch.color, "colour", n_left=len(pairs))
             if len(pairs) == 0:
                 raise LayoutError(f"{path}: topic {ch.color}: no colour frame has a header stamp within "
                                   f"{PAIR_MAX_DT * 1000:.0f} ms of a depth frame on {ch.depth}")
@@ -639,8 +670,26 @@ class RosbagRecording(Recording):
         rt, ci, st = (np.asarray(x, dtype=np.int64) for x in (rt, ci, st))
         order = np.argsort(st, kind="stable")
         rt, ci, st = rt[order], ci[order], st[order]
-        first = np.r_[True, st[1:] != st[:-1]][:len(st)]  # one frame per stamp: duplicates are re-sent frames
-        return rt[first], ci[first], st[first]
+        keep = np.r_[True, st[1:] != st[:-1]][:len(st)]  # one frame per stamp (the first received)
+        zero = st == 0
+        if zero.any() and not zero.all():
+            keep &= ~zero  # unstamped messages among stamped ones have no place in time
+        self._stamp_reports[topic] = _stamp_report(st, keep)
+        return rt[keep], ci[keep], st[keep]
+
+    def _check_stamps(self, topic, what, n_left=None):
+        """A note naming the frames of ``topic`` that repeated or zero header stamps dropped; a
+        one-line error when they leave fewer than 2 frames."""
+        r = self._stamp_reports.get(topic)
+        if r is None or r["dropped"] == 0:
+            return
+        left = r["total"] - r["dropped"] if n_left is None else n_left
+        msg = (f"topic {topic}: {r['dropped']} of {r['total']} {what} message(s) dropped: {_describe_stamps(r)}; "
+               f"frames are paired and timed by header.stamp, one frame per stamp")
+        if left < 2:
+            raise LayoutError(f"{self._bag.path}: {msg}, which leaves {left} frame(s); scene flow needs at least 2 "
+                              "(the publisher must stamp each message with its capture time)")
+        self.notes.append(msg)
 
     def _raw(self, topic, index, i):
         rt, ci, st = index
