@@ -16,7 +16,7 @@ import numpy as np
 
 import capture
 import taichi_flow
-from taichi_flow import pipeline, tracks
+from taichi_flow import tracks
 
 ap = argparse.ArgumentParser()
 ap.add_argument("run")
@@ -40,10 +40,12 @@ else:
     mask = np.load(os.path.join(rec.path, "gt", f"label_{a.from_frame:06d}.npy")) == ids[0]
 pts, pixels = tracks.points_from_mask(frame.depth, rec.intrinsics.K, mask, max_points=a.max_points, seed=0)
 out = os.path.join(a.run, "cloth_tracks.npz")
-pipeline.write_tracks_file(run, pts, np.full(len(pts), a.from_frame), recording=rec, substeps=a.substeps,
-                           out=out, ply_dir=os.path.join(a.run, "cloth_ply"))
-T = np.load(out)
-moved = np.linalg.norm(T["points"][-1] - T["points"][a.from_frame], axis=1)
+P = run.track(pts, from_frame=a.from_frame, substeps=a.substeps)  # (T, Q, 3) metres
+fr = run.sequence.recording_frames  # the run's frame i is the recording's frame fr[i]
+vis = tracks.visibility(P, lambda i: rec[fr[i]].depth, rec.intrinsics.K)  # (T, Q): seen by the camera
+tracks.save_tracks(out, P, vis, np.full(len(pts), a.from_frame))
+tracks.write_ply_frames(os.path.join(a.run, "cloth_ply"), P, vis)
+moved = np.linalg.norm(P[-1] - P[a.from_frame], axis=1)
 print(f"{len(pts)} points tracked over {run.num_frames} frames; median displacement {np.median(moved) * 100:.1f} cm; "
-      f"visible at the end: {T['visible'][-1].mean():.0%}")
+      f"visible at the end: {vis[-1].mean():.0%}")
 print("wrote", out)

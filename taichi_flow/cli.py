@@ -43,12 +43,27 @@ def _user_errors():
 
 def cmd_synth(a):
     from capture import synthetic
+    if os.path.isdir(a.out) and os.listdir(a.out) and not a.overwrite:
+        raise UserError(f"{a.out}: exists and is not empty; pass --overwrite to replace it, or choose another folder")
     t0 = time.perf_counter()
-    objects = tuple(a.objects.split(",")) if a.objects else synthetic.OBJECTS
+    objects = tuple(a.objects.split(",")) if a.objects else None
+    sensor_options = {}
+    for kv in a.sensor_option:
+        k, eq, v = kv.partition("=")
+        try:
+            sensor_options[k.strip()] = json.loads(v)
+        except ValueError:
+            eq = ""
+        if not eq:
+            raise UserError(f"--sensor-option {kv!r}: expected KEY=VALUE with a number or a JSON list as VALUE")
     path = synthetic.render(a.out, frames=a.frames, fps=a.fps, width=a.width, height=a.height, seed=a.seed,
-                            noise=a.noise, objects=objects, overwrite=a.overwrite, progress=not a.quiet)
-    print(f"wrote a {a.frames}-frame {a.width}x{a.height} synthetic recording to {path} "
-          f"({time.perf_counter() - t0:.1f} s): color/, depth/, camera_intrinsic.json, meta.json, gt/")
+                            noise=a.noise, objects=objects, overwrite=a.overwrite, progress=not a.quiet,
+                            scene=a.scene, sensor=a.sensor, holes=a.holes,
+                            sensor_options=sensor_options or None)
+    meta = json.load(open(os.path.join(path, "meta.json")))["synthetic"]
+    parts = ("color/, " if meta.get("color", True) else "") + "depth/, camera_intrinsic.json, meta.json, gt/"
+    print(f"wrote a {meta['frames']}-frame {meta['width']}x{meta['height']} synthetic {a.scene} recording to {path} "
+          f"({time.perf_counter() - t0:.1f} s): {parts}")
 
 
 def _fit_config(a):
@@ -177,6 +192,10 @@ def _check_fit_inputs(a):
             raise UserError(str(e)) from None
         if getattr(a, "resume", False):
             raise UserError("--resume is not supported with --chunk (rerun the chunked fit into a new --out)")
+    if os.path.exists(a.out) and not os.path.isdir(a.out):
+        raise UserError(f"--out {a.out}: exists and is not a folder")
+    if not getattr(a, "resume", False) and os.path.isdir(a.out) and [n for n in os.listdir(a.out) if not n.startswith(".taichi-flow")]:
+        raise UserError(f"--out {a.out}: the run folder exists and is not empty; choose another --out or pass --resume")
     _check_writable(a.out, "--out")
 
 
@@ -258,10 +277,23 @@ def cmd_track(a):
         pts, qf, label = pipeline.default_track_queries(run, rec, max_tracks=a.max_tracks, seed=a.seed)
         F = None
     qf = np.full(len(pts), F) if F is not None else qf
-    out = a.out or run.file("tracks.npz")
+    out = a.out or _tracks_out(run, a.overwrite)
     path = pipeline.write_tracks_file(run, pts, qf, label=label, recording=rec, substeps=a.substeps, out=out,
                                       ply_dir=a.ply)
     print(f"wrote {len(pts)} tracks over {run.num_frames} frames to {path}" + (f" and .ply frames to {a.ply}" if a.ply else ""))
+
+
+def _tracks_out(run, overwrite: bool) -> str:
+    """Where `track` writes without --out: RUN/tracks.npz when the run has none (or --overwrite),
+    else beside it, RUN/tracks-2.npz, -3, ... (the fit's tracks, which `view` and `eval` read, stay)."""
+    path = run.file("tracks.npz")
+    if overwrite or not os.path.exists(path):
+        return path
+    k = 2
+    while os.path.exists(os.path.join(run.path, f"tracks-{k}.npz")):
+        k += 1
+    print(f"taichi-flow: {path} is kept (--overwrite replaces it)", file=sys.stderr)
+    return os.path.join(run.path, f"tracks-{k}.npz")
 
 
 def _load_array(path, shape):
@@ -362,18 +394,67 @@ def cmd_info(a):
     """Describe a recording: for a ROS bag / MCAP its topics and what would be read from it."""
     import capture
     from capture import layouts
+    if _is_run_folder(a.input):
+        print(_describe_run(a.input))
+        return
     opts = _bag_options(a)
     if layouts.detect(a.input) == "rosbag":
         from capture.rosbag import describe
         print(describe(a.input, **opts))
         return
-    with capture.open(a.input, **opts) as rec:
-        dur = float(rec.times[-1]) if len(rec) else 0.0
-        print(f"{rec.path}: {rec.kind} recording, {len(rec)} frames, {dur:.3f} s, {rec.fps:g} fps")
-        if rec.is_rgbd:
-            print(f"  camera {rec.intrinsics!r}, depth scale {rec.depth_scale:g} per metre")
-        print(f"  poses: {'yes' if rec.poses is not None else 'no'}; ground truth: "
-              f"{'yes' if getattr(rec, 'has_gt', False) else 'no'}")
+    with capture.open(a.input, **{k: v for k, v in {**opts, **_camera_options(a)}.items() if v is not None}) as rec:
+        # one table: what was found beside the frames, given as an option, taken from the data, or assumed
+        print(f"{rec.path}: {rec.kind} recording")
+        print(layouts.format_table(layouts.recording_table(rec)))
+
+
+def _is_run_folder(path: str) -> bool:
+    return os.path.isdir(path) and os.path.isfile(os.path.join(path, "config.json")) and (
+        os.path.isfile(os.path.join(path, "field.npz")) or os.path.isfile(os.path.join(path, "chunks.json")))
+
+
+def _describe_run(path: str) -> str:
+    """`info RUN`: what a run folder holds, from its JSON files alone (no Taichi, no field)."""
+    from taichi_flow.run_folder import RunFolder
+    folder = RunFolder(path)
+    cfg = folder.read_config()
+    hist = folder.read_history() or {}
+    fitc = cfg.get("fit") or {}
+    ver = (cfg.get("versions") or {}).get("taichi_flow")
+    pts = cfg.get("num_points") or []
+    lines = [f"{path}: taichi-flow run" + (f" (taichi-flow {ver})" if ver else ""),
+             f"  source: {cfg.get('source') or 'unknown'}",
+             f"  frames: {cfg.get('num_frames', '?')}" + (f", {min(pts)}" + (f"-{max(pts)}" if max(pts) > min(pts) else "")
+                                                            + " points per frame" if pts else ""),
+             f"  fit: preset {fitc.get('preset', '?')}, field {fitc.get('field', '?')}, guide {fitc.get('guide', '?')}, "
+             f"stop rule {fitc.get('stop', '?')}, seed {cfg.get('seed', '?')}, on {cfg.get('arch', '?')}"]
+    steps = len(hist.get("step_cost") or [])
+    if hist:
+        sps = hist.get("seconds_per_step")
+        lines.append(f"  steps: {steps}" + (f", {sps:.3f} s/step" if isinstance(sps, (int, float)) else "")
+                     + f"; stopped by {hist.get('stop_reason', 'unknown')}")
+    elif os.path.exists(folder.file("checkpoint.npz")):
+        lines.append("  steps: unfinished (a checkpoint to --resume from; no history.json yet)")
+    have = [n for n in ("flow.npz", "tracks.npz", "metrics.json", "recording.rrd", "cost.png", "checkpoint.npz")
+            if os.path.exists(os.path.join(path, n))]
+    lines.append("  files: " + (", ".join(have) if have else "(no results yet: `taichi-flow flow RUN`, `track RUN`)"))
+    m = None
+    mp = os.path.join(path, "metrics.json")
+    if os.path.exists(mp):
+        try:
+            with open(mp) as f:
+                m = json.load(f)
+        except (OSError, ValueError) as e:
+            lines.append(f"  scores: {mp} is unreadable ({e})")
+    if m:
+        fl, tr = m.get("flow") or {}, m.get("tracks") or {}
+        mm = lambda v: f"{v * 1000:.2f} mm" if isinstance(v, (int, float)) else "n/a"
+        sc = [f"{name} {mm(fl[k])}" for k, name in (("epe", "EPE"), ("epe_dynamic", "dynamic EPE"),
+                                                   ("epe_static", "static EPE")) if k in fl]
+        if "track_median_error" in tr:
+            sc.append(f"track median error {mm(tr['track_median_error'])}")
+        lines.append("  scores: " + (", ".join(sc) if sc else "(none)"))
+    return "\n".join(lines)
 
 
 def cmd_record(a):
@@ -426,7 +507,9 @@ def _add_info_and_record(sub):
                        "folder, an .mcap or .db3: every topic with its type, message count, rate and image "
                        "encoding, and the depth, colour and CameraInfo topics that would be read (with the "
                        "options given). Writes nothing.")
-    s.add_argument("input", help="a recording (folder, .bag, .mcap, .db3, .mkv)")
+    s.add_argument("input", help="a recording (folder, .bag, .mcap, .db3, .mkv) or a run folder (its source, "
+                   "frames, steps, stop reason and scores)")
+    _add_camera_options(s)
     _add_bag_options(s)
     s.set_defaults(func=cmd_info)
 
@@ -483,7 +566,10 @@ def cmd_batch(a):
 def cmd_export(a):
     """Write runs' flow (and tracks) in a layout for training or other tools (taichi_flow.export)."""
     from taichi_flow import export as X
-    for src, out in X.export_runs(a.runs, a.out, fmt=a.format, tracks=not a.no_tracks):
+    if getattr(a, "recording", None) is not None and len(a.runs) != 1:
+        raise UserError(f"--recording names one run's recording; export the {len(a.runs)} runs one at a time")
+    for src, out in X.export_runs(a.runs, a.out, fmt=a.format, tracks=not a.no_tracks, overwrite=a.overwrite,
+                                  recording=getattr(a, "recording", None)):
         print(f"exported {src} -> {out}")
 
 
@@ -526,22 +612,31 @@ def _add_fit_options(s):
                    "improves by under 0.2%% on the 100 before; epochs: the authors' early stopping (--patience)")
     s.add_argument("--patience", type=int, default=150,
                    help="with --stop epochs: epochs without improvement before stopping (default 150)")
-    s.add_argument("--max-steps", type=int, default=None, help="stop after this many optimiser steps")
-    s.add_argument("--max-seconds", type=float, default=None, help="stop after this much wall-clock time")
+    s.add_argument("--max-steps", type=int, default=None,
+                   help="stop after this many optimiser steps (default: no cap, the --stop rule ends the fit)")
+    s.add_argument("--max-seconds", type=float, default=None,
+                   help="stop after this many seconds of wall-clock fitting (default: no cap)")
     s.add_argument("--max-points", type=int, default=None,
                    help="seeded cap on points per frame (default: 6000 for tabletop, none for lidar; 0 = no cap)")
     s.add_argument("--cap-sampling", choices=("random", "lattice"), default="random",
                    help="how --max-points samples each frame: a random subset per frame (default) or one voxel "
                    "lattice for all frames (static surfaces keep their samples: lower static EPE)")
-    s.add_argument("--guide", choices=("auto", "rigid", "off"), default="auto",
-                   help="rigid: before fitting, register each DBSCAN cluster between frames by ICP, start the field "
-                   "from those guesses and keep a pull towards them (movers faster than the truncation radius); "
-                   "auto (default): on under --preset auto, off under a named preset")
-    s.add_argument("--voxel", type=float, default=None, help="voxel size in metres for RGB-D input (0 = off)")
+    from taichi_flow.presets import GUIDE_CHOICES
+    s.add_argument("--guide", choices=GUIDE_CHOICES, default="auto",
+                   help="first guesses of the motion that the field starts from and keeps a pull towards (movers "
+                   "faster than the truncation radius): rigid: each DBSCAN cluster registered between frames by ICP; "
+                   "appearance: the colour images' optical flow lifted through the depth (RGB-D with colour); "
+                   "appearance+rigid: the colour flow's guess where it is confident, the rigid one elsewhere; "
+                   "auto (default): under --preset auto appearance+rigid on RGB-D with colour, rigid otherwise; "
+                   "off under a named preset")
+    s.add_argument("--voxel", type=float, default=None,
+                   help="voxel down-sampling size in metres for RGB-D input (default: none; 0 = off)")
     s.add_argument("--remove-plane", action="store_true", help="remove the table plane (RANSAC)")
     s.add_argument("--depth-range", type=float, nargs=2, metavar=("MIN", "MAX"), default=None,
-                   help="metres of depth kept for RGB-D input (default 0.1 1.6, for a tabletop camera)")
-    s.add_argument("--seed", type=int, default=0, help="seed of the initialisation, window order and point sampling")
+                   help="metres of depth kept for RGB-D input (default: from the recording's depth, the 1st-99th "
+                   "percentile widened 10 %%, within 0.1-10 m; printed)")
+    s.add_argument("--seed", type=int, default=0,
+                   help="seed of the initialisation, window order and point sampling (default 0)")
     s.add_argument("--lr", type=float, default=8e-5, help="Adam learning rate (default 8e-5)")
     s.add_argument("--lr-schedule", choices=("constant", "cosine", "warmup-cosine", "step"), default="constant",
                    help="learning-rate schedule over the steps (default constant)")
@@ -570,10 +665,13 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="taichi-flow", description=(
         "Scene flow and long-horizon 3D point tracks for depth recordings: EulerFlow fitted in Taichi."))
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+    from taichi_flow import __version__
+    p.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     s = sub.add_parser("demo", help="render a synthetic tabletop recording, fit it, score it, write a .rrd",
-                       description="Renders a synthetic tabletop recording (runs/demo/recording/), fits the "
+                       description="Renders a synthetic tabletop recording (OUT-recording/, runs/demo-recording/ by "
+                       "default), fits the "
                        "EulerFlow field on the best available arch within a time budget, and writes flow.npz, "
                        "tracks.npz, metrics.json and recording.rrd into the run folder.")
     s.add_argument("--out", default="runs/demo", help="run folder (default runs/demo)")
@@ -585,17 +683,32 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--overwrite", action="store_true", help="replace an existing demo run folder")
     s.set_defaults(func=cmd_demo)
 
-    s = sub.add_parser("synth", help="render a synthetic tabletop recording with exact ground truth",
-                       description="Writes OUT/color/*.png, OUT/depth/*.png (uint16 mm), camera_intrinsic.json, "
-                       "meta.json, timestamps.txt and gt/ (flow, labels, tracks, objects.json).")
+    s = sub.add_parser("synth", help="render a synthetic RGB-D recording (tabletop, garment, body) with exact ground truth",
+                       description="Writes OUT/color/*.png (not for the depth-only body scene), OUT/depth/*.png "
+                       "(uint16 mm), camera_intrinsic.json, meta.json, timestamps.txt and gt/ (flow, labels, tracks, "
+                       "objects.json; with --sensor kinect also sensor_*.npy, what the sensor model did per pixel).")
     s.add_argument("out", help="output folder (must not exist or be empty)")
-    s.add_argument("--frames", type=int, default=30, help="frames to render (default 30)")
-    s.add_argument("--fps", type=float, default=15.0, help="frames per second; motions are in m/s (default 15)")
-    s.add_argument("--width", type=int, default=640, help="image width in pixels (default 640)")
-    s.add_argument("--height", type=int, default=480, help="image height in pixels (default 480)")
-    s.add_argument("--seed", type=int, default=0, help="seed of the depth noise, missing pixels and track queries")
-    s.add_argument("--noise", type=float, default=1.0, help="depth-noise scale (0 = noiseless)")
-    s.add_argument("--objects", default=None, help="comma-separated movers (default: box,ball,cloth,rod)")
+    s.add_argument("--scene", default="tabletop", choices=("tabletop", "garment", "body"),
+                   help="tabletop (default); garment: a shirt lifted 20-50 cm by two hands, 1.5-4 m away, "
+                   "textured colour; body: a walking capsule body 2.3-3.9 m away, ~13 cm/frame, depth only")
+    s.add_argument("--sensor", default=None, choices=("legacy", "kinect"),
+                   help="depth sensor model: legacy (the tabletop's default) or kinect (depth-dependent correlated "
+                   "noise, flying pixels, projector shadows, dropout; the garment and body scenes' default)")
+    s.add_argument("--sensor-option", action="append", default=[], metavar="KEY=VALUE",
+                   help="a kinect sensor model field, e.g. disparity_step=0.125 or axial_mm=1.5 (repeatable)")
+    s.add_argument("--holes", type=float, default=0.0, help="fraction of each frame lost in random discs (default 0)")
+    s.add_argument("--frames", type=int, default=None, help="frames to render (default: the scene's: tabletop 30, "
+                   "garment 2, body 5)")
+    s.add_argument("--fps", type=float, default=None, help="frames per second; motions are in m/s (default: the "
+                   "scene's: tabletop 15, garment 1, body 10)")
+    s.add_argument("--width", type=int, default=None, help="image width in pixels (default: 640; body 600)")
+    s.add_argument("--height", type=int, default=None, help="image height in pixels (default: 480; body 500)")
+    s.add_argument("--seed", type=int, default=0, help="seed of the depth noise, missing pixels and track queries "
+                   "(default 0)")
+    s.add_argument("--noise", type=float, default=1.0,
+                   help="depth-noise scale, a factor on the sensor model's noise (default 1.0; 0 = noiseless)")
+    s.add_argument("--objects", default=None, help="comma-separated movers (default: the scene's; tabletop "
+                   "box,ball,cloth,rod)")
     s.add_argument("--overwrite", action="store_true", help="replace an existing non-empty OUT")
     s.set_defaults(func=cmd_synth)
 
@@ -645,16 +758,21 @@ def build_parser() -> argparse.ArgumentParser:
                        "ground truth exists, as .npz, .feather (Argoverse 2 flow_labels column names), .ply "
                        "(points with flow and speed; track frames) or .csv; docs/export-format.md has the layout.")
     s.add_argument("runs", nargs="+", metavar="RUN", help="run folders written by `taichi-flow fit` or `batch`")
-    s.add_argument("--format", choices=("npz", "feather", "ply", "csv"), default="npz")
+    s.add_argument("--format", choices=("npz", "feather", "ply", "csv"), default="npz",
+                   help="file format of each frame (default npz; feather needs pyarrow; see docs/export-format.md)")
     s.add_argument("--out", required=True, help="folder for OUT/NAME/ (one per run)")
+    s.add_argument("--overwrite", action="store_true", help="replace an existing OUT/NAME/ (default: an error)")
     s.add_argument("--no-tracks", action="store_true", help="do not export RUN/tracks.npz")
+    s.add_argument("--recording", default=None, help="one RUN: " + RECORDING_HELP)
     s.set_defaults(func=cmd_export)
 
     s = sub.add_parser("flow", help="write RUN/flow.npz (forward and backward flow per frame)",
                        description="Reads a run folder; writes RUN/flow.npz with points_i, pixels_i, flow_i, "
                        "flow_back_i (metres), and flow_image_i at every valid pixel with --full-res.")
-    s.add_argument("run")
-    s.add_argument("--full-res", action="store_true")
+    s.add_argument("run", help="run folder written by `taichi-flow fit`")
+    s.add_argument("--full-res", action="store_true",
+                   help="also write flow_image_i, the forward flow (metres) at every valid depth pixel (H, W, 3)")
+    s.add_argument("--recording", default=None, help=RECORDING_HELP)
     s.set_defaults(func=cmd_flow)
 
     s = sub.add_parser("track", help="long-horizon point tracks from a fitted run",
@@ -666,21 +784,29 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--pixels", help=".npy (Q, 2) (row, col) pixels of frame --from-frame")
     g.add_argument("--mask", help="mask image of the object to follow in frame --from-frame")
     g.add_argument("--grid", type=int, help="a grid sample of frame --from-frame every GRID pixels")
-    s.add_argument("run")
-    s.add_argument("--from-frame", type=int, default=0)
-    s.add_argument("--substeps", type=int, choices=(1, 2, 4, 8), default=1)
-    s.add_argument("--max-tracks", type=int, default=400)
-    s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--out", default=None, help="tracks file (default RUN/tracks.npz)")
+    s.add_argument("run", help="run folder written by `taichi-flow fit`")
+    s.add_argument("--from-frame", type=int, default=0,
+                   help="the frame (sequence index) the query points are in (default 0)")
+    s.add_argument("--substeps", type=int, choices=(1, 2, 4, 8), default=1,
+                   help="Euler sub-steps per frame interval (default 1)")
+    s.add_argument("--max-tracks", type=int, default=400,
+                   help="at most this many tracks from --mask or the default queries (default 400)")
+    s.add_argument("--seed", type=int, default=0, help="seed of the sample of query points (default 0)")
+    s.add_argument("--out", default=None,
+                   help="tracks file (default: RUN/tracks.npz when the run has none, else RUN/tracks-2.npz, -3, ... "
+                   "beside the fit's; --overwrite replaces RUN/tracks.npz)")
+    s.add_argument("--overwrite", action="store_true", help="without --out: replace the fit's RUN/tracks.npz")
     s.add_argument("--ply", default=None, help="folder for one .ply per frame")
+    s.add_argument("--recording", default=None, help=RECORDING_HELP)
     s.set_defaults(func=cmd_track)
 
     s = sub.add_parser("eval", help="score a run against ground truth, write RUN/metrics.json",
                        description="Flow metrics at every pixel with ground truth (EPE, accuracy, threeway EPE, "
                        "dynamic normalised EPE, per object) and track metrics, against a recording's gt/ folder "
                        "or Argoverse 2 labels.")
-    s.add_argument("run")
-    s.add_argument("--gt", default=None, help="recording with ground truth (default: the run's input)")
+    s.add_argument("run", help="run folder written by `taichi-flow fit`")
+    s.add_argument("--gt", default=None, help="recording with ground truth (default: the run's input, at the absolute "
+                   "path config.json keeps; a recording with ground truth must be the one the run was fitted to, unchanged)")
     s.add_argument("--static-scene", action="store_true",
                    help="the scene is static: score against the camera motion implied by the recording's poses")
     s.set_defaults(func=cmd_eval)
@@ -705,7 +831,26 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_view)
     _add_info_and_record(sub)
     _add_quiet_after(sub)
+    for sp in sub.choices.values():
+        sp.formatter_class = (_RawDefaultsFormatter if sp.formatter_class is argparse.RawDescriptionHelpFormatter
+                              else _DefaultsFormatter)
     return p
+
+
+class _DefaultsFormatter(argparse.HelpFormatter):
+    """Every option's help ends with its default, unless the text already states one (or the
+    default is nothing: None, a flag's False)."""
+
+    def _get_help_string(self, action):
+        h = action.help or ""
+        if (not action.option_strings or action.default in (None, False, argparse.SUPPRESS)
+                or "default" in h.lower() or h == argparse.SUPPRESS):
+            return h
+        return h + " (default: %(default)s)"
+
+
+class _RawDefaultsFormatter(argparse.RawDescriptionHelpFormatter, _DefaultsFormatter):
+    pass
 
 
 def _os_error_path(e: OSError) -> str:

@@ -76,9 +76,14 @@ def run_demo(out: str = "runs/demo", seconds: float = 150.0, arch: str = "auto",
     pipeline.save_json(os.path.join(out, "demo_summary.json"), summary)
     if not quiet:
         print(format_table(metrics))
-        print("[4/4] fitted vs untrained field:")
+        print("[4/4] fitted vs untrained field (EPE and track error in mm; rel_dynamic, track_apd and "
+              "track_within_2cm_last are fractions):")
         for k in summary["fitted"]:
-            print(f"      {k:28s} {summary['fitted'][k]:10.4f}   (untrained {summary['untrained'][k]:.4f})")
+            print(f"      {k:28s} {_with_unit(k, summary['fitted'][k]):>10}   "
+                  f"(untrained {_with_unit(k, summary['untrained'][k])})")
+        if run.field.kind == "grid":
+            print("      The untrained grid field is zero flow: static points score 0 with it by construction, so "
+                  "epe_static shows the flow the fit wrongly gives static surfaces (README: What it does not do yet).")
         print(f"done in {summary['total_seconds']:.0f} s. Run folder: {out}")
         for p in written:
             print(f"  {p}")
@@ -137,6 +142,13 @@ def _untrained(run, make_field, cfg):
     else:
         r.field = make_field(cfg.field_config(), seed=cfg.seed)
     return r
+
+
+def _with_unit(key: str, v: float) -> str:
+    """A headline figure as printed: EPEs and track errors (metres) in mm, fractions as they are."""
+    if key.startswith("epe") or key == "track_median_error":
+        return f"{v * 1000:.2f} mm"
+    return f"{v:.4f}"
 
 
 def _headline(m: dict) -> dict:

@@ -360,16 +360,21 @@ def _load_npz(path, what):
         raise ExportError(f"{path}: not a readable .npz ({e})") from None
 
 
-def export_run(run_dir: str, out_dir: str, fmt: str = "npz", tracks: bool = True) -> str:
-    """Export one run folder into ``out_dir`` (must not exist); returns ``out_dir``."""
+def export_run(run_dir: str, out_dir: str, fmt: str = "npz", tracks: bool = True, overwrite: bool = False,
+               recording: str | None = None) -> str:
+    """Export one run folder into ``out_dir`` (must not exist, unless ``overwrite``: then an existing
+    export there is replaced once the new one is complete); returns ``out_dir``. ``recording``:
+    where the run's recording is when it has moved (``frame_tables``)."""
     if fmt not in FORMATS:
         raise ExportError(f"unknown format {fmt!r}; choose from {', '.join(FORMATS)}")
     from .run import load_run
-    if os.path.exists(out_dir):
-        raise ExportError(f"{out_dir}: exists; choose another --out")
+    if os.path.exists(out_dir) and not overwrite:
+        raise ExportError(f"{out_dir}: exists; pass --overwrite to replace it, or choose another --out")
+    if overwrite and os.path.exists(out_dir) and not os.path.isdir(out_dir):
+        raise ExportError(f"{out_dir}: exists and is not a folder")
     run = load_run(run_dir)
     flow = _load_npz(run.file("flow.npz"), "write it with `taichi-flow flow RUN`")
-    frames, meta = frame_tables(run, flow)
+    frames, meta = frame_tables(run, flow, recording)
     tr = None
     if tracks and os.path.exists(run.file("tracks.npz")):
         tr = _load_npz(run.file("tracks.npz"), "tracks")
@@ -379,22 +384,38 @@ def export_run(run_dir: str, out_dir: str, fmt: str = "npz", tracks: bool = True
     try:
         write_export(tmp, frames, meta, fmt, tr)
         default_mode(tmp, directory=True)
+        old = None
+        if os.path.isdir(out_dir):  # overwrite: the old export leaves only once the new one is whole
+            old = tempfile.mkdtemp(prefix=".tmp-old-", dir=parent)
+            os.replace(out_dir, os.path.join(old, "export"))
         os.replace(tmp, out_dir)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return out_dir
 
 
-def export_runs(run_dirs, out: str, fmt: str = "npz", tracks: bool = True):
-    """Export each run into ``out/NAME`` (the run folder's name; collisions get -2, -3...).
-    Yields (run_dir, out_dir) as each is written. Every run is checked to exist first."""
+def export_runs(run_dirs, out: str, fmt: str = "npz", tracks: bool = True, overwrite: bool = False,
+                recording: str | None = None):
+    """Export each run into ``out/NAME`` (the run folder's name; runs of one call with the same
+    name get -2, -3...). A NAME already in ``out`` is an error naming it, or with ``overwrite``
+    is replaced. Yields (run_dir, out_dir) as each is written. Every run and every target is
+    checked first."""
     from .batch import unique_name
     for r in run_dirs:
         if not os.path.isdir(r):
             raise ExportError(f"{r}: no such run folder")
-    taken = set(os.listdir(out)) if os.path.isdir(out) else set()
+    taken, names = set(), []
     for r in run_dirs:
         name = unique_name(os.path.basename(os.path.normpath(r)) or "run", taken)
         taken.add(name)
-        yield r, export_run(r, os.path.join(out, name), fmt, tracks)
+        names.append(name)
+    if not overwrite:
+        for name in names:
+            if os.path.exists(os.path.join(out, name)):
+                raise ExportError(f"{os.path.join(out, name)}: exists; pass --overwrite to replace it, "
+                                  "or choose another --out")
+    for r, name in zip(run_dirs, names):
+        yield r, export_run(r, os.path.join(out, name), fmt, tracks, overwrite=overwrite, recording=recording)

@@ -348,8 +348,29 @@ def _fmt(v) -> str:
     return str(v)
 
 
+# units of the printed table (metrics.json keeps metres): lengths in mm, the rest as named
+_MM_KEYS = {"epe", "epe_median", "epe_dynamic", "epe_static", "epe_moving", "strict_m", "relaxed_m", "static_epe",
+            "mean_static_epe", "track_median_error", "track_apd_base", "BS", "FS", "FD", "threeway"}
+_UNITS = {"dynamic_threshold_m_per_frame": "m/frame", "fps": "frames/s", "acc_strict": "fraction",
+          "acc_relaxed": "fraction", "rel_dynamic": "fraction", "track_apd": "fraction",
+          "track_within_2cm_last": "fraction", "dynamic_normalized_epe": "EPE / speed",
+          "mean_dynamic_normalized": "EPE / speed"}
+
+
+def _fmt_unit(k, v) -> str:
+    """A value with its unit, as the table prints it: metres as mm."""
+    if k in _MM_KEYS and isinstance(v, float) and not math.isnan(v):
+        return f"{v * 1000:.3f} mm"
+    return _fmt(v) + (f" {_UNITS[k]}" if k in _UNITS and isinstance(v, float) else "")
+
+
+def _mm(v) -> str:
+    return f"{v * 1000:.2f}" if isinstance(v, float) and not math.isnan(v) else _fmt(v)
+
+
 def format_table(metrics: dict) -> str:
-    """A readable plain-text table of a ``score_flow`` / ``score_tracks`` / ``score_av2`` dict."""
+    """A readable plain-text table of a ``score_flow`` / ``score_tracks`` / ``score_av2`` dict,
+    every value with its unit (lengths in mm)."""
     lines = []
     sections = {k: v for k, v in metrics.items() if isinstance(v, dict) and ("epe" in v or "track_apd" in v)}
     for name, sub in sections.items():  # e.g. {"flow": score_flow(...), "tracks": score_tracks(...)}
@@ -357,26 +378,26 @@ def format_table(metrics: dict) -> str:
     scalars = [(k, v) for k, v in metrics.items() if isinstance(v, (int, float, str)) and not isinstance(v, bool)]
     w = max([len(k) for k, _ in scalars] + [10])
     for k, v in scalars:
-        lines.append(f"{k:<{w}}  {_fmt(v)}")
+        lines.append(f"{k:<{w}}  {_fmt_unit(k, v)}")
     for key in ("threeway", "official"):
         if isinstance(metrics.get(key), dict):
             t = metrics[key]
             lines.append("")
-            lines.append(f"{key}: " + "  ".join(f"{k} {_fmt(v)}" for k, v in t.items() if not isinstance(v, dict)))
+            lines.append(f"{key}: " + "  ".join(f"{k} {_fmt_unit(k, v)}" for k, v in t.items() if not isinstance(v, dict)))
     bk = metrics.get("buckets")
     if isinstance(bk, dict) and "classes" in bk:
         lines.append("")
-        lines.append(f"{'class':<20} {'points':>8} {'dynamic':>8} {'static EPE':>11} {'dyn norm EPE':>13}")
+        lines.append(f"{'class':<20} {'points':>8} {'dynamic':>8} {'static EPE mm':>14} {'dyn norm EPE':>13}")
         for name, c in bk["classes"].items():
-            lines.append(f"{name[:20]:<20} {c['count']:>8} {c['dynamic_count']:>8} {_fmt(c['static_epe']):>11} "
+            lines.append(f"{name[:20]:<20} {c['count']:>8} {c['dynamic_count']:>8} {_mm(c['static_epe']):>14} "
                          f"{_fmt(c['dynamic_normalized']):>13}")
     po = metrics.get("per_object")
     if isinstance(po, dict) and po:
         lines.append("")
-        lines.append(f"{'object':<20} {'points':>8} {'EPE':>9} {'dyn EPE':>9} {'dyn norm':>9}")
+        lines.append(f"{'object':<20} {'points':>8} {'EPE mm':>9} {'dyn EPE mm':>11} {'dyn norm':>9}")
         for i, o in po.items():
-            lines.append(f"{(i + ' ' + o['name'])[:20]:<20} {o['count']:>8} {_fmt(o['epe']):>9} "
-                         f"{_fmt(o['epe_dynamic']):>9} {_fmt(o['dynamic_normalized']):>9}")
+            lines.append(f"{(i + ' ' + o['name'])[:20]:<20} {o['count']:>8} {_mm(o['epe']):>9} "
+                         f"{_mm(o['epe_dynamic']):>11} {_fmt(o['dynamic_normalized']):>9}")
     return "\n".join(lines)
 
 

@@ -8,27 +8,35 @@ costs alone use the timelines ``epoch`` and ``step``):
 - ``world/points``: frame i's fitted points in their RGB colours (else by depth, viridis), in
   the common frame. ``world/dense`` (option ``dense=k``): every k-th valid depth pixel in its
   colour, so that objects look like surfaces.
-- ``world/flow``: forward flow arrows (metres per frame) of the points that move at least
-  ``min_speed`` m/frame, at most ``max_arrows`` per frame, on a single-hue cyan ramp by speed
-  (dim = ``min_speed``, white = the recording's 99th percentile).
-- ``world/tracks``: every track as one line strip of its last ``trail`` frames; coloured by
-  its object when the tracks have labels, else by a muted palette; grey while not visible.
+- ``world/removed``: with the table plane removed by the front end (``remove_plane``), that
+  plane's points recomputed from the recording's depth (the same seeded RANSAC), in their
+  colours dimmed, so that the objects stand on something; display only.
+- ``world/flow``: forward flow arrows of the points that move at least ``min_speed`` m/frame,
+  at most ``max_arrows`` per frame, drawn ``arrow_gain`` times longer than the motion (a 1-2-5
+  factor that makes the fast ones 5 % of the scene: visible at the default camera; the about
+  panel states it), on a single-hue cyan ramp by speed (dim = ``min_speed``, white = the
+  recording's 99th percentile).
+- ``world/tracks``: every track visible at the frame as one line strip of its last ``trail``
+  frames; coloured by its object when the tracks have labels, else by a muted palette.
 - ``world/labels``: the points with ``class_ids`` (hover shows the object's name).
 - ``world/camera`` (transform = pose; static when the camera does not move),
   ``world/camera/image`` (static ``Pinhole``), ``.../rgb`` (JPEG-compressed colour, or raw with
   ``lossless``) and ``.../depth`` (``DepthImage``, uint16 millimetres, meter = 1000; float32
-  metres with ``lossless``).
+  metres with ``lossless``; turbo over the recording's 1-99 % depth), ``.../depth_scale`` (the
+  depth colour bar with ticks in metres, right of the depth image).
 - ``plots/frame/*``: per-frame scalars on ``frame``: EPE (mm, with ground truth), moving points
-  (%), mean speed of the moving points (mm/frame), visible tracks (%).
-- ``training/cost`` (static image of the cost curve), ``training/epoch_cost`` and
-  ``training/step_cost`` (``rr.Scalars`` on ``epoch`` / ``step``).
+  (%), mean speed of the moving points (mm/frame), visible tracks (%); one plot each.
+- ``training/cost`` (static ``BarChart`` of the cost per epoch, else per step),
+  ``training/epoch_cost`` and ``training/step_cost`` (``rr.Scalars`` on ``epoch`` / ``step``).
 - ``about``: a static Markdown description of all this and the run's summary.
 
-The default blueprint: a 3-D view of points, flow, tracks and the camera with its image (the
-depth back-projection and the labels hidden, one click on their eye icon in the blueprint panel
-brings them back), a 3-D "objects" tab with the labels and tracks, the colour and depth images
-as two tabs, the per-frame plot and the cost curve, the description, and the time panel on
-``frame`` at the recording's fps.
+The default blueprint: a 3-D view of points, removed surfaces, flow, tracks and the camera with
+its image (the depth back-projection and the labels hidden, one click on their eye icon in the
+blueprint panel brings them back), seen from behind and above the first camera
+(``default_eye``), a 3-D "objects" tab with the labels and tracks; beside it the colour and
+depth images and the description as tabs, and below them a grid of the per-frame plots (one
+each, its own y scale, no legend over the curves) with the cost chart as a second tab; the time
+panel on ``frame`` at the recording's fps.
 
 Positions in flow.npz and tracks.npz are in each frame's own coordinates; with
 ``sequence.poses`` (frame -> common) they are drawn in the common frame, so a static scene stays
@@ -48,7 +56,7 @@ import numpy as np
 
 from capture.files import default_mode
 
-from .summary import MIN_SPEED, cost_image, format_summary, run_summary
+from .summary import MIN_SPEED, format_summary, run_summary
 
 GREY = np.array([90, 90, 90], np.uint8)
 FLOW_SLOW = np.array([0, 105, 125], np.float64)  # RGB at min_speed
@@ -56,9 +64,14 @@ FLOW_FAST = np.array([210, 255, 255], np.float64)  # RGB at the top speed
 # Object colours (Okabe-Ito without its blues, which the flow ramp uses), id 1, 2, ...
 OBJECT_PALETTE = np.array([[230, 159, 0], [213, 94, 0], [204, 121, 167], [240, 228, 66], [0, 158, 115],
                            [170, 120, 230], [255, 120, 120], [160, 200, 60]], np.uint8)
-SERIES = {"epe_mm": ("EPE (mm)", (255, 80, 80)), "moving_pct": ("moving points (%)", (80, 220, 255)),
-          "mean_speed_mm": ("mean speed of moving points (mm/frame)", (255, 200, 40)),
+# per-frame series: (name, colour); each is drawn in a plot of its own (its own y scale), the
+# view's title saying what and in which unit (no legend over the curve)
+SERIES = {"epe_mm": ("EPE (mm)", (255, 80, 80)), "mean_speed_mm": ("speed (mm/frame)", (255, 200, 40)),
+          "moving_pct": ("moving (%)", (80, 220, 255)),
           "visible_tracks_pct": ("visible tracks (%)", (170, 230, 120))}
+COST_COLOR = (255, 170, 40)
+REMOVED_DIM = 0.45  # removed surfaces (the table plane) are drawn in their colours times this
+DEPTH_COLORMAP = "turbo"
 
 
 # ---- colours --------------------------------------------------------------------------------
@@ -158,39 +171,53 @@ def _recording_index(recording, sequence):
 
 
 # ---- the blueprint --------------------------------------------------------------------------
-def blueprint(*, has_image: bool, has_depth: bool, has_labels: bool, has_cost: bool, fps: float):
+def blueprint(*, has_image: bool, has_depth: bool, has_labels: bool, has_cost: bool, fps: float,
+              series=tuple(SERIES), eye=None):
     """The default layout (see the module docstring). Depth back-projection and labels are in
     the 3-D view's contents but hidden (``EntityBehavior(visible=False)``): one click brings
-    them back."""
+    them back. series: the per-frame series logged (one plot each); eye: (position, look_target,
+    eye_up) of the 3-D views' default camera, or None for Rerun's."""
     import rerun.blueprint as rrb
 
     hidden = {}
     if has_depth:
         hidden["world/camera/image/depth"] = rrb.EntityBehavior(visible=False)
+        hidden["world/camera/image/depth_scale"] = rrb.EntityBehavior(visible=False)
     if has_labels:
         hidden["world/labels"] = rrb.EntityBehavior(visible=False)
-    scene = rrb.Spatial3DView(origin="world", name="scene", contents=["+ /world/**"], overrides=hidden)
+    eye_kw = {}
+    if eye is not None:
+        eye_kw["eye_controls"] = rrb.EyeControls3D(kind=rrb.Eye3DKind.Orbital, position=eye[0], look_target=eye[1],
+                                                   eye_up=eye[2])
+    scene = rrb.Spatial3DView(origin="world", name="scene", contents=["+ /world/**"], overrides=hidden, **eye_kw)
     main = scene
     if has_labels:
-        objects = rrb.Spatial3DView(origin="world", name="objects", overrides={
+        objects = rrb.Spatial3DView(origin="world", name="objects", **eye_kw, overrides={
             "world/points": rrb.EntityBehavior(visible=False), "world/dense": rrb.EntityBehavior(visible=False),
-            "world/flow": rrb.EntityBehavior(visible=False),
-            **({"world/camera/image/depth": rrb.EntityBehavior(visible=False)} if has_depth else {})})
+            "world/flow": rrb.EntityBehavior(visible=False), "world/removed": rrb.EntityBehavior(visible=False),
+            **({"world/camera/image/depth": rrb.EntityBehavior(visible=False),
+                "world/camera/image/depth_scale": rrb.EntityBehavior(visible=False)} if has_depth else {})})
         main = rrb.Tabs(scene, objects, active_tab=0)
     side = []
     images = []
     if has_image:
         images.append(rrb.Spatial2DView(origin="world/camera/image", contents=["+ $origin/rgb"], name="colour"))
     if has_depth:
-        images.append(rrb.Spatial2DView(origin="world/camera/image", contents=["+ $origin/depth"], name="depth"))
-    if images:
-        side.append(rrb.Tabs(*images, active_tab=0))
-    plots = [rrb.TimeSeriesView(origin="plots/frame", name="per frame", plot_legend=rrb.Corner2D.LeftTop)]
+        images.append(rrb.Spatial2DView(origin="world/camera/image", contents=["+ $origin/depth", "+ $origin/depth_scale"],
+                                        name="depth"))
+    about = rrb.TextDocumentView(origin="about", name="about")
+    # the description as a tab beside the images: a full half-column at 1280x720, not a strip
+    side.append(rrb.Tabs(*images, about, active_tab=0))
+    # one plot per series, each with its own y scale; the title names it and its unit
+    per_frame = [rrb.TimeSeriesView(origin=f"plots/frame/{k}", name=SERIES[k][0],
+                                    plot_legend=rrb.PlotLegend(visible=False)) for k in SERIES if k in series]
+    plots = [rrb.Grid(*per_frame, grid_columns=2, name="per frame")] if per_frame else []
     if has_cost:
-        plots.append(rrb.Spatial2DView(origin="training", contents=["+ $origin/cost"], name="training cost"))
-    side.append(rrb.Tabs(*plots, active_tab=0))
-    side.append(rrb.TextDocumentView(origin="about", name="about"))
-    layout = rrb.Horizontal(main, rrb.Vertical(*side, row_shares=[3, 2, 2][-len(side):]), column_shares=[3, 2])
+        plots.append(rrb.BarChartView(origin="training/cost", name="training cost",
+                                      plot_legend=rrb.PlotLegend(visible=False)))
+    if plots:
+        side.append(rrb.Tabs(*plots, active_tab=0))
+    layout = rrb.Horizontal(main, rrb.Vertical(*side, row_shares=[1] * len(side)), column_shares=[3, 2])
     return rrb.Blueprint(layout, rrb.TimePanel(timeline="frame", fps=float(fps), state="collapsed",
                                                play_state="paused"),
                          rrb.BlueprintPanel(state="collapsed"), rrb.SelectionPanel(state="collapsed"))
@@ -231,7 +258,7 @@ def write_recording(path_rrd, sequence, *, flow=None, tracks=None, history=None,
     camera_data = K is not None
     history_lists = {k: v for k, v in (history or {}).items()
                      if isinstance(v, (list, tuple)) and len(v) and all(isinstance(x, (int, float)) for x in v)}
-    cost_img = cost_image(history_lists) if history_lists else None
+    cost = _cost_curve(history_lists)
     fps = float(sequence.fps)
     rec_idx = _recording_index(recording, sequence) if recording is not None else None
     first = recording[rec_idx[0]] if rec_idx else None
@@ -239,18 +266,27 @@ def write_recording(path_rrd, sequence, *, flow=None, tracks=None, history=None,
     has_depth = getattr(first, "depth", None) is not None
     summary = run_summary(history, flow, tracks, num_frames=T, fps=fps, min_speed=min_speed, metrics=metrics)
     names = {int(k): str(v) for k, v in (class_names or {}).items()}
+    pre = sequence.meta.get("preprocessing") or {}
+    drange = tuple(pre.get("depth_range") or (0.0, np.inf))
+    show_removed = bool(pre.get("remove_plane")) and has_depth and camera_data
+    series = [k for k in SERIES if not ((k == "epe_mm" and not _per_frame_epe(metrics))
+                                       or (k == "visible_tracks_pct" and tracks is None)
+                                       or (k in ("moving_pct", "mean_speed_mm") and flow is None))]
+    speed_max = _speed_scale(flow, T, min_speed)
+    gain = arrow_gain(sequence, speed_max) if flow is not None else 1.0
+    eye = default_eye(sequence, poses) if camera_data else None
+    depth_lim = _depth_limits(recording, rec_idx, drange) if has_depth else None
 
     fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".rrd", dir=folder)
     os.close(fd)
     rec = rr.RecordingStream(app_id, recording_id=uuid.uuid4())
     try:
         rec.save(tmp, default_blueprint=blueprint(has_image=has_image, has_depth=has_depth,
-                                                  has_labels=labels is not None, has_cost=cost_img is not None,
-                                                  fps=fps))
+                                                  has_labels=labels is not None, has_cost=cost is not None,
+                                                  fps=fps, series=series, eye=eye))
         rec.log("world", rr.ViewCoordinates.RDF if camera_data else rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         if labels is not None:
             rec.log("world", _annotation_context(labels, tracks, names), static=True)
-        speed_max = _speed_scale(flow, T, min_speed)
         track_pts = track_vis = None
         if tracks is not None:
             track_pts = np.stack([_to_world(tracks["points"][i], _pose(poses, i)) for i in range(T)])
@@ -263,7 +299,8 @@ def write_recording(path_rrd, sequence, *, flow=None, tracks=None, history=None,
         _log_series_styles(rec, bool(_per_frame_epe(metrics)), tracks is not None)
         if camera_data:
             _log_camera_static(rec, K, poses, sequence, first)
-        drange = tuple(sequence.meta.get("preprocessing", {}).get("depth_range", (0.0, np.inf)))
+        if depth_lim is not None:
+            _log_depth_scale(rec, depth_lim, _image_size(K, sequence, first) if camera_data else np.shape(first.depth))
         per_frame_epe = _per_frame_epe(metrics)
         for i in range(T):
             rec.set_time("frame", sequence=i)
@@ -278,7 +315,7 @@ def write_recording(path_rrd, sequence, *, flow=None, tracks=None, history=None,
             if labels is not None:
                 rec.log("world/labels", rr.Points3D(pts_w, class_ids=np.asarray(labels[i], np.int32), radii=-2.5))
             if flow is not None and f"flow_{i:06d}" in flow:
-                _log_flow(rec, flow, sequence, i, pose, min_speed, speed_max, max_arrows)
+                _log_flow(rec, flow, sequence, i, pose, min_speed, speed_max, max_arrows, gain)
             if track_pts is not None:
                 _log_tracks(rec, track_pts, track_vis, track_rgb, i, trail)
                 rec.log("plots/frame/visible_tracks_pct", rr.Scalars(100.0 * track_vis[i].mean()))
@@ -288,18 +325,22 @@ def write_recording(path_rrd, sequence, *, flow=None, tracks=None, history=None,
             if camera_data and poses is not None and not _static_poses(poses):
                 rec.log("world/camera", _transform(pose))
             if frame is not None:
-                _log_images(rec, frame, lossless, jpeg_quality)
+                _log_images(rec, frame, lossless, jpeg_quality, depth_lim)
+                if show_removed and getattr(frame, "depth", None) is not None:
+                    _log_removed(rec, frame, K, pose, pre, drange)
                 if dense and getattr(frame, "depth", None) is not None and camera_data:
                     _log_dense(rec, frame, K, pose, dense, drange)
         if flow is not None:
             _log_flow_series(rec, flow, T, min_speed)
-        if cost_img is not None:
-            rec.log("training/cost", rr.Image(cost_img), static=True)
+        if cost is not None:
+            rec.log("training/cost", rr.BarChart(cost[1], color=COST_COLOR), static=True)
         _log_history(rec, history_lists)
         rec.log("about", rr.TextDocument(describe(summary, sequence=sequence, labels=labels is not None,
                                                   names=names, tracks=tracks, flow=flow is not None,
                                                   speed_max=speed_max, camera=camera_data, dense=dense,
-                                                  lossless=lossless, trail=trail, max_arrows=max_arrows),
+                                                  lossless=lossless, trail=trail, max_arrows=max_arrows,
+                                                  gain=gain, removed=show_removed, depth_lim=depth_lim,
+                                                  cost=None if cost is None else cost[0]),
                                          media_type=rr.MediaType.MARKDOWN), static=True)
         rec.flush()
         rec.disconnect()
@@ -360,7 +401,38 @@ def _speed_scale(flow, T, min_speed) -> float:
     return float(max(np.percentile(s, 99), 1.5 * min_speed))
 
 
-def _log_flow(rec, flow, sequence, i, pose, min_speed, speed_max, max_arrows):
+def arrow_gain(sequence, speed_max: float) -> float:
+    """How many times longer than the flow the arrows are drawn, so that the fast ones read as
+    arrows at the default camera: a 1-2-5 number (at least 1) that makes ``speed_max`` 5 % of the
+    scene's extent (its 5-95 % span, frame 0)."""
+    p = np.asarray(sequence.points[0], np.float64)
+    if len(p) < 2 or not speed_max > 0:
+        return 1.0
+    extent = float(np.max(np.percentile(p, 95, axis=0) - np.percentile(p, 5, axis=0)))
+    want = 0.05 * extent / speed_max
+    for g in (1, 2, 5, 10, 20, 50):
+        if g >= want:
+            return float(g)
+    return 50.0
+
+
+def default_eye(sequence, poses):
+    """(position, look_target, eye_up) of the 3-D views' default camera: behind and above the
+    recording's first camera, looking at the median of frame 0's points, so that the scene is
+    seen as the camera saw it, with depth. Camera data only (OpenCV axes: y down)."""
+    p = np.asarray(sequence.points[0], np.float64)
+    if not len(p):
+        return None
+    pose = np.eye(4) if poses is None else np.asarray(poses[0], np.float64)
+    R, c = pose[:3, :3], pose[:3, 3]
+    target = _to_world(np.median(p, axis=0)[None], None if poses is None else pose)[0]
+    d = float(np.linalg.norm(target - c))
+    fwd, down = R[:, 2], R[:, 1]
+    pos = c - 0.45 * d * fwd - 0.45 * d * down
+    return [float(v) for v in pos], [float(v) for v in target], [float(v) for v in -down]
+
+
+def _log_flow(rec, flow, sequence, i, pose, min_speed, speed_max, max_arrows, gain=1.0):
     import rerun as rr
 
     f = np.asarray(flow[f"flow_{i:06d}"], np.float64)
@@ -371,8 +443,8 @@ def _log_flow(rec, flow, sequence, i, pose, min_speed, speed_max, max_arrows):
         keep = np.sort(np.random.default_rng(i).choice(len(f), max_arrows, replace=False))
         f, p = f[keep], p[keep]
     speed = np.linalg.norm(f, axis=1)
-    rec.log("world/flow", rr.Arrows3D(origins=_to_world(p, pose), vectors=_vec_to_world(f, pose),
-                                      colors=speed_colors(speed, min_speed, speed_max), radii=-2.0))
+    rec.log("world/flow", rr.Arrows3D(origins=_to_world(p, pose), vectors=_vec_to_world(f * gain, pose),
+                                      colors=speed_colors(speed, min_speed, speed_max), radii=-2.5))
 
 
 def _log_flow_series(rec, flow, T, min_speed):
@@ -403,10 +475,9 @@ def _log_tracks(rec, pts, vis, rgb, i, trail):
 
     lo = max(0, i - int(trail))
     seg = pts[lo:i + 1]  # (L, Q, 3)
-    ok = np.all(np.isfinite(seg), axis=(0, 2))
+    ok = np.all(np.isfinite(seg), axis=(0, 2)) & vis[i]  # a track hidden at frame i is not drawn
     strips = [seg[:, j] for j in np.nonzero(ok)[0]]
-    cols = np.where(vis[i][ok][:, None], rgb[ok], GREY)
-    rec.log("world/tracks", rr.LineStrips3D(strips, colors=cols, radii=-1.5))
+    rec.log("world/tracks", rr.LineStrips3D(strips, colors=rgb[ok].reshape(-1, 3), radii=-1.5))
 
 
 def _image_size(K, sequence, frame):
@@ -430,7 +501,88 @@ def _log_camera_static(rec, K, poses, sequence, first):
         rec.log("world/camera", _transform(None if poses is None else poses[0]), static=True)
 
 
-def _log_images(rec, frame, lossless, jpeg_quality):
+def _depth_limits(recording, rec_idx, drange):
+    """(near, far) metres of the depth colour scale: the 1-99 % of the valid depth of the first,
+    middle and last frames, inside the fit's depth range."""
+    vals = []
+    for j in sorted({rec_idx[0], rec_idx[len(rec_idx) // 2], rec_idx[-1]}):
+        d = np.asarray(recording[j].depth, np.float64)
+        ok = np.isfinite(d) & (d > 0) & (d >= drange[0]) & (d <= drange[1])
+        if ok.any():
+            vals.append(d[ok][:: max(1, int(ok.sum()) // 20000)])
+    if not vals:
+        return None
+    lo, hi = np.percentile(np.concatenate(vals), [1, 99])
+    return float(lo), float(max(hi, lo + 1e-3))
+
+
+def depth_scale_image(lim, height: int) -> np.ndarray:
+    """(H, 90, 3) uint8: the depth colour bar (near at the top), with its ticks in metres."""
+    import cv2
+
+    H, bar = max(int(height), 60), 22
+    img = np.full((H, 90, 3), 24, np.uint8)
+    ramp = colormap(np.linspace(lim[0], lim[1], H), lim[0], lim[1], DEPTH_COLORMAP)
+    img[:, 4:4 + bar] = ramp[:, None, :]
+    scale = max(H / 480.0, 0.35)
+    for v in np.linspace(lim[0], lim[1], 5):
+        y = int(round((v - lim[0]) / (lim[1] - lim[0]) * (H - 1)))
+        cv2.line(img, (4 + bar, y), (4 + bar + 5, y), (255, 255, 255), 1)
+        cv2.putText(img, f"{v:.2f} m", (4 + bar + 8, min(max(y + int(5 * scale), int(12 * scale)), H - 3)),
+                    cv2.FONT_HERSHEY_SIMPLEX, 0.4 * scale, (255, 255, 255), 1, cv2.LINE_AA)
+    return img
+
+
+def _log_depth_scale(rec, lim, hw):
+    """The depth colour bar, static, to the right of the depth image (pixel space of the camera)."""
+    import rerun as rr
+
+    H, W = int(hw[0]), int(hw[1])
+    rec.log("world/camera/image/depth_scale", rr.Transform3D(translation=[W + 0.02 * W, 0, 0]), static=True)
+    rec.log("world/camera/image/depth_scale", rr.Image(depth_scale_image(lim, H)), static=True)
+
+
+def _log_removed(rec, frame, K, pose, pre, drange, max_points: int = 8000):
+    """``world/removed``: the surface the front end removed (the table plane), recomputed from the
+    recording's depth with the same RANSAC, seed and distance (capture.preprocess), dimmed."""
+    import rerun as rr
+    from capture.geometry import backproject_depth, valid_depth_mask
+    from capture.preprocess import plane_inlier_mask
+
+    depth = np.asarray(frame.depth, np.float32)
+    mask = valid_depth_mask(depth, depth_range=drange)
+    n = int(mask.sum())
+    if n < 3:
+        return
+    stride = int(np.ceil(np.sqrt(max(n / (4 * max_points), 1.0))))
+    sub = np.zeros_like(mask)
+    sub[::stride, ::stride] = True
+    pts, px = backproject_depth(depth, K, mask & sub)
+    if len(pts) < 3:
+        return
+    keep = plane_inlier_mask(pts, float(pre.get("plane_distance") or 0.01), int(pre.get("seed") or 0))
+    pts, px = pts[keep], px[keep]
+    if len(pts) > max_points:
+        sel = np.sort(np.random.default_rng(0).choice(len(pts), max_points, replace=False))
+        pts, px = pts[sel], px[sel]
+    if getattr(frame, "color", None) is not None:
+        col = (np.asarray(frame.color)[px[:, 0], px[:, 1]].astype(np.float64) * REMOVED_DIM).astype(np.uint8)
+    else:
+        col = np.tile((GREY * REMOVED_DIM).astype(np.uint8), (len(pts), 1))
+    rec.log("world/removed", rr.Points3D(_to_world(pts, pose), colors=col, radii=-1.5))
+
+
+def _cost_curve(lists):
+    """("per epoch" | "per step", (n,) costs) for the training-cost bar chart, or None."""
+    for key, what in (("epoch_cost", "per epoch"), ("step_cost", "per optimiser step")):
+        v = np.asarray(lists.get(key, []), np.float64)
+        v = v[np.isfinite(v)]
+        if len(v):
+            return what, v
+    return None
+
+
+def _log_images(rec, frame, lossless, jpeg_quality, depth_lim=None):
     import rerun as rr
 
     if getattr(frame, "color", None) is not None:
@@ -438,12 +590,17 @@ def _log_images(rec, frame, lossless, jpeg_quality):
         rec.log("world/camera/image/rgb", img if lossless else img.compress(jpeg_quality=jpeg_quality))
     if getattr(frame, "depth", None) is not None:
         d = np.asarray(frame.depth, np.float32)
+        kw = {"colormap": DEPTH_COLORMAP}
         if lossless:
-            rec.log("world/camera/image/depth", rr.DepthImage(d, meter=1.0))
+            if depth_lim is not None:
+                kw["depth_range"] = list(depth_lim)
+            rec.log("world/camera/image/depth", rr.DepthImage(d, meter=1.0, **kw))
         else:
+            if depth_lim is not None:
+                kw["depth_range"] = [1000.0 * depth_lim[0], 1000.0 * depth_lim[1]]
             with np.errstate(invalid="ignore"):
                 mm = np.where(np.isfinite(d) & (d > 0) & (d < 65.535), np.rint(d * 1000.0), 0)
-            rec.log("world/camera/image/depth", rr.DepthImage(mm.astype(np.uint16), meter=1000.0))
+            rec.log("world/camera/image/depth", rr.DepthImage(mm.astype(np.uint16), meter=1000.0, **kw))
 
 
 def _log_dense(rec, frame, K, pose, stride, drange):
@@ -477,39 +634,43 @@ def _hex(rgb) -> str:
 
 
 def describe(summary: dict, *, sequence, labels: bool, names: dict, tracks, flow: bool, speed_max: float,
-             camera: bool, dense: int, lossless: bool, trail: int, max_arrows: int) -> str:
-    """The Markdown of the ``about`` panel: what is on screen, the colour keys, the run's summary."""
+             camera: bool, dense: int, lossless: bool, trail: int, max_arrows: int, gain: float = 1.0,
+             removed: bool = False, depth_lim=None, cost: str | None = None) -> str:
+    """The Markdown of the ``about`` panel: the colour keys first (what is on screen), then the
+    run's summary, in short lines that fit half a 1280x720 window."""
     fps = float(sequence.fps)
     ms = summary["min_speed_m_per_frame"]
     title = os.path.basename(os.path.normpath(sequence.source)) if sequence.source else "taichi-flow run"
-    out = [f"**{title}**: {len(sequence)} frames at {fps:g} fps (time panel on `frame`).", "", "#### Run"]
+    out = [f"**{title}**: {len(sequence)} frames at {fps:g} fps (time panel: `frame`).", "", "#### On screen"]
+    out.append("- **points**: the fitted points in their colours"
+               + ("." if sequence.colors is not None else " (no colours: viridis by depth)."))
+    if removed:
+        out.append(f"- **removed** (dimmed, ×{REMOVED_DIM:g} brightness): the table plane the fit removed, "
+                   "from the recording's depth; not fitted, no flow.")
+    if dense:
+        out.append(f"- **dense**: every {dense}th depth pixel (display only).")
+    if flow:
+        g = f", drawn **{gain:g}× longer** than the motion" if gain != 1 else ""
+        out.append(f"- **flow**: arrows for points moving ≥ {ms * 1000:g} mm/frame{g}; colour = speed, "
+                   f"{_hex(FLOW_SLOW)} teal {ms * 1000:g} → {_hex(FLOW_FAST)} white ≥ {speed_max * 1000:.1f} mm/frame.")
+    if tracks is not None:
+        how = "object colour" if "label" in tracks else "one colour per track"
+        out.append(f"- **tracks**: last {trail} frames, {how}; hidden tracks are not drawn.")
+    if labels:
+        out.append("- **labels** (tab *objects*): " + ", ".join(
+            f"{names.get(c, c)} {_hex(object_color(c))}" for c in sorted(names) if c >= 0) + ".")
+    if camera:
+        d = "" if depth_lim is None else f" ({DEPTH_COLORMAP}: {depth_lim[0]:.2f} m → {depth_lim[1]:.2f} m, bar at its right)"
+        out.append(f"- **camera**: colour image; tab *depth*{d}"
+                   + (", raw colour, float32 m." if lossless else ", JPEG colour, depth in mm."))
+        out.append("- Hidden entities (depth in 3-D, labels): blueprint panel → eye icon.")
+    out.append("- **per frame**: one plot each, on its own scale: EPE (mm, with ground truth), speed = mean speed "
+               "of the moving points (mm/frame), moving = their share (%), visible tracks (%).")
+    if cost:
+        out.append(f"- **training cost**: the cost {cost} (bar chart; `training/*` on the `step`/`epoch` timelines).")
+    out += ["", "#### Run"]
     text = format_summary(summary)
     out += [f"- {line}" for line in text.splitlines()] if text else ["- (no fit history)"]
-    out += ["", "#### On screen", "- **world/points**: the fitted points in their colours"
-            + ("" if sequence.colors is not None else " (no colours: viridis by depth)") + "."]
-    if dense:
-        out.append(f"- **world/dense**: every {dense}th depth pixel in its colour (display only).")
-    if flow:
-        out.append(f"- **world/flow**: arrows to where each point is one frame later, for points moving at least "
-                   f"{ms * 1000:g} mm/frame ({ms * fps:.3f} m/s), at most {max_arrows} a frame. Colour = speed: "
-                   f"{_hex(FLOW_SLOW)} (dim teal) {ms * 1000:g} mm/frame → {_hex(FLOW_FAST)} (white) "
-                   f"{speed_max * 1000:.1f} mm/frame and more.")
-    if tracks is not None:
-        how = "its object's colour (see the labels)" if "label" in tracks else "a muted colour per track"
-        out.append(f"- **world/tracks**: each track's last {trail} frames, in {how}; grey while hidden.")
-    if labels:
-        out.append("- **world/labels** (hidden in *scene*; shown in the *objects* tab): the points by object: "
-                   + ", ".join(f"{names.get(c, c)} {_hex(object_color(c))}" for c in sorted(names) if c >= 0) + ".")
-    if camera:
-        out.append("- **world/camera**: the camera and its colour image; **.../depth** (hidden in 3-D: its "
-                   "back-projection would cover the points) is the *depth* tab; "
-                   + ("raw colour, float32 metres." if lossless else "colour JPEG-compressed, depth in millimetres."))
-        out.append("- To show the back-projected depth (or the labels) in 3-D: open the blueprint panel "
-                   "(top right) and click the eye icon next to the entity.")
-    out += ["- **per frame**: " + ", ".join(name for k, (name, _) in SERIES.items()
-                                            if k not in ("epe_mm",) or summary.get("epe") is not None) + ".",
-            "- **training cost**: the cost per optimiser step and per epoch (also `training/*` on the "
-            "`step` and `epoch` timelines)."]
     return "\n".join(out) + "\n"
 
 

@@ -71,8 +71,8 @@ def test_points_far_from_the_origin_name_the_recording(small_recording, tmp_path
 
 def test_mlp_width_option_is_known_and_checked():
     from taichi_flow.engine.fit_loop import FitConfig
-    assert FitConfig(field_options={"width": 64}).field_config()["width"] == 64
+    assert FitConfig(preset="tabletop", field="mlp", field_options={"width": 64}).field_config()["width"] == 64
     with pytest.raises(ValueError, match="width"):
-        FitConfig(field_options={"width": 0})
+        FitConfig(preset="tabletop", field="mlp", field_options={"width": 0})
     with pytest.raises(ValueError, match="width"):
-        FitConfig(field_options={"width": 2.5})
+        FitConfig(preset="tabletop", field="mlp", field_options={"width": 2.5})

@@ -62,7 +62,7 @@ POINTS, STEPS = 600, 80
 
 def _cfg(**kw):
     from taichi_flow.engine.fit_loop import FitConfig
-    return FitConfig(**{"field": "grid", "max_points": POINTS, "max_steps": STEPS, "lr": 2e-4, "progress": False,
+    return FitConfig(**{"preset": "tabletop", "field": "grid", "max_points": POINTS, "max_steps": STEPS, "lr": 2e-4, "progress": False,
                         "arch": "cpu", **kw})
 
 

@@ -154,8 +154,14 @@ def test_bad_input_and_no_half_written_output(run_dir, tmp_path, capsys):
     y = tmp_path / "y"
     assert not (y / "broken").exists() and not (y.exists() and [p for p in os.listdir(y) if p.startswith(".tmp")])
     (tmp_path / "z" / "run").mkdir(parents=True)
-    assert main(["export", run_dir[0], "--out", str(tmp_path / "z")]) == 0  # a taken name gets -2
-    assert (tmp_path / "z" / "run-2" / "frame_000000.npz").exists()
+    (tmp_path / "z" / "run" / "old.txt").write_text("x")
+    assert main(["export", run_dir[0], "--out", str(tmp_path / "z")]) == 2  # a taken name: said, not piled up
+    err = capsys.readouterr().err
+    assert "run: exists; pass --overwrite" in err and "Traceback" not in err
+    assert os.listdir(tmp_path / "z") == ["run"] and os.listdir(tmp_path / "z" / "run") == ["old.txt"]
+    assert main(["export", run_dir[0], "--out", str(tmp_path / "z"), "--overwrite"]) == 0  # replaced
+    assert sorted(os.listdir(tmp_path / "z")) == ["run"]
+    assert (tmp_path / "z" / "run" / "frame_000000.npz").exists() and not (tmp_path / "z" / "run" / "old.txt").exists()
 
 
 def test_label_convention_flow_against_homogeneous_transforms():

@@ -197,7 +197,7 @@ def test_checkpoint_every_sets_the_checkpoint_epochs(recs, tmp_path):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         seq = capture.open(a).to_sequence()
-    cfg = FitConfig(field="grid", max_steps=7, checkpoint_every=3, checkpoint_seconds=1e9, progress=False)
+    cfg = FitConfig(preset="tabletop", field="grid", max_steps=7, checkpoint_every=3, checkpoint_seconds=1e9, progress=False)
     res = fit(seq, cfg, out=folder, callback=cb)
     assert res.history["windows_per_epoch"] == 1
     assert seen == [None, None, None, 3, 3, 3, 6]  # the callback runs before its step's epoch ends

@@ -385,7 +385,7 @@ def test_grid_fit_reaches_dynamic_epe(ti32, small_recording, tmp_path):
     from taichi_flow.run import load_field
     from taichi_flow.run_folder import RunFolder
     seq = cap_points(capture.open(small_recording).to_sequence(), 1500, 0)
-    cfg = FitConfig(field="grid", max_steps=150, progress=False, arch="cpu")
+    cfg = FitConfig(preset="tabletop", field="grid", max_steps=150, progress=False, arch="cpu")
     res = fit(seq, cfg, out=str(tmp_path / "run"))
     epe0 = dynamic_epe(_Zero(), res.units, res.sequence, small_recording)
     epe = dynamic_epe(res.field, res.units, res.sequence, small_recording)

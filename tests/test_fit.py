@@ -20,7 +20,7 @@ def test_short_fit_lowers_cost_and_dynamic_epe(ti32, small_recording, tmp_path):
     from taichi_flow.engine.fit_loop import FitConfig, fit
     from taichi_flow.units import Units
     seq = _sequence(small_recording)
-    cfg = FitConfig(max_steps=60, progress=False, arch="cpu", depth=4)
+    cfg = FitConfig(preset="tabletop", field="mlp", max_steps=60, progress=False, arch="cpu", depth=4)
     untrained = make_field(cfg.field_config(), seed=cfg.seed)
     units = Units(scale=35.0)
     epe0 = dynamic_epe(untrained, units, seq, small_recording)
@@ -41,7 +41,7 @@ def test_short_fit_lowers_cost_and_dynamic_epe(ti32, small_recording, tmp_path):
 def test_resume_matches_uninterrupted(ti32, small_recording, tmp_path):
     from taichi_flow.engine.fit_loop import FitConfig, fit
     seq = _sequence(small_recording, 200)
-    base = dict(progress=False, arch="cpu", depth=3, width=32, checkpoint_every=1)
+    base = dict(preset="tabletop", field="mlp", progress=False, arch="cpu", depth=3, width=32, checkpoint_every=1)
     full = fit(seq, FitConfig(max_steps=14, **base), out=str(tmp_path / "a"))
     # "killed" after 5 steps (mid-epoch: 2 windows per epoch at 6 frames), then resumed to 14
     fit(seq, FitConfig(max_steps=5, **base), out=str(tmp_path / "b"))
@@ -59,7 +59,7 @@ def test_existing_run_is_not_overwritten(ti32, small_recording, tmp_path):
     out.mkdir()
     (out / "keep.txt").write_text("x")
     with pytest.raises(FitError, match="not empty"):
-        fit(seq, FitConfig(max_steps=1, progress=False, depth=2, width=16), out=str(out))
+        fit(seq, FitConfig(preset="tabletop", field="mlp", max_steps=1, progress=False, depth=2, width=16), out=str(out))
     assert os.listdir(out) == ["keep.txt"]
 
 
@@ -70,7 +70,7 @@ def test_grid_divergence_restores_the_last_good_weights(ti32, small_recording):
     from taichi_flow.engine.fit_loop import FitConfig, fit
     seq = _sequence(small_recording, 100)
     seen = []
-    res = fit(seq, FitConfig(max_steps=50, lr=1e3, progress=False, field="grid", divergence_cost=1e4),
+    res = fit(seq, FitConfig(preset="tabletop", max_steps=50, lr=1e3, progress=False, field="grid", divergence_cost=1e4),
               callback=lambda step, field, info: seen.append(field.params.to_numpy()) and False)
     assert res.stop_reason == "diverged" and res.steps == 1 and res.best_epoch < 0
     assert np.abs(seen[0]).max() > 100  # the update that made the next cost diverge
@@ -81,7 +81,7 @@ def test_nan_stops_with_last_good_weights(ti32, small_recording):
     from taichi_flow.engine.fit_loop import FitConfig, fit
     seq = _sequence(small_recording, 100)
     # a learning rate this large blows the weights up within a few steps
-    res = fit(seq, FitConfig(max_steps=200, lr=1e6, progress=False, depth=2, width=16, divergence_cost=1e4))
+    res = fit(seq, FitConfig(preset="tabletop", field="mlp", max_steps=200, lr=1e6, progress=False, depth=2, width=16, divergence_cost=1e4))
     assert res.stop_reason in ("nan", "diverged")
     assert np.all(np.isfinite(res.field.params.to_numpy()))
     assert "error" in res.history

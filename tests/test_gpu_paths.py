@@ -219,7 +219,7 @@ def test_adam_over_windows_gpu_norm(gpu64):
 def _short_fit(field, seq):
     from taichi_flow.engine.fit_loop import FitConfig, fit
     kw = dict(depth=2, width=16) if field == "mlp" else {}
-    res = fit(seq, FitConfig(field=field, max_steps=12, progress=False, arch="auto", lr=1e-3 if field == "mlp" else 8e-5,
+    res = fit(seq, FitConfig(preset="tabletop", field=field, max_steps=12, progress=False, arch="auto", lr=1e-3 if field == "mlp" else 8e-5,
                              **kw))
     return np.array(res.history["step_cost"])
 

@@ -57,7 +57,7 @@ def test_checkpoint_removed_after_a_complete_fit_kept_after_a_budget(rec8, tmp_p
     import capture
     from taichi_flow.engine.fit_loop import FitConfig, fit
     seq = capture.open(rec8).to_sequence(max_points=200)
-    base = dict(field="grid", progress=False, arch="cpu", max_points=200)
+    base = dict(preset="tabletop", field="grid", progress=False, arch="cpu", max_points=200)
     done = fit(seq, FitConfig(epochs=2, **base), out=str(tmp_path / "done"))
     assert done.stop_reason == "epochs"
     assert not os.path.exists(tmp_path / "done" / "checkpoint.npz")

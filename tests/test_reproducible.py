@@ -14,7 +14,7 @@ def _fit(seq, threads):
     from taichi_flow.engine import runtime
     from taichi_flow.engine.fit_loop import FitConfig, fit
     runtime.init(arch="cpu", fp=32, threads=threads, paths="cpu")
-    res = fit(seq, FitConfig(field="grid", max_steps=STEPS, progress=False, arch="auto", seed=0))
+    res = fit(seq, FitConfig(preset="tabletop", field="grid", max_steps=STEPS, progress=False, arch="auto", seed=0))
     return res.field.params.to_numpy(), np.array(res.history["step_cost"])
 
 

@@ -29,7 +29,7 @@ def test_lattice_cap_keeps_static_points_static(ti32, small_recording):
     seq = capture.open(small_recording).to_sequence()
     epe = {}
     for mode in ("random", "lattice"):
-        cfg = FitConfig(field="grid", max_points=800, max_steps=100, stop="epochs", patience=10000,
+        cfg = FitConfig(preset="tabletop", field="grid", max_points=800, max_steps=100, stop="epochs", patience=10000,
                         cap_sampling=mode, progress=False)
         res = fit(seq, cfg)
         assert max(res.sequence.num_points) <= 800

@@ -88,7 +88,7 @@ def fitted_run(small_recording, tmp_path_factory):
 
     out = str(tmp_path_factory.mktemp("fit") / "run")
     seq, rec = pipeline.open_input(small_recording)
-    fit(seq, FitConfig(field="grid", max_steps=30, max_points=2000, progress=False, arch="cpu"), out=out)
+    fit(seq, FitConfig(preset="tabletop", field="grid", max_steps=30, max_points=2000, progress=False, arch="cpu"), out=out)
     run = taichi_flow.load_run(out)
     said = []
     pipeline.write_results(run, rec, gt_path=small_recording, say=said.append)
@@ -130,7 +130,7 @@ def test_recording_in_the_real_viewer(truth_run):
             st = viewer.state()
             assert st.recordings[0].current_timeline == "frame" and st.recordings[0].current_time == frame
             views = {v.name: v for v in st.views if v.visible}
-            assert {"scene", "colour", "per frame", "about"} <= set(views)
+            assert {"scene", "colour", "about"} | {SERIES[k][0] for k in SERIES} <= set(views)
             for v in views.values():
                 assert not v.reports, f"frame {frame}: view {v.name!r} reports {[r.summary for r in v.reports]}"
             color = np.asarray(rec[frame].color)
@@ -164,8 +164,148 @@ def test_recording_in_the_real_viewer(truth_run):
             assert abs((c1 - c0) / (r1 - r0) - color.shape[1] / color.shape[0]) < 0.05
             assert err < 20 and corr > 0.9, (frame, err, corr)
 
-            # Per-frame plot: each series' colour draws a curve (more than its legend's dot).
-            shot = viewer.screenshot(views["per frame"].view_id)
+            # Per-frame plots, one view each: each series' colour draws a curve in its own view.
             for key in ("epe_mm", "moving_pct", "visible_tracks_pct"):
+                shot = viewer.screenshot(views[SERIES[key][0]].view_id)
                 n = int((np.abs(shot.astype(int) - SERIES[key][1]).max(-1) < 40).sum())
                 assert n > 150, f"frame {frame}: the per-frame plot's {key} curve has {n} pixels"
+
+
+# ---- a table-removed scene at the default camera: the motion is visible, each plot has its scale
+
+MAGENTA = np.array([255, 0, 255], np.uint8)
+
+
+def flow_pixels(shot):
+    """Pixels in the flow arrows' colours (the cyan ramp of viz.speed_colors: teal to near-white)."""
+    r, g, b = (shot[..., k].astype(int) for k in range(3))
+    return (g > r + 35) & (b > r + 35) & (np.abs(g - b) < 70) & (g > 80)
+
+
+def magenta_pixels(shot):
+    r, g, b = (shot[..., k].astype(int) for k in range(3))
+    return (r > 150) & (b > 150) & (g < 100)
+
+
+@pytest.fixture(scope="module")
+def table_removed(small_recording, tmp_path_factory):
+    """Two recordings of the 6-frame synthetic scene fitted as the plain `fit` reads RGB-D (the
+    table plane removed): ``motion.rrd`` with the true flow (+1 mm noise), tracks, scores and a
+    cost history, and ``movers.rrd``, the same points with no flow and the moving points painted
+    magenta, which shows where the movers are on screen at the same default camera."""
+    import capture
+    from capture.groundtruth import load_gt
+    from capture.sequence import Sequence
+    from taichi_flow import metrics as M
+    from taichi_flow.summary import MIN_SPEED
+    from taichi_flow.viz import write_recording
+
+    rec = capture.open(small_recording)
+    seq = rec.to_sequence(seed=0, remove_plane=True)
+    assert seq.meta["preprocessing"]["remove_plane"]
+    gt = load_gt(small_recording)
+    rng = np.random.default_rng(5)
+    T = len(seq)
+    flow, pred, true, lab, moving, colors = {}, [], [], [], [], []
+    for i in range(T):
+        f, l = gt.sample(i, seq.pixels[i])
+        ok = np.isfinite(f).all(1)
+        mv = ok & (np.linalg.norm(np.where(ok[:, None], f, 0), axis=1) >= MIN_SPEED)
+        moving.append(mv)
+        c = np.array(seq.colors[i])
+        c[mv] = MAGENTA
+        colors.append(c)
+        if i < T - 1:
+            noisy = np.where(ok[:, None], f, 0) + rng.normal(0, 0.001, f.shape)
+            flow[f"points_{i:06d}"], flow[f"flow_{i:06d}"] = seq.points[i], noisy.astype(np.float32)
+            pred.append(noisy[ok]); true.append(f[ok]); lab.append(l[ok])
+    metrics = {"flow": M.score_flow(pred, true, lab, fps=seq.fps, objects=gt.objects)}
+    tracks = {k: gt.tracks[k] for k in ("points", "visible", "label")}
+    history = {"step_cost": list(np.linspace(5, 2, 40)), "epoch_cost": list(np.linspace(4.8, 2.1, 20)),
+               "epoch_steps": [2] * 20, "stop_reason": "max_steps"}
+    root = tmp_path_factory.mktemp("removed")
+    a = write_recording(root / "motion.rrd", seq, flow=flow, tracks=tracks, history=history, recording=rec,
+                        metrics=metrics)
+    painted = Sequence(points=seq.points, times=seq.times, colors=colors, pixels=seq.pixels,
+                       intrinsics=seq.intrinsics, image_size=seq.image_size, poses=seq.poses, source=seq.source,
+                       meta=seq.meta)
+    b = write_recording(root / "movers.rrd", painted, recording=rec, metrics=metrics)
+    return a, b, moving, flow, metrics
+
+
+def _open_viewer():
+    from taichi_flow.viewer import HeadlessViewer, ViewerUnavailable
+    try:
+        return HeadlessViewer(size="1280x720")
+    except ViewerUnavailable as e:
+        if vulkan_drivers():
+            raise
+        pytest.skip(f"no Vulkan driver here (the set-up of `make test` installs mesa-vulkan-drivers as root): {e}")
+
+
+def _scene_shot(viewer, path, frame):
+    st = viewer.open(path)
+    viewer.seek(frame)
+    viewer.screenshot()
+    views = {v.name: v for v in viewer.state().views if v.visible}
+    for _ in range(2):  # the software renderer may lag a seek by a frame
+        viewer.screenshot(views["scene"].view_id)
+    return viewer.screenshot(views["scene"].view_id), views, st
+
+
+def test_motion_visible_at_the_default_camera_of_a_table_removed_scene(table_removed):
+    """At the default camera (nothing moved by hand), the moving points' flow arrows are on
+    screen over the movers: many pixels in the flow's colours that the same scene without flow
+    does not have, nearly all where the movers are (found from the painted twin recording).
+    The removed table is drawn (dimmed): the scene without it has far fewer lit pixels."""
+    import cv2
+
+    motion, movers, moving, _, _ = table_removed
+    frame = 2
+    assert moving[frame].sum() > 100  # the scene has movers at this frame
+    with _open_viewer() as viewer:
+        shot_a, views, _ = _scene_shot(viewer, motion, frame)
+        shot_b, _, _ = _scene_shot(viewer, movers, frame)
+    assert shot_a.shape == shot_b.shape
+    where = magenta_pixels(shot_b)
+    assert where.sum() > 200, f"the painted movers cover only {where.sum()} pixels at the default camera"
+    near = cv2.dilate(where.astype(np.uint8), np.ones((25, 25), np.uint8)) > 0
+    new = flow_pixels(shot_a) & ~flow_pixels(shot_b)  # what the flow adds in its colours
+    n_new, n_over = int(new.sum()), int((new & near).sum())
+    assert n_new > 300, f"only {n_new} flow-coloured pixels at the default camera"
+    assert n_over >= 0.8 * n_new, f"{n_over} of {n_new} flow pixels lie over the movers"
+    # and they read as arrows, not a tint: they stick out of the movers' silhouettes (measured:
+    # 976 such pixels with the drawn arrow gain, 422 with arrows as long as the motion)
+    sil = cv2.dilate(where.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    assert (new & ~sil).sum() > 650, f"only {(new & ~sil).sum()} flow pixels stick out of the movers"
+    # the removed table is drawn: pixels lit in A that are not the movers' (the points, the table)
+    lit = shot_a.astype(int).max(-1) > 40
+    assert (lit & ~near).sum() > 5 * where.sum(), "the scene has almost nothing but the movers: no table"
+
+
+def test_each_per_frame_plot_has_its_own_scale(table_removed):
+    """Each per-frame series is in a view of its own whose y axis follows that series: a curve
+    that varies spans a good part of its plot's height (on one shared 0-100 axis the ~1.6 mm EPE
+    would be a flat line on the bottom)."""
+    from taichi_flow.summary import MIN_SPEED
+    from taichi_flow.viz import SERIES
+
+    motion, _, _, flow, metrics = table_removed
+    epe = np.array([v for _, v in sorted(metrics["flow"]["per_frame"].items(), key=lambda kv: int(kv[0]))]) * 1000
+    speeds = [np.linalg.norm(flow[f"flow_{i:06d}"], axis=1) for i in range(len(epe))]
+    values = {"epe_mm": epe, "mean_speed_mm": np.array([1000 * s[s >= MIN_SPEED].mean() for s in speeds]),
+              "moving_pct": np.array([100 * (s >= MIN_SPEED).mean() for s in speeds])}
+    with _open_viewer() as viewer:
+        viewer.open(motion)
+        viewer.seek(0)
+        viewer.screenshot()
+        views = {v.name: v for v in viewer.state().views if v.visible}
+        for key, v in values.items():
+            assert np.ptp(v) > 0.02 * np.abs(v).mean(), (key, v)  # the series varies
+            shot = viewer.screenshot(views[SERIES[key][0]].view_id)
+            curve = np.abs(shot.astype(int) - SERIES[key][1]).max(-1) < 40
+            rows = np.nonzero(curve.sum(1) >= 1)[0]
+            assert len(rows), f"{key}: no curve in its view"
+            span = (rows[-1] - rows[0] + 1) / shot.shape[0]
+            assert span > 0.3, f"{key}: the curve spans {span:.0%} of its plot's height"
+        assert "training cost" in {v.name for v in viewer.state().views}

@@ -48,10 +48,10 @@ class FitError(RuntimeError):
 
 @dataclass
 class FitConfig:
-    preset: str = "tabletop"  # tabletop (scale 35) or lidar (scale 1)
+    preset: str = "auto"  # auto (from the input, as `taichi-flow fit`), tabletop (scale 35) or lidar (scale 1)
     scale: float | None = None  # model units per metre; None = the preset's
     center: bool = False  # subtract the sequence's centroid before scaling (authors: no)
-    field: str = "mlp"
+    field: str = "auto"  # auto (the preset's: the grid), grid or mlp (the authors' method)
     depth: int = 8
     width: int = 128
     field_options: dict = dc_field(default_factory=dict)  # extra options of the field kind
@@ -326,6 +326,30 @@ class FitResult:
     stop_reason: str
     arch: str
     out: str | None = None
+
+    def save(self, out) -> str:
+        """Write this result as a run folder at ``out`` (config.json, sequence.npz, field.npz,
+        history.json: what ``fit(..., out=out)`` writes), for ``taichi_flow.load_run`` and the
+        commands (``taichi-flow flow/track/eval/view OUT``). ``out`` must not exist or be
+        empty. Returns the folder's path."""
+        folder = out if isinstance(out, RunFolder) else RunFolder(out)
+        try:
+            folder.prepare()
+        except RunFolderError as e:
+            raise FitError(str(e)) from None
+        seq, field = self.sequence, self.field
+        rt = {"arch": self.arch, "fp": self.config.fp}
+        folder.write_config({**_config_doc(self.config, rt, seq, self.units, field),
+                             "sequence_digest": sequence_digest(seq)})
+        folder.write_sequence(seq)
+        folder.write_field(params=field.params.to_numpy(), state=field.state(), field_config=field.config(),
+                           units=self.units.as_dict(), num_frames=len(seq), best_epoch=self.best_epoch,
+                           best_cost=self.best_cost, steps=self.steps,
+                           poses=seq.poses if self.config.use_poses else None)
+        folder.write_history(self.history)
+        if self.out is None:
+            self.out = folder.path
+        return folder.path
 
 
 def cap_points(seq: Sequence, max_points: int | None, seed: int, lattice: bool = False) -> Sequence:
@@ -618,10 +642,12 @@ def plateau(costs, P: int, tol: float) -> bool:
 
 def _config_doc(cfg, rt, seq, units, field) -> dict:
     import taichi as ti
-    versions = {"taichi": ".".join(map(str, ti.__version__)), "numpy": np.__version__}
+    from .. import __version__
+    versions = {"taichi_flow": __version__, "taichi": ".".join(map(str, ti.__version__)), "numpy": np.__version__}
     return {"fit": cfg.as_dict(), "arch": rt["arch"], "fp": rt["fp"], "seed": cfg.seed,
             "field": field.config(), "units": units.as_dict(), "num_frames": len(seq),
-            "num_points": seq.num_points, "source": seq.source, "versions": versions}
+            "num_points": seq.num_points, "source": seq.source, "versions": versions,
+            "recording": seq.meta.get("recording")}  # {path (absolute), digest, has_gt}: checked by later commands
 
 
 def sequence_digest(seq: Sequence) -> str:
