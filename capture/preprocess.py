@@ -210,11 +210,15 @@ class Preprocessing:
 def build_sequence(rec, **options):
     """``Recording`` -> ``capture.Sequence`` with points, colours, pixels, times, intrinsics, poses.
 
-    Options are those of ``Preprocessing``. Sequence.meta gets {"fps", "depth_scale", "kind",
-    "preprocessing", "frame_indices" (the recording frames kept), "start_time"}.
+    Options are those of ``Preprocessing``, and ``appearance`` (None: on for RGB-D with a colour
+    image in every frame; False: off; True: required): the appearance guide's guesses
+    (capture/appearance.py) in ``Sequence.point_data`` and its summary in meta["appearance"].
+    Sequence.meta gets {"fps", "depth_scale", "kind", "preprocessing", "frame_indices" (the
+    recording frames kept), "start_time"}.
     """
     from .sequence import Sequence
 
+    appearance = options.pop("appearance", None)  # the appearance guide (capture/appearance.py), see below
     try:
         pre = Preprocessing(rec.path, rec.is_rgbd, **options)
     except TypeError as e:  # an unknown option name
@@ -224,6 +228,7 @@ def build_sequence(rec, **options):
     chosen = range(len(rec)) if pre.frames is None else range(len(rec))[pre.frames]
     points, colors, pixels, kept = [], [], [], []
     have_colors = True
+    app = None  # the appearance guide's builder (RGB-D with colour, unless appearance=False)
     for i in chosen:
         fr = rec[i]
         src = rec.frame_source(i)
@@ -247,12 +252,31 @@ def build_sequence(rec, **options):
         colors.append(None if c is None else np.ascontiguousarray(c[idx]))
         pixels.append(None if px is None else np.ascontiguousarray(px[idx]))
         kept.append(i)
+        # ---- the appearance guide: colour optical flow lifted through the depth (capture/appearance.py)
+        if app is None and appearance is not False and rec.is_rgbd and len(kept) == 1 and c is not None:
+            from .appearance import Builder
+            app = Builder(rec.intrinsics.K)
+        if app is not None:
+            if c is None:  # a frame without colour: no appearance guesses for this recording
+                app = None
+            else:
+                from .appearance import to_gray
+                from .geometry import valid_depth_mask
+                dm = np.where(valid_depth_mask(fr.depth, None, pre.depth_range), fr.depth, 0.0)
+                app.add(to_gray(fr.color), dm, px[idx], p[idx])
+        # ---- end of the appearance guide
     if len(kept) < 2:
         raise CaptureError(f"{rec.path}: only {len(kept)} usable frame(s) of {len(chosen)} after "
                            f"preprocessing; scene flow needs at least 2")
     meta = {"fps": rec.fps, "depth_scale": rec.depth_scale, "kind": rec.kind,
             "preprocessing": pre.to_dict(), "frame_indices": kept, "start_time": rec.start_time}
-    return Sequence(points=points, times=rec.times[kept], colors=colors if have_colors else None,
+    if appearance and app is None and rec.is_rgbd:
+        raise CaptureError(f"{rec.path}: to_sequence: appearance=True needs a colour image with every depth frame")
+    point_data = {}
+    if app is not None:  # the appearance guide's guesses ride with the points (capping, slicing, save)
+        point_data = app.point_data()
+        meta["appearance"] = app.summary()
+    return Sequence(point_data=point_data, points=points, times=rec.times[kept], colors=colors if have_colors else None,
                     pixels=pixels if rec.is_rgbd else None,
                     intrinsics=None if rec.intrinsics is None else rec.intrinsics.K,
                     image_size=None if rec.intrinsics is None else rec.intrinsics.image_size,

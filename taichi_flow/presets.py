@@ -35,7 +35,7 @@ class Preset:
     motion: dict = field(default_factory=dict)  # coarse-to-fine rule (taichi_flow.motion.choose)
     objective: dict = field(default_factory=dict)  # ObjectiveConfig overrides
     preprocess: dict = field(default_factory=dict)  # RGB-D preprocessing under --preset auto
-    guide: str = "rigid"  # the rigid guide under --preset auto (FitConfig.guide)
+    guide: str = "rigid"  # the guide(s) under --preset auto (FitConfig.guide; see guide_for)
 
 
 PRESETS = {
@@ -47,12 +47,48 @@ PRESETS = {
         # (quality suite, fast-small-s1: pebble EPE 36 -> 16 mm, static 1.8 -> 1.2 mm with it removed);
         # RANSAC inliers within 1 cm (4 mm, which keeps a cloth lying flat on the table, left
         # table speckle that raised the static EPE to 5 mm)
-        preprocess={"remove_plane": True, "plane_distance": 0.01}),
+        preprocess={"remove_plane": True, "plane_distance": 0.01},
+        # RGB-D with colour: the colour flow's guesses first, the rigid clusters where it has none
+        # (docs/objective.md §13); without colour guesses: the rigid guide alone (guide_for)
+        guide="appearance+rigid"),
     "lidar": Preset("lidar", scale=1.0, max_points=None, grid_cells=(2.0, 1.0, 0.5), metrics={
         "strict": 0.05, "relaxed": 0.10, "dynamic_speed": 0.5, "bucket_width": 0.04, "num_buckets": 50},
         fit_field="grid", motion={"factor": 2.0, "max_radius": 4.0, "min_wide": 1.0, "coarse_cell": False}),
 }
 CHOICES = (*PRESETS, "auto")
+
+# The guides a fit can use (FitConfig.guide, --guide), chained with "+" in the order they run: a
+# later guide fills the points an earlier one left without a confident guess (fit_loop.make_guide).
+# appearance: the colour optical flow lifted through the depth (capture/appearance.py, computed
+# when an RGB-D recording with colour is read); rigid: DBSCAN clusters registered by ICP
+# (taichi_flow/rigid_guide.py).
+GUIDE_KINDS = ("appearance", "rigid")
+GUIDE_CHOICES = ("auto", "off", "rigid", "appearance", "appearance+rigid")
+
+
+def guide_parts(value: str) -> list:
+    """The guides of a FitConfig.guide value, in order ([] for "off"); a ValueError naming the
+    choices for anything else ("auto" must be resolved first)."""
+    if value == "off":
+        return []
+    parts = value.split("+") if isinstance(value, str) else []
+    if value not in GUIDE_CHOICES or value == "auto" or not parts or any(p not in GUIDE_KINDS for p in parts):
+        raise ValueError(f"guide (--guide) must be one of {', '.join(GUIDE_CHOICES)}, got {value!r}")
+    return parts
+
+
+def has_appearance(seq) -> bool:
+    """Whether ``seq`` carries the appearance guide's guesses (capture/appearance.py)."""
+    return all(k in seq.point_data for k in ("guide_fw", "guide_fw_w", "guide_bw", "guide_bw_w"))
+
+
+def guide_for(preset: "Preset", seq) -> str:
+    """The guide --preset auto uses on ``seq``: the preset's, without the appearance guide where
+    the sequence has no appearance guesses (depth only, or read with appearance=False)."""
+    parts = guide_parts(preset.guide)
+    if not has_appearance(seq):
+        parts = [p for p in parts if p != "appearance"]
+    return "+".join(parts) or "off"
 
 
 def auto_preprocess(is_rgbd: bool) -> dict:

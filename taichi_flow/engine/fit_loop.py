@@ -80,9 +80,14 @@ class FitConfig:
     plateau_steps: int | None = None  # steps per plateau test; None = PLATEAU_STEPS[field]
     plateau_tol: float = 0.002  # relative improvement of the mean cost per plateau_steps
     radii: list | None = None  # coarse-to-fine truncation radii in metres (last = objective.tau's)
-    # the rigid guide (taichi_flow/rigid_guide.py): "rigid" regresses the field onto rigid cluster
-    # registrations before the first step (engine/warm_start.py) and pulls the flows towards them
-    # in every stage; "auto": on under preset auto (the preset's choice), off under a named preset
+    # the guide (presets.GUIDE_CHOICES, docs/objective.md §13): first guesses of the flow that the
+    # field is regressed onto before the first step (engine/warm_start.py) and pulled towards in
+    # every stage. "rigid": rigid cluster registrations (taichi_flow/rigid_guide.py); "appearance":
+    # the colour optical flow lifted through the depth (capture/appearance.py: Sequence.point_data
+    # of an RGB-D recording with colour), weighted by its confidence; "appearance+rigid": the
+    # appearance guess where it is confident, the rigid one elsewhere; "auto": the preset's under
+    # preset auto (presets.guide_for: appearance+rigid on RGB-D with colour, rigid otherwise), off
+    # under a named preset
     guide: str = "auto"
     # its weight (ObjectiveConfig.guide_weight) in the stages before the last, and in the last one
     # (BENCHMARKS §14: 0 in the last stage let garment-s2's error rise 12 -> 20 mm; 1 / 3 / 10 in
@@ -128,8 +133,8 @@ class FitConfig:
             _number("max_seconds", self.max_seconds, positive=True)
         if not (isinstance(self.divergence_cost, (int, float)) and self.divergence_cost > 0):
             raise ValueError(f"divergence_cost must be a number > 0, got {self.divergence_cost!r}")
-        if self.guide not in ("auto", "rigid", "off"):
-            raise ValueError(f"guide (--guide) must be 'auto', 'rigid' or 'off', got {self.guide!r}")
+        if self.guide != "auto":
+            presets.guide_parts(self.guide)  # a ValueError naming the choices
         _number("guide_weight", self.guide_weight)
         _number("guide_final_weight", self.guide_final_weight)
         if self.cap_sampling not in ("random", "lattice"):
@@ -214,9 +219,9 @@ def resolve(cfg: FitConfig, seq: Sequence) -> FitConfig:
         fld = auto["field"] = p.fit_field
     changes = dict(preset=kind, field=fld)
     if cfg.guide == "auto":
-        changes["guide"] = p.guide if cfg.preset == "auto" else "off"
+        changes["guide"] = presets.guide_for(p, seq) if cfg.preset == "auto" else "off"
         if cfg.preset == "auto":
-            auto["guide"] = p.guide
+            auto["guide"] = changes["guide"]
     if cfg.preset == "auto":
         if p.objective:
             changes["objective"] = replace(cfg.objective, **p.objective)
@@ -256,8 +261,8 @@ def describe(cfg: FitConfig) -> str:
         parts.insert(0, f"motion estimate {b * 100:.1f} cm/frame" if b < 1 else f"motion estimate {b:.2f} m/frame")
     if cfg.auto and cfg.auto.get("plane_removed"):
         parts.append("table plane removed")
-    if cfg.guide == "rigid":
-        parts.append("rigid guide")
+    if cfg.guide not in ("off", "auto"):
+        parts.append(f"{cfg.guide} guide")
     parts.append(f"stop {cfg.stop}")
     return ", ".join(parts)
 
@@ -457,8 +462,9 @@ def fit(sequence: Sequence, config: FitConfig | None = None, *, out=None, resume
     frames_ti = [kernels.from_numpy(p) for p in frames_np]
     radii = cfg.radii or [math.sqrt(cfg.objective.tau) / units.scale]
     guide, guide_info = None, None
-    if cfg.guide == "rigid":
-        guide, guide_info = make_guide(frames_np, cfg.preset, units.scale)
+    if cfg.guide not in ("off", "auto"):
+        guide, guide_info = make_guide(frames_np, cfg.preset, units.scale, kinds=presets.guide_parts(cfg.guide),
+                                       seq=seq, units=units, use_poses=cfg.use_poses)
         if len(radii) == 1:  # a guided stage at the final radius first
             radii = radii * 2
         resuming = resume and folder is not None and folder.exists("checkpoint.npz")
@@ -619,13 +625,100 @@ def fit(sequence: Sequence, config: FitConfig | None = None, *, out=None, resume
     return result
 
 
-def make_guide(frames, preset: str, scale: float):
-    """The rigid guide of the fitted frames (model units) and what it found, for history.json."""
-    from .. import rigid_guide
-    t0 = time.perf_counter()
-    g = rigid_guide.rigid_guide(frames, rigid_guide.options_for(frames, preset, scale))
-    return g, {"seconds": time.perf_counter() - t0, "coverage": g.coverage(), "moving": g.moving_fraction(),
-               "clusters": len(g.clusters)}
+# an appearance guess this confident (its weight) is kept over a later guide's (make_guide)
+GUIDE_CONFIDENCE = 0.5
+
+
+def make_guide(frames, preset: str, scale: float, kinds=("rigid",), seq: Sequence | None = None, units=None,
+               use_poses: bool = False):
+    """The guide of the fitted frames (model units, a ``rigid_guide.Guide``) and what it found,
+    for history.json: {"guides": kinds, "coverage" (fraction of the points, both directions, with
+    a guess), "seconds", and per guide its "coverage" and "seconds" (and the rigid guide's
+    "moving", "clusters"; the appearance guide's "mean_weight" and "flow_seconds", spent while
+    the recording was read)}. ``kinds`` run in order (presets.GUIDE_KINDS); each later one fills
+    the points where the guide so far has no guess of weight >= GUIDE_CONFIDENCE (``merge_guides``).
+    ``seq``/``units``: the fitted Sequence and its units (the appearance guide's guesses are in
+    ``seq.point_data``, metres; with ``use_poses`` they are carried into the common frame)."""
+    info = {"guides": list(kinds)}
+    guide = None
+    t_all = time.perf_counter()
+    for kind in kinds:
+        t0 = time.perf_counter()
+        if kind == "appearance":
+            g, part = appearance_guide(seq, units, use_poses)
+        elif kind == "rigid":
+            from .. import rigid_guide
+            g = rigid_guide.rigid_guide(frames, rigid_guide.options_for(frames, preset, scale))
+            part = {"moving": g.moving_fraction(), "clusters": len(g.clusters)}
+        else:  # presets.guide_parts admits only known kinds
+            raise FitError(f"unknown guide {kind!r}")
+        part = {"coverage": guide_coverage(g), "seconds": time.perf_counter() - t0, **part}
+        guide = g if guide is None else merge_guides(guide, g, GUIDE_CONFIDENCE)
+        info[kind] = part
+    info["seconds"] = time.perf_counter() - t_all
+    info["coverage"] = guide_coverage(guide)
+    if "rigid" in info:  # the rigid guide's figures where history.json always had them
+        info["moving"], info["clusters"] = info["rigid"]["moving"], info["rigid"]["clusters"]
+    return guide, info
+
+
+def guide_coverage(g) -> float:
+    """Fraction of the points (both directions, where the direction exists) with a guess of weight > 0."""
+    T = len(g.wf)
+    n = sum(len(g.wf[t]) for t in range(T - 1)) + sum(len(g.wb[t]) for t in range(1, T))
+    k = sum(int((g.wf[t] > 0).sum()) for t in range(T - 1)) + sum(int((g.wb[t] > 0).sum()) for t in range(1, T))
+    return k / max(n, 1)
+
+
+def merge_guides(first, second, threshold: float):
+    """Per point and direction: ``first``'s guess where its weight is >= threshold or ``second``
+    has none, else ``second``'s (guess and weight)."""
+    from ..rigid_guide import Guide
+
+    def pick(a, wa, b, wb):
+        take = (np.asarray(wa) < threshold) & (np.asarray(wb) > 0)
+        return np.where(take[:, None], b, a), np.where(take, wb, wa).astype(np.float64)
+    fw, wf = zip(*(pick(*z) for z in zip(first.forward, first.wf, second.forward, second.wf)))
+    bw, wb = zip(*(pick(*z) for z in zip(first.backward, first.wb, second.backward, second.wb)))
+    return Guide(forward=list(fw), backward=list(bw), wf=list(wf), wb=list(wb),
+                 clusters=list(first.clusters) + list(second.clusters))
+
+
+def appearance_guide(seq: Sequence, units, use_poses: bool):
+    """The appearance guide's guesses of ``seq`` (``seq.point_data``: metres, each guess the
+    matched point in the other frame's own coordinates minus the point) as a Guide in model
+    units, weights = the confidences; with ``use_poses`` the matched point and the point are
+    each carried into the common frame by their frame's pose."""
+    from capture.geometry import rigid_transform
+    from ..rigid_guide import Guide
+    if seq is None or not presets.has_appearance(seq):
+        raise FitError(f"{(seq.source if seq is not None else None) or 'the sequence'}: the appearance guide needs "
+                       "the colour flow's guesses (an RGB-D recording with a colour image in every frame, read "
+                       "with appearance on); use --guide rigid or off")
+    pd, T = seq.point_data, len(seq)
+    fw, bw, wf, wb = [], [], [], []
+    for t in range(T):
+        p = seq.points[t].astype(np.float64)
+        n = len(p)
+        out = []
+        for key, other in (("guide_fw", t + 1), ("guide_bw", t - 1)):
+            w = np.asarray(pd[key + "_w"][t], np.float64).reshape(n)
+            g = np.asarray(pd[key][t], np.float64).reshape(n, 3)
+            if not 0 <= other < T:
+                g, w = np.zeros((n, 3)), np.zeros(n)
+            elif use_poses and seq.poses is not None:
+                g = rigid_transform(seq.poses[other], p + g) - rigid_transform(seq.poses[t], p)
+            w = np.where(np.isfinite(w) & np.isfinite(g).all(1), np.clip(w, 0.0, 1.0), 0.0)
+            out.append((np.where(w[:, None] > 0, g, 0.0) * units.scale, w))
+        (f, a), (b, c) = out
+        fw.append(f)
+        wf.append(a)
+        bw.append(b)
+        wb.append(c)
+    summary = seq.meta.get("appearance") or {}
+    g = Guide(forward=fw, backward=bw, wf=wf, wb=wb, clusters=[])
+    ws = np.concatenate([w[w > 0] for w in wf + wb] + [np.zeros(0)])
+    return g, {"mean_weight": float(ws.mean()) if len(ws) else 0.0, "flow_seconds": summary.get("seconds")}
 
 
 def plateau(costs, P: int, tol: float) -> bool:
