@@ -46,11 +46,24 @@ def cmd_synth(a):
     if os.path.isdir(a.out) and os.listdir(a.out) and not a.overwrite:
         raise UserError(f"{a.out}: exists and is not empty; pass --overwrite to replace it, or choose another folder")
     t0 = time.perf_counter()
-    objects = tuple(a.objects.split(",")) if a.objects else synthetic.OBJECTS
+    objects = tuple(a.objects.split(",")) if a.objects else None
+    sensor_options = {}
+    for kv in a.sensor_option:
+        k, eq, v = kv.partition("=")
+        try:
+            sensor_options[k.strip()] = json.loads(v)
+        except ValueError:
+            eq = ""
+        if not eq:
+            raise UserError(f"--sensor-option {kv!r}: expected KEY=VALUE with a number or a JSON list as VALUE")
     path = synthetic.render(a.out, frames=a.frames, fps=a.fps, width=a.width, height=a.height, seed=a.seed,
-                            noise=a.noise, objects=objects, overwrite=a.overwrite, progress=not a.quiet)
-    print(f"wrote a {a.frames}-frame {a.width}x{a.height} synthetic recording to {path} "
-          f"({time.perf_counter() - t0:.1f} s): color/, depth/, camera_intrinsic.json, meta.json, gt/")
+                            noise=a.noise, objects=objects, overwrite=a.overwrite, progress=not a.quiet,
+                            scene=a.scene, sensor=a.sensor, holes=a.holes,
+                            sensor_options=sensor_options or None)
+    meta = json.load(open(os.path.join(path, "meta.json")))["synthetic"]
+    parts = ("color/, " if meta.get("color", True) else "") + "depth/, camera_intrinsic.json, meta.json, gt/"
+    print(f"wrote a {meta['frames']}-frame {meta['width']}x{meta['height']} synthetic {a.scene} recording to {path} "
+          f"({time.perf_counter() - t0:.1f} s): {parts}")
 
 
 def _fit_config(a):
@@ -181,7 +194,7 @@ def _check_fit_inputs(a):
             raise UserError("--resume is not supported with --chunk (rerun the chunked fit into a new --out)")
     if os.path.exists(a.out) and not os.path.isdir(a.out):
         raise UserError(f"--out {a.out}: exists and is not a folder")
-    if not getattr(a, "resume", False) and os.path.isdir(a.out) and os.listdir(a.out):
+    if not getattr(a, "resume", False) and os.path.isdir(a.out) and [n for n in os.listdir(a.out) if not n.startswith(".taichi-flow")]:
         raise UserError(f"--out {a.out}: the run folder exists and is not empty; choose another --out or pass --resume")
     _check_writable(a.out, "--out")
 
@@ -389,13 +402,10 @@ def cmd_info(a):
         from capture.rosbag import describe
         print(describe(a.input, **opts))
         return
-    with capture.open(a.input, **opts) as rec:
-        dur = float(rec.times[-1]) if len(rec) else 0.0
-        print(f"{rec.path}: {rec.kind} recording, {len(rec)} frames, {dur:.3f} s, {rec.fps:g} fps")
-        if rec.is_rgbd:
-            print(f"  camera {rec.intrinsics!r}, depth scale {rec.depth_scale:g} per metre")
-        print(f"  poses: {'yes' if rec.poses is not None else 'no'}; ground truth: "
-              f"{'yes' if getattr(rec, 'has_gt', False) else 'no'}")
+    with capture.open(a.input, **{k: v for k, v in {**opts, **_camera_options(a)}.items() if v is not None}) as rec:
+        # one table: what was found beside the frames, given as an option, taken from the data, or assumed
+        print(f"{rec.path}: {rec.kind} recording")
+        print(layouts.format_table(layouts.recording_table(rec)))
 
 
 def _is_run_folder(path: str) -> bool:
@@ -499,6 +509,7 @@ def _add_info_and_record(sub):
                        "options given). Writes nothing.")
     s.add_argument("input", help="a recording (folder, .bag, .mcap, .db3, .mkv) or a run folder (its source, "
                    "frames, steps, stop reason and scores)")
+    _add_camera_options(s)
     _add_bag_options(s)
     s.set_defaults(func=cmd_info)
 
@@ -555,7 +566,10 @@ def cmd_batch(a):
 def cmd_export(a):
     """Write runs' flow (and tracks) in a layout for training or other tools (taichi_flow.export)."""
     from taichi_flow import export as X
-    for src, out in X.export_runs(a.runs, a.out, fmt=a.format, tracks=not a.no_tracks, overwrite=a.overwrite):
+    if getattr(a, "recording", None) is not None and len(a.runs) != 1:
+        raise UserError(f"--recording names one run's recording; export the {len(a.runs)} runs one at a time")
+    for src, out in X.export_runs(a.runs, a.out, fmt=a.format, tracks=not a.no_tracks, overwrite=a.overwrite,
+                                  recording=getattr(a, "recording", None)):
         print(f"exported {src} -> {out}")
 
 
@@ -607,15 +621,20 @@ def _add_fit_options(s):
     s.add_argument("--cap-sampling", choices=("random", "lattice"), default="random",
                    help="how --max-points samples each frame: a random subset per frame (default) or one voxel "
                    "lattice for all frames (static surfaces keep their samples: lower static EPE)")
-    s.add_argument("--guide", choices=("auto", "rigid", "off"), default="auto",
-                   help="rigid: before fitting, register each DBSCAN cluster between frames by ICP, start the field "
-                   "from those guesses and keep a pull towards them (movers faster than the truncation radius); "
-                   "auto (default): on under --preset auto, off under a named preset")
+    from taichi_flow.presets import GUIDE_CHOICES
+    s.add_argument("--guide", choices=GUIDE_CHOICES, default="auto",
+                   help="first guesses of the motion that the field starts from and keeps a pull towards (movers "
+                   "faster than the truncation radius): rigid: each DBSCAN cluster registered between frames by ICP; "
+                   "appearance: the colour images' optical flow lifted through the depth (RGB-D with colour); "
+                   "appearance+rigid: the colour flow's guess where it is confident, the rigid one elsewhere; "
+                   "auto (default): under --preset auto appearance+rigid on RGB-D with colour, rigid otherwise; "
+                   "off under a named preset")
     s.add_argument("--voxel", type=float, default=None,
                    help="voxel down-sampling size in metres for RGB-D input (default: none; 0 = off)")
     s.add_argument("--remove-plane", action="store_true", help="remove the table plane (RANSAC)")
     s.add_argument("--depth-range", type=float, nargs=2, metavar=("MIN", "MAX"), default=None,
-                   help="metres of depth kept for RGB-D input (default 0.1 1.6, for a tabletop camera)")
+                   help="metres of depth kept for RGB-D input (default: from the recording's depth, the 1st-99th "
+                   "percentile widened 10 %%, within 0.1-10 m; printed)")
     s.add_argument("--seed", type=int, default=0,
                    help="seed of the initialisation, window order and point sampling (default 0)")
     s.add_argument("--lr", type=float, default=8e-5, help="Adam learning rate (default 8e-5)")
@@ -664,19 +683,32 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--overwrite", action="store_true", help="replace an existing demo run folder")
     s.set_defaults(func=cmd_demo)
 
-    s = sub.add_parser("synth", help="render a synthetic tabletop recording with exact ground truth",
-                       description="Writes OUT/color/*.png, OUT/depth/*.png (uint16 mm), camera_intrinsic.json, "
-                       "meta.json, timestamps.txt and gt/ (flow, labels, tracks, objects.json).")
+    s = sub.add_parser("synth", help="render a synthetic RGB-D recording (tabletop, garment, body) with exact ground truth",
+                       description="Writes OUT/color/*.png (not for the depth-only body scene), OUT/depth/*.png "
+                       "(uint16 mm), camera_intrinsic.json, meta.json, timestamps.txt and gt/ (flow, labels, tracks, "
+                       "objects.json; with --sensor kinect also sensor_*.npy, what the sensor model did per pixel).")
     s.add_argument("out", help="output folder (must not exist or be empty)")
-    s.add_argument("--frames", type=int, default=30, help="frames to render (default 30)")
-    s.add_argument("--fps", type=float, default=15.0, help="frames per second; motions are in m/s (default 15)")
-    s.add_argument("--width", type=int, default=640, help="image width in pixels (default 640)")
-    s.add_argument("--height", type=int, default=480, help="image height in pixels (default 480)")
+    s.add_argument("--scene", default="tabletop", choices=("tabletop", "garment", "body"),
+                   help="tabletop (default); garment: a shirt lifted 20-50 cm by two hands, 1.5-4 m away, "
+                   "textured colour; body: a walking capsule body 2.3-3.9 m away, ~13 cm/frame, depth only")
+    s.add_argument("--sensor", default=None, choices=("legacy", "kinect"),
+                   help="depth sensor model: legacy (the tabletop's default) or kinect (depth-dependent correlated "
+                   "noise, flying pixels, projector shadows, dropout; the garment and body scenes' default)")
+    s.add_argument("--sensor-option", action="append", default=[], metavar="KEY=VALUE",
+                   help="a kinect sensor model field, e.g. disparity_step=0.125 or axial_mm=1.5 (repeatable)")
+    s.add_argument("--holes", type=float, default=0.0, help="fraction of each frame lost in random discs (default 0)")
+    s.add_argument("--frames", type=int, default=None, help="frames to render (default: the scene's: tabletop 30, "
+                   "garment 2, body 5)")
+    s.add_argument("--fps", type=float, default=None, help="frames per second; motions are in m/s (default: the "
+                   "scene's: tabletop 15, garment 1, body 10)")
+    s.add_argument("--width", type=int, default=None, help="image width in pixels (default: 640; body 600)")
+    s.add_argument("--height", type=int, default=None, help="image height in pixels (default: 480; body 500)")
     s.add_argument("--seed", type=int, default=0, help="seed of the depth noise, missing pixels and track queries "
                    "(default 0)")
     s.add_argument("--noise", type=float, default=1.0,
                    help="depth-noise scale, a factor on the sensor model's noise (default 1.0; 0 = noiseless)")
-    s.add_argument("--objects", default=None, help="comma-separated movers (default: box,ball,cloth,rod)")
+    s.add_argument("--objects", default=None, help="comma-separated movers (default: the scene's; tabletop "
+                   "box,ball,cloth,rod)")
     s.add_argument("--overwrite", action="store_true", help="replace an existing non-empty OUT")
     s.set_defaults(func=cmd_synth)
 
@@ -731,6 +763,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", required=True, help="folder for OUT/NAME/ (one per run)")
     s.add_argument("--overwrite", action="store_true", help="replace an existing OUT/NAME/ (default: an error)")
     s.add_argument("--no-tracks", action="store_true", help="do not export RUN/tracks.npz")
+    s.add_argument("--recording", default=None, help="one RUN: " + RECORDING_HELP)
     s.set_defaults(func=cmd_export)
 
     s = sub.add_parser("flow", help="write RUN/flow.npz (forward and backward flow per frame)",
@@ -739,6 +772,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("run", help="run folder written by `taichi-flow fit`")
     s.add_argument("--full-res", action="store_true",
                    help="also write flow_image_i, the forward flow (metres) at every valid depth pixel (H, W, 3)")
+    s.add_argument("--recording", default=None, help=RECORDING_HELP)
     s.set_defaults(func=cmd_flow)
 
     s = sub.add_parser("track", help="long-horizon point tracks from a fitted run",
@@ -763,6 +797,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "beside the fit's; --overwrite replaces RUN/tracks.npz)")
     s.add_argument("--overwrite", action="store_true", help="without --out: replace the fit's RUN/tracks.npz")
     s.add_argument("--ply", default=None, help="folder for one .ply per frame")
+    s.add_argument("--recording", default=None, help=RECORDING_HELP)
     s.set_defaults(func=cmd_track)
 
     s = sub.add_parser("eval", help="score a run against ground truth, write RUN/metrics.json",
@@ -770,7 +805,8 @@ def build_parser() -> argparse.ArgumentParser:
                        "dynamic normalised EPE, per object) and track metrics, against a recording's gt/ folder "
                        "or Argoverse 2 labels.")
     s.add_argument("run", help="run folder written by `taichi-flow fit`")
-    s.add_argument("--gt", default=None, help="recording with ground truth (default: the run's input)")
+    s.add_argument("--gt", default=None, help="recording with ground truth (default: the run's input, at the absolute "
+                   "path config.json keeps; a recording with ground truth must be the one the run was fitted to, unchanged)")
     s.add_argument("--static-scene", action="store_true",
                    help="the scene is static: score against the camera motion implied by the recording's poses")
     s.set_defaults(func=cmd_eval)

@@ -360,9 +360,11 @@ def _load_npz(path, what):
         raise ExportError(f"{path}: not a readable .npz ({e})") from None
 
 
-def export_run(run_dir: str, out_dir: str, fmt: str = "npz", tracks: bool = True, overwrite: bool = False) -> str:
+def export_run(run_dir: str, out_dir: str, fmt: str = "npz", tracks: bool = True, overwrite: bool = False,
+               recording: str | None = None) -> str:
     """Export one run folder into ``out_dir`` (must not exist, unless ``overwrite``: then an existing
-    export there is replaced once the new one is complete); returns ``out_dir``."""
+    export there is replaced once the new one is complete); returns ``out_dir``. ``recording``:
+    where the run's recording is when it has moved (``frame_tables``)."""
     if fmt not in FORMATS:
         raise ExportError(f"unknown format {fmt!r}; choose from {', '.join(FORMATS)}")
     from .run import load_run
@@ -372,7 +374,7 @@ def export_run(run_dir: str, out_dir: str, fmt: str = "npz", tracks: bool = True
         raise ExportError(f"{out_dir}: exists and is not a folder")
     run = load_run(run_dir)
     flow = _load_npz(run.file("flow.npz"), "write it with `taichi-flow flow RUN`")
-    frames, meta = frame_tables(run, flow)
+    frames, meta = frame_tables(run, flow, recording)
     tr = None
     if tracks and os.path.exists(run.file("tracks.npz")):
         tr = _load_npz(run.file("tracks.npz"), "tracks")
@@ -395,7 +397,8 @@ def export_run(run_dir: str, out_dir: str, fmt: str = "npz", tracks: bool = True
     return out_dir
 
 
-def export_runs(run_dirs, out: str, fmt: str = "npz", tracks: bool = True, overwrite: bool = False):
+def export_runs(run_dirs, out: str, fmt: str = "npz", tracks: bool = True, overwrite: bool = False,
+                recording: str | None = None):
     """Export each run into ``out/NAME`` (the run folder's name; runs of one call with the same
     name get -2, -3...). A NAME already in ``out`` is an error naming it, or with ``overwrite``
     is replaced. Yields (run_dir, out_dir) as each is written. Every run and every target is
@@ -415,4 +418,4 @@ def export_runs(run_dirs, out: str, fmt: str = "npz", tracks: bool = True, overw
                 raise ExportError(f"{os.path.join(out, name)}: exists; pass --overwrite to replace it, "
                                   "or choose another --out")
     for r, name in zip(run_dirs, names):
-        yield r, export_run(r, os.path.join(out, name), fmt, tracks, overwrite=overwrite)
+        yield r, export_run(r, os.path.join(out, name), fmt, tracks, overwrite=overwrite, recording=recording)
