@@ -7,6 +7,12 @@ Recordings (``SCENES``), each in the ``tune`` split (the defaults may be chosen 
 - synthetic tabletop scenes of capture/synthetic.py at several seeds, and its stress scenes: a
   small object at 3.3 cm/frame (``pebble``), a garment-like sheet deforming up to 11 cm/frame
   (``sheet``), heavy depth noise with holes, a slow camera pan (5 mm/frame);
+- its room scenes through the Kinect-class sensor model (capture/sensor_noise.py: correlated
+  depth-dependent noise, flying pixels, projector shadows, dropout), tuned on one seed and
+  reported on others: ``garment-real-2f`` (a textured shirt lifted by two hands, one forearm in
+  front of it: two frames 1 s apart, 20-50 cm of motion, 640x480, 1.3-3.4 m), ``garment-5f``
+  (the same lift over 5 frames) and ``body-depth-5f`` (a capsule body walking, ~13 cm/frame,
+  depth only, 600x500, 2.3-3.9 m; scored also by the track end error after its 4 frames);
   scored at every pixel with ground truth (taichi_flow.evaluate.evaluate_rgbd: EPE static /
   dynamic, relative, AccS / AccR, per object, tracks);
 - the shared Argoverse 2 pair (../shared/data/av2_pair; the official protocol, av2_metrics);
@@ -24,6 +30,12 @@ over the best EPE on its curve (issue 14: within 5 %).
 Options: --field auto|grid|mlp, --preset auto|fixed (fixed: the sensor's preset without the
 motion estimate), --scenes NAME,... , --objective KEY=VALUE (ObjectiveConfig overrides, e.g. the
 priors' weights). Figures, never assertions.
+
+Each row also shows the tracks queried at frame 0 on the moving objects, scored at the last
+fitted frame (``end``: mean / median error, % within 5 cm) and what each guide reported in the
+run's history.json ``guide`` block (``guide``: its coverage of the points and its seconds). A
+scene whose fit is refused (e.g. every point outside the preprocessing's depth range) is
+listed with the refusal instead of figures.
 """
 from __future__ import annotations
 
@@ -56,6 +68,16 @@ SCENES = {
     "pan-s9": ("report", dict(seed=9, pan=0.075)),
     # like the issue's real garment: two frames, the sheet already lifted, ~25 cm of motion
     "garment-2f-s12": ("report", dict(seed=12, objects=("sheet",), frames=2, fps=5.0, start=0.1)),
+    # the room scenes (the scene's own frames, size and sensor="kinect"): tune on one seed,
+    # report on the others
+    "garment-real-2f-s21": ("tune", dict(scene="garment", seed=21)),
+    "garment-real-2f-s22": ("report", dict(scene="garment", seed=22)),
+    "garment-real-2f-s23": ("report", dict(scene="garment", seed=23)),
+    "garment-5f-s24": ("tune", dict(scene="garment", seed=24, frames=5, fps=4.0)),
+    "garment-5f-s25": ("report", dict(scene="garment", seed=25, frames=5, fps=4.0)),
+    "body-depth-5f-s31": ("tune", dict(scene="body", seed=31)),
+    "body-depth-5f-s32": ("report", dict(scene="body", seed=32)),
+    "body-depth-5f-s33": ("report", dict(scene="body", seed=33)),
     "av2-pair": ("report", "av2_pair"),
     "open3d-rgbd": ("report", "open3d_rgbd"),
 }
@@ -66,8 +88,69 @@ def render_scene(name, cache):
     split, opts = SCENES[name]
     path = os.path.join(cache, name)
     if not os.path.isdir(path):
-        synthetic.render(path, **{"frames": FRAMES, "width": W, "height": H, **opts})
+        base = {"frames": FRAMES, "width": W, "height": H} if opts.get("scene", "tabletop") == "tabletop" else {}
+        synthetic.render(path, **{**base, **opts})
     return path
+
+
+def track_end_errors(run, rec_path, within=0.05) -> dict:
+    """Tracks queried at recording frame 0 on the moving objects (not objects.json's static
+    ones), visible in the last fitted frame: their end error there (mean, median, fraction
+    within ``within`` metres), the field's tracks against gt/tracks.npz. {} without tracks."""
+    from capture.groundtruth import load_gt
+    from taichi_flow.tracks import track
+    gt = load_gt(rec_path)
+    if gt.tracks is None:
+        return {}
+    fr = list(run.sequence.recording_frames)
+    G = gt.tracks
+    if fr[0] != 0:
+        return {}
+    static_ids = [k for k, n in gt.object_names().items() if n in set(gt.objects.get("static", []))]
+    q = (np.asarray(G["query_frame"]) == 0) & ~np.isin(np.asarray(G["label"]), static_ids)
+    q &= np.asarray(G["visible"])[fr[-1]]
+    if not q.any():
+        return {}
+    pred = track(run.field, run.units, run.num_frames, np.asarray(G["points"])[0, q], 0, poses=run.poses)
+    err = np.linalg.norm(pred[-1] - np.asarray(G["points"])[fr[-1], q], axis=1)
+    err[~np.isfinite(err)] = np.inf
+    return {"end_frames": int(fr[-1]), "end_mean": float(np.mean(err)), "end_median": float(np.median(err)),
+            "end_within_5cm": float(np.mean(err < within)), "end_tracks": int(q.sum())}
+
+
+def guide_summary(history) -> dict:
+    """{guide name: {coverage, seconds, ...}} from history.json's ``guide`` block, whatever
+    guides it holds: a flat block (the rigid guide: coverage, seconds, clusters) is one guide;
+    nested blocks with a coverage or seconds are guides of their own."""
+    g = (history or {}).get("guide")
+    if not isinstance(g, dict):
+        return {}
+    keep = ("coverage", "seconds", "clusters", "moving")
+    out = {}
+    flat = {k: v for k, v in g.items() if k in keep and isinstance(v, (int, float))}
+    if flat:
+        out[str(g.get("kind", g.get("name", "rigid")))] = flat
+    for k, v in g.items():
+        if isinstance(v, dict):
+            sub = {kk: vv for kk, vv in v.items() if (kk in keep or kk.endswith(("_coverage", "_seconds")))
+                   and isinstance(vv, (int, float)) and not isinstance(vv, bool)}
+            if sub and k != "warm_start":
+                out[k] = sub
+    for k, v in g.items():   # flat keys such as appearance_coverage, nonrigid_seconds
+        if isinstance(v, (int, float)) and not isinstance(v, bool) and k.endswith(("_coverage", "_seconds")):
+            name, _, what = k.rpartition("_")
+            out.setdefault(name, {})[what] = v
+    return out
+
+
+def _guide_text(gs) -> str:
+    parts = []
+    for name, d in gs.items():
+        t = [f"{100 * d['coverage']:.1f}%"] if "coverage" in d else []
+        t += [f"{d['seconds']:.1f}s"] if "seconds" in d else []
+        t += [f"{int(d['clusters'])}cl"] if "clusters" in d else []
+        parts.append(f"{name} " + " ".join(t))
+    return "guide " + ", ".join(parts) if parts else ""
 
 
 def _gt_at_points(rec_path, seq):
@@ -146,10 +229,11 @@ def run_scene(name, args, cache):
     res = fit(seq, cfg, out=run_dir, callback=callback if cb else None)
     seconds = time.perf_counter() - t0
     run = load_run(run_dir)
+    guides = guide_summary(res.history)
     row = {"scene": name, "split": split, "preset": res.config.preset, "field": res.config.field,
            "steps": res.steps, "seconds": seconds, "stop": res.stop_reason, "auto": res.config.auto,
            "radii_m": res.config.radii, "stages": res.history.get("stages"),
-           "points": int(np.mean(res.sequence.num_points)), "frames": len(res.sequence)}
+           "points": int(np.mean(res.sequence.num_points)), "frames": len(res.sequence), "guides": guides}
     if cb is not None:
         if not curve or curve[-1][0] != res.steps:  # the stopped fit's own EPE
             cb(res.steps, res.field, {}, force=True)
@@ -177,6 +261,7 @@ def run_scene(name, args, cache):
                              if v.get("foreground")}
         if "tracks" in m:
             row["track_median"] = m["tracks"]["track_median_error"]
+        row.update(track_end_errors(run, path))
     return row
 
 
@@ -201,12 +286,12 @@ def _mm(v):
 
 
 def format_table(rows) -> str:
-    head = (f"{'scene':16} {'split':6} {'preset/field':16} {'EPE dyn':>8} {'EPE st':>7} {'rel':>5} {'AccS':>5} "
+    head = (f"{'scene':20} {'split':6} {'preset/field':16} {'EPE dyn':>8} {'EPE st':>7} {'rel':>5} {'AccS':>5} "
             f"{'AccR':>5} {'track':>6} {'steps':>5} {'s':>5} {'stop':>9} {'stop/best':>9}  per object (mm)")
     lines = [head, "-" * len(head)]
     for r in rows:
         if "skipped" in r:
-            lines.append(f"{r['scene']:16} {r['split']:6} skipped: {r['skipped']}")
+            lines.append(f"{r['scene']:20} {r['split']:6} skipped: {r['skipped']}")
             continue
         pf = f"{r['preset']}/{r['field']}"
         if "camera_epe" in r:
@@ -222,7 +307,13 @@ def format_table(rows) -> str:
         if "threeway" in r:
             po = (f"threeway {r['threeway']:.3f} m, dynamic AccS/AccR {r.get('acc_s_dynamic', float('nan')):.2f}"
                   f"/{r.get('acc_r_dynamic', float('nan')):.2f}")
-        lines.append(f"{r['scene']:16} {r['split']:6} {pf:16} {vals} {r['steps']:5d} {r['seconds']:5.0f} "
+        if "end_mean" in r:
+            po += (f"; end@{r['end_frames']} {100 * r['end_mean']:.1f}/{100 * r['end_median']:.1f} cm "
+                   f"{100 * r['end_within_5cm']:.0f}%<5cm")
+        gt = _guide_text(r.get("guides") or {})
+        if gt:
+            po += "; " + gt
+        lines.append(f"{r['scene']:20} {r['split']:6} {pf:16} {vals} {r['steps']:5d} {r['seconds']:5.0f} "
                      f"{r['stop']:>9} {sb:>9}  {po}")
     return "\n".join(lines)
 
@@ -252,7 +343,13 @@ def main(argv=None):
     os.makedirs(args.cache, exist_ok=True)
     rows = []
     for n in names:
-        rows.append(run_scene(n, args, args.cache))
+        try:
+            rows.append(run_scene(n, args, args.cache))
+        except Exception as e:  # a refused fit (e.g. nothing left after preprocessing) is a result too
+            from taichi_flow.cli import _user_errors
+            if not isinstance(e, _user_errors() + (ValueError,)):
+                raise
+            rows.append({"scene": n, "split": SCENES[n][0], "skipped": f"refused: {e}"})
         print(format_table(rows[-1:]).splitlines()[-1], flush=True)
     print()
     print(format_table(rows))

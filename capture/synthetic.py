@@ -40,16 +40,42 @@ import tempfile
 
 import numpy as np
 
-__all__ = ["OBJECTS", "render", "camera"]
+__all__ = ["OBJECTS", "SCENES", "SENSORS", "render", "camera"]
 
 OBJECTS = ("box", "ball", "cloth", "rod")
 # Stress movers, never in the default selection (benchmarks/quality_suite.py renders them):
 STRESS_OBJECTS = ("pebble", "sheet")
 
 # Object ids are fixed by name so that labels mean the same thing whatever is selected.
-_IDS = {"table": 0, "mug": 1, "book": 2, "box": 3, "ball": 4, "cloth": 5, "rod": 6, "pebble": 7, "sheet": 8}
+_IDS = {"table": 0, "mug": 1, "book": 2, "box": 3, "ball": 4, "cloth": 5, "rod": 6, "pebble": 7, "sheet": 8,
+        # the room scenes (SCENES): a wall, a floor, furniture, a garment held by hands, a body
+        "wall": 9, "floor": 10, "bench": 11, "stand": 12, "garment": 13, "hands": 14, "body": 15}
 _STATIC = ("table", "mug", "book")
 _DEFORMABLE = ("cloth", "rod", "sheet")
+
+# Scenes: "tabletop" (the default, above) and two rooms seen by a level camera, both rendered by
+# default through the Kinect-class sensor model of capture/sensor_noise.py (sensor="kinect"):
+# * "garment": a shirt-like cloth held at its shoulders by two hands (with forearms, one of them
+#   crossing in front of the cloth: an occluder with its own label and flow) lifted ~40 cm in
+#   1 s while it swings and folds (two frames 1 s apart: 20-50 cm of motion), 1.4-1.8 m from the
+#   camera (as the real garment pairs: partly inside the tabletop's 1.6 m depth range); a
+#   textured wall at 3.3 m, a carpet, a dark bench and a wooden stand.
+# * "body": a capsule body (torso, head, upper and lower arms and legs) walking away diagonally
+#   while turning, ~13 cm/frame at 10 fps, 2.3-3.9 m from the camera, depth only (no colour/).
+SCENES = ("tabletop", "garment", "body")
+_SCENE = {
+    "tabletop": dict(static=_STATIC, movers=OBJECTS + STRESS_OBJECTS, default_movers=OBJECTS,
+                     ground="table", deformable=_DEFORMABLE, rig="tabletop", color=True,
+                     sensor="legacy", frames=30, fps=15.0, width=640, height=480),
+    "garment": dict(static=("wall", "floor", "bench", "stand"), movers=("garment", "hands"),
+                    default_movers=("garment", "hands"), ground="wall", deformable=("garment",),
+                    rig="garment", color=True, sensor="kinect", frames=2, fps=1.0, width=640,
+                    height=480),
+    "body": dict(static=("floor",), movers=("body",), default_movers=("body",), ground="floor",
+                 deformable=("body",), rig="body", color=False, sensor="kinect", frames=5,
+                 fps=10.0, width=600, height=500),
+}
+SENSORS = ("legacy", "kinect")
 
 # Camera placement (world metres) and field of view (fx = fy = 0.8203 * width, as 525 / 640).
 _CAM_TARGET = np.array([0.0, 0.12, 0.0])
@@ -64,6 +90,7 @@ _EDGE_DROP_P = 0.35            # chance an edge pixel returns nothing (at noise 
 _GRAZING_COS = 0.12            # |cos incidence| below this counts as grazing
 _GRAZING_DROP_P = 0.6
 _COLOR_NOISE = 2.0             # uint8 levels of colour noise (at noise = 1)
+_COLOR_NOISE_SENSOR = 3.0      # the same with sensor="kinect"
 _TRACK_VISIBLE_TOL_M = 0.005   # a track is visible when its ray hits it within this distance
 
 _LIGHT = np.array([0.3, -0.4, 1.0]) / np.linalg.norm([0.3, -0.4, 1.0])
@@ -177,12 +204,15 @@ class _Object:
     triangles (F, 3) int64. albedo (3,) in [0, 1]. `at(t)` -> (V, 3) world metres at t seconds.
     """
 
-    def __init__(self, name, rest, triangles, albedo, motion, texture="checker", check=0.025):
+    def __init__(self, name, rest, triangles, albedo, motion, texture="checker", check=0.025,
+                 ir_drop=0.0):
         self.name, self.id = name, _IDS[name]
         self.rest = np.asarray(rest, float)
         self.triangles = np.asarray(triangles, np.int64)
         self.albedo = np.asarray(albedo, float)
         self.motion, self.texture, self.check = motion, texture, check
+        # fraction of the surface in dark or shiny patches that return no depth (sensor="kinect")
+        self.ir_drop = float(ir_drop)
 
     def at(self, t):
         return self.motion(self.rest, t)
@@ -326,14 +356,233 @@ def _make_sheet():
     return _Object("sheet", rest, _grid(n, n), (0.25, 0.45, 0.80), motion, check=0.04)
 
 
+# ----------------------------------------------------------------------------- room scenes
+
+def _capsule_mesh(radius, length, n_half=6, n_lon=20):
+    """Capsule whose axis runs from (0, 0, 0) to (0, 0, length) (hemispherical caps)."""
+    th = np.concatenate([np.linspace(0, math.pi / 2, n_half + 1), np.linspace(math.pi / 2, math.pi, n_half + 1)])
+    ph = np.linspace(0, 2 * math.pi, n_lon + 1)
+    t, p = np.meshgrid(th, ph, indexing="ij")
+    v = np.stack([np.sin(t) * np.cos(p), np.sin(t) * np.sin(p), np.cos(t)], -1) * radius
+    v[: n_half + 1, :, 2] += length
+    return v.reshape(-1, 3), _grid(len(th) - 1, n_lon)
+
+
+def _rot_x(a):
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+def _rot_y(a):
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def _align_z(d):
+    """The smallest rotation taking +z to the unit vector d."""
+    d = np.asarray(d, float) / np.linalg.norm(d)
+    v = np.cross([0.0, 0.0, 1.0], d)
+    c = float(d[2])
+    if np.linalg.norm(v) < 1e-12:
+        return np.eye(3) if c > 0 else _rot_x(math.pi)
+    vx = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+    return np.eye(3) + vx + vx @ vx / (1 + c)
+
+
+def _articulated(name, parts, pose, albedo, texture, **kw):
+    """One object made of rigid parts: parts [(name, verts (V, 3) local, tris)], pose(t) ->
+    {part name: (R (3, 3), c (3,))}. Its rest coordinates are the parts' local coordinates offset
+    apart (so that each part's texture is its own)."""
+    rest, tris, sl, off = [], [], {}, 0
+    for k, (pn, v, t) in enumerate(parts):
+        rest.append(v + np.array([0.0, 0.0, 10.0 * k]))
+        tris.append(t + off)
+        sl[pn] = (slice(off, off + len(v)), np.array([0.0, 0.0, 10.0 * k]))
+        off += len(v)
+
+    def motion(rest_, t):
+        out = np.empty_like(rest_)
+        for pn, (R, c) in pose(t).items():
+            s, o = sl[pn]
+            out[s] = _rotate(R, rest_[s] - o) + c
+        return out
+
+    return _Object(name, np.concatenate(rest), np.concatenate(tris), albedo, motion, texture=texture, **kw)
+
+
+def _make_wall():
+    v, t = _box_mesh((5.0, 0.05, 3.4), n=1)
+    return _Object("wall", v, t, (0.86, 0.85, 0.80), _static(np.array([0.0, 3.325, 1.6])),
+                   texture="plaster")
+
+
+def _make_floor():
+    v, t = _box_mesh((5.0, 3.6, 0.02), n=1)
+    return _Object("floor", v, t, (0.30, 0.34, 0.52), _static(np.array([0.0, 1.5, -0.01])),
+                   texture="carpet")
+
+
+def _make_bench():
+    v, t = _box_mesh((0.9, 0.6, 0.45), n=2)
+    return _Object("bench", v, t, (0.13, 0.13, 0.14), _static(np.array([-1.25, 2.75, 0.225])),
+                   texture="leather", ir_drop=0.3)
+
+
+def _make_stand():
+    v, t = _box_mesh((0.6, 0.6, 0.75), n=2)
+    return _Object("stand", v, t, (0.80, 0.64, 0.44), _static(np.array([1.2, 2.4, 0.375])),
+                   texture="woodgrain")
+
+
+def _lift(t):
+    """The garment scene's lift in [0, 1]: 0 at t = 0, 1 at t = 1 s, back to 0 at 2 s."""
+    return 0.5 - 0.5 * math.cos(math.pi * t)
+
+
+def _hands_at(t):
+    s = _lift(t)
+    left = np.array([-0.25, 1.62, 1.10]) + s * np.array([-0.06, -0.12, 0.27])
+    right = np.array([0.25, 1.62, 1.10]) + s * np.array([-0.15, -0.06, 0.24])
+    return left, right, s
+
+
+def _make_garment():
+    # A T-shaped shirt, 0.8 m across the sleeves, 0.7 m long, 1 cm grid, held at its shoulders
+    # (u = -0.25, +0.25 on the top edge). Material coordinates (u, -v, 0): the print moves with it.
+    du = 0.01
+    us = np.round(np.arange(-0.40, 0.40 + du / 2, du), 6)
+    vs = np.round(np.arange(0.0, 0.70 + du / 2, du), 6)
+    uu, vv = np.meshgrid(us, vs, indexing="ij")
+    rest = np.stack([uu, -vv, np.zeros_like(uu)], -1).reshape(-1, 3)
+    tri = _grid(len(us) - 1, len(vs) - 1)
+    U, V = rest[:, 0], -rest[:, 1]
+    inside = (np.abs(U) <= 0.25 + 1e-9) | (V <= 0.22 + 1e-9)
+    tri = tri[inside[tri].all(1)]
+
+    def motion(rest_, t):
+        hl, hr, s = _hands_at(t)
+        u, v = rest_[:, 0], -rest_[:, 1]
+        a = (u + 0.25) / 0.5
+        top = hl[None] + a[:, None] * (hr - hl)[None]
+        e = np.maximum(np.abs(u) - 0.25, 0.0)
+        top[:, 2] -= 0.6 * e                                   # the sleeves droop
+        d_h = float(np.linalg.norm(hr - hl))
+        sag = 0.03 + 0.6 * max(0.5 - d_h, 0.0)                 # the hands come closer: it sags
+        bump = np.clip(1 - (u / 0.25) ** 2, 0, None)
+        top[:, 2] -= sag * bump
+        top[:, 1] -= 0.5 * sag * bump
+        # hanging down from the top edge, the lower part swinging toward the camera (length
+        # along v is kept: the centre line's angle grows linearly with v)
+        k = max(0.6 * s / 0.7, 1e-6)
+        dy = -(1 - np.cos(k * v)) / k
+        dz = -np.sin(k * v) / k
+        w = (v / 0.7) ** 2
+        cx = 0.5 * (hl[0] + hr[0])
+        x = top[:, 0] * (1 - w) + (cx + 0.95 * u) * w
+        fold = (0.015 + 0.035 * s) * np.sin(2 * math.pi * u / 0.18 + 3.0 * s) * (0.3 + v / 0.7)
+        return np.stack([x, top[:, 1] + dy + fold, top[:, 2] + dz], 1)
+
+    return _Object("garment", rest, tri, (0.36, 0.38, 0.46), motion, texture="fabric")
+
+
+def _make_hands():
+    # Two hands gripping the shoulders from the front, each with a forearm; the right forearm runs
+    # down and inward in front of the cloth (it occludes part of it).
+    hv, ht = _sphere_mesh(0.045, 10, 20)
+    av, at = _capsule_mesh(0.035, 0.30)
+    parts = [("hand_l", hv, ht), ("hand_r", hv, ht), ("arm_l", av, at), ("arm_r", av, at)]
+    front = np.array([0.0, -0.05, 0.0])
+
+    def pose(t):
+        hl, hr, s = _hands_at(t)
+        dl = (1 - s) * np.array([-0.35, -0.25, -1.0]) + s * np.array([-0.6, 0.10, -0.8])
+        dr = (1 - s) * np.array([-0.45, -0.45, -1.0]) + s * np.array([-0.7, -0.25, -0.75])
+        return {"hand_l": (np.eye(3), hl + front), "hand_r": (np.eye(3), hr + front),
+                "arm_l": (_align_z(dl), hl + front), "arm_r": (_align_z(dr), hr + front)}
+
+    return _articulated("hands", parts, pose, (0.85, 0.64, 0.52), "skin")
+
+
+_BODY_SPEED = 1.1                                   # m/s, walking away and to the right
+_BODY_DIR = np.array([0.6, 0.8, 0.0])
+
+
+def _make_body():
+    # Capsules: torso, head, upper/lower arms and legs; a walk cycle at 0.9 Hz while the body
+    # turns at 0.5 rad/s. Body axes: x right, y forward, z up.
+    torso = _capsule_mesh(0.14, 0.42, 6, 24)
+    head = _sphere_mesh(0.11, 12, 24)
+    upper, lower = _capsule_mesh(0.045, 0.28), _capsule_mesh(0.04, 0.26)
+    thigh, shin = _capsule_mesh(0.07, 0.42), _capsule_mesh(0.055, 0.42)
+    parts = [("torso",) + torso, ("head",) + head]
+    for side in ("l", "r"):
+        parts += [(f"upper_{side}",) + upper, (f"lower_{side}",) + lower,
+                  (f"thigh_{side}",) + thigh, (f"shin_{side}",) + shin]
+    p0 = np.array([-0.45, 2.75, 0.0])
+    psi0 = math.atan2(-_BODY_DIR[0], _BODY_DIR[1])
+
+    def pose(t):
+        ph = 2 * math.pi * 0.9 * t
+        Rb = _rot_z(psi0 + 0.5 * t)
+        pelvis = p0 + _BODY_SPEED * t * _BODY_DIR + np.array([0.0, 0.0, 0.95 + 0.02 * math.cos(2 * ph)])
+        out = {"torso": (Rb, pelvis), "head": (Rb, pelvis + _rotate(Rb, np.array([[0, 0, 0.68]]))[0])}
+        for side, sg in (("l", -1.0), ("r", 1.0)):
+            swing = -sg * math.sin(ph)                  # arms and legs in antiphase
+            sh = pelvis + _rotate(Rb, np.array([[0.21 * sg, 0.0, 0.40]]))[0]
+            Ru = Rb @ _rot_y(0.12 * sg) @ _rot_x(math.pi + 0.55 * swing)
+            el = sh + _rotate(Ru, np.array([[0.0, 0.0, 0.28]]))[0]
+            Rl = Rb @ _rot_y(0.12 * sg) @ _rot_x(math.pi + 0.55 * swing + 0.35 + 0.25 * swing)
+            hip = pelvis + _rotate(Rb, np.array([[0.10 * sg, 0.0, -0.02]]))[0]
+            Rt = Rb @ _rot_x(math.pi - 0.45 * swing)
+            kn = hip + _rotate(Rt, np.array([[0.0, 0.0, 0.42]]))[0]
+            knee = 0.05 + 0.7 * max(0.0, math.sin(ph + (0.0 if sg < 0 else math.pi) - 0.6)) ** 2
+            Rs = Rb @ _rot_x(math.pi - 0.45 * swing - knee)
+            out.update({f"upper_{side}": (Ru, sh), f"lower_{side}": (Rl, el),
+                        f"thigh_{side}": (Rt, hip), f"shin_{side}": (Rs, kn)})
+        return out
+
+    return _articulated("body", parts, pose, (0.7, 0.6, 0.5), "skin")
+
+
+def _make_floor_patch():
+    # the body scene's floor: 2.3-3.9 m in front of the camera
+    v, t = _box_mesh((3.2, 1.6, 0.02), n=1)
+    return _Object("floor", v, t, (0.5, 0.5, 0.5), _static(np.array([0.0, 3.1, -0.01])),
+                   texture="carpet")
+
+
 _MAKERS = {"table": _make_table, "mug": _make_mug, "book": _make_book, "box": _make_box,
            "ball": _make_ball, "cloth": _make_cloth, "rod": _make_rod, "pebble": _make_pebble,
-           "sheet": _make_sheet}
+           "sheet": _make_sheet, "wall": _make_wall, "floor": _make_floor, "bench": _make_bench,
+           "stand": _make_stand, "garment": _make_garment, "hands": _make_hands, "body": _make_body}
+
+# makers that differ by scene (the body scene's floor is a patch 2.3-3.9 m from the camera)
+_SCENE_MAKERS = {("body", "floor"): _make_floor_patch}
 
 
 def _texture(obj, X):
-    """Per-pixel texture factor in [0.6, 1] from material coordinates X (N, 3) metres."""
-    if obj.texture == "wood":
+    """Per-pixel texture factor from material coordinates X (N, 3) metres: (N,) in [0.6, 1] for
+    the tabletop's textures; (N, 3) per channel for the room scenes' (fabric, plaster, carpet,
+    leather, skin), noise textures fixed on the surface so that they move with it."""
+    from .sensor_noise import fbm
+    tex = obj.texture
+    if tex == "woodgrain":
+        grain = 0.8 + 0.2 * np.sin(X[:, 0] * 70.0 + 4.0 * np.sin(X[:, 1] * 9.0))
+        return (grain * (0.85 + 0.3 * fbm(X / 0.05, 3, seed=obj.id)))[:, None] * np.ones(3)
+    if tex == "fabric":
+        # a printed cotton: a coloured mottled print at 1-8 cm, a fine weave at 4 mm
+        big = fbm(X / 0.08, 4, seed=obj.id)
+        hue = fbm(X / 0.12 + 7.0, 3, seed=obj.id + 1)
+        weave = 0.93 + 0.07 * np.sin(X[:, 0] * 2 * math.pi / 0.004) * np.sin(X[:, 1] * 2 * math.pi / 0.004)
+        lum = np.clip(0.75 + 2.2 * (big - 0.5), 0.25, 1.4) * weave
+        tint = np.stack([1.0 + 1.2 * (hue - 0.5), np.ones_like(hue), 1.0 - 1.2 * (hue - 0.5)], 1)
+        return lum[:, None] * tint
+    if tex in ("plaster", "carpet", "leather", "skin"):
+        scale, amp, octaves = {"plaster": (0.10, 0.5, 5), "carpet": (0.03, 1.2, 4),
+                               "leather": (0.04, 0.8, 3), "skin": (0.03, 0.4, 3)}[tex]
+        n = fbm(X / scale, octaves, seed=obj.id)
+        return np.clip(0.9 + amp * (n - 0.5), 0.3, 1.3)[:, None] * np.ones(3)
+    if tex == "wood":
         return 0.8 + 0.2 * np.sin(X[:, 0] * 70.0 + 4.0 * np.sin(X[:, 1] * 9.0))
     c = np.floor(X / obj.check).astype(np.int64).sum(1) & 1
     return 0.7 + 0.3 * c
@@ -341,13 +590,25 @@ def _texture(obj, X):
 
 # ----------------------------------------------------------------------------- camera
 
-def camera(width, height):
+# The room scenes' level cameras: (centre (3,) world metres, pitch down in degrees); they look
+# along world +y.
+_RIGS = {"garment": (np.array([0.0, 0.0, 1.2]), 4.0), "body": (np.array([0.0, 0.0, 0.95]), 0.0)}
+
+
+def camera(width, height, rig="tabletop"):
     """The renderer's camera -> (K (3, 3) float64, R_wc (3, 3), C (3,) world metres).
 
-    A world point p has camera coordinates R_wc @ (p - C) (OpenCV axes).
+    A world point p has camera coordinates R_wc @ (p - C) (OpenCV axes). rig: "tabletop" (looking
+    down at the table) or a room scene's level camera ("garment", "body").
     """
     f = _FOCAL_PER_WIDTH * width
     K = np.array([[f, 0, (width - 1) / 2], [0, f, (height - 1) / 2], [0, 0, 1.0]])
+    if rig != "tabletop":
+        C, pitch = _RIGS[rig]
+        p = math.radians(pitch)
+        fwd = np.array([0.0, math.cos(p), -math.sin(p)])
+        right = np.array([1.0, 0.0, 0.0])
+        return K, np.stack([right, np.cross(fwd, right), fwd]), C.copy()
     el = math.radians(_CAM_ELEVATION_DEG)
     C = _CAM_TARGET + _CAM_DISTANCE * np.array([0.0, -math.cos(el), math.sin(el)])
     fwd = (_CAM_TARGET - C) / np.linalg.norm(_CAM_TARGET - C)
@@ -416,11 +677,14 @@ def _edge_mask(z):
     return jump & np.isfinite(z)
 
 
-def _render_frame(objs, verts, verts_next, cam, rays, d_unit, width, height, noise, rng):
+def _render_frame(objs, verts, verts_next, cam, rays, d_unit, width, height, noise, rng,
+                  sensor=None):
     """Render one frame -> dict of color (H,W,3) uint8 RGB, depth_mm (H,W) uint16,
     flow (H,W,3) float32 m, label (H,W) int16, and the raw hits (gid, prim, uv, gid->object).
 
-    rays (H*W, 6) float32 world rays; d_unit (H*W, 3) their unit directions.
+    rays (H*W, 6) float32 world rays; d_unit (H*W, 3) their unit directions. sensor: None (the
+    tabletop's own noise and missing pixels) or a sensor_noise.SensorModel (then also ``code``,
+    (H, W) uint8 sensor_noise.CODES).
     """
     K, R_wc, C = cam
     scene = _Scene(objs, verts)
@@ -434,6 +698,7 @@ def _render_frame(objs, verts, verts_next, cam, rays, d_unit, width, height, noi
     p_c, f_c = np.empty((n_hit, 3)), np.empty((n_hit, 3))
     shade_c, cos_c = np.empty((n_hit, 3)), np.empty(n_hit)
     lab_c = np.empty(n_hit, np.int16)
+    dark_c = np.zeros(n_hit, bool)
     bounds = np.searchsorted(gid[hits], scene.gid_of + [scene.gid_of[-1] + 1])
     for k, obj in enumerate(objs):
         sl = slice(bounds[k], bounds[k + 1])
@@ -458,7 +723,13 @@ def _render_frame(objs, verts, verts_next, cam, rays, d_unit, width, height, noi
         cos_c[sl] = np.abs(np.einsum("ij,ij->i", fn, d))
         X = _barycentric_points(obj.rest, tri, pr, w)
         lam = _AMBIENT + (1 - _AMBIENT) * np.clip(np.einsum("ij,j->i", n, _LIGHT), 0, None)
-        shade_c[sl] = obj.albedo * (_texture(obj, X) * lam)[:, None]
+        tex = _texture(obj, X)
+        if tex.ndim == 1:
+            shade_c[sl] = obj.albedo * (tex * lam)[:, None]
+        else:
+            shade_c[sl] = obj.albedo * tex * lam[:, None]
+        if sensor is not None and obj.ir_drop > 0:
+            dark_c[sl] = _dark_patches(X, obj)
     p_cam = np.full((n_pix, 3), np.nan)
     flow = np.full((n_pix, 3), np.nan)
     label = np.full(n_pix, -1, np.int16)
@@ -468,6 +739,11 @@ def _render_frame(objs, verts, verts_next, cam, rays, d_unit, width, height, noi
         p_c, f_c, lab_c, shade_c, cos_c)
 
     z = p_cam[:, 2].reshape(height, width)
+    if sensor is not None:
+        dark = np.zeros(n_pix, bool)
+        dark[hits] = dark_c
+        return _sensor_frame(scene, p_cam, flow, label, shade, cos_inc, dark, hit, cam, width,
+                             height, noise, rng, sensor, (gid, prim, uv, scene.by_gid))
     # Missing returns, as a depth camera has them: some edge pixels and grazing-angle pixels.
     drop = np.zeros(n_pix, bool)
     if noise > 0:
@@ -494,37 +770,99 @@ def _render_frame(objs, verts, verts_next, cam, rays, d_unit, width, height, noi
     }
 
 
+_DARK_CACHE = {}
+
+
+def _dark_patches(X, obj):
+    """(N,) bool: the points of `obj`'s surface (material coordinates X) in its dark or shiny
+    patches, blobs of ~8 cm covering about obj.ir_drop of the surface."""
+    from .sensor_noise import fbm
+    key = (obj.id, obj.ir_drop)
+    if key not in _DARK_CACHE:   # the level that ir_drop of the noise's values exceed
+        probe = np.random.default_rng(12345).uniform(-5, 5, (20000, 3))
+        _DARK_CACHE[key] = float(np.quantile(fbm(probe, 3, seed=obj.id + 101), 1 - obj.ir_drop))
+    return fbm(X / 0.08, 3, seed=obj.id + 101) > _DARK_CACHE[key]
+
+
+def _sensor_frame(scene, p_cam, flow, label, shade, cos_inc, dark, hit, cam, width, height, noise,
+                  rng, model, raw):
+    """The Kinect-class sensor model (capture/sensor_noise.py) on a clean frame; ``noise``
+    scales the axial noise and the artefacts' probabilities (0: exact depth, no artefacts)."""
+    from . import sensor_noise
+    K, R_wc, C = cam
+    n_pix = width * height
+    q = min(noise, 1.0)
+    m = sensor_noise.SensorModel(**{**model.to_dict(), "axial_mm": model.axial_mm * noise,
+                                    "flying": model.flying * q, "edge_drop": model.edge_drop * q,
+                                    "grazing_cos": model.grazing_cos * (q > 0),
+                                    "lateral_px": model.lateral_px * q,
+                                    "border_px": model.border_px if q > 0 else (0, 0, 0, 0)})
+    # the projector's shadow: the projector sits baseline_m to the camera's right; a surface point
+    # it cannot see (another surface in between) gets no pattern, so no depth
+    shadow = np.zeros(n_pix, bool)
+    if q > 0 and model.baseline_m > 0:
+        P = C + _rotate(R_wc.T, p_cam[hit])
+        proj = C + model.baseline_m * R_wc[0]
+        d = P - proj
+        t, _, _, _ = scene.cast(np.concatenate([np.broadcast_to(proj, d.shape), d], 1).astype(np.float32))
+        dist = np.linalg.norm(d, axis=1)
+        shadow[np.flatnonzero(hit)] = np.isfinite(t) & (t * dist < dist - 0.01)
+    z = p_cam[:, 2].reshape(height, width)
+    res = sensor_noise.apply(z, cos_inc.reshape(height, width), K[0, 0], rng, m,
+                             shadow=shadow.reshape(height, width) if q > 0 else None,
+                             dark=dark.reshape(height, width) if q > 0 else None)
+    src = res["source"].ravel()
+    ok = src >= 0
+    depth_mm = np.zeros(n_pix, np.uint16)
+    depth_mm[ok] = np.clip(np.rint(res["depth"].ravel()[ok] * 1000.0), 1, 65535).astype(np.uint16)
+    flow_m = np.full((n_pix, 3), np.nan)
+    flow_m[ok] = flow[src[ok]]
+    lab = np.full(n_pix, -1, np.int16)
+    lab[ok] = label[src[ok]]
+    color = np.clip(shade * 255.0 + noise * _COLOR_NOISE_SENSOR * rng.standard_normal((n_pix, 3)), 0, 255)
+    color[~hit] = 0
+    return {
+        "color": np.rint(color).astype(np.uint8).reshape(height, width, 3),
+        "depth_mm": depth_mm.reshape(height, width),
+        "flow": flow_m.astype(np.float32).reshape(height, width, 3),
+        "label": lab.reshape(height, width),
+        "code": res["code"],
+        "hit": raw,
+    }
+
+
 # ----------------------------------------------------------------------------- tracks
 
-def _sample_queries(objs, gid_to_obj, gid, prim, uv, valid, n_queries, rng):
+def _sample_queries(objs, gid_to_obj, gid, prim, uv, valid, n_queries, rng, static=_STATIC,
+                    ground="table"):
     """Query points on visible surfaces at frame 0 -> (object index (Q,), prim (Q,), uv (Q,2)).
 
-    Movers and deformables share 80 % of the queries equally; the table 10 %, the other static
-    objects 5 % each; a shortfall (too few visible pixels) goes to the table.
+    Movers and deformables share 80 % of the queries equally; the ground object (the table) 10 %,
+    the other static objects 5 % each; a shortfall (too few visible pixels) goes to the ground.
     """
     idx_of = {id(o): k for k, o in enumerate(objs)}
-    movers = [o for o in objs if o.name not in _STATIC]
+    movers = [o for o in objs if o.name not in static]
     quota = {}
     for o in objs:
-        if o.name == "table":
+        if o.name == ground:
             quota[o.name] = 0.10 if movers else 0.80
-        elif o.name in _STATIC:
+        elif o.name in static:
             quota[o.name] = 0.05 if movers else 0.10
         else:
             quota[o.name] = 0.80 / len(movers)
     counts = {n: int(round(q * n_queries)) for n, q in quota.items()}
-    counts["table"] += n_queries - sum(counts.values())
+    counts[ground] += n_queries - sum(counts.values())
     pix_of = {}
     for g, o in gid_to_obj.items():
         pix_of[o.name] = np.flatnonzero((gid == g) & valid)
-    order = [o for o in objs if o.name != "table"] + [o for o in objs if o.name == "table"]
+    order = [o for o in objs if o.name != ground] + [o for o in objs if o.name == ground]
     picked_obj, picked_pix = [], []
     spare = 0
     for o in order:
-        want = counts[o.name] + (spare if o.name == "table" else 0)
+        want = counts[o.name] + (spare if o.name == ground else 0)
         pool = pix_of.get(o.name, np.zeros(0, np.int64))
         take = min(want, len(pool))
-        spare += want - take if o.name != "table" else 0
+        spare += want - take if o.name != ground else 0
         sel = rng.choice(pool, size=take, replace=False) if take else pool[:0]
         picked_pix.append(np.sort(sel))
         picked_obj.append(np.full(take, idx_of[id(o)]))
@@ -565,7 +903,7 @@ def _track_visible(objs, verts, p_world, q_obj, cam, width, height):
 
 # ----------------------------------------------------------------------------- API
 
-def _check_options(frames, fps, width, height, noise, objects, queries):
+def _check_options(frames, fps, width, height, noise, objects, queries, allowed=OBJECTS + STRESS_OBJECTS):
     def is_int(x):
         return isinstance(x, (int, np.integer)) and not isinstance(x, bool)
 
@@ -585,8 +923,8 @@ def _check_options(frames, fps, width, height, noise, objects, queries):
         objects = tuple(s.strip() for s in objects.split(",") if s.strip())
     objects = tuple(objects)
     for o in objects:
-        if o not in OBJECTS + STRESS_OBJECTS:
-            raise ValueError(f"synthetic.render: unknown object {o!r}; choose from {OBJECTS + STRESS_OBJECTS}")
+        if o not in allowed:
+            raise ValueError(f"synthetic.render: unknown object {o!r}; choose from {allowed}")
     if len(set(objects)) != len(objects):
         raise ValueError(f"synthetic.render: objects listed twice in {objects}")
     return objects
@@ -629,10 +967,10 @@ def _hole_mask(height, width, fraction, rng):
     return mask
 
 
-def render(out, *, frames=30, fps=15.0, width=640, height=480, seed=0, noise=1.0,
-           objects=OBJECTS, overwrite=False, progress=False, queries=256, holes=0.0,
-           pan=0.0, start=0.0) -> str:
-    """Render a synthetic tabletop RGB-D recording with exact GT into folder `out`.
+def render(out, *, frames=None, fps=None, width=None, height=None, seed=0, noise=1.0,
+           objects=None, overwrite=False, progress=False, queries=256, holes=0.0,
+           pan=0.0, start=0.0, scene="tabletop", sensor=None, sensor_options=None) -> str:
+    """Render a synthetic RGB-D recording with exact GT into folder `out`.
 
     frames: number of frames T (>= 2); fps: frames per second (motions are in m/s, so per-frame
     motion is speed / fps); width, height: image size in pixels; seed: noise, missing pixels and
@@ -646,19 +984,68 @@ def render(out, *, frames=30, fps=15.0, width=640, height=480, seed=0, noise=1.0
     track query points sampled at frame 0. The recording is written to a temporary folder
     beside `out` and renamed into place; an existing non-empty `out` raises FileExistsError
     unless overwrite=True. Returns the absolute path of `out`.
+
+    scene: one of ``SCENES`` ("tabletop", "garment", "body"; see _SCENE): its statics and
+    movers (objects then selects among the scene's movers), its camera, whether it has colour,
+    and its defaults for frames, fps, width, height (None: the scene's; the tabletop's are
+    30, 15, 640, 480) and sensor. sensor: "legacy" (the tabletop's own depth noise and missing
+    pixels, the default there) or "kinect" (capture/sensor_noise.py: depth-dependent correlated
+    noise, lateral shifts, flying pixels at edges, the projector's shadow, edge / grazing /
+    dark-patch dropout and `holes` discs; it also writes gt/sensor_%06d.npy, uint8
+    sensor_noise.CODES); sensor_options: SensorModel fields overriding the model's defaults
+    (e.g. {"disparity_step": 0.125}). With sensor="kinect" noise scales the axial noise and
+    the artefacts' probabilities (0: exact depth). Ground truth with sensor="kinect": each
+    measured pixel carries the flow and label of the true surface point it measures (for a
+    flying pixel: the surface whose clean depth is nearer its blended depth); missing returns
+    have NaN flow and label -1.
     """
-    objects = _check_options(frames, fps, width, height, noise, objects, queries)
+    if scene not in _SCENE:
+        raise ValueError(f"synthetic.render: unknown scene {scene!r}; choose from {SCENES}")
+    sc = _SCENE[scene]
+    frames = sc["frames"] if frames is None else frames
+    fps = sc["fps"] if fps is None else fps
+    width = sc["width"] if width is None else width
+    height = sc["height"] if height is None else height
+    objects = sc["default_movers"] if objects is None else objects
+    sensor = sc["sensor"] if sensor is None else sensor
+    if sensor not in SENSORS:
+        raise ValueError(f"synthetic.render: unknown sensor {sensor!r}; choose from {SENSORS}")
+    objects = _check_options(frames, fps, width, height, noise, objects, queries, sc["movers"])
+    if width * height > 4096 * 4096:  # refused before any allocation (100000 x 100000: 149 GiB a frame)
+        raise ValueError(f"synthetic.render: {width}x{height} is {width * height / 1e6:.0f} megapixels a frame; "
+                         "at most 16.8 (4096x4096)")
     for name, val in (("holes", holes), ("pan", pan), ("start", start)):
         if not isinstance(val, (int, float, np.number)) or not math.isfinite(val):
             raise ValueError(f"synthetic.render: {name} must be a finite number, got {val!r}")
     if not 0 <= holes < 1:
         raise ValueError(f"synthetic.render: holes must be a fraction in [0, 1), got {holes!r}")
+    model = None
+    if sensor == "kinect":
+        from .sensor_noise import SensorModel
+        opts = dict(sensor_options or {})
+        fields = set(SensorModel.__dataclass_fields__) - {"holes"}   # holes is render's own option
+        unknown = set(opts) - fields
+        if unknown:
+            raise ValueError(f"synthetic.render: unknown sensor option(s) {sorted(unknown)}; choose from "
+                             f"{sorted(fields)}")
+        for k, v in opts.items():
+            n_seq = {"range_m": 2, "border_px": 4}.get(k)
+            vals = v if n_seq else [v]
+            if n_seq and (not isinstance(v, (list, tuple)) or len(v) != n_seq):
+                raise ValueError(f"synthetic.render: sensor option {k} must be a sequence of {n_seq} "
+                                 f"numbers, got {v!r}")
+            if not all(isinstance(x, (int, float, np.number)) and not isinstance(x, bool)
+                       and math.isfinite(x) and x >= 0 for x in vals):
+                raise ValueError(f"synthetic.render: sensor option {k} must be a finite number >= 0, got {v!r}")
+        model = SensorModel(**{**opts, "holes": float(holes)})
+    elif sensor_options:
+        raise ValueError("synthetic.render: sensor_options need sensor='kinect'")
     out, parent = _prepare_out(out, overwrite)
     import cv2
 
-    names = list(_STATIC) + [o for o in OBJECTS + STRESS_OBJECTS if o in objects]
-    objs = [_MAKERS[n]() for n in names]
-    cam = camera(width, height)
+    names = list(sc["static"]) + [o for o in sc["movers"] if o in objects]
+    objs = [_SCENE_MAKERS.get((scene, n), _MAKERS[n])() for n in names]
+    cam = camera(width, height, sc["rig"])
     K = cam[0]
     rays = _pixel_rays(*cam, width, height)
     d_unit = rays[:, 3:].astype(np.float64)
@@ -668,7 +1055,8 @@ def render(out, *, frames=30, fps=15.0, width=640, height=480, seed=0, noise=1.0
     tmp = tempfile.mkdtemp(prefix="." + os.path.basename(out) + ".tmp-", dir=parent)
     try:
         for sub in ("color", "depth", "gt"):
-            os.makedirs(os.path.join(tmp, sub))
+            if sub != "color" or sc["color"]:
+                os.makedirs(os.path.join(tmp, sub))
         it = range(frames)
         if progress:
             from tqdm import tqdm
@@ -682,8 +1070,8 @@ def render(out, *, frames=30, fps=15.0, width=640, height=480, seed=0, noise=1.0
             verts = verts_next
             verts_next = [o.at(start + (i + 1) / fps) + shift((i + 1) / fps) for o in objs]
             fr = _render_frame(objs, verts, verts_next, cam, rays, d_unit, width, height,
-                               noise, rng)
-            if holes > 0:
+                               noise, rng, sensor=model)
+            if holes > 0 and model is None:   # the sensor model draws its own discs
                 lost = _hole_mask(height, width, holes, rng)
                 fr["depth_mm"][lost] = 0
                 fr["flow"][lost] = np.nan
@@ -691,7 +1079,8 @@ def render(out, *, frames=30, fps=15.0, width=640, height=480, seed=0, noise=1.0
             if q is None:
                 gid, prim, uv, gid_to_obj = fr["hit"]
                 q = _sample_queries(objs, gid_to_obj, gid, prim, uv,
-                                    fr["depth_mm"].ravel() > 0, queries, rng)
+                                    fr["depth_mm"].ravel() > 0, queries, rng, sc["static"],
+                                    sc["ground"])
                 if len(q[0]) < queries:
                     raise ValueError(f"synthetic.render: only {len(q[0])} visible pixels "
                                        f"for {queries} track queries; use a larger image")
@@ -699,8 +1088,11 @@ def render(out, *, frames=30, fps=15.0, width=640, height=480, seed=0, noise=1.0
             track_pts[i] = _rotate(cam[1], pw - cam[2])
             track_vis[i] = _track_visible(objs, verts, pw, q[0], cam, width, height)
             stem = f"{i:06d}"
-            _imwrite(os.path.join(tmp, "color", stem + ".png"),
-                     cv2.cvtColor(fr["color"], cv2.COLOR_RGB2BGR))
+            if sc["color"]:
+                _imwrite(os.path.join(tmp, "color", stem + ".png"),
+                         cv2.cvtColor(fr["color"], cv2.COLOR_RGB2BGR))
+            if model is not None:
+                np.save(os.path.join(tmp, "gt", f"sensor_{stem}.npy"), fr["code"])
             _imwrite(os.path.join(tmp, "depth", stem + ".png"), fr["depth_mm"])
             np.save(os.path.join(tmp, "gt", f"flow_{stem}.npy"), fr["flow"])
             np.save(os.path.join(tmp, "gt", f"label_{stem}.npy"), fr["label"])
@@ -711,8 +1103,8 @@ def render(out, *, frames=30, fps=15.0, width=640, height=480, seed=0, noise=1.0
         _write_json(os.path.join(tmp, "gt", "objects.json"), {
             "names": {str(o.id): o.name for o in objs},
             "fps": float(fps),
-            "static": [o.name for o in objs if o.name in _STATIC],
-            "deformable": [o.name for o in objs if o.name in _DEFORMABLE],
+            "static": [o.name for o in objs if o.name in sc["static"]],
+            "deformable": [o.name for o in objs if o.name in sc["deformable"]],
         })
         _write_json(os.path.join(tmp, "camera_intrinsic.json"), {
             "width": int(width), "height": int(height),
@@ -726,6 +1118,12 @@ def render(out, *, frames=30, fps=15.0, width=640, height=480, seed=0, noise=1.0
                           "holes": float(holes), "pan_m_per_s": float(pan), "start_s": float(start),
                           "camera_R_wc": cam[1].tolist(), "camera_center_m": cam[2].tolist()},
         })
+        if scene != "tabletop" or model is not None:   # the tabletop's meta.json stays as it was
+            meta_path = os.path.join(tmp, "meta.json")
+            meta = json.load(open(meta_path))
+            meta["synthetic"].update(scene=scene, sensor=sensor, color=bool(sc["color"]),
+                                     sensor_model=model.to_dict() if model is not None else None)
+            _write_json(meta_path, meta)
         with open(os.path.join(tmp, "timestamps.txt"), "w") as f:
             f.writelines(f"{i / fps!r}\n" for i in range(frames))
 
