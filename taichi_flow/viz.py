@@ -34,9 +34,9 @@ The default blueprint: a 3-D view of points, removed surfaces, flow, tracks and 
 its image (the depth back-projection and the labels hidden, one click on their eye icon in the
 blueprint panel brings them back), seen from behind and above the first camera
 (``default_eye``), a 3-D "objects" tab with the labels and tracks; beside it the colour and
-depth images and the description as tabs, and below them a grid of the per-frame plots (one
-each, its own y scale, no legend over the curves) with the cost chart as a second tab; the time
-panel on ``frame`` at the recording's fps.
+depth images as tabs, and below them a grid of the per-frame plots (one each, its own y scale,
+no legend over the curves) with the cost chart as a second tab; the description is a tab of
+the main area (readable whole at 1280x720); the time panel on ``frame`` at the recording's fps.
 
 Positions in flow.npz and tracks.npz are in each frame's own coordinates; with
 ``sequence.poses`` (frame -> common) they are drawn in the common frame, so a static scene stays
@@ -190,14 +190,17 @@ def blueprint(*, has_image: bool, has_depth: bool, has_labels: bool, has_cost: b
         eye_kw["eye_controls"] = rrb.EyeControls3D(kind=rrb.Eye3DKind.Orbital, position=eye[0], look_target=eye[1],
                                                    eye_up=eye[2])
     scene = rrb.Spatial3DView(origin="world", name="scene", contents=["+ /world/**"], overrides=hidden, **eye_kw)
-    main = scene
+    # the description as a tab of the main area: all of it readable at 1280x720
+    about = rrb.TextDocumentView(origin="about", name="about")
+    main = [scene]
     if has_labels:
         objects = rrb.Spatial3DView(origin="world", name="objects", **eye_kw, overrides={
             "world/points": rrb.EntityBehavior(visible=False), "world/dense": rrb.EntityBehavior(visible=False),
             "world/flow": rrb.EntityBehavior(visible=False), "world/removed": rrb.EntityBehavior(visible=False),
             **({"world/camera/image/depth": rrb.EntityBehavior(visible=False),
                 "world/camera/image/depth_scale": rrb.EntityBehavior(visible=False)} if has_depth else {})})
-        main = rrb.Tabs(scene, objects, active_tab=0)
+        main.append(objects)
+    main = rrb.Tabs(*main, about, active_tab=0)
     side = []
     images = []
     if has_image:
@@ -205,9 +208,8 @@ def blueprint(*, has_image: bool, has_depth: bool, has_labels: bool, has_cost: b
     if has_depth:
         images.append(rrb.Spatial2DView(origin="world/camera/image", contents=["+ $origin/depth", "+ $origin/depth_scale"],
                                         name="depth"))
-    about = rrb.TextDocumentView(origin="about", name="about")
-    # the description as a tab beside the images: a full half-column at 1280x720, not a strip
-    side.append(rrb.Tabs(*images, about, active_tab=0))
+    if images:
+        side.append(rrb.Tabs(*images, active_tab=0))
     # one plot per series, each with its own y scale; the title names it and its unit
     per_frame = [rrb.TimeSeriesView(origin=f"plots/frame/{k}", name=SERIES[k][0],
                                     plot_legend=rrb.PlotLegend(visible=False)) for k in SERIES if k in series]

@@ -309,3 +309,55 @@ def test_each_per_frame_plot_has_its_own_scale(table_removed):
             span = (rows[-1] - rows[0] + 1) / shot.shape[0]
             assert span > 0.3, f"{key}: the curve spans {span:.0%} of its plot's height"
         assert "training cost" in {v.name for v in viewer.state().views}
+
+
+def show_tab(viewer, view_id):
+    """Make ``view_id`` the active tab of its Tabs container (as a click on the tab would)."""
+    import uuid
+
+    bp = viewer.client.get_blueprint().blueprint
+    key = f"view/{uuid.UUID(str(view_id))}"
+    for arch in bp.values():
+        cb = arch.get("ContainerBlueprint") if isinstance(arch, dict) else None
+        if cb and cb.get("container_kind") == "Tabs" and key in cb.get("contents", []):
+            cb["active_tab"] = key
+    viewer.client.set_blueprint(bp, of="recording")
+
+
+def test_about_fits_and_depth_has_its_colour_scale(table_removed):
+    """At 1280x720 the about tab shows its whole text (it ends above the view's bottom edge, the
+    view is most of the window's width), and the depth tab shows a colour bar beside the image:
+    a column of turbo colours from blue (near) to red (far)."""
+    import cv2
+
+    motion = table_removed[0]
+    with _open_viewer() as viewer:
+        viewer.open(motion)
+        viewer.seek(1)
+        viewer.screenshot()
+        views = {v.name: v for v in viewer.state().views}
+        show_tab(viewer, views["about"].view_id)
+        show_tab(viewer, views["depth"].view_id)
+        for _ in range(3):
+            viewer.screenshot()
+        views = {v.name: v for v in viewer.state().views}
+        about = viewer.screenshot(views["about"].view_id)
+        depth = viewer.screenshot(views["depth"].view_id)
+    H, W = about.shape[:2]
+    assert W >= 600 and H >= 400, about.shape
+    text_rows = np.nonzero((about.max(-1) > 150).sum(1) > 2)[0]
+    assert len(text_rows) > 100, "the about view shows almost no text"
+    assert text_rows[-1] < H - 20, f"the about text runs to the view's bottom edge (row {text_rows[-1]} of {H})"
+    # the colour bar: columns whose rows run through turbo's hues, blue at the top, red at the bottom
+    hsv = cv2.cvtColor(depth, cv2.COLOR_RGB2HSV_FULL).astype(int)
+    sat = (hsv[..., 1] > 150) & (hsv[..., 2] > 100)
+    found = False
+    for c in range(depth.shape[1]):
+        rows = np.nonzero(sat[:, c])[0]
+        if len(rows) < 0.3 * depth.shape[0]:
+            continue
+        top, bottom = depth[rows[: len(rows) // 10], c].mean(0), depth[rows[-len(rows) // 10:], c].mean(0)
+        if top[2] > top[0] + 40 and bottom[0] > bottom[2] + 40:
+            found = True
+            break
+    assert found, "no depth colour bar (blue at the top to red at the bottom) in the depth tab"

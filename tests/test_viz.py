@@ -96,13 +96,22 @@ def test_recording_holds_entities_and_frames(tmp_path):
     for i in range(T):
         np.testing.assert_allclose(np.array(pos[i]), seq.to_common(i), atol=1e-6)
         assert len(ents["/world/points"]["Points3D:colors"][i]) == len(seq.points[i])
-    # Flow: frames 0..T-2 only, the moving points only (>= 1 cm/frame), sub-sampled to max_arrows.
+    # Flow: frames 0..T-2 only, the moving points only (>= 1 cm/frame), sub-sampled to max_arrows,
+    # drawn arrow_gain times as long as the flow (the gain the about panel states).
     vec = ents["/world/flow"]["Arrows3D:vectors"]
+    org = ents["/world/flow"]["Arrows3D:origins"]
     assert sorted(vec) == list(range(T - 1))
+    from taichi_flow.viz import _speed_scale, arrow_gain
+    gain = arrow_gain(seq, _speed_scale(flow, T, 0.01))
+    assert gain >= 1
     for i in range(T - 1):
-        speed = np.linalg.norm(flow[f"flow_{i:06d}"], axis=1)
+        f = flow[f"flow_{i:06d}"]
+        speed = np.linalg.norm(f, axis=1)
         assert len(vec[i]) == min(10, int((speed >= 0.01).sum()))
-        assert np.linalg.norm(np.array(vec[i]), axis=1).min() >= 0.01 - 1e-7
+        # each arrow is a moving point's flow (the pose's rotation is the identity), times the gain
+        o = np.array(org[i]) - seq.poses[i, :3, 3]
+        j = [int(np.argmin(np.linalg.norm(seq.points[i] - x, axis=1))) for x in o]
+        np.testing.assert_allclose(np.array(vec[i]), f[j] * gain, rtol=1e-5, atol=1e-7)
     # Per-frame plots on the frame timeline: EPE in mm, % moving (NumPy's count), visible tracks.
     epe = ents["/plots/frame/epe_mm"]["Scalars:scalars"]
     assert {f: v[0] for f, v in epe.items()} == pytest.approx({0: 3.0, 1: 5.0, 2: 4.0})
@@ -112,13 +121,15 @@ def test_recording_holds_entities_and_frames(tmp_path):
         assert mov[i][0] == pytest.approx(100 * np.mean(speed >= 0.01))
     vis = ents["/plots/frame/visible_tracks_pct"]["Scalars:scalars"]
     assert [vis[i][0] for i in range(T)] == pytest.approx(list(100 * tracks["visible"].mean(1)))
-    # Tracks: one entity, Q strips per frame, each as long as the trail allows.
+    # Tracks: one entity, a strip per track visible at the frame (hidden ones are not drawn), each
+    # as long as the trail allows and ending at the track's point.
     strips = ents["/world/tracks"]["LineStrips3D:strips"]
     assert sorted(strips) == list(range(T))
     for i in range(T):
-        assert len(strips[i]) == 9 and all(len(s) == min(i, 2) + 1 for s in strips[i])
-        np.testing.assert_allclose(np.array(strips[i][0][-1]), tracks["points"][i, 0] + seq.poses[i, :3, 3],
-                                   atol=1e-6)
+        seen = np.nonzero(tracks["visible"][i])[0]
+        assert len(strips[i]) == len(seen) < 9 and all(len(s) == min(i, 2) + 1 for s in strips[i])
+        np.testing.assert_allclose(np.array([s[-1] for s in strips[i]]),
+                                   tracks["points"][i, seen] + seq.poses[i, :3, 3], atol=1e-6)
     # Labels: class ids per point, with an annotation context naming them.
     ids = ents["/world/labels"]["Points3D:class_ids"]
     np.testing.assert_array_equal(ids[1], labels[1])
@@ -137,11 +148,15 @@ def test_recording_holds_entities_and_frames(tmp_path):
     assert dep["DepthImage:meter"][0] == [pytest.approx(1000.0)]
     buf = np.frombuffer(bytes(dep["DepthImage:buffer"][2][0]), np.uint16).reshape(H, W)
     np.testing.assert_array_equal(buf, np.rint(frames[2].depth * 1000).astype(np.uint16))
-    # Training costs: scalars on their own timelines and a static image of the curve.
+    # Training costs: scalars on their own timelines and a static bar chart of the epoch costs.
     cost = ents["/training/epoch_cost"]["Scalars:scalars"]
     assert [cost[e][0] for e in sorted(cost)] == history["epoch_cost"]
     assert len(ents["/training/step_cost"]["Scalars:scalars"]) == 20
-    assert list(ents["/training/cost"]["Image:buffer"]) == [-1]
+    bars = ents["/training/cost"]["BarChart:values"]
+    assert list(bars) == [-1]
+    # Depth: a colour map and a colour bar image beside the image (static)
+    assert "DepthImage:colormap" in ents["/world/camera/image/depth"]
+    assert list(ents["/world/camera/image/depth_scale"]["Image:buffer"]) == [-1]
     # The description names the threshold and the objects.
     text = ents["/about"]["TextDocument:text"][-1][0]
     assert "10 mm/frame" in text and "box" in text and "stopped by epochs" in text
@@ -223,3 +238,52 @@ def test_rerun_args_and_viewer_without_display(tmp_path, monkeypatch):
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
     with pytest.raises(RuntimeError, match="no display"):
         open_viewer(f)
+
+
+def test_removed_table_is_drawn_dimmed_from_the_recording(tmp_path):
+    """With the table plane removed by the front end, ``world/removed`` holds that plane's pixels
+    (here: every pixel at the table's depth, 1 m; not the 0.7 m block on it), back-projected from
+    the recording's depth, in the image's colours times REMOVED_DIM, in the common frame."""
+    from capture.geometry import backproject_depth
+    from taichi_flow.viz import REMOVED_DIM
+
+    seq, flow, tracks, recording, labels, history, frames = _scene()
+    for f in frames:
+        f.depth = np.full((H, W), 1.0, np.float32)
+        f.depth[4:8, 5:10] = 0.7  # an object on the table
+    table = np.ones((H, W), bool)
+    table[4:8, 5:10] = False
+    seq.meta["preprocessing"] = {"remove_plane": True, "plane_distance": 0.01, "seed": 0, "depth_range": [0.1, 3.0]}
+    path = write_recording(tmp_path / "t.rrd", seq, recording=recording)
+    _, ents = _read(path)
+    pos, col = ents["/world/removed"]["Points3D:positions"], ents["/world/removed"]["Points3D:colors"]
+    assert sorted(pos) == list(range(T))
+    for i in (0, 3):
+        want, px = backproject_depth(frames[i].depth, K, table)
+        got = np.array(pos[i]) - seq.poses[i, :3, 3]
+        order = lambda a: a[np.lexsort(np.round(a, 5).T)]
+        np.testing.assert_allclose(order(got), order(want), atol=1e-5)
+        c = np.array(col[i], np.uint32)
+        dimmed = (frames[i].color[px[:, 0], px[:, 1]].astype(np.float64) * REMOVED_DIM).astype(np.uint8)
+        np.testing.assert_array_equal(np.sort(c >> 24), np.sort(dimmed[:, 0]))  # red, packed RGBA
+    # without plane removal there is nothing to show
+    seq.meta["preprocessing"]["remove_plane"] = False
+    _, ents = _read(write_recording(tmp_path / "u.rrd", seq, recording=recording))
+    assert "/world/removed" not in ents
+
+
+def test_arrow_gain_makes_the_fast_arrows_visible():
+    """A 1-2-5 factor >= 1, so that the top speed's arrow is at least 5 % of the scene's extent
+    (and no more factor than that needs)."""
+    from taichi_flow.viz import arrow_gain
+
+    pts = np.random.default_rng(1).uniform(0, 1.0, (2000, 3)).astype(np.float32)  # ~0.9 m between the 5 and 95 % points
+    seq = Sequence(points=[pts, pts], times=np.arange(2) / 15.0)
+    ext = float(np.max(np.percentile(pts, 95, 0) - np.percentile(pts, 5, 0)))
+    for top in (0.002, 0.01, 0.03, 0.2):
+        g = arrow_gain(seq, top)
+        assert g in (1, 2, 5, 10, 20, 50)
+        assert g * top >= 0.05 * ext or g == 50
+        smaller = [x for x in (1, 2, 5, 10, 20, 50) if x < g]
+        assert not smaller or smaller[-1] * top < 0.05 * ext
+    assert arrow_gain(seq, 0.2) == 1  # arrows already long enough are drawn as they are
