@@ -114,7 +114,7 @@ def epe_curve(seq, rec, gt_cache, fit_kwargs, steps, eval_every):
             clock["eval"] += time.perf_counter() - t
             curve.append((fit_seconds, step, e))
 
-    cfg = FitConfig(max_steps=steps, progress=False, arch="cpu", **fit_kwargs)
+    cfg = FitConfig(preset="tabletop", max_steps=steps, progress=False, arch="cpu", **fit_kwargs)
     clock["t0"] = time.perf_counter()
     fit(seq, cfg, callback=cb)
     return curve

@@ -38,9 +38,9 @@ from bench_step import REFERENCE, reference_points  # noqa: E402
 
 VARIANTS = {
     # the authors' objective and optimiser: Adam lr 8e-5 constant
-    "faithful": dict(),
+    "faithful": dict(field="mlp"),
     # an improved schedule (an option): a larger learning rate with warm-up and cosine decay
-    "fast": dict(lr=1e-3, lr_schedule="warmup-cosine", lr_warmup=50, lr_min=5e-5),
+    "fast": dict(field="mlp", lr=1e-3, lr_schedule="warmup-cosine", lr_warmup=50, lr_min=5e-5),
     # the sparse-grid field (issue 6) with the same objective and loop
     "grid": dict(field="grid"),
 }
@@ -82,7 +82,7 @@ def run_ours(P, pixels, F, variant, max_seconds, eval_every, depth, arch, seed=0
     seq = Sequence(points=P, times=np.arange(N) / 15.0, pixels=pixels)
     units = Units(scale=35.0)
     # runs until both min_steps and max_seconds are covered; a decaying schedule spans min_steps
-    cfg = FitConfig(depth=depth, arch=arch, seed=seed, progress=False, epochs=10 ** 6, patience=10 ** 6,
+    cfg = FitConfig(preset="tabletop", depth=depth, arch=arch, seed=seed, progress=False, epochs=10 ** 6, patience=10 ** 6,
                     schedule_steps=max(min_steps, 1), **VARIANTS[variant])
     log = []
 
@@ -98,7 +98,7 @@ def run_ours(P, pixels, F, variant, max_seconds, eval_every, depth, arch, seed=0
     log.append(dict(step=0, seconds=0.0, **evaluate(init, units, P, F, N)))
     # compile the kernels first (Taichi JIT; cached on disk afterwards): timed separately
     t_c = time.perf_counter()
-    fit(seq, FitConfig(depth=depth, arch=arch, seed=seed, progress=False, max_steps=1, **VARIANTS[variant]))
+    fit(seq, FitConfig(preset="tabletop", depth=depth, arch=arch, seed=seed, progress=False, max_steps=1, **VARIANTS[variant]))
     log[0]["compile_seconds"] = time.perf_counter() - t_c
     start = time.perf_counter()
     res = fit(seq, cfg, callback=cb)

@@ -24,7 +24,7 @@ from taichi_flow import FitConfig  # noqa: E402
 seq = capture.open(rec).to_sequence()
 curves = {}
 for field, steps in (("grid", 40), ("mlp", 12)):
-    res = taichi_flow.fit(seq, FitConfig(field=field, max_steps=steps, max_points=800, progress=False, seed=1))
+    res = taichi_flow.fit(seq, FitConfig(preset="tabletop", field=field, max_steps=steps, max_points=800, progress=False, seed=1))
     curves[field] = res.history["step_cost"]
 with open(out, "w") as f:
     json.dump(curves, f)

@@ -319,7 +319,7 @@ def phase_fit(arch, sz, deadline, log):
            "data_seconds": time.perf_counter() - t0}
     cap = min(sz["grid_seconds"], max(10.0, deadline - time.time() - 90))
     t0 = time.perf_counter()
-    res = fit(seq, FitConfig(field="grid", max_points=0, max_seconds=cap, progress=False, arch=arch))
+    res = fit(seq, FitConfig(preset="tabletop", field="grid", max_points=0, max_seconds=cap, progress=False, arch=arch))
     wall = time.perf_counter() - t0
     res_grid = res
     out["grid"] = {"wall_seconds": wall, "fit_seconds": res.seconds, "steps": res.steps, "stop_reason": res.stop_reason,
@@ -327,7 +327,7 @@ def phase_fit(arch, sz, deadline, log):
                    "max_seconds_cap": cap, "epe_m": _epe(res, P, F)}
     budget = min(sz["mlp_steps"], 10_000)
     t0 = time.perf_counter()
-    res = fit(seq, FitConfig(field="mlp", max_points=0, max_steps=budget, progress=False, arch=arch,
+    res = fit(seq, FitConfig(preset="tabletop", field="mlp", max_points=0, max_steps=budget, progress=False, arch=arch,
                              max_seconds=max(10.0, deadline - time.time() - 20)))
     with open(log, "a") as fh:
         fh.write(json.dumps({"grid_history": _jsonable(res_grid.history)}) + "\n")

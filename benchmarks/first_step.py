@@ -33,7 +33,7 @@ def cb(step, field, info):
     last[0] = now
 t_fit = time.perf_counter()
 last[0] = t_fit
-res = taichi_flow.fit(seq, FitConfig(field=sys.argv[2], max_points=int(sys.argv[3]), max_steps=int(sys.argv[4]),
+res = taichi_flow.fit(seq, FitConfig(preset="tabletop", field=sys.argv[2], max_points=int(sys.argv[3]), max_steps=int(sys.argv[4]),
                                      progress=False), callback=cb)
 nw = res.history["windows_per_epoch"]
 later = sorted(times[nw:]) or [float("nan")]

@@ -175,7 +175,7 @@ def cmd_steps(a):
             return False
         out = tempfile.mkdtemp(prefix="steps-")
         t0 = time.perf_counter()
-        fit(seq, FitConfig(field="grid", max_steps=a.max_steps, progress=False), out=None, callback=cb)
+        fit(seq, FitConfig(preset="tabletop", field="grid", max_steps=a.max_steps, progress=False), out=None, callback=cb)
         dt = np.diff(times)[5:]
         _sh.rmtree(out, ignore_errors=True)
         print(json.dumps({"sequence": path, "frames": len(seq), "steps": a.max_steps,

@@ -69,7 +69,7 @@ def score(field, units):
         m = ok & (l == int(k))
         if m.any(): r[n] = float(e[m].mean() * 1000)
     return r
-kw = dict(field=a.field, max_steps=a.steps, max_points=0, epochs=100000, patience=100000, progress=False,
+kw = dict(preset="tabletop", field=a.field, max_steps=a.steps, max_points=0, epochs=100000, patience=100000, progress=False,
           objective=json.loads(a.obj), field_options=json.loads(a.fopt), depth=a.depth)
 if a.scale: kw["scale"] = a.scale
 if a.lr: kw["lr"] = a.lr
