@@ -57,9 +57,9 @@ _DEFORMABLE = ("cloth", "rod", "sheet")
 # default through the Kinect-class sensor model of capture/sensor_noise.py (sensor="kinect"):
 # * "garment": a shirt-like cloth held at its shoulders by two hands (with forearms, one of them
 #   crossing in front of the cloth: an occluder with its own label and flow) lifted ~40 cm in
-#   1 s while it swings and folds (two frames 1 s apart: 20-50 cm of motion), 1.4-1.8 m from the
-#   camera (as the real garment pairs: partly inside the tabletop's 1.6 m depth range); a
-#   textured wall at 3.3 m, a carpet, a dark bench and a wooden stand.
+#   1 s while it swings and folds (two frames 1 s apart: 20-50 cm of motion), 1.1-1.6 m from the
+#   camera (the shared real pair's shirt is at 1.5-1.8 m); a textured wall at 3.3 m, a carpet,
+#   a dark bench and a wooden stand.
 # * "body": a capsule body (torso, head, upper and lower arms and legs) walking away diagonally
 #   while turning, ~13 cm/frame at 10 fps, 2.3-3.9 m from the camera, depth only (no colour/).
 SCENES = ("tabletop", "garment", "body")
@@ -441,8 +441,8 @@ def _lift(t):
 
 def _hands_at(t):
     s = _lift(t)
-    left = np.array([-0.25, 1.62, 1.10]) + s * np.array([-0.06, -0.12, 0.27])
-    right = np.array([0.25, 1.62, 1.10]) + s * np.array([-0.15, -0.06, 0.24])
+    left = np.array([-0.25, 1.45, 1.10]) + s * np.array([-0.06, -0.12, 0.27])
+    right = np.array([0.25, 1.45, 1.10]) + s * np.array([-0.15, -0.06, 0.24])
     return left, right, s
 
 
