@@ -1,0 +1,219 @@
+"""The non-rigid guide (taichi_flow/nonrigid_guide.py): its Jacobian against central differences
+(float64); a known rigid motion of a curved patch recovered (oracle: the motion); a lifted,
+curled, twisted sheet with depth noise, flying points and holes (tests/deforming_scenes.py,
+oracle: the known deformation) guessed at >= 90 % of its points and better than zero flow; the
+error dropping with true correspondences at 5 % of the points; the forward-backward weights;
+the Guide's shapes; options validation."""
+import numpy as np
+import pytest
+
+import deforming_scenes as ds
+from taichi_flow import nonrigid_guide as ng
+from taichi_flow.rigid_guide import Guide
+
+SCALE = 35.0  # model units per metre (the tabletop preset)
+
+
+def _random_graph(rng, n=12, sigma=1.0):
+    g = rng.normal(size=(n, 3))
+    return ng.Graph(g, ng.rodrigues(rng.normal(size=(n, 3)) * 0.6), rng.normal(size=(n, 3)), sigma, 4)
+
+
+def test_jacobian_matches_central_differences():
+    """linearize's sparse Jacobian equals central differences of residuals along updated's
+    increments (float64), data rows and edge rows, at a graph far from the identity."""
+    rng = np.random.default_rng(0)
+    graph = _random_graph(rng)
+    P = rng.normal(size=(60, 3))
+    sk = ng.skin(P, graph.g, 4, graph.sigma)
+    E = ng.node_edges(graph.g, 4)
+    nr = 200
+    terms = ng.Terms(P, sk, rng.integers(0, len(P), nr), rng.normal(size=(nr, 3)), rng.normal(size=nr),
+                     rng.random(nr), np.repeat(E, 3, 0), np.tile(np.eye(3), (len(E), 1)), rng.random(3 * len(E)))
+    r, J = ng.linearize(graph, terms)
+    np.testing.assert_allclose(r, ng.residuals(graph, terms))
+    J = J.toarray()
+    h = 1e-6
+    Jn = np.zeros_like(J)
+    for i in range(J.shape[1]):
+        x = np.zeros(J.shape[1])
+        x[i] = h
+        rp = ng.residuals(ng.updated(graph, x), terms)
+        x[i] = -h
+        rm = ng.residuals(ng.updated(graph, x), terms)
+        Jn[:, i] = (rp - rm) / (2 * h)
+    assert np.abs(J).max() > 0.1
+    np.testing.assert_allclose(J, Jn, atol=1e-7 * np.abs(J).max())
+
+
+def test_warp_of_a_uniform_rigid_graph_is_that_motion():
+    """Every node with the same R, t about its own position: W(p) = R (p - g) + g + t blends to
+    R p + t' for any skinning (the blend of one motion is that motion)."""
+    rng = np.random.default_rng(1)
+    graph = _random_graph(rng, n=20, sigma=0.7)
+    R = ng.rodrigues([[0.2, -0.4, 0.3]])[0]
+    c = np.array([0.3, -0.2, 0.1])
+    graph.R[:] = R
+    graph.t = (graph.g - c) @ R.T + c - graph.g  # node j moves as x -> R (x - c) + c
+    P = rng.normal(size=(300, 3))
+    np.testing.assert_allclose(graph.warp(P), (P - c) @ R.T + c, atol=1e-12)
+
+
+def _bumpy(n, rng):
+    """n points (m) on a 50 x 40 cm patch with bumps and a bowl (every rigid motion is fixed)."""
+    u = rng.random((n, 2)) * [0.5, 0.4]
+    z = 0.05 * np.sin(u[:, 0] * 12) * np.cos(u[:, 1] * 9) + 0.3 * (u[:, 0] - 0.25) ** 2
+    return np.stack([u[:, 0], u[:, 1], z], 1)
+
+
+def test_rigid_motion_recovered():
+    """A rotation of 8 degrees plus 8 cm of translation of a curved patch (each frame sampled
+    anew, 4,000 points, no noise): both directions' guesses within 6 mm of the motion at 95 %
+    of the points (the spacing is 3.5 mm), weight > 0 everywhere."""
+    rng = np.random.default_rng(5)
+    ang = np.radians(8)
+    R = np.array([[np.cos(ang), -np.sin(ang), 0], [np.sin(ang), np.cos(ang), 0], [0, 0, 1]])
+    t, c = np.array([0.06, -0.03, 0.04]), np.array([0.25, 0.2, 0.0])
+    a, b0 = _bumpy(4000, rng), _bumpy(4000, rng)
+    b = (b0 - c) @ R.T + c + t
+    frames = [a * SCALE, b * SCALE]
+    g = ng.nonrigid_guide(frames, ng.options_for(frames, "tabletop", SCALE))
+    fwd = (a - c) @ R.T + c + t - a
+    bwd = (b - t - c) @ R + c - b  # R^-1 = R^T
+    ef = np.linalg.norm(g.forward[0] / SCALE - fwd, axis=1)
+    eb = np.linalg.norm(g.backward[1] / SCALE - bwd, axis=1)
+    assert np.quantile(ef, 0.95) < 0.006 and np.quantile(eb, 0.95) < 0.006, (np.quantile(ef, 0.95), np.quantile(eb, 0.95))
+    assert ng.coverage(g) == 1.0
+
+
+@pytest.fixture(scope="module")
+def sheet():
+    """Two frames of the deforming sheet (mean motion about 8 cm, up to 25 cm), with and without
+    true correspondences at 5 % of the points."""
+    sc = ds.make("sheet", T=2, n=5000, seed=21, motion=0.08)
+    frames = [p * SCALE for p in sc["frames"]]
+    o = ng.options_for(frames, "tabletop", SCALE)
+    plain = ng.nonrigid_guide(frames, o)
+    rng = np.random.default_rng(7)
+    m = [(rng.random(len(p)) < 0.05).astype(np.float32) for p in frames]
+    back = ds.position(sc, sc["rest"][1], 0) - sc["frames"][1]
+    prior = Guide([sc["flow"][0] * SCALE, np.zeros_like(frames[1])], [np.zeros_like(frames[0]), back * SCALE],
+                  [m[0], np.zeros(len(frames[1]), np.float32)], [np.zeros(len(frames[0]), np.float32), m[1]], [])
+    helped = ng.nonrigid_guide(frames, o, prior=prior)
+    return sc, frames, plain, helped, back
+
+
+def _sheet_epe(sc, g, back):
+    ok0, ok1 = ~sc["flying"][0], ~sc["flying"][1]
+    ef = np.linalg.norm(g.forward[0] / SCALE - sc["flow"][0], axis=1)[ok0]
+    eb = np.linalg.norm(g.backward[1] / SCALE - back, axis=1)[ok1]
+    return float(np.concatenate([ef, eb]).mean())
+
+
+def _zero_epe(sc, back):
+    return float(np.concatenate([np.linalg.norm(sc["flow"][0], axis=1)[~sc["flying"][0]],
+                                 np.linalg.norm(back, axis=1)[~sc["flying"][1]]]).mean())
+
+
+def test_smooth_bend_guessed_at_most_points():
+    """Depth only, a limb swinging at the shoulder and bending at the elbow 3 m from the camera
+    (17 cm mean motion, the half facing the camera seen, noise, flying points, holes): the
+    guesses' mean EPE under 30 % of zero flow's and under 5 cm, and
+    >= 90 % of the points guessed (weight > 0)."""
+    sc = ds.make("limb", T=2, n=5000, seed=31, motion=0.13)
+    frames = [p * SCALE for p in sc["frames"]]
+    g = ng.nonrigid_guide(frames, ng.options_for(frames, "tabletop", SCALE))
+    back = ds.position(sc, sc["rest"][1], 0) - sc["frames"][1]
+    e, zero = _sheet_epe(sc, g, back), _zero_epe(sc, back)
+    assert e < 0.3 * zero and e < 0.05, (e, zero)
+    assert ng.coverage(g) >= 0.9, ng.coverage(g)
+
+
+def test_sheet_depth_only_beats_zero(sheet):
+    """Depth only, the sheet (tangential sliding is barely fixed by its outline): better than zero
+    flow by a third, >= 80 % guessed."""
+    sc, _, plain, _, back = sheet
+    e, zero = _sheet_epe(sc, plain, back), _zero_epe(sc, back)
+    assert e < 0.67 * zero, (e, zero)
+    assert ng.coverage(plain) >= 0.8, ng.coverage(plain)
+
+
+def test_sparse_correspondences_lower_the_error(sheet):
+    """True flows at 5 % of the points, held as correspondences: the error at least halves and
+    falls under 1.5 cm."""
+    sc, _, plain, helped, back = sheet
+    e0, e1 = _sheet_epe(sc, plain, back), _sheet_epe(sc, helped, back)
+    assert e1 < 0.5 * e0 and e1 < 0.015, (e0, e1)
+
+
+def test_guide_shapes_and_weights(sheet):
+    """Per frame (N_t, 3) guesses and (N_t,) weights in [0, 1]; no forward guess for the last
+    frame, no backward one for the first."""
+    _, frames, g, _, _ = sheet
+    for lst in (g.forward, g.backward):
+        assert [f.shape for f in lst] == [p.shape for p in frames]
+    for lst in (g.wf, g.wb):
+        assert [w.shape for w in lst] == [(len(p),) for p in frames]
+        assert all(((w >= 0) & (w <= 1)).all() for w in lst)
+    assert not g.wf[-1].any() and not g.forward[-1].any()
+    assert not g.wb[0].any() and not g.backward[0].any()
+    assert 0 < g.coverage() <= 0.5  # the mean weight over every frame and direction (two frames: at most 1/2)
+
+
+def test_forward_backward_check():
+    """A guess the other direction's warp carries back gets weight 1 (a partner within corr) or
+    unmatched_weight (none); one carried elsewhere gets 0."""
+    rng = np.random.default_rng(3)
+    src = rng.random((500, 3)) * 10
+    d = np.array([2.0, 0.0, 0.0])
+    fwd = ng.Graph.identity(src[:50], 2.0, 4)
+    fwd.t[:] = d
+    inverse = ng.Graph.identity(src[:50] + d, 2.0, 4)
+    inverse.t[:] = -d
+    same = ng.Graph.identity(src[:50] + d, 2.0, 4)
+    same.t[:] = d
+    from scipy.spatial import cKDTree
+    o = ng.NonrigidOptions(spacings=(2.0,), corr=0.1, max_motion=5.0, huber=0.1, fb_tol=0.2, unmatched_weight=0.5)
+    moved = fwd.warp(src)
+    dst = moved[:250]  # half of the moved points have a partner in the other frame
+    w = ng._weights(src, moved, inverse, cKDTree(dst), o)
+    assert (w[:250] == 1).all() and (w[250:] == 0.5).all()
+    assert (ng._weights(src, moved, same, cKDTree(dst), o) == 0).all()
+
+
+@pytest.mark.parametrize("kw, msg", [
+    (dict(spacings=()), "spacings"), (dict(spacings=(2.0, -1.0)), "spacings"), (dict(spacings=(np.nan,)), "spacings"),
+    (dict(corr=0.0), "corr"), (dict(max_motion=np.inf), "max_motion"), (dict(huber=-1.0), "huber"),
+    (dict(fb_tol=0.0), "fb_tol"), (dict(k=0), "k"), (dict(k=2.5), "k"), (dict(iterations=True), "iterations"),
+    (dict(normal_cos=1.5), "normal_cos"), (dict(unmatched_weight=-0.1), "unmatched_weight"),
+    (dict(reg=-1.0), "reg"), (dict(max_points=8), "max_points")])
+def test_options_validation(kw, msg):
+    o = dict(spacings=(4.0, 2.0), corr=0.3, max_motion=10.0, huber=0.2, fb_tol=1.0)
+    o.update(kw)
+    with pytest.raises(ValueError, match=msg):
+        ng.NonrigidOptions(**o)
+
+
+def test_options_for_lengths_in_metres():
+    """options_for: spacings given in metres become model units (x scale), floored at 3 x the
+    points' spacing; the forward-backward tolerance follows the finest spacing; a bad length
+    is refused."""
+    rng = np.random.default_rng(0)
+    frames = [_bumpy(3000, rng) * SCALE for _ in range(2)]
+    h = ng.point_spacing(frames)
+    o = ng.options_for(frames, "tabletop", SCALE, spacings=(0.2, 0.1, 0.001), max_motion=0.5)
+    assert o.spacings[:2] == pytest.approx((0.2 * SCALE, 0.1 * SCALE))
+    assert o.spacings[2] == pytest.approx(3 * h)
+    assert o.max_motion == pytest.approx(0.5 * SCALE)
+    assert o.fb_tol == pytest.approx(ng.FB_NODE * o.spacings[-1])
+    with pytest.raises(ValueError, match="spacings"):
+        ng.options_for(frames, "tabletop", SCALE, spacings=(0.1, -0.05))
+    with pytest.raises(ValueError, match="spacings"):
+        ng.options_for(frames, "tabletop", SCALE, spacings=0.1)
+
+
+def test_too_few_frames_or_points():
+    with pytest.raises(ValueError, match="2 frames"):
+        ng.nonrigid_guide([np.zeros((10, 3))], ng.NonrigidOptions((1.0,), 0.1, 1.0, 0.1, 0.1))
+    with pytest.raises(ValueError, match="frame 1 has 2"):
+        ng.nonrigid_guide([np.ones((10, 3)), np.ones((2, 3))], ng.NonrigidOptions((1.0,), 0.1, 1.0, 0.1, 0.1))
