@@ -15,7 +15,9 @@ def fit(sequence, config=None, *, out=None, resume=False, callback=None):
 
 
 def load_run(path):
-    """Open a run folder written by ``taichi-flow fit`` -> Run (config, field, sequence, units)."""
+    """Open a run folder written by ``taichi-flow fit`` (or ``FitResult.save``) -> Run (config, field,
+    sequence, units); ``run.flow(frame)`` is a frame's scene flow, ``run.track(points, from_frame)``
+    carries points through every frame."""
     from .run import load_run as _load
     return _load(path)
 
