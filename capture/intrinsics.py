@@ -5,6 +5,14 @@ in COLUMN-MAJOR order (Open3D writes Eigen matrices that way), i.e.
 ``[fx, 0, 0, s, fy, 0, cx, cy, 1]``. K maps camera coordinates (OpenCV axes: x right, y down,
 z forward, metres) to pixels: ``u = fx x/z + s y/z + cx`` (u = column), ``v = fy y/z + cy``
 (v = row).
+
+Other files read as intrinsics (``read_intrinsics_file``, and beside the frames by
+``capture.layouts``): a 3x3 or 4x4 matrix as text (``intrinsics.txt``, ``K.txt``: nine or sixteen
+numbers, row-major, whitespace or commas; of a 4x4 the top-left 3x3 is K, as DeepDeform and many
+RGB-D datasets write it), a ROS camera calibration YAML (``camera_info.yaml``: ``image_width``,
+``image_height``, ``camera_matrix: {rows, cols, data}`` row-major; a CameraInfo message dump with
+``width``, ``height`` and ``K``/``k`` is read too), and the four numbers ``fx,fy,cx,cy`` as a string.
+A text matrix carries no image size: it comes from the frames.
 """
 from __future__ import annotations
 
@@ -174,13 +182,206 @@ def load_intrinsics(path) -> Intrinsics:
     return Intrinsics(validate_K(K, path, (d["width"], d["height"])), int(d["width"]), int(d["height"]))
 
 
+def parse_fx_fy_cx_cy(text) -> np.ndarray | None:
+    """``"fx,fy,cx,cy"`` (pixels) -> (3, 3) K, or None when ``text`` is not four numbers."""
+    parts = [t for t in str(text).replace(",", " ").split() if t]
+    if len(parts) != 4 or "," not in str(text):
+        return None
+    try:
+        fx, fy, cx, cy = (float(t) for t in parts)
+    except ValueError:
+        return None
+    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+
+
+def read_matrix_text(path) -> np.ndarray:
+    """A 3x3 or 4x4 matrix as text (row-major; whitespace or commas; ``#`` comments) -> (3, 3) K:
+    the matrix itself, or the top-left 3x3 of a 4x4. IntrinsicsError naming the file otherwise."""
+    path = os.fspath(path)
+    try:
+        with open(path) as f:
+            text = f.read()
+    except FileNotFoundError:
+        raise IntrinsicsError(f"{path}: intrinsics file not found") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise IntrinsicsError(f"{path}: not a readable text file ({e})") from None
+    rows = [ln.split("#", 1)[0].replace(",", " ").split() for ln in text.splitlines()]
+    rows = [r for r in rows if r]
+    try:
+        vals = np.array([float(v) for r in rows for v in r], dtype=np.float64)
+    except ValueError:
+        raise IntrinsicsError(f"{path}: expected a 3x3 or 4x4 matrix of numbers as text") from None
+    if len(vals) not in (9, 16) or len({len(r) for r in rows}) != 1:
+        raise IntrinsicsError(f"{path}: expected a 3x3 or 4x4 matrix of numbers as text (rows of 3 or 4), "
+                              f"got {len(vals)} number(s) in {len(rows)} row(s)")
+    n = 3 if len(vals) == 9 else 4
+    M = vals.reshape(n, n)
+    if n == 4 and not (np.allclose(M[3], [0, 0, 0, 1]) and np.allclose(M[:3, 3], 0)):
+        raise IntrinsicsError(f"{path}: a 4x4 intrinsic matrix must be [[K, 0], [0, 1]] (K top-left, last row and "
+                              f"column 0 0 0 1), got {M.tolist()}")
+    return validate_K(M[:3, :3], path)
+
+
+def _yaml_load(path: str):
+    """The YAML file as Python objects: PyYAML when installed, else a reader of the flat
+    ``key: value`` / ``key: {rows: 3, cols: 3, data: [...]}`` / block-mapping subset that
+    camera calibration files use."""
+    try:
+        with open(path) as f:
+            text = f.read()
+    except FileNotFoundError:
+        raise IntrinsicsError(f"{path}: intrinsics file not found") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise IntrinsicsError(f"{path}: not a readable text file ({e})") from None
+    try:
+        import yaml
+    except ImportError:
+        yaml = None
+    if yaml is not None:
+        try:
+            return yaml.safe_load(text)
+        except yaml.YAMLError as e:
+            raise IntrinsicsError(f"{path}: not a readable YAML file ({str(e).splitlines()[0]})") from None
+    return _mini_yaml(text, path)
+
+
+def _mini_yaml(text: str, path: str) -> dict:
+    """A small YAML subset: nested block mappings by indentation, flow lists ``[1, 2]`` (over
+    several lines too), flow mappings ``{a: 1}`` of scalars, numbers and strings."""
+    def scalar(v):
+        v = v.strip().strip("'\"")
+        for conv in (int, float):
+            try:
+                return conv(v)
+            except ValueError:
+                pass
+        return v
+
+    def flow(v):
+        v = v.strip()
+        if v.startswith("[") and v.endswith("]"):
+            return [flow(x) for x in _split_top(v[1:-1])]
+        if v.startswith("{") and v.endswith("}"):
+            out = {}
+            for item in _split_top(v[1:-1]):
+                k, _, x = item.partition(":")
+                out[k.strip()] = flow(x)
+            return out
+        return scalar(v)
+
+    lines = [ln.split(" #", 1)[0].rstrip() for ln in text.splitlines()]
+    lines = [ln for ln in lines if ln.strip() and not ln.lstrip().startswith(("#", "%", "---"))]
+    # join flow collections spread over several lines
+    joined, buf = [], ""
+    for ln in lines:
+        buf = f"{buf} {ln.strip()}" if buf else ln
+        if buf.count("[") == buf.count("]") and buf.count("{") == buf.count("}"):
+            joined.append(buf)
+            buf = ""
+    root: dict = {}
+    stack = [(-1, root)]
+    for ln in joined:
+        ind = len(ln) - len(ln.lstrip())
+        key, sep, val = ln.strip().partition(":")
+        if not sep:
+            raise IntrinsicsError(f"{path}: cannot read the line {ln.strip()!r} (install PyYAML for full YAML)")
+        while stack[-1][0] >= ind:
+            stack.pop()
+        parent = stack[-1][1]
+        if val.strip():
+            parent[key.strip()] = flow(val)
+        else:
+            parent[key.strip()] = {}
+            stack.append((ind, parent[key.strip()]))
+    return root
+
+
+def _split_top(s: str) -> list:
+    """Split on commas not inside brackets."""
+    out, depth, cur = [], 0, ""
+    for ch in s:
+        if ch in "[{":
+            depth += 1
+        elif ch in "]}":
+            depth -= 1
+        if ch == "," and depth == 0:
+            out.append(cur)
+            cur = ""
+        else:
+            cur += ch
+    if cur.strip():
+        out.append(cur)
+    return out
+
+
+def load_camera_info_yaml(path) -> Intrinsics:
+    """A ROS camera calibration YAML (camera_calibration's ``camera_info.yaml``: image_width,
+    image_height, camera_matrix {rows, cols, data} row-major) or a dumped CameraInfo message
+    (width, height, K or k: nine numbers row-major) -> Intrinsics."""
+    path = os.fspath(path)
+    d = _yaml_load(path)
+    if not isinstance(d, dict):
+        raise IntrinsicsError(f"{path}: expected a YAML mapping with image_width, image_height and camera_matrix")
+    w = d.get("image_width", d.get("width"))
+    h = d.get("image_height", d.get("height"))
+    m = d.get("camera_matrix")
+    if isinstance(m, dict):
+        data = m.get("data")
+        if m.get("rows", 3) != 3 or m.get("cols", 3) != 3:
+            raise IntrinsicsError(f"{path}: camera_matrix must have rows: 3 and cols: 3, got "
+                                  f"{m.get('rows')} x {m.get('cols')}")
+    else:
+        data = m if m is not None else d.get("K", d.get("k"))
+    if data is None or w is None or h is None:
+        missing = [k for k, v in (("image_width", w), ("image_height", h), ("camera_matrix", data)) if v is None]
+        raise IntrinsicsError(f"{path}: camera calibration YAML is missing {', '.join(missing)} (ROS camera_info "
+                              f"format: image_width, image_height, camera_matrix: {{rows: 3, cols: 3, data: [...]}})")
+    if not isinstance(data, list) or len(data) != 9 or not all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) for v in data):
+        raise IntrinsicsError(f"{path}: camera_matrix data must be a list of 9 numbers (row-major 3x3)")
+    if not _is_pos_int(w) or not _is_pos_int(h):
+        raise IntrinsicsError(f"{path}: image_width and image_height must be positive integers, got {w!r} x {h!r}")
+    K = np.array(data, dtype=np.float64).reshape(3, 3)  # ROS: row-major
+    return Intrinsics(validate_K(K, path, (w, h)), int(w), int(h))
+
+
+def read_intrinsics_file(path, height: int, width: int) -> Intrinsics:
+    """Any intrinsics file by its name: ``.json`` (Open3D), ``.yaml``/``.yml`` (ROS camera
+    calibration), else a 3x3/4x4 text matrix, whose image size is (height, width) of the frames."""
+    path = os.fspath(path)
+    ext = os.path.splitext(path)[1].lower()
+    if ext == ".json":
+        return load_intrinsics(path)
+    if ext in (".yaml", ".yml"):
+        return load_camera_info_yaml(path)
+    K = read_matrix_text(path)
+    return Intrinsics(validate_K(K, path, (width, height)), width, height)
+
+
 def resolve_intrinsics(value, height: int, width: int, what) -> Intrinsics:
-    """An ``intrinsics=`` override: an Intrinsics, a JSON path, or a (3, 3) K (size from the frames)."""
+    """An ``intrinsics=`` override: an Intrinsics, a file path (an Open3D JSON, a 3x3/4x4 text
+    matrix, a ROS camera_info YAML), the string ``"fx,fy,cx,cy"``, or a (3, 3) K (size from the frames)."""
     if isinstance(value, Intrinsics):
         return value
     if isinstance(value, (str, os.PathLike)):
-        return load_intrinsics(value)
+        if isinstance(value, str) and not os.path.exists(value):
+            K = parse_fx_fy_cx_cy(value)
+            if K is not None:
+                return Intrinsics(validate_K(K, f"{what} {value!r}", (width, height)), width, height)
+            raise IntrinsicsError(f"{value}: intrinsics file not found (expected an Open3D JSON, a 3x3 or 4x4 "
+                                  f"text matrix, a ROS camera_info YAML, or fx,fy,cx,cy)")
+        return read_intrinsics_file(value, height, width)
     return Intrinsics(validate_K(value, what, (width, height)), width, height)
+
+
+def describe_intrinsics_value(value) -> str:
+    """What an ``intrinsics=`` override was, for messages and ``taichi-flow info``."""
+    if isinstance(value, (str, os.PathLike)):
+        v = os.fspath(value)
+        return v if os.path.exists(v) else f"fx,fy,cx,cy {v}"
+    if isinstance(value, Intrinsics):
+        return "an Intrinsics object"
+    return "a K matrix"
 
 
 TUM_DEFAULT = Intrinsics(np.array([[525.0, 0.0, 319.5], [0.0, 525.0, 239.5], [0.0, 0.0, 1.0]]), 640, 480)

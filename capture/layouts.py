@@ -1,7 +1,9 @@
 """The recording layouts ``capture.open`` detects, one Recording subclass each.
 
-- ``Open3DRecording``: ``color/*.png|jpg`` + ``depth/*.png`` (uint16, 1000 per metre) + an
-  Open3D intrinsics JSON; optional ``timestamps.txt``, ``meta.json``, ``trajectory.log``, ``gt/``.
+- ``Open3DRecording``: ``color/*.png|jpg`` + ``depth/*.png`` (uint16, 1000 per metre) + the
+  intrinsics beside them (``find_intrinsics``: an Open3D JSON, ``intrinsics.txt`` / ``K.txt``
+  as a 3x3 or 4x4 text matrix, or a ROS ``camera_info.yaml``); optional ``timestamps.txt``,
+  ``meta.json``, ``trajectory.log``, ``gt/``.
 - ``TUMRecording``: ``rgb.txt`` + ``depth.txt`` (timestamped lists), 5000 per metre, colour and
   depth associated by nearest timestamp within 20 ms; optional ``groundtruth.txt`` poses.
 - ``PointsRecording``: a folder of ``.ply``/``.pcd``/``.npy``/``.npz`` point-cloud frames.
@@ -25,7 +27,8 @@ import warnings
 import numpy as np
 
 from .errors import CaptureError, FrameError, IntrinsicsError, LayoutError
-from .intrinsics import TUM_DEFAULT, Intrinsics, load_intrinsics, resolve_intrinsics
+from .intrinsics import (TUM_DEFAULT, Intrinsics, describe_intrinsics_value, read_intrinsics_file,
+                         resolve_intrinsics)
 from .recording import (DEFAULT_POINTS_FPS, DEFAULT_RGBD_FPS, Frame, Recording, check_fps,
                         frame_times, poses_for, read_meta)
 
@@ -102,6 +105,23 @@ def _depth_scale(value, default, what) -> float:
     return s
 
 
+# Intrinsics files read beside the frames when there is no Open3D JSON, in this order.
+INTRINSICS_FILES = ("intrinsics.txt", "intrinsic.txt", "K.txt", "camera_info.yaml", "camera_info.yml")
+
+
+def find_intrinsics(folder: str) -> str | None:
+    """The intrinsics file of a recording folder: an Open3D JSON (``find_intrinsics_json``), else
+    the first of ``INTRINSICS_FILES`` (a 3x3/4x4 text matrix, a ROS camera calibration YAML)."""
+    p = find_intrinsics_json(folder)
+    if p is not None:
+        return p
+    for name in INTRINSICS_FILES:
+        q = os.path.join(folder, name)
+        if os.path.isfile(q):
+            return q
+    return None
+
+
 def find_intrinsics_json(folder: str) -> str | None:
     """``camera_intrinsic.json``, ``intrinsic.json``, or the one other ``*.json`` (not meta.json)."""
     for name in ("camera_intrinsic.json", "intrinsic.json"):
@@ -141,13 +161,18 @@ class Open3DRecording(Recording):
                              path)
         depth0 = read_depth_png(self.depth_files[0], scale)  # validates type before anything else
         H, W = depth0.shape
-        K = _layout_intrinsics(path, intrinsics, H, W, required=True)
+        K, k_src = _layout_intrinsics(path, intrinsics, H, W, required=True)
         K.check_size(H, W, self.depth_files[0], K_source(path, intrinsics))
         if self.color_files is not None:
             read_color(self.color_files[0], (H, W))
         times, fps_, t0 = frame_times(path, n, fps, DEFAULT_RGBD_FPS)
         super().__init__(path, num_frames=n, times=times, fps=fps_, intrinsics=K, depth_scale=scale,
                          poses=poses_for(path, n), start_time=t0)
+        self.intrinsics_source = k_src
+        self.depth_scale_source = ("option" if depth_scale is not None else
+                                   "meta.json" if meta.get("depth_scale") is not None else
+                                   "assumed (16-bit millimetres)")
+        self.fps_source = _fps_source(path, fps)
 
     def frame_source(self, i):
         return self.depth_files[i]
@@ -163,18 +188,29 @@ def K_source(path, override):
     return os.fspath(override) if isinstance(override, (str, os.PathLike)) else path
 
 
-def _layout_intrinsics(folder, override, H, W, *, required, default=None) -> Intrinsics | None:
+def _fps_source(path, fps) -> str:
+    if fps is not None:
+        return "option"
+    if os.path.isfile(os.path.join(path, "timestamps.txt")):
+        return "timestamps.txt"
+    return "meta.json" if "fps" in read_meta(path) else "assumed"
+
+
+def _layout_intrinsics(folder, override, H, W, *, required, default=None):
+    """(Intrinsics or None, where they came from: a file path, "option: ...", "assumed: ...")."""
     if override is not None:
-        return resolve_intrinsics(override, H, W, "intrinsics override")
-    p = find_intrinsics_json(folder)
+        return resolve_intrinsics(override, H, W, "intrinsics override"), \
+            f"option ({describe_intrinsics_value(override)})"
+    p = find_intrinsics(folder)
     if p is not None:
-        return load_intrinsics(p)
+        return read_intrinsics_file(p, H, W), f"found: {p}"
     if default is not None:
-        return default
+        return default, "assumed (the TUM RGB-D default)"
     if required:
-        raise IntrinsicsError(f"{folder}: no intrinsics JSON (camera_intrinsic.json) found; pass "
-                              f"intrinsics= (a JSON path or a 3x3 K)")
-    return None
+        raise IntrinsicsError(f"{folder}: no intrinsics JSON (camera_intrinsic.json) or intrinsics file "
+                              f"({', '.join(INTRINSICS_FILES)}) found; pass intrinsics= (a file path, fx,fy,cx,cy "
+                              f"or a 3x3 K; on the command line --intrinsics)")
+    return None, None
 
 
 # ---- TUM RGB-D ------------------------------------------------------------------------------
@@ -312,7 +348,7 @@ class TUMRecording(Recording):
         scale = _depth_scale(depth_scale, 5000.0, path)
         depth0 = read_depth_png(self.depth_files[0], scale)
         H, W = depth0.shape
-        K = _layout_intrinsics(path, intrinsics, H, W, required=False, default=TUM_DEFAULT)
+        K, k_src = _layout_intrinsics(path, intrinsics, H, W, required=False, default=TUM_DEFAULT)
         K.check_size(H, W, self.depth_files[0], K_source(path, intrinsics))
         read_color(self.color_files[0], (H, W))
         if fps is not None:
@@ -327,6 +363,9 @@ class TUMRecording(Recording):
             poses = read_tum_groundtruth(gt, self.depth_times_abs)
         super().__init__(path, num_frames=n, times=times, fps=fps_, intrinsics=K, depth_scale=scale,
                          poses=poses, start_time=float(self.depth_times_abs[0]))
+        self.intrinsics_source = k_src
+        self.depth_scale_source = "option" if depth_scale is not None else "assumed (TUM RGB-D, 5000 per metre)"
+        self.fps_source = "option" if fps is not None else "depth.txt timestamps"
 
     def frame_source(self, i):
         return self.depth_files[i]
@@ -407,6 +446,7 @@ class PointsRecording(Recording):
         times, fps_, t0 = frame_times(path, n, fps, DEFAULT_POINTS_FPS)
         super().__init__(path, num_frames=n, times=times, fps=fps_, intrinsics=None, depth_scale=None,
                          poses=poses_for(path, n), start_time=t0)
+        self.fps_source = _fps_source(path, fps)
 
     def frame_source(self, i):
         return self.files[i]
@@ -632,3 +672,48 @@ def open_recording(path, *, depth_scale=None, intrinsics=None, fps=None, **optio
             path = _single_av2_log(path, [e for e in os.listdir(path) if not e.startswith(".")])
         return AV2Recording(path)
     return READERS[kind](path, depth_scale=depth_scale, intrinsics=intrinsics, fps=fps)
+
+
+# ---- what a recording was read as (``taichi-flow info``) ---------------------------------------
+
+def recording_table(rec) -> list:
+    """Rows (what, value, source) describing how ``rec`` is read: frames, image size, intrinsics,
+    depth scale, the depth range a plain fit uses, fps, duration, poses, ground truth. ``source``
+    says where a value came from: a file found beside the frames, an option, the data, or
+    "assumed" (a default nobody stated)."""
+    from .preprocess import Preprocessing, describe_depth_range
+    rows = [("layout", rec.kind, ""), ("frames", str(len(rec)), "")]
+    K = rec.intrinsics
+    if rec.is_rgbd:
+        rows.append(("image size", "-" if K is None else f"{K.width} x {K.height} (width x height)",
+                     "the depth images"))
+        ksrc = getattr(rec, "intrinsics_source", None) or (
+            f"CameraInfo {rec.info_topic}" if getattr(rec, "info_topic", None) else "the recording's metadata")
+        rows.append(("intrinsics", "none" if K is None else
+                     f"fx {K.fx:g}, fy {K.fy:g}, cx {K.cx:g}, cy {K.cy:g}", "missing" if K is None else ksrc))
+        rows.append(("depth scale", f"{rec.depth_scale:g} units per metre",
+                     getattr(rec, "depth_scale_source", None) or "the recording's metadata or reader"))
+        pre = Preprocessing(rec.path, True)
+        n = len(rec)
+        sample = np.unique(np.linspace(0, n - 1, min(5, n)).round().astype(int)) if n else []
+        pre.choose_depth_range([rec[int(k)].depth for k in sample])
+        d = pre.depth_range_data or {}
+        rows.append(("depth range", f"{pre.depth_range[0]:.2f}-{pre.depth_range[1]:.2f} m",
+                     describe_depth_range(pre.to_dict()).split(" (", 1)[-1].rstrip(")")))
+        if "valid_m" in d:
+            rows.append(("valid depth", f"{d['valid_m'][0]:.3f}-{d['valid_m'][1]:.3f} m",
+                         f"{d['frames']} sampled frame(s)"))
+    else:
+        rows.append(("depth range", "off", "point clouds: only depth_range= (--depth-range) sets one"))
+    rows.append(("fps", f"{rec.fps:g}", getattr(rec, "fps_source", None) or "the recording's timestamps"))
+    rows.append(("duration", f"{float(rec.times[-1]) if len(rec) else 0.0:.3f} s", ""))
+    rows.append(("poses", "yes" if rec.poses is not None else "no", ""))
+    rows.append(("ground truth", "yes" if getattr(rec, "has_gt", False) else "no", ""))
+    return rows
+
+
+def format_table(rows) -> str:
+    """``recording_table``'s rows as aligned text, one row a line."""
+    w0 = max(len(r[0]) for r in rows)
+    w1 = max(len(r[1]) for r in rows)
+    return "\n".join(f"  {a:<{w0}}  {b:<{w1}}  {c}".rstrip() for a, b, c in rows)

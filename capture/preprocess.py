@@ -2,7 +2,11 @@
 
 Per frame, in this order (each step is optional except the first two for RGB-D):
 1. depth range: keep pixels with ``lo <= depth <= hi`` metres (RGB-D; for point clouds the
-   range applies to the distance from the sensor, and only when asked for);
+   range applies to the distance from the sensor, and only when asked for). By default for RGB-D
+   the range comes from the recording (``depth_range_from_data``): the 1st to 99th percentile of
+   the valid depth of up to 5 frames spread over the recording, each end widened by 10 % of its
+   depth, within a depth camera's plausible 0.1-10 m; so a tabletop camera keeps its table and a
+   camera 2-4 m from the scene keeps its scene. ``depth_range=(lo, hi)`` fixes it;
 2. back-projection of the valid pixels (each point keeps its source pixel);
 3. ``workspace``: keep points inside a (min xyz, max xyz) box, camera metres;
 4. ``voxel_size``: one REAL point per voxel, the one nearest the voxel's centroid, so that it
@@ -12,7 +16,8 @@ Per frame, in this order (each step is optional except the first two for RGB-D):
 7. ``max_points``: a seeded random subset (deterministic for a seed and frame).
 Voxel down-sampling comes before the plane and outlier steps because those scale with the point
 count and work as well on the thinned cloud. Frames left empty (all-zero depth, or nothing
-passes the filters) are skipped with a warning that names the file.
+passes the filters) are skipped with a warning that names the file, the step that removed every
+point and the option that changes it; fewer than two frames left is a CaptureError that says so.
 """
 from __future__ import annotations
 
@@ -23,9 +28,72 @@ import numpy as np
 from .geometry import backproject_depth
 from .errors import CaptureError, IntrinsicsError
 
-_AUTO = object()  # depth_range default: (0.1, 1.6) m for RGB-D, off for point clouds
+_AUTO = object()  # depth_range default: from the data for RGB-D, off for point clouds
 
-DEFAULT_DEPTH_RANGE = (0.1, 1.6)  # metres: a tabletop depth camera's useful range
+SENSOR_DEPTH_RANGE = (0.1, 10.0)  # metres: what a depth camera plausibly measures
+DATA_RANGE_FRAMES = 5  # frames sampled (evenly over the recording) for the depth range
+DATA_RANGE_PERCENTILES = (1.0, 99.0)  # of the sampled valid depth
+DATA_RANGE_MARGIN = 0.10  # each end widened by this fraction of its depth (noise grows with depth)
+
+# The step of ``Preprocessing`` that can leave a frame empty -> the options that change it.
+STEP_OPTIONS = {
+    "depth range": "--depth-range MIN MAX (depth_range=)",
+    "workspace": "--workspace (workspace=)",
+    "voxel": "--voxel (voxel_size=)",
+    "plane removal": "--preset tabletop, which keeps the table plane that --preset auto removes from RGB-D input "
+                     "(remove_plane=False, or a smaller plane_distance=)",
+    "outliers": "no --remove-outliers (remove_outliers=False)",
+    "point cap": "max_points=",
+}
+
+
+def depth_range_from_data(depths, *, percentiles=DATA_RANGE_PERCENTILES, margin=DATA_RANGE_MARGIN,
+                          sensor=SENSOR_DEPTH_RANGE, stride: int = 2):
+    """The depth range (lo, hi) metres of a recording from its depth images, and what it was
+    measured on: {"percentiles_m": [p_lo, p_hi], "valid_m": [min, max], "frames": n, "pixels": k}.
+
+    depths: (H, W) float metres (0 or non-finite = no return), a few frames of the recording;
+    every ``stride``-th pixel in each direction is used. The range is the ``percentiles`` of the
+    valid depth, widened by ``margin`` times the depth at each end, within ``sensor``. No valid
+    depth: ``sensor`` itself. Valid depth only outside ``sensor``: ``sensor`` too (it then removes
+    every point, and the error says where the depth lies)."""
+    vals = []
+    for d in depths:
+        v = np.asarray(d)[::stride, ::stride].ravel()
+        vals.append(v[np.isfinite(v) & (v > 0)])
+    v = np.concatenate(vals) if vals else np.zeros(0, np.float32)
+    info = {"frames": len(vals), "pixels": int(len(v)), "percentiles": list(percentiles), "margin": margin}
+    if len(v) == 0:
+        return tuple(float(x) for x in sensor), info
+    p_lo, p_hi = (float(x) for x in np.percentile(v.astype(np.float64), percentiles))
+    info["percentiles_m"] = [round(p_lo, 4), round(p_hi, 4)]
+    info["valid_m"] = [round(float(v.min()), 4), round(float(v.max()), 4)]
+    lo = max(float(sensor[0]), p_lo * (1.0 - margin))
+    hi = min(float(sensor[1]), p_hi * (1.0 + margin))
+    if not lo < hi:
+        return tuple(float(x) for x in sensor), info
+    return (round(lo, 4), round(hi, 4)), info
+
+
+def describe_depth_range(preprocessing: dict) -> str | None:
+    """One phrase for a Sequence's meta["preprocessing"]: the depth range and where it came from."""
+    r = (preprocessing or {}).get("depth_range")
+    if r is None:
+        return None
+    how = preprocessing.get("depth_range_from")
+    s = f"depth range {r[0]:.2f}-{r[1]:.2f} m"
+    if how == "data":
+        d = preprocessing.get("depth_range_data") or {}
+        pr = d.get("percentiles", DATA_RANGE_PERCENTILES)
+        if "percentiles_m" in d:
+            s += (f" (from the data: percentiles {pr[0]:g}-{pr[1]:g} of the valid depth in {d.get('frames')} "
+                  f"frame(s), {d['percentiles_m'][0]:.2f}-{d['percentiles_m'][1]:.2f} m, widened "
+                  f"{100 * d.get('margin', DATA_RANGE_MARGIN):.0f} %; --depth-range MIN MAX fixes it)")
+        else:
+            s += " (the sensor's plausible range: no valid depth in the sampled frames)"
+    elif how == "option":
+        s += " (given)"
+    return s
 
 
 def voxel_downsample_indices(points: np.ndarray, voxel_size: float) -> np.ndarray:
@@ -128,8 +196,13 @@ class Preprocessing:
                  plane_distance=0.01, remove_outliers=False, outlier_neighbors=20, outlier_std=2.0,
                  voxel_size=0.005, max_points=None, seed=0, frames=None):
         bad = lambda msg: CaptureError(f"{source}: to_sequence: {msg}")
+        self.depth_range_from = None  # "data" (chosen by choose_depth_range), "option", or None (off)
+        self.depth_range_data = None  # what the data range was measured on
         if depth_range is _AUTO:
-            depth_range = DEFAULT_DEPTH_RANGE if is_rgbd else None
+            self.depth_range_from = "data" if is_rgbd else None
+            depth_range = SENSOR_DEPTH_RANGE if is_rgbd else None  # until choose_depth_range
+        elif depth_range is not None:
+            self.depth_range_from = "option"
         if depth_range is not None:
             try:
                 lo, hi = (float(v) for v in depth_range)
@@ -168,11 +241,18 @@ class Preprocessing:
         """JSON-able record of the options, for Sequence.meta."""
         f = self.frames
         return {"depth_range": None if self.depth_range is None else list(self.depth_range),
+                "depth_range_from": self.depth_range_from, "depth_range_data": self.depth_range_data,
                 "workspace": None if self.workspace is None else self.workspace.tolist(),
                 "remove_plane": self.remove_plane, "plane_distance": self.plane_distance,
                 "remove_outliers": self.remove_outliers, "outlier_neighbors": self.outlier_neighbors,
                 "outlier_std": self.outlier_std, "voxel_size": self.voxel_size, "max_points": self.max_points,
                 "seed": self.seed, "frames": None if f is None else [f.start, f.stop, f.step]}
+
+    def choose_depth_range(self, depths) -> None:
+        """Under the default (``depth_range_from == "data"``): the range from these depth images
+        (``depth_range_from_data``)."""
+        if self.depth_range_from == "data":
+            self.depth_range, self.depth_range_data = depth_range_from_data(depths)
 
     # ---- per-frame steps -------------------------------------------------------------------
     def rgbd_points(self, depth, color, K):
@@ -185,19 +265,52 @@ class Preprocessing:
         colors = None if color is None else color[pixels[:, 0], pixels[:, 1]]
         return points, colors, pixels
 
-    def filter(self, points, frame_index) -> np.ndarray:
-        """Indices into ``points`` (N, 3) metres of the points that survive steps 3-7 (ascending)."""
+    def filter(self, points, frame_index, steps=None) -> np.ndarray:
+        """Indices into ``points`` (N, 3) metres of the points that survive steps 3-7 (ascending).
+
+        steps: a list to append (step name, points left) to after each step that ran (names of
+        ``STEP_OPTIONS``), so that an empty result can say which step emptied it."""
+        note = steps.append if steps is not None else (lambda _: None)
         idx = np.arange(len(points))
         if self.workspace is not None:
             inside = np.all((points >= self.workspace[0]) & (points <= self.workspace[1]), axis=1)
             idx = idx[inside]
+            note(("workspace", len(idx)))
         if self.voxel_size is not None:
             idx = idx[voxel_downsample_indices(points[idx], self.voxel_size)]
+            note(("voxel", len(idx)))
         if self.remove_plane:
             idx = idx[~plane_inlier_mask(points[idx], self.plane_distance, self.seed)]
+            note(("plane removal", len(idx)))
         if self.remove_outliers:
             idx = idx[outlier_keep_mask(points[idx], self.outlier_neighbors, self.outlier_std)]
-        return idx[cap_indices(len(idx), self.max_points, self.seed, frame_index)]
+            note(("outliers", len(idx)))
+        idx = idx[cap_indices(len(idx), self.max_points, self.seed, frame_index)]
+        note(("point cap", len(idx)))
+        return idx
+
+    def emptied_by(self, n_valid: int, n_in_range: int, steps, valid_range=None) -> str:
+        """Why a frame has no points left: the step that removed every point, its setting, and the
+        option that changes it (one phrase). n_valid: points with a return; n_in_range: after the
+        depth range; steps: ``filter``'s (name, left) list; valid_range: (min, max) metres of the
+        frame's valid depth (or distance), for the message."""
+        if n_valid > 0 and n_in_range == 0:
+            lo, hi = self.depth_range
+            how = "from the data" if self.depth_range_from == "data" else "given"
+            vr = None if valid_range is False else valid_range or (self.depth_range_data or {}).get("valid_m")
+            where = f" (the depth lies at {vr[0]:.3g}-{vr[1]:.3g} m)" if vr is not None else ""
+            scale = (vr is not None and (vr[1] < SENSOR_DEPTH_RANGE[0] or vr[0] > SENSOR_DEPTH_RANGE[1]))
+            hint = (f", outside a depth camera's {SENSOR_DEPTH_RANGE[0]:g}-{SENSOR_DEPTH_RANGE[1]:g} m: is the depth "
+                    f"scale right? (--depth-scale, units per metre; depth_scale=)" if scale else "")
+            return (f"the depth range {lo:g}-{hi:g} m ({how}) removed every point{where}{hint}; change it with "
+                    f"{STEP_OPTIONS['depth range']}")
+        for name, left in steps:
+            if left == 0:
+                setting = {"workspace": lambda: f" {None if self.workspace is None else self.workspace.tolist()}",
+                           "plane removal": lambda: f" (plane_distance {self.plane_distance:g} m)",
+                           "voxel": lambda: f" ({self.voxel_size:g} m)"}.get(name, lambda: "")()
+                return f"the {name} step{setting} removed every point; change it with {STEP_OPTIONS[name]}"
+        return "no point had a valid return"
 
     def range_mask_points(self, points) -> np.ndarray:
         """(N,) bool for point clouds: distance from the sensor within depth_range (all True when off)."""
@@ -226,7 +339,11 @@ def build_sequence(rec, **options):
     if rec.is_rgbd and rec.intrinsics is None:
         raise IntrinsicsError(f"{rec.path}: no intrinsics: pass intrinsics= to capture.open to back-project")
     chosen = range(len(rec)) if pre.frames is None else range(len(rec))[pre.frames]
+    if rec.is_rgbd and pre.depth_range_from == "data" and len(chosen):  # the depth range from the data
+        sample = np.unique(np.linspace(0, len(chosen) - 1, min(DATA_RANGE_FRAMES, len(chosen))).round().astype(int))
+        pre.choose_depth_range([rec[chosen[k]].depth for k in sample])
     points, colors, pixels, kept = [], [], [], []
+    emptied = {}  # why frames were skipped -> [how many, their depth (min, max) or None, emptied_by's arguments]
     have_colors = True
     app = None  # the appearance guide's builder (RGB-D with colour, unless appearance=False)
     for i in chosen:
@@ -235,17 +352,29 @@ def build_sequence(rec, **options):
         if rec.is_rgbd:
             if not np.any(fr.depth > 0):
                 warnings.warn(f"{src}: depth is all zero (no returns): frame {i} skipped", stacklevel=3)
+                g = emptied.setdefault("the depth is all zero (no returns)", [0, None, None])
+                g[0] += 1
                 continue
             p, c, px = pre.rgbd_points(fr.depth, fr.color, rec.intrinsics.K)
+            n_valid = int(np.count_nonzero(np.isfinite(fr.depth) & (fr.depth > 0)))
         else:
             keep = pre.range_mask_points(fr.points)
             p, c, px = fr.points[keep], None if fr.colors is None else fr.colors[keep], None
-        idx = pre.filter(p, i)
+            n_valid = len(fr.points)
+        steps = []
+        idx = pre.filter(p, i, steps)
         if len(idx) == 0:
-            warnings.warn(f"{src}: no points left after preprocessing "
-                          f"(depth_range={pre.depth_range}, workspace="
-                          f"{None if pre.workspace is None else pre.workspace.tolist()}): frame {i} skipped",
-                          stacklevel=3)
+            vr = None
+            if n_valid and not len(p):  # the depth range emptied it: where this frame's depth lies
+                v = fr.depth[np.isfinite(fr.depth) & (fr.depth > 0)] if rec.is_rgbd else \
+                    np.linalg.norm(fr.points.astype(np.float64), axis=1)
+                vr = (float(v.min()), float(v.max()))
+            why = pre.emptied_by(n_valid, len(p), steps, vr)
+            warnings.warn(f"{src}: no points left after preprocessing: {why}: frame {i} skipped", stacklevel=3)
+            g = emptied.setdefault(pre.emptied_by(n_valid, len(p), steps, False), [0, None, (n_valid, len(p), steps)])
+            g[0] += 1
+            if vr is not None:  # the frames' depth, all of them
+                g[1] = vr if g[1] is None else (min(g[1][0], vr[0]), max(g[1][1], vr[1]))
             continue
         points.append(np.ascontiguousarray(p[idx]))
         have_colors &= c is not None
@@ -266,8 +395,10 @@ def build_sequence(rec, **options):
                 app.add(to_gray(fr.color), dm, px[idx], p[idx])
         # ---- end of the appearance guide
     if len(kept) < 2:
+        whys = "; ".join(f"{n} frame(s): {w if args is None else pre.emptied_by(*args, vr)}"
+                         for w, (n, vr, args) in emptied.items())
         raise CaptureError(f"{rec.path}: only {len(kept)} usable frame(s) of {len(chosen)} after "
-                           f"preprocessing; scene flow needs at least 2")
+                           f"preprocessing; scene flow needs at least 2" + (f" ({whys})" if whys else ""))
     meta = {"fps": rec.fps, "depth_scale": rec.depth_scale, "kind": rec.kind,
             "preprocessing": pre.to_dict(), "frame_indices": kept, "start_time": rec.start_time}
     if appearance and app is None and rec.is_rgbd:

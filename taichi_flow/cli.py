@@ -105,14 +105,17 @@ def cmd_fit(a, callback=None):
     if a.preset == "auto" and not remove_plane and not (os.path.isfile(a.input) and a.input.endswith(".npz")):
         import capture
         from taichi_flow import presets
-        is_rgbd = getattr(capture.open(a.input, **{k: v for k, v in _bag_options(a).items() if v is not None}),
-                          "is_rgbd", False)
+        is_rgbd = getattr(capture.open(a.input, **{k: v for k, v in {**_bag_options(a), **_camera_options(a)}.items()
+                                                   if v is not None}), "is_rgbd", False)
         auto_pre = presets.auto_preprocess(is_rgbd)
         remove_plane, plane_distance = auto_pre.get("remove_plane", False), auto_pre.get("plane_distance")
     seq, rec = pipeline.open_input(a.input, preset=a.preset, voxel_size=a.voxel, seed=a.seed,
                                    remove_plane=remove_plane, plane_distance=plane_distance, depth_range=a.depth_range,
                                    workspace=_workspace(a), remove_outliers=a.remove_outliers,
-                                   open_options=_bag_options(a), fit_cap=_early_cap(cfg))
+                                   open_options=_bag_options(a), fit_cap=_early_cap(cfg), **_camera_options(a))
+    drange = _depth_range_note(seq)
+    if drange:
+        print(f"taichi-flow: {drange}", file=sys.stderr)
     for note in getattr(rec, "notes", []):
         print(f"taichi-flow: note: {rec.path}: {note}", file=sys.stderr)
     fr = seq.recording_frames
@@ -470,6 +473,26 @@ def _bag_options(a) -> dict:
     return {k: getattr(a, k, None) for k in ("depth_topic", "color_topic", "info_topic", "start", "end", "every")}
 
 
+def _camera_options(a) -> dict:
+    """--intrinsics and --depth-scale as capture.open's intrinsics= and depth_scale= (None = not given)."""
+    return {"intrinsics": getattr(a, "intrinsics", None), "depth_scale": getattr(a, "depth_scale", None)}
+
+
+def _depth_range_note(seq):
+    from capture.preprocess import describe_depth_range
+    return describe_depth_range(seq.meta.get("preprocessing") or {})
+
+
+def _add_camera_options(s):
+    g = s.add_argument_group("camera (RGB-D recordings)")
+    g.add_argument("--intrinsics", default=None, metavar="K",
+                   help="the camera intrinsics: an Open3D JSON, a 3x3 or 4x4 matrix as text (K top-left), a ROS "
+                   "camera_info.yaml, or fx,fy,cx,cy in pixels (default: the file beside the frames: "
+                   "camera_intrinsic.json, intrinsics.txt, K.txt, camera_info.yaml)")
+    g.add_argument("--depth-scale", type=float, default=None, metavar="UNITS",
+                   help="depth image units per metre (default: the recording's; 1000 = millimetres, TUM 5000)")
+
+
 def _workspace(a):
     w = getattr(a, "workspace", None)
     return None if w is None else (tuple(w[:3]), tuple(w[3:]))
@@ -498,6 +521,7 @@ def _add_fit_input_options(s):
                    "z forward)")
     s.add_argument("--remove-outliers", action="store_true",
                    help="statistical outlier removal per frame (Open3D, 20 neighbours, 2 standard deviations)")
+    _add_camera_options(s)
     _add_bag_options(s)
 
 

@@ -17,6 +17,12 @@ estimate (``min_wide``). No
 alignment is applied first: a moving camera's motion is flow the fit must see too (a fit
 without poses), so it belongs in the bound.
 
+The estimate also measures the scene's size (``extent``: the diagonal of the box holding the
+1st-99th percentile of each axis, median over the measured frames), which bounds the widest
+radius (``choose``): points that appear or vanish between frames (disocclusion, a hand entering)
+read as motion, and a radius wider than a fraction of the scene would pull everything onto
+everything.
+
 NumPy and scipy only (no Taichi): the CLI prints the choice before any fitting work.
 """
 from __future__ import annotations
@@ -34,6 +40,7 @@ class MotionEstimate:
     median: float  # median nearest-neighbour distance: sampling spacing plus noise (the floor)
     quantile: float
     pairs: int  # frame pairs measured
+    extent: float = math.nan  # scene size: diagonal of the 1st-99th percentile box, metres (median over frames)
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -67,9 +74,13 @@ def estimate(frames, *, quantile: float = 0.999, max_pairs: int = 6, max_points:
         k4 = cKDTree(p).query(p, k=5)[0][:, 4]
         return p[k4 <= 3.0 * np.median(k4)]
 
-    d = []
+    d, ext = [], []
     for i in starts:
         a, b = sample(i), sample(i + 1)
+        for p in (a, b):
+            if len(p):
+                lo, hi = np.percentile(p, [1.0, 99.0], axis=0)
+                ext.append(float(np.linalg.norm(hi - lo)))
         if len(a) == 0 or len(b) == 0:
             continue
         sa, sb = surface(a), surface(b)
@@ -79,7 +90,7 @@ def estimate(frames, *, quantile: float = 0.999, max_pairs: int = 6, max_points:
         raise ValueError("a motion estimate needs frames with points")
     d = np.concatenate(d)
     return MotionEstimate(bound=float(np.quantile(d, quantile)), median=float(np.median(d)),
-                          quantile=quantile, pairs=len(starts))
+                          quantile=quantile, pairs=len(starts), extent=float(np.median(ext)))
 
 
 @dataclass(frozen=True)
@@ -93,18 +104,27 @@ class MotionChoice:
         return {"radii_m": list(self.radii), "cells": None if self.cells is None else list(self.cells)}
 
 
+# The widest radius is at most this fraction of the scene's size (MotionEstimate.extent).
+MAX_SCENE_FRACTION = 0.25
+
+
 def choose(est: MotionEstimate, *, scale: float, tau: float, factor: float, max_radius: float,
-           min_wide: float = 1.0, base_cells=None, coarse_cell: bool = False) -> MotionChoice:
+           min_wide: float = 1.0, base_cells=None, coarse_cell: bool = False,
+           max_scene_fraction: float = MAX_SCENE_FRACTION) -> MotionChoice:
     """Radii and cells for a recording with motion ``est`` fitted at ``scale`` (model units per
     metre) with final truncation ``tau`` (model units squared).
 
     The wide radius is ``factor`` x the bound, at least ``min_wide`` x the preset's radius
-    sqrt(tau) / scale and at most ``max_radius`` metres; when it is not wider than the preset's
+    sqrt(tau) / scale and at most ``max_radius`` metres and ``max_scene_fraction`` x the scene's
+    size ``est.extent`` (when measured); when it is not wider than the preset's
     radius by 25 %, one stage; above 2.5 x, a middle stage at the geometric mean. With
     ``coarse_cell`` and a wide stage, the grid gets one coarser level in front of ``base_cells``,
     of twice the wide radius (model units)."""
     fine = math.sqrt(tau) / scale
-    wide = min(max(factor * est.bound, min_wide * fine), max_radius)
+    cap = max_radius
+    if math.isfinite(est.extent) and max_scene_fraction is not None:
+        cap = min(cap, max_scene_fraction * est.extent)
+    wide = min(max(factor * est.bound, min_wide * fine), cap)
     base = None if base_cells is None else tuple(float(h) for h in base_cells)
     if not wide > 1.25 * fine:
         return MotionChoice(radii=(fine,), cells=base)

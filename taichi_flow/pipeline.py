@@ -14,7 +14,7 @@ from .run_folder import naming
 
 def open_input(path: str, *, preset: str = "tabletop", max_points=None, voxel_size=None, seed=0,
                depth_range=None, remove_plane=False, workspace=None, remove_outliers=False, open_options=None,
-               fit_cap=None, plane_distance=None):
+               fit_cap=None, plane_distance=None, intrinsics=None, depth_scale=None):
     """A recording folder/file (any layout capture.open reads) or a Sequence .npz ->
     (Sequence, Recording or None).
 
@@ -26,10 +26,21 @@ def open_input(path: str, *, preset: str = "tabletop", max_points=None, voxel_si
     workspace: ((xmin, ymin, zmin), (xmax, ymax, zmax)) camera metres or None; open_options: the
     ``capture.open`` options of ROS bags (depth_topic, ..., start, end, every), kept in the
     Sequence's meta["open_options"] so that later commands reopen the same frames.
+
+    intrinsics, depth_scale: ``capture.open``'s (a file path, ``"fx,fy,cx,cy"`` or a (3, 3) K;
+    depth units per metre), kept in meta["open_options"] too (a path made absolute).
     """
     import capture
     from capture.sequence import Sequence
     open_options = {k: v for k, v in (open_options or {}).items() if v is not None}
+    if intrinsics is not None:  # JSON-able, so that later commands reopen the recording the same way
+        if isinstance(intrinsics, (str, os.PathLike)) and os.path.exists(intrinsics):
+            intrinsics = os.path.abspath(intrinsics)
+        elif not isinstance(intrinsics, str):
+            intrinsics = np.asarray(intrinsics, dtype=np.float64).tolist()
+        open_options["intrinsics"] = intrinsics
+    if depth_scale is not None:
+        open_options["depth_scale"] = float(depth_scale)
     if os.path.isfile(path) and path.endswith(".npz"):
         try:
             seq = Sequence.load(path)
@@ -37,7 +48,8 @@ def open_input(path: str, *, preset: str = "tabletop", max_points=None, voxel_si
             seq = None
         if seq is not None:
             if open_options:
-                raise ValueError(f"{path}: {', '.join(sorted(open_options))} apply to ROS bags, not to a sequence .npz")
+                raise ValueError(f"{path}: {', '.join(sorted(open_options))} apply to recordings (the topic options "
+                                 f"to ROS bags), not to a sequence .npz")
             return seq, None
     rec = capture.open(path, **open_options)
     kw = {}
@@ -60,8 +72,10 @@ def open_input(path: str, *, preset: str = "tabletop", max_points=None, voxel_si
     if fit_cap is not None:
         kw["max_points"] = int(fit_cap)
     seq = rec.to_sequence(seed=seed, **kw)
-    if getattr(rec, "open_options", None):
-        seq.meta["open_options"] = dict(rec.open_options)
+    reopen = {**(getattr(rec, "open_options", None) or {}),
+              **{k: open_options[k] for k in ("intrinsics", "depth_scale") if k in open_options}}
+    if reopen:
+        seq.meta["open_options"] = reopen
     return seq, rec
 
 

@@ -13,7 +13,8 @@ same way. Lengths are metres unless they say model units (metres x scale).
   from the input (point clouds without pixels, or an Argoverse 2 log: ``lidar``; RGB-D:
   ``tabletop``), then that row, with the motion estimate of ``taichi_flow.motion`` setting the
   coarse-to-fine truncation radii (``motion``: the factor over the estimate, the widest radius
-  allowed, the least first-stage width as a multiple of the preset's radius) and ``preprocess``
+  allowed in metres besides the scene-size bound of ``motion.choose``, the least first-stage
+  width as a multiple of the preset's radius) and ``preprocess``
   the RGB-D preprocessing (the table plane removed).
 
 ``fit_field`` is the field a plain fit uses (the quality suite's winner for the preset,
@@ -42,7 +43,9 @@ PRESETS = {
     "tabletop": Preset("tabletop", scale=35.0, max_points=6000, grid_cells=None, metrics={
         # thresholds in metres; dynamic_speed in m/s; bucket_width in m/frame
         "strict": 0.005, "relaxed": 0.01, "dynamic_speed": 0.03, "bucket_width": 0.004, "num_buckets": 25},
-        fit_field="grid", motion={"factor": 2.0, "max_radius": 0.15, "min_wide": 1.0, "coarse_cell": False},
+        # the widest radius follows the motion (2 x the estimate), within a quarter of the scene's size
+        # (motion.MAX_SCENE_FRACTION): a fixed 15 cm cap sat below a real garment's 28 cm/frame
+        fit_field="grid", motion={"factor": 2.0, "max_radius": float("inf"), "min_wide": 1.0, "coarse_cell": False},
         # the table plane traps small movers: their nearest next-frame neighbours are table points
         # (quality suite, fast-small-s1: pebble EPE 36 -> 16 mm, static 1.8 -> 1.2 mm with it removed);
         # RANSAC inliers within 1 cm (4 mm, which keeps a cloth lying flat on the table, left

@@ -34,7 +34,8 @@ def test_recording_frames_follow_frame_indices_and_slices():
 
 @pytest.fixture(scope="module")
 def skipped_run(tmp_path_factory):
-    """A 6-frame recording whose frame 2 is pushed beyond the depth range (x5), fitted briefly."""
+    """A 6-frame recording whose frame 2 is pushed beyond the depth range given to the fit (x5,
+    3-6 m; the default range, chosen from the data, would keep it), fitted briefly."""
     from capture import synthetic
     from taichi_flow.cli import main
     root = tmp_path_factory.mktemp("skip")
@@ -45,7 +46,8 @@ def skipped_run(tmp_path_factory):
     out = str(root / "run")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the skipped frame's warning
-        rc = main(["fit", rec, "--out", out, "--field", "grid", "--max-steps", "4", "--no-rrd", "--quiet"])
+        rc = main(["fit", rec, "--out", out, "--field", "grid", "--max-steps", "4", "--no-rrd", "--quiet",
+                   "--depth-range", "0.1", "1.6"])
     assert rc == 0
     return rec, out
 
