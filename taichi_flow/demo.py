@@ -82,8 +82,9 @@ def run_demo(out: str = "runs/demo", seconds: float = 150.0, arch: str = "auto",
             print(f"      {k:28s} {_with_unit(k, summary['fitted'][k]):>10}   "
                   f"(untrained {_with_unit(k, summary['untrained'][k])})")
         if run.field.kind == "grid":
-            print("      The untrained grid field is zero flow: static points score 0 with it by construction, so "
-                  "epe_static shows the flow the fit wrongly gives static surfaces (README: What it does not do yet).")
+            print("      The untrained grid field is zero flow, which is (nearly) exact on static points: it wins\n"
+                  "      epe_static, and epe, which the static points dominate, by construction; the fitted epe_static\n"
+                  "      is the flow the fit wrongly gives static surfaces (README: What it does not do yet).")
         print(f"done in {summary['total_seconds']:.0f} s. Run folder: {out}")
         for p in written:
             print(f"  {p}")
