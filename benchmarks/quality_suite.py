@@ -10,7 +10,7 @@ Recordings (``SCENES``), each in the ``tune`` split (the defaults may be chosen 
 - its room scenes through the Kinect-class sensor model (capture/sensor_noise.py: correlated
   depth-dependent noise, flying pixels, projector shadows, dropout), tuned on one seed and
   reported on others: ``garment-real-2f`` (a textured shirt lifted by two hands, one forearm in
-  front of it: two frames 1 s apart, 20-50 cm of motion, 640x480, 1.3-3.4 m), ``garment-5f``
+  front of it: two frames 1 s apart, ~23 cm of motion, up to ~36 cm, 640x480, 1.1-3.4 m), ``garment-5f``
   (the same lift over 5 frames) and ``body-depth-5f`` (a capsule body walking, ~13 cm/frame,
   depth only, 600x500, 2.3-3.9 m; scored also by the track end error after its 4 frames);
   scored at every pixel with ground truth (taichi_flow.evaluate.evaluate_rgbd: EPE static /

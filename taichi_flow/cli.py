@@ -713,7 +713,7 @@ def build_parser() -> argparse.ArgumentParser:
                        "objects.json; with --sensor kinect also sensor_*.npy, what the sensor model did per pixel).")
     s.add_argument("out", help="output folder (must not exist or be empty)")
     s.add_argument("--scene", default="tabletop", choices=("tabletop", "garment", "body"),
-                   help="tabletop (default); garment: a shirt lifted 20-50 cm by two hands, 1.5-4 m away, "
+                   help="tabletop (default); garment: a shirt lifted ~25 cm by two hands (mean motion 23 cm), 1.1-1.6 m away, "
                    "textured colour; body: a walking capsule body 2.3-3.9 m away, ~13 cm/frame, depth only")
     s.add_argument("--sensor", default=None, choices=("legacy", "kinect"),
                    help="depth sensor model: legacy (the tabletop's default) or kinect (depth-dependent correlated "

@@ -201,7 +201,7 @@ def test_garment_scene_motion_ranges_and_occluding_hand(tmp_path, clean):
         lab, f, z = _gt(clean, "label", i), _gt(clean, "flow", i), _depth_m(clean, i)
         g = lab == ids["garment"]
         mag = np.linalg.norm(f[g], axis=1)
-        assert 0.20 <= mag.mean() <= 0.50 and mag.max() <= 0.55      # 20-50 cm between frames
+        assert 0.18 <= mag.mean() <= 0.35 and mag.max() <= 0.50      # ~23 cm between the frames
         assert z[g].min() > 0.9 and z[z > 0].max() < 4.0
         hand = lab == ids["hands"]
         assert np.linalg.norm(f[hand], axis=1).mean() > 0.2           # the hands move, with their own label
