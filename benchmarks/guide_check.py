@@ -1,10 +1,14 @@
 #!/usr/bin/env python
-"""How good is the rigid guide (taichi_flow/rigid_guide.py) by itself? EPE of the guessed forward
-flow at the fitted points (points without a guess count as zero flow) against ground truth, on
-the quality suite's scenes, prepared exactly as a plain fit prepares them (auto preprocessing,
-the preset's cap). Figures only.
+"""How good is a guide by itself (the rigid guide, taichi_flow/rigid_guide.py; the appearance
+guide, capture/appearance.py; or both, fit_loop.make_guide)? EPE of the guessed forward flow at
+the fitted points (points without a guess count as zero flow; and at the guessed points alone)
+against ground truth, on the quality suite's scenes, prepared exactly as a plain fit prepares
+them (auto preprocessing, the preset's cap). With ``--fit``, the plain fit with that guide too,
+scored at the same points (the fit must add to its guide, never undo it). A folder without
+ground truth gets the guide's coverage and guess magnitudes, never a score. Figures only.
 
     python benchmarks/guide_check.py --scenes fast-small-s1,garment-s2,av2-pair [--opt KEY=VALUE]
+    python benchmarks/guide_check.py --scenes garment-2f-s12 --guide rigid+appearance --fit
 
 Ablations: ``--opt relay=false`` (no second pass with priors), ``--opt cycle=false``,
 ``--opt split=false``, ``--opt plane=true`` (point-to-plane refinement).
@@ -74,40 +78,96 @@ def gt_forward(path, opts, seq):
     return gts, labs, names, 0.002
 
 
-def main():
+def guide_of(kind, seq, cfg, units, frames, over):
+    """The guide ``kind`` (a FitConfig.guide value) of the prepared frames, its seconds and a label."""
     from taichi_flow import rigid_guide
+    from taichi_flow.engine.fit_loop import make_guide
+    t0 = time.perf_counter()
+    if kind == "rigid":  # the rigid guide with --opt overrides
+        o = rigid_guide.options_for(frames, cfg.preset, units.scale, **over)
+        g = rigid_guide.rigid_guide(frames, o)
+        label = (f"clusters {len(g.clusters)} | eps {o.eps:.3f} corr {o.corr:.3f} snap {o.snap:.3f} "
+                 f"min_cluster {o.min_cluster} (model units)")
+        return g, time.perf_counter() - t0, label
+    from taichi_flow import presets
+    g, info = make_guide(frames, cfg.preset, units.scale, kinds=presets.guide_parts(kind), seq=seq, units=units)
+    app = seq.meta.get("appearance") or {}
+    label = " ".join(f"{k} cov {info[k]['coverage']:.2f} {info[k]['seconds']:.1f}s" for k in info["guides"])
+    if app:
+        label += f" | colour flow while reading {app['seconds']:.1f}s ({app['preset']})"
+    return g, time.perf_counter() - t0, label
+
+
+def fitted_forward(seq, cfg, kind):
+    """A plain fit of seq with guide ``kind``: per frame t < T-1 the fitted forward flow (N_t, 3)
+    metres at the same fitted points, and the fit's seconds."""
+    from dataclasses import replace
+    from taichi_flow.engine.fit_loop import fit
+    from taichi_flow.units import time_feature
+    t0 = time.perf_counter()
+    res = fit(seq, replace(cfg, guide=kind, progress=False))
+    sec = time.perf_counter() - t0
+    T = len(res.sequence)
+    out = [res.field.evaluate(res.units.to_model(res.sequence.points[i]), time_feature(i, T, res.units.frame_positions),
+                              +1.0) / res.units.scale for i in range(T - 1)]
+    return out, sec, res
+
+
+def main():
     p = argparse.ArgumentParser()
-    p.add_argument("--scenes", default="fast-small-s1,garment-s2,tabletop-s0,av2-pair")
-    p.add_argument("--opt", action="append", default=[], metavar="KEY=VALUE", help="guide options (metres)")
+    p.add_argument("--scenes", default="fast-small-s1,garment-s2,tabletop-s0,av2-pair",
+                   help="quality-suite scene names or recording folders (with gt/ for scores)")
+    p.add_argument("--guide", default="rigid",
+                   help="a FitConfig.guide value (rigid, appearance, appearance+rigid, rigid+appearance)")
+    p.add_argument("--fit", action="store_true",
+                   help="also fit with the guide (the plain fit) and score the fitted flow at the same points")
+    p.add_argument("--opt", action="append", default=[], metavar="KEY=VALUE", help="rigid guide options (metres)")
     p.add_argument("--cache", default=os.path.join("/tmp", "taichi-flow-quality"))
     a = p.parse_args()
     over = {k: json.loads(v) for k, _, v in (kv.partition("=") for kv in a.opt)}
     for name in a.scenes.split(","):
         path, opts, seq, cfg, units, frames = prepared(name, a.cache)
-        o = rigid_guide.options_for(frames, cfg.preset, units.scale, **over)
-        t0 = time.perf_counter()
-        g = rigid_guide.rigid_guide(frames, o)
-        sec = time.perf_counter() - t0
+        g, sec, label = guide_of(a.guide, seq, cfg, units, frames, over)
+        from taichi_flow.engine.fit_loop import guide_coverage
+        split = qs.SCENES[name][0] if name in qs.SCENES else "path"
+        if not os.path.isdir(os.path.join(path, "gt")) and opts != "av2_pair":  # no ground truth: never a score
+            mags = np.concatenate([np.linalg.norm(g.forward[i], axis=1)[g.wf[i] > 0] for i in range(len(frames) - 1)])
+            mags = mags / units.scale
+            print(f"{name:16} [{split}] {a.guide} guide (no ground truth): coverage {guide_coverage(g):.2f}, "
+                  f"|guess| median {np.median(mags) * 100:.1f} cm, 90th percentile {np.percentile(mags, 90) * 100:.1f} cm, "
+                  f"{sec:.1f}s | {label}", flush=True)
+            continue
         gts, labs, names, dyn_thr = gt_forward(path, opts, seq)
-        errs, speed, lab = [], [], []
+        fitted, fsec = (fitted_forward(seq, cfg, a.guide)[:2] if a.fit else (None, None))
+        errs, ferrs, speed, lab, has = [], [], [], [], []
         for i, gt in enumerate(gts):
-            pred = g.forward[i] / units.scale * (g.wf[i][:, None] > 0)
+            guessed = g.wf[i] > 0
+            pred = g.forward[i] / units.scale * guessed[:, None]
             errs.append(np.linalg.norm(pred - gt, axis=1))
+            if fitted is not None:
+                ferrs.append(np.linalg.norm(fitted[i] - gt, axis=1))
             speed.append(np.linalg.norm(gt, axis=1))
             lab.append(labs[i])
-        e, s, l = map(np.concatenate, (errs, speed, lab))
+            has.append(guessed)
+        e, s, l, h = map(np.concatenate, (errs, speed, lab, has))
         ok = np.isfinite(e)
         dyn, st = ok & (s >= dyn_thr), ok & (s < dyn_thr)
         zero_dyn = s[dyn].mean()
         unit, mul = ("m", 1.0) if opts == "av2_pair" else ("mm", 1000.0)
         per = " ".join(f"{n} {e[ok & (l == int(k)) & (s >= dyn_thr)].mean() * mul:.1f}"
                        for k, n in names.items() if (ok & (l == int(k)) & (s >= dyn_thr)).any())
-        print(f"{name:16} [{qs.SCENES[name][0] if name in qs.SCENES else 'path'}] guide EPE dyn {e[dyn].mean() * mul:.3f} "
-              f"st {e[st].mean() * mul:.3f} {unit} "
-              f"(zero flow dyn {zero_dyn * mul:.3f}) coverage {g.coverage():.2f} moving {g.moving_fraction():.2f} "
-              f"clusters {len(g.clusters)} {sec:.1f}s | {per} | eps {o.eps:.3f} corr {o.corr:.3f} snap {o.snap:.3f} "
-              f"min_cluster {o.min_cluster} (model units)",
-              flush=True)
+        mean = lambda v, m: v[m].mean() * mul if m.any() else float("nan")
+        line = (f"{name:16} [{split}] {a.guide} guide EPE dyn {e[dyn].mean() * mul:.3f} st {e[st].mean() * mul:.3f} "
+                f"{unit} (zero flow dyn {zero_dyn * mul:.3f}); guessed points: dyn {mean(e, dyn & h):.3f} "
+                f"(coverage {(dyn & h).sum() / max(dyn.sum(), 1):.2f}) st {mean(e, st & h):.3f} "
+                f"(coverage {(st & h).sum() / max(st.sum(), 1):.2f}); all: coverage {guide_coverage(g):.2f} "
+                f"moving {g.moving_fraction():.2f} {sec:.1f}s | {per} | {label}")
+        if fitted is not None:
+            f = np.concatenate(ferrs)
+            line += (f"\n{'':16} fitted with it: EPE dyn {mean(f, dyn):.3f} st {mean(f, st):.3f} {unit}; "
+                     f"at the guessed points dyn {mean(f, dyn & h):.3f} (guess {mean(e, dyn & h):.3f}) "
+                     f"st {mean(f, st & h):.3f} (guess {mean(e, st & h):.3f}); {fsec:.0f}s")
+        print(line, flush=True)
 
 
 if __name__ == "__main__":

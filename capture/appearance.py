@@ -26,7 +26,9 @@ each fitted frame pair (t, t+1):
    coordinates: X is p with its depth denoised), dropped when |G| exceeds ``max_motion`` metres. Without camera poses that is exactly the flow a fit
    sees; with poses the fit converts it (``X'`` through frame t+1's pose, ``p`` through frame t's).
 
-Each guess has a confidence in [0, 1]: (1 - (r / r_max)^2) (1 - (m / photo)^2) times
+A guess whose image motion is under ``snap_px`` and whose depth change is within the sensor's
+noise (``snap_depth + snap_depth_quad z^2``) is exactly zero: a static surface's guess would
+otherwise carry the depth noise of both ends. Each guess has a confidence in [0, 1]: (1 - (r / r_max)^2) (1 - (m / photo)^2) times
 (1 - (e / e_max)^2) for the depth agreement e at either end (and 0 where a check fails). The guesses ride in
 ``Sequence.point_data`` (``guide_fw``, ``guide_fw_w``: towards the next frame, zero for the last;
 ``guide_bw``, ``guide_bw_w``: towards the previous frame, zero for the first), computed by
@@ -61,6 +63,9 @@ class AppearanceOptions:
     depth_tol_rel: float = 0.02
     max_motion: float = 1.0  # guesses longer than this (metres) are dropped
     photo: float = 25.0  # gray levels: mean absolute difference (5 x 5) of the image and the other one warped back
+    snap_px: float = 0.5  # a guess is exactly zero when its image motion is under this (pixels) ...
+    snap_depth: float = 0.01  # ... and its depth change under snap_depth + snap_depth_quad x z^2 (metres)
+    snap_depth_quad: float = 0.005
 
     def __post_init__(self):
         if self.preset not in _PRESETS:
@@ -69,7 +74,7 @@ class AppearanceOptions:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
                 raise ValueError(f"appearance option {name} must be a finite number > 0, got {v!r}")
-        for name in ("fb_rel", "depth_tol_rel"):
+        for name in ("fb_rel", "depth_tol_rel", "snap_px", "snap_depth", "snap_depth_quad"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
                 raise ValueError(f"appearance option {name} must be a finite number >= 0, got {v!r}")
@@ -105,18 +110,20 @@ def reversed_flow(flow: np.ndarray, depth: np.ndarray) -> np.ndarray:
     levels on the real pair); started from this estimate it keeps it."""
     import cv2
     H, W = flow.shape[:2]
-    r, c = np.nonzero(np.ones((H, W), bool))
-    f = flow[r, c]
-    tr, tc = np.rint(r + f[:, 1]).astype(np.int64), np.rint(c + f[:, 0]).astype(np.int64)
-    ok = (tr >= 0) & (tr < H) & (tc >= 0) & (tc < W)
-    r, c, f, tr, tc = r[ok], c[ok], f[ok], tr[ok], tc[ok]
-    z = np.asarray(depth, np.float64)[r, c]
-    z = np.where(z > 0, z, np.inf)  # no depth: behind everything
-    order = np.argsort(-z, kind="stable")  # far first: the nearer writes last
-    out = np.zeros((H, W, 2), np.float32)
-    have = np.zeros((H, W), np.float32)
-    out[tr[order], tc[order]] = -f[order]
-    have[tr[order], tc[order]] = 1.0
+    f = np.asarray(flow, np.float32).reshape(-1, 2)
+    rr, cc = np.divmod(np.arange(H * W, dtype=np.int32), np.int32(W))
+    tr = np.rint(rr + f[:, 1]).astype(np.int32)
+    tc = np.rint(cc + f[:, 0]).astype(np.int32)
+    ok = np.flatnonzero((tr >= 0) & (tr < H) & (tc >= 0) & (tc < W))
+    z = np.asarray(depth, np.float64).reshape(-1)[ok]
+    zk = np.where(z > 0, np.rint(np.minimum(z, 1e5) * 1e4), 2 ** 31 - 1).astype(np.int32)  # 0.1 mm; none: behind all
+    order = ok[np.argsort(-zk)]  # far first: the nearer writes last (ties: one fixed order)
+    flat = tr[order] * W + tc[order]
+    out = np.zeros((H * W, 2), np.float32)
+    have = np.zeros(H * W, np.float32)
+    out[flat] = -f[order]
+    have[flat] = 1.0
+    out, have = out.reshape(H, W, 2), have.reshape(H, W)
     for k in (5, 15, 45, 135):
         if have.all():
             break
@@ -239,6 +246,10 @@ def lift(flow: np.ndarray, back: np.ndarray, depth_src: np.ndarray, depth_dst: n
     zs = np.where(np.isfinite(med_src), med_src, 0.0)
     X0 = (Kinv @ np.stack([c.astype(np.float64), r.astype(np.float64), np.ones(n)])).T * zs[:, None]
     g = X - X0
+    # static: no image motion and a depth change within the sensor's noise is no motion at all
+    # (a static surface's guess otherwise carries the depth noise of both ends: 1.8 cm at 3 m)
+    still = (np.linalg.norm(f, axis=1) < opts.snap_px) & (np.abs(zz - zs) < opts.snap_depth + opts.snap_depth_quad * zs ** 2)
+    g[still] = 0.0
     bound_ok = depth_ok & (np.linalg.norm(g, axis=1) <= opts.max_motion) & np.isfinite(g).all(1)
     cf = np.where(bound_ok, c_fb * c_dst * c_src, 0.0)
     guess[bound_ok] = g[bound_ok].astype(np.float32)

@@ -324,7 +324,8 @@ def build_sequence(rec, **options):
     """``Recording`` -> ``capture.Sequence`` with points, colours, pixels, times, intrinsics, poses.
 
     Options are those of ``Preprocessing``, and ``appearance`` (None: on for RGB-D with a colour
-    image in every frame; False: off; True: required): the appearance guide's guesses
+    image in every frame; False: off; True or a ``capture.appearance.AppearanceOptions``:
+    required): the appearance guide's guesses
     (capture/appearance.py) in ``Sequence.point_data`` and its summary in meta["appearance"].
     Sequence.meta gets {"fps", "depth_scale", "kind", "preprocessing", "frame_indices" (the
     recording frames kept), "start_time"}.
@@ -383,8 +384,8 @@ def build_sequence(rec, **options):
         kept.append(i)
         # ---- the appearance guide: colour optical flow lifted through the depth (capture/appearance.py)
         if app is None and appearance is not False and rec.is_rgbd and len(kept) == 1 and c is not None:
-            from .appearance import Builder
-            app = Builder(rec.intrinsics.K)
+            from .appearance import AppearanceOptions, Builder
+            app = Builder(rec.intrinsics.K, appearance if isinstance(appearance, AppearanceOptions) else None)
         if app is not None:
             if c is None:  # a frame without colour: no appearance guesses for this recording
                 app = None

@@ -51,9 +51,11 @@ PRESETS = {
         # RANSAC inliers within 1 cm (4 mm, which keeps a cloth lying flat on the table, left
         # table speckle that raised the static EPE to 5 mm)
         preprocess={"remove_plane": True, "plane_distance": 0.01},
-        # RGB-D with colour: the colour flow's guesses first, the rigid clusters where it has none
-        # (docs/objective.md §13); without colour guesses: the rigid guide alone (guide_for)
-        guide="appearance+rigid"),
+        # RGB-D with colour: the rigid clusters' guesses, the colour flow's where they have none (on
+        # rendered scenes the rigid guide is the better one, 1.5 vs 3.8 mm on tabletop-s0; on a real
+        # garment it covers a fifth of the shirt and the colour flow twice that: docs/objective.md
+        # §13); without colour guesses: the rigid guide alone (guide_for)
+        guide="rigid+appearance"),
     "lidar": Preset("lidar", scale=1.0, max_points=None, grid_cells=(2.0, 1.0, 0.5), metrics={
         "strict": 0.05, "relaxed": 0.10, "dynamic_speed": 0.5, "bucket_width": 0.04, "num_buckets": 50},
         fit_field="grid", motion={"factor": 2.0, "max_radius": 4.0, "min_wide": 1.0, "coarse_cell": False}),
@@ -66,7 +68,7 @@ CHOICES = (*PRESETS, "auto")
 # when an RGB-D recording with colour is read); rigid: DBSCAN clusters registered by ICP
 # (taichi_flow/rigid_guide.py).
 GUIDE_KINDS = ("appearance", "rigid")
-GUIDE_CHOICES = ("auto", "off", "rigid", "appearance", "appearance+rigid")
+GUIDE_CHOICES = ("auto", "off", "rigid", "appearance", "appearance+rigid", "rigid+appearance")
 
 
 def guide_parts(value: str) -> list:

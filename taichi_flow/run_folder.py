@@ -35,7 +35,6 @@ FILES = ("config.json", "sequence.npz", "field.npz", "checkpoint.npz", "history.
 COMPLETE = ("early_stopping", "epochs", "converged")  # stop reasons of a fit that is done: no checkpoint kept
 CHECKPOINT_MEMBERS = ("params", "best_params", "adam_m", "adam_v", "adam_t", "state", "history", "fit_config",
                       "field_config")
-BOOKKEEPING = ".taichi-flow"  # names starting so (the writer's lock, batch's marker) are no run data
 TIME_FEATURE = "idx / (num_frames - 1) - 0.5"  # with units.frame_positions: p(idx) / p[-1] - 0.5 (units.py)
 
 
@@ -77,7 +76,7 @@ class RunFolder:
         p = self.path
         if os.path.exists(p) and not os.path.isdir(p):
             raise RunFolderError(f"{p}: exists and is not a folder")
-        if os.path.isdir(p) and not resume and [n for n in os.listdir(p) if not n.startswith(BOOKKEEPING)]:
+        if os.path.isdir(p) and os.listdir(p) and not resume:
             raise RunFolderError(f"{p}: the run folder exists and is not empty; choose another --out or pass --resume")
         os.makedirs(p, exist_ok=True)
 
@@ -154,19 +153,11 @@ class RunFolder:
         path = self.file("config.json")
         try:
             with open(path) as f:
-                doc = json.load(f)
+                return json.load(f)
         except FileNotFoundError:
             raise RunFolderError(f"{path}: missing (is this a run folder written by `taichi-flow fit`?)") from None
         except Exception as e:  # noqa: BLE001
             raise RunFolderError(f"{path}: unreadable ({e})") from None
-        if not isinstance(doc, dict):
-            raise RunFolderError(f"{path}: not a run configuration (a JSON object), got {type(doc).__name__}")
-        for k in ("fit", "field", "units", "recording"):  # objects that the commands read keys of
-            if doc.get(k) is not None and not isinstance(doc[k], dict):
-                raise RunFolderError(f"{path}: {k!r} is {doc[k]!r}, expected a JSON object")
-        if doc.get("fp", 32) not in (32, 64):
-            raise RunFolderError(f"{path}: 'fp' is {doc['fp']!r}, expected 32 or 64")
-        return doc
 
     def read_history(self) -> dict | None:
         path = self.file("history.json")

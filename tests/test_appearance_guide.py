@@ -227,12 +227,12 @@ def test_guide_values_and_resolution(recording):
     from taichi_flow.engine.fit_loop import FitConfig, resolve
     for v in presets.GUIDE_CHOICES:
         assert FitConfig(guide=v).guide == v
-    for bad in ("icp", "rigid+appearance", "appearance+", "", None):
+    for bad in ("icp", "rigid+icp", "appearance+", "", None):
         with pytest.raises(ValueError, match="guide"):
             FitConfig(guide=bad)
     seq = capture.open(recording).to_sequence()
-    assert resolve(FitConfig(preset="auto"), seq).guide == "appearance+rigid"
-    assert resolve(FitConfig(preset="auto"), seq).auto["guide"] == "appearance+rigid"
+    assert resolve(FitConfig(preset="auto"), seq).guide == "rigid+appearance"
+    assert resolve(FitConfig(preset="auto"), seq).auto["guide"] == "rigid+appearance"
     assert resolve(FitConfig(preset="tabletop", field="grid"), seq).guide == "off"  # a named preset: off
     depth_only = capture.open(recording).to_sequence(appearance=False)
     assert resolve(FitConfig(preset="auto"), depth_only).guide == "rigid"

@@ -85,8 +85,9 @@ class FitConfig:
     # every stage. "rigid": rigid cluster registrations (taichi_flow/rigid_guide.py); "appearance":
     # the colour optical flow lifted through the depth (capture/appearance.py: Sequence.point_data
     # of an RGB-D recording with colour), weighted by its confidence; "appearance+rigid": the
-    # appearance guess where it is confident, the rigid one elsewhere; "auto": the preset's under
-    # preset auto (presets.guide_for: appearance+rigid on RGB-D with colour, rigid otherwise), off
+    # appearance guess where it is confident, the rigid one elsewhere ("rigid+appearance": the
+    # rigid guess where there is one, the appearance one elsewhere); "auto": the preset's under
+    # preset auto (presets.guide_for: rigid+appearance on RGB-D with colour, rigid otherwise), off
     # under a named preset
     guide: str = "auto"
     # its weight (ObjectiveConfig.guide_weight) in the stages before the last, and in the last one
