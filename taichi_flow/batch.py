@@ -613,3 +613,26 @@ def _sigterm_as_interrupt():
     def handler(signum, frame):
         raise KeyboardInterrupt
     return signal.signal(signal.SIGTERM, handler)
+
+
+# ---- the table printed at the end of a batch ----------------------------------------------------
+SCORE_KEYS = (("flow.epe_dynamic", "dynamic EPE"), ("flow.epe", "EPE"))  # metrics.json, metres
+
+
+def format_table(m) -> str:
+    """The batch's recordings as a table (name, state, seconds, steps, stop, score), read from
+    the manifest (a Manifest or batch.json's dict). Score: the dynamic EPE in mm when the
+    recording has ground truth with movers, else the EPE, else "-"."""
+    entries = m.entries if hasattr(m, "entries") else (m or {}).get("recordings", [])
+    rows = [("recording", "state", "seconds", "steps", "stop", "score")]
+    for e in entries:
+        met = e.get("metrics") or {}
+        score = next((f"{name} {met[k] * 1000:.2f} mm" for k, name in SCORE_KEYS
+                      if isinstance(met.get(k), (int, float)) and np.isfinite(met[k])), "-")
+        sec = e.get("seconds")
+        rows.append((str(e.get("name")), str(e.get("state")), "-" if sec is None else f"{float(sec):.1f}",
+                     "-" if e.get("steps") is None else str(e["steps"]), str(e.get("stop_reason") or "-"), score))
+    w = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    right = (False, False, True, True, False, False)
+    fmt = lambda r: "  ".join(c.rjust(w[i]) if right[i] else c.ljust(w[i]) for i, c in enumerate(r)).rstrip()
+    return "\n".join([fmt(rows[0]), "  ".join("-" * x for x in w)] + [fmt(r) for r in rows[1:]])

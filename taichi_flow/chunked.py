@@ -158,14 +158,21 @@ class ChunkedResult:
     exit_code: int = 0
 
 
-def fit_chunked(sequence, config, *, chunk: int, overlap: int, out: str, callback=None) -> ChunkedResult:
+def fit_chunked(sequence, config, *, chunk: int, overlap: int, out: str, callback=None,
+                phases=None) -> ChunkedResult:
     """Fit ``sequence`` in overlapping chunks into the run folder ``out`` (module docstring).
 
     Every chunk is an ordinary fit with ``config`` (its budgets, --max-steps and --max-seconds,
     apply per chunk) into ``out/chunk_%03d/``; ``out`` gets config.json, sequence.npz (the whole
     Sequence, capped as the fit caps it), chunks.json and history.json (the chunks' histories
-    end to end). ``taichi_flow.run.load_run(out)`` opens the result as one field."""
+    end to end). ``taichi_flow.run.load_run(out)`` opens the result as one field.
+
+    ``phases`` (``progress.Phases``, default: a new one printing when ``config.progress``): each
+    chunk's phases are announced as "chunk i of n: ..." and summed into it (history.json's
+    ``phases``); a bar over all chunks runs above each chunk's bar."""
     from .engine.fit_loop import FitError, cap_points, fit, resolve
+    from .progress import OverallBar, Phases
+    ph = phases if phases is not None else Phases(config.progress)
     from .run_folder import RunFolderError
     check_chunking(chunk, overlap)
     try:  # --preset/--field auto chosen once for the whole recording: every chunk the same units and cells
@@ -192,11 +199,17 @@ def fit_chunked(sequence, config, *, chunk: int, overlap: int, out: str, callbac
     results, hist, total_s = [], {"step_cost": [], "epoch_cost": [], "epoch_seconds": [], "epoch_steps": [],
                                   "lr": [], "windows_per_epoch": 0}, 0.0
     arch = "?"
+    ph.say(f"{len(plan)} chunks of up to {chunk} frames (overlap {overlap}) over {T} frames")
+    ph.overall = OverallBar(config.progress, len(plan))
     for c, (s, e) in enumerate(plan):
         sub = seq[s:e]
+        cph = ph.child(f"chunk {c + 1} of {len(plan)}: ")
+        cph.say(f"frames {s}-{e - 1}" + (", warm-started from the previous chunk" if c else ""))
         init = None if c == 0 else _warm_start(os.path.join(out, CHUNK_DIR.format(c - 1)), plan[c - 1][0], s,
                                                 config.field)
-        r = fit(sub, config, out=os.path.join(out, CHUNK_DIR.format(c)), callback=callback, init_params=init)
+        r = fit(sub, config, out=os.path.join(out, CHUNK_DIR.format(c)), callback=callback, init_params=init,
+                phases=cph)
+        ph.overall.chunk_done(r.steps)
         RunFolder(os.path.join(out, CHUNK_DIR.format(c))).remove_checkpoint()  # a chunk is never resumed
         arch = r.arch
         results.append({"start": s, "stop": e, "steps": r.steps, "seconds": r.seconds, "stop_reason": r.stop_reason,
@@ -210,10 +223,13 @@ def fit_chunked(sequence, config, *, chunk: int, overlap: int, out: str, callbac
         gc.collect()  # the chunk's field and objective (Taichi ndarrays) go before the next is built
         if results[-1]["stop_reason"] in ("nan", "diverged"):
             break
+    ph.overall.close()
+    ph.overall = None
     steps = sum(r["steps"] for r in results)
     reasons = [r["stop_reason"] for r in results]
     bad = next((x for x in reasons if x in ("nan", "diverged")), None)
-    hist.update(seconds_per_step=total_s / max(steps, 1), stop_reason=bad or reasons[-1], chunks=results)
+    hist.update(seconds_per_step=total_s / max(steps, 1), stop_reason=bad or reasons[-1], chunks=results,
+                seconds=total_s, phases=ph.as_dict())
     if bad:
         hist["error"] = f"chunk {len(results) - 1} (frames {plan[len(results) - 1]}) stopped: {bad}"
     doc["results"] = results

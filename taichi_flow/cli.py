@@ -101,6 +101,10 @@ def cmd_fit(a, callback=None):
     from taichi_flow import pipeline
     cfg = _fit_config(a)
     _check_fit_inputs(a)
+    from taichi_flow.progress import Phases
+    ph = Phases(not a.quiet)  # a line per phase as it starts; the seconds go to history.json's "phases"
+    ph.say(f"reading and preprocessing {a.input}")
+    t_read = time.perf_counter()
     remove_plane, plane_distance = a.remove_plane, None
     if a.preset == "auto" and not remove_plane and not (os.path.isfile(a.input) and a.input.endswith(".npz")):
         import capture
@@ -113,6 +117,8 @@ def cmd_fit(a, callback=None):
                                    remove_plane=remove_plane, plane_distance=plane_distance, depth_range=a.depth_range,
                                    workspace=_workspace(a), remove_outliers=a.remove_outliers,
                                    open_options=_bag_options(a), fit_cap=_early_cap(cfg), **_camera_options(a))
+    ph.add("open_preprocess", time.perf_counter() - t_read)
+    ph.say(f"read {len(seq)} frames, {int(np.mean(seq.num_points))} points per frame on average", phase=False)
     drange = _depth_range_note(seq)
     if drange:
         print(f"taichi-flow: {drange}", file=sys.stderr)
@@ -125,21 +131,26 @@ def cmd_fit(a, callback=None):
               "the field's time input spans each gap (docs/objective.md §1), and pairs across a gap are not scored", file=sys.stderr)
     from taichi_flow.engine.fit_loop import describe, fit, resolve
     if not cfg.resolved:  # --preset/--field auto: measured on the whole input, printed, kept in config.json
-        try:
-            cfg = resolve(cfg, seq)
-        except ValueError as e:
-            raise UserError(f"{a.input}: {e}") from None
+        with ph.phase("motion_estimate", "motion estimate: how far the points move between frames"):
+            try:
+                cfg = resolve(cfg, seq)
+            except ValueError as e:
+                raise UserError(f"{a.input}: {e}") from None
         print(f"taichi-flow: {describe(cfg)}", file=sys.stderr)
     if getattr(a, "chunk", None) is not None and len(seq) > a.chunk:
         from taichi_flow import chunked
-        res = chunked.fit_chunked(seq, cfg, chunk=a.chunk, overlap=a.overlap, out=a.out, callback=callback)
-        print(f"fit: {len(res.plan)} chunks of {a.chunk} frames (overlap {a.overlap}) over {len(seq)} frames")
+        res = chunked.fit_chunked(seq, cfg, chunk=a.chunk, overlap=a.overlap, out=a.out, callback=callback,
+                                  phases=ph)
+        chunks = f" in {len(res.plan)} chunks of {a.chunk} frames (overlap {a.overlap}) over {len(seq)} frames"
     else:  # a recording no longer than one chunk is one ordinary fit
-        res = fit(seq, cfg, out=a.out, resume=a.resume, callback=callback)
-    print(f"fit: {res.steps} steps in {res.seconds:.1f} s ({res.history['seconds_per_step']:.3f} s/step) on "
-          f"{res.arch}; stopped by {res.stop_reason}; "
-          + (f"kept the last weights (epoch {res.best_epoch}, cost {res.best_cost:.5f})" if cfg.stop == "plateau"
-             else f"best epoch {res.best_epoch} (cost {res.best_cost:.5f})"))
+        res = fit(seq, cfg, out=a.out, resume=a.resume, callback=callback, phases=ph)
+        chunks = ""
+    kept = ("kept the last weights" + (f" (last epoch's cost {res.best_cost:.5f})" if res.best_epoch >= 0 else
+                                      " (shorter than one epoch: no epoch cost)") if cfg.stop == "plateau"
+            else f"best epoch {res.best_epoch} (cost {res.best_cost:.5f})" if res.best_epoch >= 0
+            else "kept the last weights (shorter than one epoch)")
+    print(f"fit: {res.steps} steps{chunks} in {res.seconds:.1f} s ({res.history['seconds_per_step']:.3f} s/step) on "
+          f"{res.arch}; stopped by {res.stop_reason}; {kept}")
     if res.stop_reason in ("nan", "diverged"):
         print(f"taichi-flow: error: {res.history.get('error')}; no flow, tracks or metrics written "
               f"(lower --lr or check the options; {a.out}/field.npz holds the last good weights)", file=sys.stderr)
@@ -150,7 +161,8 @@ def cmd_fit(a, callback=None):
     run = load_run(a.out)
     from taichi_flow.metrics import format_table
     gt_path = a.gt or (rec.path if rec is not None and getattr(rec, "has_gt", False) else None)
-    written, metrics = pipeline.write_results(run, rec, full_res=a.full_res, rrd=not a.no_rrd, gt_path=gt_path)
+    written, metrics = pipeline.write_results(run, rec, full_res=a.full_res, rrd=not a.no_rrd, gt_path=gt_path,
+                                              phases=ph)
     if metrics and not a.quiet:
         print(format_table(metrics))
     fields = ("chunks.json",) if os.path.exists(os.path.join(a.out, "chunks.json")) else ("field.npz",)
@@ -579,6 +591,7 @@ def cmd_batch(a):
                     retry_failed=a.retry_failed, ray_address=a.ray_address, num_cpus=a.num_cpus,
                     ray_max_retries=a.ray_max_retries, progress=not a.quiet)
     c = m.counts()
+    print(B.format_table(m))  # name, state, seconds, steps, stop, score: from batch.json
     print(f"batch: {len(m.entries)} recordings in {m.path}: {c['done']} done, {c['failed']} failed"
           + (f", {c['pending'] + c['running']} not run" if c['pending'] + c['running'] else ""))
     failed = [e for e in m.entries if e["state"] == "failed"]

@@ -185,28 +185,43 @@ def write_rrd(run, recording=None, path: str | None = None, metrics: dict | None
 
 
 def write_results(run, recording=None, *, full_res: bool = False, rrd: bool = True, gt_path: str | None = None,
-                  say=print):
+                  say=print, phases=None):
     """Everything after the fit: flow.npz, tracks.npz, metrics.json (when ``gt_path`` is given),
     cost.png and recording.rrd; ``say`` gets the run's summary (``summary.format_summary``).
-    Returns (paths written, metrics or None)."""
-    written = [write_flow_file(run, recording, full_res=full_res)]
-    pts, qf, lab = default_track_queries(run, recording)
-    written.append(write_tracks_file(run, pts, qf, label=lab, recording=recording))
+    ``phases``: the command's ``progress.Phases``: each output is announced as it starts, its
+    seconds are added to history.json's ``phases`` (written again) and the summary ends with
+    where the command's time went; the summary then leaves out its own "fit:" line (the fit
+    printed its timing line already). Returns (paths written, metrics or None)."""
+    from . import summary
+    from .progress import Phases
+    ph = phases if phases is not None else Phases(enabled=False)
+    with ph.phase("flow", "writing flow.npz"):
+        written = [write_flow_file(run, recording, full_res=full_res)]
+    with ph.phase("tracks", "writing tracks.npz"):
+        pts, qf, lab = default_track_queries(run, recording)
+        written.append(write_tracks_file(run, pts, qf, label=lab, recording=recording))
     metrics = None
     if gt_path:
-        metrics = write_metrics_file(run, gt_path)
+        with ph.phase("metrics", "scoring against the ground truth: metrics.json"):
+            metrics = write_metrics_file(run, gt_path)
         written.append(run.file("metrics.json"))
-    from . import summary
-    with naming(run.file("cost.png")):
+    with ph.phase("cost_png"), naming(run.file("cost.png")):
         cost = summary.write_cost_png(run.file("cost.png"), run.history)
     if cost:
         written.append(cost)
+    if rrd:
+        with ph.phase("rrd", "writing recording.rrd (the viewer's recording)"):
+            written.append(write_rrd(run, recording, metrics=metrics))
+    ph.quiet()
+    if phases is not None and isinstance(run.history, dict):
+        run.history["phases"] = {**(run.history.get("phases") or {}), **phases.as_dict()}
+        from .run_folder import RunFolder
+        RunFolder(run.path).write_history(run.history)
     if say is not None:
         with np.load(written[0]) as flow, np.load(written[1]) as tracks:  # lazy: a member is read when used
             say(summary.format_summary(summary.run_summary(run.history, flow, tracks, num_frames=run.num_frames,
-                                                           fps=run.sequence.fps, metrics=metrics)))
-    if rrd:
-        written.append(write_rrd(run, recording, metrics=metrics))
+                                                           fps=run.sequence.fps, metrics=metrics),
+                                       fit_line=phases is None))
     return written, metrics
 
 

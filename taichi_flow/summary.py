@@ -40,6 +40,8 @@ def run_summary(history=None, flow=None, tracks=None, *, num_frames: int, fps: f
         out["seconds"] = float(h["seconds"])
     elif isinstance(h.get("epoch_seconds"), list):
         out["seconds"] = float(np.sum(h["epoch_seconds"]))
+    if isinstance(h.get("phases"), dict) and h["phases"]:
+        out["phases"] = h["phases"]
     if isinstance(h.get("epoch_cost"), list) and h["epoch_cost"]:
         out["best_cost"] = float(np.nanmin(np.asarray(h["epoch_cost"], np.float64)))
     if flow is not None:
@@ -64,8 +66,10 @@ def run_summary(history=None, flow=None, tracks=None, *, num_frames: int, fps: f
     return out
 
 
-def format_summary(s: dict) -> str:
-    """The summary as a few lines for the terminal (and the viewer's description panel)."""
+def format_summary(s: dict, fit_line: bool = True) -> str:
+    """The summary as a few lines for the terminal (and the viewer's description panel).
+    fit_line: begin with "fit: stopped by ..., N steps, S s" (the CLI leaves it out: its fit
+    printed one timing line already); with the run's phases, end with where the time went."""
     lines = []
     fit = []
     if "stop_reason" in s:
@@ -74,7 +78,7 @@ def format_summary(s: dict) -> str:
         fit.append(f"{s['steps']} steps")
     if "seconds" in s:
         fit.append(f"{s['seconds']:.1f} s")
-    if fit:
+    if fit and fit_line:
         lines.append("fit: " + ", ".join(fit))
     if "moving_fraction" in s:
         fps = s.get("fps")
@@ -96,12 +100,24 @@ def format_summary(s: dict) -> str:
         scores.append(f"tracks within 2 cm in the last frame {100 * s['track_within_2cm_last']:.0f} %")
     if scores:
         lines.append("scores: " + ", ".join(scores))
+    if s.get("phases"):
+        from .progress import format_phases
+        lines.append(format_phases(s["phases"]))
     return "\n".join(lines)
 
 
 # ---- the cost curve -------------------------------------------------------------------------
 CURVE_STEP = (110, 110, 110)  # RGB: per-step cost
 CURVE_EPOCH = (255, 170, 40)  # RGB: per-epoch cost
+CHUNK_MARK = (80, 170, 255)  # RGB: the dashed line where a chunk's fit begins
+
+
+def chunk_starts(history) -> list:
+    """The steps (on the cost curve's axis) where chunks 2, 3, ... of a chunked fit begin: the
+    chunks' step counts (history.json's ``chunks``) added up; [] for an ordinary fit."""
+    ch = (history or {}).get("chunks") or []
+    steps = np.cumsum([int(c.get("steps") or 0) for c in ch if isinstance(c, dict)])
+    return [int(b) for b in steps[:-1]]
 
 
 def cost_image(history, width: int = 640, height: int = 360) -> np.ndarray | None:
@@ -152,6 +168,11 @@ def cost_image(history, width: int = 640, height: int = 360) -> np.ndarray | Non
         cv2.line(img, (x, T + ph), (x, T + ph + 4), grey, 1)
         cv2.putText(img, f"{int(round(q * n))}", (x - 10, T + ph + 18), font, 0.4, (200, 200, 200), 1, cv2.LINE_AA)
     cv2.putText(img, "optimiser step", (L + pw // 2 - 50, height - 6), font, 0.45, (200, 200, 200), 1, cv2.LINE_AA)
+    for c, b in enumerate(chunk_starts(h)):  # a chunked fit: where each chunk's own fit begins
+        x = int(round(L + (b / n) * pw))
+        for y0 in range(T, T + ph, 8):  # dashed
+            cv2.line(img, (x, y0), (x, min(y0 + 4, T + ph)), CHUNK_MARK, 1)
+        cv2.putText(img, f"chunk {c + 2}", (x + 3, T + 12), font, 0.35, CHUNK_MARK, 1, cv2.LINE_AA)
     title = "training cost" + (" (log scale)" if log else "") + ": per step (grey), per epoch (orange)"
     cv2.putText(img, title, (L, 20), font, 0.45, (230, 230, 230), 1, cv2.LINE_AA)
     ok = np.isfinite(step)

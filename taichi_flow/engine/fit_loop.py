@@ -400,41 +400,85 @@ def _init_runtime(cfg: FitConfig) -> dict:
 
 
 class _Progress:
-    def __init__(self, enabled, total):
-        self.bar = None
-        if enabled:
+    """The fit's bar, shown from the first step after the compiling one: its total is the step
+    budget, or under the plateau stop the expected steps (progress.PlateauEstimate), estimated
+    again every ESTIMATE_EVERY steps. ``estimates`` keeps each estimate for history.json:
+    [step, seconds so far, expected total steps, expected total seconds]."""
+
+    ESTIMATE_EVERY = 10
+
+    def __init__(self, enabled, total, estimate=None, desc=None, overall=None, position=None):
+        self.enabled, self.total, self.estimate, self.desc = enabled, int(total), estimate, desc
+        self.overall, self.position = overall, position
+        self.bar, self.estimates, self.expected = None, [], int(total)
+
+    def start(self, step):
+        if self.enabled and self.bar is None:
             from tqdm import tqdm
-            self.bar = tqdm(total=total, unit="step", dynamic_ncols=True, leave=True)
+            self.bar = tqdm(total=self.expected, initial=step, unit="step", dynamic_ncols=True, desc=self.desc,
+                            leave=self.position is None, position=self.position)
+
+    def reestimate(self, step_cost, stage, stage_start, seconds, first_seconds, steps_here):
+        """A new expected total; ``seconds``: the loop's seconds so far, ``first_seconds``: of
+        them the first (compiling) step's, ``steps_here``: the steps this process made."""
+        if self.estimate is None:
+            return self.expected
+        step = len(step_cost)
+        self.expected = self.estimate.update(step_cost, stage, stage_start)
+        rate = (seconds - first_seconds) / max(steps_here - 1, 1)
+        self.estimates.append([step, round(seconds, 3), self.expected,
+                               round(seconds + (self.expected - step) * rate, 3)])
+        if self.bar is not None and self.bar.total != self.expected:
+            self.bar.total = self.expected
+            self.bar.refresh()
+        if self.overall is not None:
+            self.overall.expect(self.expected)
+        return self.expected
 
     def update(self, n, **post):
+        if self.overall is not None:
+            self.overall.update(n)
         if self.bar is not None:
             self.bar.update(n)
             self.bar.set_postfix(post, refresh=False)
 
     def close(self):
         if self.bar is not None:
+            if self.estimate is not None:
+                self.bar.total = self.bar.n  # a plateau stop ends the bar full
             self.bar.close()
 
 
 def fit(sequence: Sequence, config: FitConfig | None = None, *, out=None, resume: bool = False,
-        callback=None, init_params=None) -> FitResult:
+        callback=None, init_params=None, phases=None) -> FitResult:
     """Fit a field to ``sequence``. With ``out`` (a path or a ``RunFolder``), write the run
     folder there (config.json, sequence.npz, field.npz, history.json, checkpoint.npz; the
     checkpoint is removed when the fit ends complete, by early stopping or its epochs).
     ``callback(step, field, info)`` is called after every optimiser step (for evaluation curves);
     a true return value stops the fit. ``init_params(field) -> (P,) array or None``: a warm
-    start, called once on the new field before the first step (``taichi_flow.chunked``)."""
+    start, called once on the new field before the first step (``taichi_flow.chunked``).
+    ``phases``: a ``taichi_flow.progress.Phases`` that prints each phase as it starts and keeps
+    its seconds (history.json's ``phases``); default: a new one, printing when ``progress``."""
     from .fields import make_field
+    from .. import progress as _prog
 
     cfg = config or FitConfig()
+    ph = phases if phases is not None else _prog.Phases(cfg.progress)
     if len(sequence) < 2:
         raise FitError(f"a fit needs at least 2 frames, the sequence has {len(sequence)}")
     if cfg.use_poses and sequence.poses is None:
         raise FitError("use_poses was asked for but the sequence has no poses")
+    t_phase, measured = time.perf_counter(), not cfg.resolved
+    if measured:
+        ph.say("motion estimate: how far the points move between frames")
     try:
         cfg = resolve(cfg, sequence)
     except ValueError as e:
         raise FitError(f"{sequence.source or 'the sequence'}: {e}") from None
+    if measured:
+        ph.add("motion_estimate", time.perf_counter() - t_phase)
+    ph.say(f"starting Taichi and building the {cfg.field} field")
+    t_phase = time.perf_counter()
     seq = cap_points(sequence, cfg.points_cap, cfg.seed, lattice=cfg.cap_sampling == "lattice")
     if min(seq.num_points) == 0:
         raise FitError(f"frame {int(np.argmin(seq.num_points))} has no points")
@@ -463,18 +507,24 @@ def fit(sequence: Sequence, config: FitConfig | None = None, *, out=None, resume
     frames_ti = [kernels.from_numpy(p) for p in frames_np]
     radii = cfg.radii or [math.sqrt(cfg.objective.tau) / units.scale]
     guide, guide_info = None, None
+    ph.add("prepare", time.perf_counter() - t_phase)
     if cfg.guide not in ("off", "auto"):
+        ph.say(f"{cfg.guide} guide: first guesses of the motion between frames")
         guide, guide_info = make_guide(frames_np, cfg.preset, units.scale, kinds=presets.guide_parts(cfg.guide),
                                        seq=seq, units=units, use_poses=cfg.use_poses)
+        ph.add("guide", guide_info["seconds"])
         if len(radii) == 1:  # a guided stage at the final radius first
             radii = radii * 2
         resuming = resume and folder is not None and folder.exists("checkpoint.npz")
         if warm is None and not resuming:  # the field regressed onto the guesses first
             from .warm_start import regress_on_guide
+            ph.say("warm start: the field regressed onto the guide's motion")
             t0 = time.perf_counter()
             guide_info["warm_start"] = regress_on_guide(field, frames_np, guide, lr=cfg.lr,
                                                         frame_positions=units.frame_positions)
             guide_info["warm_start"]["seconds"] = time.perf_counter() - t0
+            ph.add("warm_start", guide_info["warm_start"]["seconds"])
+    t_phase = time.perf_counter()
     last = len(radii) - 1
 
     def stage_cfg(k):
@@ -508,8 +558,11 @@ def fit(sequence: Sequence, config: FitConfig | None = None, *, out=None, resume
             raise FitError("resume needs a run folder (out=)")
         if folder.exists("checkpoint.npz"):
             best_params = _load_checkpoint(folder, cfg, fitter, st, history, digest)
+            ph.say(f"resuming from step {st['step']} (epoch {st['epoch']}, stage {st['stage'] + 1} of {len(radii)}, "
+                   f"{st['elapsed']:.1f} s fitted before) from {folder.file('checkpoint.npz')}")
         else:  # killed before its first checkpoint: the same fit again from step 0
             _check_restart(folder, cfg, field, digest)
+            ph.say("resuming from step 0: no checkpoint yet, the same fit again")
         if st.get("stage", 0) > 0:
             fitter.objective = stage_objective(st["stage"])
     if folder is not None:
@@ -519,8 +572,19 @@ def fit(sequence: Sequence, config: FitConfig | None = None, *, out=None, resume
 
     max_steps = cfg.max_steps if cfg.max_steps is not None else cfg.epochs * nw
     total_steps = min(max_steps, cfg.epochs * nw)
-    bar = _Progress(cfg.progress, total_steps)
-    bar.update(st["step"])
+    estimate = (_prog.PlateauEstimate(P, cfg.plateau_tol, len(radii), COARSE_TOL, COARSE_STEPS, total_steps,
+                                      windows=nw) if cfg.stop == "plateau" else None)
+    bar = _Progress(cfg.progress, total_steps, estimate, desc=ph.prefix.rstrip(": ") or None, overall=ph.overall,
+                    position=None if ph.overall is None else 1)
+    expected = bar.reestimate(history["step_cost"], st["stage"], st["stage_start"], 0.0, 0.0, 0)
+    bar.estimates.clear()  # no step timed yet
+    ph.add("prepare", time.perf_counter() - t_phase)
+    ph.say(f"fitting: {len(radii)} stage(s), " + (
+        f"plateau test every {P} steps (expected stop ~{expected} steps, budget {total_steps})" if estimate
+        else f"stop by {cfg.stop} (budget {total_steps} steps)"))
+    ph.say(_prog.compile_note(_prog.kernels_cached(rt["arch"], rt["fp"], cfg.field)))
+    step0, first_s, TIMED = st["step"], None, 5
+    t_loop = time.perf_counter()
     t_start = time.perf_counter() - st["elapsed"]
     t_epoch, steps_epoch0 = time.perf_counter(), st["step"]
     t_ckpt = time.perf_counter()
@@ -549,6 +613,14 @@ def fit(sequence: Sequence, config: FitConfig | None = None, *, out=None, resume
         cost = res.cost
         st["step"] += 1
         st["pos"] += 1
+        here = st["step"] - step0
+        if first_s is None:  # the first step of this process compiled the step's kernels
+            first_s = time.perf_counter() - t_loop
+            ph.add("first_step", first_s)
+            _prog.mark_kernels_cached(rt["arch"], rt["fp"], cfg.field)
+            bar.start(st["step"] - 1)
+            if bar.bar is not None:
+                ph.quiet()  # the bar shows the steps from here
         st["epoch_sum"] += cost
         history["step_cost"].append(float(cost))
         if callback is not None and callback(st["step"], field, {"cost": cost, "epoch": st["epoch"], "window": a,
@@ -596,9 +668,25 @@ def fit(sequence: Sequence, config: FitConfig | None = None, *, out=None, resume
                 checkpoint()
                 t_ckpt = now
         elapsed = time.perf_counter() - t_start
-        bar.update(1, cost=f"{cost:.4f}", epoch=st["epoch"], **{"steps/s": f"{st['step'] / max(elapsed, 1e-9):.2f}"})
+        if here % bar.ESTIMATE_EVERY == 0 or here == TIMED + 1 or st["step"] == st["stage_start"]:
+            loop_s = time.perf_counter() - t_loop
+            expected = bar.reestimate(history["step_cost"], st["stage"], st["stage_start"], loop_s, first_s, here)
+            if here == TIMED + 1:
+                rate = (loop_s - first_s) / TIMED
+                ph.say(f"{rate:.3f} s/step ({TIMED} steps timed after the first): "
+                       f"{'about ' if estimate else ''}{expected} steps "
+                       + ("expected (the plateau stop, estimated again as the fit goes)" if estimate else "(the budget)")
+                       + f", about {_prog.fmt_seconds((expected - st['step']) * rate)} to go on this machine")
+        bar.update(1, cost=f"{cost:.4f}", stage=f"{st['stage'] + 1}/{len(radii)}")
     bar.close()
+    ph.quiet()
     seconds = time.perf_counter() - t_start
+    loop_s = time.perf_counter() - t_loop
+    ph.add("steps", loop_s - (first_s or 0.0), steps=max(st["step"] - step0 - 1, 0))
+    history["phases"] = ph.as_dict()
+    history["seconds"] = seconds
+    if estimate is not None:
+        history["estimates"] = bar.estimates
     history["seconds_per_step"] = seconds / max(st["step"], 1)
     history["stop_reason"] = stop_reason
     if stop_reason in ("nan", "diverged"):
