@@ -34,7 +34,7 @@ import numpy as np
 from capture.sequence import Sequence
 
 from .. import presets
-from ..run_folder import COMPLETE, RunFolder, RunFolderError
+from ..run_folder import BOOKKEEPING, COMPLETE, RunFolder, RunFolderError
 from ..units import Units, positions_of
 from . import kernels, runtime
 from .fitter import Fitter
@@ -850,7 +850,7 @@ def _check_restart(folder, cfg, field, digest):
     fit (its configuration and sequence), or when the folder holds no fit yet."""
     cpath = folder.file("config.json")
     if not os.path.exists(cpath):
-        left = [n for n in os.listdir(folder.path) if not n.startswith(".tmp-")]
+        left = [n for n in os.listdir(folder.path) if not n.startswith((".tmp-", BOOKKEEPING))]  # the writer's lock
         if left:
             raise FitError(f"{folder.path}: --resume: no checkpoint.npz and no config.json; not a run folder")
         return
