@@ -6,11 +6,21 @@ worker process of its own (its own Taichi runtime). The driver process alone wri
 manifest, atomically, after every change of state, so a killed batch leaves a manifest that
 says what was done.
 
+Safety: the batch touches nothing outside ``DIR``: a NAME is one folder name (no ``/``, no
+``..``), run folders are always ``DIR/NAME`` (a copied batch folder acts on the copy), and a
+run folder is emptied (to fit afresh) only when the batch made it (its marker ``MARKER``),
+it holds no checkpoint, and nothing but the files a fit writes. The driver holds a lock on
+``DIR`` (``taichi_flow.locks``: a second batch on ``DIR`` is refused) and each worker one on its
+run folder (so does every ``fit``: a ``fit --resume`` on a running batch's folder is refused).
+Local workers die with their driver (``PR_SET_PDEATHSIG``, else a thread that watches the
+parent), and a rerun waits for a ``running`` entry's old worker to let go of its run folder
+before touching it (and refuses, naming it, when it does not).
+
 Manifest (``DIR/batch.json``, JSON):
     ``version`` 1, ``fit_options`` {option: value} (the ``fit`` options every recording gets;
     a rerun with other options is refused), ``updated`` (Unix seconds), ``recordings``: a list
-    of entries, in input order, each ``{"name", "input" (absolute path), "run" (absolute run
-    folder), "state": "pending"|"running"|"done"|"failed", "error" (one line or null),
+    of entries, in input order, each ``{"name", "input" (absolute path), "run" (the run folder,
+    relative to DIR: always NAME), "state": "pending"|"running"|"done"|"failed", "error" (one line or null),
     "seconds" (the last attempt's wall-clock seconds in the worker, or null), "attempts",
     "steps", "stop_reason", "resumed_from_step" (the checkpoint step the last attempt resumed
     from, or null), "metrics" (flattened scalar metrics when the recording has ground truth,
@@ -18,8 +28,9 @@ Manifest (``DIR/batch.json``, JSON):
 
 Rerunning a batch: ``done`` entries are skipped; ``running`` (the batch was killed) and
 ``pending`` ones are fitted, resuming from ``RUN/checkpoint.npz`` when it exists (a run folder
-without a checkpoint holds no progress and is started afresh); ``failed`` ones are rerun (and
-resumed) only with ``retry_failed``. Inputs not yet in the manifest are appended.
+without a checkpoint holds no progress and is started afresh, when the batch made it and it
+holds only a fit's files; else that recording fails, naming what to move); ``failed`` ones are
+rerun (and resumed) only with ``retry_failed``. Inputs not yet in the manifest are appended.
 
 Engines: ``local`` (worker processes started with the spawn method, each given its own CPU
 cores and Taichi thread count through ``TAICHI_FLOW_THREADS``) and ``ray`` (one Ray Core task
@@ -32,6 +43,7 @@ from __future__ import annotations
 import glob
 import json
 import os
+import re
 import shutil
 import socket
 import sys
@@ -42,9 +54,15 @@ import numpy as np
 
 from capture.files import atomic_write_text
 
+from . import locks
+from .run_folder import BOOKKEEPING, FILES
+
 MANIFEST = "batch.json"
 STATES = ("pending", "running", "done", "failed")
 VERSION = 1
+MARKER = ".taichi-flow-batch"  # in the run folders a batch made: {"made_by": "taichi-flow batch", "name"}
+RESERVED = (MANIFEST, "logs")
+RELEASE_WAIT = 10.0  # seconds a rerun waits for an old worker to let go of its run folder
 
 
 class BatchError(ValueError):
@@ -109,6 +127,15 @@ def recording_name(path: str) -> str:
     return name
 
 
+def check_name(name, where: str) -> str:
+    """``name`` when it is one folder name inside a batch folder, else BatchError naming ``where``."""
+    if not isinstance(name, str) or name in ("", ".", "..") or any(c in name for c in "/\\\0") \
+            or name.startswith(".") or name in RESERVED:
+        raise BatchError(f"{where}: recording name {name!r} is not one folder name inside the batch folder "
+                         "(no '/', no '..', not empty, not starting with '.', not batch.json or logs)")
+    return name
+
+
 def unique_name(name: str, taken) -> str:
     """``name``, or ``name-2``, ``name-3``... the first not in ``taken``."""
     if name not in taken:
@@ -121,8 +148,8 @@ def unique_name(name: str, taken) -> str:
 
 # ---- the manifest -------------------------------------------------------------------------
 
-def new_entry(name: str, input_path: str, run_dir: str) -> dict:
-    return {"name": name, "input": input_path, "run": run_dir, "state": "pending", "error": None,
+def new_entry(name: str, input_path: str) -> dict:
+    return {"name": name, "input": input_path, "run": name, "state": "pending", "error": None,
             "seconds": None, "attempts": 0, "steps": None, "stop_reason": None, "resumed_from_step": None,
             "metrics": None, "host": None, "worker_pid": None}
 
@@ -138,6 +165,10 @@ class Manifest:
     @property
     def entries(self) -> list:
         return self.doc["recordings"]
+
+    def run_dir(self, e: dict) -> str:
+        """The entry's run folder: always DIR/NAME (the manifest's ``run`` is NAME, relative)."""
+        return os.path.join(self.dir, e["name"])
 
     def entry(self, name: str) -> dict:
         for e in self.entries:
@@ -172,6 +203,20 @@ class Manifest:
                 raise BatchError(f"{path}: not a readable batch manifest ({e})") from None
             if not ok:
                 raise BatchError(f"{path}: not a taichi-flow batch manifest (version {VERSION})")
+            names = set()
+            for e in doc["recordings"]:
+                name = check_name(e.get("name"), path)
+                if name in names:
+                    raise BatchError(f"{path}: the recording name {name!r} is listed twice")
+                names.add(name)
+                run = e.get("run", name)
+                # older manifests stored the absolute run folder: its last component is the name
+                if run != name and not (isinstance(run, str) and os.path.isabs(run) and os.path.basename(run) == name):
+                    raise BatchError(f"{path}: recording {name!r} has \"run\": {run!r}; a batch's run folder is "
+                                     f"always NAME inside the batch folder (\"run\": {name!r})")
+                e["run"] = name
+                if not isinstance(e.get("input"), str):
+                    raise BatchError(f"{path}: recording {name!r} has no \"input\" path")
             old = doc.get("fit_options", {})
             diff = sorted(k for k in set(old) | set(opts) if old.get(k) != opts.get(k))
             if diff:
@@ -179,7 +224,7 @@ class Manifest:
                 raise BatchError(f"{path}: the batch was started with {k}={old.get(k)!r}, this command has "
                                  f"{opts.get(k)!r}; use the same fit options or another --out")
         else:
-            if os.path.isdir(out_dir) and os.listdir(out_dir):
+            if os.path.isdir(out_dir) and [n for n in os.listdir(out_dir) if not n.startswith(BOOKKEEPING)]:
                 raise BatchError(f"{out_dir}: the folder exists, is not empty and has no {MANIFEST}; "
                                  "choose another --out")
             doc = {"version": VERSION, "fit_options": opts, "created": time.time(), "recordings": []}
@@ -192,7 +237,7 @@ class Manifest:
                 continue
             name = unique_name(recording_name(p), taken)
             taken.add(name)
-            m.entries.append(new_entry(name, p, os.path.join(out_dir, name)))
+            m.entries.append(new_entry(name, p))
         return m
 
     def plan(self, inputs: list, retry_failed: bool = False) -> list:
@@ -253,9 +298,75 @@ def fit_options_namespace(fit_options: dict, input_path: str, run_dir: str, resu
     return argparse.Namespace(**fit_options, input=input_path, out=run_dir, resume=resume, gt=None, quiet=quiet)
 
 
+def _is_marked(run_dir: str) -> bool:
+    """True when ``run_dir`` holds the marker of the batch that made it."""
+    p = os.path.join(run_dir, MARKER)
+    if os.path.islink(p) or not os.path.isfile(p):
+        return False
+    try:
+        with open(p) as f:
+            doc = json.load(f)
+    except (OSError, ValueError):
+        return False
+    return isinstance(doc, dict) and doc.get("made_by") == "taichi-flow batch"
+
+
+def _fit_files(folder: str, depth: int = 1):
+    """The entries of ``folder`` that are not a fit's (a run folder's files, a killed write's
+    temp file, and in a chunked fit its chunk_NNN/ folders holding only run-folder files)."""
+    foreign = []
+    for n in sorted(os.listdir(folder)):
+        p = os.path.join(folder, n)
+        if n.startswith(BOOKKEEPING) or n.startswith(".tmp-"):
+            continue
+        if n in FILES and not os.path.islink(p) and os.path.isfile(p):
+            continue
+        if depth and re.fullmatch(r"chunk_\d{3,}", n) and not os.path.islink(p) and os.path.isdir(p) \
+                and not _fit_files(p, 0):
+            continue
+        foreign.append(n)
+    return foreign
+
+
+def claim_run_folder(run_dir: str, name: str) -> str:
+    """Lock ``run_dir`` for this worker (made, with the batch's marker, when missing or empty) and,
+    when it holds no checkpoint, empty it of an earlier attempt's files. Only a folder the batch
+    made (its marker) that holds nothing but a fit's files is emptied; otherwise BatchError says
+    what to move. Returns the lock (``locks.release`` it)."""
+    if os.path.islink(run_dir):
+        raise BatchError(f"{run_dir}: is a symbolic link; a batch writes only inside its own folder")
+    if os.path.exists(run_dir) and not os.path.isdir(run_dir):
+        raise BatchError(f"{run_dir}: exists and is not a folder")
+    lock = locks.acquire(run_dir, f"taichi-flow batch worker for {name}")
+    try:
+        held = [n for n in os.listdir(run_dir) if not n.startswith(BOOKKEEPING)]
+        if not held and not _is_marked(run_dir):
+            atomic_write_text(os.path.join(run_dir, MARKER), json.dumps({"made_by": "taichi-flow batch", "name": name}))
+        if held and checkpoint_step(run_dir) is None:  # an earlier attempt that left no progress
+            if not _is_marked(run_dir):
+                raise BatchError(f"{run_dir}: holds no checkpoint to resume and was not made by this batch "
+                                 f"(no {MARKER} marker); nothing deleted: move it away, then rerun")
+            foreign = _fit_files(run_dir)
+            if foreign:
+                raise BatchError(f"{run_dir}: holds no checkpoint to resume, and files a fit does not write "
+                                 f"({', '.join(foreign[:3])}{', ...' if len(foreign) > 3 else ''}); nothing deleted: "
+                                 "move them away, then rerun")
+            for n in held:
+                p = os.path.join(run_dir, n)
+                if os.path.isdir(p) and not os.path.islink(p):
+                    shutil.rmtree(p)
+                else:
+                    os.unlink(p)
+    except BaseException:
+        locks.release(lock)
+        raise
+    return lock
+
+
 def fit_one(task: dict, progress=None) -> dict:
     """Fit one recording (in a worker process): ``taichi-flow fit`` on ``task["input"]`` into
     ``task["run"]`` with ``task["fit_options"]``, resuming from its checkpoint when there is one.
+    The worker holds the run folder's lock throughout (``claim_run_folder``).
 
     task: name, input, run, fit_options, threads (Taichi CPU threads, or None), pin (bool),
     log (a file that takes this process's stdout/stderr during the fit, or None), worker_file
@@ -271,15 +382,21 @@ def fit_one(task: dict, progress=None) -> dict:
     t0 = time.perf_counter()
     res = {"state": "failed", "error": None, "seconds": None, "steps": None, "stop_reason": None,
            "resumed_from_step": None, "metrics": None, "host": socket.gethostname(), "worker_pid": os.getpid()}
-    if task.get("worker_file"):
-        atomic_write_text(task["worker_file"], json.dumps({"pid": os.getpid(), "host": res["host"]}))
     saved = _redirect_output(task.get("log"))
+    lock = None
     try:
         run_dir = task["run"]
+        try:
+            lock = claim_run_folder(run_dir, task["name"])
+        except (BatchError, locks.LockedError, OSError) as e:
+            res["error"] = f"{run_dir}: {e.strerror or e}" if isinstance(e, OSError) else _one_line(e)
+            print(f"taichi-flow: error: {res['error']}", file=sys.stderr)
+            return res
         step = checkpoint_step(run_dir)
-        if step is None and os.path.isdir(run_dir) and os.listdir(run_dir):
-            shutil.rmtree(run_dir)  # a run folder without a checkpoint holds no progress
         res["resumed_from_step"] = step
+        if task.get("worker_file"):
+            atomic_write_text(task["worker_file"], json.dumps({"pid": os.getpid(), "host": res["host"],
+                                                               "resumed_from_step": step}))
         from . import cli
         a = fit_options_namespace(task["fit_options"], task["input"], run_dir, step is not None, task.get("quiet", True))
         def report(s, field, info):  # the fit loop's callback: progress only, never stops the fit
@@ -303,6 +420,8 @@ def fit_one(task: dict, progress=None) -> dict:
                 except (OSError, ValueError):
                     pass
     finally:
+        if lock is not None:
+            locks.release(lock)
         res["seconds"] = time.perf_counter() - t0
         _restore_output(saved)
     return res
@@ -340,7 +459,7 @@ def _restore_output(saved):
 
 def make_task(m: Manifest, e: dict, *, threads=None, pin=True) -> dict:
     logs = os.path.join(m.dir, "logs")
-    return {"name": e["name"], "input": e["input"], "run": e["run"], "fit_options": m.doc["fit_options"],
+    return {"name": e["name"], "input": e["input"], "run": m.run_dir(e), "fit_options": m.doc["fit_options"],
             "threads": threads, "pin": pin, "quiet": True, "log": os.path.join(logs, e["name"] + ".log"),
             "worker_file": os.path.join(logs, e["name"] + ".worker.json")}
 
@@ -359,8 +478,33 @@ def _finish(m: Manifest, e: dict, res: dict):
 
 # ---- the local engine ----------------------------------------------------------------------
 
+def die_with_parent(parent_pid: int) -> None:
+    """Make this process die (SIGKILL) when ``parent_pid``, its parent, dies: Linux's
+    ``prctl(PR_SET_PDEATHSIG)``, elsewhere a thread that polls the parent."""
+    import signal
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+            libc = ctypes.CDLL(None, use_errno=True)
+            if libc.prctl(1, int(signal.SIGKILL), 0, 0, 0) == 0:  # 1 = PR_SET_PDEATHSIG
+                if os.getppid() != parent_pid:  # it died before the prctl
+                    os._exit(1)
+                return
+        except (OSError, AttributeError):
+            pass
+    import threading
+
+    def watch():
+        while os.getppid() == parent_pid:
+            time.sleep(0.5)
+        os.kill(os.getpid(), signal.SIGKILL)
+    threading.Thread(target=watch, name="taichi-flow-parent-watch", daemon=True).start()
+
+
 def _local_child(task, cpus, queue):
-    """Entry point of a local worker process (spawned): pin to its cores, fit, write the result."""
+    """Entry point of a local worker process (spawned): die with the driver, pin to its cores,
+    fit, write the result."""
+    die_with_parent(task["driver_pid"])
     if cpus and hasattr(os, "sched_setaffinity"):
         try:
             os.sched_setaffinity(0, cpus)
@@ -413,9 +557,11 @@ def run_local(m: Manifest, todo: list, *, workers: int = 1, threads: int | None 
                     continue
                 e = pending.pop(0)
                 task = make_task(m, e, threads=per)
+                task["driver_pid"] = os.getpid()
                 task["result_file"] = os.path.join(m.dir, "logs", e["name"] + ".result.json")
-                if os.path.exists(task["result_file"]):
-                    os.unlink(task["result_file"])
+                for f in (task["result_file"], task["worker_file"]):  # an earlier attempt's
+                    if os.path.exists(f):
+                        os.unlink(f)
                 mine = set(cpus[(slot * per) % len(cpus):][:per]) if len(cpus) >= workers * per else None
                 p = ctx.Process(target=_local_child, args=(task, mine, q), name=f"taichi-flow-{e['name']}", daemon=False)
                 p.start()
@@ -441,10 +587,15 @@ def run_local(m: Manifest, todo: list, *, workers: int = 1, threads: int | None 
                         res = None
                 if res is None:
                     code = p.exitcode
+                    try:  # the step the dead worker resumed from, as it wrote when it started
+                        with open(task["worker_file"]) as f:
+                            resumed = json.load(f).get("resumed_from_step")
+                    except (OSError, ValueError, AttributeError):
+                        resumed = None
                     why = f"killed by {_signal_name(-code)}" if code is not None and code < 0 else f"exited with code {code}"
                     res = {"state": "failed", "error": f"the worker process {p.pid} {why}; --retry-failed resumes "
                            "it from its checkpoint", "seconds": None, "steps": None, "stop_reason": None,
-                           "resumed_from_step": e.get("resumed_from_step"), "metrics": None, "host": e.get("host"),
+                           "resumed_from_step": resumed, "metrics": None, "host": e.get("host"),
                            "worker_pid": p.pid}
                 _finish(m, e, res)
                 if bars:
@@ -478,21 +629,89 @@ def _ray_fit(task):
     return fit_one(task)
 
 
-def run_ray(m: Manifest, todo: list, *, address: str = "auto", num_cpus: float = 1, arch: str = "auto",
+RAY_CONNECT_SECONDS = 15.0  # a cluster that does not answer in this time is an error, not a hang
+_RAY_PROBE = """import sys
+import ray
+try:
+    ray.init(address=sys.argv[1] or None, log_to_driver=False)
+except BaseException as e:
+    lines = str(e).strip().splitlines()
+    print("RAY-PROBE-ERROR " + type(e).__name__ + ": " + (lines[0] if lines else ""), file=sys.stderr)
+    sys.exit(3)
+ray.shutdown()
+"""
+
+
+def _ray_host_port(address: str):
+    """(host, port) of HOST:PORT or ray://HOST:PORT, else BatchError."""
+    hp = address[len("ray://"):] if address.startswith("ray://") else address
+    host, sep, port = hp.rpartition(":")
+    host = host.strip("[]")
+    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise BatchError(f"--ray-address {address}: expected HOST:PORT, ray://HOST:PORT, auto or local")
+    return host, int(port)
+
+
+def check_ray_address(address, timeout: float = RAY_CONNECT_SECONDS) -> None:
+    """Before ``ray.init`` in this process: that a cluster answers at ``address`` (None with
+    ``RAY_ADDRESS`` set, "auto", HOST:PORT, ray://HOST:PORT) within ``timeout`` seconds, tried in a
+    child process (a silent address would hang ``ray.init``). BatchError (one line) otherwise.
+    None without ``RAY_ADDRESS`` and "local" start a cluster here: nothing to check."""
+    import subprocess
+    if address == "local" or (address is None and not os.environ.get("RAY_ADDRESS")):
+        return
+    what = f"--ray-address {address}" if address is not None else f"RAY_ADDRESS {os.environ['RAY_ADDRESS']}"
+    t0 = time.monotonic()
+    if address not in (None, "auto"):
+        host, port = _ray_host_port(address)
+        try:
+            socket.create_connection((host, port), timeout=min(5.0, timeout)).close()
+        except OSError as e:
+            raise BatchError(f"{what}: nothing answers at {host}:{port} ({e.strerror or e}); start the cluster "
+                             "(ray start --head) or leave --ray-address out to use or start one on this machine") from None
+    left = max(1.0, timeout - (time.monotonic() - t0))
+    try:
+        r = subprocess.run([sys.executable, "-c", _RAY_PROBE, "" if address is None else address],
+                           capture_output=True, text=True, timeout=left)
+    except subprocess.TimeoutExpired:
+        raise BatchError(f"{what}: no Ray cluster answered within {timeout:.0f} s; check the address "
+                         "(ray status on the head node), or leave --ray-address out to use or start one on this "
+                         "machine") from None
+    if r.returncode != 0:
+        why = [ln.split(" ", 1)[1] for ln in r.stderr.splitlines() if ln.startswith("RAY-PROBE-ERROR ")]
+        why = why[-1] if why else (r.stderr.strip().splitlines() or [f"exit code {r.returncode}"])[-1]
+        raise BatchError(f"{what}: cannot connect to a Ray cluster ({why})")
+
+
+def connect_ray(address):
+    """``ray.init`` for ``address`` (see run_ray) unless Ray is initialised in this process;
+    BatchError (one line) when no cluster answers."""
+    ray = import_ray()
+    if ray.is_initialized():
+        return ray
+    check_ray_address(address)
+    try:
+        ray.init(address=None if address == "local" else address, log_to_driver=False)
+    except Exception as e:  # noqa: BLE001 - ConnectionError, an authentication or a client error
+        raise BatchError(f"--ray-address {address}: cannot connect to a Ray cluster "
+                         f"({type(e).__name__}: {_one_line(e)})") from None
+    return ray
+
+
+def run_ray(m: Manifest, todo: list, *, address: str | None = None, num_cpus: float = 1, arch: str = "auto",
             max_retries: int = 2, threads: int | None = None, bars=None) -> None:
     """One Ray Core task per entry (``num_cpus`` each, ``num_gpus=1`` when ``arch`` is cuda).
     A task whose worker dies is retried up to ``max_retries`` times and resumes from the run's
-    checkpoint. ``address``: "auto" (a running cluster), "local" (start one on this machine),
-    HOST:PORT or ray://HOST:PORT; ignored when Ray is already initialised in this process.
-    ``running`` means submitted to the cluster (Ray decides when a task starts)."""
+    checkpoint. ``address``, Ray's convention: None as ``ray.init()`` (``RAY_ADDRESS``, else a
+    cluster running on this machine, else start a local one), "auto" (a running cluster, else an
+    error), "local" (start one on this machine), HOST:PORT or ray://HOST:PORT; a cluster that does
+    not answer within ``RAY_CONNECT_SECONDS`` is an error. Ignored when Ray is already
+    initialised in this process. ``running`` means submitted to the cluster (Ray decides when a
+    task starts)."""
     ray = import_ray()
     if not num_cpus > 0:
         raise BatchError(f"--num-cpus must be positive, got {num_cpus}")
-    if not ray.is_initialized():
-        try:
-            ray.init(address=None if address == "local" else address, log_to_driver=False)
-        except ConnectionError as e:
-            raise BatchError(f"--ray-address {address}: no Ray cluster there ({_one_line(e)})") from None
+    connect_ray(address)
     num_gpus = 1 if arch == "cuda" else 0
     remote = ray.remote(num_cpus=num_cpus, num_gpus=num_gpus, max_retries=max_retries, retry_exceptions=False)(_ray_fit)
     threads = threads or max(1, int(num_cpus))
@@ -514,7 +733,7 @@ def run_ray(m: Manifest, todo: list, *, address: str = "auto", num_cpus: float =
                 except Exception as ex:  # noqa: BLE001 - a crashed worker after its retries, a lost node
                     res = {"state": "failed", "error": f"Ray task failed: {type(ex).__name__}: {_one_line(ex)}",
                            "seconds": None, "steps": None, "stop_reason": None,
-                           "resumed_from_step": checkpoint_step(e["run"]), "metrics": None, "host": None,
+                           "resumed_from_step": None, "metrics": None, "host": None,
                            "worker_pid": None}
                 _finish(m, e, res)
                 if bars:
@@ -570,18 +789,57 @@ class Bars:
 # ---- the whole batch -----------------------------------------------------------------------
 
 def run_batch(inputs, out: str, fit_options: dict, *, engine: str = "local", workers: int = 1,
-              threads: int | None = None, retry_failed: bool = False, ray_address: str = "auto",
+              threads: int | None = None, retry_failed: bool = False, ray_address: str | None = None,
               num_cpus: float = 1, ray_max_retries: int = 2, progress: bool = False) -> Manifest:
     """Fit every recording of ``inputs`` into ``out`` (see the module docstring). Returns the
-    manifest; entries in state "failed" are the recordings that failed."""
+    manifest; entries in state "failed" are the recordings that failed. Holds ``out``'s batch
+    lock throughout: a second batch on ``out`` is refused (BatchError naming the holder's pid)."""
     if engine not in ("local", "ray"):
         raise BatchError(f"unknown engine {engine!r}; choose local or ray")
     paths = expand_inputs(inputs)
     if engine == "ray":
         import_ray()  # before anything is written
+    out = os.path.abspath(out)
+    if os.path.lexists(out) and not os.path.isdir(out):
+        raise BatchError(f"{out}: exists and is not a folder")
+    try:
+        lock = locks.acquire(out, "taichi-flow batch", locks.BATCH_LOCK)
+    except locks.LockedError:
+        raise BatchError(f"{out}: another batch is running on this folder "
+                         f"({locks.describe_holder(locks.holder(out, locks.BATCH_LOCK))}); "
+                         "wait for it to end or stop it") from None
+    try:
+        return _run_batch_locked(paths, out, fit_options, engine=engine, workers=workers, threads=threads,
+                                 retry_failed=retry_failed, ray_address=ray_address, num_cpus=num_cpus,
+                                 ray_max_retries=ray_max_retries, progress=progress)
+    finally:
+        locks.release(lock)
+
+
+def _wait_for_old_workers(m: Manifest, todo: list) -> None:
+    """Before any folder is touched: a run folder still locked (a worker of a killed batch that
+    has not died yet, a ``fit --resume`` on it) gets ``RELEASE_WAIT`` seconds, then BatchError."""
+    for e in todo:
+        d = m.run_dir(e)
+        if not os.path.isdir(d) or os.path.islink(d):
+            continue
+        try:
+            locks.release(locks.acquire(d, "taichi-flow batch (checking)", wait=RELEASE_WAIT, make=False))
+        except locks.LockedError:
+            h = locks.describe_holder(locks.holder(d))
+            raise BatchError(f"{d}: recording {e['name']} ({e['state']}) is still being written by {h}, "
+                             f"{RELEASE_WAIT:.0f} s after this batch started; nothing was started: wait for it "
+                             "to end or stop it, then rerun") from None
+
+
+def _run_batch_locked(paths, out, fit_options, *, engine, workers, threads, retry_failed, ray_address,
+                      num_cpus, ray_max_retries, progress) -> Manifest:
+    if engine == "ray":
+        connect_ray(ray_address)  # before the manifest is written
     m = Manifest.open(out, paths, fit_options)
     os.makedirs(m.dir, exist_ok=True)
     todo = m.plan(paths, retry_failed=retry_failed)
+    _wait_for_old_workers(m, todo)
     for e in todo:
         if e["state"] == "failed":
             e["state"] = "pending"

@@ -97,10 +97,19 @@ def _fit_config(a):
 def cmd_fit(a, callback=None):
     """Returns the FitResult (``batch`` workers read steps and stop reason from it); ``callback``
     is the fit loop's per-step callback."""
-    from taichi_flow.run import load_run
-    from taichi_flow import pipeline
     cfg = _fit_config(a)
     _check_fit_inputs(a)
+    from taichi_flow import locks  # one writer per run folder: a second fit or batch worker on it is refused
+    lock = locks.acquire(a.out, "taichi-flow fit" + (" --resume" if getattr(a, "resume", False) else ""))
+    try:
+        return _fit_locked(a, cfg, callback)
+    finally:
+        locks.release(lock)
+
+
+def _fit_locked(a, cfg, callback):
+    from taichi_flow.run import load_run
+    from taichi_flow import pipeline
     from taichi_flow.progress import Phases
     ph = Phases(not a.quiet)  # a line per phase as it starts; the seconds go to history.json's "phases"
     ph.say(f"reading and preprocessing {a.input}")
@@ -782,8 +791,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="Taichi CPU threads per worker (local: also the cores each worker is pinned to; default: "
                    "cores / workers, or --num-cpus with Ray). Taichi compiles its kernels once per thread count")
     s.add_argument("--retry-failed", action="store_true", help="also rerun (and resume) recordings that failed")
-    s.add_argument("--ray-address", default="auto",
-                   help="ray engine: auto (the running cluster), local (start one here), HOST:PORT or ray://HOST:PORT")
+    s.add_argument("--ray-address", default=None,
+                   help="ray engine: the cluster (default, as ray.init(): RAY_ADDRESS, else a cluster running on this "
+                   "machine, else start a local one); auto (a running cluster, else an error), local (start one "
+                   "here), HOST:PORT or ray://HOST:PORT; one that does not answer within 15 s is an error")
     s.add_argument("--num-cpus", type=float, default=1, help="ray engine: CPUs per task (default 1)")
     s.add_argument("--ray-max-retries", type=int, default=2,
                    help="ray engine: reruns of a task whose worker died; each resumes from its checkpoint (default 2)")

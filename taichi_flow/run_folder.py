@@ -35,6 +35,7 @@ FILES = ("config.json", "sequence.npz", "field.npz", "checkpoint.npz", "history.
 COMPLETE = ("early_stopping", "epochs", "converged")  # stop reasons of a fit that is done: no checkpoint kept
 CHECKPOINT_MEMBERS = ("params", "best_params", "adam_m", "adam_v", "adam_t", "state", "history", "fit_config",
                       "field_config")
+BOOKKEEPING = ".taichi-flow"  # names starting so (the writer's lock, batch's marker) are no run data
 TIME_FEATURE = "idx / (num_frames - 1) - 0.5"  # with units.frame_positions: p(idx) / p[-1] - 0.5 (units.py)
 
 
@@ -76,7 +77,7 @@ class RunFolder:
         p = self.path
         if os.path.exists(p) and not os.path.isdir(p):
             raise RunFolderError(f"{p}: exists and is not a folder")
-        if os.path.isdir(p) and os.listdir(p) and not resume:
+        if os.path.isdir(p) and not resume and [n for n in os.listdir(p) if not n.startswith(BOOKKEEPING)]:
             raise RunFolderError(f"{p}: the run folder exists and is not empty; choose another --out or pass --resume")
         os.makedirs(p, exist_ok=True)
 

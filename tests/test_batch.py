@@ -50,7 +50,8 @@ def test_names_collisions_and_manifest(tmp_path):
     out = tmp_path / "out"
     m = B.Manifest.open(str(out), ins, {"max_steps": 10})
     assert [e["name"] for e in m.entries] == ["rec", "rec-2", "rec-3"]
-    assert all(e["state"] == "pending" and e["run"] == str(out / e["name"]) for e in m.entries)
+    assert all(e["state"] == "pending" and e["run"] == e["name"] and m.run_dir(e) == str(out / e["name"])
+               for e in m.entries)  # relative in the manifest: a copied batch folder acts on the copy
     out.mkdir()
     m.save()
     doc = json.load(open(out / "batch.json"))
@@ -112,12 +113,13 @@ def recordings(tmp_path_factory):
     return paths, broken
 
 
-def _check_done(e, rec):
+def _check_done(e, rec, out):
     assert e["state"] == "done" and e["error"] is None and e["steps"] == 10 and e["seconds"] > 0
-    flow = np.load(os.path.join(e["run"], "flow.npz"))
+    run = os.path.join(out, e["run"])
+    flow = np.load(os.path.join(run, "flow.npz"))
     assert {f"points_{i:06d}" for i in range(4)} <= set(flow.files)
     # the manifest's metrics are the run's metrics.json
-    saved = B.flatten_metrics(json.load(open(os.path.join(e["run"], "metrics.json"))))
+    saved = B.flatten_metrics(json.load(open(os.path.join(run, "metrics.json"))))
     assert e["metrics"] == pytest.approx(saved) and len(saved) > 3
 
 
@@ -132,8 +134,8 @@ def test_local_batch_two_workers_one_broken(recordings, tmp_path, capsys):
     doc = json.load(open(out / "batch.json"))
     by = {e["name"]: e for e in doc["recordings"]}
     assert list(by) == ["rec0", "rec1", "broken"]
-    _check_done(by["rec0"], paths[0])
-    _check_done(by["rec1"], paths[1])
+    _check_done(by["rec0"], paths[0], out)
+    _check_done(by["rec1"], paths[1], out)
     assert by["broken"]["state"] == "failed" and "000001.png" in by["broken"]["error"]
     assert by["rec0"]["worker_pid"] != by["rec1"]["worker_pid"]  # separate worker processes
     log = open(out / "logs" / "rec0.log").read()
@@ -212,7 +214,7 @@ def test_ray_batch_one_broken(ray_cluster, recordings, tmp_path, capsys):
     assert "3 done, 1 failed" in capsys.readouterr().out
     by = {e["name"]: e for e in json.load(open(out / "batch.json"))["recordings"]}
     for k in range(3):
-        _check_done(by[f"rec{k}"], paths[k])
+        _check_done(by[f"rec{k}"], paths[k], out)
     assert by["broken"]["state"] == "failed" and "000001.png" in by["broken"]["error"]
     pids = {by[f"rec{k}"]["worker_pid"] for k in range(3)}
     assert os.getpid() not in pids  # fitted in Ray's worker processes

@@ -53,9 +53,11 @@ def test_all_zero_stamps_refused_naming_the_stamps(tmp_path, src, capsys):
     with pytest.raises(capture.LayoutError, match=r"zero\.bag: topic /camera/depth/image_raw: 3 of 4 depth "
                        r"message\(s\) dropped: every header\.stamp is 0 .*leaves 1 frame\(s\)"):
         capture.open(path)
-    assert main(["fit", str(path), "--out", str(tmp_path / "run"), "--arch", "cpu"]) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "every header.stamp is 0" in err[0] and "zero.bag" in err[0], err
+    assert main(["-q", "fit", str(path), "--out", str(tmp_path / "run"), "--arch", "cpu"]) == 2
+    out = capsys.readouterr().err
+    err = [ln for ln in out.splitlines() if ln.startswith("taichi-flow: error:")]
+    assert len(err) == 1 and "every header.stamp is 0" in err[0] and "zero.bag" in err[0], out
+    assert "Traceback" not in out
     assert not (tmp_path / "run").exists()
 
 
