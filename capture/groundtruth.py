@@ -69,15 +69,23 @@ class GroundTruth:
         return self.flow(frame)[r, c], self.label(frame)[r, c]
 
     def object_names(self) -> dict:
-        """{object id (int): name} from objects.json ({} when absent)."""
-        names = self.objects.get("names", {}) if isinstance(self.objects, dict) else {}
-        out = {}
-        for k, v in names.items():
-            try:
-                out[int(k)] = str(v)
-            except (TypeError, ValueError):
-                continue
-        return out
+        """{object id (int): name} from objects.json's ``names`` ({} when absent): an object
+        {"id": name} or a list whose index is the id."""
+        names = self.objects.get("names") if isinstance(self.objects, dict) else None
+        return names_by_id(names) if isinstance(names, (dict, list)) else {}
+
+
+def names_by_id(names) -> dict:
+    """objects.json's ``names`` -> {object id (int): name}: an object {"1": "box", ...} or a list
+    ["background", "box", ...] (index = id); keys that are not integers are left out."""
+    items = enumerate(names) if isinstance(names, list) else names.items()
+    out = {}
+    for k, v in items:
+        try:
+            out[int(k)] = str(v)
+        except (TypeError, ValueError):
+            continue
+    return out
 
 
 def has_gt(recording_dir: str) -> bool:
@@ -145,6 +153,9 @@ def load_gt(recording_dir: str) -> GroundTruth:
             raise GroundTruthError(f"{op}: not valid JSON ({e})") from None
         if not isinstance(objects, dict):
             raise GroundTruthError(f"{op}: expected a JSON object with names, fps, static, deformable")
+        if objects.get("names") is not None and not isinstance(objects["names"], (dict, list)):
+            raise GroundTruthError(f"{op}: names must be an object {{id: name}} or a list (index = id), "
+                                   f"got {type(objects['names']).__name__}")
         if objects.get("fps") is not None:
             try:
                 fps = float(objects["fps"])

@@ -18,6 +18,7 @@ from .intrinsics import Intrinsics
 
 DEFAULT_RGBD_FPS = 30.0  # a depth camera's usual rate
 DEFAULT_POINTS_FPS = 10.0  # a spinning LiDAR's usual rate
+MIN_FPS, MAX_FPS = 1e-3, 1e5  # frames per second a recording may say it has (one frame in 17 min .. 100 kHz)
 
 
 @dataclass
@@ -156,6 +157,8 @@ def check_fps(v, what) -> float:
         raise CaptureError(f"{what}: fps must be a number, got {v!r}") from None
     if not np.isfinite(f) or f <= 0:
         raise CaptureError(f"{what}: fps must be positive and finite, got {v!r}")
+    if not MIN_FPS <= f <= MAX_FPS:  # 1e308 fps: frame times under 1e-300 s, which no later step can use
+        raise CaptureError(f"{what}: fps {v!r} is outside {MIN_FPS:g}..{MAX_FPS:g} frames per second")
     return f
 
 

@@ -205,6 +205,10 @@ def _check_fit_inputs(a):
         raise UserError(f"--workspace must be finite metres with each MIN < MAX, got {' '.join(map(str, w))}")
     if a.gt is not None and not os.path.exists(a.gt):
         raise UserError(f"--gt {a.gt}: no such file or folder")
+    gt_dir = a.gt or a.input
+    if not getattr(a, "no_results", False) and os.path.isdir(os.path.join(gt_dir, "gt")):
+        from capture.groundtruth import load_gt
+        load_gt(gt_dir).object_names()  # the ground truth the fit is scored against: its whole layout, now
     if getattr(a, "chunk", None) is not None or getattr(a, "overlap", None) is not None:
         from taichi_flow.chunked import check_chunking
         if a.chunk is None:
@@ -241,15 +245,22 @@ def _check_writable(path: str, what: str = "") -> None:
         raise UserError(f"{label}: not writable ({e.strerror or e})") from None
 
 
-def _open_run_and_recording(path):
+def _open_run_and_recording(path, given=None, *, need=False, option="--recording"):
+    """(Run, Recording or None). The recording is the one the run was fitted to (``given``, the
+    command's --recording, or the absolute path kept in config.json), checked against its digest
+    (``Run.find_recording``): another or an edited one is refused; a missing one is an error
+    when the command ``need``s it (images, labels), else None."""
     from taichi_flow.run import load_run
     import capture
     run = load_run(path)
+    rp = run.find_recording(given, option=option, required=need)
     rec = None
-    if run.recording_path:
+    if rp:
         try:
-            rec = capture.open(run.recording_path, **(run.sequence.meta.get("open_options") or {}))
-        except Exception:  # noqa: BLE001 - the source may have moved; results without images still work
+            rec = capture.open(rp, **(run.sequence.meta.get("open_options") or {}))
+        except Exception:  # noqa: BLE001 - an older run folder's source that no longer reads
+            if need:
+                raise
             rec = None
     return run, rec
 
@@ -258,7 +269,11 @@ def cmd_flow(a):
     from taichi_flow import pipeline
     if os.path.isdir(a.run):  # (a missing run folder is load_run's error)
         _check_writable(a.run)
-    run, rec = _open_run_and_recording(a.run)
+    if a.full_res:  # the flow images need the depth images
+        run, rec = _open_run_and_recording(a.run, getattr(a, "recording", None), need=True)
+    else:
+        from taichi_flow.run import load_run
+        run, rec = load_run(a.run), None
     print("wrote " + pipeline.write_flow_file(run, rec, full_res=a.full_res))
 
 
@@ -273,7 +288,7 @@ def cmd_track(a):
         _check_writable((os.path.dirname(a.out) or ".") if a.out else a.run, "--out" if a.out else "")
     if a.ply:
         _check_writable(a.ply, "--ply")
-    run, rec = _open_run_and_recording(a.run)
+    run, rec = _open_run_and_recording(a.run, getattr(a, "recording", None), need=bool(a.pixels or a.mask or a.grid))
     F = a.from_frame
     if not 0 <= F < run.num_frames:
         raise UserError(f"--from-frame {F} is outside the run's frames 0..{run.num_frames - 1}")
@@ -337,36 +352,42 @@ def cmd_eval(a):
     from taichi_flow.metrics import format_table
     if os.path.isdir(a.run):  # (a missing run folder is load_run's error)
         _check_writable(a.run)
-    run, rec = _open_run_and_recording(a.run)
-    gt = a.gt or run.recording_path
-    if gt is None:
-        raise UserError("no ground truth: pass --gt RECORDING (the run's source recording is not found)")
+    from taichi_flow.run import load_run
+    run = load_run(a.run)
+    info = run.recording_info
+    if a.gt is not None and info is not None and not info.get("has_gt", True):
+        # the run's input has no ground truth of its own (a bag made from a recording): --gt names
+        # where it is; its frames are paired by index and checked for their spacing (evaluate)
+        if not os.path.exists(a.gt):
+            raise UserError(f"--gt {a.gt}: no such file or folder")
+        gt = a.gt
+    else:  # the recording the run was fitted to, checked against its digest
+        gt = run.find_recording(a.gt, option="--gt", required=True)
     m = pipeline.write_metrics_file(run, gt, static_scene=a.static_scene)
     print(format_table(m))
     print("wrote " + run.file("metrics.json"))
 
 
 def cmd_view(a):
-    from taichi_flow.viz import open_viewer, viewer_command
+    from taichi_flow import viewer as V
     path = a.run if a.run.endswith(".rrd") else os.path.join(a.run, "recording.rrd")
     if a.dense or a.lossless:
         if a.run.endswith(".rrd"):
             raise UserError(f"{a.run}: --dense and --lossless rewrite a run folder's recording.rrd; pass the run folder")
         from taichi_flow import pipeline
-        run, rec = _open_run_and_recording(a.run)
+        # the camera images and the dense cloud come from the recording: the fit's own, checked
+        run, rec = _open_run_and_recording(a.run, getattr(a, "recording", None), need=True)
         print("wrote " + pipeline.write_rrd(run, rec, dense=a.dense, lossless=a.lossless))
     if not os.path.exists(path):
         raise UserError(f"{path}: no such recording (run `taichi-flow fit` without --no-rrd first)")
-    from taichi_flow.viewer import RecordingUnreadable, verify_rrd
     try:
-        verify_rrd(path)  # a truncated or foreign file: one line and exit 2, never a silent empty output
-    except RecordingUnreadable as e:
+        V.verify_rrd(path)  # a truncated or foreign file: one line and exit 2, never a silent empty output
+    except V.RecordingUnreadable as e:
         raise UserError(str(e)) from None
     if a.screenshot:
-        from taichi_flow.viewer import ViewerUnavailable, save_screenshot
         try:
-            info = save_screenshot(path, a.screenshot, frame=a.frame, size=a.window_size)
-        except ViewerUnavailable as e:
+            info = V.save_screenshot(path, a.screenshot, frame=a.frame, size=a.window_size)
+        except V.ViewerUnavailable as e:
             raise UserError(f"{path}: cannot take a screenshot: {e} (without a GPU, install Mesa's software "
                             "Vulkan driver: apt-get install mesa-vulkan-drivers)") from None
         for name, reports in info["views"]:
@@ -375,32 +396,24 @@ def cmd_view(a):
         print(f"wrote {a.screenshot} (frame {info['frame']})")
         return
     if a.serve:
-        cmd = viewer_command()
-        if cmd is None:
-            raise UserError("the Rerun viewer is not installed: `pip install rerun-sdk`")
-        print(f"serving {path} to a web viewer on http://{a.bind}:{a.web_port} (gRPC on port {a.grpc_port}); "
-              "Ctrl-C stops", file=sys.stderr)
-        import subprocess
-        proc = subprocess.Popen([*cmd, "--serve-web", "--bind", a.bind, "--port", str(a.grpc_port),
-                                 "--web-viewer-port", str(a.web_port), path], stdin=subprocess.DEVNULL)
         try:
-            proc.wait()
-        except KeyboardInterrupt:
-            proc.terminate()
-            proc.wait()
+            V.serve(path, bind=a.bind, web_port=a.web_port, grpc_port=a.grpc_port,
+                    say=lambda m: print(m, file=sys.stderr, flush=True))
+        except V.ViewerUnavailable as e:
+            raise UserError(str(e)) from None
         return
     if a.connect or a.url or a.save or a.stdout:
-        # Rerun's standard sinks: forward the recording's contents there
-        import rerun as rr
-        rr.script_setup(a, "taichi-flow")
-        rr.log_file_from_path(path)
-        rr.script_teardown(a)
+        # Rerun's standard sinks: forward the recording's contents there (checked: V.forward)
+        V.forward(path, connect=a.connect, url=a.url, save=a.save, stdout=a.stdout,
+                  overwrite=getattr(a, "overwrite", False))
+        if a.save:
+            print(f"wrote {a.save}")
         return
     if a.headless:
         print(path)
         return
     try:
-        open_viewer(path)
+        V.open_native(path)
     except RuntimeError as e:
         raise UserError(str(e)) from None
     print(f"opened {path} in the Rerun viewer")
@@ -618,6 +631,9 @@ def cmd_export(a):
                                   recording=getattr(a, "recording", None)):
         print(f"exported {src} -> {out}")
 
+
+RECORDING_HELP = ("the recording the run was fitted to, when it has moved (default: the absolute path config.json "
+                  "keeps; it is checked against the digest kept there)")
 
 VIEW_HELP = """Shows RUN/recording.rrd (the default layout: the fitted points, flow and tracks in 3-D,
 the colour and depth images, per-frame plots, the training cost and a description).
@@ -877,6 +893,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="first rewrite RUN/recording.rrd with a display cloud of every K-th depth pixel")
     s.add_argument("--lossless", action="store_true",
                    help="first rewrite RUN/recording.rrd with raw colour and float32 depth (default: JPEG, uint16 mm)")
+    s.add_argument("--recording", default=None, help=RECORDING_HELP)
+    s.add_argument("--overwrite", action="store_true", help="--save: replace an existing file")
     s.set_defaults(func=cmd_view)
     _add_info_and_record(sub)
     _add_quiet_after(sub)

@@ -20,14 +20,18 @@ def evaluate_rgbd(run, recording_path: str, *, with_tracks: bool = True, substep
     frames are not consecutive (an empty frame between was skipped) is not scored and is listed
     in ``flow["unscored_frames"]``."""
     import capture
+    from capture.geometry import valid_depth_mask
     from capture.groundtruth import load_gt
-    rec = capture.open(recording_path)
+    info = getattr(run, "recording_info", None)
+    same = info is not None and os.path.abspath(recording_path) == info["path"]
+    rec = capture.open(recording_path, **((run.sequence.meta.get("open_options") or {}) if same else {}))
     gt = load_gt(recording_path)
     T = run.num_frames
     fr = run.sequence.recording_frames  # sequence frame i -> recording frame fr[i]
     if len(rec) <= fr[-1]:
         raise ValueError(f"{recording_path}: has {len(rec)} frames, the run was fitted on recording frames "
                          f"{fr[0]}..{fr[-1]}")
+    check_frame_spacing(run, recording_path, gt.fps or rec.fps)
     K = run.sequence.intrinsics if run.sequence.intrinsics is not None else rec.intrinsics.K
     drange = tuple(run.sequence.meta.get("preprocessing", {}).get("depth_range", (0.0, np.inf)))
     # one frame's images at a time, reduced into the scorer: memory does not grow with the frames
@@ -42,8 +46,13 @@ def evaluate_rgbd(run, recording_path: str, *, with_tracks: bool = True, substep
             continue
         depth = rec[j].depth
         img = flow_image(run.field, run.units, T, i, depth, K, poses=run.poses, depth_range=drange)
+        queried = valid_depth_mask(np.asarray(depth, np.float32), depth_range=drange)
+        bad = int(np.count_nonzero(~np.isfinite(img[queried]).all(-1)))
+        if bad:  # a prediction is never dropped: NaN flow would otherwise score as no error at all
+            raise ValueError(f"{run.file('field.npz')}: the field predicts NaN or infinite flow at {bad} of "
+                             f"{int(queried.sum())} pixels of recording frame {j}; nothing scored (refit the run)")
         g = gt.flow(j)
-        ok = np.isfinite(img).all(-1) & np.isfinite(g).all(-1)
+        ok = queried & np.isfinite(g).all(-1)
         scorer.add(img[ok], g[ok], gt.label(j)[ok], j)
         scored += 1
         del img, g, ok, depth
@@ -63,9 +72,31 @@ def evaluate_rgbd(run, recording_path: str, *, with_tracks: bool = True, substep
         keep = qf >= 0
         start = gp[qf[keep], np.nonzero(keep)[0]]
         pred = track(run.field, run.units, T, start, qf[keep], substeps=substeps, poses=run.poses)
+        if not np.all(np.isfinite(pred)):
+            raise ValueError(f"{run.file('field.npz')}: the field's tracks reach NaN or infinite positions; "
+                             "nothing scored (refit the run)")
         out["tracks"] = M.score_tracks(pred, gp[:, keep], vis[:, keep], qf[keep])
         out["tracks"]["substeps"] = substeps
     return out
+
+
+def check_frame_spacing(run, recording_path: str, fps: float) -> None:
+    """Refuse (ValueError) a run whose consecutive fitted frames are not one ground-truth frame
+    interval apart (a recording subsampled with --every, retimed, or another recording): gt/ holds
+    the flow over one interval, frame j -> j+1, which such a pair does not predict."""
+    seq = run.sequence
+    fr = seq.recording_frames
+    if not fps or len(seq) < 2:
+        return
+    for i in range(len(seq) - 1):
+        steps = fr[i + 1] - fr[i]
+        dt = float(seq.times[i + 1] - seq.times[i])
+        if abs(dt * fps - steps) > 0.25:
+            raise ValueError(
+                f"{recording_path}: the run's frames {i} -> {i + 1} are {dt:.4g} s apart, {dt * fps:.3g} of the "
+                f"ground truth's frame intervals ({1 / fps:.4g} s at {fps:g} fps) where its recording frames "
+                f"{fr[i]} -> {fr[i + 1]} are {steps}: the run was fitted to a subsampled or retimed recording "
+                "(--every, --start, another fps) and gt/ holds one-interval flow; nothing scored")
 
 
 def evaluate_av2(run, log_dir: str) -> dict:

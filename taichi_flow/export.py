@@ -118,13 +118,17 @@ def _rgbd_gt(run, rec_path, T):
     return (classes, dynamic), gt.object_names()
 
 
-def frame_tables(run, flow: dict) -> tuple:
-    """The run's frames as columns -> (list of T dicts name -> (N_i,) or (N_i, k) array, meta dict)."""
+def frame_tables(run, flow: dict, recording: str | None = None) -> tuple:
+    """The run's frames as columns -> (list of T dicts name -> (N_i,) or (N_i, k) array, meta dict).
+    The classes come from the recording the run was fitted to (``recording``, or the path kept in
+    config.json, checked against its digest: ``Run.find_recording``); a run whose recording had
+    ground truth is refused when it is missing, rather than exported without its classes."""
     seq = run.sequence
     T = run.num_frames
     lidar = seq.meta.get("kind") == "av2" or run.config.get("fit", {}).get("preset") == "lidar"
     poses = _lidar_poses(run) if lidar else None
-    rec_path = run.recording_path
+    info = run.recording_info
+    rec_path = run.find_recording(recording, option="--recording", required=bool(info and info.get("has_gt")))
     frames = []
     for i in range(T):
         key = f"points_{i:06d}"
@@ -138,6 +142,9 @@ def frame_tables(run, flow: dict) -> tuple:
                 raise ExportError(f"{run.file('flow.npz')}: {fk} is missing or not ({n}, 3)")
             f = np.asarray(flow[fk], np.float32)
             valid = np.isfinite(f).all(1)
+            if not valid.all():  # the field's flow is finite wherever it is defined: NaN is a broken run
+                raise ExportError(f"{run.file('flow.npz')}: {fk} holds NaN or infinite flow at {int((~valid).sum())} "
+                                  f"of {n} points; nothing exported (refit the run, then `taichi-flow flow RUN`)")
         else:
             f = np.zeros((n, 3), np.float32)
             valid = np.zeros(n, bool)

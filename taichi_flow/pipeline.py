@@ -31,7 +31,7 @@ def open_input(path: str, *, preset: str = "tabletop", max_points=None, voxel_si
     depth units per metre), kept in meta["open_options"] too (a path made absolute).
     """
     import capture
-    from capture.sequence import Sequence
+    from capture.sequence import Sequence, SequenceError
     open_options = {k: v for k, v in (open_options or {}).items() if v is not None}
     if intrinsics is not None:  # JSON-able, so that later commands reopen the recording the same way
         if isinstance(intrinsics, (str, os.PathLike)) and os.path.exists(intrinsics):
@@ -44,19 +44,28 @@ def open_input(path: str, *, preset: str = "tabletop", max_points=None, voxel_si
     if os.path.isfile(path) and path.endswith(".npz"):
         try:
             seq = Sequence.load(path)
-        except Exception:  # noqa: BLE001 - not a sequence file: let capture try (a point-cloud frame?)
-            seq = None
+        except Exception as e:  # noqa: BLE001 - capture reads no single .npz file: this error is the one to give
+            seq, seq_error = None, e
         if seq is not None:
             if open_options:
                 raise ValueError(f"{path}: {', '.join(sorted(open_options))} apply to recordings (the topic options "
                                  f"to ROS bags), not to a sequence .npz")
             return seq, None
+        import zipfile
+        if not zipfile.is_zipfile(path):  # a cut-short .npz has no zip directory at its end
+            raise SequenceError(f"{path}: a sequence .npz that is truncated or corrupt (not a complete zip "
+                                f"archive; {os.path.getsize(path)} bytes)")
+        raise seq_error  # a sequence file that does not read, named as one (capture reads no single .npz)
     rec = capture.open(path, **open_options)
+    from .run import recording_identity
+    identity = recording_identity(rec)  # kept in sequence.npz and config.json: later commands check it
     kw = {}
     if getattr(rec, "kind", None) == "av2":
         if max_points is not None:
             kw["max_points"] = max_points
-        return rec.to_sequence(**kw), rec
+        seq = rec.to_sequence(**kw)
+        seq.meta["recording"] = identity
+        return seq, rec
     if voxel_size is not None:
         kw["voxel_size"] = voxel_size if voxel_size > 0 else None
     if depth_range is not None:
@@ -72,6 +81,7 @@ def open_input(path: str, *, preset: str = "tabletop", max_points=None, voxel_si
     if fit_cap is not None:
         kw["max_points"] = int(fit_cap)
     seq = rec.to_sequence(seed=seed, **kw)
+    seq.meta["recording"] = identity
     reopen = {**(getattr(rec, "open_options", None) or {}),
               **{k: open_options[k] for k in ("intrinsics", "depth_scale") if k in open_options}}
     if reopen:
@@ -101,8 +111,18 @@ def write_flow_file(run, recording=None, full_res: bool = False) -> str:
         items = with_images(items)
     path = run.file("flow.npz")
     with naming(path):
-        write_flow_stream(path, items)
+        write_flow_stream(path, _finite(items, path))  # a failure leaves the old flow.npz as it was
     return path
+
+
+def _finite(items, path):
+    """The (key, array) items of flow.npz, refusing NaN or infinite points and flow (a field
+    that predicts them is broken; flow_image_i is NaN by design where a pixel has no depth)."""
+    for k, v in items:
+        if not k.startswith(("flow_image_", "pixels_")) and np.asarray(v).dtype.kind == "f" and not np.all(np.isfinite(v)):
+            raise ValueError(f"{path}: {k} would hold NaN or infinite values; not written (the field is broken: "
+                             "refit the run)")
+        yield k, v
 
 
 def _recording_gt(recording):
@@ -166,9 +186,13 @@ def write_rrd(run, recording=None, path: str | None = None, metrics: dict | None
             metrics = json.load(f)
     flow = None
     if os.path.exists(run.file("flow.npz")):
-        with np.load(run.file("flow.npz")) as z:  # the recording shows points and their flow, not flow images
-            flow = {k: z[k] for k in z.files if not k.startswith("flow_image_")}
-    tracks = dict(np.load(run.file("tracks.npz"))) if os.path.exists(run.file("tracks.npz")) else None
+        from .run_folder import RunFolderError
+        try:
+            with np.load(run.file("flow.npz")) as z:  # the recording shows points and their flow, not flow images
+                flow = {k: z[k] for k in z.files if not k.startswith("flow_image_")}
+        except Exception as e:  # noqa: BLE001 - a cut-short or foreign file: one line, before any writing
+            raise RunFolderError(f"{run.file('flow.npz')}: not a readable .npz ({e})") from None
+    tracks = run.folder.read_npz("tracks.npz")  # None when absent; a cut-short file is a RunFolderError
     labels = None
     gt = _recording_gt(recording)
     if gt is not None and run.sequence.pixels is not None:

@@ -170,7 +170,14 @@ def load_field(folder: RunFolder):
     try:
         units = Units(**z["units"])
         field = make_field(z["field_config"], state=z["state"])
-        field.load_params(z["params"])
+        params = np.asarray(z["params"])
+        if params.dtype.kind == "f" and not np.all(np.isfinite(params)):
+            bad = int(np.count_nonzero(~np.isfinite(params)))
+            raise RunError(f"{folder.file('field.npz')}: {bad} of {params.size} field parameters are NaN or "
+                           "infinite; the field predicts nothing (refit the run)")
+        field.load_params(params)
+    except RunError:
+        raise
     except Exception as e:  # noqa: BLE001 - a field file that does not build is a bad file
         raise RunError(f"{folder.file('field.npz')}: not a taichi-flow field file ({e})") from None
     return field, units, {k: z[k] for k in ("num_frames", "best_epoch", "poses")}

@@ -154,11 +154,19 @@ class RunFolder:
         path = self.file("config.json")
         try:
             with open(path) as f:
-                return json.load(f)
+                doc = json.load(f)
         except FileNotFoundError:
             raise RunFolderError(f"{path}: missing (is this a run folder written by `taichi-flow fit`?)") from None
         except Exception as e:  # noqa: BLE001
             raise RunFolderError(f"{path}: unreadable ({e})") from None
+        if not isinstance(doc, dict):
+            raise RunFolderError(f"{path}: not a run configuration (a JSON object), got {type(doc).__name__}")
+        for k in ("fit", "field", "units", "recording"):  # objects that the commands read keys of
+            if doc.get(k) is not None and not isinstance(doc[k], dict):
+                raise RunFolderError(f"{path}: {k!r} is {doc[k]!r}, expected a JSON object")
+        if doc.get("fp", 32) not in (32, 64):
+            raise RunFolderError(f"{path}: 'fp' is {doc['fp']!r}, expected 32 or 64")
+        return doc
 
     def read_history(self) -> dict | None:
         path = self.file("history.json")

@@ -131,7 +131,7 @@ def cost_image(history, width: int = 640, height: int = 360) -> np.ndarray | Non
     epoch = np.asarray(h.get("epoch_cost") or [], np.float64)
     if not len(step) and not len(epoch):
         return None
-    ep_steps = np.cumsum(h["epoch_steps"]) if len(h.get("epoch_steps") or []) == len(epoch) else None
+    ep_steps = np.cumsum(h["epoch_steps"]) if len(epoch) and len(h.get("epoch_steps") or []) == len(epoch) else None
     n = max(len(step), int(ep_steps[-1]) if ep_steps is not None and len(ep_steps) else len(epoch), 1)
     if ep_steps is None:  # epochs spread evenly over the steps
         ep_steps = np.linspace(n / max(len(epoch), 1), n, len(epoch))

@@ -131,10 +131,20 @@ class HeadlessViewer:
         path_rrd = os.path.abspath(os.fspath(path_rrd))
         self.client.open(path_rrd)
         deadline = time.monotonic() + timeout
+        loaded_at = None
         while time.monotonic() < deadline:
             st = self.client.get_state()
             if not st.loading and st.views and st.recordings and st.recordings[0].timelines:
                 return st
+            if not st.loading:
+                loaded_at = loaded_at or time.monotonic()
+                if time.monotonic() - loaded_at > 5.0:  # loaded, and still no recording on a timeline
+                    what = ("no recording, only a blueprint" if not st.recordings else
+                            "no data on a timeline (only a blueprint or static data)" if not st.recordings[0].timelines else
+                            "no view to show")
+                    raise RecordingUnreadable(f"{path_rrd}: holds {what}; not a recording `taichi-flow fit` wrote")
+            else:
+                loaded_at = None
             time.sleep(0.2)
         raise RuntimeError(f"{path_rrd}: the viewer did not finish loading it within {timeout:g} s")
 
@@ -179,7 +189,9 @@ def recording_frames(state) -> tuple:
         else state.recordings[0]
     tl = next((t for t in rec.timelines if t.name == "frame"), None)
     if tl is None or tl.start is None:
-        raise RuntimeError("the recording has no `frame` timeline")
+        raise RecordingUnreadable(f"{getattr(rec, 'location', None) or 'the recording'}: has no `frame` timeline "
+                                  f"(timelines: {', '.join(t.name for t in rec.timelines) or 'none'}); not a "
+                                  "recording `taichi-flow fit` wrote")
     return int(tl.start), int(tl.end)
 
 
@@ -194,7 +206,10 @@ def save_screenshot(path_rrd, out_png, *, frame: int | None = None, size: str = 
     out_png = os.fspath(out_png)
     with HeadlessViewer(size=size) as v:
         st = v.open(path_rrd)
-        first, last = recording_frames(st)
+        try:
+            first, last = recording_frames(st)
+        except RecordingUnreadable as e:
+            raise RecordingUnreadable(f"{path_rrd}: {str(e).split(': ', 1)[-1]}") from None
         f = first if frame is None else int(frame)
         if not first <= f <= last:
             raise ValueError(f"{path_rrd}: frame {f} is outside the recording's frames {first}..{last}")
@@ -205,3 +220,235 @@ def save_screenshot(path_rrd, out_png, *, frame: int | None = None, size: str = 
         st = v.state()
     atomic_write_png(out_png, img)
     return {"frame": f, "views": [(x.name, [r.summary for r in x.reports]) for x in st.views if x.visible]}
+
+
+# ---- the Rerun children of `taichi-flow view`: addresses checked first, exit codes reported ----
+
+class ViewerFailed(ValueError):
+    """A Rerun child failed (its exit code and last lines in the message), or the address or port
+    it was given cannot work (checked with the OS before it is spawned)."""
+
+
+def _strip_ansi(text: str) -> str:
+    import re
+    return re.sub(r"\x1b\[[0-9;]*m", "", text)
+
+
+def _tail(path: str, n: int = 3) -> str:
+    try:
+        with open(path, errors="replace") as f:
+            lines = [ln.strip() for ln in _strip_ansi(f.read()).splitlines() if ln.strip()]
+    except OSError:
+        return ""
+    err = [ln for ln in lines if "error" in ln.lower()]
+    return " | ".join((err or lines)[-n:])[:400]
+
+
+def check_port(port, option: str) -> int:
+    """A TCP port number 1..65535 given as ``option``, else ViewerFailed."""
+    if isinstance(port, bool) or not isinstance(port, int) or not 1 <= port <= 65535:
+        raise ViewerFailed(f"{option} {port}: not a TCP port (1..65535)")
+    return port
+
+
+def check_can_listen(host: str, port: int, option: str, bind_option: str = "--bind") -> None:
+    """Bind ``host:port`` as the server would (SO_REUSEADDR, as Rust's listeners do) and let go:
+    a busy port, or an address that is not this machine's, is a ViewerFailed naming the option."""
+    import errno
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
+    except (socket.gaierror, UnicodeError) as e:
+        raise ViewerFailed(f"{bind_option} {host}: not an address of this machine ({e})") from None
+    fam, _, _, _, addr = infos[0]
+    with socket.socket(fam, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind(addr)
+        except OSError as e:
+            if e.errno == errno.EADDRINUSE:
+                raise ViewerFailed(f"{option} {port}: already in use on {host} (another program listens there); "
+                                   f"choose another {option}") from None
+            if e.errno in (errno.EADDRNOTAVAIL, errno.EAFNOSUPPORT):
+                raise ViewerFailed(f"{bind_option} {host}: not an address of this machine ({e.strerror})") from None
+            raise ViewerFailed(f"{option} {port}: cannot listen on {host}:{port} ({e.strerror or e})") from None
+
+
+def _listening(host: str, port: int) -> bool:
+    try:
+        with socket.create_connection((host, port), timeout=1.0):
+            return True
+    except OSError:
+        return False
+
+
+def web_address(bind: str, web_port: int, grpc_port: int) -> str:
+    """The web viewer's address that opens the served recording: its ``url`` parameter is the
+    gRPC proxy, ``rerun+http://HOST:GRPC/proxy`` (the ``+`` percent-encoded, as Rerun writes it).
+    HOST: the bind address, or this machine's name when it listens on every interface."""
+    host = socket.gethostname() if bind in ("0.0.0.0", "::", "") else bind
+    if ":" in host:  # an IPv6 literal
+        host = f"[{host}]"
+    return f"http://{host}:{web_port}/?url=rerun%2Bhttp://{host}:{grpc_port}/proxy"
+
+
+def serve(path_rrd, *, bind: str, web_port: int, grpc_port: int, say=print, start_timeout: float = 60.0) -> None:
+    """``rerun --serve-web`` on ``path_rrd`` until it ends (Ctrl-C stops it). Ports and address
+    are checked with the OS first; a server that exits with a non-zero code (or never listens) is
+    a ViewerFailed with its last lines. ``say`` gets the address to open once both ports listen."""
+    from .viz import viewer_command
+    check_port(web_port, "--web-port")
+    check_port(grpc_port, "--grpc-port")
+    if web_port == grpc_port:
+        raise ViewerFailed(f"--web-port and --grpc-port are both {web_port}; they need two ports")
+    check_can_listen(bind, grpc_port, "--grpc-port")
+    check_can_listen(bind, web_port, "--web-port")
+    cmd = viewer_command()
+    if cmd is None:
+        raise ViewerUnavailable("the Rerun viewer is not installed: `pip install rerun-sdk`")
+    log = tempfile.NamedTemporaryFile(prefix="rerun-serve-", suffix=".log", delete=False)
+    proc = subprocess.Popen([*cmd, "--serve-web", "--bind", bind, "--port", str(grpc_port),
+                             "--web-viewer-port", str(web_port), os.fspath(path_rrd)],
+                            stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT)
+    host = "127.0.0.1" if bind in ("0.0.0.0", "") else "::1" if bind == "::" else bind
+    try:
+        deadline = time.monotonic() + start_timeout
+        while proc.poll() is None and not (_listening(host, web_port) and _listening(host, grpc_port)):
+            if time.monotonic() > deadline:
+                raise ViewerFailed(f"the Rerun web viewer did not listen on {bind}:{web_port} within "
+                                   f"{start_timeout:g} s: {_tail(log.name)}")
+            time.sleep(0.1)
+        if proc.poll() is None:
+            say(f"serving {path_rrd}: open {web_address(bind, web_port, grpc_port)} "
+                f"(gRPC on port {grpc_port}); Ctrl-C stops")
+        try:
+            rc = proc.wait()
+        except KeyboardInterrupt:
+            proc.terminate()
+            proc.wait()
+            return
+        if rc > 0:  # (killed by a signal, rc < 0: stopped, not failed)
+            raise ViewerFailed(f"the Rerun web viewer exited with code {rc}: {_tail(log.name)}")
+    finally:
+        if proc.poll() is None:
+            proc.terminate()
+            try:
+                proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+        log.close()
+        try:
+            os.unlink(log.name)
+        except OSError:
+            pass
+
+
+def grpc_address(url: str | None) -> tuple:
+    """A Rerun viewer's gRPC URL (``rerun+http://HOST:PORT/proxy``, or None: Rerun's default
+    127.0.0.1:9876) -> (host, port); ViewerFailed for one that is not such a URL."""
+    from urllib.parse import urlsplit
+    if url is None:
+        return "127.0.0.1", 9876
+    u = urlsplit(url if "://" in url else f"rerun+http://{url}")
+    if u.scheme not in ("rerun+http", "rerun+https", "rerun", "http", "https") or not u.hostname:
+        raise ViewerFailed(f"--url {url}: not a Rerun viewer address (rerun+http://HOST:PORT/proxy)")
+    try:
+        port = u.port or 9876
+    except ValueError:
+        raise ViewerFailed(f"--url {url}: the port is not a TCP port (1..65535)") from None
+    return u.hostname, port
+
+
+def check_reachable(url: str | None, timeout: float = 3.0) -> None:
+    """A viewer listens at ``url`` (``grpc_address``), asked with a TCP connection, else ViewerFailed."""
+    host, port = grpc_address(url)
+    try:
+        with socket.create_connection((host, port), timeout=timeout):
+            pass
+    except OSError as e:
+        what = f"--url {url}" if url else "--connect (the default viewer address 127.0.0.1:9876)"
+        raise ViewerFailed(f"{what}: no Rerun viewer listens on {host}:{port} ({e.strerror or e}); start "
+                           "one (`rerun`) or give its address with --url") from None
+
+
+def check_save_target(path_rrd, out, overwrite: bool) -> str:
+    """Before writing ``out`` (view --save): not the recording being read, not an existing file
+    (unless ``overwrite``), in a folder that can be written. Returns the folder."""
+    out = os.fspath(out)
+    src = os.fspath(path_rrd)
+    if os.path.exists(out):
+        if os.path.isdir(out):
+            raise ViewerFailed(f"--save {out}: is a folder; give the .rrd file to write")
+        if os.path.samefile(out, src):
+            raise ViewerFailed(f"--save {out}: is the recording being read ({src}); choose another file")
+        if not overwrite:
+            raise ViewerFailed(f"--save {out}: exists; pass --overwrite to replace it")
+    d = os.path.dirname(os.path.abspath(out))
+    if not os.path.isdir(d):
+        raise ViewerFailed(f"--save {out}: the folder {d} does not exist")
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".rrd", dir=d)
+        os.close(fd)
+        os.unlink(tmp)
+    except OSError as e:
+        raise ViewerFailed(f"--save {out}: not writable ({e.strerror or e})") from None
+    return d
+
+
+def forward(path_rrd, *, connect: bool = False, url: str | None = None, save: str | None = None,
+            stdout: bool = False, overwrite: bool = False) -> None:
+    """Send a .rrd's contents to one of Rerun's sinks: a running viewer (``connect``/``url``,
+    checked to listen first), a new .rrd file (``save``: written to a temp file, checked with
+    ``rerun rrd verify`` and renamed, so a failure leaves the target as it was), or stdout."""
+    import rerun as rr
+    path_rrd = os.fspath(path_rrd)
+    tmp = None
+    if save is not None:
+        d = check_save_target(path_rrd, save, overwrite)
+        fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".rrd", dir=d)
+        os.close(fd)
+    elif connect or url:
+        check_reachable(url)
+    try:
+        rec = rr.RecordingStream("taichi-flow")
+        if tmp is not None:
+            rec.save(tmp)
+        elif stdout:
+            rec.stdout()
+        else:
+            rec.connect_grpc(url)
+        rec.log_file_from_path(path_rrd)
+        rec.flush()
+        rec.disconnect()
+        del rec
+        if tmp is not None:
+            if os.path.getsize(tmp) == 0:
+                raise ViewerFailed(f"--save {save}: Rerun wrote nothing")
+            try:
+                verify_rrd(tmp)
+            except RecordingUnreadable as e:
+                raise ViewerFailed(f"--save {save}: the copy is not a complete recording "
+                                   f"({str(e).split('(', 1)[-1].rstrip(')')}); {save} is left as it was") from None
+            from capture.files import default_mode
+            default_mode(tmp)
+            os.replace(tmp, save)
+            tmp = None
+    finally:
+        if tmp is not None and os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def open_native(path_rrd, settle: float = 2.0):
+    """``viz.open_viewer`` (the native viewer, left running), then ``settle`` seconds to see it
+    start: a viewer that exits with a non-zero code by then (no X server, no graphics adapter) is
+    a ViewerFailed with that code, not "opened". Returns the Popen."""
+    from .viz import open_viewer
+    proc = open_viewer(path_rrd)
+    try:
+        rc = proc.wait(timeout=settle)
+    except subprocess.TimeoutExpired:
+        return proc
+    if rc != 0:
+        raise ViewerFailed(f"the Rerun viewer exited with code {rc} on {os.fspath(path_rrd)} (its own message is "
+                           "above); on a machine without a display use --serve, --save or --screenshot")
+    return proc
