@@ -690,6 +690,8 @@ def _add_fit_options(s):
                    "appearance: the colour images' optical flow lifted through the depth (RGB-D with colour); "
                    "appearance+rigid: the colour flow's guess where it is confident, the rigid one elsewhere; "
                    "rigid+appearance: the rigid guess where there is one, the colour flow's elsewhere; "
+                   "nonrigid: a deformation graph fitted to the next frame by non-rigid ICP (deforming surfaces, "
+                   "depth only); appearance+nonrigid: the colour flow's guesses as its correspondences; "
                    "auto (default): under --preset auto rigid+appearance on RGB-D with colour, rigid otherwise; "
                    "off under a named preset")
     s.add_argument("--voxel", type=float, default=None,

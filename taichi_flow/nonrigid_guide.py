@@ -31,7 +31,8 @@ Newcombe et al. CVPR 2015, and Neural Non-Rigid Tracking, Bozic et al. NeurIPS 2
    (non-rigid ICP), coarse to fine: one graph per ``spacings`` entry, the radius
    ``radius_factor`` x the spacing (within [``corr``, ``max_motion``]); a finer graph starts
    from the coarser one's deformation at its nodes (the translation of W(g), the skinned
-   rotations projected onto SO(3));
+   rotations projected onto SO(3)); a level with more than ``max_nodes`` nodes (a room's walls
+   in view) has its spacing widened until it has fewer;
 4. **guesses**: G(p) = W(p) - p for every source point; both directions are fitted (t -> t+1
    for the forward flows, t+1 -> t for the backward ones), and a point keeps weight 1 when the
    other direction's warp carries W(p) back to within max(``fb_tol``, ``fb_rel`` |G|) of p
@@ -72,6 +73,7 @@ class NonrigidOptions:
     normal_cos: float = 0.5  # pairs whose normals' |cos| is under this are dropped
     damping: float = 1e-3  # Levenberg-Marquardt damping (relative to the normal matrix's diagonal)
     max_points: int = 2500  # points per frame the solver uses (a seeded subsample)
+    max_nodes: int = 1000  # a level with more nodes has its spacing widened (x 1.25 until it has fewer)
     fb_rel: float = 0.5  # forward-backward tolerance relative to the guess's length
     unmatched_weight: float = 0.5  # weight of a consistent guess that lands on no next-frame point
     velocity: bool = True  # start a pair's forward graph from the previous pair's motion (constant velocity)
@@ -98,7 +100,7 @@ class NonrigidOptions:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and not isinstance(v, bool) and 0 <= v <= 1):
                 raise ValueError(f"non-rigid guide option {name} must be a fraction in [0, 1], got {v!r}")
-        for name, lo in (("k", 1), ("node_neighbours", 1), ("iterations", 1), ("max_points", 16)):
+        for name, lo in (("k", 1), ("node_neighbours", 1), ("iterations", 1), ("max_points", 16), ("max_nodes", 1)):
             v = getattr(self, name)
             if not (isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= lo):
                 raise ValueError(f"non-rigid guide option {name} must be an integer >= {lo}, got {v!r}")
@@ -255,17 +257,16 @@ def linearize(graph: Graph, terms: Terms):
     c = terms.row_c[:, None, :]
     vals_d = np.concatenate([np.cross(a, c) * sw[..., None], np.broadcast_to(c, a.shape) * sw[..., None]], 2)
     cols_d = (6 * ni)[..., None] + np.arange(6)
-    rows_d = np.broadcast_to(np.arange(nr)[:, None, None], cols_d.shape)
     j, k = terms.edge[:, 0], terms.edge[:, 1]
     ne = len(j)
     b = np.einsum("eab,eb->ea", graph.R[j], graph.g[k] - graph.g[j])
     se = np.sqrt(terms.edge_w)[:, None]
     vals_e = np.concatenate([np.cross(b, terms.edge_c) * se, terms.edge_c * se, -terms.edge_c * se], 1)
     cols_e = np.concatenate([6 * j[:, None] + np.arange(6), 6 * k[:, None] + 3 + np.arange(3)], 1)
-    rows_e = np.broadcast_to(nr + np.arange(ne)[:, None], cols_e.shape)
-    J = sp.coo_matrix((np.concatenate([vals_d.ravel(), vals_e.ravel()]),
-                       (np.concatenate([rows_d.ravel(), rows_e.ravel()]),
-                        np.concatenate([cols_d.ravel(), cols_e.ravel()]))), shape=(nr + ne, 6 * n)).tocsr()
+    # CSR directly: 6k entries per data row (its k distinct nodes), 9 per edge row (j != k)
+    indptr = np.concatenate([np.arange(nr + 1) * 6 * kk, nr * 6 * kk + np.arange(1, ne + 1) * 9])
+    J = sp.csr_matrix((np.concatenate([vals_d.ravel(), vals_e.ravel()]),
+                       np.concatenate([cols_d.ravel(), cols_e.ravel()]), indptr), shape=(nr + ne, 6 * n))
     return r, J
 
 
@@ -335,6 +336,9 @@ def fit_direction(src, dst, o: NonrigidOptions, prior=None, rng=None, dst_normal
     steps = 0
     for s in o.spacings:
         nodes, ni = sample_nodes(src, s, return_index=True)
+        while len(nodes) > o.max_nodes:  # a large scene (a room, its walls): a coarser graph
+            s *= 1.25
+            nodes, ni = sample_nodes(src, s, return_index=True)
         if graph is None:
             graph = Graph.identity(nodes, s, o.k)
             if init is not None:
@@ -391,7 +395,7 @@ def fit_direction(src, dst, o: NonrigidOptions, prior=None, rng=None, dst_normal
             if dx < 1e-3 * o.corr:
                 break
     if info is not None:
-        info.update(nodes=len(graph.g), steps=steps)
+        info.update(nodes=len(graph.g), spacing=float(graph.sigma), steps=steps)
     return graph
 
 

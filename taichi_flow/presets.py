@@ -66,9 +66,11 @@ CHOICES = (*PRESETS, "auto")
 # later guide fills the points an earlier one left without a confident guess (fit_loop.make_guide).
 # appearance: the colour optical flow lifted through the depth (capture/appearance.py, computed
 # when an RGB-D recording with colour is read); rigid: DBSCAN clusters registered by ICP
-# (taichi_flow/rigid_guide.py).
-GUIDE_KINDS = ("appearance", "rigid")
-GUIDE_CHOICES = ("auto", "off", "rigid", "appearance", "appearance+rigid", "rigid+appearance")
+# (taichi_flow/rigid_guide.py); nonrigid: an embedded deformation graph fitted by non-rigid ICP,
+# the guesses so far held as its correspondences (taichi_flow/nonrigid_guide.py).
+GUIDE_KINDS = ("appearance", "rigid", "nonrigid")
+GUIDE_CHOICES = ("auto", "off", "rigid", "appearance", "appearance+rigid", "rigid+appearance", "nonrigid",
+                 "appearance+nonrigid")
 
 
 def guide_parts(value: str) -> list:

@@ -86,7 +86,9 @@ class FitConfig:
     # the colour optical flow lifted through the depth (capture/appearance.py: Sequence.point_data
     # of an RGB-D recording with colour), weighted by its confidence; "appearance+rigid": the
     # appearance guess where it is confident, the rigid one elsewhere ("rigid+appearance": the
-    # rigid guess where there is one, the appearance one elsewhere); "auto": the preset's under
+    # rigid guess where there is one, the appearance one elsewhere); "nonrigid": an embedded
+    # deformation graph fitted by non-rigid ICP (taichi_flow/nonrigid_guide.py), "appearance+nonrigid"
+    # with the appearance guesses as its correspondences; "auto": the preset's under
     # preset auto (presets.guide_for: rigid+appearance on RGB-D with colour, rigid otherwise), off
     # under a named preset
     guide: str = "auto"
@@ -739,6 +741,12 @@ def make_guide(frames, preset: str, scale: float, kinds=("rigid",), seq: Sequenc
             from .. import rigid_guide
             g = rigid_guide.rigid_guide(frames, rigid_guide.options_for(frames, preset, scale))
             part = {"moving": g.moving_fraction(), "clusters": len(g.clusters)}
+        elif kind == "nonrigid":  # the guesses so far (the appearance guide's) are its correspondences
+            from .. import nonrigid_guide
+            rep = {}
+            g = nonrigid_guide.nonrigid_guide(frames, nonrigid_guide.options_for(frames, preset, scale), prior=guide,
+                                              report=rep)
+            part = {"nodes": [d["nodes"] for d in rep["directions"]], "steps": sum(d["steps"] for d in rep["directions"])}
         else:  # presets.guide_parts admits only known kinds
             raise FitError(f"unknown guide {kind!r}")
         part = {"coverage": guide_coverage(g), "seconds": time.perf_counter() - t0, **part}
