@@ -3,10 +3,11 @@
 Per frame, in this order (each step is optional except the first two for RGB-D):
 1. depth range: keep pixels with ``lo <= depth <= hi`` metres (RGB-D; for point clouds the
    range applies to the distance from the sensor, and only when asked for). By default for RGB-D
-   the range comes from the recording (``depth_range_from_data``): the 1st to 99th percentile of
-   the valid depth of up to 5 frames spread over the recording, each end widened by 10 % of its
-   depth, within a depth camera's plausible 0.1-10 m; so a tabletop camera keeps its table and a
-   camera 2-4 m from the scene keeps its scene. ``depth_range=(lo, hi)`` fixes it;
+   the far end comes from the recording (``depth_range_from_data``): the 99.5th percentile of the
+   valid depth of up to 5 frames spread over the recording, widened by 10 %, within a depth
+   camera's plausible 10 m; the near end is the sensor's 0.1 m (a cloth lifted towards the camera
+   is a small share of the pixels: a low percentile would cut it). So a tabletop camera keeps its
+   table and a camera 2-4 m from the scene keeps its scene. ``depth_range=(lo, hi)`` fixes it;
 2. back-projection of the valid pixels (each point keeps its source pixel);
 3. ``workspace``: keep points inside a (min xyz, max xyz) box, camera metres;
 4. ``voxel_size``: one REAL point per voxel, the one nearest the voxel's centroid, so that it
@@ -32,8 +33,8 @@ _AUTO = object()  # depth_range default: from the data for RGB-D, off for point 
 
 SENSOR_DEPTH_RANGE = (0.1, 10.0)  # metres: what a depth camera plausibly measures
 DATA_RANGE_FRAMES = 5  # frames sampled (evenly over the recording) for the depth range
-DATA_RANGE_PERCENTILES = (1.0, 99.0)  # of the sampled valid depth
-DATA_RANGE_MARGIN = 0.10  # each end widened by this fraction of its depth (noise grows with depth)
+DATA_RANGE_PERCENTILE = 99.5  # of the sampled valid depth: the far end
+DATA_RANGE_MARGIN = 0.10  # the far end widened by this fraction of its depth (noise grows with depth)
 
 # The step of ``Preprocessing`` that can leave a frame empty -> the options that change it.
 STEP_OPTIONS = {
@@ -47,28 +48,28 @@ STEP_OPTIONS = {
 }
 
 
-def depth_range_from_data(depths, *, percentiles=DATA_RANGE_PERCENTILES, margin=DATA_RANGE_MARGIN,
+def depth_range_from_data(depths, *, percentile=DATA_RANGE_PERCENTILE, margin=DATA_RANGE_MARGIN,
                           sensor=SENSOR_DEPTH_RANGE, stride: int = 2):
     """The depth range (lo, hi) metres of a recording from its depth images, and what it was
-    measured on: {"percentiles_m": [p_lo, p_hi], "valid_m": [min, max], "frames": n, "pixels": k}.
+    measured on: {"percentile_m": p, "valid_m": [min, max], "frames": n, "pixels": k, ...}.
 
     depths: (H, W) float metres (0 or non-finite = no return), a few frames of the recording;
-    every ``stride``-th pixel in each direction is used. The range is the ``percentiles`` of the
-    valid depth, widened by ``margin`` times the depth at each end, within ``sensor``. No valid
-    depth: ``sensor`` itself. Valid depth only outside ``sensor``: ``sensor`` too (it then removes
-    every point, and the error says where the depth lies)."""
+    every ``stride``-th pixel in each direction is used. lo is ``sensor``'s near end; hi the
+    ``percentile`` of the valid depth widened by ``margin`` times itself, at most ``sensor``'s far
+    end. No valid depth: ``sensor`` itself. Valid depth only outside ``sensor``: ``sensor`` too (it
+    then removes every point, and the error says where the depth lies)."""
     vals = []
     for d in depths:
         v = np.asarray(d)[::stride, ::stride].ravel()
         vals.append(v[np.isfinite(v) & (v > 0)])
     v = np.concatenate(vals) if vals else np.zeros(0, np.float32)
-    info = {"frames": len(vals), "pixels": int(len(v)), "percentiles": list(percentiles), "margin": margin}
+    info = {"frames": len(vals), "pixels": int(len(v)), "percentile": percentile, "margin": margin}
     if len(v) == 0:
         return tuple(float(x) for x in sensor), info
-    p_lo, p_hi = (float(x) for x in np.percentile(v.astype(np.float64), percentiles))
-    info["percentiles_m"] = [round(p_lo, 4), round(p_hi, 4)]
+    p_hi = float(np.percentile(v.astype(np.float64), percentile))
+    info["percentile_m"] = round(p_hi, 4)
     info["valid_m"] = [round(float(v.min()), 4), round(float(v.max()), 4)]
-    lo = max(float(sensor[0]), p_lo * (1.0 - margin))
+    lo = float(sensor[0])
     hi = min(float(sensor[1]), p_hi * (1.0 + margin))
     if not lo < hi:
         return tuple(float(x) for x in sensor), info
@@ -84,10 +85,9 @@ def describe_depth_range(preprocessing: dict) -> str | None:
     s = f"depth range {r[0]:.2f}-{r[1]:.2f} m"
     if how == "data":
         d = preprocessing.get("depth_range_data") or {}
-        pr = d.get("percentiles", DATA_RANGE_PERCENTILES)
-        if "percentiles_m" in d:
-            s += (f" (from the data: percentiles {pr[0]:g}-{pr[1]:g} of the valid depth in {d.get('frames')} "
-                  f"frame(s), {d['percentiles_m'][0]:.2f}-{d['percentiles_m'][1]:.2f} m, widened "
+        if "percentile_m" in d:
+            s += (f" (from the data: the far end is percentile {d.get('percentile', DATA_RANGE_PERCENTILE):g} of "
+                  f"the valid depth in {d.get('frames')} frame(s), {d['percentile_m']:.2f} m, widened "
                   f"{100 * d.get('margin', DATA_RANGE_MARGIN):.0f} %; --depth-range MIN MAX fixes it)")
         else:
             s += " (the sensor's plausible range: no valid depth in the sampled frames)"

@@ -698,8 +698,8 @@ def _add_fit_options(s):
                    help="voxel down-sampling size in metres for RGB-D input (default: none; 0 = off)")
     s.add_argument("--remove-plane", action="store_true", help="remove the table plane (RANSAC)")
     s.add_argument("--depth-range", type=float, nargs=2, metavar=("MIN", "MAX"), default=None,
-                   help="metres of depth kept for RGB-D input (default: from the recording's depth, the 1st-99th "
-                   "percentile widened 10 %%, within 0.1-10 m; printed)")
+                   help="metres of depth kept for RGB-D input (default: 0.1 m to the 99.5th percentile of the "
+                   "recording's depth widened 10 %%, at most 10 m; printed)")
     s.add_argument("--seed", type=int, default=0,
                    help="seed of the initialisation, window order and point sampling (default 0)")
     s.add_argument("--lr", type=float, default=8e-5, help="Adam learning rate (default 8e-5)")

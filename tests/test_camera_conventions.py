@@ -171,10 +171,11 @@ def test_info_table(tmp_path, capsys):
                                f"found: {os.path.join(root, 'intrinsics.txt')}"]
     assert t["depth scale"] == ["1000 units per metre", "assumed (16-bit millimetres)"]
     assert t["fps"] == ["30", "assumed"]
-    # the depth range: percentiles 1 and 99 of the written valid depth (every 2nd pixel), widened 10 %
+    # the depth range: the sensor's 0.1 m to percentile 99.5 of the written valid depth (every 2nd
+    # pixel) widened 10 %
     v = np.concatenate([np.round(d * 1000)[::2, ::2].ravel() / 1000 for d in depths])
-    lo, hi = np.percentile(v[v > 0], [1, 99])
-    assert t["depth range"][0] == f"{lo * 0.9:.2f}-{hi * 1.1:.2f} m" and t["depth range"][1].startswith("from the data")
+    hi = np.percentile(v[v > 0], 99.5)
+    assert t["depth range"][0] == f"0.10-{hi * 1.1:.2f} m" and t["depth range"][1].startswith("from the data")
     # without a file beside the frames: --intrinsics fx,fy,cx,cy
     os.unlink(os.path.join(root, "intrinsics.txt"))
     assert main(["info", root]) == 2
@@ -214,7 +215,7 @@ def test_far_scene_keeps_its_points(tmp_path):
     seq = capture.open(root).to_sequence(voxel_size=None)
     assert seq.num_points == _valid_pixels(root)  # every return kept
     lo, hi = seq.meta["preprocessing"]["depth_range"]
-    assert lo < 2.0 and 4.0 < hi <= 10.0 and seq.meta["preprocessing"]["depth_range_from"] == "data"
+    assert lo == 0.1 and 4.0 < hi <= 10.0 and seq.meta["preprocessing"]["depth_range_from"] == "data"
     with pytest.warns(UserWarning, match="no points left"), \
             pytest.raises(CaptureError, match=r"only 0 usable.*the depth range 0.1-1.6 m \(given\) removed every "
                                               r"point \(the depth lies at 2.*--depth-range"):
@@ -233,11 +234,12 @@ def test_tabletop_scene_keeps_what_the_old_range_kept(tmp_path):
 def test_depth_range_from_data_rule():
     rng = np.random.default_rng(3)
     d = rng.uniform(1.0, 3.0, (200, 200))
-    d[:1] = 50.0  # a few far junk returns (0.5 %): left out
+    d[0, :100] = 50.0  # a few far junk returns (0.25 %): left out
     d[1:10] = 0.0
+    d[10, :100] = 0.3  # a few near returns (a hand close to the camera): kept
     (lo, hi), info = depth_range_from_data([d], stride=1)
-    p1, p99 = np.percentile(d[d > 0], [1, 99])
-    assert (lo, hi) == (round(p1 * 0.9, 4), round(p99 * 1.1, 4)) and hi < 50
+    p = np.percentile(d[d > 0], 99.5)
+    assert (lo, hi) == (0.1, round(p * 1.1, 4)) and 3.0 < hi < 50
     assert info["frames"] == 1 and info["pixels"] == int((d > 0).sum())
     (lo, hi), _ = depth_range_from_data([np.full((4, 4), 0.02)])  # outside a depth camera's range
     assert (lo, hi) == (0.1, 10.0)
