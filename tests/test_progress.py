@@ -241,3 +241,22 @@ def test_chunked_fit_says_chunk_i_of_n_and_sums_phases(tmp_path):
     assert h["phases"]["steps"]["count"] == sum(chunk_steps) == 2 * 5
     assert "open_preprocess" in h["phases"] and "flow" in h["phases"]
     assert len(re.findall(r"^fit: ", r.stdout, re.M)) == 1, r.stdout
+
+
+@pytest.mark.slow
+def test_batch_ends_with_a_table_of_its_recordings(tiny, tmp_path):
+    d, rec = tiny
+    other = tmp_path / "second"
+    r = cli("synth", other, "--frames", 4, "--width", 160, "--height", 120, "--seed", 3, quiet=True)
+    assert r.returncode == 0, r.stderr
+    out = tmp_path / "batch"
+    r = cli("batch", rec, other, "--out", out, "--arch", "cpu", "--max-steps", 5, "--no-rrd", quiet=True)
+    assert r.returncode == 0, r.stdout + r.stderr
+    lines = r.stdout.splitlines()
+    head = next(i for i, ln in enumerate(lines) if ln.split()[:2] == ["recording", "state"])
+    rows = {ln.split()[0]: ln.split() for ln in lines[head + 2:head + 4]}
+    m = json.load(open(out / "batch.json"))
+    assert set(rows) == {e["name"] for e in m["recordings"]} and len(rows) == 2
+    for e in m["recordings"]:
+        row = rows[e["name"]]
+        assert row[1] == "done" and row[2] == f"{e['seconds']:.1f}" and row[3] == "5" and row[4] == "max_steps"
