@@ -278,3 +278,10 @@ def test_guide_in_model_units_and_through_poses():
     assert np.array_equal(m.wf[0], np.where(low, 1.0, w))
     assert np.array_equal(m.wb[1], g.wb[1]) and np.array_equal(m.backward[1], g.backward[1])  # the other has none
     assert len(m.clusters) == 1
+    # with still: a confident exact zero of the later guide overrules the earlier guess
+    zero = Guide(forward=[np.zeros((50, 3)), np.zeros((50, 3))], backward=[np.zeros((50, 3)), np.zeros((50, 3))],
+                 wf=[w.astype(np.float64), np.zeros(50)], wb=[np.zeros(50), np.zeros(50)], clusters=[])
+    s = merge_guides(other, zero, 0.5, still=True)
+    assert np.all(s.forward[0][~low] == 0) and np.all(s.forward[0][low] == 1)
+    assert np.array_equal(s.wf[0], np.where(low, 1.0, w))
+    assert np.all(merge_guides(other, zero, 0.5).forward[0] == 1)  # without: the earlier guess stays

@@ -750,7 +750,7 @@ def make_guide(frames, preset: str, scale: float, kinds=("rigid",), seq: Sequenc
         else:  # presets.guide_parts admits only known kinds
             raise FitError(f"unknown guide {kind!r}")
         part = {"coverage": guide_coverage(g), "seconds": time.perf_counter() - t0, **part}
-        guide = g if guide is None else merge_guides(guide, g, GUIDE_CONFIDENCE)
+        guide = g if guide is None else merge_guides(guide, g, GUIDE_CONFIDENCE, still=kind == "appearance")
         info[kind] = part
     info["seconds"] = time.perf_counter() - t_all
     info["coverage"] = guide_coverage(guide)
@@ -767,13 +767,19 @@ def guide_coverage(g) -> float:
     return k / max(n, 1)
 
 
-def merge_guides(first, second, threshold: float):
+def merge_guides(first, second, threshold: float, still: bool = False):
     """Per point and direction: ``first``'s guess where its weight is >= threshold or ``second``
-    has none, else ``second``'s (guess and weight)."""
+    has none, else ``second``'s (guess and weight). With ``still``, also ``second``'s where it is
+    a confident (weight >= threshold) exact zero: the appearance guide's "no image motion and no
+    depth change" overrules a rigid cluster's motion (on a rendered room with Kinect-class noise
+    the rigid guide's static guesses are 24 mm off, the appearance guide's 3.6 mm)."""
     from ..rigid_guide import Guide
 
     def pick(a, wa, b, wb):
-        take = (np.asarray(wa) < threshold) & (np.asarray(wb) > 0)
+        wa, wb, b = np.asarray(wa), np.asarray(wb), np.asarray(b)
+        take = (wa < threshold) & (wb > 0)
+        if still:
+            take |= (wb >= threshold) & ~np.any(b != 0, axis=1)
         return np.where(take[:, None], b, a), np.where(take, wb, wa).astype(np.float64)
     fw, wf = zip(*(pick(*z) for z in zip(first.forward, first.wf, second.forward, second.wf)))
     bw, wb = zip(*(pick(*z) for z in zip(first.backward, first.wb, second.backward, second.wb)))
