@@ -69,6 +69,10 @@ class NonrigidOptions:
     reg: float = 1.0  # weight of the as-rigid-as-possible term (per edge, relative to per pair)
     point: float = 0.1  # weight of the point-to-point part of the data residual (point-to-plane: 1)
     corr_weight: float = 1.0  # weight of a prior correspondence (x its confidence) relative to a data pair
+    # weight of each node's pull towards no motion in the finest level (relative to its data pairs):
+    # a static wall or floor slides along itself at no data cost. Off: at 0.02 the body scene's static
+    # EPE went 27 -> 18 mm but its movers' 37 -> 39 mm and a swinging arm's 2.4 -> 5.3 cm
+    stay: float = 0.0
     symmetric: bool = True  # pair next-frame points with their nearest warped source point too
     normal_cos: float = 0.5  # pairs whose normals' |cos| is under this are dropped
     damping: float = 1e-3  # Levenberg-Marquardt damping (relative to the normal matrix's diagonal)
@@ -92,7 +96,7 @@ class NonrigidOptions:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) and v > 0):
                 raise ValueError(f"non-rigid guide option {name} must be a finite length > 0 (model units), got {v!r}")
-        for name in ("reg", "point", "corr_weight", "damping", "fb_rel"):
+        for name in ("reg", "point", "corr_weight", "stay", "damping", "fb_rel"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) and v >= 0):
                 raise ValueError(f"non-rigid guide option {name} must be a finite number >= 0, got {v!r}")
@@ -334,7 +338,8 @@ def fit_direction(src, dst, o: NonrigidOptions, prior=None, rng=None, dst_normal
         pri_p, pri_y, pri_c = src[m], src[m] + np.asarray(F, np.float64)[m], np.asarray(cf, np.float64)[m]
     graph = None
     steps = 0
-    for s in o.spacings:
+    for level, s in enumerate(o.spacings):
+        finest = level == len(o.spacings) - 1
         nodes, ni = sample_nodes(src, s, return_index=True)
         while len(nodes) > o.max_nodes:  # a large scene (a room, its walls): a coarser graph
             s *= 1.25
@@ -346,8 +351,10 @@ def fit_direction(src, dst, o: NonrigidOptions, prior=None, rng=None, dst_normal
         else:
             graph = graph.refined(nodes, s)
         edges = node_edges(graph.g, o.node_neighbours)
-        pts = np.concatenate([S, pri_p])
+        pts = np.concatenate([S, pri_p, graph.g])
         sk = skin(pts, graph.g, o.k, s)
+        ng_ = len(graph.g)
+        stay_rows = len(S) + len(pri_p) + np.repeat(np.arange(ng_), 3)
         skS = (sk[0][:len(S)], sk[1][:len(S)])
         radius = float(np.clip(o.radius_factor * s, o.corr, o.max_motion))
         ec = np.tile(np.eye(3), (len(edges), 1))
@@ -382,12 +389,18 @@ def fit_direction(src, dst, o: NonrigidOptions, prior=None, rng=None, dst_normal
             row_s = (C * np.repeat(rq, 3, 0)).sum(1)
             row_w = np.repeat(hw, 3)
             if len(pri_p):
-                vp = graph.warp(pri_p, (sk[0][len(S):], sk[1][len(S):]))
+                vp = graph.warp(pri_p, (sk[0][len(S):len(S) + len(pri_p)], sk[1][len(S):len(S) + len(pri_p)]))
                 pw = o.corr_weight * pri_c * _huber_w(np.linalg.norm(vp - pri_y, axis=1), radius) / npair
                 row_point = np.concatenate([row_point, len(S) + np.repeat(np.arange(len(pri_p)), 3)])
                 C = np.concatenate([C, np.tile(np.eye(3), (len(pri_p), 1))])
                 row_s = np.concatenate([row_s, pri_y.ravel()])
                 row_w = np.concatenate([row_w, np.repeat(pw, 3)])
+            if o.stay > 0 and finest:
+                # the finest level only (movers have arrived): W(g_j) held at g_j, weight stay per node
+                row_point = np.concatenate([row_point, stay_rows])
+                C = np.concatenate([C, np.tile(np.eye(3), (ng_, 1))])
+                row_s = np.concatenate([row_s, graph.g.ravel()])
+                row_w = np.concatenate([row_w, np.full(3 * ng_, o.stay / ng_)])
             terms = Terms(pts, sk, row_point, C, row_s, row_w, er, ec,
                           np.full(len(er), o.reg / max(len(edges), 1)))
             graph, dx = gauss_newton_step(graph, terms, o.damping)
