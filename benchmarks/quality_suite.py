@@ -265,6 +265,31 @@ def run_scene(name, args, cache):
     return row
 
 
+def score_run(run_dir, rec_path) -> dict:
+    """A table row for a run folder fitted elsewhere (e.g. by the plain CLI) on a synthetic
+    recording: the same figures as run_scene's, the fit's steps, stop and seconds from its
+    history.json."""
+    from taichi_flow.evaluate import evaluate_rgbd
+    from taichi_flow.run import load_run
+    run = load_run(run_dir)
+    h = run.history or {}
+    m = evaluate_rgbd(run, rec_path)
+    f = m["flow"]
+    po = f.get("per_object") or {}
+    cfg = run.config or {}
+    row = {"scene": os.path.basename(os.path.normpath(rec_path)), "split": "-",
+           "preset": str((cfg.get("fit") or {}).get("preset", "?")), "field": str((cfg.get("field") or {}).get("kind", "?")),
+           "steps": int(sum(h.get("epoch_steps") or [0])), "seconds": float(sum(h.get("epoch_seconds") or [0.0])),
+           "stop": str(h.get("stop_reason", "?")), "guides": guide_summary(h),
+           "epe_dynamic": f["epe_dynamic"], "epe_static": f["epe_static"], "rel": f["rel_dynamic"],
+           "acc_s": f["acc_strict"], "acc_r": f["acc_relaxed"], "unit": "m",
+           "per_object": {v["name"]: v.get("epe_moving", v.get("epe")) for v in po.values() if v.get("foreground")}}
+    if "tracks" in m:
+        row["track_median"] = m["tracks"]["track_median_error"]
+    row.update(track_end_errors(run, rec_path))
+    return row
+
+
 def _preprocess(args, is_rgbd):
     """The preprocessing a plain CLI fit applies (--preset auto: presets.auto_preprocess)."""
     from taichi_flow import presets
@@ -336,7 +361,16 @@ def main(argv=None):
     p.add_argument("--curve-every", type=int, default=25, help="EPE curve interval in steps (tune scenes)")
     p.add_argument("--cache", default=os.path.join(tempfile.gettempdir(), "taichi-flow-quality"))
     p.add_argument("--json", default=None, help="write the rows here")
+    p.add_argument("--score", nargs=2, metavar=("RUN", "REC"), default=None,
+                   help="fit nothing: score the run folder RUN (e.g. of a plain `taichi-flow fit REC --out RUN`) "
+                   "against the synthetic recording REC as a row of the table: EPE, per object, track end "
+                   "error, guides (its history.json)")
     args = p.parse_args(argv)
+    if args.score:
+        row = score_run(*args.score)
+        print(format_table([row]))
+        print(json.dumps(row, indent=1, default=float))
+        return
     args.objective_overrides = {k: json.loads(v) for k, _, v in (kv.partition("=") for kv in args.objective)}
     names = args.scenes.split(",") if args.scenes else [n for n, (s, _) in SCENES.items()
                                                          if args.split == "all" or s == args.split]
