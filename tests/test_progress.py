@@ -260,3 +260,13 @@ def test_batch_ends_with_a_table_of_its_recordings(tiny, tmp_path):
     for e in m["recordings"]:
         row = rows[e["name"]]
         assert row[1] == "done" and row[2] == f"{e['seconds']:.1f}" and row[3] == "5" and row[4] == "max_steps"
+
+
+def test_bar_total_keeps_within_the_time_budget():
+    from taichi_flow.engine.fit_loop import _Progress
+    bar = _Progress(False, 1000, max_seconds=10.0, seconds_before=1.0)
+    # 20 steps in 5 s, the first (compiling) one 1 s: 4 s / 19 steps; 10 - 1 - 5 = 4 s left
+    total = bar.reestimate([1.0] * 20, 0, 0, 5.0, 1.0, 20)
+    assert total == 20 + int(4.0 / (4.0 / 19))
+    assert bar.estimates[-1][2] == total and abs(bar.estimates[-1][3] - 9.0) < 0.3  # the budget's end
+    assert _Progress(False, 1000).reestimate([1.0] * 20, 0, 0, 5.0, 1.0, 20) == 1000  # no budget: the steps'

@@ -404,14 +404,18 @@ def _init_runtime(cfg: FitConfig) -> dict:
 class _Progress:
     """The fit's bar, shown from the first step after the compiling one: its total is the step
     budget, or under the plateau stop the expected steps (progress.PlateauEstimate), estimated
-    again every ESTIMATE_EVERY steps. ``estimates`` keeps each estimate for history.json:
-    [step, seconds so far, expected total steps, expected total seconds]."""
+    again every ESTIMATE_EVERY steps; with a time budget (``max_seconds``, of which
+    ``seconds_before`` went before a resume), no more steps than fit in it at the measured
+    rate. ``estimates`` keeps each estimate for history.json: [step, seconds so far, expected
+    total steps, expected total seconds]."""
 
     ESTIMATE_EVERY = 10
 
-    def __init__(self, enabled, total, estimate=None, desc=None, overall=None, position=None):
+    def __init__(self, enabled, total, estimate=None, desc=None, overall=None, position=None, max_seconds=None,
+                 seconds_before=0.0):
         self.enabled, self.total, self.estimate, self.desc = enabled, int(total), estimate, desc
         self.overall, self.position = overall, position
+        self.max_seconds, self.seconds_before = max_seconds, float(seconds_before)
         self.bar, self.estimates, self.expected = None, [], int(total)
 
     def start(self, step):
@@ -423,11 +427,15 @@ class _Progress:
     def reestimate(self, step_cost, stage, stage_start, seconds, first_seconds, steps_here):
         """A new expected total; ``seconds``: the loop's seconds so far, ``first_seconds``: of
         them the first (compiling) step's, ``steps_here``: the steps this process made."""
-        if self.estimate is None:
-            return self.expected
         step = len(step_cost)
-        self.expected = self.estimate.update(step_cost, stage, stage_start)
         rate = (seconds - first_seconds) / max(steps_here - 1, 1)
+        timed = self.max_seconds is not None and steps_here > 1
+        if self.estimate is None and not timed:
+            return self.expected
+        self.expected = self.estimate.update(step_cost, stage, stage_start) if self.estimate else self.total
+        if timed:  # the steps the time budget leaves at the rate so far
+            left = self.max_seconds - self.seconds_before - seconds
+            self.expected = max(min(self.expected, step + int(max(left, 0.0) / max(rate, 1e-9))), step)
         self.estimates.append([step, round(seconds, 3), self.expected,
                                round(seconds + (self.expected - step) * rate, 3)])
         if self.bar is not None and self.bar.total != self.expected:
@@ -446,8 +454,8 @@ class _Progress:
 
     def close(self):
         if self.bar is not None:
-            if self.estimate is not None:
-                self.bar.total = self.bar.n  # a plateau stop ends the bar full
+            if self.estimate is not None or self.max_seconds is not None:
+                self.bar.total = self.bar.n  # a plateau or time stop ends the bar full
             self.bar.close()
 
 
@@ -577,7 +585,8 @@ def fit(sequence: Sequence, config: FitConfig | None = None, *, out=None, resume
     estimate = (_prog.PlateauEstimate(P, cfg.plateau_tol, len(radii), COARSE_TOL, COARSE_STEPS, total_steps,
                                       windows=nw) if cfg.stop == "plateau" else None)
     bar = _Progress(cfg.progress, total_steps, estimate, desc=ph.prefix.rstrip(": ") or None, overall=ph.overall,
-                    position=None if ph.overall is None else 1)
+                    position=None if ph.overall is None else 1, max_seconds=cfg.max_seconds,
+                    seconds_before=st["elapsed"])
     expected = bar.reestimate(history["step_cost"], st["stage"], st["stage_start"], 0.0, 0.0, 0)
     bar.estimates.clear()  # no step timed yet
     ph.add("prepare", time.perf_counter() - t_phase)
@@ -677,7 +686,8 @@ def fit(sequence: Sequence, config: FitConfig | None = None, *, out=None, resume
                 rate = (loop_s - first_s) / TIMED
                 ph.say(f"{rate:.3f} s/step ({TIMED} steps timed after the first): "
                        f"{'about ' if estimate else ''}{expected} steps "
-                       + ("expected (the plateau stop, estimated again as the fit goes)" if estimate else "(the budget)")
+                       + ("expected (the plateau stop, estimated again as the fit goes" if estimate else "(the step budget")
+                       + (", within --max-seconds)" if cfg.max_seconds is not None else ")")
                        + f", about {_prog.fmt_seconds((expected - st['step']) * rate)} to go on this machine")
         bar.update(1, cost=f"{cost:.4f}", stage=f"{st['stage'] + 1}/{len(radii)}")
     bar.close()
@@ -687,7 +697,7 @@ def fit(sequence: Sequence, config: FitConfig | None = None, *, out=None, resume
     ph.add("steps", loop_s - (first_s or 0.0), steps=max(st["step"] - step0 - 1, 0))
     history["phases"] = ph.as_dict()
     history["seconds"] = seconds
-    if estimate is not None:
+    if bar.estimates:
         history["estimates"] = bar.estimates
     history["seconds_per_step"] = seconds / max(st["step"], 1)
     history["stop_reason"] = stop_reason
