@@ -324,3 +324,19 @@ def test_quality_suite_reads_every_guide_in_the_history():
     assert qs.guide_summary({}) == {} and qs.guide_summary(None) == {}
     text = qs._guide_text(got)
     assert "rigid 8.8% 3.5s 193cl" in text and "appearance 92.0% 1.5s" in text
+
+
+def test_sensor_model_is_seeded(tmp_path):
+    kw = dict(scene="garment", width=96, height=72, queries=16, holes=0.05)
+    a = synthetic.render(tmp_path / "a", seed=7, **kw)
+    b = synthetic.render(tmp_path / "b", seed=7, **kw)
+    c = synthetic.render(tmp_path / "c", seed=8, **kw)
+    assert _digest(a) == _digest(b)
+    for i in range(2):
+        assert not np.array_equal(_depth_m(a, i), _depth_m(c, i))
+        assert not np.array_equal(_gt(a, "sensor", i), _gt(c, "sensor", i))
+    # the geometry and its ground truth do not depend on the seed: where both measured the
+    # true surface without a lateral shift, the flow is the same
+    fa, fc = _gt(a, "flow", 0), _gt(c, "flow", 0)
+    both = np.isfinite(fa).all(-1) & np.isfinite(fc).all(-1)
+    assert np.median(np.linalg.norm(fa[both] - fc[both], axis=1)) < 1e-6
