@@ -11,6 +11,7 @@ Within one process a lock is re-entrant: a batch worker holds its run folder's l
 """
 from __future__ import annotations
 
+import errno
 import fcntl
 import json
 import os
@@ -26,7 +27,8 @@ class LockedError(ValueError):
     """The folder is locked by another process (the message names the folder and the holder)."""
 
 
-_held = {}  # realpath of the lock file -> [fd, depth, created folder or None]
+_held = {}  # realpath of the lock file -> [fd (None: not lockable), depth, created folder or None]
+UNLOCKABLE = (errno.ENOLCK, errno.EOPNOTSUPP, errno.ENOTSUP, errno.EINVAL)  # a file system without flock
 
 
 def holder(folder: str, name: str = RUN_LOCK) -> dict | None:
@@ -97,6 +99,15 @@ def acquire(folder: str, what: str, name: str = RUN_LOCK, *, wait: float = 0.0, 
             _undo(created, folder)
             raise LockedError(f"{folder}: in use by {describe_holder(h)}; "
                               f"wait for it to end or stop it (its lock: {path})") from None
+        except OSError as e:
+            os.close(fd)
+            if e.errno not in UNLOCKABLE:
+                raise
+            import warnings
+            warnings.warn(f"{folder}: its file system does not support locks ({e.strerror}); writing it unlocked "
+                          "(make sure no other process writes it)", stacklevel=2)
+            _held[key] = [None, 1, created]
+            return path
         except BaseException:
             os.close(fd)
             raise
@@ -131,7 +142,8 @@ def release(path: str) -> None:
         os.unlink(path)  # while still locked: a waiting process sees another inode and retries
     except OSError:
         pass
-    os.close(fd)
+    if fd is not None:
+        os.close(fd)
     _undo(created, os.path.dirname(path))
 
 

@@ -388,3 +388,20 @@ def test_resume_into_a_new_folder_is_a_fresh_fit_and_leaves_no_lock(tmp_path, re
     assert main(["-q", "fit", recording, "--out", str(run), "--resume", "--max-steps", "3", "--field", "grid",
                  "--no-rrd", "--no-results", "--arch", "cpu"]) == 0
     assert B.checkpoint_step(str(run)) == 3 and not (run / locks.RUN_LOCK).exists()
+
+
+def test_a_file_system_without_locks_is_written_unlocked_with_a_warning(tmp_path, monkeypatch):
+    """flock answering ENOLCK (an NFS mount without a lock daemon): a warning naming the folder,
+    the fit goes on; the lock file is removed again."""
+    import errno
+    import fcntl
+
+    def no_locks(fd, op):
+        raise OSError(errno.ENOLCK, "No locks available")
+    monkeypatch.setattr(fcntl, "flock", no_locks)
+    run = tmp_path / "RUN"
+    with pytest.warns(UserWarning, match=r"RUN: its file system does not support locks \(No locks available\)"):
+        path = locks.acquire(str(run), "test")
+    assert locks.is_held_here(str(run))
+    locks.release(path)
+    assert not run.exists()  # made by acquire, empty again: removed
