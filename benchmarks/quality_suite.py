@@ -120,22 +120,27 @@ def track_end_errors(run, rec_path, within=0.05) -> dict:
 
 def guide_summary(history) -> dict:
     """{guide name: {coverage, seconds, ...}} from history.json's ``guide`` block, whatever
-    guides it holds: a flat block (the rigid guide: coverage, seconds, clusters) is one guide;
-    nested blocks with a coverage or seconds are guides of their own."""
+    guides it holds: with a ``guides`` list (chained guides) each listed guide's own block, and
+    the chain's totals as ``all``; a flat block without one (the rigid guide alone: coverage,
+    seconds, clusters) is ``rigid``; flat keys such as ``nonrigid_coverage`` are guides too."""
     g = (history or {}).get("guide")
     if not isinstance(g, dict):
         return {}
     keep = ("coverage", "seconds", "clusters", "moving")
+
+    def nums(d):
+        return {k: v for k, v in d.items() if (k in keep or k.endswith(("_coverage", "_seconds")))
+                and isinstance(v, (int, float)) and not isinstance(v, bool)}
+
     out = {}
-    flat = {k: v for k, v in g.items() if k in keep and isinstance(v, (int, float))}
-    if flat:
-        out[str(g.get("kind", g.get("name", "rigid")))] = flat
+    listed = g.get("guides") if isinstance(g.get("guides"), list) else None
     for k, v in g.items():
-        if isinstance(v, dict):
-            sub = {kk: vv for kk, vv in v.items() if (kk in keep or kk.endswith(("_coverage", "_seconds")))
-                   and isinstance(vv, (int, float)) and not isinstance(vv, bool)}
-            if sub and k != "warm_start":
-                out[k] = sub
+        if isinstance(v, dict) and k != "warm_start" and (listed is None or k in listed) and nums(v):
+            out[k] = nums(v)
+    flat = {k: v for k, v in g.items() if k in keep and isinstance(v, (int, float)) and not isinstance(v, bool)}
+    if flat:
+        name = "all" if listed is not None else str(g.get("kind", g.get("name", "rigid")))
+        out = {name: flat, **{k: v for k, v in out.items() if k != name}} if name not in out else out
     for k, v in g.items():   # flat keys such as appearance_coverage, nonrigid_seconds
         if isinstance(v, (int, float)) and not isinstance(v, bool) and k.endswith(("_coverage", "_seconds")):
             name, _, what = k.rpartition("_")
@@ -148,6 +153,7 @@ def _guide_text(gs) -> str:
     for name, d in gs.items():
         t = [f"{100 * d['coverage']:.1f}%"] if "coverage" in d else []
         t += [f"{d['seconds']:.1f}s"] if "seconds" in d else []
+        t += [f"(+{d['flow_seconds']:.1f}s reading)"] if "flow_seconds" in d else []
         t += [f"{int(d['clusters'])}cl"] if "clusters" in d else []
         parts.append(f"{name} " + " ".join(t))
     return "guide " + ", ".join(parts) if parts else ""

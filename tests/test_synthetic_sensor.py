@@ -317,13 +317,21 @@ def test_quality_suite_reads_every_guide_in_the_history():
     rigid = {"guide": {"seconds": 3.5, "coverage": 0.088, "moving": 0.4, "clusters": 193,
                        "warm_start": {"steps": 40, "seconds": 1.0}}}
     assert qs.guide_summary(rigid) == {"rigid": {"seconds": 3.5, "coverage": 0.088, "moving": 0.4, "clusters": 193}}
-    both = {"guide": {**rigid["guide"], "appearance": {"coverage": 0.92, "seconds": 1.5, "pairs": 1}}}
+    # chained guides (fit_loop.make_guide): the chain's totals, then each guide's own figures
+    both = {"guide": {"guides": ["appearance", "rigid"], "coverage": 0.95, "seconds": 4.0, "moving": 0.4,
+                      "clusters": 193, "appearance": {"coverage": 0.92, "seconds": 0.5, "flow_seconds": 1.0,
+                                                      "pairs": 1},
+                      "rigid": {"coverage": 0.088, "seconds": 3.5, "moving": 0.4, "clusters": 193},
+                      "warm_start": {"steps": 40, "seconds": 1.0}}}
     got = qs.guide_summary(both)
-    assert got["appearance"] == {"coverage": 0.92, "seconds": 1.5} and "warm_start" not in got
+    assert list(got) == ["all", "appearance", "rigid"]
+    assert got["appearance"] == {"coverage": 0.92, "seconds": 0.5, "flow_seconds": 1.0}
+    assert got["all"] == {"coverage": 0.95, "seconds": 4.0, "moving": 0.4, "clusters": 193}
     assert qs.guide_summary({"guide": {"nonrigid_coverage": 0.95}}) == {"nonrigid": {"coverage": 0.95}}
     assert qs.guide_summary({}) == {} and qs.guide_summary(None) == {}
     text = qs._guide_text(got)
-    assert "rigid 8.8% 3.5s 193cl" in text and "appearance 92.0% 1.5s" in text
+    assert "rigid 8.8% 3.5s 193cl" in text and "appearance 92.0% 0.5s (+1.0s reading)" in text
+    assert text.startswith("guide all 95.0% 4.0s")
 
 
 def test_sensor_model_is_seeded(tmp_path):
