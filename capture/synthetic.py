@@ -446,8 +446,8 @@ def _lift(t):
 
 def _hands_at(t):
     s = _lift(t)
-    left = np.array([-0.25, 1.45, 1.10]) + s * np.array([-0.06, -0.12, 0.27])
-    right = np.array([0.25, 1.45, 1.10]) + s * np.array([-0.15, -0.06, 0.24])
+    left = np.array([-0.25, 1.45, 1.22]) + s * np.array([-0.06, -0.12, 0.27])
+    right = np.array([0.25, 1.45, 1.22]) + s * np.array([-0.15, -0.06, 0.24])
     return left, right, s
 
 
