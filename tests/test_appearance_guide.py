@@ -221,6 +221,22 @@ def test_recording_carries_the_guesses_through_cap_save_and_slice(recording, tmp
     assert np.array_equal(off.points[0], seq.points[0])  # the guide changes no point
 
 
+def test_depth_only_recording_has_no_guesses(recording, tmp_path):
+    import shutil
+    import capture
+    from capture.errors import CaptureError
+    from taichi_flow.engine.fit_loop import FitConfig, FitError, fit
+    dst = str(tmp_path / "depth-only")
+    shutil.copytree(recording, dst)
+    shutil.rmtree(os.path.join(dst, "color"))
+    seq = capture.open(dst).to_sequence()
+    assert seq.colors is None and not seq.point_data and "appearance" not in seq.meta
+    with pytest.raises(CaptureError, match="depth-only.*colour"):
+        capture.open(dst).to_sequence(appearance=True)
+    with pytest.raises(FitError, match="appearance guide needs"):
+        fit(seq, FitConfig(guide="appearance", max_steps=1, progress=False))
+
+
 def test_guide_values_and_resolution(recording):
     import capture
     from taichi_flow import presets

@@ -485,6 +485,8 @@ def fit(sequence: Sequence, config: FitConfig | None = None, *, out=None, resume
         cfg = resolve(cfg, sequence)
     except ValueError as e:
         raise FitError(f"{sequence.source or 'the sequence'}: {e}") from None
+    if "appearance" in presets.guide_parts(cfg.guide) and not presets.has_appearance(sequence):
+        appearance_guide(sequence, None, False)  # its FitError, before any Taichi work
     if measured:
         ph.add("motion_estimate", time.perf_counter() - t_phase)
     ph.say(f"starting Taichi and building the {cfg.field} field")
