@@ -418,9 +418,19 @@ def forward(path_rrd, *, connect: bool = False, url: str | None = None, save: st
         else:
             rec.connect_grpc(url)
         rec.log_file_from_path(path_rrd)
-        rec.flush()
-        rec.disconnect()
-        del rec
+        try:
+            rec.flush()
+            rec.disconnect()
+        except RuntimeError as e:  # the sink failed: a full disk, a file-size limit, a viewer gone
+            try:
+                rec.disconnect()  # drop the dead sink (else Rerun waits for it at exit)
+            except RuntimeError:
+                pass
+            where = f"--save {save}" if save is not None else f"--url {url}" if url else "--connect" if connect else "--stdout"
+            raise ViewerFailed(f"{where}: Rerun could not send the recording ({e})"
+                               + (f"; {save} is left as it was" if save is not None else "")) from None
+        finally:
+            del rec
         if tmp is not None:
             if os.path.getsize(tmp) == 0:
                 raise ViewerFailed(f"--save {save}: Rerun wrote nothing")

@@ -303,3 +303,36 @@ def test_url_with_a_viewer_listening_forwards_the_recording(rrd, capsys):
     finally:
         srv.terminate()
         srv.wait(timeout=10)
+
+
+def test_save_that_runs_out_of_space_leaves_the_target_as_it_was(tmp_path):
+    """A write that fails part way (RLIMIT_FSIZE stands in for a full disk: writes past 40 kB fail
+    with EFBIG) left a partial file, exit 0, then a traceback. Now: one line, exit 2, the old
+    target untouched, no temp file left."""
+    import subprocess
+    import sys
+    _rerun_or_skip()
+    import rerun as rr
+    src = str(tmp_path / "big.rrd")
+    rec = rr.RecordingStream("taichi-flow")
+    rec.save(src)
+    for i in range(3):
+        rec.set_time("frame", sequence=i)
+        rec.log("world/points", rr.Points3D(np.random.default_rng(i).normal(size=(5000, 3))))
+    rec.flush()
+    del rec
+    assert os.path.getsize(src) > 100_000
+    out = tmp_path / "out" / "copy.rrd"
+    out.parent.mkdir()
+    out.write_bytes(b"the user's file")
+    code = ("import resource, signal, sys\n"
+            "signal.signal(signal.SIGXFSZ, signal.SIG_IGN)\n"
+            "resource.setrlimit(resource.RLIMIT_FSIZE, (40000, 40000))\n"
+            "from taichi_flow.cli import main\n"
+            f"sys.exit(main(['view', {src!r}, '--save', {str(out)!r}, '--overwrite']))\n")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2, p.stderr[-2000:]
+    assert "Traceback" not in p.stderr
+    assert "taichi-flow: error: --save" in p.stderr and "left as it was" in p.stderr
+    assert out.read_bytes() == b"the user's file"
+    assert os.listdir(out.parent) == ["copy.rrd"]
