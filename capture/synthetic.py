@@ -1,4 +1,5 @@
-"""Synthetic tabletop RGB-D recordings with exact scene-flow and track ground truth.
+"""Synthetic RGB-D recordings with exact scene-flow and track ground truth: a tabletop (the
+default) and two room scenes seen through a Kinect-class sensor (``SCENES``, below ``_SCENE``).
 
 A static pinhole depth camera looks down (about 50 degrees) at a table from about 0.85 m. On the
 table: two static objects (a mug, a book) and the selectable movers of ``OBJECTS``:
@@ -26,6 +27,12 @@ Written layout (docs/formats.md: Open3D layout plus ``gt/``)::
     OUT/gt/tracks.npz           points (T, Q, 3) float32 m, visible (T, Q) bool,
                                 label (Q,) int16, query_frame (Q,) int32
     OUT/gt/objects.json         {"names": {id: name}, "fps", "static": [...], "deformable": [...]}
+    OUT/gt/sensor_%06d.npy      (H, W) uint8 sensor_noise.CODES, only with sensor="kinect"
+
+The room scenes ("garment", "body") are rendered by default through capture/sensor_noise.py's
+model (depth-dependent correlated noise, lateral shifts, flying pixels, projector shadows,
+dropout) and their textures are noise fixed in material coordinates, so that the colour moves
+with the surface; the body scene writes no colour/.
 
 Camera frame is OpenCV's (x right, y down, z forward); the world frame used for modelling has
 the table top at z = 0, z up.
