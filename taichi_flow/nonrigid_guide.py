@@ -73,6 +73,12 @@ class NonrigidOptions:
     # a static wall or floor slides along itself at no data cost. Off: at 0.02 the body scene's static
     # EPE went 27 -> 18 mm but its movers' 37 -> 39 mm and a swinging arm's 2.4 -> 5.3 cm
     stay: float = 0.0
+    # a region (a voxel of this edge, model units; 0: none) whose points zero motion carries onto the
+    # other frame as closely as the fitted warp (mean distance to the nearest other-frame point within
+    # ``static_margin`` of the warp's, both capped at 3 corr) gets exactly zero guesses: a wall or
+    # floor that the graph slid along itself. Off in options_for (STATIC_REGION_M)
+    static_region: float = 0.0
+    static_margin: float = 0.0
     symmetric: bool = True  # pair next-frame points with their nearest warped source point too
     normal_cos: float = 0.5  # pairs whose normals' |cos| is under this are dropped
     damping: float = 1e-3  # Levenberg-Marquardt damping (relative to the normal matrix's diagonal)
@@ -96,7 +102,7 @@ class NonrigidOptions:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) and v > 0):
                 raise ValueError(f"non-rigid guide option {name} must be a finite length > 0 (model units), got {v!r}")
-        for name in ("reg", "point", "corr_weight", "stay", "damping", "fb_rel"):
+        for name in ("reg", "point", "corr_weight", "stay", "damping", "fb_rel", "static_region", "static_margin"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) and v >= 0):
                 raise ValueError(f"non-rigid guide option {name} must be a finite number >= 0, got {v!r}")
@@ -460,6 +466,9 @@ def nonrigid_guide(frames, options: NonrigidOptions, prior: Guide | None = None,
         gf, gb = graphs
         Wa = gf.warp(a)
         Wb = gb.warp(b)
+        if o.static_region > 0:
+            Wa = _static_regions(a, Wa, trees[t + 1], o)
+            Wb = _static_regions(b, Wb, trees[t], o)
         fw[t], bw[t + 1] = Wa - a, Wb - b
         prev = gb
         wf[t] = _weights(a, Wa, gb, trees[t + 1], o)
@@ -467,6 +476,22 @@ def nonrigid_guide(frames, options: NonrigidOptions, prior: Guide | None = None,
     if report is not None:
         report["directions"] = rep
     return Guide(forward=fw, backward=bw, wf=wf, wb=wb, clusters=[])
+
+
+def _static_regions(src, moved, tree_dst, o: NonrigidOptions) -> np.ndarray:
+    """``moved`` with the points of static regions put back where they were: per voxel of edge
+    ``static_region``, zero motion fits the other frame (the mean distance of the points to
+    their nearest other-frame point, capped at 3 corr) within ``static_margin`` of the warp."""
+    cap = 3.0 * o.corr
+    d0 = np.minimum(tree_dst.query(src, distance_upper_bound=cap)[0], cap)
+    d1 = np.minimum(tree_dst.query(moved, distance_upper_bound=cap)[0], cap)
+    _, inv = np.unique(np.floor(src / o.static_region).astype(np.int64), axis=0, return_inverse=True)
+    inv = inv.ravel()
+    n = np.bincount(inv)
+    still = np.bincount(inv, d0) / n <= np.bincount(inv, d1) / n + o.static_margin
+    out = moved.copy()
+    out[still[inv]] = src[still[inv]]
+    return out
 
 
 def _carried_back(b, a, F):
@@ -508,7 +533,11 @@ CORR_SPACING, HUBER_SPACING = 3.0, 3.0
 # a node spacing of its start, or half its length, as the rigid guide's check: on the deforming
 # test surfaces the points failing a tighter test were guessed about as well as those passing it)
 FB_NODE = 1.0
-LENGTHS = ("corr", "max_motion", "huber", "fb_tol")
+LENGTHS = ("corr", "max_motion", "huber", "fb_tol", "static_region", "static_margin")
+# the static test's region edge (metres; 0: off) and margin (x the points' spacing). Off: at 0.24 m
+# and 1.0 the walking body's static EPE went 27 -> 9.6 mm (movers unchanged), but the lifted
+# garment's hands 51 -> 128 mm (regions around them judged still)
+STATIC_REGION_M, STATIC_MARGIN_SPACING = 0.0, 1.0
 
 
 def options_for(frames, preset: str, scale: float, **overrides) -> NonrigidOptions:
@@ -518,7 +547,8 @@ def options_for(frames, preset: str, scale: float, **overrides) -> NonrigidOptio
     forward-backward tolerance from the finest node spacing, the reach from the preset. ``overrides``: NonrigidOptions fields, lengths (spacings, corr,
     max_motion, huber, fb_tol) in METRES, others as they are."""
     h = point_spacing(frames)
-    o = dict(corr=CORR_SPACING * h, huber=HUBER_SPACING * h, max_motion=MAX_MOTION_M.get(preset, 0.3) * scale)
+    o = dict(corr=CORR_SPACING * h, huber=HUBER_SPACING * h, max_motion=MAX_MOTION_M.get(preset, 0.3) * scale,
+             static_region=STATIC_REGION_M * scale, static_margin=STATIC_MARGIN_SPACING * h)
     sp = overrides.pop("spacings", None)
     sp = SPACINGS_M if sp is None else sp
     if not (isinstance(sp, (tuple, list)) and len(sp) >= 1):

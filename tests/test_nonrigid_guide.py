@@ -217,3 +217,24 @@ def test_too_few_frames_or_points():
         ng.nonrigid_guide([np.zeros((10, 3))], ng.NonrigidOptions((1.0,), 0.1, 1.0, 0.1, 0.1))
     with pytest.raises(ValueError, match="frame 1 has 2"):
         ng.nonrigid_guide([np.ones((10, 3)), np.ones((2, 3))], ng.NonrigidOptions((1.0,), 0.1, 1.0, 0.1, 0.1))
+
+
+def test_static_regions_put_back():
+    """The static test (option static_region): a wall slid along itself by the warp (zero motion
+    fits the other frame as well) is put back exactly; a block lifted off it keeps its motion."""
+    from scipy.spatial import cKDTree
+    rng = np.random.default_rng(4)
+    wall = np.concatenate([rng.random((3000, 2)) * 20, np.zeros((3000, 1))], 1)
+    block = rng.random((600, 3)) * [3, 3, 1] + [8, 8, 0.5]
+    src = np.concatenate([wall, block])
+    lift = np.array([0.0, 0.0, 3.0])
+    dst = np.concatenate([np.concatenate([rng.random((3000, 2)) * 20, np.zeros((3000, 1))], 1), block + lift])
+    moved = np.concatenate([wall + [0.7, 0.0, 0.0], block + lift])  # the wall slid, the block lifted
+    o = ng.NonrigidOptions(spacings=(2.0,), corr=0.6, max_motion=5.0, huber=0.2, fb_tol=1.0, static_region=5.0,
+                           static_margin=0.2)
+    out = ng._static_regions(src, moved, cKDTree(dst), o)
+    cell = lambda p: set(map(tuple, np.floor(p[:, :2] / 5.0).astype(int)))  # the regions (z: all in one layer)
+    wall_far = np.array([c not in cell(block) for c in map(tuple, np.floor(wall[:, :2] / 5.0).astype(int))])
+    assert wall_far.mean() > 0.7  # the regions the block shares are mixed: not tested
+    np.testing.assert_array_equal(out[:3000][wall_far], wall[wall_far])
+    np.testing.assert_array_equal(out[3000:], block + lift)
