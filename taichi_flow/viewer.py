@@ -398,54 +398,45 @@ def check_save_target(path_rrd, out, overwrite: bool) -> str:
 def forward(path_rrd, *, connect: bool = False, url: str | None = None, save: str | None = None,
             stdout: bool = False, overwrite: bool = False) -> None:
     """Send a .rrd's contents to one of Rerun's sinks: a running viewer (``connect``/``url``,
-    checked to listen first), a new .rrd file (``save``: written to a temp file, checked with
-    ``rerun rrd verify`` and renamed, so a failure leaves the target as it was), or stdout."""
-    import rerun as rr
+    checked to listen first) or stdout, through the Rerun SDK; or a new .rrd file (``save``): the
+    verified recording's bytes, written to a temp file beside the target, checked again with
+    ``rerun rrd verify`` and renamed (``capture.files.atomic_write``), so that a failure (a full
+    disk) leaves the target as it was. (Rerun's own file sink is not used: a write that fails part
+    way leaves its flush, disconnect or the interpreter's exit waiting forever.)"""
     path_rrd = os.fspath(path_rrd)
-    tmp = None
     if save is not None:
-        d = check_save_target(path_rrd, save, overwrite)
-        fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".rrd", dir=d)
-        os.close(fd)
-    elif connect or url:
-        check_reachable(url)
-    try:
-        rec = rr.RecordingStream("taichi-flow")
-        if tmp is not None:
-            rec.save(tmp)
-        elif stdout:
-            rec.stdout()
-        else:
-            rec.connect_grpc(url)
-        rec.log_file_from_path(path_rrd)
-        try:
-            rec.flush()
-            rec.disconnect()
-        except RuntimeError as e:  # the sink failed: a full disk, a file-size limit, a viewer gone
-            try:
-                rec.disconnect()  # drop the dead sink (else Rerun waits for it at exit)
-            except RuntimeError:
-                pass
-            where = f"--save {save}" if save is not None else f"--url {url}" if url else "--connect" if connect else "--stdout"
-            raise ViewerFailed(f"{where}: Rerun could not send the recording ({e})"
-                               + (f"; {save} is left as it was" if save is not None else "")) from None
-        finally:
-            del rec
-        if tmp is not None:
-            if os.path.getsize(tmp) == 0:
-                raise ViewerFailed(f"--save {save}: Rerun wrote nothing")
+        import shutil
+        from capture.files import atomic_write
+        check_save_target(path_rrd, save, overwrite)
+
+        def write(tmp):
+            shutil.copyfile(path_rrd, tmp)
             try:
                 verify_rrd(tmp)
             except RecordingUnreadable as e:
                 raise ViewerFailed(f"--save {save}: the copy is not a complete recording "
                                    f"({str(e).split('(', 1)[-1].rstrip(')')}); {save} is left as it was") from None
-            from capture.files import default_mode
-            default_mode(tmp)
-            os.replace(tmp, save)
-            tmp = None
-    finally:
-        if tmp is not None and os.path.exists(tmp):
-            os.unlink(tmp)
+        try:
+            atomic_write(save, write, ".rrd")
+        except OSError as e:
+            raise ViewerFailed(f"--save {save}: could not be written ({e.strerror or e}); {save} is left as it "
+                               "was") from None
+        return
+    import rerun as rr
+    if connect or url:
+        check_reachable(url)
+    rec = rr.RecordingStream("taichi-flow")
+    if stdout:
+        rec.stdout()
+    else:
+        rec.connect_grpc(url)
+    rec.log_file_from_path(path_rrd)
+    try:  # a finite wait: a sink that dies part way could otherwise leave flush waiting forever
+        rec.flush(timeout_sec=20.0 + os.path.getsize(path_rrd) / 5e6)
+    except RuntimeError as e:  # the viewer went away while it was sent
+        where = f"--url {url}" if url else "--connect" if connect else "--stdout"
+        raise ViewerFailed(f"{where}: Rerun could not send the recording ({e})") from None
+    rec.disconnect()
 
 
 def open_native(path_rrd, settle: float = 2.0):
