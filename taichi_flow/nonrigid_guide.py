@@ -445,7 +445,6 @@ def nonrigid_guide(frames, options: NonrigidOptions, prior: Guide | None = None,
     wf = [np.zeros(len(p), np.float32) for p in frames]
     wb = [np.zeros(len(p), np.float32) for p in frames]
     rep = []
-    prev = None  # the graph of the last pair's backward direction (t -> t-1)
     for t in range(T - 1):
         a, b = frames[t], frames[t + 1]
         graphs = []
@@ -453,13 +452,9 @@ def nonrigid_guide(frames, options: NonrigidOptions, prior: Guide | None = None,
                                      (b, a, nrm[t], None if prior is None else (prior.backward[t + 1], prior.wb[t + 1]), -1)):
             t0 = time.perf_counter()
             info = {"frame": t if d > 0 else t + 1, "direction": d}
-            init = None
-            if o.velocity and prev is not None:
-                # constant velocity: the motion t -> t+1 as the reverse of t -> t-1; the backward
-                # graph t+1 -> t from the forward one just fitted, inverted at its landing points
-                init = -bw[t] if d > 0 else None
-            if o.velocity and d < 0:
-                init = -_carried_back(b, a, fw[t])
+            # constant velocity: the forward motion t -> t+1 starts as the reverse of t -> t-1; the
+            # backward graph starts from zero (independent of the forward one: the consistency check)
+            init = -bw[t] if (o.velocity and d > 0 and t > 0) else None
             graphs.append(fit_direction(src, dst, o, pri, rng, nd, info, init=init))
             info["seconds"] = time.perf_counter() - t0
             rep.append(info)
@@ -470,7 +465,6 @@ def nonrigid_guide(frames, options: NonrigidOptions, prior: Guide | None = None,
             Wa = _static_regions(a, Wa, trees[t + 1], o)
             Wb = _static_regions(b, Wb, trees[t], o)
         fw[t], bw[t + 1] = Wa - a, Wb - b
-        prev = gb
         wf[t] = _weights(a, Wa, gb, trees[t + 1], o)
         wb[t + 1] = _weights(b, Wb, gf, trees[t], o)
     if report is not None:
@@ -492,13 +486,6 @@ def _static_regions(src, moved, tree_dst, o: NonrigidOptions) -> np.ndarray:
     out = moved.copy()
     out[still[inv]] = src[still[inv]]
     return out
-
-
-def _carried_back(b, a, F):
-    """The flow F of a's points carried to b's points: each b point takes the flow of the a point
-    that lands nearest to it (a + F)."""
-    from scipy.spatial import cKDTree
-    return F[cKDTree(a + F).query(b)[1]]
 
 
 def _weights(src, moved, other: Graph, tree_dst, o: NonrigidOptions) -> np.ndarray:
