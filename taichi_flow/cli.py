@@ -354,6 +354,13 @@ def cmd_eval(a):
         _check_writable(a.run)
     from taichi_flow.run import load_run
     run = load_run(a.run)
+    from taichi_flow import bench_formats as B
+    fmt = a.format or (B.detect_format(a.gt, none_ok=True) if a.gt is not None and os.path.exists(a.gt) else None)
+    if fmt == "tapvid3d" or fmt == "deepdeform" and a.gt is not None:  # a benchmark's files, where they lie
+        if a.gt is None:
+            raise UserError(f"--format {fmt} needs --gt PATH (the benchmark's file or sequence folder)")
+        _write_eval(run, B.evaluate_benchmark(run, a.gt, fmt, substeps=a.substeps))
+        return
     info = run.recording_info
     if a.gt is not None and info is not None and not info.get("has_gt", True):
         # the run's input has no ground truth of its own (a bag made from a recording): --gt names
@@ -363,7 +370,23 @@ def cmd_eval(a):
         gt = a.gt
     else:  # the recording the run was fitted to, checked against its digest
         gt = run.find_recording(a.gt, option="--gt", required=True)
+    if not a.static_scene and (fmt is None or a.format is not None):
+        found = B.detect_format(gt, none_ok=True)  # None: evaluate_run says what is missing
+        if a.format is not None and found is not None and found != a.format:
+            raise UserError(f"--gt {gt}: holds {found} ground truth, not --format {a.format}")
+        if found == "deepdeform":  # the run's own recording is a DeepDeform sequence folder
+            _write_eval(run, B.evaluate_benchmark(run, gt, found, substeps=a.substeps))
+            return
     m = pipeline.write_metrics_file(run, gt, static_scene=a.static_scene)
+    print(format_table(m))
+    print("wrote " + run.file("metrics.json"))
+
+
+def _write_eval(run, m):
+    from taichi_flow.metrics import format_table, write_metrics
+    from taichi_flow.run_folder import naming
+    with naming(run.file("metrics.json")):
+        write_metrics(run.file("metrics.json"), m)
     print(format_table(m))
     print("wrote " + run.file("metrics.json"))
 
@@ -627,6 +650,8 @@ def cmd_export(a):
     from taichi_flow import export as X
     if getattr(a, "recording", None) is not None and len(a.runs) != 1:
         raise UserError(f"--recording names one run's recording; export the {len(a.runs)} runs one at a time")
+    if a.format == "tapvid3d" and a.no_tracks:
+        raise UserError("--format tapvid3d exports the tracks; it cannot go with --no-tracks")
     for src, out in X.export_runs(a.runs, a.out, fmt=a.format, tracks=not a.no_tracks, overwrite=a.overwrite,
                                   recording=getattr(a, "recording", None)):
         print(f"exported {src} -> {out}")
@@ -825,8 +850,9 @@ def build_parser() -> argparse.ArgumentParser:
                        "ground truth exists, as .npz, .feather (Argoverse 2 flow_labels column names), .ply "
                        "(points with flow and speed; track frames) or .csv; docs/export-format.md has the layout.")
     s.add_argument("runs", nargs="+", metavar="RUN", help="run folders written by `taichi-flow fit` or `batch`")
-    s.add_argument("--format", choices=("npz", "feather", "ply", "csv"), default="npz",
-                   help="file format of each frame (default npz; feather needs pyarrow; see docs/export-format.md)")
+    s.add_argument("--format", choices=("npz", "feather", "ply", "csv", "tapvid3d"), default="npz",
+                   help="file format of each frame (default npz; feather needs pyarrow; tapvid3d: the tracks only, "
+                   "as TAPVid-3D's npz; see docs/export-format.md)")
     s.add_argument("--out", required=True, help="folder for OUT/NAME/ (one per run)")
     s.add_argument("--overwrite", action="store_true", help="replace an existing OUT/NAME/ (default: an error)")
     s.add_argument("--no-tracks", action="store_true", help="do not export RUN/tracks.npz")
@@ -870,12 +896,20 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("eval", help="score a run against ground truth, write RUN/metrics.json",
                        description="Flow metrics at every pixel with ground truth (EPE, accuracy, threeway EPE, "
                        "dynamic normalised EPE, per object) and track metrics, against a recording's gt/ folder "
-                       "or Argoverse 2 labels.")
+                       "or Argoverse 2 labels; or a benchmark's own files: DeepDeform .sflow/.oflow (3-D and 2-D "
+                       "EPE), a TAPVid-3D .npz (APD, occlusion accuracy, 3-D average Jaccard).")
     s.add_argument("run", help="run folder written by `taichi-flow fit`")
     s.add_argument("--gt", default=None, help="recording with ground truth (default: the run's input, at the absolute "
-                   "path config.json keeps; a recording with ground truth must be the one the run was fitted to, unchanged)")
+                   "path config.json keeps; a recording with ground truth must be the one the run was fitted to, unchanged), "
+                   "or a benchmark's file: a DeepDeform sequence folder, a TAPVid-3D .npz")
     s.add_argument("--static-scene", action="store_true",
                    help="the scene is static: score against the camera motion implied by the recording's poses")
+    s.add_argument("--format", choices=("ours", "av2", "deepdeform", "tapvid3d"), default=None,
+                   help="the ground truth's format: ours (a recording's gt/), av2 (Argoverse 2 logs), deepdeform "
+                   "(a sequence folder's scene_flow/*.sflow, optical_flow/*.oflow, mask/), tapvid3d (an .npz); "
+                   "default: detected from --gt, an error when ambiguous (docs/your-data.md)")
+    s.add_argument("--substeps", type=int, choices=(1, 2, 4, 8), default=1,
+                   help="deepdeform, tapvid3d: Euler sub-steps per frame of the tracks scored (default 1)")
     s.set_defaults(func=cmd_eval)
 
     s = sub.add_parser("view", help="open RUN/recording.rrd in the Rerun viewer, serve it, or screenshot it",

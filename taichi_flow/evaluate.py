@@ -110,7 +110,10 @@ def evaluate_av2(run, log_dir: str) -> dict:
     seq = run.sequence
     keep = seq.point_data["keep_index"][0]
     raw0 = np.asarray(labels["points0"]) if "points0" in labels else None
-    return score_av2(ego_flow_to_label_convention(run, keep, labels), labels, raw0)
+    out = score_av2(ego_flow_to_label_convention(run, keep, labels), labels, raw0)
+    out["protocol"] = ("Argoverse 2 scene flow: av2-api eval.py (official) and the 2024 challenge's "
+                       "bucketed normalised EPE (BSFE v2.0.25 meta-classes and speed buckets)")
+    return out
 
 
 def evaluate_run(run, gt_path: str | None = None, *, static_scene: bool = False, **kw) -> dict:

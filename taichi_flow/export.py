@@ -36,7 +36,7 @@ import numpy as np
 
 from capture.files import atomic_savez, atomic_write, atomic_write_text, default_mode
 
-FORMATS = ("npz", "feather", "ply", "csv")
+FORMATS = ("npz", "feather", "ply", "csv", "tapvid3d")
 FLOW_COLUMNS = ("flow_tx_m", "flow_ty_m", "flow_tz_m")
 
 
@@ -303,6 +303,11 @@ def _tracks_long(tr: dict) -> dict:
 def write_export(out_dir: str, frames, meta: dict, fmt: str, tracks: dict | None = None) -> list:
     """Write one run's export into ``out_dir`` (an existing empty folder). Returns file names."""
     written = []
+    if fmt == "tapvid3d":  # the tracks only, as TAPVid-3D's arrays (bench_formats.tapvid3d_arrays)
+        atomic_savez(os.path.join(out_dir, "tapvid3d.npz"), tracks)
+        meta = {**meta, "format": fmt, "files": ["tapvid3d.npz"], "columns": list(tracks)}
+        atomic_write_text(os.path.join(out_dir, "meta.json"), json.dumps(meta, indent=1))
+        return ["tapvid3d.npz"]
     if fmt == "npz":
         for i, t in enumerate(frames):
             name = f"frame_{i:06d}.npz"
@@ -380,11 +385,14 @@ def export_run(run_dir: str, out_dir: str, fmt: str = "npz", tracks: bool = True
     if overwrite and os.path.exists(out_dir) and not os.path.isdir(out_dir):
         raise ExportError(f"{out_dir}: exists and is not a folder")
     run = load_run(run_dir)
-    flow = _load_npz(run.file("flow.npz"), "write it with `taichi-flow flow RUN`")
-    frames, meta = frame_tables(run, flow, recording)
-    tr = None
-    if tracks and os.path.exists(run.file("tracks.npz")):
-        tr = _load_npz(run.file("tracks.npz"), "tracks")
+    if fmt == "tapvid3d":
+        frames, meta, tr = None, *_tapvid3d_export(run)
+    else:
+        flow = _load_npz(run.file("flow.npz"), "write it with `taichi-flow flow RUN`")
+        frames, meta = frame_tables(run, flow, recording)
+        tr = None
+        if tracks and os.path.exists(run.file("tracks.npz")):
+            tr = _load_npz(run.file("tracks.npz"), "tracks")
     parent = os.path.dirname(os.path.abspath(out_dir))
     os.makedirs(parent, exist_ok=True)
     tmp = tempfile.mkdtemp(prefix=".tmp-export-", dir=parent)
@@ -402,6 +410,24 @@ def export_run(run_dir: str, out_dir: str, fmt: str = "npz", tracks: bool = True
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return out_dir
+
+
+def _tapvid3d_export(run):
+    """(meta, TAPVid-3D arrays) of a run's RUN/tracks.npz (``bench_formats.tapvid3d_arrays``)."""
+    from .bench_formats import tapvid3d_arrays
+    K = run.sequence.intrinsics
+    if K is None:
+        raise ExportError(f"{run.path}: --format tapvid3d needs the camera intrinsics of an RGB-D run, and this "
+                          "run keeps none")
+    tr = _load_npz(run.file("tracks.npz"), "write it with `taichi-flow track RUN`")
+    for k in ("points", "visible", "query_frame"):
+        if k not in tr:
+            raise ExportError(f"{run.file('tracks.npz')}: has no {k}")
+    meta = {"run": os.path.abspath(run.path), "num_frames": run.num_frames,
+            "axes": "each frame's camera (OpenCV: x right, y down, z forward)",
+            "units": "metres; queries_xyt in pixels (x = column, y = row) and frames",
+            "fps": float(run.sequence.fps) if len(run.sequence) > 1 else None}
+    return meta, tapvid3d_arrays(tr, K)
 
 
 def export_runs(run_dirs, out: str, fmt: str = "npz", tracks: bool = True, overwrite: bool = False,
