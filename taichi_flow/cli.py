@@ -149,7 +149,7 @@ def _fit_locked(a, cfg, callback):
     if getattr(a, "chunk", None) is not None and len(seq) > a.chunk:
         from taichi_flow import chunked
         res = chunked.fit_chunked(seq, cfg, chunk=a.chunk, overlap=a.overlap, out=a.out, callback=callback,
-                                  phases=ph)
+                                  phases=ph, resume=a.resume)
         chunks = f" in {len(res.plan)} chunks of {a.chunk} frames (overlap {a.overlap}) over {len(seq)} frames"
     else:  # a recording no longer than one chunk is one ordinary fit
         res = fit(seq, cfg, out=a.out, resume=a.resume, callback=callback, phases=ph)
@@ -213,13 +213,23 @@ def _check_fit_inputs(a):
         from taichi_flow.chunked import check_chunking
         if a.chunk is None:
             raise UserError("--overlap needs --chunk")
-        a.overlap = 4 if a.overlap is None else a.overlap
+        from taichi_flow.chunked import default_overlap, margin_note
+        window = getattr(a, "window", 5)
         try:
+            a.overlap = default_overlap(a.chunk, window) if a.overlap is None else a.overlap
             check_chunking(a.chunk, a.overlap)
         except ValueError as e:
             raise UserError(str(e)) from None
-        if getattr(a, "resume", False):
-            raise UserError("--resume is not supported with --chunk (rerun the chunked fit into a new --out)")
+        if margin_note(a.overlap, window):
+            print(f"taichi-flow: note: {margin_note(a.overlap, window)}", file=sys.stderr)
+    elif getattr(a, "resume", False) and os.path.isfile(os.path.join(a.out, "chunks.json")):
+        try:
+            with open(os.path.join(a.out, "chunks.json")) as f:
+                d = json.load(f)
+            how = f"--chunk {int(d['chunk'])} --overlap {int(d['overlap'])}"
+        except (OSError, ValueError, KeyError, TypeError):
+            how = "--chunk N --overlap K as it was started"
+        raise UserError(f"--resume: {a.out} holds a chunked fit (chunks.json); resume it with {how}")
     if os.path.exists(a.out) and not os.path.isdir(a.out):
         raise UserError(f"--out {a.out}: exists and is not a folder")
     if not getattr(a, "resume", False) and os.path.isdir(a.out) and [n for n in os.listdir(a.out) if not n.startswith(".taichi-flow")]:
@@ -747,7 +757,10 @@ def _add_fit_options(s):
                    help="long recordings: fit in overlapping chunks of N frames (>= 3), each warm-started from "
                         "the last; memory follows N, not the recording's length")
     s.add_argument("--overlap", type=int, default=None, metavar="K",
-                   help="frames shared by consecutive chunks (2 <= K < N, default 4); each chunk owns half")
+                   help="frames shared by consecutive chunks (2 <= K < N; default 2 x (--window - 1), 8 at window "
+                        "5: every frame a chunk owns then has a window's frames of the chunk on both sides, a smaller "
+                        "K fits the frames near the chunks' ends with less motion); each chunk owns half. --resume "
+                        "continues a stopped chunked fit: finished chunks are kept")
     _add_fit_input_options(s)
 
 

@@ -1,4 +1,4 @@
-"""Chunked fits (issue 17 part 2, ``taichi_flow.chunked``): the chunk plan and frame ownership,
+"""Chunked fits (``taichi_flow.chunked``): the chunk plan and frame ownership,
 the warm start, tracks across chunk boundaries, and the CLI's --chunk / --overlap checks."""
 import json
 import os
@@ -214,7 +214,7 @@ def test_cli_bad_chunk_values_exit_2(rec10, tmp_path, capsys):
     from taichi_flow import cli
     for argv, needle in ((["--chunk", "2"], "--chunk"), (["--chunk", "6", "--overlap", "6"], "--overlap"),
                          (["--chunk", "6", "--overlap", "1"], "--overlap"), (["--overlap", "2"], "--chunk"),
-                         (["--chunk", "6", "--resume"], "--resume")):
+                         (["--chunk", "6"], "--chunk 6 is too short")):  # the default overlap (8) needs 9 frames
         code = cli.main(["fit", rec10, "--out", str(tmp_path / "r"), "--field", "grid", *argv])
         err = capsys.readouterr().err.strip()
         assert code == 2 and needle in err and "Traceback" not in err and len(err.splitlines()) == 1, err

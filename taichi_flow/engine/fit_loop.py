@@ -460,13 +460,15 @@ class _Progress:
 
 
 def fit(sequence: Sequence, config: FitConfig | None = None, *, out=None, resume: bool = False,
-        callback=None, init_params=None, phases=None) -> FitResult:
+        callback=None, init_params=None, phases=None, regress_warm: bool = False) -> FitResult:
     """Fit a field to ``sequence``. With ``out`` (a path or a ``RunFolder``), write the run
     folder there (config.json, sequence.npz, field.npz, history.json, checkpoint.npz; the
     checkpoint is removed when the fit ends complete, by early stopping or its epochs).
     ``callback(step, field, info)`` is called after every optimiser step (for evaluation curves);
     a true return value stops the fit. ``init_params(field) -> (P,) array or None``: a warm
-    start, called once on the new field before the first step (``taichi_flow.chunked``).
+    start, called once on the new field before the first step (``taichi_flow.chunked``); with
+    ``regress_warm`` the warm-started field is also regressed onto the guide, as a cold one is
+    (a chunk's frames past the previous chunk have no fitted motion to start from).
     ``phases``: a ``taichi_flow.progress.Phases`` that prints each phase as it starts and keeps
     its seconds (history.json's ``phases``); default: a new one, printing when ``progress``."""
     from .fields import make_field
@@ -528,7 +530,7 @@ def fit(sequence: Sequence, config: FitConfig | None = None, *, out=None, resume
         if len(radii) == 1:  # a guided stage at the final radius first
             radii = radii * 2
         resuming = resume and folder is not None and folder.exists("checkpoint.npz")
-        if warm is None and not resuming:  # the field regressed onto the guesses first
+        if (warm is None or regress_warm) and not resuming:  # the field regressed onto the guesses first
             from .warm_start import regress_on_guide
             ph.say("warm start: the field regressed onto the guide's motion")
             t0 = time.perf_counter()
