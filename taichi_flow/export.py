@@ -386,7 +386,7 @@ def export_run(run_dir: str, out_dir: str, fmt: str = "npz", tracks: bool = True
         raise ExportError(f"{out_dir}: exists and is not a folder")
     run = load_run(run_dir)
     if fmt == "tapvid3d":
-        frames, meta, tr = None, *_tapvid3d_export(run)
+        frames, meta, tr = None, *_tapvid3d_export(run, recording)
     else:
         flow = _load_npz(run.file("flow.npz"), "write it with `taichi-flow flow RUN`")
         frames, meta = frame_tables(run, flow, recording)
@@ -412,8 +412,9 @@ def export_run(run_dir: str, out_dir: str, fmt: str = "npz", tracks: bool = True
     return out_dir
 
 
-def _tapvid3d_export(run):
-    """(meta, TAPVid-3D arrays) of a run's RUN/tracks.npz (``bench_formats.tapvid3d_arrays``)."""
+def _tapvid3d_export(run, recording=None):
+    """(meta, TAPVid-3D arrays) of a run's RUN/tracks.npz (``bench_formats.tapvid3d_arrays``),
+    with the video as ``images_jpeg_bytes`` (T,) when the run's recording is found with colour."""
     from .bench_formats import tapvid3d_arrays
     K = run.sequence.intrinsics
     if K is None:
@@ -427,7 +428,33 @@ def _tapvid3d_export(run):
             "axes": "each frame's camera (OpenCV: x right, y down, z forward)",
             "units": "metres; queries_xyt in pixels (x = column, y = row) and frames",
             "fps": float(run.sequence.fps) if len(run.sequence) > 1 else None}
-    return meta, tapvid3d_arrays(tr, K)
+    arrays = tapvid3d_arrays(tr, K)
+    images = _jpeg_frames(run, recording)
+    if images is not None:
+        arrays["images_jpeg_bytes"] = images
+    meta["images"] = images is not None
+    return meta, arrays
+
+
+def _jpeg_frames(run, recording=None):
+    """(T,) object array of each fitted frame's colour image as JPEG bytes (TAPVid-3D's
+    ``images_jpeg_bytes``), or None when the recording is not found or has no colour."""
+    import capture
+    import cv2
+    path = run.find_recording(recording, option="--recording", required=False)
+    if path is None:
+        return None
+    rec = capture.open(path, **(run.sequence.meta.get("open_options") or {}))
+    out = np.empty(run.num_frames, object)
+    for i, j in enumerate(run.sequence.recording_frames):
+        color = rec[j].color
+        if color is None:
+            return None
+        ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(color[..., ::-1]), [cv2.IMWRITE_JPEG_QUALITY, 95])
+        if not ok:
+            raise ExportError(f"{path}: frame {j}'s colour image could not be encoded as JPEG")
+        out[i] = buf.tobytes()
+    return out
 
 
 def export_runs(run_dirs, out: str, fmt: str = "npz", tracks: bool = True, overwrite: bool = False,

@@ -198,19 +198,29 @@ def test_tapvid3d_eval_of_a_run_against_its_own_and_shifted_tracks(fitted, tmp_p
 @pytest.mark.slow
 def test_tapvid3d_export_reads_back_with_the_benchmarks_loading_conventions(fitted, tmp_path, capsys):
     from taichi_flow.cli import main
-    _, run_dir, _ = fitted
+    rec, run_dir, _ = fitted
     out = str(tmp_path / "exp")
     assert main(["export", run_dir, "--format", "tapvid3d", "--out", out]) == 0
     f = os.path.join(out, "run", "tapvid3d.npz")
     with open(f, "rb") as in_f:  # as tapnet's tapvid3d/evaluation/evaluate_model.py reads a prediction
         z = np.load(in_f, allow_pickle=True)
         xyz, vis, q, intr = z["tracks_XYZ"], z["visibility"], z["queries_xyt"], z["fx_fy_cx_cy"]
+        images = z["images_jpeg_bytes"]  # as it reads a ground-truth file: the video, for its size
     with np.load(os.path.join(run_dir, "tracks.npz")) as t:
         points, visible, qf = t["points"], t["visible"], t["query_frame"]
     T, Q, _ = points.shape
     assert xyz.shape == (T, Q, 3) and xyz.dtype == np.float32 and np.array_equal(xyz, points)
     assert vis.shape == (T, Q) and vis.dtype == bool and np.array_equal(vis, visible)
     assert q.shape == (Q, 3) and q.dtype == np.float32 and intr.shape == (4,)
+    import io
+    from PIL import Image
+    with io.BytesIO(images[0]) as b:
+        hw = np.array(Image.open(b).convert("RGB")).shape[:2]
+    import capture
+    r = capture.open(rec)
+    assert len(images) == T and hw == r.intrinsics.image_size
+    with io.BytesIO(images[1]) as b:  # the recording's own colour frame, JPEG-compressed
+        assert np.abs(np.array(Image.open(b).convert("RGB")).astype(int) - r[1].color).mean() < 8
     tyx = q[..., ::-1]  # evaluate_model.py passes query_points=queries_xyt[..., ::-1] (t, y, x)
     assert np.array_equal(tyx[:, 0], qf)
     # the query pixel is the query point seen through fx_fy_cx_cy
@@ -351,6 +361,9 @@ def test_your_data_page_commands_run(tmp_path, monkeypatch, capsys):
         _write_raw(str(tmp_path / "seq000" / "scene_flow" / f"scene_{j:06d}_{j + 1:06d}.sflow"),
                    np.moveaxis(g, -1, 0))
         _write_raw(str(tmp_path / "seq000" / "optical_flow" / f"scene_{j:06d}_{j + 1:06d}.oflow"), of)
+    for d in ("color", "depth"):  # seq000 is a whole DeepDeform sequence folder: frames and flow images
+        shutil.copytree(tmp_path / "my_rec" / d, tmp_path / "seq000" / d)
+    shutil.copy(tmp_path / "my_rec" / "intrinsics.txt", tmp_path / "seq000" / "intrinsics.txt")
     with np.load(os.path.join(src, "gt", "tracks.npz")) as t:
         pts, vis, qf = t["points"], t["visible"], t["query_frame"]
     rc = project_points(pts[qf, np.arange(len(qf))], K)
@@ -372,12 +385,12 @@ def test_your_data_page_commands_run(tmp_path, monkeypatch, capsys):
                 import json
                 with open(os.path.join(argv[1], "metrics.json")) as f:
                     m = json.load(f)
-                assert m["format"] == ("deepdeform" if "seq000" in argv else "tapvid3d")
+                assert m["format"] == ("deepdeform" if "seq000" in " ".join(argv) else "tapvid3d")
                 if m["format"] == "deepdeform":  # the synthetic's exact flow, scored
                     assert m["count3d"] > 100 and np.isfinite(m["epe3d"]) and not m.get("unscored_pairs")
                 else:
                     assert m["num_queries"] == len(qf) and 0 <= m["average_jaccard"] <= 1
-    assert ran == 11
+    assert ran == 13
     out = capsys.readouterr().out
     assert "intrinsics.txt" in out  # info names where the intrinsics came from
     for block in _page_blocks("python"):
