@@ -395,3 +395,29 @@ def test_your_data_page_commands_run(tmp_path, monkeypatch, capsys):
     assert "intrinsics.txt" in out  # info names where the intrinsics came from
     for block in _page_blocks("python"):
         exec(compile(block, "docs/your-data.md (python block)", "exec"), {"__name__": "__doc_block__"})
+
+
+@pytest.mark.slow
+def test_your_data_page_av2_commands_run(tmp_path, monkeypatch, capsys):
+    """The page's Argoverse 2 lines, on the real pair of ../shared/data (LOG_DIR)."""
+    import json
+    import shlex
+    pytest.importorskip("pyarrow")
+    from conftest import shared_data
+    from taichi_flow.cli import main
+    log = shared_data("av2_pair", "7fab2350-7eaf-3b7e-a39d-6937a4c1bede")
+    monkeypatch.chdir(tmp_path)
+    (block,) = _page_blocks("bash run-av2")
+    ran = 0
+    for line in block.splitlines():
+        argv = [log if w == "LOG_DIR" else w for w in shlex.split(line, comments=True)]
+        if not argv:
+            continue
+        assert argv[0] == "taichi-flow", line
+        argv = argv[1:] + (["--max-steps", "10", "--no-rrd"] if argv[1] == "fit" else [])
+        assert main(argv) == 0, f"docs/your-data.md: `{line.strip()}` failed:\n{capsys.readouterr().err}"
+        ran += 1
+    assert ran == 2
+    with open(os.path.join("runs", "av2", "metrics.json")) as f:
+        m = json.load(f)
+    assert "Argoverse 2" in m["protocol"] and m["official"]["num_points"] > 1000
