@@ -381,7 +381,12 @@ def cmd_eval(a):
     else:  # the recording the run was fitted to, checked against its digest
         gt = run.find_recording(a.gt, option="--gt", required=True)
     if not a.static_scene and (fmt is None or a.format is not None):
-        found = B.detect_format(gt, none_ok=True)  # None: evaluate_run says what is missing
+        try:
+            found = B.detect_format(gt, none_ok=True)  # None: evaluate_run says what is missing
+        except B.BenchmarkFileError:  # more than one format: --format chose
+            if a.format is None:
+                raise
+            found = a.format
         if a.format is not None and found is not None and found != a.format:
             raise UserError(f"--gt {gt}: holds {found} ground truth, not --format {a.format}")
         if found == "deepdeform":  # the run's own recording is a DeepDeform sequence folder

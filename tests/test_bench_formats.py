@@ -296,6 +296,21 @@ def test_eval_format_errors_are_one_line(fitted, tmp_path, capsys):
     assert "holds ours ground truth, not --format av2" in capsys.readouterr().err
     assert main(["eval", run_dir, "--format", "tapvid3d"]) == 2
     assert "--format tapvid3d needs --gt PATH" in capsys.readouterr().err
+    seq = tmp_path / "seq"
+    _write_raw(str(seq / "scene_flow" / "a_000000_000001.sflow"), np.zeros((3, 5, 7)))  # not the images' size
+    assert main(["eval", run_dir, "--gt", str(seq)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "a_000000_000001.sflow: 7x5, the depth images are 96x72" in err
+    with open(seq / "scene_flow" / "a_000000_000001.sflow", "wb") as f:
+        f.write(b"\0" * 10)
+    assert main(["eval", run_dir, "--gt", str(seq)]) == 2
+    assert "a_000000_000001.sflow: 10 bytes, shorter than the 12-byte header" in capsys.readouterr().err
+    os.makedirs(seq / "gt")
+    (seq / "gt" / "flow_000000.npy").write_bytes(b"")
+    assert main(["eval", run_dir, "--gt", str(seq)]) == 2
+    assert "more than one format (deepdeform, ours); pass --format" in capsys.readouterr().err
+    _write_raw(str(seq / "scene_flow" / "a_000000_000001.sflow"), np.zeros((3, 72, 96)))
+    assert main(["eval", run_dir, "--gt", str(seq), "--format", "deepdeform"]) == 0
 
 
 @pytest.mark.slow
