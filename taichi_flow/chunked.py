@@ -267,7 +267,7 @@ def fit_chunked(sequence, config, *, chunk: int, overlap: int | None = None, out
     for c, r in done.items():
         doc["chunks"][c]["done"], doc["chunks"][c]["result"] = True, r
         RunFolder(os.path.join(out, CHUNK_DIR.format(c))).remove_checkpoint()  # killed before its removal
-    if not resume or not folder.exists("sequence.npz"):
+    if not done:  # kept chunks keep the sequence.npz their chunks.json's digest vouches for
         folder.write_sequence(seq)
     _write_chunks(folder, doc)
     results, total_s = [], 0.0
