@@ -178,3 +178,29 @@ def test_resume_refuses_another_chunking(rec16, tmp_path, capsys):
         code = main(["fit", rec16, "--out", str(run), "--max-steps", "2", *FIT, *extra, "--resume"])
         err = capsys.readouterr().err.strip().splitlines()
         assert code == 2 and needle in err[-1] and "Traceback" not in "".join(err), err
+
+
+def test_resume_refits_a_chunk_stopped_before_its_first_checkpoint(rec16, tmp_path):
+    """The state a kill leaves when chunk 1 had written its config.json and sequence.npz but no
+    checkpoint yet (made from a finished run: chunk 1 marked not done, its results removed):
+    `--resume` keeps chunk 0 and fits chunk 1 again from step 0, to the same weights."""
+    from taichi_flow.cli import main
+    run = tmp_path / "run"
+    args = ["--chunk", str(CHUNK), "--max-steps", "16", *FIT]
+    assert main(["fit", rec16, "--out", str(run), *args]) == 0
+    with np.load(run / "chunk_001" / "field.npz") as z:
+        want = z["params"].copy()
+    doc = json.load(open(run / "chunks.json"))
+    doc["chunks"][1]["done"], doc["complete"] = False, False
+    del doc["chunks"][1]["result"], doc["results"]
+    with open(run / "chunks.json", "w") as f:
+        json.dump(doc, f)
+    for name in ("field.npz", "history.json"):
+        os.remove(run / "chunk_001" / name)
+    os.remove(run / "history.json")
+    kept = (run / "chunk_000" / "field.npz").stat().st_mtime_ns
+    assert main(["fit", rec16, "--out", str(run), *args, "--resume"]) == 0
+    assert (run / "chunk_000" / "field.npz").stat().st_mtime_ns == kept
+    with np.load(run / "chunk_001" / "field.npz") as z:
+        np.testing.assert_allclose(z["params"], want, rtol=1e-4, atol=1e-6)
+    assert json.load(open(run / "chunks.json"))["complete"] is True
