@@ -53,7 +53,8 @@ PRESETS = {
         preprocess={"remove_plane": True, "plane_distance": 0.01},
         # RGB-D with colour: the rigid clusters' guesses, the colour flow's where they have none (on
         # rendered scenes the rigid guide is the better one, 1.5 vs 3.8 mm on tabletop-s0; on a real
-        # garment it covers a fifth of the shirt and the colour flow twice that: docs/objective.md
+        # garment it covers a fifth of the shirt and the colour flow twice that; the colour flow goes
+        # first where the rigid guide fragments the scene, fit_loop.FRAGMENTED: docs/objective.md
         # §13); without colour guesses: the rigid guide alone (guide_for)
         guide="rigid+appearance"),
     "lidar": Preset("lidar", scale=1.0, max_points=None, grid_cells=(2.0, 1.0, 0.5), metrics={

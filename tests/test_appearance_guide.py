@@ -301,3 +301,40 @@ def test_guide_in_model_units_and_through_poses():
     assert np.all(s.forward[0][~low] == 0) and np.all(s.forward[0][low] == 1)
     assert np.array_equal(s.wf[0], np.where(low, 1.0, w))
     assert np.all(merge_guides(other, zero, 0.5).forward[0] == 1)  # without: the earlier guess stays
+
+
+def _cloud_seq(pts0, pts1, guess):
+    from capture.sequence import Sequence
+    n0, n1 = len(pts0), len(pts1)
+    z = lambda n: np.zeros((n, 3), np.float32)
+    return Sequence(points=[pts0.astype(np.float32), pts1.astype(np.float32)], times=[0.0, 0.1], point_data={
+        "guide_fw": [np.tile(np.float32(guess), (n0, 1)), z(n1)], "guide_fw_w": [np.ones(n0, np.float32), np.zeros(n1, np.float32)],
+        "guide_bw": [z(n0), np.tile(-np.float32(guess), (n1, 1))], "guide_bw_w": [np.zeros(n0, np.float32), np.ones(n1, np.float32)]})
+
+
+def test_rigid_then_appearance_order_follows_the_rigid_clusters():
+    """A rigid guide that breaks the scene into fragments lets the appearance guide go first; on
+    a compact object the rigid guess stays first (fit_loop.FRAGMENTED)."""
+    from taichi_flow.engine.fit_loop import FRAGMENTED, make_guide
+    from taichi_flow.units import Units
+    units = Units(scale=35.0)
+    rng = np.random.default_rng(1)
+    move = np.array([0.04, 0.0, 0.0])
+    # a compact 10 cm slab sampled on a 5 mm grid, moved 4 cm: a few large clusters
+    g1 = np.stack(np.meshgrid(np.arange(0, 0.1, 0.005), np.arange(0, 0.1, 0.005), [1.0, 1.005]), -1).reshape(-1, 3)
+    # scattered specks: each its own little cluster (or noise)
+    specks = rng.uniform([-0.5, -0.5, 1.0], [0.5, 0.5, 1.5], (60, 1, 3)) + rng.normal(0, 0.003, (60, 8, 3))
+    specks = specks.reshape(-1, 3)
+    wrong = [0.0, 0.3, 0.0]  # an appearance guess that disagrees with the motion
+    for pts, fragmented in ((g1, False), (specks, True)):
+        seq = _cloud_seq(pts, pts + move, wrong)
+        frames = [units.to_model(p.astype(np.float64)) for p in seq.points]
+        g, info = make_guide(frames, "tabletop", units.scale, kinds=["rigid", "appearance"], seq=seq, units=units)
+        ppc = info["rigid"]["points_per_cluster"]
+        assert (0 < ppc < FRAGMENTED) == fragmented, ppc
+        took_appearance = np.isclose(g.forward[0][:, 1], 0.3 * 35.0).mean()
+        if fragmented:
+            assert info["appearance"].get("first") and took_appearance == 1.0
+        else:
+            assert "first" not in info["appearance"] and took_appearance < 0.1
+            assert np.median(np.abs(g.forward[0][:, 0] - 0.04 * 35.0)) < 0.1  # the rigid registration's

@@ -732,6 +732,13 @@ def fit(sequence: Sequence, config: FitConfig | None = None, *, out=None, resume
 
 # an appearance guess this confident (its weight) is kept over a later guide's (make_guide)
 GUIDE_CONFIDENCE = 0.5
+# a rigid guide whose clusters average fewer fitted points than this has broken the scene into
+# fragments: an appearance guide after it goes first instead (make_guide). Rendered tabletop and
+# sheet scenes: 600-930 points a cluster, where the rigid guesses are the better ones (tabletop-s0
+# 1.5 vs 3.8 mm); rendered rooms with Kinect-class noise and the real garment pair: 18-26, where
+# the rigid fragments are registered wherever (room garment, seed 26: 89 -> 52 mm with the colour
+# flow first)
+FRAGMENTED = 100
 
 
 def make_guide(frames, preset: str, scale: float, kinds=("rigid",), seq: Sequence | None = None, units=None,
@@ -741,7 +748,8 @@ def make_guide(frames, preset: str, scale: float, kinds=("rigid",), seq: Sequenc
     a guess), "seconds", and per guide its "coverage" and "seconds" (and the rigid guide's
     "moving", "clusters"; the appearance guide's "mean_weight" and "flow_seconds", spent while
     the recording was read)}. ``kinds`` run in order (presets.GUIDE_KINDS); each later one fills
-    the points where the guide so far has no guess of weight >= GUIDE_CONFIDENCE (``merge_guides``).
+    the points where the guide so far has no guess of weight >= GUIDE_CONFIDENCE (``merge_guides``);
+    an appearance guide after a rigid guide that fragmented the scene (FRAGMENTED) goes first.
     ``seq``/``units``: the fitted Sequence and its units (the appearance guide's guesses are in
     ``seq.point_data``, metres; with ``use_poses`` they are carried into the common frame)."""
     info = {"guides": list(kinds)}
@@ -754,7 +762,9 @@ def make_guide(frames, preset: str, scale: float, kinds=("rigid",), seq: Sequenc
         elif kind == "rigid":
             from .. import rigid_guide
             g = rigid_guide.rigid_guide(frames, rigid_guide.options_for(frames, preset, scale))
-            part = {"moving": g.moving_fraction(), "clusters": len(g.clusters)}
+            sizes = [c["points"] for c in g.clusters if not c.get("split")]
+            part = {"moving": g.moving_fraction(), "clusters": len(g.clusters),
+                    "points_per_cluster": float(np.mean(sizes)) if sizes else 0.0}
         elif kind == "nonrigid":  # the guesses so far (the appearance guide's) are its correspondences
             from .. import nonrigid_guide
             rep = {}
@@ -764,7 +774,13 @@ def make_guide(frames, preset: str, scale: float, kinds=("rigid",), seq: Sequenc
         else:  # presets.guide_parts admits only known kinds
             raise FitError(f"unknown guide {kind!r}")
         part = {"coverage": guide_coverage(g), "seconds": time.perf_counter() - t0, **part}
-        guide = g if guide is None else merge_guides(guide, g, GUIDE_CONFIDENCE, still=kind == "appearance")
+        if guide is not None and kind == "appearance" and 0 < info.get("rigid", {}).get("points_per_cluster", 1e9) < FRAGMENTED:
+            # the rigid guide broke the scene into fragments (a noisy, deforming surface): the colour
+            # flow's guesses first, the rigid ones where it has none
+            part["first"] = True
+            guide = merge_guides(g, guide, GUIDE_CONFIDENCE)
+        else:
+            guide = g if guide is None else merge_guides(guide, g, GUIDE_CONFIDENCE, still=kind == "appearance")
         info[kind] = part
     info["seconds"] = time.perf_counter() - t_all
     info["coverage"] = guide_coverage(guide)
