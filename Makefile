@@ -4,7 +4,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup demo test clean bench
+.PHONY: setup demo test clean bench warm-cache
 
 $(STAMP): pyproject.toml
 	@if [ "$$(id -u)" = "0" ] && ! ldconfig -p 2>/dev/null | grep -q libusb-1.0; then \
@@ -16,9 +16,26 @@ $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 	$(BIN)/pip install -q -e '.[test,av2]'
+	@$(MAKE) --no-print-directory warm-cache
 	touch $(STAMP)
 
 setup: $(STAMP)
+
+# Fills Taichi's offline cache (~/.cache/taichi, or TI_OFFLINE_CACHE_FILE_PATH) with the kernels a
+# plain fit compiles, so that a first `fit` does not pay the compile: two tiny plain fits, a 3-frame
+# 64x48 RGB-D recording (rigid + appearance guide, warm start, grid field) and a 2-frame point-cloud
+# pair (the LiDAR preset). A failure only warns: the first real fit then compiles as before.
+warm-cache:
+	@d=$$(mktemp -d) && echo "warming Taichi's kernel cache (two tiny fits, ~30-60 s)" && \
+	if ( $(BIN)/taichi-flow -q synth $$d/rgbd --frames 3 --width 64 --height 48 && \
+	  $(BIN)/taichi-flow -q fit $$d/rgbd --out $$d/rgbd-run --max-steps 2 --no-rrd && \
+	  $(BIN)/python -c "import sys, os, numpy as np; d = sys.argv[1]; os.makedirs(d); r = np.random.default_rng(0); \
+	    [np.save(os.path.join(d, f'{t:06d}.npy'), np.r_[np.c_[r.uniform(-8, 8, (1500, 2)), r.normal(0, 0.02, 1500)], \
+	     r.uniform(-1, 1, (500, 3)) + [0.5 * t, 0, 1]].astype(np.float32)) for t in range(2)]" $$d/lidar && \
+	  $(BIN)/taichi-flow -q fit $$d/lidar --out $$d/lidar-run --max-steps 2 --no-rrd \
+	  ) >$$d/log 2>&1; then rm -rf $$d; \
+	else echo "warning: warming Taichi's kernel cache failed (a first fit will compile its kernels); the log's end:"; \
+	  tail -n 5 $$d/log; rm -rf $$d; fi
 
 demo: $(STAMP)
 	$(BIN)/taichi-flow demo --out runs/demo --overwrite

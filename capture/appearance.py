@@ -42,6 +42,7 @@ NumPy and OpenCV only.
 """
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import dataclass
 
@@ -66,6 +67,7 @@ class AppearanceOptions:
     snap_px: float = 0.5  # a guess is exactly zero when its image motion is under this (pixels) ...
     snap_depth: float = 0.01  # ... and its depth change under snap_depth + snap_depth_quad x z^2 (metres)
     snap_depth_quad: float = 0.005
+    workers: int | None = None  # frame pairs computed at once (threads): None = the cores (at most 4), 1 = one after the other
 
     def __post_init__(self):
         if self.preset not in _PRESETS:
@@ -80,6 +82,9 @@ class AppearanceOptions:
                 raise ValueError(f"appearance option {name} must be a finite number >= 0, got {v!r}")
         if isinstance(self.window, bool) or not isinstance(self.window, (int, np.integer)) or not 0 <= self.window <= 5:
             raise ValueError(f"appearance option window must be an integer in 0..5, got {self.window!r}")
+        if self.workers is not None and (isinstance(self.workers, bool) or not isinstance(self.workers, (int, np.integer))
+                                         or self.workers < 1):
+            raise ValueError(f"appearance option workers must be None or an integer >= 1, got {self.workers!r}")
 
 
 def to_gray(color: np.ndarray) -> np.ndarray:
@@ -276,15 +281,38 @@ def pair_guesses(gray0, gray1, depth0, depth1, K, pixels0, points0, pixels1, poi
 class Builder:
     """Guesses for a stream of kept frames (``build_sequence``): ``add`` each kept frame's gray
     image, masked depth (0 outside the depth range), pixels and points in order; ``point_data``
-    at the end. Holds two frames' images at a time."""
+    at the end. With ``workers`` > 1 (the default on a machine with several cores) the frame
+    pairs run in a thread pool (OpenCV's optical flow and most of NumPy release the GIL) while
+    the next frames are read; the guesses are the same as one pair after the other. At most
+    2 x workers pairs wait at a time, each holding its two frames' images."""
 
     def __init__(self, K, opts: AppearanceOptions | None = None):
         self.K = np.asarray(K, np.float64)
         self.opts = opts or AppearanceOptions()
+        self.workers = self.opts.workers or max(1, min(4, os.cpu_count() or 1))
         self.prev = None
         self.fw, self.fw_w, self.bw, self.bw_w = [], [], [], []
-        self.seconds = 0.0
-        self.pairs = []
+        self.seconds = 0.0  # what the guide held the reading up (wall): computing, or waiting for the pool
+        self.pair_seconds = 0.0  # the pairs' own compute time, summed
+        self._infos = []  # (index of the pair's first frame, pair_guesses' info)
+        self._pool = None
+        self._pending = []  # (frame index of the pair's first frame, future)
+
+    def _pair(self, *a):
+        t0 = time.perf_counter()
+        out = pair_guesses(*a, self.opts)
+        return out, time.perf_counter() - t0
+
+    def _store(self, i, result):
+        (fw, fw_w, bw, bw_w, info), sec = result
+        self.fw[i], self.fw_w[i], self.bw[i + 1], self.bw_w[i + 1] = fw, fw_w, bw, bw_w
+        self.pair_seconds += sec
+        self._infos.append((i, info))
+
+    def _drain(self, keep: int):
+        while len(self._pending) > keep:
+            i, fut = self._pending.pop(0)
+            self._store(i, fut.result())
 
     def add(self, gray, depth, pixels, points):
         n = len(points)
@@ -294,20 +322,49 @@ class Builder:
         self.bw_w.append(np.zeros(n, np.float32))
         if self.prev is not None:
             g0, d0, px0, p0 = self.prev
+            i = len(self.fw) - 2
             t0 = time.perf_counter()
-            fw, fw_w, bw, bw_w, info = pair_guesses(g0, gray, d0, depth, self.K, px0, p0, pixels, points, self.opts)
+            args = (g0, gray, d0, depth, self.K, px0, p0, pixels, points)
+            if self.workers == 1:
+                self._store(i, self._pair(*args))
+            else:
+                if self._pool is None:
+                    from concurrent.futures import ThreadPoolExecutor
+                    self._pool = ThreadPoolExecutor(self.workers, thread_name_prefix="appearance")
+                self._pending.append((i, self._pool.submit(self._pair, *args)))
+                self._drain(2 * self.workers)
             self.seconds += time.perf_counter() - t0
-            self.fw[-2], self.fw_w[-2], self.bw[-1], self.bw_w[-1] = fw, fw_w, bw, bw_w
-            self.pairs.append(info)
         self.prev = (gray, depth, pixels, points)
 
+    def finish(self):
+        """Waits for the pairs still running (``point_data`` and ``summary`` call it)."""
+        if self._pending or self._pool is not None:
+            t0 = time.perf_counter()
+            try:
+                self._drain(0)
+            finally:
+                if self._pool is not None:
+                    self._pool.shutdown(wait=True, cancel_futures=True)
+                    self._pool = None
+                self._pending = []
+            self.seconds += time.perf_counter() - t0
+
+    @property
+    def pairs(self) -> list:
+        """pair_guesses' info of each finished pair, in frame order."""
+        return [info for _, info in sorted(self._infos, key=lambda p: p[0])]
+
     def point_data(self) -> dict:
+        self.finish()
         return {"guide_fw": self.fw, "guide_fw_w": self.fw_w, "guide_bw": self.bw, "guide_bw_w": self.bw_w}
 
     def summary(self) -> dict:
-        """JSON-able: seconds, pairs, and the fraction of points with a guess each way."""
+        """JSON-able: seconds (what the guide held the reading up), pair_seconds (the pairs' own
+        compute, summed), pairs, workers, and the fraction of points with a guess each way."""
+        self.finish()
         nf = sum(len(w) for w in self.fw_w[:-1])
         nb = sum(len(w) for w in self.bw_w[1:])
-        return {"seconds": self.seconds, "pairs": len(self.pairs), "preset": self.opts.preset,
+        return {"seconds": self.seconds, "pair_seconds": self.pair_seconds, "pairs": len(self.pairs),
+                "workers": self.workers, "preset": self.opts.preset,
                 "coverage_fw": float(sum((w > 0).sum() for w in self.fw_w[:-1]) / max(nf, 1)),
                 "coverage_bw": float(sum((w > 0).sum() for w in self.bw_w[1:]) / max(nb, 1))}

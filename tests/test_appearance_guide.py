@@ -167,6 +167,9 @@ def test_options_are_checked():
         A.AppearanceOptions(fb_px=0)
     with pytest.raises(ValueError, match="window"):
         A.AppearanceOptions(window=True)
+    for bad in (0, 1.5, True):
+        with pytest.raises(ValueError, match="workers"):
+            A.AppearanceOptions(workers=bad)
 
 
 @pytest.fixture(scope="module")
@@ -301,6 +304,22 @@ def test_guide_in_model_units_and_through_poses():
     assert np.all(s.forward[0][~low] == 0) and np.all(s.forward[0][low] == 1)
     assert np.array_equal(s.wf[0], np.where(low, 1.0, w))
     assert np.all(merge_guides(other, zero, 0.5).forward[0] == 1)  # without: the earlier guess stays
+
+
+def test_pairs_over_a_thread_pool_give_the_serial_guesses(recording):
+    """The frame pairs computed in a thread pool (workers=2, while the frames are read) give the
+    guesses of one pair after the other (workers=1), frame by frame, in the right frames."""
+    import capture
+    serial = capture.open(recording).to_sequence(appearance=A.AppearanceOptions(workers=1))
+    pooled = capture.open(recording).to_sequence(appearance=A.AppearanceOptions(workers=2))
+    assert serial.meta["appearance"]["workers"] == 1 and pooled.meta["appearance"]["workers"] == 2
+    assert pooled.meta["appearance"]["pairs"] == serial.meta["appearance"]["pairs"] == len(serial) - 1
+    for k in A.POINT_DATA_KEYS:
+        for a, b in zip(serial.point_data[k], pooled.point_data[k]):
+            assert a.shape == b.shape
+            assert np.allclose(a, b, atol=1e-4), k
+    for a, b in zip(serial.point_data["guide_fw_w"][:-1], pooled.point_data["guide_fw_w"][:-1]):
+        assert (a > 0).mean() > 0.5 and abs((a > 0).mean() - (b > 0).mean()) < 0.01
 
 
 def _cloud_seq(pts0, pts1, guess):
