@@ -283,8 +283,9 @@ class Builder:
     image, masked depth (0 outside the depth range), pixels and points in order; ``point_data``
     at the end. With ``workers`` > 1 (the default on a machine with several cores) the frame
     pairs run in a thread pool (OpenCV's optical flow and most of NumPy release the GIL) while
-    the next frames are read; the guesses are the same as one pair after the other. At most
-    2 x workers pairs wait at a time, each holding its two frames' images."""
+    the next frames are read, the last pair in the calling thread (a two-frame recording's
+    only pair: no thread); the guesses are the same as one pair after the other. At most
+    2 x workers + 1 pairs wait at a time, each holding its two frames' images."""
 
     def __init__(self, K, opts: AppearanceOptions | None = None):
         self.K = np.asarray(K, np.float64)
@@ -297,6 +298,7 @@ class Builder:
         self._infos = []  # (index of the pair's first frame, pair_guesses' info)
         self._pool = None
         self._pending = []  # (frame index of the pair's first frame, future)
+        self._held = None  # (index, arguments) of the newest pair, submitted when a next frame comes
 
     def _pair(self, *a):
         t0 = time.perf_counter()
@@ -327,20 +329,26 @@ class Builder:
             args = (g0, gray, d0, depth, self.K, px0, p0, pixels, points)
             if self.workers == 1:
                 self._store(i, self._pair(*args))
-            else:
-                if self._pool is None:
-                    from concurrent.futures import ThreadPoolExecutor
-                    self._pool = ThreadPoolExecutor(self.workers, thread_name_prefix="appearance")
-                self._pending.append((i, self._pool.submit(self._pair, *args)))
-                self._drain(2 * self.workers)
+            else:  # the pair waits for the next frame: the last one (a two-frame recording's only one) runs here
+                if self._held is not None:
+                    if self._pool is None:
+                        from concurrent.futures import ThreadPoolExecutor
+                        self._pool = ThreadPoolExecutor(self.workers, thread_name_prefix="appearance")
+                    self._pending.append((self._held[0], self._pool.submit(self._pair, *self._held[1])))
+                    self._drain(2 * self.workers)
+                self._held = (i, args)
             self.seconds += time.perf_counter() - t0
         self.prev = (gray, depth, pixels, points)
 
     def finish(self):
-        """Waits for the pairs still running (``point_data`` and ``summary`` call it)."""
-        if self._pending or self._pool is not None:
+        """Computes the newest pair here and waits for those still running in the pool
+        (``point_data`` and ``summary`` call it)."""
+        if self._pending or self._pool is not None or self._held is not None:
             t0 = time.perf_counter()
             try:
+                if self._held is not None:
+                    held, self._held = self._held, None
+                    self._store(held[0], self._pair(*held[1]))
                 self._drain(0)
             finally:
                 if self._pool is not None:
