@@ -732,6 +732,7 @@ def _add_fit_options(s):
                    "rigid+appearance: the rigid guess where there is one, the colour flow's elsewhere; "
                    "nonrigid: a deformation graph fitted to the next frame by non-rigid ICP (deforming surfaces, "
                    "depth only); appearance+nonrigid: the colour flow's guesses as its correspondences; "
+                   "rigid+nonrigid: the rigid guess where there is one, the graph (held to it) elsewhere; "
                    "auto (default): under --preset auto rigid+appearance on RGB-D with colour, rigid otherwise; "
                    "off under a named preset")
     s.add_argument("--voxel", type=float, default=None,

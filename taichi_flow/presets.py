@@ -71,7 +71,7 @@ CHOICES = (*PRESETS, "auto")
 # the guesses so far held as its correspondences (taichi_flow/nonrigid_guide.py).
 GUIDE_KINDS = ("appearance", "rigid", "nonrigid")
 GUIDE_CHOICES = ("auto", "off", "rigid", "appearance", "appearance+rigid", "rigid+appearance", "nonrigid",
-                 "appearance+nonrigid")
+                 "appearance+nonrigid", "rigid+nonrigid")
 
 
 def guide_parts(value: str) -> list:
