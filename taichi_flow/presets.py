@@ -90,10 +90,32 @@ def has_appearance(seq) -> bool:
     return all(k in seq.point_data for k in ("guide_fw", "guide_fw_w", "guide_bw", "guide_bw_w"))
 
 
-def guide_for(preset: "Preset", seq) -> str:
+# a recording the rigid guide's DBSCAN cuts into fragments (rigid_guide.fragmentation: at least
+# FRAGMENTED_CLUSTERS registered clusters per frame, of fewer than FRAGMENTED_SIZE points on
+# average) is deforming or noisy (a garment or a body on a Kinect-class sensor, the real garment
+# pair: 84-274 clusters of 17-55 points; rendered tabletops: 2-7 of 550-1500): its guide is the
+# deformation graph (taichi_flow/nonrigid_guide.py) fed with the colour flow's guesses where there
+# are any. Measured on held-out scenes (BENCHMARKS.md, "Which guide for a deforming surface?"):
+# garment-real-2f s22/s23 fitted dynamic EPE 37.4/64.5 mm (rigid+appearance) -> 28.5/31.7 mm,
+# body-depth-5f s32 43.0 -> 34.1 mm (rigid -> nonrigid); on the tabletop the rigid guide is better
+# (tabletop-s5 guess 2.1 mm against 3.8 mm), so it keeps it.
+FRAGMENTED_CLUSTERS, FRAGMENTED_SIZE = 20, 100
+
+
+def guide_for(preset: "Preset", seq, info: dict | None = None) -> str:
     """The guide --preset auto uses on ``seq``: the preset's, without the appearance guide where
-    the sequence has no appearance guesses (depth only, or read with appearance=False)."""
+    the sequence has no appearance guesses (depth only, or read with appearance=False); for a
+    preset whose guide is rigid on RGB-D, the non-rigid guide (after the appearance guide where
+    there is one) when the rigid guide would fragment the scene (FRAGMENTED_*). ``info``, when
+    given, gets the fragmentation figures ("guide_clusters")."""
     parts = guide_parts(preset.guide)
+    if "rigid" in parts and seq.pixels is not None:
+        from .rigid_guide import fragmentation
+        fr = fragmentation(seq.points, preset.name, preset.scale, preset.max_points)
+        if info is not None:
+            info["guide_clusters"] = fr
+        if fr["clusters_per_frame"] >= FRAGMENTED_CLUSTERS and fr["points_per_cluster"] < FRAGMENTED_SIZE:
+            parts = ["appearance", "nonrigid"]
     if not has_appearance(seq):
         parts = [p for p in parts if p != "appearance"]
     return "+".join(parts) or "off"

@@ -646,3 +646,33 @@ def options_for(frames, preset: str, scale: float, **overrides) -> GuideOptions:
     for k, v in overrides.items():
         o[k] = v * scale if k in LENGTHS else v
     return GuideOptions(**o)
+
+
+def fragmentation(points, preset: str, scale: float, max_points: int | None, seed: int = 0) -> dict:
+    """How the rigid guide's DBSCAN splits a recording: on its first and middle frames (``points``:
+    a list of (N_i, 3) arrays, metres), each sampled as the fit samples it (``max_points``, the
+    seeded cap), in model units at ``scale``, the clusters the guide would register (at least
+    ``min_cluster`` points) per frame and their mean size in points. A rendered tabletop splits
+    into 2-7 clusters of 550-1500 points; a deforming garment or body seen by a Kinect-class
+    sensor, and the real garment pair, into 84-274 clusters of 17-55 points (their noise, holes
+    and flying pixels cut every surface apart): rigid registration of such fragments follows
+    nothing (``presets.guide_for``)."""
+    from capture.preprocess import cap_indices
+    from .clusters import dbscan_labels
+    T = len(points)
+    chosen = sorted({0, T // 2})
+    frames = []
+    for t in chosen:
+        p = np.asarray(points[t], np.float64).reshape(-1, 3)
+        frames.append(p[cap_indices(len(p), max_points, seed, t)] * scale)
+    o = options_for(frames, preset, scale)
+    least = o.min_cluster or o.min_points
+    counts, sizes = [], []
+    for p in frames:
+        lab = dbscan_labels(p, o.eps, o.min_points)
+        n = np.bincount(lab[lab >= 0]) if np.any(lab >= 0) else np.zeros(0, np.int64)
+        n = n[n >= least]
+        counts.append(int(len(n)))
+        sizes.extend(n.tolist())
+    return {"frames": chosen, "clusters_per_frame": float(np.mean(counts)),
+            "points_per_cluster": float(np.mean(sizes)) if sizes else 0.0}

@@ -89,8 +89,9 @@ class FitConfig:
     # rigid guess where there is one, the appearance one elsewhere); "nonrigid": an embedded
     # deformation graph fitted by non-rigid ICP (taichi_flow/nonrigid_guide.py), "appearance+nonrigid"
     # with the appearance guesses as its correspondences; "auto": the preset's under
-    # preset auto (presets.guide_for: rigid+appearance on RGB-D with colour, rigid otherwise), off
-    # under a named preset
+    # preset auto (presets.guide_for: rigid+appearance on RGB-D with colour, rigid otherwise;
+    # appearance+nonrigid, or nonrigid without colour, where the rigid guide would fragment the
+    # scene), off under a named preset
     guide: str = "auto"
     # its weight (ObjectiveConfig.guide_weight) in the stages before the last, and in the last one
     # (BENCHMARKS §14: 0 in the last stage let garment-s2's error rise 12 -> 20 mm; 1 / 3 / 10 in
@@ -222,7 +223,7 @@ def resolve(cfg: FitConfig, seq: Sequence) -> FitConfig:
         fld = auto["field"] = p.fit_field
     changes = dict(preset=kind, field=fld)
     if cfg.guide == "auto":
-        changes["guide"] = presets.guide_for(p, seq) if cfg.preset == "auto" else "off"
+        changes["guide"] = presets.guide_for(p, seq, auto) if cfg.preset == "auto" else "off"
         if cfg.preset == "auto":
             auto["guide"] = changes["guide"]
     if cfg.preset == "auto":
