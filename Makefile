@@ -26,12 +26,12 @@ setup: $(STAMP)
 # 64x48 RGB-D recording (rigid + appearance guide, warm start, grid field) and a 2-frame point-cloud
 # pair (the LiDAR preset). A failure only warns: the first real fit then compiles as before.
 warm-cache:
-	@d=$$(mktemp -d) && echo "warming Taichi's kernel cache (two tiny fits, ~30-60 s)" && \
+	@d=$$(mktemp -d) && echo "warming Taichi's kernel cache (two tiny fits, ~15-60 s)" && \
 	if ( $(BIN)/taichi-flow -q synth $$d/rgbd --frames 3 --width 64 --height 48 && \
 	  $(BIN)/taichi-flow -q fit $$d/rgbd --out $$d/rgbd-run --max-steps 2 --no-rrd && \
 	  $(BIN)/python -c "import sys, os, numpy as np; d = sys.argv[1]; os.makedirs(d); r = np.random.default_rng(0); \
-	    [np.save(os.path.join(d, f'{t:06d}.npy'), np.r_[np.c_[r.uniform(-8, 8, (1500, 2)), r.normal(0, 0.02, 1500)], \
-	     r.uniform(-1, 1, (500, 3)) + [0.5 * t, 0, 1]].astype(np.float32)) for t in range(2)]" $$d/lidar && \
+	    g = np.c_[r.uniform(-8, 8, (1500, 2)), r.normal(0, 0.02, 1500)]; b = r.uniform(-1, 1, (500, 3)) + [0, 0, 1]; \
+	    [np.save(os.path.join(d, f'{t:06d}.npy'), np.r_[g, b + [0.5 * t, 0, 0]].astype(np.float32)) for t in range(2)]" $$d/lidar && \
 	  $(BIN)/taichi-flow -q fit $$d/lidar --out $$d/lidar-run --max-steps 2 --no-rrd \
 	  ) >$$d/log 2>&1; then rm -rf $$d; \
 	else echo "warning: warming Taichi's kernel cache failed (a first fit will compile its kernels); the log's end:"; \
