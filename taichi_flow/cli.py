@@ -708,7 +708,9 @@ def _add_fit_options(s):
     s.add_argument("--field-option", action="append", metavar="KEY=VALUE",
                    help="an option of the field kind, e.g. for --field grid: smooth=10, temporal=100, "
                    "cells=[2.8,1.4,0.7] (model units); repeatable")
-    s.add_argument("--epochs", type=int, default=1000, help="at most this many passes over all windows (default 1000)")
+    s.add_argument("--epochs", type=int, default=None,
+                   help="at most this many passes over all windows (default 1000, and under --stop plateau at "
+                   "least 30 plateau tests' steps: 3000 grid steps for a 2-5 frame recording)")
     s.add_argument("--stop", choices=("plateau", "epochs"), default="plateau",
                    help="plateau (default): stop when the mean cost over the last 100 steps (400 for the MLP) "
                    "improves by under 0.2%% on the 100 before; epochs: the authors' early stopping (--patience)")

@@ -59,7 +59,10 @@ PRESETS = {
         guide="rigid+appearance"),
     "lidar": Preset("lidar", scale=1.0, max_points=None, grid_cells=(2.0, 1.0, 0.5), metrics={
         "strict": 0.05, "relaxed": 0.10, "dynamic_speed": 0.5, "bucket_width": 0.04, "num_buckets": 50},
-        fit_field="grid", motion={"factor": 2.0, "max_radius": 4.0, "min_wide": 1.0, "coarse_cell": False}),
+        fit_field="grid", motion={"factor": 2.0, "max_radius": 4.0, "min_wide": 1.0, "coarse_cell": False},
+        # the static hold (engine/priors.py static_hold): points the rigid guide calls still with a
+        # next-sweep point within 0.2 m held at zero flow (docs/objective.md §12, BENCHMARKS.md)
+        objective={"static_weight": 30.0, "static_margin": 0.2}),
 }
 CHOICES = (*PRESETS, "auto")
 

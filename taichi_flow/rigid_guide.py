@@ -31,7 +31,11 @@ guess (after ICP-Flow, Lin & Caesar, CVPR 2024):
    ``snap`` is exactly zero (a static object's registration wanders by a fraction of the sampling
    spacing), and a cluster scored under ``min_fitness`` gets no guess (weight 0: an object that
    leaves the view, a deformation rigid ICP cannot follow). Points DBSCAN calls noise get no
-   guess. With ``split``, the points a cluster's motion leaves without a partner are clustered
+   guess. With ``still`` (LiDAR: ``STILL``), a chosen motion whose mean displacement is within
+   ``still_reach`` (corr) and under which the cluster's mean nearest-neighbour distance to the
+   other frame is not below the unmoved cluster's / (1 + still) is a still object's wander (ICP
+   slides a resampled wall along itself by a few cm): exactly zero, a static decision with a
+   margin. With ``split``, the points a cluster's motion leaves without a partner are clustered
    and registered again (an object touching another: the pebble next to the box); such a part's
    guess is taken only when it scores 1 - margin. With ``plane`` (off), the chosen motion of a
    shape that fixes its rotation is refined by point-to-plane ICP and kept when it scores within
@@ -95,6 +99,12 @@ class GuideOptions:
     split: bool = True  # register again the points a cluster's motion leaves unmatched, when they cluster
     relay: bool = True  # register every pair again with the other registrations' guesses as priors
     plane: bool = False  # refine the chosen motion by point-to-plane ICP (off: an ablation, see below)
+    # > 0: the static decision (``_still``): a chosen motion whose mean displacement is at most
+    # ``still_reach`` and under which the cluster's mean nearest-neighbour distance in the other
+    # frame is not below the unmoved cluster's / (1 + still) is a wander of ICP on a still object
+    # (sliding along its own resampled surface): exactly zero
+    still: float = 0.0
+    still_reach: float = 0.0  # model units; 0: corr
     seed: int = 0
 
     def __post_init__(self):
@@ -102,7 +112,7 @@ class GuideOptions:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
                 raise ValueError(f"guide option {name} must be a finite length > 0 (model units), got {v!r}")
-        for name in ("hist_bin", "max_vertical"):
+        for name in ("hist_bin", "max_vertical", "still_reach"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
                 raise ValueError(f"guide option {name} must be a finite length >= 0 (model units), got {v!r}")
@@ -113,7 +123,7 @@ class GuideOptions:
             v = getattr(self, name)
             if not (isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= lo):
                 raise ValueError(f"guide option {name} must be an integer >= {lo}, got {v!r}")
-        for name in ("min_fitness", "margin", "degenerate"):
+        for name in ("min_fitness", "margin", "degenerate", "still"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and 0 <= v <= 1):
                 raise ValueError(f"guide option {name} must be a fraction in [0, 1], got {v!r}")
@@ -167,6 +177,16 @@ def _score(tree_d, moved, Q, o: GuideOptions):
     if len(q) == 0:
         return 0.0
     return min(a, _fitness(cKDTree(moved), q, o.corr))
+
+
+def _still(tree_d, P, moved, o: GuideOptions) -> float:
+    """The unmoved cluster's mean nearest-neighbour distance in the other frame over the moved
+    one's (each distance capped at 2 x corr): about 1 for a still object, whose registration only
+    slides it along its own resampled surface, and well above 1 for a mover."""
+    cap = 2.0 * o.corr
+    d0 = np.minimum(tree_d.query(P, distance_upper_bound=cap)[0], cap).mean()
+    d1 = np.minimum(tree_d.query(moved, distance_upper_bound=cap)[0], cap).mean()
+    return float(d0 / max(d1, 1e-12))
 
 
 def _kabsch(P, Q):
@@ -432,6 +452,13 @@ def _register_pair(src, dst, lab_s, lab_d, tree_d, o: GuideOptions, frame: int, 
         fit_, _, moved, name = best
         disp = moved - P
         mx = float(np.linalg.norm(disp, axis=1).max())
+        if o.still > 0 and mx >= o.snap and np.linalg.norm(disp.mean(0)) <= (o.still_reach or o.corr):
+            ratio = _still(tree_d, P, moved, o)
+            rep["still_ratio"] = ratio
+            if ratio <= 1.0 + o.still:
+                fit_ = max(fit_, _score(tree_d, P, Qn, o))
+                mx = 0.0
+                name += "+still"
         if mx < o.snap:
             disp[:] = 0.0
             mx = 0.0
@@ -586,6 +613,12 @@ def rigid_guide(frames, options: GuideOptions) -> Guide:
 MAX_MOTION_M = {"tabletop": 0.3, "lidar": 4.0}
 # least cluster size registered, by preset (ICP-Flow's min_cluster_size on LiDAR; elsewhere min_points)
 MIN_CLUSTER = {"lidar": 20}
+# the static decision (GuideOptions.still) by preset: on the AV2 pair 63 % of the guessed points
+# had a non-zero guess (4 % move), ICP sliding static clusters along their resampled surface by a
+# few cm; at 1.0 (the unmoved cluster's mean NN distance at most twice the moved one's, for mean
+# motions up to corr, 9 cm) a LiDAR test pair's static guesses go 2.0 -> 0.2 cm (benchmarks/lidar_static.py);
+# a slower mover than corr per frame (a walker under 0.9 m/s at 10 Hz) can be called still
+STILL = {"lidar": 1.0}
 # lengths relative to the fitted points' spacing (median nearest-neighbour distance in a frame)
 EPS_SPACING, CORR_SPACING, SNAP_SPACING = 2.5, 2.0, 0.5
 # the DBSCAN radius of the presets in KDIST_PRESETS (uneven sampling: LiDAR rings): the
@@ -639,7 +672,8 @@ def options_for(frames, preset: str, scale: float, **overrides) -> GuideOptions:
     h = spacing(frames)
     min_points = int(overrides.get("min_points", 5))
     o = dict(min_points=min_points, max_motion=MAX_MOTION_M.get(preset, 0.3) * scale,
-             corr=CORR_SPACING * h, snap=SNAP_SPACING * h, min_cluster=MIN_CLUSTER.get(preset, 0))
+             corr=CORR_SPACING * h, snap=SNAP_SPACING * h, min_cluster=MIN_CLUSTER.get(preset, 0),
+             still=STILL.get(preset, 0.0))
     if "eps" not in overrides:
         o["eps"] = (dbscan_radius(frames, min_points) if min_points >= 2 else float("nan")) \
             if preset in KDIST_PRESETS else EPS_SPACING * h

@@ -55,7 +55,7 @@ class FitConfig:
     depth: int = 8
     width: int = 128
     field_options: dict = dc_field(default_factory=dict)  # extra options of the field kind
-    epochs: int = 1000
+    epochs: int | None = None  # None: EPOCHS, and under the plateau stop PLATEAU_BUDGET tests' steps at least
     max_steps: int | None = None
     max_seconds: float | None = None
     lr: float = 8e-5
@@ -118,7 +118,8 @@ class FitConfig:
                 _number("radii", r, positive=True, label="radii entries")
             self.radii = [float(r) for r in self.radii]
         for name in ("epochs", "depth", "width", "patience", "checkpoint_every"):
-            _int(name, getattr(self, name), 1)
+            if name != "epochs" or self.epochs is not None:
+                _int(name, getattr(self, name), 1)
         _int("seed", self.seed, 0)
         _int("lr_warmup", self.lr_warmup, 0)
         if self.max_steps is not None:
@@ -197,6 +198,20 @@ class FitConfig:
 
 
 PLATEAU_STEPS = {"grid": 100, "mlp": 400}  # steps per plateau test, by field (the MLP moves slower)
+# The epoch limit when none is given (FitConfig.epochs None): the authors' 1000 epochs, and under
+# the plateau stop at least PLATEAU_BUDGET plateau tests' steps. 1000 epochs of a 2-5 frame
+# recording (one window, an epoch is one step) is 10 tests of the grid, 2.5 of the MLP: a
+# coarse-to-fine fit ended there before its last stage could plateau (the real garment pair:
+# its last stage still fell 1.4 % per 100 steps at the limit)
+EPOCHS, PLATEAU_BUDGET = 1000, 30
+
+
+def epoch_limit(cfg: "FitConfig", P: int, nw: int) -> int:
+    """The fit's epoch limit: ``cfg.epochs`` when given, else EPOCHS, raised under the plateau
+    stop to the epochs of PLATEAU_BUDGET plateau tests of P steps (nw windows per epoch)."""
+    if cfg.epochs is not None:
+        return cfg.epochs
+    return max(EPOCHS, -(-PLATEAU_BUDGET * P // nw)) if cfg.stop == "plateau" else EPOCHS
 # A coarse (wide-radius) stage only has to bring fast movers within the next radius: it ends on a
 # plateau COARSE_TOL x looser, or after COARSE_STEPS plateau windows (quality suite, garment-s2: the
 # 15 cm stage's cost still fell 1-3 % per 100 steps at step 900 while the EPE was lowest at ~300)
@@ -561,6 +576,10 @@ def fit(sequence: Sequence, config: FitConfig | None = None, *, out=None, resume
                "stages": [{"step": 0, "radius_m": radii[0]}]}
     if guide_info is not None:
         history["guide"] = guide_info
+        pri = getattr(fitter.objective, "priors", None)
+        if pri is not None and getattr(pri, "hold", None) is not None:  # the static hold's points (priors.static_hold)
+            h = pri.hold["forward"][:-1] + pri.hold["backward"][1:]
+            guide_info["static_held"] = float(sum(int(m.sum()) for m in h) / max(sum(len(m) for m in h), 1))
     best_params = field.params.to_numpy()
     if folder is not None:
         try:
@@ -585,8 +604,9 @@ def fit(sequence: Sequence, config: FitConfig | None = None, *, out=None, resume
         if not folder.exists("sequence.npz"):
             folder.write_sequence(seq)
 
-    max_steps = cfg.max_steps if cfg.max_steps is not None else cfg.epochs * nw
-    total_steps = min(max_steps, cfg.epochs * nw)
+    epochs = epoch_limit(cfg, P, nw)
+    max_steps = cfg.max_steps if cfg.max_steps is not None else epochs * nw
+    total_steps = min(max_steps, epochs * nw)
     estimate = (_prog.PlateauEstimate(P, cfg.plateau_tol, len(radii), COARSE_TOL, COARSE_STEPS, total_steps,
                                       windows=nw) if cfg.stop == "plateau" else None)
     bar = _Progress(cfg.progress, total_steps, estimate, desc=ph.prefix.rstrip(": ") or None, overall=ph.overall,
@@ -678,7 +698,7 @@ def fit(sequence: Sequence, config: FitConfig | None = None, *, out=None, resume
             order = np.random.default_rng(st["epoch"]).permutation(nw)
             if st["es_bad"] >= cfg.patience and cfg.stop == "epochs":
                 stop_reason = "early_stopping"
-            elif st["epoch"] >= cfg.epochs and stop_reason is None:
+            elif st["epoch"] >= epochs and stop_reason is None:
                 stop_reason = "epochs"
             if st["epoch"] % cfg.checkpoint_every == 0 or now - t_ckpt > cfg.checkpoint_seconds:
                 checkpoint()

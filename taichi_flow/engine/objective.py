@@ -59,6 +59,10 @@ class ObjectiveConfig:
     rigidity_radius: float = 1.0  # edges at least this long (model units) are left out
     # the rigid guide's pull (taichi_flow/rigid_guide.py; not the authors'): w * mean m |F - G|^2
     guide_weight: float = 0.0
+    # the static hold (priors.static_hold; not the authors'): w * mean h |F|^2 over the points whose
+    # guess is exactly zero and that have a point of the other frame within static_margin (model units)
+    static_weight: float = 0.0
+    static_margin: float = 0.2
 
     def __post_init__(self):
         if self.window < 2:
@@ -67,11 +71,11 @@ class ObjectiveConfig:
             raise ValueError(f"rollout must be >= 1, got {self.rollout}")
         if not self.tau > 0:
             raise ValueError(f"tau must be positive, got {self.tau}")
-        for name in ("cluster_weight", "rigidity_weight", "guide_weight"):
+        for name in ("cluster_weight", "rigidity_weight", "guide_weight", "static_weight"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
                 raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
-        for name in ("cluster_eps", "rigidity_radius"):
+        for name in ("cluster_eps", "rigidity_radius", "static_margin"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not v > 0:
                 raise ValueError(f"{name} must be a finite number > 0 (model units), got {v!r}")
@@ -190,7 +194,7 @@ class Objective:
         self.allP = self.stack.points  # the frames stacked in their own order
         self.chamfer = ChamferBatch(self.stack)
         self.priors = (PriorData(clouds, self.cfg, guide) if self.cfg.cluster_weight > 0 or self.cfg.rigidity_weight > 0
-                       or self.cfg.guide_weight > 0 else None)
+                       or self.cfg.guide_weight > 0 or (self.cfg.static_weight > 0 and guide is not None) else None)
         self._bufs: dict = {}
         self._plans: dict = {}
         self.last_terms: dict = {}

@@ -13,6 +13,11 @@ backward carries them into its parameters like the Chamfer term's gradient.
 * guide (``taichi_flow.rigid_guide``: rigid clusters registered by ICP): per first step (t, d),
   guessed flows G_i with 0/1 weights m_i,
       D(F) = w / N_t * sum_i m_i |F_i - G_i|^2,  dD/dF_i = 2 w m_i (F_i - G_i) / N_t.
+* static hold: the points the guide and the Chamfer agree are still (``static_hold``: a guess
+  of exactly zero with weight >= STATIC_CONFIDENCE, and a point of the other frame within
+  ``static_margin``) are held at zero flow, h_i = 1 for them and 0 elsewhere,
+      H(F) = w_s / N_t * sum_i h_i |F_i|^2,  dH/dF_i = 2 w_s h_i F_i / N_t
+  (the guide's kernel with a zero guess). The field then carries the zero around them.
 
 Layout: the tables come from ``clusters.cluster_table`` / ``edge_table`` (packed once per
 sequence, ``PriorData``); each launch covers several segments (one per first step), rows of a
@@ -31,6 +36,7 @@ CL_ROW, CL_C0, CL_NC, CL_NV, CL_FIRST = 0, 1, 2, 3, 4
 AR_ROW, AR_G0, AR_N, AR_E, AR_FIRST = 0, 1, 2, 3, 4
 # guide segment table columns: flow row offset, guess row offset, points, first item (= points so far)
 GD_ROW, GD_G0, GD_N, GD_FIRST = 0, 1, 2, 3
+STATIC_CONFIDENCE = 0.5  # least guide weight of a zero guess the static hold takes
 
 
 @launch.fast
@@ -130,7 +136,7 @@ class PriorData:
 
     frames: T arrays (N_t, 3), model units; cfg: an ``ObjectiveConfig`` (its cluster_*,
     rigidity_* and guide_weight fields); guide: a ``rigid_guide.Guide`` of the same frames (model
-    units), used when guide_weight > 0. A prior with weight 0 builds nothing."""
+    units), used when guide_weight > 0 or static_weight > 0 (the static hold, ``static_hold``). A prior with weight 0 builds nothing."""
 
     def __init__(self, frames, cfg, guide=None):
         from .. import clusters
@@ -139,7 +145,8 @@ class PriorData:
         self.sizes = [len(p) for p in frames]
         self.goff = np.concatenate([[0], np.cumsum(self.sizes)]).astype(int)
         self.clusters = self.edges = self.guide = None
-        if cfg.guide_weight > 0:
+        hold = getattr(cfg, "static_weight", 0.0) > 0 and guide is not None
+        if cfg.guide_weight > 0 or hold:
             if guide is None:
                 raise ValueError("guide_weight > 0 needs a guide (taichi_flow.rigid_guide) of the frames")
             if [len(f) for f in guide.forward] != self.sizes:
@@ -149,6 +156,11 @@ class PriorData:
             self.guide = guide
             self._guess = kernels.from_numpy(np.concatenate(guide.forward + guide.backward))
             self._gmask = kernels.from_numpy(np.concatenate(guide.wf + guide.wb).astype(np.float64))
+            self.hold = static_hold(frames, guide, cfg.static_margin) if hold else None
+            if hold:
+                h = np.concatenate(self.hold["forward"] + self.hold["backward"]).astype(np.float64)
+                self._hmask = kernels.from_numpy(h)
+                self._zero = kernels.from_numpy(np.zeros((len(h), 3)))
         if cfg.cluster_weight > 0:
             t = clusters.cluster_table(frames, cfg.cluster_eps, cfg.cluster_min_points)
             self.clusters = t
@@ -206,7 +218,10 @@ class PriorData:
                                                     self.cfg.rigidity_weight, g))
         if "guide" in plan and plan["guide"][1]:
             tab, S, N = plan["guide"]
-            vals["guide"] = float(guide_pull(F, self._guess, self._gmask, tab, S, N, self.cfg.guide_weight, g))
+            if self.cfg.guide_weight > 0:
+                vals["guide"] = float(guide_pull(F, self._guess, self._gmask, tab, S, N, self.cfg.guide_weight, g))
+            if self.hold is not None:
+                vals["static"] = float(guide_pull(F, self._zero, self._hmask, tab, S, N, self.cfg.static_weight, g))
         return vals
 
     def _scratch(self, F):
@@ -214,6 +229,30 @@ class PriorData:
         if s is None or s.shape[0] < F.shape[0]:
             s = self._g = kernels.ndarray(tuple(F.shape))
         return s
+
+
+def static_hold(frames, guide, margin: float) -> dict:
+    """The points held at zero flow, per frame and direction: {"forward": T masks (N_t,) bool
+    (False for the last frame), "backward": T masks (False for the first)}. A point is held in
+    direction d when its guess is exactly zero with weight >= STATIC_CONFIDENCE (the guide calls
+    it still) and the frame t + d has a point within ``margin`` of it (model units: the Chamfer
+    agrees, its nearest neighbour does not pull it away). A mover the guide called static (a
+    cluster merged with a wall) leaves its old place empty and is not held."""
+    from scipy.spatial import cKDTree
+    T = len(frames)
+    out = {"forward": [], "backward": []}
+    trees = [cKDTree(np.asarray(p, np.float64)) if len(p) else None for p in frames]
+    for key, G, W, d in (("forward", guide.forward, guide.wf, 1), ("backward", guide.backward, guide.wb, -1)):
+        for t in range(T):
+            p = np.asarray(frames[t], np.float64)
+            m = np.zeros(len(p), bool)
+            if 0 <= t + d < T and len(p) and trees[t + d] is not None:
+                m = (np.asarray(W[t]) >= STATIC_CONFIDENCE) & ~np.any(np.asarray(G[t]) != 0, axis=1)
+                if m.any():
+                    dist = trees[t + d].query(p[m], distance_upper_bound=margin)[0]
+                    m[np.flatnonzero(m)] = dist <= margin
+            out[key].append(m)
+    return out
 
 
 def _i32(rows, cols=5):

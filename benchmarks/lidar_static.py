@@ -1,0 +1,180 @@
+"""Static points on LiDAR: a second LiDAR-like pair with per-point ground truth, built from the
+shared Argoverse 2 pair (../shared/data/av2_pair).
+
+The AV2 pair's two real sweeps (read and preprocessed as a plain ``fit`` reads them: ego-motion
+compensated, ground removed, cropped) keep their static structure; every point within
+``CLEAR`` metres of a labelled dynamic point of sweep 0 is removed from both sweeps, and in their
+place (and at a few more free places) rigid vehicles (boxes of car size, only the faces towards
+the sensor sampled, afresh in each sweep, density falling with range) move 0.5-1.5 m per frame
+with a small yaw: faster than the pair's own movers (mean 0.66 m), like a held-out pair with
+vehicles at 5-15 m/s. The truth: zero for the static points, the box's rigid motion for its
+points. Scored on sweep 0's points: static EPE (mean, m), dynamic EPE, dynamic AccR (EPE < 0.1 m
+or relative < 10 %, the AV2 relaxed accuracy).
+
+    TAICHI_FLOW_THREADS=1 .venv/bin/python benchmarks/lidar_static.py --crop 30 [--seed 0]
+        [--static-weight W] [--out JSON]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+import numpy as np
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+AV2 = os.path.join(os.path.dirname(ROOT), "shared", "data", "av2_pair")
+CLEAR = 1.5  # metres around the real movers removed from both sweeps
+CAR = np.array([4.5, 1.9, 1.5])  # box size, metres
+
+
+def _yaw(a):
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _box_points(centre, heading, rng, density=20000.0):
+    """Points on the faces of a car-sized box facing the sensor at the origin (LiDAR sees those),
+    ``density`` / range^2 points per m^2 (a rough 64-beam falloff), a few cm of range noise."""
+    R = _yaw(heading)
+    half = CAR / 2
+    pts = []
+    for ax in range(3):
+        for sgn in (-1.0, 1.0):
+            n_local = np.zeros(3)
+            n_local[ax] = sgn
+            n = R @ n_local
+            fc = centre + R @ (n_local * half)
+            if n @ (fc - 0.0) >= 0 and ax != 2:  # faces away from the sensor (the top is seen)
+                continue
+            o = [k for k in range(3) if k != ax]
+            area = CAR[o[0]] * CAR[o[1]]
+            r = np.linalg.norm(fc)
+            m = max(int(density * area / max(r, 3.0) ** 2), 8)
+            u = rng.uniform(-0.5, 0.5, (m, 2)) * CAR[o]
+            loc = np.zeros((m, 3))
+            loc[:, ax] = sgn * half[ax]
+            loc[:, o[0]], loc[:, o[1]] = u[:, 0], u[:, 1]
+            pts.append(centre + loc @ R.T)
+    p = np.concatenate(pts)
+    d = p / np.linalg.norm(p, axis=1, keepdims=True)
+    return p + d * rng.normal(0, 0.02, (len(p), 1))
+
+
+def build(seed: int = 0, crop: float = 30.0, n_cars: int = 6, speeds=(0.5, 1.5)):
+    """(Sequence of two frames, truth flow of frame 0 (N0, 3), dynamic mask (N0,), info)."""
+    from scipy.spatial import cKDTree
+
+    from capture.argoverse import load_av2_labels
+    from capture.sequence import Sequence
+    from taichi_flow import pipeline, presets
+    seq, _ = pipeline.open_input(AV2, **presets.auto_preprocess(False))
+    log = os.path.join(AV2, sorted(os.listdir(AV2))[0])
+    lab = load_av2_labels(log)
+    keep = seq.point_data["keep_index"][0]
+    p0, p1 = (np.asarray(p, np.float64) for p in seq.points)
+    dyn0 = lab["dynamic"][keep]
+    movers = p0[dyn0]
+    rng = np.random.default_rng(seed)
+    frames = []
+    for p in (p0, p1):
+        near = cKDTree(movers).query(p, distance_upper_bound=CLEAR)[0] < np.inf if len(movers) else np.zeros(len(p), bool)
+        p = p[~near & (np.abs(p[:, 0]) <= crop) & (np.abs(p[:, 1]) <= crop)]
+        frames.append(p)
+    tree0, tree1 = cKDTree(frames[0]), cKDTree(frames[1])
+    zg = float(np.percentile(movers[:, 2], 2)) if len(movers) else float(np.percentile(p0[:, 2], 2))
+    # places: the real movers' clusters first, then free places (no static point within the box
+    # and its path in either sweep)
+    cars, tries = [], 0
+    while len(cars) < n_cars and tries < 5000:
+        tries += 1
+        c = rng.uniform(-crop + 4, crop - 4, 2)
+        if np.hypot(*c) < 6:
+            continue
+        heading = rng.uniform(-np.pi, np.pi)
+        speed = rng.uniform(*speeds)
+        yaw = rng.uniform(-0.04, 0.04)
+        centre = np.array([c[0], c[1], zg + 0.45 + CAR[2] / 2])
+        step = _yaw(heading) @ np.array([speed, 0.0, 0.0])
+        ok = all(np.linalg.norm(centre[:2] - k["centre"][:2]) > 8 for k in cars)
+        for f in (0.0, 0.5, 1.0):
+            q = centre + f * step
+            ok &= not tree0.query_ball_point(q, 3.2) and not tree1.query_ball_point(q, 3.2)
+        if ok:
+            cars.append({"centre": centre, "heading": heading, "step": step, "yaw": yaw, "speed": speed})
+    pts0, pts1, gt, dyn = [frames[0]], [frames[1]], [np.zeros_like(frames[0])], [np.zeros(len(frames[0]), bool)]
+    for k in cars:
+        a = _box_points(k["centre"], k["heading"], rng)
+        R = _yaw(k["yaw"])
+        moved_centre = k["centre"] + k["step"]
+        b = _box_points(moved_centre, k["heading"] + k["yaw"], rng)
+        pts0.append(a)
+        pts1.append(b)
+        gt.append((a - k["centre"]) @ R.T + moved_centre - a)
+        dyn.append(np.ones(len(a), bool))
+    seq2 = Sequence(points=[np.concatenate(pts0).astype(np.float32), np.concatenate(pts1).astype(np.float32)],
+                    times=np.array([0.0, 0.1]), meta={"preset": "lidar", "fps": 10.0})
+    info = {"static_points": int(len(frames[0])), "cars": len(cars), "car_points": int(sum(len(g) for g in gt[1:])),
+            "speeds_m_per_frame": [round(k["speed"], 2) for k in cars], "crop_m": crop, "seed": seed}
+    return seq2, np.concatenate(gt), np.concatenate(dyn), info
+
+
+def score(pred, gt, dyn) -> dict:
+    e = np.linalg.norm(pred - gt, axis=1)
+    rel = e / np.maximum(np.linalg.norm(gt, axis=1), 1e-9)
+    acc_r = (e < 0.1) | (rel < 0.1)
+    return {"static_epe": float(e[~dyn].mean()), "static_p95": float(np.percentile(e[~dyn], 95)),
+            "dynamic_epe": float(e[dyn].mean()), "dynamic_acc_r": float(acc_r[dyn].mean()),
+            "static_moving_frac": float((np.linalg.norm(pred[~dyn], axis=1) > 0.05).mean())}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--crop", type=float, default=30.0)
+    ap.add_argument("--cars", type=int, default=6)
+    ap.add_argument("--static-weight", type=float, default=None, help="ObjectiveConfig.static_weight")
+    ap.add_argument("--static-margin", type=float, default=None, help="ObjectiveConfig.static_margin (m)")
+    ap.add_argument("--still", type=float, default=None, help="the rigid guide's static decision (rigid_guide.STILL)")
+    ap.add_argument("--max-seconds", type=float, default=None)
+    ap.add_argument("--out", default=None)
+    a = ap.parse_args(argv)
+    sys.path.insert(0, ROOT)
+    from taichi_flow.engine.fit_loop import FitConfig, fit, resolve
+    from taichi_flow.units import time_feature
+    if a.still is not None:
+        from taichi_flow import rigid_guide
+        rigid_guide.STILL["lidar"] = a.still
+    seq, gt, dyn, info = build(a.seed, a.crop, a.cars)
+    cfg = FitConfig(progress=False, arch="cpu", max_seconds=a.max_seconds)
+    cfg = resolve(cfg, seq)
+    if a.static_weight is not None:
+        from dataclasses import replace
+        cfg = replace(cfg, objective=replace(cfg.objective, static_weight=a.static_weight))
+    if a.static_margin is not None:
+        from dataclasses import replace
+        cfg = replace(cfg, objective=replace(cfg.objective, static_margin=a.static_margin))
+    t0 = time.perf_counter()
+    res = fit(seq, cfg)
+    secs = time.perf_counter() - t0
+    u = res.units
+    pred = res.field.evaluate(u.to_model(res.sequence.points[0]), time_feature(0, 2), +1.0) / u.scale
+    g = res.history.get("guide") or {}
+    row = {**info, **score(pred, gt, dyn), "steps": res.steps, "stop": res.stop_reason, "seconds": secs,
+           "radii_m": res.config.radii, "guide_coverage": g.get("coverage"), "static_weight": res.config.objective.static_weight}
+    g0 = res.history.get("guide") or {}
+    row["static_held"] = g0.get("static_held")
+    row["still"] = __import__("taichi_flow.rigid_guide", fromlist=["STILL"]).STILL.get("lidar")
+    row["guide_moving"] = g0.get("moving")
+    print(json.dumps(row))
+    if a.out:
+        with open(a.out, "w") as f:
+            json.dump(row, f)
+        np.savez(a.out.rsplit(".", 1)[0] + ".npz", pred=pred, gt=gt, dyn=dyn, points=res.sequence.points[0])
+    return row
+
+
+if __name__ == "__main__":
+    main()
