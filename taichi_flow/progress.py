@@ -31,7 +31,7 @@ PHASE_LABELS = {
     "open_preprocess": "reading and preprocessing",
     "motion_estimate": "motion estimate",
     "prepare": "starting Taichi and building the field",
-    "guide": "rigid guide",
+    "guide": "guides (first guesses of the motion)",
     "warm_start": "warm start",
     "first_step": "compiling kernels and the first step",
     "steps": "steps",
