@@ -111,7 +111,7 @@ def test_phases_keep_seconds_in_order_and_sum_children(capsys):
     err = capsys.readouterr().err
     assert re.search(r"taichi-flow: \[\s*[0-9.]+ s\] rigid guide: x", err)
     line = progress.format_phases(d)
-    assert "10 steps 1.5 s" in line and "rigid guide" in line
+    assert "10 steps 1.5 s" in line and "guides (first guesses of the motion)" in line
 
 
 def test_heartbeat_names_a_long_phase(capsys, monkeypatch):
