@@ -22,12 +22,13 @@ $(STAMP): pyproject.toml
 setup: $(STAMP)
 
 # Fills Taichi's offline cache (~/.cache/taichi, or TI_OFFLINE_CACHE_FILE_PATH) with the kernels a
-# plain fit compiles, so that a first `fit` does not pay the compile: two tiny plain fits, a 3-frame
-# 64x48 RGB-D recording (rigid + appearance guide, warm start, grid field) and a 2-frame point-cloud
-# pair (the LiDAR preset). A failure only warns: the first real fit then compiles as before.
+# plain fit compiles, so that a first `fit` does not pay the compile: two tiny plain fits, a 5-frame
+# 64x48 RGB-D recording (rigid + appearance guide, warm start, grid field; 3 frames miss two kernel
+# variants a longer recording compiles) and a 2-frame point-cloud pair (the LiDAR preset, its static
+# hold). A failure only warns: the first real fit then compiles as before (BENCHMARKS.md §17).
 warm-cache:
 	@d=$$(mktemp -d) && echo "warming Taichi's kernel cache (two tiny fits, ~15-60 s)" && \
-	if ( $(BIN)/taichi-flow -q synth $$d/rgbd --frames 3 --width 64 --height 48 && \
+	if ( $(BIN)/taichi-flow -q synth $$d/rgbd --frames 5 --width 64 --height 48 && \
 	  $(BIN)/taichi-flow -q fit $$d/rgbd --out $$d/rgbd-run --max-steps 2 --no-rrd && \
 	  $(BIN)/python -c "import sys, os, numpy as np; d = sys.argv[1]; os.makedirs(d); r = np.random.default_rng(0); \
 	    g = np.c_[r.uniform(-8, 8, (1500, 2)), r.normal(0, 0.02, 1500)]; b = r.uniform(-1, 1, (500, 3)) + [0, 0, 1]; \

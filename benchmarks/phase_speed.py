@@ -8,7 +8,7 @@ in one run (the machine may be shared: medians over repetitions).
 
 ``cache``: a first plain ``fit`` in a fresh Taichi offline cache (TI_OFFLINE_CACHE_FILE_PATH) as
 a new machine has it, against the same fit after ``make warm-cache`` (what ``make setup`` runs)
-filled that cache: its phases from history.json (compile + first step, warm start, guide) and
+filled a fresh cache (each fit in a cache of its own): its phases from history.json (compile + first step, warm start, guide) and
 the whole command, on a 5-frame 640x480 synthetic tabletop (--max-steps 3) and a 2-frame
 20k-point point-cloud pair (the LiDAR preset, --max-steps 3).
 
@@ -67,15 +67,15 @@ def cache(args):
     rows = {}
     for rep in range(args.reps):
         for mode in (("cold", "warmed") if rep % 2 == 0 else ("warmed", "cold")):
-            cdir = os.path.join(work, f"cache-{mode}-{rep}")
-            shutil.rmtree(cdir, ignore_errors=True)
-            env = dict(os.environ, TI_OFFLINE_CACHE_FILE_PATH=cdir)
-            if mode == "warmed":
-                s, out = _run(["make", "-s", "warm-cache"], env=env)
-                if "warning" in out:
-                    raise SystemExit(out)
-                rows.setdefault(("warm-cache", "make warm-cache"), []).append({"whole": s})
-            for name, rec in recs.items():
+            for name, rec in recs.items():  # each fit in a cache of its own: no fit warms another's
+                cdir = os.path.join(work, f"cache-{mode}-{rep}")
+                shutil.rmtree(cdir, ignore_errors=True)
+                env = dict(os.environ, TI_OFFLINE_CACHE_FILE_PATH=cdir)
+                if mode == "warmed":
+                    s, out = _run(["make", "-s", "warm-cache"], env=env)
+                    if "warning" in out:
+                        raise SystemExit(out)
+                    rows.setdefault(("warm-cache", "make warm-cache"), []).append({"whole": s})
                 run = os.path.join(work, "run")
                 shutil.rmtree(run, ignore_errors=True)
                 s, _ = _run([os.path.join(BIN, "taichi-flow"), "-q", "fit", rec, "--out", run, "--max-steps", "3", "--no-rrd"],
@@ -84,7 +84,7 @@ def cache(args):
                 rows.setdefault((name, mode), []).append(
                     {"whole": s, "first_step": ph.get("first_step", 0.0), "warm_start": ph.get("warm_start", 0.0),
                      "guide": ph.get("guide", 0.0)})
-            shutil.rmtree(cdir, ignore_errors=True)
+                shutil.rmtree(cdir, ignore_errors=True)
             print(f"rep {rep} {mode} done", flush=True)
     print(f"\nmedians of {args.reps} (seconds; each rep: cold and warmed interleaved)")
     print("| recording | cache | whole command | compile + first step | warm start | guide |")
