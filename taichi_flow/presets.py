@@ -95,8 +95,8 @@ def has_appearance(seq) -> bool:
 
 # a recording the rigid guide's DBSCAN cuts into fragments (rigid_guide.fragmentation: at least
 # FRAGMENTED_CLUSTERS registered clusters per frame, of fewer than FRAGMENTED_SIZE points on
-# average) is deforming or noisy (a garment or a body on a Kinect-class sensor, the real garment
-# pair: 84-274 clusters of 17-55 points; rendered tabletops: 2-7 of 550-1500): its guide is the
+# average: a room-scale garment or body on a Kinect-class sensor, the real garment pair: 84-274
+# clusters of 17-55 points; rendered tabletops with the table removed: 2-7 of 550-1500): its guide is the
 # deformation graph (taichi_flow/nonrigid_guide.py) fed with the colour flow's guesses where there
 # are any. Measured on held-out scenes (BENCHMARKS.md, "Which guide for a deforming surface?"):
 # garment-real-2f s22/s23 fitted dynamic EPE 37.4/64.5 mm (rigid+appearance) -> 28.5/31.7 mm,

@@ -687,9 +687,10 @@ def fragmentation(points, preset: str, scale: float, max_points: int | None, see
     a list of (N_i, 3) arrays, metres), each sampled as the fit samples it (``max_points``, the
     seeded cap), in model units at ``scale``, the clusters the guide would register (at least
     ``min_cluster`` points) per frame and their mean size in points. A rendered tabletop splits
-    into 2-7 clusters of 550-1500 points; a deforming garment or body seen by a Kinect-class
-    sensor, and the real garment pair, into 84-274 clusters of 17-55 points (their noise, holes
-    and flying pixels cut every surface apart): rigid registration of such fragments follows
+    into 2-7 clusters of 550-1500 points (the table plane removed); a room-scale garment or body
+    seen by a Kinect-class sensor, and the real garment pair, into 84-274 clusters of 17-55
+    points (noise, holes, flying pixels and the cap's sparse sample of large surfaces cut them
+    apart; so does a tabletop whose table is kept): rigid registration of such fragments follows
     nothing (``presets.guide_for``)."""
     from capture.preprocess import cap_indices
     from .clusters import dbscan_labels

@@ -249,12 +249,17 @@ def test_guide_values_and_resolution(recording):
     for bad in ("icp", "rigid+icp", "appearance+", "", None):
         with pytest.raises(ValueError, match="guide"):
             FitConfig(guide=bad)
-    seq = capture.open(recording).to_sequence()
+    pre = presets.auto_preprocess(True)  # as the plain fit reads it: the table plane removed
+    seq = capture.open(recording).to_sequence(**pre)
     assert resolve(FitConfig(preset="auto"), seq).guide == "rigid+appearance"
     assert resolve(FitConfig(preset="auto"), seq).auto["guide"] == "rigid+appearance"
     assert resolve(FitConfig(preset="tabletop", field="grid"), seq).guide == "off"  # a named preset: off
-    depth_only = capture.open(recording).to_sequence(appearance=False)
+    depth_only = capture.open(recording).to_sequence(appearance=False, **pre)
     assert resolve(FitConfig(preset="auto"), depth_only).guide == "rigid"
+    # with the table kept, the capped sample of its plane falls apart into DBSCAN fragments
+    # (rigid_guide.fragmentation): the deformation graph instead of the rigid guide
+    raw = capture.open(recording).to_sequence()
+    assert resolve(FitConfig(preset="auto"), raw).guide == "appearance+nonrigid"
 
 
 def test_guide_in_model_units_and_through_poses():
