@@ -116,6 +116,16 @@ def test_cli_refuses_a_chunk_too_short_for_the_default_overlap(rec16, tmp_path, 
 
 
 # ---- kill and resume -----------------------------------------------------------------------
+def _fit_one_thread(*argv):
+    """``taichi-flow -q fit ARGV`` in a process of its own on one Taichi thread, so that two fits
+    run the same kernels in the same order (with two threads the gradient's atomic adds land in
+    another order each run, and Adam turns near-zero gradients' rounding into steps as large as
+    the weights'): (returncode, stderr)."""
+    r = subprocess.run([sys.executable, "-m", "taichi_flow.cli", "-q", "fit", *argv], stdout=subprocess.DEVNULL,
+                       stderr=subprocess.PIPE, text=True, timeout=600, env={**os.environ, "TAICHI_FLOW_THREADS": "1"})
+    return r.returncode, r.stderr
+
+
 def _chunk_done(run, c):
     try:
         with open(run / "chunks.json") as f:
@@ -129,13 +139,14 @@ def test_sigkill_mid_chunk_then_resume_keeps_the_done_chunks(rec16, tmp_path):
     """A real `taichi-flow fit --chunk` killed with SIGKILL once chunk 0 is done and chunk 1 has a
     checkpoint, then `--resume`d: chunk 0's folder is kept as it was (not fitted again), chunk 1
     continues from its checkpoint, and every chunk's weights equal the uninterrupted fit's."""
-    from taichi_flow.cli import main
     args = ["--chunk", str(CHUNK), "--max-steps", "24", "--checkpoint-every", "1", *FIT]
     whole = tmp_path / "whole"
-    assert main(["fit", rec16, "--out", str(whole), *args]) == 0
+    code, err = _fit_one_thread(rec16, "--out", str(whole), *args)
+    assert code == 0, err
     run = tmp_path / "run"
     proc = subprocess.Popen([sys.executable, "-m", "taichi_flow.cli", "fit", rec16, "--out", str(run), *args],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            env={**os.environ, "TAICHI_FLOW_THREADS": "1"})
     try:
         while proc.poll() is None and not (_chunk_done(run, 0) and (run / "chunk_001" / "checkpoint.npz").exists()):
             time.sleep(0.02)
@@ -150,7 +161,8 @@ def test_sigkill_mid_chunk_then_resume_keeps_the_done_chunks(rec16, tmp_path):
     from taichi_flow.run import RunError, load_run
     with pytest.raises(RunError, match="--resume"):  # an unfinished chunked run is no result
         load_run(str(run))
-    assert main(["fit", rec16, "--out", str(run), *args, "--resume"]) == 0
+    code, err = _fit_one_thread(rec16, "--out", str(run), *args, "--resume")
+    assert code == 0, err
     assert (run / "chunk_000" / "field.npz").stat().st_mtime_ns == kept  # kept, not fitted again
     doc, ref = json.load(open(run / "chunks.json")), json.load(open(whole / "chunks.json"))
     assert doc["complete"] and [c["done"] for c in doc["chunks"]] == [True] * len(ref["chunks"])
@@ -180,14 +192,15 @@ def test_resume_refuses_another_chunking(rec16, tmp_path, capsys):
         assert code == 2 and needle in err[-1] and "Traceback" not in "".join(err), err
 
 
+@pytest.mark.slow
 def test_resume_refits_a_chunk_stopped_before_its_first_checkpoint(rec16, tmp_path):
     """The state a kill leaves when chunk 1 had written its config.json and sequence.npz but no
     checkpoint yet (made from a finished run: chunk 1 marked not done, its results removed):
     `--resume` keeps chunk 0 and fits chunk 1 again from step 0, to the same weights."""
-    from taichi_flow.cli import main
     run = tmp_path / "run"
     args = ["--chunk", str(CHUNK), "--max-steps", "16", *FIT]
-    assert main(["fit", rec16, "--out", str(run), *args]) == 0
+    code, err = _fit_one_thread(rec16, "--out", str(run), *args)
+    assert code == 0, err
     with np.load(run / "chunk_001" / "field.npz") as z:
         want = z["params"].copy()
     doc = json.load(open(run / "chunks.json"))
@@ -199,7 +212,8 @@ def test_resume_refits_a_chunk_stopped_before_its_first_checkpoint(rec16, tmp_pa
         os.remove(run / "chunk_001" / name)
     os.remove(run / "history.json")
     kept = (run / "chunk_000" / "field.npz").stat().st_mtime_ns
-    assert main(["fit", rec16, "--out", str(run), *args, "--resume"]) == 0
+    code, err = _fit_one_thread(rec16, "--out", str(run), *args, "--resume")
+    assert code == 0, err
     assert (run / "chunk_000" / "field.npz").stat().st_mtime_ns == kept
     with np.load(run / "chunk_001" / "field.npz") as z:
         np.testing.assert_allclose(z["params"], want, rtol=1e-4, atol=1e-6)
