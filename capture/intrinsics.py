@@ -194,17 +194,22 @@ def parse_fx_fy_cx_cy(text) -> np.ndarray | None:
     return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
 
 
-def read_matrix_text(path) -> np.ndarray:
-    """A 3x3 or 4x4 matrix as text (row-major; whitespace or commas; ``#`` comments) -> (3, 3) K:
-    the matrix itself, or the top-left 3x3 of a 4x4. IntrinsicsError naming the file otherwise."""
-    path = os.fspath(path)
+def _read_text(path: str) -> str:
+    """The text of an intrinsics file; IntrinsicsError naming it when it is missing or unreadable."""
     try:
         with open(path) as f:
-            text = f.read()
+            return f.read()
     except FileNotFoundError:
         raise IntrinsicsError(f"{path}: intrinsics file not found") from None
     except (OSError, UnicodeDecodeError) as e:
         raise IntrinsicsError(f"{path}: not a readable text file ({e})") from None
+
+
+def read_matrix_text(path) -> np.ndarray:
+    """A 3x3 or 4x4 matrix as text (row-major; whitespace or commas; ``#`` comments) -> (3, 3) K:
+    the matrix itself, or the top-left 3x3 of a 4x4. IntrinsicsError naming the file otherwise."""
+    path = os.fspath(path)
+    text = _read_text(path)
     rows = [ln.split("#", 1)[0].replace(",", " ").split() for ln in text.splitlines()]
     rows = [r for r in rows if r]
     try:
@@ -226,13 +231,7 @@ def _yaml_load(path: str):
     """The YAML file as Python objects: PyYAML when installed, else a reader of the flat
     ``key: value`` / ``key: {rows: 3, cols: 3, data: [...]}`` / block-mapping subset that
     camera calibration files use."""
-    try:
-        with open(path) as f:
-            text = f.read()
-    except FileNotFoundError:
-        raise IntrinsicsError(f"{path}: intrinsics file not found") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise IntrinsicsError(f"{path}: not a readable text file ({e})") from None
+    text = _read_text(path)
     try:
         import yaml
     except ImportError:

@@ -966,17 +966,10 @@ def _write_json(path, obj):
 
 
 def _hole_mask(height, width, fraction, rng):
-    """(H, W) bool: random discs (radius 2-8 % of the width) covering about ``fraction`` of the
-    image, as a depth camera loses whole patches (dark or shiny surfaces, IR interference)."""
-    mask = np.zeros((height, width), bool)
-    rr, cc = np.mgrid[0:height, 0:width]
-    for _ in range(1000):
-        if mask.mean() >= fraction:
-            break
-        r = rng.uniform(0.02, 0.08) * width
-        y, x = rng.uniform(0, height), rng.uniform(0, width)
-        mask |= (rr - y) ** 2 + (cc - x) ** 2 <= r * r
-    return mask
+    """(H, W) bool: random discs covering about ``fraction`` of the image, as a depth camera loses
+    whole patches (dark or shiny surfaces, IR interference): sensor_noise.hole_discs."""
+    from .sensor_noise import hole_discs
+    return hole_discs(height, width, fraction, rng)
 
 
 def render(out, *, frames=None, fps=None, width=None, height=None, seed=0, noise=1.0,
