@@ -19,6 +19,7 @@ import pytest
 from taichi_flow import batch as B
 from taichi_flow import locks
 from taichi_flow.cli import main
+from test_batch import _entry  # batch.json's entry for a recording (None until there is one)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 THREADS = ["--threads", str(os.cpu_count())]  # the test process's count: workers reuse its kernels
@@ -48,14 +49,6 @@ def _alive(pid) -> bool:
             return f.read().rsplit(")", 1)[1].split()[0] != "Z"
     except OSError:
         return False
-
-
-def _entry(out, name):
-    try:
-        doc = json.load(open(os.path.join(out, "batch.json")))
-    except (OSError, ValueError):
-        return None
-    return next((e for e in doc["recordings"] if e["name"] == name), None)
 
 
 def _snapshot(folder):
