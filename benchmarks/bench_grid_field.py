@@ -100,7 +100,7 @@ def per_step_ms(configs, frames_np, rounds, lrs, runs=(3, 1)):
 
 def epe_curve(seq, rec, gt_cache, fit_kwargs, steps, eval_every):
     """[(fit seconds excluding evaluation, step, dynamic EPE)] over a fit of ``steps`` steps."""
-    from taichi_flow.engine.fit_loop import FitConfig, fit
+    from taichi_flow.fitting.loop import FitConfig, fit
     from taichi_flow.units import Units
     curve = []
     clock = {"t0": time.perf_counter(), "eval": 0.0}
@@ -139,7 +139,7 @@ def main():
 
     import capture
     from taichi_flow.engine import runtime
-    from taichi_flow.engine.fit_loop import cap_points, model_frames
+    from taichi_flow.fitting.loop import cap_points, model_frames
     from taichi_flow.units import Units
     rec = a.recording
     if rec is None:

@@ -74,7 +74,7 @@ def evaluate(field, units, P, F, N, dyn_thresh=0.002):
 
 def run_ours(P, pixels, F, variant, max_seconds, eval_every, depth, arch, seed=0, min_steps=0):
     from taichi_flow.engine import runtime
-    from taichi_flow.engine.fit_loop import FitConfig, fit
+    from taichi_flow.fitting.loop import FitConfig, fit
     from capture.sequence import Sequence
     from taichi_flow.units import Units
     runtime.init(arch, 32)

@@ -310,7 +310,7 @@ def _extrapolate(costs, seconds_per_step):
 def phase_fit(arch, sz, deadline, log):
     from capture.sequence import Sequence
     from taichi_flow.engine import runtime
-    from taichi_flow.engine.fit_loop import FitConfig, fit
+    from taichi_flow.fitting.loop import FitConfig, fit
     runtime.init(arch, 32)
     t0 = time.perf_counter()
     P, F = scene_points(sz["fit_frames"], sz["fit_points"], sz["width"], sz["height"])

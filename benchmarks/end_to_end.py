@@ -33,7 +33,7 @@ HEAD = {"open_preprocess": "read+pre", "motion_estimate": "motion", "prepare": "
 
 
 def tf(*args, **kw):
-    return subprocess.run([sys.executable, "-m", "taichi_flow.cli", *map(str, args)], cwd=ROOT, text=True,
+    return subprocess.run([sys.executable, "-m", "taichi_flow.app.cli", *map(str, args)], cwd=ROOT, text=True,
                           env={**os.environ, "PYTHONPATH": ROOT}, **kw)
 
 

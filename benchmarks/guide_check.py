@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""How good is a guide by itself (the rigid guide, taichi_flow/rigid_guide.py; the appearance
+"""How good is a guide by itself (the rigid guide, taichi_flow/fitting/guides/rigid.py; the appearance
 guide, capture/appearance.py; or both, fit_loop.make_guide)? EPE of the guessed forward flow at
 the fitted points (points without a guess count as zero flow; and at the guessed points alone)
 against ground truth, on the quality suite's scenes, prepared exactly as a plain fit prepares
@@ -34,8 +34,9 @@ import quality_suite as qs  # noqa: E402
 
 
 def prepared(name, cache):
-    from taichi_flow import pipeline, presets
-    from taichi_flow.engine.fit_loop import FitConfig, cap_points, make_units, model_frames, resolve
+    from taichi_flow.app import pipeline
+    from taichi_flow.fitting import presets
+    from taichi_flow.fitting.loop import FitConfig, cap_points, make_units, model_frames, resolve
     if os.path.isdir(name):  # a rendered recording's folder (gt/ beside it)
         split, opts, path = "path", {}, name
     else:
@@ -53,8 +54,8 @@ def prepared(name, cache):
 def gt_forward(path, opts, seq):
     """GT forward flow (N_0.., 3) metres at the fitted points of frames 0..T-2, labels, names."""
     if opts == "av2_pair":
-        from capture.argoverse import load_av2_labels
-        from taichi_flow.av2_metrics import rigid_transform
+        from capture.readers.argoverse import load_av2_labels
+        from taichi_flow.scoring.av2 import rigid_transform
         labels = load_av2_labels(path if os.path.isdir(os.path.join(path, "sensors")) else
                                  os.path.join(path, [d for d in os.listdir(path)
                                                      if os.path.isdir(os.path.join(path, d, "sensors"))][0]))
@@ -80,8 +81,8 @@ def gt_forward(path, opts, seq):
 
 def guide_of(kind, seq, cfg, units, frames, over):
     """The guide ``kind`` (a FitConfig.guide value) of the prepared frames, its seconds and a label."""
-    from taichi_flow import rigid_guide
-    from taichi_flow.engine.fit_loop import make_guide
+    from taichi_flow.fitting.guides import rigid as rigid_guide
+    from taichi_flow.fitting.loop import make_guide
     t0 = time.perf_counter()
     if kind == "rigid":  # the rigid guide with --opt overrides
         o = rigid_guide.options_for(frames, cfg.preset, units.scale, **over)
@@ -89,7 +90,7 @@ def guide_of(kind, seq, cfg, units, frames, over):
         label = (f"clusters {len(g.clusters)} | eps {o.eps:.3f} corr {o.corr:.3f} snap {o.snap:.3f} "
                  f"min_cluster {o.min_cluster} (model units)")
         return g, time.perf_counter() - t0, label
-    from taichi_flow import presets
+    from taichi_flow.fitting import presets
     g, info = make_guide(frames, cfg.preset, units.scale, kinds=presets.guide_parts(kind), seq=seq, units=units)
     app = seq.meta.get("appearance") or {}
     label = " ".join(f"{k} cov {info[k]['coverage']:.2f} {info[k]['seconds']:.1f}s" for k in info["guides"])
@@ -102,7 +103,7 @@ def fitted_forward(seq, cfg, kind):
     """A plain fit of seq with guide ``kind``: per frame t < T-1 the fitted forward flow (N_t, 3)
     metres at the same fitted points, and the fit's seconds."""
     from dataclasses import replace
-    from taichi_flow.engine.fit_loop import fit
+    from taichi_flow.fitting.loop import fit
     from taichi_flow.units import time_feature
     t0 = time.perf_counter()
     res = fit(seq, replace(cfg, guide=kind, progress=False))
@@ -128,7 +129,7 @@ def main():
     for name in a.scenes.split(","):
         path, opts, seq, cfg, units, frames = prepared(name, a.cache)
         g, sec, label = guide_of(a.guide, seq, cfg, units, frames, over)
-        from taichi_flow.engine.fit_loop import guide_coverage
+        from taichi_flow.fitting.loop import guide_coverage
         split = qs.SCENES[name][0] if name in qs.SCENES else "path"
         if not os.path.isdir(os.path.join(path, "gt")) and opts != "av2_pair":  # no ground truth: never a score
             mags = np.concatenate([np.linalg.norm(g.forward[i], axis=1)[g.wf[i] > 0] for i in range(len(frames) - 1)])

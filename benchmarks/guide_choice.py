@@ -6,7 +6,7 @@
 import sys
 
 import capture
-from taichi_flow import presets
+from taichi_flow.fitting import presets
 
 
 def main(paths):

@@ -67,9 +67,10 @@ def build(seed: int = 0, crop: float = 30.0, n_cars: int = 6, speeds=(0.5, 1.5))
     """(Sequence of two frames, truth flow of frame 0 (N0, 3), dynamic mask (N0,), info)."""
     from scipy.spatial import cKDTree
 
-    from capture.argoverse import load_av2_labels
+    from capture.readers.argoverse import load_av2_labels
     from capture.sequence import Sequence
-    from taichi_flow import pipeline, presets
+    from taichi_flow.app import pipeline
+    from taichi_flow.fitting import presets
     seq, _ = pipeline.open_input(AV2, **presets.auto_preprocess(False))
     log = os.path.join(AV2, sorted(os.listdir(AV2))[0])
     lab = load_av2_labels(log)
@@ -142,10 +143,10 @@ def main(argv=None):
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
     sys.path.insert(0, ROOT)
-    from taichi_flow.engine.fit_loop import FitConfig, fit, resolve
+    from taichi_flow.fitting.loop import FitConfig, fit, resolve
     from taichi_flow.units import time_feature
     if a.still is not None:
-        from taichi_flow import rigid_guide
+        from taichi_flow.fitting.guides import rigid as rigid_guide
         rigid_guide.STILL["lidar"] = a.still
     seq, gt, dyn, info = build(a.seed, a.crop, a.cars)
     cfg = FitConfig(progress=False, arch="cpu", max_seconds=a.max_seconds)
@@ -166,7 +167,7 @@ def main(argv=None):
            "radii_m": res.config.radii, "guide_coverage": g.get("coverage"), "static_weight": res.config.objective.static_weight}
     g0 = res.history.get("guide") or {}
     row["static_held"] = g0.get("static_held")
-    row["still"] = __import__("taichi_flow.rigid_guide", fromlist=["STILL"]).STILL.get("lidar")
+    row["still"] = __import__("taichi_flow.fitting.guides.rigid", fromlist=["STILL"]).STILL.get("lidar")
     row["guide_moving"] = g0.get("moving")
     print(json.dumps(row))
     if a.out:

@@ -65,14 +65,15 @@ class Phases:
 
 
 def cmd_phases(a):
-    from taichi_flow import cli, pipeline
+    from taichi_flow.app import cli
+    from taichi_flow.app import pipeline
     argv = ["fit", a.input, "--out", a.out, "--field", "grid", "--max-steps", str(a.max_steps), "-q"]
     if a.chunk:
         argv += ["--chunk", str(a.chunk), "--overlap", str(a.overlap)]
     ns = cli.build_parser().parse_args(argv)
     ph = Phases(a.tracemalloc)
     ph.mark("start")
-    from taichi_flow.engine.fit_loop import fit
+    from taichi_flow.fitting.loop import fit
     cfg = cli._fit_config(ns)
     if a.seq_cache and os.path.exists(a.seq_cache):  # the same capped Sequence, without the preprocessing
         import capture
@@ -84,7 +85,7 @@ def cmd_phases(a):
             seq.save(a.seq_cache)
     ph.mark("open_input+to_sequence", frames=len(seq), points=int(sum(seq.num_points)))
     if a.chunk:
-        from taichi_flow import chunked
+        from taichi_flow.fitting import chunked
         res = chunked.fit_chunked(seq, cfg, chunk=a.chunk, overlap=a.overlap, out=a.out)
         steps, sps = res.steps, res.seconds_per_step
     else:
@@ -92,7 +93,7 @@ def cmd_phases(a):
         steps, sps = res.steps, res.history["seconds_per_step"]
     del res
     ph.mark("fit", steps=steps, seconds_per_step=round(sps, 4))
-    from taichi_flow.run import load_run
+    from taichi_flow.runs.run import load_run
     run = load_run(a.out)
     ph.mark("load_run")
     pipeline.write_flow_file(run, rec)
@@ -165,7 +166,7 @@ def cmd_steps(a):
     import shutil as _sh
     import tempfile
     from capture.sequence import Sequence
-    from taichi_flow.engine.fit_loop import FitConfig, fit
+    from taichi_flow.fitting.loop import FitConfig, fit
     for path in a.sequences:
         seq = Sequence.load(path)
         times = []

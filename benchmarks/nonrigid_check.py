@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""How good is the non-rigid guide (taichi_flow/nonrigid_guide.py) by itself? On NumPy-made
+"""How good is the non-rigid guide (taichi_flow/fitting/guides/nonrigid.py) by itself? On NumPy-made
 deforming surfaces with known per-point motion (tests/deforming_scenes.py: a lifted, curled,
 twisted sheet; a swinging capsule-chain limb 3 m from the camera), with depth noise, flying
 points and holes: the guess's EPE (forward and backward, flying points left out; a point without
@@ -26,9 +26,9 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 sys.path.insert(0, os.path.join(ROOT, "tests"))
 import deforming_scenes as ds  # noqa: E402
-from taichi_flow import nonrigid_guide as ng  # noqa: E402
-from taichi_flow import rigid_guide as rg  # noqa: E402
-from taichi_flow.rigid_guide import Guide  # noqa: E402
+from taichi_flow.fitting.guides import nonrigid as ng  # noqa: E402
+from taichi_flow.fitting.guides import rigid as rg  # noqa: E402
+from taichi_flow.fitting.guides.rigid import Guide  # noqa: E402
 
 SCALE = 35.0  # the tabletop preset's model units per metre
 
@@ -96,8 +96,8 @@ def fit_scene(sc, name, guide, max_seconds=None):
     (a pinhole K, no colour) with ``guide``: track end error after T-1 frames from frame 0's
     non-flying points, mean EPE of the forward flows, seconds, and the guide's own figures."""
     from capture.sequence import Sequence
-    from taichi_flow.engine.fit_loop import FitConfig, fit
-    from taichi_flow.tracks import track
+    from taichi_flow.fitting.loop import FitConfig, fit
+    from taichi_flow.analysis.tracks import track
     T = len(sc["frames"])
     K = np.array([[525.0, 0, 300.0], [0, 525.0, 250.0], [0, 0, 1]])
     seq = Sequence(points=[p.astype(np.float32) for p in sc["frames"]], times=np.arange(T) / 10.0,
@@ -110,7 +110,7 @@ def fit_scene(sc, name, guide, max_seconds=None):
     tr = track(r.field, r.units, T, sc["frames"][0][ok].astype(np.float32), 0)
     truth = ds.position(sc, sc["rest"][0][ok], T - 1)
     te = np.linalg.norm(np.asarray(tr[T - 1], np.float64) - truth, axis=1)
-    from taichi_flow.query import flow_at
+    from taichi_flow.analysis.query import flow_at
     e = []
     for t in range(T - 1):
         f = flow_at(r.field, r.units, T, t, sc["frames"][t].astype(np.float32), direction=+1)

@@ -99,7 +99,7 @@ def cache(args):
 def appearance(args):
     from capture.appearance import AppearanceOptions, Builder
     import capture
-    from taichi_flow import presets
+    from taichi_flow.fitting import presets
     sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
     import guide_check as gc
     work = args.work
@@ -144,7 +144,7 @@ def appearance(args):
 _PATCHED_FIT = """import functools, sys
 import taichi_flow.engine.warm_start as w
 w.regress_on_guide = functools.partial(w.regress_on_guide, steps=int(sys.argv[1]))
-from taichi_flow.cli import main
+from taichi_flow.app.cli import main
 sys.exit(main(sys.argv[2:]))
 """
 

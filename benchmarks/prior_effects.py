@@ -15,7 +15,7 @@ import argparse, json, os, sys, time
 import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import capture
-from taichi_flow.engine.fit_loop import FitConfig, fit, cap_points
+from taichi_flow.fitting.loop import FitConfig, fit, cap_points
 from taichi_flow.units import time_feature
 
 ap = argparse.ArgumentParser()
@@ -74,7 +74,7 @@ kw = dict(preset="tabletop", field=a.field, max_steps=a.steps, max_points=0, epo
 if a.scale: kw["scale"] = a.scale
 if a.lr: kw["lr"] = a.lr
 cfg = FitConfig(**kw)
-from taichi_flow.engine.fit_loop import make_units
+from taichi_flow.fitting.loop import make_units
 units = make_units(seq, cfg)
 t0 = time.time()
 def cb(step, field, info):

@@ -13,11 +13,11 @@ Recordings (``SCENES``), each in the ``tune`` split (the defaults may be chosen 
   front of it: two frames 1 s apart, ~23 cm of motion, up to ~36 cm, 640x480, 1.1-3.4 m), ``garment-5f``
   (the same lift over 5 frames) and ``body-depth-5f`` (a capsule body walking, ~13 cm/frame,
   depth only, 600x500, 2.3-3.9 m; scored also by the track end error after its 4 frames);
-  scored at every pixel with ground truth (taichi_flow.evaluate.evaluate_rgbd: EPE static /
+  scored at every pixel with ground truth (taichi_flow.scoring.evaluate.evaluate_rgbd: EPE static /
   dynamic, relative, AccS / AccR, per object, tracks);
 - the shared Argoverse 2 pair (../shared/data/av2_pair; the official protocol, av2_metrics);
 - the shared static RGB-D sequence with camera poses (../shared/data/open3d_rgbd; camera-motion
-  EPE, taichi_flow/camera_motion.py).
+  EPE, taichi_flow/scoring/camera_motion.py).
 
 Each fit runs the configuration under test until its own stopping rule ends it (or
 ``--max-seconds``); on the synthetic tune scenes the dynamic EPE at the fitted points is logged
@@ -98,7 +98,7 @@ def track_end_errors(run, rec_path, within=0.05) -> dict:
     ones), visible in the last fitted frame: their end error there (mean, median, fraction
     within ``within`` metres), the field's tracks against gt/tracks.npz. {} without tracks."""
     from capture.groundtruth import load_gt
-    from taichi_flow.tracks import track
+    from taichi_flow.analysis.tracks import track
     gt = load_gt(rec_path)
     if gt.tracks is None:
         return {}
@@ -191,7 +191,7 @@ def make_curve(rec_path, every):
 
 
 def fit_config(args, sensor):
-    from taichi_flow.engine.fit_loop import FitConfig
+    from taichi_flow.fitting.loop import FitConfig
     from taichi_flow.engine.objective import ObjectiveConfig
     preset = "auto" if args.preset == "auto" else sensor
     obj = ObjectiveConfig(**args.objective_overrides)
@@ -202,10 +202,10 @@ def fit_config(args, sensor):
 
 
 def run_scene(name, args, cache):
-    from taichi_flow import pipeline
-    from taichi_flow.engine.fit_loop import fit, resolve
-    from taichi_flow.evaluate import evaluate_av2, evaluate_rgbd
-    from taichi_flow.run import load_run
+    from taichi_flow.app import pipeline
+    from taichi_flow.fitting.loop import fit, resolve
+    from taichi_flow.scoring.evaluate import evaluate_av2, evaluate_rgbd
+    from taichi_flow.runs.run import load_run
     split, opts = SCENES[name]
     real = isinstance(opts, str)
     if real:
@@ -254,7 +254,7 @@ def run_scene(name, args, cache):
                    acc_r_dynamic=m["official"]["acc_relaxed_dynamic"],
                    acc_s_dynamic=m["official"]["acc_strict_dynamic"])
     elif opts == "open3d_rgbd":
-        from taichi_flow.camera_motion import score_camera_motion
+        from taichi_flow.scoring.camera_motion import score_camera_motion
         m = score_camera_motion(run, rec.poses)["camera_motion"]
         row.update(camera_epe=m["epe"], zero_flow=m["zero_flow_epe"], rel=m["relative_epe"], unit="m")
     else:
@@ -275,8 +275,8 @@ def score_run(run_dir, rec_path) -> dict:
     """A table row for a run folder fitted elsewhere (e.g. by the plain CLI) on a synthetic
     recording: the same figures as run_scene's, the fit's steps, stop and seconds from its
     history.json."""
-    from taichi_flow.evaluate import evaluate_rgbd
-    from taichi_flow.run import load_run
+    from taichi_flow.scoring.evaluate import evaluate_rgbd
+    from taichi_flow.runs.run import load_run
     run = load_run(run_dir)
     h = run.history or {}
     m = evaluate_rgbd(run, rec_path)
@@ -298,7 +298,7 @@ def score_run(run_dir, rec_path) -> dict:
 
 def _preprocess(args, is_rgbd):
     """The preprocessing a plain CLI fit applies (--preset auto: presets.auto_preprocess)."""
-    from taichi_flow import presets
+    from taichi_flow.fitting import presets
     kw = presets.auto_preprocess(is_rgbd) if args.preset == "auto" else {}
     if args.remove_plane and is_rgbd:
         kw["remove_plane"] = True
@@ -307,7 +307,7 @@ def _preprocess(args, is_rgbd):
 
 def _fitted(run_dir, seq, cfg):
     """The fitted points (after the point cap) and units, as the fit makes them."""
-    from taichi_flow.engine.fit_loop import cap_points, make_units
+    from taichi_flow.fitting.loop import cap_points, make_units
     s = cap_points(seq, cfg.points_cap, cfg.seed)
     return s, make_units(s, cfg)
 
@@ -386,7 +386,7 @@ def main(argv=None):
         try:
             rows.append(run_scene(n, args, args.cache))
         except Exception as e:  # a refused fit (e.g. nothing left after preprocessing) is a result too
-            from taichi_flow.cli import _user_errors
+            from taichi_flow.app.cli import _user_errors
             if not isinstance(e, _user_errors() + (ValueError,)):
                 raise
             rows.append({"scene": n, "split": SCENES[n][0], "skipped": f"refused: {e}"})

@@ -32,7 +32,7 @@ def main():
     import capture
     from taichi_flow.engine import kernels, runtime
     from taichi_flow.engine.fields import make_field
-    from taichi_flow.engine.fit_loop import cap_points, model_frames
+    from taichi_flow.fitting.loop import cap_points, model_frames
     from taichi_flow.engine.fitter import Fitter
     from taichi_flow.units import Units
     runtime.init("cpu", 32)

@@ -11,11 +11,11 @@ from __future__ import annotations
 
 import importlib
 
-from .geometry import backproject_depth  # noqa: F401
-from .sequence import Sequence, SequenceError  # noqa: F401
-from .errors import CaptureError, FrameError, IntrinsicsError, LayoutError, NoDeviceError  # noqa: F401
-from .intrinsics import TUM_DEFAULT, Intrinsics, load_intrinsics  # noqa: F401
-from .recording import Frame, Recording  # noqa: F401
+from capture.geometry import backproject_depth  # noqa: F401
+from capture.sequence import Sequence, SequenceError  # noqa: F401
+from capture.errors import CaptureError, FrameError, IntrinsicsError, LayoutError, NoDeviceError  # noqa: F401
+from capture.intrinsics import TUM_DEFAULT, Intrinsics, load_intrinsics  # noqa: F401
+from capture.recording import Frame, Recording  # noqa: F401
 
 _LAZY = ("synthetic", "argoverse", "record", "layouts", "preprocess", "rosbag")
 
@@ -27,11 +27,11 @@ def open(path, *, depth_scale=None, intrinsics=None, fps=None, **options) -> Rec
     Open3D layout, 5000 for TUM, the bag's own for RealSense). intrinsics: an Intrinsics, an
     Open3D JSON path, or a (3, 3) K (the image size then comes from the frames). fps: frames per
     second, overriding what the recording says (times become i / fps). options (ROS bags and
-    MCAP only, see ``capture.rosbag``): depth_topic, color_topic, info_topic (topic names), start,
+    MCAP only, see ``capture.readers.rosbag``): depth_topic, color_topic, info_topic (topic names), start,
     end (seconds from the first depth frame's header stamp), every (keep every N-th frame).
     Raises a CaptureError subclass naming the file and the problem.
     """
-    from .layouts import open_recording
+    from capture.readers.layouts import open_recording
     return open_recording(path, depth_scale=depth_scale, intrinsics=intrinsics, fps=fps, **options)
 
 

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .errors import CaptureError
+from capture.errors import CaptureError
 
 
 def valid_depth_mask(depth_m: np.ndarray, mask: np.ndarray | None = None, depth_range=None) -> np.ndarray:

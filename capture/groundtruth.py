@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .errors import CaptureError
+from capture.errors import CaptureError
 
 
 class GroundTruthError(CaptureError):

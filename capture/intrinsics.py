@@ -7,7 +7,7 @@ z forward, metres) to pixels: ``u = fx x/z + s y/z + cx`` (u = column), ``v = fy
 (v = row).
 
 Other files read as intrinsics (``read_intrinsics_file``, and beside the frames by
-``capture.layouts``): a 3x3 or 4x4 matrix as text (``intrinsics.txt``, ``K.txt``: nine or sixteen
+``capture.readers.layouts``): a 3x3 or 4x4 matrix as text (``intrinsics.txt``, ``K.txt``: nine or sixteen
 numbers, row-major, whitespace or commas; of a 4x4 the top-left 3x3 is K, as DeepDeform and many
 RGB-D datasets write it), a ROS camera calibration YAML (``camera_info.yaml``: ``image_width``,
 ``image_height``, ``camera_matrix: {rows, cols, data}`` row-major; a CameraInfo message dump with
@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import IntrinsicsError
+from capture.errors import IntrinsicsError
 
 
 @dataclass(frozen=True)
@@ -84,7 +84,7 @@ class Intrinsics:
 
     def save(self, path) -> None:
         """Write the Open3D JSON atomically."""
-        from .files import atomic_write_text
+        from capture.files import atomic_write_text
         atomic_write_text(os.fspath(path), self.to_json() + "\n")
 
     def to_open3d(self):

@@ -26,8 +26,8 @@ import warnings
 
 import numpy as np
 
-from .geometry import backproject_depth
-from .errors import CaptureError, IntrinsicsError
+from capture.geometry import backproject_depth
+from capture.errors import CaptureError, IntrinsicsError
 
 _AUTO = object()  # depth_range default: from the data for RGB-D, off for point clouds
 
@@ -330,7 +330,7 @@ def build_sequence(rec, **options):
     Sequence.meta gets {"fps", "depth_scale", "kind", "preprocessing", "frame_indices" (the
     recording frames kept), "start_time"}.
     """
-    from .sequence import Sequence
+    from capture.sequence import Sequence
 
     appearance = options.pop("appearance", None)  # the appearance guide (capture/appearance.py), see below
     try:
@@ -384,14 +384,14 @@ def build_sequence(rec, **options):
         kept.append(i)
         # ---- the appearance guide: colour optical flow lifted through the depth (capture/appearance.py)
         if app is None and appearance is not False and rec.is_rgbd and len(kept) == 1 and c is not None:
-            from .appearance import AppearanceOptions, Builder
+            from capture.appearance import AppearanceOptions, Builder
             app = Builder(rec.intrinsics.K, appearance if isinstance(appearance, AppearanceOptions) else None)
         if app is not None:
             if c is None:  # a frame without colour: no appearance guesses for this recording
                 app = None
             else:
-                from .appearance import to_gray
-                from .geometry import valid_depth_mask
+                from capture.appearance import to_gray
+                from capture.geometry import valid_depth_mask
                 dm = np.where(valid_depth_mask(fr.depth, None, pre.depth_range), fr.depth, 0.0)
                 app.add(to_gray(fr.color), dm, px[idx], p[idx])
         # ---- end of the appearance guide

@@ -8,7 +8,7 @@ from __future__ import annotations
 import os
 import time
 
-from .errors import CaptureError, NoDeviceError
+from capture.errors import CaptureError, NoDeviceError
 
 
 def realsense_devices() -> list:

@@ -2,7 +2,7 @@
 
 A Recording reads a frame from disk when it is asked for one and keeps nothing, so a long
 640x480 recording never needs its video in memory. The layouts themselves (which files, which
-scale) live in ``capture.layouts``; this module holds what they share: the frame type, time
+scale) live in ``capture.readers.layouts``; this module holds what they share: the frame type, time
 and pose bookkeeping, and ``to_sequence``.
 """
 from __future__ import annotations
@@ -13,8 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import CaptureError, LayoutError
-from .intrinsics import Intrinsics
+from capture.errors import CaptureError, LayoutError
+from capture.intrinsics import Intrinsics
 
 DEFAULT_RGBD_FPS = 30.0  # a depth camera's usual rate
 DEFAULT_POINTS_FPS = 10.0  # a spinning LiDAR's usual rate
@@ -110,7 +110,7 @@ class Recording:
 
     def to_sequence(self, **preprocessing):
         """Preprocess every frame into a ``capture.Sequence``; see ``capture.preprocess``."""
-        from .preprocess import build_sequence
+        from capture.preprocess import build_sequence
         return build_sequence(self, **preprocessing)
 
     def close(self) -> None:

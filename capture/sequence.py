@@ -13,8 +13,8 @@ from typing import Any
 
 import numpy as np
 
-from .files import atomic_savez
-from .geometry import rigid_transform
+from capture.files import atomic_savez
+from capture.geometry import rigid_transform
 
 
 class SequenceError(ValueError):

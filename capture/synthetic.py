@@ -576,7 +576,7 @@ def _texture(obj, X):
     """Per-pixel texture factor from material coordinates X (N, 3) metres: (N,) in [0.6, 1] for
     the tabletop's textures; (N, 3) per channel for the room scenes' (fabric, plaster, carpet,
     leather, skin), noise textures fixed on the surface so that they move with it."""
-    from .sensor_noise import fbm
+    from capture.sensor_noise import fbm
     tex = obj.texture
     if tex == "woodgrain":
         grain = 0.8 + 0.2 * np.sin(X[:, 0] * 70.0 + 4.0 * np.sin(X[:, 1] * 9.0))
@@ -788,7 +788,7 @@ _DARK_CACHE = {}
 def _dark_patches(X, obj):
     """(N,) bool: the points of `obj`'s surface (material coordinates X) in its dark or shiny
     patches, blobs of ~8 cm covering about obj.ir_drop of the surface."""
-    from .sensor_noise import fbm
+    from capture.sensor_noise import fbm
     key = (obj.id, obj.ir_drop)
     if key not in _DARK_CACHE:   # the level that ir_drop of the noise's values exceed
         probe = np.random.default_rng(12345).uniform(-5, 5, (20000, 3))
@@ -800,7 +800,7 @@ def _sensor_frame(scene, p_cam, flow, label, shade, cos_inc, dark, hit, cam, wid
                   rng, model, raw):
     """The Kinect-class sensor model (capture/sensor_noise.py) on a clean frame; ``noise``
     scales the axial noise and the artefacts' probabilities (0: exact depth, no artefacts)."""
-    from . import sensor_noise
+    from capture import sensor_noise
     K, R_wc, C = cam
     n_pix = width * height
     q = min(noise, 1.0)
@@ -968,7 +968,7 @@ def _write_json(path, obj):
 def _hole_mask(height, width, fraction, rng):
     """(H, W) bool: random discs covering about ``fraction`` of the image, as a depth camera loses
     whole patches (dark or shiny surfaces, IR interference): sensor_noise.hole_discs."""
-    from .sensor_noise import hole_discs
+    from capture.sensor_noise import hole_discs
     return hole_discs(height, width, fraction, rng)
 
 
@@ -1026,7 +1026,7 @@ def render(out, *, frames=None, fps=None, width=None, height=None, seed=0, noise
         raise ValueError(f"synthetic.render: holes must be a fraction in [0, 1), got {holes!r}")
     model = None
     if sensor == "kinect":
-        from .sensor_noise import SensorModel
+        from capture.sensor_noise import SensorModel
         opts = dict(sensor_options or {})
         fields = set(SensorModel.__dataclass_fields__) - {"holes"}   # holes is render's own option
         unknown = set(opts) - fields
@@ -1137,7 +1137,7 @@ def render(out, *, frames=None, fps=None, width=None, height=None, seed=0, noise
                 shutil.rmtree(out)
             else:
                 os.remove(out)
-        from .files import default_mode
+        from capture.files import default_mode
         default_mode(tmp, directory=True)
         os.rename(tmp, out)
     except BaseException:

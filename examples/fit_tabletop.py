@@ -12,7 +12,7 @@ import numpy as np
 
 import capture
 import taichi_flow
-from taichi_flow.viz import write_recording
+from taichi_flow.viz.recording import write_recording
 
 ap = argparse.ArgumentParser()
 ap.add_argument("recording")

@@ -6,8 +6,8 @@
 import argparse
 
 import taichi_flow
-from taichi_flow.evaluate import evaluate_run
-from taichi_flow.metrics import format_table, write_metrics
+from taichi_flow.scoring.evaluate import evaluate_run
+from taichi_flow.scoring.metrics import format_table, write_metrics
 
 ap = argparse.ArgumentParser()
 ap.add_argument("run")

@@ -16,7 +16,7 @@ import numpy as np
 
 import capture
 import taichi_flow
-from taichi_flow import tracks
+from taichi_flow.analysis import tracks
 
 ap = argparse.ArgumentParser()
 ap.add_argument("run")

@@ -6,8 +6,8 @@ import pytest
 
 
 def test_fitconfig_default_is_the_cli_default():
-    from taichi_flow.cli import build_parser, _fit_config
-    from taichi_flow.engine.fit_loop import FitConfig
+    from taichi_flow.app.cli import build_parser, _fit_config
+    from taichi_flow.fitting.loop import FitConfig
 
     a = build_parser().parse_args(["fit", "REC", "--out", "RUN"])
     cli = _fit_config(a)
@@ -21,7 +21,7 @@ def test_fitconfig_default_is_the_cli_default():
 def saved(small_recording, tmp_path_factory):
     import capture
     import taichi_flow
-    from taichi_flow.engine.fit_loop import FitConfig
+    from taichi_flow.fitting.loop import FitConfig
 
     seq = capture.open(small_recording).to_sequence(max_points=800)
     res = taichi_flow.fit(seq, FitConfig(preset="tabletop", field="grid", max_steps=20, progress=False, arch="cpu"))
@@ -31,8 +31,8 @@ def saved(small_recording, tmp_path_factory):
 
 
 def test_saved_run_gives_the_results_flow_and_tracks(saved):
-    from taichi_flow.query import flow_at
-    from taichi_flow.tracks import track
+    from taichi_flow.analysis.query import flow_at
+    from taichi_flow.analysis.tracks import track
 
     res, run = saved
     T = len(res.sequence)
@@ -54,7 +54,7 @@ def test_saved_run_gives_the_results_flow_and_tracks(saved):
 
 
 def test_save_refuses_a_folder_in_use(saved, tmp_path):
-    from taichi_flow.engine.fit_loop import FitError
+    from taichi_flow.fitting.loop import FitError
 
     res, _ = saved
     (tmp_path / "x").mkdir()

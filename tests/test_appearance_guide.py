@@ -183,7 +183,7 @@ def recording(tmp_path_factory):
 def test_recording_carries_the_guesses_through_cap_save_and_slice(recording, tmp_path):
     import capture
     from capture.sequence import Sequence
-    from taichi_flow.engine.fit_loop import cap_points
+    from taichi_flow.fitting.loop import cap_points
     seq = capture.open(recording).to_sequence()
     T = len(seq)
     assert set(A.POINT_DATA_KEYS) <= set(seq.point_data)
@@ -228,7 +228,7 @@ def test_depth_only_recording_has_no_guesses(recording, tmp_path):
     import shutil
     import capture
     from capture.errors import CaptureError
-    from taichi_flow.engine.fit_loop import FitConfig, FitError, fit
+    from taichi_flow.fitting.loop import FitConfig, FitError, fit
     dst = str(tmp_path / "depth-only")
     shutil.copytree(recording, dst)
     shutil.rmtree(os.path.join(dst, "color"))
@@ -242,8 +242,8 @@ def test_depth_only_recording_has_no_guesses(recording, tmp_path):
 
 def test_guide_values_and_resolution(recording):
     import capture
-    from taichi_flow import presets
-    from taichi_flow.engine.fit_loop import FitConfig, resolve
+    from taichi_flow.fitting import presets
+    from taichi_flow.fitting.loop import FitConfig, resolve
     for v in presets.GUIDE_CHOICES:
         assert FitConfig(guide=v).guide == v
     for bad in ("icp", "rigid+icp", "appearance+", "", None):
@@ -267,7 +267,7 @@ def test_guide_in_model_units_and_through_poses():
     common-frame displacement T_{t+1} X' - T_t p, here a known world motion."""
     from capture.geometry import rigid_transform
     from capture.sequence import Sequence
-    from taichi_flow.engine.fit_loop import appearance_guide, merge_guides
+    from taichi_flow.fitting.loop import appearance_guide, merge_guides
     from taichi_flow.units import Units
     rng = np.random.default_rng(0)
     pts = [rng.uniform(-0.3, 0.3, (50, 3)).astype(np.float32) + np.float32([0, 0, 1]) for _ in range(2)]
@@ -293,7 +293,7 @@ def test_guide_in_model_units_and_through_poses():
     g2, _ = appearance_guide(seq, units, use_poses=False)  # without poses: the stored guess itself
     assert np.allclose(g2.forward[0], np.where(has[:, None], fw0, 0) * 35.0, atol=1e-4)
     # merging: the first guide where its weight reaches the threshold, the second elsewhere
-    from taichi_flow.rigid_guide import Guide
+    from taichi_flow.fitting.guides.rigid import Guide
     other = Guide(forward=[np.ones((50, 3)), np.ones((50, 3))], backward=[np.ones((50, 3)), np.ones((50, 3))],
                   wf=[np.ones(50), np.ones(50)], wb=[np.ones(50), np.zeros(50)], clusters=[{}])
     m = merge_guides(g, other, 0.5)
@@ -339,7 +339,7 @@ def _cloud_seq(pts0, pts1, guess):
 def test_rigid_then_appearance_order_follows_the_rigid_clusters():
     """A rigid guide that breaks the scene into fragments lets the appearance guide go first; on
     a compact object the rigid guess stays first (fit_loop.FRAGMENTED)."""
-    from taichi_flow.engine.fit_loop import FRAGMENTED, make_guide
+    from taichi_flow.fitting.loop import FRAGMENTED, make_guide
     from taichi_flow.units import Units
     units = Units(scale=35.0)
     rng = np.random.default_rng(1)

@@ -10,11 +10,11 @@ from conftest import shared_data
 pa = pytest.importorskip("pyarrow")
 import pyarrow.feather as pf  # noqa: E402
 
-from capture.argoverse import (AV2Recording, GroundRaster, in_range, load_av2_labels, quat_to_matrix,  # noqa: E402
+from capture.readers.argoverse import (AV2Recording, GroundRaster, in_range, load_av2_labels, quat_to_matrix,  # noqa: E402
                                reference_frame)
 from capture.errors import CaptureError, LayoutError  # noqa: E402
 from capture.geometry import rigid_transform  # noqa: E402
-from taichi_flow.av2_metrics import (CLASS_NAMES, ego_flow_to_label_convention, metaclass_ids,  # noqa: E402
+from taichi_flow.scoring.av2 import (CLASS_NAMES, ego_flow_to_label_convention, metaclass_ids,  # noqa: E402
                                      score_av2)
 
 LOG = "7fab2350-7eaf-3b7e-a39d-6937a4c1bede"
@@ -219,7 +219,7 @@ class _ConstantVelocity:
 
 def test_run_flow_to_label_convention(pair):
     """A fitted run (a constant-velocity field) maps to the labels' convention, in both frame modes."""
-    from taichi_flow.run import Run
+    from taichi_flow.runs.run import Run
     from taichi_flow.units import Units
     d, rec, labels, seq = pair
     v = np.array([0.3, -0.2, 0.05])  # m/frame in the common (ego1) frame, scale 1

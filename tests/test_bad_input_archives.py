@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from capture.sequence import Sequence, SequenceError
-from taichi_flow.cli import main
+from taichi_flow.app.cli import main
 
 
 def _rewrite(path, edit):

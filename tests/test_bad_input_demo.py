@@ -6,8 +6,8 @@ import os
 import pytest
 
 from capture import synthetic
-from taichi_flow.cli import main
-from taichi_flow.demo import MARKER, _mark, _not_ours
+from taichi_flow.app.cli import main
+from taichi_flow.app.demo import MARKER, _mark, _not_ours
 
 
 @pytest.fixture(scope="module")

@@ -9,7 +9,7 @@ import warnings
 import numpy as np
 import pytest
 
-from taichi_flow.cli import main
+from taichi_flow.app.cli import main
 
 
 def _one_line(err):

@@ -4,7 +4,7 @@ import os
 
 import pytest
 
-from taichi_flow.cli import main
+from taichi_flow.app.cli import main
 
 BAD = [
     (["--lr", "inf"], "--lr"),
@@ -70,7 +70,7 @@ def test_points_far_from_the_origin_name_the_recording(small_recording, tmp_path
 
 
 def test_mlp_width_option_is_known_and_checked():
-    from taichi_flow.engine.fit_loop import FitConfig
+    from taichi_flow.fitting.loop import FitConfig
     assert FitConfig(preset="tabletop", field="mlp", field_options={"width": 64}).field_config()["width"] == 64
     with pytest.raises(ValueError, match="width"):
         FitConfig(preset="tabletop", field="mlp", field_options={"width": 0})

@@ -37,7 +37,7 @@ def skipped_run(tmp_path_factory):
     """A 6-frame recording whose frame 2 is pushed beyond the depth range given to the fit (x5,
     3-6 m; the default range, chosen from the data, would keep it), fitted briefly."""
     from capture import synthetic
-    from taichi_flow.cli import main
+    from taichi_flow.app.cli import main
     root = tmp_path_factory.mktemp("skip")
     rec = synthetic.render(str(root / "rec"), frames=6, width=96, height=72, seed=1)
     p = os.path.join(rec, "depth", "000002.png")
@@ -54,8 +54,8 @@ def skipped_run(tmp_path_factory):
 
 def test_metrics_are_keyed_by_recording_frame_and_gaps_unscored(skipped_run):
     import capture
-    from taichi_flow.query import flow_image
-    from taichi_flow.run import load_run
+    from taichi_flow.analysis.query import flow_image
+    from taichi_flow.runs.run import load_run
     rec_path, out = skipped_run
     m = json.load(open(os.path.join(out, "metrics.json")))["flow"]
     assert m["recording_frames"] == [0, 1, 3, 4, 5]
@@ -74,7 +74,7 @@ def test_metrics_are_keyed_by_recording_frame_and_gaps_unscored(skipped_run):
 
 def test_track_visibility_uses_the_kept_frames_depth(skipped_run):
     import capture
-    from taichi_flow.tracks import visibility
+    from taichi_flow.analysis.tracks import visibility
     rec_path, out = skipped_run
     z = np.load(os.path.join(out, "tracks.npz"))
     rec = capture.open(rec_path)

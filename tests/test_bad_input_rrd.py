@@ -5,8 +5,8 @@ import os
 import numpy as np
 import pytest
 
-from taichi_flow.cli import main
-from taichi_flow.viz import viewer_command
+from taichi_flow.app.cli import main
+from taichi_flow.viz.recording import viewer_command
 
 pytestmark = pytest.mark.skipif(viewer_command() is None, reason="needs the rerun binary (rerun-sdk)")
 

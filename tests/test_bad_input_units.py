@@ -10,7 +10,7 @@ import pytest
 import capture
 from capture.errors import IntrinsicsError, FrameError, LayoutError
 from capture.intrinsics import Intrinsics, validate_K
-from taichi_flow.cli import main
+from taichi_flow.app.cli import main
 
 from test_capture_bad_input import H, K, W, raises_and_leaves_nothing, write_layout
 

@@ -9,8 +9,8 @@ import time
 import numpy as np
 import pytest
 
-from taichi_flow import batch as B
-from taichi_flow.cli import main
+from taichi_flow.app import batch as B
+from taichi_flow.app.cli import main
 
 FIT = ["--field", "grid", "--max-steps", "10", "--no-rrd"]
 # Taichi keys its kernel cache by the CPU thread count: workers with the test process's count

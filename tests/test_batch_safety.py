@@ -16,14 +16,14 @@ import time
 
 import pytest
 
-from taichi_flow import batch as B
-from taichi_flow import locks
-from taichi_flow.cli import main
+from taichi_flow.app import batch as B
+from taichi_flow.store import locks
+from taichi_flow.app.cli import main
 from test_batch import _entry  # batch.json's entry for a recording (None until there is one)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 THREADS = ["--threads", str(os.cpu_count())]  # the test process's count: workers reuse its kernels
-CLI = [sys.executable, "-m", "taichi_flow.cli"]
+CLI = [sys.executable, "-m", "taichi_flow.app.cli"]
 
 
 def _env():
@@ -68,7 +68,7 @@ class Holder:
     def __init__(self, folder, name=locks.RUN_LOCK, what="a test holder"):
         code = textwrap.dedent(f"""
             import sys, time
-            from taichi_flow import locks
+            from taichi_flow.store import locks
             locks.acquire({folder!r}, {what!r}, {name!r})
             print("held", flush=True)
             time.sleep(600)
@@ -94,7 +94,7 @@ FAST = ["--max-steps", "5"]
 
 def _options(fit_argv):
     """The fit options `batch` stores for these command-line options (as cmd_batch does)."""
-    from taichi_flow import cli
+    from taichi_flow.app import cli
     a = cli.build_parser().parse_args(["batch", "REC", "--out", "B", *fit_argv])
     return {k: getattr(a, k) for k in cli._fit_option_names()}
 

@@ -6,7 +6,7 @@ import struct
 import numpy as np
 import pytest
 
-from taichi_flow import bench_formats as B
+from taichi_flow.scoring import bench_formats as B
 
 
 # ---- TAPVid-3D metrics on arrays whose answer is worked out by hand -------------------------
@@ -125,7 +125,7 @@ def test_deepdeform_pairs_and_format_detection(tmp_path):
 def fitted(tmp_path_factory):
     pytest.importorskip("open3d", reason="the synthetic renderer needs Open3D")
     from capture import synthetic
-    from taichi_flow.cli import main
+    from taichi_flow.app.cli import main
     root = tmp_path_factory.mktemp("bench")
     rec = str(root / "rec")
     synthetic.render(rec, frames=4, width=96, height=72, fps=15.0, seed=3)
@@ -137,7 +137,7 @@ def fitted(tmp_path_factory):
 def _queries(rec, frames=(0, 2), step=9):
     """Query pixels on a grid of the given frames, lifted with their depth: (points, pixels, frame)."""
     import capture
-    from taichi_flow.tracks import grid_points
+    from taichi_flow.analysis.tracks import grid_points
     r = capture.open(rec)
     out = [(*grid_points(r[f].depth, r.intrinsics.K, step=step), f) for f in frames]
     pts = np.concatenate([o[0] for o in out])
@@ -149,9 +149,9 @@ def _queries(rec, frames=(0, 2), step=9):
 @pytest.mark.slow
 def test_tapvid3d_eval_of_a_run_against_its_own_and_shifted_tracks(fitted, tmp_path):
     import cv2
-    from taichi_flow.cli import main
-    from taichi_flow.run import load_run
-    from taichi_flow.tracks import visibility
+    from taichi_flow.app.cli import main
+    from taichi_flow.runs.run import load_run
+    from taichi_flow.analysis.tracks import visibility
     rec, run_dir, _ = fitted
     pts, pix, qf, r = _queries(rec)
     run = load_run(run_dir)
@@ -197,7 +197,7 @@ def test_tapvid3d_eval_of_a_run_against_its_own_and_shifted_tracks(fitted, tmp_p
 
 @pytest.mark.slow
 def test_tapvid3d_export_reads_back_with_the_benchmarks_loading_conventions(fitted, tmp_path, capsys):
-    from taichi_flow.cli import main
+    from taichi_flow.app.cli import main
     rec, run_dir, _ = fitted
     out = str(tmp_path / "exp")
     assert main(["export", run_dir, "--format", "tapvid3d", "--out", out]) == 0
@@ -241,8 +241,8 @@ def test_deepdeform_eval_scores_known_flow(fitted, tmp_path):
     import json
     import cv2
     from capture.geometry import project_points
-    from taichi_flow.cli import main
-    from taichi_flow.run import load_run
+    from taichi_flow.app.cli import main
+    from taichi_flow.runs.run import load_run
     rec, run_dir, _ = fitted
     import capture
     r = capture.open(rec)
@@ -285,7 +285,7 @@ def test_deepdeform_eval_scores_known_flow(fitted, tmp_path):
 
 @pytest.mark.slow
 def test_eval_format_errors_are_one_line(fitted, tmp_path, capsys):
-    from taichi_flow.cli import main
+    from taichi_flow.app.cli import main
     rec, run_dir, _ = fitted
     bad = tmp_path / "bad.npz"
     np.savez(bad, foo=np.zeros(3))
@@ -316,7 +316,7 @@ def test_eval_format_errors_are_one_line(fitted, tmp_path, capsys):
 @pytest.mark.slow
 def test_ply_export_flow_attributes_read_by_open3d(fitted, tmp_path):
     o3d = pytest.importorskip("open3d")
-    from taichi_flow.cli import main
+    from taichi_flow.app.cli import main
     _, run_dir, _ = fitted
     out = str(tmp_path / "ply")
     assert main(["export", run_dir, "--format", "ply", "--out", out]) == 0
@@ -352,7 +352,7 @@ def test_your_data_page_commands_run(tmp_path, monkeypatch, capsys):
     from capture.geometry import project_points
     from capture.groundtruth import load_gt
     from rosbag_helpers import Source, write_bag
-    from taichi_flow.cli import main
+    from taichi_flow.app.cli import main
     src = synthetic.render(str(tmp_path / "src"), frames=3, width=96, height=72, fps=15.0, seed=5)
     os.makedirs(tmp_path / "my_rec")
     for d in ("color", "depth"):
@@ -419,7 +419,7 @@ def test_your_data_page_av2_commands_run(tmp_path, monkeypatch, capsys):
     import shlex
     pytest.importorskip("pyarrow")
     from conftest import shared_data
-    from taichi_flow.cli import main
+    from taichi_flow.app.cli import main
     log = shared_data("av2_pair", "7fab2350-7eaf-3b7e-a39d-6937a4c1bede")
     monkeypatch.chdir(tmp_path)
     (block,) = _page_blocks("bash run-av2")

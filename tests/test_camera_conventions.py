@@ -13,7 +13,7 @@ import capture
 from capture.errors import CaptureError, IntrinsicsError
 from capture.intrinsics import _mini_yaml, load_camera_info_yaml, read_intrinsics_file, resolve_intrinsics
 from capture.preprocess import depth_range_from_data
-from taichi_flow.cli import main
+from taichi_flow.app.cli import main
 
 from conftest import SHARED_DATA
 
@@ -288,7 +288,7 @@ def test_shared_garment_pair_opens_without_options(capsys):
 # ---- the widest truncation radius follows the motion estimate, within the scene's size ------------
 
 def test_motion_estimate_measures_the_scene_size():
-    from taichi_flow import motion
+    from taichi_flow.fitting import motion
     rng = np.random.default_rng(0)
     size = np.array([1.0, 2.0, 0.5])
     frames = [rng.uniform(0, 1, (20000, 3)) * size for _ in range(3)]
@@ -298,7 +298,8 @@ def test_motion_estimate_measures_the_scene_size():
 
 def test_widest_radius_follows_the_motion_up_to_a_fraction_of_the_scene():
     import math
-    from taichi_flow import motion, presets
+    from taichi_flow.fitting import motion
+    from taichi_flow.fitting import presets
     tau, scale = 2.0, 35.0
     m = presets.PRESETS["tabletop"].motion
     kw = dict(scale=scale, tau=tau, factor=m["factor"], max_radius=m["max_radius"], min_wide=m["min_wide"])

@@ -13,7 +13,7 @@ def _load():
 
 
 def test_camera_motion_flow_moves_frame0_onto_frame4():
-    from taichi_flow.camera_motion import camera_motion_flow
+    from taichi_flow.scoring.camera_motion import camera_motion_flow
     rec, seq = _load()
     assert rec.poses is not None and rec.poses.shape == (5, 4, 4)
     p = seq.points[0].astype(np.float64)
@@ -30,8 +30,8 @@ def test_camera_motion_flow_moves_frame0_onto_frame4():
 
 def test_zero_flow_field_scores_the_camera_motion(ti32):
     """A field that predicts no motion has EPE equal to the mean camera motion."""
-    from taichi_flow.camera_motion import camera_motion_flow, score_camera_motion
-    from taichi_flow.run import Run
+    from taichi_flow.scoring.camera_motion import camera_motion_flow, score_camera_motion
+    from taichi_flow.runs.run import Run
     from taichi_flow.units import Units
     from analytic_fields import constant_velocity
     rec, seq = _load()

@@ -9,7 +9,7 @@ import pytest
 import capture
 from capture.geometry import backproject_depth, project_points
 from capture.intrinsics import TUM_DEFAULT, Intrinsics, load_intrinsics
-from capture.layouts import associate
+from capture.timing import associate
 from capture.preprocess import cap_indices, voxel_downsample_indices
 
 H, W = 48, 64
@@ -378,7 +378,7 @@ def test_record_without_camera_raises_and_writes_nothing(tmp_path):
 
 
 def test_av2_layout_is_detected(tmp_path):
-    from capture.layouts import detect
+    from capture.readers.layouts import detect
     (tmp_path / "sensors" / "lidar").mkdir(parents=True)
     (tmp_path / "sensors" / "lidar" / "315966265659927000.feather").write_bytes(b"")
     assert detect(tmp_path) == "av2"

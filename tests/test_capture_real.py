@@ -10,7 +10,7 @@ from scipy.spatial import cKDTree
 import capture
 from capture.geometry import backproject_depth
 from capture.intrinsics import TUM_DEFAULT
-from capture.layouts import read_depth_png
+from capture.readers.layouts import read_depth_png
 from conftest import shared_data
 
 
@@ -80,8 +80,6 @@ def test_tum_layout_from_real_frames(tmp_path):
 def test_av2_log_opens():
     root = shared_data("av2_pair")
     pytest.importorskip("pyarrow")
-    if not os.path.exists(os.path.join(os.path.dirname(capture.__file__), "argoverse.py")):
-        pytest.skip("capture/argoverse.py is not there yet")
     rec = capture.open(root)  # a folder holding one log folder
     assert rec.kind == "av2" and len(rec) == 2
     assert rec[0].points.shape[1] == 3

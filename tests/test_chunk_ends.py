@@ -11,7 +11,7 @@ import time
 import numpy as np
 import pytest
 
-from taichi_flow import chunked
+from taichi_flow.fitting import chunked
 
 FRAMES, CHUNK = 16, 12  # rec16's frames; chunks of 12 frames (the default overlap: 8)
 FIT = ["--field", "grid", "--max-points", "600", "--lr", "2e-4", "--no-rrd", "--no-results", "--quiet"]
@@ -59,8 +59,8 @@ def _per_frame_motion(run_path, rec_path):
     import capture
     from capture.geometry import valid_depth_mask
     from capture.groundtruth import load_gt
-    from taichi_flow.query import flow_image
-    from taichi_flow.run import load_run
+    from taichi_flow.analysis.query import flow_image
+    from taichi_flow.runs.run import load_run
     run = load_run(run_path)
     rec, gt = capture.open(rec_path), load_gt(rec_path)
     drange = tuple(run.sequence.meta.get("preprocessing", {}).get("depth_range", (0.0, np.inf)))
@@ -93,7 +93,7 @@ def test_owned_end_frames_move_as_the_interior_does(rec24, tmp_path):
     at frames 7, 11, 15 against a median of 0.78. Before (overlap 4, the next chunk warm-started
     from the previous one's unfitted last frame, not regressed onto the guide) frame 17, 2
     frames before chunk 1's end, predicted 0.46 (0.75 around it)."""
-    from taichi_flow.cli import main
+    from taichi_flow.app.cli import main
     run = tmp_path / "run"
     assert main(["fit", rec24, "--out", str(run), "--chunk", str(CHUNK), "--max-steps", "40", *FIT]) == 0
     doc = json.load(open(run / "chunks.json"))
@@ -108,7 +108,7 @@ def test_owned_end_frames_move_as_the_interior_does(rec24, tmp_path):
 
 
 def test_cli_refuses_a_chunk_too_short_for_the_default_overlap(rec16, tmp_path, capsys):
-    from taichi_flow.cli import main
+    from taichi_flow.app.cli import main
     code = main(["fit", rec16, "--out", str(tmp_path / "r"), "--chunk", "8", *FIT])
     err = capsys.readouterr().err.strip()
     assert code == 2 and "--chunk 8" in err and "--overlap" in err and len(err.splitlines()) == 1, err
@@ -121,7 +121,7 @@ def _fit_one_thread(*argv):
     run the same kernels in the same order (with two threads the gradient's atomic adds land in
     another order each run, and Adam turns near-zero gradients' rounding into steps as large as
     the weights'): (returncode, stderr)."""
-    r = subprocess.run([sys.executable, "-m", "taichi_flow.cli", "-q", "fit", *argv], stdout=subprocess.DEVNULL,
+    r = subprocess.run([sys.executable, "-m", "taichi_flow.app.cli", "-q", "fit", *argv], stdout=subprocess.DEVNULL,
                        stderr=subprocess.PIPE, text=True, timeout=600, env={**os.environ, "TAICHI_FLOW_THREADS": "1"})
     return r.returncode, r.stderr
 
@@ -144,7 +144,7 @@ def test_sigkill_mid_chunk_then_resume_keeps_the_done_chunks(rec16, tmp_path):
     code, err = _fit_one_thread(rec16, "--out", str(whole), *args)
     assert code == 0, err
     run = tmp_path / "run"
-    proc = subprocess.Popen([sys.executable, "-m", "taichi_flow.cli", "fit", rec16, "--out", str(run), *args],
+    proc = subprocess.Popen([sys.executable, "-m", "taichi_flow.app.cli", "fit", rec16, "--out", str(run), *args],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             env={**os.environ, "TAICHI_FLOW_THREADS": "1"})
     try:
@@ -158,7 +158,7 @@ def test_sigkill_mid_chunk_then_resume_keeps_the_done_chunks(rec16, tmp_path):
     kept = (run / "chunk_000" / "field.npz").stat().st_mtime_ns
     with np.load(run / "chunk_001" / "checkpoint.npz") as z:
         assert 0 < int(json.loads(str(z["state"]))["step"]) < 24  # killed mid-chunk
-    from taichi_flow.run import RunError, load_run
+    from taichi_flow.runs.run import RunError, load_run
     with pytest.raises(RunError, match="--resume"):  # an unfinished chunked run is no result
         load_run(str(run))
     code, err = _fit_one_thread(rec16, "--out", str(run), *args, "--resume")
@@ -182,7 +182,7 @@ def test_sigkill_mid_chunk_then_resume_keeps_the_done_chunks(rec16, tmp_path):
 
 def test_resume_refuses_another_chunking(rec16, tmp_path, capsys):
     """--resume of a chunked run with another --chunk, or without --chunk: one line, exit 2."""
-    from taichi_flow.cli import main
+    from taichi_flow.app.cli import main
     run = tmp_path / "run"
     assert main(["fit", rec16, "--out", str(run), "--chunk", str(CHUNK), "--max-steps", "2", *FIT]) == 0
     capsys.readouterr()

@@ -1,4 +1,4 @@
-"""Chunked fits (``taichi_flow.chunked``): the chunk plan and frame ownership,
+"""Chunked fits (``taichi_flow.fitting.chunked``): the chunk plan and frame ownership,
 the warm start, tracks across chunk boundaries, and the CLI's --chunk / --overlap checks."""
 import json
 import os
@@ -6,7 +6,8 @@ import os
 import numpy as np
 import pytest
 
-from taichi_flow import chunked
+from taichi_flow.fitting import chunked
+from taichi_flow.runs.run import ChunkedField
 
 FRAMES = 10
 
@@ -61,7 +62,7 @@ POINTS, STEPS = 600, 80
 
 
 def _cfg(**kw):
-    from taichi_flow.engine.fit_loop import FitConfig
+    from taichi_flow.fitting.loop import FitConfig
     return FitConfig(**{"preset": "tabletop", "field": "grid", "max_points": POINTS, "max_steps": STEPS, "lr": 2e-4, "progress": False,
                         "arch": "cpu", **kw})
 
@@ -71,7 +72,7 @@ def runs(rec10, tmp_path_factory):
     """The same recording fitted in one piece and in chunks of 6 frames with overlap 2."""
     import capture
     from taichi_flow.engine import runtime
-    from taichi_flow.engine.fit_loop import fit
+    from taichi_flow.fitting.loop import fit
     runtime.init(arch="cpu", fp=32)
     seq = capture.open(rec10).to_sequence()
     d = tmp_path_factory.mktemp("runs")
@@ -81,7 +82,7 @@ def runs(rec10, tmp_path_factory):
 
 
 def test_chunked_run_folder_and_load_run(runs):
-    from taichi_flow.run import load_run
+    from taichi_flow.runs.run import load_run
     _, path, res, seq, _ = runs
     assert res.plan == [(0, 6), (4, 10)] and res.steps == 2 * STEPS
     doc = json.load(open(os.path.join(path, "chunks.json")))
@@ -92,15 +93,15 @@ def test_chunked_run_folder_and_load_run(runs):
         assert not os.path.exists(os.path.join(d, "checkpoint.npz"))  # chunks are never resumed
     assert not os.path.exists(os.path.join(path, "checkpoint.npz"))
     run = load_run(path)
-    assert run.num_frames == FRAMES and isinstance(run.field, chunked.ChunkedField)
+    assert run.num_frames == FRAMES and isinstance(run.field, ChunkedField)
     assert run.sequence.num_points == [POINTS] * FRAMES
     assert len(json.load(open(os.path.join(path, "history.json")))["step_cost"]) == 2 * STEPS
 
 
 def test_flow_of_each_frame_comes_from_its_owner(runs):
     """ChunkedField at frame i (global time) equals the owning chunk's own field at its local time."""
-    from taichi_flow.run import load_field, load_run
-    from taichi_flow.run_folder import RunFolder
+    from taichi_flow.runs.run import load_field, load_run
+    from taichi_flow.store.folder import RunFolder
     from taichi_flow.units import time_feature
     _, path, res, seq, _ = runs
     run = load_run(path)
@@ -121,9 +122,9 @@ def test_warm_start_reproduces_the_previous_chunk_on_the_overlap(runs):
     exact), and zero-step fitting keeps it."""
     import capture
     from taichi_flow.engine.fields import make_field
-    from taichi_flow.engine.fit_loop import cap_points, model_frames
-    from taichi_flow.run import load_field
-    from taichi_flow.run_folder import RunFolder
+    from taichi_flow.fitting.loop import cap_points, model_frames
+    from taichi_flow.runs.run import load_field
+    from taichi_flow.store.folder import RunFolder
     from taichi_flow.units import Units, time_feature
     _, path, res, seq, _ = runs
     f0, units, _ = load_field(RunFolder(os.path.join(path, "chunk_000")))
@@ -155,8 +156,8 @@ def test_track_across_a_boundary_matches_the_single_chunk_fit(runs, rec10):
     mm at frame 9, where the moving tracks moved 86 mm), and the step across the boundary is no
     jump (measured: 4.0 mm for 4 -> 5 between 4.3 and 10.0 mm; chunk 1 learnt the box's speed
     better, so the speed changes there, not the position)."""
-    from taichi_flow.run import load_run
-    from taichi_flow.tracks import track
+    from taichi_flow.runs.run import load_run
+    from taichi_flow.analysis.tracks import track
     whole_path, path, res, seq, _ = runs
     G = _gt_tracks(rec10)
     moving = np.linalg.norm(G[-1] - G[0], axis=1) > 0.01
@@ -185,9 +186,9 @@ def test_chunks_resampled_from_one_field_track_like_it(runs, tmp_path):
     import capture
     from capture.files import atomic_savez
     from taichi_flow.engine.fields import make_field
-    from taichi_flow.run import load_field, load_run
-    from taichi_flow.run_folder import RunFolder
-    from taichi_flow.tracks import track
+    from taichi_flow.runs.run import load_field, load_run
+    from taichi_flow.store.folder import RunFolder
+    from taichi_flow.analysis.tracks import track
     whole_path, _, _, seq, _ = runs
     out = str(tmp_path / "resampled")
     chunked.fit_chunked(seq, _cfg(max_steps=0), chunk=6, overlap=2, out=out)
@@ -211,7 +212,7 @@ def test_chunks_resampled_from_one_field_track_like_it(runs, tmp_path):
 
 
 def test_cli_bad_chunk_values_exit_2(rec10, tmp_path, capsys):
-    from taichi_flow import cli
+    from taichi_flow.app import cli
     for argv, needle in ((["--chunk", "2"], "--chunk"), (["--chunk", "6", "--overlap", "6"], "--overlap"),
                          (["--chunk", "6", "--overlap", "1"], "--overlap"), (["--overlap", "2"], "--chunk"),
                          (["--chunk", "6"], "--chunk 6 is too short")):  # the default overlap (8) needs 9 frames

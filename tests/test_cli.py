@@ -13,7 +13,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 def cli(*args, cwd=None, timeout=600):
     env = {**os.environ, "PYTHONPATH": ROOT}
-    return subprocess.run([sys.executable, "-m", "taichi_flow.cli", "-q", *map(str, args)], cwd=cwd, env=env,
+    return subprocess.run([sys.executable, "-m", "taichi_flow.app.cli", "-q", *map(str, args)], cwd=cwd, env=env,
                           capture_output=True, text=True, timeout=timeout)
 
 

@@ -5,7 +5,7 @@ import argparse
 import numpy as np
 import pytest
 
-from taichi_flow import cli
+from taichi_flow.app import cli
 
 from rosbag_helpers import _SOURCE, synthetic_source
 
@@ -30,7 +30,7 @@ def test_quiet_before_or_after_the_subcommand():
 
 
 def test_workspace_and_outliers_reach_to_sequence(tmp_path_factory):
-    from taichi_flow import pipeline
+    from taichi_flow.app import pipeline
     synthetic_source(tmp_path_factory)
     rec = _SOURCE["rec"]
     a = cli.build_parser().parse_args(["fit", rec.path, "--out", "r", "--workspace", "-0.2", "-0.2", "0.3",

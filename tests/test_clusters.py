@@ -1,10 +1,10 @@
-"""taichi_flow.clusters: DBSCAN labels equal a direct Open3D call; the packed tables hold
+"""taichi_flow.engine.clusters: DBSCAN labels equal a direct Open3D call; the packed tables hold
 exactly those clusters and edges (no Taichi)."""
 import numpy as np
 import open3d as o3d
 from scipy.spatial import cKDTree
 
-from taichi_flow import clusters
+from taichi_flow.engine import clusters
 
 
 def _points(seed=0):

@@ -7,7 +7,7 @@ import os
 import numpy as np
 import pytest
 
-from taichi_flow.cli import main
+from taichi_flow.app.cli import main
 
 
 @pytest.fixture(scope="module")

@@ -63,7 +63,7 @@ def _options(parser):
 
 
 def test_every_documented_command_and_option_exists():
-    from taichi_flow.cli import build_parser
+    from taichi_flow.app.cli import build_parser
 
     p = build_parser()
     sub = next(a for a in p._actions if isinstance(a, argparse._SubParsersAction))
@@ -88,7 +88,7 @@ def test_every_documented_command_and_option_exists():
 
 def test_every_option_says_its_default():
     """Every option has help text, and the help shows its default when it has one."""
-    from taichi_flow.cli import build_parser
+    from taichi_flow.app.cli import build_parser
 
     p = build_parser()
     sub = next(a for a in p._actions if isinstance(a, argparse._SubParsersAction))
@@ -105,7 +105,7 @@ def test_every_option_says_its_default():
 @pytest.mark.slow
 def test_documented_python_runs(tmp_path, monkeypatch):
     from capture import synthetic
-    from taichi_flow.cli import main
+    from taichi_flow.app.cli import main
 
     code_blocks = python_blocks()
     assert [p for p, _ in code_blocks].count("README.md") >= 1

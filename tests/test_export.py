@@ -7,8 +7,8 @@ import os
 import numpy as np
 import pytest
 
-from taichi_flow import export as X
-from taichi_flow.cli import main
+from taichi_flow.runs import export as X
+from taichi_flow.app.cli import main
 
 
 @pytest.fixture(scope="module")

@@ -2,7 +2,7 @@
 again from step 0), --resume refuses another recording or configuration, and a fit that stops
 on NaN or divergence exits non-zero, says so and leaves a folder --resume accepts.
 
-In-process through ``taichi_flow.cli.main`` on tiny recordings; the one subprocess test kills a
+In-process through ``taichi_flow.app.cli.main`` on tiny recordings; the one subprocess test kills a
 real ``taichi-flow fit`` with SIGKILL."""
 import json
 import os
@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from capture import synthetic
-from taichi_flow.cli import main
+from taichi_flow.app.cli import main
 
 FIT = ["--field", "grid", "--no-rrd", "--quiet"]
 
@@ -94,7 +94,7 @@ def test_sigkill_before_the_first_checkpoint_then_resume(recs, tmp_path):
     a, _ = recs
     run = tmp_path / "run"
     args = ["fit", a, "--out", str(run), "--max-steps", "40", "--checkpoint-every", "30", *FIT, "--no-results"]
-    proc = subprocess.Popen([sys.executable, "-m", "taichi_flow.cli", *args], stdout=subprocess.DEVNULL,
+    proc = subprocess.Popen([sys.executable, "-m", "taichi_flow.app.cli", *args], stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)
     try:
         while proc.poll() is None and not (run / "config.json").exists():
@@ -145,7 +145,7 @@ def test_view_serve_listens_on_loopback_only(tmp_path, capsys):
     import socket
     import threading
     import rerun as rr
-    from taichi_flow.viz import viewer_command
+    from taichi_flow.viz.recording import viewer_command
     if viewer_command() is None:
         pytest.skip("the Rerun viewer binary is not installed")
     rrd = str(tmp_path / "t.rrd")
@@ -185,8 +185,8 @@ def test_checkpoint_every_sets_the_checkpoint_epochs(recs, tmp_path):
     """--checkpoint-every N: checkpoint.npz is rewritten at every N-th epoch (4 frames, window 5:
     one window, so one step per epoch); seen from the fit's per-step callback."""
     import capture
-    from taichi_flow.engine.fit_loop import FitConfig, fit
-    from taichi_flow.run_folder import RunFolder
+    from taichi_flow.fitting.loop import FitConfig, fit
+    from taichi_flow.store.folder import RunFolder
     a, _ = recs
     folder = RunFolder(str(tmp_path / "run"))
     seen = []

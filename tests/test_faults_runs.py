@@ -8,7 +8,7 @@ writing them; eval refuses a run whose frames are spaced otherwise than the grou
 ground truth is checked before the fit; bad files are one line, not a traceback; a fit shorter
 than one epoch ends like any other.
 
-In-process through ``taichi_flow.cli.main`` on 4-frame 96x72 recordings and 2-step fits."""
+In-process through ``taichi_flow.app.cli.main`` on 4-frame 96x72 recordings and 2-step fits."""
 import json
 import os
 import shutil
@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from capture import synthetic
-from taichi_flow.cli import main
+from taichi_flow.app.cli import main
 
 FIT = ["--preset", "tabletop", "--field", "grid", "--guide", "off", "--quiet"]
 
@@ -244,9 +244,9 @@ def test_export_refuses_a_flow_file_with_nan(fitted, tmp_path, capsys):
 def test_eval_refuses_nan_predictions_of_a_finite_field(fitted):
     """Weights that overflow float32 in the field's sums: finite parameters, infinite or NaN
     flow. The scorer refuses them instead of keeping only the finite predictions."""
-    from taichi_flow.evaluate import evaluate_rgbd
-    from taichi_flow.query import flow_at
-    from taichi_flow.run import load_run
+    from taichi_flow.scoring.evaluate import evaluate_rgbd
+    from taichi_flow.analysis.query import flow_at
+    from taichi_flow.runs.run import load_run
     rec, run_dir = fitted
     run = load_run(run_dir)
     p = run.field.params.to_numpy()
@@ -380,6 +380,6 @@ def test_a_fit_shorter_than_one_epoch_ends_like_any_other(tmp_path, capsys):
     assert h["epoch_cost"] == [] and len(h["step_cost"]) == 1  # the premise: no epoch finished
     assert "epoch -1" not in text.out and "inf" not in text.out
     assert (out / "cost.png").exists() and (out / "recording.rrd").exists()
-    from taichi_flow.summary import cost_image
+    from taichi_flow.analysis.summary import cost_image
     img = cost_image({"step_cost": [2.0, 1.5, 1.2]})  # no epoch rows at all
     assert img is not None and img.shape == (360, 640, 3)

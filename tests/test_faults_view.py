@@ -16,11 +16,11 @@ import urllib.request
 import numpy as np
 import pytest
 
-from taichi_flow.cli import main
+from taichi_flow.app.cli import main
 
 
 def _rerun_or_skip():
-    from taichi_flow.viz import viewer_command
+    from taichi_flow.viz.recording import viewer_command
     if viewer_command() is None:
         pytest.skip("the Rerun viewer binary is not installed")
 
@@ -56,7 +56,7 @@ def _free_port():
 
 
 def _verified(path):
-    from taichi_flow.viewer import verify_rrd
+    from taichi_flow.viz.viewer import verify_rrd
     return verify_rrd(path)
 
 
@@ -231,7 +231,7 @@ def test_serve_prints_the_address_that_opens_the_recording(rrd, capsys):
 # ---- --screenshot of another program's recording --------------------------------------------
 
 def _viewer_or_skip():
-    from taichi_flow.viewer import HeadlessViewer, ViewerUnavailable
+    from taichi_flow.viz.viewer import HeadlessViewer, ViewerUnavailable
     _rerun_or_skip()
     try:
         HeadlessViewer().close()
@@ -287,7 +287,7 @@ def test_the_native_viewer_failing_to_start_is_reported(rrd, monkeypatch, capsys
 def test_url_with_a_viewer_listening_forwards_the_recording(rrd, capsys):
     """The other side of the check: a real Rerun gRPC server on a free port takes the recording."""
     import subprocess
-    from taichi_flow.viz import viewer_command
+    from taichi_flow.viz.recording import viewer_command
     _rerun_or_skip()
     port = _free_port()
     srv = subprocess.Popen([*viewer_command(), "--serve-grpc", "--bind", "127.0.0.1", "--port", str(port)],
@@ -328,7 +328,7 @@ def test_save_that_runs_out_of_space_leaves_the_target_as_it_was(tmp_path):
     code = ("import resource, signal, sys\n"
             "signal.signal(signal.SIGXFSZ, signal.SIG_IGN)\n"
             "resource.setrlimit(resource.RLIMIT_FSIZE, (40000, 40000))\n"
-            "from taichi_flow.cli import main\n"
+            "from taichi_flow.app.cli import main\n"
             f"sys.exit(main(['view', {src!r}, '--save', {str(out)!r}, '--overwrite']))\n")
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert p.returncode == 2, p.stderr[-2000:]

@@ -381,9 +381,9 @@ def test_grid_fit_reaches_dynamic_epe(ti32, small_recording, tmp_path):
     points per frame take the dynamic EPE below 0.65x that of zero flow (measured: 4.2 mm against
     8.6 mm, ratio 0.49), and the saved run rebuilds the same field."""
     import capture
-    from taichi_flow.engine.fit_loop import FitConfig, cap_points, fit
-    from taichi_flow.run import load_field
-    from taichi_flow.run_folder import RunFolder
+    from taichi_flow.fitting.loop import FitConfig, cap_points, fit
+    from taichi_flow.runs.run import load_field
+    from taichi_flow.store.folder import RunFolder
     seq = cap_points(capture.open(small_recording).to_sequence(), 1500, 0)
     cfg = FitConfig(preset="tabletop", field="grid", max_steps=150, progress=False, arch="cpu")
     res = fit(seq, cfg, out=str(tmp_path / "run"))

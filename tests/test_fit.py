@@ -11,13 +11,13 @@ from gt_helpers import dynamic_epe
 
 def _sequence(path, n=400):
     import capture
-    from taichi_flow.engine.fit_loop import cap_points
+    from taichi_flow.fitting.loop import cap_points
     return cap_points(capture.open(path).to_sequence(), n, 0)
 
 
 def test_short_fit_lowers_cost_and_dynamic_epe(ti32, small_recording, tmp_path):
     from taichi_flow.engine.fields import make_field
-    from taichi_flow.engine.fit_loop import FitConfig, fit
+    from taichi_flow.fitting.loop import FitConfig, fit
     from taichi_flow.units import Units
     seq = _sequence(small_recording)
     cfg = FitConfig(preset="tabletop", field="mlp", max_steps=60, progress=False, arch="cpu", depth=4)
@@ -39,7 +39,7 @@ def test_short_fit_lowers_cost_and_dynamic_epe(ti32, small_recording, tmp_path):
 
 
 def test_resume_matches_uninterrupted(ti32, small_recording, tmp_path):
-    from taichi_flow.engine.fit_loop import FitConfig, fit
+    from taichi_flow.fitting.loop import FitConfig, fit
     seq = _sequence(small_recording, 200)
     base = dict(preset="tabletop", field="mlp", progress=False, arch="cpu", depth=3, width=32, checkpoint_every=1)
     full = fit(seq, FitConfig(max_steps=14, **base), out=str(tmp_path / "a"))
@@ -53,7 +53,7 @@ def test_resume_matches_uninterrupted(ti32, small_recording, tmp_path):
 
 
 def test_existing_run_is_not_overwritten(ti32, small_recording, tmp_path):
-    from taichi_flow.engine.fit_loop import FitConfig, FitError, fit
+    from taichi_flow.fitting.loop import FitConfig, FitError, fit
     seq = _sequence(small_recording, 100)
     out = tmp_path / "run"
     out.mkdir()
@@ -67,7 +67,7 @@ def test_grid_divergence_restores_the_last_good_weights(ti32, small_recording):
     """The grid field's updates touch only their window's frames; a fit that diverges at its
     second step (before any epoch ends) ends on the weights that gave the first step's good
     cost: the initial zero flow."""
-    from taichi_flow.engine.fit_loop import FitConfig, fit
+    from taichi_flow.fitting.loop import FitConfig, fit
     seq = _sequence(small_recording, 100)
     seen = []
     res = fit(seq, FitConfig(preset="tabletop", max_steps=50, lr=1e3, progress=False, field="grid", divergence_cost=1e4),
@@ -78,7 +78,7 @@ def test_grid_divergence_restores_the_last_good_weights(ti32, small_recording):
 
 
 def test_nan_stops_with_last_good_weights(ti32, small_recording):
-    from taichi_flow.engine.fit_loop import FitConfig, fit
+    from taichi_flow.fitting.loop import FitConfig, fit
     seq = _sequence(small_recording, 100)
     # a learning rate this large blows the weights up within a few steps
     res = fit(seq, FitConfig(preset="tabletop", field="mlp", max_steps=200, lr=1e6, progress=False, depth=2, width=16, divergence_cost=1e4))

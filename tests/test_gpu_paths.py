@@ -217,7 +217,7 @@ def test_adam_over_windows_gpu_norm(gpu64):
 # ---- a short fit: the same cost curve ---------------------------------------------------------
 
 def _short_fit(field, seq):
-    from taichi_flow.engine.fit_loop import FitConfig, fit
+    from taichi_flow.fitting.loop import FitConfig, fit
     kw = dict(depth=2, width=16) if field == "mlp" else {}
     res = fit(seq, FitConfig(preset="tabletop", field=field, max_steps=12, progress=False, arch="auto", lr=1e-3 if field == "mlp" else 8e-5,
                              **kw))
@@ -231,7 +231,7 @@ def test_short_fit_same_cost_curve_on_both_paths(small_recording, field):
     (see the module docstring), and the curve moves (so the check can fail). (The MLP's gpu
     layout: the window test above and tests/test_field_mlp.py.)"""
     import capture
-    from taichi_flow.engine.fit_loop import cap_points
+    from taichi_flow.fitting.loop import cap_points
     seq = cap_points(capture.open(small_recording).to_sequence(), 300, 0)
     _init(32, "cpu")
     cpu = _short_fit(field, seq)
@@ -382,7 +382,7 @@ def test_arch_cuda_without_gpu_is_an_error_and_auto_falls_back(monkeypatch, capl
     machine) runtime.init("cuda") raises a one-line DeviceUnavailable and leaves the runtime as
     it was; the CLI's fit exits 2 with one line on stderr and writes nothing; "auto" runs on
     the CPU and logs one line saying so."""
-    from taichi_flow import cli
+    from taichi_flow.app import cli
     from taichi_flow.engine import runtime
     monkeypatch.setenv("TAICHI_FLOW_NO_CUDA", "1")
     before = runtime.init(arch="cpu", fp=32, paths="cpu")

@@ -4,8 +4,8 @@ the scene's objects whole, the deformation graph where it would cut the surfaces
 import numpy as np
 
 from capture.sequence import Sequence
-from taichi_flow import presets
-from taichi_flow.rigid_guide import fragmentation
+from taichi_flow.fitting import presets
+from taichi_flow.fitting.guides.rigid import fragmentation
 
 
 def _blobs(rng, centres, n_each, spread):

@@ -44,7 +44,7 @@ def _epe(res, gts):
 
 
 def test_the_guide_catches_a_mover_beyond_the_widest_radius(ti32):
-    from taichi_flow.engine.fit_loop import FitConfig, fit
+    from taichi_flow.fitting.loop import FitConfig, fit
     seq, gts = _scene()
     common = dict(preset="tabletop", field="grid", progress=False, arch="cpu", max_steps=300, radii=[0.15, 0.04])
     off = fit(seq, FitConfig(guide="off", **common))
@@ -70,7 +70,7 @@ def test_the_guide_catches_a_mover_beyond_the_widest_radius(ti32):
 
 
 def test_guide_resolves_by_preset():
-    from taichi_flow.engine.fit_loop import FitConfig, resolve
+    from taichi_flow.fitting.loop import FitConfig, resolve
     seq, _ = _scene(2)
     assert resolve(FitConfig(preset="auto", field="grid"), seq).guide == "rigid"
     named = resolve(FitConfig(preset="tabletop", field="grid"), seq)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from capture.groundtruth import load_gt
-from taichi_flow import metrics as M
+from taichi_flow.scoring import metrics as M
 
 
 def _scene(seed=0, n=4000):

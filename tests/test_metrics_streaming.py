@@ -1,10 +1,10 @@
 """FlowScorer: metrics accumulated one frame at a time equal the pooled definitions (the
-array-based building blocks of taichi_flow.metrics, applied to every point at once, and NumPy),
+array-based building blocks of taichi_flow.scoring.metrics, applied to every point at once, and NumPy),
 and its memory does not grow with the arrays' sizes beyond the float32 errors kept for the median."""
 import numpy as np
 import pytest
 
-from taichi_flow import metrics as M
+from taichi_flow.scoring import metrics as M
 
 
 def _frames(rng, T=5, n=4000):

@@ -1,4 +1,4 @@
-"""The motion estimate (taichi_flow/motion.py) against recordings whose motion is known: the
+"""The motion estimate (taichi_flow/fitting/motion.py) against recordings whose motion is known: the
 synthetic renderer's ball (2.5 cm/frame at 15 fps) rendered at two speeds, a static scene, and
 the choice of coarse-to-fine radii it drives."""
 import math
@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from taichi_flow import motion
+from taichi_flow.fitting import motion
 
 
 @pytest.fixture(scope="module")

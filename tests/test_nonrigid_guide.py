@@ -1,4 +1,4 @@
-"""The non-rigid guide (taichi_flow/nonrigid_guide.py): its Jacobian against central differences
+"""The non-rigid guide (taichi_flow/fitting/guides/nonrigid.py): its Jacobian against central differences
 (float64); a known rigid motion of a curved patch recovered (oracle: the motion); a lifted,
 curled, twisted sheet with depth noise, flying points and holes (tests/deforming_scenes.py,
 oracle: the known deformation) guessed at >= 90 % of its points and better than zero flow; the
@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 import deforming_scenes as ds
-from taichi_flow import nonrigid_guide as ng
-from taichi_flow.rigid_guide import Guide
+from taichi_flow.fitting.guides import nonrigid as ng
+from taichi_flow.fitting.guides.rigid import Guide
 
 SCALE = 35.0  # model units per metre (the tabletop preset)
 

@@ -37,8 +37,8 @@ def _ball_epe(res, rec):
 
 def test_auto_fits_a_fast_ball_that_the_fixed_tabletop_settings_miss(ti32, fast_ball):
     import capture
-    from taichi_flow import presets
-    from taichi_flow.engine.fit_loop import FitConfig, fit
+    from taichi_flow.fitting import presets
+    from taichi_flow.fitting.loop import FitConfig, fit
     rec = capture.open(fast_ball)
     common = dict(field="grid", progress=False, arch="cpu", max_steps=300)
     old = fit(rec.to_sequence(), FitConfig(preset="tabletop", **common))
@@ -54,8 +54,8 @@ def test_auto_fits_a_fast_ball_that_the_fixed_tabletop_settings_miss(ti32, fast_
 def test_sensor_kind_and_the_recorded_choice(fast_ball):
     import capture
     from capture.sequence import Sequence
-    from taichi_flow import presets
-    from taichi_flow.engine.fit_loop import FitConfig, resolve
+    from taichi_flow.fitting import presets
+    from taichi_flow.fitting.loop import FitConfig, resolve
     seq = capture.open(fast_ball).to_sequence()
     assert presets.sensor_kind(seq) == "tabletop"
     cloud = Sequence(points=[p * 30 for p in seq.points], times=seq.times)  # no pixels, no intrinsics
@@ -78,7 +78,7 @@ def test_plain_cli_fit_prints_and_records_its_choices(tmp_path):
     from capture import synthetic
     rec = synthetic.render(tmp_path / "rec", frames=4, width=160, height=120, seed=1)
     env = {**os.environ, "PYTHONPATH": ROOT}
-    r = subprocess.run([sys.executable, "-m", "taichi_flow.cli", "-q", "fit", rec, "--out", str(tmp_path / "run"),
+    r = subprocess.run([sys.executable, "-m", "taichi_flow.app.cli", "-q", "fit", rec, "--out", str(tmp_path / "run"),
                         "--no-rrd"], env=env, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
     assert "preset tabletop" in r.stderr and "field grid" in r.stderr and "motion estimate" in r.stderr

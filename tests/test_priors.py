@@ -105,7 +105,7 @@ def test_prior_kernels_match_numpy_value_and_gradient(ti64):
 
 def _guide_of(P, seed=3):
     """A Guide of frames P with random guesses and a random 0/1 mask per point and direction."""
-    from taichi_flow.rigid_guide import Guide
+    from taichi_flow.fitting.guides.rigid import Guide
     rng = np.random.default_rng(seed)
     g = lambda: [rng.normal(0, 0.4, size=p.shape) for p in P]
     m = lambda: [(rng.random(len(p)) < 0.7).astype(np.float32) for p in P]
@@ -266,7 +266,7 @@ def test_prior_options_are_validated(kw):
 
 def test_fit_config_passes_prior_options_through():
     """FitConfig(objective={...}) reaches the objective, and the weights default to 0 (off)."""
-    from taichi_flow.engine.fit_loop import FitConfig
+    from taichi_flow.fitting.loop import FitConfig
     from taichi_flow.engine.objective import ObjectiveConfig
     assert ObjectiveConfig().cluster_weight == 0 and ObjectiveConfig().rigidity_weight == 0
     cfg = FitConfig(objective={"cluster_weight": 0.5, "rigidity_weight": 2.0, "rigidity_k": 6})
@@ -279,7 +279,7 @@ def test_fit_config_passes_prior_options_through():
 def test_cli_prior_and_cap_options_reach_the_fit_config():
     """--cluster-weight / --rigidity-weight / --cap-sampling reach FitConfig; a bad weight is a
     one-line error naming the option."""
-    from taichi_flow import cli
+    from taichi_flow.app import cli
     p = cli.build_parser()
     a = p.parse_args(["fit", "REC", "--out", "RUN", "--cluster-weight", "2.5", "--rigidity-weight", "4",
                       "--cap-sampling", "lattice"])

@@ -11,8 +11,8 @@ import time
 import numpy as np
 import pytest
 
-from taichi_flow import progress
-from taichi_flow.progress import Phases, PlateauEstimate, phase_seconds
+from taichi_flow.fitting import progress
+from taichi_flow.fitting.progress import Phases, PlateauEstimate, phase_seconds
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 STAMP = re.compile(r"taichi-flow: \[\s*([0-9.]+) s\] (.*)")
@@ -20,7 +20,7 @@ STAMP = re.compile(r"taichi-flow: \[\s*([0-9.]+) s\] (.*)")
 
 def cli(*args, quiet=False, timeout=600):
     env = {**os.environ, "PYTHONPATH": ROOT}
-    cmd = [sys.executable, "-m", "taichi_flow.cli", *(["-q"] if quiet else []), *map(str, args)]
+    cmd = [sys.executable, "-m", "taichi_flow.app.cli", *(["-q"] if quiet else []), *map(str, args)]
     t0 = time.perf_counter()
     r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout)
     r.wall = time.perf_counter() - t0
@@ -41,7 +41,7 @@ def stamped(stderr: str):
 def simulate(curves, P, tol):
     """The fit loop's stopping rule (fit_loop.plateau, COARSE_TOL, COARSE_STEPS) run on one cost
     function per stage: the costs and, per step, (stage, stage_start)."""
-    from taichi_flow.engine.fit_loop import COARSE_STEPS, COARSE_TOL, plateau
+    from taichi_flow.fitting.loop import COARSE_STEPS, COARSE_TOL, plateau
     costs, marks, stage, start = [], [], 0, 0
     last = len(curves) - 1
     while len(costs) < 100 * P:
@@ -65,7 +65,7 @@ def decay(a, b, tau, noise, seed):
 def test_plateau_estimate_at_ten_percent(noise, share):
     """Decays of 0.2-1.5 test windows, 1-3 stages: the estimate at 10 % of the steps is within
     30 % of where the rule really stops (with 1 % noise per step, for at least 90 % of them)."""
-    from taichi_flow.engine.fit_loop import COARSE_STEPS, COARSE_TOL
+    from taichi_flow.fitting.loop import COARSE_STEPS, COARSE_TOL
     P, tol = 100, 0.002
     ratios = []
     for seed in range(3):
@@ -82,7 +82,7 @@ def test_plateau_estimate_at_ten_percent(noise, share):
 
 
 def test_plateau_estimate_converges_and_keeps_to_the_budget():
-    from taichi_flow.engine.fit_loop import COARSE_STEPS, COARSE_TOL
+    from taichi_flow.fitting.loop import COARSE_STEPS, COARSE_TOL
     P, tol = 100, 0.002
     costs, marks = simulate([decay(1.0, 0.5, 300, 0.002, 7), decay(1.0, 0.5, 300, 0.002, 8)], P, tol)
     est = PlateauEstimate(P, tol, 2, COARSE_TOL, COARSE_STEPS, budget=10 ** 6)
@@ -129,7 +129,7 @@ def test_heartbeat_names_a_long_phase(capsys, monkeypatch):
 
 # ---- cost.png: chunk boundaries -------------------------------------------------------------
 def test_cost_image_marks_chunk_starts():
-    from taichi_flow.summary import CHUNK_MARK, chunk_starts, cost_image
+    from taichi_flow.analysis.summary import CHUNK_MARK, chunk_starts, cost_image
     rng = np.random.default_rng(0)
     step = list(1 + rng.random(90))
     h = {"step_cost": step, "epoch_cost": [1.6, 1.5, 1.4], "epoch_steps": [30, 30, 30],
@@ -147,7 +147,7 @@ def test_cost_image_marks_chunk_starts():
 
 # ---- the batch table ------------------------------------------------------------------------
 def test_batch_table_lists_each_recording():
-    from taichi_flow.batch import format_table
+    from taichi_flow.app.batch import format_table
     doc = {"recordings": [
         {"name": "tabletop", "state": "done", "seconds": 61.234, "steps": 408, "stop_reason": "converged",
          "metrics": {"flow.epe": 0.00161, "flow.epe_dynamic": 0.00104}},
@@ -263,7 +263,7 @@ def test_batch_ends_with_a_table_of_its_recordings(tiny, tmp_path):
 
 
 def test_bar_total_keeps_within_the_time_budget():
-    from taichi_flow.engine.fit_loop import _Progress
+    from taichi_flow.fitting.loop import _Progress
     bar = _Progress(False, 1000, max_seconds=10.0, seconds_before=1.0)
     # 20 steps in 5 s, the first (compiling) one 1 s: 4 s / 19 steps; 10 - 1 - 5 = 4 s left
     total = bar.reestimate([1.0] * 20, 0, 0, 5.0, 1.0, 20)

@@ -6,7 +6,7 @@ import pytest
 
 from analytic_fields import asymmetric, constant_velocity, rotation_matrix
 from taichi_flow import Sequence
-from taichi_flow.query import flow_at, flow_image, sequence_flow, write_flow
+from taichi_flow.analysis.query import flow_at, flow_image, sequence_flow, write_flow
 from taichi_flow.units import Units, time_feature
 
 UNITS = Units(scale=35.0, offset=[0.1, -0.2, 0.5])

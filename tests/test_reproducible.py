@@ -12,7 +12,7 @@ STEPS = 30
 
 def _fit(seq, threads):
     from taichi_flow.engine import runtime
-    from taichi_flow.engine.fit_loop import FitConfig, fit
+    from taichi_flow.fitting.loop import FitConfig, fit
     runtime.init(arch="cpu", fp=32, threads=threads, paths="cpu")
     res = fit(seq, FitConfig(preset="tabletop", field="grid", max_steps=STEPS, progress=False, arch="auto", seed=0))
     return res.field.params.to_numpy(), np.array(res.history["step_cost"])
@@ -20,7 +20,7 @@ def _fit(seq, threads):
 
 def test_grid_fit_is_bit_identical_on_two_threads_and_close_on_one(small_recording):
     import capture
-    from taichi_flow.engine.fit_loop import cap_points
+    from taichi_flow.fitting.loop import cap_points
     seq = cap_points(capture.open(small_recording).to_sequence(), 1500, 0)
     p_a, c_a = _fit(seq, 2)
     p_b, c_b = _fit(seq, 2)

@@ -1,11 +1,11 @@
-"""The rigid guide (taichi_flow/rigid_guide.py) on NumPy-made point sets with known motion:
+"""The rigid guide (taichi_flow/fitting/guides/rigid.py) on NumPy-made point sets with known motion:
 separated rigid clusters (a translation farther than the DBSCAN radius, a rotation plus
 translation), a static cluster and one that vanishes; the displacement histogram's mode; the
 k-distance DBSCAN radius; options_for's validation."""
 import numpy as np
 import pytest
 
-from taichi_flow import rigid_guide as rg
+from taichi_flow.fitting.guides import rigid as rg
 
 
 def _box_surface(n, dims, rng):
@@ -207,7 +207,7 @@ def test_ball_merged_with_box_gets_its_own_motion():
     ball, its own cluster in frame 1, gets the inverse (backward); both survive the
     forward-backward check, with and without the relay. Without the split the ball has the
     box's motion forward and no backward guess (the check drops it)."""
-    from taichi_flow.clusters import dbscan_labels
+    from taichi_flow.engine.clusters import dbscan_labels
     (f0, f1), ids, t_box, t_ball = _pebble_scene()
     o = _options(max_motion=0.6)
     lab0 = dbscan_labels(f0, o.eps, o.min_points)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import capture
-from capture.rosbag import RosbagRecording, decode_rvl
+from capture.readers.rosbag import RosbagRecording, decode_rvl
 
 from rosbag_helpers import LATENCY_NS, T0, bare_storage_file, encode_rvl, synthetic_source, write_bag
 
@@ -181,7 +181,7 @@ def test_rvl_decoder_against_reference_encoder():
 
 
 def test_info_lists_topics_and_choice(tmp_path, src, capsys):
-    from taichi_flow import cli
+    from taichi_flow.app import cli
     path = write_bag(tmp_path / "rec", src, "mcap")
     assert cli.main(["info", str(path)]) == 0
     out = capsys.readouterr().out
@@ -199,8 +199,8 @@ def test_info_lists_topics_and_choice(tmp_path, src, capsys):
 @pytest.mark.slow
 def test_fit_bags_from_the_command_line(tmp_path, src, capsys):
     """ROS 1, ROS 2 sqlite3 and MCAP bags fitted like any recording (pays Taichi's JIT once)."""
-    from taichi_flow import cli
-    from taichi_flow.run import load_run
+    from taichi_flow.app import cli
+    from taichi_flow.runs.run import load_run
     for fmt in FORMATS:
         path = write_bag(bag_path(tmp_path, fmt, f"rec-{fmt}"), src, fmt)
         out = tmp_path / f"run-{fmt}"
@@ -222,7 +222,7 @@ def test_fit_bags_from_the_command_line(tmp_path, src, capsys):
 
 def test_realsense_sdk_layout_is_left_to_open3d(tmp_path, src):
     """A ROS 1 bag with the RealSense SDK's /device_0/ topics goes to Open3D's RSBagReader."""
-    from capture.layouts import detect
+    from capture.readers.layouts import detect
     path = write_bag(tmp_path / "sdk.bag", src, "ros1", depth_topic="/device_0/sensor_0/Depth_0/image/data",
                      color=None)
     assert detect(path) == "realsense"

@@ -18,7 +18,7 @@ def src(tmp_path_factory):
 def fails(path, exc, match, capsys, *args, **open_kw):
     """capture.open raises ``exc`` matching ``match`` (and naming the file); `taichi-flow info`
     exits 2 with that one line on stderr."""
-    from taichi_flow import cli
+    from taichi_flow.app import cli
     with pytest.raises(exc, match=match) as info:
         capture.open(path, **open_kw)
     msg = str(info.value)
@@ -113,7 +113,7 @@ def test_garbage_bag_is_still_a_realsense_error(tmp_path):
 
 def test_record_without_a_camera_is_one_line(tmp_path, capsys):
     from capture.record import realsense_devices
-    from taichi_flow import cli
+    from taichi_flow.app import cli
     if realsense_devices():
         pytest.skip("a RealSense camera is connected")
     assert cli.main(["record", str(tmp_path / "out.bag"), "--seconds", "1"]) == 2

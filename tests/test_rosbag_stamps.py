@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import capture
-from taichi_flow.cli import main
+from taichi_flow.app.cli import main
 
 from rosbag_helpers import synthetic_source, write_bag
 

@@ -22,7 +22,7 @@ def rec_with_gap(tmp_path_factory):
 
 
 def _run(seq, preset="tabletop"):
-    from taichi_flow.run import Run
+    from taichi_flow.runs.run import Run
     from taichi_flow.units import Units
     return Run(path="", config={"fit": {"preset": preset}}, field=None, units=Units(35.0), sequence=seq,
                num_frames=len(seq), poses=None, history=None, best_epoch=0)
@@ -30,7 +30,7 @@ def _run(seq, preset="tabletop"):
 
 def test_export_labels_come_from_the_recording_frame(rec_with_gap):
     import capture
-    from taichi_flow import export as X
+    from taichi_flow.runs import export as X
     with pytest.warns(UserWarning, match="skipped"):
         seq = capture.open(rec_with_gap).to_sequence()
     assert seq.recording_frames == [0, 2, 3]
@@ -55,7 +55,7 @@ def test_camera_motion_across_a_skipped_frame(ti32):
     """open3d_rgbd with frame 2 dropped: the pair 1 -> 3 is scored against the camera motion 1 -> 3."""
     import capture
     from capture.sequence import Sequence
-    from taichi_flow.camera_motion import camera_motion_flow, score_camera_motion
+    from taichi_flow.scoring.camera_motion import camera_motion_flow, score_camera_motion
     from analytic_fields import constant_velocity
     rec = capture.open(shared_data("open3d_rgbd"))
     full = rec.to_sequence(depth_range=(0.1, 3.0), voxel_size=0.02)

@@ -43,7 +43,7 @@ def test_static_hold_picks_confident_still_points_with_a_partner():
     moving guess, a zero guess of low weight, a zero guess whose place is empty in the other
     frame, any point of the frame without that direction."""
     from taichi_flow.engine.priors import static_hold
-    from taichi_flow.rigid_guide import Guide
+    from taichi_flow.fitting.guides.rigid import Guide
     p0 = np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0], [3, 0, 0], [10, 0, 0]], float)
     p1 = p0 + np.array([0.05, 0, 0])
     p1[4] = [20, 0, 0]  # the fifth point's place is empty in frame 1
@@ -65,7 +65,7 @@ def test_static_hold_value_and_gradient(ti64):
     from taichi_flow.engine import kernels
     from taichi_flow.engine.objective import ObjectiveConfig
     from taichi_flow.engine.priors import PriorData, static_hold
-    from taichi_flow.rigid_guide import Guide
+    from taichi_flow.fitting.guides.rigid import Guide
     rng = np.random.default_rng(1)
     P = [rng.uniform(0, 4, (40, 3)), None]
     P[1] = P[0] + rng.normal(0, 0.05, P[0].shape)
@@ -103,7 +103,7 @@ def test_the_static_decision_zeroes_a_resampled_still_object_and_keeps_a_slow_mo
     moving 0.15 m (a pedestrian's 1.5 m/s at 10 Hz: beyond the decision's reach, corr = 0.10 m
     here, though its unmoved neighbour distance is only 1.6 x the moved one's) keeps its motion,
     within 3 cm; without the decision the still objects' guesses move."""
-    from taichi_flow.rigid_guide import options_for, rigid_guide
+    from taichi_flow.fitting.guides.rigid import options_for, rigid_guide
     rng = np.random.default_rng(4)
     step = np.array([0.15, 0.0, 0.0])
     frames, n_box = [], 400
@@ -128,7 +128,7 @@ def test_the_static_decision_zeroes_a_resampled_still_object_and_keeps_a_slow_mo
 
 
 def _fit(seq, **kw):
-    from taichi_flow.engine.fit_loop import FitConfig, fit, resolve
+    from taichi_flow.fitting.loop import FitConfig, fit, resolve
     return fit(seq, resolve(FitConfig(progress=False, arch="cpu", seed=0, **kw), seq))
 
 
@@ -156,7 +156,7 @@ def test_a_lidar_fit_holds_the_background_and_follows_the_box(ti32):
     assert 0.25 < held < 2800 / 3700, held  # a part of the background, none of the box
     # which points: the rigid guide's still points with a partner, the background's, never the box's
     from taichi_flow.engine.priors import static_hold
-    from taichi_flow.rigid_guide import options_for, rigid_guide
+    from taichi_flow.fitting.guides.rigid import options_for, rigid_guide
     frames = [np.asarray(p, np.float64) for p in seq.points]
     h = static_hold(frames, rigid_guide(frames, options_for(frames, "lidar", 1.0)), res.config.objective.static_margin)
     assert not h["forward"][0][dyn].any() and not h["backward"][1][-900:].any()
@@ -167,7 +167,7 @@ def test_the_epoch_limit_leaves_the_plateau_rule_room():
     """Without --epochs, a plateau fit's limit is at least PLATEAU_BUDGET plateau tests' steps (a
     2-5 frame recording has one window: 1000 epochs were 1000 steps, 10 grid tests, 2.5 MLP
     ones); a long recording keeps 1000 epochs; --epochs and --stop epochs are kept as given."""
-    from taichi_flow.engine.fit_loop import EPOCHS, PLATEAU_BUDGET, FitConfig, epoch_limit
+    from taichi_flow.fitting.loop import EPOCHS, PLATEAU_BUDGET, FitConfig, epoch_limit
     assert epoch_limit(FitConfig(), 100, 1) == PLATEAU_BUDGET * 100 > EPOCHS
     assert epoch_limit(FitConfig(field="mlp"), 400, 1) == PLATEAU_BUDGET * 400
     assert epoch_limit(FitConfig(), 104, 26) == EPOCHS  # 30 frames: 26 windows, 26,000 steps already
@@ -184,6 +184,6 @@ def test_a_two_frame_fit_stops_by_its_plateau_rule(ti32):
     seq, gt, dyn = _scene(seed=1)
     res = _fit(seq)
     print("steps", res.steps, res.stop_reason, res.history.get("stages"))
-    from taichi_flow.engine.fit_loop import EPOCHS
+    from taichi_flow.fitting.loop import EPOCHS
     assert res.stop_reason == "converged", (res.stop_reason, res.steps)
     assert res.steps < EPOCHS and len(res.history["stages"]) == 2  # both stages, well inside the limit

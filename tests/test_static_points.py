@@ -25,7 +25,7 @@ def _static_epe(res, rec_path):
 
 def test_lattice_cap_keeps_static_points_static(ti32, small_recording):
     import capture
-    from taichi_flow.engine.fit_loop import FitConfig, fit
+    from taichi_flow.fitting.loop import FitConfig, fit
     seq = capture.open(small_recording).to_sequence()
     epe = {}
     for mode in ("random", "lattice"):
@@ -42,7 +42,7 @@ def test_lattice_cap_is_one_voxel_downsampling_for_all_frames():
     """Every frame is down-sampled at the same voxel size (the smallest within 2 % that meets the
     cap), so a static part identical in two frames keeps exactly the same points."""
     from capture.preprocess import voxel_downsample_indices
-    from taichi_flow.sampling import lattice_cap_indices
+    from taichi_flow.fitting.sampling import lattice_cap_indices
     rng = np.random.default_rng(0)
     static = rng.uniform([0, 0, 0], [1.0, 1.0, 0.01], (6000, 3))
     frames = [np.concatenate([static, rng.uniform([2, 0, 0], [2.3, 0.3, 0.3], (n, 3))]) for n in (1500, 2500)]

@@ -293,7 +293,7 @@ def test_invalid_scene_options_raise(tmp_path, kw, words):
 
 
 def test_cli_synth_scenes(tmp_path, capsys):
-    from taichi_flow import cli
+    from taichi_flow.app import cli
     out = tmp_path / "body"
     assert cli.main(["synth", str(out), "--scene", "body", "--width", "120", "--height", "100",
                      "--frames", "2", "--quiet"]) == 0

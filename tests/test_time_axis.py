@@ -45,8 +45,8 @@ class _Spy:
 
 
 def test_queries_and_tracks_use_the_time_axis():
-    from taichi_flow.query import flow_at
-    from taichi_flow.tracks import track
+    from taichi_flow.analysis.query import flow_at
+    from taichi_flow.analysis.tracks import track
     u = Units(35.0, frame_positions=[0, 1, 3, 4])
     pts = np.zeros((3, 3))
     f = _Spy()
@@ -91,8 +91,8 @@ def test_fit_across_a_skipped_frame_records_the_gap(tmp_path, ti32):
     """A real fit of a recording whose frame 2 is empty: config.json's units place the frames at
     0, 1, 3, 4, 5, the field reloads with that axis, and the frames' flow is queried there."""
     from capture import synthetic
-    from taichi_flow.cli import main
-    from taichi_flow.run import load_run
+    from taichi_flow.app.cli import main
+    from taichi_flow.runs.run import load_run
     rec = synthetic.render(str(tmp_path / "rec"), frames=6, width=120, height=90, seed=3)
     p = os.path.join(rec, "depth", "000002.png")
     cv2.imwrite(p, np.zeros_like(cv2.imread(p, cv2.IMREAD_UNCHANGED)))

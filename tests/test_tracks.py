@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 from analytic_fields import AffineField, constant_velocity, rotation, rotation_matrix
-from taichi_flow.query import flow_at
-from taichi_flow.tracks import (grid_points, points_from_mask, points_from_pixels, save_tracks, track,
+from taichi_flow.analysis.query import flow_at
+from taichi_flow.analysis.tracks import (grid_points, points_from_mask, points_from_pixels, save_tracks, track,
                                 visibility, write_ply_frames)
 from taichi_flow.units import Units, time_feature
 

@@ -51,8 +51,8 @@ def truth_run(small_recording, tmp_path_factory):
     no fit, so the test looks at the viewer, not at the optimiser."""
     import capture
     from capture.groundtruth import load_gt
-    from taichi_flow import metrics as M
-    from taichi_flow.viz import write_recording
+    from taichi_flow.scoring import metrics as M
+    from taichi_flow.viz.recording import write_recording
 
     rec = capture.open(small_recording)
     seq = rec.to_sequence(seed=0)
@@ -83,8 +83,8 @@ def fitted_run(small_recording, tmp_path_factory):
     """A 30-step grid fit of the 6-frame synthetic recording with its results (flow, tracks,
     metrics, cost.png, recording.rrd) as `taichi-flow fit` writes them."""
     import taichi_flow
-    from taichi_flow import pipeline
-    from taichi_flow.engine.fit_loop import FitConfig, fit
+    from taichi_flow.app import pipeline
+    from taichi_flow.fitting.loop import FitConfig, fit
 
     out = str(tmp_path_factory.mktemp("fit") / "run")
     seq, rec = pipeline.open_input(small_recording)
@@ -110,8 +110,8 @@ def test_fit_writes_summary_and_cost_curve(fitted_run):
 
 
 def test_recording_in_the_real_viewer(truth_run):
-    from taichi_flow.viewer import HeadlessViewer, ViewerUnavailable, recording_frames
-    from taichi_flow.viz import SERIES
+    from taichi_flow.viz.viewer import HeadlessViewer, ViewerUnavailable, recording_frames
+    from taichi_flow.viz.recording import SERIES
 
     path, rec = truth_run
     try:
@@ -196,9 +196,9 @@ def table_removed(small_recording, tmp_path_factory):
     import capture
     from capture.groundtruth import load_gt
     from capture.sequence import Sequence
-    from taichi_flow import metrics as M
-    from taichi_flow.summary import MIN_SPEED
-    from taichi_flow.viz import write_recording
+    from taichi_flow.scoring import metrics as M
+    from taichi_flow.analysis.summary import MIN_SPEED
+    from taichi_flow.viz.recording import write_recording
 
     rec = capture.open(small_recording)
     seq = rec.to_sequence(seed=0, remove_plane=True)
@@ -234,7 +234,7 @@ def table_removed(small_recording, tmp_path_factory):
 
 
 def _open_viewer():
-    from taichi_flow.viewer import HeadlessViewer, ViewerUnavailable
+    from taichi_flow.viz.viewer import HeadlessViewer, ViewerUnavailable
     try:
         return HeadlessViewer(size="1280x720")
     except ViewerUnavailable as e:
@@ -287,8 +287,8 @@ def test_each_per_frame_plot_has_its_own_scale(table_removed):
     """Each per-frame series is in a view of its own whose y axis follows that series: a curve
     that varies spans a good part of its plot's height (on one shared 0-100 axis the ~1.6 mm EPE
     would be a flat line on the bottom)."""
-    from taichi_flow.summary import MIN_SPEED
-    from taichi_flow.viz import SERIES
+    from taichi_flow.analysis.summary import MIN_SPEED
+    from taichi_flow.viz.recording import SERIES
 
     motion, _, _, flow, metrics = table_removed
     epe = np.array([v for _, v in sorted(metrics["flow"]["per_frame"].items(), key=lambda kv: int(kv[0]))]) * 1000

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from taichi_flow import Sequence
-from taichi_flow.viz import add_rerun_args, open_viewer, write_recording
+from taichi_flow.viz.recording import add_rerun_args, open_viewer, write_recording
 
 H, W, T = 12, 16, 4
 K = np.array([[20.0, 0, 7.5], [0, 20.0, 5.5], [0, 0, 1]])
@@ -101,7 +101,7 @@ def test_recording_holds_entities_and_frames(tmp_path):
     vec = ents["/world/flow"]["Arrows3D:vectors"]
     org = ents["/world/flow"]["Arrows3D:origins"]
     assert sorted(vec) == list(range(T - 1))
-    from taichi_flow.viz import _speed_scale, arrow_gain
+    from taichi_flow.viz.recording import _speed_scale, arrow_gain
     gain = arrow_gain(seq, _speed_scale(flow, T, 0.01))
     assert gain >= 1
     for i in range(T - 1):
@@ -245,7 +245,7 @@ def test_removed_table_is_drawn_dimmed_from_the_recording(tmp_path):
     (here: every pixel at the table's depth, 1 m; not the 0.7 m block on it), back-projected from
     the recording's depth, in the image's colours times REMOVED_DIM, in the common frame."""
     from capture.geometry import backproject_depth
-    from taichi_flow.viz import REMOVED_DIM
+    from taichi_flow.viz.recording import REMOVED_DIM
 
     seq, flow, tracks, recording, labels, history, frames = _scene()
     for f in frames:
@@ -275,7 +275,7 @@ def test_removed_table_is_drawn_dimmed_from_the_recording(tmp_path):
 def test_arrow_gain_makes_the_fast_arrows_visible():
     """A 1-2-5 factor >= 1, so that the top speed's arrow is at least 5 % of the scene's extent
     (and no more factor than that needs)."""
-    from taichi_flow.viz import arrow_gain
+    from taichi_flow.viz.recording import arrow_gain
 
     pts = np.random.default_rng(1).uniform(0, 1.0, (2000, 3)).astype(np.float32)  # ~0.9 m between the 5 and 95 % points
     seq = Sequence(points=[pts, pts], times=np.arange(2) / 15.0)

@@ -42,7 +42,7 @@ import math
 import numpy as np
 import taichi as ti
 
-from . import kernels, launch, runtime
+from taichi_flow.engine import kernels, launch, runtime
 
 # 64-bit odd mixing constants (splitmix64 / Fibonacci hashing).
 _K1 = 0x9E3779B97F4A7C15

@@ -13,9 +13,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from . import kernels
-from .objective import Objective, ObjectiveConfig
-from .optim import Adam
+from taichi_flow.engine import kernels
+from taichi_flow.engine.objective import Objective, ObjectiveConfig
+from taichi_flow.engine.optim import Adam
 
 
 @dataclass

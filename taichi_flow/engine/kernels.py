@@ -8,7 +8,7 @@ gradient tests). Kernels take ndarrays without a fixed dtype so they serve both 
 import numpy as np
 import taichi as ti
 
-from . import launch, runtime
+from taichi_flow.engine import launch, runtime
 
 # Taichi's smallest CPU task: its CPU backend cuts a parallel loop into tasks of >= 512
 # iterations (ti.loop_config(block_dim=...) does not lower it), so a loop over a few blocks

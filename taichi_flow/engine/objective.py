@@ -36,10 +36,10 @@ from dataclasses import dataclass, asdict
 import numpy as np
 import taichi as ti
 
-from . import kernels, launch
-from .chamfer import ChamferBatch, PointStack
-from .priors import PriorData
-from ..units import time_feature
+from taichi_flow.engine import kernels, launch
+from taichi_flow.engine.chamfer import ChamferBatch, PointStack
+from taichi_flow.engine.priors import PriorData
+from taichi_flow.units import time_feature
 
 
 @dataclass
@@ -57,7 +57,7 @@ class ObjectiveConfig:
     rigidity_weight: float = 0.0  # local rigidity (ARAP): w * mean over kNN edges of (|dX| - |dx|)^2
     rigidity_k: int = 8  # neighbours per point of the edge graph
     rigidity_radius: float = 1.0  # edges at least this long (model units) are left out
-    # the rigid guide's pull (taichi_flow/rigid_guide.py; not the authors'): w * mean m |F - G|^2
+    # the rigid guide's pull (taichi_flow/fitting/guides/rigid.py; not the authors'): w * mean m |F - G|^2
     guide_weight: float = 0.0
     # the static hold (priors.static_hold; not the authors'): w * mean h |F|^2 over the points whose
     # guess is exactly zero and that have a point of the other frame within static_margin (model units)

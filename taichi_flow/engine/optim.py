@@ -6,7 +6,7 @@ import math
 import numpy as np
 import taichi as ti
 
-from . import kernels, launch, runtime
+from taichi_flow.engine import kernels, launch, runtime
 
 
 _LANES = 8  # parameters per iteration of the Adam kernel

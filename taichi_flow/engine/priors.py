@@ -3,14 +3,14 @@
 add dC/dF into the first steps' gradient buffer (which is dC/dX for X = P + F), so the field's
 backward carries them into its parameters like the Chamfer term's gradient.
 
-* cluster consistency (Floxels): per frame, DBSCAN clusters c (``taichi_flow.clusters``);
+* cluster consistency (Floxels): per frame, DBSCAN clusters c (``taichi_flow.engine.clusters``);
       C(F) = w / N_v * sum_c sum_{i in c} |F_i - m_c|^2,  m_c = mean_{i in c} F_i,
   N_v the frame's clustered (non-noise) points; dC/dF_i = 2 w (F_i - m_c) / N_v (the mean's own
   dependence cancels: sum_i (F_i - m_c) = 0).
 * local rigidity (as-rigid-as-possible): per frame, kNN edges (i, j) of rest length
   l0 = |x_i - x_j|; with X = x + F and l = |X_i - X_j|,
       A(F) = w / E * sum_edges (l - l0)^2,  dA/dF_i = 2 w / E * sum_{j ~ i} (l - l0) (X_i - X_j) / l.
-* guide (``taichi_flow.rigid_guide``: rigid clusters registered by ICP): per first step (t, d),
+* guide (``taichi_flow.fitting.guides.rigid``: rigid clusters registered by ICP): per first step (t, d),
   guessed flows G_i with 0/1 weights m_i,
       D(F) = w / N_t * sum_i m_i |F_i - G_i|^2,  dD/dF_i = 2 w m_i (F_i - G_i) / N_t.
 * static hold: the points the guide and the Chamfer agree are still (``static_hold``: a guess
@@ -28,7 +28,7 @@ on thread order; on the CPU the loops run serially (cheap per point, ``kernels.s
 import numpy as np
 import taichi as ti
 
-from . import kernels, launch
+from taichi_flow.engine import kernels, launch
 
 # cluster segment table columns: flow row offset, first cluster, clusters, N_v, first item
 CL_ROW, CL_C0, CL_NC, CL_NV, CL_FIRST = 0, 1, 2, 3, 4
@@ -139,7 +139,7 @@ class PriorData:
     units), used when guide_weight > 0 or static_weight > 0 (the static hold, ``static_hold``). A prior with weight 0 builds nothing."""
 
     def __init__(self, frames, cfg, guide=None):
-        from .. import clusters
+        from taichi_flow.engine import clusters
 
         self.cfg = cfg
         self.sizes = [len(p) for p in frames]
@@ -148,7 +148,7 @@ class PriorData:
         hold = getattr(cfg, "static_weight", 0.0) > 0 and guide is not None
         if cfg.guide_weight > 0 or hold:
             if guide is None:
-                raise ValueError("guide_weight > 0 needs a guide (taichi_flow.rigid_guide) of the frames")
+                raise ValueError("guide_weight > 0 needs a guide (taichi_flow.fitting.guides.rigid) of the frames")
             if [len(f) for f in guide.forward] != self.sizes:
                 raise ValueError(f"the guide has {[len(f) for f in guide.forward]} points per frame, "
                                  f"the frames {self.sizes}")

@@ -38,8 +38,8 @@ import os
 
 import taichi as ti
 
-from . import frontend
-from .device import DeviceUnavailable, cuda_problem  # noqa: F401 - DeviceUnavailable is part of this API
+from taichi_flow.engine import frontend
+from taichi_flow.engine.device import DeviceUnavailable, cuda_problem  # noqa: F401 - DeviceUnavailable is part of this API
 
 log = logging.getLogger("taichi_flow")
 
@@ -137,7 +137,7 @@ def _pin_workers(new_threads: set, n_workers: int) -> bool:
     """Pin the thread pool's workers (among the threads ti.init started: the ones that take CPU
     time in a parallel calibration loop) one per allowed core. False when not possible."""
     import time
-    from ._calibrate import busy_loop
+    from taichi_flow.engine._calibrate import busy_loop
     if not hasattr(os, "sched_setaffinity") or not new_threads:
         return False
     try:

@@ -16,15 +16,16 @@ own Adam starts afresh afterwards.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
 
-from . import kernels
-from .objective import ObjectiveConfig
-from .optim import Adam
-from .priors import PriorData
-from ..units import time_feature
+from taichi_flow.engine import kernels
+from taichi_flow.engine.objective import ObjectiveConfig
+from taichi_flow.engine.optim import Adam
+from taichi_flow.engine.priors import PriorData
+from taichi_flow.units import time_feature
 
 STEPS, LR_BOOST = 150, 20.0
 # points the regression uses, over all frames (a seeded subsample of each frame, at least
@@ -33,23 +34,27 @@ STEPS, LR_BOOST = 150, 20.0
 MAX_TOTAL, MIN_POINTS = 60000, 1000
 
 
-def _subsample(frames, guide, max_points, seed=0):
-    """frames and guide restricted to a seeded subsample of at most max_points points per frame."""
-    from capture.preprocess import cap_indices
-    from ..rigid_guide import Guide
-    idx = [cap_indices(len(p), max_points, seed, t) for t, p in enumerate(frames)]
-    pick = lambda lst: [np.asarray(a)[i] for a, i in zip(lst, idx)]
-    return pick(frames), Guide(forward=pick(guide.forward), backward=pick(guide.backward), wf=pick(guide.wf),
-                               wb=pick(guide.wb), clusters=guide.clusters)
+def subsample(frames, guide, indices):
+    """frames and guide (any dataclass with per-frame lists forward, backward, wf, wb) restricted to
+    ``indices[t]`` of each frame t."""
+    pick = lambda lst: [np.asarray(a)[i] for a, i in zip(lst, indices)]  # noqa: E731
+    return pick(frames), dataclasses.replace(guide, forward=pick(guide.forward), backward=pick(guide.backward),
+                                             wf=pick(guide.wf), wb=pick(guide.wb))
 
 
-def regress_on_guide(field, frames, guide, *, lr: float, steps: int = STEPS, lr_boost: float = LR_BOOST,
-                     max_total: int = MAX_TOTAL, frame_positions=None) -> dict:
-    """Fit ``field`` to ``guide`` (a rigid_guide.Guide of ``frames``: T NumPy arrays (N_t, 3) in
-    model units) in place, on at most max(MIN_POINTS, max_total / T) points per frame; returns
+def points_per_frame(num_frames: int, max_total: int = MAX_TOTAL) -> int:
+    """The regression's points per frame: max(MIN_POINTS, max_total / T)."""
+    return max(MIN_POINTS, max_total // num_frames)
+
+
+def regress_on_guide(field, frames, guide, *, indices, lr: float, steps: int = STEPS, lr_boost: float = LR_BOOST,
+                     frame_positions=None) -> dict:
+    """Fit ``field`` to ``guide`` (a guide of ``frames``: T NumPy arrays (N_t, 3) in model units,
+    with per-frame lists forward, backward, wf, wb) in place, on the points ``indices[t]`` of each
+    frame (the caller's seeded subsample, ``points_per_frame`` per frame); returns
     {"steps", "cost_first", "cost_last"} (the regression's cost), and "failed" when its cost
     stopped being finite (the field is then left as it was)."""
-    clouds, guide = _subsample([np.asarray(p) for p in frames], guide, max(MIN_POINTS, max_total // len(frames)))
+    clouds, guide = subsample([np.asarray(p) for p in frames], guide, indices)
     T = len(clouds)
     sizes = [len(p) for p in clouds]
     off = np.concatenate([[0], np.cumsum(sizes)]).astype(int)

@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .. import kernels, runtime
+from taichi_flow.engine import kernels, runtime
 
 
 class Field:

@@ -68,13 +68,13 @@ import math
 import numpy as np
 import taichi as ti
 
-from ...units import check_positions, frame_of_time
-from .. import kernels, runtime
-from .base import Field
-from .grid_kernels import (SEG_COLUMNS, SEG_DOFS, SEG_FIRST, SEG_FL0, SEG_FL1, SEG_HINT, SEG_OUT, SEG_X, STATIC_FIRST,
+from taichi_flow.units import check_positions, frame_of_time
+from taichi_flow.engine import kernels, runtime
+from taichi_flow.engine.fields.base import Field
+from taichi_flow.engine.fields.grid_kernels import (SEG_COLUMNS, SEG_DOFS, SEG_FIRST, SEG_FL0, SEG_FL1, SEG_HINT, SEG_OUT, SEG_X, STATIC_FIRST,
                            STATIC_FL0, STATIC_FL1, STATIC_KNOWN, STATIC_OUT_M, STATIC_OUT_P, STATIC_X, make_backward,
                            make_fold, make_forward, make_forward_static, make_prior)
-from .grid_layout import build_cells, build_hash, build_vertices, neighbour_table, pack
+from taichi_flow.engine.fields.grid_layout import build_cells, build_hash, build_vertices, neighbour_table, pack
 
 DEFAULTS = {
     # measured on the synthetic tabletop (tests/test_field_grid.py, benchmarks/bench_grid_field.py)

@@ -16,8 +16,8 @@ import functools
 
 import taichi as ti
 
-from .. import kernels, launch
-from .grid_layout import COORD_MAX, EMPTY
+from taichi_flow.engine import kernels, launch
+from taichi_flow.engine.fields.grid_layout import COORD_MAX, EMPTY
 
 # columns of the general segment table
 SEG_X, SEG_OUT, SEG_FIRST, SEG_FL0, SEG_FL1, SEG_DOFS, SEG_HINT = 0, 1, 2, 3, 4, 5, 7

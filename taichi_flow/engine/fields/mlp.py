@@ -45,8 +45,8 @@ import math
 import numpy as np
 import taichi as ti
 
-from .. import kernels, launch, runtime
-from .base import Field
+from taichi_flow.engine import kernels, launch, runtime
+from taichi_flow.engine.fields.base import Field
 
 INPUTS = ["x", "y", "z", "t", "d"]
 NUM_IN = 5

@@ -1,0 +1,551 @@
+"""A first guess of the flow of deforming surfaces: an embedded deformation graph fitted by
+non-rigid ICP, the target of the fit's guide term where rigid clusters do not hold.
+
+The rigid guide (``rigid_guide.py``) registers DBSCAN clusters rigidly; a real, noisy garment
+or a body breaks into many small clusters that no rigid motion explains, and gets a guess at few
+of its points. Here the source frame's whole surface is deformed smoothly onto the other frame
+instead (embedded deformation, Sumner, Schmid & Pauly, SIGGRAPH 2007; as DynamicFusion,
+Newcombe et al. CVPR 2015, and Neural Non-Rigid Tracking, Bozic et al. NeurIPS 2020, use it):
+
+1. **graph**: nodes g_j sampled on the source frame (one per voxel of edge ``spacing``: the
+   point nearest the voxel's mean), each node a rotation R_j and a translation t_j; a point p
+   is skinned to its ``k`` nearest nodes with Gaussian weights w_j(p) ∝ exp(-|p - g_j|² / 2σ²),
+   σ = the spacing, normalised; its warp is W(p) = Σ_j w_j(p) (R_j (p - g_j) + g_j + t_j).
+   Every node is linked to its ``node_neighbours`` nearest nodes (both ways);
+2. **energy** (all lengths model units)
+   E = Σ_pairs ρ(data) / N_pairs + corr_weight Σ_priors conf ρ(|W(p) - y|) / N_pairs
+       + reg Σ_edges |R_j (g_k - g_j) + g_j + t_j - (g_k + t_k)|² / N_edges:
+   the data term pairs each warped source point with its nearest next-frame point within the
+   level's radius, and (``symmetric``) each next-frame point with its nearest warped source
+   point, residual (n·(W(p) - q))² + ``point`` |W(p) - q|² (point-to-plane, n the next frame's
+   normal, plus a little point-to-point), pairs whose normals disagree by more than
+   ``normal_cos`` dropped, Huber-robust (scale ``huber``) by iteratively reweighted least
+   squares; the prior term holds correspondences other guides gave (``prior``: a Guide of the
+   same frames whose guesses y = p + G with weight conf = its wf/wb; the appearance guide's
+   lifted optical flow, the rigid guide's cluster motions), Huber-robust at the level's radius;
+   the regulariser is embedded deformation's as-rigid-as-possible term between linked nodes;
+3. **solver**: Gauss-Newton with Levenberg-Marquardt damping on the increments (ω_j, δt_j) of
+   every node, R_j <- exp([ω_j]x) R_j, t_j <- t_j + δt_j; hand-written Jacobian (``linearize``,
+   checked against central differences in ``tests/test_nonrigid_guide.py``), normal equations
+   by ``scipy.sparse.linalg.spsolve``. Correspondences are found again before every step
+   (non-rigid ICP), coarse to fine: one graph per ``spacings`` entry, the radius
+   ``radius_factor`` x the spacing (within [``corr``, ``max_motion``]); a finer graph starts
+   from the coarser one's deformation at its nodes (the translation of W(g), the skinned
+   rotations projected onto SO(3)); a level with more than ``max_nodes`` nodes (a room's walls
+   in view) has its spacing widened until it has fewer;
+4. **guesses**: G(p) = W(p) - p for every source point; both directions are fitted (t -> t+1
+   for the forward flows, t+1 -> t for the backward ones), and a point keeps weight 1 when the
+   other direction's warp carries W(p) back to within max(``fb_tol``, ``fb_rel`` |G|) of p
+   (forward-backward consistency), weight ``unmatched_weight`` when it does but W(p) has no
+   next-frame point within ``corr`` (a part hidden in the other frame: the graph's smooth
+   extrapolation), and 0 when the check fails.
+
+Depth-only input uses the geometric terms alone (from zero motion, or from ``prior``).
+Coordinates: model units throughout, like the rigid guide. NumPy, scipy and Open3D only (no
+Taichi). Figures: benchmarks/nonrigid_check.py.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from taichi_flow.fitting.guides.rigid import Guide, spacing as point_spacing
+
+
+@dataclass(frozen=True)
+class NonrigidOptions:
+    """Lengths in model units."""
+    spacings: tuple  # node spacing of each level, coarse to fine
+    corr: float  # the finest correspondence radius; a guess without a partner within it is 'unmatched'
+    max_motion: float  # the widest correspondence radius (the coarsest level's is capped by it)
+    huber: float  # robust scale of the data residuals
+    fb_tol: float  # forward-backward tolerance (the least)
+    radius_factor: float = 1.5  # a level's correspondence radius: this x its node spacing
+    k: int = 4  # nodes each point is skinned to
+    node_neighbours: int = 6  # nodes each node is linked to by the regulariser
+    iterations: int = 8  # correspondence searches and Gauss-Newton steps per level
+    reg: float = 1.0  # weight of the as-rigid-as-possible term (per edge, relative to per pair)
+    point: float = 0.1  # weight of the point-to-point part of the data residual (point-to-plane: 1)
+    corr_weight: float = 1.0  # weight of a prior correspondence (x its confidence) relative to a data pair
+    # weight of each node's pull towards no motion in the finest level (relative to its data pairs):
+    # a static wall or floor slides along itself at no data cost. Off: at 0.02 the body scene's static
+    # EPE went 27 -> 18 mm but its movers' 37 -> 39 mm and a swinging arm's 2.4 -> 5.3 cm
+    stay: float = 0.0
+    # a region (a voxel of this edge, model units; 0: none) whose points zero motion carries onto the
+    # other frame as closely as the fitted warp (mean distance to the nearest other-frame point within
+    # ``static_margin`` of the warp's, both capped at 3 corr) gets exactly zero guesses: a wall or
+    # floor that the graph slid along itself. Off in options_for (STATIC_REGION_M)
+    static_region: float = 0.0
+    static_margin: float = 0.0
+    symmetric: bool = True  # pair next-frame points with their nearest warped source point too
+    normal_cos: float = 0.5  # pairs whose normals' |cos| is under this are dropped
+    damping: float = 1e-3  # Levenberg-Marquardt damping (relative to the normal matrix's diagonal)
+    max_points: int = 2500  # points per frame the solver uses (a seeded subsample)
+    max_nodes: int = 1000  # a level with more nodes has its spacing widened (x 1.25 until it has fewer)
+    fb_rel: float = 0.5  # forward-backward tolerance relative to the guess's length
+    unmatched_weight: float = 0.5  # weight of a consistent guess that lands on no next-frame point
+    velocity: bool = True  # start a pair's forward graph from the previous pair's motion (constant velocity)
+    seed: int = 0
+
+    def __post_init__(self):
+        sp = self.spacings
+        if not (isinstance(sp, (tuple, list)) and len(sp) >= 1):
+            raise ValueError(f"non-rigid guide option spacings must be a non-empty list of lengths (model units), "
+                             f"got {sp!r}")
+        for v in sp:
+            if not (isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) and v > 0):
+                raise ValueError(f"non-rigid guide option spacings must hold finite lengths > 0 (model units), "
+                                 f"got {sp!r}")
+        for name in ("corr", "max_motion", "huber", "fb_tol", "radius_factor"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) and v > 0):
+                raise ValueError(f"non-rigid guide option {name} must be a finite length > 0 (model units), got {v!r}")
+        for name in ("reg", "point", "corr_weight", "stay", "damping", "fb_rel", "static_region", "static_margin"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) and v >= 0):
+                raise ValueError(f"non-rigid guide option {name} must be a finite number >= 0, got {v!r}")
+        for name in ("normal_cos", "unmatched_weight"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and not isinstance(v, bool) and 0 <= v <= 1):
+                raise ValueError(f"non-rigid guide option {name} must be a fraction in [0, 1], got {v!r}")
+        for name, lo in (("k", 1), ("node_neighbours", 1), ("iterations", 1), ("max_points", 16), ("max_nodes", 1)):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= lo):
+                raise ValueError(f"non-rigid guide option {name} must be an integer >= {lo}, got {v!r}")
+
+
+# ---- the deformation graph ---------------------------------------------------------------
+
+def sample_nodes(points, spacing: float, return_index: bool = False):
+    """Graph nodes on ``points`` (n, 3): per voxel of edge ``spacing``, the point nearest the
+    voxel's points' mean (so every node lies on the surface); with ``return_index``, also the
+    nodes' indices into ``points``."""
+    p = np.asarray(points, np.float64)
+    key = np.floor(p / spacing).astype(np.int64)
+    _, inv, cnt = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    inv = inv.ravel()
+    mean = np.zeros((len(cnt), 3))
+    np.add.at(mean, inv, p)
+    mean /= cnt[:, None]
+    d = ((p - mean[inv]) ** 2).sum(1)
+    order = np.lexsort((d, inv))  # by voxel, nearest first
+    first = order[np.r_[True, inv[order][1:] != inv[order][:-1]]]
+    return (p[first], first) if return_index else p[first]
+
+
+def skin(points, nodes, k: int, sigma: float):
+    """The ``k`` nearest nodes of each point and their Gaussian weights (normalised, width
+    ``sigma``): indices (m, k) int64, weights (m, k)."""
+    from scipy.spatial import cKDTree
+    k = min(k, len(nodes))
+    d, j = cKDTree(nodes).query(np.asarray(points, np.float64), k=k)
+    d, j = d.reshape(len(points), k), j.reshape(len(points), k)
+    w = np.exp(-(d ** 2 - d[:, :1] ** 2) / (2.0 * sigma ** 2))  # shifted by the nearest: no underflow
+    return j.astype(np.int64), w / w.sum(1, keepdims=True)
+
+
+def node_edges(nodes, neighbours: int) -> np.ndarray:
+    """Directed edges (E, 2) linking every node to its ``neighbours`` nearest others, both ways,
+    without duplicates."""
+    from scipy.spatial import cKDTree
+    n = len(nodes)
+    if n < 2:
+        return np.zeros((0, 2), np.int64)
+    kk = min(neighbours + 1, n)
+    _, j = cKDTree(nodes).query(nodes, k=kk)
+    a = np.repeat(np.arange(n), kk - 1)
+    b = j[:, 1:].ravel()
+    e = np.unique(np.concatenate([np.stack([a, b], 1), np.stack([b, a], 1)]), axis=0)
+    return e[e[:, 0] != e[:, 1]].astype(np.int64)
+
+
+def rodrigues(w) -> np.ndarray:
+    """Rotation matrices (n, 3, 3) exp([w]x) of axis-angle vectors w (n, 3)."""
+    w = np.asarray(w, np.float64).reshape(-1, 3)
+    th = np.linalg.norm(w, axis=1)
+    K = np.zeros((len(w), 3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -w[:, 2], w[:, 1], -w[:, 0]
+    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = w[:, 2], -w[:, 1], w[:, 0]
+    small = th < 1e-8
+    a = np.where(small, 1.0 - th ** 2 / 6.0, np.sin(th) / np.where(small, 1.0, th))
+    b = np.where(small, 0.5 - th ** 2 / 24.0, (1.0 - np.cos(th)) / np.where(small, 1.0, th ** 2))
+    return np.eye(3)[None] + a[:, None, None] * K + b[:, None, None] * (K @ K)
+
+
+def _project_so3(M) -> np.ndarray:
+    U, _, Vt = np.linalg.svd(M)
+    d = np.sign(np.linalg.det(U @ Vt))
+    U[:, :, 2] *= d[:, None]
+    return U @ Vt
+
+
+@dataclass
+class Graph:
+    """An embedded deformation graph: nodes g (n, 3), rotations R (n, 3, 3), translations t
+    (n, 3), Gaussian width sigma, skinning to k nodes."""
+    g: np.ndarray
+    R: np.ndarray
+    t: np.ndarray
+    sigma: float
+    k: int
+
+    @classmethod
+    def identity(cls, nodes, sigma, k):
+        n = len(nodes)
+        return cls(np.asarray(nodes, np.float64), np.repeat(np.eye(3)[None], n, 0), np.zeros((n, 3)), sigma, k)
+
+    def skin(self, points):
+        return skin(points, self.g, self.k, self.sigma)
+
+    def warp(self, points, sk=None):
+        """W(p) of points (m, 3); ``sk``: their (indices, weights) from ``skin``."""
+        idx, w = self.skin(points) if sk is None else sk
+        p = np.asarray(points, np.float64)
+        a = np.einsum("mkab,mkb->mka", self.R[idx], p[:, None, :] - self.g[idx])
+        return (w[..., None] * (a + self.g[idx] + self.t[idx])).sum(1)
+
+    def refined(self, nodes, sigma):
+        """A graph on ``nodes`` that starts from this one's deformation: t = W(g) - g, R the
+        skinned rotations projected onto SO(3)."""
+        idx, w = self.skin(nodes)
+        t = self.warp(nodes, (idx, w)) - nodes
+        R = _project_so3((w[..., None, None] * self.R[idx]).sum(1))
+        return Graph(np.asarray(nodes, np.float64), R, t, sigma, self.k)
+
+
+# ---- residuals and their Jacobian ---------------------------------------------------------
+
+@dataclass
+class Terms:
+    """The residual rows of one Gauss-Newton step, each r = sqrt(weight) (c · W(p_i) - s) for a
+    data/prior row (point index i into ``points``, coefficient c (3,), offset s) or
+    r = sqrt(weight) c · (R_j (g_k - g_j) + g_j + t_j - g_k - t_k) for an edge row (j, k)."""
+    points: np.ndarray  # (m, 3)
+    sk: tuple  # their skinning (indices (m, k), weights (m, k))
+    row_point: np.ndarray  # (r,) int
+    row_c: np.ndarray  # (r, 3)
+    row_s: np.ndarray  # (r,)
+    row_w: np.ndarray  # (r,)
+    edge: np.ndarray  # (e, 2) int
+    edge_c: np.ndarray  # (e, 3)
+    edge_w: np.ndarray  # (e,)
+
+
+def residuals(graph: Graph, terms: Terms) -> np.ndarray:
+    """The residual vector: data/prior rows, then edge rows."""
+    v = graph.warp(terms.points, terms.sk)
+    rd = np.sqrt(terms.row_w) * ((terms.row_c * v[terms.row_point]).sum(1) - terms.row_s)
+    j, k = terms.edge[:, 0], terms.edge[:, 1]
+    e = np.einsum("eab,eb->ea", graph.R[j], graph.g[k] - graph.g[j]) + graph.g[j] + graph.t[j] - graph.g[k] - graph.t[k]
+    re = np.sqrt(terms.edge_w) * (terms.edge_c * e).sum(1)
+    return np.concatenate([rd, re])
+
+
+def updated(graph: Graph, x) -> Graph:
+    """The graph after the increment x (6n,): per node (ω, δt), R <- exp([ω]x) R, t <- t + δt."""
+    x = np.asarray(x, np.float64).reshape(-1, 6)
+    return Graph(graph.g, rodrigues(x[:, :3]) @ graph.R, graph.t + x[:, 3:], graph.sigma, graph.k)
+
+
+def linearize(graph: Graph, terms: Terms):
+    """The residuals r and their Jacobian J (scipy.sparse CSR, rows x 6n) with respect to the
+    increment x at x = 0 (``updated``): for a data row, d r / d ω_j = sqrt(w) w_j(p) (a_j x c)
+    and d r / d δt_j = sqrt(w) w_j(p) c with a_j = R_j (p - g_j); for an edge row (j, k) with
+    b = R_j (g_k - g_j), d r / d ω_j = sqrt(w) (b x c), d r / d δt_j = sqrt(w) c,
+    d r / d δt_k = -sqrt(w) c."""
+    import scipy.sparse as sp
+    n = len(graph.g)
+    r = residuals(graph, terms)
+    idx, w = terms.sk
+    rp = terms.row_point
+    nr, kk = len(rp), idx.shape[1]
+    ni = idx[rp]  # (nr, k)
+    a = np.einsum("rkab,rkb->rka", graph.R[ni], terms.points[rp][:, None, :] - graph.g[ni])
+    sw = np.sqrt(terms.row_w)[:, None] * w[rp]  # (nr, k)
+    c = terms.row_c[:, None, :]
+    vals_d = np.concatenate([np.cross(a, c) * sw[..., None], np.broadcast_to(c, a.shape) * sw[..., None]], 2)
+    cols_d = (6 * ni)[..., None] + np.arange(6)
+    j, k = terms.edge[:, 0], terms.edge[:, 1]
+    ne = len(j)
+    b = np.einsum("eab,eb->ea", graph.R[j], graph.g[k] - graph.g[j])
+    se = np.sqrt(terms.edge_w)[:, None]
+    vals_e = np.concatenate([np.cross(b, terms.edge_c) * se, terms.edge_c * se, -terms.edge_c * se], 1)
+    cols_e = np.concatenate([6 * j[:, None] + np.arange(6), 6 * k[:, None] + 3 + np.arange(3)], 1)
+    # CSR directly: 6k entries per data row (its k distinct nodes), 9 per edge row (j != k)
+    indptr = np.concatenate([np.arange(nr + 1) * 6 * kk, nr * 6 * kk + np.arange(1, ne + 1) * 9])
+    J = sp.csr_matrix((np.concatenate([vals_d.ravel(), vals_e.ravel()]),
+                       np.concatenate([cols_d.ravel(), cols_e.ravel()]), indptr), shape=(nr + ne, 6 * n))
+    return r, J
+
+
+def gauss_newton_step(graph: Graph, terms: Terms, damping: float) -> tuple:
+    """One damped Gauss-Newton step: (the new graph, the increment's largest translation)."""
+    import scipy.sparse as sp
+    from scipy.sparse.linalg import spsolve
+    r, J = linearize(graph, terms)
+    H = (J.T @ J).tocsc()
+    g = J.T @ r
+    dg = H.diagonal()
+    D = sp.diags(damping * dg + 1e-9 * max(float(dg.max()) if len(dg) else 1.0, 1e-12))
+    x = -spsolve((H + D).tocsc(), g)
+    if not np.all(np.isfinite(x)):
+        return graph, 0.0
+    return updated(graph, x), float(np.abs(x.reshape(-1, 6)[:, 3:]).max())
+
+
+# ---- non-rigid ICP of one direction ------------------------------------------------------
+
+def normals(points, knn: int = 12) -> np.ndarray:
+    """Unit normals (m, 3) of points by Open3D's PCA over ``knn`` neighbours (unoriented)."""
+    import open3d as o3d
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(points, np.float64)))
+    pc.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(knn))
+    n = np.asarray(pc.normals)
+    return n if len(n) == len(points) else np.tile([0.0, 0.0, 1.0], (len(points), 1))
+
+
+def _sqrt_metric(n, beta):
+    """Rows c (m, 3, 3) with Σ_d (c_d · e)² = (n · e)² + beta |e|²: the symmetric square root of
+    n nᵀ + beta I."""
+    nn = n[:, :, None] * n[:, None, :]
+    return np.sqrt(1.0 + beta) * nn + np.sqrt(beta) * (np.eye(3)[None] - nn)
+
+
+def _huber_w(r, delta):
+    a = np.abs(r)
+    return np.where(a <= delta, 1.0, delta / np.maximum(a, 1e-300))
+
+
+def fit_direction(src, dst, o: NonrigidOptions, prior=None, rng=None, dst_normals=None, info=None,
+                  init=None) -> Graph:
+    """The deformation graph carrying ``src`` (N, 3) onto ``dst`` (M, 3): coarse-to-fine
+    non-rigid ICP. ``prior``: (flow (N, 3), confidence (N,)) correspondences src_i -> src_i +
+    flow_i held with weight corr_weight x confidence. ``init``: a flow (N, 3) the coarsest
+    graph starts from (its nodes translated by it; rotations the identity)."""
+    from scipy.spatial import cKDTree
+    rng = np.random.default_rng(o.seed) if rng is None else rng
+    src = np.asarray(src, np.float64)
+    dst = np.asarray(dst, np.float64)
+    si = np.sort(rng.choice(len(src), o.max_points, replace=False)) if len(src) > o.max_points else np.arange(len(src))
+    di = np.sort(rng.choice(len(dst), o.max_points, replace=False)) if len(dst) > o.max_points else np.arange(len(dst))
+    S, Dp = src[si], dst[di]
+    nd = normals(dst) if dst_normals is None else dst_normals
+    nS = normals(S)
+    Dn = nd[di]
+    tree_d = cKDTree(dst)
+    pri_p = np.zeros((0, 3))
+    if prior is not None:
+        F, cf = prior
+        m = np.flatnonzero(np.asarray(cf) > 0)
+        if len(m) > o.max_points:
+            m = np.sort(rng.choice(m, o.max_points, replace=False))
+        pri_p, pri_y, pri_c = src[m], src[m] + np.asarray(F, np.float64)[m], np.asarray(cf, np.float64)[m]
+    graph = None
+    steps = 0
+    for level, s in enumerate(o.spacings):
+        finest = level == len(o.spacings) - 1
+        nodes, ni = sample_nodes(src, s, return_index=True)
+        while len(nodes) > o.max_nodes:  # a large scene (a room, its walls): a coarser graph
+            s *= 1.25
+            nodes, ni = sample_nodes(src, s, return_index=True)
+        if graph is None:
+            graph = Graph.identity(nodes, s, o.k)
+            if init is not None:
+                graph.t = np.asarray(init, np.float64)[ni].copy()
+        else:
+            graph = graph.refined(nodes, s)
+        edges = node_edges(graph.g, o.node_neighbours)
+        pts = np.concatenate([S, pri_p, graph.g])
+        sk = skin(pts, graph.g, o.k, s)
+        ng_ = len(graph.g)
+        stay_rows = len(S) + len(pri_p) + np.repeat(np.arange(ng_), 3)
+        skS = (sk[0][:len(S)], sk[1][:len(S)])
+        radius = float(np.clip(o.radius_factor * s, o.corr, o.max_motion))
+        ec = np.tile(np.eye(3), (len(edges), 1))
+        er = np.repeat(edges, 3, 0)
+        for _ in range(o.iterations):
+            v = graph.warp(S, skS)
+            # rotate source normals with their nodes' blended rotation (compatibility test)
+            Rb = (skS[1][..., None, None] * graph.R[skS[0]]).sum(1)
+            nv = np.einsum("mab,mb->ma", Rb, nS)
+            rows_p, rows_q, rows_n = [], [], []
+            d, j = tree_d.query(v, distance_upper_bound=radius)
+            ok = np.isfinite(d)
+            ok[ok] = np.abs((nv[ok] * nd[j[ok]]).sum(1)) >= o.normal_cos
+            rows_p.append(np.flatnonzero(ok))
+            rows_q.append(dst[j[ok]])
+            rows_n.append(nd[j[ok]])
+            if o.symmetric:
+                d2, i2 = cKDTree(v).query(Dp, distance_upper_bound=radius)
+                ok2 = np.isfinite(d2)
+                ok2[ok2] = np.abs((nv[i2[ok2]] * Dn[ok2]).sum(1)) >= o.normal_cos
+                rows_p.append(i2[ok2])
+                rows_q.append(Dp[ok2])
+                rows_n.append(Dn[ok2])
+            rp, rq, rn = np.concatenate(rows_p), np.concatenate(rows_q), np.concatenate(rows_n)
+            npair = max(len(rp), 1)
+            # Huber weights of each pair on its point-to-plane + point-to-point distance
+            e = v[rp] - rq
+            dist = np.sqrt((rn * e).sum(1) ** 2 + o.point * (e ** 2).sum(1))
+            hw = _huber_w(dist, o.huber) / npair
+            C = _sqrt_metric(rn, o.point).reshape(-1, 3)  # 3 rows per pair
+            row_point = np.repeat(rp, 3)
+            row_s = (C * np.repeat(rq, 3, 0)).sum(1)
+            row_w = np.repeat(hw, 3)
+            if len(pri_p):
+                vp = graph.warp(pri_p, (sk[0][len(S):len(S) + len(pri_p)], sk[1][len(S):len(S) + len(pri_p)]))
+                pw = o.corr_weight * pri_c * _huber_w(np.linalg.norm(vp - pri_y, axis=1), radius) / npair
+                row_point = np.concatenate([row_point, len(S) + np.repeat(np.arange(len(pri_p)), 3)])
+                C = np.concatenate([C, np.tile(np.eye(3), (len(pri_p), 1))])
+                row_s = np.concatenate([row_s, pri_y.ravel()])
+                row_w = np.concatenate([row_w, np.repeat(pw, 3)])
+            if o.stay > 0 and finest:
+                # the finest level only (movers have arrived): W(g_j) held at g_j, weight stay per node
+                row_point = np.concatenate([row_point, stay_rows])
+                C = np.concatenate([C, np.tile(np.eye(3), (ng_, 1))])
+                row_s = np.concatenate([row_s, graph.g.ravel()])
+                row_w = np.concatenate([row_w, np.full(3 * ng_, o.stay / ng_)])
+            terms = Terms(pts, sk, row_point, C, row_s, row_w, er, ec,
+                          np.full(len(er), o.reg / max(len(edges), 1)))
+            graph, dx = gauss_newton_step(graph, terms, o.damping)
+            steps += 1
+            if dx < 1e-3 * o.corr:
+                break
+    if info is not None:
+        info.update(nodes=len(graph.g), spacing=float(graph.sigma), steps=steps)
+    return graph
+
+
+# ---- the guide ---------------------------------------------------------------------------
+
+def nonrigid_guide(frames, options: NonrigidOptions, prior: Guide | None = None, report: dict | None = None) -> Guide:
+    """The guide of a list of T >= 2 frames (N_t, 3) in model units. ``prior``: a Guide of the
+    same frames (the appearance or the rigid guide) whose guesses are held as correspondences
+    with its weights as confidences. ``report``: filled with per-direction nodes, steps,
+    seconds."""
+    from scipy.spatial import cKDTree
+    frames = [np.asarray(p, np.float64).reshape(-1, 3) for p in frames]
+    T = len(frames)
+    if T < 2:
+        raise ValueError(f"a non-rigid guide needs at least 2 frames, got {T}")
+    for t, p in enumerate(frames):
+        if len(p) < 4:
+            raise ValueError(f"a non-rigid guide needs at least 4 points per frame; frame {t} has {len(p)}")
+    if prior is not None and [len(f) for f in prior.forward] != [len(p) for p in frames]:
+        raise ValueError(f"the prior guide has {[len(f) for f in prior.forward]} points per frame, "
+                         f"the frames {[len(p) for p in frames]}")
+    o = options
+    rng = np.random.default_rng(o.seed)
+    nrm = [normals(p) for p in frames]
+    trees = [cKDTree(p) for p in frames]
+    fw = [np.zeros_like(p) for p in frames]
+    bw = [np.zeros_like(p) for p in frames]
+    wf = [np.zeros(len(p), np.float32) for p in frames]
+    wb = [np.zeros(len(p), np.float32) for p in frames]
+    rep = []
+    for t in range(T - 1):
+        a, b = frames[t], frames[t + 1]
+        graphs = []
+        for src, dst, nd, pri, d in ((a, b, nrm[t + 1], None if prior is None else (prior.forward[t], prior.wf[t]), +1),
+                                     (b, a, nrm[t], None if prior is None else (prior.backward[t + 1], prior.wb[t + 1]), -1)):
+            t0 = time.perf_counter()
+            info = {"frame": t if d > 0 else t + 1, "direction": d}
+            # constant velocity: the forward motion t -> t+1 starts as the reverse of t -> t-1; the
+            # backward graph starts from zero (independent of the forward one: the consistency check)
+            init = -bw[t] if (o.velocity and d > 0 and t > 0) else None
+            graphs.append(fit_direction(src, dst, o, pri, rng, nd, info, init=init))
+            info["seconds"] = time.perf_counter() - t0
+            rep.append(info)
+        gf, gb = graphs
+        Wa = gf.warp(a)
+        Wb = gb.warp(b)
+        if o.static_region > 0:
+            Wa = _static_regions(a, Wa, trees[t + 1], o)
+            Wb = _static_regions(b, Wb, trees[t], o)
+        fw[t], bw[t + 1] = Wa - a, Wb - b
+        wf[t] = _weights(a, Wa, gb, trees[t + 1], o)
+        wb[t + 1] = _weights(b, Wb, gf, trees[t], o)
+    if report is not None:
+        report["directions"] = rep
+    return Guide(forward=fw, backward=bw, wf=wf, wb=wb, clusters=[])
+
+
+def _static_regions(src, moved, tree_dst, o: NonrigidOptions) -> np.ndarray:
+    """``moved`` with the points of static regions put back where they were: per voxel of edge
+    ``static_region``, zero motion fits the other frame (the mean distance of the points to
+    their nearest other-frame point, capped at 3 corr) within ``static_margin`` of the warp."""
+    cap = 3.0 * o.corr
+    d0 = np.minimum(tree_dst.query(src, distance_upper_bound=cap)[0], cap)
+    d1 = np.minimum(tree_dst.query(moved, distance_upper_bound=cap)[0], cap)
+    _, inv = np.unique(np.floor(src / o.static_region).astype(np.int64), axis=0, return_inverse=True)
+    inv = inv.ravel()
+    n = np.bincount(inv)
+    still = np.bincount(inv, d0) / n <= np.bincount(inv, d1) / n + o.static_margin
+    out = moved.copy()
+    out[still[inv]] = src[still[inv]]
+    return out
+
+
+def _weights(src, moved, other: Graph, tree_dst, o: NonrigidOptions) -> np.ndarray:
+    """Per-point weights of the guesses moved - src: forward-backward consistency under the other
+    direction's graph, and whether the moved point has a partner within ``corr``."""
+    back = other.warp(moved)
+    err = np.linalg.norm(back - src, axis=1)
+    tol = np.maximum(o.fb_tol, o.fb_rel * np.linalg.norm(moved - src, axis=1))
+    ok = err <= tol
+    matched = np.isfinite(tree_dst.query(moved, distance_upper_bound=o.corr)[0])
+    return np.where(ok, np.where(matched, 1.0, o.unmatched_weight), 0.0).astype(np.float32)
+
+
+def coverage(guide: Guide) -> float:
+    """Fraction of the points that can have a guess (frames 0..T-2 forward, 1..T-1 backward)
+    with a weight > 0. (``Guide.coverage`` is the mean weight over every frame and direction,
+    the last frame's forward and the first frame's backward included: at most 1/2 for two
+    frames.)"""
+    ws = guide.wf[:-1] + guide.wb[1:]
+    n = sum(len(w) for w in ws)
+    return sum(int((w > 0).sum()) for w in ws) / max(n, 1)
+
+
+# node spacing of the levels, metres, coarse to fine (a garment, a limb: tens of cm to a few cm)
+SPACINGS_M = (0.24, 0.12, 0.06)
+# the widest correspondence radius, metres, by preset (the rigid guide's reach)
+MAX_MOTION_M = {"tabletop": 0.3, "lidar": 4.0}
+# lengths relative to the fitted points' spacing (median nearest-neighbour distance in a frame)
+# (the Huber scale above the depth noise of Kinect-class sensors at 2-4 m)
+CORR_SPACING, HUBER_SPACING = 3.0, 3.0
+# the forward-backward tolerance relative to the finest node spacing (a guess carried back to within
+# a node spacing of its start, or half its length, as the rigid guide's check: on the deforming
+# test surfaces the points failing a tighter test were guessed about as well as those passing it)
+FB_NODE = 1.0
+LENGTHS = ("corr", "max_motion", "huber", "fb_tol", "static_region", "static_margin")
+# the static test's region edge (metres; 0: off) and margin (x the points' spacing). Off: at 0.24 m
+# and 1.0 the walking body's static EPE went 27 -> 9.6 mm (movers unchanged), but the lifted
+# garment's hands 51 -> 128 mm (regions around them judged still)
+STATIC_REGION_M, STATIC_MARGIN_SPACING = 0.0, 1.0
+
+
+def options_for(frames, preset: str, scale: float, **overrides) -> NonrigidOptions:
+    """The non-rigid guide's options for frames (model units) of a recording fitted with
+    ``preset`` at ``scale``: node spacings from ``SPACINGS_M`` (never under 3 x the points'
+    spacing), the correspondence and robust lengths from the points' spacing, the
+    forward-backward tolerance from the finest node spacing, the reach from the preset. ``overrides``: NonrigidOptions fields, lengths (spacings, corr,
+    max_motion, huber, fb_tol) in METRES, others as they are."""
+    h = point_spacing(frames)
+    o = dict(corr=CORR_SPACING * h, huber=HUBER_SPACING * h, max_motion=MAX_MOTION_M.get(preset, 0.3) * scale,
+             static_region=STATIC_REGION_M * scale, static_margin=STATIC_MARGIN_SPACING * h)
+    sp = overrides.pop("spacings", None)
+    sp = SPACINGS_M if sp is None else sp
+    if not (isinstance(sp, (tuple, list)) and len(sp) >= 1):
+        raise ValueError(f"non-rigid guide option spacings must be a non-empty list of lengths (metres), got {sp!r}")
+    # a spacing under 3 x the points' own would leave nodes without points to hold them
+    o["spacings"] = tuple(max(float(v) * scale, 3.0 * h) if isinstance(v, (int, float)) and not isinstance(v, bool)
+                          and v > 0 else v for v in sp)
+    for k, v in overrides.items():
+        o[k] = v * scale if k in LENGTHS and isinstance(v, (int, float)) and not isinstance(v, bool) else v
+    if "fb_tol" not in o:
+        f = o["spacings"][-1]
+        o["fb_tol"] = FB_NODE * f if isinstance(f, (int, float)) else f
+    return NonrigidOptions(**o)

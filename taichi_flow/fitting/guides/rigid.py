@@ -1,0 +1,713 @@
+"""A first guess of the flow from rigid clusters: the target of the fit's guide term.
+
+The truncated Chamfer only pulls a point towards next-frame points within its truncation radius
+(docs/objective.md §2.4); a mover faster than that (a vehicle at 12 m/s, a garment swung 25 cm,
+a pebble thrown across the table) gets no pull, or a pull towards whatever is near it. A rigid
+registration of each object does not have that limit. So before fitting, each frame pair gets a
+guess (after ICP-Flow, Lin & Caesar, CVPR 2024):
+
+1. each frame (or, with ``joint``, each frame pair's two frames together, as ICP-Flow does) is
+   over-segmented by DBSCAN (Open3D's ``cluster_dbscan``, ``clusters.dbscan_labels``). The radius
+   (``options_for``): on LiDAR the k-distance rule (``dbscan_radius``: 95% of the points are core
+   points; 0.30 m on the AV2 pair, where ICP-Flow uses 0.25 m), elsewhere 2.5 x the median
+   spacing (even RGB-D sampling, whose k-distance tail is fattened by flying pixels and holes);
+   clusters under ``min_cluster`` points are not registered (LiDAR: 20, ICP-Flow's
+   min_cluster_size; a smaller one matches clutter anywhere);
+2. each cluster c of the source frame is registered rigidly to the other frame's points by
+   point-to-point ICP (Open3D's ``registration_icp``) from several starting translations: none;
+   the modes of the histogram of pairwise displacements between the cluster's points and the
+   other frame's within ``max_motion`` (``histogram_starts``, ICP-Flow's initial translation);
+   and the centroid shifts to the other frame's clusters of similar size within ``max_motion``.
+   A registration's score (``_score``) is the lesser of the fraction of the cluster's points
+   with a partner within ``corr`` and the fraction of the other frame's points in the moved
+   cluster's box with a partner in it; of the runs within ``margin`` of the best score, the one
+   that moves the cluster least wins (the identity's run when it is as good: static first; a
+   car matched onto the car beside it in the next lane scores about as well as the
+   true motion and moves farther). When the identity's run already scores 1 - margin, no other
+   start is tried (none could win);
+3. a cluster whose shape fixes no rotation (``rotation_information``: a sphere, a cap of one)
+   moves by translation only (ICP's rotation of a ball is whatever the sampling makes it);
+4. the guess for the cluster's points is R p + t - p; a guess whose largest displacement is under
+   ``snap`` is exactly zero (a static object's registration wanders by a fraction of the sampling
+   spacing), and a cluster scored under ``min_fitness`` gets no guess (weight 0: an object that
+   leaves the view, a deformation rigid ICP cannot follow). Points DBSCAN calls noise get no
+   guess. With ``still`` (LiDAR: ``STILL``), a chosen motion whose mean displacement is within
+   ``still_reach`` (corr) and under which the cluster's mean nearest-neighbour distance to the
+   other frame is not below the unmoved cluster's / (1 + still) is a still object's wander (ICP
+   slides a resampled wall along itself by a few cm): exactly zero, a static decision with a
+   margin. With ``split``, the points a cluster's motion leaves without a partner are clustered
+   and registered again (an object touching another: the pebble next to the box); such a part's
+   guess is taken only when it scores 1 - margin. With ``plane`` (off), the chosen motion of a
+   shape that fixes its rotation is refined by point-to-plane ICP and kept when it scores within
+   ``margin``: on the AV2 pair the dynamic EPE goes 0.311 -> 0.280 m and boxes improve, but
+   deforming cloth and garments get much worse (garment-s2 9.8 -> 22.8 mm), so it is not on;
+5. with ``relay``, every pair is registered again, last pair first, with the other
+   registrations' guesses as priors (``_register_pair``'s ``priors``): the backward registration
+   t+1 -> t with the forward guesses of t+1 (towards t+2) reversed (constant velocity) and the
+   forward guesses of t carried back (``_carried``: inverted at the points they land on); then the
+   forward one t -> t+1 with the new backward guesses carried back and the backward guesses of t
+   reversed. A prior's translation over a cluster is one more ICP start; a split part takes a run
+   that agrees with a prior over the least-moving one (of those within ``margin`` of the best
+   score), and is accepted from ``min_fitness`` when its motion agrees with a prior and explains
+   its points by ``margin`` better than its parent's motion. So a motion found where an object
+   stands apart (the pebble clear of the box, its own DBSCAN cluster) is relayed to the frames
+   where it is merged, and a split part whose other direction first went wrong (the clear
+   pebble's backward registration into the frame where it touches the box) is confirmed instead
+   of dropped by the next step. A cluster registered again keeps its first histogram starts
+   (``hist_cache``): it differs from its first registration only by its priors;
+6. with ``cycle``, a cluster's guess that the other direction's guesses do not carry back
+   (``_inconsistent``, forward-backward consistency) is dropped (weight 0): a cluster mostly lost
+   to holes, laid by ICP onto another object.
+
+Both directions are guessed (t -> t+1 for the forward flows, t+1 -> t for the reverse ones), as
+the objective fits both. The fit (``FitConfig.guide = "rigid"``, docs/objective.md §13) first
+regresses the field onto the guesses (``engine/warm_start.py``), then keeps them as one term of
+its cost (``ObjectiveConfig.guide_weight``, a pull beside the Chamfer terms).
+
+Coordinates: model units throughout (the fitted frames), so every length parameter is model
+units. NumPy, scipy and Open3D only (no Taichi). Figures: benchmarks/guide_check.py.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class GuideOptions:
+    """Lengths in model units."""
+    eps: float  # DBSCAN radius
+    min_points: int  # DBSCAN core neighbourhood, also the least cluster size registered (see min_cluster)
+    max_motion: float  # the farthest a cluster is looked for in the other frame
+    corr: float  # ICP correspondence distance, and the fitness radius
+    snap: float  # a guess moving no point farther than this is zero
+    min_fitness: float = 0.5  # least fraction of a cluster's points matched after ICP
+    margin: float = 0.1  # how much more of the cluster a run must match to beat one that moves it less
+    max_starts: int = 6  # centroid-shift translations tried (besides none and the histogram's)
+    max_iteration: int = 30  # ICP iterations per start
+    hist_peaks: int = 3  # modes of the displacement histogram tried as starts (0: none)
+    hist_bin: float = 0.0  # the histogram's bin edge (model units); 0: corr
+    hist_points: int = 64  # the cluster's points that vote (a seeded subsample)
+    hist_targets: int = 2048  # the other frame's candidate points voted for (a seeded subsample)
+    max_vertical: float = 0.0  # > 0: a histogram start moves at most this along z (LiDAR: z up)
+    joint: bool = False  # cluster each frame pair's two frames together (ICP-Flow) instead of each frame
+    min_cluster: int = 0  # least cluster size registered (0: min_points; ICP-Flow: 20 on LiDAR)
+    symmetric: bool = True  # score a registration by both directions' match fractions (the lesser)
+    degenerate: float = 0.05  # rotation information (relative) under which, about every axis, a shape only translates
+    cycle: bool = True  # drop a cluster's guess that the other direction's guesses do not undo
+    split: bool = True  # register again the points a cluster's motion leaves unmatched, when they cluster
+    relay: bool = True  # register every pair again with the other registrations' guesses as priors
+    plane: bool = False  # refine the chosen motion by point-to-plane ICP (off: an ablation, see below)
+    # > 0: the static decision (``_still``): a chosen motion whose mean displacement is at most
+    # ``still_reach`` and under which the cluster's mean nearest-neighbour distance in the other
+    # frame is not below the unmoved cluster's / (1 + still) is a wander of ICP on a still object
+    # (sliding along its own resampled surface): exactly zero
+    still: float = 0.0
+    still_reach: float = 0.0  # model units; 0: corr
+    seed: int = 0
+
+    def __post_init__(self):
+        for name in ("eps", "max_motion", "corr", "snap"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
+                raise ValueError(f"guide option {name} must be a finite length > 0 (model units), got {v!r}")
+        for name in ("hist_bin", "max_vertical", "still_reach"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
+                raise ValueError(f"guide option {name} must be a finite length >= 0 (model units), got {v!r}")
+        if not (isinstance(self.min_points, (int, np.integer)) and self.min_points >= 3):
+            raise ValueError(f"guide option min_points must be an integer >= 3, got {self.min_points!r}")
+        for name, lo in (("max_starts", 0), ("max_iteration", 1), ("hist_peaks", 0), ("hist_points", 1),
+                         ("hist_targets", 1)):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= lo):
+                raise ValueError(f"guide option {name} must be an integer >= {lo}, got {v!r}")
+        for name in ("min_fitness", "margin", "degenerate", "still"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and 0 <= v <= 1):
+                raise ValueError(f"guide option {name} must be a fraction in [0, 1], got {v!r}")
+
+
+@dataclass
+class Guide:
+    """Per fitted frame t: ``forward[t]`` (N_t, 3) the guessed flow towards t+1 (zeros for the last
+    frame), ``backward[t]`` (N_t, 3) towards t-1 (zeros for the first), ``wf[t]`` / ``wb[t]`` (N_t,)
+    float 0/1: whether a point has a guess. ``clusters``: one dict per registered cluster and
+    direction (frame, direction, points, fitness, moved, start) for reports."""
+    forward: list
+    backward: list
+    wf: list
+    wb: list
+    clusters: list
+
+    def coverage(self) -> float:
+        """Fraction of the points (both directions) with a guess."""
+        n = sum(len(w) for w in self.wf) + sum(len(w) for w in self.wb)
+        return float((sum(w.sum() for w in self.wf) + sum(w.sum() for w in self.wb)) / max(n, 1))
+
+    def moving_fraction(self) -> float:
+        """Fraction of the guessed points whose guess is not zero."""
+        g = [np.linalg.norm(f, axis=1)[w > 0] for f, w in zip(self.forward + self.backward, self.wf + self.wb)]
+        g = np.concatenate(g) if g else np.zeros(0)
+        return float((g > 0).mean()) if len(g) else 0.0
+
+
+def _pcd(p):
+    import open3d as o3d
+    return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(p, dtype=np.float64)))
+
+
+def _fitness(tree, p, corr):
+    d = tree.query(p, distance_upper_bound=corr)[0]
+    return float(np.isfinite(d).mean()) if len(p) else 0.0
+
+
+def _score(tree_d, moved, Q, o: GuideOptions):
+    """How well the moved cluster matches the other frame: the fraction of its points with a
+    partner within ``corr``; with ``symmetric``, the lesser of that and the fraction of the other
+    frame's points in the moved cluster's box (grown by ``corr``) with a partner in the moved
+    cluster (a cluster laid onto a larger or denser structure matches itself, not the structure)."""
+    from scipy.spatial import cKDTree
+    a = _fitness(tree_d, moved, o.corr)
+    if not o.symmetric:
+        return a
+    lo, hi = moved.min(0) - o.corr, moved.max(0) + o.corr
+    q = Q[np.all((Q >= lo) & (Q <= hi), axis=1)]
+    if len(q) == 0:
+        return 0.0
+    return min(a, _fitness(cKDTree(moved), q, o.corr))
+
+
+def _still(tree_d, P, moved, o: GuideOptions) -> float:
+    """The unmoved cluster's mean nearest-neighbour distance in the other frame over the moved
+    one's (each distance capped at 2 x corr): about 1 for a still object, whose registration only
+    slides it along its own resampled surface, and well above 1 for a mover."""
+    cap = 2.0 * o.corr
+    d0 = np.minimum(tree_d.query(P, distance_upper_bound=cap)[0], cap).mean()
+    d1 = np.minimum(tree_d.query(moved, distance_upper_bound=cap)[0], cap).mean()
+    return float(d0 / max(d1, 1e-12))
+
+
+def _kabsch(P, Q):
+    """The rotation R and translation t minimising |R P + t - Q| (paired rows)."""
+    pc, qc = P.mean(0), Q.mean(0)
+    U, _, Vt = np.linalg.svd((P - pc).T @ (Q - qc))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    R = Vt.T @ D @ U.T
+    return R, qc - R @ pc
+
+
+def rotation_information(points, normals):
+    """The information about a rigid rotation of a surface (points (n, 3), unit normals) that
+    a point-to-plane fit has once the translation is free (Zhang, Kaess, Singh, ICRA 2016,
+    degeneracy of optimisation-based estimation): eigenvalues (3,) and eigenvectors (3, 3) of
+    the rotation block's Schur complement of J^T J / n, J's rows [(q x n) / r, n] with q the
+    points about their centroid and r their RMS radius (a rotation by w moves points by about
+    |w| r), relative to the largest eigenvalue of the translation block. A sphere (normals
+    through its centre) has none about any axis, a cylinder none about its own axis."""
+    q = points - points.mean(0)
+    r = max(float(np.sqrt((q ** 2).sum(1).mean())), 1e-12)
+    J = np.concatenate([np.cross(q, normals) / r, normals], 1)
+    H = J.T @ J / len(J)
+    Htt = H[3:, 3:]
+    S = H[:3, :3] - H[:3, 3:] @ np.linalg.pinv(Htt) @ H[3:, :3]
+    lam, V = np.linalg.eigh(S)
+    return lam / max(float(np.linalg.eigvalsh(Htt).max()), 1e-30), V
+
+
+def _drop_degenerate_rotation(P, moved, tree_d, dst, o: GuideOptions):
+    """The registration P -> moved as a pure translation when the cluster's shape fixes no
+    rotation (``rotation_information`` under ``degenerate`` about every axis: a sphere or a cap
+    of one, whose ICP rotation is whatever the sampling makes it): the translation refitted by
+    translation-only ICP from the registration's centroid shift. None when some axis is fixed
+    (a rotation partly fixed is kept whole: the shape's outline, which point-to-point ICP uses and
+    the normals do not see, may fix the rest)."""
+    import open3d as o3d
+    R, _ = _kabsch(P, moved)
+    pc = _pcd(P)
+    pc.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(12))
+    lam, _ = rotation_information(P @ R.T, np.asarray(pc.normals) @ R.T)
+    if lam.max() >= o.degenerate:
+        return None
+    tt = _translation_icp(P, tree_d, dst, moved.mean(0) - P.mean(0), o)
+    return P + tt
+
+
+def _translation_icp(P, tree_d, dst, t0, o: GuideOptions, iters: int = 30):
+    """Translation-only ICP of P into the other frame from t0: t += mean offset to the nearest
+    points within ``corr`` (the least-squares translation of the matched pairs)."""
+    t = np.asarray(t0, np.float64).copy()
+    for _ in range(iters):
+        d, j = tree_d.query(P + t, distance_upper_bound=o.corr)
+        ok = np.isfinite(d)
+        if not ok.any():
+            break
+        step = (dst[j[ok]] - (P[ok] + t)).mean(0)
+        t += step
+        if np.linalg.norm(step) < 1e-3 * o.corr:
+            break
+    return t
+
+
+def _subsample(p, n, rng):
+    return p if len(p) <= n else p[rng.choice(len(p), n, replace=False)]
+
+
+def histogram_starts(P, Q, o: GuideOptions, rng) -> list:
+    """Translations of cluster P (n, 3) towards candidate points Q (m, 3): the modes of the
+    histogram of the pairwise displacements q - p within ``max_motion`` (and ``max_vertical``
+    along z when set), bins of ``hist_bin`` (default ``corr``). A translation that carries much of
+    P onto Q makes many pairs agree (ICP-Flow's initial translation, CVPR 2024). Each bin's votes
+    are summed over its 3x3x3 neighbourhood (a mode split between bins still wins); peaks are
+    taken greedily, none within 3 bins of a stronger one; a peak's translation is the mean
+    displacement in its bin. Up to ``hist_peaks``, strongest first; P and Q are seeded
+    subsamples of ``hist_points`` and ``hist_targets``."""
+    if o.hist_peaks <= 0 or len(P) == 0 or len(Q) == 0:
+        return []
+    P = _subsample(P, o.hist_points, rng)
+    Q = _subsample(Q, o.hist_targets, rng)
+    d = (Q[None, :, :] - P[:, None, :]).reshape(-1, 3)
+    keep = np.einsum("ij,ij->i", d, d) <= o.max_motion ** 2
+    if o.max_vertical > 0:
+        keep &= np.abs(d[:, 2]) <= o.max_vertical
+    d = d[keep]
+    if len(d) == 0:
+        return []
+    b = o.hist_bin if o.hist_bin > 0 else o.corr
+    K = int(np.ceil(o.max_motion / b)) + 2
+    base = 2 * K + 1
+    k = np.floor(d / b).astype(np.int64) + K
+    lin = (k[:, 0] * base + k[:, 1]) * base + k[:, 2]
+    u, inv, cnt = np.unique(lin, return_inverse=True, return_counts=True)
+    # box-filtered votes: each occupied bin plus its 26 neighbours
+    off = np.array([(i * base + j) * base + l for i in (-1, 0, 1) for j in (-1, 0, 1) for l in (-1, 0, 1)])
+    sm = np.zeros(len(u), np.int64)
+    for s in off:
+        q = u + s
+        pos = np.searchsorted(u, q)
+        pos = np.minimum(pos, len(u) - 1)
+        hit = u[pos] == q
+        sm[hit] += cnt[pos[hit]]
+    ku = np.stack([u // (base * base), (u // base) % base, u % base], 1)
+    out, taken = [], []
+    for i in np.argsort(-sm, kind="stable"):
+        if any(np.abs(ku[i] - t).max() <= 3 for t in taken):
+            continue
+        taken.append(ku[i])
+        out.append(d[inv == i].mean(0))
+        if len(out) >= o.hist_peaks:
+            break
+    return out
+
+
+def _prior_translation(idx, priors):
+    """The priors' translations for the points idx: per prior (flow (N_s, 3), weight (N_s,)), the
+    median of its flows over the points that have one, when at least half of them do."""
+    out = []
+    for F, W in priors:
+        m = W[idx] > 0
+        if m.sum() >= 0.5 * len(idx):
+            out.append(np.median(F[idx][m], axis=0))
+    return out
+
+
+def _register_pair(src, dst, lab_s, lab_d, tree_d, o: GuideOptions, frame: int, direction: int, rng, priors=(),
+                   hist_cache=None):
+    """Flow guesses (N_s, 3) and weights (N_s,) of src's clusters registered into dst.
+
+    ``hist_cache``: a dict of each cluster's histogram starts by (frame, direction, label),
+    filled when a cluster is first registered and read when it is registered again (the relay):
+    a cluster registered twice gets the same starts (the histogram's seeded subsample is not
+    drawn again), and differs only by its priors.
+
+    ``priors``: (flow (N_s, 3), weight (N_s,)) guesses of src's points from other registrations
+    (the other direction's carried back, the neighbouring pair's reversed; see ``rigid_guide``).
+    A prior's translation over a cluster or split part (``_prior_translation``) is one more start.
+    For a split part, a run that agrees with a prior (``_agrees``) wins over the least-moving one
+    among those within ``margin`` of the best score, and the part is taken from ``min_fitness``
+    (not 1 - margin) when its motion agrees with a prior and explains its points by ``margin``
+    better than its parent's motion does: another registration found the same motion, and the
+    part's points are better off with it."""
+    import open3d as o3d
+    from scipy.spatial import cKDTree
+    from taichi_flow.engine.clusters import dbscan_labels
+    reg = o3d.pipelines.registration
+    est = reg.TransformationEstimationPointToPoint()
+    crit = reg.ICPConvergenceCriteria(max_iteration=o.max_iteration)
+    flow = np.zeros_like(src, dtype=np.float64)
+    w = np.zeros(len(src), np.float32)
+    group = np.full(len(src), -1, np.int64)  # the report entry whose guess a point has
+    report = []
+    Cd = int(lab_d.max()) + 1 if len(lab_d) else 0
+    okd = lab_d >= 0
+    size_d = np.bincount(lab_d[okd], minlength=Cd) if Cd else np.zeros(0, int)
+    cen_d = (np.stack([np.bincount(lab_d[okd], weights=dst[okd, i], minlength=Cd) for i in range(3)], 1)
+             / np.maximum(size_d, 1)[:, None]) if Cd else np.zeros((0, 3))
+    live = np.flatnonzero(size_d > 0)
+    tree_cd = cKDTree(cen_d[live]) if len(live) else None
+    band = 4 * o.corr  # the target points an ICP run from a start can reach
+    Cs = int(lab_s.max()) + 1 if len(lab_s) else 0
+    order = np.argsort(lab_s, kind="stable")
+    bounds = np.searchsorted(lab_s[order], np.arange(-1, Cs + 1))
+    least = max(o.min_points, o.min_cluster)
+    # (points, label, depth: 0 a cluster, 1 a split part, the parent's guess at a part's points)
+    queue = [(order[bounds[c + 1]:bounds[c + 2]], c, 0, None) for c in range(Cs)]
+    while queue:
+        idx, c, depth, pdisp = queue.pop(0)
+        if len(idx) < least:
+            continue
+        pri = _prior_translation(idx, priors)
+        P = src[idx].astype(np.float64)
+        cen = P.mean(0)
+        pmin, pmax = P.min(0), P.max(0)
+        lo, hi = pmin - (o.max_motion + o.corr), pmax + (o.max_motion + o.corr)
+        near = np.flatnonzero(np.all((dst >= lo) & (dst <= hi), axis=1))
+        rep = {"frame": frame, "direction": direction, "label": c, "points": len(idx), "fitness": 0.0, "moved": 0.0,
+               "start": "none", "split": depth}
+        if len(near) < 3:
+            report.append(rep)
+            continue
+        Qn = dst[near]
+        source = _pcd(P)
+
+        def icp(t0):
+            m = np.all((Qn >= pmin + t0 - band) & (Qn <= pmax + t0 + band), axis=1)
+            if m.sum() < 3:
+                return None
+            T0 = np.eye(4)
+            T0[:3, 3] = t0
+            r = reg.registration_icp(source, _pcd(Qn[m]), o.corr, T0, est, crit)
+            T = np.asarray(r.transformation)
+            moved = P @ T[:3, :3].T + T[:3, 3]
+            return _score(tree_d, moved, Qn, o), moved
+
+        # candidates (score, mean displacement, moved, start); the identity's run first
+        r0 = icp(np.zeros(3))
+        cands = [] if r0 is None else [(r0[0], np.linalg.norm((r0[1] - P).mean(0)), r0[1], "identity")]
+        # the least-moving candidate within ``margin`` of the best score wins (a far start must
+        # match clearly more of the cluster than a near one): when the identity's run already
+        # matches 1 - margin of the cluster, no other start can win
+        if not cands or cands[0][0] < 1.0 - o.margin:
+            key = (frame, direction, c)
+            if hist_cache is not None and key in hist_cache:
+                hist = hist_cache[key]
+            else:
+                hist = histogram_starts(P, Qn, o, rng)
+                if hist_cache is not None:
+                    hist_cache[key] = hist
+            starts = [("prior", t) for t in pri] + [("histogram", t) for t in hist]
+            if tree_cd is not None and o.max_starts > 0:
+                dd, kk = tree_cd.query(cen, k=min(len(live), o.max_starts * 2))
+                n_c = 0
+                for d_, k_ in zip(np.atleast_1d(dd), np.atleast_1d(kk)):
+                    k_ = live[k_] if np.isfinite(d_) else None
+                    if k_ is None or d_ > o.max_motion or d_ < o.snap:
+                        continue
+                    if not (len(idx) / 3 <= size_d[k_] <= 3 * len(idx)):
+                        continue
+                    starts.append(("centroid", cen_d[k_] - cen))
+                    n_c += 1
+                    if n_c >= o.max_starts:
+                        break
+            tried = [np.zeros(3)]
+            for name, t0 in starts:
+                if min(np.linalg.norm(t0 - t) for t in tried) < o.corr:
+                    continue  # ICP from nearly the same start
+                tried.append(t0)
+                r = icp(t0)
+                if r is not None:
+                    cands.append((r[0], np.linalg.norm((r[1] - P).mean(0)), r[1], name))
+        if not cands:
+            report.append(rep)
+            continue
+        top = max(c_[0] for c_ in cands)
+        within = [c_ for c_ in cands if c_[0] >= top - o.margin]
+        agree = [c_ for c_ in within if _agrees((c_[2] - P).mean(0), pri, o)] if depth > 0 else []
+        best = max(agree, key=lambda c_: c_[0]) if agree else min(within, key=lambda c_: c_[1])
+        if o.degenerate > 0 and best[1] >= o.snap:
+            moved_d = _drop_degenerate_rotation(P, best[2], tree_d, dst, o)
+            if moved_d is not None:
+                # the simpler motion wins unless it matches clearly less (the shape's outline,
+                # which point-to-point ICP sees and the normals do not, may fix the rotation)
+                sd = _score(tree_d, moved_d, Qn, o)
+                if sd >= best[0] - o.margin:
+                    best = (sd, best[1], moved_d, best[3] + "+degenerate")
+        if o.plane and best[1] >= o.snap and len(P) >= 3 * o.min_points and not best[3].endswith("+degenerate"):
+            # point-to-plane ICP from the chosen motion (Chen & Medioni): partial views of one
+            # surface slide less along it than under point-to-point (ablation, off by default)
+            R_, t_ = _kabsch(P, best[2])
+            T0 = np.eye(4)
+            T0[:3, :3], T0[:3, 3] = R_, t_
+            lo_, hi_ = best[2].min(0) - band, best[2].max(0) + band
+            tgt = _pcd(Qn[np.all((Qn >= lo_) & (Qn <= hi_), axis=1)])
+            if len(tgt.points) >= 3:
+                tgt.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(12))
+                r = reg.registration_icp(source, tgt, o.corr, T0, reg.TransformationEstimationPointToPlane(), crit)
+                T = np.asarray(r.transformation)
+                mp = P @ T[:3, :3].T + T[:3, 3]
+                sp = _score(tree_d, mp, Qn, o)
+                if sp >= best[0] - o.margin:
+                    best = (sp, best[1], mp, best[3] + "+plane")
+        fit_, _, moved, name = best
+        disp = moved - P
+        mx = float(np.linalg.norm(disp, axis=1).max())
+        if o.still > 0 and mx >= o.snap and np.linalg.norm(disp.mean(0)) <= (o.still_reach or o.corr):
+            ratio = _still(tree_d, P, moved, o)
+            rep["still_ratio"] = ratio
+            if ratio <= 1.0 + o.still:
+                fit_ = max(fit_, _score(tree_d, P, Qn, o))
+                mx = 0.0
+                name += "+still"
+        if mx < o.snap:
+            disp[:] = 0.0
+            mx = 0.0
+        rep.update(fitness=fit_, moved=mx, start=name)
+        report.append(rep)
+        # a split-off part is taken only when its own motion explains it cleanly, or when another
+        # registration (a prior) found the same motion and it explains the part clearly better
+        # than the parent's motion does
+        confirmed = (depth > 0 and _agrees(disp.mean(0), pri, o)
+                     and fit_ >= _score(tree_d, P + pdisp, Qn, o) + o.margin)
+        rep["confirmed"] = bool(confirmed)
+        if fit_ >= (o.min_fitness if depth == 0 or confirmed else 1.0 - o.margin):
+            flow[idx] = disp
+            w[idx] = 1.0
+            group[idx] = len(report) - 1
+            if depth == 0 and o.split:
+                # the points this motion leaves without a partner: when they make a cluster of
+                # their own (an object touching another: a pebble thrown past a box), register
+                # that too; its guess replaces the parent's where it is accepted
+                lost = idx[~np.isfinite(tree_d.query(moved, distance_upper_bound=o.corr)[0])]
+                if len(lost) >= least:
+                    sub = dbscan_labels(src[lost], o.eps, o.min_points)
+                    for k in range(int(sub.max()) + 1):
+                        part = lost[sub == k]
+                        queue.append((part, f"{c}.{k}", 1, flow[part].copy()))
+    return flow, w, group, report
+
+
+def _agrees(t, pri, o: GuideOptions) -> bool:
+    """Whether translation t is within ``corr`` of a non-zero prior translation."""
+    return any(np.linalg.norm(p) >= o.snap and np.linalg.norm(t - p) <= o.corr for p in pri)
+
+
+def _carried(src, dst, B, wB, o: GuideOptions):
+    """The other direction's guesses carried to src: dst's guesses B (towards src) inverted at
+    the src points they land on (within ``corr`` of q + B(q)): flow (N_s, 3), weight (N_s,)."""
+    from scipy.spatial import cKDTree
+    F = np.zeros_like(src)
+    W = np.zeros(len(src), np.float32)
+    m = np.flatnonzero(wB > 0)
+    if len(m) == 0:
+        return F, W
+    d, j = cKDTree(dst[m] + B[m]).query(src, distance_upper_bound=o.corr)
+    ok = np.isfinite(d)
+    F[ok] = -B[m[j[ok]]]
+    W[ok] = 1.0
+    return F, W
+
+
+def _inconsistent(src, F, grp, dst, B, wB, tree_d, o: GuideOptions) -> np.ndarray:
+    """The report entries (groups) of src's guesses F that the other frame's guesses B do not
+    undo (forward-backward consistency): a moved point's nearest other-frame point (within
+    ``corr``) carries it back by B to within max(2 corr, |F| / 2) of where it started, for fewer
+    than ``min_fitness`` of the group's points that can be checked (those landing near a point
+    with a guess). A cluster laid onto another object (its own view lost to holes or occlusion)
+    is carried back by that object's guess, not to where it came from."""
+    bad = []
+    least = max(o.min_points, o.min_cluster)
+    for g in np.unique(grp[grp >= 0]):
+        idx = np.flatnonzero(grp == g)
+        moved = src[idx] + F[idx]
+        d, j = tree_d.query(moved, distance_upper_bound=o.corr)
+        ok = np.isfinite(d)
+        ok[ok] = wB[j[ok]] > 0
+        if ok.sum() < least:
+            continue
+        back = moved[ok] + B[j[ok]]
+        err = np.linalg.norm(back - src[idx][ok], axis=1)
+        tol = np.maximum(2 * o.corr, 0.5 * np.linalg.norm(F[idx][ok], axis=1))
+        if (err <= tol).mean() < o.min_fitness:
+            bad.append(int(g))
+    return np.asarray(bad, np.int64)
+
+
+def rigid_guide(frames, options: GuideOptions) -> Guide:
+    """The guide of a list of T >= 2 frames (N_t, 3) in model units."""
+    from scipy.spatial import cKDTree
+    from taichi_flow.engine.clusters import dbscan_labels
+    frames = [np.asarray(p, np.float64).reshape(-1, 3) for p in frames]
+    T = len(frames)
+    if T < 2:
+        raise ValueError(f"a rigid guide needs at least 2 frames, got {T}")
+    o = options
+    rng = np.random.default_rng(o.seed)
+    cache = {}
+    labels = None if o.joint else [dbscan_labels(p, o.eps, o.min_points) for p in frames]
+    trees = [cKDTree(p) for p in frames]
+    fw = [np.zeros_like(p) for p in frames]
+    bw = [np.zeros_like(p) for p in frames]
+    wf = [np.zeros(len(p), np.float32) for p in frames]
+    wb = [np.zeros(len(p), np.float32) for p in frames]
+    labs = []
+    for t in range(T - 1):
+        if o.joint:
+            lab = dbscan_labels(np.concatenate([frames[t], frames[t + 1]]), o.eps, o.min_points)
+            labs.append((lab[:len(frames[t])], lab[len(frames[t]):]))
+        else:
+            labs.append((labels[t], labels[t + 1]))
+    groups, reports = [None] * (T - 1), [None] * (T - 1)
+
+    def check(t):
+        """Forward-backward consistency of pair t: the groups either direction's guesses do not
+        carry back are dropped."""
+        g1, g2 = groups[t]
+        r1, r2 = reports[t]
+        bad1 = _inconsistent(frames[t], fw[t], g1, frames[t + 1], bw[t + 1], wb[t + 1], trees[t + 1], o)
+        bad2 = _inconsistent(frames[t + 1], bw[t + 1], g2, frames[t], fw[t], wf[t], trees[t], o)
+        for F, W, g, r, bad in ((fw[t], wf[t], g1, r1, bad1), (bw[t + 1], wb[t + 1], g2, r2, bad2)):
+            m = np.isin(g, bad)
+            F[m] = 0.0
+            W[m] = 0.0
+            for b in bad:
+                r[b]["inconsistent"] = True
+
+    for t in range(T - 1):
+        la, lb = labs[t]
+        fw[t], wf[t], g1, r1 = _register_pair(frames[t], frames[t + 1], la, lb, trees[t + 1], o, t, +1, rng,
+                                              hist_cache=cache)
+        bw[t + 1], wb[t + 1], g2, r2 = _register_pair(frames[t + 1], frames[t], lb, la, trees[t], o, t + 1, -1,
+                                                      rng, hist_cache=cache)
+        groups[t], reports[t] = (g1, g2), (r1, r2)
+    if o.relay:
+        # again, last pair first, each registration with the guesses of the others as priors: the
+        # backward one (t+1 -> t) with the forward guess of t+1 just made (constant velocity: the
+        # guess towards t+2, reversed) and the forward one carried back; the forward one (t -> t+1)
+        # with the backward guess of t+1 just made, carried back, and the backward guess of t
+        # (towards t-1), reversed. A motion found where an object stands apart (the pebble clear of
+        # the box) is so relayed along the sequence to the frames where DBSCAN merges it
+        for t in range(T - 2, -1, -1):
+            la, lb = labs[t]
+            pb = [_carried(frames[t + 1], frames[t], fw[t], wf[t], o)]
+            if t + 1 < T - 1:
+                pb.append((-fw[t + 1], wf[t + 1].copy()))
+            bw[t + 1], wb[t + 1], g2, r2 = _register_pair(frames[t + 1], frames[t], lb, la, trees[t], o, t + 1, -1,
+                                                          rng, pb, cache)
+            pf = [_carried(frames[t], frames[t + 1], bw[t + 1], wb[t + 1], o)]
+            if t > 0:
+                pf.append((-bw[t], wb[t].copy()))
+            fw[t], wf[t], g1, r1 = _register_pair(frames[t], frames[t + 1], la, lb, trees[t + 1], o, t, +1, rng, pf,
+                                                  cache)
+            groups[t], reports[t] = (g1, g2), (r1, r2)
+    report = []
+    for t in range(T - 1):
+        if o.cycle:
+            check(t)
+        report += reports[t][0] + reports[t][1]
+    return Guide(forward=fw, backward=bw, wf=wf, wb=wb, clusters=report)
+
+
+# the farthest a cluster is looked for between frames, metres, by preset (a vehicle at 40 m/s at
+# 10 Hz; a hand-moved garment or object)
+MAX_MOTION_M = {"tabletop": 0.3, "lidar": 4.0}
+# least cluster size registered, by preset (ICP-Flow's min_cluster_size on LiDAR; elsewhere min_points)
+MIN_CLUSTER = {"lidar": 20}
+# the static decision (GuideOptions.still) by preset: on the AV2 pair 63 % of the guessed points
+# had a non-zero guess (4 % move), ICP sliding static clusters along their resampled surface by a
+# few cm; at 1.0 (the unmoved cluster's mean NN distance at most twice the moved one's, for mean
+# motions up to corr, 9 cm) a LiDAR test pair's static guesses go 2.0 -> 0.2 cm (benchmarks/lidar_static.py);
+# a slower mover than corr per frame (a walker under 0.9 m/s at 10 Hz) can be called still
+STILL = {"lidar": 1.0}
+# lengths relative to the fitted points' spacing (median nearest-neighbour distance in a frame)
+EPS_SPACING, CORR_SPACING, SNAP_SPACING = 2.5, 2.0, 0.5
+# the DBSCAN radius of the presets in KDIST_PRESETS (uneven sampling: LiDAR rings): the
+# EPS_QUANTILE quantile of the points' k-distance (k = min_points, the point itself counted as
+# Open3D counts it), so that that fraction of the points are core points. Other presets (RGB-D:
+# even sampling, but flying pixels and holes that fatten the k-distance's tail) keep
+# EPS_SPACING x the median spacing.
+EPS_QUANTILE = 0.95
+KDIST_PRESETS = ("lidar",)
+LENGTHS = ("eps", "max_motion", "corr", "snap", "hist_bin", "max_vertical")
+
+
+def spacing(frames, max_points: int = 20000, seed: int = 0) -> float:
+    """The median distance from a point to its nearest neighbour in its own frame (model units),
+    over up to 3 frames."""
+    return float(np.median(_kdist(frames, 2, max_points, seed)))
+
+
+def dbscan_radius(frames, min_points: int, quantile: float = EPS_QUANTILE, max_points: int = 20000,
+                  seed: int = 0) -> float:
+    """The DBSCAN radius from the k-distance graph (Ester et al. 1996; Schubert et al. 2017):
+    the ``quantile`` quantile, over up to 3 frames, of the distance from a point to its
+    (min_points - 1)-th nearest other point, i.e. the radius at which that fraction of the points
+    have min_points points (themselves included) within it and are DBSCAN core points. Holds for
+    even sampling (RGB-D: about 2.2 x the median spacing) and for LiDAR rings, whose spacing
+    grows with range and differs along and across rings (AV2: 0.25 m, ICP-Flow's radius)."""
+    return float(np.quantile(_kdist(frames, int(min_points), max_points, seed), quantile))
+
+
+def _kdist(frames, k: int, max_points: int, seed: int) -> np.ndarray:
+    """Distances from (a seeded subsample of) the points of up to 3 frames to their (k-1)-th
+    nearest other point of the same frame."""
+    from scipy.spatial import cKDTree
+    d = []
+    for i in np.unique(np.linspace(0, len(frames) - 1, min(3, len(frames))).round().astype(int)):
+        p = np.asarray(frames[i], np.float64)
+        if len(p) < k:
+            continue
+        q = p if len(p) <= max_points else p[np.random.default_rng([seed, i]).choice(len(p), max_points, replace=False)]
+        d.append(cKDTree(p).query(q, k=k)[0][:, k - 1])
+    if not d:
+        raise ValueError(f"a rigid guide needs frames with at least {k} points")
+    return np.concatenate(d)
+
+
+def options_for(frames, preset: str, scale: float, **overrides) -> GuideOptions:
+    """The guide's options for frames (model units) of a recording fitted with ``preset`` at
+    ``scale``: DBSCAN radius, ICP correspondence and snap from the points' spacing, the search
+    reach from the preset (``MAX_MOTION_M``). ``overrides``: GuideOptions fields, lengths in
+    METRES (eps, max_motion, corr, snap, hist_bin, max_vertical), others as they are."""
+    h = spacing(frames)
+    min_points = int(overrides.get("min_points", 5))
+    o = dict(min_points=min_points, max_motion=MAX_MOTION_M.get(preset, 0.3) * scale,
+             corr=CORR_SPACING * h, snap=SNAP_SPACING * h, min_cluster=MIN_CLUSTER.get(preset, 0),
+             still=STILL.get(preset, 0.0))
+    if "eps" not in overrides:
+        o["eps"] = (dbscan_radius(frames, min_points) if min_points >= 2 else float("nan")) \
+            if preset in KDIST_PRESETS else EPS_SPACING * h
+    for k, v in overrides.items():
+        o[k] = v * scale if k in LENGTHS else v
+    return GuideOptions(**o)
+
+
+def fragmentation(points, preset: str, scale: float, max_points: int | None, seed: int = 0) -> dict:
+    """How the rigid guide's DBSCAN splits a recording: on its first and middle frames (``points``:
+    a list of (N_i, 3) arrays, metres), each sampled as the fit samples it (``max_points``, the
+    seeded cap), in model units at ``scale``, the clusters the guide would register (at least
+    ``min_cluster`` points) per frame and their mean size in points. A rendered tabletop splits
+    into 2-7 clusters of 550-1500 points (the table plane removed); a room-scale garment or body
+    seen by a Kinect-class sensor, and the real garment pair, into 84-274 clusters of 17-55
+    points (noise, holes, flying pixels and the cap's sparse sample of large surfaces cut them
+    apart; so does a tabletop whose table is kept): rigid registration of such fragments follows
+    nothing (``presets.guide_for``)."""
+    from capture.preprocess import cap_indices
+    from taichi_flow.engine.clusters import dbscan_labels
+    T = len(points)
+    chosen = sorted({0, T // 2})
+    frames = []
+    for t in chosen:
+        p = np.asarray(points[t], np.float64).reshape(-1, 3)
+        frames.append(p[cap_indices(len(p), max_points, seed, t)] * scale)
+    o = options_for(frames, preset, scale)
+    least = o.min_cluster or o.min_points
+    counts, sizes = [], []
+    for p in frames:
+        lab = dbscan_labels(p, o.eps, o.min_points)
+        n = np.bincount(lab[lab >= 0]) if np.any(lab >= 0) else np.zeros(0, np.int64)
+        n = n[n >= least]
+        counts.append(int(len(n)))
+        sizes.extend(n.tolist())
+    return {"frames": chosen, "clusters_per_frame": float(np.mean(counts)),
+            "points_per_cluster": float(np.mean(sizes)) if sizes else 0.0}
