@@ -14,6 +14,7 @@ The cloud is tabletop-like: points on surfaces (table, boxes, a cylinder, a sphe
 
 Usage: python benchmarks/bench_chamfer.py [--arch cpu|cuda] [--fp 32|64] [--sizes 6000 50000]
 """
+
 import argparse
 import json
 import os
@@ -32,8 +33,10 @@ def tabletop_cloud(n: int, rng) -> np.ndarray:
     # table top 1.6 x 1.0 m at z = 0
     parts.append(np.c_[rng.uniform(-0.8, 0.8, k[0]), rng.uniform(-0.5, 0.5, k[0]), np.zeros(k[0])])
     # two boxes: sample their five visible faces
-    for m, (c, s) in zip(np.array_split(np.arange(k[1]), 2),
-                         [((0.3, 0.1, 0.1), (0.2, 0.15, 0.2)), ((-0.4, -0.2, 0.06), (0.12, 0.12, 0.12))]):
+    for m, (c, s) in zip(
+        np.array_split(np.arange(k[1]), 2),
+        [((0.3, 0.1, 0.1), (0.2, 0.15, 0.2)), ((-0.4, -0.2, 0.06), (0.12, 0.12, 0.12))],
+    ):
         u = rng.uniform(-0.5, 0.5, (len(m), 3)) * s
         face = rng.integers(0, 5, len(m))
         ax = face // 2
@@ -71,8 +74,12 @@ def main(argv=None) -> dict:
     ap.add_argument("--sizes", type=int, nargs="+", default=[6000, 50000])
     ap.add_argument("--repeats", type=int, default=20)
     ap.add_argument("--scale", type=float, default=35.0)
-    ap.add_argument("--cells-per-radius", type=int, default=None,
-                    help="PointGrid cells_per_radius (default: the module's CELLS_PER_RADIUS)")
+    ap.add_argument(
+        "--cells-per-radius",
+        type=int,
+        default=None,
+        help="PointGrid cells_per_radius (default: the module's CELLS_PER_RADIUS)",
+    )
     args = ap.parse_args(argv)
 
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -96,8 +103,16 @@ def main(argv=None) -> dict:
     real, np_real = runtime.real(), runtime.np_real()
     tau = 2.0
     cpr = args.cells_per_radius or grid_mod.CELLS_PER_RADIUS
-    out = {"arch": info["arch"], "fp": args.fp, "cpu_count": os.cpu_count(), "tau": tau,
-           "scale": args.scale, "cells_per_radius": cpr, "repeats": args.repeats, "sizes": {}}
+    out = {
+        "arch": info["arch"],
+        "fp": args.fp,
+        "cpu_count": os.cpu_count(),
+        "tau": tau,
+        "scale": args.scale,
+        "cells_per_radius": cpr,
+        "repeats": args.repeats,
+        "sizes": {},
+    }
     rng = np.random.default_rng(0)
     for n in args.sizes:
         Y = tabletop_cloud(n, rng) * args.scale
@@ -113,28 +128,26 @@ def main(argv=None) -> dict:
         ygrid, xgrid = PointGrid(tau, cpr), PointGrid(tau, cpr)
         ygrid.build(Yn)
         r = {"points": n}
+
         def measure(name, fn, repeats, sync):  # stores NAME_ms (median), NAME_min_ms
             r[name + "_ms"], r[name + "_min_ms"] = timed_ms(fn, repeats, sync)
 
         measure("build", lambda: ygrid.build(Yn), args.repeats, ti.sync)
         measure("nearest", lambda: ygrid.nearest(Xn, d2, idx), args.repeats, ti.sync)
-        measure("chamfer", lambda: truncated_chamfer(Xn, xgrid, Yn, ygrid, None, tau),
-                                    args.repeats, ti.sync)
-        measure("chamfer_grad", lambda: truncated_chamfer(Xn, xgrid, Yn, ygrid, G, tau),
-                                         args.repeats, ti.sync)
+        measure("chamfer", lambda: truncated_chamfer(Xn, xgrid, Yn, ygrid, None, tau), args.repeats, ti.sync)
+        measure("chamfer_grad", lambda: truncated_chamfer(Xn, xgrid, Yn, ygrid, G, tau), args.repeats, ti.sync)
         r["chamfer"] = truncated_chamfer(Xn, xgrid, Yn, ygrid, None, tau)
         r["grid"] = ygrid.stats()
         ub = np.sqrt(tau)
         measure("scipy_build", lambda: cKDTree(Y), args.repeats, lambda: None)
         tree = cKDTree(Y)
-        measure("scipy_query", lambda: tree.query(X, distance_upper_bound=ub),
-                                        args.repeats, lambda: None)
+        measure("scipy_query", lambda: tree.query(X, distance_upper_bound=ub), args.repeats, lambda: None)
 
         def scipy_chamfer():
             dxy, _ = cKDTree(Y).query(X, distance_upper_bound=ub)
             dyx, _ = cKDTree(X).query(Y, distance_upper_bound=ub)
-            return (np.where(np.isfinite(dxy), dxy ** 2, 0).mean()
-                    + np.where(np.isfinite(dyx), dyx ** 2, 0).mean())
+            return np.where(np.isfinite(dxy), dxy**2, 0).mean() + np.where(np.isfinite(dyx), dyx**2, 0).mean()
+
         measure("scipy_chamfer", scipy_chamfer, args.repeats, lambda: None)
         r["scipy_chamfer"] = float(scipy_chamfer())
         out["sizes"][str(n)] = r

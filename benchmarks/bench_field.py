@@ -12,6 +12,7 @@ long as both cores are ours; NumPy's BLAS threads spin, so its CPU time is not c
 ``fwd_bwd_vs_numpy_gemm``: the field's forward+backward GFLOP/s over NumPy's GEMM GFLOP/s
 measured in the same run (the ratio to compare across runs).
 """
+
 import argparse
 import contextlib
 import json
@@ -76,8 +77,11 @@ def numpy_reference(n, depth, width, reps):
 
     tf = best_time(fwd, reps)
     macs = n * sum(fi * fo for fi, fo in mlp.layer_sizes(depth, width))
-    return {"numpy_gemm_gflops": 2 * n * width * width / t / 1e9, "numpy_forward_ms": tf * 1e3,
-            "numpy_forward_gflops": 2 * macs / tf / 1e9}
+    return {
+        "numpy_gemm_gflops": 2 * n * width * width / t / 1e9,
+        "numpy_forward_ms": tf * 1e3,
+        "numpy_forward_gflops": 2 * macs / tf / 1e9,
+    }
 
 
 def bench_field(field, n, reps):
@@ -100,12 +104,20 @@ def bench_field(field, n, reps):
     tb, cb = best_time(lambda: field.backward(state["h"], go, gx), reps, cpu=True)
     tb0 = best_time(lambda: field.backward(state["h"], go, None), reps)
     macs = n * sum(fi * fo for fi, fo in field.sizes)
-    return {"forward_ms": tf * 1e3, "forward_nosave_ms": tn * 1e3, "backward_ms": tb * 1e3,
-            "backward_no_grad_x_ms": tb0 * 1e3, "forward_cpu_ms": cf * 1e3, "backward_cpu_ms": cb * 1e3,
-            "fwd_bwd_gflop_per_cpu_s": 6 * macs / (cf + cb) / 1e9,
-            "forward_gflops": 2 * macs / tf / 1e9, "backward_gflops": 4 * macs / tb / 1e9,
-            "fwd_bwd_gflops": 6 * macs / (tf + tb) / 1e9,
-            "point_evals_per_s": n / (tf + tb), "tape_mib": field.tape_bytes() / 2**20}
+    return {
+        "forward_ms": tf * 1e3,
+        "forward_nosave_ms": tn * 1e3,
+        "backward_ms": tb * 1e3,
+        "backward_no_grad_x_ms": tb0 * 1e3,
+        "forward_cpu_ms": cf * 1e3,
+        "backward_cpu_ms": cb * 1e3,
+        "fwd_bwd_gflop_per_cpu_s": 6 * macs / (cf + cb) / 1e9,
+        "forward_gflops": 2 * macs / tf / 1e9,
+        "backward_gflops": 4 * macs / tb / 1e9,
+        "fwd_bwd_gflops": 6 * macs / (tf + tb) / 1e9,
+        "point_evals_per_s": n / (tf + tb),
+        "tape_mib": field.tape_bytes() / 2**20,
+    }
 
 
 def sweep(n, depth, width, reps):
@@ -118,7 +130,14 @@ def sweep(n, depth, width, reps):
         mlp.CPU_FWD_BLOCK, mlp.CPU_FWD_POINTS = fwd_b, pts
         rows.append({"fwd_block": fwd_b, "fwd_points": pts, **bench_field(field, n, reps)})
     mlp.CPU_FWD_BLOCK, mlp.CPU_FWD_POINTS = saved[0], saved_pts
-    for bwd_b, dw_b, ch in [((4, 4), (4, 4), 2048), ((2, 8), (4, 4), 2048), ((6, 4), (4, 4), 2048), ((4, 4), (8, 4), 2048), ((4, 4), (4, 4), 512), ((4, 4), (4, 4), 8192)]:
+    for bwd_b, dw_b, ch in [
+        ((4, 4), (4, 4), 2048),
+        ((2, 8), (4, 4), 2048),
+        ((6, 4), (4, 4), 2048),
+        ((4, 4), (8, 4), 2048),
+        ((4, 4), (4, 4), 512),
+        ((4, 4), (4, 4), 8192),
+    ]:
         mlp.CPU_BWD_BLOCK, mlp.CPU_DW_BLOCK, mlp.CPU_DW_CHUNK = bwd_b, dw_b, ch
         field._chunk, field._bwd_cap = ch, 0  # partial-sum buffers are sized by the chunk
         rows.append({"bwd_block": bwd_b, "dw_block": dw_b, "dw_chunk": ch, **bench_field(field, n, reps)})
@@ -139,8 +158,14 @@ def main():
     with stdout_to_stderr():
         info = runtime.init(arch=args.arch, fp=32)
     field = MLPField(args.depth, args.width, layout=args.layout)
-    result = {"runtime": info, "layout": field.layout, "depth": args.depth, "width": args.width,
-              "mflop_per_point_eval_fwd_bwd": 6 * sum(fi * fo for fi, fo in field.sizes) / 1e6, "runs": []}
+    result = {
+        "runtime": info,
+        "layout": field.layout,
+        "depth": args.depth,
+        "width": args.width,
+        "mflop_per_point_eval_fwd_bwd": 6 * sum(fi * fo for fi, fo in field.sizes) / 1e6,
+        "runs": [],
+    }
     for n in args.n:
         row = {"n": n, **bench_field(field, n, args.reps), **numpy_reference(n, args.depth, args.width, args.reps)}
         # one optimiser step = 20 evaluations + backward over 5 frames of n/5 points each

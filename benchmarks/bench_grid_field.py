@@ -11,6 +11,7 @@ Prints one JSON object. Defaults: a 10-frame synthetic recording, 6,000 points p
   python benchmarks/bench_grid_field.py --mlp-steps 60 --grid-steps 200 --eval-every 20
   python benchmarks/bench_grid_field.py --skip-mlp --grid-options '{"margin": 1}'   # option sweeps
 """
+
 import argparse
 import json
 import os
@@ -27,6 +28,7 @@ sys.path.insert(0, os.path.join(HERE, ".."))
 def dynamic_epe(field, units, seq, rec_path, gt_cache):
     """Mean EPE (m) of one forward step on points moving >= 2 mm/frame."""
     from taichi_flow.units import time_feature
+
     T = len(seq)
     errs = []
     for i in range(T - 1):
@@ -44,6 +46,7 @@ class _Stepper:
         from taichi_flow.engine import kernels
         from taichi_flow.engine.fields import make_field
         from taichi_flow.engine.fitter import Fitter
+
         self.field = make_field(field_config, seed=0, frames=frames_np)
         self.fitter = Fitter(self.field, [kernels.from_numpy(p) for p in frames_np], lr=lr)
         self.obj = self.fitter.objective
@@ -53,6 +56,7 @@ class _Stepper:
 
     def step(self, timed=True):
         import taichi as ti
+
         t0 = time.perf_counter()
         self.fitter.step(self.s % self.nw)
         ti.sync()
@@ -62,9 +66,15 @@ class _Stepper:
 
     def summary(self) -> dict:
         import taichi as ti
+
         ts = np.array(self.times)
-        out = {"ms_per_step": float(ts.mean()) * 1e3, "median_ms_per_step": float(np.median(ts)) * 1e3,
-               "min_ms_per_step": float(ts.min()) * 1e3, "steps": len(ts), "params": self.field.num_params}
+        out = {
+            "ms_per_step": float(ts.mean()) * 1e3,
+            "median_ms_per_step": float(np.median(ts)) * 1e3,
+            "min_ms_per_step": float(ts.min()) * 1e3,
+            "steps": len(ts),
+            "params": self.field.num_params,
+        }
         self.obj.profile = {}
         t1 = time.perf_counter()
         for _ in range(3):
@@ -102,6 +112,7 @@ def epe_curve(seq, rec, gt_cache, fit_kwargs, steps, eval_every):
     """[(fit seconds excluding evaluation, step, dynamic EPE)] over a fit of ``steps`` steps."""
     from taichi_flow.fitting.loop import FitConfig, fit
     from taichi_flow.units import Units
+
     curve = []
     clock = {"t0": time.perf_counter(), "eval": 0.0}
     units = Units(scale=35.0)
@@ -130,8 +141,12 @@ def main():
     ap.add_argument("--eval-every", type=int, default=20)
     ap.add_argument("--depth", type=int, default=8)
     ap.add_argument("--mlp-lr", type=float, default=8e-5)
-    ap.add_argument("--grid-lr", type=float, default=8e-5,
-                    help="the loop's default; the field's gain (62.5) makes it 5e-3 model units per step")
+    ap.add_argument(
+        "--grid-lr",
+        type=float,
+        default=8e-5,
+        help="the loop's default; the field's gain (62.5) makes it 5e-3 model units per step",
+    )
     ap.add_argument("--grid-options", default="{}", help="JSON field_options of the grid field")
     ap.add_argument("--skip-curves", action="store_true")
     ap.add_argument("--skip-mlp", action="store_true", help="grid field only (for sweeps of its options)")
@@ -141,41 +156,54 @@ def main():
     from taichi_flow.engine import runtime
     from taichi_flow.fitting.loop import cap_points, model_frames
     from taichi_flow.units import Units
+
     rec = a.recording
     if rec is None:
         from capture import synthetic
+
         rec = os.path.join(tempfile.mkdtemp(prefix="bench-grid-"), "rec")
         synthetic.render(rec, frames=10, seed=0)
     runtime.init("cpu", 32)
     seq = cap_points(capture.open(rec).to_sequence(), a.points, 0)
     frames_np = model_frames(seq, Units(scale=35.0), False)
-    gt_cache = [np.load(os.path.join(rec, "gt", f"flow_{i:06d}.npy"))[seq.pixels[i][:, 0], seq.pixels[i][:, 1]]
-                for i in range(len(seq) - 1)]
+    gt_cache = [
+        np.load(os.path.join(rec, "gt", f"flow_{i:06d}.npy"))[seq.pixels[i][:, 0], seq.pixels[i][:, 1]]
+        for i in range(len(seq) - 1)
+    ]
     grid_opts = json.loads(a.grid_options)
     mlp_cfg = {"kind": "mlp", "depth": a.depth, "width": 128}
     grid_cfg = {"kind": "grid", **grid_opts}
     out = {"recording": rec, "frames": len(seq), "points_per_frame": seq.num_points, "grid_options": grid_opts}
     if a.skip_mlp:
-        out["grid_step"], = per_step_ms([grid_cfg], frames_np, a.timing_steps, [a.grid_lr])
+        (out["grid_step"],) = per_step_ms([grid_cfg], frames_np, a.timing_steps, [a.grid_lr])
     else:
-        out["grid_step"], out["mlp_step"] = per_step_ms([grid_cfg, mlp_cfg], frames_np, a.timing_steps,
-                                                        [a.grid_lr, a.mlp_lr])
+        out["grid_step"], out["mlp_step"] = per_step_ms(
+            [grid_cfg, mlp_cfg], frames_np, a.timing_steps, [a.grid_lr, a.mlp_lr]
+        )
         out["per_step_speedup"] = out["mlp_step"]["ms_per_step"] / out["grid_step"]["ms_per_step"]
-        out["per_step_speedup_median"] = (out["mlp_step"]["median_ms_per_step"]
-                                          / out["grid_step"]["median_ms_per_step"])
+        out["per_step_speedup_median"] = out["mlp_step"]["median_ms_per_step"] / out["grid_step"]["median_ms_per_step"]
     if not a.skip_curves:
+
         class Zero:
             def evaluate(self, x, t, d):
                 return np.zeros_like(np.asarray(x, np.float64))
+
         out["zero_flow_epe"] = dynamic_epe(Zero(), Units(scale=35.0), seq, rec, gt_cache)
-        grid = epe_curve(seq, rec, gt_cache, {"field": "grid", "lr": a.grid_lr, "field_options": grid_opts},
-                         a.grid_steps, a.eval_every)
+        grid = epe_curve(
+            seq,
+            rec,
+            gt_cache,
+            {"field": "grid", "lr": a.grid_lr, "field_options": grid_opts},
+            a.grid_steps,
+            a.eval_every,
+        )
         out["grid_curve"] = grid
         best_grid = min(grid, key=lambda r: r[2])
         out["grid_best"] = {"seconds": best_grid[0], "step": best_grid[1], "epe": best_grid[2]}
         if not a.skip_mlp:
-            mlp = epe_curve(seq, rec, gt_cache, {"field": "mlp", "depth": a.depth, "lr": a.mlp_lr}, a.mlp_steps,
-                            a.eval_every)
+            mlp = epe_curve(
+                seq, rec, gt_cache, {"field": "mlp", "depth": a.depth, "lr": a.mlp_lr}, a.mlp_steps, a.eval_every
+            )
             out["mlp_curve"] = mlp
             best_mlp = min(mlp, key=lambda r: r[2])
             out["mlp_best"] = {"seconds": best_mlp[0], "step": best_mlp[1], "epe": best_mlp[2]}

@@ -8,6 +8,7 @@ same sampled points, in the same run. Prints one JSON object.
   python benchmarks/bench_step.py --points 6000 --steps 20 --arch cpu \\
       --reference-python /path/to/venv-with-torch/bin/python
 """
+
 from __future__ import annotations
 
 import argparse
@@ -29,6 +30,7 @@ def reference_points(path, n_points, seed=0, max_depth=1.6):
     """The reference's sampling (eulerflow_torch.load_scene), restated: valid pixels with depth
     < max_depth, n_points per frame drawn by one rng(seed) in frame order. (N_i, 3) metres."""
     import cv2
+
     intr = json.load(open(os.path.join(path, "camera_intrinsic.json")))
     K = np.array(intr["intrinsic_matrix"]).reshape(3, 3).T
     files = sorted(os.listdir(os.path.join(path, "depth")))
@@ -54,6 +56,7 @@ def bench_taichi(P, arch, steps, depth, warmup=2, threads=None):
     from taichi_flow.engine import kernels, runtime
     from taichi_flow.engine.fields import make_field
     from taichi_flow.engine.fitter import Fitter
+
     rt = runtime.init(arch, 32, threads=threads)
     field = make_field({"kind": "mlp", "depth": depth, "width": 128}, seed=0)
     fitter = Fitter(field, [kernels.from_numpy(p.astype(np.float64) * 35.0) for p in P])
@@ -67,6 +70,7 @@ def bench_taichi(P, arch, steps, depth, warmup=2, threads=None):
     for s in range(warmup):
         step(s % nw)
     import taichi as ti
+
     ti.sync()
     t0 = time.perf_counter()
     for s in range(steps):
@@ -82,25 +86,63 @@ def bench_taichi(P, arch, steps, depth, warmup=2, threads=None):
     chamfer_share = obj.profile.get("chamfer", 0.0) / prof_total
     n = np.array([len(p) for p in P])
     # per window: 8 first steps, 8 rollout sub-steps, 4 cycle evaluations (points of their anchor frames)
-    evals = float(np.mean([n[a:a + 4].sum() + n[a + 1:a + 5].sum() + 2 * (n[a] + n[a + 1] + n[a + 3] + n[a + 4])
-                           + n[a:a + 4].sum() for a in range(nw)])) if W == 5 else float("nan")
+    evals = (
+        float(
+            np.mean(
+                [
+                    n[a : a + 4].sum()
+                    + n[a + 1 : a + 5].sum()
+                    + 2 * (n[a] + n[a + 1] + n[a + 3] + n[a + 4])
+                    + n[a : a + 4].sum()
+                    for a in range(nw)
+                ]
+            )
+        )
+        if W == 5
+        else float("nan")
+    )
     fwd, bwd = mlp_flops_per_point(depth)
     gflops = evals * (fwd + bwd) / sec / 1e9
-    return {"arch": rt["arch"], "ms_per_step": sec * 1e3, "point_evaluations_per_step": evals,
-            "field_evaluations_per_second": evals / sec, "gflops": gflops, "chamfer_share": chamfer_share}
+    return {
+        "arch": rt["arch"],
+        "ms_per_step": sec * 1e3,
+        "point_evaluations_per_step": evals,
+        "field_evaluations_per_second": evals / sec,
+        "gflops": gflops,
+        "chamfer_share": chamfer_share,
+    }
 
 
 def bench_reference(python, recording, points, steps, depth, device="cpu"):
     with tempfile.TemporaryDirectory() as d:
         out = os.path.join(d, "ref.json")
-        cmd = [python, REFERENCE, recording, "--points", str(points), "--steps", str(steps), "--eval-every",
-               str(steps), "--depth", str(depth), "--device", device, "--out", out]
+        cmd = [
+            python,
+            REFERENCE,
+            recording,
+            "--points",
+            str(points),
+            "--steps",
+            str(steps),
+            "--eval-every",
+            str(steps),
+            "--depth",
+            str(depth),
+            "--device",
+            device,
+            "--out",
+            out,
+        ]
         t0 = time.perf_counter()
         subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
         log = json.load(open(out))
     last = log[-1]
-    return {"device": device, "ms_per_step": last["seconds"] / last["step"] * 1e3, "steps": last["step"],
-            "wall_seconds": time.perf_counter() - t0}
+    return {
+        "device": device,
+        "ms_per_step": last["seconds"] / last["step"] * 1e3,
+        "steps": last["step"],
+        "wall_seconds": time.perf_counter() - t0,
+    }
 
 
 def main():
@@ -119,14 +161,22 @@ def main():
     tmp = None
     if rec is None:
         from capture import synthetic
+
         tmp = tempfile.mkdtemp(prefix="bench-rec-")
         rec = synthetic.render(os.path.join(tmp, "rec"), frames=10, seed=0)
     P, _ = reference_points(rec, a.points)
-    out = {"recording": rec, "points_per_frame": a.points, "frames": len(P), "depth": a.depth,
-           "taichi_flow": bench_taichi(P, a.arch, a.steps, a.depth, threads=a.threads)}
+    out = {
+        "recording": rec,
+        "points_per_frame": a.points,
+        "frames": len(P),
+        "depth": a.depth,
+        "taichi_flow": bench_taichi(P, a.arch, a.steps, a.depth, threads=a.threads),
+    }
     out["taichi_flow"]["fraction_of_peak"] = out["taichi_flow"]["gflops"] / a.peak_gflops
     if a.reference_python:
-        out["reference"] = bench_reference(a.reference_python, rec, a.points, max(5, a.steps), a.depth, a.reference_device)
+        out["reference"] = bench_reference(
+            a.reference_python, rec, a.points, max(5, a.steps), a.depth, a.reference_device
+        )
         out["speedup_per_step"] = out["reference"]["ms_per_step"] / out["taichi_flow"]["ms_per_step"]
     print(json.dumps(out, indent=1))
 

@@ -4,6 +4,7 @@ them and on those that move more than 10 cm (README "What it does not do yet").
 
     .venv/bin/python benchmarks/colour_agreement.py RUN
 """
+
 import sys
 
 import numpy as np
@@ -19,11 +20,16 @@ def main(run):
         flow = f["flow_000000"]
     g = np.asarray(seq.point_data["guide_fw"][0], np.float64)
     w = np.asarray(seq.point_data["guide_fw_w"][0])
-    for name, m in (("confident", w > 0.5), ("confident, moving > 10 cm", (w > 0.5) & (np.linalg.norm(g, axis=1) > 0.1))):
+    for name, m in (
+        ("confident", w > 0.5),
+        ("confident, moving > 10 cm", (w > 0.5) & (np.linalg.norm(g, axis=1) > 0.1)),
+    ):
         d = np.linalg.norm(flow[m] - g[m], axis=1)
-        print(f"{name}: {m.sum()} of {len(w)} points; |guess| median {np.median(np.linalg.norm(g[m], axis=1)) * 100:.1f} cm, "
-              f"|fitted| median {np.median(np.linalg.norm(flow[m], axis=1)) * 100:.1f} cm, "
-              f"fitted - guess median {np.median(d) * 100:.1f} cm, mean {d.mean() * 100:.1f} cm")
+        print(
+            f"{name}: {m.sum()} of {len(w)} points; |guess| median {np.median(np.linalg.norm(g[m], axis=1)) * 100:.1f} cm, "
+            f"|fitted| median {np.median(np.linalg.norm(flow[m], axis=1)) * 100:.1f} cm, "
+            f"fitted - guess median {np.median(d) * 100:.1f} cm, mean {d.mean() * 100:.1f} cm"
+        )
 
 
 if __name__ == "__main__":

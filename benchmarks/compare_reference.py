@@ -21,6 +21,7 @@ seconds as step x (seconds per step measured in this invocation), evaluations ex
   python benchmarks/compare_reference.py --recording REC --points 3000 --reference-log ref_long.log \\
       --reference-python /tmp/ref/bin/python --variants grid --steps 250,1000 --budgets 60,300
 """
+
 import argparse
 import json
 import os
@@ -59,6 +60,7 @@ def gt_at_points(path, pixels):
 def evaluate(field, units, P, F, N, dyn_thresh=0.002):
     """The reference's `evaluate`, restated over a taichi-flow field."""
     from taichi_flow.units import time_feature
+
     errs, spd = [], []
     for t in range(N - 1):
         pred = field.evaluate(units.to_model(P[t]), time_feature(t, N), +1.0) / units.scale
@@ -68,8 +70,12 @@ def evaluate(field, units, P, F, N, dyn_thresh=0.002):
         spd.append(np.linalg.norm(gt[ok], axis=1))
     e, s = np.concatenate(errs), np.concatenate(spd)
     dyn = s >= dyn_thresh
-    return {"epe": float(e.mean()), "epe_dynamic": float(e[dyn].mean()), "epe_static": float(e[~dyn].mean()),
-            "rel_dynamic": float((e[dyn] / s[dyn]).mean())}
+    return {
+        "epe": float(e.mean()),
+        "epe_dynamic": float(e[dyn].mean()),
+        "epe_static": float(e[~dyn].mean()),
+        "rel_dynamic": float((e[dyn] / s[dyn]).mean()),
+    }
 
 
 def run_ours(P, pixels, F, variant, max_seconds, eval_every, depth, arch, seed=0, min_steps=0):
@@ -77,28 +83,47 @@ def run_ours(P, pixels, F, variant, max_seconds, eval_every, depth, arch, seed=0
     from taichi_flow.fitting.loop import FitConfig, fit
     from capture.sequence import Sequence
     from taichi_flow.units import Units
+
     runtime.init(arch, 32)
     N = len(P)
     seq = Sequence(points=P, times=np.arange(N) / 15.0, pixels=pixels)
     units = Units(scale=35.0)
     # runs until both min_steps and max_seconds are covered; a decaying schedule spans min_steps
-    cfg = FitConfig(preset="tabletop", depth=depth, arch=arch, seed=seed, progress=False, epochs=10 ** 6, patience=10 ** 6,
-                    schedule_steps=max(min_steps, 1), **VARIANTS[variant])
+    cfg = FitConfig(
+        preset="tabletop",
+        depth=depth,
+        arch=arch,
+        seed=seed,
+        progress=False,
+        epochs=10**6,
+        patience=10**6,
+        schedule_steps=max(min_steps, 1),
+        **VARIANTS[variant],
+    )
     log = []
 
     def cb(step, field, info):
         if step % eval_every == 0:
-            log.append(dict(step=step, seconds=time.perf_counter() - start, cost=info["cost"],
-                            **evaluate(field, units, P, F, N)))
+            log.append(
+                dict(
+                    step=step, seconds=time.perf_counter() - start, cost=info["cost"], **evaluate(field, units, P, F, N)
+                )
+            )
             print(json.dumps({"ours": variant, **log[-1]}), flush=True)
         return step >= min_steps and time.perf_counter() - start >= (max_seconds or 0)
 
     from taichi_flow.engine.fields import make_field
+
     init = make_field(cfg.field_config(), seed=seed, frames=[units.to_model(p) for p in P])
     log.append(dict(step=0, seconds=0.0, **evaluate(init, units, P, F, N)))
     # compile the kernels first (Taichi JIT; cached on disk afterwards): timed separately
     t_c = time.perf_counter()
-    fit(seq, FitConfig(preset="tabletop", depth=depth, arch=arch, seed=seed, progress=False, max_steps=1, **VARIANTS[variant]))
+    fit(
+        seq,
+        FitConfig(
+            preset="tabletop", depth=depth, arch=arch, seed=seed, progress=False, max_steps=1, **VARIANTS[variant]
+        ),
+    )
     log[0]["compile_seconds"] = time.perf_counter() - t_c
     start = time.perf_counter()
     res = fit(seq, cfg, callback=cb)
@@ -110,8 +135,25 @@ def run_ours(P, pixels, F, variant, max_seconds, eval_every, depth, arch, seed=0
 def run_reference(python, rec, points, max_steps, eval_every, depth):
     with tempfile.TemporaryDirectory() as d:
         out = os.path.join(d, "ref.json")
-        subprocess.run([python, REFERENCE, rec, "--points", str(points), "--steps", str(max_steps), "--eval-every",
-                        str(eval_every), "--depth", str(depth), "--out", out], check=True, stdout=subprocess.DEVNULL)
+        subprocess.run(
+            [
+                python,
+                REFERENCE,
+                rec,
+                "--points",
+                str(points),
+                "--steps",
+                str(max_steps),
+                "--eval-every",
+                str(eval_every),
+                "--depth",
+                str(depth),
+                "--out",
+                out,
+            ],
+            check=True,
+            stdout=subprocess.DEVNULL,
+        )
         return json.load(open(out))
 
 
@@ -134,8 +176,11 @@ def load_reference_log(path):
             log = [json.loads(line) for line in text.splitlines() if line.strip().startswith("{")]
         except json.JSONDecodeError as e:
             _bad_input(f"{path} is neither a JSON list nor JSON lines: {e}")
-    if not isinstance(log, list) or not log or \
-            not all(isinstance(r, dict) and "step" in r and "epe_dynamic" in r for r in log):
+    if (
+        not isinstance(log, list)
+        or not log
+        or not all(isinstance(r, dict) and "step" in r and "epe_dynamic" in r for r in log)
+    ):
         _bad_input(f"{path} holds no reference records (step, epe_dynamic, ...)")
     return log
 
@@ -168,11 +213,14 @@ def main():
     ap.add_argument("--arch", default="cpu")
     ap.add_argument("--variants", default="faithful,fast,grid")
     ap.add_argument("--reference-python", default=None, help="python of a venv with torch (omit: ours only)")
-    ap.add_argument("--reference-log", default=None,
-                    help="records of an earlier reference run on the same recording and points (e.g. a long "
-                         "fit, its --out file or stdout), used instead of running it here; with "
-                         "--reference-python, a short timing run here gives its seconds per step and the "
-                         "log's seconds are restated as step x that (the log may come from a loaded machine)")
+    ap.add_argument(
+        "--reference-log",
+        default=None,
+        help="records of an earlier reference run on the same recording and points (e.g. a long "
+        "fit, its --out file or stdout), used instead of running it here; with "
+        "--reference-python, a short timing run here gives its seconds per step and the "
+        "log's seconds are restated as step x that (the log may come from a loaded machine)",
+    )
     ap.add_argument("--reference-timing-steps", type=int, default=100)
     ap.add_argument("--out", default=None)
     a = ap.parse_args()
@@ -181,6 +229,7 @@ def main():
     rec = a.recording
     if rec is None:
         from capture import synthetic
+
         rec = synthetic.render(os.path.join(tempfile.mkdtemp(prefix="cmp-"), "rec"), frames=10, seed=0)
     P, pixels = reference_points(rec, a.points)
     F, _ = gt_at_points(rec, pixels)
@@ -190,13 +239,17 @@ def main():
     if a.reference_log:
         logs["reference"] = load_reference_log(a.reference_log)
         if a.reference_python:
-            timing = run_reference(a.reference_python, rec, a.points, a.reference_timing_steps,
-                                   a.reference_timing_steps, a.depth)
+            timing = run_reference(
+                a.reference_python, rec, a.points, a.reference_timing_steps, a.reference_timing_steps, a.depth
+            )
             spt = timing[-1]["seconds"] / timing[-1]["step"]
-            logs["reference"] = [{**r, "logged_seconds": r["seconds"], "seconds": r["step"] * spt}
-                                 for r in logs["reference"]]
-            ref_note = (f"reference records from {a.reference_log}; seconds = step x {spt:.4f} s/step "
-                        f"(a {a.reference_timing_steps}-step timing run in this invocation)")
+            logs["reference"] = [
+                {**r, "logged_seconds": r["seconds"], "seconds": r["step"] * spt} for r in logs["reference"]
+            ]
+            ref_note = (
+                f"reference records from {a.reference_log}; seconds = step x {spt:.4f} s/step "
+                f"(a {a.reference_timing_steps}-step timing run in this invocation)"
+            )
         else:
             ref_note = f"reference records from {a.reference_log}; seconds as logged there"
     elif a.reference_python:
@@ -214,8 +267,7 @@ def main():
     target = min(r["epe_dynamic"] for r in logs["reference"]) if "reference" in logs else None
     for name, log in logs.items():
         last = log[-1]
-        row = {"seconds_per_step": last["seconds"] / max(last["step"], 1), "steps_run": last["step"],
-               "initial": log[0]}
+        row = {"seconds_per_step": last["seconds"] / max(last["step"], 1), "steps_run": last["step"], "initial": log[0]}
         for s in steps:
             row[f"at_{s}_steps"] = at_step(log, s)
         for b in budgets:
@@ -243,19 +295,27 @@ def print_table(t, steps, budgets):
     print(f"\n{t['frames']} frames, {t['points_per_frame']} points/frame, depth {t['depth']}")
     print(f"{'run':10s} {'s/step':>8s} " + " ".join(f"{'dyn/stat/rel @' + str(s):>26s}" for s in steps))
     for name, r in t["runs"].items():
-        cells = [f"{fmt(r[f'at_{s}_steps'], 'epe_dynamic')}/{fmt(r[f'at_{s}_steps'], 'epe_static')}/"
-                 f"{fmt(r[f'at_{s}_steps'], 'rel_dynamic')}" for s in steps]
+        cells = [
+            f"{fmt(r[f'at_{s}_steps'], 'epe_dynamic')}/{fmt(r[f'at_{s}_steps'], 'epe_static')}/"
+            f"{fmt(r[f'at_{s}_steps'], 'rel_dynamic')}"
+            for s in steps
+        ]
         print(f"{name:10s} {r['seconds_per_step']:8.3f} " + " ".join(f"{c:>26s}" for c in cells))
     print(f"{'run':10s} " + " ".join(f"{'dyn/stat/rel @' + str(int(b)) + 's':>26s}" for b in budgets) + "  to ref best")
     for name, r in t["runs"].items():
-        cells = [f"{fmt(r[f'at_{int(b)}_s'], 'epe_dynamic')}/{fmt(r[f'at_{int(b)}_s'], 'epe_static')}/"
-                 f"{fmt(r[f'at_{int(b)}_s'], 'rel_dynamic')}" for b in budgets]
+        cells = [
+            f"{fmt(r[f'at_{int(b)}_s'], 'epe_dynamic')}/{fmt(r[f'at_{int(b)}_s'], 'epe_static')}/"
+            f"{fmt(r[f'at_{int(b)}_s'], 'rel_dynamic')}"
+            for b in budgets
+        ]
         tt = r.get("seconds_to_reference_best")
         print(f"{name:10s} " + " ".join(f"{c:>26s}" for c in cells) + f"  {'-' if tt is None else f'{tt:.0f} s'}")
     print("(EPE in mm; rel = mean EPE/|GT| on dynamic points)")
     if "reference_best_epe_dynamic" in t:
-        print(f"reference best dynamic EPE {t['reference_best_epe_dynamic'] * 1000:.2f} mm at step "
-              f"{t['runs']['reference']['best_at_step']}")
+        print(
+            f"reference best dynamic EPE {t['reference_best_epe_dynamic'] * 1000:.2f} mm at step "
+            f"{t['runs']['reference']['best_at_step']}"
+        )
     if t.get("reference_note"):
         print(t["reference_note"])
 

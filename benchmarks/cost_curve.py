@@ -11,6 +11,7 @@ REC: a recording (e.g. ``taichi-flow synth REC --frames 8 --width 160 --height 1
 Writes {"grid": [cost per step], "mlp": [...]} (40 grid steps, 12 MLP steps, 800 points per
 frame, seed 1) and prints the last costs.
 """
+
 import json
 import os
 import sys
@@ -24,7 +25,9 @@ from taichi_flow import FitConfig  # noqa: E402
 seq = capture.open(rec).to_sequence()
 curves = {}
 for field, steps in (("grid", 40), ("mlp", 12)):
-    res = taichi_flow.fit(seq, FitConfig(preset="tabletop", field=field, max_steps=steps, max_points=800, progress=False, seed=1))
+    res = taichi_flow.fit(
+        seq, FitConfig(preset="tabletop", field=field, max_steps=steps, max_points=800, progress=False, seed=1)
+    )
     curves[field] = res.history["step_cost"]
 with open(out, "w") as f:
     json.dump(curves, f)

@@ -50,6 +50,7 @@ here in the repository root and ignored by git::
 tree limit; the PyTorch reference uses the device's own CUDA torch, which cannot travel.) Then
 ``run(command="bash benchmarks/device_check.sh", carry=[".whl"], timeout_s=600)``.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -71,16 +72,45 @@ REPO = os.path.dirname(HERE)
 sys.path.insert(0, REPO)
 
 # the test files of the engine (the kernels whose CUDA paths the check is about)
-TEST_FILES = ["tests/test_gpu_paths.py", "tests/test_launch.py", "tests/test_optim.py", "tests/test_grid.py",
-              "tests/test_field_grid.py", "tests/test_field_mlp.py", "tests/test_objective.py",
-              "tests/test_runtime.py", "tests/test_reproducible.py", "tests/test_fit.py"]
+TEST_FILES = [
+    "tests/test_gpu_paths.py",
+    "tests/test_launch.py",
+    "tests/test_optim.py",
+    "tests/test_grid.py",
+    "tests/test_field_grid.py",
+    "tests/test_field_mlp.py",
+    "tests/test_objective.py",
+    "tests/test_runtime.py",
+    "tests/test_reproducible.py",
+    "tests/test_fit.py",
+]
 QUICK_TEST_FILES = ["tests/test_launch.py", "tests/test_optim.py"]
 FAST_LAUNCH_FILES = ["tests/test_launch.py", "tests/test_gpu_paths.py"]
 
-FULL = dict(points=(6000, 50000), bench_frames=10, bench_steps=10, ref_steps=5, fit_frames=150, fit_points=50000,
-            grid_seconds=180.0, mlp_steps=200, width=640, height=480)
-QUICK = dict(points=(600, 2000), bench_frames=6, bench_steps=3, ref_steps=2, fit_frames=12, fit_points=2000,
-             grid_seconds=30.0, mlp_steps=8, width=160, height=120)
+FULL = dict(
+    points=(6000, 50000),
+    bench_frames=10,
+    bench_steps=10,
+    ref_steps=5,
+    fit_frames=150,
+    fit_points=50000,
+    grid_seconds=180.0,
+    mlp_steps=200,
+    width=640,
+    height=480,
+)
+QUICK = dict(
+    points=(600, 2000),
+    bench_frames=6,
+    bench_steps=3,
+    ref_steps=2,
+    fit_frames=12,
+    fit_points=2000,
+    grid_seconds=30.0,
+    mlp_steps=8,
+    width=160,
+    height=120,
+)
 
 
 # ---- the scene: a table plane and moving spheres, exact depth and flow ------------------------
@@ -123,6 +153,7 @@ def render(frame, width, height):
 def write_recording(path, frames, width, height):
     """An RGB-D recording folder the reference's loader reads (depth/, camera_intrinsic.json, gt/)."""
     import cv2
+
     os.makedirs(os.path.join(path, "depth"), exist_ok=True)
     os.makedirs(os.path.join(path, "gt"), exist_ok=True)
     K = intrinsics(width, height)
@@ -154,17 +185,23 @@ def scene_points(frames, n, width, height, seed=0, max_depth=1.6):
 
 # ---- phases -----------------------------------------------------------------------------------
 
+
 def phase_env(arch):
     out = {"python": platform.python_version(), "machine": platform.machine()}
     smi = shutil.which("nvidia-smi")
     if smi:
-        r = subprocess.run([smi, "--query-gpu=name,driver_version,memory.total", "--format=csv,noheader"],
-                           capture_output=True, text=True, timeout=30)
+        r = subprocess.run(
+            [smi, "--query-gpu=name,driver_version,memory.total", "--format=csv,noheader"],
+            capture_output=True,
+            text=True,
+            timeout=30,
+        )
         out["nvidia_smi"] = r.stdout.strip() or r.stderr.strip()
     else:
         out["nvidia_smi"] = None
     import taichi as ti
     from taichi_flow.engine import device, runtime
+
     out["taichi"] = ti._lib.core.get_version_string()
     out["taichi_cuda_version"] = ti._lib.core.cuda_version()
     out["cuda_problem"] = device.cuda_problem()
@@ -177,6 +214,7 @@ def phase_tests(arch, files, timeout, log, extra_env=None, parallel=True):
     cmd = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", f"--arch={arch}", "-rs"]
     try:
         import xdist  # noqa: F401 - pytest-xdist: on the device's 16 cores, 4 workers share the GPU
+
         if parallel and arch == "cuda" and len(files) > 1:
             cmd += ["-n", "4", "--dist", "loadgroup"]
     except ImportError:
@@ -192,8 +230,14 @@ def phase_tests(arch, files, timeout, log, extra_env=None, parallel=True):
         except subprocess.TimeoutExpired:
             rc = "timeout"
     tail = open(log).read().strip().splitlines()[-1:] or [""]
-    return {"files": files, "returncode": rc, "passed": rc == 0, "seconds": time.perf_counter() - t0,
-            "summary": tail[0], "env": extra_env or {}}
+    return {
+        "files": files,
+        "returncode": rc,
+        "passed": rc == 0,
+        "seconds": time.perf_counter() - t0,
+        "summary": tail[0],
+        "env": extra_env or {},
+    }
 
 
 def _step_times(kind, P, steps, warmup=2):
@@ -202,11 +246,13 @@ def _step_times(kind, P, steps, warmup=2):
     from taichi_flow.engine import kernels
     from taichi_flow.engine.fields import make_field
     from taichi_flow.engine.fitter import Fitter
+
     X = [p.astype(np.float64) * 35.0 for p in P]  # model units (the tabletop scale)
     if kind == "mlp":
         field = make_field({"kind": "mlp", "depth": 8, "width": 128}, seed=0)
     else:
         from taichi_flow.engine.fields.grid import GridField
+
         field = GridField.from_config({"kind": "grid"}, frames=X)
     fitter = Fitter(field, [kernels.from_numpy(x) for x in X])
     nw = fitter.num_windows
@@ -221,8 +267,12 @@ def _step_times(kind, P, steps, warmup=2):
 
 
 def find_reference(given):
-    for p in (given, os.environ.get("TAICHI_FLOW_REFERENCE"), os.path.join(REPO, ".whl", "eulerflow_torch.py"),
-              os.path.join(REPO, "..", "shared", "reference", "eulerflow_torch.py")):
+    for p in (
+        given,
+        os.environ.get("TAICHI_FLOW_REFERENCE"),
+        os.path.join(REPO, ".whl", "eulerflow_torch.py"),
+        os.path.join(REPO, "..", "shared", "reference", "eulerflow_torch.py"),
+    ):
         if p and os.path.isfile(p):
             return os.path.abspath(p)
     return None
@@ -231,8 +281,21 @@ def find_reference(given):
 def reference_step(python, reference, rec, points, steps, device, log, timeout):
     with tempfile.TemporaryDirectory() as d:
         out = os.path.join(d, "ref.json")
-        cmd = [python, reference, rec, "--points", str(points), "--steps", str(steps), "--eval-every", str(steps),
-               "--device", device, "--out", out]
+        cmd = [
+            python,
+            reference,
+            rec,
+            "--points",
+            str(points),
+            "--steps",
+            str(steps),
+            "--eval-every",
+            str(steps),
+            "--device",
+            device,
+            "--out",
+            out,
+        ]
         with open(log, "a") as fh:
             fh.write(f"$ {' '.join(cmd)}\n")
             fh.flush()
@@ -243,15 +306,18 @@ def reference_step(python, reference, rec, points, steps, device, log, timeout):
 
 def phase_bench(arch, sz, ref, ref_python, deadline, log, tmp):
     from taichi_flow.engine import runtime
+
     runtime.init(arch, 32)
     rec = write_recording(os.path.join(tmp, "bench-rec"), sz["bench_frames"], sz["width"], sz["height"])
     import cv2  # noqa: F401 - the reference loader's
+
     out = {"recording": f"{sz['bench_frames']} frames {sz['width']}x{sz['height']} (NumPy scene)", "rows": []}
     for n in sz["points"]:
         row = {"points_per_frame": n}
         # the reference's sampling of the same recording (benchmarks/bench_step.py)
         sys.path.insert(0, HERE)
         from bench_step import reference_points
+
         P, _ = reference_points(rec, n)
         row["points_per_frame_actual"] = int(np.mean([len(p) for p in P]))
         for kind in ("mlp", "grid"):
@@ -265,8 +331,16 @@ def phase_bench(arch, sz, ref, ref_python, deadline, log, tmp):
                 traceback.print_exc(file=open(log, "a"))
         if ref and ref_python and time.time() < deadline:
             try:
-                ms = reference_step(ref_python, ref, rec, n, sz["ref_steps"], "cuda" if arch == "cuda" else "cpu",
-                                    log, max(30, deadline - time.time()))
+                ms = reference_step(
+                    ref_python,
+                    ref,
+                    rec,
+                    n,
+                    sz["ref_steps"],
+                    "cuda" if arch == "cuda" else "cpu",
+                    log,
+                    max(30, deadline - time.time()),
+                )
                 row["reference_mlp_ms_per_step"] = ms
                 if isinstance(row.get("mlp_ms_per_step"), float):
                     row["mlp_speedup_vs_reference"] = ms / row["mlp_ms_per_step"]
@@ -275,8 +349,9 @@ def phase_bench(arch, sz, ref, ref_python, deadline, log, tmp):
             except Exception as e:  # noqa: BLE001
                 row["reference_mlp_ms_per_step"] = f"failed: {e!r}"
         else:
-            row["reference_mlp_ms_per_step"] = "skipped: " + ("no reference script" if not ref else
-                                                              "no torch python" if not ref_python else "out of time")
+            row["reference_mlp_ms_per_step"] = "skipped: " + (
+                "no reference script" if not ref else "no torch python" if not ref_python else "out of time"
+            )
         out["rows"].append(row)
     return out
 
@@ -303,39 +378,71 @@ def _extrapolate(costs, seconds_per_step):
     s_conv = (b / (0.01 * drop)) ** (1.0 / p)  # b s^-p = 1 % of the whole decrease
     if not math.isfinite(s_conv) or s_conv > 1000 * len(c):
         return {"note": f"the curve of {len(c)} steps is too flat to extrapolate (fit gave p = {p:.3g})"}
-    return {"model": "c(s) = a + b s^-p fitted to the cost curve (an extrapolation, not a measurement)",
-            "a": a, "b": b, "p": p, "steps_to_1pct": s_conv, "seconds_to_1pct": s_conv * seconds_per_step}
+    return {
+        "model": "c(s) = a + b s^-p fitted to the cost curve (an extrapolation, not a measurement)",
+        "a": a,
+        "b": b,
+        "p": p,
+        "steps_to_1pct": s_conv,
+        "seconds_to_1pct": s_conv * seconds_per_step,
+    }
 
 
 def phase_fit(arch, sz, deadline, log):
     from capture.sequence import Sequence
     from taichi_flow.engine import runtime
     from taichi_flow.fitting.loop import FitConfig, fit
+
     runtime.init(arch, 32)
     t0 = time.perf_counter()
     P, F = scene_points(sz["fit_frames"], sz["fit_points"], sz["width"], sz["height"])
     seq = Sequence(points=P, times=np.arange(len(P)) / 10.0)
-    out = {"frames": len(P), "points_per_frame": int(np.mean([len(p) for p in P])),
-           "data_seconds": time.perf_counter() - t0}
+    out = {
+        "frames": len(P),
+        "points_per_frame": int(np.mean([len(p) for p in P])),
+        "data_seconds": time.perf_counter() - t0,
+    }
     cap = min(sz["grid_seconds"], max(10.0, deadline - time.time() - 90))
     t0 = time.perf_counter()
     res = fit(seq, FitConfig(preset="tabletop", field="grid", max_points=0, max_seconds=cap, progress=False, arch=arch))
     wall = time.perf_counter() - t0
     res_grid = res
-    out["grid"] = {"wall_seconds": wall, "fit_seconds": res.seconds, "steps": res.steps, "stop_reason": res.stop_reason,
-                   "best_cost": res.best_cost, "seconds_per_step": res.history["seconds_per_step"],
-                   "max_seconds_cap": cap, "epe_m": _epe(res, P, F)}
+    out["grid"] = {
+        "wall_seconds": wall,
+        "fit_seconds": res.seconds,
+        "steps": res.steps,
+        "stop_reason": res.stop_reason,
+        "best_cost": res.best_cost,
+        "seconds_per_step": res.history["seconds_per_step"],
+        "max_seconds_cap": cap,
+        "epe_m": _epe(res, P, F),
+    }
     budget = min(sz["mlp_steps"], 10_000)
     t0 = time.perf_counter()
-    res = fit(seq, FitConfig(preset="tabletop", field="mlp", max_points=0, max_steps=budget, progress=False, arch=arch,
-                             max_seconds=max(10.0, deadline - time.time() - 20)))
+    res = fit(
+        seq,
+        FitConfig(
+            preset="tabletop",
+            field="mlp",
+            max_points=0,
+            max_steps=budget,
+            progress=False,
+            arch=arch,
+            max_seconds=max(10.0, deadline - time.time() - 20),
+        ),
+    )
     with open(log, "a") as fh:
         fh.write(json.dumps({"grid_history": _jsonable(res_grid.history)}) + "\n")
         fh.write(json.dumps({"mlp_history": _jsonable(res.history)}) + "\n")
-    out["mlp"] = {"wall_seconds": time.perf_counter() - t0, "steps": res.steps, "stop_reason": res.stop_reason,
-                  "seconds_per_step": res.history["seconds_per_step"], "best_cost": res.best_cost,
-                  "convergence": _extrapolate(res.history["step_cost"], res.history["seconds_per_step"]),
-                  "epe_m": _epe(res, P, F)}
+    out["mlp"] = {
+        "wall_seconds": time.perf_counter() - t0,
+        "steps": res.steps,
+        "stop_reason": res.stop_reason,
+        "seconds_per_step": res.history["seconds_per_step"],
+        "best_cost": res.best_cost,
+        "convergence": _extrapolate(res.history["step_cost"], res.history["seconds_per_step"]),
+        "epe_m": _epe(res, P, F),
+    }
     return out
 
 
@@ -347,6 +454,7 @@ def _epe(res, P, F):
     """Mean end-point error (m) of the forward flow at every frame's points but the last,
     against the scene's exact flow, over moving points; and of zero flow, for scale."""
     from taichi_flow.units import time_feature
+
     T = len(P)
     err, zero = [], []
     for t in range(0, T - 1, max(1, (T - 1) // 10)):
@@ -357,7 +465,10 @@ def _epe(res, P, F):
         f = res.field.evaluate(x, time_feature(t, T), 1.0) / res.units.scale
         err.append(np.linalg.norm(f - F[t][moving], axis=1).mean())
         zero.append(np.linalg.norm(F[t][moving], axis=1).mean())
-    return {"dynamic_epe": float(np.mean(err)) if err else None, "zero_flow_epe": float(np.mean(zero)) if zero else None}
+    return {
+        "dynamic_epe": float(np.mean(err)) if err else None,
+        "zero_flow_epe": float(np.mean(zero)) if zero else None,
+    }
 
 
 def main(argv=None) -> int:
@@ -384,12 +495,20 @@ def main(argv=None) -> int:
     if ref_python is None:
         try:
             import torch  # noqa: F401
+
             ref_python = sys.executable
         except ImportError:
             ref_python = None
-    report = {"command": " ".join([os.path.basename(sys.argv[0])] + (argv if argv is not None else sys.argv[1:])),
-              "date_utc": time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime()), "arch": a.arch, "quick": a.quick,
-              "sizes": sz, "reference": ref, "reference_python": ref_python, "phases": {}}
+    report = {
+        "command": " ".join([os.path.basename(sys.argv[0])] + (argv if argv is not None else sys.argv[1:])),
+        "date_utc": time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime()),
+        "arch": a.arch,
+        "quick": a.quick,
+        "sizes": sz,
+        "reference": ref,
+        "reference_python": ref_python,
+        "phases": {},
+    }
 
     def save():
         report["seconds"] = time.time() - start
@@ -406,36 +525,54 @@ def main(argv=None) -> int:
             report["phases"][name] = {"ok": False, "error": repr(e), "traceback": traceback.format_exc()[-2000:]}
         report["phases"][name]["phase_seconds"] = time.time() - t0
         save()
-        print(f"device_check: {name}: {'ok' if report['phases'][name]['ok'] else 'FAILED'} "
-              f"({time.time() - t0:.0f} s)", flush=True)
+        print(
+            f"device_check: {name}: {'ok' if report['phases'][name]['ok'] else 'FAILED'} ({time.time() - t0:.0f} s)",
+            flush=True,
+        )
 
     run("env", lambda: phase_env(a.arch))
     if report["phases"]["env"].get("runtime", {}).get("arch") != a.arch:
         report["phases"]["env"]["ok"] = False
     files = a.tests.split(",") if a.tests else (QUICK_TEST_FILES if a.quick else TEST_FILES)
     if "tests" not in skip:
+
         def tests():
             share = 0.45 if a.arch == "cuda" else 0.5
             r = {"main": phase_tests(a.arch, files, max(30, share * (deadline - time.time())), logs["tests"])}
             if a.arch == "cuda":
-                r["fast_launch_cuda"] = phase_tests(a.arch, FAST_LAUNCH_FILES, max(30, 0.15 * (deadline - time.time())),
-                                                    logs["tests"], {"TAICHI_FLOW_FAST_LAUNCH_CUDA": "1"}, parallel=False)
+                r["fast_launch_cuda"] = phase_tests(
+                    a.arch,
+                    FAST_LAUNCH_FILES,
+                    max(30, 0.15 * (deadline - time.time())),
+                    logs["tests"],
+                    {"TAICHI_FLOW_FAST_LAUNCH_CUDA": "1"},
+                    parallel=False,
+                )
             r["ok_all"] = all(v["passed"] for v in r.values() if isinstance(v, dict))
             return r
+
         run("tests", tests)
     with tempfile.TemporaryDirectory(prefix="device-check-") as tmp:
         if "bench" not in skip:
-            run("bench", lambda: phase_bench(a.arch, sz, ref, ref_python, deadline - 0.35 * (deadline - time.time()),
-                                             logs["bench"], tmp))
+            run(
+                "bench",
+                lambda: phase_bench(
+                    a.arch, sz, ref, ref_python, deadline - 0.35 * (deadline - time.time()), logs["bench"], tmp
+                ),
+            )
         if "fit" not in skip:
             run("fit", lambda: phase_fit(a.arch, sz, deadline, logs["fit"]))
-    ok = all(p.get("ok") for p in report["phases"].values()) and \
-        report["phases"].get("tests", {}).get("ok_all", True) is not False
+    ok = (
+        all(p.get("ok") for p in report["phases"].values())
+        and report["phases"].get("tests", {}).get("ok_all", True) is not False
+    )
     report["ok"] = ok
     save()
     print(json.dumps(report, indent=1, default=str)[:6000])
-    print(f"device_check: {'PASSED' if ok else 'FAILED'} in {time.time() - start:.0f} s; "
-          f"{os.path.join(a.out, 'device_check.json')}")
+    print(
+        f"device_check: {'PASSED' if ok else 'FAILED'} in {time.time() - start:.0f} s; "
+        f"{os.path.join(a.out, 'device_check.json')}"
+    )
     return 0 if ok else 1
 
 

@@ -13,6 +13,7 @@ Recordings:
 
     python benchmarks/end_to_end.py [--work DIR] [--skip-long] [--only NAME ...] [--arch cpu|cuda]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -25,16 +26,44 @@ import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SHARED = os.path.join(ROOT, "..", "shared", "data")
-PHASES = ("open_preprocess", "motion_estimate", "prepare", "guide", "warm_start", "first_step", "steps",
-          "flow", "tracks", "metrics", "cost_png", "rrd")
-HEAD = {"open_preprocess": "read+pre", "motion_estimate": "motion", "prepare": "prepare", "guide": "guide",
-        "warm_start": "warm start", "first_step": "compile+1st step", "steps": "steps", "flow": "flow",
-        "tracks": "tracks", "metrics": "metrics", "cost_png": "cost.png", "rrd": ".rrd"}
+PHASES = (
+    "open_preprocess",
+    "motion_estimate",
+    "prepare",
+    "guide",
+    "warm_start",
+    "first_step",
+    "steps",
+    "flow",
+    "tracks",
+    "metrics",
+    "cost_png",
+    "rrd",
+)
+HEAD = {
+    "open_preprocess": "read+pre",
+    "motion_estimate": "motion",
+    "prepare": "prepare",
+    "guide": "guide",
+    "warm_start": "warm start",
+    "first_step": "compile+1st step",
+    "steps": "steps",
+    "flow": "flow",
+    "tracks": "tracks",
+    "metrics": "metrics",
+    "cost_png": "cost.png",
+    "rrd": ".rrd",
+}
 
 
 def tf(*args, **kw):
-    return subprocess.run([sys.executable, "-m", "taichi_flow.app.cli", *map(str, args)], cwd=ROOT, text=True,
-                          env={**os.environ, "PYTHONPATH": ROOT}, **kw)
+    return subprocess.run(
+        [sys.executable, "-m", "taichi_flow.app.cli", *map(str, args)],
+        cwd=ROOT,
+        text=True,
+        env={**os.environ, "PYTHONPATH": ROOT},
+        **kw,
+    )
 
 
 def recordings(work: str, skip_long: bool) -> list:
@@ -93,15 +122,24 @@ def fit_one(name: str, path: str, extra: list, work: str, arch: str) -> dict:
             first = json.load(f)
     else:
         first = h
-    return {"name": name, "wall": wall, "phases": ph, "steps": len(h.get("step_cost") or []),
-            "stop": h.get("stop_reason"), "ten": at_ten_percent(first),
-            "chunks": len(h.get("chunks") or []) or None}
+    return {
+        "name": name,
+        "wall": wall,
+        "phases": ph,
+        "steps": len(h.get("step_cost") or []),
+        "stop": h.get("stop_reason"),
+        "ten": at_ten_percent(first),
+        "chunks": len(h.get("chunks") or []) or None,
+    }
 
 
 def table(rows: list) -> str:
     cols = [p for p in PHASES if any(p in (r.get("phases") or {}) for r in rows)]
-    head = ["recording", "whole command s"] + [HEAD[c] + " s" for c in cols] + ["steps", "converged?",
-                                                                                 "estimate at 10 % (steps, s)"]
+    head = (
+        ["recording", "whole command s"]
+        + [HEAD[c] + " s" for c in cols]
+        + ["steps", "converged?", "estimate at 10 % (steps, s)"]
+    )
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         if "error" in r:
@@ -131,13 +169,18 @@ def main(argv=None):
     for name, path, extra in recordings(a.work, a.skip_long):
         if a.only and name not in a.only:
             continue
-        print(f"{name}: taichi-flow fit {path} --out RUN {' '.join(map(str, extra))}".rstrip(), file=sys.stderr,
-              flush=True)
+        print(
+            f"{name}: taichi-flow fit {path} --out RUN {' '.join(map(str, extra))}".rstrip(),
+            file=sys.stderr,
+            flush=True,
+        )
         rows.append(fit_one(name, path, extra, a.work, a.arch))
         print(f"  {rows[-1]['wall']:.1f} s", file=sys.stderr, flush=True)
     print(table(rows))
-    print("\nestimate at 10 %: the fit's expected total steps and seconds at the first estimate past 10 % of its "
-          "steps, over the real ones (1.00x = exact; a chunked fit: its first chunk's)")
+    print(
+        "\nestimate at 10 %: the fit's expected total steps and seconds at the first estimate past 10 % of its "
+        "steps, over the real ones (1.00x = exact; a chunked fit: its first chunk's)"
+    )
 
 
 if __name__ == "__main__":

@@ -9,6 +9,7 @@ kernels were compiled into the cache. The last line printed is JSON.
 
   python benchmarks/first_step.py --recording REC --fields grid mlp --points 3000 --steps 12
 """
+
 import argparse
 import json
 import os
@@ -58,10 +59,19 @@ def main():
         with tempfile.TemporaryDirectory() as cache:
             env = {**os.environ, "TI_OFFLINE_CACHE_FILE_PATH": cache}
             for kind in ("cold", "warm"):
-                r = subprocess.run([sys.executable, "-c", CHILD, a.recording, field, str(a.points), str(a.steps)],
-                                   env=env, capture_output=True, text=True, check=True)
-                row = {"field": field, "cache": kind, **json.loads(r.stdout.strip().splitlines()[-1]),
-                       "cache_files": cache_files(cache)}
+                r = subprocess.run(
+                    [sys.executable, "-c", CHILD, a.recording, field, str(a.points), str(a.steps)],
+                    env=env,
+                    capture_output=True,
+                    text=True,
+                    check=True,
+                )
+                row = {
+                    "field": field,
+                    "cache": kind,
+                    **json.loads(r.stdout.strip().splitlines()[-1]),
+                    "cache_files": cache_files(cache),
+                }
                 print(" ".join(f"{k}={v:.2f}" if isinstance(v, float) else f"{k}={v}" for k, v in row.items()))
                 out.append(row)
     print(json.dumps(out))

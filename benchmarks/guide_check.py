@@ -17,6 +17,7 @@ Each line names the scene's split in quality_suite.SCENES ([tune] / [report]). T
 options were chosen on fast-small-s1, garment-s2, tabletop-s0 and av2-pair (the only LiDAR pair
 with labels); tabletop-s5, garment-s7, fast-small-s6, noisy-holes-s8 and pan-s9 are held out.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -37,6 +38,7 @@ def prepared(name, cache):
     from taichi_flow.app import pipeline
     from taichi_flow.fitting import presets
     from taichi_flow.fitting.loop import FitConfig, cap_points, make_units, model_frames, resolve
+
     if os.path.isdir(name):  # a rendered recording's folder (gt/ beside it)
         split, opts, path = "path", {}, name
     else:
@@ -56,9 +58,12 @@ def gt_forward(path, opts, seq):
     if opts == "av2_pair":
         from capture.readers.argoverse import load_av2_labels
         from taichi_flow.scoring.av2 import rigid_transform
-        labels = load_av2_labels(path if os.path.isdir(os.path.join(path, "sensors")) else
-                                 os.path.join(path, [d for d in os.listdir(path)
-                                                     if os.path.isdir(os.path.join(path, d, "sensors"))][0]))
+
+        labels = load_av2_labels(
+            path
+            if os.path.isdir(os.path.join(path, "sensors"))
+            else os.path.join(path, [d for d in os.listdir(path) if os.path.isdir(os.path.join(path, d, "sensors"))][0])
+        )
         keep = seq.point_data["keep_index"][0]
         p0 = np.asarray(labels["points0"], np.float64)[keep]
         gt = np.asarray(labels["flow"], np.float64)[keep]
@@ -83,14 +88,18 @@ def guide_of(kind, seq, cfg, units, frames, over):
     """The guide ``kind`` (a FitConfig.guide value) of the prepared frames, its seconds and a label."""
     from taichi_flow.fitting.guides import rigid as rigid_guide
     from taichi_flow.fitting.loop import make_guide
+
     t0 = time.perf_counter()
     if kind == "rigid":  # the rigid guide with --opt overrides
         o = rigid_guide.options_for(frames, cfg.preset, units.scale, **over)
         g = rigid_guide.rigid_guide(frames, o)
-        label = (f"clusters {len(g.clusters)} | eps {o.eps:.3f} corr {o.corr:.3f} snap {o.snap:.3f} "
-                 f"min_cluster {o.min_cluster} (model units)")
+        label = (
+            f"clusters {len(g.clusters)} | eps {o.eps:.3f} corr {o.corr:.3f} snap {o.snap:.3f} "
+            f"min_cluster {o.min_cluster} (model units)"
+        )
         return g, time.perf_counter() - t0, label
     from taichi_flow.fitting import presets
+
     g, info = make_guide(frames, cfg.preset, units.scale, kinds=presets.guide_parts(kind), seq=seq, units=units)
     app = seq.meta.get("appearance") or {}
     label = " ".join(f"{k} cov {info[k]['coverage']:.2f} {info[k]['seconds']:.1f}s" for k in info["guides"])
@@ -105,23 +114,38 @@ def fitted_forward(seq, cfg, kind):
     from dataclasses import replace
     from taichi_flow.fitting.loop import fit
     from taichi_flow.units import time_feature
+
     t0 = time.perf_counter()
     res = fit(seq, replace(cfg, guide=kind, progress=False))
     sec = time.perf_counter() - t0
     T = len(res.sequence)
-    out = [res.field.evaluate(res.units.to_model(res.sequence.points[i]), time_feature(i, T, res.units.frame_positions),
-                              +1.0) / res.units.scale for i in range(T - 1)]
+    out = [
+        res.field.evaluate(
+            res.units.to_model(res.sequence.points[i]), time_feature(i, T, res.units.frame_positions), +1.0
+        )
+        / res.units.scale
+        for i in range(T - 1)
+    ]
     return out, sec, res
 
 
 def main():
     p = argparse.ArgumentParser()
-    p.add_argument("--scenes", default="fast-small-s1,garment-s2,tabletop-s0,av2-pair",
-                   help="quality-suite scene names or recording folders (with gt/ for scores)")
-    p.add_argument("--guide", default="rigid",
-                   help="a FitConfig.guide value (rigid, appearance, appearance+rigid, rigid+appearance)")
-    p.add_argument("--fit", action="store_true",
-                   help="also fit with the guide (the plain fit) and score the fitted flow at the same points")
+    p.add_argument(
+        "--scenes",
+        default="fast-small-s1,garment-s2,tabletop-s0,av2-pair",
+        help="quality-suite scene names or recording folders (with gt/ for scores)",
+    )
+    p.add_argument(
+        "--guide",
+        default="rigid",
+        help="a FitConfig.guide value (rigid, appearance, appearance+rigid, rigid+appearance)",
+    )
+    p.add_argument(
+        "--fit",
+        action="store_true",
+        help="also fit with the guide (the plain fit) and score the fitted flow at the same points",
+    )
     p.add_argument("--opt", action="append", default=[], metavar="KEY=VALUE", help="rigid guide options (metres)")
     p.add_argument("--cache", default=os.path.join("/tmp", "taichi-flow-quality"))
     a = p.parse_args()
@@ -130,16 +154,20 @@ def main():
         path, opts, seq, cfg, units, frames = prepared(name, a.cache)
         g, sec, label = guide_of(a.guide, seq, cfg, units, frames, over)
         from taichi_flow.fitting.loop import guide_coverage
+
         split = qs.SCENES[name][0] if name in qs.SCENES else "path"
         if not os.path.isdir(os.path.join(path, "gt")) and opts != "av2_pair":  # no ground truth: never a score
             mags = np.concatenate([np.linalg.norm(g.forward[i], axis=1)[g.wf[i] > 0] for i in range(len(frames) - 1)])
             mags = mags / units.scale
-            print(f"{name:16} [{split}] {a.guide} guide (no ground truth): coverage {guide_coverage(g):.2f}, "
-                  f"|guess| median {np.median(mags) * 100:.1f} cm, 90th percentile {np.percentile(mags, 90) * 100:.1f} cm, "
-                  f"{sec:.1f}s | {label}", flush=True)
+            print(
+                f"{name:16} [{split}] {a.guide} guide (no ground truth): coverage {guide_coverage(g):.2f}, "
+                f"|guess| median {np.median(mags) * 100:.1f} cm, 90th percentile {np.percentile(mags, 90) * 100:.1f} cm, "
+                f"{sec:.1f}s | {label}",
+                flush=True,
+            )
             continue
         gts, labs, names, dyn_thr = gt_forward(path, opts, seq)
-        fitted, fsec = (fitted_forward(seq, cfg, a.guide)[:2] if a.fit else (None, None))
+        fitted, fsec = fitted_forward(seq, cfg, a.guide)[:2] if a.fit else (None, None)
         errs, ferrs, speed, lab, has = [], [], [], [], []
         for i, gt in enumerate(gts):
             guessed = g.wf[i] > 0
@@ -155,19 +183,26 @@ def main():
         dyn, st = ok & (s >= dyn_thr), ok & (s < dyn_thr)
         zero_dyn = s[dyn].mean()
         unit, mul = ("m", 1.0) if opts == "av2_pair" else ("mm", 1000.0)
-        per = " ".join(f"{n} {e[ok & (l == int(k)) & (s >= dyn_thr)].mean() * mul:.1f}"
-                       for k, n in names.items() if (ok & (l == int(k)) & (s >= dyn_thr)).any())
+        per = " ".join(
+            f"{n} {e[ok & (l == int(k)) & (s >= dyn_thr)].mean() * mul:.1f}"
+            for k, n in names.items()
+            if (ok & (l == int(k)) & (s >= dyn_thr)).any()
+        )
         mean = lambda v, m: v[m].mean() * mul if m.any() else float("nan")
-        line = (f"{name:16} [{split}] {a.guide} guide EPE dyn {e[dyn].mean() * mul:.3f} st {e[st].mean() * mul:.3f} "
-                f"{unit} (zero flow dyn {zero_dyn * mul:.3f}); guessed points: dyn {mean(e, dyn & h):.3f} "
-                f"(coverage {(dyn & h).sum() / max(dyn.sum(), 1):.2f}) st {mean(e, st & h):.3f} "
-                f"(coverage {(st & h).sum() / max(st.sum(), 1):.2f}); all: coverage {guide_coverage(g):.2f} "
-                f"moving {g.moving_fraction():.2f} {sec:.1f}s | {per} | {label}")
+        line = (
+            f"{name:16} [{split}] {a.guide} guide EPE dyn {e[dyn].mean() * mul:.3f} st {e[st].mean() * mul:.3f} "
+            f"{unit} (zero flow dyn {zero_dyn * mul:.3f}); guessed points: dyn {mean(e, dyn & h):.3f} "
+            f"(coverage {(dyn & h).sum() / max(dyn.sum(), 1):.2f}) st {mean(e, st & h):.3f} "
+            f"(coverage {(st & h).sum() / max(st.sum(), 1):.2f}); all: coverage {guide_coverage(g):.2f} "
+            f"moving {g.moving_fraction():.2f} {sec:.1f}s | {per} | {label}"
+        )
         if fitted is not None:
             f = np.concatenate(ferrs)
-            line += (f"\n{'':16} fitted with it: EPE dyn {mean(f, dyn):.3f} st {mean(f, st):.3f} {unit}; "
-                     f"at the guessed points dyn {mean(f, dyn & h):.3f} (guess {mean(e, dyn & h):.3f}) "
-                     f"st {mean(f, st & h):.3f} (guess {mean(e, st & h):.3f}); {fsec:.0f}s")
+            line += (
+                f"\n{'':16} fitted with it: EPE dyn {mean(f, dyn):.3f} st {mean(f, st):.3f} {unit}; "
+                f"at the guessed points dyn {mean(f, dyn & h):.3f} (guess {mean(e, dyn & h):.3f}) "
+                f"st {mean(f, st & h):.3f} (guess {mean(e, st & h):.3f}); {fsec:.0f}s"
+            )
         print(line, flush=True)
 
 

@@ -3,6 +3,7 @@
 
     .venv/bin/python benchmarks/guide_choice.py REC [REC ...]
 """
+
 import sys
 
 import capture
@@ -17,9 +18,11 @@ def main(paths):
         info = {}
         guide = presets.guide_for(p, seq, info)
         fr = info.get("guide_clusters", {})
-        print(f"{path}: preset {p.name}, guide {guide}, "
-              f"{fr.get('clusters_per_frame', float('nan')):.0f} clusters per frame of "
-              f"{fr.get('points_per_cluster', float('nan')):.0f} points")
+        print(
+            f"{path}: preset {p.name}, guide {guide}, "
+            f"{fr.get('clusters_per_frame', float('nan')):.0f} clusters per frame of "
+            f"{fr.get('points_per_cluster', float('nan')):.0f} points"
+        )
 
 
 if __name__ == "__main__":

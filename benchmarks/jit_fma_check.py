@@ -17,6 +17,7 @@ machine keeps LLVM's default (no global FP fusion), so no multiply-add is ever f
 
     python benchmarks/jit_fma_check.py
 """
+
 import ctypes
 import json
 import os
@@ -52,11 +53,14 @@ def main():
         sys.exit("jit_fma_check: needs Linux (/proc/self/maps) and objdump (binutils)")
     import taichi as ti
     from taichi_flow.engine import runtime
+
     with stdout_to_stderr():
         runtime.init("cpu", 32)
     from taichi_flow.engine.fields import mlp  # the kernels it compiles are the MLP's own
+
     field = mlp.MLPField(depth=3, width=128, seed=0, layout="cpu")
     from taichi_flow.engine import kernels
+
     x = kernels.from_numpy(np.random.default_rng(0).normal(size=(4096, 3)).astype(np.float32))
     out = kernels.ndarray((4096, 3))
     h = field.forward(x, 0.0, 1.0, out)
@@ -65,17 +69,27 @@ def main():
     with tempfile.TemporaryDirectory() as d:
         blob = os.path.join(d, "jit.bin")
         size = dump_jit_code(blob)
-        asm = subprocess.run(["objdump", "-D", "-b", "binary", "-mi386:x86-64", blob],
-                             capture_output=True, text=True, check=True).stdout
+        asm = subprocess.run(
+            ["objdump", "-D", "-b", "binary", "-mi386:x86-64", blob], capture_output=True, text=True, check=True
+        ).stdout
     counts = {}
-    for m in re.finditer(r"\b(vfn?m(?:add|sub)\d{3}[ps]s|vmulps|vaddps|vgather[dq]ps)\s+[^\n]*?%([xyz]mm)\d+\s*$",
-                         asm, re.M):
+    for m in re.finditer(
+        r"\b(vfn?m(?:add|sub)\d{3}[ps]s|vmulps|vaddps|vgather[dq]ps)\s+[^\n]*?%([xyz]mm)\d+\s*$", asm, re.M
+    ):
         key = f"{m.group(1) if not m.group(1).startswith('vf') else 'vfmadd*'} {m.group(2)}"
         counts[key] = counts.get(key, 0) + 1
     fma = sum(v for k, v in counts.items() if k.startswith("vfmadd"))
-    print(json.dumps({"jit_code_bytes": size, "instructions": dict(sorted(counts.items())),
-                      "fused_multiply_adds": fma,
-                      "verdict": "FMA emitted" if fma else "no FMA: separate multiply and add"}, indent=1))
+    print(
+        json.dumps(
+            {
+                "jit_code_bytes": size,
+                "instructions": dict(sorted(counts.items())),
+                "fused_multiply_adds": fma,
+                "verdict": "FMA emitted" if fma else "no FMA: separate multiply and add",
+            },
+            indent=1,
+        )
+    )
 
 
 if __name__ == "__main__":

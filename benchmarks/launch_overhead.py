@@ -7,6 +7,7 @@ and the same kernels launched through ``taichi_flow.launch.fast`` (the fifth ses
 
 Prints one JSON object of microseconds per launch.
 """
+
 import argparse
 import json
 import os
@@ -24,6 +25,7 @@ def main() -> None:
     import taichi as ti
 
     from taichi_flow.engine import kernels, launch, runtime
+
     runtime.init("cpu", 32)
     arrs = [kernels.ndarray((10, 3)) for _ in range(16)]
     nd = ti.types.ndarray(ndim=2)
@@ -33,9 +35,32 @@ def main() -> None:
         a0[0, 0] = 1.0
 
     @ti.kernel
-    def sixteen(a0: nd, a1: nd, a2: nd, a3: nd, a4: nd, a5: nd, a6: nd, a7: nd, a8: nd, a9: nd, a10: nd, a11: nd,
-                a12: nd, a13: nd, a14: nd, a15: nd, s0: ti.i32, s1: ti.i32, f0: float, f1: float, f2: float, f3: float,
-                f4: float, f5: float):
+    def sixteen(
+        a0: nd,
+        a1: nd,
+        a2: nd,
+        a3: nd,
+        a4: nd,
+        a5: nd,
+        a6: nd,
+        a7: nd,
+        a8: nd,
+        a9: nd,
+        a10: nd,
+        a11: nd,
+        a12: nd,
+        a13: nd,
+        a14: nd,
+        a15: nd,
+        s0: ti.i32,
+        s1: ti.i32,
+        f0: float,
+        f1: float,
+        f2: float,
+        f3: float,
+        f4: float,
+        f5: float,
+    ):
         a0[0, 0] = 1.0
 
     @ti.kernel
@@ -43,13 +68,15 @@ def main() -> None:
         a0[0, 0] = 1.0
 
     fone, fsixteen, ftemplated = launch.fast(one), launch.fast(sixteen), launch.fast(templated)
-    variants = {"1_ndarray": lambda: one(arrs[0]),
-                "16_ndarrays_8_scalars": lambda: sixteen(*arrs, 1, 2, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0),
-                "1_ndarray_2_templates": lambda: templated(arrs[0], True, False),
-                # the same kernels through taichi_flow.launch.fast (what taichi_flow's kernels use)
-                "fast_1_ndarray": lambda: fone(arrs[0]),
-                "fast_16_ndarrays_8_scalars": lambda: fsixteen(*arrs, 1, 2, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0),
-                "fast_1_ndarray_2_templates": lambda: ftemplated(arrs[0], True, False)}
+    variants = {
+        "1_ndarray": lambda: one(arrs[0]),
+        "16_ndarrays_8_scalars": lambda: sixteen(*arrs, 1, 2, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0),
+        "1_ndarray_2_templates": lambda: templated(arrs[0], True, False),
+        # the same kernels through taichi_flow.launch.fast (what taichi_flow's kernels use)
+        "fast_1_ndarray": lambda: fone(arrs[0]),
+        "fast_16_ndarrays_8_scalars": lambda: fsixteen(*arrs, 1, 2, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0),
+        "fast_1_ndarray_2_templates": lambda: ftemplated(arrs[0], True, False),
+    }
     out = {}
     for name, fn in variants.items():
         fn()

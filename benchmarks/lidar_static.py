@@ -14,6 +14,7 @@ or relative < 10 %, the AV2 relaxed accuracy).
     TAICHI_FLOW_THREADS=1 .venv/bin/python benchmarks/lidar_static.py --crop 30 [--seed 0]
         [--static-weight W] [--out JSON]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -71,6 +72,7 @@ def build(seed: int = 0, crop: float = 30.0, n_cars: int = 6, speeds=(0.5, 1.5))
     from capture.sequence import Sequence
     from taichi_flow.app import pipeline
     from taichi_flow.fitting import presets
+
     seq, _ = pipeline.open_input(AV2, **presets.auto_preprocess(False))
     log = os.path.join(AV2, sorted(os.listdir(AV2))[0])
     lab = load_av2_labels(log)
@@ -81,7 +83,9 @@ def build(seed: int = 0, crop: float = 30.0, n_cars: int = 6, speeds=(0.5, 1.5))
     rng = np.random.default_rng(seed)
     frames = []
     for p in (p0, p1):
-        near = cKDTree(movers).query(p, distance_upper_bound=CLEAR)[0] < np.inf if len(movers) else np.zeros(len(p), bool)
+        near = (
+            cKDTree(movers).query(p, distance_upper_bound=CLEAR)[0] < np.inf if len(movers) else np.zeros(len(p), bool)
+        )
         p = p[~near & (np.abs(p[:, 0]) <= crop) & (np.abs(p[:, 1]) <= crop)]
         frames.append(p)
     tree0, tree1 = cKDTree(frames[0]), cKDTree(frames[1])
@@ -115,10 +119,19 @@ def build(seed: int = 0, crop: float = 30.0, n_cars: int = 6, speeds=(0.5, 1.5))
         pts1.append(b)
         gt.append((a - k["centre"]) @ R.T + moved_centre - a)
         dyn.append(np.ones(len(a), bool))
-    seq2 = Sequence(points=[np.concatenate(pts0).astype(np.float32), np.concatenate(pts1).astype(np.float32)],
-                    times=np.array([0.0, 0.1]), meta={"preset": "lidar", "fps": 10.0})
-    info = {"static_points": int(len(frames[0])), "cars": len(cars), "car_points": int(sum(len(g) for g in gt[1:])),
-            "speeds_m_per_frame": [round(k["speed"], 2) for k in cars], "crop_m": crop, "seed": seed}
+    seq2 = Sequence(
+        points=[np.concatenate(pts0).astype(np.float32), np.concatenate(pts1).astype(np.float32)],
+        times=np.array([0.0, 0.1]),
+        meta={"preset": "lidar", "fps": 10.0},
+    )
+    info = {
+        "static_points": int(len(frames[0])),
+        "cars": len(cars),
+        "car_points": int(sum(len(g) for g in gt[1:])),
+        "speeds_m_per_frame": [round(k["speed"], 2) for k in cars],
+        "crop_m": crop,
+        "seed": seed,
+    }
     return seq2, np.concatenate(gt), np.concatenate(dyn), info
 
 
@@ -126,9 +139,13 @@ def score(pred, gt, dyn) -> dict:
     e = np.linalg.norm(pred - gt, axis=1)
     rel = e / np.maximum(np.linalg.norm(gt, axis=1), 1e-9)
     acc_r = (e < 0.1) | (rel < 0.1)
-    return {"static_epe": float(e[~dyn].mean()), "static_p95": float(np.percentile(e[~dyn], 95)),
-            "dynamic_epe": float(e[dyn].mean()), "dynamic_acc_r": float(acc_r[dyn].mean()),
-            "static_moving_frac": float((np.linalg.norm(pred[~dyn], axis=1) > 0.05).mean())}
+    return {
+        "static_epe": float(e[~dyn].mean()),
+        "static_p95": float(np.percentile(e[~dyn], 95)),
+        "dynamic_epe": float(e[dyn].mean()),
+        "dynamic_acc_r": float(acc_r[dyn].mean()),
+        "static_moving_frac": float((np.linalg.norm(pred[~dyn], axis=1) > 0.05).mean()),
+    }
 
 
 def main(argv=None):
@@ -145,17 +162,21 @@ def main(argv=None):
     sys.path.insert(0, ROOT)
     from taichi_flow.fitting.loop import FitConfig, fit, resolve
     from taichi_flow.units import time_feature
+
     if a.still is not None:
         from taichi_flow.fitting.guides import rigid as rigid_guide
+
         rigid_guide.STILL["lidar"] = a.still
     seq, gt, dyn, info = build(a.seed, a.crop, a.cars)
     cfg = FitConfig(progress=False, arch="cpu", max_seconds=a.max_seconds)
     cfg = resolve(cfg, seq)
     if a.static_weight is not None:
         from dataclasses import replace
+
         cfg = replace(cfg, objective=replace(cfg.objective, static_weight=a.static_weight))
     if a.static_margin is not None:
         from dataclasses import replace
+
         cfg = replace(cfg, objective=replace(cfg.objective, static_margin=a.static_margin))
     t0 = time.perf_counter()
     res = fit(seq, cfg)
@@ -163,8 +184,16 @@ def main(argv=None):
     u = res.units
     pred = res.field.evaluate(u.to_model(res.sequence.points[0]), time_feature(0, 2), +1.0) / u.scale
     g = res.history.get("guide") or {}
-    row = {**info, **score(pred, gt, dyn), "steps": res.steps, "stop": res.stop_reason, "seconds": secs,
-           "radii_m": res.config.radii, "guide_coverage": g.get("coverage"), "static_weight": res.config.objective.static_weight}
+    row = {
+        **info,
+        **score(pred, gt, dyn),
+        "steps": res.steps,
+        "stop": res.stop_reason,
+        "seconds": secs,
+        "radii_m": res.config.radii,
+        "guide_coverage": g.get("coverage"),
+        "static_weight": res.config.objective.static_weight,
+    }
     g0 = res.history.get("guide") or {}
     row["static_held"] = g0.get("static_held")
     row["still"] = __import__("taichi_flow.fitting.guides.rigid", fromlist=["STILL"]).STILL.get("lidar")

@@ -14,6 +14,7 @@ RSS is the process's resident set (psutil), "peak" the high-water mark so far (g
 ru_maxrss): a phase's peak is the peak at its end, so the phase that raised it is the first
 whose peak is above the previous one's.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -29,11 +30,12 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-GIB = 1024.0 ** 3
+GIB = 1024.0**3
 
 
 def _rss() -> float:
     import psutil
+
     return psutil.Process().memory_info().rss / GIB
 
 
@@ -46,18 +48,26 @@ class Phases:
         self.rows, self.t0, self.trace = [], time.perf_counter(), trace
         if trace:
             import tracemalloc
+
             tracemalloc.start(5)
 
     def mark(self, name: str, **extra):
-        row = {"phase": name, "seconds": round(time.perf_counter() - self.t0, 2), "rss_gib": round(_rss(), 3),
-               "peak_gib": round(_peak(), 3), **extra}
+        row = {
+            "phase": name,
+            "seconds": round(time.perf_counter() - self.t0, 2),
+            "rss_gib": round(_rss(), 3),
+            "peak_gib": round(_peak(), 3),
+            **extra,
+        }
         if self.trace:
             import tracemalloc
+
             cur, top = tracemalloc.get_traced_memory()
             row["py_cur_gib"], row["py_peak_gib"] = round(cur / GIB, 3), round(top / GIB, 3)
             snap = tracemalloc.take_snapshot().statistics("lineno")[:3]
-            row["py_top"] = [f"{s.traceback[0].filename.split('/')[-1]}:{s.traceback[0].lineno} "
-                             f"{s.size / GIB:.3f} GiB" for s in snap]
+            row["py_top"] = [
+                f"{s.traceback[0].filename.split('/')[-1]}:{s.traceback[0].lineno} {s.size / GIB:.3f} GiB" for s in snap
+            ]
             tracemalloc.reset_peak()
         print(json.dumps(row), flush=True)
         self.rows.append(row)
@@ -67,6 +77,7 @@ class Phases:
 def cmd_phases(a):
     from taichi_flow.app import cli
     from taichi_flow.app import pipeline
+
     argv = ["fit", a.input, "--out", a.out, "--field", "grid", "--max-steps", str(a.max_steps), "-q"]
     if a.chunk:
         argv += ["--chunk", str(a.chunk), "--overlap", str(a.overlap)]
@@ -74,10 +85,12 @@ def cmd_phases(a):
     ph = Phases(a.tracemalloc)
     ph.mark("start")
     from taichi_flow.fitting.loop import fit
+
     cfg = cli._fit_config(ns)
     if a.seq_cache and os.path.exists(a.seq_cache):  # the same capped Sequence, without the preprocessing
         import capture
         from capture.sequence import Sequence
+
         seq, rec = Sequence.load(a.seq_cache), capture.open(a.input)
     else:
         seq, rec = pipeline.open_input(a.input, seed=0, fit_cap=None if a.uncapped else cli._early_cap(cfg))
@@ -86,6 +99,7 @@ def cmd_phases(a):
     ph.mark("open_input+to_sequence", frames=len(seq), points=int(sum(seq.num_points)))
     if a.chunk:
         from taichi_flow.fitting import chunked
+
         res = chunked.fit_chunked(seq, cfg, chunk=a.chunk, overlap=a.overlap, out=a.out)
         steps, sps = res.steps, res.seconds_per_step
     else:
@@ -94,6 +108,7 @@ def cmd_phases(a):
     del res
     ph.mark("fit", steps=steps, seconds_per_step=round(sps, 4))
     from taichi_flow.runs.run import load_run
+
     run = load_run(a.out)
     ph.mark("load_run")
     pipeline.write_flow_file(run, rec)
@@ -110,8 +125,11 @@ def cmd_phases(a):
         ph.mark("recording.rrd")
     if a.chunk:
         print(json.dumps({"phase": "chunk fields loaded", "loads": run.field.loads}), flush=True)
-    sizes = {n: round(os.path.getsize(os.path.join(a.out, n)) / 2 ** 20, 1) for n in sorted(os.listdir(a.out))
-             if os.path.isfile(os.path.join(a.out, n))}
+    sizes = {
+        n: round(os.path.getsize(os.path.join(a.out, n)) / 2**20, 1)
+        for n in sorted(os.listdir(a.out))
+        if os.path.isfile(os.path.join(a.out, n))
+    }
     print(json.dumps({"phase": "end", "peak_gib": round(_peak(), 3), "files_mib": sizes}), flush=True)
 
 
@@ -120,6 +138,7 @@ def point_quality(run, rec_path) -> dict:
     at the fitted points against gt/ flow at their pixels, all points and moving ones (GT speed
     > 5 mm/frame), and the mean track error against gt/tracks.npz where visible."""
     from capture.groundtruth import load_gt
+
     gt = load_gt(rec_path)
     fr = run.sequence.recording_frames
     e_all, e_dyn = [], []
@@ -132,8 +151,10 @@ def point_quality(run, rec_path) -> dict:
             e = np.linalg.norm(z[f"flow_{i:06d}"][ok] - g[ok], axis=1)
             e_all.append(e)
             e_dyn.append(e[np.linalg.norm(g[ok], axis=1) > 0.005])
-    out = {"epe_mm": round(1000 * float(np.concatenate(e_all).mean()), 2),
-           "dynamic_epe_mm": round(1000 * float(np.concatenate(e_dyn).mean()), 2)}
+    out = {
+        "epe_mm": round(1000 * float(np.concatenate(e_all).mean()), 2),
+        "dynamic_epe_mm": round(1000 * float(np.concatenate(e_dyn).mean()), 2),
+    }
     if gt.tracks is not None and os.path.exists(run.file("tracks.npz")):
         with np.load(run.file("tracks.npz")) as t:
             G = gt.tracks
@@ -147,11 +168,19 @@ def point_quality(run, rec_path) -> dict:
 def cmd_table(a):
     rows = []
     for rec in a.inputs:
-        for chunk in ([None] + ([a.chunk] if a.chunk else [])):
+        for chunk in [None] + ([a.chunk] if a.chunk else []):
             out = os.path.join(a.work, os.path.basename(rec.rstrip("/")) + (f"_c{chunk}" if chunk else ""))
             shutil.rmtree(out, ignore_errors=True)
-            cmd = [sys.executable, os.path.abspath(__file__), "phases", rec, "--out", out, "--max-steps",
-                   str(a.max_steps)] + (["--chunk", str(chunk), "--overlap", str(a.overlap)] if chunk else [])
+            cmd = [
+                sys.executable,
+                os.path.abspath(__file__),
+                "phases",
+                rec,
+                "--out",
+                out,
+                "--max-steps",
+                str(a.max_steps),
+            ] + (["--chunk", str(chunk), "--overlap", str(a.overlap)] if chunk else [])
             p = subprocess.run(cmd, capture_output=True, text=True)
             lines = [json.loads(ln) for ln in p.stdout.splitlines() if ln.startswith("{")]
             if p.returncode:
@@ -167,6 +196,7 @@ def cmd_steps(a):
     import tempfile
     from capture.sequence import Sequence
     from taichi_flow.fitting.loop import FitConfig, fit
+
     for path in a.sequences:
         seq = Sequence.load(path)
         times = []
@@ -174,15 +204,31 @@ def cmd_steps(a):
         def cb(step, field, info):
             times.append(time.perf_counter())
             return False
+
         out = tempfile.mkdtemp(prefix="steps-")
         t0 = time.perf_counter()
-        fit(seq, FitConfig(preset="tabletop", field="grid", max_steps=a.max_steps, progress=False), out=None, callback=cb)
+        fit(
+            seq,
+            FitConfig(preset="tabletop", field="grid", max_steps=a.max_steps, progress=False),
+            out=None,
+            callback=cb,
+        )
         dt = np.diff(times)[5:]
         _sh.rmtree(out, ignore_errors=True)
-        print(json.dumps({"sequence": path, "frames": len(seq), "steps": a.max_steps,
-                          "median_s_per_step": round(float(np.median(dt)), 4),
-                          "mean_s_per_step": round(float(dt.mean()), 4),
-                          "setup_and_jit_s": round(times[0] - t0, 1), "peak_gib": round(_peak(), 3)}), flush=True)
+        print(
+            json.dumps(
+                {
+                    "sequence": path,
+                    "frames": len(seq),
+                    "steps": a.max_steps,
+                    "median_s_per_step": round(float(np.median(dt)), 4),
+                    "mean_s_per_step": round(float(dt.mean()), 4),
+                    "setup_and_jit_s": round(times[0] - t0, 1),
+                    "peak_gib": round(_peak(), 3),
+                }
+            ),
+            flush=True,
+        )
 
 
 def main():

@@ -12,6 +12,7 @@ nearest point of the frame reached) and seconds; the rigid guide and zero flow b
 
 Scenes are KIND-sSEED. Tuned on seeds 1-3; report on seeds >= 10.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -66,6 +67,7 @@ def track_error(sc, g: Guide, raw: bool = True):
     their weight; else a point without a guess stands still) and the truth, from frame 0's
     non-flying points."""
     from scipy.spatial import cKDTree
+
     T = len(sc["frames"])
     ok = ~sc["flying"][0]
     x = sc["frames"][0][ok] * SCALE
@@ -98,10 +100,16 @@ def fit_scene(sc, name, guide, max_seconds=None):
     from capture.sequence import Sequence
     from taichi_flow.fitting.loop import FitConfig, fit
     from taichi_flow.analysis.tracks import track
+
     T = len(sc["frames"])
     K = np.array([[525.0, 0, 300.0], [0, 525.0, 250.0], [0, 0, 1]])
-    seq = Sequence(points=[p.astype(np.float32) for p in sc["frames"]], times=np.arange(T) / 10.0,
-                   intrinsics=K, image_size=(500, 600), source=name)
+    seq = Sequence(
+        points=[p.astype(np.float32) for p in sc["frames"]],
+        times=np.arange(T) / 10.0,
+        intrinsics=K,
+        image_size=(500, 600),
+        source=name,
+    )
     cfg = FitConfig(preset="auto", field="auto", guide=guide, progress=False, max_seconds=max_seconds)
     t0 = time.perf_counter()
     r = fit(seq, cfg)
@@ -111,17 +119,26 @@ def fit_scene(sc, name, guide, max_seconds=None):
     truth = ds.position(sc, sc["rest"][0][ok], T - 1)
     te = np.linalg.norm(np.asarray(tr[T - 1], np.float64) - truth, axis=1)
     from taichi_flow.analysis.query import flow_at
+
     e = []
     for t in range(T - 1):
         f = flow_at(r.field, r.units, T, t, sc["frames"][t].astype(np.float32), direction=+1)
         e.append(np.linalg.norm(np.asarray(f, np.float64) - sc["flow"][t], axis=1)[~sc["flying"][t]])
     gi = r.history.get("guide", {})
-    return dict(scene=name, guide=guide, track_end_m=round(float(te.mean()), 4),
-                track_median_m=round(float(np.median(te)), 4), track_within_5cm=round(float((te < 0.05).mean()), 3),
-                epe_m=round(float(np.concatenate(e).mean()), 4), seconds=round(sec, 1), steps=r.steps,
-                stop=r.stop_reason, guide_seconds=round(float(gi.get("seconds", 0.0)), 2),
-                guide_coverage=round(float(gi.get("coverage", 0.0)), 3),
-                warm_start_seconds=round(float(gi.get("warm_start", {}).get("seconds", 0.0)), 2))
+    return dict(
+        scene=name,
+        guide=guide,
+        track_end_m=round(float(te.mean()), 4),
+        track_median_m=round(float(np.median(te)), 4),
+        track_within_5cm=round(float((te < 0.05).mean()), 3),
+        epe_m=round(float(np.concatenate(e).mean()), 4),
+        seconds=round(sec, 1),
+        steps=r.steps,
+        stop=r.stop_reason,
+        guide_seconds=round(float(gi.get("seconds", 0.0)), 2),
+        guide_coverage=round(float(gi.get("coverage", 0.0)), 3),
+        warm_start_seconds=round(float(gi.get("warm_start", {}).get("seconds", 0.0)), 2),
+    )
 
 
 def main(argv=None):
@@ -133,8 +150,12 @@ def main(argv=None):
     ap.add_argument("--correspondences", type=float, default=0.0, help="fraction of points given their true flow")
     ap.add_argument("--opt", action="append", default=[], help="a NonrigidOptions field KEY=VALUE (lengths in m)")
     ap.add_argument("--rigid", action="store_true", help="run the rigid guide too")
-    ap.add_argument("--fit", default="", help="comma-separated --guide values: the plain fit (--preset auto) of "
-                    "each scene with that guide instead, its track end error after T-1 frames and EPE")
+    ap.add_argument(
+        "--fit",
+        default="",
+        help="comma-separated --guide values: the plain fit (--preset auto) of "
+        "each scene with that guide instead, its track end error after T-1 frames and EPE",
+    )
     ap.add_argument("--max-seconds", type=float, default=None, help="the fit's wall-clock cap")
     a = ap.parse_args(argv)
     if a.fit:
@@ -149,26 +170,46 @@ def main(argv=None):
         kind, seed = name.split("-s")
         sc = ds.make(kind, T=a.frames, n=a.points, seed=int(seed), motion=a.motion)
         frames = [p * SCALE for p in sc["frames"]]
-        zero = Guide([np.zeros_like(p) for p in frames], [np.zeros_like(p) for p in frames],
-                     [np.zeros(len(p)) for p in frames], [np.zeros(len(p)) for p in frames], [])
+        zero = Guide(
+            [np.zeros_like(p) for p in frames],
+            [np.zeros_like(p) for p in frames],
+            [np.zeros(len(p)) for p in frames],
+            [np.zeros(len(p)) for p in frames],
+            [],
+        )
         mean_motion = float(np.mean([np.linalg.norm(f, axis=1).mean() for f in sc["flow"][:-1]]))
-        line = dict(scene=name, frames=a.frames, mean_motion_m=round(mean_motion, 4),
-                    zero_epe_m=round(epe(sc, zero), 4), zero_track_m=round(track_error(sc, zero), 4))
+        line = dict(
+            scene=name,
+            frames=a.frames,
+            mean_motion_m=round(mean_motion, 4),
+            zero_epe_m=round(epe(sc, zero), 4),
+            zero_track_m=round(track_error(sc, zero), 4),
+        )
         prior = sparse_prior(sc, a.correspondences, int(seed) + 1000) if a.correspondences > 0 else None
         t0 = time.perf_counter()
         rep = {}
         g = ng.nonrigid_guide(frames, ng.options_for(frames, "tabletop", SCALE, **over), prior=prior, report=rep)
         sec = time.perf_counter() - t0
-        line.update(nonrigid_epe_m=round(epe(sc, g), 4), raw_epe_m=round(epe(sc, g, raw=True), 4),
-                    guessed_epe_m=round(epe(sc, g, guessed=True), 4), guessed_coverage=round(ng.coverage(g), 3), nonrigid_track_m=round(track_error(sc, g), 4),
-                    coverage=round(g.coverage(), 3), 
-                    seconds=round(sec, 2), nodes=[d["nodes"] for d in rep["directions"]][:2],
-                    steps=sum(d["steps"] for d in rep["directions"]))
+        line.update(
+            nonrigid_epe_m=round(epe(sc, g), 4),
+            raw_epe_m=round(epe(sc, g, raw=True), 4),
+            guessed_epe_m=round(epe(sc, g, guessed=True), 4),
+            guessed_coverage=round(ng.coverage(g), 3),
+            nonrigid_track_m=round(track_error(sc, g), 4),
+            coverage=round(g.coverage(), 3),
+            seconds=round(sec, 2),
+            nodes=[d["nodes"] for d in rep["directions"]][:2],
+            steps=sum(d["steps"] for d in rep["directions"]),
+        )
         if a.rigid:
             t0 = time.perf_counter()
             r = rg.rigid_guide(frames, rg.options_for(frames, "tabletop", SCALE))
-            line.update(rigid_epe_m=round(epe(sc, r), 4), rigid_track_m=round(track_error(sc, r), 4),
-                        rigid_coverage=round(r.coverage(), 3), rigid_seconds=round(time.perf_counter() - t0, 2))
+            line.update(
+                rigid_epe_m=round(epe(sc, r), 4),
+                rigid_track_m=round(track_error(sc, r), 4),
+                rigid_coverage=round(r.coverage(), 3),
+                rigid_seconds=round(time.perf_counter() - t0, 2),
+            )
         print(json.dumps(line), flush=True)
 
 

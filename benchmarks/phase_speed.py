@@ -21,6 +21,7 @@ flow at the fitted points (benchmarks/guide_check.py's scoring, guessed points a
 ``--steps`` lengths (default 150, today's, and 75): warm-start seconds, the fit's EPE.
 Figures only.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -66,7 +67,7 @@ def cache(args):
         _lidar_pair(recs["lidar-pair-20k"])
     rows = {}
     for rep in range(args.reps):
-        for mode in (("cold", "warmed") if rep % 2 == 0 else ("warmed", "cold")):
+        for mode in ("cold", "warmed") if rep % 2 == 0 else ("warmed", "cold"):
             for name, rec in recs.items():  # each fit in a cache of its own: no fit warms another's
                 cdir = os.path.join(work, f"cache-{mode}-{rep}")
                 shutil.rmtree(cdir, ignore_errors=True)
@@ -78,12 +79,19 @@ def cache(args):
                     rows.setdefault(("warm-cache", "make warm-cache"), []).append({"whole": s})
                 run = os.path.join(work, "run")
                 shutil.rmtree(run, ignore_errors=True)
-                s, _ = _run([os.path.join(BIN, "taichi-flow"), "-q", "fit", rec, "--out", run, "--max-steps", "3", "--no-rrd"],
-                            env=env)
+                s, _ = _run(
+                    [os.path.join(BIN, "taichi-flow"), "-q", "fit", rec, "--out", run, "--max-steps", "3", "--no-rrd"],
+                    env=env,
+                )
                 ph = json.load(open(os.path.join(run, "history.json")))["phases"]
                 rows.setdefault((name, mode), []).append(
-                    {"whole": s, "first_step": ph.get("first_step", 0.0), "warm_start": ph.get("warm_start", 0.0),
-                     "guide": ph.get("guide", 0.0)})
+                    {
+                        "whole": s,
+                        "first_step": ph.get("first_step", 0.0),
+                        "warm_start": ph.get("warm_start", 0.0),
+                        "guide": ph.get("guide", 0.0),
+                    }
+                )
                 shutil.rmtree(cdir, ignore_errors=True)
             print(f"rep {rep} {mode} done", flush=True)
     print(f"\nmedians of {args.reps} (seconds; each rep: cold and warmed interleaved)")
@@ -91,17 +99,21 @@ def cache(args):
     print("|---|---|---|---|---|---|")
     for (name, mode), rs in rows.items():
         med = {k: statistics.median(r[k] for r in rs) for k in rs[0]}
-        print(f"| {name} | {mode} | {med['whole']:.1f} | {med.get('first_step', float('nan')):.1f} | "
-              f"{med.get('warm_start', float('nan')):.1f} | {med.get('guide', float('nan')):.1f} |")
+        print(
+            f"| {name} | {mode} | {med['whole']:.1f} | {med.get('first_step', float('nan')):.1f} | "
+            f"{med.get('warm_start', float('nan')):.1f} | {med.get('guide', float('nan')):.1f} |"
+        )
     print("raw:", json.dumps({f"{a}/{b}": v for (a, b), v in rows.items()}))
 
 
 def appearance(args):
-    from capture.appearance import AppearanceOptions, Builder
+    from capture.appearance import AppearanceOptions
     import capture
     from taichi_flow.fitting import presets
+
     sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
     import guide_check as gc
+
     work = args.work
     os.makedirs(work, exist_ok=True)
     scenes = {"garment-2f": ["--scene", "garment"], "tabletop-6f": ["--frames", "6"], "tabletop-30f": []}
@@ -112,13 +124,17 @@ def appearance(args):
         if not os.path.isdir(path):
             _run([os.path.join(BIN, "taichi-flow"), "-q", "synth", path, *opts])
         for rep in range(args.reps):
-            for workers in ((1, None) if rep % 2 == 0 else (None, 1)):
+            for workers in (1, None) if rep % 2 == 0 else (None, 1):
                 aopts = AppearanceOptions(workers=workers) if workers is not None else AppearanceOptions()
                 t0 = time.perf_counter()
                 # as a plain fit reads an RGB-D recording (pipeline.open_input: auto preprocessing, the
                 # tabletop preset's cap of 6,000 points per frame), with these guide options
-                seq = capture.open(path).to_sequence(seed=0, max_points=presets.get("tabletop").max_points,
-                                                     appearance=aopts, **presets.auto_preprocess(True))
+                seq = capture.open(path).to_sequence(
+                    seed=0,
+                    max_points=presets.get("tabletop").max_points,
+                    appearance=aopts,
+                    **presets.auto_preprocess(True),
+                )
                 whole = time.perf_counter() - t0
                 app = seq.meta["appearance"]
                 gts = gc.gt_forward(path, {}, seq)[0]
@@ -129,15 +145,26 @@ def appearance(args):
                 e = np.linalg.norm(guess[ok] - gtf[ok], axis=1)
                 w = w[ok]
                 key = (name, "serial (workers=1)" if workers == 1 else "pairs over the cores (default)")
-                rows.setdefault(key, []).append({"read": whole, "guide": app["seconds"], "pairs": app["pairs"],
-                                                 "epe_guessed": float(e[w > 0].mean()), "coverage": float((w > 0).mean())})
+                rows.setdefault(key, []).append(
+                    {
+                        "read": whole,
+                        "guide": app["seconds"],
+                        "pairs": app["pairs"],
+                        "epe_guessed": float(e[w > 0].mean()),
+                        "coverage": float((w > 0).mean()),
+                    }
+                )
     print(f"\nmedians of {args.reps} (seconds; serial and parallel interleaved), os.cpu_count() = {os.cpu_count()}")
-    print("| recording | appearance guide | pairs | guide s (wall) | s per pair | read + preprocess s | EPE of guessed points mm | coverage |")
+    print(
+        "| recording | appearance guide | pairs | guide s (wall) | s per pair | read + preprocess s | EPE of guessed points mm | coverage |"
+    )
     print("|---|---|---|---|---|---|---|---|")
     for (name, how), rs in rows.items():
         med = {k: statistics.median(r[k] for r in rs) for k in rs[0]}
-        print(f"| {name} | {how} | {int(med['pairs'])} | {med['guide']:.2f} | {med['guide'] / max(med['pairs'], 1):.2f} | "
-              f"{med['read']:.2f} | {1000 * med['epe_guessed']:.2f} | {100 * med['coverage']:.1f} % |")
+        print(
+            f"| {name} | {how} | {int(med['pairs'])} | {med['guide']:.2f} | {med['guide'] / max(med['pairs'], 1):.2f} | "
+            f"{med['read']:.2f} | {1000 * med['epe_guessed']:.2f} | {100 * med['coverage']:.1f} % |"
+        )
     print("raw:", json.dumps({f"{a}/{b}": v for (a, b), v in rows.items()}))
 
 
@@ -161,23 +188,37 @@ def warmstart(args):
     steps = [int(x) for x in args.steps.split(",")]
     rows = {}
     for rep in range(args.reps):
-        for n in (steps if rep % 2 == 0 else steps[::-1]):
+        for n in steps if rep % 2 == 0 else steps[::-1]:
             run = os.path.join(work, f"ws-run-{args.scene}")
             shutil.rmtree(run, ignore_errors=True)
-            s, _ = _run([os.path.join(BIN, "python"), "-c", _PATCHED_FIT, str(n), "-q", "fit", path, "--out", run, "--no-rrd"])
+            s, _ = _run(
+                [os.path.join(BIN, "python"), "-c", _PATCHED_FIT, str(n), "-q", "fit", path, "--out", run, "--no-rrd"]
+            )
             h = json.load(open(os.path.join(run, "history.json")))
             m = json.load(open(os.path.join(run, "metrics.json")))["flow"]
             ws = h["guide"]["warm_start"]
-            rows.setdefault(n, []).append({"whole": s, "warm_start": h["phases"]["warm_start"], "steps": h["phases"]["steps"]["count"],
-                                           "ws_cost": ws["cost_last"], "epe": m["epe"], "epe_dynamic": m["epe_dynamic"]})
+            rows.setdefault(n, []).append(
+                {
+                    "whole": s,
+                    "warm_start": h["phases"]["warm_start"],
+                    "steps": h["phases"]["steps"]["count"],
+                    "ws_cost": ws["cost_last"],
+                    "epe": m["epe"],
+                    "epe_dynamic": m["epe_dynamic"],
+                }
+            )
             print(n, rows[n][-1], flush=True)
     print(f"\nmedians of {args.reps} (plain fit of {path}, each warm-start length interleaved)")
-    print("| warm-start steps | warm start s | whole command s | fit steps | regression's last cost | EPE mm | dynamic EPE mm |")
+    print(
+        "| warm-start steps | warm start s | whole command s | fit steps | regression's last cost | EPE mm | dynamic EPE mm |"
+    )
     print("|---|---|---|---|---|---|---|")
     for n, rs in rows.items():
         med = {k: statistics.median(r[k] for r in rs) for k in rs[0]}
-        print(f"| {n} | {med['warm_start']:.1f} | {med['whole']:.1f} | {med['steps']:.0f} | {med['ws_cost']:.4g} | "
-              f"{1000 * med['epe']:.2f} | {1000 * med['epe_dynamic']:.2f} |")
+        print(
+            f"| {n} | {med['warm_start']:.1f} | {med['whole']:.1f} | {med['steps']:.0f} | {med['ws_cost']:.4g} | "
+            f"{1000 * med['epe']:.2f} | {1000 * med['epe_dynamic']:.2f} |"
+        )
     print("raw:", json.dumps(rows))
 
 
@@ -187,8 +228,12 @@ def main():
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--work", default="/tmp/phase_speed")
     ap.add_argument("--steps", default="150,75", help="warmstart: the regression's step counts compared")
-    ap.add_argument("--scenes", default="garment-2f,tabletop-6f", help="appearance: of garment-2f, tabletop-6f, tabletop-30f")
-    ap.add_argument("--scene", default="tabletop-6f", choices=("tabletop-6f", "garment-2f"), help="warmstart: the recording")
+    ap.add_argument(
+        "--scenes", default="garment-2f,tabletop-6f", help="appearance: of garment-2f, tabletop-6f, tabletop-30f"
+    )
+    ap.add_argument(
+        "--scene", default="tabletop-6f", choices=("tabletop-6f", "garment-2f"), help="warmstart: the recording"
+    )
     args = ap.parse_args()
     {"cache": cache, "appearance": appearance, "warmstart": warmstart}[args.what](args)
 

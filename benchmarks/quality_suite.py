@@ -37,6 +37,7 @@ run's history.json ``guide`` block (``guide``: its coverage of the points and it
 scene whose fit is refused (e.g. every point outside the preprocessing's depth range) is
 listed with the refusal instead of figures.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -85,6 +86,7 @@ SCENES = {
 
 def render_scene(name, cache):
     from capture import synthetic
+
     split, opts = SCENES[name]
     path = os.path.join(cache, name)
     if not os.path.isdir(path):
@@ -99,6 +101,7 @@ def track_end_errors(run, rec_path, within=0.05) -> dict:
     within ``within`` metres), the field's tracks against gt/tracks.npz. {} without tracks."""
     from capture.groundtruth import load_gt
     from taichi_flow.analysis.tracks import track
+
     gt = load_gt(rec_path)
     if gt.tracks is None:
         return {}
@@ -114,8 +117,13 @@ def track_end_errors(run, rec_path, within=0.05) -> dict:
     pred = track(run.field, run.units, run.num_frames, np.asarray(G["points"])[0, q], 0, poses=run.poses)
     err = np.linalg.norm(pred[-1] - np.asarray(G["points"])[fr[-1], q], axis=1)
     err[~np.isfinite(err)] = np.inf
-    return {"end_frames": int(fr[-1]), "end_mean": float(np.mean(err)), "end_median": float(np.median(err)),
-            "end_within_5cm": float(np.mean(err < within)), "end_tracks": int(q.sum())}
+    return {
+        "end_frames": int(fr[-1]),
+        "end_mean": float(np.mean(err)),
+        "end_median": float(np.median(err)),
+        "end_within_5cm": float(np.mean(err < within)),
+        "end_tracks": int(q.sum()),
+    }
 
 
 def guide_summary(history) -> dict:
@@ -129,8 +137,13 @@ def guide_summary(history) -> dict:
     keep = ("coverage", "seconds", "clusters", "moving")
 
     def nums(d):
-        return {k: v for k, v in d.items() if (k in keep or k.endswith(("_coverage", "_seconds")))
-                and isinstance(v, (int, float)) and not isinstance(v, bool)}
+        return {
+            k: v
+            for k, v in d.items()
+            if (k in keep or k.endswith(("_coverage", "_seconds")))
+            and isinstance(v, (int, float))
+            and not isinstance(v, bool)
+        }
 
     out = {}
     listed = g.get("guides") if isinstance(g.get("guides"), list) else None
@@ -141,7 +154,7 @@ def guide_summary(history) -> dict:
     if flat:
         name = "all" if listed is not None else str(g.get("kind", g.get("name", "rigid")))
         out = {name: flat, **{k: v for k, v in out.items() if k != name}} if name not in out else out
-    for k, v in g.items():   # flat keys such as appearance_coverage, nonrigid_seconds
+    for k, v in g.items():  # flat keys such as appearance_coverage, nonrigid_seconds
         if isinstance(v, (int, float)) and not isinstance(v, bool) and k.endswith(("_coverage", "_seconds")):
             name, _, what = k.rpartition("_")
             out.setdefault(name, {})[what] = v
@@ -171,7 +184,8 @@ def _gt_at_points(rec_path, seq):
 def make_curve(rec_path, every):
     """A fit callback logging the dynamic EPE (>= 2 mm/frame, at the fitted points) every
     ``every`` steps; the list of (step, epe_m) is filled in place."""
-    from taichi_flow.units import Units, time_feature
+    from taichi_flow.units import time_feature
+
     curve, cache = [], {}
 
     def cb(step, field, info, force=False):
@@ -187,18 +201,36 @@ def make_curve(rec_path, every):
             errs.append(np.linalg.norm(pred[ok] - g[ok], axis=1))
         curve.append((step, float(np.concatenate(errs).mean())))
         return False
+
     return curve, cache, cb
 
 
 def fit_config(args, sensor):
     from taichi_flow.fitting.loop import FitConfig
     from taichi_flow.engine.objective import ObjectiveConfig
+
     preset = "auto" if args.preset == "auto" else sensor
     obj = ObjectiveConfig(**args.objective_overrides)
-    extra = {k: v for k, v in (("guide_weight", args.guide_weight), ("guide_final_weight", args.guide_final),
-                               ("radii", args.radii)) if v is not None}
-    return FitConfig(preset=preset, field=args.field, progress=False, max_seconds=args.max_seconds,
-                     objective=obj, seed=0, stop=args.stop, guide=args.guide, **extra)
+    extra = {
+        k: v
+        for k, v in (
+            ("guide_weight", args.guide_weight),
+            ("guide_final_weight", args.guide_final),
+            ("radii", args.radii),
+        )
+        if v is not None
+    }
+    return FitConfig(
+        preset=preset,
+        field=args.field,
+        progress=False,
+        max_seconds=args.max_seconds,
+        objective=obj,
+        seed=0,
+        stop=args.stop,
+        guide=args.guide,
+        **extra,
+    )
 
 
 def run_scene(name, args, cache):
@@ -206,6 +238,7 @@ def run_scene(name, args, cache):
     from taichi_flow.fitting.loop import fit, resolve
     from taichi_flow.scoring.evaluate import evaluate_av2, evaluate_rgbd
     from taichi_flow.runs.run import load_run
+
     split, opts = SCENES[name]
     real = isinstance(opts, str)
     if real:
@@ -236,10 +269,21 @@ def run_scene(name, args, cache):
     seconds = time.perf_counter() - t0
     run = load_run(run_dir)
     guides = guide_summary(res.history)
-    row = {"scene": name, "split": split, "preset": res.config.preset, "field": res.config.field,
-           "steps": res.steps, "seconds": seconds, "stop": res.stop_reason, "auto": res.config.auto,
-           "radii_m": res.config.radii, "stages": res.history.get("stages"),
-           "points": int(np.mean(res.sequence.num_points)), "frames": len(res.sequence), "guides": guides}
+    row = {
+        "scene": name,
+        "split": split,
+        "preset": res.config.preset,
+        "field": res.config.field,
+        "steps": res.steps,
+        "seconds": seconds,
+        "stop": res.stop_reason,
+        "auto": res.config.auto,
+        "radii_m": res.config.radii,
+        "stages": res.history.get("stages"),
+        "points": int(np.mean(res.sequence.num_points)),
+        "frames": len(res.sequence),
+        "guides": guides,
+    }
     if cb is not None:
         if not curve or curve[-1][0] != res.steps:  # the stopped fit's own EPE
             cb(res.steps, res.field, {}, force=True)
@@ -248,23 +292,35 @@ def run_scene(name, args, cache):
         row["stop_over_best"] = curve[-1][1] / best
     if opts == "av2_pair":
         m = evaluate_av2(run, path)
-        row.update(epe_dynamic=m["official"]["epe_dynamic"], epe_static=m["official"]["epe_static"],
-                   dyn_norm=m["dynamic_normalized_epe"], threeway=m["threeway_epe"],
-                   acc_s=m["acc_strict"], acc_r=m["acc_relaxed"], unit="m",
-                   acc_r_dynamic=m["official"]["acc_relaxed_dynamic"],
-                   acc_s_dynamic=m["official"]["acc_strict_dynamic"])
+        row.update(
+            epe_dynamic=m["official"]["epe_dynamic"],
+            epe_static=m["official"]["epe_static"],
+            dyn_norm=m["dynamic_normalized_epe"],
+            threeway=m["threeway_epe"],
+            acc_s=m["acc_strict"],
+            acc_r=m["acc_relaxed"],
+            unit="m",
+            acc_r_dynamic=m["official"]["acc_relaxed_dynamic"],
+            acc_s_dynamic=m["official"]["acc_strict_dynamic"],
+        )
     elif opts == "open3d_rgbd":
         from taichi_flow.scoring.camera_motion import score_camera_motion
+
         m = score_camera_motion(run, rec.poses)["camera_motion"]
         row.update(camera_epe=m["epe"], zero_flow=m["zero_flow_epe"], rel=m["relative_epe"], unit="m")
     else:
         m = evaluate_rgbd(run, path)
         f = m["flow"]
-        row.update(epe_dynamic=f["epe_dynamic"], epe_static=f["epe_static"], rel=f["rel_dynamic"],
-                   acc_s=f["acc_strict"], acc_r=f["acc_relaxed"], unit="m")
+        row.update(
+            epe_dynamic=f["epe_dynamic"],
+            epe_static=f["epe_static"],
+            rel=f["rel_dynamic"],
+            acc_s=f["acc_strict"],
+            acc_r=f["acc_relaxed"],
+            unit="m",
+        )
         po = f.get("per_object") or {}
-        row["per_object"] = {v["name"]: v.get("epe_moving", v.get("epe")) for v in po.values()
-                             if v.get("foreground")}
+        row["per_object"] = {v["name"]: v.get("epe_moving", v.get("epe")) for v in po.values() if v.get("foreground")}
         if "tracks" in m:
             row["track_median"] = m["tracks"]["track_median_error"]
         row.update(track_end_errors(run, path))
@@ -277,19 +333,30 @@ def score_run(run_dir, rec_path) -> dict:
     history.json."""
     from taichi_flow.scoring.evaluate import evaluate_rgbd
     from taichi_flow.runs.run import load_run
+
     run = load_run(run_dir)
     h = run.history or {}
     m = evaluate_rgbd(run, rec_path)
     f = m["flow"]
     po = f.get("per_object") or {}
     cfg = run.config or {}
-    row = {"scene": os.path.basename(os.path.normpath(rec_path)), "split": "-",
-           "preset": str((cfg.get("fit") or {}).get("preset", "?")), "field": str((cfg.get("field") or {}).get("kind", "?")),
-           "steps": int(sum(h.get("epoch_steps") or [0])), "seconds": float(sum(h.get("epoch_seconds") or [0.0])),
-           "stop": str(h.get("stop_reason", "?")), "guides": guide_summary(h),
-           "epe_dynamic": f["epe_dynamic"], "epe_static": f["epe_static"], "rel": f["rel_dynamic"],
-           "acc_s": f["acc_strict"], "acc_r": f["acc_relaxed"], "unit": "m",
-           "per_object": {v["name"]: v.get("epe_moving", v.get("epe")) for v in po.values() if v.get("foreground")}}
+    row = {
+        "scene": os.path.basename(os.path.normpath(rec_path)),
+        "split": "-",
+        "preset": str((cfg.get("fit") or {}).get("preset", "?")),
+        "field": str((cfg.get("field") or {}).get("kind", "?")),
+        "steps": int(sum(h.get("epoch_steps") or [0])),
+        "seconds": float(sum(h.get("epoch_seconds") or [0.0])),
+        "stop": str(h.get("stop_reason", "?")),
+        "guides": guide_summary(h),
+        "epe_dynamic": f["epe_dynamic"],
+        "epe_static": f["epe_static"],
+        "rel": f["rel_dynamic"],
+        "acc_s": f["acc_strict"],
+        "acc_r": f["acc_relaxed"],
+        "unit": "m",
+        "per_object": {v["name"]: v.get("epe_moving", v.get("epe")) for v in po.values() if v.get("foreground")},
+    }
     if "tracks" in m:
         row["track_median"] = m["tracks"]["track_median_error"]
     row.update(track_end_errors(run, rec_path))
@@ -299,6 +366,7 @@ def score_run(run_dir, rec_path) -> dict:
 def _preprocess(args, is_rgbd):
     """The preprocessing a plain CLI fit applies (--preset auto: presets.auto_preprocess)."""
     from taichi_flow.fitting import presets
+
     kw = presets.auto_preprocess(is_rgbd) if args.preset == "auto" else {}
     if args.remove_plane and is_rgbd:
         kw["remove_plane"] = True
@@ -308,6 +376,7 @@ def _preprocess(args, is_rgbd):
 def _fitted(run_dir, seq, cfg):
     """The fitted points (after the point cap) and units, as the fit makes them."""
     from taichi_flow.fitting.loop import cap_points, make_units
+
     s = cap_points(seq, cfg.points_cap, cfg.seed)
     return s, make_units(s, cfg)
 
@@ -317,8 +386,10 @@ def _mm(v):
 
 
 def format_table(rows) -> str:
-    head = (f"{'scene':20} {'split':6} {'preset/field':16} {'EPE dyn':>8} {'EPE st':>7} {'rel':>5} {'AccS':>5} "
-            f"{'AccR':>5} {'track':>6} {'steps':>5} {'s':>5} {'stop':>9} {'stop/best':>9}  per object (mm)")
+    head = (
+        f"{'scene':20} {'split':6} {'preset/field':16} {'EPE dyn':>8} {'EPE st':>7} {'rel':>5} {'AccS':>5} "
+        f"{'AccR':>5} {'track':>6} {'steps':>5} {'s':>5} {'stop':>9} {'stop/best':>9}  per object (mm)"
+    )
     lines = [head, "-" * len(head)]
     for r in rows:
         if "skipped" in r:
@@ -328,24 +399,34 @@ def format_table(rows) -> str:
         if "camera_epe" in r:
             vals = f"{'cam ' + _mm(r['camera_epe']):>8} {'-':>7} {r['rel']:5.2f} {'-':>5} {'-':>5} {'-':>6}"
         elif r.get("unit") == "m" and "dyn_norm" in r:
-            vals = (f"{r['epe_dynamic']:7.3f}m {r['epe_static']:6.3f}m {r['dyn_norm']:5.2f} {r['acc_s']:5.2f} "
-                    f"{r['acc_r']:5.2f} {'-':>6}")
+            vals = (
+                f"{r['epe_dynamic']:7.3f}m {r['epe_static']:6.3f}m {r['dyn_norm']:5.2f} {r['acc_s']:5.2f} "
+                f"{r['acc_r']:5.2f} {'-':>6}"
+            )
         else:
-            vals = (f"{_mm(r['epe_dynamic']):>8} {_mm(r['epe_static']):>7} {r['rel']:5.2f} {r['acc_s']:5.2f} "
-                    f"{r['acc_r']:5.2f} {_mm(r.get('track_median')):>6}")
+            vals = (
+                f"{_mm(r['epe_dynamic']):>8} {_mm(r['epe_static']):>7} {r['rel']:5.2f} {r['acc_s']:5.2f} "
+                f"{r['acc_r']:5.2f} {_mm(r.get('track_median')):>6}"
+            )
         sb = f"{r['stop_over_best']:.3f}" if "stop_over_best" in r else "-"
         po = ", ".join(f"{k} {_mm(v)}" for k, v in (r.get("per_object") or {}).items())
         if "threeway" in r:
-            po = (f"threeway {r['threeway']:.3f} m, dynamic AccS/AccR {r.get('acc_s_dynamic', float('nan')):.2f}"
-                  f"/{r.get('acc_r_dynamic', float('nan')):.2f}")
+            po = (
+                f"threeway {r['threeway']:.3f} m, dynamic AccS/AccR {r.get('acc_s_dynamic', float('nan')):.2f}"
+                f"/{r.get('acc_r_dynamic', float('nan')):.2f}"
+            )
         if "end_mean" in r:
-            po += (f"; end@{r['end_frames']} {100 * r['end_mean']:.1f}/{100 * r['end_median']:.1f} cm "
-                   f"{100 * r['end_within_5cm']:.0f}%<5cm")
+            po += (
+                f"; end@{r['end_frames']} {100 * r['end_mean']:.1f}/{100 * r['end_median']:.1f} cm "
+                f"{100 * r['end_within_5cm']:.0f}%<5cm"
+            )
         gt = _guide_text(r.get("guides") or {})
         if gt:
             po += "; " + gt
-        lines.append(f"{r['scene']:20} {r['split']:6} {pf:16} {vals} {r['steps']:5d} {r['seconds']:5.0f} "
-                     f"{r['stop']:>9} {sb:>9}  {po}")
+        lines.append(
+            f"{r['scene']:20} {r['split']:6} {pf:16} {vals} {r['steps']:5d} {r['seconds']:5.0f} "
+            f"{r['stop']:>9} {sb:>9}  {po}"
+        )
     return "\n".join(lines)
 
 
@@ -357,8 +438,13 @@ def main(argv=None):
     p.add_argument("--preset", default="auto", choices=("auto", "fixed"))
     p.add_argument("--stop", default="plateau", choices=("plateau", "epochs"))
     p.add_argument("--guide", default="auto", choices=("auto", "rigid", "off"))
-    p.add_argument("--radii", type=float, nargs="+", default=None,
-                   help="FitConfig.radii (metres, widest first) instead of the motion rule's")
+    p.add_argument(
+        "--radii",
+        type=float,
+        nargs="+",
+        default=None,
+        help="FitConfig.radii (metres, widest first) instead of the motion rule's",
+    )
     p.add_argument("--guide-weight", type=float, default=None, help="FitConfig.guide_weight (default: its own)")
     p.add_argument("--guide-final", type=float, default=None, help="FitConfig.guide_final_weight")
     p.add_argument("--remove-plane", action="store_true", help="RGB-D scenes: remove the table plane")
@@ -367,10 +453,15 @@ def main(argv=None):
     p.add_argument("--curve-every", type=int, default=25, help="EPE curve interval in steps (tune scenes)")
     p.add_argument("--cache", default=os.path.join(tempfile.gettempdir(), "taichi-flow-quality"))
     p.add_argument("--json", default=None, help="write the rows here")
-    p.add_argument("--score", nargs=2, metavar=("RUN", "REC"), default=None,
-                   help="fit nothing: score the run folder RUN (e.g. of a plain `taichi-flow fit REC --out RUN`) "
-                   "against the synthetic recording REC as a row of the table: EPE, per object, track end "
-                   "error, guides (its history.json)")
+    p.add_argument(
+        "--score",
+        nargs=2,
+        metavar=("RUN", "REC"),
+        default=None,
+        help="fit nothing: score the run folder RUN (e.g. of a plain `taichi-flow fit REC --out RUN`) "
+        "against the synthetic recording REC as a row of the table: EPE, per object, track end "
+        "error, guides (its history.json)",
+    )
     args = p.parse_args(argv)
     if args.score:
         row = score_run(*args.score)
@@ -378,8 +469,11 @@ def main(argv=None):
         print(json.dumps(row, indent=1, default=float))
         return
     args.objective_overrides = {k: json.loads(v) for k, _, v in (kv.partition("=") for kv in args.objective)}
-    names = args.scenes.split(",") if args.scenes else [n for n, (s, _) in SCENES.items()
-                                                         if args.split == "all" or s == args.split]
+    names = (
+        args.scenes.split(",")
+        if args.scenes
+        else [n for n, (s, _) in SCENES.items() if args.split == "all" or s == args.split]
+    )
     os.makedirs(args.cache, exist_ok=True)
     rows = []
     for n in names:
@@ -387,6 +481,7 @@ def main(argv=None):
             rows.append(run_scene(n, args, args.cache))
         except Exception as e:  # a refused fit (e.g. nothing left after preprocessing) is a result too
             from taichi_flow.app.cli import _user_errors
+
             if not isinstance(e, _user_errors() + (ValueError,)):
                 raise
             rows.append({"scene": n, "split": SCENES[n][0], "skipped": f"refused: {e}"})
@@ -395,9 +490,12 @@ def main(argv=None):
     print(format_table(rows))
     if args.json:
         from capture.files import atomic_write_text
+
         os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
-        atomic_write_text(args.json, json.dumps({"args": {k: v for k, v in vars(args).items()}, "rows": rows},
-                                                indent=1, default=float))
+        atomic_write_text(
+            args.json,
+            json.dumps({"args": {k: v for k, v in vars(args).items()}, "rows": rows}, indent=1, default=float),
+        )
 
 
 if __name__ == "__main__":

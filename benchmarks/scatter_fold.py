@@ -6,6 +6,7 @@ strategies take turns in blocks of steps so both see the same machine state. Pri
 
   TAICHI_FLOW_THREADS=2 python benchmarks/scatter_fold.py --points 6000 --blocks 5 --steps 5
 """
+
 import argparse
 import json
 import os
@@ -31,6 +32,7 @@ def main():
     from taichi_flow.engine import kernels, runtime
     from taichi_flow.engine.fields.grid import GridField
     from taichi_flow.engine.fitter import Fitter
+
     rt = runtime.init("cpu", 32)
     P, _ = scene_points(a.frames, a.points, 640, 480)
     X = [p.astype(np.float64) * 35.0 for p in P]
@@ -49,8 +51,14 @@ def main():
             ti.sync()
             if b:  # block 0 compiles both variants
                 times[mode].append((time.perf_counter() - t0) / a.steps * 1e3)
-    out = {"arch": rt["arch"], "cpu_threads": rt["cpu_threads"], "points_per_frame": a.points, "frames": a.frames,
-           **{f"{m}_ms_per_step_median": float(np.median(v)) for m, v in times.items()}, "blocks": times}
+    out = {
+        "arch": rt["arch"],
+        "cpu_threads": rt["cpu_threads"],
+        "points_per_frame": a.points,
+        "frames": a.frames,
+        **{f"{m}_ms_per_step_median": float(np.median(v)) for m, v in times.items()},
+        "blocks": times,
+    }
     print(json.dumps(out, indent=1))
 
 

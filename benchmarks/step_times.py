@@ -9,6 +9,7 @@ printed is JSON (Taichi prints its banner first).
     python benchmarks/step_times.py --tree $t --recording REC --field grid --points 3000 --steps 40
   done; done
 """
+
 import argparse
 import json
 import os
@@ -18,8 +19,11 @@ import time
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--tree", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."),
-                    help="checkout whose taichi_flow and capture are timed (default: this one)")
+    ap.add_argument(
+        "--tree",
+        default=os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."),
+        help="checkout whose taichi_flow and capture are timed (default: this one)",
+    )
     ap.add_argument("--recording", required=True, help="a synthetic recording (taichi-flow synth)")
     ap.add_argument("--field", choices=["grid", "mlp"], default="grid")
     ap.add_argument("--points", type=int, default=3000)
@@ -35,6 +39,7 @@ def main():
     from taichi_flow.fitting.loop import cap_points, model_frames
     from taichi_flow.engine.fitter import Fitter
     from taichi_flow.units import Units
+
     runtime.init("cpu", 32)
     seq = cap_points(capture.open(a.recording).to_sequence(), a.points, 0)
     frames = model_frames(seq, Units(scale=35.0), False)
@@ -56,9 +61,19 @@ def main():
         ti.sync()
         ts.append((time.perf_counter() - t0) * 1e3)
     ts = np.array(ts)
-    print(json.dumps({"tree": tree, "field": a.field, "points_per_frame": a.points, "steps": a.steps,
-                      "min_ms": round(float(ts.min()), 2), "median_ms": round(float(np.median(ts)), 2),
-                      "mean_ms": round(float(ts.mean()), 2)}))
+    print(
+        json.dumps(
+            {
+                "tree": tree,
+                "field": a.field,
+                "points_per_frame": a.points,
+                "steps": a.steps,
+                "min_ms": round(float(ts.min()), 2),
+                "median_ms": round(float(np.median(ts)), 2),
+                "mean_ms": round(float(ts.mean()), 2),
+            }
+        )
+    )
 
 
 if __name__ == "__main__":

@@ -34,6 +34,7 @@ def main() -> None:
 
     from taichi_flow.engine import kernels, runtime
     from taichi_flow.engine.optim import _adam_step
+
     runtime.init("cpu", 32)
     n = a.values - a.values % 6
     rng = np.random.default_rng(0)
@@ -63,9 +64,18 @@ def main() -> None:
                 dst[i * 6 + c] = s[c]
 
     @ti.kernel
-    def adam_interleaved(p: ti.types.ndarray(ndim=1), g: ti.types.ndarray(ndim=1), m: ti.types.ndarray(ndim=1),
-                         v: ti.types.ndarray(ndim=1), lr: float, b1: float, b2: float, eps: float, bc1: float,
-                         bc2_sqrt: float):
+    def adam_interleaved(
+        p: ti.types.ndarray(ndim=1),
+        g: ti.types.ndarray(ndim=1),
+        m: ti.types.ndarray(ndim=1),
+        v: ti.types.ndarray(ndim=1),
+        lr: float,
+        b1: float,
+        b2: float,
+        eps: float,
+        bc1: float,
+        bc2_sqrt: float,
+    ):
         for i in range(p.shape[0]):  # the update as the third session wrote it
             m[i] = b1 * m[i] + (1.0 - b1) * g[i]
             v[i] = b2 * v[i] + (1.0 - b2) * g[i] * g[i]

@@ -12,6 +12,7 @@ Measured per setting (µs or ms per launch, median of repeats):
   launches its kernels: unpinned, the second worker is often woken onto the busy core and the
   loop runs at one core's speed.
 """
+
 import json
 import os
 import subprocess
@@ -27,6 +28,7 @@ def child() -> dict:
     import taichi as ti
     from taichi_flow.engine import runtime
     from taichi_flow.engine._calibrate import busy_loop as comp  # the pinning's own compute loop
+
     info = runtime.init("cpu", 32)
 
     @ti.kernel
@@ -59,8 +61,10 @@ def child() -> dict:
     out = {"pinned": info["pinned"], "cpu_threads": info["cpu_threads"], "launch_us": {}}
     for n in (64, 3000, 30000):
         a = ti.ndarray(ti.f32, (n,))
-        out["launch_us"][n] = {k: round(per_call(f, 500) * 1e6, 1) for k, f in
-                               (("empty", lambda: empty(a)), ("serial", lambda: ser(a)), ("parallel", lambda: par(a)))}
+        out["launch_us"][n] = {
+            k: round(per_call(f, 500) * 1e6, 1)
+            for k, f in (("empty", lambda: empty(a)), ("serial", lambda: ser(a)), ("parallel", lambda: par(a)))
+        }
     a = ti.ndarray(ti.f32, (20000,))
     out["back_to_back_ms"] = {reps: round(per_call(lambda: comp(a, reps), 40) * 1e3, 2) for reps in (20, 100)}
     return out
@@ -73,8 +77,9 @@ def main():
     res = {}
     for pin in ("1", "0"):
         env = {**os.environ, "TAICHI_FLOW_PIN": pin}
-        p = subprocess.run([sys.executable, os.path.abspath(__file__), "--child"], env=env, capture_output=True,
-                           text=True, check=True)
+        p = subprocess.run(
+            [sys.executable, os.path.abspath(__file__), "--child"], env=env, capture_output=True, text=True, check=True
+        )
         res["pinned" if pin == "1" else "unpinned"] = json.loads(p.stdout.strip().splitlines()[-1])
     print(json.dumps(res, indent=1))
 

@@ -7,6 +7,7 @@ that a field is fitted to. Submodules: ``intrinsics``, ``geometry``, ``preproces
 ``layouts``, ``record`` (RealSense capture), ``synthetic`` (a tabletop renderer with exact ground
 truth, imported on first use), ``argoverse``.
 """
+
 from __future__ import annotations
 
 import importlib
@@ -32,6 +33,7 @@ def open(path, *, depth_scale=None, intrinsics=None, fps=None, **options) -> Rec
     Raises a CaptureError subclass naming the file and the problem.
     """
     from capture.readers.layouts import open_recording
+
     return open_recording(path, depth_scale=depth_scale, intrinsics=intrinsics, fps=fps, **options)
 
 

@@ -40,6 +40,7 @@ matches on textureless cloth, where the dense flow covers most of the garment.
 
 NumPy and OpenCV only.
 """
+
 from __future__ import annotations
 
 import os
@@ -56,6 +57,7 @@ _PRESETS = {"ultrafast": 0, "fast": 1, "medium": 2}  # cv2.DISOPTICAL_FLOW_PRESE
 @dataclass(frozen=True)
 class AppearanceOptions:
     """Pixels and metres."""
+
     preset: str = "medium"  # DIS preset: ultrafast, fast or medium
     fb_px: float = 1.5  # forward-backward residual allowed (pixels), plus fb_rel x |flow|
     fb_rel: float = 0.05
@@ -67,7 +69,9 @@ class AppearanceOptions:
     snap_px: float = 0.5  # a guess is exactly zero when its image motion is under this (pixels) ...
     snap_depth: float = 0.01  # ... and its depth change under snap_depth + snap_depth_quad x z^2 (metres)
     snap_depth_quad: float = 0.005
-    workers: int | None = None  # frame pairs computed at once (threads): None = the cores (at most 4), 1 = one after the other
+    workers: int | None = (
+        None  # frame pairs computed at once (threads): None = the cores (at most 4), 1 = one after the other
+    )
 
     def __post_init__(self):
         if self.preset not in _PRESETS:
@@ -82,24 +86,29 @@ class AppearanceOptions:
                 raise ValueError(f"appearance option {name} must be a finite number >= 0, got {v!r}")
         if isinstance(self.window, bool) or not isinstance(self.window, (int, np.integer)) or not 0 <= self.window <= 5:
             raise ValueError(f"appearance option window must be an integer in 0..5, got {self.window!r}")
-        if self.workers is not None and (isinstance(self.workers, bool) or not isinstance(self.workers, (int, np.integer))
-                                         or self.workers < 1):
+        if self.workers is not None and (
+            isinstance(self.workers, bool) or not isinstance(self.workers, (int, np.integer)) or self.workers < 1
+        ):
             raise ValueError(f"appearance option workers must be None or an integer >= 1, got {self.workers!r}")
 
 
 def to_gray(color: np.ndarray) -> np.ndarray:
     """(H, W, 3) uint8 RGB (or (H, W) already gray) -> (H, W) uint8."""
     import cv2
+
     c = np.asarray(color)
     if c.ndim == 2:
         return np.ascontiguousarray(c.astype(np.uint8))
     return cv2.cvtColor(np.ascontiguousarray(c.astype(np.uint8)), cv2.COLOR_RGB2GRAY)
 
 
-def dense_flow(gray0: np.ndarray, gray1: np.ndarray, preset: str = "medium", init: np.ndarray | None = None) -> np.ndarray:
+def dense_flow(
+    gray0: np.ndarray, gray1: np.ndarray, preset: str = "medium", init: np.ndarray | None = None
+) -> np.ndarray:
     """(H, W, 2) float32 optical flow (dx = columns, dy = rows) from gray0 to gray1 (DIS), from
     the initial flow ``init`` (H, W, 2) when given."""
     import cv2
+
     dis = cv2.DISOpticalFlow_create(_PRESETS[preset])
     if init is None:
         return dis.calc(gray0, gray1, None)
@@ -114,6 +123,7 @@ def reversed_flow(flow: np.ndarray, depth: np.ndarray) -> np.ndarray:
     motion that its forward flow finds (a garment lifted 100 px: photometric error 33 vs 12
     levels on the real pair); started from this estimate it keeps it."""
     import cv2
+
     H, W = flow.shape[:2]
     f = np.asarray(flow, np.float32).reshape(-1, 2)
     rr, cc = np.divmod(np.arange(H * W, dtype=np.int32), np.int32(W))
@@ -121,7 +131,7 @@ def reversed_flow(flow: np.ndarray, depth: np.ndarray) -> np.ndarray:
     tc = np.rint(cc + f[:, 0]).astype(np.int32)
     ok = np.flatnonzero((tr >= 0) & (tr < H) & (tc >= 0) & (tc < W))
     z = np.asarray(depth, np.float64).reshape(-1)[ok]
-    zk = np.where(z > 0, np.rint(np.minimum(z, 1e5) * 1e4), 2 ** 31 - 1).astype(np.int32)  # 0.1 mm; none: behind all
+    zk = np.where(z > 0, np.rint(np.minimum(z, 1e5) * 1e4), 2**31 - 1).astype(np.int32)  # 0.1 mm; none: behind all
     order = ok[np.argsort(-zk)]  # far first: the nearer writes last (ties: one fixed order)
     flat = tr[order] * W + tc[order]
     out = np.zeros((H * W, 2), np.float32)
@@ -148,8 +158,7 @@ def _bilinear(img: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray
     r1, c1 = np.minimum(r0 + 1, H - 1), np.minimum(c0 + 1, W - 1)
     fr = (rows - r0)[:, None]
     fc = (cols - c0)[:, None]
-    return ((1 - fr) * ((1 - fc) * img[r0, c0] + fc * img[r0, c1])
-            + fr * ((1 - fc) * img[r1, c0] + fc * img[r1, c1]))
+    return (1 - fr) * ((1 - fc) * img[r0, c0] + fc * img[r0, c1]) + fr * ((1 - fc) * img[r1, c0] + fc * img[r1, c1])
 
 
 def _windows(depth: np.ndarray, rows: np.ndarray, cols: np.ndarray, w: int):
@@ -189,15 +198,30 @@ def photometric(gray_src: np.ndarray, gray_dst: np.ndarray, flow: np.ndarray) ->
     """(H, W) float32: the mean absolute difference over 5 x 5 pixels between the source image
     and the destination image warped back by ``flow`` (gray levels)."""
     import cv2
+
     H, W = gray_src.shape
     yy, xx = np.mgrid[0:H, 0:W].astype(np.float32)
-    warped = cv2.remap(gray_dst.astype(np.float32), xx + flow[..., 0], yy + flow[..., 1], cv2.INTER_LINEAR,
-                       borderMode=cv2.BORDER_REPLICATE)
+    warped = cv2.remap(
+        gray_dst.astype(np.float32),
+        xx + flow[..., 0],
+        yy + flow[..., 1],
+        cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_REPLICATE,
+    )
     return cv2.blur(np.abs(warped - gray_src.astype(np.float32)), (5, 5))
 
 
-def lift(flow: np.ndarray, back: np.ndarray, depth_src: np.ndarray, depth_dst: np.ndarray, K: np.ndarray,
-         pixels: np.ndarray, points: np.ndarray, opts: AppearanceOptions | None = None, photo=None):
+def lift(
+    flow: np.ndarray,
+    back: np.ndarray,
+    depth_src: np.ndarray,
+    depth_dst: np.ndarray,
+    K: np.ndarray,
+    pixels: np.ndarray,
+    points: np.ndarray,
+    opts: AppearanceOptions | None = None,
+    photo=None,
+):
     """Guesses for one direction of one frame pair.
 
     flow (H, W, 2): source -> destination image flow (dx, dy); back (H, W, 2): destination ->
@@ -253,18 +277,24 @@ def lift(flow: np.ndarray, back: np.ndarray, depth_src: np.ndarray, depth_dst: n
     g = X - X0
     # static: no image motion and a depth change within the sensor's noise is no motion at all
     # (a static surface's guess otherwise carries the depth noise of both ends: 1.8 cm at 3 m)
-    still = (np.linalg.norm(f, axis=1) < opts.snap_px) & (np.abs(zz - zs) < opts.snap_depth + opts.snap_depth_quad * zs ** 2)
+    still = (np.linalg.norm(f, axis=1) < opts.snap_px) & (
+        np.abs(zz - zs) < opts.snap_depth + opts.snap_depth_quad * zs**2
+    )
     g[still] = 0.0
     bound_ok = depth_ok & (np.linalg.norm(g, axis=1) <= opts.max_motion) & np.isfinite(g).all(1)
     cf = np.where(bound_ok, c_fb * c_dst * c_src, 0.0)
     guess[bound_ok] = g[bound_ok].astype(np.float32)
     conf[:] = cf.astype(np.float32)
-    return guess, conf, {"points": int(n), "fb_ok": int(fb_ok.sum()), "depth_ok": int(depth_ok.sum()),
-                         "bound_ok": int(bound_ok.sum())}
+    return (
+        guess,
+        conf,
+        {"points": int(n), "fb_ok": int(fb_ok.sum()), "depth_ok": int(depth_ok.sum()), "bound_ok": int(bound_ok.sum())},
+    )
 
 
-def pair_guesses(gray0, gray1, depth0, depth1, K, pixels0, points0, pixels1, points1,
-                 opts: AppearanceOptions | None = None):
+def pair_guesses(
+    gray0, gray1, depth0, depth1, K, pixels0, points0, pixels1, points1, opts: AppearanceOptions | None = None
+):
     """Both directions of one frame pair: (fw (N0, 3), fw_w (N0,), bw (N1, 3), bw_w (N1,), info)
     with ``info`` {"flow_seconds", "lift_seconds", "fw": counts, "bw": counts}."""
     opts = opts or AppearanceOptions()
@@ -274,8 +304,7 @@ def pair_guesses(gray0, gray1, depth0, depth1, K, pixels0, points0, pixels1, poi
     t1 = time.perf_counter()
     fw, fw_w, cf = lift(f01, f10, depth0, depth1, K, pixels0, points0, opts, photometric(gray0, gray1, f01))
     bw, bw_w, cb = lift(f10, f01, depth1, depth0, K, pixels1, points1, opts, photometric(gray1, gray0, f10))
-    return fw, fw_w, bw, bw_w, {"flow_seconds": t1 - t0, "lift_seconds": time.perf_counter() - t1,
-                                "fw": cf, "bw": cb}
+    return fw, fw_w, bw, bw_w, {"flow_seconds": t1 - t0, "lift_seconds": time.perf_counter() - t1, "fw": cf, "bw": cb}
 
 
 class Builder:
@@ -333,6 +362,7 @@ class Builder:
                 if self._held is not None:
                     if self._pool is None:
                         from concurrent.futures import ThreadPoolExecutor
+
                         self._pool = ThreadPoolExecutor(self.workers, thread_name_prefix="appearance")
                     self._pending.append((self._held[0], self._pool.submit(self._pair, *self._held[1])))
                     self._drain(2 * self.workers)
@@ -372,7 +402,12 @@ class Builder:
         self.finish()
         nf = sum(len(w) for w in self.fw_w[:-1])
         nb = sum(len(w) for w in self.bw_w[1:])
-        return {"seconds": self.seconds, "pair_seconds": self.pair_seconds, "pairs": len(self.pairs),
-                "workers": self.workers, "preset": self.opts.preset,
-                "coverage_fw": float(sum((w > 0).sum() for w in self.fw_w[:-1]) / max(nf, 1)),
-                "coverage_bw": float(sum((w > 0).sum() for w in self.bw_w[1:]) / max(nb, 1))}
+        return {
+            "seconds": self.seconds,
+            "pair_seconds": self.pair_seconds,
+            "pairs": len(self.pairs),
+            "workers": self.workers,
+            "preset": self.opts.preset,
+            "coverage_fw": float(sum((w > 0).sum() for w in self.fw_w[:-1]) / max(nf, 1)),
+            "coverage_bw": float(sum((w > 0).sum() for w in self.bw_w[1:]) / max(nb, 1)),
+        }

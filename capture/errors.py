@@ -4,6 +4,7 @@ Every ``CaptureError`` message names the file (or folder) and the problem, so th
 fix the recording without reading code. ``CaptureError`` derives from ``ValueError``: bad input
 is a value problem, and callers that catch ``ValueError`` keep working.
 """
+
 from __future__ import annotations
 
 

@@ -4,6 +4,7 @@ Every output of capture and taichi_flow goes through ``atomic_write``: the conte
 to a temp file in the target's folder, given the mode a plain ``open()`` would give it, and
 renamed onto the target; a failure (or a kill) leaves the target as it was and no temp file.
 """
+
 from __future__ import annotations
 
 import os
@@ -40,23 +41,28 @@ def atomic_write(path: str, write, suffix: str = "") -> None:
 
 def atomic_savez(path: str, arrays: dict) -> None:
     """np.savez, atomically (``atomic_write``)."""
+
     def write(tmp):
         with open(tmp, "wb") as f:
             np.savez(f, **arrays)
+
     atomic_write(path, write, ".npz")
 
 
 def atomic_write_text(path: str, text: str) -> None:
     """A text file, atomically (``atomic_write``)."""
+
     def write(tmp):
         with open(tmp, "w") as f:
             f.write(text)
+
     atomic_write(path, write)
 
 
 def atomic_write_png(path: str, rgb: np.ndarray) -> None:
     """An (H, W, 3) uint8 RGB image as a PNG, atomically (``atomic_write``)."""
     import cv2
+
     ok, buf = cv2.imencode(".png", cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2BGR))
     if not ok:
         raise ValueError(f"{path}: could not encode the image as PNG")
@@ -64,4 +70,5 @@ def atomic_write_png(path: str, rgb: np.ndarray) -> None:
     def write(tmp):
         with open(tmp, "wb") as f:
             f.write(buf.tobytes())
+
     atomic_write(path, write, suffix=".png")

@@ -4,6 +4,7 @@ Camera frame: OpenCV axes (x right, y down, z forward), metres. Pixel (row v, co
 centre at integer coordinates (the convention of OpenCV and Open3D), so a pixel's ray is
 ``K^-1 [u, v, 1]``.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -28,6 +29,7 @@ def valid_depth_mask(depth_m: np.ndarray, mask: np.ndarray | None = None, depth_
 # ---- rigid transforms ----------------------------------------------------------------------
 # T is a (4, 4) rigid transform (e.g. camera-to-world); None means the identity and returns the
 # input unchanged. Points and vectors are (N, 3); results are float64.
+
 
 def rigid_transform(T, p) -> np.ndarray:
     """Points through T: R p + t."""

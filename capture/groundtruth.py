@@ -12,6 +12,7 @@ Layout (docs/formats.md)::
 tracks.npz) but reads the flow and label images one frame at a time, on demand, so scoring a
 long recording holds one frame's ground truth in memory, not all of them.
 """
+
 from __future__ import annotations
 
 import glob
@@ -38,6 +39,7 @@ class GroundTruth:
     "query_frame" (Q,) int64}. objects: objects.json as read ({} when absent); fps: from
     objects.json or None.
     """
+
     path: str  # the gt folder
     flow_files: list  # T-1 (or T) paths, frame order
     label_files: list
@@ -127,7 +129,9 @@ def load_gt(recording_dir: str) -> GroundTruth:
         raise GroundTruthError(f"{d}: no flow_%06d.npy files")
     n = len(flows)
     if sorted(flows) != list(range(n)):
-        raise GroundTruthError(f"{d}: flow files are not numbered 0..{n - 1} without gaps (found {sorted(flows)[:5]}...)")
+        raise GroundTruthError(
+            f"{d}: flow files are not numbered 0..{n - 1} without gaps (found {sorted(flows)[:5]}...)"
+        )
     size = None
     for i in range(n):
         f = _load_npy(flows[i], mmap=True)  # the header only
@@ -137,11 +141,14 @@ def load_gt(recording_dir: str) -> GroundTruth:
             raise GroundTruthError(f"{flows[i]}: {f.shape[0]}x{f.shape[1]}, the other frames are {size[0]}x{size[1]}")
         size = f.shape[:2]
         if i not in labels:
-            raise GroundTruthError(f"{os.path.join(d, f'label_{i:06d}.npy')}: missing (flow_{i:06d}.npy has no label image)")
+            raise GroundTruthError(
+                f"{os.path.join(d, f'label_{i:06d}.npy')}: missing (flow_{i:06d}.npy has no label image)"
+            )
         lab = _load_npy(labels[i], mmap=True)
         if lab.shape != f.shape[:2] or lab.dtype.kind not in "iu":
-            raise GroundTruthError(f"{labels[i]}: expected ({f.shape[0]}, {f.shape[1]}) integer labels, "
-                                   f"got {lab.shape} {lab.dtype}")
+            raise GroundTruthError(
+                f"{labels[i]}: expected ({f.shape[0]}, {f.shape[1]}) integer labels, got {lab.shape} {lab.dtype}"
+            )
         del f, lab
     objects, fps = {}, None
     op = os.path.join(d, "objects.json")
@@ -154,8 +161,10 @@ def load_gt(recording_dir: str) -> GroundTruth:
         if not isinstance(objects, dict):
             raise GroundTruthError(f"{op}: expected a JSON object with names, fps, static, deformable")
         if objects.get("names") is not None and not isinstance(objects["names"], (dict, list)):
-            raise GroundTruthError(f"{op}: names must be an object {{id: name}} or a list (index = id), "
-                                   f"got {type(objects['names']).__name__}")
+            raise GroundTruthError(
+                f"{op}: names must be an object {{id: name}} or a list (index = id), "
+                f"got {type(objects['names']).__name__}"
+            )
         if objects.get("fps") is not None:
             try:
                 fps = float(objects["fps"])
@@ -167,8 +176,15 @@ def load_gt(recording_dir: str) -> GroundTruth:
     tp = os.path.join(d, "tracks.npz")
     if os.path.exists(tp):
         tracks = _load_tracks(tp)
-    return GroundTruth(path=d, flow_files=[flows[i] for i in range(n)], label_files=[labels[i] for i in range(n)],
-                       image_size=tuple(int(s) for s in size), tracks=tracks, objects=objects, fps=fps)
+    return GroundTruth(
+        path=d,
+        flow_files=[flows[i] for i in range(n)],
+        label_files=[labels[i] for i in range(n)],
+        image_size=tuple(int(s) for s in size),
+        tracks=tracks,
+        objects=objects,
+        fps=fps,
+    )
 
 
 def _load_tracks(tp: str) -> dict:

@@ -14,6 +14,7 @@ RGB-D datasets write it), a ROS camera calibration YAML (``camera_info.yaml``: `
 ``width``, ``height`` and ``K``/``k`` is read too), and the four numbers ``fx,fy,cx,cy`` as a string.
 A text matrix carries no image size: it comes from the frames.
 """
+
 from __future__ import annotations
 
 import json
@@ -63,21 +64,27 @@ class Intrinsics:
         return (self.height, self.width)
 
     def __eq__(self, other):
-        return (isinstance(other, Intrinsics) and self.width == other.width and self.height == other.height
-                and np.array_equal(self.K, other.K))
+        return (
+            isinstance(other, Intrinsics)
+            and self.width == other.width
+            and self.height == other.height
+            and np.array_equal(self.K, other.K)
+        )
 
     def __hash__(self):
         return hash((self.width, self.height, self.K.tobytes()))
 
     def __repr__(self):
-        return (f"Intrinsics({self.width}x{self.height}, fx={self.fx:g}, fy={self.fy:g}, "
-                f"cx={self.cx:g}, cy={self.cy:g})")
+        return f"Intrinsics({self.width}x{self.height}, fx={self.fx:g}, fy={self.fy:g}, cx={self.cx:g}, cy={self.cy:g})"
 
     # ---- conversions ---------------------------------------------------------------------
     def to_dict(self) -> dict:
         """Open3D PinholeCameraIntrinsic dict (``intrinsic_matrix`` column-major)."""
-        return {"width": self.width, "height": self.height,
-                "intrinsic_matrix": [float(v) for v in self.K.T.reshape(-1)]}
+        return {
+            "width": self.width,
+            "height": self.height,
+            "intrinsic_matrix": [float(v) for v in self.K.T.reshape(-1)],
+        }
 
     def to_json(self) -> str:
         return json.dumps(self.to_dict(), indent=2)
@@ -85,10 +92,12 @@ class Intrinsics:
     def save(self, path) -> None:
         """Write the Open3D JSON atomically."""
         from capture.files import atomic_write_text
+
         atomic_write_text(os.fspath(path), self.to_json() + "\n")
 
     def to_open3d(self):
         import open3d as o3d
+
         return o3d.camera.PinholeCameraIntrinsic(self.width, self.height, self.K)
 
     @classmethod
@@ -101,8 +110,8 @@ class Intrinsics:
         if (height, width) != (self.height, self.width):
             raise IntrinsicsError(
                 f"{source}: intrinsics are for {self.width}x{self.height} images but {image_path} is "
-                f"{width}x{height} (width x height)")
-
+                f"{width}x{height} (width x height)"
+            )
 
 
 def _is_pos_int(v) -> bool:
@@ -140,16 +149,20 @@ def validate_K(K, what, size=None) -> np.ndarray:
     if not (K[1, 0] == 0 and K[2, 0] == 0 and K[2, 1] == 0 and K[2, 2] == 1):
         raise IntrinsicsError(
             f"{what}: not a pinhole matrix (expected a last row 0 0 1 and K[1,0] = 0); "
-            f"if it came from a JSON, note that Open3D's intrinsic_matrix is column-major: {K.tolist()}")
+            f"if it came from a JSON, note that Open3D's intrinsic_matrix is column-major: {K.tolist()}"
+        )
     if size is not None:
         w, h = float(size[0]), float(size[1])
         fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
         if not (_MIN_FOCAL * w <= fx <= _MAX_FOCAL * w and _MIN_FOCAL * h <= fy <= _MAX_FOCAL * h):
-            raise IntrinsicsError(f"{what}: focal lengths fx={fx:g}, fy={fy:g} pixels are implausible for a "
-                                  f"{w:g}x{h:g} image (field of view outside 0.5-179 degrees); are they in pixels?")
+            raise IntrinsicsError(
+                f"{what}: focal lengths fx={fx:g}, fy={fy:g} pixels are implausible for a "
+                f"{w:g}x{h:g} image (field of view outside 0.5-179 degrees); are they in pixels?"
+            )
         if not (-w <= cx <= 2 * w and -h <= cy <= 2 * h):
-            raise IntrinsicsError(f"{what}: principal point cx={cx:g}, cy={cy:g} lies far outside the "
-                                  f"{w:g}x{h:g} image")
+            raise IntrinsicsError(
+                f"{what}: principal point cx={cx:g}, cy={cy:g} lies far outside the {w:g}x{h:g} image"
+            )
     K.setflags(write=False)
     return K
 
@@ -168,15 +181,21 @@ def load_intrinsics(path) -> Intrinsics:
         raise IntrinsicsError(f"{path}: expected a JSON object with width, height and intrinsic_matrix")
     missing = [k for k in ("width", "height", "intrinsic_matrix") if k not in d]
     if missing:
-        raise IntrinsicsError(f"{path}: intrinsics JSON is missing key(s) {', '.join(missing)} "
-                              f"(Open3D PinholeCameraIntrinsic format: width, height, intrinsic_matrix)")
+        raise IntrinsicsError(
+            f"{path}: intrinsics JSON is missing key(s) {', '.join(missing)} "
+            f"(Open3D PinholeCameraIntrinsic format: width, height, intrinsic_matrix)"
+        )
     m = d["intrinsic_matrix"]
-    if not isinstance(m, list) or len(m) != 9 or not all(
-            isinstance(v, (int, float)) and not isinstance(v, bool) for v in m):
+    if (
+        not isinstance(m, list)
+        or len(m) != 9
+        or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in m)
+    ):
         raise IntrinsicsError(f"{path}: intrinsic_matrix must be a list of 9 numbers (column-major 3x3)")
     if not _is_pos_int(d["width"]) or not _is_pos_int(d["height"]):
-        raise IntrinsicsError(f"{path}: width and height must be positive integers, got "
-                              f"{d['width']!r} x {d['height']!r}")
+        raise IntrinsicsError(
+            f"{path}: width and height must be positive integers, got {d['width']!r} x {d['height']!r}"
+        )
     # Column-major: the nine numbers are K's columns one after another.
     K = np.array(m, dtype=np.float64).reshape(3, 3).T
     return Intrinsics(validate_K(K, path, (d["width"], d["height"])), int(d["width"]), int(d["height"]))
@@ -217,13 +236,17 @@ def read_matrix_text(path) -> np.ndarray:
     except ValueError:
         raise IntrinsicsError(f"{path}: expected a 3x3 or 4x4 matrix of numbers as text") from None
     if len(vals) not in (9, 16) or len({len(r) for r in rows}) != 1:
-        raise IntrinsicsError(f"{path}: expected a 3x3 or 4x4 matrix of numbers as text (rows of 3 or 4), "
-                              f"got {len(vals)} number(s) in {len(rows)} row(s)")
+        raise IntrinsicsError(
+            f"{path}: expected a 3x3 or 4x4 matrix of numbers as text (rows of 3 or 4), "
+            f"got {len(vals)} number(s) in {len(rows)} row(s)"
+        )
     n = 3 if len(vals) == 9 else 4
     M = vals.reshape(n, n)
     if n == 4 and not (np.allclose(M[3], [0, 0, 0, 1]) and np.allclose(M[:3, 3], 0)):
-        raise IntrinsicsError(f"{path}: a 4x4 intrinsic matrix must be [[K, 0], [0, 1]] (K top-left, last row and "
-                              f"column 0 0 0 1), got {M.tolist()}")
+        raise IntrinsicsError(
+            f"{path}: a 4x4 intrinsic matrix must be [[K, 0], [0, 1]] (K top-left, last row and "
+            f"column 0 0 0 1), got {M.tolist()}"
+        )
     return validate_K(M[:3, :3], path)
 
 
@@ -247,6 +270,7 @@ def _yaml_load(path: str):
 def _mini_yaml(text: str, path: str) -> dict:
     """A small YAML subset: nested block mappings by indentation, flow lists ``[1, 2]`` (over
     several lines too), flow mappings ``{a: 1}`` of scalars, numbers and strings."""
+
     def scalar(v):
         v = v.strip().strip("'\"")
         for conv in (int, float):
@@ -327,16 +351,22 @@ def load_camera_info_yaml(path) -> Intrinsics:
     if isinstance(m, dict):
         data = m.get("data")
         if m.get("rows", 3) != 3 or m.get("cols", 3) != 3:
-            raise IntrinsicsError(f"{path}: camera_matrix must have rows: 3 and cols: 3, got "
-                                  f"{m.get('rows')} x {m.get('cols')}")
+            raise IntrinsicsError(
+                f"{path}: camera_matrix must have rows: 3 and cols: 3, got {m.get('rows')} x {m.get('cols')}"
+            )
     else:
         data = m if m is not None else d.get("K", d.get("k"))
     if data is None or w is None or h is None:
         missing = [k for k, v in (("image_width", w), ("image_height", h), ("camera_matrix", data)) if v is None]
-        raise IntrinsicsError(f"{path}: camera calibration YAML is missing {', '.join(missing)} (ROS camera_info "
-                              f"format: image_width, image_height, camera_matrix: {{rows: 3, cols: 3, data: [...]}})")
-    if not isinstance(data, list) or len(data) != 9 or not all(
-            isinstance(v, (int, float)) and not isinstance(v, bool) for v in data):
+        raise IntrinsicsError(
+            f"{path}: camera calibration YAML is missing {', '.join(missing)} (ROS camera_info "
+            f"format: image_width, image_height, camera_matrix: {{rows: 3, cols: 3, data: [...]}})"
+        )
+    if (
+        not isinstance(data, list)
+        or len(data) != 9
+        or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in data)
+    ):
         raise IntrinsicsError(f"{path}: camera_matrix data must be a list of 9 numbers (row-major 3x3)")
     if not _is_pos_int(w) or not _is_pos_int(h):
         raise IntrinsicsError(f"{path}: image_width and image_height must be positive integers, got {w!r} x {h!r}")
@@ -367,8 +397,10 @@ def resolve_intrinsics(value, height: int, width: int, what) -> Intrinsics:
             K = parse_fx_fy_cx_cy(value)
             if K is not None:
                 return Intrinsics(validate_K(K, f"{what} {value!r}", (width, height)), width, height)
-            raise IntrinsicsError(f"{value}: intrinsics file not found (expected an Open3D JSON, a 3x3 or 4x4 "
-                                  f"text matrix, a ROS camera_info YAML, or fx,fy,cx,cy)")
+            raise IntrinsicsError(
+                f"{value}: intrinsics file not found (expected an Open3D JSON, a 3x3 or 4x4 "
+                f"text matrix, a ROS camera_info YAML, or fx,fy,cx,cy)"
+            )
         return read_intrinsics_file(value, height, width)
     return Intrinsics(validate_K(value, what, (width, height)), width, height)
 

@@ -20,6 +20,7 @@ count and work as well on the thinned cloud. Frames left empty (all-zero depth, 
 passes the filters) are skipped with a warning that names the file, the step that removed every
 point and the option that changes it; fewer than two frames left is a CaptureError that says so.
 """
+
 from __future__ import annotations
 
 import warnings
@@ -42,14 +43,15 @@ STEP_OPTIONS = {
     "workspace": "--workspace (workspace=)",
     "voxel": "--voxel (voxel_size=)",
     "plane removal": "--preset tabletop, which keeps the table plane that --preset auto removes from RGB-D input "
-                     "(remove_plane=False, or a smaller plane_distance=)",
+    "(remove_plane=False, or a smaller plane_distance=)",
     "outliers": "no --remove-outliers (remove_outliers=False)",
     "point cap": "max_points=",
 }
 
 
-def depth_range_from_data(depths, *, percentile=DATA_RANGE_PERCENTILE, margin=DATA_RANGE_MARGIN,
-                          sensor=SENSOR_DEPTH_RANGE, stride: int = 2):
+def depth_range_from_data(
+    depths, *, percentile=DATA_RANGE_PERCENTILE, margin=DATA_RANGE_MARGIN, sensor=SENSOR_DEPTH_RANGE, stride: int = 2
+):
     """The depth range (lo, hi) metres of a recording from its depth images, and what it was
     measured on: {"percentile_m": p, "valid_m": [min, max], "frames": n, "pixels": k, ...}.
 
@@ -86,9 +88,11 @@ def describe_depth_range(preprocessing: dict) -> str | None:
     if how == "data":
         d = preprocessing.get("depth_range_data") or {}
         if "percentile_m" in d:
-            s += (f" (from the data: the far end is percentile {d.get('percentile', DATA_RANGE_PERCENTILE):g} of "
-                  f"the valid depth in {d.get('frames')} frame(s), {d['percentile_m']:.2f} m, widened "
-                  f"{100 * d.get('margin', DATA_RANGE_MARGIN):.0f} %; --depth-range MIN MAX fixes it)")
+            s += (
+                f" (from the data: the far end is percentile {d.get('percentile', DATA_RANGE_PERCENTILE):g} of "
+                f"the valid depth in {d.get('frames')} frame(s), {d['percentile_m']:.2f} m, widened "
+                f"{100 * d.get('margin', DATA_RANGE_MARGIN):.0f} %; --depth-range MIN MAX fixes it)"
+            )
         else:
             s += " (the sensor's plausible range: no valid depth in the sampled frames)"
     elif how == "option":
@@ -108,7 +112,7 @@ def voxel_downsample_indices(points: np.ndarray, voxel_size: float) -> np.ndarra
     keys = np.floor(p / voxel_size).astype(np.int64)
     keys -= keys.min(axis=0)
     dims = keys.max(axis=0) + 1
-    if float(dims[0]) * float(dims[1]) * float(dims[2]) < 2.0 ** 62:
+    if float(dims[0]) * float(dims[1]) * float(dims[2]) < 2.0**62:
         flat = (keys[:, 0] * dims[1] + keys[:, 1]) * dims[2] + keys[:, 2]  # one int64 per voxel
         order = np.argsort(flat, kind="stable")  # stable: within a voxel, ascending point index
         fs = flat[order]
@@ -165,8 +169,9 @@ def plane_inlier_mask(points: np.ndarray, distance: float, seed: int, iterations
         return np.zeros(n, dtype=bool)
     nrm, base = nrm[ok] / length[ok, None], tri[ok, 0]
     off = -np.einsum("ij,ij->i", nrm, base)
-    counts = np.concatenate([(np.abs(score @ nrm[k:k + 128].T + off[k:k + 128]) <= distance).sum(0)
-                             for k in range(0, len(nrm), 128)])
+    counts = np.concatenate(
+        [(np.abs(score @ nrm[k : k + 128].T + off[k : k + 128]) <= distance).sum(0) for k in range(0, len(nrm), 128)]
+    )
     best = int(np.argmax(counts))
     normal, d = nrm[best], off[best]
     inl = sub[np.abs(sub @ normal + d) <= distance]
@@ -180,6 +185,7 @@ def plane_inlier_mask(points: np.ndarray, distance: float, seed: int, iterations
 def outlier_keep_mask(points: np.ndarray, neighbors: int, std_ratio: float) -> np.ndarray:
     """(N,) bool: points that Open3D's statistical outlier removal keeps."""
     import open3d as o3d
+
     if len(points) <= neighbors:
         return np.ones(len(points), dtype=bool)
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.astype(np.float64)))
@@ -192,9 +198,23 @@ def outlier_keep_mask(points: np.ndarray, neighbors: int, std_ratio: float) -> n
 class Preprocessing:
     """The resolved, validated preprocessing options (see the module docstring)."""
 
-    def __init__(self, source, is_rgbd, *, depth_range=_AUTO, workspace=None, remove_plane=False,
-                 plane_distance=0.01, remove_outliers=False, outlier_neighbors=20, outlier_std=2.0,
-                 voxel_size=0.005, max_points=None, seed=0, frames=None):
+    def __init__(
+        self,
+        source,
+        is_rgbd,
+        *,
+        depth_range=_AUTO,
+        workspace=None,
+        remove_plane=False,
+        plane_distance=0.01,
+        remove_outliers=False,
+        outlier_neighbors=20,
+        outlier_std=2.0,
+        voxel_size=0.005,
+        max_points=None,
+        seed=0,
+        frames=None,
+    ):
         bad = lambda msg: CaptureError(f"{source}: to_sequence: {msg}")
         self.depth_range_from = None  # "data" (chosen by choose_depth_range), "option", or None (off)
         self.depth_range_data = None  # what the data range was measured on
@@ -214,8 +234,10 @@ class Preprocessing:
         if workspace is not None:
             ws = np.asarray(workspace, dtype=np.float64)
             if ws.shape != (2, 3) or not np.all(ws[0] < ws[1]):
-                raise bad(f"workspace must be ((xmin, ymin, zmin), (xmax, ymax, zmax)) metres with min < max, "
-                          f"got {workspace!r}")
+                raise bad(
+                    f"workspace must be ((xmin, ymin, zmin), (xmax, ymax, zmax)) metres with min < max, "
+                    f"got {workspace!r}"
+                )
             workspace = ws
         if voxel_size is not None and not (float(voxel_size) > 0 and np.isfinite(float(voxel_size))):
             raise bad(f"voxel_size must be positive metres or None, got {voxel_size!r}")
@@ -240,13 +262,21 @@ class Preprocessing:
     def to_dict(self) -> dict:
         """JSON-able record of the options, for Sequence.meta."""
         f = self.frames
-        return {"depth_range": None if self.depth_range is None else list(self.depth_range),
-                "depth_range_from": self.depth_range_from, "depth_range_data": self.depth_range_data,
-                "workspace": None if self.workspace is None else self.workspace.tolist(),
-                "remove_plane": self.remove_plane, "plane_distance": self.plane_distance,
-                "remove_outliers": self.remove_outliers, "outlier_neighbors": self.outlier_neighbors,
-                "outlier_std": self.outlier_std, "voxel_size": self.voxel_size, "max_points": self.max_points,
-                "seed": self.seed, "frames": None if f is None else [f.start, f.stop, f.step]}
+        return {
+            "depth_range": None if self.depth_range is None else list(self.depth_range),
+            "depth_range_from": self.depth_range_from,
+            "depth_range_data": self.depth_range_data,
+            "workspace": None if self.workspace is None else self.workspace.tolist(),
+            "remove_plane": self.remove_plane,
+            "plane_distance": self.plane_distance,
+            "remove_outliers": self.remove_outliers,
+            "outlier_neighbors": self.outlier_neighbors,
+            "outlier_std": self.outlier_std,
+            "voxel_size": self.voxel_size,
+            "max_points": self.max_points,
+            "seed": self.seed,
+            "frames": None if f is None else [f.start, f.stop, f.step],
+        }
 
     def choose_depth_range(self, depths) -> None:
         """Under the default (``depth_range_from == "data"``): the range from these depth images
@@ -299,16 +329,24 @@ class Preprocessing:
             how = "from the data" if self.depth_range_from == "data" else "given"
             vr = None if valid_range is False else valid_range or (self.depth_range_data or {}).get("valid_m")
             where = f" (the depth lies at {vr[0]:.3g}-{vr[1]:.3g} m)" if vr is not None else ""
-            scale = (vr is not None and (vr[1] < SENSOR_DEPTH_RANGE[0] or vr[0] > SENSOR_DEPTH_RANGE[1]))
-            hint = (f", outside a depth camera's {SENSOR_DEPTH_RANGE[0]:g}-{SENSOR_DEPTH_RANGE[1]:g} m: is the depth "
-                    f"scale right? (--depth-scale, units per metre; depth_scale=)" if scale else "")
-            return (f"the depth range {lo:g}-{hi:g} m ({how}) removed every point{where}{hint}; change it with "
-                    f"{STEP_OPTIONS['depth range']}")
+            scale = vr is not None and (vr[1] < SENSOR_DEPTH_RANGE[0] or vr[0] > SENSOR_DEPTH_RANGE[1])
+            hint = (
+                f", outside a depth camera's {SENSOR_DEPTH_RANGE[0]:g}-{SENSOR_DEPTH_RANGE[1]:g} m: is the depth "
+                f"scale right? (--depth-scale, units per metre; depth_scale=)"
+                if scale
+                else ""
+            )
+            return (
+                f"the depth range {lo:g}-{hi:g} m ({how}) removed every point{where}{hint}; change it with "
+                f"{STEP_OPTIONS['depth range']}"
+            )
         for name, left in steps:
             if left == 0:
-                setting = {"workspace": lambda: f" {None if self.workspace is None else self.workspace.tolist()}",
-                           "plane removal": lambda: f" (plane_distance {self.plane_distance:g} m)",
-                           "voxel": lambda: f" ({self.voxel_size:g} m)"}.get(name, lambda: "")()
+                setting = {
+                    "workspace": lambda: f" {None if self.workspace is None else self.workspace.tolist()}",
+                    "plane removal": lambda: f" (plane_distance {self.plane_distance:g} m)",
+                    "voxel": lambda: f" ({self.voxel_size:g} m)",
+                }.get(name, lambda: "")()
                 return f"the {name} step{setting} removed every point; change it with {STEP_OPTIONS[name]}"
         return "no point had a valid return"
 
@@ -367,8 +405,11 @@ def build_sequence(rec, **options):
         if len(idx) == 0:
             vr = None
             if n_valid and not len(p):  # the depth range emptied it: where this frame's depth lies
-                v = fr.depth[np.isfinite(fr.depth) & (fr.depth > 0)] if rec.is_rgbd else \
-                    np.linalg.norm(fr.points.astype(np.float64), axis=1)
+                v = (
+                    fr.depth[np.isfinite(fr.depth) & (fr.depth > 0)]
+                    if rec.is_rgbd
+                    else np.linalg.norm(fr.points.astype(np.float64), axis=1)
+                )
                 vr = (float(v.min()), float(v.max()))
             why = pre.emptied_by(n_valid, len(p), steps, vr)
             warnings.warn(f"{src}: no points left after preprocessing: {why}: frame {i} skipped", stacklevel=3)
@@ -385,6 +426,7 @@ def build_sequence(rec, **options):
         # ---- the appearance guide: colour optical flow lifted through the depth (capture/appearance.py)
         if app is None and appearance is not False and rec.is_rgbd and len(kept) == 1 and c is not None:
             from capture.appearance import AppearanceOptions, Builder
+
             app = Builder(rec.intrinsics.K, appearance if isinstance(appearance, AppearanceOptions) else None)
         if app is not None:
             if c is None:  # a frame without colour: no appearance guesses for this recording
@@ -392,24 +434,41 @@ def build_sequence(rec, **options):
             else:
                 from capture.appearance import to_gray
                 from capture.geometry import valid_depth_mask
+
                 dm = np.where(valid_depth_mask(fr.depth, None, pre.depth_range), fr.depth, 0.0)
                 app.add(to_gray(fr.color), dm, px[idx], p[idx])
         # ---- end of the appearance guide
     if len(kept) < 2:
-        whys = "; ".join(f"{n} frame(s): {w if args is None else pre.emptied_by(*args, vr)}"
-                         for w, (n, vr, args) in emptied.items())
-        raise CaptureError(f"{rec.path}: only {len(kept)} usable frame(s) of {len(chosen)} after "
-                           f"preprocessing; scene flow needs at least 2" + (f" ({whys})" if whys else ""))
-    meta = {"fps": rec.fps, "depth_scale": rec.depth_scale, "kind": rec.kind,
-            "preprocessing": pre.to_dict(), "frame_indices": kept, "start_time": rec.start_time}
+        whys = "; ".join(
+            f"{n} frame(s): {w if args is None else pre.emptied_by(*args, vr)}" for w, (n, vr, args) in emptied.items()
+        )
+        raise CaptureError(
+            f"{rec.path}: only {len(kept)} usable frame(s) of {len(chosen)} after "
+            f"preprocessing; scene flow needs at least 2" + (f" ({whys})" if whys else "")
+        )
+    meta = {
+        "fps": rec.fps,
+        "depth_scale": rec.depth_scale,
+        "kind": rec.kind,
+        "preprocessing": pre.to_dict(),
+        "frame_indices": kept,
+        "start_time": rec.start_time,
+    }
     if appearance and app is None and rec.is_rgbd:
         raise CaptureError(f"{rec.path}: to_sequence: appearance=True needs a colour image with every depth frame")
     point_data = {}
     if app is not None:  # the appearance guide's guesses ride with the points (capping, slicing, save)
         point_data = app.point_data()
         meta["appearance"] = app.summary()
-    return Sequence(point_data=point_data, points=points, times=rec.times[kept], colors=colors if have_colors else None,
-                    pixels=pixels if rec.is_rgbd else None,
-                    intrinsics=None if rec.intrinsics is None else rec.intrinsics.K,
-                    image_size=None if rec.intrinsics is None else rec.intrinsics.image_size,
-                    poses=None if rec.poses is None else rec.poses[kept], source=rec.path, meta=meta)
+    return Sequence(
+        point_data=point_data,
+        points=points,
+        times=rec.times[kept],
+        colors=colors if have_colors else None,
+        pixels=pixels if rec.is_rgbd else None,
+        intrinsics=None if rec.intrinsics is None else rec.intrinsics.K,
+        image_size=None if rec.intrinsics is None else rec.intrinsics.image_size,
+        poses=None if rec.poses is None else rec.poses[kept],
+        source=rec.path,
+        meta=meta,
+    )

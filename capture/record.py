@@ -3,6 +3,7 @@
 The bag is written to a temporary name beside ``out_bag`` and renamed when the capture ends, so
 an interrupted capture never leaves a half-written file under the final name.
 """
+
 from __future__ import annotations
 
 import os
@@ -14,6 +15,7 @@ from capture.errors import CaptureError, NoDeviceError
 def realsense_devices() -> list:
     """Connected RealSense devices as Open3D lists them ([] when none, or no RealSense support)."""
     import open3d as o3d
+
     sensor_cls = getattr(o3d.t.io, "RealSenseSensor", None)
     if sensor_cls is None:
         return []
@@ -21,8 +23,17 @@ def realsense_devices() -> list:
     return list(devs) if devs else []
 
 
-def record(out_bag, seconds: float, *, width: int = 640, height: int = 480, fps: int = 30,
-           serial: str | None = None, align_depth_to_color: bool = True, overwrite: bool = False) -> str:
+def record(
+    out_bag,
+    seconds: float,
+    *,
+    width: int = 640,
+    height: int = 480,
+    fps: int = 30,
+    serial: str | None = None,
+    align_depth_to_color: bool = True,
+    overwrite: bool = False,
+) -> str:
     """Capture ``seconds`` of colour + depth from a RealSense camera into ``out_bag``; returns its path.
 
     Raises NoDeviceError (a CaptureError) when no RealSense device is connected, and CaptureError
@@ -30,6 +41,7 @@ def record(out_bag, seconds: float, *, width: int = 640, height: int = 480, fps:
     ``capture.open(out_bag)``.
     """
     import open3d as o3d
+
     out_bag = os.fspath(out_bag)
     if not out_bag.lower().endswith(".bag"):
         raise CaptureError(f"{out_bag}: the output must be a .bag file")
@@ -44,10 +56,17 @@ def record(out_bag, seconds: float, *, width: int = 640, height: int = 480, fps:
     if not hasattr(o3d.t.io, "RealSenseSensor"):
         raise NoDeviceError(f"{out_bag}: not written: this Open3D build has no RealSense support")
     if not realsense_devices():
-        raise NoDeviceError(f"{out_bag}: not written: no RealSense device was found (is the camera "
-                            f"plugged in, on USB 3, and not in use by another program?)")
-    cfg = {"color_format": "RS2_FORMAT_RGB8", "color_resolution": f"{width},{height}",
-           "depth_format": "RS2_FORMAT_Z16", "depth_resolution": f"{width},{height}", "fps": str(int(fps))}
+        raise NoDeviceError(
+            f"{out_bag}: not written: no RealSense device was found (is the camera "
+            f"plugged in, on USB 3, and not in use by another program?)"
+        )
+    cfg = {
+        "color_format": "RS2_FORMAT_RGB8",
+        "color_resolution": f"{width},{height}",
+        "depth_format": "RS2_FORMAT_Z16",
+        "depth_resolution": f"{width},{height}",
+        "fps": str(int(fps)),
+    }
     if serial:
         cfg["serial"] = str(serial)
     tmp = out_bag[:-4] + ".part.bag"

@@ -5,6 +5,7 @@ A Recording reads a frame from disk when it is asked for one and keeps nothing, 
 scale) live in ``capture.readers.layouts``; this module holds what they share: the frame type, time
 and pose bookkeeping, and ``to_sequence``.
 """
+
 from __future__ import annotations
 
 import json
@@ -29,6 +30,7 @@ class Frame:
     (H, W, 3) uint8 RGB or None. Point-cloud frames have ``points`` (N, 3) float32 metres and
     optionally ``colors`` (N, 3) uint8 RGB; their depth and color are None.
     """
+
     index: int
     time: float  # seconds since the recording's first frame
     depth: np.ndarray | None = None  # (H, W) float32 metres
@@ -38,8 +40,11 @@ class Frame:
     source: str | None = None  # the file (or file#frame) the frame was read from
 
     def __repr__(self):
-        what = (f"depth {self.depth.shape}" if self.depth is not None else
-                f"{0 if self.points is None else len(self.points)} points")
+        what = (
+            f"depth {self.depth.shape}"
+            if self.depth is not None
+            else f"{0 if self.points is None else len(self.points)} points"
+        )
         return f"Frame({self.index}, t={self.time:.4f} s, {what}, source={self.source!r})"
 
 
@@ -56,8 +61,18 @@ class Recording:
     kind = "?"
     is_rgbd = True
 
-    def __init__(self, path, *, num_frames: int, times, fps: float, intrinsics: Intrinsics | None,
-                 depth_scale: float | None, poses=None, start_time: float = 0.0):
+    def __init__(
+        self,
+        path,
+        *,
+        num_frames: int,
+        times,
+        fps: float,
+        intrinsics: Intrinsics | None,
+        depth_scale: float | None,
+        poses=None,
+        start_time: float = 0.0,
+    ):
         self.path = os.fspath(path)
         self._n = int(num_frames)
         self.times = np.asarray(times, dtype=np.float64)
@@ -111,6 +126,7 @@ class Recording:
     def to_sequence(self, **preprocessing):
         """Preprocess every frame into a ``capture.Sequence``; see ``capture.preprocess``."""
         from capture.preprocess import build_sequence
+
         return build_sequence(self, **preprocessing)
 
     def close(self) -> None:
@@ -123,11 +139,14 @@ class Recording:
         self.close()
 
     def __repr__(self):
-        return (f"{type(self).__name__}({self.path!r}, kind={self.kind!r}, {len(self)} frames, "
-                f"{self.fps:g} fps, intrinsics={self.intrinsics!r})")
+        return (
+            f"{type(self).__name__}({self.path!r}, kind={self.kind!r}, {len(self)} frames, "
+            f"{self.fps:g} fps, intrinsics={self.intrinsics!r})"
+        )
 
 
 # ---- shared helpers for the layouts ------------------------------------------------------
+
 
 def frame_times(folder: str, n: int, fps_override, default_fps: float):
     """(times (n,) seconds from frame 0, fps, start_time) of a folder layout.
@@ -173,7 +192,7 @@ def read_meta(folder: str) -> dict:
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
         raise LayoutError(f"{p}: not a readable JSON file ({e})") from None
     if not isinstance(d, dict):
-        raise LayoutError(f"{p}: expected a JSON object such as {{\"fps\": 30}}")
+        raise LayoutError(f'{p}: expected a JSON object such as {{"fps": 30}}')
     return d
 
 
@@ -203,11 +222,13 @@ def read_trajectory_log(path: str) -> np.ndarray:
     except (OSError, UnicodeDecodeError) as e:
         raise LayoutError(f"{path}: cannot read trajectory ({e})") from None
     if len(lines) == 0 or len(lines) % 5:
-        raise LayoutError(f"{path}: not an Open3D .log trajectory (expected blocks of a 3-number "
-                          f"line then 4 rows of 4 numbers; got {len(lines)} lines)")
+        raise LayoutError(
+            f"{path}: not an Open3D .log trajectory (expected blocks of a 3-number "
+            f"line then 4 rows of 4 numbers; got {len(lines)} lines)"
+        )
     poses = []
     for b in range(0, len(lines), 5):
-        head, rows = lines[b], lines[b + 1:b + 5]
+        head, rows = lines[b], lines[b + 1 : b + 5]
         try:
             [int(v) for v in head]
             M = np.array([[float(v) for v in r] for r in rows], dtype=np.float64)

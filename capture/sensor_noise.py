@@ -37,6 +37,7 @@ after the lateral shift, of its neighbour; a flying pixel takes the surface poin
 the neighbour's across the edge) whose clean depth is nearer its blended depth. Its flow and
 label are that surface point's: the flow of the true surface, never a flow of the noise.
 """
+
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
@@ -47,14 +48,14 @@ __all__ = ["SensorModel", "CODES", "apply", "axial_sigma", "value_noise", "fbm"]
 
 # What happened at a pixel (the uint8 written to gt/sensor_%06d.npy).
 CODES = {
-    0: "measured",          # the true surface, with noise (and possibly a lateral shift)
-    1: "flying",            # blended between foreground and background depth at an edge
-    2: "shadow",            # no return: the projector's shadow
-    3: "edge",              # no return: dropped at a depth edge
-    4: "grazing",           # no return: grazing incidence
-    5: "dark",              # no return: a dark or shiny patch of the surface
-    6: "blob",              # no return: a random disc (IR interference, missing patches)
-    7: "none",              # no return: no surface, or outside the sensor's range
+    0: "measured",  # the true surface, with noise (and possibly a lateral shift)
+    1: "flying",  # blended between foreground and background depth at an edge
+    2: "shadow",  # no return: the projector's shadow
+    3: "edge",  # no return: dropped at a depth edge
+    4: "grazing",  # no return: grazing incidence
+    5: "dark",  # no return: a dark or shiny patch of the surface
+    6: "blob",  # no return: a random disc (IR interference, missing patches)
+    7: "none",  # no return: no surface, or outside the sensor's range
 }
 
 
@@ -94,6 +95,7 @@ def axial_sigma(z, model: SensorModel):
 def _smooth_field(shape, sigma_px, rng):
     """A zero-mean, unit-variance Gaussian random field correlated over sigma_px pixels."""
     import cv2
+
     g = rng.standard_normal(shape).astype(np.float32)
     if sigma_px <= 0:
         return g.astype(np.float64)
@@ -206,7 +208,7 @@ def apply(z, cos_inc, fx, rng, model: SensorModel, *, shadow=None, dark=None):
     out_of_range = ~finite | ~np.isfinite(zn) | (zn < model.range_m[0]) | (zn > model.range_m[1])
     bl, br, bt, bb = (int(round(b * W / 640)) for b in model.border_px)
     border = np.zeros((H, W), bool)
-    border[:, :bl] = border[:, W - br:] = border[:bt] = border[H - bb:] = True
+    border[:, :bl] = border[:, W - br :] = border[:bt] = border[H - bb :] = True
     mark(out_of_range | border.ravel(), 7)
     if model.holes > 0:
         mark(hole_discs(H, W, model.holes, rng).ravel(), 6)
@@ -227,6 +229,7 @@ def apply(z, cos_inc, fx, rng, model: SensorModel, *, shadow=None, dark=None):
 
 # ----------------------------------------------------------------------------- textures
 
+
 def value_noise(P, seed=0):
     """Smooth value noise in [0, 1] at points P (N, 3) in lattice units (one cell = 1)."""
     P = np.asarray(P, float)
@@ -237,8 +240,12 @@ def value_noise(P, seed=0):
     for dx in (0, 1):
         for dy in (0, 1):
             for dz in (0, 1):
-                h = ((i[:, 0] + dx) * 73856093) ^ ((i[:, 1] + dy) * 19349663) ^ \
-                    ((i[:, 2] + dz) * 83492791) ^ (seed * 2654435761)
+                h = (
+                    ((i[:, 0] + dx) * 73856093)
+                    ^ ((i[:, 1] + dy) * 19349663)
+                    ^ ((i[:, 2] + dz) * 83492791)
+                    ^ (seed * 2654435761)
+                )
                 h = (h ^ (h >> 13)) * 1274126177
                 h = h ^ (h >> 16)
                 v = (h & 0xFFFF) / 65535.0
@@ -254,7 +261,7 @@ def fbm(P, octaves=4, seed=0):
     P = np.asarray(P, float)
     tot, norm = np.zeros(len(P)), 0.0
     for k in range(octaves):
-        a = 0.5 ** k
-        tot += a * value_noise(P * (2 ** k), seed + 17 * k)
+        a = 0.5**k
+        tot += a * value_noise(P * (2**k), seed + 17 * k)
         norm += a
     return tot / norm

@@ -5,6 +5,7 @@ input was given in (for RGB-D: that frame's camera, OpenCV axes x right, y down,
 ``poses[i]`` (4, 4), when known, maps frame i's coordinates into one common frame (for RGB-D:
 camera-to-world); the fit works in that common frame and reports flow back in each frame's own.
 """
+
 from __future__ import annotations
 
 import json
@@ -114,11 +115,18 @@ class Sequence:
         if len(idx) == 0:
             raise SequenceError(f"slice {sl} selects no frames of {len(self)}")
         pick = lambda lst: None if lst is None else [lst[i] for i in idx]
-        return Sequence(points=pick(self.points), times=self.times[list(idx)], colors=pick(self.colors),
-                        pixels=pick(self.pixels), intrinsics=self.intrinsics, image_size=self.image_size,
-                        poses=None if self.poses is None else self.poses[list(idx)], source=self.source,
-                        point_data={k: pick(v) for k, v in self.point_data.items()},
-                        meta={**self.meta, "frame_offset": int(self.meta.get("frame_offset", 0)) + idx[0]})
+        return Sequence(
+            points=pick(self.points),
+            times=self.times[list(idx)],
+            colors=pick(self.colors),
+            pixels=pick(self.pixels),
+            intrinsics=self.intrinsics,
+            image_size=self.image_size,
+            poses=None if self.poses is None else self.poses[list(idx)],
+            source=self.source,
+            point_data={k: pick(v) for k, v in self.point_data.items()},
+            meta={**self.meta, "frame_offset": int(self.meta.get("frame_offset", 0)) + idx[0]},
+        )
 
     @property
     def recording_frames(self) -> list:
@@ -138,10 +146,11 @@ class Sequence:
             return list(range(off, off + T))
         fi = [int(v) for v in fi]
         if len(fi) >= off + T:
-            out = fi[off:off + T]
+            out = fi[off : off + T]
         else:
-            raise SequenceError(f"meta frame_indices has {len(fi)} entries, the {T} frames at offset {off} need "
-                                f"{off + T}")
+            raise SequenceError(
+                f"meta frame_indices has {len(fi)} entries, the {T} frames at offset {off} need {off + T}"
+            )
         if min(out) < 0 or any(b <= a for a, b in zip(out, out[1:])):
             raise SequenceError(f"meta frame_indices {out} are not increasing recording frame indices")
         return out
@@ -167,9 +176,15 @@ class Sequence:
             arrays["intrinsics"] = self.intrinsics
         if self.poses is not None:
             arrays["poses"] = self.poses
-        header = {"num_frames": len(self), "image_size": self.image_size, "source": self.source,
-                  "meta": self.meta, "point_data": sorted(self.point_data), "has_colors": self.colors is not None,
-                  "has_pixels": self.pixels is not None}
+        header = {
+            "num_frames": len(self),
+            "image_size": self.image_size,
+            "source": self.source,
+            "meta": self.meta,
+            "point_data": sorted(self.point_data),
+            "has_colors": self.colors is not None,
+            "has_pixels": self.pixels is not None,
+        }
         arrays["header"] = np.array(json.dumps(header))
         atomic_savez(path, arrays)
 
@@ -187,13 +202,18 @@ class Sequence:
                 meta = header["meta"]
                 if not isinstance(meta, dict):
                     raise ValueError("header meta is not a dict")
-                seq = cls(points=get("points"), times=z["times"],
-                          colors=get("colors") if header["has_colors"] else None,
-                          pixels=get("pixels") if header["has_pixels"] else None,
-                          intrinsics=z["intrinsics"] if "intrinsics" in z.files else None,
-                          image_size=header["image_size"], poses=z["poses"] if "poses" in z.files else None,
-                          source=header["source"], meta=meta,
-                          point_data={k: [z[f"pd__{k}__{i:06d}"] for i in range(T)] for k in header["point_data"]})
+                seq = cls(
+                    points=get("points"),
+                    times=z["times"],
+                    colors=get("colors") if header["has_colors"] else None,
+                    pixels=get("pixels") if header["has_pixels"] else None,
+                    intrinsics=z["intrinsics"] if "intrinsics" in z.files else None,
+                    image_size=header["image_size"],
+                    poses=z["poses"] if "poses" in z.files else None,
+                    source=header["source"],
+                    meta=meta,
+                    point_data={k: [z[f"pd__{k}__{i:06d}"] for i in range(T)] for k in header["point_data"]},
+                )
             seq.recording_frames  # meta frame_offset / frame_indices consistent with the frames
         except FileNotFoundError:
             raise SequenceError(f"{path}: no such file") from None
@@ -207,5 +227,7 @@ class Sequence:
 
     def __repr__(self) -> str:
         n = self.num_points
-        return (f"Sequence({len(self)} frames, {min(n)}-{max(n)} points/frame, "
-                f"{self.times[-1] - self.times[0]:.3f} s, source={self.source!r})")
+        return (
+            f"Sequence({len(self)} frames, {min(n)}-{max(n)} points/frame, "
+            f"{self.times[-1] - self.times[0]:.3f} s, source={self.source!r})"
+        )

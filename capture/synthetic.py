@@ -37,6 +37,7 @@ with the surface; the body scene writes no colour/.
 Camera frame is OpenCV's (x right, y down, z forward); the world frame used for modelling has
 the table top at z = 0, z up.
 """
+
 from __future__ import annotations
 
 import json
@@ -54,9 +55,25 @@ OBJECTS = ("box", "ball", "cloth", "rod")
 STRESS_OBJECTS = ("pebble", "sheet")
 
 # Object ids are fixed by name so that labels mean the same thing whatever is selected.
-_IDS = {"table": 0, "mug": 1, "book": 2, "box": 3, "ball": 4, "cloth": 5, "rod": 6, "pebble": 7, "sheet": 8,
-        # the room scenes (SCENES): a wall, a floor, furniture, a garment held by hands, a body
-        "wall": 9, "floor": 10, "bench": 11, "stand": 12, "garment": 13, "hands": 14, "body": 15}
+_IDS = {
+    "table": 0,
+    "mug": 1,
+    "book": 2,
+    "box": 3,
+    "ball": 4,
+    "cloth": 5,
+    "rod": 6,
+    "pebble": 7,
+    "sheet": 8,
+    # the room scenes (SCENES): a wall, a floor, furniture, a garment held by hands, a body
+    "wall": 9,
+    "floor": 10,
+    "bench": 11,
+    "stand": 12,
+    "garment": 13,
+    "hands": 14,
+    "body": 15,
+}
 _STATIC = ("table", "mug", "book")
 _DEFORMABLE = ("cloth", "rod", "sheet")
 
@@ -71,16 +88,48 @@ _DEFORMABLE = ("cloth", "rod", "sheet")
 #   while turning, ~13 cm/frame at 10 fps, 2.3-3.9 m from the camera, depth only (no colour/).
 SCENES = ("tabletop", "garment", "body")
 _SCENE = {
-    "tabletop": dict(static=_STATIC, movers=OBJECTS + STRESS_OBJECTS, default_movers=OBJECTS,
-                     ground="table", deformable=_DEFORMABLE, rig="tabletop", color=True,
-                     sensor="legacy", frames=30, fps=15.0, width=640, height=480),
-    "garment": dict(static=("wall", "floor", "bench", "stand"), movers=("garment", "hands"),
-                    default_movers=("garment", "hands"), ground="wall", deformable=("garment",),
-                    rig="garment", color=True, sensor="kinect", frames=2, fps=1.0, width=640,
-                    height=480),
-    "body": dict(static=("floor",), movers=("body",), default_movers=("body",), ground="floor",
-                 deformable=("body",), rig="body", color=False, sensor="kinect", frames=5,
-                 fps=10.0, width=600, height=500),
+    "tabletop": dict(
+        static=_STATIC,
+        movers=OBJECTS + STRESS_OBJECTS,
+        default_movers=OBJECTS,
+        ground="table",
+        deformable=_DEFORMABLE,
+        rig="tabletop",
+        color=True,
+        sensor="legacy",
+        frames=30,
+        fps=15.0,
+        width=640,
+        height=480,
+    ),
+    "garment": dict(
+        static=("wall", "floor", "bench", "stand"),
+        movers=("garment", "hands"),
+        default_movers=("garment", "hands"),
+        ground="wall",
+        deformable=("garment",),
+        rig="garment",
+        color=True,
+        sensor="kinect",
+        frames=2,
+        fps=1.0,
+        width=640,
+        height=480,
+    ),
+    "body": dict(
+        static=("floor",),
+        movers=("body",),
+        default_movers=("body",),
+        ground="floor",
+        deformable=("body",),
+        rig="body",
+        color=False,
+        sensor="kinect",
+        frames=5,
+        fps=10.0,
+        width=600,
+        height=500,
+    ),
 }
 SENSORS = ("legacy", "kinect")
 
@@ -92,13 +141,13 @@ _FOCAL_PER_WIDTH = 525.0 / 640.0
 
 # Depth noise sigma(z) = A + B (z - 0.4)^2 metres (Kinect-like), scaled by `noise`.
 _NOISE_A, _NOISE_B = 0.0012, 0.0019
-_EDGE_JUMP_M = 0.015           # a depth jump this large to a 4-neighbour makes an edge pixel
-_EDGE_DROP_P = 0.35            # chance an edge pixel returns nothing (at noise = 1)
-_GRAZING_COS = 0.12            # |cos incidence| below this counts as grazing
+_EDGE_JUMP_M = 0.015  # a depth jump this large to a 4-neighbour makes an edge pixel
+_EDGE_DROP_P = 0.35  # chance an edge pixel returns nothing (at noise = 1)
+_GRAZING_COS = 0.12  # |cos incidence| below this counts as grazing
 _GRAZING_DROP_P = 0.6
-_COLOR_NOISE = 2.0             # uint8 levels of colour noise (at noise = 1)
-_COLOR_NOISE_SENSOR = 3.0      # the same with sensor="kinect"
-_TRACK_VISIBLE_TOL_M = 0.005   # a track is visible when its ray hits it within this distance
+_COLOR_NOISE = 2.0  # uint8 levels of colour noise (at noise = 1)
+_COLOR_NOISE_SENSOR = 3.0  # the same with sensor="kinect"
+_TRACK_VISIBLE_TOL_M = 0.005  # a track is visible when its ray hits it within this distance
 
 _LIGHT = np.array([0.3, -0.4, 1.0]) / np.linalg.norm([0.3, -0.4, 1.0])
 _AMBIENT = 0.35
@@ -107,6 +156,7 @@ _AMBIENT = 0.35
 # ----------------------------------------------------------------------------- meshes
 # Each builder returns (vertices (V, 3) float64 metres, triangles (F, 3) int64). Crease edges
 # get duplicated vertices so that averaged vertex normals stay correct for smooth shading.
+
 
 def _grid(nu, nv):
     """Triangles of a (nu+1) x (nv+1) vertex grid, row-major: (2 nu nv, 3) int64."""
@@ -129,7 +179,7 @@ def _box_mesh(size, n=2):
             p[..., axis] = sign
             p[..., a1], p[..., a2] = uu, vv
             t = _grid(n, n)
-            if sign * (1 if (a2 - a1) % 3 == 1 else -1) < 0:   # outward winding
+            if sign * (1 if (a2 - a1) % 3 == 1 else -1) < 0:  # outward winding
                 t = t[:, ::-1]
             tris.append(t + sum(len(v) for v in verts))
             verts.append(p.reshape(-1, 3) * half)
@@ -204,6 +254,7 @@ def _rot_z(a):
 
 # ----------------------------------------------------------------------------- objects
 
+
 class _Object:
     """One mesh with fixed topology whose vertices are a function of time.
 
@@ -211,8 +262,7 @@ class _Object:
     triangles (F, 3) int64. albedo (3,) in [0, 1]. `at(t)` -> (V, 3) world metres at t seconds.
     """
 
-    def __init__(self, name, rest, triangles, albedo, motion, texture="checker", check=0.025,
-                 ir_drop=0.0):
+    def __init__(self, name, rest, triangles, albedo, motion, texture="checker", check=0.025, ir_drop=0.0):
         self.name, self.id = name, _IDS[name]
         self.rest = np.asarray(rest, float)
         self.triangles = np.asarray(triangles, np.int64)
@@ -236,20 +286,17 @@ def _static(center, yaw=0.0):
 
 def _make_table():
     v, t = _box_mesh((1.6, 1.3, 0.04), n=1)
-    return _Object("table", v, t, (0.62, 0.48, 0.34), _static(np.array([0.0, 0.05, -0.02])),
-                   texture="wood")
+    return _Object("table", v, t, (0.62, 0.48, 0.34), _static(np.array([0.0, 0.05, -0.02])), texture="wood")
 
 
 def _make_mug():
     v, t = _cylinder_mesh(0.04, 0.10)
-    return _Object("mug", v, t, (0.85, 0.85, 0.80), _static(np.array([0.02, 0.55, 0.0])),
-                   check=0.02)
+    return _Object("mug", v, t, (0.85, 0.85, 0.80), _static(np.array([0.02, 0.55, 0.0])), check=0.02)
 
 
 def _make_book():
     v, t = _box_mesh((0.16, 0.22, 0.03))
-    return _Object("book", v, t, (0.20, 0.35, 0.70),
-                   _static(np.array([-0.46, 0.58, 0.015]), yaw=0.35), check=0.04)
+    return _Object("book", v, t, (0.20, 0.35, 0.70), _static(np.array([-0.46, 0.58, 0.015]), yaw=0.35), check=0.04)
 
 
 def _make_box():
@@ -257,9 +304,13 @@ def _make_box():
     # z at 0.6 rad/s (corners +0.3 cm/frame).
     v, t = _box_mesh((0.10, 0.07, 0.06))
     w = 2 * math.pi / 4.0
-    return _Object("box", v, t, (0.85, 0.25, 0.20),
-                   _rigid(lambda s: _rot_z(0.3 + 0.6 * s),
-                          lambda s: np.array([0.2 + 0.1 * math.sin(w * s), 0.0, 0.03])))
+    return _Object(
+        "box",
+        v,
+        t,
+        (0.85, 0.25, 0.20),
+        _rigid(lambda s: _rot_z(0.3 + 0.6 * s), lambda s: np.array([0.2 + 0.1 * math.sin(w * s), 0.0, 0.03])),
+    )
 
 
 def _make_ball():
@@ -267,11 +318,17 @@ def _make_ball():
     # 0.15 m at 0.375 m/s = 2.5 cm/frame at 15 fps.
     v, t = _sphere_mesh(0.035)
     w = 0.375 / 0.15
-    return _Object("ball", v, t, (0.95, 0.80, 0.15),
-                   _rigid(lambda s: np.eye(3),
-                          lambda s: np.array([-0.2 + 0.15 * math.cos(w * s),
-                                              0.25 + 0.15 * math.sin(w * s), 0.035])),
-                   check=0.015)
+    return _Object(
+        "ball",
+        v,
+        t,
+        (0.95, 0.80, 0.15),
+        _rigid(
+            lambda s: np.eye(3),
+            lambda s: np.array([-0.2 + 0.15 * math.cos(w * s), 0.25 + 0.15 * math.sin(w * s), 0.035]),
+        ),
+        check=0.015,
+    )
 
 
 def _make_cloth():
@@ -285,7 +342,7 @@ def _make_cloth():
     d = np.linalg.norm(rest - corner, axis=1)
     # raised-cosine falloff over 0.32 m: flat at the corner (a rounded tent, not a spike)
     weight = 0.5 * (1 + np.cos(math.pi * np.clip(d / 0.32, 0, 1)))
-    inward = -corner[:2] / np.linalg.norm(corner[:2])     # from the corner to the centre
+    inward = -corner[:2] / np.linalg.norm(corner[:2])  # from the corner to the centre
     w = 2 * math.pi / 4.0
 
     def motion(rest_, t):
@@ -317,7 +374,7 @@ def _make_rod():
         k = k_max * math.sin(w * t)
         theta = k * s_v
         if abs(k) < 1e-6:
-            cx, cy = s_v, 0.5 * k * s_v ** 2
+            cx, cy = s_v, 0.5 * k * s_v**2
         else:
             cx, cy = np.sin(theta) / k, (1 - np.cos(theta)) / k
         # the ring offset (a, b) = (y, z) of the rest pose lies along the normal (-sin, cos, 0)
@@ -326,8 +383,7 @@ def _make_rod():
         out = np.stack([cx - a * np.sin(theta), cy + a * np.cos(theta), b], 1)
         return out + center
 
-    return _Object("rod", rest, _tube_topology(n_along, n_around), (0.55, 0.30, 0.75), motion,
-                   check=0.02)
+    return _Object("rod", rest, _tube_topology(n_along, n_around), (0.55, 0.30, 0.75), motion, check=0.02)
 
 
 def _make_pebble():
@@ -335,11 +391,17 @@ def _make_pebble():
     # 0.12 m at 0.5 m/s = 3.3 cm/frame at 15 fps (more than the 4 cm / 2 truncation margin).
     v, t = _sphere_mesh(0.010, n_lat=10, n_lon=20)
     w = 0.5 / 0.12
-    return _Object("pebble", v, t, (0.90, 0.15, 0.60),
-                   _rigid(lambda s: np.eye(3),
-                          lambda s: np.array([0.05 + 0.12 * math.cos(w * s),
-                                              -0.05 + 0.12 * math.sin(w * s), 0.010])),
-                   check=0.008)
+    return _Object(
+        "pebble",
+        v,
+        t,
+        (0.90, 0.15, 0.60),
+        _rigid(
+            lambda s: np.eye(3),
+            lambda s: np.array([0.05 + 0.12 * math.cos(w * s), -0.05 + 0.12 * math.sin(w * s), 0.010]),
+        ),
+        check=0.008,
+    )
 
 
 def _make_sheet():
@@ -350,7 +412,7 @@ def _make_sheet():
     x, y = np.meshgrid(s, s, indexing="ij")
     rest = np.stack([x, y, np.zeros_like(x)], -1).reshape(-1, 3)
     u = (rest[:, 0] + size / 2) / size  # 0 at the fixed edge, 1 at the lifted one
-    weight = u ** 2
+    weight = u**2
     w = 2 * math.pi / 0.6
 
     def motion(rest_, t):
@@ -364,6 +426,7 @@ def _make_sheet():
 
 
 # ----------------------------------------------------------------------------- room scenes
+
 
 def _capsule_mesh(radius, length, n_half=6, n_lon=20):
     """Capsule whose axis runs from (0, 0, 0) to (0, 0, length) (hemispherical caps)."""
@@ -419,26 +482,24 @@ def _articulated(name, parts, pose, albedo, texture, **kw):
 
 def _make_wall():
     v, t = _box_mesh((5.0, 0.05, 3.4), n=1)
-    return _Object("wall", v, t, (0.86, 0.85, 0.80), _static(np.array([0.0, 3.325, 1.6])),
-                   texture="plaster")
+    return _Object("wall", v, t, (0.86, 0.85, 0.80), _static(np.array([0.0, 3.325, 1.6])), texture="plaster")
 
 
 def _make_floor():
     v, t = _box_mesh((5.0, 3.6, 0.02), n=1)
-    return _Object("floor", v, t, (0.30, 0.34, 0.52), _static(np.array([0.0, 1.5, -0.01])),
-                   texture="carpet")
+    return _Object("floor", v, t, (0.30, 0.34, 0.52), _static(np.array([0.0, 1.5, -0.01])), texture="carpet")
 
 
 def _make_bench():
     v, t = _box_mesh((0.9, 0.6, 0.45), n=2)
-    return _Object("bench", v, t, (0.13, 0.13, 0.14), _static(np.array([-1.25, 2.75, 0.225])),
-                   texture="leather", ir_drop=0.3)
+    return _Object(
+        "bench", v, t, (0.13, 0.13, 0.14), _static(np.array([-1.25, 2.75, 0.225])), texture="leather", ir_drop=0.3
+    )
 
 
 def _make_stand():
     v, t = _box_mesh((0.6, 0.6, 0.75), n=2)
-    return _Object("stand", v, t, (0.80, 0.64, 0.44), _static(np.array([1.2, 2.4, 0.375])),
-                   texture="woodgrain")
+    return _Object("stand", v, t, (0.80, 0.64, 0.44), _static(np.array([1.2, 2.4, 0.375])), texture="woodgrain")
 
 
 def _lift(t):
@@ -477,9 +538,9 @@ def _make_garment():
         a = (u + 0.25) / 0.5
         top = hl[None] + a[:, None] * (hr - hl)[None]
         e = np.maximum(np.abs(u) - 0.25, 0.0)
-        top[:, 2] -= 0.6 * e                                   # the sleeves droop
+        top[:, 2] -= 0.6 * e  # the sleeves droop
         d_h = float(np.linalg.norm(hr - hl))
-        sag = 0.03 + 0.6 * max(0.5 - d_h, 0.0)                 # the hands come closer: it sags
+        sag = 0.03 + 0.6 * max(0.5 - d_h, 0.0)  # the hands come closer: it sags
         bump = np.clip(1 - (u / 0.25) ** 2, 0, None)
         top[:, 2] -= sag * bump
         top[:, 1] -= 0.5 * sag * bump
@@ -509,13 +570,17 @@ def _make_hands():
         hl, hr, s = _hands_at(t)
         dl = (1 - s) * np.array([-0.35, -0.25, -1.0]) + s * np.array([-0.6, 0.10, -0.8])
         dr = (1 - s) * np.array([-0.45, -0.45, -1.0]) + s * np.array([-0.7, -0.25, -0.75])
-        return {"hand_l": (np.eye(3), hl + front), "hand_r": (np.eye(3), hr + front),
-                "arm_l": (_align_z(dl), hl + front), "arm_r": (_align_z(dr), hr + front)}
+        return {
+            "hand_l": (np.eye(3), hl + front),
+            "hand_r": (np.eye(3), hr + front),
+            "arm_l": (_align_z(dl), hl + front),
+            "arm_r": (_align_z(dr), hr + front),
+        }
 
     return _articulated("hands", parts, pose, (0.85, 0.64, 0.52), "skin")
 
 
-_BODY_SPEED = 1.1                                   # m/s, walking away and to the right
+_BODY_SPEED = 1.1  # m/s, walking away and to the right
 _BODY_DIR = np.array([0.6, 0.8, 0.0])
 
 
@@ -528,8 +593,12 @@ def _make_body():
     thigh, shin = _capsule_mesh(0.07, 0.42), _capsule_mesh(0.055, 0.42)
     parts = [("torso",) + torso, ("head",) + head]
     for side in ("l", "r"):
-        parts += [(f"upper_{side}",) + upper, (f"lower_{side}",) + lower,
-                  (f"thigh_{side}",) + thigh, (f"shin_{side}",) + shin]
+        parts += [
+            (f"upper_{side}",) + upper,
+            (f"lower_{side}",) + lower,
+            (f"thigh_{side}",) + thigh,
+            (f"shin_{side}",) + shin,
+        ]
     p0 = np.array([-0.45, 2.75, 0.0])
     psi0 = math.atan2(-_BODY_DIR[0], _BODY_DIR[1])
 
@@ -539,7 +608,7 @@ def _make_body():
         pelvis = p0 + _BODY_SPEED * t * _BODY_DIR + np.array([0.0, 0.0, 0.95 + 0.02 * math.cos(2 * ph)])
         out = {"torso": (Rb, pelvis), "head": (Rb, pelvis + _rotate(Rb, np.array([[0, 0, 0.68]]))[0])}
         for side, sg in (("l", -1.0), ("r", 1.0)):
-            swing = -sg * math.sin(ph)                  # arms and legs in antiphase
+            swing = -sg * math.sin(ph)  # arms and legs in antiphase
             sh = pelvis + _rotate(Rb, np.array([[0.21 * sg, 0.0, 0.40]]))[0]
             Ru = Rb @ _rot_y(0.12 * sg) @ _rot_x(math.pi + 0.55 * swing)
             el = sh + _rotate(Ru, np.array([[0.0, 0.0, 0.28]]))[0]
@@ -549,8 +618,14 @@ def _make_body():
             kn = hip + _rotate(Rt, np.array([[0.0, 0.0, 0.42]]))[0]
             knee = 0.05 + 0.7 * max(0.0, math.sin(ph + (0.0 if sg < 0 else math.pi) - 0.6)) ** 2
             Rs = Rb @ _rot_x(math.pi - 0.45 * swing - knee)
-            out.update({f"upper_{side}": (Ru, sh), f"lower_{side}": (Rl, el),
-                        f"thigh_{side}": (Rt, hip), f"shin_{side}": (Rs, kn)})
+            out.update(
+                {
+                    f"upper_{side}": (Ru, sh),
+                    f"lower_{side}": (Rl, el),
+                    f"thigh_{side}": (Rt, hip),
+                    f"shin_{side}": (Rs, kn),
+                }
+            )
         return out
 
     return _articulated("body", parts, pose, (0.7, 0.6, 0.5), "skin")
@@ -559,14 +634,27 @@ def _make_body():
 def _make_floor_patch():
     # the body scene's floor: 2.3-3.9 m in front of the camera
     v, t = _box_mesh((3.2, 1.6, 0.02), n=1)
-    return _Object("floor", v, t, (0.5, 0.5, 0.5), _static(np.array([0.0, 3.1, -0.01])),
-                   texture="carpet")
+    return _Object("floor", v, t, (0.5, 0.5, 0.5), _static(np.array([0.0, 3.1, -0.01])), texture="carpet")
 
 
-_MAKERS = {"table": _make_table, "mug": _make_mug, "book": _make_book, "box": _make_box,
-           "ball": _make_ball, "cloth": _make_cloth, "rod": _make_rod, "pebble": _make_pebble,
-           "sheet": _make_sheet, "wall": _make_wall, "floor": _make_floor, "bench": _make_bench,
-           "stand": _make_stand, "garment": _make_garment, "hands": _make_hands, "body": _make_body}
+_MAKERS = {
+    "table": _make_table,
+    "mug": _make_mug,
+    "book": _make_book,
+    "box": _make_box,
+    "ball": _make_ball,
+    "cloth": _make_cloth,
+    "rod": _make_rod,
+    "pebble": _make_pebble,
+    "sheet": _make_sheet,
+    "wall": _make_wall,
+    "floor": _make_floor,
+    "bench": _make_bench,
+    "stand": _make_stand,
+    "garment": _make_garment,
+    "hands": _make_hands,
+    "body": _make_body,
+}
 
 # makers that differ by scene (the body scene's floor is a patch 2.3-3.9 m from the camera)
 _SCENE_MAKERS = {("body", "floor"): _make_floor_patch}
@@ -577,6 +665,7 @@ def _texture(obj, X):
     the tabletop's textures; (N, 3) per channel for the room scenes' (fabric, plaster, carpet,
     leather, skin), noise textures fixed on the surface so that they move with it."""
     from capture.sensor_noise import fbm
+
     tex = obj.texture
     if tex == "woodgrain":
         grain = 0.8 + 0.2 * np.sin(X[:, 0] * 70.0 + 4.0 * np.sin(X[:, 1] * 9.0))
@@ -590,8 +679,12 @@ def _texture(obj, X):
         tint = np.stack([1.0 + 1.2 * (hue - 0.5), np.ones_like(hue), 1.0 - 1.2 * (hue - 0.5)], 1)
         return lum[:, None] * tint
     if tex in ("plaster", "carpet", "leather", "skin"):
-        scale, amp, octaves = {"plaster": (0.10, 0.5, 5), "carpet": (0.03, 1.2, 4),
-                               "leather": (0.04, 0.8, 3), "skin": (0.03, 0.4, 3)}[tex]
+        scale, amp, octaves = {
+            "plaster": (0.10, 0.5, 5),
+            "carpet": (0.03, 1.2, 4),
+            "leather": (0.04, 0.8, 3),
+            "skin": (0.03, 0.4, 3),
+        }[tex]
         n = fbm(X / scale, octaves, seed=obj.id)
         return np.clip(0.9 + amp * (n - 0.5), 0.3, 1.3)[:, None] * np.ones(3)
     if tex == "wood":
@@ -632,17 +725,18 @@ def camera(width, height, rig="tabletop"):
 
 # ----------------------------------------------------------------------------- rendering
 
+
 class _Scene:
     """Ray casting of the objects' meshes at one time; maps Open3D geometry ids to objects."""
 
     def __init__(self, objects, verts):
         import open3d as o3d
+
         self._o3d = o3d
         self.scene = o3d.t.geometry.RaycastingScene()
         self.by_gid, self.gid_of = {}, []
         for obj, v in zip(objects, verts):
-            gid = self.scene.add_triangles(v.astype(np.float32),
-                                           obj.triangles.astype(np.uint32))
+            gid = self.scene.add_triangles(v.astype(np.float32), obj.triangles.astype(np.uint32))
             self.by_gid[gid] = obj
             self.gid_of.append(gid)
 
@@ -670,8 +764,9 @@ def _pixel_rays(K, R_wc, C, width, height):
     -> (H*W, 6) float32, row-major over (row, col).
     """
     rows, cols = np.mgrid[0:height, 0:width]
-    d_cam = np.stack([(cols - K[0, 2]) / K[0, 0], (rows - K[1, 2]) / K[1, 1],
-                      np.ones_like(cols, float)], -1).reshape(-1, 3)
+    d_cam = np.stack([(cols - K[0, 2]) / K[0, 0], (rows - K[1, 2]) / K[1, 1], np.ones_like(cols, float)], -1).reshape(
+        -1, 3
+    )
     d_w = _rotate(R_wc.T, d_cam)
     return np.concatenate([np.broadcast_to(C, d_w.shape), d_w], 1).astype(np.float32)
 
@@ -689,8 +784,7 @@ def _edge_mask(z):
     return jump & np.isfinite(z)
 
 
-def _render_frame(objs, verts, verts_next, cam, rays, d_unit, width, height, noise, rng,
-                  sensor=None):
+def _render_frame(objs, verts, verts_next, cam, rays, d_unit, width, height, noise, rng, sensor=None):
     """Render one frame -> dict of color (H,W,3) uint8 RGB, depth_mm (H,W) uint16,
     flow (H,W,3) float32 m, label (H,W) int16, and the raw hits (gid, prim, uv, gid->object).
 
@@ -747,15 +841,29 @@ def _render_frame(objs, verts, verts_next, cam, rays, d_unit, width, height, noi
     label = np.full(n_pix, -1, np.int16)
     shade = np.zeros((n_pix, 3))
     cos_inc = np.ones(n_pix)
-    p_cam[hits], flow[hits], label[hits], shade[hits], cos_inc[hits] = (
-        p_c, f_c, lab_c, shade_c, cos_c)
+    p_cam[hits], flow[hits], label[hits], shade[hits], cos_inc[hits] = (p_c, f_c, lab_c, shade_c, cos_c)
 
     z = p_cam[:, 2].reshape(height, width)
     if sensor is not None:
         dark = np.zeros(n_pix, bool)
         dark[hits] = dark_c
-        return _sensor_frame(scene, p_cam, flow, label, shade, cos_inc, dark, hit, cam, width,
-                             height, noise, rng, sensor, (gid, prim, uv, scene.by_gid))
+        return _sensor_frame(
+            scene,
+            p_cam,
+            flow,
+            label,
+            shade,
+            cos_inc,
+            dark,
+            hit,
+            cam,
+            width,
+            height,
+            noise,
+            rng,
+            sensor,
+            (gid, prim, uv, scene.by_gid),
+        )
     # Missing returns, as a depth camera has them: some edge pixels and grazing-angle pixels.
     drop = np.zeros(n_pix, bool)
     if noise > 0:
@@ -770,8 +878,7 @@ def _render_frame(objs, verts, verts_next, cam, rays, d_unit, width, height, noi
     depth_mm[valid] = np.clip(np.rint(zn[valid] * 1000.0), 1, 65535).astype(np.uint16)
     flow[~valid] = np.nan
     label[~valid] = -1
-    color = np.clip(shade * 255.0 + noise * _COLOR_NOISE * rng.standard_normal((n_pix, 3)),
-                    0, 255)
+    color = np.clip(shade * 255.0 + noise * _COLOR_NOISE * rng.standard_normal((n_pix, 3)), 0, 255)
     color[~hit] = 0
     return {
         "color": np.rint(color).astype(np.uint8).reshape(height, width, 3),
@@ -789,26 +896,33 @@ def _dark_patches(X, obj):
     """(N,) bool: the points of `obj`'s surface (material coordinates X) in its dark or shiny
     patches, blobs of ~8 cm covering about obj.ir_drop of the surface."""
     from capture.sensor_noise import fbm
+
     key = (obj.id, obj.ir_drop)
-    if key not in _DARK_CACHE:   # the level that ir_drop of the noise's values exceed
+    if key not in _DARK_CACHE:  # the level that ir_drop of the noise's values exceed
         probe = np.random.default_rng(12345).uniform(-5, 5, (20000, 3))
         _DARK_CACHE[key] = float(np.quantile(fbm(probe, 3, seed=obj.id + 101), 1 - obj.ir_drop))
     return fbm(X / 0.08, 3, seed=obj.id + 101) > _DARK_CACHE[key]
 
 
-def _sensor_frame(scene, p_cam, flow, label, shade, cos_inc, dark, hit, cam, width, height, noise,
-                  rng, model, raw):
+def _sensor_frame(scene, p_cam, flow, label, shade, cos_inc, dark, hit, cam, width, height, noise, rng, model, raw):
     """The Kinect-class sensor model (capture/sensor_noise.py) on a clean frame; ``noise``
     scales the axial noise and the artefacts' probabilities (0: exact depth, no artefacts)."""
     from capture import sensor_noise
+
     K, R_wc, C = cam
     n_pix = width * height
     q = min(noise, 1.0)
-    m = sensor_noise.SensorModel(**{**model.to_dict(), "axial_mm": model.axial_mm * noise,
-                                    "flying": model.flying * q, "edge_drop": model.edge_drop * q,
-                                    "grazing_cos": model.grazing_cos * (q > 0),
-                                    "lateral_px": model.lateral_px * q,
-                                    "border_px": model.border_px if q > 0 else (0, 0, 0, 0)})
+    m = sensor_noise.SensorModel(
+        **{
+            **model.to_dict(),
+            "axial_mm": model.axial_mm * noise,
+            "flying": model.flying * q,
+            "edge_drop": model.edge_drop * q,
+            "grazing_cos": model.grazing_cos * (q > 0),
+            "lateral_px": model.lateral_px * q,
+            "border_px": model.border_px if q > 0 else (0, 0, 0, 0),
+        }
+    )
     # the projector's shadow: the projector sits baseline_m to the camera's right; a surface point
     # it cannot see (another surface in between) gets no pattern, so no depth
     shadow = np.zeros(n_pix, bool)
@@ -820,9 +934,15 @@ def _sensor_frame(scene, p_cam, flow, label, shade, cos_inc, dark, hit, cam, wid
         dist = np.linalg.norm(d, axis=1)
         shadow[np.flatnonzero(hit)] = np.isfinite(t) & (t * dist < dist - 0.01)
     z = p_cam[:, 2].reshape(height, width)
-    res = sensor_noise.apply(z, cos_inc.reshape(height, width), K[0, 0], rng, m,
-                             shadow=shadow.reshape(height, width) if q > 0 else None,
-                             dark=dark.reshape(height, width) if q > 0 else None)
+    res = sensor_noise.apply(
+        z,
+        cos_inc.reshape(height, width),
+        K[0, 0],
+        rng,
+        m,
+        shadow=shadow.reshape(height, width) if q > 0 else None,
+        dark=dark.reshape(height, width) if q > 0 else None,
+    )
     src = res["source"].ravel()
     ok = src >= 0
     depth_mm = np.zeros(n_pix, np.uint16)
@@ -845,8 +965,8 @@ def _sensor_frame(scene, p_cam, flow, label, shade, cos_inc, dark, hit, cam, wid
 
 # ----------------------------------------------------------------------------- tracks
 
-def _sample_queries(objs, gid_to_obj, gid, prim, uv, valid, n_queries, rng, static=_STATIC,
-                    ground="table"):
+
+def _sample_queries(objs, gid_to_obj, gid, prim, uv, valid, n_queries, rng, static=_STATIC, ground="table"):
     """Query points on visible surfaces at frame 0 -> (object index (Q,), prim (Q,), uv (Q,2)).
 
     Movers and deformables share 80 % of the queries equally; the ground object (the table) 10 %,
@@ -915,6 +1035,7 @@ def _track_visible(objs, verts, p_world, q_obj, cam, width, height):
 
 # ----------------------------------------------------------------------------- API
 
+
 def _check_options(frames, fps, width, height, noise, objects, queries, allowed=OBJECTS + STRESS_OBJECTS):
     def is_int(x):
         return isinstance(x, (int, np.integer)) and not isinstance(x, bool)
@@ -925,8 +1046,7 @@ def _check_options(frames, fps, width, height, noise, objects, queries, allowed=
         raise ValueError(f"synthetic.render: fps must be a positive number, got {fps!r}")
     for name, val in (("width", width), ("height", height)):
         if not is_int(val) or val < 8:
-            raise ValueError(f"synthetic.render: {name} must be an integer >= 8 pixels, "
-                             f"got {val!r}")
+            raise ValueError(f"synthetic.render: {name} must be an integer >= 8 pixels, got {val!r}")
     if not isinstance(noise, (int, float, np.number)) or not math.isfinite(noise) or noise < 0:
         raise ValueError(f"synthetic.render: noise must be a finite number >= 0, got {noise!r}")
     if not is_int(queries) or queries < 1:
@@ -947,8 +1067,9 @@ def _prepare_out(out, overwrite):
     if os.path.exists(out):
         non_empty = not os.path.isdir(out) or bool(os.listdir(out))
         if non_empty and not overwrite:
-            raise FileExistsError(f"synthetic.render: {out} exists and is not empty "
-                                  f"(pass overwrite=True to replace it)")
+            raise FileExistsError(
+                f"synthetic.render: {out} exists and is not empty (pass overwrite=True to replace it)"
+            )
     parent = os.path.dirname(out)
     os.makedirs(parent, exist_ok=True)
     return out, parent
@@ -956,6 +1077,7 @@ def _prepare_out(out, overwrite):
 
 def _imwrite(path, img):
     import cv2
+
     if not cv2.imwrite(path, img):
         raise OSError(f"synthetic.render: could not write {path}")
 
@@ -969,12 +1091,30 @@ def _hole_mask(height, width, fraction, rng):
     """(H, W) bool: random discs covering about ``fraction`` of the image, as a depth camera loses
     whole patches (dark or shiny surfaces, IR interference): sensor_noise.hole_discs."""
     from capture.sensor_noise import hole_discs
+
     return hole_discs(height, width, fraction, rng)
 
 
-def render(out, *, frames=None, fps=None, width=None, height=None, seed=0, noise=1.0,
-           objects=None, overwrite=False, progress=False, queries=256, holes=0.0,
-           pan=0.0, start=0.0, scene="tabletop", sensor=None, sensor_options=None) -> str:
+def render(
+    out,
+    *,
+    frames=None,
+    fps=None,
+    width=None,
+    height=None,
+    seed=0,
+    noise=1.0,
+    objects=None,
+    overwrite=False,
+    progress=False,
+    queries=256,
+    holes=0.0,
+    pan=0.0,
+    start=0.0,
+    scene="tabletop",
+    sensor=None,
+    sensor_options=None,
+) -> str:
     """Render a synthetic RGB-D recording with exact GT into folder `out`.
 
     frames: number of frames T (>= 2); fps: frames per second (motions are in m/s, so per-frame
@@ -1017,8 +1157,10 @@ def render(out, *, frames=None, fps=None, width=None, height=None, seed=0, noise
         raise ValueError(f"synthetic.render: unknown sensor {sensor!r}; choose from {SENSORS}")
     objects = _check_options(frames, fps, width, height, noise, objects, queries, sc["movers"])
     if width * height > 4096 * 4096:  # refused before any allocation (100000 x 100000: 149 GiB a frame)
-        raise ValueError(f"synthetic.render: {width}x{height} is {width * height / 1e6:.0f} megapixels a frame; "
-                         "at most 16.8 (4096x4096)")
+        raise ValueError(
+            f"synthetic.render: {width}x{height} is {width * height / 1e6:.0f} megapixels a frame; "
+            "at most 16.8 (4096x4096)"
+        )
     for name, val in (("holes", holes), ("pan", pan), ("start", start)):
         if not isinstance(val, (int, float, np.number)) or not math.isfinite(val):
             raise ValueError(f"synthetic.render: {name} must be a finite number, got {val!r}")
@@ -1027,20 +1169,25 @@ def render(out, *, frames=None, fps=None, width=None, height=None, seed=0, noise
     model = None
     if sensor == "kinect":
         from capture.sensor_noise import SensorModel
+
         opts = dict(sensor_options or {})
-        fields = set(SensorModel.__dataclass_fields__) - {"holes"}   # holes is render's own option
+        fields = set(SensorModel.__dataclass_fields__) - {"holes"}  # holes is render's own option
         unknown = set(opts) - fields
         if unknown:
-            raise ValueError(f"synthetic.render: unknown sensor option(s) {sorted(unknown)}; choose from "
-                             f"{sorted(fields)}")
+            raise ValueError(
+                f"synthetic.render: unknown sensor option(s) {sorted(unknown)}; choose from {sorted(fields)}"
+            )
         for k, v in opts.items():
             n_seq = {"range_m": 2, "border_px": 4}.get(k)
             vals = v if n_seq else [v]
             if n_seq and (not isinstance(v, (list, tuple)) or len(v) != n_seq):
-                raise ValueError(f"synthetic.render: sensor option {k} must be a sequence of {n_seq} "
-                                 f"numbers, got {v!r}")
-            if not all(isinstance(x, (int, float, np.number)) and not isinstance(x, bool)
-                       and math.isfinite(x) and x >= 0 for x in vals):
+                raise ValueError(
+                    f"synthetic.render: sensor option {k} must be a sequence of {n_seq} numbers, got {v!r}"
+                )
+            if not all(
+                isinstance(x, (int, float, np.number)) and not isinstance(x, bool) and math.isfinite(x) and x >= 0
+                for x in vals
+            ):
                 raise ValueError(f"synthetic.render: sensor option {k} must be a finite number >= 0, got {v!r}")
         model = SensorModel(**{**opts, "holes": float(holes)})
     elif sensor_options:
@@ -1065,6 +1212,7 @@ def render(out, *, frames=None, fps=None, width=None, height=None, seed=0, noise
         it = range(frames)
         if progress:
             from tqdm import tqdm
+
             it = tqdm(it, desc="render", unit="frame")
         shift = lambda t: np.array([pan * t, 0.0, 0.0])  # the camera pan, seen as the scene moving
         verts_next = [o.at(start) for o in objs]
@@ -1074,28 +1222,37 @@ def render(out, *, frames=None, fps=None, width=None, height=None, seed=0, noise
         for i in it:
             verts = verts_next
             verts_next = [o.at(start + (i + 1) / fps) + shift((i + 1) / fps) for o in objs]
-            fr = _render_frame(objs, verts, verts_next, cam, rays, d_unit, width, height,
-                               noise, rng, sensor=model)
-            if holes > 0 and model is None:   # the sensor model draws its own discs
+            fr = _render_frame(objs, verts, verts_next, cam, rays, d_unit, width, height, noise, rng, sensor=model)
+            if holes > 0 and model is None:  # the sensor model draws its own discs
                 lost = _hole_mask(height, width, holes, rng)
                 fr["depth_mm"][lost] = 0
                 fr["flow"][lost] = np.nan
                 fr["label"][lost] = -1
             if q is None:
                 gid, prim, uv, gid_to_obj = fr["hit"]
-                q = _sample_queries(objs, gid_to_obj, gid, prim, uv,
-                                    fr["depth_mm"].ravel() > 0, queries, rng, sc["static"],
-                                    sc["ground"])
+                q = _sample_queries(
+                    objs,
+                    gid_to_obj,
+                    gid,
+                    prim,
+                    uv,
+                    fr["depth_mm"].ravel() > 0,
+                    queries,
+                    rng,
+                    sc["static"],
+                    sc["ground"],
+                )
                 if len(q[0]) < queries:
-                    raise ValueError(f"synthetic.render: only {len(q[0])} visible pixels "
-                                       f"for {queries} track queries; use a larger image")
+                    raise ValueError(
+                        f"synthetic.render: only {len(q[0])} visible pixels "
+                        f"for {queries} track queries; use a larger image"
+                    )
             pw = _track_positions(objs, verts, *q)
             track_pts[i] = _rotate(cam[1], pw - cam[2])
             track_vis[i] = _track_visible(objs, verts, pw, q[0], cam, width, height)
             stem = f"{i:06d}"
             if sc["color"]:
-                _imwrite(os.path.join(tmp, "color", stem + ".png"),
-                         cv2.cvtColor(fr["color"], cv2.COLOR_RGB2BGR))
+                _imwrite(os.path.join(tmp, "color", stem + ".png"), cv2.cvtColor(fr["color"], cv2.COLOR_RGB2BGR))
             if model is not None:
                 np.save(os.path.join(tmp, "gt", f"sensor_{stem}.npy"), fr["code"])
             _imwrite(os.path.join(tmp, "depth", stem + ".png"), fr["depth_mm"])
@@ -1103,31 +1260,61 @@ def render(out, *, frames=None, fps=None, width=None, height=None, seed=0, noise
             np.save(os.path.join(tmp, "gt", f"label_{stem}.npy"), fr["label"])
 
         q_label = np.array([objs[k].id for k in q[0]], np.int16)
-        np.savez(os.path.join(tmp, "gt", "tracks.npz"), points=track_pts, visible=track_vis,
-                 label=q_label, query_frame=np.zeros(queries, np.int32))
-        _write_json(os.path.join(tmp, "gt", "objects.json"), {
-            "names": {str(o.id): o.name for o in objs},
-            "fps": float(fps),
-            "static": [o.name for o in objs if o.name in sc["static"]],
-            "deformable": [o.name for o in objs if o.name in sc["deformable"]],
-        })
-        _write_json(os.path.join(tmp, "camera_intrinsic.json"), {
-            "width": int(width), "height": int(height),
-            "intrinsic_matrix": [float(x) for x in K.T.ravel()],   # column-major
-        })
-        _write_json(os.path.join(tmp, "meta.json"), {
-            "fps": float(fps), "depth_scale": 1000,
-            "synthetic": {"frames": int(frames), "fps": float(fps), "width": int(width),
-                          "height": int(height), "seed": int(seed), "noise": float(noise),
-                          "objects": list(objects), "queries": int(queries),
-                          "holes": float(holes), "pan_m_per_s": float(pan), "start_s": float(start),
-                          "camera_R_wc": cam[1].tolist(), "camera_center_m": cam[2].tolist()},
-        })
-        if scene != "tabletop" or model is not None:   # the tabletop's meta.json stays as it was
+        np.savez(
+            os.path.join(tmp, "gt", "tracks.npz"),
+            points=track_pts,
+            visible=track_vis,
+            label=q_label,
+            query_frame=np.zeros(queries, np.int32),
+        )
+        _write_json(
+            os.path.join(tmp, "gt", "objects.json"),
+            {
+                "names": {str(o.id): o.name for o in objs},
+                "fps": float(fps),
+                "static": [o.name for o in objs if o.name in sc["static"]],
+                "deformable": [o.name for o in objs if o.name in sc["deformable"]],
+            },
+        )
+        _write_json(
+            os.path.join(tmp, "camera_intrinsic.json"),
+            {
+                "width": int(width),
+                "height": int(height),
+                "intrinsic_matrix": [float(x) for x in K.T.ravel()],  # column-major
+            },
+        )
+        _write_json(
+            os.path.join(tmp, "meta.json"),
+            {
+                "fps": float(fps),
+                "depth_scale": 1000,
+                "synthetic": {
+                    "frames": int(frames),
+                    "fps": float(fps),
+                    "width": int(width),
+                    "height": int(height),
+                    "seed": int(seed),
+                    "noise": float(noise),
+                    "objects": list(objects),
+                    "queries": int(queries),
+                    "holes": float(holes),
+                    "pan_m_per_s": float(pan),
+                    "start_s": float(start),
+                    "camera_R_wc": cam[1].tolist(),
+                    "camera_center_m": cam[2].tolist(),
+                },
+            },
+        )
+        if scene != "tabletop" or model is not None:  # the tabletop's meta.json stays as it was
             meta_path = os.path.join(tmp, "meta.json")
             meta = json.load(open(meta_path))
-            meta["synthetic"].update(scene=scene, sensor=sensor, color=bool(sc["color"]),
-                                     sensor_model=model.to_dict() if model is not None else None)
+            meta["synthetic"].update(
+                scene=scene,
+                sensor=sensor,
+                color=bool(sc["color"]),
+                sensor_model=model.to_dict() if model is not None else None,
+            )
             _write_json(meta_path, meta)
         with open(os.path.join(tmp, "timestamps.txt"), "w") as f:
             f.writelines(f"{i / fps!r}\n" for i in range(frames))
@@ -1138,6 +1325,7 @@ def render(out, *, frames=None, fps=None, width=None, height=None, seed=0, noise
             else:
                 os.remove(out)
         from capture.files import default_mode
+
         default_mode(tmp, directory=True)
         os.rename(tmp, out)
     except BaseException:

@@ -1,9 +1,11 @@
 """Pairing two streams of timestamps (colour with depth), as TUM's associate.py does."""
+
 from __future__ import annotations
 
 import numpy as np
 
 TUM_MAX_DT = 0.02  # seconds: TUM's associate.py default for pairing colour with depth
+
 
 def associate(t_a: np.ndarray, t_b: np.ndarray, max_dt: float = TUM_MAX_DT):
     """Pair timestamps like TUM's associate.py: closest pairs first, each used once, |dt| <= max_dt.
@@ -27,4 +29,3 @@ def associate(t_a: np.ndarray, t_b: np.ndarray, max_dt: float = TUM_MAX_DT):
             pairs.append((i, j))
     pairs.sort()
     return np.array(pairs, dtype=np.int64).reshape(-1, 2)
-

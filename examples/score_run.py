@@ -1,8 +1,9 @@
 #!/usr/bin/env python
 """Score a fitted run against ground truth (a synthetic recording's gt/ or Argoverse 2 labels).
 
-    python examples/score_run.py RUN [--gt RECORDING]
+python examples/score_run.py RUN [--gt RECORDING]
 """
+
 import argparse
 
 import taichi_flow

@@ -7,6 +7,7 @@ MASK.png is non-zero on the object in frame --from-frame of the run's recording.
 file, pass --gt-object NAME to cut the mask from a synthetic recording's ground-truth labels.
 Writes RUN/cloth_tracks.npz and one .ply per frame in RUN/cloth_ply/.
 """
+
 import argparse
 import json
 import os
@@ -46,6 +47,8 @@ vis = tracks.visibility(P, lambda i: rec[fr[i]].depth, rec.intrinsics.K)  # (T, 
 tracks.save_tracks(out, P, vis, np.full(len(pts), a.from_frame))
 tracks.write_ply_frames(os.path.join(a.run, "cloth_ply"), P, vis)
 moved = np.linalg.norm(P[-1] - P[a.from_frame], axis=1)
-print(f"{len(pts)} points tracked over {run.num_frames} frames; median displacement {np.median(moved) * 100:.1f} cm; "
-      f"visible at the end: {vis[-1].mean():.0%}")
+print(
+    f"{len(pts)} points tracked over {run.num_frames} frames; median displacement {np.median(moved) * 100:.1f} cm; "
+    f"visible at the end: {vis[-1].mean():.0%}"
+)
 print("wrote", out)

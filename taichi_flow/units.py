@@ -9,11 +9,13 @@ recording's frame axis: ``frame_positions`` (recording frame minus the first one
 frame) then place them, so that a skipped frame is a real time gap for the field:
 t = p(idx) / p[-1] - 0.5, with p interpolated linearly between frames for fractional indices.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 
 import numpy as np
+
 
 @dataclass
 class Units:
@@ -89,6 +91,11 @@ def frame_of_time(t: float, num_frames: int, positions=None) -> float:
     if positions is None:
         s = (float(t) + 0.5) * (num_frames - 1)
     else:
-        s = float(np.interp((float(t) + 0.5) * positions[-1], np.asarray(positions, np.float64),
-                            np.arange(num_frames, dtype=np.float64)))
+        s = float(
+            np.interp(
+                (float(t) + 0.5) * positions[-1],
+                np.asarray(positions, np.float64),
+                np.arange(num_frames, dtype=np.float64),
+            )
+        )
     return min(max(s, 0.0), float(num_frames - 1))

@@ -21,8 +21,9 @@ _BLOCK = 15  # 9 (A, row-major) + 3 (b) + 3 (c) numbers per direction
 
 
 @ti.kernel
-def _affine_flow(x: ti.types.ndarray(ndim=2), out: ti.types.ndarray(ndim=2),
-                 p: ti.types.ndarray(ndim=1), base: ti.i32, t: float):
+def _affine_flow(
+    x: ti.types.ndarray(ndim=2), out: ti.types.ndarray(ndim=2), p: ti.types.ndarray(ndim=1), base: ti.i32, t: float
+):
     """out (N, 3) = A x + b + t c with A, b, c read from p[base : base + 15]."""
     for i in range(x.shape[0]):
         for r in ti.static(range(3)):
@@ -73,8 +74,14 @@ class AffineField(Field):
         raise NotImplementedError("analytic test fields have no parameter gradient")
 
     def config(self) -> dict:
-        return {"kind": self.kind, **{f"{n}_{'fwd' if d > 0 else 'back'}": getattr(self, n)[d].tolist()
-                                      for n in ("A", "b", "c") for d in (+1, -1)}}
+        return {
+            "kind": self.kind,
+            **{
+                f"{n}_{'fwd' if d > 0 else 'back'}": getattr(self, n)[d].tolist()
+                for n in ("A", "b", "c")
+                for d in (+1, -1)
+            },
+        }
 
 
 def constant_velocity(v_fwd, v_back=None) -> AffineField:
@@ -97,8 +104,14 @@ def rotation(omega, center=(0.0, 0.0, 0.0)) -> AffineField:
 def asymmetric() -> AffineField:
     """A field whose backward output is deliberately NOT the negated forward one, and whose
     values depend on position and time (so a wrong time feature or direction shows)."""
-    return AffineField(A_fwd=0.05 * np.eye(3), b_fwd=[0.3, -0.1, 0.2], c_fwd=[0.4, 0.0, -0.2],
-                       A_back=skew([0.0, 0.0, 0.1]), b_back=[-0.1, 0.5, 0.05], c_back=[0.0, -0.3, 0.1])
+    return AffineField(
+        A_fwd=0.05 * np.eye(3),
+        b_fwd=[0.3, -0.1, 0.2],
+        c_fwd=[0.4, 0.0, -0.2],
+        A_back=skew([0.0, 0.0, 0.1]),
+        b_back=[-0.1, 0.5, 0.05],
+        c_back=[0.0, -0.3, 0.1],
+    )
 
 
 def rotation_matrix(axis, angle) -> np.ndarray:

@@ -1,5 +1,4 @@
 import os
-import sys
 
 import pytest
 
@@ -13,9 +12,13 @@ os.environ.setdefault("TAICHI_FLOW_PIN", "0")
 
 
 def pytest_addoption(parser):
-    parser.addoption("--arch", choices=("cpu", "cuda"), default=os.environ.get("TAICHI_FLOW_TEST_ARCH") or "cpu",
-                     help="Taichi arch of the ti32/ti64 fixtures (default: env TAICHI_FLOW_TEST_ARCH, else cpu); "
-                          "tests marked cpu_only skip under cuda")
+    parser.addoption(
+        "--arch",
+        choices=("cpu", "cuda"),
+        default=os.environ.get("TAICHI_FLOW_TEST_ARCH") or "cpu",
+        help="Taichi arch of the ti32/ti64 fixtures (default: env TAICHI_FLOW_TEST_ARCH, else cpu); "
+        "tests marked cpu_only skip under cuda",
+    )
 
 
 def pytest_configure(config):
@@ -62,6 +65,7 @@ def ti32():
     """Taichi on the test arch (--arch, default the CPU) in float32 (re-initialises if another
     precision was active)."""
     from taichi_flow.engine import runtime
+
     return runtime.init(arch=_ARCH[0], fp=32)
 
 
@@ -69,6 +73,7 @@ def ti32():
 def ti64():
     """Taichi on the test arch (--arch, default the CPU) in float64, for gradient checks."""
     from taichi_flow.engine import runtime
+
     return runtime.init(arch=_ARCH[0], fp=64)
 
 
@@ -85,6 +90,7 @@ def small_recording(tmp_path_factory):
     """A 6-frame 160x120 synthetic recording with ground truth, rendered once per session."""
     pytest.importorskip("open3d", reason="the synthetic renderer needs Open3D (not on the GPU device image)")
     from capture import synthetic
+
     path = str(tmp_path_factory.mktemp("rec") / "rec")
     synthetic.render(path, frames=6, width=160, height=120, fps=15.0, seed=3)
     return path

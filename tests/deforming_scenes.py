@@ -12,6 +12,7 @@ depth-direction noise and a few flying points, and cuts holes (discs of the rest
 different in each frame; ``flying[t]`` marks the flying points). ``flow[t]`` is each point's true motion to frame t+1 (zeros for the
 last frame); ``rest[t]`` its rest coordinates (tracks: ``position(kind, params, rest, t)``).
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -35,9 +36,15 @@ def _sheet_params(T, rng, motion):
     out = []
     for t in range(T):
         s = t * motion / 0.07
-        out.append(dict(lift=0.10 * s + 0.02 * np.sin(ph[0] + t), curl=2.2 * s / (1 + 0.3 * s) * (0.8 + 0.2 * np.cos(ph[1])),
-                        twist=0.6 * s * np.sin(ph[2]) / (1 + 0.3 * s), yaw=0.15 * s * np.cos(ph[3]),
-                        shift=np.array([0.05 * s * np.sin(ph[3]), 0.04 * s, 0.0])))
+        out.append(
+            dict(
+                lift=0.10 * s + 0.02 * np.sin(ph[0] + t),
+                curl=2.2 * s / (1 + 0.3 * s) * (0.8 + 0.2 * np.cos(ph[1])),
+                twist=0.6 * s * np.sin(ph[2]) / (1 + 0.3 * s),
+                yaw=0.15 * s * np.cos(ph[3]),
+                shift=np.array([0.05 * s * np.sin(ph[3]), 0.04 * s, 0.0]),
+            )
+        )
     return out
 
 
@@ -84,9 +91,15 @@ def _limb_params(T, rng, motion):
     for t in range(T):
         a1 = 0.4 + 0.3 * k * t
         a1 = 2.3 - abs((a1 - 0.1) % 4.4 - 2.2)  # bends and straightens again within its range
-        out.append(dict(a0=sg * 0.3 * k * t + 0.08 * np.sin(ph[1] + t), a1=a1, a2=0.25 * np.sin(ph[2] + 0.8 * t),
-                        spin=0.1 * k * t, base=np.array([0.05 * k * t * np.cos(ph[3]), 0.03 * k * t * np.sin(ph[3]),
-                                                         3.0 + 0.04 * k * t])))
+        out.append(
+            dict(
+                a0=sg * 0.3 * k * t + 0.08 * np.sin(ph[1] + t),
+                a1=a1,
+                a2=0.25 * np.sin(ph[2] + 0.8 * t),
+                spin=0.1 * k * t,
+                base=np.array([0.05 * k * t * np.cos(ph[3]), 0.03 * k * t * np.sin(ph[3]), 3.0 + 0.04 * k * t]),
+            )
+        )
     return out
 
 
@@ -136,8 +149,17 @@ def _limb_pos(q, u):
 
 # ---- the recordings ------------------------------------------------------------------------
 
-def make(kind: str, T: int = 2, n: int = 6000, seed: int = 0, motion: float = 0.15, noise: float = 0.003,
-         holes: int = 3, flying: float = 0.01):
+
+def make(
+    kind: str,
+    T: int = 2,
+    n: int = 6000,
+    seed: int = 0,
+    motion: float = 0.15,
+    noise: float = 0.003,
+    holes: int = 3,
+    flying: float = 0.01,
+):
     """T frames of ``kind`` ('sheet' or 'limb'): dict(frames, flow, rest, params, kind), metres."""
     rng = np.random.default_rng(seed)
     params = (_sheet_params if kind == "sheet" else _limb_params)(T, rng, motion)

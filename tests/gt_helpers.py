@@ -1,4 +1,5 @@
 """Scoring helpers for tests, from the synthetic renderer's exact ground truth."""
+
 import os
 
 import numpy as np
@@ -8,6 +9,7 @@ def dynamic_epe(field, units, seq, rec_path):
     """Mean EPE (m) of one forward step at the fitted points, on points moving >= 2 mm/frame
     (GT flow read at each point's source pixel: the renderer's exact ground truth)."""
     from taichi_flow.units import time_feature
+
     errs = []
     T = len(seq)
     for i in range(T - 1):

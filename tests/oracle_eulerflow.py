@@ -4,6 +4,7 @@ Written from the spec, not from taichi_flow's code: an MLP over a flat PyTorch-o
 vector (per Linear layer: weight (out, in) row-major, then bias), brute-force nearest neighbours,
 and the five terms summed plainly. float64 throughout.
 """
+
 import numpy as np
 
 
@@ -12,8 +13,10 @@ def mlp_layers(params, depth, width, n_in=5, n_out=3):
     layers, o = [], 0
     for i in range(len(sizes) - 1):
         fi, fo = sizes[i], sizes[i + 1]
-        W = params[o:o + fi * fo].reshape(fo, fi); o += fi * fo
-        b = params[o:o + fo]; o += fo
+        W = params[o : o + fi * fo].reshape(fo, fi)
+        o += fi * fo
+        b = params[o : o + fo]
+        o += fo
         layers.append((W, b))
     assert o == len(params), (o, len(params))
     return layers
@@ -43,7 +46,7 @@ def pc(X, Y, tau=2.0):
 
 def speed(F, v=6.0):
     r = np.maximum(np.linalg.norm(F, axis=1) - v, 0)
-    return float(r.mean() + 0.5 * (r ** 2).mean())
+    return float(r.mean() + 0.5 * (r**2).mean())
 
 
 def window_cost(layers, P, a, W=5, K=3, tau=2.0, v=6.0, cycle_weight=1.0, advance_time=False):

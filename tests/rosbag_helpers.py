@@ -5,6 +5,7 @@ Stamps: frame i's depth header stamp is T0 + round(times[i] * 1e9) ns; colour st
 by ``color_dt_ns``; receive (record) times lag the stamps by ``LATENCY_NS`` plus i ms, so that a
 reader pairing by receive time instead of header stamp gets different times.
 """
+
 from __future__ import annotations
 
 import os
@@ -20,6 +21,7 @@ LATENCY_NS = 7_000_000
 
 def typestore(ros2: bool):
     from rosbags.typesys import Stores, get_typestore
+
     return get_typestore(Stores.ROS2_HUMBLE if ros2 else Stores.ROS1_NOETIC)
 
 
@@ -39,15 +41,22 @@ def image(ts, ros2, stamp_ns, i, arr, encoding, *, big_endian=False, pad=0):
     rows = a.view(np.uint8).reshape(H, -1)
     step = rows.shape[1] + pad
     buf = np.zeros((H, step), np.uint8)
-    buf[:, :rows.shape[1]] = rows
-    return ts.types["sensor_msgs/msg/Image"](header=header(ts, ros2, stamp_ns, i), height=H, width=W,
-                                             encoding=encoding, is_bigendian=int(big_endian), step=step,
-                                             data=buf.reshape(-1))
+    buf[:, : rows.shape[1]] = rows
+    return ts.types["sensor_msgs/msg/Image"](
+        header=header(ts, ros2, stamp_ns, i),
+        height=H,
+        width=W,
+        encoding=encoding,
+        is_bigendian=int(big_endian),
+        step=step,
+        data=buf.reshape(-1),
+    )
 
 
 def compressed(ts, ros2, stamp_ns, i, data: bytes, fmt):
-    return ts.types["sensor_msgs/msg/CompressedImage"](header=header(ts, ros2, stamp_ns, i), format=fmt,
-                                                       data=np.frombuffer(data, np.uint8).copy())
+    return ts.types["sensor_msgs/msg/CompressedImage"](
+        header=header(ts, ros2, stamp_ns, i), format=fmt, data=np.frombuffer(data, np.uint8).copy()
+    )
 
 
 def camera_info(ts, ros2, stamp_ns, i, K, W, H, D=(0.01, -0.02, 0.0, 0.0, 0.003)):
@@ -57,9 +66,16 @@ def camera_info(ts, ros2, stamp_ns, i, K, W, H, D=(0.01, -0.02, 0.0, 0.0, 0.003)
     arrs = dict(d=np.array(D, float), k=np.asarray(K, float).reshape(-1), r=np.eye(3).reshape(-1), p=P.reshape(-1))
     if not ros2:
         arrs = {k.upper(): v for k, v in arrs.items()}
-    return ts.types["sensor_msgs/msg/CameraInfo"](header=header(ts, ros2, stamp_ns, i), height=H, width=W,
-                                                  distortion_model="plumb_bob", binning_x=0, binning_y=0,
-                                                  roi=roi, **arrs)
+    return ts.types["sensor_msgs/msg/CameraInfo"](
+        header=header(ts, ros2, stamp_ns, i),
+        height=H,
+        width=W,
+        distortion_model="plumb_bob",
+        binning_x=0,
+        binning_y=0,
+        roi=roi,
+        **arrs,
+    )
 
 
 def compressed_depth_png(mm: np.ndarray) -> bytes:
@@ -129,9 +145,24 @@ class Source:
         self.stamps = T0 + np.round(self.times * 1e9).astype(np.int64)
 
 
-def write_bag(path, src: Source, fmt="ros1", *, depth="16UC1", color="rgb8", depth_topic="/camera/depth/image_raw",
-              color_topic="/camera/color/image_raw", info=True, color_info=True, color_dt_ns=3_000_000,
-              big_endian=False, pad=0, info_size=None, color_scale=1, extra=None):
+def write_bag(
+    path,
+    src: Source,
+    fmt="ros1",
+    *,
+    depth="16UC1",
+    color="rgb8",
+    depth_topic="/camera/depth/image_raw",
+    color_topic="/camera/color/image_raw",
+    info=True,
+    color_info=True,
+    color_dt_ns=3_000_000,
+    big_endian=False,
+    pad=0,
+    info_size=None,
+    color_scale=1,
+    extra=None,
+):
     """Write ``src`` to a bag at ``path`` (a .bag file for "ros1", a folder for "sqlite3"/"mcap").
 
     depth: "16UC1", "mono16", "32FC1", "compressedDepth" (PNG), "rvl" or any other encoding string
@@ -145,9 +176,11 @@ def write_bag(path, src: Source, fmt="ros1", *, depth="16UC1", color="rgb8", dep
     ser = (lambda m, t: ts.serialize_cdr(m, t)) if ros2 else (lambda m, t: ts.serialize_ros1(m, t))
     if ros2:
         from rosbags.rosbag2 import StoragePlugin, Writer
+
         w = Writer(path, version=9, storage_plugin=StoragePlugin.MCAP if fmt == "mcap" else StoragePlugin.SQLITE3)
     else:
         from rosbags.rosbag1 import Writer
+
         w = Writer(path)
     IMG, CMP, INFO = "sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage", "sensor_msgs/msg/CameraInfo"
     with w:
@@ -193,10 +226,13 @@ def write_bag(path, src: Source, fmt="ros1", *, depth="16UC1", color="rgb8", dep
                     ok, png = cv2.imencode(".png", np.ascontiguousarray(rgb[:, :, ::-1]))
                     cmsg = compressed(ts, ros2, cst, i, png.tobytes(), "rgb8; png compressed bgr8")
                 else:
-                    conv = {"rgb8": rgb, "bgr8": rgb[:, :, ::-1],
-                            "rgba8": np.dstack([rgb, np.full(rgb.shape[:2], 255, np.uint8)]),
-                            "bgra8": np.dstack([rgb[:, :, ::-1], np.full(rgb.shape[:2], 7, np.uint8)]),
-                            "mono8": rgb[:, :, 1]}.get(color, rgb)
+                    conv = {
+                        "rgb8": rgb,
+                        "bgr8": rgb[:, :, ::-1],
+                        "rgba8": np.dstack([rgb, np.full(rgb.shape[:2], 255, np.uint8)]),
+                        "bgra8": np.dstack([rgb[:, :, ::-1], np.full(rgb.shape[:2], 7, np.uint8)]),
+                        "mono8": rgb[:, :, 1],
+                    }.get(color, rgb)
                     cmsg = image(ts, ros2, cst, i, conv, color, pad=pad)
                 write(color_topic, rt + 2_000_000, cmsg)
             H, W = info_size or (src.H, src.W)
@@ -226,6 +262,7 @@ def synthetic_source(tmp_path_factory) -> Source:
     if "src" not in _SOURCE:
         import capture
         from capture import synthetic
+
         path = synthetic.render(tmp_path_factory.mktemp("rosbag-src") / "rec", frames=4, width=160, height=120, seed=3)
         _SOURCE["rec"] = capture.open(path)
         _SOURCE["src"] = Source(_SOURCE["rec"])

@@ -1,6 +1,7 @@
 """The Python API a reader expects: ``FitConfig()`` is what ``taichi-flow fit`` runs,
 ``FitResult.save`` writes a run folder that ``load_run`` opens, and ``Run.flow`` /
 ``Run.track`` give the fitted field's flow and tracks."""
+
 import numpy as np
 import pytest
 
@@ -42,8 +43,9 @@ def test_saved_run_gives_the_results_flow_and_tracks(saved):
         np.testing.assert_allclose(run.flow(i), want, atol=1e-6)
         assert run.flow(i).shape == (len(run.sequence.points[i]), 3)
     back = run.flow(3, direction=-1)
-    np.testing.assert_allclose(back, flow_at(res.field, res.units, T, 3, res.sequence.points[3], direction=-1),
-                               atol=1e-6)
+    np.testing.assert_allclose(
+        back, flow_at(res.field, res.units, T, 3, res.sequence.points[3], direction=-1), atol=1e-6
+    )
     q = res.sequence.points[2][:25]
     P = run.track(q, from_frame=2, substeps=2)
     assert P.shape == (T, 25, 3)

@@ -5,6 +5,7 @@ coordinates) and moved by a known 3-D translation, so every point's true 3-D flo
 translation; exact analytic 2-D flows for the checks themselves; the renderer's ground truth
 (capture/synthetic.py) for a whole recording.
 """
+
 from __future__ import annotations
 
 import os
@@ -34,8 +35,13 @@ TEX, TEX_OCCLUDER = _texture(3), _texture(4)
 
 def _sample(tex, X, Y):
     n = tex.shape[0]
-    return cv2.remap(tex, (X / TEXEL + n / 2).astype(np.float32), (Y / TEXEL + n / 2).astype(np.float32),
-                     cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+    return cv2.remap(
+        tex,
+        (X / TEXEL + n / 2).astype(np.float32),
+        (Y / TEXEL + n / 2).astype(np.float32),
+        cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_REFLECT,
+    )
 
 
 def _render(z, shift=(0.0, 0.0), box=None, box_z=0.6):
@@ -90,8 +96,9 @@ def test_an_occluder_that_appears_is_rejected():
     (fw, fw_w, _, _, _), p0 = _pair(box)
     rc = _target_pixels(p0, MOTION)
     hidden = (rc[:, 0] >= box[0]) & (rc[:, 0] < box[1]) & (rc[:, 1] >= box[2]) & (rc[:, 1] < box[3])
-    clear = ~((rc[:, 0] >= box[0] - 10) & (rc[:, 0] < box[1] + 10) & (rc[:, 1] >= box[2] - 10)
-              & (rc[:, 1] < box[3] + 10))
+    clear = ~(
+        (rc[:, 0] >= box[0] - 10) & (rc[:, 0] < box[1] + 10) & (rc[:, 1] >= box[2] - 10) & (rc[:, 1] < box[3] + 10)
+    )
     assert hidden.sum() > 2000
     assert (fw_w[hidden] > 0).mean() < 0.3, (fw_w[hidden] > 0).mean()  # 0.17 measured; 0.88 without the checks
     assert (fw_w[clear] > 0).mean() > 0.9
@@ -175,6 +182,7 @@ def test_options_are_checked():
 @pytest.fixture(scope="module")
 def recording(tmp_path_factory):
     from capture import synthetic
+
     out = str(tmp_path_factory.mktemp("app") / "rec")
     synthetic.render(out, frames=3, width=320, height=240, seed=4, objects=("box", "cloth"), queries=16)
     return out
@@ -184,6 +192,7 @@ def test_recording_carries_the_guesses_through_cap_save_and_slice(recording, tmp
     import capture
     from capture.sequence import Sequence
     from taichi_flow.fitting.loop import cap_points
+
     seq = capture.open(recording).to_sequence()
     T = len(seq)
     assert set(A.POINT_DATA_KEYS) <= set(seq.point_data)
@@ -203,7 +212,10 @@ def test_recording_carries_the_guesses_through_cap_save_and_slice(recording, tmp
     mv = s > 0.002
     # medians measured: moving 1.8 mm of 5.2 mm motion, static 1.2 mm (1 mm depth steps)
     assert mv.sum() > 1000 and np.median(e[mv]) < 0.5 * np.median(s[mv]) and np.median(e[~mv]) < 0.002, (
-        np.median(e[mv]), np.median(s[mv]), np.median(e[~mv]))
+        np.median(e[mv]),
+        np.median(s[mv]),
+        np.median(e[~mv]),
+    )
     # the cap picks the same points of every per-point array
     cap = cap_points(seq, 500, seed=1)
     for i in range(T):
@@ -229,6 +241,7 @@ def test_depth_only_recording_has_no_guesses(recording, tmp_path):
     import capture
     from capture.errors import CaptureError
     from taichi_flow.fitting.loop import FitConfig, FitError, fit
+
     dst = str(tmp_path / "depth-only")
     shutil.copytree(recording, dst)
     shutil.rmtree(os.path.join(dst, "color"))
@@ -244,6 +257,7 @@ def test_guide_values_and_resolution(recording):
     import capture
     from taichi_flow.fitting import presets
     from taichi_flow.fitting.loop import FitConfig, resolve
+
     for v in presets.GUIDE_CHOICES:
         assert FitConfig(guide=v).guide == v
     for bad in ("icp", "rigid+icp", "appearance+", "", None):
@@ -269,6 +283,7 @@ def test_guide_in_model_units_and_through_poses():
     from capture.sequence import Sequence
     from taichi_flow.fitting.loop import appearance_guide, merge_guides
     from taichi_flow.units import Units
+
     rng = np.random.default_rng(0)
     pts = [rng.uniform(-0.3, 0.3, (50, 3)).astype(np.float32) + np.float32([0, 0, 1]) for _ in range(2)]
     a = 0.3
@@ -281,9 +296,17 @@ def test_guide_in_model_units_and_through_poses():
     bw1 = rigid_transform(poses[0], rigid_transform(poses[1], pts[1]) - d) - pts[1]
     z = lambda n: np.zeros((n, 3), np.float32)
     w = np.linspace(0, 1, 50).astype(np.float32)
-    seq = Sequence(points=pts, times=[0.0, 0.1], poses=poses, point_data={
-        "guide_fw": [fw0.astype(np.float32), z(50)], "guide_fw_w": [w, np.zeros(50, np.float32)],
-        "guide_bw": [z(50), bw1.astype(np.float32)], "guide_bw_w": [np.zeros(50, np.float32), w]})
+    seq = Sequence(
+        points=pts,
+        times=[0.0, 0.1],
+        poses=poses,
+        point_data={
+            "guide_fw": [fw0.astype(np.float32), z(50)],
+            "guide_fw_w": [w, np.zeros(50, np.float32)],
+            "guide_bw": [z(50), bw1.astype(np.float32)],
+            "guide_bw_w": [np.zeros(50, np.float32), w],
+        },
+    )
     units = Units(scale=35.0)
     g, info = appearance_guide(seq, units, use_poses=True)
     has = w > 0
@@ -294,8 +317,14 @@ def test_guide_in_model_units_and_through_poses():
     assert np.allclose(g2.forward[0], np.where(has[:, None], fw0, 0) * 35.0, atol=1e-4)
     # merging: the first guide where its weight reaches the threshold, the second elsewhere
     from taichi_flow.fitting.guides.rigid import Guide
-    other = Guide(forward=[np.ones((50, 3)), np.ones((50, 3))], backward=[np.ones((50, 3)), np.ones((50, 3))],
-                  wf=[np.ones(50), np.ones(50)], wb=[np.ones(50), np.zeros(50)], clusters=[{}])
+
+    other = Guide(
+        forward=[np.ones((50, 3)), np.ones((50, 3))],
+        backward=[np.ones((50, 3)), np.ones((50, 3))],
+        wf=[np.ones(50), np.ones(50)],
+        wb=[np.ones(50), np.zeros(50)],
+        clusters=[{}],
+    )
     m = merge_guides(g, other, 0.5)
     low = w < 0.5
     assert np.array_equal(m.forward[0][~low], g.forward[0][~low]) and np.all(m.forward[0][low] == 1)
@@ -303,8 +332,13 @@ def test_guide_in_model_units_and_through_poses():
     assert np.array_equal(m.wb[1], g.wb[1]) and np.array_equal(m.backward[1], g.backward[1])  # the other has none
     assert len(m.clusters) == 1
     # with still: a confident exact zero of the later guide overrules the earlier guess
-    zero = Guide(forward=[np.zeros((50, 3)), np.zeros((50, 3))], backward=[np.zeros((50, 3)), np.zeros((50, 3))],
-                 wf=[w.astype(np.float64), np.zeros(50)], wb=[np.zeros(50), np.zeros(50)], clusters=[])
+    zero = Guide(
+        forward=[np.zeros((50, 3)), np.zeros((50, 3))],
+        backward=[np.zeros((50, 3)), np.zeros((50, 3))],
+        wf=[w.astype(np.float64), np.zeros(50)],
+        wb=[np.zeros(50), np.zeros(50)],
+        clusters=[],
+    )
     s = merge_guides(other, zero, 0.5, still=True)
     assert np.all(s.forward[0][~low] == 0) and np.all(s.forward[0][low] == 1)
     assert np.array_equal(s.wf[0], np.where(low, 1.0, w))
@@ -315,6 +349,7 @@ def test_pairs_over_a_thread_pool_give_the_serial_guesses(recording):
     """The frame pairs computed in a thread pool (workers=2, while the frames are read) give the
     guesses of one pair after the other (workers=1), frame by frame, in the right frames."""
     import capture
+
     serial = capture.open(recording).to_sequence(appearance=A.AppearanceOptions(workers=1))
     pooled = capture.open(recording).to_sequence(appearance=A.AppearanceOptions(workers=2))
     assert serial.meta["appearance"]["workers"] == 1 and pooled.meta["appearance"]["workers"] == 2
@@ -329,11 +364,19 @@ def test_pairs_over_a_thread_pool_give_the_serial_guesses(recording):
 
 def _cloud_seq(pts0, pts1, guess):
     from capture.sequence import Sequence
+
     n0, n1 = len(pts0), len(pts1)
     z = lambda n: np.zeros((n, 3), np.float32)
-    return Sequence(points=[pts0.astype(np.float32), pts1.astype(np.float32)], times=[0.0, 0.1], point_data={
-        "guide_fw": [np.tile(np.float32(guess), (n0, 1)), z(n1)], "guide_fw_w": [np.ones(n0, np.float32), np.zeros(n1, np.float32)],
-        "guide_bw": [z(n0), np.tile(-np.float32(guess), (n1, 1))], "guide_bw_w": [np.zeros(n0, np.float32), np.ones(n1, np.float32)]})
+    return Sequence(
+        points=[pts0.astype(np.float32), pts1.astype(np.float32)],
+        times=[0.0, 0.1],
+        point_data={
+            "guide_fw": [np.tile(np.float32(guess), (n0, 1)), z(n1)],
+            "guide_fw_w": [np.ones(n0, np.float32), np.zeros(n1, np.float32)],
+            "guide_bw": [z(n0), np.tile(-np.float32(guess), (n1, 1))],
+            "guide_bw_w": [np.zeros(n0, np.float32), np.ones(n1, np.float32)],
+        },
+    )
 
 
 def test_rigid_then_appearance_order_follows_the_rigid_clusters():
@@ -341,6 +384,7 @@ def test_rigid_then_appearance_order_follows_the_rigid_clusters():
     a compact object the rigid guess stays first (fit_loop.FRAGMENTED)."""
     from taichi_flow.fitting.loop import FRAGMENTED, make_guide
     from taichi_flow.units import Units
+
     units = Units(scale=35.0)
     rng = np.random.default_rng(1)
     move = np.array([0.04, 0.0, 0.0])

@@ -1,4 +1,5 @@
 """Argoverse 2: the log reader (hand-made tiny log + the shared real pair) and the AV2 scorer."""
+
 import json
 import os
 
@@ -10,12 +11,21 @@ from conftest import shared_data
 pa = pytest.importorskip("pyarrow")
 import pyarrow.feather as pf  # noqa: E402
 
-from capture.readers.argoverse import (AV2Recording, GroundRaster, in_range, load_av2_labels, quat_to_matrix,  # noqa: E402
-                               reference_frame)
+from capture.readers.argoverse import (
+    AV2Recording,
+    in_range,
+    load_av2_labels,
+    quat_to_matrix,  # noqa: E402
+    reference_frame,
+)
 from capture.errors import CaptureError, LayoutError  # noqa: E402
 from capture.geometry import rigid_transform  # noqa: E402
-from taichi_flow.scoring.av2 import (CLASS_NAMES, ego_flow_to_label_convention, metaclass_ids,  # noqa: E402
-                                     score_av2)
+from taichi_flow.scoring.av2 import (
+    CLASS_NAMES,
+    ego_flow_to_label_convention,
+    metaclass_ids,  # noqa: E402
+    score_av2,
+)
 
 LOG = "7fab2350-7eaf-3b7e-a39d-6937a4c1bede"
 
@@ -28,12 +38,26 @@ def _write_log(root, sweeps, city_t):
     ts = [1000 + 100_000_000 * i for i in range(len(sweeps))]
     for t, p in zip(ts, sweeps):
         p = np.asarray(p, np.float16)
-        pf.write_feather(pa.table({"x": p[:, 0], "y": p[:, 1], "z": p[:, 2],
-                                   "intensity": np.zeros(len(p), np.uint8)}), str(lid / f"{t}.feather"))
+        pf.write_feather(
+            pa.table({"x": p[:, 0], "y": p[:, 1], "z": p[:, 2], "intensity": np.zeros(len(p), np.uint8)}),
+            str(lid / f"{t}.feather"),
+        )
     tt = np.asarray(city_t, np.float64)
-    pf.write_feather(pa.table({"timestamp_ns": np.asarray(ts, np.int64), "qw": np.ones(len(ts)), "qx": np.zeros(len(ts)),
-                               "qy": np.zeros(len(ts)), "qz": np.zeros(len(ts)), "tx_m": tt[:, 0], "ty_m": tt[:, 1],
-                               "tz_m": tt[:, 2]}), str(root / "city_SE3_egovehicle.feather"))
+    pf.write_feather(
+        pa.table(
+            {
+                "timestamp_ns": np.asarray(ts, np.int64),
+                "qw": np.ones(len(ts)),
+                "qx": np.zeros(len(ts)),
+                "qy": np.zeros(len(ts)),
+                "qz": np.zeros(len(ts)),
+                "tx_m": tt[:, 0],
+                "ty_m": tt[:, 1],
+                "tz_m": tt[:, 2],
+            }
+        ),
+        str(root / "city_SE3_egovehicle.feather"),
+    )
     m = root / "map"
     m.mkdir()
     h = np.zeros((10, 10), np.float16)  # 1 m cells, ground at z = 0; rows = y, cols = x
@@ -44,15 +68,19 @@ def _write_log(root, sweeps, city_t):
 
 
 def test_tiny_log_ground_and_crop(tmp_path):
-    pts0 = [(2.5, 3.5, 0.1),    # 0: within 0.4 m of the ground -> ground
-            (2.5, 3.5, 1.0),    # 1: above -> kept
-            (2.5, 3.5, -1.0),   # 2: below the ground -> ground
-            (50.0, 3.0, 1.0),   # 3: outside the range crop (x > 48)
-            (20.5, 3.5, 0.0),   # 4: off the raster (col 20 >= 10): height NaN -> kept
-            (5.5, 5.5, 0.1),    # 5: NaN raster cell -> kept
-            (3.5, 3.5, 2.5)]    # 6: z = 2.5 is on the crop boundary: strict -> removed
-    pts1 = [(1.5, 3.5, 0.1),    # city (2.5, 3.5, 0.1) -> ground (the pose is used)
-            (1.5, 3.5, 1.0)]
+    pts0 = [
+        (2.5, 3.5, 0.1),  # 0: within 0.4 m of the ground -> ground
+        (2.5, 3.5, 1.0),  # 1: above -> kept
+        (2.5, 3.5, -1.0),  # 2: below the ground -> ground
+        (50.0, 3.0, 1.0),  # 3: outside the range crop (x > 48)
+        (20.5, 3.5, 0.0),  # 4: off the raster (col 20 >= 10): height NaN -> kept
+        (5.5, 5.5, 0.1),  # 5: NaN raster cell -> kept
+        (3.5, 3.5, 2.5),
+    ]  # 6: z = 2.5 is on the crop boundary: strict -> removed
+    pts1 = [
+        (1.5, 3.5, 0.1),  # city (2.5, 3.5, 0.1) -> ground (the pose is used)
+        (1.5, 3.5, 1.0),
+    ]
     _write_log(tmp_path, [pts0, pts1], [(0, 0, 0), (1, 0, 0)])
     rec = AV2Recording(str(tmp_path))
     assert len(rec) == 2 and rec.kind == "av2" and rec.fps == 10 and rec.intrinsics is None
@@ -150,6 +178,7 @@ def test_real_pair_reader(pair):
 
 def test_real_pair_one_frame(pair):
     from scipy.spatial import cKDTree
+
     d, rec, labels, seq = pair
     own = rec.to_sequence(common_frame=False)
     bg = labels["classes"][seq.point_data["keep_index"][0]] == 0  # static structure of frame 0
@@ -221,6 +250,7 @@ def test_run_flow_to_label_convention(pair):
     """A fitted run (a constant-velocity field) maps to the labels' convention, in both frame modes."""
     from taichi_flow.runs.run import Run
     from taichi_flow.units import Units
+
     d, rec, labels, seq = pair
     v = np.array([0.3, -0.2, 0.05])  # m/frame in the common (ego1) frame, scale 1
     own = rec.to_sequence(common_frame=False)
@@ -228,8 +258,17 @@ def test_run_flow_to_label_convention(pair):
     E = np.asarray(seq.meta["ego_to_common"])
     want = rigid_transform(E[0], p0) + v - p0  # common frame = ego1: E1 = I
     for s, poses in ((seq, None), (own, own.poses)):
-        run = Run(path=str(d), config={}, field=_ConstantVelocity(v), units=Units(scale=1.0), sequence=s,
-                  num_frames=2, poses=poses, history=None, best_epoch=0)
+        run = Run(
+            path=str(d),
+            config={},
+            field=_ConstantVelocity(v),
+            units=Units(scale=1.0),
+            sequence=s,
+            num_frames=2,
+            poses=poses,
+            history=None,
+            best_epoch=0,
+        )
         out = ego_flow_to_label_convention(run, s.point_data["keep_index"][0], labels)
         q = in_range(p0)
         np.testing.assert_allclose(out[q], want[q], atol=1e-4)

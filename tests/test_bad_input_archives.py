@@ -1,6 +1,7 @@
 """Issue 19 §7: a corrupt member inside a run folder's archives (a CRC error, a missing member,
 num_frames beyond the stored frames, a negative frame_offset, a wrong-shaped checkpoint array)
 is one line naming the file, exit code 2, never a traceback."""
+
 import json
 import os
 import shutil
@@ -39,8 +40,11 @@ def _flip_member_byte(path, member):
 @pytest.fixture
 def seq_file(tmp_path):
     rng = np.random.default_rng(0)
-    s = Sequence(points=[rng.normal(size=(50, 3)).astype(np.float32) for _ in range(3)], times=[0.0, 0.1, 0.2],
-                 meta={"frame_indices": [0, 1, 2]})
+    s = Sequence(
+        points=[rng.normal(size=(50, 3)).astype(np.float32) for _ in range(3)],
+        times=[0.0, 0.1, 0.2],
+        meta={"frame_indices": [0, 1, 2]},
+    )
     p = str(tmp_path / "sequence.npz")
     s.save(p)
     return p
@@ -79,6 +83,7 @@ def test_corrupt_sequence_file_is_named(seq_file, case):
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
     from capture import synthetic
+
     root = tmp_path_factory.mktemp("arch")
     rec = synthetic.render(str(root / "rec"), frames=4, width=96, height=72, seed=4)
     out = str(root / "run")
@@ -92,8 +97,9 @@ CKPT = {
     "crc": lambda p: _flip_member_byte(p, "adam_v.npy"),
     "missing member": lambda p: _rewrite(p, lambda d: d.pop("adam_m")),
     "wrong shape": lambda p: _rewrite(p, lambda d: d.__setitem__("params", d["params"][:-1])),
-    "bad state": lambda p: _rewrite(p, lambda d: d.__setitem__("state", np.array(json.dumps(
-        {**json.loads(str(d["state"])), "step": -1})))),
+    "bad state": lambda p: _rewrite(
+        p, lambda d: d.__setitem__("state", np.array(json.dumps({**json.loads(str(d["state"])), "step": -1})))
+    ),
 }
 
 

@@ -1,5 +1,6 @@
 """Issue 19 §3: ``taichi-flow demo`` deletes only folders it provably made, and only with
 --overwrite. The refusals happen before any rendering or fitting (no Taichi work)."""
+
 import json
 import os
 
@@ -17,6 +18,7 @@ def synth(tmp_path_factory):
 
 def _copy(src, dst):
     import shutil
+
     shutil.copytree(src, dst)
     return str(dst)
 

@@ -1,6 +1,7 @@
 """Issue 19 §6: the file system's refusals (a read-only target, a full disk, a folder in the way)
 end in one line naming the path, exit code 2, checked before the work where possible, and never
 leave a half-written file."""
+
 import os
 import resource
 import signal
@@ -54,6 +55,7 @@ def test_fit_out_read_only_is_refused_before_work(small_recording, tmp_path, cap
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
     from capture import synthetic
+
     root = tmp_path_factory.mktemp("files")
     rec = synthetic.render(str(root / "rec"), frames=4, width=96, height=72, seed=2)
     out = str(root / "run")

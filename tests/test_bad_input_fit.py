@@ -1,5 +1,6 @@
 """Issue 19 §9 and §11: every fit option is checked before any work (finite, in range, known) and
 named in its one-line error, exit code 2, nothing written. These never compile a kernel."""
+
 import os
 
 import pytest
@@ -55,6 +56,7 @@ def test_points_far_from_the_origin_name_the_recording(small_recording, tmp_path
     message), when the recording is opened, before any kernel is compiled."""
     import json
     import shutil
+
     rec = str(tmp_path / "rec")
     shutil.copytree(small_recording, rec)
     p = os.path.join(rec, "camera_intrinsic.json")
@@ -71,6 +73,7 @@ def test_points_far_from_the_origin_name_the_recording(small_recording, tmp_path
 
 def test_mlp_width_option_is_known_and_checked():
     from taichi_flow.fitting.loop import FitConfig
+
     assert FitConfig(preset="tabletop", field="mlp", field_options={"width": 64}).field_config()["width"] == 64
     with pytest.raises(ValueError, match="width"):
         FitConfig(preset="tabletop", field="mlp", field_options={"width": 0})

@@ -3,6 +3,7 @@ shift the pairing of fitted frames with the recording's images and ground truth.
 
 Oracle: the synthetic renderer's exact ground truth (gt/flow_J.npy is the flow J -> J+1) and
 the recording's own depth images, indexed by recording frame."""
+
 import json
 import os
 import warnings
@@ -38,6 +39,7 @@ def skipped_run(tmp_path_factory):
     3-6 m; the default range, chosen from the data, would keep it), fitted briefly."""
     from capture import synthetic
     from taichi_flow.app.cli import main
+
     root = tmp_path_factory.mktemp("skip")
     rec = synthetic.render(str(root / "rec"), frames=6, width=96, height=72, seed=1)
     p = os.path.join(rec, "depth", "000002.png")
@@ -46,8 +48,23 @@ def skipped_run(tmp_path_factory):
     out = str(root / "run")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the skipped frame's warning
-        rc = main(["fit", rec, "--out", out, "--field", "grid", "--max-steps", "4", "--no-rrd", "--quiet",
-                   "--depth-range", "0.1", "1.6"])
+        rc = main(
+            [
+                "fit",
+                rec,
+                "--out",
+                out,
+                "--field",
+                "grid",
+                "--max-steps",
+                "4",
+                "--no-rrd",
+                "--quiet",
+                "--depth-range",
+                "0.1",
+                "1.6",
+            ]
+        )
     assert rc == 0
     return rec, out
 
@@ -56,6 +73,7 @@ def test_metrics_are_keyed_by_recording_frame_and_gaps_unscored(skipped_run):
     import capture
     from taichi_flow.analysis.query import flow_image
     from taichi_flow.runs.run import load_run
+
     rec_path, out = skipped_run
     m = json.load(open(os.path.join(out, "metrics.json")))["flow"]
     assert m["recording_frames"] == [0, 1, 3, 4, 5]
@@ -63,8 +81,15 @@ def test_metrics_are_keyed_by_recording_frame_and_gaps_unscored(skipped_run):
     assert m["unscored_frames"] == [1]  # the fitted pair 1 -> 3 has no one-step ground truth
     # recording frame 3 is the run's frame 2: its EPE against gt/flow_000003 (3 -> 4)
     run, rec = load_run(out), capture.open(rec_path)
-    img = flow_image(run.field, run.units, run.num_frames, 2, rec[3].depth, rec.intrinsics.K,
-                     depth_range=tuple(run.sequence.meta["preprocessing"]["depth_range"]))
+    img = flow_image(
+        run.field,
+        run.units,
+        run.num_frames,
+        2,
+        rec[3].depth,
+        rec.intrinsics.K,
+        depth_range=tuple(run.sequence.meta["preprocessing"]["depth_range"]),
+    )
     g = np.load(os.path.join(rec_path, "gt", "flow_000003.npy"))
     ok = np.isfinite(img).all(-1) & np.isfinite(g).all(-1)
     assert ok.sum() > 100
@@ -75,6 +100,7 @@ def test_metrics_are_keyed_by_recording_frame_and_gaps_unscored(skipped_run):
 def test_track_visibility_uses_the_kept_frames_depth(skipped_run):
     import capture
     from taichi_flow.analysis.tracks import visibility
+
     rec_path, out = skipped_run
     z = np.load(os.path.join(out, "tracks.npz"))
     rec = capture.open(rec_path)

@@ -1,5 +1,6 @@
 """`taichi-flow view` on a truncated or foreign .rrd: one line naming the file, exit 2, and no
 output written (Rerun's own `rerun rrd verify` is the oracle of what a complete file is)."""
+
 import os
 
 import numpy as np
@@ -13,6 +14,7 @@ pytestmark = pytest.mark.skipif(viewer_command() is None, reason="needs the reru
 
 def _write_rrd(path):
     import rerun as rr
+
     rec = rr.RecordingStream("taichi-flow-test")
     rec.save(str(path))
     for i in range(20):

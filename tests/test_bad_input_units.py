@@ -1,7 +1,7 @@
 """Inputs in the wrong units or with impossible cameras are named where they are read (the file
 and the problem), not found later as a grid field's cell-size complaint (issue 19, item 11)."""
+
 import json
-import os
 
 import cv2
 import numpy as np
@@ -15,19 +15,24 @@ from taichi_flow.app.cli import main
 from test_capture_bad_input import H, K, W, raises_and_leaves_nothing, write_layout
 
 
-@pytest.mark.parametrize("fx, cx, match", [
-    (1e300, 31.5, "focal lengths fx=1e\\+300.*implausible for a 64x48 image"),
-    (0.01, 31.5, "focal lengths fx=0.01.*implausible"),
-    (60.0, -1e9, "principal point cx=-1e\\+09.*far outside the 64x48 image"),
-])
+@pytest.mark.parametrize(
+    "fx, cx, match",
+    [
+        (1e300, 31.5, "focal lengths fx=1e\\+300.*implausible for a 64x48 image"),
+        (0.01, 31.5, "focal lengths fx=0.01.*implausible"),
+        (60.0, -1e9, "principal point cx=-1e\\+09.*far outside the 64x48 image"),
+    ],
+)
 def test_implausible_intrinsics_json_names_the_file(tmp_path, fx, cx, match):
     write_layout(tmp_path, n=2)
     bad = K.copy()
     bad[0, 0], bad[0, 2] = fx, cx
     (tmp_path / "camera_intrinsic.json").write_text(
-        json.dumps({"width": W, "height": H, "intrinsic_matrix": bad.T.reshape(-1).tolist()}))
-    raises_and_leaves_nothing(tmp_path, IntrinsicsError, "camera_intrinsic.json: " + match,
-                              lambda: capture.open(tmp_path))
+        json.dumps({"width": W, "height": H, "intrinsic_matrix": bad.T.reshape(-1).tolist()})
+    )
+    raises_and_leaves_nothing(
+        tmp_path, IntrinsicsError, "camera_intrinsic.json: " + match, lambda: capture.open(tmp_path)
+    )
     # and the command line says it in one line, exit 2
     assert main(["-q", "info", str(tmp_path)]) == 2
 
@@ -66,12 +71,17 @@ def _tum(root, depth_times, rgb_times):
 
 def test_tum_timestamp_tie_names_depth_txt(tmp_path):
     _tum(tmp_path, [1.0, 1.0, 1.1], [1.0, 1.0, 1.1])
-    raises_and_leaves_nothing(tmp_path, LayoutError, r"depth.txt: 0.png and 1.png share the timestamp 1.000000",
-                              lambda: capture.open(tmp_path))
+    raises_and_leaves_nothing(
+        tmp_path,
+        LayoutError,
+        r"depth.txt: 0.png and 1.png share the timestamp 1.000000",
+        lambda: capture.open(tmp_path),
+    )
 
 
 def test_tum_folder_without_rgb_txt_is_named_as_such(tmp_path):
     _tum(tmp_path, [1.0, 1.033], None)
-    e = raises_and_leaves_nothing(tmp_path, LayoutError, r"rgb.txt: missing; a TUM RGB-D folder needs both",
-                                  lambda: capture.open(tmp_path))
+    e = raises_and_leaves_nothing(
+        tmp_path, LayoutError, r"rgb.txt: missing; a TUM RGB-D folder needs both", lambda: capture.open(tmp_path)
+    )
     assert "intrinsics" not in str(e)

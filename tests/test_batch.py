@@ -1,5 +1,6 @@
 """`taichi-flow batch`: inputs, names and the manifest (fast), and real batches with the local
 engine (spawned worker processes) and a real local Ray cluster (slow)."""
+
 import json
 import os
 import signal
@@ -19,6 +20,7 @@ THREADS = ["--threads", str(os.cpu_count())]
 
 
 # ---- fast: inputs, names, manifest ---------------------------------------------------------
+
 
 def test_expand_inputs_paths_globs_lists(tmp_path):
     for n in ("a", "b", "c"):
@@ -50,8 +52,9 @@ def test_names_collisions_and_manifest(tmp_path):
     out = tmp_path / "out"
     m = B.Manifest.open(str(out), ins, {"max_steps": 10})
     assert [e["name"] for e in m.entries] == ["rec", "rec-2", "rec-3"]
-    assert all(e["state"] == "pending" and e["run"] == e["name"] and m.run_dir(e) == str(out / e["name"])
-               for e in m.entries)  # relative in the manifest: a copied batch folder acts on the copy
+    assert all(
+        e["state"] == "pending" and e["run"] == e["name"] and m.run_dir(e) == str(out / e["name"]) for e in m.entries
+    )  # relative in the manifest: a copied batch folder acts on the copy
     out.mkdir()
     m.save()
     doc = json.load(open(out / "batch.json"))
@@ -99,11 +102,13 @@ def test_flatten_metrics():
 
 # ---- slow: real batches ----------------------------------------------------------------------
 
+
 @pytest.fixture(scope="module")
 def recordings(tmp_path_factory):
     """Three tiny recordings and a broken one (a corrupt depth PNG)."""
     import shutil
     from capture import synthetic
+
     root = tmp_path_factory.mktemp("recs")
     paths = [synthetic.render(str(root / f"rec{k}"), frames=4, width=120, height=90, seed=k) for k in range(3)]
     broken = str(root / "broken")
@@ -178,9 +183,19 @@ def test_local_batch_killed_worker_resumes(recordings, tmp_path):
     t = threading.Thread(target=lambda: rc.append(main(argv)))
     t.start()
     ck = os.path.join(out, "rec2", "checkpoint.npz")
-    e = _wait_for(lambda: (lambda e: e if e and e["state"] == "running" and os.path.exists(ck)
-                           and (B.checkpoint_step(os.path.join(out, "rec2")) or 0) > 0 else None)(_entry(out, "rec2")),
-                  "rec2's first checkpoint")
+    e = _wait_for(
+        lambda: (
+            lambda e: (
+                e
+                if e
+                and e["state"] == "running"
+                and os.path.exists(ck)
+                and (B.checkpoint_step(os.path.join(out, "rec2")) or 0) > 0
+                else None
+            )
+        )(_entry(out, "rec2")),
+        "rec2's first checkpoint",
+    )
     os.kill(e["worker_pid"], signal.SIGKILL)
     t.join()
     assert rc == [1]
@@ -188,7 +203,7 @@ def test_local_batch_killed_worker_resumes(recordings, tmp_path):
     assert e["state"] == "failed" and "killed by SIGKILL" in e["error"]
     step = B.checkpoint_step(os.path.join(out, "rec2"))
     assert 0 < step < 100
-    assert main(argv[:-len(fit)] + ["--retry-failed", *fit]) == 0
+    assert main(argv[: -len(fit)] + ["--retry-failed", *fit]) == 0
     e = _entry(out, "rec2")
     assert e["state"] == "done" and e["resumed_from_step"] == step and e["steps"] == 100 and e["attempts"] == 2
     hist = json.load(open(os.path.join(out, "rec2", "history.json")))
@@ -196,6 +211,7 @@ def test_local_batch_killed_worker_resumes(recordings, tmp_path):
 
 
 # ---- slow: a real local Ray cluster ----------------------------------------------------------
+
 
 @pytest.fixture(scope="module")
 def ray_cluster():
@@ -226,8 +242,11 @@ def test_ray_killed_worker_is_retried_from_checkpoint(ray_cluster, recordings, t
     out = str(tmp_path / "batch")
     fit = ["--field", "grid", "--max-steps", "100", "--no-rrd", "--no-results"]
     rc = []
-    t = threading.Thread(target=lambda: rc.append(main(["-q", "batch", paths[0], "--out", out, "--engine", "ray",
-                                                        "--ray-max-retries", "1", *THREADS, *fit])))
+    t = threading.Thread(
+        target=lambda: rc.append(
+            main(["-q", "batch", paths[0], "--out", out, "--engine", "ray", "--ray-max-retries", "1", *THREADS, *fit])
+        )
+    )
     t.start()
     run = os.path.join(out, "rec0")
     wf = os.path.join(out, "logs", "rec0.worker.json")

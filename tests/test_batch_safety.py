@@ -3,6 +3,7 @@ name is one folder name), deleted only when the batch made them; a lock on the b
 on every run folder being written (checked with two real processes); workers that die with a
 killed driver, and a rerun that resumes them honestly; a Ray address that does not answer is an
 error within 30 s."""
+
 import json
 import os
 import shutil
@@ -11,7 +12,6 @@ import socket
 import subprocess
 import sys
 import textwrap
-import threading
 import time
 
 import pytest
@@ -84,6 +84,7 @@ class Holder:
 @pytest.fixture
 def recording(tmp_path):
     from capture import synthetic
+
     return synthetic.render(str(tmp_path / "recs" / "REC"), frames=4, width=120, height=90, seed=0)
 
 
@@ -95,6 +96,7 @@ FAST = ["--max-steps", "5"]
 def _options(fit_argv):
     """The fit options `batch` stores for these command-line options (as cmd_batch does)."""
     from taichi_flow.app import cli
+
     a = cli.build_parser().parse_args(["batch", "REC", "--out", "B", *fit_argv])
     return {k: getattr(a, k) for k in cli._fit_option_names()}
 
@@ -121,7 +123,7 @@ def test_hand_edited_run_path_is_refused_and_nothing_outside_is_touched(tmp_path
     _manifest_with(out, recording, run=str(other), state="running")
     assert main(["-q", "batch", recording, "--out", str(out), *FAST]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "batch.json" in err[0] and "\"run\"" in err[0] and "Traceback" not in err[0], err
+    assert len(err) == 1 and "batch.json" in err[0] and '"run"' in err[0] and "Traceback" not in err[0], err
     assert (other / "NOTES.txt").read_text() == "mine" and sorted(os.listdir(other)) == ["NOTES.txt"]
     assert sorted(os.listdir(out)) == ["batch.json"]  # no logs, no run folder, no lock left
     # a name that climbs out is refused before any log is written outside --out
@@ -158,8 +160,11 @@ def test_what_a_rerun_may_delete(tmp_path):
     # a user's file: nothing deleted, the error names it
     (run / "config.json").write_text("x")
     (run / "NOTES.txt").write_text("mine")
-    with pytest.raises(B.BatchError, match=r"REC: holds no checkpoint to resume, and files a fit does not write "
-                       r"\(NOTES.txt\); nothing deleted"):
+    with pytest.raises(
+        B.BatchError,
+        match=r"REC: holds no checkpoint to resume, and files a fit does not write "
+        r"\(NOTES.txt\); nothing deleted",
+    ):
         B.claim_run_folder(str(run), "REC")
     assert sorted(os.listdir(run)) == sorted([B.MARKER, "config.json", "NOTES.txt"])
     assert not locks.is_held_here(str(run))
@@ -236,6 +241,7 @@ def test_rerun_waits_for_a_running_entrys_worker_then_refuses(tmp_path, recordin
 
 # ---- slow: real batches, real kills ---------------------------------------------------------
 
+
 @pytest.mark.slow
 def test_copied_batch_folder_acts_on_the_copy(tmp_path, recording):
     """The recipe: batch, SIGINT once the run folder has its config, a user's file added, the
@@ -243,8 +249,13 @@ def test_copied_batch_folder_acts_on_the_copy(tmp_path, recording):
     is kept (that attempt refused, naming it), and once moved away the copy is fitted."""
     b, bcopy = tmp_path / "B", tmp_path / "Bcopy"
     fit = ["--field", "grid", "--max-steps", "200", "--no-rrd", "--no-results"]
-    p = subprocess.Popen([*CLI, "-q", "batch", recording, "--out", str(b), *THREADS, *fit], env=_env(),
-                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    p = subprocess.Popen(
+        [*CLI, "-q", "batch", recording, "--out", str(b), *THREADS, *fit],
+        env=_env(),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     _wait_for(lambda: (b / "REC" / "config.json").exists(), "B/REC/config.json")
     p.send_signal(signal.SIGINT)
     assert p.wait(60) == 130, p.stderr.read()
@@ -347,9 +358,26 @@ def test_ray_address_that_does_not_answer(tmp_path, recording):
         for addr in (f"127.0.0.1:{port}", f"127.0.0.1:{silent.getsockname()[1]}"):
             out = tmp_path / f"B{addr.rsplit(':', 1)[1]}"
             t0 = time.monotonic()
-            r = subprocess.run([*CLI, "-q", "batch", recording, "--out", str(out), "--engine", "ray",
-                                "--ray-address", addr, "--max-steps", "5"], env={**_env(), "RAY_AUTH_MODE": "disabled"},
-                               capture_output=True, text=True, timeout=90)
+            r = subprocess.run(
+                [
+                    *CLI,
+                    "-q",
+                    "batch",
+                    recording,
+                    "--out",
+                    str(out),
+                    "--engine",
+                    "ray",
+                    "--ray-address",
+                    addr,
+                    "--max-steps",
+                    "5",
+                ],
+                env={**_env(), "RAY_AUTH_MODE": "disabled"},
+                capture_output=True,
+                text=True,
+                timeout=90,
+            )
             took = time.monotonic() - t0
             err = r.stderr.strip().splitlines()
             assert r.returncode == 2 and took < 30, (addr, took, r.stderr[-2000:])
@@ -365,9 +393,31 @@ def test_ray_without_an_address_starts_a_local_cluster(tmp_path, recording):
     pytest.importorskip("ray")
     out = tmp_path / "B"
     env = {k: v for k, v in _env().items() if k != "RAY_ADDRESS"}
-    r = subprocess.run([*CLI, "-q", "batch", recording, "--out", str(out), "--engine", "ray", "--num-cpus", "1",
-                        *THREADS, "--field", "grid", "--max-steps", "5", "--no-rrd", "--no-results"],
-                       env=env, capture_output=True, text=True, timeout=300)
+    r = subprocess.run(
+        [
+            *CLI,
+            "-q",
+            "batch",
+            recording,
+            "--out",
+            str(out),
+            "--engine",
+            "ray",
+            "--num-cpus",
+            "1",
+            *THREADS,
+            "--field",
+            "grid",
+            "--max-steps",
+            "5",
+            "--no-rrd",
+            "--no-results",
+        ],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert r.returncode == 0, r.stderr[-2000:]
     e = _entry(str(out), "REC")
     assert e["state"] == "done" and e["steps"] == 5 and e["error"] is None
@@ -378,8 +428,27 @@ def test_resume_into_a_new_folder_is_a_fresh_fit_and_leaves_no_lock(tmp_path, re
     """The writer's own lock file is no run data: `fit --resume` into a folder that does not
     exist yet starts from step 0, and the lock file is gone when the fit ends."""
     run = tmp_path / "NEW"
-    assert main(["-q", "fit", recording, "--out", str(run), "--resume", "--max-steps", "3", "--field", "grid",
-                 "--no-rrd", "--no-results", "--arch", "cpu"]) == 0
+    assert (
+        main(
+            [
+                "-q",
+                "fit",
+                recording,
+                "--out",
+                str(run),
+                "--resume",
+                "--max-steps",
+                "3",
+                "--field",
+                "grid",
+                "--no-rrd",
+                "--no-results",
+                "--arch",
+                "cpu",
+            ]
+        )
+        == 0
+    )
     assert B.checkpoint_step(str(run)) == 3 and not (run / locks.RUN_LOCK).exists()
 
 
@@ -391,6 +460,7 @@ def test_a_file_system_without_locks_is_written_unlocked_with_a_warning(tmp_path
 
     def no_locks(fd, op):
         raise OSError(errno.ENOLCK, "No locks available")
+
     monkeypatch.setattr(fcntl, "flock", no_locks)
     run = tmp_path / "RUN"
     with pytest.warns(UserWarning, match=r"RUN: its file system does not support locks \(No locks available\)"):

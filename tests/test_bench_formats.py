@@ -1,5 +1,6 @@
 """Benchmarks' own files: TAPVid-3D npz (scoring, export), DeepDeform .sflow/.oflow (reading,
 scoring), format detection, and the PLY export's flow attributes read back by Open3D."""
+
 import os
 import struct
 
@@ -10,6 +11,7 @@ from taichi_flow.scoring import bench_formats as B
 
 
 # ---- TAPVid-3D metrics on arrays whose answer is worked out by hand -------------------------
+
 
 def _plane_tracks(T=5, Q=4, z=2.0, seed=0):
     rng = np.random.default_rng(seed)
@@ -59,13 +61,19 @@ def test_tapvid3d_file_checks(tmp_path):
     np.savez(f, tracks_XYZ=np.zeros((3, 2, 3), np.float32), visibility=np.ones((3, 2), bool))
     with pytest.raises(B.BenchmarkFileError, match=r"v\.npz: not a TAPVid-3D file: no queries_xyt, fx_fy_cx_cy"):
         B.load_tapvid3d(f)
-    np.savez(f, tracks_XYZ=np.zeros((3, 2, 3), np.float32), visibility=np.ones((3, 2), bool),
-             queries_xyt=np.array([[1, 1, 0], [1, 1, 7]], np.float32), fx_fy_cx_cy=np.ones(4, np.float32))
+    np.savez(
+        f,
+        tracks_XYZ=np.zeros((3, 2, 3), np.float32),
+        visibility=np.ones((3, 2), bool),
+        queries_xyt=np.array([[1, 1, 0], [1, 1, 7]], np.float32),
+        fx_fy_cx_cy=np.ones(4, np.float32),
+    )
     with pytest.raises(B.BenchmarkFileError, match="query frames outside 0..2"):
         B.load_tapvid3d(f)
 
 
 # ---- DeepDeform flow images -------------------------------------------------------------------
+
 
 def _write_raw(path, flow):
     """The layout as DeepDeform's utils.save_flow writes it, written here with struct (independent
@@ -106,7 +114,9 @@ def test_deepdeform_pairs_and_format_detection(tmp_path):
     (seq / "mask" / "000000.png").write_bytes(b"")
     pairs = B.deepdeform_pairs(str(seq))
     assert [(p["object"], p["source"], p["target"], bool(p["sflow"]), bool(p["oflow"])) for p in pairs] == [
-        ("", 1, 3, False, True), ("shirt", 0, 2, True, True)]
+        ("", 1, 3, False, True),
+        ("shirt", 0, 2, True, True),
+    ]
     assert pairs[1]["mask"].endswith(os.path.join("mask", "000000.png")) and pairs[0]["mask"] is None
     assert B.detect_format(str(seq)) == "deepdeform"
     os.makedirs(seq / "gt")
@@ -121,11 +131,13 @@ def test_deepdeform_pairs_and_format_detection(tmp_path):
 
 # ---- a fitted run scored against files in those formats ---------------------------------------
 
+
 @pytest.fixture(scope="module")
 def fitted(tmp_path_factory):
     pytest.importorskip("open3d", reason="the synthetic renderer needs Open3D")
     from capture import synthetic
     from taichi_flow.app.cli import main
+
     root = tmp_path_factory.mktemp("bench")
     rec = str(root / "rec")
     synthetic.render(rec, frames=4, width=96, height=72, fps=15.0, seed=3)
@@ -138,6 +150,7 @@ def _queries(rec, frames=(0, 2), step=9):
     """Query pixels on a grid of the given frames, lifted with their depth: (points, pixels, frame)."""
     import capture
     from taichi_flow.analysis.tracks import grid_points
+
     r = capture.open(rec)
     out = [(*grid_points(r[f].depth, r.intrinsics.K, step=step), f) for f in frames]
     pts = np.concatenate([o[0] for o in out])
@@ -152,18 +165,22 @@ def test_tapvid3d_eval_of_a_run_against_its_own_and_shifted_tracks(fitted, tmp_p
     from taichi_flow.app.cli import main
     from taichi_flow.runs.run import load_run
     from taichi_flow.analysis.tracks import visibility
+
     rec, run_dir, _ = fitted
     pts, pix, qf, r = _queries(rec)
     run = load_run(run_dir)
     tr = run.track(pts, qf)  # what the run predicts from these 3-D queries
     vis = visibility(tr, lambda i: r[i].depth, r.intrinsics.K)
     K = r.intrinsics.K
-    base = dict(queries_xyt=np.stack([pix[:, 1], pix[:, 0], qf], 1).astype(np.float32),
-                fx_fy_cx_cy=np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]], np.float32))
+    base = dict(
+        queries_xyt=np.stack([pix[:, 1], pix[:, 0], qf], 1).astype(np.float32),
+        fx_fy_cx_cy=np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]], np.float32),
+    )
     gt = str(tmp_path / "own.npz")
     np.savez(gt, tracks_XYZ=tr, visibility=vis, **base)
     assert main(["eval", run_dir, "--gt", gt]) == 0  # detected as TAPVid-3D
     import json
+
     with open(os.path.join(run_dir, "metrics.json")) as f:
         m = json.load(f)
     assert m["format"] == "tapvid3d" and m["num_queries"] == len(pts)
@@ -198,6 +215,7 @@ def test_tapvid3d_eval_of_a_run_against_its_own_and_shifted_tracks(fitted, tmp_p
 @pytest.mark.slow
 def test_tapvid3d_export_reads_back_with_the_benchmarks_loading_conventions(fitted, tmp_path, capsys):
     from taichi_flow.app.cli import main
+
     rec, run_dir, _ = fitted
     out = str(tmp_path / "exp")
     assert main(["export", run_dir, "--format", "tapvid3d", "--out", out]) == 0
@@ -214,9 +232,11 @@ def test_tapvid3d_export_reads_back_with_the_benchmarks_loading_conventions(fitt
     assert q.shape == (Q, 3) and q.dtype == np.float32 and intr.shape == (4,)
     import io
     from PIL import Image
+
     with io.BytesIO(images[0]) as b:
         hw = np.array(Image.open(b).convert("RGB")).shape[:2]
     import capture
+
     r = capture.open(rec)
     assert len(images) == T and hw == r.intrinsics.image_size
     with io.BytesIO(images[1]) as b:  # the recording's own colour frame, JPEG-compressed
@@ -232,6 +252,7 @@ def test_tapvid3d_export_reads_back_with_the_benchmarks_loading_conventions(fitt
     assert "average_pts_within_thresh" in capsys.readouterr().out
     with open(os.path.join(run_dir, "metrics.json")) as fh:
         import json
+
         assert json.load(fh)["metric"]["average_pts_within_thresh"] == 1
     assert main(["export", run_dir, "--format", "tapvid3d", "--no-tracks", "--out", str(tmp_path / "x")]) == 2
 
@@ -243,8 +264,10 @@ def test_deepdeform_eval_scores_known_flow(fitted, tmp_path):
     from capture.geometry import project_points
     from taichi_flow.app.cli import main
     from taichi_flow.runs.run import load_run
+
     rec, run_dir, _ = fitted
     import capture
+
     r = capture.open(rec)
     depth = np.asarray(r[0].depth, np.float32)
     K = r.intrinsics.K
@@ -258,6 +281,7 @@ def test_deepdeform_eval_scores_known_flow(fitted, tmp_path):
     use = lab & (mask > 0)
     rr, cc = np.nonzero(use)
     from capture.geometry import pixels_to_points
+
     p = pixels_to_points(rr, cc, depth[rr, cc], K)
     end = load_run(run_dir).track(p, 0)[2]
     sflow = np.full((3, H, W), np.nan, np.float32)
@@ -286,6 +310,7 @@ def test_deepdeform_eval_scores_known_flow(fitted, tmp_path):
 @pytest.mark.slow
 def test_eval_format_errors_are_one_line(fitted, tmp_path, capsys):
     from taichi_flow.app.cli import main
+
     rec, run_dir, _ = fitted
     bad = tmp_path / "bad.npz"
     np.savez(bad, foo=np.zeros(3))
@@ -317,6 +342,7 @@ def test_eval_format_errors_are_one_line(fitted, tmp_path, capsys):
 def test_ply_export_flow_attributes_read_by_open3d(fitted, tmp_path):
     o3d = pytest.importorskip("open3d")
     from taichi_flow.app.cli import main
+
     _, run_dir, _ = fitted
     out = str(tmp_path / "ply")
     assert main(["export", run_dir, "--format", "ply", "--out", out]) == 0
@@ -332,12 +358,16 @@ def test_ply_export_flow_attributes_read_by_open3d(fitted, tmp_path):
 
 # ---- docs/your-data.md: every command of its `bash run` blocks, and its python blocks ---------
 
+
 def _page_blocks(kind):
     import re
+
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     with open(os.path.join(root, "docs", "your-data.md")) as f:
         text = f.read()
-    return [m.group(2) for m in re.finditer(r"^```([^\n]*)\n(.*?)^```", text, re.M | re.S) if m.group(1).strip() == kind]
+    return [
+        m.group(2) for m in re.finditer(r"^```([^\n]*)\n(.*?)^```", text, re.M | re.S) if m.group(1).strip() == kind
+    ]
 
 
 @pytest.mark.slow
@@ -353,6 +383,7 @@ def test_your_data_page_commands_run(tmp_path, monkeypatch, capsys):
     from capture.groundtruth import load_gt
     from rosbag_helpers import Source, write_bag
     from taichi_flow.app.cli import main
+
     src = synthetic.render(str(tmp_path / "src"), frames=3, width=96, height=72, fps=15.0, seed=5)
     os.makedirs(tmp_path / "my_rec")
     for d in ("color", "depth"):
@@ -369,12 +400,12 @@ def test_your_data_page_commands_run(tmp_path, monkeypatch, capsys):
         d = np.asarray(r[j].depth, np.float64)
         rows, cols = np.nonzero(np.isfinite(g).all(-1) & (d > 0))
         from capture.geometry import pixels_to_points
+
         p = pixels_to_points(rows, cols, d[rows, cols], K)
         rc = project_points(p + g[rows, cols], K)
         of = np.full((2, *d.shape), np.nan, np.float32)
         of[0, rows, cols], of[1, rows, cols] = rc[:, 1] - cols, rc[:, 0] - rows
-        _write_raw(str(tmp_path / "seq000" / "scene_flow" / f"scene_{j:06d}_{j + 1:06d}.sflow"),
-                   np.moveaxis(g, -1, 0))
+        _write_raw(str(tmp_path / "seq000" / "scene_flow" / f"scene_{j:06d}_{j + 1:06d}.sflow"), np.moveaxis(g, -1, 0))
         _write_raw(str(tmp_path / "seq000" / "optical_flow" / f"scene_{j:06d}_{j + 1:06d}.oflow"), of)
     for d in ("color", "depth"):  # seq000 is a whole DeepDeform sequence folder: frames and flow images
         shutil.copytree(tmp_path / "my_rec" / d, tmp_path / "seq000" / d)
@@ -382,9 +413,13 @@ def test_your_data_page_commands_run(tmp_path, monkeypatch, capsys):
     with np.load(os.path.join(src, "gt", "tracks.npz")) as t:
         pts, vis, qf = t["points"], t["visible"], t["query_frame"]
     rc = project_points(pts[qf, np.arange(len(qf))], K)
-    np.savez(tmp_path / "video.npz", tracks_XYZ=pts.astype(np.float32), visibility=vis,
-             queries_xyt=np.stack([rc[:, 1], rc[:, 0], qf], 1).astype(np.float32),
-             fx_fy_cx_cy=np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]], np.float32))
+    np.savez(
+        tmp_path / "video.npz",
+        tracks_XYZ=pts.astype(np.float32),
+        visibility=vis,
+        queries_xyt=np.stack([rc[:, 1], rc[:, 0], qf], 1).astype(np.float32),
+        fx_fy_cx_cy=np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]], np.float32),
+    )
     monkeypatch.chdir(tmp_path)
     ran = 0
     for block in _page_blocks("bash run"):
@@ -398,6 +433,7 @@ def test_your_data_page_commands_run(tmp_path, monkeypatch, capsys):
             ran += 1
             if argv[0] == "eval":
                 import json
+
                 with open(os.path.join(argv[1], "metrics.json")) as f:
                     m = json.load(f)
                 assert m["format"] == ("deepdeform" if "seq000" in " ".join(argv) else "tapvid3d")
@@ -417,9 +453,11 @@ def test_your_data_page_av2_commands_run(tmp_path, monkeypatch, capsys):
     """The page's Argoverse 2 lines, on the real pair of ../shared/data (LOG_DIR)."""
     import json
     import shlex
+
     pytest.importorskip("pyarrow")
     from conftest import shared_data
     from taichi_flow.app.cli import main
+
     log = shared_data("av2_pair", "7fab2350-7eaf-3b7e-a39d-6937a4c1bede")
     monkeypatch.chdir(tmp_path)
     (block,) = _page_blocks("bash run-av2")

@@ -2,6 +2,7 @@
 camera_info YAML, fx,fy,cx,cy), found beside the frames or given on the command line; the depth
 range chosen from the recording's depth; `info`'s table; the "nothing left" error naming the
 step and the option. Oracles: the matrix and depth images the tests write themselves."""
+
 import json
 import os
 
@@ -41,11 +42,13 @@ def write_k(path, fmt):
             f.write("# camera K\n" + "\n".join(", ".join(repr(float(v)) for v in r) for r in M) + "\n")
     elif fmt == "yaml":  # ROS camera_calibration's camera_info.yaml, row-major
         with open(path, "w") as f:
-            f.write(f"image_width: {W}\nimage_height: {H}\ncamera_name: depth\ncamera_matrix:\n  rows: 3\n  cols: 3\n"
-                    f"  data: [{', '.join(repr(float(v)) for v in K.reshape(-1))}]\n"
-                    "distortion_model: plumb_bob\ndistortion_coefficients:\n  rows: 1\n  cols: 5\n"
-                    "  data: [0, 0, 0, 0, 0]\nrectification_matrix:\n  rows: 3\n  cols: 3\n"
-                    "  data: [1, 0, 0,\n         0, 1, 0,\n         0, 0, 1]\n")
+            f.write(
+                f"image_width: {W}\nimage_height: {H}\ncamera_name: depth\ncamera_matrix:\n  rows: 3\n  cols: 3\n"
+                f"  data: [{', '.join(repr(float(v)) for v in K.reshape(-1))}]\n"
+                "distortion_model: plumb_bob\ndistortion_coefficients:\n  rows: 1\n  cols: 5\n"
+                "  data: [0, 0, 0, 0, 0]\nrectification_matrix:\n  rows: 3\n  cols: 3\n"
+                "  data: [1, 0, 0,\n         0, 1, 0,\n         0, 0, 1]\n"
+            )
     return path
 
 
@@ -56,8 +59,10 @@ def write_folder(root, depths_m, *, k_name="intrinsics.txt", k_fmt="txt4", color
     rng = np.random.default_rng(0)
     for i, d in enumerate(depths_m):
         cv2.imwrite(os.path.join(root, "depth", f"{300 * (i + 1):06d}.png"), np.round(d * 1000).astype(np.uint16))
-        cv2.imwrite(os.path.join(root, "color", f"{300 * (i + 1):06d}{color_ext}"),
-                    rng.integers(0, 256, (H, W, 3)).astype(np.uint8))
+        cv2.imwrite(
+            os.path.join(root, "color", f"{300 * (i + 1):06d}{color_ext}"),
+            rng.integers(0, 256, (H, W, 3)).astype(np.uint8),
+        )
     if k_name is not None:
         write_k(os.path.join(root, k_name), k_fmt)
     return os.fspath(root)
@@ -75,8 +80,17 @@ def depth_images(lo, hi, n=2, seed=1, holes=0.1):
 
 # ---- every intrinsics format gives the same K ---------------------------------------------
 
-@pytest.mark.parametrize("fmt,name", [("json", "cam.json"), ("txt3", "K.txt"), ("txt4", "intrinsics.txt"),
-                                      ("txt4-commas", "intrinsics.txt"), ("yaml", "camera_info.yaml")])
+
+@pytest.mark.parametrize(
+    "fmt,name",
+    [
+        ("json", "cam.json"),
+        ("txt3", "K.txt"),
+        ("txt4", "intrinsics.txt"),
+        ("txt4-commas", "intrinsics.txt"),
+        ("yaml", "camera_info.yaml"),
+    ],
+)
 def test_each_format_reads_the_matrix_written(tmp_path, fmt, name):
     p = write_k(tmp_path / name, fmt)
     intr = read_intrinsics_file(p, H, W)
@@ -107,8 +121,14 @@ def test_camera_info_message_dump(tmp_path):
     np.testing.assert_array_equal(load_camera_info_yaml(p).K, K)
 
 
-@pytest.mark.parametrize("text,match", [("1 2 3\n4 5 6\n", "3x3 or 4x4"), ("a b c\n", "numbers"),
-                                        ("1 0 2 0\n0 1 2 0\n0 0 1 0\n0 0 1 1\n", "4x4 intrinsic matrix must be")])
+@pytest.mark.parametrize(
+    "text,match",
+    [
+        ("1 2 3\n4 5 6\n", "3x3 or 4x4"),
+        ("a b c\n", "numbers"),
+        ("1 0 2 0\n0 1 2 0\n0 0 1 0\n0 0 1 1\n", "4x4 intrinsic matrix must be"),
+    ],
+)
 def test_bad_text_matrix_names_the_file(tmp_path, text, match):
     p = tmp_path / "K.txt"
     p.write_text(text)
@@ -128,8 +148,8 @@ def test_bad_yaml_and_bad_option(tmp_path):
 
 # ---- found beside the frames ------------------------------------------------------------------
 
-@pytest.mark.parametrize("name,fmt", [("intrinsics.txt", "txt4"), ("K.txt", "txt3"),
-                                      ("camera_info.yaml", "yaml")])
+
+@pytest.mark.parametrize("name,fmt", [("intrinsics.txt", "txt4"), ("K.txt", "txt3"), ("camera_info.yaml", "yaml")])
 def test_found_beside_the_frames(tmp_path, name, fmt):
     root = write_folder(tmp_path / "rec", depth_images(0.5, 1.2), k_name=name, k_fmt=fmt)
     rec = capture.open(root)
@@ -152,6 +172,7 @@ def test_option_wins_over_the_file_and_depth_scale(tmp_path):
 
 # ---- the command line ----------------------------------------------------------------------
 
+
 def _table(out: str) -> dict:
     rows = {}
     for ln in out.splitlines()[1:]:
@@ -167,8 +188,10 @@ def test_info_table(tmp_path, capsys):
     t = _table(capsys.readouterr().out)
     assert t["frames"] == ["3"]
     assert t["image size"][0].startswith(f"{W} x {H}")
-    assert t["intrinsics"] == [f"fx {K[0, 0]:g}, fy {K[1, 1]:g}, cx {K[0, 2]:g}, cy {K[1, 2]:g}",
-                               f"found: {os.path.join(root, 'intrinsics.txt')}"]
+    assert t["intrinsics"] == [
+        f"fx {K[0, 0]:g}, fy {K[1, 1]:g}, cx {K[0, 2]:g}, cy {K[1, 2]:g}",
+        f"found: {os.path.join(root, 'intrinsics.txt')}",
+    ]
     assert t["depth scale"] == ["1000 units per metre", "assumed (16-bit millimetres)"]
     assert t["fps"] == ["30", "assumed"]
     # the depth range: the sensor's 0.1 m to percentile 99.5 of the written valid depth (every 2nd
@@ -191,11 +214,31 @@ def test_info_table(tmp_path, capsys):
 def test_fit_with_intrinsics_option_keeps_it_for_later_commands(tmp_path, capsys):
     root = write_folder(tmp_path / "rec", depth_images(0.5, 1.2), k_name=None)
     out = str(tmp_path / "run")
-    assert main(["-q", "fit", root, "--out", out, "--intrinsics", FX_FY_CX_CY, "--max-steps", "3", "--no-rrd",
-                 "--guide", "off", "--preset", "tabletop"]) == 0
+    assert (
+        main(
+            [
+                "-q",
+                "fit",
+                root,
+                "--out",
+                out,
+                "--intrinsics",
+                FX_FY_CX_CY,
+                "--max-steps",
+                "3",
+                "--no-rrd",
+                "--guide",
+                "off",
+                "--preset",
+                "tabletop",
+            ]
+        )
+        == 0
+    )
     err = capsys.readouterr().err
     assert "depth range" in err and "from the data" in err
     from capture.sequence import Sequence
+
     seq = Sequence.load(os.path.join(out, "sequence.npz"))
     np.testing.assert_array_equal(seq.intrinsics, K)
     assert seq.meta["open_options"]["intrinsics"] == FX_FY_CX_CY
@@ -204,6 +247,7 @@ def test_fit_with_intrinsics_option_keeps_it_for_later_commands(tmp_path, capsys
 
 
 # ---- the depth range from the data ---------------------------------------------------------------
+
 
 def _valid_pixels(root):
     rec = capture.open(root)
@@ -216,9 +260,14 @@ def test_far_scene_keeps_its_points(tmp_path):
     assert seq.num_points == _valid_pixels(root)  # every return kept
     lo, hi = seq.meta["preprocessing"]["depth_range"]
     assert lo == 0.1 and 4.0 < hi <= 10.0 and seq.meta["preprocessing"]["depth_range_from"] == "data"
-    with pytest.warns(UserWarning, match="no points left"), \
-            pytest.raises(CaptureError, match=r"only 0 usable.*the depth range 0.1-1.6 m \(given\) removed every "
-                                              r"point \(the depth lies at 2.*--depth-range"):
+    with (
+        pytest.warns(UserWarning, match="no points left"),
+        pytest.raises(
+            CaptureError,
+            match=r"only 0 usable.*the depth range 0.1-1.6 m \(given\) removed every "
+            r"point \(the depth lies at 2.*--depth-range",
+        ),
+    ):
         capture.open(root).to_sequence(voxel_size=None, depth_range=(0.1, 1.6))  # the old fixed range
 
 
@@ -249,11 +298,15 @@ def test_depth_range_from_data_rule():
 
 # ---- the "nothing left" error names the step and the option --------------------------------------
 
-@pytest.mark.parametrize("args,step,option", [
-    (["--depth-range", "5", "6"], "the depth range 5-6 m (given)", "--depth-range MIN MAX"),
-    (["--depth-scale", "1000000"], "is the depth scale right?", "--depth-scale"),
-    (["--workspace", "5", "5", "5", "6", "6", "6"], "the workspace step", "--workspace"),
-])
+
+@pytest.mark.parametrize(
+    "args,step,option",
+    [
+        (["--depth-range", "5", "6"], "the depth range 5-6 m (given)", "--depth-range MIN MAX"),
+        (["--depth-scale", "1000000"], "is the depth scale right?", "--depth-scale"),
+        (["--workspace", "5", "5", "5", "6", "6", "6"], "the workspace step", "--workspace"),
+    ],
+)
 def test_nothing_left_names_step_and_option(tmp_path, capsys, args, step, option):
     root = write_folder(tmp_path / "rec", depth_images(0.5, 1.2))
     out = str(tmp_path / "run")
@@ -287,8 +340,10 @@ def test_shared_garment_pair_opens_without_options(capsys):
 
 # ---- the widest truncation radius follows the motion estimate, within the scene's size ------------
 
+
 def test_motion_estimate_measures_the_scene_size():
     from taichi_flow.fitting import motion
+
     rng = np.random.default_rng(0)
     size = np.array([1.0, 2.0, 0.5])
     frames = [rng.uniform(0, 1, (20000, 3)) * size for _ in range(3)]
@@ -300,6 +355,7 @@ def test_widest_radius_follows_the_motion_up_to_a_fraction_of_the_scene():
     import math
     from taichi_flow.fitting import motion
     from taichi_flow.fitting import presets
+
     tau, scale = 2.0, 35.0
     m = presets.PRESETS["tabletop"].motion
     kw = dict(scale=scale, tau=tau, factor=m["factor"], max_radius=m["max_radius"], min_wide=m["min_wide"])

@@ -1,4 +1,5 @@
 """Readers of the RGB-D front end on tiny layouts written here (64x48), with independent oracles."""
+
 import json
 import os
 
@@ -51,12 +52,12 @@ def write_log(path, poses):
 
 # ---- intrinsics ----------------------------------------------------------------------------
 
+
 def test_intrinsics_json_is_column_major(tmp_path):
     Ks = np.array([[500.0, 1.5, 330.0], [0.0, 510.0, 250.0], [0.0, 0.0, 1.0]])
     p = tmp_path / "cam.json"
     # Written by hand in Open3D's order: K00 K10 K20 K01 K11 K21 K02 K12 K22.
-    p.write_text(json.dumps({"width": 640, "height": 480,
-                             "intrinsic_matrix": [500, 0, 0, 1.5, 510, 0, 330, 250, 1]}))
+    p.write_text(json.dumps({"width": 640, "height": 480, "intrinsic_matrix": [500, 0, 0, 1.5, 510, 0, 330, 250, 1]}))
     intr = load_intrinsics(p)
     np.testing.assert_array_equal(intr.K, Ks)
     assert (intr.width, intr.height, intr.fx, intr.fy, intr.cx, intr.cy) == (640, 480, 500, 510, 330, 250)
@@ -65,6 +66,7 @@ def test_intrinsics_json_is_column_major(tmp_path):
     p2.write_text(intr.to_json())
     assert load_intrinsics(p2) == intr
     import open3d as o3d
+
     o3d_intr = o3d.io.read_pinhole_camera_intrinsic(str(p))
     np.testing.assert_array_equal(np.asarray(o3d_intr.intrinsic_matrix), Ks)
 
@@ -83,8 +85,10 @@ def test_tum_default():
 
 # ---- back-projection ------------------------------------------------------------------------
 
+
 def test_backproject_matches_open3d_and_reprojects():
     import open3d as o3d
+
     rng = np.random.default_rng(1)
     depth = rng.uniform(0.3, 2.0, size=(H, W)).astype(np.float32)
     depth[rng.random((H, W)) < 0.3] = 0
@@ -101,12 +105,14 @@ def test_backproject_matches_open3d_and_reprojects():
     # Open3D's own back-projection of the same depth (it keeps valid pixels in row-major order too).
     d = np.where(valid, depth, 0).astype(np.float32)
     intr = o3d.camera.PinholeCameraIntrinsic(W, H, K[0, 0], K[1, 1], K[0, 2], K[1, 2])
-    pc = o3d.geometry.PointCloud.create_from_depth_image(o3d.geometry.Image(d), intr, depth_scale=1.0,
-                                                        depth_trunc=100.0)
+    pc = o3d.geometry.PointCloud.create_from_depth_image(
+        o3d.geometry.Image(d), intr, depth_scale=1.0, depth_trunc=100.0
+    )
     np.testing.assert_allclose(pts, np.asarray(pc.points), atol=1e-5)
 
 
 # ---- Open3D layout ------------------------------------------------------------------------
+
 
 def test_open3d_layout_reads_lazily(tmp_path):
     raws, rgbs = write_open3d(tmp_path, n=3)
@@ -160,6 +166,7 @@ def test_intrinsics_override_matrix_and_json(tmp_path):
 
 # ---- TUM --------------------------------------------------------------------------------
 
+
 def test_associate_nearest_within_20ms():
     rng = np.random.default_rng(3)
     t_d = np.sort(rng.uniform(0, 3, 60))
@@ -190,8 +197,9 @@ def test_tum_layout(tmp_path):
         raws[t] = raw
     for t in t_rgb:
         cv2.imwrite(str(tmp_path / "rgb" / f"{t:.6f}.png"), np.full((H, W, 3), int(t * 1000) % 256, np.uint8))
-    (tmp_path / "depth.txt").write_text("# depth maps\n# file\n# timestamp filename\n" +
-                                        "".join(f"{t:.6f} depth/{t:.6f}.png\n" for t in t_depth))
+    (tmp_path / "depth.txt").write_text(
+        "# depth maps\n# file\n# timestamp filename\n" + "".join(f"{t:.6f} depth/{t:.6f}.png\n" for t in t_depth)
+    )
     (tmp_path / "rgb.txt").write_text("# color images\n" + "".join(f"{t:.6f} rgb/{t:.6f}.png\n" for t in t_rgb))
     intrinsics_json(tmp_path / "camera.json")
     rec = capture.open(tmp_path)
@@ -208,6 +216,7 @@ def test_tum_layout(tmp_path):
 
 def test_tum_groundtruth_poses_interpolated(tmp_path):
     from scipy.spatial.transform import Rotation, Slerp
+
     (tmp_path / "rgb").mkdir()
     (tmp_path / "depth").mkdir()
     for t in (1.0, 1.1):
@@ -220,8 +229,10 @@ def test_tum_groundtruth_poses_interpolated(tmp_path):
     rots = Rotation.from_rotvec([[0, 0, 0], [0.1, 0.2, 0], [0.3, -0.1, 0.2], [0.35, 0, 0.2]])
     trans = np.array([[0, 0, 0], [1, 0, 0], [1, 2, 0], [1, 2, 3]], float)
     q = rots.as_quat()  # x y z w, TUM's order
-    (tmp_path / "groundtruth.txt").write_text("# timestamp tx ty tz qx qy qz qw\n" + "".join(
-        " ".join(repr(float(v)) for v in [t, *p, *qq]) + "\n" for t, p, qq in zip(tg, trans, q)))
+    (tmp_path / "groundtruth.txt").write_text(
+        "# timestamp tx ty tz qx qy qz qw\n"
+        + "".join(" ".join(repr(float(v)) for v in [t, *p, *qq]) + "\n" for t, p, qq in zip(tg, trans, q))
+    )
     rec = capture.open(tmp_path)
     want_R = Slerp(tg, rots)([1.0, 1.1]).as_matrix()
     want_t = np.stack([np.interp([1.0, 1.1], tg, trans[:, k]) for k in range(3)], 1)
@@ -230,6 +241,7 @@ def test_tum_groundtruth_poses_interpolated(tmp_path):
 
 
 # ---- preprocessing ---------------------------------------------------------------------------
+
 
 @pytest.mark.parametrize("extent", [0.05, 1e6])  # 1e6 m: too many voxels for one int64 key
 def test_voxel_downsample_keeps_one_real_point_nearest_centroid(extent):
@@ -330,6 +342,7 @@ def _plane_scene(rng, n_plane=4000, n_obj=800, n_far=20):
 
 def test_points_folder_plane_and_outlier_removal(tmp_path):
     import open3d as o3d
+
     rng = np.random.default_rng(6)
     clouds = [_plane_scene(rng) for _ in range(4)]
     np.save(tmp_path / "000.npy", clouds[0])
@@ -370,8 +383,10 @@ def test_point_folder_times_and_depth_range(tmp_path):
 
 # ---- other entry points ---------------------------------------------------------------------
 
+
 def test_record_without_camera_raises_and_writes_nothing(tmp_path):
     from capture.record import record
+
     with pytest.raises(capture.NoDeviceError, match="no RealSense device"):
         record(tmp_path / "out.bag", 1.0)
     assert os.listdir(tmp_path) == []
@@ -379,6 +394,7 @@ def test_record_without_camera_raises_and_writes_nothing(tmp_path):
 
 def test_av2_layout_is_detected(tmp_path):
     from capture.readers.layouts import detect
+
     (tmp_path / "sensors" / "lidar").mkdir(parents=True)
     (tmp_path / "sensors" / "lidar" / "315966265659927000.feather").write_bytes(b"")
     assert detect(tmp_path) == "av2"
@@ -386,6 +402,7 @@ def test_av2_layout_is_detected(tmp_path):
 
 def test_submodules_are_lazy_attributes():
     import importlib
+
     assert capture.preprocess is importlib.import_module("capture.preprocess")
     assert capture.backproject_depth is backproject_depth
     with pytest.raises(AttributeError):
@@ -395,6 +412,7 @@ def test_submodules_are_lazy_attributes():
 def test_depth_only_open3d_layout_and_intrinsics_object(tmp_path):
     write_open3d(tmp_path, n=2)
     import shutil
+
     shutil.rmtree(tmp_path / "color")
     rec = capture.open(tmp_path, intrinsics=Intrinsics(K, W, H))
     assert rec[0].color is None
@@ -407,6 +425,7 @@ def test_depth_only_open3d_layout_and_intrinsics_object(tmp_path):
 
 class _FakeBag:
     """Stands in for open3d.t.io.RSBagReader (no .bag can be made without a camera): 4 frames."""
+
     frames_us = [1_000_000, 1_033_000, 1_066_000, 1_100_000]
 
     def __init__(self):
@@ -425,6 +444,7 @@ class _FakeBag:
     @property
     def metadata(self):
         import open3d as o3d
+
         m = o3d.t.io.RGBDVideoMetadata()
         m.width, m.height, m.fps, m.depth_scale = W, H, 30.0, 4000.0
         m.intrinsics = o3d.camera.PinholeCameraIntrinsic(W, H, K)
@@ -443,18 +463,21 @@ class _FakeBag:
 
     def next_frame(self):
         import open3d as o3d
+
         if self.is_eof():
             return o3d.t.geometry.RGBDImage()
         i = self.pos
         self.pos += 1
         depth = np.full((H, W, 1), 1000 * (i + 1), np.uint16)
         color = np.full((H, W, 3), i, np.uint8)
-        return o3d.t.geometry.RGBDImage(o3d.t.geometry.Image(o3d.core.Tensor(color)),
-                                        o3d.t.geometry.Image(o3d.core.Tensor(depth)))
+        return o3d.t.geometry.RGBDImage(
+            o3d.t.geometry.Image(o3d.core.Tensor(color)), o3d.t.geometry.Image(o3d.core.Tensor(depth))
+        )
 
 
 def test_realsense_reader_counts_seeks_and_scales(tmp_path, monkeypatch):
     import open3d as o3d
+
     fakes = []
     monkeypatch.setattr(o3d.t.io, "RSBagReader", lambda: fakes.append(_FakeBag()) or fakes[-1])
     bag = tmp_path / "x.bag"

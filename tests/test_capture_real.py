@@ -1,4 +1,5 @@
 """The capture readers on real third-party data (skipped when ../shared/data is absent)."""
+
 import os
 import shutil
 

@@ -1,6 +1,7 @@
 """Chunked fits: the frames a chunk owns at its end get the motion its interior frames get (the
 overlap holds a window's margin on both sides of every owned frame), and a chunked fit killed
 mid-chunk resumes (its finished chunks kept) to the uninterrupted fit's result."""
+
 import json
 import os
 import signal
@@ -48,6 +49,7 @@ def test_a_smaller_overlap_misses_the_margin_and_says_so():
 @pytest.fixture(scope="module")
 def rec16(tmp_path_factory):
     from capture import synthetic
+
     path = str(tmp_path_factory.mktemp("rec") / "rec16")
     synthetic.render(path, frames=FRAMES, width=160, height=120, fps=15.0, seed=5, objects=("box",))
     return path
@@ -61,6 +63,7 @@ def _per_frame_motion(run_path, rec_path):
     from capture.groundtruth import load_gt
     from taichi_flow.analysis.query import flow_image
     from taichi_flow.runs.run import load_run
+
     run = load_run(run_path)
     rec, gt = capture.open(rec_path), load_gt(rec_path)
     drange = tuple(run.sequence.meta.get("preprocessing", {}).get("depth_range", (0.0, np.inf)))
@@ -81,6 +84,7 @@ def _per_frame_motion(run_path, rec_path):
 def rec24(tmp_path_factory):
     """24 frames of the default tabletop scene (its objects move all through)."""
     from capture import synthetic
+
     path = str(tmp_path_factory.mktemp("rec") / "rec24")
     synthetic.render(path, frames=24, width=160, height=120, fps=15.0, seed=5)
     return path
@@ -94,6 +98,7 @@ def test_owned_end_frames_move_as_the_interior_does(rec24, tmp_path):
     from the previous one's unfitted last frame, not regressed onto the guide) frame 17, 2
     frames before chunk 1's end, predicted 0.46 (0.75 around it)."""
     from taichi_flow.app.cli import main
+
     run = tmp_path / "run"
     assert main(["fit", rec24, "--out", str(run), "--chunk", str(CHUNK), "--max-steps", "40", *FIT]) == 0
     doc = json.load(open(run / "chunks.json"))
@@ -109,6 +114,7 @@ def test_owned_end_frames_move_as_the_interior_does(rec24, tmp_path):
 
 def test_cli_refuses_a_chunk_too_short_for_the_default_overlap(rec16, tmp_path, capsys):
     from taichi_flow.app.cli import main
+
     code = main(["fit", rec16, "--out", str(tmp_path / "r"), "--chunk", "8", *FIT])
     err = capsys.readouterr().err.strip()
     assert code == 2 and "--chunk 8" in err and "--overlap" in err and len(err.splitlines()) == 1, err
@@ -121,8 +127,14 @@ def _fit_one_thread(*argv):
     run the same kernels in the same order (with two threads the gradient's atomic adds land in
     another order each run, and Adam turns near-zero gradients' rounding into steps as large as
     the weights'): (returncode, stderr)."""
-    r = subprocess.run([sys.executable, "-m", "taichi_flow.app.cli", "-q", "fit", *argv], stdout=subprocess.DEVNULL,
-                       stderr=subprocess.PIPE, text=True, timeout=600, env={**os.environ, "TAICHI_FLOW_THREADS": "1"})
+    r = subprocess.run(
+        [sys.executable, "-m", "taichi_flow.app.cli", "-q", "fit", *argv],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+        timeout=600,
+        env={**os.environ, "TAICHI_FLOW_THREADS": "1"},
+    )
     return r.returncode, r.stderr
 
 
@@ -144,9 +156,12 @@ def test_sigkill_mid_chunk_then_resume_keeps_the_done_chunks(rec16, tmp_path):
     code, err = _fit_one_thread(rec16, "--out", str(whole), *args)
     assert code == 0, err
     run = tmp_path / "run"
-    proc = subprocess.Popen([sys.executable, "-m", "taichi_flow.app.cli", "fit", rec16, "--out", str(run), *args],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                            env={**os.environ, "TAICHI_FLOW_THREADS": "1"})
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "taichi_flow.app.cli", "fit", rec16, "--out", str(run), *args],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        env={**os.environ, "TAICHI_FLOW_THREADS": "1"},
+    )
     try:
         while proc.poll() is None and not (_chunk_done(run, 0) and (run / "chunk_001" / "checkpoint.npz").exists()):
             time.sleep(0.02)
@@ -159,6 +174,7 @@ def test_sigkill_mid_chunk_then_resume_keeps_the_done_chunks(rec16, tmp_path):
     with np.load(run / "chunk_001" / "checkpoint.npz") as z:
         assert 0 < int(json.loads(str(z["state"]))["step"]) < 24  # killed mid-chunk
     from taichi_flow.runs.run import RunError, load_run
+
     with pytest.raises(RunError, match="--resume"):  # an unfinished chunked run is no result
         load_run(str(run))
     code, err = _fit_one_thread(rec16, "--out", str(run), *args, "--resume")
@@ -176,13 +192,19 @@ def test_sigkill_mid_chunk_then_resume_keeps_the_done_chunks(rec16, tmp_path):
     rw, rr = load_run(str(whole)), load_run(str(run))
     x = rw.units.to_model(rw.sequence.points[7])
     from taichi_flow.units import time_feature
-    np.testing.assert_allclose(rr.field.evaluate(x, time_feature(7, FRAMES), 1.0),
-                               rw.field.evaluate(x, time_feature(7, FRAMES), 1.0), rtol=1e-4, atol=1e-6)
+
+    np.testing.assert_allclose(
+        rr.field.evaluate(x, time_feature(7, FRAMES), 1.0),
+        rw.field.evaluate(x, time_feature(7, FRAMES), 1.0),
+        rtol=1e-4,
+        atol=1e-6,
+    )
 
 
 def test_resume_refuses_another_chunking(rec16, tmp_path, capsys):
     """--resume of a chunked run with another --chunk, or without --chunk: one line, exit 2."""
     from taichi_flow.app.cli import main
+
     run = tmp_path / "run"
     assert main(["fit", rec16, "--out", str(run), "--chunk", str(CHUNK), "--max-steps", "2", *FIT]) == 0
     capsys.readouterr()

@@ -1,5 +1,6 @@
 """Chunked fits (``taichi_flow.fitting.chunked``): the chunk plan and frame ownership,
 the warm start, tracks across chunk boundaries, and the CLI's --chunk / --overlap checks."""
+
 import json
 import os
 
@@ -41,8 +42,17 @@ def test_overlap_frames_are_split_at_their_middle():
     assert chunked.owned_ranges(plan, 3) == [(0, 4), (4, 7), (7, 12)]
 
 
-@pytest.mark.parametrize("N,K,needle", [(2, 1, "--chunk"), (6, 1, "--overlap"), (6, 6, "--overlap"),
-                                        (6, 9, "--overlap"), (6.5, 2, "--chunk"), (True, 2, "--chunk")])
+@pytest.mark.parametrize(
+    "N,K,needle",
+    [
+        (2, 1, "--chunk"),
+        (6, 1, "--overlap"),
+        (6, 6, "--overlap"),
+        (6, 9, "--overlap"),
+        (6.5, 2, "--chunk"),
+        (True, 2, "--chunk"),
+    ],
+)
 def test_bad_chunking_is_one_message(N, K, needle):
     with pytest.raises(ValueError) as e:
         chunked.check_chunking(N, K)
@@ -53,6 +63,7 @@ def test_bad_chunking_is_one_message(N, K, needle):
 @pytest.fixture(scope="module")
 def rec10(tmp_path_factory):
     from capture import synthetic
+
     path = str(tmp_path_factory.mktemp("rec") / "rec10")
     synthetic.render(path, frames=FRAMES, width=160, height=120, fps=15.0, seed=5, objects=("box",))
     return path
@@ -63,8 +74,19 @@ POINTS, STEPS = 600, 80
 
 def _cfg(**kw):
     from taichi_flow.fitting.loop import FitConfig
-    return FitConfig(**{"preset": "tabletop", "field": "grid", "max_points": POINTS, "max_steps": STEPS, "lr": 2e-4, "progress": False,
-                        "arch": "cpu", **kw})
+
+    return FitConfig(
+        **{
+            "preset": "tabletop",
+            "field": "grid",
+            "max_points": POINTS,
+            "max_steps": STEPS,
+            "lr": 2e-4,
+            "progress": False,
+            "arch": "cpu",
+            **kw,
+        }
+    )
 
 
 @pytest.fixture(scope="module")
@@ -73,6 +95,7 @@ def runs(rec10, tmp_path_factory):
     import capture
     from taichi_flow.engine import runtime
     from taichi_flow.fitting.loop import fit
+
     runtime.init(arch="cpu", fp=32)
     seq = capture.open(rec10).to_sequence()
     d = tmp_path_factory.mktemp("runs")
@@ -83,6 +106,7 @@ def runs(rec10, tmp_path_factory):
 
 def test_chunked_run_folder_and_load_run(runs):
     from taichi_flow.runs.run import load_run
+
     _, path, res, seq, _ = runs
     assert res.plan == [(0, 6), (4, 10)] and res.steps == 2 * STEPS
     doc = json.load(open(os.path.join(path, "chunks.json")))
@@ -103,6 +127,7 @@ def test_flow_of_each_frame_comes_from_its_owner(runs):
     from taichi_flow.runs.run import load_field, load_run
     from taichi_flow.store.folder import RunFolder
     from taichi_flow.units import time_feature
+
     _, path, res, seq, _ = runs
     run = load_run(path)
     for i in (0, 4, 5, 9):
@@ -110,7 +135,7 @@ def test_flow_of_each_frame_comes_from_its_owner(runs):
         s, e = res.plan[c]
         f_c, units, _ = load_field(RunFolder(os.path.join(path, f"chunk_{c:03d}")))
         x = run.units.to_model(run.sequence.points[i])
-        for d in ((+1.0,) if i == 0 else (-1.0,) if i == 9 else (+1.0, -1.0)):
+        for d in (+1.0,) if i == 0 else (-1.0,) if i == 9 else (+1.0, -1.0):
             got = run.field.evaluate(x, time_feature(i, FRAMES), d)
             want = f_c.evaluate(x, time_feature(i - s, e - s), d)
             np.testing.assert_allclose(got, want, rtol=0, atol=1e-6)
@@ -120,12 +145,12 @@ def test_warm_start_reproduces_the_previous_chunk_on_the_overlap(runs):
     """The grid warm start: the new chunk's field, before any step, gives the previous chunk's
     flow on the shared frames (trilinear resampling between the two grids' origins: close, not
     exact), and zero-step fitting keeps it."""
-    import capture
     from taichi_flow.engine.fields import make_field
     from taichi_flow.fitting.loop import cap_points, model_frames
     from taichi_flow.runs.run import load_field
     from taichi_flow.store.folder import RunFolder
-    from taichi_flow.units import Units, time_feature
+    from taichi_flow.units import time_feature
+
     _, path, res, seq, _ = runs
     f0, units, _ = load_field(RunFolder(os.path.join(path, "chunk_000")))
     prev = RunFolder(os.path.join(path, "chunk_000")).read_field()
@@ -144,6 +169,7 @@ def test_warm_start_reproduces_the_previous_chunk_on_the_overlap(runs):
 
 def _gt_tracks(rec):
     from capture.groundtruth import load_gt
+
     G = load_gt(rec).tracks
     sel = np.asarray(G["query_frame"]) == 0
     return G["points"][:, sel].astype(np.float64)
@@ -158,6 +184,7 @@ def test_track_across_a_boundary_matches_the_single_chunk_fit(runs, rec10):
     better, so the speed changes there, not the position)."""
     from taichi_flow.runs.run import load_run
     from taichi_flow.analysis.tracks import track
+
     whole_path, path, res, seq, _ = runs
     G = _gt_tracks(rec10)
     moving = np.linalg.norm(G[-1] - G[0], axis=1) > 0.01
@@ -183,12 +210,11 @@ def test_chunks_resampled_from_one_field_track_like_it(runs, tmp_path):
     start): chunks whose fields are the one-piece fit's field resampled onto their own grids
     (``grid_warm_params``, no steps) track like that field. The difference is the trilinear
     resampling between the grids' origins: measured 1-2 % of the motion; bound 15 % + 1 mm."""
-    import capture
     from capture.files import atomic_savez
-    from taichi_flow.engine.fields import make_field
     from taichi_flow.runs.run import load_field, load_run
     from taichi_flow.store.folder import RunFolder
     from taichi_flow.analysis.tracks import track
+
     whole_path, _, _, seq, _ = runs
     out = str(tmp_path / "resampled")
     chunked.fit_chunked(seq, _cfg(max_steps=0), chunk=6, overlap=2, out=out)
@@ -213,9 +239,14 @@ def test_chunks_resampled_from_one_field_track_like_it(runs, tmp_path):
 
 def test_cli_bad_chunk_values_exit_2(rec10, tmp_path, capsys):
     from taichi_flow.app import cli
-    for argv, needle in ((["--chunk", "2"], "--chunk"), (["--chunk", "6", "--overlap", "6"], "--overlap"),
-                         (["--chunk", "6", "--overlap", "1"], "--overlap"), (["--overlap", "2"], "--chunk"),
-                         (["--chunk", "6"], "--chunk 6 is too short")):  # the default overlap (8) needs 9 frames
+
+    for argv, needle in (
+        (["--chunk", "2"], "--chunk"),
+        (["--chunk", "6", "--overlap", "6"], "--overlap"),
+        (["--chunk", "6", "--overlap", "1"], "--overlap"),
+        (["--overlap", "2"], "--chunk"),
+        (["--chunk", "6"], "--chunk 6 is too short"),
+    ):  # the default overlap (8) needs 9 frames
         code = cli.main(["fit", rec10, "--out", str(tmp_path / "r"), "--field", "grid", *argv])
         err = capsys.readouterr().err.strip()
         assert code == 2 and needle in err and "Traceback" not in err and len(err.splitlines()) == 1, err

@@ -1,5 +1,6 @@
 """The command line as a user runs it: synth -> fit -> flow/track/eval, errors with exit 2, and
 the demo end to end (its outputs checked)."""
+
 import json
 import os
 import subprocess
@@ -13,8 +14,14 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 def cli(*args, cwd=None, timeout=600):
     env = {**os.environ, "PYTHONPATH": ROOT}
-    return subprocess.run([sys.executable, "-m", "taichi_flow.app.cli", "-q", *map(str, args)], cwd=cwd, env=env,
-                          capture_output=True, text=True, timeout=timeout)
+    return subprocess.run(
+        [sys.executable, "-m", "taichi_flow.app.cli", "-q", *map(str, args)],
+        cwd=cwd,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -30,8 +37,16 @@ def fitted(tmp_path_factory):
 
 def test_fit_writes_the_run_folder(fitted):
     rec, run = fitted
-    for name in ("config.json", "field.npz", "history.json", "sequence.npz", "flow.npz", "tracks.npz",
-                 "metrics.json", "recording.rrd"):
+    for name in (
+        "config.json",
+        "field.npz",
+        "history.json",
+        "sequence.npz",
+        "flow.npz",
+        "tracks.npz",
+        "metrics.json",
+        "recording.rrd",
+    ):
         assert (run / name).exists(), name
     cfg = json.load(open(run / "config.json"))
     assert cfg["arch"] == "cpu" and cfg["fit"]["max_steps"] == 12
@@ -53,8 +68,20 @@ def test_flow_track_eval_commands(fitted, tmp_path):
     assert img.shape == (120, 160, 3) and np.isfinite(img).any() and np.isnan(img).any()
     pts = np.load(run / "sequence.npz")["points_000002"][:5]
     np.save(tmp_path / "q.npy", pts)
-    r = cli("track", run, "--points", tmp_path / "q.npy", "--from-frame", 2, "--out", tmp_path / "t.npz",
-            "--substeps", 2, "--ply", tmp_path / "ply")
+    r = cli(
+        "track",
+        run,
+        "--points",
+        tmp_path / "q.npy",
+        "--from-frame",
+        2,
+        "--out",
+        tmp_path / "t.npz",
+        "--substeps",
+        2,
+        "--ply",
+        tmp_path / "ply",
+    )
     assert r.returncode == 0, r.stderr
     t = np.load(tmp_path / "t.npz")
     np.testing.assert_allclose(t["points"][2], pts, atol=1e-6)
@@ -64,12 +91,15 @@ def test_flow_track_eval_commands(fitted, tmp_path):
     assert "epe" in r.stdout.lower()
 
 
-@pytest.mark.parametrize("args,needle", [
-    (("fit", "/nonexistent/rec", "--out", "/tmp/x"), "/nonexistent/rec"),
-    (("flow", "/nonexistent/run"), "/nonexistent/run"),
-    (("eval", "/nonexistent/run"), "/nonexistent/run"),
-    (("fit", "REC", "--out", "RUN", "--epochs", "0"), "epochs"),
-])
+@pytest.mark.parametrize(
+    "args,needle",
+    [
+        (("fit", "/nonexistent/rec", "--out", "/tmp/x"), "/nonexistent/rec"),
+        (("flow", "/nonexistent/run"), "/nonexistent/run"),
+        (("eval", "/nonexistent/run"), "/nonexistent/run"),
+        (("fit", "REC", "--out", "RUN", "--epochs", "0"), "epochs"),
+    ],
+)
 def test_bad_input_exits_2_without_traceback(fitted, args, needle):
     rec, run = fitted
     args = [str(rec) if a == "REC" else str(run.parent / "new") if a == "RUN" else a for a in args]

@@ -1,5 +1,6 @@
 """Command-line options: help on every fit/synth option, -q after the subcommand, and the
 preprocessing options (--workspace, --remove-outliers) passed through to Recording.to_sequence."""
+
 import argparse
 
 import numpy as np
@@ -31,10 +32,12 @@ def test_quiet_before_or_after_the_subcommand():
 
 def test_workspace_and_outliers_reach_to_sequence(tmp_path_factory):
     from taichi_flow.app import pipeline
+
     synthetic_source(tmp_path_factory)
     rec = _SOURCE["rec"]
-    a = cli.build_parser().parse_args(["fit", rec.path, "--out", "r", "--workspace", "-0.2", "-0.2", "0.3",
-                                       "0.2", "0.2", "1.0", "--remove-outliers"])
+    a = cli.build_parser().parse_args(
+        ["fit", rec.path, "--out", "r", "--workspace", "-0.2", "-0.2", "0.3", "0.2", "0.2", "1.0", "--remove-outliers"]
+    )
     ws = cli._workspace(a)
     assert ws == ((-0.2, -0.2, 0.3), (0.2, 0.2, 1.0)) and a.remove_outliers
     seq, _ = pipeline.open_input(rec.path, workspace=ws, remove_outliers=a.remove_outliers, voxel_size=0.01)

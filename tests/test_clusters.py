@@ -1,5 +1,6 @@
 """taichi_flow.engine.clusters: DBSCAN labels equal a direct Open3D call; the packed tables hold
 exactly those clusters and edges (no Taichi)."""
+
 import numpy as np
 import open3d as o3d
 from scipy.spatial import cKDTree
@@ -9,8 +10,9 @@ from taichi_flow.engine import clusters
 
 def _points(seed=0):
     rng = np.random.default_rng(seed)
-    return np.concatenate([rng.normal([0, 0, 0], 0.2, (150, 3)), rng.normal([3, 0, 0], 0.3, (100, 3)),
-                           rng.uniform(-5, 5, (30, 3))])
+    return np.concatenate(
+        [rng.normal([0, 0, 0], 0.2, (150, 3)), rng.normal([3, 0, 0], 0.3, (100, 3)), rng.uniform(-5, 5, (30, 3))]
+    )
 
 
 def test_labels_equal_open3d_cluster_dbscan():
@@ -34,7 +36,7 @@ def test_cluster_table_groups_each_frame_by_label():
         cs = range(t["cfirst"][f], t["cfirst"][f + 1])
         assert len(cs) == lab.max() + 1
         for k, c in enumerate(cs):
-            m = t["members"][t["cptr"][c]:t["cptr"][c + 1]]
+            m = t["members"][t["cptr"][c] : t["cptr"][c + 1]]
             np.testing.assert_array_equal(np.sort(m), np.flatnonzero(lab == k))
 
 

@@ -1,6 +1,7 @@
 """The commands say what they do: --version (and config.json's record of it), `info RUN`, `track`
 keeping the fit's tracks, `fit` refusing a taken --out before any work, `synth` naming the
 option to pass, `eval` printing units, `demo --help` naming its folders."""
+
 import json
 import os
 
@@ -14,16 +15,22 @@ from taichi_flow.app.cli import main
 def fitted(tmp_path_factory):
     """A 4-frame synthetic recording fitted for 5 grid steps, with its results (no .rrd)."""
     from capture import synthetic
+
     root = tmp_path_factory.mktemp("cmd")
     rec = synthetic.render(str(root / "rec"), frames=4, width=120, height=90, seed=4)
     run = str(root / "run")
-    assert main(["-q", "fit", rec, "--out", run, "--preset", "tabletop", "--field", "grid", "--max-steps", "5",
-                 "--no-rrd"]) == 0
+    assert (
+        main(
+            ["-q", "fit", rec, "--out", run, "--preset", "tabletop", "--field", "grid", "--max-steps", "5", "--no-rrd"]
+        )
+        == 0
+    )
     return rec, run
 
 
 def test_version_is_printed_and_recorded(fitted, capsys):
     import taichi_flow
+
     with pytest.raises(SystemExit) as e:
         main(["--version"])
     assert e.value.code == 0
@@ -51,7 +58,10 @@ def test_track_keeps_the_fits_tracks_unless_told(fitted, capsys):
     assert "is kept (--overwrite replaces it)" in capsys.readouterr().err
     assert open(os.path.join(run, "tracks.npz"), "rb").read() == fit_tracks
     beside = np.load(os.path.join(run, "tracks-2.npz"))
-    assert beside["points"].shape[0] == 4 and beside["points"].shape[1] != np.load(os.path.join(run, "tracks.npz"))["points"].shape[1]
+    assert (
+        beside["points"].shape[0] == 4
+        and beside["points"].shape[1] != np.load(os.path.join(run, "tracks.npz"))["points"].shape[1]
+    )
     assert main(["track", run, "--grid", "24"]) == 0 and os.path.exists(os.path.join(run, "tracks-3.npz"))
     assert main(["track", run, "--grid", "24", "--overwrite"]) == 0
     np.testing.assert_array_equal(np.load(os.path.join(run, "tracks.npz"))["points"], beside["points"])

@@ -7,6 +7,7 @@
 - Every ``taichi-flow`` command line in a bash/sh block names a real subcommand, and each of its
   ``--options`` is one that subcommand (or the top level) accepts.
 """
+
 import argparse
 import glob
 import os
@@ -27,8 +28,12 @@ def blocks(path):
 
 
 def python_blocks():
-    return [(os.path.relpath(p, ROOT), code) for p in DOCS for info, code in blocks(p)
-            if info.split()[:2] == ["python", "run"]]
+    return [
+        (os.path.relpath(p, ROOT), code)
+        for p in DOCS
+        for info, code in blocks(p)
+        if info.split()[:2] == ["python", "run"]
+    ]
 
 
 def command_lines():

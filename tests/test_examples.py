@@ -1,4 +1,5 @@
 """Each example in examples/ runs, as a user would run it, on a small synthetic recording."""
+
 import os
 import subprocess
 import sys
@@ -11,8 +12,13 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 def run_example(name, *args):
     env = {**os.environ, "PYTHONPATH": ROOT}
-    r = subprocess.run([sys.executable, os.path.join(ROOT, "examples", name), *map(str, args)], env=env,
-                       capture_output=True, text=True, timeout=600)
+    r = subprocess.run(
+        [sys.executable, os.path.join(ROOT, "examples", name), *map(str, args)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert r.returncode == 0, r.stderr[-3000:]
     return r.stdout
 
@@ -20,6 +26,7 @@ def run_example(name, *args):
 @pytest.fixture(scope="module")
 def example_run(tmp_path_factory):
     from capture import synthetic
+
     d = tmp_path_factory.mktemp("ex")
     rec = synthetic.render(str(d / "rec"), frames=6, width=160, height=120, seed=1)
     out = run_example("fit_tabletop.py", rec, d / "run", "--max-steps", 20, "--points", 300)  # bounded by steps

@@ -1,5 +1,6 @@
 """`taichi-flow export`: the written files, read back independently (NumPy, pyarrow, Open3D, the
 csv module), against the run's flow.npz and the recording's ground truth."""
+
 import csv
 import json
 import os
@@ -15,6 +16,7 @@ from taichi_flow.app.cli import main
 def run_dir(tmp_path_factory):
     """A tiny synthetic recording fitted in-process (grid field, 10 steps), with flow.npz and tracks.npz."""
     from capture import synthetic
+
     root = tmp_path_factory.mktemp("export")
     rec = synthetic.render(str(root / "rec"), frames=4, width=120, height=90, seed=1)
     out = str(root / "run")
@@ -66,13 +68,25 @@ def test_npz(run_dir, tmp_path):
 
 def test_feather(run_dir, tmp_path):
     import pyarrow.feather as pf
+
     out = tmp_path / "x"
     assert main(["export", run_dir[0], "--format", "feather", "--out", str(out)]) == 0
     frames, _ = _truth(run_dir)
     for i, t in enumerate(frames):
         tab = pf.read_table(str(out / "run" / f"frame_{i:06d}.feather"))
-        assert tab.column_names == ["x", "y", "z", "flow_tx_m", "flow_ty_m", "flow_tz_m", "flow_is_valid",
-                                    "row", "col", "classes", "is_dynamic"]
+        assert tab.column_names == [
+            "x",
+            "y",
+            "z",
+            "flow_tx_m",
+            "flow_ty_m",
+            "flow_tz_m",
+            "flow_is_valid",
+            "row",
+            "col",
+            "classes",
+            "is_dynamic",
+        ]
         c = {k: tab[k].to_numpy() for k in tab.column_names}
         np.testing.assert_array_equal(np.stack([c["x"], c["y"], c["z"]], 1), t["points"])
         np.testing.assert_array_equal(np.stack([c["flow_tx_m"], c["flow_ty_m"], c["flow_tz_m"]], 1), t["flow"])
@@ -94,14 +108,28 @@ def test_csv_and_objects(run_dir, tmp_path):
     assert main(["export", run_dir[0], "--format", "csv", "--out", str(out)]) == 0
     frames, objects = _truth(run_dir)
     rows = list(csv.DictReader(open(out / "run" / "flow.csv")))
-    assert list(rows[0]) == ["frame", "point", "x", "y", "z", "flow_tx_m", "flow_ty_m", "flow_tz_m", "flow_is_valid",
-                             "row", "col", "classes", "is_dynamic"]
+    assert list(rows[0]) == [
+        "frame",
+        "point",
+        "x",
+        "y",
+        "z",
+        "flow_tx_m",
+        "flow_ty_m",
+        "flow_tz_m",
+        "flow_is_valid",
+        "row",
+        "col",
+        "classes",
+        "is_dynamic",
+    ]
     assert len(rows) == sum(len(t["points"]) for t in frames)
     for r in rows[::37]:
         t, j = frames[int(r["frame"])], int(r["point"])
         np.testing.assert_allclose([float(r[k]) for k in ("x", "y", "z")], t["points"][j], rtol=1e-5, atol=1e-7)
-        np.testing.assert_allclose([float(r[k]) for k in ("flow_tx_m", "flow_ty_m", "flow_tz_m")], t["flow"][j],
-                                   rtol=1e-5, atol=1e-7)
+        np.testing.assert_allclose(
+            [float(r[k]) for k in ("flow_tx_m", "flow_ty_m", "flow_tz_m")], t["flow"][j], rtol=1e-5, atol=1e-7
+        )
         assert int(r["flow_is_valid"]) == t["valid"][j] and int(r["classes"]) == t["classes"][j]
         assert int(r["is_dynamic"]) == t["dynamic"][j] and (int(r["row"]), int(r["col"])) == tuple(t["pixels"][j])
     # one file per object with exactly its rows
@@ -119,6 +147,7 @@ def test_csv_and_objects(run_dir, tmp_path):
 
 def test_ply(run_dir, tmp_path):
     import open3d as o3d
+
     out = tmp_path / "x"
     assert main(["export", run_dir[0], "--format", "ply", "--out", str(out)]) == 0
     frames, _ = _truth(run_dir)
@@ -145,6 +174,7 @@ def test_bad_input_and_no_half_written_output(run_dir, tmp_path, capsys):
     assert main(["export", str(tmp_path / "nope"), "--out", str(tmp_path / "x")]) == 2
     assert "nope: no such run folder" in capsys.readouterr().err
     import shutil
+
     broken = tmp_path / "broken"
     shutil.copytree(run_dir[0], broken)
     os.unlink(broken / "flow.npz")
@@ -175,6 +205,7 @@ def test_label_convention_flow_against_homogeneous_transforms():
         P[:3, :3] = [[c, -s, 0], [s, c, 0], [0, 0, 1]]
         P[:3, 3] = t
         return P
+
     P, Q = pose(0.3, [1.0, 2.0, 0.1]), pose(0.35, [2.0, 2.5, 0.1])
     p = rng.normal(size=(50, 3)) * 10  # ego_i
     d = rng.normal(size=(50, 3)) * 0.5  # true displacement, common axes

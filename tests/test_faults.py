@@ -4,6 +4,7 @@ on NaN or divergence exits non-zero, says so and leaves a folder --resume accept
 
 In-process through ``taichi_flow.app.cli.main`` on tiny recordings; the one subprocess test kills a
 real ``taichi-flow fit`` with SIGKILL."""
+
 import json
 import os
 import signal
@@ -94,8 +95,9 @@ def test_sigkill_before_the_first_checkpoint_then_resume(recs, tmp_path):
     a, _ = recs
     run = tmp_path / "run"
     args = ["fit", a, "--out", str(run), "--max-steps", "40", "--checkpoint-every", "30", *FIT, "--no-results"]
-    proc = subprocess.Popen([sys.executable, "-m", "taichi_flow.app.cli", *args], stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "taichi_flow.app.cli", *args], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
     try:
         while proc.poll() is None and not (run / "config.json").exists():
             time.sleep(0.02)  # polling the folder; the test is bounded by the fit's steps
@@ -146,6 +148,7 @@ def test_view_serve_listens_on_loopback_only(tmp_path, capsys):
     import threading
     import rerun as rr
     from taichi_flow.viz.recording import viewer_command
+
     if viewer_command() is None:
         pytest.skip("the Rerun viewer binary is not installed")
     rrd = str(tmp_path / "t.rrd")
@@ -159,11 +162,13 @@ def test_view_serve_listens_on_loopback_only(tmp_path, capsys):
         with socket.socket() as s:
             s.bind(("127.0.0.1", 0))
             return s.getsockname()[1]
+
     web, grpc = free_port(), free_port()
     before = set(_children())
     rc = []
-    t = threading.Thread(target=lambda: rc.append(main(["view", rrd, "--serve", "--web-port", str(web),
-                                                        "--grpc-port", str(grpc)])))
+    t = threading.Thread(
+        target=lambda: rc.append(main(["view", rrd, "--serve", "--web-port", str(web), "--grpc-port", str(grpc)]))
+    )
     t.start()
     try:
         seen = set()
@@ -187,6 +192,7 @@ def test_checkpoint_every_sets_the_checkpoint_epochs(recs, tmp_path):
     import capture
     from taichi_flow.fitting.loop import FitConfig, fit
     from taichi_flow.store.folder import RunFolder
+
     a, _ = recs
     folder = RunFolder(str(tmp_path / "run"))
     seen = []
@@ -197,7 +203,9 @@ def test_checkpoint_every_sets_the_checkpoint_epochs(recs, tmp_path):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         seq = capture.open(a).to_sequence()
-    cfg = FitConfig(preset="tabletop", field="grid", max_steps=7, checkpoint_every=3, checkpoint_seconds=1e9, progress=False)
+    cfg = FitConfig(
+        preset="tabletop", field="grid", max_steps=7, checkpoint_every=3, checkpoint_seconds=1e9, progress=False
+    )
     res = fit(seq, cfg, out=folder, callback=cb)
     assert res.history["windows_per_epoch"] == 1
     assert seen == [None, None, None, 3, 3, 3, 6]  # the callback runs before its step's epoch ends

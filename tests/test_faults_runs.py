@@ -9,6 +9,7 @@ ground truth is checked before the fit; bad files are one line, not a traceback;
 than one epoch ends like any other.
 
 In-process through ``taichi_flow.app.cli.main`` on 4-frame 96x72 recordings and 2-step fits."""
+
 import json
 import os
 import shutil
@@ -81,6 +82,7 @@ def test_config_keeps_the_recordings_absolute_path_and_digest(fitted):
 def _point_run_at(run, path):
     """Make a copied run folder's kept recording path ``path`` (config.json and sequence.npz)."""
     from capture.sequence import Sequence
+
     doc = json.load(open(os.path.join(run, "config.json")))
     doc["recording"]["path"] = str(path)
     json.dump(doc, open(os.path.join(run, "config.json"), "w"))
@@ -111,8 +113,10 @@ def test_a_run_used_from_another_folder_uses_its_own_recording(fitted, recs, tmp
         np.testing.assert_array_equal(z["flow_image_000001"], img_ref)
     assert _main("export", run, "--out", tmp_path / "ex") == 0
     for i in range(4):
-        with np.load(tmp_path / "ex" / "run" / f"frame_{i:06d}.npz") as z, \
-                np.load(tmp_path / "ex_ref" / "run" / f"frame_{i:06d}.npz") as r:
+        with (
+            np.load(tmp_path / "ex" / "run" / f"frame_{i:06d}.npz") as z,
+            np.load(tmp_path / "ex_ref" / "run" / f"frame_{i:06d}.npz") as r,
+        ):
             np.testing.assert_array_equal(z["classes"], r["classes"])
     assert _main("view", run, "--dense", 4, "--headless") == 0
 
@@ -127,8 +131,12 @@ def test_a_recording_replaced_by_another_is_refused(fitted, recs, tmp_path, caps
     flow_before = open(os.path.join(run, "flow.npz"), "rb").read()
     rrd_before = open(os.path.join(run, "recording.rrd"), "rb").read()
     capsys.readouterr()
-    for cmd in (["eval", run], ["flow", run, "--full-res"], ["view", run, "--dense", 4, "--headless"],
-                ["export", run, "--out", tmp_path / "ex"]):
+    for cmd in (
+        ["eval", run],
+        ["flow", run, "--full-res"],
+        ["view", run, "--dense", 4, "--headless"],
+        ["export", run, "--out", tmp_path / "ex"],
+    ):
         assert _main(*cmd) == 2, cmd
         line = _err(capsys)
         assert str(tmp_path / "rec") in line and ("--gt" in line or "--recording" in line), line
@@ -191,6 +199,7 @@ def test_an_older_run_folder_falls_back_to_the_source_as_typed_with_a_warning(fi
     del doc["recording"]
     json.dump(doc, open(os.path.join(run, "config.json"), "w"))
     from capture.sequence import Sequence
+
     seq = Sequence.load(os.path.join(run, "sequence.npz"))
     del seq.meta["recording"]
     seq.save(os.path.join(run, "sequence.npz"))
@@ -247,6 +256,7 @@ def test_eval_refuses_nan_predictions_of_a_finite_field(fitted):
     from taichi_flow.scoring.evaluate import evaluate_rgbd
     from taichi_flow.analysis.query import flow_at
     from taichi_flow.runs.run import load_run
+
     rec, run_dir = fitted
     run = load_run(run_dir)
     p = run.field.params.to_numpy()
@@ -265,6 +275,7 @@ def test_eval_refuses_a_run_fitted_to_every_second_frame(tmp_path, capsys):
     pytest.importorskip("rosbags")
     import capture
     from rosbag_helpers import Source, write_bag
+
     rec = synthetic.render(str(tmp_path / "rec"), frames=6, width=96, height=72, seed=5)
     bag = write_bag(str(tmp_path / "r.bag"), Source(capture.open(rec)))
     run = tmp_path / "run"
@@ -291,6 +302,7 @@ def test_objects_json_names_as_a_list_and_gt_checked_before_the_fit(recs, tmp_pa
     assert _fit(rec, out) == 0  # today: the whole fit, then AttributeError in the .rrd writer
     assert (out / "recording.rrd").exists() and (out / "metrics.json").exists()
     from capture.groundtruth import load_gt
+
     assert load_gt(str(rec)).object_names() == {i: n for i, n in enumerate(doc["names"])}
     doc["names"] = "box"  # neither form: refused before the fit, nothing written
     json.dump(doc, open(op, "w"))
@@ -321,8 +333,12 @@ def test_bad_run_files_are_one_line(fitted, tmp_path, capsys):
     bad = _copy_run(run, tmp_path / "list")
     open(os.path.join(bad, "config.json"), "w").write("[]")
     capsys.readouterr()
-    for cmd in (["flow", bad], ["eval", bad], ["export", bad, "--out", tmp_path / "ex"],
-                ["view", bad, "--dense", 4, "--headless"]):
+    for cmd in (
+        ["flow", bad],
+        ["eval", bad],
+        ["export", bad, "--out", tmp_path / "ex"],
+        ["view", bad, "--dense", 4, "--headless"],
+    ):
         assert _main(*cmd) == 2, cmd
         assert "config.json" in _err(capsys)
     fitx = _copy_run(run, tmp_path / "fitx")
@@ -381,5 +397,6 @@ def test_a_fit_shorter_than_one_epoch_ends_like_any_other(tmp_path, capsys):
     assert "epoch -1" not in text.out and "inf" not in text.out
     assert (out / "cost.png").exists() and (out / "recording.rrd").exists()
     from taichi_flow.analysis.summary import cost_image
+
     img = cost_image({"step_cost": [2.0, 1.5, 1.2]})  # no epoch rows at all
     assert img is not None and img.shape == (360, 640, 3)

@@ -6,6 +6,7 @@ wrote is one line.
 
 Ports are made busy by binding real sockets; the recordings are written with the Rerun SDK
 (no Taichi), so these tests are cheap but for the ones that start a Rerun server or viewer."""
+
 import os
 import socket
 import threading
@@ -21,6 +22,7 @@ from taichi_flow.app.cli import main
 
 def _rerun_or_skip():
     from taichi_flow.viz.recording import viewer_command
+
     if viewer_command() is None:
         pytest.skip("the Rerun viewer binary is not installed")
 
@@ -29,6 +31,7 @@ def _rerun_or_skip():
 def rrd(tmp_path):
     """A small recording on a `frame` timeline, as taichi-flow writes them."""
     import rerun as rr
+
     path = str(tmp_path / "src" / "recording.rrd")
     os.makedirs(os.path.dirname(path))
     rec = rr.RecordingStream("taichi-flow")
@@ -57,10 +60,12 @@ def _free_port():
 
 def _verified(path):
     from taichi_flow.viz.viewer import verify_rrd
+
     return verify_rrd(path)
 
 
 # ---- --save ------------------------------------------------------------------------------
+
 
 def test_save_refuses_its_own_source(rrd, capsys):
     """`view RUN --save RUN/recording.rrd` left a 4.5 kB file of a 1.5 MB one, exit 0."""
@@ -111,6 +116,7 @@ def test_save_to_a_target_that_cannot_be_written_is_one_line(rrd, tmp_path, caps
 
 def _sys_writable():
     import tempfile
+
     try:
         fd, p = tempfile.mkstemp(dir="/sys")
     except OSError:
@@ -121,6 +127,7 @@ def _sys_writable():
 
 
 # ---- --connect / --url -------------------------------------------------------------------
+
 
 def test_connect_or_url_with_nothing_listening(rrd, capsys):
     """--url with no viewer at the address exited 0 having sent the recording nowhere."""
@@ -136,6 +143,7 @@ def test_connect_or_url_with_nothing_listening(rrd, capsys):
 
 
 # ---- --serve -----------------------------------------------------------------------------
+
 
 def test_serve_refuses_a_busy_port(rrd, capsys):
     """A port another program listens on (a real socket bound here): one line naming the option,
@@ -154,12 +162,15 @@ def test_serve_refuses_a_busy_port(rrd, capsys):
         assert f"--grpc-port {port}" in line and "in use" in line
 
 
-@pytest.mark.parametrize("args, words", [
-    (["--web-port", "99999"], ["--web-port 99999", "1..65535"]),
-    (["--grpc-port", "0"], ["--grpc-port 0"]),
-    (["--bind", "192.0.2.1"], ["--bind 192.0.2.1", "not an address of this machine"]),  # TEST-NET-1: nobody's
-    (["--bind", "no-such-host.invalid"], ["--bind no-such-host.invalid"]),
-])
+@pytest.mark.parametrize(
+    "args, words",
+    [
+        (["--web-port", "99999"], ["--web-port 99999", "1..65535"]),
+        (["--grpc-port", "0"], ["--grpc-port 0"]),
+        (["--bind", "192.0.2.1"], ["--bind 192.0.2.1", "not an address of this machine"]),  # TEST-NET-1: nobody's
+        (["--bind", "no-such-host.invalid"], ["--bind no-such-host.invalid"]),
+    ],
+)
 def test_serve_refuses_bad_ports_and_addresses(rrd, capsys, args, words):
     _rerun_or_skip()
     assert main(["view", rrd, "--serve", *args]) == 2
@@ -172,8 +183,22 @@ def test_serve_reports_the_rerun_servers_exit_code(rrd, capsys):
     """An address the OS resolves but Rerun's --bind does not take (a host name): the server
     exits with code 2 at once; view said nothing and exited 0."""
     _rerun_or_skip()
-    assert main(["view", rrd, "--serve", "--bind", "localhost", "--web-port", str(_free_port()),
-                 "--grpc-port", str(_free_port())]) == 2
+    assert (
+        main(
+            [
+                "view",
+                rrd,
+                "--serve",
+                "--bind",
+                "localhost",
+                "--web-port",
+                str(_free_port()),
+                "--grpc-port",
+                str(_free_port()),
+            ]
+        )
+        == 2
+    )
     line = _err(capsys)
     assert "exited with code" in line and "localhost" in line
 
@@ -196,14 +221,16 @@ def test_serve_prints_the_address_that_opens_the_recording(rrd, capsys):
     """The printed web address carries the recording's gRPC proxy as its `url` parameter
     (without it the web viewer shows its welcome page), and both ports answer."""
     import signal
+
     _rerun_or_skip()
     web, grpc = _free_port(), _free_port()
     while grpc == web:
         grpc = _free_port()
     before = set(_children())
     rc = []
-    t = threading.Thread(target=lambda: rc.append(main(["view", rrd, "--serve", "--web-port", str(web),
-                                                        "--grpc-port", str(grpc)])))
+    t = threading.Thread(
+        target=lambda: rc.append(main(["view", rrd, "--serve", "--web-port", str(web), "--grpc-port", str(grpc)]))
+    )
     t.start()
     try:
         addr = None
@@ -230,8 +257,10 @@ def test_serve_prints_the_address_that_opens_the_recording(rrd, capsys):
 
 # ---- --screenshot of another program's recording --------------------------------------------
 
+
 def _viewer_or_skip():
     from taichi_flow.viz.viewer import HeadlessViewer, ViewerUnavailable
+
     _rerun_or_skip()
     try:
         HeadlessViewer().close()
@@ -245,6 +274,7 @@ def test_screenshot_of_a_recording_another_program_wrote_is_one_line(tmp_path, c
     RuntimeError traceback (the second after a 60 s wait); now one line, exit 2."""
     import rerun as rr
     import rerun.blueprint as rrb
+
     _viewer_or_skip()
     other = str(tmp_path / "other.rrd")
     rec = rr.RecordingStream("other-program")
@@ -288,10 +318,15 @@ def test_url_with_a_viewer_listening_forwards_the_recording(rrd, capsys):
     """The other side of the check: a real Rerun gRPC server on a free port takes the recording."""
     import subprocess
     from taichi_flow.viz.recording import viewer_command
+
     _rerun_or_skip()
     port = _free_port()
-    srv = subprocess.Popen([*viewer_command(), "--serve-grpc", "--bind", "127.0.0.1", "--port", str(port)],
-                           stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    srv = subprocess.Popen(
+        [*viewer_command(), "--serve-grpc", "--bind", "127.0.0.1", "--port", str(port)],
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     try:
         for _ in range(300):
             with socket.socket() as s:
@@ -311,8 +346,10 @@ def test_save_that_runs_out_of_space_leaves_the_target_as_it_was(tmp_path):
     target untouched, no temp file left."""
     import subprocess
     import sys
+
     _rerun_or_skip()
     import rerun as rr
+
     src = str(tmp_path / "big.rrd")
     rec = rr.RecordingStream("taichi-flow")
     rec.save(src)
@@ -325,11 +362,13 @@ def test_save_that_runs_out_of_space_leaves_the_target_as_it_was(tmp_path):
     out = tmp_path / "out" / "copy.rrd"
     out.parent.mkdir()
     out.write_bytes(b"the user's file")
-    code = ("import resource, signal, sys\n"
-            "signal.signal(signal.SIGXFSZ, signal.SIG_IGN)\n"
-            "resource.setrlimit(resource.RLIMIT_FSIZE, (40000, 40000))\n"
-            "from taichi_flow.app.cli import main\n"
-            f"sys.exit(main(['view', {src!r}, '--save', {str(out)!r}, '--overwrite']))\n")
+    code = (
+        "import resource, signal, sys\n"
+        "signal.signal(signal.SIGXFSZ, signal.SIG_IGN)\n"
+        "resource.setrlimit(resource.RLIMIT_FSIZE, (40000, 40000))\n"
+        "from taichi_flow.app.cli import main\n"
+        f"sys.exit(main(['view', {src!r}, '--save', {str(out)!r}, '--overwrite']))\n"
+    )
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert p.returncode == 2, p.stderr[-2000:]
     assert "Traceback" not in p.stderr

@@ -20,6 +20,7 @@ def _frames(seed=0, T=4, n=60):
 
 def _field(frames, seed=1, **over):
     from taichi_flow.engine.fields.grid import GridField
+
     f = GridField.from_config({"kind": "grid", **OPTS, **over}, frames=frames)
     f.load_params(np.random.default_rng(seed).normal(0, 0.3, f.num_params))
     return f
@@ -57,8 +58,11 @@ def _np_regularizer(field, frames=None, params=None):
     h = np.asarray(field.cells)
     L = field.L
     keep = set(range(field.T)) if frames is None else set(frames)
-    table = {(int(fl), *map(int, ijk)): v for v, (fl, ijk) in enumerate(zip(field.vertex_fl, field.vertex_ijk))
-             if int(fl) // L in keep}
+    table = {
+        (int(fl), *map(int, ijk)): v
+        for v, (fl, ijk) in enumerate(zip(field.vertex_fl, field.vertex_ijk))
+        if int(fl) // L in keep
+    }
     sm = tm = dc = 0.0
     for v, (fl, ijk) in enumerate(zip(field.vertex_fl, field.vertex_ijk)):
         if int(fl) // L not in keep:
@@ -87,6 +91,7 @@ def _queries(frames, k, rng, n=25):
 @pytest.mark.parametrize("t_idx,d", [(1, +1.0), (2, -1.0), (1.37, +1.0), (3, +1.0)])
 def test_forward_matches_numpy_interpolation(ti64, t_idx, d):
     from taichi_flow.units import time_feature
+
     frames = _frames()
     f = _field(frames)
     x = _queries(frames, int(t_idx), np.random.default_rng(2))
@@ -96,6 +101,7 @@ def test_forward_matches_numpy_interpolation(ti64, t_idx, d):
 
 def test_fractional_time_is_linear_between_frames(ti64):
     from taichi_flow.units import time_feature
+
     frames = _frames()
     f = _field(frames)
     x = _queries(frames, 1, np.random.default_rng(3))
@@ -106,6 +112,7 @@ def test_fractional_time_is_linear_between_frames(ti64):
 
 def _run_backward(f, x, t, d, g):
     from taichi_flow.engine import kernels
+
     f.reset_tape()
     f.zero_grad()
     xs = kernels.from_numpy(x)
@@ -120,6 +127,7 @@ def _run_backward(f, x, t, d, g):
 @pytest.mark.parametrize("t_idx,d", [(1, +1.0), (1.6, -1.0)])
 def test_backward_matches_finite_differences(ti64, t_idx, d):
     from taichi_flow.units import time_feature
+
     frames = _frames()
     f = _field(frames)
     rng = np.random.default_rng(4)
@@ -133,21 +141,30 @@ def test_backward_matches_finite_differences(ti64, t_idx, d):
     eps = 1e-6
     # parameters: the 8 largest gradient entries and a random direction
     for idx in np.argsort(-np.abs(gp))[:8]:
-        p = p0.copy(); p[idx] += eps; f.load_params(p); cp = C()
-        p[idx] -= 2 * eps; f.load_params(p); cm = C()
+        p = p0.copy()
+        p[idx] += eps
+        f.load_params(p)
+        cp = C()
+        p[idx] -= 2 * eps
+        f.load_params(p)
+        cm = C()
         assert abs((cp - cm) / (2 * eps) - gp[idx]) < 1e-7 * max(1, abs(gp[idx]))
     v = rng.normal(size=p0.shape)
-    f.load_params(p0 + eps * v); cp = C()
-    f.load_params(p0 - eps * v); cm = C()
+    f.load_params(p0 + eps * v)
+    cp = C()
+    f.load_params(p0 - eps * v)
+    cm = C()
     f.load_params(p0)
     assert abs((cp - cm) / (2 * eps) - gp @ v) < 1e-6 * max(1, abs(gp @ v))
     # query points: every coordinate (trilinear interpolation is smooth inside a cell)
     fd = np.zeros_like(x)
     for n in range(len(x)):
         for k in range(3):
-            xp = x.copy(); xp[n, k] += eps
-            xm = x.copy(); xm[n, k] -= eps
-            fd[n, k] = ((f.evaluate(xp[n:n + 1], t, d) - f.evaluate(xm[n:n + 1], t, d)) @ g[n]).item() / (2 * eps)
+            xp = x.copy()
+            xp[n, k] += eps
+            xm = x.copy()
+            xm[n, k] -= eps
+            fd[n, k] = ((f.evaluate(xp[n : n + 1], t, d) - f.evaluate(xm[n : n + 1], t, d)) @ g[n]).item() / (2 * eps)
     np.testing.assert_allclose(gx, fd, rtol=1e-6, atol=1e-7)
 
 
@@ -158,6 +175,7 @@ def test_backward_runs_agree_with_the_atomic_scatter(ti64, t_idx, d):
     including at fractional times that touch two frames' vertices."""
     from taichi_flow.engine import kernels
     from taichi_flow.units import time_feature
+
     frames = _frames(T=4, n=80)
     f = _field(frames)
     rng = np.random.default_rng(7)
@@ -192,6 +210,7 @@ def test_finish_backward_with_prior_is_the_fold_then_the_prior(ti64, runs):
     return their value) equals the fold then those priors, and leaves the run buffers zeroed."""
     from taichi_flow.engine import kernels
     from taichi_flow.units import time_feature
+
     frames = _frames(T=4, n=80)
     f = _field(frames)
     f.set_backward_runs(runs)
@@ -231,6 +250,7 @@ def test_step_prior_covers_the_touched_frames(ti64, t_idx):
     parameter range (the gradient is zero outside)."""
     from taichi_flow.engine import kernels
     from taichi_flow.units import time_feature
+
     frames = _frames(T=4, n=60)
     f = _field(frames)
     f.set_backward_runs(2)
@@ -295,7 +315,8 @@ def test_regularizer_values_and_gradients(ti64):
         assert (vals[0] - vals[1]) / (2 * eps) == pytest.approx(grad @ v, rel=1e-7), name
         # and one coordinate with a large gradient
         i = int(np.argmax(np.abs(grad)))
-        e = np.zeros_like(p0); e[i] = eps
+        e = np.zeros_like(p0)
+        e[i] = eps
         vals = []
         for s in (+1, -1):
             g.load_params(p0 + s * e)
@@ -332,6 +353,7 @@ def test_outside_stored_cells_zero_flow_and_gradient(ti64):
 
 def test_memory_follows_occupied_cells_not_bounding_box(ti64):
     from taichi_flow.engine.fields.grid import GridField
+
     rng = np.random.default_rng(6)
     blob = rng.uniform(0, 1, (100, 3))
     near = GridField.from_config({"kind": "grid", **OPTS}, frames=[blob, np.concatenate([blob, blob + 2.0])])
@@ -342,6 +364,7 @@ def test_memory_follows_occupied_cells_not_bounding_box(ti64):
 
 def test_state_rebuilds_the_same_field(ti64):
     from taichi_flow.engine.fields import make_field
+
     frames = _frames()
     f = _field(frames)
     st = {k: v for k, v in f.state().items()}
@@ -355,6 +378,7 @@ def test_state_rebuilds_the_same_field(ti64):
 def test_bad_input_is_rejected(ti64):
     from taichi_flow.engine.fields.grid import GridField
     from taichi_flow.engine import kernels
+
     with pytest.raises(ValueError, match="frames"):
         GridField.from_config({"kind": "grid"})
     with pytest.raises(ValueError, match="unknown option"):
@@ -384,6 +408,7 @@ def test_grid_fit_reaches_dynamic_epe(ti32, small_recording, tmp_path):
     from taichi_flow.fitting.loop import FitConfig, cap_points, fit
     from taichi_flow.runs.run import load_field
     from taichi_flow.store.folder import RunFolder
+
     seq = cap_points(capture.open(small_recording).to_sequence(), 1500, 0)
     cfg = FitConfig(preset="tabletop", field="grid", max_steps=150, progress=False, arch="cpu")
     res = fit(seq, cfg, out=str(tmp_path / "run"))

@@ -1,22 +1,30 @@
 """MLPField against a NumPy statement of the network (values) and finite differences (gradients)."""
+
 import numpy as np
 import pytest
 
 from taichi_flow.engine import kernels
 from taichi_flow.engine.fields import make_field
-from taichi_flow.engine.fields.mlp import (MLPField, init_params, layer_offsets, layer_sizes, num_params,
-                                    params_from_torch_state)
+from taichi_flow.engine.fields.mlp import (
+    MLPField,
+    init_params,
+    layer_offsets,
+    layer_sizes,
+    num_params,
+    params_from_torch_state,
+)
 
 LAYOUTS = ["cpu", "gpu"]
 
 
 # ---- NumPy oracle --------------------------------------------------------------------------
 
+
 def np_layers(params, depth, width):
     """[(W (out, in), b (out,)), ...] from the flat PyTorch-order vector."""
     out = []
     for (fin, fout), (wo, bo) in zip(layer_sizes(depth, width), layer_offsets(depth, width)):
-        out.append((params[wo:wo + fin * fout].reshape(fout, fin), params[bo:bo + fout]))
+        out.append((params[wo : wo + fin * fout].reshape(fout, fin), params[bo : bo + fout]))
     return out
 
 
@@ -51,6 +59,7 @@ def points(n, seed=0, scale=2.0):
 
 # ---- construction ------------------------------------------------------------------------
 
+
 def test_parameter_count_layout_and_init(ti32):
     assert num_params(8, 128) == 116_739  # docs/objective.md §1
     assert num_params(18, 128) == 281_859
@@ -68,8 +77,7 @@ def test_parameter_count_layout_and_init(ti32):
 def test_config_round_trip(ti32):
     f = MLPField(depth=3, width=16, seed=2)
     cfg = f.config()
-    assert cfg == {"kind": "mlp", "depth": 3, "width": 16, "inputs": ["x", "y", "z", "t", "d"],
-                   "activation": "relu"}
+    assert cfg == {"kind": "mlp", "depth": 3, "width": 16, "inputs": ["x", "y", "z", "t", "d"], "activation": "relu"}
     g = make_field(cfg, seed=2)
     assert isinstance(g, MLPField) and (g.depth, g.width) == (3, 16)
     assert np.array_equal(g.params.to_numpy(), f.params.to_numpy())
@@ -78,6 +86,7 @@ def test_config_round_trip(ti32):
 
 
 # ---- forward -----------------------------------------------------------------------------
+
 
 @pytest.mark.parametrize("layout", LAYOUTS)
 def test_forward_matches_numpy_float32(ti32, layout):
@@ -102,6 +111,7 @@ def test_forward_matches_numpy_float64(ti64, layout):
 
 
 # ---- backward ----------------------------------------------------------------------------
+
 
 def fd_param_grad(params, x, t, d, g, depth, width, eps=1e-6):
     """d/dθ sum(g * f(x)) by central differences on the NumPy network, every coordinate."""
@@ -204,7 +214,9 @@ def test_tape_reuse_and_variable_n(ti64, layout):
         for i, n in enumerate(n_list):
             x, g = points(n, seed=10 + i), rng.normal(size=(n, 3))
             h, out = run_forward(f, x, 0.1 * i, (-1.0) ** i)
-            np.testing.assert_allclose(out, np_forward(p, x, 0.1 * i, (-1.0) ** i, depth, width), rtol=1e-12, atol=1e-12)
+            np.testing.assert_allclose(
+                out, np_forward(p, x, 0.1 * i, (-1.0) ** i, depth, width), rtol=1e-12, atol=1e-12
+            )
             runs.append((h, x, g, 0.1 * i, (-1.0) ** i))
         assert sorted(r[0] for r in runs) == list(range(len(n_list)))
         for h, x, g, t, d in reversed(runs):
@@ -249,6 +261,7 @@ def test_bad_shapes_are_refused(ti32):
 
 
 # ---- parameters in and out -----------------------------------------------------------------
+
 
 def test_params_from_torch_state(ti64):
     """A NumPy-built state dict with nn.Sequential's keys maps onto the flat layout, and the

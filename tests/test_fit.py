@@ -1,5 +1,6 @@
 """A short fit on a small synthetic recording measurably lowers the cost and the dynamic EPE
 against the untrained field; --resume continues a stopped fit with the same result."""
+
 import json
 import os
 
@@ -12,6 +13,7 @@ from gt_helpers import dynamic_epe
 def _sequence(path, n=400):
     import capture
     from taichi_flow.fitting.loop import cap_points
+
     return cap_points(capture.open(path).to_sequence(), n, 0)
 
 
@@ -19,6 +21,7 @@ def test_short_fit_lowers_cost_and_dynamic_epe(ti32, small_recording, tmp_path):
     from taichi_flow.engine.fields import make_field
     from taichi_flow.fitting.loop import FitConfig, fit
     from taichi_flow.units import Units
+
     seq = _sequence(small_recording)
     cfg = FitConfig(preset="tabletop", field="mlp", max_steps=60, progress=False, arch="cpu", depth=4)
     untrained = make_field(cfg.field_config(), seed=cfg.seed)
@@ -40,6 +43,7 @@ def test_short_fit_lowers_cost_and_dynamic_epe(ti32, small_recording, tmp_path):
 
 def test_resume_matches_uninterrupted(ti32, small_recording, tmp_path):
     from taichi_flow.fitting.loop import FitConfig, fit
+
     seq = _sequence(small_recording, 200)
     base = dict(preset="tabletop", field="mlp", progress=False, arch="cpu", depth=3, width=32, checkpoint_every=1)
     full = fit(seq, FitConfig(max_steps=14, **base), out=str(tmp_path / "a"))
@@ -54,12 +58,15 @@ def test_resume_matches_uninterrupted(ti32, small_recording, tmp_path):
 
 def test_existing_run_is_not_overwritten(ti32, small_recording, tmp_path):
     from taichi_flow.fitting.loop import FitConfig, FitError, fit
+
     seq = _sequence(small_recording, 100)
     out = tmp_path / "run"
     out.mkdir()
     (out / "keep.txt").write_text("x")
     with pytest.raises(FitError, match="not empty"):
-        fit(seq, FitConfig(preset="tabletop", field="mlp", max_steps=1, progress=False, depth=2, width=16), out=str(out))
+        fit(
+            seq, FitConfig(preset="tabletop", field="mlp", max_steps=1, progress=False, depth=2, width=16), out=str(out)
+        )
     assert os.listdir(out) == ["keep.txt"]
 
 
@@ -68,10 +75,14 @@ def test_grid_divergence_restores_the_last_good_weights(ti32, small_recording):
     second step (before any epoch ends) ends on the weights that gave the first step's good
     cost: the initial zero flow."""
     from taichi_flow.fitting.loop import FitConfig, fit
+
     seq = _sequence(small_recording, 100)
     seen = []
-    res = fit(seq, FitConfig(preset="tabletop", max_steps=50, lr=1e3, progress=False, field="grid", divergence_cost=1e4),
-              callback=lambda step, field, info: seen.append(field.params.to_numpy()) and False)
+    res = fit(
+        seq,
+        FitConfig(preset="tabletop", max_steps=50, lr=1e3, progress=False, field="grid", divergence_cost=1e4),
+        callback=lambda step, field, info: seen.append(field.params.to_numpy()) and False,
+    )
     assert res.stop_reason == "diverged" and res.steps == 1 and res.best_epoch < 0
     assert np.abs(seen[0]).max() > 100  # the update that made the next cost diverge
     assert not res.field.params.to_numpy().any()
@@ -79,9 +90,22 @@ def test_grid_divergence_restores_the_last_good_weights(ti32, small_recording):
 
 def test_nan_stops_with_last_good_weights(ti32, small_recording):
     from taichi_flow.fitting.loop import FitConfig, fit
+
     seq = _sequence(small_recording, 100)
     # a learning rate this large blows the weights up within a few steps
-    res = fit(seq, FitConfig(preset="tabletop", field="mlp", max_steps=200, lr=1e6, progress=False, depth=2, width=16, divergence_cost=1e4))
+    res = fit(
+        seq,
+        FitConfig(
+            preset="tabletop",
+            field="mlp",
+            max_steps=200,
+            lr=1e6,
+            progress=False,
+            depth=2,
+            width=16,
+            divergence_cost=1e4,
+        ),
+    )
     assert res.stop_reason in ("nan", "diverged")
     assert np.all(np.isfinite(res.field.params.to_numpy()))
     assert "error" in res.history

@@ -8,6 +8,7 @@ Tolerances: in float64 the two paths add the same terms in other orders, so they
 ~1e-12 relative (stated per test); the float32 fit's cost curves agree to 1e-4 relative over
 its steps (the rounding of a different summation order, ~1e-7 per step, grows through Adam).
 """
+
 import logging
 
 import numpy as np
@@ -21,6 +22,7 @@ from oracle_eulerflow import mlp_layers, window_cost as oracle_cost
 
 def _init(fp, paths):
     from taichi_flow.engine import runtime
+
     return runtime.init(arch=_ARCH[0], fp=fp, paths=paths)
 
 
@@ -37,11 +39,13 @@ def gpu32():
 
 # ---- the option selects every GPU strategy ---------------------------------------------------
 
+
 def test_paths_gpu_selects_every_gpu_strategy(gpu64):
     from taichi_flow.engine import chamfer, kernels, runtime
     from taichi_flow.engine.fields.grid import GridField
     from taichi_flow.engine.fields.mlp import MLPField
     from taichi_flow.engine.optim import Adam
+
     assert runtime.gpu_paths() and runtime.info()["paths"] == "gpu"
     assert MLPField(depth=2, width=8).layout == "gpu"
     f = GridField.from_config({"kind": "grid", "cells": [1.0]}, frames=[np.zeros((4, 3)), np.ones((4, 3))])
@@ -61,12 +65,14 @@ def test_paths_gpu_selects_every_gpu_strategy(gpu64):
 
 # ---- the window cost and its gradient --------------------------------------------------------
 
+
 @pytest.mark.parametrize("T,a", [(5, 0), (6, 1)])
 def test_window_cost_and_gradient_on_gpu_paths(gpu64, T, a):
     """The MLP (gpu layout) window cost with the atomic Chamfer, the parallel builds and the
     parallel point-wise loops == the NumPy statement (rel 1e-6, test_objective.py's), and its
     gradient == central differences (test_objective.py's check)."""
     from test_objective import _fd_check, _setup
+
     field, obj, P = _setup(T)
     assert field.layout == "gpu" and not obj.chamfer.fold
     layers = mlp_layers(field.params.to_numpy(), 3, 16)
@@ -80,6 +86,7 @@ def test_grid_window_atomic_scatter_matches_runs_and_differences(gpu64):
     == central differences, and == the CPU's per-run buffers (runs = 2) to 1e-12 relative (the
     same terms, added in another order)."""
     from test_objective import _fd_check, _grid_setup
+
     field, obj = _grid_setup(5, 0)
     _fd_check(field, obj, 0)
     field.reset_tape()
@@ -103,6 +110,7 @@ def test_grid_forward_and_atomic_backward(gpu64, t_idx, d):
     direction)."""
     from test_field_grid import _field, _frames, _oracle, _queries, _run_backward
     from taichi_flow.units import time_feature
+
     frames = _frames()
     f = _field(frames)
     assert f._chunks == 0
@@ -131,6 +139,7 @@ def test_grid_forward_and_atomic_backward(gpu64, t_idx, d):
 
 # ---- the parallel grid build against the serial one ------------------------------------------
 
+
 def test_parallel_build_equals_serial_build_and_kdtree(gpu64):
     """PointGrid with the parallel passes (CUDA's) and the serial one (the CPU's): the same
     bucket offsets (integers: exact), the same points in each bucket (their order inside a
@@ -138,17 +147,18 @@ def test_parallel_build_equals_serial_build_and_kdtree(gpu64):
     answers (test_grid.py's check)."""
     from test_grid import check_against_kdtree, grid_nearest, nd
     from taichi_flow.engine.chamfer import PointGrid
+
     rng = np.random.default_rng(7)
     P = rng.uniform(-6, 6, (3000, 3))
     Q = P[rng.integers(0, 3000, 800)] + rng.normal(0, 0.8, (800, 3))
     grids = {b: PointGrid(2.0, build=b).build(nd(P)) for b in ("serial", "parallel")}
     s, p = grids["serial"], grids["parallel"]
     n, nb = s.num_points, s._nbuckets
-    st = s.start.to_numpy()[:nb + 1]
-    np.testing.assert_array_equal(p.start.to_numpy()[:nb + 1], st)
+    st = s.start.to_numpy()[: nb + 1]
+    np.testing.assert_array_equal(p.start.to_numpy()[: nb + 1], st)
     si, pi = s.sidx.to_numpy()[:n], p.sidx.to_numpy()[:n]
     for b in np.flatnonzero(np.diff(st)):
-        assert sorted(si[st[b]:st[b + 1]]) == sorted(pi[st[b]:st[b + 1]])
+        assert sorted(si[st[b] : st[b + 1]]) == sorted(pi[st[b] : st[b + 1]])
     (ds, is_), (dp, ip) = grid_nearest(s, Q), grid_nearest(p, Q)
     np.testing.assert_array_equal(ip, is_)
     np.testing.assert_allclose(dp, ds, rtol=1e-12)
@@ -162,6 +172,7 @@ def test_chamfer_batch_strategies_match_numpy(gpu64, scatter, build):
     from test_grid import np_chamfer
     from taichi_flow.engine import kernels
     from taichi_flow.engine.chamfer import ChamferBatch, PointStack
+
     rng = np.random.default_rng(11)
     clouds = [rng.uniform(-3, 3, (n, 3)) for n in (120, 90)]
     xs = [clouds[0][:100] + rng.normal(0, 0.3, (100, 3)), clouds[1] + rng.normal(0, 0.2, (90, 3))]
@@ -179,6 +190,7 @@ def test_chamfer_batch_strategies_match_numpy(gpu64, scatter, build):
 
 # ---- Adam over windows -------------------------------------------------------------------------
 
+
 def test_adam_over_windows_gpu_norm(gpu64):
     """Adam over alternating windows of parameters (rows = a window's frames, the grid's lazy
     update) with the parallel norm (the GPU's, norm_runs = 0) and the CPU's runs: the norms ==
@@ -186,6 +198,7 @@ def test_adam_over_windows_gpu_norm(gpu64):
     (1e-12; the other rows untouched, bit for bit)."""
     from taichi_flow.engine import kernels
     from taichi_flow.engine.optim import Adam
+
     rng = np.random.default_rng(2)
     n = 2000
     windows = [(0, 700), (500, 1300), (1200, 2000)]
@@ -201,7 +214,7 @@ def test_adam_over_windows_gpu_norm(gpu64):
         s = slice(lo, hi)
         M[s] = b1 * M[s] + (1 - b1) * g[s]
         V[s] = b2 * V[s] + (1 - b2) * g[s] ** 2
-        P[s] -= lr / (1 - b1 ** t) * M[s] / (np.sqrt(V[s]) / np.sqrt(1 - b2 ** t) + eps)
+        P[s] -= lr / (1 - b1**t) * M[s] / (np.sqrt(V[s]) / np.sqrt(1 - b2**t) + eps)
         out = np.ones(n, bool)
         out[s] = False
         for o in opts:
@@ -216,11 +229,23 @@ def test_adam_over_windows_gpu_norm(gpu64):
 
 # ---- a short fit: the same cost curve ---------------------------------------------------------
 
+
 def _short_fit(field, seq):
     from taichi_flow.fitting.loop import FitConfig, fit
+
     kw = dict(depth=2, width=16) if field == "mlp" else {}
-    res = fit(seq, FitConfig(preset="tabletop", field=field, max_steps=12, progress=False, arch="auto", lr=1e-3 if field == "mlp" else 8e-5,
-                             **kw))
+    res = fit(
+        seq,
+        FitConfig(
+            preset="tabletop",
+            field=field,
+            max_steps=12,
+            progress=False,
+            arch="auto",
+            lr=1e-3 if field == "mlp" else 8e-5,
+            **kw,
+        ),
+    )
     return np.array(res.history["step_cost"])
 
 
@@ -232,6 +257,7 @@ def test_short_fit_same_cost_curve_on_both_paths(small_recording, field):
     layout: the window test above and tests/test_field_mlp.py.)"""
     import capture
     from taichi_flow.fitting.loop import cap_points
+
     seq = cap_points(capture.open(small_recording).to_sequence(), 300, 0)
     _init(32, "cpu")
     cpu = _short_fit(field, seq)
@@ -244,9 +270,18 @@ def test_short_fit_same_cost_curve_on_both_paths(small_recording, field):
 
 # ---- launch.fast under the launch rules ---------------------------------------------------------
 
+
 @ti.kernel
-def _every_kind(a: ti.types.ndarray(ndim=2), b: ti.types.ndarray(ndim=1), c: ti.types.ndarray(ndim=1),
-                x: float, n: ti.i32, k: ti.i64, flag: ti.template(), scale: ti.template()) -> ti.f64:
+def _every_kind(
+    a: ti.types.ndarray(ndim=2),
+    b: ti.types.ndarray(ndim=1),
+    c: ti.types.ndarray(ndim=1),
+    x: float,
+    n: ti.i32,
+    k: ti.i64,
+    flag: ti.template(),
+    scale: ti.template(),
+) -> ti.f64:
     """Every argument kind the package's fast kernels take: real ndarrays (2-D), i32 and i64
     ndarrays (1-D), a real scalar, i32 and i64 scalars, templates; a scalar return."""
     s = ti.f64(0.0)
@@ -271,9 +306,9 @@ class _Recorder:
             return real
 
         def rec(idx, *vals):
-            self.calls.append((name, tuple(idx), tuple(id(v) if not isinstance(v, (int, float)) else v
-                                                        for v in vals)))
+            self.calls.append((name, tuple(idx), tuple(id(v) if not isinstance(v, (int, float)) else v for v in vals)))
             return real(idx, *vals)
+
         return rec
 
 
@@ -291,6 +326,7 @@ class _Kern:
 def _calls_both_ways(fk, args):
     """(Taichi's launch_kernel's set_arg calls, launch.set_args's) for args of FastKernel fk."""
     from taichi_flow.engine import launch
+
     prim = fk._prim
     key = prim.ensure_compiled(*args)
     kern = prim.compiled_kernels[key]
@@ -310,6 +346,7 @@ def test_fast_launch_sets_what_taichis_launch_sets(gpu32):
     slot, value or the same ndarray allocation) as Taichi 1.7's Kernel.launch_kernel, and the
     kernel computes the same result through either path."""
     from taichi_flow.engine import kernels, launch, optim
+
     fk = launch.fast(_every_kind)
     rng = np.random.default_rng(0)
     A = rng.normal(size=(20, 2)).astype(np.float32)
@@ -317,8 +354,17 @@ def test_fast_launch_sets_what_taichis_launch_sets(gpu32):
     C = rng.integers(-5, 5, 20).astype(np.int64)
 
     def args(flag):
-        return (kernels.from_numpy(A), kernels.from_numpy(B, ti.i32), kernels.from_numpy(C, ti.i64), 0.5, 17,
-                3, flag, 2.0)
+        return (
+            kernels.from_numpy(A),
+            kernels.from_numpy(B, ti.i32),
+            kernels.from_numpy(C, ti.i64),
+            0.5,
+            17,
+            3,
+            flag,
+            2.0,
+        )
+
     for flag in (False, True):
         a = args(flag)
         taichi_calls, our_calls = _calls_both_ways(fk, a)
@@ -328,6 +374,7 @@ def test_fast_launch_sets_what_taichis_launch_sets(gpu32):
             b = args(flag)
             assert fk(*b) == pytest.approx(want, rel=1e-6)
         from taichi.lang import impl
+
         assert fk.fast_calls >= (1 if launch.enabled_on(impl.current_cfg().arch) else 0)
         ref = (A[:17, 0] * 0.5 + B[:17] + C[:17] * 3) * (2.0 if flag else 1.0)
         np.testing.assert_allclose(b[0].to_numpy()[:17, 1], ref, rtol=1e-6)
@@ -350,13 +397,19 @@ def test_every_fast_kernel_takes_only_the_compared_kinds(gpu32):
     import taichi_flow.engine as eng
     from taichi_flow.engine import launch
     from taichi_flow.engine.fields import grid_kernels
+
     found = []
     for m in pkgutil.walk_packages(eng.__path__, "taichi_flow.engine."):
         mod = importlib.import_module(m.name)
         found += [v for v in vars(mod).values() if isinstance(v, launch.FastKernel)]
-    found += [grid_kernels.make_backward(3, 0), grid_kernels.make_backward(3, 2, True), grid_kernels.make_fold(2),
-              grid_kernels.make_prior(1), grid_kernels.make_forward(True, 3, True, True, True),
-              grid_kernels.make_forward_static(3, True)]
+    found += [
+        grid_kernels.make_backward(3, 0),
+        grid_kernels.make_backward(3, 2, True),
+        grid_kernels.make_fold(2),
+        grid_kernels.make_prior(1),
+        grid_kernels.make_forward(True, 3, True, True, True),
+        grid_kernels.make_forward_static(3, True),
+    ]
     assert len(found) >= 10
     bad = [k.__name__ for k in found if k._kinds is None]
     assert not bad, bad
@@ -366,6 +419,7 @@ def test_fast_launch_steps_aside_on_cuda(monkeypatch):
     """On CUDA the fast path is off unless TAICHI_FLOW_FAST_LAUNCH_CUDA=1 (a device check has to
     show it right first); on the CPU it is on."""
     from taichi_flow.engine import launch
+
     monkeypatch.delenv("TAICHI_FLOW_FAST_LAUNCH_CUDA", raising=False)
     monkeypatch.delenv("TAICHI_FLOW_FAST_LAUNCH", raising=False)
     assert launch.enabled_on(ti.cpu) and not launch.enabled_on(ti.cuda)
@@ -377,6 +431,7 @@ def test_fast_launch_steps_aside_on_cuda(monkeypatch):
 
 # ---- --arch cuda without a GPU; --arch auto falls back -------------------------------------------
 
+
 def test_arch_cuda_without_gpu_is_an_error_and_auto_falls_back(monkeypatch, caplog, tmp_path, capsys):
     """With no usable GPU (the machine's driver says so, or TAICHI_FLOW_NO_CUDA=1 on a GPU
     machine) runtime.init("cuda") raises a one-line DeviceUnavailable and leaves the runtime as
@@ -384,6 +439,7 @@ def test_arch_cuda_without_gpu_is_an_error_and_auto_falls_back(monkeypatch, capl
     the CPU and logs one line saying so."""
     from taichi_flow.app import cli
     from taichi_flow.engine import runtime
+
     monkeypatch.setenv("TAICHI_FLOW_NO_CUDA", "1")
     before = runtime.init(arch="cpu", fp=32, paths="cpu")
     with pytest.raises(runtime.DeviceUnavailable) as e:

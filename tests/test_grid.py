@@ -7,6 +7,7 @@ code (AVX2 and AVX-512 builds vectorise differently), so results are compared wi
 or with another kernel variant, to rounding (rtol 1e-12 for a loss summed over ~1e3 terms,
 1e-10 for gradient rows summed from many scatter-adds), never bit for bit; exact comparisons
 are kept for indices and for values the kernels copy rather than compute (radius2, zeros)."""
+
 import numpy as np
 import pytest
 import taichi as ti
@@ -50,7 +51,7 @@ def check_against_kdtree(P, Q, radius2, rtol=1e-12, grid=None):
     np.testing.assert_allclose(d2[found], dd[found, 0] ** 2, rtol=rtol, atol=rtol * 1e-3)
     # The index we return must be at the reported distance ...
     diff = P[idx[found]] - Q[found]
-    np.testing.assert_allclose((diff ** 2).sum(1), d2[found], rtol=rtol, atol=rtol * 1e-3)
+    np.testing.assert_allclose((diff**2).sum(1), d2[found], rtol=rtol, atol=rtol * 1e-3)
     # ... and must be cKDTree's where the nearest is unique.
     if k == 2:
         with np.errstate(invalid="ignore"):  # inf - inf where nothing is in range
@@ -65,6 +66,7 @@ def check_against_kdtree(P, Q, radius2, rtol=1e-12, grid=None):
 # nearest
 # ---------------------------------------------------------------------------------------------
 
+
 def test_nearest_uniform_random(ti64):
     rng = np.random.default_rng(0)
     P = rng.uniform(-5, 5, (3000, 3))
@@ -76,9 +78,10 @@ def test_nearest_uniform_random(ti64):
 def test_nearest_clustered_many_points_per_cell(ti64):
     rng = np.random.default_rng(1)
     centres = rng.uniform(-20, 20, (8, 3))
-    P = (centres[rng.integers(0, 8, 4000)] + rng.normal(0, 0.3, (4000, 3)))
-    Q = np.concatenate([centres[rng.integers(0, 8, 1000)] + rng.normal(0, 0.8, (1000, 3)),
-                        rng.uniform(-22, 22, (500, 3))])
+    P = centres[rng.integers(0, 8, 4000)] + rng.normal(0, 0.3, (4000, 3))
+    Q = np.concatenate(
+        [centres[rng.integers(0, 8, 1000)] + rng.normal(0, 0.8, (1000, 3)), rng.uniform(-22, 22, (500, 3))]
+    )
     grid = PointGrid(2.0)
     check_against_kdtree(P, Q, 2.0, grid=grid)
     assert grid.stats()["max_bucket"] > 100  # dense buckets really were searched
@@ -103,13 +106,18 @@ def test_nearest_duplicates_take_smallest_index(ti64):
 
 def test_nearest_beyond_radius_and_boundary(ti64):
     P = np.array([[0.0, 0.0, 0.0], [10.0, 0.0, 0.0]])
-    Q = np.array([[1.5, 0.0, 0.0],  # d2 2.25 >= 2: none
-                  [1.0, 1.0, 0.0],  # d2 exactly 2.0: strict, none
-                  [0.99, 1.0, 0.0],  # d2 1.9801: found
-                  [5.0, 5.0, 5.0], [-100.0, 3.0, 1e3]])
+    Q = np.array(
+        [
+            [1.5, 0.0, 0.0],  # d2 2.25 >= 2: none
+            [1.0, 1.0, 0.0],  # d2 exactly 2.0: strict, none
+            [0.99, 1.0, 0.0],  # d2 1.9801: found
+            [5.0, 5.0, 5.0],
+            [-100.0, 3.0, 1e3],
+        ]
+    )
     d2, idx = grid_nearest(PointGrid(2.0).build(nd(P)), Q)
     np.testing.assert_array_equal(idx, [-1, -1, 0, -1, -1])
-    np.testing.assert_allclose(d2, [2.0, 2.0, 0.99 ** 2 + 1.0, 2.0, 2.0], rtol=1e-15)
+    np.testing.assert_allclose(d2, [2.0, 2.0, 0.99**2 + 1.0, 2.0, 2.0], rtol=1e-15)
 
 
 def test_nearest_tiny_and_empty_clouds(ti64):
@@ -146,16 +154,16 @@ def test_nearest_other_radii(ti64, radius2):
 def test_nearest_finer_cells_are_exact_too(ti64, cells_per_radius):
     rng = np.random.default_rng(13)
     centres = rng.uniform(-10, 10, (5, 3))
-    P = np.concatenate([centres[rng.integers(0, 5, 3000)] + rng.normal(0, 0.5, (3000, 3)),
-                        rng.uniform(-12, 12, (500, 3))])
+    P = np.concatenate(
+        [centres[rng.integers(0, 5, 3000)] + rng.normal(0, 0.5, (3000, 3)), rng.uniform(-12, 12, (500, 3))]
+    )
     Q = rng.uniform(-12, 12, (1500, 3))
     Q[:700] = P[rng.integers(0, len(P), 700)] + rng.normal(0, 0.5, (700, 3))
     check_against_kdtree(P, Q, 2.0, grid=PointGrid(2.0, cells_per_radius=cells_per_radius))
     X, Y = cloud_pair(14, nx=600, ny=700)
     Xn, Yn = nd(X), nd(Y)
     G = nd(np.zeros_like(X))
-    val = truncated_chamfer(Xn, PointGrid(2.0, cells_per_radius), Yn,
-                            PointGrid(2.0, cells_per_radius).build(Yn), G)
+    val = truncated_chamfer(Xn, PointGrid(2.0, cells_per_radius), Yn, PointGrid(2.0, cells_per_radius).build(Yn), G)
     ref, g_fwd, g_rev, _ = np_chamfer(X, Y)
     np.testing.assert_allclose(val, ref, rtol=1e-12)
     np.testing.assert_allclose(G.to_numpy(), g_fwd + g_rev, rtol=1e-10, atol=1e-14)
@@ -181,7 +189,7 @@ def test_nearest_float32_smoke(ti32):
     grid = PointGrid(2.0).build(nd(P))
     d2, idx = grid_nearest(grid, Q)
     dd, ii = cKDTree(P).query(Q, distance_upper_bound=np.sqrt(2.0))
-    found = np.isfinite(dd) & (dd ** 2 < 2.0 - 1e-4)  # away from the float32 boundary
+    found = np.isfinite(dd) & (dd**2 < 2.0 - 1e-4)  # away from the float32 boundary
     assert np.all(idx[found] >= 0)
     np.testing.assert_allclose(d2[found], dd[found] ** 2, rtol=1e-4, atol=1e-4)
 
@@ -202,12 +210,13 @@ def test_bad_input_raises(ti64):
 # truncated Chamfer: value, gradient
 # ---------------------------------------------------------------------------------------------
 
+
 def np_chamfer(X, Y, tau=2.0):
     """NumPy/cKDTree statement of docs/objective.md §2.2 and its gradient w.r.t. X."""
     dxy, ixy = cKDTree(Y).query(X)
     dyx, iyx = cKDTree(X).query(Y)
-    mx, my = dxy ** 2 < tau, dyx ** 2 < tau
-    val = (dxy ** 2 * mx).sum() / len(X) + (dyx ** 2 * my).sum() / len(Y)
+    mx, my = dxy**2 < tau, dyx**2 < tau
+    val = (dxy**2 * mx).sum() / len(X) + (dyx**2 * my).sum() / len(Y)
     g_fwd = np.where(mx[:, None], 2 * (X - Y[ixy]) / len(X), 0.0)
     g_rev = np.zeros_like(X)
     np.add.at(g_rev, iyx[my], 2 * (X[iyx[my]] - Y[my]) / len(Y))
@@ -250,7 +259,7 @@ def test_chamfer_leaves_xgrid_built_on_x(ti64):
     assert xgrid.num_points == len(X) and xgrid.points is Xn
     d2, idx = grid_nearest(xgrid, Y)
     dd, ii = cKDTree(X).query(Y)
-    found = dd ** 2 < 2.0
+    found = dd**2 < 2.0
     np.testing.assert_array_equal(idx >= 0, found)
     np.testing.assert_array_equal(idx[found], ii[found])
     np.testing.assert_allclose(d2[found], dd[found] ** 2, rtol=1e-12)
@@ -306,8 +315,7 @@ def test_chamfer_gradient_finite_differences(ti64):
             Xp[i, c] += eps
             Xm[i, c] -= eps
             # Only where no nearest neighbour, tie or truncation flag changes within +-eps.
-            same = all(all(np.array_equal(a, b) for a, b in zip(assign0, np_chamfer(Z, Y)[3]))
-                       for Z in (Xp, Xm))
+            same = all(all(np.array_equal(a, b) for a, b in zip(assign0, np_chamfer(Z, Y)[3])) for Z in (Xp, Xm))
             if not same:
                 continue
             fd = (run_chamfer(Xp, Y, grad=False)[0] - run_chamfer(Xm, Y, grad=False)[0]) / (2 * eps)
@@ -357,19 +365,25 @@ def test_chamfer_batch_matches_each_pair(ti64, cells_per_radius, serial, monkeyp
     of the warped grids (the CPU's) and with the segmented parallel one (CUDA's)."""
     from taichi_flow.engine import chamfer as grid_mod, kernels
     from taichi_flow.engine.chamfer import ChamferBatch, PointStack
+
     if not serial:
         monkeypatch.setattr(grid_mod, "SERIAL_BUILD_MAX", -1)
     rng = np.random.default_rng(11)
     clouds = [rng.uniform(-3, 3, (n, 3)) for n in (50, 0, 80, 65)]
     stack = PointStack([c if len(c) else np.zeros((0, 3)) for c in clouds], 2.0, cells_per_radius)
-    xs = [clouds[0][:40] + rng.normal(0, 0.3, (40, 3)), rng.uniform(-3, 3, (30, 3)),
-          clouds[3] + rng.normal(0, 0.2, (65, 3)), np.zeros((0, 3)), rng.uniform(-3, 3, (25, 3))]
+    xs = [
+        clouds[0][:40] + rng.normal(0, 0.3, (40, 3)),
+        rng.uniform(-3, 3, (30, 3)),
+        clouds[3] + rng.normal(0, 0.2, (65, 3)),
+        np.zeros((0, 3)),
+        rng.uniform(-3, 3, (25, 3)),
+    ]
     targets = [0, 2, 3, 0, 1]
     weights, tags = [1.0, 2.0, 0.5, 1.0, 3.0], [0.0, 1.0, 1.0, 1.0, 0.0]
     offs = np.cumsum([0] + [len(x) for x in xs]) + 3  # rows 0..2 belong to no pair
     X = np.zeros((offs[-1] + 2, 3))
     for o, x in zip(offs, xs):
-        X[o:o + len(x)] = x
+        X[o : o + len(x)] = x
     batch = ChamferBatch(stack)
     table = batch.table([(int(o), len(x), c, w, tg) for o, x, c, w, tg in zip(offs, xs, targets, weights, tags)])
     Xn = kernels.from_numpy(X)
@@ -381,10 +395,10 @@ def test_chamfer_batch_matches_each_pair(ti64, cells_per_radius, serial, monkeyp
         if len(x) == 0:
             continue
         if len(clouds[c]) == 0:  # an empty target: both directions contribute 0
-            want_g[o:o + len(x)] = 0.0
+            want_g[o : o + len(x)] = 0.0
             continue
         v, g_fwd, g_rev, _ = np_chamfer(x, clouds[c])
-        want_g[o:o + len(x)] = w * (g_fwd + g_rev)
+        want_g[o : o + len(x)] = w * (g_fwd + g_rev)
         want_t += v
         want_tag += tg * v
     assert tot == pytest.approx(want_t, rel=1e-12) and tagged == pytest.approx(want_tag, rel=1e-12)

@@ -1,6 +1,7 @@
 """The plain fit's guide choice on RGB-D (presets.guide_for): the rigid guide where DBSCAN keeps
 the scene's objects whole, the deformation graph where it would cut the surfaces into fragments
 (rigid_guide.fragmentation). No Taichi: point sets whose clusters are known by construction."""
+
 import numpy as np
 
 from capture.sequence import Sequence
@@ -26,9 +27,13 @@ def _fragmented(rng):
 
 def _seq(frames, pixels=True):
     px = [np.zeros((len(p), 2), np.int32) for p in frames] if pixels else None
-    return Sequence(points=frames, times=np.arange(len(frames), dtype=float), pixels=px,
-                    intrinsics=np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]]) if pixels else None,
-                    image_size=(480, 640) if pixels else None)
+    return Sequence(
+        points=frames,
+        times=np.arange(len(frames), dtype=float),
+        pixels=px,
+        intrinsics=np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]]) if pixels else None,
+        image_size=(480, 640) if pixels else None,
+    )
 
 
 def test_fragmentation_counts_the_clusters_the_guide_would_register():

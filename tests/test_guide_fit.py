@@ -1,6 +1,7 @@
 """The rigid guide in a fit (issue 14): a box moving farther per frame than the widest truncation
 radius the motion rule allows (15 cm at tabletop scale) is fitted with the guide and missed
 without it; what ``--guide`` resolves to; what the fit records."""
+
 import numpy as np
 import pytest
 
@@ -20,12 +21,14 @@ def _scene(T=3, seed=0):
     sampled at about one density (as a depth camera's pixels sample a tabletop), each frame
     afresh; GT flow of frame t's points (N_t, 3)."""
     from capture.sequence import Sequence
+
     rng = np.random.default_rng(seed)
     pts, gts = [], []
     for t in range(T):
         box = _box_surface(700, 0.10, rng) + np.array([-0.2, 0.0, 0.8]) + t * MOVE
-        slab = np.column_stack([rng.uniform(-0.3, 0.2, 2300), rng.uniform(-0.2, 0.2, 2300),
-                                rng.uniform(1.0, 1.005, 2300)])
+        slab = np.column_stack(
+            [rng.uniform(-0.3, 0.2, 2300), rng.uniform(-0.2, 0.2, 2300), rng.uniform(1.0, 1.005, 2300)]
+        )
         pts.append(np.concatenate([box, slab]).astype(np.float32))
         gts.append(np.concatenate([np.tile(MOVE, (700, 1)), np.zeros((2300, 3))]))
     return Sequence(points=pts, times=np.arange(T) / 10.0), gts
@@ -33,6 +36,7 @@ def _scene(T=3, seed=0):
 
 def _epe(res, gts):
     from taichi_flow.units import time_feature
+
     s, u = res.sequence, res.units
     box, slab = [], []
     for i in range(len(s) - 1):
@@ -45,6 +49,7 @@ def _epe(res, gts):
 
 def test_the_guide_catches_a_mover_beyond_the_widest_radius(ti32):
     from taichi_flow.fitting.loop import FitConfig, fit
+
     seq, gts = _scene()
     common = dict(preset="tabletop", field="grid", progress=False, arch="cpu", max_steps=300, radii=[0.15, 0.04])
     off = fit(seq, FitConfig(guide="off", **common))
@@ -71,6 +76,7 @@ def test_the_guide_catches_a_mover_beyond_the_widest_radius(ti32):
 
 def test_guide_resolves_by_preset():
     from taichi_flow.fitting.loop import FitConfig, resolve
+
     seq, _ = _scene(2)
     assert resolve(FitConfig(preset="auto", field="grid"), seq).guide == "rigid"
     named = resolve(FitConfig(preset="tabletop", field="grid"), seq)

@@ -1,6 +1,7 @@
 """launch.fast: a kernel launched through the fast path computes what Taichi's own call does
 (the oracle: the same kernel called through Taichi, and NumPy), for every argument kind it
 handles, and anything else goes through Taichi's path."""
+
 import numpy as np
 import pytest
 import taichi as ti
@@ -10,8 +11,9 @@ from taichi_flow.engine import kernels, launch
 
 @launch.fast
 @ti.kernel
-def _axpy_sum(x: ti.types.ndarray(ndim=2), y: ti.types.ndarray(ndim=2), a: float, n: ti.i32,
-              twice: ti.template()) -> ti.f64:
+def _axpy_sum(
+    x: ti.types.ndarray(ndim=2), y: ti.types.ndarray(ndim=2), a: float, n: ti.i32, twice: ti.template()
+) -> ti.f64:
     s = ti.f64(0.0)
     for i in range(n):
         for k in ti.static(range(3)):
@@ -46,6 +48,7 @@ def _fast_on() -> bool:
     """Whether the fast path runs on the current arch (on CUDA only with
     TAICHI_FLOW_FAST_LAUNCH_CUDA=1: engine/launch.py); else every call is Taichi's."""
     from taichi.lang import impl
+
     return launch.enabled_on(impl.current_cfg().arch)
 
 
@@ -107,6 +110,7 @@ def test_other_calls_take_taichi_path(ti64):
 def test_recompiles_after_reinit():
     """A new Taichi program (another precision) compiles the kernel again, not a stale one."""
     from taichi_flow.engine import runtime
+
     for fp in (32, 64, 32):
         runtime.init(arch="cpu", fp=fp)
         xs = kernels.from_numpy(np.arange(4.0))

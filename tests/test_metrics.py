@@ -1,4 +1,5 @@
 """Metrics against hand-computed numbers and identities (perfect 0, zero flow 1.0, negated 2.0)."""
+
 import json
 import math
 
@@ -44,15 +45,15 @@ def test_zero_flow_normalised_one_and_negated_two():
 def _hand_case():
     # columns: label, gt, pred -> err, |gt|  (m / frame)
     rows = [
-        (0, (0, 0, 0), (0.001, 0, 0)),         # err .001  speed 0     BS
-        (0, (0, 0, 0), (0, 0.003, 0)),         # err .003  speed 0     BS
+        (0, (0, 0, 0), (0.001, 0, 0)),  # err .001  speed 0     BS
+        (0, (0, 0, 0), (0, 0.003, 0)),  # err .003  speed 0     BS
         (1, (0.015, 0, 0), (0.015, 0.002, 0)),  # err .002  speed .015  FS, bucket 1
-        (1, (0.04, 0, 0), (0.03, 0, 0)),       # err .010  speed .04   FD, bucket 3
-        (1, (0, 0.05, 0), (0, 0.05, 0.004)),   # err .004  speed .05   FD, bucket 3
-        (2, (0, 0, 0), (0, 0, 0.002)),         # err .002  speed 0     BS (a static object)
-        (3, (0.025, 0, 0), (0, 0, 0)),         # err .025  speed .025  FS, bucket 2
-        (1, (0.5, 0, 0), (0.52, 0, 0)),        # err .020  speed .5    FD, bucket 3 (open); rel .04
-        (-1, (0.1, 0, 0), (0, 0, 0)),          # no return: ignored
+        (1, (0.04, 0, 0), (0.03, 0, 0)),  # err .010  speed .04   FD, bucket 3
+        (1, (0, 0.05, 0), (0, 0.05, 0.004)),  # err .004  speed .05   FD, bucket 3
+        (2, (0, 0, 0), (0, 0, 0.002)),  # err .002  speed 0     BS (a static object)
+        (3, (0.025, 0, 0), (0, 0, 0)),  # err .025  speed .025  FS, bucket 2
+        (1, (0.5, 0, 0), (0.52, 0, 0)),  # err .020  speed .5    FD, bucket 3 (open); rel .04
+        (-1, (0.1, 0, 0), (0, 0, 0)),  # no return: ignored
         (1, (np.nan, np.nan, np.nan), (0, 0, 0)),  # no GT: ignored
     ]
     label = np.array([r[0] for r in rows], np.int16)
@@ -65,12 +66,13 @@ def _hand_case():
 def test_hand_labelled_example():
     pred, gt, label, objects = _hand_case()
     # 0.3 m/s at 10 fps = 0.03 m/frame dynamic; buckets 0, .01, .02, .03, inf
-    m = M.score_flow(pred, gt, label, fps=10, objects=objects, dynamic_speed=0.3, relaxed=0.011,
-                     bucket_width=0.01, num_buckets=3)
+    m = M.score_flow(
+        pred, gt, label, fps=10, objects=objects, dynamic_speed=0.3, relaxed=0.011, bucket_width=0.01, num_buckets=3
+    )
     assert m["num_points"] == 8
     assert m["epe"] == pytest.approx(0.067 / 8, abs=1e-7)
     assert m["epe_median"] == pytest.approx(0.0035, abs=1e-7)
-    assert m["acc_strict"] == pytest.approx(6 / 8)   # 5 below 5 mm + one by relative error (4 %)
+    assert m["acc_strict"] == pytest.approx(6 / 8)  # 5 below 5 mm + one by relative error (4 %)
     assert m["acc_relaxed"] == pytest.approx(7 / 8)  # + the 10 mm error below 11 mm
     t = m["threeway"]
     assert t["BS"] == pytest.approx(0.002, abs=1e-7)
@@ -101,7 +103,10 @@ def test_lists_pool_frames_and_report_per_frame():
     a = M.score_flow([pred[:4], pred[4:]], [gt[:4], gt[4:]], [label[:4], label[4:]], fps=10, objects=objects)
     b = M.score_flow(pred, gt, label, fps=10, objects=objects)
     assert a["epe"] == pytest.approx(b["epe"])
-    assert a["threeway"]["threeway"] == pytest.approx(b["threeway"]["threeway"]) and a["threeway"]["counts"] == b["threeway"]["counts"]
+    assert (
+        a["threeway"]["threeway"] == pytest.approx(b["threeway"]["threeway"])
+        and a["threeway"]["counts"] == b["threeway"]["counts"]
+    )
     assert a["per_frame"]["0"] == pytest.approx(0.016 / 4) and "per_frame" not in b
 
 
@@ -140,7 +145,9 @@ def test_tracks_hand_case():
     assert m10["track_apd"] == pytest.approx((2 / 3 + 2 / 3 + 1 + 1 + 1) / 5)
     nanpred = pred.copy()
     nanpred[1, 0] = np.nan  # a lost track is a miss, not skipped
-    assert M.score_tracks(nanpred, gt, vis, np.array([0, 1]))["track_apd"] == pytest.approx((0 + 0 + 0 + 1 / 3 + 1 / 3) / 5)
+    assert M.score_tracks(nanpred, gt, vis, np.array([0, 1]))["track_apd"] == pytest.approx(
+        (0 + 0 + 0 + 1 / 3 + 1 / 3) / 5
+    )
 
 
 def test_tracks_match_reference_definition():
@@ -170,11 +177,19 @@ def _write_gt(root, n=2, H=4, W=5, tracks=True):
         lab = rng.integers(-1, 3, (H, W)).astype(np.int16)
         np.save(g / f"label_{i:06d}.npy", lab)
     np.save(g / f"label_{n:06d}.npy", np.zeros((H, W), np.int16))  # the last frame has labels, no flow
-    (g / "objects.json").write_text(json.dumps({"names": {"0": "table", "1": "box", "2": "cloth"}, "fps": 15,
-                                                "static": [], "deformable": ["cloth"]}))
+    (g / "objects.json").write_text(
+        json.dumps(
+            {"names": {"0": "table", "1": "box", "2": "cloth"}, "fps": 15, "static": [], "deformable": ["cloth"]}
+        )
+    )
     if tracks:
-        np.savez(g / "tracks.npz", points=np.zeros((n + 1, 7, 3), np.float32), visible=np.ones((n + 1, 7), bool),
-                 label=np.ones(7, np.int64), query_frame=np.zeros(7, np.int64))
+        np.savez(
+            g / "tracks.npz",
+            points=np.zeros((n + 1, 7, 3), np.float32),
+            visible=np.ones((n + 1, 7), bool),
+            label=np.ones(7, np.int64),
+            query_frame=np.zeros(7, np.int64),
+        )
     return g
 
 

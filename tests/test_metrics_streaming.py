@@ -1,6 +1,7 @@
 """FlowScorer: metrics accumulated one frame at a time equal the pooled definitions (the
 array-based building blocks of taichi_flow.scoring.metrics, applied to every point at once, and NumPy),
 and its memory does not grow with the arrays' sizes beyond the float32 errors kept for the median."""
+
 import numpy as np
 import pytest
 
@@ -30,8 +31,10 @@ def test_streamed_frames_equal_pooled_definitions():
     got = sc.result()
 
     # the pooled reference: every point at once through the array-based definitions
-    P = np.concatenate([f[0] for f in frames]); G = np.concatenate([f[1] for f in frames])
-    L = np.concatenate([f[2] for f in frames]); F = np.concatenate([np.full(len(f[0]), i) for i, f in enumerate(frames)])
+    P = np.concatenate([f[0] for f in frames])
+    G = np.concatenate([f[1] for f in frames])
+    L = np.concatenate([f[2] for f in frames])
+    F = np.concatenate([np.full(len(f[0]), i) for i, f in enumerate(frames)])
     ok = np.isfinite(G).all(1) & (L >= 0)
     P, G, L, F = P[ok], G[ok], L[ok], F[ok]
     err, speed = np.linalg.norm(P - G, axis=1), np.linalg.norm(G, axis=1)
@@ -69,9 +72,14 @@ def test_streamed_frames_equal_pooled_definitions():
     for f in range(len(frames)):
         assert got["per_frame"][str(f)] == pytest.approx(err[F == f].mean(), rel=1e-12)
     # score_flow over the pooled arrays gives the same numbers as the stream
-    pooled = M.score_flow(np.concatenate([f[0] for f in frames]), np.concatenate([f[1] for f in frames]),
-                          np.concatenate([f[2] for f in frames]), fps=30, objects=objects,
-                          frame=np.concatenate([np.full(len(f[0]), i) for i, f in enumerate(frames)]))
+    pooled = M.score_flow(
+        np.concatenate([f[0] for f in frames]),
+        np.concatenate([f[1] for f in frames]),
+        np.concatenate([f[2] for f in frames]),
+        fps=30,
+        objects=objects,
+        frame=np.concatenate([np.full(len(f[0]), i) for i, f in enumerate(frames)]),
+    )
     for k in ("epe", "epe_median", "acc_strict", "epe_dynamic", "dynamic_normalized_epe"):
         assert pooled[k] == pytest.approx(got[k], rel=1e-12), k
 

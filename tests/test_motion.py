@@ -1,6 +1,7 @@
 """The motion estimate (taichi_flow/fitting/motion.py) against recordings whose motion is known: the
 synthetic renderer's ball (2.5 cm/frame at 15 fps) rendered at two speeds, a static scene, and
 the choice of coarse-to-fine radii it drives."""
+
 import math
 
 import numpy as np
@@ -14,10 +15,19 @@ def two_speeds(tmp_path_factory):
     """The ball alone (noiseless), 15 fps and 7.5 fps: 2.5 and 5 cm/frame; and the static table."""
     import capture
     from capture import synthetic
+
     out = {}
     for name, fps, objects in (("slow", 15.0, ("ball",)), ("fast", 7.5, ("ball",)), ("static", 15.0, ())):
-        p = synthetic.render(tmp_path_factory.mktemp(name) / "rec", frames=4, fps=fps, width=160, height=120,
-                             seed=0, noise=0.0, objects=objects)
+        p = synthetic.render(
+            tmp_path_factory.mktemp(name) / "rec",
+            frames=4,
+            fps=fps,
+            width=160,
+            height=120,
+            seed=0,
+            noise=0.0,
+            objects=objects,
+        )
         seq = capture.open(p).to_sequence()
         gt = np.concatenate([np.load(f"{p}/gt/flow_{i:06d}.npy").reshape(-1, 3) for i in range(3)])
         out[name] = (seq, float(np.nanmax(np.linalg.norm(gt, axis=1))))
@@ -58,8 +68,9 @@ def test_choose_widens_only_for_motion_beyond_the_radius():
     fast = motion.MotionEstimate(bound=0.06, median=0.002, quantile=0.999, pairs=3)
     one = motion.choose(slow, scale=scale, tau=tau, factor=2.0, max_radius=0.3)
     assert one.radii == (pytest.approx(fine),)
-    c = motion.choose(fast, scale=scale, tau=tau, factor=2.0, max_radius=0.3, base_cells=[2.8, 1.4, 0.7],
-                      coarse_cell=True)
+    c = motion.choose(
+        fast, scale=scale, tau=tau, factor=2.0, max_radius=0.3, base_cells=[2.8, 1.4, 0.7], coarse_cell=True
+    )
     assert c.radii[0] == pytest.approx(0.12) and c.radii[-1] == pytest.approx(fine)
     assert c.radii[1] == pytest.approx(math.sqrt(0.12 * fine))  # three stages: wide > 2.5 x fine
     assert c.cells == (pytest.approx(2 * 0.12 * 35), 2.8, 1.4, 0.7)

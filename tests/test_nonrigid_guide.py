@@ -4,6 +4,7 @@ curled, twisted sheet with depth noise, flying points and holes (tests/deforming
 oracle: the known deformation) guessed at >= 90 % of its points and better than zero flow; the
 error dropping with true correspondences at 5 % of the points; the forward-backward weights;
 the Guide's shapes; options validation."""
+
 import numpy as np
 import pytest
 
@@ -28,8 +29,17 @@ def test_jacobian_matches_central_differences():
     sk = ng.skin(P, graph.g, 4, graph.sigma)
     E = ng.node_edges(graph.g, 4)
     nr = 200
-    terms = ng.Terms(P, sk, rng.integers(0, len(P), nr), rng.normal(size=(nr, 3)), rng.normal(size=nr),
-                     rng.random(nr), np.repeat(E, 3, 0), np.tile(np.eye(3), (len(E), 1)), rng.random(3 * len(E)))
+    terms = ng.Terms(
+        P,
+        sk,
+        rng.integers(0, len(P), nr),
+        rng.normal(size=(nr, 3)),
+        rng.normal(size=nr),
+        rng.random(nr),
+        np.repeat(E, 3, 0),
+        np.tile(np.eye(3), (len(E), 1)),
+        rng.random(3 * len(E)),
+    )
     r, J = ng.linearize(graph, terms)
     np.testing.assert_allclose(r, ng.residuals(graph, terms))
     J = J.toarray()
@@ -82,7 +92,10 @@ def test_rigid_motion_recovered():
     bwd = (b - t - c) @ R + c - b  # R^-1 = R^T
     ef = np.linalg.norm(g.forward[0] / SCALE - fwd, axis=1)
     eb = np.linalg.norm(g.backward[1] / SCALE - bwd, axis=1)
-    assert np.quantile(ef, 0.95) < 0.006 and np.quantile(eb, 0.95) < 0.006, (np.quantile(ef, 0.95), np.quantile(eb, 0.95))
+    assert np.quantile(ef, 0.95) < 0.006 and np.quantile(eb, 0.95) < 0.006, (
+        np.quantile(ef, 0.95),
+        np.quantile(eb, 0.95),
+    )
     assert ng.coverage(g) == 1.0
 
 
@@ -97,8 +110,13 @@ def sheet():
     rng = np.random.default_rng(7)
     m = [(rng.random(len(p)) < 0.05).astype(np.float32) for p in frames]
     back = ds.position(sc, sc["rest"][1], 0) - sc["frames"][1]
-    prior = Guide([sc["flow"][0] * SCALE, np.zeros_like(frames[1])], [np.zeros_like(frames[0]), back * SCALE],
-                  [m[0], np.zeros(len(frames[1]), np.float32)], [np.zeros(len(frames[0]), np.float32), m[1]], [])
+    prior = Guide(
+        [sc["flow"][0] * SCALE, np.zeros_like(frames[1])],
+        [np.zeros_like(frames[0]), back * SCALE],
+        [m[0], np.zeros(len(frames[1]), np.float32)],
+        [np.zeros(len(frames[0]), np.float32), m[1]],
+        [],
+    )
     helped = ng.nonrigid_guide(frames, o, prior=prior)
     return sc, frames, plain, helped, back
 
@@ -111,8 +129,11 @@ def _sheet_epe(sc, g, back):
 
 
 def _zero_epe(sc, back):
-    return float(np.concatenate([np.linalg.norm(sc["flow"][0], axis=1)[~sc["flying"][0]],
-                                 np.linalg.norm(back, axis=1)[~sc["flying"][1]]]).mean())
+    return float(
+        np.concatenate(
+            [np.linalg.norm(sc["flow"][0], axis=1)[~sc["flying"][0]], np.linalg.norm(back, axis=1)[~sc["flying"][1]]]
+        ).mean()
+    )
 
 
 def test_smooth_bend_guessed_at_most_points():
@@ -173,6 +194,7 @@ def test_forward_backward_check():
     same = ng.Graph.identity(src[:50] + d, 2.0, 4)
     same.t[:] = d
     from scipy.spatial import cKDTree
+
     o = ng.NonrigidOptions(spacings=(2.0,), corr=0.1, max_motion=5.0, huber=0.1, fb_tol=0.2, unmatched_weight=0.5)
     moved = fwd.warp(src)
     dst = moved[:250]  # half of the moved points have a partner in the other frame
@@ -181,12 +203,25 @@ def test_forward_backward_check():
     assert (ng._weights(src, moved, same, cKDTree(dst), o) == 0).all()
 
 
-@pytest.mark.parametrize("kw, msg", [
-    (dict(spacings=()), "spacings"), (dict(spacings=(2.0, -1.0)), "spacings"), (dict(spacings=(np.nan,)), "spacings"),
-    (dict(corr=0.0), "corr"), (dict(max_motion=np.inf), "max_motion"), (dict(huber=-1.0), "huber"),
-    (dict(fb_tol=0.0), "fb_tol"), (dict(k=0), "k"), (dict(k=2.5), "k"), (dict(iterations=True), "iterations"),
-    (dict(normal_cos=1.5), "normal_cos"), (dict(unmatched_weight=-0.1), "unmatched_weight"),
-    (dict(reg=-1.0), "reg"), (dict(max_points=8), "max_points")])
+@pytest.mark.parametrize(
+    "kw, msg",
+    [
+        (dict(spacings=()), "spacings"),
+        (dict(spacings=(2.0, -1.0)), "spacings"),
+        (dict(spacings=(np.nan,)), "spacings"),
+        (dict(corr=0.0), "corr"),
+        (dict(max_motion=np.inf), "max_motion"),
+        (dict(huber=-1.0), "huber"),
+        (dict(fb_tol=0.0), "fb_tol"),
+        (dict(k=0), "k"),
+        (dict(k=2.5), "k"),
+        (dict(iterations=True), "iterations"),
+        (dict(normal_cos=1.5), "normal_cos"),
+        (dict(unmatched_weight=-0.1), "unmatched_weight"),
+        (dict(reg=-1.0), "reg"),
+        (dict(max_points=8), "max_points"),
+    ],
+)
 def test_options_validation(kw, msg):
     o = dict(spacings=(4.0, 2.0), corr=0.3, max_motion=10.0, huber=0.2, fb_tol=1.0)
     o.update(kw)
@@ -223,6 +258,7 @@ def test_static_regions_put_back():
     """The static test (option static_region): a wall slid along itself by the warp (zero motion
     fits the other frame as well) is put back exactly; a block lifted off it keeps its motion."""
     from scipy.spatial import cKDTree
+
     rng = np.random.default_rng(4)
     wall = np.concatenate([rng.random((3000, 2)) * 20, np.zeros((3000, 1))], 1)
     block = rng.random((600, 3)) * [3, 3, 1] + [8, 8, 0.5]
@@ -230,8 +266,9 @@ def test_static_regions_put_back():
     lift = np.array([0.0, 0.0, 3.0])
     dst = np.concatenate([np.concatenate([rng.random((3000, 2)) * 20, np.zeros((3000, 1))], 1), block + lift])
     moved = np.concatenate([wall + [0.7, 0.0, 0.0], block + lift])  # the wall slid, the block lifted
-    o = ng.NonrigidOptions(spacings=(2.0,), corr=0.6, max_motion=5.0, huber=0.2, fb_tol=1.0, static_region=5.0,
-                           static_margin=0.2)
+    o = ng.NonrigidOptions(
+        spacings=(2.0,), corr=0.6, max_motion=5.0, huber=0.2, fb_tol=1.0, static_region=5.0, static_margin=0.2
+    )
     out = ng._static_regions(src, moved, cKDTree(dst), o)
     cell = lambda p: set(map(tuple, np.floor(p[:, :2] / 5.0).astype(int)))  # the regions (z: all in one layer)
     wall_far = np.array([c not in cell(block) for c in map(tuple, np.floor(wall[:, :2] / 5.0).astype(int))])

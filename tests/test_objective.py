@@ -1,5 +1,6 @@
 """The window cost against an independent NumPy statement of docs/objective.md §2.4, and its
 hand-written gradient against finite differences (float64)."""
+
 import numpy as np
 import pytest
 import taichi as ti
@@ -24,6 +25,7 @@ def _setup(T, depth=3, width=16, seed=1, **objkw):
     from taichi_flow.engine import kernels
     from taichi_flow.engine.fields.mlp import MLPField
     from taichi_flow.engine.objective import Objective, ObjectiveConfig
+
     field = MLPField(depth=depth, width=width, seed=seed)
     # larger weights than xavier so that flows are O(1) and every term is exercised
     p = field.params.to_numpy()
@@ -46,16 +48,29 @@ def test_window_cost_matches_numpy_statement(ti64, T, a):
         assert obj.last_terms["kstep"] > 0
 
 
-@pytest.mark.parametrize("kw", [dict(advance_time=True), dict(cycle_weight=0.01), dict(cycle_weight=0.0),
-                                dict(rollout=2),
-                                dict(speed_threshold=0.2), dict(window=3)])
+@pytest.mark.parametrize(
+    "kw",
+    [
+        dict(advance_time=True),
+        dict(cycle_weight=0.01),
+        dict(cycle_weight=0.0),
+        dict(rollout=2),
+        dict(speed_threshold=0.2),
+        dict(window=3),
+    ],
+)
 def test_window_cost_options_match_numpy(ti64, kw):
     field, obj, P = _setup(6, **kw)
     layers = mlp_layers(field.params.to_numpy(), 3, 16)
     field.reset_tape()
     ours = obj.window_cost(1 if kw.get("window", 5) <= 5 else 0, backward=False)
-    okw = {"advance_time": kw.get("advance_time", False), "cycle_weight": kw.get("cycle_weight", 1.0),
-           "K": kw.get("rollout", 3), "v": kw.get("speed_threshold", 6.0), "W": kw.get("window", 5)}
+    okw = {
+        "advance_time": kw.get("advance_time", False),
+        "cycle_weight": kw.get("cycle_weight", 1.0),
+        "K": kw.get("rollout", 3),
+        "v": kw.get("speed_threshold", 6.0),
+        "W": kw.get("window", 5),
+    }
     assert ours == pytest.approx(oracle_cost(layers, P, 1, **okw), rel=1e-6)
 
 
@@ -108,10 +123,22 @@ def _grid_setup(T, runs, **priors):
     from taichi_flow.engine import kernels
     from taichi_flow.engine.fields.grid import GridField
     from taichi_flow.engine.objective import Objective
+
     P = _clouds(T)
-    field = GridField.from_config({"kind": "grid", "cells": [1.0, 0.5], "reach": 2, "margin": 1, "gain": 1.0,
-                                   "smooth": 0.0, "temporal": 0.0, "decay": 0.0,  # priors: own test
-                                   **priors}, frames=P)
+    field = GridField.from_config(
+        {
+            "kind": "grid",
+            "cells": [1.0, 0.5],
+            "reach": 2,
+            "margin": 1,
+            "gain": 1.0,
+            "smooth": 0.0,
+            "temporal": 0.0,
+            "decay": 0.0,  # priors: own test
+            **priors,
+        },
+        frames=P,
+    )
     field.load_params(np.random.default_rng(2).normal(0, 0.05, field.num_params))
     field.set_backward_runs(runs)
     return field, Objective(field, [kernels.from_numpy(x) for x in P])
@@ -132,6 +159,7 @@ def test_grid_window_cost_adds_the_field_prior_with_its_gradient(ti64, runs):
     """window_cost(backward=True) = the data terms + the priors of the window's frames (added by
     the backward's last pass; NumPy statement), and its gradient = the data terms' + theirs."""
     from test_field_grid import _np_regularizer
+
     field, obj = _grid_setup(6, runs, smooth=0.3, temporal=0.2, decay=0.05)
     field.reset_tape()
     data = obj.window_cost(1, backward=False)
@@ -161,6 +189,7 @@ def test_fused_euler_step_and_identity_path(ti64, kind):
     """forward(warped=W) writes W = x + f(x) beside f, and backward(through=True) adds grad_out
     itself into grad_x on top of J_x^T grad_out, for both fields."""
     from taichi_flow.engine import kernels
+
     if kind == "mlp":
         field, obj, P = _setup(3)
     else:
@@ -189,6 +218,7 @@ def test_segments_match_single_evaluations(ti64, kind):
     out outside every segment are left alone."""
     from taichi_flow.engine import kernels
     from taichi_flow.units import time_feature
+
     if kind == "mlp":
         field, obj, P = _setup(4)
     else:
@@ -197,8 +227,12 @@ def test_segments_match_single_evaluations(ti64, kind):
     rng = np.random.default_rng(3)
     X = np.concatenate([P[0], P[2] + 0.05, P[1], np.zeros((5, 3))])
     n = [len(P[0]), len(P[2]), len(P[1])]
-    segs = [(0, 7, n[0], time_feature(0, 4), 1.0), (n[0], 7 + n[0] + n[1], n[1], time_feature(2, 4), -1.0),
-            (n[0] + n[1], 7 + n[0], 0, 0.0, 1.0), (n[0] + n[1], 7 + n[0], n[2], time_feature(1.5, 4), 1.0)]
+    segs = [
+        (0, 7, n[0], time_feature(0, 4), 1.0),
+        (n[0], 7 + n[0] + n[1], n[1], time_feature(2, 4), -1.0),
+        (n[0] + n[1], 7 + n[0], 0, 0.0, 1.0),
+        (n[0] + n[1], 7 + n[0], n[2], time_feature(1.5, 4), 1.0),
+    ]
     R = 7 + sum(n) + 3
     Xn = kernels.from_numpy(X)
     out, W = kernels.from_numpy(np.full((R, 3), 9.0)), kernels.from_numpy(np.full((R, 3), 9.0))
@@ -216,23 +250,28 @@ def test_segments_match_single_evaluations(ti64, kind):
             continue
         field.reset_tape()
         field.zero_grad()
-        xs = kernels.from_numpy(X[x_off:x_off + m])
+        xs = kernels.from_numpy(X[x_off : x_off + m])
         o = kernels.ndarray((m, 3))
         hh = field.forward(xs, t, d, o)
-        want_out[o_off:o_off + m] = o.to_numpy()
+        want_out[o_off : o_off + m] = o.to_numpy()
         gxs = kernels.ndarray((m, 3))
-        field.backward(hh, kernels.from_numpy(g[o_off:o_off + m]), gxs)
+        field.backward(hh, kernels.from_numpy(g[o_off : o_off + m]), gxs)
         field.finish_backward()
         want_p += field.grads.to_numpy()
-        want_x[x_off:x_off + m] += gxs.to_numpy() + g[o_off:o_off + m]
+        want_x[x_off : x_off + m] += gxs.to_numpy() + g[o_off : o_off + m]
     np.testing.assert_allclose(out.to_numpy(), want_out, rtol=1e-12, atol=1e-12)
-    warped_rows = np.r_[7:7 + sum(n)]
-    np.testing.assert_allclose(W.to_numpy()[warped_rows], want_out[warped_rows] + np.concatenate(
-        [X[0:n[0]], X[n[0] + n[1]:n[0] + n[1] + n[2]], X[n[0]:n[0] + n[1]]]), rtol=1e-12, atol=1e-12)
-    assert (W.to_numpy()[:7] == 9.0).all() and (W.to_numpy()[7 + sum(n):] == 9.0).all()
+    warped_rows = np.r_[7 : 7 + sum(n)]
+    np.testing.assert_allclose(
+        W.to_numpy()[warped_rows],
+        want_out[warped_rows]
+        + np.concatenate([X[0 : n[0]], X[n[0] + n[1] : n[0] + n[1] + n[2]], X[n[0] : n[0] + n[1]]]),
+        rtol=1e-12,
+        atol=1e-12,
+    )
+    assert (W.to_numpy()[:7] == 9.0).all() and (W.to_numpy()[7 + sum(n) :] == 9.0).all()
     np.testing.assert_allclose(got_p, want_p, rtol=1e-10, atol=1e-12)
     np.testing.assert_allclose(got_x, want_x, rtol=1e-10, atol=1e-12)
-    assert np.abs(want_p).max() > 1e-6 and np.abs(want_x[:sum(n)]).max() > 1e-6
+    assert np.abs(want_p).max() > 1e-6 and np.abs(want_x[: sum(n)]).max() > 1e-6
 
 
 def test_grid_static_segments_reuse_their_cells_exactly(ti64):
@@ -244,12 +283,17 @@ def test_grid_static_segments_reuse_their_cells_exactly(ti64):
     runs as a plain call."""
     from taichi_flow.engine import kernels
     from taichi_flow.units import time_feature
+
     field, obj = _grid_setup(4, 2)
     P = _clouds(4)
     X = kernels.from_numpy(np.concatenate(P[:3]))
     n = len(P[0])
-    segs = [(0, 0, n, time_feature(0, 4), 1.0), (n, n, n, time_feature(1, 4), 1.0),
-            (n, 2 * n, n, time_feature(1, 4), -1.0), (2 * n, 3 * n, n, time_feature(2, 4), -1.0)]
+    segs = [
+        (0, 0, n, time_feature(0, 4), 1.0),
+        (n, n, n, time_feature(1, 4), 1.0),
+        (n, 2 * n, n, time_feature(1, 4), -1.0),
+        (2 * n, 3 * n, n, time_feature(2, 4), -1.0),
+    ]
     g = kernels.from_numpy(np.random.default_rng(5).normal(size=(4 * n, 3)))
 
     def run(static, sg=segs):
@@ -279,7 +323,7 @@ def test_grid_static_segments_reuse_their_cells_exactly(ti64):
             field.reset_tape()
             field.zero_grad()
             out, W, gx = kernels.ndarray((4 * n, 3)), kernels.ndarray((4 * n, 3)), kernels.ndarray((3 * n, 3))
-            for part in ([sg] if static else [[one] for one in sg]):
+            for part in [sg] if static else [[one] for one in sg]:
                 h = field.forward_segments(X, out, part, warped=W, static=static)
                 field.backward_segments(h, g, gx, through=True)
             field.finish_backward()
@@ -296,19 +340,27 @@ def test_grid_hinted_segments_equal_plain_ones(ti64):
     gradients exactly."""
     from taichi_flow.engine import kernels
     from taichi_flow.units import time_feature
+
     field, obj = _grid_setup(4, 2)
     P = _clouds(4)
     n = len(P[0])
     S = kernels.from_numpy(np.concatenate(P[:2]))
-    field.forward_segments(S, kernels.ndarray((2 * n, 3)), [(0, 0, n, time_feature(0, 4), 1.0),
-                                                          (n, n, n, time_feature(1, 4), -1.0)], save=False,
-                           static=True)
+    field.forward_segments(
+        S,
+        kernels.ndarray((2 * n, 3)),
+        [(0, 0, n, time_feature(0, 4), 1.0), (n, n, n, time_feature(1, 4), -1.0)],
+        save=False,
+        static=True,
+    )
     rng = np.random.default_rng(8)
     shift = rng.normal(0, 0.05, (2 * n, 3))
     shift[::3] += rng.normal(0, 1.0, (len(shift[::3]), 3))  # a third leave their cells
     X = kernels.from_numpy(np.concatenate(P[:2]) + shift)
-    segs = [(0, 0, n, time_feature(0, 4), 1.0), (n, n, n, time_feature(1, 4), -1.0),
-            (0, 2 * n, n, time_feature(2, 4), 1.0)]
+    segs = [
+        (0, 0, n, time_feature(0, 4), 1.0),
+        (n, n, n, time_feature(1, 4), -1.0),
+        (0, 2 * n, n, time_feature(2, 4), 1.0),
+    ]
     g = kernels.from_numpy(rng.normal(size=(3 * n, 3)))
 
     def run(like):

@@ -1,4 +1,5 @@
 """Adam and the gradient norm against NumPy statements of PyTorch's update (float64)."""
+
 import math
 
 import numpy as np
@@ -9,6 +10,7 @@ import pytest
 def test_grad_norm_matches_numpy_and_flags_non_finite(ti64, n):
     from taichi_flow.engine import kernels
     from taichi_flow.engine.optim import Adam
+
     g = np.random.default_rng(n).normal(size=n)
     opt = Adam(kernels.ndarray((n,)), kernels.from_numpy(g))
     assert opt.grad_norm() == pytest.approx(np.linalg.norm(g), rel=1e-12)
@@ -23,6 +25,7 @@ def test_grad_norm_matches_numpy_and_flags_non_finite(ti64, n):
 def test_adam_steps_match_torch_formula(ti64, n):
     from taichi_flow.engine import kernels
     from taichi_flow.engine.optim import Adam
+
     rng = np.random.default_rng(0)
     p0 = rng.normal(size=n)
     p = kernels.from_numpy(p0)
@@ -36,7 +39,7 @@ def test_adam_steps_match_torch_formula(ti64, n):
         gi = gt + 0.1 * want
         m = 0.9 * m + 0.1 * gi
         v = 0.999 * v + 0.001 * gi * gi
-        want = want - 1e-2 / (1 - 0.9 ** t) * m / (np.sqrt(v) / math.sqrt(1 - 0.999 ** t) + 1e-8)
+        want = want - 1e-2 / (1 - 0.9**t) * m / (np.sqrt(v) / math.sqrt(1 - 0.999**t) + 1e-8)
     np.testing.assert_allclose(p.to_numpy(), want, rtol=1e-12, atol=1e-14)
 
 
@@ -46,6 +49,7 @@ def test_adam_keep_and_zero_grad_change_nothing_else(ti64, n):
     before it in K and leaves the gradient zero (the fit loop's last good weights)."""
     from taichi_flow.engine import kernels
     from taichi_flow.engine.optim import Adam
+
     rng = np.random.default_rng(1)
     p0 = rng.normal(size=n)
     plain = Adam(kernels.from_numpy(p0), kernels.ndarray((n,)), lr=1e-2)
@@ -71,6 +75,7 @@ def test_adam_rows_update_only_those(ti64):
     keep weights, moments and gradient; grad_norm(rows) is the slice's norm."""
     from taichi_flow.engine import kernels
     from taichi_flow.engine.optim import Adam
+
     rng = np.random.default_rng(4)
     n, lo, hi = 1000, 126, 717
     p0 = rng.normal(size=n)

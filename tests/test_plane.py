@@ -1,5 +1,6 @@
 """Plane removal finds the dominant plane and gives the same points on every run (a killed fit's
 --resume compares the input's digest, so the front end must be deterministic)."""
+
 import numpy as np
 
 from capture.preprocess import plane_inlier_mask
@@ -9,7 +10,8 @@ def _scene(seed=0, n=30000):
     """A tilted plane (noise 2 mm) with objects 3-40 cm above it; returns points and truth."""
     rng = np.random.default_rng(seed)
     normal = np.array([0.1, -0.2, 1.0]) / np.linalg.norm([0.1, -0.2, 1.0])
-    u = np.cross(normal, [1.0, 0, 0]); u /= np.linalg.norm(u)
+    u = np.cross(normal, [1.0, 0, 0])
+    u /= np.linalg.norm(u)
     v = np.cross(normal, u)
     k = int(n * 0.7)
     ab = rng.uniform(-1, 1, (n, 2))
@@ -35,6 +37,7 @@ def test_same_points_same_mask_every_run_and_seed_independent_on_a_clear_plane()
 def test_to_sequence_with_plane_removal_is_deterministic(tmp_path):
     import capture
     from capture import synthetic
+
     rec = capture.open(synthetic.render(str(tmp_path / "rec"), frames=3, width=120, height=90, seed=2))
     a = rec.to_sequence(remove_plane=True, plane_distance=0.01)
     b = rec.to_sequence(remove_plane=True, plane_distance=0.01)

@@ -1,6 +1,7 @@
 """--preset auto (issue 14 item 1): the sensor kind from the input, the motion settings from the
 data, and a fast mover that the old fixed tabletop settings miss, scored against the renderer's
 exact ground truth."""
+
 import json
 import os
 import subprocess
@@ -16,13 +17,23 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 def fast_ball(tmp_path_factory):
     """The ball alone at 7.5 fps: 5 cm/frame, more than the tabletop truncation radius (4 cm)."""
     from capture import synthetic
-    return synthetic.render(tmp_path_factory.mktemp("fast") / "rec", frames=3, fps=7.5, width=160, height=120,
-                            seed=0, noise=0.0, objects=("ball",))
+
+    return synthetic.render(
+        tmp_path_factory.mktemp("fast") / "rec",
+        frames=3,
+        fps=7.5,
+        width=160,
+        height=120,
+        seed=0,
+        noise=0.0,
+        objects=("ball",),
+    )
 
 
 def _ball_epe(res, rec):
     """Mean EPE (m) of the forward flow at the fitted ball points (label 4), from gt/."""
     from taichi_flow.units import time_feature
+
     s, u, errs = res.sequence, res.units, []
     for i in range(len(s) - 1):
         r, c = s.pixels[i][:, 0], s.pixels[i][:, 1]
@@ -39,6 +50,7 @@ def test_auto_fits_a_fast_ball_that_the_fixed_tabletop_settings_miss(ti32, fast_
     import capture
     from taichi_flow.fitting import presets
     from taichi_flow.fitting.loop import FitConfig, fit
+
     rec = capture.open(fast_ball)
     common = dict(field="grid", progress=False, arch="cpu", max_steps=300)
     old = fit(rec.to_sequence(), FitConfig(preset="tabletop", **common))
@@ -56,6 +68,7 @@ def test_sensor_kind_and_the_recorded_choice(fast_ball):
     from capture.sequence import Sequence
     from taichi_flow.fitting import presets
     from taichi_flow.fitting.loop import FitConfig, resolve
+
     seq = capture.open(fast_ball).to_sequence()
     assert presets.sensor_kind(seq) == "tabletop"
     cloud = Sequence(points=[p * 30 for p in seq.points], times=seq.times)  # no pixels, no intrinsics
@@ -76,10 +89,16 @@ def test_plain_cli_fit_prints_and_records_its_choices(tmp_path):
     """`taichi-flow fit REC --out RUN` with no options: the chosen preset, field and motion
     settings on stderr and in config.json; the fit ends by itself."""
     from capture import synthetic
+
     rec = synthetic.render(tmp_path / "rec", frames=4, width=160, height=120, seed=1)
     env = {**os.environ, "PYTHONPATH": ROOT}
-    r = subprocess.run([sys.executable, "-m", "taichi_flow.app.cli", "-q", "fit", rec, "--out", str(tmp_path / "run"),
-                        "--no-rrd"], env=env, capture_output=True, text=True, timeout=600)
+    r = subprocess.run(
+        [sys.executable, "-m", "taichi_flow.app.cli", "-q", "fit", rec, "--out", str(tmp_path / "run"), "--no-rrd"],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert r.returncode == 0, r.stderr[-2000:]
     assert "preset tabletop" in r.stderr and "field grid" in r.stderr and "motion estimate" in r.stderr
     assert "stopped by converged" in r.stdout

@@ -1,6 +1,7 @@
 """The rigidity priors (docs/objective.md §11): values against a NumPy statement (clusters from a
 direct Open3D call, edges from brute-force distances), gradients against central differences in
 float64, through both fields; and the options' validation."""
+
 import numpy as np
 import pytest
 
@@ -13,8 +14,10 @@ def _frames(T=3, seed=0):
     slab = rng.uniform([-2, -2, 0], [4, 2, 0.1], size=(25, 3))
     out = []
     for t in range(T):
-        out.append(np.concatenate([a + [0.3 * t, 0, 0], b + [0, 0.2 * t, 0], slab, [[9.0, 9.0, 9.0]]])
-                   + rng.normal(0, 0.01, size=(71, 3)))
+        out.append(
+            np.concatenate([a + [0.3 * t, 0, 0], b + [0, 0.2 * t, 0], slab, [[9.0, 9.0, 9.0]]])
+            + rng.normal(0, 0.01, size=(71, 3))
+        )
     return out
 
 
@@ -23,6 +26,7 @@ EPS, MINP, K, RADIUS = 0.8, 3, 5, 1.2
 
 def _np_labels(p):
     import open3d as o3d
+
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(p, np.float64)))
     return np.asarray(pc.cluster_dbscan(eps=EPS, min_points=MINP))
 
@@ -58,6 +62,7 @@ def _np_rigidity(P, F, edges, w):
 
 def _cfg(**kw):
     from taichi_flow.engine.objective import ObjectiveConfig
+
     base = dict(cluster_eps=EPS, cluster_min_points=MINP, rigidity_k=K, rigidity_radius=RADIUS)
     return ObjectiveConfig(**{**base, **kw})
 
@@ -67,6 +72,7 @@ def test_prior_kernels_match_numpy_value_and_gradient(ti64):
     gradients against central differences of it."""
     from taichi_flow.engine import kernels
     from taichi_flow.engine.priors import PriorData
+
     P = _frames(2)
     cfg = _cfg(cluster_weight=0.7, rigidity_weight=1.3)
     pd = PriorData(P, cfg)
@@ -90,8 +96,13 @@ def test_prior_kernels_match_numpy_value_and_gradient(ti64):
     g = G.to_numpy()
 
     def total(Fa):
-        return (_np_cluster(Fa[:n1], labels[1], 0.7) + _np_cluster(Fa[n1:], labels[0], 0.7)
-                + _np_rigidity(P[1], Fa[:n1], edges[1], 1.3) + _np_rigidity(P[0], Fa[n1:], edges[0], 1.3))
+        return (
+            _np_cluster(Fa[:n1], labels[1], 0.7)
+            + _np_cluster(Fa[n1:], labels[0], 0.7)
+            + _np_rigidity(P[1], Fa[:n1], edges[1], 1.3)
+            + _np_rigidity(P[0], Fa[n1:], edges[0], 1.3)
+        )
+
     h = 1e-6
     for r in rng.choice(n0 + n1, 20, replace=False):
         for k in range(3):
@@ -106,6 +117,7 @@ def test_prior_kernels_match_numpy_value_and_gradient(ti64):
 def _guide_of(P, seed=3):
     """A Guide of frames P with random guesses and a random 0/1 mask per point and direction."""
     from taichi_flow.fitting.guides.rigid import Guide
+
     rng = np.random.default_rng(seed)
     g = lambda: [rng.normal(0, 0.4, size=p.shape) for p in P]
     m = lambda: [(rng.random(len(p)) < 0.7).astype(np.float32) for p in P]
@@ -122,6 +134,7 @@ def test_guide_pull_matches_numpy_value_and_gradient(ti64):
     differences; masked points get no gradient."""
     from taichi_flow.engine import kernels
     from taichi_flow.engine.priors import PriorData
+
     P = _frames(2)
     guide = _guide_of(P)
     pd = PriorData(P, _cfg(guide_weight=0.9), guide)
@@ -133,8 +146,7 @@ def test_guide_pull_matches_numpy_value_and_gradient(ti64):
     Fall = np.concatenate(F)
     G = kernels.ndarray(Fall.shape)
     vals = pd.run(pd.plan(segs), kernels.from_numpy(Fall), kernels.from_numpy(Fall), G)
-    total = lambda Fa: sum(_np_guide(Fa[o:o + len(f)], gs, m, 0.9)
-                           for (o, _, _), f, (gs, m) in zip(segs, F, want))
+    total = lambda Fa: sum(_np_guide(Fa[o : o + len(f)], gs, m, 0.9) for (o, _, _), f, (gs, m) in zip(segs, F, want))
     assert vals["guide"] == pytest.approx(total(Fall), rel=1e-10)
     g = G.to_numpy()
     h = 1e-6
@@ -150,6 +162,7 @@ def test_guide_pull_matches_numpy_value_and_gradient(ti64):
 
 def test_guide_needs_matching_frames():
     from taichi_flow.engine.priors import PriorData
+
     P = _frames(2)
     with pytest.raises(ValueError, match="needs a guide"):
         PriorData(P, _cfg(guide_weight=1.0))
@@ -161,6 +174,7 @@ def _mlp(P, cfg):
     from taichi_flow.engine import kernels
     from taichi_flow.engine.fields.mlp import MLPField
     from taichi_flow.engine.objective import Objective
+
     field = MLPField(depth=2, width=16, seed=1)
     field.load_params(field.params.to_numpy() * 1.5)  # flows O(1): every term exercised
     return field, Objective(field, [kernels.from_numpy(x) for x in P], cfg)
@@ -170,8 +184,20 @@ def _grid(P, cfg):
     from taichi_flow.engine import kernels
     from taichi_flow.engine.fields.grid import GridField
     from taichi_flow.engine.objective import Objective
-    field = GridField.from_config({"kind": "grid", "cells": [1.0, 0.5], "reach": 2, "margin": 1, "gain": 1.0,
-                                   "smooth": 0.0, "temporal": 0.0, "decay": 0.0}, frames=P)
+
+    field = GridField.from_config(
+        {
+            "kind": "grid",
+            "cells": [1.0, 0.5],
+            "reach": 2,
+            "margin": 1,
+            "gain": 1.0,
+            "smooth": 0.0,
+            "temporal": 0.0,
+            "decay": 0.0,
+        },
+        frames=P,
+    )
     field.load_params(np.random.default_rng(2).normal(0, 0.1, field.num_params))
     return field, Objective(field, [kernels.from_numpy(x) for x in P], cfg)
 
@@ -190,6 +216,7 @@ def test_prior_in_the_window_cost_matches_numpy_and_finite_differences(ti64, mak
     first-step flows (both directions), the cost is the plain cost plus it, and the gradient it
     adds equals central differences of its value."""
     from taichi_flow.units import time_feature
+
     P = _frames(3)
     w = {"cluster": 2.0, "rigidity": 3.0}[term]
     field, obj = make(P, _cfg(**{f"{term}_weight": w}))
@@ -202,8 +229,11 @@ def test_prior_in_the_window_cost_matches_numpy_and_finite_differences(ti64, mak
         for d in (+1, -1):
             if 0 <= t + d < 3:
                 F = field.evaluate(P[t], time_feature(t, 3), d)
-                want += (_np_cluster(F, _np_labels(P[t]), w) if term == "cluster"
-                         else _np_rigidity(P[t], F, _np_edges(P[t]), w))
+                want += (
+                    _np_cluster(F, _np_labels(P[t]), w)
+                    if term == "cluster"
+                    else _np_rigidity(P[t], F, _np_edges(P[t]), w)
+                )
     assert terms[term] == pytest.approx(want, rel=1e-9) and want > 1e-3
     assert c == pytest.approx(c0 + want, rel=1e-9)
     gp = g - g0  # the prior's own gradient
@@ -217,6 +247,7 @@ def test_prior_in_the_window_cost_matches_numpy_and_finite_differences(ti64, mak
         field.reset_tape()
         obj.window_cost(0, backward=False)
         return obj.last_terms[term]
+
     fd = []
     for i in idx:
         pp, pm = p0.copy(), p0.copy()
@@ -236,6 +267,7 @@ def test_rigid_motion_costs_nothing(ti64):
     zero rigidity cost (edge lengths kept)."""
     from taichi_flow.engine import kernels
     from taichi_flow.engine.priors import PriorData
+
     P = _frames(1)
     pd = PriorData(P, _cfg(cluster_weight=1.0, rigidity_weight=1.0))
     lab = pd.clusters["labels"][0]
@@ -253,12 +285,22 @@ def test_rigid_motion_costs_nothing(ti64):
     assert v["rigidity"] == pytest.approx(0.0, abs=1e-20)
 
 
-@pytest.mark.parametrize("kw", [dict(cluster_weight=-1.0), dict(rigidity_weight=float("nan")),
-                                dict(cluster_weight=float("inf")), dict(cluster_eps=0.0),
-                                dict(rigidity_radius=-1.0), dict(rigidity_k=0), dict(cluster_min_points=2.5),
-                                dict(rigidity_weight="1")])
+@pytest.mark.parametrize(
+    "kw",
+    [
+        dict(cluster_weight=-1.0),
+        dict(rigidity_weight=float("nan")),
+        dict(cluster_weight=float("inf")),
+        dict(cluster_eps=0.0),
+        dict(rigidity_radius=-1.0),
+        dict(rigidity_k=0),
+        dict(cluster_min_points=2.5),
+        dict(rigidity_weight="1"),
+    ],
+)
 def test_prior_options_are_validated(kw):
     from taichi_flow.engine.objective import ObjectiveConfig
+
     name = next(iter(kw))
     with pytest.raises(ValueError, match=name):
         ObjectiveConfig(**kw)
@@ -268,6 +310,7 @@ def test_fit_config_passes_prior_options_through():
     """FitConfig(objective={...}) reaches the objective, and the weights default to 0 (off)."""
     from taichi_flow.fitting.loop import FitConfig
     from taichi_flow.engine.objective import ObjectiveConfig
+
     assert ObjectiveConfig().cluster_weight == 0 and ObjectiveConfig().rigidity_weight == 0
     cfg = FitConfig(objective={"cluster_weight": 0.5, "rigidity_weight": 2.0, "rigidity_k": 6})
     assert cfg.objective.cluster_weight == 0.5 and cfg.objective.rigidity_k == 6
@@ -280,9 +323,11 @@ def test_cli_prior_and_cap_options_reach_the_fit_config():
     """--cluster-weight / --rigidity-weight / --cap-sampling reach FitConfig; a bad weight is a
     one-line error naming the option."""
     from taichi_flow.app import cli
+
     p = cli.build_parser()
-    a = p.parse_args(["fit", "REC", "--out", "RUN", "--cluster-weight", "2.5", "--rigidity-weight", "4",
-                      "--cap-sampling", "lattice"])
+    a = p.parse_args(
+        ["fit", "REC", "--out", "RUN", "--cluster-weight", "2.5", "--rigidity-weight", "4", "--cap-sampling", "lattice"]
+    )
     cfg = cli._fit_config(a)
     assert (cfg.objective.cluster_weight, cfg.objective.rigidity_weight, cfg.cap_sampling) == (2.5, 4.0, "lattice")
     cfg = cli._fit_config(p.parse_args(["fit", "REC", "--out", "RUN"]))

@@ -1,6 +1,7 @@
 """What a fit prints while it works: a line per phase before the first step (stamped, with no
 long silence), one timing line, "resuming from step N", the phases' seconds in history.json,
 a plateau estimate that converges, chunk marks on cost.png and the batch's closing table."""
+
 import json
 import os
 import re
@@ -42,14 +43,18 @@ def simulate(curves, P, tol):
     """The fit loop's stopping rule (fit_loop.plateau, COARSE_TOL, COARSE_STEPS) run on one cost
     function per stage: the costs and, per step, (stage, stage_start)."""
     from taichi_flow.fitting.loop import COARSE_STEPS, COARSE_TOL, plateau
+
     costs, marks, stage, start = [], [], 0, 0
     last = len(curves) - 1
     while len(costs) < 100 * P:
         costs.append(curves[stage](len(costs) - start))
         marks.append((stage, start))
         n, coarse = len(costs) - start, stage < last
-        if n >= 2 * P and n % P == 0 and (plateau(costs, P, tol * (COARSE_TOL if coarse else 1.0))
-                                          or (coarse and n >= COARSE_STEPS * P)):
+        if (
+            n >= 2 * P
+            and n % P == 0
+            and (plateau(costs, P, tol * (COARSE_TOL if coarse else 1.0)) or (coarse and n >= COARSE_STEPS * P))
+        ):
             if not coarse:
                 break
             stage, start = stage + 1, len(costs)
@@ -66,6 +71,7 @@ def test_plateau_estimate_at_ten_percent(noise, share):
     """Decays of 0.2-1.5 test windows, 1-3 stages: the estimate at 10 % of the steps is within
     30 % of where the rule really stops (with 1 % noise per step, for at least 90 % of them)."""
     from taichi_flow.fitting.loop import COARSE_STEPS, COARSE_TOL
+
     P, tol = 100, 0.002
     ratios = []
     for seed in range(3):
@@ -75,7 +81,7 @@ def test_plateau_estimate_at_ten_percent(noise, share):
                     curves = [decay(1.0, b, tau, noise, 1000 * seed + k) for k in range(stages)]
                     costs, marks = simulate(curves, P, tol)
                     k = int(0.1 * len(costs))
-                    est = PlateauEstimate(P, tol, stages, COARSE_TOL, COARSE_STEPS, budget=10 ** 6)
+                    est = PlateauEstimate(P, tol, stages, COARSE_TOL, COARSE_STEPS, budget=10**6)
                     ratios.append(est.total(costs[:k], *marks[k - 1]) / len(costs))
     ratios = np.array(ratios)
     assert np.mean(np.abs(ratios - 1) <= 0.3) >= share, np.round(ratios, 2)
@@ -83,9 +89,10 @@ def test_plateau_estimate_at_ten_percent(noise, share):
 
 def test_plateau_estimate_converges_and_keeps_to_the_budget():
     from taichi_flow.fitting.loop import COARSE_STEPS, COARSE_TOL
+
     P, tol = 100, 0.002
     costs, marks = simulate([decay(1.0, 0.5, 300, 0.002, 7), decay(1.0, 0.5, 300, 0.002, 8)], P, tol)
-    est = PlateauEstimate(P, tol, 2, COARSE_TOL, COARSE_STEPS, budget=10 ** 6)
+    est = PlateauEstimate(P, tol, 2, COARSE_TOL, COARSE_STEPS, budget=10**6)
     N = len(costs)
     err = [abs(est.total(costs[:k], *marks[k - 1]) / N - 1) for k in (N // 2, int(0.8 * N), N - 1)]
     assert err[-1] <= 0.1 and err[1] <= 0.3, err  # close to the end it knows
@@ -130,10 +137,15 @@ def test_heartbeat_names_a_long_phase(capsys, monkeypatch):
 # ---- cost.png: chunk boundaries -------------------------------------------------------------
 def test_cost_image_marks_chunk_starts():
     from taichi_flow.analysis.summary import CHUNK_MARK, chunk_starts, cost_image
+
     rng = np.random.default_rng(0)
     step = list(1 + rng.random(90))
-    h = {"step_cost": step, "epoch_cost": [1.6, 1.5, 1.4], "epoch_steps": [30, 30, 30],
-         "chunks": [{"steps": 30}, {"steps": 30}, {"steps": 30}]}
+    h = {
+        "step_cost": step,
+        "epoch_cost": [1.6, 1.5, 1.4],
+        "epoch_steps": [30, 30, 30],
+        "chunks": [{"steps": 30}, {"steps": 30}, {"steps": 30}],
+    }
     assert chunk_starts(h) == [30, 60]
     img = cost_image(h)
     mark = np.all(img == np.array(CHUNK_MARK, np.uint8), axis=2)
@@ -148,12 +160,28 @@ def test_cost_image_marks_chunk_starts():
 # ---- the batch table ------------------------------------------------------------------------
 def test_batch_table_lists_each_recording():
     from taichi_flow.app.batch import format_table
-    doc = {"recordings": [
-        {"name": "tabletop", "state": "done", "seconds": 61.234, "steps": 408, "stop_reason": "converged",
-         "metrics": {"flow.epe": 0.00161, "flow.epe_dynamic": 0.00104}},
-        {"name": "lidar-pair", "state": "done", "seconds": 120.0, "steps": 400, "stop_reason": "converged",
-         "metrics": None},
-        {"name": "broken", "state": "failed", "seconds": None, "steps": None, "stop_reason": None, "metrics": None}]}
+
+    doc = {
+        "recordings": [
+            {
+                "name": "tabletop",
+                "state": "done",
+                "seconds": 61.234,
+                "steps": 408,
+                "stop_reason": "converged",
+                "metrics": {"flow.epe": 0.00161, "flow.epe_dynamic": 0.00104},
+            },
+            {
+                "name": "lidar-pair",
+                "state": "done",
+                "seconds": 120.0,
+                "steps": 400,
+                "stop_reason": "converged",
+                "metrics": None,
+            },
+            {"name": "broken", "state": "failed", "seconds": None, "steps": None, "stop_reason": None, "metrics": None},
+        ]
+    }
     lines = format_table(json.loads(json.dumps(doc))).splitlines()
     assert lines[0].split() == ["recording", "state", "seconds", "steps", "stop", "score"]
     rows = {ln.split()[0]: ln for ln in lines[2:]}
@@ -180,8 +208,16 @@ def test_fit_prints_its_phases_and_one_timing_line(tiny):
     assert r.returncode == 0, r.stderr
     lines = stamped(r.stderr)
     texts = [m for _, m in lines]
-    order = ["reading and preprocessing", "motion estimate", "starting Taichi", "guide", "warm start",
-             "fitting:", "compiling kernels", "s/step ("]
+    order = [
+        "reading and preprocessing",
+        "motion estimate",
+        "starting Taichi",
+        "guide",
+        "warm start",
+        "fitting:",
+        "compiling kernels",
+        "s/step (",
+    ]
     at = []
     for key in order:
         hits = [i for i, m in enumerate(texts) if key in m and not m.startswith("...")]
@@ -190,7 +226,7 @@ def test_fit_prints_its_phases_and_one_timing_line(tiny):
     assert at == sorted(at), texts
     times = [t for t, _ in lines]
     assert times == sorted(times)
-    before_first = [t for t, m in lines[:at[-1]]] + [lines[at[-1]][0]]
+    before_first = [t for t, m in lines[: at[-1]]] + [lines[at[-1]][0]]
     gaps = np.diff(before_first)
     # the heartbeat speaks after 5 s of silence; the first step's own line comes after 5 timed steps
     assert gaps[:-1].max() <= progress.Phases.HEARTBEAT + 1.0, list(zip(times, texts))
@@ -199,8 +235,18 @@ def test_fit_prints_its_phases_and_one_timing_line(tiny):
 
     h = json.load(open(run / "history.json"))
     ph = h["phases"]
-    for k in ("open_preprocess", "motion_estimate", "prepare", "guide", "warm_start", "first_step", "steps",
-              "flow", "tracks", "metrics"):
+    for k in (
+        "open_preprocess",
+        "motion_estimate",
+        "prepare",
+        "guide",
+        "warm_start",
+        "first_step",
+        "steps",
+        "flow",
+        "tracks",
+        "metrics",
+    ):
         assert k in ph, (k, ph)
     sec = phase_seconds(ph)
     assert all(v >= 0 for v in sec.values())
@@ -254,7 +300,7 @@ def test_batch_ends_with_a_table_of_its_recordings(tiny, tmp_path):
     assert r.returncode == 0, r.stdout + r.stderr
     lines = r.stdout.splitlines()
     head = next(i for i, ln in enumerate(lines) if ln.split()[:2] == ["recording", "state"])
-    rows = {ln.split()[0]: ln.split() for ln in lines[head + 2:head + 4]}
+    rows = {ln.split()[0]: ln.split() for ln in lines[head + 2 : head + 4]}
     m = json.load(open(out / "batch.json"))
     assert set(rows) == {e["name"] for e in m["recordings"]} and len(rows) == 2
     for e in m["recordings"]:
@@ -264,6 +310,7 @@ def test_batch_ends_with_a_table_of_its_recordings(tiny, tmp_path):
 
 def test_bar_total_keeps_within_the_time_budget():
     from taichi_flow.fitting.loop import _Progress
+
     bar = _Progress(False, 1000, max_seconds=10.0, seconds_before=1.0)
     # 20 steps in 5 s, the first (compiling) one 1 s: 4 s / 19 steps; 10 - 1 - 5 = 4 s left
     total = bar.reestimate([1.0] * 20, 0, 0, 5.0, 1.0, 20)

@@ -1,4 +1,5 @@
 """Per-frame flow queries against fields with known flow (exact NumPy oracles)."""
+
 import os
 
 import numpy as np
@@ -71,18 +72,24 @@ def test_sequence_flow_keys_and_values(ti32):
     seq = Sequence(points=points, times=np.arange(T) / 30.0, pixels=pixels)
     f = asymmetric()
     out = sequence_flow(f, UNITS, seq)
-    want = ({f"points_{i:06d}" for i in range(T)} | {f"pixels_{i:06d}" for i in range(T)}
-            | {f"flow_{i:06d}" for i in range(T - 1)} | {f"flow_back_{i:06d}" for i in range(1, T)})
+    want = (
+        {f"points_{i:06d}" for i in range(T)}
+        | {f"pixels_{i:06d}" for i in range(T)}
+        | {f"flow_{i:06d}" for i in range(T - 1)}
+        | {f"flow_back_{i:06d}" for i in range(1, T)}
+    )
     assert set(out) == want
     for i in range(T):
         np.testing.assert_array_equal(out[f"points_{i:06d}"], points[i])
         np.testing.assert_array_equal(out[f"pixels_{i:06d}"], pixels[i])
         if i < T - 1:
-            np.testing.assert_allclose(out[f"flow_{i:06d}"], _oracle(f, UNITS, T, i, points[i], +1),
-                                       rtol=1e-5, atol=1e-6)
+            np.testing.assert_allclose(
+                out[f"flow_{i:06d}"], _oracle(f, UNITS, T, i, points[i], +1), rtol=1e-5, atol=1e-6
+            )
         if i > 0:
-            np.testing.assert_allclose(out[f"flow_back_{i:06d}"], _oracle(f, UNITS, T, i, points[i], -1),
-                                       rtol=1e-5, atol=1e-6)
+            np.testing.assert_allclose(
+                out[f"flow_back_{i:06d}"], _oracle(f, UNITS, T, i, points[i], -1), rtol=1e-5, atol=1e-6
+            )
     # No pixels in the Sequence -> no pixels keys.
     assert not any(k.startswith("pixels_") for k in sequence_flow(f, UNITS, Sequence(points, np.arange(T))))
 
@@ -97,8 +104,9 @@ def test_sequence_flow_uses_the_sequences_poses(ti32):
     seq = Sequence(points=pts, times=[0.0, 0.1], poses=poses)
     f = constant_velocity(v_m * UNITS.scale)
     np.testing.assert_allclose(sequence_flow(f, UNITS, seq)["flow_000000"], np.tile(R.T @ v_m, (5, 1)), atol=1e-7)
-    np.testing.assert_allclose(sequence_flow(f, UNITS, seq, poses=False)["flow_000000"], np.tile(v_m, (5, 1)),
-                               atol=1e-7)
+    np.testing.assert_allclose(
+        sequence_flow(f, UNITS, seq, poses=False)["flow_000000"], np.tile(v_m, (5, 1)), atol=1e-7
+    )
 
 
 def _depth_with_holes():
@@ -136,8 +144,11 @@ def test_flow_image_uses_capture_backprojection(ti32):
 
 
 def test_write_flow_roundtrip_atomic(ti32, tmp_path):
-    d = {"points_000000": np.ones((3, 3)), "pixels_000000": np.zeros((3, 2), np.int64),
-         "flow_000000": np.full((3, 3), 0.5)}
+    d = {
+        "points_000000": np.ones((3, 3)),
+        "pixels_000000": np.zeros((3, 2), np.int64),
+        "flow_000000": np.full((3, 3), 0.5),
+    }
     path = tmp_path / "run" / "flow.npz"
     write_flow(path, d)
     z = np.load(path)

@@ -5,6 +5,7 @@ in a fixed order, chamfer.SCATTERS / GridField.set_backward_runs). One thread ag
 equal to rounding only (the grid backward's runs are one per thread, so the per-parameter sums
 are grouped differently; measured 8e-6 of the largest parameter after 30 steps), stated here
 as 1e-3 relative on the cost curve and 1e-3 of the largest parameter."""
+
 import numpy as np
 
 STEPS = 30
@@ -13,6 +14,7 @@ STEPS = 30
 def _fit(seq, threads):
     from taichi_flow.engine import runtime
     from taichi_flow.fitting.loop import FitConfig, fit
+
     runtime.init(arch="cpu", fp=32, threads=threads, paths="cpu")
     res = fit(seq, FitConfig(preset="tabletop", field="grid", max_steps=STEPS, progress=False, arch="auto", seed=0))
     return res.field.params.to_numpy(), np.array(res.history["step_cost"])
@@ -21,6 +23,7 @@ def _fit(seq, threads):
 def test_grid_fit_is_bit_identical_on_two_threads_and_close_on_one(small_recording):
     import capture
     from taichi_flow.fitting.loop import cap_points
+
     seq = cap_points(capture.open(small_recording).to_sequence(), 1500, 0)
     p_a, c_a = _fit(seq, 2)
     p_b, c_b = _fit(seq, 2)

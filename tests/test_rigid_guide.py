@@ -2,6 +2,7 @@
 separated rigid clusters (a translation farther than the DBSCAN radius, a rotation plus
 translation), a static cluster and one that vanishes; the displacement histogram's mode; the
 k-distance DBSCAN radius; options_for's validation."""
+
 import numpy as np
 import pytest
 
@@ -53,8 +54,11 @@ def _options(**kw):
     return rg.GuideOptions(**o)
 
 
-@pytest.mark.parametrize("kw", [{}, {"max_starts": 0}, {"joint": True}, {"relay": False}, {"plane": True}],
-                         ids=["default", "histogram-only", "joint", "no-relay", "point-to-plane"])
+@pytest.mark.parametrize(
+    "kw",
+    [{}, {"max_starts": 0}, {"joint": True}, {"relay": False}, {"plane": True}],
+    ids=["default", "histogram-only", "joint", "no-relay", "point-to-plane"],
+)
 def test_guide_recovers_known_rigid_motion(scene, kw):
     """Forward: the moved and the rotated cluster's guesses match the known motion within TOL
     at every point (with the centroid starts off, the histogram's mode alone finds the
@@ -119,8 +123,16 @@ def test_options_for_lengths_and_validation(scene):
     # overrides are metres, scaled into model units; others as they are
     o = rg.options_for([f0, f1], "tabletop", 35.0, eps=0.01, corr=0.002, max_starts=2)
     assert o.eps == pytest.approx(0.35) and o.corr == pytest.approx(0.07) and o.max_starts == 2
-    for bad in ({"corr": -0.1}, {"eps": 0.0}, {"snap": float("nan")}, {"min_points": 2}, {"margin": 1.5},
-                {"hist_bin": -1.0}, {"hist_peaks": -1}, {"max_iteration": 0}):
+    for bad in (
+        {"corr": -0.1},
+        {"eps": 0.0},
+        {"snap": float("nan")},
+        {"min_points": 2},
+        {"margin": 1.5},
+        {"hist_bin": -1.0},
+        {"hist_peaks": -1},
+        {"max_iteration": 0},
+    ):
         with pytest.raises(ValueError):
             rg.options_for([f0, f1], "tabletop", 35.0, **bad)
     with pytest.raises(ValueError):
@@ -179,6 +191,7 @@ def test_inconsistent_guess_is_found():
     F = np.tile(t, (len(src), 1))
     grp = np.zeros(len(src), np.int64)
     from scipy.spatial import cKDTree
+
     tree = cKDTree(dst)
     ones = np.ones(len(dst), np.float32)
     assert len(rg._inconsistent(src, F, grp, dst, -F, ones, tree, o)) == 0
@@ -208,6 +221,7 @@ def test_ball_merged_with_box_gets_its_own_motion():
     forward-backward check, with and without the relay. Without the split the ball has the
     box's motion forward and no backward guess (the check drops it)."""
     from taichi_flow.engine.clusters import dbscan_labels
+
     (f0, f1), ids, t_box, t_ball = _pebble_scene()
     o = _options(max_motion=0.6)
     lab0 = dbscan_labels(f0, o.eps, o.min_points)
@@ -234,6 +248,7 @@ def test_prior_translation_is_a_start():
     and centroid starts off gets no guess; with another registration's guess of its points as a
     prior (0.03 off the truth), ICP from the prior's translation finds the motion."""
     from scipy.spatial import cKDTree
+
     rng = np.random.default_rng(7)
     src = _box_surface(400, (0.4, 0.3, 0.2), rng)
     t = np.array([0.5, 0.0, 0.0])

@@ -1,5 +1,6 @@
 """ROS 1 / ROS 2 (sqlite3, MCAP) bags written by rosbags' own writers from a synthetic recording,
 read back through ``capture.open``: depth, colour, intrinsics and times must match exactly."""
+
 import os
 
 import numpy as np
@@ -46,7 +47,10 @@ def test_bag_reads_back_exactly(tmp_path, src, fmt):
     rec = capture.open(path)
     assert isinstance(rec, RosbagRecording) and rec.kind == "rosbag" and rec.is_rgbd
     assert (rec.depth_topic, rec.color_topic, rec.info_topic) == (
-        "/camera/depth/image_raw", "/camera/color/image_raw", "/camera/depth/camera_info")
+        "/camera/depth/image_raw",
+        "/camera/color/image_raw",
+        "/camera/depth/camera_info",
+    )
     assert_matches_source(rec, src)
     # header stamps, not receive times (those lag by LATENCY_NS + i ms)
     assert rec.start_time == T0 / 1e9 and LATENCY_NS > 0
@@ -66,17 +70,25 @@ def test_bare_storage_files(tmp_path, src, fmt, ext):
         assert_matches_source(rec, src)
 
 
-@pytest.mark.parametrize("fmt,depth,kw", [
-    ("ros1", "mono16", dict(big_endian=True, pad=6)),
-    ("sqlite3", "32FC1", {}),
-    ("mcap", "32FC1", dict(big_endian=True, pad=4)),
-    ("ros1", "compressedDepth", {}),
-    ("mcap", "rvl", {}),
-])
+@pytest.mark.parametrize(
+    "fmt,depth,kw",
+    [
+        ("ros1", "mono16", dict(big_endian=True, pad=6)),
+        ("sqlite3", "32FC1", {}),
+        ("mcap", "32FC1", dict(big_endian=True, pad=4)),
+        ("ros1", "compressedDepth", {}),
+        ("mcap", "rvl", {}),
+    ],
+)
 def test_depth_encodings(tmp_path, src, fmt, depth, kw):
-    path = write_bag(bag_path(tmp_path, fmt), src, fmt, depth=depth,
-                     depth_topic="/camera/depth/image_raw" + ("/compressedDepth" if depth in ("compressedDepth", "rvl")
-                                                              else ""), **kw)
+    path = write_bag(
+        bag_path(tmp_path, fmt),
+        src,
+        fmt,
+        depth=depth,
+        depth_topic="/camera/depth/image_raw" + ("/compressedDepth" if depth in ("compressedDepth", "rvl") else ""),
+        **kw,
+    )
     with capture.open(path) as rec:
         assert rec.info_topic == "/camera/depth/camera_info"
         assert_matches_source(rec, src)
@@ -104,22 +116,34 @@ def test_depth_without_colour_gives_grey_points(tmp_path, src):
 def test_aligned_depth_preferred_and_its_colour_used(tmp_path, src):
     """aligned_depth_to_color beats another depth topic; being registered, it takes the colour
     even without a colour CameraInfo to compare."""
+
     def extra(w, add, write):
         from rosbag_helpers import image, typestore
+
         ts = typestore(False)
         add("/camera/depth/image_rect_raw", "sensor_msgs/msg/Image")
         for i in range(6):  # more messages than the aligned topic: count must not win
             write("/camera/depth/image_rect_raw", T0 + i, image(ts, False, T0 + i, i, src.mm[0] * 0 + 5, "16UC1"))
 
-    path = write_bag(tmp_path / "rec.bag", src, "ros1", depth_topic="/camera/aligned_depth_to_color/image_raw",
-                     color_info=False, extra=extra)
+    path = write_bag(
+        tmp_path / "rec.bag",
+        src,
+        "ros1",
+        depth_topic="/camera/aligned_depth_to_color/image_raw",
+        color_info=False,
+        extra=extra,
+    )
     with capture.open(path) as rec:
         assert rec.depth_topic == "/camera/aligned_depth_to_color/image_raw"
         assert rec.info_topic == "/camera/aligned_depth_to_color/camera_info"
         assert rec.color_topic == "/camera/color/image_raw"
         assert_matches_source(rec, src)
-    with capture.open(path, depth_topic="/camera/depth/image_rect_raw", color_topic="/camera/color/image_raw",
-                      info_topic="/camera/aligned_depth_to_color/camera_info") as rec:
+    with capture.open(
+        path,
+        depth_topic="/camera/depth/image_rect_raw",
+        color_topic="/camera/color/image_raw",
+        info_topic="/camera/aligned_depth_to_color/camera_info",
+    ) as rec:
         # an explicit choice is honoured: the other topic's stamps, none within 20 ms of colour
         # but frame 0's
         assert rec.depth_topic == "/camera/depth/image_rect_raw" and len(rec) == 1
@@ -128,8 +152,10 @@ def test_aligned_depth_preferred_and_its_colour_used(tmp_path, src):
 
 def test_unregistered_colour_is_not_used_unless_asked(tmp_path, src):
     """A colour topic whose CameraInfo has another K is another viewpoint: grey points, a note."""
+
     def extra(w, add, write):
         from rosbag_helpers import camera_info, typestore
+
         ts = typestore(True)
         add("/camera/rgb/camera_info", "sensor_msgs/msg/CameraInfo")
         K2 = src.K.copy()
@@ -182,6 +208,7 @@ def test_rvl_decoder_against_reference_encoder():
 
 def test_info_lists_topics_and_choice(tmp_path, src, capsys):
     from taichi_flow.app import cli
+
     path = write_bag(tmp_path / "rec", src, "mcap")
     assert cli.main(["info", str(path)]) == 0
     out = capsys.readouterr().out
@@ -201,12 +228,28 @@ def test_fit_bags_from_the_command_line(tmp_path, src, capsys):
     """ROS 1, ROS 2 sqlite3 and MCAP bags fitted like any recording (pays Taichi's JIT once)."""
     from taichi_flow.app import cli
     from taichi_flow.runs.run import load_run
+
     for fmt in FORMATS:
         path = write_bag(bag_path(tmp_path, fmt, f"rec-{fmt}"), src, fmt)
         out = tmp_path / f"run-{fmt}"
         extra = ["--start", "0.05"] if fmt == "mcap" else []
-        rc = cli.main(["fit", str(path), "--out", str(out), "--field", "grid", "--max-steps", "20", "--no-rrd",
-                       "--voxel", "0", *extra, "-q"])
+        rc = cli.main(
+            [
+                "fit",
+                str(path),
+                "--out",
+                str(out),
+                "--field",
+                "grid",
+                "--max-steps",
+                "20",
+                "--no-rrd",
+                "--voxel",
+                "0",
+                *extra,
+                "-q",
+            ]
+        )
         assert rc == 0, capsys.readouterr().err
         run = load_run(out)
         n = 3 if fmt == "mcap" else 4
@@ -223,7 +266,7 @@ def test_fit_bags_from_the_command_line(tmp_path, src, capsys):
 def test_realsense_sdk_layout_is_left_to_open3d(tmp_path, src):
     """A ROS 1 bag with the RealSense SDK's /device_0/ topics goes to Open3D's RSBagReader."""
     from capture.readers.layouts import detect
-    path = write_bag(tmp_path / "sdk.bag", src, "ros1", depth_topic="/device_0/sensor_0/Depth_0/image/data",
-                     color=None)
+
+    path = write_bag(tmp_path / "sdk.bag", src, "ros1", depth_topic="/device_0/sensor_0/Depth_0/image/data", color=None)
     assert detect(path) == "realsense"
     assert detect(write_bag(tmp_path / "ros.bag", src, "ros1")) == "rosbag"

@@ -1,6 +1,7 @@
 """Bags whose header stamps repeat or are zero: pairing by stamp keeps one frame per stamp, and
 says so (a note naming the topic, the counts and the stamps), or refuses with one line when that
 leaves fewer than 2 frames; never a silent drop."""
+
 import copy
 
 import numpy as np
@@ -50,8 +51,11 @@ def test_repeated_stamp_drops_one_frame_and_says_so(tmp_path, src, capsys):
 
 def test_all_zero_stamps_refused_naming_the_stamps(tmp_path, src, capsys):
     path = write_bag(tmp_path / "zero.bag", with_stamps(src, np.zeros(4)), "ros1")
-    with pytest.raises(capture.LayoutError, match=r"zero\.bag: topic /camera/depth/image_raw: 3 of 4 depth "
-                       r"message\(s\) dropped: every header\.stamp is 0 .*leaves 1 frame\(s\)"):
+    with pytest.raises(
+        capture.LayoutError,
+        match=r"zero\.bag: topic /camera/depth/image_raw: 3 of 4 depth "
+        r"message\(s\) dropped: every header\.stamp is 0 .*leaves 1 frame\(s\)",
+    ):
         capture.open(path)
     assert main(["-q", "fit", str(path), "--out", str(tmp_path / "run"), "--arch", "cpu"]) == 2
     out = capsys.readouterr().err
@@ -76,17 +80,25 @@ def test_repeated_colour_stamps_that_leave_one_pair_are_refused(tmp_path, src):
     """Depth stamped properly; a second colour topic whose messages all carry the first frame's
     stamp pairs one depth frame only."""
     from rosbag_helpers import image, typestore
+
     ts = typestore(False)
 
     def colour_same_stamp(w, add, write):
         add("/camera/color2/image_raw", "sensor_msgs/msg/Image")
         for i in range(len(src.stamps)):
-            write("/camera/color2/image_raw", int(src.stamps[i]) + 9_000_000,
-                  image(ts, False, int(src.stamps[0]), i, src.rgb[i], "rgb8"))
+            write(
+                "/camera/color2/image_raw",
+                int(src.stamps[i]) + 9_000_000,
+                image(ts, False, int(src.stamps[0]), i, src.rgb[i], "rgb8"),
+            )
+
     path = write_bag(tmp_path / "col2.bag", src, "ros1", extra=colour_same_stamp)
     with capture.open(path) as rec:  # the control: the ordinary colour topic pairs all four
         frames_match(rec, src, [0, 1, 2, 3])
         assert not any("dropped" in n for n in rec.notes), rec.notes
-    with pytest.raises(capture.LayoutError, match=r"col2\.bag: topic /camera/color2/image_raw: 3 of 4 colour "
-                       r"message\(s\) dropped: 3 repeating .*x4.*leaves 1 frame"):
+    with pytest.raises(
+        capture.LayoutError,
+        match=r"col2\.bag: topic /camera/color2/image_raw: 3 of 4 colour "
+        r"message\(s\) dropped: 3 repeating .*x4.*leaves 1 frame",
+    ):
         capture.open(path, color_topic="/camera/color2/image_raw")

@@ -1,5 +1,6 @@
 """runtime.init: the CPU pool's workers pinned one per core, checked from the outside (the
 threads' CPU affinity as the OS reports it)."""
+
 import os
 import threading
 
@@ -19,10 +20,13 @@ def _single_core_threads():
     return out
 
 
-@pytest.mark.skipif(not hasattr(os, "sched_setaffinity") or len(os.sched_getaffinity(0)) < 2,
-                    reason="needs Linux and at least 2 allowed CPUs")
+@pytest.mark.skipif(
+    not hasattr(os, "sched_setaffinity") or len(os.sched_getaffinity(0)) < 2,
+    reason="needs Linux and at least 2 allowed CPUs",
+)
 def test_cpu_workers_are_pinned_one_per_core():
     from taichi_flow.engine import runtime
+
     info = runtime.init(arch="cpu", fp=32, threads=2, pin_threads=True)
     assert info["pinned"] is True and info["cpu_threads"] == 2
     pinned = _single_core_threads()

@@ -1,6 +1,7 @@
 """A frame skipped as empty by ``to_sequence`` shifts nothing: export labels and camera-motion
 ground truth are read from the recording frame each sequence frame came from
 (``Sequence.recording_frames``), not from ``frame_offset + i`` (issue 19, item 1)."""
+
 import os
 
 import cv2
@@ -14,6 +15,7 @@ from conftest import shared_data
 def rec_with_gap(tmp_path_factory):
     """A 4-frame synthetic recording whose frame 1 has no depth (so it is skipped)."""
     from capture import synthetic
+
     root = tmp_path_factory.mktemp("gap")
     rec = synthetic.render(str(root / "rec"), frames=4, width=120, height=90, seed=2)
     p = os.path.join(rec, "depth", "000001.png")
@@ -24,13 +26,24 @@ def rec_with_gap(tmp_path_factory):
 def _run(seq, preset="tabletop"):
     from taichi_flow.runs.run import Run
     from taichi_flow.units import Units
-    return Run(path="", config={"fit": {"preset": preset}}, field=None, units=Units(35.0), sequence=seq,
-               num_frames=len(seq), poses=None, history=None, best_epoch=0)
+
+    return Run(
+        path="",
+        config={"fit": {"preset": preset}},
+        field=None,
+        units=Units(35.0),
+        sequence=seq,
+        num_frames=len(seq),
+        poses=None,
+        history=None,
+        best_epoch=0,
+    )
 
 
 def test_export_labels_come_from_the_recording_frame(rec_with_gap):
     import capture
     from taichi_flow.runs import export as X
+
     with pytest.warns(UserWarning, match="skipped"):
         seq = capture.open(rec_with_gap).to_sequence()
     assert seq.recording_frames == [0, 2, 3]
@@ -57,16 +70,23 @@ def test_camera_motion_across_a_skipped_frame(ti32):
     from capture.sequence import Sequence
     from taichi_flow.scoring.camera_motion import camera_motion_flow, score_camera_motion
     from analytic_fields import constant_velocity
+
     rec = capture.open(shared_data("open3d_rgbd"))
     full = rec.to_sequence(depth_range=(0.1, 3.0), voxel_size=0.02)
     keep = [0, 1, 3, 4]
-    seq = Sequence(points=[full.points[k] for k in keep], times=full.times[keep], source=full.source,
-                   meta={**full.meta, "frame_indices": keep})
+    seq = Sequence(
+        points=[full.points[k] for k in keep],
+        times=full.times[keep],
+        source=full.source,
+        meta={**full.meta, "frame_indices": keep},
+    )
     run = _run(seq)
     run.field = constant_velocity([0.0, 0.0, 0.0])
     m = score_camera_motion(run, rec.poses)["camera_motion"]
-    expect = [np.linalg.norm(camera_motion_flow(rec.poses, a, seq.points[i], b), axis=1).mean()
-              for i, (a, b) in enumerate(zip(keep[:-1], keep[1:]))]
+    expect = [
+        np.linalg.norm(camera_motion_flow(rec.poses, a, seq.points[i], b), axis=1).mean()
+        for i, (a, b) in enumerate(zip(keep[:-1], keep[1:]))
+    ]
     np.testing.assert_allclose([f["camera_motion"] for f in m["per_frame"]], expect, rtol=1e-9)
     assert [f["recording_frames"] for f in m["per_frame"]] == [[0, 1], [1, 3], [3, 4]]
     one_step = np.linalg.norm(camera_motion_flow(rec.poses, 1, seq.points[1], 2), axis=1).mean()

@@ -3,6 +3,7 @@ points that the guide calls still (a confident exact-zero guess) and the Chamfer
 point of the other frame within the margin); its gradient against central differences; a fit
 of a static background with a fast rigid box keeps the background still and the box on its
 known motion; a two-frame fit ends by its plateau rule, not by its epoch limit."""
+
 import numpy as np
 import pytest
 
@@ -21,13 +22,16 @@ def _scene(seed=0):
     walls, sampled afresh in each frame as a sweep samples them) and a 4 x 2 x 1.5 m box moving
     MOVE; the truth flow of frame 0's points and which of them move."""
     from capture.sequence import Sequence
+
     rng = np.random.default_rng(seed)
     pts, gt, dyn = [], None, None
     for t in range(2):
-        wall1 = np.column_stack([rng.uniform(-10, 10, 1500), np.full(1500, 6.0) + rng.normal(0, 0.02, 1500),
-                                 rng.uniform(0, 3, 1500)])
-        wall2 = np.column_stack([np.full(1000, -9.0) + rng.normal(0, 0.02, 1000), rng.uniform(-6, 6, 1000),
-                                 rng.uniform(0, 3, 1000)])
+        wall1 = np.column_stack(
+            [rng.uniform(-10, 10, 1500), np.full(1500, 6.0) + rng.normal(0, 0.02, 1500), rng.uniform(0, 3, 1500)]
+        )
+        wall2 = np.column_stack(
+            [np.full(1000, -9.0) + rng.normal(0, 0.02, 1000), rng.uniform(-6, 6, 1000), rng.uniform(0, 3, 1000)]
+        )
         pole = np.column_stack([rng.normal(6, 0.1, 300), rng.normal(-4, 0.1, 300), rng.uniform(0, 4, 300)])
         box = _box(900, np.array([4.0, 2.0, 1.5]), rng) + np.array([-2.0, 0.0, 1.0]) + t * MOVE
         static = np.concatenate([wall1, wall2, pole])
@@ -44,14 +48,19 @@ def test_static_hold_picks_confident_still_points_with_a_partner():
     frame, any point of the frame without that direction."""
     from taichi_flow.engine.priors import static_hold
     from taichi_flow.fitting.guides.rigid import Guide
+
     p0 = np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0], [3, 0, 0], [10, 0, 0]], float)
     p1 = p0 + np.array([0.05, 0, 0])
     p1[4] = [20, 0, 0]  # the fifth point's place is empty in frame 1
     G0 = np.zeros((5, 3))
     G0[1] = [0.3, 0, 0]
-    g = Guide(forward=[G0, np.zeros((5, 3))], backward=[np.zeros((5, 3)), np.zeros((5, 3))],
-              wf=[np.array([1, 1, 0.3, 1, 1], np.float32), np.zeros(5, np.float32)],
-              wb=[np.ones(5, np.float32), np.ones(5, np.float32)], clusters=[])
+    g = Guide(
+        forward=[G0, np.zeros((5, 3))],
+        backward=[np.zeros((5, 3)), np.zeros((5, 3))],
+        wf=[np.array([1, 1, 0.3, 1, 1], np.float32), np.zeros(5, np.float32)],
+        wb=[np.ones(5, np.float32), np.ones(5, np.float32)],
+        clusters=[],
+    )
     h = static_hold([p0, p1], g, margin=0.1)
     assert h["forward"][0].tolist() == [True, False, False, True, False]
     assert not h["forward"][1].any() and not h["backward"][0].any()  # no frame 2, no frame -1
@@ -66,12 +75,18 @@ def test_static_hold_value_and_gradient(ti64):
     from taichi_flow.engine.objective import ObjectiveConfig
     from taichi_flow.engine.priors import PriorData, static_hold
     from taichi_flow.fitting.guides.rigid import Guide
+
     rng = np.random.default_rng(1)
     P = [rng.uniform(0, 4, (40, 3)), None]
     P[1] = P[0] + rng.normal(0, 0.05, P[0].shape)
     mk = lambda: [np.where(rng.random((40, 1)) < 0.5, 0.0, rng.normal(0, 0.5, (40, 3))) for _ in P]
-    guide = Guide(forward=mk(), backward=mk(), wf=[rng.random(40).astype(np.float32) for _ in P],
-                  wb=[rng.random(40).astype(np.float32) for _ in P], clusters=[])
+    guide = Guide(
+        forward=mk(),
+        backward=mk(),
+        wf=[rng.random(40).astype(np.float32) for _ in P],
+        wb=[rng.random(40).astype(np.float32) for _ in P],
+        clusters=[],
+    )
     w = 7.0
     cfg = ObjectiveConfig(static_weight=w, static_margin=0.1)
     pd = PriorData(P, cfg, guide)
@@ -83,7 +98,9 @@ def test_static_hold_value_and_gradient(ti64):
     G = kernels.ndarray(F.shape)
     vals = pd.run(pd.plan(segs), kernels.from_numpy(F), kernels.from_numpy(F), G)
     assert "guide" not in vals  # guide weight 0: the hold alone
-    total = lambda Fa: sum(w * float((m * (Fa[o:o + 40] ** 2).sum(1)).sum()) / 40 for (o, _, _), m in zip(segs, masks))
+    total = lambda Fa: sum(
+        w * float((m * (Fa[o : o + 40] ** 2).sum(1)).sum()) / 40 for (o, _, _), m in zip(segs, masks)
+    )
     assert vals["static"] == pytest.approx(total(F), rel=1e-10)
     g = G.to_numpy()
     h = 1e-6
@@ -104,12 +121,14 @@ def test_the_static_decision_zeroes_a_resampled_still_object_and_keeps_a_slow_mo
     here, though its unmoved neighbour distance is only 1.6 x the moved one's) keeps its motion,
     within 3 cm; without the decision the still objects' guesses move."""
     from taichi_flow.fitting.guides.rigid import options_for, rigid_guide
+
     rng = np.random.default_rng(4)
     step = np.array([0.15, 0.0, 0.0])
     frames, n_box = [], 400
     for t in range(2):
-        wall = np.column_stack([rng.uniform(-3, 3, 1500), np.full(1500, 4.0) + rng.normal(0, 0.01, 1500),
-                                rng.uniform(0, 2.5, 1500)])
+        wall = np.column_stack(
+            [rng.uniform(-3, 3, 1500), np.full(1500, 4.0) + rng.normal(0, 0.01, 1500), rng.uniform(0, 2.5, 1500)]
+        )
         pole = np.column_stack([rng.normal(3, 0.08, 300), rng.normal(-2, 0.08, 300), rng.uniform(0, 3, 300)])
         box = _box(n_box, np.array([0.6, 0.6, 1.7]), rng) + np.array([-1.0, 0.0, 1.0]) + t * step
         frames.append(np.concatenate([wall, pole, box]))
@@ -129,11 +148,13 @@ def test_the_static_decision_zeroes_a_resampled_still_object_and_keeps_a_slow_mo
 
 def _fit(seq, **kw):
     from taichi_flow.fitting.loop import FitConfig, fit, resolve
+
     return fit(seq, resolve(FitConfig(progress=False, arch="cpu", seed=0, **kw), seq))
 
 
 def _epe(res, gt, dyn):
     from taichi_flow.units import time_feature
+
     u = res.units
     pred = res.field.evaluate(u.to_model(res.sequence.points[0]), time_feature(0, 2), +1.0) / u.scale
     e = np.linalg.norm(pred - gt, axis=1)
@@ -157,6 +178,7 @@ def test_a_lidar_fit_holds_the_background_and_follows_the_box(ti32):
     # which points: the rigid guide's still points with a partner, the background's, never the box's
     from taichi_flow.engine.priors import static_hold
     from taichi_flow.fitting.guides.rigid import options_for, rigid_guide
+
     frames = [np.asarray(p, np.float64) for p in seq.points]
     h = static_hold(frames, rigid_guide(frames, options_for(frames, "lidar", 1.0)), res.config.objective.static_margin)
     assert not h["forward"][0][dyn].any() and not h["backward"][1][-900:].any()
@@ -168,6 +190,7 @@ def test_the_epoch_limit_leaves_the_plateau_rule_room():
     2-5 frame recording has one window: 1000 epochs were 1000 steps, 10 grid tests, 2.5 MLP
     ones); a long recording keeps 1000 epochs; --epochs and --stop epochs are kept as given."""
     from taichi_flow.fitting.loop import EPOCHS, PLATEAU_BUDGET, FitConfig, epoch_limit
+
     assert epoch_limit(FitConfig(), 100, 1) == PLATEAU_BUDGET * 100 > EPOCHS
     assert epoch_limit(FitConfig(field="mlp"), 400, 1) == PLATEAU_BUDGET * 400
     assert epoch_limit(FitConfig(), 104, 26) == EPOCHS  # 30 frames: 26 windows, 26,000 steps already
@@ -185,5 +208,6 @@ def test_a_two_frame_fit_stops_by_its_plateau_rule(ti32):
     res = _fit(seq)
     print("steps", res.steps, res.stop_reason, res.history.get("stages"))
     from taichi_flow.fitting.loop import EPOCHS
+
     assert res.stop_reason == "converged", (res.stop_reason, res.steps)
     assert res.steps < EPOCHS and len(res.history["stages"]) == 2  # both stages, well inside the limit

@@ -2,16 +2,17 @@
 sampled on one voxel lattice (``cap_sampling="lattice"``), a small grid fit keeps the static
 EPE under a stated bound that the per-frame random cap exceeds (the renderer's exact ground
 truth, at the fitted points)."""
+
 import os
 
 import numpy as np
-import pytest
 
 STATIC_BOUND_M = 0.001  # 1 mm per frame
 
 
 def _static_epe(res, rec_path):
     from taichi_flow.units import time_feature
+
     seq, units, T = res.sequence, res.units, len(res.sequence)
     errs = []
     for i in range(T - 1):
@@ -26,11 +27,20 @@ def _static_epe(res, rec_path):
 def test_lattice_cap_keeps_static_points_static(ti32, small_recording):
     import capture
     from taichi_flow.fitting.loop import FitConfig, fit
+
     seq = capture.open(small_recording).to_sequence()
     epe = {}
     for mode in ("random", "lattice"):
-        cfg = FitConfig(preset="tabletop", field="grid", max_points=800, max_steps=100, stop="epochs", patience=10000,
-                        cap_sampling=mode, progress=False)
+        cfg = FitConfig(
+            preset="tabletop",
+            field="grid",
+            max_points=800,
+            max_steps=100,
+            stop="epochs",
+            patience=10000,
+            cap_sampling=mode,
+            progress=False,
+        )
         res = fit(seq, cfg)
         assert max(res.sequence.num_points) <= 800
         epe[mode] = _static_epe(res, small_recording)
@@ -43,6 +53,7 @@ def test_lattice_cap_is_one_voxel_downsampling_for_all_frames():
     cap), so a static part identical in two frames keeps exactly the same points."""
     from capture.preprocess import voxel_downsample_indices
     from taichi_flow.fitting.sampling import lattice_cap_indices
+
     rng = np.random.default_rng(0)
     static = rng.uniform([0, 0, 0], [1.0, 1.0, 0.01], (6000, 3))
     frames = [np.concatenate([static, rng.uniform([2, 0, 0], [2.3, 0.3, 0.3], (n, 3))]) for n in (1500, 2500)]

@@ -1,5 +1,6 @@
 """The plateau stopping rule (issue 14 item 5): against cost sequences whose plateau is known,
 and in a real fit, where it ends the fit by itself and moves through the coarse-to-fine stages."""
+
 import math
 
 import numpy as np
@@ -9,6 +10,7 @@ import pytest
 def _first_stop(costs, P, tol):
     """The first check step (a multiple of P, >= 2P) at which the rule fires, as the fit loop runs it."""
     from taichi_flow.fitting.loop import plateau
+
     for n in range(2 * P, len(costs) + 1, P):
         if plateau(costs[:n], P, tol):
             return n
@@ -42,6 +44,7 @@ def test_noisy_plateau_is_found_after_its_onset_not_before():
 
 def test_a_rising_cost_counts_as_no_improvement_and_short_histories_never_stop():
     from taichi_flow.fitting.loop import plateau
+
     assert plateau(list(np.linspace(1, 2, 200)), 100, 0.002)
     assert not plateau([1.0] * 199, 100, 0.002)
     assert not plateau(list(np.linspace(2, 1, 200)), 100, 0.002)
@@ -49,6 +52,7 @@ def test_a_rising_cost_counts_as_no_improvement_and_short_histories_never_stop()
 
 def test_options_are_checked():
     from taichi_flow.fitting.loop import FitConfig
+
     with pytest.raises(ValueError, match="stop"):
         FitConfig(stop="never")
     with pytest.raises(ValueError, match="plateau_steps"):
@@ -62,9 +66,18 @@ def test_a_grid_fit_stops_by_itself_and_walks_the_stages(ti32, small_recording):
     cap), at a multiple of its plateau window, after visiting both radii in order."""
     import capture
     from taichi_flow.fitting.loop import FitConfig, cap_points, fit
+
     seq = cap_points(capture.open(small_recording).to_sequence(), 200, 0)
-    cfg = FitConfig(field="grid", preset="tabletop", radii=[0.08, 0.04], plateau_steps=20, plateau_tol=0.01,
-                    max_steps=3000, progress=False, arch="cpu")
+    cfg = FitConfig(
+        field="grid",
+        preset="tabletop",
+        radii=[0.08, 0.04],
+        plateau_steps=20,
+        plateau_tol=0.01,
+        max_steps=3000,
+        progress=False,
+        arch="cpu",
+    )
     res = fit(seq, cfg)
     st = res.history["stages"]
     assert res.stop_reason == "converged" and res.steps < 3000

@@ -4,6 +4,7 @@ Oracles are independent of the renderer's internals: depth PNGs are read back wi
 back-projected here (column-major intrinsics parsed here), and nearest neighbours come from
 scipy's cKDTree.
 """
+
 import json
 import os
 
@@ -26,7 +27,7 @@ def rec(tmp_path_factory):
 
 def _K(path):
     js = json.load(open(os.path.join(path, "camera_intrinsic.json")))
-    return np.array(js["intrinsic_matrix"], float).reshape(3, 3).T   # stored column-major
+    return np.array(js["intrinsic_matrix"], float).reshape(3, 3).T  # stored column-major
 
 
 def _depth_m(path, i):
@@ -86,7 +87,7 @@ def test_depth_range_labels_and_static_zero_flow(rec):
     for i in range(T):
         z, f, lab = _depth_m(rec, i), _gt(rec, "flow", i), _gt(rec, "label", i)
         valid = z > 0
-        np.testing.assert_array_equal(valid, lab >= 0)       # a label exactly where depth is
+        np.testing.assert_array_equal(valid, lab >= 0)  # a label exactly where depth is
         assert np.isfinite(f[valid]).all() and np.isnan(f[~valid]).all()
         assert z[valid].max() < 1.6 and z[valid].min() > 0.3  # the reference drops > 1.6 m
         static = np.isin(lab, (0, 1, 2))
@@ -111,7 +112,7 @@ def test_flow_moves_points_onto_next_frame_surface(rec):
         mv = lab >= 3
         d0s.append(d0[mv]), d1s.append(d1[mv]), labs.append(lab[mv])
         moving.append(np.linalg.norm(f[mv], axis=1) > 0.003)
-        floor.append(d0[lab == 0])          # the table does not move: the noise/sampling floor
+        floor.append(d0[lab == 0])  # the table does not move: the noise/sampling floor
     d0, d1, lab, moving, floor = map(np.concatenate, (d0s, d1s, labs, moving, floor))
     floor = np.median(floor)
     # where zero flow leaves a point clearly off the next surface (> 1 cm), GT flow brings it on
@@ -133,7 +134,7 @@ def test_motion_magnitudes_per_frame(rec):
     f = _gt(rec, "flow", 0)
     lab = _gt(rec, "label", 0)
     speed = {k: np.linalg.norm(f[lab == k], axis=1) for k in MOVERS}
-    assert 0.02 <= speed[4].max() <= 0.03                    # the fast ball, 2-3 cm/frame
+    assert 0.02 <= speed[4].max() <= 0.03  # the fast ball, 2-3 cm/frame
     for k in (3, 5, 6):
         assert 0.003 <= speed[k].max() <= 0.015, MOVERS[k]
     for i in range(T):
@@ -195,8 +196,7 @@ def test_deterministic_for_a_seed(tmp_path):
 
 
 def test_noise_free_depth_is_exact_and_objects_selectable(tmp_path):
-    out = synthetic.render(tmp_path / "r", frames=2, width=80, height=60, noise=0.0,
-                           objects=("ball",), queries=16)
+    out = synthetic.render(tmp_path / "r", frames=2, width=80, height=60, noise=0.0, objects=("ball",), queries=16)
     lab = _gt(out, "label", 0)
     assert set(np.unique(lab)) == {-1, 0, 1, 2, 4}
     names = json.load(open(os.path.join(out, "gt", "objects.json")))["names"]
@@ -210,12 +210,20 @@ def test_noise_free_depth_is_exact_and_objects_selectable(tmp_path):
     assert np.abs(_depth_m(out, 0)[row, col] - P[:, 2]).max() <= 0.0005 + 1e-6
 
 
-@pytest.mark.parametrize("kw, words", [
-    (dict(frames=1), "frames"), (dict(frames=2.5), "frames"), (dict(fps=0), "fps"),
-    (dict(fps=-3.0), "fps"), (dict(width=0), "width"), (dict(height=-5), "height"),
-    (dict(objects=("box", "teapot")), "teapot"), (dict(noise=-1), "noise"),
-    (dict(objects=("box", "box")), "twice"),
-])
+@pytest.mark.parametrize(
+    "kw, words",
+    [
+        (dict(frames=1), "frames"),
+        (dict(frames=2.5), "frames"),
+        (dict(fps=0), "fps"),
+        (dict(fps=-3.0), "fps"),
+        (dict(width=0), "width"),
+        (dict(height=-5), "height"),
+        (dict(objects=("box", "teapot")), "teapot"),
+        (dict(noise=-1), "noise"),
+        (dict(objects=("box", "box")), "twice"),
+    ],
+)
 def test_invalid_options_raise(tmp_path, kw, words):
     out = tmp_path / "bad"
     with pytest.raises(ValueError, match=words):
@@ -230,19 +238,19 @@ def test_refuses_to_overwrite_unless_asked(tmp_path):
     with pytest.raises(FileExistsError, match="rec"):
         synthetic.render(out, frames=2, width=32, height=24, queries=8)
     assert (out / "keep.txt").exists() and sorted(os.listdir(tmp_path)) == ["rec"]
-    synthetic.render(out, frames=2, width=32, height=24, queries=8, overwrite=True,
-                     progress=True)
+    synthetic.render(out, frames=2, width=32, height=24, queries=8, overwrite=True, progress=True)
     assert not (out / "keep.txt").exists() and (out / "depth" / "000001.png").exists()
     empty = tmp_path / "empty"
-    empty.mkdir()                            # an empty folder is fine without overwrite
+    empty.mkdir()  # an empty folder is fine without overwrite
     synthetic.render(empty, frames=2, width=32, height=24, queries=8)
     assert (empty / "gt" / "tracks.npz").exists()
-    assert sorted(os.listdir(tmp_path)) == ["empty", "rec"]   # no temp folders left
+    assert sorted(os.listdir(tmp_path)) == ["empty", "rec"]  # no temp folders left
 
 
 def test_reads_back_with_capture_open(rec):
     """Round trip through the readers (skipped while capture.open is not there)."""
     import capture
+
     if not hasattr(capture, "open"):
         pytest.skip("capture.open not available yet")
     r = capture.open(rec)
@@ -257,6 +265,7 @@ def test_flow_through_capture_to_sequence(rec):
     """The same flow check on the points of ``Recording.to_sequence(voxel_size=None)``, which
     keep their source pixels (skipped while the readers are not there)."""
     import capture
+
     if not hasattr(capture, "open"):
         pytest.skip("capture.open not available yet")
     try:
@@ -269,8 +278,7 @@ def test_flow_through_capture_to_sequence(rec):
     for i in range(T - 1):
         p, pix = np.asarray(seq.points[i], np.float64), np.asarray(seq.pixels[i])
         z = _depth_m(rec, i)[pix[:, 0], pix[:, 1]]
-        local = np.stack([(pix[:, 1] - K[0, 2]) * z / K[0, 0],
-                          (pix[:, 0] - K[1, 2]) * z / K[1, 1], z], 1)
+        local = np.stack([(pix[:, 1] - K[0, 2]) * z / K[0, 0], (pix[:, 0] - K[1, 2]) * z / K[1, 1], z], 1)
         np.testing.assert_allclose(p, local, atol=1e-5)
         f = _gt(rec, "flow", i)[pix[:, 0], pix[:, 1]].astype(np.float64)
         lab = _gt(rec, "label", i)[pix[:, 0], pix[:, 1]]

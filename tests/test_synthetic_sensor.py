@@ -5,6 +5,7 @@ grid f b / z), a clean render of the same scene (noise = 0: exact depth, nothing
 back with cv2, the pinhole projection done here from camera_intrinsic.json, and the files the
 default tabletop render writes, compared with a render that names the defaults explicitly.
 """
+
 import hashlib
 import json
 import os
@@ -50,8 +51,7 @@ def clean(tmp_path_factory):
 def test_axial_noise_std_follows_the_model(tmp_path, clean):
     axial = 2.0
     # white noise: the std in each depth band is the model's
-    rec = synthetic.render(tmp_path / "n", seed=3, sensor_options={**QUIET, "axial_mm": axial,
-                                                                   "correlated": 0.0}, **G)
+    rec = synthetic.render(tmp_path / "n", seed=3, sensor_options={**QUIET, "axial_mm": axial, "correlated": 0.0}, **G)
     for i in range(2):
         z0, z = _depth_m(clean, i), _depth_m(rec, i)
         code = _gt(rec, "sensor", i)
@@ -72,13 +72,13 @@ def test_axial_noise_std_follows_the_model(tmp_path, clean):
         assert seen >= 2
     near = (z - z0)[ok & (z0 < 2.1)].std()
     far = (z - z0)[ok & (z0 > 3.0)].std()
-    assert far > 2.0 * near                    # the noise grows with depth
-    assert abs(_lag1(np.where(ok, z - z0, np.nan))) < 0.1     # white when correlated = 0
+    assert far > 2.0 * near  # the noise grows with depth
+    assert abs(_lag1(np.where(ok, z - z0, np.nan))) < 0.1  # white when correlated = 0
     # the default: 90 % of the variance correlated over a few pixels, the same overall size
     cor = synthetic.render(tmp_path / "c", seed=3, sensor_options={**QUIET, "axial_mm": axial}, **G)
     z0, z = _depth_m(clean, 0), _depth_m(cor, 0)
     ok = (z0 > 0) & (z > 0)
-    e = np.where(ok, (z - z0) / (axial * 1e-3 * z0 ** 2), np.nan)
+    e = np.where(ok, (z - z0) / (axial * 1e-3 * z0**2), np.nan)
     assert abs(np.nanstd(e) - 1) < 0.25
     assert _lag1(e) > 0.6
 
@@ -105,7 +105,7 @@ def test_disparity_quantisation_puts_depth_on_the_disparity_grid(tmp_path):
 def test_flying_pixels_only_at_depth_edges_and_between_the_surfaces(tmp_path, clean):
     opts = {**QUIET, "flying": 1.0, "axial_mm": 0.0}
     rec = synthetic.render(tmp_path / "f", seed=2, sensor_options=opts, **G)
-    jump = 0.04   # the model's default edge_jump_m
+    jump = 0.04  # the model's default edge_jump_m
     for i in range(2):
         z0 = _depth_m(clean, i)
         z = _depth_m(rec, i)
@@ -122,7 +122,7 @@ def test_flying_pixels_only_at_depth_edges_and_between_the_surfaces(tmp_path, cl
         hi = np.maximum(zz, np.where(nb < 1e3, nb, -np.inf).max(0))
         assert (z[fly] >= lo[fly] - 0.001).all() and (z[fly] <= hi[fly] + 0.001).all()
         inside = (z[fly] > lo[fly] + 0.01) & (z[fly] < hi[fly] - 0.01)
-        assert inside.mean() > 0.8                 # in mid-air, not on either surface
+        assert inside.mean() > 0.8  # in mid-air, not on either surface
         # their ground truth is a surface's: a label, a finite flow
         assert (_gt(rec, "label", i)[fly] >= 0).all()
         assert np.isfinite(_gt(rec, "flow", i)[fly]).all()
@@ -152,10 +152,10 @@ def test_default_kinect_artefacts_present_and_plausible(tmp_path):
     rec = synthetic.render(tmp_path / "k", seed=5, **G)
     code = np.concatenate([_gt(rec, "sensor", i).ravel() for i in range(2)])
     frac = {k: np.mean(code == k) for k in CODES}
-    assert frac[0] > 0.85                                  # most pixels measured
-    assert 0.02 < 1 - frac[0] - frac[1] < 0.15             # a few % without a return
-    assert frac[1] > 0 and frac[2] > 0 and frac[7] > 0     # flying pixels, shadows, the border
-    assert frac[5] > 0                                     # the dark bench's patches
+    assert frac[0] > 0.85  # most pixels measured
+    assert 0.02 < 1 - frac[0] - frac[1] < 0.15  # a few % without a return
+    assert frac[1] > 0 and frac[2] > 0 and frac[7] > 0  # flying pixels, shadows, the border
+    assert frac[5] > 0  # the dark bench's patches
 
 
 def _bilinear(img, u, v):
@@ -163,8 +163,12 @@ def _bilinear(img, u, v):
     u0, v0 = np.floor(u).astype(int), np.floor(v).astype(int)
     a, b = (u - u0)[:, None], (v - v0)[:, None]
     u0, v0 = np.clip(u0, 0, w - 2), np.clip(v0, 0, h - 2)
-    return ((1 - a) * (1 - b) * img[v0, u0] + a * (1 - b) * img[v0, u0 + 1]
-            + (1 - a) * b * img[v0 + 1, u0] + a * b * img[v0 + 1, u0 + 1])
+    return (
+        (1 - a) * (1 - b) * img[v0, u0]
+        + a * (1 - b) * img[v0, u0 + 1]
+        + (1 - a) * b * img[v0 + 1, u0]
+        + a * b * img[v0 + 1, u0 + 1]
+    )
 
 
 def test_colour_texture_moves_with_the_surface(tmp_path):
@@ -201,10 +205,10 @@ def test_garment_scene_motion_ranges_and_occluding_hand(tmp_path, clean):
         lab, f, z = _gt(clean, "label", i), _gt(clean, "flow", i), _depth_m(clean, i)
         g = lab == ids["garment"]
         mag = np.linalg.norm(f[g], axis=1)
-        assert 0.18 <= mag.mean() <= 0.35 and mag.max() <= 0.50      # ~23 cm between the frames
+        assert 0.18 <= mag.mean() <= 0.35 and mag.max() <= 0.50  # ~23 cm between the frames
         assert z[g].min() > 0.9 and z[z > 0].max() < 4.0
         hand = lab == ids["hands"]
-        assert np.linalg.norm(f[hand], axis=1).mean() > 0.2           # the hands move, with their own label
+        assert np.linalg.norm(f[hand], axis=1).mean() > 0.2  # the hands move, with their own label
         # a forearm crosses the cloth: hand pixels with cloth pixels left and right on the row
         crossing = 0
         for row in range(lab.shape[0]):
@@ -229,11 +233,11 @@ def test_body_scene_depth_only_and_tracks_consistent_with_flow(tmp_path):
     body = tl == ids["body"]
     assert body.mean() > 0.7
     step = np.linalg.norm(np.diff(P[:, body], axis=0), axis=2)
-    assert 0.08 < step.mean() < 0.18                                # ~13 cm/frame
+    assert 0.08 < step.mean() < 0.18  # ~13 cm/frame
     errs = []
     for i in range(4):
         lab, f, z = _gt(rec, "label", i), _gt(rec, "flow", i), _depth_m(rec, i)
-        assert 2.2 < z[z > 0].min() and z[z > 0].max() < 4.0          # 2.3-3.9 m from the camera
+        assert 2.2 < z[z > 0].min() and z[z > 0].max() < 4.0  # 2.3-3.9 m from the camera
         m = vis[i] & body
         p = P[i, m]
         u = np.rint(K[0, 0] * p[:, 0] / p[:, 2] + K[0, 2]).astype(int)
@@ -261,13 +265,35 @@ def _digest(path):
 def test_tabletop_defaults_unchanged_by_the_new_options(tmp_path):
     kw = dict(frames=3, width=96, height=72, seed=4, queries=32)
     a = synthetic.render(tmp_path / "a", **kw)
-    b = synthetic.render(tmp_path / "b", scene="tabletop", sensor="legacy", sensor_options=None,
-                         objects=synthetic.OBJECTS, fps=15.0, noise=1.0, holes=0.0, **kw)
+    b = synthetic.render(
+        tmp_path / "b",
+        scene="tabletop",
+        sensor="legacy",
+        sensor_options=None,
+        objects=synthetic.OBJECTS,
+        fps=15.0,
+        noise=1.0,
+        holes=0.0,
+        **kw,
+    )
     assert _digest(a) == _digest(b)
     assert not any(f.startswith("sensor_") for f in os.listdir(os.path.join(a, "gt")))
     meta = json.load(open(os.path.join(a, "meta.json")))["synthetic"]
-    assert set(meta) == {"frames", "fps", "width", "height", "seed", "noise", "objects", "queries",
-                         "holes", "pan_m_per_s", "start_s", "camera_R_wc", "camera_center_m"}
+    assert set(meta) == {
+        "frames",
+        "fps",
+        "width",
+        "height",
+        "seed",
+        "noise",
+        "objects",
+        "queries",
+        "holes",
+        "pan_m_per_s",
+        "start_s",
+        "camera_R_wc",
+        "camera_center_m",
+    }
     # the tabletop with the new sensor model is a different recording with the same geometry
     c = synthetic.render(tmp_path / "c", sensor="kinect", **kw)
     assert _digest(c) != _digest(a)
@@ -276,16 +302,19 @@ def test_tabletop_defaults_unchanged_by_the_new_options(tmp_path):
     assert np.median(np.abs(za - zc)[both]) < 0.005
 
 
-@pytest.mark.parametrize("kw, words", [
-    (dict(scene="room"), "unknown scene"),
-    (dict(sensor="tof"), "unknown sensor"),
-    (dict(scene="body", objects=("box",)), "unknown object"),
-    (dict(scene="garment", sensor_options={"noise": 1}), "unknown sensor option"),
-    (dict(scene="garment", sensor_options={"holes": 0.1}), "unknown sensor option"),
-    (dict(scene="garment", sensor_options={"axial_mm": -1}), "axial_mm"),
-    (dict(scene="garment", sensor_options={"range_m": 3}), "range_m"),
-    (dict(sensor_options={"axial_mm": 1.0}), "sensor='kinect'"),
-])
+@pytest.mark.parametrize(
+    "kw, words",
+    [
+        (dict(scene="room"), "unknown scene"),
+        (dict(sensor="tof"), "unknown sensor"),
+        (dict(scene="body", objects=("box",)), "unknown object"),
+        (dict(scene="garment", sensor_options={"noise": 1}), "unknown sensor option"),
+        (dict(scene="garment", sensor_options={"holes": 0.1}), "unknown sensor option"),
+        (dict(scene="garment", sensor_options={"axial_mm": -1}), "axial_mm"),
+        (dict(scene="garment", sensor_options={"range_m": 3}), "range_m"),
+        (dict(sensor_options={"axial_mm": 1.0}), "sensor='kinect'"),
+    ],
+)
 def test_invalid_scene_options_raise(tmp_path, kw, words):
     with pytest.raises(ValueError, match=words):
         synthetic.render(tmp_path / "x", width=32, height=24, queries=8, **kw)
@@ -294,14 +323,37 @@ def test_invalid_scene_options_raise(tmp_path, kw, words):
 
 def test_cli_synth_scenes(tmp_path, capsys):
     from taichi_flow.app import cli
+
     out = tmp_path / "body"
-    assert cli.main(["synth", str(out), "--scene", "body", "--width", "120", "--height", "100",
-                     "--frames", "2", "--quiet"]) == 0
+    assert (
+        cli.main(
+            ["synth", str(out), "--scene", "body", "--width", "120", "--height", "100", "--frames", "2", "--quiet"]
+        )
+        == 0
+    )
     assert "body" in capsys.readouterr().out
     assert os.path.isdir(out / "depth") and not os.path.exists(out / "color")
     assert os.path.exists(out / "gt" / "sensor_000000.npy")
-    assert cli.main(["synth", str(tmp_path / "g"), "--scene", "garment", "--width", "80", "--height", "60",
-                     "--sensor-option", "disparity_step=0.125", "--holes", "0.05", "--quiet"]) == 0
+    assert (
+        cli.main(
+            [
+                "synth",
+                str(tmp_path / "g"),
+                "--scene",
+                "garment",
+                "--width",
+                "80",
+                "--height",
+                "60",
+                "--sensor-option",
+                "disparity_step=0.125",
+                "--holes",
+                "0.05",
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     meta = json.load(open(tmp_path / "g" / "meta.json"))["synthetic"]
     assert meta["sensor_model"]["disparity_step"] == 0.125 and meta["holes"] == 0.05
     assert cli.main(["synth", str(tmp_path / "bad"), "--scene", "garment", "--sensor-option", "axial_mm"]) == 2
@@ -310,19 +362,35 @@ def test_cli_synth_scenes(tmp_path, capsys):
 
 def test_quality_suite_reads_every_guide_in_the_history():
     import importlib.util
+
     spec = importlib.util.spec_from_file_location(
-        "quality_suite", os.path.join(os.path.dirname(__file__), "..", "benchmarks", "quality_suite.py"))
+        "quality_suite", os.path.join(os.path.dirname(__file__), "..", "benchmarks", "quality_suite.py")
+    )
     qs = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(qs)
-    rigid = {"guide": {"seconds": 3.5, "coverage": 0.088, "moving": 0.4, "clusters": 193,
-                       "warm_start": {"steps": 40, "seconds": 1.0}}}
+    rigid = {
+        "guide": {
+            "seconds": 3.5,
+            "coverage": 0.088,
+            "moving": 0.4,
+            "clusters": 193,
+            "warm_start": {"steps": 40, "seconds": 1.0},
+        }
+    }
     assert qs.guide_summary(rigid) == {"rigid": {"seconds": 3.5, "coverage": 0.088, "moving": 0.4, "clusters": 193}}
     # chained guides (fit_loop.make_guide): the chain's totals, then each guide's own figures
-    both = {"guide": {"guides": ["appearance", "rigid"], "coverage": 0.95, "seconds": 4.0, "moving": 0.4,
-                      "clusters": 193, "appearance": {"coverage": 0.92, "seconds": 0.5, "flow_seconds": 1.0,
-                                                      "pairs": 1},
-                      "rigid": {"coverage": 0.088, "seconds": 3.5, "moving": 0.4, "clusters": 193},
-                      "warm_start": {"steps": 40, "seconds": 1.0}}}
+    both = {
+        "guide": {
+            "guides": ["appearance", "rigid"],
+            "coverage": 0.95,
+            "seconds": 4.0,
+            "moving": 0.4,
+            "clusters": 193,
+            "appearance": {"coverage": 0.92, "seconds": 0.5, "flow_seconds": 1.0, "pairs": 1},
+            "rigid": {"coverage": 0.088, "seconds": 3.5, "moving": 0.4, "clusters": 193},
+            "warm_start": {"steps": 40, "seconds": 1.0},
+        }
+    }
     got = qs.guide_summary(both)
     assert list(got) == ["all", "appearance", "rigid"]
     assert got["appearance"] == {"coverage": 0.92, "seconds": 0.5, "flow_seconds": 1.0}

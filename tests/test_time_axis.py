@@ -1,6 +1,7 @@
 """A frame skipped as empty is a real time gap for the field (issue 19, item 1): the time input
 comes from the frames' places on the recording's frame axis (``Units.frame_positions``), in the
 objective, the grid field's frame slots, flow queries, tracks and chunked runs alike."""
+
 import json
 import os
 
@@ -47,6 +48,7 @@ class _Spy:
 def test_queries_and_tracks_use_the_time_axis():
     from taichi_flow.analysis.query import flow_at
     from taichi_flow.analysis.tracks import track
+
     u = Units(35.0, frame_positions=[0, 1, 3, 4])
     pts = np.zeros((3, 3))
     f = _Spy()
@@ -60,6 +62,7 @@ def test_queries_and_tracks_use_the_time_axis():
 
 def test_grid_field_slots_follow_the_time_axis(ti32):
     from taichi_flow.engine.fields import make_field
+
     frames = [np.random.default_rng(i).uniform(0, 3, (50, 3)) for i in range(4)]
     P = [0, 1, 3, 4]
     g = make_field({"kind": "grid", "frame_positions": P}, frames=frames)
@@ -77,6 +80,7 @@ def test_objective_times(ti32):
     from taichi_flow.engine import kernels
     from taichi_flow.engine.fields import make_field
     from taichi_flow.engine.objective import Objective
+
     frames = [np.random.default_rng(i).uniform(0, 3, (40, 3)) for i in range(4)]
     P = (0, 1, 3, 4)
     field = make_field({"kind": "grid", "frame_positions": list(P)}, frames=frames)
@@ -93,6 +97,7 @@ def test_fit_across_a_skipped_frame_records_the_gap(tmp_path, ti32):
     from capture import synthetic
     from taichi_flow.app.cli import main
     from taichi_flow.runs.run import load_run
+
     rec = synthetic.render(str(tmp_path / "rec"), frames=6, width=120, height=90, seed=3)
     p = os.path.join(rec, "depth", "000002.png")
     cv2.imwrite(p, np.zeros_like(cv2.imread(p, cv2.IMREAD_UNCHANGED)))

@@ -1,4 +1,5 @@
 """Point tracks against exact trajectories, query builders, visibility on synthetic depth, files."""
+
 import os
 
 import numpy as np
@@ -6,8 +7,15 @@ import pytest
 
 from analytic_fields import AffineField, constant_velocity, rotation, rotation_matrix
 from taichi_flow.analysis.query import flow_at
-from taichi_flow.analysis.tracks import (grid_points, points_from_mask, points_from_pixels, save_tracks, track,
-                                visibility, write_ply_frames)
+from taichi_flow.analysis.tracks import (
+    grid_points,
+    points_from_mask,
+    points_from_pixels,
+    save_tracks,
+    track,
+    visibility,
+    write_ply_frames,
+)
 from taichi_flow.units import Units, time_feature
 
 UNITS = Units(scale=35.0, offset=[0.1, -0.2, 0.5])
@@ -73,7 +81,7 @@ def test_mixed_query_frames_are_batched_and_match_single_tracks(ti32, pts):
     tr = track(f, UNITS, T, pts, q, substeps=n)
     assert f.calls == ((T - 1) - q.min()) * n + q.max() * n  # one evaluation per time step
     for j in (0, 1, 2, 3):
-        alone = track(f, UNITS, T, pts[j:j + 1], int(q[j]), substeps=n)
+        alone = track(f, UNITS, T, pts[j : j + 1], int(q[j]), substeps=n)
         np.testing.assert_allclose(tr[:, j], alone[:, 0], atol=1e-6)
         np.testing.assert_array_equal(tr[q[j], j], pts[j])
 
@@ -199,6 +207,7 @@ def test_visibility_out_of_view_and_occlusion():
 # ---- files --------------------------------------------------------------------------------------
 def test_save_tracks_and_ply_frames(tmp_path):
     import open3d as o3d
+
     rng = np.random.default_rng(0)
     T, Q = 3, 7
     pts = rng.normal(size=(T, Q, 3)).astype(np.float32)

@@ -7,6 +7,7 @@ The viewer needs a Vulkan driver; ``make test`` installs Mesa's (Debian ``mesa-v
 The test is skipped only when no Vulkan driver is installed at all (a set-up without root); with
 one, a viewer that does not start fails the test.
 """
+
 import os
 
 import numpy as np
@@ -67,14 +68,28 @@ def truth_run(small_recording, tmp_path_factory):
             ok = np.isfinite(f).all(1)
             noisy = np.where(ok[:, None], f, 0) + rng.normal(0, 0.001, f.shape)
             flow[f"points_{i:06d}"], flow[f"flow_{i:06d}"] = seq.points[i], noisy.astype(np.float32)
-            pred.append(noisy[ok]); true.append(f[ok]); lab.append(l[ok])
+            pred.append(noisy[ok])
+            true.append(f[ok])
+            lab.append(l[ok])
     metrics = {"flow": M.score_flow(pred, true, lab, fps=seq.fps, objects=gt.objects)}
     tracks = {k: gt.tracks[k] for k in ("points", "visible", "label")}
-    history = {"step_cost": list(np.linspace(5, 2, 40)), "epoch_cost": list(np.linspace(4.8, 2.1, 20)),
-               "epoch_steps": [2] * 20, "stop_reason": "max_steps"}
-    path = write_recording(tmp_path_factory.mktemp("viewer") / "recording.rrd", seq, flow=flow, tracks=tracks,
-                           history=history, recording=rec, labels=labels, class_names=gt.object_names(),
-                           metrics=metrics)
+    history = {
+        "step_cost": list(np.linspace(5, 2, 40)),
+        "epoch_cost": list(np.linspace(4.8, 2.1, 20)),
+        "epoch_steps": [2] * 20,
+        "stop_reason": "max_steps",
+    }
+    path = write_recording(
+        tmp_path_factory.mktemp("viewer") / "recording.rrd",
+        seq,
+        flow=flow,
+        tracks=tracks,
+        history=history,
+        recording=rec,
+        labels=labels,
+        class_names=gt.object_names(),
+        metrics=metrics,
+    )
     return path, rec
 
 
@@ -88,7 +103,11 @@ def fitted_run(small_recording, tmp_path_factory):
 
     out = str(tmp_path_factory.mktemp("fit") / "run")
     seq, rec = pipeline.open_input(small_recording)
-    fit(seq, FitConfig(preset="tabletop", field="grid", max_steps=30, max_points=2000, progress=False, arch="cpu"), out=out)
+    fit(
+        seq,
+        FitConfig(preset="tabletop", field="grid", max_steps=30, max_points=2000, progress=False, arch="cpu"),
+        out=out,
+    )
     run = taichi_flow.load_run(out)
     said = []
     pipeline.write_results(run, rec, gt_path=small_recording, say=said.append)
@@ -141,9 +160,11 @@ def test_recording_in_the_real_viewer(truth_run):
             h3, n3 = hue_hist(shot)
             hc, _ = hue_hist(color)
             import cv2
+
             d = np.asarray(rec[frame].depth, np.float64)
-            turbo = cv2.applyColorMap(np.clip((d - d[d > 0].min()) / np.ptp(d[d > 0]) * 255, 0, 255).astype(np.uint8),
-                                      cv2.COLORMAP_TURBO)[..., ::-1]
+            turbo = cv2.applyColorMap(
+                np.clip((d - d[d > 0].min()) / np.ptp(d[d > 0]) * 255, 0, 255).astype(np.uint8), cv2.COLORMAP_TURBO
+            )[..., ::-1]
             ht, _ = hue_hist(turbo)
             dist_color, dist_turbo = np.abs(h3 - hc).sum(), np.abs(h3 - ht).sum()
             assert n3 > 5000, f"frame {frame}: the 3-D view has only {n3} coloured pixels"
@@ -218,23 +239,39 @@ def table_removed(small_recording, tmp_path_factory):
         if i < T - 1:
             noisy = np.where(ok[:, None], f, 0) + rng.normal(0, 0.001, f.shape)
             flow[f"points_{i:06d}"], flow[f"flow_{i:06d}"] = seq.points[i], noisy.astype(np.float32)
-            pred.append(noisy[ok]); true.append(f[ok]); lab.append(l[ok])
+            pred.append(noisy[ok])
+            true.append(f[ok])
+            lab.append(l[ok])
     metrics = {"flow": M.score_flow(pred, true, lab, fps=seq.fps, objects=gt.objects)}
     tracks = {k: gt.tracks[k] for k in ("points", "visible", "label")}
-    history = {"step_cost": list(np.linspace(5, 2, 40)), "epoch_cost": list(np.linspace(4.8, 2.1, 20)),
-               "epoch_steps": [2] * 20, "stop_reason": "max_steps"}
+    history = {
+        "step_cost": list(np.linspace(5, 2, 40)),
+        "epoch_cost": list(np.linspace(4.8, 2.1, 20)),
+        "epoch_steps": [2] * 20,
+        "stop_reason": "max_steps",
+    }
     root = tmp_path_factory.mktemp("removed")
-    a = write_recording(root / "motion.rrd", seq, flow=flow, tracks=tracks, history=history, recording=rec,
-                        metrics=metrics)
-    painted = Sequence(points=seq.points, times=seq.times, colors=colors, pixels=seq.pixels,
-                       intrinsics=seq.intrinsics, image_size=seq.image_size, poses=seq.poses, source=seq.source,
-                       meta=seq.meta)
+    a = write_recording(
+        root / "motion.rrd", seq, flow=flow, tracks=tracks, history=history, recording=rec, metrics=metrics
+    )
+    painted = Sequence(
+        points=seq.points,
+        times=seq.times,
+        colors=colors,
+        pixels=seq.pixels,
+        intrinsics=seq.intrinsics,
+        image_size=seq.image_size,
+        poses=seq.poses,
+        source=seq.source,
+        meta=seq.meta,
+    )
     b = write_recording(root / "movers.rrd", painted, recording=rec, metrics=metrics)
     return a, b, moving, flow, metrics
 
 
 def _open_viewer():
     from taichi_flow.viz.viewer import HeadlessViewer, ViewerUnavailable
+
     try:
         return HeadlessViewer(size="1280x720")
     except ViewerUnavailable as e:
@@ -293,8 +330,11 @@ def test_each_per_frame_plot_has_its_own_scale(table_removed):
     motion, _, _, flow, metrics = table_removed
     epe = np.array([v for _, v in sorted(metrics["flow"]["per_frame"].items(), key=lambda kv: int(kv[0]))]) * 1000
     speeds = [np.linalg.norm(flow[f"flow_{i:06d}"], axis=1) for i in range(len(epe))]
-    values = {"epe_mm": epe, "mean_speed_mm": np.array([1000 * s[s >= MIN_SPEED].mean() for s in speeds]),
-              "moving_pct": np.array([100 * (s >= MIN_SPEED).mean() for s in speeds])}
+    values = {
+        "epe_mm": epe,
+        "mean_speed_mm": np.array([1000 * s[s >= MIN_SPEED].mean() for s in speeds]),
+        "moving_pct": np.array([100 * (s >= MIN_SPEED).mean() for s in speeds]),
+    }
     with _open_viewer() as viewer:
         viewer.open(motion)
         viewer.seek(0)
@@ -356,7 +396,7 @@ def test_about_fits_and_depth_has_its_colour_scale(table_removed):
         rows = np.nonzero(sat[:, c])[0]
         if len(rows) < 0.3 * depth.shape[0]:
             continue
-        top, bottom = depth[rows[: len(rows) // 10], c].mean(0), depth[rows[-len(rows) // 10:], c].mean(0)
+        top, bottom = depth[rows[: len(rows) // 10], c].mean(0), depth[rows[-len(rows) // 10 :], c].mean(0)
         if top[2] > top[0] + 40 and bottom[0] > bottom[2] + 40:
             found = True
             break

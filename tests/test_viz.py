@@ -1,4 +1,5 @@
 """The .rrd written by viz opens with Rerun's own reader and holds the expected entities and frames."""
+
 import argparse
 import os
 from types import SimpleNamespace
@@ -55,19 +56,32 @@ def _scene(poses=True):
     if poses:
         P = np.tile(np.eye(4), (T, 1, 1))
         P[:, 0, 3] = np.arange(T) * 0.05  # the camera slides along x
-    seq = Sequence(points=pts, times=np.arange(T) / 15.0, colors=cols, pixels=pix, intrinsics=K,
-                   image_size=(H, W), poses=P)
+    seq = Sequence(
+        points=pts, times=np.arange(T) / 15.0, colors=cols, pixels=pix, intrinsics=K, image_size=(H, W), poses=P
+    )
     flow = {f"points_{i:06d}": pts[i] for i in range(T)}
     flow.update({f"flow_{i:06d}": rng.normal(0, 0.01, (n[i], 3)).astype(np.float32) for i in range(T - 1)})
     Q = 9
-    tracks = {"points": rng.normal(0, 0.1, (T, Q, 3)).astype(np.float32) + [0, 0, 1],
-              "visible": rng.random((T, Q)) > 0.3, "query_frame": np.zeros(Q, np.int32)}
-    frames = [SimpleNamespace(index=i, color=rng.integers(0, 255, (H, W, 3)).astype(np.uint8),
-                              depth=rng.uniform(0.5, 1.5, (H, W)).astype(np.float32)) for i in range(T)]
+    tracks = {
+        "points": rng.normal(0, 0.1, (T, Q, 3)).astype(np.float32) + [0, 0, 1],
+        "visible": rng.random((T, Q)) > 0.3,
+        "query_frame": np.zeros(Q, np.int32),
+    }
+    frames = [
+        SimpleNamespace(
+            index=i,
+            color=rng.integers(0, 255, (H, W, 3)).astype(np.uint8),
+            depth=rng.uniform(0.5, 1.5, (H, W)).astype(np.float32),
+        )
+        for i in range(T)
+    ]
     recording = _Frames(frames, K, seq.times.copy())
     labels = [np.where(p[:, 0] > 0, 2, 0).astype(np.int16) for p in pts]
-    history = {"epoch_cost": [3.0, 2.0, 1.5, 1.2, 1.1], "step_cost": list(np.linspace(4, 1, 20)),
-               "stop_reason": "epochs"}
+    history = {
+        "epoch_cost": [3.0, 2.0, 1.5, 1.2, 1.1],
+        "step_cost": list(np.linspace(4, 1, 20)),
+        "stop_reason": "epochs",
+    }
     return seq, flow, tracks, recording, labels, history, frames
 
 
@@ -77,18 +91,44 @@ def test_recording_holds_entities_and_frames(tmp_path):
 
     seq, flow, tracks, recording, labels, history, frames = _scene()
     metrics = {"flow": {"epe": 0.004, "per_frame": {"0": 0.003, "1": 0.005, "2": 0.004}}}
-    path = write_recording(tmp_path / "out" / "recording.rrd", seq, flow=flow, tracks=tracks, history=history,
-                           recording=recording, labels=labels, class_names={0: "table", 2: "box"},
-                           metrics=metrics, max_arrows=10, trail=2, min_speed=0.01)
+    path = write_recording(
+        tmp_path / "out" / "recording.rrd",
+        seq,
+        flow=flow,
+        tracks=tracks,
+        history=history,
+        recording=recording,
+        labels=labels,
+        class_names={0: "table", 2: "box"},
+        metrics=metrics,
+        max_arrows=10,
+        trail=2,
+        min_speed=0.01,
+    )
     assert path.endswith("recording.rrd") and os.listdir(tmp_path / "out") == ["recording.rrd"]
     assert rr.get_global_data_recording() is None  # nothing global leaked
     reader, ents = _read(path)
     assert reader.recordings()[0].application_id == "taichi-flow"
     assert reader.blueprints(), "a default blueprint is stored"
-    want = {"/world/points", "/world/labels", "/world/flow", "/world/tracks", "/world/camera",
-            "/world/camera/image", "/world/camera/image/rgb", "/world/camera/image/depth", "/training/epoch_cost",
-            "/training/step_cost", "/training/cost", "/world", "/about", "/plots/frame/epe_mm",
-            "/plots/frame/moving_pct", "/plots/frame/mean_speed_mm", "/plots/frame/visible_tracks_pct"}
+    want = {
+        "/world/points",
+        "/world/labels",
+        "/world/flow",
+        "/world/tracks",
+        "/world/camera",
+        "/world/camera/image",
+        "/world/camera/image/rgb",
+        "/world/camera/image/depth",
+        "/training/epoch_cost",
+        "/training/step_cost",
+        "/training/cost",
+        "/world",
+        "/about",
+        "/plots/frame/epe_mm",
+        "/plots/frame/moving_pct",
+        "/plots/frame/mean_speed_mm",
+        "/plots/frame/visible_tracks_pct",
+    }
     assert want <= set(ents)
     # Points: one row per frame, in the common frame (pose applied), coloured by RGB.
     pos = ents["/world/points"]["Points3D:positions"]
@@ -102,6 +142,7 @@ def test_recording_holds_entities_and_frames(tmp_path):
     org = ents["/world/flow"]["Arrows3D:origins"]
     assert sorted(vec) == list(range(T - 1))
     from taichi_flow.viz.recording import _speed_scale, arrow_gain
+
     gain = arrow_gain(seq, _speed_scale(flow, T, 0.01))
     assert gain >= 1
     for i in range(T - 1):
@@ -128,8 +169,9 @@ def test_recording_holds_entities_and_frames(tmp_path):
     for i in range(T):
         seen = np.nonzero(tracks["visible"][i])[0]
         assert len(strips[i]) == len(seen) < 9 and all(len(s) == min(i, 2) + 1 for s in strips[i])
-        np.testing.assert_allclose(np.array([s[-1] for s in strips[i]]),
-                                   tracks["points"][i, seen] + seq.poses[i, :3, 3], atol=1e-6)
+        np.testing.assert_allclose(
+            np.array([s[-1] for s in strips[i]]), tracks["points"][i, seen] + seq.poses[i, :3, 3], atol=1e-6
+        )
     # Labels: class ids per point, with an annotation context naming them.
     ids = ents["/world/labels"]["Points3D:class_ids"]
     np.testing.assert_array_equal(ids[1], labels[1])
@@ -176,10 +218,12 @@ def test_lossless_and_dense(tmp_path):
     mask = np.zeros((H, W), bool)
     mask[::2, ::2] = True
     pts, px = backproject_depth(frames[1].depth, K, mask)
-    np.testing.assert_allclose(np.array(ents["/world/dense"]["Points3D:positions"][1]),
-                               pts + seq.poses[1, :3, 3], atol=1e-5)
-    np.testing.assert_array_equal(np.array(ents["/world/dense"]["Points3D:colors"][1]) >> 8 & 0xFF,
-                                  frames[1].color[px[:, 0], px[:, 1], 2])
+    np.testing.assert_allclose(
+        np.array(ents["/world/dense"]["Points3D:positions"][1]), pts + seq.poses[1, :3, 3], atol=1e-5
+    )
+    np.testing.assert_array_equal(
+        np.array(ents["/world/dense"]["Points3D:colors"][1]) >> 8 & 0xFF, frames[1].color[px[:, 0], px[:, 1], 2]
+    )
     with pytest.raises(ValueError, match="dense"):
         write_recording(tmp_path / "x.rrd", seq, dense=-1)
 

@@ -14,6 +14,7 @@ frame (L - 1) // 2 + 1 (§3.4; frame 1 of a pair).
 
 Reading needs pyarrow (``pip install taichi-flow[av2]``).
 """
+
 from __future__ import annotations
 
 import glob
@@ -52,10 +53,14 @@ def quat_to_matrix(qw, qx, qy, qz) -> np.ndarray:
     q = np.stack(np.broadcast_arrays(qw, qx, qy, qz), -1).astype(np.float64)
     q /= np.linalg.norm(q, axis=-1, keepdims=True)
     w, x, y, z = np.moveaxis(q, -1, 0)
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
-        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
-        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1)], -2)
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+            np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+            np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        -2,
+    )
 
 
 def reference_frame(num_frames: int) -> int:
@@ -92,8 +97,10 @@ class GroundRaster:
         hs = sorted(glob.glob(os.path.join(log_dir, "map", "*_ground_height_surface____*.npy")))
         ss = sorted(glob.glob(os.path.join(log_dir, "map", "*img_Sim2_city.json")))
         if not hs or not ss:
-            raise LayoutError(f"{os.path.join(log_dir, 'map')}: no ground-height raster (*_ground_height_surface____*.npy "
-                              f"and *img_Sim2_city.json); pass remove_ground=False to keep the ground")
+            raise LayoutError(
+                f"{os.path.join(log_dir, 'map')}: no ground-height raster (*_ground_height_surface____*.npy "
+                f"and *img_Sim2_city.json); pass remove_ground=False to keep the ground"
+            )
         return cls(hs[0], ss[0])
 
     def height_at(self, xy_city: np.ndarray) -> np.ndarray:
@@ -188,7 +195,9 @@ class AV2Recording(Recording):
             try:
                 files = [files[int(i)] for i in idx]
             except IndexError:
-                raise LayoutError(f"{log_dir}: frames {frames} outside the log's {len(lidar_files(log_dir))} sweeps") from None
+                raise LayoutError(
+                    f"{log_dir}: frames {frames} outside the log's {len(lidar_files(log_dir))} sweeps"
+                ) from None
             if not files:
                 raise LayoutError(f"{log_dir}: frames {frames} select no sweep")
         self._files = [p for _, p in files]
@@ -197,8 +206,16 @@ class AV2Recording(Recording):
             raise LayoutError(f"{log_dir}: frames must be distinct sweeps in time order")
         t0 = lidar_files(log_dir)[0][0]
         times = (self.timestamps_ns - t0) * 1e-9
-        super().__init__(log_dir, num_frames=len(files), times=times, fps=AV2_FPS, intrinsics=None,
-                         depth_scale=None, poses=read_poses(log_dir, self.timestamps_ns), start_time=t0 * 1e-9)
+        super().__init__(
+            log_dir,
+            num_frames=len(files),
+            times=times,
+            fps=AV2_FPS,
+            intrinsics=None,
+            depth_scale=None,
+            poses=read_poses(log_dir, self.timestamps_ns),
+            start_time=t0 * 1e-9,
+        )
         self.log_id = os.path.basename(os.path.normpath(log_dir))
         self._ground = None
 
@@ -218,8 +235,9 @@ class AV2Recording(Recording):
             self._ground = GroundRaster.find(self.path)
         return self._ground
 
-    def keep_mask(self, i: int, points=None, *, remove_ground=True, ground_threshold=GROUND_THRESHOLD,
-                  range_crop=RANGE_CROP) -> np.ndarray:
+    def keep_mask(
+        self, i: int, points=None, *, remove_ground=True, ground_threshold=GROUND_THRESHOLD, range_crop=RANGE_CROP
+    ) -> np.ndarray:
         """(N,) bool: the points of sweep i that the authors feed to the model."""
         p = self[i].points if points is None else points
         keep = np.ones(len(p), bool) if range_crop is None else in_range(p, range_crop)
@@ -227,8 +245,16 @@ class AV2Recording(Recording):
             keep &= ~self.ground.is_ground(rigid_transform(self.poses[i], p), ground_threshold)
         return keep
 
-    def to_sequence(self, *, remove_ground=True, ground_threshold=GROUND_THRESHOLD, range_crop=RANGE_CROP,
-                    max_points=None, seed=0, common_frame=True):
+    def to_sequence(
+        self,
+        *,
+        remove_ground=True,
+        ground_threshold=GROUND_THRESHOLD,
+        range_crop=RANGE_CROP,
+        max_points=None,
+        seed=0,
+        common_frame=True,
+    ):
         """The preprocessed sweeps as a ``capture.Sequence``.
 
         common_frame=True (default): every frame's points are in ONE frame, the ego frame of the
@@ -240,14 +266,18 @@ class AV2Recording(Recording):
         max_points: an optional seeded random cap per frame (the authors do not subsample AV2).
         """
         from capture.sequence import Sequence
+
         T = len(self)
         r = reference_frame(T)
         to_common = np.linalg.inv(self.poses[r]) @ self.poses  # (T, 4, 4) ego_i -> ego_r
         points, keep_idx = [], []
         for i in range(T):
             p = self[i].points
-            k = np.nonzero(self.keep_mask(i, p, remove_ground=remove_ground, ground_threshold=ground_threshold,
-                                          range_crop=range_crop))[0]
+            k = np.nonzero(
+                self.keep_mask(
+                    i, p, remove_ground=remove_ground, ground_threshold=ground_threshold, range_crop=range_crop
+                )
+            )[0]
             if max_points is not None and len(k) > max_points:
                 k = np.sort(np.random.default_rng([seed, i]).choice(k, size=int(max_points), replace=False))
             if len(k) == 0:
@@ -255,14 +285,31 @@ class AV2Recording(Recording):
             q = p[k]
             points.append(rigid_transform(to_common[i], q).astype(np.float32) if common_frame else q)
             keep_idx.append(k.astype(np.int64))
-        meta = {"fps": AV2_FPS, "kind": "av2", "reference_frame": int(r), "preset": "lidar", "log_id": self.log_id,
-                "common_frame": bool(common_frame), "timestamps_ns": [int(t) for t in self.timestamps_ns],
-                "ego_to_common": to_common.tolist(),
-                "preprocessing": {"remove_ground": bool(remove_ground), "ground_threshold": float(ground_threshold),
-                                  "range_crop": None if range_crop is None else list(map(float, range_crop)),
-                                  "max_points": max_points, "seed": seed}}
-        return Sequence(points=points, times=self.times.copy(), poses=None if common_frame else to_common,
-                        source=self.path, point_data={"keep_index": keep_idx}, meta=meta)
+        meta = {
+            "fps": AV2_FPS,
+            "kind": "av2",
+            "reference_frame": int(r),
+            "preset": "lidar",
+            "log_id": self.log_id,
+            "common_frame": bool(common_frame),
+            "timestamps_ns": [int(t) for t in self.timestamps_ns],
+            "ego_to_common": to_common.tolist(),
+            "preprocessing": {
+                "remove_ground": bool(remove_ground),
+                "ground_threshold": float(ground_threshold),
+                "range_crop": None if range_crop is None else list(map(float, range_crop)),
+                "max_points": max_points,
+                "seed": seed,
+            },
+        }
+        return Sequence(
+            points=points,
+            times=self.times.copy(),
+            poses=None if common_frame else to_common,
+            source=self.path,
+            point_data={"keep_index": keep_idx},
+            meta=meta,
+        )
 
     def __repr__(self):
         return f"AV2Recording({self.path!r}, {len(self)} sweeps, has_gt={self.has_gt})"
@@ -294,11 +341,16 @@ def load_av2_labels(log_dir: str) -> dict:
         raise CaptureError(f"{path}: {n} label rows but the first sweep {files[0][1]} has {len(points0)} points")
     ground_key = "is_ground_0" if "is_ground_0" in c else ("is_ground" if "is_ground" in c else None)
     valid_key = next((k for k in ("is_valid", "valid") if k in c), None)
-    out = {"flow": np.stack([c["flow_tx_m"], c["flow_ty_m"], c["flow_tz_m"]], 1).astype(np.float32),
-           "classes": c["classes"].astype(np.uint8), "dynamic": c["dynamic"].astype(bool),
-           "is_ground": c[ground_key].astype(bool) if ground_key else np.zeros(n, bool),
-           "valid": c[valid_key].astype(bool) if valid_key else np.ones(n, bool), "has_valid": valid_key is not None,
-           "points0": points0, "timestamps_ns": np.asarray([files[0][0], files[1][0]], np.int64)}
+    out = {
+        "flow": np.stack([c["flow_tx_m"], c["flow_ty_m"], c["flow_tz_m"]], 1).astype(np.float32),
+        "classes": c["classes"].astype(np.uint8),
+        "dynamic": c["dynamic"].astype(bool),
+        "is_ground": c[ground_key].astype(bool) if ground_key else np.zeros(n, bool),
+        "valid": c[valid_key].astype(bool) if valid_key else np.ones(n, bool),
+        "has_valid": valid_key is not None,
+        "points0": points0,
+        "timestamps_ns": np.asarray([files[0][0], files[1][0]], np.int64),
+    }
     em = os.path.join(log_dir, "ego_motion.npz")
     if os.path.exists(em):
         try:

@@ -17,6 +17,7 @@ Opening validates cheaply (file counts, the first frame's type and size); each f
 validated again when it is read, so a corrupt file found late still raises a ``FrameError``
 that names it.
 """
+
 from __future__ import annotations
 
 import glob
@@ -27,10 +28,23 @@ import warnings
 import numpy as np
 
 from capture.errors import CaptureError, FrameError, IntrinsicsError, LayoutError
-from capture.intrinsics import (TUM_DEFAULT, Intrinsics, describe_intrinsics_value, read_intrinsics_file,
-                         resolve_intrinsics)
-from capture.recording import (DEFAULT_POINTS_FPS, DEFAULT_RGBD_FPS, Frame, Recording, check_fps,
-                        frame_times, poses_for, read_meta)
+from capture.intrinsics import (
+    TUM_DEFAULT,
+    Intrinsics,
+    describe_intrinsics_value,
+    read_intrinsics_file,
+    resolve_intrinsics,
+)
+from capture.recording import (
+    DEFAULT_POINTS_FPS,
+    DEFAULT_RGBD_FPS,
+    Frame,
+    Recording,
+    check_fps,
+    frame_times,
+    poses_for,
+    read_meta,
+)
 
 COLOR_EXT = (".png", ".jpg", ".jpeg")
 POINT_EXT = (".ply", ".pcd", ".npy", ".npz")
@@ -52,8 +66,10 @@ def list_files(folder: str, exts) -> list:
 
 # ---- image files ---------------------------------------------------------------------------
 
+
 def _imread(path: str, flags):
     import cv2
+
     if not os.path.isfile(path):
         raise FrameError(f"{path}: frame file not found")
     # cv2.imread returns None for a corrupt or truncated file; imdecode avoids its path quirks.
@@ -70,26 +86,34 @@ def _imread(path: str, flags):
 def read_depth_png(path: str, scale: float, size=None) -> np.ndarray:
     """A 16-bit depth PNG -> (H, W) float32 metres (raw / scale; 0 stays 0 = no return)."""
     import cv2
+
     raw = _imread(path, cv2.IMREAD_UNCHANGED)
     if raw.ndim != 2:
         raise FrameError(f"{path}: depth must be a single-channel 16-bit image, got {raw.shape[2]} channels")
     if raw.dtype != np.uint16:
         bits = raw.dtype.itemsize * 8
-        raise FrameError(f"{path}: depth must be 16-bit (uint16), got {bits}-bit {raw.dtype}; "
-                         f"an 8-bit depth image has lost its range")
+        raise FrameError(
+            f"{path}: depth must be 16-bit (uint16), got {bits}-bit {raw.dtype}; "
+            f"an 8-bit depth image has lost its range"
+        )
     if size is not None and raw.shape != tuple(size):
-        raise FrameError(f"{path}: depth is {raw.shape[1]}x{raw.shape[0]}, expected "
-                         f"{size[1]}x{size[0]} (width x height) like the rest of the recording")
-    return (raw.astype(np.float32) / np.float32(scale))
+        raise FrameError(
+            f"{path}: depth is {raw.shape[1]}x{raw.shape[0]}, expected "
+            f"{size[1]}x{size[0]} (width x height) like the rest of the recording"
+        )
+    return raw.astype(np.float32) / np.float32(scale)
 
 
 def read_color(path: str, size=None) -> np.ndarray:
     """A colour image -> (H, W, 3) uint8 RGB."""
     import cv2
+
     bgr = _imread(path, cv2.IMREAD_COLOR)
     if size is not None and bgr.shape[:2] != tuple(size):
-        raise FrameError(f"{path}: colour is {bgr.shape[1]}x{bgr.shape[0]}, expected "
-                         f"{size[1]}x{size[0]} (width x height) like its depth image")
+        raise FrameError(
+            f"{path}: colour is {bgr.shape[1]}x{bgr.shape[0]}, expected "
+            f"{size[1]}x{size[0]} (width x height) like its depth image"
+        )
     return np.ascontiguousarray(bgr[:, :, ::-1])
 
 
@@ -128,17 +152,19 @@ def find_intrinsics_json(folder: str) -> str | None:
         p = os.path.join(folder, name)
         if os.path.isfile(p):
             return p
-    others = [p for p in sorted(glob.glob(os.path.join(folder, "*.json")))
-              if os.path.basename(p) != "meta.json"]
+    others = [p for p in sorted(glob.glob(os.path.join(folder, "*.json"))) if os.path.basename(p) != "meta.json"]
     if len(others) == 1:
         return others[0]
     if len(others) > 1:
-        raise IntrinsicsError(f"{folder}: several JSON files ({', '.join(map(os.path.basename, others))}) "
-                              f"and no camera_intrinsic.json: pass intrinsics= to say which one")
+        raise IntrinsicsError(
+            f"{folder}: several JSON files ({', '.join(map(os.path.basename, others))}) "
+            f"and no camera_intrinsic.json: pass intrinsics= to say which one"
+        )
     return None
 
 
 # ---- Open3D folder ---------------------------------------------------------------------------
+
 
 class Open3DRecording(Recording):
     kind = "open3d"
@@ -149,16 +175,18 @@ class Open3DRecording(Recording):
         self.depth_files = list_files(ddir, (".png",))
         if not self.depth_files:
             raise LayoutError(f"{ddir}: no depth PNG files")
-        cdir = next((os.path.join(path, d) for d in ("color", "image", "rgb")
-                     if os.path.isdir(os.path.join(path, d))), None)
+        cdir = next(
+            (os.path.join(path, d) for d in ("color", "image", "rgb") if os.path.isdir(os.path.join(path, d))), None
+        )
         self.color_files = list_files(cdir, COLOR_EXT) if cdir else None
         n = len(self.depth_files)
         if self.color_files is not None and len(self.color_files) != n:
-            raise LayoutError(f"{path}: {len(self.color_files)} colour images in {cdir} but {n} depth "
-                              f"images in {ddir}: every frame needs one of each")
+            raise LayoutError(
+                f"{path}: {len(self.color_files)} colour images in {cdir} but {n} depth "
+                f"images in {ddir}: every frame needs one of each"
+            )
         meta = read_meta(path)
-        scale = _depth_scale(depth_scale if depth_scale is not None else meta.get("depth_scale"), 1000.0,
-                             path)
+        scale = _depth_scale(depth_scale if depth_scale is not None else meta.get("depth_scale"), 1000.0, path)
         depth0 = read_depth_png(self.depth_files[0], scale)  # validates type before anything else
         H, W = depth0.shape
         K, k_src = _layout_intrinsics(path, intrinsics, H, W, required=True)
@@ -166,12 +194,24 @@ class Open3DRecording(Recording):
         if self.color_files is not None:
             read_color(self.color_files[0], (H, W))
         times, fps_, t0 = frame_times(path, n, fps, DEFAULT_RGBD_FPS)
-        super().__init__(path, num_frames=n, times=times, fps=fps_, intrinsics=K, depth_scale=scale,
-                         poses=poses_for(path, n), start_time=t0)
+        super().__init__(
+            path,
+            num_frames=n,
+            times=times,
+            fps=fps_,
+            intrinsics=K,
+            depth_scale=scale,
+            poses=poses_for(path, n),
+            start_time=t0,
+        )
         self.intrinsics_source = k_src
-        self.depth_scale_source = ("option" if depth_scale is not None else
-                                   "meta.json" if meta.get("depth_scale") is not None else
-                                   "assumed (16-bit millimetres)")
+        self.depth_scale_source = (
+            "option"
+            if depth_scale is not None
+            else "meta.json"
+            if meta.get("depth_scale") is not None
+            else "assumed (16-bit millimetres)"
+        )
         self.fps_source = _fps_source(path, fps)
 
     def frame_source(self, i):
@@ -199,21 +239,25 @@ def _fps_source(path, fps) -> str:
 def _layout_intrinsics(folder, override, H, W, *, required, default=None):
     """(Intrinsics or None, where they came from: a file path, "option: ...", "assumed: ...")."""
     if override is not None:
-        return resolve_intrinsics(override, H, W, "intrinsics override"), \
-            f"option ({describe_intrinsics_value(override)})"
+        return resolve_intrinsics(
+            override, H, W, "intrinsics override"
+        ), f"option ({describe_intrinsics_value(override)})"
     p = find_intrinsics(folder)
     if p is not None:
         return read_intrinsics_file(p, H, W), f"found: {p}"
     if default is not None:
         return default, "assumed (the TUM RGB-D default)"
     if required:
-        raise IntrinsicsError(f"{folder}: no intrinsics JSON (camera_intrinsic.json) or intrinsics file "
-                              f"({', '.join(INTRINSICS_FILES)}) found; pass intrinsics= (a file path, fx,fy,cx,cy "
-                              f"or a 3x3 K; on the command line --intrinsics)")
+        raise IntrinsicsError(
+            f"{folder}: no intrinsics JSON (camera_intrinsic.json) or intrinsics file "
+            f"({', '.join(INTRINSICS_FILES)}) found; pass intrinsics= (a file path, fx,fy,cx,cy "
+            f"or a 3x3 K; on the command line --intrinsics)"
+        )
     return None, None
 
 
 # ---- TUM RGB-D ------------------------------------------------------------------------------
+
 
 def read_tum_list(path: str):
     """``rgb.txt``/``depth.txt``: lines ``timestamp filename`` -> (times (n,) float64, files)."""
@@ -242,7 +286,6 @@ def read_tum_list(path: str):
     return np.asarray(ts)[order], [files[i] for i in order]
 
 
-
 def read_tum_groundtruth(path: str, times_abs: np.ndarray, max_gap: float = TUM_MAX_DT):
     """TUM ``groundtruth.txt`` (t tx ty tz qx qy qz qw, camera-to-world) at the given absolute times.
 
@@ -266,8 +309,10 @@ def read_tum_groundtruth(path: str, times_abs: np.ndarray, max_gap: float = TUM_
         return None
     t0, t1 = tg[j - 1], tg[j]
     if np.any(np.minimum(times_abs - t0, t1 - times_abs) > max_gap):
-        warnings.warn(f"{path}: some frames are more than {max_gap * 1000:.0f} ms from a ground-truth "
-                      f"sample: no poses", stacklevel=3)
+        warnings.warn(
+            f"{path}: some frames are more than {max_gap * 1000:.0f} ms from a ground-truth sample: no poses",
+            stacklevel=3,
+        )
         return None
     w = np.where(t1 > t0, (times_abs - t0) / np.maximum(t1 - t0, 1e-12), 0.0)
     poses = np.tile(np.eye(4), (len(times_abs), 1, 1))
@@ -294,10 +339,14 @@ def _slerp(q0, q1, w):
 
 def _quat_xyzw_to_matrix(q):
     x, y, z, w = q.T
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
-        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
-        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1)], 1)
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+            np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+            np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        1,
+    )
 
 
 class TUMRecording(Recording):
@@ -309,17 +358,21 @@ class TUMRecording(Recording):
         t_c, c_files = read_tum_list(os.path.join(path, "rgb.txt"))
         pairs = associate(t_d, t_c)
         if len(pairs) == 0:
-            raise LayoutError(f"{path}: no colour frame in rgb.txt lies within {TUM_MAX_DT * 1000:.0f} ms "
-                              f"of a depth frame in depth.txt")
+            raise LayoutError(
+                f"{path}: no colour frame in rgb.txt lies within {TUM_MAX_DT * 1000:.0f} ms "
+                f"of a depth frame in depth.txt"
+            )
         self.depth_files = [d_files[i] for i in pairs[:, 0]]
         self.color_files = [c_files[j] for j in pairs[:, 1]]
         self.depth_times_abs = t_d[pairs[:, 0]]
         tie = np.nonzero(np.diff(self.depth_times_abs) <= 0)[0]
         if len(tie):
             k = int(tie[0])
-            raise LayoutError(f"{os.path.join(path, 'depth.txt')}: {os.path.basename(self.depth_files[k])} and "
-                              f"{os.path.basename(self.depth_files[k + 1])} share the timestamp "
-                              f"{self.depth_times_abs[k]:.6f}; every depth frame needs its own time")
+            raise LayoutError(
+                f"{os.path.join(path, 'depth.txt')}: {os.path.basename(self.depth_files[k])} and "
+                f"{os.path.basename(self.depth_files[k + 1])} share the timestamp "
+                f"{self.depth_times_abs[k]:.6f}; every depth frame needs its own time"
+            )
         self.color_times_abs = t_c[pairs[:, 1]]
         n = len(pairs)
         scale = _depth_scale(depth_scale, 5000.0, path)
@@ -338,8 +391,16 @@ class TUMRecording(Recording):
         gt = os.path.join(path, "groundtruth.txt")
         if poses is None and os.path.isfile(gt):
             poses = read_tum_groundtruth(gt, self.depth_times_abs)
-        super().__init__(path, num_frames=n, times=times, fps=fps_, intrinsics=K, depth_scale=scale,
-                         poses=poses, start_time=float(self.depth_times_abs[0]))
+        super().__init__(
+            path,
+            num_frames=n,
+            times=times,
+            fps=fps_,
+            intrinsics=K,
+            depth_scale=scale,
+            poses=poses,
+            start_time=float(self.depth_times_abs[0]),
+        )
         self.intrinsics_source = k_src
         self.depth_scale_source = "option" if depth_scale is not None else "assumed (TUM RGB-D, 5000 per metre)"
         self.fps_source = "option" if fps is not None else "depth.txt timestamps"
@@ -349,12 +410,17 @@ class TUMRecording(Recording):
 
     def _read(self, i):
         size = self.intrinsics.image_size
-        return Frame(index=i, time=float(self.times[i]),
-                     depth=read_depth_png(self.depth_files[i], self.depth_scale, size),
-                     color=read_color(self.color_files[i], size), source=self.depth_files[i])
+        return Frame(
+            index=i,
+            time=float(self.times[i]),
+            depth=read_depth_png(self.depth_files[i], self.depth_scale, size),
+            color=read_color(self.color_files[i], size),
+            source=self.depth_files[i],
+        )
 
 
 # ---- point-cloud folder ----------------------------------------------------------------------
+
 
 def read_point_file(path: str):
     """A point-cloud frame -> (points (N, 3) float32 metres, colors (N, 3) uint8 or None)."""
@@ -377,6 +443,7 @@ def read_point_file(path: str):
             pts = z
     elif ext in (".ply", ".pcd"):
         import open3d as o3d
+
         if not os.path.isfile(path):
             raise FrameError(f"{path}: frame file not found")
         pc = o3d.io.read_point_cloud(path, remove_nan_points=False, remove_infinite_points=False)
@@ -391,15 +458,19 @@ def read_point_file(path: str):
     if pts.ndim != 2 or pts.shape[1] != 3 or not np.issubdtype(pts.dtype, np.number):
         raise FrameError(f"{path}: points must be a numeric (N, 3) array, got {pts.dtype} {pts.shape}")
     if not np.issubdtype(pts.dtype, np.floating):
-        raise FrameError(f"{path}: points are {pts.dtype} integers; point-cloud frames are float metres "
-                         f"(integer millimetres? divide by 1000 and save as float32)")
+        raise FrameError(
+            f"{path}: points are {pts.dtype} integers; point-cloud frames are float metres "
+            f"(integer millimetres? divide by 1000 and save as float32)"
+        )
     if not np.all(np.isfinite(pts)):
         bad = int(np.sum(~np.all(np.isfinite(pts), axis=1)))
         raise FrameError(f"{path}: {bad} point(s) have NaN or infinite coordinates")
     far = float(np.abs(pts).max()) if len(pts) else 0.0
     if far > MAX_COORDINATE_M:
-        raise FrameError(f"{path}: coordinates reach {far:.3g} m (more than {MAX_COORDINATE_M:g} m); point-cloud "
-                         f"frames are metres (millimetres? divide by 1000)")
+        raise FrameError(
+            f"{path}: coordinates reach {far:.3g} m (more than {MAX_COORDINATE_M:g} m); point-cloud "
+            f"frames are metres (millimetres? divide by 1000)"
+        )
     if colors is not None:
         colors = np.asarray(colors)
         if colors.shape != pts.shape:
@@ -421,8 +492,16 @@ class PointsRecording(Recording):
         read_point_file(self.files[0])
         n = len(self.files)
         times, fps_, t0 = frame_times(path, n, fps, DEFAULT_POINTS_FPS)
-        super().__init__(path, num_frames=n, times=times, fps=fps_, intrinsics=None, depth_scale=None,
-                         poses=poses_for(path, n), start_time=t0)
+        super().__init__(
+            path,
+            num_frames=n,
+            times=times,
+            fps=fps_,
+            intrinsics=None,
+            depth_scale=None,
+            poses=poses_for(path, n),
+            start_time=t0,
+        )
         self.fps_source = _fps_source(path, fps)
 
     def frame_source(self, i):
@@ -434,6 +513,7 @@ class PointsRecording(Recording):
 
 
 # ---- video containers (RealSense .bag, Azure Kinect .mkv) -------------------------------------
+
 
 class _VideoRecording(Recording):
     """Shared logic: scan once at open for the frame count and timestamps, then seek on access."""
@@ -472,8 +552,13 @@ class _VideoRecording(Recording):
             color = np.ascontiguousarray(color[:, :, :3]).astype(np.uint8)
         else:
             color = None
-        return Frame(index=i, time=float(self.times[i]), depth=depth.astype(np.float32) / np.float32(self.depth_scale),
-                     color=color, source=src)
+        return Frame(
+            index=i,
+            time=float(self.times[i]),
+            depth=depth.astype(np.float32) / np.float32(self.depth_scale),
+            color=color,
+            source=src,
+        )
 
 
 class RealSenseRecording(_VideoRecording):
@@ -481,6 +566,7 @@ class RealSenseRecording(_VideoRecording):
 
     def __init__(self, path, *, depth_scale=None, intrinsics=None, fps=None):
         import open3d as o3d
+
         path = os.fspath(path)
         if not hasattr(o3d.t.io, "RSBagReader"):
             raise CaptureError(f"{path}: this Open3D build has no RealSense support (o3d.t.io.RSBagReader)")
@@ -510,8 +596,15 @@ class RealSenseRecording(_VideoRecording):
         else:
             times = (self._t_us - self._t_us[0]) / 1e6
             fps_ = float(md.fps) if md.fps > 0 else DEFAULT_RGBD_FPS
-        super().__init__(path, num_frames=n, times=times, fps=fps_, intrinsics=K, depth_scale=scale,
-                         start_time=float(self._t_us[0]) / 1e6)
+        super().__init__(
+            path,
+            num_frames=n,
+            times=times,
+            fps=fps_,
+            intrinsics=K,
+            depth_scale=scale,
+            start_time=float(self._t_us[0]) / 1e6,
+        )
 
     def _read(self, i):
         return self._frame_from(i, self._seek_read(i))
@@ -522,6 +615,7 @@ class KinectRecording(_VideoRecording):
 
     def __init__(self, path, *, depth_scale=None, intrinsics=None, fps=None):
         import open3d as o3d
+
         path = os.fspath(path)
         if not hasattr(o3d.io, "AzureKinectMKVReader"):
             raise CaptureError(f"{path}: this Open3D build has no Azure Kinect support")
@@ -529,8 +623,10 @@ class KinectRecording(_VideoRecording):
         try:
             ok = self._reader.open(path)
         except RuntimeError as e:
-            raise CaptureError(f"{path}: reading Azure Kinect .mkv needs Microsoft's libk4a and libk4arecord "
-                               f"(Azure Kinect SDK); Open3D said: {str(e).strip()}") from None
+            raise CaptureError(
+                f"{path}: reading Azure Kinect .mkv needs Microsoft's libk4a and libk4arecord "
+                f"(Azure Kinect SDK); Open3D said: {str(e).strip()}"
+            ) from None
         if not ok:
             raise LayoutError(f"{path}: not a readable Azure Kinect .mkv file")
         md = self._reader.get_metadata()
@@ -545,12 +641,23 @@ class KinectRecording(_VideoRecording):
         # The Python binding exposes no per-frame timestamps or calibration: frames are evenly spaced.
         self._t_us = (np.arange(n) * 1e6 / fps_).astype(np.int64)
         self._next = n
-        K = resolve_intrinsics(intrinsics, md.height, md.width, "intrinsics override") if intrinsics is not None else None
+        K = (
+            resolve_intrinsics(intrinsics, md.height, md.width, "intrinsics override")
+            if intrinsics is not None
+            else None
+        )
         if K is None:
-            warnings.warn(f"{path}: Open3D does not expose the Kinect calibration; pass intrinsics= to "
-                          f"back-project", stacklevel=3)
-        super().__init__(path, num_frames=n, times=self._t_us / 1e6, fps=fps_, intrinsics=K,
-                         depth_scale=_depth_scale(depth_scale, 1000.0, path))
+            warnings.warn(
+                f"{path}: Open3D does not expose the Kinect calibration; pass intrinsics= to back-project", stacklevel=3
+            )
+        super().__init__(
+            path,
+            num_frames=n,
+            times=self._t_us / 1e6,
+            fps=fps_,
+            intrinsics=K,
+            depth_scale=_depth_scale(depth_scale, 1000.0, path),
+        )
 
     def _read(self, i):
         rgbd = self._seek_read(i)
@@ -560,6 +667,7 @@ class KinectRecording(_VideoRecording):
 
 
 # ---- detection ---------------------------------------------------------------------------------
+
 
 def detect(path) -> str:
     """The layout of ``path``: "open3d", "tum", "realsense", "rosbag", "kinect", "points" or "av2".
@@ -573,14 +681,17 @@ def detect(path) -> str:
         ext = os.path.splitext(path)[1].lower()
         if ext == ".bag":
             from capture.readers.rosbag import is_realsense_sdk_bag, is_ros1_bag
+
             # A ROS 1 bag goes through rosbags, unless it is the RealSense SDK's own layout.
             return "rosbag" if is_ros1_bag(path) and not is_realsense_sdk_bag(path) else "realsense"
         if ext in (".mcap", ".db3"):
             return "rosbag"
         if ext == ".mkv":
             return "kinect"
-        raise LayoutError(f"{path}: unknown recording file type {ext or '(none)'!r}; expected a folder, a "
-                          f"ROS or RealSense .bag, an .mcap or .db3 file, or an Azure Kinect .mkv")
+        raise LayoutError(
+            f"{path}: unknown recording file type {ext or '(none)'!r}; expected a folder, a "
+            f"ROS or RealSense .bag, an .mcap or .db3 file, or an Azure Kinect .mkv"
+        )
     entries = [e for e in os.listdir(path) if not e.startswith(".")]
     if not entries:
         raise LayoutError(f"{path}: the folder is empty")
@@ -593,8 +704,10 @@ def detect(path) -> str:
         return "tum"
     if tum:
         missing = "depth.txt" if tum == ["rgb.txt"] else "rgb.txt"
-        raise LayoutError(f"{os.path.join(path, missing)}: missing; a TUM RGB-D folder needs both rgb.txt and "
-                          f"depth.txt (found only {tum[0]})")
+        raise LayoutError(
+            f"{os.path.join(path, missing)}: missing; a TUM RGB-D folder needs both rgb.txt and "
+            f"depth.txt (found only {tum[0]})"
+        )
     if os.path.isdir(os.path.join(path, "depth")):
         return "open3d"
     if list_files(path, POINT_EXT):
@@ -602,7 +715,8 @@ def detect(path) -> str:
     raise LayoutError(
         f"{path}: unknown recording layout; expected depth/ (+ color/) with an intrinsics JSON (Open3D), "
         f"rgb.txt + depth.txt (TUM RGB-D), .ply/.pcd/.npy/.npz frames, or sensors/lidar/*.feather "
-        f"(Argoverse 2); found {', '.join(sorted(entries)[:8])}")
+        f"(Argoverse 2); found {', '.join(sorted(entries)[:8])}"
+    )
 
 
 def _is_av2_log(path) -> bool:
@@ -616,8 +730,13 @@ def _single_av2_log(path, entries) -> str | None:
     return None
 
 
-READERS = {"open3d": Open3DRecording, "tum": TUMRecording, "points": PointsRecording,
-           "realsense": RealSenseRecording, "kinect": KinectRecording}
+READERS = {
+    "open3d": Open3DRecording,
+    "tum": TUMRecording,
+    "points": PointsRecording,
+    "realsense": RealSenseRecording,
+    "kinect": KinectRecording,
+}
 
 
 def open_recording(path, *, depth_scale=None, intrinsics=None, fps=None, **options) -> Recording:
@@ -630,10 +749,13 @@ def open_recording(path, *, depth_scale=None, intrinsics=None, fps=None, **optio
     options = {k: v for k, v in options.items() if v is not None}
     if kind == "rosbag":
         from capture.readers.rosbag import RosbagRecording
+
         return RosbagRecording(path, depth_scale=depth_scale, intrinsics=intrinsics, fps=fps, **options)
     if options:
-        raise CaptureError(f"{path}: the option(s) {', '.join(sorted(options))} apply to ROS bags and MCAP "
-                           f"files only, not to a {kind} recording")
+        raise CaptureError(
+            f"{path}: the option(s) {', '.join(sorted(options))} apply to ROS bags and MCAP "
+            f"files only, not to a {kind} recording"
+        )
     if kind == "av2":
         try:
             import pyarrow  # noqa: F401
@@ -642,8 +764,9 @@ def open_recording(path, *, depth_scale=None, intrinsics=None, fps=None, **optio
         try:
             from capture.readers.argoverse import AV2Recording
         except ImportError as e:
-            raise CaptureError(f"{path}: an Argoverse 2 log needs capture.readers.argoverse, which could not be "
-                               f"imported ({e})") from None
+            raise CaptureError(
+                f"{path}: an Argoverse 2 log needs capture.readers.argoverse, which could not be imported ({e})"
+            ) from None
         path = os.fspath(path)
         if not _is_av2_log(path):
             path = _single_av2_log(path, [e for e in os.listdir(path) if not e.startswith(".")])
@@ -653,33 +776,53 @@ def open_recording(path, *, depth_scale=None, intrinsics=None, fps=None, **optio
 
 # ---- what a recording was read as (``taichi-flow info``) ---------------------------------------
 
+
 def recording_table(rec) -> list:
     """Rows (what, value, source) describing how ``rec`` is read: frames, image size, intrinsics,
     depth scale, the depth range a plain fit uses, fps, duration, poses, ground truth. ``source``
     says where a value came from: a file found beside the frames, an option, the data, or
     "assumed" (a default nobody stated)."""
     from capture.preprocess import Preprocessing, describe_depth_range
+
     rows = [("layout", rec.kind, ""), ("frames", str(len(rec)), "")]
     K = rec.intrinsics
     if rec.is_rgbd:
-        rows.append(("image size", "-" if K is None else f"{K.width} x {K.height} (width x height)",
-                     "the depth images"))
+        rows.append(
+            ("image size", "-" if K is None else f"{K.width} x {K.height} (width x height)", "the depth images")
+        )
         ksrc = getattr(rec, "intrinsics_source", None) or (
-            f"CameraInfo {rec.info_topic}" if getattr(rec, "info_topic", None) else "the recording's metadata")
-        rows.append(("intrinsics", "none" if K is None else
-                     f"fx {K.fx:g}, fy {K.fy:g}, cx {K.cx:g}, cy {K.cy:g}", "missing" if K is None else ksrc))
-        rows.append(("depth scale", f"{rec.depth_scale:g} units per metre",
-                     getattr(rec, "depth_scale_source", None) or "the recording's metadata or reader"))
+            f"CameraInfo {rec.info_topic}" if getattr(rec, "info_topic", None) else "the recording's metadata"
+        )
+        rows.append(
+            (
+                "intrinsics",
+                "none" if K is None else f"fx {K.fx:g}, fy {K.fy:g}, cx {K.cx:g}, cy {K.cy:g}",
+                "missing" if K is None else ksrc,
+            )
+        )
+        rows.append(
+            (
+                "depth scale",
+                f"{rec.depth_scale:g} units per metre",
+                getattr(rec, "depth_scale_source", None) or "the recording's metadata or reader",
+            )
+        )
         pre = Preprocessing(rec.path, True)
         n = len(rec)
         sample = np.unique(np.linspace(0, n - 1, min(5, n)).round().astype(int)) if n else []
         pre.choose_depth_range([rec[int(k)].depth for k in sample])
         d = pre.depth_range_data or {}
-        rows.append(("depth range", f"{pre.depth_range[0]:.2f}-{pre.depth_range[1]:.2f} m",
-                     describe_depth_range(pre.to_dict()).split(" (", 1)[-1].rstrip(")")))
+        rows.append(
+            (
+                "depth range",
+                f"{pre.depth_range[0]:.2f}-{pre.depth_range[1]:.2f} m",
+                describe_depth_range(pre.to_dict()).split(" (", 1)[-1].rstrip(")"),
+            )
+        )
         if "valid_m" in d:
-            rows.append(("valid depth", f"{d['valid_m'][0]:.3f}-{d['valid_m'][1]:.3f} m",
-                         f"{d['frames']} sampled frame(s)"))
+            rows.append(
+                ("valid depth", f"{d['valid_m'][0]:.3f}-{d['valid_m'][1]:.3f} m", f"{d['frames']} sampled frame(s)")
+            )
     else:
         rows.append(("depth range", "off", "point clouds: only depth_range= (--depth-range) sets one"))
     rows.append(("fps", f"{rec.fps:g}", getattr(rec, "fps_source", None) or "the recording's timestamps"))

@@ -26,6 +26,7 @@ and a drop that leaves fewer than 2 frames (all stamps 0, say) is a one-line ``L
 Opening scans the chosen depth and colour topics once for an index of (receive time, connection,
 header stamp) per message; a frame's images are read and decoded when it is asked for.
 """
+
 from __future__ import annotations
 
 import os
@@ -52,6 +53,7 @@ OPTION_NAMES = ("depth_topic", "color_topic", "info_topic", "start", "end", "eve
 
 
 # ---- containers ------------------------------------------------------------------------------
+
 
 def is_ros1_bag(path) -> bool:
     """True when ``path`` is a file that starts with the ROS 1 bag magic ``#ROSBAG V2.0``."""
@@ -85,21 +87,25 @@ class _Bag:
 
     def __init__(self, path):
         from pathlib import Path
+
         self.path = os.fspath(path)
         try:
             from rosbags.highlevel import AnyReader
             from rosbags.typesys import Stores, get_typestore
         except ImportError:
-            raise CaptureError(f"{self.path}: reading ROS bags and MCAP needs the rosbags package "
-                               f"(pip install rosbags)") from None
+            raise CaptureError(
+                f"{self.path}: reading ROS bags and MCAP needs the rosbags package (pip install rosbags)"
+            ) from None
         ros1 = os.path.isfile(self.path) and self.path.lower().endswith(".bag")
         store = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
         try:
             self.reader = AnyReader([Path(self.path)], default_typestore=store)
             self.reader.open()
         except Exception as e:  # noqa: BLE001 - whatever rosbags raises, the file is unreadable
-            raise LayoutError(f"{self.path}: not a readable {'ROS 1 bag' if ros1 else 'ROS 2 bag / MCAP'} "
-                              f"(truncated or corrupt?): {_why(e)}") from None
+            raise LayoutError(
+                f"{self.path}: not a readable {'ROS 1 bag' if ros1 else 'ROS 2 bag / MCAP'} "
+                f"(truncated or corrupt?): {_why(e)}"
+            ) from None
         self.is2 = self.reader.is2
         self.topics = {}  # topic -> (msgtype, count, [connections])
         for c in self.reader.connections:
@@ -133,8 +139,9 @@ class _Bag:
         try:
             yield from self.reader.messages(connections=self.topics[topic][2], start=start, stop=stop)
         except Exception as e:  # noqa: BLE001
-            raise LayoutError(f"{self.path}: topic {topic}: cannot read its messages (truncated or "
-                              f"corrupt?): {_why(e)}") from None
+            raise LayoutError(
+                f"{self.path}: topic {topic}: cannot read its messages (truncated or corrupt?): {_why(e)}"
+            ) from None
 
     def first(self, topic):
         """(receive time ns, raw bytes) of the first message on ``topic``, or None."""
@@ -170,8 +177,13 @@ def _stamp_report(st: np.ndarray, keep: np.ndarray) -> dict:
     the repeated stamps with how often each occurs (the most frequent first)."""
     vals, counts = np.unique(st, return_counts=True)
     rep = sorted(((int(c), int(v)) for v, c in zip(vals, counts) if c > 1), key=lambda x: (-x[0], x[1]))
-    return {"total": int(len(st)), "dropped": int(len(st) - keep.sum()), "zero": int((st == 0).sum()),
-            "all_zero": bool(len(st) and not st.any()), "repeated": [(v, c) for c, v in rep]}
+    return {
+        "total": int(len(st)),
+        "dropped": int(len(st) - keep.sum()),
+        "zero": int((st == 0).sum()),
+        "all_zero": bool(len(st) and not st.any()),
+        "repeated": [(v, c) for c, v in rep],
+    }
 
 
 def _describe_stamps(r: dict) -> str:
@@ -182,7 +194,9 @@ def _describe_stamps(r: dict) -> str:
         parts.append(f"{r['zero']} with header.stamp 0 (unstamped)")
     rep = [(v, c) for v, c in r["repeated"] if v != 0]
     if rep:
-        shown = ", ".join(f"{v / 1e9:.6f} s x{c}" for v, c in rep[:3]) + (f", ... ({len(rep)} stamps)" if len(rep) > 3 else "")
+        shown = ", ".join(f"{v / 1e9:.6f} s x{c}" for v, c in rep[:3]) + (
+            f", ... ({len(rep)} stamps)" if len(rep) > 3 else ""
+        )
         parts.append(f"{sum(c - 1 for _, c in rep)} repeating an earlier frame's header.stamp ({shown})")
     return "; ".join(parts)
 
@@ -193,6 +207,7 @@ def _why(e) -> str:
 
 
 # ---- message decoding --------------------------------------------------------------------------
+
 
 def image_encoding(msg, msgtype) -> str:
     """'16UC1', 'rgb8', ... for an Image; for a CompressedImage its format string."""
@@ -225,9 +240,11 @@ def _rows(msg, bpp, where):
     if h <= 0 or w <= 0:
         raise FrameError(f"{where}: the image is {w}x{h}")
     if step < w * bpp or data.size < h * step:
-        raise FrameError(f"{where}: {w}x{h} {msg.encoding} image needs step >= {w * bpp} and {h} rows of "
-                         f"step bytes, got step {step} and {data.size} bytes")
-    return data[:h * step].reshape(h, step)[:, :w * bpp]
+        raise FrameError(
+            f"{where}: {w}x{h} {msg.encoding} image needs step >= {w * bpp} and {h} rows of "
+            f"step bytes, got step {step} and {data.size} bytes"
+        )
+    return data[: h * step].reshape(h, step)[:, : w * bpp]
 
 
 def decode_depth(msg, msgtype, where, depth_scale=None) -> np.ndarray:
@@ -238,8 +255,10 @@ def decode_depth(msg, msgtype, where, depth_scale=None) -> np.ndarray:
     """
     enc = depth_encoding(msg, msgtype)
     if enc is None:
-        raise FrameError(f"{where}: not a depth image: encoding {image_encoding(msg, msgtype)!r} (expected "
-                         f"{', '.join(DEPTH_ENCODINGS)} or a compressedDepth CompressedImage)")
+        raise FrameError(
+            f"{where}: not a depth image: encoding {image_encoding(msg, msgtype)!r} (expected "
+            f"{', '.join(DEPTH_ENCODINGS)} or a compressedDepth CompressedImage)"
+        )
     if msgtype == IMAGE:
         bpp = 2 if enc != "32FC1" else 4
         rows = np.ascontiguousarray(_rows(msg, bpp, where))
@@ -257,6 +276,7 @@ def decode_depth(msg, msgtype, where, depth_scale=None) -> np.ndarray:
 def _decode_compressed_depth(msg, enc, where) -> np.ndarray:
     """compressedDepth payload -> (H, W) uint16 (16UC1) or float32 metres with NaN invalid (32FC1)."""
     import cv2
+
     data = np.asarray(msg.data, dtype=np.uint8).tobytes()
     png = b"\x89PNG\r\n\x1a\n"
     if data[:8] == png:  # no config header (very old image_transport)
@@ -300,7 +320,7 @@ def decode_rvl(buf: bytes, num_pixels: int, where="RVL") -> np.ndarray:
     nib = ((words[:, None] >> shifts[None, :]) & np.uint64(0xF)).astype(np.int64).ravel()
     ends = np.flatnonzero((nib & 8) == 0)  # a value ends at a nibble without the continuation bit
     if len(ends):
-        nib = nib[:ends[-1] + 1]
+        nib = nib[: ends[-1] + 1]
         starts = np.r_[0, ends[:-1] + 1]
         pos = np.arange(len(nib)) - np.repeat(starts, ends - starts + 1)  # nibble's place in its value
         vals = np.add.reduceat((nib & 7) << (3 * pos), starts)
@@ -317,8 +337,8 @@ def decode_rvl(buf: bytes, num_pixels: int, where="RVL") -> np.ndarray:
         p += zeros
         if p + nonzeros > num_pixels or k + nonzeros > len(vals):
             raise FrameError(f"{where}: RVL stream is corrupt (a run passes the image's {num_pixels} pixels)")
-        out_nz[p:p + nonzeros] = True
-        deltas.append(vals[k:k + nonzeros])
+        out_nz[p : p + nonzeros] = True
+        deltas.append(vals[k : k + nonzeros])
         k += nonzeros
         p += nonzeros
     z = np.concatenate(deltas) if deltas else np.zeros(0, np.int64)
@@ -331,6 +351,7 @@ def decode_rvl(buf: bytes, num_pixels: int, where="RVL") -> np.ndarray:
 def decode_color(msg, msgtype, where) -> np.ndarray:
     """A colour message -> (H, W, 3) uint8 RGB."""
     import cv2
+
     if msgtype == COMPRESSED:
         if not is_color(msg, msgtype):
             raise FrameError(f"{where}: not a colour image: format {msg.format!r} (expected JPEG or PNG)")
@@ -369,15 +390,19 @@ def camera_info(msg, where):
     if int(msg.width) <= 0 or int(msg.height) <= 0:
         raise IntrinsicsError(f"{where}: CameraInfo has image size {msg.width}x{msg.height}")
     K = validate_K(np.asarray(k, dtype=np.float64).reshape(3, 3), where, (int(msg.width), int(msg.height)))
-    return (Intrinsics(K, int(msg.width), int(msg.height)),
-            {"model": str(msg.distortion_model), "coefficients": [float(v) for v in np.asarray(d).ravel()]})
+    return (
+        Intrinsics(K, int(msg.width), int(msg.height)),
+        {"model": str(msg.distortion_model), "coefficients": [float(v) for v in np.asarray(d).ravel()]},
+    )
 
 
 # ---- topic choice --------------------------------------------------------------------------------
 
+
 @dataclass
 class TopicRow:
     """One topic as ``taichi-flow info`` lists it."""
+
     topic: str
     msgtype: str
     count: int
@@ -451,11 +476,9 @@ def choose(bag: _Bag, rows: dict, depth_topic=None, color_topic=None, info_topic
 
     def need(topic, what, types):
         if topic not in rows:
-            raise LayoutError(f"{path}: {what} topic {topic} is not in the bag (topics: "
-                              f"{', '.join(rows) or 'none'})")
+            raise LayoutError(f"{path}: {what} topic {topic} is not in the bag (topics: {', '.join(rows) or 'none'})")
         if rows[topic].msgtype not in types:
-            raise LayoutError(f"{path}: {what} topic {topic} is a {rows[topic].msgtype}, not a "
-                              f"{' or '.join(types)}")
+            raise LayoutError(f"{path}: {what} topic {topic} is a {rows[topic].msgtype}, not a {' or '.join(types)}")
         if rows[topic].count == 0:
             raise LayoutError(f"{path}: {what} topic {topic} has no messages")
 
@@ -463,17 +486,27 @@ def choose(bag: _Bag, rows: dict, depth_topic=None, color_topic=None, info_topic
     if depth_topic is not None:
         need(depth_topic, "depth", (IMAGE, COMPRESSED))
         if rows[depth_topic].role != "depth?":
-            raise FrameError(f"{path}: topic {depth_topic}: unsupported depth encoding "
-                             f"{rows[depth_topic].encoding!r} (expected {', '.join(DEPTH_ENCODINGS)} or "
-                             f"compressedDepth)")
+            raise FrameError(
+                f"{path}: topic {depth_topic}: unsupported depth encoding "
+                f"{rows[depth_topic].encoding!r} (expected {', '.join(DEPTH_ENCODINGS)} or "
+                f"compressedDepth)"
+            )
     else:
         cands = [r for r in images if r.role == "depth?" and "depth" in r.topic.lower()]
         if not cands:
             desc = ", ".join(f"{r.topic} ({r.encoding})" for r in images) or "none"
-            raise LayoutError(f"{path}: no depth topic (an Image 16UC1/mono16/32FC1 or a compressedDepth "
-                              f"CompressedImage named '...depth...'); image topics: {desc}; pass --depth-topic")
-        cands.sort(key=lambda r: (0 if "aligned_depth_to_color" in r.topic else 1 if _registered(r.topic) else 2,
-                                  r.msgtype != IMAGE, -r.count, r.topic))
+            raise LayoutError(
+                f"{path}: no depth topic (an Image 16UC1/mono16/32FC1 or a compressedDepth "
+                f"CompressedImage named '...depth...'); image topics: {desc}; pass --depth-topic"
+            )
+        cands.sort(
+            key=lambda r: (
+                0 if "aligned_depth_to_color" in r.topic else 1 if _registered(r.topic) else 2,
+                r.msgtype != IMAGE,
+                -r.count,
+                r.topic,
+            )
+        )
         depth_topic = cands[0].topic
     dsize = rows[depth_topic].size
     if dsize is None:
@@ -487,33 +520,47 @@ def choose(bag: _Bag, rows: dict, depth_topic=None, color_topic=None, info_topic
             return None
         ns = _namespace(topic)
         pref_color = _registered(topic)
-        fits.sort(key=lambda r: (-_common(_namespace(r.topic), ns),
-                                 not (pref_color and ("color" in r.topic or "rgb" in r.topic)), r.topic))
+        fits.sort(
+            key=lambda r: (
+                -_common(_namespace(r.topic), ns),
+                not (pref_color and ("color" in r.topic or "rgb" in r.topic)),
+                r.topic,
+            )
+        )
         return fits[0].topic
 
     if info_topic is not None:
         need(info_topic, "CameraInfo", (CAMERA_INFO,))
         if rows[info_topic].size != tuple(dsize):
-            raise IntrinsicsError(f"{path}: topic {info_topic}: mismatched sizes: CameraInfo is for "
-                                  f"{_wh(rows[info_topic].size)} images, depth topic {depth_topic} is {_wh(dsize)}")
+            raise IntrinsicsError(
+                f"{path}: topic {info_topic}: mismatched sizes: CameraInfo is for "
+                f"{_wh(rows[info_topic].size)} images, depth topic {depth_topic} is {_wh(dsize)}"
+            )
     else:
         info_topic = info_for(depth_topic, dsize)
         if info_topic is None and infos:
-            raise IntrinsicsError(f"{path}: topic {depth_topic}: mismatched sizes: depth is {_wh(dsize)} but the "
-                                  f"CameraInfo topics are " + ", ".join(f"{r.topic} ({_wh(r.size)})" for r in infos))
+            raise IntrinsicsError(
+                f"{path}: topic {depth_topic}: mismatched sizes: depth is {_wh(dsize)} but the "
+                f"CameraInfo topics are " + ", ".join(f"{r.topic} ({_wh(r.size)})" for r in infos)
+            )
 
     if color_topic is not None:
         need(color_topic, "colour", (IMAGE, COMPRESSED))
         if rows[color_topic].role != "color?":
-            raise FrameError(f"{path}: topic {color_topic}: unsupported colour encoding "
-                             f"{rows[color_topic].encoding!r} (expected {', '.join(COLOR_ENCODINGS)}, JPEG or PNG)")
+            raise FrameError(
+                f"{path}: topic {color_topic}: unsupported colour encoding "
+                f"{rows[color_topic].encoding!r} (expected {', '.join(COLOR_ENCODINGS)}, JPEG or PNG)"
+            )
         if rows[color_topic].size != tuple(dsize):
-            raise FrameError(f"{path}: topic {color_topic}: mismatched sizes: colour is "
-                             f"{_wh(rows[color_topic].size)}, depth topic {depth_topic} is {_wh(dsize)}")
+            raise FrameError(
+                f"{path}: topic {color_topic}: mismatched sizes: colour is "
+                f"{_wh(rows[color_topic].size)}, depth topic {depth_topic} is {_wh(dsize)}"
+            )
     else:
         cands = [r for r in images if r.role == "color?" and r.size == tuple(dsize)]
-        cands.sort(key=lambda r: (not any(k in r.topic for k in ("color", "rgb")), r.msgtype != IMAGE,
-                                  -r.count, r.topic))
+        cands.sort(
+            key=lambda r: (not any(k in r.topic for k in ("color", "rgb")), r.msgtype != IMAGE, -r.count, r.topic)
+        )
         for r in cands:
             if _registered(depth_topic):
                 color_topic = r.topic
@@ -524,10 +571,12 @@ def choose(bag: _Bag, rows: dict, depth_topic=None, color_topic=None, info_topic
                 break
         if color_topic is None:
             others = [r.topic for r in images if r.role == "color?"]
-            notes.append("no colour registered to the depth (its own CameraInfo with the depth's size and K, or "
-                         "an aligned_depth_to_color / depth_registered depth topic)"
-                         + (f"; colour topics: {', '.join(others)}; pass --color-topic to use one anyway"
-                            if others else "") + ": points are grey")
+            notes.append(
+                "no colour registered to the depth (its own CameraInfo with the depth's size and K, or "
+                "an aligned_depth_to_color / depth_registered depth topic)"
+                + (f"; colour topics: {', '.join(others)}; pass --color-topic to use one anyway" if others else "")
+                + ": points are grey"
+            )
     return Choice(depth_topic, color_topic, info_topic, notes)
 
 
@@ -542,6 +591,7 @@ def _wh(size):
 
 
 # ---- the recording ----------------------------------------------------------------------------
+
 
 def _check_options(path, start, end, every):
     for name, v in (("start", start), ("end", end)):
@@ -563,8 +613,20 @@ class RosbagRecording(Recording):
 
     kind = "rosbag"
 
-    def __init__(self, path, *, depth_scale=None, intrinsics=None, fps=None, depth_topic=None,
-                 color_topic=None, info_topic=None, start=None, end=None, every=None):
+    def __init__(
+        self,
+        path,
+        *,
+        depth_scale=None,
+        intrinsics=None,
+        fps=None,
+        depth_topic=None,
+        color_topic=None,
+        info_topic=None,
+        start=None,
+        end=None,
+        every=None,
+    ):
         path = os.fspath(path)
         _check_options(path, start, end, every)
         if depth_scale is not None:
@@ -593,8 +655,10 @@ class RosbagRecording(Recording):
             K = resolve_intrinsics(intrinsics, H, W, "intrinsics override")
             K.check_size(H, W, f"{path}: topic {ch.depth}", "intrinsics override")
         elif ch.info is None:
-            raise IntrinsicsError(f"{path}: topic {ch.depth}: no sensor_msgs/CameraInfo topic in the bag; pass "
-                                  f"--info-topic or intrinsics= (a JSON path or a 3x3 K)")
+            raise IntrinsicsError(
+                f"{path}: topic {ch.depth}: no sensor_msgs/CameraInfo topic in the bag; pass "
+                f"--info-topic or intrinsics= (a JSON path or a 3x3 K)"
+            )
         else:
             msg = bag.deserialize(bag.first(ch.info)[1], ch.info)
             K, self.distortion = camera_info(msg, f"{path}: topic {ch.info}")
@@ -615,21 +679,27 @@ class RosbagRecording(Recording):
             keep &= t_rel <= end
         d = tuple(x[keep] for x in d)
         if len(d[0]) == 0:
-            raise LayoutError(f"{path}: topic {ch.depth}: no depth frames between start {start} s and end {end} s "
-                              f"(the first depth stamp is {s0 / 1e9:.3f} s)")
+            raise LayoutError(
+                f"{path}: topic {ch.depth}: no depth frames between start {start} s and end {end} s "
+                f"(the first depth stamp is {s0 / 1e9:.3f} s)"
+            )
         if ch.color is not None:
             from capture.timing import associate
+
             c = self._index(ch.color, lo, hi)
             pairs = associate(d[2] / 1e9, c[2] / 1e9, PAIR_MAX_DT)
             if len(d[0]) >= 2:
                 self._check_stamps(ch.color, "colour", n_left=len(pairs))
             if len(pairs) == 0:
-                raise LayoutError(f"{path}: topic {ch.color}: no colour frame has a header stamp within "
-                                  f"{PAIR_MAX_DT * 1000:.0f} ms of a depth frame on {ch.depth}")
+                raise LayoutError(
+                    f"{path}: topic {ch.color}: no colour frame has a header stamp within "
+                    f"{PAIR_MAX_DT * 1000:.0f} ms of a depth frame on {ch.depth}"
+                )
             dropped = len(d[0]) - len(pairs)
             if dropped:
-                self.notes.append(f"{dropped} depth frame(s) without a colour frame within "
-                                  f"{PAIR_MAX_DT * 1000:.0f} ms dropped")
+                self.notes.append(
+                    f"{dropped} depth frame(s) without a colour frame within {PAIR_MAX_DT * 1000:.0f} ms dropped"
+                )
             d = tuple(x[pairs[:, 0]] for x in d)
             self._c = tuple(x[pairs[:, 1]] for x in c)
         else:
@@ -645,16 +715,32 @@ class RosbagRecording(Recording):
             times = np.arange(n) / fps_
         else:
             times = (d[2] - d[2][0]) / 1e9
-            fps_ = float(1.0 / np.median(np.diff(times))) if n > 1 and np.median(np.diff(times)) > 0 \
-                else DEFAULT_RGBD_FPS
+            fps_ = (
+                float(1.0 / np.median(np.diff(times))) if n > 1 and np.median(np.diff(times)) > 0 else DEFAULT_RGBD_FPS
+            )
         is_float = rows[ch.depth].encoding is not None and "32FC1" in rows[ch.depth].encoding
         self._depth_scale_arg = depth_scale
-        self.open_options = {k: v for k, v in (("depth_topic", depth_topic), ("color_topic", color_topic),
-                                               ("info_topic", info_topic), ("start", start), ("end", end),
-                                               ("every", every)) if v is not None}
-        super().__init__(path, num_frames=n, times=times, fps=fps_, intrinsics=K,
-                         depth_scale=depth_scale if depth_scale is not None else (1.0 if is_float else 1000.0),
-                         start_time=float(d[2][0]) / 1e9)
+        self.open_options = {
+            k: v
+            for k, v in (
+                ("depth_topic", depth_topic),
+                ("color_topic", color_topic),
+                ("info_topic", info_topic),
+                ("start", start),
+                ("end", end),
+                ("every", every),
+            )
+            if v is not None
+        }
+        super().__init__(
+            path,
+            num_frames=n,
+            times=times,
+            fps=fps_,
+            intrinsics=K,
+            depth_scale=depth_scale if depth_scale is not None else (1.0 if is_float else 1000.0),
+            start_time=float(d[2][0]) / 1e9,
+        )
         self._read(0)  # validates the first frame's depth and colour (encoding, size)
 
     def _index(self, topic, lo, hi):
@@ -670,7 +756,7 @@ class RosbagRecording(Recording):
         rt, ci, st = (np.asarray(x, dtype=np.int64) for x in (rt, ci, st))
         order = np.argsort(st, kind="stable")
         rt, ci, st = rt[order], ci[order], st[order]
-        keep = np.r_[True, st[1:] != st[:-1]][:len(st)]  # one frame per stamp (the first received)
+        keep = np.r_[True, st[1:] != st[:-1]][: len(st)]  # one frame per stamp (the first received)
         zero = st == 0
         if zero.any() and not zero.all():
             keep &= ~zero  # unstamped messages among stamped ones have no place in time
@@ -684,11 +770,15 @@ class RosbagRecording(Recording):
         if r is None or r["dropped"] == 0:
             return
         left = r["total"] - r["dropped"] if n_left is None else n_left
-        msg = (f"topic {topic}: {r['dropped']} of {r['total']} {what} message(s) dropped: {_describe_stamps(r)}; "
-               f"frames are paired and timed by header.stamp, one frame per stamp")
+        msg = (
+            f"topic {topic}: {r['dropped']} of {r['total']} {what} message(s) dropped: {_describe_stamps(r)}; "
+            f"frames are paired and timed by header.stamp, one frame per stamp"
+        )
         if left < 2:
-            raise LayoutError(f"{self._bag.path}: {msg}, which leaves {left} frame(s); scene flow needs at least 2 "
-                              "(the publisher must stamp each message with its capture time)")
+            raise LayoutError(
+                f"{self._bag.path}: {msg}, which leaves {left} frame(s); scene flow needs at least 2 "
+                "(the publisher must stamp each message with its capture time)"
+            )
         self.notes.append(msg)
 
     def _raw(self, topic, index, i):
@@ -716,17 +806,21 @@ class RosbagRecording(Recording):
         msg = bag.deserialize(self._raw(self.depth_topic, self._d, i), self.depth_topic)
         depth = decode_depth(msg, dt, f"{self.path}: topic {self.depth_topic}", self._depth_scale_arg)
         if depth.shape != self.intrinsics.image_size:
-            raise FrameError(f"{self.path}: topic {self.depth_topic}: mismatched sizes: a depth image is "
-                             f"{_wh(depth.shape)}, the camera ({self.info_topic or 'intrinsics'}) "
-                             f"{_wh(self.intrinsics.image_size)}")
+            raise FrameError(
+                f"{self.path}: topic {self.depth_topic}: mismatched sizes: a depth image is "
+                f"{_wh(depth.shape)}, the camera ({self.info_topic or 'intrinsics'}) "
+                f"{_wh(self.intrinsics.image_size)}"
+            )
         color = None
         if self._c is not None:
             ct = bag.topics[self.color_topic][0]
             cmsg = bag.deserialize(self._raw(self.color_topic, self._c, i), self.color_topic)
             color = decode_color(cmsg, ct, f"{self.path}: topic {self.color_topic}")
             if color.shape[:2] != depth.shape:
-                raise FrameError(f"{self.path}: topic {self.color_topic}: mismatched sizes: colour is "
-                                 f"{_wh(color.shape)}, depth on {self.depth_topic} is {_wh(depth.shape)}")
+                raise FrameError(
+                    f"{self.path}: topic {self.color_topic}: mismatched sizes: colour is "
+                    f"{_wh(color.shape)}, depth on {self.depth_topic} is {_wh(depth.shape)}"
+                )
         return Frame(index=i, time=float(self.times[i]), depth=depth, color=color, source=src)
 
     def close(self):
@@ -743,6 +837,7 @@ class RosbagRecording(Recording):
 
 # ---- taichi-flow info ---------------------------------------------------------------------------
 
+
 def describe(path, **options) -> str:
     """A multi-line description of a bag: its topics (type, count, rate, encoding, size) and what
     ``capture.open`` would read from it with these options."""
@@ -750,24 +845,38 @@ def describe(path, **options) -> str:
     with _Bag(path) as bag:
         rows = survey(bag)
         dur = (bag.end_ns - bag.start_ns) / 1e9
-        what = ("ROS 2 bag folder" if os.path.isdir(path) else "MCAP file" if path.lower().endswith(".mcap")
-                else "ROS 2 sqlite3 file" if bag.is2 else "ROS 1 bag")
-        lines = [f"{path}: {what}, {len(rows)} topics, {dur:.2f} s "
-                 f"(receive times)", f"  {'topic':<48} {'type':<32} {'count':>7} {'rate Hz':>8}  encoding / size"]
+        what = (
+            "ROS 2 bag folder"
+            if os.path.isdir(path)
+            else "MCAP file"
+            if path.lower().endswith(".mcap")
+            else "ROS 2 sqlite3 file"
+            if bag.is2
+            else "ROS 1 bag"
+        )
+        lines = [
+            f"{path}: {what}, {len(rows)} topics, {dur:.2f} s (receive times)",
+            f"  {'topic':<48} {'type':<32} {'count':>7} {'rate Hz':>8}  encoding / size",
+        ]
         for r in rows.values():
             rate = (r.count - 1) / dur if dur > 0 and r.count > 1 else 0.0
             extra = " ".join(x for x in (r.encoding or "", _wh(r.size) if r.size else "") if x)
             lines.append(f"  {r.topic:<48} {r.msgtype:<32} {r.count:>7} {rate:>8.2f}  {extra}")
     with RosbagRecording(path, **options) as rec:
-        lines.append(f"would read: depth {rec.depth_topic}, colour {rec.color_topic or 'none (grey points)'}, "
-                     f"camera {rec.info_topic or 'from intrinsics='} {rec.intrinsics!r}")
-        lines.append(f"  {len(rec)} frames paired by header stamp (colour within {PAIR_MAX_DT * 1000:.0f} ms), "
-                     f"{rec.times[-1]:.3f} s, {rec.fps:.2f} fps, depth scale {rec.depth_scale:g} per metre")
+        lines.append(
+            f"would read: depth {rec.depth_topic}, colour {rec.color_topic or 'none (grey points)'}, "
+            f"camera {rec.info_topic or 'from intrinsics='} {rec.intrinsics!r}"
+        )
+        lines.append(
+            f"  {len(rec)} frames paired by header stamp (colour within {PAIR_MAX_DT * 1000:.0f} ms), "
+            f"{rec.times[-1]:.3f} s, {rec.fps:.2f} fps, depth scale {rec.depth_scale:g} per metre"
+        )
         if rec.distortion is not None:
-            lines.append(f"  distortion {rec.distortion['model'] or '(none)'} "
-                         f"{[round(v, 6) for v in rec.distortion['coefficients']]} (recorded; frames are not "
-                         f"undistorted)")
+            lines.append(
+                f"  distortion {rec.distortion['model'] or '(none)'} "
+                f"{[round(v, 6) for v in rec.distortion['coefficients']]} (recorded; frames are not "
+                f"undistorted)"
+            )
         for n in rec.notes:
             lines.append(f"  note: {n}")
     return "\n".join(lines)
-

@@ -11,6 +11,7 @@ Per-frame flow is ONE field evaluation (no sub-steps, docs/objective.md §4): th
 frame i is f(P_i, t_i, +1) and the backward flow is f(P_i, t_i, -1), the field's own backward
 output (it is not the negated forward one).
 """
+
 from __future__ import annotations
 
 import numbers
@@ -125,15 +126,18 @@ def iter_sequence_flow(field, units: Units, sequence, *, poses=None, depths=None
             yield f"flow_{i:06d}", flow_at(field, units, T, i, pts, direction=+1, poses=P)
             if depths is not None:
                 depth = depths(i) if callable(depths) else depths[i]
-                yield f"flow_image_{i:06d}", flow_image(field, units, T, i, depth, sequence.intrinsics,
-                                                        poses=P, depth_range=depth_range)
+                yield (
+                    f"flow_image_{i:06d}",
+                    flow_image(field, units, T, i, depth, sequence.intrinsics, poses=P, depth_range=depth_range),
+                )
         if i > 0:
             yield f"flow_back_{i:06d}", flow_at(field, units, T, i, pts, direction=-1, poses=P)
 
 
 # ---- flow images -------------------------------------------------------------------------
-def flow_image(field, units: Units, num_frames: int, frame: int, depth_m, K, *, poses=None,
-               depth_range=None) -> np.ndarray:
+def flow_image(
+    field, units: Units, num_frames: int, frame: int, depth_m, K, *, poses=None, depth_range=None
+) -> np.ndarray:
     """Forward flow at EVERY valid pixel of a depth image: (H, W, 3) float32 metres, NaN elsewhere.
 
     depth_m: (H, W) metres (0 or non-finite = no return); K: (3, 3) pinhole; depth_range:
@@ -176,6 +180,7 @@ def write_flow_stream(path, items) -> int:
     with np.load, but only the member being written is in memory. Returns the members written."""
     import zipfile
     from capture.files import atomic_write
+
     count = [0]
 
     def write(tmp):
@@ -186,5 +191,6 @@ def write_flow_stream(path, items) -> int:
                 count[0] += 1
             if not count[0]:
                 raise ValueError(f"{path}: refusing to write an empty flow file")
+
     atomic_write(path, write, ".npz")
     return count[0]

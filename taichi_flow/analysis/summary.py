@@ -5,6 +5,7 @@ Speeds are metres per frame interval (the unit of flow.npz), also given in m/s w
 known. A point "moves" when its forward flow is at least ``min_speed`` m/frame (default 5 mm,
 above the depth noise of a tabletop camera); the viewer's flow arrows use the same threshold.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -16,12 +17,21 @@ MIN_SPEED = 0.005  # m/frame: "moving" (the viewer draws arrows for these points
 
 def flow_speeds(flow, T: int) -> list:
     """flow.npz dict -> list of (N_i,) speeds (m/frame), one per frame i < T-1 that has flow."""
-    return [np.linalg.norm(np.asarray(flow[k], np.float64), axis=1) for i in range(T - 1)
-            if (k := f"flow_{i:06d}") in flow]
+    return [
+        np.linalg.norm(np.asarray(flow[k], np.float64), axis=1) for i in range(T - 1) if (k := f"flow_{i:06d}") in flow
+    ]
 
 
-def run_summary(history=None, flow=None, tracks=None, *, num_frames: int, fps: float | None = None,
-                min_speed: float = MIN_SPEED, metrics: dict | None = None) -> dict:
+def run_summary(
+    history=None,
+    flow=None,
+    tracks=None,
+    *,
+    num_frames: int,
+    fps: float | None = None,
+    min_speed: float = MIN_SPEED,
+    metrics: dict | None = None,
+) -> dict:
     """JSON-able summary of a run.
 
     history: history.json dict (``stop_reason``, ``step_cost``, ``epoch_seconds``, ...); flow: a
@@ -85,13 +95,15 @@ def format_summary(s: dict, fit_line: bool = True) -> str:
 
         def sp(v):
             return f"{v * 1000:.1f} mm/frame" + (f" ({v * fps:.3f} m/s)" if fps else "")
-        lines.append(f"flow: {100 * s['moving_fraction']:.1f} % of points move >= "
-                     f"{s['min_speed_m_per_frame'] * 1000:g} mm/frame; speed median {sp(s['speed_median_m_per_frame'])}, "
-                     f"95th percentile {sp(s['speed_p95_m_per_frame'])}")
+
+        lines.append(
+            f"flow: {100 * s['moving_fraction']:.1f} % of points move >= "
+            f"{s['min_speed_m_per_frame'] * 1000:g} mm/frame; speed median {sp(s['speed_median_m_per_frame'])}, "
+            f"95th percentile {sp(s['speed_p95_m_per_frame'])}"
+        )
     if "tracks" in s:
         lines.append(f"tracks: {s['tracks_visible_at_end']} of {s['tracks']} visible in the last frame")
-    scores = [f"{name} {s[k] * 1000:.2f} mm" for k, name in (("epe", "EPE"), ("epe_dynamic", "dynamic EPE"))
-              if k in s]
+    scores = [f"{name} {s[k] * 1000:.2f} mm" for k, name in (("epe", "EPE"), ("epe_dynamic", "dynamic EPE")) if k in s]
     if "dynamic_normalized_epe" in s:
         scores.append(f"dynamic normalised EPE {s['dynamic_normalized_epe']:.3f}")
     if "track_median_error" in s:
@@ -102,6 +114,7 @@ def format_summary(s: dict, fit_line: bool = True) -> str:
         lines.append("scores: " + ", ".join(scores))
     if s.get("phases"):
         from taichi_flow.fitting.progress import format_phases
+
         lines.append(format_phases(s["phases"]))
     return "\n".join(lines)
 
@@ -161,7 +174,7 @@ def cost_image(history, width: int = 640, height: int = 360) -> np.ndarray | Non
         yv = ylo + q * (yhi - ylo)
         y = int(round(T + (1 - q) * ph))
         cv2.line(img, (L - 4, y), (L, y), grey, 1)
-        label = f"{10 ** yv:.3g}" if log else f"{yv:.3g}"
+        label = f"{10**yv:.3g}" if log else f"{yv:.3g}"
         cv2.putText(img, label, (4, y + 4), font, 0.4, (200, 200, 200), 1, cv2.LINE_AA)
     for q in (0.0, 0.5, 1.0):
         x = int(round(L + q * pw))

@@ -11,6 +11,7 @@ The integration runs in model units in the common frame (``poses`` map frame i t
 ``query``); positions are reported per frame in metres. Points sharing a time step are batched
 into one field evaluation, whatever their query frame.
 """
+
 from __future__ import annotations
 
 import os
@@ -44,8 +45,9 @@ def _query_frames(from_frame, Q: int, T: int) -> np.ndarray:
     return q
 
 
-def track(field, units: Units, num_frames: int, points_m, from_frame, *, substeps: int = 1,
-          poses=None, coords: str = "frame") -> np.ndarray:
+def track(
+    field, units: Units, num_frames: int, points_m, from_frame, *, substeps: int = 1, poses=None, coords: str = "frame"
+) -> np.ndarray:
     """Track Q points through all T frames.
 
     points_m: (Q, 3) metres, each in its query frame's coordinates. from_frame: one int or
@@ -106,6 +108,7 @@ def track(field, units: Units, num_frames: int, points_m, from_frame, *, substep
 # ---- query builders -------------------------------------------------------------------------
 def _pixels_to_points(rows, cols, z, K):
     from capture.geometry import pixels_to_points
+
     return pixels_to_points(rows, cols, z, K)
 
 
@@ -123,8 +126,10 @@ def points_from_pixels(depth_m, K, pixels):
     H, W = depth.shape
     outside = (pix[:, 0] < 0) | (pix[:, 0] >= H) | (pix[:, 1] < 0) | (pix[:, 1] >= W)
     if outside.any():
-        raise ValueError(f"{int(outside.sum())} pixel(s) lie outside the {H}x{W} image, "
-                         f"e.g. (row, col) = {tuple(int(v) for v in pix[outside][0])}")
+        raise ValueError(
+            f"{int(outside.sum())} pixel(s) lie outside the {H}x{W} image, "
+            f"e.g. (row, col) = {tuple(int(v) for v in pix[outside][0])}"
+        )
     ok = valid_depth_mask(depth)[pix[:, 0], pix[:, 1]]
     if not ok.any():
         raise ValueError(f"none of the {len(pix)} query pixels has a valid depth (> 0 and finite)")
@@ -183,6 +188,7 @@ def visibility(tracks, depths, K, *, tol: float = 0.02, poses=None) -> np.ndarra
     i -> (H, W). K: (3, 3).
     """
     from capture.geometry import project_points
+
     tr = np.asarray(tracks, np.float64)
     if tr.ndim != 3 or tr.shape[2] != 3:
         raise ValueError(f"tracks must be (T, Q, 3) metres, got shape {tr.shape}")
@@ -263,9 +269,11 @@ def write_ply_frames(folder, points, visible, *, prefix: str = "tracks_") -> lis
         col = np.where(vis[i][:, None], base, 0.5)
         pc.colors = o3d.utility.Vector3dVector(col)
         path = os.path.join(folder, f"{prefix}{i:06d}.ply")
+
         def write(tmp, pc=pc, path=path):
             if not o3d.io.write_point_cloud(tmp, pc, write_ascii=False):
                 raise OSError(f"{path}: Open3D could not write the point cloud")
+
         atomic_write(path, write, ".ply")  # .ply: Open3D picks the format by the extension
         paths.append(path)
     return paths

@@ -38,6 +38,7 @@ per recording; ``DIR`` and the inputs must be at the same path on every node). T
 cache keys its compiled kernels by the CPU thread count, so a worker thread count that differs
 from the machine's default compiles every kernel once (minutes on a small CPU), then reuses it.
 """
+
 from __future__ import annotations
 
 import glob
@@ -130,20 +131,39 @@ def recording_name(path: str) -> str:
 
 def check_name(name, where: str) -> str:
     """``name`` when it is one folder name inside a batch folder, else BatchError naming ``where``."""
-    if not isinstance(name, str) or name in ("", ".", "..") or any(c in name for c in "/\\\0") \
-            or name.startswith(".") or name in RESERVED:
-        raise BatchError(f"{where}: recording name {name!r} is not one folder name inside the batch folder "
-                         "(no '/', no '..', not empty, not starting with '.', not batch.json or logs)")
+    if (
+        not isinstance(name, str)
+        or name in ("", ".", "..")
+        or any(c in name for c in "/\\\0")
+        or name.startswith(".")
+        or name in RESERVED
+    ):
+        raise BatchError(
+            f"{where}: recording name {name!r} is not one folder name inside the batch folder "
+            "(no '/', no '..', not empty, not starting with '.', not batch.json or logs)"
+        )
     return name
-
 
 
 # ---- the manifest -------------------------------------------------------------------------
 
+
 def new_entry(name: str, input_path: str) -> dict:
-    return {"name": name, "input": input_path, "run": name, "state": "pending", "error": None,
-            "seconds": None, "attempts": 0, "steps": None, "stop_reason": None, "resumed_from_step": None,
-            "metrics": None, "host": None, "worker_pid": None}
+    return {
+        "name": name,
+        "input": input_path,
+        "run": name,
+        "state": "pending",
+        "error": None,
+        "seconds": None,
+        "attempts": 0,
+        "steps": None,
+        "stop_reason": None,
+        "resumed_from_step": None,
+        "metrics": None,
+        "host": None,
+        "worker_pid": None,
+    }
 
 
 class Manifest:
@@ -189,8 +209,12 @@ class Manifest:
         if os.path.exists(path):
             try:
                 doc = json.load(open(path))
-                ok = isinstance(doc, dict) and doc.get("version") == VERSION and isinstance(doc.get("recordings"), list) \
+                ok = (
+                    isinstance(doc, dict)
+                    and doc.get("version") == VERSION
+                    and isinstance(doc.get("recordings"), list)
                     and all(isinstance(e, dict) and e.get("state") in STATES for e in doc["recordings"])
+                )
             except (OSError, ValueError) as e:
                 raise BatchError(f"{path}: not a readable batch manifest ({e})") from None
             if not ok:
@@ -204,21 +228,26 @@ class Manifest:
                 run = e.get("run", name)
                 # older manifests stored the absolute run folder: its last component is the name
                 if run != name and not (isinstance(run, str) and os.path.isabs(run) and os.path.basename(run) == name):
-                    raise BatchError(f"{path}: recording {name!r} has \"run\": {run!r}; a batch's run folder is "
-                                     f"always NAME inside the batch folder (\"run\": {name!r})")
+                    raise BatchError(
+                        f'{path}: recording {name!r} has "run": {run!r}; a batch\'s run folder is '
+                        f'always NAME inside the batch folder ("run": {name!r})'
+                    )
                 e["run"] = name
                 if not isinstance(e.get("input"), str):
-                    raise BatchError(f"{path}: recording {name!r} has no \"input\" path")
+                    raise BatchError(f'{path}: recording {name!r} has no "input" path')
             old = doc.get("fit_options", {})
             diff = sorted(k for k in set(old) | set(opts) if old.get(k) != opts.get(k))
             if diff:
                 k = diff[0]
-                raise BatchError(f"{path}: the batch was started with {k}={old.get(k)!r}, this command has "
-                                 f"{opts.get(k)!r}; use the same fit options or another --out")
+                raise BatchError(
+                    f"{path}: the batch was started with {k}={old.get(k)!r}, this command has "
+                    f"{opts.get(k)!r}; use the same fit options or another --out"
+                )
         else:
             if os.path.isdir(out_dir) and [n for n in os.listdir(out_dir) if not n.startswith(BOOKKEEPING)]:
-                raise BatchError(f"{out_dir}: the folder exists, is not empty and has no {MANIFEST}; "
-                                 "choose another --out")
+                raise BatchError(
+                    f"{out_dir}: the folder exists, is not empty and has no {MANIFEST}; choose another --out"
+                )
             doc = {"version": VERSION, "fit_options": opts, "created": time.time(), "recordings": []}
         m = cls(out_dir, doc)
         known = {os.path.realpath(e["input"]) for e in m.entries}
@@ -272,6 +301,7 @@ def flatten_metrics(m, prefix: str = "", depth: int = 2) -> dict:
 
 # ---- one recording, in a worker ------------------------------------------------------------
 
+
 def checkpoint_step(run_dir: str):
     """The optimiser step stored in RUN/checkpoint.npz, or None when there is none."""
     p = os.path.join(run_dir, "checkpoint.npz")
@@ -287,6 +317,7 @@ def checkpoint_step(run_dir: str):
 def fit_options_namespace(fit_options: dict, input_path: str, run_dir: str, resume: bool, quiet: bool):
     """The argparse namespace ``taichi-flow fit INPUT --out RUN [--resume]`` would get."""
     import argparse
+
     return argparse.Namespace(**fit_options, input=input_path, out=run_dir, resume=resume, gt=None, quiet=quiet)
 
 
@@ -313,8 +344,13 @@ def _fit_files(folder: str, depth: int = 1):
             continue
         if n in FILES and not os.path.islink(p) and os.path.isfile(p):
             continue
-        if depth and re.fullmatch(r"chunk_\d{3,}", n) and not os.path.islink(p) and os.path.isdir(p) \
-                and not _fit_files(p, 0):
+        if (
+            depth
+            and re.fullmatch(r"chunk_\d{3,}", n)
+            and not os.path.islink(p)
+            and os.path.isdir(p)
+            and not _fit_files(p, 0)
+        ):
             continue
         foreign.append(n)
     return foreign
@@ -336,13 +372,17 @@ def claim_run_folder(run_dir: str, name: str) -> str:
             atomic_write_text(os.path.join(run_dir, MARKER), json.dumps({"made_by": "taichi-flow batch", "name": name}))
         if held and checkpoint_step(run_dir) is None:  # an earlier attempt that left no progress
             if not _is_marked(run_dir):
-                raise BatchError(f"{run_dir}: holds no checkpoint to resume and was not made by this batch "
-                                 f"(no {MARKER} marker); nothing deleted: move it away, then rerun")
+                raise BatchError(
+                    f"{run_dir}: holds no checkpoint to resume and was not made by this batch "
+                    f"(no {MARKER} marker); nothing deleted: move it away, then rerun"
+                )
             foreign = _fit_files(run_dir)
             if foreign:
-                raise BatchError(f"{run_dir}: holds no checkpoint to resume, and files a fit does not write "
-                                 f"({', '.join(foreign[:3])}{', ...' if len(foreign) > 3 else ''}); nothing deleted: "
-                                 "move them away, then rerun")
+                raise BatchError(
+                    f"{run_dir}: holds no checkpoint to resume, and files a fit does not write "
+                    f"({', '.join(foreign[:3])}{', ...' if len(foreign) > 3 else ''}); nothing deleted: "
+                    "move them away, then rerun"
+                )
             for n in held:
                 p = os.path.join(run_dir, n)
                 if os.path.isdir(p) and not os.path.islink(p):
@@ -372,8 +412,17 @@ def fit_one(task: dict, progress=None) -> dict:
     if not task.get("pin", True):
         os.environ["TAICHI_FLOW_PIN"] = "0"
     t0 = time.perf_counter()
-    res = {"state": "failed", "error": None, "seconds": None, "steps": None, "stop_reason": None,
-           "resumed_from_step": None, "metrics": None, "host": socket.gethostname(), "worker_pid": os.getpid()}
+    res = {
+        "state": "failed",
+        "error": None,
+        "seconds": None,
+        "steps": None,
+        "stop_reason": None,
+        "resumed_from_step": None,
+        "metrics": None,
+        "host": socket.gethostname(),
+        "worker_pid": os.getpid(),
+    }
     saved = _redirect_output(task.get("log"))
     lock = None
     try:
@@ -387,13 +436,19 @@ def fit_one(task: dict, progress=None) -> dict:
         step = checkpoint_step(run_dir)
         res["resumed_from_step"] = step
         if task.get("worker_file"):
-            atomic_write_text(task["worker_file"], json.dumps({"pid": os.getpid(), "host": res["host"],
-                                                               "resumed_from_step": step}))
+            atomic_write_text(
+                task["worker_file"], json.dumps({"pid": os.getpid(), "host": res["host"], "resumed_from_step": step})
+            )
         from taichi_flow.app import cli
-        a = fit_options_namespace(task["fit_options"], task["input"], run_dir, step is not None, task.get("quiet", True))
+
+        a = fit_options_namespace(
+            task["fit_options"], task["input"], run_dir, step is not None, task.get("quiet", True)
+        )
+
         def report(s, field, info):  # the fit loop's callback: progress only, never stops the fit
             progress(s)
             return False
+
         cb = report if progress is not None else None
         try:
             fr = cli.cmd_fit(a, callback=cb)
@@ -451,32 +506,62 @@ def _restore_output(saved):
 
 def make_task(m: Manifest, e: dict, *, threads=None, pin=True) -> dict:
     logs = os.path.join(m.dir, "logs")
-    return {"name": e["name"], "input": e["input"], "run": m.run_dir(e), "fit_options": m.doc["fit_options"],
-            "threads": threads, "pin": pin, "quiet": True, "log": os.path.join(logs, e["name"] + ".log"),
-            "worker_file": os.path.join(logs, e["name"] + ".worker.json")}
+    return {
+        "name": e["name"],
+        "input": e["input"],
+        "run": m.run_dir(e),
+        "fit_options": m.doc["fit_options"],
+        "threads": threads,
+        "pin": pin,
+        "quiet": True,
+        "log": os.path.join(logs, e["name"] + ".log"),
+        "worker_file": os.path.join(logs, e["name"] + ".worker.json"),
+    }
 
 
 def _start(m: Manifest, e: dict, pid=None, host=None):
-    e.update(state="running", error=None, attempts=int(e.get("attempts", 0)) + 1, worker_pid=pid,
-             host=host or socket.gethostname())
+    e.update(
+        state="running",
+        error=None,
+        attempts=int(e.get("attempts", 0)) + 1,
+        worker_pid=pid,
+        host=host or socket.gethostname(),
+    )
     m.save()
 
 
 def _finish(m: Manifest, e: dict, res: dict):
-    e.update({k: res.get(k) for k in ("state", "error", "seconds", "steps", "stop_reason", "resumed_from_step",
-                                      "metrics", "host", "worker_pid")})
+    e.update(
+        {
+            k: res.get(k)
+            for k in (
+                "state",
+                "error",
+                "seconds",
+                "steps",
+                "stop_reason",
+                "resumed_from_step",
+                "metrics",
+                "host",
+                "worker_pid",
+            )
+        }
+    )
     m.save()
 
 
 # ---- the local engine ----------------------------------------------------------------------
 
+
 def die_with_parent(parent_pid: int) -> None:
     """Make this process die (SIGKILL) when ``parent_pid``, its parent, dies: Linux's
     ``prctl(PR_SET_PDEATHSIG)``, elsewhere a thread that polls the parent."""
     import signal
+
     if sys.platform.startswith("linux"):
         try:
             import ctypes
+
             libc = ctypes.CDLL(None, use_errno=True)
             if libc.prctl(1, int(signal.SIGKILL), 0, 0, 0) == 0:  # 1 = PR_SET_PDEATHSIG
                 if os.getppid() != parent_pid:  # it died before the prctl
@@ -490,6 +575,7 @@ def die_with_parent(parent_pid: int) -> None:
         while os.getppid() == parent_pid:
             time.sleep(0.5)
         os.kill(os.getpid(), signal.SIGKILL)
+
     threading.Thread(target=watch, name="taichi-flow-parent-watch", daemon=True).start()
 
 
@@ -512,12 +598,14 @@ def _local_child(task, cpus, queue):
                 queue.put_nowait((task["name"], step))
             except Exception:  # noqa: BLE001 - progress is best effort
                 pass
+
     res = fit_one(task, progress=progress)
     atomic_write_text(task["result_file"], json.dumps(res, default=_json_default))
 
 
 def _signal_name(code: int) -> str:
     import signal
+
     try:
         return signal.Signals(code).name
     except ValueError:
@@ -530,6 +618,7 @@ def run_local(m: Manifest, todo: list, *, workers: int = 1, threads: int | None 
     threads. Entries are updated in ``m`` (and saved) as workers start and end."""
     import multiprocessing as mp
     import queue as _queue
+
     if workers < 1:
         raise BatchError(f"--workers must be >= 1, got {workers}")
     try:
@@ -554,8 +643,10 @@ def run_local(m: Manifest, todo: list, *, workers: int = 1, threads: int | None 
                 for f in (task["result_file"], task["worker_file"]):  # an earlier attempt's
                     if os.path.exists(f):
                         os.unlink(f)
-                mine = set(cpus[(slot * per) % len(cpus):][:per]) if len(cpus) >= workers * per else None
-                p = ctx.Process(target=_local_child, args=(task, mine, q), name=f"taichi-flow-{e['name']}", daemon=False)
+                mine = set(cpus[(slot * per) % len(cpus) :][:per]) if len(cpus) >= workers * per else None
+                p = ctx.Process(
+                    target=_local_child, args=(task, mine, q), name=f"taichi-flow-{e['name']}", daemon=False
+                )
                 p.start()
                 _start(m, e, pid=p.pid)
                 if bars:
@@ -584,11 +675,22 @@ def run_local(m: Manifest, todo: list, *, workers: int = 1, threads: int | None 
                             resumed = json.load(f).get("resumed_from_step")
                     except (OSError, ValueError, AttributeError):
                         resumed = None
-                    why = f"killed by {_signal_name(-code)}" if code is not None and code < 0 else f"exited with code {code}"
-                    res = {"state": "failed", "error": f"the worker process {p.pid} {why}; --retry-failed resumes "
-                           "it from its checkpoint", "seconds": None, "steps": None, "stop_reason": None,
-                           "resumed_from_step": resumed, "metrics": None, "host": e.get("host"),
-                           "worker_pid": p.pid}
+                    why = (
+                        f"killed by {_signal_name(-code)}"
+                        if code is not None and code < 0
+                        else f"exited with code {code}"
+                    )
+                    res = {
+                        "state": "failed",
+                        "error": f"the worker process {p.pid} {why}; --retry-failed resumes it from its checkpoint",
+                        "seconds": None,
+                        "steps": None,
+                        "stop_reason": None,
+                        "resumed_from_step": resumed,
+                        "metrics": None,
+                        "host": e.get("host"),
+                        "worker_pid": p.pid,
+                    }
                 _finish(m, e, res)
                 if bars:
                     bars.done(e["name"], res["state"])
@@ -636,7 +738,7 @@ ray.shutdown()
 
 def _ray_host_port(address: str):
     """(host, port) of HOST:PORT or ray://HOST:PORT, else BatchError."""
-    hp = address[len("ray://"):] if address.startswith("ray://") else address
+    hp = address[len("ray://") :] if address.startswith("ray://") else address
     host, sep, port = hp.rpartition(":")
     host = host.strip("[]")
     if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
@@ -650,6 +752,7 @@ def check_ray_address(address, timeout: float = RAY_CONNECT_SECONDS) -> None:
     child process (a silent address would hang ``ray.init``). BatchError (one line) otherwise.
     None without ``RAY_ADDRESS`` and "local" start a cluster here: nothing to check."""
     import subprocess
+
     if address == "local" or (address is None and not os.environ.get("RAY_ADDRESS")):
         return
     what = f"--ray-address {address}" if address is not None else f"RAY_ADDRESS {os.environ['RAY_ADDRESS']}"
@@ -659,16 +762,24 @@ def check_ray_address(address, timeout: float = RAY_CONNECT_SECONDS) -> None:
         try:
             socket.create_connection((host, port), timeout=min(5.0, timeout)).close()
         except OSError as e:
-            raise BatchError(f"{what}: nothing answers at {host}:{port} ({e.strerror or e}); start the cluster "
-                             "(ray start --head) or leave --ray-address out to use or start one on this machine") from None
+            raise BatchError(
+                f"{what}: nothing answers at {host}:{port} ({e.strerror or e}); start the cluster "
+                "(ray start --head) or leave --ray-address out to use or start one on this machine"
+            ) from None
     left = max(1.0, timeout - (time.monotonic() - t0))
     try:
-        r = subprocess.run([sys.executable, "-c", _RAY_PROBE, "" if address is None else address],
-                           capture_output=True, text=True, timeout=left)
+        r = subprocess.run(
+            [sys.executable, "-c", _RAY_PROBE, "" if address is None else address],
+            capture_output=True,
+            text=True,
+            timeout=left,
+        )
     except subprocess.TimeoutExpired:
-        raise BatchError(f"{what}: no Ray cluster answered within {timeout:.0f} s; check the address "
-                         "(ray status on the head node), or leave --ray-address out to use or start one on this "
-                         "machine") from None
+        raise BatchError(
+            f"{what}: no Ray cluster answered within {timeout:.0f} s; check the address "
+            "(ray status on the head node), or leave --ray-address out to use or start one on this "
+            "machine"
+        ) from None
     if r.returncode != 0:
         why = [ln.split(" ", 1)[1] for ln in r.stderr.splitlines() if ln.startswith("RAY-PROBE-ERROR ")]
         why = why[-1] if why else (r.stderr.strip().splitlines() or [f"exit code {r.returncode}"])[-1]
@@ -685,13 +796,23 @@ def connect_ray(address):
     try:
         ray.init(address=None if address == "local" else address, log_to_driver=False)
     except Exception as e:  # noqa: BLE001 - ConnectionError, an authentication or a client error
-        raise BatchError(f"--ray-address {address}: cannot connect to a Ray cluster "
-                         f"({type(e).__name__}: {_one_line(e)})") from None
+        raise BatchError(
+            f"--ray-address {address}: cannot connect to a Ray cluster ({type(e).__name__}: {_one_line(e)})"
+        ) from None
     return ray
 
 
-def run_ray(m: Manifest, todo: list, *, address: str | None = None, num_cpus: float = 1, arch: str = "auto",
-            max_retries: int = 2, threads: int | None = None, bars=None) -> None:
+def run_ray(
+    m: Manifest,
+    todo: list,
+    *,
+    address: str | None = None,
+    num_cpus: float = 1,
+    arch: str = "auto",
+    max_retries: int = 2,
+    threads: int | None = None,
+    bars=None,
+) -> None:
     """One Ray Core task per entry (``num_cpus`` each, ``num_gpus=1`` when ``arch`` is cuda).
     A task whose worker dies is retried up to ``max_retries`` times and resumes from the run's
     checkpoint. ``address``, Ray's convention: None as ``ray.init()`` (``RAY_ADDRESS``, else a
@@ -723,10 +844,17 @@ def run_ray(m: Manifest, todo: list, *, address: str | None = None, num_cpus: fl
                 try:
                     res = ray.get(r)
                 except Exception as ex:  # noqa: BLE001 - a crashed worker after its retries, a lost node
-                    res = {"state": "failed", "error": f"Ray task failed: {type(ex).__name__}: {_one_line(ex)}",
-                           "seconds": None, "steps": None, "stop_reason": None,
-                           "resumed_from_step": None, "metrics": None, "host": None,
-                           "worker_pid": None}
+                    res = {
+                        "state": "failed",
+                        "error": f"Ray task failed: {type(ex).__name__}: {_one_line(ex)}",
+                        "seconds": None,
+                        "steps": None,
+                        "stop_reason": None,
+                        "resumed_from_step": None,
+                        "metrics": None,
+                        "host": None,
+                        "worker_pid": None,
+                    }
                 _finish(m, e, res)
                 if bars:
                     bars.done(e["name"], res["state"])
@@ -739,6 +867,7 @@ def run_ray(m: Manifest, todo: list, *, address: str | None = None, num_cpus: fl
 
 # ---- progress ------------------------------------------------------------------------------
 
+
 class Bars:
     """One tqdm bar over recordings plus one per running fit (steps)."""
 
@@ -748,14 +877,16 @@ class Bars:
         self.main = None
         if enabled:
             from tqdm import tqdm
+
             self._tqdm = tqdm
             self.main = tqdm(total=total, unit="rec", desc="batch", dynamic_ncols=True, position=0)
         self.failed = 0
 
     def start(self, name, total):
         if self.enabled:
-            self.fits[name] = self._tqdm(total=total, unit="step", desc=name, dynamic_ncols=True, leave=False,
-                                         position=len(self.fits) + 1)
+            self.fits[name] = self._tqdm(
+                total=total, unit="step", desc=name, dynamic_ncols=True, leave=False, position=len(self.fits) + 1
+            )
 
     def step(self, name, step):
         b = self.fits.get(name)
@@ -780,9 +911,21 @@ class Bars:
 
 # ---- the whole batch -----------------------------------------------------------------------
 
-def run_batch(inputs, out: str, fit_options: dict, *, engine: str = "local", workers: int = 1,
-              threads: int | None = None, retry_failed: bool = False, ray_address: str | None = None,
-              num_cpus: float = 1, ray_max_retries: int = 2, progress: bool = False) -> Manifest:
+
+def run_batch(
+    inputs,
+    out: str,
+    fit_options: dict,
+    *,
+    engine: str = "local",
+    workers: int = 1,
+    threads: int | None = None,
+    retry_failed: bool = False,
+    ray_address: str | None = None,
+    num_cpus: float = 1,
+    ray_max_retries: int = 2,
+    progress: bool = False,
+) -> Manifest:
     """Fit every recording of ``inputs`` into ``out`` (see the module docstring). Returns the
     manifest; entries in state "failed" are the recordings that failed. Holds ``out``'s batch
     lock throughout: a second batch on ``out`` is refused (BatchError naming the holder's pid)."""
@@ -797,13 +940,25 @@ def run_batch(inputs, out: str, fit_options: dict, *, engine: str = "local", wor
     try:
         lock = locks.acquire(out, "taichi-flow batch", locks.BATCH_LOCK)
     except locks.LockedError:
-        raise BatchError(f"{out}: another batch is running on this folder "
-                         f"({locks.describe_holder(locks.holder(out, locks.BATCH_LOCK))}); "
-                         "wait for it to end or stop it") from None
+        raise BatchError(
+            f"{out}: another batch is running on this folder "
+            f"({locks.describe_holder(locks.holder(out, locks.BATCH_LOCK))}); "
+            "wait for it to end or stop it"
+        ) from None
     try:
-        return _run_batch_locked(paths, out, fit_options, engine=engine, workers=workers, threads=threads,
-                                 retry_failed=retry_failed, ray_address=ray_address, num_cpus=num_cpus,
-                                 ray_max_retries=ray_max_retries, progress=progress)
+        return _run_batch_locked(
+            paths,
+            out,
+            fit_options,
+            engine=engine,
+            workers=workers,
+            threads=threads,
+            retry_failed=retry_failed,
+            ray_address=ray_address,
+            num_cpus=num_cpus,
+            ray_max_retries=ray_max_retries,
+            progress=progress,
+        )
     finally:
         locks.release(lock)
 
@@ -819,13 +974,16 @@ def _wait_for_old_workers(m: Manifest, todo: list) -> None:
             locks.release(locks.acquire(d, "taichi-flow batch (checking)", wait=RELEASE_WAIT, make=False))
         except locks.LockedError:
             h = locks.describe_holder(locks.holder(d))
-            raise BatchError(f"{d}: recording {e['name']} ({e['state']}) is still being written by {h}, "
-                             f"{RELEASE_WAIT:.0f} s after this batch started; nothing was started: wait for it "
-                             "to end or stop it, then rerun") from None
+            raise BatchError(
+                f"{d}: recording {e['name']} ({e['state']}) is still being written by {h}, "
+                f"{RELEASE_WAIT:.0f} s after this batch started; nothing was started: wait for it "
+                "to end or stop it, then rerun"
+            ) from None
 
 
-def _run_batch_locked(paths, out, fit_options, *, engine, workers, threads, retry_failed, ray_address,
-                      num_cpus, ray_max_retries, progress) -> Manifest:
+def _run_batch_locked(
+    paths, out, fit_options, *, engine, workers, threads, retry_failed, ray_address, num_cpus, ray_max_retries, progress
+) -> Manifest:
     if engine == "ray":
         connect_ray(ray_address)  # before the manifest is written
     m = Manifest.open(out, paths, fit_options)
@@ -842,12 +1000,21 @@ def _run_batch_locked(paths, out, fit_options, *, engine, workers, threads, retr
         if engine == "local":
             run_local(m, todo, workers=workers, threads=threads, bars=bars)
         else:
-            run_ray(m, todo, address=ray_address, num_cpus=num_cpus, arch=fit_options.get("arch", "auto"),
-                    max_retries=ray_max_retries, threads=threads, bars=bars)
+            run_ray(
+                m,
+                todo,
+                address=ray_address,
+                num_cpus=num_cpus,
+                arch=fit_options.get("arch", "auto"),
+                max_retries=ray_max_retries,
+                threads=threads,
+                bars=bars,
+            )
     finally:
         bars.close()
         if old_term is not None:
             import signal
+
             signal.signal(signal.SIGTERM, old_term)
     return m
 
@@ -857,11 +1024,13 @@ def _sigterm_as_interrupt():
     and saves the manifest (their entries stay "running" and resume on the next run)."""
     import signal
     import threading
+
     if threading.current_thread() is not threading.main_thread():
         return None
 
     def handler(signum, frame):
         raise KeyboardInterrupt
+
     return signal.signal(signal.SIGTERM, handler)
 
 
@@ -877,11 +1046,25 @@ def format_table(m) -> str:
     rows = [("recording", "state", "seconds", "steps", "stop", "score")]
     for e in entries:
         met = e.get("metrics") or {}
-        score = next((f"{name} {met[k] * 1000:.2f} mm" for k, name in SCORE_KEYS
-                      if isinstance(met.get(k), (int, float)) and np.isfinite(met[k])), "-")
+        score = next(
+            (
+                f"{name} {met[k] * 1000:.2f} mm"
+                for k, name in SCORE_KEYS
+                if isinstance(met.get(k), (int, float)) and np.isfinite(met[k])
+            ),
+            "-",
+        )
         sec = e.get("seconds")
-        rows.append((str(e.get("name")), str(e.get("state")), "-" if sec is None else f"{float(sec):.1f}",
-                     "-" if e.get("steps") is None else str(e["steps"]), str(e.get("stop_reason") or "-"), score))
+        rows.append(
+            (
+                str(e.get("name")),
+                str(e.get("state")),
+                "-" if sec is None else f"{float(sec):.1f}",
+                "-" if e.get("steps") is None else str(e["steps"]),
+                str(e.get("stop_reason") or "-"),
+                score,
+            )
+        )
     w = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     right = (False, False, True, True, False, False)
     fmt = lambda r: "  ".join(c.rjust(w[i]) if right[i] else c.ljust(w[i]) for i, c in enumerate(r)).rstrip()

@@ -3,6 +3,7 @@
 Errors a user can fix (a bad path, a bad file, a bad argument) are printed as one line naming
 the problem, with exit code 2, never a traceback.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -14,9 +15,11 @@ import time
 
 import numpy as np
 
-SCALE_HELP = ("model units per metre (default: the preset's, tabletop 35, lidar 1). The loss only "
-              "sees motion under sqrt(2) model units per frame (4 cm at scale 35): a recording whose "
-              "objects move more than that between frames needs a smaller scale")
+SCALE_HELP = (
+    "model units per metre (default: the preset's, tabletop 35, lidar 1). The loss only "
+    "sees motion under sqrt(2) model units per frame (4 cm at scale 35): a recording whose "
+    "objects move more than that between frames needs a smaller scale"
+)
 
 
 class UserError(Exception):
@@ -27,12 +30,14 @@ def _user_errors():
     """Exception types that mean bad input rather than a bug."""
     from capture.sequence import SequenceError
     from taichi_flow.store.folder import RunFolderError  # run.RunError is one
+
     types = [SequenceError, RunFolderError, UserError, FileNotFoundError, FileExistsError]
     fit_loop = sys.modules.get("taichi_flow.fitting.loop")
     if fit_loop is not None:  # only a command that fitted can raise FitError; others need not import Taichi
         types.append(fit_loop.FitError)
     try:
         from capture.errors import CaptureError
+
         types.append(CaptureError)
     except ImportError:
         pass
@@ -41,8 +46,10 @@ def _user_errors():
 
 # ---- commands ----------------------------------------------------------------------------
 
+
 def cmd_synth(a):
     from capture import synthetic
+
     if os.path.isdir(a.out) and os.listdir(a.out) and not a.overwrite:
         raise UserError(f"{a.out}: exists and is not empty; pass --overwrite to replace it, or choose another folder")
     t0 = time.perf_counter()
@@ -56,25 +63,46 @@ def cmd_synth(a):
             eq = ""
         if not eq:
             raise UserError(f"--sensor-option {kv!r}: expected KEY=VALUE with a number or a JSON list as VALUE")
-    path = synthetic.render(a.out, frames=a.frames, fps=a.fps, width=a.width, height=a.height, seed=a.seed,
-                            noise=a.noise, objects=objects, overwrite=a.overwrite, progress=not a.quiet,
-                            scene=a.scene, sensor=a.sensor, holes=a.holes,
-                            sensor_options=sensor_options or None)
+    path = synthetic.render(
+        a.out,
+        frames=a.frames,
+        fps=a.fps,
+        width=a.width,
+        height=a.height,
+        seed=a.seed,
+        noise=a.noise,
+        objects=objects,
+        overwrite=a.overwrite,
+        progress=not a.quiet,
+        scene=a.scene,
+        sensor=a.sensor,
+        holes=a.holes,
+        sensor_options=sensor_options or None,
+    )
     meta = json.load(open(os.path.join(path, "meta.json")))["synthetic"]
     parts = ("color/, " if meta.get("color", True) else "") + "depth/, camera_intrinsic.json, meta.json, gt/"
-    print(f"wrote a {meta['frames']}-frame {meta['width']}x{meta['height']} synthetic {a.scene} recording to {path} "
-          f"({time.perf_counter() - t0:.1f} s): {parts}")
+    print(
+        f"wrote a {meta['frames']}-frame {meta['width']}x{meta['height']} synthetic {a.scene} recording to {path} "
+        f"({time.perf_counter() - t0:.1f} s): {parts}"
+    )
 
 
 def _fit_config(a):
     from taichi_flow.engine import device
+
     device.require(a.arch)  # --arch cuda without a GPU: one line and exit 2, before any work
     from taichi_flow.fitting.loop import FitConfig
     from taichi_flow.engine.objective import ObjectiveConfig
+
     try:
-        obj = ObjectiveConfig(cycle_weight=a.cycle_weight, advance_time=a.advance_time, rollout=a.rollout,
-                              window=a.window, cluster_weight=getattr(a, "cluster_weight", 0.0),
-                              rigidity_weight=getattr(a, "rigidity_weight", 0.0))
+        obj = ObjectiveConfig(
+            cycle_weight=a.cycle_weight,
+            advance_time=a.advance_time,
+            rollout=a.rollout,
+            window=a.window,
+            cluster_weight=getattr(a, "cluster_weight", 0.0),
+            rigidity_weight=getattr(a, "rigidity_weight", 0.0),
+        )
     except ValueError as e:  # its messages start with the option's name: window, rollout, cluster_weight
         name, _, rest = str(e).partition(" ")
         raise UserError(f"--{name.replace('_', '-')} {rest}") from None
@@ -87,11 +115,29 @@ def _fit_config(a):
             opts[k] = json.loads(v)
         except json.JSONDecodeError:
             opts[k] = v
-    return FitConfig(preset=a.preset, scale=a.scale, field=a.field, depth=a.depth, epochs=a.epochs, field_options=opts, patience=a.patience,
-                     stop=getattr(a, "stop", "plateau"), max_steps=a.max_steps, max_seconds=a.max_seconds, max_points=a.max_points, seed=a.seed,
-                     arch=a.arch, lr=a.lr, lr_schedule=a.lr_schedule, objective=obj, use_poses=a.use_poses,
-                     progress=not a.quiet, checkpoint_every=getattr(a, "checkpoint_every", 30),
-                     cap_sampling=getattr(a, "cap_sampling", "random"), guide=getattr(a, "guide", "auto"))
+    return FitConfig(
+        preset=a.preset,
+        scale=a.scale,
+        field=a.field,
+        depth=a.depth,
+        epochs=a.epochs,
+        field_options=opts,
+        patience=a.patience,
+        stop=getattr(a, "stop", "plateau"),
+        max_steps=a.max_steps,
+        max_seconds=a.max_seconds,
+        max_points=a.max_points,
+        seed=a.seed,
+        arch=a.arch,
+        lr=a.lr,
+        lr_schedule=a.lr_schedule,
+        objective=obj,
+        use_poses=a.use_poses,
+        progress=not a.quiet,
+        checkpoint_every=getattr(a, "checkpoint_every", 30),
+        cap_sampling=getattr(a, "cap_sampling", "random"),
+        guide=getattr(a, "guide", "auto"),
+    )
 
 
 def cmd_fit(a, callback=None):
@@ -100,6 +146,7 @@ def cmd_fit(a, callback=None):
     cfg = _fit_config(a)
     _check_fit_inputs(a)
     from taichi_flow.store import locks  # one writer per run folder: a second fit or batch worker on it is refused
+
     lock = locks.acquire(a.out, "taichi-flow fit" + (" --resume" if getattr(a, "resume", False) else ""))
     try:
         return _fit_locked(a, cfg, callback)
@@ -111,6 +158,7 @@ def _fit_locked(a, cfg, callback):
     from taichi_flow.runs.run import load_run
     from taichi_flow.app import pipeline
     from taichi_flow.fitting.progress import Phases
+
     ph = Phases(not a.quiet)  # a line per phase as it starts; the seconds go to history.json's "phases"
     ph.say(f"reading and preprocessing {a.input}")
     t_read = time.perf_counter()
@@ -118,14 +166,30 @@ def _fit_locked(a, cfg, callback):
     if a.preset == "auto" and not remove_plane and not (os.path.isfile(a.input) and a.input.endswith(".npz")):
         import capture
         from taichi_flow.fitting import presets
-        is_rgbd = getattr(capture.open(a.input, **{k: v for k, v in {**_bag_options(a), **_camera_options(a)}.items()
-                                                   if v is not None}), "is_rgbd", False)
+
+        is_rgbd = getattr(
+            capture.open(
+                a.input, **{k: v for k, v in {**_bag_options(a), **_camera_options(a)}.items() if v is not None}
+            ),
+            "is_rgbd",
+            False,
+        )
         auto_pre = presets.auto_preprocess(is_rgbd)
         remove_plane, plane_distance = auto_pre.get("remove_plane", False), auto_pre.get("plane_distance")
-    seq, rec = pipeline.open_input(a.input, preset=a.preset, voxel_size=a.voxel, seed=a.seed,
-                                   remove_plane=remove_plane, plane_distance=plane_distance, depth_range=a.depth_range,
-                                   workspace=_workspace(a), remove_outliers=a.remove_outliers,
-                                   open_options=_bag_options(a), fit_cap=_early_cap(cfg), **_camera_options(a))
+    seq, rec = pipeline.open_input(
+        a.input,
+        preset=a.preset,
+        voxel_size=a.voxel,
+        seed=a.seed,
+        remove_plane=remove_plane,
+        plane_distance=plane_distance,
+        depth_range=a.depth_range,
+        workspace=_workspace(a),
+        remove_outliers=a.remove_outliers,
+        open_options=_bag_options(a),
+        fit_cap=_early_cap(cfg),
+        **_camera_options(a),
+    )
     ph.add("open_preprocess", time.perf_counter() - t_read)
     ph.say(f"read {len(seq)} frames, {int(np.mean(seq.num_points))} points per frame on average", phase=False)
     drange = _depth_range_note(seq)
@@ -136,9 +200,13 @@ def _fit_locked(a, cfg, callback):
     fr = seq.recording_frames
     gaps = [j for a_, b_ in zip(fr, fr[1:]) for j in range(a_ + 1, b_)]
     if rec is not None and gaps:
-        print(f"taichi-flow: note: {rec.path}: recording frame(s) {gaps} are not fitted (empty or not selected); "
-              "the field's time input spans each gap (docs/objective.md §1), and pairs across a gap are not scored", file=sys.stderr)
+        print(
+            f"taichi-flow: note: {rec.path}: recording frame(s) {gaps} are not fitted (empty or not selected); "
+            "the field's time input spans each gap (docs/objective.md §1), and pairs across a gap are not scored",
+            file=sys.stderr,
+        )
     from taichi_flow.fitting.loop import describe, fit, resolve
+
     if not cfg.resolved:  # --preset/--field auto: measured on the whole input, printed, kept in config.json
         with ph.phase("motion_estimate", "motion estimate: how far the points move between frames"):
             try:
@@ -148,30 +216,47 @@ def _fit_locked(a, cfg, callback):
         print(f"taichi-flow: {describe(cfg)}", file=sys.stderr)
     if getattr(a, "chunk", None) is not None and len(seq) > a.chunk:
         from taichi_flow.fitting import chunked
-        res = chunked.fit_chunked(seq, cfg, chunk=a.chunk, overlap=a.overlap, out=a.out, callback=callback,
-                                  phases=ph, resume=a.resume)
+
+        res = chunked.fit_chunked(
+            seq, cfg, chunk=a.chunk, overlap=a.overlap, out=a.out, callback=callback, phases=ph, resume=a.resume
+        )
         chunks = f" in {len(res.plan)} chunks of {a.chunk} frames (overlap {a.overlap}) over {len(seq)} frames"
     else:  # a recording no longer than one chunk is one ordinary fit
         res = fit(seq, cfg, out=a.out, resume=a.resume, callback=callback, phases=ph)
         chunks = ""
-    kept = ("kept the last weights" + (f" (last epoch's cost {res.best_cost:.5f})" if res.best_epoch >= 0 else
-                                      " (shorter than one epoch: no epoch cost)") if cfg.stop == "plateau"
-            else f"best epoch {res.best_epoch} (cost {res.best_cost:.5f})" if res.best_epoch >= 0
-            else "kept the last weights (shorter than one epoch)")
-    print(f"fit: {res.steps} steps{chunks} in {res.seconds:.1f} s ({res.history['seconds_per_step']:.3f} s/step) on "
-          f"{res.arch}; stopped by {res.stop_reason}; {kept}")
+    kept = (
+        "kept the last weights"
+        + (
+            f" (last epoch's cost {res.best_cost:.5f})"
+            if res.best_epoch >= 0
+            else " (shorter than one epoch: no epoch cost)"
+        )
+        if cfg.stop == "plateau"
+        else f"best epoch {res.best_epoch} (cost {res.best_cost:.5f})"
+        if res.best_epoch >= 0
+        else "kept the last weights (shorter than one epoch)"
+    )
+    print(
+        f"fit: {res.steps} steps{chunks} in {res.seconds:.1f} s ({res.history['seconds_per_step']:.3f} s/step) on "
+        f"{res.arch}; stopped by {res.stop_reason}; {kept}"
+    )
     if res.stop_reason in ("nan", "diverged"):
-        print(f"taichi-flow: error: {res.history.get('error')}; no flow, tracks or metrics written "
-              f"(lower --lr or check the options; {a.out}/field.npz holds the last good weights)", file=sys.stderr)
+        print(
+            f"taichi-flow: error: {res.history.get('error')}; no flow, tracks or metrics written "
+            f"(lower --lr or check the options; {a.out}/field.npz holds the last good weights)",
+            file=sys.stderr,
+        )
         res.exit_code = 1
         return res
     if a.no_results:
         return res
     run = load_run(a.out)
     from taichi_flow.scoring.metrics import format_table
+
     gt_path = a.gt or (rec.path if rec is not None and getattr(rec, "has_gt", False) else None)
-    written, metrics = pipeline.write_results(run, rec, full_res=a.full_res, rrd=not a.no_rrd, gt_path=gt_path,
-                                              phases=ph)
+    written, metrics = pipeline.write_results(
+        run, rec, full_res=a.full_res, rrd=not a.no_rrd, gt_path=gt_path, phases=ph
+    )
     if metrics and not a.quiet:
         print(format_table(metrics))
     fields = ("chunks.json",) if os.path.exists(os.path.join(a.out, "chunks.json")) else ("field.npz",)
@@ -194,6 +279,7 @@ def _check_fit_inputs(a):
     """The fit's input options that FitConfig does not hold, and the paths it will write and
     read, checked before any work (a bad one would otherwise be found after the whole fit)."""
     import math
+
     if a.voxel is not None and not (math.isfinite(a.voxel) and a.voxel >= 0):
         raise UserError(f"--voxel must be a finite size in metres >= 0 (0 = off), got {a.voxel}")
     if a.depth_range is not None:
@@ -208,12 +294,15 @@ def _check_fit_inputs(a):
     gt_dir = a.gt or a.input
     if not getattr(a, "no_results", False) and os.path.isdir(os.path.join(gt_dir, "gt")):
         from capture.groundtruth import load_gt
+
         load_gt(gt_dir).object_names()  # the ground truth the fit is scored against: its whole layout, now
     if getattr(a, "chunk", None) is not None or getattr(a, "overlap", None) is not None:
         from taichi_flow.fitting.chunked import check_chunking
+
         if a.chunk is None:
             raise UserError("--overlap needs --chunk")
         from taichi_flow.fitting.chunked import default_overlap, margin_note
+
         window = getattr(a, "window", 5)
         try:
             a.overlap = default_overlap(a.chunk, window) if a.overlap is None else a.overlap
@@ -232,7 +321,11 @@ def _check_fit_inputs(a):
         raise UserError(f"--resume: {a.out} holds a chunked fit (chunks.json); resume it with {how}")
     if os.path.exists(a.out) and not os.path.isdir(a.out):
         raise UserError(f"--out {a.out}: exists and is not a folder")
-    if not getattr(a, "resume", False) and os.path.isdir(a.out) and [n for n in os.listdir(a.out) if not n.startswith(".taichi-flow")]:
+    if (
+        not getattr(a, "resume", False)
+        and os.path.isdir(a.out)
+        and [n for n in os.listdir(a.out) if not n.startswith(".taichi-flow")]
+    ):
         raise UserError(f"--out {a.out}: the run folder exists and is not empty; choose another --out or pass --resume")
     _check_writable(a.out, "--out")
 
@@ -241,6 +334,7 @@ def _check_writable(path: str, what: str = "") -> None:
     """Before any work: ``path`` (a folder, made if missing) can be written into. Tries a real
     temp file (permission bits say nothing for root or for a read-only mount)."""
     import tempfile
+
     d = os.path.abspath(path)
     while not os.path.exists(d):
         d = os.path.dirname(d)
@@ -262,6 +356,7 @@ def _open_run_and_recording(path, given=None, *, need=False, option="--recording
     when the command ``need``s it (images, labels), else None."""
     from taichi_flow.runs.run import load_run
     import capture
+
     run = load_run(path)
     rp = run.find_recording(given, option=option, required=need)
     rec = None
@@ -277,12 +372,14 @@ def _open_run_and_recording(path, given=None, *, need=False, option="--recording
 
 def cmd_flow(a):
     from taichi_flow.app import pipeline
+
     if os.path.isdir(a.run):  # (a missing run folder is load_run's error)
         _check_writable(a.run)
     if a.full_res:  # the flow images need the depth images
         run, rec = _open_run_and_recording(a.run, getattr(a, "recording", None), need=True)
     else:
         from taichi_flow.runs.run import load_run
+
         run, rec = load_run(a.run), None
     print("wrote " + pipeline.write_flow_file(run, rec, full_res=a.full_res))
 
@@ -290,6 +387,7 @@ def cmd_flow(a):
 def cmd_track(a):
     from taichi_flow.app import pipeline
     from taichi_flow.analysis import tracks as TR
+
     if a.out is not None and os.path.isdir(a.out):
         raise UserError(f"--out {a.out}: is a folder; give the tracks .npz file to write")
     if a.grid is not None and a.grid < 1:
@@ -314,6 +412,7 @@ def cmd_track(a):
         pts, _ = TR.points_from_pixels(rec[fr[F]].depth, rec.intrinsics.K, px)
     elif a.mask:
         import cv2
+
         m = cv2.imread(a.mask, cv2.IMREAD_UNCHANGED)
         if m is None:
             raise UserError(f"{a.mask}: not a readable image")
@@ -327,9 +426,13 @@ def cmd_track(a):
         F = None
     qf = np.full(len(pts), F) if F is not None else qf
     out = a.out or _tracks_out(run, a.overwrite)
-    path = pipeline.write_tracks_file(run, pts, qf, label=label, recording=rec, substeps=a.substeps, out=out,
-                                      ply_dir=a.ply)
-    print(f"wrote {len(pts)} tracks over {run.num_frames} frames to {path}" + (f" and .ply frames to {a.ply}" if a.ply else ""))
+    path = pipeline.write_tracks_file(
+        run, pts, qf, label=label, recording=rec, substeps=a.substeps, out=out, ply_dir=a.ply
+    )
+    print(
+        f"wrote {len(pts)} tracks over {run.num_frames} frames to {path}"
+        + (f" and .ply frames to {a.ply}" if a.ply else "")
+    )
 
 
 def _tracks_out(run, overwrite: bool) -> str:
@@ -360,11 +463,14 @@ def _load_array(path, shape):
 def cmd_eval(a):
     from taichi_flow.app import pipeline
     from taichi_flow.scoring.metrics import format_table
+
     if os.path.isdir(a.run):  # (a missing run folder is load_run's error)
         _check_writable(a.run)
     from taichi_flow.runs.run import load_run
+
     run = load_run(a.run)
     from taichi_flow.scoring import bench_formats as B
+
     fmt = a.format or (B.detect_format(a.gt, none_ok=True) if a.gt is not None and os.path.exists(a.gt) else None)
     if fmt == "tapvid3d" or fmt == "deepdeform" and a.gt is not None:  # a benchmark's files, where they lie
         if a.gt is None:
@@ -400,6 +506,7 @@ def cmd_eval(a):
 def _write_eval(run, m):
     from taichi_flow.scoring.metrics import format_table, write_metrics
     from taichi_flow.store.folder import naming
+
     with naming(run.file("metrics.json")):
         write_metrics(run.file("metrics.json"), m)
     print(format_table(m))
@@ -408,11 +515,15 @@ def _write_eval(run, m):
 
 def cmd_view(a):
     from taichi_flow.viz import viewer as V
+
     path = a.run if a.run.endswith(".rrd") else os.path.join(a.run, "recording.rrd")
     if a.dense or a.lossless:
         if a.run.endswith(".rrd"):
-            raise UserError(f"{a.run}: --dense and --lossless rewrite a run folder's recording.rrd; pass the run folder")
+            raise UserError(
+                f"{a.run}: --dense and --lossless rewrite a run folder's recording.rrd; pass the run folder"
+            )
         from taichi_flow.app import pipeline
+
         # the camera images and the dense cloud come from the recording: the fit's own, checked
         run, rec = _open_run_and_recording(a.run, getattr(a, "recording", None), need=True)
         print("wrote " + pipeline.write_rrd(run, rec, dense=a.dense, lossless=a.lossless))
@@ -426,8 +537,10 @@ def cmd_view(a):
         try:
             info = V.save_screenshot(path, a.screenshot, frame=a.frame, size=a.window_size)
         except V.ViewerUnavailable as e:
-            raise UserError(f"{path}: cannot take a screenshot: {e} (without a GPU, install Mesa's software "
-                            "Vulkan driver: apt-get install mesa-vulkan-drivers)") from None
+            raise UserError(
+                f"{path}: cannot take a screenshot: {e} (without a GPU, install Mesa's software "
+                "Vulkan driver: apt-get install mesa-vulkan-drivers)"
+            ) from None
         for name, reports in info["views"]:
             for r in reports:
                 print(f"taichi-flow: warning: view {name!r} reports: {r}", file=sys.stderr)
@@ -435,15 +548,21 @@ def cmd_view(a):
         return
     if a.serve:
         try:
-            V.serve(path, bind=a.bind, web_port=a.web_port, grpc_port=a.grpc_port,
-                    say=lambda m: print(m, file=sys.stderr, flush=True))
+            V.serve(
+                path,
+                bind=a.bind,
+                web_port=a.web_port,
+                grpc_port=a.grpc_port,
+                say=lambda m: print(m, file=sys.stderr, flush=True),
+            )
         except V.ViewerUnavailable as e:
             raise UserError(str(e)) from None
         return
     if a.connect or a.url or a.save or a.stdout:
         # Rerun's standard sinks: forward the recording's contents there (checked: V.forward)
-        V.forward(path, connect=a.connect, url=a.url, save=a.save, stdout=a.stdout,
-                  overwrite=getattr(a, "overwrite", False))
+        V.forward(
+            path, connect=a.connect, url=a.url, save=a.save, stdout=a.stdout, overwrite=getattr(a, "overwrite", False)
+        )
         if a.save:
             print(f"wrote {a.save}")
         return
@@ -459,22 +578,33 @@ def cmd_view(a):
 
 def cmd_demo(a):
     from taichi_flow.engine import device
+
     device.require(a.arch)  # --arch cuda without a GPU: one line and exit 2, before any work
     from taichi_flow.app.demo import run_demo
-    run_demo(out=a.out, seconds=a.seconds, arch=a.arch, frames=a.frames, quiet=a.quiet, overwrite=a.overwrite,
-             max_steps=a.max_steps)
+
+    run_demo(
+        out=a.out,
+        seconds=a.seconds,
+        arch=a.arch,
+        frames=a.frames,
+        quiet=a.quiet,
+        overwrite=a.overwrite,
+        max_steps=a.max_steps,
+    )
 
 
 def cmd_info(a):
     """Describe a recording: for a ROS bag / MCAP its topics and what would be read from it."""
     import capture
     from capture.readers import layouts
+
     if _is_run_folder(a.input):
         print(_describe_run(a.input))
         return
     opts = _bag_options(a)
     if layouts.detect(a.input) == "rosbag":
         from capture.readers.rosbag import describe
+
         print(describe(a.input, **opts))
         return
     with capture.open(a.input, **{k: v for k, v in {**opts, **_camera_options(a)}.items() if v is not None}) as rec:
@@ -484,34 +614,46 @@ def cmd_info(a):
 
 
 def _is_run_folder(path: str) -> bool:
-    return os.path.isdir(path) and os.path.isfile(os.path.join(path, "config.json")) and (
-        os.path.isfile(os.path.join(path, "field.npz")) or os.path.isfile(os.path.join(path, "chunks.json")))
+    return (
+        os.path.isdir(path)
+        and os.path.isfile(os.path.join(path, "config.json"))
+        and (os.path.isfile(os.path.join(path, "field.npz")) or os.path.isfile(os.path.join(path, "chunks.json")))
+    )
 
 
 def _describe_run(path: str) -> str:
     """`info RUN`: what a run folder holds, from its JSON files alone (no Taichi, no field)."""
     from taichi_flow.store.folder import RunFolder
+
     folder = RunFolder(path)
     cfg = folder.read_config()
     hist = folder.read_history() or {}
     fitc = cfg.get("fit") or {}
     ver = (cfg.get("versions") or {}).get("taichi_flow")
     pts = cfg.get("num_points") or []
-    lines = [f"{path}: taichi-flow run" + (f" (taichi-flow {ver})" if ver else ""),
-             f"  source: {cfg.get('source') or 'unknown'}",
-             f"  frames: {cfg.get('num_frames', '?')}" + (f", {min(pts)}" + (f"-{max(pts)}" if max(pts) > min(pts) else "")
-                                                            + " points per frame" if pts else ""),
-             f"  fit: preset {fitc.get('preset', '?')}, field {fitc.get('field', '?')}, guide {fitc.get('guide', '?')}, "
-             f"stop rule {fitc.get('stop', '?')}, seed {cfg.get('seed', '?')}, on {cfg.get('arch', '?')}"]
+    lines = [
+        f"{path}: taichi-flow run" + (f" (taichi-flow {ver})" if ver else ""),
+        f"  source: {cfg.get('source') or 'unknown'}",
+        f"  frames: {cfg.get('num_frames', '?')}"
+        + (f", {min(pts)}" + (f"-{max(pts)}" if max(pts) > min(pts) else "") + " points per frame" if pts else ""),
+        f"  fit: preset {fitc.get('preset', '?')}, field {fitc.get('field', '?')}, guide {fitc.get('guide', '?')}, "
+        f"stop rule {fitc.get('stop', '?')}, seed {cfg.get('seed', '?')}, on {cfg.get('arch', '?')}",
+    ]
     steps = len(hist.get("step_cost") or [])
     if hist:
         sps = hist.get("seconds_per_step")
-        lines.append(f"  steps: {steps}" + (f", {sps:.3f} s/step" if isinstance(sps, (int, float)) else "")
-                     + f"; stopped by {hist.get('stop_reason', 'unknown')}")
+        lines.append(
+            f"  steps: {steps}"
+            + (f", {sps:.3f} s/step" if isinstance(sps, (int, float)) else "")
+            + f"; stopped by {hist.get('stop_reason', 'unknown')}"
+        )
     elif os.path.exists(folder.file("checkpoint.npz")):
         lines.append("  steps: unfinished (a checkpoint to --resume from; no history.json yet)")
-    have = [n for n in ("flow.npz", "tracks.npz", "metrics.json", "recording.rrd", "cost.png", "checkpoint.npz")
-            if os.path.exists(os.path.join(path, n))]
+    have = [
+        n
+        for n in ("flow.npz", "tracks.npz", "metrics.json", "recording.rrd", "cost.png", "checkpoint.npz")
+        if os.path.exists(os.path.join(path, n))
+    ]
     lines.append("  files: " + (", ".join(have) if have else "(no results yet: `taichi-flow flow RUN`, `track RUN`)"))
     m = None
     mp = os.path.join(path, "metrics.json")
@@ -524,8 +666,11 @@ def _describe_run(path: str) -> str:
     if m:
         fl, tr = m.get("flow") or {}, m.get("tracks") or {}
         mm = lambda v: f"{v * 1000:.2f} mm" if isinstance(v, (int, float)) else "n/a"
-        sc = [f"{name} {mm(fl[k])}" for k, name in (("epe", "EPE"), ("epe_dynamic", "dynamic EPE"),
-                                                   ("epe_static", "static EPE")) if k in fl]
+        sc = [
+            f"{name} {mm(fl[k])}"
+            for k, name in (("epe", "EPE"), ("epe_dynamic", "dynamic EPE"), ("epe_static", "static EPE"))
+            if k in fl
+        ]
         if "track_median_error" in tr:
             sc.append(f"track median error {mm(tr['track_median_error'])}")
         lines.append("  scores: " + (", ".join(sc) if sc else "(none)"))
@@ -534,10 +679,12 @@ def _describe_run(path: str) -> str:
 
 def cmd_record(a):
     from capture.record import record
-    path = record(a.out, a.seconds, width=a.width, height=a.height, fps=a.fps, serial=a.serial,
-                  overwrite=a.overwrite)
-    print(f"wrote {path} ({a.seconds:g} s of {a.width}x{a.height} colour + depth at {a.fps} fps); "
-          f"fit it with: taichi-flow fit {path} --out RUN")
+
+    path = record(a.out, a.seconds, width=a.width, height=a.height, fps=a.fps, serial=a.serial, overwrite=a.overwrite)
+    print(
+        f"wrote {path} ({a.seconds:g} s of {a.width}x{a.height} colour + depth at {a.fps} fps); "
+        f"fit it with: taichi-flow fit {path} --out RUN"
+    )
 
 
 def _bag_options(a) -> dict:
@@ -552,17 +699,27 @@ def _camera_options(a) -> dict:
 
 def _depth_range_note(seq):
     from capture.preprocess import describe_depth_range
+
     return describe_depth_range(seq.meta.get("preprocessing") or {})
 
 
 def _add_camera_options(s):
     g = s.add_argument_group("camera (RGB-D recordings)")
-    g.add_argument("--intrinsics", default=None, metavar="K",
-                   help="the camera intrinsics: an Open3D JSON, a 3x3 or 4x4 matrix as text (K top-left), a ROS "
-                   "camera_info.yaml, or fx,fy,cx,cy in pixels (default: the file beside the frames: "
-                   "camera_intrinsic.json, intrinsics.txt, K.txt, camera_info.yaml)")
-    g.add_argument("--depth-scale", type=float, default=None, metavar="UNITS",
-                   help="depth image units per metre (default: the recording's; 1000 = millimetres, TUM 5000)")
+    g.add_argument(
+        "--intrinsics",
+        default=None,
+        metavar="K",
+        help="the camera intrinsics: an Open3D JSON, a 3x3 or 4x4 matrix as text (K top-left), a ROS "
+        "camera_info.yaml, or fx,fy,cx,cy in pixels (default: the file beside the frames: "
+        "camera_intrinsic.json, intrinsics.txt, K.txt, camera_info.yaml)",
+    )
+    g.add_argument(
+        "--depth-scale",
+        type=float,
+        default=None,
+        metavar="UNITS",
+        help="depth image units per metre (default: the recording's; 1000 = millimetres, TUM 5000)",
+    )
 
 
 def _workspace(a):
@@ -572,47 +729,85 @@ def _workspace(a):
 
 def _add_bag_options(s):
     g = s.add_argument_group("ROS bags and MCAP (see `taichi-flow info BAG` for the topics)")
-    g.add_argument("--depth-topic", default=None, metavar="TOPIC",
-                   help="depth topic (default: a 16UC1/mono16/32FC1 or compressedDepth topic named *depth*, "
-                   "aligned_depth_to_color / depth_registered first)")
-    g.add_argument("--color-topic", default=None, metavar="TOPIC",
-                   help="colour topic (default: one registered to the depth; none = grey points)")
-    g.add_argument("--info-topic", default=None, metavar="TOPIC",
-                   help="sensor_msgs/CameraInfo topic (default: the depth's, by namespace and image size)")
-    g.add_argument("--start", type=float, default=None, metavar="S",
-                   help="first second kept, from the first depth frame's header stamp")
-    g.add_argument("--end", type=float, default=None, metavar="S",
-                   help="last second kept, from the first depth frame's header stamp")
+    g.add_argument(
+        "--depth-topic",
+        default=None,
+        metavar="TOPIC",
+        help="depth topic (default: a 16UC1/mono16/32FC1 or compressedDepth topic named *depth*, "
+        "aligned_depth_to_color / depth_registered first)",
+    )
+    g.add_argument(
+        "--color-topic",
+        default=None,
+        metavar="TOPIC",
+        help="colour topic (default: one registered to the depth; none = grey points)",
+    )
+    g.add_argument(
+        "--info-topic",
+        default=None,
+        metavar="TOPIC",
+        help="sensor_msgs/CameraInfo topic (default: the depth's, by namespace and image size)",
+    )
+    g.add_argument(
+        "--start",
+        type=float,
+        default=None,
+        metavar="S",
+        help="first second kept, from the first depth frame's header stamp",
+    )
+    g.add_argument(
+        "--end",
+        type=float,
+        default=None,
+        metavar="S",
+        help="last second kept, from the first depth frame's header stamp",
+    )
     g.add_argument("--every", type=int, default=None, metavar="N", help="keep every N-th frame")
 
 
 def _add_fit_input_options(s):
-    s.add_argument("--workspace", type=float, nargs=6, default=None,
-                   metavar=("XMIN", "YMIN", "ZMIN", "XMAX", "YMAX", "ZMAX"),
-                   help="keep only points inside this box, camera coordinates in metres (x right, y down, "
-                   "z forward)")
-    s.add_argument("--remove-outliers", action="store_true",
-                   help="statistical outlier removal per frame (Open3D, 20 neighbours, 2 standard deviations)")
+    s.add_argument(
+        "--workspace",
+        type=float,
+        nargs=6,
+        default=None,
+        metavar=("XMIN", "YMIN", "ZMIN", "XMAX", "YMAX", "ZMAX"),
+        help="keep only points inside this box, camera coordinates in metres (x right, y down, z forward)",
+    )
+    s.add_argument(
+        "--remove-outliers",
+        action="store_true",
+        help="statistical outlier removal per frame (Open3D, 20 neighbours, 2 standard deviations)",
+    )
     _add_camera_options(s)
     _add_bag_options(s)
 
 
 def _add_info_and_record(sub):
-    s = sub.add_parser("info", help="describe a recording (for a ROS bag / MCAP: topics, counts, rates, choice)",
-                       description="Prints what capture.open reads from INPUT. For a ROS 1 .bag, a ROS 2 bag "
-                       "folder, an .mcap or .db3: every topic with its type, message count, rate and image "
-                       "encoding, and the depth, colour and CameraInfo topics that would be read (with the "
-                       "options given). Writes nothing.")
-    s.add_argument("input", help="a recording (folder, .bag, .mcap, .db3, .mkv) or a run folder (its source, "
-                   "frames, steps, stop reason and scores)")
+    s = sub.add_parser(
+        "info",
+        help="describe a recording (for a ROS bag / MCAP: topics, counts, rates, choice)",
+        description="Prints what capture.open reads from INPUT. For a ROS 1 .bag, a ROS 2 bag "
+        "folder, an .mcap or .db3: every topic with its type, message count, rate and image "
+        "encoding, and the depth, colour and CameraInfo topics that would be read (with the "
+        "options given). Writes nothing.",
+    )
+    s.add_argument(
+        "input",
+        help="a recording (folder, .bag, .mcap, .db3, .mkv) or a run folder (its source, "
+        "frames, steps, stop reason and scores)",
+    )
     _add_camera_options(s)
     _add_bag_options(s)
     s.set_defaults(func=cmd_info)
 
-    s = sub.add_parser("record", help="record a connected RealSense camera to a .bag",
-                       description="Records colour and depth (aligned to colour) from a connected RealSense "
-                       "camera into OUT (a .bag, written under a temporary name and renamed at the end). "
-                       "Needs a RealSense camera on USB 3; exits with code 2 when none is connected.")
+    s = sub.add_parser(
+        "record",
+        help="record a connected RealSense camera to a .bag",
+        description="Records colour and depth (aligned to colour) from a connected RealSense "
+        "camera into OUT (a .bag, written under a temporary name and renamed at the end). "
+        "Needs a RealSense camera on USB 3; exits with code 2 when none is connected.",
+    )
     s.add_argument("out", help="the .bag file to write (must not exist unless --overwrite)")
     s.add_argument("--seconds", type=float, default=10.0, help="how long to record (default 10)")
     s.add_argument("--width", type=int, default=640, help="image width in pixels (default 640)")
@@ -627,8 +822,7 @@ def _add_quiet_after(sub):
     """-q also after the subcommand (SUPPRESS: an absent -q leaves the top-level value alone)."""
     for sp in sub.choices.values():
         try:
-            sp.add_argument("-q", "--quiet", action="store_true", default=argparse.SUPPRESS,
-                            help="no progress bars")
+            sp.add_argument("-q", "--quiet", action="store_true", default=argparse.SUPPRESS, help="no progress bars")
         except argparse.ArgumentError:  # the subcommand has its own -q
             pass
 
@@ -643,37 +837,61 @@ def _fit_option_names():
 def cmd_batch(a):
     """Fit many recordings (taichi_flow.app.batch); returns 1 when some failed, listing them."""
     from taichi_flow.app import batch as B
+
     _fit_config(a)  # bad fit options are refused here, before any worker starts
     opts = {k: getattr(a, k) for k in _fit_option_names()}
     if a.workers < 1:
         raise UserError(f"--workers must be >= 1, got {a.workers}")
-    m = B.run_batch(a.inputs, a.out, opts, engine=a.engine, workers=a.workers, threads=a.threads,
-                    retry_failed=a.retry_failed, ray_address=a.ray_address, num_cpus=a.num_cpus,
-                    ray_max_retries=a.ray_max_retries, progress=not a.quiet)
+    m = B.run_batch(
+        a.inputs,
+        a.out,
+        opts,
+        engine=a.engine,
+        workers=a.workers,
+        threads=a.threads,
+        retry_failed=a.retry_failed,
+        ray_address=a.ray_address,
+        num_cpus=a.num_cpus,
+        ray_max_retries=a.ray_max_retries,
+        progress=not a.quiet,
+    )
     c = m.counts()
     print(B.format_table(m))  # name, state, seconds, steps, stop, score: from batch.json
-    print(f"batch: {len(m.entries)} recordings in {m.path}: {c['done']} done, {c['failed']} failed"
-          + (f", {c['pending'] + c['running']} not run" if c['pending'] + c['running'] else ""))
+    print(
+        f"batch: {len(m.entries)} recordings in {m.path}: {c['done']} done, {c['failed']} failed"
+        + (f", {c['pending'] + c['running']} not run" if c["pending"] + c["running"] else "")
+    )
     failed = [e for e in m.entries if e["state"] == "failed"]
     for e in failed:
-        print(f"failed: {e['name']} ({e['input']}): {e['error']} [log: {os.path.join(m.dir, 'logs', e['name'] + '.log')}]")
+        print(
+            f"failed: {e['name']} ({e['input']}): {e['error']} [log: {os.path.join(m.dir, 'logs', e['name'] + '.log')}]"
+        )
     return 1 if failed or c["pending"] + c["running"] else 0
 
 
 def cmd_export(a):
     """Write runs' flow (and tracks) in a layout for training or other tools (taichi_flow.runs.export)."""
     from taichi_flow.runs import export as X
+
     if getattr(a, "recording", None) is not None and len(a.runs) != 1:
         raise UserError(f"--recording names one run's recording; export the {len(a.runs)} runs one at a time")
     if a.format == "tapvid3d" and a.no_tracks:
         raise UserError("--format tapvid3d exports the tracks; it cannot go with --no-tracks")
-    for src, out in X.export_runs(a.runs, a.out, fmt=a.format, tracks=not a.no_tracks, overwrite=a.overwrite,
-                                  recording=getattr(a, "recording", None)):
+    for src, out in X.export_runs(
+        a.runs,
+        a.out,
+        fmt=a.format,
+        tracks=not a.no_tracks,
+        overwrite=a.overwrite,
+        recording=getattr(a, "recording", None),
+    ):
         print(f"exported {src} -> {out}")
 
 
-RECORDING_HELP = ("the recording the run was fitted to, when it has moved (default: the absolute path config.json "
-                  "keeps; it is checked against the digest kept there)")
+RECORDING_HELP = (
+    "the recording the run was fitted to, when it has moved (default: the absolute path config.json "
+    "keeps; it is checked against the digest kept there)"
+)
 
 VIEW_HELP = """Shows RUN/recording.rrd (the default layout: the fitted points, flow and tracks in 3-D,
 the colour and depth images, per-frame plots, the training cost and a description).
@@ -691,69 +909,146 @@ Rerun's own flags also work: --connect/--url (a running viewer), --save FILE.rrd
 
 # ---- parser --------------------------------------------------------------------------------
 
+
 def _add_fit_options(s):
     """The options of `fit` that `batch` shares (everything but INPUT, --out, --resume, --gt)."""
-    s.add_argument("--preset", choices=("auto", "tabletop", "lidar"), default="auto",
-                   help="auto (default): the sensor kind from the input (RGB-D: tabletop, point clouds: lidar) and "
-                   "coarse-to-fine truncation radii from the recording's measured motion; tabletop: a depth camera "
-                   "on a tabletop (scale 35); lidar: a LiDAR (scale 1); the chosen values are printed and written "
-                   "to config.json")
+    s.add_argument(
+        "--preset",
+        choices=("auto", "tabletop", "lidar"),
+        default="auto",
+        help="auto (default): the sensor kind from the input (RGB-D: tabletop, point clouds: lidar) and "
+        "coarse-to-fine truncation radii from the recording's measured motion; tabletop: a depth camera "
+        "on a tabletop (scale 35); lidar: a LiDAR (scale 1); the chosen values are printed and written "
+        "to config.json",
+    )
     s.add_argument("--scale", type=float, default=None, help=SCALE_HELP)
-    s.add_argument("--arch", choices=("auto", "cpu", "cuda"), default="auto",
-                   help="Taichi backend (default auto: CUDA when available, else the CPU)")
-    s.add_argument("--field", choices=("auto", "mlp", "grid"), default="auto",
-                   help="auto (default): the preset's (grid for both; see README); grid: the sparse space-time "
-                   "grid, minutes on a CPU; mlp: the authors' ReLU MLP (their method, hours on a CPU)")
+    s.add_argument(
+        "--arch",
+        choices=("auto", "cpu", "cuda"),
+        default="auto",
+        help="Taichi backend (default auto: CUDA when available, else the CPU)",
+    )
+    s.add_argument(
+        "--field",
+        choices=("auto", "mlp", "grid"),
+        default="auto",
+        help="auto (default): the preset's (grid for both; see README); grid: the sparse space-time "
+        "grid, minutes on a CPU; mlp: the authors' ReLU MLP (their method, hours on a CPU)",
+    )
     s.add_argument("--depth", type=int, default=8, help="MLP depth (ReLU layers, default 8)")
-    s.add_argument("--field-option", action="append", metavar="KEY=VALUE",
-                   help="an option of the field kind, e.g. for --field grid: smooth=10, temporal=100, "
-                   "cells=[2.8,1.4,0.7] (model units); repeatable")
-    s.add_argument("--epochs", type=int, default=None,
-                   help="at most this many passes over all windows (default 1000, and under --stop plateau at "
-                   "least 30 plateau tests' steps: 3000 grid steps for a 2-5 frame recording)")
-    s.add_argument("--stop", choices=("plateau", "epochs"), default="plateau",
-                   help="plateau (default): stop when the mean cost over the last 100 steps (400 for the MLP) "
-                   "improves by under 0.2%% on the 100 before; epochs: the authors' early stopping (--patience)")
-    s.add_argument("--patience", type=int, default=150,
-                   help="with --stop epochs: epochs without improvement before stopping (default 150)")
-    s.add_argument("--max-steps", type=int, default=None,
-                   help="stop after this many optimiser steps (default: no cap, the --stop rule ends the fit)")
-    s.add_argument("--max-seconds", type=float, default=None,
-                   help="stop after this many seconds of wall-clock fitting (default: no cap)")
-    s.add_argument("--max-points", type=int, default=None,
-                   help="seeded cap on points per frame (default: 6000 for tabletop, none for lidar; 0 = no cap)")
-    s.add_argument("--cap-sampling", choices=("random", "lattice"), default="random",
-                   help="how --max-points samples each frame: a random subset per frame (default) or one voxel "
-                   "lattice for all frames (static surfaces keep their samples: lower static EPE)")
+    s.add_argument(
+        "--field-option",
+        action="append",
+        metavar="KEY=VALUE",
+        help="an option of the field kind, e.g. for --field grid: smooth=10, temporal=100, "
+        "cells=[2.8,1.4,0.7] (model units); repeatable",
+    )
+    s.add_argument(
+        "--epochs",
+        type=int,
+        default=None,
+        help="at most this many passes over all windows (default 1000, and under --stop plateau at "
+        "least 30 plateau tests' steps: 3000 grid steps for a 2-5 frame recording)",
+    )
+    s.add_argument(
+        "--stop",
+        choices=("plateau", "epochs"),
+        default="plateau",
+        help="plateau (default): stop when the mean cost over the last 100 steps (400 for the MLP) "
+        "improves by under 0.2%% on the 100 before; epochs: the authors' early stopping (--patience)",
+    )
+    s.add_argument(
+        "--patience",
+        type=int,
+        default=150,
+        help="with --stop epochs: epochs without improvement before stopping (default 150)",
+    )
+    s.add_argument(
+        "--max-steps",
+        type=int,
+        default=None,
+        help="stop after this many optimiser steps (default: no cap, the --stop rule ends the fit)",
+    )
+    s.add_argument(
+        "--max-seconds",
+        type=float,
+        default=None,
+        help="stop after this many seconds of wall-clock fitting (default: no cap)",
+    )
+    s.add_argument(
+        "--max-points",
+        type=int,
+        default=None,
+        help="seeded cap on points per frame (default: 6000 for tabletop, none for lidar; 0 = no cap)",
+    )
+    s.add_argument(
+        "--cap-sampling",
+        choices=("random", "lattice"),
+        default="random",
+        help="how --max-points samples each frame: a random subset per frame (default) or one voxel "
+        "lattice for all frames (static surfaces keep their samples: lower static EPE)",
+    )
     from taichi_flow.fitting.presets import GUIDE_CHOICES
-    s.add_argument("--guide", choices=GUIDE_CHOICES, default="auto",
-                   help="first guesses of the motion that the field starts from and keeps a pull towards (movers "
-                   "faster than the truncation radius): rigid: each DBSCAN cluster registered between frames by ICP; "
-                   "appearance: the colour images' optical flow lifted through the depth (RGB-D with colour); "
-                   "appearance+rigid: the colour flow's guess where it is confident, the rigid one elsewhere; "
-                   "rigid+appearance: the rigid guess where there is one, the colour flow's elsewhere; "
-                   "nonrigid: a deformation graph fitted to the next frame by non-rigid ICP (deforming surfaces, "
-                   "depth only); appearance+nonrigid: the colour flow's guesses as its correspondences; "
-                   "rigid+nonrigid: the rigid guess where there is one, the graph (held to it) elsewhere; "
-                   "auto (default): under --preset auto rigid+appearance on RGB-D with colour, rigid otherwise; "
-                   "off under a named preset")
-    s.add_argument("--voxel", type=float, default=None,
-                   help="voxel down-sampling size in metres for RGB-D input (default: none; 0 = off)")
+
+    s.add_argument(
+        "--guide",
+        choices=GUIDE_CHOICES,
+        default="auto",
+        help="first guesses of the motion that the field starts from and keeps a pull towards (movers "
+        "faster than the truncation radius): rigid: each DBSCAN cluster registered between frames by ICP; "
+        "appearance: the colour images' optical flow lifted through the depth (RGB-D with colour); "
+        "appearance+rigid: the colour flow's guess where it is confident, the rigid one elsewhere; "
+        "rigid+appearance: the rigid guess where there is one, the colour flow's elsewhere; "
+        "nonrigid: a deformation graph fitted to the next frame by non-rigid ICP (deforming surfaces, "
+        "depth only); appearance+nonrigid: the colour flow's guesses as its correspondences; "
+        "rigid+nonrigid: the rigid guess where there is one, the graph (held to it) elsewhere; "
+        "auto (default): under --preset auto rigid+appearance on RGB-D with colour, rigid otherwise; "
+        "off under a named preset",
+    )
+    s.add_argument(
+        "--voxel",
+        type=float,
+        default=None,
+        help="voxel down-sampling size in metres for RGB-D input (default: none; 0 = off)",
+    )
     s.add_argument("--remove-plane", action="store_true", help="remove the table plane (RANSAC)")
-    s.add_argument("--depth-range", type=float, nargs=2, metavar=("MIN", "MAX"), default=None,
-                   help="metres of depth kept for RGB-D input (default: 0.1 m to the 99.5th percentile of the "
-                   "recording's depth widened 10 %%, at most 10 m; printed)")
-    s.add_argument("--seed", type=int, default=0,
-                   help="seed of the initialisation, window order and point sampling (default 0)")
+    s.add_argument(
+        "--depth-range",
+        type=float,
+        nargs=2,
+        metavar=("MIN", "MAX"),
+        default=None,
+        help="metres of depth kept for RGB-D input (default: 0.1 m to the 99.5th percentile of the "
+        "recording's depth widened 10 %%, at most 10 m; printed)",
+    )
+    s.add_argument(
+        "--seed", type=int, default=0, help="seed of the initialisation, window order and point sampling (default 0)"
+    )
     s.add_argument("--lr", type=float, default=8e-5, help="Adam learning rate (default 8e-5)")
-    s.add_argument("--lr-schedule", choices=("constant", "cosine", "warmup-cosine", "step"), default="constant",
-                   help="learning-rate schedule over the steps (default constant)")
-    s.add_argument("--cycle-weight", type=float, default=1.0,
-                   help="weight of the forward-backward cycle-consistency term (default 1.0)")
-    s.add_argument("--cluster-weight", type=float, default=0.0,
-                   help="weight of the cluster-consistency prior for rigid movers (DBSCAN clusters; default 0 = off)")
-    s.add_argument("--rigidity-weight", type=float, default=0.0,
-                   help="weight of the local-rigidity (as-rigid-as-possible) prior for deformables (default 0 = off)")
+    s.add_argument(
+        "--lr-schedule",
+        choices=("constant", "cosine", "warmup-cosine", "step"),
+        default="constant",
+        help="learning-rate schedule over the steps (default constant)",
+    )
+    s.add_argument(
+        "--cycle-weight",
+        type=float,
+        default=1.0,
+        help="weight of the forward-backward cycle-consistency term (default 1.0)",
+    )
+    s.add_argument(
+        "--cluster-weight",
+        type=float,
+        default=0.0,
+        help="weight of the cluster-consistency prior for rigid movers (DBSCAN clusters; default 0 = off)",
+    )
+    s.add_argument(
+        "--rigidity-weight",
+        type=float,
+        default=0.0,
+        help="weight of the local-rigidity (as-rigid-as-possible) prior for deformables (default 0 = off)",
+    )
     s.add_argument("--advance-time", action="store_true", help="textbook Euler in the k-step rollouts")
     s.add_argument("--rollout", type=int, default=3, help="length k of the long rollouts (default 3)")
     s.add_argument("--window", type=int, default=5, help="frames per optimiser step (default 5)")
@@ -761,203 +1056,347 @@ def _add_fit_options(s):
     s.add_argument("--full-res", action="store_true", help="also write flow images at every valid pixel")
     s.add_argument("--no-rrd", action="store_true", help="do not write recording.rrd")
     s.add_argument("--no-results", action="store_true", help="only fit (no flow/tracks/metrics/rrd)")
-    s.add_argument("--chunk", type=int, default=None, metavar="N",
-                   help="long recordings: fit in overlapping chunks of N frames (>= 3), each warm-started from "
-                        "the last; memory follows N, not the recording's length")
-    s.add_argument("--overlap", type=int, default=None, metavar="K",
-                   help="frames shared by consecutive chunks (2 <= K < N; default 2 x (--window - 1), 8 at window "
-                        "5: every frame a chunk owns then has a window's frames of the chunk on both sides, a smaller "
-                        "K fits the frames near the chunks' ends with less motion); each chunk owns half. --resume "
-                        "continues a stopped chunked fit: finished chunks are kept")
+    s.add_argument(
+        "--chunk",
+        type=int,
+        default=None,
+        metavar="N",
+        help="long recordings: fit in overlapping chunks of N frames (>= 3), each warm-started from "
+        "the last; memory follows N, not the recording's length",
+    )
+    s.add_argument(
+        "--overlap",
+        type=int,
+        default=None,
+        metavar="K",
+        help="frames shared by consecutive chunks (2 <= K < N; default 2 x (--window - 1), 8 at window "
+        "5: every frame a chunk owns then has a window's frames of the chunk on both sides, a smaller "
+        "K fits the frames near the chunks' ends with less motion); each chunk owns half. --resume "
+        "continues a stopped chunked fit: finished chunks are kept",
+    )
     _add_fit_input_options(s)
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="taichi-flow", description=(
-        "Scene flow and long-horizon 3D point tracks for depth recordings: EulerFlow fitted in Taichi."))
+    p = argparse.ArgumentParser(
+        prog="taichi-flow",
+        description=("Scene flow and long-horizon 3D point tracks for depth recordings: EulerFlow fitted in Taichi."),
+    )
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     from taichi_flow._version import __version__
+
     p.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    s = sub.add_parser("demo", help="render a synthetic tabletop recording, fit it, score it, write a .rrd",
-                       description="Renders a synthetic tabletop recording (OUT-recording/, runs/demo-recording/ by "
-                       "default), fits the "
-                       "EulerFlow field on the best available arch within a time budget, and writes flow.npz, "
-                       "tracks.npz, metrics.json and recording.rrd into the run folder.")
+    s = sub.add_parser(
+        "demo",
+        help="render a synthetic tabletop recording, fit it, score it, write a .rrd",
+        description="Renders a synthetic tabletop recording (OUT-recording/, runs/demo-recording/ by "
+        "default), fits the "
+        "EulerFlow field on the best available arch within a time budget, and writes flow.npz, "
+        "tracks.npz, metrics.json and recording.rrd into the run folder.",
+    )
     s.add_argument("--out", default="runs/demo", help="run folder (default runs/demo)")
     s.add_argument("--seconds", type=float, default=150.0, help="fit budget in seconds (default 150)")
     s.add_argument("--frames", type=int, default=10, help="frames to render (default 10)")
     s.add_argument("--max-steps", type=int, default=None, help="also stop the fit after this many steps")
-    s.add_argument("--arch", choices=("auto", "cpu", "cuda"), default="auto",
-                   help="Taichi backend (default auto: CUDA when available, else the CPU)")
+    s.add_argument(
+        "--arch",
+        choices=("auto", "cpu", "cuda"),
+        default="auto",
+        help="Taichi backend (default auto: CUDA when available, else the CPU)",
+    )
     s.add_argument("--overwrite", action="store_true", help="replace an existing demo run folder")
     s.set_defaults(func=cmd_demo)
 
-    s = sub.add_parser("synth", help="render a synthetic RGB-D recording (tabletop, garment, body) with exact ground truth",
-                       description="Writes OUT/color/*.png (not for the depth-only body scene), OUT/depth/*.png "
-                       "(uint16 mm), camera_intrinsic.json, meta.json, timestamps.txt and gt/ (flow, labels, tracks, "
-                       "objects.json; with --sensor kinect also sensor_*.npy, what the sensor model did per pixel).")
+    s = sub.add_parser(
+        "synth",
+        help="render a synthetic RGB-D recording (tabletop, garment, body) with exact ground truth",
+        description="Writes OUT/color/*.png (not for the depth-only body scene), OUT/depth/*.png "
+        "(uint16 mm), camera_intrinsic.json, meta.json, timestamps.txt and gt/ (flow, labels, tracks, "
+        "objects.json; with --sensor kinect also sensor_*.npy, what the sensor model did per pixel).",
+    )
     s.add_argument("out", help="output folder (must not exist or be empty)")
-    s.add_argument("--scene", default="tabletop", choices=("tabletop", "garment", "body"),
-                   help="tabletop (default); garment: a shirt lifted ~25 cm by two hands (mean motion 23 cm), 1.1-1.6 m away, "
-                   "textured colour; body: a walking capsule body 2.3-3.9 m away, ~13 cm/frame, depth only")
-    s.add_argument("--sensor", default=None, choices=("legacy", "kinect"),
-                   help="depth sensor model: legacy (the tabletop's default) or kinect (depth-dependent correlated "
-                   "noise, flying pixels, projector shadows, dropout; the garment and body scenes' default)")
-    s.add_argument("--sensor-option", action="append", default=[], metavar="KEY=VALUE",
-                   help="a kinect sensor model field, e.g. disparity_step=0.125 or axial_mm=1.5 (repeatable)")
+    s.add_argument(
+        "--scene",
+        default="tabletop",
+        choices=("tabletop", "garment", "body"),
+        help="tabletop (default); garment: a shirt lifted ~25 cm by two hands (mean motion 23 cm), 1.1-1.6 m away, "
+        "textured colour; body: a walking capsule body 2.3-3.9 m away, ~13 cm/frame, depth only",
+    )
+    s.add_argument(
+        "--sensor",
+        default=None,
+        choices=("legacy", "kinect"),
+        help="depth sensor model: legacy (the tabletop's default) or kinect (depth-dependent correlated "
+        "noise, flying pixels, projector shadows, dropout; the garment and body scenes' default)",
+    )
+    s.add_argument(
+        "--sensor-option",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a kinect sensor model field, e.g. disparity_step=0.125 or axial_mm=1.5 (repeatable)",
+    )
     s.add_argument("--holes", type=float, default=0.0, help="fraction of each frame lost in random discs (default 0)")
-    s.add_argument("--frames", type=int, default=None, help="frames to render (default: the scene's: tabletop 30, "
-                   "garment 2, body 5)")
-    s.add_argument("--fps", type=float, default=None, help="frames per second; motions are in m/s (default: the "
-                   "scene's: tabletop 15, garment 1, body 10)")
+    s.add_argument(
+        "--frames",
+        type=int,
+        default=None,
+        help="frames to render (default: the scene's: tabletop 30, garment 2, body 5)",
+    )
+    s.add_argument(
+        "--fps",
+        type=float,
+        default=None,
+        help="frames per second; motions are in m/s (default: the scene's: tabletop 15, garment 1, body 10)",
+    )
     s.add_argument("--width", type=int, default=None, help="image width in pixels (default: 640; body 600)")
     s.add_argument("--height", type=int, default=None, help="image height in pixels (default: 480; body 500)")
-    s.add_argument("--seed", type=int, default=0, help="seed of the depth noise, missing pixels and track queries "
-                   "(default 0)")
-    s.add_argument("--noise", type=float, default=1.0,
-                   help="depth-noise scale, a factor on the sensor model's noise (default 1.0; 0 = noiseless)")
-    s.add_argument("--objects", default=None, help="comma-separated movers (default: the scene's; tabletop "
-                   "box,ball,cloth,rod)")
+    s.add_argument(
+        "--seed", type=int, default=0, help="seed of the depth noise, missing pixels and track queries (default 0)"
+    )
+    s.add_argument(
+        "--noise",
+        type=float,
+        default=1.0,
+        help="depth-noise scale, a factor on the sensor model's noise (default 1.0; 0 = noiseless)",
+    )
+    s.add_argument(
+        "--objects", default=None, help="comma-separated movers (default: the scene's; tabletop box,ball,cloth,rod)"
+    )
     s.add_argument("--overwrite", action="store_true", help="replace an existing non-empty OUT")
     s.set_defaults(func=cmd_synth)
 
-    s = sub.add_parser("fit", help="fit the EulerFlow field to a recording",
-                       description="Reads INPUT (an Open3D or TUM RGB-D folder, a ROS 1 .bag, a ROS 2 bag folder, "
-                       "an .mcap or .db3 file, a RealSense .bag, an Azure Kinect "
-                       ".mkv, a folder of .ply/.pcd/.npy/.npz point-cloud frames, an Argoverse 2 log, or a "
-                       "sequence .npz) and writes the run folder RUN: config.json, field.npz, sequence.npz, "
-                       "history.json, checkpoint.npz, flow.npz, tracks.npz, metrics.json (when the input has "
-                       "ground truth) and recording.rrd.")
+    s = sub.add_parser(
+        "fit",
+        help="fit the EulerFlow field to a recording",
+        description="Reads INPUT (an Open3D or TUM RGB-D folder, a ROS 1 .bag, a ROS 2 bag folder, "
+        "an .mcap or .db3 file, a RealSense .bag, an Azure Kinect "
+        ".mkv, a folder of .ply/.pcd/.npy/.npz point-cloud frames, an Argoverse 2 log, or a "
+        "sequence .npz) and writes the run folder RUN: config.json, field.npz, sequence.npz, "
+        "history.json, checkpoint.npz, flow.npz, tracks.npz, metrics.json (when the input has "
+        "ground truth) and recording.rrd.",
+    )
     s.add_argument("input", help="the recording (any layout capture.open reads) or a sequence .npz")
     s.add_argument("--out", required=True, help="run folder to write (must not exist unless --resume)")
     _add_fit_options(s)
-    s.add_argument("--resume", action="store_true",
-                   help="continue a killed fit from RUN/checkpoint.npz (without one: the same fit again from step 0)")
-    s.add_argument("--checkpoint-every", type=int, default=30, metavar="EPOCHS",
-                   help="write RUN/checkpoint.npz every this many epochs (and at least every 120 s; default 30)")
+    s.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue a killed fit from RUN/checkpoint.npz (without one: the same fit again from step 0)",
+    )
+    s.add_argument(
+        "--checkpoint-every",
+        type=int,
+        default=30,
+        metavar="EPOCHS",
+        help="write RUN/checkpoint.npz every this many epochs (and at least every 120 s; default 30)",
+    )
     s.add_argument("--gt", default=None, help="recording with ground truth to score against (default: the input)")
     s.set_defaults(func=cmd_fit)
 
-    s = sub.add_parser("batch", help="fit many recordings, on this machine or a Ray cluster",
-                       description="Fits every INPUT (recording paths, glob patterns, or .txt/.list files of paths) "
-                       "as `taichi-flow fit` would, one run folder per recording under OUT (named after the "
-                       "recording), and keeps OUT/batch.json (per recording: state pending/running/done/failed, "
-                       "error, seconds, metrics). Rerunning skips done recordings and resumes killed ones from "
-                       "their checkpoints. Exit code 0: all done; 1: some failed (listed); 2: bad arguments.")
+    s = sub.add_parser(
+        "batch",
+        help="fit many recordings, on this machine or a Ray cluster",
+        description="Fits every INPUT (recording paths, glob patterns, or .txt/.list files of paths) "
+        "as `taichi-flow fit` would, one run folder per recording under OUT (named after the "
+        "recording), and keeps OUT/batch.json (per recording: state pending/running/done/failed, "
+        "error, seconds, metrics). Rerunning skips done recordings and resumes killed ones from "
+        "their checkpoints. Exit code 0: all done; 1: some failed (listed); 2: bad arguments.",
+    )
     s.add_argument("inputs", nargs="+", metavar="INPUT", help="recordings, glob patterns or lists of paths")
     s.add_argument("--out", required=True, help="batch folder: OUT/batch.json, OUT/NAME/ run folders, OUT/logs/")
-    s.add_argument("--engine", choices=("local", "ray"), default="local",
-                   help="local: worker processes on this machine (default); ray: one Ray task per recording")
+    s.add_argument(
+        "--engine",
+        choices=("local", "ray"),
+        default="local",
+        help="local: worker processes on this machine (default); ray: one Ray task per recording",
+    )
     s.add_argument("--workers", type=int, default=1, help="local engine: fits at a time (default 1)")
-    s.add_argument("--threads", type=int, default=None,
-                   help="Taichi CPU threads per worker (local: also the cores each worker is pinned to; default: "
-                   "cores / workers, or --num-cpus with Ray). Taichi compiles its kernels once per thread count")
+    s.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="Taichi CPU threads per worker (local: also the cores each worker is pinned to; default: "
+        "cores / workers, or --num-cpus with Ray). Taichi compiles its kernels once per thread count",
+    )
     s.add_argument("--retry-failed", action="store_true", help="also rerun (and resume) recordings that failed")
-    s.add_argument("--ray-address", default=None,
-                   help="ray engine: the cluster (default, as ray.init(): RAY_ADDRESS, else a cluster running on this "
-                   "machine, else start a local one); auto (a running cluster, else an error), local (start one "
-                   "here), HOST:PORT or ray://HOST:PORT; one that does not answer within 15 s is an error")
+    s.add_argument(
+        "--ray-address",
+        default=None,
+        help="ray engine: the cluster (default, as ray.init(): RAY_ADDRESS, else a cluster running on this "
+        "machine, else start a local one); auto (a running cluster, else an error), local (start one "
+        "here), HOST:PORT or ray://HOST:PORT; one that does not answer within 15 s is an error",
+    )
     s.add_argument("--num-cpus", type=float, default=1, help="ray engine: CPUs per task (default 1)")
-    s.add_argument("--ray-max-retries", type=int, default=2,
-                   help="ray engine: reruns of a task whose worker died; each resumes from its checkpoint (default 2)")
+    s.add_argument(
+        "--ray-max-retries",
+        type=int,
+        default=2,
+        help="ray engine: reruns of a task whose worker died; each resumes from its checkpoint (default 2)",
+    )
     _add_fit_options(s)
     s.set_defaults(func=cmd_batch)
 
-    s = sub.add_parser("export", help="write runs' flow and tracks for training or other tools",
-                       description="Reads run folders (RUN/flow.npz, sequence.npz, tracks.npz) and writes OUT/NAME/ "
-                       "per run: per-frame points, flow (metres), validity, and classes and dynamic flags where "
-                       "ground truth exists, as .npz, .feather (Argoverse 2 flow_labels column names), .ply "
-                       "(points with flow and speed; track frames) or .csv; docs/export-format.md has the layout.")
+    s = sub.add_parser(
+        "export",
+        help="write runs' flow and tracks for training or other tools",
+        description="Reads run folders (RUN/flow.npz, sequence.npz, tracks.npz) and writes OUT/NAME/ "
+        "per run: per-frame points, flow (metres), validity, and classes and dynamic flags where "
+        "ground truth exists, as .npz, .feather (Argoverse 2 flow_labels column names), .ply "
+        "(points with flow and speed; track frames) or .csv; docs/export-format.md has the layout.",
+    )
     s.add_argument("runs", nargs="+", metavar="RUN", help="run folders written by `taichi-flow fit` or `batch`")
-    s.add_argument("--format", choices=("npz", "feather", "ply", "csv", "tapvid3d"), default="npz",
-                   help="file format of each frame (default npz; feather needs pyarrow; tapvid3d: the tracks only, "
-                   "as TAPVid-3D's npz; see docs/export-format.md)")
+    s.add_argument(
+        "--format",
+        choices=("npz", "feather", "ply", "csv", "tapvid3d"),
+        default="npz",
+        help="file format of each frame (default npz; feather needs pyarrow; tapvid3d: the tracks only, "
+        "as TAPVid-3D's npz; see docs/export-format.md)",
+    )
     s.add_argument("--out", required=True, help="folder for OUT/NAME/ (one per run)")
     s.add_argument("--overwrite", action="store_true", help="replace an existing OUT/NAME/ (default: an error)")
     s.add_argument("--no-tracks", action="store_true", help="do not export RUN/tracks.npz")
     s.add_argument("--recording", default=None, help="one RUN: " + RECORDING_HELP)
     s.set_defaults(func=cmd_export)
 
-    s = sub.add_parser("flow", help="write RUN/flow.npz (forward and backward flow per frame)",
-                       description="Reads a run folder; writes RUN/flow.npz with points_i, pixels_i, flow_i, "
-                       "flow_back_i (metres), and flow_image_i at every valid pixel with --full-res.")
+    s = sub.add_parser(
+        "flow",
+        help="write RUN/flow.npz (forward and backward flow per frame)",
+        description="Reads a run folder; writes RUN/flow.npz with points_i, pixels_i, flow_i, "
+        "flow_back_i (metres), and flow_image_i at every valid pixel with --full-res.",
+    )
     s.add_argument("run", help="run folder written by `taichi-flow fit`")
-    s.add_argument("--full-res", action="store_true",
-                   help="also write flow_image_i, the forward flow (metres) at every valid depth pixel (H, W, 3)")
+    s.add_argument(
+        "--full-res",
+        action="store_true",
+        help="also write flow_image_i, the forward flow (metres) at every valid depth pixel (H, W, 3)",
+    )
     s.add_argument("--recording", default=None, help=RECORDING_HELP)
     s.set_defaults(func=cmd_flow)
 
-    s = sub.add_parser("track", help="long-horizon point tracks from a fitted run",
-                       description="Reads a run folder; tracks query points forward and backward in time by "
-                       "Euler steps with time advancing and writes tracks.npz (points (T,Q,3) metres, visible "
-                       "(T,Q), query_frame (Q,)), and one .ply per frame with --ply.")
+    s = sub.add_parser(
+        "track",
+        help="long-horizon point tracks from a fitted run",
+        description="Reads a run folder; tracks query points forward and backward in time by "
+        "Euler steps with time advancing and writes tracks.npz (points (T,Q,3) metres, visible "
+        "(T,Q), query_frame (Q,)), and one .ply per frame with --ply.",
+    )
     g = s.add_mutually_exclusive_group()
     g.add_argument("--points", help=".npy (Q, 3) metres in frame --from-frame's coordinates")
     g.add_argument("--pixels", help=".npy (Q, 2) (row, col) pixels of frame --from-frame")
     g.add_argument("--mask", help="mask image of the object to follow in frame --from-frame")
     g.add_argument("--grid", type=int, help="a grid sample of frame --from-frame every GRID pixels")
     s.add_argument("run", help="run folder written by `taichi-flow fit`")
-    s.add_argument("--from-frame", type=int, default=0,
-                   help="the frame (sequence index) the query points are in (default 0)")
-    s.add_argument("--substeps", type=int, choices=(1, 2, 4, 8), default=1,
-                   help="Euler sub-steps per frame interval (default 1)")
-    s.add_argument("--max-tracks", type=int, default=400,
-                   help="at most this many tracks from --mask or the default queries (default 400)")
+    s.add_argument(
+        "--from-frame", type=int, default=0, help="the frame (sequence index) the query points are in (default 0)"
+    )
+    s.add_argument(
+        "--substeps", type=int, choices=(1, 2, 4, 8), default=1, help="Euler sub-steps per frame interval (default 1)"
+    )
+    s.add_argument(
+        "--max-tracks",
+        type=int,
+        default=400,
+        help="at most this many tracks from --mask or the default queries (default 400)",
+    )
     s.add_argument("--seed", type=int, default=0, help="seed of the sample of query points (default 0)")
-    s.add_argument("--out", default=None,
-                   help="tracks file (default: RUN/tracks.npz when the run has none, else RUN/tracks-2.npz, -3, ... "
-                   "beside the fit's; --overwrite replaces RUN/tracks.npz)")
+    s.add_argument(
+        "--out",
+        default=None,
+        help="tracks file (default: RUN/tracks.npz when the run has none, else RUN/tracks-2.npz, -3, ... "
+        "beside the fit's; --overwrite replaces RUN/tracks.npz)",
+    )
     s.add_argument("--overwrite", action="store_true", help="without --out: replace the fit's RUN/tracks.npz")
     s.add_argument("--ply", default=None, help="folder for one .ply per frame")
     s.add_argument("--recording", default=None, help=RECORDING_HELP)
     s.set_defaults(func=cmd_track)
 
-    s = sub.add_parser("eval", help="score a run against ground truth, write RUN/metrics.json",
-                       description="Flow metrics at every pixel with ground truth (EPE, accuracy, threeway EPE, "
-                       "dynamic normalised EPE, per object) and track metrics, against a recording's gt/ folder "
-                       "or Argoverse 2 labels; or a benchmark's own files: DeepDeform .sflow/.oflow (3-D and 2-D "
-                       "EPE), a TAPVid-3D .npz (APD, occlusion accuracy, 3-D average Jaccard).")
+    s = sub.add_parser(
+        "eval",
+        help="score a run against ground truth, write RUN/metrics.json",
+        description="Flow metrics at every pixel with ground truth (EPE, accuracy, threeway EPE, "
+        "dynamic normalised EPE, per object) and track metrics, against a recording's gt/ folder "
+        "or Argoverse 2 labels; or a benchmark's own files: DeepDeform .sflow/.oflow (3-D and 2-D "
+        "EPE), a TAPVid-3D .npz (APD, occlusion accuracy, 3-D average Jaccard).",
+    )
     s.add_argument("run", help="run folder written by `taichi-flow fit`")
-    s.add_argument("--gt", default=None, help="recording with ground truth (default: the run's input, at the absolute "
-                   "path config.json keeps; a recording with ground truth must be the one the run was fitted to, unchanged), "
-                   "or a benchmark's file: a DeepDeform sequence folder, a TAPVid-3D .npz")
-    s.add_argument("--static-scene", action="store_true",
-                   help="the scene is static: score against the camera motion implied by the recording's poses")
-    s.add_argument("--format", choices=("ours", "av2", "deepdeform", "tapvid3d"), default=None,
-                   help="the ground truth's format: ours (a recording's gt/), av2 (Argoverse 2 logs), deepdeform "
-                   "(a sequence folder's scene_flow/*.sflow, optical_flow/*.oflow, mask/), tapvid3d (an .npz); "
-                   "default: detected from --gt, an error when ambiguous (docs/your-data.md)")
-    s.add_argument("--substeps", type=int, choices=(1, 2, 4, 8), default=1,
-                   help="deepdeform, tapvid3d: Euler sub-steps per frame of the tracks scored (default 1)")
+    s.add_argument(
+        "--gt",
+        default=None,
+        help="recording with ground truth (default: the run's input, at the absolute "
+        "path config.json keeps; a recording with ground truth must be the one the run was fitted to, unchanged), "
+        "or a benchmark's file: a DeepDeform sequence folder, a TAPVid-3D .npz",
+    )
+    s.add_argument(
+        "--static-scene",
+        action="store_true",
+        help="the scene is static: score against the camera motion implied by the recording's poses",
+    )
+    s.add_argument(
+        "--format",
+        choices=("ours", "av2", "deepdeform", "tapvid3d"),
+        default=None,
+        help="the ground truth's format: ours (a recording's gt/), av2 (Argoverse 2 logs), deepdeform "
+        "(a sequence folder's scene_flow/*.sflow, optical_flow/*.oflow, mask/), tapvid3d (an .npz); "
+        "default: detected from --gt, an error when ambiguous (docs/your-data.md)",
+    )
+    s.add_argument(
+        "--substeps",
+        type=int,
+        choices=(1, 2, 4, 8),
+        default=1,
+        help="deepdeform, tapvid3d: Euler sub-steps per frame of the tracks scored (default 1)",
+    )
     s.set_defaults(func=cmd_eval)
 
-    s = sub.add_parser("view", help="open RUN/recording.rrd in the Rerun viewer, serve it, or screenshot it",
-                       formatter_class=argparse.RawDescriptionHelpFormatter, description=VIEW_HELP)
+    s = sub.add_parser(
+        "view",
+        help="open RUN/recording.rrd in the Rerun viewer, serve it, or screenshot it",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description=VIEW_HELP,
+    )
     s.add_argument("run", help="run folder or .rrd file")
     from taichi_flow.viz.recording import add_rerun_args
+
     add_rerun_args(s)
-    s.add_argument("--bind", default="127.0.0.1",
-                   help="address --serve listens on (default 127.0.0.1: this machine only; 0.0.0.0 = every interface)")
+    s.add_argument(
+        "--bind",
+        default="127.0.0.1",
+        help="address --serve listens on (default 127.0.0.1: this machine only; 0.0.0.0 = every interface)",
+    )
     s.add_argument("--web-port", type=int, default=9090, help="--serve: the web viewer's HTTP port (default 9090)")
     s.add_argument("--grpc-port", type=int, default=9876, help="--serve: the recording's gRPC port (default 9876)")
-    s.add_argument("--screenshot", metavar="OUT.png", default=None,
-                   help="open the recording in a headless viewer and save the default view as a PNG")
+    s.add_argument(
+        "--screenshot",
+        metavar="OUT.png",
+        default=None,
+        help="open the recording in a headless viewer and save the default view as a PNG",
+    )
     s.add_argument("--frame", type=int, default=None, help="--screenshot: the frame shown (default the first)")
     s.add_argument("--window-size", default="1280x720", help="--screenshot: the window, WxH (default 1280x720)")
-    s.add_argument("--dense", type=int, default=0, metavar="K",
-                   help="first rewrite RUN/recording.rrd with a display cloud of every K-th depth pixel")
-    s.add_argument("--lossless", action="store_true",
-                   help="first rewrite RUN/recording.rrd with raw colour and float32 depth (default: JPEG, uint16 mm)")
+    s.add_argument(
+        "--dense",
+        type=int,
+        default=0,
+        metavar="K",
+        help="first rewrite RUN/recording.rrd with a display cloud of every K-th depth pixel",
+    )
+    s.add_argument(
+        "--lossless",
+        action="store_true",
+        help="first rewrite RUN/recording.rrd with raw colour and float32 depth (default: JPEG, uint16 mm)",
+    )
     s.add_argument("--recording", default=None, help=RECORDING_HELP)
     s.add_argument("--overwrite", action="store_true", help="--save: replace an existing file")
     s.set_defaults(func=cmd_view)
     _add_info_and_record(sub)
     _add_quiet_after(sub)
     for sp in sub.choices.values():
-        sp.formatter_class = (_RawDefaultsFormatter if sp.formatter_class is argparse.RawDescriptionHelpFormatter
-                              else _DefaultsFormatter)
+        sp.formatter_class = (
+            _RawDefaultsFormatter if sp.formatter_class is argparse.RawDescriptionHelpFormatter else _DefaultsFormatter
+        )
     return p
 
 
@@ -967,8 +1406,12 @@ class _DefaultsFormatter(argparse.HelpFormatter):
 
     def _get_help_string(self, action):
         h = action.help or ""
-        if (not action.option_strings or action.default in (None, False, argparse.SUPPRESS)
-                or "default" in h.lower() or h == argparse.SUPPRESS):
+        if (
+            not action.option_strings
+            or action.default in (None, False, argparse.SUPPRESS)
+            or "default" in h.lower()
+            or h == argparse.SUPPRESS
+        ):
             return h
         return h + " (default: %(default)s)"
 

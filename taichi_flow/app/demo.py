@@ -6,6 +6,7 @@ when it converges, within a time budget) on the best available arch, writes flow
 tracks.npz, metrics.json and recording.rrd into RUN, and prints the metrics beside the untrained
 field's.
 """
+
 from __future__ import annotations
 
 import json
@@ -19,8 +20,15 @@ DEMO = dict(width=320, height=240, fps=15.0, seed=0)
 DEMO_POINTS = 2000  # points per frame for the CPU budget
 
 
-def run_demo(out: str = "runs/demo", seconds: float = 150.0, arch: str = "auto", frames: int = 10,
-             quiet: bool = False, overwrite: bool = False, max_steps: int | None = None) -> dict:
+def run_demo(
+    out: str = "runs/demo",
+    seconds: float = 150.0,
+    arch: str = "auto",
+    frames: int = 10,
+    quiet: bool = False,
+    overwrite: bool = False,
+    max_steps: int | None = None,
+) -> dict:
     import capture
     from capture import synthetic
     from taichi_flow.runs.run import load_run
@@ -39,8 +47,9 @@ def run_demo(out: str = "runs/demo", seconds: float = 150.0, arch: str = "auto",
     replace = [p for p in (out, rec_path) if os.path.lexists(p) and (not os.path.isdir(p) or os.listdir(p))]
     for p in replace:
         if not overwrite:
-            raise FitError(f"{p}: exists and is not empty; pass --overwrite to replace a previous demo, "
-                           "or choose another --out")
+            raise FitError(
+                f"{p}: exists and is not empty; pass --overwrite to replace a previous demo, or choose another --out"
+            )
         why = _not_ours(p, rec_path, is_recording=p == rec_path)
         if why:
             raise FitError(f"{p}: not replaced, {why}; move it away or choose another --out")
@@ -59,8 +68,18 @@ def run_demo(out: str = "runs/demo", seconds: float = 150.0, arch: str = "auto",
     seq = rec.to_sequence(remove_plane=pre.get("remove_plane", False), plane_distance=pre.get("plane_distance"))
     say(f"      {seq}")
     rt = runtime.init(arch)
-    cfg = resolve(FitConfig(preset="auto", field="auto", max_seconds=seconds, max_steps=max_steps,
-                            max_points=DEMO_POINTS, arch=arch, progress=not quiet), seq)
+    cfg = resolve(
+        FitConfig(
+            preset="auto",
+            field="auto",
+            max_seconds=seconds,
+            max_steps=max_steps,
+            max_points=DEMO_POINTS,
+            arch=arch,
+            progress=not quiet,
+        ),
+        seq,
+    )
     say(f"      {describe(cfg)}")
     say(f"[2/4] fitting on {rt['arch']} until it converges, at most {seconds:.0f} s ({DEMO_POINTS} points per frame)")
     res = fit(seq, cfg, out=out)
@@ -71,20 +90,32 @@ def run_demo(out: str = "runs/demo", seconds: float = 150.0, arch: str = "auto",
     written, metrics = pipeline.write_results(run, rec, gt_path=rec.path)
     untrained_run = _untrained(run, make_field, cfg)
     base = evaluate_run(untrained_run, rec_path, with_tracks=True)
-    summary = {"fitted": _headline(metrics), "untrained": _headline(base), "fit_seconds": res.seconds,
-               "steps": res.steps, "arch": rt["arch"], "total_seconds": time.perf_counter() - t0}
+    summary = {
+        "fitted": _headline(metrics),
+        "untrained": _headline(base),
+        "fit_seconds": res.seconds,
+        "steps": res.steps,
+        "arch": rt["arch"],
+        "total_seconds": time.perf_counter() - t0,
+    }
     pipeline.save_json(os.path.join(out, "demo_summary.json"), summary)
     if not quiet:
         print(format_table(metrics))
-        print("[4/4] fitted vs untrained field (EPE and track error in mm; rel_dynamic, track_apd and "
-              "track_within_2cm_last are fractions):")
+        print(
+            "[4/4] fitted vs untrained field (EPE and track error in mm; rel_dynamic, track_apd and "
+            "track_within_2cm_last are fractions):"
+        )
         for k in summary["fitted"]:
-            print(f"      {k:28s} {_with_unit(k, summary['fitted'][k]):>10}   "
-                  f"(untrained {_with_unit(k, summary['untrained'][k])})")
+            print(
+                f"      {k:28s} {_with_unit(k, summary['fitted'][k]):>10}   "
+                f"(untrained {_with_unit(k, summary['untrained'][k])})"
+            )
         if run.field.kind == "grid":
-            print("      The untrained grid field is zero flow, which is (nearly) exact on static points: it wins\n"
-                  "      epe_static, and epe, which the static points dominate, by construction; the fitted epe_static\n"
-                  "      is the flow the fit wrongly gives static surfaces (README: What it does not do yet).")
+            print(
+                "      The untrained grid field is zero flow, which is (nearly) exact on static points: it wins\n"
+                "      epe_static, and epe, which the static points dominate, by construction; the fitted epe_static\n"
+                "      is the flow the fit wrongly gives static surfaces (README: What it does not do yet)."
+            )
         print(f"done in {summary['total_seconds']:.0f} s. Run folder: {out}")
         for p in written:
             print(f"  {p}")
@@ -100,8 +131,11 @@ RECORDING_FILES = {"color", "depth", "gt", "camera_intrinsic.json", "meta.json",
 def _mark(folder: str, rec_path: str) -> None:
     """Leave the marker that proves a later ``demo --overwrite`` that ``folder`` is the demo's."""
     from capture.files import atomic_write_text
-    atomic_write_text(os.path.join(folder, MARKER),
-                      json.dumps({"made_by": "taichi-flow demo", "recording": os.path.abspath(rec_path)}))
+
+    atomic_write_text(
+        os.path.join(folder, MARKER),
+        json.dumps({"made_by": "taichi-flow demo", "recording": os.path.abspath(rec_path)}),
+    )
 
 
 def _not_ours(path: str, rec_path: str, *, is_recording: bool) -> str | None:
@@ -136,6 +170,7 @@ def _untrained(run, make_field, cfg):
     field's zero flow (the same layout, every displacement zero)."""
     import copy
     import numpy as np
+
     r = copy.copy(run)
     if run.field.kind == "grid":
         r.field = make_field(run.field.config(), seed=cfg.seed, state=run.field.state())
@@ -156,6 +191,11 @@ def _headline(m: dict) -> dict:
     f = m["flow"]
     out = {k: float(f[k]) for k in ("epe", "epe_dynamic", "epe_static", "rel_dynamic") if k in f}
     if "tracks" in m:
-        out.update({k: float(m["tracks"][k]) for k in ("track_apd", "track_median_error", "track_within_2cm_last")
-                    if k in m["tracks"]})
+        out.update(
+            {
+                k: float(m["tracks"][k])
+                for k in ("track_apd", "track_median_error", "track_within_2cm_last")
+                if k in m["tracks"]
+            }
+        )
     return out

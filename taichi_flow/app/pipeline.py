@@ -1,5 +1,6 @@
 """The steps a run goes through after the fit, shared by the CLI commands and the demo:
 flow.npz, tracks.npz, metrics.json and recording.rrd in a run folder."""
+
 from __future__ import annotations
 
 import json
@@ -12,9 +13,23 @@ from capture.files import atomic_write_text
 from taichi_flow.store.folder import naming
 
 
-def open_input(path: str, *, preset: str = "tabletop", max_points=None, voxel_size=None, seed=0,
-               depth_range=None, remove_plane=False, workspace=None, remove_outliers=False, open_options=None,
-               fit_cap=None, plane_distance=None, intrinsics=None, depth_scale=None):
+def open_input(
+    path: str,
+    *,
+    preset: str = "tabletop",
+    max_points=None,
+    voxel_size=None,
+    seed=0,
+    depth_range=None,
+    remove_plane=False,
+    workspace=None,
+    remove_outliers=False,
+    open_options=None,
+    fit_cap=None,
+    plane_distance=None,
+    intrinsics=None,
+    depth_scale=None,
+):
     """A recording folder/file (any layout capture.open reads) or a Sequence .npz ->
     (Sequence, Recording or None).
 
@@ -32,6 +47,7 @@ def open_input(path: str, *, preset: str = "tabletop", max_points=None, voxel_si
     """
     import capture
     from capture.sequence import Sequence, SequenceError
+
     open_options = {k: v for k, v in (open_options or {}).items() if v is not None}
     if intrinsics is not None:  # JSON-able, so that later commands reopen the recording the same way
         if isinstance(intrinsics, (str, os.PathLike)) and os.path.exists(intrinsics):
@@ -48,16 +64,22 @@ def open_input(path: str, *, preset: str = "tabletop", max_points=None, voxel_si
             seq, seq_error = None, e
         if seq is not None:
             if open_options:
-                raise ValueError(f"{path}: {', '.join(sorted(open_options))} apply to recordings (the topic options "
-                                 f"to ROS bags), not to a sequence .npz")
+                raise ValueError(
+                    f"{path}: {', '.join(sorted(open_options))} apply to recordings (the topic options "
+                    f"to ROS bags), not to a sequence .npz"
+                )
             return seq, None
         import zipfile
+
         if not zipfile.is_zipfile(path):  # a cut-short .npz has no zip directory at its end
-            raise SequenceError(f"{path}: a sequence .npz that is truncated or corrupt (not a complete zip "
-                                f"archive; {os.path.getsize(path)} bytes)")
+            raise SequenceError(
+                f"{path}: a sequence .npz that is truncated or corrupt (not a complete zip "
+                f"archive; {os.path.getsize(path)} bytes)"
+            )
         raise seq_error  # a sequence file that does not read, named as one (capture reads no single .npz)
     rec = capture.open(path, **open_options)
     from taichi_flow.runs.run import recording_identity
+
     identity = recording_identity(rec)  # kept in sequence.npz and config.json: later commands check it
     kw = {}
     if getattr(rec, "kind", None) == "av2":
@@ -82,8 +104,10 @@ def open_input(path: str, *, preset: str = "tabletop", max_points=None, voxel_si
         kw["max_points"] = int(fit_cap)
     seq = rec.to_sequence(seed=seed, **kw)
     seq.meta["recording"] = identity
-    reopen = {**(getattr(rec, "open_options", None) or {}),
-              **{k: open_options[k] for k in ("intrinsics", "depth_scale") if k in open_options}}
+    reopen = {
+        **(getattr(rec, "open_options", None) or {}),
+        **{k: open_options[k] for k in ("intrinsics", "depth_scale") if k in open_options},
+    }
     if reopen:
         seq.meta["open_options"] = reopen
     return seq, rec
@@ -93,6 +117,7 @@ def write_flow_file(run, recording=None, full_res: bool = False) -> str:
     """RUN/flow.npz, computed and written frame by frame (``query.write_flow_stream``): memory
     holds one frame's flow (and, with ``full_res``, one (H, W, 3) flow image), whatever the length."""
     from taichi_flow.analysis.query import flow_image, iter_sequence_flow, write_flow_stream
+
     seq = run.sequence
     items = iter_sequence_flow(run.field, run.units, seq, poses=run.poses if run.poses is not None else False)
     if full_res and recording is not None and getattr(recording, "intrinsics", None) is not None:
@@ -104,10 +129,21 @@ def write_flow_file(run, recording=None, full_res: bool = False) -> str:
             for k, v in it:
                 yield k, v
                 if k.startswith("flow_") and not k.startswith("flow_back_"):  # frame i's forward flow
-                    i = int(k[len("flow_"):])
-                    yield f"flow_image_{i:06d}", flow_image(run.field, run.units, run.num_frames, i,
-                                                            recording[fr[i]].depth, K, poses=run.poses,
-                                                            depth_range=drange)
+                    i = int(k[len("flow_") :])
+                    yield (
+                        f"flow_image_{i:06d}",
+                        flow_image(
+                            run.field,
+                            run.units,
+                            run.num_frames,
+                            i,
+                            recording[fr[i]].depth,
+                            K,
+                            poses=run.poses,
+                            depth_range=drange,
+                        ),
+                    )
+
         items = with_images(items)
     path = run.file("flow.npz")
     with naming(path):
@@ -119,15 +155,21 @@ def _finite(items, path):
     """The (key, array) items of flow.npz, refusing NaN or infinite points and flow (a field
     that predicts them is broken; flow_image_i is NaN by design where a pixel has no depth)."""
     for k, v in items:
-        if not k.startswith(("flow_image_", "pixels_")) and np.asarray(v).dtype.kind == "f" and not np.all(np.isfinite(v)):
-            raise ValueError(f"{path}: {k} would hold NaN or infinite values; not written (the field is broken: "
-                             "refit the run)")
+        if (
+            not k.startswith(("flow_image_", "pixels_"))
+            and np.asarray(v).dtype.kind == "f"
+            and not np.all(np.isfinite(v))
+        ):
+            raise ValueError(
+                f"{path}: {k} would hold NaN or infinite values; not written (the field is broken: refit the run)"
+            )
         yield k, v
 
 
 def _recording_gt(recording):
     """The recording's GroundTruth when it has a gt/ folder, else None."""
     from capture.groundtruth import has_gt, load_gt
+
     path = getattr(recording, "path", None) if recording is not None else None
     return load_gt(path) if path and os.path.isdir(path) and has_gt(path) else None
 
@@ -149,9 +191,19 @@ def default_track_queries(run, recording=None, max_tracks: int = 400, seed: int 
     return p0[sel].astype(np.float64), np.zeros(len(sel), np.int64), None
 
 
-def write_tracks_file(run, points, query_frame, *, label=None, recording=None, substeps: int = 1,
-                      out: str | None = None, ply_dir: str | None = None) -> str:
+def write_tracks_file(
+    run,
+    points,
+    query_frame,
+    *,
+    label=None,
+    recording=None,
+    substeps: int = 1,
+    out: str | None = None,
+    ply_dir: str | None = None,
+) -> str:
     from taichi_flow.analysis.tracks import track, visibility, save_tracks, write_ply_frames
+
     T = run.num_frames
     pts = track(run.field, run.units, T, points, query_frame, substeps=substeps, poses=run.poses)
     if recording is not None and getattr(recording, "intrinsics", None) is not None:
@@ -171,6 +223,7 @@ def write_tracks_file(run, points, query_frame, *, label=None, recording=None, s
 def write_metrics_file(run, gt_path: str, static_scene: bool = False) -> dict:
     from taichi_flow.scoring.evaluate import evaluate_run
     from taichi_flow.scoring.metrics import write_metrics
+
     m = evaluate_run(run, gt_path, static_scene=static_scene)
     with naming(run.file("metrics.json")):
         write_metrics(run.file("metrics.json"), m)
@@ -181,12 +234,14 @@ def write_rrd(run, recording=None, path: str | None = None, metrics: dict | None
     """RUN/recording.rrd (``viz.write_recording``; ``options``: its dense, lossless, min_speed, ...),
     with the object names of gt/objects.json and the scores of ``metrics`` (default: RUN/metrics.json)."""
     from taichi_flow.viz.recording import write_recording
+
     if metrics is None and os.path.exists(run.file("metrics.json")):
         with open(run.file("metrics.json")) as f:
             metrics = json.load(f)
     flow = None
     if os.path.exists(run.file("flow.npz")):
         from taichi_flow.store.folder import RunFolderError
+
         try:
             with np.load(run.file("flow.npz")) as z:  # the recording shows points and their flow, not flow images
                 flow = {k: z[k] for k in z.files if not k.startswith("flow_image_")}
@@ -197,19 +252,32 @@ def write_rrd(run, recording=None, path: str | None = None, metrics: dict | None
     gt = _recording_gt(recording)
     if gt is not None and run.sequence.pixels is not None:
         fr = run.sequence.recording_frames
-        labels = [gt.sample(fr[i], run.sequence.pixels[i])[1].astype(np.int32) for i in range(run.num_frames)
-                  if fr[i] < len(gt)]
+        labels = [
+            gt.sample(fr[i], run.sequence.pixels[i])[1].astype(np.int32)
+            for i in range(run.num_frames)
+            if fr[i] < len(gt)
+        ]
         if len(labels) != run.num_frames:
             labels = None
     path = path or run.file("recording.rrd")
     with naming(path):
-        return write_recording(path, run.sequence, flow=flow, tracks=tracks,
-                               history=run.history, recording=recording, labels=labels, metrics=metrics,
-                               class_names=gt.object_names() if gt is not None else None, **options)
+        return write_recording(
+            path,
+            run.sequence,
+            flow=flow,
+            tracks=tracks,
+            history=run.history,
+            recording=recording,
+            labels=labels,
+            metrics=metrics,
+            class_names=gt.object_names() if gt is not None else None,
+            **options,
+        )
 
 
-def write_results(run, recording=None, *, full_res: bool = False, rrd: bool = True, gt_path: str | None = None,
-                  say=print, phases=None):
+def write_results(
+    run, recording=None, *, full_res: bool = False, rrd: bool = True, gt_path: str | None = None, say=print, phases=None
+):
     """Everything after the fit: flow.npz, tracks.npz, metrics.json (when ``gt_path`` is given),
     cost.png and recording.rrd; ``say`` gets the run's summary (``summary.format_summary``).
     ``phases``: the command's ``progress.Phases``: each output is announced as it starts, its
@@ -218,6 +286,7 @@ def write_results(run, recording=None, *, full_res: bool = False, rrd: bool = Tr
     printed its timing line already). Returns (paths written, metrics or None)."""
     from taichi_flow.analysis import summary
     from taichi_flow.fitting.progress import Phases
+
     ph = phases if phases is not None else Phases(enabled=False)
     with ph.phase("flow", "writing flow.npz"):
         written = [write_flow_file(run, recording, full_res=full_res)]
@@ -240,12 +309,18 @@ def write_results(run, recording=None, *, full_res: bool = False, rrd: bool = Tr
     if phases is not None and isinstance(run.history, dict):
         run.history["phases"] = {**(run.history.get("phases") or {}), **phases.as_dict()}
         from taichi_flow.store.folder import RunFolder
+
         RunFolder(run.path).write_history(run.history)
     if say is not None:
         with np.load(written[0]) as flow, np.load(written[1]) as tracks:  # lazy: a member is read when used
-            say(summary.format_summary(summary.run_summary(run.history, flow, tracks, num_frames=run.num_frames,
-                                                           fps=run.sequence.fps, metrics=metrics),
-                                       fit_line=phases is None))
+            say(
+                summary.format_summary(
+                    summary.run_summary(
+                        run.history, flow, tracks, num_frames=run.num_frames, fps=run.sequence.fps, metrics=metrics
+                    ),
+                    fit_line=phases is None,
+                )
+            )
     return written, metrics
 
 

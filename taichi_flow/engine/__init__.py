@@ -4,4 +4,18 @@ regression, the runtime (``ti.init``, once). It imports NumPy, SciPy, Taichi and
 nothing else of the package: every policy (presets, guides, budgets) lives in ``taichi_flow.fitting``.
 """
 
-__all__ = ["runtime", "kernels", "launch", "chamfer", "objective", "priors", "clusters", "optim", "fitter", "warm_start", "fields", "device", "frontend"]
+__all__ = [
+    "runtime",
+    "kernels",
+    "launch",
+    "chamfer",
+    "objective",
+    "priors",
+    "clusters",
+    "optim",
+    "fitter",
+    "warm_start",
+    "fields",
+    "device",
+    "frontend",
+]

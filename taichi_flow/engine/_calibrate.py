@@ -1,5 +1,6 @@
 """A parallel compute loop for runtime's worker pinning (kernels cannot live in runtime.py,
 which postpones its annotations)."""
+
 import taichi as ti
 
 

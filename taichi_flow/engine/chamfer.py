@@ -37,6 +37,7 @@ Float safety: cells are h = (r / s) * (1 + 1e-3) wide and the cell-skip test kee
 beyond tabletop ±50 or LiDAR ±100 m); in float64 the limit is astronomically large.
 Coordinates must be finite (a NaN point is never anyone's neighbour; a NaN query finds none).
 """
+
 import math
 
 import numpy as np
@@ -101,6 +102,7 @@ def _next_pow2(n: int) -> int:
 # Taichi functions shared by the build, the query and the Chamfer kernels
 # ---------------------------------------------------------------------------------------------
 
+
 @ti.func
 def _cell(x, inv_h):
     """Integer cell (i64) of one coordinate."""
@@ -110,8 +112,10 @@ def _cell(x, inv_h):
 @ti.func
 def _bucket(cx, cy, cz, shift):
     """Bucket index in [0, 2^(64 - shift)) of the cell (cx, cy, cz), all i64."""
-    return _mix((ti.cast(cx, ti.u64) * ti.u64(_K1)) ^ (ti.cast(cy, ti.u64) * ti.u64(_K2))
-                ^ (ti.cast(cz, ti.u64) * ti.u64(_K3)), shift)
+    return _mix(
+        (ti.cast(cx, ti.u64) * ti.u64(_K1)) ^ (ti.cast(cy, ti.u64) * ti.u64(_K2)) ^ (ti.cast(cz, ti.u64) * ti.u64(_K3)),
+        shift,
+    )
 
 
 @ti.func
@@ -130,11 +134,20 @@ def _cell_gaps(q0, q1, q2, h, inv_h):
     cy = _cell(q1, inv_h)
     cz = _cell(q2, inv_h)
     slack = _SKIP_SLACK * h
-    lo = ti.Vector([ti.max(q0 - ti.cast(cx, float) * h - slack, 0.0), ti.max(q1 - ti.cast(cy, float) * h - slack, 0.0),
-                    ti.max(q2 - ti.cast(cz, float) * h - slack, 0.0)])
-    hi = ti.Vector([ti.max(ti.cast(cx + 1, float) * h - q0 - slack, 0.0),
-                    ti.max(ti.cast(cy + 1, float) * h - q1 - slack, 0.0),
-                    ti.max(ti.cast(cz + 1, float) * h - q2 - slack, 0.0)])
+    lo = ti.Vector(
+        [
+            ti.max(q0 - ti.cast(cx, float) * h - slack, 0.0),
+            ti.max(q1 - ti.cast(cy, float) * h - slack, 0.0),
+            ti.max(q2 - ti.cast(cz, float) * h - slack, 0.0),
+        ]
+    )
+    hi = ti.Vector(
+        [
+            ti.max(ti.cast(cx + 1, float) * h - q0 - slack, 0.0),
+            ti.max(ti.cast(cy + 1, float) * h - q1 - slack, 0.0),
+            ti.max(ti.cast(cz + 1, float) * h - q2 - slack, 0.0),
+        ]
+    )
     return cx, cy, cz, lo, hi
 
 
@@ -157,8 +170,20 @@ def _scan(j0, j1, q0, q1, q2, best, bj, bi, spts: ti.template(), sidx: ti.templa
 
 
 @ti.func
-def _search(q0, q1, q2, best0, spts: ti.template(), sidx: ti.template(), start: ti.template(),
-            offs: ti.template(), h, inv_h, shift, boff):
+def _search(
+    q0,
+    q1,
+    q2,
+    best0,
+    spts: ti.template(),
+    sidx: ti.template(),
+    start: ti.template(),
+    offs: ti.template(),
+    h,
+    inv_h,
+    shift,
+    boff,
+):
     """Nearest point to q with d2 < best0 -> (d2, sorted position j, original index).
 
     (best0, -1, -1) when there is none. spts (N, 3) sorted points, sidx (N,) original
@@ -202,8 +227,7 @@ def _search(q0, q1, q2, best0, spts: ti.template(), sidx: ti.template(), start: 
 
 
 @ti.func
-def _search27(q0, q1, q2, best0, spts: ti.template(), sidx: ti.template(), start: ti.template(), h, inv_h,
-              shift, boff):
+def _search27(q0, q1, q2, best0, spts: ti.template(), sidx: ti.template(), start: ti.template(), h, inv_h, shift, boff):
     """``_search`` for cells of side >= r (cells_per_radius = 1), its 27 neighbour cells unrolled
     at compile time, own cell first, then faces, edges, corners: the least squared gap to each
     axis' low / middle / high cell and each axis' part of the bucket hash are formed once, so a
@@ -228,8 +252,21 @@ def _search27(q0, q1, q2, best0, spts: ti.template(), sidx: ti.template(), start
 
 
 @ti.func
-def _find(q0, q1, q2, best0, spts: ti.template(), sidx: ti.template(), start: ti.template(),
-          offs: ti.template(), h, inv_h, shift, s1: ti.template(), boff=0):
+def _find(
+    q0,
+    q1,
+    q2,
+    best0,
+    spts: ti.template(),
+    sidx: ti.template(),
+    start: ti.template(),
+    offs: ti.template(),
+    h,
+    inv_h,
+    shift,
+    s1: ti.template(),
+    boff=0,
+):
     """The search for the grid's cells_per_radius: unrolled for 1 (``s1``), else by ``offs``."""
     r0, r1, r2 = best0, -1, -1
     if ti.static(s1):
@@ -257,9 +294,9 @@ _ORDER27 = tuple(tuple(int(v) for v in row[:3]) for row in _offsets(1))  # (dx, 
 # The counting sort: the three steps, and ``_sort``, which runs them serially or in passes
 # ---------------------------------------------------------------------------------------------
 
+
 @ti.func
-def _bin(i, boff, shift, inv_h, x: ti.template(), pbucket: ti.template(), prank: ti.template(),
-         count: ti.template()):
+def _bin(i, boff, shift, inv_h, x: ti.template(), pbucket: ti.template(), prank: ti.template(), count: ti.template()):
     """Step 1 for row i of x: its bucket (among the cloud's, which start at ``boff``) and its rank
     among the bucket's points so far (count[b] += 1)."""
     b = boff + _bucket(_cell(x[i, 0], inv_h), _cell(x[i, 1], inv_h), _cell(x[i, 2], inv_h), shift)
@@ -279,8 +316,16 @@ def _prefix(b0, b1, run, count: ti.template(), start: ti.template()):
 
 
 @ti.func
-def _place(i, x_off, x: ti.template(), spts: ti.template(), sidx: ti.template(), pbucket: ti.template(),
-           prank: ti.template(), start: ti.template()):
+def _place(
+    i,
+    x_off,
+    x: ti.template(),
+    spts: ti.template(),
+    sidx: ti.template(),
+    pbucket: ti.template(),
+    prank: ti.template(),
+    start: ti.template(),
+):
     """Step 3 for row i of x (a cloud starting at row x_off): its row in bucket order."""
     j = start[pbucket[i]] + prank[i]
     for c in ti.static(range(3)):
@@ -289,10 +334,24 @@ def _place(i, x_off, x: ti.template(), spts: ti.template(), sidx: ti.template(),
 
 
 @ti.func
-def _sort(x: ti.template(), spts: ti.template(), sidx: ti.template(), pbucket: ti.template(),
-          prank: ti.template(), count: ti.template(), start: ti.template(), bsum: ti.template(),
-          seg: ti.template(), qcum: ti.template(), bcum: ti.template(), S, inv_h, grad: ti.template(),
-          zero_grad: ti.template(), serial: ti.template()):
+def _sort(
+    x: ti.template(),
+    spts: ti.template(),
+    sidx: ti.template(),
+    pbucket: ti.template(),
+    prank: ti.template(),
+    count: ti.template(),
+    start: ti.template(),
+    bsum: ti.template(),
+    seg: ti.template(),
+    qcum: ti.template(),
+    bcum: ti.template(),
+    S,
+    inv_h,
+    grad: ti.template(),
+    zero_grad: ti.template(),
+    serial: ti.template(),
+):
     """Counting sort of S clouds into their grids (a ``_table``'s seg, qcum, bcum describe them).
 
     Cloud s is rows [x_off, x_off + n) of x (seg[s, 0], seg[s, 1]), sorted into the same rows of
@@ -352,39 +411,53 @@ def _sort(x: ti.template(), spts: ti.template(), sidx: ti.template(), pbucket: t
 # Kernels
 # ---------------------------------------------------------------------------------------------
 
+
 @ti.kernel
-def _build(points: ti.types.ndarray(ndim=2),  # (N, 3) real, model units
-           spts: ti.types.ndarray(ndim=2),  # (cap, 3) real: out, points sorted by bucket
-           sidx: ti.types.ndarray(ndim=1),  # (cap,) i32: out, original index of spts rows
-           pbucket: ti.types.ndarray(ndim=1),  # (cap,) i32 scratch: bucket of each point
-           prank: ti.types.ndarray(ndim=1),  # (cap,) i32 scratch: rank inside its bucket
-           count: ti.types.ndarray(ndim=1),  # (Tcap,) i32 scratch: bucket sizes, zero between builds
-           start: ti.types.ndarray(ndim=1),  # (Tcap,) i32: out, bucket offsets (T + 1 used)
-           bsum: ti.types.ndarray(ndim=1),  # (blocks,) i32 scratch of the parallel passes
-           seg: ti.types.ndarray(ndim=2), qcum: ti.types.ndarray(ndim=2), bcum: ti.types.ndarray(ndim=2),
-           inv_h: float, serial: ti.template()):
+def _build(
+    points: ti.types.ndarray(ndim=2),  # (N, 3) real, model units
+    spts: ti.types.ndarray(ndim=2),  # (cap, 3) real: out, points sorted by bucket
+    sidx: ti.types.ndarray(ndim=1),  # (cap,) i32: out, original index of spts rows
+    pbucket: ti.types.ndarray(ndim=1),  # (cap,) i32 scratch: bucket of each point
+    prank: ti.types.ndarray(ndim=1),  # (cap,) i32 scratch: rank inside its bucket
+    count: ti.types.ndarray(ndim=1),  # (Tcap,) i32 scratch: bucket sizes, zero between builds
+    start: ti.types.ndarray(ndim=1),  # (Tcap,) i32: out, bucket offsets (T + 1 used)
+    bsum: ti.types.ndarray(ndim=1),  # (blocks,) i32 scratch of the parallel passes
+    seg: ti.types.ndarray(ndim=2),
+    qcum: ti.types.ndarray(ndim=2),
+    bcum: ti.types.ndarray(ndim=2),
+    inv_h: float,
+    serial: ti.template(),
+):
     """PointGrid.build: the counting sort of one cloud (``_table([(0, N)])``)."""
-    _sort(points, spts, sidx, pbucket, prank, count, start, bsum, seg, qcum, bcum, 1, inv_h, points, False,
-          serial)
+    _sort(points, spts, sidx, pbucket, prank, count, start, bsum, seg, qcum, bcum, 1, inv_h, points, False, serial)
 
 
 @ti.kernel
-def _nearest(queries: ti.types.ndarray(ndim=2),  # (M, 3) real
-             d2_out: ti.types.ndarray(ndim=1),  # (M,) real: out
-             idx_out: ti.types.ndarray(ndim=1),  # (M,) i32: out
-             spts: ti.types.ndarray(ndim=2), sidx: ti.types.ndarray(ndim=1),
-             start: ti.types.ndarray(ndim=1), offs: ti.types.ndarray(ndim=2),
-             m: ti.i32, radius2: float, h: float, inv_h: float, shift: ti.i32, s1: ti.template()):
+def _nearest(
+    queries: ti.types.ndarray(ndim=2),  # (M, 3) real
+    d2_out: ti.types.ndarray(ndim=1),  # (M,) real: out
+    idx_out: ti.types.ndarray(ndim=1),  # (M,) i32: out
+    spts: ti.types.ndarray(ndim=2),
+    sidx: ti.types.ndarray(ndim=1),
+    start: ti.types.ndarray(ndim=1),
+    offs: ti.types.ndarray(ndim=2),
+    m: ti.i32,
+    radius2: float,
+    h: float,
+    inv_h: float,
+    shift: ti.i32,
+    s1: ti.template(),
+):
     for i in range(m):
-        d2, j, k = _find(queries[i, 0], queries[i, 1], queries[i, 2], radius2,
-                         spts, sidx, start, offs, h, inv_h, shift, s1)
+        d2, j, k = _find(
+            queries[i, 0], queries[i, 1], queries[i, 2], radius2, spts, sidx, start, offs, h, inv_h, shift, s1
+        )
         d2_out[i] = d2
         idx_out[i] = k
 
 
 @ti.kernel
-def _fill_none(d2_out: ti.types.ndarray(ndim=1), idx_out: ti.types.ndarray(ndim=1),
-               m: ti.i32, radius2: float):
+def _fill_none(d2_out: ti.types.ndarray(ndim=1), idx_out: ti.types.ndarray(ndim=1), m: ti.i32, radius2: float):
     for i in range(m):
         d2_out[i] = radius2
         idx_out[i] = -1
@@ -392,27 +465,41 @@ def _fill_none(d2_out: ti.types.ndarray(ndim=1), idx_out: ti.types.ndarray(ndim=
 
 @launch.fast  # called every optimiser step
 @ti.kernel
-def _chamfer_batch(x: ti.types.ndarray(ndim=2),  # (R, 3) real: rows of the warped clouds X_s
-                   grad: ti.types.ndarray(ndim=2),  # (R, 3) real: sum_s weight_s dL_s/dX_s, same rows
-                   seg: ti.types.ndarray(ndim=2),  # (S, 8) i32 per pair: x_off nx ny y_boff y_shift x_boff x_shift y_poff
-                   segw: ti.types.ndarray(ndim=2),  # (S, 2) real per pair: gradient weight, value tag
-                   qcum: ti.types.ndarray(ndim=2),  # (S + 1, 2) i32: cumulative nx, ny
-                   y_spts: ti.types.ndarray(ndim=2), y_sidx: ti.types.ndarray(ndim=1),
-                   y_start: ti.types.ndarray(ndim=1), offs: ti.types.ndarray(ndim=2),
-                   y_pts: ti.types.ndarray(ndim=2),  # (sum N, 3) the stack's clouds (any order within each)
-                   x_spts: ti.types.ndarray(ndim=2), x_sidx: ti.types.ndarray(ndim=1),
-                   x_start: ti.types.ndarray(ndim=1), x_pbucket: ti.types.ndarray(ndim=1),
-                   x_prank: ti.types.ndarray(ndim=1), x_count: ti.types.ndarray(ndim=1),
-                   x_bsum: ti.types.ndarray(ndim=1),  # (blocks,) i32 scratch of the parallel sort
-                   bcum: ti.types.ndarray(ndim=2),  # (S + 1, 1) i32: cumulative bucket blocks per pair
-                   nearest: ti.types.ndarray(ndim=1),  # (R,) i32: out (with_nn), see ChamferBatch.run
-                   qval: ti.types.ndarray(ndim=1),  # (QX + QY,) f64 scratch (fold): each query's term
-                   yrow: ti.types.ndarray(ndim=1),  # (QY,) i32 scratch (fold): a Y query's grad row, or -1
-                   ygrad: ti.types.ndarray(ndim=2),  # (QY, 3) real scratch (fold): its gradient
-                   ptot: ti.types.ndarray(ndim=1),  # (S,) f64 scratch (fold): each pair's L_s
-                   S: ti.i32, tau: float, h: float, inv_h: float,
-                   with_grad: ti.template(), zero_grad: ti.template(), s1: ti.template(),
-                   serial: ti.template(), with_nn: ti.template(), fold: ti.template()) -> ti.types.vector(2, ti.f64):
+def _chamfer_batch(
+    x: ti.types.ndarray(ndim=2),  # (R, 3) real: rows of the warped clouds X_s
+    grad: ti.types.ndarray(ndim=2),  # (R, 3) real: sum_s weight_s dL_s/dX_s, same rows
+    seg: ti.types.ndarray(ndim=2),  # (S, 8) i32 per pair: x_off nx ny y_boff y_shift x_boff x_shift y_poff
+    segw: ti.types.ndarray(ndim=2),  # (S, 2) real per pair: gradient weight, value tag
+    qcum: ti.types.ndarray(ndim=2),  # (S + 1, 2) i32: cumulative nx, ny
+    y_spts: ti.types.ndarray(ndim=2),
+    y_sidx: ti.types.ndarray(ndim=1),
+    y_start: ti.types.ndarray(ndim=1),
+    offs: ti.types.ndarray(ndim=2),
+    y_pts: ti.types.ndarray(ndim=2),  # (sum N, 3) the stack's clouds (any order within each)
+    x_spts: ti.types.ndarray(ndim=2),
+    x_sidx: ti.types.ndarray(ndim=1),
+    x_start: ti.types.ndarray(ndim=1),
+    x_pbucket: ti.types.ndarray(ndim=1),
+    x_prank: ti.types.ndarray(ndim=1),
+    x_count: ti.types.ndarray(ndim=1),
+    x_bsum: ti.types.ndarray(ndim=1),  # (blocks,) i32 scratch of the parallel sort
+    bcum: ti.types.ndarray(ndim=2),  # (S + 1, 1) i32: cumulative bucket blocks per pair
+    nearest: ti.types.ndarray(ndim=1),  # (R,) i32: out (with_nn), see ChamferBatch.run
+    qval: ti.types.ndarray(ndim=1),  # (QX + QY,) f64 scratch (fold): each query's term
+    yrow: ti.types.ndarray(ndim=1),  # (QY,) i32 scratch (fold): a Y query's grad row, or -1
+    ygrad: ti.types.ndarray(ndim=2),  # (QY, 3) real scratch (fold): its gradient
+    ptot: ti.types.ndarray(ndim=1),  # (S,) f64 scratch (fold): each pair's L_s
+    S: ti.i32,
+    tau: float,
+    h: float,
+    inv_h: float,
+    with_grad: ti.template(),
+    zero_grad: ti.template(),
+    s1: ti.template(),
+    serial: ti.template(),
+    with_nn: ti.template(),
+    fold: ti.template(),
+) -> ti.types.vector(2, ti.f64):
     """S truncated Chamfers L_s = D(X_s -> Y_s) + D(Y_s -> X_s) in one launch (the Y_s clouds of
     a ``PointStack``): every X_s's grid is built first (``_sort``; grad's rows zeroed on the way
     when ``zero_grad``), then one parallel loop runs all the searches of both directions (each
@@ -424,8 +511,24 @@ def _chamfer_batch(x: ti.types.ndarray(ndim=2),  # (R, 3) real: rows of the warp
     and sums its terms in query order, and the pairs' sums are added in pair order: the same
     bits on every run and thread count (the pairs' X rows are disjoint: ``table``). Returns
     (sum_s L_s, sum_s tag_s L_s)."""
-    _sort(x, x_spts, x_sidx, x_pbucket, x_prank, x_count, x_start, x_bsum, seg, qcum, bcum, S, inv_h, grad,
-          ti.static(with_grad and zero_grad), serial)
+    _sort(
+        x,
+        x_spts,
+        x_sidx,
+        x_pbucket,
+        x_prank,
+        x_count,
+        x_start,
+        x_bsum,
+        seg,
+        qcum,
+        bcum,
+        S,
+        inv_h,
+        grad,
+        ti.static(with_grad and zero_grad),
+        serial,
+    )
     tot = ti.f64(0.0)
     tagged = ti.f64(0.0)
     QX = qcum[S, 0]
@@ -438,8 +541,9 @@ def _chamfer_batch(x: ti.types.ndarray(ndim=2),  # (R, 3) real: rows of the warp
         if q < QX:  # X_s -> Y_s: the warped point is the query, n = |X_s|
             s, li = kernels.segment_of(q, qcum, S, 0)
             i = seg[s, 0] + li
-            d2_, j, k = _find(x[i, 0], x[i, 1], x[i, 2], tau, y_spts, y_sidx, y_start, offs, h, inv_h, seg[s, 4],
-                              s1, seg[s, 3])
+            d2_, j, k = _find(
+                x[i, 0], x[i, 1], x[i, 2], tau, y_spts, y_sidx, y_start, offs, h, inv_h, seg[s, 4], s1, seg[s, 3]
+            )
             if j >= 0:
                 d2, found, n, row = d2_, True, seg[s, 1], i
                 w = ti.Vector([x[i, 0], x[i, 1], x[i, 2]])
@@ -449,8 +553,21 @@ def _chamfer_batch(x: ti.types.ndarray(ndim=2),  # (R, 3) real: rows of the warp
         else:  # Y_s -> X_s: the target is the query (in its cloud's own, spatially coherent order)
             s, r = kernels.segment_of(q - QX, qcum, S, 1)
             jy = seg[s, 7] + r
-            d2_, j, k = _find(y_pts[jy, 0], y_pts[jy, 1], y_pts[jy, 2], tau, x_spts, x_sidx, x_start, offs, h,
-                              inv_h, seg[s, 6], s1, seg[s, 5])
+            d2_, j, k = _find(
+                y_pts[jy, 0],
+                y_pts[jy, 1],
+                y_pts[jy, 2],
+                tau,
+                x_spts,
+                x_sidx,
+                x_start,
+                offs,
+                h,
+                inv_h,
+                seg[s, 6],
+                s1,
+                seg[s, 5],
+            )
             if j >= 0:
                 d2, found, n, row = d2_, True, seg[s, 2], seg[s, 0] + k
                 w = ti.Vector([x_spts[j, 0], x_spts[j, 1], x_spts[j, 2]])
@@ -500,6 +617,7 @@ def _chamfer_batch(x: ti.types.ndarray(ndim=2),  # (R, 3) real: rows of the warp
 # ---------------------------------------------------------------------------------------------
 # Python API
 # ---------------------------------------------------------------------------------------------
+
 
 def _to_ndarray(x: np.ndarray):
     """(M, 3) NumPy -> a new ndarray of runtime.real()."""
@@ -564,8 +682,7 @@ def _check_cloud(a, what: str, where: str):
     if len(shape) != 2 or shape[1] != 3:
         raise ValueError(f"{where}: {what} must have shape (N, 3), got {shape}")
     if isinstance(a, ti.Ndarray) and a.dtype != runtime.real():
-        raise ValueError(f"{where}: {what} must be an ndarray of {runtime.real()} "
-                         f"(runtime.real()), got {a.dtype}")
+        raise ValueError(f"{where}: {what} must be an ndarray of {runtime.real()} (runtime.real()), got {a.dtype}")
 
 
 class PointGrid:
@@ -633,8 +750,21 @@ class PointGrid:
             _check_cloud(points, "points", "PointGrid.build")
         if self._prepare(points):
             t = _table([(0, self.num_points)])
-            _build(points, self.spts, self.sidx, self._pbucket, self._prank, self._count, self.start, self._bsum,
-                   t["seg"], t["qcum"], t["bcum"], self.inv_cell, _serial_build(self.num_points, self.build_mode))
+            _build(
+                points,
+                self.spts,
+                self.sidx,
+                self._pbucket,
+                self._prank,
+                self._count,
+                self.start,
+                self._bsum,
+                t["seg"],
+                t["qcum"],
+                t["bcum"],
+                self.inv_cell,
+                _serial_build(self.num_points, self.build_mode),
+            )
         return self
 
     def _prepare(self, points) -> bool:
@@ -662,18 +792,32 @@ class PointGrid:
         _check_cloud(queries, "queries", "PointGrid.nearest")
         m = int(queries.shape[0])
         if tuple(d2_out.shape) != (m,) or tuple(idx_out.shape) != (m,):
-            raise ValueError(f"PointGrid.nearest: d2_out and idx_out must have shape ({m},), "
-                             f"got {tuple(d2_out.shape)} and {tuple(idx_out.shape)}")
+            raise ValueError(
+                f"PointGrid.nearest: d2_out and idx_out must have shape ({m},), "
+                f"got {tuple(d2_out.shape)} and {tuple(idx_out.shape)}"
+            )
         if d2_out.dtype != runtime.real():
-            raise ValueError(f"PointGrid.nearest: d2_out must be a {runtime.real()} ndarray, "
-                             f"got {d2_out.dtype}")
+            raise ValueError(f"PointGrid.nearest: d2_out must be a {runtime.real()} ndarray, got {d2_out.dtype}")
         if idx_out.dtype != ti.i32:
             raise ValueError(f"PointGrid.nearest: idx_out must be an i32 ndarray, got {idx_out.dtype}")
         if self.num_points == 0:
             _fill_none(d2_out, idx_out, m, self.radius2)
             return
-        _nearest(queries, d2_out, idx_out, self.spts, self.sidx, self.start, self._offs, m,
-                 self.radius2, self.cell, self.inv_cell, self._shift, self.cells_per_radius == 1)
+        _nearest(
+            queries,
+            d2_out,
+            idx_out,
+            self.spts,
+            self.sidx,
+            self.start,
+            self._offs,
+            m,
+            self.radius2,
+            self.cell,
+            self.inv_cell,
+            self._shift,
+            self.cells_per_radius == 1,
+        )
 
     def stats(self) -> dict:
         """Sizes, for logging: points, buckets, occupied buckets (one host copy: not for hot loops)."""
@@ -681,12 +825,24 @@ class PointGrid:
             return {"points": 0, "buckets": 0, "occupied_buckets": 0, "max_bucket": 0}
         st = self.start.to_numpy()[: self._nbuckets + 1]
         cnt = np.diff(st)
-        return {"points": self.num_points, "buckets": self._nbuckets,
-                "occupied_buckets": int((cnt > 0).sum()), "max_bucket": int(cnt.max())}
+        return {
+            "points": self.num_points,
+            "buckets": self._nbuckets,
+            "occupied_buckets": int((cnt > 0).sum()),
+            "max_bucket": int(cnt.max()),
+        }
 
 
-def truncated_chamfer(X, Xgrid: PointGrid, Y, Ygrid: PointGrid, grad_X=None,
-                      tau: float = 2.0, accumulate: bool = True, grad_weight: float = 1.0) -> float:
+def truncated_chamfer(
+    X,
+    Xgrid: PointGrid,
+    Y,
+    Ygrid: PointGrid,
+    grad_X=None,
+    tau: float = 2.0,
+    accumulate: bool = True,
+    grad_weight: float = 1.0,
+) -> float:
     """Two-sided truncated Chamfer distance L = D(X->Y) + D(Y->X) (docs/objective.md §2.2).
 
     D(A->B) = (1/|A|) sum_a d2(a, B) [d2 < tau]: truncated points stay in the denominator.
@@ -709,23 +865,29 @@ def truncated_chamfer(X, Xgrid: PointGrid, Y, Ygrid: PointGrid, grad_X=None,
     if not (tau > 0 and math.isfinite(tau)):
         raise ValueError(f"truncated_chamfer: tau must be a positive finite number, got {tau}")
     if Xgrid is Ygrid:
-        raise ValueError("truncated_chamfer: Xgrid and Ygrid must be two PointGrid objects "
-                         "(Xgrid is rebuilt on X, which would destroy the grid on Y)")
+        raise ValueError(
+            "truncated_chamfer: Xgrid and Ygrid must be two PointGrid objects "
+            "(Xgrid is rebuilt on X, which would destroy the grid on Y)"
+        )
     for g, name in ((Xgrid, "Xgrid"), (Ygrid, "Ygrid")):
         if tau > g.radius2 * (1 + 1e-12):
-            raise ValueError(f"truncated_chamfer: tau = {tau} exceeds {name}.radius2 = "
-                             f"{g.radius2}: the grid search would not be exact")
+            raise ValueError(
+                f"truncated_chamfer: tau = {tau} exceeds {name}.radius2 = "
+                f"{g.radius2}: the grid search would not be exact"
+            )
     if (Xgrid.radius2, Xgrid.cells_per_radius) != (Ygrid.radius2, Ygrid.cells_per_radius):
-        raise ValueError(f"truncated_chamfer: Xgrid (radius2 {Xgrid.radius2}, cells_per_radius "
-                         f"{Xgrid.cells_per_radius}) and Ygrid (radius2 {Ygrid.radius2}, cells_per_radius "
-                         f"{Ygrid.cells_per_radius}) must have the same cells")
+        raise ValueError(
+            f"truncated_chamfer: Xgrid (radius2 {Xgrid.radius2}, cells_per_radius "
+            f"{Xgrid.cells_per_radius}) and Ygrid (radius2 {Ygrid.radius2}, cells_per_radius "
+            f"{Ygrid.cells_per_radius}) must have the same cells"
+        )
     nx, ny = _num_rows(X), _num_rows(Y)
     if Ygrid.num_points != ny:
-        raise ValueError(f"truncated_chamfer: Ygrid holds {Ygrid.num_points} points but Y has "
-                         f"{ny}: build Ygrid on Y first")
+        raise ValueError(
+            f"truncated_chamfer: Ygrid holds {Ygrid.num_points} points but Y has {ny}: build Ygrid on Y first"
+        )
     if grad_X is not None and tuple(grad_X.shape) != (nx, 3):
-        raise ValueError(f"truncated_chamfer: grad_X must have shape ({nx}, 3), "
-                         f"got {tuple(grad_X.shape)}")
+        raise ValueError(f"truncated_chamfer: grad_X must have shape ({nx}, 3), got {tuple(grad_X.shape)}")
     if nx == 0 or ny == 0:
         if grad_X is not None and not accumulate and nx:
             grad_X.fill(0)
@@ -760,7 +922,7 @@ class PointStack:
                 nb, shift = g._nbuckets, g._shift
                 spts.append(g.spts.to_numpy()[:n])
                 sidx.append(g.sidx.to_numpy()[:n])
-                start.append(g.start.to_numpy()[:nb + 1].astype(np.int64) + p)
+                start.append(g.start.to_numpy()[: nb + 1].astype(np.int64) + p)
             else:
                 nb, shift = _MIN_BUCKETS, _hash_shift(_MIN_BUCKETS)
                 start.append(np.full(nb + 1, p, np.int64))
@@ -770,7 +932,7 @@ class PointStack:
             self.shift.append(shift)
             p += n
             b += nb + 1
-        if p >= 2 ** 31 or b >= 2 ** 31:
+        if p >= 2**31 or b >= 2**31:
             raise ValueError(f"PointStack: {p} points / {b} buckets exceed 32-bit indices")
         real = runtime.np_real()
         self.spts = _to_ndarray(np.concatenate(spts).astype(real) if spts else np.zeros((1, 3), real))
@@ -811,8 +973,14 @@ class ChamferBatch:
     parallel passes) pick the kernel's strategies; every choice runs on every arch.
     """
 
-    def __init__(self, stack: PointStack, tau: float | None = None, xgrid: PointGrid | None = None,
-                 scatter: str = "auto", build: str = "auto"):
+    def __init__(
+        self,
+        stack: PointStack,
+        tau: float | None = None,
+        xgrid: PointGrid | None = None,
+        scatter: str = "auto",
+        build: str = "auto",
+    ):
         self.fold = _scatter(scatter) == "fold"
         _serial_build(0, build)  # checks the name
         self.build_mode = build
@@ -834,8 +1002,10 @@ class ChamferBatch:
         spans = sorted((int(p[0]), int(p[0]) + int(p[1])) for p in pairs if p[1] > 0)
         if any(a[1] > b_[0] for a, b_ in zip(spans, spans[1:])):
             raise ValueError("ChamferBatch.table: the warped clouds of one batch share rows")
-        return _table([(x_off, nx) for x_off, nx, *_ in pairs],
-                      [(st.sizes[c], st.boff[c], st.shift[c], st.poff[c], w, tag) for _, _, c, w, tag in pairs])
+        return _table(
+            [(x_off, nx) for x_off, nx, *_ in pairs],
+            [(st.sizes[c], st.boff[c], st.shift[c], st.poff[c], w, tag) for _, _, c, w, tag in pairs],
+        )
 
     def run(self, X, table: dict, grad=None, accumulate: bool = False, nearest=None):
         """The batch's Chamfers (see the class). ``nearest``: an (R,) i32 ndarray that receives,
@@ -848,22 +1018,52 @@ class ChamferBatch:
             raise ValueError(f"ChamferBatch.run: X has {X.shape[0]} rows, the batch needs {table['rows']}")
         if grad is not None and tuple(grad.shape) != tuple(X.shape):
             raise ValueError(f"ChamferBatch.run: grad must have X's shape {tuple(X.shape)}, got {tuple(grad.shape)}")
-        if nearest is not None and (len(nearest.shape) != 1 or nearest.shape[0] < table["rows"]
-                                    or nearest.dtype != ti.i32):
-            raise ValueError(f"ChamferBatch.run: nearest must be an i32 ndarray of at least {table['rows']} rows, "
-                             f"got {tuple(nearest.shape)} {nearest.dtype}")
+        if nearest is not None and (
+            len(nearest.shape) != 1 or nearest.shape[0] < table["rows"] or nearest.dtype != ti.i32
+        ):
+            raise ValueError(
+                f"ChamferBatch.run: nearest must be an i32 ndarray of at least {table['rows']} rows, "
+                f"got {tuple(nearest.shape)} {nearest.dtype}"
+            )
         st, g, xg = self.stack, self.stack.grid, self.xgrid
         xg._reserve(int(X.shape[0]), table["buckets"], table["blocks"])
         with_grad = grad is not None
         self._reserve_fold(table["points"] + table["ypoints"], table["S"])
-        v = _chamfer_batch(X, grad if with_grad else self._dummy_grad, table["seg"], table["segw"],
-                           table["qcum"], st.spts, st.sidx, st.start, g._offs, st.points, xg.spts, xg.sidx,
-                           xg.start, xg._pbucket, xg._prank, xg._count, xg._bsum, table["bcum"],
-                           nearest if nearest is not None else self._dummy_nn,
-                           self._qval, self._yrow, self._ygrad, self._ptot,
-                           table["S"], self.tau, g.cell, g.inv_cell, with_grad, with_grad and not accumulate,
-                           g.cells_per_radius == 1, _serial_build(table["points"], self.build_mode), nearest is not None,
-                           self.fold)
+        v = _chamfer_batch(
+            X,
+            grad if with_grad else self._dummy_grad,
+            table["seg"],
+            table["segw"],
+            table["qcum"],
+            st.spts,
+            st.sidx,
+            st.start,
+            g._offs,
+            st.points,
+            xg.spts,
+            xg.sidx,
+            xg.start,
+            xg._pbucket,
+            xg._prank,
+            xg._count,
+            xg._bsum,
+            table["bcum"],
+            nearest if nearest is not None else self._dummy_nn,
+            self._qval,
+            self._yrow,
+            self._ygrad,
+            self._ptot,
+            table["S"],
+            self.tau,
+            g.cell,
+            g.inv_cell,
+            with_grad,
+            with_grad and not accumulate,
+            g.cells_per_radius == 1,
+            _serial_build(table["points"], self.build_mode),
+            nearest is not None,
+            self.fold,
+        )
         return float(v[0]), float(v[1])
 
     def _reserve_fold(self, queries: int, pairs: int) -> None:

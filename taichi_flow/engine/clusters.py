@@ -11,6 +11,7 @@ sequence before fitting, on the NumPy side (no Taichi):
 
 All coordinates are model units (the fitted frames), so ``eps`` and ``radius`` are model units.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -27,8 +28,9 @@ def dbscan_labels(points: np.ndarray, eps: float, min_points: int) -> np.ndarray
     if len(p) == 0:
         return np.zeros(0, np.int32)
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p))
-    return np.asarray(pc.cluster_dbscan(eps=float(eps), min_points=int(min_points), print_progress=False),
-                      dtype=np.int32)
+    return np.asarray(
+        pc.cluster_dbscan(eps=float(eps), min_points=int(min_points), print_progress=False), dtype=np.int32
+    )
 
 
 def knn_edges(points: np.ndarray, k: int, radius: float = np.inf) -> np.ndarray:
@@ -70,8 +72,13 @@ def cluster_table(frames, eps: float, min_points: int) -> dict:
         nvalid.append(len(ok))
     sizes = np.concatenate(sizes) if sizes else np.zeros(0, np.int64)
     cptr = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int32)
-    return {"labels": labels, "members": np.concatenate(members) if members else np.zeros(0, np.int32),
-            "cptr": cptr, "cfirst": np.asarray(cfirst), "nvalid": np.asarray(nvalid)}
+    return {
+        "labels": labels,
+        "members": np.concatenate(members) if members else np.zeros(0, np.int32),
+        "cptr": cptr,
+        "cfirst": np.asarray(cfirst),
+        "nvalid": np.asarray(nvalid),
+    }
 
 
 def edge_table(frames, k: int, radius: float = np.inf) -> dict:
@@ -95,6 +102,10 @@ def edge_table(frames, k: int, radius: float = np.inf) -> dict:
         rest.append(np.linalg.norm(p[src] - p[dst], axis=1))
         counts.append(np.bincount(src, minlength=len(p)))
     counts = np.concatenate(counts) if counts else np.zeros(0, np.int64)
-    return {"edges": edges, "nbr": np.concatenate(nbr) if nbr else np.zeros(0, np.int32),
-            "rest": np.concatenate(rest) if rest else np.zeros(0),
-            "aptr": np.concatenate([[0], np.cumsum(counts)]).astype(np.int32), "nedges": np.asarray(nedges)}
+    return {
+        "edges": edges,
+        "nbr": np.concatenate(nbr) if nbr else np.zeros(0, np.int32),
+        "rest": np.concatenate(rest) if rest else np.zeros(0),
+        "aptr": np.concatenate([[0], np.cumsum(counts)]).astype(np.int32),
+        "nedges": np.asarray(nedges),
+    }

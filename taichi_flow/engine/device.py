@@ -1,5 +1,6 @@
 """Whether a CUDA GPU can be used, asked of the NVIDIA driver through ctypes (no Taichi import,
 so the CLI can check ``--arch cuda`` before it reads or writes anything)."""
+
 from __future__ import annotations
 
 import ctypes

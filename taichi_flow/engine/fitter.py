@@ -8,6 +8,7 @@ keeps a copy of the rows it overwrites (``last_good``) and zeroes the gradient, 
 restores the weights that gave the last good cost, and the next step needs no separate
 gradient reset.
 """
+
 from __future__ import annotations
 
 import math
@@ -39,11 +40,19 @@ class Fitter:
     ``rigid_guide.Guide`` of the frames (used when the objective's guide_weight > 0).
     """
 
-    def __init__(self, field, frames, objective: ObjectiveConfig | None = None, lr: float = 8e-5,
-                 frame_positions=None, guide=None):
+    def __init__(
+        self,
+        field,
+        frames,
+        objective: ObjectiveConfig | None = None,
+        lr: float = 8e-5,
+        frame_positions=None,
+        guide=None,
+    ):
         self.field = field
-        self.objective = Objective(field, frames, objective or ObjectiveConfig(), frame_positions=frame_positions,
-                                   guide=guide)
+        self.objective = Objective(
+            field, frames, objective or ObjectiveConfig(), frame_positions=frame_positions, guide=guide
+        )
         self.optimizer = Adam(field.params, field.grads, lr=lr)
         self.last_good = kernels.ndarray(field.params.shape)  # the weights of the last good cost
         kernels.copy1d(self.last_good, field.params)

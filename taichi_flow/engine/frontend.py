@@ -16,6 +16,7 @@ result is the same string. It also keeps each function's source lines (Taichi re
 tokenizes a ``ti.func``'s source file again at every call site it inlines). It uses an internal of Taichi 1.7 and does nothing under another
 Taichi version or when that internal is missing; ``TAICHI_FLOW_FAST_FRONTEND=0`` turns it off.
 """
+
 from __future__ import annotations
 
 import os
@@ -34,6 +35,7 @@ def install() -> bool:
         return False
     try:
         from taichi.lang.ast.ast_transformer_utils import ASTTransformerContext as ctx_cls
+
         original = ctx_cls.get_pos_info
     except (ImportError, AttributeError):
         return False
@@ -44,8 +46,19 @@ def install() -> bool:
             lo, hi = node.lineno, node.end_lineno
             body = getattr(node, "body", None)
             first_body = body[0].lineno if isinstance(body, list) and body and hasattr(body[0], "lineno") else None
-            key = (self.file, self.func.func.__name__, self.lineno_offset, self.indent, type(node).__name__, lo, hi,
-                   node.col_offset, node.end_col_offset, first_body, tuple(self.src[lo - 1:hi]))
+            key = (
+                self.file,
+                self.func.func.__name__,
+                self.lineno_offset,
+                self.indent,
+                type(node).__name__,
+                lo,
+                hi,
+                node.col_offset,
+                node.end_col_offset,
+                first_body,
+                tuple(self.src[lo - 1 : hi]),
+            )
         except (AttributeError, TypeError, IndexError):
             return original(self, node)
         msg = cache.get(key)
@@ -56,6 +69,7 @@ def install() -> bool:
     ctx_cls.get_pos_info = get_pos_info
     try:
         from taichi.lang import kernel_impl
+
         read_lines = kernel_impl.getsourcelines
     except (ImportError, AttributeError):
         read_lines = None

@@ -71,8 +71,7 @@ def add_to(out: ti.types.ndarray(ndim=2), a: ti.types.ndarray(ndim=2), b: ti.typ
 
 @launch.fast
 @ti.kernel
-def copy_rows(dst: ti.types.ndarray(ndim=2), d_off: ti.i32, src: ti.types.ndarray(ndim=2), s_off: ti.i32,
-              n: ti.i32):
+def copy_rows(dst: ti.types.ndarray(ndim=2), d_off: ti.i32, src: ti.types.ndarray(ndim=2), s_off: ti.i32, n: ti.i32):
     """dst[d_off + i] = src[s_off + i] for i < n, all (., 3)."""
     for i in range(n):
         for k in ti.static(range(3)):
@@ -81,8 +80,15 @@ def copy_rows(dst: ti.types.ndarray(ndim=2), d_off: ti.i32, src: ti.types.ndarra
 
 @launch.fast
 @ti.kernel
-def add_rows(dst: ti.types.ndarray(ndim=2), d_off: ti.i32, a: ti.types.ndarray(ndim=2), a_off: ti.i32,
-             b: ti.types.ndarray(ndim=2), b_off: ti.i32, n: ti.i32):
+def add_rows(
+    dst: ti.types.ndarray(ndim=2),
+    d_off: ti.i32,
+    a: ti.types.ndarray(ndim=2),
+    a_off: ti.i32,
+    b: ti.types.ndarray(ndim=2),
+    b_off: ti.i32,
+    n: ti.i32,
+):
     """dst[d_off + i] = a[a_off + i] + b[b_off + i] for i < n, all (., 3) (dst may be a)."""
     for i in range(n):
         for k in ti.static(range(3)):

@@ -41,8 +41,8 @@ try:  # the internals used here, as in Taichi 1.7.x
     from taichi.lang._ndarray import Ndarray as _Ndarray
     from taichi.lang.kernel_impl import Kernel as _Kernel
     from taichi.types import ndarray_type as _ndarray_type, primitive_types as _prim
-    _OK = ti.__version__[:2] == (1, 7) and all(hasattr(_Kernel, a) for a in
-                                                 ("ensure_compiled", "construct_kernel_ret"))
+
+    _OK = ti.__version__[:2] == (1, 7) and all(hasattr(_Kernel, a) for a in ("ensure_compiled", "construct_kernel_ret"))
 except Exception:  # pragma: no cover - another Taichi
     _OK = False
 

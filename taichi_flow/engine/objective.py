@@ -97,10 +97,17 @@ CYCLE_RETURNED, CYCLE_HOME, CYCLE_N, CYCLE_FIRST = 0, 1, 2, 3
 # On the CPU they run serially: a few ns a point, less than the 30-100 µs a parallel loop pays to
 # wake the thread pool (kernels.serial_pointwise).
 
+
 @launch.fast
 @ti.kernel
-def speed_regularizer(flow: ti.types.ndarray(ndim=2), seg: ti.types.ndarray(ndim=2), S: ti.i32, N: ti.i32,
-                      v: float, grad: ti.types.ndarray(ndim=2)) -> ti.f64:
+def speed_regularizer(
+    flow: ti.types.ndarray(ndim=2),
+    seg: ti.types.ndarray(ndim=2),
+    S: ti.i32,
+    N: ti.i32,
+    v: float,
+    grad: ti.types.ndarray(ndim=2),
+) -> ti.f64:
     """sum over segments s (seg (S, 3) i32: SPEED_* columns) of S(F_s) = mean relu(|F| - v)
     + 0.5 mean relu(|F| - v)^2 over the segment's (n, 3) flow rows; grad += dS/dF, same rows."""
     total = ti.f64(0.0)
@@ -122,9 +129,15 @@ def speed_regularizer(flow: ti.types.ndarray(ndim=2), seg: ti.types.ndarray(ndim
 
 @launch.fast
 @ti.kernel
-def sigmoid_cycle(returned: ti.types.ndarray(ndim=2), home: ti.types.ndarray(ndim=2),
-                  seg: ti.types.ndarray(ndim=2), S: ti.i32, N: ti.i32, w: float,
-                  grad: ti.types.ndarray(ndim=2)) -> ti.f64:
+def sigmoid_cycle(
+    returned: ti.types.ndarray(ndim=2),
+    home: ti.types.ndarray(ndim=2),
+    seg: ti.types.ndarray(ndim=2),
+    S: ti.i32,
+    N: ti.i32,
+    w: float,
+    grad: ti.types.ndarray(ndim=2),
+) -> ti.f64:
     """sum over segments s (seg (S, 4) i32: CYCLE_* columns) of w * mean sigmoid(|R - P|) over the round-trip points R and start points P; grad =
     d/dR in R's rows (written, not added)."""
     total = ti.f64(0.0)
@@ -148,6 +161,7 @@ def sigmoid_cycle(returned: ti.types.ndarray(ndim=2), home: ti.types.ndarray(ndi
 
 def _sync_clock() -> float:
     import time
+
     ti.sync()
     return time.perf_counter()
 
@@ -193,8 +207,14 @@ class Objective:
         self.stack = PointStack(clouds, radius2=self.cfg.tau)
         self.allP = self.stack.points  # the frames stacked in their own order
         self.chamfer = ChamferBatch(self.stack)
-        self.priors = (PriorData(clouds, self.cfg, guide) if self.cfg.cluster_weight > 0 or self.cfg.rigidity_weight > 0
-                       or self.cfg.guide_weight > 0 or (self.cfg.static_weight > 0 and guide is not None) else None)
+        self.priors = (
+            PriorData(clouds, self.cfg, guide)
+            if self.cfg.cluster_weight > 0
+            or self.cfg.rigidity_weight > 0
+            or self.cfg.guide_weight > 0
+            or (self.cfg.static_weight > 0 and guide is not None)
+            else None
+        )
         self._bufs: dict = {}
         self._plans: dict = {}
         self.last_terms: dict = {}
@@ -233,11 +253,21 @@ class Objective:
         for t, d in base:
             oA[(t, d)] = o
             o += n_[t]
-        plan = {"NA": o, "A_seg": [(fo[t], oA[(t, d)], n_[t], self._tf(t), float(d)) for t, d in base],
-                "A_pairs": self.chamfer.table([(oA[(t, d)], n_[t], t + d, 2.0 if (t, d) in roll else 1.0,
-                                                1.0 if (t, d) in roll else 0.0) for t, d in base]),
-                "A_speed": _table([{SPEED_ROW: oA[(t, d)], SPEED_N: n_[t], SPEED_FIRST: oA[(t, d)]}
-                                   for t, d in base], (SPEED_ROW, SPEED_N, SPEED_FIRST)), "A_S": len(base)}
+        plan = {
+            "NA": o,
+            "A_seg": [(fo[t], oA[(t, d)], n_[t], self._tf(t), float(d)) for t, d in base],
+            "A_pairs": self.chamfer.table(
+                [
+                    (oA[(t, d)], n_[t], t + d, 2.0 if (t, d) in roll else 1.0, 1.0 if (t, d) in roll else 0.0)
+                    for t, d in base
+                ]
+            ),
+            "A_speed": _table(
+                [{SPEED_ROW: oA[(t, d)], SPEED_N: n_[t], SPEED_FIRST: oA[(t, d)]} for t, d in base],
+                (SPEED_ROW, SPEED_N, SPEED_FIRST),
+            ),
+            "A_S": len(base),
+        }
         if self.priors is not None:
             plan["A_priors"] = self.priors.plan([(oA[(t, d)], t, d) for t, d in base])
         oR, o = {}, 0
@@ -246,9 +276,19 @@ class Objective:
             o += n_[t]
         plan["NR"] = o
         plan["steps"] = []
-        for j in range(2, K + 1 if roll else 2):  # sub-step j: X^j = X^{j-1} + f(X^{j-1}, t_j, d), scored against P_{t+jd}
-            segs = [((oA[(t, d)] if j == 2 else oR[(t, d)]), oR[(t, d)], n_[t],
-                     self._tf(t + (j - 1) * d if cfg.advance_time else t), float(d)) for t, d in roll]
+        for j in range(
+            2, K + 1 if roll else 2
+        ):  # sub-step j: X^j = X^{j-1} + f(X^{j-1}, t_j, d), scored against P_{t+jd}
+            segs = [
+                (
+                    (oA[(t, d)] if j == 2 else oR[(t, d)]),
+                    oR[(t, d)],
+                    n_[t],
+                    self._tf(t + (j - 1) * d if cfg.advance_time else t),
+                    float(d),
+                )
+                for t, d in roll
+            ]
             pairs = self.chamfer.table([(oR[(t, d)], n_[t], t + j * d, 1.0, 0.0) for t, d in roll])
             like = (self.allP, [fo[t] for t, d in roll])  # X^{j-1} started from P_t (a hint)
             plan["steps"].append((segs, pairs, like))
@@ -261,8 +301,10 @@ class Objective:
         plan["C_seg"] = [(oA[(t, +1)], oC[t], n_[t], self._tf(t + 1), -1.0) for t in cyc]
         # hints: X1 = P_t + f lies near its nearest point of P_{t+1} (the k = 1 Chamfer's search)
         plan["C_like"] = [(fo[t + 1], n_[t + 1]) for t in cyc]
-        plan["C_tab"] = _table([{CYCLE_RETURNED: oC[t], CYCLE_HOME: fo[t], CYCLE_N: n_[t], CYCLE_FIRST: oC[t]}
-                                for t in cyc], (CYCLE_RETURNED, CYCLE_HOME, CYCLE_N, CYCLE_FIRST))
+        plan["C_tab"] = _table(
+            [{CYCLE_RETURNED: oC[t], CYCLE_HOME: fo[t], CYCLE_N: n_[t], CYCLE_FIRST: oC[t]} for t in cyc],
+            (CYCLE_RETURNED, CYCLE_HOME, CYCLE_N, CYCLE_FIRST),
+        )
         plan["C_S"] = len(cyc)
         self._plans[a] = plan
         return plan
@@ -296,8 +338,9 @@ class Objective:
         tot, tagged = self._pc(XA, plan["A_pairs"], GA if backward else None, nearest)
         terms["k1"] += tot
         terms["kstep"] += tagged
-        terms["speed"] += float(speed_regularizer(FA, plan["A_speed"], plan["A_S"], plan["NA"],
-                                                  cfg.speed_threshold, GA))
+        terms["speed"] += float(
+            speed_regularizer(FA, plan["A_speed"], plan["A_S"], plan["NA"], cfg.speed_threshold, GA)
+        )
         if self.priors is not None:  # rigidity priors (§11) on the first steps' flows
             for k, v in self.priors.run(plan["A_priors"], FA, XA, GA if backward else None).items():
                 terms[k] = v
@@ -312,10 +355,12 @@ class Objective:
         hC = None
         if plan["C_S"]:
             FC, RC, GC = self._stage("C", plan["NC"])
-            hC = f.forward_segments(XA, FC, plan["C_seg"], save=backward, warped=RC,
-                                    like=(self.allP, plan["C_like"], nearest))
-            terms["cycle"] += float(sigmoid_cycle(RC, self.allP, plan["C_tab"], plan["C_S"], plan["NC"],
-                                                  cfg.cycle_weight, GC))
+            hC = f.forward_segments(
+                XA, FC, plan["C_seg"], save=backward, warped=RC, like=(self.allP, plan["C_like"], nearest)
+            )
+            terms["cycle"] += float(
+                sigmoid_cycle(RC, self.allP, plan["C_tab"], plan["C_S"], plan["NC"], cfg.cycle_weight, GC)
+            )
         terms["field_prior"] = 0.0  # the field's prior comes with the backward's last pass
         self.last_terms = terms
         if not backward:

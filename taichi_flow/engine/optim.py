@@ -23,10 +23,24 @@ def _adam_lane(pi, gi, mi, vi, lr, b1, b2, eps, bc1, bc2_sqrt, wd):
 
 @launch.fast
 @ti.kernel
-def _adam_step(p: ti.types.ndarray(ndim=1), g: ti.types.ndarray(ndim=1), m: ti.types.ndarray(ndim=1),
-               v: ti.types.ndarray(ndim=1), keep: ti.types.ndarray(ndim=1), lr: float, b1: float, b2: float,
-               eps: float, bc1: float, bc2_sqrt: float, wd: float, lo: ti.i32, hi: ti.i32, with_keep: ti.template(),
-               zero: ti.template()):
+def _adam_step(
+    p: ti.types.ndarray(ndim=1),
+    g: ti.types.ndarray(ndim=1),
+    m: ti.types.ndarray(ndim=1),
+    v: ti.types.ndarray(ndim=1),
+    keep: ti.types.ndarray(ndim=1),
+    lr: float,
+    b1: float,
+    b2: float,
+    eps: float,
+    bc1: float,
+    bc2_sqrt: float,
+    wd: float,
+    lo: ti.i32,
+    hi: ti.i32,
+    with_keep: ti.template(),
+    zero: ti.template(),
+):
     """One Adam update of p[lo:hi]; with ``with_keep`` keep = p before it, with ``zero`` g = 0 after it.
     _LANES parameters per iteration, every load before every store (interleaved stores and
     loads are slow in a parallel CPU loop). With the keep and zero writes it takes 1.1 ms for
@@ -75,8 +89,9 @@ def _finite_sq_norm(g: ti.types.ndarray(ndim=1), lo: ti.i32, hi: ti.i32) -> floa
 
 @launch.fast
 @ti.kernel
-def _sq_norm_runs(g: ti.types.ndarray(ndim=1), part: ti.types.ndarray(ndim=1), runs: ti.i32, lo: ti.i32,
-                  hi: ti.i32) -> float:
+def _sq_norm_runs(
+    g: ti.types.ndarray(ndim=1), part: ti.types.ndarray(ndim=1), runs: ti.i32, lo: ti.i32, hi: ti.i32
+) -> float:
     """|g|^2 on the CPU: one run of g per thread, each a plain loop that LLVM vectorises (the
     parallel loop's reduction above does not vectorise: 0.48 → 0.19 ms for 663k values here),
     then the few run totals summed serially."""
@@ -100,8 +115,9 @@ class Adam:
     = n serial runs and their totals (the CPU's, one run per thread); default by
     ``runtime.gpu_paths()``."""
 
-    def __init__(self, params, grads, lr=8e-5, betas=(0.9, 0.999), eps=1e-8, weight_decay=0.0,
-                 norm_runs: int | None = None):
+    def __init__(
+        self, params, grads, lr=8e-5, betas=(0.9, 0.999), eps=1e-8, weight_decay=0.0, norm_runs: int | None = None
+    ):
         self.params, self.grads = params, grads
         self.lr, self.betas, self.eps, self.weight_decay = lr, betas, eps, weight_decay
         n = params.shape[0]
@@ -127,8 +143,11 @@ class Adam:
         """|g|_2 (NaN/inf when the gradient is not finite), over ``rows`` = [lo, hi) only when
         given (the gradient is zero outside: Field.touched_params)."""
         lo, hi = self._range(rows)
-        s = _sq_norm_runs(self.grads, self._part, self._runs, lo, hi) if self._runs else \
-            _finite_sq_norm(self.grads, lo, hi)
+        s = (
+            _sq_norm_runs(self.grads, self._part, self._runs, lo, hi)
+            if self._runs
+            else _finite_sq_norm(self.grads, lo, hi)
+        )
         return math.sqrt(s) if s >= 0 else float("nan")
 
     def step(self, lr: float | None = None, keep=None, zero_grad: bool = False, rows=None) -> None:
@@ -144,9 +163,24 @@ class Adam:
         lo, hi = self._range(rows)
         self.t += 1
         b1, b2 = self.betas
-        _adam_step(self.params, self.grads, self.m, self.v, self.params if keep is None else keep,
-                   self.lr if lr is None else lr, b1, b2, self.eps, 1.0 - b1 ** self.t, math.sqrt(1.0 - b2 ** self.t),
-                   self.weight_decay, lo, hi, keep is not None, bool(zero_grad))
+        _adam_step(
+            self.params,
+            self.grads,
+            self.m,
+            self.v,
+            self.params if keep is None else keep,
+            self.lr if lr is None else lr,
+            b1,
+            b2,
+            self.eps,
+            1.0 - b1**self.t,
+            math.sqrt(1.0 - b2**self.t),
+            self.weight_decay,
+            lo,
+            hi,
+            keep is not None,
+            bool(zero_grad),
+        )
 
     def state(self) -> dict:
         return {"adam_m": self.m.to_numpy(), "adam_v": self.v.to_numpy(), "adam_t": np.array(self.t)}
@@ -160,8 +194,17 @@ class Adam:
 SCHEDULES = ("constant", "cosine", "warmup-cosine", "step")
 
 
-def learning_rate(schedule: str, base_lr: float, step: int, total_steps: int | None, *, min_lr: float = 0.0,
-                  warmup: int = 0, decay_every: int = 0, gamma: float = 0.5) -> float:
+def learning_rate(
+    schedule: str,
+    base_lr: float,
+    step: int,
+    total_steps: int | None,
+    *,
+    min_lr: float = 0.0,
+    warmup: int = 0,
+    decay_every: int = 0,
+    gamma: float = 0.5,
+) -> float:
     """lr at optimiser step ``step`` (0-based). ``constant`` is the authors' (lr 8e-5)."""
     if schedule == "constant":
         return base_lr

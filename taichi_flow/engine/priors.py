@@ -41,9 +41,16 @@ STATIC_CONFIDENCE = 0.5  # least guide weight of a zero guess the static hold ta
 
 @launch.fast
 @ti.kernel
-def cluster_consistency(flow: ti.types.ndarray(ndim=2), members: ti.types.ndarray(ndim=1),
-                        cptr: ti.types.ndarray(ndim=1), seg: ti.types.ndarray(ndim=2), S: ti.i32, N: ti.i32,
-                        w: float, grad: ti.types.ndarray(ndim=2)) -> ti.f64:
+def cluster_consistency(
+    flow: ti.types.ndarray(ndim=2),
+    members: ti.types.ndarray(ndim=1),
+    cptr: ti.types.ndarray(ndim=1),
+    seg: ti.types.ndarray(ndim=2),
+    S: ti.i32,
+    N: ti.i32,
+    w: float,
+    grad: ti.types.ndarray(ndim=2),
+) -> ti.f64:
     """sum over segments s (seg (S, 5) i32: CL_* columns; N = total clusters, the items) of
     w / N_v sum_c sum_{i in c} |F_i - m_c|^2 over flow (R, 3) rows row + members[...];
     grad (R, 3) += its gradient in the same rows."""
@@ -74,10 +81,17 @@ def cluster_consistency(flow: ti.types.ndarray(ndim=2), members: ti.types.ndarra
 
 @launch.fast
 @ti.kernel
-def local_rigidity(warped: ti.types.ndarray(ndim=2), nbr: ti.types.ndarray(ndim=1),
-                   rest: ti.types.ndarray(ndim=1), aptr: ti.types.ndarray(ndim=1),
-                   seg: ti.types.ndarray(ndim=2), S: ti.i32, N: ti.i32, w: float,
-                   grad: ti.types.ndarray(ndim=2)) -> ti.f64:
+def local_rigidity(
+    warped: ti.types.ndarray(ndim=2),
+    nbr: ti.types.ndarray(ndim=1),
+    rest: ti.types.ndarray(ndim=1),
+    aptr: ti.types.ndarray(ndim=1),
+    seg: ti.types.ndarray(ndim=2),
+    S: ti.i32,
+    N: ti.i32,
+    w: float,
+    grad: ti.types.ndarray(ndim=2),
+) -> ti.f64:
     """sum over segments s (seg (S, 5) i32: AR_* columns; N = total points, the items) of
     w / E sum_edges (|X_i - X_j| - l0)^2 over warped (R, 3) rows row + i; each edge is stored
     at both ends (half its value at each); grad (R, 3) += d/dX in the same rows."""
@@ -108,9 +122,16 @@ def local_rigidity(warped: ti.types.ndarray(ndim=2), nbr: ti.types.ndarray(ndim=
 
 @launch.fast
 @ti.kernel
-def guide_pull(flow: ti.types.ndarray(ndim=2), guess: ti.types.ndarray(ndim=2), mask: ti.types.ndarray(ndim=1),
-               seg: ti.types.ndarray(ndim=2), S: ti.i32, N: ti.i32, w: float,
-               grad: ti.types.ndarray(ndim=2)) -> ti.f64:
+def guide_pull(
+    flow: ti.types.ndarray(ndim=2),
+    guess: ti.types.ndarray(ndim=2),
+    mask: ti.types.ndarray(ndim=1),
+    seg: ti.types.ndarray(ndim=2),
+    S: ti.i32,
+    N: ti.i32,
+    w: float,
+    grad: ti.types.ndarray(ndim=2),
+) -> ti.f64:
     """sum over segments s (seg (S, 4) i32: GD_* columns; N = total points, the items) of
     w / n sum_i m_i |F_i - G_i|^2 over flow (R, 3) rows row + i and guess (M, 3) / mask (M,) rows
     g0 + i; grad (R, 3) += its gradient in the flow's rows."""
@@ -150,8 +171,9 @@ class PriorData:
             if guide is None:
                 raise ValueError("guide_weight > 0 needs a guide (taichi_flow.fitting.guides.rigid) of the frames")
             if [len(f) for f in guide.forward] != self.sizes:
-                raise ValueError(f"the guide has {[len(f) for f in guide.forward]} points per frame, "
-                                 f"the frames {self.sizes}")
+                raise ValueError(
+                    f"the guide has {[len(f) for f in guide.forward]} points per frame, the frames {self.sizes}"
+                )
             # rows: forward guesses of frame t at goff[t], reverse ones at goff[T] + goff[t]
             self.guide = guide
             self._guess = kernels.from_numpy(np.concatenate(guide.forward + guide.backward))
@@ -210,12 +232,14 @@ class PriorData:
         g = grad if grad is not None else self._scratch(F)
         if "cluster" in plan and plan["cluster"][1]:
             tab, S, N = plan["cluster"]
-            vals["cluster"] = float(cluster_consistency(F, self._members, self._cptr, tab, S, N,
-                                                        self.cfg.cluster_weight, g))
+            vals["cluster"] = float(
+                cluster_consistency(F, self._members, self._cptr, tab, S, N, self.cfg.cluster_weight, g)
+            )
         if "rigidity" in plan and plan["rigidity"][1]:
             tab, S, N = plan["rigidity"]
-            vals["rigidity"] = float(local_rigidity(X, self._nbr, self._rest, self._aptr, tab, S, N,
-                                                    self.cfg.rigidity_weight, g))
+            vals["rigidity"] = float(
+                local_rigidity(X, self._nbr, self._rest, self._aptr, tab, S, N, self.cfg.rigidity_weight, g)
+            )
         if "guide" in plan and plan["guide"][1]:
             tab, S, N = plan["guide"]
             if self.cfg.guide_weight > 0:
@@ -239,6 +263,7 @@ def static_hold(frames, guide, margin: float) -> dict:
     agrees, its nearest neighbour does not pull it away). A mover the guide called static (a
     cluster merged with a wall) leaves its old place empty and is not held."""
     from scipy.spatial import cKDTree
+
     T = len(frames)
     out = {"forward": [], "backward": []}
     trees = [cKDTree(np.asarray(p, np.float64)) if len(p) else None for p in frames]
@@ -258,5 +283,5 @@ def static_hold(frames, guide, margin: float) -> dict:
 def _i32(rows, cols=5):
     a = np.zeros((max(len(rows), 1), cols), np.int32)
     if rows:
-        a[:len(rows)] = np.asarray(rows, np.int32)
+        a[: len(rows)] = np.asarray(rows, np.int32)
     return kernels.from_numpy(a, dtype=ti.i32)

@@ -31,6 +31,7 @@ serial grid build, the MLP's kernel layout, Adam's norm, serial point-wise loops
 CPU too, so the kernels CUDA runs are compiled and tested by the CPU backend;
 ``gpu_paths()`` is what they read. Default ``auto``: the GPU's on CUDA, the CPU's on the CPU.
 """
+
 from __future__ import annotations
 
 import logging
@@ -48,8 +49,16 @@ _state: dict | None = None
 PATHS = ("auto", "cpu", "gpu")
 
 
-def init(arch: str = "auto", fp: int = 32, *, threads: int | None = None, debug: bool = False,
-         pin_threads: bool | None = None, optimize: bool | None = None, paths: str | None = None) -> dict:
+def init(
+    arch: str = "auto",
+    fp: int = 32,
+    *,
+    threads: int | None = None,
+    debug: bool = False,
+    pin_threads: bool | None = None,
+    optimize: bool | None = None,
+    paths: str | None = None,
+) -> dict:
     """Initialise Taichi. Returns ``info()``: ``{"arch": "cpu"|"cuda", "fp": 32|64, ...}``.
     ``optimize``: Taichi's advanced IR optimisation (default: env TAICHI_FLOW_OPTIMIZE, else off
     on the CPU and on on CUDA; see the module docstring). ``paths``: "auto", "cpu" or "gpu",
@@ -77,8 +86,7 @@ def init(arch: str = "auto", fp: int = 32, *, threads: int | None = None, debug:
     if _state is not None:
         ti.reset()
     default_fp = ti.f32 if fp == 32 else ti.f64
-    kw = dict(default_fp=default_fp, default_ip=ti.i32, debug=debug, offline_cache=True,
-              log_level=ti.WARN)
+    kw = dict(default_fp=default_fp, default_ip=ti.i32, debug=debug, offline_cache=True, log_level=ti.WARN)
     if threads is None:
         threads = int(os.environ.get("TAICHI_FLOW_THREADS", "0")) or None
     if threads:
@@ -95,15 +103,22 @@ def init(arch: str = "auto", fp: int = 32, *, threads: int | None = None, debug:
         _state = None
         raise DeviceUnavailable("--arch cuda: Taichi could not start on the CUDA GPU; use --arch cpu or --arch auto")
     if arch == "auto" and used == "cpu":
-        log.info("--arch auto: no usable CUDA GPU (%s): running on the CPU",
-                 gpu_problem or "Taichi could not start on it")
+        log.info(
+            "--arch auto: no usable CUDA GPU (%s): running on the CPU", gpu_problem or "Taichi could not start on it"
+        )
     n_workers = int(ti.lang.impl.current_cfg().cpu_max_num_threads)
     pinned = False
     if used == "cpu" and pin_threads:
         pinned = _pin_workers(_thread_ids() - before, n_workers)
-    _state = {"request": want, "arch": used, "fp": fp, "cpu_threads": n_workers, "pinned": pinned,
-              "optimized": bool(ti.lang.impl.current_cfg().advanced_optimization),
-              "paths": "gpu" if paths == "gpu" or (paths == "auto" and used == "cuda") else "cpu"}
+    _state = {
+        "request": want,
+        "arch": used,
+        "fp": fp,
+        "cpu_threads": n_workers,
+        "pinned": pinned,
+        "optimized": bool(ti.lang.impl.current_cfg().advanced_optimization),
+        "paths": "gpu" if paths == "gpu" or (paths == "auto" and used == "cuda") else "cpu",
+    }
     return info()
 
 
@@ -138,6 +153,7 @@ def _pin_workers(new_threads: set, n_workers: int) -> bool:
     time in a parallel calibration loop) one per allowed core. False when not possible."""
     import time
     from taichi_flow.engine._calibrate import busy_loop
+
     if not hasattr(os, "sched_setaffinity") or not new_threads:
         return False
     try:
@@ -180,9 +196,15 @@ def ensure(arch: str = "auto", fp: int = 32) -> dict:
 def info() -> dict:
     if _state is None:
         raise RuntimeError("taichi_flow.runtime.init() has not been called")
-    return {"arch": _state["arch"], "fp": _state["fp"], "cpu_threads": _state["cpu_threads"],
-            "pinned": _state["pinned"], "optimized": _state["optimized"], "paths": _state["paths"],
-            "taichi": ".".join(map(str, ti.__version__))}
+    return {
+        "arch": _state["arch"],
+        "fp": _state["fp"],
+        "cpu_threads": _state["cpu_threads"],
+        "pinned": _state["pinned"],
+        "optimized": _state["optimized"],
+        "paths": _state["paths"],
+        "taichi": ".".join(map(str, ti.__version__)),
+    }
 
 
 def real():
@@ -194,4 +216,5 @@ def real():
 
 def np_real():
     import numpy as np
+
     return np.float32 if info()["fp"] == 32 else np.float64

@@ -14,6 +14,7 @@ least), by Adam with a cosine learning rate from ``lr_boost`` x the fit's lr dow
 ``steps`` steps. Points without a guess (weight 0) only feel the field's smoothness. The fit's
 own Adam starts afresh afterwards.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -38,8 +39,9 @@ def subsample(frames, guide, indices):
     """frames and guide (any dataclass with per-frame lists forward, backward, wf, wb) restricted to
     ``indices[t]`` of each frame t."""
     pick = lambda lst: [np.asarray(a)[i] for a, i in zip(lst, indices)]  # noqa: E731
-    return pick(frames), dataclasses.replace(guide, forward=pick(guide.forward), backward=pick(guide.backward),
-                                             wf=pick(guide.wf), wb=pick(guide.wb))
+    return pick(frames), dataclasses.replace(
+        guide, forward=pick(guide.forward), backward=pick(guide.backward), wf=pick(guide.wf), wb=pick(guide.wb)
+    )
 
 
 def points_per_frame(num_frames: int, max_total: int = MAX_TOTAL) -> int:
@@ -47,8 +49,9 @@ def points_per_frame(num_frames: int, max_total: int = MAX_TOTAL) -> int:
     return max(MIN_POINTS, max_total // num_frames)
 
 
-def regress_on_guide(field, frames, guide, *, indices, lr: float, steps: int = STEPS, lr_boost: float = LR_BOOST,
-                     frame_positions=None) -> dict:
+def regress_on_guide(
+    field, frames, guide, *, indices, lr: float, steps: int = STEPS, lr_boost: float = LR_BOOST, frame_positions=None
+) -> dict:
     """Fit ``field`` to ``guide`` (a guide of ``frames``: T NumPy arrays (N_t, 3) in model units,
     with per-frame lists forward, backward, wf, wb) in place, on the points ``indices[t]`` of each
     frame (the caller's seeded subsample, ``points_per_frame`` per frame); returns
@@ -87,8 +90,12 @@ def regress_on_guide(field, frames, guide, *, indices, lr: float, steps: int = S
             field.load_params(start)
             field.reset_tape()
             field.zero_grad()
-            return {"steps": k, "cost_first": costs[0], "cost_last": costs[-1],
-                    "failed": f"the regression's cost became {costs[-1]} at step {k}; the fit starts from the initial field"}
+            return {
+                "steps": k,
+                "cost_first": costs[0],
+                "cost_last": costs[-1],
+                "failed": f"the regression's cost became {costs[-1]} at step {k}; the fit starts from the initial field",
+            }
         a = 0.5 * (1.0 + math.cos(math.pi * k / max(steps - 1, 1)))
         opt.step(lr * (1.0 + (lr_boost - 1.0) * a), rows=field.touched_params())
     field.reset_tape()

@@ -47,13 +47,13 @@ fit's (the same steps on the same data).
 Memory: the fit holds one chunk's field at a time; ``ChunkedField`` loads a chunk's field.npz
 when a query first needs it and keeps the ``keep`` most recently used (queries go frame by frame).
 """
+
 from __future__ import annotations
 
 import gc
 import json
 import math
 import os
-from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
@@ -61,7 +61,6 @@ import numpy as np
 from capture.files import atomic_write_text
 
 from taichi_flow.store.folder import RunFolder, naming
-from taichi_flow.units import check_positions, frame_of_time, time_feature
 
 CHUNKS_FILE = "chunks.json"
 CHUNK_DIR = "chunk_{:03d}"
@@ -88,9 +87,11 @@ def default_overlap(chunk, window: int) -> int:
     chunk is too short to own frames with both margins."""
     k = min_overlap(window)
     if not isinstance(chunk, bool) and isinstance(chunk, (int, np.integer)) and 3 <= chunk <= k:
-        raise ValueError(f"--chunk {chunk} is too short for --window {window}: a chunk needs more than {k} frames "
-                         f"(2 x (window - 1)) to own frames a window inside it; use --chunk {k + 1} or more, or "
-                         "give --overlap (the frames near the chunks' ends then get less motion)")
+        raise ValueError(
+            f"--chunk {chunk} is too short for --window {window}: a chunk needs more than {k} frames "
+            f"(2 x (window - 1)) to own frames a window inside it; use --chunk {k + 1} or more, or "
+            "give --overlap (the frames near the chunks' ends then get less motion)"
+        )
     return k
 
 
@@ -100,9 +101,11 @@ def margin_note(overlap: int, window: int):
     k = min_overlap(window)
     if overlap >= k:
         return None
-    return (f"--overlap {overlap} is below {k} (2 x (--window {window} - 1)): the last frames each chunk owns are "
-            f"within a window of its end and are fitted with fewer terms (less motion there); --overlap {k} "
-            "avoids it")
+    return (
+        f"--overlap {overlap} is below {k} (2 x (--window {window} - 1)): the last frames each chunk owns are "
+        f"within a window of its end and are fitted with fewer terms (less motion there); --overlap {k} "
+        "avoids it"
+    )
 
 
 def plan_chunks(num_frames: int, chunk: int, overlap: int) -> list:
@@ -142,6 +145,7 @@ def grid_warm_params(prev: dict, prev_start: int, new_field, new_start: int, pre
     ``prev_last``'s. Vertices the previous chunk did not cover get zero. Pure NumPy on the
     fields' layout arrays (grid.py: params[(v * 2 + dir) * 3 + c])."""
     from taichi_flow.engine.fields.grid_layout import COORD_MAX, pack
+
     cells = np.asarray(new_field.cells, np.float64)
     L = len(cells)
     st = prev["state"]
@@ -187,6 +191,7 @@ def _warm_start(prev_dir: str, prev_start: int, new_start: int, kind: str, prev_
             return grid_warm_params(prev, prev_start, field, new_start, prev_last)
         p = np.asarray(prev["params"])
         return p if p.shape == tuple(field.params.shape) else None
+
     return init
 
 
@@ -194,6 +199,7 @@ def _warm_start(prev_dir: str, prev_start: int, new_start: int, kind: str, prev_
 @dataclass
 class ChunkedResult:
     """What ``fit_chunked`` returns: the FitResult fields the CLI prints, over all chunks."""
+
     plan: list
     owners: list  # owned (a, b) per chunk
     results: list  # per chunk: {"steps", "seconds", "stop_reason", "best_epoch", "best_cost", "seconds_per_step"}
@@ -209,8 +215,17 @@ class ChunkedResult:
     exit_code: int = 0
 
 
-def fit_chunked(sequence, config, *, chunk: int, overlap: int | None = None, out: str, callback=None,
-                phases=None, resume: bool = False) -> ChunkedResult:
+def fit_chunked(
+    sequence,
+    config,
+    *,
+    chunk: int,
+    overlap: int | None = None,
+    out: str,
+    callback=None,
+    phases=None,
+    resume: bool = False,
+) -> ChunkedResult:
     """Fit ``sequence`` in overlapping chunks into the run folder ``out`` (module docstring).
 
     Every chunk is an ordinary fit with ``config`` (its budgets, --max-steps and --max-seconds,
@@ -227,8 +242,10 @@ def fit_chunked(sequence, config, *, chunk: int, overlap: int | None = None, out
     ``phases``); a bar over all chunks runs above each chunk's bar."""
     from taichi_flow.fitting.loop import FitError, cap_points, fit, resolve, sequence_digest
     from taichi_flow.fitting.progress import OverallBar, Phases
+
     ph = phases if phases is not None else Phases(config.progress)
     from taichi_flow.store.folder import RunFolderError
+
     window = int(config.objective.window)
     try:
         overlap = default_overlap(chunk, window) if overlap is None else overlap
@@ -252,18 +269,28 @@ def fit_chunked(sequence, config, *, chunk: int, overlap: int | None = None, out
     owners = owned_ranges(plan, overlap)
     digest = sequence_digest(seq)
     options = json.loads(json.dumps({k: v for k, v in config.as_dict().items() if k in _RESUME_OPTIONS}))
-    doc = {"chunk": chunk, "overlap": overlap, "window": window, "num_frames": T, "sequence_digest": digest,
-           "options": options, "complete": False,
-           "chunks": [{"dir": CHUNK_DIR.format(c), "start": s, "stop": e, "owned": list(owners[c]), "done": False}
-                      for c, (s, e) in enumerate(plan)],
-           "time_feature": "per chunk: units.time_feature over the chunk's own frames ((k - start) / (stop - start - 1) "
-                           "- 0.5 without skipped frames); ChunkedField maps the global one"}
+    doc = {
+        "chunk": chunk,
+        "overlap": overlap,
+        "window": window,
+        "num_frames": T,
+        "sequence_digest": digest,
+        "options": options,
+        "complete": False,
+        "chunks": [
+            {"dir": CHUNK_DIR.format(c), "start": s, "stop": e, "owned": list(owners[c]), "done": False}
+            for c, (s, e) in enumerate(plan)
+        ],
+        "time_feature": "per chunk: units.time_feature over the chunk's own frames ((k - start) / (stop - start - 1) "
+        "- 0.5 without skipped frames); ChunkedField maps the global one",
+    }
     done = {}
     if resume and folder.exists(CHUNKS_FILE):
         done = _done_chunks(folder, doc)
     elif resume and any(folder.exists(n) for n in ("field.npz", "checkpoint.npz")):
-        raise FitError(f"{out}: --resume --chunk: the run was not fitted in chunks (no {CHUNKS_FILE}); "
-                       "resume it without --chunk")
+        raise FitError(
+            f"{out}: --resume --chunk: the run was not fitted in chunks (no {CHUNKS_FILE}); resume it without --chunk"
+        )
     for c, r in done.items():
         doc["chunks"][c]["done"], doc["chunks"][c]["result"] = True, r
         RunFolder(os.path.join(out, CHUNK_DIR.format(c))).remove_checkpoint()  # killed before its removal
@@ -272,8 +299,10 @@ def fit_chunked(sequence, config, *, chunk: int, overlap: int | None = None, out
     _write_chunks(folder, doc)
     results, total_s = [], 0.0
     arch = "?"
-    ph.say(f"{len(plan)} chunks of up to {chunk} frames (overlap {overlap}) over {T} frames"
-           + (f"; chunk(s) {', '.join(str(c + 1) for c in sorted(done))} done before, kept" if done else ""))
+    ph.say(
+        f"{len(plan)} chunks of up to {chunk} frames (overlap {overlap}) over {T} frames"
+        + (f"; chunk(s) {', '.join(str(c + 1) for c in sorted(done))} done before, kept" if done else "")
+    )
     ph.overall = OverallBar(config.progress, len(plan))
     for c, (s, e) in enumerate(plan):
         cdir = os.path.join(out, CHUNK_DIR.format(c))
@@ -285,17 +314,37 @@ def fit_chunked(sequence, config, *, chunk: int, overlap: int | None = None, out
         sub = seq[s:e]
         again = resume and os.path.isdir(cdir)  # the chunk that was running: from its checkpoint, or afresh
         cph = ph.child(f"chunk {c + 1} of {len(plan)}: ")
-        cph.say(f"frames {s}-{e - 1}" + (", warm-started from the previous chunk" if c else "")
-                + (", resumed" if again else ""))
-        init = None if c == 0 else _warm_start(os.path.join(out, CHUNK_DIR.format(c - 1)), plan[c - 1][0], s,
-                                                config.field, prev_last=owners[c - 1][1] - 1)
-        r = fit(sub, config, out=cdir, callback=callback, init_params=init, phases=cph, resume=again,
-                regress_warm=True)
+        cph.say(
+            f"frames {s}-{e - 1}"
+            + (", warm-started from the previous chunk" if c else "")
+            + (", resumed" if again else "")
+        )
+        init = (
+            None
+            if c == 0
+            else _warm_start(
+                os.path.join(out, CHUNK_DIR.format(c - 1)),
+                plan[c - 1][0],
+                s,
+                config.field,
+                prev_last=owners[c - 1][1] - 1,
+            )
+        )
+        r = fit(sub, config, out=cdir, callback=callback, init_params=init, phases=cph, resume=again, regress_warm=True)
         ph.overall.chunk_done(r.steps)
         arch = r.arch
-        results.append({"start": s, "stop": e, "steps": r.steps, "seconds": r.seconds, "stop_reason": r.stop_reason,
-                        "best_epoch": r.best_epoch, "best_cost": r.best_cost,
-                        "seconds_per_step": r.history["seconds_per_step"]})
+        results.append(
+            {
+                "start": s,
+                "stop": e,
+                "steps": r.steps,
+                "seconds": r.seconds,
+                "stop_reason": r.stop_reason,
+                "best_epoch": r.best_epoch,
+                "best_cost": r.best_cost,
+                "seconds_per_step": r.history["seconds_per_step"],
+            }
+        )
         total_s += r.seconds
         del r, sub, init
         gc.collect()  # the chunk's field and objective (Taichi ndarrays) go before the next is built
@@ -315,8 +364,13 @@ def fit_chunked(sequence, config, *, chunk: int, overlap: int | None = None, out
     steps = sum(r["steps"] for r in results)
     reasons = [r["stop_reason"] for r in results]
     bad = next((x for x in reasons if x in ("nan", "diverged")), None)
-    hist.update(seconds_per_step=total_s / max(steps, 1), stop_reason=bad or reasons[-1], chunks=results,
-                seconds=total_s, phases=ph.as_dict())
+    hist.update(
+        seconds_per_step=total_s / max(steps, 1),
+        stop_reason=bad or reasons[-1],
+        chunks=results,
+        seconds=total_s,
+        phases=ph.as_dict(),
+    )
     if bad:
         hist["error"] = f"chunk {len(results) - 1} (frames {plan[len(results) - 1]}) stopped: {bad}"
     doc["results"] = results
@@ -324,22 +378,53 @@ def fit_chunked(sequence, config, *, chunk: int, overlap: int | None = None, out
     first = RunFolder(os.path.join(out, CHUNK_DIR.format(0))).read_config()
     if arch == "?":
         arch = first.get("arch", "?")
-    folder.write_config({**first, "num_frames": T, "num_points": seq.num_points, "chunked": {
-        "chunk": chunk, "overlap": overlap, "chunks": len(plan)}})
+    folder.write_config(
+        {
+            **first,
+            "num_frames": T,
+            "num_points": seq.num_points,
+            "chunked": {"chunk": chunk, "overlap": overlap, "chunks": len(plan)},
+        }
+    )
     folder.write_history(hist)
     _write_chunks(folder, doc)  # last: "complete" says every file above is written
     costs = [r["best_cost"] for r in results]
-    return ChunkedResult(plan=plan, owners=owners, results=results, steps=steps, seconds=total_s,
-                         seconds_per_step=hist["seconds_per_step"], stop_reason=hist["stop_reason"],
-                         best_epoch=min(r["best_epoch"] for r in results),
-                         best_cost=float(np.mean(costs)) if costs else math.inf, arch=arch, history=hist, out=out,
-                         exit_code=1 if bad else 0)
+    return ChunkedResult(
+        plan=plan,
+        owners=owners,
+        results=results,
+        steps=steps,
+        seconds=total_s,
+        seconds_per_step=hist["seconds_per_step"],
+        stop_reason=hist["stop_reason"],
+        best_epoch=min(r["best_epoch"] for r in results),
+        best_cost=float(np.mean(costs)) if costs else math.inf,
+        arch=arch,
+        history=hist,
+        out=out,
+        exit_code=1 if bad else 0,
+    )
 
 
 # the options a resumed chunked fit must share with the stopped one (the ordinary fit's resume
 # keys and the objective; each chunk's own resume checks its field and checkpoint as well)
-_RESUME_OPTIONS = ("seed", "preset", "field", "scale", "max_points", "lr", "lr_schedule", "use_poses", "center",
-                   "objective", "guide", "max_steps", "epochs", "stop", "cap_sampling")
+_RESUME_OPTIONS = (
+    "seed",
+    "preset",
+    "field",
+    "scale",
+    "max_points",
+    "lr",
+    "lr_schedule",
+    "use_poses",
+    "center",
+    "objective",
+    "guide",
+    "max_steps",
+    "epochs",
+    "stop",
+    "cap_sampling",
+)
 
 
 def _write_chunks(folder, doc) -> None:
@@ -351,6 +436,7 @@ def _done_chunks(folder, doc) -> dict:
     """{chunk: result} of the chunks a stopped chunked fit in ``folder`` finished; FitError
     (one line, naming chunks.json) when that fit is not this one."""
     from taichi_flow.fitting.loop import FitError
+
     path = folder.file(CHUNKS_FILE)
     try:
         with open(path) as f:
@@ -363,13 +449,17 @@ def _done_chunks(folder, doc) -> dict:
         if old.get(k) != doc[k]:
             raise FitError(f"{path}: --resume: the run was fitted with {what} {old.get(k)}, this fit has {doc[k]}")
     if old.get("num_frames") != doc["num_frames"] or old.get("sequence_digest") != doc["sequence_digest"]:
-        raise FitError(f"{path}: --resume: the run was fitted to other points than this input gives "
-                       f"({old.get('num_frames')} frames, digest {str(old.get('sequence_digest'))[:12]}); resume with "
-                       "the same input and options")
+        raise FitError(
+            f"{path}: --resume: the run was fitted to other points than this input gives "
+            f"({old.get('num_frames')} frames, digest {str(old.get('sequence_digest'))[:12]}); resume with "
+            "the same input and options"
+        )
     for k, v in doc["options"].items():
         if (old.get("options") or {}).get(k) != v:
-            raise FitError(f"{path}: --resume: the run was started with {k}={(old.get('options') or {}).get(k)!r}, "
-                           f"this fit has {v!r}")
+            raise FitError(
+                f"{path}: --resume: the run was started with {k}={(old.get('options') or {}).get(k)!r}, "
+                f"this fit has {v!r}"
+            )
     if plan != [(c["start"], c["stop"]) for c in doc["chunks"]]:
         raise FitError(f"{path}: --resume: its chunks are not those of its chunk and overlap")
     out = {}

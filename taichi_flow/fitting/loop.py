@@ -22,6 +22,7 @@ continue a killed fit exactly where its last checkpoint was taken; a step or tim
 fit early (and leaves a checkpoint to resume from). NaN or divergence stops with a clear
 message and keeps the last good weights.
 """
+
 from __future__ import annotations
 
 import math
@@ -149,8 +150,11 @@ class FitConfig:
         if self.field not in ("mlp", "grid", "auto"):
             raise ValueError(f"field (--field) must be 'mlp', 'grid' or 'auto', got {self.field!r}")
         from taichi_flow.engine.optim import SCHEDULES
+
         if self.lr_schedule not in SCHEDULES:
-            raise ValueError(f"lr_schedule (--lr-schedule) must be one of {', '.join(SCHEDULES)}, got {self.lr_schedule!r}")
+            raise ValueError(
+                f"lr_schedule (--lr-schedule) must be one of {', '.join(SCHEDULES)}, got {self.lr_schedule!r}"
+            )
         o = self.objective
         _int("window", o.window, 2)
         _int("rollout", o.rollout, 1)
@@ -212,6 +216,8 @@ def epoch_limit(cfg: "FitConfig", P: int, nw: int) -> int:
     if cfg.epochs is not None:
         return cfg.epochs
     return max(EPOCHS, -(-PLATEAU_BUDGET * P // nw)) if cfg.stop == "plateau" else EPOCHS
+
+
 # A coarse (wide-radius) stage only has to bring fast movers within the next radius: it ends on a
 # plateau COARSE_TOL x looser, or after COARSE_STEPS plateau windows (quality suite, garment-s2: the
 # 15 cm stage's cost still fell 1-3 % per 100 steps at step 900 while the EPE was lowest at ~300)
@@ -227,6 +233,7 @@ def resolve(cfg: FitConfig, seq: Sequence) -> FitConfig:
     if cfg.resolved:
         return cfg
     from taichi_flow.fitting import motion
+
     auto = {}
     kind = cfg.preset
     if kind == "auto":
@@ -252,11 +259,19 @@ def resolve(cfg: FitConfig, seq: Sequence) -> FitConfig:
         base = cfg.field_options.get("cells")
         if base is None and fld == "grid":
             from taichi_flow.engine.fields.grid import DEFAULTS
+
             base = p.grid_cells if (p.grid_cells is not None and cfg.scale is None) else DEFAULTS["cells"]
         m = p.motion
-        ch = motion.choose(est, scale=scale, tau=tau, factor=m.get("factor", 2.0),
-                           max_radius=m.get("max_radius", math.inf), min_wide=m.get("min_wide", 1.0),
-                           base_cells=base if fld == "grid" else None, coarse_cell=m.get("coarse_cell", False))
+        ch = motion.choose(
+            est,
+            scale=scale,
+            tau=tau,
+            factor=m.get("factor", 2.0),
+            max_radius=m.get("max_radius", math.inf),
+            min_wide=m.get("min_wide", 1.0),
+            base_cells=base if fld == "grid" else None,
+            coarse_cell=m.get("coarse_cell", False),
+        )
         auto["motion_m_per_frame"] = est.as_dict()
         auto["plane_removed"] = bool((seq.meta.get("preprocessing") or {}).get("remove_plane", False))
         auto["radii_m"] = list(ch.radii)
@@ -271,8 +286,12 @@ def resolve(cfg: FitConfig, seq: Sequence) -> FitConfig:
 def describe(cfg: FitConfig) -> str:
     """One line of what a fit will use: preset, field, scale, truncation radii, cells, stopping."""
     r = cfg.radii or [math.sqrt(cfg.objective.tau) / cfg.model_scale]
-    parts = [f"preset {cfg.preset}", f"field {cfg.field}", f"scale {cfg.model_scale:g}",
-             "truncation " + " -> ".join(f"{x * 100:.1f} cm" if x < 1 else f"{x:.2f} m" for x in r)]
+    parts = [
+        f"preset {cfg.preset}",
+        f"field {cfg.field}",
+        f"scale {cfg.model_scale:g}",
+        "truncation " + " -> ".join(f"{x * 100:.1f} cm" if x < 1 else f"{x:.2f} m" for x in r),
+    ]
     if cfg.field == "grid":
         parts.append(f"cells {cfg.field_config().get('cells', 'default')}")
     if cfg.auto and "motion_m_per_frame" in cfg.auto:
@@ -320,6 +339,7 @@ def _check_field_options(kind: str, opts: dict) -> None:
                 raise ValueError(f"{label(k)} must be an integer >= 1, got {opts[k]!r}")
         return
     from taichi_flow.engine.fields.grid import DEFAULTS
+
     unknown = sorted(set(opts) - set(DEFAULTS))
     if unknown:
         raise ValueError(f"{label(unknown[0])}: unknown for --field grid; known: {', '.join(sorted(DEFAULTS))}")
@@ -363,13 +383,21 @@ class FitResult:
             raise FitError(str(e)) from None
         seq, field = self.sequence, self.field
         rt = {"arch": self.arch, "fp": self.config.fp}
-        folder.write_config({**_config_doc(self.config, rt, seq, self.units, field),
-                             "sequence_digest": sequence_digest(seq)})
+        folder.write_config(
+            {**_config_doc(self.config, rt, seq, self.units, field), "sequence_digest": sequence_digest(seq)}
+        )
         folder.write_sequence(seq)
-        folder.write_field(params=field.params.to_numpy(), state=field.state(), field_config=field.config(),
-                           units=self.units.as_dict(), num_frames=len(seq), best_epoch=self.best_epoch,
-                           best_cost=self.best_cost, steps=self.steps,
-                           poses=seq.poses if self.config.use_poses else None)
+        folder.write_field(
+            params=field.params.to_numpy(),
+            state=field.state(),
+            field_config=field.config(),
+            units=self.units.as_dict(),
+            num_frames=len(seq),
+            best_epoch=self.best_epoch,
+            best_cost=self.best_cost,
+            steps=self.steps,
+            poses=seq.poses if self.config.use_poses else None,
+        )
         folder.write_history(self.history)
         if self.out is None:
             self.out = folder.path
@@ -384,17 +412,31 @@ def cap_points(seq: Sequence, max_points: int | None, seed: int, lattice: bool =
         return seq
     if lattice:
         from taichi_flow.fitting.sampling import lattice_cap_indices
+
         pts = [seq.to_common(i) if seq.poses is not None else seq.points[i] for i in range(len(seq))]
         picks = lattice_cap_indices(pts, max_points, seed)[0]
     else:  # the front end's own seeded subset, keyed by (seed, sequence frame)
         from capture.preprocess import cap_indices
+
         picks = [cap_indices(n, max_points, seed, i) for i, n in enumerate(seq.num_points)]
     sel = lambda lst: None if lst is None else [a[k] for a, k in zip(lst, picks)]
-    return Sequence(points=sel(seq.points), times=seq.times, colors=sel(seq.colors), pixels=sel(seq.pixels),
-                    intrinsics=seq.intrinsics, image_size=seq.image_size, poses=seq.poses, source=seq.source,
-                    point_data={k: sel(v) for k, v in seq.point_data.items()},
-                    meta={**seq.meta, "max_points": max_points, "cap_seed": seed,
-                          **({"cap_sampling": "lattice"} if lattice else {})})
+    return Sequence(
+        points=sel(seq.points),
+        times=seq.times,
+        colors=sel(seq.colors),
+        pixels=sel(seq.pixels),
+        intrinsics=seq.intrinsics,
+        image_size=seq.image_size,
+        poses=seq.poses,
+        source=seq.source,
+        point_data={k: sel(v) for k, v in seq.point_data.items()},
+        meta={
+            **seq.meta,
+            "max_points": max_points,
+            "cap_seed": seed,
+            **({"cap_sampling": "lattice"} if lattice else {}),
+        },
+    )
 
 
 def model_frames(seq: Sequence, units: Units, use_poses: bool) -> list:
@@ -427,8 +469,17 @@ class _Progress:
 
     ESTIMATE_EVERY = 10
 
-    def __init__(self, enabled, total, estimate=None, desc=None, overall=None, position=None, max_seconds=None,
-                 seconds_before=0.0):
+    def __init__(
+        self,
+        enabled,
+        total,
+        estimate=None,
+        desc=None,
+        overall=None,
+        position=None,
+        max_seconds=None,
+        seconds_before=0.0,
+    ):
         self.enabled, self.total, self.estimate, self.desc = enabled, int(total), estimate, desc
         self.overall, self.position = overall, position
         self.max_seconds, self.seconds_before = max_seconds, float(seconds_before)
@@ -437,8 +488,16 @@ class _Progress:
     def start(self, step):
         if self.enabled and self.bar is None:
             from tqdm import tqdm
-            self.bar = tqdm(total=self.expected, initial=step, unit="step", dynamic_ncols=True, desc=self.desc,
-                            leave=self.position is None, position=self.position)
+
+            self.bar = tqdm(
+                total=self.expected,
+                initial=step,
+                unit="step",
+                dynamic_ncols=True,
+                desc=self.desc,
+                leave=self.position is None,
+                position=self.position,
+            )
 
     def reestimate(self, step_cost, stage, stage_start, seconds, first_seconds, steps_here):
         """A new expected total; ``seconds``: the loop's seconds so far, ``first_seconds``: of
@@ -452,8 +511,9 @@ class _Progress:
         if timed:  # the steps the time budget leaves at the rate so far
             left = self.max_seconds - self.seconds_before - seconds
             self.expected = max(min(self.expected, step + int(max(left, 0.0) / max(rate, 1e-9))), step)
-        self.estimates.append([step, round(seconds, 3), self.expected,
-                               round(seconds + (self.expected - step) * rate, 3)])
+        self.estimates.append(
+            [step, round(seconds, 3), self.expected, round(seconds + (self.expected - step) * rate, 3)]
+        )
         if self.bar is not None and self.bar.total != self.expected:
             self.bar.total = self.expected
             self.bar.refresh()
@@ -475,8 +535,17 @@ class _Progress:
             self.bar.close()
 
 
-def fit(sequence: Sequence, config: FitConfig | None = None, *, out=None, resume: bool = False,
-        callback=None, init_params=None, phases=None, regress_warm: bool = False) -> FitResult:
+def fit(
+    sequence: Sequence,
+    config: FitConfig | None = None,
+    *,
+    out=None,
+    resume: bool = False,
+    callback=None,
+    init_params=None,
+    phases=None,
+    regress_warm: bool = False,
+) -> FitResult:
     """Fit a field to ``sequence``. With ``out`` (a path or a ``RunFolder``), write the run
     folder there (config.json, sequence.npz, field.npz, history.json, checkpoint.npz; the
     checkpoint is removed when the fit ends complete, by early stopping or its epochs).
@@ -521,16 +590,19 @@ def fit(sequence: Sequence, config: FitConfig | None = None, *, out=None, resume
     hi = np.max([p.max(0) for p in seq.points], 0).astype(np.float64)
     span = float((hi - lo).max())
     if max(np.abs(lo).max(), np.abs(hi).max()) > 1e6:
-        raise FitError(f"{src}: points reach {max(np.abs(lo).max(), np.abs(hi).max()):.3g} m from the origin; "
-                       "check the recording's depth scale (metres expected) and intrinsics")
+        raise FitError(
+            f"{src}: points reach {max(np.abs(lo).max(), np.abs(hi).max()):.3g} m from the origin; "
+            "check the recording's depth scale (metres expected) and intrinsics"
+        )
     try:
         fc = cfg.field_config()
         if fc["kind"] == "grid" and units.frame_positions is not None:
             fc["frame_positions"] = list(units.frame_positions)  # its frame slots invert the time axis
         field = make_field(fc, seed=cfg.seed, frames=frames_np)
     except ValueError as e:  # a layout the data cannot fill: name the data, not only the field
-        raise FitError(f"{src}: {e} (the points span {span:.3g} m; check the recording's depth scale and "
-                       "intrinsics, or --scale)") from None
+        raise FitError(
+            f"{src}: {e} (the points span {span:.3g} m; check the recording's depth scale and intrinsics, or --scale)"
+        ) from None
     warm = init_params(field) if init_params is not None else None
     if warm is not None:
         field.load_params(np.asarray(warm))  # a warm start (chunked fits), before Fitter copies it
@@ -540,8 +612,15 @@ def fit(sequence: Sequence, config: FitConfig | None = None, *, out=None, resume
     ph.add("prepare", time.perf_counter() - t_phase)
     if cfg.guide not in ("off", "auto"):
         ph.say(f"{cfg.guide} guide: first guesses of the motion between frames")
-        guide, guide_info = make_guide(frames_np, cfg.preset, units.scale, kinds=presets.guide_parts(cfg.guide),
-                                       seq=seq, units=units, use_poses=cfg.use_poses)
+        guide, guide_info = make_guide(
+            frames_np,
+            cfg.preset,
+            units.scale,
+            kinds=presets.guide_parts(cfg.guide),
+            seq=seq,
+            units=units,
+            use_poses=cfg.use_poses,
+        )
         ph.add("guide", guide_info["seconds"])
         if len(radii) == 1:  # a guided stage at the final radius first
             radii = radii * 2
@@ -549,12 +628,14 @@ def fit(sequence: Sequence, config: FitConfig | None = None, *, out=None, resume
         if (warm is None or regress_warm) and not resuming:  # the field regressed onto the guesses first
             from capture.preprocess import cap_indices
             from taichi_flow.engine.warm_start import points_per_frame, regress_on_guide
+
             ph.say("warm start: the field regressed onto the guide's motion")
             t0 = time.perf_counter()
             n_warm = points_per_frame(len(frames_np))  # a seeded subsample of each frame (seed 0)
             warm_idx = [cap_indices(len(p), n_warm, 0, t) for t, p in enumerate(frames_np)]
-            guide_info["warm_start"] = regress_on_guide(field, frames_np, guide, indices=warm_idx, lr=cfg.lr,
-                                                        frame_positions=units.frame_positions)
+            guide_info["warm_start"] = regress_on_guide(
+                field, frames_np, guide, indices=warm_idx, lr=cfg.lr, frame_positions=units.frame_positions
+            )
             guide_info["warm_start"]["seconds"] = time.perf_counter() - t0
             ph.add("warm_start", guide_info["warm_start"]["seconds"])
     t_phase = time.perf_counter()
@@ -565,18 +646,39 @@ def fit(sequence: Sequence, config: FitConfig | None = None, *, out=None, resume
         if guide is not None:
             o = replace(o, guide_weight=float(cfg.guide_weight if k < last else cfg.guide_final_weight))
         return o
+
     fitter = Fitter(field, frames_ti, stage_cfg(0), lr=cfg.lr, frame_positions=units.frame_positions, guide=guide)
-    stage_objective = lambda k: Objective(field, frames_ti, stage_cfg(k), frame_positions=units.frame_positions,
-                                          guide=guide)
+    stage_objective = lambda k: Objective(
+        field, frames_ti, stage_cfg(k), frame_positions=units.frame_positions, guide=guide
+    )
     nw = fitter.num_windows
     P = cfg.plateau_steps or PLATEAU_STEPS[cfg.field]
     P = -(-P // nw) * nw  # whole epochs: every window counted equally in each mean
 
-    st = dict(epoch=0, pos=0, step=0, epoch_sum=0.0, best_cost=math.inf, best_epoch=-1, es_best=math.inf,
-              es_bad=0, elapsed=0.0, stage=0, stage_start=0)
-    history = {"epoch_cost": [], "epoch_seconds": [], "epoch_steps": [], "step_cost": [], "lr": [],
-               "seconds_per_step": None, "windows_per_epoch": nw, "plateau_steps": P,
-               "stages": [{"step": 0, "radius_m": radii[0]}]}
+    st = dict(
+        epoch=0,
+        pos=0,
+        step=0,
+        epoch_sum=0.0,
+        best_cost=math.inf,
+        best_epoch=-1,
+        es_best=math.inf,
+        es_bad=0,
+        elapsed=0.0,
+        stage=0,
+        stage_start=0,
+    )
+    history = {
+        "epoch_cost": [],
+        "epoch_seconds": [],
+        "epoch_steps": [],
+        "step_cost": [],
+        "lr": [],
+        "seconds_per_step": None,
+        "windows_per_epoch": nw,
+        "plateau_steps": P,
+        "stages": [{"step": 0, "radius_m": radii[0]}],
+    }
     if guide_info is not None:
         history["guide"] = guide_info
         pri = getattr(fitter.objective, "priors", None)
@@ -595,8 +697,10 @@ def fit(sequence: Sequence, config: FitConfig | None = None, *, out=None, resume
             raise FitError("resume needs a run folder (out=)")
         if folder.exists("checkpoint.npz"):
             best_params = _load_checkpoint(folder, cfg, fitter, st, history, digest)
-            ph.say(f"resuming from step {st['step']} (epoch {st['epoch']}, stage {st['stage'] + 1} of {len(radii)}, "
-                   f"{st['elapsed']:.1f} s fitted before) from {folder.file('checkpoint.npz')}")
+            ph.say(
+                f"resuming from step {st['step']} (epoch {st['epoch']}, stage {st['stage'] + 1} of {len(radii)}, "
+                f"{st['elapsed']:.1f} s fitted before) from {folder.file('checkpoint.npz')}"
+            )
         else:  # killed before its first checkpoint: the same fit again from step 0
             _check_restart(folder, cfg, field, digest)
             ph.say("resuming from step 0: no checkpoint yet, the same fit again")
@@ -610,17 +714,32 @@ def fit(sequence: Sequence, config: FitConfig | None = None, *, out=None, resume
     epochs = epoch_limit(cfg, P, nw)
     max_steps = cfg.max_steps if cfg.max_steps is not None else epochs * nw
     total_steps = min(max_steps, epochs * nw)
-    estimate = (_prog.PlateauEstimate(P, cfg.plateau_tol, len(radii), COARSE_TOL, COARSE_STEPS, total_steps,
-                                      windows=nw) if cfg.stop == "plateau" else None)
-    bar = _Progress(cfg.progress, total_steps, estimate, desc=ph.prefix.rstrip(": ") or None, overall=ph.overall,
-                    position=None if ph.overall is None else 1, max_seconds=cfg.max_seconds,
-                    seconds_before=st["elapsed"])
+    estimate = (
+        _prog.PlateauEstimate(P, cfg.plateau_tol, len(radii), COARSE_TOL, COARSE_STEPS, total_steps, windows=nw)
+        if cfg.stop == "plateau"
+        else None
+    )
+    bar = _Progress(
+        cfg.progress,
+        total_steps,
+        estimate,
+        desc=ph.prefix.rstrip(": ") or None,
+        overall=ph.overall,
+        position=None if ph.overall is None else 1,
+        max_seconds=cfg.max_seconds,
+        seconds_before=st["elapsed"],
+    )
     expected = bar.reestimate(history["step_cost"], st["stage"], st["stage_start"], 0.0, 0.0, 0)
     bar.estimates.clear()  # no step timed yet
     ph.add("prepare", time.perf_counter() - t_phase)
-    ph.say(f"fitting: {len(radii)} stage(s), " + (
-        f"plateau test every {P} steps (expected stop ~{expected} steps, budget {total_steps})" if estimate
-        else f"stop by {cfg.stop} (budget {total_steps} steps)"))
+    ph.say(
+        f"fitting: {len(radii)} stage(s), "
+        + (
+            f"plateau test every {P} steps (expected stop ~{expected} steps, budget {total_steps})"
+            if estimate
+            else f"stop by {cfg.stop} (budget {total_steps} steps)"
+        )
+    )
     ph.say(_prog.compile_note(_prog.kernels_cached(rt["arch"], rt["fp"], cfg.field)))
     step0, first_s, TIMED = st["step"], None, 5
     t_loop = time.perf_counter()
@@ -643,8 +762,14 @@ def fit(sequence: Sequence, config: FitConfig | None = None, *, out=None, resume
             stop_reason = "max_seconds"
             break
         a = int(order[st["pos"]])
-        lr = learning_rate(cfg.lr_schedule, cfg.lr, st["step"], cfg.schedule_steps or total_steps, min_lr=cfg.lr_min,
-                           warmup=cfg.lr_warmup)
+        lr = learning_rate(
+            cfg.lr_schedule,
+            cfg.lr,
+            st["step"],
+            cfg.schedule_steps or total_steps,
+            min_lr=cfg.lr_min,
+            warmup=cfg.lr_warmup,
+        )
         res = fitter.step(a, lr, divergence_cost=cfg.divergence_cost)
         if not res.ok:
             stop_reason = res.status
@@ -662,14 +787,20 @@ def fit(sequence: Sequence, config: FitConfig | None = None, *, out=None, resume
                 ph.quiet()  # the bar shows the steps from here
         st["epoch_sum"] += cost
         history["step_cost"].append(float(cost))
-        if callback is not None and callback(st["step"], field, {"cost": cost, "epoch": st["epoch"], "window": a,
-                                                                  "stage": st["stage"]}):
+        if callback is not None and callback(
+            st["step"], field, {"cost": cost, "epoch": st["epoch"], "window": a, "stage": st["stage"]}
+        ):
             stop_reason = "callback"
         n_stage = st["step"] - st["stage_start"]
         coarse = st["stage"] < len(radii) - 1
-        if n_stage >= 2 * P and n_stage % P == 0 and (
+        if (
+            n_stage >= 2 * P
+            and n_stage % P == 0
+            and (
                 plateau(history["step_cost"], P, cfg.plateau_tol * (COARSE_TOL if coarse else 1.0))
-                or (coarse and n_stage >= COARSE_STEPS * P)):
+                or (coarse and n_stage >= COARSE_STEPS * P)
+            )
+        ):
             if coarse:  # the next, narrower truncation radius
                 st["stage"] += 1
                 st["stage_start"] = st["step"]
@@ -712,11 +843,17 @@ def fit(sequence: Sequence, config: FitConfig | None = None, *, out=None, resume
             expected = bar.reestimate(history["step_cost"], st["stage"], st["stage_start"], loop_s, first_s, here)
             if here == TIMED + 1:
                 rate = (loop_s - first_s) / TIMED
-                ph.say(f"{rate:.3f} s/step ({TIMED} steps timed after the first): "
-                       f"{'about ' if estimate else ''}{expected} steps "
-                       + ("expected (the plateau stop, estimated again as the fit goes" if estimate else "(the step budget")
-                       + (", within --max-seconds)" if cfg.max_seconds is not None else ")")
-                       + f", about {_prog.fmt_seconds((expected - st['step']) * rate)} to go on this machine")
+                ph.say(
+                    f"{rate:.3f} s/step ({TIMED} steps timed after the first): "
+                    f"{'about ' if estimate else ''}{expected} steps "
+                    + (
+                        "expected (the plateau stop, estimated again as the fit goes"
+                        if estimate
+                        else "(the step budget"
+                    )
+                    + (", within --max-seconds)" if cfg.max_seconds is not None else ")")
+                    + f", about {_prog.fmt_seconds((expected - st['step']) * rate)} to go on this machine"
+                )
         bar.update(1, cost=f"{cost:.4f}", stage=f"{st['stage'] + 1}/{len(radii)}")
     bar.close()
     ph.quiet()
@@ -730,24 +867,45 @@ def fit(sequence: Sequence, config: FitConfig | None = None, *, out=None, resume
     history["seconds_per_step"] = seconds / max(st["step"], 1)
     history["stop_reason"] = stop_reason
     if stop_reason in ("nan", "diverged"):
-        msg = (f"fit stopped at step {st['step']} (epoch {st['epoch']}): the cost became "
-               f"{'NaN or infinite' if stop_reason == 'nan' else 'too large'}; keeping the last good weights")
+        msg = (
+            f"fit stopped at step {st['step']} (epoch {st['epoch']}): the cost became "
+            f"{'NaN or infinite' if stop_reason == 'nan' else 'too large'}; keeping the last good weights"
+        )
         history["error"] = msg
         import logging
+
         logging.getLogger("taichi_flow").error(msg)
     if stop_reason not in ("nan", "diverged"):
         checkpoint()  # a budget stop leaves a checkpoint that --resume continues from
     if st["best_epoch"] >= 0 and cfg.stop == "epochs":
         field.load_params(best_params)  # the best epoch's weights are the result (§8.8)
     # else: no full epoch yet; the current (last good) weights are the result
-    result = FitResult(field=field, units=units, sequence=seq, config=cfg, history=history,
-                       best_epoch=st["best_epoch"], best_cost=st["best_cost"], steps=st["step"],
-                       seconds=seconds, stop_reason=stop_reason, arch=rt["arch"], out=None if folder is None else folder.path)
+    result = FitResult(
+        field=field,
+        units=units,
+        sequence=seq,
+        config=cfg,
+        history=history,
+        best_epoch=st["best_epoch"],
+        best_cost=st["best_cost"],
+        steps=st["step"],
+        seconds=seconds,
+        stop_reason=stop_reason,
+        arch=rt["arch"],
+        out=None if folder is None else folder.path,
+    )
     if folder is not None:
-        folder.write_field(params=field.params.to_numpy(), state=field.state(), field_config=field.config(),
-                           units=units.as_dict(), num_frames=len(seq), best_epoch=result.best_epoch,
-                           best_cost=result.best_cost, steps=result.steps,
-                           poses=seq.poses if cfg.use_poses else None)
+        folder.write_field(
+            params=field.params.to_numpy(),
+            state=field.state(),
+            field_config=field.config(),
+            units=units.as_dict(),
+            num_frames=len(seq),
+            best_epoch=result.best_epoch,
+            best_cost=result.best_cost,
+            steps=result.steps,
+            poses=seq.poses if cfg.use_poses else None,
+        )
         folder.write_history(history)
         if stop_reason in COMPLETE:
             folder.remove_checkpoint()  # a complete fit: nothing left to resume
@@ -765,8 +923,15 @@ GUIDE_CONFIDENCE = 0.5
 FRAGMENTED = 100
 
 
-def make_guide(frames, preset: str, scale: float, kinds=("rigid",), seq: Sequence | None = None, units=None,
-               use_poses: bool = False):
+def make_guide(
+    frames,
+    preset: str,
+    scale: float,
+    kinds=("rigid",),
+    seq: Sequence | None = None,
+    units=None,
+    use_poses: bool = False,
+):
     """The guide of the fitted frames (model units, a ``rigid_guide.Guide``) and what it found,
     for history.json: {"guides": kinds, "coverage" (fraction of the points, both directions, with
     a guess), "seconds", and per guide its "coverage" and "seconds" (and the rigid guide's
@@ -785,20 +950,33 @@ def make_guide(frames, preset: str, scale: float, kinds=("rigid",), seq: Sequenc
             g, part = appearance_guide(seq, units, use_poses)
         elif kind == "rigid":
             from taichi_flow.fitting.guides import rigid as rigid_guide
+
             g = rigid_guide.rigid_guide(frames, rigid_guide.options_for(frames, preset, scale))
             sizes = [c["points"] for c in g.clusters if not c.get("split")]
-            part = {"moving": g.moving_fraction(), "clusters": len(g.clusters),
-                    "points_per_cluster": float(np.mean(sizes)) if sizes else 0.0}
+            part = {
+                "moving": g.moving_fraction(),
+                "clusters": len(g.clusters),
+                "points_per_cluster": float(np.mean(sizes)) if sizes else 0.0,
+            }
         elif kind == "nonrigid":  # the guesses so far (the appearance guide's) are its correspondences
             from taichi_flow.fitting.guides import nonrigid as nonrigid_guide
+
             rep = {}
-            g = nonrigid_guide.nonrigid_guide(frames, nonrigid_guide.options_for(frames, preset, scale), prior=guide,
-                                              report=rep)
-            part = {"nodes": [d["nodes"] for d in rep["directions"]], "steps": sum(d["steps"] for d in rep["directions"])}
+            g = nonrigid_guide.nonrigid_guide(
+                frames, nonrigid_guide.options_for(frames, preset, scale), prior=guide, report=rep
+            )
+            part = {
+                "nodes": [d["nodes"] for d in rep["directions"]],
+                "steps": sum(d["steps"] for d in rep["directions"]),
+            }
         else:  # presets.guide_parts admits only known kinds
             raise FitError(f"unknown guide {kind!r}")
         part = {"coverage": guide_coverage(g), "seconds": time.perf_counter() - t0, **part}
-        if guide is not None and kind == "appearance" and 0 < info.get("rigid", {}).get("points_per_cluster", 1e9) < FRAGMENTED:
+        if (
+            guide is not None
+            and kind == "appearance"
+            and 0 < info.get("rigid", {}).get("points_per_cluster", 1e9) < FRAGMENTED
+        ):
             # the rigid guide broke the scene into fragments (a noisy, deforming surface): the colour
             # flow's guesses first, the rigid ones where it has none
             part["first"] = True
@@ -835,10 +1013,16 @@ def merge_guides(first, second, threshold: float, still: bool = False):
         if still:
             take |= (wb >= threshold) & ~np.any(b != 0, axis=1)
         return np.where(take[:, None], b, a), np.where(take, wb, wa).astype(np.float64)
+
     fw, wf = zip(*(pick(*z) for z in zip(first.forward, first.wf, second.forward, second.wf)))
     bw, wb = zip(*(pick(*z) for z in zip(first.backward, first.wb, second.backward, second.wb)))
-    return Guide(forward=list(fw), backward=list(bw), wf=list(wf), wb=list(wb),
-                 clusters=list(first.clusters) + list(second.clusters))
+    return Guide(
+        forward=list(fw),
+        backward=list(bw),
+        wf=list(wf),
+        wb=list(wb),
+        clusters=list(first.clusters) + list(second.clusters),
+    )
 
 
 def appearance_guide(seq: Sequence, units, use_poses: bool):
@@ -848,10 +1032,13 @@ def appearance_guide(seq: Sequence, units, use_poses: bool):
     each carried into the common frame by their frame's pose."""
     from capture.geometry import rigid_transform
     from taichi_flow.fitting.guides.rigid import Guide
+
     if seq is None or not presets.has_appearance(seq):
-        raise FitError(f"{(seq.source if seq is not None else None) or 'the sequence'}: the appearance guide needs "
-                       "the colour flow's guesses (an RGB-D recording with a colour image in every frame, read "
-                       "with appearance on); use --guide rigid or off")
+        raise FitError(
+            f"{(seq.source if seq is not None else None) or 'the sequence'}: the appearance guide needs "
+            "the colour flow's guesses (an RGB-D recording with a colour image in every frame, read "
+            "with appearance on); use --guide rigid or off"
+        )
     pd, T = seq.point_data, len(seq)
     fw, bw, wf, wb = [], [], [], []
     for t in range(T):
@@ -883,26 +1070,38 @@ def plateau(costs, P: int, tol: float) -> bool:
     than ``tol`` relative to it (a rise counts as no improvement); False with under 2P costs."""
     if len(costs) < 2 * P:
         return False
-    prev = float(np.mean(costs[-2 * P:-P]))
+    prev = float(np.mean(costs[-2 * P : -P]))
     cur = float(np.mean(costs[-P:]))
     return (prev - cur) < tol * abs(prev)
 
 
 # ---- the run folder's contents ----------------------------------------------------------
 
+
 def _config_doc(cfg, rt, seq, units, field) -> dict:
     import taichi as ti
     from taichi_flow._version import __version__
+
     versions = {"taichi_flow": __version__, "taichi": ".".join(map(str, ti.__version__)), "numpy": np.__version__}
-    return {"fit": cfg.as_dict(), "arch": rt["arch"], "fp": rt["fp"], "seed": cfg.seed,
-            "field": field.config(), "units": units.as_dict(), "num_frames": len(seq),
-            "num_points": seq.num_points, "source": seq.source, "versions": versions,
-            "recording": seq.meta.get("recording")}  # {path (absolute), digest, has_gt}: checked by later commands
+    return {
+        "fit": cfg.as_dict(),
+        "arch": rt["arch"],
+        "fp": rt["fp"],
+        "seed": cfg.seed,
+        "field": field.config(),
+        "units": units.as_dict(),
+        "num_frames": len(seq),
+        "num_points": seq.num_points,
+        "source": seq.source,
+        "versions": versions,
+        "recording": seq.meta.get("recording"),
+    }  # {path (absolute), digest, has_gt}: checked by later commands
 
 
 def sequence_digest(seq: Sequence) -> str:
     """SHA-256 (hex) of the fitted points and times: what a checkpoint was fitted to."""
     import hashlib
+
     h = hashlib.sha256(np.ascontiguousarray(seq.times, np.float64).tobytes())
     for p in seq.points:
         h.update(np.asarray(p.shape, np.int64).tobytes())
@@ -929,23 +1128,36 @@ def _check_restart(folder, cfg, field, digest):
         raise FitError(f"{cpath}: --resume: not a readable run configuration ({e})") from None
     for k in _RESUME_KEYS:  # options first, as _load_checkpoint
         if saved.get(k) != getattr(cfg, k):
-            raise FitError(f"{cpath}: --resume: the run was started with {k}={saved.get(k)!r}, this fit has "
-                           f"{getattr(cfg, k)!r}")
+            raise FitError(
+                f"{cpath}: --resume: the run was started with {k}={saved.get(k)!r}, this fit has {getattr(cfg, k)!r}"
+            )
     if saved.get("objective") != cfg.objective.as_dict():
         raise FitError(f"{cpath}: --resume: the run was started with another objective configuration")
     if doc.get("sequence_digest") not in (None, digest):
-        raise FitError(f"{cpath}: --resume: the run was fitted to other points than this input gives "
-                       f"(source {doc.get('source')!r}); resume with the same input and options")
+        raise FitError(
+            f"{cpath}: --resume: the run was fitted to other points than this input gives "
+            f"(source {doc.get('source')!r}); resume with the same input and options"
+        )
     if saved_field != field.config():
         raise FitError(f"{cpath}: --resume: the run builds a {saved_field} field, this fit {field.config()}")
     import logging
+
     logging.getLogger("taichi_flow").info(f"{folder.path}: no checkpoint yet; the same fit again from step 0")
 
 
 def _save_checkpoint(folder, cfg, fitter, st, history, best_params, digest):
-    folder.write_checkpoint({"params": fitter.field.params.to_numpy(), "best_params": best_params,
-                             "sequence_digest": np.array(digest), **fitter.optimizer.state()},
-                            state=st, history=history, fit_config=cfg.as_dict(), field_config=fitter.field.config())
+    folder.write_checkpoint(
+        {
+            "params": fitter.field.params.to_numpy(),
+            "best_params": best_params,
+            "sequence_digest": np.array(digest),
+            **fitter.optimizer.state(),
+        },
+        state=st,
+        history=history,
+        fit_config=cfg.as_dict(),
+        field_config=fitter.field.config(),
+    )
 
 
 def _load_checkpoint(folder, cfg, fitter, st, history, digest):
@@ -959,13 +1171,17 @@ def _load_checkpoint(folder, cfg, fitter, st, history, digest):
     saved_field, saved_cfg = z["field_config"], z["fit_config"]
     for k in _RESUME_KEYS:
         if saved_cfg.get(k) != getattr(cfg, k):
-            raise FitError(f"{path}: the checkpoint was made with {k}={saved_cfg.get(k)!r}, this fit has {getattr(cfg, k)!r}")
+            raise FitError(
+                f"{path}: the checkpoint was made with {k}={saved_cfg.get(k)!r}, this fit has {getattr(cfg, k)!r}"
+            )
     if saved_cfg.get("objective") != cfg.objective.as_dict():
         raise FitError(f"{path}: the checkpoint was made with another objective configuration")
     if "sequence_digest" in z and str(z["sequence_digest"]) != digest:
-        raise FitError(f"{path}: the checkpoint was fitted to other points than this input gives "
-                       f"(digest {str(z['sequence_digest'])[:12]} vs {digest[:12]}); resume with the same "
-                       "input and options")
+        raise FitError(
+            f"{path}: the checkpoint was fitted to other points than this input gives "
+            f"(digest {str(z['sequence_digest'])[:12]} vs {digest[:12]}); resume with the same "
+            "input and options"
+        )
     if saved_field != field.config():
         raise FitError(f"{path}: the checkpoint holds a {saved_field} field, this fit builds {field.config()}")
     P = field.params.shape

@@ -25,6 +25,7 @@ everything.
 
 NumPy and scipy only (no Taichi): the CLI prints the choice before any fitting work.
 """
+
 from __future__ import annotations
 
 import math
@@ -36,6 +37,7 @@ import numpy as np
 @dataclass(frozen=True)
 class MotionEstimate:
     """Per-frame motion statistics in metres per frame interval."""
+
     bound: float  # the quantile ``quantile`` of nearest-neighbour distances: fast movers' motion (lower bound)
     median: float  # median nearest-neighbour distance: sampling spacing plus noise (the floor)
     quantile: float
@@ -46,13 +48,15 @@ class MotionEstimate:
         return asdict(self)
 
 
-def estimate(frames, *, quantile: float = 0.999, max_pairs: int = 6, max_points: int = 30000,
-             seed: int = 0) -> MotionEstimate:
+def estimate(
+    frames, *, quantile: float = 0.999, max_pairs: int = 6, max_points: int = 30000, seed: int = 0
+) -> MotionEstimate:
     """Motion bound of a list of T >= 2 frames of points ((N_i, 3) metres, one common unit).
 
     Pairs are spread evenly over the recording (at most ``max_pairs``); each frame contributes
     a seeded sample of at most ``max_points`` points."""
     from scipy.spatial import cKDTree
+
     T = len(frames)
     if T < 2:
         raise ValueError(f"a motion estimate needs at least 2 frames, got {T}")
@@ -89,14 +93,20 @@ def estimate(frames, *, quantile: float = 0.999, max_pairs: int = 6, max_points:
     if not d:
         raise ValueError("a motion estimate needs frames with points")
     d = np.concatenate(d)
-    return MotionEstimate(bound=float(np.quantile(d, quantile)), median=float(np.median(d)),
-                          quantile=quantile, pairs=len(starts), extent=float(np.median(ext)))
+    return MotionEstimate(
+        bound=float(np.quantile(d, quantile)),
+        median=float(np.median(d)),
+        quantile=quantile,
+        pairs=len(starts),
+        extent=float(np.median(ext)),
+    )
 
 
 @dataclass(frozen=True)
 class MotionChoice:
     """What the motion estimate sets: truncation radii (metres) of the coarse-to-fine stages,
     widest first, the last being the preset's own radius; and the grid field's cells (model units)."""
+
     radii: tuple  # metres, widest first; one entry = no coarse stage
     cells: tuple | None  # grid cell sizes, model units; None = the preset's / field's own
 
@@ -108,9 +118,18 @@ class MotionChoice:
 MAX_SCENE_FRACTION = 0.25
 
 
-def choose(est: MotionEstimate, *, scale: float, tau: float, factor: float, max_radius: float,
-           min_wide: float = 1.0, base_cells=None, coarse_cell: bool = False,
-           max_scene_fraction: float = MAX_SCENE_FRACTION) -> MotionChoice:
+def choose(
+    est: MotionEstimate,
+    *,
+    scale: float,
+    tau: float,
+    factor: float,
+    max_radius: float,
+    min_wide: float = 1.0,
+    base_cells=None,
+    coarse_cell: bool = False,
+    max_scene_fraction: float = MAX_SCENE_FRACTION,
+) -> MotionChoice:
     """Radii and cells for a recording with motion ``est`` fitted at ``scale`` (model units per
     metre) with final truncation ``tau`` (model units squared).
 

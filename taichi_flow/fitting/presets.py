@@ -20,6 +20,7 @@ same way. Lengths are metres unless they say model units (metres x scale).
 ``fit_field`` is the field a plain fit uses (the quality suite's winner for the preset,
 benchmarks/quality_suite.py); ``objective`` holds ObjectiveConfig overrides the preset applies.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -40,12 +41,23 @@ class Preset:
 
 
 PRESETS = {
-    "tabletop": Preset("tabletop", scale=35.0, max_points=6000, grid_cells=None, metrics={
-        # thresholds in metres; dynamic_speed in m/s; bucket_width in m/frame
-        "strict": 0.005, "relaxed": 0.01, "dynamic_speed": 0.03, "bucket_width": 0.004, "num_buckets": 25},
+    "tabletop": Preset(
+        "tabletop",
+        scale=35.0,
+        max_points=6000,
+        grid_cells=None,
+        metrics={
+            # thresholds in metres; dynamic_speed in m/s; bucket_width in m/frame
+            "strict": 0.005,
+            "relaxed": 0.01,
+            "dynamic_speed": 0.03,
+            "bucket_width": 0.004,
+            "num_buckets": 25,
+        },
         # the widest radius follows the motion (2 x the estimate), within a quarter of the scene's size
         # (motion.MAX_SCENE_FRACTION): a fixed 15 cm cap sat below a real garment's 28 cm/frame
-        fit_field="grid", motion={"factor": 2.0, "max_radius": float("inf"), "min_wide": 1.0, "coarse_cell": False},
+        fit_field="grid",
+        motion={"factor": 2.0, "max_radius": float("inf"), "min_wide": 1.0, "coarse_cell": False},
         # the table plane traps small movers: their nearest next-frame neighbours are table points
         # (quality suite, fast-small-s1: pebble EPE 36 -> 16 mm, static 1.8 -> 1.2 mm with it removed);
         # RANSAC inliers within 1 cm (4 mm, which keeps a cloth lying flat on the table, left
@@ -56,13 +68,20 @@ PRESETS = {
         # garment it covers a fifth of the shirt and the colour flow twice that; the colour flow goes
         # first where the rigid guide fragments the scene, fit_loop.FRAGMENTED: docs/objective.md
         # §13); without colour guesses: the rigid guide alone (guide_for)
-        guide="rigid+appearance"),
-    "lidar": Preset("lidar", scale=1.0, max_points=None, grid_cells=(2.0, 1.0, 0.5), metrics={
-        "strict": 0.05, "relaxed": 0.10, "dynamic_speed": 0.5, "bucket_width": 0.04, "num_buckets": 50},
-        fit_field="grid", motion={"factor": 2.0, "max_radius": 4.0, "min_wide": 1.0, "coarse_cell": False},
+        guide="rigid+appearance",
+    ),
+    "lidar": Preset(
+        "lidar",
+        scale=1.0,
+        max_points=None,
+        grid_cells=(2.0, 1.0, 0.5),
+        metrics={"strict": 0.05, "relaxed": 0.10, "dynamic_speed": 0.5, "bucket_width": 0.04, "num_buckets": 50},
+        fit_field="grid",
+        motion={"factor": 2.0, "max_radius": 4.0, "min_wide": 1.0, "coarse_cell": False},
         # the static hold (engine/priors.py static_hold): points the rigid guide calls still with a
         # next-sweep point within 0.2 m held at zero flow (docs/objective.md §12, BENCHMARKS.md)
-        objective={"static_weight": 30.0, "static_margin": 0.2}),
+        objective={"static_weight": 30.0, "static_margin": 0.2},
+    ),
 }
 CHOICES = (*PRESETS, "auto")
 
@@ -73,8 +92,17 @@ CHOICES = (*PRESETS, "auto")
 # (taichi_flow/fitting/guides/rigid.py); nonrigid: an embedded deformation graph fitted by non-rigid ICP,
 # the guesses so far held as its correspondences (taichi_flow/fitting/guides/nonrigid.py).
 GUIDE_KINDS = ("appearance", "rigid", "nonrigid")
-GUIDE_CHOICES = ("auto", "off", "rigid", "appearance", "appearance+rigid", "rigid+appearance", "nonrigid",
-                 "appearance+nonrigid", "rigid+nonrigid")
+GUIDE_CHOICES = (
+    "auto",
+    "off",
+    "rigid",
+    "appearance",
+    "appearance+rigid",
+    "rigid+appearance",
+    "nonrigid",
+    "appearance+nonrigid",
+    "rigid+nonrigid",
+)
 
 
 def guide_parts(value: str) -> list:
@@ -114,6 +142,7 @@ def guide_for(preset: "Preset", seq, info: dict | None = None) -> str:
     parts = guide_parts(preset.guide)
     if "rigid" in parts and seq.pixels is not None:
         from taichi_flow.fitting.guides.rigid import fragmentation
+
         fr = fragmentation(seq.points, preset.name, preset.scale, preset.max_points)
         if info is not None:
             info["guide_clusters"] = fr

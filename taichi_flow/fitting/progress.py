@@ -15,6 +15,7 @@ total is this estimate, updated as the fit goes.
 
 No Taichi here: the CLI prints its own phases (reading, motion estimate) before Taichi starts.
 """
+
 from __future__ import annotations
 
 import math
@@ -63,8 +64,14 @@ class Phases:
     (``chunk 2 of 4: `` for a chunk's fit); parent: a Phases that every added second also goes
     to (a chunked fit's whole-run phases)."""
 
-    def __init__(self, enabled: bool = True, t0: float | None = None, stream=None, prefix: str = "",
-                 parent: "Phases | None" = None):
+    def __init__(
+        self,
+        enabled: bool = True,
+        t0: float | None = None,
+        stream=None,
+        prefix: str = "",
+        parent: "Phases | None" = None,
+    ):
         self.enabled = bool(enabled)
         self.t0 = time.perf_counter() if t0 is None else float(t0)
         self.stream = stream
@@ -81,6 +88,7 @@ class Phases:
 
     def _print(self, msg: str) -> None:
         from tqdm import tqdm
+
         tqdm.write(f"taichi-flow: [{self.elapsed():6.1f} s] {self.prefix}{msg}", file=self.stream or sys.stderr)
         (self.stream or sys.stderr).flush()
         self._last = time.perf_counter()
@@ -152,8 +160,7 @@ class Phases:
         keys = [k for k in PHASE_LABELS if k in self.seconds] + sorted(k for k in self.seconds if k not in PHASE_LABELS)
         out = {}
         for k in keys:
-            out[k] = ({"count": int(self.step_count), "seconds": self.seconds[k]} if k == "steps"
-                      else self.seconds[k])
+            out[k] = {"count": int(self.step_count), "seconds": self.seconds[k]} if k == "steps" else self.seconds[k]
         return out
 
 
@@ -175,8 +182,9 @@ def format_phases(phases: dict) -> str:
             parts.append(f"{PHASE_LABELS.get(k, k.replace('_', ' '))} {fmt_seconds(s)}")
     outs = [f"{PHASE_LABELS[k]} {fmt_seconds(sec[k])}" for k in OUTPUT_PHASES if k in sec]
     if outs:
-        parts.append("outputs " + fmt_seconds(sum(sec[k] for k in OUTPUT_PHASES if k in sec))
-                     + " (" + ", ".join(outs) + ")")
+        parts.append(
+            "outputs " + fmt_seconds(sum(sec[k] for k in OUTPUT_PHASES if k in sec)) + " (" + ", ".join(outs) + ")"
+        )
     return f"time: {fmt_seconds(sum(sec.values()))} in all: " + ", ".join(parts)
 
 
@@ -184,6 +192,7 @@ def format_phases(phases: dict) -> str:
 def _cache_marker(arch: str, fp: int, kind: str) -> str | None:
     try:
         import taichi as ti
+
         d = ti.lang.impl.current_cfg().offline_cache_file_path
     except Exception:  # noqa: BLE001 - no runtime or an older Taichi: unknown
         return None
@@ -266,8 +275,17 @@ def _block_noise(c: np.ndarray, model: np.ndarray, P: int, windows: int) -> floa
     return float(np.std(r) / math.sqrt(P))
 
 
-def stage_length(costs, P: int, tol: float, coarse: bool, coarse_steps: int, windows: int = 1,
-                 min_fit: int = 10, shape=None, max_blocks: int = 200):
+def stage_length(
+    costs,
+    P: int,
+    tol: float,
+    coarse: bool,
+    coarse_steps: int,
+    windows: int = 1,
+    min_fit: int = 10,
+    shape=None,
+    max_blocks: int = 200,
+):
     """(expected steps of a stage whose first costs are ``costs``, the fitted shape). The curve
     ``a + b exp(-s / tau)`` fitted to the costs (or ``shape``, a stage to come modelled on the
     current one: (a, b, tau, block noise)) gives each test's expected improvement of the block
@@ -295,7 +313,7 @@ def stage_length(costs, P: int, tol: float, coarse: bool, coarse_steps: int, win
     kmax = coarse_steps if coarse else max_blocks
     s = np.arange(kmax * P, dtype=np.float64)
     curve = a + b * np.exp(-s / tau)
-    curve[:n] = costs[:kmax * P]  # the costs known so far, the fitted curve after them
+    curve[:n] = costs[: kmax * P]  # the costs known so far, the fitted curve after them
     means = curve.reshape(kmax, P).mean(1)
     sd = max(math.sqrt(2.0) * noise, 1e-12)
     left, expect = 1.0, 0.0  # probability that no test has passed yet; the expected stop so far
@@ -319,8 +337,9 @@ class PlateauEstimate:
     coarse_tol, coarse_steps: fit_loop's COARSE_TOL, COARSE_STEPS; budget: the step budget (the
     estimate never passes it); windows: windows per epoch (a block is whole epochs)."""
 
-    def __init__(self, P: int, tol: float, stages: int, coarse_tol: float, coarse_steps: int, budget: int,
-                 windows: int = 1):
+    def __init__(
+        self, P: int, tol: float, stages: int, coarse_tol: float, coarse_steps: int, budget: int, windows: int = 1
+    ):
         self.P, self.tol, self.stages = int(P), float(tol), int(stages)
         self.coarse_tol, self.coarse_steps, self.budget = float(coarse_tol), int(coarse_steps), int(budget)
         self.windows = int(windows)
@@ -331,7 +350,7 @@ class PlateauEstimate:
     def update(self, step_cost, stage: int, stage_start: int) -> int:
         """``total``, as the median of it and the SMOOTH - 1 estimates before (one noisy test
         window does not swing the bar)."""
-        self._recent = (self._recent + [self.total(step_cost, stage, stage_start)])[-self.SMOOTH:]
+        self._recent = (self._recent + [self.total(step_cost, stage, stage_start)])[-self.SMOOTH :]
         return int(max(np.median(self._recent), len(step_cost)))
 
     def total(self, step_cost, stage: int, stage_start: int) -> int:
@@ -341,12 +360,19 @@ class PlateauEstimate:
         step = len(step_cost)
         last = self.stages - 1
         tol_of = lambda k: self.tol * (self.coarse_tol if k < last else 1.0)
-        cur, shape = stage_length(np.asarray(step_cost[stage_start:], np.float64), P, tol_of(stage), stage < last,
-                                  self.coarse_steps, self.windows)
+        cur, shape = stage_length(
+            np.asarray(step_cost[stage_start:], np.float64),
+            P,
+            tol_of(stage),
+            stage < last,
+            self.coarse_steps,
+            self.windows,
+        )
         total = stage_start + cur
         for k in range(stage + 1, self.stages):
-            total += 2 * P if shape is None else stage_length([], P, tol_of(k), k < last, self.coarse_steps,
-                                                              shape=shape)[0]
+            total += (
+                2 * P if shape is None else stage_length([], P, tol_of(k), k < last, self.coarse_steps, shape=shape)[0]
+            )
         return int(round(min(max(total, step), self.budget)))
 
 
@@ -360,8 +386,10 @@ class OverallBar:
         self.bar = None
         if enabled:
             from tqdm import tqdm
-            self.bar = tqdm(total=0, unit="step", desc=f"all {chunks} chunks", dynamic_ncols=True, position=0,
-                            leave=True)
+
+            self.bar = tqdm(
+                total=0, unit="step", desc=f"all {chunks} chunks", dynamic_ncols=True, position=0, leave=True
+            )
 
     def expect(self, current: int) -> None:
         """The current chunk is expected to take ``current`` steps in all."""

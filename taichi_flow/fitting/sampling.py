@@ -11,6 +11,7 @@ to depth noise; moving surfaces are sampled on the same lattice, so no direction
 (a fixed PIXEL subset would be: it puts the next frame's samples on the same camera rays and
 biases flow along them).
 """
+
 from __future__ import annotations
 
 import numpy as np

@@ -13,24 +13,57 @@ Conventions (av2 scene-flow labels): flow of a first-sweep point p (ego0 frame, 
   BACKGROUND / FOREGROUND meta-classes and the dynamic normalised EPE over the five bucketed
   meta-classes and 51 speed buckets (0.04 m/frame x 50 + [2.0, inf)).
 """
+
 from __future__ import annotations
 
 import numpy as np
 
 from capture.geometry import rigid_transform
 
-from taichi_flow.scoring.metrics import (RELATIVE_RELAXED, RELATIVE_STRICT, _mean, accuracy, bucket_edges, bucketed_epe,
-                      threeway_epe)
+from taichi_flow.scoring.metrics import (
+    RELATIVE_RELAXED,
+    RELATIVE_STRICT,
+    _mean,
+    accuracy,
+    bucket_edges,
+    bucketed_epe,
+    threeway_epe,
+)
 
 # av2 AnnotationCategories in enum order; the labels' class index is position + 1, 0 = NONE
 # (av2.evaluation.scene_flow.constants.CATEGORY_TO_INDEX).
 AV2_CATEGORIES = (
-    "ANIMAL", "ARTICULATED_BUS", "BICYCLE", "BICYCLIST", "BOLLARD", "BOX_TRUCK", "BUS",
-    "CONSTRUCTION_BARREL", "CONSTRUCTION_CONE", "DOG", "LARGE_VEHICLE", "MESSAGE_BOARD_TRAILER",
-    "MOBILE_PEDESTRIAN_CROSSING_SIGN", "MOTORCYCLE", "MOTORCYCLIST", "OFFICIAL_SIGNALER", "PEDESTRIAN",
-    "RAILED_VEHICLE", "REGULAR_VEHICLE", "SCHOOL_BUS", "SIGN", "STOP_SIGN", "STROLLER",
-    "TRAFFIC_LIGHT_TRAILER", "TRUCK", "TRUCK_CAB", "VEHICULAR_TRAILER", "WHEELCHAIR", "WHEELED_DEVICE",
-    "WHEELED_RIDER")
+    "ANIMAL",
+    "ARTICULATED_BUS",
+    "BICYCLE",
+    "BICYCLIST",
+    "BOLLARD",
+    "BOX_TRUCK",
+    "BUS",
+    "CONSTRUCTION_BARREL",
+    "CONSTRUCTION_CONE",
+    "DOG",
+    "LARGE_VEHICLE",
+    "MESSAGE_BOARD_TRAILER",
+    "MOBILE_PEDESTRIAN_CROSSING_SIGN",
+    "MOTORCYCLE",
+    "MOTORCYCLIST",
+    "OFFICIAL_SIGNALER",
+    "PEDESTRIAN",
+    "RAILED_VEHICLE",
+    "REGULAR_VEHICLE",
+    "SCHOOL_BUS",
+    "SIGN",
+    "STOP_SIGN",
+    "STROLLER",
+    "TRAFFIC_LIGHT_TRAILER",
+    "TRUCK",
+    "TRUCK_CAB",
+    "VEHICULAR_TRAILER",
+    "WHEELCHAIR",
+    "WHEELED_DEVICE",
+    "WHEELED_RIDER",
+)
 CLASS_NAMES = {0: "BACKGROUND", **{i + 1: n for i, n in enumerate(AV2_CATEGORIES)}}
 CLASS_INDEX = {n: i for i, n in CLASS_NAMES.items()}
 
@@ -38,8 +71,17 @@ CLASS_INDEX = {n: i for i, n in CLASS_NAMES.items()}
 METACLASSES = {
     "BACKGROUND": ("BACKGROUND",),
     "CAR": ("REGULAR_VEHICLE",),
-    "OTHER_VEHICLES": ("BOX_TRUCK", "LARGE_VEHICLE", "RAILED_VEHICLE", "TRUCK", "TRUCK_CAB", "VEHICULAR_TRAILER",
-                       "ARTICULATED_BUS", "BUS", "SCHOOL_BUS"),
+    "OTHER_VEHICLES": (
+        "BOX_TRUCK",
+        "LARGE_VEHICLE",
+        "RAILED_VEHICLE",
+        "TRUCK",
+        "TRUCK_CAB",
+        "VEHICULAR_TRAILER",
+        "ARTICULATED_BUS",
+        "BUS",
+        "SCHOOL_BUS",
+    ),
     "PEDESTRIAN": ("PEDESTRIAN", "STROLLER", "WHEELCHAIR", "OFFICIAL_SIGNALER"),
     "WHEELED_VRU": ("BICYCLE", "BICYCLIST", "MOTORCYCLE", "MOTORCYCLIST", "WHEELED_DEVICE", "WHEELED_RIDER"),
 }
@@ -66,8 +108,14 @@ def _in_box(p: np.ndarray, box) -> np.ndarray:
     return np.all((p > np.asarray(box[:3])) & (p < np.asarray(box[3:])), axis=1)
 
 
-def score_av2(pred_flow: np.ndarray, labels: dict, points0: np.ndarray | None = None, *,
-              official_range: float = OFFICIAL_RANGE, challenge_range: float = CHALLENGE_RANGE) -> dict:
+def score_av2(
+    pred_flow: np.ndarray,
+    labels: dict,
+    points0: np.ndarray | None = None,
+    *,
+    official_range: float = OFFICIAL_RANGE,
+    challenge_range: float = CHALLENGE_RANGE,
+) -> dict:
     """Score a prediction on an AV2 pair.
 
     pred_flow (N, 3) float metres, in the labels' convention (p + flow = position at t1 in the t1
@@ -81,8 +129,10 @@ def score_av2(pred_flow: np.ndarray, labels: dict, points0: np.ndarray | None = 
     p0 = np.asarray(labels["points0"] if points0 is None else points0, np.float64)
     pred = np.asarray(pred_flow, np.float64)
     if pred.shape != (N, 3) or p0.shape != (N, 3):
-        raise ValueError(f"score_av2: pred_flow {pred.shape} and points0 {p0.shape} must both be ({N}, 3), "
-                         f"one row per labelled point of the first sweep")
+        raise ValueError(
+            f"score_av2: pred_flow {pred.shape} and points0 {p0.shape} must both be ({N}, 3), "
+            f"one row per labelled point of the first sweep"
+        )
     base = np.asarray(labels["valid"], bool) & ~np.asarray(labels["is_ground"], bool)
     if not np.all(np.isfinite(pred[base])):
         raise ValueError("score_av2: pred_flow has NaN or infinite values at scored points")
@@ -95,15 +145,22 @@ def score_av2(pred_flow: np.ndarray, labels: dict, points0: np.ndarray | None = 
     err = np.linalg.norm(pred[m] - gt[m], axis=1)
     spd = np.linalg.norm(gt[m], axis=1)
     fg, dyn = foreground[m], dynamic[m]
-    official = {"num_points": int(m.sum()), "num_dynamic": int(dyn.sum()),
-                "epe": _mean(err), "acc_strict": accuracy(err, spd, STRICT, RELATIVE_STRICT),
-                "acc_relaxed": accuracy(err, spd, RELAXED, RELATIVE_RELAXED),
-                "epe_background_static": _mean(err[~fg & ~dyn]), "epe_background_dynamic": _mean(err[~fg & dyn]),
-                "epe_foreground_static": _mean(err[fg & ~dyn]), "epe_foreground_dynamic": _mean(err[fg & dyn]),
-                "epe_dynamic": _mean(err[dyn]), "epe_static": _mean(err[~dyn]),
-                "acc_strict_dynamic": accuracy(err[dyn], spd[dyn], STRICT, RELATIVE_STRICT),
-                "acc_relaxed_dynamic": accuracy(err[dyn], spd[dyn], RELAXED, RELATIVE_RELAXED),
-                "mean_gt_speed_dynamic": _mean(spd[dyn])}
+    official = {
+        "num_points": int(m.sum()),
+        "num_dynamic": int(dyn.sum()),
+        "epe": _mean(err),
+        "acc_strict": accuracy(err, spd, STRICT, RELATIVE_STRICT),
+        "acc_relaxed": accuracy(err, spd, RELAXED, RELATIVE_RELAXED),
+        "epe_background_static": _mean(err[~fg & ~dyn]),
+        "epe_background_dynamic": _mean(err[~fg & dyn]),
+        "epe_foreground_static": _mean(err[fg & ~dyn]),
+        "epe_foreground_dynamic": _mean(err[fg & dyn]),
+        "epe_dynamic": _mean(err[dyn]),
+        "epe_static": _mean(err[~dyn]),
+        "acc_strict_dynamic": accuracy(err[dyn], spd[dyn], STRICT, RELATIVE_STRICT),
+        "acc_relaxed_dynamic": accuracy(err[dyn], spd[dyn], RELAXED, RELATIVE_RELAXED),
+        "mean_gt_speed_dynamic": _mean(spd[dyn]),
+    }
 
     # ---- challenge metrics (ego-motion compensated, region in ego1) ----
     E = np.asarray(labels["ego_motion"], np.float64).reshape(4, 4)  # ego1_SE3_ego0
@@ -117,10 +174,18 @@ def score_av2(pred_flow: np.ndarray, labels: dict, points0: np.ndarray | None = 
     tw = threeway_epe(e_c[in_tw], s_c[in_tw], meta[in_tw] > 0, DYNAMIC_THRESHOLD)
     names = {k: n for n, k in META_ID.items()}
     bk = bucketed_epe(e_c, s_c, meta, bucket_edges(BUCKET_WIDTH, NUM_BUCKETS), names)
-    return {"official": official, "threeway": tw, "threeway_epe": tw["threeway"],
-            "dynamic_normalized_epe": bk["mean_dynamic_normalized"], "mean_static_epe": bk["mean_static_epe"],
-            "buckets": bk, "challenge_points": int(mc.sum()),
-            "epe": official["epe"], "acc_strict": official["acc_strict"], "acc_relaxed": official["acc_relaxed"]}
+    return {
+        "official": official,
+        "threeway": tw,
+        "threeway_epe": tw["threeway"],
+        "dynamic_normalized_epe": bk["mean_dynamic_normalized"],
+        "mean_static_epe": bk["mean_static_epe"],
+        "buckets": bk,
+        "challenge_points": int(mc.sum()),
+        "epe": official["epe"],
+        "acc_strict": official["acc_strict"],
+        "acc_relaxed": official["acc_relaxed"],
+    }
 
 
 def ego_flow_to_label_convention(flow, points0, ego_to_common=None, *, axes: str = "common"):
@@ -169,17 +234,21 @@ def run_flow_to_label_convention(run, labels: dict, *, keep_index=None, crop=GLO
     """
     from capture.readers.argoverse import in_range
     from taichi_flow.analysis.query import flow_at
+
     seq = run.sequence
     if int(seq.meta.get("frame_offset", 0)) != 0:
-        raise ValueError("the AV2 labels are for the log's first sweep; this run starts at frame "
-                         f"{seq.meta['frame_offset']}")
+        raise ValueError(
+            f"the AV2 labels are for the log's first sweep; this run starts at frame {seq.meta['frame_offset']}"
+        )
     p0 = np.asarray(labels["points0"], np.float64)
     N = len(p0)
     if keep_index is not None:
         k = np.asarray(keep_index)
         if len(k) != len(seq.points[0]) or (len(k) and (k.min() < 0 or k.max() >= N)):
-            raise ValueError(f"keep_index ({len(k)} points, max {k.max() if len(k) else None}) does not index the "
-                             f"labelled sweep of {N} points; was the run fitted on this log?")
+            raise ValueError(
+                f"keep_index ({len(k)} points, max {k.max() if len(k) else None}) does not index the "
+                f"labelled sweep of {N} points; was the run fitted on this log?"
+            )
     q = in_range(p0, crop) if crop is not None else np.ones(N, bool)
     E_lab = np.asarray(labels["ego_motion"], np.float64).reshape(4, 4)
     out = (rigid_transform(E_lab, p0) - p0).astype(np.float32)  # static flow everywhere first

@@ -24,6 +24,7 @@ end-point error of the scene flow (metres) and the 2-D end-point error of the op
 3-D motion projected with the intrinsics; pixels) with DeepDeform's accuracy (< 20 px,
 evaluation/evaluate_flow.py there).
 """
+
 from __future__ import annotations
 
 import os
@@ -33,11 +34,15 @@ import numpy as np
 
 TAPVID3D_THRESHOLDS = (1, 2, 4, 8, 16)  # pixels at the evaluation resolution
 TAPVID3D_EVAL_RESOLUTION = 256  # smallest image side the intrinsics are rescaled to
-TAPVID3D_PROTOCOL = ("TAPVid-3D compute_tapvid3d_metrics (google-deepmind/tapnet tapvid3d/evaluation/metrics.py): "
-                     "thresholds 1, 2, 4, 8, 16 px at a 256 px smallest side, depth-scaled")
+TAPVID3D_PROTOCOL = (
+    "TAPVid-3D compute_tapvid3d_metrics (google-deepmind/tapnet tapvid3d/evaluation/metrics.py): "
+    "thresholds 1, 2, 4, 8, 16 px at a 256 px smallest side, depth-scaled"
+)
 DEEPDEFORM_PIXEL_THRESHOLD = 20.0  # DeepDeform evaluation/evaluate_flow.py: accuracy < 20 px
-DEEPDEFORM_PROTOCOL = ("DeepDeform / Neural Non-Rigid Tracking flow images: 3-D EPE of the scene flow (m), 2-D EPE "
-                       "of the optical flow (px) and accuracy < 20 px, at labelled source pixels")
+DEEPDEFORM_PROTOCOL = (
+    "DeepDeform / Neural Non-Rigid Tracking flow images: 3-D EPE of the scene flow (m), 2-D EPE "
+    "of the optical flow (px) and accuracy < 20 px, at labelled source pixels"
+)
 FORMATS = ("ours", "av2", "deepdeform", "tapvid3d")
 
 
@@ -46,6 +51,7 @@ class BenchmarkFileError(ValueError):
 
 
 # ---- format detection ---------------------------------------------------------------------
+
 
 def _is_av2(path: str) -> bool:
     if not os.path.isdir(path):
@@ -58,7 +64,8 @@ def _is_av2(path: str) -> bool:
 def _is_deepdeform(path: str) -> bool:
     return os.path.isdir(path) and any(
         os.path.isdir(os.path.join(path, d)) and any(n.endswith(ext) for n in os.listdir(os.path.join(path, d)))
-        for d, ext in (("scene_flow", ".sflow"), ("optical_flow", ".oflow")))
+        for d, ext in (("scene_flow", ".sflow"), ("optical_flow", ".oflow"))
+    )
 
 
 def detect_format(path: str, none_ok: bool = False) -> str | None:
@@ -78,22 +85,35 @@ def detect_format(path: str, none_ok: bool = False) -> str | None:
             raise BenchmarkFileError(f"{path}: an .npz without tracks_XYZ (not a TAPVid-3D file)")
         if none_ok:  # a recording file (a bag, an .mkv): ground truth lies elsewhere
             return None
-        raise BenchmarkFileError(f"{path}: not ground truth this tool reads (a TAPVid-3D .npz, a DeepDeform "
-                                 "sequence folder, Argoverse 2 logs or a recording with gt/)")
-    found = [f for f, ok in (("av2", _is_av2(path)), ("deepdeform", _is_deepdeform(path)),
-                             ("ours", os.path.isdir(os.path.join(path, "gt")))) if ok]
+        raise BenchmarkFileError(
+            f"{path}: not ground truth this tool reads (a TAPVid-3D .npz, a DeepDeform "
+            "sequence folder, Argoverse 2 logs or a recording with gt/)"
+        )
+    found = [
+        f
+        for f, ok in (
+            ("av2", _is_av2(path)),
+            ("deepdeform", _is_deepdeform(path)),
+            ("ours", os.path.isdir(os.path.join(path, "gt"))),
+        )
+        if ok
+    ]
     if len(found) == 1:
         return found[0]
     if not found:
         if none_ok:
             return None
-        raise BenchmarkFileError(f"{path}: no ground truth found (no gt/, no scene_flow/ or optical_flow/ flow "
-                                 "images, no Argoverse 2 sensors/lidar)")
-    raise BenchmarkFileError(f"{path}: holds ground truth in more than one format ({', '.join(found)}); "
-                             "pass --format to choose")
+        raise BenchmarkFileError(
+            f"{path}: no ground truth found (no gt/, no scene_flow/ or optical_flow/ flow "
+            "images, no Argoverse 2 sensors/lidar)"
+        )
+    raise BenchmarkFileError(
+        f"{path}: holds ground truth in more than one format ({', '.join(found)}); pass --format to choose"
+    )
 
 
 # ---- TAPVid-3D ----------------------------------------------------------------------------
+
 
 def load_tapvid3d(path: str) -> dict:
     """A TAPVid-3D npz, checked: {"tracks" (T, Q, 3) float64, "visible" (T, Q) bool, "queries"
@@ -126,6 +146,7 @@ def load_tapvid3d(path: str) -> dict:
     hw = None
     if "images_jpeg_bytes" in files and len(z["images_jpeg_bytes"]):
         import cv2
+
         img = cv2.imdecode(np.frombuffer(bytes(z["images_jpeg_bytes"][0]), np.uint8), cv2.IMREAD_COLOR)
         if img is None:
             raise BenchmarkFileError(f"{path}: images_jpeg_bytes[0] is not a readable JPEG")
@@ -190,7 +211,7 @@ def _track_in_chunks(run, points, from_frame, rows=None, *, substeps: int = 1, c
     q = np.broadcast_to(np.asarray(from_frame), (len(pts),))
     parts = []
     for a in range(0, len(pts), chunk):
-        tr = run.track(pts[a:a + chunk], q[a:a + chunk], substeps=substeps)
+        tr = run.track(pts[a : a + chunk], q[a : a + chunk], substeps=substeps)
         parts.append(tr if rows is None else tr[rows])
     return np.concatenate(parts, 1) if parts else np.zeros((run.num_frames if rows is None else len(rows), 0, 3))
 
@@ -205,8 +226,9 @@ def evaluate_tapvid3d(run, path: str, recording=None, *, substeps: int = 1) -> d
     fr = list(run.sequence.recording_frames)
     T_gt = len(gt["tracks"])
     if fr[-1] >= T_gt:
-        raise BenchmarkFileError(f"{path}: holds {T_gt} frames, the run was fitted on recording frames "
-                                 f"{fr[0]}..{fr[-1]}")
+        raise BenchmarkFileError(
+            f"{path}: holds {T_gt} frames, the run was fitted on recording frames {fr[0]}..{fr[-1]}"
+        )
     seq_of = {j: i for i, j in enumerate(fr)}
     qt = np.round(gt["queries"][:, 2]).astype(np.int64)
     keep = np.array([int(t) in seq_of for t in qt])
@@ -219,8 +241,10 @@ def evaluate_tapvid3d(run, path: str, recording=None, *, substeps: int = 1) -> d
         raise BenchmarkFileError(f"{path}: tracks_XYZ is NaN or infinite at some queries' own frames")
     pred = _track_in_chunks(run, start, qf, substeps=substeps)
     if not np.all(np.isfinite(pred)):
-        raise ValueError(f"{run.file('field.npz')}: the field's tracks reach NaN or infinite positions; "
-                         "nothing scored (refit the run)")
+        raise ValueError(
+            f"{run.file('field.npz')}: the field's tracks reach NaN or infinite positions; "
+            "nothing scored (refit the run)"
+        )
     g_tr = gt["tracks"][fr][:, idx]
     g_vis = gt["visible"][fr][:, idx]
     K = run.sequence.intrinsics
@@ -228,6 +252,7 @@ def evaluate_tapvid3d(run, path: str, recording=None, *, substeps: int = 1) -> d
         K = recording.intrinsics.K
     if recording is not None and K is not None:
         from taichi_flow.analysis.tracks import visibility
+
         p_vis = visibility(pred, lambda i: recording[fr[i]].depth, K)
         vis_source = "the recording's depth images"
     else:
@@ -235,15 +260,26 @@ def evaluate_tapvid3d(run, path: str, recording=None, *, substeps: int = 1) -> d
         vis_source = "none (the recording is not found): every point predicted visible"
     hw = gt["image_hw"] or run.sequence.image_size
     if hw is None:
-        raise BenchmarkFileError(f"{path}: has no images_jpeg_bytes and the run keeps no image size: the "
-                                 "evaluation resolution is unknown")
+        raise BenchmarkFileError(
+            f"{path}: has no images_jpeg_bytes and the run keeps no image size: the evaluation resolution is unknown"
+        )
     intr, s = eval_intrinsics(gt["fx_fy_cx_cy"], hw)
     med = tapvid3d_metrics(~g_vis, g_tr, ~p_vis, pred, intr, "median")
-    out = {"format": "tapvid3d", "protocol": TAPVID3D_PROTOCOL, "scaling": "median", **med,
-           "metric": tapvid3d_metrics(~g_vis, g_tr, ~p_vis, pred, intr, "none"),
-           "num_queries": int(keep.sum()), "unscored_queries": int((~keep).sum()),
-           "frames": fr, "image_hw": [int(v) for v in hw], "intrinsics_scale": s,
-           "predicted_visibility": vis_source, "substeps": substeps, "gt": os.path.abspath(path)}
+    out = {
+        "format": "tapvid3d",
+        "protocol": TAPVID3D_PROTOCOL,
+        "scaling": "median",
+        **med,
+        "metric": tapvid3d_metrics(~g_vis, g_tr, ~p_vis, pred, intr, "none"),
+        "num_queries": int(keep.sum()),
+        "unscored_queries": int((~keep).sum()),
+        "frames": fr,
+        "image_hw": [int(v) for v in hw],
+        "intrinsics_scale": s,
+        "predicted_visibility": vis_source,
+        "substeps": substeps,
+        "gt": os.path.abspath(path),
+    }
     out["metric"]["scaling"] = "none"
     return out
 
@@ -253,14 +289,19 @@ def tapvid3d_arrays(tracks: dict, K) -> dict:
     query_frame) as TAPVid-3D's arrays: tracks_XYZ float32, visibility bool, queries_xyt float32
     (the query point projected with K: x = column, y = row; t = its query frame), fx_fy_cx_cy."""
     from capture.geometry import project_points
+
     pts = np.asarray(tracks["points"], np.float32)
     T, Q, _ = pts.shape
     qf = np.asarray(tracks["query_frame"], np.int64)
     Km = np.asarray(K, np.float64)
     rc = project_points(pts[qf, np.arange(Q)], Km) if Q else np.zeros((0, 2))
     queries = np.stack([rc[:, 1], rc[:, 0], qf.astype(np.float64)], 1).astype(np.float32)
-    return {"tracks_XYZ": pts, "visibility": np.asarray(tracks["visible"], bool), "queries_xyt": queries,
-            "fx_fy_cx_cy": np.array([Km[0, 0], Km[1, 1], Km[0, 2], Km[1, 2]], np.float32)}
+    return {
+        "tracks_XYZ": pts,
+        "visibility": np.asarray(tracks["visible"], bool),
+        "queries_xyt": queries,
+        "fx_fy_cx_cy": np.array([Km[0, 0], Km[1, 1], Km[0, 2], Km[1, 2]], np.float32),
+    }
 
 
 # ---- DeepDeform / Neural Non-Rigid Tracking -----------------------------------------------
@@ -289,6 +330,7 @@ def read_flow_file(path: str, channels: int | None = None) -> np.ndarray:
 def write_flow_file(path: str, flow) -> None:
     """Write a (C, H, W) flow image in DeepDeform's layout (atomically)."""
     from capture.files import atomic_write
+
     a = np.ascontiguousarray(np.asarray(flow, "<f4"))
     if a.ndim != 3:
         raise ValueError(f"{path}: flow must be (C, H, W), got shape {a.shape}")
@@ -298,6 +340,7 @@ def write_flow_file(path: str, flow) -> None:
         with open(tmp, "wb") as f:
             f.write(np.array([w, h, c], "<u4").tobytes())
             f.write(a.tobytes())
+
     atomic_write(path, write, os.path.splitext(path)[1])
 
 
@@ -314,8 +357,9 @@ def deepdeform_pairs(folder: str) -> list:
             if m is None:
                 continue
             key = (m["object"], int(m["src"]), int(m["tgt"]))
-            p = pairs.setdefault(key, {"object": key[0], "source": key[1], "target": key[2],
-                                       "sflow": None, "oflow": None, "mask": None})
+            p = pairs.setdefault(
+                key, {"object": key[0], "source": key[1], "target": key[2], "sflow": None, "oflow": None, "mask": None}
+            )
             p["sflow" if m["kind"] == "s" else "oflow"] = os.path.join(d, name)
     for (obj, src, _), p in pairs.items():
         for name in ([f"{obj}_{src:06d}.png"] if obj else []) + [f"{src:06d}.png"]:
@@ -328,6 +372,7 @@ def deepdeform_pairs(folder: str) -> list:
 
 def _read_mask(path: str, hw) -> np.ndarray:
     import cv2
+
     m = cv2.imread(path, cv2.IMREAD_UNCHANGED)
     if m is None:
         raise BenchmarkFileError(f"{path}: not a readable mask image")
@@ -344,9 +389,12 @@ def evaluate_deepdeform(run, folder: str, recording, *, substeps: int = 1) -> di
     from frame s to frame t (``Run.track``). ``recording``: the sequence's depth images and
     intrinsics (the source pixels are lifted with them)."""
     from capture.geometry import pixels_to_points, project_points, valid_depth_mask
+
     pairs = deepdeform_pairs(folder)
     if not pairs:
-        raise BenchmarkFileError(f"{folder}: no <object>_<source>_<target>.sflow / .oflow under scene_flow/ or optical_flow/")
+        raise BenchmarkFileError(
+            f"{folder}: no <object>_<source>_<target>.sflow / .oflow under scene_flow/ or optical_flow/"
+        )
     fr = list(run.sequence.recording_frames)
     seq_of = {j: i for i, j in enumerate(fr)}
     K = run.sequence.intrinsics if run.sequence.intrinsics is not None else recording.intrinsics.K
@@ -394,16 +442,29 @@ def evaluate_deepdeform(run, folder: str, recording, *, substeps: int = 1) -> di
             sum2 += float(e2.sum())
             n2 += int(s2.sum())
             acc2 += int(np.count_nonzero(e2 <= DEEPDEFORM_PIXEL_THRESHOLD))
-            rec.update(epe2d_px=float(e2.mean()), accuracy_20px=float(np.mean(e2 <= DEEPDEFORM_PIXEL_THRESHOLD)),
-                       count2d=int(s2.sum()))
+            rec.update(
+                epe2d_px=float(e2.mean()),
+                accuracy_20px=float(np.mean(e2 <= DEEPDEFORM_PIXEL_THRESHOLD)),
+                count2d=int(s2.sum()),
+            )
         per_pair.append(rec)
     if not per_pair:
-        raise BenchmarkFileError(f"{folder}: no labelled pair lies on frames the run was fitted on "
-                                 f"(recording frames {fr[0]}..{fr[-1]}); nothing scored")
-    out = {"format": "deepdeform", "protocol": DEEPDEFORM_PROTOCOL,
-           "epe3d": sum3 / n3 if n3 else float("nan"), "count3d": n3,
-           "epe2d_px": sum2 / n2 if n2 else float("nan"), "accuracy_20px": acc2 / n2 if n2 else float("nan"),
-           "count2d": n2, "pairs": per_pair, "substeps": substeps, "gt": os.path.abspath(folder)}
+        raise BenchmarkFileError(
+            f"{folder}: no labelled pair lies on frames the run was fitted on "
+            f"(recording frames {fr[0]}..{fr[-1]}); nothing scored"
+        )
+    out = {
+        "format": "deepdeform",
+        "protocol": DEEPDEFORM_PROTOCOL,
+        "epe3d": sum3 / n3 if n3 else float("nan"),
+        "count3d": n3,
+        "epe2d_px": sum2 / n2 if n2 else float("nan"),
+        "accuracy_20px": acc2 / n2 if n2 else float("nan"),
+        "count2d": n2,
+        "pairs": per_pair,
+        "substeps": substeps,
+        "gt": os.path.abspath(folder),
+    }
     if unscored:
         out["unscored_pairs"] = unscored
     return out
@@ -411,10 +472,12 @@ def evaluate_deepdeform(run, folder: str, recording, *, substeps: int = 1) -> di
 
 # ---- dispatch -----------------------------------------------------------------------------
 
+
 def _run_recording(run):
     """The recording the run was fitted to, opened with the fit's options (digest-checked by
     ``Run.find_recording``), or None when it is not found."""
     import capture
+
     path = run.find_recording(None, required=False)
     if path is None:
         return None
@@ -434,6 +497,7 @@ def evaluate_benchmark(run, path: str, fmt: str, *, substeps: int = 1) -> dict:
         rec = _run_recording(run)
         if rec is None:  # the sequence folder is a recording too: color/, depth/, intrinsics.txt
             import capture
+
             rec = capture.open(path)
         return evaluate_deepdeform(run, path, rec, substeps=substeps)
     raise ValueError(f"unknown benchmark format {fmt!r}; choose from {', '.join(FORMATS)}")

@@ -5,6 +5,7 @@ a point x_i in camera i's coordinates is seen in frame j at x_j = T_j^-1 T_i x_i
 camera i's camera-to-world pose (4, 4). A field fitted in the cameras' own coordinates (no
 poses given to the fit) should therefore report flow_i(x) = T_{i+1}^-1 T_i x - x.
 """
+
 import numpy as np
 
 from capture.geometry import rigid_transform
@@ -36,8 +37,9 @@ def score_camera_motion(run, poses: np.ndarray) -> dict:
     fr = seq.recording_frames
     poses = np.asarray(poses, np.float64)
     if poses.ndim != 3 or poses.shape[1:] != (4, 4) or len(poses) <= fr[-1]:
-        raise ValueError(f"poses must be (N, 4, 4) with N > {fr[-1]} (the run's last recording frame), "
-                         f"got {poses.shape}")
+        raise ValueError(
+            f"poses must be (N, 4, 4) with N > {fr[-1]} (the run's last recording frame), got {poses.shape}"
+        )
     errs, zero, per_frame = [], [], []
     for i in range(len(seq) - 1):
         p = seq.points[i].astype(np.float64)
@@ -46,8 +48,22 @@ def score_camera_motion(run, poses: np.ndarray) -> dict:
         e = np.linalg.norm(pred - gt, axis=1)
         errs.append(e)
         zero.append(np.linalg.norm(gt, axis=1))
-        per_frame.append({"frame": i, "recording_frames": [fr[i], fr[i + 1]], "epe": float(e.mean()), "camera_motion": float(zero[-1].mean())})
+        per_frame.append(
+            {
+                "frame": i,
+                "recording_frames": [fr[i], fr[i + 1]],
+                "epe": float(e.mean()),
+                "camera_motion": float(zero[-1].mean()),
+            }
+        )
     e, z = np.concatenate(errs), np.concatenate(zero)
-    return {"camera_motion": {"epe": float(e.mean()), "epe_median": float(np.median(e)),
-                              "zero_flow_epe": float(z.mean()), "relative_epe": float(e.mean() / z.mean()),
-                              "num_points": int(len(e)), "per_frame": per_frame}}
+    return {
+        "camera_motion": {
+            "epe": float(e.mean()),
+            "epe_median": float(np.median(e)),
+            "zero_flow_epe": float(z.mean()),
+            "relative_epe": float(e.mean() / z.mean()),
+            "num_points": int(len(e)),
+            "per_frame": per_frame,
+        }
+    }

@@ -1,5 +1,6 @@
 """Scoring a run against ground truth: the synthetic recordings' ``gt/`` layout (flow at every
 pixel with ground truth, tracks) and Argoverse 2 labels."""
+
 from __future__ import annotations
 
 import os
@@ -22,6 +23,7 @@ def evaluate_rgbd(run, recording_path: str, *, with_tracks: bool = True, substep
     import capture
     from capture.geometry import valid_depth_mask
     from capture.groundtruth import load_gt
+
     info = getattr(run, "recording_info", None)
     same = info is not None and os.path.abspath(recording_path) == info["path"]
     rec = capture.open(recording_path, **((run.sequence.meta.get("open_options") or {}) if same else {}))
@@ -29,8 +31,9 @@ def evaluate_rgbd(run, recording_path: str, *, with_tracks: bool = True, substep
     T = run.num_frames
     fr = run.sequence.recording_frames  # sequence frame i -> recording frame fr[i]
     if len(rec) <= fr[-1]:
-        raise ValueError(f"{recording_path}: has {len(rec)} frames, the run was fitted on recording frames "
-                         f"{fr[0]}..{fr[-1]}")
+        raise ValueError(
+            f"{recording_path}: has {len(rec)} frames, the run was fitted on recording frames {fr[0]}..{fr[-1]}"
+        )
     check_frame_spacing(run, recording_path, gt.fps or rec.fps)
     K = run.sequence.intrinsics if run.sequence.intrinsics is not None else rec.intrinsics.K
     drange = tuple(run.sequence.meta.get("preprocessing", {}).get("depth_range", (0.0, np.inf)))
@@ -49,16 +52,20 @@ def evaluate_rgbd(run, recording_path: str, *, with_tracks: bool = True, substep
         queried = valid_depth_mask(np.asarray(depth, np.float32), depth_range=drange)
         bad = int(np.count_nonzero(~np.isfinite(img[queried]).all(-1)))
         if bad:  # a prediction is never dropped: NaN flow would otherwise score as no error at all
-            raise ValueError(f"{run.file('field.npz')}: the field predicts NaN or infinite flow at {bad} of "
-                             f"{int(queried.sum())} pixels of recording frame {j}; nothing scored (refit the run)")
+            raise ValueError(
+                f"{run.file('field.npz')}: the field predicts NaN or infinite flow at {bad} of "
+                f"{int(queried.sum())} pixels of recording frame {j}; nothing scored (refit the run)"
+            )
         g = gt.flow(j)
         ok = queried & np.isfinite(g).all(-1)
         scorer.add(img[ok], g[ok], gt.label(j)[ok], j)
         scored += 1
         del img, g, ok, depth
     if not scored:
-        raise ValueError(f"{recording_path}: no pair of consecutive recording frames was fitted (the run's "
-                         f"frames are {fr}); nothing to score")
+        raise ValueError(
+            f"{recording_path}: no pair of consecutive recording frames was fitted (the run's "
+            f"frames are {fr}); nothing to score"
+        )
     out = {"flow": scorer.result()}
     out["flow"]["recording_frames"] = fr
     if gaps:
@@ -73,8 +80,10 @@ def evaluate_rgbd(run, recording_path: str, *, with_tracks: bool = True, substep
         start = gp[qf[keep], np.nonzero(keep)[0]]
         pred = track(run.field, run.units, T, start, qf[keep], substeps=substeps, poses=run.poses)
         if not np.all(np.isfinite(pred)):
-            raise ValueError(f"{run.file('field.npz')}: the field's tracks reach NaN or infinite positions; "
-                             "nothing scored (refit the run)")
+            raise ValueError(
+                f"{run.file('field.npz')}: the field's tracks reach NaN or infinite positions; "
+                "nothing scored (refit the run)"
+            )
         out["tracks"] = M.score_tracks(pred, gp[:, keep], vis[:, keep], qf[keep])
         out["tracks"]["substeps"] = substeps
     return out
@@ -96,23 +105,28 @@ def check_frame_spacing(run, recording_path: str, fps: float) -> None:
                 f"{recording_path}: the run's frames {i} -> {i + 1} are {dt:.4g} s apart, {dt * fps:.3g} of the "
                 f"ground truth's frame intervals ({1 / fps:.4g} s at {fps:g} fps) where its recording frames "
                 f"{fr[i]} -> {fr[i + 1]} are {steps}: the run was fitted to a subsampled or retimed recording "
-                "(--every, --start, another fps) and gt/ holds one-interval flow; nothing scored")
+                "(--every, --start, another fps) and gt/ holds one-interval flow; nothing scored"
+            )
 
 
 def evaluate_av2(run, log_dir: str) -> dict:
     """The official protocol on an Argoverse 2 pair (frame 0 -> 1 of the run)."""
     from capture.readers.argoverse import load_av2_labels
+
     if not os.path.isdir(os.path.join(log_dir, "sensors", "lidar")):
         logs = [d for d in os.listdir(log_dir) if os.path.isdir(os.path.join(log_dir, d, "sensors", "lidar"))]
         log_dir = os.path.join(log_dir, logs[0])
     from taichi_flow.scoring.av2 import score_av2, ego_flow_to_label_convention
+
     labels = load_av2_labels(log_dir)
     seq = run.sequence
     keep = seq.point_data["keep_index"][0]
     raw0 = np.asarray(labels["points0"]) if "points0" in labels else None
     out = score_av2(ego_flow_to_label_convention(run, keep, labels), labels, raw0)
-    out["protocol"] = ("Argoverse 2 scene flow: av2-api eval.py (official) and the 2024 challenge's "
-                       "bucketed normalised EPE (BSFE v2.0.25 meta-classes and speed buckets)")
+    out["protocol"] = (
+        "Argoverse 2 scene flow: av2-api eval.py (official) and the 2024 challenge's "
+        "bucketed normalised EPE (BSFE v2.0.25 meta-classes and speed buckets)"
+    )
     return out
 
 
@@ -125,12 +139,16 @@ def evaluate_run(run, gt_path: str | None = None, *, static_scene: bool = False,
     if static_scene:
         import capture
         from taichi_flow.scoring.camera_motion import score_camera_motion
+
         rec = capture.open(path)
         if rec.poses is None:
             raise ValueError(f"{path}: --static-scene needs camera poses (a trajectory.log), and there are none")
         return score_camera_motion(run, rec.poses)
-    if os.path.isdir(os.path.join(path, "sensors", "lidar")) or os.path.isdir(path) and any(
-            os.path.isdir(os.path.join(path, d, "sensors", "lidar")) for d in os.listdir(path)):
+    if (
+        os.path.isdir(os.path.join(path, "sensors", "lidar"))
+        or os.path.isdir(path)
+        and any(os.path.isdir(os.path.join(path, d, "sensors", "lidar")) for d in os.listdir(path))
+    ):
         return evaluate_av2(run, path)
     if not os.path.isdir(os.path.join(path, "gt")):
         raise ValueError(f"{path}: no gt/ folder with ground truth")

@@ -9,6 +9,7 @@ Thresholds per preset (``presets.py``): ``tabletop`` (strict/relaxed 5 / 10 mm, 
 0.03 m/s, speed buckets of 4 mm/frame x 25 plus one open bucket) and ``lidar`` (50 / 100 mm,
 0.5 m/s, 0.04 m/frame x 50 plus [2.0, inf)). Pure NumPy; no Taichi.
 """
+
 from __future__ import annotations
 
 import json
@@ -63,13 +64,22 @@ def threeway_epe(err: np.ndarray, gt_speed: np.ndarray, foreground: np.ndarray, 
     bs = _mean(err[~foreground & ~dyn])
     fs = _mean(err[foreground & ~dyn])
     fd = _mean(err[foreground & dyn])
-    return {"BS": bs, "FS": fs, "FD": fd, "threeway": _nanmean([bs, fs, fd]),
-            "counts": {"BS": int(np.sum(~foreground & ~dyn)), "FS": int(np.sum(foreground & ~dyn)),
-                       "FD": int(np.sum(foreground & dyn))}}
+    return {
+        "BS": bs,
+        "FS": fs,
+        "FD": fd,
+        "threeway": _nanmean([bs, fs, fd]),
+        "counts": {
+            "BS": int(np.sum(~foreground & ~dyn)),
+            "FS": int(np.sum(foreground & ~dyn)),
+            "FD": int(np.sum(foreground & dyn)),
+        },
+    }
 
 
-def bucketed_epe(err: np.ndarray, gt_speed: np.ndarray, classes: np.ndarray, edges: np.ndarray,
-                 class_names: dict | None = None) -> dict:
+def bucketed_epe(
+    err: np.ndarray, gt_speed: np.ndarray, classes: np.ndarray, edges: np.ndarray, class_names: dict | None = None
+) -> dict:
     """Bucketed / "dynamic normalised EPE" (docs/objective.md §6.2), pooled over all given points.
 
     err, gt_speed (N,) m/frame; classes (N,) int class id per point (points whose id is not in
@@ -89,15 +99,28 @@ def bucketed_epe(err: np.ndarray, gt_speed: np.ndarray, classes: np.ndarray, edg
             n = int(mk.sum())
             e = _mean(err[mk])
             v = _mean(gt_speed[mk])
-            rows.append({"count": n, "epe": e, "speed": v,
-                         "normalized": e if k == 0 else (e / v if n and v > 0 else float("nan"))})
+            rows.append(
+                {
+                    "count": n,
+                    "epe": e,
+                    "speed": v,
+                    "normalized": e if k == 0 else (e / v if n and v > 0 else float("nan")),
+                }
+            )
         dyn = [r["normalized"] for r in rows[1:] if r["count"]]
-        per_class[name] = {"static_epe": rows[0]["epe"], "dynamic_normalized": _nanmean(dyn),
-                           "count": int(m.sum()), "dynamic_count": int(sum(r["count"] for r in rows[1:])),
-                           "buckets": rows}
-    return {"mean_dynamic_normalized": _nanmean([v["dynamic_normalized"] for v in per_class.values()]),
-            "mean_static_epe": _nanmean([v["static_epe"] for v in per_class.values()]),
-            "edges": [float(x) for x in edges], "classes": per_class}
+        per_class[name] = {
+            "static_epe": rows[0]["epe"],
+            "dynamic_normalized": _nanmean(dyn),
+            "count": int(m.sum()),
+            "dynamic_count": int(sum(r["count"] for r in rows[1:])),
+            "buckets": rows,
+        }
+    return {
+        "mean_dynamic_normalized": _nanmean([v["dynamic_normalized"] for v in per_class.values()]),
+        "mean_static_epe": _nanmean([v["static_epe"] for v in per_class.values()]),
+        "edges": [float(x) for x in edges],
+        "classes": per_class,
+    }
 
 
 # ---------------------------------------------------------------------------------------------
@@ -126,12 +149,26 @@ class FlowScorer:
     Arguments as ``score_flow``.
     """
 
-    def __init__(self, *, fps: float, objects: dict | None = None, dynamic_speed: float | None = None,
-                 strict: float | None = None, relaxed: float | None = None, bucket_width: float | None = None,
-                 num_buckets: int | None = None, preset: str = "tabletop"):
+    def __init__(
+        self,
+        *,
+        fps: float,
+        objects: dict | None = None,
+        dynamic_speed: float | None = None,
+        strict: float | None = None,
+        relaxed: float | None = None,
+        bucket_width: float | None = None,
+        num_buckets: int | None = None,
+        preset: str = "tabletop",
+    ):
         cfg = dict(presets.get(preset).metrics)
-        for k, v in (("dynamic_speed", dynamic_speed), ("strict", strict), ("relaxed", relaxed),
-                     ("bucket_width", bucket_width), ("num_buckets", num_buckets)):
+        for k, v in (
+            ("dynamic_speed", dynamic_speed),
+            ("strict", strict),
+            ("relaxed", relaxed),
+            ("bucket_width", bucket_width),
+            ("num_buckets", num_buckets),
+        ):
             if v is not None:
                 cfg[k] = v
         if not (fps and fps > 0):
@@ -168,9 +205,17 @@ class FlowScorer:
         rel = err / (speed + _EPS)
         b = np.clip(np.searchsorted(self.edges, speed, side="right") - 1, 0, len(self.edges) - 2)
         dyn, moving = speed >= self.thr, speed >= REFERENCE_DYNAMIC
-        vals = np.stack([np.ones_like(err), err, speed, np.where(moving, err / np.where(moving, speed, 1.0), 0.0),
-                         ((err < self.cfg["strict"]) | (rel < RELATIVE_STRICT)).astype(np.float64),
-                         ((err < self.cfg["relaxed"]) | (rel < RELATIVE_RELAXED)).astype(np.float64)], 1)
+        vals = np.stack(
+            [
+                np.ones_like(err),
+                err,
+                speed,
+                np.where(moving, err / np.where(moving, speed, 1.0), 0.0),
+                ((err < self.cfg["strict"]) | (rel < RELATIVE_STRICT)).astype(np.float64),
+                ((err < self.cfg["relaxed"]) | (rel < RELATIVE_RELAXED)).astype(np.float64),
+            ],
+            1,
+        )
         nb = len(self.edges) - 1
         code = ((label * nb + b) * 2 + dyn) * 2 + moving  # one int64 per (label, bucket, dynamic, moving)
         uk, inv = np.unique(code, return_inverse=True)
@@ -181,7 +226,9 @@ class FlowScorer:
         if frame is not None:
             frame = frame[ok]
             uf, finv = np.unique(frame, return_inverse=True)
-            fsum = np.stack([np.bincount(finv, minlength=len(uf)), np.bincount(finv, weights=err, minlength=len(uf))], 1)
+            fsum = np.stack(
+                [np.bincount(finv, minlength=len(uf)), np.bincount(finv, weights=err, minlength=len(uf))], 1
+            )
             for f, v in zip(uf.tolist(), fsum):
                 self.frames[f] = self.frames.get(f, 0.0) + v
         self.errors.append(err.astype(np.float32))
@@ -204,18 +251,30 @@ class FlowScorer:
         lab, bkt, dyn, mov = K[:, 0], K[:, 1], K[:, 2].astype(bool), K[:, 3].astype(bool)
         total = lambda mask: V[mask].sum(0)
         allp, moving, still = V.sum(0), total(mov), total(~mov)
-        out = {"preset": self.preset, "fps": self.fps, "num_points": int(allp[0]),
-               "dynamic_threshold_m_per_frame": thr,
-               "epe": self._m(allp), "epe_median": self.median(),
-               "acc_strict": self._m(allp, 4), "acc_relaxed": self._m(allp, 5),
-               "strict_m": cfg["strict"], "relaxed_m": cfg["relaxed"],
-               "epe_dynamic": self._m(moving), "epe_static": self._m(still),
-               "rel_dynamic": self._m(moving, 3), "num_moving": int(moving[0])}
+        out = {
+            "preset": self.preset,
+            "fps": self.fps,
+            "num_points": int(allp[0]),
+            "dynamic_threshold_m_per_frame": thr,
+            "epe": self._m(allp),
+            "epe_median": self.median(),
+            "acc_strict": self._m(allp, 4),
+            "acc_relaxed": self._m(allp, 5),
+            "strict_m": cfg["strict"],
+            "relaxed_m": cfg["relaxed"],
+            "epe_dynamic": self._m(moving),
+            "epe_static": self._m(still),
+            "rel_dynamic": self._m(moving, 3),
+            "num_moving": int(moving[0]),
+        }
         fg = ~np.isin(lab, list(self.static_ids))
         parts = {"BS": total(~fg & ~dyn), "FS": total(fg & ~dyn), "FD": total(fg & dyn)}
         tw = {k: self._m(v) for k, v in parts.items()}
-        out["threeway"] = {**tw, "threeway": _nanmean(list(tw.values())),
-                           "counts": {k: int(v[0]) for k, v in parts.items()}}
+        out["threeway"] = {
+            **tw,
+            "threeway": _nanmean(list(tw.values())),
+            "counts": {k: int(v[0]) for k, v in parts.items()},
+        }
         ids = sorted(set(lab.tolist()))
         cls_names = {i: self.names.get(i, str(i)) for i in ids}
         per_class = {}
@@ -224,37 +283,67 @@ class FlowScorer:
             for k in range(len(self.edges) - 1):
                 s = total((lab == c) & (bkt == k))
                 e, v = self._m(s), self._m(s, 2)
-                rows.append({"count": int(s[0]), "epe": e, "speed": v,
-                             "normalized": e if k == 0 else (e / v if s[0] and v > 0 else float("nan"))})
+                rows.append(
+                    {
+                        "count": int(s[0]),
+                        "epe": e,
+                        "speed": v,
+                        "normalized": e if k == 0 else (e / v if s[0] and v > 0 else float("nan")),
+                    }
+                )
             dynr = [r["normalized"] for r in rows[1:] if r["count"]]
-            per_class[cls_names[c]] = {"static_epe": rows[0]["epe"], "dynamic_normalized": _nanmean(dynr),
-                                       "count": int(sum(r["count"] for r in rows)),
-                                       "dynamic_count": int(sum(r["count"] for r in rows[1:])), "buckets": rows}
-        bk = {"mean_dynamic_normalized": _nanmean([v["dynamic_normalized"] for v in per_class.values()]),
-              "mean_static_epe": _nanmean([v["static_epe"] for v in per_class.values()]),
-              "edges": [float(x) for x in self.edges], "classes": per_class}
+            per_class[cls_names[c]] = {
+                "static_epe": rows[0]["epe"],
+                "dynamic_normalized": _nanmean(dynr),
+                "count": int(sum(r["count"] for r in rows)),
+                "dynamic_count": int(sum(r["count"] for r in rows[1:])),
+                "buckets": rows,
+            }
+        bk = {
+            "mean_dynamic_normalized": _nanmean([v["dynamic_normalized"] for v in per_class.values()]),
+            "mean_static_epe": _nanmean([v["static_epe"] for v in per_class.values()]),
+            "edges": [float(x) for x in self.edges],
+            "classes": per_class,
+        }
         out["dynamic_normalized_epe"] = bk["mean_dynamic_normalized"]
         out["buckets"] = bk
         per_obj = {}
         for i in ids:
             m, md, mm = total(lab == i), total((lab == i) & dyn), total((lab == i) & mov)
             c = per_class[cls_names[i]]
-            per_obj[str(i)] = {"name": cls_names[i], "count": int(m[0]), "epe": self._m(m),
-                               "epe_dynamic": self._m(md), "dynamic_count": int(md[0]),
-                               "dynamic_normalized": c["dynamic_normalized"], "static_epe": c["static_epe"],
-                               "foreground": bool(i not in self.static_ids),
-                               # the reference's epe_dyn_obj{g}: moving >= 2 mm/frame, reported when > 20 points
-                               "epe_moving": self._m(mm) if mm[0] > 20 else float("nan")}
+            per_obj[str(i)] = {
+                "name": cls_names[i],
+                "count": int(m[0]),
+                "epe": self._m(m),
+                "epe_dynamic": self._m(md),
+                "dynamic_count": int(md[0]),
+                "dynamic_normalized": c["dynamic_normalized"],
+                "static_epe": c["static_epe"],
+                "foreground": bool(i not in self.static_ids),
+                # the reference's epe_dyn_obj{g}: moving >= 2 mm/frame, reported when > 20 points
+                "epe_moving": self._m(mm) if mm[0] > 20 else float("nan"),
+            }
         out["per_object"] = per_obj
         if len(self.frames) > 1:
             out["per_frame"] = {str(int(f)): float(v[1] / v[0]) for f, v in sorted(self.frames.items())}
         return out
 
 
-def score_flow(pred, gt, label, *, fps: float, frame=None, objects: dict | None = None,
-               dynamic_speed: float | None = None, strict: float | None = None, relaxed: float | None = None,
-               bucket_width: float | None = None, num_buckets: int | None = None,
-               preset: str = "tabletop") -> dict:
+def score_flow(
+    pred,
+    gt,
+    label,
+    *,
+    fps: float,
+    frame=None,
+    objects: dict | None = None,
+    dynamic_speed: float | None = None,
+    strict: float | None = None,
+    relaxed: float | None = None,
+    bucket_width: float | None = None,
+    num_buckets: int | None = None,
+    preset: str = "tabletop",
+) -> dict:
     """Score predicted flow against GT flow, pooled over all points given (a ``FlowScorer`` fed once,
     or once per frame when lists are given).
 
@@ -265,10 +354,20 @@ def score_flow(pred, gt, label, *, fps: float, frame=None, objects: dict | None 
     (or an int) for a per-frame EPE table; lists of arrays get it automatically.
     Returns a JSON-able dict (NaN where a subset is empty); see ``format_table``.
     """
-    sc = FlowScorer(fps=fps, objects=objects, dynamic_speed=dynamic_speed, strict=strict, relaxed=relaxed,
-                    bucket_width=bucket_width, num_buckets=num_buckets, preset=preset)
+    sc = FlowScorer(
+        fps=fps,
+        objects=objects,
+        dynamic_speed=dynamic_speed,
+        strict=strict,
+        relaxed=relaxed,
+        bucket_width=bucket_width,
+        num_buckets=num_buckets,
+        preset=preset,
+    )
     if isinstance(pred, (list, tuple)):
-        if not (isinstance(gt, (list, tuple)) and isinstance(label, (list, tuple)) and len(pred) == len(gt) == len(label)):
+        if not (
+            isinstance(gt, (list, tuple)) and isinstance(label, (list, tuple)) and len(pred) == len(gt) == len(label)
+        ):
             raise ValueError("pred, gt and label must be lists of the same length (one array per frame)")
         for i, (p, g, lab) in enumerate(zip(pred, gt, label)):
             sc.add(p, g, lab, i if frame is None else frame[i])
@@ -311,8 +410,9 @@ def score_flow_npz(flow: dict, gt, **kw) -> dict:
 # ---------------------------------------------------------------------------------------------
 # Point tracks
 # ---------------------------------------------------------------------------------------------
-def score_tracks(pred: np.ndarray, gt: np.ndarray, visible: np.ndarray, query_frame: np.ndarray, *,
-                 base: float = 0.001) -> dict:
+def score_tracks(
+    pred: np.ndarray, gt: np.ndarray, visible: np.ndarray, query_frame: np.ndarray, *, base: float = 0.001
+) -> dict:
     """Track metrics over visible GT points, each track's query frame excluded.
 
     pred, gt (T, Q, 3) metres; visible (T, Q) bool; query_frame (Q,) int. A non-finite predicted
@@ -333,10 +433,15 @@ def score_tracks(pred: np.ndarray, gt: np.ndarray, visible: np.ndarray, query_fr
     ev = err[mask]
     last = err[-1][mask[-1]]
     apd = [float(np.mean(ev < d * base)) if len(ev) else float("nan") for d in TRACK_DELTAS]
-    return {"track_apd": _nanmean(apd), "track_apd_per_delta": {f"{d * base:g}": a for d, a in zip(TRACK_DELTAS, apd)},
-            "track_median_error": float(np.median(ev)) if len(ev) else float("nan"),
-            "track_within_2cm_last": float(np.mean(last < 0.02)) if len(last) else float("nan"),
-            "track_points_scored": int(len(ev)), "track_count": int(Q), "track_apd_base": float(base)}
+    return {
+        "track_apd": _nanmean(apd),
+        "track_apd_per_delta": {f"{d * base:g}": a for d, a in zip(TRACK_DELTAS, apd)},
+        "track_median_error": float(np.median(ev)) if len(ev) else float("nan"),
+        "track_within_2cm_last": float(np.mean(last < 0.02)) if len(last) else float("nan"),
+        "track_points_scored": int(len(ev)),
+        "track_count": int(Q),
+        "track_apd_base": float(base),
+    }
 
 
 # ---------------------------------------------------------------------------------------------
@@ -349,12 +454,34 @@ def _fmt(v) -> str:
 
 
 # units of the printed table (metrics.json keeps metres): lengths in mm, the rest as named
-_MM_KEYS = {"epe", "epe_median", "epe_dynamic", "epe_static", "epe_moving", "strict_m", "relaxed_m", "static_epe",
-            "mean_static_epe", "track_median_error", "track_apd_base", "BS", "FS", "FD", "threeway"}
-_UNITS = {"dynamic_threshold_m_per_frame": "m/frame", "fps": "frames/s", "acc_strict": "fraction",
-          "acc_relaxed": "fraction", "rel_dynamic": "fraction", "track_apd": "fraction",
-          "track_within_2cm_last": "fraction", "dynamic_normalized_epe": "EPE / speed",
-          "mean_dynamic_normalized": "EPE / speed"}
+_MM_KEYS = {
+    "epe",
+    "epe_median",
+    "epe_dynamic",
+    "epe_static",
+    "epe_moving",
+    "strict_m",
+    "relaxed_m",
+    "static_epe",
+    "mean_static_epe",
+    "track_median_error",
+    "track_apd_base",
+    "BS",
+    "FS",
+    "FD",
+    "threeway",
+}
+_UNITS = {
+    "dynamic_threshold_m_per_frame": "m/frame",
+    "fps": "frames/s",
+    "acc_strict": "fraction",
+    "acc_relaxed": "fraction",
+    "rel_dynamic": "fraction",
+    "track_apd": "fraction",
+    "track_within_2cm_last": "fraction",
+    "dynamic_normalized_epe": "EPE / speed",
+    "mean_dynamic_normalized": "EPE / speed",
+}
 
 
 def _fmt_unit(k, v) -> str:
@@ -383,21 +510,27 @@ def format_table(metrics: dict) -> str:
         if isinstance(metrics.get(key), dict):
             t = metrics[key]
             lines.append("")
-            lines.append(f"{key}: " + "  ".join(f"{k} {_fmt_unit(k, v)}" for k, v in t.items() if not isinstance(v, dict)))
+            lines.append(
+                f"{key}: " + "  ".join(f"{k} {_fmt_unit(k, v)}" for k, v in t.items() if not isinstance(v, dict))
+            )
     bk = metrics.get("buckets")
     if isinstance(bk, dict) and "classes" in bk:
         lines.append("")
         lines.append(f"{'class':<20} {'points':>8} {'dynamic':>8} {'static EPE mm':>14} {'dyn norm EPE':>13}")
         for name, c in bk["classes"].items():
-            lines.append(f"{name[:20]:<20} {c['count']:>8} {c['dynamic_count']:>8} {_mm(c['static_epe']):>14} "
-                         f"{_fmt(c['dynamic_normalized']):>13}")
+            lines.append(
+                f"{name[:20]:<20} {c['count']:>8} {c['dynamic_count']:>8} {_mm(c['static_epe']):>14} "
+                f"{_fmt(c['dynamic_normalized']):>13}"
+            )
     po = metrics.get("per_object")
     if isinstance(po, dict) and po:
         lines.append("")
         lines.append(f"{'object':<20} {'points':>8} {'EPE mm':>9} {'dyn EPE mm':>11} {'dyn norm':>9}")
         for i, o in po.items():
-            lines.append(f"{(i + ' ' + o['name'])[:20]:<20} {o['count']:>8} {_mm(o['epe']):>9} "
-                         f"{_mm(o['epe_dynamic']):>11} {_fmt(o['dynamic_normalized']):>9}")
+            lines.append(
+                f"{(i + ' ' + o['name'])[:20]:<20} {o['count']:>8} {_mm(o['epe']):>9} "
+                f"{_mm(o['epe_dynamic']):>11} {_fmt(o['dynamic_normalized']):>9}"
+            )
     return "\n".join(lines)
 
 

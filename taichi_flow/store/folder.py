@@ -20,6 +20,7 @@ A run folder (docs/formats.md) holds::
 
 Every write is atomic (``capture.files``). Pure NumPy: the engine hands over arrays.
 """
+
 from __future__ import annotations
 
 import json
@@ -30,11 +31,31 @@ import numpy as np
 
 from capture.files import atomic_savez, atomic_write_text
 
-FILES = ("config.json", "sequence.npz", "field.npz", "checkpoint.npz", "history.json", "flow.npz",
-         "tracks.npz", "metrics.json", "recording.rrd", "cost.png", "chunks.json")
+FILES = (
+    "config.json",
+    "sequence.npz",
+    "field.npz",
+    "checkpoint.npz",
+    "history.json",
+    "flow.npz",
+    "tracks.npz",
+    "metrics.json",
+    "recording.rrd",
+    "cost.png",
+    "chunks.json",
+)
 COMPLETE = ("early_stopping", "epochs", "converged")  # stop reasons of a fit that is done: no checkpoint kept
-CHECKPOINT_MEMBERS = ("params", "best_params", "adam_m", "adam_v", "adam_t", "state", "history", "fit_config",
-                      "field_config")
+CHECKPOINT_MEMBERS = (
+    "params",
+    "best_params",
+    "adam_m",
+    "adam_v",
+    "adam_t",
+    "state",
+    "history",
+    "fit_config",
+    "field_config",
+)
 BOOKKEEPING = ".taichi-flow"  # names starting so (the writer's lock, batch's marker) are no run data
 TIME_FEATURE = "idx / (num_frames - 1) - 0.5"  # with units.frame_positions: p(idx) / p[-1] - 0.5 (units.py)
 
@@ -89,20 +110,34 @@ class RunFolder:
         with naming(self.file("sequence.npz")):
             sequence.save(self.file("sequence.npz"))
 
-    def write_field(self, *, params: np.ndarray, state: dict, field_config: dict, units: dict, num_frames: int,
-                    best_epoch: int, best_cost: float, steps: int, poses: np.ndarray | None) -> None:
+    def write_field(
+        self,
+        *,
+        params: np.ndarray,
+        state: dict,
+        field_config: dict,
+        units: dict,
+        num_frames: int,
+        best_epoch: int,
+        best_cost: float,
+        steps: int,
+        poses: np.ndarray | None,
+    ) -> None:
         """field.npz. params (P,) the result's weights; state: the field's layout arrays
         (``Field.state()`` less params); units {scale, offset}; poses (T, 4, 4) when the fit
         used a common frame, else None."""
-        arrays = {**{f"state__{k}": v for k, v in state.items() if k != "params"},
-                  "params": np.asarray(params),
-                  "field_config": np.array(json.dumps(field_config)),
-                  "units": np.array(json.dumps(units)),
-                  "num_frames": np.array(int(num_frames)),
-                  "time_feature": np.array(TIME_FEATURE),
-                  "best_epoch": np.array(int(best_epoch)), "best_cost": np.array(float(best_cost)),
-                  "steps": np.array(int(steps)),
-                  "use_poses": np.array(poses is not None)}
+        arrays = {
+            **{f"state__{k}": v for k, v in state.items() if k != "params"},
+            "params": np.asarray(params),
+            "field_config": np.array(json.dumps(field_config)),
+            "units": np.array(json.dumps(units)),
+            "num_frames": np.array(int(num_frames)),
+            "time_feature": np.array(TIME_FEATURE),
+            "best_epoch": np.array(int(best_epoch)),
+            "best_cost": np.array(float(best_cost)),
+            "steps": np.array(int(steps)),
+            "use_poses": np.array(poses is not None),
+        }
         if poses is not None:
             arrays["poses"] = np.asarray(poses, np.float64)
         with naming(self.file("field.npz")):
@@ -112,12 +147,21 @@ class RunFolder:
         with naming(self.file("history.json")):
             atomic_write_text(self.file("history.json"), json.dumps(history, indent=1))
 
-    def write_checkpoint(self, arrays: dict, *, state: dict, history: dict, fit_config: dict, field_config: dict) -> None:
+    def write_checkpoint(
+        self, arrays: dict, *, state: dict, history: dict, fit_config: dict, field_config: dict
+    ) -> None:
         """checkpoint.npz: the weights and optimiser arrays plus JSON members for the loop state."""
         with naming(self.file("checkpoint.npz")):
-            atomic_savez(self.file("checkpoint.npz"), {
-                **arrays, "state": np.array(json.dumps(state)), "history": np.array(json.dumps(history)),
-                "fit_config": np.array(json.dumps(fit_config)), "field_config": np.array(json.dumps(field_config))})
+            atomic_savez(
+                self.file("checkpoint.npz"),
+                {
+                    **arrays,
+                    "state": np.array(json.dumps(state)),
+                    "history": np.array(json.dumps(history)),
+                    "fit_config": np.array(json.dumps(fit_config)),
+                    "field_config": np.array(json.dumps(field_config)),
+                },
+            )
 
     def remove_checkpoint(self) -> None:
         """Delete checkpoint.npz (after a complete fit: it is 4x the field's size and resumes nothing)."""
@@ -183,11 +227,15 @@ class RunFolder:
         path = self.file("field.npz")
         try:
             with np.load(path, allow_pickle=False) as z:
-                return {"params": z["params"], "field_config": json.loads(str(z["field_config"])),
-                        "units": json.loads(str(z["units"])),
-                        "state": {k[len("state__"):]: z[k] for k in z.files if k.startswith("state__")},
-                        "num_frames": int(z["num_frames"]), "best_epoch": int(z["best_epoch"]),
-                        "poses": z["poses"] if bool(z["use_poses"]) else None}
+                return {
+                    "params": z["params"],
+                    "field_config": json.loads(str(z["field_config"])),
+                    "units": json.loads(str(z["units"])),
+                    "state": {k[len("state__") :]: z[k] for k in z.files if k.startswith("state__")},
+                    "num_frames": int(z["num_frames"]),
+                    "best_epoch": int(z["best_epoch"]),
+                    "poses": z["poses"] if bool(z["use_poses"]) else None,
+                }
         except FileNotFoundError:
             raise RunFolderError(f"{path}: no such file (is this a run folder written by `taichi-flow fit`?)") from None
         except Exception as e:  # noqa: BLE001
@@ -203,4 +251,3 @@ class RunFolder:
                 return {k: z[k] for k in z.files}
         except Exception as e:  # noqa: BLE001
             raise RunFolderError(f"{path}: not a readable .npz ({e})") from None
-

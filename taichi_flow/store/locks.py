@@ -9,6 +9,7 @@ a process that locked a file that was removed meanwhile locks again.
 Within one process a lock is re-entrant: a batch worker holds its run folder's lock and the
 ``fit`` it calls takes it again.
 """
+
 from __future__ import annotations
 
 import errno
@@ -97,15 +98,20 @@ def acquire(folder: str, what: str, name: str = RUN_LOCK, *, wait: float = 0.0, 
                 time.sleep(0.1)
                 continue
             _undo(created, folder)
-            raise LockedError(f"{folder}: in use by {describe_holder(h)}; "
-                              f"wait for it to end or stop it (its lock: {path})") from None
+            raise LockedError(
+                f"{folder}: in use by {describe_holder(h)}; wait for it to end or stop it (its lock: {path})"
+            ) from None
         except OSError as e:
             os.close(fd)
             if e.errno not in UNLOCKABLE:
                 raise
             import warnings
-            warnings.warn(f"{folder}: its file system does not support locks ({e.strerror}); writing it unlocked "
-                          "(make sure no other process writes it)", stacklevel=2)
+
+            warnings.warn(
+                f"{folder}: its file system does not support locks ({e.strerror}); writing it unlocked "
+                "(make sure no other process writes it)",
+                stacklevel=2,
+            )
             _held[key] = [None, 1, created]
             return path
         except BaseException:

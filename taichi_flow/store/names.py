@@ -1,5 +1,7 @@
 """Free names for new run folders."""
+
 from __future__ import annotations
+
 
 def unique_name(name: str, taken) -> str:
     """``name``, or ``name-2``, ``name-3``... the first not in ``taken``."""
@@ -9,4 +11,3 @@ def unique_name(name: str, taken) -> str:
     while f"{name}-{k}" in taken:
         k += 1
     return f"{name}-{k}"
-

@@ -43,6 +43,7 @@ Positions in flow.npz and tracks.npz are in each frame's own coordinates; with
 still while the camera moves. A dedicated ``rr.RecordingStream`` writes to a temp file that is
 renamed at the end: nothing global is touched and no half-written .rrd is left.
 """
+
 from __future__ import annotations
 
 import os
@@ -62,13 +63,27 @@ GREY = np.array([90, 90, 90], np.uint8)
 FLOW_SLOW = np.array([0, 105, 125], np.float64)  # RGB at min_speed
 FLOW_FAST = np.array([210, 255, 255], np.float64)  # RGB at the top speed
 # Object colours (Okabe-Ito without its blues, which the flow ramp uses), id 1, 2, ...
-OBJECT_PALETTE = np.array([[230, 159, 0], [213, 94, 0], [204, 121, 167], [240, 228, 66], [0, 158, 115],
-                           [170, 120, 230], [255, 120, 120], [160, 200, 60]], np.uint8)
+OBJECT_PALETTE = np.array(
+    [
+        [230, 159, 0],
+        [213, 94, 0],
+        [204, 121, 167],
+        [240, 228, 66],
+        [0, 158, 115],
+        [170, 120, 230],
+        [255, 120, 120],
+        [160, 200, 60],
+    ],
+    np.uint8,
+)
 # per-frame series: (name, colour); each is drawn in a plot of its own (its own y scale), the
 # view's title saying what and in which unit (no legend over the curve)
-SERIES = {"epe_mm": ("EPE (mm)", (255, 80, 80)), "mean_speed_mm": ("speed (mm/frame)", (255, 200, 40)),
-          "moving_pct": ("moving (%)", (80, 220, 255)),
-          "visible_tracks_pct": ("visible tracks (%)", (170, 230, 120))}
+SERIES = {
+    "epe_mm": ("EPE (mm)", (255, 80, 80)),
+    "mean_speed_mm": ("speed (mm/frame)", (255, 200, 40)),
+    "moving_pct": ("moving (%)", (80, 220, 255)),
+    "visible_tracks_pct": ("visible tracks (%)", (170, 230, 120)),
+}
 COST_COLOR = (255, 170, 40)
 REMOVED_DIM = 0.45  # removed surfaces (the table plane) are drawn in their colours times this
 DEPTH_COLORMAP = "turbo"
@@ -162,7 +177,7 @@ def _recording_index(recording, sequence):
     if fi is not None and len(fi) == T:
         return [int(v) for v in fi]
     if fi is not None and len(fi) >= off + T:  # a slice of a longer Sequence
-        return [int(v) for v in fi[off:off + T]]
+        return [int(v) for v in fi[off : off + T]]
     times = getattr(recording, "times", None)
     if times is not None and len(times) == len(recording):
         times = np.asarray(times, np.float64)
@@ -171,8 +186,9 @@ def _recording_index(recording, sequence):
 
 
 # ---- the blueprint --------------------------------------------------------------------------
-def blueprint(*, has_image: bool, has_depth: bool, has_labels: bool, has_cost: bool, fps: float,
-              series=tuple(SERIES), eye=None):
+def blueprint(
+    *, has_image: bool, has_depth: bool, has_labels: bool, has_cost: bool, fps: float, series=tuple(SERIES), eye=None
+):
     """The default layout (see the module docstring). Depth back-projection and labels are in
     the 3-D view's contents but hidden (``EntityBehavior(visible=False)``): one click brings
     them back. series: the per-frame series logged (one plot each); eye: (position, look_target,
@@ -187,18 +203,33 @@ def blueprint(*, has_image: bool, has_depth: bool, has_labels: bool, has_cost: b
         hidden["world/labels"] = rrb.EntityBehavior(visible=False)
     eye_kw = {}
     if eye is not None:
-        eye_kw["eye_controls"] = rrb.EyeControls3D(kind=rrb.Eye3DKind.Orbital, position=eye[0], look_target=eye[1],
-                                                   eye_up=eye[2])
+        eye_kw["eye_controls"] = rrb.EyeControls3D(
+            kind=rrb.Eye3DKind.Orbital, position=eye[0], look_target=eye[1], eye_up=eye[2]
+        )
     scene = rrb.Spatial3DView(origin="world", name="scene", contents=["+ /world/**"], overrides=hidden, **eye_kw)
     # the description as a tab of the main area: all of it readable at 1280x720
     about = rrb.TextDocumentView(origin="about", name="about")
     main = [scene]
     if has_labels:
-        objects = rrb.Spatial3DView(origin="world", name="objects", **eye_kw, overrides={
-            "world/points": rrb.EntityBehavior(visible=False), "world/dense": rrb.EntityBehavior(visible=False),
-            "world/flow": rrb.EntityBehavior(visible=False), "world/removed": rrb.EntityBehavior(visible=False),
-            **({"world/camera/image/depth": rrb.EntityBehavior(visible=False),
-                "world/camera/image/depth_scale": rrb.EntityBehavior(visible=False)} if has_depth else {})})
+        objects = rrb.Spatial3DView(
+            origin="world",
+            name="objects",
+            **eye_kw,
+            overrides={
+                "world/points": rrb.EntityBehavior(visible=False),
+                "world/dense": rrb.EntityBehavior(visible=False),
+                "world/flow": rrb.EntityBehavior(visible=False),
+                "world/removed": rrb.EntityBehavior(visible=False),
+                **(
+                    {
+                        "world/camera/image/depth": rrb.EntityBehavior(visible=False),
+                        "world/camera/image/depth_scale": rrb.EntityBehavior(visible=False),
+                    }
+                    if has_depth
+                    else {}
+                ),
+            },
+        )
         main.append(objects)
     main = rrb.Tabs(*main, about, active_tab=0)
     side = []
@@ -206,30 +237,55 @@ def blueprint(*, has_image: bool, has_depth: bool, has_labels: bool, has_cost: b
     if has_image:
         images.append(rrb.Spatial2DView(origin="world/camera/image", contents=["+ $origin/rgb"], name="colour"))
     if has_depth:
-        images.append(rrb.Spatial2DView(origin="world/camera/image", contents=["+ $origin/depth", "+ $origin/depth_scale"],
-                                        name="depth"))
+        images.append(
+            rrb.Spatial2DView(
+                origin="world/camera/image", contents=["+ $origin/depth", "+ $origin/depth_scale"], name="depth"
+            )
+        )
     if images:
         side.append(rrb.Tabs(*images, active_tab=0))
     # one plot per series, each with its own y scale; the title names it and its unit
-    per_frame = [rrb.TimeSeriesView(origin=f"plots/frame/{k}", name=SERIES[k][0],
-                                    plot_legend=rrb.PlotLegend(visible=False)) for k in SERIES if k in series]
+    per_frame = [
+        rrb.TimeSeriesView(origin=f"plots/frame/{k}", name=SERIES[k][0], plot_legend=rrb.PlotLegend(visible=False))
+        for k in SERIES
+        if k in series
+    ]
     plots = [rrb.Grid(*per_frame, grid_columns=2, name="per frame")] if per_frame else []
     if has_cost:
-        plots.append(rrb.BarChartView(origin="training/cost", name="training cost",
-                                      plot_legend=rrb.PlotLegend(visible=False)))
+        plots.append(
+            rrb.BarChartView(origin="training/cost", name="training cost", plot_legend=rrb.PlotLegend(visible=False))
+        )
     if plots:
         side.append(rrb.Tabs(*plots, active_tab=0))
     layout = rrb.Horizontal(main, rrb.Vertical(*side, row_shares=[1] * len(side)), column_shares=[3, 2])
-    return rrb.Blueprint(layout, rrb.TimePanel(timeline="frame", fps=float(fps), state="collapsed",
-                                               play_state="paused"),
-                         rrb.BlueprintPanel(state="collapsed"), rrb.SelectionPanel(state="collapsed"))
+    return rrb.Blueprint(
+        layout,
+        rrb.TimePanel(timeline="frame", fps=float(fps), state="collapsed", play_state="paused"),
+        rrb.BlueprintPanel(state="collapsed"),
+        rrb.SelectionPanel(state="collapsed"),
+    )
 
 
 # ---- the recording --------------------------------------------------------------------------
-def write_recording(path_rrd, sequence, *, flow=None, tracks=None, history=None, recording=None,
-                    labels=None, class_names=None, metrics=None, max_arrows: int = 2000, trail: int = 10,
-                    min_speed: float = MIN_SPEED, dense: int = 0, lossless: bool = False,
-                    jpeg_quality: int = 85, app_id: str = "taichi-flow") -> str:
+def write_recording(
+    path_rrd,
+    sequence,
+    *,
+    flow=None,
+    tracks=None,
+    history=None,
+    recording=None,
+    labels=None,
+    class_names=None,
+    metrics=None,
+    max_arrows: int = 2000,
+    trail: int = 10,
+    min_speed: float = MIN_SPEED,
+    dense: int = 0,
+    lossless: bool = False,
+    jpeg_quality: int = 85,
+    app_id: str = "taichi-flow",
+) -> str:
     """Write a Rerun recording of a Sequence and what was computed on it; returns the path.
 
     flow: a flow.npz dict (``points_%06d``, ``flow_%06d`` m/frame); tracks: a tracks.npz dict
@@ -258,8 +314,11 @@ def write_recording(path_rrd, sequence, *, flow=None, tracks=None, history=None,
     elif sequence.intrinsics is not None:
         K = sequence.intrinsics
     camera_data = K is not None
-    history_lists = {k: v for k, v in (history or {}).items()
-                     if isinstance(v, (list, tuple)) and len(v) and all(isinstance(x, (int, float)) for x in v)}
+    history_lists = {
+        k: v
+        for k, v in (history or {}).items()
+        if isinstance(v, (list, tuple)) and len(v) and all(isinstance(x, (int, float)) for x in v)
+    }
     cost = _cost_curve(history_lists)
     fps = float(sequence.fps)
     rec_idx = _recording_index(recording, sequence) if recording is not None else None
@@ -271,9 +330,15 @@ def write_recording(path_rrd, sequence, *, flow=None, tracks=None, history=None,
     pre = sequence.meta.get("preprocessing") or {}
     drange = tuple(pre.get("depth_range") or (0.0, np.inf))
     show_removed = bool(pre.get("remove_plane")) and has_depth and camera_data
-    series = [k for k in SERIES if not ((k == "epe_mm" and not _per_frame_epe(metrics))
-                                       or (k == "visible_tracks_pct" and tracks is None)
-                                       or (k in ("moving_pct", "mean_speed_mm") and flow is None))]
+    series = [
+        k
+        for k in SERIES
+        if not (
+            (k == "epe_mm" and not _per_frame_epe(metrics))
+            or (k == "visible_tracks_pct" and tracks is None)
+            or (k in ("moving_pct", "mean_speed_mm") and flow is None)
+        )
+    ]
     speed_max = _speed_scale(flow, T, min_speed)
     gain = arrow_gain(sequence, speed_max) if flow is not None else 1.0
     eye = default_eye(sequence, poses) if camera_data else None
@@ -283,9 +348,18 @@ def write_recording(path_rrd, sequence, *, flow=None, tracks=None, history=None,
     os.close(fd)
     rec = rr.RecordingStream(app_id, recording_id=uuid.uuid4())
     try:
-        rec.save(tmp, default_blueprint=blueprint(has_image=has_image, has_depth=has_depth,
-                                                  has_labels=labels is not None, has_cost=cost is not None,
-                                                  fps=fps, series=series, eye=eye))
+        rec.save(
+            tmp,
+            default_blueprint=blueprint(
+                has_image=has_image,
+                has_depth=has_depth,
+                has_labels=labels is not None,
+                has_cost=cost is not None,
+                fps=fps,
+                series=series,
+                eye=eye,
+            ),
+        )
         rec.log("world", rr.ViewCoordinates.RDF if camera_data else rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         if labels is not None:
             rec.log("world", _annotation_context(labels, tracks, names), static=True)
@@ -294,7 +368,9 @@ def write_recording(path_rrd, sequence, *, flow=None, tracks=None, history=None,
             track_pts = np.stack([_to_world(tracks["points"][i], _pose(poses, i)) for i in range(T)])
             track_vis = np.asarray(tracks.get("visible", np.ones(track_pts.shape[:2], bool)), bool)
             if "label" in tracks:
-                track_rgb = np.array([object_color(int(c)) for c in np.asarray(tracks["label"])], np.uint8).reshape(-1, 3)
+                track_rgb = np.array([object_color(int(c)) for c in np.asarray(tracks["label"])], np.uint8).reshape(
+                    -1, 3
+                )
             else:
                 track_rgb = muted_colors(track_pts.shape[1])
         all_z = np.concatenate([p[:, 2] for p in sequence.points]) if sequence.colors is None else None
@@ -337,13 +413,31 @@ def write_recording(path_rrd, sequence, *, flow=None, tracks=None, history=None,
         if cost is not None:
             rec.log("training/cost", rr.BarChart(cost[1], color=COST_COLOR), static=True)
         _log_history(rec, history_lists)
-        rec.log("about", rr.TextDocument(describe(summary, sequence=sequence, labels=labels is not None,
-                                                  names=names, tracks=tracks, flow=flow is not None,
-                                                  speed_max=speed_max, camera=camera_data, dense=dense,
-                                                  lossless=lossless, trail=trail, max_arrows=max_arrows,
-                                                  gain=gain, removed=show_removed, depth_lim=depth_lim,
-                                                  cost=None if cost is None else cost[0]),
-                                         media_type=rr.MediaType.MARKDOWN), static=True)
+        rec.log(
+            "about",
+            rr.TextDocument(
+                describe(
+                    summary,
+                    sequence=sequence,
+                    labels=labels is not None,
+                    names=names,
+                    tracks=tracks,
+                    flow=flow is not None,
+                    speed_max=speed_max,
+                    camera=camera_data,
+                    dense=dense,
+                    lossless=lossless,
+                    trail=trail,
+                    max_arrows=max_arrows,
+                    gain=gain,
+                    removed=show_removed,
+                    depth_lim=depth_lim,
+                    cost=None if cost is None else cost[0],
+                ),
+                media_type=rr.MediaType.MARKDOWN,
+            ),
+            static=True,
+        )
         rec.flush()
         rec.disconnect()
         default_mode(tmp)
@@ -445,8 +539,15 @@ def _log_flow(rec, flow, sequence, i, pose, min_speed, speed_max, max_arrows, ga
         keep = np.sort(np.random.default_rng(i).choice(len(f), max_arrows, replace=False))
         f, p = f[keep], p[keep]
     speed = np.linalg.norm(f, axis=1)
-    rec.log("world/flow", rr.Arrows3D(origins=_to_world(p, pose), vectors=_vec_to_world(f * gain, pose),
-                                      colors=speed_colors(speed, min_speed, speed_max), radii=-2.5))
+    rec.log(
+        "world/flow",
+        rr.Arrows3D(
+            origins=_to_world(p, pose),
+            vectors=_vec_to_world(f * gain, pose),
+            colors=speed_colors(speed, min_speed, speed_max),
+            radii=-2.5,
+        ),
+    )
 
 
 def _log_flow_series(rec, flow, T, min_speed):
@@ -476,7 +577,7 @@ def _log_tracks(rec, pts, vis, rgb, i, trail):
     import rerun as rr
 
     lo = max(0, i - int(trail))
-    seg = pts[lo:i + 1]  # (L, Q, 3)
+    seg = pts[lo : i + 1]  # (L, Q, 3)
     ok = np.all(np.isfinite(seg), axis=(0, 2)) & vis[i]  # a track hidden at frame i is not drawn
     strips = [seg[:, j] for j in np.nonzero(ok)[0]]
     rec.log("world/tracks", rr.LineStrips3D(strips, colors=rgb[ok].reshape(-1, 3), radii=-1.5))
@@ -496,9 +597,11 @@ def _log_camera_static(rec, K, poses, sequence, first):
     import rerun as rr
 
     H, W = _image_size(K, sequence, first)
-    rec.log("world/camera/image", rr.Pinhole(image_from_camera=K, resolution=[W, H],
-                                             camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=0.1),
-            static=True)
+    rec.log(
+        "world/camera/image",
+        rr.Pinhole(image_from_camera=K, resolution=[W, H], camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=0.1),
+        static=True,
+    )
     if _static_poses(poses):
         rec.log("world/camera", _transform(None if poses is None else poses[0]), static=True)
 
@@ -525,13 +628,21 @@ def depth_scale_image(lim, height: int) -> np.ndarray:
     H, bar = max(int(height), 60), 22
     img = np.full((H, 90, 3), 24, np.uint8)
     ramp = colormap(np.linspace(lim[0], lim[1], H), lim[0], lim[1], DEPTH_COLORMAP)
-    img[:, 4:4 + bar] = ramp[:, None, :]
+    img[:, 4 : 4 + bar] = ramp[:, None, :]
     scale = max(H / 480.0, 0.35)
     for v in np.linspace(lim[0], lim[1], 5):
         y = int(round((v - lim[0]) / (lim[1] - lim[0]) * (H - 1)))
         cv2.line(img, (4 + bar, y), (4 + bar + 5, y), (255, 255, 255), 1)
-        cv2.putText(img, f"{v:.2f} m", (4 + bar + 8, min(max(y + int(5 * scale), int(12 * scale)), H - 3)),
-                    cv2.FONT_HERSHEY_SIMPLEX, 0.4 * scale, (255, 255, 255), 1, cv2.LINE_AA)
+        cv2.putText(
+            img,
+            f"{v:.2f} m",
+            (4 + bar + 8, min(max(y + int(5 * scale), int(12 * scale)), H - 3)),
+            cv2.FONT_HERSHEY_SIMPLEX,
+            0.4 * scale,
+            (255, 255, 255),
+            1,
+            cv2.LINE_AA,
+        )
     return img
 
 
@@ -623,51 +734,90 @@ def _log_history(rec, lists):
 
     if "epoch_cost" in lists:
         v = np.asarray(lists["epoch_cost"], np.float64)
-        rec.send_columns("training/epoch_cost", indexes=[rr.TimeColumn("epoch", sequence=np.arange(len(v)))],
-                         columns=rr.Scalars.columns(scalars=v))
+        rec.send_columns(
+            "training/epoch_cost",
+            indexes=[rr.TimeColumn("epoch", sequence=np.arange(len(v)))],
+            columns=rr.Scalars.columns(scalars=v),
+        )
     if "step_cost" in lists:
         v = np.asarray(lists["step_cost"], np.float64)
-        rec.send_columns("training/step_cost", indexes=[rr.TimeColumn("step", sequence=np.arange(len(v)))],
-                         columns=rr.Scalars.columns(scalars=v))
+        rec.send_columns(
+            "training/step_cost",
+            indexes=[rr.TimeColumn("step", sequence=np.arange(len(v)))],
+            columns=rr.Scalars.columns(scalars=v),
+        )
 
 
 def _hex(rgb) -> str:
     return "#" + "".join(f"{int(v):02x}" for v in rgb)
 
 
-def describe(summary: dict, *, sequence, labels: bool, names: dict, tracks, flow: bool, speed_max: float,
-             camera: bool, dense: int, lossless: bool, trail: int, max_arrows: int, gain: float = 1.0,
-             removed: bool = False, depth_lim=None, cost: str | None = None) -> str:
+def describe(
+    summary: dict,
+    *,
+    sequence,
+    labels: bool,
+    names: dict,
+    tracks,
+    flow: bool,
+    speed_max: float,
+    camera: bool,
+    dense: int,
+    lossless: bool,
+    trail: int,
+    max_arrows: int,
+    gain: float = 1.0,
+    removed: bool = False,
+    depth_lim=None,
+    cost: str | None = None,
+) -> str:
     """The Markdown of the ``about`` panel: the colour keys first (what is on screen), then the
     run's summary, in short lines that fit half a 1280x720 window."""
     fps = float(sequence.fps)
     ms = summary["min_speed_m_per_frame"]
     title = os.path.basename(os.path.normpath(sequence.source)) if sequence.source else "taichi-flow run"
     out = [f"**{title}**: {len(sequence)} frames at {fps:g} fps (time panel: `frame`).", "", "#### On screen"]
-    out.append("- **points**: the fitted points in their colours"
-               + ("." if sequence.colors is not None else " (no colours: viridis by depth)."))
+    out.append(
+        "- **points**: the fitted points in their colours"
+        + ("." if sequence.colors is not None else " (no colours: viridis by depth).")
+    )
     if removed:
-        out.append(f"- **removed** (dimmed, ×{REMOVED_DIM:g} brightness): the table plane the fit removed, "
-                   "from the recording's depth; not fitted, no flow.")
+        out.append(
+            f"- **removed** (dimmed, ×{REMOVED_DIM:g} brightness): the table plane the fit removed, "
+            "from the recording's depth; not fitted, no flow."
+        )
     if dense:
         out.append(f"- **dense**: every {dense}th depth pixel (display only).")
     if flow:
         g = f", drawn **{gain:g}× longer** than the motion" if gain != 1 else ""
-        out.append(f"- **flow**: arrows for points moving ≥ {ms * 1000:g} mm/frame{g}; colour = speed, "
-                   f"{_hex(FLOW_SLOW)} teal {ms * 1000:g} → {_hex(FLOW_FAST)} white ≥ {speed_max * 1000:.1f} mm/frame.")
+        out.append(
+            f"- **flow**: arrows for points moving ≥ {ms * 1000:g} mm/frame{g}; colour = speed, "
+            f"{_hex(FLOW_SLOW)} teal {ms * 1000:g} → {_hex(FLOW_FAST)} white ≥ {speed_max * 1000:.1f} mm/frame."
+        )
     if tracks is not None:
         how = "object colour" if "label" in tracks else "one colour per track"
         out.append(f"- **tracks**: last {trail} frames, {how}; hidden tracks are not drawn.")
     if labels:
-        out.append("- **labels** (tab *objects*): " + ", ".join(
-            f"{names.get(c, c)} {_hex(object_color(c))}" for c in sorted(names) if c >= 0) + ".")
+        out.append(
+            "- **labels** (tab *objects*): "
+            + ", ".join(f"{names.get(c, c)} {_hex(object_color(c))}" for c in sorted(names) if c >= 0)
+            + "."
+        )
     if camera:
-        d = "" if depth_lim is None else f" ({DEPTH_COLORMAP}: {depth_lim[0]:.2f} m → {depth_lim[1]:.2f} m, bar at its right)"
-        out.append(f"- **camera**: colour image; tab *depth*{d}"
-                   + (", raw colour, float32 m." if lossless else ", JPEG colour, depth in mm."))
+        d = (
+            ""
+            if depth_lim is None
+            else f" ({DEPTH_COLORMAP}: {depth_lim[0]:.2f} m → {depth_lim[1]:.2f} m, bar at its right)"
+        )
+        out.append(
+            f"- **camera**: colour image; tab *depth*{d}"
+            + (", raw colour, float32 m." if lossless else ", JPEG colour, depth in mm.")
+        )
         out.append("- Hidden entities (depth in 3-D, labels): blueprint panel → eye icon.")
-    out.append("- **per frame**: one plot each, on its own scale: EPE (mm, with ground truth), speed = mean speed "
-               "of the moving points (mm/frame), moving = their share (%), visible tracks (%).")
+    out.append(
+        "- **per frame**: one plot each, on its own scale: EPE (mm, with ground truth), speed = mean speed "
+        "of the moving points (mm/frame), moving = their share (%), visible tracks (%)."
+    )
     if cost:
         out.append(f"- **training cost**: the cost {cost} (bar chart; `training/*` on the `step`/`epoch` timelines).")
     out += ["", "#### Run"]
@@ -705,9 +855,11 @@ def open_viewer(path_rrd):
     if not os.path.isfile(path_rrd):
         raise FileNotFoundError(f"{path_rrd}: no such recording")
     if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
-        raise RuntimeError(f"no display here to open {path_rrd}: copy it to a machine with one and run "
-                           f"`rerun {os.path.basename(path_rrd)}`, or serve it to a browser with "
-                           f"`rerun --web-viewer {path_rrd}`")
+        raise RuntimeError(
+            f"no display here to open {path_rrd}: copy it to a machine with one and run "
+            f"`rerun {os.path.basename(path_rrd)}`, or serve it to a browser with "
+            f"`rerun --web-viewer {path_rrd}`"
+        )
     cmd = viewer_command()
     if cmd is None:
         raise RuntimeError(f"the Rerun viewer is not installed: `pip install rerun-sdk`, then `rerun {path_rrd}`")

@@ -7,6 +7,7 @@ Mesa's software rasteriser (Debian: ``apt-get install mesa-vulkan-drivers``), sl
 enough for screenshots. ``ViewerUnavailable`` means the viewer could not start for a reason
 outside this package (no binary, no graphics adapter); anything else is an error of ours.
 """
+
 from __future__ import annotations
 
 import os
@@ -34,20 +35,27 @@ def verify_rrd(path_rrd, timeout: float = 300.0) -> bool:
     import re
 
     from taichi_flow.viz.recording import viewer_command
+
     cmd = viewer_command()
     if cmd is None:
         return False
     try:
-        p = subprocess.run([*cmd, "rrd", "verify", os.fspath(path_rrd)], capture_output=True, text=True,
-                           timeout=timeout, stdin=subprocess.DEVNULL)
+        p = subprocess.run(
+            [*cmd, "rrd", "verify", os.fspath(path_rrd)],
+            capture_output=True,
+            text=True,
+            timeout=timeout,
+            stdin=subprocess.DEVNULL,
+        )
     except (OSError, subprocess.TimeoutExpired) as e:
         raise ViewerUnavailable(f"`rerun rrd verify` could not check {path_rrd} ({e})") from None
     if p.returncode == 0:
         return True
     text = re.sub(r"\x1b\[[0-9;]*m", "", p.stderr + p.stdout)
     lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
-    why = next((ln for ln in lines if os.fspath(path_rrd) in ln and "Error: Verification" not in ln), None) or \
-        next((ln for ln in lines if "error" in ln.lower()), "not a readable Rerun recording")
+    why = next((ln for ln in lines if os.fspath(path_rrd) in ln and "Error: Verification" not in ln), None) or next(
+        (ln for ln in lines if "error" in ln.lower()), "not a readable Rerun recording"
+    )
     why = why.replace(f'"{os.fspath(path_rrd)}": ', "").replace(f'"{os.fspath(path_rrd)}"', "the file")
     raise RecordingUnreadable(f"{path_rrd}: not a complete Rerun recording ({why[:200]})")
 
@@ -85,10 +93,25 @@ class HeadlessViewer:
         self.host, self.port = host, _free_port(host)
         self._log = tempfile.NamedTemporaryFile(prefix="rerun-viewer-", suffix=".log", delete=False)
         self.proc = subprocess.Popen(
-            [*cmd, "--headless", "--bind", host, "--port", str(self.port), "--hide-welcome-screen",
-             "--window-size", size, "--memory-limit", "2GiB"],
-            stdin=subprocess.DEVNULL, stdout=self._log, stderr=subprocess.STDOUT, start_new_session=True,
-            env={**os.environ, "RERUN_APP_ONLY": "true"})
+            [
+                *cmd,
+                "--headless",
+                "--bind",
+                host,
+                "--port",
+                str(self.port),
+                "--hide-welcome-screen",
+                "--window-size",
+                size,
+                "--memory-limit",
+                "2GiB",
+            ],
+            stdin=subprocess.DEVNULL,
+            stdout=self._log,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+            env={**os.environ, "RERUN_APP_ONLY": "true"},
+        )
         self.client = None
         try:
             self._connect(start_timeout)
@@ -113,8 +136,9 @@ class HeadlessViewer:
             except (ConnectionError, TimeoutError, RuntimeError, OSError) as e:
                 err = e
                 time.sleep(0.3)
-        raise ViewerUnavailable(f"the Rerun viewer did not answer on {url} within {timeout:g} s ({err}): "
-                                f"{self.log_tail()}")
+        raise ViewerUnavailable(
+            f"the Rerun viewer did not answer on {url} within {timeout:g} s ({err}): {self.log_tail()}"
+        )
 
     def log_tail(self, n: int = 6) -> str:
         """The last ``n`` lines of the viewer's log, on one line."""
@@ -139,9 +163,13 @@ class HeadlessViewer:
             if not st.loading:
                 loaded_at = loaded_at or time.monotonic()
                 if time.monotonic() - loaded_at > 5.0:  # loaded, and still no recording on a timeline
-                    what = ("no recording, only a blueprint" if not st.recordings else
-                            "no data on a timeline (only a blueprint or static data)" if not st.recordings[0].timelines else
-                            "no view to show")
+                    what = (
+                        "no recording, only a blueprint"
+                        if not st.recordings
+                        else "no data on a timeline (only a blueprint or static data)"
+                        if not st.recordings[0].timelines
+                        else "no view to show"
+                    )
                     raise RecordingUnreadable(f"{path_rrd}: holds {what}; not a recording `taichi-flow fit` wrote")
             else:
                 loaded_at = None
@@ -185,18 +213,22 @@ class HeadlessViewer:
 
 def recording_frames(state) -> tuple:
     """The first and last index of the ``frame`` timeline of the active recording."""
-    rec = next(r for r in state.recordings if r.store_id == state.active_recording) if state.active_recording \
+    rec = (
+        next(r for r in state.recordings if r.store_id == state.active_recording)
+        if state.active_recording
         else state.recordings[0]
+    )
     tl = next((t for t in rec.timelines if t.name == "frame"), None)
     if tl is None or tl.start is None:
-        raise RecordingUnreadable(f"{getattr(rec, 'location', None) or 'the recording'}: has no `frame` timeline "
-                                  f"(timelines: {', '.join(t.name for t in rec.timelines) or 'none'}); not a "
-                                  "recording `taichi-flow fit` wrote")
+        raise RecordingUnreadable(
+            f"{getattr(rec, 'location', None) or 'the recording'}: has no `frame` timeline "
+            f"(timelines: {', '.join(t.name for t in rec.timelines) or 'none'}); not a "
+            "recording `taichi-flow fit` wrote"
+        )
     return int(tl.start), int(tl.end)
 
 
-def save_screenshot(path_rrd, out_png, *, frame: int | None = None, size: str = "1280x720",
-                    settle: int = 2) -> dict:
+def save_screenshot(path_rrd, out_png, *, frame: int | None = None, size: str = "1280x720", settle: int = 2) -> dict:
     """Open ``path_rrd`` in a headless viewer, pause on ``frame`` (default: the first), and write
     the whole window to ``out_png`` (atomically). ``settle`` extra screenshots are taken first
     so that the software renderer has drawn everything. Returns {"frame", "views": [(name,
@@ -224,6 +256,7 @@ def save_screenshot(path_rrd, out_png, *, frame: int | None = None, size: str = 
 
 # ---- the Rerun children of `taichi-flow view`: addresses checked first, exit codes reported ----
 
+
 class ViewerFailed(ValueError):
     """A Rerun child failed (its exit code and last lines in the message), or the address or port
     it was given cannot work (checked with the OS before it is spawned)."""
@@ -231,6 +264,7 @@ class ViewerFailed(ValueError):
 
 def _strip_ansi(text: str) -> str:
     import re
+
     return re.sub(r"\x1b\[[0-9;]*m", "", text)
 
 
@@ -255,6 +289,7 @@ def check_can_listen(host: str, port: int, option: str, bind_option: str = "--bi
     """Bind ``host:port`` as the server would (SO_REUSEADDR, as Rust's listeners do) and let go:
     a busy port, or an address that is not this machine's, is a ViewerFailed naming the option."""
     import errno
+
     try:
         infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
     except (socket.gaierror, UnicodeError) as e:
@@ -266,8 +301,10 @@ def check_can_listen(host: str, port: int, option: str, bind_option: str = "--bi
             s.bind(addr)
         except OSError as e:
             if e.errno == errno.EADDRINUSE:
-                raise ViewerFailed(f"{option} {port}: already in use on {host} (another program listens there); "
-                                   f"choose another {option}") from None
+                raise ViewerFailed(
+                    f"{option} {port}: already in use on {host} (another program listens there); "
+                    f"choose another {option}"
+                ) from None
             if e.errno in (errno.EADDRNOTAVAIL, errno.EAFNOSUPPORT):
                 raise ViewerFailed(f"{bind_option} {host}: not an address of this machine ({e.strerror})") from None
             raise ViewerFailed(f"{option} {port}: cannot listen on {host}:{port} ({e.strerror or e})") from None
@@ -296,6 +333,7 @@ def serve(path_rrd, *, bind: str, web_port: int, grpc_port: int, say=print, star
     are checked with the OS first; a server that exits with a non-zero code (or never listens) is
     a ViewerFailed with its last lines. ``say`` gets the address to open once both ports listen."""
     from taichi_flow.viz.recording import viewer_command
+
     check_port(web_port, "--web-port")
     check_port(grpc_port, "--grpc-port")
     if web_port == grpc_port:
@@ -306,20 +344,37 @@ def serve(path_rrd, *, bind: str, web_port: int, grpc_port: int, say=print, star
     if cmd is None:
         raise ViewerUnavailable("the Rerun viewer is not installed: `pip install rerun-sdk`")
     log = tempfile.NamedTemporaryFile(prefix="rerun-serve-", suffix=".log", delete=False)
-    proc = subprocess.Popen([*cmd, "--serve-web", "--bind", bind, "--port", str(grpc_port),
-                             "--web-viewer-port", str(web_port), os.fspath(path_rrd)],
-                            stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT)
+    proc = subprocess.Popen(
+        [
+            *cmd,
+            "--serve-web",
+            "--bind",
+            bind,
+            "--port",
+            str(grpc_port),
+            "--web-viewer-port",
+            str(web_port),
+            os.fspath(path_rrd),
+        ],
+        stdin=subprocess.DEVNULL,
+        stdout=log,
+        stderr=subprocess.STDOUT,
+    )
     host = "127.0.0.1" if bind in ("0.0.0.0", "") else "::1" if bind == "::" else bind
     try:
         deadline = time.monotonic() + start_timeout
         while proc.poll() is None and not (_listening(host, web_port) and _listening(host, grpc_port)):
             if time.monotonic() > deadline:
-                raise ViewerFailed(f"the Rerun web viewer did not listen on {bind}:{web_port} within "
-                                   f"{start_timeout:g} s: {_tail(log.name)}")
+                raise ViewerFailed(
+                    f"the Rerun web viewer did not listen on {bind}:{web_port} within "
+                    f"{start_timeout:g} s: {_tail(log.name)}"
+                )
             time.sleep(0.1)
         if proc.poll() is None:
-            say(f"serving {path_rrd}: open {web_address(bind, web_port, grpc_port)} "
-                f"(gRPC on port {grpc_port}); Ctrl-C stops")
+            say(
+                f"serving {path_rrd}: open {web_address(bind, web_port, grpc_port)} "
+                f"(gRPC on port {grpc_port}); Ctrl-C stops"
+            )
         try:
             rc = proc.wait()
         except KeyboardInterrupt:
@@ -347,6 +402,7 @@ def grpc_address(url: str | None) -> tuple:
     """A Rerun viewer's gRPC URL (``rerun+http://HOST:PORT/proxy``, or None: Rerun's default
     127.0.0.1:9876) -> (host, port); ViewerFailed for one that is not such a URL."""
     from urllib.parse import urlsplit
+
     if url is None:
         return "127.0.0.1", 9876
     u = urlsplit(url if "://" in url else f"rerun+http://{url}")
@@ -367,8 +423,10 @@ def check_reachable(url: str | None, timeout: float = 3.0) -> None:
             pass
     except OSError as e:
         what = f"--url {url}" if url else "--connect (the default viewer address 127.0.0.1:9876)"
-        raise ViewerFailed(f"{what}: no Rerun viewer listens on {host}:{port} ({e.strerror or e}); start "
-                           "one (`rerun`) or give its address with --url") from None
+        raise ViewerFailed(
+            f"{what}: no Rerun viewer listens on {host}:{port} ({e.strerror or e}); start "
+            "one (`rerun`) or give its address with --url"
+        ) from None
 
 
 def check_save_target(path_rrd, out, overwrite: bool) -> str:
@@ -395,8 +453,15 @@ def check_save_target(path_rrd, out, overwrite: bool) -> str:
     return d
 
 
-def forward(path_rrd, *, connect: bool = False, url: str | None = None, save: str | None = None,
-            stdout: bool = False, overwrite: bool = False) -> None:
+def forward(
+    path_rrd,
+    *,
+    connect: bool = False,
+    url: str | None = None,
+    save: str | None = None,
+    stdout: bool = False,
+    overwrite: bool = False,
+) -> None:
     """Send a .rrd's contents to one of Rerun's sinks: a running viewer (``connect``/``url``,
     checked to listen first) or stdout, through the Rerun SDK; or a new .rrd file (``save``): the
     verified recording's bytes, written to a temp file beside the target, checked again with
@@ -407,6 +472,7 @@ def forward(path_rrd, *, connect: bool = False, url: str | None = None, save: st
     if save is not None:
         import shutil
         from capture.files import atomic_write
+
         check_save_target(path_rrd, save, overwrite)
 
         def write(tmp):
@@ -414,15 +480,20 @@ def forward(path_rrd, *, connect: bool = False, url: str | None = None, save: st
             try:
                 verify_rrd(tmp)
             except RecordingUnreadable as e:
-                raise ViewerFailed(f"--save {save}: the copy is not a complete recording "
-                                   f"({str(e).split('(', 1)[-1].rstrip(')')}); {save} is left as it was") from None
+                raise ViewerFailed(
+                    f"--save {save}: the copy is not a complete recording "
+                    f"({str(e).split('(', 1)[-1].rstrip(')')}); {save} is left as it was"
+                ) from None
+
         try:
             atomic_write(save, write, ".rrd")
         except OSError as e:
-            raise ViewerFailed(f"--save {save}: could not be written ({e.strerror or e}); {save} is left as it "
-                               "was") from None
+            raise ViewerFailed(
+                f"--save {save}: could not be written ({e.strerror or e}); {save} is left as it was"
+            ) from None
         return
     import rerun as rr
+
     if connect or url:
         check_reachable(url)
     rec = rr.RecordingStream("taichi-flow")
@@ -444,12 +515,15 @@ def open_native(path_rrd, settle: float = 2.0):
     start: a viewer that exits with a non-zero code by then (no X server, no graphics adapter) is
     a ViewerFailed with that code, not "opened". Returns the Popen."""
     from taichi_flow.viz.recording import open_viewer
+
     proc = open_viewer(path_rrd)
     try:
         rc = proc.wait(timeout=settle)
     except subprocess.TimeoutExpired:
         return proc
     if rc != 0:
-        raise ViewerFailed(f"the Rerun viewer exited with code {rc} on {os.fspath(path_rrd)} (its own message is "
-                           "above); on a machine without a display use --serve, --save or --screenshot")
+        raise ViewerFailed(
+            f"the Rerun viewer exited with code {rc} on {os.fspath(path_rrd)} (its own message is "
+            "above); on a machine without a display use --serve, --save or --screenshot"
+        )
     return proc

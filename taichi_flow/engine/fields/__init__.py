@@ -1,4 +1,5 @@
 """Fields: f(x, t, d) -> displacement over one frame interval. See ``base.Field``."""
+
 from taichi_flow.engine.fields.base import Field  # noqa: F401
 
 
@@ -12,8 +13,10 @@ def make_field(config: dict, seed: int = 0, *, frames=None, state=None) -> "Fiel
     kind = config.get("kind", "mlp")
     if kind == "mlp":
         from taichi_flow.engine.fields.mlp import MLPField
+
         return MLPField.from_config(config, seed=seed)
     if kind == "grid":
         from taichi_flow.engine.fields.grid import GridField
+
         return GridField.from_config(config, seed=seed, frames=frames, state=state)
     raise ValueError(f"unknown field kind {kind!r} (expected 'mlp' or 'grid')")

@@ -22,6 +22,7 @@ per-thread buffers): ``grads`` is complete after ``finish_backward()``, which th
 calls once per step, after its last backward, with ``with_prior=True`` (the field's own prior
 is added there).
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -57,8 +58,7 @@ class Field:
         raise NotImplementedError
 
     # ---- many evaluations at once -------------------------------------------------------
-    def forward_segments(self, x, out, segments, save: bool = True, warped=None, static: bool = False,
-                         like=None):
+    def forward_segments(self, x, out, segments, save: bool = True, warped=None, static: bool = False, like=None):
         """Several evaluations in one call: segment (x_off, out_off, n, t, d) writes f at rows
         [x_off, x_off + n) of x (Rx, 3) into rows [out_off, out_off + n) of out (Ro, 3), and of
         warped (x + f) when given. Returns one tape handle for them all when ``save``. A field
@@ -152,8 +152,8 @@ class Field:
         x = np.asarray(x, dtype=np.float64).reshape(-1, 3)
         out = np.empty_like(x)
         for s in range(0, len(x), chunk):
-            xs = kernels.from_numpy(x[s:s + chunk])
+            xs = kernels.from_numpy(x[s : s + chunk])
             o = kernels.ndarray(xs.shape)
             self.forward(xs, t, d, o, save=False)
-            out[s:s + chunk] = o.to_numpy()
+            out[s : s + chunk] = o.to_numpy()
         return out

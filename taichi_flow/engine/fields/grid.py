@@ -71,9 +71,28 @@ import taichi as ti
 from taichi_flow.units import check_positions, frame_of_time
 from taichi_flow.engine import kernels, runtime
 from taichi_flow.engine.fields.base import Field
-from taichi_flow.engine.fields.grid_kernels import (SEG_COLUMNS, SEG_DOFS, SEG_FIRST, SEG_FL0, SEG_FL1, SEG_HINT, SEG_OUT, SEG_X, STATIC_FIRST,
-                           STATIC_FL0, STATIC_FL1, STATIC_KNOWN, STATIC_OUT_M, STATIC_OUT_P, STATIC_X, make_backward,
-                           make_fold, make_forward, make_forward_static, make_prior)
+from taichi_flow.engine.fields.grid_kernels import (
+    SEG_COLUMNS,
+    SEG_DOFS,
+    SEG_FIRST,
+    SEG_FL0,
+    SEG_FL1,
+    SEG_HINT,
+    SEG_OUT,
+    SEG_X,
+    STATIC_FIRST,
+    STATIC_FL0,
+    STATIC_FL1,
+    STATIC_KNOWN,
+    STATIC_OUT_M,
+    STATIC_OUT_P,
+    STATIC_X,
+    make_backward,
+    make_fold,
+    make_forward,
+    make_forward_static,
+    make_prior,
+)
 from taichi_flow.engine.fields.grid_layout import build_cells, build_hash, build_vertices, neighbour_table, pack
 
 DEFAULTS = {
@@ -93,6 +112,7 @@ DEFAULTS = {
 
 # ---- the field -----------------------------------------------------------------------------
 
+
 def _validate(options: dict) -> dict:
     """The field's options with defaults filled in, checked (a ValueError names the problem)."""
     unknown = set(options) - set(DEFAULTS)
@@ -102,8 +122,9 @@ def _validate(options: dict) -> dict:
     try:
         cells = [float(h) for h in opt["cells"]]
     except (TypeError, ValueError):
-        raise ValueError(f"GridField: cells must be a list of cell sizes in model units, "
-                         f"got {opt['cells']!r}") from None
+        raise ValueError(
+            f"GridField: cells must be a list of cell sizes in model units, got {opt['cells']!r}"
+        ) from None
     if not cells or any(not (h > 0 and math.isfinite(h)) for h in cells):
         raise ValueError(f"GridField: cells must be positive cell sizes in model units, got {opt['cells']}")
     for name in ("smooth", "temporal", "decay"):
@@ -113,9 +134,15 @@ def _validate(options: dict) -> dict:
         raise ValueError(f"GridField: gain must be > 0, got {opt['gain']}")
     if int(opt["reach"]) < 0 or int(opt["margin"]) < 0:
         raise ValueError(f"GridField: reach and margin must be >= 0, got {opt['reach']}, {opt['margin']}")
-    return {"cells": cells, "reach": int(opt["reach"]), "margin": int(opt["margin"]),
-            "smooth": float(opt["smooth"]), "temporal": float(opt["temporal"]),
-            "decay": float(opt["decay"]), "gain": float(opt["gain"])}
+    return {
+        "cells": cells,
+        "reach": int(opt["reach"]),
+        "margin": int(opt["margin"]),
+        "smooth": float(opt["smooth"]),
+        "temporal": float(opt["temporal"]),
+        "decay": float(opt["decay"]),
+        "gain": float(opt["gain"]),
+    }
 
 
 class GridField(Field):
@@ -123,8 +150,7 @@ class GridField(Field):
 
     kind = "grid"
 
-    def __init__(self, num_frames: int, origin, vertex_ijk, vertex_fl, n_ref: float, frame_positions=None,
-                 **options):
+    def __init__(self, num_frames: int, origin, vertex_ijk, vertex_fl, n_ref: float, frame_positions=None, **options):
         self.options = _validate(options)
         self.cells = self.options["cells"]
         self.T = int(num_frames)
@@ -139,8 +165,10 @@ class GridField(Field):
         if len(ijk) != len(fl) or len(fl) == 0:
             raise ValueError(f"GridField: vertex arrays disagree or are empty ({len(ijk)} vs {len(fl)})")
         if fl.min() < 0 or fl.max() >= self.T * self.L:
-            raise ValueError(f"GridField: vertex frame/level ids outside 0..{self.T * self.L - 1}: "
-                             "the state does not match this configuration")
+            raise ValueError(
+                f"GridField: vertex frame/level ids outside 0..{self.T * self.L - 1}: "
+                "the state does not match this configuration"
+            )
         self.n_ref = float(n_ref)
         keys = pack(fl, ijk[:, 0], ijk[:, 1], ijk[:, 2])
         if np.any(np.diff(keys) <= 0):
@@ -232,8 +260,13 @@ class GridField(Field):
         return c
 
     def state(self) -> dict:
-        return {"params": self.params.to_numpy(), "vertex_ijk": self.vertex_ijk, "vertex_fl": self.vertex_fl,
-                "origin": self.origin, "n_ref": np.array(self.n_ref)}
+        return {
+            "params": self.params.to_numpy(),
+            "vertex_ijk": self.vertex_ijk,
+            "vertex_fl": self.vertex_fl,
+            "origin": self.origin,
+            "n_ref": np.array(self.n_ref),
+        }
 
     def memory_bytes(self) -> int:
         """Device bytes held by the field's persistent arrays (params, grads, hash, priors)."""
@@ -280,8 +313,9 @@ class GridField(Field):
 
     def _check(self, x, out, where):
         if len(x.shape) != 2 or x.shape[1] != 3 or tuple(out.shape) != tuple(x.shape):
-            raise ValueError(f"GridField.{where}: needs x and out of the same (N, 3) shape, got {tuple(x.shape)}, "
-                             f"{tuple(out.shape)}")
+            raise ValueError(
+                f"GridField.{where}: needs x and out of the same (N, 3) shape, got {tuple(x.shape)}, {tuple(out.shape)}"
+            )
 
     def _table(self, segments, hints=None):
         """make_forward's segment table (cached: the objective repeats the same batches)."""
@@ -295,8 +329,9 @@ class GridField(Field):
             rows.append(row)
             weights.append((w0, w1))
             first += int(n)
-        return self._cached_table(("general", tuple(map(tuple, rows)), tuple(weights), first), rows, weights, first,
-                                  SEG_FL0, SEG_FL1)
+        return self._cached_table(
+            ("general", tuple(map(tuple, rows)), tuple(weights), first), rows, weights, first, SEG_FL0, SEG_FL1
+        )
 
     def _cached_table(self, key, rows, weights, first, c_fl0, c_fl1):
         """(seg (S, SEG_COLUMNS) i32, segw (S, 2) real (w0, w1), S, points, parameter range of the
@@ -309,10 +344,18 @@ class GridField(Field):
             seg = np.array(rows, np.int32).reshape(-1, SEG_COLUMNS) if rows else np.zeros((1, SEG_COLUMNS), np.int32)
             segw = np.array(weights, np.float64).reshape(-1, 2) if rows else np.zeros((1, 2))  # S = 0: unused
             frames = [(r[c_fl0] // self.L, r[c_fl1] // self.L) for r in rows]
-            p_range = (int(self._frame_p[min(min(f) for f in frames)]),
-                       int(self._frame_p[max(max(f) for f in frames) + 1])) if rows else (0, 0)
-            hit = self._tables[key] = (kernels.from_numpy(seg, dtype=ti.i32), kernels.from_numpy(segw),
-                                       len(rows), first, p_range)
+            p_range = (
+                (int(self._frame_p[min(min(f) for f in frames)]), int(self._frame_p[max(max(f) for f in frames) + 1]))
+                if rows
+                else (0, 0)
+            )
+            hit = self._tables[key] = (
+                kernels.from_numpy(seg, dtype=ti.i32),
+                kernels.from_numpy(segw),
+                len(rows),
+                first,
+                p_range,
+            )
         return hit
 
     def _static_table(self, segments, known):
@@ -336,8 +379,9 @@ class GridField(Field):
         first = 0
         for row, n in zip(groups, sizes):  # the group's first point in the launch
             row[STATIC_FIRST], first = first, first + n
-        return self._cached_table(("static", tuple(map(tuple, groups)), tuple(weights), first), groups, weights, first,
-                                  STATIC_FL0, STATIC_FL1)
+        return self._cached_table(
+            ("static", tuple(map(tuple, groups)), tuple(weights), first), groups, weights, first, STATIC_FL0, STATIC_FL1
+        )
 
     def _static_rows(self, x, segments):
         """(rows array aligned with x, known flag per segment) for a static cloud, or None when a
@@ -361,7 +405,8 @@ class GridField(Field):
                 known.append(True)
                 continue
             if any(a < x_off + n and x_off < a + m for a, m in done) or any(
-                    (a, m) != (x_off, n) and a < x_off + n and x_off < a + m for a, _, m, _, _ in segments):
+                (a, m) != (x_off, n) and a < x_off + n and x_off < a + m for a, _, m, _, _ in segments
+            ):
                 return None
             known.append(False)
         return srows, known, done
@@ -372,10 +417,15 @@ class GridField(Field):
         cloud holds rows for that range at the segment's frames."""
         cloud, offs = like[0], like[1]
         index = like[2] if len(like) > 2 else None
-        if index is not None and (len(index.shape) != 1 or index.dtype != ti.i32 or index.shape[0] < max(
-                (a + n for a, _, n, _, _ in segments), default=0)):
-            raise ValueError(f"GridField.forward_segments: like's index must be an i32 ndarray with a row per "
-                             f"x row, got {tuple(index.shape)} {index.dtype}")
+        if index is not None and (
+            len(index.shape) != 1
+            or index.dtype != ti.i32
+            or index.shape[0] < max((a + n for a, _, n, _, _ in segments), default=0)
+        ):
+            raise ValueError(
+                f"GridField.forward_segments: like's index must be an i32 ndarray with a row per "
+                f"x row, got {tuple(index.shape)} {index.dtype}"
+            )
         st = self._static.get(id(cloud))
         if st is None or st[0] is not cloud or len(offs) != len(segments):
             return None
@@ -387,8 +437,7 @@ class GridField(Field):
             hints.append(int(h) if h is not None and h >= 0 and st[2].get((int(h), n)) == (fl0, fl1) else -1)
         return (cloud, st[1], hints, index) if any(h >= 0 for h in hints) else None
 
-    def forward_segments(self, x, out, segments, save: bool = True, warped=None, static: bool = False,
-                         like=None):
+    def forward_segments(self, x, out, segments, save: bool = True, warped=None, static: bool = False, like=None):
         """All segments in one launch (see Field.forward_segments). ``static``: the cell rows of
         each segment are stored beside x on its first evaluation and reused after (no hash
         probes, no tape copies). ``like``: the hints of Field.forward_segments; a point still
@@ -397,12 +446,15 @@ class GridField(Field):
             if len(a.shape) != 2 or a.shape[1] != 3:
                 raise ValueError(f"GridField.forward_segments: {name} must be (R, 3), got {tuple(a.shape)}")
         if warped is not None and tuple(warped.shape) != tuple(out.shape):
-            raise ValueError(f"GridField.forward_segments: warped {tuple(warped.shape)} must match out "
-                             f"{tuple(out.shape)}")
+            raise ValueError(
+                f"GridField.forward_segments: warped {tuple(warped.shape)} must match out {tuple(out.shape)}"
+            )
         for x_off, out_off, n, t, d in segments:
             if n < 0 or x_off < 0 or out_off < 0 or x_off + n > x.shape[0] or out_off + n > out.shape[0]:
-                raise ValueError(f"GridField.forward_segments: segment ({x_off}, {out_off}, {n}) outside x "
-                                 f"{tuple(x.shape)} or out {tuple(out.shape)}")
+                raise ValueError(
+                    f"GridField.forward_segments: segment ({x_off}, {out_off}, {n}) outside x "
+                    f"{tuple(x.shape)} or out {tuple(out.shape)}"
+                )
         sr = self._static_rows(x, segments) if static else None
         hi = self._hints(like, segments) if (like is not None and sr is None) else None
         o = self.origin
@@ -411,9 +463,25 @@ class GridField(Field):
             xs, rows = x, sr[0]
             if S:
                 make_forward_static(self.L, warped is not None)(
-                    x, out, self.params, self._keys, self._vals, self._cellv, self._inv_cells, rows,
-                    warped if warped is not None else self._dummy, seg, segw, S, N,
-                    float(o[0]), float(o[1]), float(o[2]), self.mask, self.gain)
+                    x,
+                    out,
+                    self.params,
+                    self._keys,
+                    self._vals,
+                    self._cellv,
+                    self._inv_cells,
+                    rows,
+                    warped if warped is not None else self._dummy,
+                    seg,
+                    segw,
+                    S,
+                    N,
+                    float(o[0]),
+                    float(o[1]),
+                    float(o[2]),
+                    self.mask,
+                    self.gain,
+                )
         else:
             seg, segw, S, N, p_range = self._table(segments, hi[2] if hi else None)
             cap = 1 << max(4, (N - 1).bit_length())  # tape buffers in a few sizes, reused across steps
@@ -422,11 +490,29 @@ class GridField(Field):
             if S:
                 indexed = hi is not None and hi[3] is not None
                 make_forward(bool(save), self.L, warped is not None, hi is not None, indexed)(
-                    x, out, self.params, self._keys, self._vals, self._cellv, self._inv_cells, xs, rows,
-                    warped if warped is not None else self._dummy, seg,
-                    hi[0] if hi else self._dummy, hi[1] if hi else self._dummy_rows,
-                    hi[3] if indexed else self._dummy_idx, segw, S, N,
-                    float(o[0]), float(o[1]), float(o[2]), self.mask, self.gain)
+                    x,
+                    out,
+                    self.params,
+                    self._keys,
+                    self._vals,
+                    self._cellv,
+                    self._inv_cells,
+                    xs,
+                    rows,
+                    warped if warped is not None else self._dummy,
+                    seg,
+                    hi[0] if hi else self._dummy,
+                    hi[1] if hi else self._dummy_rows,
+                    hi[3] if indexed else self._dummy_idx,
+                    segw,
+                    S,
+                    N,
+                    float(o[0]),
+                    float(o[1]),
+                    float(o[2]),
+                    self.mask,
+                    self.gain,
+                )
         if sr is not None:
             for (x_off, _, n, t, _), k in zip(segments, sr[1]):
                 if not k:
@@ -434,9 +520,20 @@ class GridField(Field):
                     sr[2][(x_off, n)] = (fl0, fl1)
         if not save:
             return None
-        self._tape.append((xs, rows, seg, segw, S, N, sr is not None, p_range,
-                           max((a + n for a, _, n, _, _ in segments), default=0),
-                           max((b + n for _, b, n, _, _ in segments), default=0)))
+        self._tape.append(
+            (
+                xs,
+                rows,
+                seg,
+                segw,
+                S,
+                N,
+                sr is not None,
+                p_range,
+                max((a + n for a, _, n, _, _ in segments), default=0),
+                max((b + n for _, b, n, _, _ in segments), default=0),
+            )
+        )
         return len(self._tape) - 1
 
     def forward(self, x, t: float, d: float, out, save: bool = True, warped=None):
@@ -450,17 +547,36 @@ class GridField(Field):
             raise ValueError(f"GridField.backward: unknown tape handle {handle} (reset_tape() forgets them)")
         xs, rows, seg, segw, S, N, static, p_range, x_rows, out_rows = self._tape[handle]
         if len(grad_out.shape) != 2 or grad_out.shape[1] != 3 or grad_out.shape[0] < out_rows:
-            raise ValueError(f"GridField.backward: grad_out has shape {tuple(grad_out.shape)}, the saved "
-                             f"evaluation needs ({out_rows}, 3)")
+            raise ValueError(
+                f"GridField.backward: grad_out has shape {tuple(grad_out.shape)}, the saved "
+                f"evaluation needs ({out_rows}, 3)"
+            )
         if grad_x is not None and (len(grad_x.shape) != 2 or grad_x.shape[1] != 3 or grad_x.shape[0] < x_rows):
             raise ValueError(f"GridField.backward: grad_x has shape {tuple(grad_x.shape)}, expected ({x_rows}, 3)")
         if S == 0 or N == 0:
             return
         o = self.origin
         make_backward(self.L, self._chunks, static)(
-            xs, rows, grad_out, self.params, self.grads, self._part,
-            grad_x if grad_x is not None else self._dummy, int(grad_x is not None), int(bool(through)),
-            self._cellv, self._inv_cells, seg, segw, S, N, float(o[0]), float(o[1]), float(o[2]), self.gain)
+            xs,
+            rows,
+            grad_out,
+            self.params,
+            self.grads,
+            self._part,
+            grad_x if grad_x is not None else self._dummy,
+            int(grad_x is not None),
+            int(bool(through)),
+            self._cellv,
+            self._inv_cells,
+            seg,
+            segw,
+            S,
+            N,
+            float(o[0]),
+            float(o[1]),
+            float(o[2]),
+            self.gain,
+        )
         lo, hi = self._touched
         self._touched = (min(lo, p_range[0]), max(hi, p_range[1]))
         if self._chunks > 1:  # part now holds gradient in this range: fold it in finish_backward
@@ -471,8 +587,9 @@ class GridField(Field):
         if handle is not None and 0 <= handle < len(self._tape):
             n = self._tape[handle][5]
             if tuple(grad_out.shape) != (n, 3):
-                raise ValueError(f"GridField.backward: grad_out has shape {tuple(grad_out.shape)}, the saved "
-                                 f"evaluation ({n}, 3)")
+                raise ValueError(
+                    f"GridField.backward: grad_out has shape {tuple(grad_out.shape)}, the saved evaluation ({n}, 3)"
+                )
             if grad_x is not None and tuple(grad_x.shape) != (n, 3):
                 raise ValueError(f"GridField.backward: grad_x has shape {tuple(grad_x.shape)}, expected ({n}, 3)")
         self.backward_segments(handle, grad_out, grad_x, through)
@@ -507,8 +624,22 @@ class GridField(Field):
         n = max(self.n_ref, 1.0)
         bufs = self._chunks - 1 if fold and self._chunks > 1 else 0
         lo, hi = p_range if p_range is not None else (0, 6 * self.num_vertices)
-        return float(make_prior(bufs)(self._nbr, self._inv_h2, self._dec_w, self.params, self.grads, self._part,
-                                       lo // 6, hi // 6, w_s, w_t / n, w_d, self.gain * self.gain))
+        return float(
+            make_prior(bufs)(
+                self._nbr,
+                self._inv_h2,
+                self._dec_w,
+                self.params,
+                self.grads,
+                self._part,
+                lo // 6,
+                hi // 6,
+                w_s,
+                w_t / n,
+                w_d,
+                self.gain * self.gain,
+            )
+        )
 
     def regularizer(self) -> float:
         """The priors of every frame (value; gradient added into grads)."""
@@ -521,5 +652,8 @@ class GridField(Field):
     def regularizer_terms(self) -> dict:
         """Each prior's value separately (adds their gradients into grads, like regularizer)."""
         o = self.options
-        return {"smooth": self._prior(o["smooth"], 0.0, 0.0), "temporal": self._prior(0.0, o["temporal"], 0.0),
-                "decay": self._prior(0.0, 0.0, o["decay"])}
+        return {
+            "smooth": self._prior(o["smooth"], 0.0, 0.0),
+            "temporal": self._prior(0.0, o["temporal"], 0.0),
+            "decay": self._prior(0.0, 0.0, o["decay"]),
+        }

@@ -12,6 +12,7 @@ two frames' weights w0, w1) with these columns:
   out row for d = -1 (-1 none), first launch row, fl0, fl1, known (the cell rows are already
   stored beside x), unused.
 """
+
 import functools
 
 import taichi as ti
@@ -32,8 +33,12 @@ def _lookup(keys: ti.template(), vals: ti.template(), mask, fl, i, j, k):
     res = -1
     if 0 <= i < COORD_MAX and 0 <= j < COORD_MAX and 0 <= k < COORD_MAX:
         key = ((ti.cast(fl, ti.i64) * COORD_MAX + i) * COORD_MAX + j) * COORD_MAX + k
-        h = (ti.cast(i, ti.u32) * ti.u32(73856093)) ^ (ti.cast(j, ti.u32) * ti.u32(19349663)) \
-            ^ (ti.cast(k, ti.u32) * ti.u32(83492791)) ^ (ti.cast(fl, ti.u32) * ti.u32(40503))
+        h = (
+            (ti.cast(i, ti.u32) * ti.u32(73856093))
+            ^ (ti.cast(j, ti.u32) * ti.u32(19349663))
+            ^ (ti.cast(k, ti.u32) * ti.u32(83492791))
+            ^ (ti.cast(fl, ti.u32) * ti.u32(40503))
+        )
         h ^= h >> ti.u32(16)
         h *= ti.u32(0x45D9F3B)
         h ^= h >> ti.u32(16)
@@ -113,24 +118,30 @@ def make_forward(save: bool, L: int, warp: bool, hinted: bool = False, indexed: 
 
     @launch.fast
     @ti.kernel
-    def _forward(x: ti.types.ndarray(ndim=2),  # (Rx, 3) real, model units
-                 out: ti.types.ndarray(ndim=2),  # (Ro, 3) real, model units per frame
-                 params: ti.types.ndarray(ndim=1),  # (6 V,) real
-                 keys: ti.types.ndarray(ndim=1),  # (C,) i64 hash keys of cells, -1 empty
-                 vals: ti.types.ndarray(ndim=1),  # (C,) i32 row in cellv
-                 cellv: ti.types.ndarray(ndim=2),  # (M, 8) i32 corner vertex ids, -1 not stored
-                 inv_cells: ti.types.ndarray(ndim=1),  # (L,) real, 1 / cell size
-                 xs: ti.types.ndarray(ndim=2),  # (N, 3) real: out, the saved queries (save)
-                 rows: ti.types.ndarray(ndim=2),  # (N, 2L) i32: out, the saved cell rows (save)
-                 warped: ti.types.ndarray(ndim=2),  # (Ro, 3) real: out, x + f (warp)
-                 seg: ti.types.ndarray(ndim=2),  # (S, 8) i32: SEG_* columns
-                 hx: ti.types.ndarray(ndim=2),  # (Rh, 3) real: the static cloud of the hints (hinted)
-                 hrows: ti.types.ndarray(ndim=2),  # (Rh, 2L) i32: its stored cell rows (hinted)
-                 hidx: ti.types.ndarray(ndim=1),  # (Rx,) i32: hint point per x row (indexed)
-                 segw: ti.types.ndarray(ndim=2),  # (S, 2) real: w0, w1
-                 S: ti.i32, N: ti.i32,
-                 o0: float, o1: float, o2: float,  # grid origin, model units
-                 mask: ti.i32, gain: float):
+    def _forward(
+        x: ti.types.ndarray(ndim=2),  # (Rx, 3) real, model units
+        out: ti.types.ndarray(ndim=2),  # (Ro, 3) real, model units per frame
+        params: ti.types.ndarray(ndim=1),  # (6 V,) real
+        keys: ti.types.ndarray(ndim=1),  # (C,) i64 hash keys of cells, -1 empty
+        vals: ti.types.ndarray(ndim=1),  # (C,) i32 row in cellv
+        cellv: ti.types.ndarray(ndim=2),  # (M, 8) i32 corner vertex ids, -1 not stored
+        inv_cells: ti.types.ndarray(ndim=1),  # (L,) real, 1 / cell size
+        xs: ti.types.ndarray(ndim=2),  # (N, 3) real: out, the saved queries (save)
+        rows: ti.types.ndarray(ndim=2),  # (N, 2L) i32: out, the saved cell rows (save)
+        warped: ti.types.ndarray(ndim=2),  # (Ro, 3) real: out, x + f (warp)
+        seg: ti.types.ndarray(ndim=2),  # (S, 8) i32: SEG_* columns
+        hx: ti.types.ndarray(ndim=2),  # (Rh, 3) real: the static cloud of the hints (hinted)
+        hrows: ti.types.ndarray(ndim=2),  # (Rh, 2L) i32: its stored cell rows (hinted)
+        hidx: ti.types.ndarray(ndim=1),  # (Rx,) i32: hint point per x row (indexed)
+        segw: ti.types.ndarray(ndim=2),  # (S, 2) real: w0, w1
+        S: ti.i32,
+        N: ti.i32,
+        o0: float,
+        o1: float,
+        o2: float,  # grid origin, model units
+        mask: ti.i32,
+        gain: float,
+    ):
         for q in range(N):
             sg, i = kernels.segment_of(q, seg, S, SEG_FIRST)
             n = seg[sg, SEG_X] + i
@@ -159,8 +170,11 @@ def make_forward(save: bool, L: int, warp: bool, hinted: bool = False, indexed: 
                 if ti.static(hinted):
                     if hint >= 0:
                         bh, _ = _cell_of(hx, hint, o0, o1, o2, ih)
-                        same = ti.cast(bh, ti.i32)[0] == bi[0] and ti.cast(bh, ti.i32)[1] == bi[1] and \
-                            ti.cast(bh, ti.i32)[2] == bi[2]
+                        same = (
+                            ti.cast(bh, ti.i32)[0] == bi[0]
+                            and ti.cast(bh, ti.i32)[1] == bi[1]
+                            and ti.cast(bh, ti.i32)[2] == bi[2]
+                        )
                 for s in ti.static(range(2)):
                     ws = w0 if s == 0 else w1
                     fl = (fl0 if s == 0 else fl1) + l
@@ -197,16 +211,26 @@ def make_forward_static(L: int, warp: bool):
 
     @launch.fast
     @ti.kernel
-    def _forward_static(x: ti.types.ndarray(ndim=2),  # (Rx, 3) real, model units
-                        out: ti.types.ndarray(ndim=2),  # (Ro, 3) real, model units per frame
-                        params: ti.types.ndarray(ndim=1), keys: ti.types.ndarray(ndim=1),
-                        vals: ti.types.ndarray(ndim=1), cellv: ti.types.ndarray(ndim=2),
-                        inv_cells: ti.types.ndarray(ndim=1),
-                        rows: ti.types.ndarray(ndim=2),  # (Rx, 2L) i32: the cell rows beside x
-                        warped: ti.types.ndarray(ndim=2),  # (Ro, 3) real: out, x + f (warp)
-                        seg: ti.types.ndarray(ndim=2),  # (S, 8) i32: STATIC_* columns
-                        segw: ti.types.ndarray(ndim=2),  # (S, 2) real: w0, w1
-                        S: ti.i32, N: ti.i32, o0: float, o1: float, o2: float, mask: ti.i32, gain: float):
+    def _forward_static(
+        x: ti.types.ndarray(ndim=2),  # (Rx, 3) real, model units
+        out: ti.types.ndarray(ndim=2),  # (Ro, 3) real, model units per frame
+        params: ti.types.ndarray(ndim=1),
+        keys: ti.types.ndarray(ndim=1),
+        vals: ti.types.ndarray(ndim=1),
+        cellv: ti.types.ndarray(ndim=2),
+        inv_cells: ti.types.ndarray(ndim=1),
+        rows: ti.types.ndarray(ndim=2),  # (Rx, 2L) i32: the cell rows beside x
+        warped: ti.types.ndarray(ndim=2),  # (Ro, 3) real: out, x + f (warp)
+        seg: ti.types.ndarray(ndim=2),  # (S, 8) i32: STATIC_* columns
+        segw: ti.types.ndarray(ndim=2),  # (S, 2) real: w0, w1
+        S: ti.i32,
+        N: ti.i32,
+        o0: float,
+        o1: float,
+        o2: float,
+        mask: ti.i32,
+        gain: float,
+    ):
         for q in range(N):
             sg, i = kernels.segment_of(q, seg, S, STATIC_FIRST)
             n = seg[sg, STATIC_X] + i
@@ -248,10 +272,31 @@ def make_forward_static(L: int, warp: bool):
 
 
 @ti.func
-def _backward_point(q, x: ti.template(), rows: ti.template(), g_out: ti.template(), params: ti.template(),
-                    grads: ti.template(), part: ti.template(), ch, grad_x: ti.template(), want_x, through,
-                    cellv: ti.template(), inv_cells: ti.template(), seg: ti.template(), segw: ti.template(), S,
-                    o0, o1, o2, gain, L: ti.template(), atomic: ti.template(), static: ti.template()):
+def _backward_point(
+    q,
+    x: ti.template(),
+    rows: ti.template(),
+    g_out: ti.template(),
+    params: ti.template(),
+    grads: ti.template(),
+    part: ti.template(),
+    ch,
+    grad_x: ti.template(),
+    want_x,
+    through,
+    cellv: ti.template(),
+    inv_cells: ti.template(),
+    seg: ti.template(),
+    segw: ti.template(),
+    S,
+    o0,
+    o1,
+    o2,
+    gain,
+    L: ti.template(),
+    atomic: ti.template(),
+    static: ti.template(),
+):
     """The backward of tape row q (query x[q], cell rows rows[q]; its segment gives the rows of
     g_out and grad_x): the parameter gradient goes into ``grads`` with atomic adds (``atomic``)
     or, for run ``ch``, with plain adds into ``grads`` (ch = 0) or ``part[ch - 1]``; grad_x +=
@@ -333,28 +378,84 @@ def make_backward(L: int, chunks: int, static: bool = False):
 
     @launch.fast
     @ti.kernel
-    def _backward(x: ti.types.ndarray(ndim=2),  # (N, 3) real, the saved query points
-                  rows: ti.types.ndarray(ndim=2),  # (N, 2L) i32, the saved cell rows
-                  g_out: ti.types.ndarray(ndim=2),  # (Ro, 3) real, dC/d out (the forward's out rows)
-                  params: ti.types.ndarray(ndim=1), grads: ti.types.ndarray(ndim=1),  # (6 V,)
-                  part: ti.types.ndarray(ndim=2),  # (chunks - 1, 6 V) real, zero between calls (CPU)
-                  grad_x: ti.types.ndarray(ndim=2),  # (Rx, 3) real, ADDED into when want_x (x's rows)
-                  want_x: ti.i32, through: ti.i32,
-                  cellv: ti.types.ndarray(ndim=2),
-                  inv_cells: ti.types.ndarray(ndim=1),
-                  seg: ti.types.ndarray(ndim=2), segw: ti.types.ndarray(ndim=2), S: ti.i32, N: ti.i32,
-                  o0: float, o1: float, o2: float, gain: float):
+    def _backward(
+        x: ti.types.ndarray(ndim=2),  # (N, 3) real, the saved query points
+        rows: ti.types.ndarray(ndim=2),  # (N, 2L) i32, the saved cell rows
+        g_out: ti.types.ndarray(ndim=2),  # (Ro, 3) real, dC/d out (the forward's out rows)
+        params: ti.types.ndarray(ndim=1),
+        grads: ti.types.ndarray(ndim=1),  # (6 V,)
+        part: ti.types.ndarray(ndim=2),  # (chunks - 1, 6 V) real, zero between calls (CPU)
+        grad_x: ti.types.ndarray(ndim=2),  # (Rx, 3) real, ADDED into when want_x (x's rows)
+        want_x: ti.i32,
+        through: ti.i32,
+        cellv: ti.types.ndarray(ndim=2),
+        inv_cells: ti.types.ndarray(ndim=1),
+        seg: ti.types.ndarray(ndim=2),
+        segw: ti.types.ndarray(ndim=2),
+        S: ti.i32,
+        N: ti.i32,
+        o0: float,
+        o1: float,
+        o2: float,
+        gain: float,
+    ):
         if ti.static(chunks == 0):
             for q in range(N):
-                _backward_point(q, x, rows, g_out, params, grads, part, 0, grad_x, want_x, through, cellv,
-                                inv_cells, seg, segw, S, o0, o1, o2, gain, L, True, static)
+                _backward_point(
+                    q,
+                    x,
+                    rows,
+                    g_out,
+                    params,
+                    grads,
+                    part,
+                    0,
+                    grad_x,
+                    want_x,
+                    through,
+                    cellv,
+                    inv_cells,
+                    seg,
+                    segw,
+                    S,
+                    o0,
+                    o1,
+                    o2,
+                    gain,
+                    L,
+                    True,
+                    static,
+                )
         else:
             per = (N + chunks - 1) // chunks
             for ch, lane in ti.ndrange(chunks, kernels.CPU_TASK_ITEMS):  # one task per run
                 if lane == 0:
                     for q in range(ch * per, ti.min(ch * per + per, N)):
-                        _backward_point(q, x, rows, g_out, params, grads, part, ch, grad_x, want_x, through, cellv,
-                                        inv_cells, seg, segw, S, o0, o1, o2, gain, L, False, static)
+                        _backward_point(
+                            q,
+                            x,
+                            rows,
+                            g_out,
+                            params,
+                            grads,
+                            part,
+                            ch,
+                            grad_x,
+                            want_x,
+                            through,
+                            cellv,
+                            inv_cells,
+                            seg,
+                            segw,
+                            S,
+                            o0,
+                            o1,
+                            o2,
+                            gain,
+                            L,
+                            False,
+                            static,
+                        )
 
     return _backward
 
@@ -386,13 +487,20 @@ def make_prior(bufs: int):
 
     @launch.fast
     @ti.kernel
-    def _prior(nbr: ti.types.ndarray(ndim=2),  # (V, 8) i32: -x +x -y +y -z +z neighbours, frame k-1, k+1; -1 none
-               inv_h2: ti.types.ndarray(ndim=1),  # (V,) real: 1 / (h_l^2 n_ref) of the vertex's level
-               dec_w: ti.types.ndarray(ndim=1),  # (V,) real: (h_0 / h_l) / n_ref
-               params: ti.types.ndarray(ndim=1), grads: ti.types.ndarray(ndim=1),  # (6 V,)
-               part: ti.types.ndarray(ndim=2),  # (>= bufs, 6 V) real: the per-run buffers (bufs > 0)
-               v_lo: ti.i32, v_hi: ti.i32,  # the vertices of whole frames: the priors of those frames
-               w_s: float, w_t: float, w_d: float, gain2: float) -> float:
+    def _prior(
+        nbr: ti.types.ndarray(ndim=2),  # (V, 8) i32: -x +x -y +y -z +z neighbours, frame k-1, k+1; -1 none
+        inv_h2: ti.types.ndarray(ndim=1),  # (V,) real: 1 / (h_l^2 n_ref) of the vertex's level
+        dec_w: ti.types.ndarray(ndim=1),  # (V,) real: (h_0 / h_l) / n_ref
+        params: ti.types.ndarray(ndim=1),
+        grads: ti.types.ndarray(ndim=1),  # (6 V,)
+        part: ti.types.ndarray(ndim=2),  # (>= bufs, 6 V) real: the per-run buffers (bufs > 0)
+        v_lo: ti.i32,
+        v_hi: ti.i32,  # the vertices of whole frames: the priors of those frames
+        w_s: float,
+        w_t: float,
+        w_d: float,
+        gain2: float,
+    ) -> float:
         """Gathered per vertex (each edge is seen from both ends: half its value each, the full
         gradient at each end), so no atomics are needed. Over the vertices [v_lo, v_hi) of whole
         frames: a temporal edge to a frame outside is left out (spatial edges stay in a frame).

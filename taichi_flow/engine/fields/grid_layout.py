@@ -7,6 +7,7 @@ coordinates from the grid's origin at that level's cell size, packed into one in
 (``grid_kernels._lookup``): both must agree bit for bit, and ``tests/test_field_grid.py``
 checks that every stored cell is found.
 """
+
 from __future__ import annotations
 
 import math
@@ -20,12 +21,17 @@ EMPTY = -1  # an empty hash slot
 
 # ---- hashing (identical in NumPy and Taichi) ----------------------------------------------
 
+
 def hash_slots(fl, i, j, k, mask):
     """uint32 mixing hash of (fl, i, j, k) int arrays -> slots in [0, mask]."""
     u = np.uint32
     with np.errstate(over="ignore"):
-        h = (i.astype(u) * u(73856093)) ^ (j.astype(u) * u(19349663)) ^ (k.astype(u) * u(83492791)) \
+        h = (
+            (i.astype(u) * u(73856093))
+            ^ (j.astype(u) * u(19349663))
+            ^ (k.astype(u) * u(83492791))
             ^ (fl.astype(u) * u(40503))
+        )
         h ^= h >> u(16)
         h *= u(0x45D9F3B)
         h ^= h >> u(16)
@@ -35,7 +41,6 @@ def hash_slots(fl, i, j, k, mask):
 def pack(fl, i, j, k):
     fl, i, j, k = (np.asarray(a, np.int64) for a in (fl, i, j, k))
     return ((fl * COORD_MAX + i) * COORD_MAX + j) * COORD_MAX + k
-
 
 
 # ---- layout -------------------------------------------------------------------------------
@@ -66,15 +71,19 @@ def build_vertices(frames, cells, reach: int, margin: int):
     ext = allp.max(0) - origin
     for h in cells:
         if np.ceil(ext.max() / h) + margin + 2 >= COORD_MAX:
-            raise ValueError(f"GridField: cell size {h} model units gives more than {COORD_MAX} cells "
-                             f"across the sequence's extent {ext.max():.1f}: use larger cells or a smaller scale")
+            raise ValueError(
+                f"GridField: cell size {h} model units gives more than {COORD_MAX} cells "
+                f"across the sequence's extent {ext.max():.1f}: use larger cells or a smaller scale"
+            )
     dil = _dilation(margin)
     ijk_all, fl_all = [], []
     for l, h in enumerate(cells):
-        occ = [np.unique(np.floor((np.asarray(p, np.float64).reshape(-1, 3) - origin) / h).astype(np.int64), axis=0)
-               for p in frames]
+        occ = [
+            np.unique(np.floor((np.asarray(p, np.float64).reshape(-1, 3) - origin) / h).astype(np.int64), axis=0)
+            for p in frames
+        ]
         for k in range(T):
-            cells_k = np.unique(np.concatenate(occ[max(0, k - reach): k + reach + 1]), axis=0)
+            cells_k = np.unique(np.concatenate(occ[max(0, k - reach) : k + reach + 1]), axis=0)
             cells_k = np.unique((cells_k[:, None, :] + dil[None]).reshape(-1, 3), axis=0)
             verts = np.unique((cells_k[:, None, :] + CORNERS[None]).reshape(-1, 3), axis=0)
             ijk_all.append(verts)

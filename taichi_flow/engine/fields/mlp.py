@@ -143,8 +143,10 @@ def params_from_torch_state(state: dict) -> np.ndarray:
         except KeyError as e:
             raise ValueError(f"torch state: missing {e.args[0]!r}") from None
         if w.ndim != 2 or w.shape[1] != prev_out or b.shape != (w.shape[0],):
-            raise ValueError(f"torch state: layer net.{k} has weight {w.shape} and bias {b.shape}, "
-                             f"expected ({'out'}, {prev_out}) and (out,)")
+            raise ValueError(
+                f"torch state: layer net.{k} has weight {w.shape} and bias {b.shape}, "
+                f"expected ({'out'}, {prev_out}) and (out,)"
+            )
         parts += [w.ravel(), b]
         prev_out = w.shape[0]
     if prev_out != NUM_OUT:
@@ -155,6 +157,7 @@ def params_from_torch_state(state: dict) -> np.ndarray:
 # ------------------------------------------------------------------------------------------
 # Kernels shared by both families
 # ------------------------------------------------------------------------------------------
+
 
 @functools.lru_cache(maxsize=None)
 def _k_pack_transposed(depth: int, width: int):
@@ -173,6 +176,7 @@ def _k_pack_transposed(depth: int, width: int):
                     wt[w_off + i * fout + o] = params[w_off + o * fin + i]
                 else:
                     wt[b_off + o] = params[b_off + o]
+
     return pack
 
 
@@ -193,6 +197,7 @@ def _k_reduce(fin: int, fout: int):
                 for c in range(nch):
                     s += pbias[c, o]
                 grads[b_off + o] += s
+
     return reduce
 
 
@@ -206,14 +211,21 @@ def _k_first_layer(width: int, save_in: bool):
         outputs) and b0 after it. When saving, tape_in (n, 5) keeps the input features."""
         b_off = NUM_IN * width
         for j, o in ti.ndrange(n, width):
-            v = (wt[b_off + o] + wt[o] * x[j, 0] + wt[width + o] * x[j, 1]
-                 + wt[2 * width + o] * x[j, 2] + wt[3 * width + o] * t + wt[4 * width + o] * d)
+            v = (
+                wt[b_off + o]
+                + wt[o] * x[j, 0]
+                + wt[width + o] * x[j, 1]
+                + wt[2 * width + o] * x[j, 2]
+                + wt[3 * width + o] * t
+                + wt[4 * width + o] * d
+            )
             out[j, o] = ti.max(v, 0.0)
         if ti.static(save_in):
             for j in range(n):
                 feats = ti.Vector([x[j, 0], x[j, 1], x[j, 2], t, d])
                 for c in ti.static(range(NUM_IN)):
                     tape_in[j, c] = feats[c]
+
     return first
 
 
@@ -237,6 +249,7 @@ def _k_transpose(cols: int, tn: int, tc: int):
                 for p in ti.static(range(tn)):
                     if n0 + p < n:
                         dst[c0 + q, n0 + p] = m[p, q]
+
     return transpose
 
 
@@ -249,6 +262,7 @@ def _transpose(src, n: int, cols: int, dst) -> None:
 # ------------------------------------------------------------------------------------------
 # cpu family: register-blocked dot products
 # ------------------------------------------------------------------------------------------
+
 
 @functools.lru_cache(maxsize=None)
 def _k_cpu_forward(depth: int, width: int, pb: int, ob: int, bp: int, save: bool):
@@ -283,8 +297,14 @@ def _k_cpu_forward(depth: int, width: int, pb: int, ob: int, bp: int, save: bool
                 if j < n:
                     f0, f1, f2 = x[j, 0], x[j, 1], x[j, 2]
                     for o in range(width):
-                        v = (wt[b_off0 + o] + wt[o] * f0 + wt[width + o] * f1 + wt[2 * width + o] * f2
-                             + wt[3 * width + o] * t + wt[4 * width + o] * d)
+                        v = (
+                            wt[b_off0 + o]
+                            + wt[o] * f0
+                            + wt[width + o] * f1
+                            + wt[2 * width + o] * f2
+                            + wt[3 * width + o] * t
+                            + wt[4 * width + o] * d
+                        )
                         H[0, j, o] = ti.max(v, 0.0)
                     if ti.static(save):
                         tape_in[j, 0] = f0
@@ -315,6 +335,7 @@ def _k_cpu_forward(depth: int, width: int, pb: int, ob: int, bp: int, save: bool
                                     H[dst, n0 + p, o0 + q] = ti.max(v, 0.0)
                                 else:
                                     out[n0 + p, o0 + q] = v
+
     return forward
 
 
@@ -348,6 +369,7 @@ def _k_cpu_back_data(fin: int, fout: int, pb: int, ib: int):
                         Gp[n0 + p, i0 + r] = v
                         GpT[i0 + r, n0 + p] = v
                         HprevT[i0 + r, n0 + p] = hv
+
     return back_data
 
 
@@ -375,6 +397,7 @@ def _k_cpu_weight_grad(fin: int, fout: int, qb: int, rb: int, chunk: int):
             for q in ti.static(range(qb)):
                 for r in ti.static(range(rb)):
                     partial[c, o0 + q, i0 + r] = acc[q, r]
+
     return weight_grad
 
 
@@ -395,6 +418,7 @@ def _k_cpu_reduce(fin: int, fout: int):
                 for j in range(n):
                     s += GT[o, j]
                 grads[b_off + o] += s
+
     return reduce
 
 
@@ -416,12 +440,14 @@ def _k_cpu_grad_input(width: int):
             grad_x[j, 0] += a0
             grad_x[j, 1] += a1
             grad_x[j, 2] += a2
+
     return grad_input
 
 
 # ------------------------------------------------------------------------------------------
 # gpu family: one thread per output element, coalesced over the output index
 # ------------------------------------------------------------------------------------------
+
 
 @functools.lru_cache(maxsize=None)
 def _k_gpu_dense(fin: int, fout: int, relu: bool):
@@ -437,6 +463,7 @@ def _k_gpu_dense(fin: int, fout: int, relu: bool):
             if ti.static(relu):
                 s = ti.max(s, 0.0)
             C[j, o] = s
+
     return dense
 
 
@@ -452,6 +479,7 @@ def _k_gpu_back_data(fin: int, fout: int):
                 for o in range(fout):
                     s += G[j, o] * params[w_off + o * fin + i]
             Gp[j, i] = s
+
     return back_data
 
 
@@ -475,6 +503,7 @@ def _k_gpu_weight_grad(fin: int, fout: int, chunk: int):
                 for j in range(lo, hi):
                     s += G[j, o]
                 pbias[c, o] = s
+
     return weight_grad
 
 
@@ -489,12 +518,14 @@ def _k_gpu_grad_input(width: int):
             for o in range(width):
                 s += G0[j, o] * params[o * NUM_IN + c]
             grad_x[j, c] += s
+
     return grad_input
 
 
 # ------------------------------------------------------------------------------------------
 # The field
 # ------------------------------------------------------------------------------------------
+
 
 def _round_cap(n: int) -> int:
     return max(_CAP_ROUND, -(-n // _CAP_ROUND) * _CAP_ROUND)
@@ -557,12 +588,13 @@ class MLPField(Field):
         if list(config.get("inputs", INPUTS)) != INPUTS:
             raise ValueError(f"MLPField.from_config: inputs {config.get('inputs')} are not supported (only {INPUTS})")
         if config.get("activation", "relu") != "relu":
-            raise ValueError(f"MLPField.from_config: activation {config.get('activation')!r} is not supported (only 'relu')")
+            raise ValueError(
+                f"MLPField.from_config: activation {config.get('activation')!r} is not supported (only 'relu')"
+            )
         return cls(depth=int(config.get("depth", 8)), width=int(config.get("width", 128)), seed=seed)
 
     def config(self) -> dict:
-        return {"kind": "mlp", "depth": self.depth, "width": self.width, "inputs": list(INPUTS),
-                "activation": "relu"}
+        return {"kind": "mlp", "depth": self.depth, "width": self.width, "inputs": list(INPUTS), "activation": "relu"}
 
     # ---- buffers -------------------------------------------------------------------------
     def _ensure_scratch(self, n: int, backward: bool) -> None:
@@ -637,13 +669,20 @@ class MLPField(Field):
             self._ensure_scratch(n, backward=False)
         if self.layout == "cpu":
             _k_cpu_forward(L, W, CPU_FWD_BLOCK[0], CPU_FWD_BLOCK[1], CPU_FWD_POINTS, bool(save))(
-                x, float(t), float(d), self._wt, self.params, n, slot.H if save else self._act3,
-                slot.inp if save else self._dummy, out)
+                x,
+                float(t),
+                float(d),
+                self._wt,
+                self.params,
+                n,
+                slot.H if save else self._act3,
+                slot.inp if save else self._dummy,
+                out,
+            )
             return handle
         # Each hidden layer writes straight into its tape slot when saving (no copies).
         h = [slot.h[k] if save else self._act[k % 2] for k in range(L)]
-        _k_first_layer(W, bool(save))(
-            x, float(t), float(d), self._wt, n, h[0], slot.inp if save else self._dummy)
+        _k_first_layer(W, bool(save))(x, float(t), float(d), self._wt, n, h[0], slot.inp if save else self._dummy)
         for k in range(1, L + 1):
             fin, fout = self.sizes[k]
             _k_gpu_dense(fin, fout, k < L)(h[k - 1], self._wt, *self.offsets[k], n, h[k] if k < L else out)
@@ -669,8 +708,10 @@ class MLPField(Field):
 
     def _backward(self, handle, grad_out, grad_x) -> None:
         if handle is None or not (0 <= int(handle) < self._used):
-            raise ValueError(f"MLPField.backward: tape handle {handle!r} is not valid "
-                             f"({self._used} evaluations saved since reset_tape)")
+            raise ValueError(
+                f"MLPField.backward: tape handle {handle!r} is not valid "
+                f"({self._used} evaluations saved since reset_tape)"
+            )
         slot = self._slots[int(handle)]
         n = slot.n
         self._check_points("grad_out", grad_out, n)
@@ -714,8 +755,9 @@ class MLPField(Field):
             if k > 0:
                 dst, dstT = self._g[k % 2], self._gT[(L - k + 1) % 2]
                 pb, ib = CPU_BWD_BLOCK[0], _divisor_block(fin, CPU_BWD_BLOCK[1])
-                _k_cpu_back_data(fin, fout, pb, ib)(g, self._wt, self.offsets[k][0], slot.H, k - 1, n,
-                                                    dst, dstT, self._aT)
+                _k_cpu_back_data(fin, fout, pb, ib)(
+                    g, self._wt, self.offsets[k][0], slot.H, k - 1, n, dst, dstT, self._aT
+                )
             else:
                 _transpose(slot.inp, n, NUM_IN, self._aT)
             qb, rb = _divisor_block(fout, CPU_DW_BLOCK[0]), _divisor_block(fin, CPU_DW_BLOCK[1])

@@ -44,6 +44,7 @@ Depth-only input uses the geometric terms alone (from zero motion, or from ``pri
 Coordinates: model units throughout, like the rigid guide. NumPy, scipy and Open3D only (no
 Taichi). Figures: benchmarks/nonrigid_check.py.
 """
+
 from __future__ import annotations
 
 import time
@@ -57,6 +58,7 @@ from taichi_flow.fitting.guides.rigid import Guide, spacing as point_spacing
 @dataclass(frozen=True)
 class NonrigidOptions:
     """Lengths in model units."""
+
     spacings: tuple  # node spacing of each level, coarse to fine
     corr: float  # the finest correspondence radius; a guess without a partner within it is 'unmatched'
     max_motion: float  # the widest correspondence radius (the coarsest level's is capped by it)
@@ -92,12 +94,14 @@ class NonrigidOptions:
     def __post_init__(self):
         sp = self.spacings
         if not (isinstance(sp, (tuple, list)) and len(sp) >= 1):
-            raise ValueError(f"non-rigid guide option spacings must be a non-empty list of lengths (model units), "
-                             f"got {sp!r}")
+            raise ValueError(
+                f"non-rigid guide option spacings must be a non-empty list of lengths (model units), got {sp!r}"
+            )
         for v in sp:
             if not (isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) and v > 0):
-                raise ValueError(f"non-rigid guide option spacings must hold finite lengths > 0 (model units), "
-                                 f"got {sp!r}")
+                raise ValueError(
+                    f"non-rigid guide option spacings must hold finite lengths > 0 (model units), got {sp!r}"
+                )
         for name in ("corr", "max_motion", "huber", "fb_tol", "radius_factor"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) and v > 0):
@@ -117,6 +121,7 @@ class NonrigidOptions:
 
 
 # ---- the deformation graph ---------------------------------------------------------------
+
 
 def sample_nodes(points, spacing: float, return_index: bool = False):
     """Graph nodes on ``points`` (n, 3): per voxel of edge ``spacing``, the point nearest the
@@ -139,10 +144,11 @@ def skin(points, nodes, k: int, sigma: float):
     """The ``k`` nearest nodes of each point and their Gaussian weights (normalised, width
     ``sigma``): indices (m, k) int64, weights (m, k)."""
     from scipy.spatial import cKDTree
+
     k = min(k, len(nodes))
     d, j = cKDTree(nodes).query(np.asarray(points, np.float64), k=k)
     d, j = d.reshape(len(points), k), j.reshape(len(points), k)
-    w = np.exp(-(d ** 2 - d[:, :1] ** 2) / (2.0 * sigma ** 2))  # shifted by the nearest: no underflow
+    w = np.exp(-(d**2 - d[:, :1] ** 2) / (2.0 * sigma**2))  # shifted by the nearest: no underflow
     return j.astype(np.int64), w / w.sum(1, keepdims=True)
 
 
@@ -150,6 +156,7 @@ def node_edges(nodes, neighbours: int) -> np.ndarray:
     """Directed edges (E, 2) linking every node to its ``neighbours`` nearest others, both ways,
     without duplicates."""
     from scipy.spatial import cKDTree
+
     n = len(nodes)
     if n < 2:
         return np.zeros((0, 2), np.int64)
@@ -169,8 +176,8 @@ def rodrigues(w) -> np.ndarray:
     K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -w[:, 2], w[:, 1], -w[:, 0]
     K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = w[:, 2], -w[:, 1], w[:, 0]
     small = th < 1e-8
-    a = np.where(small, 1.0 - th ** 2 / 6.0, np.sin(th) / np.where(small, 1.0, th))
-    b = np.where(small, 0.5 - th ** 2 / 24.0, (1.0 - np.cos(th)) / np.where(small, 1.0, th ** 2))
+    a = np.where(small, 1.0 - th**2 / 6.0, np.sin(th) / np.where(small, 1.0, th))
+    b = np.where(small, 0.5 - th**2 / 24.0, (1.0 - np.cos(th)) / np.where(small, 1.0, th**2))
     return np.eye(3)[None] + a[:, None, None] * K + b[:, None, None] * (K @ K)
 
 
@@ -185,6 +192,7 @@ def _project_so3(M) -> np.ndarray:
 class Graph:
     """An embedded deformation graph: nodes g (n, 3), rotations R (n, 3, 3), translations t
     (n, 3), Gaussian width sigma, skinning to k nodes."""
+
     g: np.ndarray
     R: np.ndarray
     t: np.ndarray
@@ -217,11 +225,13 @@ class Graph:
 
 # ---- residuals and their Jacobian ---------------------------------------------------------
 
+
 @dataclass
 class Terms:
     """The residual rows of one Gauss-Newton step, each r = sqrt(weight) (c · W(p_i) - s) for a
     data/prior row (point index i into ``points``, coefficient c (3,), offset s) or
     r = sqrt(weight) c · (R_j (g_k - g_j) + g_j + t_j - g_k - t_k) for an edge row (j, k)."""
+
     points: np.ndarray  # (m, 3)
     sk: tuple  # their skinning (indices (m, k), weights (m, k))
     row_point: np.ndarray  # (r,) int
@@ -256,6 +266,7 @@ def linearize(graph: Graph, terms: Terms):
     b = R_j (g_k - g_j), d r / d ω_j = sqrt(w) (b x c), d r / d δt_j = sqrt(w) c,
     d r / d δt_k = -sqrt(w) c."""
     import scipy.sparse as sp
+
     n = len(graph.g)
     r = residuals(graph, terms)
     idx, w = terms.sk
@@ -275,8 +286,10 @@ def linearize(graph: Graph, terms: Terms):
     cols_e = np.concatenate([6 * j[:, None] + np.arange(6), 6 * k[:, None] + 3 + np.arange(3)], 1)
     # CSR directly: 6k entries per data row (its k distinct nodes), 9 per edge row (j != k)
     indptr = np.concatenate([np.arange(nr + 1) * 6 * kk, nr * 6 * kk + np.arange(1, ne + 1) * 9])
-    J = sp.csr_matrix((np.concatenate([vals_d.ravel(), vals_e.ravel()]),
-                       np.concatenate([cols_d.ravel(), cols_e.ravel()]), indptr), shape=(nr + ne, 6 * n))
+    J = sp.csr_matrix(
+        (np.concatenate([vals_d.ravel(), vals_e.ravel()]), np.concatenate([cols_d.ravel(), cols_e.ravel()]), indptr),
+        shape=(nr + ne, 6 * n),
+    )
     return r, J
 
 
@@ -284,6 +297,7 @@ def gauss_newton_step(graph: Graph, terms: Terms, damping: float) -> tuple:
     """One damped Gauss-Newton step: (the new graph, the increment's largest translation)."""
     import scipy.sparse as sp
     from scipy.sparse.linalg import spsolve
+
     r, J = linearize(graph, terms)
     H = (J.T @ J).tocsc()
     g = J.T @ r
@@ -297,9 +311,11 @@ def gauss_newton_step(graph: Graph, terms: Terms, damping: float) -> tuple:
 
 # ---- non-rigid ICP of one direction ------------------------------------------------------
 
+
 def normals(points, knn: int = 12) -> np.ndarray:
     """Unit normals (m, 3) of points by Open3D's PCA over ``knn`` neighbours (unoriented)."""
     import open3d as o3d
+
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(points, np.float64)))
     pc.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(knn))
     n = np.asarray(pc.normals)
@@ -318,13 +334,13 @@ def _huber_w(r, delta):
     return np.where(a <= delta, 1.0, delta / np.maximum(a, 1e-300))
 
 
-def fit_direction(src, dst, o: NonrigidOptions, prior=None, rng=None, dst_normals=None, info=None,
-                  init=None) -> Graph:
+def fit_direction(src, dst, o: NonrigidOptions, prior=None, rng=None, dst_normals=None, info=None, init=None) -> Graph:
     """The deformation graph carrying ``src`` (N, 3) onto ``dst`` (M, 3): coarse-to-fine
     non-rigid ICP. ``prior``: (flow (N, 3), confidence (N,)) correspondences src_i -> src_i +
     flow_i held with weight corr_weight x confidence. ``init``: a flow (N, 3) the coarsest
     graph starts from (its nodes translated by it; rotations the identity)."""
     from scipy.spatial import cKDTree
+
     rng = np.random.default_rng(o.seed) if rng is None else rng
     src = np.asarray(src, np.float64)
     dst = np.asarray(dst, np.float64)
@@ -361,7 +377,7 @@ def fit_direction(src, dst, o: NonrigidOptions, prior=None, rng=None, dst_normal
         sk = skin(pts, graph.g, o.k, s)
         ng_ = len(graph.g)
         stay_rows = len(S) + len(pri_p) + np.repeat(np.arange(ng_), 3)
-        skS = (sk[0][:len(S)], sk[1][:len(S)])
+        skS = (sk[0][: len(S)], sk[1][: len(S)])
         radius = float(np.clip(o.radius_factor * s, o.corr, o.max_motion))
         ec = np.tile(np.eye(3), (len(edges), 1))
         er = np.repeat(edges, 3, 0)
@@ -388,14 +404,14 @@ def fit_direction(src, dst, o: NonrigidOptions, prior=None, rng=None, dst_normal
             npair = max(len(rp), 1)
             # Huber weights of each pair on its point-to-plane + point-to-point distance
             e = v[rp] - rq
-            dist = np.sqrt((rn * e).sum(1) ** 2 + o.point * (e ** 2).sum(1))
+            dist = np.sqrt((rn * e).sum(1) ** 2 + o.point * (e**2).sum(1))
             hw = _huber_w(dist, o.huber) / npair
             C = _sqrt_metric(rn, o.point).reshape(-1, 3)  # 3 rows per pair
             row_point = np.repeat(rp, 3)
             row_s = (C * np.repeat(rq, 3, 0)).sum(1)
             row_w = np.repeat(hw, 3)
             if len(pri_p):
-                vp = graph.warp(pri_p, (sk[0][len(S):len(S) + len(pri_p)], sk[1][len(S):len(S) + len(pri_p)]))
+                vp = graph.warp(pri_p, (sk[0][len(S) : len(S) + len(pri_p)], sk[1][len(S) : len(S) + len(pri_p)]))
                 pw = o.corr_weight * pri_c * _huber_w(np.linalg.norm(vp - pri_y, axis=1), radius) / npair
                 row_point = np.concatenate([row_point, len(S) + np.repeat(np.arange(len(pri_p)), 3)])
                 C = np.concatenate([C, np.tile(np.eye(3), (len(pri_p), 1))])
@@ -407,8 +423,7 @@ def fit_direction(src, dst, o: NonrigidOptions, prior=None, rng=None, dst_normal
                 C = np.concatenate([C, np.tile(np.eye(3), (ng_, 1))])
                 row_s = np.concatenate([row_s, graph.g.ravel()])
                 row_w = np.concatenate([row_w, np.full(3 * ng_, o.stay / ng_)])
-            terms = Terms(pts, sk, row_point, C, row_s, row_w, er, ec,
-                          np.full(len(er), o.reg / max(len(edges), 1)))
+            terms = Terms(pts, sk, row_point, C, row_s, row_w, er, ec, np.full(len(er), o.reg / max(len(edges), 1)))
             graph, dx = gauss_newton_step(graph, terms, o.damping)
             steps += 1
             if dx < 1e-3 * o.corr:
@@ -420,12 +435,14 @@ def fit_direction(src, dst, o: NonrigidOptions, prior=None, rng=None, dst_normal
 
 # ---- the guide ---------------------------------------------------------------------------
 
+
 def nonrigid_guide(frames, options: NonrigidOptions, prior: Guide | None = None, report: dict | None = None) -> Guide:
     """The guide of a list of T >= 2 frames (N_t, 3) in model units. ``prior``: a Guide of the
     same frames (the appearance or the rigid guide) whose guesses are held as correspondences
     with its weights as confidences. ``report``: filled with per-direction nodes, steps,
     seconds."""
     from scipy.spatial import cKDTree
+
     frames = [np.asarray(p, np.float64).reshape(-1, 3) for p in frames]
     T = len(frames)
     if T < 2:
@@ -434,8 +451,10 @@ def nonrigid_guide(frames, options: NonrigidOptions, prior: Guide | None = None,
         if len(p) < 4:
             raise ValueError(f"a non-rigid guide needs at least 4 points per frame; frame {t} has {len(p)}")
     if prior is not None and [len(f) for f in prior.forward] != [len(p) for p in frames]:
-        raise ValueError(f"the prior guide has {[len(f) for f in prior.forward]} points per frame, "
-                         f"the frames {[len(p) for p in frames]}")
+        raise ValueError(
+            f"the prior guide has {[len(f) for f in prior.forward]} points per frame, "
+            f"the frames {[len(p) for p in frames]}"
+        )
     o = options
     rng = np.random.default_rng(o.seed)
     nrm = [normals(p) for p in frames]
@@ -448,8 +467,10 @@ def nonrigid_guide(frames, options: NonrigidOptions, prior: Guide | None = None,
     for t in range(T - 1):
         a, b = frames[t], frames[t + 1]
         graphs = []
-        for src, dst, nd, pri, d in ((a, b, nrm[t + 1], None if prior is None else (prior.forward[t], prior.wf[t]), +1),
-                                     (b, a, nrm[t], None if prior is None else (prior.backward[t + 1], prior.wb[t + 1]), -1)):
+        for src, dst, nd, pri, d in (
+            (a, b, nrm[t + 1], None if prior is None else (prior.forward[t], prior.wf[t]), +1),
+            (b, a, nrm[t], None if prior is None else (prior.backward[t + 1], prior.wb[t + 1]), -1),
+        ):
             t0 = time.perf_counter()
             info = {"frame": t if d > 0 else t + 1, "direction": d}
             # constant velocity: the forward motion t -> t+1 starts as the reverse of t -> t-1; the
@@ -534,15 +555,22 @@ def options_for(frames, preset: str, scale: float, **overrides) -> NonrigidOptio
     forward-backward tolerance from the finest node spacing, the reach from the preset. ``overrides``: NonrigidOptions fields, lengths (spacings, corr,
     max_motion, huber, fb_tol) in METRES, others as they are."""
     h = point_spacing(frames)
-    o = dict(corr=CORR_SPACING * h, huber=HUBER_SPACING * h, max_motion=MAX_MOTION_M.get(preset, 0.3) * scale,
-             static_region=STATIC_REGION_M * scale, static_margin=STATIC_MARGIN_SPACING * h)
+    o = dict(
+        corr=CORR_SPACING * h,
+        huber=HUBER_SPACING * h,
+        max_motion=MAX_MOTION_M.get(preset, 0.3) * scale,
+        static_region=STATIC_REGION_M * scale,
+        static_margin=STATIC_MARGIN_SPACING * h,
+    )
     sp = overrides.pop("spacings", None)
     sp = SPACINGS_M if sp is None else sp
     if not (isinstance(sp, (tuple, list)) and len(sp) >= 1):
         raise ValueError(f"non-rigid guide option spacings must be a non-empty list of lengths (metres), got {sp!r}")
     # a spacing under 3 x the points' own would leave nodes without points to hold them
-    o["spacings"] = tuple(max(float(v) * scale, 3.0 * h) if isinstance(v, (int, float)) and not isinstance(v, bool)
-                          and v > 0 else v for v in sp)
+    o["spacings"] = tuple(
+        max(float(v) * scale, 3.0 * h) if isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0 else v
+        for v in sp
+    )
     for k, v in overrides.items():
         o[k] = v * scale if k in LENGTHS and isinstance(v, (int, float)) and not isinstance(v, bool) else v
     if "fb_tol" not in o:

@@ -67,6 +67,7 @@ its cost (``ObjectiveConfig.guide_weight``, a pull beside the Chamfer terms).
 Coordinates: model units throughout (the fitted frames), so every length parameter is model
 units. NumPy, scipy and Open3D only (no Taichi). Figures: benchmarks/guide_check.py.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -77,6 +78,7 @@ import numpy as np
 @dataclass(frozen=True)
 class GuideOptions:
     """Lengths in model units."""
+
     eps: float  # DBSCAN radius
     min_points: int  # DBSCAN core neighbourhood, also the least cluster size registered (see min_cluster)
     max_motion: float  # the farthest a cluster is looked for in the other frame
@@ -118,8 +120,13 @@ class GuideOptions:
                 raise ValueError(f"guide option {name} must be a finite length >= 0 (model units), got {v!r}")
         if not (isinstance(self.min_points, (int, np.integer)) and self.min_points >= 3):
             raise ValueError(f"guide option min_points must be an integer >= 3, got {self.min_points!r}")
-        for name, lo in (("max_starts", 0), ("max_iteration", 1), ("hist_peaks", 0), ("hist_points", 1),
-                         ("hist_targets", 1)):
+        for name, lo in (
+            ("max_starts", 0),
+            ("max_iteration", 1),
+            ("hist_peaks", 0),
+            ("hist_points", 1),
+            ("hist_targets", 1),
+        ):
             v = getattr(self, name)
             if not (isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= lo):
                 raise ValueError(f"guide option {name} must be an integer >= {lo}, got {v!r}")
@@ -135,6 +142,7 @@ class Guide:
     frame), ``backward[t]`` (N_t, 3) towards t-1 (zeros for the first), ``wf[t]`` / ``wb[t]`` (N_t,)
     float 0/1: whether a point has a guess. ``clusters``: one dict per registered cluster and
     direction (frame, direction, points, fitness, moved, start) for reports."""
+
     forward: list
     backward: list
     wf: list
@@ -155,6 +163,7 @@ class Guide:
 
 def _pcd(p):
     import open3d as o3d
+
     return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(p, dtype=np.float64)))
 
 
@@ -169,6 +178,7 @@ def _score(tree_d, moved, Q, o: GuideOptions):
     frame's points in the moved cluster's box (grown by ``corr``) with a partner in the moved
     cluster (a cluster laid onto a larger or denser structure matches itself, not the structure)."""
     from scipy.spatial import cKDTree
+
     a = _fitness(tree_d, moved, o.corr)
     if not o.symmetric:
         return a
@@ -207,7 +217,7 @@ def rotation_information(points, normals):
     |w| r), relative to the largest eigenvalue of the translation block. A sphere (normals
     through its centre) has none about any axis, a cylinder none about its own axis."""
     q = points - points.mean(0)
-    r = max(float(np.sqrt((q ** 2).sum(1).mean())), 1e-12)
+    r = max(float(np.sqrt((q**2).sum(1).mean())), 1e-12)
     J = np.concatenate([np.cross(q, normals) / r, normals], 1)
     H = J.T @ J / len(J)
     Htt = H[3:, 3:]
@@ -224,6 +234,7 @@ def _drop_degenerate_rotation(P, moved, tree_d, dst, o: GuideOptions):
     (a rotation partly fixed is kept whole: the shape's outline, which point-to-point ICP uses and
     the normals do not see, may fix the rest)."""
     import open3d as o3d
+
     R, _ = _kabsch(P, moved)
     pc = _pcd(P)
     pc.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(12))
@@ -268,7 +279,7 @@ def histogram_starts(P, Q, o: GuideOptions, rng) -> list:
     P = _subsample(P, o.hist_points, rng)
     Q = _subsample(Q, o.hist_targets, rng)
     d = (Q[None, :, :] - P[:, None, :]).reshape(-1, 3)
-    keep = np.einsum("ij,ij->i", d, d) <= o.max_motion ** 2
+    keep = np.einsum("ij,ij->i", d, d) <= o.max_motion**2
     if o.max_vertical > 0:
         keep &= np.abs(d[:, 2]) <= o.max_vertical
     d = d[keep]
@@ -312,8 +323,9 @@ def _prior_translation(idx, priors):
     return out
 
 
-def _register_pair(src, dst, lab_s, lab_d, tree_d, o: GuideOptions, frame: int, direction: int, rng, priors=(),
-                   hist_cache=None):
+def _register_pair(
+    src, dst, lab_s, lab_d, tree_d, o: GuideOptions, frame: int, direction: int, rng, priors=(), hist_cache=None
+):
     """Flow guesses (N_s, 3) and weights (N_s,) of src's clusters registered into dst.
 
     ``hist_cache``: a dict of each cluster's histogram starts by (frame, direction, label),
@@ -332,6 +344,7 @@ def _register_pair(src, dst, lab_s, lab_d, tree_d, o: GuideOptions, frame: int, 
     import open3d as o3d
     from scipy.spatial import cKDTree
     from taichi_flow.engine.clusters import dbscan_labels
+
     reg = o3d.pipelines.registration
     est = reg.TransformationEstimationPointToPoint()
     crit = reg.ICPConvergenceCriteria(max_iteration=o.max_iteration)
@@ -342,8 +355,14 @@ def _register_pair(src, dst, lab_s, lab_d, tree_d, o: GuideOptions, frame: int, 
     Cd = int(lab_d.max()) + 1 if len(lab_d) else 0
     okd = lab_d >= 0
     size_d = np.bincount(lab_d[okd], minlength=Cd) if Cd else np.zeros(0, int)
-    cen_d = (np.stack([np.bincount(lab_d[okd], weights=dst[okd, i], minlength=Cd) for i in range(3)], 1)
-             / np.maximum(size_d, 1)[:, None]) if Cd else np.zeros((0, 3))
+    cen_d = (
+        (
+            np.stack([np.bincount(lab_d[okd], weights=dst[okd, i], minlength=Cd) for i in range(3)], 1)
+            / np.maximum(size_d, 1)[:, None]
+        )
+        if Cd
+        else np.zeros((0, 3))
+    )
     live = np.flatnonzero(size_d > 0)
     tree_cd = cKDTree(cen_d[live]) if len(live) else None
     band = 4 * o.corr  # the target points an ICP run from a start can reach
@@ -352,7 +371,7 @@ def _register_pair(src, dst, lab_s, lab_d, tree_d, o: GuideOptions, frame: int, 
     bounds = np.searchsorted(lab_s[order], np.arange(-1, Cs + 1))
     least = max(o.min_points, o.min_cluster)
     # (points, label, depth: 0 a cluster, 1 a split part, the parent's guess at a part's points)
-    queue = [(order[bounds[c + 1]:bounds[c + 2]], c, 0, None) for c in range(Cs)]
+    queue = [(order[bounds[c + 1] : bounds[c + 2]], c, 0, None) for c in range(Cs)]
     while queue:
         idx, c, depth, pdisp = queue.pop(0)
         if len(idx) < least:
@@ -363,8 +382,16 @@ def _register_pair(src, dst, lab_s, lab_d, tree_d, o: GuideOptions, frame: int, 
         pmin, pmax = P.min(0), P.max(0)
         lo, hi = pmin - (o.max_motion + o.corr), pmax + (o.max_motion + o.corr)
         near = np.flatnonzero(np.all((dst >= lo) & (dst <= hi), axis=1))
-        rep = {"frame": frame, "direction": direction, "label": c, "points": len(idx), "fitness": 0.0, "moved": 0.0,
-               "start": "none", "split": depth}
+        rep = {
+            "frame": frame,
+            "direction": direction,
+            "label": c,
+            "points": len(idx),
+            "fitness": 0.0,
+            "moved": 0.0,
+            "start": "none",
+            "split": depth,
+        }
         if len(near) < 3:
             report.append(rep)
             continue
@@ -467,8 +494,7 @@ def _register_pair(src, dst, lab_s, lab_d, tree_d, o: GuideOptions, frame: int, 
         # a split-off part is taken only when its own motion explains it cleanly, or when another
         # registration (a prior) found the same motion and it explains the part clearly better
         # than the parent's motion does
-        confirmed = (depth > 0 and _agrees(disp.mean(0), pri, o)
-                     and fit_ >= _score(tree_d, P + pdisp, Qn, o) + o.margin)
+        confirmed = depth > 0 and _agrees(disp.mean(0), pri, o) and fit_ >= _score(tree_d, P + pdisp, Qn, o) + o.margin
         rep["confirmed"] = bool(confirmed)
         if fit_ >= (o.min_fitness if depth == 0 or confirmed else 1.0 - o.margin):
             flow[idx] = disp
@@ -496,6 +522,7 @@ def _carried(src, dst, B, wB, o: GuideOptions):
     """The other direction's guesses carried to src: dst's guesses B (towards src) inverted at
     the src points they land on (within ``corr`` of q + B(q)): flow (N_s, 3), weight (N_s,)."""
     from scipy.spatial import cKDTree
+
     F = np.zeros_like(src)
     W = np.zeros(len(src), np.float32)
     m = np.flatnonzero(wB > 0)
@@ -537,6 +564,7 @@ def rigid_guide(frames, options: GuideOptions) -> Guide:
     """The guide of a list of T >= 2 frames (N_t, 3) in model units."""
     from scipy.spatial import cKDTree
     from taichi_flow.engine.clusters import dbscan_labels
+
     frames = [np.asarray(p, np.float64).reshape(-1, 3) for p in frames]
     T = len(frames)
     if T < 2:
@@ -554,7 +582,7 @@ def rigid_guide(frames, options: GuideOptions) -> Guide:
     for t in range(T - 1):
         if o.joint:
             lab = dbscan_labels(np.concatenate([frames[t], frames[t + 1]]), o.eps, o.min_points)
-            labs.append((lab[:len(frames[t])], lab[len(frames[t]):]))
+            labs.append((lab[: len(frames[t])], lab[len(frames[t]) :]))
         else:
             labs.append((labels[t], labels[t + 1]))
     groups, reports = [None] * (T - 1), [None] * (T - 1)
@@ -575,10 +603,12 @@ def rigid_guide(frames, options: GuideOptions) -> Guide:
 
     for t in range(T - 1):
         la, lb = labs[t]
-        fw[t], wf[t], g1, r1 = _register_pair(frames[t], frames[t + 1], la, lb, trees[t + 1], o, t, +1, rng,
-                                              hist_cache=cache)
-        bw[t + 1], wb[t + 1], g2, r2 = _register_pair(frames[t + 1], frames[t], lb, la, trees[t], o, t + 1, -1,
-                                                      rng, hist_cache=cache)
+        fw[t], wf[t], g1, r1 = _register_pair(
+            frames[t], frames[t + 1], la, lb, trees[t + 1], o, t, +1, rng, hist_cache=cache
+        )
+        bw[t + 1], wb[t + 1], g2, r2 = _register_pair(
+            frames[t + 1], frames[t], lb, la, trees[t], o, t + 1, -1, rng, hist_cache=cache
+        )
         groups[t], reports[t] = (g1, g2), (r1, r2)
     if o.relay:
         # again, last pair first, each registration with the guesses of the others as priors: the
@@ -592,13 +622,15 @@ def rigid_guide(frames, options: GuideOptions) -> Guide:
             pb = [_carried(frames[t + 1], frames[t], fw[t], wf[t], o)]
             if t + 1 < T - 1:
                 pb.append((-fw[t + 1], wf[t + 1].copy()))
-            bw[t + 1], wb[t + 1], g2, r2 = _register_pair(frames[t + 1], frames[t], lb, la, trees[t], o, t + 1, -1,
-                                                          rng, pb, cache)
+            bw[t + 1], wb[t + 1], g2, r2 = _register_pair(
+                frames[t + 1], frames[t], lb, la, trees[t], o, t + 1, -1, rng, pb, cache
+            )
             pf = [_carried(frames[t], frames[t + 1], bw[t + 1], wb[t + 1], o)]
             if t > 0:
                 pf.append((-bw[t], wb[t].copy()))
-            fw[t], wf[t], g1, r1 = _register_pair(frames[t], frames[t + 1], la, lb, trees[t + 1], o, t, +1, rng, pf,
-                                                  cache)
+            fw[t], wf[t], g1, r1 = _register_pair(
+                frames[t], frames[t + 1], la, lb, trees[t + 1], o, t, +1, rng, pf, cache
+            )
             groups[t], reports[t] = (g1, g2), (r1, r2)
     report = []
     for t in range(T - 1):
@@ -637,8 +669,9 @@ def spacing(frames, max_points: int = 20000, seed: int = 0) -> float:
     return float(np.median(_kdist(frames, 2, max_points, seed)))
 
 
-def dbscan_radius(frames, min_points: int, quantile: float = EPS_QUANTILE, max_points: int = 20000,
-                  seed: int = 0) -> float:
+def dbscan_radius(
+    frames, min_points: int, quantile: float = EPS_QUANTILE, max_points: int = 20000, seed: int = 0
+) -> float:
     """The DBSCAN radius from the k-distance graph (Ester et al. 1996; Schubert et al. 2017):
     the ``quantile`` quantile, over up to 3 frames, of the distance from a point to its
     (min_points - 1)-th nearest other point, i.e. the radius at which that fraction of the points
@@ -652,6 +685,7 @@ def _kdist(frames, k: int, max_points: int, seed: int) -> np.ndarray:
     """Distances from (a seeded subsample of) the points of up to 3 frames to their (k-1)-th
     nearest other point of the same frame."""
     from scipy.spatial import cKDTree
+
     d = []
     for i in np.unique(np.linspace(0, len(frames) - 1, min(3, len(frames))).round().astype(int)):
         p = np.asarray(frames[i], np.float64)
@@ -671,12 +705,20 @@ def options_for(frames, preset: str, scale: float, **overrides) -> GuideOptions:
     METRES (eps, max_motion, corr, snap, hist_bin, max_vertical), others as they are."""
     h = spacing(frames)
     min_points = int(overrides.get("min_points", 5))
-    o = dict(min_points=min_points, max_motion=MAX_MOTION_M.get(preset, 0.3) * scale,
-             corr=CORR_SPACING * h, snap=SNAP_SPACING * h, min_cluster=MIN_CLUSTER.get(preset, 0),
-             still=STILL.get(preset, 0.0))
+    o = dict(
+        min_points=min_points,
+        max_motion=MAX_MOTION_M.get(preset, 0.3) * scale,
+        corr=CORR_SPACING * h,
+        snap=SNAP_SPACING * h,
+        min_cluster=MIN_CLUSTER.get(preset, 0),
+        still=STILL.get(preset, 0.0),
+    )
     if "eps" not in overrides:
-        o["eps"] = (dbscan_radius(frames, min_points) if min_points >= 2 else float("nan")) \
-            if preset in KDIST_PRESETS else EPS_SPACING * h
+        o["eps"] = (
+            (dbscan_radius(frames, min_points) if min_points >= 2 else float("nan"))
+            if preset in KDIST_PRESETS
+            else EPS_SPACING * h
+        )
     for k, v in overrides.items():
         o[k] = v * scale if k in LENGTHS else v
     return GuideOptions(**o)
@@ -694,6 +736,7 @@ def fragmentation(points, preset: str, scale: float, max_points: int | None, see
     nothing (``presets.guide_for``)."""
     from capture.preprocess import cap_indices
     from taichi_flow.engine.clusters import dbscan_labels
+
     T = len(points)
     chosen = sorted({0, T // 2})
     frames = []
@@ -709,5 +752,8 @@ def fragmentation(points, preset: str, scale: float, max_points: int | None, see
         n = n[n >= least]
         counts.append(int(len(n)))
         sizes.extend(n.tolist())
-    return {"frames": chosen, "clusters_per_frame": float(np.mean(counts)),
-            "points_per_cluster": float(np.mean(sizes)) if sizes else 0.0}
+    return {
+        "frames": chosen,
+        "clusters_per_frame": float(np.mean(counts)),
+        "points_per_cluster": float(np.mean(sizes)) if sizes else 0.0,
+    }
