@@ -42,7 +42,7 @@ VARIANTS = {
     "faithful": dict(field="mlp"),
     # an improved schedule (an option): a larger learning rate with warm-up and cosine decay
     "fast": dict(field="mlp", lr=1e-3, lr_schedule="warmup-cosine", lr_warmup=50, lr_min=5e-5),
-    # the sparse-grid field (issue 6) with the same objective and loop
+    # the sparse-grid field with the same objective and loop
     "grid": dict(field="grid"),
 }
 

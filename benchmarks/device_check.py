@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""The device check of issue 16: one run that, on a machine with an NVIDIA GPU and no network,
+"""The device check: one run that, on a machine with an NVIDIA GPU and no network,
 checks and measures everything CUDA-specific, and writes every figure to OUT/device_check.json
 with the logs beside it (at most 8 files: the device tool brings back no more).
 

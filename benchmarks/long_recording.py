@@ -1,4 +1,4 @@
-"""Long recordings (issue 17 part 2): peak memory (RSS) and seconds per step against the
+"""Long recordings: peak memory (RSS) and seconds per step against the
 recording's length, phase by phase, for a whole ``taichi-flow fit`` (fit, flow, tracks, metrics,
 cost.png, recording.rrd). Figures, never assertions; BENCHMARKS.md has the current ones.
 

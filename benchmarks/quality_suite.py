@@ -1,4 +1,4 @@
-"""The quality suite (issue 14): one configuration per preset, no per-recording tuning, on every
+"""The quality suite: one configuration per preset, no per-recording tuning, on every
 recording with ground truth at hand; one table and a JSON file.
 
 Recordings (``SCENES``), each in the ``tune`` split (the defaults may be chosen on them) or the
@@ -22,7 +22,7 @@ Recordings (``SCENES``), each in the ``tune`` split (the defaults may be chosen 
 Each fit runs the configuration under test until its own stopping rule ends it (or
 ``--max-seconds``); on the synthetic tune scenes the dynamic EPE at the fitted points is logged
 every ``--curve-every`` steps, and the table's ``stop/best`` column is the stopped fit's EPE
-over the best EPE on its curve (issue 14: within 5 %).
+over the best EPE on its curve (the goal: within 5 %).
 
     TAICHI_FLOW_THREADS=1 .venv/bin/python benchmarks/quality_suite.py --split all \\
         --json benchmarks/results/quality_suite.json
@@ -67,7 +67,7 @@ SCENES = {
     "garment-s7": ("report", dict(seed=7, objects=("sheet", "box"))),
     "noisy-holes-s8": ("report", dict(seed=8, noise=3.0, holes=0.15)),
     "pan-s9": ("report", dict(seed=9, pan=0.075)),
-    # like the issue's real garment: two frames, the sheet already lifted, ~25 cm of motion
+    # like the real garment pair: two frames, the sheet already lifted, ~25 cm of motion
     "garment-2f-s12": ("report", dict(seed=12, objects=("sheet",), frames=2, fps=5.0, start=0.1)),
     # the room scenes (the scene's own frames, size and sensor="kinect"): tune on one seed,
     # report on the others

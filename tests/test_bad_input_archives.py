@@ -1,4 +1,4 @@
-"""Issue 19 §7: a corrupt member inside a run folder's archives (a CRC error, a missing member,
+"""A corrupt member inside a run folder's archives (a CRC error, a missing member,
 num_frames beyond the stored frames, a negative frame_offset, a wrong-shaped checkpoint array)
 is one line naming the file, exit code 2, never a traceback."""
 

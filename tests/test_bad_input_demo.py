@@ -1,4 +1,4 @@
-"""Issue 19 §3: ``taichi-flow demo`` deletes only folders it provably made, and only with
+"""``taichi-flow demo`` deletes only folders it provably made, and only with
 --overwrite. The refusals happen before any rendering or fitting (no Taichi work)."""
 
 import json

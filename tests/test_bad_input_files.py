@@ -1,4 +1,4 @@
-"""Issue 19 §6: the file system's refusals (a read-only target, a full disk, a folder in the way)
+"""The file system's refusals (a read-only target, a full disk, a folder in the way)
 end in one line naming the path, exit code 2, checked before the work where possible, and never
 leave a half-written file."""
 

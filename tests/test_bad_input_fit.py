@@ -1,4 +1,4 @@
-"""Issue 19 §9 and §11: every fit option is checked before any work (finite, in range, known) and
+"""Every fit option is checked before any work (finite, in range, known) and
 named in its one-line error, exit code 2, nothing written. These never compile a kernel."""
 
 import os

@@ -1,4 +1,4 @@
-"""Issue 19 §1: a recording frame skipped by the front end (empty after preprocessing) must not
+"""A recording frame skipped by the front end (empty after preprocessing) must not
 shift the pairing of fitted frames with the recording's images and ground truth.
 
 Oracle: the synthetic renderer's exact ground truth (gt/flow_J.npy is the flow J -> J+1) and

@@ -1,5 +1,5 @@
 """Inputs in the wrong units or with impossible cameras are named where they are read (the file
-and the problem), not found later as a grid field's cell-size complaint (issue 19, item 11)."""
+and the problem), not found later as a grid field's cell-size complaint."""
 
 import json
 

@@ -1,4 +1,4 @@
-"""Issue 19 §4, §5, §9: a fit killed before its first checkpoint can be resumed (the same fit
+"""A fit killed before its first checkpoint can be resumed (the same fit
 again from step 0), --resume refuses another recording or configuration, and a fit that stops
 on NaN or divergence exits non-zero, says so and leaves a folder --resume accepts.
 

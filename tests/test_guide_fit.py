@@ -1,4 +1,4 @@
-"""The rigid guide in a fit (issue 14): a box moving farther per frame than the widest truncation
+"""The rigid guide in a fit: a box moving farther per frame than the widest truncation
 radius the motion rule allows (15 cm at tabletop scale) is fitted with the guide and missed
 without it; what ``--guide`` resolves to; what the fit records."""
 

@@ -1,4 +1,4 @@
-"""Long recordings in bounded memory (issue 17 part 2): the point cap applied while reading,
+"""Long recordings in bounded memory: the point cap applied while reading,
 flow.npz written frame by frame, the checkpoint removed after a complete fit, and a chunked fit
 from the command line through every output."""
 

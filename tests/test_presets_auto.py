@@ -1,4 +1,4 @@
-"""--preset auto (issue 14 item 1): the sensor kind from the input, the motion settings from the
+"""--preset auto: the sensor kind from the input, the motion settings from the
 data, and a fast mover that the old fixed tabletop settings miss, scored against the renderer's
 exact ground truth."""
 

@@ -1,4 +1,4 @@
-"""Issue 19 item 10: a grid fit is reproducible on a given thread count. Two fits with one seed
+"""A grid fit is reproducible on a given thread count. Two fits with one seed
 on two CPU threads give the same parameters and cost curve bit for bit (the same kernels on
 the same machine: the Chamfer's Y -> X gradients and the grid's per-thread buffers are folded
 in a fixed order, chamfer.SCATTERS / GridField.set_backward_runs). One thread against two:

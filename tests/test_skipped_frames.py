@@ -1,6 +1,6 @@
 """A frame skipped as empty by ``to_sequence`` shifts nothing: export labels and camera-motion
 ground truth are read from the recording frame each sequence frame came from
-(``Sequence.recording_frames``), not from ``frame_offset + i`` (issue 19, item 1)."""
+(``Sequence.recording_frames``), not from ``frame_offset + i``."""
 
 import os
 

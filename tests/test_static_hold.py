@@ -164,7 +164,7 @@ def _epe(res, gt, dyn):
 @pytest.mark.slow
 def test_a_lidar_fit_holds_the_background_and_follows_the_box(ti32):
     """The plain fit (preset auto -> lidar: rigid guide, static hold) of a background with a box
-    moving 0.92 m per frame: background EPE under 2 cm (the issue's LiDAR target; the oracle is
+    moving 0.92 m per frame: background EPE under 2 cm (the LiDAR target; the oracle is
     zero), the box within 10 cm of its known motion (zero flow: 0.92 m)."""
     seq, gt, dyn = _scene()
     res = _fit(seq, max_steps=400)

@@ -1,4 +1,4 @@
-"""Static points stay static (issue 14 item 3, docs/objective.md §12): with the point cap
+"""Static points stay static (docs/objective.md §12): with the point cap
 sampled on one voxel lattice (``cap_sampling="lattice"``), a small grid fit keeps the static
 EPE under a stated bound that the per-frame random cap exceeds (the renderer's exact ground
 truth, at the fitted points)."""

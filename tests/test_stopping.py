@@ -1,4 +1,4 @@
-"""The plateau stopping rule (issue 14 item 5): against cost sequences whose plateau is known,
+"""The plateau stopping rule: against cost sequences whose plateau is known,
 and in a real fit, where it ends the fit by itself and moves through the coarse-to-fine stages."""
 
 import math

@@ -1,4 +1,4 @@
-"""A frame skipped as empty is a real time gap for the field (issue 19, item 1): the time input
+"""A frame skipped as empty is a real time gap for the field: the time input
 comes from the frames' places on the recording's frame axis (``Units.frame_positions``), in the
 objective, the grid field's frame slots, flow queries, tracks and chunked runs alike."""
 
