@@ -1,0 +1,425 @@
+"""How sure is each flow vector: per-point signals from the fitted field and one confidence in [0, 1].
+
+For the flow of frame i's point p to frame j = i + d (d = +1 forward, -1 backward), with the
+field queried through ``query.flow_at`` (so with the run's poses, in the common frame):
+
+- ``cycle``: the cycle residual, |x'' - x| metres, x the point in the common frame, x' = x + f(x, i, d)
+  the warped point and x'' = x' + f(x', j, -d) the field's way back from it;
+- ``chamfer``: the Chamfer residual, the distance from x' to the nearest point of frame j, and
+  ``count``, how many of frame j's points lie within the truncation radius of x' (the fit's last
+  radius: the points its objective could pull x' onto);
+- ``spread``: the local spread of the flow, the mean |f_n - f| over the k nearest neighbours n of
+  p in its own frame (a point whose flow disagrees with its neighbours');
+- ``gap`` (RGB-D, with frame j's depth image): the warped point's depth minus the depth observed at
+  the pixel it projects to; ``free_space`` -1 in front of the surface (the camera sees through the
+  place the point would be: impossible), 0 on it (within ``tol``), +1 behind it (occluded),
+  2 unknown (outside the image, no return, or no depth image).
+
+- ``guide``: |f - g| metres, the disagreement with the colour (appearance) guide's guess g where
+  it is confident (weight > 0.5; sequence.npz's ``guide_fw`` / ``guide_bw`` point data), NaN where
+  there is none. The rigid guide's guesses are not kept in the run folder (history.json holds
+  only its coverage and seconds), so it is no signal here.
+
+The confidence is a logistic function of those signals, each distance divided by the preset's
+relaxed threshold ``tau`` (1 cm tabletop, 10 cm LiDAR: ``presets.PRESETS[..].metrics``) so the
+constants carry across scales:
+
+    z = b0 + b_cycle  log(1 + cycle / tau) + b_chamfer log(1 + chamfer / tau)
+           + b_count  log(1 + count)       + b_spread  log(1 + spread / tau)
+           + b_front  log(1 + max(-gap - tol, 0) / tau) + b_behind [free_space == +1]
+           + b_guide  log(1 + guide / tau)   (0 without a confident guess)
+           + b_speed  log(1 + |f| / tau)     (the vector's own length: fast points are harder)
+    confidence = 1 / (1 + exp(-z))
+
+read as the probability that the vector's end-point error is below ``tau``. ``COEFFICIENTS`` are
+fitted (``fit_coefficients``, a logistic regression) on the quality suite's tune scenes; where
+they came from is ``PROVENANCE``. A track step's confidence is that of the step taken from the
+track's position (``track_confidence``), accumulated along the track as a product from its query
+frame (the chance that every step so far was right, taking steps as independent).
+
+NumPy / SciPy only: the field is anything with ``evaluate`` as ``query.flow_at`` takes it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from capture.geometry import inverse_transform, project_points, rigid_transform, rotate
+from taichi_flow.analysis.query import check_poses, flow_at
+from taichi_flow.units import Units
+
+FEATURES = ("cycle", "chamfer", "count", "spread", "front", "behind", "guide", "speed")
+# b0 then one coefficient per FEATURES entry; see PROVENANCE
+COEFFICIENTS = (-2.934, -3.196, -2.125, 1.673, -0.8597, -0.1955, -0.6076, -0.6299, -3.134)
+PROVENANCE = (
+    "benchmarks/confidence.py --fit on the quality suite's tune scenes tabletop-s0, fast-small-s1, "
+    "garment-s2 (tabletop preset, grid field, fits of at most 120 s, 70,777 vectors)"
+)
+NEIGHBOURS = 8  # k of the local spread
+CONFIDENT = 0.5  # a vector is "confident" above this (the summary's fraction)
+_DEFAULT_TAU = {"tabletop": 0.01, "lidar": 0.10}
+
+
+def relaxed_threshold(preset: str | None) -> float:
+    """The preset's relaxed EPE threshold in metres (the distance scale of the confidence)."""
+    from taichi_flow.fitting import presets
+
+    p = presets.PRESETS.get(str(preset)) if preset is not None else None
+    if p is None:
+        return _DEFAULT_TAU["tabletop"]
+    return float(p.metrics["relaxed"])
+
+
+def truncation_radius(config: dict, units: Units) -> float:
+    """The fit's last truncation radius in metres, from config.json's ``fit`` block (its ``radii``,
+    else sqrt(objective.tau) model units)."""
+    fit = (config or {}).get("fit") or {}
+    radii = fit.get("radii")
+    if isinstance(radii, list) and radii:
+        return float(radii[-1])
+    tau = float(((fit.get("objective") or {}).get("tau")) or 2.0)
+    return float(np.sqrt(tau) / units.scale)
+
+
+# ---- signals ------------------------------------------------------------------------------
+def pair_signals(
+    field,
+    units: Units,
+    num_frames: int,
+    frame: int,
+    points_m,
+    next_points_m,
+    *,
+    radius: float,
+    direction: int = +1,
+    flow=None,
+    poses=None,
+    depth=None,
+    K=None,
+    tol: float = 0.02,
+    k: int = NEIGHBOURS,
+    guide=None,
+) -> dict:
+    """The signals of the module docstring for ``points_m`` (N, 3) metres in frame ``frame``'s
+    coordinates against frame ``frame + direction``'s points ``next_points_m`` (M, 3) (its own
+    coordinates). flow: the points' flow to that frame when already computed (N, 3). depth, K:
+    frame ``frame + direction``'s depth image (H, W) metres and intrinsics for the free-space
+    test (points in camera axes). guide: optional (guess (N, 3) metres, weight (N,)), the colour
+    guide's towards that frame. Returns {"flow", "cycle", "chamfer", "count", "spread", "gap",
+    "free_space", "guide"}, one (N,) entry each ("flow" (N, 3))."""
+    from scipy.spatial import cKDTree
+
+    T = int(num_frames)
+    P = check_poses(poses, T)
+    i, j = int(frame), int(frame) + int(direction)
+    if not (0 <= j < T):
+        raise ValueError(f"frame {frame} has no frame {j} to go to (frames 0..{T - 1})")
+    p = np.asarray(points_m, np.float64)
+    N = len(p)
+    out = {
+        "flow": np.zeros((0, 3), np.float32),
+        **{key: np.zeros(0) for key in ("cycle", "chamfer", "spread", "gap", "guide")},
+        "count": np.zeros(0, np.int64),
+        "free_space": np.zeros(0, np.int8),
+    }
+    if N == 0:
+        return out
+    Pi, Pj = (None, None) if P is None else (P[i], P[j])
+    f = flow_at(field, units, T, i, p, direction=direction, poses=P) if flow is None else np.asarray(flow)
+    x = rigid_transform(Pi, p)
+    x1 = x + rotate(Pi, f.astype(np.float64))
+    p1 = inverse_transform(Pj, x1)  # the warped point in frame j's coordinates
+    b = flow_at(field, units, T, j, p1, direction=-direction, poses=P)
+    cycle = np.linalg.norm(x1 + rotate(Pj, b.astype(np.float64)) - x, axis=1)
+    nxt = np.asarray(next_points_m, np.float64)
+    if len(nxt):
+        tree = cKDTree(rigid_transform(Pj, nxt))
+        chamfer, _ = tree.query(x1)
+        count = tree.query_ball_point(x1, r=float(radius), return_length=True).astype(np.int64)
+    else:
+        chamfer, count = np.full(N, np.inf), np.zeros(N, np.int64)
+    kk = min(int(k), N - 1)
+    if kk >= 1:
+        _, idx = cKDTree(p).query(p, kk + 1)
+        fn = f[idx[:, 1:]].astype(np.float64)  # (N, k, 3) the neighbours' flow
+        spread = np.linalg.norm(fn - f[:, None, :], axis=2).mean(1)
+    else:
+        spread = np.zeros(N)
+    gap, fs = free_space(p1, depth, K, tol=tol)
+    dg = np.full(N, np.nan)
+    if guide is not None:
+        g, w = np.asarray(guide[0], np.float64), np.asarray(guide[1], np.float64)
+        sure = w > 0.5
+        dg[sure] = np.linalg.norm(f[sure] - g[sure], axis=1)
+    out.update(
+        flow=f.astype(np.float32),
+        cycle=cycle,
+        chamfer=chamfer,
+        count=count,
+        spread=spread,
+        gap=gap,
+        free_space=fs,
+        guide=dg,
+    )
+    return out
+
+
+def free_space(points_cam, depth, K, *, tol: float = 0.02):
+    """(gap (N,) metres, state (N,) int8) of camera points against a depth image: gap = the
+    point's z minus the observed depth at its nearest pixel (NaN where unknown); state -1 in
+    front (gap < -tol), 0 on, +1 behind (gap > tol), 2 unknown."""
+    N = len(points_cam)
+    gap = np.full(N, np.nan)
+    state = np.full(N, 2, np.int8)
+    if depth is None or K is None or N == 0:
+        return gap, state
+    d = np.asarray(depth, np.float64)
+    H, W = d.shape
+    with np.errstate(invalid="ignore"):
+        rc = np.floor(project_points(points_cam, K) + 0.5)
+        inside = np.all(np.isfinite(rc), 1) & (rc[:, 0] >= 0) & (rc[:, 0] < H) & (rc[:, 1] >= 0) & (rc[:, 1] < W)
+    sel = np.nonzero(inside)[0]
+    obs = d[rc[sel, 0].astype(np.int64), rc[sel, 1].astype(np.int64)]
+    ok = np.isfinite(obs) & (obs > 0)
+    sel, obs = sel[ok], obs[ok]
+    g = np.asarray(points_cam, np.float64)[sel, 2] - obs
+    gap[sel] = g
+    state[sel] = np.where(g < -tol, -1, np.where(g > tol, 1, 0))
+    return gap, state
+
+
+# ---- the confidence -----------------------------------------------------------------------
+def features(signals: dict, tau: float, tol: float = None) -> np.ndarray:
+    """(N, len(FEATURES)) the logistic's inputs (module docstring) from ``pair_signals``' dict."""
+    tau = float(tau)
+    tol = 2.0 * tau if tol is None else float(tol)
+    gap = np.asarray(signals["gap"], np.float64)
+    front = np.where(np.isfinite(gap), np.maximum(-gap - tol, 0.0), 0.0)
+    cols = [
+        np.log1p(np.minimum(signals["cycle"], 1e6) / tau),
+        np.log1p(np.minimum(signals["chamfer"], 1e6) / tau),
+        np.log1p(signals["count"]),
+        np.log1p(signals["spread"] / tau),
+        np.log1p(front / tau),
+        (np.asarray(signals["free_space"]) == 1).astype(np.float64),
+        np.log1p(np.nan_to_num(np.asarray(signals["guide"], np.float64), nan=0.0) / tau),
+        np.log1p(np.linalg.norm(np.asarray(signals["flow"], np.float64), axis=1) / tau),
+    ]
+    return np.stack([np.asarray(c, np.float64) for c in cols], 1)
+
+
+def logistic(X: np.ndarray, coefficients=COEFFICIENTS) -> np.ndarray:
+    """1 / (1 + exp(-(b0 + X b))) per row, float32 in [0, 1]."""
+    b = np.asarray(coefficients, np.float64)
+    z = b[0] + np.asarray(X, np.float64) @ b[1:]
+    return (0.5 * (1.0 + np.tanh(0.5 * z))).astype(np.float32)  # the logistic, without overflow
+
+
+def confidence(signals: dict, tau: float, coefficients=COEFFICIENTS, tol: float = None) -> np.ndarray:
+    """(N,) float32 in [0, 1] from ``pair_signals``' dict (module docstring)."""
+    return logistic(features(signals, tau, tol), coefficients)
+
+
+def fit_coefficients(X: np.ndarray, wrong: np.ndarray, *, l2: float = 1e-3) -> np.ndarray:
+    """Logistic regression of "right" (not ``wrong``) on X (N, F): (F + 1,) coefficients, b0
+    first, minimising the mean log loss (+ l2 |b|^2 on the slopes), the two classes weighted
+    equally (SciPy L-BFGS)."""
+    from scipy.optimize import minimize
+
+    X = np.asarray(X, np.float64)
+    y = 1.0 - np.asarray(wrong, np.float64)
+    n1 = max(y.sum(), 1.0)
+    n0 = max(len(y) - y.sum(), 1.0)
+    w = np.where(y > 0, 0.5 / n1, 0.5 / n0)
+    A = np.hstack([np.ones((len(X), 1)), X])
+
+    def loss(b):
+        z = A @ b
+        # log(1 + exp(-z)) for y = 1, log(1 + exp(z)) for y = 0
+        ll = np.logaddexp(0.0, np.where(y > 0, -z, z))
+        s = 0.5 * (1.0 + np.tanh(0.5 * z))
+        g = A.T @ (w * (s - y))
+        return float(np.sum(w * ll) + l2 * np.sum(b[1:] ** 2)), g + 2 * l2 * np.r_[0.0, b[1:]]
+
+    res = minimize(loss, np.zeros(A.shape[1]), jac=True, method="L-BFGS-B")
+    return res.x
+
+
+# ---- whole sequences ----------------------------------------------------------------------
+def settings(config: dict, units: Units) -> dict:
+    """{"tau", "radius"} of a run folder's config.json: its preset's relaxed threshold and its
+    last truncation radius (metres)."""
+    return {
+        "tau": relaxed_threshold(((config or {}).get("fit") or {}).get("preset")),
+        "radius": truncation_radius(config, units),
+    }
+
+
+def frame_confidence(
+    field,
+    units: Units,
+    sequence,
+    frame: int,
+    *,
+    tau: float,
+    radius: float,
+    poses=None,
+    flow=None,
+    depth=None,
+    coefficients=COEFFICIENTS,
+    with_signals: bool = False,
+):
+    """The confidence (N_i,) float32 of the forward flow of ``sequence.points[frame]`` (flow.npz's
+    ``flow_%06d`` rows; ``flow`` when already computed). depth: frame + 1's depth image for the
+    free-space test (used when the Sequence has intrinsics). poses: None = ``sequence.poses``,
+    False = none. With ``with_signals``: (confidence, the signals' dict)."""
+    i = int(frame)
+    P = sequence.poses if poses is None else (None if poses is False else poses)
+    K = sequence.intrinsics
+    pd = getattr(sequence, "point_data", None) or {}
+    guided = "guide_fw" in pd and "guide_fw_w" in pd
+    s = pair_signals(
+        field,
+        units,
+        len(sequence),
+        i,
+        sequence.points[i],
+        sequence.points[i + 1],
+        radius=radius,
+        flow=flow,
+        poses=P,
+        depth=depth if K is not None else None,
+        K=K,
+        tol=2.0 * tau,
+        guide=(pd["guide_fw"][i], pd["guide_fw_w"][i]) if guided else None,
+    )
+    c = confidence(s, tau, coefficients)
+    return (c, s) if with_signals else c
+
+
+def sequence_confidence(
+    field,
+    units: Units,
+    sequence,
+    *,
+    tau: float,
+    radius: float,
+    poses=None,
+    flows=None,
+    depths=None,
+    coefficients=COEFFICIENTS,
+    with_signals: bool = False,
+):
+    """``frame_confidence`` for every frame i < T - 1: a list (with ``with_signals`` also the
+    list of signal dicts). flows: optional list of the forward flows; depths: optional callable
+    or list, frame i -> (H, W) metres."""
+    confs, sigs = [], []
+    for i in range(len(sequence) - 1):
+        depth = None
+        if depths is not None:
+            depth = depths(i + 1) if callable(depths) else depths[i + 1]
+        c, s = frame_confidence(
+            field,
+            units,
+            sequence,
+            i,
+            tau=tau,
+            radius=radius,
+            poses=poses,
+            flow=None if flows is None else flows[i],
+            depth=depth,
+            coefficients=coefficients,
+            with_signals=True,
+        )
+        confs.append(c)
+        sigs.append(s)
+    return (confs, sigs) if with_signals else confs
+
+
+def with_confidence(items, field, units: Units, sequence, *, tau: float, radius: float, poses=None, depths=None):
+    """flow.npz's (key, array) items (``query.iter_sequence_flow``) with ``confidence_%06d``
+    (N_i,) float32 after each forward ``flow_%06d``: the same frame-at-a-time stream."""
+    for k, v in items:
+        yield k, v
+        if k.startswith("flow_") and k[len("flow_") :].isdigit():
+            i = int(k[len("flow_") :])
+            depth = None
+            if depths is not None and sequence.intrinsics is not None:
+                depth = depths(i + 1) if callable(depths) else depths[i + 1]
+            c = frame_confidence(field, units, sequence, i, tau=tau, radius=radius, poses=poses, flow=v, depth=depth)
+            yield f"confidence_{i:06d}", c
+
+
+def track_confidence(
+    field,
+    units: Units,
+    sequence,
+    tracks,
+    query_frame,
+    *,
+    tau: float,
+    radius: float,
+    poses=None,
+    coefficients=COEFFICIENTS,
+) -> np.ndarray:
+    """(T, Q) float32: each track's confidence at each frame, 1 at its query frame and the
+    product of its step confidences from there (forward steps to later frames, backward steps to
+    earlier ones). tracks: (T, Q, 3) metres in each frame's coordinates (tracks.npz ``points``);
+    query_frame (Q,). A step's confidence is ``pair_signals``' from the track's position, against
+    the next frame's fitted points (no free-space term: the visibility test covers it)."""
+    tr = np.asarray(tracks, np.float64)
+    T, Q, _ = tr.shape
+    P = sequence.poses if poses is None else (None if poses is False else poses)
+    q = np.asarray(query_frame, np.int64)
+    step_fwd = np.ones((T, Q), np.float32)  # confidence of the step s -> s + 1 at row s
+    step_bwd = np.ones((T, Q), np.float32)  # of the step s -> s - 1 at row s
+    for s in range(T):
+        for d, store, act in ((+1, step_fwd, q <= s), (-1, step_bwd, q >= s)):
+            if not (0 <= s + d < T) or not act.any():
+                continue
+            ok = act & np.all(np.isfinite(tr[s]), 1)
+            if not ok.any():
+                continue
+            sig = pair_signals(
+                field, units, T, s, tr[s, ok], sequence.points[s + d], radius=radius, direction=d, poses=P
+            )
+            store[s, ok] = confidence(sig, tau, coefficients)
+    out = np.ones((T, Q), np.float32)
+    for s in range(1, T):  # forward: rows after the query frame
+        later = q < s
+        out[s, later] = out[s - 1, later] * step_fwd[s - 1, later]
+    for s in range(T - 2, -1, -1):  # backward: rows before it
+        earlier = q > s
+        out[s, earlier] = out[s + 1, earlier] * step_bwd[s + 1, earlier]
+    return out
+
+
+# ---- scoring ------------------------------------------------------------------------------
+def auroc(score: np.ndarray, positive: np.ndarray) -> float:
+    """Area under the ROC curve of ``score`` for the ``positive`` class (the Mann-Whitney U:
+    the chance that a random positive scores above a random negative, ties counting half). NaN
+    when one class is empty."""
+    from scipy.stats import rankdata
+
+    s = np.asarray(score, np.float64).ravel()
+    pos = np.asarray(positive, bool).ravel()
+    n1, n0 = int(pos.sum()), int((~pos).sum())
+    if n1 == 0 or n0 == 0:
+        return float("nan")
+    r = rankdata(s)
+    return float((r[pos].sum() - n1 * (n1 + 1) / 2.0) / (n1 * n0))
+
+
+def sparsification(error: np.ndarray, confidence_: np.ndarray, fractions=(0.5, 0.8, 1.0)) -> dict:
+    """Mean error of the most confident fraction of vectors, and of the oracle's (the smallest
+    errors), per fraction: {"fractions", "kept", "oracle"}."""
+    e = np.asarray(error, np.float64).ravel()
+    c = np.asarray(confidence_, np.float64).ravel()
+    by_conf = e[np.argsort(-c, kind="stable")]
+    by_err = np.sort(e)
+    kept, oracle = [], []
+    for fr in fractions:
+        n = max(1, int(round(fr * len(e))))
+        kept.append(float(by_conf[:n].mean()))
+        oracle.append(float(by_err[:n].mean()))
+    return {"fractions": list(fractions), "kept": kept, "oracle": oracle}

@@ -1,0 +1,143 @@
+"""The flow confidence (taichi_flow/analysis/confidence.py) against exact answers: a field that
+is exactly right on a synthetic pair is confident everywhere, one perturbed on a region is not
+there; the free-space test on a plane; AUROC against a brute-force pair count; sparsification
+against a sort; track confidence accumulated from the query frame."""
+
+import itertools
+
+import numpy as np
+import pytest
+
+from capture.sequence import Sequence
+from taichi_flow.analysis import confidence as C
+from taichi_flow.units import Units
+
+UNITS = Units(scale=35.0)
+TAU = 0.01  # the tabletop preset's relaxed threshold
+RADIUS = 0.04
+V = np.array([0.012, -0.004, 0.003])  # m per frame
+
+
+class NumpyField:
+    """f(x, t, d) = d V (+ an error ``bump`` on the forward flow where x > ``edge``), model units."""
+
+    def __init__(self, bump=None, edge=0.0):
+        self.bump = None if bump is None else np.asarray(bump, np.float64)
+        self.edge = edge
+
+    def evaluate(self, x, t, d):
+        x = np.asarray(x, np.float64)
+        f = np.tile(np.sign(d) * V * UNITS.scale, (len(x), 1))
+        if self.bump is not None and d > 0:
+            f[UNITS.to_metres(x)[:, 0] > self.edge] += self.bump * UNITS.scale
+        return f
+
+
+def plane_points(n=40, z=1.0, spacing=0.004):
+    g = (np.arange(n) - n / 2) * spacing
+    xx, yy = np.meshgrid(g, g, indexing="ij")
+    return np.stack([xx.ravel(), yy.ravel(), np.full(xx.size, z)], 1)
+
+
+def pair_sequence(frames=2, K=None):
+    p0 = plane_points()
+    pts = [(p0 + k * V).astype(np.float32) for k in range(frames)]
+    return Sequence(points=pts, times=np.arange(frames) / 10.0, intrinsics=K)
+
+
+def test_exact_field_is_confident_everywhere():
+    seq = pair_sequence()
+    (conf,), (sig,) = C.sequence_confidence(NumpyField(), UNITS, seq, tau=TAU, radius=RADIUS, with_signals=True)
+    assert conf.shape == (len(seq.points[0]),) and conf.dtype == np.float32
+    np.testing.assert_allclose(sig["cycle"], 0.0, atol=1e-6)
+    np.testing.assert_allclose(sig["chamfer"], 0.0, atol=1e-5)
+    np.testing.assert_allclose(sig["spread"], 0.0, atol=1e-6)
+    assert np.all(sig["count"] >= 1)
+    assert conf.min() > 0.9
+
+
+def test_perturbed_region_is_not_confident_there():
+    seq = pair_sequence()
+    field = NumpyField(bump=[0.0, 0.0, 0.05], edge=0.02)  # 5 cm off the surface where x > 2 cm
+    (conf,), (sig,) = C.sequence_confidence(field, UNITS, seq, tau=TAU, radius=RADIUS, with_signals=True)
+    bad = seq.points[0][:, 0] > 0.02
+    assert bad.any() and (~bad).any()
+    np.testing.assert_allclose(sig["cycle"][bad], 0.05, atol=1e-5)  # the backward field does not undo it
+    assert conf[bad].max() < 0.5
+    far = seq.points[0][:, 0] < 0.0  # away from the region's border (the spread rises there)
+    assert conf[far].min() > 0.9
+    assert C.auroc(1.0 - conf, bad) > 0.99
+
+
+def test_free_space_states_on_a_plane():
+    K = np.array([[300.0, 0, 32], [0, 300.0, 24], [0, 0, 1]])
+    depth = np.full((48, 64), 1.0)
+    depth[:, :8] = 0.0  # no return on the left
+    pts = np.array([[0, 0, 0.9], [0, 0, 1.005], [0, 0, 1.1], [5.0, 0, 1.0], [-0.09, 0, 1.0]])
+    gap, state = C.free_space(pts, depth, K, tol=0.02)
+    np.testing.assert_array_equal(state, [-1, 0, 1, 2, 2])
+    np.testing.assert_allclose(gap[:3], [-0.1, 0.005, 0.1], atol=1e-9)
+    assert np.isnan(gap[3:]).all()
+    _, none = C.free_space(pts, None, None)
+    assert np.all(none == 2)
+
+
+def test_free_space_lowers_the_confidence_of_a_point_in_front():
+    K = np.array([[300.0, 0, 32], [0, 300.0, 24], [0, 0, 1]])
+    seq = pair_sequence(K=K)
+    field = NumpyField(bump=[0.0, 0.0, -0.2], edge=0.02)  # pulled 20 cm towards the camera
+    depth = np.full((48, 64), 1.0 + V[2])
+    (c_with,), (sig,) = C.sequence_confidence(
+        field, UNITS, seq, tau=TAU, radius=RADIUS, depths=[depth, depth], with_signals=True
+    )
+    (c_without,) = C.sequence_confidence(field, UNITS, seq, tau=TAU, radius=RADIUS)
+    bad = seq.points[0][:, 0] > 0.02
+    seen = bad & (sig["free_space"] == -1)
+    assert seen.sum() > 0.5 * bad.sum()
+    assert np.all(c_with[seen] <= c_without[seen])
+
+
+def test_auroc_matches_a_brute_force_pair_count():
+    rng = np.random.default_rng(3)
+    for n in (2, 7, 40):
+        score = rng.integers(0, 5, n).astype(float)  # ties on purpose
+        pos = rng.random(n) < 0.4
+        pos[0], pos[1] = True, False
+        wins = sum(1.0 if a > b else 0.5 if a == b else 0.0 for a, b in itertools.product(score[pos], score[~pos]))
+        assert C.auroc(score, pos) == pytest.approx(wins / (pos.sum() * (~pos).sum()))
+    assert np.isnan(C.auroc([1.0, 2.0], [True, True]))
+
+
+def test_sparsification_against_a_sort():
+    rng = np.random.default_rng(0)
+    err = rng.random(100)
+    sp = C.sparsification(err, -err)  # confidence ordered exactly as the oracle
+    np.testing.assert_allclose(sp["kept"], sp["oracle"])
+    np.testing.assert_allclose(sp["oracle"], [np.sort(err)[:50].mean(), np.sort(err)[:80].mean(), err.mean()])
+    worst = C.sparsification(err, err)
+    assert worst["kept"][0] > worst["oracle"][0] and worst["kept"][2] == pytest.approx(err.mean())
+
+
+def test_logistic_is_bounded_and_fit_recovers_the_side():
+    X = np.linspace(-5, 5, 201)[:, None]
+    wrong = X[:, 0] > 0.5
+    b = C.fit_coefficients(X, wrong)
+    assert b[1] < 0  # larger feature -> less confident
+    c = C.logistic(np.array([[-1e6], [1e6]]), b)
+    assert np.all((c >= 0) & (c <= 1)) and c[0] > 0.99 and c[1] < 0.01
+
+
+def test_track_confidence_is_one_at_the_query_frame_and_falls_along_bad_steps():
+    seq = pair_sequence(frames=4)
+    T, Q = 4, 5
+    q = np.array([0, 1, 3, 2, 0])
+    tr = np.stack([seq.points[k][[0, 10, 20, 30, 1599]] for k in range(T)])  # the exact tracks
+    good = C.track_confidence(NumpyField(), UNITS, seq, tr, q, tau=TAU, radius=RADIUS)
+    assert good.shape == (T, Q) and good.dtype == np.float32
+    np.testing.assert_array_equal(good[q, np.arange(Q)], 1.0)
+    assert good.min() > 0.7
+    for j in range(Q):  # non-increasing away from the query frame
+        assert np.all(np.diff(good[q[j] :, j]) <= 1e-6) and np.all(np.diff(good[: q[j] + 1, j]) >= -1e-6)
+    bad = C.track_confidence(NumpyField(bump=[0, 0, 0.05], edge=-1.0), UNITS, seq, tr, q, tau=TAU, radius=RADIUS)
+    assert bad[-1, 0] < 0.5 * good[-1, 0]
+    np.testing.assert_array_equal(bad[q, np.arange(Q)], 1.0)
