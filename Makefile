@@ -25,7 +25,7 @@ setup: $(STAMP)
 # plain fit compiles, so that a first `fit` does not pay the compile: two tiny plain fits, a 5-frame
 # 64x48 RGB-D recording (rigid + appearance guide, warm start, grid field; 3 frames miss two kernel
 # variants a longer recording compiles) and a 2-frame point-cloud pair (the LiDAR preset, its static
-# hold). A failure only warns: the first real fit then compiles as before (BENCHMARKS.md §17).
+# hold). A failure only warns: the first real fit then compiles as before (BENCHMARKS.md, "A first fit: compilation").
 warm-cache:
 	@d=$$(mktemp -d) && echo "warming Taichi's kernel cache (two tiny fits, ~15-60 s)" && \
 	if ( $(BIN)/taichi-flow -q synth $$d/rgbd --frames 5 --width 64 --height 48 && \

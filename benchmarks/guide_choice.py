@@ -1,5 +1,5 @@
 """What the plain fit's guide choice sees: rigid_guide.fragmentation of each recording, read as
-``--preset auto`` reads it, and the guide presets.guide_for picks (BENCHMARKS.md §19).
+``--preset auto`` reads it, and the guide presets.guide_for picks (BENCHMARKS.md, "Which guide the plain fit chooses").
 
     .venv/bin/python benchmarks/guide_choice.py REC [REC ...]
 """

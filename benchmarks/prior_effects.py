@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """EPE (mm; static = GT below 2 mm/frame, dynamic, per object) against the optimiser step for a
 small fit of a synthetic recording, with objective / field / sampling options: the figures of
-BENCHMARKS.md §11 (rigidity priors, static drift; issue 14 items 2-3). Figures only.
+docs/history.md §11 (rigidity priors, static drift). Figures only.
 
     taichi-flow synth REC --frames 8 --fps 15 --width 320 --height 240 --objects box,ball --seed 1
     python benchmarks/prior_effects.py REC --steps 200 --every 50 --obj '{"cluster_weight": 10}'

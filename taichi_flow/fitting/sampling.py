@@ -3,7 +3,7 @@
 Why not a random subset per frame: two independent random samples of the same static surface
 are not the same points, and the Chamfer terms pull every point of one towards its nearest
 point of the other, a different point a sample spacing away. The fit then learns flow on static
-surfaces that grows as it goes on (issue 14 item 3; docs/objective.md §12, BENCHMARKS.md §11).
+surfaces that grows as it goes on (docs/objective.md §12; the figures: docs/history.md §11).
 A voxel down-sampling at one
 voxel size for every frame (``capture.preprocess.voxel_downsample_indices``: the real point
 nearest each voxel's centroid) samples a static surface at the same places in every frame, up
