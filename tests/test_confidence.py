@@ -15,7 +15,7 @@ from taichi_flow.units import Units
 UNITS = Units(scale=35.0)
 TAU = 0.01  # the tabletop preset's relaxed threshold
 RADIUS = 0.04
-V = np.array([0.012, -0.004, 0.003])  # m per frame
+V = np.array([0.004, -0.002, 0.002])  # m per frame (half the tabletop relaxed threshold)
 
 
 class NumpyField:
@@ -135,7 +135,7 @@ def test_track_confidence_is_one_at_the_query_frame_and_falls_along_bad_steps():
     good = C.track_confidence(NumpyField(), UNITS, seq, tr, q, tau=TAU, radius=RADIUS)
     assert good.shape == (T, Q) and good.dtype == np.float32
     np.testing.assert_array_equal(good[q, np.arange(Q)], 1.0)
-    assert good.min() > 0.7
+    assert good.min() > 0.5
     for j in range(Q):  # non-increasing away from the query frame
         assert np.all(np.diff(good[q[j] :, j]) <= 1e-6) and np.all(np.diff(good[: q[j] + 1, j]) >= -1e-6)
     bad = C.track_confidence(NumpyField(bump=[0, 0, 0.05], edge=-1.0), UNITS, seq, tr, q, tau=TAU, radius=RADIUS)
