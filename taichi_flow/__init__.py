@@ -30,4 +30,8 @@ def __getattr__(name):
         from taichi_flow.fitting import loop as fit_loop
 
         return getattr(fit_loop, name)
+    if name in ("Stream", "StreamResult"):
+        from taichi_flow.fitting import stream
+
+        return getattr(stream, name)
     raise AttributeError(name)

@@ -1392,6 +1392,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--overwrite", action="store_true", help="--save: replace an existing file")
     s.set_defaults(func=cmd_view)
     _add_info_and_record(sub)
+    from taichi_flow.app import live
+
+    live.add_parser(sub)
     _add_quiet_after(sub)
     for sp in sub.choices.values():
         sp.formatter_class = (
