@@ -14,11 +14,10 @@ The model, in the order it is applied:
    probability ``flying``, returns a depth blended between the foreground and the background:
    ``a z_self + (1 - a) z_other`` with a uniform in [0.15, 0.85]. It lies on neither surface.
 3. **Axial noise.** ``sigma(z) = axial_mm * (z / 1 m)^2`` millimetres (Khoshelham and Elberink's
-   fit for the Kinect v1 is ~1.4 mm z^2; the default 2.3 is what the shared real garment pair
-   shows on its wall and shirt: 2.2-2.5 mm z^2 after a quadratic detrend over a patch). A
-   fraction ``correlated`` of the variance is spatially correlated over ``corr_px`` pixels (at
-   640 pixels wide, scaled with the width): a real sensor's noise comes in blobs (the real pair
-   has a lag-1 correlation of ~0.9 and ~0.3 at 8 pixels); the rest is white.
+   fit for the Kinect v1 is ~1.4 mm z^2; the default 2.3 is set from the shared real garment
+   pair's wall and shirt, docs/history.md §16). A fraction ``correlated`` of the variance is
+   spatially correlated over ``corr_px`` pixels (at 640 pixels wide, scaled with the width): a
+   real sensor's noise comes in blobs, as the real pair's does; the rest is white.
 4. **Disparity quantisation.** With ``disparity_step`` > 0 pixels, depth is rounded on the
    disparity grid ``d = f b / z`` (a raw Kinect v1: 1/8 pixel, baseline 7.5 cm: ~1 cm steps at
    2 m). Off by default: the shared real frames show 1 mm levels (the driver interpolates).

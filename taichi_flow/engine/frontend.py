@@ -5,9 +5,9 @@ process, offline cache or not (the cache keys the compiled code by that IR). For
 it visits it formats a source-position message (file, line, the line's text with a ``^^^``
 marker, wrapped by ``textwrap``) for the node's debug info. The engine's kernels inline small
 ``ti.func`` helpers into unrolled static loops, so the same source spans are visited thousands
-of times: measured here, that formatting was about 60 % of the front end's time, and the front
-end most of a first step's compile time when the offline cache is warm (BENCHMARKS.md, "Test
-suite and first-run cost").
+of times, and that formatting is a large part of the front end's time, which every new process
+pays even when the offline cache is warm (the figures: BENCHMARKS.md, "Step cost: the parts";
+docs/history.md, "Notes moved out of the code").
 
 ``install()`` wraps ``ASTTransformerContext.get_pos_info`` with a cache keyed by everything the
 message is made of (the file, the function, its line offset and indent, the node's type and

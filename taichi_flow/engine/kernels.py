@@ -19,7 +19,7 @@ CPU_TASK_ITEMS = 512
 
 def serial_pointwise() -> bool:
     """Whether cheap point-wise loops run serially (the CPU: a parallel loop there costs about
-    30-100 µs of thread-pool wake-up, benchmarks/thread_pool.py; CUDA, and the GPU paths on the
+    thread-pool wake-up, more than a cheap loop's work: benchmarks/thread_pool.py; CUDA, and the GPU paths on the
     CPU (``runtime.gpu_paths()``): never). Read when a kernel is compiled, as
     ``ti.loop_config(serialize=ti.static(serial_pointwise()))``."""
     return not runtime.gpu_paths()

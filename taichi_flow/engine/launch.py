@@ -2,8 +2,8 @@
 
 Taichi 1.7's ``Kernel.__call__`` derives the kernel's template instance from every argument
 again on every call (a type inspection per argument), then sets each argument through a chain
-of ``isinstance`` tests: about 20 µs plus 4.5-5.5 µs per ndarray argument here
-(benchmarks/launch_overhead.py), ~3 ms of the grid field's ~24 ms CPU step at 3,000 points.
+of ``isinstance`` tests: a cost per argument that adds up to a noticeable part of a grid step
+on the CPU (benchmarks/launch_overhead.py; the figures: BENCHMARKS.md, "Step cost: the parts").
 So ``fast`` wraps the kernels an optimiser step launches (the fields' forward and backward,
 the grid's fold and priors, the objective's terms, Adam and its norm, the Chamfer batch);
 kernels launched once per fit or on a rare path (grid builds, snapshots, the divergence

@@ -16,7 +16,7 @@ Chamfers per window instead of 20).
 Batches: the evaluations that do not depend on each other run together, each batch one field
 launch (``Field.forward_segments``) and one Chamfer launch (``ChamferBatch``): the 8 first steps;
 then per rollout sub-step j = 2..k its 4 evaluations; the 4 cycle evaluations. On the CPU every
-parallel loop pays a thread-pool wake-up (30-100 µs here, benchmarks/thread_pool.py) that is
+parallel loop pays a thread-pool wake-up (benchmarks/thread_pool.py) that is
 as large as a small evaluation, so a window costs about 10 parallel loops instead of about 60.
 The clouds of a batch are row ranges of one stage buffer; the observed frames are stacked once
 (``allP``).
@@ -94,8 +94,8 @@ class ObjectiveConfig:
 # CYCLE_* (row offset in the round-trip points, row offset in the start points, n, first item).
 SPEED_ROW, SPEED_N, SPEED_FIRST = 0, 1, 2
 CYCLE_RETURNED, CYCLE_HOME, CYCLE_N, CYCLE_FIRST = 0, 1, 2, 3
-# On the CPU they run serially: a few ns a point, less than the 30-100 µs a parallel loop pays to
-# wake the thread pool (kernels.serial_pointwise).
+# On the CPU they run serially: a few ns a point, less than a parallel loop pays to wake the
+# thread pool (kernels.serial_pointwise).
 
 
 @launch.fast

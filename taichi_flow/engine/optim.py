@@ -43,9 +43,8 @@ def _adam_step(
 ):
     """One Adam update of p[lo:hi]; with ``with_keep`` keep = p before it, with ``zero`` g = 0 after it.
     _LANES parameters per iteration, every load before every store (interleaved stores and
-    loads are slow in a parallel CPU loop). With the keep and zero writes it takes 1.1 ms for
-    663k parameters on 2 cores, against 1.9 ms for the plain update plus a copy and a zeroing
-    pass (benchmarks/store_order.py)."""
+    loads are slow in a parallel CPU loop), the keep and zero writes fused in: one pass instead
+    of three (benchmarks/store_order.py; BENCHMARKS.md, "Step cost: the parts")."""
     nb = (hi - lo) // _LANES
     for b in range(nb):
         o = lo + b * _LANES
@@ -93,7 +92,7 @@ def _sq_norm_runs(
     g: ti.types.ndarray(ndim=1), part: ti.types.ndarray(ndim=1), runs: ti.i32, lo: ti.i32, hi: ti.i32
 ) -> float:
     """|g|^2 on the CPU: one run of g per thread, each a plain loop that LLVM vectorises (the
-    parallel loop's reduction above does not vectorise: 0.48 → 0.19 ms for 663k values here),
+    parallel loop's reduction above does not vectorise; docs/history.md, s3),
     then the few run totals summed serially."""
     per = (hi - lo + runs - 1) // runs
     for ch, lane in ti.ndrange(runs, kernels.CPU_TASK_ITEMS):  # one task per run

@@ -8,17 +8,15 @@ and float64). ``ti.gpu`` is never used: it crashes on machines without a GPU.
 CPU worker pinning: Taichi's CPU thread pool wakes its workers for every parallel loop. When
 parallel loops follow each other closely (as an optimiser step's do), the second worker is
 often woken onto the core that is already busy and waits there for the scheduler to move it
-(measured on the 2-core VM: a 4 ms two-thread loop took 3.96 ms median back to back, i.e. one
-core, and 2.11 ms with the workers pinned; benchmarks/thread_pool.py). So on the CPU the
+(benchmarks/thread_pool.py; the figures: BENCHMARKS.md, "Step cost: the parts"). So on the CPU the
 pool's workers, found by the CPU time they take in a short calibration loop, are pinned one
 per core (``pin_threads``; env TAICHI_FLOW_PIN=0 turns it off). ``info()["pinned"]`` says
 whether it happened.
 
 Compilation: on the CPU, Taichi's advanced IR optimisation passes are off by default
-(``optimize``; env TAICHI_FLOW_OPTIMIZE=1 turns them on). With them, a first grid step on an
-empty offline cache compiled for 197 s and a first MLP step for 60 s; without, 28 s and 19 s,
-and the steps that follow ran at the same speed within the machine's noise (BENCHMARKS.md,
-"Test suite and first-run cost"). On CUDA, where this was not measured, Taichi's default stays.
+(``optimize``; env TAICHI_FLOW_OPTIMIZE=1 turns them on): they make a first step's compilation
+several times longer and the steps that follow no faster (BENCHMARKS.md, "Step cost: the
+parts"). On CUDA, where this was not measured, Taichi's default stays.
 
 Arch: ``cuda`` needs a usable GPU: without one ``init`` raises ``DeviceUnavailable`` (a
 ValueError: the CLI's one-line error and exit 2) instead of Taichi's silent fallback to the

@@ -33,10 +33,9 @@ two chunks' grid origins differ, hence the interpolation. The MLP's weights are 
 are: the same function of (x, local time), an initialisation only (its time axis is the
 previous chunk's). Then, as for chunk 0 and an unchunked fit, the field is regressed onto the
 guide's motion (``fit(regress_warm=True)``): the continuation is only a guess for the frames
-past the previous chunk, and 60 steps do not correct it. Measured (60 frames 320x240, ``--chunk
-20 --overlap 4 --max-steps 60``, BENCHMARKS.md): without the regression and the margins, chunk 1's
-frames 22-33 had a dynamic EPE of 3-4 mm (1.4 mm unchunked) and frame 33 (2 frames before the
-chunk's end) predicted 0.52 of the true motion (0.96 unchunked).
+past the previous chunk, and a few dozen steps do not correct it (without the regression and
+the margins a chunk's last owned frames lose much of their motion: docs/history.md §12, "Chunk
+ends"; the current figures: BENCHMARKS.md, "Long recordings: chunked against unchunked").
 
 Resume. chunks.json is written before the first chunk and again after each one, marking the
 chunks done; ``fit_chunked(..., resume=True)`` keeps the done chunks (their folders as they are),

@@ -8,7 +8,7 @@ same way. Lengths are metres unless they say model units (metres x scale).
   then carry over; the truncation radius sqrt(2) model units is 4 cm), at most 6,000 points per
   frame (a seeded sample, as the PyTorch reference samples).
 - ``lidar``: Argoverse-2-like sweeps. Scale 1 (truncation 1.41 m), every point, the grid
-  field's cells 2, 1, 0.5 m (chosen on the shared Argoverse 2 pair; see BENCHMARKS.md).
+  field's cells 2, 1, 0.5 m (chosen on the shared Argoverse 2 pair: docs/history.md §6).
 - ``auto`` (the CLI's default): not a row of the table but a rule (``resolve``): the sensor kind
   from the input (point clouds without pixels, or an Argoverse 2 log: ``lidar``; RGB-D:
   ``tabletop``), then that row, with the motion estimate of ``taichi_flow.fitting.motion`` setting the
@@ -58,14 +58,13 @@ PRESETS = {
         # (motion.MAX_SCENE_FRACTION): a fixed 15 cm cap sat below a real garment's 28 cm/frame
         fit_field="grid",
         motion={"factor": 2.0, "max_radius": float("inf"), "min_wide": 1.0, "coarse_cell": False},
-        # the table plane traps small movers: their nearest next-frame neighbours are table points
-        # (quality suite, fast-small-s1: pebble EPE 36 -> 16 mm, static 1.8 -> 1.2 mm with it removed);
-        # RANSAC inliers within 1 cm (4 mm, which keeps a cloth lying flat on the table, left
-        # table speckle that raised the static EPE to 5 mm)
+        # the table plane traps small movers: their nearest next-frame neighbours are table points;
+        # RANSAC inliers within 1 cm (a tighter 4 mm, which keeps a cloth lying flat on the table,
+        # leaves table speckle that raises the static EPE; the figures: docs/history.md §13)
         preprocess={"remove_plane": True, "plane_distance": 0.01},
         # RGB-D with colour: the rigid clusters' guesses, the colour flow's where they have none (on
-        # rendered scenes the rigid guide is the better one, 1.5 vs 3.8 mm on tabletop-s0; on a real
-        # garment it covers a fifth of the shirt and the colour flow twice that; the colour flow goes
+        # rendered scenes the rigid guide is the more accurate; on a real garment the colour flow
+        # covers more of the shirt: docs/history.md, "Notes moved out of the code"; the colour flow goes
         # first where the rigid guide fragments the scene, fit_loop.FRAGMENTED: docs/objective.md
         # §13); without colour guesses: the rigid guide alone (guide_for)
         guide="rigid+appearance",
@@ -79,7 +78,7 @@ PRESETS = {
         fit_field="grid",
         motion={"factor": 2.0, "max_radius": 4.0, "min_wide": 1.0, "coarse_cell": False},
         # the static hold (engine/priors.py static_hold): points the rigid guide calls still with a
-        # next-sweep point within 0.2 m held at zero flow (docs/objective.md §12, BENCHMARKS.md)
+        # next-sweep point within 0.2 m held at zero flow (docs/objective.md §12; BENCHMARKS.md, "LiDAR: static points")
         objective={"static_weight": 30.0, "static_margin": 0.2},
     ),
 }
@@ -123,13 +122,11 @@ def has_appearance(seq) -> bool:
 
 # a recording the rigid guide's DBSCAN cuts into fragments (rigid_guide.fragmentation: at least
 # FRAGMENTED_CLUSTERS registered clusters per frame, of fewer than FRAGMENTED_SIZE points on
-# average: a room-scale garment or body on a Kinect-class sensor, the real garment pair: 84-274
-# clusters of 17-55 points; rendered tabletops with the table removed: 2-7 of 550-1500): its guide is the
-# deformation graph (taichi_flow/fitting/guides/nonrigid.py) fed with the colour flow's guesses where there
-# are any. Measured on held-out scenes (BENCHMARKS.md, "Which guide for a deforming surface?"):
-# garment-real-2f s22/s23 fitted dynamic EPE 37.4/64.5 mm (rigid+appearance) -> 28.5/31.7 mm,
-# body-depth-5f s32 43.0 -> 34.1 mm (rigid -> nonrigid); on the tabletop the rigid guide is better
-# (tabletop-s5 guess 2.1 mm against 3.8 mm), so it keeps it.
+# average: a room-scale garment or body on a Kinect-class sensor, the real garment pair; rendered
+# tabletops with the table removed fall into a few large clusters): its guide is the deformation
+# graph (taichi_flow/fitting/guides/nonrigid.py) fed with the colour flow's guesses where there are
+# any, which follows such scenes better; on the tabletop the rigid guide is the better one, so it
+# keeps it (the figures: BENCHMARKS.md, "Which guide the plain fit chooses"; docs/history.md §19).
 FRAGMENTED_CLUSTERS, FRAGMENTED_SIZE = 20, 100
 
 

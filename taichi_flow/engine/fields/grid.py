@@ -40,7 +40,7 @@ point still in its hint point's cell takes that row.
 Memory: 6 parameters per stored vertex plus the tables, proportional to the occupied cells
 (never to the bounding box). The parameter gradient is a scatter: on CUDA (and with
 ``runtime.init(paths="gpu")`` on the CPU) with atomic adds; on the CPU (where float atomics are
-CAS loops, measured about 2x slower than plain adds on 2 cores) each thread takes a run of the
+CAS loops, slower than plain adds) each thread takes a run of the
 points and adds into a buffer of its own (thread 0 into ``grads``), and ``finish_backward``
 folds the buffers into ``grads`` once per step, in buffer order, over the parameters of the
 frames the step's evaluations touched: 6 V reals per extra thread. The CPU's sums are the same

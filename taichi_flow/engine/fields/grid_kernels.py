@@ -90,9 +90,9 @@ def _cell_sum(r, f, ws, cellv: ti.template(), params: ti.template(), dofs, K: ti
         wt = e[0] * e[1] * e[2]
         v = cellv[r, c]
         if ti.static(K == 3):
-            # branch-free: a missing corner reads vertex 0 with weight 0. The branch, unpredictable
-            # where cells lose corners, made the rollouts' and the cycle's forward 15-30 % slower;
-            # the static pass (K = 6) measured faster with it (BENCHMARKS.md, fifth session)
+            # branch-free: a missing corner reads vertex 0 with weight 0 (the branch is
+            # unpredictable where cells lose corners); the static pass (K = 6) keeps the branch,
+            # which is faster there (docs/history.md, s5)
             p = ti.max(v, 0) * 6 + dofs
             acc += (wt * ti.cast(v >= 0, float)) * ti.Vector([params[p + k] for k in ti.static(range(K))])
         else:
@@ -504,9 +504,8 @@ def make_prior(bufs: int):
         """Gathered per vertex (each edge is seen from both ends: half its value each, the full
         gradient at each end), so no atomics are needed. Over the vertices [v_lo, v_hi) of whole
         frames: a temporal edge to a frame outside is left out (spatial edges stay in a frame).
-        Every load comes before the stores (interleaving each += with the next load made this
-        pass 2.8 ms instead of 2.0 at 110k vertices: benchmarks/store_order.py shows the
-        pattern)."""
+        Every load comes before the stores (interleaved stores and loads are slow in a parallel
+        CPU loop: benchmarks/store_order.py; docs/history.md, s4)."""
         total = 0.0
         for v in range(v_lo, v_hi):
             ws = w_s * inv_h2[v] * gain2

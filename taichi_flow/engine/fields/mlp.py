@@ -52,28 +52,13 @@ INPUTS = ["x", "y", "z", "t", "d"]
 NUM_IN = 5
 NUM_OUT = 3
 
-# Register blocks of the cpu family (points x outputs per thread), measured on a 2-core Xeon
-# (benchmarks/bench_field.py): larger blocks spill, smaller ones reload operands.
-# Why dot products and not outer products (broadcast x, vector of outputs): Taichi 1.7 / LLVM
-# 15 vectorises the innermost runtime loop (the reduction loop) and, in the outer-product form,
-# does so with gathers; hiding that loop from the loop vectoriser lets the SLP vectoriser emit
-# 512-bit FMAs, but Taichi's 32-bit index arithmetic makes it gather the operands anyway
-# (measured 2x slower). The dot form gets contiguous 256-bit loads and FMAs.
-# Also tried (Taichi 1.7.4, measured in CPU seconds on the shared 2-core Xeon): weights packed
-# as a vector-typed ndarray (in, out/16) of vec16 so that the SLP vectoriser sees one struct per
-# load: the element addresses are still i32 arithmetic, so it emits 16-wide gathers (3x slower
-# than the dot form); TI_REAL_MATRIX_SCALARIZE=0 crashes LLVM's SLP vectoriser; accumulating
-# into the output rows in memory (axpy form) is not vectorised at all (5x slower). The blocks
-# below are the best of a sweep (2x8, 4x4, 3x4, 6x4, 8x4, 4x8; dW 4x4, 8x4, 4x8, 6x4).
-# The ceiling under all of this (benchmarks/jit_fma_check.py disassembles the JIT's code): Taichi
-# 1.7.4 emits NO fused multiply-adds on the CPU (its IR flags are reassoc/ninf/nsz without
-# contract, and its JIT target keeps LLVM's default FP fusion), and the loop vectoriser works
-# at 256 bits. A separate vmulps + vaddps per multiply-add at 256 bits caps a core at about
-# 24 flop/cycle, against 64 for the 512-bit FMAs NumPy's and PyTorch's BLAS use here. Measured
-# per 128 x 128 layer at 6,000 points on one core: forward ~36 GFLOP/s, the backward data pass
-# ~22 (its feature-major stores are strided; moving them into separate blocked transposes
-# measured no faster in place), dW ~53 (its reduction runs over 2,048 points, not 128 inputs,
-# so the horizontal sums at the end of each block cost little). NumPy's GEMM: ~105.
+# Register blocks of the cpu family (points x outputs per thread): the best of a sweep on the
+# development CPU (benchmarks/bench_field.py); larger blocks spill, smaller ones reload operands.
+# The layers are dot products over contiguous rows, the form Taichi 1.7 / LLVM 15 vectorises with
+# contiguous 256-bit loads; the outer-product, packed-vector and axpy forms end in gathers or in
+# no vectorisation at all. Taichi 1.7.4 emits no fused multiply-adds on the CPU
+# (benchmarks/jit_fma_check.py), which bounds these products below BLAS speed. The forms tried,
+# the sweep and the figures: docs/history.md, "Notes moved out of the code".
 CPU_FWD_BLOCK = (4, 4)
 CPU_BWD_BLOCK = (4, 4)
 CPU_DW_BLOCK = (4, 4)  # outputs x inputs per thread in dW

@@ -72,8 +72,8 @@ class NonrigidOptions:
     point: float = 0.1  # weight of the point-to-point part of the data residual (point-to-plane: 1)
     corr_weight: float = 1.0  # weight of a prior correspondence (x its confidence) relative to a data pair
     # weight of each node's pull towards no motion in the finest level (relative to its data pairs):
-    # a static wall or floor slides along itself at no data cost. Off: at 0.02 the body scene's static
-    # EPE went 27 -> 18 mm but its movers' 37 -> 39 mm and a swinging arm's 2.4 -> 5.3 cm
+    # a static wall or floor slides along itself at no data cost. Off: it lowers the static EPE but
+    # costs the movers more (docs/history.md, "Notes moved out of the code")
     stay: float = 0.0
     # a region (a voxel of this edge, model units; 0: none) whose points zero motion carries onto the
     # other frame as closely as the fitted warp (mean distance to the nearest other-frame point within
@@ -542,9 +542,9 @@ CORR_SPACING, HUBER_SPACING = 3.0, 3.0
 # test surfaces the points failing a tighter test were guessed about as well as those passing it)
 FB_NODE = 1.0
 LENGTHS = ("corr", "max_motion", "huber", "fb_tol", "static_region", "static_margin")
-# the static test's region edge (metres; 0: off) and margin (x the points' spacing). Off: at 0.24 m
-# and 1.0 the walking body's static EPE went 27 -> 9.6 mm (movers unchanged), but the lifted
-# garment's hands 51 -> 128 mm (regions around them judged still)
+# the static test's region edge (metres; 0: off) and margin (x the points' spacing). Off: it helps
+# the static EPE of a walking body's scene but judges the regions around a lifted garment's hands
+# still (docs/history.md, "Notes moved out of the code")
 STATIC_REGION_M, STATIC_MARGIN_SPACING = 0.0, 1.0
 
 
