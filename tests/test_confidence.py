@@ -141,3 +141,51 @@ def test_track_confidence_is_one_at_the_query_frame_and_falls_along_bad_steps():
     bad = C.track_confidence(NumpyField(bump=[0, 0, 0.05], edge=-1.0), UNITS, seq, tr, q, tau=TAU, radius=RADIUS)
     assert bad[-1, 0] < 0.5 * good[-1, 0]
     np.testing.assert_array_equal(bad[q, np.arange(Q)], 1.0)
+
+
+# ---- a fitted run: flow.npz, tracks.npz, the API ---------------------------------------------
+@pytest.fixture(scope="module")
+def fitted(small_recording, tmp_path_factory):
+    import taichi_flow
+    from taichi_flow.app import pipeline
+    from taichi_flow.fitting.loop import FitConfig
+
+    seq, rec = pipeline.open_input(small_recording, fit_cap=600)
+    res = taichi_flow.fit(seq, FitConfig(preset="tabletop", field="grid", max_steps=20, progress=False, arch="cpu"))
+    out = str(tmp_path_factory.mktemp("conf") / "run")
+    res.save(out)
+    return taichi_flow.load_run(out), rec
+
+
+def test_flow_file_and_api_carry_the_confidence(fitted):
+    from taichi_flow.app import pipeline
+
+    run, rec = fitted
+    T = run.num_frames
+    with np.load(pipeline.write_flow_file(run, rec)) as f:
+        keys = set(f.files)
+        assert {f"confidence_{i:06d}" for i in range(T - 1)} <= keys and f"confidence_{T - 1:06d}" not in keys
+        for i in (0, T - 2):
+            c = f[f"confidence_{i:06d}"]
+            assert c.dtype == np.float32 and c.shape == (len(f[f"points_{i:06d}"]),)
+            assert np.all((c >= 0) & (c <= 1))
+            flow, conf = run.flow(i, with_confidence=True)
+            np.testing.assert_allclose(flow, f[f"flow_{i:06d}"], atol=1e-6)
+            np.testing.assert_allclose(conf, c, atol=1e-5)
+    _, back = run.flow(2, direction=-1, with_confidence=True)
+    assert back.shape == (len(run.sequence.points[2]),)
+    with pytest.raises(ValueError, match="no frame"):
+        run.flow(T - 1, with_confidence=True)
+
+
+def test_tracks_file_carries_an_accumulated_confidence(fitted, tmp_path):
+    from taichi_flow.app import pipeline
+
+    run, rec = fitted
+    q = np.array([0, 2, run.num_frames - 1] * 4)
+    pts = np.stack([run.sequence.points[int(f)][k] for k, f in enumerate(q)]).astype(np.float64)
+    with np.load(pipeline.write_tracks_file(run, pts, q, recording=rec, out=str(tmp_path / "tracks.npz"))) as t:
+        c = t["confidence"]
+    assert c.shape == (run.num_frames, len(q)) and c.dtype == np.float32
+    np.testing.assert_array_equal(c[q, np.arange(len(q))], 1.0)
+    assert np.all((c >= 0) & (c <= 1))

@@ -155,7 +155,7 @@ def flow_image(
 
 
 # ---- files -------------------------------------------------------------------------------
-_FLOAT_KEYS = ("points_", "flow_", "flow_back_", "flow_image_")
+_FLOAT_KEYS = ("points_", "flow_", "flow_back_", "flow_image_", "confidence_")
 
 
 def _flow_dtype(k: str, v) -> np.ndarray:

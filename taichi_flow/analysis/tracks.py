@@ -212,9 +212,10 @@ def visibility(tracks, depths, K, *, tol: float = 0.02, poses=None) -> np.ndarra
 
 
 # ---- files ----------------------------------------------------------------------------------
-def save_tracks(path, points, visible, query_frame, label=None) -> None:
+def save_tracks(path, points, visible, query_frame, label=None, confidence=None) -> None:
     """tracks.npz (the keys of gt/tracks.npz), atomically: ``points`` (T, Q, 3) float32 m,
-    ``visible`` (T, Q) bool, ``query_frame`` (Q,) int32, and ``label`` (Q,) int32 when given."""
+    ``visible`` (T, Q) bool, ``query_frame`` (Q,) int32, ``label`` (Q,) int32 and ``confidence``
+    (T, Q) float32 in [0, 1] (``confidence.track_confidence``) when given."""
     pts = np.asarray(points)
     if pts.ndim != 3 or pts.shape[2] != 3:
         raise ValueError(f"{path}: points must be (T, Q, 3), got shape {pts.shape}")
@@ -231,6 +232,11 @@ def save_tracks(path, points, visible, query_frame, label=None) -> None:
         if lab.shape != (Q,):
             raise ValueError(f"{path}: label must be (Q,) = ({Q},), got shape {lab.shape}")
         arrays["label"] = lab.astype(np.int32)
+    if confidence is not None:
+        conf = np.asarray(confidence)
+        if conf.shape != (T, Q):
+            raise ValueError(f"{path}: confidence must be (T, Q) = ({T}, {Q}), got shape {conf.shape}")
+        arrays["confidence"] = conf.astype(np.float32)
     atomic_savez(path, arrays)
 
 

@@ -145,10 +145,25 @@ def write_flow_file(run, recording=None, full_res: bool = False) -> str:
                     )
 
         items = with_images(items)
+    items = _with_confidence(run, recording, items)
     path = run.file("flow.npz")
     with naming(path):
         write_flow_stream(path, _finite(items, path))  # a failure leaves the old flow.npz as it was
     return path
+
+
+def _with_confidence(run, recording, items):
+    """flow.npz's items with ``confidence_%06d`` after each forward flow (analysis/confidence.py;
+    the free-space test against the recording's next depth image where there is one)."""
+    from taichi_flow.analysis.confidence import settings, with_confidence
+
+    seq, depths = run.sequence, None
+    if recording is not None and seq.intrinsics is not None and seq.pixels is not None:
+        fr = seq.recording_frames
+        depths = lambda i: recording[fr[i]].depth  # noqa: E731
+    poses = run.poses if run.poses is not None else False
+    cfg = settings(run.config, run.units)
+    return with_confidence(items, run.field, run.units, seq, poses=poses, depths=depths, **cfg)
 
 
 def _finite(items, path):
@@ -211,13 +226,23 @@ def write_tracks_file(
         vis = visibility(pts, lambda i: recording[fr[i]].depth, recording.intrinsics.K)
     else:
         vis = np.ones(pts.shape[:2], bool)
+    conf = _track_confidence(run, pts, query_frame)
     path = out or run.file("tracks.npz")
     with naming(path):
-        save_tracks(path, pts, vis, np.asarray(query_frame), label=label)
+        save_tracks(path, pts, vis, np.asarray(query_frame), label=label, confidence=conf)
     if ply_dir:
         with naming(ply_dir):
             write_ply_frames(ply_dir, pts, vis)
     return path
+
+
+def _track_confidence(run, pts, query_frame):
+    """tracks.npz's ``confidence`` (T, Q): each step's confidence multiplied along the track."""
+    from taichi_flow.analysis.confidence import settings, track_confidence
+
+    poses = run.poses if run.poses is not None else False
+    cfg = settings(run.config, run.units)
+    return track_confidence(run.field, run.units, run.sequence, pts, np.asarray(query_frame), poses=poses, **cfg)
 
 
 def write_metrics_file(run, gt_path: str, static_scene: bool = False) -> dict:

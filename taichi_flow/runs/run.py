@@ -98,18 +98,51 @@ class Run:
                            f"recording, or edited); pass {option} RECORDING to point at the one it was fitted to")
         return path
 
-    def flow(self, frame: int, points=None, *, direction: int = +1) -> np.ndarray:
+    def flow(self, frame: int, points=None, *, direction: int = +1, with_confidence: bool = False):
         """Scene flow of frame ``frame`` over one frame interval: (N, 3) float32 metres per frame,
         in frame ``frame``'s axes. points: (N, 3) metres in that frame's coordinates; by default
         the frame's fitted points (``run.sequence.points[frame]``, the rows of flow.npz).
-        direction: +1 (to frame + 1) or -1 (to frame - 1, the field's backward output)."""
+        direction: +1 (to frame + 1) or -1 (to frame - 1, the field's backward output).
+        with_confidence: return (flow, confidence (N,) float32 in [0, 1]), the confidence of
+        taichi_flow/analysis/confidence.py (flow.npz's ``confidence_%06d`` for the fitted points
+        and direction +1), with the free-space test where the run's recording is found."""
         from taichi_flow.analysis.query import flow_at
         if points is None:
             if not (isinstance(frame, (int, np.integer)) and 0 <= frame < self.num_frames):
                 raise ValueError(f"frame {frame!r} is outside the run's frames 0..{self.num_frames - 1}")
             points = self.sequence.points[int(frame)]
-        return flow_at(self.field, self.units, self.num_frames, frame, points, direction=direction,
-                       poses=self.poses)
+        f = flow_at(self.field, self.units, self.num_frames, frame, points, direction=direction, poses=self.poses)
+        if not with_confidence:
+            return f
+        return f, self._confidence(int(frame), points, f, direction)
+
+    def _confidence(self, frame: int, points, flow, direction: int) -> np.ndarray:
+        from taichi_flow.analysis import confidence as C
+        j = frame + direction
+        if not (0 <= j < self.num_frames):
+            raise ValueError(f"frame {frame} has no frame {j} for a confidence (frames 0..{self.num_frames - 1})")
+        seq, depth, K = self.sequence, None, self.sequence.intrinsics
+        if K is not None and seq.pixels is not None:
+            rec = self._recording()
+            depth = None if rec is None else rec[seq.recording_frames[j]].depth
+        pd = seq.point_data
+        key = "guide_fw" if direction > 0 else "guide_bw"
+        guide = None
+        if points is seq.points[frame] and key in pd and key + "_w" in pd:
+            guide = (pd[key][frame], pd[key + "_w"][frame])
+        cfg = C.settings(self.config, self.units)
+        sig = C.pair_signals(self.field, self.units, self.num_frames, frame, points, seq.points[j],
+                             radius=cfg["radius"], direction=direction, flow=flow, poses=self.poses,
+                             depth=depth, K=K, tol=2.0 * cfg["tau"], guide=guide)
+        return C.confidence(sig, cfg["tau"])
+
+    def _recording(self):
+        """The run's recording opened (once; None where it is not found), for its depth images."""
+        if not hasattr(self, "_rec"):
+            import capture
+            path = self.find_recording(required=False) if self.recording_info is not None else None
+            self._rec = None if path is None else capture.open(path, **(self.sequence.meta.get("open_options") or {}))
+        return self._rec
 
     def track(self, points, from_frame=0, *, substeps: int = 1) -> np.ndarray:
         """Carry points through every frame of the run: (T, Q, 3) float32 metres, frame i's row
