@@ -7,7 +7,7 @@ each fitted frame pair (t, t+1):
 
 1. dense optical flow between the two grayscale images, both directions (OpenCV's DIS,
    ``cv2.DISOpticalFlow_create``, the ``medium`` preset by default: on a real garment pair its
-   lifted flow is 2.84 cm mean 3-D error where ``ultrafast`` gives 14.6 cm); the flow t+1 -> t
+   lifted flow is far closer than ``ultrafast``'s, docs/history.md §16); the flow t+1 -> t
    starts from the reverse of the flow t -> t+1 (``reversed_flow``);
 2. each fitted point's source pixel x (``Sequence.pixels``, (row, col)) is moved by the flow,
    x' = x + f(x), and checked forward-backward in 2-D: r = |f(x) + b(x')| (b sampled bilinearly)

@@ -139,7 +139,7 @@ def cap_indices(n: int, max_points: int | None, seed: int, frame_index: int) -> 
     return np.sort(rng.choice(n, size=int(max_points), replace=False))
 
 
-PLANE_SAMPLE = 20000  # RANSAC runs on at most this many points: the plane is found as well, 10x faster
+PLANE_SAMPLE = 20000  # RANSAC runs on at most this many points: the plane is found as well, much faster
 PLANE_SCORE = 4000  # and scores its candidate planes on at most this many of them
 
 

@@ -506,9 +506,8 @@ def _lift(t):
     """The garment scene's lift in [0, 0.75]: 0 at t = 0, 0.75 at t = 1 s, back to 0 at 2 s.
 
     0.75 gives the garment a mean motion of ~23 cm (up to ~36 cm) between the two frames 1 s
-    apart, as the held-out real garment pair (mean 23 cm): there, as on the real pair, DIS
-    optical flow (medium) lifted through the depth scores ~3-5 cm; at 1.0 (mean 31 cm) DIS fails
-    (36 cm)."""
+    apart, as the held-out real garment pair: a motion DIS optical flow (medium) still follows
+    there, as on the real pair; at 1.0 it does not (docs/history.md §16)."""
     return 0.75 * (0.5 - 0.5 * math.cos(math.pi * t))
 
 

@@ -55,7 +55,7 @@ PRESETS = {
             "num_buckets": 25,
         },
         # the widest radius follows the motion (2 x the estimate), within a quarter of the scene's size
-        # (motion.MAX_SCENE_FRACTION): a fixed 15 cm cap sat below a real garment's 28 cm/frame
+        # (motion.MAX_SCENE_FRACTION): a fixed cap sat below a real garment's motion per frame
         fit_field="grid",
         motion={"factor": 2.0, "max_radius": float("inf"), "min_wide": 1.0, "coarse_cell": False},
         # the table plane traps small movers: their nearest next-frame neighbours are table points;
