@@ -189,3 +189,26 @@ def test_tracks_file_carries_an_accumulated_confidence(fitted, tmp_path):
     assert c.shape == (run.num_frames, len(q)) and c.dtype == np.float32
     np.testing.assert_array_equal(c[q, np.arange(len(q))], 1.0)
     assert np.all((c >= 0) & (c <= 1))
+
+
+def test_export_has_a_confidence_column_and_drops_labels_below_min_confidence(fitted, tmp_path):
+    from taichi_flow.app import pipeline
+    from taichi_flow.app.cli import build_parser
+    from taichi_flow.runs import export as X
+
+    run, rec = fitted
+    pipeline.write_flow_file(run, rec)
+    with np.load(run.file("flow.npz")) as f:
+        c0 = f["confidence_000000"]
+    cut = float(np.median(c0))
+    out = X.export_run(run.path, str(tmp_path / "all"), fmt="npz", tracks=False)
+    with np.load(f"{out}/frame_000000.npz") as t:
+        np.testing.assert_array_equal(t["confidence"], c0)
+        assert t["flow_is_valid"].all()
+    out = X.export_run(run.path, str(tmp_path / "sure"), fmt="npz", tracks=False, min_confidence=cut)
+    with np.load(f"{out}/frame_000000.npz") as t:
+        np.testing.assert_array_equal(t["flow_is_valid"], c0 >= cut)
+        assert np.all(t["flow"][~t["flow_is_valid"]] == 0)
+        assert len(t["points"]) == len(c0)  # the points stay, their labels go
+    a = build_parser().parse_args(["export", "RUN", "--out", "OUT", "--min-confidence", "0.7"])
+    assert a.min_confidence == 0.7

@@ -51,7 +51,7 @@ def test_npz(run_dir, tmp_path):
     frames, objects = _truth(run_dir)
     for i, t in enumerate(frames):
         z = np.load(d / f"frame_{i:06d}.npz")
-        assert set(z.files) == {"points", "flow", "flow_is_valid", "pixels", "classes", "is_dynamic"}
+        assert set(z.files) == {"points", "flow", "flow_is_valid", "pixels", "classes", "is_dynamic", "confidence"}
         np.testing.assert_array_equal(z["points"], t["points"])
         np.testing.assert_array_equal(z["flow"], t["flow"])
         np.testing.assert_array_equal(z["flow_is_valid"], t["valid"])
@@ -86,6 +86,7 @@ def test_feather(run_dir, tmp_path):
             "col",
             "classes",
             "is_dynamic",
+            "confidence",
         ]
         c = {k: tab[k].to_numpy() for k in tab.column_names}
         np.testing.assert_array_equal(np.stack([c["x"], c["y"], c["z"]], 1), t["points"])
@@ -122,6 +123,7 @@ def test_csv_and_objects(run_dir, tmp_path):
         "col",
         "classes",
         "is_dynamic",
+        "confidence",
     ]
     assert len(rows) == sum(len(t["points"]) for t in frames)
     for r in rows[::37]:

@@ -7,7 +7,7 @@ field queried through ``query.flow_at`` (so with the run's poses, in the common 
   the warped point and x'' = x' + f(x', j, -d) the field's way back from it;
 - ``chamfer``: the Chamfer residual, the distance from x' to the nearest point of frame j, and
   ``count``, how many of frame j's points lie within the truncation radius of x' (the fit's last
-  radius: the points its objective could pull x' onto);
+  radius: the points its objective could pull x' onto; counted up to ``COUNT_CAP``);
 - ``spread``: the local spread of the flow, the mean |f_n - f| over the k nearest neighbours n of
   p in its own frame (a point whose flow disagrees with its neighbours');
 - ``gap`` (RGB-D, with frame j's depth image): the warped point's depth minus the depth observed at
@@ -56,6 +56,7 @@ PROVENANCE = (
     "garment-s2 (tabletop preset, grid field, fits of at most 120 s, 70,777 vectors)"
 )
 NEIGHBOURS = 8  # k of the local spread
+COUNT_CAP = 64  # the count within the truncation radius saturates here (a bounded cost on dense LiDAR sweeps)
 CONFIDENT = 0.5  # a vector is "confident" above this (the summary's fraction)
 _DEFAULT_TAU = {"tabletop": 0.01, "lidar": 0.10}
 
@@ -135,7 +136,8 @@ def pair_signals(
     if len(nxt):
         tree = cKDTree(rigid_transform(Pj, nxt))
         chamfer, _ = tree.query(x1)
-        count = tree.query_ball_point(x1, r=float(radius), return_length=True).astype(np.int64)
+        d_k, _ = tree.query(x1, k=min(COUNT_CAP, len(nxt)), distance_upper_bound=float(radius))
+        count = np.isfinite(np.asarray(d_k).reshape(N, -1)).sum(1).astype(np.int64)
     else:
         chamfer, count = np.full(N, np.inf), np.zeros(N, np.int64)
     kk = min(int(k), N - 1)

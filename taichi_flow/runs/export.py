@@ -24,6 +24,9 @@ when labels exist), ``ply`` (flow_%06d.ply: binary PLY with x, y, z, the flow, `
 (|flow|, metres per frame), validity and a speed colour). Tracks (RUN/tracks.npz): tracks.npz,
 tracks.feather / tracks.csv (one row per track per frame), or tracks_%06d.ply frames.
 ``meta.json`` names the run, the recording, the frames' axes, the columns and the class names.
+A run whose flow.npz has ``confidence_%06d`` (analysis/confidence.py) adds a ``confidence``
+column (float32 in [0, 1]; 0 on the last frame); with ``min_confidence`` the vectors below it are
+dropped from the labels (``flow_is_valid`` False, flow zero), the points kept.
 """
 from __future__ import annotations
 
@@ -118,7 +121,7 @@ def _rgbd_gt(run, rec_path, T):
     return (classes, dynamic), gt.object_names()
 
 
-def frame_tables(run, flow: dict, recording: str | None = None) -> tuple:
+def frame_tables(run, flow: dict, recording: str | None = None, min_confidence: float | None = None) -> tuple:
     """The run's frames as columns -> (list of T dicts name -> (N_i,) or (N_i, k) array, meta dict).
     The classes come from the recording the run was fitted to (``recording``, or the path kept in
     config.json, checked against its digest: ``Run.find_recording``); a run whose recording had
@@ -148,6 +151,9 @@ def frame_tables(run, flow: dict, recording: str | None = None) -> tuple:
         else:
             f = np.zeros((n, 3), np.float32)
             valid = np.zeros(n, bool)
+        conf = _confidence(run, flow, i, n, T, min_confidence)
+        if conf is not None and min_confidence is not None:
+            valid = valid & (conf >= float(min_confidence))
         if poses is not None and i < T - 1:
             pts, f = label_convention_flow(pts, f, poses[0][i], poses[0][i + 1], poses[1])
         elif poses is not None:
@@ -157,6 +163,8 @@ def frame_tables(run, flow: dict, recording: str | None = None) -> tuple:
             t["pixels"] = np.asarray(flow[f"pixels_{i:06d}"], np.int32)
         if "keep_index" in seq.point_data:
             t["keep_index"] = np.asarray(seq.point_data["keep_index"][i], np.int64)
+        if conf is not None:
+            t["confidence"] = conf
         frames.append(t)
     names = {}
     if lidar:
@@ -177,6 +185,22 @@ def frame_tables(run, flow: dict, recording: str | None = None) -> tuple:
             "class_names": {str(k): v for k, v in names.items()} or None,
             "has_ground_truth": any("classes" in t for t in frames)}
     return frames, meta
+
+
+def _confidence(run, flow: dict, i: int, n: int, T: int, min_confidence):
+    """Frame i's confidence (n,) float32 from flow.npz (zeros on the last frame), or None when
+    flow.npz has none (an error with ``min_confidence``)."""
+    if not any(k.startswith("confidence_") for k in flow):
+        if min_confidence is not None:
+            raise ExportError(f"{run.file('flow.npz')}: has no confidence_%06d for --min-confidence; rewrite it "
+                              "with `taichi-flow flow RUN`")
+        return None
+    if i == T - 1:
+        return np.zeros(n, np.float32)
+    key = f"confidence_{i:06d}"
+    if key not in flow or np.shape(flow[key]) != (n,):
+        raise ExportError(f"{run.file('flow.npz')}: {key} is missing or not ({n},)")
+    return np.asarray(flow[key], np.float32)
 
 
 def _lidar_gt(run, rec_path, frames):
@@ -202,7 +226,7 @@ def columns(t: dict) -> dict:
         c["row"], c["col"] = t["pixels"][:, 0], t["pixels"][:, 1]
     if "keep_index" in t:
         c["keep_index"] = t["keep_index"]
-    for k in ("classes", "is_dynamic"):
+    for k in ("classes", "is_dynamic", "confidence"):
         if k in t:
             c[k] = t[k]
     return c
@@ -373,10 +397,11 @@ def _load_npz(path, what):
 
 
 def export_run(run_dir: str, out_dir: str, fmt: str = "npz", tracks: bool = True, overwrite: bool = False,
-               recording: str | None = None) -> str:
+               recording: str | None = None, min_confidence: float | None = None) -> str:
     """Export one run folder into ``out_dir`` (must not exist, unless ``overwrite``: then an existing
     export there is replaced once the new one is complete); returns ``out_dir``. ``recording``:
-    where the run's recording is when it has moved (``frame_tables``)."""
+    where the run's recording is when it has moved (``frame_tables``); ``min_confidence``: drop the
+    flow labels below this confidence (``frame_tables``)."""
     if fmt not in FORMATS:
         raise ExportError(f"unknown format {fmt!r}; choose from {', '.join(FORMATS)}")
     from taichi_flow.runs.run import load_run
@@ -389,7 +414,9 @@ def export_run(run_dir: str, out_dir: str, fmt: str = "npz", tracks: bool = True
         frames, meta, tr = None, *_tapvid3d_export(run, recording)
     else:
         flow = _load_npz(run.file("flow.npz"), "write it with `taichi-flow flow RUN`")
-        frames, meta = frame_tables(run, flow, recording)
+        frames, meta = frame_tables(run, flow, recording, min_confidence)
+        if min_confidence is not None:
+            meta["min_confidence"] = float(min_confidence)
         tr = None
         if tracks and os.path.exists(run.file("tracks.npz")):
             tr = _load_npz(run.file("tracks.npz"), "tracks")
@@ -458,7 +485,7 @@ def _jpeg_frames(run, recording=None):
 
 
 def export_runs(run_dirs, out: str, fmt: str = "npz", tracks: bool = True, overwrite: bool = False,
-                recording: str | None = None):
+                recording: str | None = None, min_confidence: float | None = None):
     """Export each run into ``out/NAME`` (the run folder's name; runs of one call with the same
     name get -2, -3...). A NAME already in ``out`` is an error naming it, or with ``overwrite``
     is replaced. Yields (run_dir, out_dir) as each is written. Every run and every target is
@@ -478,4 +505,5 @@ def export_runs(run_dirs, out: str, fmt: str = "npz", tracks: bool = True, overw
                 raise ExportError(f"{os.path.join(out, name)}: exists; pass --overwrite to replace it, "
                                   "or choose another --out")
     for r, name in zip(run_dirs, names):
-        yield r, export_run(r, os.path.join(out, name), fmt, tracks, overwrite=overwrite, recording=recording)
+        yield r, export_run(r, os.path.join(out, name), fmt, tracks, overwrite=overwrite, recording=recording,
+                            min_confidence=min_confidence)
