@@ -4,7 +4,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup demo test clean bench warm-cache
+.PHONY: setup demo test lint clean bench warm-cache
 
 $(STAMP): pyproject.toml
 	@if [ "$$(id -u)" = "0" ] && ! ldconfig -p 2>/dev/null | grep -q libusb-1.0; then \
@@ -41,7 +41,15 @@ warm-cache:
 demo: $(STAMP)
 	$(BIN)/taichi-flow demo --out runs/demo --overwrite
 
-test: $(STAMP)
+# Style and architecture (settings in pyproject.toml): lint, format, the import contracts
+# (docs/architecture.md), types of the public API.
+lint: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+	$(BIN)/lint-imports
+	$(BIN)/mypy
+
+test: $(STAMP) lint
 	$(BIN)/python -m pytest -q -n 2 --dist loadgroup --durations=15 tests
 
 clean:

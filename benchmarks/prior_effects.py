@@ -128,7 +128,7 @@ if a.scale:
 if a.lr:
     kw["lr"] = a.lr
 cfg = FitConfig(**kw)
-from taichi_flow.fitting.loop import make_units
+from taichi_flow.fitting.loop import make_units  # noqa: E402
 
 units = make_units(seq, cfg)
 t0 = time.time()

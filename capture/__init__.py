@@ -3,14 +3,16 @@
 ``capture.open(path)`` detects a recording's layout (Open3D folder, TUM RGB-D, RealSense .bag,
 Azure Kinect .mkv, a folder of point-cloud frames, an Argoverse 2 log) and returns a lazy
 ``Recording``; ``Recording.to_sequence(**preprocessing)`` makes the ``capture.Sequence``
-that a field is fitted to. Submodules: ``intrinsics``, ``geometry``, ``preprocess``,
-``layouts``, ``record`` (RealSense capture), ``synthetic`` (a tabletop renderer with exact ground
-truth, imported on first use), ``argoverse``.
+that a field is fitted to. Submodules: ``readers`` (one per format: ``layouts``, ``rosbag``,
+``argoverse``), ``timing`` (pairing colour with depth), ``intrinsics``, ``geometry``,
+``preprocess``, ``appearance`` (the colour guide), ``record`` (RealSense capture), ``synthetic``
+(the renderer with exact ground truth, imported on first use), ``sensor_noise``.
 """
 
 from __future__ import annotations
 
 import importlib
+import os
 
 from capture.geometry import backproject_depth  # noqa: F401
 from capture.sequence import Sequence, SequenceError  # noqa: F401
@@ -18,10 +20,17 @@ from capture.errors import CaptureError, FrameError, IntrinsicsError, LayoutErro
 from capture.intrinsics import TUM_DEFAULT, Intrinsics, load_intrinsics  # noqa: F401
 from capture.recording import Frame, Recording  # noqa: F401
 
-_LAZY = ("synthetic", "argoverse", "record", "layouts", "preprocess", "rosbag")
+_LAZY = ("synthetic", "record", "preprocess", "readers")
 
 
-def open(path, *, depth_scale=None, intrinsics=None, fps=None, **options) -> Recording:  # noqa: A001 - the API name
+def open(  # noqa: A001 - the API name
+    path: str | os.PathLike,
+    *,
+    depth_scale: float | None = None,
+    intrinsics: object = None,
+    fps: float | None = None,
+    **options: object,
+) -> Recording:
     """Open a recording lazily; frames are read when accessed.
 
     path: a folder, a .bag/.mcap/.db3/.mkv file, or a ROS 2 bag folder. depth_scale: depth units per metre (default 1000 for the
@@ -37,7 +46,7 @@ def open(path, *, depth_scale=None, intrinsics=None, fps=None, **options) -> Rec
     return open_recording(path, depth_scale=depth_scale, intrinsics=intrinsics, fps=fps, **options)
 
 
-def __getattr__(name):
+def __getattr__(name: str) -> object:
     if name in _LAZY:
         return importlib.import_module(f".{name}", __name__)
     raise AttributeError(f"module 'capture' has no attribute {name!r}")

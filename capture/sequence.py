@@ -35,7 +35,7 @@ class Sequence:
     point_data: dict = field(default_factory=dict)  # name -> T x (N_i, ...) per-point arrays
     meta: dict = field(default_factory=dict)  # JSON-able extras (fps, depth_scale, preset hints)
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         self.points = [np.asarray(p) for p in self.points]
         self.times = np.asarray(self.times, dtype=np.float64)
         T = len(self.points)
@@ -76,7 +76,7 @@ class Sequence:
                 raise SequenceError(f"poses must be finite (T, 4, 4) = ({T}, 4, 4), got {self.poses.shape}")
 
     @staticmethod
-    def _per_point(name, arrs, n, tail, dtype):
+    def _per_point(name: str, arrs: list | None, n: list, tail: tuple, dtype: Any) -> list | None:
         if arrs is None:
             return None
         arrs = [np.asarray(a) for a in arrs]
@@ -105,7 +105,7 @@ class Sequence:
             return float(1.0 / np.median(np.diff(self.times)))
         return 1.0
 
-    def __getitem__(self, sl) -> "Sequence":
+    def __getitem__(self, sl: int | slice) -> "Sequence":
         """Frames by a slice (a frame range); the result is a new Sequence."""
         if isinstance(sl, int):
             sl = slice(sl, sl + 1 if sl != -1 else None)
@@ -115,8 +115,9 @@ class Sequence:
         if len(idx) == 0:
             raise SequenceError(f"slice {sl} selects no frames of {len(self)}")
         pick = lambda lst: None if lst is None else [lst[i] for i in idx]
+        points = [self.points[i] for i in idx]
         return Sequence(
-            points=pick(self.points),
+            points=points,
             times=self.times[list(idx)],
             colors=pick(self.colors),
             pixels=pick(self.pixels),

@@ -12,6 +12,7 @@ t = p(idx) / p[-1] - 0.5, with p interpolated linearly between frames for fracti
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -25,7 +26,7 @@ class Units:
     # None when the frames are consecutive (0, 1, ..., T-1), as for every recording without skips
     frame_positions: tuple | None = None
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         self.scale = float(self.scale)
         self.offset = np.asarray(self.offset, dtype=np.float64).reshape(3)
         if not (self.scale > 0 and np.isfinite(self.scale)):
@@ -53,7 +54,7 @@ class Units:
         return time_feature(idx, num_frames, self.frame_positions)
 
 
-def check_positions(positions) -> tuple | None:
+def check_positions(positions: Sequence[int] | None) -> tuple | None:
     """``frame_positions`` as a tuple of ints 0 = p[0] < p[1] < ...; None when consecutive or None."""
     if positions is None:
         return None
@@ -63,13 +64,13 @@ def check_positions(positions) -> tuple | None:
     return None if p == list(range(len(p))) else tuple(p)
 
 
-def positions_of(recording_frames) -> tuple | None:
+def positions_of(recording_frames: Sequence[int]) -> tuple | None:
     """Sequence frame -> recording frame indices (``Sequence.recording_frames``) -> ``frame_positions``."""
     fr = [int(v) for v in recording_frames]
     return check_positions([v - fr[0] for v in fr])
 
 
-def time_feature(idx: float, num_frames: int, positions=None) -> float:
+def time_feature(idx: float, num_frames: int, positions: Sequence[int] | None = None) -> float:
     """The field's time input for (possibly fractional) frame index ``idx`` of an N-frame sequence.
 
     positions: ``Units.frame_positions`` (None = evenly spaced frames: idx / (N - 1) - 0.5)."""
@@ -83,7 +84,7 @@ def time_feature(idx: float, num_frames: int, positions=None) -> float:
     return p / positions[-1] - 0.5
 
 
-def frame_of_time(t: float, num_frames: int, positions=None) -> float:
+def frame_of_time(t: float, num_frames: int, positions: Sequence[int] | None = None) -> float:
     """The inverse of ``time_feature``: the fractional sequence frame at time input t, clamped to
     the sequence (the grid field's frame slots are sequence frames)."""
     if num_frames <= 1:

@@ -366,7 +366,7 @@ def test_grid_hinted_segments_equal_plain_ones(ti64):
     def run(like):
         field.reset_tape()
         field.zero_grad()
-        out, gx = kernels.ndarray((3 * n, 3)), kernels.ndarray((2 * n, 3))
+        out, _gx = kernels.ndarray((3 * n, 3)), kernels.ndarray((2 * n, 3))
         h = field.forward_segments(X, out, segs, like=like)
         field.backward_segments(h, g, None)
         field.finish_backward()

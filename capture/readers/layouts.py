@@ -45,11 +45,12 @@ from capture.recording import (
     poses_for,
     read_meta,
 )
+from capture.timing import TUM_MAX_DT, associate
+
 
 COLOR_EXT = (".png", ".jpg", ".jpeg")
 POINT_EXT = (".ply", ".pcd", ".npy", ".npz")
 MAX_COORDINATE_M = 1e5  # 100 km: beyond, float32 keeps less than a centimetre (other units, or a bad file)
-from capture.timing import TUM_MAX_DT, associate
 
 
 def natural_key(path: str):

@@ -543,7 +543,7 @@ class MLPField(Field):
         if int(depth) < 1 or int(width) < 1:
             raise ValueError(f"MLPField: depth and width must be >= 1, got depth={depth}, width={width}")
         self.depth, self.width, self.seed = int(depth), int(width), int(seed)
-        info = runtime.info()
+        runtime.info()  # the runtime must be initialised first (raises otherwise)
         if layout == "auto":
             layout = "gpu" if runtime.gpu_paths() else "cpu"
         if layout not in ("cpu", "gpu"):
