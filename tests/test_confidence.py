@@ -212,3 +212,18 @@ def test_export_has_a_confidence_column_and_drops_labels_below_min_confidence(fi
         assert len(t["points"]) == len(c0)  # the points stay, their labels go
     a = build_parser().parse_args(["export", "RUN", "--out", "OUT", "--min-confidence", "0.7"])
     assert a.min_confidence == 0.7
+
+
+def test_summary_gives_the_fraction_of_confident_vectors():
+    from taichi_flow.analysis.summary import format_summary, run_summary
+
+    flow = {
+        "flow_000000": np.full((4, 3), 0.01),
+        "confidence_000000": np.array([0.9, 0.2, 0.6, 0.7], np.float32),
+        "flow_000001": np.zeros((2, 3)),
+        "confidence_000001": np.array([0.1, 0.95], np.float32),
+    }
+    s = run_summary(flow=flow, num_frames=3)
+    assert s["confident_fraction"] == pytest.approx(4 / 6) and s["confident_threshold"] == C.CONFIDENT
+    assert "66.7 % of the flow vectors above 0.5" in format_summary(s)
+    assert "confident_fraction" not in run_summary(flow={"flow_000000": np.zeros((3, 3))}, num_frames=2)

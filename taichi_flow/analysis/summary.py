@@ -61,6 +61,12 @@ def run_summary(
             out["moving_fraction"] = float(np.mean(s >= min_speed))
             out["speed_median_m_per_frame"] = float(np.median(s))
             out["speed_p95_m_per_frame"] = float(np.percentile(s, 95))
+        c = [np.asarray(flow[k]) for i in range(num_frames - 1) if (k := f"confidence_{i:06d}") in flow]
+        if c and sum(len(x) for x in c):
+            from taichi_flow.analysis.confidence import CONFIDENT
+
+            out["confident_fraction"] = float(np.mean(np.concatenate(c) > CONFIDENT))
+            out["confident_threshold"] = float(CONFIDENT)
     if tracks is not None and "visible" in tracks:
         vis = np.asarray(tracks["visible"], bool)
         out["tracks"] = int(vis.shape[1])
@@ -100,6 +106,11 @@ def format_summary(s: dict, fit_line: bool = True) -> str:
             f"flow: {100 * s['moving_fraction']:.1f} % of points move >= "
             f"{s['min_speed_m_per_frame'] * 1000:g} mm/frame; speed median {sp(s['speed_median_m_per_frame'])}, "
             f"95th percentile {sp(s['speed_p95_m_per_frame'])}"
+        )
+    if "confident_fraction" in s:
+        lines.append(
+            f"confidence: {100 * s['confident_fraction']:.1f} % of the flow vectors above "
+            f"{s['confident_threshold']:g} (analysis/confidence.py)"
         )
     if "tracks" in s:
         lines.append(f"tracks: {s['tracks_visible_at_end']} of {s['tracks']} visible in the last frame")
