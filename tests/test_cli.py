@@ -30,7 +30,7 @@ def fitted(tmp_path_factory):
     rec, run = d / "rec", d / "run"
     r = cli("synth", rec, "--frames", 6, "--width", 160, "--height", 120)
     assert r.returncode == 0, r.stderr
-    r = cli("fit", rec, "--out", run, "--arch", "cpu", "--max-steps", 12, "--depth", 3, "--max-points", 300)
+    r = cli("fit", rec, "--out", run, "--arch", "cpu", "--max-steps", 12, "--max-points", 300)
     assert r.returncode == 0, r.stderr
     return rec, run
 

@@ -15,12 +15,6 @@ import time
 
 import numpy as np
 
-SCALE_HELP = (
-    "model units per metre (default: the preset's, tabletop 35, lidar 1). The loss only "
-    "sees motion under sqrt(2) model units per frame (4 cm at scale 35): a recording whose "
-    "objects move more than that between frames needs a smaller scale"
-)
-
 
 class UserError(Exception):
     pass
@@ -88,56 +82,33 @@ def cmd_synth(a):
 
 
 def _fit_config(a):
+    """The FitConfig of the fit options on namespace ``a`` (taichi_flow.app.options: an option the
+    namespace lacks keeps FitConfig's default); an option the fit's field does not use is refused."""
     from taichi_flow.engine import device
 
     device.require(a.arch)  # --arch cuda without a GPU: one line and exit 2, before any work
-    from taichi_flow.fitting.loop import FitConfig
+    from taichi_flow.app import options
     from taichi_flow.engine.objective import ObjectiveConfig
+    from taichi_flow.fitting.loop import FitConfig, _check_field_options
 
     try:
-        obj = ObjectiveConfig(
-            cycle_weight=a.cycle_weight,
-            advance_time=a.advance_time,
-            rollout=a.rollout,
-            window=a.window,
-            cluster_weight=getattr(a, "cluster_weight", 0.0),
-            rigidity_weight=getattr(a, "rigidity_weight", 0.0),
-        )
+        values, objective = options.config_values(a)
+    except ValueError as e:  # a --field-option that is not KEY=VALUE
+        raise UserError(str(e)) from None
+    try:
+        obj = ObjectiveConfig(**objective)
     except ValueError as e:  # its messages start with the option's name: window, rollout, cluster_weight
         name, _, rest = str(e).partition(" ")
         raise UserError(f"--{name.replace('_', '-')} {rest}") from None
-    opts = {}
-    for kv in a.field_option or []:
-        k, sep, v = kv.partition("=")
-        if not sep or not k:
-            raise UserError(f"--field-option expects KEY=VALUE, got {kv!r}")
-        try:
-            opts[k] = json.loads(v)
-        except json.JSONDecodeError:
-            opts[k] = v
-    return FitConfig(
-        preset=a.preset,
-        scale=a.scale,
-        field=a.field,
-        depth=a.depth,
-        epochs=a.epochs,
-        field_options=opts,
-        patience=a.patience,
-        stop=getattr(a, "stop", "plateau"),
-        max_steps=a.max_steps,
-        max_seconds=a.max_seconds,
-        max_points=a.max_points,
-        seed=a.seed,
-        arch=a.arch,
-        lr=a.lr,
-        lr_schedule=a.lr_schedule,
-        objective=obj,
-        use_poses=a.use_poses,
-        progress=not a.quiet,
-        checkpoint_every=getattr(a, "checkpoint_every", 30),
-        cap_sampling=getattr(a, "cap_sampling", "random"),
-        guide=getattr(a, "guide", "auto"),
-    )
+    cfg = FitConfig(**values, objective=obj)
+    field = options.resolved_field(cfg.preset, cfg.field)  # None: known once the data is read
+    if field is not None:
+        refusal = options.unused_option(values, field, given=cfg.field)
+        if refusal:
+            raise UserError(refusal)
+        if cfg.field == "auto":  # the --field-option keys of the field the preset will choose, before any work
+            _check_field_options(field, cfg.field_options)
+    return cfg
 
 
 def cmd_fit(a, callback=None):
@@ -884,10 +855,11 @@ def cmd_export(a):
         tracks=not a.no_tracks,
         overwrite=a.overwrite,
         recording=getattr(a, "recording", None),
-        min_confidence=getattr(a, "min_confidence", None),
     ):
         print(f"exported {src} -> {out}")
 
+
+DEMO_HELP = {"max_steps": "also stop the fit after this many steps"}  # demo's own help of the fit's options
 
 RECORDING_HELP = (
     "the recording the run was fitted to, when it has moved (default: the absolute path config.json "
@@ -912,100 +884,12 @@ Rerun's own flags also work: --connect/--url (a running viewer), --save FILE.rrd
 
 
 def _add_fit_options(s):
-    """The options of `fit` that `batch` shares (everything but INPUT, --out, --resume, --gt)."""
-    s.add_argument(
-        "--preset",
-        choices=("auto", "tabletop", "lidar"),
-        default="auto",
-        help="auto (default): the sensor kind from the input (RGB-D: tabletop, point clouds: lidar) and "
-        "coarse-to-fine truncation radii from the recording's measured motion; tabletop: a depth camera "
-        "on a tabletop (scale 35); lidar: a LiDAR (scale 1); the chosen values are printed and written "
-        "to config.json",
-    )
-    s.add_argument("--scale", type=float, default=None, help=SCALE_HELP)
-    s.add_argument(
-        "--arch",
-        choices=("auto", "cpu", "cuda"),
-        default="auto",
-        help="Taichi backend (default auto: CUDA when available, else the CPU)",
-    )
-    s.add_argument(
-        "--field",
-        choices=("auto", "mlp", "grid"),
-        default="auto",
-        help="auto (default): the preset's (grid for both; see README); grid: the sparse space-time "
-        "grid, minutes on a CPU; mlp: the authors' ReLU MLP (their method, hours on a CPU)",
-    )
-    s.add_argument("--depth", type=int, default=8, help="MLP depth (ReLU layers, default 8)")
-    s.add_argument(
-        "--field-option",
-        action="append",
-        metavar="KEY=VALUE",
-        help="an option of the field kind, e.g. for --field grid: smooth=10, temporal=100, "
-        "cells=[2.8,1.4,0.7] (model units); repeatable",
-    )
-    s.add_argument(
-        "--epochs",
-        type=int,
-        default=None,
-        help="at most this many passes over all windows (default 1000, and under --stop plateau at "
-        "least 30 plateau tests' steps: 3000 grid steps for a 2-5 frame recording)",
-    )
-    s.add_argument(
-        "--stop",
-        choices=("plateau", "epochs"),
-        default="plateau",
-        help="plateau (default): stop when the mean cost over the last 100 steps (400 for the MLP) "
-        "improves by under 0.2%% on the 100 before; epochs: the authors' early stopping (--patience)",
-    )
-    s.add_argument(
-        "--patience",
-        type=int,
-        default=150,
-        help="with --stop epochs: epochs without improvement before stopping (default 150)",
-    )
-    s.add_argument(
-        "--max-steps",
-        type=int,
-        default=None,
-        help="stop after this many optimiser steps (default: no cap, the --stop rule ends the fit)",
-    )
-    s.add_argument(
-        "--max-seconds",
-        type=float,
-        default=None,
-        help="stop after this many seconds of wall-clock fitting (default: no cap)",
-    )
-    s.add_argument(
-        "--max-points",
-        type=int,
-        default=None,
-        help="seeded cap on points per frame (default: 6000 for tabletop, none for lidar; 0 = no cap)",
-    )
-    s.add_argument(
-        "--cap-sampling",
-        choices=("random", "lattice"),
-        default="random",
-        help="how --max-points samples each frame: a random subset per frame (default) or one voxel "
-        "lattice for all frames (static surfaces keep their samples: lower static EPE)",
-    )
-    from taichi_flow.fitting.presets import GUIDE_CHOICES
+    """The options of `fit` that `batch` shares (everything but INPUT, --out, --resume, --gt,
+    --checkpoint-every): FitConfig's (taichi_flow.app.options), then reading the input and writing
+    the results."""
+    from taichi_flow.app import options
 
-    s.add_argument(
-        "--guide",
-        choices=GUIDE_CHOICES,
-        default="auto",
-        help="first guesses of the motion that the field starts from and keeps a pull towards (movers "
-        "faster than the truncation radius): rigid: each DBSCAN cluster registered between frames by ICP; "
-        "appearance: the colour images' optical flow lifted through the depth (RGB-D with colour); "
-        "appearance+rigid: the colour flow's guess where it is confident, the rigid one elsewhere; "
-        "rigid+appearance: the rigid guess where there is one, the colour flow's elsewhere; "
-        "nonrigid: a deformation graph fitted to the next frame by non-rigid ICP (deforming surfaces, "
-        "depth only); appearance+nonrigid: the colour flow's guesses as its correspondences; "
-        "rigid+nonrigid: the rigid guess where there is one, the graph (held to it) elsewhere; "
-        "auto (default): under --preset auto rigid+appearance on RGB-D with colour, rigid otherwise; "
-        "off under a named preset",
-    )
+    options.add_options(s, options.FIT)
     s.add_argument(
         "--voxel",
         type=float,
@@ -1022,38 +906,6 @@ def _add_fit_options(s):
         help="metres of depth kept for RGB-D input (default: 0.1 m to the 99.5th percentile of the "
         "recording's depth widened 10 %%, at most 10 m; printed)",
     )
-    s.add_argument(
-        "--seed", type=int, default=0, help="seed of the initialisation, window order and point sampling (default 0)"
-    )
-    s.add_argument("--lr", type=float, default=8e-5, help="Adam learning rate (default 8e-5)")
-    s.add_argument(
-        "--lr-schedule",
-        choices=("constant", "cosine", "warmup-cosine", "step"),
-        default="constant",
-        help="learning-rate schedule over the steps (default constant)",
-    )
-    s.add_argument(
-        "--cycle-weight",
-        type=float,
-        default=1.0,
-        help="weight of the forward-backward cycle-consistency term (default 1.0)",
-    )
-    s.add_argument(
-        "--cluster-weight",
-        type=float,
-        default=0.0,
-        help="weight of the cluster-consistency prior for rigid movers (DBSCAN clusters; default 0 = off)",
-    )
-    s.add_argument(
-        "--rigidity-weight",
-        type=float,
-        default=0.0,
-        help="weight of the local-rigidity (as-rigid-as-possible) prior for deformables (default 0 = off)",
-    )
-    s.add_argument("--advance-time", action="store_true", help="textbook Euler in the k-step rollouts")
-    s.add_argument("--rollout", type=int, default=3, help="length k of the long rollouts (default 3)")
-    s.add_argument("--window", type=int, default=5, help="frames per optimiser step (default 5)")
-    s.add_argument("--use-poses", action="store_true", help="fit in the common frame given by camera poses")
     s.add_argument("--full-res", action="store_true", help="also write flow images at every valid pixel")
     s.add_argument("--no-rrd", action="store_true", help="do not write recording.rrd")
     s.add_argument("--no-results", action="store_true", help="only fit (no flow/tracks/metrics/rrd)")
@@ -1087,7 +939,9 @@ def build_parser() -> argparse.ArgumentParser:
     from taichi_flow._version import __version__
 
     p.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
-    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    from taichi_flow.app import options
+
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND", parser_class=options.DeferredParser)
 
     s = sub.add_parser(
         "demo",
@@ -1100,13 +954,6 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", default="runs/demo", help="run folder (default runs/demo)")
     s.add_argument("--seconds", type=float, default=150.0, help="fit budget in seconds (default 150)")
     s.add_argument("--frames", type=int, default=10, help="frames to render (default 10)")
-    s.add_argument("--max-steps", type=int, default=None, help="also stop the fit after this many steps")
-    s.add_argument(
-        "--arch",
-        choices=("auto", "cpu", "cuda"),
-        default="auto",
-        help="Taichi backend (default auto: CUDA when available, else the CPU)",
-    )
     s.add_argument("--overwrite", action="store_true", help="replace an existing demo run folder")
     s.set_defaults(func=cmd_demo)
 
@@ -1181,18 +1028,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     s.add_argument("input", help="the recording (any layout capture.open reads) or a sequence .npz")
     s.add_argument("--out", required=True, help="run folder to write (must not exist unless --resume)")
-    _add_fit_options(s)
     s.add_argument(
         "--resume",
         action="store_true",
         help="continue a killed fit from RUN/checkpoint.npz (without one: the same fit again from step 0)",
-    )
-    s.add_argument(
-        "--checkpoint-every",
-        type=int,
-        default=30,
-        metavar="EPOCHS",
-        help="write RUN/checkpoint.npz every this many epochs (and at least every 120 s; default 30)",
     )
     s.add_argument("--gt", default=None, help="recording with ground truth to score against (default: the input)")
     s.set_defaults(func=cmd_fit)
@@ -1237,7 +1076,6 @@ def build_parser() -> argparse.ArgumentParser:
         default=2,
         help="ray engine: reruns of a task whose worker died; each resumes from its checkpoint (default 2)",
     )
-    _add_fit_options(s)
     s.set_defaults(func=cmd_batch)
 
     s = sub.add_parser(
@@ -1259,7 +1097,6 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", required=True, help="folder for OUT/NAME/ (one per run)")
     s.add_argument("--overwrite", action="store_true", help="replace an existing OUT/NAME/ (default: an error)")
     s.add_argument("--no-tracks", action="store_true", help="do not export RUN/tracks.npz")
-    s.add_argument("--min-confidence", type=float, default=None, help="drop flow labels below this confidence")
     s.add_argument("--recording", default=None, help="one RUN: " + RECORDING_HELP)
     s.set_defaults(func=cmd_export)
 
@@ -1398,6 +1235,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     live.add_parser(sub)
     _add_quiet_after(sub)
+    # the fit's options come from FitConfig, whose module imports Taichi: added when the command is used
+    options.defer(sub.choices["demo"], lambda s: options.add_options(s, options.DEMO, DEMO_HELP))
+    options.defer(sub.choices["fit"], lambda s: (_add_fit_options(s), options.add_options(s, ["checkpoint_every"])))
+    options.defer(sub.choices["batch"], _add_fit_options)
     for sp in sub.choices.values():
         sp.formatter_class = (
             _RawDefaultsFormatter if sp.formatter_class is argparse.RawDescriptionHelpFormatter else _DefaultsFormatter
@@ -1413,7 +1254,7 @@ class _DefaultsFormatter(argparse.HelpFormatter):
         h = action.help or ""
         if (
             not action.option_strings
-            or action.default in (None, False, argparse.SUPPRESS)
+            or any(action.default is v for v in (None, False, argparse.SUPPRESS))  # 0 is a default to state
             or "default" in h.lower()
             or h == argparse.SUPPRESS
         ):

@@ -52,9 +52,10 @@ class FitConfig:
     preset: str = "auto"  # auto (from the input, as `taichi-flow fit`), tabletop (scale 35) or lidar (scale 1)
     scale: float | None = None  # model units per metre; None = the preset's
     center: bool = False  # subtract the sequence's centroid before scaling (authors: no)
-    field: str = "auto"  # auto (the preset's: the grid), grid or mlp (the authors' method)
-    depth: int = 8
-    width: int = 128
+    # auto (the preset's: the grid), grid or mlp (the authors' method)
+    field: str = dc_field(default="auto", metadata={"choices": ("auto", "mlp", "grid")})
+    depth: int = dc_field(default=8, metadata={"field": "mlp"})  # "field": the only field kind that uses it
+    width: int = dc_field(default=128, metadata={"field": "mlp"})
     field_options: dict = dc_field(default_factory=dict)  # extra options of the field kind
     epochs: int | None = None  # None: EPOCHS, and under the plateau stop PLATEAU_BUDGET tests' steps at least
     max_steps: int | None = None
@@ -67,17 +68,19 @@ class FitConfig:
     patience: int = 150
     min_delta: float = 0.001
     seed: int = 0
-    arch: str = "auto"
+    arch: str = dc_field(default="auto", metadata={"choices": ("auto", "cpu", "cuda")})
     fp: int = 32
     max_points: int | None = None  # seeded cap on points per frame; None = the preset's, 0 = every point
-    cap_sampling: str = "random"  # how the cap samples: random per frame, or lattice (one voxel lattice: issue 14)
+    # how the cap samples: random per frame, or lattice (one voxel lattice for all frames)
+    cap_sampling: str = dc_field(default="random", metadata={"choices": ("random", "lattice")})
     use_poses: bool = False  # fit in the common frame given by sequence.poses
     checkpoint_every: int = 30  # epochs (the authors save every 30)
     checkpoint_seconds: float = 120.0  # and at least this often in wall-clock time
     divergence_cost: float = 1e6  # a window cost above this stops the fit
     objective: ObjectiveConfig = dc_field(default_factory=ObjectiveConfig)
     progress: bool = True
-    stop: str = "plateau"  # plateau (the cost's relative improvement) or epochs (patience)
+    # plateau (the cost's relative improvement) or epochs (patience)
+    stop: str = dc_field(default="plateau", metadata={"choices": ("plateau", "epochs")})
     plateau_steps: int | None = None  # steps per plateau test; None = PLATEAU_STEPS[field]
     plateau_tol: float = 0.002  # relative improvement of the mean cost per plateau_steps
     radii: list | None = None  # coarse-to-fine truncation radii in metres (last = objective.tau's)
@@ -107,8 +110,11 @@ class FitConfig:
             self.objective = ObjectiveConfig(**self.objective)
         if self.preset != "auto":
             presets.get(self.preset)  # a ValueError naming the presets
-        if self.stop not in ("plateau", "epochs"):
-            raise ValueError(f"stop (--stop) must be 'plateau' or 'epochs', got {self.stop!r}")
+        for name in ("field", "stop", "cap_sampling"):  # the values their metadata lists
+            choices, v = self.__dataclass_fields__[name].metadata["choices"], getattr(self, name)
+            if v not in choices:
+                one_of = ", ".join(map(repr, choices[:-1])) + f" or {choices[-1]!r}"
+                raise ValueError(f"{name} (--{name.replace('_', '-')}) must be {one_of}, got {v!r}")
         if self.plateau_steps is not None:
             _int("plateau_steps", self.plateau_steps, 1)
         _number("plateau_tol", self.plateau_tol)
@@ -143,12 +149,8 @@ class FitConfig:
             presets.guide_parts(self.guide)  # a ValueError naming the choices
         _number("guide_weight", self.guide_weight)
         _number("guide_final_weight", self.guide_final_weight)
-        if self.cap_sampling not in ("random", "lattice"):
-            raise ValueError(f"cap_sampling (--cap-sampling) must be 'random' or 'lattice', got {self.cap_sampling!r}")
         if self.fp not in (32, 64):
             raise ValueError(f"fp must be 32 or 64, got {self.fp!r}")
-        if self.field not in ("mlp", "grid", "auto"):
-            raise ValueError(f"field (--field) must be 'mlp', 'grid' or 'auto', got {self.field!r}")
         from taichi_flow.engine.optim import SCHEDULES
 
         if self.lr_schedule not in SCHEDULES:
