@@ -227,3 +227,24 @@ def test_summary_gives_the_fraction_of_confident_vectors():
     assert s["confident_fraction"] == pytest.approx(4 / 6) and s["confident_threshold"] == C.CONFIDENT
     assert "66.7 % of the flow vectors above 0.5" in format_summary(s)
     assert "confident_fraction" not in run_summary(flow={"flow_000000": np.zeros((3, 3))}, num_frames=2)
+
+
+def test_viewer_puts_unsure_arrows_apart_and_keys_them(tmp_path):
+    pytest.importorskip("rerun")
+    from test_viz import T, _read, _scene
+    from taichi_flow.viz.recording import write_recording
+
+    seq, flow, *_ = _scene(poses=False)
+    seq = Sequence(points=seq.points, times=seq.times)
+    conf = {}
+    for i in range(T - 1):
+        c = np.linspace(0.0, 1.0, len(flow[f"flow_{i:06d}"])).astype(np.float32)
+        conf[i] = flow[f"confidence_{i:06d}"] = c
+    path = write_recording(tmp_path / "c.rrd", seq, flow=flow, min_speed=0.0)
+    _, ents = _read(path)
+    for i in range(T - 1):
+        sure = ents["/world/flow"]["Arrows3D:vectors"][i]
+        unsure = ents["/world/flow_unsure"]["Arrows3D:vectors"][i]
+        assert len(sure) == int((conf[i] >= C.CONFIDENT).sum()) and len(unsure) == int((conf[i] < C.CONFIDENT).sum())
+    about = next(iter(ents["/about"]["TextDocument:text"].values()))
+    assert "flow_unsure" in str(about)

@@ -15,7 +15,9 @@ costs alone use the timelines ``epoch`` and ``step``):
   at most ``max_arrows`` per frame, drawn ``arrow_gain`` times longer than the motion (a 1-2-5
   factor that makes the fast ones 5 % of the scene: visible at the default camera; the about
   panel states it), on a single-hue cyan ramp by speed (dim = ``min_speed``, white = the
-  recording's 99th percentile).
+  recording's 99th percentile). With flow.npz's ``confidence_%06d`` the arrows below
+  ``confidence.CONFIDENT`` go to ``world/flow_unsure`` instead, in orange, as bright as they are
+  sure (their eye icon in the blueprint panel is the toggle).
 - ``world/tracks``: every track visible at the frame as one line strip of its last ``trail``
   frames; coloured by its object when the tracks have labels, else by a muted palette.
 - ``world/labels``: the points with ``class_ids`` (hover shows the object's name).
@@ -61,6 +63,7 @@ from taichi_flow.analysis.summary import MIN_SPEED, format_summary, run_summary
 
 GREY = np.array([90, 90, 90], np.uint8)
 FLOW_SLOW = np.array([0, 105, 125], np.float64)  # RGB at min_speed
+FLOW_UNSURE = np.array([255, 140, 30], np.float64)  # RGB of an unsure arrow (confidence 0.5), dimmer to 0
 FLOW_FAST = np.array([210, 255, 255], np.float64)  # RGB at the top speed
 # Object colours (Okabe-Ito without its blues, which the flow ramp uses), id 1, 2, ...
 OBJECT_PALETTE = np.array(
@@ -219,6 +222,7 @@ def blueprint(
                 "world/points": rrb.EntityBehavior(visible=False),
                 "world/dense": rrb.EntityBehavior(visible=False),
                 "world/flow": rrb.EntityBehavior(visible=False),
+                "world/flow_unsure": rrb.EntityBehavior(visible=False),
                 "world/removed": rrb.EntityBehavior(visible=False),
                 **(
                     {
@@ -534,17 +538,36 @@ def _log_flow(rec, flow, sequence, i, pose, min_speed, speed_max, max_arrows, ga
     f = np.asarray(flow[f"flow_{i:06d}"], np.float64)
     p = np.asarray(flow.get(f"points_{i:06d}", sequence.points[i]), np.float64)
     moving = np.linalg.norm(f, axis=1) >= min_speed
+    c = flow.get(f"confidence_{i:06d}")
+    c = None if c is None or len(c) != len(moving) else np.asarray(c, np.float64)[moving]
     f, p = f[moving], p[moving]
     if len(f) > max_arrows:  # the same arrows every time this frame is drawn
         keep = np.sort(np.random.default_rng(i).choice(len(f), max_arrows, replace=False))
         f, p = f[keep], p[keep]
+        c = None if c is None else c[keep]
     speed = np.linalg.norm(f, axis=1)
+    colors = speed_colors(speed, min_speed, speed_max)
+    sure = np.ones(len(f), bool)
+    if c is not None:
+        from taichi_flow.analysis.confidence import CONFIDENT
+
+        sure = c >= CONFIDENT
+        dim = np.clip(0.25 + 1.5 * c[~sure], 0.25, 1.0)[:, None]  # 0.25 at confidence 0, 1 at 0.5
+        rec.log(
+            "world/flow_unsure",
+            rr.Arrows3D(
+                origins=_to_world(p[~sure], pose),
+                vectors=_vec_to_world(f[~sure] * gain, pose),
+                colors=np.rint(dim * FLOW_UNSURE).astype(np.uint8),
+                radii=-2.5,
+            ),
+        )
     rec.log(
         "world/flow",
         rr.Arrows3D(
-            origins=_to_world(p, pose),
-            vectors=_vec_to_world(f * gain, pose),
-            colors=speed_colors(speed, min_speed, speed_max),
+            origins=_to_world(p[sure], pose),
+            vectors=_vec_to_world(f[sure] * gain, pose),
+            colors=colors[sure],
             radii=-2.5,
         ),
     )
@@ -794,6 +817,12 @@ def describe(
             f"- **flow**: arrows for points moving ≥ {ms * 1000:g} mm/frame{g}; colour = speed, "
             f"{_hex(FLOW_SLOW)} teal {ms * 1000:g} → {_hex(FLOW_FAST)} white ≥ {speed_max * 1000:.1f} mm/frame."
         )
+        if summary.get("confident_fraction") is not None:
+            out.append(
+                f"- **flow_unsure**: the arrows of confidence < {summary.get('confident_threshold', 0.5):g} "
+                f"({100 * (1 - summary['confident_fraction']):.0f} % of the vectors), {_hex(FLOW_UNSURE)} orange, "
+                "dimmer the less sure; its eye icon hides them."
+            )
     if tracks is not None:
         how = "object colour" if "label" in tracks else "one colour per track"
         out.append(f"- **tracks**: last {trail} frames, {how}; hidden tracks are not drawn.")
