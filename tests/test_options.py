@@ -134,6 +134,9 @@ def test_the_field_is_left_to_the_data_when_the_presets_differ(monkeypatch):
     msg = options.unused_option(values, "grid", given="auto")
     assert msg == "--depth is an option of the mlp field; the grid field that --field auto chooses does not use it"
     assert options.unused_option(values, "mlp", given="auto") is None
+    cfg = cli._fit_config(a)  # the same line from the config, once the data has chosen the grid
+    assert options.unused_in(cfg, "grid") == msg and options.unused_in(cfg, "mlp") is None
+    assert options.unused_in(FitConfig(), "grid") is None
 
 
 def test_a_refused_option_exits_2_with_one_line(tmp_path):

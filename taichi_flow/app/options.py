@@ -218,7 +218,8 @@ def add_options(parser, names, texts: dict | None = None) -> None:
                 assert kw["default"] is False, name  # a flag turns on what is off by default
                 kw["action"] = "store_true"
             else:
-                kw["type"] = kind
+                if kind is not str:  # argparse's own
+                    kw["type"] = kind
                 if choices(name):
                     kw["choices"] = choices(name)
         parser.add_argument(flag(name), help=text, **kw)
@@ -274,6 +275,13 @@ def unused_option(values: dict, field: str, given: str = "") -> str | None:
     return None
 
 
+def unused_in(config, field: str) -> str | None:
+    """``unused_option`` for a FitConfig whose field kind became known later (``--field auto``
+    resolved against the data as ``field``): the same one line, or None."""
+    values = {n: getattr(config, n) for n, o in OPTIONS.items() if not o.objective and hasattr(config, n)}
+    return unused_option(values, field, given=config.field)
+
+
 class DeferredParser(argparse.ArgumentParser):
     """An ArgumentParser that adds options given by ``defer(parser, add)`` when it is first used
     (parsing, help, or a look at its actions), not when it is built."""
@@ -295,4 +303,6 @@ class DeferredParser(argparse.ArgumentParser):
 
 
 def defer(parser: DeferredParser, add) -> None:
+    """``add(parser)`` on the parser's first use; call it after the parser's other options are added
+    (the next look at its actions runs it)."""
     parser._deferred.append(add)
