@@ -33,10 +33,12 @@ import time
 
 import numpy as np
 
+from taichi_flow.errors import UserError
+
 SPOOL = ".taichi-flow-live"
 
 
-class LiveError(ValueError):
+class LiveError(UserError, ValueError):
     """Bad input to ``taichi-flow live`` (one line, exit 2)."""
 
 
@@ -120,8 +122,10 @@ class WatchSource(_Source):
 
         d = os.path.join(self.folder, "depth")
         if os.path.isdir(d):
-            return "depth", list_files(d, (".png",))
-        return "points", list_files(self.folder, (".npy", ".ply", ".pcd", ".npz"))
+            kind, files = "depth", list_files(d, (".png",))
+        else:
+            kind, files = "points", list_files(self.folder, (".npy", ".ply", ".pcd", ".npz"))
+        return kind, [f for f in files if not os.path.basename(f).startswith(".")]  # a writer's temp files
 
     def _setup_depth(self):
         from capture.intrinsics import load_intrinsics

@@ -35,11 +35,12 @@ import numpy as np
 
 from capture.sequence import Sequence
 
+from taichi_flow.errors import UserError
 from taichi_flow.fitting.loop import FitConfig, make_units, resolve
 from taichi_flow.units import Units
 
 
-class StreamError(ValueError):
+class StreamError(UserError, ValueError):
     """A stream could not take a frame (no points, no intrinsics for a depth frame, ...)."""
 
 
@@ -62,7 +63,7 @@ class StreamResult:
     dropped: int  # frames dropped so far
 
 
-@dataclass
+@dataclass(eq=False)
 class _Item:
     index: int
     time: float
@@ -137,6 +138,7 @@ class Stream:
         self._prev = None  # the previous window's field: {"params", "state", "field_config"}, its start
         self._count = 0  # frames taken into the stream (sequence index of the next one)
         self._offered = 0
+        self._last_index = -1
         self.dropped = 0
         self.frames = 0  # frames refined (results given)
         self.updates = 0
@@ -253,8 +255,9 @@ class Stream:
         if len(pts) == 0:
             self.info["empty_frames"] = self.info.get("empty_frames", 0) + 1
             return None
-        if self._win and index <= self._win[-1].index:
-            index = self._win[-1].index + 1
+        if index <= self._last_index:  # indices only grow (a source that restarted its count)
+            index = self._last_index + 1
+        self._last_index = index
         cap = self._cap()
         if cap is not None and len(pts) > cap:
             from capture.preprocess import cap_indices
@@ -399,8 +402,10 @@ class Stream:
         # the results, frame by frame (new frames are the window's last)
         out = []
         now_q = None
-        for it in new:
-            j = win.index(it)
+        for k, it in enumerate(new):
+            j = T - len(new) + k  # the new frames are the window's last
+            if j == 0:  # the stream's first frame: no pair yet
+                continue
             prev_it = win[j - 1]
             tb = units.time(j, T)
             ta = units.time(j - 1, T)

@@ -1,0 +1,169 @@
+"""taichi_flow.Stream and `taichi-flow live`: a played recording, a folder being written, Ctrl-C,
+no camera, and the live flow's error against the recording's ground truth beside an offline fit's."""
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+
+import capture
+from capture.groundtruth import load_gt
+
+from taichi_flow.app.cli import main
+from taichi_flow.scoring.metrics import FlowScorer
+
+
+@pytest.fixture(scope="module")
+def rec8(tmp_path_factory):
+    from capture import synthetic
+
+    return synthetic.render(str(tmp_path_factory.mktemp("live") / "rec"), frames=8, width=160, height=120)
+
+
+def _flow_keys(path):
+    with np.load(path) as z:
+        return {k: z[k].shape for k in z.keys()}
+
+
+def _score(pairs, gt):
+    """Dynamic EPE (m) of [(frame j, pixels (N, 2), flow (N, 3))] against the recording's gt flow j -> j+1."""
+    sc = FlowScorer(fps=gt.fps, objects=gt.objects)
+    for j, px, f in pairs:
+        g, lab = gt.sample(j, px)
+        sc.add(f, g, lab, j)
+    return sc.result()["epe_dynamic"]
+
+
+def _check_run(run, frames_expected=None):
+    doc = json.load(open(os.path.join(run, "live.json")))
+    fr = doc["frames"]
+    keys = _flow_keys(os.path.join(run, "flow.npz"))
+    for a, b in zip(fr, fr[1:]):
+        n = keys[f"points_{a:06d}"][0]
+        assert keys[f"flow_{a:06d}"] == (n, 3) and keys[f"pixels_{a:06d}"] == (n, 2)
+        assert keys[f"flow_back_{b:06d}"] == (keys[f"points_{b:06d}"][0], 3)
+    assert f"flow_{fr[-1]:06d}" not in keys  # the newest frame: no next frame yet
+    if frames_expected is not None:
+        assert len(fr) + doc["dropped"] == frames_expected
+    return doc
+
+
+def test_stream_follows_a_recording_and_beats_zero_flow(rec8):
+    """The Stream's flow of each new pair, scored against gt: far below zero flow's error and
+    within a loose bound of an offline fit of the same frames (its own error, same scorer)."""
+    from taichi_flow import Stream
+    from taichi_flow.analysis.query import sequence_flow
+    from taichi_flow.fitting.loop import FitConfig, fit
+
+    rec, gt = capture.open(rec8), load_gt(rec8)
+    s = Stream(window=5, budget=0.0, min_steps=20, intrinsics=rec.intrinsics.K, config=FitConfig(max_points=3000))
+    pairs, zero, prev_px = [], [], None
+    for k in range(len(rec)):
+        r = s.push(rec[k])
+        if k == 0:
+            assert r is None
+            prev_px = s._win[-1].pixels
+            continue
+        assert r.index == k and r.prev_index == k - 1 and r.dropped == 0 and r.steps == 20
+        assert r.prev_flow.shape == (len(prev_px), 3) and r.flow_back.shape == r.points.shape
+        assert r.tracks.shape == (256, 3) and np.isfinite(r.tracks).all()
+        pairs.append((k - 1, prev_px, r.prev_flow))
+        zero.append((k - 1, prev_px, np.zeros_like(r.prev_flow)))
+        prev_px = r.pixels
+    tr = s.tracks()
+    assert tr["points"].shape == (8, 256, 3) and list(tr["frames"]) == list(range(8))
+    live, none = _score(pairs, gt), _score(zero, gt)
+    seq = rec.to_sequence(max_points=3000)
+    res = fit(seq, FitConfig(progress=False, max_points=3000, guide="off", max_steps=150))
+    fl = sequence_flow(res.field, res.units, res.sequence)
+    offline = _score([(j, fl[f"pixels_{j:06d}"], fl[f"flow_{j:06d}"]) for j in range(len(seq) - 1)], gt)
+    assert live < 0.5 * none, (live, none)
+    assert live <= 2.0 * offline + 0.002, (live, offline)
+
+
+def test_live_plays_a_recording(rec8, tmp_path):
+    run = str(tmp_path / "run")
+    rrd = str(tmp_path / "live.rrd")
+    rc = main(
+        ["-q", "live", "--play", rec8, "--fps", "15", "--out", run, "--no-viewer", "--rrd", rrd, "--tracks", "32"]
+    )
+    assert rc == 0
+    doc = _check_run(run, frames_expected=8)
+    assert doc["complete"] and not doc["interrupted"] and doc["window"] == 5
+    assert all(x is None or x > 0 for x in doc["latency_s"])
+    with np.load(os.path.join(run, "tracks.npz")) as z:
+        assert z["points"].shape == (len(doc["frames"]), 32, 3)
+    assert not os.path.exists(os.path.join(run, ".taichi-flow-live"))
+    assert os.path.getsize(rrd) > 0
+    assert main(["-q", "live", "--play", rec8, "--out", run]) == 2  # not empty without --overwrite
+
+
+def test_live_watches_a_folder_being_written(rec8, tmp_path):
+    """Another program writes the recording into a folder frame by frame (atomic renames)."""
+    src, dst, run = rec8, str(tmp_path / "incoming"), str(tmp_path / "run")
+    os.makedirs(os.path.join(dst, "depth"))
+
+    def writer():
+        for name in ("camera_intrinsic.json", "meta.json"):
+            shutil.copy(os.path.join(src, name), os.path.join(dst, name))
+        for name in sorted(os.listdir(os.path.join(src, "depth"))):
+            tmp = os.path.join(dst, "depth", ".part-" + name)
+            shutil.copy(os.path.join(src, "depth", name), tmp)
+            os.replace(tmp, os.path.join(dst, "depth", name))
+            time.sleep(0.2)
+
+    th = threading.Thread(target=writer)
+    th.start()
+    rc = main(["-q", "live", dst, "--out", run, "--idle", "4", "--tracks", "0"])
+    th.join()
+    assert rc == 0
+    doc = _check_run(run, frames_expected=8)
+    assert not os.path.exists(os.path.join(run, "tracks.npz"))
+    assert doc["frames"][0] == 0
+
+
+def test_live_sigint_keeps_a_readable_flow(rec8, tmp_path):
+    run = str(tmp_path / "run")
+    env = {**os.environ, "TAICHI_FLOW_THREADS": "1"}
+    cmd = [sys.executable, "-m", "taichi_flow.app.cli", "-q", "live", "--play", rec8, "--fps", "1", "--out", run]
+    p = subprocess.Popen(cmd + ["--save-every", "0.5"], env=env, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 240
+        while time.monotonic() < deadline:
+            try:
+                if len(json.load(open(os.path.join(run, "live.json")))["frames"]) >= 2:
+                    break
+            except (OSError, ValueError, KeyError):
+                pass
+            assert p.poll() is None, p.stderr.read()
+            time.sleep(0.2)
+        p.send_signal(signal.SIGINT)
+        _, err = p.communicate(timeout=120)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 0, err
+    assert "stopped (Ctrl-C)" in err
+    doc = _check_run(run)
+    assert doc["interrupted"] and doc["complete"] and len(doc["frames"]) < 8
+
+
+def test_live_without_a_camera_says_so_in_one_line(tmp_path, capsys):
+    try:
+        import pyrealsense2 as rs
+
+        if len(rs.context().query_devices()):
+            pytest.skip("a RealSense camera is connected")
+    except ImportError:
+        pass
+    rc = main(["live", "realsense", "--out", str(tmp_path / "run")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "RealSense" in err[0], err
+    assert not os.path.exists(tmp_path / "run")
