@@ -97,6 +97,14 @@ def test_free_space_lowers_the_confidence_of_a_point_in_front():
     assert np.all(c_with[seen] <= c_without[seen])
 
 
+def test_track_occlusion_marks_points_behind_the_surface():
+    K = np.array([[300.0, 0, 32], [0, 300.0, 24], [0, 0, 1]])
+    depth = np.full((48, 64), 1.0)
+    tr = np.array([[[0, 0, 1.0], [0, 0, 1.2], [0, 0, 0.7]], [[0, 0, 1.3], [0, 0, 1.01], [np.nan] * 3]])
+    occ = C.track_occlusion(tr, [depth, depth], K)
+    np.testing.assert_array_equal(occ, [[False, True, False], [True, False, False]])
+
+
 def test_auroc_matches_a_brute_force_pair_count():
     rng = np.random.default_rng(3)
     for n in (2, 7, 40):
@@ -185,7 +193,9 @@ def test_tracks_file_carries_an_accumulated_confidence(fitted, tmp_path):
     q = np.array([0, 2, run.num_frames - 1] * 4)
     pts = np.stack([run.sequence.points[int(f)][k] for k, f in enumerate(q)]).astype(np.float64)
     with np.load(pipeline.write_tracks_file(run, pts, q, recording=rec, out=str(tmp_path / "tracks.npz"))) as t:
-        c = t["confidence"]
+        c, occ, vis = t["confidence"], t["occluded"], t["visible"]
+    assert occ.shape == vis.shape == c.shape and occ.dtype == bool
+    assert not np.any(occ & vis)  # behind the surface is never seen
     assert c.shape == (run.num_frames, len(q)) and c.dtype == np.float32
     np.testing.assert_array_equal(c[q, np.arange(len(q))], 1.0)
     assert np.all((c >= 0) & (c <= 1))

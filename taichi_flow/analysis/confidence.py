@@ -425,3 +425,17 @@ def sparsification(error: np.ndarray, confidence_: np.ndarray, fractions=(0.5, 0
         kept.append(float(by_conf[:n].mean()))
         oracle.append(float(by_err[:n].mean()))
     return {"fractions": list(fractions), "kept": kept, "oracle": oracle}
+
+
+def track_occlusion(tracks, depths, K, *, tol: float = 0.02) -> np.ndarray:
+    """(T, Q) bool: the track point lies behind the surface its frame's depth image sees (its
+    depth more than ``tol`` metres beyond the observed one: hidden, not gone). tracks: (T, Q, 3)
+    metres in each frame's camera coordinates; depths: T x (H, W) metres or a callable i -> one."""
+    tr = np.asarray(tracks, np.float64)
+    out = np.zeros(tr.shape[:2], bool)
+    for i in range(len(tr)):
+        depth = depths(i) if callable(depths) else depths[i]
+        ok = np.all(np.isfinite(tr[i]), 1)
+        _, state = free_space(tr[i, ok], depth, K, tol=tol)
+        out[i, np.nonzero(ok)[0]] = state == 1
+    return out

@@ -212,10 +212,11 @@ def visibility(tracks, depths, K, *, tol: float = 0.02, poses=None) -> np.ndarra
 
 
 # ---- files ----------------------------------------------------------------------------------
-def save_tracks(path, points, visible, query_frame, label=None, confidence=None) -> None:
+def save_tracks(path, points, visible, query_frame, label=None, confidence=None, occluded=None) -> None:
     """tracks.npz (the keys of gt/tracks.npz), atomically: ``points`` (T, Q, 3) float32 m,
-    ``visible`` (T, Q) bool, ``query_frame`` (Q,) int32, ``label`` (Q,) int32 and ``confidence``
-    (T, Q) float32 in [0, 1] (``confidence.track_confidence``) when given."""
+    ``visible`` (T, Q) bool, ``query_frame`` (Q,) int32, ``label`` (Q,) int32, ``confidence``
+    (T, Q) float32 in [0, 1] (``confidence.track_confidence``) and ``occluded`` (T, Q) bool
+    (behind the depth surface, ``confidence.track_occlusion``) when given."""
     pts = np.asarray(points)
     if pts.ndim != 3 or pts.shape[2] != 3:
         raise ValueError(f"{path}: points must be (T, Q, 3), got shape {pts.shape}")
@@ -237,6 +238,11 @@ def save_tracks(path, points, visible, query_frame, label=None, confidence=None)
         if conf.shape != (T, Q):
             raise ValueError(f"{path}: confidence must be (T, Q) = ({T}, {Q}), got shape {conf.shape}")
         arrays["confidence"] = conf.astype(np.float32)
+    if occluded is not None:
+        occ = np.asarray(occluded)
+        if occ.shape != (T, Q):
+            raise ValueError(f"{path}: occluded must be (T, Q) = ({T}, {Q}), got shape {occ.shape}")
+        arrays["occluded"] = occ.astype(bool)
     atomic_savez(path, arrays)
 
 

@@ -221,15 +221,19 @@ def write_tracks_file(
 
     T = run.num_frames
     pts = track(run.field, run.units, T, points, query_frame, substeps=substeps, poses=run.poses)
+    occ = None
     if recording is not None and getattr(recording, "intrinsics", None) is not None:
+        from taichi_flow.analysis.confidence import track_occlusion
+
         fr = run.sequence.recording_frames
         vis = visibility(pts, lambda i: recording[fr[i]].depth, recording.intrinsics.K)
+        occ = track_occlusion(pts, lambda i: recording[fr[i]].depth, recording.intrinsics.K)
     else:
         vis = np.ones(pts.shape[:2], bool)
     conf = _track_confidence(run, pts, query_frame)
     path = out or run.file("tracks.npz")
     with naming(path):
-        save_tracks(path, pts, vis, np.asarray(query_frame), label=label, confidence=conf)
+        save_tracks(path, pts, vis, np.asarray(query_frame), label=label, confidence=conf, occluded=occ)
     if ply_dir:
         with naming(ply_dir):
             write_ply_frames(ply_dir, pts, vis)
