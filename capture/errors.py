@@ -26,3 +26,8 @@ class IntrinsicsError(CaptureError):
 
 class NoDeviceError(CaptureError):
     """No capture device (RealSense) was found."""
+
+
+class OptionError(CaptureError):
+    """An option value given to a capture function (the synthetic renderer's frames, image size,
+    scene, sensor, ...) that is out of range or unknown; the message names the option."""

@@ -48,6 +48,8 @@ import tempfile
 
 import numpy as np
 
+from capture.errors import OptionError
+
 __all__ = ["OBJECTS", "SCENES", "SENSORS", "render", "camera"]
 
 OBJECTS = ("box", "ball", "cloth", "rod")
@@ -1040,24 +1042,24 @@ def _check_options(frames, fps, width, height, noise, objects, queries, allowed=
         return isinstance(x, (int, np.integer)) and not isinstance(x, bool)
 
     if not is_int(frames) or frames < 2:
-        raise ValueError(f"synthetic.render: frames must be an integer >= 2, got {frames!r}")
+        raise OptionError(f"synthetic.render: frames must be an integer >= 2, got {frames!r}")
     if not isinstance(fps, (int, float, np.number)) or not math.isfinite(fps) or fps <= 0:
-        raise ValueError(f"synthetic.render: fps must be a positive number, got {fps!r}")
+        raise OptionError(f"synthetic.render: fps must be a positive number, got {fps!r}")
     for name, val in (("width", width), ("height", height)):
         if not is_int(val) or val < 8:
-            raise ValueError(f"synthetic.render: {name} must be an integer >= 8 pixels, got {val!r}")
+            raise OptionError(f"synthetic.render: {name} must be an integer >= 8 pixels, got {val!r}")
     if not isinstance(noise, (int, float, np.number)) or not math.isfinite(noise) or noise < 0:
-        raise ValueError(f"synthetic.render: noise must be a finite number >= 0, got {noise!r}")
+        raise OptionError(f"synthetic.render: noise must be a finite number >= 0, got {noise!r}")
     if not is_int(queries) or queries < 1:
-        raise ValueError(f"synthetic.render: queries must be an integer >= 1, got {queries!r}")
+        raise OptionError(f"synthetic.render: queries must be an integer >= 1, got {queries!r}")
     if isinstance(objects, str):
         objects = tuple(s.strip() for s in objects.split(",") if s.strip())
     objects = tuple(objects)
     for o in objects:
         if o not in allowed:
-            raise ValueError(f"synthetic.render: unknown object {o!r}; choose from {allowed}")
+            raise OptionError(f"synthetic.render: unknown object {o!r}; choose from {allowed}")
     if len(set(objects)) != len(objects):
-        raise ValueError(f"synthetic.render: objects listed twice in {objects}")
+        raise OptionError(f"synthetic.render: objects listed twice in {objects}")
     return objects
 
 
@@ -1144,7 +1146,7 @@ def render(
     have NaN flow and label -1.
     """
     if scene not in _SCENE:
-        raise ValueError(f"synthetic.render: unknown scene {scene!r}; choose from {SCENES}")
+        raise OptionError(f"synthetic.render: unknown scene {scene!r}; choose from {SCENES}")
     sc = _SCENE[scene]
     frames = sc["frames"] if frames is None else frames
     fps = sc["fps"] if fps is None else fps
@@ -1153,18 +1155,18 @@ def render(
     objects = sc["default_movers"] if objects is None else objects
     sensor = sc["sensor"] if sensor is None else sensor
     if sensor not in SENSORS:
-        raise ValueError(f"synthetic.render: unknown sensor {sensor!r}; choose from {SENSORS}")
+        raise OptionError(f"synthetic.render: unknown sensor {sensor!r}; choose from {SENSORS}")
     objects = _check_options(frames, fps, width, height, noise, objects, queries, sc["movers"])
     if width * height > 4096 * 4096:  # refused before any allocation (100000 x 100000: 149 GiB a frame)
-        raise ValueError(
+        raise OptionError(
             f"synthetic.render: {width}x{height} is {width * height / 1e6:.0f} megapixels a frame; "
             "at most 16.8 (4096x4096)"
         )
     for name, val in (("holes", holes), ("pan", pan), ("start", start)):
         if not isinstance(val, (int, float, np.number)) or not math.isfinite(val):
-            raise ValueError(f"synthetic.render: {name} must be a finite number, got {val!r}")
+            raise OptionError(f"synthetic.render: {name} must be a finite number, got {val!r}")
     if not 0 <= holes < 1:
-        raise ValueError(f"synthetic.render: holes must be a fraction in [0, 1), got {holes!r}")
+        raise OptionError(f"synthetic.render: holes must be a fraction in [0, 1), got {holes!r}")
     model = None
     if sensor == "kinect":
         from capture.sensor_noise import SensorModel
@@ -1173,24 +1175,24 @@ def render(
         fields = set(SensorModel.__dataclass_fields__) - {"holes"}  # holes is render's own option
         unknown = set(opts) - fields
         if unknown:
-            raise ValueError(
+            raise OptionError(
                 f"synthetic.render: unknown sensor option(s) {sorted(unknown)}; choose from {sorted(fields)}"
             )
         for k, v in opts.items():
             n_seq = {"range_m": 2, "border_px": 4}.get(k)
             vals = v if n_seq else [v]
             if n_seq and (not isinstance(v, (list, tuple)) or len(v) != n_seq):
-                raise ValueError(
+                raise OptionError(
                     f"synthetic.render: sensor option {k} must be a sequence of {n_seq} numbers, got {v!r}"
                 )
             if not all(
                 isinstance(x, (int, float, np.number)) and not isinstance(x, bool) and math.isfinite(x) and x >= 0
                 for x in vals
             ):
-                raise ValueError(f"synthetic.render: sensor option {k} must be a finite number >= 0, got {v!r}")
+                raise OptionError(f"synthetic.render: sensor option {k} must be a finite number >= 0, got {v!r}")
         model = SensorModel(**{**opts, "holes": float(holes)})
     elif sensor_options:
-        raise ValueError("synthetic.render: sensor_options need sensor='kinect'")
+        raise OptionError("synthetic.render: sensor_options need sensor='kinect'")
     out, parent = _prepare_out(out, overwrite)
     import cv2
 
@@ -1242,7 +1244,7 @@ def render(
                     sc["ground"],
                 )
                 if len(q[0]) < queries:
-                    raise ValueError(
+                    raise OptionError(
                         f"synthetic.render: only {len(q[0])} visible pixels "
                         f"for {queries} track queries; use a larger image"
                     )

@@ -8,12 +8,25 @@ from capture.sequence import Sequence, SequenceError  # noqa: F401
 from taichi_flow._version import __version__  # noqa: F401
 
 
-def fit(sequence, config=None, *, out=None, resume=False, callback=None):
-    """Fit an EulerFlow field to a Sequence -> FitResult; with ``out``, write the run folder there.
-    See ``taichi_flow.fitting.loop.fit``."""
-    from taichi_flow.fitting.loop import fit as _fit
+def fit(data, config=None, *, out=None, resume=False, callback=None):
+    """Fit an EulerFlow field -> FitResult; with ``out``, write the run folder there.
 
-    return _fit(sequence, config, out=out, resume=resume, callback=callback)
+    data: a ``Sequence`` (fitted as it is: ``taichi_flow.fitting.loop.fit``), or a recording, as a
+    path (any layout ``capture.open`` reads, or a sequence .npz) or an opened ``capture``
+    Recording: read and fitted as ``taichi-flow fit`` does (``taichi_flow.app.jobs.FitJob``), so
+    that ``FitConfig(preset="auto", field="auto")`` (the default) makes the command's choices,
+    preprocessing included (an RGB-D recording's table plane removed). Flow, tracks and metrics
+    are the commands' (``taichi-flow flow/track/eval OUT``) or ``load_run(out)``'s."""
+    from capture.sequence import Sequence as _Sequence
+    from taichi_flow.fitting.loop import FitConfig as _FitConfig, fit as _fit
+
+    if isinstance(data, _Sequence):
+        return _fit(data, config, out=out, resume=resume, callback=callback)
+    from taichi_flow.app.jobs import FitJob
+
+    cfg = config or _FitConfig()
+    job = FitJob(input=data, config=cfg, out=out, resume=resume, results=False, quiet=not cfg.progress, messages=False)
+    return job.run(callback)
 
 
 def load_run(path):

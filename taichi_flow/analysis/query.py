@@ -20,6 +20,7 @@ import numpy as np
 
 from capture.files import atomic_savez
 from capture.geometry import backproject_depth, check_depth_K, inverse_rotate, rigid_transform, valid_depth_mask
+from taichi_flow.errors import BadInput
 from taichi_flow.units import Units
 
 
@@ -27,23 +28,23 @@ from taichi_flow.units import Units
 def _check_points(points_m, name="points_m") -> np.ndarray:
     p = np.asarray(points_m)
     if p.ndim != 2 or p.shape[1] != 3:
-        raise ValueError(f"{name} must be (N, 3) metres, got shape {p.shape}")
+        raise BadInput(f"{name} must be (N, 3) metres, got shape {p.shape}")
     if p.dtype.kind not in "fiu":
-        raise ValueError(f"{name} must be numeric, got dtype {p.dtype}")
+        raise BadInput(f"{name} must be numeric, got dtype {p.dtype}")
     p = p.astype(np.float64)
     if not np.all(np.isfinite(p)):
-        raise ValueError(f"{name} contains NaN or infinite coordinates")
+        raise BadInput(f"{name} contains NaN or infinite coordinates")
     return p
 
 
 def _check_frame(frame, num_frames: int, poses) -> float:
     if not isinstance(num_frames, numbers.Integral) or num_frames < 1:
-        raise ValueError(f"num_frames must be a positive integer, got {num_frames!r}")
+        raise BadInput(f"num_frames must be a positive integer, got {num_frames!r}")
     f = float(frame)
     if not (0.0 <= f <= num_frames - 1):
-        raise ValueError(f"frame {frame} is outside the sequence's frames 0..{num_frames - 1}")
+        raise BadInput(f"frame {frame} is outside the sequence's frames 0..{num_frames - 1}")
     if poses is not None and f != int(f):
-        raise ValueError(f"frame {frame} is fractional, but poses are only known at whole frames")
+        raise BadInput(f"frame {frame} is fractional, but poses are only known at whole frames")
     return f
 
 
@@ -53,15 +54,15 @@ def check_poses(poses, num_frames: int):
         return None
     P = np.asarray(poses, dtype=np.float64)
     if P.shape != (num_frames, 4, 4):
-        raise ValueError(f"poses must be ({num_frames}, 4, 4) (one per frame), got {P.shape}")
+        raise BadInput(f"poses must be ({num_frames}, 4, 4) (one per frame), got {P.shape}")
     if not np.all(np.isfinite(P)):
-        raise ValueError("poses contain NaN or infinite values")
+        raise BadInput("poses contain NaN or infinite values")
     return P
 
 
 def _check_direction(direction) -> float:
     if direction not in (1, -1):
-        raise ValueError(f"direction must be +1 (forward) or -1 (backward), got {direction!r}")
+        raise BadInput(f"direction must be +1 (forward) or -1 (backward), got {direction!r}")
     return float(direction)
 
 
@@ -116,7 +117,7 @@ def iter_sequence_flow(field, units: Units, sequence, *, poses=None, depths=None
     T = len(sequence)
     P = _sequence_poses(sequence, poses)
     if depths is not None and sequence.intrinsics is None:
-        raise ValueError("sequence_flow: flow images need the Sequence's intrinsics, and it has none")
+        raise BadInput("sequence_flow: flow images need the Sequence's intrinsics, and it has none")
     for i in range(T):
         pts = sequence.points[i]
         yield f"points_{i:06d}", np.asarray(pts, np.float32)
@@ -170,7 +171,7 @@ def _flow_dtype(k: str, v) -> np.ndarray:
 def write_flow(path, flow_dict: dict) -> None:
     """Write flow.npz atomically (temp file + rename); points/flows as float32, pixels as int32."""
     if not flow_dict:
-        raise ValueError(f"{path}: refusing to write an empty flow dict")
+        raise BadInput(f"{path}: refusing to write an empty flow dict")
     atomic_savez(path, {k: _flow_dtype(k, v) for k, v in flow_dict.items()})
 
 
@@ -190,7 +191,7 @@ def write_flow_stream(path, items) -> int:
                     np.lib.format.write_array(f, np.ascontiguousarray(_flow_dtype(k, v)), allow_pickle=False)
                 count[0] += 1
             if not count[0]:
-                raise ValueError(f"{path}: refusing to write an empty flow file")
+                raise BadInput(f"{path}: refusing to write an empty flow file")
 
     atomic_write(path, write, ".npz")
     return count[0]

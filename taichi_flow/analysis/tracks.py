@@ -22,6 +22,7 @@ from capture.files import atomic_savez, atomic_write
 from capture.geometry import check_depth_K, inverse_transform, rigid_transform, valid_depth_mask
 
 from taichi_flow.analysis.query import check_poses
+from taichi_flow.errors import BadInput
 from taichi_flow.units import Units
 
 SUBSTEPS = (1, 2, 4, 8)
@@ -33,15 +34,15 @@ def _query_frames(from_frame, Q: int, T: int) -> np.ndarray:
     if q.ndim == 0:
         q = np.full(Q, q)
     if q.shape != (Q,):
-        raise ValueError(f"from_frame must be one frame index or (Q,) = ({Q},) indices, got shape {q.shape}")
+        raise BadInput(f"from_frame must be one frame index or (Q,) = ({Q},) indices, got shape {q.shape}")
     if q.dtype.kind == "f":
         if not np.all(np.isfinite(q)) or np.any(q != np.round(q)):
-            raise ValueError("from_frame must hold whole frame indices")
+            raise BadInput("from_frame must hold whole frame indices")
     elif q.dtype.kind not in "iu":
-        raise ValueError(f"from_frame must be integers, got dtype {q.dtype}")
+        raise BadInput(f"from_frame must be integers, got dtype {q.dtype}")
     q = q.astype(np.int64)
     if Q and (q.min() < 0 or q.max() > T - 1):
-        raise ValueError(f"from_frame holds indices outside the sequence's frames 0..{T - 1}")
+        raise BadInput(f"from_frame holds indices outside the sequence's frames 0..{T - 1}")
     return q
 
 
@@ -58,16 +59,16 @@ def track(
     """
     T = int(num_frames)
     if T < 1 or T != num_frames:
-        raise ValueError(f"num_frames must be a positive integer, got {num_frames!r}")
+        raise BadInput(f"num_frames must be a positive integer, got {num_frames!r}")
     if substeps not in SUBSTEPS:
-        raise ValueError(f"substeps must be one of {SUBSTEPS}, got {substeps!r}")
+        raise BadInput(f"substeps must be one of {SUBSTEPS}, got {substeps!r}")
     if coords not in ("frame", "common"):
-        raise ValueError(f"coords must be 'frame' or 'common', got {coords!r}")
+        raise BadInput(f"coords must be 'frame' or 'common', got {coords!r}")
     p = np.asarray(points_m)
     if p.ndim != 2 or p.shape[1] != 3:
-        raise ValueError(f"points_m must be (Q, 3) metres, got shape {p.shape}")
+        raise BadInput(f"points_m must be (Q, 3) metres, got shape {p.shape}")
     if not np.all(np.isfinite(p)):
-        raise ValueError("points_m contains NaN or infinite coordinates")
+        raise BadInput("points_m contains NaN or infinite coordinates")
     p = p.astype(np.float64)
     Q = len(p)
     q = _query_frames(from_frame, Q, T)
@@ -122,17 +123,17 @@ def points_from_pixels(depth_m, K, pixels):
     depth, Km = check_depth_K(depth_m, K)
     pix = np.asarray(pixels)
     if pix.ndim != 2 or pix.shape[1] != 2 or pix.dtype.kind not in "iu":
-        raise ValueError(f"pixels must be (Q, 2) integer (row, col), got shape {pix.shape} dtype {pix.dtype}")
+        raise BadInput(f"pixels must be (Q, 2) integer (row, col), got shape {pix.shape} dtype {pix.dtype}")
     H, W = depth.shape
     outside = (pix[:, 0] < 0) | (pix[:, 0] >= H) | (pix[:, 1] < 0) | (pix[:, 1] >= W)
     if outside.any():
-        raise ValueError(
+        raise BadInput(
             f"{int(outside.sum())} pixel(s) lie outside the {H}x{W} image, "
             f"e.g. (row, col) = {tuple(int(v) for v in pix[outside][0])}"
         )
     ok = valid_depth_mask(depth)[pix[:, 0], pix[:, 1]]
     if not ok.any():
-        raise ValueError(f"none of the {len(pix)} query pixels has a valid depth (> 0 and finite)")
+        raise BadInput(f"none of the {len(pix)} query pixels has a valid depth (> 0 and finite)")
     pix = pix[ok].astype(np.int32)
     return _pixels_to_points(pix[:, 0], pix[:, 1], depth[pix[:, 0], pix[:, 1]], Km), pix
 
@@ -146,13 +147,13 @@ def points_from_mask(depth_m, K, mask, max_points=None, seed=0):
     depth, Km = check_depth_K(depth_m, K)
     m = np.asarray(mask)
     if m.shape != depth.shape:
-        raise ValueError(f"mask has shape {m.shape}, the depth image {depth.shape}")
+        raise BadInput(f"mask has shape {m.shape}, the depth image {depth.shape}")
     rows, cols = np.nonzero(valid_depth_mask(depth) & m.astype(bool))
     if len(rows) == 0:
-        raise ValueError(f"the mask ({int(m.astype(bool).sum())} pixels) has no pixel with a valid depth")
+        raise BadInput(f"the mask ({int(m.astype(bool).sum())} pixels) has no pixel with a valid depth")
     if max_points is not None:
         if int(max_points) < 1:
-            raise ValueError(f"max_points must be >= 1, got {max_points}")
+            raise BadInput(f"max_points must be >= 1, got {max_points}")
         if len(rows) > max_points:
             keep = np.sort(np.random.default_rng(seed).choice(len(rows), int(max_points), replace=False))
             rows, cols = rows[keep], cols[keep]
@@ -164,13 +165,13 @@ def grid_points(depth_m, K, step=16):
     """Points on a regular pixel grid (every ``step`` pixels, offset step // 2), valid depth only."""
     depth, Km = check_depth_K(depth_m, K)
     if int(step) < 1:
-        raise ValueError(f"step must be >= 1, got {step}")
+        raise BadInput(f"step must be >= 1, got {step}")
     step = int(step)
     H, W = depth.shape
     rr, cc = np.meshgrid(np.arange(step // 2, H, step), np.arange(step // 2, W, step), indexing="ij")
     ok = valid_depth_mask(depth)[rr, cc]
     if not ok.any():
-        raise ValueError(f"no grid pixel (step {step}) of the {H}x{W} depth image has a valid depth")
+        raise BadInput(f"no grid pixel (step {step}) of the {H}x{W} depth image has a valid depth")
     rows, cols = rr[ok], cc[ok]
     pix = np.stack([rows, cols], 1).astype(np.int32)
     return _pixels_to_points(rows, cols, depth[rows, cols], Km), pix
@@ -191,11 +192,11 @@ def visibility(tracks, depths, K, *, tol: float = 0.02, poses=None) -> np.ndarra
 
     tr = np.asarray(tracks, np.float64)
     if tr.ndim != 3 or tr.shape[2] != 3:
-        raise ValueError(f"tracks must be (T, Q, 3) metres, got shape {tr.shape}")
+        raise BadInput(f"tracks must be (T, Q, 3) metres, got shape {tr.shape}")
     T, Q, _ = tr.shape
     P = check_poses(poses, T)
     if not callable(depths) and len(depths) != T:
-        raise ValueError(f"depths has {len(depths)} frames, tracks have {T}")
+        raise BadInput(f"depths has {len(depths)} frames, tracks have {T}")
     vis = np.zeros((T, Q), bool)
     for i in range(T):
         depth, Km = check_depth_K(depths(i) if callable(depths) else depths[i], K)
@@ -219,29 +220,29 @@ def save_tracks(path, points, visible, query_frame, label=None, confidence=None,
     (behind the depth surface, ``confidence.track_occlusion``) when given."""
     pts = np.asarray(points)
     if pts.ndim != 3 or pts.shape[2] != 3:
-        raise ValueError(f"{path}: points must be (T, Q, 3), got shape {pts.shape}")
+        raise BadInput(f"{path}: points must be (T, Q, 3), got shape {pts.shape}")
     T, Q, _ = pts.shape
     vis = np.asarray(visible)
     if vis.shape != (T, Q):
-        raise ValueError(f"{path}: visible must be (T, Q) = ({T}, {Q}), got shape {vis.shape}")
+        raise BadInput(f"{path}: visible must be (T, Q) = ({T}, {Q}), got shape {vis.shape}")
     qf = np.asarray(query_frame)
     if qf.shape != (Q,):
-        raise ValueError(f"{path}: query_frame must be (Q,) = ({Q},), got shape {qf.shape}")
+        raise BadInput(f"{path}: query_frame must be (Q,) = ({Q},), got shape {qf.shape}")
     arrays = {"points": pts.astype(np.float32), "visible": vis.astype(bool), "query_frame": qf.astype(np.int32)}
     if label is not None:
         lab = np.asarray(label)
         if lab.shape != (Q,):
-            raise ValueError(f"{path}: label must be (Q,) = ({Q},), got shape {lab.shape}")
+            raise BadInput(f"{path}: label must be (Q,) = ({Q},), got shape {lab.shape}")
         arrays["label"] = lab.astype(np.int32)
     if confidence is not None:
         conf = np.asarray(confidence)
         if conf.shape != (T, Q):
-            raise ValueError(f"{path}: confidence must be (T, Q) = ({T}, {Q}), got shape {conf.shape}")
+            raise BadInput(f"{path}: confidence must be (T, Q) = ({T}, {Q}), got shape {conf.shape}")
         arrays["confidence"] = conf.astype(np.float32)
     if occluded is not None:
         occ = np.asarray(occluded)
         if occ.shape != (T, Q):
-            raise ValueError(f"{path}: occluded must be (T, Q) = ({T}, {Q}), got shape {occ.shape}")
+            raise BadInput(f"{path}: occluded must be (T, Q) = ({T}, {Q}), got shape {occ.shape}")
         arrays["occluded"] = occ.astype(bool)
     atomic_savez(path, arrays)
 
@@ -266,13 +267,13 @@ def write_ply_frames(folder, points, visible, *, prefix: str = "tracks_") -> lis
 
     pts = np.asarray(points, np.float64)
     if pts.ndim != 3 or pts.shape[2] != 3:
-        raise ValueError(f"{folder}: points must be (T, Q, 3), got shape {pts.shape}")
+        raise BadInput(f"{folder}: points must be (T, Q, 3), got shape {pts.shape}")
     T, Q, _ = pts.shape
     vis = np.asarray(visible, bool)
     if vis.shape != (T, Q):
-        raise ValueError(f"{folder}: visible must be (T, Q) = ({T}, {Q}), got shape {vis.shape}")
+        raise BadInput(f"{folder}: visible must be (T, Q) = ({T}, {Q}), got shape {vis.shape}")
     if not np.all(np.isfinite(pts)):
-        raise ValueError(f"{folder}: track points contain NaN or infinite coordinates")
+        raise BadInput(f"{folder}: track points contain NaN or infinite coordinates")
     os.makedirs(folder, exist_ok=True)
     base = track_colors(Q).astype(np.float64) / 255.0
     paths = []

@@ -58,6 +58,7 @@ from capture.files import atomic_write_text
 from taichi_flow.store import locks
 from taichi_flow.store.names import unique_name
 from taichi_flow.store.folder import BOOKKEEPING, FILES
+from taichi_flow.errors import UserError, user_errors
 
 MANIFEST = "batch.json"
 STATES = ("pending", "running", "done", "failed")
@@ -67,7 +68,7 @@ RESERVED = (MANIFEST, "logs")
 RELEASE_WAIT = 10.0  # seconds a rerun waits for an old worker to let go of its run folder
 
 
-class BatchError(ValueError):
+class BatchError(UserError, ValueError):
     """Bad batch arguments or an unusable manifest (the CLI exits with code 2)."""
 
 
@@ -314,13 +315,6 @@ def checkpoint_step(run_dir: str):
         return None
 
 
-def fit_options_namespace(fit_options: dict, input_path: str, run_dir: str, resume: bool, quiet: bool):
-    """The argparse namespace ``taichi-flow fit INPUT --out RUN [--resume]`` would get."""
-    import argparse
-
-    return argparse.Namespace(**fit_options, input=input_path, out=run_dir, resume=resume, gt=None, quiet=quiet)
-
-
 def _is_marked(run_dir: str) -> bool:
     """True when ``run_dir`` holds the marker of the batch that made it."""
     p = os.path.join(run_dir, MARKER)
@@ -396,11 +390,12 @@ def claim_run_folder(run_dir: str, name: str) -> str:
 
 
 def fit_one(task: dict, progress=None) -> dict:
-    """Fit one recording (in a worker process): ``taichi-flow fit`` on ``task["input"]`` into
-    ``task["run"]`` with ``task["fit_options"]``, resuming from its checkpoint when there is one.
-    The worker holds the run folder's lock throughout (``claim_run_folder``).
+    """Fit one recording (in a worker process): ``taichi-flow fit``'s job (``task["job"]``, a
+    ``jobs.FitJob`` of the batch's options without an input) on ``task["input"]`` into
+    ``task["run"]``, resuming from its checkpoint when there is one. The worker holds the run
+    folder's lock throughout (``claim_run_folder``).
 
-    task: name, input, run, fit_options, threads (Taichi CPU threads, or None), pin (bool),
+    task: name, input, run, job, fit_options, threads (Taichi CPU threads, or None), pin (bool),
     log (a file that takes this process's stdout/stderr during the fit, or None), worker_file
     (a JSON file to write {pid, host} to when the fit starts, or None), quiet.
     progress: optional callable(step) called after optimiser steps.
@@ -439,11 +434,9 @@ def fit_one(task: dict, progress=None) -> dict:
             atomic_write_text(
                 task["worker_file"], json.dumps({"pid": os.getpid(), "host": res["host"], "resumed_from_step": step})
             )
-        from taichi_flow.app import cli
+        from taichi_flow.app.jobs import for_recording
 
-        a = fit_options_namespace(
-            task["fit_options"], task["input"], run_dir, step is not None, task.get("quiet", True)
-        )
+        job = for_recording(task["job"], task["input"], run_dir, resume=step is not None, quiet=task.get("quiet", True))
 
         def report(s, field, info):  # the fit loop's callback: progress only, never stops the fit
             progress(s)
@@ -451,8 +444,8 @@ def fit_one(task: dict, progress=None) -> dict:
 
         cb = report if progress is not None else None
         try:
-            fr = cli.cmd_fit(a, callback=cb)
-        except cli._user_errors() + (ValueError,) as e:
+            fr = job.run(cb)
+        except user_errors() as e:
             res["error"] = _one_line(e)
             print(f"taichi-flow: error: {res['error']}", file=sys.stderr)
         except Exception as e:  # noqa: BLE001 - a bug in one recording must not stop the batch
@@ -504,12 +497,13 @@ def _restore_output(saved):
     os.close(saved[1])
 
 
-def make_task(m: Manifest, e: dict, *, threads=None, pin=True) -> dict:
+def make_task(m: Manifest, e: dict, job, *, threads=None, pin=True) -> dict:
     logs = os.path.join(m.dir, "logs")
     return {
         "name": e["name"],
         "input": e["input"],
         "run": m.run_dir(e),
+        "job": job,
         "fit_options": m.doc["fit_options"],
         "threads": threads,
         "pin": pin,
@@ -612,10 +606,10 @@ def _signal_name(code: int) -> str:
         return f"signal {code}"
 
 
-def run_local(m: Manifest, todo: list, *, workers: int = 1, threads: int | None = None, bars=None) -> None:
-    """Fit ``todo`` entries in ``workers`` spawned processes; each gets a disjoint set of this
-    process's CPU cores (``threads`` of them, default cores // workers) and as many Taichi
-    threads. Entries are updated in ``m`` (and saved) as workers start and end."""
+def run_local(m: Manifest, todo: list, job, *, workers: int = 1, threads: int | None = None, bars=None) -> None:
+    """Fit ``todo`` entries (each ``job`` on its recording) in ``workers`` spawned processes;
+    each gets a disjoint set of this process's CPU cores (``threads`` of them, default cores //
+    workers) and as many Taichi threads. Entries are updated in ``m`` (and saved) as workers start and end."""
     import multiprocessing as mp
     import queue as _queue
 
@@ -637,7 +631,7 @@ def run_local(m: Manifest, todo: list, *, workers: int = 1, threads: int | None 
                 if slot in running or not pending:
                     continue
                 e = pending.pop(0)
-                task = make_task(m, e, threads=per)
+                task = make_task(m, e, job, threads=per)
                 task["driver_pid"] = os.getpid()
                 task["result_file"] = os.path.join(m.dir, "logs", e["name"] + ".result.json")
                 for f in (task["result_file"], task["worker_file"]):  # an earlier attempt's
@@ -805,6 +799,7 @@ def connect_ray(address):
 def run_ray(
     m: Manifest,
     todo: list,
+    job,
     *,
     address: str | None = None,
     num_cpus: float = 1,
@@ -831,7 +826,7 @@ def run_ray(
     refs = {}
     os.makedirs(os.path.join(m.dir, "logs"), exist_ok=True)
     for e in todo:
-        task = make_task(m, e, threads=threads, pin=False)
+        task = make_task(m, e, job, threads=threads, pin=False)
         refs[remote.remote(task)] = e
         _start(m, e)
         if bars:
@@ -917,6 +912,7 @@ def run_batch(
     out: str,
     fit_options: dict,
     *,
+    job,
     engine: str = "local",
     workers: int = 1,
     threads: int | None = None,
@@ -926,7 +922,9 @@ def run_batch(
     ray_max_retries: int = 2,
     progress: bool = False,
 ) -> Manifest:
-    """Fit every recording of ``inputs`` into ``out`` (see the module docstring). Returns the
+    """Fit every recording of ``inputs`` into ``out`` (see the module docstring): each one the
+    ``jobs.FitJob`` ``job`` (``taichi-flow fit``'s options as ``fit_options``, without an input)
+    on it. Returns the
     manifest; entries in state "failed" are the recordings that failed. Holds ``out``'s batch
     lock throughout: a second batch on ``out`` is refused (BatchError naming the holder's pid)."""
     if engine not in ("local", "ray"):
@@ -950,6 +948,7 @@ def run_batch(
             paths,
             out,
             fit_options,
+            job,
             engine=engine,
             workers=workers,
             threads=threads,
@@ -982,7 +981,19 @@ def _wait_for_old_workers(m: Manifest, todo: list) -> None:
 
 
 def _run_batch_locked(
-    paths, out, fit_options, *, engine, workers, threads, retry_failed, ray_address, num_cpus, ray_max_retries, progress
+    paths,
+    out,
+    fit_options,
+    job,
+    *,
+    engine,
+    workers,
+    threads,
+    retry_failed,
+    ray_address,
+    num_cpus,
+    ray_max_retries,
+    progress,
 ) -> Manifest:
     if engine == "ray":
         connect_ray(ray_address)  # before the manifest is written
@@ -998,11 +1009,12 @@ def _run_batch_locked(
     old_term = _sigterm_as_interrupt()
     try:
         if engine == "local":
-            run_local(m, todo, workers=workers, threads=threads, bars=bars)
+            run_local(m, todo, job, workers=workers, threads=threads, bars=bars)
         else:
             run_ray(
                 m,
                 todo,
+                job,
                 address=ray_address,
                 num_cpus=num_cpus,
                 arch=fit_options.get("arch", "auto"),

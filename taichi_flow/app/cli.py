@@ -15,27 +15,13 @@ import time
 
 import numpy as np
 
-
-class UserError(Exception):
-    pass
+from taichi_flow.app.jobs import check_writable as _check_writable, early_cap as _early_cap  # noqa: F401
+from taichi_flow.errors import BadInput, UserError, user_errors  # noqa: F401 - cli.UserError, as before
 
 
 def _user_errors():
-    """Exception types that mean bad input rather than a bug."""
-    from capture.sequence import SequenceError
-    from taichi_flow.store.folder import RunFolderError  # run.RunError is one
-
-    types = [SequenceError, RunFolderError, UserError, FileNotFoundError, FileExistsError]
-    fit_loop = sys.modules.get("taichi_flow.fitting.loop")
-    if fit_loop is not None:  # only a command that fitted can raise FitError; others need not import Taichi
-        types.append(fit_loop.FitError)
-    try:
-        from capture.errors import CaptureError
-
-        types.append(CaptureError)
-    except ImportError:
-        pass
-    return tuple(types)
+    """Exception types that mean bad input rather than a bug (``taichi_flow.errors.user_errors``)."""
+    return user_errors()
 
 
 # ---- commands ----------------------------------------------------------------------------
@@ -111,213 +97,51 @@ def _fit_config(a):
     return cfg
 
 
+def _checked_fit_config(a):
+    """``_fit_config(a)``: FitConfig and ObjectiveConfig check the option values with ValueError,
+    whose messages name the option; raised as the user's BadInput."""
+    try:
+        return _fit_config(a)
+    except ValueError as e:
+        if isinstance(e, user_errors()):
+            raise
+        raise BadInput(str(e)) from None
+
+
 def cmd_fit(a, callback=None):
     """Returns the FitResult (``batch`` workers read steps and stop reason from it); ``callback``
     is the fit loop's per-step callback."""
-    cfg = _fit_config(a)
-    _check_fit_inputs(a)
-    from taichi_flow.store import locks  # one writer per run folder: a second fit or batch worker on it is refused
-
-    lock = locks.acquire(a.out, "taichi-flow fit" + (" --resume" if getattr(a, "resume", False) else ""))
-    try:
-        return _fit_locked(a, cfg, callback)
-    finally:
-        locks.release(lock)
+    return _fit_job(a, _checked_fit_config(a)).run(callback)
 
 
-def _fit_locked(a, cfg, callback):
-    from taichi_flow.runs.run import load_run
-    from taichi_flow.app import pipeline
-    from taichi_flow.fitting.progress import Phases
+def _fit_job(a, cfg):
+    """The ``jobs.FitJob`` of ``taichi-flow fit`` (or of every ``batch`` recording: without an
+    input) with the options ``a`` and their FitConfig ``cfg``."""
+    from taichi_flow.app.jobs import FitJob, ReadOptions
 
-    ph = Phases(not a.quiet)  # a line per phase as it starts; the seconds go to history.json's "phases"
-    ph.say(f"reading and preprocessing {a.input}")
-    t_read = time.perf_counter()
-    remove_plane, plane_distance = a.remove_plane, None
-    if a.preset == "auto" and not remove_plane and not (os.path.isfile(a.input) and a.input.endswith(".npz")):
-        import capture
-        from taichi_flow.fitting import presets
-
-        is_rgbd = getattr(
-            capture.open(
-                a.input, **{k: v for k, v in {**_bag_options(a), **_camera_options(a)}.items() if v is not None}
-            ),
-            "is_rgbd",
-            False,
-        )
-        auto_pre = presets.auto_preprocess(is_rgbd)
-        remove_plane, plane_distance = auto_pre.get("remove_plane", False), auto_pre.get("plane_distance")
-    seq, rec = pipeline.open_input(
-        a.input,
-        preset=a.preset,
-        voxel_size=a.voxel,
-        seed=a.seed,
-        remove_plane=remove_plane,
-        plane_distance=plane_distance,
-        depth_range=a.depth_range,
+    read = ReadOptions(
+        voxel=a.voxel,
+        depth_range=None if a.depth_range is None else tuple(a.depth_range),
+        remove_plane=a.remove_plane,
         workspace=_workspace(a),
         remove_outliers=a.remove_outliers,
         open_options=_bag_options(a),
-        fit_cap=_early_cap(cfg),
         **_camera_options(a),
     )
-    ph.add("open_preprocess", time.perf_counter() - t_read)
-    ph.say(f"read {len(seq)} frames, {int(np.mean(seq.num_points))} points per frame on average", phase=False)
-    drange = _depth_range_note(seq)
-    if drange:
-        print(f"taichi-flow: {drange}", file=sys.stderr)
-    for note in getattr(rec, "notes", []):
-        print(f"taichi-flow: note: {rec.path}: {note}", file=sys.stderr)
-    fr = seq.recording_frames
-    gaps = [j for a_, b_ in zip(fr, fr[1:]) for j in range(a_ + 1, b_)]
-    if rec is not None and gaps:
-        print(
-            f"taichi-flow: note: {rec.path}: recording frame(s) {gaps} are not fitted (empty or not selected); "
-            "the field's time input spans each gap (docs/objective.md §1), and pairs across a gap are not scored",
-            file=sys.stderr,
-        )
-    from taichi_flow.fitting.loop import describe, fit, resolve
-
-    if not cfg.resolved:  # --preset/--field auto: measured on the whole input, printed, kept in config.json
-        with ph.phase("motion_estimate", "motion estimate: how far the points move between frames"):
-            try:
-                cfg = resolve(cfg, seq)
-            except ValueError as e:
-                raise UserError(f"{a.input}: {e}") from None
-        print(f"taichi-flow: {describe(cfg)}", file=sys.stderr)
-    if getattr(a, "chunk", None) is not None and len(seq) > a.chunk:
-        from taichi_flow.fitting import chunked
-
-        res = chunked.fit_chunked(
-            seq, cfg, chunk=a.chunk, overlap=a.overlap, out=a.out, callback=callback, phases=ph, resume=a.resume
-        )
-        chunks = f" in {len(res.plan)} chunks of {a.chunk} frames (overlap {a.overlap}) over {len(seq)} frames"
-    else:  # a recording no longer than one chunk is one ordinary fit
-        res = fit(seq, cfg, out=a.out, resume=a.resume, callback=callback, phases=ph)
-        chunks = ""
-    kept = (
-        "kept the last weights"
-        + (
-            f" (last epoch's cost {res.best_cost:.5f})"
-            if res.best_epoch >= 0
-            else " (shorter than one epoch: no epoch cost)"
-        )
-        if cfg.stop == "plateau"
-        else f"best epoch {res.best_epoch} (cost {res.best_cost:.5f})"
-        if res.best_epoch >= 0
-        else "kept the last weights (shorter than one epoch)"
+    return FitJob(
+        input=getattr(a, "input", None),
+        config=cfg,
+        out=getattr(a, "out", None),
+        read=read,
+        chunk=getattr(a, "chunk", None),
+        overlap=getattr(a, "overlap", None),
+        resume=getattr(a, "resume", False),
+        gt=getattr(a, "gt", None),
+        results=not a.no_results,
+        rrd=not a.no_rrd,
+        full_res=a.full_res,
+        quiet=a.quiet,
     )
-    print(
-        f"fit: {res.steps} steps{chunks} in {res.seconds:.1f} s ({res.history['seconds_per_step']:.3f} s/step) on "
-        f"{res.arch}; stopped by {res.stop_reason}; {kept}"
-    )
-    if res.stop_reason in ("nan", "diverged"):
-        print(
-            f"taichi-flow: error: {res.history.get('error')}; no flow, tracks or metrics written "
-            f"(lower --lr or check the options; {a.out}/field.npz holds the last good weights)",
-            file=sys.stderr,
-        )
-        res.exit_code = 1
-        return res
-    if a.no_results:
-        return res
-    run = load_run(a.out)
-    from taichi_flow.scoring.metrics import format_table
-
-    gt_path = a.gt or (rec.path if rec is not None and getattr(rec, "has_gt", False) else None)
-    written, metrics = pipeline.write_results(
-        run, rec, full_res=a.full_res, rrd=not a.no_rrd, gt_path=gt_path, phases=ph
-    )
-    if metrics and not a.quiet:
-        print(format_table(metrics))
-    fields = ("chunks.json",) if os.path.exists(os.path.join(a.out, "chunks.json")) else ("field.npz",)
-    print("wrote " + ", ".join(os.path.relpath(p) for p in [os.path.join(a.out, f) for f in fields] + written))
-    return res
-
-
-def _early_cap(cfg):
-    """The fit's point cap when it is known before the fit (not with --preset auto, whose motion
-    estimate reads the uncapped points): applied while reading, it gives the fit's own subset."""
-    if cfg.preset == "auto":
-        return None
-    try:
-        return cfg.points_cap
-    except ValueError:
-        return None
-
-
-def _check_fit_inputs(a):
-    """The fit's input options that FitConfig does not hold, and the paths it will write and
-    read, checked before any work (a bad one would otherwise be found after the whole fit)."""
-    import math
-
-    if a.voxel is not None and not (math.isfinite(a.voxel) and a.voxel >= 0):
-        raise UserError(f"--voxel must be a finite size in metres >= 0 (0 = off), got {a.voxel}")
-    if a.depth_range is not None:
-        lo, hi = a.depth_range
-        if not (math.isfinite(lo) and math.isfinite(hi) and 0 <= lo < hi):
-            raise UserError(f"--depth-range must be finite metres with 0 <= MIN < MAX, got {lo} {hi}")
-    w = getattr(a, "workspace", None)
-    if w is not None and not (all(math.isfinite(v) for v in w) and all(w[i] < w[i + 3] for i in range(3))):
-        raise UserError(f"--workspace must be finite metres with each MIN < MAX, got {' '.join(map(str, w))}")
-    if a.gt is not None and not os.path.exists(a.gt):
-        raise UserError(f"--gt {a.gt}: no such file or folder")
-    gt_dir = a.gt or a.input
-    if not getattr(a, "no_results", False) and os.path.isdir(os.path.join(gt_dir, "gt")):
-        from capture.groundtruth import load_gt
-
-        load_gt(gt_dir).object_names()  # the ground truth the fit is scored against: its whole layout, now
-    if getattr(a, "chunk", None) is not None or getattr(a, "overlap", None) is not None:
-        from taichi_flow.fitting.chunked import check_chunking
-
-        if a.chunk is None:
-            raise UserError("--overlap needs --chunk")
-        from taichi_flow.fitting.chunked import default_overlap, margin_note
-
-        window = getattr(a, "window", 5)
-        try:
-            a.overlap = default_overlap(a.chunk, window) if a.overlap is None else a.overlap
-            check_chunking(a.chunk, a.overlap)
-        except ValueError as e:
-            raise UserError(str(e)) from None
-        if margin_note(a.overlap, window):
-            print(f"taichi-flow: note: {margin_note(a.overlap, window)}", file=sys.stderr)
-    elif getattr(a, "resume", False) and os.path.isfile(os.path.join(a.out, "chunks.json")):
-        try:
-            with open(os.path.join(a.out, "chunks.json")) as f:
-                d = json.load(f)
-            how = f"--chunk {int(d['chunk'])} --overlap {int(d['overlap'])}"
-        except (OSError, ValueError, KeyError, TypeError):
-            how = "--chunk N --overlap K as it was started"
-        raise UserError(f"--resume: {a.out} holds a chunked fit (chunks.json); resume it with {how}")
-    if os.path.exists(a.out) and not os.path.isdir(a.out):
-        raise UserError(f"--out {a.out}: exists and is not a folder")
-    if (
-        not getattr(a, "resume", False)
-        and os.path.isdir(a.out)
-        and [n for n in os.listdir(a.out) if not n.startswith(".taichi-flow")]
-    ):
-        raise UserError(f"--out {a.out}: the run folder exists and is not empty; choose another --out or pass --resume")
-    _check_writable(a.out, "--out")
-
-
-def _check_writable(path: str, what: str = "") -> None:
-    """Before any work: ``path`` (a folder, made if missing) can be written into. Tries a real
-    temp file (permission bits say nothing for root or for a read-only mount)."""
-    import tempfile
-
-    d = os.path.abspath(path)
-    while not os.path.exists(d):
-        d = os.path.dirname(d)
-    label = f"{what} {path}" if what else path
-    if not os.path.isdir(d):
-        raise UserError(f"{label}: cannot be made, {d} is not a folder")
-    try:
-        fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=d)
-        os.close(fd)
-        os.unlink(tmp)
-    except OSError as e:
-        raise UserError(f"{label}: not writable ({e.strerror or e})") from None
 
 
 def _open_run_and_recording(path, given=None, *, need=False, option="--recording"):
@@ -668,12 +492,6 @@ def _camera_options(a) -> dict:
     return {"intrinsics": getattr(a, "intrinsics", None), "depth_scale": getattr(a, "depth_scale", None)}
 
 
-def _depth_range_note(seq):
-    from capture.preprocess import describe_depth_range
-
-    return describe_depth_range(seq.meta.get("preprocessing") or {})
-
-
 def _add_camera_options(s):
     g = s.add_argument_group("camera (RGB-D recordings)")
     g.add_argument(
@@ -809,7 +627,9 @@ def cmd_batch(a):
     """Fit many recordings (taichi_flow.app.batch); returns 1 when some failed, listing them."""
     from taichi_flow.app import batch as B
 
-    _fit_config(a)  # bad fit options are refused here, before any worker starts
+    from dataclasses import replace
+
+    job = _fit_job(a, _checked_fit_config(a))  # bad fit options are refused here, before any worker starts
     opts = {k: getattr(a, k) for k in _fit_option_names()}
     if a.workers < 1:
         raise UserError(f"--workers must be >= 1, got {a.workers}")
@@ -817,6 +637,7 @@ def cmd_batch(a):
         a.inputs,
         a.out,
         opts,
+        job=replace(job, out=None),  # each recording's: jobs.for_recording
         engine=a.engine,
         workers=a.workers,
         threads=a.threads,
@@ -1284,10 +1105,7 @@ def main(argv=None) -> int:
     try:
         rc = a.func(a)
         rc = getattr(rc, "exit_code", rc)  # fit: a FitResult, 1 when the fit stopped on NaN/divergence
-    except _user_errors() as e:
-        print(f"taichi-flow: error: {e}", file=sys.stderr)
-        return 2
-    except ValueError as e:  # option values our own checks reject
+    except user_errors() as e:  # bad input: one line; anything else is a bug and keeps its traceback
         print(f"taichi-flow: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

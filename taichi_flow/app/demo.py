@@ -29,15 +29,13 @@ def run_demo(
     overwrite: bool = False,
     max_steps: int | None = None,
 ) -> dict:
-    import capture
     from capture import synthetic
-    from taichi_flow.runs.run import load_run
     from taichi_flow.app import pipeline
+    from taichi_flow.app.jobs import FitJob, run_of
     from taichi_flow.engine import runtime
     from taichi_flow.scoring.evaluate import evaluate_run
     from taichi_flow.engine.fields import make_field
-    from taichi_flow.fitting import presets
-    from taichi_flow.fitting.loop import FitConfig, FitError, describe, fit, resolve
+    from taichi_flow.fitting.loop import FitConfig, FitError, describe
     from taichi_flow.scoring.metrics import format_table
 
     t0 = time.perf_counter()
@@ -61,15 +59,11 @@ def run_demo(
     say(f"[1/4] rendering a {frames}-frame {DEMO['width']}x{DEMO['height']} synthetic tabletop recording -> {rec_path}")
     synthetic.render(rec_path, frames=frames, **DEMO)
     _mark(rec_path, rec_path)
-    rec = capture.open(rec_path)
-    # the plain `taichi-flow fit`'s defaults: --preset auto --field auto (an RGB-D recording: the
-    # table plane removed, the motion estimated, the suite's winning field; docs in presets.py)
-    pre = presets.auto_preprocess(True)
-    seq = rec.to_sequence(remove_plane=pre.get("remove_plane", False), plane_distance=pre.get("plane_distance"))
-    say(f"      {seq}")
-    rt = runtime.init(arch)
-    cfg = resolve(
-        FitConfig(
+    # the plain `taichi-flow fit`'s job and defaults: --preset auto --field auto (an RGB-D recording:
+    # the table plane removed, the motion estimated, the suite's winning field; docs in presets.py)
+    job = FitJob(
+        input=rec_path,
+        config=FitConfig(
             preset="auto",
             field="auto",
             max_seconds=seconds,
@@ -78,18 +72,24 @@ def run_demo(
             arch=arch,
             progress=not quiet,
         ),
-        seq,
+        out=out,
+        quiet=quiet,
+        messages=False,  # the demo's own lines below
     )
+    seq, rec = job.read_input()  # the recording, opened once
+    say(f"      {seq}")
+    rt = runtime.init(arch)
+    cfg = job.resolve(seq)
     say(f"      {describe(cfg)}")
     say(f"[2/4] fitting on {rt['arch']} until it converges, at most {seconds:.0f} s ({DEMO_POINTS} points per frame)")
-    res = fit(seq, cfg, out=out)
+    res = job.fit(seq, cfg)
     _mark(out, rec_path)
     say(f"      {res.steps} steps, {res.history['seconds_per_step']:.3f} s/step, stopped by {res.stop_reason}")
     say("[3/4] flow, tracks, metrics, Rerun recording")
-    run = load_run(out)
+    run = run_of(res)  # the fitted field, in memory
     written, metrics = pipeline.write_results(run, rec, gt_path=rec.path)
     untrained_run = _untrained(run, make_field, cfg)
-    base = evaluate_run(untrained_run, rec_path, with_tracks=True)
+    base = evaluate_run(untrained_run, rec_path, with_tracks=True, recording=rec)
     summary = {
         "fitted": _headline(metrics),
         "untrained": _headline(base),

@@ -10,6 +10,7 @@ import numpy as np
 
 from capture.files import atomic_write_text
 
+from taichi_flow.errors import BadInput
 from taichi_flow.store.folder import naming
 
 
@@ -29,9 +30,13 @@ def open_input(
     plane_distance=None,
     intrinsics=None,
     depth_scale=None,
+    recording=None,
 ):
     """A recording folder/file (any layout capture.open reads) or a Sequence .npz ->
     (Sequence, Recording or None).
+
+    recording: ``path`` already opened (``capture.open(path, **capture_options(...))``, or a
+    Recording given to the API): read from, not opened again.
 
     fit_cap: the fit's cap on points per frame (``FitConfig.points_cap``), applied while the
     frames are read: the same seeded subset the fit takes (``capture.preprocess.cap_indices``,
@@ -48,23 +53,15 @@ def open_input(
     import capture
     from capture.sequence import Sequence, SequenceError
 
-    open_options = {k: v for k, v in (open_options or {}).items() if v is not None}
-    if intrinsics is not None:  # JSON-able, so that later commands reopen the recording the same way
-        if isinstance(intrinsics, (str, os.PathLike)) and os.path.exists(intrinsics):
-            intrinsics = os.path.abspath(intrinsics)
-        elif not isinstance(intrinsics, str):
-            intrinsics = np.asarray(intrinsics, dtype=np.float64).tolist()
-        open_options["intrinsics"] = intrinsics
-    if depth_scale is not None:
-        open_options["depth_scale"] = float(depth_scale)
-    if os.path.isfile(path) and path.endswith(".npz"):
+    open_options = capture_options(open_options, intrinsics, depth_scale)
+    if recording is None and os.path.isfile(path) and path.endswith(".npz"):
         try:
             seq = Sequence.load(path)
         except Exception as e:  # noqa: BLE001 - capture reads no single .npz file: this error is the one to give
             seq, seq_error = None, e
         if seq is not None:
             if open_options:
-                raise ValueError(
+                raise BadInput(
                     f"{path}: {', '.join(sorted(open_options))} apply to recordings (the topic options "
                     f"to ROS bags), not to a sequence .npz"
                 )
@@ -77,7 +74,7 @@ def open_input(
                 f"archive; {os.path.getsize(path)} bytes)"
             )
         raise seq_error  # a sequence file that does not read, named as one (capture reads no single .npz)
-    rec = capture.open(path, **open_options)
+    rec = recording if recording is not None else capture.open(path, **open_options)
     from taichi_flow.runs.run import recording_identity
 
     identity = recording_identity(rec)  # kept in sequence.npz and config.json: later commands check it
@@ -111,6 +108,22 @@ def open_input(
     if reopen:
         seq.meta["open_options"] = reopen
     return seq, rec
+
+
+def capture_options(open_options=None, intrinsics=None, depth_scale=None) -> dict:
+    """``capture.open``'s options: the ROS bag ones given (None = not given) and ``intrinsics``
+    (a file path, made absolute, ``"fx,fy,cx,cy"`` or a (3, 3) K, as a list) and ``depth_scale``,
+    JSON-able, so that later commands reopen the recording the same way."""
+    opts = {k: v for k, v in (open_options or {}).items() if v is not None}
+    if intrinsics is not None:
+        if isinstance(intrinsics, (str, os.PathLike)) and os.path.exists(intrinsics):
+            intrinsics = os.path.abspath(intrinsics)
+        elif not isinstance(intrinsics, str):
+            intrinsics = np.asarray(intrinsics, dtype=np.float64).tolist()
+        opts["intrinsics"] = intrinsics
+    if depth_scale is not None:
+        opts["depth_scale"] = float(depth_scale)
+    return opts
 
 
 def write_flow_file(run, recording=None, full_res: bool = False) -> str:
@@ -175,7 +188,7 @@ def _finite(items, path):
             and np.asarray(v).dtype.kind == "f"
             and not np.all(np.isfinite(v))
         ):
-            raise ValueError(
+            raise BadInput(
                 f"{path}: {k} would hold NaN or infinite values; not written (the field is broken: refit the run)"
             )
         yield k, v
@@ -249,11 +262,13 @@ def _track_confidence(run, pts, query_frame):
     return track_confidence(run.field, run.units, run.sequence, pts, np.asarray(query_frame), poses=poses, **cfg)
 
 
-def write_metrics_file(run, gt_path: str, static_scene: bool = False) -> dict:
+def write_metrics_file(run, gt_path: str, static_scene: bool = False, recording=None) -> dict:
+    """RUN/metrics.json against ``gt_path``; ``recording``: the run's recording, opened already
+    (scored from, not opened again, when it is ``gt_path``)."""
     from taichi_flow.scoring.evaluate import evaluate_run
     from taichi_flow.scoring.metrics import write_metrics
 
-    m = evaluate_run(run, gt_path, static_scene=static_scene)
+    m = evaluate_run(run, gt_path, static_scene=static_scene, recording=recording)
     with naming(run.file("metrics.json")):
         write_metrics(run.file("metrics.json"), m)
     return m
@@ -325,7 +340,7 @@ def write_results(
     metrics = None
     if gt_path:
         with ph.phase("metrics", "scoring against the ground truth: metrics.json"):
-            metrics = write_metrics_file(run, gt_path)
+            metrics = write_metrics_file(run, gt_path, recording=recording)
         written.append(run.file("metrics.json"))
     with ph.phase("cost_png"), naming(run.file("cost.png")):
         cost = summary.write_cost_png(run.file("cost.png"), run.history)

@@ -38,12 +38,13 @@ import tempfile
 import numpy as np
 
 from capture.files import atomic_savez, atomic_write, atomic_write_text, default_mode
+from taichi_flow.errors import UserError
 
 FORMATS = ("npz", "feather", "ply", "csv", "tapvid3d")
 FLOW_COLUMNS = ("flow_tx_m", "flow_ty_m", "flow_tz_m")
 
 
-class ExportError(ValueError):
+class ExportError(UserError, ValueError):
     """A run cannot be exported (a missing or unreadable file, an existing output)."""
 
 

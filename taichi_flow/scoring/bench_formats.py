@@ -32,6 +32,8 @@ import re
 
 import numpy as np
 
+from taichi_flow.errors import BadInput, UserError
+
 TAPVID3D_THRESHOLDS = (1, 2, 4, 8, 16)  # pixels at the evaluation resolution
 TAPVID3D_EVAL_RESOLUTION = 256  # smallest image side the intrinsics are rescaled to
 TAPVID3D_PROTOCOL = (
@@ -46,7 +48,7 @@ DEEPDEFORM_PROTOCOL = (
 FORMATS = ("ours", "av2", "deepdeform", "tapvid3d")
 
 
-class BenchmarkFileError(ValueError):
+class BenchmarkFileError(UserError, ValueError):
     """A benchmark's file is missing or malformed (the message names it)."""
 
 
@@ -241,7 +243,7 @@ def evaluate_tapvid3d(run, path: str, recording=None, *, substeps: int = 1) -> d
         raise BenchmarkFileError(f"{path}: tracks_XYZ is NaN or infinite at some queries' own frames")
     pred = _track_in_chunks(run, start, qf, substeps=substeps)
     if not np.all(np.isfinite(pred)):
-        raise ValueError(
+        raise BadInput(
             f"{run.file('field.npz')}: the field's tracks reach NaN or infinite positions; "
             "nothing scored (refit the run)"
         )
@@ -333,7 +335,7 @@ def write_flow_file(path: str, flow) -> None:
 
     a = np.ascontiguousarray(np.asarray(flow, "<f4"))
     if a.ndim != 3:
-        raise ValueError(f"{path}: flow must be (C, H, W), got shape {a.shape}")
+        raise BenchmarkFileError(f"{path}: flow must be (C, H, W), got shape {a.shape}")
     c, h, w = a.shape
 
     def write(tmp):
@@ -425,7 +427,7 @@ def evaluate_deepdeform(run, folder: str, recording, *, substeps: int = 1) -> di
         pts = pixels_to_points(rows, cols, depth[rows, cols], K)
         end = _track_in_chunks(run, pts, seq_of[p["source"]], [seq_of[p["target"]]], substeps=substeps)[0]
         if not np.all(np.isfinite(end)):
-            raise ValueError(f"{run.file('field.npz')}: the field's motion is NaN or infinite; nothing scored")
+            raise BadInput(f"{run.file('field.npz')}: the field's motion is NaN or infinite; nothing scored")
         rec = {"pair": name, "source": p["source"], "target": p["target"], "mask": p["mask"] is not None}
         s3 = lab3[rows, cols]
         if s3.any():

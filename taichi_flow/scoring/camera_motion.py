@@ -11,6 +11,7 @@ import numpy as np
 from capture.geometry import rigid_transform
 
 from taichi_flow.analysis.query import flow_at
+from taichi_flow.errors import BadInput
 
 
 def relative_pose(poses: np.ndarray, i: int, j: int) -> np.ndarray:
@@ -37,9 +38,7 @@ def score_camera_motion(run, poses: np.ndarray) -> dict:
     fr = seq.recording_frames
     poses = np.asarray(poses, np.float64)
     if poses.ndim != 3 or poses.shape[1:] != (4, 4) or len(poses) <= fr[-1]:
-        raise ValueError(
-            f"poses must be (N, 4, 4) with N > {fr[-1]} (the run's last recording frame), got {poses.shape}"
-        )
+        raise BadInput(f"poses must be (N, 4, 4) with N > {fr[-1]} (the run's last recording frame), got {poses.shape}")
     errs, zero, per_frame = [], [], []
     for i in range(len(seq) - 1):
         p = seq.points[i].astype(np.float64)

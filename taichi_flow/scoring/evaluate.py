@@ -7,31 +7,36 @@ import os
 
 import numpy as np
 
+from taichi_flow.errors import BadInput
 from taichi_flow.scoring import metrics as M
 from taichi_flow.analysis.query import flow_image
 from taichi_flow.analysis.tracks import track
 
 
-def evaluate_rgbd(run, recording_path: str, *, with_tracks: bool = True, substeps: int = 1) -> dict:
+def evaluate_rgbd(run, recording_path: str, *, with_tracks: bool = True, substeps: int = 1, recording=None) -> dict:
     """Flow metrics at every pixel with ground truth (the field is queried at full resolution,
     not only at the fitted points), and track metrics when ``gt/tracks.npz`` exists.
 
     Sequence frames are paired with recording frames by ``Sequence.recording_frames``; per-frame
     scores are keyed by the recording frame j of the pair j -> j+1. A fitted pair whose recording
     frames are not consecutive (an empty frame between was skipped) is not scored and is listed
-    in ``flow["unscored_frames"]``."""
+    in ``flow["unscored_frames"]``. ``recording``: the run's recording, opened already (the fit's
+    own): read from when it is ``recording_path``, not opened again."""
     import capture
     from capture.geometry import valid_depth_mask
     from capture.groundtruth import load_gt
 
     info = getattr(run, "recording_info", None)
     same = info is not None and os.path.abspath(recording_path) == info["path"]
-    rec = capture.open(recording_path, **((run.sequence.meta.get("open_options") or {}) if same else {}))
+    if same and recording is not None and os.path.abspath(str(getattr(recording, "path", ""))) == info["path"]:
+        rec = recording
+    else:
+        rec = capture.open(recording_path, **((run.sequence.meta.get("open_options") or {}) if same else {}))
     gt = load_gt(recording_path)
     T = run.num_frames
     fr = run.sequence.recording_frames  # sequence frame i -> recording frame fr[i]
     if len(rec) <= fr[-1]:
-        raise ValueError(
+        raise BadInput(
             f"{recording_path}: has {len(rec)} frames, the run was fitted on recording frames {fr[0]}..{fr[-1]}"
         )
     check_frame_spacing(run, recording_path, gt.fps or rec.fps)
@@ -52,7 +57,7 @@ def evaluate_rgbd(run, recording_path: str, *, with_tracks: bool = True, substep
         queried = valid_depth_mask(np.asarray(depth, np.float32), depth_range=drange)
         bad = int(np.count_nonzero(~np.isfinite(img[queried]).all(-1)))
         if bad:  # a prediction is never dropped: NaN flow would otherwise score as no error at all
-            raise ValueError(
+            raise BadInput(
                 f"{run.file('field.npz')}: the field predicts NaN or infinite flow at {bad} of "
                 f"{int(queried.sum())} pixels of recording frame {j}; nothing scored (refit the run)"
             )
@@ -62,7 +67,7 @@ def evaluate_rgbd(run, recording_path: str, *, with_tracks: bool = True, substep
         scored += 1
         del img, g, ok, depth
     if not scored:
-        raise ValueError(
+        raise BadInput(
             f"{recording_path}: no pair of consecutive recording frames was fitted (the run's "
             f"frames are {fr}); nothing to score"
         )
@@ -80,7 +85,7 @@ def evaluate_rgbd(run, recording_path: str, *, with_tracks: bool = True, substep
         start = gp[qf[keep], np.nonzero(keep)[0]]
         pred = track(run.field, run.units, T, start, qf[keep], substeps=substeps, poses=run.poses)
         if not np.all(np.isfinite(pred)):
-            raise ValueError(
+            raise BadInput(
                 f"{run.file('field.npz')}: the field's tracks reach NaN or infinite positions; "
                 "nothing scored (refit the run)"
             )
@@ -90,7 +95,7 @@ def evaluate_rgbd(run, recording_path: str, *, with_tracks: bool = True, substep
 
 
 def check_frame_spacing(run, recording_path: str, fps: float) -> None:
-    """Refuse (ValueError) a run whose consecutive fitted frames are not one ground-truth frame
+    """Refuse (BadInput, a ValueError) a run whose consecutive fitted frames are not one ground-truth frame
     interval apart (a recording subsampled with --every, retimed, or another recording): gt/ holds
     the flow over one interval, frame j -> j+1, which such a pair does not predict."""
     seq = run.sequence
@@ -101,7 +106,7 @@ def check_frame_spacing(run, recording_path: str, fps: float) -> None:
         steps = fr[i + 1] - fr[i]
         dt = float(seq.times[i + 1] - seq.times[i])
         if abs(dt * fps - steps) > 0.25:
-            raise ValueError(
+            raise BadInput(
                 f"{recording_path}: the run's frames {i} -> {i + 1} are {dt:.4g} s apart, {dt * fps:.3g} of the "
                 f"ground truth's frame intervals ({1 / fps:.4g} s at {fps:g} fps) where its recording frames "
                 f"{fr[i]} -> {fr[i + 1]} are {steps}: the run was fitted to a subsampled or retimed recording "
@@ -130,19 +135,20 @@ def evaluate_av2(run, log_dir: str) -> dict:
     return out
 
 
-def evaluate_run(run, gt_path: str | None = None, *, static_scene: bool = False, **kw) -> dict:
+def evaluate_run(run, gt_path: str | None = None, *, static_scene: bool = False, recording=None, **kw) -> dict:
     """Metrics of a run against ground truth: a recording's gt/ folder, Argoverse 2 labels, or,
-    with ``static_scene``, the camera motion implied by the recording's poses."""
+    with ``static_scene``, the camera motion implied by the recording's poses. ``recording``: the
+    run's recording, opened already (``evaluate_rgbd``)."""
     path = gt_path or run.recording_path
     if path is None:
-        raise ValueError("no ground truth: pass --gt RECORDING (the run's source recording is not found)")
+        raise BadInput("no ground truth: pass --gt RECORDING (the run's source recording is not found)")
     if static_scene:
         import capture
         from taichi_flow.scoring.camera_motion import score_camera_motion
 
         rec = capture.open(path)
         if rec.poses is None:
-            raise ValueError(f"{path}: --static-scene needs camera poses (a trajectory.log), and there are none")
+            raise BadInput(f"{path}: --static-scene needs camera poses (a trajectory.log), and there are none")
         return score_camera_motion(run, rec.poses)
     if (
         os.path.isdir(os.path.join(path, "sensors", "lidar"))
@@ -151,5 +157,5 @@ def evaluate_run(run, gt_path: str | None = None, *, static_scene: bool = False,
     ):
         return evaluate_av2(run, path)
     if not os.path.isdir(os.path.join(path, "gt")):
-        raise ValueError(f"{path}: no gt/ folder with ground truth")
-    return evaluate_rgbd(run, path, **kw)
+        raise BadInput(f"{path}: no gt/ folder with ground truth")
+    return evaluate_rgbd(run, path, recording=recording, **kw)

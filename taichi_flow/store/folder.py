@@ -30,6 +30,7 @@ from contextlib import contextmanager
 import numpy as np
 
 from capture.files import atomic_savez, atomic_write_text
+from taichi_flow.errors import UserError
 
 FILES = (
     "config.json",
@@ -72,7 +73,7 @@ def naming(path: str):
         raise
 
 
-class RunFolderError(ValueError):
+class RunFolderError(UserError, ValueError):
     """A run folder cannot be written or read (the message names the path)."""
 
 

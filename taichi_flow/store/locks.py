@@ -20,11 +20,13 @@ import socket
 import time
 from contextlib import contextmanager
 
+from taichi_flow.errors import UserError
+
 RUN_LOCK = ".taichi-flow.lock"
 BATCH_LOCK = ".taichi-flow-batch.lock"
 
 
-class LockedError(ValueError):
+class LockedError(UserError, ValueError):
     """The folder is locked by another process (the message names the folder and the holder)."""
 
 

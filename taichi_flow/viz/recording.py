@@ -60,6 +60,7 @@ import numpy as np
 from capture.files import default_mode
 
 from taichi_flow.analysis.summary import MIN_SPEED, format_summary, run_summary
+from taichi_flow.errors import BadInput
 
 GREY = np.array([90, 90, 90], np.uint8)
 FLOW_SLOW = np.array([0, 105, 125], np.float64)  # RGB at min_speed
@@ -307,7 +308,7 @@ def write_recording(
     T = len(sequence)
     _check_inputs(sequence, flow, tracks, labels)
     if dense < 0:
-        raise ValueError(f"dense must be >= 0 (a pixel stride), got {dense}")
+        raise BadInput(f"dense must be >= 0 (a pixel stride), got {dense}")
     path_rrd = os.fspath(path_rrd)
     folder = os.path.dirname(os.path.abspath(path_rrd))
     os.makedirs(folder, exist_ok=True)

@@ -17,12 +17,14 @@ import subprocess
 import tempfile
 import time
 
+from taichi_flow.errors import BadInput, UserError
+
 
 class ViewerUnavailable(RuntimeError):
     """The Rerun viewer binary is missing or could not start (e.g. no Vulkan adapter)."""
 
 
-class RecordingUnreadable(ValueError):
+class RecordingUnreadable(UserError, ValueError):
     """A .rrd file is truncated, corrupt or not a Rerun recording (the message names it)."""
 
 
@@ -244,7 +246,7 @@ def save_screenshot(path_rrd, out_png, *, frame: int | None = None, size: str = 
             raise RecordingUnreadable(f"{path_rrd}: {str(e).split(': ', 1)[-1]}") from None
         f = first if frame is None else int(frame)
         if not first <= f <= last:
-            raise ValueError(f"{path_rrd}: frame {f} is outside the recording's frames {first}..{last}")
+            raise BadInput(f"{path_rrd}: frame {f} is outside the recording's frames {first}..{last}")
         v.seek(f)
         for _ in range(settle):
             v.screenshot()
@@ -257,7 +259,7 @@ def save_screenshot(path_rrd, out_png, *, frame: int | None = None, size: str = 
 # ---- the Rerun children of `taichi-flow view`: addresses checked first, exit codes reported ----
 
 
-class ViewerFailed(ValueError):
+class ViewerFailed(UserError, ValueError):
     """A Rerun child failed (its exit code and last lines in the message), or the address or port
     it was given cannot work (checked with the OS before it is spawned)."""
 
