@@ -143,19 +143,12 @@ def write_flow_file(run, recording=None, full_res: bool = False) -> str:
                 yield k, v
                 if k.startswith("flow_") and not k.startswith("flow_back_"):  # frame i's forward flow
                     i = int(k[len("flow_") :])
-                    yield (
-                        f"flow_image_{i:06d}",
-                        flow_image(
-                            run.field,
-                            run.units,
-                            run.num_frames,
-                            i,
-                            recording[fr[i]].depth,
-                            K,
-                            poses=run.poses,
-                            depth_range=drange,
-                        ),
+                    depth = recording[fr[i]].depth
+                    img = flow_image(
+                        run.field, run.units, run.num_frames, i, depth, K, poses=run.poses, depth_range=drange
                     )
+                    yield f"flow_image_{i:06d}", img
+                    yield f"confidence_image_{i:06d}", _confidence_image(run, recording, i, depth, K, img, drange)
 
         items = with_images(items)
     items = _with_confidence(run, recording, items)
@@ -163,6 +156,17 @@ def write_flow_file(run, recording=None, full_res: bool = False) -> str:
     with naming(path):
         write_flow_stream(path, _finite(items, path))  # a failure leaves the old flow.npz as it was
     return path
+
+
+def _confidence_image(run, recording, i, depth, K, img, drange):
+    """flow.npz's ``confidence_image_%06d`` (H, W): the confidence at every valid pixel."""
+    from taichi_flow.analysis.confidence import confidence_image, settings
+
+    nxt = recording[run.sequence.recording_frames[i + 1]].depth
+    poses = run.poses if run.poses is not None else False
+    cfg = settings(run.config, run.units)
+    kw = dict(flow_image=img, next_depth=nxt, poses=poses, depth_range=drange, **cfg)
+    return confidence_image(run.field, run.units, run.sequence, i, depth, K, **kw)
 
 
 def _with_confidence(run, recording, items):
@@ -184,7 +188,7 @@ def _finite(items, path):
     that predicts them is broken; flow_image_i is NaN by design where a pixel has no depth)."""
     for k, v in items:
         if (
-            not k.startswith(("flow_image_", "pixels_"))
+            not k.startswith(("flow_image_", "confidence_image_", "pixels_"))
             and np.asarray(v).dtype.kind == "f"
             and not np.all(np.isfinite(v))
         ):
