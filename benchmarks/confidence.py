@@ -172,11 +172,29 @@ def format_table(rows) -> str:
     return "\n".join(lines)
 
 
+def format_markdown(rows) -> str:
+    """The rows as BENCHMARKS.md's table (EPE in mm)."""
+    lines = [
+        "| scene | split | vectors | wrong | AUROC | EPE 50 % | EPE 80 % | EPE 100 % | oracle 50 / 80 % | conf > 0.5 | cost |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        e, o = r["epe"], r["oracle"]
+        au = "–" if r["auroc"] != r["auroc"] else f"{r['auroc']:.3f}"
+        lines.append(
+            f"| {r['scene']} | {r['split']} | {r['vectors']:,} | {100 * r['wrong']:.1f} % | {au} | "
+            f"{1000 * e['50']:.2f} | {1000 * e['80']:.2f} | {1000 * e['100']:.2f} | "
+            f"{1000 * o['50']:.2f} / {1000 * o['80']:.2f} | {100 * r['confident']:.0f} % | {100 * r['cost']:.1f} % |"
+        )
+    return "\n".join(lines)
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("runs", nargs="+", help="run folders (their recordings must have gt/)")
     p.add_argument("--fit", action="store_true", help="fit the constants on the tune runs and print them")
     p.add_argument("--json", help="write the rows here")
+    p.add_argument("--markdown", action="store_true", help="also print the table as Markdown")
     a = p.parse_args(argv)
     data = []
     for r in a.runs:
@@ -199,7 +217,20 @@ def main(argv=None):
         print("fitted on: " + ", ".join(sorted({d["scene"] for d in tune})))
     rows = [row(d, coef) for d in data]
     rows.sort(key=lambda r: (r["split"] != "tune", r["scene"]))
+    for split in ("tune", "report"):  # every vector of a split's RGB-D scenes together
+        part = [d for d in data if d["split"] == split and d["tau"] == 0.01]
+        if len(part) > 1:
+            pooled = {
+                "scene": f"{split}, pooled",
+                "split": split,
+                "tau": 0.01,
+                **{k: np.concatenate([d[k] for d in part]) for k in ("X", "err", "conf")},
+                **{k: sum(d[k] for d in part) for k in ("conf_seconds", "fit_seconds")},
+            }
+            rows.append(row(pooled, coef))
     print(format_table(rows))
+    if a.markdown:
+        print(format_markdown(rows))
     if a.json:
         with open(a.json, "w") as f:
             json.dump({"rows": rows, "coefficients": None if coef is None else list(map(float, coef))}, f, indent=1)

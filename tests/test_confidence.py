@@ -258,3 +258,15 @@ def test_viewer_puts_unsure_arrows_apart_and_keys_them(tmp_path):
         assert len(sure) == int((conf[i] >= C.CONFIDENT).sum()) and len(unsure) == int((conf[i] < C.CONFIDENT).sum())
     about = next(iter(ents["/about"]["TextDocument:text"].values()))
     assert "flow_unsure" in str(about)
+
+
+def test_full_res_flow_file_has_a_confidence_image(fitted):
+    from taichi_flow.app import pipeline
+
+    run, rec = fitted
+    with np.load(pipeline.write_flow_file(run, rec, full_res=True)) as f:
+        img, ci = f["flow_image_000000"], f["confidence_image_000000"]
+        assert ci.shape == img.shape[:2] and ci.dtype == np.float32
+        np.testing.assert_array_equal(np.isfinite(ci), np.isfinite(img).all(-1))
+        assert np.all((ci[np.isfinite(ci)] >= 0) & (ci[np.isfinite(ci)] <= 1))
+        assert f"confidence_image_{run.num_frames - 1:06d}" not in f.files

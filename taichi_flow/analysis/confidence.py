@@ -28,7 +28,7 @@ constants carry across scales:
            + b_count  log(1 + count)       + b_spread  log(1 + spread / tau)
            + b_front  log(1 + max(-gap - tol, 0) / tau) + b_behind [free_space == +1]
            + b_guide  log(1 + guide / tau)   (0 without a confident guess)
-           + b_speed  log(1 + |f| / tau)     (the vector's own length: fast points are harder)
+           + b_speed  log(1 + |f - median f| / tau)  (its motion apart from the frame's dominant one)
     confidence = 1 / (1 + exp(-z))
 
 read as the probability that the vector's end-point error is below ``tau``. ``COEFFICIENTS`` are
@@ -205,9 +205,18 @@ def features(signals: dict, tau: float, tol: float = None) -> np.ndarray:
         np.log1p(front / tau),
         (np.asarray(signals["free_space"]) == 1).astype(np.float64),
         np.log1p(np.nan_to_num(np.asarray(signals["guide"], np.float64), nan=0.0) / tau),
-        np.log1p(np.linalg.norm(np.asarray(signals["flow"], np.float64), axis=1) / tau),
+        np.log1p(_relative_speed(signals["flow"]) / tau),
     ]
     return np.stack([np.asarray(c, np.float64) for c in cols], 1)
+
+
+def _relative_speed(flow) -> np.ndarray:
+    """|f - median f| per vector: its motion apart from the frame's dominant one (a panning
+    camera moves every point alike)."""
+    f = np.asarray(flow, np.float64)
+    if len(f) == 0:
+        return np.zeros(0)
+    return np.linalg.norm(f - np.median(f, axis=0), axis=1)
 
 
 def logistic(X: np.ndarray, coefficients=COEFFICIENTS) -> np.ndarray:
@@ -439,3 +448,52 @@ def track_occlusion(tracks, depths, K, *, tol: float = 0.02) -> np.ndarray:
         _, state = free_space(tr[i, ok], depth, K, tol=tol)
         out[i, np.nonzero(ok)[0]] = state == 1
     return out
+
+
+def confidence_image(
+    field,
+    units: Units,
+    sequence,
+    frame: int,
+    depth_m,
+    K,
+    *,
+    tau: float,
+    radius: float,
+    flow_image=None,
+    next_depth=None,
+    poses=None,
+    depth_range=None,
+    coefficients=COEFFICIENTS,
+) -> np.ndarray:
+    """The confidence of the forward flow at EVERY valid pixel of frame ``frame``'s depth image
+    (flow.npz's ``flow_image_%06d``, passed as ``flow_image`` when computed already): (H, W)
+    float32, NaN elsewhere. As ``frame_confidence`` for the pixel's back-projected point against
+    frame + 1's fitted points and ``next_depth``, without the colour guide's term (its guesses
+    are at the fitted points only)."""
+    from capture.geometry import backproject_depth, check_depth_K, valid_depth_mask
+
+    depth, Km = check_depth_K(depth_m, K)
+    ok = valid_depth_mask(depth, depth_range=depth_range)
+    img = np.full(depth.shape, np.nan, np.float32)
+    if not ok.any():
+        return img
+    pts, pix = backproject_depth(depth, Km, mask=ok)
+    f = None if flow_image is None else np.asarray(flow_image)[pix[:, 0], pix[:, 1]]
+    P = sequence.poses if poses is None else (None if poses is False else poses)
+    s = pair_signals(
+        field,
+        units,
+        len(sequence),
+        int(frame),
+        pts,
+        sequence.points[int(frame) + 1],
+        radius=radius,
+        flow=f,
+        poses=P,
+        depth=next_depth,
+        K=Km,
+        tol=2.0 * tau,
+    )
+    img[pix[:, 0], pix[:, 1]] = confidence(s, tau, coefficients)
+    return img
