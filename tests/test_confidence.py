@@ -244,20 +244,31 @@ def test_viewer_puts_unsure_arrows_apart_and_keys_them(tmp_path):
     from test_viz import T, _read, _scene
     from taichi_flow.viz.recording import write_recording
 
-    seq, flow, *_ = _scene(poses=False)
+    seq, flow, tracks, *_ = _scene(poses=False)
     seq = Sequence(points=seq.points, times=seq.times)
+    tracks = {**tracks, "visible": np.ones_like(tracks["visible"])}
+    tracks["confidence"] = np.tile(np.linspace(0, 1, tracks["visible"].shape[1], dtype=np.float32), (T, 1))
     conf = {}
     for i in range(T - 1):
         c = np.linspace(0.0, 1.0, len(flow[f"flow_{i:06d}"])).astype(np.float32)
         conf[i] = flow[f"confidence_{i:06d}"] = c
-    path = write_recording(tmp_path / "c.rrd", seq, flow=flow, min_speed=0.0)
+    path = write_recording(tmp_path / "c.rrd", seq, flow=flow, tracks=tracks, min_speed=0.0)
     _, ents = _read(path)
+    plain = {k: v for k, v in tracks.items() if k != "confidence"}
+    _, ents0 = _read(write_recording(tmp_path / "p.rrd", seq, flow=flow, tracks=plain, min_speed=0.0))
+
+    def rgb(e):
+        c = np.asarray(e["/world/tracks"]["LineStrips3D:colors"][1], np.uint32)
+        return np.stack([(c >> 24) & 0xFF, (c >> 16) & 0xFF, (c >> 8) & 0xFF], 1).astype(float)
+
+    k = 0.3 + 0.7 * tracks["confidence"][1]
+    np.testing.assert_allclose(rgb(ents), np.rint(rgb(ents0) * k[:, None]), atol=1)  # dimmed as unsure
     for i in range(T - 1):
         sure = ents["/world/flow"]["Arrows3D:vectors"][i]
         unsure = ents["/world/flow_unsure"]["Arrows3D:vectors"][i]
         assert len(sure) == int((conf[i] >= C.CONFIDENT).sum()) and len(unsure) == int((conf[i] < C.CONFIDENT).sum())
     about = next(iter(ents["/about"]["TextDocument:text"].values()))
-    assert "flow_unsure" in str(about)
+    assert "flow_unsure" in str(about) and "dimmer as its confidence falls" in str(about)
 
 
 def test_full_res_flow_file_has_a_confidence_image(fitted):

@@ -368,10 +368,12 @@ def write_recording(
         rec.log("world", rr.ViewCoordinates.RDF if camera_data else rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         if labels is not None:
             rec.log("world", _annotation_context(labels, tracks, names), static=True)
-        track_pts = track_vis = None
+        track_pts = track_vis = track_conf = None
         if tracks is not None:
             track_pts = np.stack([_to_world(tracks["points"][i], _pose(poses, i)) for i in range(T)])
             track_vis = np.asarray(tracks.get("visible", np.ones(track_pts.shape[:2], bool)), bool)
+            if np.shape(tracks.get("confidence")) == track_vis.shape:
+                track_conf = np.asarray(tracks["confidence"], np.float64)
             if "label" in tracks:
                 track_rgb = np.array([object_color(int(c)) for c in np.asarray(tracks["label"])], np.uint8).reshape(
                     -1, 3
@@ -400,7 +402,7 @@ def write_recording(
             if flow is not None and f"flow_{i:06d}" in flow:
                 _log_flow(rec, flow, sequence, i, pose, min_speed, speed_max, max_arrows, gain)
             if track_pts is not None:
-                _log_tracks(rec, track_pts, track_vis, track_rgb, i, trail)
+                _log_tracks(rec, track_pts, track_vis, track_rgb, i, trail, track_conf)
                 rec.log("plots/frame/visible_tracks_pct", rr.Scalars(100.0 * track_vis[i].mean()))
             if str(i) in per_frame_epe:
                 rec.log("plots/frame/epe_mm", rr.Scalars(1000.0 * per_frame_epe[str(i)]))
@@ -597,14 +599,17 @@ def _log_series_styles(rec, has_epe, has_tracks):
         rec.log(f"plots/frame/{key}", rr.SeriesLines(colors=[color], names=[name], widths=[2.0]), static=True)
 
 
-def _log_tracks(rec, pts, vis, rgb, i, trail):
+def _log_tracks(rec, pts, vis, rgb, i, trail, conf=None):
     import rerun as rr
 
     lo = max(0, i - int(trail))
     seg = pts[lo : i + 1]  # (L, Q, 3)
     ok = np.all(np.isfinite(seg), axis=(0, 2)) & vis[i]  # a track hidden at frame i is not drawn
     strips = [seg[:, j] for j in np.nonzero(ok)[0]]
-    rec.log("world/tracks", rr.LineStrips3D(strips, colors=rgb[ok].reshape(-1, 3), radii=-1.5))
+    col = rgb[ok].reshape(-1, 3)
+    if conf is not None:  # dimmed as the track's confidence at frame i falls (0.3 of its colour at 0)
+        col = np.rint(col * (0.3 + 0.7 * np.clip(conf[i, ok], 0, 1))[:, None]).astype(np.uint8)
+    rec.log("world/tracks", rr.LineStrips3D(strips, colors=col, radii=-1.5))
 
 
 def _image_size(K, sequence, frame):
@@ -826,7 +831,8 @@ def describe(
             )
     if tracks is not None:
         how = "object colour" if "label" in tracks else "one colour per track"
-        out.append(f"- **tracks**: last {trail} frames, {how}; hidden tracks are not drawn.")
+        dim = "; dimmer as its confidence falls" if "confidence" in tracks else ""
+        out.append(f"- **tracks**: last {trail} frames, {how}{dim}; hidden tracks are not drawn.")
     if labels:
         out.append(
             "- **labels** (tab *objects*): "
