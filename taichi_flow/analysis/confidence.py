@@ -50,10 +50,11 @@ from taichi_flow.units import Units
 
 FEATURES = ("cycle", "chamfer", "count", "spread", "front", "behind", "guide", "speed")
 # b0 then one coefficient per FEATURES entry; see PROVENANCE
-COEFFICIENTS = (-2.934, -3.196, -2.125, 1.673, -0.8597, -0.1955, -0.6076, -0.6299, -3.134)
+COEFFICIENTS = (6.76, -2.417, -0.9873, -0.3605, -2.128, -0.2186, -0.3244, -0.6283, -3.016)
 PROVENANCE = (
-    "benchmarks/confidence.py --fit on the quality suite's tune scenes tabletop-s0, fast-small-s1, "
-    "garment-s2 (tabletop preset, grid field, fits of at most 120 s, 70,777 vectors)"
+    "benchmarks/confidence.py --fit on the quality suite's six tune scenes (tabletop-s0, fast-small-s1, "
+    "garment-s2, garment-real-2f-s21, garment-5f-s24, body-depth-5f-s31; tabletop preset, grid field, "
+    "fits of at most 120-150 s; 124,777 vectors, 29.0 % of them above 1 cm), 2026-12-24"
 )
 NEIGHBOURS = 8  # k of the local spread
 COUNT_CAP = 64  # the count within the truncation radius saturates here (a bounded cost on dense LiDAR sweeps)
@@ -231,17 +232,18 @@ def confidence(signals: dict, tau: float, coefficients=COEFFICIENTS, tol: float 
     return logistic(features(signals, tau, tol), coefficients)
 
 
-def fit_coefficients(X: np.ndarray, wrong: np.ndarray, *, l2: float = 1e-3) -> np.ndarray:
+def fit_coefficients(X: np.ndarray, wrong: np.ndarray, *, l2: float = 1e-3, weights=None) -> np.ndarray:
     """Logistic regression of "right" (not ``wrong``) on X (N, F): (F + 1,) coefficients, b0
-    first, minimising the mean log loss (+ l2 |b|^2 on the slopes), the two classes weighted
-    equally (SciPy L-BFGS)."""
+    first, minimising the weighted mean log loss (+ l2 |b|^2 on the slopes), the two classes
+    weighted equally (each row also by ``weights`` (N,) when given; SciPy L-BFGS)."""
     from scipy.optimize import minimize
 
     X = np.asarray(X, np.float64)
     y = 1.0 - np.asarray(wrong, np.float64)
-    n1 = max(y.sum(), 1.0)
-    n0 = max(len(y) - y.sum(), 1.0)
-    w = np.where(y > 0, 0.5 / n1, 0.5 / n0)
+    u = np.ones(len(y)) if weights is None else np.asarray(weights, np.float64)
+    n1 = max(float(np.sum(u * y)), 1e-12)
+    n0 = max(float(np.sum(u * (1 - y))), 1e-12)
+    w = u * np.where(y > 0, 0.5 / n1, 0.5 / n0)
     A = np.hstack([np.ones((len(X), 1)), X])
 
     def loss(b):
