@@ -9,7 +9,7 @@ authors). Two stopping rules (``stop``):
   compared with that of the P before; a relative improvement under ``plateau_tol`` ends the
   stage. Counted in steps, not epochs, so a two-frame fit (one window) and a 30-frame one (26)
   get the same number of steps to show progress. The last weights are the result (the lowest
-  cost is not the lowest error: issue 14).
+  cost is not the lowest error).
 - ``epochs`` (the authors'): early stopping on the epoch-mean cost (``patience`` epochs,
   ``min_delta``); the weights of the best epoch (lowest epoch cost) are kept and used.
 
@@ -21,6 +21,11 @@ last stage running the objective's own ``tau``; the stages are in ``history["sta
 continue a killed fit exactly where its last checkpoint was taken; a step or time budget ends a
 fit early (and leaves a checkpoint to resume from). NaN or divergence stops with a clear
 message and keeps the last good weights.
+
+``fit`` resolves the configuration, builds the field and the guide, and hands them to a
+``FitLoop``, whose steps go through the budget, the plateau test (the next stage or the stop) and
+the end of an epoch (the kept weights, early stopping, checkpoints); its ``FitState`` is what a
+checkpoint keeps.
 """
 
 from __future__ import annotations
@@ -35,16 +40,17 @@ import numpy as np
 from capture.sequence import Sequence
 
 from taichi_flow.fitting import presets
+from taichi_flow.fitting import progress as _prog
 from taichi_flow.store.folder import BOOKKEEPING, COMPLETE, RunFolder, RunFolderError
 from taichi_flow.units import Units, positions_of
 from taichi_flow.engine import kernels, runtime
 from taichi_flow.engine.fitter import Fitter
 from taichi_flow.engine.objective import Objective, ObjectiveConfig
+from taichi_flow.engine.fields import make_field
 from taichi_flow.engine.optim import learning_rate
-from taichi_flow.errors import UserError
 
 
-class FitError(UserError, RuntimeError):
+class FitError(RuntimeError):
     """A fit could not start or was stopped by a bad state (NaN, divergence, bad checkpoint)."""
 
 
@@ -99,9 +105,7 @@ class FitConfig:
     # scene), off under a named preset
     guide: str = "auto"
     # its weight (ObjectiveConfig.guide_weight) in the stages before the last, and in the last one
-    # (BENCHMARKS §14: 0 in the last stage let garment-s2's error rise 12 -> 20 mm; 1 / 3 / 10 in
-    # every stage: garment-s2 15.0 / 13.9 / 13.0 mm, tabletop-s0 0.9 / 1.0 / 1.2 mm, the AV2 pair's
-    # normalised EPE 0.37 / 0.31 / 0.39)
+    # (the same by default: a guide dropped in the last stage lets a deforming surface's error rise)
     guide_weight: float = 3.0
     guide_final_weight: float = 3.0
     auto: dict | None = None  # what --preset auto / --field auto measured and chose (resolve)
@@ -208,8 +212,7 @@ PLATEAU_STEPS = {"grid": 100, "mlp": 400}  # steps per plateau test, by field (t
 # The epoch limit when none is given (FitConfig.epochs None): the authors' 1000 epochs, and under
 # the plateau stop at least PLATEAU_BUDGET plateau tests' steps. 1000 epochs of a 2-5 frame
 # recording (one window, an epoch is one step) is 10 tests of the grid, 2.5 of the MLP: a
-# coarse-to-fine fit ended there before its last stage could plateau (the real garment pair:
-# its last stage still fell 1.4 % per 100 steps at the limit)
+# coarse-to-fine fit ended there before its last stage could plateau
 EPOCHS, PLATEAU_BUDGET = 1000, 30
 
 
@@ -222,8 +225,8 @@ def epoch_limit(cfg: "FitConfig", P: int, nw: int) -> int:
 
 
 # A coarse (wide-radius) stage only has to bring fast movers within the next radius: it ends on a
-# plateau COARSE_TOL x looser, or after COARSE_STEPS plateau windows (quality suite, garment-s2: the
-# 15 cm stage's cost still fell 1-3 % per 100 steps at step 900 while the EPE was lowest at ~300)
+# plateau COARSE_TOL x looser, or after COARSE_STEPS plateau windows (a wide radius's cost can
+# keep falling slowly long after the error is lowest)
 COARSE_TOL, COARSE_STEPS = 5.0, 3
 
 
@@ -558,12 +561,50 @@ def fit(
     ``regress_warm`` the warm-started field is also regressed onto the guide, as a cold one is
     (a chunk's frames past the previous chunk have no fitted motion to start from).
     ``phases``: a ``taichi_flow.fitting.progress.Phases`` that prints each phase as it starts and keeps
-    its seconds (history.json's ``phases``); default: a new one, printing when ``progress``."""
-    from taichi_flow.engine.fields import make_field
-    from taichi_flow.fitting import progress as _prog
+    its seconds (history.json's ``phases``); default: a new one, printing when ``progress``.
 
+    The stages, in order: the configuration resolved against the data (``_resolve_for_fit``);
+    the points capped, Taichi started and the field built (``_build_field``), a warm start
+    loaded; the guide and the field regressed onto it (``_guide_and_warm_start``); then a
+    ``FitLoop`` opens the run folder (resuming from its checkpoint), runs the steps and writes
+    the result."""
     cfg = config or FitConfig()
     ph = phases if phases is not None else _prog.Phases(cfg.progress)
+    cfg = _resolve_for_fit(cfg, sequence, ph)
+    ph.say(f"starting Taichi and building the {cfg.field} field")
+    t_phase = time.perf_counter()
+    seq = cap_points(sequence, cfg.points_cap, cfg.seed, lattice=cfg.cap_sampling == "lattice")
+    if min(seq.num_points) == 0:
+        raise FitError(f"frame {int(np.argmin(seq.num_points))} has no points")
+    folder = None if out is None else (out if isinstance(out, RunFolder) else RunFolder(out))
+    rt = _init_runtime(cfg)
+    units = make_units(seq, cfg)
+    frames_np = model_frames(seq, units, cfg.use_poses)
+    field = _build_field(cfg, seq, units, frames_np)
+    warm = init_params(field) if init_params is not None else None
+    if warm is not None:
+        field.load_params(np.asarray(warm))  # a warm start (chunked fits), before Fitter copies it
+    frames_ti = [kernels.from_numpy(p) for p in frames_np]
+    radii = cfg.radii or [math.sqrt(cfg.objective.tau) / units.scale]
+    ph.add("prepare", time.perf_counter() - t_phase)
+    guide, guide_info = None, None
+    if cfg.guide not in ("off", "auto"):
+        resuming = resume and folder is not None and folder.exists("checkpoint.npz")
+        guide, guide_info = _guide_and_warm_start(
+            cfg, seq, units, field, frames_np, ph, regress=(warm is None or regress_warm) and not resuming
+        )
+        if len(radii) == 1:  # a guided stage at the final radius first
+            radii = radii * 2
+    loop = FitLoop(cfg, seq, units, field, frames_ti, radii, guide, guide_info, rt=rt, folder=folder, ph=ph)
+    loop.open_folder(resume)
+    loop.plan()
+    return loop.finish(loop.run(callback))
+
+
+def _resolve_for_fit(cfg: FitConfig, sequence: Sequence, ph) -> FitConfig:
+    """``cfg`` resolved against ``sequence`` (``resolve``: preset, field, guide, radii), after the
+    checks that need no Taichi: two frames at least, poses when asked for, the appearance
+    guide's guesses when it is chosen. The motion estimate's seconds go to ``ph``."""
     if len(sequence) < 2:
         raise FitError(f"a fit needs at least 2 frames, the sequence has {len(sequence)}")
     if cfg.use_poses and sequence.poses is None:
@@ -579,15 +620,13 @@ def fit(
         appearance_guide(sequence, None, False)  # its FitError, before any Taichi work
     if measured:
         ph.add("motion_estimate", time.perf_counter() - t_phase)
-    ph.say(f"starting Taichi and building the {cfg.field} field")
-    t_phase = time.perf_counter()
-    seq = cap_points(sequence, cfg.points_cap, cfg.seed, lattice=cfg.cap_sampling == "lattice")
-    if min(seq.num_points) == 0:
-        raise FitError(f"frame {int(np.argmin(seq.num_points))} has no points")
-    folder = None if out is None else (out if isinstance(out, RunFolder) else RunFolder(out))
-    rt = _init_runtime(cfg)
-    units = make_units(seq, cfg)
-    frames_np = model_frames(seq, units, cfg.use_poses)
+    return cfg
+
+
+def _build_field(cfg: FitConfig, seq: Sequence, units: Units, frames_np: list):
+    """The field of the resolved configuration over the fitted frames (model units), after a
+    check that the points are at a plausible range (metres); a layout the data cannot fill is
+    a FitError naming the data."""
     src = seq.source or "the sequence"
     lo = np.min([p.min(0) for p in seq.points], 0).astype(np.float64)
     hi = np.max([p.max(0) for p in seq.points], 0).astype(np.float64)
@@ -601,328 +640,469 @@ def fit(
         fc = cfg.field_config()
         if fc["kind"] == "grid" and units.frame_positions is not None:
             fc["frame_positions"] = list(units.frame_positions)  # its frame slots invert the time axis
-        field = make_field(fc, seed=cfg.seed, frames=frames_np)
+        return make_field(fc, seed=cfg.seed, frames=frames_np)
     except ValueError as e:  # a layout the data cannot fill: name the data, not only the field
         raise FitError(
             f"{src}: {e} (the points span {span:.3g} m; check the recording's depth scale and intrinsics, or --scale)"
         ) from None
-    warm = init_params(field) if init_params is not None else None
-    if warm is not None:
-        field.load_params(np.asarray(warm))  # a warm start (chunked fits), before Fitter copies it
-    frames_ti = [kernels.from_numpy(p) for p in frames_np]
-    radii = cfg.radii or [math.sqrt(cfg.objective.tau) / units.scale]
-    guide, guide_info = None, None
-    ph.add("prepare", time.perf_counter() - t_phase)
-    if cfg.guide not in ("off", "auto"):
-        ph.say(f"{cfg.guide} guide: first guesses of the motion between frames")
-        guide, guide_info = make_guide(
-            frames_np,
-            cfg.preset,
-            units.scale,
-            kinds=presets.guide_parts(cfg.guide),
-            seq=seq,
-            units=units,
-            use_poses=cfg.use_poses,
+
+
+def _guide_and_warm_start(cfg: FitConfig, seq: Sequence, units: Units, field, frames_np: list, ph, regress: bool):
+    """The guide of the fitted frames (``make_guide``) and what it found (history.json's
+    ``guide``); with ``regress`` (a cold field, or a warm one asked to, and not resuming) the
+    field is first regressed onto the guide's guesses on a seeded subsample of each frame
+    (``engine.warm_start``), its figures under ``guide_info["warm_start"]``."""
+    ph.say(f"{cfg.guide} guide: first guesses of the motion between frames")
+    guide, guide_info = make_guide(
+        frames_np,
+        cfg.preset,
+        units.scale,
+        kinds=presets.guide_parts(cfg.guide),
+        seq=seq,
+        units=units,
+        use_poses=cfg.use_poses,
+    )
+    ph.add("guide", guide_info["seconds"])
+    if regress:
+        from capture.preprocess import cap_indices
+        from taichi_flow.engine.warm_start import points_per_frame, regress_on_guide
+
+        ph.say("warm start: the field regressed onto the guide's motion")
+        t0 = time.perf_counter()
+        n_warm = points_per_frame(len(frames_np))  # a seeded subsample of each frame (seed 0)
+        warm_idx = [cap_indices(len(p), n_warm, 0, t) for t, p in enumerate(frames_np)]
+        guide_info["warm_start"] = regress_on_guide(
+            field, frames_np, guide, indices=warm_idx, lr=cfg.lr, frame_positions=units.frame_positions
         )
-        ph.add("guide", guide_info["seconds"])
-        if len(radii) == 1:  # a guided stage at the final radius first
-            radii = radii * 2
-        resuming = resume and folder is not None and folder.exists("checkpoint.npz")
-        if (warm is None or regress_warm) and not resuming:  # the field regressed onto the guesses first
-            from capture.preprocess import cap_indices
-            from taichi_flow.engine.warm_start import points_per_frame, regress_on_guide
+        guide_info["warm_start"]["seconds"] = time.perf_counter() - t0
+        ph.add("warm_start", guide_info["warm_start"]["seconds"])
+    return guide, guide_info
 
-            ph.say("warm start: the field regressed onto the guide's motion")
-            t0 = time.perf_counter()
-            n_warm = points_per_frame(len(frames_np))  # a seeded subsample of each frame (seed 0)
-            warm_idx = [cap_indices(len(p), n_warm, 0, t) for t, p in enumerate(frames_np)]
-            guide_info["warm_start"] = regress_on_guide(
-                field, frames_np, guide, indices=warm_idx, lr=cfg.lr, frame_positions=units.frame_positions
-            )
-            guide_info["warm_start"]["seconds"] = time.perf_counter() - t0
-            ph.add("warm_start", guide_info["warm_start"]["seconds"])
-    t_phase = time.perf_counter()
-    last = len(radii) - 1
 
-    def stage_cfg(k):
-        o = cfg.objective if k == last else replace(cfg.objective, tau=float((radii[k] * units.scale) ** 2))
-        if guide is not None:
-            o = replace(o, guide_weight=float(cfg.guide_weight if k < last else cfg.guide_final_weight))
+@dataclass
+class FitState:
+    """Where the loop is: what checkpoint.npz keeps (its ``state`` member, these keys) and a
+    resumed fit continues from.
+
+    ``epoch``, ``pos``: the epoch and the position in its window permutation; ``step``: optimiser
+    steps so far; ``epoch_sum``: the summed step costs of the epoch so far; ``best_cost`` and
+    ``best_epoch``: the kept epoch (the lowest epoch cost under the epochs stop, the last under the
+    plateau stop); ``es_best``, ``es_bad``: the early-stopping rule's best epoch cost and epochs
+    without an improvement of ``min_delta``; ``elapsed``: seconds fitted (before a resume too);
+    ``stage``, ``stage_start``: the coarse-to-fine stage and the step it began at."""
+
+    epoch: int = 0
+    pos: int = 0
+    step: int = 0
+    epoch_sum: float = 0.0
+    best_cost: float = math.inf
+    best_epoch: int = -1
+    es_best: float = math.inf
+    es_bad: int = 0
+    elapsed: float = 0.0
+    stage: int = 0
+    stage_start: int = 0
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+    def update(self, saved: dict) -> None:
+        """Take a checkpoint's saved state (keys this class does not know are left out)."""
+        for k, v in saved.items():
+            if k in self.__dataclass_fields__:
+                setattr(self, k, v)
+
+
+def plateau_window(cfg: FitConfig, nw: int) -> int:
+    """Steps per plateau test: ``plateau_steps`` (default PLATEAU_STEPS of the field) rounded up
+    to whole epochs of ``nw`` windows, so that every window counts equally in each mean."""
+    P = cfg.plateau_steps or PLATEAU_STEPS[cfg.field]
+    return -(-P // nw) * nw
+
+
+class FitLoop:
+    """The optimiser loop of one fit over a built field, its frames (Taichi) and guide.
+
+    ``open_folder`` prepares the run folder and, resuming, loads its checkpoint into ``state``
+    (a FitState) and the optimiser; ``plan`` sets the step budget and the progress bar; ``run``
+    steps until a stopping rule fires; ``finish`` records the end, leaves a checkpoint (after
+    a budget stop) and writes the field. Each step of ``run``:
+
+    - the budget (``_over_budget``): ``max_steps``, ``max_seconds``;
+    - one Adam step on the next window of the epoch's permutation, at the schedule's rate;
+    - the callback, which may stop the fit;
+    - the plateau test (``_plateau_test``): every P steps of a stage, on a plateau (looser and
+      at most COARSE_STEPS x P steps for a coarse stage) a coarse stage moves on to the next
+      truncation radius (``_next_stage``) and the last stage ends the fit (``converged``, under
+      the plateau stop);
+    - at the end of an epoch (``_end_epoch``): the epoch's cost, the kept epoch, the early
+      stopping and epoch limit, and a checkpoint every ``checkpoint_every`` epochs or
+      ``checkpoint_seconds``;
+    - the progress bar and its estimate (``_report_progress``)."""
+
+    TIMED = 5  # steps timed after the first (compiling) one for the rate printed
+
+    def __init__(self, cfg, seq, units, field, frames_ti, radii, guide, guide_info, *, rt, folder, ph):
+        self._t_prepare = time.perf_counter()
+        self.cfg, self.seq, self.units, self.field, self.frames_ti = cfg, seq, units, field, frames_ti
+        self.radii, self.guide, self.rt, self.folder, self.ph = radii, guide, rt, folder, ph
+        self.last = len(radii) - 1  # the last stage: the objective's own truncation radius
+        self.fitter = Fitter(
+            field, frames_ti, self.stage_config(0), lr=cfg.lr, frame_positions=units.frame_positions, guide=guide
+        )
+        self.nw = self.fitter.num_windows
+        self.P = plateau_window(cfg, self.nw)
+        self.state = FitState()
+        self.history = {
+            "epoch_cost": [],
+            "epoch_seconds": [],
+            "epoch_steps": [],
+            "step_cost": [],
+            "lr": [],
+            "seconds_per_step": None,
+            "windows_per_epoch": self.nw,
+            "plateau_steps": self.P,
+            "stages": [{"step": 0, "radius_m": radii[0]}],
+        }
+        if guide_info is not None:
+            self.history["guide"] = guide_info
+            pri = getattr(self.fitter.objective, "priors", None)
+            if (
+                pri is not None and getattr(pri, "hold", None) is not None
+            ):  # the static hold's points (priors.static_hold)
+                h = pri.hold["forward"][:-1] + pri.hold["backward"][1:]
+                guide_info["static_held"] = float(sum(int(m.sum()) for m in h) / max(sum(len(m) for m in h), 1))
+        self.best_params = field.params.to_numpy()  # the kept epoch's weights (the epochs stop)
+        self.digest = None
+
+    # ---- the coarse-to-fine stages ----
+
+    def stage_config(self, k: int) -> ObjectiveConfig:
+        """The objective of stage k: truncation radius ``radii[k]`` (the last stage: the
+        objective's own ``tau``), and with a guide its weight in a coarse or the last stage."""
+        cfg = self.cfg
+        o = (
+            cfg.objective
+            if k == self.last
+            else replace(cfg.objective, tau=float((self.radii[k] * self.units.scale) ** 2))
+        )
+        if self.guide is not None:
+            o = replace(o, guide_weight=float(cfg.guide_weight if k < self.last else cfg.guide_final_weight))
         return o
 
-    fitter = Fitter(field, frames_ti, stage_cfg(0), lr=cfg.lr, frame_positions=units.frame_positions, guide=guide)
-    stage_objective = lambda k: Objective(
-        field, frames_ti, stage_cfg(k), frame_positions=units.frame_positions, guide=guide
-    )
-    nw = fitter.num_windows
-    P = cfg.plateau_steps or PLATEAU_STEPS[cfg.field]
-    P = -(-P // nw) * nw  # whole epochs: every window counted equally in each mean
-
-    st = dict(
-        epoch=0,
-        pos=0,
-        step=0,
-        epoch_sum=0.0,
-        best_cost=math.inf,
-        best_epoch=-1,
-        es_best=math.inf,
-        es_bad=0,
-        elapsed=0.0,
-        stage=0,
-        stage_start=0,
-    )
-    history = {
-        "epoch_cost": [],
-        "epoch_seconds": [],
-        "epoch_steps": [],
-        "step_cost": [],
-        "lr": [],
-        "seconds_per_step": None,
-        "windows_per_epoch": nw,
-        "plateau_steps": P,
-        "stages": [{"step": 0, "radius_m": radii[0]}],
-    }
-    if guide_info is not None:
-        history["guide"] = guide_info
-        pri = getattr(fitter.objective, "priors", None)
-        if pri is not None and getattr(pri, "hold", None) is not None:  # the static hold's points (priors.static_hold)
-            h = pri.hold["forward"][:-1] + pri.hold["backward"][1:]
-            guide_info["static_held"] = float(sum(int(m.sum()) for m in h) / max(sum(len(m) for m in h), 1))
-    best_params = field.params.to_numpy()
-    if folder is not None:
-        try:
-            folder.prepare(resume)
-        except RunFolderError as e:
-            raise FitError(str(e)) from None
-    digest = sequence_digest(seq)
-    if resume:
-        if folder is None:
-            raise FitError("resume needs a run folder (out=)")
-        if folder.exists("checkpoint.npz"):
-            best_params = _load_checkpoint(folder, cfg, fitter, st, history, digest)
-            ph.say(
-                f"resuming from step {st['step']} (epoch {st['epoch']}, stage {st['stage'] + 1} of {len(radii)}, "
-                f"{st['elapsed']:.1f} s fitted before) from {folder.file('checkpoint.npz')}"
-            )
-        else:  # killed before its first checkpoint: the same fit again from step 0
-            _check_restart(folder, cfg, field, digest)
-            ph.say("resuming from step 0: no checkpoint yet, the same fit again")
-        if st.get("stage", 0) > 0:
-            fitter.objective = stage_objective(st["stage"])
-    if folder is not None:
-        folder.write_config({**_config_doc(cfg, rt, seq, units, field), "sequence_digest": digest})
-        if not folder.exists("sequence.npz"):
-            folder.write_sequence(seq)
-
-    epochs = epoch_limit(cfg, P, nw)
-    max_steps = cfg.max_steps if cfg.max_steps is not None else epochs * nw
-    total_steps = min(max_steps, epochs * nw)
-    estimate = (
-        _prog.PlateauEstimate(P, cfg.plateau_tol, len(radii), COARSE_TOL, COARSE_STEPS, total_steps, windows=nw)
-        if cfg.stop == "plateau"
-        else None
-    )
-    bar = _Progress(
-        cfg.progress,
-        total_steps,
-        estimate,
-        desc=ph.prefix.rstrip(": ") or None,
-        overall=ph.overall,
-        position=None if ph.overall is None else 1,
-        max_seconds=cfg.max_seconds,
-        seconds_before=st["elapsed"],
-    )
-    expected = bar.reestimate(history["step_cost"], st["stage"], st["stage_start"], 0.0, 0.0, 0)
-    bar.estimates.clear()  # no step timed yet
-    ph.add("prepare", time.perf_counter() - t_phase)
-    ph.say(
-        f"fitting: {len(radii)} stage(s), "
-        + (
-            f"plateau test every {P} steps (expected stop ~{expected} steps, budget {total_steps})"
-            if estimate
-            else f"stop by {cfg.stop} (budget {total_steps} steps)"
+    def stage_objective(self, k: int) -> Objective:
+        return Objective(
+            self.field,
+            self.frames_ti,
+            self.stage_config(k),
+            frame_positions=self.units.frame_positions,
+            guide=self.guide,
         )
-    )
-    ph.say(_prog.compile_note(_prog.kernels_cached(rt["arch"], rt["fp"], cfg.field)))
-    step0, first_s, TIMED = st["step"], None, 5
-    t_loop = time.perf_counter()
-    t_start = time.perf_counter() - st["elapsed"]
-    t_epoch, steps_epoch0 = time.perf_counter(), st["step"]
-    t_ckpt = time.perf_counter()
-    stop_reason = None
 
-    def checkpoint():
+    def _next_stage(self) -> None:
+        """On to the next, narrower truncation radius; the costs of the new radius start the
+        early stopping and the kept epoch afresh."""
+        st = self.state
+        st.stage += 1
+        st.stage_start = st.step
+        self.fitter.objective = self.stage_objective(st.stage)
+        self.history["stages"].append({"step": st.step, "radius_m": self.radii[st.stage]})
+        st.es_best, st.es_bad, st.best_cost = math.inf, 0, math.inf
+
+    # ---- the run folder: config, resume, checkpoints ----
+
+    def open_folder(self, resume: bool) -> None:
+        """Prepare the run folder (with ``resume``: load its checkpoint, or check that its
+        config.json describes this fit when it has none), then write config.json and
+        sequence.npz."""
+        folder, st = self.folder, self.state
         if folder is not None:
-            st["elapsed"] = time.perf_counter() - t_start
-            _save_checkpoint(folder, cfg, fitter, st, history, best_params, digest)
+            try:
+                folder.prepare(resume)
+            except RunFolderError as e:
+                raise FitError(str(e)) from None
+        self.digest = sequence_digest(self.seq)
+        if resume:
+            if folder is None:
+                raise FitError("resume needs a run folder (out=)")
+            if folder.exists("checkpoint.npz"):
+                self.best_params = _load_checkpoint(folder, self.cfg, self.fitter, st, self.history, self.digest)
+                self.ph.say(
+                    f"resuming from step {st.step} (epoch {st.epoch}, stage {st.stage + 1} of {len(self.radii)}, "
+                    f"{st.elapsed:.1f} s fitted before) from {folder.file('checkpoint.npz')}"
+                )
+            else:  # killed before its first checkpoint: the same fit again from step 0
+                _check_restart(folder, self.cfg, self.field, self.digest)
+                self.ph.say("resuming from step 0: no checkpoint yet, the same fit again")
+            if st.stage > 0:
+                self.fitter.objective = self.stage_objective(st.stage)
+        if folder is not None:
+            folder.write_config(
+                {**_config_doc(self.cfg, self.rt, self.seq, self.units, self.field), "sequence_digest": self.digest}
+            )
+            if not folder.exists("sequence.npz"):
+                folder.write_sequence(self.seq)
 
-    order = np.random.default_rng(st["epoch"]).permutation(nw)
-    while stop_reason is None:
-        if st["step"] >= max_steps:
-            stop_reason = "max_steps"
-            break
-        if cfg.max_seconds is not None and time.perf_counter() - t_start >= cfg.max_seconds:
-            stop_reason = "max_seconds"
-            break
-        a = int(order[st["pos"]])
-        lr = learning_rate(
-            cfg.lr_schedule,
-            cfg.lr,
-            st["step"],
-            cfg.schedule_steps or total_steps,
-            min_lr=cfg.lr_min,
-            warmup=cfg.lr_warmup,
+    def checkpoint(self) -> None:
+        if self.folder is not None:
+            self.state.elapsed = time.perf_counter() - self.t_start
+            _save_checkpoint(
+                self.folder, self.cfg, self.fitter, self.state, self.history, self.best_params, self.digest
+            )
+
+    # ---- the budget and the progress bar ----
+
+    def plan(self) -> None:
+        """The step budget (``epochs``: epoch_limit; ``max_steps``; ``total_steps``, the lesser)
+        and the progress bar, with under the plateau stop an estimate of the steps it takes."""
+        cfg, st, ph, nw = self.cfg, self.state, self.ph, self.nw
+        self.epochs = epoch_limit(cfg, self.P, nw)
+        self.max_steps = cfg.max_steps if cfg.max_steps is not None else self.epochs * nw
+        self.total_steps = min(self.max_steps, self.epochs * nw)
+        estimate = (
+            _prog.PlateauEstimate(
+                self.P, cfg.plateau_tol, len(self.radii), COARSE_TOL, COARSE_STEPS, self.total_steps, windows=nw
+            )
+            if cfg.stop == "plateau"
+            else None
         )
-        res = fitter.step(a, lr, divergence_cost=cfg.divergence_cost)
-        if not res.ok:
-            stop_reason = res.status
-            break
-        cost = res.cost
-        st["step"] += 1
-        st["pos"] += 1
-        here = st["step"] - step0
-        if first_s is None:  # the first step of this process compiled the step's kernels
-            first_s = time.perf_counter() - t_loop
-            ph.add("first_step", first_s)
-            _prog.mark_kernels_cached(rt["arch"], rt["fp"], cfg.field)
-            bar.start(st["step"] - 1)
-            if bar.bar is not None:
-                ph.quiet()  # the bar shows the steps from here
-        st["epoch_sum"] += cost
-        history["step_cost"].append(float(cost))
-        if callback is not None and callback(
-            st["step"], field, {"cost": cost, "epoch": st["epoch"], "window": a, "stage": st["stage"]}
-        ):
-            stop_reason = "callback"
-        n_stage = st["step"] - st["stage_start"]
-        coarse = st["stage"] < len(radii) - 1
+        self.bar = _Progress(
+            cfg.progress,
+            self.total_steps,
+            estimate,
+            desc=ph.prefix.rstrip(": ") or None,
+            overall=ph.overall,
+            position=None if ph.overall is None else 1,
+            max_seconds=cfg.max_seconds,
+            seconds_before=st.elapsed,
+        )
+        expected = self.bar.reestimate(self.history["step_cost"], st.stage, st.stage_start, 0.0, 0.0, 0)
+        self.bar.estimates.clear()  # no step timed yet
+        ph.add("prepare", time.perf_counter() - self._t_prepare)
+        ph.say(
+            f"fitting: {len(self.radii)} stage(s), "
+            + (
+                f"plateau test every {self.P} steps (expected stop ~{expected} steps, budget {self.total_steps})"
+                if estimate
+                else f"stop by {cfg.stop} (budget {self.total_steps} steps)"
+            )
+        )
+        ph.say(_prog.compile_note(_prog.kernels_cached(self.rt["arch"], self.rt["fp"], cfg.field)))
+
+    def _over_budget(self) -> str | None:
+        if self.state.step >= self.max_steps:
+            return "max_steps"
+        if self.cfg.max_seconds is not None and time.perf_counter() - self.t_start >= self.cfg.max_seconds:
+            return "max_seconds"
+        return None
+
+    def _first_step_done(self) -> None:
+        """The first step of this process compiled the step's kernels: its seconds are a phase
+        of their own, and the progress bar starts."""
+        self.first_s = time.perf_counter() - self.t_loop
+        self.ph.add("first_step", self.first_s)
+        _prog.mark_kernels_cached(self.rt["arch"], self.rt["fp"], self.cfg.field)
+        self.bar.start(self.state.step - 1)
+        if self.bar.bar is not None:
+            self.ph.quiet()  # the bar shows the steps from here
+
+    def _report_progress(self, here: int, cost: float) -> None:
+        """The bar's step; every ESTIMATE_EVERY steps (and at a stage's start) a new estimate of
+        the steps to go, printed once, with the rate, after the first TIMED timed steps."""
+        st, bar, TIMED = self.state, self.bar, self.TIMED
+        if here % bar.ESTIMATE_EVERY == 0 or here == TIMED + 1 or st.step == st.stage_start:
+            loop_s = time.perf_counter() - self.t_loop
+            expected = bar.reestimate(self.history["step_cost"], st.stage, st.stage_start, loop_s, self.first_s, here)
+            if here == TIMED + 1:
+                rate = (loop_s - self.first_s) / TIMED
+                self.ph.say(
+                    f"{rate:.3f} s/step ({TIMED} steps timed after the first): "
+                    f"{'about ' if bar.estimate else ''}{expected} steps "
+                    + (
+                        "expected (the plateau stop, estimated again as the fit goes"
+                        if bar.estimate
+                        else "(the step budget"
+                    )
+                    + (", within --max-seconds)" if self.cfg.max_seconds is not None else ")")
+                    + f", about {_prog.fmt_seconds((expected - st.step) * rate)} to go on this machine"
+                )
+        bar.update(1, cost=f"{cost:.4f}", stage=f"{st.stage + 1}/{len(self.radii)}")
+
+    # ---- the steps ----
+
+    def run(self, callback=None) -> str:
+        """Optimiser steps until a stopping rule fires (``callback(step, field, info)`` after
+        each: a true return value stops the fit); returns the stop reason."""
+        cfg, st = self.cfg, self.state
+        self.step0, self.first_s = st.step, None
+        self.t_loop = time.perf_counter()
+        self.t_start = time.perf_counter() - st.elapsed
+        self.t_epoch, self.steps_epoch0 = time.perf_counter(), st.step
+        self.t_ckpt = time.perf_counter()
+        stop_reason = None
+        self.order = np.random.default_rng(st.epoch).permutation(self.nw)
+        while stop_reason is None:
+            stop_reason = self._over_budget()
+            if stop_reason is not None:
+                break
+            a = int(self.order[st.pos])
+            lr = learning_rate(
+                cfg.lr_schedule,
+                cfg.lr,
+                st.step,
+                cfg.schedule_steps or self.total_steps,
+                min_lr=cfg.lr_min,
+                warmup=cfg.lr_warmup,
+            )
+            res = self.fitter.step(a, lr, divergence_cost=cfg.divergence_cost)
+            if not res.ok:
+                stop_reason = res.status
+                break
+            cost = res.cost
+            st.step += 1
+            st.pos += 1
+            here = st.step - self.step0
+            if self.first_s is None:
+                self._first_step_done()
+            st.epoch_sum += cost
+            self.history["step_cost"].append(float(cost))
+            if callback is not None and callback(
+                st.step, self.field, {"cost": cost, "epoch": st.epoch, "window": a, "stage": st.stage}
+            ):
+                stop_reason = "callback"
+            stop_reason = self._plateau_test(stop_reason)
+            if st.pos == self.nw:
+                stop_reason = self._end_epoch(lr, stop_reason)
+            self._report_progress(here, cost)
+        return stop_reason
+
+    def _plateau_test(self, stop_reason: str | None) -> str | None:
+        """Every P steps of a stage (from 2 P on): on a plateau of the step cost (COARSE_TOL x
+        looser in a coarse stage, which also ends after COARSE_STEPS x P steps) a coarse stage
+        moves on to the next radius and the last one ends the fit under the plateau stop."""
+        st, P = self.state, self.P
+        n_stage = st.step - st.stage_start
+        coarse = st.stage < self.last
         if (
             n_stage >= 2 * P
             and n_stage % P == 0
             and (
-                plateau(history["step_cost"], P, cfg.plateau_tol * (COARSE_TOL if coarse else 1.0))
+                plateau(self.history["step_cost"], P, self.cfg.plateau_tol * (COARSE_TOL if coarse else 1.0))
                 or (coarse and n_stage >= COARSE_STEPS * P)
             )
         ):
-            if coarse:  # the next, narrower truncation radius
-                st["stage"] += 1
-                st["stage_start"] = st["step"]
-                fitter.objective = stage_objective(st["stage"])
-                history["stages"].append({"step": st["step"], "radius_m": radii[st["stage"]]})
-                st["es_best"], st["es_bad"], st["best_cost"] = math.inf, 0, math.inf  # costs of another radius
-            elif cfg.stop == "plateau" and stop_reason is None:
+            if coarse:
+                self._next_stage()
+            elif self.cfg.stop == "plateau" and stop_reason is None:
                 stop_reason = "converged"
-        if st["pos"] == nw:  # end of an epoch
-            mean = st["epoch_sum"] / nw
-            now = time.perf_counter()
-            history["epoch_cost"].append(mean)
-            history["epoch_seconds"].append(now - t_epoch)
-            history["epoch_steps"].append(st["step"] - steps_epoch0)
-            history["lr"].append(lr)
-            t_epoch, steps_epoch0 = now, st["step"]
-            if cfg.stop == "plateau":  # the kept weights are the last: record the last epoch
-                st["best_cost"], st["best_epoch"] = mean, st["epoch"]
-            elif mean < st["best_cost"]:
-                st["best_cost"], st["best_epoch"] = mean, st["epoch"]
-                best_params = field.params.to_numpy()
-            if mean < st["es_best"] - cfg.min_delta:
-                st["es_best"], st["es_bad"] = mean, 0
-            else:
-                st["es_bad"] += 1
-            st["epoch"] += 1
-            st["pos"] = 0
-            st["epoch_sum"] = 0.0
-            order = np.random.default_rng(st["epoch"]).permutation(nw)
-            if st["es_bad"] >= cfg.patience and cfg.stop == "epochs":
-                stop_reason = "early_stopping"
-            elif st["epoch"] >= epochs and stop_reason is None:
-                stop_reason = "epochs"
-            if st["epoch"] % cfg.checkpoint_every == 0 or now - t_ckpt > cfg.checkpoint_seconds:
-                checkpoint()
-                t_ckpt = now
-        elapsed = time.perf_counter() - t_start
-        if here % bar.ESTIMATE_EVERY == 0 or here == TIMED + 1 or st["step"] == st["stage_start"]:
-            loop_s = time.perf_counter() - t_loop
-            expected = bar.reestimate(history["step_cost"], st["stage"], st["stage_start"], loop_s, first_s, here)
-            if here == TIMED + 1:
-                rate = (loop_s - first_s) / TIMED
-                ph.say(
-                    f"{rate:.3f} s/step ({TIMED} steps timed after the first): "
-                    f"{'about ' if estimate else ''}{expected} steps "
-                    + (
-                        "expected (the plateau stop, estimated again as the fit goes"
-                        if estimate
-                        else "(the step budget"
-                    )
-                    + (", within --max-seconds)" if cfg.max_seconds is not None else ")")
-                    + f", about {_prog.fmt_seconds((expected - st['step']) * rate)} to go on this machine"
-                )
-        bar.update(1, cost=f"{cost:.4f}", stage=f"{st['stage'] + 1}/{len(radii)}")
-    bar.close()
-    ph.quiet()
-    seconds = time.perf_counter() - t_start
-    loop_s = time.perf_counter() - t_loop
-    ph.add("steps", loop_s - (first_s or 0.0), steps=max(st["step"] - step0 - 1, 0))
-    history["phases"] = ph.as_dict()
-    history["seconds"] = seconds
-    if bar.estimates:
-        history["estimates"] = bar.estimates
-    history["seconds_per_step"] = seconds / max(st["step"], 1)
-    history["stop_reason"] = stop_reason
-    if stop_reason in ("nan", "diverged"):
-        msg = (
-            f"fit stopped at step {st['step']} (epoch {st['epoch']}): the cost became "
-            f"{'NaN or infinite' if stop_reason == 'nan' else 'too large'}; keeping the last good weights"
-        )
-        history["error"] = msg
-        import logging
+        return stop_reason
 
-        logging.getLogger("taichi_flow").error(msg)
-    if stop_reason not in ("nan", "diverged"):
-        checkpoint()  # a budget stop leaves a checkpoint that --resume continues from
-    if st["best_epoch"] >= 0 and cfg.stop == "epochs":
-        field.load_params(best_params)  # the best epoch's weights are the result (§8.8)
-    # else: no full epoch yet; the current (last good) weights are the result
-    result = FitResult(
-        field=field,
-        units=units,
-        sequence=seq,
-        config=cfg,
-        history=history,
-        best_epoch=st["best_epoch"],
-        best_cost=st["best_cost"],
-        steps=st["step"],
-        seconds=seconds,
-        stop_reason=stop_reason,
-        arch=rt["arch"],
-        out=None if folder is None else folder.path,
-    )
-    if folder is not None:
-        folder.write_field(
-            params=field.params.to_numpy(),
-            state=field.state(),
-            field_config=field.config(),
-            units=units.as_dict(),
-            num_frames=len(seq),
-            best_epoch=result.best_epoch,
-            best_cost=result.best_cost,
-            steps=result.steps,
-            poses=seq.poses if cfg.use_poses else None,
+    def _end_epoch(self, lr: float, stop_reason: str | None) -> str | None:
+        """The end of an epoch: its mean cost and seconds in the history, the kept epoch (the
+        last under the plateau stop, the lowest cost under the epochs stop, whose weights are
+        kept), the early-stopping count, the next epoch's permutation, the epochs stop's and the
+        epoch limit's tests, and a checkpoint when one is due."""
+        cfg, st, h = self.cfg, self.state, self.history
+        mean = st.epoch_sum / self.nw
+        now = time.perf_counter()
+        h["epoch_cost"].append(mean)
+        h["epoch_seconds"].append(now - self.t_epoch)
+        h["epoch_steps"].append(st.step - self.steps_epoch0)
+        h["lr"].append(lr)
+        self.t_epoch, self.steps_epoch0 = now, st.step
+        if cfg.stop == "plateau":  # the kept weights are the last: record the last epoch
+            st.best_cost, st.best_epoch = mean, st.epoch
+        elif mean < st.best_cost:
+            st.best_cost, st.best_epoch = mean, st.epoch
+            self.best_params = self.field.params.to_numpy()
+        if mean < st.es_best - cfg.min_delta:
+            st.es_best, st.es_bad = mean, 0
+        else:
+            st.es_bad += 1
+        st.epoch += 1
+        st.pos = 0
+        st.epoch_sum = 0.0
+        self.order = np.random.default_rng(st.epoch).permutation(self.nw)
+        if st.es_bad >= cfg.patience and cfg.stop == "epochs":
+            stop_reason = "early_stopping"
+        elif st.epoch >= self.epochs and stop_reason is None:
+            stop_reason = "epochs"
+        if st.epoch % cfg.checkpoint_every == 0 or now - self.t_ckpt > cfg.checkpoint_seconds:
+            self.checkpoint()
+            self.t_ckpt = now
+        return stop_reason
+
+    # ---- the end ----
+
+    def finish(self, stop_reason: str) -> FitResult:
+        """The fit's end in the history (phases, seconds, stop reason, a NaN or divergence
+        message), a checkpoint after a budget stop (--resume continues from it), the kept
+        weights, and with a run folder field.npz and history.json (the checkpoint removed when
+        the fit is complete)."""
+        cfg, st, history, folder, field = self.cfg, self.state, self.history, self.folder, self.field
+        self.bar.close()
+        self.ph.quiet()
+        seconds = time.perf_counter() - self.t_start
+        loop_s = time.perf_counter() - self.t_loop
+        self.ph.add("steps", loop_s - (self.first_s or 0.0), steps=max(st.step - self.step0 - 1, 0))
+        history["phases"] = self.ph.as_dict()
+        history["seconds"] = seconds
+        if self.bar.estimates:
+            history["estimates"] = self.bar.estimates
+        history["seconds_per_step"] = seconds / max(st.step, 1)
+        history["stop_reason"] = stop_reason
+        if stop_reason in ("nan", "diverged"):
+            msg = (
+                f"fit stopped at step {st.step} (epoch {st.epoch}): the cost became "
+                f"{'NaN or infinite' if stop_reason == 'nan' else 'too large'}; keeping the last good weights"
+            )
+            history["error"] = msg
+            import logging
+
+            logging.getLogger("taichi_flow").error(msg)
+        if stop_reason not in ("nan", "diverged"):
+            self.checkpoint()  # a budget stop leaves a checkpoint that --resume continues from
+        if st.best_epoch >= 0 and cfg.stop == "epochs":
+            field.load_params(self.best_params)  # the best epoch's weights are the result (§8.8)
+        # else: no full epoch yet; the current (last good) weights are the result
+        result = FitResult(
+            field=field,
+            units=self.units,
+            sequence=self.seq,
+            config=cfg,
+            history=history,
+            best_epoch=st.best_epoch,
+            best_cost=st.best_cost,
+            steps=st.step,
+            seconds=seconds,
+            stop_reason=stop_reason,
+            arch=self.rt["arch"],
+            out=None if folder is None else folder.path,
         )
-        folder.write_history(history)
-        if stop_reason in COMPLETE:
-            folder.remove_checkpoint()  # a complete fit: nothing left to resume
-    return result
+        if folder is not None:
+            folder.write_field(
+                params=field.params.to_numpy(),
+                state=field.state(),
+                field_config=field.config(),
+                units=self.units.as_dict(),
+                num_frames=len(self.seq),
+                best_epoch=result.best_epoch,
+                best_cost=result.best_cost,
+                steps=result.steps,
+                poses=self.seq.poses if cfg.use_poses else None,
+            )
+            folder.write_history(history)
+            if stop_reason in COMPLETE:
+                folder.remove_checkpoint()  # a complete fit: nothing left to resume
+        return result
 
 
 # an appearance guess this confident (its weight) is kept over a later guide's (make_guide)
 GUIDE_CONFIDENCE = 0.5
 # a rigid guide whose clusters average fewer fitted points than this has broken the scene into
-# fragments: an appearance guide after it goes first instead (make_guide). Rendered tabletop and
-# sheet scenes: 600-930 points a cluster, where the rigid guesses are the better ones (tabletop-s0
-# 1.5 vs 3.8 mm); rendered rooms with Kinect-class noise and the real garment pair: 18-26, where
-# the rigid fragments are registered wherever (room garment, seed 26: 89 -> 52 mm with the colour
-# flow first)
+# fragments: an appearance guide after it goes first instead (make_guide). Compact objects make
+# clusters of hundreds of points, whose rigid guesses are the better ones; a noisy, deforming
+# surface makes fragments of a few dozen, which rigid registration lays wherever
 FRAGMENTED = 100
 
 
@@ -1006,8 +1186,8 @@ def merge_guides(first, second, threshold: float, still: bool = False):
     """Per point and direction: ``first``'s guess where its weight is >= threshold or ``second``
     has none, else ``second``'s (guess and weight). With ``still``, also ``second``'s where it is
     a confident (weight >= threshold) exact zero: the appearance guide's "no image motion and no
-    depth change" overrules a rigid cluster's motion (on a rendered room with Kinect-class noise
-    the rigid guide's static guesses are 24 mm off, the appearance guide's 3.6 mm)."""
+    depth change" overrules a rigid cluster's motion (under depth noise a static surface's rigid
+    guesses wander, its colour flow does not)."""
     from taichi_flow.fitting.guides.rigid import Guide
 
     def pick(a, wa, b, wb):
@@ -1156,7 +1336,7 @@ def _save_checkpoint(folder, cfg, fitter, st, history, best_params, digest):
             "sequence_digest": np.array(digest),
             **fitter.optimizer.state(),
         },
-        state=st,
+        state=st.as_dict(),
         history=history,
         fit_config=cfg.as_dict(),
         field_config=fitter.field.config(),
