@@ -9,7 +9,7 @@ guess (after ICP-Flow, Lin & Caesar, CVPR 2024):
 1. each frame (or, with ``joint``, each frame pair's two frames together, as ICP-Flow does) is
    over-segmented by DBSCAN (Open3D's ``cluster_dbscan``, ``clusters.dbscan_labels``). The radius
    (``options_for``): on LiDAR the k-distance rule (``dbscan_radius``: 95% of the points are core
-   points; 0.30 m on the AV2 pair, where ICP-Flow uses 0.25 m), elsewhere 2.5 x the median
+   points; ICP-Flow uses a fixed 0.25 m), elsewhere 2.5 x the median
    spacing (even RGB-D sampling, whose k-distance tail is fattened by flying pixels and holes);
    clusters under ``min_cluster`` points are not registered (LiDAR: 20, ICP-Flow's
    min_cluster_size; a smaller one matches clutter anywhere);
@@ -39,8 +39,8 @@ guess (after ICP-Flow, Lin & Caesar, CVPR 2024):
    and registered again (an object touching another: the pebble next to the box); such a part's
    guess is taken only when it scores 1 - margin. With ``plane`` (off), the chosen motion of a
    shape that fixes its rotation is refined by point-to-plane ICP and kept when it scores within
-   ``margin``: on the AV2 pair the dynamic EPE goes 0.311 -> 0.280 m and boxes improve, but
-   deforming cloth and garments get much worse (garment-s2 9.8 -> 22.8 mm), so it is not on;
+   ``margin``: it helps rigid vehicles and boxes but follows deforming cloth and garments much
+   worse, so it is not on;
 5. with ``relay``, every pair is registered again, last pair first, with the other
    registrations' guesses as priors (``_register_pair``'s ``priors``): the backward registration
    t+1 -> t with the forward guesses of t+1 (towards t+2) reversed (constant velocity) and the
@@ -100,7 +100,7 @@ class GuideOptions:
     cycle: bool = True  # drop a cluster's guess that the other direction's guesses do not undo
     split: bool = True  # register again the points a cluster's motion leaves unmatched, when they cluster
     relay: bool = True  # register every pair again with the other registrations' guesses as priors
-    plane: bool = False  # refine the chosen motion by point-to-plane ICP (off: an ablation, see below)
+    plane: bool = False  # refine the chosen motion by point-to-plane ICP (off: an ablation, see the module's notes)
     # > 0: the static decision (``_still``): a chosen motion whose mean displacement is at most
     # ``still_reach`` and under which the cluster's mean nearest-neighbour distance in the other
     # frame is not below the unmoved cluster's / (1 + still) is a wander of ICP on a still object
@@ -340,18 +340,53 @@ def _register_pair(
     among those within ``margin`` of the best score, and the part is taken from ``min_fitness``
     (not 1 - margin) when its motion agrees with a prior and explains its points by ``margin``
     better than its parent's motion does: another registration found the same motion, and the
-    part's points are better off with it."""
-    import open3d as o3d
-    from scipy.spatial import cKDTree
+    part's points are better off with it.
+
+    The clusters are registered in label order (``_PairRegistration.register``: the starts, the
+    ICP runs from them, the choice among the runs, its refinements), then the split parts of the
+    clusters whose guess was taken, each after all clusters."""
     from taichi_flow.engine.clusters import dbscan_labels
 
-    reg = o3d.pipelines.registration
-    est = reg.TransformationEstimationPointToPoint()
-    crit = reg.ICPConvergenceCriteria(max_iteration=o.max_iteration)
+    pair = _PairRegistration(src, dst, lab_d, tree_d, o, frame, direction, rng, priors, hist_cache)
     flow = np.zeros_like(src, dtype=np.float64)
     w = np.zeros(len(src), np.float32)
     group = np.full(len(src), -1, np.int64)  # the report entry whose guess a point has
     report = []
+    Cs = int(lab_s.max()) + 1 if len(lab_s) else 0
+    order = np.argsort(lab_s, kind="stable")
+    bounds = np.searchsorted(lab_s[order], np.arange(-1, Cs + 1))
+    least = max(o.min_points, o.min_cluster)
+    # (points, label, depth: 0 a cluster, 1 a split part, the parent's guess at a part's points)
+    queue = [(order[bounds[c + 1] : bounds[c + 2]], c, 0, None) for c in range(Cs)]
+    while queue:
+        idx, c, depth, pdisp = queue.pop(0)
+        if len(idx) < least:
+            continue
+        rep, disp, moved, taken = pair.register(idx, c, depth, pdisp)
+        report.append(rep)
+        if not taken:
+            continue
+        flow[idx] = disp
+        w[idx] = 1.0
+        group[idx] = len(report) - 1
+        if depth == 0 and o.split:
+            # the points this motion leaves without a partner: when they make a cluster of
+            # their own (an object touching another: a pebble thrown past a box), register
+            # that too; its guess replaces the parent's where it is accepted
+            lost = idx[~np.isfinite(tree_d.query(moved, distance_upper_bound=o.corr)[0])]
+            if len(lost) >= least:
+                sub = dbscan_labels(src[lost], o.eps, o.min_points)
+                for k in range(int(sub.max()) + 1):
+                    part = lost[sub == k]
+                    queue.append((part, f"{c}.{k}", 1, flow[part].copy()))
+    return flow, w, group, report
+
+
+def _target_clusters(dst, lab_d):
+    """The other frame's clusters: their sizes (C,) and centroids (C, 3), the labels that have
+    points, and a KD tree of those centroids (None when there are none)."""
+    from scipy.spatial import cKDTree
+
     Cd = int(lab_d.max()) + 1 if len(lab_d) else 0
     okd = lab_d >= 0
     size_d = np.bincount(lab_d[okd], minlength=Cd) if Cd else np.zeros(0, int)
@@ -365,26 +400,39 @@ def _register_pair(
     )
     live = np.flatnonzero(size_d > 0)
     tree_cd = cKDTree(cen_d[live]) if len(live) else None
-    band = 4 * o.corr  # the target points an ICP run from a start can reach
-    Cs = int(lab_s.max()) + 1 if len(lab_s) else 0
-    order = np.argsort(lab_s, kind="stable")
-    bounds = np.searchsorted(lab_s[order], np.arange(-1, Cs + 1))
-    least = max(o.min_points, o.min_cluster)
-    # (points, label, depth: 0 a cluster, 1 a split part, the parent's guess at a part's points)
-    queue = [(order[bounds[c + 1] : bounds[c + 2]], c, 0, None) for c in range(Cs)]
-    while queue:
-        idx, c, depth, pdisp = queue.pop(0)
-        if len(idx) < least:
-            continue
-        pri = _prior_translation(idx, priors)
-        P = src[idx].astype(np.float64)
-        cen = P.mean(0)
+    return size_d, cen_d, live, tree_cd
+
+
+class _PairRegistration:
+    """The registration of one frame's clusters (src) into the other frame (dst, its KD tree
+    ``tree_d`` and cluster labels), one cluster or split part at a time (``register``)."""
+
+    def __init__(self, src, dst, lab_d, tree_d, o: GuideOptions, frame, direction, rng, priors, hist_cache):
+        import open3d as o3d
+
+        self.reg = o3d.pipelines.registration
+        self.est = self.reg.TransformationEstimationPointToPoint()
+        self.crit = self.reg.ICPConvergenceCriteria(max_iteration=o.max_iteration)
+        self.src, self.dst, self.tree_d, self.o = src, dst, tree_d, o
+        self.frame, self.direction, self.rng = frame, direction, rng
+        self.priors, self.hist_cache = priors, hist_cache
+        self.size_d, self.cen_d, self.live, self.tree_cd = _target_clusters(dst, lab_d)
+        self.band = 4 * o.corr  # the target points an ICP run from a start can reach
+
+    def register(self, idx, c, depth: int, pdisp):
+        """Cluster (depth 0) or split part (depth 1, ``pdisp`` its parent's guess at its points)
+        ``idx`` of src, label ``c``: its report entry, its guess (displacements), the moved
+        points of the chosen motion, and whether the guess is taken (None, None, False when
+        there was nothing to register it into)."""
+        o, tree_d = self.o, self.tree_d
+        pri = _prior_translation(idx, self.priors)
+        P = self.src[idx].astype(np.float64)
         pmin, pmax = P.min(0), P.max(0)
         lo, hi = pmin - (o.max_motion + o.corr), pmax + (o.max_motion + o.corr)
-        near = np.flatnonzero(np.all((dst >= lo) & (dst <= hi), axis=1))
+        near = np.flatnonzero(np.all((self.dst >= lo) & (self.dst <= hi), axis=1))
         rep = {
-            "frame": frame,
-            "direction": direction,
+            "frame": self.frame,
+            "direction": self.direction,
             "label": c,
             "points": len(idx),
             "fitness": 0.0,
@@ -393,67 +441,98 @@ def _register_pair(
             "split": depth,
         }
         if len(near) < 3:
-            report.append(rep)
-            continue
-        Qn = dst[near]
+            return rep, None, None, False
+        Qn = self.dst[near]
         source = _pcd(P)
+        cands = self._runs(P, pmin, pmax, Qn, source, pri, (self.frame, self.direction, c))
+        if not cands:
+            return rep, None, None, False
+        best = self._refine(_choose(cands, P, pri, depth, o), P, Qn, source)
+        fit_, _, moved, name = best
+        fit_, disp, mx, name = self._settle(P, moved, fit_, name, Qn, rep)
+        rep.update(fitness=fit_, moved=mx, start=name)
+        # a split-off part is taken only when its own motion explains it cleanly, or when another
+        # registration (a prior) found the same motion and it explains the part clearly better
+        # than the parent's motion does
+        confirmed = depth > 0 and _agrees(disp.mean(0), pri, o) and fit_ >= _score(tree_d, P + pdisp, Qn, o) + o.margin
+        rep["confirmed"] = bool(confirmed)
+        taken = fit_ >= (o.min_fitness if depth == 0 or confirmed else 1.0 - o.margin)
+        return rep, disp, moved, taken
 
-        def icp(t0):
-            m = np.all((Qn >= pmin + t0 - band) & (Qn <= pmax + t0 + band), axis=1)
-            if m.sum() < 3:
-                return None
-            T0 = np.eye(4)
-            T0[:3, 3] = t0
-            r = reg.registration_icp(source, _pcd(Qn[m]), o.corr, T0, est, crit)
-            T = np.asarray(r.transformation)
-            moved = P @ T[:3, :3].T + T[:3, 3]
-            return _score(tree_d, moved, Qn, o), moved
+    # ---- the starts and the ICP runs ----
 
-        # candidates (score, mean displacement, moved, start); the identity's run first
-        r0 = icp(np.zeros(3))
+    def _icp(self, P, pmin, pmax, Qn, source, t0):
+        """One point-to-point ICP run of P (``source``) from translation t0 into the other
+        frame's points within ``band`` of P's box moved by t0: (score, moved points), or None
+        when fewer than 3 points are there."""
+        band = self.band
+        m = np.all((Qn >= pmin + t0 - band) & (Qn <= pmax + t0 + band), axis=1)
+        if m.sum() < 3:
+            return None
+        T0 = np.eye(4)
+        T0[:3, 3] = t0
+        r = self.reg.registration_icp(source, _pcd(Qn[m]), self.o.corr, T0, self.est, self.crit)
+        T = np.asarray(r.transformation)
+        moved = P @ T[:3, :3].T + T[:3, 3]
+        return _score(self.tree_d, moved, Qn, self.o), moved
+
+    def _starts(self, P, n, Qn, pri, key) -> list:
+        """The starting translations (name, t) besides the identity: the priors' translations,
+        the displacement histogram's modes (``histogram_starts``, kept in ``hist_cache`` under
+        ``key`` for a cluster registered again), and the centroid shifts to up to ``max_starts``
+        of the other frame's clusters of a similar size (n / 3 to 3 n points) between ``snap``
+        and ``max_motion`` away."""
+        o, cache = self.o, self.hist_cache
+        if cache is not None and key in cache:
+            hist = cache[key]
+        else:
+            hist = histogram_starts(P, Qn, o, self.rng)
+            if cache is not None:
+                cache[key] = hist
+        starts = [("prior", t) for t in pri] + [("histogram", t) for t in hist]
+        if self.tree_cd is not None and o.max_starts > 0:
+            cen, live = P.mean(0), self.live
+            dd, kk = self.tree_cd.query(cen, k=min(len(live), o.max_starts * 2))
+            n_c = 0
+            for d_, k_ in zip(np.atleast_1d(dd), np.atleast_1d(kk)):
+                k_ = live[k_] if np.isfinite(d_) else None
+                if k_ is None or d_ > o.max_motion or d_ < o.snap:
+                    continue
+                if not (n / 3 <= self.size_d[k_] <= 3 * n):
+                    continue
+                starts.append(("centroid", self.cen_d[k_] - cen))
+                n_c += 1
+                if n_c >= o.max_starts:
+                    break
+        return starts
+
+    def _runs(self, P, pmin, pmax, Qn, source, pri, key) -> list:
+        """The ICP runs as candidates (score, mean displacement's length, moved points, start):
+        the identity's first; when it matches under 1 - ``margin`` of the cluster (else no other
+        start could win the choice), one from each start not within ``corr`` of one tried."""
+        o = self.o
+        r0 = self._icp(P, pmin, pmax, Qn, source, np.zeros(3))
         cands = [] if r0 is None else [(r0[0], np.linalg.norm((r0[1] - P).mean(0)), r0[1], "identity")]
-        # the least-moving candidate within ``margin`` of the best score wins (a far start must
-        # match clearly more of the cluster than a near one): when the identity's run already
-        # matches 1 - margin of the cluster, no other start can win
         if not cands or cands[0][0] < 1.0 - o.margin:
-            key = (frame, direction, c)
-            if hist_cache is not None and key in hist_cache:
-                hist = hist_cache[key]
-            else:
-                hist = histogram_starts(P, Qn, o, rng)
-                if hist_cache is not None:
-                    hist_cache[key] = hist
-            starts = [("prior", t) for t in pri] + [("histogram", t) for t in hist]
-            if tree_cd is not None and o.max_starts > 0:
-                dd, kk = tree_cd.query(cen, k=min(len(live), o.max_starts * 2))
-                n_c = 0
-                for d_, k_ in zip(np.atleast_1d(dd), np.atleast_1d(kk)):
-                    k_ = live[k_] if np.isfinite(d_) else None
-                    if k_ is None or d_ > o.max_motion or d_ < o.snap:
-                        continue
-                    if not (len(idx) / 3 <= size_d[k_] <= 3 * len(idx)):
-                        continue
-                    starts.append(("centroid", cen_d[k_] - cen))
-                    n_c += 1
-                    if n_c >= o.max_starts:
-                        break
             tried = [np.zeros(3)]
-            for name, t0 in starts:
+            for name, t0 in self._starts(P, len(P), Qn, pri, key):
                 if min(np.linalg.norm(t0 - t) for t in tried) < o.corr:
                     continue  # ICP from nearly the same start
                 tried.append(t0)
-                r = icp(t0)
+                r = self._icp(P, pmin, pmax, Qn, source, t0)
                 if r is not None:
                     cands.append((r[0], np.linalg.norm((r[1] - P).mean(0)), r[1], name))
-        if not cands:
-            report.append(rep)
-            continue
-        top = max(c_[0] for c_ in cands)
-        within = [c_ for c_ in cands if c_[0] >= top - o.margin]
-        agree = [c_ for c_ in within if _agrees((c_[2] - P).mean(0), pri, o)] if depth > 0 else []
-        best = max(agree, key=lambda c_: c_[0]) if agree else min(within, key=lambda c_: c_[1])
+        return cands
+
+    # ---- after the choice: refinements and the static decisions ----
+
+    def _refine(self, best, P, Qn, source):
+        """The chosen run as a pure translation when the shape fixes no rotation
+        (``_drop_degenerate_rotation``), kept unless it matches clearly less; with ``plane``,
+        refined by point-to-plane ICP and kept when it scores within ``margin``."""
+        o, tree_d = self.o, self.tree_d
         if o.degenerate > 0 and best[1] >= o.snap:
-            moved_d = _drop_degenerate_rotation(P, best[2], tree_d, dst, o)
+            moved_d = _drop_degenerate_rotation(P, best[2], tree_d, self.dst, o)
             if moved_d is not None:
                 # the simpler motion wins unless it matches clearly less (the shape's outline,
                 # which point-to-point ICP sees and the normals do not, may fix the rotation)
@@ -462,7 +541,10 @@ def _register_pair(
                     best = (sd, best[1], moved_d, best[3] + "+degenerate")
         if o.plane and best[1] >= o.snap and len(P) >= 3 * o.min_points and not best[3].endswith("+degenerate"):
             # point-to-plane ICP from the chosen motion (Chen & Medioni): partial views of one
-            # surface slide less along it than under point-to-point (ablation, off by default)
+            # surface slide less along it than under point-to-point (an ablation, off by default)
+            import open3d as o3d
+
+            reg, band = self.reg, self.band
             R_, t_ = _kabsch(P, best[2])
             T0 = np.eye(4)
             T0[:3, :3], T0[:3, 3] = R_, t_
@@ -470,13 +552,19 @@ def _register_pair(
             tgt = _pcd(Qn[np.all((Qn >= lo_) & (Qn <= hi_), axis=1)])
             if len(tgt.points) >= 3:
                 tgt.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(12))
-                r = reg.registration_icp(source, tgt, o.corr, T0, reg.TransformationEstimationPointToPlane(), crit)
+                r = reg.registration_icp(source, tgt, o.corr, T0, reg.TransformationEstimationPointToPlane(), self.crit)
                 T = np.asarray(r.transformation)
                 mp = P @ T[:3, :3].T + T[:3, 3]
                 sp = _score(tree_d, mp, Qn, o)
                 if sp >= best[0] - o.margin:
                     best = (sp, best[1], mp, best[3] + "+plane")
-        fit_, _, moved, name = best
+        return best
+
+    def _settle(self, P, moved, fit_, name, Qn, rep):
+        """The guess of the chosen motion P -> moved: exactly zero for a still object's wander
+        (with ``still``: ``_still``'s ratio, kept in ``rep``) or a largest displacement under
+        ``snap``. Returns (score, displacements, largest displacement, start's name)."""
+        o, tree_d = self.o, self.tree_d
         disp = moved - P
         mx = float(np.linalg.norm(disp, axis=1).max())
         if o.still > 0 and mx >= o.snap and np.linalg.norm(disp.mean(0)) <= (o.still_reach or o.corr):
@@ -489,28 +577,18 @@ def _register_pair(
         if mx < o.snap:
             disp[:] = 0.0
             mx = 0.0
-        rep.update(fitness=fit_, moved=mx, start=name)
-        report.append(rep)
-        # a split-off part is taken only when its own motion explains it cleanly, or when another
-        # registration (a prior) found the same motion and it explains the part clearly better
-        # than the parent's motion does
-        confirmed = depth > 0 and _agrees(disp.mean(0), pri, o) and fit_ >= _score(tree_d, P + pdisp, Qn, o) + o.margin
-        rep["confirmed"] = bool(confirmed)
-        if fit_ >= (o.min_fitness if depth == 0 or confirmed else 1.0 - o.margin):
-            flow[idx] = disp
-            w[idx] = 1.0
-            group[idx] = len(report) - 1
-            if depth == 0 and o.split:
-                # the points this motion leaves without a partner: when they make a cluster of
-                # their own (an object touching another: a pebble thrown past a box), register
-                # that too; its guess replaces the parent's where it is accepted
-                lost = idx[~np.isfinite(tree_d.query(moved, distance_upper_bound=o.corr)[0])]
-                if len(lost) >= least:
-                    sub = dbscan_labels(src[lost], o.eps, o.min_points)
-                    for k in range(int(sub.max()) + 1):
-                        part = lost[sub == k]
-                        queue.append((part, f"{c}.{k}", 1, flow[part].copy()))
-    return flow, w, group, report
+        return fit_, disp, mx, name
+
+
+def _choose(cands, P, pri, depth: int, o: GuideOptions):
+    """The run that wins among the candidates (score, mean displacement, moved, start): of those
+    within ``margin`` of the best score the least-moving (a far start must match clearly more of
+    the cluster than a near one: static first); for a split part, the best-scored of those that
+    agree with a prior, when one does."""
+    top = max(c_[0] for c_ in cands)
+    within = [c_ for c_ in cands if c_[0] >= top - o.margin]
+    agree = [c_ for c_ in within if _agrees((c_[2] - P).mean(0), pri, o)] if depth > 0 else []
+    return max(agree, key=lambda c_: c_[0]) if agree else min(within, key=lambda c_: c_[1])
 
 
 def _agrees(t, pri, o: GuideOptions) -> bool:
@@ -645,11 +723,10 @@ def rigid_guide(frames, options: GuideOptions) -> Guide:
 MAX_MOTION_M = {"tabletop": 0.3, "lidar": 4.0}
 # least cluster size registered, by preset (ICP-Flow's min_cluster_size on LiDAR; elsewhere min_points)
 MIN_CLUSTER = {"lidar": 20}
-# the static decision (GuideOptions.still) by preset: on the AV2 pair 63 % of the guessed points
-# had a non-zero guess (4 % move), ICP sliding static clusters along their resampled surface by a
-# few cm; at 1.0 (the unmoved cluster's mean NN distance at most twice the moved one's, for mean
-# motions up to corr, 9 cm) a LiDAR test pair's static guesses go 2.0 -> 0.2 cm (benchmarks/lidar_static.py);
-# a slower mover than corr per frame (a walker under 0.9 m/s at 10 Hz) can be called still
+# the static decision (GuideOptions.still) by preset: on LiDAR, ICP slides static clusters along
+# their resampled surface by a few cm; at 1.0 (the unmoved cluster's mean NN distance at most twice
+# the moved one's, for mean motions up to corr) those wanders are zero (benchmarks/lidar_static.py);
+# a slower mover than corr per frame (a slow walker) can be called still
 STILL = {"lidar": 1.0}
 # lengths relative to the fitted points' spacing (median nearest-neighbour distance in a frame)
 EPS_SPACING, CORR_SPACING, SNAP_SPACING = 2.5, 2.0, 0.5
@@ -676,8 +753,8 @@ def dbscan_radius(
     the ``quantile`` quantile, over up to 3 frames, of the distance from a point to its
     (min_points - 1)-th nearest other point, i.e. the radius at which that fraction of the points
     have min_points points (themselves included) within it and are DBSCAN core points. Holds for
-    even sampling (RGB-D: about 2.2 x the median spacing) and for LiDAR rings, whose spacing
-    grows with range and differs along and across rings (AV2: 0.25 m, ICP-Flow's radius)."""
+    even sampling and for LiDAR rings, whose spacing grows with range and differs along and
+    across rings."""
     return float(np.quantile(_kdist(frames, int(min_points), max_points, seed), quantile))
 
 
@@ -728,12 +805,12 @@ def fragmentation(points, preset: str, scale: float, max_points: int | None, see
     """How the rigid guide's DBSCAN splits a recording: on its first and middle frames (``points``:
     a list of (N_i, 3) arrays, metres), each sampled as the fit samples it (``max_points``, the
     seeded cap), in model units at ``scale``, the clusters the guide would register (at least
-    ``min_cluster`` points) per frame and their mean size in points. A rendered tabletop splits
-    into 2-7 clusters of 550-1500 points (the table plane removed); a room-scale garment or body
-    seen by a Kinect-class sensor, and the real garment pair, into 84-274 clusters of 17-55
-    points (noise, holes, flying pixels and the cap's sparse sample of large surfaces cut them
-    apart; so does a tabletop whose table is kept): rigid registration of such fragments follows
-    nothing (``presets.guide_for``)."""
+    ``min_cluster`` points) per frame and their mean size in points. A rendered tabletop (its table
+    plane removed) splits into a few clusters of hundreds of points; a room-scale garment or body
+    seen by a Kinect-class sensor into hundreds of clusters of a few dozen points (noise, holes,
+    flying pixels and the cap's sparse sample of large surfaces cut them apart; so does a tabletop
+    whose table is kept): rigid registration of such fragments follows nothing
+    (``presets.guide_for``)."""
     from capture.preprocess import cap_indices
     from taichi_flow.engine.clusters import dbscan_labels
 
