@@ -13,12 +13,12 @@ field queried through ``query.flow_at`` (so with the run's poses, in the common 
 - ``gap`` (RGB-D, with frame j's depth image): the warped point's depth minus the depth observed at
   the pixel it projects to; ``free_space`` -1 in front of the surface (the camera sees through the
   place the point would be: impossible), 0 on it (within ``tol``), +1 behind it (occluded),
-  2 unknown (outside the image, no return, or no depth image).
-
+  2 unknown (outside the image, no return, or no depth image); ``tol`` = 2 tau;
 - ``guide``: |f - g| metres, the disagreement with the colour (appearance) guide's guess g where
   it is confident (weight > 0.5; sequence.npz's ``guide_fw`` / ``guide_bw`` point data), NaN where
   there is none. The rigid guide's guesses are not kept in the run folder (history.json holds
-  only its coverage and seconds), so it is no signal here.
+  only its coverage and seconds), so it is no signal here;
+- ``speed``: |f - median f|, the vector's motion apart from its frame's dominant one.
 
 The confidence is a logistic function of those signals, each distance divided by the preset's
 relaxed threshold ``tau`` (1 cm tabletop, 10 cm LiDAR: ``presets.PRESETS[..].metrics``) so the
