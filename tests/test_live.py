@@ -126,7 +126,7 @@ def test_live_watches_a_folder_being_written(rec8, tmp_path):
     assert rc == 0
     doc = _check_run(run, frames_expected=8)
     assert not os.path.exists(os.path.join(run, "tracks.npz"))
-    assert doc["frames"][0] == 0
+    assert doc["frames"] == sorted(doc["frames"]) and doc["frames"][-1] == 7  # a burst drops the oldest
 
 
 def test_live_sigint_keeps_a_readable_flow(rec8, tmp_path):

@@ -203,26 +203,30 @@ class Stream:
         return self._refine(new)
 
     def warmup(self) -> float:
-        """Compile the step's kernels on a small made-up window (a plane and a moving box; the
-        stream's own state is left as it was), so that the first real frame does not wait for
-        the compiler; returns the seconds it took."""
+        """Compile the step's kernels (and import what the set-up imports) on a small made-up
+        depth recording (a table and a sliding box, 80 x 60 pixels) run through a stream of the
+        same window and options; this stream's own state is left as it was. Returns the seconds
+        it took: what the first real frame would otherwise wait for."""
+        from capture.recording import Frame
+
         t0 = time.perf_counter()
-        base = self._base
-        rng = np.random.default_rng(0)
-        plane = np.c_[rng.uniform(-0.3, 0.3, (600, 2)), np.full(600, 0.8)]
-        box = rng.uniform(-0.05, 0.05, (200, 3)) + [0.0, 0.0, 0.7]
-        frames = [np.r_[plane, box + [0.01 * k, 0, 0]].astype(np.float32) for k in range(3)]
+        H, W = 60, 80
+        K = np.array([[70.0, 0, W / 2], [0, 70.0, H / 2], [0, 0, 1]])
         probe = Stream(
-            window=3,
+            window=self.window,
             budget=0.0,
-            config=replace(base, preset=base.preset if base.preset != "auto" else "tabletop", max_points=0),
+            config=self._base,
             guide=self._guide_choice,
             min_steps=2,
-            queue=3,
+            queue=self.window,
+            intrinsics=K,
             tracks=8,
         )
-        for f in frames:
-            probe.push(f)
+        for k in range(self.window + 1):
+            depth = np.full((H, W), 0.8, np.float32)
+            c = 20 + 2 * k
+            depth[20:40, c : c + 16] = 0.7
+            probe.push(Frame(index=k, time=k / 15.0, depth=depth))
         return time.perf_counter() - t0
 
     # ---- the frames ----------------------------------------------------------------------
