@@ -3,7 +3,8 @@
 curled, twisted sheet with depth noise, flying points and holes (tests/deforming_scenes.py,
 oracle: the known deformation) guessed at >= 90 % of its points and better than zero flow; the
 error dropping with true correspondences at 5 % of the points; the forward-backward weights;
-the Guide's shapes; options validation."""
+the Guide's shapes; options validation; a failed pair fitted again from the next pair's motion
+(oracle: a known translation), a consistent one kept."""
 
 import numpy as np
 import pytest
@@ -218,6 +219,7 @@ def test_forward_backward_check():
         (dict(iterations=True), "iterations"),
         (dict(normal_cos=1.5), "normal_cos"),
         (dict(unmatched_weight=-0.1), "unmatched_weight"),
+        (dict(revisit=1.5), "revisit"),
         (dict(reg=-1.0), "reg"),
         (dict(max_points=8), "max_points"),
     ],
@@ -275,3 +277,84 @@ def test_static_regions_put_back():
     assert wall_far.mean() > 0.7  # the regions the block shares are mixed: not tested
     np.testing.assert_array_equal(out[:3000][wall_far], wall[wall_far])
     np.testing.assert_array_equal(out[3000:], block + lift)
+
+
+def _translating(rng, T=3, step=(0.06, -0.03, 0.04), n=3000):
+    """T frames of the bumpy patch translating by ``step`` (m) per frame, each sampled anew; model
+    units, and the true per-frame motion (model units)."""
+    d = np.asarray(step) * SCALE
+    return [(_bumpy(n, rng) * SCALE) + t * d for t in range(T)], d
+
+
+def test_revisit_recovers_a_failed_pair_from_the_next_one():
+    """A pair whose guesses all failed the check (planted: random guesses, weight 0) fitted again
+    from the next pair's (true) motion: its guesses, both directions, within 6 mm of the true
+    motion (oracle: the translation) at 95 % of the points, weight > 0 at 95 %; the next pair's
+    guesses untouched; the report says both directions took the new fit."""
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(8)
+    frames, d = _translating(rng)
+    o = ng.options_for(frames, "tabletop", SCALE)
+    junk = lambda p: rng.normal(0.0, 5.0, p.shape)
+    fw = [junk(frames[0]), np.tile(d, (len(frames[1]), 1)), np.zeros_like(frames[2])]
+    bw = [np.zeros_like(frames[0]), junk(frames[1]), np.tile(-d, (len(frames[2]), 1))]
+    wf = [
+        np.zeros(len(frames[0]), np.float32),
+        np.ones(len(frames[1]), np.float32),
+        np.zeros(len(frames[2]), np.float32),
+    ]
+    wb = [
+        np.zeros(len(frames[0]), np.float32),
+        np.zeros(len(frames[1]), np.float32),
+        np.ones(len(frames[2]), np.float32),
+    ]
+    keep = fw[1].copy(), bw[2].copy()
+    nrm = [ng.normals(p) for p in frames]
+    trees = [cKDTree(p) for p in frames]
+    taken = ng._revisit(frames, 0, fw, bw, wf, wb, nrm, trees, o, None, np.random.default_rng(0))
+    assert taken == [True, True]
+    ef = np.linalg.norm(fw[0] - d, axis=1) / SCALE
+    eb = np.linalg.norm(bw[1] + d, axis=1) / SCALE
+    assert np.quantile(ef, 0.95) < 0.006 and np.quantile(eb, 0.95) < 0.006, (
+        np.quantile(ef, 0.95),
+        np.quantile(eb, 0.95),
+    )
+    assert (wf[0] > 0).mean() >= 0.95 and (wb[1] > 0).mean() >= 0.95
+    np.testing.assert_array_equal(fw[1], keep[0])
+    np.testing.assert_array_equal(bw[2], keep[1])
+
+
+def test_revisit_keeps_a_consistent_pair():
+    """Consistent guesses are never replaced by a fit that fails at more points (planted: the true
+    motion, weight 1, and a next pair whose motion is wrong); and a sequence whose pairs pass the
+    check is not revisited at all: its guesses equal those with revisit off (revisit=1)."""
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(9)
+    frames, d = _translating(rng)
+    o = ng.options_for(frames, "tabletop", SCALE)
+    fw = [np.tile(d, (len(frames[0]), 1)), np.tile(-4 * d, (len(frames[1]), 1)), np.zeros_like(frames[2])]
+    bw = [np.zeros_like(frames[0]), np.tile(-d, (len(frames[1]), 1)), np.zeros_like(frames[2])]
+    wf = [
+        np.ones(len(frames[0]), np.float32),
+        np.ones(len(frames[1]), np.float32),
+        np.zeros(len(frames[2]), np.float32),
+    ]
+    wb = [
+        np.zeros(len(frames[0]), np.float32),
+        np.ones(len(frames[1]), np.float32),
+        np.zeros(len(frames[2]), np.float32),
+    ]
+    before = [a.copy() for a in (fw[0], bw[1], wf[0], wb[1])]
+    nrm = [ng.normals(p) for p in frames]
+    trees = [cKDTree(p) for p in frames]
+    ng._revisit(frames, 0, fw, bw, wf, wb, nrm, trees, o, None, np.random.default_rng(0))
+    for a, b in zip(before, (fw[0], bw[1], wf[0], wb[1])):
+        np.testing.assert_array_equal(a, b)
+    rep = {}
+    g = ng.nonrigid_guide(frames, o, report=rep)
+    off = ng.nonrigid_guide(frames, ng.options_for(frames, "tabletop", SCALE, revisit=1.0))
+    assert rep["revisits"] == []
+    for a, b in zip(g.forward + g.backward, off.forward + off.backward):
+        np.testing.assert_array_equal(a, b)

@@ -38,7 +38,13 @@ Newcombe et al. CVPR 2015, and Neural Non-Rigid Tracking, Bozic et al. NeurIPS 2
    other direction's warp carries W(p) back to within max(``fb_tol``, ``fb_rel`` |G|) of p
    (forward-backward consistency), weight ``unmatched_weight`` when it does but W(p) has no
    next-frame point within ``corr`` (a part hidden in the other frame: the graph's smooth
-   extrapolation), and 0 when the check fails.
+   extrapolation), and 0 when the check fails;
+5. **revisit**: the pairs are fitted in order, a pair's forward graph starting from the previous
+   pair's motion (``velocity``); then, the later pairs first, a pair (not the last) whose check
+   fails at more than ``revisit`` of its points is fitted again from the next pair's motion
+   (reversed: constant velocity backwards in time), at the finest level, and each direction keeps
+   the fit whose guesses fail the check at fewer points. Nearest neighbours carry a limb that swings past
+   another (a walking body's leg) onto the other one; the first pair has no motion to start from.
 
 Depth-only input uses the geometric terms alone (from zero motion, or from ``prior``).
 Coordinates: model units throughout, like the rigid guide. NumPy, scipy and Open3D only (no
@@ -89,6 +95,9 @@ class NonrigidOptions:
     fb_rel: float = 0.5  # forward-backward tolerance relative to the guess's length
     unmatched_weight: float = 0.5  # weight of a consistent guess that lands on no next-frame point
     velocity: bool = True  # start a pair's forward graph from the previous pair's motion (constant velocity)
+    # a pair (not the last) whose guesses fail the forward-backward check at more than this fraction of its
+    # points, in either direction, is fitted again from the next pair's motion (``_revisit``); 1: never
+    revisit: float = 0.02
     seed: int = 0
 
     def __post_init__(self):
@@ -110,7 +119,7 @@ class NonrigidOptions:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) and v >= 0):
                 raise ValueError(f"non-rigid guide option {name} must be a finite number >= 0, got {v!r}")
-        for name in ("normal_cos", "unmatched_weight"):
+        for name in ("normal_cos", "unmatched_weight", "revisit"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and not isinstance(v, bool) and 0 <= v <= 1):
                 raise ValueError(f"non-rigid guide option {name} must be a fraction in [0, 1], got {v!r}")
@@ -440,7 +449,8 @@ def nonrigid_guide(frames, options: NonrigidOptions, prior: Guide | None = None,
     """The guide of a list of T >= 2 frames (N_t, 3) in model units. ``prior``: a Guide of the
     same frames (the appearance or the rigid guide) whose guesses are held as correspondences
     with its weights as confidences. ``report``: filled with per-direction nodes, steps,
-    seconds."""
+    seconds ("directions") and the pairs fitted again ("revisits": pair, the fraction that
+    failed the check, whether each direction took the second fit, seconds)."""
     from scipy.spatial import cKDTree
 
     frames = [np.asarray(p, np.float64).reshape(-1, 3) for p in frames]
@@ -488,9 +498,57 @@ def nonrigid_guide(frames, options: NonrigidOptions, prior: Guide | None = None,
         fw[t], bw[t + 1] = Wa - a, Wb - b
         wf[t] = _weights(a, Wa, gb, trees[t + 1], o)
         wb[t + 1] = _weights(b, Wb, gf, trees[t], o)
+    revisits = []
+    for t in range(T - 3, -1, -1):  # the later pairs first: each one starts from the next pair's final motion
+        failed = max(float(np.mean(wf[t] == 0)), float(np.mean(wb[t + 1] == 0)))
+        if failed > o.revisit:
+            t0 = time.perf_counter()
+            pri = None if prior is None else ((prior.forward[t], prior.wf[t]), (prior.backward[t + 1], prior.wb[t + 1]))
+            taken = _revisit(frames, t, fw, bw, wf, wb, nrm, trees, o, pri, rng)
+            revisits.append({"pair": t, "failed": failed, "taken": taken, "seconds": time.perf_counter() - t0})
     if report is not None:
         report["directions"] = rep
+        report["revisits"] = revisits
     return Guide(forward=fw, backward=bw, wf=wf, wb=wb, clusters=[])
+
+
+def _revisit(frames, t, fw, bw, wf, wb, nrm, trees, o: NonrigidOptions, prior, rng) -> list:
+    """Pair t fitted again from the next pair's motion (``fw``, ``bw``, ``wf``, ``wb`` updated in
+    place at t and t+1). The first fit of a pair starts from zero or from the previous pair's
+    motion, and non-rigid ICP's nearest neighbours then carry a limb that swings past another
+    (a walking body's legs) onto the other one; the next pair's motion, reversed, brings the
+    later frame's points back near their true places (constant velocity, backwards in time).
+    The backward graph (t+1 -> t) starts from the reverse of pair t+1's forward guesses; the
+    forward graph from the inverse of that graph's warp (each point of frame t takes the motion
+    of the frame t+1 point warped nearest to it). Both at the finest level alone: a coarser
+    graph would blend again the limbs the start separated. Per direction, the second fit's
+    guesses replace the first's when fewer of them fail the check (returned: whether they did).
+    (Taking the more consistent guess point by point mixes two motions of one limb.)"""
+    from dataclasses import replace
+
+    from scipy.spatial import cKDTree
+
+    a, b = frames[t], frames[t + 1]
+    fine = replace(o, spacings=(o.spacings[-1],))
+    gb2 = fit_direction(b, a, fine, None if prior is None else prior[1], rng, nrm[t], init=-fw[t + 1])
+    Wb2 = gb2.warp(b)
+    j = cKDTree(Wb2).query(a)[1]
+    gf2 = fit_direction(a, b, fine, None if prior is None else prior[0], rng, nrm[t + 1], init=b[j] - Wb2[j])
+    Wa2 = gf2.warp(a)
+    if o.static_region > 0:
+        Wa2 = _static_regions(a, Wa2, trees[t + 1], o)
+        Wb2 = _static_regions(b, Wb2, trees[t], o)
+    taken = []  # per direction, whether the second fit's guesses replaced the first's
+    for src, moved2, g_other2, tree, flows, weights, i in (
+        (a, Wa2, gb2, trees[t + 1], fw, wf, t),
+        (b, Wb2, gf2, trees[t], bw, wb, t + 1),
+    ):
+        w2 = _weights(src, moved2, g_other2, tree, o)
+        take = bool(np.mean(w2 == 0) < np.mean(weights[i] == 0))
+        if take:
+            flows[i], weights[i] = moved2 - src, w2
+        taken.append(take)
+    return taken
 
 
 def _static_regions(src, moved, tree_dst, o: NonrigidOptions) -> np.ndarray:
@@ -509,13 +567,17 @@ def _static_regions(src, moved, tree_dst, o: NonrigidOptions) -> np.ndarray:
     return out
 
 
+def _fb_error(src, moved, other: Graph, o: NonrigidOptions) -> np.ndarray:
+    """Per point, how far the other direction's graph carries ``moved`` back from ``src``, as a
+    fraction of the forward-backward tolerance (<= 1: consistent)."""
+    err = np.linalg.norm(other.warp(moved) - src, axis=1)
+    return err / np.maximum(o.fb_tol, o.fb_rel * np.linalg.norm(moved - src, axis=1))
+
+
 def _weights(src, moved, other: Graph, tree_dst, o: NonrigidOptions) -> np.ndarray:
     """Per-point weights of the guesses moved - src: forward-backward consistency under the other
     direction's graph, and whether the moved point has a partner within ``corr``."""
-    back = other.warp(moved)
-    err = np.linalg.norm(back - src, axis=1)
-    tol = np.maximum(o.fb_tol, o.fb_rel * np.linalg.norm(moved - src, axis=1))
-    ok = err <= tol
+    ok = _fb_error(src, moved, other, o) <= 1.0
     matched = np.isfinite(tree_dst.query(moved, distance_upper_bound=o.corr)[0])
     return np.where(ok, np.where(matched, 1.0, o.unmatched_weight), 0.0).astype(np.float32)
 
