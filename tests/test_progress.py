@@ -317,3 +317,26 @@ def test_bar_total_keeps_within_the_time_budget():
     assert total == 20 + int(4.0 / (4.0 / 19))
     assert bar.estimates[-1][2] == total and abs(bar.estimates[-1][3] - 9.0) < 0.3  # the budget's end
     assert _Progress(False, 1000).reestimate([1.0] * 20, 0, 0, 5.0, 1.0, 20) == 1000  # no budget: the steps'
+
+
+def test_a_fit_that_fails_stops_its_heartbeat(capsys, monkeypatch):
+    """A fit that raises mid-phase leaves no heartbeat naming that phase (it would print for as
+    long as the process lives: a notebook, a batch worker, a test session)."""
+    from capture.sequence import Sequence
+    from taichi_flow.fitting import loop
+
+    monkeypatch.setattr(Phases, "HEARTBEAT", 0.3)
+
+    def broken(*a, **k):
+        raise RuntimeError("a failure while the field is built")
+
+    monkeypatch.setattr(loop, "_build_field", broken)
+    rng = np.random.default_rng(0)
+    pts = [(rng.uniform(-1, 1, (400, 3)) + [0, 0, 2]).astype(np.float32) for _ in range(2)]
+    seq = Sequence(points=pts, times=np.array([0.0, 0.1]))
+    with pytest.raises(RuntimeError, match="while the field is built"):
+        loop.fit(seq, loop.FitConfig(max_steps=1, arch="cpu"))
+    capsys.readouterr()
+    time.sleep(1.2)
+    assert "so far" not in capsys.readouterr().err
+    assert not [t for t in __import__("threading").enumerate() if t.name == "taichi-flow-heartbeat" and t.is_alive()]

@@ -570,6 +570,13 @@ def fit(
     the result."""
     cfg = config or FitConfig()
     ph = phases if phases is not None else _prog.Phases(cfg.progress)
+    try:
+        return _fit(cfg, sequence, ph, out, resume, callback, init_params, regress_warm)
+    finally:
+        ph.quiet()  # however the fit ends (an error, Ctrl-C), the heartbeat stops naming its phase
+
+
+def _fit(cfg, sequence, ph, out, resume, callback, init_params, regress_warm) -> FitResult:
     cfg = _resolve_for_fit(cfg, sequence, ph)
     ph.say(f"starting Taichi and building the {cfg.field} field")
     t_phase = time.perf_counter()
