@@ -37,9 +37,10 @@ sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
 def scene_split(rec_path: str) -> tuple:
     from quality_suite import SCENES
 
-    name = os.path.basename(os.path.normpath(rec_path or "?"))
-    for scene, (split, opts) in SCENES.items():  # the real recordings: named by their folder
-        if opts == name:
+    path = os.path.normpath(rec_path or "?")
+    name = os.path.basename(path)
+    for scene, (split, opts) in SCENES.items():  # the real recordings: named by their folder (or its parent's)
+        if opts in (name, os.path.basename(os.path.dirname(path))):
             return scene, split
     return name, (SCENES[name][0] if name in SCENES else "-")
 
