@@ -281,3 +281,29 @@ def test_full_res_flow_file_has_a_confidence_image(fitted):
         np.testing.assert_array_equal(np.isfinite(ci), np.isfinite(img).all(-1))
         assert np.all((ci[np.isfinite(ci)] >= 0) & (ci[np.isfinite(ci)] <= 1))
         assert f"confidence_image_{run.num_frames - 1:06d}" not in f.files
+
+
+def test_ply_and_track_tables_carry_the_confidence(fitted, tmp_path):
+    import csv
+
+    from taichi_flow.app import pipeline
+    from taichi_flow.runs import export as X
+
+    run, rec = fitted
+    pipeline.write_flow_file(run, rec)
+    q = np.zeros(6, int)
+    pipeline.write_tracks_file(run, run.sequence.points[0][:6].astype(np.float64), q, recording=rec)
+    out = X.export_run(run.path, str(tmp_path / "ply"), fmt="ply")
+    raw = open(f"{out}/flow_000000.ply", "rb").read()
+    head, body = raw.split(b"end_header\n", 1)
+    props = [ln.split()[1:] for ln in head.decode().splitlines() if ln.startswith("property")]
+    a = np.frombuffer(body, np.dtype([(n, {"float": "<f4", "uchar": "u1"}[ty]) for ty, n in props]))
+    with np.load(run.file("flow.npz")) as f, np.load(run.file("tracks.npz")) as t:
+        np.testing.assert_array_equal(a["confidence"], f["confidence_000000"])
+        conf, occ = t["confidence"], t["occluded"]
+    out = X.export_run(run.path, str(tmp_path / "csv"), fmt="csv")
+    rows = list(csv.DictReader(open(f"{out}/tracks.csv")))
+    got = np.array([[float(r["confidence"]), int(r["occluded"])] for r in rows])
+    fr, tk = np.array([int(r["frame"]) for r in rows]), np.array([int(r["track"]) for r in rows])
+    np.testing.assert_allclose(got[:, 0], conf[fr, tk], rtol=1e-5)
+    np.testing.assert_array_equal(got[:, 1], occ[fr, tk])

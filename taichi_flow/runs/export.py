@@ -290,11 +290,14 @@ PLY_FIELDS = [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("flow_tx_m", "<f4"), ("
 _PLY_TYPES = {"<f4": "float", "u1": "uchar", "<i4": "int"}
 
 
-def write_flow_ply(path, points, flow, valid, comment: str = "") -> None:
+def write_flow_ply(path, points, flow, valid, comment: str = "", confidence=None) -> None:
     """A binary little-endian PLY: per point x, y, z, flow_t{x,y,z}_m, speed_m = |flow| (metres
-    per frame), flow_is_valid, and a speed colour (red, green, blue)."""
+    per frame), flow_is_valid, ``confidence`` when given, and a speed colour (red, green, blue)."""
     n = len(points)
-    a = np.zeros(n, dtype=PLY_FIELDS)
+    fields = PLY_FIELDS if confidence is None else PLY_FIELDS[:8] + [("confidence", "<f4")] + PLY_FIELDS[8:]
+    a = np.zeros(n, dtype=fields)
+    if confidence is not None:
+        a["confidence"] = confidence
     for k, j in (("x", 0), ("y", 1), ("z", 2)):
         a[k] = points[:, j]
     for k, j in zip(FLOW_COLUMNS, range(3)):
@@ -305,7 +308,7 @@ def write_flow_ply(path, points, flow, valid, comment: str = "") -> None:
     col = speed_colors(np.where(valid, sp, 0))
     a["red"], a["green"], a["blue"] = col[:, 0], col[:, 1], col[:, 2]
     head = ["ply", "format binary_little_endian 1.0"] + ([f"comment {comment}"] if comment else []) + \
-        [f"element vertex {n}"] + [f"property {_PLY_TYPES[t]} {k}" for k, t in PLY_FIELDS] + ["end_header"]
+        [f"element vertex {n}"] + [f"property {_PLY_TYPES[t]} {k}" for k, t in fields] + ["end_header"]
 
     def write(tmp):
         with open(tmp, "wb") as fh:
@@ -322,6 +325,9 @@ def _tracks_long(tr: dict) -> dict:
            "visible": vis.ravel().astype(bool), "query_frame": np.tile(qf.astype(np.int32), T)}
     if "label" in tr:
         out["label"] = np.tile(np.asarray(tr["label"], np.int32), T)
+    for k, dt in (("confidence", np.float32), ("occluded", bool)):  # (T, Q), as tracks.npz has them
+        if np.shape(tr.get(k)) == (T, Q):
+            out[k] = np.asarray(tr[k]).astype(dt).ravel()
     return out
 
 
@@ -361,7 +367,7 @@ def write_export(out_dir: str, frames, meta: dict, fmt: str, tracks: dict | None
         for i, t in enumerate(frames):
             name = f"flow_{i:06d}.ply"
             write_flow_ply(os.path.join(out_dir, name), t["points"], t["flow"], t["flow_is_valid"],
-                           comment=f"taichi-flow frame {i} of {meta['run']}")
+                           comment=f"taichi-flow frame {i} of {meta['run']}", confidence=t.get("confidence"))
             written.append(name)
     else:
         raise ExportError(f"unknown format {fmt!r}; choose from {', '.join(FORMATS)}")
