@@ -48,9 +48,10 @@ from taichi_flow.engine.fitter import Fitter
 from taichi_flow.engine.objective import Objective, ObjectiveConfig
 from taichi_flow.engine.fields import make_field
 from taichi_flow.engine.optim import learning_rate
+from taichi_flow.errors import UserError
 
 
-class FitError(RuntimeError):
+class FitError(UserError, RuntimeError):
     """A fit could not start or was stopped by a bad state (NaN, divergence, bad checkpoint)."""
 
 
