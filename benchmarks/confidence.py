@@ -4,7 +4,8 @@ vector is wrong" (end-point error above the preset's relaxed threshold: 1 cm tab
 LiDAR; scored as 1 - confidence) and the sparsification curve (mean EPE of the most confident
 50 / 80 / 100 % of the vectors) beside the oracle's (the vectors ordered by their true error).
 Scored at the fitted points (sequence.npz's, flow.npz's rows) of every frame pair with ground
-truth (gt/flow_%06d.npy at the point's pixel).
+truth (gt/flow_%06d.npy at the point's pixel; a still scene with camera poses, open3d_rgbd: the
+flow the camera's motion implies, ``scoring/camera_motion.py``).
 
 Run folders from the quality suite (its scenes' names and splits, ``quality_suite.SCENES``):
 
@@ -110,7 +111,19 @@ def collect(run_dir: str, rec_path: str | None = None, coefficients=None) -> dic
     if av2:  # the labels are for sweep 0 -> 1
         ok, e = _av2_errors(run, av2)
         X, err, conf = [C.features(sigs[0], tau)[ok]], [e[ok]], [confs[0][ok]]
-    gt = None if av2 else load_gt(rec_path)
+    from capture.groundtruth import has_gt
+
+    gt = None if av2 or not has_gt(rec_path) else load_gt(rec_path)
+    if gt is None and not av2 and getattr(rec, "poses", None) is not None:  # a still scene: the camera's motion
+        from taichi_flow.scoring.camera_motion import camera_motion_flow
+
+        for i in range(run.num_frames - 1):
+            g = camera_motion_flow(rec.poses, fr[i], seq.points[i].astype(np.float64), fr[i + 1])
+            X.append(C.features(sigs[i], tau))
+            err.append(np.linalg.norm(flows[i] - g, axis=1))
+            conf.append(confs[i])
+    elif gt is None and not av2:
+        raise ValueError(f"{rec_path}: no ground truth (gt/, AV2 labels or camera poses)")
     for i in range(0 if gt is not None else run.num_frames, run.num_frames - 1):
         if fr[i + 1] != fr[i] + 1:
             continue
