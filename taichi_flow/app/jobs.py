@@ -243,6 +243,11 @@ class FitJob:
                 cfg = resolve(cfg, seq)
             except ValueError as e:
                 raise UserError(f"{_name(self.input)}: {e}") from None
+        from taichi_flow.app.options import unused_in
+
+        unused = unused_in(self.config, cfg.field)  # an option the field chosen from the data does not use
+        if unused:
+            raise UserError(unused)
         _note(self, describe(cfg))
         return cfg
 
