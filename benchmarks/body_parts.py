@@ -7,7 +7,7 @@ renderer's own vertices, Kabsch per frame); then the track end error of a fitted
 and per frame, and the share of the mean each part carries.
 
     python benchmarks/body_parts.py score RUN REC
-    python benchmarks/body_parts.py fit REC RUN [--revisit 1.0] [-- FIT OPTIONS]
+    python benchmarks/body_parts.py fit REC RUN [--revisit 1.0] [FIT OPTIONS]
 
 ``fit`` runs the plain ``taichi-flow fit REC --out RUN --no-rrd`` with the non-rigid guide's
 ``NonrigidOptions.revisit`` set (1.0: no pair fitted again; the default: the guide's own).
@@ -121,12 +121,13 @@ def main(argv=None):
     f.add_argument("rec")
     f.add_argument("run")
     f.add_argument("--revisit", type=float, default=None)
-    f.add_argument("rest", nargs="*", help="further options of taichi-flow fit (after --)")
-    a = p.parse_args(argv)
+    a, rest = p.parse_known_args(argv)  # fit: the rest are taichi-flow fit's options
+    if rest and a.cmd != "fit":
+        p.error(f"unrecognized arguments: {' '.join(rest)}")
     if a.cmd == "score":
         score(a.run, a.rec)
         return 0
-    return fit(a.rec, a.run, a.revisit, a.rest)
+    return fit(a.rec, a.run, a.revisit, [r for r in rest if r != "--"])
 
 
 if __name__ == "__main__":
