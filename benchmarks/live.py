@@ -64,8 +64,15 @@ def live(rec_path, a):
     scorer = FlowScorer(fps=gt.fps, objects=gt.objects)
     lat, rss, scored = [], [(0.0, rss_mb())], []
     t0 = time.perf_counter()
-    src.start(stream.offer)
+    pushed = iter(range(src.count))
+    if not a.sync:
+        src.start(stream.offer)
     while True:
+        if a.sync:  # every frame pushed as soon as the last one is refined: no clock, nothing dropped
+            k = next(pushed, None)
+            if k is None:
+                break
+            stream.offer(src.rec[k])
         res = stream.update()
         for r in res:
             lat.append(r.latency)
@@ -77,7 +84,7 @@ def live(rec_path, a):
             rss.append((time.perf_counter() - t0, rss_mb()))
         if src.error is not None:
             raise src.error
-        if not res:
+        if not res and not a.sync:
             if src.done.is_set() and stream.waiting() == 0:
                 break
             time.sleep(0.005)
@@ -112,25 +119,31 @@ def offline(rec_path, pairs, a):
     from taichi_flow.scoring.metrics import FlowScorer
 
     rec, gt = capture.open(rec_path), load_gt(rec_path)
-    kw = {} if a.frames is None else {"frames": slice(0, a.frames)}
-    seq = rec.to_sequence(max_points=a.max_points, **kw)
-    t0 = time.perf_counter()
-    res = fit(seq, FitConfig(progress=False, max_points=a.max_points, max_steps=a.offline_steps))
-    seconds = time.perf_counter() - t0
+    done = a.offline_run and os.path.exists(os.path.join(a.offline_run, "field.npz"))
+    if done:  # a fit this benchmark saved before, of the same frames and cap
+        from taichi_flow import load_run
+
+        res = load_run(a.offline_run)
+        with open(os.path.join(a.offline_run, "history.json")) as f:
+            h = json.load(f)
+        figures = {"steps": len(h["step_cost"]), "seconds": h["seconds"], "stop": h["stop_reason"]}
+        field, units, seq = res.field, res.units, res.sequence
+    else:
+        kw = {} if a.frames is None else {"frames": slice(0, a.frames)}
+        seq = rec.to_sequence(max_points=a.max_points, **kw)
+        t0 = time.perf_counter()
+        res = fit(seq, FitConfig(progress=False, max_points=a.max_points, max_steps=a.offline_steps))
+        figures = {"steps": res.steps, "seconds": time.perf_counter() - t0, "stop": res.stop_reason}
+        if a.offline_run:
+            res.save(a.offline_run)
+        field, units, seq = res.field, res.units, res.sequence
     sc = FlowScorer(fps=gt.fps, objects=gt.objects)
-    T = len(res.sequence)
+    T = len(seq)
     for j in pairs:
-        px = res.sequence.pixels[j]
-        f = flow_at(res.field, res.units, T, j, res.sequence.points[j], direction=+1)
-        g, lab = gt.sample(j, px)
+        f = flow_at(field, units, T, j, seq.points[j], direction=+1)
+        g, lab = gt.sample(j, seq.pixels[j])
         sc.add(f, g, lab, j)
-    return {
-        "epe_dynamic": sc.result()["epe_dynamic"],
-        "steps": res.steps,
-        "seconds": seconds,
-        "stop": res.stop_reason,
-        "guide": res.config.guide,
-    }
+    return {"epe_dynamic": sc.result()["epe_dynamic"], "reused": bool(done), **figures}
 
 
 def main(argv=None):
@@ -147,6 +160,8 @@ def main(argv=None):
     p.add_argument("--tracks", type=int, default=256)
     p.add_argument("--offline-steps", type=int, default=None, help="cap the offline fit's steps (default: none)")
     p.add_argument("--no-offline", action="store_true")
+    p.add_argument("--offline-run", default=None, help="save the offline fit here, or score the one saved there")
+    p.add_argument("--sync", action="store_true", help="push each frame when the last is refined (no clock, no drops)")
     p.add_argument("--json", default=None, help="write every figure here")
     a = p.parse_args(argv)
     if a.rec is None and a.frames is None:
@@ -173,7 +188,7 @@ def main(argv=None):
     )
     print("|---|---|---|---|---|---|---|---|---|---|---|")
     print(
-        f"| {L['frames']} | {a.fps:g} | {a.max_points} | {a.window}, {a.budget:g} s | {np.median(lat):.2f} s "
+        f"| {L['frames']} | {'sync' if a.sync else f'{a.fps:g}'} | {a.max_points} | {a.window}, {a.budget:g} s | {np.median(lat):.2f} s "
         f"| {np.percentile(lat, 95):.2f} s | {L['dropped']} ({100 * L['dropped'] / L['frames']:.0f} %) "
         f"| {rss[0]:.0f}, {rss[q]:.0f}, {rss[-1]:.0f} | {L['epe_dynamic'] * 1000:.1f} mm "
         f"| {(off['epe_dynamic'] * 1000) if off else float('nan'):.1f} mm ({off['steps'] if off else '-'}) | {ratio} |"

@@ -29,7 +29,7 @@ import collections
 import math
 import threading
 import time
-from dataclasses import dataclass, field as dc_field, replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -76,7 +76,7 @@ class _Item:
     wf: np.ndarray | None = None
     bw: np.ndarray | None = None
     wb: np.ndarray | None = None
-    extra: dict = dc_field(default_factory=dict)
+    occ: list | None = None  # per level: the packed (i, j, k) cells its points occupy (the stream's origin)
 
 
 class Stream:
@@ -146,6 +146,8 @@ class Stream:
         self.track_points: list = []  # per refined frame: (Q, 3) float32 metres
         self.track_frames: list = []  # their frame indices
         self.info: dict = {}
+        self._origin = None  # the grid's origin (model units), fixed while every point lies above it
+        self._verts: dict = {}  # (frame indices of a frame's neighbourhood, level) -> its packed vertices
 
     # ---- taking frames -----------------------------------------------------------------
     def offer(self, frame, arrived: float | None = None) -> None:
@@ -353,7 +355,6 @@ class Stream:
     # ---- one window's refinement --------------------------------------------------------
     def _refine(self, new):
         from taichi_flow.engine import kernels
-        from taichi_flow.engine.fields import make_field
         from taichi_flow.engine.fitter import Fitter
         from taichi_flow.engine.objective import Objective
         from taichi_flow.fitting.chunked import grid_warm_params
@@ -363,8 +364,7 @@ class Stream:
         T = len(win)
         start = self._count - T  # the window's first frame, in the stream's frame count
         models = [it.model for it in win]
-        fc = cfg.field_config()
-        field = make_field(fc, seed=cfg.seed, frames=models)
+        field = self._field(win)
         if self._prev is not None:
             prev, prev_start = self._prev
             field.load_params(grid_warm_params(prev, prev_start, field, start))
@@ -446,6 +446,76 @@ class Stream:
         )
         del fitter, field, frames_ti
         return out
+
+    def _field(self, win):
+        """The window's GridField: the vertices ``build_vertices`` would store (frame k: the corners
+        of the cells that frames k - reach .. k + reach occupy, dilated by margin), from each
+        frame's occupied cells (found once, when it arrives) and each frame's vertex set (kept
+        while its neighbourhood stays in the window), on one origin for the whole stream."""
+        from taichi_flow.engine.fields.grid import DEFAULTS, GridField
+        from taichi_flow.engine.fields.grid_layout import COORD_MAX, CORNERS, pack
+
+        fc = dict(self.cfg.field_config())
+        fc.pop("kind", None)
+        opts = {**DEFAULTS, **fc}
+        cells, reach, margin = [float(h) for h in opts["cells"]], int(opts["reach"]), int(opts["margin"])
+        L, T = len(cells), len(win)
+        lo = np.min([it.model.min(0) for it in win], 0)
+        hi = np.max([it.model.max(0) for it in win], 0)
+        pad = (margin + 2) * max(cells)
+        if (
+            self._origin is None
+            or np.any(lo - pad < self._origin)
+            or np.any((hi - self._origin) / min(cells) > COORD_MAX / 2)
+        ):
+            self._origin = lo - pad - 2.0 * self.units.scale  # 2 m of slack below the first points
+            self._verts.clear()
+            for it in win:
+                it.occ = None
+        origin = self._origin
+        dil = None
+        if margin:
+            r = np.arange(-margin, margin + 1)
+            dil = np.stack(np.meshgrid(r, r, r, indexing="ij"), -1).reshape(-1, 3)
+        zero = np.zeros(1, np.int64)
+
+        def unpack(keys):
+            k = keys % COORD_MAX
+            j = (keys // COORD_MAX) % COORD_MAX
+            i = keys // (COORD_MAX * COORD_MAX)
+            return np.stack([i, j, k], 1)
+
+        for it in win:
+            if it.occ is None:
+                it.occ = []
+                for h in cells:
+                    c = np.floor((it.model - origin) / h).astype(np.int64)
+                    it.occ.append(np.unique(pack(zero, c[:, 0], c[:, 1], c[:, 2])))
+        keep = {it.index for it in win}
+        self._verts = {k: v for k, v in self._verts.items() if set(k[0]) <= keep}
+        ijk_all, fl_all = [], []
+        for k in range(T):
+            nb = tuple(win[j].index for j in range(max(0, k - reach), min(T, k + reach + 1)))
+            for lv in range(L):
+                v = self._verts.get((nb, lv))
+                if v is None:
+                    occ = np.unique(
+                        np.concatenate([win[j].occ[lv] for j in range(max(0, k - reach), min(T, k + reach + 1))])
+                    )
+                    c = unpack(occ)
+                    if dil is not None:
+                        c = unpack(np.unique(pack(zero, *((c[:, None, :] + dil[None]).reshape(-1, 3).T))))
+                    corners = (c[:, None, :] + CORNERS[None]).reshape(-1, 3)
+                    v = self._verts[(nb, lv)] = unpack(
+                        np.unique(pack(zero, corners[:, 0], corners[:, 1], corners[:, 2]))
+                    )
+                ijk_all.append(v)
+                fl_all.append(np.full(len(v), k * L + lv, np.int64))
+        ijk = np.concatenate(ijk_all)
+        fl = np.concatenate(fl_all)
+        order = np.argsort(pack(fl, ijk[:, 0], ijk[:, 1], ijk[:, 2]), kind="stable")
+        n_ref = float(np.mean([len(it.model) for it in win]))
+        return GridField(T, origin, ijk[order].astype(np.int32), fl[order].astype(np.int32), n_ref, **fc)
 
     # ---- tracks ---------------------------------------------------------------------------
     def _start_tracks(self, first: _Item):
