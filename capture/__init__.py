@@ -3,7 +3,8 @@
 ``capture.open(path)`` detects a recording's layout (Open3D folder, TUM RGB-D, RealSense .bag,
 Azure Kinect .mkv, a folder of point-cloud frames, an Argoverse 2 log) and returns a lazy
 ``Recording``; ``Recording.to_sequence(**preprocessing)`` makes the ``capture.Sequence``
-that a field is fitted to. Submodules: ``readers`` (one per format: ``layouts``, ``rosbag``,
+that a field is fitted to. Submodules: ``opening`` (the layout detection), ``readers`` (one per
+format: ``open3d_folder``, ``tum``, ``point_folder``, ``realsense_bag``, ``kinect_mkv``, ``rosbag``,
 ``argoverse``), ``timing`` (pairing colour with depth), ``intrinsics``, ``geometry``,
 ``preprocess``, ``appearance`` (the colour guide), ``record`` (RealSense capture), ``synthetic``
 (the renderer with exact ground truth, imported on first use), ``sensor_noise``.
@@ -41,7 +42,7 @@ def open(  # noqa: A001 - the API name
     end (seconds from the first depth frame's header stamp), every (keep every N-th frame).
     Raises a CaptureError subclass naming the file and the problem.
     """
-    from capture.readers.layouts import open_recording
+    from capture.opening import open_recording
 
     return open_recording(path, depth_scale=depth_scale, intrinsics=intrinsics, fps=fps, **options)
 

@@ -7,7 +7,7 @@ z forward, metres) to pixels: ``u = fx x/z + s y/z + cx`` (u = column), ``v = fy
 (v = row).
 
 Other files read as intrinsics (``read_intrinsics_file``, and beside the frames by
-``capture.readers.layouts``): a 3x3 or 4x4 matrix as text (``intrinsics.txt``, ``K.txt``: nine or sixteen
+``capture.readers.common``): a 3x3 or 4x4 matrix as text (``intrinsics.txt``, ``K.txt``: nine or sixteen
 numbers, row-major, whitespace or commas; of a 4x4 the top-left 3x3 is K, as DeepDeform and many
 RGB-D datasets write it), a ROS camera calibration YAML (``camera_info.yaml``: ``image_width``,
 ``image_height``, ``camera_matrix: {rows, cols, data}`` row-major; a CameraInfo message dump with

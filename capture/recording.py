@@ -2,7 +2,7 @@
 
 A Recording reads a frame from disk when it is asked for one and keeps nothing, so a long
 640x480 recording never needs its video in memory. The layouts themselves (which files, which
-scale) live in ``capture.readers.layouts``; this module holds what they share: the frame type, time
+scale) live in ``capture.readers`` (one module each); this module holds what they share: the frame type, time
 and pose bookkeeping, and ``to_sequence``.
 """
 

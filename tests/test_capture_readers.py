@@ -393,7 +393,7 @@ def test_record_without_camera_raises_and_writes_nothing(tmp_path):
 
 
 def test_av2_layout_is_detected(tmp_path):
-    from capture.readers.layouts import detect
+    from capture.opening import detect
 
     (tmp_path / "sensors" / "lidar").mkdir(parents=True)
     (tmp_path / "sensors" / "lidar" / "315966265659927000.feather").write_bytes(b"")

@@ -11,7 +11,7 @@ from scipy.spatial import cKDTree
 import capture
 from capture.geometry import backproject_depth
 from capture.intrinsics import TUM_DEFAULT
-from capture.readers.layouts import read_depth_png
+from capture.readers.common import read_depth_png
 from conftest import shared_data
 
 

@@ -25,19 +25,19 @@ def tiny_recording(tmp_path_factory):
 
 
 class _Opens:
-    """Counts the recordings opened (every ``capture.open`` goes through ``layouts.open_recording``)."""
+    """Counts the recordings opened (every ``capture.open`` goes through ``capture.opening.open_recording``)."""
 
     def __init__(self, mp):
-        from capture.readers import layouts
+        from capture import opening
 
         self.paths = []
-        real = layouts.open_recording
+        real = opening.open_recording
 
         def counted(path, *a, **k):
             self.paths.append(os.path.abspath(str(path)))
             return real(path, *a, **k)
 
-        mp.setattr(layouts, "open_recording", counted)
+        mp.setattr(opening, "open_recording", counted)
 
 
 @pytest.fixture(scope="module")

@@ -265,7 +265,7 @@ def test_fit_bags_from_the_command_line(tmp_path, src, capsys):
 
 def test_realsense_sdk_layout_is_left_to_open3d(tmp_path, src):
     """A ROS 1 bag with the RealSense SDK's /device_0/ topics goes to Open3D's RSBagReader."""
-    from capture.readers.layouts import detect
+    from capture.opening import detect
 
     path = write_bag(tmp_path / "sdk.bag", src, "ros1", depth_topic="/device_0/sensor_0/Depth_0/image/data", color=None)
     assert detect(path) == "realsense"

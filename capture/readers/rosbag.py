@@ -2,7 +2,7 @@
 
 Containers: a ROS 1 ``.bag``; a ROS 2 bag folder (``metadata.yaml`` with sqlite3 ``.db3`` or
 ``.mcap`` storage); a bare ``.mcap`` or ``.db3`` file. The RealSense SDK's own ``.bag`` (topics
-under ``/device_0/``) is left to Open3D's reader (``layouts.RealSenseRecording``).
+under ``/device_0/``) is left to Open3D's reader (``realsense_bag.RealSenseRecording``).
 
 Messages understood:
 - depth: ``sensor_msgs/Image`` 16UC1 / mono16 (depth units, 1000 per metre unless ``depth_scale``

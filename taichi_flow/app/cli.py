@@ -391,13 +391,13 @@ def cmd_demo(a):
 def cmd_info(a):
     """Describe a recording: for a ROS bag / MCAP its topics and what would be read from it."""
     import capture
-    from capture.readers import layouts
+    from capture import opening
 
     if _is_run_folder(a.input):
         print(_describe_run(a.input))
         return
     opts = _bag_options(a)
-    if layouts.detect(a.input) == "rosbag":
+    if opening.detect(a.input) == "rosbag":
         from capture.readers.rosbag import describe
 
         print(describe(a.input, **opts))
@@ -405,7 +405,7 @@ def cmd_info(a):
     with capture.open(a.input, **{k: v for k, v in {**opts, **_camera_options(a)}.items() if v is not None}) as rec:
         # one table: what was found beside the frames, given as an option, taken from the data, or assumed
         print(f"{rec.path}: {rec.kind} recording")
-        print(layouts.format_table(layouts.recording_table(rec)))
+        print(opening.format_table(opening.recording_table(rec)))
 
 
 def _is_run_folder(path: str) -> bool:

@@ -118,7 +118,7 @@ class WatchSource(_Source):
         self.fps_opt, self.depth_scale_opt, self.K_opt = fps, depth_scale, intrinsics
 
     def _files(self):
-        from capture.readers.layouts import list_files
+        from capture.readers.common import list_files
 
         d = os.path.join(self.folder, "depth")
         if os.path.isdir(d):
@@ -129,7 +129,7 @@ class WatchSource(_Source):
 
     def _setup_depth(self):
         from capture.intrinsics import load_intrinsics
-        from capture.readers.layouts import find_intrinsics_json
+        from capture.readers.common import find_intrinsics_json
 
         if self.K_opt is not None:
             return np.asarray(self.K_opt, np.float64).reshape(3, 3)
@@ -156,7 +156,7 @@ class WatchSource(_Source):
                     meta = read_meta(self.folder)
                     fps = float(self.fps_opt or meta.get("fps") or 30.0)
                     if kind == "depth":
-                        from capture.readers.layouts import read_depth_png
+                        from capture.readers.common import read_depth_png
 
                         if self.intrinsics is None:
                             self.intrinsics = self._setup_depth()
@@ -165,7 +165,7 @@ class WatchSource(_Source):
                         scale = float(self.depth_scale_opt or meta.get("depth_scale") or 1000.0)
                         fr = Frame(index=seen, time=seen / fps, depth=read_depth_png(path, scale), source=path)
                     else:
-                        from capture.readers.layouts import read_point_file
+                        from capture.readers.point_folder import read_point_file
 
                         pts, cols = read_point_file(path)
                         fr = Frame(index=seen, time=seen / fps, points=pts, colors=cols, source=path)
