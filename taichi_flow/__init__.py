@@ -3,12 +3,30 @@
 Nothing here calls ``ti.init``: call ``taichi_flow.engine.runtime.init()`` (or let ``fit`` do it).
 """
 
+from __future__ import annotations
+
+import os
+from typing import TYPE_CHECKING, Any, Callable
+
 from capture.sequence import Sequence, SequenceError  # noqa: F401
 
 from taichi_flow._version import __version__  # noqa: F401
 
 
-def fit(data, config=None, *, out=None, resume=False, callback=None):
+if TYPE_CHECKING:
+    from capture.recording import Recording
+    from taichi_flow.fitting.loop import FitConfig, FitResult
+    from taichi_flow.runs.run import Run
+
+
+def fit(
+    data: Sequence | Recording | str | os.PathLike,
+    config: FitConfig | None = None,
+    *,
+    out: str | os.PathLike | None = None,
+    resume: bool = False,
+    callback: Callable[[int, Any, dict], Any] | None = None,
+) -> FitResult:
     """Fit an EulerFlow field -> FitResult; with ``out``, write the run folder there.
 
     data: a ``Sequence`` (fitted as it is: ``taichi_flow.fitting.loop.fit``), or a recording, as a
@@ -25,20 +43,28 @@ def fit(data, config=None, *, out=None, resume=False, callback=None):
     from taichi_flow.app.jobs import FitJob
 
     cfg = config or _FitConfig()
-    job = FitJob(input=data, config=cfg, out=out, resume=resume, results=False, quiet=not cfg.progress, messages=False)
+    job = FitJob(
+        input=data,
+        config=cfg,
+        out=None if out is None else os.fspath(out),
+        resume=resume,
+        results=False,
+        quiet=not cfg.progress,
+        messages=False,
+    )
     return job.run(callback)
 
 
-def load_run(path):
+def load_run(path: str | os.PathLike) -> Run:
     """Open a run folder written by ``taichi-flow fit`` (or ``FitResult.save``) -> Run (config, field,
     sequence, units); ``run.flow(frame)`` is a frame's scene flow, ``run.track(points, from_frame)``
     carries points through every frame."""
     from taichi_flow.runs.run import load_run as _load
 
-    return _load(path)
+    return _load(os.fspath(path))
 
 
-def __getattr__(name):
+def __getattr__(name: str) -> Any:
     if name in ("FitConfig", "FitResult"):
         from taichi_flow.fitting import loop as fit_loop
 

@@ -2,6 +2,7 @@
 chunked run folder (``fit --chunk``) read back as ONE field (``ChunkedField``: for a global time,
 the chunk that owns it evaluated at its local time; the plan and the ownership rule are
 ``taichi_flow.fitting.chunked``'s)."""
+
 from __future__ import annotations
 
 import json
@@ -9,6 +10,7 @@ import math
 import os
 from collections import OrderedDict
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -16,7 +18,7 @@ from capture.sequence import Sequence
 
 from taichi_flow.engine import runtime
 from taichi_flow.store.folder import RunFolder, RunFolderError
-from taichi_flow.fitting.chunked import CHUNK_DIR, CHUNKS_FILE, frame_owners, plan_chunks
+from taichi_flow.fitting.chunked import CHUNKS_FILE, frame_owners, plan_chunks
 from taichi_flow.units import Units, check_positions, frame_of_time, positions_of, time_feature
 
 
@@ -62,8 +64,9 @@ class Run:
         src = info["path"] if info is not None else self.sequence.source
         return src if src and os.path.exists(src) else None
 
-    def find_recording(self, given: str | None = None, *, option: str = "--recording",
-                       required: bool = True) -> str | None:
+    def find_recording(
+        self, given: str | None = None, *, option: str = "--recording", required: bool = True
+    ) -> str | None:
         """The path of the recording the run was fitted to, checked: ``given`` (the command's
         ``option``) or the absolute path in config.json, whose files must have the digest they
         had at the fit (another recording, or one edited since, is refused: RunError naming
@@ -75,30 +78,42 @@ class Run:
             path = given or self.recording_path
             if path is None:
                 if required:
-                    raise RunError(f"{self.path}: the recording it was fitted to ({self.sequence.source or 'unknown'}) "
-                                   f"is not found; pass {option} RECORDING to point at it")
+                    raise RunError(
+                        f"{self.path}: the recording it was fitted to ({self.sequence.source or 'unknown'}) "
+                        f"is not found; pass {option} RECORDING to point at it"
+                    )
                 return None
             if given is None:
-                _warn(f"{self.file('config.json')} does not keep its recording's absolute path and digest (a run "
-                      f"folder from an older version): using {path} as found from here, unchecked")
+                _warn(
+                    f"{self.file('config.json')} does not keep its recording's absolute path and digest (a run "
+                    f"folder from an older version): using {path} as found from here, unchecked"
+                )
             return path
         path = given or info["path"]
         if not os.path.exists(path):
             if given is not None:
                 raise RunError(f"{option} {given}: no such file or folder")
             if required:
-                raise RunError(f"{self.path}: the recording it was fitted to, {info['path']}, is missing; "
-                               f"pass {option} RECORDING to point at it")
+                raise RunError(
+                    f"{self.path}: the recording it was fitted to, {info['path']}, is missing; "
+                    f"pass {option} RECORDING to point at it"
+                )
             return None
         if recording_digest(path) != info["digest"]:
             if given is not None:
-                raise RunError(f"{option} {given}: not the recording {self.path} was fitted to (its files differ from "
-                               f"those of {info['path']} at the fit: another recording, or edited since)")
-            raise RunError(f"{path}: its files changed since {self.path} was fitted to it (replaced by another "
-                           f"recording, or edited); pass {option} RECORDING to point at the one it was fitted to")
+                raise RunError(
+                    f"{option} {given}: not the recording {self.path} was fitted to (its files differ from "
+                    f"those of {info['path']} at the fit: another recording, or edited since)"
+                )
+            raise RunError(
+                f"{path}: its files changed since {self.path} was fitted to it (replaced by another "
+                f"recording, or edited); pass {option} RECORDING to point at the one it was fitted to"
+            )
         return path
 
-    def flow(self, frame: int, points=None, *, direction: int = +1, with_confidence: bool = False):
+    def flow(
+        self, frame: int, points: np.ndarray | None = None, *, direction: int = +1, with_confidence: bool = False
+    ) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
         """Scene flow of frame ``frame`` over one frame interval: (N, 3) float32 metres per frame,
         in frame ``frame``'s axes. points: (N, 3) metres in that frame's coordinates; by default
         the frame's fitted points (``run.sequence.points[frame]``, the rows of flow.npz).
@@ -107,6 +122,7 @@ class Run:
         taichi_flow/analysis/confidence.py (flow.npz's ``confidence_%06d`` for the fitted points
         and direction +1), with the free-space test where the run's recording is found."""
         from taichi_flow.analysis.query import flow_at
+
         if points is None:
             if not (isinstance(frame, (int, np.integer)) and 0 <= frame < self.num_frames):
                 raise ValueError(f"frame {frame!r} is outside the run's frames 0..{self.num_frames - 1}")
@@ -116,8 +132,9 @@ class Run:
             return f
         return f, self._confidence(int(frame), points, f, direction)
 
-    def _confidence(self, frame: int, points, flow, direction: int) -> np.ndarray:
+    def _confidence(self, frame: int, points: np.ndarray, flow: np.ndarray, direction: int) -> np.ndarray:
         from taichi_flow.analysis import confidence as C
+
         j = frame + direction
         if not (0 <= j < self.num_frames):
             raise ValueError(f"frame {frame} has no frame {j} for a confidence (frames 0..{self.num_frames - 1})")
@@ -131,32 +148,47 @@ class Run:
         if points is seq.points[frame] and key in pd and key + "_w" in pd:
             guide = (pd[key][frame], pd[key + "_w"][frame])
         cfg = C.settings(self.config, self.units)
-        sig = C.pair_signals(self.field, self.units, self.num_frames, frame, points, seq.points[j],
-                             radius=cfg["radius"], direction=direction, flow=flow, poses=self.poses,
-                             depth=depth, K=K, tol=2.0 * cfg["tau"], guide=guide)
+        sig = C.pair_signals(
+            self.field,
+            self.units,
+            self.num_frames,
+            frame,
+            points,
+            seq.points[j],
+            radius=cfg["radius"],
+            direction=direction,
+            flow=flow,
+            poses=self.poses,
+            depth=depth,
+            K=K,
+            tol=2.0 * cfg["tau"],
+            guide=guide,
+        )
         return C.confidence(sig, cfg["tau"])
 
-    def _recording(self):
+    def _recording(self) -> Any:
         """The run's recording opened (once; None where it is not found), for its depth images."""
         if not hasattr(self, "_rec"):
             import capture
+
             path = self.find_recording(required=False) if self.recording_info is not None else None
             self._rec = None if path is None else capture.open(path, **(self.sequence.meta.get("open_options") or {}))
         return self._rec
 
-    def track(self, points, from_frame=0, *, substeps: int = 1) -> np.ndarray:
+    def track(self, points: np.ndarray, from_frame: int | np.ndarray = 0, *, substeps: int = 1) -> np.ndarray:
         """Carry points through every frame of the run: (T, Q, 3) float32 metres, frame i's row
         in frame i's coordinates (like tracks.npz's ``points``). points: (Q, 3) metres in the
         coordinates of their query frame ``from_frame`` (one index, or (Q,) indices); substeps:
         Euler sub-steps per frame (1, 2, 4 or 8). Visibility needs the depth images: see
         ``taichi-flow track``."""
         from taichi_flow.analysis.tracks import track
-        return track(self.field, self.units, self.num_frames, points, from_frame, substeps=substeps,
-                     poses=self.poses)
+
+        return track(self.field, self.units, self.num_frames, points, from_frame, substeps=substeps, poses=self.poses)
 
 
 def _warn(msg: str) -> None:
     import sys
+
     print(f"taichi-flow: warning: {msg}", file=sys.stderr)
 
 
@@ -169,9 +201,10 @@ def recording_digest(path: str) -> str:
     folders written inside it are left out), so that a copy of a recording has its digest and
     an edited or other one does not."""
     import hashlib
+
     h = hashlib.sha256()
 
-    def add_file(p, rel):
+    def add_file(p: str, rel: str) -> None:
         h.update(rel.encode("utf-8", "surrogateescape") + b"\0")
         h.update(str(os.path.getsize(p)).encode() + b"\0")
         with open(p, "rb") as f:
@@ -180,13 +213,17 @@ def recording_digest(path: str) -> str:
                 if not b:
                     break
                 h.update(b)
+
     path = os.fspath(path)
     if not os.path.isdir(path):
         add_file(path, os.path.basename(path))
         return h.hexdigest()
     for root, dirs, files in os.walk(path):
-        dirs[:] = sorted(d for d in dirs if not d.startswith(".")
-                         and not any(os.path.isfile(os.path.join(root, d, n)) for n in _SKIP_DIRS))
+        dirs[:] = sorted(
+            d
+            for d in dirs
+            if not d.startswith(".") and not any(os.path.isfile(os.path.join(root, d, n)) for n in _SKIP_DIRS)
+        )
         for name in sorted(files):
             if name.startswith("."):
                 continue
@@ -196,16 +233,17 @@ def recording_digest(path: str) -> str:
     return h.hexdigest()
 
 
-def recording_identity(recording) -> dict:
+def recording_identity(recording: Any) -> dict:
     """What a run keeps of the recording it is fitted to: {"path": absolute, "digest"
     (``recording_digest``), "has_gt"}."""
     path = os.path.abspath(recording.path)
     return {"path": path, "digest": recording_digest(path), "has_gt": bool(getattr(recording, "has_gt", False))}
 
 
-def load_field(folder: RunFolder):
+def load_field(folder: RunFolder) -> tuple[Any, Units, dict]:
     """field.npz -> (Field with the saved weights, Units, {num_frames, best_epoch, poses})."""
     from taichi_flow.engine.fields import make_field
+
     z = folder.read_field()
     try:
         units = Units(**z["units"])
@@ -213,8 +251,10 @@ def load_field(folder: RunFolder):
         params = np.asarray(z["params"])
         if params.dtype.kind == "f" and not np.all(np.isfinite(params)):
             bad = int(np.count_nonzero(~np.isfinite(params)))
-            raise RunError(f"{folder.file('field.npz')}: {bad} of {params.size} field parameters are NaN or "
-                           "infinite; the field predicts nothing (refit the run)")
+            raise RunError(
+                f"{folder.file('field.npz')}: {bad} of {params.size} field parameters are NaN or "
+                "infinite; the field predicts nothing (refit the run)"
+            )
         field.load_params(params)
     except RunError:
         raise
@@ -238,10 +278,20 @@ def load_run(path: str, arch: str = "auto") -> Run:
     field, units, meta = load_field(folder)
     seq = Sequence.load(folder.file("sequence.npz"))
     if len(seq) != meta["num_frames"]:
-        raise RunError(f"{folder.file('sequence.npz')}: holds {len(seq)} frames, field.npz was fitted on "
-                       f"{meta['num_frames']}")
-    return Run(path=path, config=config, field=field, units=units, sequence=seq, num_frames=meta["num_frames"],
-               poses=meta["poses"], history=folder.read_history(), best_epoch=meta["best_epoch"])
+        raise RunError(
+            f"{folder.file('sequence.npz')}: holds {len(seq)} frames, field.npz was fitted on {meta['num_frames']}"
+        )
+    return Run(
+        path=path,
+        config=config,
+        field=field,
+        units=units,
+        sequence=seq,
+        num_frames=meta["num_frames"],
+        poses=meta["poses"],
+        history=folder.read_history(),
+        best_epoch=meta["best_epoch"],
+    )
 
 
 # ---- reading back: one field ---------------------------------------------------------------
@@ -251,7 +301,7 @@ class ChunkedField:
 
     kind = "chunked"
 
-    def __init__(self, path: str, doc: dict, keep: int = 2, frame_positions=None):
+    def __init__(self, path: str, doc: dict, keep: int = 2, frame_positions: tuple | None = None) -> None:
         self.path, self.doc, self.keep = path, doc, max(1, int(keep))
         self.T = int(doc["num_frames"])
         # the whole sequence's places on the recording's frame axis (units.py; None = evenly spaced)
@@ -264,7 +314,7 @@ class ChunkedField:
     def config(self) -> dict:
         return {"kind": self.kind, "num_frames": self.T, "chunk": self.doc["chunk"], "overlap": self.doc["overlap"]}
 
-    def chunk_field(self, c: int):
+    def chunk_field(self, c: int) -> Any:
         f = self._cache.get(c)
         if f is None:
             f, _, _ = load_field(RunFolder(os.path.join(self.path, self.doc["chunks"][c]["dir"])))
@@ -275,7 +325,7 @@ class ChunkedField:
         self._cache.move_to_end(c)
         return f
 
-    def locate(self, t: float, d: float):
+    def locate(self, t: float, d: float) -> tuple[int, float]:
         """(chunk, local time feature) of global time feature ``t`` in direction ``d``."""
         s = frame_of_time(t, self.T, self.frame_positions)
         r = round(s)
@@ -288,7 +338,7 @@ class ChunkedField:
         local = None if P is None else check_positions([p - P[a] for p in P[a:b]])  # the chunk's own (make_units)
         return c, time_feature(s - a, b - a, local)
 
-    def evaluate(self, x, t: float, d: float) -> np.ndarray:
+    def evaluate(self, x: np.ndarray, t: float, d: float) -> np.ndarray:
         c, tl = self.locate(t, d)
         return self.chunk_field(c).evaluate(x, tl, d)
 
@@ -308,23 +358,28 @@ def read_chunks(path: str) -> dict:
             raise ValueError("its chunks are not those of its chunk and overlap")
     except (OSError, ValueError, KeyError, TypeError) as e:
         from taichi_flow.store.folder import RunFolderError
+
         raise RunFolderError(f"{p}: not a readable chunk plan ({e})") from None
     return doc
 
 
-def load_chunked_run(path: str, arch: str = "auto"):
+def load_chunked_run(path: str, arch: str = "auto") -> "Run":
     """``load_run`` of a chunked run folder: a ``Run`` whose field is a ``ChunkedField``."""
     folder = RunFolder(path)
     doc = read_chunks(path)
     if doc.get("complete") is False:  # written so from the start of a chunked fit until its end
         done = sum(1 for c in doc["chunks"] if c.get("done"))
-        raise RunError(f"{folder.file(CHUNKS_FILE)}: the chunked fit did not finish ({done} of {len(doc['chunks'])} "
-                       "chunks done); continue it with `taichi-flow fit INPUT --out RUN --chunk N --resume`")
+        raise RunError(
+            f"{folder.file(CHUNKS_FILE)}: the chunked fit did not finish ({done} of {len(doc['chunks'])} "
+            "chunks done); continue it with `taichi-flow fit INPUT --out RUN --chunk N --resume`"
+        )
     config = folder.read_config()
     runtime.ensure(arch, int(config.get("fp", 32)))
     seq = Sequence.load(folder.file("sequence.npz"))
     if len(seq) != doc["num_frames"]:
-        raise RunError(f"{folder.file('sequence.npz')}: holds {len(seq)} frames, {CHUNKS_FILE} says {doc['num_frames']}")
+        raise RunError(
+            f"{folder.file('sequence.npz')}: holds {len(seq)} frames, {CHUNKS_FILE} says {doc['num_frames']}"
+        )
     positions = positions_of(seq.recording_frames)
     field = ChunkedField(path, doc, frame_positions=positions)
     z = RunFolder(os.path.join(path, doc["chunks"][0]["dir"])).read_field()  # every chunk has the same scale
@@ -333,5 +388,14 @@ def load_chunked_run(path: str, arch: str = "auto"):
     except (TypeError, ValueError) as e:
         raise RunError(f"{path}: chunk 0's field.npz has bad units ({e})") from None
     poses = seq.poses if z["poses"] is not None else None
-    return Run(path=path, config=config, field=field, units=units, sequence=seq, num_frames=len(seq), poses=poses,
-               history=folder.read_history(), best_epoch=int(z["best_epoch"]))
+    return Run(
+        path=path,
+        config=config,
+        field=field,
+        units=units,
+        sequence=seq,
+        num_frames=len(seq),
+        poses=poses,
+        history=folder.read_history(),
+        best_epoch=int(z["best_epoch"]),
+    )
