@@ -28,6 +28,7 @@ A run whose flow.npz has ``confidence_%06d`` (analysis/confidence.py) adds a ``c
 column (float32 in [0, 1]; 0 on the last frame); with ``min_confidence`` the vectors below it are
 dropped from the labels (``flow_is_valid`` False, flow zero), the points kept.
 """
+
 from __future__ import annotations
 
 import json
@@ -49,6 +50,7 @@ class ExportError(UserError, ValueError):
 
 
 # ---- frames as columns ---------------------------------------------------------------------
+
 
 def label_convention_flow(points, flow, pose_i, pose_next, points_in_common: bool):
     """Flow of frame i in the Argoverse 2 label convention -> (points in ego_i (N, 3), flow (N, 3)).
@@ -89,6 +91,7 @@ def _rgbd_gt(run, rec_path, T):
     skipped), so its labels and ground-truth speed are read from that recording frame's images
     (``capture.groundtruth``, one frame at a time)."""
     from capture.groundtruth import GroundTruthError, has_gt, load_gt
+
     seq = run.sequence
     if not rec_path or seq.pixels is None or not has_gt(rec_path):
         return None, {}
@@ -100,6 +103,7 @@ def _rgbd_gt(run, rec_path, T):
     if fr[-1] >= len(gt.label_files):
         return None, {}
     from taichi_flow.fitting.presets import PRESETS
+
     preset = run.config.get("fit", {}).get("preset", "tabletop")
     fps = float(gt.fps or seq.fps)
     thr = PRESETS.get(preset, PRESETS["tabletop"]).metrics["dynamic_speed"] / fps  # m/frame
@@ -116,7 +120,9 @@ def _rgbd_gt(run, rec_path, T):
                 lab = gt.label(j)[px[:, 0], px[:, 1]]
                 dyn = np.zeros(len(px), bool)
         except (GroundTruthError, IndexError) as e:
-            raise ExportError(f"{gt.path}: unreadable ground truth for the run's pixels of recording frame {j} ({e})") from None
+            raise ExportError(
+                f"{gt.path}: unreadable ground truth for the run's pixels of recording frame {j} ({e})"
+            ) from None
         classes.append(lab.astype(np.int32))
         dynamic.append(dyn)
     return (classes, dynamic), gt.object_names()
@@ -147,8 +153,10 @@ def frame_tables(run, flow: dict, recording: str | None = None, min_confidence: 
             f = np.asarray(flow[fk], np.float32)
             valid = np.isfinite(f).all(1)
             if not valid.all():  # the field's flow is finite wherever it is defined: NaN is a broken run
-                raise ExportError(f"{run.file('flow.npz')}: {fk} holds NaN or infinite flow at {int((~valid).sum())} "
-                                  f"of {n} points; nothing exported (refit the run, then `taichi-flow flow RUN`)")
+                raise ExportError(
+                    f"{run.file('flow.npz')}: {fk} holds NaN or infinite flow at {int((~valid).sum())} "
+                    f"of {n} points; nothing exported (refit the run, then `taichi-flow flow RUN`)"
+                )
         else:
             f = np.zeros((n, 3), np.float32)
             valid = np.zeros(n, bool)
@@ -175,16 +183,26 @@ def frame_tables(run, flow: dict, recording: str | None = None, min_confidence: 
         if gt is not None:
             for t, c, d in zip(frames, *gt):
                 t["classes"], t["is_dynamic"] = c, d
-    meta = {"run": os.path.abspath(run.path), "recording": rec_path, "num_frames": T,
-            "convention": "av2_flow_labels" if poses is not None else "frame",
-            "axes": ("each sweep's own ego frame (x forward, y left, z up); flow in the Argoverse 2 label "
-                     "convention, ego motion included") if poses is not None else
-                    ("each frame's camera (OpenCV: x right, y down, z forward)" if seq.pixels is not None
-                     else "the run's frames, as RUN/flow.npz"),
-            "units": "metres; flow over one frame interval (frame i -> i+1)",
-            "fps": float(seq.fps) if seq.meta.get("fps") or len(seq) > 1 else None,
-            "class_names": {str(k): v for k, v in names.items()} or None,
-            "has_ground_truth": any("classes" in t for t in frames)}
+    meta = {
+        "run": os.path.abspath(run.path),
+        "recording": rec_path,
+        "num_frames": T,
+        "convention": "av2_flow_labels" if poses is not None else "frame",
+        "axes": (
+            "each sweep's own ego frame (x forward, y left, z up); flow in the Argoverse 2 label "
+            "convention, ego motion included"
+        )
+        if poses is not None
+        else (
+            "each frame's camera (OpenCV: x right, y down, z forward)"
+            if seq.pixels is not None
+            else "the run's frames, as RUN/flow.npz"
+        ),
+        "units": "metres; flow over one frame interval (frame i -> i+1)",
+        "fps": float(seq.fps) if seq.meta.get("fps") or len(seq) > 1 else None,
+        "class_names": {str(k): v for k, v in names.items()} or None,
+        "has_ground_truth": any("classes" in t for t in frames),
+    }
     return frames, meta
 
 
@@ -193,8 +211,10 @@ def _confidence(run, flow: dict, i: int, n: int, T: int, min_confidence):
     flow.npz has none (an error with ``min_confidence``)."""
     if not any(k.startswith("confidence_") for k in flow):
         if min_confidence is not None:
-            raise ExportError(f"{run.file('flow.npz')}: has no confidence_%06d for --min-confidence; rewrite it "
-                              "with `taichi-flow flow RUN`")
+            raise ExportError(
+                f"{run.file('flow.npz')}: has no confidence_%06d for --min-confidence; rewrite it "
+                "with `taichi-flow flow RUN`"
+            )
         return None
     if i == T - 1:
         return np.zeros(n, np.float32)
@@ -210,6 +230,7 @@ def _lidar_gt(run, rec_path, frames):
     if int(run.sequence.meta.get("frame_offset", 0)) != 0 or "keep_index" not in frames[0]:
         return
     from capture.readers.argoverse import load_av2_labels
+
     lab = load_av2_labels(rec_path)
     k = frames[0]["keep_index"]
     if len(k) and k.max() >= len(lab["classes"]):
@@ -220,9 +241,15 @@ def _lidar_gt(run, rec_path, frames):
 
 def columns(t: dict) -> dict:
     """A frame dict -> flat columns (name -> (N,) array) in the documented order."""
-    c = {"x": t["points"][:, 0], "y": t["points"][:, 1], "z": t["points"][:, 2],
-         "flow_tx_m": t["flow"][:, 0], "flow_ty_m": t["flow"][:, 1], "flow_tz_m": t["flow"][:, 2],
-         "flow_is_valid": t["flow_is_valid"]}
+    c = {
+        "x": t["points"][:, 0],
+        "y": t["points"][:, 1],
+        "z": t["points"][:, 2],
+        "flow_tx_m": t["flow"][:, 0],
+        "flow_ty_m": t["flow"][:, 1],
+        "flow_tz_m": t["flow"][:, 2],
+        "flow_is_valid": t["flow_is_valid"],
+    }
     if "pixels" in t:
         c["row"], c["col"] = t["pixels"][:, 0], t["pixels"][:, 1]
     if "keep_index" in t:
@@ -234,6 +261,7 @@ def columns(t: dict) -> dict:
 
 
 # ---- writers -------------------------------------------------------------------------------
+
 
 def _write_feather(path, cols: dict):
     try:
@@ -264,8 +292,10 @@ def _csv_text(cols: dict) -> str:
 
 def _long_form(frames) -> dict:
     cols = [columns(t) for t in frames]
-    out = {"frame": np.concatenate([np.full(len(c["x"]), i, np.int32) for i, c in enumerate(cols)]),
-           "point": np.concatenate([np.arange(len(c["x"]), dtype=np.int32) for c in cols])}
+    out = {
+        "frame": np.concatenate([np.full(len(c["x"]), i, np.int32) for i, c in enumerate(cols)]),
+        "point": np.concatenate([np.arange(len(c["x"]), dtype=np.int32) for c in cols]),
+    }
     names = list(cols[0])
     for k in names:
         if all(k in c for c in cols):
@@ -284,9 +314,19 @@ def speed_colors(speed, vmax=None) -> np.ndarray:
     return np.stack([255 * u, 64 * (1 - np.abs(2 * u - 1)), 255 * (1 - u)], 1).astype(np.uint8)
 
 
-PLY_FIELDS = [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("flow_tx_m", "<f4"), ("flow_ty_m", "<f4"),
-              ("flow_tz_m", "<f4"), ("speed_m", "<f4"), ("flow_is_valid", "u1"),
-              ("red", "u1"), ("green", "u1"), ("blue", "u1")]
+PLY_FIELDS = [
+    ("x", "<f4"),
+    ("y", "<f4"),
+    ("z", "<f4"),
+    ("flow_tx_m", "<f4"),
+    ("flow_ty_m", "<f4"),
+    ("flow_tz_m", "<f4"),
+    ("speed_m", "<f4"),
+    ("flow_is_valid", "u1"),
+    ("red", "u1"),
+    ("green", "u1"),
+    ("blue", "u1"),
+]
 _PLY_TYPES = {"<f4": "float", "u1": "uchar", "<i4": "int"}
 
 
@@ -307,22 +347,34 @@ def write_flow_ply(path, points, flow, valid, comment: str = "", confidence=None
     a["flow_is_valid"] = valid
     col = speed_colors(np.where(valid, sp, 0))
     a["red"], a["green"], a["blue"] = col[:, 0], col[:, 1], col[:, 2]
-    head = ["ply", "format binary_little_endian 1.0"] + ([f"comment {comment}"] if comment else []) + \
-        [f"element vertex {n}"] + [f"property {_PLY_TYPES[t]} {k}" for k, t in fields] + ["end_header"]
+    head = (
+        ["ply", "format binary_little_endian 1.0"]
+        + ([f"comment {comment}"] if comment else [])
+        + [f"element vertex {n}"]
+        + [f"property {_PLY_TYPES[t]} {k}" for k, t in fields]
+        + ["end_header"]
+    )
 
     def write(tmp):
         with open(tmp, "wb") as fh:
             fh.write(("\n".join(head) + "\n").encode("ascii"))
             fh.write(a.tobytes())
+
     atomic_write(path, write, ".ply")
 
 
 def _tracks_long(tr: dict) -> dict:
     pts, vis, qf = tr["points"], tr["visible"], tr["query_frame"]
     T, Q, _ = pts.shape
-    out = {"track": np.tile(np.arange(Q, dtype=np.int32), T), "frame": np.repeat(np.arange(T, dtype=np.int32), Q),
-           "x": pts[..., 0].ravel(), "y": pts[..., 1].ravel(), "z": pts[..., 2].ravel(),
-           "visible": vis.ravel().astype(bool), "query_frame": np.tile(qf.astype(np.int32), T)}
+    out = {
+        "track": np.tile(np.arange(Q, dtype=np.int32), T),
+        "frame": np.repeat(np.arange(T, dtype=np.int32), Q),
+        "x": pts[..., 0].ravel(),
+        "y": pts[..., 1].ravel(),
+        "z": pts[..., 2].ravel(),
+        "visible": vis.ravel().astype(bool),
+        "query_frame": np.tile(qf.astype(np.int32), T),
+    }
     if "label" in tr:
         out["label"] = np.tile(np.asarray(tr["label"], np.int32), T)
     for k, dt in (("confidence", np.float32), ("occluded", bool)):  # (T, Q), as tracks.npz has them
@@ -366,8 +418,14 @@ def write_export(out_dir: str, frames, meta: dict, fmt: str, tracks: dict | None
     elif fmt == "ply":
         for i, t in enumerate(frames):
             name = f"flow_{i:06d}.ply"
-            write_flow_ply(os.path.join(out_dir, name), t["points"], t["flow"], t["flow_is_valid"],
-                           comment=f"taichi-flow frame {i} of {meta['run']}", confidence=t.get("confidence"))
+            write_flow_ply(
+                os.path.join(out_dir, name),
+                t["points"],
+                t["flow"],
+                t["flow_is_valid"],
+                comment=f"taichi-flow frame {i} of {meta['run']}",
+                confidence=t.get("confidence"),
+            )
             written.append(name)
     else:
         raise ExportError(f"unknown format {fmt!r}; choose from {', '.join(FORMATS)}")
@@ -383,15 +441,21 @@ def write_export(out_dir: str, frames, meta: dict, fmt: str, tracks: dict | None
             written.append("tracks.csv")
         else:
             from taichi_flow.analysis.tracks import write_ply_frames
+
             write_ply_frames(out_dir, tracks["points"], tracks["visible"])
             written += [f"tracks_{i:06d}.ply" for i in range(len(tracks["points"]))]
-    meta = {**meta, "format": fmt, "files": written,
-            "columns": list(columns(frames[0])) if fmt != "npz" else list(frames[0])}
+    meta = {
+        **meta,
+        "format": fmt,
+        "files": written,
+        "columns": list(columns(frames[0])) if fmt != "npz" else list(frames[0]),
+    }
     atomic_write_text(os.path.join(out_dir, "meta.json"), json.dumps(meta, indent=1))
     return written
 
 
 # ---- runs ----------------------------------------------------------------------------------
+
 
 def _load_npz(path, what):
     if not os.path.exists(path):
@@ -403,8 +467,15 @@ def _load_npz(path, what):
         raise ExportError(f"{path}: not a readable .npz ({e})") from None
 
 
-def export_run(run_dir: str, out_dir: str, fmt: str = "npz", tracks: bool = True, overwrite: bool = False,
-               recording: str | None = None, min_confidence: float | None = None) -> str:
+def export_run(
+    run_dir: str,
+    out_dir: str,
+    fmt: str = "npz",
+    tracks: bool = True,
+    overwrite: bool = False,
+    recording: str | None = None,
+    min_confidence: float | None = None,
+) -> str:
     """Export one run folder into ``out_dir`` (must not exist, unless ``overwrite``: then an existing
     export there is replaced once the new one is complete); returns ``out_dir``. ``recording``:
     where the run's recording is when it has moved (``frame_tables``); ``min_confidence``: drop the
@@ -412,6 +483,7 @@ def export_run(run_dir: str, out_dir: str, fmt: str = "npz", tracks: bool = True
     if fmt not in FORMATS:
         raise ExportError(f"unknown format {fmt!r}; choose from {', '.join(FORMATS)}")
     from taichi_flow.runs.run import load_run
+
     if os.path.exists(out_dir) and not overwrite:
         raise ExportError(f"{out_dir}: exists; pass --overwrite to replace it, or choose another --out")
     if overwrite and os.path.exists(out_dir) and not os.path.isdir(out_dir):
@@ -450,18 +522,23 @@ def _tapvid3d_export(run, recording=None):
     """(meta, TAPVid-3D arrays) of a run's RUN/tracks.npz (``bench_formats.tapvid3d_arrays``),
     with the video as ``images_jpeg_bytes`` (T,) when the run's recording is found with colour."""
     from taichi_flow.scoring.bench_formats import tapvid3d_arrays
+
     K = run.sequence.intrinsics
     if K is None:
-        raise ExportError(f"{run.path}: --format tapvid3d needs the camera intrinsics of an RGB-D run, and this "
-                          "run keeps none")
+        raise ExportError(
+            f"{run.path}: --format tapvid3d needs the camera intrinsics of an RGB-D run, and this run keeps none"
+        )
     tr = _load_npz(run.file("tracks.npz"), "write it with `taichi-flow track RUN`")
     for k in ("points", "visible", "query_frame"):
         if k not in tr:
             raise ExportError(f"{run.file('tracks.npz')}: has no {k}")
-    meta = {"run": os.path.abspath(run.path), "num_frames": run.num_frames,
-            "axes": "each frame's camera (OpenCV: x right, y down, z forward)",
-            "units": "metres; queries_xyt in pixels (x = column, y = row) and frames",
-            "fps": float(run.sequence.fps) if len(run.sequence) > 1 else None}
+    meta = {
+        "run": os.path.abspath(run.path),
+        "num_frames": run.num_frames,
+        "axes": "each frame's camera (OpenCV: x right, y down, z forward)",
+        "units": "metres; queries_xyt in pixels (x = column, y = row) and frames",
+        "fps": float(run.sequence.fps) if len(run.sequence) > 1 else None,
+    }
     arrays = tapvid3d_arrays(tr, K)
     images = _jpeg_frames(run, recording)
     if images is not None:
@@ -475,6 +552,7 @@ def _jpeg_frames(run, recording=None):
     ``images_jpeg_bytes``), or None when the recording is not found or has no colour."""
     import capture
     import cv2
+
     path = run.find_recording(recording, option="--recording", required=False)
     if path is None:
         return None
@@ -491,13 +569,21 @@ def _jpeg_frames(run, recording=None):
     return out
 
 
-def export_runs(run_dirs, out: str, fmt: str = "npz", tracks: bool = True, overwrite: bool = False,
-                recording: str | None = None, min_confidence: float | None = None):
+def export_runs(
+    run_dirs,
+    out: str,
+    fmt: str = "npz",
+    tracks: bool = True,
+    overwrite: bool = False,
+    recording: str | None = None,
+    min_confidence: float | None = None,
+):
     """Export each run into ``out/NAME`` (the run folder's name; runs of one call with the same
     name get -2, -3...). A NAME already in ``out`` is an error naming it, or with ``overwrite``
     is replaced. Yields (run_dir, out_dir) as each is written. Every run and every target is
     checked first."""
     from taichi_flow.store.names import unique_name
+
     for r in run_dirs:
         if not os.path.isdir(r):
             raise ExportError(f"{r}: no such run folder")
@@ -509,8 +595,19 @@ def export_runs(run_dirs, out: str, fmt: str = "npz", tracks: bool = True, overw
     if not overwrite:
         for name in names:
             if os.path.exists(os.path.join(out, name)):
-                raise ExportError(f"{os.path.join(out, name)}: exists; pass --overwrite to replace it, "
-                                  "or choose another --out")
+                raise ExportError(
+                    f"{os.path.join(out, name)}: exists; pass --overwrite to replace it, or choose another --out"
+                )
     for r, name in zip(run_dirs, names):
-        yield r, export_run(r, os.path.join(out, name), fmt, tracks, overwrite=overwrite, recording=recording,
-                            min_confidence=min_confidence)
+        yield (
+            r,
+            export_run(
+                r,
+                os.path.join(out, name),
+                fmt,
+                tracks,
+                overwrite=overwrite,
+                recording=recording,
+                min_confidence=min_confidence,
+            ),
+        )
