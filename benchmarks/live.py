@@ -57,6 +57,7 @@ def live(rec_path, a):
         budget=a.budget,
         min_steps=a.min_steps,
         config=FitConfig(progress=False, max_points=a.max_points),
+        lr=a.lr,
         intrinsics=src.intrinsics,
         tracks=a.tracks,
     )
@@ -158,6 +159,7 @@ def main(argv=None):
     p.add_argument("--min-steps", type=int, default=5)
     p.add_argument("--max-points", type=int, default=3000)
     p.add_argument("--tracks", type=int, default=256)
+    p.add_argument("--lr", type=float, default=None, help="the stream's Adam learning rate (default: Stream's)")
     p.add_argument("--offline-steps", type=int, default=None, help="cap the offline fit's steps (default: none)")
     p.add_argument("--no-offline", action="store_true")
     p.add_argument("--offline-run", default=None, help="save the offline fit here, or score the one saved there")

@@ -79,6 +79,11 @@ class _Item:
     occ: list | None = None  # per level: the packed (i, j, k) cells its points occupy (the stream's origin)
 
 
+# the stream's Adam learning rate over the fit's (FitConfig.lr): a window gets a few steps, not a
+# fit's hundreds (BENCHMARKS.md "Live")
+LR_GAIN = 5.0
+
+
 class Stream:
     """A sliding-window fit over the last ``window`` frames (see the module docstring).
 
@@ -86,7 +91,8 @@ class Stream:
     streams), resolved once on the first two frames (preset, cells, truncation radii, guide);
     ``guide``: "rigid" or "off" (default: the resolved config's: rigid where it has a rigid
     part, off otherwise). budget: seconds of optimiser steps per update (``min_steps`` at
-    least, ``max_steps`` at most). queue: frames waiting at most (default ``window - 1``).
+    least, ``max_steps`` at most); lr: Adam's learning rate (default ``LR_GAIN`` x the config's).
+    queue: frames waiting at most (default ``window - 1``).
     intrinsics: (3, 3) K for capture Frames with depth; preprocessing: ``capture.preprocess``
     options for them (voxel_size, depth_range, workspace, ...). tracks: the number of track
     query points sampled from the first frame (seeded), or a (Q, 3) array of them (metres).
@@ -106,6 +112,7 @@ class Stream:
         preprocessing: dict | None = None,
         tracks=256,
         seed: int = 0,
+        lr: float | None = None,
     ):
         if not (isinstance(window, int) and window >= 2):
             raise ValueError(f"Stream: window must be an integer >= 2 frames, got {window!r}")
@@ -132,6 +139,7 @@ class Stream:
         self._pre = None
         self._tracks_opt = tracks
         self.seed = int(seed)
+        self.lr = lr  # None: LR_GAIN x the config's
         self._pending: collections.deque = collections.deque()
         self._lock = threading.Lock()
         self._win: collections.deque = collections.deque(maxlen=window)
@@ -378,7 +386,8 @@ class Stream:
             wide = replace(obj, tau=self._tau_wide)
             if guide is not None:
                 wide = replace(wide, guide_weight=float(cfg.guide_weight))
-        fitter = Fitter(field, frames_ti, wide or obj, lr=cfg.lr, guide=guide)
+        lr = self.lr if self.lr is not None else LR_GAIN * cfg.lr
+        fitter = Fitter(field, frames_ti, wide or obj, lr=lr, guide=guide)
         nw = fitter.num_windows
         # the windows holding the new frames first (the last windows), then the rest in turn
         order = list(range(nw - 1, -1, -1))
@@ -394,7 +403,7 @@ class Stream:
             if not narrowed and (el >= 0.4 * self.budget and steps >= max(self.min_steps // 2, 1)):
                 fitter.objective = Objective(field, frames_ti, obj, guide=guide)
                 narrowed = True
-            res = fitter.step(order[steps % nw], cfg.lr, divergence_cost=cfg.divergence_cost)
+            res = fitter.step(order[steps % nw], lr, divergence_cost=cfg.divergence_cost)
             steps += 1
             if not res.ok:
                 bad = res.status
