@@ -77,7 +77,7 @@ def live(rec_path, a):
         res = stream.update()
         for r in res:
             lat.append(r.latency)
-            if r.prev_index + 1 == r.index and r.prev_pixels is not None:
+            if r.prev_index + 1 == r.index and r.prev_pixels is not None and not a.no_score:
                 g, lab = gt.sample(r.prev_index, r.prev_pixels)
                 scorer.add(r.prev_flow, g, lab, r.prev_index)
                 scored.append(r.prev_index)
@@ -92,7 +92,7 @@ def live(rec_path, a):
     seconds = time.perf_counter() - t0
     src.stop()
     n = len(capture.open(rec_path)) if a.frames is None else min(a.frames, len(capture.open(rec_path)))
-    dyn = scorer.result()["epe_dynamic"]
+    dyn = scorer.result()["epe_dynamic"] if scored else float("nan")
     return {
         "frames": n,
         "refined": stream.frames,
@@ -162,6 +162,11 @@ def main(argv=None):
     p.add_argument("--lr", type=float, default=None, help="the stream's Adam learning rate (default: Stream's)")
     p.add_argument("--offline-steps", type=int, default=None, help="cap the offline fit's steps (default: none)")
     p.add_argument("--no-offline", action="store_true")
+    p.add_argument(
+        "--no-score",
+        action="store_true",
+        help="no scoring (its per-point errors grow with the frames): the memory alone",
+    )
     p.add_argument("--offline-run", default=None, help="save the offline fit here, or score the one saved there")
     p.add_argument("--sync", action="store_true", help="push each frame when the last is refined (no clock, no drops)")
     p.add_argument("--json", default=None, help="write every figure here")
@@ -171,7 +176,7 @@ def main(argv=None):
     rec = recording(a)
     out = {"command": " ".join([os.path.basename(sys.executable), *sys.argv]), "recording": rec, "options": vars(a)}
     out["live"] = L = live(rec, a)
-    if not a.no_offline:
+    if not (a.no_offline or a.no_score):
         out["offline"] = offline(rec, L["scored_pairs"], a)
     out["uptime"] = subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
     out["date"] = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
