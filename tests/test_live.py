@@ -167,3 +167,13 @@ def test_live_without_a_camera_says_so_in_one_line(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and "RealSense" in err[0], err
     assert not os.path.exists(tmp_path / "run")
+
+
+def test_live_viewer_without_a_display_says_so_in_one_line(rec8, tmp_path, capsys, monkeypatch):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    monkeypatch.setattr(sys, "platform", "linux")
+    rc = main(["live", "--play", rec8, "--out", str(tmp_path / "run"), "--viewer"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "--no-viewer" in err[0], err
+    assert not os.path.exists(tmp_path / "run")

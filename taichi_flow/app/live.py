@@ -459,6 +459,7 @@ def _live(a):
     if not a.budget >= 0:
         raise LiveError(f"--budget must be seconds >= 0, got {a.budget}")
     src = _source(a)
+    viewer = LiveViewer(spawn=True) if a.viewer else (LiveViewer(rrd=a.rrd) if a.rrd else None)
     writer = LiveWriter(
         a.out,
         overwrite=a.overwrite,
@@ -470,7 +471,6 @@ def _live(a):
             "budget_s": a.budget,
         },
     )
-    viewer = LiveViewer(spawn=True) if a.viewer else (LiveViewer(rrd=a.rrd) if a.rrd else None)
     from taichi_flow.fitting.loop import FitConfig
     from taichi_flow.fitting.stream import Stream, StreamError
 
