@@ -11,7 +11,8 @@ ground truth gets the guide's coverage and guess magnitudes, never a score. Figu
     python benchmarks/guide_check.py --scenes garment-2f-s12 --guide rigid+appearance --fit
 
 Ablations: ``--opt relay=false`` (no second pass with priors), ``--opt cycle=false``,
-``--opt split=false``, ``--opt plane=true`` (point-to-plane refinement).
+``--opt split=false``, ``--opt relay_split=0`` (no split where a relayed prior disagrees),
+``--opt plane=true`` (point-to-plane refinement).
 
 Each line names the scene's split in quality_suite.SCENES ([tune] / [report]). The guide's
 options were chosen on fast-small-s1, garment-s2, tabletop-s0 and av2-pair (the only LiDAR pair

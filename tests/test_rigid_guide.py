@@ -281,3 +281,71 @@ def test_carried_inverts_the_other_direction():
     F, W = rg._carried(far, dst, B, wB, _options())
     assert np.all(W[:300] == 1) and np.abs(F[:300] - t).max() < 1e-12
     assert np.all(W[300:] == 0) and np.all(F[300:] == 0)
+
+
+def _coin_scene(seed=11, T=6):
+    """A flat coin (a 0.08 x 0.08 x 0.03 box) sliding 0.15 per frame across the top of a big box
+    that moves 0.02 per frame, 0.005 above it: one DBSCAN cluster with the box in frames 0-3, its
+    own from frame 4 (past the box's edge). Under the box's motion the coin's points keep partners
+    (the box's top face is within ``corr``), so nothing is lost to split off. Returns the frames,
+    ids (0 box, 1 coin) per frame and the two motions."""
+    rng = np.random.default_rng(seed)
+    t_box, v = np.array([0.0, 0.02, 0.0]), np.array([0.15, 0.0, 0.0])
+    c0 = np.array([-0.15, 0.0, 0.1 + 0.015 + 0.005])
+    frames, ids = [], []
+    for t in range(T):
+        box = _box_surface(500, (0.5, 0.3, 0.2), rng) + t * t_box
+        coin = _box_surface(40, (0.08, 0.08, 0.03), rng) + c0 + t * (v + t_box)
+        frames.append(np.concatenate([box, coin]))
+        ids.append(np.repeat([0, 1], [len(box), len(coin)]))
+    return frames, ids, t_box, v + t_box
+
+
+def test_relay_splits_a_small_object_merged_with_a_big_one():
+    """The coin merged with the box in frames 0-3 gets the box's motion there (0.15 off its own)
+    unless the relay carries its motion back from the pairs where it stands apart: its points,
+    whose prior disagrees with the box's motion, are split off and registered from the prior
+    (``relay_split``). The exact motions are the oracle; the box keeps its own."""
+    from taichi_flow.engine.clusters import dbscan_labels
+
+    frames, ids, t_box, t_coin = _coin_scene()
+    o = _options(max_motion=0.6)
+    for t, f in enumerate(frames):
+        lab = dbscan_labels(f, o.eps, o.min_points)
+        merged = len(np.unique(lab[ids[t] == 1])) == 1 and lab[ids[t] == 1][0] == lab[ids[t] == 0][0]
+        assert merged == (t <= 3)
+
+    def errors(g):
+        coin = [np.linalg.norm(g.forward[t][ids[t] == 1] - t_coin, axis=1).mean() for t in range(3)]
+        box = [np.linalg.norm(g.forward[t][ids[t] == 0] - t_box, axis=1) for t in range(len(frames) - 1)]
+        return np.array(coin), box
+
+    coin, box = errors(rg.rigid_guide(frames, _options(max_motion=0.6, relay_split=0.0)))
+    assert np.all(coin > 0.12)  # the box's motion: 0.15 off
+    coin, box = errors(rg.rigid_guide(frames, o))
+    assert np.all(coin < 0.1) and coin.mean() < 0.075
+    for e in box:
+        assert e.mean() < 0.01 and (e > 0.03).mean() < 0.02
+
+
+def test_disagreeing_and_trusted():
+    """_disagreeing: the points whose prior is farther than _reach (corr, or half the prior's
+    length) from their guess. _trusted: a registration's guesses kept where its report is a
+    cluster scored at least relay_trust, or a confirmed or relayed part."""
+    o = _options()
+    idx = np.arange(4)
+    disp = np.zeros((4, 3))
+    F = np.array([[0.05, 0, 0], [0.1, 0, 0], [1.0, 0, 0], [1.0, 0, 0]])
+    W = np.array([1, 1, 1, 0], np.float32)
+    assert list(rg._disagreeing(idx, disp, [(F, W)], o)) == [1, 2]
+    assert list(rg._disagreeing(idx, disp + [0.6, 0, 0], [(F, W)], o)) == [0, 1]  # 0.4 <= 0.5 of 1.0
+    reps = [
+        {"split": 0, "fitness": 0.9},
+        {"split": 0, "fitness": 0.6},
+        {"split": 1, "fitness": 1.0},
+        {"split": 1, "fitness": 0.6, "confirmed": True},
+        {"split": 1, "fitness": 0.6, "relayed": True},
+    ]
+    group = np.array([0, 1, 2, 3, 4, -1])
+    w = np.ones(6, np.float32)
+    assert list(rg._trusted(w, group, reps, o)) == [1, 0, 0, 1, 1, 0]

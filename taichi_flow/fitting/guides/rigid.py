@@ -53,8 +53,18 @@ guess (after ICP-Flow, Lin & Caesar, CVPR 2024):
    stands apart (the pebble clear of the box, its own DBSCAN cluster) is relayed to the frames
    where it is merged, and a split part whose other direction first went wrong (the clear
    pebble's backward registration into the frame where it touches the box) is confirmed instead
-   of dropped by the next step. A cluster registered again keeps its first histogram starts
-   (``hist_cache``): it differs from its first registration only by its priors;
+   of dropped by the next step. A prior agrees with a motion within ``_reach`` (``corr``, or half
+   the prior's length: a constant-velocity prior of a fast mover on a curve is off by its change
+   of velocity). With ``relay_split``, the points of a cluster whose prior from this pass
+   (``_trusted``: carried from a clean registration, a confirmed or a relayed part) disagrees with
+   the cluster's motion, at most that fraction of it, are split off too although that motion
+   leaves them partners (a pebble merged with the box it passes, laid onto the box by the box's
+   motion); such a part takes the best-scored run that reaches the prior and not its parent's
+   motion, when it scores ``min_fitness`` and matches 1 - ``margin`` of its points
+   (``_relayed``): whatever its motion, a small object beside a big one scores low against the
+   big one's surface, so the pairs where it stands apart carry its motion back along the
+   sequence. A cluster registered again keeps its first histogram starts (``hist_cache``): it
+   differs from its first registration only by its priors;
 6. with ``cycle``, a cluster's guess that the other direction's guesses do not carry back
    (``_inconsistent``, forward-backward consistency) is dropped (weight 0): a cluster mostly lost
    to holes, laid by ICP onto another object.
@@ -100,6 +110,11 @@ class GuideOptions:
     cycle: bool = True  # drop a cluster's guess that the other direction's guesses do not undo
     split: bool = True  # register again the points a cluster's motion leaves unmatched, when they cluster
     relay: bool = True  # register every pair again with the other registrations' guesses as priors
+    # in the relay, the largest fraction of a cluster that is split off and registered again where
+    # the priors disagree with the cluster's motion (a small object merged with a big one; 0: never)
+    relay_split: float = 0.1
+    # the least score of a cluster's registration whose guesses may split another's (``_trusted``)
+    relay_trust: float = 0.7
     plane: bool = False  # refine the chosen motion by point-to-plane ICP (off: an ablation, see the module's notes)
     # > 0: the static decision (``_still``): a chosen motion whose mean displacement is at most
     # ``still_reach`` and under which the cluster's mean nearest-neighbour distance in the other
@@ -130,7 +145,7 @@ class GuideOptions:
             v = getattr(self, name)
             if not (isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= lo):
                 raise ValueError(f"guide option {name} must be an integer >= {lo}, got {v!r}")
-        for name in ("min_fitness", "margin", "degenerate", "still"):
+        for name in ("min_fitness", "margin", "degenerate", "still", "relay_split", "relay_trust"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and 0 <= v <= 1):
                 raise ValueError(f"guide option {name} must be a fraction in [0, 1], got {v!r}")
@@ -324,7 +339,18 @@ def _prior_translation(idx, priors):
 
 
 def _register_pair(
-    src, dst, lab_s, lab_d, tree_d, o: GuideOptions, frame: int, direction: int, rng, priors=(), hist_cache=None
+    src,
+    dst,
+    lab_s,
+    lab_d,
+    tree_d,
+    o: GuideOptions,
+    frame: int,
+    direction: int,
+    rng,
+    priors=(),
+    hist_cache=None,
+    split_priors=(),
 ):
     """Flow guesses (N_s, 3) and weights (N_s,) of src's clusters registered into dst.
 
@@ -347,7 +373,7 @@ def _register_pair(
     clusters whose guess was taken, each after all clusters."""
     from taichi_flow.engine.clusters import dbscan_labels
 
-    pair = _PairRegistration(src, dst, lab_d, tree_d, o, frame, direction, rng, priors, hist_cache)
+    pair = _PairRegistration(src, dst, lab_d, tree_d, o, frame, direction, rng, priors, hist_cache, split_priors)
     flow = np.zeros_like(src, dtype=np.float64)
     w = np.zeros(len(src), np.float32)
     group = np.full(len(src), -1, np.int64)  # the report entry whose guess a point has
@@ -356,13 +382,14 @@ def _register_pair(
     order = np.argsort(lab_s, kind="stable")
     bounds = np.searchsorted(lab_s[order], np.arange(-1, Cs + 1))
     least = max(o.min_points, o.min_cluster)
-    # (points, label, depth: 0 a cluster, 1 a split part, the parent's guess at a part's points)
-    queue = [(order[bounds[c + 1] : bounds[c + 2]], c, 0, None) for c in range(Cs)]
+    # (points, label, depth: 0 a cluster, 1 a split part, the parent's guess at a part's points,
+    # whether the part is one that a prior disagreed with the parent over)
+    queue = [(order[bounds[c + 1] : bounds[c + 2]], c, 0, None, False) for c in range(Cs)]
     while queue:
-        idx, c, depth, pdisp = queue.pop(0)
+        idx, c, depth, pdisp, odd = queue.pop(0)
         if len(idx) < least:
             continue
-        rep, disp, moved, taken = pair.register(idx, c, depth, pdisp)
+        rep, disp, moved, taken = pair.register(idx, c, depth, pdisp, odd)
         report.append(rep)
         if not taken:
             continue
@@ -378,7 +405,16 @@ def _register_pair(
                 sub = dbscan_labels(src[lost], o.eps, o.min_points)
                 for k in range(int(sub.max()) + 1):
                     part = lost[sub == k]
-                    queue.append((part, f"{c}.{k}", 1, flow[part].copy()))
+                    queue.append((part, f"{c}.{k}", 1, flow[part].copy(), False))
+            # the points whose prior (another registration's guess) disagrees with this motion
+            # though it leaves them a partner (a pebble touching the box it passes, laid on the
+            # box by the box's motion): when they make a cluster of their own, register that too
+            odd = np.setdiff1d(_disagreeing(idx, disp, split_priors, o), lost, assume_unique=True)
+            if least <= len(odd) <= o.relay_split * len(idx):
+                sub = dbscan_labels(src[odd], o.eps, o.min_points)
+                for k in range(int(sub.max()) + 1):
+                    part = odd[sub == k]
+                    queue.append((part, f"{c}.p{k}", 1, flow[part].copy(), True))
     return flow, w, group, report
 
 
@@ -407,7 +443,9 @@ class _PairRegistration:
     """The registration of one frame's clusters (src) into the other frame (dst, its KD tree
     ``tree_d`` and cluster labels), one cluster or split part at a time (``register``)."""
 
-    def __init__(self, src, dst, lab_d, tree_d, o: GuideOptions, frame, direction, rng, priors, hist_cache):
+    def __init__(
+        self, src, dst, lab_d, tree_d, o: GuideOptions, frame, direction, rng, priors, hist_cache, split_priors=()
+    ):
         import open3d as o3d
 
         self.reg = o3d.pipelines.registration
@@ -415,11 +453,11 @@ class _PairRegistration:
         self.crit = self.reg.ICPConvergenceCriteria(max_iteration=o.max_iteration)
         self.src, self.dst, self.tree_d, self.o = src, dst, tree_d, o
         self.frame, self.direction, self.rng = frame, direction, rng
-        self.priors, self.hist_cache = priors, hist_cache
+        self.priors, self.hist_cache, self.split_priors = priors, hist_cache, split_priors
         self.size_d, self.cen_d, self.live, self.tree_cd = _target_clusters(dst, lab_d)
         self.band = 4 * o.corr  # the target points an ICP run from a start can reach
 
-    def register(self, idx, c, depth: int, pdisp):
+    def register(self, idx, c, depth: int, pdisp, odd: bool = False):
         """Cluster (depth 0) or split part (depth 1, ``pdisp`` its parent's guess at its points)
         ``idx`` of src, label ``c``: its report entry, its guess (displacements), the moved
         points of the chosen motion, and whether the guess is taken (None, None, False when
@@ -447,7 +485,9 @@ class _PairRegistration:
         cands = self._runs(P, pmin, pmax, Qn, source, pri, (self.frame, self.direction, c))
         if not cands:
             return rep, None, None, False
-        best = self._refine(_choose(cands, P, pri, depth, o), P, Qn, source)
+        spri = _prior_translation(idx, self.split_priors) if odd else []
+        relayed = _relayed(cands, P, spri, pdisp, tree_d, o) if odd else None
+        best = self._refine(relayed or _choose(cands, P, pri, depth, o), P, Qn, source)
         fit_, _, moved, name = best
         fit_, disp, mx, name = self._settle(P, moved, fit_, name, Qn, rep)
         rep.update(fitness=fit_, moved=mx, start=name)
@@ -455,8 +495,12 @@ class _PairRegistration:
         # registration (a prior) found the same motion and it explains the part clearly better
         # than the parent's motion does
         confirmed = depth > 0 and _agrees(disp.mean(0), pri, o) and fit_ >= _score(tree_d, P + pdisp, Qn, o) + o.margin
+        # or, for a part a prior disagreed with its parent over, when a run reached the prior's
+        # motion and matches its points (see _relayed)
+        relayed = relayed is not None and _agrees(disp.mean(0), spri, o) and fit_ >= o.min_fitness
         rep["confirmed"] = bool(confirmed)
-        taken = fit_ >= (o.min_fitness if depth == 0 or confirmed else 1.0 - o.margin)
+        rep["relayed"] = bool(relayed)
+        taken = relayed if odd else fit_ >= (o.min_fitness if depth == 0 or confirmed else 1.0 - o.margin)
         return rep, disp, moved, taken
 
     # ---- the starts and the ICP runs ----
@@ -591,9 +635,62 @@ def _choose(cands, P, pri, depth: int, o: GuideOptions):
     return max(agree, key=lambda c_: c_[0]) if agree else min(within, key=lambda c_: c_[1])
 
 
+def _reach(p, o: GuideOptions):
+    """How far a motion may be from a prior p (translations, (..., 3)) and agree with it: ``corr``,
+    or half the prior's length when that is more (a constant-velocity prior of a fast mover on a
+    curved path is off by its change of velocity)."""
+    return np.maximum(o.corr, 0.5 * np.linalg.norm(p, axis=-1))
+
+
+def _trusted(w, group, report, o: GuideOptions) -> np.ndarray:
+    """The weights w of a registration's guesses kept where they are trusted to split another
+    registration's cluster: a cluster's registration (not a split part's) scored at least
+    ``relay_trust`` (an object standing apart, matched cleanly), or a split part confirmed by a
+    prior or relayed (its motion carried from such a registration). A small part taken for its
+    score alone, or a cluster matched poorly, would carry a wrong motion along the sequence."""
+    ok = np.array(
+        [
+            (r["split"] == 0 and r["fitness"] >= o.relay_trust) or r.get("confirmed", False) or r.get("relayed", False)
+            for r in report
+        ]
+        + [False]
+    )
+    return (w * ok[group]).astype(np.float32)
+
+
+def _relayed(cands, P, pri, pdisp, tree_d, o: GuideOptions):
+    """For a split part whose prior disagreed with its parent's motion pdisp: the best-scored run
+    that agrees with a prior the parent's motion does not agree with, scored at least
+    ``min_fitness`` and matching all but ``margin`` of the part's points; None when there is none.
+    A small object touching a big one (a pebble passing a box) scores low against the big one's
+    surface beside it whatever its motion; the neighbouring pair's registration, where it stands
+    apart, found its motion."""
+    par = pdisp.mean(0)
+    other = [p for p in pri if not _agrees(par, [p], o)]
+    ok = [
+        c_
+        for c_ in cands
+        if c_[0] >= o.min_fitness
+        and _agrees((c_[2] - P).mean(0), other, o)
+        and not _agrees(par, [(c_[2] - P).mean(0)], o)
+        and _fitness(tree_d, c_[2], o.corr) >= 1.0 - o.margin
+    ]
+    return max(ok, key=lambda c_: c_[0]) if ok else None
+
+
 def _agrees(t, pri, o: GuideOptions) -> bool:
-    """Whether translation t is within ``corr`` of a non-zero prior translation."""
-    return any(np.linalg.norm(p) >= o.snap and np.linalg.norm(t - p) <= o.corr for p in pri)
+    """Whether translation t is within ``_reach`` of a non-zero prior translation."""
+    return any(np.linalg.norm(p) >= o.snap and np.linalg.norm(t - p) <= _reach(p, o) for p in pri)
+
+
+def _disagreeing(idx, disp, priors, o: GuideOptions) -> np.ndarray:
+    """The points idx whose guess disp (len(idx), 3) is farther than ``_reach`` from some prior's
+    flow at them (priors: (flow (N_s, 3), weight (N_s,)))."""
+    bad = np.zeros(len(idx), bool)
+    for F, W in priors:
+        f = F[idx]
+        bad |= (W[idx] > 0) & (np.linalg.norm(disp - f, axis=1) > _reach(f, o))
+    return idx[bad]
 
 
 def _carried(src, dst, B, wB, o: GuideOptions):
@@ -698,16 +795,19 @@ def rigid_guide(frames, options: GuideOptions) -> Guide:
         for t in range(T - 2, -1, -1):
             la, lb = labs[t]
             pb = [_carried(frames[t + 1], frames[t], fw[t], wf[t], o)]
+            sb = []  # the priors that may split a cluster: this pass's trusted guesses (see _trusted)
             if t + 1 < T - 1:
                 pb.append((-fw[t + 1], wf[t + 1].copy()))
+                sb.append((-fw[t + 1], _trusted(wf[t + 1], groups[t + 1][0], reports[t + 1][0], o)))
             bw[t + 1], wb[t + 1], g2, r2 = _register_pair(
-                frames[t + 1], frames[t], lb, la, trees[t], o, t + 1, -1, rng, pb, cache
+                frames[t + 1], frames[t], lb, la, trees[t], o, t + 1, -1, rng, pb, cache, sb
             )
             pf = [_carried(frames[t], frames[t + 1], bw[t + 1], wb[t + 1], o)]
+            sf = [_carried(frames[t], frames[t + 1], bw[t + 1], _trusted(wb[t + 1], g2, r2, o), o)]
             if t > 0:
                 pf.append((-bw[t], wb[t].copy()))
             fw[t], wf[t], g1, r1 = _register_pair(
-                frames[t], frames[t + 1], la, lb, trees[t + 1], o, t, +1, rng, pf, cache
+                frames[t], frames[t + 1], la, lb, trees[t + 1], o, t, +1, rng, pf, cache, sf
             )
             groups[t], reports[t] = (g1, g2), (r1, r2)
     report = []
