@@ -334,9 +334,12 @@ def test_a_fit_that_fails_stops_its_heartbeat(capsys, monkeypatch):
     rng = np.random.default_rng(0)
     pts = [(rng.uniform(-1, 1, (400, 3)) + [0, 0, 2]).astype(np.float32) for _ in range(2)]
     seq = Sequence(points=pts, times=np.array([0.0, 0.1]))
+    ph = Phases(enabled=True)
     with pytest.raises(RuntimeError, match="while the field is built"):
-        loop.fit(seq, loop.FitConfig(max_steps=1, arch="cpu"))
+        loop.fit(seq, loop.FitConfig(max_steps=1, arch="cpu"), phases=ph)
+    assert ph._current is None  # the phase the failure interrupted has ended
     capsys.readouterr()
     time.sleep(1.2)
-    assert "so far" not in capsys.readouterr().err
-    assert not [t for t in __import__("threading").enumerate() if t.name == "taichi-flow-heartbeat" and t.is_alive()]
+    # (only this fit's phase: a heartbeat of some other fit in this process is not this test's)
+    assert "... starting Taichi" not in capsys.readouterr().err
+    assert ph._beat is None  # its thread ended
