@@ -9,6 +9,7 @@ ground truth gets the guide's coverage and guess magnitudes, never a score. Figu
 
     python benchmarks/guide_check.py --scenes fast-small-s1,garment-s2,av2-pair [--opt KEY=VALUE]
     python benchmarks/guide_check.py --scenes garment-2f-s12 --guide rigid+appearance --fit
+    python benchmarks/guide_check.py --scenes lidar-static-s0,lidar-static-s1   # lidar_static.py's pairs
 
 Ablations: ``--opt relay=false`` (no second pass with priors), ``--opt cycle=false``,
 ``--opt split=false``, ``--opt relay_split=0`` (no split where a relayed prior disagrees),
@@ -130,12 +131,35 @@ def fitted_forward(seq, cfg, kind):
     return out, sec, res
 
 
+def lidar_static_line(name, kind, over):
+    """The guide alone on benchmarks/lidar_static.py's pair (``lidar-static-sN``: seed N), capped
+    as a plain fit caps it: static EPE, dynamic EPE and AccR of the guessed forward flow."""
+    import lidar_static
+
+    from taichi_flow.fitting.loop import FitConfig, cap_points, make_units, model_frames, resolve
+
+    seq, gt, dyn, info = lidar_static.build(int(name.rsplit("-s", 1)[1]))
+    seq.point_data["truth_index"] = [np.arange(n) for n in seq.num_points]
+    cfg = resolve(FitConfig(progress=False, arch="cpu"), seq)
+    s = cap_points(seq, cfg.points_cap, cfg.seed)
+    units = make_units(s, cfg)
+    g, sec, label = guide_of(kind, s, cfg, units, model_frames(s, units, cfg.use_poses), over)
+    k = s.point_data["truth_index"][0]
+    r = lidar_static.score(g.forward[0] / units.scale * (g.wf[0] > 0)[:, None], gt[k], dyn[k])
+    return (
+        f"{name:16} [{'tune' if name.endswith('-s0') else 'report'}] {kind} guide static EPE "
+        f"{r['static_epe'] * 100:.2f} cm, dynamic EPE {r['dynamic_epe']:.3f} m, AccR {r['dynamic_acc_r']:.3f}, "
+        f"static moving {r['static_moving_frac']:.3f}; coverage {g.coverage():.2f} {sec:.1f}s | {label}"
+    )
+
+
 def main():
     p = argparse.ArgumentParser()
     p.add_argument(
         "--scenes",
         default="fast-small-s1,garment-s2,tabletop-s0,av2-pair",
-        help="quality-suite scene names or recording folders (with gt/ for scores)",
+        help="quality-suite scene names, recording folders (with gt/ for scores) or lidar-static-sN "
+        "(benchmarks/lidar_static.py's pair, seed N)",
     )
     p.add_argument(
         "--guide",
@@ -152,6 +176,9 @@ def main():
     a = p.parse_args()
     over = {k: json.loads(v) for k, _, v in (kv.partition("=") for kv in a.opt)}
     for name in a.scenes.split(","):
+        if name.startswith("lidar-static-s"):  # benchmarks/lidar_static.py's pair, seed N
+            print(lidar_static_line(name, a.guide, over), flush=True)
+            continue
         path, opts, seq, cfg, units, frames = prepared(name, a.cache)
         g, sec, label = guide_of(a.guide, seq, cfg, units, frames, over)
         from taichi_flow.fitting.loop import guide_coverage
