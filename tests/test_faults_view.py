@@ -9,6 +9,7 @@ Ports are made busy by binding real sockets; the recordings are written with the
 
 import os
 import socket
+import sys
 import threading
 import time
 import urllib.parse
@@ -253,6 +254,50 @@ def test_serve_prints_the_address_that_opens_the_recording(rrd, capsys):
             os.kill(pid, signal.SIGTERM)
         t.join(timeout=30)
     assert rc == [0]
+
+
+def test_serve_leaves_no_server_behind_when_rerun_is_the_entry_script(rrd, capsys, monkeypatch):
+    """With the venv's bin/ on PATH (an activated venv), `rerun` is a Python entry script that
+    starts the viewer binary as its own child: stopping `view --serve`'s child (the script) must
+    not leave the binary serving on its own (it was reparented to init and kept its ports)."""
+    import signal
+
+    _rerun_or_skip()
+    bin_dir = os.path.dirname(sys.executable)
+    if not os.path.exists(os.path.join(bin_dir, "rerun")):
+        pytest.skip("no rerun entry script beside this Python")
+    monkeypatch.setenv("PATH", bin_dir + os.pathsep + os.environ.get("PATH", ""))
+    web, grpc = _free_port(), _free_port()
+    while grpc == web:
+        grpc = _free_port()
+    before = set(_children())
+    rc = []
+    t = threading.Thread(
+        target=lambda: rc.append(main(["view", rrd, "--serve", "--web-port", str(web), "--grpc-port", str(grpc)]))
+    )
+    t.start()
+    try:
+        for _ in range(600):
+            if "serving" in capsys.readouterr().err or not t.is_alive():
+                break
+            time.sleep(0.1)
+    finally:
+        for pid in set(_children()) - before:  # the entry script view started
+            os.kill(pid, signal.SIGTERM)
+        t.join(timeout=30)
+    assert rc == [0]
+    time.sleep(0.5)
+    left = []
+    for d in os.listdir("/proc"):
+        try:
+            cmd = open(f"/proc/{d}/cmdline", "rb").read().split(b"\0")
+        except OSError:
+            continue
+        if b"--serve-web" in cmd and str(grpc).encode() in cmd:
+            left.append(int(d))
+    for pid in left:
+        os.kill(pid, signal.SIGKILL)
+    assert not left, f"the Rerun server (pid {left}) outlived `view --serve`"
 
 
 # ---- --screenshot of another program's recording --------------------------------------------

@@ -361,6 +361,9 @@ def serve(path_rrd, *, bind: str, web_port: int, grpc_port: int, say=print, star
         stdin=subprocess.DEVNULL,
         stdout=log,
         stderr=subprocess.STDOUT,
+        # its own process group: `rerun` may be the Python entry script that starts the viewer
+        # binary as ITS child, and stopping the script alone would leave the server running
+        start_new_session=True,
     )
     host = "127.0.0.1" if bind in ("0.0.0.0", "") else "::1" if bind == "::" else bind
     try:
@@ -380,24 +383,41 @@ def serve(path_rrd, *, bind: str, web_port: int, grpc_port: int, say=print, star
         try:
             rc = proc.wait()
         except KeyboardInterrupt:
-            proc.terminate()
-            proc.wait()
+            _stop_group(proc)
             return
         if rc > 0:  # (killed by a signal, rc < 0: stopped, not failed)
             raise ViewerFailed(f"the Rerun web viewer exited with code {rc}: {_tail(log.name)}")
     finally:
-        if proc.poll() is None:
-            proc.terminate()
-            try:
-                proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        _stop_group(proc)  # also when the script ended but the binary it started did not
         log.close()
         try:
             os.unlink(log.name)
         except OSError:
             pass
+
+
+def _stop_group(proc) -> None:
+    """SIGTERM to ``proc``'s process group (its own: ``start_new_session``), SIGKILL after 10 s."""
+    for sig in (signal.SIGTERM, signal.SIGKILL):
+        try:
+            os.killpg(proc.pid, sig)
+        except (ProcessLookupError, PermissionError):
+            break
+        deadline = time.monotonic() + 10.0
+        while time.monotonic() < deadline:
+            try:
+                os.killpg(proc.pid, 0)
+            except (ProcessLookupError, PermissionError):
+                break
+            proc.poll()  # reaps the direct child once it has ended
+            time.sleep(0.05)
+        else:
+            continue
+        break
+    try:
+        proc.wait(timeout=10)
+    except subprocess.TimeoutExpired:
+        pass
 
 
 def grpc_address(url: str | None) -> tuple:
