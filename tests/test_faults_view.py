@@ -7,7 +7,9 @@ wrote is one line.
 Ports are made busy by binding real sockets; the recordings are written with the Rerun SDK
 (no Taichi), so these tests are cheap but for the ones that start a Rerun server or viewer."""
 
+import contextlib
 import os
+import signal
 import socket
 import sys
 import threading
@@ -217,13 +219,10 @@ def _children():
     return out
 
 
-@pytest.mark.skipif(not os.path.exists("/proc"), reason="needs Linux /proc")
-def test_serve_prints_the_address_that_opens_the_recording(rrd, capsys):
-    """The printed web address carries the recording's gRPC proxy as its `url` parameter
-    (without it the web viewer shows its welcome page), and both ports answer."""
-    import signal
-
-    _rerun_or_skip()
+@contextlib.contextmanager
+def _serving(rrd):
+    """`taichi-flow view RRD --serve` in a thread on two free ports -> (web, grpc, thread, rc);
+    on exit, SIGTERM to the processes it started (the server) and the thread joined."""
     web, grpc = _free_port(), _free_port()
     while grpc == web:
         grpc = _free_port()
@@ -234,6 +233,19 @@ def test_serve_prints_the_address_that_opens_the_recording(rrd, capsys):
     )
     t.start()
     try:
+        yield web, grpc, t, rc
+    finally:
+        for pid in set(_children()) - before:  # the rerun server (or entry script) view started
+            os.kill(pid, signal.SIGTERM)
+        t.join(timeout=30)
+
+
+@pytest.mark.skipif(not os.path.exists("/proc"), reason="needs Linux /proc")
+def test_serve_prints_the_address_that_opens_the_recording(rrd, capsys):
+    """The printed web address carries the recording's gRPC proxy as its `url` parameter
+    (without it the web viewer shows its welcome page), and both ports answer."""
+    _rerun_or_skip()
+    with _serving(rrd) as (web, grpc, t, rc):
         addr = None
         for _ in range(600):
             err = capsys.readouterr().err
@@ -249,10 +261,6 @@ def test_serve_prints_the_address_that_opens_the_recording(rrd, capsys):
             assert resp.status == 200
         with socket.create_connection(("127.0.0.1", grpc), timeout=5):
             pass
-    finally:
-        for pid in set(_children()) - before:  # the rerun server view started
-            os.kill(pid, signal.SIGTERM)
-        t.join(timeout=30)
     assert rc == [0]
 
 
@@ -260,31 +268,16 @@ def test_serve_leaves_no_server_behind_when_rerun_is_the_entry_script(rrd, capsy
     """With the venv's bin/ on PATH (an activated venv), `rerun` is a Python entry script that
     starts the viewer binary as its own child: stopping `view --serve`'s child (the script) must
     not leave the binary serving on its own (it was reparented to init and kept its ports)."""
-    import signal
-
     _rerun_or_skip()
     bin_dir = os.path.dirname(sys.executable)
     if not os.path.exists(os.path.join(bin_dir, "rerun")):
         pytest.skip("no rerun entry script beside this Python")
     monkeypatch.setenv("PATH", bin_dir + os.pathsep + os.environ.get("PATH", ""))
-    web, grpc = _free_port(), _free_port()
-    while grpc == web:
-        grpc = _free_port()
-    before = set(_children())
-    rc = []
-    t = threading.Thread(
-        target=lambda: rc.append(main(["view", rrd, "--serve", "--web-port", str(web), "--grpc-port", str(grpc)]))
-    )
-    t.start()
-    try:
+    with _serving(rrd) as (web, grpc, t, rc):
         for _ in range(600):
             if "serving" in capsys.readouterr().err or not t.is_alive():
                 break
             time.sleep(0.1)
-    finally:
-        for pid in set(_children()) - before:  # the entry script view started
-            os.kill(pid, signal.SIGTERM)
-        t.join(timeout=30)
     assert rc == [0]
     time.sleep(0.5)
     left = []
