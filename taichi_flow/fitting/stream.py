@@ -462,7 +462,7 @@ class Stream:
         frame's occupied cells (found once, when it arrives) and each frame's vertex set (kept
         while its neighbourhood stays in the window), on one origin for the whole stream."""
         from taichi_flow.engine.fields.grid import DEFAULTS, GridField
-        from taichi_flow.engine.fields.grid_layout import COORD_MAX, CORNERS, pack
+        from taichi_flow.engine.fields.grid_layout import COORD_MAX, CORNERS, dilation, pack, unpack_ijk as unpack
 
         fc = dict(self.cfg.field_config())
         fc.pop("kind", None)
@@ -482,17 +482,8 @@ class Stream:
             for it in win:
                 it.occ = None
         origin = self._origin
-        dil = None
-        if margin:
-            r = np.arange(-margin, margin + 1)
-            dil = np.stack(np.meshgrid(r, r, r, indexing="ij"), -1).reshape(-1, 3)
+        dil = dilation(margin) if margin else None
         zero = np.zeros(1, np.int64)
-
-        def unpack(keys):
-            k = keys % COORD_MAX
-            j = (keys // COORD_MAX) % COORD_MAX
-            i = keys // (COORD_MAX * COORD_MAX)
-            return np.stack([i, j, k], 1)
 
         for it in win:
             if it.occ is None:

@@ -43,12 +43,19 @@ def pack(fl, i, j, k):
     return ((fl * COORD_MAX + i) * COORD_MAX + j) * COORD_MAX + k
 
 
+def unpack_ijk(keys: np.ndarray) -> np.ndarray:
+    """The voxel coordinates (N, 3) int64 of keys that ``pack`` made (the frame-level part dropped)."""
+    keys = np.asarray(keys, np.int64)
+    return np.stack([keys // (COORD_MAX * COORD_MAX) % COORD_MAX, keys // COORD_MAX % COORD_MAX, keys % COORD_MAX], 1)
+
+
 # ---- layout -------------------------------------------------------------------------------
 
 CORNERS = np.array([[a, b, c] for c in (0, 1) for b in (0, 1) for a in (0, 1)], np.int64)
 
 
-def _dilation(m: int) -> np.ndarray:
+def dilation(m: int) -> np.ndarray:
+    """The (2m+1)^3 voxel offsets of a dilation by m voxels."""
     r = np.arange(-m, m + 1)
     return np.stack(np.meshgrid(r, r, r, indexing="ij"), -1).reshape(-1, 3)
 
@@ -75,7 +82,7 @@ def build_vertices(frames, cells, reach: int, margin: int):
                 f"GridField: cell size {h} model units gives more than {COORD_MAX} cells "
                 f"across the sequence's extent {ext.max():.1f}: use larger cells or a smaller scale"
             )
-    dil = _dilation(margin)
+    dil = dilation(margin)
     ijk_all, fl_all = [], []
     for l, h in enumerate(cells):
         occ = [
