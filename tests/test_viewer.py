@@ -401,3 +401,94 @@ def test_about_fits_and_depth_has_its_colour_scale(table_removed):
             found = True
             break
     assert found, "no depth colour bar (blue at the top to red at the bottom) in the depth tab"
+
+
+# ---- the confidence in the viewer: unsure vectors orange in world/flow_unsure, and its toggle
+
+
+def orange_pixels(shot):
+    """Pixels in the unsure arrows' colour (recording.FLOW_UNSURE, orange, dimmed down to a
+    quarter as the confidence falls): red over green over blue, green about half the red."""
+    r, g, b = (shot[..., k].astype(int) for k in range(3))
+    return (r > 60) & (r > g + 25) & (g > b + 15) & (g > 0.3 * r) & (g < 0.75 * r)
+
+
+def hide_entity(viewer, view_id, entity):
+    """Hide ``entity`` in the view ``view_id`` as its eye icon in the blueprint panel does (an
+    ``EntityBehavior(visible=False)`` override in the view's contents); returns the blueprint read
+    back from the viewer."""
+    import uuid
+
+    bp = viewer.client.get_blueprint(of="recording").blueprint
+    key = f"/view/{uuid.UUID(str(view_id))}/ViewContents/overrides/{entity.strip('/')}/visualizers"
+    bp[key] = {"EntityBehavior": {"visible": False}}
+    viewer.client.set_blueprint(bp, of="recording")
+    return viewer.client.get_blueprint(of="recording").blueprint
+
+
+def test_unsure_flow_is_orange_and_its_toggle_hides_it(fitted_run, small_recording, tmp_path):
+    """The fitted run's flow.npz holds the fit's confidence, and its recording.rrd (written by
+    ``write_results``) draws every moving vector as a cyan arrow: the fit is sure of all of them
+    on this small scene. With the confidence of the moving vectors on one side of the scene
+    lowered to 0.3 in flow.npz (a copy of the run), the recording that ``pipeline.write_rrd``
+    writes from it shows those vectors, in the real viewer, as orange arrows of
+    ``world/flow_unsure`` that the all-sure recording does not have (and fewer cyan ones); hiding
+    ``world/flow_unsure`` in the scene view, as its eye icon does, removes the orange and leaves
+    the cyan arrows as they were. A confidence that did not reach the viewer fails it."""
+    import shutil
+
+    import capture
+    import taichi_flow
+    from taichi_flow.analysis.confidence import CONFIDENT
+    from taichi_flow.analysis.summary import MIN_SPEED
+    from taichi_flow.app import pipeline
+
+    out, _ = fitted_run
+    with np.load(os.path.join(out, "flow.npz")) as z:
+        flow = {k: z[k] for k in z.files}
+    T = taichi_flow.load_run(out).num_frames
+    assert all(f"confidence_{i:06d}" in flow for i in range(T - 1)), "flow.npz has no confidence"
+    speed = [np.linalg.norm(flow[f"flow_{i:06d}"], axis=1) for i in range(T - 1)]
+    frame = int(np.argmax([(s >= MIN_SPEED).sum() for s in speed]))
+    moving = np.nonzero(speed[frame] >= MIN_SPEED)[0]
+    assert len(moving) >= 40, f"only {len(moving)} moving vectors at frame {frame}"
+    assert (flow[f"confidence_{frame:06d}"][moving] >= CONFIDENT).all()  # measured: the fit is sure of them all
+
+    # the copy: the moving vectors right of their median x unsure
+    copy = str(tmp_path / "run")
+    shutil.copytree(out, copy)
+    pts = flow[f"points_{frame:06d}"][moving]
+    unsure = moving[pts[:, 0] > np.median(pts[:, 0])]
+    conf = flow[f"confidence_{frame:06d}"].copy()
+    conf[unsure] = 0.3
+    np.savez(os.path.join(copy, "flow.npz"), **{**flow, f"confidence_{frame:06d}": conf})
+    rec = capture.open(small_recording)
+    sure_rrd = os.path.join(out, "recording.rrd")
+    unsure_rrd = pipeline.write_rrd(taichi_flow.load_run(copy), rec, path=str(tmp_path / "unsure.rrd"))
+
+    with _open_viewer() as viewer:
+        shot_sure, _, _ = _scene_shot(viewer, sure_rrd, frame)
+        shot_unsure, views, _ = _scene_shot(viewer, unsure_rrd, frame)
+        schema = viewer.client.get_recording_schema(entity_path="/world/flow_unsure")
+        assert any(
+            e.entity_path == "/world/flow_unsure" and any(c.component == "Arrows3D:vectors" for c in e.components)
+            for e in schema.entities
+        ), "the viewer holds no world/flow_unsure arrows"
+        bp = hide_entity(viewer, views["scene"].view_id, "world/flow_unsure")
+        assert any("flow_unsure" in k and v.get("EntityBehavior", {}).get("visible") is False for k, v in bp.items())
+        for _ in range(2):  # the software renderer may lag a change by a frame
+            viewer.screenshot(views["scene"].view_id)
+        shot_hidden = viewer.screenshot(views["scene"].view_id)
+    assert shot_sure.shape == shot_unsure.shape == shot_hidden.shape
+    o_sure, o_unsure, o_hidden = (orange_pixels(s) for s in (shot_sure, shot_unsure, shot_hidden))
+    c_sure, c_unsure, c_hidden = (flow_pixels(s) for s in (shot_sure, shot_unsure, shot_hidden))
+    new_orange = int((o_unsure & ~o_sure).sum())
+    # measured (software Vulkan, 1280x720, 59 of 118 arrows unsure): 2,848 new orange pixels, cyan
+    # 3,595 -> 2,017, 8 orange pixels left once hidden, cyan 2,123 then (uncovered by the orange)
+    assert new_orange > 1000, f"only {new_orange} orange pixels for {len(unsure)} unsure arrows"
+    assert c_sure.sum() - c_unsure.sum() > 500, (int(c_sure.sum()), int(c_unsure.sum()))  # they left the cyan
+    left = int((o_hidden & ~o_sure).sum())
+    assert left < 0.1 * new_orange, (
+        f"{left} of {new_orange} orange pixels are still there with world/flow_unsure hidden"
+    )
+    assert abs(int(c_hidden.sum()) - int(c_unsure.sum())) < 0.1 * c_unsure.sum() + 20  # the sure arrows stay
