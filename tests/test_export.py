@@ -172,6 +172,53 @@ def test_ply(run_dir, tmp_path):
     assert all((out / "run" / f"tracks_{i:06d}.ply").exists() for i in range(T))
 
 
+def test_tapvid3d_has_the_track_confidence_and_min_confidence_drops_its_steps(run_dir, tmp_path, capsys):
+    """tapvid3d.npz's ``confidence`` is tracks.npz's, beside ``visibility``; with
+    ``--min-confidence C`` the visible steps below C are not visible any more (their positions
+    stay) and meta.json says C and how many went; a tracks.npz without a confidence is refused
+    with --min-confidence, exported without one otherwise."""
+    import shutil
+
+    with np.load(os.path.join(run_dir[0], "tracks.npz")) as t:
+        points, visible, conf = t["points"], t["visible"], t["confidence"]
+    T, Q, _ = points.shape
+    assert main(["export", run_dir[0], "--format", "tapvid3d", "--out", str(tmp_path / "a")]) == 0
+    with np.load(tmp_path / "a" / "run" / "tapvid3d.npz", allow_pickle=True) as z:
+        assert z["confidence"].dtype == np.float32 and z["confidence"].shape == (T, Q)
+        np.testing.assert_array_equal(z["confidence"], conf)
+        np.testing.assert_array_equal(z["visibility"], visible)
+    later = visible & (conf < 1)  # the visible steps after (or before) the query frame
+    cut = float(np.median(conf[later]))
+    want = visible & (conf >= cut)
+    assert 0 < want.sum() < visible.sum()
+    assert (
+        main(["export", run_dir[0], "--format", "tapvid3d", "--out", str(tmp_path / "b"), "--min-confidence", str(cut)])
+        == 0
+    )
+    with np.load(tmp_path / "b" / "run" / "tapvid3d.npz", allow_pickle=True) as z:
+        np.testing.assert_array_equal(z["visibility"], want)
+        np.testing.assert_array_equal(z["tracks_XYZ"], points)  # the positions stay
+        np.testing.assert_array_equal(z["confidence"], conf)
+    meta = json.load(open(tmp_path / "b" / "run" / "meta.json"))
+    assert meta["min_confidence"] == cut and meta["dropped_visible_steps"] == int(visible.sum() - want.sum())
+    assert "confidence" in meta["columns"]
+    # a tracks.npz written before the confidence
+    old = tmp_path / "old"
+    shutil.copytree(run_dir[0], old)
+    with np.load(old / "tracks.npz") as t:
+        np.savez(old / "tracks.npz", **{k: t[k] for k in t.files if k not in ("confidence", "occluded")})
+    assert (
+        main(["export", str(old), "--format", "tapvid3d", "--out", str(tmp_path / "c"), "--min-confidence", "0.5"]) == 2
+    )
+    err = capsys.readouterr().err
+    assert "tracks.npz: has no confidence for --min-confidence" in err and "Traceback" not in err
+    assert not (tmp_path / "c" / "old").exists()
+    assert main(["export", str(old), "--format", "tapvid3d", "--out", str(tmp_path / "d")]) == 0
+    with np.load(tmp_path / "d" / "old" / "tapvid3d.npz", allow_pickle=True) as z:
+        assert "confidence" not in z.files
+        np.testing.assert_array_equal(z["visibility"], visible)
+
+
 def test_bad_input_and_no_half_written_output(run_dir, tmp_path, capsys):
     assert main(["export", str(tmp_path / "nope"), "--out", str(tmp_path / "x")]) == 2
     assert "nope: no such run folder" in capsys.readouterr().err

@@ -919,7 +919,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", required=True, help="folder for OUT/NAME/ (one per run)")
     s.add_argument("--overwrite", action="store_true", help="replace an existing OUT/NAME/ (default: an error)")
     s.add_argument("--no-tracks", action="store_true", help="do not export RUN/tracks.npz")
-    s.add_argument("--min-confidence", type=float, default=None, help="drop flow labels below this confidence")
+    s.add_argument(
+        "--min-confidence",
+        type=float,
+        default=None,
+        help="drop flow labels (tapvid3d: visible track steps) below this confidence",
+    )
     s.add_argument("--recording", default=None, help="one RUN: " + RECORDING_HELP)
     s.set_defaults(func=cmd_export)
 

@@ -26,7 +26,9 @@ tracks.feather / tracks.csv (one row per track per frame), or tracks_%06d.ply fr
 ``meta.json`` names the run, the recording, the frames' axes, the columns and the class names.
 A run whose flow.npz has ``confidence_%06d`` (analysis/confidence.py) adds a ``confidence``
 column (float32 in [0, 1]; 0 on the last frame); with ``min_confidence`` the vectors below it are
-dropped from the labels (``flow_is_valid`` False, flow zero), the points kept.
+dropped from the labels (``flow_is_valid`` False, flow zero), the points kept. ``tapvid3d``
+(tapvid3d.npz: the tracks only, in TAPVid-3D's layout) carries tracks.npz's ``confidence``
+(T, Q) beside ``visibility``; with ``min_confidence`` the track steps below it are not visible.
 """
 
 from __future__ import annotations
@@ -490,7 +492,7 @@ def export_run(
         raise ExportError(f"{out_dir}: exists and is not a folder")
     run = load_run(run_dir)
     if fmt == "tapvid3d":
-        frames, meta, tr = None, *_tapvid3d_export(run, recording)
+        frames, meta, tr = None, *_tapvid3d_export(run, recording, min_confidence)
     else:
         flow = _load_npz(run.file("flow.npz"), "write it with `taichi-flow flow RUN`")
         frames, meta = frame_tables(run, flow, recording, min_confidence)
@@ -518,9 +520,12 @@ def export_run(
     return out_dir
 
 
-def _tapvid3d_export(run, recording=None):
+def _tapvid3d_export(run, recording=None, min_confidence=None):
     """(meta, TAPVid-3D arrays) of a run's RUN/tracks.npz (``bench_formats.tapvid3d_arrays``),
-    with the video as ``images_jpeg_bytes`` (T,) when the run's recording is found with colour."""
+    with the video as ``images_jpeg_bytes`` (T,) when the run's recording is found with colour,
+    and tracks.npz's ``confidence`` (T, Q) beside ``visibility`` when it has one. With
+    ``min_confidence`` the track steps below it are dropped from the labels: ``visibility`` False
+    there (the positions stay, as TAPVid-3D gives them for hidden points too)."""
     from taichi_flow.scoring.bench_formats import tapvid3d_arrays
 
     K = run.sequence.intrinsics
@@ -540,11 +545,35 @@ def _tapvid3d_export(run, recording=None):
         "fps": float(run.sequence.fps) if len(run.sequence) > 1 else None,
     }
     arrays = tapvid3d_arrays(tr, K)
+    conf = _track_confidence(run, tr, min_confidence)
+    if conf is not None:
+        arrays["confidence"] = conf
+        if min_confidence is not None:
+            drop = arrays["visibility"] & ~(conf >= float(min_confidence))
+            arrays["visibility"] = arrays["visibility"] & ~drop
+            meta["min_confidence"] = float(min_confidence)
+            meta["dropped_visible_steps"] = int(drop.sum())
     images = _jpeg_frames(run, recording)
     if images is not None:
         arrays["images_jpeg_bytes"] = images
     meta["images"] = images is not None
     return meta, arrays
+
+
+def _track_confidence(run, tr: dict, min_confidence):
+    """tracks.npz's ``confidence`` (T, Q) float32, or None when it has none (an error with
+    ``min_confidence``)."""
+    shape = np.shape(tr["visible"])
+    if "confidence" not in tr:
+        if min_confidence is not None:
+            raise ExportError(
+                f"{run.file('tracks.npz')}: has no confidence for --min-confidence; rewrite it "
+                "with `taichi-flow track RUN`"
+            )
+        return None
+    if np.shape(tr["confidence"]) != shape:
+        raise ExportError(f"{run.file('tracks.npz')}: confidence is {np.shape(tr['confidence'])}, not {shape}")
+    return np.asarray(tr["confidence"], np.float32)
 
 
 def _jpeg_frames(run, recording=None):
