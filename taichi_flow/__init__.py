@@ -69,8 +69,12 @@ def __getattr__(name: str) -> Any:
         from taichi_flow.fitting import loop as fit_loop
 
         return getattr(fit_loop, name)
-    if name in ("Stream", "StreamResult"):
+    if name == "Stream":  # the sliding-window fit whose tracks carry their confidence and visibility
+        from taichi_flow.analysis.stream_tracks import Stream
+
+        return Stream
+    if name == "StreamResult":
         from taichi_flow.fitting import stream
 
-        return getattr(stream, name)
+        return stream.StreamResult
     raise AttributeError(name)

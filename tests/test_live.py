@@ -79,6 +79,24 @@ def test_stream_follows_a_recording_and_beats_zero_flow(rec8):
         prev_px = r.pixels
     tr = s.tracks()
     assert tr["points"].shape == (8, 256, 3) and list(tr["frames"]) == list(range(8))
+    # confidence as the offline tracks.npz has it: 1 at the query frame, then each step's multiplied
+    c = tr["confidence"]
+    assert c.shape == (8, 256) and c.dtype == np.float32 and np.all((c >= 0) & (c <= 1))
+    np.testing.assert_array_equal(c[0], 1)
+    assert np.all(c[1:] <= c[:-1]) and c[-1].mean() < 1
+    # visible / occluded against each frame's depth image, by a NumPy oracle: the nearest pixel's
+    # depth d within 2 cm of the point's z (visible), more than 2 cm nearer than z (occluded)
+    K = rec.intrinsics.K
+    for i in range(8):
+        p, d = tr["points"][i].astype(np.float64), np.asarray(rec[i].depth, np.float64)
+        row = np.floor(K[1, 1] * p[:, 1] / p[:, 2] + K[1, 2] + 0.5).astype(int)
+        col = np.floor(K[0, 0] * p[:, 0] / p[:, 2] + K[0, 2] + 0.5).astype(int)
+        inside = (p[:, 2] > 0) & (row >= 0) & (row < d.shape[0]) & (col >= 0) & (col < d.shape[1])
+        obs = np.where(inside, d[np.clip(row, 0, d.shape[0] - 1), np.clip(col, 0, d.shape[1] - 1)], 0)
+        ret = inside & (obs > 0)
+        np.testing.assert_array_equal(tr["visible"][i], ret & (np.abs(obs - p[:, 2]) <= 0.02))
+        np.testing.assert_array_equal(tr["occluded"][i], ret & (p[:, 2] - obs > 0.02))
+    assert tr["visible"].mean() > 0.9
     live, none = _score(pairs, gt), _score(zero, gt)
     seq = rec.to_sequence(max_points=3000)
     res = fit(seq, FitConfig(progress=False, max_points=3000, guide="off", max_steps=150))
@@ -86,6 +104,41 @@ def test_stream_follows_a_recording_and_beats_zero_flow(rec8):
     offline = _score([(j, fl[f"pixels_{j:06d}"], fl[f"flow_{j:06d}"]) for j in range(len(seq) - 1)], gt)
     assert live < 0.5 * none, (live, none)
     assert live <= 2.0 * offline + 0.002, (live, offline)
+
+
+def test_stream_track_step_confidence_is_its_windows(rec8):
+    """Each track step's confidence is analysis/confidence.py's for that step with its window's
+    field, computed here from scratch while the field is there: the field's own flow at the
+    tracks (the step taken), the signals against the new frame's fitted points at the stream's
+    last truncation radius, the tabletop's 1 cm; tracks() multiplies them along the track."""
+    from taichi_flow import Stream
+    from taichi_flow.analysis import confidence as C
+    from taichi_flow.analysis.query import flow_at
+    from taichi_flow.fitting.loop import FitConfig
+
+    steps = []
+
+    class Spy(Stream):
+        def _track_step(self, field, T, frame, points, flow, next_points):
+            got = super()._track_step(field, T, frame, points, flow, next_points)
+            np.testing.assert_allclose(flow_at(field, self.units, T, frame, points), flow, atol=1e-6)
+            radius = self.info["radii_m"][-1]
+            sig = C.pair_signals(field, self.units, T, frame, points, next_points, radius=radius)
+            steps.append((got, C.confidence(sig, 0.01), next_points))
+            return got
+
+    rec = capture.open(rec8)
+    s = Spy(
+        window=3, budget=0.0, min_steps=5, intrinsics=rec.intrinsics.K, config=FitConfig(max_points=1000), tracks=32
+    )
+    results = [s.push(rec[k]) for k in range(4)]
+    assert s.info["preset"] == "tabletop" and len(steps) == 3
+    for (got, want, nxt), r in zip(steps, results[1:]):
+        np.testing.assert_array_equal(nxt, r.points)
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
+    c = s.tracks()["confidence"]
+    np.testing.assert_allclose(c, np.cumprod([np.ones(32)] + [w for _, w, _ in steps], axis=0), rtol=1e-5)
+    assert c[-1].min() < 1
 
 
 def test_live_plays_a_recording(rec8, tmp_path):
@@ -99,7 +152,11 @@ def test_live_plays_a_recording(rec8, tmp_path):
     assert doc["complete"] and not doc["interrupted"] and doc["window"] == 5
     assert all(x is None or x > 0 for x in doc["latency_s"])
     with np.load(os.path.join(run, "tracks.npz")) as z:
-        assert z["points"].shape == (len(doc["frames"]), 32, 3)
+        T = len(doc["frames"])
+        assert z["points"].shape == (T, 32, 3)
+        assert z["confidence"].shape == z["visible"].shape == z["occluded"].shape == (T, 32)
+        assert np.all(z["confidence"][0] == 1) and np.all(z["confidence"][1:] <= z["confidence"][:-1])
+        assert not np.any(z["visible"] & z["occluded"]) and z["visible"].any()
     assert not os.path.exists(os.path.join(run, ".taichi-flow-live"))
     assert os.path.getsize(rrd) > 0
     assert main(["-q", "live", "--play", rec8, "--out", run]) == 2  # not empty without --overwrite

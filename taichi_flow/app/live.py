@@ -16,7 +16,9 @@ The run folder, written as it goes (atomic writes: a reader never sees half a fi
   ``--save-every`` seconds at least (longer when rebuilding takes long), and at the end;
 - ``live.json``: the refined frames in order (``frames``; a frame's forward flow is towards the
   next entry), per frame ``latency_s`` (arrival to flow) and ``steps``, ``dropped``, the options;
-- ``tracks.npz`` (at the end): the tracks from the first frame, one row per refined frame.
+- ``tracks.npz`` (at the end): the tracks from the first frame, one row per refined frame, with
+  their ``confidence`` and, from depth frames, ``visible`` and ``occluded`` as ``taichi-flow track``
+  writes them (analysis/stream_tracks.py).
 
 Ctrl-C (SIGINT) stops the sources and writes what the stream has before exiting 0.
 """
@@ -332,7 +334,9 @@ class LiveWriter:
             from taichi_flow.analysis.tracks import save_tracks
 
             pts = tr["points"]
-            save_tracks(os.path.join(self.out, "tracks.npz"), pts, np.ones(pts.shape[:2], bool), tr["query_frame"])
+            vis = tr.get("visible", np.ones(pts.shape[:2], bool))
+            path = os.path.join(self.out, "tracks.npz")
+            save_tracks(path, pts, vis, tr["query_frame"], confidence=tr["confidence"], occluded=tr.get("occluded"))
         for j in done:
             os.remove(self._spool_path(j))
         try:
@@ -472,7 +476,8 @@ def _live(a):
         },
     )
     from taichi_flow.fitting.loop import FitConfig
-    from taichi_flow.fitting.stream import Stream, StreamError
+    from taichi_flow.analysis.stream_tracks import Stream
+    from taichi_flow.fitting.stream import StreamError
 
     cfg = FitConfig(progress=False, max_points=a.max_points)
     quiet = getattr(a, "quiet", False)

@@ -20,7 +20,7 @@ which is dropped and counted (``dropped``). ``push`` offers a frame and updates 
 
 Memory: a window's arrays are Taichi ndarrays (freed with their field and fitter, which the next
 window replaces); the stream keeps the window's frames, the tracks' positions per frame (Q x 3
-floats a frame) and nothing else that grows.
+floats a frame, and Q of their confidence and visibility) and nothing else that grows.
 """
 
 from __future__ import annotations
@@ -153,6 +153,9 @@ class Stream:
         self.steps = 0
         self.track_points: list = []  # per refined frame: (Q, 3) float32 metres
         self.track_frames: list = []  # their frame indices
+        self.track_steps: list = []  # per track step: its confidence (Q,) float32 (_track_step)
+        self.track_seen: list = []  # per refined depth frame: (visible (Q,), occluded (Q,)) (_track_seen)
+        self._depths: dict = {}  # a depth frame's index -> its depth image, until its tracks are carried
         self.info: dict = {}
         self._origin = None  # the grid's origin (model units), fixed while every point lies above it
         self._verts: dict = {}  # (frame indices of a frame's neighbourhood, level) -> its packed vertices
@@ -280,6 +283,8 @@ class Stream:
             pts = pts[sel]
             pixels = None if pixels is None else pixels[sel]
         t = float(index) if t is None else t
+        if pixels is not None:  # the tracks' visibility at this frame is tested on it (_refine)
+            self._depths[index] = frame.depth
         return _Item(index, t, np.ascontiguousarray(pts), pixels, arrived)
 
     def _preprocessing(self, depth):
@@ -428,10 +433,13 @@ class Stream:
             if self.track_points:
                 q = self.track_points[-1]
                 now_q = q + units.flow_to_metres(field.evaluate(units.to_model(q), ta, +1.0)).astype(np.float32)
+                self.track_steps.append(self._track_step(field, T, j - 1, q, now_q - q, it.points))
+                self._track_seen(now_q, self._depths.pop(it.index, None))
                 self.track_points.append(now_q)
                 self.track_frames.append(it.index)
                 tracks = now_q
             self.frames += 1
+            self._depths.pop(it.index, None)
             out.append(
                 StreamResult(
                     index=it.index,
@@ -530,14 +538,34 @@ class Stream:
             pts = np.asarray(q, np.float32).reshape(-1, 3)
         self.track_points = [np.asarray(pts, np.float32)]
         self.track_frames = [first.index]
+        self._track_seen(self.track_points[0], self._depths.pop(first.index, None))
+
+    def _track_step(self, field, T: int, frame: int, points, flow, next_points):
+        """The confidence (Q,) of the track step ``points`` + ``flow`` from window frame ``frame``
+        to the next (``next_points`` its fitted points), taken with the window's ``field``: 1 here;
+        ``taichi_flow.Stream`` (analysis/stream_tracks.py) gives analysis/confidence.py's."""
+        return np.ones(len(points), np.float32)
+
+    def _track_seen(self, points, depth) -> None:
+        """Record the tracks' visibility at a depth frame (``track_seen``); nothing here, and
+        nothing without a depth image (``taichi_flow.Stream``: analysis/stream_tracks.py)."""
 
     def tracks(self) -> dict | None:
         """The tracks so far: {"points" (T, Q, 3) float32 metres, "frames" (T,) frame indices,
-        "query_frame" (Q,) (all the first frame's)}; None without tracks."""
+        "query_frame" (Q,) (all the first frame's), "confidence" (T, Q) float32 (each step's
+        ``_track_step`` multiplied along the track from the first frame, as the offline
+        tracks.npz has it), and from depth frames "visible" and "occluded" (T, Q) bool
+        (``_track_seen``)}; None without tracks."""
         if not self.track_points:
             return None
-        return {
+        Q = self.track_points[0].shape[0]
+        out = {
             "points": np.stack(self.track_points),
             "frames": np.asarray(self.track_frames, np.int64),
-            "query_frame": np.zeros(self.track_points[0].shape[0], np.int32),
+            "query_frame": np.zeros(Q, np.int32),
+            "confidence": np.cumprod([np.ones(Q, np.float32), *self.track_steps], axis=0).astype(np.float32),
         }
+        if self.track_seen and len(self.track_seen) == len(self.track_points):
+            out["visible"] = np.stack([v for v, _ in self.track_seen])
+            out["occluded"] = np.stack([o for _, o in self.track_seen])
+        return out
