@@ -10,6 +10,7 @@ ground truth gets the guide's coverage and guess magnitudes, never a score. Figu
     python benchmarks/guide_check.py --scenes fast-small-s1,garment-s2,av2-pair [--opt KEY=VALUE]
     python benchmarks/guide_check.py --scenes garment-2f-s12 --guide rigid+appearance --fit
     python benchmarks/guide_check.py --scenes lidar-static-s0,lidar-static-s1   # lidar_static.py's pairs
+    python benchmarks/guide_check.py --scenes lidar-static-mixed-s2   # its --fleet mixed
 
 Ablations: ``--opt relay=false`` (no second pass with priors), ``--opt cycle=false``,
 ``--opt split=false``, ``--opt relay_split=0`` (no split where a relayed prior disagrees),
@@ -132,24 +133,29 @@ def fitted_forward(seq, cfg, kind):
 
 
 def lidar_static_line(name, kind, over):
-    """The guide alone on benchmarks/lidar_static.py's pair (``lidar-static-sN``: seed N), capped
-    as a plain fit caps it: static EPE, dynamic EPE and AccR of the guessed forward flow."""
+    """The guide alone on benchmarks/lidar_static.py's pair (``lidar-static-sN``: seed N;
+    ``lidar-static-mixed-sN``: its ``--fleet mixed``), capped as a plain fit caps it: static EPE,
+    dynamic EPE and AccR of the guessed forward flow, and each mover's EPE."""
     import lidar_static
 
     from taichi_flow.fitting.loop import FitConfig, cap_points, make_units, model_frames, resolve
 
-    seq, gt, dyn, info = lidar_static.build(int(name.rsplit("-s", 1)[1]))
+    fleet = "mixed" if name.startswith("lidar-static-mixed-") else "cars"
+    seq, gt, dyn, info = lidar_static.build(int(name.rsplit("-s", 1)[1]), fleet=fleet)
     seq.point_data["truth_index"] = [np.arange(n) for n in seq.num_points]
     cfg = resolve(FitConfig(progress=False, arch="cpu"), seq)
     s = cap_points(seq, cfg.points_cap, cfg.seed)
     units = make_units(s, cfg)
     g, sec, label = guide_of(kind, s, cfg, units, model_frames(s, units, cfg.use_poses), over)
     k = s.point_data["truth_index"][0]
-    r = lidar_static.score(g.forward[0] / units.scale * (g.wf[0] > 0)[:, None], gt[k], dyn[k])
+    sub = {**info, "mover_index": info["mover_index"][k]}
+    r = lidar_static.score(g.forward[0] / units.scale * (g.wf[0] > 0)[:, None], gt[k], dyn[k], sub)
+    movers = " ".join(f"{m['kind']}@{m['range_m']:.0f}m/{m['speed']:.2f} {m['epe']:.3f}" for m in r.get("movers", []))
     return (
         f"{name:16} [{'tune' if name.endswith('-s0') else 'report'}] {kind} guide static EPE "
         f"{r['static_epe'] * 100:.2f} cm, dynamic EPE {r['dynamic_epe']:.3f} m, AccR {r['dynamic_acc_r']:.3f}, "
-        f"static moving {r['static_moving_frac']:.3f}; coverage {g.coverage():.2f} {sec:.1f}s | {label}"
+        f"static moving {r['static_moving_frac']:.3f}; coverage {g.coverage():.2f} {sec:.1f}s | "
+        f"movers (kind@range/speed m per frame EPE m): {movers} | {label}"
     )
 
 

@@ -7,12 +7,16 @@ compensated, ground removed, cropped) keep their static structure; every point w
 place (and at a few more free places) rigid vehicles (boxes of car size, only the faces towards
 the sensor sampled, afresh in each sweep, density falling with range) move 0.5-1.5 m per frame
 with a small yaw: faster than the pair's own movers (mean 0.66 m), like a held-out pair with
-vehicles at 5-15 m/s. The truth: zero for the static points, the box's rigid motion for its
+vehicles at 5-15 m/s (``--fleet mixed``: cars, vans, 10 m trucks and cyclists, vehicles up to
+1.5 m per frame, ``FLEET``). The truth: zero for the static points, the box's rigid motion for its
 points. Scored on sweep 0's points: static EPE (mean, m), dynamic EPE, dynamic AccR (EPE < 0.1 m
 or relative < 10 %, the AV2 relaxed accuracy).
 
     TAICHI_FLOW_THREADS=1 .venv/bin/python benchmarks/lidar_static.py --crop 30 [--seed 0]
-        [--static-weight W] [--out JSON]
+        [--fleet cars|mixed] [--static-weight W] [--out JSON]
+
+The row printed holds, besides the scores, each mover's kind, range, speed, EPE and AccR
+(``movers``).
 """
 
 from __future__ import annotations
@@ -29,6 +33,14 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 AV2 = os.path.join(os.path.dirname(ROOT), "shared", "data", "av2_pair")
 CLEAR = 1.5  # metres around the real movers removed from both sweeps
 CAR = np.array([4.5, 1.9, 1.5])  # box size, metres
+# --fleet mixed: each mover's (size, speeds in m/frame) drawn from these, with their weights: a
+# car, a van, a bus or truck (10 m), a cyclist; vehicles up to 1.5 m/frame (15 m/s at 10 Hz)
+FLEET = {
+    "car": (np.array([4.5, 1.9, 1.5]), (0.8, 1.5), 0.45),
+    "van": (np.array([5.3, 2.1, 2.1]), (0.8, 1.5), 0.25),
+    "truck": (np.array([10.0, 2.5, 3.2]), (0.6, 1.3), 0.15),
+    "cyclist": (np.array([1.8, 0.6, 1.7]), (0.3, 0.7), 0.15),
+}
 
 
 def _yaw(a):
@@ -36,9 +48,11 @@ def _yaw(a):
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
-def _box_points(centre, heading, rng, density=20000.0):
-    """Points on the faces of a car-sized box facing the sensor at the origin (LiDAR sees those),
-    ``density`` / range^2 points per m^2 (a rough 64-beam falloff), a few cm of range noise."""
+def _box_points(centre, heading, rng, density=20000.0, size=CAR):
+    """Points on the faces of a box (``size``, default car-sized) facing the sensor at the
+    origin (LiDAR sees those), ``density`` / range^2 points per m^2 (a rough 64-beam falloff), a
+    few cm of range noise."""
+    CAR = np.asarray(size, float)
     R = _yaw(heading)
     half = CAR / 2
     pts = []
@@ -64,8 +78,9 @@ def _box_points(centre, heading, rng, density=20000.0):
     return p + d * rng.normal(0, 0.02, (len(p), 1))
 
 
-def build(seed: int = 0, crop: float = 30.0, n_cars: int = 6, speeds=(0.5, 1.5)):
-    """(Sequence of two frames, truth flow of frame 0 (N0, 3), dynamic mask (N0,), info)."""
+def build(seed: int = 0, crop: float = 30.0, n_cars: int = 6, speeds=(0.5, 1.5), fleet: str = "cars"):
+    """(Sequence of two frames, truth flow of frame 0 (N0, 3), dynamic mask (N0,), info).
+    ``fleet``: "cars" (car-sized boxes at ``speeds``) or "mixed" (``FLEET``'s kinds and speeds)."""
     from scipy.spatial import cKDTree
 
     from capture.readers.argoverse import load_av2_labels
@@ -101,24 +116,43 @@ def build(seed: int = 0, crop: float = 30.0, n_cars: int = 6, speeds=(0.5, 1.5))
         heading = rng.uniform(-np.pi, np.pi)
         speed = rng.uniform(*speeds)
         yaw = rng.uniform(-0.04, 0.04)
-        centre = np.array([c[0], c[1], zg + 0.45 + CAR[2] / 2])
+        kind, size, clear, apart = "car", CAR, 3.2, 8.0
+        if fleet == "mixed":
+            names = list(FLEET)
+            kind = names[rng.choice(len(names), p=[FLEET[n][2] for n in names])]
+            size, (lo, hi) = FLEET[kind][0], FLEET[kind][1]
+            speed = lo + (speed - speeds[0]) / (speeds[1] - speeds[0]) * (hi - lo)
+            clear, apart = float(np.linalg.norm(size[:2])) / 2 + 0.8, 6.0 + float(size[0]) / 2
+        centre = np.array([c[0], c[1], zg + 0.45 + size[2] / 2])
         step = _yaw(heading) @ np.array([speed, 0.0, 0.0])
-        ok = all(np.linalg.norm(centre[:2] - k["centre"][:2]) > 8 for k in cars)
+        ok = all(np.linalg.norm(centre[:2] - k["centre"][:2]) > apart for k in cars)
         for f in (0.0, 0.5, 1.0):
             q = centre + f * step
-            ok &= not tree0.query_ball_point(q, 3.2) and not tree1.query_ball_point(q, 3.2)
+            ok &= not tree0.query_ball_point(q, clear) and not tree1.query_ball_point(q, clear)
         if ok:
-            cars.append({"centre": centre, "heading": heading, "step": step, "yaw": yaw, "speed": speed})
+            cars.append(
+                {
+                    "centre": centre,
+                    "heading": heading,
+                    "step": step,
+                    "yaw": yaw,
+                    "speed": speed,
+                    "kind": kind,
+                    "size": size,
+                }
+            )
     pts0, pts1, gt, dyn = [frames[0]], [frames[1]], [np.zeros_like(frames[0])], [np.zeros(len(frames[0]), bool)]
+    mover = [np.full(len(frames[0]), -1)]
     for k in cars:
-        a = _box_points(k["centre"], k["heading"], rng)
+        a = _box_points(k["centre"], k["heading"], rng, size=k["size"])
         R = _yaw(k["yaw"])
         moved_centre = k["centre"] + k["step"]
-        b = _box_points(moved_centre, k["heading"] + k["yaw"], rng)
+        b = _box_points(moved_centre, k["heading"] + k["yaw"], rng, size=k["size"])
         pts0.append(a)
         pts1.append(b)
         gt.append((a - k["centre"]) @ R.T + moved_centre - a)
         dyn.append(np.ones(len(a), bool))
+        mover.append(np.full(len(a), len(mover) - 1))
     seq2 = Sequence(
         points=[np.concatenate(pts0).astype(np.float32), np.concatenate(pts1).astype(np.float32)],
         times=np.array([0.0, 0.1]),
@@ -129,17 +163,38 @@ def build(seed: int = 0, crop: float = 30.0, n_cars: int = 6, speeds=(0.5, 1.5))
         "cars": len(cars),
         "car_points": int(sum(len(g) for g in gt[1:])),
         "speeds_m_per_frame": [round(k["speed"], 2) for k in cars],
+        "kinds": [k["kind"] for k in cars],
+        "ranges_m": [round(float(np.linalg.norm(k["centre"][:2])), 1) for k in cars],
+        "fleet": fleet,
         "crop_m": crop,
         "seed": seed,
+        "mover_index": np.concatenate(mover),  # (N0,): the mover a point of sweep 0 belongs to, -1 static
     }
     return seq2, np.concatenate(gt), np.concatenate(dyn), info
 
 
-def score(pred, gt, dyn) -> dict:
+def score(pred, gt, dyn, info=None) -> dict:
+    """The scores of ``pred`` (N0, 3); with ``info`` (build's), each mover's too (``movers``)."""
     e = np.linalg.norm(pred - gt, axis=1)
     rel = e / np.maximum(np.linalg.norm(gt, axis=1), 1e-9)
     acc_r = (e < 0.1) | (rel < 0.1)
+    movers = []
+    if info is not None and "mover_index" in info:
+        idx = info["mover_index"]
+        for k in range(info["cars"]):
+            m = idx == k
+            movers.append(
+                {
+                    "kind": info["kinds"][k],
+                    "range_m": info["ranges_m"][k],
+                    "speed": info["speeds_m_per_frame"][k],
+                    "points": int(m.sum()),
+                    "epe": round(float(e[m].mean()), 4),
+                    "acc_r": round(float(acc_r[m].mean()), 3),
+                }
+            )
     return {
+        **({"movers": movers} if movers else {}),
         "static_epe": float(e[~dyn].mean()),
         "static_p95": float(np.percentile(e[~dyn], 95)),
         "dynamic_epe": float(e[dyn].mean()),
@@ -153,6 +208,9 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--crop", type=float, default=30.0)
     ap.add_argument("--cars", type=int, default=6)
+    ap.add_argument(
+        "--fleet", choices=("cars", "mixed"), default="cars", help="car-sized boxes, or cars, vans, trucks and cyclists"
+    )
     ap.add_argument("--static-weight", type=float, default=None, help="ObjectiveConfig.static_weight")
     ap.add_argument("--static-margin", type=float, default=None, help="ObjectiveConfig.static_margin (m)")
     ap.add_argument("--still", type=float, default=None, help="the rigid guide's static decision (rigid_guide.STILL)")
@@ -167,7 +225,7 @@ def main(argv=None):
         from taichi_flow.fitting.guides import rigid as rigid_guide
 
         rigid_guide.STILL["lidar"] = a.still
-    seq, gt, dyn, info = build(a.seed, a.crop, a.cars)
+    seq, gt, dyn, info = build(a.seed, a.crop, a.cars, fleet=a.fleet)
     cfg = FitConfig(progress=False, arch="cpu", max_seconds=a.max_seconds)
     cfg = resolve(cfg, seq)
     if a.static_weight is not None:
@@ -178,18 +236,19 @@ def main(argv=None):
         from dataclasses import replace
 
         cfg = replace(cfg, objective=replace(cfg.objective, static_margin=a.static_margin))
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     res = fit(seq, cfg)
-    secs = time.perf_counter() - t0
+    secs, cpu = time.perf_counter() - t0, time.process_time() - c0
     u = res.units
     pred = res.field.evaluate(u.to_model(res.sequence.points[0]), time_feature(0, 2), +1.0) / u.scale
     g = res.history.get("guide") or {}
     row = {
-        **info,
-        **score(pred, gt, dyn),
+        **{k: v for k, v in info.items() if k != "mover_index"},
+        **score(pred, gt, dyn, info),
         "steps": res.steps,
         "stop": res.stop_reason,
         "seconds": secs,
+        "cpu_seconds": cpu,  # this process's CPU time in the fit (all its threads)
         "radii_m": res.config.radii,
         "guide_coverage": g.get("coverage"),
         "static_weight": res.config.objective.static_weight,

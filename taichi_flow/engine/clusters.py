@@ -3,7 +3,8 @@ sequence before fitting, on the NumPy side (no Taichi):
 
 * ``dbscan_labels``: an over-segmentation of one frame by Open3D's DBSCAN
   (``PointCloud.cluster_dbscan``; Floxels, CVPR 2025), the clusters of the cluster-consistency
-  prior. Labels (N,) int, -1 for noise.
+  prior. Labels (N,) int, -1 for noise. ``density_dbscan_labels``: the same with a radius that
+  grows where the sampling thins out (LiDAR at range; the rigid guide's clusters).
 * ``knn_edges``: the undirected k-nearest-neighbour edges of one frame (scipy cKDTree), the edges
   of the local-rigidity (as-rigid-as-possible) prior.
 * ``cluster_table`` / ``edge_table``: those of every frame of a sequence packed into the flat
@@ -31,6 +32,63 @@ def dbscan_labels(points: np.ndarray, eps: float, min_points: int) -> np.ndarray
     return np.asarray(
         pc.cluster_dbscan(eps=float(eps), min_points=int(min_points), print_progress=False), dtype=np.int32
     )
+
+
+def density_dbscan_labels(
+    points: np.ndarray, eps: float, min_points: int, grow: float, cap: float = 3.0, k: int = 16
+) -> np.ndarray:
+    """DBSCAN labels whose radius follows the sampling density: (N,) int32, noise -1.
+
+    ``dbscan_labels`` at ``eps`` first; then each point's own radius eps_i = grow x the median,
+    over its k nearest neighbours, of their (min_points - 1)-th nearest-neighbour distance, at
+    least ``eps`` and at most ``cap`` x eps. Where eps_i > eps, a core point (min_points points,
+    itself counted, within eps_i) is joined to the core points among its k nearest neighbours
+    within eps_i, and a non-core point within eps_j of such a core neighbour j becomes a border
+    point of j's cluster. So clusters are only ever merged (the dense regions cluster exactly as
+    at ``eps``), and a sparse object (a car 30 m from a LiDAR, whose ring spacing grows with
+    range) is one cluster instead of dozens of fragments. The joins use the k nearest neighbours
+    only, so a sparse region is joined where a chain of such neighbours links it."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    p = np.ascontiguousarray(np.asarray(points, dtype=np.float64).reshape(-1, 3))
+    lab0 = dbscan_labels(p, eps, min_points)
+    n = len(p)
+    k = min(int(k), n)
+    if grow <= 0 or n == 0 or k < int(min_points):
+        return lab0
+    d, j = cKDTree(p).query(p, k=k)
+    kd = d[:, int(min_points) - 1]
+    r = np.clip(grow * np.median(kd[j], axis=1), eps, cap * eps)
+    core = kd <= r
+    wide = r > eps
+    i = np.repeat(np.arange(n), k)
+    jj = j.ravel()
+    join = wide[i] & core[i] & core[jj] & (d.ravel() <= r[i]) & (i != jj)
+    a, b = [i[join]], [jj[join]]
+    inside = lab0 >= 0
+    if inside.any():  # each DBSCAN cluster chained to its first point
+        first = np.zeros(int(lab0.max()) + 1, np.int64)
+        ids = np.flatnonzero(inside)[::-1]
+        first[lab0[ids]] = ids
+        a.append(ids)
+        b.append(first[lab0[ids]])
+    a, b = np.concatenate(a), np.concatenate(b)
+    _, comp = connected_components(coo_matrix((np.ones(len(a)), (a, b)), shape=(n, n)), directed=False)
+    member = inside.copy()
+    member[a[a != b]] = True
+    member[b[a != b]] = True
+    lab = np.where(member, comp, -1)
+    rest = np.flatnonzero(~member)
+    if len(rest):  # border points of the joined clusters: within a wide core neighbour's radius
+        dj, jn = d[rest], j[rest]
+        ok = (dj <= r[jn]) & core[jn] & wide[jn] & member[jn]
+        has = ok.any(1)
+        lab[rest[has]] = comp[jn[has, np.argmax(ok[has], axis=1)]]
+    u, inv = np.unique(lab, return_inverse=True)
+    out = inv.astype(np.int32) - (1 if u[0] < 0 else 0)
+    return out
 
 
 def knn_edges(points: np.ndarray, k: int, radius: float = np.inf) -> np.ndarray:

@@ -11,15 +11,20 @@ guess (after ICP-Flow, Lin & Caesar, CVPR 2024):
    (``options_for``): on LiDAR the k-distance rule (``dbscan_radius``: 95% of the points are core
    points; ICP-Flow uses a fixed 0.25 m), elsewhere 2.5 x the median
    spacing (even RGB-D sampling, whose k-distance tail is fattened by flying pixels and holes);
-   clusters under ``min_cluster`` points are not registered (LiDAR: 20, ICP-Flow's
-   min_cluster_size; a smaller one matches clutter anywhere);
+   on LiDAR (``eps_grow``) the radius also grows where the points thin out (a LiDAR's rings
+   spread with range: a car 25-30 m away is sampled 3x sparser than the frame's median and a
+   fixed radius cuts it into dozens of fragments; ``_frame_labels``); clusters under
+   ``min_cluster`` points are not registered (LiDAR: 20, ICP-Flow's min_cluster_size; a smaller
+   one matches clutter anywhere);
 2. each cluster c of the source frame is registered rigidly to the other frame's points by
    point-to-point ICP (Open3D's ``registration_icp``) from several starting translations: none;
    the modes of the histogram of pairwise displacements between the cluster's points and the
    other frame's within ``max_motion`` (``histogram_starts``, ICP-Flow's initial translation);
    and the centroid shifts to the other frame's clusters of similar size within ``max_motion``.
    A registration's score (``_score``) is the lesser of the fraction of the cluster's points
-   with a partner within ``corr`` and the fraction of the other frame's points in the moved
+   with a partner within ``corr`` (on LiDAR, ``local_corr``: at least twice the cluster's own
+   spacing, ``_local``, as a sparse cluster's fresh samples in the other sweep lie farther
+   apart than the frame's corr) and the fraction of the other frame's points in the moved
    cluster's box with a partner in it; of the runs within ``margin`` of the best score, the one
    that moves the cluster least wins (the identity's run when it is as good: static first; a
    car matched onto the car beside it in the next lane scores about as well as the
@@ -122,6 +127,13 @@ class GuideOptions:
     # (sliding along its own resampled surface): exactly zero
     still: float = 0.0
     still_reach: float = 0.0  # model units; 0: corr
+    # > 0: DBSCAN's radius grows where the sampling thins out (``_frame_labels``: up to
+    # ``eps_grow`` x the local k-distance, at most 3 x eps; LiDAR rings spread with range)
+    eps_grow: float = 0.0
+    # > 0: a cluster's ``corr`` is at least this x its own median spacing (``_local``: a car 30 m
+    # from a LiDAR is sampled 3x sparser than the frame's median, and a fixed corr matches under
+    # half of it whatever its motion)
+    local_corr: float = 0.0
     seed: int = 0
 
     def __post_init__(self):
@@ -129,7 +141,7 @@ class GuideOptions:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
                 raise ValueError(f"guide option {name} must be a finite length > 0 (model units), got {v!r}")
-        for name in ("hist_bin", "max_vertical", "still_reach"):
+        for name in ("hist_bin", "max_vertical", "still_reach", "eps_grow", "local_corr"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
                 raise ValueError(f"guide option {name} must be a finite length >= 0 (model units), got {v!r}")
@@ -400,7 +412,7 @@ def _register_pair(
             # the points this motion leaves without a partner: when they make a cluster of
             # their own (an object touching another: a pebble thrown past a box), register
             # that too; its guess replaces the parent's where it is accepted
-            lost = idx[~np.isfinite(tree_d.query(moved, distance_upper_bound=o.corr)[0])]
+            lost = idx[~np.isfinite(tree_d.query(moved, distance_upper_bound=rep.get("corr", o.corr))[0])]
             if len(lost) >= least:
                 sub = dbscan_labels(src[lost], o.eps, o.min_points)
                 for k in range(int(sub.max()) + 1):
@@ -458,6 +470,21 @@ class _PairRegistration:
         self.band = 4 * o.corr  # the target points an ICP run from a start can reach
 
     def register(self, idx, c, depth: int, pdisp, odd: bool = False):
+        """``_register`` with the cluster's own correspondence distance (``_local``) as ``corr``
+        for its runs, scores and decisions, kept in its report entry (``corr``) when it differs."""
+        pair_o = self.o
+        o = _local(self.src[idx], pair_o)
+        if o is pair_o:
+            return self._register(idx, c, depth, pdisp, odd)
+        self.o, self.band = o, 4 * o.corr
+        try:
+            out = self._register(idx, c, depth, pdisp, odd)
+        finally:
+            self.o, self.band = pair_o, 4 * pair_o.corr
+        out[0]["corr"] = o.corr
+        return out
+
+    def _register(self, idx, c, depth: int, pdisp, odd: bool = False):
         """Cluster (depth 0) or split part (depth 1, ``pdisp`` its parent's guess at its points)
         ``idx`` of src, label ``c``: its report entry, its guess (displacements), the moved
         points of the chosen motion, and whether the guess is taken (None, None, False when
@@ -624,6 +651,21 @@ class _PairRegistration:
         return fit_, disp, mx, name
 
 
+def _local(P, o: GuideOptions) -> GuideOptions:
+    """The options for registering cluster P: with ``local_corr``, ``corr`` raised to
+    local_corr x P's median nearest-neighbour spacing where that is more (``o`` itself
+    otherwise). A sparse cluster's true motion leaves most of its points farther than the frame's
+    corr from the other sweep's fresh samples of the same surface; its own spacing sets how near
+    a partner can be."""
+    from dataclasses import replace
+    from scipy.spatial import cKDTree
+
+    if o.local_corr <= 0 or len(P) < 2:
+        return o
+    h = float(np.median(cKDTree(P).query(P, k=2)[0][:, 1]))
+    return replace(o, corr=o.local_corr * h) if o.local_corr * h > o.corr else o
+
+
 def _choose(cands, P, pri, depth: int, o: GuideOptions):
     """The run that wins among the candidates (score, mean displacement, moved, start): of those
     within ``margin`` of the best score the least-moving (a far start must match clearly more of
@@ -735,10 +777,21 @@ def _inconsistent(src, F, grp, dst, B, wB, tree_d, o: GuideOptions) -> np.ndarra
     return np.asarray(bad, np.int64)
 
 
+def _frame_labels(points, o: GuideOptions) -> np.ndarray:
+    """A frame's DBSCAN labels: at ``eps``; with ``eps_grow``, the radius grows where the points
+    thin out (``clusters.density_dbscan_labels``): a LiDAR's rings spread with range, so a fixed
+    radius that keeps near objects apart cuts a car 25-30 m away into dozens of fragments, each
+    too small or too flat to register."""
+    from taichi_flow.engine import clusters
+
+    if o.eps_grow > 0:
+        return clusters.density_dbscan_labels(points, o.eps, o.min_points, o.eps_grow)
+    return clusters.dbscan_labels(points, o.eps, o.min_points)
+
+
 def rigid_guide(frames, options: GuideOptions) -> Guide:
     """The guide of a list of T >= 2 frames (N_t, 3) in model units."""
     from scipy.spatial import cKDTree
-    from taichi_flow.engine.clusters import dbscan_labels
 
     frames = [np.asarray(p, np.float64).reshape(-1, 3) for p in frames]
     T = len(frames)
@@ -747,7 +800,7 @@ def rigid_guide(frames, options: GuideOptions) -> Guide:
     o = options
     rng = np.random.default_rng(o.seed)
     cache = {}
-    labels = None if o.joint else [dbscan_labels(p, o.eps, o.min_points) for p in frames]
+    labels = None if o.joint else [_frame_labels(p, o) for p in frames]
     trees = [cKDTree(p) for p in frames]
     fw = [np.zeros_like(p) for p in frames]
     bw = [np.zeros_like(p) for p in frames]
@@ -756,7 +809,7 @@ def rigid_guide(frames, options: GuideOptions) -> Guide:
     labs = []
     for t in range(T - 1):
         if o.joint:
-            lab = dbscan_labels(np.concatenate([frames[t], frames[t + 1]]), o.eps, o.min_points)
+            lab = _frame_labels(np.concatenate([frames[t], frames[t + 1]]), o)
             labs.append((lab[: len(frames[t])], lab[len(frames[t]) :]))
         else:
             labs.append((labels[t], labels[t + 1]))
@@ -828,6 +881,12 @@ MIN_CLUSTER = {"lidar": 20}
 # the moved one's, for mean motions up to corr) those wanders are zero (benchmarks/lidar_static.py);
 # a slower mover than corr per frame (a slow walker) can be called still
 STILL = {"lidar": 1.0}
+# LiDAR's spacing grows with range: DBSCAN's radius (GuideOptions.eps_grow) and each cluster's
+# correspondence distance (GuideOptions.local_corr) follow the local spacing there
+# (benchmarks/lidar_static.py: cars 24-31 m away were cut into fragments and matched at under
+# half their points by their true motion)
+EPS_GROW = {"lidar": 2.0}
+LOCAL_CORR = {"lidar": 2.0}
 # lengths relative to the fitted points' spacing (median nearest-neighbour distance in a frame)
 EPS_SPACING, CORR_SPACING, SNAP_SPACING = 2.5, 2.0, 0.5
 # the DBSCAN radius of the presets in KDIST_PRESETS (uneven sampling: LiDAR rings): the
@@ -889,6 +948,8 @@ def options_for(frames, preset: str, scale: float, **overrides) -> GuideOptions:
         snap=SNAP_SPACING * h,
         min_cluster=MIN_CLUSTER.get(preset, 0),
         still=STILL.get(preset, 0.0),
+        eps_grow=EPS_GROW.get(preset, 0.0),
+        local_corr=LOCAL_CORR.get(preset, 0.0),
     )
     if "eps" not in overrides:
         o["eps"] = (
