@@ -37,7 +37,8 @@ class Fitter:
     field: a ``Field``; frames: T ndarrays (N_i, 3) of model-unit points (``kernels.from_numpy``);
     objective: an ``ObjectiveConfig``; lr: Adam's learning rate (``step`` may override it);
     frame_positions: ``Units.frame_positions`` (None = evenly spaced frames); guide: a
-    ``rigid_guide.Guide`` of the frames (used when the objective's guide_weight > 0).
+    ``rigid_guide.Guide`` of the frames (used when the objective's guide_weight > 0); stack: the
+    frames' ``PointStack`` at the objective's tau, when the caller has it (``Objective``).
     """
 
     def __init__(
@@ -48,10 +49,11 @@ class Fitter:
         lr: float = 8e-5,
         frame_positions=None,
         guide=None,
+        stack=None,
     ):
         self.field = field
         self.objective = Objective(
-            field, frames, objective or ObjectiveConfig(), frame_positions=frame_positions, guide=guide
+            field, frames, objective or ObjectiveConfig(), frame_positions=frame_positions, guide=guide, stack=stack
         )
         self.optimizer = Adam(field.params, field.grads, lr=lr)
         self.last_good = kernels.ndarray(field.params.shape)  # the weights of the last good cost

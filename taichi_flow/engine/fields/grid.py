@@ -150,7 +150,20 @@ class GridField(Field):
 
     kind = "grid"
 
-    def __init__(self, num_frames: int, origin, vertex_ijk, vertex_fl, n_ref: float, frame_positions=None, **options):
+    def __init__(
+        self,
+        num_frames: int,
+        origin,
+        vertex_ijk,
+        vertex_fl,
+        n_ref: float,
+        frame_positions=None,
+        layout=None,
+        **options,
+    ):
+        """``layout``: (cell keys, cell fl, cell ijk, corner ids, neighbour table), what
+        ``build_cells`` and ``neighbour_table`` give for these (sorted, unique) vertices, when the
+        caller has them already (a stream assembles them from per-frame pieces); None: built here."""
         self.options = _validate(options)
         self.cells = self.options["cells"]
         self.T = int(num_frames)
@@ -178,7 +191,11 @@ class GridField(Field):
                 raise ValueError("GridField: duplicate vertices in the state")
         self.vertex_ijk, self.vertex_fl = ijk.astype(np.int32), fl.astype(np.int32)
         self.num_vertices = V = len(keys)
-        ckeys, cfl, cijk, corners = build_cells(keys, fl, ijk)
+        if layout is not None:
+            ckeys, cfl, cijk, corners, nbr = layout
+        else:
+            ckeys, cfl, cijk, corners = build_cells(keys, fl, ijk)
+            nbr = neighbour_table(keys, fl, ijk, self.L)
         tk, tv, self.mask = build_hash(ckeys, cfl, cijk)
         self.num_cells = len(ckeys)
         self._keys = kernels.from_numpy(tk, dtype=ti.i64)
@@ -190,7 +207,6 @@ class GridField(Field):
         level = fl % self.L
         h = np.asarray(self.cells)
         n = max(self.n_ref, 1.0)
-        nbr = neighbour_table(keys, fl, ijk, self.L)
         self.num_space_pairs = int((nbr[:, :6] >= 0).sum()) // 2
         self.num_time_pairs = int((nbr[:, 6:] >= 0).sum()) // 2
         self._nbr = kernels.from_numpy(nbr, dtype=ti.i32)
