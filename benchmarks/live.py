@@ -60,6 +60,8 @@ def live(rec_path, a):
         lr=a.lr,
         intrinsics=src.intrinsics,
         tracks=a.tracks,
+        queue=a.queue,
+        max_update=a.max_update or None,
     )
     warm = stream.warmup()  # Taichi started and the kernels compiled: the memory from here on
     scorer = FlowScorer(fps=gt.fps, objects=gt.objects)
@@ -160,6 +162,10 @@ def main(argv=None):
     p.add_argument("--max-points", type=int, default=3000)
     p.add_argument("--tracks", type=int, default=256)
     p.add_argument("--lr", type=float, default=None, help="the stream's Adam learning rate (default: Stream's)")
+    p.add_argument("--queue", type=int, default=None, help="frames waiting at most (default: Stream's)")
+    p.add_argument(
+        "--max-update", type=float, default=0.6, help="seconds an update may take (Stream's max_update; 0: none)"
+    )
     p.add_argument("--offline-steps", type=int, default=None, help="cap the offline fit's steps (default: none)")
     p.add_argument("--no-offline", action="store_true")
     p.add_argument(
@@ -201,6 +207,15 @@ def main(argv=None):
         f"| {(off['epe_dynamic'] * 1000) if off else float('nan'):.1f} mm ({off['steps'] if off else '-'}) | {ratio} |"
     )
     print(f"{out['machine']}; {out['uptime']}; {out['date']}; commit {out['commit']}")
+    u, info = max(L["updates"], 1), L["info"]
+    per = ", ".join(
+        f"{k[:-8]} {1000 * info.get(k, 0.0) / u:.0f}"
+        for k in ("prepare_seconds", "build_seconds", "step_seconds", "result_seconds")
+    )
+    print(
+        f"per update (ms): {per}; {L['refined'] / u:.1f} frames and {L['steps'] / u:.1f} steps an update, "
+        f"{L['updates']} updates; TAICHI_FLOW_THREADS={os.environ.get('TAICHI_FLOW_THREADS', '-')}"
+    )
     if a.json:
         with open(a.json, "w") as f:
             json.dump(out, f, indent=1, default=float)

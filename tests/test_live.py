@@ -234,3 +234,146 @@ def test_live_viewer_without_a_display_says_so_in_one_line(rec8, tmp_path, capsy
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and "--no-viewer" in err[0], err
     assert not os.path.exists(tmp_path / "run")
+
+
+# ---- batches: the frames that arrived during an update join the window at once ----------------
+def test_stream_takes_a_burst_in_one_update_and_drops_nothing(rec8):
+    """Six frames offered while nothing refines are one update: every one of them gets its flow
+    (none dropped), the window holds all six and the frame before them for that update, then
+    shrinks back; the batch's flows (30 steps over its 3 objective windows), scored against gt,
+    are well below zero flow's error and no worse than the same frames pushed one by one with
+    the same number of steps."""
+    from taichi_flow import Stream
+    from taichi_flow.fitting.loop import FitConfig
+
+    rec, gt = capture.open(rec8), load_gt(rec8)
+    s = Stream(
+        window=3,
+        budget=0.0,
+        min_steps=5,
+        intrinsics=rec.intrinsics.K,
+        config=FitConfig(max_points=1000),
+        tracks=16,
+        max_update=None,
+    )
+    sizes = []
+    field = s._field
+    s._field = lambda win, start: (sizes.append(len(win)), field(win, start))[1]
+    assert s.push(rec[0]) is None and s.push(rec[1]).index == 1
+    for k in range(2, 8):
+        s.offer(rec[k])
+    s.min_steps = 30
+    res = s.update()
+    assert [r.index for r in res] == list(range(2, 8)) and [r.prev_index for r in res] == list(range(1, 7))
+    assert s.dropped == 0 and all(r.dropped == 0 for r in res) and s.updates == 2
+    assert sizes == [2, 7] and len(s._win) == 3
+    assert s.tracks()["points"].shape == (8, 16, 3)
+    pairs = [(r.prev_index, r.prev_pixels, r.prev_flow) for r in res]
+    zero = [(j, p, np.zeros_like(f)) for j, p, f in pairs]
+    # the same frames pushed one by one with the same steps in all (5 a push)
+    one = Stream(window=3, budget=0.0, min_steps=5, intrinsics=rec.intrinsics.K, config=FitConfig(max_points=1000))
+    one.push(rec[0])
+    one.push(rec[1])
+    each = [one.push(rec[k]) for k in range(2, 8)]
+    assert one.steps == s.steps == 5 + 30
+    batch, pushed = _score(pairs, gt), _score([(r.prev_index, r.prev_pixels, r.prev_flow) for r in each], gt)
+    assert batch < 0.7 * _score(zero, gt) and batch <= pushed, (batch, pushed)
+
+
+def test_stream_update_takes_what_it_can_refine_in_max_update(rec8):
+    """Once an update's costs are measured, an update takes at most the newest frames it can
+    refine within max_update seconds; the older waiting ones are dropped and counted."""
+    from taichi_flow import Stream
+    from taichi_flow.fitting.loop import FitConfig
+
+    rec = capture.open(rec8)
+    s = Stream(window=3, budget=0.0, min_steps=1, intrinsics=rec.intrinsics.K, config=FitConfig(max_points=500))
+    s.push(rec[0])
+    s.push(rec[1])
+    s.max_update = 1e-6  # less than any update: one frame at a time
+    for k in range(2, 7):
+        s.offer(rec[k])
+    res = s.update()
+    assert [r.index for r in res] == [6] and s.dropped == 4 and res[0].dropped == 4
+    s.max_update = None
+    for k in range(7, 8):
+        s.offer(rec[k])
+    assert [r.index for r in s.update()] == [7] and s.dropped == 4
+
+
+def test_window_order_steps_every_new_pair_first():
+    """Each new pair (j, j + 1), j >= first_pair, lies in one of the first windows stepped; the
+    order visits every window once."""
+    from taichi_flow.fitting.stream import window_order
+
+    for T in range(2, 20):
+        W = min(5, T)
+        nw = T - W + 1
+        for first_pair in range(0, T - 1):
+            order = window_order(nw, W, first_pair)
+            assert sorted(order) == list(range(nw))
+            cover = window_order(nw, W, first_pair, cover=True)
+            assert order[: len(cover)] == cover
+            for j in range(first_pair, T - 1):
+                assert any(a <= j and j + 1 <= a + W - 1 for a in cover), (T, first_pair, j, cover)
+            assert len(cover) <= -(-(T - 1 - first_pair) // max(W - 1, 1)) + 1
+
+
+def test_stream_field_is_the_grid_fields_own_build(rec8):
+    """The window's field, assembled from per-frame pieces: its vertices are the corners of the
+    cells that frames k - reach .. k + reach occupy on the stream's origin (computed here from the
+    points), and its cell table, hash and neighbour table are what GridField builds itself from
+    those vertices; its warm start is chunked.grid_warm_params' (which interpolates)."""
+    from taichi_flow import Stream
+    from taichi_flow.engine.fields.grid import GridField
+    from taichi_flow.engine.fields.grid_layout import CORNERS
+    from taichi_flow.fitting.chunked import grid_warm_params
+    from taichi_flow.fitting.loop import FitConfig
+
+    rec = capture.open(rec8)
+    s = Stream(
+        window=4,
+        budget=0.0,
+        min_steps=2,
+        intrinsics=rec.intrinsics.K,
+        config=FitConfig(max_points=800),
+        max_update=None,
+    )
+    checked = []
+    field_fn, warm_fn = s._field, s._warm_params
+
+    def field(win, start):
+        f, gk = field_fn(win, start)
+        reach, L = f.options["reach"], f.L
+        assert f.options["margin"] == 0
+        for k in range(len(win)):
+            for lv, h in enumerate(f.cells):
+                pts = np.concatenate([win[j].model for j in range(max(0, k - reach), min(len(win), k + reach + 1))])
+                occ = np.unique(np.floor((pts - s._origin) / h).astype(np.int64), axis=0)
+                want = np.unique((occ[:, None, :] + CORNERS[None]).reshape(-1, 3), axis=0)
+                got = f.vertex_ijk[f.vertex_fl == k * L + lv]
+                np.testing.assert_array_equal(got, want)
+        ref = GridField(f.T, f.origin, f.vertex_ijk, f.vertex_fl, f.n_ref, **f.options)
+        for a in ("_cellv", "_nbr", "_keys", "_vals"):
+            np.testing.assert_array_equal(getattr(f, a).to_numpy(), getattr(ref, a).to_numpy())
+        checked.append(len(win))
+        return f, gk
+
+    def warm(f, gk, start):
+        got = warm_fn(f, gk, start)
+        p = s._prev
+        if p is not None:
+            st = {"vertex_ijk": p["ijk"], "vertex_fl": p["fl"], "origin": p["origin"]}
+            prev = {"params": p["params"].reshape(-1), "state": st, "field_config": {"num_frames": p["T"]}}
+            want = grid_warm_params(prev, p["start"], f, start)
+            assert np.abs(want).max() > 0
+            np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+        return got
+
+    s._field, s._warm_params = field, warm
+    for k in range(6):
+        s.push(rec[k])
+    s.offer(rec[6])
+    s.offer(rec[7])
+    s.update()
+    assert checked == [2, 3, 4, 4, 4, 4]

@@ -423,6 +423,13 @@ def add_parser(subparsers):
     s.add_argument("--window", type=int, default=5, help="frames in the sliding window")
     s.add_argument("--budget", type=float, default=0.3, help="seconds of optimiser steps per update")
     s.add_argument("--min-steps", type=int, default=5, help="optimiser steps per update at least")
+    s.add_argument(
+        "--max-update",
+        type=float,
+        default=0.6,
+        help="seconds an update may take: it takes the newest frames it can refine in that time, "
+        "the older waiting ones are dropped (0: every waiting frame)",
+    )
     s.add_argument("--max-points", type=int, default=None, help="points per frame at most (default: the preset's)")
     s.add_argument("--guide", choices=("auto", "rigid", "off"), default="auto", help="the guide on each new pair")
     s.add_argument("--tracks", type=int, default=256, help="track query points from the first frame (0: none)")
@@ -462,6 +469,8 @@ def _live(a):
         raise LiveError(f"--window must be >= 2 frames, got {a.window}")
     if not a.budget >= 0:
         raise LiveError(f"--budget must be seconds >= 0, got {a.budget}")
+    if not a.max_update >= 0:
+        raise LiveError(f"--max-update must be seconds >= 0, got {a.max_update}")
     src = _source(a)
     viewer = LiveViewer(spawn=True) if a.viewer else (LiveViewer(rrd=a.rrd) if a.rrd else None)
     writer = LiveWriter(
@@ -473,6 +482,7 @@ def _live(a):
             "fps": getattr(src, "fps", a.fps),
             "window": a.window,
             "budget_s": a.budget,
+            "max_update_s": a.max_update or None,
         },
     )
     from taichi_flow.fitting.loop import FitConfig
@@ -494,6 +504,7 @@ def _live(a):
         guide=None if a.guide == "auto" else a.guide,
         intrinsics=lambda: src.intrinsics,  # a watched folder's: known when its first frame is read
         tracks=a.tracks,
+        max_update=a.max_update or None,
     )
     failure = None
     if not quiet:

@@ -1,14 +1,19 @@
 """A sliding-window fit that follows new frames (``taichi_flow.Stream``): live flow and tracks.
 
-Each update takes the frames that arrived since the last one (at most ``window - 1``), appends them
-to a window of the last ``window`` frames and refines a grid field of that window for ``budget``
-seconds of optimiser steps (``Fitter.step``, the fit loop's step). The field is built anew for
-every window (its vertices follow the window's points) and warm-started from the previous
-window's: each vertex takes the previous field's displacements at its place and frame, frames
-past the previous window continue its last frame (``chunked.grid_warm_params``, what ``--chunk``
-does between chunks). The rigid guide runs only on the new pairs (consecutive frames); the
-guesses of older pairs are kept with their frames, so a window's guide is assembled, not
-recomputed.
+Each update takes every frame that arrived since the last one (a batch), appends them to a
+window of the last ``window`` frames (a batch of ``window`` frames or more gets the frame before
+it alone, so the window holds the batch and one more) and refines a grid field of that window for
+``budget`` seconds of optimiser steps (``Fitter.step``, the fit loop's step), first over the
+objective windows that hold the new pairs (``window_order``: each new pair gets a step at least).
+The field is built anew for every window (its vertices follow the window's points) but from
+pieces kept per frame while the frame is in the window: its occupied cells, each frame's vertex
+set, cell table and neighbours at each level (``_block``, ``_link``) and the Chamfer's grid of its
+points (``PointStack`` parts); only the hash over the window's cells is rebuilt. It is
+warm-started from the previous window's field: each vertex takes the previous field's
+displacements at its place and frame, frames past the previous window continue its last frame
+(what ``chunked.grid_warm_params`` does between ``--chunk`` chunks; on the stream's one origin a
+key lookup). The rigid guide runs only on the new pairs (consecutive frames); the guesses of
+older pairs are kept with their frames, so a window's guide is assembled, not recomputed.
 
 Results: a new frame's backward flow (towards the frame before it) and the previous frame's
 forward flow (towards the new frame), metres in each frame's own coordinates, as flow.npz
@@ -16,7 +21,13 @@ holds them (docs/formats.md), and the tracks carried to the new frame by that fo
 
 Keeping up: ``offer`` (thread-safe, never blocks) holds at most ``queue`` frames that wait for
 the next ``update``; a frame offered while the queue is full pushes out the oldest waiting one,
-which is dropped and counted (``dropped``). ``push`` offers a frame and updates at once.
+which is dropped and counted (``dropped``). ``push`` offers a frame and updates at once. The
+updates measure their own costs (seconds per step, and per frame taken of everything else) and
+the frames' arrival rate: an update takes at most the newest frames it can refine within
+``max_update`` seconds (the older waiting ones are dropped, counted), and its steps get
+``budget`` seconds, or less when the frames arrive faster than that leaves time for (the
+batch's arrival time less the update's other work), so that batches do not grow from update to
+update; ``min_steps`` steps always.
 
 Memory: a window's arrays are Taichi ndarrays (freed with their field and fitter, which the next
 window replaces); the stream keeps the window's frames, the tracks' positions per frame (Q x 3
@@ -77,11 +88,34 @@ class _Item:
     bw: np.ndarray | None = None
     wb: np.ndarray | None = None
     occ: list | None = None  # per level: the packed (i, j, k) cells its points occupy (the stream's origin)
+    stacks: dict | None = None  # the Chamfer's grid of its points, per truncation (PointStack parts)
 
+
+# frames waiting at most by default: about a second of a 15 fps camera, so that a burst (or an
+# update slower than the arrivals) is taken in one batch instead of dropped
+QUEUE = 16
 
 # the stream's Adam learning rate over the fit's (FitConfig.lr): a window gets a few steps, not a
 # fit's hundreds (BENCHMARKS.md "Live")
 LR_GAIN = 5.0
+
+
+def window_order(num_windows: int, W: int, first_pair: int, cover: bool = False) -> list:
+    """The order an update steps its objective windows in (window a holds frames a .. a + W - 1):
+    first the windows that hold the new pairs (from frame ``first_pair`` on), newest first, one in
+    every W - 1 (consecutive ones share a frame, so every new pair is in one of them), then every
+    other window, newest first in the same strides. ``cover``: the first group alone."""
+    stride = max(W - 1, 1)
+    last = num_windows - 1
+    target = min(max(first_pair, 0), last)
+    first = list(range(last, target, -stride))
+    if not first or first[-1] > target:
+        first.append(target)
+    if cover:
+        return first
+    taken = set(first)
+    rest = [a for off in range(stride) for a in range(last - off, -1, -stride) if a not in taken]
+    return first + rest
 
 
 class Stream:
@@ -90,9 +124,11 @@ class Stream:
     config: a ``FitConfig`` (default: ``preset='auto'``, the grid field; only the grid field
     streams), resolved once on the first two frames (preset, cells, truncation radii, guide);
     ``guide``: "rigid" or "off" (default: the resolved config's: rigid where it has a rigid
-    part, off otherwise). budget: seconds of optimiser steps per update (``min_steps`` at
-    least, ``max_steps`` at most); lr: Adam's learning rate (default ``LR_GAIN`` x the config's).
-    queue: frames waiting at most (default ``window - 1``).
+    part, off otherwise). budget: seconds of optimiser steps per update at most (``min_steps``
+    at least, ``max_steps`` at most; less when frames arrive faster); lr: Adam's learning rate
+    (default ``LR_GAIN`` x the config's). queue: frames waiting at most (default ``QUEUE``, or
+    ``window - 1`` when larger); max_update: seconds an update may take, which bounds the frames
+    it takes (None: every waiting frame).
     intrinsics: (3, 3) K for capture Frames with depth; preprocessing: ``capture.preprocess``
     options for them (voxel_size, depth_range, workspace, ...). tracks: the number of track
     query points sampled from the first frame (seeded), or a (Q, 3) array of them (metres).
@@ -113,6 +149,7 @@ class Stream:
         tracks=256,
         seed: int = 0,
         lr: float | None = None,
+        max_update: float | None = 0.6,
     ):
         if not (isinstance(window, int) and window >= 2):
             raise ValueError(f"Stream: window must be an integer >= 2 frames, got {window!r}")
@@ -120,9 +157,18 @@ class Stream:
             raise ValueError(f"Stream: budget must be seconds >= 0, got {budget!r}")
         if guide not in (None, "rigid", "off"):
             raise ValueError(f"Stream: guide must be 'rigid' or 'off', got {guide!r}")
+        if max_update is not None and not (isinstance(max_update, (int, float)) and max_update > 0):
+            raise ValueError(f"Stream: max_update must be seconds > 0 or None, got {max_update!r}")
         self.window, self.budget = window, float(budget)
+        self.max_update = None if max_update is None else float(max_update)
+        self._rate = None  # frames offered per second (moving average)
+        self._last_offer = None
+        self._frame_cost = None  # an update's seconds besides its steps, per frame it took (moving average)
+        self._step_cost = None  # seconds per optimiser step (moving average)
+        self._last_step_seconds = 0.0
+        self._t_update = 0.0
         self.min_steps, self.max_steps = int(min_steps), max_steps
-        self.queue = int(queue) if queue is not None else window - 1
+        self.queue = int(queue) if queue is not None else max(window - 1, QUEUE)
         if self.queue < 1:
             raise ValueError(f"Stream: queue must be >= 1, got {queue!r}")
         base = config or FitConfig(progress=False)
@@ -142,7 +188,7 @@ class Stream:
         self.lr = lr  # None: LR_GAIN x the config's
         self._pending: collections.deque = collections.deque()
         self._lock = threading.Lock()
-        self._win: collections.deque = collections.deque(maxlen=window)
+        self._win: collections.deque = collections.deque()  # the window's frames (a batch may widen it)
         self._prev = None  # the previous window's field: {"params", "state", "field_config"}, its start
         self._count = 0  # frames taken into the stream (sequence index of the next one)
         self._offered = 0
@@ -158,7 +204,8 @@ class Stream:
         self._depths: dict = {}  # a depth frame's index -> its depth image, until its tracks are carried
         self.info: dict = {}
         self._origin = None  # the grid's origin (model units), fixed while every point lies above it
-        self._verts: dict = {}  # (frame indices of a frame's neighbourhood, level) -> its packed vertices
+        self._verts: dict = {}  # (frame indices of a frame's neighbourhood, level) -> its block (_block)
+        self._links: dict = {}  # (two consecutive neighbourhoods, level) -> the same vertex in both (_link)
 
     # ---- taking frames -----------------------------------------------------------------
     def offer(self, frame, arrived: float | None = None) -> None:
@@ -166,6 +213,10 @@ class Stream:
         never blocks. When ``queue`` frames already wait, the oldest is dropped (counted)."""
         t = time.perf_counter() if arrived is None else float(arrived)
         with self._lock:
+            if self._last_offer is not None and t > self._last_offer:
+                r = 1.0 / (t - self._last_offer)
+                self._rate = r if self._rate is None else 0.8 * self._rate + 0.2 * r
+            self._last_offer = t
             self._pending.append((frame, t, self._offered))
             self._offered += 1
             while len(self._pending) > self.queue:
@@ -186,10 +237,17 @@ class Stream:
     def update(self) -> list:
         """Refine the window with the frames waiting (none: nothing to do); their results, oldest
         first (a first frame alone gives none)."""
+        t_update = time.perf_counter()
         with self._lock:
             taken = list(self._pending)
             self._pending.clear()
+            cap = self._batch_cap()
+            if len(taken) > cap:  # more than an update can refine in max_update: the oldest go
+                self.dropped += len(taken) - cap
+                taken = taken[-cap:]
         items = [it for it in (self._prepare(f, t, k) for f, t, k in taken) if it is not None]
+        self._add_seconds("prepare_seconds", time.perf_counter() - t_update)
+        self._t_update = t_update
         if not items:
             return []
         if self._count == 0 and not self.track_points:
@@ -211,9 +269,34 @@ class Stream:
             self._win.append(it)
             self._count += 1
             new.append(it)
+        # this update's window: the last ``window`` frames, or every new frame and the one before
+        while len(self._win) > max(self.window, len(new) + 1):
+            self._win.popleft()
         if len(self._win) < 2:
             return []
-        return self._refine(new)
+        out = self._refine(new)
+        while len(self._win) > self.window:  # the next update's context
+            self._win.popleft()
+        other = time.perf_counter() - self._t_update - self._last_step_seconds
+        sample = max(other, 0.0) / len(new)
+        self._frame_cost = sample if self._frame_cost is None else 0.7 * self._frame_cost + 0.3 * sample
+        return out
+
+    def _batch_cap(self) -> int:
+        """The most frames one update takes: what it can refine within ``max_update`` seconds
+        (min_steps steps and, per frame, the update's other work, as measured so far)."""
+        if self.max_update is None or self._frame_cost is None or self._step_cost is None:
+            return self.queue
+        room = self.max_update - self.min_steps * self._step_cost
+        return int(min(max(room / max(self._frame_cost, 1e-6), 1), self.queue))
+
+    def _step_budget(self, frames: int) -> float:
+        """Seconds of steps for an update of ``frames`` new frames: ``budget``, or less when the
+        frames arrive faster: the time they took to arrive less the update's other work (so that
+        the next batch is no larger than this one)."""
+        if self._rate is None or self._frame_cost is None:
+            return self.budget
+        return min(self.budget, max(frames / self._rate - frames * self._frame_cost, 0.0))
 
     def warmup(self) -> float:
         """Compile the step's kernels (and import what the set-up imports) on a small made-up
@@ -370,17 +453,15 @@ class Stream:
         from taichi_flow.engine import kernels
         from taichi_flow.engine.fitter import Fitter
         from taichi_flow.engine.objective import Objective
-        from taichi_flow.fitting.chunked import grid_warm_params
 
         cfg, units = self.cfg, self.units
         win = list(self._win)
         T = len(win)
         start = self._count - T  # the window's first frame, in the stream's frame count
         models = [it.model for it in win]
-        field = self._field(win)
-        if self._prev is not None:
-            prev, prev_start = self._prev
-            field.load_params(grid_warm_params(prev, prev_start, field, start))
+        t_build = time.perf_counter()
+        field, gkeys = self._field(win, start)
+        field.load_params(self._warm_params(field, gkeys, start))
         frames_ti = [kernels.from_numpy(p) for p in models]
         guide = self._window_guide(win) if self.guide is not None else None
         obj = replace(cfg.objective, tau=self._tau)
@@ -392,32 +473,41 @@ class Stream:
             if guide is not None:
                 wide = replace(wide, guide_weight=float(cfg.guide_weight))
         lr = self.lr if self.lr is not None else LR_GAIN * cfg.lr
-        fitter = Fitter(field, frames_ti, wide or obj, lr=lr, guide=guide)
+        first = wide or obj
+        fitter = Fitter(field, frames_ti, first, lr=lr, guide=guide, stack=self._stack(win, first.tau))
         nw = fitter.num_windows
-        # the windows holding the new frames first (the last windows), then the rest in turn
-        order = list(range(nw - 1, -1, -1))
+        order = window_order(nw, fitter.objective.W, T - len(new) - 1)
+        min_steps = max(self.min_steps, len(window_order(nw, fitter.objective.W, T - len(new) - 1, cover=True)))
+        self._add_seconds("build_seconds", time.perf_counter() - t_build)
+        budget = self._step_budget(len(new))
         t0 = time.perf_counter()
         steps, bad = 0, None
         narrowed = wide is None
         while True:
             el = time.perf_counter() - t0
-            if steps >= self.min_steps and el >= self.budget:
+            if steps >= min_steps and el >= budget:
                 break
             if self.max_steps is not None and steps >= self.max_steps:
                 break
-            if not narrowed and (el >= 0.4 * self.budget and steps >= max(self.min_steps // 2, 1)):
-                fitter.objective = Objective(field, frames_ti, obj, guide=guide)
+            if not narrowed and (el >= 0.4 * budget and steps >= max(min_steps // 2, 1)):
+                fitter.objective = Objective(field, frames_ti, obj, guide=guide, stack=self._stack(win, obj.tau))
                 narrowed = True
             res = fitter.step(order[steps % nw], lr, divergence_cost=cfg.divergence_cost)
             steps += 1
             if not res.ok:
                 bad = res.status
                 break
+        self._last_step_seconds = sec = time.perf_counter() - t0
+        self._add_seconds("step_seconds", sec)
+        per = sec / max(steps, 1)
+        self._step_cost = per if self._step_cost is None else 0.7 * self._step_cost + 0.3 * per
+        t_out = time.perf_counter()
         if bad is not None:
             self.info["bad_steps"] = self.info.get("bad_steps", 0) + 1
         self.steps += steps
         self.updates += 1
         # the results, frame by frame (new frames are the window's last)
+        flows = self._pair_flows(field, win, [T - len(new) + k for k in range(len(new))])
         out = []
         now_q = None
         for k, it in enumerate(new):
@@ -425,10 +515,8 @@ class Stream:
             if j == 0:  # the stream's first frame: no pair yet
                 continue
             prev_it = win[j - 1]
-            tb = units.time(j, T)
             ta = units.time(j - 1, T)
-            back = units.flow_to_metres(field.evaluate(it.model, tb, -1.0)).astype(np.float32)
-            fwd = units.flow_to_metres(field.evaluate(prev_it.model, ta, +1.0)).astype(np.float32)
+            back, fwd = flows[j]
             tracks = None
             if self.track_points:
                 q = self.track_points[-1]
@@ -457,29 +545,110 @@ class Stream:
                     dropped=self.dropped,
                 )
             )
-        self._prev = (
-            {"params": field.params.to_numpy(), "state": field.state(), "field_config": field.config()},
-            start,
-        )
+        self._prev = {
+            "keys": gkeys,
+            "params": field.params.to_numpy().reshape(-1, 6),
+            "origin": field.origin,
+            "ijk": field.vertex_ijk,
+            "fl": field.vertex_fl,
+            "T": T,
+            "start": start,
+        }
         del fitter, field, frames_ti
+        self._add_seconds("result_seconds", time.perf_counter() - t_out)
         return out
 
-    def _field(self, win):
+    def _pair_flows(self, field, win, js):
+        """{j: (frame j's backward flow, frame j - 1's forward flow)} in metres (float32), for
+        window positions j >= 1, evaluated in one launch."""
+        from taichi_flow.engine import kernels
+
+        units, T = self.units, len(win)
+        js = [j for j in js if j >= 1]
+        if not js:
+            return {}
+        segs, xs, o = [], [], 0
+        for j in js:
+            for pts, t, d in ((win[j].model, units.time(j, T), -1.0), (win[j - 1].model, units.time(j - 1, T), 1.0)):
+                segs.append((o, o, len(pts), t, d))
+                xs.append(pts)
+                o += len(pts)
+        x = kernels.from_numpy(np.concatenate(xs))
+        res = kernels.ndarray(x.shape)
+        field.forward_segments(x, res, segs, save=False)
+        f = units.flow_to_metres(res.to_numpy().astype(np.float64)).astype(np.float32)
+        out, k = {}, 0
+        for j in js:
+            out[j] = tuple(f[segs[k + i][0] : segs[k + i][0] + segs[k + i][2]] for i in (0, 1))
+            k += 2
+        return out
+
+    def _add_seconds(self, key, sec):
+        self.info[key] = self.info.get(key, 0.0) + sec
+
+    def _warm_params(self, field, gkeys, start):
+        """The field's parameters warm-started from the previous window's field: each vertex
+        takes the previous field's displacements at its place and frame, frames past the previous
+        window its last frame's (``chunked.grid_warm_params``). On the stream's one origin a
+        vertex is a vertex of the previous field or absent from it (zero), so this is a lookup of
+        the (frame, level, cell) keys; after an origin change, grid_warm_params' interpolation."""
+        prev = self._prev
+        V = field.num_vertices
+        if prev is None:
+            return np.zeros(6 * V)
+        if not np.array_equal(prev["origin"], field.origin):
+            from taichi_flow.fitting.chunked import grid_warm_params
+
+            st = {"vertex_ijk": prev["ijk"], "vertex_fl": prev["fl"], "origin": prev["origin"]}
+            p = {"params": prev["params"].reshape(-1), "state": st, "field_config": {"num_frames": prev["T"]}}
+            return grid_warm_params(p, prev["start"], field, start)
+        from taichi_flow.engine.fields.grid_layout import COORD_MAX
+
+        L = field.L
+        unit = np.int64(COORD_MAX) ** 3
+        last = prev["start"] + prev["T"] - 1  # frames past it continue it
+        fl = gkeys // unit
+        g = fl // L
+        q = gkeys + (np.minimum(g, last) - g) * L * unit
+        pk = prev["keys"]
+        pos = np.minimum(np.searchsorted(pk, q), len(pk) - 1)
+        hit = pk[pos] == q
+        out = np.zeros((V, 6))
+        out[hit] = prev["params"][pos[hit]]
+        return out.reshape(-1)
+
+    def _stack(self, win, tau):
+        """The window's PointStack at radius2 tau, from each frame's grid (built once per frame)."""
+        from taichi_flow.engine.chamfer import PointStack
+
+        key = float(tau)
+        parts = [(it.stacks or {}).get(key) for it in win]
+        st = PointStack([it.model for it in win], radius2=key, parts=parts)
+        for it, part in zip(win, st.parts):
+            if it.stacks is None:
+                it.stacks = {}
+            it.stacks[key] = part
+        return st
+
+    def _field(self, win, start):
         """The window's GridField: the vertices ``build_vertices`` would store (frame k: the corners
         of the cells that frames k - reach .. k + reach occupy, dilated by margin), from each
         frame's occupied cells (found once, when it arrives) and each frame's vertex set (kept
-        while its neighbourhood stays in the window), on one origin for the whole stream."""
+        while its neighbourhood stays in the window), on one origin for the whole stream; the
+        field's cell table and neighbour table likewise from per-frame pieces (``_block``,
+        ``_link``), assembled. Also the vertices' keys with the stream's frame count as their
+        frame (``pack(frame * L + level, i, j, k)``, ascending), the next window's warm start."""
         from taichi_flow.engine.fields.grid import DEFAULTS, GridField
-        from taichi_flow.engine.fields.grid_layout import COORD_MAX, CORNERS, dilation, pack, unpack_ijk as unpack
+        from taichi_flow.engine.fields.grid_layout import COORD_MAX, pack
 
         fc = dict(self.cfg.field_config())
         fc.pop("kind", None)
         opts = {**DEFAULTS, **fc}
-        cells, reach, margin = [float(h) for h in opts["cells"]], int(opts["reach"]), int(opts["margin"])
+        cells, reach = [float(h) for h in opts["cells"]], int(opts["reach"])
         L, T = len(cells), len(win)
         lo = np.min([it.model.min(0) for it in win], 0)
         hi = np.max([it.model.max(0) for it in win], 0)
-        pad = (margin + 2) * max(cells)
+        pad = (int(opts["margin"]) + 2) * max(cells)
         if (
             self._origin is None
             or np.any(lo - pad < self._origin)
@@ -487,12 +656,11 @@ class Stream:
         ):
             self._origin = lo - pad - 2.0 * self.units.scale  # 2 m of slack below the first points
             self._verts.clear()
+            self._links.clear()
             for it in win:
                 it.occ = None
         origin = self._origin
-        dil = dilation(margin) if margin else None
         zero = np.zeros(1, np.int64)
-
         for it in win:
             if it.occ is None:
                 it.occ = []
@@ -501,29 +669,94 @@ class Stream:
                     it.occ.append(np.unique(pack(zero, c[:, 0], c[:, 1], c[:, 2])))
         keep = {it.index for it in win}
         self._verts = {k: v for k, v in self._verts.items() if set(k[0]) <= keep}
-        ijk_all, fl_all = [], []
+        self._links = {k: v for k, v in self._links.items() if set(k[0]) <= keep and set(k[1]) <= keep}
+        nbs = [tuple(win[j].index for j in range(max(0, k - reach), min(T, k + reach + 1))) for k in range(T)]
+        blocks = [[self._block(win, k, reach, lv, nbs[k], int(opts["margin"])) for lv in range(L)] for k in range(T)]
+        sizes = np.array([[len(b["keys"]) for b in row] for row in blocks], np.int64)
+        off = np.concatenate([[0], np.cumsum(sizes.reshape(-1))])[:-1].reshape(T, L)
+        unit = np.int64(COORD_MAX) ** 3
+        ijk, fl, gk, ck, cfl, cijk, corners, nbr = [], [], [], [], [], [], [], []
         for k in range(T):
-            nb = tuple(win[j].index for j in range(max(0, k - reach), min(T, k + reach + 1)))
             for lv in range(L):
-                v = self._verts.get((nb, lv))
-                if v is None:
-                    occ = np.unique(
-                        np.concatenate([win[j].occ[lv] for j in range(max(0, k - reach), min(T, k + reach + 1))])
-                    )
-                    c = unpack(occ)
-                    if dil is not None:
-                        c = unpack(np.unique(pack(zero, *((c[:, None, :] + dil[None]).reshape(-1, 3).T))))
-                    corners = (c[:, None, :] + CORNERS[None]).reshape(-1, 3)
-                    v = self._verts[(nb, lv)] = unpack(
-                        np.unique(pack(zero, corners[:, 0], corners[:, 1], corners[:, 2]))
-                    )
-                ijk_all.append(v)
-                fl_all.append(np.full(len(v), k * L + lv, np.int64))
-        ijk = np.concatenate(ijk_all)
-        fl = np.concatenate(fl_all)
-        order = np.argsort(pack(fl, ijk[:, 0], ijk[:, 1], ijk[:, 2]), kind="stable")
+                b, o, f = blocks[k][lv], off[k, lv], k * L + lv
+                n = len(b["keys"])
+                ijk.append(b["ijk"])
+                fl.append(np.full(n, f, np.int64))
+                gk.append(b["keys"] + ((start + k) * L + lv) * unit)
+                ck.append(b["ckeys"] + f * unit)
+                cfl.append(np.full(len(b["ckeys"]), f, np.int64))
+                cijk.append(b["cijk"])
+                corners.append(np.where(b["corners"] >= 0, b["corners"] + o, -1))
+                t = np.full((n, 2), -1, np.int64)
+                if k > 0:
+                    back = self._link(blocks[k - 1][lv], b, nbs[k - 1], nbs[k], lv)[1]
+                    t[:, 0] = np.where(back >= 0, back + off[k - 1, lv], -1)
+                if k < T - 1:
+                    fwd = self._link(b, blocks[k + 1][lv], nbs[k], nbs[k + 1], lv)[0]
+                    t[:, 1] = np.where(fwd >= 0, fwd + off[k + 1, lv], -1)
+                nbr.append(np.concatenate([np.where(b["nbr"] >= 0, b["nbr"] + o, -1), t], 1))
+        layout = (
+            np.concatenate(ck),
+            np.concatenate(cfl),
+            np.concatenate(cijk),
+            np.concatenate(corners).astype(np.int32),
+            np.concatenate(nbr).astype(np.int32),
+        )
         n_ref = float(np.mean([len(it.model) for it in win]))
-        return GridField(T, origin, ijk[order].astype(np.int32), fl[order].astype(np.int32), n_ref, **fc)
+        field = GridField(
+            T,
+            origin,
+            np.concatenate(ijk).astype(np.int32),
+            np.concatenate(fl).astype(np.int32),
+            n_ref,
+            layout=layout,
+            **fc,
+        )
+        return field, np.concatenate(gk)
+
+    def _block(self, win, k, reach, lv, nb, margin):
+        """Frame k's vertices at level lv (window frames ``nb`` around it) with their cells and
+        spatial neighbours, in block-local ids (``grid_layout.build_cells``, ``neighbour_table``
+        on the block alone): kept while those frames stay in the window."""
+        from taichi_flow.engine.fields.grid_layout import (
+            CORNERS,
+            build_cells,
+            dilation,
+            neighbour_table,
+            pack,
+            unpack_ijk as unpack,
+        )
+
+        b = self._verts.get((nb, lv))
+        if b is not None:
+            return b
+        zero = np.zeros(1, np.int64)
+        T = len(win)
+        occ = np.unique(np.concatenate([win[j].occ[lv] for j in range(max(0, k - reach), min(T, k + reach + 1))]))
+        c = unpack(occ)
+        if margin:
+            dil = dilation(margin)
+            c = unpack(np.unique(pack(zero, *((c[:, None, :] + dil[None]).reshape(-1, 3).T))))
+        corners = (c[:, None, :] + CORNERS[None]).reshape(-1, 3)
+        keys = np.unique(pack(zero, corners[:, 0], corners[:, 1], corners[:, 2]))
+        ijk = unpack(keys)
+        fl0 = np.zeros(len(keys), np.int64)
+        ckeys, _, cijk, cv = build_cells(keys, fl0, ijk)
+        nbr = neighbour_table(keys, fl0, ijk, 1)[:, :6]
+        b = self._verts[(nb, lv)] = {"keys": keys, "ijk": ijk, "ckeys": ckeys, "cijk": cijk, "corners": cv, "nbr": nbr}
+        return b
+
+    def _link(self, a, b, nba, nbb, lv):
+        """The same vertex in consecutive frames' blocks a, b (one level): (a's in b, b's in a),
+        block-local ids, -1 where absent; kept like the blocks."""
+        key = (nba, nbb, lv)
+        v = self._links.get(key)
+        if v is None:
+            ka, kb = a["keys"], b["keys"]
+            pa = np.minimum(np.searchsorted(kb, ka), len(kb) - 1)
+            pb = np.minimum(np.searchsorted(ka, kb), len(ka) - 1)
+            v = self._links[key] = (np.where(kb[pa] == ka, pa, -1), np.where(ka[pb] == kb, pb, -1))
+        return v
 
     # ---- tracks ---------------------------------------------------------------------------
     def _start_tracks(self, first: _Item):
