@@ -18,7 +18,11 @@ field queried through ``query.flow_at`` (so with the run's poses, in the common 
   it is confident (weight > 0.5; sequence.npz's ``guide_fw`` / ``guide_bw`` point data), NaN where
   there is none. The rigid guide's guesses are not kept in the run folder (history.json holds
   only its coverage and seconds), so it is no signal here;
-- ``speed``: |f - median f|, the vector's motion apart from its frame's dominant one.
+- ``speed``: min(|f - median f|, |f|), the vector's motion apart from its frame's dominant one,
+  and never more than its own motion (a still point of a frame that a moving object fills is
+  not moving "apart");
+- ``spacing``: the distance from p to its nearest neighbour in its own frame (the sampling's
+  spacing there: a Chamfer residual of a few spacings is what sparse sampling gives anyway).
 
 The confidence is a logistic function of those signals, each distance divided by the preset's
 relaxed threshold ``tau`` (1 cm tabletop, 10 cm LiDAR: ``presets.PRESETS[..].metrics``) so the
@@ -28,7 +32,8 @@ constants carry across scales:
            + b_count  log(1 + count)       + b_spread  log(1 + spread / tau)
            + b_front  log(1 + max(-gap - tol, 0) / tau) + b_behind [free_space == +1]
            + b_guide  log(1 + guide / tau)   (0 without a confident guess)
-           + b_speed  log(1 + |f - median f| / tau)  (its motion apart from the frame's dominant one)
+           + b_speed  log(1 + speed / tau)   (its motion apart from the frame's dominant one)
+           + b_sampled log(1 + chamfer / spacing)  (the Chamfer residual in sampling spacings)
     confidence = 1 / (1 + exp(-z))
 
 read as the probability that the vector's end-point error is below ``tau``. ``COEFFICIENTS`` are
@@ -48,9 +53,9 @@ from capture.geometry import inverse_transform, project_points, rigid_transform,
 from taichi_flow.analysis.query import check_poses, flow_at
 from taichi_flow.units import Units
 
-FEATURES = ("cycle", "chamfer", "count", "spread", "front", "behind", "guide", "speed")
+FEATURES = ("cycle", "chamfer", "count", "spread", "front", "behind", "guide", "speed", "sampled")
 # b0 then one coefficient per FEATURES entry; see PROVENANCE
-COEFFICIENTS = (6.76, -2.417, -0.9873, -0.3605, -2.128, -0.2186, -0.3244, -0.6283, -3.016)
+COEFFICIENTS = (5.586, -2.324, -0.3418, 0.1025, -1.495, -0.1895, -0.3024, -0.08349, -3.94, -0.6194)
 PROVENANCE = (
     "benchmarks/confidence.py --fit on the quality suite's six tune scenes (tabletop-s0, fast-small-s1, "
     "garment-s2, garment-real-2f-s21, garment-5f-s24, body-depth-5f-s31; tabletop preset, grid field, "
@@ -107,7 +112,7 @@ def pair_signals(
     coordinates). flow: the points' flow to that frame when already computed (N, 3). depth, K:
     frame ``frame + direction``'s depth image (H, W) metres and intrinsics for the free-space
     test (points in camera axes). guide: optional (guess (N, 3) metres, weight (N,)), the colour
-    guide's towards that frame. Returns {"flow", "cycle", "chamfer", "count", "spread", "gap",
+    guide's towards that frame. Returns {"flow", "cycle", "chamfer", "count", "spread", "spacing", "gap",
     "free_space", "guide"}, one (N,) entry each ("flow" (N, 3))."""
     from scipy.spatial import cKDTree
 
@@ -120,7 +125,7 @@ def pair_signals(
     N = len(p)
     out = {
         "flow": np.zeros((0, 3), np.float32),
-        **{key: np.zeros(0) for key in ("cycle", "chamfer", "spread", "gap", "guide")},
+        **{key: np.zeros(0) for key in ("cycle", "chamfer", "spread", "spacing", "gap", "guide")},
         "count": np.zeros(0, np.int64),
         "free_space": np.zeros(0, np.int8),
     }
@@ -143,11 +148,13 @@ def pair_signals(
         chamfer, count = np.full(N, np.inf), np.zeros(N, np.int64)
     kk = min(int(k), N - 1)
     if kk >= 1:
-        _, idx = cKDTree(p).query(p, kk + 1)
+        d_self, idx = cKDTree(p).query(p, kk + 1)
+        spacing = np.asarray(d_self)[:, 1]
         fn = f[idx[:, 1:]].astype(np.float64)  # (N, k, 3) the neighbours' flow
         spread = np.linalg.norm(fn - f[:, None, :], axis=2).mean(1)
     else:
         spread = np.zeros(N)
+        spacing = np.full(N, np.nan)
     gap, fs = free_space(p1, depth, K, tol=tol)
     dg = np.full(N, np.nan)
     if guide is not None:
@@ -160,6 +167,7 @@ def pair_signals(
         chamfer=chamfer,
         count=count,
         spread=spread,
+        spacing=spacing,
         gap=gap,
         free_space=fs,
         guide=dg,
@@ -207,17 +215,32 @@ def features(signals: dict, tau: float, tol: float = None) -> np.ndarray:
         (np.asarray(signals["free_space"]) == 1).astype(np.float64),
         np.log1p(np.nan_to_num(np.asarray(signals["guide"], np.float64), nan=0.0) / tau),
         np.log1p(_relative_speed(signals["flow"]) / tau),
+        _sampled(signals, tau),
     ]
     return np.stack([np.asarray(c, np.float64) for c in cols], 1)
 
 
 def _relative_speed(flow) -> np.ndarray:
-    """|f - median f| per vector: its motion apart from the frame's dominant one (a panning
-    camera moves every point alike)."""
+    """min(|f - median f|, |f|) per vector: its motion apart from the frame's dominant one (a
+    panning camera moves every point alike), at most its own (where a moving object fills the
+    frame, the median is its motion, and a still point does not move apart from it)."""
     f = np.asarray(flow, np.float64)
     if len(f) == 0:
         return np.zeros(0)
-    return np.linalg.norm(f - np.median(f, axis=0), axis=1)
+    return np.minimum(np.linalg.norm(f - np.median(f, axis=0), axis=1), np.linalg.norm(f, axis=1))
+
+
+def _sampled(signals: dict, tau: float) -> np.ndarray:
+    """log(1 + chamfer / spacing): the Chamfer residual in the point's own sampling spacings
+    (``spacing`` at least 1 % of tau; 0 where there is no spacing: a lone point, older dicts)."""
+    ch = np.minimum(np.asarray(signals["chamfer"], np.float64), 1e6)
+    sp = signals.get("spacing")
+    if sp is None:
+        return np.zeros(len(ch))
+    sp = np.asarray(sp, np.float64)
+    with np.errstate(invalid="ignore"):
+        out = np.log1p(ch / np.maximum(sp, 0.01 * tau))
+    return np.where(np.isfinite(sp), out, 0.0)
 
 
 def logistic(X: np.ndarray, coefficients=COEFFICIENTS) -> np.ndarray:
