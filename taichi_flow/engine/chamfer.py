@@ -57,6 +57,13 @@ _MIN_BUCKETS = 64
 # tabletop density of ~6,000 points per frame); 2 = side r / 2 and a 125-cell search that
 # stops early (faster for dense clouds, ~50,000 points per frame). See bench_chamfer.py.
 CELLS_PER_RADIUS = 1
+# An objective's stack takes finer cells where its clouds are dense at its radius
+# (``cells_per_radius_for``): the fewest cells per radius s (at most MAX_CELLS_PER_RADIUS) at which
+# a point's cell of side r / s holds, on average over the points, at most DENSE_CELL points,
+# counting surfaces (r / s cells hold about 1 / s^2 of an r cell's points). A LiDAR sweep holds
+# 190-800 at radii 1.4-2.9 m, where s = 2-3 take 25-35 % off a step; a tabletop frame of 6,000
+# points ~60 at 4 cm (s = 1). The answers are the same at any s (an exact search).
+DENSE_CELL, MAX_CELLS_PER_RADIUS = 100.0, 3
 _SCAN_BLOCK = _MIN_BUCKETS  # buckets per block of the parallel prefix sum (divides every T)
 
 
@@ -78,6 +85,25 @@ def _serial_build(n: int, build: str = "auto") -> bool:
 
 
 BUILDS = ("auto", "serial", "parallel")
+
+
+def cells_per_radius_for(clouds, radius2: float, dense: float = DENSE_CELL, most: int = MAX_CELLS_PER_RADIUS) -> int:
+    """The cells per radius of a stack of ``clouds`` ((N, 3) model units) searched within
+    sqrt(radius2): the least s <= ``most`` with occupancy / s^2 <= ``dense``, where the occupancy
+    is the largest cloud's point-weighted mean count of points in a point's own cell of side r
+    (what a query's first cell costs)."""
+    sizes = [len(c) for c in clouds]
+    if not sizes or max(sizes) == 0:
+        return 1
+    p = np.asarray(clouds[int(np.argmax(sizes))], np.float64).reshape(-1, 3)
+    p = p[np.isfinite(p).all(1)]
+    if len(p) == 0:
+        return 1
+    _, n = np.unique(np.floor(p / math.sqrt(radius2)).astype(np.int64), axis=0, return_counts=True)
+    occupancy = float((n.astype(np.float64) ** 2).sum() / len(p))
+    return next((s for s in range(1, most) if occupancy / s**2 <= dense), most)
+
+
 # How the Y -> X direction's gradient reaches its rows (several targets may share a nearest
 # warped point): "atomic" adds from every query at once (the GPU's; the order of the adds, and
 # so the float rounding, changes from run to run), "fold": each query writes its term to a
@@ -909,33 +935,22 @@ class PointStack:
     ``points`` the same rows in each cloud's own order (the Y -> X queries'; spatially coherent).
     ``clouds``: (N_c, 3) ndarrays of runtime.real() or NumPy arrays, model units."""
 
-    def __init__(self, clouds, radius2: float = 2.0, cells_per_radius: int = CELLS_PER_RADIUS, parts=None):
-        """``parts``: per cloud, None or the ``parts`` entry a stack of the same radius2 and
-        cells_per_radius built for that very cloud before (its grid, not rebuilt: a stream's
-        frames stay in its window for several updates); ``self.parts`` holds every cloud's."""
+    def __init__(self, clouds, radius2: float = 2.0, cells_per_radius: int = CELLS_PER_RADIUS):
         self.grid = g = PointGrid(radius2, cells_per_radius)  # the cell size, search order; builds each cloud
         self.radius2 = g.radius2
         spts, sidx, start = [], [], []
         self.sizes, self.poff, self.boff, self.shift = [], [], [], []
-        self.parts = []
         p = b = 0
-        for i, c in enumerate(clouds):
-            part = parts[i] if parts is not None else None
-            if part is None:
-                g.build(c)
-                n = g.num_points
-                if n:
-                    nb = g._nbuckets
-                    part = (n, nb, g._shift, g.spts.to_numpy()[:n], g.sidx.to_numpy()[:n], g.start.to_numpy()[: nb + 1])
-                else:
-                    part = (0, _MIN_BUCKETS, _hash_shift(_MIN_BUCKETS), None, None, None)
-            self.parts.append(part)
-            n, nb, shift = part[:3]
+        for c in clouds:
+            g.build(c)
+            n = g.num_points
             if n:
-                spts.append(part[3])
-                sidx.append(part[4])
-                start.append(part[5].astype(np.int64) + p)
+                nb, shift = g._nbuckets, g._shift
+                spts.append(g.spts.to_numpy()[:n])
+                sidx.append(g.sidx.to_numpy()[:n])
+                start.append(g.start.to_numpy()[: nb + 1].astype(np.int64) + p)
             else:
+                nb, shift = _MIN_BUCKETS, _hash_shift(_MIN_BUCKETS)
                 start.append(np.full(nb + 1, p, np.int64))
             self.sizes.append(n)
             self.poff.append(p)
