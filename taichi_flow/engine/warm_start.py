@@ -8,6 +8,8 @@ themselves, every frame and both directions in each step:
 
     min_params  sum_(t, d)  1 / N_t  sum_i m_i |f(P_t,i, t, d) - G_i|^2   (+ the field's own prior)
 
+(m_i: the guess's weight times its keep factor, ``priors.pull_weights``)
+
 (``priors.guide_pull``: the same value and gradient as the objective's guide term, weight 1),
 on a seeded subsample of at most ``MAX_TOTAL`` points in all (``MIN_POINTS`` per frame at
 least), by Adam with a cosine learning rate from ``lr_boost`` x the fit's lr down to the fit's lr over
@@ -31,16 +33,19 @@ from taichi_flow.units import time_feature
 STEPS, LR_BOOST = 150, 20.0
 # points the regression uses, over all frames (a seeded subsample of each frame, at least
 # MIN_POINTS per frame): the field is smooth at its cells' scale, and the regression costs 2
-# evaluations a point a step (30 frames at 6,000 points, all of them: 40 s of a 2-core CPU)
-MAX_TOTAL, MIN_POINTS = 60000, 1000
+# evaluations a point a step (30 frames at 6,000 points, all of them: 40 s of a 2-core CPU); a
+# LiDAR pair's 10,000 points a frame give the same fit as its 30,000 in a third of the time
+# (BENCHMARKS.md, "Where a plain fit's time goes")
+MAX_TOTAL, MIN_POINTS = 20000, 1000
 
 
 def subsample(frames, guide, indices):
     """frames and guide (any dataclass with per-frame lists forward, backward, wf, wb) restricted to
     ``indices[t]`` of each frame t."""
     pick = lambda lst: [np.asarray(a)[i] for a, i in zip(lst, indices)]  # noqa: E731
+    keep = {k: pick(getattr(guide, k)) for k in ("kf", "kb") if getattr(guide, k, None) is not None}
     return pick(frames), dataclasses.replace(
-        guide, forward=pick(guide.forward), backward=pick(guide.backward), wf=pick(guide.wf), wb=pick(guide.wb)
+        guide, forward=pick(guide.forward), backward=pick(guide.backward), wf=pick(guide.wf), wb=pick(guide.wb), **keep
     )
 
 
