@@ -7,11 +7,20 @@ plateau estimate's accuracy at 10 % of the steps (history.json's ``estimates``).
 Recordings:
 - ``tabletop-30``: ``taichi-flow synth REC --frames 30`` (640x480, synthetic, ground truth);
 - ``av2-pair``: the shared Argoverse 2 LiDAR pair (../shared/data/av2_pair), when present;
+- ``lidar-74k``: a denser LiDAR pair with fast movers, when the AV2 pair is present: its two sweeps
+  with the ground kept (about 71k points each) and six car-sized boxes moving 1.0-1.5 m per frame
+  (``lidar_static.py``'s boxes), written as a point-cloud folder: like a held-out pair of 60-100k
+  points with vehicles at 10-15 m/s;
 - ``rgbd-pair``: a two-frame RGB-D pair (the shared garment pair, ../shared/data/garment_pair_nogt,
   when present, else ``synth --frames 2``);
 - ``long-300``: ``synth --frames 300`` fitted with ``--chunk 60`` (skip it with ``--skip-long``).
 
     python benchmarks/end_to_end.py [--work DIR] [--skip-long] [--only NAME ...] [--arch cpu|cuda]
+        [--baseline CHECKOUT]
+
+``--baseline CHECKOUT``: a checkout of another commit (``git worktree add /tmp/base COMMIT``);
+each recording is then fitted by it too, right before today's code, from the same recording
+(its rows are marked ``@ base``), so the two are measured in one run on one machine.
 """
 
 from __future__ import annotations
@@ -56,14 +65,55 @@ HEAD = {
 }
 
 
-def tf(*args, **kw):
+def tf(*args, root: str = ROOT, **kw):
+    """``taichi-flow ARGS`` of the checkout ``root`` (its CLI module where it lives at that commit)."""
+    module = (
+        "taichi_flow.app.cli"
+        if os.path.exists(os.path.join(root, "taichi_flow", "app", "cli.py"))
+        else "taichi_flow.cli"
+    )
     return subprocess.run(
-        [sys.executable, "-m", "taichi_flow.app.cli", *map(str, args)],
-        cwd=ROOT,
+        [sys.executable, "-m", module, *map(str, args)],
+        cwd=root,
         text=True,
-        env={**os.environ, "PYTHONPATH": ROOT},
+        env={**os.environ, "PYTHONPATH": root},
         **kw,
     )
+
+
+def lidar_pair(path: str, seed: int = 0, cars: int = 6, speeds=(1.0, 1.5)) -> str:
+    """The ``lidar-74k`` point-cloud folder at ``path`` (module docstring), made once."""
+    if os.path.exists(os.path.join(path, "frame_000001.npy")):
+        return path
+    import numpy as np
+    from scipy.spatial import cKDTree
+
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    import capture
+    from lidar_static import CAR, _box_points, _yaw
+
+    rec = capture.open(os.path.join(SHARED, "av2_pair"))
+    p0, p1 = (np.asarray(p, np.float64) for p in rec.to_sequence(remove_ground=False).points)
+    rng = np.random.default_rng(seed)
+    trees = cKDTree(p0), cKDTree(p1)
+    ground = float(np.percentile(p0[:, 2], 5))
+    placed, tries = [], 0
+    while len(placed) < cars and tries < 5000:  # free places: no point within the box and its path
+        tries += 1
+        c = rng.uniform(-40, 40, 2)
+        heading, speed = rng.uniform(-np.pi, np.pi), rng.uniform(*speeds)
+        centre = np.array([c[0], c[1], ground + 0.45 + CAR[2] / 2])
+        step = _yaw(heading) @ np.array([speed, 0.0, 0.0])
+        ok = np.hypot(*c) >= 6 and all(np.linalg.norm(centre[:2] - k[0][:2]) > 8 for k in placed)
+        ok = ok and not any(t.query_ball_point(centre + f * step, 3.2) for t in trees for f in (0.0, 0.5, 1.0))
+        if ok:
+            placed.append((centre, heading, step))
+    a = [p0] + [_box_points(c, h, rng) for c, h, _ in placed]
+    b = [p1] + [_box_points(c + st, h, rng) for c, h, st in placed]
+    os.makedirs(path, exist_ok=True)
+    for i, pts in enumerate((a, b)):
+        np.save(os.path.join(path, f"frame_{i:06d}.npy"), np.concatenate(pts).astype(np.float32))
+    return path
 
 
 def recordings(work: str, skip_long: bool) -> list:
@@ -83,6 +133,7 @@ def recordings(work: str, skip_long: bool) -> list:
     av2 = os.path.join(SHARED, "av2_pair")
     if os.path.isdir(av2):
         out.append(("av2-pair", av2, []))
+        out.append(("lidar-74k", lidar_pair(os.path.join(work, "lidar-74k")), []))
     garment = os.path.join(SHARED, "garment_pair_nogt")
     out.append(("rgbd-pair", garment if os.path.isdir(garment) else synth("rgbd-pair", "--frames", 2), []))
     if not skip_long:
@@ -103,12 +154,12 @@ def at_ten_percent(h: dict):
     return e[2] / n, e[3] / secs
 
 
-def fit_one(name: str, path: str, extra: list, work: str, arch: str) -> dict:
+def fit_one(name: str, path: str, extra: list, work: str, arch: str, root: str = ROOT) -> dict:
     run = os.path.join(work, "runs", name)
     shutil.rmtree(run, ignore_errors=True)
     args = ["fit", path, "--out", run, *extra] + (["--arch", arch] if arch else [])
     t0 = time.perf_counter()
-    r = tf(*args, capture_output=True)
+    r = tf(*args, root=root, capture_output=True)
     wall = time.perf_counter() - t0
     with open(os.path.join(work, f"{name}.log"), "w") as f:
         f.write(r.stdout + "\n---- stderr ----\n" + r.stderr)
@@ -138,7 +189,7 @@ def table(rows: list) -> str:
     head = (
         ["recording", "whole command s"]
         + [HEAD[c] + " s" for c in cols]
-        + ["steps", "converged?", "estimate at 10 % (steps, s)"]
+        + ["guide + warm start", "steps", "converged?", "estimate at 10 % (steps, s)"]
     )
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
@@ -149,6 +200,8 @@ def table(rows: list) -> str:
         for c in cols:
             v = r["phases"].get(c)
             cells.append("-" if v is None else (f"{v['seconds']:.1f}" if isinstance(v, dict) else f"{v:.1f}"))
+        gw = sum(r["phases"].get(c) or 0.0 for c in ("guide", "warm_start"))
+        cells.append(f"{100 * gw / r['wall']:.0f} %")
         cells.append(str(r["steps"]))
         cells.append("yes" if r["stop"] == "converged" else f"no ({r['stop']})")
         t = r.get("ten")
@@ -163,6 +216,7 @@ def main(argv=None):
     p.add_argument("--skip-long", action="store_true", help="leave out the 300-frame chunked recording")
     p.add_argument("--only", nargs="*", help="only these recordings (names as in the table)")
     p.add_argument("--arch", default=None, choices=("cpu", "cuda"), help="--arch of the fits (default: fit's)")
+    p.add_argument("--baseline", default=None, help="a checkout of another commit, fitted beside today's code")
     a = p.parse_args(argv)
     os.makedirs(a.work, exist_ok=True)
     rows = []
@@ -174,8 +228,11 @@ def main(argv=None):
             file=sys.stderr,
             flush=True,
         )
-        rows.append(fit_one(name, path, extra, a.work, a.arch))
-        print(f"  {rows[-1]['wall']:.1f} s", file=sys.stderr, flush=True)
+        for root in ([os.path.abspath(a.baseline)] if a.baseline else []) + [ROOT]:
+            tag = f"{name} @ base" if root != ROOT else name
+            rows.append(fit_one(name, path, extra, a.work, a.arch, root=root))
+            rows[-1]["name"] = tag
+            print(f"  {tag}: {rows[-1]['wall']:.1f} s", file=sys.stderr, flush=True)
     print(table(rows))
     print(
         "\nestimate at 10 %: the fit's expected total steps and seconds at the first estimate past 10 % of its "
