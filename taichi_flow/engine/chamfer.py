@@ -935,22 +935,33 @@ class PointStack:
     ``points`` the same rows in each cloud's own order (the Y -> X queries'; spatially coherent).
     ``clouds``: (N_c, 3) ndarrays of runtime.real() or NumPy arrays, model units."""
 
-    def __init__(self, clouds, radius2: float = 2.0, cells_per_radius: int = CELLS_PER_RADIUS):
+    def __init__(self, clouds, radius2: float = 2.0, cells_per_radius: int = CELLS_PER_RADIUS, parts=None):
+        """``parts``: per cloud, None or the ``parts`` entry a stack of the same radius2 and
+        cells_per_radius built for that very cloud before (its grid, not rebuilt: a stream's
+        frames stay in its window for several updates); ``self.parts`` holds every cloud's."""
         self.grid = g = PointGrid(radius2, cells_per_radius)  # the cell size, search order; builds each cloud
         self.radius2 = g.radius2
         spts, sidx, start = [], [], []
         self.sizes, self.poff, self.boff, self.shift = [], [], [], []
+        self.parts = []
         p = b = 0
-        for c in clouds:
-            g.build(c)
-            n = g.num_points
+        for i, c in enumerate(clouds):
+            part = parts[i] if parts is not None else None
+            if part is None:
+                g.build(c)
+                n = g.num_points
+                if n:
+                    nb = g._nbuckets
+                    part = (n, nb, g._shift, g.spts.to_numpy()[:n], g.sidx.to_numpy()[:n], g.start.to_numpy()[: nb + 1])
+                else:
+                    part = (0, _MIN_BUCKETS, _hash_shift(_MIN_BUCKETS), None, None, None)
+            self.parts.append(part)
+            n, nb, shift = part[:3]
             if n:
-                nb, shift = g._nbuckets, g._shift
-                spts.append(g.spts.to_numpy()[:n])
-                sidx.append(g.sidx.to_numpy()[:n])
-                start.append(g.start.to_numpy()[: nb + 1].astype(np.int64) + p)
+                spts.append(part[3])
+                sidx.append(part[4])
+                start.append(part[5].astype(np.int64) + p)
             else:
-                nb, shift = _MIN_BUCKETS, _hash_shift(_MIN_BUCKETS)
                 start.append(np.full(nb + 1, p, np.int64))
             self.sizes.append(n)
             self.poff.append(p)

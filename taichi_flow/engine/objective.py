@@ -185,7 +185,9 @@ class Objective:
     caller zeroes them and resets the field's tape).
     """
 
-    def __init__(self, field, frames, config: ObjectiveConfig | None = None, frame_positions=None, guide=None):
+    def __init__(
+        self, field, frames, config: ObjectiveConfig | None = None, frame_positions=None, guide=None, stack=None
+    ):
         self.field = field
         self.frames = list(frames)
         self.T = len(self.frames)
@@ -204,8 +206,11 @@ class Objective:
         for n in self.sizes:
             self.foff.append(self.foff[-1] + n)
         clouds = [p.to_numpy() if isinstance(p, ti.Ndarray) else np.asarray(p) for p in self.frames]
-        self.stack = PointStack(
-            clouds, radius2=self.cfg.tau, cells_per_radius=cells_per_radius_for(clouds, self.cfg.tau)
+        # stack: the frames' PointStack at radius2 = tau when the caller has built it (a stream)
+        self.stack = (
+            stack
+            if stack is not None
+            else PointStack(clouds, radius2=self.cfg.tau, cells_per_radius=cells_per_radius_for(clouds, self.cfg.tau))
         )
         self.allP = self.stack.points  # the frames stacked in their own order
         self.chamfer = ChamferBatch(self.stack)
