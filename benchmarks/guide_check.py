@@ -182,7 +182,7 @@ def main():
     a = p.parse_args()
     over = {k: json.loads(v) for k, _, v in (kv.partition("=") for kv in a.opt)}
     for name in a.scenes.split(","):
-        if name.startswith("lidar-static-s"):  # benchmarks/lidar_static.py's pair, seed N
+        if name.startswith("lidar-static-"):  # benchmarks/lidar_static.py's pair, seed N
             print(lidar_static_line(name, a.guide, over), flush=True)
             continue
         path, opts, seq, cfg, units, frames = prepared(name, a.cache)
