@@ -64,3 +64,41 @@ def test_guide_for_leaves_point_clouds_to_their_preset():
     lidar = presets.get("lidar")
     seq = _seq([_fragmented(rng), _fragmented(rng)], pixels=False)
     assert presets.guide_for(lidar, seq) == presets.guide_for(lidar, seq, {}) == "rigid"
+
+
+def _with_colour_guesses(seq):
+    """``seq`` with the appearance guide's point data (zero guesses, full confidence)."""
+    for k in ("guide_fw", "guide_bw"):
+        seq.point_data[k] = [np.zeros((len(p), 3), np.float32) for p in seq.points]
+        seq.point_data[k + "_w"] = [np.ones(len(p), np.float32) for p in seq.points]
+    return seq
+
+
+def test_resolve_pulls_harder_on_the_colour_flow_over_a_fast_deforming_surface():
+    """The plain fit's guide pull (loop.resolve, presets.GUIDE_PULL): appearance+nonrigid (a
+    fragmented scene with colour) moving beyond PULL_MOTION x the truncation radius gets its pull;
+    the same scene still, and the rigid guide, keep the default; weights the caller set are kept."""
+    from taichi_flow.fitting.loop import FitConfig, resolve
+
+    rng = np.random.default_rng(3)
+    far = presets.PULL_MOTION * np.sqrt(2.0) / presets.get("tabletop").scale + 0.1  # metres
+    a = _fragmented(rng)
+    fast = _with_colour_guesses(_seq([a, a + np.float32([0.0, 0.0, far])]))
+    still = _with_colour_guesses(_seq([a, _fragmented(rng)]))  # the same patches, resampled
+    whole = _with_colour_guesses(_seq([_whole(rng), _whole(rng) + np.float32([0.0, 0.0, far])]))
+    default = FitConfig().guide_weight
+    pull = presets.GUIDE_PULL["appearance+nonrigid"]
+    assert pull > default
+    cfg = resolve(FitConfig(), fast)
+    assert cfg.guide == "appearance+nonrigid"
+    assert cfg.auto["motion_m_per_frame"]["bound"] > presets.PULL_MOTION * np.sqrt(2.0) / 35.0
+    assert cfg.guide_weight == cfg.guide_final_weight == cfg.auto["guide_weight"] == pull
+    cfg = resolve(FitConfig(), still)
+    assert cfg.guide == "appearance+nonrigid" and cfg.guide_weight == default and "guide_weight" not in cfg.auto
+    cfg = resolve(FitConfig(), whole)
+    assert cfg.guide == "rigid+appearance"
+    assert cfg.guide_weight == cfg.guide_final_weight == default and "guide_weight" not in cfg.auto
+    cfg = resolve(FitConfig(guide_weight=5.0), fast)  # the caller's weights are kept
+    assert (cfg.guide_weight, cfg.guide_final_weight) == (5.0, default)
+    cfg = resolve(FitConfig(guide="appearance+nonrigid"), fast)  # a guide named, not auto: its weights
+    assert cfg.guide_weight == default

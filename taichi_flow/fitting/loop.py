@@ -106,7 +106,9 @@ class FitConfig:
     # scene), off under a named preset
     guide: str = "auto"
     # its weight (ObjectiveConfig.guide_weight) in the stages before the last, and in the last one
-    # (the same by default: a guide dropped in the last stage lets a deforming surface's error rise)
+    # (the same by default: a guide dropped in the last stage lets a deforming surface's error rise;
+    # under preset auto the chosen guide's presets.GUIDE_PULL where the two are left at 3 and the
+    # motion is beyond the Chamfer's reach)
     guide_weight: float = 3.0
     guide_final_weight: float = 3.0
     auto: dict | None = None  # what --preset auto / --field auto measured and chose (resolve)
@@ -280,6 +282,12 @@ def resolve(cfg: FitConfig, seq: Sequence) -> FitConfig:
             coarse_cell=m.get("coarse_cell", False),
         )
         auto["motion_m_per_frame"] = est.as_dict()
+        pull = presets.GUIDE_PULL.get(changes.get("guide", cfg.guide)) if cfg.guide == "auto" else None
+        default = FitConfig.__dataclass_fields__["guide_weight"].default
+        fine = math.sqrt(tau) / scale  # metres: the Chamfer's own reach
+        if pull is not None and est.bound > presets.PULL_MOTION * fine:
+            if cfg.guide_weight == default and cfg.guide_final_weight == default:
+                changes["guide_weight"] = changes["guide_final_weight"] = auto["guide_weight"] = pull
         auto["plane_removed"] = bool((seq.meta.get("preprocessing") or {}).get("remove_plane", False))
         auto["radii_m"] = list(ch.radii)
         if cfg.radii is None:

@@ -103,6 +103,17 @@ GUIDE_CHOICES = (
     "rigid+nonrigid",
 )
 
+# The guide's pull under --preset auto (FitConfig.guide_weight and guide_final_weight, when left
+# at their default 3), by the guide chosen, where the motion estimate's bound is over PULL_MOTION
+# times the preset's truncation radius (motion the Chamfer terms cannot see). The colour flow
+# spread over a deforming surface by the deformation graph (appearance+nonrigid: a garment at
+# room scale on Kinect-class depth, moving 15-40 cm a frame) is pulled harder: the Chamfer terms
+# of a noisy, fragmented surface otherwise pull it onto the nearest next-frame points and undo
+# guesses better than the fit. A slow scene keeps 3 (the real static room seen by a moving
+# camera, 3 cm a frame, lost 30 % at 30), and so do the rendered tabletops' rigid+appearance
+# (a harder pull costs the deforming cloth). The figures: BENCHMARKS.md, "Quality of the plain fit".
+GUIDE_PULL, PULL_MOTION = {"appearance+nonrigid": 30.0}, 2.0
+
 
 def guide_parts(value: str) -> list:
     """The guides of a FitConfig.guide value, in order ([] for "off"); a ValueError naming the
