@@ -4,7 +4,8 @@ curled, twisted sheet with depth noise, flying points and holes (tests/deforming
 oracle: the known deformation) guessed at >= 90 % of its points and better than zero flow; the
 error dropping with true correspondences at 5 % of the points; the forward-backward weights;
 the Guide's shapes; options validation; a failed pair fitted again from the next pair's motion
-(oracle: a known translation), a consistent one kept."""
+(oracle: a known translation), a consistent one kept; the soft check's weights (oracle: guesses
+whose forward-backward error is known)."""
 
 import numpy as np
 import pytest
@@ -204,6 +205,77 @@ def test_forward_backward_check():
     assert (ng._weights(src, moved, same, cKDTree(dst), o) == 0).all()
 
 
+def test_soft_check_weights_fall_linearly():
+    """A long guess (its tolerance fb_rel |G| above fb_tol) that fails the forward-backward check by
+    less than fb_soft x its tolerance: weight (fb_soft - e) / (fb_soft - 1) for its error e in
+    tolerances, x unmatched_weight without a partner within corr (oracle: the other direction's warp
+    is a uniform translation, so e is known per point); a short guess that fails stays at 0, guesses
+    that pass keep their weight; fb_soft = 1: unchanged."""
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(5)
+    n = 600
+    src = rng.random((n, 3)) * 10
+    x = np.array([1.0, 0.0, 0.0])
+    o = ng.NonrigidOptions(spacings=(2.0,), corr=0.01, max_motion=5.0, huber=0.1, fb_tol=1.0, fb_rel=0.5)
+    o1 = ng.NonrigidOptions(spacings=(2.0,), corr=0.01, max_motion=5.0, huber=0.1, fb_tol=1.0, fb_soft=1.0)
+    half = np.arange(n) % 2 == 0  # every other moved point has a partner in the other frame
+    # long guesses carried back 1 short of their start: e = (L - 1) / max(1, L / 2)
+    L = np.repeat([0.5, 1.8, 2.5, 3.0, 4.0, 6.0], n // 6)
+    moved = src + L[:, None] * x
+    back = ng.Graph.identity(src[:40] + 3 * x, 2.0, 4)
+    back.t[:] = -x  # W_back(moved) = src + (L - 1) x
+    e = (L - 1.0) / np.maximum(1.0, 0.5 * L)  # 0.5, 0.8 (pass); 1.2, 1.33, 1.5, 1.67 (fail)
+    tree = cKDTree(moved[half])
+    hard = ng._weights(src, moved, back, tree, o)
+    want_hard = np.where(e <= 1, np.where(half, 1.0, 0.5), 0.0)
+    np.testing.assert_allclose(hard, want_hard)
+    soft = ng._softened(src, moved, hard, back, tree, o)
+    want = np.where(e <= 1, want_hard, (2.0 - e) * np.where(half, 1.0, 0.5))
+    np.testing.assert_allclose(soft, want, atol=1e-6)
+    assert soft[L == 2.5].max() == pytest.approx(0.8)
+    np.testing.assert_array_equal(ng._softened(src, moved, hard, back, tree, o1), hard)
+    # a short guess (0.5: tolerance fb_tol) carried back 0.8 past its start: e = 1.3, stays 0
+    moved = src + 0.5 * x
+    past = ng.Graph.identity(src[:40], 2.0, 4)
+    past.t[:] = -1.8 * x  # W_past(moved) = src - 1.3 x
+    hard = ng._weights(src, moved, past, cKDTree(moved), o)
+    assert (hard == 0).all()
+    assert (ng._softened(src, moved, hard, past, cKDTree(moved), o) == 0).all()
+
+
+def test_soft_check_changes_weights_only_where_the_check_failed(sheet):
+    """The whole guide with the soft check (the default) and a hard one (fb_soft = 1): depth only,
+    the same guesses, the same weights where the hard check passed, and a weight in [0, 1]
+    elsewhere; with a prior (its guesses fill the points that fail), the same weights."""
+    from dataclasses import replace
+
+    sc, frames, soft, helped, _ = sheet
+    o = ng.options_for(frames, "tabletop", SCALE)
+    assert o.fb_soft > 1
+    hard = ng.nonrigid_guide(frames, replace(o, fb_soft=1.0))
+    rng = np.random.default_rng(7)  # the fixture's prior, again
+    m = [(rng.random(len(p)) < 0.05).astype(np.float32) for p in frames]
+    back = ds.position(sc, sc["rest"][1], 0) - sc["frames"][1]
+    prior = Guide(
+        [sc["flow"][0] * SCALE, np.zeros_like(frames[1])],
+        [np.zeros_like(frames[0]), back * SCALE],
+        [m[0], np.zeros(len(frames[1]), np.float32)],
+        [np.zeros(len(frames[0]), np.float32), m[1]],
+        [],
+    )
+    helped_hard = ng.nonrigid_guide(frames, replace(o, fb_soft=1.0), prior=prior)
+    for x, y in zip(helped.wf + helped.wb, helped_hard.wf + helped_hard.wb):
+        np.testing.assert_array_equal(x, y)
+    for a, b in ((soft.forward, hard.forward), (soft.backward, hard.backward)):
+        for x, y in zip(a, b):
+            np.testing.assert_array_equal(x, y)
+    for ws, wh in ((soft.wf, hard.wf), (soft.wb, hard.wb)):
+        for x, y in zip(ws, wh):
+            np.testing.assert_array_equal(x[y > 0], y[y > 0])
+            assert ((x >= 0) & (x <= 1)).all()
+
+
 @pytest.mark.parametrize(
     "kw, msg",
     [
@@ -222,6 +294,8 @@ def test_forward_backward_check():
         (dict(revisit=1.5), "revisit"),
         (dict(reg=-1.0), "reg"),
         (dict(max_points=8), "max_points"),
+        (dict(fb_soft=0.5), "fb_soft"),
+        (dict(fb_soft=True), "fb_soft"),
     ],
 )
 def test_options_validation(kw, msg):
@@ -312,8 +386,12 @@ def test_revisit_recovers_a_failed_pair_from_the_next_one():
     keep = fw[1].copy(), bw[2].copy()
     nrm = [ng.normals(p) for p in frames]
     trees = [cKDTree(p) for p in frames]
-    taken = ng._revisit(frames, 0, fw, bw, wf, wb, nrm, trees, o, None, np.random.default_rng(0))
+    checks = {}
+    taken = ng._revisit(frames, 0, fw, bw, wf, wb, nrm, trees, o, None, np.random.default_rng(0), checks)
     assert taken == [True, True]
+    # the graphs the new weights were checked against (for the soft check) give those weights again
+    np.testing.assert_array_equal(ng._weights(frames[0], frames[0] + fw[0], checks[(0, 1)], trees[1], o), wf[0])
+    np.testing.assert_array_equal(ng._weights(frames[1], frames[1] + bw[1], checks[(1, -1)], trees[0], o), wb[1])
     ef = np.linalg.norm(fw[0] - d, axis=1) / SCALE
     eb = np.linalg.norm(bw[1] + d, axis=1) / SCALE
     assert np.quantile(ef, 0.95) < 0.006 and np.quantile(eb, 0.95) < 0.006, (

@@ -38,7 +38,11 @@ Newcombe et al. CVPR 2015, and Neural Non-Rigid Tracking, Bozic et al. NeurIPS 2
    other direction's warp carries W(p) back to within max(``fb_tol``, ``fb_rel`` |G|) of p
    (forward-backward consistency), weight ``unmatched_weight`` when it does but W(p) has no
    next-frame point within ``corr`` (a part hidden in the other frame: the graph's smooth
-   extrapolation), and 0 when the check fails;
+   extrapolation), and 0 when the check fails; once the pairs are revisited (5.), a guess that
+   fails it by less than ``fb_soft`` x its tolerance, when that tolerance is relative (a long
+   guess) and there is no ``prior`` (depth only: no other guide's guess fills the points that
+   fail), gets a weight falling linearly to 0 there (``_softened``: a walking body's fast foot,
+   guessed short but closer than no guess, where the fit would lay it on the nearest surface);
 5. **revisit**: the pairs are fitted in order, a pair's forward graph starting from the previous
    pair's motion (``velocity``); then, the later pairs first, a pair (not the last) whose check
    fails at more than ``revisit`` of its points is fitted again from the next pair's motion
@@ -94,6 +98,12 @@ class NonrigidOptions:
     max_nodes: int = 1000  # a level with more nodes has its spacing widened (x 1.25 until it has fewer)
     fb_rel: float = 0.5  # forward-backward tolerance relative to the guess's length
     unmatched_weight: float = 0.5  # weight of a consistent guess that lands on no next-frame point
+    # depth only (no prior): a long guess (its tolerance the relative one) that fails the forward-backward
+    # check by less than this factor of its tolerance keeps a weight falling linearly from 1 (at the
+    # tolerance) to 0 (at this factor x it) (``_softened``); 1: a hard check. Without a guess the fit
+    # lays a fast limb's points on the nearest surface, further from the truth than a guess the check
+    # just failed
+    fb_soft: float = 2.0
     velocity: bool = True  # start a pair's forward graph from the previous pair's motion (constant velocity)
     # a pair (not the last) whose guesses fail the forward-backward check at more than this fraction of its
     # points, in either direction, is fitted again from the next pair's motion (``_revisit``); 1: never
@@ -111,6 +121,8 @@ class NonrigidOptions:
                 raise ValueError(
                     f"non-rigid guide option spacings must hold finite lengths > 0 (model units), got {sp!r}"
                 )
+        if not (isinstance(self.fb_soft, (int, float)) and not isinstance(self.fb_soft, bool) and self.fb_soft >= 1):
+            raise ValueError(f"non-rigid guide option fb_soft must be a number >= 1, got {self.fb_soft!r}")
         for name in ("corr", "max_motion", "huber", "fb_tol", "radius_factor"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) and v > 0):
@@ -474,6 +486,7 @@ def nonrigid_guide(frames, options: NonrigidOptions, prior: Guide | None = None,
     wf = [np.zeros(len(p), np.float32) for p in frames]
     wb = [np.zeros(len(p), np.float32) for p in frames]
     rep = []
+    checks = {}  # (frame, direction) -> the other direction's graph its weights were checked against
     for t in range(T - 1):
         a, b = frames[t], frames[t + 1]
         graphs = []
@@ -498,21 +511,26 @@ def nonrigid_guide(frames, options: NonrigidOptions, prior: Guide | None = None,
         fw[t], bw[t + 1] = Wa - a, Wb - b
         wf[t] = _weights(a, Wa, gb, trees[t + 1], o)
         wb[t + 1] = _weights(b, Wb, gf, trees[t], o)
+        checks[(t, 1)], checks[(t + 1, -1)] = gb, gf
     revisits = []
     for t in range(T - 3, -1, -1):  # the later pairs first: each one starts from the next pair's final motion
         failed = max(float(np.mean(wf[t] == 0)), float(np.mean(wb[t + 1] == 0)))
         if failed > o.revisit:
             t0 = time.perf_counter()
             pri = None if prior is None else ((prior.forward[t], prior.wf[t]), (prior.backward[t + 1], prior.wb[t + 1]))
-            taken = _revisit(frames, t, fw, bw, wf, wb, nrm, trees, o, pri, rng)
+            taken = _revisit(frames, t, fw, bw, wf, wb, nrm, trees, o, pri, rng, checks)
             revisits.append({"pair": t, "failed": failed, "taken": taken, "seconds": time.perf_counter() - t0})
+    if o.fb_soft > 1 and prior is None:  # with a prior, its guesses fill the points that fail (make_guide)
+        for t in range(T - 1):
+            wf[t] = _softened(frames[t], frames[t] + fw[t], wf[t], checks[(t, 1)], trees[t + 1], o)
+            wb[t + 1] = _softened(frames[t + 1], frames[t + 1] + bw[t + 1], wb[t + 1], checks[(t + 1, -1)], trees[t], o)
     if report is not None:
         report["directions"] = rep
         report["revisits"] = revisits
     return Guide(forward=fw, backward=bw, wf=wf, wb=wb, clusters=[])
 
 
-def _revisit(frames, t, fw, bw, wf, wb, nrm, trees, o: NonrigidOptions, prior, rng) -> list:
+def _revisit(frames, t, fw, bw, wf, wb, nrm, trees, o: NonrigidOptions, prior, rng, checks=None) -> list:
     """Pair t fitted again from the next pair's motion (``fw``, ``bw``, ``wf``, ``wb`` updated in
     place at t and t+1). The first fit of a pair starts from zero or from the previous pair's
     motion, and non-rigid ICP's nearest neighbours then carry a limb that swings past another
@@ -547,6 +565,8 @@ def _revisit(frames, t, fw, bw, wf, wb, nrm, trees, o: NonrigidOptions, prior, r
         take = bool(np.mean(w2 == 0) < np.mean(weights[i] == 0))
         if take:
             flows[i], weights[i] = moved2 - src, w2
+            if checks is not None:
+                checks[(i, 1 if i == t else -1)] = g_other2
         taken.append(take)
     return taken
 
@@ -580,6 +600,24 @@ def _weights(src, moved, other: Graph, tree_dst, o: NonrigidOptions) -> np.ndarr
     ok = _fb_error(src, moved, other, o) <= 1.0
     matched = np.isfinite(tree_dst.query(moved, distance_upper_bound=o.corr)[0])
     return np.where(ok, np.where(matched, 1.0, o.unmatched_weight), 0.0).astype(np.float32)
+
+
+def _softened(src, moved, weights, other: Graph, tree_dst, o: NonrigidOptions) -> np.ndarray:
+    """``weights`` (from ``_weights``) where the check failed by less than ``fb_soft`` x its
+    tolerance, for a guess long enough that its tolerance is relative (``fb_rel`` |G| > ``fb_tol``):
+    (fb_soft - e) / (fb_soft - 1) for a forward-backward error e (in tolerances), x
+    ``unmatched_weight`` for a guess without a partner within ``corr``. A long guess carried back
+    short of its start by a fraction of its length has its direction and most of its length right
+    (a fast foot guessed short); a short one that fails (a still point near an occluding hand, or at
+    the image's edge, guessed 8 cm off) tells nothing."""
+    out = np.asarray(weights, np.float32).copy()
+    f = np.flatnonzero((out == 0) & (o.fb_rel * np.linalg.norm(moved - src, axis=1) > o.fb_tol))
+    if o.fb_soft <= 1 or not len(f):
+        return out
+    e = _fb_error(src[f], moved[f], other, o)
+    matched = np.isfinite(tree_dst.query(moved[f], distance_upper_bound=o.corr)[0])
+    out[f] = np.clip((o.fb_soft - e) / (o.fb_soft - 1.0), 0.0, 1.0) * np.where(matched, 1.0, o.unmatched_weight)
+    return out
 
 
 def coverage(guide: Guide) -> float:
