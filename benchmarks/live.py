@@ -61,6 +61,7 @@ def live(rec_path, a):
         intrinsics=src.intrinsics,
         tracks=a.tracks,
         queue=a.queue,
+        guide=None if a.guide == "auto" else a.guide,
         max_update=a.max_update or None,
     )
     warm = stream.warmup()  # Taichi started and the kernels compiled: the memory from here on
@@ -158,11 +159,12 @@ def main(argv=None):
     p.add_argument("--fps", type=float, default=15.0)
     p.add_argument("--window", type=int, default=5)
     p.add_argument("--budget", type=float, default=0.3)
-    p.add_argument("--min-steps", type=int, default=5)
+    p.add_argument("--min-steps", type=int, default=1)
     p.add_argument("--max-points", type=int, default=3000)
     p.add_argument("--tracks", type=int, default=256)
     p.add_argument("--lr", type=float, default=None, help="the stream's Adam learning rate (default: Stream's)")
     p.add_argument("--queue", type=int, default=None, help="frames waiting at most (default: Stream's)")
+    p.add_argument("--guide", choices=("auto", "rigid", "off"), default="auto", help="the stream's guide")
     p.add_argument(
         "--max-update", type=float, default=0.6, help="seconds an update may take (Stream's max_update; 0: none)"
     )

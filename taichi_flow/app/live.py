@@ -422,7 +422,12 @@ def add_parser(subparsers):
     s.add_argument("--out", required=True, metavar="RUN", help="the run folder written as it goes")
     s.add_argument("--window", type=int, default=5, help="frames in the sliding window")
     s.add_argument("--budget", type=float, default=0.3, help="seconds of optimiser steps per update")
-    s.add_argument("--min-steps", type=int, default=5, help="optimiser steps per update at least")
+    s.add_argument(
+        "--min-steps",
+        type=int,
+        default=1,
+        help="optimiser steps per update at least (and one in each objective window of the new pairs)",
+    )
     s.add_argument(
         "--max-update",
         type=float,

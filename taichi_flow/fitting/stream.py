@@ -118,6 +118,62 @@ def window_order(num_windows: int, W: int, first_pair: int, cover: bool = False)
     return first + rest
 
 
+# a block's box of cells at most this many (bytes of its dense lookup arrays: ~10 a cell); larger
+# boxes take the sorted-key path
+DENSE_BLOCK_CELLS = 1 << 23
+
+
+def _dense_block(c: np.ndarray):
+    """A block (``Stream._block``) from its occupied cells c (n, 3) int64 (repeats allowed), on a
+    dense box of cells around them: the vertices (the 8 corners of each cell), the cells with at
+    least one vertex as corner, their corner ids and the vertices' spatial neighbours are array
+    shifts and gathers there instead of sorts and searches; the same arrays ``build_cells`` and
+    ``neighbour_table`` give (sorted keys: C order is the packed key's order). None when the box
+    is too large."""
+    from taichi_flow.engine.fields.grid_layout import CORNERS, pack
+
+    lo = c.min(0) - 1  # cells reach down to a vertex - 1 >= the lowest occupied cell - 1
+    shape = tuple(int(x) for x in c.max(0) + 2 - lo + 1)  # vertices up to the highest cell + 1, one cell beyond
+    if math.prod(shape) > DENSE_BLOCK_CELLS:
+        return None
+    X, Y, Z = shape
+    occ = np.zeros(shape, bool)
+    occ[tuple((c - lo).T)] = True
+    vm = np.zeros(shape, bool)
+    for a, b, d in CORNERS:  # vertex v = cell + corner
+        vm[a:, b:, d:] |= occ[: X - a, : Y - b, : Z - d]
+    loc = np.argwhere(vm)
+    idx = np.full(shape, -1, np.int64)
+    idx[tuple(loc.T)] = np.arange(len(loc))
+    cm = np.zeros(shape, bool)
+    for a, b, d in CORNERS:  # cell = vertex - corner
+        cm[: X - a, : Y - b, : Z - d] |= vm[a:, b:, d:]
+    cl = np.argwhere(cm)
+    cl = cl[((cl + lo) >= 0).all(1)]
+    up = np.array(shape) - 1
+    corners = np.full((len(cl), 8), -1, np.int64)
+    for n, off in enumerate(CORNERS):
+        q = cl + off
+        ok = (q <= up).all(1)
+        corners[ok, n] = idx[tuple(q[ok].T)]
+    nbr = np.full((len(loc), 6), -1, np.int64)
+    for n, (ax, step) in enumerate((ax, st) for ax in range(3) for st in (-1, 1)):
+        q = loc.copy()
+        q[:, ax] += step
+        ok = (q[:, ax] >= 0) & (q[:, ax] <= up[ax])
+        nbr[ok, n] = idx[tuple(q[ok].T)]
+    ijk, cijk = loc + lo, cl + lo
+    zero = np.zeros(1, np.int64)
+    return {
+        "keys": pack(zero, ijk[:, 0], ijk[:, 1], ijk[:, 2]),
+        "ijk": ijk,
+        "ckeys": pack(zero, cijk[:, 0], cijk[:, 1], cijk[:, 2]),
+        "cijk": cijk,
+        "corners": corners.astype(np.int32),
+        "nbr": nbr.astype(np.int32),
+    }
+
+
 class Stream:
     """A sliding-window fit over the last ``window`` frames (see the module docstring).
 
@@ -141,7 +197,7 @@ class Stream:
         *,
         config: FitConfig | None = None,
         guide: str | None = None,
-        min_steps: int = 5,
+        min_steps: int = 1,
         max_steps: int | None = None,
         queue: int | None = None,
         intrinsics=None,
@@ -285,8 +341,10 @@ class Stream:
     def _batch_cap(self) -> int:
         """The most frames one update takes: what it can refine within ``max_update`` seconds
         (min_steps steps and, per frame, the update's other work, as measured so far)."""
-        if self.max_update is None or self._frame_cost is None or self._step_cost is None:
+        if self.max_update is None:
             return self.queue
+        if self._frame_cost is None or self._step_cost is None:  # nothing measured yet: a window's worth
+            return min(self.queue, max(self.window - 1, 1))
         room = self.max_update - self.min_steps * self._step_cost
         return int(min(max(room / max(self._frame_cost, 1e-6), 1), self.queue))
 
@@ -732,8 +790,13 @@ class Stream:
             return b
         zero = np.zeros(1, np.int64)
         T = len(win)
-        occ = np.unique(np.concatenate([win[j].occ[lv] for j in range(max(0, k - reach), min(T, k + reach + 1))]))
-        c = unpack(occ)
+        occ = np.concatenate([win[j].occ[lv] for j in range(max(0, k - reach), min(T, k + reach + 1))])
+        if not margin:
+            b = _dense_block(unpack(occ))
+            if b is not None:
+                self._verts[(nb, lv)] = b
+                return b
+        c = unpack(np.unique(occ))
         if margin:
             dil = dilation(margin)
             c = unpack(np.unique(pack(zero, *((c[:, None, :] + dil[None]).reshape(-1, 3).T))))
