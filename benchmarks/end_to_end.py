@@ -154,7 +154,8 @@ def at_ten_percent(h: dict):
     return e[2] / n, e[3] / secs
 
 
-def fit_one(name: str, path: str, extra: list, work: str, arch: str, root: str = ROOT) -> dict:
+def fit_one(name: str, path: str, extra: list, work: str, arch: str, root: str = ROOT, tag: str = "") -> dict:
+    name = name + tag
     run = os.path.join(work, "runs", name)
     shutil.rmtree(run, ignore_errors=True)
     args = ["fit", path, "--out", run, *extra] + (["--arch", arch] if arch else [])
@@ -230,7 +231,7 @@ def main(argv=None):
         )
         for root in ([os.path.abspath(a.baseline)] if a.baseline else []) + [ROOT]:
             tag = f"{name} @ base" if root != ROOT else name
-            rows.append(fit_one(name, path, extra, a.work, a.arch, root=root))
+            rows.append(fit_one(name, path, extra, a.work, a.arch, root=root, tag="-base" if root != ROOT else ""))
             rows[-1]["name"] = tag
             print(f"  {tag}: {rows[-1]['wall']:.1f} s", file=sys.stderr, flush=True)
     print(table(rows))
