@@ -118,6 +118,25 @@ def test_recompiles_after_reinit():
             assert tuple(_moments(xs, 0, 4)) == (6.0, 14.0)
 
 
+def test_an_instance_compiled_again_replaces_the_kept_one(ti64):
+    """Taichi's own path compiling an instance again under the same key (another object) makes
+    the kept entry stale: the next call goes through Taichi and keeps the new instance."""
+    xs = kernels.from_numpy(np.arange(4.0))
+    for rep in range(2):
+        assert tuple(_moments(xs, 0, 4)) == (6.0, 14.0)
+    sig, (key, kept) = next((s, e) for s, e in _moments._cache.items() if e[0] in _moments._prim.compiled_kernels)
+    compiled = _moments._prim.compiled_kernels
+    del compiled[key]
+    assert tuple(_moments.kernel(xs, 0, 4)) == (6.0, 14.0)  # Taichi's path: compiled again
+    assert compiled[key] is not kept
+    n = _moments.fast_calls
+    assert tuple(_moments(xs, 0, 4)) == (6.0, 14.0)
+    assert _moments.fast_calls == n  # not launched from the stale entry
+    assert _moments._cache[sig][1] is compiled[key]
+    assert tuple(_moments(xs, 0, 4)) == (6.0, 14.0)
+    assert _moments.fast_calls == n + (1 if _fast_on() else 0)  # the new one, fast again
+
+
 def test_off_switch(ti64, monkeypatch):
     monkeypatch.setenv("TAICHI_FLOW_FAST_LAUNCH", "0")
     assert not launch.enabled()

@@ -146,8 +146,10 @@ class FastKernel:
         compiled = self._prim.compiled_kernels
         entry = self._cache.get(sig)
         # a Taichi reset (ti.reset / another ti.init) gives the kernel a new, empty dict of compiled
-        # instances, and clearing the compiled functions empties it: the entry is stale then
-        if entry is None or entry[0] not in compiled or self._compiled is not compiled:
+        # instances, and clearing the compiled functions empties it: the entry is stale then, and
+        # so it is when Taichi's own path has compiled that instance again (another object under
+        # the same key: a launch context of the old one sets arguments the new one may not have)
+        if entry is None or compiled.get(entry[0]) is not entry[1] or self._compiled is not compiled:
             if self._compiled is not compiled:  # a new runtime (first call, or after a reset)
                 self._cache.clear()
                 self._compiled = compiled
