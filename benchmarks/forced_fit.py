@@ -1,11 +1,12 @@
 #!/usr/bin/env python
 """The plain fit with one of its measured choices forced, for a before/after in one run: the
 Chamfer's cells per radius (``chamfer.cells_per_radius_for``: ``auto`` = the rule's choice, or a
-fixed 1, 2, 3) and the warm start's regression steps and points (``engine/warm_start.py``
-STEPS, MAX_TOTAL). Prints one JSON line: the choices used, the whole fit's seconds, the warm
+fixed 1, 2, 3), the warm start's regression steps and points (``engine/warm_start.py``
+STEPS, MAX_TOTAL) and the rigid guide's relay pass (``--relay off``: each pair registered once). Prints one JSON line: the choices used, the whole fit's seconds, the warm
 start's, its steps, seconds per step, the last step's cost and, with ground truth, the scores.
 
-    python benchmarks/forced_fit.py REC RUN [--cells auto|1|2|3] [--warm-steps N] [--warm-points N] [FIT ARGS ...]
+    python benchmarks/forced_fit.py REC RUN [--cells auto|1|2|3] [--warm-steps N] [--warm-points N]
+        [--relay on|off] [FIT ARGS ...]
 
 e.g. the cells alternated on one recording (the same answers, so the same last cost):
 
@@ -32,6 +33,7 @@ def main(argv=None):
     ap.add_argument("--cells", default="auto", choices=("auto", "1", "2", "3"))
     ap.add_argument("--warm-steps", type=int, default=None, help="warm_start.STEPS (default: its own)")
     ap.add_argument("--warm-points", type=int, default=None, help="warm_start.MAX_TOTAL (default: its own)")
+    ap.add_argument("--relay", default="on", choices=("on", "off"), help="the rigid guide's relay pass")
     a, fit_args = ap.parse_known_args(argv)
 
     from taichi_flow.engine import objective, warm_start
@@ -50,6 +52,13 @@ def main(argv=None):
     if a.warm_points is not None:
         warm_start.MAX_TOTAL = a.warm_points
         warm_start.points_per_frame.__defaults__ = (a.warm_points,)
+    if a.relay == "off":
+        import dataclasses
+
+        from taichi_flow.fitting.guides import rigid
+
+        options_for = rigid.options_for
+        rigid.options_for = lambda *args, **kw: dataclasses.replace(options_for(*args, **kw), relay=False)
     from taichi_flow.app import cli
 
     shutil.rmtree(a.run, ignore_errors=True)
@@ -65,6 +74,8 @@ def main(argv=None):
         "cells_used": used,
         "warm_steps": warm_start.STEPS,
         "warm_points": warm_start.MAX_TOTAL,
+        "relay": a.relay,
+        "guide_seconds": round(ph.get("guide", 0.0), 2),
         "exit": rc,
         "fit_seconds": round(wall, 1),
         "warm_start_seconds": round(ph.get("warm_start", 0.0), 2),
@@ -81,6 +92,8 @@ def main(argv=None):
             row["epe_mm"] = round(m["flow"]["epe"] * 1e3, 3)
         elif "buckets" in m:
             row["dynamic_normalised_epe"] = round(m["buckets"]["mean_dynamic_normalized"], 4)
+            row["static_epe_mm"] = round(m["official"]["epe_static"] * 1e3, 2)
+            row["dynamic_epe_m"] = round(m["official"]["epe_dynamic"], 4)
     print(json.dumps(row), flush=True)
 
 

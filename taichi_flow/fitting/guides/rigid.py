@@ -934,11 +934,19 @@ def _kdist(frames, k: int, max_points: int, seed: int) -> np.ndarray:
     return np.concatenate(d)
 
 
+# the relay pass carries each pair's motion into the next as priors; on two frames there is no next
+# pair, and registering both directions again with each other's guess doubled the guide's time for
+# no gain (the AV2 pair's plain fit: guide 6.0 -> 4.0 s, dynamic normalised EPE 0.420 -> 0.416,
+# static 2.5 -> 2.6 mm; BENCHMARKS.md, "Where a plain fit's time goes")
+RELAY_FRAMES = 3
+
+
 def options_for(frames, preset: str, scale: float, **overrides) -> GuideOptions:
     """The guide's options for frames (model units) of a recording fitted with ``preset`` at
     ``scale``: DBSCAN radius, ICP correspondence and snap from the points' spacing, the search
-    reach from the preset (``MAX_MOTION_M``). ``overrides``: GuideOptions fields, lengths in
-    METRES (eps, max_motion, corr, snap, hist_bin, max_vertical), others as they are."""
+    reach from the preset (``MAX_MOTION_M``), the relay pass for three frames or more (``RELAY_FRAMES``).
+    ``overrides``: GuideOptions fields, lengths in METRES (eps, max_motion, corr, snap, hist_bin,
+    max_vertical), others as they are."""
     h = spacing(frames)
     min_points = int(overrides.get("min_points", 5))
     o = dict(
@@ -948,6 +956,7 @@ def options_for(frames, preset: str, scale: float, **overrides) -> GuideOptions:
         snap=SNAP_SPACING * h,
         min_cluster=MIN_CLUSTER.get(preset, 0),
         still=STILL.get(preset, 0.0),
+        relay=len(frames) >= RELAY_FRAMES,
         eps_grow=EPS_GROW.get(preset, 0.0),
         local_corr=LOCAL_CORR.get(preset, 0.0),
     )
