@@ -67,16 +67,17 @@ def live(rec_path, a):
     warm = stream.warmup()  # Taichi started and the kernels compiled: the memory from here on
     scorer = FlowScorer(fps=gt.fps, objects=gt.objects)
     lat, rss, scored = [], [(0.0, rss_mb())], []
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     pushed = iter(range(src.count))
     if not a.sync:
         src.start(stream.offer)
     while True:
-        if a.sync:  # every frame pushed as soon as the last one is refined: no clock, nothing dropped
-            k = next(pushed, None)
-            if k is None:
+        if a.sync:  # --batch frames offered as soon as the last update is done: no clock, nothing dropped
+            ks = [k for k in (next(pushed, None) for _ in range(a.batch)) if k is not None]
+            if not ks:
                 break
-            stream.offer(src.rec[k])
+            for k in ks:
+                stream.offer(src.rec[k])
         res = stream.update()
         for r in res:
             lat.append(r.latency)
@@ -92,7 +93,7 @@ def live(rec_path, a):
             if src.done.is_set() and stream.waiting() == 0:
                 break
             time.sleep(0.005)
-    seconds = time.perf_counter() - t0
+    seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
     src.stop()
     n = len(capture.open(rec_path)) if a.frames is None else min(a.frames, len(capture.open(rec_path)))
     dyn = scorer.result()["epe_dynamic"] if scored else float("nan")
@@ -105,6 +106,7 @@ def live(rec_path, a):
         "latency_s": lat,
         "rss_mb": rss,
         "seconds": seconds,
+        "cpu_seconds": cpu,
         "warmup_s": warm,
         "epe_dynamic": dyn,
         "scored_pairs": scored,
@@ -177,6 +179,7 @@ def main(argv=None):
     )
     p.add_argument("--offline-run", default=None, help="save the offline fit here, or score the one saved there")
     p.add_argument("--sync", action="store_true", help="push each frame when the last is refined (no clock, no drops)")
+    p.add_argument("--batch", type=int, default=1, help="--sync: frames offered before each update")
     p.add_argument("--json", default=None, help="write every figure here")
     a = p.parse_args(argv)
     if a.rec is None and a.frames is None:
@@ -216,7 +219,8 @@ def main(argv=None):
     )
     print(
         f"per update (ms): {per}; {L['refined'] / u:.1f} frames and {L['steps'] / u:.1f} steps an update, "
-        f"{L['updates']} updates; TAICHI_FLOW_THREADS={os.environ.get('TAICHI_FLOW_THREADS', '-')}"
+        f"{L['updates']} updates; process CPU {1000 * L['cpu_seconds'] / u:.0f} ms an update; "
+        f"TAICHI_FLOW_THREADS={os.environ.get('TAICHI_FLOW_THREADS', '-')}"
     )
     if a.json:
         with open(a.json, "w") as f:
