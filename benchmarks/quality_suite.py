@@ -67,6 +67,9 @@ SCENES = {
     "garment-s7": ("report", dict(seed=7, objects=("sheet", "box"))),
     "noisy-holes-s8": ("report", dict(seed=8, noise=3.0, holes=0.15)),
     "pan-s9": ("report", dict(seed=9, pan=0.075)),
+    # more seeds of the fast pebble: beside the box alone, and among the four default objects
+    "fast-small-s16": ("report", dict(seed=16, objects=("box", "pebble"))),
+    "fast-small-s17": ("report", dict(seed=17, objects=DEFAULT_OBJECTS + ("pebble",))),
     # like the real garment pair: two frames, the sheet already lifted, ~25 cm of motion
     "garment-2f-s12": ("report", dict(seed=12, objects=("sheet",), frames=2, fps=5.0, start=0.1)),
     # the room scenes (the scene's own frames, size and sensor="kinect"): tune on one seed,

@@ -11,7 +11,9 @@ backward carries them into its parameters like the Chamfer term's gradient.
   l0 = |x_i - x_j|; with X = x + F and l = |X_i - X_j|,
       A(F) = w / E * sum_edges (l - l0)^2,  dA/dF_i = 2 w / E * sum_{j ~ i} (l - l0) (X_i - X_j) / l.
 * guide (``taichi_flow.fitting.guides.rigid``: rigid clusters registered by ICP): per first step (t, d),
-  guessed flows G_i with 0/1 weights m_i,
+  guessed flows G_i with weights m_i = c_i k_i, the guess's confidence c_i (0/1 for a rigid
+  guess) times its keep factor k_i (the guide's ``kf`` / ``kb``: > 1 on a small fast object's
+  guesses, which the data cannot hold, ``rigid.keep_factors``; 1 without them),
       D(F) = w / N_t * sum_i m_i |F_i - G_i|^2,  dD/dF_i = 2 w m_i (F_i - G_i) / N_t.
 * static hold: the points the guide and the Chamfer agree are still (``static_hold``: a guess
   of exactly zero with weight >= STATIC_CONFIDENCE, and a point of the other frame within
@@ -177,7 +179,7 @@ class PriorData:
             # rows: forward guesses of frame t at goff[t], reverse ones at goff[T] + goff[t]
             self.guide = guide
             self._guess = kernels.from_numpy(np.concatenate(guide.forward + guide.backward))
-            self._gmask = kernels.from_numpy(np.concatenate(guide.wf + guide.wb).astype(np.float64))
+            self._gmask = kernels.from_numpy(np.concatenate(pull_weights(guide)).astype(np.float64))
             self.hold = static_hold(frames, guide, cfg.static_margin) if hold else None
             if hold:
                 h = np.concatenate(self.hold["forward"] + self.hold["backward"]).astype(np.float64)
@@ -253,6 +255,16 @@ class PriorData:
         if s is None or s.shape[0] < F.shape[0]:
             s = self._g = kernels.ndarray(tuple(F.shape))
         return s
+
+
+def pull_weights(guide) -> list:
+    """The guide term's per-point weights, forward frames then backward ones: the confidences
+    wf, wb times the keep factors kf, kb where the guide has them."""
+    out = []
+    for ws, ks in ((guide.wf, getattr(guide, "kf", None)), (guide.wb, getattr(guide, "kb", None))):
+        ws = [np.asarray(w, np.float64) for w in ws]
+        out += ws if ks is None else [w * np.asarray(k, np.float64) for w, k in zip(ws, ks)]
+    return out
 
 
 def static_hold(frames, guide, margin: float) -> dict:

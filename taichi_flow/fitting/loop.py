@@ -1156,6 +1156,7 @@ def make_guide(
                 "moving": g.moving_fraction(),
                 "clusters": len(g.clusters),
                 "points_per_cluster": float(np.mean(sizes)) if sizes else 0.0,
+                "kept": kept_fraction(g),
             }
         elif kind == "nonrigid":  # the guesses so far (the appearance guide's) are its correspondences
             from taichi_flow.fitting.guides import nonrigid as nonrigid_guide
@@ -1190,6 +1191,13 @@ def make_guide(
     return guide, info
 
 
+def kept_fraction(g) -> float:
+    """Fraction of the points (both directions) whose guess the fit pulls harder on (a keep
+    factor > 1, ``rigid.keep_factors``); 0 without keep factors."""
+    n = sum(len(w) for w in g.wf + g.wb)
+    return float(sum(int((np.asarray(k) > 1).sum()) for k in (g.kf or []) + (g.kb or [])) / max(n, 1))
+
+
 def guide_coverage(g) -> float:
     """Fraction of the points (both directions, where the direction exists) with a guess of weight > 0."""
     T = len(g.wf)
@@ -1203,25 +1211,28 @@ def merge_guides(first, second, threshold: float, still: bool = False):
     has none, else ``second``'s (guess and weight). With ``still``, also ``second``'s where it is
     a confident (weight >= threshold) exact zero: the appearance guide's "no image motion and no
     depth change" overrules a rigid cluster's motion (under depth noise a static surface's rigid
-    guesses wander, its colour flow does not)."""
+    guesses wander, its colour flow does not). A point's keep factor (``kf`` / ``kb``,
+    ``rigid.keep_factors``) is that of the guess taken."""
     from taichi_flow.fitting.guides.rigid import Guide
 
-    def pick(a, wa, b, wb):
+    def pick(a, wa, ka, b, wb, kb):
         wa, wb, b = np.asarray(wa), np.asarray(wb), np.asarray(b)
         take = (wa < threshold) & (wb > 0)
         if still:
             take |= (wb >= threshold) & ~np.any(b != 0, axis=1)
-        return np.where(take[:, None], b, a), np.where(take, wb, wa).astype(np.float64)
+        return np.where(take[:, None], b, a), np.where(take, wb, wa).astype(np.float64), np.where(take, kb, ka)
 
-    fw, wf = zip(*(pick(*z) for z in zip(first.forward, first.wf, second.forward, second.wf)))
-    bw, wb = zip(*(pick(*z) for z in zip(first.backward, first.wb, second.backward, second.wb)))
-    return Guide(
-        forward=list(fw),
-        backward=list(bw),
-        wf=list(wf),
-        wb=list(wb),
-        clusters=list(first.clusters) + list(second.clusters),
-    )
+    def keeps(g, key, weights):  # the keep factors (rigid.keep_factors); 1 where a guide has none
+        k = getattr(g, key, None)
+        return k if k is not None else [np.ones(len(w)) for w in weights]
+
+    out = {}
+    for G, W, K in (("forward", "wf", "kf"), ("backward", "wb", "kb")):
+        a, b = (zip(getattr(g, G), getattr(g, W), keeps(g, K, getattr(g, W))) for g in (first, second))
+        out[G], out[W], out[K] = (list(x) for x in zip(*(pick(*x, *y) for x, y in zip(a, b))))
+    if all(getattr(g, k, None) is None for g in (first, second) for k in ("kf", "kb")):
+        out["kf"] = out["kb"] = None
+    return Guide(**out, clusters=list(first.clusters) + list(second.clusters))
 
 
 def appearance_guide(seq: Sequence, units, use_poses: bool):

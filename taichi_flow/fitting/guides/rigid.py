@@ -73,6 +73,17 @@ guess (after ICP-Flow, Lin & Caesar, CVPR 2024):
 6. with ``cycle``, a cluster's guess that the other direction's guesses do not carry back
    (``_inconsistent``, forward-backward consistency) is dropped (weight 0): a cluster mostly lost
    to holes, laid by ICP onto another object.
+7. with ``keep`` (> 1; the tabletop preset, ``KEEP``), a guess the field cannot hold by the data
+   alone is marked to be kept (``keep_factors``): a trusted registration (``_trusted``) of a
+   cluster of at most ``keep_share`` of the frame's points that moves farther than ``corr`` and
+   than ``keep_ratio`` x its own extent (a 2 cm pebble thrown 3 cm a frame), and that a
+   neighbouring pair's guesses confirm (constant velocity; two frames have none). Such an object's unmoved points have no partner of its own in the other
+   frame, only whatever it passes (the Chamfer's nearest neighbours belong to something else), and
+   its few points weigh little against the field's smoothness, so the fit lays it back onto its
+   neighbours. Its points get the factor ``keep`` on the fit's pull, the points within twice its
+   motion of it whose guess is a trusted registration of a bigger cluster ``keep_near`` (the box
+   it passes, held at its own guesses where the kept pull would drag it along): ``Guide.kf`` /
+   ``kb``, 1 elsewhere; a deforming surface, slow against its size, keeps 1.
 
 Both directions are guessed (t -> t+1 for the forward flows, t+1 -> t for the reverse ones), as
 the objective fits both. The fit (``FitConfig.guide = "rigid"``, docs/objective.md §13) first
@@ -134,6 +145,12 @@ class GuideOptions:
     # from a LiDAR is sampled 3x sparser than the frame's median, and a fixed corr matches under
     # half of it whatever its motion)
     local_corr: float = 0.0
+    # > 1: the factor of the fit's pull on the guesses of a trusted cluster moving farther than
+    # corr and keep_ratio x its extent (``keep_factors``)
+    keep: float = 0.0
+    keep_ratio: float = 0.5
+    keep_near: float = 10.0  # the factor at the guessed points near such a cluster (``keep_factors``)
+    keep_share: float = 0.01  # the largest share of its frame's points such a cluster has
     seed: int = 0
 
     def __post_init__(self):
@@ -145,6 +162,10 @@ class GuideOptions:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
                 raise ValueError(f"guide option {name} must be a finite length >= 0 (model units), got {v!r}")
+        for name in ("keep", "keep_ratio", "keep_near", "keep_share"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
+                raise ValueError(f"guide option {name} must be a finite number >= 0, got {v!r}")
         if not (isinstance(self.min_points, (int, np.integer)) and self.min_points >= 3):
             raise ValueError(f"guide option min_points must be an integer >= 3, got {self.min_points!r}")
         for name, lo in (
@@ -168,13 +189,17 @@ class Guide:
     """Per fitted frame t: ``forward[t]`` (N_t, 3) the guessed flow towards t+1 (zeros for the last
     frame), ``backward[t]`` (N_t, 3) towards t-1 (zeros for the first), ``wf[t]`` / ``wb[t]`` (N_t,)
     float 0/1: whether a point has a guess. ``clusters``: one dict per registered cluster and
-    direction (frame, direction, points, fitness, moved, start) for reports."""
+    direction (frame, direction, points, fitness, moved, start) for reports. ``kf`` / ``kb``:
+    per frame (N_t,) the factor of the fit's pull towards each guess (``keep_factors``), or None
+    (1 everywhere)."""
 
     forward: list
     backward: list
     wf: list
     wb: list
     clusters: list
+    kf: list | None = None
+    kb: list | None = None
 
     def coverage(self) -> float:
         """Fraction of the points (both directions) with a guess."""
@@ -777,6 +802,55 @@ def _inconsistent(src, F, grp, dst, B, wB, tree_d, o: GuideOptions) -> np.ndarra
     return np.asarray(bad, np.int64)
 
 
+def keep_factors(src, F, W, grp, report, o: GuideOptions, priors=()) -> np.ndarray:
+    """The factor (N_s,) of the fit's pull towards src's guesses F (weights W after the
+    forward-backward check; ``grp``: the report entry of each point's guess): ``keep`` at the
+    points of a trusted registration (``_trusted``) of at most ``keep_share`` of src's points
+    (few enough that the field's smoothness outweighs their pull) whose mean motion exceeds
+    ``corr`` and ``keep_ratio`` x the registered points' extent (their bounding box's diagonal)
+    and agrees (``_agrees``) with a neighbouring pair's guess of the same points (``priors``:
+    (flow (N_s, 3), weight (N_s,)), constant velocity; a fragment registered onto another one
+    does not move alike in two pairs); ``keep_near``
+    at the points within KEEP_REACH x that motion of them whose own guess is a trusted
+    registration of more points (the bigger object the kept one passes, held at its own guesses
+    where the kept pull would drag it along; not fragments, whose guesses may be wrong); 1
+    elsewhere (and everywhere when keep <= 1)."""
+    from scipy.spatial import cKDTree
+
+    k = np.ones(len(src))
+    if o.keep <= 1 or not np.any(grp >= 0):
+        return k
+    trusted = _trusted(np.asarray(W, np.float32), grp, report, o) > 0
+    size = np.bincount(grp[grp >= 0])[np.maximum(grp, 0)]  # the points of each point's registration
+    core = np.zeros(len(src), bool)
+    for g in np.unique(grp[grp >= 0]):
+        idx = np.flatnonzero(grp == g)
+        if not trusted[idx].all():
+            continue
+        move = float(np.linalg.norm(F[idx].mean(0)))
+        extent = float(np.linalg.norm(np.ptp(src[idx], axis=0)))
+        small = len(idx) <= o.keep_share * len(src)
+        agrees = _agrees(F[idx].mean(0), _prior_translation(idx, priors), o)
+        if move > o.corr and move > o.keep_ratio * extent and small and agrees:
+            core[idx] = True
+            d = cKDTree(src[idx]).query(src, distance_upper_bound=KEEP_REACH * move)[0]
+            near = np.isfinite(d) & trusted & (size > len(idx))
+            k[near] = np.maximum(k[near], max(o.keep_near, 1.0))
+    k[core] = o.keep
+    return k
+
+
+def _landed(src, F, dst, G, wG, tree_d, o: GuideOptions):
+    """The other pair's guesses G of dst (weights wG) at the dst point each src point lands on
+    under F (the nearest within ``corr``): flow (N_s, 3), weight (N_s,)."""
+    d, j = tree_d.query(src + F, distance_upper_bound=o.corr)
+    ok = np.isfinite(d)
+    out, w = np.zeros_like(src), np.zeros(len(src), np.float32)
+    out[ok] = G[j[ok]]
+    w[ok] = wG[j[ok]]
+    return out, w
+
+
 def _frame_labels(points, o: GuideOptions) -> np.ndarray:
     """A frame's DBSCAN labels: at ``eps``; with ``eps_grow``, the radius grows where the points
     thin out (``clusters.density_dbscan_labels``): a LiDAR's rings spread with range, so a fixed
@@ -868,7 +942,22 @@ def rigid_guide(frames, options: GuideOptions) -> Guide:
         if o.cycle:
             check(t)
         report += reports[t][0] + reports[t][1]
-    return Guide(forward=fw, backward=bw, wf=wf, wb=wb, clusters=report)
+    kf = kb = None
+    if o.keep > 1:
+        kf, kb = [np.ones(len(p)) for p in frames], [np.ones(len(p)) for p in frames]
+        for t in range(T - 1):
+            # the neighbouring pairs' guesses of the same motion: the pair before reversed, the
+            # pair after where the points land (constant velocity)
+            (g1, g2), (r1, r2) = groups[t], reports[t]
+            pf = [(-bw[t], wb[t])] if t > 0 else []
+            pb = [(-fw[t + 1], wf[t + 1])] if t + 1 < T - 1 else []
+            if t + 1 < T - 1:
+                pf.append(_landed(frames[t], fw[t], frames[t + 1], fw[t + 1], wf[t + 1], trees[t + 1], o))
+            if t > 0:
+                pb.append(_landed(frames[t + 1], bw[t + 1], frames[t], bw[t], wb[t], trees[t], o))
+            kf[t] = keep_factors(frames[t], fw[t], wf[t], g1, r1, o, pf)
+            kb[t + 1] = keep_factors(frames[t + 1], bw[t + 1], wb[t + 1], g2, r2, o, pb)
+    return Guide(forward=fw, backward=bw, wf=wf, wb=wb, clusters=report, kf=kf, kb=kb)
 
 
 # the farthest a cluster is looked for between frames, metres, by preset (a vehicle at 40 m/s at
@@ -887,6 +976,11 @@ STILL = {"lidar": 1.0}
 # half their points by their true motion)
 EPS_GROW = {"lidar": 2.0}
 LOCAL_CORR = {"lidar": 2.0}
+# the factor of the fit's pull on a small fast object's guesses (GuideOptions.keep) by preset: on
+# the tabletop, 100 x the guide weight holds a 2 cm pebble thrown 3 cm a frame (BENCHMARKS.md, "The
+# guides: coverage and cost"); not measured on LiDAR, where it is off
+KEEP = {"tabletop": 100.0}
+KEEP_REACH = 2.0  # keep_factors: the neighbours of a kept cluster within this many times its motion
 # lengths relative to the fitted points' spacing (median nearest-neighbour distance in a frame)
 EPS_SPACING, CORR_SPACING, SNAP_SPACING = 2.5, 2.0, 0.5
 # the DBSCAN radius of the presets in KDIST_PRESETS (uneven sampling: LiDAR rings): the
@@ -959,6 +1053,7 @@ def options_for(frames, preset: str, scale: float, **overrides) -> GuideOptions:
         relay=len(frames) >= RELAY_FRAMES,
         eps_grow=EPS_GROW.get(preset, 0.0),
         local_corr=LOCAL_CORR.get(preset, 0.0),
+        keep=KEEP.get(preset, 0.0),
     )
     if "eps" not in overrides:
         o["eps"] = (
