@@ -359,11 +359,12 @@ def test_url_with_a_viewer_listening_forwards_the_recording(rrd, capsys):
 
     _rerun_or_skip()
     port = _free_port()
-    srv = subprocess.Popen(
+    srv = subprocess.Popen(  # its own process group: an entry-script 'rerun' runs the binary as a child
         [*viewer_command(), "--serve-grpc", "--bind", "127.0.0.1", "--port", str(port)],
         stdin=subprocess.DEVNULL,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
+        start_new_session=True,
     )
     try:
         for _ in range(300):
@@ -374,7 +375,9 @@ def test_url_with_a_viewer_listening_forwards_the_recording(rrd, capsys):
             time.sleep(0.1)
         assert main(["view", rrd, "--url", f"rerun+http://127.0.0.1:{port}/proxy"]) == 0
     finally:
-        srv.terminate()
+        from taichi_flow.viz.viewer import _stop_group
+
+        _stop_group(srv)  # the whole group: terminating an entry script alone left the server running
         srv.wait(timeout=10)
 
 
