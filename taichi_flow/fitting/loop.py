@@ -282,12 +282,16 @@ def resolve(cfg: FitConfig, seq: Sequence) -> FitConfig:
             coarse_cell=m.get("coarse_cell", False),
         )
         auto["motion_m_per_frame"] = est.as_dict()
-        pull = presets.GUIDE_PULL.get(changes.get("guide", cfg.guide)) if cfg.guide == "auto" else None
+        # the chosen guide's pull where the motion is beyond the Chamfer's own reach (the last radius)
+        pull = presets.GUIDE_PULL.get(changes["guide"]) if cfg.guide == "auto" else None
         default = FitConfig.__dataclass_fields__["guide_weight"].default
-        fine = math.sqrt(tau) / scale  # metres: the Chamfer's own reach
-        if pull is not None and est.bound > presets.PULL_MOTION * fine:
-            if cfg.guide_weight == default and cfg.guide_final_weight == default:
-                changes["guide_weight"] = changes["guide_final_weight"] = auto["guide_weight"] = pull
+        if (
+            pull is not None
+            and est.bound > presets.PULL_MOTION * ch.radii[-1]
+            and cfg.guide_weight == default
+            and cfg.guide_final_weight == default
+        ):
+            changes["guide_weight"] = changes["guide_final_weight"] = auto["guide_weight"] = pull
         auto["plane_removed"] = bool((seq.meta.get("preprocessing") or {}).get("remove_plane", False))
         auto["radii_m"] = list(ch.radii)
         if cfg.radii is None:
