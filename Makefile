@@ -16,6 +16,8 @@ $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 	$(BIN)/pip install -q -e '.[test,av2]'
+	@$(BIN)/pip install -q -e '.[realsense]' || \
+	  echo "warning: pyrealsense2 did not install here (the RealSense tests are skipped)"
 	@$(MAKE) --no-print-directory warm-cache
 	touch $(STAMP)
 

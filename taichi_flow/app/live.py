@@ -4,8 +4,9 @@ Sources: ``--play REC`` (any layout ``capture.open`` reads, played at ``--fps`` 
 rate: a frame whose time has passed before it could be read is skipped and counted as dropped), a
 FOLDER that another program writes frames into (watched: ``depth/*.png`` with an intrinsics file
 beside it, the Open3D layout, or point-cloud files ``*.npy``/``*.ply``; a file is taken once it
-reads completely), or ``realsense`` (a connected camera through ``pyrealsense2``, an optional
-extra). A producer thread offers each frame to the stream; the main thread refines and writes.
+reads completely), ``realsense`` (a connected camera through ``pyrealsense2``, an optional
+extra), or a RealSense SDK recording (``REC.bag``, or ``REC.db3`` as SDK 2.56 and later write)
+played through ``pyrealsense2`` as if it were the camera, at its own frame times. A producer thread offers each frame to the stream; the main thread refines and writes.
 
 The run folder, written as it goes (atomic writes: a reader never sees half a file):
 
@@ -38,6 +39,7 @@ import numpy as np
 from taichi_flow.errors import UserError
 
 SPOOL = ".taichi-flow-live"
+REALSENSE_FILES = (".bag", ".db3")  # RealSense SDK recordings: played through pyrealsense2
 
 
 class LiveError(UserError, ValueError):
@@ -189,30 +191,69 @@ class WatchSource(_Source):
 
 
 class RealSenseSource(_Source):
-    """A connected RealSense camera through pyrealsense2 (depth only, at ``fps``)."""
+    """A RealSense camera through pyrealsense2 (depth only, at ``fps``), or with ``file`` a
+    recording the RealSense SDK wrote (``.bag``; ``.db3`` from SDK 2.56 on) played through the SDK
+    as if it were the camera: its frames in order, each due at start + (its timestamp − the
+    first's), or at start + k / ``fps`` when ``fps`` is given; a frame whose time has passed while
+    the stream was busy is skipped and counted as dropped, as a camera's would be."""
 
-    def __init__(self, fps=None, frames=None, width=640, height=480):
+    def __init__(self, fps=None, frames=None, width=640, height=480, file=None):
         super().__init__()
+        what = file if file is not None else "realsense"
         try:
             import pyrealsense2 as rs
         except ImportError:
             raise LiveError(
-                "no RealSense camera: pyrealsense2 is not installed (pip install pyrealsense2), "
+                f"{what}: no RealSense SDK: pyrealsense2 is not installed (pip install pyrealsense2), "
                 "use --play REC or a watched folder"
             ) from None
+        if fps is not None and not float(fps) > 0:
+            raise LiveError(f"{what}: --fps must be > 0, got {fps!r}")
+        self.rs, self.limit, self.fps, self.file = rs, frames, fps, file
+        if file is not None:
+            self._open_file(rs, file)
+            return
         ctx = rs.context()
         if len(ctx.query_devices()) == 0:
             raise LiveError("no RealSense camera found (is it plugged in, on USB 3, and not in use?)")
-        self.rs, self.limit = rs, frames
         self.pipe = rs.pipeline()
         cfg = rs.config()
         cfg.enable_stream(rs.stream.depth, int(width), int(height), rs.format.z16, int(fps or 30))
         prof = self.pipe.start(cfg)
         self.units = prof.get_device().first_depth_sensor().get_depth_scale()  # metres per unit
         i = prof.get_stream(rs.stream.depth).as_video_stream_profile().get_intrinsics()
-        self.intrinsics = np.array([[i.fx, 0, i.ppx], [0, i.fy, i.ppy], [0, 0, 1]], np.float64)
+        self.intrinsics = _rs_K(i)
+
+    def _open_file(self, rs, file):
+        if not os.path.isfile(file):
+            raise LiveError(f"{file}: no such file")
+        try:
+            dev = rs.context().load_device(os.fspath(file))
+        except RuntimeError as e:
+            raise LiveError(f"{file}: not a recording the RealSense SDK can play ({_first_line(e)})") from None
+        self.playback = dev.as_playback()
+        self.playback.set_real_time(False)  # every frame, in order; the pacing is ours
+        sensor = prof = None
+        for s in dev.query_sensors():
+            for p in s.get_stream_profiles():
+                if p.stream_type() == rs.stream.depth and p.format() == rs.format.z16:
+                    sensor, prof = s, p
+                    break
+            if prof is not None:
+                break
+        if prof is None:
+            raise LiveError(f"{file}: the recording has no 16-bit depth stream")
+        self.sensor, self.profile = sensor, prof
+        self.units = (
+            float(sensor.get_option(rs.option.depth_units)) if sensor.supports(rs.option.depth_units) else 0.001
+        )
+        if not self.units > 0:
+            raise LiveError(f"{file}: the recording's depth units are {self.units!r}, not > 0")
+        self.intrinsics = _rs_K(prof.as_video_stream_profile().get_intrinsics())
 
     def _run(self, offer):
+        if self.file is not None:
+            return self._run_file(offer)
         from capture.recording import Frame
 
         k, t0 = 0, None
@@ -229,6 +270,69 @@ class RealSenseSource(_Source):
                 k += 1
         finally:
             self.pipe.stop()
+
+    def _run_file(self, offer):
+        import queue
+
+        from capture.recording import Frame
+
+        rs = self.rs
+        # The SDK plays the file on its own thread into this callback; a small bounded queue holds
+        # it back (non-real-time playback waits for the callback), so every frame is read in order
+        # and memory stays bounded. (The SDK's frame_queue with a bound below the file's length
+        # drops frames or, keeping them, stalls.)
+        frames = queue.Queue(maxsize=4)
+
+        def on_frame(f):
+            item = (f.get_timestamp() / 1000.0, np.array(f.get_data(), copy=True))
+            while not self.stop_event.is_set():
+                try:
+                    frames.put(item, timeout=0.1)
+                    return
+                except queue.Full:
+                    pass
+
+        self.sensor.open(self.profile)
+        self.sensor.start(on_frame)
+        k, ts0, start = 0, None, None
+        try:
+            while not self.stop_event.is_set() and (self.limit is None or k < self.limit):
+                try:
+                    ts, raw = frames.get(timeout=0.2)
+                except queue.Empty:
+                    if self.playback.current_status() == rs.playback_status.stopped and frames.empty():
+                        return  # the end of the recording
+                    continue
+                if ts0 is None:
+                    ts0, start = ts, time.perf_counter()
+                t = k / float(self.fps) if self.fps else ts - ts0
+                due = start + t
+                now = time.perf_counter()
+                if now - due > 1.0 / float(self.fps or 30.0):  # its time passed while the stream was busy
+                    self.dropped += 1
+                    k += 1
+                    continue
+                if due > now:
+                    self.stop_event.wait(due - now)
+                depth = raw.astype(np.float32) * np.float32(self.units)
+                offer(Frame(index=k, time=t, depth=depth, source=f"{self.file}#{k}"), due)
+                k += 1
+        finally:
+            self.stop_event.set()  # releases a callback waiting on the full queue
+            try:
+                self.sensor.stop()
+                self.sensor.close()
+            except RuntimeError:
+                pass
+
+
+def _rs_K(i):
+    """A pyrealsense2 ``intrinsics`` as a 3×3 pinhole matrix (pixels)."""
+    return np.array([[i.fx, 0, i.ppx], [0, i.fy, i.ppy], [0, 0, 1]], np.float64)
+
+
+def _first_line(e):
+    return str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
 
 
 # ---- the run folder ------------------------------------------------------------------------
@@ -415,7 +519,8 @@ def add_parser(subparsers):
         "source",
         nargs="?",
         default=None,
-        help="a folder another program writes frames into (watched), or 'realsense' (a connected camera)",
+        help="a folder another program writes frames into (watched), 'realsense' (a connected camera), or a "
+        "RealSense SDK recording (.bag, .db3) played through pyrealsense2 as if it were the camera",
     )
     s.add_argument("--play", metavar="REC", default=None, help="play a recording (any layout) as if it were live")
     s.add_argument("--fps", type=float, default=None, help="frames per second (default: the source's)")
@@ -456,6 +561,8 @@ def _source(a):
         return PlaySource(a.play, a.fps, a.frames)
     if a.source == "realsense" and not os.path.isdir(a.source):
         return RealSenseSource(a.fps, a.frames)
+    if a.source.lower().endswith(REALSENSE_FILES) and not os.path.isdir(a.source):
+        return RealSenseSource(a.fps, a.frames, file=a.source)
     return WatchSource(a.source, fps=a.fps, idle=a.idle, frames=a.frames, depth_scale=a.depth_scale)
 
 
