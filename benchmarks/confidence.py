@@ -223,7 +223,7 @@ def main(argv=None):
         tune = [d for d in data if d["split"] == "tune"]
         if not tune:
             sys.exit("--fit: no run of a tune scene given")
-        # each scene weighs the same whatever its number of vectors
+        # every tune vector weighs the same (fit_coefficients balances the two classes)
         X = np.concatenate([d["X"] for d in tune])
         y = np.concatenate([d["err"] > d["tau"] for d in tune])
         coef = C.fit_coefficients(X, y)

@@ -97,6 +97,33 @@ def test_free_space_lowers_the_confidence_of_a_point_in_front():
     assert np.all(c_with[seen] <= c_without[seen])
 
 
+def test_aperture_is_near_zero_on_a_line_and_near_one_on_a_patch():
+    line = np.stack([np.zeros(300), np.arange(300) * 0.002, np.ones(300)], 1)
+    patch = plane_points()
+    strip = patch[np.abs(patch[:, 0]) < 0.003]  # 2 points wide, 16 cm long
+    probe = np.array([[0.0, 0.3, 1.0]])
+    assert C.aperture(probe, line)[0] < 1e-6
+    assert C.aperture(np.array([[0.0, 0.0, 1.0]]), patch)[0] > 0.8
+    assert C.aperture(np.array([[0.0, 0.0, 1.0]]), strip)[0] < 0.05
+    assert np.isnan(C.aperture(probe, line[:4])).all()  # every second point: 2 < 3
+
+
+def test_a_vector_on_a_thin_pole_is_less_sure_than_one_on_an_open_patch():
+    """Both exactly right and alike in every other signal; along the pole a Chamfer objective
+    cannot pin the motion, so its vectors lose the aperture term's share of the confidence."""
+    plane = plane_points()
+    pole = np.stack([np.full(200, 0.5), (np.arange(200) - 100) * 0.002, np.ones(200)], 1)
+    p0 = np.vstack([plane, pole])
+    seq = Sequence(points=[p0.astype(np.float32), (p0 + V).astype(np.float32)], times=np.array([0.0, 0.1]))
+    (conf,), (sig,) = C.sequence_confidence(NumpyField(), UNITS, seq, tau=TAU, radius=RADIUS, with_signals=True)
+    on_pole = np.arange(len(p0)) >= len(plane)
+    inner = ~on_pole & (np.abs(p0[:, :2]).max(1) < 0.04)
+    assert sig["aperture"][on_pole].max() < 0.01 and sig["aperture"][inner].min() > 0.5
+    assert conf[on_pole].max() < conf[inner].min()
+    neutral = dict(sig, aperture=np.ones(len(p0)))  # the same signals with a round neighbourhood
+    assert np.all(C.confidence(sig, TAU)[on_pole] < C.confidence(neutral, TAU)[on_pole])
+
+
 def test_track_occlusion_marks_points_behind_the_surface():
     K = np.array([[300.0, 0, 32], [0, 300.0, 24], [0, 0, 1]])
     depth = np.full((48, 64), 1.0)

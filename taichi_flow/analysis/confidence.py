@@ -22,7 +22,12 @@ field queried through ``query.flow_at`` (so with the run's poses, in the common 
   and never more than its own motion (a still point of a frame that a moving object fills is
   not moving "apart");
 - ``spacing``: the distance from p to its nearest neighbour in its own frame (the sampling's
-  spacing there: a Chamfer residual of a few spacings is what sparse sampling gives anyway).
+  spacing there: a Chamfer residual of a few spacings is what sparse sampling gives anyway);
+- ``aperture``: lambda2 / lambda1, the second over the largest eigenvalue of the covariance of
+  frame j's points nearest x' (the ``APERTURE_K`` nearest of every second point: a reach of about
+  twice that many): near 0 where they lie along a line (a pole, a thin strip, an edge), where a
+  Chamfer objective cannot tell a slide along the line from the right motion; near 1 on a round
+  patch or an open surface (NaN with fewer than 3 points).
 
 The confidence is a logistic function of those signals, each distance divided by the preset's
 relaxed threshold ``tau`` (1 cm tabletop, 10 cm LiDAR: ``presets.PRESETS[..].metrics``) so the
@@ -34,6 +39,7 @@ constants carry across scales:
            + b_guide  log(1 + guide / tau)   (0 without a confident guess)
            + b_speed  log(1 + speed / tau)   (its motion apart from the frame's dominant one)
            + b_sampled log(1 + chamfer / spacing)  (the Chamfer residual in sampling spacings)
+           + b_aperture log((1 + a0) / (a0 + aperture))  (0 on a round patch, log(1 / a0 + 1) on a line)
     confidence = 1 / (1 + exp(-z))
 
 read as the probability that the vector's end-point error is below ``tau``. ``COEFFICIENTS`` are
@@ -53,9 +59,9 @@ from capture.geometry import inverse_transform, project_points, rigid_transform,
 from taichi_flow.analysis.query import check_poses, flow_at
 from taichi_flow.units import Units
 
-FEATURES = ("cycle", "chamfer", "count", "spread", "front", "behind", "guide", "speed", "sampled")
+FEATURES = ("cycle", "chamfer", "count", "spread", "front", "behind", "guide", "speed", "sampled", "aperture")
 # b0 then one coefficient per FEATURES entry; see PROVENANCE
-COEFFICIENTS = (5.586, -2.324, -0.3418, 0.1025, -1.495, -0.1895, -0.3024, -0.08349, -3.94, -0.6194)
+COEFFICIENTS = (5.9, -2.286, -0.3621, 0.09201, -1.469, -0.1852, -0.3147, -0.1541, -3.969, -0.5903, -0.4972)
 PROVENANCE = (
     "benchmarks/confidence.py --fit on the quality suite's six tune scenes (tabletop-s0, fast-small-s1, "
     "garment-s2, garment-real-2f-s21, garment-5f-s24, body-depth-5f-s31; tabletop preset, grid field, "
@@ -63,6 +69,9 @@ PROVENANCE = (
 )
 NEIGHBOURS = 8  # k of the local spread
 COUNT_CAP = 64  # the count within the truncation radius saturates here (a bounded cost on dense LiDAR sweeps)
+APERTURE_K = 64  # the aperture's neighbours: this many nearest of every second point of frame j
+APERTURE_FLOOR = 0.02  # a0 of the aperture term: a line-like neighbourhood saturates at ln(1 / a0 + 1)
+_APERTURE_CHUNK = 8192  # points at a time (a bounded (chunk, k, 3) buffer on dense LiDAR sweeps)
 CONFIDENT = 0.5  # a vector is "confident" above this (the summary's fraction)
 _DEFAULT_TAU = {"tabletop": 0.01, "lidar": 0.10}
 
@@ -113,7 +122,7 @@ def pair_signals(
     frame ``frame + direction``'s depth image (H, W) metres and intrinsics for the free-space
     test (points in camera axes). guide: optional (guess (N, 3) metres, weight (N,)), the colour
     guide's towards that frame. Returns {"flow", "cycle", "chamfer", "count", "spread", "spacing", "gap",
-    "free_space", "guide"}, one (N,) entry each ("flow" (N, 3))."""
+    "free_space", "guide", "aperture"}, one (N,) entry each ("flow" (N, 3))."""
     from scipy.spatial import cKDTree
 
     T = int(num_frames)
@@ -125,7 +134,7 @@ def pair_signals(
     N = len(p)
     out = {
         "flow": np.zeros((0, 3), np.float32),
-        **{key: np.zeros(0) for key in ("cycle", "chamfer", "spread", "spacing", "gap", "guide")},
+        **{key: np.zeros(0) for key in ("cycle", "chamfer", "spread", "spacing", "gap", "guide", "aperture")},
         "count": np.zeros(0, np.int64),
         "free_space": np.zeros(0, np.int8),
     }
@@ -140,11 +149,13 @@ def pair_signals(
     cycle = np.linalg.norm(x1 + rotate(Pj, b.astype(np.float64)) - x, axis=1)
     nxt = np.asarray(next_points_m, np.float64)
     if len(nxt):
-        tree = cKDTree(rigid_transform(Pj, nxt))
+        xn = rigid_transform(Pj, nxt)
+        tree = cKDTree(xn)
         chamfer, _ = tree.query(x1)
         d_k, _ = tree.query(x1, k=min(COUNT_CAP, len(nxt)), distance_upper_bound=float(radius))
         count = np.isfinite(np.asarray(d_k).reshape(N, -1)).sum(1).astype(np.int64)
     else:
+        xn = np.zeros((0, 3))
         chamfer, count = np.full(N, np.inf), np.zeros(N, np.int64)
     kk = min(int(k), N - 1)
     if kk >= 1:
@@ -171,7 +182,31 @@ def pair_signals(
         gap=gap,
         free_space=fs,
         guide=dg,
+        aperture=aperture(x1, xn),
     )
+    return out
+
+
+def aperture(x, cloud, k: int = APERTURE_K) -> np.ndarray:
+    """(N,) lambda2 / lambda1 of the covariance of the ``k`` points of ``cloud[::2]`` nearest each
+    row of ``x`` (both (., 3) in one frame): 0 where they lie along a line, 1 where they spread
+    alike in two directions or more; NaN with fewer than 3 points."""
+    from scipy.spatial import cKDTree
+
+    x = np.asarray(x, np.float64)
+    c = np.asarray(cloud, np.float64)[::2]
+    out = np.full(len(x), np.nan)
+    if len(c) < 3 or len(x) == 0:
+        return out
+    kk = min(int(k), len(c))
+    tree = cKDTree(c)
+    for s in range(0, len(x), _APERTURE_CHUNK):
+        _, idx = tree.query(x[s : s + _APERTURE_CHUNK], k=kk)
+        nb = c[idx]
+        nb = nb - nb.mean(1, keepdims=True)
+        ev = np.linalg.eigvalsh(np.einsum("nki,nkj->nij", nb, nb))  # ascending
+        with np.errstate(invalid="ignore", divide="ignore"):
+            out[s : s + len(nb)] = np.where(ev[:, 2] > 0, ev[:, 1] / ev[:, 2], 1.0)
     return out
 
 
@@ -216,6 +251,7 @@ def features(signals: dict, tau: float, tol: float = None) -> np.ndarray:
         np.log1p(np.nan_to_num(np.asarray(signals["guide"], np.float64), nan=0.0) / tau),
         np.log1p(_relative_speed(signals["flow"]) / tau),
         _sampled(signals, tau),
+        _aperture_term(signals),
     ]
     return np.stack([np.asarray(c, np.float64) for c in cols], 1)
 
@@ -241,6 +277,18 @@ def _sampled(signals: dict, tau: float) -> np.ndarray:
     with np.errstate(invalid="ignore"):
         out = np.log1p(ch / np.maximum(sp, 0.01 * tau))
     return np.where(np.isfinite(sp), out, 0.0)
+
+
+def _aperture_term(signals: dict) -> np.ndarray:
+    """ln((1 + a0) / (a0 + aperture)): 0 on a round patch, up to ln(1 / a0 + 1) on a line (0 where
+    the aperture is unknown: fewer than 3 points, older dicts)."""
+    n = len(signals["chamfer"])
+    a = signals.get("aperture")
+    if a is None:
+        return np.zeros(n)
+    a = np.clip(np.asarray(a, np.float64), 0.0, 1.0)
+    out = np.log((1.0 + APERTURE_FLOOR) / (APERTURE_FLOOR + a))
+    return np.where(np.isfinite(out), out, 0.0)
 
 
 def logistic(X: np.ndarray, coefficients=COEFFICIENTS) -> np.ndarray:
