@@ -338,30 +338,53 @@ def histogram_starts(P, Q, o: GuideOptions, rng) -> list:
     if len(d) == 0:
         return []
     b = o.hist_bin if o.hist_bin > 0 else o.corr
-    K = int(np.ceil(o.max_motion / b)) + 2
-    base = 2 * K + 1
-    k = np.floor(d / b).astype(np.int64) + K
-    lin = (k[:, 0] * base + k[:, 1]) * base + k[:, 2]
-    u, inv, cnt = np.unique(lin, return_inverse=True, return_counts=True)
-    # box-filtered votes: each occupied bin plus its 26 neighbours
-    off = np.array([(i * base + j) * base + l for i in (-1, 0, 1) for j in (-1, 0, 1) for l in (-1, 0, 1)])
-    sm = np.zeros(len(u), np.int64)
-    for s in off:
-        q = u + s
-        pos = np.searchsorted(u, q)
-        pos = np.minimum(pos, len(u) - 1)
-        hit = u[pos] == q
-        sm[hit] += cnt[pos[hit]]
-    ku = np.stack([u // (base * base), (u // base) % base, u % base], 1)
+    lin, occ, ku, votes = _box_votes(np.floor(d / b).astype(np.int64))
     out, taken = [], []
-    for i in np.argsort(-sm, kind="stable"):
+    for i in np.argsort(-votes, kind="stable"):
         if any(np.abs(ku[i] - t).max() <= 3 for t in taken):
             continue
         taken.append(ku[i])
-        out.append(d[inv == i].mean(0))
+        out.append(d[lin == occ[i]].mean(0))
         if len(out) >= o.hist_peaks:
             break
     return out
+
+
+# the most cells of the dense box of displacement bins (_box_votes) before the sparse sums instead
+DENSE_BINS = 4_000_000
+
+
+def _box_votes(k):
+    """The occupied bins of the integer bin coordinates k (n, 3), in lexicographic order: each row's
+    bin's linear id (n,), the occupied bins' ids (B,) and coordinates (B, 3), and their votes
+    summed over each one's 3x3x3 neighbourhood (B,). A dense histogram over the rows' bounding box, its neighbour
+    sums three 3-tap passes along the axes; where that box has more than ``DENSE_BINS`` cells, the
+    same sums over the sorted occupied bins (27 binary searches)."""
+    lo = k.min(0) - 1
+    dims = k.max(0) + 2 - lo
+    kk = k - lo
+    lin = (kk[:, 0] * dims[1] + kk[:, 1]) * dims[2] + kk[:, 2]
+    if int(np.prod(dims)) <= DENSE_BINS:
+        H = np.bincount(lin, minlength=int(np.prod(dims))).reshape(tuple(dims))
+        S = H
+        for ax in range(3):
+            A = S.copy()
+            up = tuple(slice(1, None) if a == ax else slice(None) for a in range(3))
+            down = tuple(slice(None, -1) if a == ax else slice(None) for a in range(3))
+            A[up] += S[down]
+            A[down] += S[up]
+            S = A
+        occ = np.flatnonzero(H.ravel())
+        return lin, occ, np.stack(np.unravel_index(occ, tuple(dims)), 1) + lo, S.ravel()[occ]
+    u, cnt = np.unique(lin, return_counts=True)
+    off = np.array([(i * dims[1] + j) * dims[2] + m for i in (-1, 0, 1) for j in (-1, 0, 1) for m in (-1, 0, 1)])
+    votes = np.zeros(len(u), np.int64)
+    for s in off:  # the bounding box is one cell wider than the rows' bins: no offset wraps a row
+        q = u + s
+        pos = np.minimum(np.searchsorted(u, q), len(u) - 1)
+        hit = u[pos] == q
+        votes[hit] += cnt[pos[hit]]
+    return lin, u, np.stack(np.unravel_index(u, tuple(dims)), 1) + lo, votes
 
 
 def _prior_translation(idx, priors):
@@ -394,7 +417,9 @@ def _register_pair(
     ``hist_cache``: a dict of each cluster's histogram starts by (frame, direction, label),
     filled when a cluster is first registered and read when it is registered again (the relay):
     a cluster registered twice gets the same starts (the histogram's seeded subsample is not
-    drawn again), and differs only by its priors.
+    drawn again), and differs only by its priors. With ``relay``, it also keeps each ICP run and
+    refinement by its exact inputs (``_PairRegistration._icp``, ``_refine``): the relay repeats
+    every run but those from its priors, and those give the same results again.
 
     ``priors``: (flow (N_s, 3), weight (N_s,)) guesses of src's points from other registrations
     (the other direction's carried back, the neighbouring pair's reversed; see ``rigid_guide``).
@@ -561,16 +586,30 @@ class _PairRegistration:
         """One point-to-point ICP run of P (``source``) from translation t0 into the other
         frame's points within ``band`` of P's box moved by t0: (score, moved points), or None
         when fewer than 3 points are there."""
+        key = self._key("icp", P, np.asarray(t0, np.float64))
+        if key is not None and key in self.hist_cache:
+            return self.hist_cache[key]
         band = self.band
         m = np.all((Qn >= pmin + t0 - band) & (Qn <= pmax + t0 + band), axis=1)
-        if m.sum() < 3:
+        out = None
+        if m.sum() >= 3:
+            T0 = np.eye(4)
+            T0[:3, 3] = t0
+            r = self.reg.registration_icp(source, _pcd(Qn[m]), self.o.corr, T0, self.est, self.crit)
+            T = np.asarray(r.transformation)
+            moved = P @ T[:3, :3].T + T[:3, 3]
+            moved.flags.writeable = False  # shared with the relay's run from the same start
+            out = (_score(self.tree_d, moved, Qn, self.o), moved)
+        if key is not None:
+            self.hist_cache[key] = out
+        return out
+
+    def _key(self, kind, P, *arrays):
+        """The key of a run or refinement of P in ``hist_cache`` (None without the relay, which
+        alone registers a cluster again): everything its result depends on besides the frames."""
+        if not self.o.relay or self.hist_cache is None:
             return None
-        T0 = np.eye(4)
-        T0[:3, 3] = t0
-        r = self.reg.registration_icp(source, _pcd(Qn[m]), self.o.corr, T0, self.est, self.crit)
-        T = np.asarray(r.transformation)
-        moved = P @ T[:3, :3].T + T[:3, 3]
-        return _score(self.tree_d, moved, Qn, self.o), moved
+        return (kind, self.frame, self.direction, self.o.corr, P.tobytes()) + tuple(a.tobytes() for a in arrays)
 
     def _starts(self, P, n, Qn, pri, key) -> list:
         """The starting translations (name, t) besides the identity: the priors' translations,
@@ -626,6 +665,15 @@ class _PairRegistration:
         """The chosen run as a pure translation when the shape fixes no rotation
         (``_drop_degenerate_rotation``), kept unless it matches clearly less; with ``plane``,
         refined by point-to-plane ICP and kept when it scores within ``margin``."""
+        key = self._key("refine", P, best[2], np.array([best[0], best[1]]), np.frombuffer(best[3].encode(), np.uint8))
+        if key is not None and key in self.hist_cache:
+            return self.hist_cache[key]
+        out = self._refined(best, P, Qn, source)
+        if key is not None:
+            self.hist_cache[key] = out
+        return out
+
+    def _refined(self, best, P, Qn, source):
         o, tree_d = self.o, self.tree_d
         if o.degenerate > 0 and best[1] >= o.snap:
             moved_d = _drop_degenerate_rotation(P, best[2], tree_d, self.dst, o)
