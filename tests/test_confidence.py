@@ -124,6 +124,14 @@ def test_a_vector_on_a_thin_pole_is_less_sure_than_one_on_an_open_patch():
     assert np.all(C.confidence(sig, TAU)[on_pole] < C.confidence(neutral, TAU)[on_pole])
 
 
+def test_aperture_from_given_points_takes_the_nearest_ones():
+    seq = pair_sequence()
+    p = seq.points[0].astype(np.float64)
+    given = (np.array([[-1.0, 0.0, 1.0], [0.999, 0.0, 1.0]]), np.array([0.1, 0.9]))  # x = 0: the second
+    sig = C.pair_signals(NumpyField(), UNITS, 2, 0, p, seq.points[1], radius=RADIUS, aperture_from=given)
+    np.testing.assert_array_equal(sig["aperture"], np.where(p[:, 0] < 0, 0.1, 0.9))
+
+
 def test_track_occlusion_marks_points_behind_the_surface():
     K = np.array([[300.0, 0, 32], [0, 300.0, 24], [0, 0, 1]])
     depth = np.full((48, 64), 1.0)

@@ -115,13 +115,16 @@ def pair_signals(
     tol: float = 0.02,
     k: int = NEIGHBOURS,
     guide=None,
+    aperture_from=None,
 ) -> dict:
     """The signals of the module docstring for ``points_m`` (N, 3) metres in frame ``frame``'s
     coordinates against frame ``frame + direction``'s points ``next_points_m`` (M, 3) (its own
     coordinates). flow: the points' flow to that frame when already computed (N, 3). depth, K:
     frame ``frame + direction``'s depth image (H, W) metres and intrinsics for the free-space
     test (points in camera axes). guide: optional (guess (N, 3) metres, weight (N,)), the colour
-    guide's towards that frame. Returns {"flow", "cycle", "chamfer", "count", "spread", "spacing", "gap",
+    guide's towards that frame. aperture_from: optional (points (M, 3) metres in frame ``frame``'s
+    coordinates, their aperture (M,)): each point takes the nearest one's instead of its own (a
+    bounded cost for the many pixels of a full-resolution image). Returns {"flow", "cycle", "chamfer", "count", "spread", "spacing", "gap",
     "free_space", "guide", "aperture"}, one (N,) entry each ("flow" (N, 3))."""
     from scipy.spatial import cKDTree
 
@@ -182,9 +185,20 @@ def pair_signals(
         gap=gap,
         free_space=fs,
         guide=dg,
-        aperture=aperture(x1, xn),
+        aperture=aperture(x1, xn) if aperture_from is None else _nearest_value(p, *aperture_from),
     )
     return out
+
+
+def _nearest_value(x, points, values) -> np.ndarray:
+    """values (M,) at the nearest of ``points`` (M, 3) to each row of x; NaN without points."""
+    from scipy.spatial import cKDTree
+
+    v = np.asarray(values, np.float64)
+    if len(v) == 0:
+        return np.full(len(x), np.nan)
+    _, idx = cKDTree(np.asarray(points, np.float64)).query(np.asarray(x, np.float64))
+    return v[idx]
 
 
 def aperture(x, cloud, k: int = APERTURE_K) -> np.ndarray:
@@ -543,7 +557,8 @@ def confidence_image(
     (flow.npz's ``flow_image_%06d``, passed as ``flow_image`` when computed already): (H, W)
     float32, NaN elsewhere. As ``frame_confidence`` for the pixel's back-projected point against
     frame + 1's fitted points and ``next_depth``, without the colour guide's term (its guesses
-    are at the fitted points only)."""
+    are at the fitted points only) and with the aperture of the nearest fitted point (computed
+    at those)."""
     from capture.geometry import backproject_depth, check_depth_K, valid_depth_mask
 
     depth, Km = check_depth_K(depth_m, K)
@@ -554,19 +569,26 @@ def confidence_image(
     pts, pix = backproject_depth(depth, Km, mask=ok)
     f = None if flow_image is None else np.asarray(flow_image)[pix[:, 0], pix[:, 1]]
     P = sequence.poses if poses is None else (None if poses is False else poses)
+    T, i = len(sequence), int(frame)
+    fitted = np.asarray(sequence.points[i], np.float64)
+    Pc = check_poses(P, T)
+    Pi, Pj = (None, None) if Pc is None else (Pc[i], Pc[i + 1])
+    warped = rigid_transform(Pi, fitted) + rotate(Pi, flow_at(field, units, T, i, fitted, poses=Pc).astype(np.float64))
+    fitted_aperture = aperture(warped, rigid_transform(Pj, np.asarray(sequence.points[i + 1], np.float64)))
     s = pair_signals(
         field,
         units,
-        len(sequence),
-        int(frame),
+        T,
+        i,
         pts,
-        sequence.points[int(frame) + 1],
+        sequence.points[i + 1],
         radius=radius,
         flow=f,
         poses=P,
         depth=next_depth,
         K=Km,
         tol=2.0 * tau,
+        aperture_from=(fitted, fitted_aperture),
     )
     img[pix[:, 0], pix[:, 1]] = confidence(s, tau, coefficients)
     return img
