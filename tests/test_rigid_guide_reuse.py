@@ -74,3 +74,17 @@ def test_relay_reuses_runs_with_the_same_guide(monkeypatch):
         for x, y in zip(a, b):
             np.testing.assert_array_equal(x, y)
     assert g.clusters == h.clusters
+
+
+def test_near_is_the_box_mask():
+    """_PairRegistration._near: the other frame's points in a box, bounds included, in index
+    order, as the mask over all of them gives."""
+    rng = np.random.default_rng(5)
+    dst = np.round(rng.uniform(-5, 5, (3000, 3)), 1)  # ties on the bounds
+    pair = rg._PairRegistration(
+        dst[:10], dst, np.zeros(len(dst), int), None, _options(), 0, 1, np.random.default_rng(0), (), None
+    )
+    for lo, hi in (([-1.0, -2.0, -0.5], [1.0, 0.5, 3.0]), ([4.9, -5, -5], [5.0, 5, 5]), ([6, 6, 6], [7, 7, 7])):
+        lo, hi = np.array(lo), np.array(hi)
+        want = np.flatnonzero(np.all((dst >= lo) & (dst <= hi), axis=1))
+        np.testing.assert_array_equal(pair._near(lo, hi), want)

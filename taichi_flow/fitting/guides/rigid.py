@@ -518,6 +518,8 @@ class _PairRegistration:
         self.priors, self.hist_cache, self.split_priors = priors, hist_cache, split_priors
         self.size_d, self.cen_d, self.live, self.tree_cd = _target_clusters(dst, lab_d)
         self.band = 4 * o.corr  # the target points an ICP run from a start can reach
+        self.by_x = np.argsort(dst[:, 0], kind="stable")  # the other frame's points along x (_near)
+        self.xs = dst[self.by_x, 0]
 
     def register(self, idx, c, depth: int, pdisp, odd: bool = False):
         """``_register`` with the cluster's own correspondence distance (``_local``) as ``corr``
@@ -544,7 +546,7 @@ class _PairRegistration:
         P = self.src[idx].astype(np.float64)
         pmin, pmax = P.min(0), P.max(0)
         lo, hi = pmin - (o.max_motion + o.corr), pmax + (o.max_motion + o.corr)
-        near = np.flatnonzero(np.all((self.dst >= lo) & (self.dst <= hi), axis=1))
+        near = self._near(lo, hi)
         rep = {
             "frame": self.frame,
             "direction": self.direction,
@@ -579,6 +581,13 @@ class _PairRegistration:
         rep["relayed"] = bool(relayed)
         taken = relayed if odd else fit_ >= (o.min_fitness if depth == 0 or confirmed else 1.0 - o.margin)
         return rep, disp, moved, taken
+
+    def _near(self, lo, hi):
+        """The other frame's points in the box [lo, hi] (bounds included), in index order: those
+        in its x range (two binary searches), then the box's y and z."""
+        i = self.by_x[np.searchsorted(self.xs, lo[0], "left") : np.searchsorted(self.xs, hi[0], "right")]
+        q = self.dst[i]
+        return np.sort(i[np.all((q[:, 1:] >= lo[1:]) & (q[:, 1:] <= hi[1:]), axis=1)])
 
     # ---- the starts and the ICP runs ----
 
