@@ -86,7 +86,9 @@ def regress_on_guide(
         field.reset_tape()
         field.zero_grad()
         G.fill(0.0)
-        h = field.forward_segments(allP, F, segs, save=True, warped=X)
+        # the same points every step, each frame in both directions: a static cloud (its cells found
+        # once, both directions of a range in one pass), as the objective evaluates its frames
+        h = field.forward_segments(allP, F, segs, save=True, warped=X, static=True)
         c = pd.run(plan, F, X, G).get("guide", 0.0)
         field.backward_segments(h, G, None)
         c += field.finish_backward(with_prior=True)
