@@ -1,8 +1,9 @@
 """Where does a plain fit's time go? ``taichi-flow fit REC --out RUN`` run as a user runs it (a
 subprocess, default options) on recordings this script makes or finds, the whole command timed,
 and each phase read back from RUN/history.json's ``phases`` (docs/formats.md). Prints one
-markdown table: recording, whole command seconds, each phase, steps, converged?, and the
-plateau estimate's accuracy at 10 % of the steps (history.json's ``estimates``).
+markdown table: recording, whole command seconds, its CPU seconds (user + sys: the figure that
+survives a loaded machine), each phase, steps, converged?, and the plateau estimate's accuracy
+at 10 % of the steps (history.json's ``estimates``).
 
 Recordings:
 - ``tabletop-30``: ``taichi-flow synth REC --frames 30`` (640x480, synthetic, ground truth);
@@ -28,6 +29,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import shutil
 import subprocess
 import sys
@@ -159,13 +161,15 @@ def fit_one(name: str, path: str, extra: list, work: str, arch: str, root: str =
     run = os.path.join(work, "runs", name)
     shutil.rmtree(run, ignore_errors=True)
     args = ["fit", path, "--out", run, *extra] + (["--arch", arch] if arch else [])
-    t0 = time.perf_counter()
+    t0, ru0 = time.perf_counter(), resource.getrusage(resource.RUSAGE_CHILDREN)
     r = tf(*args, root=root, capture_output=True)
     wall = time.perf_counter() - t0
+    ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (ru.ru_utime - ru0.ru_utime) + (ru.ru_stime - ru0.ru_stime)  # the command's user + sys
     with open(os.path.join(work, f"{name}.log"), "w") as f:
         f.write(r.stdout + "\n---- stderr ----\n" + r.stderr)
     if r.returncode:
-        return {"name": name, "wall": wall, "error": (r.stderr.strip().splitlines() or ["?"])[-1]}
+        return {"name": name, "wall": wall, "cpu": cpu, "error": (r.stderr.strip().splitlines() or ["?"])[-1]}
     with open(os.path.join(run, "history.json")) as f:
         h = json.load(f)
     ph = h.get("phases") or {}
@@ -177,6 +181,7 @@ def fit_one(name: str, path: str, extra: list, work: str, arch: str, root: str =
     return {
         "name": name,
         "wall": wall,
+        "cpu": cpu,
         "phases": ph,
         "steps": len(h.get("step_cost") or []),
         "stop": h.get("stop_reason"),
@@ -188,7 +193,7 @@ def fit_one(name: str, path: str, extra: list, work: str, arch: str, root: str =
 def table(rows: list) -> str:
     cols = [p for p in PHASES if any(p in (r.get("phases") or {}) for r in rows)]
     head = (
-        ["recording", "whole command s"]
+        ["recording", "whole command s", "CPU s"]
         + [HEAD[c] + " s" for c in cols]
         + ["guide + warm start", "steps", "converged?", "estimate at 10 % (steps, s)"]
     )
@@ -197,7 +202,11 @@ def table(rows: list) -> str:
         if "error" in r:
             lines.append(f"| {r['name']} | {r['wall']:.1f} | failed: {r['error']} |")
             continue
-        cells = [r["name"] + (f" ({r['chunks']} chunks)" if r.get("chunks") else ""), f"{r['wall']:.1f}"]
+        cells = [
+            r["name"] + (f" ({r['chunks']} chunks)" if r.get("chunks") else ""),
+            f"{r['wall']:.1f}",
+            f"{r['cpu']:.1f}",
+        ]
         for c in cols:
             v = r["phases"].get(c)
             cells.append("-" if v is None else (f"{v['seconds']:.1f}" if isinstance(v, dict) else f"{v:.1f}"))
