@@ -102,3 +102,37 @@ def test_resolve_pulls_harder_on_the_colour_flow_over_a_fast_deforming_surface()
     assert (cfg.guide_weight, cfg.guide_final_weight) == (5.0, default)
     cfg = resolve(FitConfig(guide="appearance+nonrigid"), fast)  # a guide named, not auto: its weights
     assert cfg.guide_weight == default
+
+
+def test_resolve_pulls_harder_on_the_depth_only_deformation_graph_and_tests_plateaus_sooner():
+    """Depth only (no colour guesses), a fragmented scene moving beyond PULL_MOTION x the truncation
+    radius: the non-rigid guide alone, pulled at presets.GUIDE_PULL["nonrigid"], its grid fit's plateau
+    test every PULL_PLATEAU["nonrigid"] steps; a plateau window the caller set is kept, the MLP keeps
+    its own, and the same scene still keeps the default pull and window."""
+    from taichi_flow.fitting.loop import FitConfig, plateau_window, resolve
+
+    rng = np.random.default_rng(4)
+    far = presets.PULL_MOTION * np.sqrt(2.0) / presets.get("tabletop").scale + 0.1  # metres
+    a = _fragmented(rng)
+    fast = _seq([a, a + np.float32([0.0, 0.0, far])])
+    still = _seq([a, _fragmented(rng)])
+    default = FitConfig().guide_weight
+    pull, window = presets.GUIDE_PULL["nonrigid"], presets.PULL_PLATEAU["nonrigid"]
+    assert pull > default and 0 < window < 100
+    cfg = resolve(FitConfig(), fast)
+    assert cfg.guide == "nonrigid" and cfg.field == "grid"
+    assert cfg.guide_weight == cfg.guide_final_weight == cfg.auto["guide_weight"] == pull
+    assert cfg.plateau_steps == cfg.auto["plateau_steps"] == window
+    assert plateau_window(cfg, 1) == window
+    cfg = resolve(FitConfig(plateau_steps=200), fast)  # the caller's window is kept, the pull raised
+    assert cfg.plateau_steps == 200 and cfg.guide_weight == pull and "plateau_steps" not in cfg.auto
+    cfg = resolve(FitConfig(field="mlp"), fast)  # the MLP's own window
+    assert cfg.guide_weight == pull and cfg.plateau_steps is None and "plateau_steps" not in cfg.auto
+    cfg = resolve(FitConfig(), still)
+    assert cfg.guide == "nonrigid" and cfg.guide_weight == default and cfg.plateau_steps is None
+    assert "guide_weight" not in cfg.auto and "plateau_steps" not in cfg.auto
+    cfg = resolve(FitConfig(guide_weight=5.0), fast)  # the caller's weights: no pull, no window
+    assert cfg.guide_weight == 5.0 and cfg.plateau_steps is None
+    cfg = resolve(FitConfig(), _with_colour_guesses(_seq([a, a + np.float32([0.0, 0.0, far])])))
+    assert cfg.guide == "appearance+nonrigid"  # with colour: its own pull, the default window
+    assert cfg.guide_weight == presets.GUIDE_PULL["appearance+nonrigid"] and cfg.plateau_steps is None

@@ -292,6 +292,9 @@ def resolve(cfg: FitConfig, seq: Sequence) -> FitConfig:
             and cfg.guide_final_weight == default
         ):
             changes["guide_weight"] = changes["guide_final_weight"] = auto["guide_weight"] = pull
+            window = presets.PULL_PLATEAU.get(changes["guide"])
+            if window is not None and fld == "grid" and cfg.plateau_steps is None:
+                changes["plateau_steps"] = auto["plateau_steps"] = window
         auto["plane_removed"] = bool((seq.meta.get("preprocessing") or {}).get("remove_plane", False))
         auto["radii_m"] = list(ch.radii)
         if cfg.radii is None:

@@ -111,8 +111,15 @@ GUIDE_CHOICES = (
 # of a noisy, fragmented surface otherwise pull it onto the nearest next-frame points and undo
 # guesses better than the fit. A slow scene keeps 3 (the real static room seen by a moving
 # camera, 3 cm a frame, lost 30 % at 30), and so do the rendered tabletops' rigid+appearance
-# (a harder pull costs the deforming cloth). The figures: BENCHMARKS.md, "Quality of the plain fit".
-GUIDE_PULL, PULL_MOTION = {"appearance+nonrigid": 30.0}, 2.0
+# (a harder pull costs the deforming cloth). Depth only (nonrigid alone: a walking body) the same:
+# the deformation graph's guesses chained along a track end closer to the truth than the fit pulled at
+# 3, which lays a fast limb on the nearest surface. Where that pull is raised, the plateau test of the
+# grid field comes every PULL_PLATEAU steps (FitConfig.plateau_steps, when left unset) instead of 100:
+# the fit then refines a guess instead of finding the motion, and the walking body's tracks and dynamic
+# EPE stop changing within a few hundred steps. The figures: BENCHMARKS.md, "Quality of the plain fit"
+# and "The walking body".
+GUIDE_PULL, PULL_MOTION = {"appearance+nonrigid": 30.0, "nonrigid": 30.0}, 2.0
+PULL_PLATEAU = {"nonrigid": 50}
 
 
 def guide_parts(value: str) -> list:
