@@ -314,6 +314,9 @@ def linearize(graph: Graph, terms: Terms):
     return r, J
 
 
+PERMC_SPEC = "MMD_AT_PLUS_A"  # gauss_newton_step's ordering of the normal equations (SuperLU's permc_spec)
+
+
 def gauss_newton_step(graph: Graph, terms: Terms, damping: float) -> tuple:
     """One damped Gauss-Newton step: (the new graph, the increment's largest translation)."""
     import scipy.sparse as sp
@@ -324,7 +327,9 @@ def gauss_newton_step(graph: Graph, terms: Terms, damping: float) -> tuple:
     g = J.T @ r
     dg = H.diagonal()
     D = sp.diags(damping * dg + 1e-9 * max(float(dg.max()) if len(dg) else 1.0, 1e-12))
-    x = -spsolve((H + D).tocsc(), g)
+    # H + D is symmetric positive definite: a symmetric fill-reducing ordering (minimum degree on
+    # its pattern) factors it with less fill than SuperLU's default column ordering
+    x = -spsolve((H + D).tocsc(), g, permc_spec=PERMC_SPEC)
     if not np.all(np.isfinite(x)):
         return graph, 0.0
     return updated(graph, x), float(np.abs(x.reshape(-1, 6)[:, 3:]).max())
