@@ -41,6 +41,14 @@ def recording(a) -> str:
     return path
 
 
+def seed_levels(v: str):
+    """--seed-level's value: None ('off'), a level, or a tuple of them."""
+    if v == "off":
+        return None
+    levels = tuple(int(x) for x in v.split(","))
+    return levels[0] if len(levels) == 1 else levels
+
+
 def live(rec_path, a):
     """Play ``rec_path`` at a.fps into a Stream; per-frame figures and the scorer's inputs."""
     import capture
@@ -63,6 +71,7 @@ def live(rec_path, a):
         queue=a.queue,
         guide=None if a.guide == "auto" else a.guide,
         max_update=a.max_update or None,
+        **({} if a.seed_level == "auto" else {"seed_level": seed_levels(a.seed_level)}),
     )
     warm = stream.warmup()  # Taichi started and the kernels compiled: the memory from here on
     scorer = FlowScorer(fps=gt.fps, objects=gt.objects)
@@ -95,6 +104,7 @@ def live(rec_path, a):
             time.sleep(0.005)
     seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
     src.stop()
+    stream.close()
     n = len(capture.open(rec_path)) if a.frames is None else min(a.frames, len(capture.open(rec_path)))
     dyn = scorer.result()["epe_dynamic"] if scored else float("nan")
     return {
@@ -166,7 +176,12 @@ def main(argv=None):
     p.add_argument("--tracks", type=int, default=256)
     p.add_argument("--lr", type=float, default=None, help="the stream's Adam learning rate (default: Stream's)")
     p.add_argument("--queue", type=int, default=None, help="frames waiting at most (default: Stream's)")
-    p.add_argument("--guide", choices=("auto", "rigid", "off"), default="auto", help="the stream's guide")
+    p.add_argument("--guide", choices=("auto", "appearance", "rigid", "off"), default="auto", help="the stream's guide")
+    p.add_argument(
+        "--seed-level",
+        default="auto",
+        help="the stream's seeding of the new pairs from the guide: 'auto' (Stream's), 'off', or levels '1' / '1,2'",
+    )
     p.add_argument(
         "--max-update", type=float, default=0.6, help="seconds an update may take (Stream's max_update; 0: none)"
     )
@@ -217,10 +232,13 @@ def main(argv=None):
         f"{k[:-8]} {1000 * info.get(k, 0.0) / u:.0f}"
         for k in ("prepare_seconds", "build_seconds", "step_seconds", "result_seconds")
     )
+    if "guide_seconds" in info:  # the colour flow runs in a worker thread: its time, and what the update waited for it
+        per += f" (guide {1000 * info['guide_seconds'] / u:.0f}, waited {1000 * info.get('guide_wait_seconds', 0.0) / u:.0f})"
     print(
         f"per update (ms): {per}; {L['refined'] / u:.1f} frames and {L['steps'] / u:.1f} steps an update, "
         f"{L['updates']} updates; process CPU {1000 * L['cpu_seconds'] / u:.0f} ms an update; "
-        f"TAICHI_FLOW_THREADS={os.environ.get('TAICHI_FLOW_THREADS', '-')}"
+        f"TAICHI_FLOW_THREADS={os.environ.get('TAICHI_FLOW_THREADS', '-')}; guide {info.get('guide')}, "
+        f"seed {info.get('seed_level')}"
     )
     if a.json:
         with open(a.json, "w") as f:

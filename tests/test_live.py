@@ -57,13 +57,16 @@ def _check_run(run, frames_expected=None):
 
 def test_stream_follows_a_recording_and_beats_zero_flow(rec8):
     """The Stream's flow of each new pair, scored against gt: far below zero flow's error and
-    within a loose bound of an offline fit of the same frames (its own error, same scorer)."""
+    within a loose bound of an offline fit of the same frames (its own error, same scorer), both
+    without a guide (the colour flow's guide: tests/test_stream_guide.py)."""
     from taichi_flow import Stream
     from taichi_flow.analysis.query import sequence_flow
     from taichi_flow.fitting.loop import FitConfig, fit
 
     rec, gt = capture.open(rec8), load_gt(rec8)
-    s = Stream(window=5, budget=0.0, min_steps=20, intrinsics=rec.intrinsics.K, config=FitConfig(max_points=3000))
+    s = Stream(
+        window=5, budget=0.0, min_steps=20, intrinsics=rec.intrinsics.K, config=FitConfig(max_points=3000), guide="off"
+    )
     pairs, zero, prev_px = [], [], None
     for k in range(len(rec)):
         r = s.push(rec[k])
@@ -137,7 +140,8 @@ def test_stream_track_step_confidence_is_its_windows(rec8):
         np.testing.assert_array_equal(nxt, r.points)
         np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
     c = s.tracks()["confidence"]
-    np.testing.assert_allclose(c, np.cumprod([np.ones(32)] + [w for _, w, _ in steps], axis=0), rtol=1e-5)
+    # each step's within 1e-5 of its oracle (above): their product within the sum of those
+    np.testing.assert_allclose(c, np.cumprod([np.ones(32)] + [w for _, w, _ in steps], axis=0), rtol=5e-5)
     assert c[-1].min() < 1
 
 

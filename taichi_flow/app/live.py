@@ -541,7 +541,12 @@ def add_parser(subparsers):
         "the older waiting ones are dropped (0: every waiting frame)",
     )
     s.add_argument("--max-points", type=int, default=None, help="points per frame at most (default: the preset's)")
-    s.add_argument("--guide", choices=("auto", "rigid", "off"), default="auto", help="the guide on each new pair")
+    s.add_argument(
+        "--guide",
+        choices=("auto", "appearance", "rigid", "off"),
+        default="auto",
+        help="the guide on each new pair (auto: the colour flow on RGB-D frames with colour where the fit's guide has it)",
+    )
     s.add_argument("--tracks", type=int, default=256, help="track query points from the first frame (0: none)")
     s.add_argument("--frames", type=int, default=None, help="stop after this many source frames")
     s.add_argument("--idle", type=float, default=None, help="a watched folder: stop after S seconds without a frame")
@@ -655,6 +660,7 @@ def _live(a):
         )
         try:
             src.stop()
+            stream.close()
             done = writer.finish(stream, extra())
             if viewer is not None:
                 viewer.close()

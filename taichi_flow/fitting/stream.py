@@ -12,8 +12,11 @@ points (``PointStack`` parts); only the hash over the window's cells is rebuilt.
 warm-started from the previous window's field: each vertex takes the previous field's
 displacements at its place and frame, frames past the previous window continue its last frame
 (what ``chunked.grid_warm_params`` does between ``--chunk`` chunks; on the stream's one origin a
-key lookup). The rigid guide runs only on the new pairs (consecutive frames); the guesses of
-older pairs are kept with their frames, so a window's guide is assembled, not recomputed.
+key lookup). The guide runs only on the new pairs (consecutive frames); the guesses of older
+pairs are kept with their frames, so a window's guide is assembled, not recomputed. The colour
+flow's guide (RGB-D frames with colour) runs in a worker thread while the window's field is
+built, and seeds the new pairs' flows before the steps (``_seed``): the warm start has nothing
+of a pair whose frames are both new, and an update's few steps move a flow little.
 
 Results: a new frame's backward flow (towards the frame before it) and the previous frame's
 forward flow (towards the new frame), metres in each frame's own coordinates, as flow.npz
@@ -89,15 +92,34 @@ class _Item:
     wb: np.ndarray | None = None
     occ: list | None = None  # per level: the packed (i, j, k) cells its points occupy (the stream's origin)
     stacks: dict | None = None  # the Chamfer's grid of its points, per truncation (PointStack parts)
+    gray: np.ndarray | None = None  # a depth frame's gray image and masked depth, until its pair's colour flow
+    depth: np.ndarray | None = None
 
 
 # frames waiting at most by default: about a second of a 15 fps camera, so that a burst (or an
 # update slower than the arrivals) is taken in one batch instead of dropped
 QUEUE = 16
 
+# the guides a stream runs on each new pair (None: from the resolved config, see Stream): the
+# rigid clusters' registrations, or the colour flow lifted through the depth (capture/appearance.py,
+# RGB-D frames with colour); the deformation graph (nonrigid) is seconds a pair, too slow to follow
+GUIDES = (None, "rigid", "appearance", "off")
+
+# the DIS preset of the stream's colour flow: on the synthetic tabletop "fast" and "ultrafast"
+# guesses are worse than no motion at all, "medium" halves the error (BENCHMARKS.md "Live")
+APPEARANCE_PRESET = "medium"
+
+# the levels (coarse to fine: the grid field's cells) the new pairs' flows are seeded on from the
+# colour flow's guesses (Stream._seed, seed_level "auto"): the middle one (4 cm on the tabletop);
+# the coarse one, all three, or the middle and fine ones seeded worse (BENCHMARKS.md "Live")
+SEED_LEVELS = (1,)
+
 # the stream's Adam learning rate over the fit's (FitConfig.lr): a window gets a few steps, not a
 # fit's hundreds (BENCHMARKS.md "Live")
 LR_GAIN = 5.0
+# ... and half that where the new pairs are seeded from the guide (seed_level): their flows start
+# near their end, and the larger steps move them off it (BENCHMARKS.md "Live")
+SEEDED_LR_GAIN = 2.5
 
 
 def window_order(num_windows: int, W: int, first_pair: int, cover: bool = False) -> list:
@@ -179,12 +201,16 @@ class Stream:
 
     config: a ``FitConfig`` (default: ``preset='auto'``, the grid field; only the grid field
     streams), resolved once on the first two frames (preset, cells, truncation radii, guide);
-    ``guide``: "rigid" or "off" (default: the resolved config's: rigid where it has a rigid
-    part, off otherwise). budget: seconds of optimiser steps per update at most (``min_steps``
-    at least, ``max_steps`` at most; less when frames arrive faster); lr: Adam's learning rate
-    (default ``LR_GAIN`` x the config's). queue: frames waiting at most (default ``QUEUE``, or
-    ``window - 1`` when larger); max_update: seconds an update may take, which bounds the frames
-    it takes (None: every waiting frame).
+    ``guide``: "appearance" (the colour flow of each new pair, RGB-D frames with colour), "rigid"
+    or "off" (default: from the resolved config's: appearance where it has an appearance part and
+    the frames have colour, rigid where it has a rigid part, off otherwise). seed_level: the grid
+    levels the new pairs' flows are seeded on from the guide's guesses before the steps (``_seed``;
+    "auto": ``SEED_LEVELS`` with the appearance guide, none with the others; None: never).
+    budget: seconds of optimiser steps per update at most (``min_steps`` at least, ``max_steps``
+    at most; less when frames arrive faster); lr: Adam's learning rate (default ``LR_GAIN`` x the
+    config's, ``SEEDED_LR_GAIN`` x with seeding). queue: frames waiting at most (default
+    ``QUEUE``, or ``window - 1`` when larger); max_update: seconds an update may take, which
+    bounds the frames it takes (None: every waiting frame).
     intrinsics: (3, 3) K for capture Frames with depth; preprocessing: ``capture.preprocess``
     options for them (voxel_size, depth_range, workspace, ...). tracks: the number of track
     query points sampled from the first frame (seeded), or a (Q, 3) array of them (metres).
@@ -206,13 +232,14 @@ class Stream:
         seed: int = 0,
         lr: float | None = None,
         max_update: float | None = 0.6,
+        seed_level="auto",
     ):
         if not (isinstance(window, int) and window >= 2):
             raise ValueError(f"Stream: window must be an integer >= 2 frames, got {window!r}")
         if not (isinstance(budget, (int, float)) and math.isfinite(budget) and budget >= 0):
             raise ValueError(f"Stream: budget must be seconds >= 0, got {budget!r}")
-        if guide not in (None, "rigid", "off"):
-            raise ValueError(f"Stream: guide must be 'rigid' or 'off', got {guide!r}")
+        if guide not in GUIDES:
+            raise ValueError(f"Stream: guide must be one of {', '.join(g for g in GUIDES if g)}, got {guide!r}")
         if max_update is not None and not (isinstance(max_update, (int, float)) and max_update > 0):
             raise ValueError(f"Stream: max_update must be seconds > 0 or None, got {max_update!r}")
         self.window, self.budget = window, float(budget)
@@ -241,7 +268,17 @@ class Stream:
         self._pre = None
         self._tracks_opt = tracks
         self.seed = int(seed)
-        self.lr = lr  # None: LR_GAIN x the config's
+        self.lr = lr  # None: LR_GAIN (SEEDED_LR_GAIN with seeding) x the config's
+        if seed_level != "auto" and seed_level is not None:
+            levels = [seed_level] if isinstance(seed_level, int) else list(seed_level)
+            if not levels or not all(isinstance(v, int) and not isinstance(v, bool) for v in levels):
+                raise ValueError(f"Stream: seed_level must be 'auto', None, a level or levels, got {seed_level!r}")
+        self._seed_choice = seed_level
+        self.seed_level = (
+            None  # the guide's seeding of the new pairs (_seed): levels, None: off (set up with the guide)
+        )
+        self._pool = None  # the colour flow's worker thread (_start_guesses)
+        self._guessing = None  # its job for the update under way
         self._pending: collections.deque = collections.deque()
         self._lock = threading.Lock()
         self._win: collections.deque = collections.deque()  # the window's frames (a batch may widen it)
@@ -317,14 +354,15 @@ class Stream:
             self._setup(first[:2])
             for it in self._win:
                 it.model = self.units.to_model(it.points)
-        new = []
+        new, pairs = [], []
         for it in items:
             it.model = self.units.to_model(it.points)
             if self._win:
-                self._guess(self._win[-1], it)
+                pairs.append((self._win[-1], it))
             self._win.append(it)
             self._count += 1
             new.append(it)
+        self._start_guesses(pairs)
         # this update's window: the last ``window`` frames, or every new frame and the one before
         while len(self._win) > max(self.window, len(new) + 1):
             self._win.popleft()
@@ -364,7 +402,7 @@ class Stream:
         from capture.recording import Frame
 
         t0 = time.perf_counter()
-        H, W = 60, 80
+        H, W = 60, 80  # a moving texture on the box: the colour flow's guide compiles too
         K = np.array([[70.0, 0, W / 2], [0, 70.0, H / 2], [0, 0, 1]])
         probe = Stream(
             window=self.window,
@@ -376,11 +414,15 @@ class Stream:
             intrinsics=K,
             tracks=8,
         )
+        texture = (np.random.default_rng(0).random((H, W + 2 * (self.window + 1))) * 255).astype(np.uint8)
         for k in range(self.window + 1):
             depth = np.full((H, W), 0.8, np.float32)
             c = 20 + 2 * k
             depth[20:40, c : c + 16] = 0.7
-            probe.push(Frame(index=k, time=k / 15.0, depth=depth))
+            gray = texture[:, 2 * (self.window + 1) : 2 * (self.window + 1) + W].copy()
+            gray[20:40, c : c + 16] = texture[20:40, 2 * (self.window + 1) - 2 * k :][:, :16]
+            probe.push(Frame(index=k, time=k / 15.0, depth=depth, color=np.repeat(gray[..., None], 3, 2)))
+        probe.close()
         return time.perf_counter() - t0
 
     # ---- the frames ----------------------------------------------------------------------
@@ -426,7 +468,16 @@ class Stream:
         t = float(index) if t is None else t
         if pixels is not None:  # the tracks' visibility at this frame is tested on it (_refine)
             self._depths[index] = frame.depth
-        return _Item(index, t, np.ascontiguousarray(pts), pixels, arrived)
+        it = _Item(index, t, np.ascontiguousarray(pts), pixels, arrived)
+        color = getattr(frame, "color", None)
+        if pixels is not None and color is not None and self._guide_choice in (None, "appearance"):
+            from capture.appearance import to_gray
+            from capture.geometry import valid_depth_mask
+
+            d = np.asarray(frame.depth, np.float32)
+            it.gray = to_gray(color)
+            it.depth = np.where(valid_depth_mask(d, None, self._pre.depth_range), d, 0.0)
+        return it
 
     def _preprocessing(self, depth):
         if self._pre is None:
@@ -454,18 +505,35 @@ class Stream:
         from taichi_flow.engine import runtime
         from taichi_flow.fitting import presets
 
+        colour = all(it.gray is not None for it in pair)
+        point_data = {}
+        if colour:  # the first pair's colour flow, so that resolve can choose the appearance guide
+            fw, fw_w, bw, bw_w = self._colour_flow(*pair)
+            n0, n1 = len(pair[0].points), len(pair[1].points)
+            point_data = {
+                "guide_fw": [fw, np.zeros((n1, 3), np.float32)],
+                "guide_fw_w": [fw_w, np.zeros(n1, np.float32)],
+                "guide_bw": [np.zeros((n0, 3), np.float32), bw],
+                "guide_bw_w": [np.zeros(n0, np.float32), bw_w],
+            }
         seq = Sequence(
             points=[it.points for it in pair],
             times=[0.0, 1.0],
             pixels=None if pair[0].pixels is None else [it.pixels for it in pair],
             intrinsics=self.K,
             source="stream",
+            point_data=point_data,
         )
         cfg = resolve(self._base, seq)
+        parts = presets.guide_parts(cfg.guide)
         if self._guide_choice is not None:
             guide = self._guide_choice
+            if guide == "appearance" and not colour:
+                raise StreamError("Stream: the appearance guide needs depth frames with a colour image")
+        elif "appearance" in parts and colour:
+            guide = "appearance"
         else:
-            guide = "rigid" if "rigid" in presets.guide_parts(cfg.guide) else "off"
+            guide = "rigid" if "rigid" in parts else "off"
         self.cfg = cfg = replace(cfg, guide=guide)
         self.guide = None if guide == "off" else guide
         self.units = make_units(seq, replace(cfg, center=False))
@@ -475,12 +543,72 @@ class Stream:
         self._tau_wide = float((radii[0] * self.units.scale) ** 2) if len(radii) > 1 else None
         if not (runtime.is_initialized() and cfg.arch == "auto" and runtime.info()["fp"] == cfg.fp):
             runtime.init(cfg.arch, cfg.fp)
-        self.info.update(preset=cfg.preset, guide=guide, radii_m=list(radii), cells=cfg.field_config().get("cells"))
+        seed = self._seed_choice
+        if seed == "auto":
+            seed = SEED_LEVELS if guide == "appearance" else None
+        self.seed_level = None if seed is None else ((seed,) if isinstance(seed, int) else tuple(seed))
+        self.info.update(
+            preset=cfg.preset,
+            guide=guide,
+            seed_level=None if self.seed_level is None else list(self.seed_level),
+            guide_weight=float(cfg.guide_final_weight) if self.guide is not None else 0.0,
+            radii_m=list(radii),
+            cells=cfg.field_config().get("cells"),
+        )
+
+    def _start_guesses(self, pairs):
+        """The guide's guesses of the new pairs: the colour flow's in a worker thread (OpenCV's
+        optical flow releases the GIL), while the window's field is built (``_join_guesses``
+        waits for them); the rigid guide's here."""
+        if self.guide == "appearance" and pairs:
+            if self._pool is None:
+                from concurrent.futures import ThreadPoolExecutor
+
+                self._pool = ThreadPoolExecutor(1, thread_name_prefix="taichi-flow-stream-guide")
+            self._guessing = self._pool.submit(lambda: [self._guess(a, b) for a, b in pairs])
+            return
+        for a, b in pairs:
+            self._guess(a, b)
+
+    def _join_guesses(self):
+        if self._guessing is not None:
+            t0 = time.perf_counter()
+            fut, self._guessing = self._guessing, None
+            fut.result()
+            self._add_seconds("guide_wait_seconds", time.perf_counter() - t0)
+
+    def close(self) -> None:
+        """Stop the guide's worker thread (a stream that is not closed stops it at exit)."""
+        self._join_guesses()
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
+
+    def _colour_flow(self, a: _Item, b: _Item):
+        """The colour flow's guesses between consecutive depth frames a and b (metres, each in
+        its frame's coordinates; capture.appearance.pair_guesses at their points): fw, fw_w, bw, bw_w."""
+        from capture.appearance import AppearanceOptions, pair_guesses
+
+        t0 = time.perf_counter()
+        opts = AppearanceOptions(preset=APPEARANCE_PRESET, workers=1)
+        fw, fw_w, bw, bw_w, _ = pair_guesses(
+            a.gray, b.gray, a.depth, b.depth, self.K, a.pixels, a.points, b.pixels, b.points, opts
+        )
+        self._add_seconds("guide_seconds", time.perf_counter() - t0)
+        return fw, fw_w, bw, bw_w
 
     def _guess(self, a: _Item, b: _Item):
         """The guide's guesses between consecutive frames a and b (model units), kept on them."""
         na, nb = len(a.model), len(b.model)
-        if self.guide is None:
+        if self.guide == "appearance" and a.gray is not None and b.gray is not None:
+            out = []
+            for g, w in zip(*[iter(self._colour_flow(a, b))] * 2):
+                w = np.where(np.isfinite(w) & np.isfinite(g).all(1), np.clip(w, 0.0, 1.0), 0.0)
+                out.append((np.where(w[:, None] > 0, g, 0.0) * self.units.scale, w))
+            (a.fw, a.wf), (b.bw, b.wb) = out
+            a.gray = a.depth = None  # the pair is done: only the newest frame's image waits
+            return
+        if self.guide is None or self.guide == "appearance":  # no guide, or a frame without colour
             a.fw, a.wf = np.zeros((na, 3)), np.zeros(na)
             b.bw, b.wb = np.zeros((nb, 3)), np.zeros(nb)
             return
@@ -519,7 +647,11 @@ class Stream:
         models = [it.model for it in win]
         t_build = time.perf_counter()
         field, gkeys = self._field(win, start)
-        field.load_params(self._warm_params(field, gkeys, start))
+        params = self._warm_params(field, gkeys, start)
+        self._join_guesses()  # the new pairs' guesses, from here on
+        if self.guide is not None and self.seed_level is not None:
+            params = self._seed(field, win, len(new), params)
+        field.load_params(params)
         frames_ti = [kernels.from_numpy(p) for p in models]
         guide = self._window_guide(win) if self.guide is not None else None
         obj = replace(cfg.objective, tau=self._tau)
@@ -530,7 +662,8 @@ class Stream:
             wide = replace(obj, tau=self._tau_wide)
             if guide is not None:
                 wide = replace(wide, guide_weight=float(cfg.guide_weight))
-        lr = self.lr if self.lr is not None else LR_GAIN * cfg.lr
+        gain = SEEDED_LR_GAIN if self.guide is not None and self.seed_level is not None else LR_GAIN
+        lr = self.lr if self.lr is not None else gain * cfg.lr
         first = wide or obj
         fitter = Fitter(field, frames_ti, first, lr=lr, guide=guide, stack=self._stack(win, first.tau))
         nw = fitter.num_windows
@@ -675,6 +808,58 @@ class Stream:
         out[hit] = prev["params"][pos[hit]]
         return out.reshape(-1)
 
+    def _seed(self, field, win, n_new: int, params):
+        """The new pairs' flows moved onto the guide's guesses before the steps (the warm start
+        has little of them: frames past the previous window continue its last one, whose forward
+        flow had no next frame to fit): per new pair (j - 1, j), at frame j - 1 forward and frame j
+        backward, the guesses' residual from the warm-started field is spread onto the vertices of
+        each level in ``seed_level`` in turn by the points' trilinear weights times the guesses'
+        weights (a vertex: the weighted mean of the residuals of the points around it), which the
+        field interpolates back (a smoothed guide; the warm start where there is no guess), the
+        residual left passed to the next level. The steps go on from there."""
+        from taichi_flow.engine.fields.grid_layout import CORNERS, pack
+
+        T = len(win)
+        js = [j for j in range(T - n_new, T) if j >= 1]
+        if not js:
+            return params
+        blocks, off, cells = self._layout
+        levels = [lv % len(cells) for lv in self.seed_level]
+        gain = float(field.gain)
+        field.load_params(params)
+        flows = self._pair_flows(field, win, js)  # metres
+        out = params.reshape(-1, 2, 3).copy()
+        zero = np.zeros(1, np.int64)
+        for j in js:
+            back, fwd = flows[j]
+            for k, d, f0, g, w in ((j - 1, 0, fwd, win[j - 1].fw, win[j - 1].wf), (j, 1, back, win[j].bw, win[j].wb)):
+                if g is None or w is None or not np.any(w > 0):
+                    continue
+                x = win[k].model
+                r = np.asarray(g, np.float64) - self.units.scale * f0.astype(np.float64)
+                for lv in levels:
+                    u = (x - self._origin) / cells[lv]
+                    c = np.floor(u).astype(np.int64)
+                    fr = u - c
+                    b = blocks[k][lv]
+                    ck = pack(zero, c[:, 0], c[:, 1], c[:, 2])
+                    pos = np.minimum(np.searchsorted(b["ckeys"], ck), len(b["ckeys"]) - 1)
+                    ids = np.where((b["ckeys"][pos] == ck)[:, None], b["corners"][pos].astype(np.int64), -1)
+                    tw = np.ones((len(x), 8))
+                    for n, o in enumerate(CORNERS):
+                        for ax in range(3):
+                            tw[:, n] *= fr[:, ax] if o[ax] else 1.0 - fr[:, ax]
+                    tw = np.where(ids >= 0, tw, 0.0)
+                    ids = np.where(ids >= 0, ids, 0)
+                    flat, wt = ids.reshape(-1), (tw * w[:, None]).reshape(-1)
+                    nv = len(b["keys"])
+                    den = np.bincount(flat, wt, minlength=nv)
+                    num = np.stack([np.bincount(flat, wt * np.repeat(r[:, i], 8), minlength=nv) for i in range(3)], 1)
+                    dv = np.where(den[:, None] > 1e-6, num / np.maximum(den, 1e-6)[:, None], 0.0)
+                    out[off[k, lv] : off[k, lv] + nv, d] += dv / gain
+                    r = r - np.einsum("nc,ncx->nx", tw, dv[ids])
+        return out.reshape(-1)
+
     def _stack(self, win, tau):
         """The window's PointStack at radius2 tau, from each frame's grid (built once per frame)."""
         from taichi_flow.engine.chamfer import PointStack
@@ -732,6 +917,7 @@ class Stream:
         blocks = [[self._block(win, k, reach, lv, nbs[k], int(opts["margin"])) for lv in range(L)] for k in range(T)]
         sizes = np.array([[len(b["keys"]) for b in row] for row in blocks], np.int64)
         off = np.concatenate([[0], np.cumsum(sizes.reshape(-1))])[:-1].reshape(T, L)
+        self._layout = (blocks, off, cells)  # the new pairs' seeding (_seed) finds cells in them
         unit = np.int64(COORD_MAX) ** 3
         ijk, fl, gk, ck, cfl, cijk, corners, nbr = [], [], [], [], [], [], [], []
         for k in range(T):
