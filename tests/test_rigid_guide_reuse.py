@@ -88,3 +88,39 @@ def test_near_is_the_box_mask():
         lo, hi = np.array(lo), np.array(hi)
         want = np.flatnonzero(np.all((dst >= lo) & (dst <= hi), axis=1))
         np.testing.assert_array_equal(pair._near(lo, hi), want)
+
+
+def _inconsistent_by_group(src, F, grp, dst, B, wB, tree_d, o):
+    """_inconsistent's rule one group at a time (the reference)."""
+    bad = []
+    for g in np.unique(grp[grp >= 0]):
+        idx = np.flatnonzero(grp == g)
+        moved = src[idx] + F[idx]
+        d, j = tree_d.query(moved, distance_upper_bound=o.corr)
+        ok = np.isfinite(d)
+        ok[ok] = wB[j[ok]] > 0
+        if ok.sum() < max(o.min_points, o.min_cluster):
+            continue
+        err = np.linalg.norm(moved[ok] + B[j[ok]] - src[idx][ok], axis=1)
+        if (err <= np.maximum(2 * o.corr, 0.5 * np.linalg.norm(F[idx][ok], axis=1))).mean() < o.min_fitness:
+            bad.append(int(g))
+    return bad
+
+
+def test_inconsistent_all_groups_at_once_is_group_by_group():
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(9)
+    src = rng.uniform(0, 4, (3000, 3))
+    grp = rng.integers(-1, 40, len(src))
+    shift = rng.normal(0, 0.3, (41, 3))
+    F = shift[grp] + rng.normal(0, 0.02, src.shape)
+    dst = src + F
+    B = -F + np.where(rng.random((len(src), 1)) < 0.3, rng.normal(0, 0.5, src.shape), 0.0)
+    B[grp % 7 == 0] += 0.8  # some groups the other direction does not undo
+    wB = (rng.random(len(dst)) < 0.9).astype(np.float32)
+    o = _options(corr=0.05)
+    want = _inconsistent_by_group(src, F, grp, dst, B, wB, cKDTree(dst), o)
+    got = rg._inconsistent(src, F, grp, dst, B, wB, cKDTree(dst), o)
+    assert 0 < len(want) < 40
+    assert got.tolist() == want

@@ -841,22 +841,23 @@ def _inconsistent(src, F, grp, dst, B, wB, tree_d, o: GuideOptions) -> np.ndarra
     than ``min_fitness`` of the group's points that can be checked (those landing near a point
     with a guess). A cluster laid onto another object (its own view lost to holes or occlusion)
     is carried back by that object's guess, not to where it came from."""
-    bad = []
     least = max(o.min_points, o.min_cluster)
-    for g in np.unique(grp[grp >= 0]):
-        idx = np.flatnonzero(grp == g)
-        moved = src[idx] + F[idx]
-        d, j = tree_d.query(moved, distance_upper_bound=o.corr)
-        ok = np.isfinite(d)
-        ok[ok] = wB[j[ok]] > 0
-        if ok.sum() < least:
-            continue
-        back = moved[ok] + B[j[ok]]
-        err = np.linalg.norm(back - src[idx][ok], axis=1)
-        tol = np.maximum(2 * o.corr, 0.5 * np.linalg.norm(F[idx][ok], axis=1))
-        if (err <= tol).mean() < o.min_fitness:
-            bad.append(int(g))
-    return np.asarray(bad, np.int64)
+    idx = np.flatnonzero(grp >= 0)  # every group's points at once, counted per group
+    if len(idx) == 0:
+        return np.zeros(0, np.int64)
+    moved = src[idx] + F[idx]
+    d, j = tree_d.query(moved, distance_upper_bound=o.corr)
+    ok = np.isfinite(d)
+    ok[ok] = wB[j[ok]] > 0
+    back = moved[ok] + B[j[ok]]
+    err = np.linalg.norm(back - src[idx][ok], axis=1)
+    tol = np.maximum(2 * o.corr, 0.5 * np.linalg.norm(F[idx][ok], axis=1))
+    g_ok = grp[idx][ok]
+    n_ok = np.bincount(g_ok, minlength=int(grp.max()) + 1)
+    n_good = np.bincount(g_ok[err <= tol], minlength=len(n_ok))
+    groups = np.unique(grp[idx])
+    checked = groups[n_ok[groups] >= least]
+    return checked[n_good[checked] / n_ok[checked] < o.min_fitness].astype(np.int64)
 
 
 def keep_factors(src, F, W, grp, report, o: GuideOptions, priors=()) -> np.ndarray:
