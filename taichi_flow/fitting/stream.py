@@ -94,6 +94,7 @@ class _Item:
     stacks: dict | None = None  # the Chamfer's grid of its points, per truncation (PointStack parts)
     gray: np.ndarray | None = None  # a depth frame's gray image and masked depth, until its pair's colour flow
     depth: np.ndarray | None = None
+    guessing: bool = False  # its pair with the frame before it is with the guide (_start_guesses)
 
 
 # frames waiting at most by default: about a second of a 15 fps camera, so that a burst (or an
@@ -278,7 +279,7 @@ class Stream:
             None  # the guide's seeding of the new pairs (_seed): levels, None: off (set up with the guide)
         )
         self._pool = None  # the colour flow's worker thread (_start_guesses)
-        self._guessing = None  # its job for the update under way
+        self._guessing: list = []  # its jobs for the update under way
         self._pending: collections.deque = collections.deque()
         self._lock = threading.Lock()
         self._win: collections.deque = collections.deque()  # the window's frames (a batch may widen it)
@@ -338,7 +339,16 @@ class Stream:
             if len(taken) > cap:  # more than an update can refine in max_update: the oldest go
                 self.dropped += len(taken) - cap
                 taken = taken[-cap:]
-        items = [it for it in (self._prepare(f, t, k) for f, t, k in taken) if it is not None]
+        items = []
+        prev = self._win[-1] if self._win and self.guide == "appearance" else None
+        for f, t, k in taken:
+            it = self._prepare(f, t, k)
+            if it is None:
+                continue
+            if prev is not None:  # its colour flow starts while the next frames are prepared
+                self._start_guesses([(prev, it)])
+                prev = it
+            items.append(it)
         self._add_seconds("prepare_seconds", time.perf_counter() - t_update)
         self._t_update = t_update
         if not items:
@@ -557,24 +567,28 @@ class Stream:
         )
 
     def _start_guesses(self, pairs):
-        """The guide's guesses of the new pairs: the colour flow's in a worker thread (OpenCV's
-        optical flow releases the GIL), while the window's field is built (``_join_guesses``
-        waits for them); the rigid guide's here."""
+        """The guide's guesses of the new pairs (those not started yet): the colour flow's in a
+        worker thread (OpenCV's optical flow releases the GIL), while the next frames are prepared
+        and the window's field is built (``_join_guesses`` waits for them); the rigid guide's here."""
+        pairs = [(a, b) for a, b in pairs if not b.guessing]
+        for _, b in pairs:
+            b.guessing = True
         if self.guide == "appearance" and pairs:
             if self._pool is None:
                 from concurrent.futures import ThreadPoolExecutor
 
                 self._pool = ThreadPoolExecutor(1, thread_name_prefix="taichi-flow-stream-guide")
-            self._guessing = self._pool.submit(lambda: [self._guess(a, b) for a, b in pairs])
+            self._guessing.append(self._pool.submit(lambda: [self._guess(a, b) for a, b in pairs]))
             return
         for a, b in pairs:
             self._guess(a, b)
 
     def _join_guesses(self):
-        if self._guessing is not None:
+        if self._guessing:
             t0 = time.perf_counter()
-            fut, self._guessing = self._guessing, None
-            fut.result()
+            jobs, self._guessing = self._guessing, []
+            for fut in jobs:
+                fut.result()
             self._add_seconds("guide_wait_seconds", time.perf_counter() - t0)
 
     def close(self) -> None:
@@ -599,7 +613,7 @@ class Stream:
 
     def _guess(self, a: _Item, b: _Item):
         """The guide's guesses between consecutive frames a and b (model units), kept on them."""
-        na, nb = len(a.model), len(b.model)
+        na, nb = len(a.points), len(b.points)  # (the colour flow's starts before the frames' model points)
         if self.guide == "appearance" and a.gray is not None and b.gray is not None:
             out = []
             for g, w in zip(*[iter(self._colour_flow(a, b))] * 2):
