@@ -2,11 +2,12 @@
 """The plain fit with one of its measured choices forced, for a before/after in one run: the
 Chamfer's cells per radius (``chamfer.cells_per_radius_for``: ``auto`` = the rule's choice, or a
 fixed 1, 2, 3), the warm start's regression steps and points (``engine/warm_start.py``
-STEPS, MAX_TOTAL) and the rigid guide's relay pass (``--relay off``: each pair registered once). Prints one JSON line: the choices used, the whole fit's seconds, the warm
+STEPS, MAX_TOTAL), the rigid guide's relay pass (``--relay off``: each pair registered once) and the
+de-skew of points with capture times (``--deskew on``, ``--deskew-passes N``: ``fitting/deskew.py``). Prints one JSON line: the choices used, the whole fit's seconds, the warm
 start's, its steps, seconds per step, the last step's cost and, with ground truth, the scores.
 
     python benchmarks/forced_fit.py REC RUN [--cells auto|1|2|3] [--warm-steps N] [--warm-points N]
-        [--relay on|off] [FIT ARGS ...]
+        [--relay on|off] [--deskew on|off] [--deskew-passes N] [FIT ARGS ...]
 
 e.g. the cells alternated on one recording (the same answers, so the same last cost):
 
@@ -34,6 +35,8 @@ def main(argv=None):
     ap.add_argument("--warm-steps", type=int, default=None, help="warm_start.STEPS (default: its own)")
     ap.add_argument("--warm-points", type=int, default=None, help="warm_start.MAX_TOTAL (default: its own)")
     ap.add_argument("--relay", default="on", choices=("on", "off"), help="the rigid guide's relay pass")
+    ap.add_argument("--deskew", default="off", choices=("on", "off"), help="de-skew by capture times (deskew.ENABLED)")
+    ap.add_argument("--deskew-passes", type=int, default=None, help="deskew.PASSES (default: its own)")
     a, fit_args = ap.parse_known_args(argv)
 
     from taichi_flow.engine import objective, warm_start
@@ -59,6 +62,11 @@ def main(argv=None):
 
         options_for = rigid.options_for
         rigid.options_for = lambda *args, **kw: dataclasses.replace(options_for(*args, **kw), relay=False)
+    from taichi_flow.fitting import deskew
+
+    deskew.ENABLED = a.deskew == "on"
+    if a.deskew_passes is not None:
+        deskew.PASSES = a.deskew_passes
     from taichi_flow.app import cli
 
     shutil.rmtree(a.run, ignore_errors=True)
@@ -75,6 +83,8 @@ def main(argv=None):
         "warm_steps": warm_start.STEPS,
         "warm_points": warm_start.MAX_TOTAL,
         "relay": a.relay,
+        "deskew": a.deskew,
+        "deskew_passes": deskew.PASSES,
         "guide_seconds": round(ph.get("guide", 0.0), 2),
         "exit": rc,
         "fit_seconds": round(wall, 1),
@@ -83,6 +93,8 @@ def main(argv=None):
         "seconds_per_step": round(ph["steps"]["seconds"] / max(ph["steps"]["count"], 1), 4),
         "last_cost": h["step_cost"][-1],
     }
+    if "deskew" in h.get("guide", {}):
+        row["deskew_info"] = h["guide"]["deskew"]
     mpath = os.path.join(a.run, "metrics.json")
     if os.path.exists(mpath):
         with open(mpath) as f:

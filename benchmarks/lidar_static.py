@@ -13,7 +13,13 @@ points. Scored on sweep 0's points: static EPE (mean, m), dynamic EPE, dynamic A
 or relative < 10 %, the AV2 relaxed accuracy).
 
     TAICHI_FLOW_THREADS=1 .venv/bin/python benchmarks/lidar_static.py --crop 30 [--seed 0]
-        [--fleet cars|mixed] [--static-weight W] [--out JSON]
+        [--fleet cars|mixed] [--static-weight W] [--skew] [--deskew on|off] [--out JSON]
+
+``--skew``: the points carry capture times (``time_offset``) as the AV2 rig's two spinning
+LiDARs give them: the static points their real ``offset_ns``, each box point one of the two
+LiDARs' times at its azimuth (``SKEW_PHASES``), the box sampled where it is at that time (the
+truth: its motion over one frame interval from there). ``--deskew on``: the fit de-skews points
+by the guide's motion (``taichi_flow/fitting/deskew.py``, off by default).
 
 The row printed holds, besides the scores, each mover's kind, range, speed, EPE and AccR
 (``movers``).
@@ -41,6 +47,18 @@ FLEET = {
     "truck": (np.array([10.0, 2.5, 3.2]), (0.6, 1.3), 0.15),
     "cyclist": (np.array([1.8, 0.6, 1.7]), (0.3, 0.7), 0.15),
 }
+# --skew: the capture time (s after the sweep's timestamp) of a point at azimuth a (degrees, x
+# forward, y left) is (phase - a / 360 x 0.1 s) mod 0.1 s for each of the AV2 rig's two LiDARs
+# (measured on the pair's offset_ns: both turn clockwise, half a turn apart)
+SKEW_PHASES = (0.0332, 0.0831)
+SKEW_PERIOD = 0.1
+
+
+def _capture_times(p, rng):
+    """(N,) seconds: each point's capture time by one of the two LiDARs, drawn at random."""
+    az = np.degrees(np.arctan2(p[:, 1], p[:, 0]))
+    phase = np.asarray(SKEW_PHASES)[rng.integers(0, len(SKEW_PHASES), len(p))]
+    return np.mod(phase - az / 360.0 * SKEW_PERIOD, SKEW_PERIOD)
 
 
 def _yaw(a):
@@ -78,9 +96,11 @@ def _box_points(centre, heading, rng, density=20000.0, size=CAR):
     return p + d * rng.normal(0, 0.02, (len(p), 1))
 
 
-def build(seed: int = 0, crop: float = 30.0, n_cars: int = 6, speeds=(0.5, 1.5), fleet: str = "cars"):
+def build(seed: int = 0, crop: float = 30.0, n_cars: int = 6, speeds=(0.5, 1.5), fleet: str = "cars", skew=False):
     """(Sequence of two frames, truth flow of frame 0 (N0, 3), dynamic mask (N0,), info).
-    ``fleet``: "cars" (car-sized boxes at ``speeds``) or "mixed" (``FLEET``'s kinds and speeds)."""
+    ``fleet``: "cars" (car-sized boxes at ``speeds``) or "mixed" (``FLEET``'s kinds and speeds).
+    ``skew``: points with capture times (module notes), drawn from a generator of their own, so
+    the scene is the same as without."""
     from scipy.spatial import cKDTree
 
     from capture.readers.argoverse import load_av2_labels
@@ -96,13 +116,15 @@ def build(seed: int = 0, crop: float = 30.0, n_cars: int = 6, speeds=(0.5, 1.5),
     dyn0 = lab["dynamic"][keep]
     movers = p0[dyn0]
     rng = np.random.default_rng(seed)
-    frames = []
-    for p in (p0, p1):
+    frames, times = [], []
+    for i, p in enumerate((p0, p1)):
         near = (
             cKDTree(movers).query(p, distance_upper_bound=CLEAR)[0] < np.inf if len(movers) else np.zeros(len(p), bool)
         )
-        p = p[~near & (np.abs(p[:, 0]) <= crop) & (np.abs(p[:, 1]) <= crop)]
-        frames.append(p)
+        keep = ~near & (np.abs(p[:, 0]) <= crop) & (np.abs(p[:, 1]) <= crop)
+        frames.append(p[keep])
+        if skew:
+            times.append(np.asarray(seq.point_data["time_offset"][i], np.float64)[keep])
     tree0, tree1 = cKDTree(frames[0]), cKDTree(frames[1])
     zg = float(np.percentile(movers[:, 2], 2)) if len(movers) else float(np.percentile(p0[:, 2], 2))
     # places: the real movers' clusters first, then free places (no static point within the box
@@ -143,19 +165,31 @@ def build(seed: int = 0, crop: float = 30.0, n_cars: int = 6, speeds=(0.5, 1.5),
             )
     pts0, pts1, gt, dyn = [frames[0]], [frames[1]], [np.zeros_like(frames[0])], [np.zeros(len(frames[0]), bool)]
     mover = [np.full(len(frames[0]), -1)]
+    skew_rng = np.random.default_rng([seed, 1])
     for k in cars:
         a = _box_points(k["centre"], k["heading"], rng, size=k["size"])
         R = _yaw(k["yaw"])
         moved_centre = k["centre"] + k["step"]
         b = _box_points(moved_centre, k["heading"] + k["yaw"], rng, size=k["size"])
+        c0 = np.broadcast_to(k["centre"], a.shape)
+        if skew:  # each point where the box is when it is captured (the yaw over that time left out)
+            ta, tb = _capture_times(a, skew_rng), _capture_times(b, skew_rng)
+            a = a + np.outer(ta / SKEW_PERIOD, k["step"])
+            b = b + np.outer(tb / SKEW_PERIOD, k["step"])
+            c0 = k["centre"] + np.outer(ta / SKEW_PERIOD, k["step"])
+            times += [ta, tb]
         pts0.append(a)
         pts1.append(b)
-        gt.append((a - k["centre"]) @ R.T + moved_centre - a)
+        gt.append((a - c0) @ R.T + c0 + k["step"] - a)
         dyn.append(np.ones(len(a), bool))
         mover.append(np.full(len(a), len(mover) - 1))
+    pd = {}
+    if skew:  # times: static 0, static 1, then each box's (frame 0, frame 1)
+        pd["time_offset"] = [np.concatenate(times[0:1] + times[2::2]), np.concatenate(times[1:2] + times[3::2])]
     seq2 = Sequence(
         points=[np.concatenate(pts0).astype(np.float32), np.concatenate(pts1).astype(np.float32)],
         times=np.array([0.0, 0.1]),
+        point_data={k: [np.asarray(t, np.float32) for t in v] for k, v in pd.items()},
         meta={"preset": "lidar", "fps": 10.0},
     )
     info = {
@@ -166,6 +200,7 @@ def build(seed: int = 0, crop: float = 30.0, n_cars: int = 6, speeds=(0.5, 1.5),
         "kinds": [k["kind"] for k in cars],
         "ranges_m": [round(float(np.linalg.norm(k["centre"][:2])), 1) for k in cars],
         "fleet": fleet,
+        "skew": bool(skew),
         "crop_m": crop,
         "seed": seed,
         "mover_index": np.concatenate(mover),  # (N0,): the mover a point of sweep 0 belongs to, -1 static
@@ -214,6 +249,8 @@ def main(argv=None):
     ap.add_argument("--static-weight", type=float, default=None, help="ObjectiveConfig.static_weight")
     ap.add_argument("--static-margin", type=float, default=None, help="ObjectiveConfig.static_margin (m)")
     ap.add_argument("--still", type=float, default=None, help="the rigid guide's static decision (rigid_guide.STILL)")
+    ap.add_argument("--skew", action="store_true", help="points with the AV2 rig's capture times (module notes)")
+    ap.add_argument("--deskew", choices=("on", "off"), default="off", help="de-skew by capture times (deskew.ENABLED)")
     ap.add_argument("--max-seconds", type=float, default=None)
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
@@ -225,7 +262,10 @@ def main(argv=None):
         from taichi_flow.fitting.guides import rigid as rigid_guide
 
         rigid_guide.STILL["lidar"] = a.still
-    seq, gt, dyn, info = build(a.seed, a.crop, a.cars, fleet=a.fleet)
+    from taichi_flow.fitting import deskew
+
+    deskew.ENABLED = a.deskew == "on"
+    seq, gt, dyn, info = build(a.seed, a.crop, a.cars, fleet=a.fleet, skew=a.skew)
     cfg = FitConfig(progress=False, arch="cpu", max_seconds=a.max_seconds)
     cfg = resolve(cfg, seq)
     if a.static_weight is not None:
@@ -257,6 +297,7 @@ def main(argv=None):
     row["static_held"] = g0.get("static_held")
     row["still"] = __import__("taichi_flow.fitting.guides.rigid", fromlist=["STILL"]).STILL.get("lidar")
     row["guide_moving"] = g0.get("moving")
+    row["deskew"] = g0.get("deskew")
     print(json.dumps(row))
     if a.out:
         with open(a.out, "w") as f:

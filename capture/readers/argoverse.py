@@ -137,6 +137,19 @@ def read_sweep(path: str) -> np.ndarray:
     return p
 
 
+def read_time_offsets(path: str) -> np.ndarray | None:
+    """One sweep's per-point capture times -> (N,) float32 seconds after the sweep's timestamp
+    (the ``offset_ns`` column: each of the two spinning LiDARs sweeps its points over the frame
+    interval, at its own phase), or None when the sweep has no such column."""
+    c = _feather(path)
+    if "offset_ns" not in c:
+        return None
+    t = np.asarray(c["offset_ns"], np.float64) * 1e-9
+    if not np.all(np.isfinite(t)):
+        raise CaptureError(f"{path}: offset_ns contains non-finite values")
+    return t.astype(np.float32)
+
+
 def read_poses(log_dir: str, timestamps_ns: np.ndarray) -> np.ndarray:
     """city_SE3_egovehicle at each timestamp -> (T, 4, 4) float64 ego -> city."""
     path = os.path.join(log_dir, "city_SE3_egovehicle.feather")
@@ -262,7 +275,9 @@ class AV2Recording(Recording):
         ``meta["ego_to_common"]`` holds the (T, 4, 4) ego_i -> common transforms (to map flow
         back). common_frame=False: points stay in each frame's own ego frame and ``poses`` =
         ego_i -> common (fit with ``use_poses``), as the Sequence contract has it.
-        ``point_data["keep_index"]``: int64 indices of the kept points into the raw sweep.
+        ``point_data["keep_index"]``: int64 indices of the kept points into the raw sweep;
+        ``point_data["time_offset"]`` (when every sweep has ``offset_ns``): each kept point's
+        capture time, float32 seconds after its sweep's timestamp.
         max_points: an optional seeded random cap per frame (the authors do not subsample AV2).
         """
         from capture.sequence import Sequence
@@ -270,7 +285,7 @@ class AV2Recording(Recording):
         T = len(self)
         r = reference_frame(T)
         to_common = np.linalg.inv(self.poses[r]) @ self.poses  # (T, 4, 4) ego_i -> ego_r
-        points, keep_idx = [], []
+        points, keep_idx, offsets = [], [], []
         for i in range(T):
             p = self[i].points
             k = np.nonzero(
@@ -285,6 +300,9 @@ class AV2Recording(Recording):
             q = p[k]
             points.append(rigid_transform(to_common[i], q).astype(np.float32) if common_frame else q)
             keep_idx.append(k.astype(np.int64))
+            if offsets is not None:
+                t = read_time_offsets(self._files[i])
+                offsets = None if t is None or len(t) != len(p) else offsets + [t[k]]
         meta = {
             "fps": AV2_FPS,
             "kind": "av2",
@@ -307,7 +325,7 @@ class AV2Recording(Recording):
             times=self.times.copy(),
             poses=None if common_frame else to_common,
             source=self.path,
-            point_data={"keep_index": keep_idx},
+            point_data={"keep_index": keep_idx, **({"time_offset": offsets} if offsets is not None else {})},
             meta=meta,
         )
 

@@ -40,6 +40,7 @@ import numpy as np
 from capture.sequence import Sequence
 
 from taichi_flow.fitting import presets
+from taichi_flow.fitting import deskew as _deskew
 from taichi_flow.fitting import progress as _prog
 from taichi_flow.store.folder import BOOKKEEPING, COMPLETE, RunFolder, RunFolderError
 from taichi_flow.units import Units, positions_of
@@ -607,17 +608,17 @@ def _fit(cfg, sequence, ph, out, resume, callback, init_params, regress_warm) ->
     warm = init_params(field) if init_params is not None else None
     if warm is not None:
         field.load_params(np.asarray(warm))  # a warm start (chunked fits), before Fitter copies it
-    frames_ti = [kernels.from_numpy(p) for p in frames_np]
     radii = cfg.radii or [math.sqrt(cfg.objective.tau) / units.scale]
     ph.add("prepare", time.perf_counter() - t_phase)
     guide, guide_info = None, None
     if cfg.guide not in ("off", "auto"):
         resuming = resume and folder is not None and folder.exists("checkpoint.npz")
-        guide, guide_info = _guide_and_warm_start(
+        guide, guide_info, frames_np, seq = _guide_and_warm_start(
             cfg, seq, units, field, frames_np, ph, regress=(warm is None or regress_warm) and not resuming
         )
         if len(radii) == 1:  # a guided stage at the final radius first
             radii = radii * 2
+    frames_ti = [kernels.from_numpy(p) for p in frames_np]
     loop = FitLoop(cfg, seq, units, field, frames_ti, radii, guide, guide_info, rt=rt, folder=folder, ph=ph)
     loop.open_folder(resume)
     loop.plan()
@@ -671,20 +672,29 @@ def _build_field(cfg: FitConfig, seq: Sequence, units: Units, frames_np: list):
 
 
 def _guide_and_warm_start(cfg: FitConfig, seq: Sequence, units: Units, field, frames_np: list, ph, regress: bool):
-    """The guide of the fitted frames (``make_guide``) and what it found (history.json's
-    ``guide``); with ``regress`` (a cold field, or a warm one asked to, and not resuming) the
-    field is first regressed onto the guide's guesses on a seeded subsample of each frame
-    (``engine.warm_start``), its figures under ``guide_info["warm_start"]``."""
+    """(guide, guide_info, frames_np, seq): the guide of the fitted frames (``make_guide``) and
+    what it found (history.json's ``guide``); with ``regress`` (a cold field, or a warm one asked
+    to, and not resuming) the field is first regressed onto the guide's guesses on a seeded
+    subsample of each frame (``engine.warm_start``), its figures under ``guide_info["warm_start"]``.
+    Points with capture times (``deskew.applies``, common-frame sequences) are first de-skewed
+    by the guide's motion (``deskew.guided_passes``, its figures under ``guide_info["deskew"]``):
+    the frames and the Sequence returned hold the de-skewed points, else they are the ones given."""
     ph.say(f"{cfg.guide} guide: first guesses of the motion between frames")
-    guide, guide_info = make_guide(
-        frames_np,
-        cfg.preset,
-        units.scale,
-        kinds=presets.guide_parts(cfg.guide),
-        seq=seq,
-        units=units,
-        use_poses=cfg.use_poses,
-    )
+    kw = dict(kinds=presets.guide_parts(cfg.guide), seq=seq, units=units, use_poses=cfg.use_poses)
+    if cfg.use_poses or not _deskew.applies(seq):
+        guide, guide_info = make_guide(frames_np, cfg.preset, units.scale, **kw)
+    else:
+        t0, infos = time.perf_counter(), []
+
+        def one(frames):
+            g, i = make_guide(frames, cfg.preset, units.scale, **kw)
+            infos.append(i)
+            return g
+
+        frames_np, guide, shifts, dinfo = _deskew.guided_passes(frames_np, seq, one)
+        guide_info = {**infos[-1], "seconds": time.perf_counter() - t0}
+        guide_info["deskew"] = {**dinfo, "max_shift_m": dinfo["max_shift"] / units.scale}
+        seq = _deskewed_sequence(seq, shifts, units)
     ph.add("guide", guide_info["seconds"])
     if regress:
         from capture.preprocess import cap_indices
@@ -699,7 +709,15 @@ def _guide_and_warm_start(cfg: FitConfig, seq: Sequence, units: Units, field, fr
         )
         guide_info["warm_start"]["seconds"] = time.perf_counter() - t0
         ph.add("warm_start", guide_info["warm_start"]["seconds"])
-    return guide, guide_info
+    return guide, guide_info, frames_np, seq
+
+
+def _deskewed_sequence(seq: Sequence, shifts: list, units: Units) -> Sequence:
+    """``seq`` with its points moved by ``shifts`` (model units, per frame; ``deskew``), the
+    shifts in metres in ``point_data["deskew_shift"]`` and ``meta["deskewed"]`` set."""
+    pts = [(np.asarray(p, np.float64) + units.flow_to_metres(s)).astype(np.float32) for p, s in zip(seq.points, shifts)]
+    pd = {**seq.point_data, "deskew_shift": [units.flow_to_metres(s).astype(np.float32) for s in shifts]}
+    return replace(seq, points=pts, point_data=pd, meta={**seq.meta, "deskewed": True})
 
 
 @dataclass

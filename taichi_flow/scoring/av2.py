@@ -231,6 +231,9 @@ def run_flow_to_label_convention(run, labels: dict, *, keep_index=None, crop=GLO
     ``run.poses`` (fit in the common frame of ``use_poses``), else the Sequence's
     ``meta["ego_to_common"]`` when its points are in the common frame, else raw ego frames.
     keep_index: the Sequence's ``point_data["keep_index"][0]``, checked against the labels.
+    A run fitted on de-skewed points (``taichi_flow.fitting.deskew``: ``meta["deskewed"]``) is
+    queried, at each fitted point, where it fitted that point (the raw point plus its
+    ``point_data["deskew_shift"]``): the motion over one frame of the surface the raw point sampled.
     """
     from capture.readers.argoverse import in_range
     from taichi_flow.analysis.query import flow_at
@@ -259,7 +262,11 @@ def run_flow_to_label_convention(run, labels: dict, *, keep_index=None, crop=GLO
         out[q] = ego_flow_to_label_convention(f, p0[q], E, axes="ego")
     elif seq.meta.get("common_frame") and "ego_to_common" in seq.meta:
         E = np.asarray(seq.meta["ego_to_common"], np.float64)
-        f = flow_at(run.field, run.units, T, 0, rigid_transform(E[0], p0[q]))  # common axes
+        at = rigid_transform(E[0], p0)
+        if seq.meta.get("deskewed") and "deskew_shift" in seq.point_data:
+            k = np.asarray(seq.point_data["keep_index"][0] if keep_index is None else keep_index)
+            at[k] += np.asarray(seq.point_data["deskew_shift"][0], np.float64)
+        f = flow_at(run.field, run.units, T, 0, at[q])  # common axes
         out[q] = ego_flow_to_label_convention(f, p0[q], E, axes="common")
     else:
         out[q] = flow_at(run.field, run.units, T, 0, p0[q])
