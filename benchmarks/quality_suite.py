@@ -12,7 +12,10 @@ Recordings (``SCENES``), each in the ``tune`` split (the defaults may be chosen 
   reported on others: ``garment-real-2f`` (a textured shirt lifted by two hands, one forearm in
   front of it: two frames 1 s apart, ~23 cm of motion, up to ~36 cm, 640x480, 1.1-3.4 m), ``garment-5f``
   (the same lift over 5 frames) and ``body-depth-5f`` (a capsule body walking, ~13 cm/frame,
-  depth only, 600x500, 2.3-3.9 m; scored also by the track end error after its 4 frames);
+  depth only, 600x500, 2.3-3.9 m; scored also by the track end error after its 4 frames) and
+  ``room-cam-5f`` (a still room filmed by a hand-held camera, 1-2.5 cm and 0.2-0.6 degrees a
+  frame: floor, walls, boxes, a desk and a chair on thin legs, poles 2-6 cm thick, 1.5-3.4 m,
+  640x480, 5 frames at 10 fps);
   scored at every pixel with ground truth (taichi_flow.scoring.evaluate.evaluate_rgbd: EPE static /
   dynamic, relative, AccS / AccR, per object, tracks);
 - the shared Argoverse 2 pair (../shared/data/av2_pair; the official protocol, av2_metrics);
@@ -56,6 +59,7 @@ SHARED = os.environ.get("TAICHI_FLOW_SHARED", os.path.join(os.path.dirname(ROOT)
 
 FRAMES, W, H = 8, 320, 240
 DEFAULT_OBJECTS = ("box", "ball", "cloth", "rod")
+ROOM_SENSOR = {"axial_mm": 1.2}  # the room-cam scenes' sensor (capture.sensor_noise.SensorModel fields)
 
 # name -> (split, renderer options); "real" scenes are read from ../shared/data
 SCENES = {
@@ -82,6 +86,14 @@ SCENES = {
     "body-depth-5f-s31": ("tune", dict(scene="body", seed=31)),
     "body-depth-5f-s32": ("report", dict(scene="body", seed=32)),
     "body-depth-5f-s33": ("report", dict(scene="body", seed=33)),
+    # a still room filmed by a hand-held camera (the flow is the camera's motion, ~1 cm/frame),
+    # with thin structures (poles, table and chair legs 2-6 cm thick), its axial noise half the
+    # sensor model's default (whose 2 cm at 3 m swamps the ~1 cm motion). All three are report
+    # rows: as tune rows (s41, s42) the confidence's refit lowered open3d-rgbd's AUROC
+    # (BENCHMARKS.md, "Flow confidence")
+    "room-cam-5f-s41": ("report", dict(scene="room", seed=41, sensor_options=ROOM_SENSOR)),
+    "room-cam-5f-s42": ("report", dict(scene="room", seed=42, sensor_options=ROOM_SENSOR)),
+    "room-cam-5f-s43": ("report", dict(scene="room", seed=43, sensor_options=ROOM_SENSOR)),
     "av2-pair": ("report", "av2_pair"),
     "open3d-rgbd": ("report", "open3d_rgbd"),
 }

@@ -1,5 +1,5 @@
 """Synthetic RGB-D recordings with exact scene-flow and track ground truth: a tabletop (the
-default) and two room scenes seen through a Kinect-class sensor (``SCENES``, below ``_SCENE``).
+default) and three room scenes seen through a Kinect-class sensor (``SCENES``, below ``_SCENE``).
 
 A static pinhole depth camera looks down (about 50 degrees) at a table from about 0.85 m. On the
 table: two static objects (a mug, a book) and the selectable movers of ``OBJECTS``:
@@ -29,7 +29,7 @@ Written layout (docs/formats.md: Open3D layout plus ``gt/``)::
     OUT/gt/objects.json         {"names": {id: name}, "fps", "static": [...], "deformable": [...]}
     OUT/gt/sensor_%06d.npy      (H, W) uint8 sensor_noise.CODES, only with sensor="kinect"
 
-The room scenes ("garment", "body") are rendered by default through capture/sensor_noise.py's
+The room scenes ("garment", "body", "room") are rendered by default through capture/sensor_noise.py's
 model (depth-dependent correlated noise, lateral shifts, flying pixels, projector shadows,
 dropout) and their textures are noise fixed in material coordinates, so that the colour moves
 with the surface; the body scene writes no colour/.
@@ -75,6 +75,14 @@ _IDS = {
     "garment": 13,
     "hands": 14,
     "body": 15,
+    # the "room" scene: a still room filmed by a hand-held camera
+    "back_wall": 16,
+    "side_walls": 17,
+    "cabinet": 18,
+    "crate": 19,
+    "desk": 20,
+    "chair": 21,
+    "poles": 22,
 }
 _STATIC = ("table", "mug", "book")
 _DEFORMABLE = ("cloth", "rod", "sheet")
@@ -88,7 +96,13 @@ _DEFORMABLE = ("cloth", "rod", "sheet")
 #   a dark bench and a wooden stand.
 # * "body": a capsule body (torso, head, upper and lower arms and legs) walking away diagonally
 #   while turning, ~13 cm/frame at 10 fps, 2.3-3.9 m from the camera, depth only (no colour/).
-SCENES = ("tabletop", "garment", "body")
+# * "room": a still room filmed by a hand-held camera (``_handheld``: 1-2.5 cm and 0.2-0.6 degrees
+#   a frame at 10 fps, walking sideways while it looks at a point 2.2-3.2 m ahead: ~1 cm of flow
+#   on average), 1.5-3.4 m from it: a floor, a back wall and two side walls, a cabinet and a
+#   dark crate (boxes), a desk on four 4 cm legs, a chair on 2.5 cm legs with a slatted back and
+#   three poles 6, 3 and 2 cm thick; textured colour. Every object is static in the world; the ground truth flow is the
+#   camera's motion (each surface point's camera coordinates at the next frame minus these).
+SCENES = ("tabletop", "garment", "body", "room")
 _SCENE = {
     "tabletop": dict(
         static=_STATIC,
@@ -131,6 +145,20 @@ _SCENE = {
         fps=10.0,
         width=600,
         height=500,
+    ),
+    "room": dict(
+        static=("floor", "back_wall", "side_walls", "cabinet", "crate", "desk", "chair", "poles"),
+        movers=(),
+        default_movers=(),
+        ground="floor",
+        deformable=(),
+        rig="room",
+        color=True,
+        sensor="kinect",
+        frames=5,
+        fps=10.0,
+        width=640,
+        height=480,
     ),
 }
 SENSORS = ("legacy", "kinect")
@@ -638,6 +666,131 @@ def _make_floor_patch():
     return _Object("floor", v, t, (0.5, 0.5, 0.5), _static(np.array([0.0, 3.1, -0.01])), texture="carpet")
 
 
+def _union(parts):
+    """One mesh from boxes and cylinders placed in the world: parts [(kind, size, centre)] with
+    kind "box" (size (3,) metres, centred at centre) or "cyl" ((radius, height), standing on
+    centre)."""
+    vs, ts, off = [], [], 0
+    for kind, size, c in parts:
+        v, t = _box_mesh(size, n=1) if kind == "box" else _cylinder_mesh(*size, n=24)
+        vs.append(v + np.asarray(c, float))
+        ts.append(t + off)
+        off += len(v)
+    return np.concatenate(vs), np.concatenate(ts)
+
+
+# The room scene (rig "room": a camera 1.2 m up, looking along world +y, pitched 15 degrees down).
+def _make_room_floor():
+    v, t = _box_mesh((3.2, 3.6, 0.02), n=1)
+    return _Object("floor", v, t, (0.58, 0.44, 0.32), _static(np.array([0.0, 1.35, -0.01])), texture="woodgrain")
+
+
+def _make_back_wall():
+    v, t = _box_mesh((3.2, 0.05, 2.8), n=1)
+    return _Object("back_wall", v, t, (0.86, 0.84, 0.78), _static(np.array([0.0, 3.125, 1.4])), texture="plaster")
+
+
+def _make_side_walls():
+    v, t = _union([("box", (0.05, 3.6, 2.8), (s * 1.575, 1.35, 1.4)) for s in (-1, 1)])
+    return _Object("side_walls", v, t, (0.74, 0.80, 0.86), _static(np.zeros(3)), texture="plaster")
+
+
+def _make_cabinet():
+    v, t = _box_mesh((0.6, 0.4, 1.1), n=2)
+    return _Object("cabinet", v, t, (0.70, 0.55, 0.38), _static(np.array([-1.0, 2.85, 0.55])), texture="woodgrain")
+
+
+def _make_crate():
+    v, t = _box_mesh((0.45, 0.4, 0.4), n=2)
+    return _Object(
+        "crate", v, t, (0.16, 0.15, 0.15), _static(np.array([0.95, 2.0, 0.2])), texture="leather", ir_drop=0.2
+    )
+
+
+def _make_desk():
+    # a 1.0 x 0.55 m top 74 cm up on four legs 4 cm square
+    parts = [("box", (1.0, 0.55, 0.03), (0.0, 0.0, 0.735))]
+    parts += [("box", (0.04, 0.04, 0.72), (sx * 0.46, sy * 0.235, 0.36)) for sx in (-1, 1) for sy in (-1, 1)]
+    v, t = _union(parts)
+    return _Object("desk", v, t, (0.62, 0.50, 0.36), _static(np.array([0.3, 2.6, 0.0])), texture="woodgrain")
+
+
+def _make_chair():
+    # a seat 45 cm up on four legs 2.5 cm square, two back posts, a top rail and two 2 cm slats
+    parts = [("box", (0.42, 0.42, 0.03), (0.0, 0.0, 0.45))]
+    parts += [("box", (0.025, 0.025, 0.435), (sx * 0.19, sy * 0.19, 0.2175)) for sx in (-1, 1) for sy in (-1, 1)]
+    parts += [("box", (0.025, 0.025, 0.45), (sx * 0.19, 0.19, 0.69)) for sx in (-1, 1)]
+    parts += [("box", (0.36, 0.02, 0.07), (0.0, 0.19, 0.88))]
+    parts += [("box", (0.02, 0.02, 0.38), (sx * 0.06, 0.19, 0.655)) for sx in (-1, 1)]
+    v, t = _union(parts)
+    return _Object("chair", v, t, (0.72, 0.24, 0.16), _static(np.array([-0.35, 2.0, 0.0])), texture="leather")
+
+
+def _make_poles():
+    # floor-to-ceiling poles 6 and 3 cm thick, a lamp's 2 cm pole
+    v, t = _union(
+        [
+            ("cyl", (0.03, 2.8), (-0.75, 2.3, 0.0)),
+            ("cyl", (0.015, 2.8), (1.1, 2.75, 0.0)),
+            ("cyl", (0.01, 1.7), (0.75, 1.7, 0.0)),
+        ]
+    )
+    return _Object("poles", v, t, (0.82, 0.82, 0.84), _static(np.zeros(3)), texture="plaster")
+
+
+def _look_at(C, target):
+    """R_wc (OpenCV axes) of a camera at C looking at target, level (world z up)."""
+    fwd = (target - C) / np.linalg.norm(target - C)
+    right = np.cross(fwd, [0.0, 0.0, 1.0])
+    right /= np.linalg.norm(right)
+    return np.stack([right, np.cross(fwd, right), fwd])
+
+
+def _handheld(seed, R0, C0):
+    """The room scene's hand-held camera -> pose(t) = (R_wc (3, 3), C (3,) world metres) at t
+    seconds, pose(0) = (R0, C0), its path drawn from ``seed``: as a person filming a room, it
+    walks sideways at 0.12-0.22 m/s (with some drift along the view and up or down) while it
+    keeps looking at a point 1.8-2.6 m ahead that itself drifts at up to 0.15 m/s, and rolls up
+    to 2 degrees/s; plus shake (3 mm and 0.2 degrees at 1-3 Hz)."""
+    rng = np.random.default_rng([int(seed), 0x48414E44])
+    v = np.array([rng.choice([-1, 1]) * rng.uniform(0.12, 0.22), rng.uniform(-0.03, 0.03), rng.uniform(-0.08, 0.08)])
+    target0 = C0 + rng.uniform(1.8, 2.6) * R0[2]
+    w = np.array([rng.uniform(-0.15, 0.15), rng.uniform(-0.05, 0.05), 0.0])
+    roll = math.radians(rng.uniform(-2, 2))
+    f_t, ph_t = rng.uniform(1.5, 3.0, 3), rng.uniform(0, 2 * math.pi, 3)
+    f_r, ph_r = rng.uniform(1.0, 2.5, 2), rng.uniform(0, 2 * math.pi, 2)
+
+    def wobble(t, f, ph):
+        return np.sin(2 * math.pi * f * t + ph) - np.sin(ph)
+
+    def pose(t):
+        C = C0 + _rotate(R0.T, (v * t + 0.003 * wobble(t, f_t, ph_t))[None])[0]
+        target = target0 + _rotate(R0.T, (w * t)[None])[0]
+        a = math.radians(0.2) * wobble(t, f_r, ph_r)  # shake about the camera's x and z
+        return _rot_z(roll * t + a[1]) @ _rot_x(a[0]) @ _look_at(C, target), C
+
+    return pose
+
+
+def _world_motion(scene, pan, seed, cam):
+    """The camera's motion, seen as the world moving before the rig's still camera -> (motion,
+    pose): motion(t) = (R (3, 3), c (3,)), a world point p at t seconds (from frame 0) drawn at
+    R p + c; pose(t) the moving camera's (R_wc, C), None without one. The pan (the tabletop's):
+    c = (pan t, 0, 0); the room's hand-held camera (``_handheld``): the moving camera's
+    coordinates R_wc(t) (p - C(t)) are the still one's R_wc0 (R p + c - C0)."""
+    if scene != "room":
+        return (lambda t: (np.eye(3), np.array([pan * t, 0.0, 0.0]))), None
+    _, R0, C0 = cam
+    pose = _handheld(seed, R0, C0)
+
+    def motion(t):
+        R_wc, C = pose(t)
+        R = R0.T @ R_wc
+        return R, C0 - _rotate(R, C[None])[0]
+
+    return motion, pose
+
+
 _MAKERS = {
     "table": _make_table,
     "mug": _make_mug,
@@ -655,10 +808,17 @@ _MAKERS = {
     "garment": _make_garment,
     "hands": _make_hands,
     "body": _make_body,
+    "back_wall": _make_back_wall,
+    "side_walls": _make_side_walls,
+    "cabinet": _make_cabinet,
+    "crate": _make_crate,
+    "desk": _make_desk,
+    "chair": _make_chair,
+    "poles": _make_poles,
 }
 
 # makers that differ by scene (the body scene's floor is a patch 2.3-3.9 m from the camera)
-_SCENE_MAKERS = {("body", "floor"): _make_floor_patch}
+_SCENE_MAKERS = {("body", "floor"): _make_floor_patch, ("room", "floor"): _make_room_floor}
 
 
 def _texture(obj, X):
@@ -698,14 +858,19 @@ def _texture(obj, X):
 
 # The room scenes' level cameras: (centre (3,) world metres, pitch down in degrees); they look
 # along world +y.
-_RIGS = {"garment": (np.array([0.0, 0.0, 1.2]), 4.0), "body": (np.array([0.0, 0.0, 0.95]), 0.0)}
+_RIGS = {
+    "garment": (np.array([0.0, 0.0, 1.2]), 4.0),
+    "body": (np.array([0.0, 0.0, 0.95]), 0.0),
+    "room": (np.array([0.0, 0.0, 1.2]), 15.0),
+}
 
 
 def camera(width, height, rig="tabletop"):
     """The renderer's camera -> (K (3, 3) float64, R_wc (3, 3), C (3,) world metres).
 
     A world point p has camera coordinates R_wc @ (p - C) (OpenCV axes). rig: "tabletop" (looking
-    down at the table) or a room scene's level camera ("garment", "body").
+    down at the table) or a room scene's level camera ("garment", "body", "room": the hand-held
+    camera's pose at frame 0).
     """
     f = _FOCAL_PER_WIDTH * width
     K = np.array([[f, 0, (width - 1) / 2], [0, f, (height - 1) / 2], [0, 0, 1.0]])
@@ -1131,7 +1296,7 @@ def render(
     beside `out` and renamed into place; an existing non-empty `out` raises FileExistsError
     unless overwrite=True. Returns the absolute path of `out`.
 
-    scene: one of ``SCENES`` ("tabletop", "garment", "body"; see _SCENE): its statics and
+    scene: one of ``SCENES`` ("tabletop", "garment", "body", "room"; see _SCENE): its statics and
     movers (objects then selects among the scene's movers), its camera, whether it has colour,
     and its defaults for frames, fps, width, height (None: the scene's; the tabletop's are
     30, 15, 640, 480) and sensor. sensor: "legacy" (the tabletop's own depth noise and missing
@@ -1143,7 +1308,9 @@ def render(
     the artefacts' probabilities (0: exact depth). Ground truth with sensor="kinect": each
     measured pixel carries the flow and label of the true surface point it measures (for a
     flying pixel: the surface whose clean depth is nearer its blended depth); missing returns
-    have NaN flow and label -1.
+    have NaN flow and label -1. The "room" scene's camera moves (seed draws its path, pan is not
+    used there): meta.json's ``synthetic.camera_poses`` holds its pose at each frame and one past
+    the last ({"R_wc", "center_m"}: camera coordinates R_wc (p - center_m) of a world point p).
     """
     if scene not in _SCENE:
         raise OptionError(f"synthetic.render: unknown scene {scene!r}; choose from {SCENES}")
@@ -1215,14 +1382,19 @@ def render(
             from tqdm import tqdm
 
             it = tqdm(it, desc="render", unit="frame")
-        shift = lambda t: np.array([pan * t, 0.0, 0.0])  # the camera pan, seen as the scene moving
+        motion, pose = _world_motion(scene, pan, seed, cam)  # the camera's, seen as the scene moving
+
+        def placed(t):
+            R, c = motion(t)
+            return [_rotate(R, o.at(start + t)) + c for o in objs]
+
         verts_next = [o.at(start) for o in objs]
         track_pts = np.zeros((frames, queries, 3), np.float32)
         track_vis = np.zeros((frames, queries), bool)
         q = None
         for i in it:
             verts = verts_next
-            verts_next = [o.at(start + (i + 1) / fps) + shift((i + 1) / fps) for o in objs]
+            verts_next = placed((i + 1) / fps)
             fr = _render_frame(objs, verts, verts_next, cam, rays, d_unit, width, height, noise, rng, sensor=model)
             if holes > 0 and model is None:  # the sensor model draws its own discs
                 lost = _hole_mask(height, width, holes, rng)
@@ -1316,6 +1488,10 @@ def render(
                 color=bool(sc["color"]),
                 sensor_model=model.to_dict() if model is not None else None,
             )
+            if pose is not None:  # the hand-held camera: frames + 1 poses (the last frame's flow)
+                meta["synthetic"]["camera_poses"] = [
+                    {"R_wc": R.tolist(), "center_m": C.tolist()} for R, C in (pose(i / fps) for i in range(frames + 1))
+                ]
             _write_json(meta_path, meta)
         with open(os.path.join(tmp, "timestamps.txt"), "w") as f:
             f.writelines(f"{i / fps!r}\n" for i in range(frames))

@@ -305,7 +305,7 @@ def test_tabletop_defaults_unchanged_by_the_new_options(tmp_path):
 @pytest.mark.parametrize(
     "kw, words",
     [
-        (dict(scene="room"), "unknown scene"),
+        (dict(scene="attic"), "unknown scene"),
         (dict(sensor="tof"), "unknown sensor"),
         (dict(scene="body", objects=("box",)), "unknown object"),
         (dict(scene="garment", sensor_options={"noise": 1}), "unknown sensor option"),
