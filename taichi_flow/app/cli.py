@@ -781,7 +781,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser(
         "synth",
-        help="render a synthetic RGB-D recording (tabletop, garment, body) with exact ground truth",
+        help="render a synthetic RGB-D recording (tabletop, garment, body, room) with exact ground truth",
         description="Writes OUT/color/*.png (not for the depth-only body scene), OUT/depth/*.png "
         "(uint16 mm), camera_intrinsic.json, meta.json, timestamps.txt and gt/ (flow, labels, tracks, "
         "objects.json; with --sensor kinect also sensor_*.npy, what the sensor model did per pixel).",
@@ -790,9 +790,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument(
         "--scene",
         default="tabletop",
-        choices=("tabletop", "garment", "body"),
+        choices=("tabletop", "garment", "body", "room"),
         help="tabletop (default); garment: a shirt lifted ~25 cm by two hands (mean motion 23 cm), 1.1-1.6 m away, "
-        "textured colour; body: a walking capsule body 2.3-3.9 m away, ~13 cm/frame, depth only",
+        "textured colour; body: a walking capsule body 2.3-3.9 m away, ~13 cm/frame, depth only; room: a still "
+        "room with furniture, legs and thin poles 1.5-3.4 m away, filmed by a hand-held camera (the flow is the "
+        "camera's motion, ~1 cm/frame)",
     )
     s.add_argument(
         "--sensor",
