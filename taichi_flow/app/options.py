@@ -65,8 +65,9 @@ OPTIONS = {
     ),
     "stop": Option(
         "plateau: stop when the mean cost over the last {plateau_grid} steps ({plateau_mlp} for the MLP) "
-        "improves by under {plateau_percent:g}%% on the {plateau_grid} before; epochs: the authors' early "
-        "stopping (--patience)"
+        "improves by under {plateau_percent:g}%% on the {plateau_grid} before (every {plateau_pull} steps for a depth-only "
+        "deformable pulled hard onto its guide, as config.json's auto.plateau_steps says); epochs: the authors' "
+        "early stopping (--patience)"
     ),
     "patience": Option("with --stop epochs: epochs without improvement before stopping"),
     "max_steps": Option("stop after this many optimiser steps (default: no cap, the --stop rule ends the fit)"),
@@ -194,6 +195,7 @@ def facts() -> dict:
         "plateau_budget_steps": loop.PLATEAU_BUDGET * loop.PLATEAU_STEPS["grid"],
         "plateau_grid": loop.PLATEAU_STEPS["grid"],
         "plateau_mlp": loop.PLATEAU_STEPS["mlp"],
+        "plateau_pull": presets.PULL_PLATEAU["nonrigid"],
         "plateau_percent": 100 * loop.FitConfig.plateau_tol,
         "checkpoint_seconds": loop.FitConfig.checkpoint_seconds,
     }
