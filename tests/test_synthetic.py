@@ -14,6 +14,7 @@ import pytest
 from scipy.spatial import cKDTree
 
 from capture import synthetic
+from gt_helpers import backproject as _backproject, depth_m as _depth_m, gt_array as _gt, intrinsics_K as _K
 
 T, W, H = 6, 320, 240
 MOVERS = {3: "box", 4: "ball", 5: "cloth", 6: "rod"}
@@ -23,29 +24,6 @@ MOVERS = {3: "box", 4: "ball", 5: "cloth", 6: "rod"}
 def rec(tmp_path_factory):
     out = tmp_path_factory.mktemp("synth") / "rec"
     return synthetic.render(out, frames=T, fps=15.0, width=W, height=H, seed=3)
-
-
-def _K(path):
-    js = json.load(open(os.path.join(path, "camera_intrinsic.json")))
-    return np.array(js["intrinsic_matrix"], float).reshape(3, 3).T  # stored column-major
-
-
-def _depth_m(path, i):
-    d = cv2.imread(os.path.join(path, "depth", f"{i:06d}.png"), cv2.IMREAD_UNCHANGED)
-    assert d.dtype == np.uint16
-    return d.astype(np.float64) / 1000.0
-
-
-def _backproject(z, K):
-    """Local pinhole back-projection -> points (N, 3) m, rows (N,), cols (N,)."""
-    r, c = np.nonzero(z > 0)
-    zz = z[r, c]
-    pts = np.stack([(c - K[0, 2]) * zz / K[0, 0], (r - K[1, 2]) * zz / K[1, 1], zz], 1)
-    return pts, r, c
-
-
-def _gt(path, kind, i):
-    return np.load(os.path.join(path, "gt", f"{kind}_{i:06d}.npy"))
 
 
 def test_layout_files_dtypes_shapes(rec):

@@ -10,12 +10,12 @@ depth images (pixel runs along a row, converted to metres at their depth).
 import json
 import os
 
-import cv2
 import numpy as np
 import pytest
 
 import capture
 from capture import synthetic
+from gt_helpers import backproject, depth_m as _depth_m, gt_array as _gt, intrinsics_K as _K
 
 T, W, H = 3, 320, 240
 ROOM = dict(scene="room", frames=T, width=W, height=H, queries=32)
@@ -29,21 +29,6 @@ def clean(tmp_path_factory):
 @pytest.fixture(scope="module")
 def noisy(tmp_path_factory):
     return synthetic.render(tmp_path_factory.mktemp("room") / "noisy", seed=41, **ROOM)
-
-
-def _K(path):
-    js = json.load(open(os.path.join(path, "camera_intrinsic.json")))
-    return np.array(js["intrinsic_matrix"], float).reshape(3, 3).T  # stored column-major
-
-
-def _depth_m(path, i):
-    d = cv2.imread(os.path.join(path, "depth", f"{i:06d}.png"), cv2.IMREAD_UNCHANGED)
-    assert d.dtype == np.uint16
-    return d.astype(np.float64) / 1000.0
-
-
-def _gt(path, kind, i):
-    return np.load(os.path.join(path, "gt", f"{kind}_{i:06d}.npy"))
 
 
 def _poses(path):
@@ -69,11 +54,9 @@ def test_gt_flow_is_the_camera_motion_of_the_back_projected_points(clean):
     R0, C0 = poses[0]
     assert np.allclose(R0 @ R0.T, np.eye(3)) and abs(np.linalg.det(R0) - 1) < 1e-9
     for i in range(T):
-        z = _depth_m(clean, i)
-        r, c = np.nonzero(z > 0)
+        x, r, c = backproject(_depth_m(clean, i), K)
         assert len(r) > 0.9 * W * H  # a room: nearly every pixel returns
-        zz = z[r, c]
-        x = np.stack([(c - K[0, 2]) * zz / K[0, 0], (r - K[1, 2]) * zz / K[1, 1], zz], 1)
+        zz = x[:, 2]
         expect = _camera_step(poses, i, x) - x
         f = _gt(clean, "flow", i)[r, c]
         assert np.isfinite(f).all()

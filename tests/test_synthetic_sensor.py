@@ -16,21 +16,7 @@ import pytest
 
 from capture import synthetic
 from capture.sensor_noise import CODES
-
-
-def _depth_m(path, i):
-    d = cv2.imread(os.path.join(path, "depth", f"{i:06d}.png"), cv2.IMREAD_UNCHANGED)
-    assert d.dtype == np.uint16
-    return d.astype(np.float64) / 1000.0
-
-
-def _gt(path, kind, i):
-    return np.load(os.path.join(path, "gt", f"{kind}_{i:06d}.npy"))
-
-
-def _K(path):
-    js = json.load(open(os.path.join(path, "camera_intrinsic.json")))
-    return np.array(js["intrinsic_matrix"], float).reshape(3, 3).T
+from gt_helpers import depth_m as _depth_m, gt_array as _gt, intrinsics_K as _K
 
 
 def _ids(path):
