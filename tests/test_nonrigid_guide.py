@@ -109,6 +109,14 @@ def sheet():
     frames = [p * SCALE for p in sc["frames"]]
     o = ng.options_for(frames, "tabletop", SCALE)
     plain = ng.nonrigid_guide(frames, o)
+    prior, back = _sheet_prior(sc, frames)
+    helped = ng.nonrigid_guide(frames, o, prior=prior)
+    return sc, frames, plain, helped, back
+
+
+def _sheet_prior(sc, frames):
+    """The sheet's true correspondences at 5 % of the points of each frame (seeded), as a prior
+    Guide (model units), and its true backward flow of frame 1 (metres)."""
     rng = np.random.default_rng(7)
     m = [(rng.random(len(p)) < 0.05).astype(np.float32) for p in frames]
     back = ds.position(sc, sc["rest"][1], 0) - sc["frames"][1]
@@ -119,8 +127,7 @@ def sheet():
         [np.zeros(len(frames[0]), np.float32), m[1]],
         [],
     )
-    helped = ng.nonrigid_guide(frames, o, prior=prior)
-    return sc, frames, plain, helped, back
+    return prior, back
 
 
 def _sheet_epe(sc, g, back):
@@ -254,16 +261,7 @@ def test_soft_check_changes_weights_only_where_the_check_failed(sheet):
     o = ng.options_for(frames, "tabletop", SCALE)
     assert o.fb_soft > 1
     hard = ng.nonrigid_guide(frames, replace(o, fb_soft=1.0))
-    rng = np.random.default_rng(7)  # the fixture's prior, again
-    m = [(rng.random(len(p)) < 0.05).astype(np.float32) for p in frames]
-    back = ds.position(sc, sc["rest"][1], 0) - sc["frames"][1]
-    prior = Guide(
-        [sc["flow"][0] * SCALE, np.zeros_like(frames[1])],
-        [np.zeros_like(frames[0]), back * SCALE],
-        [m[0], np.zeros(len(frames[1]), np.float32)],
-        [np.zeros(len(frames[0]), np.float32), m[1]],
-        [],
-    )
+    prior, _ = _sheet_prior(sc, frames)  # the fixture's prior
     helped_hard = ng.nonrigid_guide(frames, replace(o, fb_soft=1.0), prior=prior)
     for x, y in zip(helped.wf + helped.wb, helped_hard.wf + helped_hard.wb):
         np.testing.assert_array_equal(x, y)
