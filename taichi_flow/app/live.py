@@ -282,10 +282,11 @@ class RealSenseSource(_Source):
         # and memory stays bounded. (The SDK's frame_queue with a bound below the file's length
         # drops frames or, keeping them, stalls.)
         frames = queue.Queue(maxsize=4)
+        finished = threading.Event()  # this loop has ended: a callback waiting on the full queue returns
 
         def on_frame(f):
             item = (f.get_timestamp() / 1000.0, np.array(f.get_data(), copy=True))
-            while not self.stop_event.is_set():
+            while not (self.stop_event.is_set() or finished.is_set()):
                 try:
                     frames.put(item, timeout=0.1)
                     return
@@ -318,7 +319,7 @@ class RealSenseSource(_Source):
                 offer(Frame(index=k, time=t, depth=depth, source=f"{self.file}#{k}"), due)
                 k += 1
         finally:
-            self.stop_event.set()  # releases a callback waiting on the full queue
+            finished.set()
             try:
                 self.sensor.stop()
                 self.sensor.close()

@@ -633,7 +633,7 @@ class Stream:
         g = rigid_guide.rigid_guide(frames, rigid_guide.options_for(frames, self.cfg.preset, self.units.scale))
         a.fw, a.wf = np.asarray(g.forward[0], np.float64), np.asarray(g.wf[0], np.float64)
         b.bw, b.wb = np.asarray(g.backward[1], np.float64), np.asarray(g.wb[1], np.float64)
-        self.info["guide_seconds"] = self.info.get("guide_seconds", 0.0) + time.perf_counter() - t0
+        self._add_seconds("guide_seconds", time.perf_counter() - t0)
 
     def _window_guide(self, win):
         from taichi_flow.fitting.guides.rigid import Guide
