@@ -23,6 +23,13 @@ of time or fails is recorded as such and the next one still runs):
    the fit loop's stopping rule (patience; wall-clock cap), whole wall-clock time reported; the
    MLP over a fixed step budget, with its convergence extrapolated from its cost curve (a fit of
    c(s) = a + b s^-p; stated as an extrapolation in the JSON).
+5. ``end_to_end``: the plain ``taichi-flow fit REC --out RUN --arch ARCH`` as a user runs it
+   (``benchmarks/end_to_end.py``'s ``fit_one``: a subprocess, the whole command timed, each phase
+   from its history.json) on a 30-frame 640x480 recording of the scene below, depth only. The
+   rigid guide (and so the warm start) needs Open3D, which the device lacks and whose wheel is too
+   big to carry: without Open3D the fit runs with ``--guide off`` and the JSON says so
+   (``guide_off_reason``); the other phases (read, preprocess, motion estimate, compile, steps to
+   the plateau stop, flow, tracks, metrics) are the plain fit's.
 
 Data: no Open3D and no network on the device, so the recordings are made here, in NumPy: a
 tilted table plane and spheres moving at constant velocity, seen by a 640x480 pinhole camera;
@@ -85,6 +92,7 @@ TEST_FILES = [
     "tests/test_fit.py",
 ]
 QUICK_TEST_FILES = ["tests/test_launch.py", "tests/test_optim.py"]
+PHASE_NAMES = ("tests", "bench", "fit", "end_to_end")
 FAST_LAUNCH_FILES = ["tests/test_launch.py", "tests/test_gpu_paths.py"]
 
 FULL = dict(
@@ -98,6 +106,7 @@ FULL = dict(
     mlp_steps=200,
     width=640,
     height=480,
+    e2e_frames=30,
 )
 QUICK = dict(
     points=(600, 2000),
@@ -110,6 +119,7 @@ QUICK = dict(
     mlp_steps=8,
     width=160,
     height=120,
+    e2e_frames=5,
 )
 
 
@@ -446,6 +456,39 @@ def phase_fit(arch, sz, deadline, log):
     return out
 
 
+def phase_end_to_end(arch, sz, deadline, log, tmp):
+    """The plain fit's whole command and phases (module docstring, phase 5)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("end_to_end", os.path.join(HERE, "end_to_end.py"))
+    e2e = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(e2e)
+    rec = write_recording(os.path.join(tmp, "e2e-rec"), sz["e2e_frames"], sz["width"], sz["height"])
+    extra, why = [], None
+    if importlib.util.find_spec("open3d") is None:
+        extra, why = ["--guide", "off"], "Open3D is not installed: the rigid guide and the warm start need it"
+    cap = max(10.0, deadline - time.time() - 30)
+    extra += ["--max-seconds", f"{cap:.0f}", "--no-rrd"]
+    work = os.path.join(tmp, "e2e")
+    os.makedirs(work, exist_ok=True)
+    row = e2e.fit_one(f"tabletop-{sz['e2e_frames']}", rec, extra, work, arch)
+    with open(log, "a") as fh:
+        for f in sorted(os.listdir(work)):
+            if f.endswith(".log"):
+                with open(os.path.join(work, f)) as src:
+                    fh.write(f"---- {f}\n" + src.read()[-20000:] + "\n")
+    if "error" in row:
+        raise RuntimeError(f"the plain fit failed: {row['error']}")
+    return {
+        "recording": f"{sz['e2e_frames']} frames, {sz['width']}x{sz['height']}, depth only",
+        "fit_args": extra,
+        "guide_off_reason": why,
+        "max_seconds_cap": cap,
+        "table": e2e.table([row]),
+        **row,
+    }
+
+
 def _jsonable(h):
     return {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in h.items()}
 
@@ -480,14 +523,17 @@ def main(argv=None) -> int:
     ap.add_argument("--reference", default=None, help="eulerflow_torch.py (default: see the module docstring)")
     ap.add_argument("--reference-python", default=None, help="a python with torch (default: this one, if it has torch)")
     ap.add_argument("--tests", default=None, help="comma-separated test files (default: the engine's)")
-    ap.add_argument("--skip", default="", help="comma-separated phases to skip: tests,bench,fit")
+    ap.add_argument("--skip", default="", help="comma-separated phases to skip: " + ",".join(PHASE_NAMES))
     a = ap.parse_args(argv)
     start = time.time()
     deadline = start + a.budget
     os.makedirs(a.out, exist_ok=True)
     sz = QUICK if a.quick else FULL
     skip = set(filter(None, a.skip.split(",")))
-    logs = {k: os.path.join(a.out, f"{k}.log") for k in ("tests", "bench", "fit")}
+    unknown = skip - set(PHASE_NAMES)
+    if unknown:
+        ap.error(f"--skip: unknown phase(s) {', '.join(sorted(unknown))} (phases: {', '.join(PHASE_NAMES)})")
+    logs = {k: os.path.join(a.out, f"{k}.log") for k in PHASE_NAMES}
     for p in logs.values():
         open(p, "w").close()
     ref = find_reference(a.reference)
@@ -561,7 +607,10 @@ def main(argv=None) -> int:
                 ),
             )
         if "fit" not in skip:
-            run("fit", lambda: phase_fit(a.arch, sz, deadline, logs["fit"]))
+            end = deadline if "end_to_end" in skip else deadline - 0.4 * (deadline - time.time())
+            run("fit", lambda: phase_fit(a.arch, sz, end, logs["fit"]))
+        if "end_to_end" not in skip:
+            run("end_to_end", lambda: phase_end_to_end(a.arch, sz, deadline, logs["end_to_end"], tmp))
     ok = (
         all(p.get("ok") for p in report["phases"].values())
         and report["phases"].get("tests", {}).get("ok_all", True) is not False

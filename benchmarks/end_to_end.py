@@ -78,7 +78,8 @@ def tf(*args, root: str = ROOT, **kw):
         [sys.executable, "-m", module, *map(str, args)],
         cwd=root,
         text=True,
-        env={**os.environ, "PYTHONPATH": root},
+        # the checkout first, then what the caller's PYTHONPATH had (the device check's installed wheels)
+        env={**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [root, os.environ.get("PYTHONPATH")]))},
         **kw,
     )
 

@@ -118,7 +118,12 @@ def _fit_job(a, cfg):
     """The ``jobs.FitJob`` of ``taichi-flow fit`` (or of every ``batch`` recording: without an
     input) with the options ``a`` and their FitConfig ``cfg``."""
     from taichi_flow.app.jobs import FitJob, ReadOptions
+    from taichi_flow.viz.recording import rerun_missing
 
+    if not a.no_rrd and rerun_missing():  # before the fit, not after it
+        raise UserError(
+            f"{getattr(a, 'input', None) or 'fit'}: cannot write recording.rrd: {rerun_missing()}; or pass --no-rrd"
+        )
     read = ReadOptions(
         voxel=a.voxel,
         depth_range=None if a.depth_range is None else tuple(a.depth_range),
@@ -310,7 +315,10 @@ def _write_eval(run, m):
 
 def cmd_view(a):
     from taichi_flow.viz import viewer as V
+    from taichi_flow.viz.recording import rerun_missing
 
+    if rerun_missing():
+        raise UserError(f"{a.run}: cannot view: {rerun_missing()}")
     path = a.run if a.run.endswith(".rrd") else os.path.join(a.run, "recording.rrd")
     if a.dense or a.lossless:
         if a.run.endswith(".rrd"):

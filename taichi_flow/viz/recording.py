@@ -863,8 +863,22 @@ def describe(
 
 
 # ---- command line and viewer ----------------------------------------------------------------
+def rerun_missing() -> str | None:
+    """Why no .rrd can be written or viewed here (rerun-sdk not importable), or None."""
+    import importlib.util
+
+    try:
+        found = importlib.util.find_spec("rerun") is not None
+    except (ImportError, ValueError):  # a broken install, or one blocked in sys.modules
+        found = False
+    return None if found else "rerun-sdk is not installed (pip install rerun-sdk)"
+
+
 def add_rerun_args(parser):
-    """Rerun's own options (--headless, --connect, --serve, --save, ...) on an argparse parser."""
+    """Rerun's own options (--headless, --connect, --serve, --save, ...) on an argparse parser;
+    none without rerun-sdk (``rerun_missing``: the commands that need it say so when run)."""
+    if rerun_missing():
+        return parser
     import rerun as rr
 
     rr.script_add_args(parser)
