@@ -317,19 +317,200 @@ def linearize(graph: Graph, terms: Terms):
 PERMC_SPEC = "MMD_AT_PLUS_A"  # gauss_newton_step's ordering of the normal equations (SuperLU's permc_spec)
 
 
-def gauss_newton_step(graph: Graph, terms: Terms, damping: float) -> tuple:
-    """One damped Gauss-Newton step: (the new graph, the increment's largest translation)."""
-    import scipy.sparse as sp
-    from scipy.sparse.linalg import spsolve
+def _skew(v) -> np.ndarray:
+    """Cross-product matrices [v]x (..., 3, 3) of vectors v (..., 3)."""
+    K = np.zeros(v.shape + (3,))
+    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
+    K[..., 1, 0], K[..., 2, 0], K[..., 2, 1] = v[..., 2], -v[..., 1], v[..., 0]
+    return K
 
-    r, J = linearize(graph, terms)
-    H = (J.T @ J).tocsc()
-    g = J.T @ r
-    dg = H.diagonal()
-    D = sp.diags(damping * dg + 1e-9 * max(float(dg.max()) if len(dg) else 1.0, 1e-12))
+
+@dataclass
+class Layout:
+    """The sparsity of one level's normal equations JᵀJ x = -Jᵀr, fixed by the skinning of the
+    terms' points (indices (m, k)) and the edge rows: a 6 x 6 block per pair of nodes that share a
+    point or an edge. JᵀJ is symmetric: the blocks on and above the diagonal are summed from their
+    contributions (a point's node pairs j <= l with its nodes in ``sk_order``, k (k + 1) / 2 of
+    them; an edge's (j, j), (k, k) and its pair in order) by ``scatter`` (blocks x contributions,
+    ones), and laid into SuperLU's CSC arrays (``indices``, ``indptr``) by ``order``, the blocks
+    below the diagonal as their transposes; ``diag``: the diagonal's places in those arrays."""
+
+    n: int  # nodes
+    sk_order: np.ndarray  # (m, k) each point's nodes in increasing order (take_along_axis of its skinning)
+    edges: np.ndarray  # (E, 2) the distinct edges of the edge rows
+    edge_row: np.ndarray  # (rows,) each edge row's index into edges
+    edge_sum: object  # scipy.sparse CSR (E, rows): the edge rows onto their edges
+    scatter: object  # scipy.sparse CSR (blocks, m k (k + 1) / 2 + 3 E)
+    gscatter: object  # scipy.sparse CSR (n, m k + 2 E): the gradient's contributions onto nodes
+    order: np.ndarray  # the CSC data's entries in the summed blocks' values (raveled)
+    indices: np.ndarray
+    indptr: np.ndarray
+    diag: np.ndarray  # (6n,)
+    # the unknowns' order the systems are assembled and factored in (SuperLU's fill-reducing ordering
+    # of the first system, ``reorder``: the pattern is fixed, so is the ordering); None: not yet
+    perm: np.ndarray | None = None
+    # work arrays, kept from one system to the next (fresh ones of this size cost their pages' first touch)
+    contrib: np.ndarray | None = None  # (m k (k + 1) / 2 + 3 E, 6, 6)
+    point_h: np.ndarray | None = None  # (m, 6k, 6k)
+    edge_h: np.ndarray | None = None  # (E, 12, 12)
+    matrix: object = None  # the last system (scipy.sparse CSC), refilled by the next
+
+    @classmethod
+    def build(cls, n: int, idx, edge) -> "Layout":
+        import scipy.sparse as sp
+
+        idx = np.asarray(idx, np.int64)
+        m, kk = idx.shape
+        sk_order = np.argsort(idx, axis=1, kind="stable")
+        idx = np.take_along_axis(idx, sk_order, 1)
+        ia, ib = np.triu_indices(kk)
+        edges, edge_row = np.unique(np.asarray(edge, np.int64).reshape(-1, 2), axis=0, return_inverse=True)
+        j, k = edges[:, 0], edges[:, 1]
+        lo, hi = np.minimum(j, k), np.maximum(j, k)
+        rows = np.concatenate([idx[:, ia].ravel(), np.stack([j, k, lo], 1).ravel()])
+        cols = np.concatenate([idx[:, ib].ravel(), np.stack([j, k, hi], 1).ravel()])
+        key, inv = np.unique(rows * n + cols, return_inverse=True)
+        nc = len(rows)
+        scatter = sp.csr_matrix((np.ones(nc), (inv.ravel(), np.arange(nc))), shape=(len(key), nc))
+        gn = np.concatenate([idx.ravel(), edges.ravel()])
+        gscatter = sp.csr_matrix((np.ones(len(gn)), (gn, np.arange(len(gn)))), shape=(n, len(gn)))
+        # the summed blocks' values numbered 1.., the blocks below the diagonal their transposes,
+        # converted to CSC: the CSC data's order in them
+        br, bc = key // n, key % n
+        numbered = np.arange(1, 36 * len(key) + 1, dtype=np.float64).reshape(-1, 6, 6)
+        off = br != bc
+        R, Cc = np.concatenate([br, bc[off]]), np.concatenate([bc, br[off]])
+        blocks = np.concatenate([numbered, numbered[off].transpose(0, 2, 1)])
+        s = np.lexsort((Cc, R))
+        bptr = np.searchsorted(R[s], np.arange(n + 1))
+        H = sp.bsr_matrix((blocks[s], Cc[s], bptr), shape=(6 * n, 6 * n)).tocsc()
+        H.sort_indices()
+        order = H.data.astype(np.int64) - 1
+        r = np.repeat(np.arange(6 * n), np.diff(H.indptr))  # column of each entry (CSC)
+        diag = np.flatnonzero(H.indices == r)
+        diag = diag[np.argsort(r[diag])]
+        er = edge_row.ravel()
+        edge_sum = sp.csr_matrix((np.ones(len(er)), (er, np.arange(len(er)))), shape=(len(edges), len(er)))
+        return cls(n, sk_order, edges, er, edge_sum, scatter, gscatter, order, H.indices, H.indptr, diag)
+
+    def reorder(self, perm_c) -> None:
+        """Assemble the systems from now on with unknown perm[q] in place q (SuperLU's column
+        permutation ``perm_c`` of this layout's pattern: perm = its inverse)."""
+        import scipy.sparse as sp
+
+        perm = np.argsort(perm_c)
+        N = 6 * self.n
+        numbered = sp.csc_matrix(
+            (np.arange(1, len(self.order) + 1, dtype=np.float64), self.indices, self.indptr), shape=(N, N)
+        )
+        P = numbered[perm][:, perm].tocsc()
+        P.sort_indices()
+        self.order = self.order[P.data.astype(np.int64) - 1]
+        self.indices, self.indptr = P.indices, P.indptr
+        r = np.repeat(np.arange(N), np.diff(P.indptr))
+        diag = np.flatnonzero(P.indices == r)
+        self.diag = diag[np.argsort(r[diag])]
+        self.perm = perm
+        self.matrix = None
+
+
+def normal_equations(graph: Graph, terms: Terms, layout: Layout) -> tuple:
+    """JᵀJ (scipy.sparse CSC, 6n x 6n) and Jᵀr (6n,) of ``linearize``'s J and r, summed from
+    each term's blocks instead of multiplied out: the rows of a point (weight w, coefficient c,
+    offset s) sum to M = Σ w c cᵀ and h = Σ w c s; the point's Jacobian block on node j is
+    w_j(p) cᵀ B_j with B_j = [-[a_j]x | I], a_j = R_j (p - g_j), so node pair (j, l) gets
+    w_j w_l B_jᵀ M B_l and node j gets w_j B_jᵀ (M W(p) - h); an edge (j, k) with
+    b = R_j (g_k - g_j) and its rows' M likewise, B_j = [-[b]x | I], B_k = [0 | -I].
+    ``layout``: ``Layout.build(n, terms.sk[0], terms.edge)``; the matrix is its ``matrix``, refilled
+    by the next call, its unknowns in the order ``layout.perm`` once set (``Layout.reorder``)."""
+    import scipy.sparse as sp
+
+    n = len(graph.g)
+    idx, w = (np.take_along_axis(x, layout.sk_order, 1) for x in terms.sk)
+    m, kk = idx.shape
+    # per point: M (m, 3, 3) and h (m, 3) of its rows
+    rp = terms.row_point
+    wc = terms.row_w[:, None] * terms.row_c
+    outer = (wc[:, :, None] * terms.row_c[:, None, :]).reshape(-1, 9)
+    hs = wc * terms.row_s[:, None]
+    agg = sp.csr_matrix((np.ones(len(rp)), (rp, np.arange(len(rp)))), shape=(m, len(rp))) @ np.concatenate(
+        [outer, hs], 1
+    )
+    M, h = agg[:, :9].reshape(m, 3, 3), agg[:, 9:]
+    p = terms.points
+    a = np.einsum("mkab,mkb->mka", graph.R[idx], p[:, None, :] - graph.g[idx])
+    v = (w[..., None] * (a + graph.g[idx] + graph.t[idx])).sum(1)  # W(p)
+    e = np.einsum("mab,mb->ma", M, v) - h
+    # a point's Jacobian (3 x 6k, a row c of it is cᵀ times this): w_j B_j per node
+    Jp = np.zeros((m, 3, kk, 6))
+    aw = a * w[..., None]
+    Jp[:, 0, :, 1], Jp[:, 0, :, 2], Jp[:, 1, :, 2] = aw[..., 2], -aw[..., 1], aw[..., 0]  # -[a]x w
+    Jp[:, 1, :, 0], Jp[:, 2, :, 0], Jp[:, 2, :, 1] = -aw[..., 2], aw[..., 1], -aw[..., 0]
+    Jp[:, 0, :, 3], Jp[:, 1, :, 4], Jp[:, 2, :, 5] = w, w, w
+    Jp = Jp.reshape(m, 3, 6 * kk)
+    # an edge's (3 x 12): B_j, B_k
+    j, k = layout.edges[:, 0], layout.edges[:, 1]
+    ne = len(j)
+    ewc = terms.edge_w[:, None] * terms.edge_c
+    Me = (layout.edge_sum @ (ewc[:, :, None] * terms.edge_c[:, None, :]).reshape(-1, 9)).reshape(ne, 3, 3)
+    b = np.einsum("eab,eb->ea", graph.R[j], graph.g[k] - graph.g[j])
+    ee = np.einsum("eab,eb->ea", Me, b + graph.g[j] + graph.t[j] - graph.g[k] - graph.t[k])
+    Je = np.zeros((ne, 3, 12))
+    Je[..., :3] = -_skew(b)
+    Je[..., 3:6] = np.eye(3)
+    Je[..., 9:] = -np.eye(3)
+    # JᵀMJ of each, its 6 x 6 blocks laid out as the layout's contributions
+    ia, ib = np.triu_indices(kk)
+    npair = len(ia)
+    if layout.contrib is None:
+        layout.contrib = np.empty((m * npair + 3 * ne, 6, 6))
+        layout.point_h, layout.edge_h = np.empty((m, 6 * kk, 6 * kk)), np.empty((ne, 12, 12))
+    contrib = layout.contrib
+    np.matmul(Jp.transpose(0, 2, 1), M @ Jp, out=layout.point_h)
+    hp = layout.point_h.reshape(m, kk, 6, kk, 6)
+    cp = contrib[: m * npair].reshape(m, npair, 6, 6)
+    for q in range(npair):
+        cp[:, q] = hp[:, ia[q], :, ib[q]]
+    np.matmul(Je.transpose(0, 2, 1), Me @ Je, out=layout.edge_h)
+    he = layout.edge_h.reshape(ne, 2, 6, 2, 6)
+    ce = contrib[m * npair :].reshape(ne, 3, 6, 6)
+    ce[:, 0], ce[:, 1] = he[:, 0, :, 0], he[:, 1, :, 1]
+    ce[:, 2] = np.where((j < k)[:, None, None], he[:, 0, :, 1], he[:, 1, :, 0])
+    vals = layout.scatter @ contrib.reshape(-1, 36)
+    gpe = np.concatenate(
+        [np.einsum("mai,ma->mi", Jp, e).reshape(-1, 6), np.einsum("eai,ea->ei", Je, ee).reshape(-1, 6)]
+    )
+    g = (layout.gscatter @ gpe).ravel()
+    if layout.matrix is None:
+        layout.matrix = sp.csc_matrix((vals.ravel()[layout.order], layout.indices, layout.indptr), shape=(6 * n, 6 * n))
+    else:  # the same pattern: new values
+        layout.matrix.data = vals.ravel()[layout.order]
+    return layout.matrix, g
+
+
+def gauss_newton_step(graph: Graph, terms: Terms, damping: float, layout: Layout | None = None) -> tuple:
+    """One damped Gauss-Newton step: (the new graph, the increment's largest translation).
+    ``layout``: the level's ``Layout`` of these terms (built when None)."""
+    from scipy.sparse.linalg import splu
+
+    if layout is None:
+        layout = Layout.build(len(graph.g), terms.sk[0], terms.edge)
+    H, g = normal_equations(graph, terms, layout)
+    dg = H.data[layout.diag]
+    H.data[layout.diag] = dg + damping * dg + 1e-9 * max(float(dg.max()) if len(dg) else 1.0, 1e-12)
     # H + D is symmetric positive definite: a symmetric fill-reducing ordering (minimum degree on
-    # its pattern) factors it with less fill than SuperLU's default column ordering
-    x = -spsolve((H + D).tocsc(), g, permc_spec=PERMC_SPEC)
+    # its pattern), the diagonal as pivots (SuperLU's symmetric mode) factor it with the least fill
+    opts = dict(diag_pivot_thresh=0.0, options=dict(SymmetricMode=True))
+    try:
+        if layout.perm is None:
+            lu = splu(H, permc_spec=PERMC_SPEC, **opts)
+            x = -lu.solve(g)
+            layout.reorder(lu.perm_c)
+        else:  # assembled in the first system's order: factored as it is
+            x = np.empty_like(g)
+            x[layout.perm] = -splu(H, permc_spec="NATURAL", **opts).solve(g[layout.perm])
+    except RuntimeError:  # singular (spsolve's nan)
+        return graph, 0.0
     if not np.all(np.isfinite(x)):
         return graph, 0.0
     return updated(graph, x), float(np.abs(x.reshape(-1, 6)[:, 3:]).max())
@@ -399,7 +580,8 @@ def fit_direction(src, dst, o: NonrigidOptions, prior=None, rng=None, dst_normal
         else:
             graph = graph.refined(nodes, s)
         edges = node_edges(graph.g, o.node_neighbours)
-        pts = np.concatenate([S, pri_p, graph.g])
+        stay = o.stay > 0 and finest  # the finest level only (movers have arrived): W(g_j) held at g_j
+        pts = np.concatenate([S, pri_p, graph.g] if stay else [S, pri_p])
         sk = skin(pts, graph.g, o.k, s)
         ng_ = len(graph.g)
         stay_rows = len(S) + len(pri_p) + np.repeat(np.arange(ng_), 3)
@@ -407,6 +589,7 @@ def fit_direction(src, dst, o: NonrigidOptions, prior=None, rng=None, dst_normal
         radius = float(np.clip(o.radius_factor * s, o.corr, o.max_motion))
         ec = np.tile(np.eye(3), (len(edges), 1))
         er = np.repeat(edges, 3, 0)
+        layout = Layout.build(ng_, sk[0], er)
         for _ in range(o.iterations):
             v = graph.warp(S, skS)
             # rotate source normals with their nodes' blended rotation (compatibility test)
@@ -443,14 +626,13 @@ def fit_direction(src, dst, o: NonrigidOptions, prior=None, rng=None, dst_normal
                 C = np.concatenate([C, np.tile(np.eye(3), (len(pri_p), 1))])
                 row_s = np.concatenate([row_s, pri_y.ravel()])
                 row_w = np.concatenate([row_w, np.repeat(pw, 3)])
-            if o.stay > 0 and finest:
-                # the finest level only (movers have arrived): W(g_j) held at g_j, weight stay per node
+            if stay:  # weight stay per node
                 row_point = np.concatenate([row_point, stay_rows])
                 C = np.concatenate([C, np.tile(np.eye(3), (ng_, 1))])
                 row_s = np.concatenate([row_s, graph.g.ravel()])
                 row_w = np.concatenate([row_w, np.full(3 * ng_, o.stay / ng_)])
             terms = Terms(pts, sk, row_point, C, row_s, row_w, er, ec, np.full(len(er), o.reg / max(len(edges), 1)))
-            graph, dx = gauss_newton_step(graph, terms, o.damping)
+            graph, dx = gauss_newton_step(graph, terms, o.damping, layout)
             steps += 1
             if dx < 1e-3 * o.corr:
                 break
