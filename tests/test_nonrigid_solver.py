@@ -2,7 +2,8 @@
 equations summed from per-term blocks (``normal_equations``) equal the dense product JᵀJ, Jᵀr of
 ``linearize``'s Jacobian (itself checked against central differences in test_nonrigid_guide);
 the step's increment equals a dense solve, before and after the layout takes SuperLU's ordering;
-and the guide of a deforming sheet equals the one the multiplied-out J.T @ J and spsolve give."""
+the guide of a deforming sheet equals the one the multiplied-out J.T @ J and spsolve give; the
+graph's nodes and edges equal their definitions computed point by point (brute force)."""
 
 import numpy as np
 import scipy.sparse as sp
@@ -93,3 +94,25 @@ def test_sheet_guide_equals_the_multiplied_out_step(monkeypatch):
     for x, y in zip(a.wf + a.wb, b.wf + b.wb):
         np.testing.assert_array_equal(x, y)
     assert np.abs(a.forward[0]).max() > 0.01 * SCALE  # it moved
+
+
+def test_nodes_and_edges_equal_their_definitions():
+    rng = np.random.default_rng(3)
+    P = rng.normal(size=(700, 3)) * [2.0, 1.0, 0.5] - 0.3
+    nodes, ni = ng.sample_nodes(P, 0.4, return_index=True)
+    voxels = {}
+    for i, key in enumerate(map(tuple, np.floor(P / 0.4).astype(int))):
+        voxels.setdefault(key, []).append(i)
+    want = []
+    for key in sorted(voxels):  # lexicographic voxel order; per voxel the point nearest its mean
+        i = np.array(voxels[key])
+        want.append(i[np.argmin(((P[i] - P[i].mean(0)) ** 2).sum(1))])
+    np.testing.assert_array_equal(ni, want)
+    np.testing.assert_array_equal(nodes, P[want])
+    E = ng.node_edges(nodes, 5)
+    d = ((nodes[:, None] - nodes[None]) ** 2).sum(2)
+    pairs = set()
+    for a in range(len(nodes)):
+        for b in np.argsort(d[a], kind="stable")[1:6]:
+            pairs |= {(a, int(b)), (int(b), a)}
+    assert [tuple(e) for e in E] == sorted(pairs)

@@ -150,7 +150,12 @@ def sample_nodes(points, spacing: float, return_index: bool = False):
     nodes' indices into ``points``."""
     p = np.asarray(points, np.float64)
     key = np.floor(p / spacing).astype(np.int64)
-    _, inv, cnt = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    key -= key.min(0) if len(key) else 0
+    dim = key.max(0) + 1 if len(key) else np.ones(3, np.int64)
+    # one integer per voxel, in the voxels' lexicographic order
+    _, inv, cnt = np.unique(
+        (key[:, 0] * dim[1] + key[:, 1]) * dim[2] + key[:, 2], return_inverse=True, return_counts=True
+    )
     inv = inv.ravel()
     mean = np.zeros((len(cnt), 3))
     np.add.at(mean, inv, p)
@@ -185,7 +190,8 @@ def node_edges(nodes, neighbours: int) -> np.ndarray:
     _, j = cKDTree(nodes).query(nodes, k=kk)
     a = np.repeat(np.arange(n), kk - 1)
     b = j[:, 1:].ravel()
-    e = np.unique(np.concatenate([np.stack([a, b], 1), np.stack([b, a], 1)]), axis=0)
+    key = np.unique(np.concatenate([a * n + b, b * n + a]))  # the pairs (a, b) in lexicographic order
+    e = np.stack([key // n, key % n], 1)
     return e[e[:, 0] != e[:, 1]].astype(np.int64)
 
 
@@ -364,7 +370,9 @@ class Layout:
         sk_order = np.argsort(idx, axis=1, kind="stable")
         idx = np.take_along_axis(idx, sk_order, 1)
         ia, ib = np.triu_indices(kk)
-        edges, edge_row = np.unique(np.asarray(edge, np.int64).reshape(-1, 2), axis=0, return_inverse=True)
+        edge = np.asarray(edge, np.int64).reshape(-1, 2)
+        ekey, edge_row = np.unique(edge[:, 0] * n + edge[:, 1], return_inverse=True)  # the rows' distinct edges
+        edges = np.stack([ekey // n, ekey % n], 1)
         j, k = edges[:, 0], edges[:, 1]
         lo, hi = np.minimum(j, k), np.maximum(j, k)
         rows = np.concatenate([idx[:, ia].ravel(), np.stack([j, k, lo], 1).ravel()])
@@ -374,17 +382,17 @@ class Layout:
         scatter = sp.csr_matrix((np.ones(nc), (inv.ravel(), np.arange(nc))), shape=(len(key), nc))
         gn = np.concatenate([idx.ravel(), edges.ravel()])
         gscatter = sp.csr_matrix((np.ones(len(gn)), (gn, np.arange(len(gn)))), shape=(n, len(gn)))
-        # the summed blocks' values numbered 1.., the blocks below the diagonal their transposes,
-        # converted to CSC: the CSC data's order in them
+        # the summed blocks' values numbered 1.., the blocks below the diagonal their transposes: the
+        # CSR arrays of this matrix's transpose (a block matrix's CSR is direct) are its CSC arrays,
+        # their data the CSC data's order in the summed values
         br, bc = key // n, key % n
         numbered = np.arange(1, 36 * len(key) + 1, dtype=np.float64).reshape(-1, 6, 6)
         off = br != bc
         R, Cc = np.concatenate([br, bc[off]]), np.concatenate([bc, br[off]])
         blocks = np.concatenate([numbered, numbered[off].transpose(0, 2, 1)])
-        s = np.lexsort((Cc, R))
-        bptr = np.searchsorted(R[s], np.arange(n + 1))
-        H = sp.bsr_matrix((blocks[s], Cc[s], bptr), shape=(6 * n, 6 * n)).tocsc()
-        H.sort_indices()
+        s = np.lexsort((R, Cc))
+        bptr = np.searchsorted(Cc[s], np.arange(n + 1))
+        H = sp.bsr_matrix((blocks[s].transpose(0, 2, 1), R[s], bptr), shape=(6 * n, 6 * n)).tocsr()
         order = H.data.astype(np.int64) - 1
         r = np.repeat(np.arange(6 * n), np.diff(H.indptr))  # column of each entry (CSC)
         diag = np.flatnonzero(H.indices == r)
@@ -398,19 +406,20 @@ class Layout:
         permutation ``perm_c`` of this layout's pattern: perm = its inverse)."""
         import scipy.sparse as sp
 
-        perm = np.argsort(perm_c)
+        perm_c = np.asarray(perm_c, np.int64)
         N = 6 * self.n
-        numbered = sp.csc_matrix(
-            (np.arange(1, len(self.order) + 1, dtype=np.float64), self.indices, self.indptr), shape=(N, N)
-        )
-        P = numbered[perm][:, perm].tocsc()
+        col = np.repeat(np.arange(N), np.diff(self.indptr))
+        numbered = np.arange(1, len(self.order) + 1, dtype=np.float64)
+        P = sp.csc_matrix(
+            (numbered, (perm_c[self.indices], perm_c[col])), shape=(N, N)
+        )  # entry (i, j) to (perm_c[i], perm_c[j])
         P.sort_indices()
         self.order = self.order[P.data.astype(np.int64) - 1]
         self.indices, self.indptr = P.indices, P.indptr
         r = np.repeat(np.arange(N), np.diff(P.indptr))
         diag = np.flatnonzero(P.indices == r)
         self.diag = diag[np.argsort(r[diag])]
-        self.perm = perm
+        self.perm = np.argsort(perm_c)
         self.matrix = None
 
 
