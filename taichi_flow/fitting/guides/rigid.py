@@ -219,26 +219,60 @@ def _pcd(p):
     return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(p, dtype=np.float64)))
 
 
+def _bounds(p):
+    """The least and the greatest coordinates (3,) of points p (n, 3), n >= 1: ``p.min(0)``,
+    ``p.max(0)`` column by column (NumPy reduces the first axis of a narrow array many times
+    slower than a column)."""
+    return (
+        np.array([p[:, 0].min(), p[:, 1].min(), p[:, 2].min()]),
+        np.array([p[:, 0].max(), p[:, 1].max(), p[:, 2].max()]),
+    )
+
+
 def _fitness(tree, p, corr):
     d = tree.query(p, distance_upper_bound=corr)[0]
     return float(np.isfinite(d).mean()) if len(p) else 0.0
 
 
-def _score(tree_d, moved, Q, o: GuideOptions):
+class _Near:
+    """The other frame's points near a cluster: ``Q`` (n, 3) in the frame's order, and ``xo``, the
+    order that sorts them along x (``box``: the points in a box by two binary searches along x,
+    then its y and z bounds)."""
+
+    def __init__(self, Q, xo):
+        self.Q, self.xo, self.xs = Q, xo, Q[xo, 0]
+
+    def box(self, lo, hi, ordered: bool = True):
+        """The indices of the points in the box [lo, hi] (bounds included): in the frame's order,
+        or with ``ordered`` False in x order."""
+        j = self.xo[np.searchsorted(self.xs, lo[0], "left") : np.searchsorted(self.xs, hi[0], "right")]
+        q = self.Q[j]
+        j = j[(q[:, 1] >= lo[1]) & (q[:, 1] <= hi[1]) & (q[:, 2] >= lo[2]) & (q[:, 2] <= hi[2])]
+        return np.sort(j) if ordered else j
+
+
+def _score(tree_d, moved, Q: _Near, o: GuideOptions):
     """How well the moved cluster matches the other frame: the fraction of its points with a
     partner within ``corr``; with ``symmetric``, the lesser of that and the fraction of the other
-    frame's points in the moved cluster's box (grown by ``corr``) with a partner in the moved
-    cluster (a cluster laid onto a larger or denser structure matches itself, not the structure)."""
+    frame's points near the cluster (``Q``) in the moved cluster's box (grown by ``corr``) with a
+    partner in the moved cluster (a cluster laid onto a larger or denser structure matches itself,
+    not the structure)."""
+    return _score_hits(tree_d, moved, Q, o)[0]
+
+
+def _score_hits(tree_d, moved, Q: _Near, o: GuideOptions):
+    """``_score`` and which of the moved points have a partner within ``corr`` (n,) bool."""
     from scipy.spatial import cKDTree
 
-    a = _fitness(tree_d, moved, o.corr)
+    hit = np.isfinite(tree_d.query(moved, distance_upper_bound=o.corr)[0])
+    a = float(hit.mean()) if len(moved) else 0.0
     if not o.symmetric:
-        return a
-    lo, hi = moved.min(0) - o.corr, moved.max(0) + o.corr
-    q = Q[np.all((Q >= lo) & (Q <= hi), axis=1)]
+        return a, hit
+    lo, hi = _bounds(moved)
+    q = Q.Q[Q.box(lo - o.corr, hi + o.corr, ordered=False)]
     if len(q) == 0:
-        return 0.0
-    return min(a, _fitness(cKDTree(moved), q, o.corr))
+        return 0.0, hit
+    return min(a, _fitness(cKDTree(moved), q, o.corr)), hit
 
 
 def _still(tree_d, P, moved, o: GuideOptions) -> float:
@@ -339,14 +373,18 @@ def histogram_starts(P, Q, o: GuideOptions, rng) -> list:
         return []
     b = o.hist_bin if o.hist_bin > 0 else o.corr
     lin, occ, ku, votes = _box_votes(np.floor(d / b).astype(np.int64))
-    out, taken = [], []
-    for i in np.argsort(-votes, kind="stable"):
-        if any(np.abs(ku[i] - t).max() <= 3 for t in taken):
-            continue
-        taken.append(ku[i])
-        out.append(d[lin == occ[i]].mean(0))
-        if len(out) >= o.hist_peaks:
+    order = np.argsort(-votes, kind="stable")
+    free = np.ones(len(occ), bool)  # the bins not within 3 of a peak taken
+    out, at = [], 0
+    while len(out) < o.hist_peaks:
+        rest = np.flatnonzero(free[order[at:]])
+        if len(rest) == 0:
             break
+        at += int(rest[0])
+        i = order[at]
+        c = ku[i]
+        free &= (np.abs(ku[:, 0] - c[0]) > 3) | (np.abs(ku[:, 1] - c[1]) > 3) | (np.abs(ku[:, 2] - c[2]) > 3)
+        out.append(d[lin == occ[i]].mean(0))
     return out
 
 
@@ -357,25 +395,24 @@ DENSE_BINS = 4_000_000
 def _box_votes(k):
     """The occupied bins of the integer bin coordinates k (n, 3), in lexicographic order: each row's
     bin's linear id (n,), the occupied bins' ids (B,) and coordinates (B, 3), and their votes
-    summed over each one's 3x3x3 neighbourhood (B,). A dense histogram over the rows' bounding box, its neighbour
-    sums three 3-tap passes along the axes; where that box has more than ``DENSE_BINS`` cells, the
+    summed over each one's 3x3x3 neighbourhood (B,). A dense histogram over the rows' bounding box, read
+    at each occupied bin's 27 neighbours; where that box has more than ``DENSE_BINS`` cells, the
     same sums over the sorted occupied bins (27 binary searches)."""
-    lo = k.min(0) - 1
-    dims = k.max(0) + 2 - lo
+    lo, hi = _bounds(k)
+    lo = lo - 1
+    dims = hi + 2 - lo
     kk = k - lo
     lin = (kk[:, 0] * dims[1] + kk[:, 1]) * dims[2] + kk[:, 2]
-    if int(np.prod(dims)) <= DENSE_BINS:
-        H = np.bincount(lin, minlength=int(np.prod(dims))).reshape(tuple(dims))
-        S = H
-        for ax in range(3):
-            A = S.copy()
-            up = tuple(slice(1, None) if a == ax else slice(None) for a in range(3))
-            down = tuple(slice(None, -1) if a == ax else slice(None) for a in range(3))
-            A[up] += S[down]
-            A[down] += S[up]
-            S = A
-        occ = np.flatnonzero(H.ravel())
-        return lin, occ, np.stack(np.unravel_index(occ, tuple(dims)), 1) + lo, S.ravel()[occ]
+    cells = int(np.prod(dims))
+    if cells <= DENSE_BINS:
+        H = np.bincount(lin, minlength=cells)
+        occ = np.flatnonzero(H)
+        votes = np.zeros(len(occ), np.int64)
+        for s in (-dims[1] * dims[2], 0, dims[1] * dims[2]):  # the box is one cell wider: no read wraps
+            for r in (-dims[2], 0, dims[2]):
+                at = occ + (s + r)
+                votes += H[at - 1] + H[at] + H[at + 1]
+        return lin, occ, np.stack(np.unravel_index(occ, tuple(dims)), 1) + lo, votes
     u, cnt = np.unique(lin, return_counts=True)
     off = np.array([(i * dims[1] + j) * dims[2] + m for i in (-1, 0, 1) for j in (-1, 0, 1) for m in (-1, 0, 1)])
     votes = np.zeros(len(u), np.int64)
@@ -462,7 +499,7 @@ def _register_pair(
             # the points this motion leaves without a partner: when they make a cluster of
             # their own (an object touching another: a pebble thrown past a box), register
             # that too; its guess replaces the parent's where it is accepted
-            lost = idx[~np.isfinite(tree_d.query(moved, distance_upper_bound=rep.get("corr", o.corr))[0])]
+            lost = idx[~pair.partnered(moved, rep.get("corr", o.corr))]
             if len(lost) >= least:
                 sub = dbscan_labels(src[lost], o.eps, o.min_points)
                 for k in range(int(sub.max()) + 1):
@@ -517,9 +554,14 @@ class _PairRegistration:
         self.frame, self.direction, self.rng = frame, direction, rng
         self.priors, self.hist_cache, self.split_priors = priors, hist_cache, split_priors
         self.size_d, self.cen_d, self.live, self.tree_cd = _target_clusters(dst, lab_d)
+        self.hits = {}  # by id(moved): (moved, which have a partner, corr), of the runs scored (partnered)
         self.band = 4 * o.corr  # the target points an ICP run from a start can reach
-        self.by_x = np.argsort(dst[:, 0], kind="stable")  # the other frame's points along x (_near)
-        self.xs = dst[self.by_x, 0]
+        # the other frame's points in slabs of max_motion along x, each along y (_near)
+        self.x0, self.slab = (float(dst[:, 0].min()) if len(dst) else 0.0), o.max_motion
+        b = np.floor((dst[:, 0] - self.x0) / self.slab).astype(np.int64)
+        self.by_xy = np.lexsort((dst[:, 1], b))
+        self.ys = dst[self.by_xy, 1]
+        self.starts = np.searchsorted(b[self.by_xy], np.arange((int(b.max()) + 2) if len(b) else 1))
 
     def register(self, idx, c, depth: int, pdisp, odd: bool = False):
         """``_register`` with the cluster's own correspondence distance (``_local``) as ``corr``
@@ -544,7 +586,7 @@ class _PairRegistration:
         o, tree_d = self.o, self.tree_d
         pri = _prior_translation(idx, self.priors)
         P = self.src[idx].astype(np.float64)
-        pmin, pmax = P.min(0), P.max(0)
+        pmin, pmax = _bounds(P)
         lo, hi = pmin - (o.max_motion + o.corr), pmax + (o.max_motion + o.corr)
         near = self._near(lo, hi)
         rep = {
@@ -560,6 +602,7 @@ class _PairRegistration:
         if len(near) < 3:
             return rep, None, None, False
         Qn = self.dst[near]
+        Qn = _Near(Qn, np.argsort(Qn[:, 0], kind="stable"))
         source = _pcd(P)
         cands = self._runs(P, pmin, pmax, Qn, source, pri, (self.frame, self.direction, c))
         if not cands:
@@ -584,10 +627,19 @@ class _PairRegistration:
 
     def _near(self, lo, hi):
         """The other frame's points in the box [lo, hi] (bounds included), in index order: those
-        in its x range (two binary searches), then the box's y and z."""
-        i = self.by_x[np.searchsorted(self.xs, lo[0], "left") : np.searchsorted(self.xs, hi[0], "right")]
+        of the slabs along x that the box meets in its y range (two binary searches a slab), then
+        the box's x and z."""
+        n = len(self.starts) - 1
+        b0 = max(int(np.floor((lo[0] - self.x0) / self.slab)), 0)
+        b1 = min(int(np.floor((hi[0] - self.x0) / self.slab)), n - 1)
+        parts = [np.zeros(0, np.int64)]
+        for b in range(b0, b1 + 1):
+            s, e = self.starts[b], self.starts[b + 1]
+            y = self.ys[s:e]
+            parts.append(self.by_xy[s + np.searchsorted(y, lo[1], "left") : s + np.searchsorted(y, hi[1], "right")])
+        i = np.concatenate(parts)
         q = self.dst[i]
-        return np.sort(i[np.all((q[:, 1:] >= lo[1:]) & (q[:, 1:] <= hi[1:]), axis=1)])
+        return np.sort(i[(q[:, 0] >= lo[0]) & (q[:, 0] <= hi[0]) & (q[:, 2] >= lo[2]) & (q[:, 2] <= hi[2])])
 
     # ---- the starts and the ICP runs ----
 
@@ -597,21 +649,36 @@ class _PairRegistration:
         when fewer than 3 points are there."""
         key = self._key("icp", P, np.asarray(t0, np.float64))
         if key is not None and key in self.hist_cache:
-            return self.hist_cache[key]
+            return self._keep_hits(self.hist_cache[key])
         band = self.band
-        m = np.all((Qn >= pmin + t0 - band) & (Qn <= pmax + t0 + band), axis=1)
+        m = Qn.box(pmin + t0 - band, pmax + t0 + band)
         out = None
-        if m.sum() >= 3:
+        if len(m) >= 3:
             T0 = np.eye(4)
             T0[:3, 3] = t0
-            r = self.reg.registration_icp(source, _pcd(Qn[m]), self.o.corr, T0, self.est, self.crit)
+            r = self.reg.registration_icp(source, _pcd(Qn.Q[m]), self.o.corr, T0, self.est, self.crit)
             T = np.asarray(r.transformation)
             moved = P @ T[:3, :3].T + T[:3, 3]
             moved.flags.writeable = False  # shared with the relay's run from the same start
-            out = (_score(self.tree_d, moved, Qn, self.o), moved)
+            out = _score_hits(self.tree_d, moved, Qn, self.o)
+            out = (out[0], moved, out[1])
         if key is not None:
             self.hist_cache[key] = out
-        return out
+        return self._keep_hits(out)
+
+    def _keep_hits(self, run):
+        """A run (score, moved, hits) or None, its hits (when known) kept for ``partnered``."""
+        if run is not None and run[2] is not None:
+            self.hits[id(run[1])] = (run[1], run[2], self.o.corr)
+        return run
+
+    def partnered(self, moved, corr):
+        """Which of the moved points (a chosen motion's) have a partner within corr in the other
+        frame: as scored (``_score_hits``) when the same points were scored at that corr."""
+        kept = self.hits.get(id(moved))
+        if kept is not None and kept[0] is moved and kept[2] == corr:
+            return kept[1]
+        return np.isfinite(self.tree_d.query(moved, distance_upper_bound=corr)[0])
 
     def _key(self, kind, P, *arrays):
         """The key of a run or refinement of P in ``hist_cache`` (None without the relay, which
@@ -630,7 +697,7 @@ class _PairRegistration:
         if cache is not None and key in cache:
             hist = cache[key]
         else:
-            hist = histogram_starts(P, Qn, o, self.rng)
+            hist = histogram_starts(P, Qn.Q, o, self.rng)
             if cache is not None:
                 cache[key] = hist
         starts = [("prior", t) for t in pri] + [("histogram", t) for t in hist]
@@ -676,10 +743,16 @@ class _PairRegistration:
         refined by point-to-plane ICP and kept when it scores within ``margin``."""
         key = self._key("refine", P, best[2], np.array([best[0], best[1]]), np.frombuffer(best[3].encode(), np.uint8))
         if key is not None and key in self.hist_cache:
-            return self.hist_cache[key]
+            out, hit = self.hist_cache[key]
+            self._keep_hits((None, out[2], hit))
+            return out
         out = self._refined(best, P, Qn, source)
         if key is not None:
-            self.hist_cache[key] = out
+            kept = self.hits.get(id(out[2]))
+            self.hist_cache[key] = (
+                out,
+                kept[1] if kept is not None and kept[0] is out[2] and kept[2] == self.o.corr else None,
+            )
         return out
 
     def _refined(self, best, P, Qn, source):
@@ -689,8 +762,9 @@ class _PairRegistration:
             if moved_d is not None:
                 # the simpler motion wins unless it matches clearly less (the shape's outline,
                 # which point-to-point ICP sees and the normals do not, may fix the rotation)
-                sd = _score(tree_d, moved_d, Qn, o)
+                sd, hit = _score_hits(tree_d, moved_d, Qn, o)
                 if sd >= best[0] - o.margin:
+                    self._keep_hits((sd, moved_d, hit))
                     best = (sd, best[1], moved_d, best[3] + "+degenerate")
         if o.plane and best[1] >= o.snap and len(P) >= 3 * o.min_points and not best[3].endswith("+degenerate"):
             # point-to-plane ICP from the chosen motion (Chen & Medioni): partial views of one
@@ -701,8 +775,9 @@ class _PairRegistration:
             R_, t_ = _kabsch(P, best[2])
             T0 = np.eye(4)
             T0[:3, :3], T0[:3, 3] = R_, t_
-            lo_, hi_ = best[2].min(0) - band, best[2].max(0) + band
-            tgt = _pcd(Qn[np.all((Qn >= lo_) & (Qn <= hi_), axis=1)])
+            lo_, hi_ = _bounds(best[2])
+            lo_, hi_ = lo_ - band, hi_ + band
+            tgt = _pcd(Qn.Q[Qn.box(lo_, hi_)])
             if len(tgt.points) >= 3:
                 tgt.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(12))
                 r = reg.registration_icp(source, tgt, o.corr, T0, reg.TransformationEstimationPointToPlane(), self.crit)
