@@ -26,8 +26,11 @@ Newcombe et al. CVPR 2015, and Neural Non-Rigid Tracking, Bozic et al. NeurIPS 2
    the regulariser is embedded deformation's as-rigid-as-possible term between linked nodes;
 3. **solver**: Gauss-Newton with Levenberg-Marquardt damping on the increments (ω_j, δt_j) of
    every node, R_j <- exp([ω_j]x) R_j, t_j <- t_j + δt_j; hand-written Jacobian (``linearize``,
-   checked against central differences in ``tests/test_nonrigid_guide.py``), normal equations
-   by ``scipy.sparse.linalg.spsolve``. Correspondences are found again before every step
+   checked against central differences in ``tests/test_nonrigid_guide.py``); the normal equations
+   JᵀJ, Jᵀr summed from each point's and each edge's blocks into a pattern fixed per level
+   (``normal_equations``, ``Layout``; equal to the product, tests/test_nonrigid_solver.py) and
+   factored by SuperLU in symmetric mode (``scipy.sparse.linalg.splu``, the level's first
+   fill-reducing ordering kept for its later steps). Correspondences are found again before every step
    (non-rigid ICP), coarse to fine: one graph per ``spacings`` entry, the radius
    ``radius_factor`` x the spacing (within [``corr``, ``max_motion``]); a finer graph starts
    from the coarser one's deformation at its nodes (the translation of W(g), the skinned
