@@ -456,7 +456,8 @@ def _register_pair(
     a cluster registered twice gets the same starts (the histogram's seeded subsample is not
     drawn again), and differs only by its priors. With ``relay``, it also keeps each ICP run and
     refinement by its exact inputs (``_PairRegistration._icp``, ``_refine``): the relay repeats
-    every run but those from its priors, and those give the same results again.
+    every run but those from its priors, and those give the same results again; and each first-pass
+    cluster's near points (``_near_cached``), which the relay reads once.
 
     ``priors``: (flow (N_s, 3), weight (N_s,)) guesses of src's points from other registrations
     (the other direction's carried back, the neighbouring pair's reversed; see ``rigid_guide``).
@@ -588,7 +589,7 @@ class _PairRegistration:
         P = self.src[idx].astype(np.float64)
         pmin, pmax = _bounds(P)
         lo, hi = pmin - (o.max_motion + o.corr), pmax + (o.max_motion + o.corr)
-        near = self._near(lo, hi)
+        near, xo = self._near_cached(P, lo, hi)
         rep = {
             "frame": self.frame,
             "direction": self.direction,
@@ -601,8 +602,7 @@ class _PairRegistration:
         }
         if len(near) < 3:
             return rep, None, None, False
-        Qn = self.dst[near]
-        Qn = _Near(Qn, np.argsort(Qn[:, 0], kind="stable"))
+        Qn = _Near(self.dst[near], xo)
         source = _pcd(P)
         cands = self._runs(P, pmin, pmax, Qn, source, pri, (self.frame, self.direction, c))
         if not cands:
@@ -624,6 +624,20 @@ class _PairRegistration:
         rep["relayed"] = bool(relayed)
         taken = relayed if odd else fit_ >= (o.min_fitness if depth == 0 or confirmed else 1.0 - o.margin)
         return rep, disp, moved, taken
+
+    def _near_cached(self, P, lo, hi):
+        """``_near`` of the box [lo, hi] around cluster P and the order that sorts those points
+        along x; the first pass keeps them in ``hist_cache`` for the relay, which registers the same
+        cluster again (and takes them out)."""
+        key = self._key("near", P)
+        if key is not None and key in self.hist_cache:
+            near, xo = self.hist_cache.pop(key)
+            return near.astype(np.int64), xo.astype(np.int64)
+        near = self._near(lo, hi)
+        xo = np.argsort(self.dst[near, 0], kind="stable")
+        if key is not None and not self.priors:  # the first pass (the relay's registrations have priors)
+            self.hist_cache[key] = (near.astype(np.int32), xo.astype(np.int32))
+        return near, xo
 
     def _near(self, lo, hi):
         """The other frame's points in the box [lo, hi] (bounds included), in index order: those
