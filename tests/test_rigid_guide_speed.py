@@ -54,12 +54,15 @@ def test_box_votes_at_the_box_edges():
     np.testing.assert_array_equal(votes, want)
 
 
-def test_near_and_box_are_the_masks():
+@pytest.mark.parametrize("max_motion", [1.5, 1e-9])  # slabs of max_motion; at most SLABS of them
+def test_near_and_box_are_the_masks(max_motion):
     rng = np.random.default_rng(5)
     dst = np.round(rng.uniform(-5, 5, (4000, 3)), 1)  # ties on the bounds and on the slab edges
+    o = _options(max_motion=max_motion)
     pair = rg._PairRegistration(
-        dst[:10], dst, np.zeros(len(dst), int), None, _options(max_motion=1.5), 0, 1, np.random.default_rng(0), (), None
+        dst[:10], dst, np.zeros(len(dst), int), None, o, 0, 1, np.random.default_rng(0), (), None
     )
+    assert len(pair.starts) - 1 <= rg.SLABS + 1
     boxes = [
         ([-1.0, -2.0, -0.5], [1.0, 0.5, 3.0]),
         ([-6, -6, -6], [6, 6, 6]),

@@ -518,6 +518,10 @@ def _register_pair(
     return flow, w, group, report
 
 
+# the most slabs along x that _PairRegistration._near sorts the other frame's points into
+SLABS = 256
+
+
 def _target_clusters(dst, lab_d):
     """The other frame's clusters: their sizes (C,) and centroids (C, 3), the labels that have
     points, and a KD tree of those centroids (None when there are none)."""
@@ -557,8 +561,10 @@ class _PairRegistration:
         self.size_d, self.cen_d, self.live, self.tree_cd = _target_clusters(dst, lab_d)
         self.hits = {}  # by id(moved): (moved, which have a partner, corr), of the runs scored (partnered)
         self.band = 4 * o.corr  # the target points an ICP run from a start can reach
-        # the other frame's points in slabs of max_motion along x, each along y (_near)
-        self.x0, self.slab = (float(dst[:, 0].min()) if len(dst) else 0.0), o.max_motion
+        # the other frame's points in slabs of max_motion along x (at most SLABS of them), each
+        # along y (_near)
+        x0, x1 = (float(dst[:, 0].min()), float(dst[:, 0].max())) if len(dst) else (0.0, 0.0)
+        self.x0, self.slab = x0, max(o.max_motion, (x1 - x0) / SLABS)
         b = np.floor((dst[:, 0] - self.x0) / self.slab).astype(np.int64)
         self.by_xy = np.lexsort((dst[:, 1], b))
         self.ys = dst[self.by_xy, 1]
