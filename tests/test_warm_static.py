@@ -33,7 +33,7 @@ def test_static_warm_start_is_the_plain_one(frames, monkeypatch, ti32):
 
         monkeypatch.setattr(GridField, "forward_segments", plain)
         g = rg.Guide(forward=fw, backward=bw, wf=w, wb=w, clusters=[])
-        rep = regress_on_guide(field, P, g, indices=idx, lr=8e-5, steps=40)
+        rep = regress_on_guide(field, P, g, indices=idx, lr=8e-5, steps=40, tol=0.0)  # all 40 steps
         monkeypatch.setattr(GridField, "forward_segments", forward)
         assert bool(field._static) == static  # the static path was taken (or not)
         out[static] = (field.params.to_numpy(), rep, field.evaluate(P[0], time_feature(0, frames), +1.0))
