@@ -116,3 +116,24 @@ def test_nodes_and_edges_equal_their_definitions():
         for b in np.argsort(d[a], kind="stable")[1:6]:
             pairs |= {(a, int(b)), (int(b), a)}
     assert [tuple(e) for e in E] == sorted(pairs)
+
+
+def test_a_level_ends_once_its_energy_stops_falling(monkeypatch):
+    """MIN_DECREASE: the sheet's directions take fewer steps than with every level's iterations
+    (an early exit never taken), and guess as well against the known deformation."""
+    sc = ds.make("sheet", T=2, n=2000, seed=21, motion=0.08)
+    frames = [p * SCALE for p in sc["frames"]]
+    o = ng.options_for(frames, "tabletop", SCALE)
+
+    def run():
+        rep: dict = {}
+        g = ng.nonrigid_guide(frames, o, report=rep)
+        ok = (g.wf[0] > 0) & ~sc["flying"][0]
+        err = float(np.linalg.norm(g.forward[0] / SCALE - sc["flow"][0], axis=1)[ok].mean())
+        return sum(d["steps"] for d in rep["directions"]), err, float(ok.mean())
+
+    steps, err, cov = run()
+    monkeypatch.setattr(ng, "MIN_DECREASE", -np.inf)
+    steps_all, err_all, cov_all = run()
+    assert steps_all == 2 * len(o.spacings) * o.iterations and steps < steps_all
+    assert err < 1.1 * err_all and cov > 0.95 * cov_all

@@ -31,7 +31,9 @@ Newcombe et al. CVPR 2015, and Neural Non-Rigid Tracking, Bozic et al. NeurIPS 2
    (``normal_equations``, ``Layout``; equal to the product, tests/test_nonrigid_solver.py) and
    factored by SuperLU in symmetric mode (``scipy.sparse.linalg.splu``, the level's first
    fill-reducing ordering kept for its later steps). Correspondences are found again before every step
-   (non-rigid ICP), coarse to fine: one graph per ``spacings`` entry, the radius
+   (non-rigid ICP); a level ends after ``iterations`` steps, or sooner once its energy at the
+   correspondences found again fell by less than ``MIN_DECREASE`` of the previous step's
+   (tests/test_nonrigid_solver.py); coarse to fine: one graph per ``spacings`` entry, the radius
    ``radius_factor`` x the spacing (within [``corr``, ``max_motion``]); a finer graph starts
    from the coarser one's deformation at its nodes (the translation of W(g), the skinned
    rotations projected onto SO(3)); a level with more than ``max_nodes`` nodes (a room's walls
@@ -324,6 +326,9 @@ def linearize(graph: Graph, terms: Terms):
 
 
 PERMC_SPEC = "MMD_AT_PLUS_A"  # gauss_newton_step's ordering of the normal equations (SuperLU's permc_spec)
+# a level's non-rigid ICP ends (fit_direction) once its energy, at the correspondences found again,
+# fell by less than this fraction since the previous step's
+MIN_DECREASE = 0.01
 
 
 def _skew(v) -> np.ndarray:
@@ -602,7 +607,8 @@ def fit_direction(src, dst, o: NonrigidOptions, prior=None, rng=None, dst_normal
         ec = np.tile(np.eye(3), (len(edges), 1))
         er = np.repeat(edges, 3, 0)
         layout = Layout.build(ng_, sk[0], er)
-        for _ in range(o.iterations):
+        last = 0.0
+        for it in range(o.iterations):
             v = graph.warp(S, skS)
             # rotate source normals with their nodes' blended rotation (compatibility test)
             Rb = (skS[1][..., None, None] * graph.R[skS[0]]).sum(1)
@@ -644,6 +650,11 @@ def fit_direction(src, dst, o: NonrigidOptions, prior=None, rng=None, dst_normal
                 row_s = np.concatenate([row_s, graph.g.ravel()])
                 row_w = np.concatenate([row_w, np.full(3 * ng_, o.stay / ng_)])
             terms = Terms(pts, sk, row_point, C, row_s, row_w, er, ec, np.full(len(er), o.reg / max(len(edges), 1)))
+            r = residuals(graph, terms)
+            cost = float(r @ r)
+            if it > 0 and last - cost < MIN_DECREASE * last:  # the energy has stopped falling
+                break
+            last = cost
             graph, dx = gauss_newton_step(graph, terms, o.damping, layout)
             steps += 1
             if dx < 1e-3 * o.corr:
