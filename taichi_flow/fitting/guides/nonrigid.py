@@ -651,7 +651,7 @@ def fit_direction(src, dst, o: NonrigidOptions, prior=None, rng=None, dst_normal
                 row_w = np.concatenate([row_w, np.full(3 * ng_, o.stay / ng_)])
             terms = Terms(pts, sk, row_point, C, row_s, row_w, er, ec, np.full(len(er), o.reg / max(len(edges), 1)))
             r = residuals(graph, terms)
-            cost = float(r @ r)
+            cost = float(np.einsum("i,i->", r, r))  # not r @ r: BLAS's dot wakes its threads, which then spin
             if it > 0 and last - cost < MIN_DECREASE * last:  # the energy has stopped falling
                 break
             last = cost
