@@ -11,7 +11,7 @@ from scipy.sparse.linalg import spsolve
 
 import deforming_scenes as ds
 from taichi_flow.fitting.guides import nonrigid as ng
-from tests.test_nonrigid_guide import SCALE
+from tests.test_nonrigid_guide import SCALE, _sheet_prior
 
 
 def _problem(seed=0, n=15, m=80, nr=300):
@@ -119,21 +119,27 @@ def test_nodes_and_edges_equal_their_definitions():
 
 
 def test_a_level_ends_once_its_energy_stops_falling(monkeypatch):
-    """MIN_DECREASE: the sheet's directions take fewer steps than with every level's iterations
-    (an early exit never taken), and guess as well against the known deformation."""
+    """MIN_DECREASE: with prior correspondences (5 % of the sheet's true ones, as the colour flow
+    gives), the sheet's directions take fewer steps than with every level's iterations (an early
+    exit never taken), and guess as well against the known deformation; depth only (no prior),
+    every level takes its iterations."""
     sc = ds.make("sheet", T=2, n=2000, seed=21, motion=0.08)
     frames = [p * SCALE for p in sc["frames"]]
     o = ng.options_for(frames, "tabletop", SCALE)
+    prior, _ = _sheet_prior(sc, frames)
 
-    def run():
+    def run(prior):
         rep: dict = {}
-        g = ng.nonrigid_guide(frames, o, report=rep)
+        g = ng.nonrigid_guide(frames, o, prior=prior, report=rep)
         ok = (g.wf[0] > 0) & ~sc["flying"][0]
         err = float(np.linalg.norm(g.forward[0] / SCALE - sc["flow"][0], axis=1)[ok].mean())
         return sum(d["steps"] for d in rep["directions"]), err, float(ok.mean())
 
-    steps, err, cov = run()
+    every = 2 * len(o.spacings) * o.iterations
+    steps, err, cov = run(prior)
+    depth_only, _, _ = run(None)
     monkeypatch.setattr(ng, "MIN_DECREASE", -np.inf)
-    steps_all, err_all, cov_all = run()
-    assert steps_all == 2 * len(o.spacings) * o.iterations and steps < steps_all
+    steps_all, err_all, cov_all = run(prior)
+    assert steps_all == every and steps < steps_all
     assert err < 1.1 * err_all and cov > 0.95 * cov_all
+    assert depth_only == every

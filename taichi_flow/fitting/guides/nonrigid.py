@@ -31,9 +31,10 @@ Newcombe et al. CVPR 2015, and Neural Non-Rigid Tracking, Bozic et al. NeurIPS 2
    (``normal_equations``, ``Layout``; equal to the product, tests/test_nonrigid_solver.py) and
    factored by SuperLU in symmetric mode (``scipy.sparse.linalg.splu``, the level's first
    fill-reducing ordering kept for its later steps). Correspondences are found again before every step
-   (non-rigid ICP); a level ends after ``iterations`` steps, or sooner once its energy at the
-   correspondences found again fell by less than ``MIN_DECREASE`` of the previous step's
-   (tests/test_nonrigid_solver.py); coarse to fine: one graph per ``spacings`` entry, the radius
+   (non-rigid ICP); a level ends after ``iterations`` steps, or, with prior correspondences (the
+   colour flow's), sooner once its energy at the correspondences found again fell by less than
+   ``MIN_DECREASE`` of the previous step's (tests/test_nonrigid_solver.py; depth only, every step
+   is taken); coarse to fine: one graph per ``spacings`` entry, the radius
    ``radius_factor`` x the spacing (within [``corr``, ``max_motion``]); a finer graph starts
    from the coarser one's deformation at its nodes (the translation of W(g), the skinned
    rotations projected onto SO(3)); a level with more than ``max_nodes`` nodes (a room's walls
@@ -326,8 +327,8 @@ def linearize(graph: Graph, terms: Terms):
 
 
 PERMC_SPEC = "MMD_AT_PLUS_A"  # gauss_newton_step's ordering of the normal equations (SuperLU's permc_spec)
-# a level's non-rigid ICP ends (fit_direction) once its energy, at the correspondences found again,
-# fell by less than this fraction since the previous step's
+# with prior correspondences, a level's non-rigid ICP ends (fit_direction) once its energy, at the
+# correspondences found again, fell by less than this fraction since the previous step's
 MIN_DECREASE = 0.01
 
 
@@ -584,6 +585,9 @@ def fit_direction(src, dst, o: NonrigidOptions, prior=None, rng=None, dst_normal
         pri_p, pri_y, pri_c = src[m], src[m] + np.asarray(F, np.float64)[m], np.asarray(cf, np.float64)[m]
     graph = None
     steps = 0
+    # the early exit only where correspondences (the colour flow's) hold the graph: surface to surface
+    # alone, a limb that swings far needs every step (the walking body's tracks: BENCHMARKS.md)
+    early = len(pri_p) > 0
     for level, s in enumerate(o.spacings):
         finest = level == len(o.spacings) - 1
         nodes, ni = sample_nodes(src, s, return_index=True)
@@ -652,7 +656,7 @@ def fit_direction(src, dst, o: NonrigidOptions, prior=None, rng=None, dst_normal
             terms = Terms(pts, sk, row_point, C, row_s, row_w, er, ec, np.full(len(er), o.reg / max(len(edges), 1)))
             r = residuals(graph, terms)
             cost = float(np.einsum("i,i->", r, r))  # not r @ r: BLAS's dot wakes its threads, which then spin
-            if it > 0 and last - cost < MIN_DECREASE * last:  # the energy has stopped falling
+            if early and it > 0 and last - cost < MIN_DECREASE * last:  # the energy has stopped falling
                 break
             last = cost
             graph, dx = gauss_newton_step(graph, terms, o.damping, layout)
