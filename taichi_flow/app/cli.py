@@ -120,10 +120,8 @@ def _fit_job(a, cfg):
     from taichi_flow.app.jobs import FitJob, ReadOptions
     from taichi_flow.viz.recording import rerun_missing
 
-    if not a.no_rrd and rerun_missing():  # before the fit, not after it
-        raise UserError(
-            f"{getattr(a, 'input', None) or 'fit'}: cannot write recording.rrd: {rerun_missing()}; or pass --no-rrd"
-        )
+    if not a.no_rrd and (why := rerun_missing()):  # before the fit, not after it
+        raise UserError(f"{getattr(a, 'input', None) or 'fit'}: cannot write recording.rrd: {why}; or pass --no-rrd")
     read = ReadOptions(
         voxel=a.voxel,
         depth_range=None if a.depth_range is None else tuple(a.depth_range),
@@ -317,8 +315,8 @@ def cmd_view(a):
     from taichi_flow.viz import viewer as V
     from taichi_flow.viz.recording import rerun_missing
 
-    if rerun_missing():
-        raise UserError(f"{a.run}: cannot view: {rerun_missing()}")
+    if why := rerun_missing():
+        raise UserError(f"{a.run}: cannot view: {why}")
     path = a.run if a.run.endswith(".rrd") else os.path.join(a.run, "recording.rrd")
     if a.dense or a.lossless:
         if a.run.endswith(".rrd"):
