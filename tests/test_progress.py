@@ -134,6 +134,26 @@ def test_heartbeat_names_a_long_phase(capsys, monkeypatch):
     assert ph._beat is None  # its thread ended with the phase
 
 
+def test_a_phase_block_ends_its_heartbeat(capsys, monkeypatch):
+    """``with ph.phase(key, text)``: once the block ends, the heartbeat no longer names it (its
+    thread ends: a leaked one would print into whatever runs next in the process), unless a line
+    said inside the block started another phase, which goes on."""
+    monkeypatch.setattr(Phases, "HEARTBEAT", 0.3)
+    ph = Phases(enabled=True)
+    with ph.phase("guide", "rigid guide: x"):
+        time.sleep(0.5)
+    end = ph.elapsed()
+    assert ph._current is None
+    time.sleep(1.2)
+    lines = stamped(capsys.readouterr().err)
+    assert all(t <= end + 0.05 for t, m in lines if m.startswith("... rigid guide")), lines
+    assert ph._beat is None  # its thread ended with the phase
+    with ph.phase("flow", "writing flow.npz"):
+        ph.say("warm start: inside")
+    assert ph._current == "warm start"  # the later line's phase is not ended by the block
+    ph.quiet()
+
+
 # ---- cost.png: chunk boundaries -------------------------------------------------------------
 def test_cost_image_marks_chunk_starts():
     from taichi_flow.analysis.summary import CHUNK_MARK, chunk_starts, cost_image

@@ -125,9 +125,7 @@ class Phases:
         next line (or ``quiet``)."""
         if not self.enabled:
             return
-        root = self
-        while root.parent is not None:  # one heartbeat per command: the root's
-            root = root.parent
+        root = self._root()
         with root._lock:
             self._print(msg)
             root._last = self._last
@@ -136,6 +134,13 @@ class Phases:
             if phase and root._beat is None:
                 root._beat = threading.Thread(target=root._heartbeat, name="taichi-flow-heartbeat", daemon=True)
                 root._beat.start()
+
+    def _root(self) -> "Phases":
+        """The command's root Phases: the one whose heartbeat names every phase."""
+        root = self
+        while root.parent is not None:
+            root = root.parent
+        return root
 
     def add(self, key: str, seconds: float, steps: int = 0) -> None:
         self.seconds[key] = self.seconds.get(key, 0.0) + max(float(seconds), 0.0)
@@ -146,13 +151,21 @@ class Phases:
 
     @contextmanager
     def phase(self, key: str, text: str | None = None):
+        """The block is phase ``key``: its seconds are added to it; with ``text``, the line that
+        starts it, and the heartbeat names it until the block ends (unless a later line took over)."""
+        root = self._root()
         if text is not None:
             self.say(text)
+        started = (root._current, root._since)
         t = time.perf_counter()
         try:
             yield self
         finally:
             self.add(key, time.perf_counter() - t)
+            if text is not None:
+                with root._lock:
+                    if (root._current, root._since) == started:
+                        root._current = None
 
     def as_dict(self) -> dict:
         """history.json's ``phases``: {key: seconds}, ``steps`` as {"count", "seconds"}; in the
