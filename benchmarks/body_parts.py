@@ -6,10 +6,12 @@ is given the part whose rigid motion explains its trajectory best (the part's mo
 renderer's own vertices, Kabsch per frame); then the track end error of a fitted run, per part
 and per frame, and the share of the mean each part carries.
 
-    python benchmarks/body_parts.py score RUN REC
+    python benchmarks/body_parts.py score RUN REC [--worst N]
     python benchmarks/body_parts.py fit REC RUN [--revisit 1.0] [FIT OPTIONS]
 
-``fit`` runs the plain ``taichi-flow fit REC --out RUN --no-rrd`` with the non-rigid guide's
+``--worst N``: the N tracks with the largest end error, each with its error and its true step
+length per frame and whether it was visible (a fast foot guessed short at the first pair shows
+there as a large first error beside a long first step). ``fit`` runs the plain ``taichi-flow fit REC --out RUN --no-rrd`` with the non-rigid guide's
 ``NonrigidOptions.revisit`` set (1.0: no pair fitted again; the default: the guide's own).
 Figures only.
 """
@@ -70,7 +72,7 @@ def _cm(v):
     return " ".join(f"{100 * float(x):.1f}" for x in v)
 
 
-def score(run_dir, rec):
+def score(run_dir, rec, worst=0):
     from capture.groundtruth import load_gt
     from taichi_flow.analysis.tracks import track
     from taichi_flow.runs.run import load_run
@@ -97,6 +99,15 @@ def score(run_dir, rec):
             f"{n:9} {m.sum():6d} {end[m].mean() * 100:6.1f} {np.median(end[m]) * 100:6.1f} "
             f"{end[m].sum() / end.sum() * 100:5.1f}%  {_cm(err[:, m].mean(1))}"
         )
+    if worst > 0:
+        step = np.linalg.norm(np.diff(P, axis=0), axis=2)
+        vis = np.asarray(G["visible"])[fr][:, q]
+        print(f"the {min(worst, len(end))} worst tracks: part, end error; per frame error | true step (cm); visible")
+        for i in np.argsort(-end)[:worst]:
+            print(
+                f"{names[i]:9} {end[i] * 100:6.1f}  {_cm(err[:, i])} | {_cm(step[:, i])}; "
+                f"{''.join('1' if v else '0' for v in vis[:, i])}"
+            )
 
 
 def fit(rec, run_dir, revisit, rest):
@@ -117,6 +128,7 @@ def main(argv=None):
     s = sub.add_parser("score")
     s.add_argument("run")
     s.add_argument("rec")
+    s.add_argument("--worst", type=int, default=0, help="print the N tracks with the largest end error")
     f = sub.add_parser("fit")
     f.add_argument("rec")
     f.add_argument("run")
@@ -125,7 +137,7 @@ def main(argv=None):
     if rest and a.cmd != "fit":
         p.error(f"unrecognized arguments: {' '.join(rest)}")
     if a.cmd == "score":
-        score(a.run, a.rec)
+        score(a.run, a.rec, a.worst)
         return 0
     return fit(a.rec, a.run, a.revisit, [r for r in rest if r != "--"])
 

@@ -86,6 +86,16 @@ SCENES = {
     "body-depth-5f-s31": ("tune", dict(scene="body", seed=31)),
     "body-depth-5f-s32": ("report", dict(scene="body", seed=32)),
     "body-depth-5f-s33": ("report", dict(scene="body", seed=33)),
+    # the walking body from three more points of its gait (start: the scene time of frame 0; the
+    # seeds above all start at 0 and differ only in the sensor's noise): a swing foot moves 30-47 cm
+    # a frame in the later pairs instead of the first
+    "body-depth-5f-s51": ("report", dict(scene="body", seed=51, start=0.28)),
+    "body-depth-5f-s52": ("report", dict(scene="body", seed=52, start=0.56)),
+    "body-depth-5f-s53": ("report", dict(scene="body", seed=53, start=0.83)),
+    # the 5-frame garment seen by a depth-only sensor (no color/): the deformation graph alone, as
+    # on the body; report only (nothing was tuned on it)
+    "garment-depth-5f-s26": ("report", dict(scene="garment", seed=26, frames=5, fps=4.0, color=False)),
+    "garment-depth-5f-s27": ("report", dict(scene="garment", seed=27, frames=5, fps=4.0, color=False)),
     # a still room filmed by a hand-held camera (the flow is the camera's motion, ~1 cm/frame),
     # with thin structures (poles, table and chair legs 2-6 cm thick), its axial noise half the
     # sensor model's default (whose 2 cm at 3 m swamps the ~1 cm motion). All three are report

@@ -1280,6 +1280,7 @@ def render(
     scene="tabletop",
     sensor=None,
     sensor_options=None,
+    color=None,
 ) -> str:
     """Render a synthetic RGB-D recording with exact GT into folder `out`.
 
@@ -1311,6 +1312,9 @@ def render(
     have NaN flow and label -1. The "room" scene's camera moves (seed draws its path, pan is not
     used there): meta.json's ``synthetic.camera_poses`` holds its pose at each frame and one past
     the last ({"R_wc", "center_m"}: camera coordinates R_wc (p - center_m) of a world point p).
+    color: None (the scene's own: every scene but the body has colour), False (depth only: no
+    color/ folder, as a depth-only sensor records; meta.json's ``synthetic.color`` says false) or
+    True.
     """
     if scene not in _SCENE:
         raise OptionError(f"synthetic.render: unknown scene {scene!r}; choose from {SCENES}")
@@ -1321,6 +1325,9 @@ def render(
     height = sc["height"] if height is None else height
     objects = sc["default_movers"] if objects is None else objects
     sensor = sc["sensor"] if sensor is None else sensor
+    if color is not None and not isinstance(color, (bool, np.bool_)):
+        raise OptionError(f"synthetic.render: color must be True, False or None, got {color!r}")
+    has_color = bool(sc["color"] if color is None else color)
     if sensor not in SENSORS:
         raise OptionError(f"synthetic.render: unknown sensor {sensor!r}; choose from {SENSORS}")
     objects = _check_options(frames, fps, width, height, noise, objects, queries, sc["movers"])
@@ -1375,7 +1382,7 @@ def render(
     tmp = tempfile.mkdtemp(prefix="." + os.path.basename(out) + ".tmp-", dir=parent)
     try:
         for sub in ("color", "depth", "gt"):
-            if sub != "color" or sc["color"]:
+            if sub != "color" or has_color:
                 os.makedirs(os.path.join(tmp, sub))
         it = range(frames)
         if progress:
@@ -1424,7 +1431,7 @@ def render(
             track_pts[i] = _rotate(cam[1], pw - cam[2])
             track_vis[i] = _track_visible(objs, verts, pw, q[0], cam, width, height)
             stem = f"{i:06d}"
-            if sc["color"]:
+            if has_color:
                 _imwrite(os.path.join(tmp, "color", stem + ".png"), cv2.cvtColor(fr["color"], cv2.COLOR_RGB2BGR))
             if model is not None:
                 np.save(os.path.join(tmp, "gt", f"sensor_{stem}.npy"), fr["code"])
@@ -1479,13 +1486,13 @@ def render(
                 },
             },
         )
-        if scene != "tabletop" or model is not None:  # the tabletop's meta.json stays as it was
+        if scene != "tabletop" or model is not None or not has_color:  # the tabletop's meta.json stays as it was
             meta_path = os.path.join(tmp, "meta.json")
             meta = json.load(open(meta_path))
             meta["synthetic"].update(
                 scene=scene,
                 sensor=sensor,
-                color=bool(sc["color"]),
+                color=has_color,
                 sensor_model=model.to_dict() if model is not None else None,
             )
             if pose is not None:  # the hand-held camera: frames + 1 poses (the last frame's flow)

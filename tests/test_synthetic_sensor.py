@@ -237,6 +237,23 @@ def test_body_scene_depth_only_and_tracks_consistent_with_flow(tmp_path):
     assert np.median(e) < 0.005 and np.quantile(e, 0.95) < 0.02
 
 
+def test_depth_only_render_of_a_colour_scene(tmp_path):
+    """color=False: the same frames (depth, ground truth) without color/, as a depth-only sensor
+    records them, and read without colour; meta.json says so."""
+    import capture
+
+    kw = dict(scene="garment", width=96, height=72, queries=16, seed=3)
+    a = synthetic.render(tmp_path / "rgbd", **kw)
+    d = synthetic.render(tmp_path / "depth", color=False, **kw)
+    assert os.path.isdir(os.path.join(a, "color")) and not os.path.exists(os.path.join(d, "color"))
+    for sub in ("depth", "gt"):
+        assert sorted(os.listdir(os.path.join(a, sub))) == sorted(os.listdir(os.path.join(d, sub)))
+    assert _digest(os.path.join(a, "depth")) == _digest(os.path.join(d, "depth"))
+    assert json.load(open(os.path.join(d, "meta.json")))["synthetic"]["color"] is False
+    assert json.load(open(os.path.join(a, "meta.json")))["synthetic"]["color"] is True
+    assert capture.open(a)[0].color is not None and capture.open(d)[0].color is None
+
+
 def _digest(path):
     h = hashlib.sha256()
     for root, dirs, files in os.walk(path):
@@ -299,6 +316,7 @@ def test_tabletop_defaults_unchanged_by_the_new_options(tmp_path):
         (dict(scene="garment", sensor_options={"axial_mm": -1}), "axial_mm"),
         (dict(scene="garment", sensor_options={"range_m": 3}), "range_m"),
         (dict(sensor_options={"axial_mm": 1.0}), "sensor='kinect'"),
+        (dict(color="no"), "color must be"),
     ],
 )
 def test_invalid_scene_options_raise(tmp_path, kw, words):
@@ -320,6 +338,11 @@ def test_cli_synth_scenes(tmp_path, capsys):
     assert "body" in capsys.readouterr().out
     assert os.path.isdir(out / "depth") and not os.path.exists(out / "color")
     assert os.path.exists(out / "gt" / "sensor_000000.npy")
+    flat = tmp_path / "flat"
+    args = ["synth", str(flat), "--width", "64", "--height", "48", "--frames", "2", "--no-color", "--quiet"]
+    assert cli.main(args) == 0
+    assert os.path.isdir(flat / "depth") and not os.path.exists(flat / "color")
+    assert json.load(open(flat / "meta.json"))["synthetic"]["color"] is False
     assert (
         cli.main(
             [

@@ -58,6 +58,7 @@ def cmd_synth(a):
         sensor=a.sensor,
         holes=a.holes,
         sensor_options=sensor_options or None,
+        color=False if a.no_color else None,
     )
     meta = json.load(open(os.path.join(path, "meta.json")))["synthetic"]
     parts = ("color/, " if meta.get("color", True) else "") + "depth/, camera_intrinsic.json, meta.json, gt/"
@@ -817,6 +818,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="a kinect sensor model field, e.g. disparity_step=0.125 or axial_mm=1.5 (repeatable)",
     )
     s.add_argument("--holes", type=float, default=0.0, help="fraction of each frame lost in random discs (default 0)")
+    s.add_argument(
+        "--no-color",
+        action="store_true",
+        help="depth only: write no color/ (a depth-only sensor's recording; the plain fit then has no colour "
+        "flow to use), whatever the scene",
+    )
     s.add_argument(
         "--frames",
         type=int,
