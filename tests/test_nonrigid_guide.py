@@ -5,7 +5,8 @@ oracle: the known deformation) guessed at >= 90 % of its points and better than 
 error dropping with true correspondences at 5 % of the points; the forward-backward weights;
 the Guide's shapes; options validation; a failed pair fitted again from the next pair's motion
 (oracle: a known translation), a consistent one kept; the soft check's weights (oracle: guesses
-whose forward-backward error is known)."""
+whose forward-backward error is known); the orphans step matching a far-moved group rigidly
+(oracle: the planted motion)."""
 
 import numpy as np
 import pytest
@@ -294,6 +295,11 @@ def test_soft_check_changes_weights_only_where_the_check_failed(sheet):
         (dict(max_points=8), "max_points"),
         (dict(fb_soft=0.5), "fb_soft"),
         (dict(fb_soft=True), "fb_soft"),
+        (dict(orphan_link=0.0), "orphan_link"),
+        (dict(orphan_reach=np.inf), "orphan_reach"),
+        (dict(orphan_flat=-1.0), "orphan_flat"),
+        (dict(orphan_min=2), "orphan_min"),
+        (dict(orphans="yes"), "orphans"),
     ],
 )
 def test_options_validation(kw, msg):
@@ -434,3 +440,84 @@ def test_revisit_keeps_a_consistent_pair():
     assert rep["revisits"] == []
     for a, b in zip(g.forward + g.backward, off.forward + off.backward):
         np.testing.assert_array_equal(a, b)
+
+
+def _dome(rng, centre, radius=1.5, n=220):
+    """n points on a half-sphere (a foot-sized blob, model units) around ``centre``."""
+    v = rng.normal(size=(n, 3))
+    v[:, 2] = np.abs(v[:, 2])
+    return centre + radius * v / np.linalg.norm(v, axis=1, keepdims=True)
+
+
+def _orphan_pair(rng, d, angle=0.17, flat=False):
+    """Two frames: a still plane and a dome that moves by a rotation about z (``angle`` rad) and
+    the translation ``d`` (3,); the plane's guesses right (zero, weight 1), the dome's wrong and
+    failing (zero, weight 0) in both directions. Returns frames, fw, bw, wf, wb, the dome's index
+    in each frame and the motion (R, c, d): x -> R (x - c) + c + d."""
+    g = np.stack(np.meshgrid(np.arange(0, 12, 0.3), np.arange(-6, 6, 0.3)), -1).reshape(-1, 2)
+    plane = np.column_stack([g, np.full(len(g), -3.0)])
+    c = np.array([3.0, 0.0, 0.0])
+    dome = _dome(rng, c)
+    if flat:  # a disc instead of the dome
+        dome[:, 2] = c[2]
+    ca, sa = np.cos(angle), np.sin(angle)
+    R = np.array([[ca, -sa, 0.0], [sa, ca, 0.0], [0.0, 0.0, 1.0]])
+    moved = (dome - c) @ R.T + c + d + rng.normal(0.0, 0.01, dome.shape)
+    a, b = np.vstack([plane, dome]), np.vstack([plane, moved])
+    ia = ib = np.arange(len(plane), len(a))
+    fw = [np.zeros_like(a), np.zeros_like(b)]
+    bw = [np.zeros_like(a), np.zeros_like(b)]
+    wf = [np.ones(len(a), np.float32), np.zeros(len(b), np.float32)]
+    wb = [np.zeros(len(a), np.float32), np.ones(len(b), np.float32)]
+    wf[0][ia] = 0.0
+    wb[1][ib] = 0.0
+    return (a, b), fw, bw, wf, wb, ia, ib, (R, c, d)
+
+
+def test_orphans_matched_rigidly():
+    """A dome that moved 12 model units (far beyond the correspondence radius) and whose guesses
+    all fail, beside a still plane guessed right: the orphans step gives the dome's points of
+    frame 0 its true motion forward and those of frame 1 the inverse backward (oracle: the
+    planted rotation and translation; within 0.1 model units at 95 % of the points), at weight
+    unmatched_weight; the plane's guesses untouched. Beyond orphan_reach x max_motion nothing is
+    matched."""
+    rng = np.random.default_rng(21)
+    o = ng.NonrigidOptions(spacings=(2.0,), corr=0.5, max_motion=20.0, huber=0.5, fb_tol=1.0)
+    (a, b), fw, bw, wf, wb, ia, ib, (R, c, d) = _orphan_pair(rng, np.array([12.0, 2.0, 1.0]))
+    plane = np.setdiff1d(np.arange(len(a)), ia)
+    found = ng._orphans(a, b, 0, fw, bw, wf, wb, o)
+    assert len(found) == 1 and found[0]["points"] == [len(ia), len(ib)], found
+    true_f = (a[ia] - c) @ R.T + c + d - a[ia]
+    ef = np.linalg.norm(fw[0][ia] - true_f, axis=1)
+    true_b = (b[ib] - c - d) @ R + c - b[ib]
+    eb = np.linalg.norm(bw[1][ib] - true_b, axis=1)
+    assert np.quantile(ef, 0.95) < 0.1 and np.quantile(eb, 0.95) < 0.1, (np.quantile(ef, 0.95), np.quantile(eb, 0.95))
+    assert np.all(wf[0][ia] == o.unmatched_weight) and np.all(wb[1][ib] == o.unmatched_weight)
+    assert np.all(fw[0][plane] == 0) and np.all(wf[0][plane] == 1) and np.all(wb[1][plane] == 1)
+
+    (a, b), fw, bw, wf, wb, ia, ib, _ = _orphan_pair(rng, np.array([45.0, 0.0, 0.0]))  # > orphan_reach x 20
+    before = [x.copy() for x in (fw[0], bw[1], wf[0], wb[1])]
+    assert ng._orphans(a, b, 0, fw, bw, wf, wb, o) == []
+    for x, y in zip(before, (fw[0], bw[1], wf[0], wb[1])):
+        np.testing.assert_array_equal(x, y)
+
+
+def test_orphans_need_a_group_on_both_sides():
+    """Failing guesses at points that a consistent guess of the other frame claims are not
+    orphans: frame 1 points whose backward guesses (weight 1) land on frame 0's failing dome leave
+    it unmatched, though frame 1's dome still fails; a flat group (a disc) and too small a group
+    (under orphan_min points) are never matched."""
+    rng = np.random.default_rng(22)
+    o = ng.NonrigidOptions(spacings=(2.0,), corr=0.5, max_motion=20.0, huber=0.5, fb_tol=1.0)
+    (a, b), fw, bw, wf, wb, ia, ib, _ = _orphan_pair(rng, np.array([12.0, 2.0, 1.0]))
+    claim = np.arange(len(ia))  # plane points of frame 1, guessed (consistently) onto frame 0's dome
+    bw[1][claim] = a[ia] - b[claim]
+    assert np.all(wb[1][claim] == 1) and np.all(wb[1][ib] == 0)
+    assert ng._orphans(a, b, 0, fw, bw, wf, wb, o) == []
+    (a, b), fw, bw, wf, wb, ia, ib, _ = _orphan_pair(rng, np.array([12.0, 2.0, 1.0]), flat=True)
+    assert ng._orphans(a, b, 0, fw, bw, wf, wb, o) == []  # a flat disc: ambiguous in its plane
+    (a, b), fw, bw, wf, wb, ia, ib, _ = _orphan_pair(rng, np.array([12.0, 2.0, 1.0]))
+    small = ng.NonrigidOptions(
+        spacings=(2.0,), corr=0.5, max_motion=20.0, huber=0.5, fb_tol=1.0, orphan_min=len(ia) + 1
+    )
+    assert ng._orphans(a, b, 0, fw, bw, wf, wb, small) == []

@@ -54,7 +54,15 @@ Newcombe et al. CVPR 2015, and Neural Non-Rigid Tracking, Bozic et al. NeurIPS 2
    fails at more than ``revisit`` of its points is fitted again from the next pair's motion
    (reversed: constant velocity backwards in time), at the finest level, and each direction keeps
    the fit whose guesses fail the check at fewer points. Nearest neighbours carry a limb that swings past
-   another (a walking body's leg) onto the other one; the first pair has no motion to start from.
+   another (a walking body's leg) onto the other one; the first pair has no motion to start from;
+6. **orphans** (depth only, ``orphans``): per pair, after the revisits, the points of frame t whose
+   forward guess fails the check and that no consistent backward guess of frame t+1 comes back to,
+   and the points of frame t+1 whose backward guess fails and that no consistent forward guess
+   reaches, grouped by proximity; a group of frame t registered rigidly onto a group of frame t+1
+   (point-to-point ICP from their centroids' offset, within ``orphan_reach`` x ``max_motion``, mean distance under
+   ``corr``, each covering half of the other) gives both groups that motion and its inverse, at
+   weight ``unmatched_weight`` (``_orphans``): a swing foot 40 cm from where the graph put it,
+   further than any correspondence reaches, leaves one such group in each frame.
 
 Depth-only input uses the geometric terms alone (from zero motion, or from ``prior``).
 Coordinates: model units throughout, like the rigid guide. NumPy, scipy and Open3D only (no
@@ -114,6 +122,18 @@ class NonrigidOptions:
     # a pair (not the last) whose guesses fail the forward-backward check at more than this fraction of its
     # points, in either direction, is fitted again from the next pair's motion (``_revisit``); 1: never
     revisit: float = 0.02
+    # depth only: the points of a pair left without a consistent guess on both sides, matched
+    # rigidly group to group (``_orphans``); groups linked at orphan_link x corr, of orphan_min points
+    orphans: bool = True
+    orphan_link: float = 1.5
+    # how far a group may have moved (its centroid), x max_motion: the widest correspondence radius
+    # bounds what ICP reaches, and an orphan is what it did not reach (a swing foot at 35-50 cm)
+    orphan_reach: float = 2.0
+    # a group this flat or flatter (the least over the middle eigenvalue of its points' covariance) is
+    # not matched: a background patch that goes out of view (behind a moving body) and another that
+    # comes into view fit each other anywhere in their plane; a limb's curved surface is 0.3-0.5
+    orphan_flat: float = 0.1
+    orphan_min: int = 20
     seed: int = 0
 
     def __post_init__(self):
@@ -141,7 +161,20 @@ class NonrigidOptions:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and not isinstance(v, bool) and 0 <= v <= 1):
                 raise ValueError(f"non-rigid guide option {name} must be a fraction in [0, 1], got {v!r}")
-        for name, lo in (("k", 1), ("node_neighbours", 1), ("iterations", 1), ("max_points", 16), ("max_nodes", 1)):
+        for name in ("orphan_link", "orphan_reach", "orphan_flat"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) and v > 0):
+                raise ValueError(f"non-rigid guide option {name} must be a finite number > 0, got {v!r}")
+        if not isinstance(self.orphans, (bool, np.bool_)):
+            raise ValueError(f"non-rigid guide option orphans must be true or false, got {self.orphans!r}")
+        for name, lo in (
+            ("k", 1),
+            ("node_neighbours", 1),
+            ("iterations", 1),
+            ("max_points", 16),
+            ("max_nodes", 1),
+            ("orphan_min", 3),
+        ):
             v = getattr(self, name)
             if not (isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= lo):
                 raise ValueError(f"non-rigid guide option {name} must be an integer >= {lo}, got {v!r}")
@@ -734,6 +767,10 @@ def nonrigid_guide(frames, options: NonrigidOptions, prior: Guide | None = None,
             pri = None if prior is None else ((prior.forward[t], prior.wf[t]), (prior.backward[t + 1], prior.wb[t + 1]))
             taken = _revisit(frames, t, fw, bw, wf, wb, nrm, trees, o, pri, rng, checks)
             revisits.append({"pair": t, "failed": failed, "taken": taken, "seconds": time.perf_counter() - t0})
+    orphans = []
+    if o.orphans and prior is None:
+        for t in range(T - 1):
+            orphans += [dict(pair=t, **m) for m in _orphans(frames[t], frames[t + 1], t, fw, bw, wf, wb, o)]
     if o.fb_soft > 1 and prior is None:  # with a prior, its guesses fill the points that fail (make_guide)
         for t in range(T - 1):
             wf[t] = _softened(frames[t], frames[t] + fw[t], wf[t], checks[(t, 1)], trees[t + 1], o)
@@ -741,6 +778,7 @@ def nonrigid_guide(frames, options: NonrigidOptions, prior: Guide | None = None,
     if report is not None:
         report["directions"] = rep
         report["revisits"] = revisits
+        report["orphans"] = orphans
     return Guide(forward=fw, backward=bw, wf=wf, wb=wb, clusters=[])
 
 
@@ -783,6 +821,116 @@ def _revisit(frames, t, fw, bw, wf, wb, nrm, trees, o: NonrigidOptions, prior, r
                 checks[(i, 1 if i == t else -1)] = g_other2
         taken.append(take)
     return taken
+
+
+def _components(points, radius, min_size):
+    """Connected components of ``points`` (n, 3) under links shorter than ``radius``: a list of
+    index arrays of at least ``min_size`` points, largest first."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    if len(points) < min_size:
+        return []
+    pairs = cKDTree(points).query_pairs(radius, output_type="ndarray")
+    n = len(points)
+    adj = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    _, lab = connected_components(adj, directed=False)
+    comps = [np.flatnonzero(lab == k) for k in np.unique(lab)]
+    return sorted((c for c in comps if len(c) >= min_size), key=len, reverse=True)
+
+
+def _rigid_icp(P, Q, start, iterations, tree_q=None):
+    """Point-to-point ICP of ``P`` (n, 3) onto ``Q`` (m, 3) from the translation ``start`` (3,):
+    (R, t, the mean distance of R P + t to its nearest Q point)."""
+    from scipy.spatial import cKDTree
+
+    tree_q = cKDTree(Q) if tree_q is None else tree_q
+    R, t = np.eye(3), np.asarray(start, np.float64).copy()
+    for _ in range(iterations):
+        d, j = tree_q.query(P @ R.T + t)
+        keep = d <= np.quantile(d, 0.8)  # the 20 % farthest pairs out: a partial overlap
+        A, B = P[keep], Q[j[keep]]
+        ma, mb = A.mean(0), B.mean(0)
+        U, _, Vt = np.linalg.svd((A - ma).T @ (B - mb))
+        D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+        R = Vt.T @ D @ U.T
+        t = mb - R @ ma
+    d = tree_q.query(P @ R.T + t)[0]
+    return R, t, float(d.mean())
+
+
+def _orphans(a, b, t, fw, bw, wf, wb, o: NonrigidOptions) -> list:
+    """Pair t's orphans matched rigidly (``fw``, ``bw``, ``wf``, ``wb`` updated in place): the
+    points of frame t whose forward guess fails the check and that no frame t+1 point's consistent
+    backward guess comes back to (within ``corr``), and the points of frame t+1 whose backward
+    guess fails and that no consistent forward guess reaches: a limb that moved further than the correspondences reach (a
+    swing foot 40 cm from where the graph put it) leaves one such group in each frame. Each group
+    of frame t (connected at ``orphan_link`` x corr, at least ``orphan_min`` points) is registered
+    rigidly, unless frame t+1 still has points where it is (within ``corr`` on average: a still
+    surface) or it is flat (``orphan_flat``: a background patch going out of view fits one coming
+    into view anywhere in their plane), (point-to-point ICP) onto each group
+    of frame t+1 whose centroid lies within
+    ``orphan_reach`` x ``max_motion`` of its own, from the translation between their centroids; a match whose mean distance is
+    under ``corr`` and that covers half of both groups (within ``corr``) gives both groups its
+    motion (frame t forward, frame t+1 backward by the inverse) at weight ``unmatched_weight``.
+    Returns per match: points of each group, mean distance, the length of the new guess."""
+    from scipy.spatial import cKDTree
+
+    fa = np.flatnonzero(wf[t] == 0)
+    fb = np.flatnonzero(wb[t + 1] == 0)
+    if len(fa) < o.orphan_min or len(fb) < o.orphan_min:
+        return []
+    ga, gb = np.flatnonzero(wf[t] > 0), np.flatnonzero(wb[t + 1] > 0)  # the consistent guesses claim their ends
+    reached_b = np.isfinite(cKDTree((a + fw[t])[ga]).query(b[fb], distance_upper_bound=o.corr)[0]) if len(ga) else False
+    reached_a = (
+        np.isfinite(cKDTree((b + bw[t + 1])[gb]).query(a[fa], distance_upper_bound=o.corr)[0]) if len(gb) else False
+    )
+    fa, fb = fa[~reached_a], fb[~reached_b]
+    link = o.orphan_link * o.corr
+    ca = [fa[c] for c in _components(a[fa], link, o.orphan_min)]
+    cb = [fb[c] for c in _components(b[fb], link, o.orphan_min)]
+    out, used = [], set()
+    tree_b = cKDTree(b)
+    for ia in ca:
+        P = a[ia]
+        if tree_b.query(P)[0].mean() < o.corr:  # still where it was: its guesses fail for another reason
+            continue
+        ev = np.linalg.eigvalsh(np.cov(P.T))
+        if ev[0] < o.orphan_flat * ev[1]:  # flat: ICP slides it anywhere in its plane (a wall going out of view)
+            continue
+        best = None
+        for k, ib in enumerate(cb):
+            if k in used:
+                continue
+            Q = b[ib]
+            if np.linalg.norm(Q.mean(0) - P.mean(0)) > o.orphan_reach * o.max_motion:
+                continue
+            tq = cKDTree(Q)
+            R, tr, dist = _rigid_icp(P, Q, Q.mean(0) - P.mean(0), 10, tq)
+            if dist >= o.corr:
+                continue
+            PQ = P @ R.T + tr
+            cover_a = np.mean(tq.query(PQ, distance_upper_bound=o.corr)[0] < np.inf)
+            cover_b = np.mean(cKDTree(PQ).query(Q, distance_upper_bound=o.corr)[0] < np.inf)
+            if min(cover_a, cover_b) < 0.5:
+                continue
+            if best is None or dist < best[0]:
+                best = (dist, k, R, tr)
+        if best is None:
+            continue
+        dist, k, R, tr = best
+        used.add(k)
+        ib = cb[k]
+        fw[t][ia] = P @ R.T + tr - P
+        wf[t][ia] = o.unmatched_weight
+        Q = b[ib]
+        bw[t + 1][ib] = (Q - tr) @ R - Q
+        wb[t + 1][ib] = o.unmatched_weight
+        out.append(
+            {"points": [len(ia), len(ib)], "distance": dist, "guess": float(np.linalg.norm(fw[t][ia], axis=1).mean())}
+        )
+    return out
 
 
 def _static_regions(src, moved, tree_dst, o: NonrigidOptions) -> np.ndarray:
