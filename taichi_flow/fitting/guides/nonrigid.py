@@ -770,7 +770,9 @@ def nonrigid_guide(frames, options: NonrigidOptions, prior: Guide | None = None,
     orphans = []
     if o.orphans and prior is None:
         for t in range(T - 1):
-            orphans += [dict(pair=t, **m) for m in _orphans(frames[t], frames[t + 1], t, fw, bw, wf, wb, o)]
+            orphans += [
+                dict(pair=t, **m) for m in _orphans(frames[t], frames[t + 1], t, fw, bw, wf, wb, o, trees[t + 1])
+            ]
     if o.fb_soft > 1 and prior is None:  # with a prior, its guesses fill the points that fail (make_guide)
         for t in range(T - 1):
             wf[t] = _softened(frames[t], frames[t] + fw[t], wf[t], checks[(t, 1)], trees[t + 1], o)
@@ -823,44 +825,34 @@ def _revisit(frames, t, fw, bw, wf, wb, nrm, trees, o: NonrigidOptions, prior, r
     return taken
 
 
-def _components(points, radius, min_size):
-    """Connected components of ``points`` (n, 3) under links shorter than ``radius``: a list of
-    index arrays of at least ``min_size`` points, largest first."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-    from scipy.spatial import cKDTree
+def _groups(points, radius, min_size):
+    """``points`` (n, 3) grouped by proximity: DBSCAN at ``radius`` with every point a core point
+    (``engine.clusters.dbscan_labels``, as the rigid guide clusters), i.e. the connected components
+    of links within ``radius``; index arrays of at least ``min_size`` points, largest first."""
+    from taichi_flow.engine.clusters import dbscan_labels
 
     if len(points) < min_size:
         return []
-    pairs = cKDTree(points).query_pairs(radius, output_type="ndarray")
-    n = len(points)
-    adj = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
-    _, lab = connected_components(adj, directed=False)
-    comps = [np.flatnonzero(lab == k) for k in np.unique(lab)]
+    lab = dbscan_labels(points, radius, 1)
+    comps = [np.flatnonzero(lab == k) for k in np.unique(lab[lab >= 0])]
     return sorted((c for c in comps if len(c) >= min_size), key=len, reverse=True)
 
 
-def _rigid_icp(P, Q, start, iterations, tree_q=None):
-    """Point-to-point ICP of ``P`` (n, 3) onto ``Q`` (m, 3) from the translation ``start`` (3,):
-    (R, t, the mean distance of R P + t to its nearest Q point)."""
-    from scipy.spatial import cKDTree
+def _rigid_icp(P, Q, tree_q, start, iterations):
+    """Point-to-point ICP of ``P`` (n, 3) onto ``Q`` (m, 3) (``tree_q``: its k-d tree) from the
+    translation ``start`` (3,): (R, t, the mean distance of R P + t to its nearest Q point)."""
+    from taichi_flow.fitting.guides.rigid import _kabsch
 
-    tree_q = cKDTree(Q) if tree_q is None else tree_q
     R, t = np.eye(3), np.asarray(start, np.float64).copy()
     for _ in range(iterations):
         d, j = tree_q.query(P @ R.T + t)
         keep = d <= np.quantile(d, 0.8)  # the 20 % farthest pairs out: a partial overlap
-        A, B = P[keep], Q[j[keep]]
-        ma, mb = A.mean(0), B.mean(0)
-        U, _, Vt = np.linalg.svd((A - ma).T @ (B - mb))
-        D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
-        R = Vt.T @ D @ U.T
-        t = mb - R @ ma
+        R, t = _kabsch(P[keep], Q[j[keep]])
     d = tree_q.query(P @ R.T + t)[0]
     return R, t, float(d.mean())
 
 
-def _orphans(a, b, t, fw, bw, wf, wb, o: NonrigidOptions) -> list:
+def _orphans(a, b, t, fw, bw, wf, wb, o: NonrigidOptions, tree_b=None) -> list:
     """Pair t's orphans matched rigidly (``fw``, ``bw``, ``wf``, ``wb`` updated in place): the
     points of frame t whose forward guess fails the check and that no frame t+1 point's consistent
     backward guess comes back to (within ``corr``), and the points of frame t+1 whose backward
@@ -874,7 +866,8 @@ def _orphans(a, b, t, fw, bw, wf, wb, o: NonrigidOptions) -> list:
     ``orphan_reach`` x ``max_motion`` of its own, from the translation between their centroids; a match whose mean distance is
     under ``corr`` and that covers half of both groups (within ``corr``) gives both groups its
     motion (frame t forward, frame t+1 backward by the inverse) at weight ``unmatched_weight``.
-    Returns per match: points of each group, mean distance, the length of the new guess."""
+    ``tree_b``: frame t+1's k-d tree, when the caller has it. Returns per match: points of each
+    group, mean distance, the length of the new guess."""
     from scipy.spatial import cKDTree
 
     fa = np.flatnonzero(wf[t] == 0)
@@ -888,10 +881,10 @@ def _orphans(a, b, t, fw, bw, wf, wb, o: NonrigidOptions) -> list:
     )
     fa, fb = fa[~reached_a], fb[~reached_b]
     link = o.orphan_link * o.corr
-    ca = [fa[c] for c in _components(a[fa], link, o.orphan_min)]
-    cb = [fb[c] for c in _components(b[fb], link, o.orphan_min)]
+    ca = [fa[c] for c in _groups(a[fa], link, o.orphan_min)]
+    cb = [fb[c] for c in _groups(b[fb], link, o.orphan_min)]
     out, used = [], set()
-    tree_b = cKDTree(b)
+    tree_b = cKDTree(b) if tree_b is None else tree_b
     for ia in ca:
         P = a[ia]
         if tree_b.query(P)[0].mean() < o.corr:  # still where it was: its guesses fail for another reason
@@ -907,7 +900,7 @@ def _orphans(a, b, t, fw, bw, wf, wb, o: NonrigidOptions) -> list:
             if np.linalg.norm(Q.mean(0) - P.mean(0)) > o.orphan_reach * o.max_motion:
                 continue
             tq = cKDTree(Q)
-            R, tr, dist = _rigid_icp(P, Q, Q.mean(0) - P.mean(0), 10, tq)
+            R, tr, dist = _rigid_icp(P, Q, tq, Q.mean(0) - P.mean(0), 10)
             if dist >= o.corr:
                 continue
             PQ = P @ R.T + tr
